@@ -1,0 +1,6 @@
+//! `qube-ocp`: optimal control problems and their solvers.
+//!
+//! The stage-structured [`qp::OcpQp`] is shared by the FHOCP's SQP and the LTV-MPC; solvers
+//! implement [`qp::QpSolver`].
+
+pub mod qp;

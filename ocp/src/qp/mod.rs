@@ -1,0 +1,185 @@
+//! The stage-structured OCP-QP shared by the FHOCP's SQP and the LTV-MPC, and the solver trait.
+//!
+//! ```text
+//! min  sum_{k<N} [ 1/2 x_k'Q_k x_k + u_k'S_k x_k + 1/2 u_k'R_k u_k + q_k'x_k + r_k'u_k ]
+//!      + 1/2 x_N'Q_N x_N + q_N'x_N  + soft-bound penalties
+//! s.t. x_0 = x0,  x_{k+1} = A_k x_k + B_k u_k + c_k,
+//!      u_lo_k <= u_k <= u_hi_k,  x_lo_k <= x_k <= x_hi_k (k = 1..N; +-inf = no bound),
+//!      soft state bounds x_lo - s <= x <= x_hi + s, s >= 0, penalty l1 s + 1/2 l2 s^2.
+//! ```
+//! Variables are whatever the producer chooses (deviations for SQP/LTV-MPC). Sizes are const
+//! generics: `NX = 4, NU = 1` for the pendulum, `NX = 5` for the integral-extended model.
+
+use nalgebra::{SMatrix, SVector};
+use std::time::Duration;
+
+/// One stage `k < N` of an OCP-QP.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stage<const NX: usize, const NU: usize> {
+    pub a: SMatrix<f64, NX, NX>,
+    pub b: SMatrix<f64, NX, NU>,
+    pub c: SVector<f64, NX>,
+    pub q: SMatrix<f64, NX, NX>,
+    pub s: SMatrix<f64, NU, NX>,
+    pub r: SMatrix<f64, NU, NU>,
+    pub qv: SVector<f64, NX>,
+    pub rv: SVector<f64, NU>,
+    pub u_lo: SVector<f64, NU>,
+    pub u_hi: SVector<f64, NU>,
+    /// Hard bounds on `x_k` (ignored for k = 0, which is fixed to `x0`). +-inf = none.
+    pub x_lo: SVector<f64, NX>,
+    pub x_hi: SVector<f64, NX>,
+    /// Soft bounds on `x_k` with their penalties; +-inf bound or zero weights = none.
+    pub soft: SoftBounds<NX>,
+}
+
+/// Soft (slacked) state bounds: `x_lo - s <= x <= x_hi + s`, `s >= 0`, cost `l1 s + l2/2 s^2`.
+/// With `l1` larger than the largest multiplier the penalty is exact.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SoftBounds<const NX: usize> {
+    pub lo: SVector<f64, NX>,
+    pub hi: SVector<f64, NX>,
+    pub l1: SVector<f64, NX>,
+    pub l2: SVector<f64, NX>,
+}
+
+impl<const NX: usize> SoftBounds<NX> {
+    pub fn none() -> Self {
+        Self {
+            lo: SVector::repeat(f64::NEG_INFINITY),
+            hi: SVector::repeat(f64::INFINITY),
+            l1: SVector::zeros(),
+            l2: SVector::zeros(),
+        }
+    }
+    /// True when component `i` carries a soft bound.
+    pub fn active(&self, i: usize) -> bool {
+        (self.lo[i].is_finite() || self.hi[i].is_finite()) && (self.l1[i] > 0.0 || self.l2[i] > 0.0)
+    }
+}
+
+impl<const NX: usize, const NU: usize> Stage<NX, NU> {
+    /// A stage with zero dynamics and cost and no bounds.
+    pub fn zeros() -> Self {
+        Self {
+            a: SMatrix::zeros(),
+            b: SMatrix::zeros(),
+            c: SVector::zeros(),
+            q: SMatrix::zeros(),
+            s: SMatrix::zeros(),
+            r: SMatrix::zeros(),
+            qv: SVector::zeros(),
+            rv: SVector::zeros(),
+            u_lo: SVector::repeat(f64::NEG_INFINITY),
+            u_hi: SVector::repeat(f64::INFINITY),
+            x_lo: SVector::repeat(f64::NEG_INFINITY),
+            x_hi: SVector::repeat(f64::INFINITY),
+            soft: SoftBounds::none(),
+        }
+    }
+}
+
+/// The terminal stage `k = N`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Terminal<const NX: usize> {
+    pub q: SMatrix<f64, NX, NX>,
+    pub qv: SVector<f64, NX>,
+    pub x_lo: SVector<f64, NX>,
+    pub x_hi: SVector<f64, NX>,
+    pub soft: SoftBounds<NX>,
+}
+
+impl<const NX: usize> Terminal<NX> {
+    pub fn zeros() -> Self {
+        Self {
+            q: SMatrix::zeros(),
+            qv: SVector::zeros(),
+            x_lo: SVector::repeat(f64::NEG_INFINITY),
+            x_hi: SVector::repeat(f64::INFINITY),
+            soft: SoftBounds::none(),
+        }
+    }
+}
+
+/// A whole OCP-QP. Built once at the horizon length and refilled in place each time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OcpQp<const NX: usize, const NU: usize> {
+    pub x0: SVector<f64, NX>,
+    pub stages: Vec<Stage<NX, NU>>,
+    pub terminal: Terminal<NX>,
+}
+
+impl<const NX: usize, const NU: usize> OcpQp<NX, NU> {
+    /// A QP of horizon `n` with all data zero and no bounds.
+    pub fn new(n: usize) -> Self {
+        Self {
+            x0: SVector::zeros(),
+            stages: vec![Stage::zeros(); n],
+            terminal: Terminal::zeros(),
+        }
+    }
+    /// Horizon length N.
+    pub fn horizon(&self) -> usize {
+        self.stages.len()
+    }
+}
+
+/// A primal-dual solution, sized once for a horizon and reused.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OcpSolution<const NX: usize, const NU: usize> {
+    /// `x_0 .. x_N`.
+    pub x: Vec<SVector<f64, NX>>,
+    /// `u_0 .. u_{N-1}`.
+    pub u: Vec<SVector<f64, NU>>,
+    /// Multipliers of the dynamics `x_{k+1} = ...`, `k = 0..N-1`, and of `x_0 = x0` as `lam[0]`
+    /// (so `lam` has N + 1 entries: `lam[0]` for the initial condition, `lam[k+1]` for stage k).
+    pub lam: Vec<SVector<f64, NX>>,
+}
+
+impl<const NX: usize, const NU: usize> OcpSolution<NX, NU> {
+    pub fn new(n: usize) -> Self {
+        Self {
+            x: vec![SVector::zeros(); n + 1],
+            u: vec![SVector::zeros(); n],
+            lam: vec![SVector::zeros(); n + 1],
+        }
+    }
+}
+
+/// How a solve ended. A solver that does not converge returns a status, never an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum QpStatus {
+    Solved,
+    MaxIterations,
+    TimeLimit,
+    Infeasible,
+    NumericalError,
+}
+
+/// What a solve reports besides the solution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpInfo {
+    pub status: QpStatus,
+    pub iterations: usize,
+    pub solve_time: Duration,
+    /// Max-norm of the equality and bound violation.
+    pub primal_residual: f64,
+    /// Max-norm of the stationarity residual.
+    pub dual_residual: f64,
+    /// Objective value at the returned point.
+    pub objective: f64,
+}
+
+/// Anything that solves an OCP-QP. `warm` is a starting point (may be ignored by a backend).
+pub trait QpSolver<const NX: usize, const NU: usize> {
+    /// Solve `qp`, writing into `sol`. Implementations size their workspace at construction
+    /// for a horizon and must not allocate here when the horizon matches.
+    fn solve(
+        &mut self,
+        qp: &OcpQp<NX, NU>,
+        warm: Option<&OcpSolution<NX, NU>>,
+        sol: &mut OcpSolution<NX, NU>,
+    ) -> QpInfo;
+    /// A short name for logs and benchmarks.
+    fn name(&self) -> &'static str;
+}

@@ -1,0 +1,256 @@
+//! Explicit Runge-Kutta steps with the input held over the step, and their exact sensitivities.
+//!
+//! The sensitivities are the derivatives of the *discrete* map `x+ = Phi(x, u)` itself (not of
+//! the continuous model), propagated stage by stage through the Butcher tableau with the
+//! model's analytic Jacobians. They are what multiple shooting, the EKF and the LTV-MPC need:
+//! `A_d = dPhi/dx`, `B_d = dPhi/du`, and `dPhi/dp` for identification.
+
+use crate::model::{IdParam, Model, State};
+use nalgebra::{Matrix4, SMatrix, SVector, Vector4};
+
+/// Which explicit Runge-Kutta scheme to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Heun's method (explicit trapezoid), the report's RK2 of section 2.3.6.
+    Rk2,
+    /// The classical fourth-order Runge-Kutta method.
+    #[default]
+    Rk4,
+}
+
+/// A discrete step with its sensitivities.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepSens {
+    /// The next state.
+    pub x: State,
+    /// `dx+/dx`.
+    pub a: Matrix4<f64>,
+    /// `dx+/du`.
+    pub b: Vector4<f64>,
+}
+
+/// One step of length `h` with `u` held.
+#[inline]
+pub fn step(m: &Model, method: Method, x: &State, u: f64, h: f64) -> State {
+    match method {
+        Method::Rk4 => {
+            let k1 = m.f(x, u);
+            let k2 = m.f(&(x + k1 * (0.5 * h)), u);
+            let k3 = m.f(&(x + k2 * (0.5 * h)), u);
+            let k4 = m.f(&(x + k3 * h), u);
+            x + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0)
+        }
+        Method::Rk2 => {
+            let k1 = m.f(x, u);
+            let k2 = m.f(&(x + k1 * h), u);
+            x + (k1 + k2) * (0.5 * h)
+        }
+    }
+}
+
+/// One step of length `h` with its exact sensitivities `A_d`, `B_d`.
+pub fn step_sens(m: &Model, method: Method, x: &State, u: f64, h: f64) -> StepSens {
+    let eye = Matrix4::identity();
+    match method {
+        Method::Rk4 => {
+            let (k1, j1, b1) = m.jacobians(x, u);
+            let (kx1, ku1) = (j1, b1);
+            let x2 = x + k1 * (0.5 * h);
+            let (k2, j2, b2) = m.jacobians(&x2, u);
+            let kx2 = j2 * (eye + kx1 * (0.5 * h));
+            let ku2 = j2 * (ku1 * (0.5 * h)) + b2;
+            let x3 = x + k2 * (0.5 * h);
+            let (k3, j3, b3) = m.jacobians(&x3, u);
+            let kx3 = j3 * (eye + kx2 * (0.5 * h));
+            let ku3 = j3 * (ku2 * (0.5 * h)) + b3;
+            let x4 = x + k3 * h;
+            let (k4, j4, b4) = m.jacobians(&x4, u);
+            let kx4 = j4 * (eye + kx3 * h);
+            let ku4 = j4 * (ku3 * h) + b4;
+            let w = h / 6.0;
+            StepSens {
+                x: x + (k1 + (k2 + k3) * 2.0 + k4) * w,
+                a: eye + (kx1 + (kx2 + kx3) * 2.0 + kx4) * w,
+                b: (ku1 + (ku2 + ku3) * 2.0 + ku4) * w,
+            }
+        }
+        Method::Rk2 => {
+            let (k1, j1, b1) = m.jacobians(x, u);
+            let x2 = x + k1 * h;
+            let (k2, j2, b2) = m.jacobians(&x2, u);
+            let kx2 = j2 * (eye + j1 * h);
+            let ku2 = j2 * (b1 * h) + b2;
+            StepSens {
+                x: x + (k1 + k2) * (0.5 * h),
+                a: eye + (j1 + kx2) * (0.5 * h),
+                b: (b1 + ku2) * (0.5 * h),
+            }
+        }
+    }
+}
+
+/// `n` steps of length `h` with `u` held (one shooting interval), with composed sensitivities.
+pub fn steps_sens(m: &Model, method: Method, x: &State, u: f64, h: f64, n: usize) -> StepSens {
+    let mut acc = StepSens {
+        x: *x,
+        a: Matrix4::identity(),
+        b: Vector4::zeros(),
+    };
+    for _ in 0..n {
+        let s = step_sens(m, method, &acc.x, u, h);
+        acc.b = s.a * acc.b + s.b;
+        acc.a = s.a * acc.a;
+        acc.x = s.x;
+    }
+    acc
+}
+
+/// `n` steps of length `h` with `u` held.
+#[inline]
+pub fn steps(m: &Model, method: Method, x: &State, u: f64, h: f64, n: usize) -> State {
+    let mut x = *x;
+    for _ in 0..n {
+        x = step(m, method, &x, u, h);
+    }
+    x
+}
+
+/// The partial derivative of one step with respect to a model parameter, `dPhi/dp` at fixed
+/// `(x, u)` (exact, stage by stage). Simulation sensitivities follow as
+/// `S_{k+1} = A_d S_k + dPhi/dp`.
+pub fn step_param_sens(m: &Model, method: Method, x: &State, u: f64, h: f64, p: IdParam) -> Vector4<f64> {
+    match method {
+        Method::Rk4 => {
+            let k1 = m.f(x, u);
+            let d1 = m.jacobian_param(x, u, p);
+            let x2 = x + k1 * (0.5 * h);
+            let (k2, j2, _) = m.jacobians(&x2, u);
+            let d2 = j2 * (d1 * (0.5 * h)) + m.jacobian_param(&x2, u, p);
+            let x3 = x + k2 * (0.5 * h);
+            let (k3, j3, _) = m.jacobians(&x3, u);
+            let d3 = j3 * (d2 * (0.5 * h)) + m.jacobian_param(&x3, u, p);
+            let x4 = x + k3 * h;
+            let (_, j4, _) = m.jacobians(&x4, u);
+            let d4 = j4 * (d3 * h) + m.jacobian_param(&x4, u, p);
+            (d1 + (d2 + d3) * 2.0 + d4) * (h / 6.0)
+        }
+        Method::Rk2 => {
+            let k1 = m.f(x, u);
+            let d1 = m.jacobian_param(x, u, p);
+            let x2 = x + k1 * h;
+            let (_, j2, _) = m.jacobians(&x2, u);
+            let d2 = j2 * (d1 * h) + m.jacobian_param(&x2, u, p);
+            (d1 + d2) * (0.5 * h)
+        }
+    }
+}
+
+/// Exact zero-order-hold discretisation of `x_dot = A x + B u` over `ts`:
+/// `exp([[A, B], [0, 0]] ts) = [[Ad, Bd], [0, I]]`.
+pub fn zoh<const N: usize, const M: usize>(
+    a: &SMatrix<f64, N, N>,
+    b: &SMatrix<f64, N, M>,
+    ts: f64,
+) -> (SMatrix<f64, N, N>, SMatrix<f64, N, M>) {
+    let n = N + M;
+    let mut aug = nalgebra::DMatrix::<f64>::zeros(n, n);
+    aug.view_mut((0, 0), (N, N)).copy_from(&(a * ts));
+    aug.view_mut((0, N), (N, M)).copy_from(&(b * ts));
+    let e = aug.exp();
+    (
+        e.fixed_view::<N, N>(0, 0).into_owned(),
+        e.fixed_view::<N, M>(0, N).into_owned(),
+    )
+}
+
+/// A convenience for `x_dot = A x + B u` with a vector input (`M = 1`).
+pub fn zoh_siso<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    b: &SVector<f64, N>,
+    ts: f64,
+) -> (SMatrix<f64, N, N>, SVector<f64, N>) {
+    zoh::<N, 1>(a, b, ts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::Params;
+
+    fn fd_check(method: Method) {
+        let m = Model::new(&Params::default());
+        let x = Vector4::new(0.3, 2.2, -1.5, 6.0);
+        let (u, h) = (4.0, 2e-3);
+        let s = steps_sens(&m, method, &x, u, h, 10);
+        for j in 0..4 {
+            let e = 1e-6;
+            let mut xp = x;
+            let mut xm = x;
+            xp[j] += e;
+            xm[j] -= e;
+            let fd = (steps(&m, method, &xp, u, h, 10) - steps(&m, method, &xm, u, h, 10)) / (2.0 * e);
+            for i in 0..4 {
+                let sc = fd[i].abs().max(s.a[(i, j)].abs()).max(1e-3);
+                assert!((s.a[(i, j)] - fd[i]).abs() < 1e-6 * sc, "{method:?} A {i}{j}");
+            }
+        }
+        let e = 1e-5;
+        let fd = (steps(&m, method, &x, u + e, h, 10) - steps(&m, method, &x, u - e, h, 10)) / (2.0 * e);
+        for i in 0..4 {
+            let sc = fd[i].abs().max(1e-3);
+            assert!((s.b[i] - fd[i]).abs() < 1e-6 * sc, "{method:?} B {i}");
+        }
+        assert_eq!(s.x, steps(&m, method, &x, u, h, 10));
+    }
+
+    #[test]
+    fn rk4_sensitivities_are_exact() {
+        fd_check(Method::Rk4);
+    }
+
+    #[test]
+    fn rk2_sensitivities_are_exact() {
+        fd_check(Method::Rk2);
+    }
+
+    #[test]
+    fn parameter_step_sensitivity_matches_fd() {
+        let p0 = Params::default();
+        let x = Vector4::new(0.3, 2.2, -1.5, 6.0);
+        for method in [Method::Rk2, Method::Rk4] {
+            for ip in IdParam::ALL {
+                let an = step_param_sens(&Model::new(&p0), method, &x, 3.0, 2e-3, ip);
+                let v = ip.get(&p0);
+                let (mut pp, mut pm) = (p0, p0);
+                ip.set(&mut pp, v * (1.0 + 1e-6));
+                ip.set(&mut pm, v * (1.0 - 1e-6));
+                let fd = (step(&Model::new(&pp), method, &x, 3.0, 2e-3) - step(&Model::new(&pm), method, &x, 3.0, 2e-3))
+                    / (2e-6 * v);
+                let sc = fd.amax().max(1e-12);
+                assert!((an - fd).amax() < 1e-6 * sc, "{method:?} {ip:?}: {an} vs {fd}");
+            }
+        }
+    }
+
+    #[test]
+    fn rk4_converges_at_fourth_order() {
+        let m = Model::new(&Params::default());
+        let x = Vector4::new(0.0, 3.0, 0.0, 0.0);
+        let reference = steps(&m, Method::Rk4, &x, 1.0, 1e-4, 1000);
+        let e1 = (steps(&m, Method::Rk4, &x, 1.0, 1e-2, 10) - reference).norm();
+        let e2 = (steps(&m, Method::Rk4, &x, 1.0, 5e-3, 20) - reference).norm();
+        let order = (e1 / e2).log2();
+        assert!(order > 3.7 && order < 4.3, "order {order}");
+    }
+
+    #[test]
+    fn zoh_matches_closed_form_first_order() {
+        // x_dot = -a x + b u  =>  Ad = exp(-a T), Bd = b/a (1 - exp(-a T)).
+        let a = SMatrix::<f64, 1, 1>::new(-3.0);
+        let b = SMatrix::<f64, 1, 1>::new(2.0);
+        let (ad, bd) = zoh(&a, &b, 0.1);
+        assert!((ad[0] - (-0.3f64).exp()).abs() < 1e-14);
+        assert!((bd[0] - 2.0 / 3.0 * (1.0 - (-0.3f64).exp())).abs() < 1e-14);
+    }
+}

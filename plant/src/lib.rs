@@ -1,0 +1,15 @@
+//! `qube-plant`: what is controlled.
+//!
+//! Parameters ([`Params`]), the nonlinear Euler-Lagrange model of the report's section 2.2
+//! ([`Model`]), Runge-Kutta integrators with exact sensitivities ([`integrate`]), linear
+//! analysis ([`linear`]), the simulator that plays the "true" plant ([`sim`]) and the device
+//! I/O trait that the simulator and the QUBE backends implement ([`device`]).
+
+pub mod device;
+pub mod integrate;
+pub mod model;
+pub mod params;
+
+pub use integrate::{Method, StepSens};
+pub use model::{IdParam, Model, State};
+pub use params::{Params, ParamsError};

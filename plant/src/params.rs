@@ -1,0 +1,349 @@
+//! Physical parameters of the QUBE-Servo 2 rotary pendulum (report Table 1 and 2.3.7).
+//!
+//! All values are SI. Names follow Table 1 of the report so a parameter file reads like the
+//! report; the Rust field names therefore keep the report's capitalisation.
+#![allow(non_snake_case)]
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Errors from loading, parsing or validating a parameter file.
+#[derive(Debug, thiserror::Error)]
+pub enum ParamsError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Io {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
+    #[error("{file}: {message}")]
+    Parse { file: PathBuf, message: String },
+    /// A value is present but physically meaningless.
+    #[error("{file}: key `{key}`: {problem}")]
+    Invalid {
+        file: PathBuf,
+        key: &'static str,
+        problem: String,
+    },
+}
+
+/// Every physical constant of the rig, SI units.
+///
+/// `Default` is the reading of the report that reproduces its tables (poles of sections 5 and
+/// 8, gains of 8 and 9): Table 1 for the geometry and the motor, the simulation-error-method
+/// results of 2.3.7 for `Jp`, `Jtot`, `Br`, `Bp`, and `Ks = 2.7e-3` (the printed 2.6e-3 misses
+/// the reported slow down-poles by about 2 %).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Params {
+    /// Rod (horizontal arm) mass [kg].
+    pub mr: f64,
+    /// Pendulum mass [kg].
+    pub mp: f64,
+    /// Length of the horizontal arm, pivot to pendulum joint [m].
+    pub Lr: f64,
+    /// Length of the pendulum [m].
+    pub Lp: f64,
+    /// Arm pivot to arm centre of mass [m].
+    pub lr: f64,
+    /// Pendulum pivot to pendulum centre of mass [m].
+    pub lp: f64,
+    /// Arm moment of inertia about its centre of mass [kg m^2].
+    pub Jr: f64,
+    /// Pendulum inertia term: the pivot inertia is `mp lp^2 + Jp` [kg m^2] (SEM value, 2.3.7).
+    pub Jp: f64,
+    /// Motor rotor inertia [kg m^2].
+    pub Jm: f64,
+    /// Attachment hub inertia [kg m^2].
+    pub Jh: f64,
+    /// Viscous damping of the arm joint [N m s/rad] (SEM value, 2.3.7).
+    pub Br: f64,
+    /// Viscous damping of the pendulum joint [N m s/rad] (SEM value, 2.3.7).
+    pub Bp: f64,
+    /// Torsional stiffness of the encoder cable on theta [N m/rad].
+    pub Ks: f64,
+    /// Gravitational acceleration [m/s^2].
+    pub g: f64,
+    /// Static friction torque on theta [N m] (simulator effect, not in the design model).
+    pub tau_s: f64,
+    /// Motor terminal resistance [ohm].
+    pub Rm: f64,
+    /// Back-EMF constant [V s/rad]; the report's model uses it for the torque too.
+    pub Km: f64,
+    /// Torque constant [N m/A].
+    pub Kt: f64,
+    /// Rotor inductance [H] (neglected in the model: 5 Lm/Rm << Ts).
+    pub Lm: f64,
+    /// Saturation voltage [V].
+    pub Vsat: f64,
+    /// Sampling time [s].
+    pub Ts: f64,
+    /// Whole theta-axis inertia with the pendulum down, `mr lr^2 + Jr + Jm + Jh + mp Lr^2`
+    /// [kg m^2]. Used as is when given (the SEM identifies it directly); computed when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub Jtot: Option<f64>,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            mr: 9.5e-2,
+            mp: 2.4e-2,
+            Lr: 8.5e-2,
+            Lp: 1.29e-1,
+            lr: 2.61e-2,
+            lp: 6.45e-2,
+            Jr: 8.27e-5,
+            Jp: 1.6469e-5,
+            Jm: 6.34e-6,
+            Jh: 9.48e-7,
+            Br: 1.9485e-4,
+            Bp: 6.8412e-6,
+            Ks: 2.7e-3,
+            g: 9.81,
+            tau_s: 9.6120e-4,
+            Rm: 8.4,
+            Km: 4.2e-2,
+            Kt: 4.2e-2,
+            Lm: 1.16e-3,
+            Vsat: 10.0,
+            Ts: 2e-3,
+            Jtot: Some(3.2818e-4),
+        }
+    }
+}
+
+/// The documented default parameter file, as `qube params` prints it.
+const DEFAULT_HEADER: &str = "\
+# QUBE-Servo 2 parameters, SI units. Names follow Table 1 of the report.
+#
+# Why each value is what it is:
+# - Geometry, masses, Jr, Jm, Jh, g, tau_s, Rm, Km, Kt, Lm, Vsat, Ts: Table 1 of the report.
+# - Jp, Jtot, Br, Bp: the simulation-error-method results of section 2.3.7 (more digits than
+#   Table 1, which rounds them). The pendulum's pivot inertia is mp*lp^2 + Jp.
+# - Jtot: the whole theta-axis inertia with the pendulum down (mr lr^2 + Jr + Jm + Jh + mp Lr^2),
+#   identified directly by the SEM; delete the key to compute it from the parts instead.
+# - Ks = 2.7e-3 rather than the printed 2.6e-3: with 2.6e-3 the slow down-poles of section 5
+#   (-0.5845 +- 2.7734i) are missed by about 2 %; 2.7e-3 reproduces every reported pole.
+";
+
+impl Params {
+    /// Whole theta-axis inertia at alpha = 0: `Jtot` when given, otherwise the sum of the parts.
+    pub fn jtot(&self) -> f64 {
+        self.Jtot.unwrap_or(
+            self.mr * self.lr * self.lr + self.Jr + self.Jm + self.Jh + self.mp * self.Lr * self.Lr,
+        )
+    }
+
+    /// Pendulum inertia about its pivot, `mp lp^2 + Jp`.
+    pub fn jp_pivot(&self) -> f64 {
+        self.mp * self.lp * self.lp + self.Jp
+    }
+
+    /// Parse a TOML document; `file` names the source in error messages.
+    pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ParamsError> {
+        let p: Params = toml::from_str(text).map_err(|e| ParamsError::Parse {
+            file: file.to_path_buf(),
+            message: one_line(&e),
+        })?;
+        p.validate(file)?;
+        Ok(p)
+    }
+
+    /// Load and validate a parameter file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, ParamsError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ParamsError::Io {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Write as TOML with the explanatory header.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), ParamsError> {
+        let path = path.as_ref();
+        std::fs::write(path, self.to_toml()).map_err(|source| ParamsError::Io {
+            file: path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// TOML text with a header explaining the defaults.
+    pub fn to_toml(&self) -> String {
+        let body = toml::to_string(self).expect("Params always serialises");
+        format!("{DEFAULT_HEADER}\n{body}")
+    }
+
+    /// Check every value; the error names the key and the problem.
+    pub fn validate(&self, file: &Path) -> Result<(), ParamsError> {
+        let bad = |key: &'static str, problem: String| ParamsError::Invalid {
+            file: file.to_path_buf(),
+            key,
+            problem,
+        };
+        for (key, v) in self.fields() {
+            if !v.is_finite() {
+                return Err(bad(key, format!("must be finite, got {v}")));
+            }
+        }
+        // Quantities that must be strictly positive for the model to make sense.
+        let positive = [
+            ("mp", self.mp),
+            ("Lr", self.Lr),
+            ("Lp", self.Lp),
+            ("lp", self.lp),
+            ("Rm", self.Rm),
+            ("Km", self.Km),
+            ("Kt", self.Kt),
+            ("g", self.g),
+            ("Vsat", self.Vsat),
+            ("Ts", self.Ts),
+            ("Jtot", self.jtot()),
+        ];
+        for (key, v) in positive {
+            if v <= 0.0 {
+                return Err(bad(key, format!("must be > 0, got {v}")));
+            }
+        }
+        // Quantities that may be zero (a massless arm, no damping) but never negative.
+        let nonneg = [
+            ("mr", self.mr),
+            ("lr", self.lr),
+            ("Jr", self.Jr),
+            ("Jp", self.Jp),
+            ("Jm", self.Jm),
+            ("Jh", self.Jh),
+            ("Br", self.Br),
+            ("Bp", self.Bp),
+            ("Ks", self.Ks),
+            ("tau_s", self.tau_s),
+            ("Lm", self.Lm),
+        ];
+        for (key, v) in nonneg {
+            if v < 0.0 {
+                return Err(bad(key, format!("must be >= 0, got {v}")));
+            }
+        }
+        // The mass matrix must be positive definite at alpha = 0 (where it is smallest).
+        let h = self.mp * self.lp * self.Lr;
+        if self.jtot() * self.jp_pivot() - h * h <= 0.0 {
+            return Err(bad(
+                "Jtot",
+                format!(
+                    "mass matrix not positive definite: Jtot*(mp lp^2 + Jp) = {:.4e} <= (mp lp Lr)^2 = {:.4e}",
+                    self.jtot() * self.jp_pivot(),
+                    h * h
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    fn fields(&self) -> [(&'static str, f64); 22] {
+        [
+            ("mr", self.mr),
+            ("mp", self.mp),
+            ("Lr", self.Lr),
+            ("Lp", self.Lp),
+            ("lr", self.lr),
+            ("lp", self.lp),
+            ("Jr", self.Jr),
+            ("Jp", self.Jp),
+            ("Jm", self.Jm),
+            ("Jh", self.Jh),
+            ("Br", self.Br),
+            ("Bp", self.Bp),
+            ("Ks", self.Ks),
+            ("g", self.g),
+            ("tau_s", self.tau_s),
+            ("Rm", self.Rm),
+            ("Km", self.Km),
+            ("Kt", self.Kt),
+            ("Lm", self.Lm),
+            ("Vsat", self.Vsat),
+            ("Ts", self.Ts),
+            ("Jtot", self.jtot()),
+        ]
+    }
+}
+
+/// TOML errors span several lines (with a source excerpt); keep the message on one line.
+fn one_line(e: &toml::de::Error) -> String {
+    let msg = e.message().trim().to_string();
+    match e.span() {
+        Some(_) => {
+            let full = e.to_string();
+            // The first line of the rendered error carries "line N, column M".
+            let loc = full.lines().next().unwrap_or("").trim().trim_end_matches(':');
+            if loc.is_empty() {
+                msg
+            } else {
+                format!("{loc}: {msg}")
+            }
+        }
+        None => msg,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Params, ParamsError> {
+        Params::from_toml_str(text, Path::new("p.toml"))
+    }
+
+    #[test]
+    fn default_round_trips_through_toml() {
+        let p = Params::default();
+        let back = parse(&p.to_toml()).unwrap();
+        assert_eq!(p, back);
+    }
+
+    #[test]
+    fn jtot_computed_when_absent() {
+        let mut p = Params::default();
+        p.Jtot = None;
+        let sum = p.mr * p.lr * p.lr + p.Jr + p.Jm + p.Jh + p.mp * p.Lr * p.Lr;
+        assert_eq!(p.jtot(), sum);
+        let text = p.to_toml();
+        assert!(!text.contains("Jtot ="));
+        assert_eq!(parse(&text).unwrap().jtot(), sum);
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let text = Params::default().to_toml() + "\nfoo = 1.0\n";
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("p.toml") && e.contains("foo"), "{e}");
+        assert!(!e.contains('\n'), "{e}");
+    }
+
+    #[test]
+    fn missing_key_is_named() {
+        let text: String = Params::default()
+            .to_toml()
+            .lines()
+            .filter(|l| !l.starts_with("Bp ="))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("p.toml") && e.contains("Bp"), "{e}");
+    }
+
+    #[test]
+    fn nonpositive_and_nonfinite_are_rejected() {
+        let text = Params::default().to_toml().replace("mp = 0.024", "mp = -0.024");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("`mp`") && e.contains("> 0"), "{e}");
+        let text = Params::default().to_toml().replace("Br = 0.00019485", "Br = nan");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("`Br`") && e.contains("finite"), "{e}");
+        let text = Params::default().to_toml().replace("Jp = ", "Jp = \"x\" #");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("Jp") || e.contains("line"), "{e}");
+    }
+}
