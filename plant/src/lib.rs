@@ -6,6 +6,7 @@
 //! I/O trait that the simulator and the QUBE backends implement ([`device`]).
 
 pub mod device;
+pub mod freqest;
 pub mod integrate;
 pub mod model;
 pub mod params;
