@@ -9,9 +9,30 @@
 //! ```
 //! Variables are whatever the producer chooses (deviations for SQP/LTV-MPC). Sizes are const
 //! generics: `NX = 4, NU = 1` for the pendulum, `NX = 5` for the integral-extended model.
+//!
+//! Conventions shared by every backend:
+//! - `x_0` is fixed, so the hard *and* soft state bounds of stage 0 are ignored (they would only
+//!   add a constant).
+//! - `Q_k`, `R_k` are used through their symmetric part; they need only be positive
+//!   semidefinite (the native solver regularises).
+//! - Dynamics multipliers: the Lagrangian is
+//!   `L = f + lam_0'(x0 - x_0) + sum_k lam_{k+1}'(A_k x_k + B_k u_k + c_k - x_{k+1}) + bound terms`,
+//!   so `lam_k` is the costate: `lam_k = Q_k x_k + S_k'u_k + q_k + A_k'lam_{k+1} + (bound mult.)`
+//!   and `lam_N = Q_N x_N + q_N + (bound mult.)`; `lam_k` is the gradient of the optimal
+//!   cost-to-go with respect to `x_k` (`lam_0` = sensitivity of the optimum to `x0`).
+//!
+//! Backends: [`riccati::RiccatiIpm`] (native, the default), [`clarabel::ClarabelSolver`],
+//! and `osqp::OsqpSolver` behind the `osqp` feature.
 
 use nalgebra::{SMatrix, SVector};
 use std::time::Duration;
+
+pub mod clarabel;
+pub mod dense;
+pub mod examples;
+mod sparse;
+
+pub use clarabel::{ClarabelSettings, ClarabelSolver};
 
 /// One stage `k < N` of an OCP-QP.
 #[derive(Debug, Clone, PartialEq)]
@@ -122,6 +143,77 @@ impl<const NX: usize, const NU: usize> OcpQp<NX, NU> {
     pub fn horizon(&self) -> usize {
         self.stages.len()
     }
+
+    /// The objective at `(x, u)` of `sol`, with each soft-bound slack at its optimal value
+    /// `s = max(0, violation)` (the penalty grows with `s`, so that is the minimiser).
+    pub fn objective(&self, sol: &OcpSolution<NX, NU>) -> f64 {
+        let n = self.horizon();
+        let mut f = 0.0;
+        for (k, st) in self.stages.iter().enumerate() {
+            let (x, u) = (&sol.x[k], &sol.u[k]);
+            f += 0.5 * (x.transpose() * st.q * x)[0]
+                + (u.transpose() * st.s * x)[0]
+                + 0.5 * (u.transpose() * st.r * u)[0]
+                + st.qv.dot(x)
+                + st.rv.dot(u);
+            if k > 0 {
+                f += soft_penalty(&st.soft, x);
+            }
+        }
+        let x = &sol.x[n];
+        f += 0.5 * (x.transpose() * self.terminal.q * x)[0] + self.terminal.qv.dot(x);
+        if n > 0 {
+            f += soft_penalty(&self.terminal.soft, x);
+        }
+        f
+    }
+
+    /// Max-norm of the violation of `x_0 = x0`, the dynamics and the hard bounds at `sol`.
+    pub fn primal_residual(&self, sol: &OcpSolution<NX, NU>) -> f64 {
+        let n = self.horizon();
+        let mut r = (sol.x[0] - self.x0).amax();
+        for (k, st) in self.stages.iter().enumerate() {
+            let d = st.a * sol.x[k] + st.b * sol.u[k] + st.c - sol.x[k + 1];
+            r = r.max(d.amax());
+            r = r.max(box_violation(&st.u_lo, &st.u_hi, &sol.u[k]));
+            if k > 0 {
+                r = r.max(box_violation(&st.x_lo, &st.x_hi, &sol.x[k]));
+            }
+        }
+        if n > 0 {
+            r = r.max(box_violation(
+                &self.terminal.x_lo,
+                &self.terminal.x_hi,
+                &sol.x[n],
+            ));
+        }
+        r
+    }
+}
+
+/// Penalty of the soft bounds at `x` with the optimal slack.
+fn soft_penalty<const NX: usize>(sb: &SoftBounds<NX>, x: &SVector<f64, NX>) -> f64 {
+    let mut f = 0.0;
+    for i in 0..NX {
+        if sb.active(i) {
+            let v = (x[i] - sb.hi[i]).max(sb.lo[i] - x[i]).max(0.0);
+            f += sb.l1[i] * v + 0.5 * sb.l2[i] * v * v;
+        }
+    }
+    f
+}
+
+/// Largest violation of `lo <= v <= hi` (0 when inside; infinite bounds never violate).
+fn box_violation<const M: usize>(
+    lo: &SVector<f64, M>,
+    hi: &SVector<f64, M>,
+    v: &SVector<f64, M>,
+) -> f64 {
+    let mut r: f64 = 0.0;
+    for i in 0..M {
+        r = r.max(v[i] - hi[i]).max(lo[i] - v[i]);
+    }
+    r
 }
 
 /// A primal-dual solution, sized once for a horizon and reused.

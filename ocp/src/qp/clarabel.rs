@@ -1,0 +1,176 @@
+//! The Clarabel backend: the OCP-QP in Clarabel's sparse conic form.
+//!
+//! `min 1/2 z'Pz + p'z  s.t.  A z + s = b,  s in K` with `K = ZeroCone(dynamics and x_0) x
+//! NonnegativeCone(box rows, soft-bound rows, slack signs)`, built by [`super::sparse`].
+//! Clarabel is a general interior-point solver: robust, a reference for the native solver,
+//! not fast on this structure. It builds (allocates) its problem on every solve and ignores
+//! the warm start (its homogeneous embedding does not use one).
+
+use super::sparse::SparseQp;
+use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
+use std::time::{Duration, Instant};
+
+/// Errors in Clarabel settings.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ClarabelSettingsError {
+    #[error("tolerance must be finite and in (0, 1), got {0}")]
+    Tolerance(f64),
+    #[error("max_iter must be at least 1")]
+    MaxIter,
+}
+
+/// Settings of [`ClarabelSolver`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClarabelSettings {
+    /// Feasibility and (absolute and relative) gap tolerance.
+    pub tol: f64,
+    pub max_iter: u32,
+    pub time_limit: Option<Duration>,
+}
+
+impl Default for ClarabelSettings {
+    fn default() -> Self {
+        Self {
+            tol: 1e-8,
+            max_iter: 200,
+            time_limit: None,
+        }
+    }
+}
+
+impl ClarabelSettings {
+    pub fn validate(&self) -> Result<(), ClarabelSettingsError> {
+        if !(self.tol.is_finite() && self.tol > 0.0 && self.tol < 1.0) {
+            return Err(ClarabelSettingsError::Tolerance(self.tol));
+        }
+        if self.max_iter == 0 {
+            return Err(ClarabelSettingsError::MaxIter);
+        }
+        Ok(())
+    }
+}
+
+/// Solves an OCP-QP with Clarabel.
+#[derive(Debug, Clone)]
+pub struct ClarabelSolver {
+    settings: ClarabelSettings,
+}
+
+impl ClarabelSolver {
+    /// A solver with validated settings.
+    pub fn new(settings: ClarabelSettings) -> Result<Self, ClarabelSettingsError> {
+        settings.validate()?;
+        Ok(Self { settings })
+    }
+
+    pub fn settings(&self) -> &ClarabelSettings {
+        &self.settings
+    }
+}
+
+impl Default for ClarabelSolver {
+    fn default() -> Self {
+        Self {
+            settings: ClarabelSettings::default(),
+        }
+    }
+}
+
+/// Map Clarabel's status to ours. "Almost" statuses (reduced accuracy) are not claimed as
+/// solved / infeasible: they become `NumericalError`.
+fn map_status(s: SolverStatus) -> QpStatus {
+    match s {
+        SolverStatus::Solved => QpStatus::Solved,
+        SolverStatus::PrimalInfeasible | SolverStatus::DualInfeasible => QpStatus::Infeasible,
+        SolverStatus::MaxIterations => QpStatus::MaxIterations,
+        SolverStatus::MaxTime => QpStatus::TimeLimit,
+        _ => QpStatus::NumericalError,
+    }
+}
+
+impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for ClarabelSolver {
+    fn solve(
+        &mut self,
+        qp: &OcpQp<NX, NU>,
+        _warm: Option<&OcpSolution<NX, NU>>,
+        sol: &mut OcpSolution<NX, NU>,
+    ) -> QpInfo {
+        let t0 = Instant::now();
+        let sp = SparseQp::build(qp);
+        let p = CscMatrix::new(
+            sp.n,
+            sp.n,
+            sp.p.colptr.clone(),
+            sp.p.rowval.clone(),
+            sp.p.nzval.clone(),
+        );
+        let a = CscMatrix::new(
+            sp.a.m,
+            sp.n,
+            sp.a.colptr.clone(),
+            sp.a.rowval.clone(),
+            sp.a.nzval.clone(),
+        );
+        let cones = [
+            SupportedConeT::ZeroConeT(sp.m_eq),
+            SupportedConeT::NonnegativeConeT(sp.m_in()),
+        ];
+        let st = &self.settings;
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .max_iter(st.max_iter)
+            .time_limit(st.time_limit.map_or(f64::INFINITY, |d| d.as_secs_f64()))
+            .tol_feas(st.tol)
+            .tol_gap_abs(st.tol)
+            .tol_gap_rel(st.tol)
+            .presolve_enable(false)
+            .build()
+            .expect("settings validated at construction");
+        let fail = |t0: Instant| QpInfo {
+            status: QpStatus::NumericalError,
+            iterations: 0,
+            solve_time: t0.elapsed(),
+            primal_residual: f64::INFINITY,
+            dual_residual: f64::INFINITY,
+            objective: f64::NAN,
+        };
+        let cones_ref: &[SupportedConeT<f64>] = if sp.m_in() == 0 { &cones[..1] } else { &cones };
+        let mut solver = match DefaultSolver::new(&p, &sp.pv, &a, &sp.b, cones_ref, settings) {
+            Ok(s) => s,
+            Err(_) => return fail(t0),
+        };
+        solver.solve();
+        let s = &solver.solution;
+        let status = map_status(s.status);
+        if s.x.iter().chain(s.z.iter()).any(|v| !v.is_finite()) {
+            return fail(t0);
+        }
+        sp.extract(&s.x, &s.z, sol);
+        let (primal_residual, dual_residual, objective) = if status == QpStatus::Infeasible {
+            // The returned point is a certificate, not a solution.
+            (f64::INFINITY, f64::INFINITY, f64::NAN)
+        } else {
+            (
+                qp.primal_residual(sol),
+                sp.dual_residual(&s.x, &s.z),
+                qp.objective(sol),
+            )
+        };
+        QpInfo {
+            status,
+            iterations: s.iterations as usize,
+            solve_time: t0.elapsed(),
+            primal_residual,
+            dual_residual,
+            objective,
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        "clarabel"
+    }
+}

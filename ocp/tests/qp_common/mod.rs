@@ -1,0 +1,122 @@
+//! Shared generators for the QP integration tests.
+#![allow(dead_code)]
+
+use nalgebra::{SMatrix, SVector};
+use qube_ocp::qp::{OcpQp, OcpSolution, SoftBounds};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+pub fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+fn mat<const R: usize, const C: usize>(g: &mut ChaCha8Rng, s: f64) -> SMatrix<f64, R, C> {
+    SMatrix::from_fn(|_, _| g.random_range(-s..s))
+}
+
+/// A random PSD matrix `M M' + eps I` (`eps = 0` gives a singular one when `rank < N`).
+fn psd<const N: usize>(g: &mut ChaCha8Rng, rank: usize, eps: f64) -> SMatrix<f64, N, N> {
+    let mut p = SMatrix::<f64, N, N>::identity() * eps;
+    for _ in 0..rank {
+        let v: SVector<f64, N> = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
+        p += v * v.transpose();
+    }
+    p
+}
+
+/// A random OCP-QP with stable-ish dynamics, PSD costs (sometimes singular Q), input and state
+/// boxes and soft bounds chosen so that some of them are active. With `bounds = false`, no
+/// inequality at all.
+pub fn random_qp<const NX: usize, const NU: usize>(
+    g: &mut ChaCha8Rng,
+    n: usize,
+    bounds: bool,
+) -> OcpQp<NX, NU> {
+    let mut qp = OcpQp::<NX, NU>::new(n);
+    qp.x0 = SVector::from_fn(|_, _| g.random_range(-2.0..2.0));
+    let a0: SMatrix<f64, NX, NX> = SMatrix::identity() + mat::<NX, NX>(g, 0.25);
+    for st in qp.stages.iter_mut() {
+        st.a = a0 + mat::<NX, NX>(g, 0.05);
+        st.b = mat::<NX, NU>(g, 1.0);
+        st.c = SVector::from_fn(|_, _| g.random_range(-0.1..0.1));
+        st.q = psd::<NX>(g, NX - 1, 0.0);
+        st.r = psd::<NU>(g, NU, 0.1);
+        st.s = mat::<NU, NX>(g, 0.05);
+        st.qv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
+        st.rv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
+        if bounds {
+            st.u_lo = SVector::repeat(-g.random_range(0.2..1.0));
+            st.u_hi = SVector::repeat(g.random_range(0.2..1.0));
+            st.x_lo[0] = -g.random_range(1.5..3.0);
+            st.x_hi[0] = g.random_range(1.5..3.0);
+            if NX > 1 {
+                st.soft = SoftBounds::none();
+                st.soft.lo[1] = -1.0;
+                st.soft.hi[1] = 1.0;
+                st.soft.l1[1] = g.random_range(0.0..5.0);
+                st.soft.l2[1] = g.random_range(0.5..20.0);
+            }
+        }
+    }
+    qp.terminal.q = psd::<NX>(g, NX, 0.5) * 5.0;
+    qp.terminal.qv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
+    if bounds {
+        qp.terminal.x_lo[0] = -2.0;
+        qp.terminal.x_hi[0] = 2.0;
+    }
+    qp
+}
+
+/// A QP that cannot be feasible: |u| <= 0.01 while x_1 must exceed x0 by far more than B
+/// can move it.
+pub fn infeasible_qp<const NX: usize, const NU: usize>(
+    g: &mut ChaCha8Rng,
+    n: usize,
+) -> OcpQp<NX, NU> {
+    let mut qp = random_qp::<NX, NU>(g, n, true);
+    qp.x0 = SVector::zeros();
+    for st in qp.stages.iter_mut() {
+        st.a = SMatrix::identity();
+        st.c = SVector::zeros();
+        st.b = SMatrix::from_fn(|_, _| 0.5);
+        st.u_lo = SVector::repeat(-0.01);
+        st.u_hi = SVector::repeat(0.01);
+    }
+    qp.stages[1].x_lo[0] = 1.0;
+    qp.stages[1].x_hi[0] = 2.0;
+    qp
+}
+
+/// Max relative difference of two primal solutions, `max |a - b| / max(1, max |b|)`.
+pub fn primal_rel_diff<const NX: usize, const NU: usize>(
+    a: &OcpSolution<NX, NU>,
+    b: &OcpSolution<NX, NU>,
+) -> f64 {
+    let scale =
+        b.x.iter()
+            .map(|v| v.amax())
+            .chain(b.u.iter().map(|v| v.amax()))
+            .fold(1.0, f64::max);
+    let d =
+        a.x.iter()
+            .zip(&b.x)
+            .map(|(p, q)| (p - q).amax())
+            .chain(a.u.iter().zip(&b.u).map(|(p, q)| (p - q).amax()))
+            .fold(0.0, f64::max);
+    d / scale
+}
+
+/// Max relative difference of the dynamics multipliers.
+pub fn dual_rel_diff<const NX: usize, const NU: usize>(
+    a: &OcpSolution<NX, NU>,
+    b: &OcpSolution<NX, NU>,
+) -> f64 {
+    let scale = b.lam.iter().map(|v| v.amax()).fold(1.0, f64::max);
+    let d = a
+        .lam
+        .iter()
+        .zip(&b.lam)
+        .map(|(p, q)| (p - q).amax())
+        .fold(0.0, f64::max);
+    d / scale
+}
