@@ -4,3 +4,4 @@
 //! implement [`qp::QpSolver`].
 
 pub mod qp;
+pub mod nlp;
