@@ -1,1 +1,12 @@
-//! (crate root)
+//! `qube-mpc`: model-based feedback design, estimation and (in `ltv`) the LTV-MPC.
+//!
+//! Design ([`riccati`], [`lqr`], [`place`], [`pid`], [`kalman`], [`spec`]) runs once at
+//! setup on `DMatrix` and is computed from a [`qube_plant::Params`], never hard-coded.
+//! Estimation ([`estimators`]) is the per-tick, allocation-free, fixed-size part.
+//!
+//! Sign convention everywhere: state feedback `u = -K (x - x_ref)` with
+//! `x_ref = [theta_ref, pi, 0, 0]`.
+
+pub mod linalg;
+pub mod place;
+pub mod riccati;
