@@ -5,3 +5,4 @@
 
 pub mod qp;
 pub mod nlp;
+pub mod ident;

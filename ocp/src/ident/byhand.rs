@@ -1,0 +1,514 @@
+//! The report's by-hand identification (section 2.3.1-2.3.5), one function per experiment.
+//!
+//! Each takes the experiment's [`Record`] and the known constants (`Km`, `Rm`, `mp`, `lp`,
+//! `g` from a [`Params`]) and applies the report's formulas. What each method assumes, and
+//! so how close it can get, is documented on the function; the tests in
+//! `ocp/tests/ident_byhand.rs` check each against a synthetic true plant within exactly
+//! those limits.
+
+use super::{line_fit, mean, IdentError, Record};
+use qube_plant::Params;
+use serde::Serialize;
+use std::f64::consts::PI;
+
+/// Encoder resolution [rad] (2048 counts per revolution).
+pub const RES: f64 = 2.0 * PI / 2048.0;
+
+/// Static friction estimate from a slow voltage ramp (2.3.1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FrictionEstimate {
+    /// Time at which theta first left its initial value by more than the threshold [s].
+    pub t_motion: f64,
+    /// |V| at that time [V].
+    pub v_first_motion: f64,
+    /// Breakaway voltage from extrapolating the quasi-static creep `theta(V)` back to the
+    /// initial angle [V] (`None` when the creep is not linear enough to extrapolate).
+    pub v_extrapolated: Option<f64>,
+    /// `tau_s = Km/Rm V_breakaway` with the first-motion voltage (the report's) [N m].
+    pub tau_s: f64,
+    /// The same with the extrapolated voltage [N m].
+    pub tau_s_extrapolated: Option<f64>,
+}
+
+/// Static friction `tau_s` from a slow ramp started at rest (2.3.1): at the breakaway voltage
+/// the motor torque `Km/Rm V` equals the static friction.
+///
+/// Motion is detected when `|theta - theta(0)|` exceeds `threshold` (default in the CLI: two
+/// encoder counts). Assumptions and accuracy:
+/// - the ramp is slow enough to be quasi-static (report: 5e-3 V/s), the arm starts at rest at
+///   the cable's zero (otherwise the spring adds `Ks theta0`);
+/// - the first-motion voltage is *late* by the voltage that moves the arm by the threshold
+///   plus up to one count: with the cable spring, about `(threshold + res) Ks Rm / Km`
+///   (0.015 V, 8 % of the 0.19 V breakaway at two counts, on a rig whose sliding friction
+///   equals its static friction; on the real rig, where the arm jumps at breakaway, much less);
+/// - the extrapolated voltage removes that lag by fitting the creep `theta = (Km/Rm V -
+///   tau_s) / Ks` over the next `creep_span` of angle and intersecting it with `theta(0)`:
+///   it is exact for Coulomb friction with a quasi-static ramp, to within a few percent with
+///   quantisation.
+pub fn static_friction(
+    rec: &Record,
+    p: &Params,
+    threshold: f64,
+    creep_span: f64,
+) -> Result<FrictionEstimate, IdentError> {
+    rec.validate(10)?;
+    if !(threshold > 0.0 && creep_span > threshold) {
+        return Err(IdentError::Settings(format!(
+            "threshold ({threshold}) must be > 0 and below the creep span ({creep_span})"
+        )));
+    }
+    let th0 = rec.theta[0];
+    let i = rec
+        .theta
+        .iter()
+        .position(|&th| (th - th0).abs() > threshold)
+        .ok_or_else(|| {
+            IdentError::NotFound(
+                "theta never moved past the threshold: ramp too short or too slow".into(),
+            )
+        })?;
+    let kv = p.Km / p.Rm;
+    let v_first = rec.v[i].abs();
+    // Creep: samples from first motion until |theta - theta0| exceeds creep_span.
+    let sgn = (rec.theta[i] - th0).signum();
+    let j = rec.theta[i..]
+        .iter()
+        .position(|&th| (th - th0).abs() > creep_span)
+        .map(|j| i + j)
+        .unwrap_or(rec.len());
+    let v_ex = if j > i + 5 {
+        let vs: Vec<f64> = rec.v[i..j].iter().map(|v| v.abs()).collect();
+        let ths: Vec<f64> = rec.theta[i..j].iter().map(|th| sgn * (th - th0)).collect();
+        let (a, b) = line_fit(&vs, &ths);
+        // theta = a + b V  =>  theta = 0 at V = -a / b.
+        let v0 = -a / b;
+        (b > 0.0 && v0 > 0.0 && v0 <= v_first * 1.0001).then_some(v0)
+    } else {
+        None
+    };
+    Ok(FrictionEstimate {
+        t_motion: rec.t[i],
+        v_first_motion: v_first,
+        v_extrapolated: v_ex,
+        tau_s: kv * v_first,
+        tau_s_extrapolated: v_ex.map(|v| kv * v),
+    })
+}
+
+/// Cable stiffness estimate from a step equilibrium (2.3.2).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StiffnessEstimate {
+    /// Equilibrium angle relative to the angle before the step [rad].
+    pub theta_eq: f64,
+    /// Mean voltage over the equilibrium window [V].
+    pub v: f64,
+    /// `Ks = (Km/Rm V - tau_s) / theta_eq` (friction opposing the approach) [N m/rad].
+    pub ks: f64,
+    /// The interval of `Ks` consistent with any resting point in the static-friction band,
+    /// `(Km/Rm V -+ tau_s) / theta_eq`.
+    pub ks_band: (f64, f64),
+}
+
+/// Cable stiffness from the equilibrium after a voltage step (2.3.2):
+/// `Ks theta_eq + tau_s = Km/Rm V`.
+///
+/// `theta_eq` is the mean over the last `window` seconds relative to the mean before the
+/// step (or the first sample). Assumptions and accuracy:
+/// - the response has settled by the last window (the arm's slow mode decays with a time
+///   constant of about 1.7 s: record at least 10 s);
+/// - static friction makes the rest point anywhere in the band where `|Km/Rm V - Ks theta|
+///   <= tau_s`: the formula assumes the arm came to rest at the band's edge while still
+///   approaching (friction opposing). After an overshoot it may rest inside the band, so the
+///   estimate is only known to lie in `ks_band`, +-`tau_s / (Km/Rm V)`, about +-19 % at 1 V;
+///   a larger step narrows it. Without friction (`tau_s = 0`) it is exact up to quantisation
+///   (one count in 1.9 rad: 0.2 %).
+pub fn cable_stiffness(
+    rec: &Record,
+    p: &Params,
+    tau_s: f64,
+    window: f64,
+) -> Result<StiffnessEstimate, IdentError> {
+    rec.validate(10)?;
+    let (ks_step, _) = find_step(&rec.v)?;
+    let th0 = mean(&rec.theta[..ks_step.max(1)]);
+    let t_end = rec.t[rec.len() - 1];
+    let i0 = rec.t.partition_point(|&t| t < t_end - window);
+    if i0 <= ks_step || rec.len() - i0 < 5 {
+        return Err(IdentError::NotFound(format!(
+            "the equilibrium window ({window} s) must lie after the step and hold at least 5 samples"
+        )));
+    }
+    let theta_eq = mean(&rec.theta[i0..]) - th0;
+    let v = mean(&rec.v[i0..]);
+    if theta_eq.abs() < 10.0 * RES {
+        return Err(IdentError::NotFound(
+            "the arm barely moved: step too small against static friction".into(),
+        ));
+    }
+    let kv = p.Km / p.Rm;
+    let s = v.signum();
+    let ks = (kv * v - s * tau_s) / theta_eq;
+    let a = (kv * v - s * tau_s) / theta_eq;
+    let b = (kv * v + s * tau_s) / theta_eq;
+    Ok(StiffnessEstimate {
+        theta_eq,
+        v,
+        ks,
+        ks_band: (a.min(b), a.max(b)),
+    })
+}
+
+/// First-order motor estimate (2.3.3).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MotorEstimate {
+    pub t_step: f64,
+    /// Voltage step [V].
+    pub dv: f64,
+    /// Steady-state speed [rad/s] (slope of a line through theta over the last 40 %).
+    pub omega_ss: f64,
+    /// Gain `K = omega_ss / dV` [rad/s/V].
+    pub k: f64,
+    /// Time constant from the 63.2 % crossing of the speed [s] (the report's).
+    pub tau: f64,
+    /// Time constant from the lag of the steady-state ramp `theta = omega_ss (t - t_step -
+    /// tau)` [s]: insensitive to the derivative's noise.
+    pub tau_lag: f64,
+    /// `Br = (Km/Rm dV - tau_s) / omega_ss - Km^2/Rm` [N m s/rad].
+    pub br: f64,
+    /// `Jm + Jh = tau (Br + Km^2/Rm)` [kg m^2].
+    pub jmh: f64,
+}
+
+/// The motor-only step (arm removed, 2.3.3): `theta_dot / V = K / (1 + s tau)` with
+/// `K = (Km/Rm) / (Br + Km^2/Rm)` and `tau = Jmh / (Br + Km^2/Rm)`.
+///
+/// The speed is the local least-squares slope of theta over `2 half_window + 1` samples.
+/// Assumptions and accuracy:
+/// - inductance negligible (`5 Lm/Rm` = 0.7 ms < Ts) and a constant friction torque while
+///   spinning: `tau_s` (pass 0 to ignore) is subtracted from the drive torque; ignoring a real
+///   0.96 mN m at 1.5 V biases `K` by 13 % and `Br` far more;
+/// - `Br` is the small difference `(Km/Rm)/K - Km^2/Rm` (Br is about 5 % of `Km^2/Rm` on the
+///   motor alone), so a 1 % error in `K` is about a 20 % error in `Br`: this experiment gives
+///   `Jm + Jh` well (a few percent) and `Br` only roughly; the arm experiment or the SEM gives
+///   a better `Br`. `tau` from the 63.2 % crossing is good to a few percent at 2 ms sampling
+///   (tau is about 33 ms); `tau_lag` is better.
+pub fn motor_step(
+    rec: &Record,
+    p: &Params,
+    tau_s: f64,
+    half_window: usize,
+) -> Result<MotorEstimate, IdentError> {
+    rec.validate(50)?;
+    let (k0, dv) = find_step(&rec.v)?;
+    let n = rec.len();
+    let ts = rec.ts();
+    let t_step = rec.t[k0];
+    let i_ss = k0 + (n - k0) * 3 / 5;
+    if n - i_ss < 10 {
+        return Err(IdentError::TooShort(n, k0 + 30));
+    }
+    let (a, omega_ss) = line_fit(&rec.t[i_ss..], &rec.theta[i_ss..]);
+    if omega_ss.abs() < 1e-6 || omega_ss.signum() != dv.signum() {
+        return Err(IdentError::NotFound(
+            "the motor did not spin with the step".into(),
+        ));
+    }
+    // theta = a + omega t crosses theta(before step) at t_step + tau_lag.
+    let th0 = mean(&rec.theta[k0.saturating_sub(20)..=k0]);
+    let tau_lag = (th0 - a) / omega_ss - t_step;
+    let speed = local_slope(&rec.theta, ts, half_window);
+    let target = 0.632 * omega_ss;
+    let s = omega_ss.signum();
+    let j = (k0..n)
+        .find(|&j| s * speed[j] >= s * target)
+        .ok_or_else(|| IdentError::NotFound("speed never reached 63.2 % of steady state".into()))?;
+    let tj = if j > k0 {
+        let (w0, w1) = (speed[j - 1], speed[j]);
+        rec.t[j - 1] + (target - w0) / (w1 - w0) * ts
+    } else {
+        rec.t[j]
+    };
+    let tau = tj - t_step;
+    let kv = p.Km / p.Rm;
+    let b1 = (kv * dv - dv.signum() * tau_s) / omega_ss;
+    Ok(MotorEstimate {
+        t_step,
+        dv,
+        omega_ss,
+        k: omega_ss / dv,
+        tau,
+        tau_lag,
+        br: b1 - p.Km * p.Km / p.Rm,
+        jmh: tau * b1,
+    })
+}
+
+/// Pendulum free-response estimate (2.3.4).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PendulumEstimate {
+    /// Damped angular frequency [rad/s].
+    pub omega_d: f64,
+    /// Damping ratio (from the logarithmic decrement).
+    pub xi: f64,
+    /// Natural frequency `omega_d / sqrt(1 - xi^2)` [rad/s].
+    pub omega_n: f64,
+    /// `mp lp^2 + Jp = mp lp g / omega_n^2` [kg m^2].
+    pub jp_pivot: f64,
+    /// `Jp = jp_pivot - mp lp^2` [kg m^2].
+    pub jp: f64,
+    /// `Bp = 2 xi omega_n (mp lp^2 + Jp)` [N m s/rad].
+    pub bp: f64,
+    /// Number of zero crossings and of extrema used.
+    pub crossings: usize,
+    pub extrema: usize,
+}
+
+/// The pendulum's free response with the arm held (2.3.4): `alpha(t) = A e^{-xi wn t}
+/// cos(wd t - phi)`.
+///
+/// `T_osc` is the least-squares slope of the zero-crossing times (every half period), the
+/// decrement the least-squares slope of `ln |extremum|` over time (`sigma = xi wn`), both over
+/// the half-cycles whose extremum exceeds `min_amplitude` (so quantisation and noise near
+/// rest do not create false crossings). `wn = sqrt(wd^2 + sigma^2)`, the exact form of the
+/// report's `xi = ln(a_i / a_{i+n}) / (2 pi n)`.
+///
+/// Assumptions and accuracy:
+/// - the arm is truly held (`theta = 0`); the angle's zero is taken as the mean over the last
+///   quarter of the record (the hanging rest);
+/// - small angles: the frequency of the real (`sin alpha`) pendulum falls with the amplitude
+///   `A` as `wn (1 - A^2/16)`, so `mp lp^2 + Jp` comes out high by about `A^2/8` of the mean
+///   amplitude used (0.4 % from 10 deg, 3 % from 30 deg);
+/// - viscous damping only; `Jp` is the small difference `jp_pivot - mp lp^2` (Jp is a third of
+///   the pivot inertia), so its relative error is three times that of `jp_pivot`; `Bp` is good
+///   to a few percent when many cycles are above the quantisation floor.
+pub fn pendulum_free_response(
+    rec: &Record,
+    p: &Params,
+    min_amplitude: f64,
+) -> Result<PendulumEstimate, IdentError> {
+    rec.validate(50)?;
+    let n = rec.len();
+    let offset = mean(&rec.alpha[n * 3 / 4..]);
+    let y: Vec<f64> = rec.alpha.iter().map(|a| a - offset).collect();
+    // Half-cycles: maximal runs where |y| > h with one sign, h a hysteresis band.
+    let h = (min_amplitude * 0.25).max(0.5 * RES);
+    let mut extrema: Vec<(f64, f64)> = vec![]; // (t, |peak|)
+    let mut crossings: Vec<f64> = vec![];
+    let mut sign = 0.0;
+    let mut best = (0.0, 0.0);
+    let mut last_inside: usize = 0;
+    for k in 0..n {
+        let v = y[k];
+        if v.abs() <= h {
+            continue;
+        }
+        let s = v.signum();
+        if s != sign {
+            if sign != 0.0 {
+                extrema.push(best);
+                // Crossing: last sign change between the previous half-cycle and this one.
+                let mut c = k;
+                while c > last_inside && y[c - 1].signum() == s {
+                    c -= 1;
+                }
+                let (t0, t1) = (rec.t[c - 1], rec.t[c]);
+                let (y0, y1) = (y[c - 1], y[c]);
+                crossings.push(if y1 != y0 {
+                    t0 + (0.0 - y0) / (y1 - y0) * (t1 - t0)
+                } else {
+                    t0
+                });
+            }
+            sign = s;
+            best = (rec.t[k], v.abs());
+        } else if v.abs() > best.1 {
+            best = (rec.t[k], v.abs());
+        }
+        last_inside = k;
+    }
+    // Keep the leading run of half-cycles above min_amplitude (the first one may be the
+    // release; it is a valid extremum).
+    let m = extrema.iter().take_while(|e| e.1 >= min_amplitude).count();
+    if m < 4 {
+        return Err(IdentError::NotFound(format!(
+            "only {m} half-cycles above {min_amplitude:.4} rad: not an oscillating free response"
+        )));
+    }
+    let ext = &extrema[..m];
+    // crossings[i] lies between extrema[i] and extrema[i + 1].
+    let cr = &crossings[..m - 1];
+    let idx: Vec<f64> = (0..cr.len()).map(|i| i as f64).collect();
+    let (_, half_period) = line_fit(&idx, cr);
+    let omega_d = PI / half_period;
+    let te: Vec<f64> = ext.iter().map(|e| e.0).collect();
+    let la: Vec<f64> = ext.iter().map(|e| e.1.ln()).collect();
+    let (_, slope) = line_fit(&te, &la);
+    let sigma = -slope;
+    let omega_n = (omega_d * omega_d + sigma * sigma).sqrt();
+    let xi = sigma / omega_n;
+    let jp_pivot = p.mp * p.lp * p.g / (omega_n * omega_n);
+    Ok(PendulumEstimate {
+        omega_d,
+        xi,
+        omega_n,
+        jp_pivot,
+        jp: jp_pivot - p.mp * p.lp * p.lp,
+        bp: 2.0 * sigma * jp_pivot,
+        crossings: cr.len(),
+        extrema: m,
+    })
+}
+
+/// Second-order arm step estimate (2.3.5).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ArmEstimate {
+    pub t_step: f64,
+    pub dv: f64,
+    /// Steady state relative to the start [rad].
+    pub theta_ss: f64,
+    /// `mu = theta_ss / V` [rad/V].
+    pub mu: f64,
+    /// Overshoot `(theta_peak - theta_ss) / theta_ss`.
+    pub overshoot: f64,
+    /// Peak time after the step [s].
+    pub t_peak: f64,
+    pub xi: f64,
+    pub omega_n: f64,
+    /// `Ks = (Km/Rm) / mu` [N m/rad].
+    pub ks: f64,
+    /// `Jtot = Ks / wn^2` [kg m^2].
+    pub jtot: f64,
+    /// `Br = 2 xi wn Jtot - Km^2/Rm` [N m s/rad].
+    pub br: f64,
+}
+
+/// The arm's step with the pendulum held (2.3.5): `theta / V = (Km/Rm) / (Jtot s^2 + (Br +
+/// Km^2/Rm) s + Ks)` matched to `mu wn^2 / (s^2 + 2 xi wn s + wn^2)` through the overshoot
+/// `Mp`, `xi = sqrt(ln^2 Mp / (ln^2 Mp + pi^2))`, the peak time `t_p = pi / (wn sqrt(1 -
+/// xi^2))` and the steady state (mean over the last `window` seconds).
+///
+/// `ks`: use a known cable stiffness (e.g. from [`cable_stiffness`]) instead of the one implied
+/// by the steady state. Assumptions and accuracy:
+/// - the pendulum does not move relative to the arm (rubber band). With the pendulum free, its
+///   coupling shifts the arm's mode: about 1-2 % on `wn` for a small step, more when the
+///   pendulum resonance is excited;
+/// - no static friction: friction stops the arm early (steady state anywhere in the band
+///   `tau_s / Ks`, about 0.36 rad, which dwarfs a small step) and eats the overshoot, so on
+///   the real rig `Br` comes out high (the report's 6.5e-4 vs the SEM's 1.9e-4) and `Ks` is
+///   uncertain; use a step large against that band;
+/// - settled by the last window; the peak is refined by a parabola through three samples.
+///   Without friction the fit is exact up to quantisation: better than 1 % on `Jtot`, a few
+///   percent on `Br` (again a difference, Br is about half of `Br + Km^2/Rm`).
+pub fn arm_step(
+    rec: &Record,
+    p: &Params,
+    ks: Option<f64>,
+    window: f64,
+) -> Result<ArmEstimate, IdentError> {
+    rec.validate(50)?;
+    let (k0, dv) = find_step(&rec.v)?;
+    let n = rec.len();
+    let t_end = rec.t[n - 1];
+    let i_ss = rec.t.partition_point(|&t| t < t_end - window);
+    if i_ss <= k0 + 5 {
+        return Err(IdentError::NotFound(
+            "the steady-state window overlaps the step".into(),
+        ));
+    }
+    let th0 = mean(&rec.theta[k0.saturating_sub(50)..=k0]);
+    let s = dv.signum();
+    let theta_ss = mean(&rec.theta[i_ss..]) - th0;
+    if (s * theta_ss) < 5.0 * RES {
+        return Err(IdentError::NotFound(
+            "the arm did not move with the step".into(),
+        ));
+    }
+    let (jp, _) =
+        rec.theta[k0..i_ss]
+            .iter()
+            .enumerate()
+            .fold((0, f64::NEG_INFINITY), |acc, (j, &th)| {
+                if s * (th - th0) > acc.1 {
+                    (j, s * (th - th0))
+                } else {
+                    acc
+                }
+            });
+    let jp = k0 + jp;
+    let ts = rec.ts();
+    let (mut t_pk, mut peak) = (rec.t[jp], s * (rec.theta[jp] - th0));
+    if jp > k0 && jp + 1 < n {
+        let (a, b, c) = (
+            s * (rec.theta[jp - 1] - th0),
+            peak,
+            s * (rec.theta[jp + 1] - th0),
+        );
+        let den = a - 2.0 * b + c;
+        if den < 0.0 {
+            let d = (0.5 * (a - c) / den).clamp(-1.0, 1.0);
+            t_pk += d * ts;
+            peak = b - 0.25 * (a - c) * d;
+        }
+    }
+    let ss = s * theta_ss;
+    let mp = (peak - ss) / ss;
+    if mp <= 0.0 {
+        return Err(IdentError::NotFound(
+            "no overshoot: the response is not underdamped".into(),
+        ));
+    }
+    let l = mp.ln();
+    let xi = (l * l / (l * l + PI * PI)).sqrt();
+    let t_peak = t_pk - rec.t[k0];
+    let omega_n = PI / (t_peak * (1.0 - xi * xi).sqrt());
+    let kv = p.Km / p.Rm;
+    let mu = theta_ss / dv;
+    let ks = ks.unwrap_or(kv / mu);
+    let jtot = ks / (omega_n * omega_n);
+    Ok(ArmEstimate {
+        t_step: rec.t[k0],
+        dv,
+        theta_ss,
+        mu,
+        overshoot: mp,
+        t_peak,
+        xi,
+        omega_n,
+        ks,
+        jtot,
+        br: 2.0 * xi * omega_n * jtot - p.Km * p.Km / p.Rm,
+    })
+}
+
+/// The first sample where `v` moves by more than half of its total change (final 10 % mean
+/// minus the first sample) and the size of the step.
+fn find_step(v: &[f64]) -> Result<(usize, f64), IdentError> {
+    let n = v.len();
+    let v0 = v[0];
+    let v1 = mean(&v[n - n / 10 - 1..]);
+    let dv = v1 - v0;
+    if dv.abs() < 1e-6 {
+        return Err(IdentError::NotFound("no voltage step in the record".into()));
+    }
+    let k = v
+        .iter()
+        .position(|&x| (x - v0).abs() > 0.5 * dv.abs())
+        .ok_or_else(|| IdentError::NotFound("no voltage step in the record".into()))?;
+    Ok((k, dv))
+}
+
+/// Least-squares slope of `y` over a centred window of `2 m + 1` samples (shrunk at the ends).
+pub fn local_slope(y: &[f64], ts: f64, m: usize) -> Vec<f64> {
+    let n = y.len();
+    (0..n)
+        .map(|k| {
+            let a = k.saturating_sub(m);
+            let b = (k + m).min(n - 1);
+            if b == a {
+                return 0.0;
+            }
+            let xs: Vec<f64> = (a..=b).map(|i| i as f64 * ts).collect();
+            line_fit(&xs, &y[a..=b]).1
+        })
+        .collect()
+}

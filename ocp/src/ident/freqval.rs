@@ -1,0 +1,225 @@
+//! Frequency validation (report sections 4, 7, 9.3): measured or simulated sine responses
+//! against the linear model's frequency response.
+//!
+//! Open loop (4): each experiment applies `V = A sin(w t)` to the plant hanging down; the
+//! steady-state gain and phase of theta and alpha (by [`qube_plant::freqest`]) are compared
+//! with `G(jw) = C (jw I - A)^-1 B` of the linearisation at the hanging rest. Closed loop
+//! (7, 9.3): the same for `theta_ref -> theta` with a controller, against a closed-loop
+//! transfer function supplied by the caller.
+//!
+//! A point is only meaningful where the output's amplitude is well above the encoder
+//! quantisation (one count is 3.07 mrad): [`OpenLoopPoint::theta_valid`] and
+//! [`OpenLoopPoint::alpha_valid`] say so with a floor of `floor_counts` counts.
+
+use super::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
+use super::{IdentError, Record};
+use nalgebra::{Complex, Matrix4, Vector4};
+use qube_plant::freqest::{frequency_response, wrap_pi, FreqEstSettings, FreqPoint};
+use qube_plant::{Model, Params, State};
+use serde::Serialize;
+
+/// `(theta/V, alpha/V)` of the linearisation at `x0`, `u = 0` at angular frequency `w`.
+pub fn linear_response_at(p: &Params, x0: &State, w: f64) -> (Complex<f64>, Complex<f64>) {
+    let m = Model::new(p);
+    let (_, a, b) = m.jacobians(x0, 0.0);
+    let jw = Complex::new(0.0, w);
+    let ac: Matrix4<Complex<f64>> = a.map(|v| Complex::new(v, 0.0));
+    let mat = Matrix4::<Complex<f64>>::identity() * jw - ac;
+    let bc: Vector4<Complex<f64>> = b.map(|v| Complex::new(v, 0.0));
+    let x = mat
+        .lu()
+        .solve(&bc)
+        .unwrap_or_else(|| Vector4::repeat(Complex::new(f64::NAN, f64::NAN)));
+    (x[0], x[1])
+}
+
+/// `(theta/V, alpha/V)` of the model linearised hanging down.
+pub fn linear_response(p: &Params, w: f64) -> (Complex<f64>, Complex<f64>) {
+    linear_response_at(p, &State::zeros(), w)
+}
+
+/// One open-loop validation point.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct OpenLoopPoint {
+    pub w: f64,
+    pub theta: FreqPoint,
+    pub alpha: FreqPoint,
+    /// Model gain [dB] and phase [deg] (phase unwrapped near the measured one).
+    pub model_theta_db: f64,
+    pub model_theta_deg: f64,
+    pub model_alpha_db: f64,
+    pub model_alpha_deg: f64,
+    /// Measured minus model: dB, and degrees wrapped to (-180, 180].
+    pub theta_err_db: f64,
+    pub theta_err_deg: f64,
+    pub alpha_err_db: f64,
+    pub alpha_err_deg: f64,
+    /// Output amplitude above the quantisation floor.
+    pub theta_valid: bool,
+    pub alpha_valid: bool,
+}
+
+/// Compare one sine experiment with the model.
+pub fn open_loop_point(
+    rec: &Record,
+    model: &Params,
+    est: &FreqEstSettings,
+    floor_counts: f64,
+) -> Result<OpenLoopPoint, IdentError> {
+    rec.validate(32)?;
+    let th = frequency_response(&rec.t, &rec.v, &rec.theta, est)?;
+    let est_w = FreqEstSettings {
+        w: Some(th.w),
+        ..*est
+    };
+    let al = frequency_response(&rec.t, &rec.v, &rec.alpha, &est_w)?;
+    let (gt, ga) = linear_response(model, th.w);
+    let floor = floor_counts * ENCODER_RES;
+    let db = |c: Complex<f64>| 20.0 * c.norm().log10();
+    let te = wrap_pi(th.phase - gt.arg());
+    let ae = wrap_pi(al.phase - ga.arg());
+    Ok(OpenLoopPoint {
+        w: th.w,
+        theta: th,
+        alpha: al,
+        model_theta_db: db(gt),
+        model_theta_deg: gt.arg().to_degrees(),
+        model_alpha_db: db(ga),
+        model_alpha_deg: ga.arg().to_degrees(),
+        theta_err_db: th.gain_db() - db(gt),
+        theta_err_deg: te.to_degrees(),
+        alpha_err_db: al.gain_db() - db(ga),
+        alpha_err_deg: ae.to_degrees(),
+        theta_valid: th.out_amplitude > floor,
+        alpha_valid: al.out_amplitude > floor,
+    })
+}
+
+/// Cut a record of consecutive sine experiments, each `segment` seconds long, into one record
+/// per experiment (time kept as is).
+pub fn split_segments(rec: &Record, segment: f64) -> Vec<Record> {
+    if rec.is_empty() || !(segment > 0.0) {
+        return vec![];
+    }
+    let t0 = rec.t[0];
+    let t_end = rec.t[rec.len() - 1];
+    let mut out = vec![];
+    let mut a = t0;
+    while a + 0.5 * segment <= t_end {
+        let r = rec.window(a, a + segment - 0.5 * rec.ts());
+        if r.len() > 32 {
+            out.push(r);
+        }
+        a += segment;
+    }
+    out
+}
+
+/// Settings of a simulated open-loop sweep.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepSettings {
+    /// Angular frequencies [rad/s].
+    pub ws: Vec<f64>,
+    /// Sine amplitude [V].
+    pub amplitude: f64,
+    /// Transient to discard [s] and steady-state duration to analyse [s] (rounded up to
+    /// whole periods of each frequency).
+    pub settle: f64,
+    pub measure: f64,
+    /// Simulator options (rig is forced to `Full`, `n` is computed).
+    pub synth: SynthSettings,
+}
+
+/// Simulate each sine on the "true" plant `truth` and compare with the model `model`.
+pub fn simulated_open_loop(
+    truth: &Params,
+    model: &Params,
+    s: &SweepSettings,
+    est: &FreqEstSettings,
+    floor_counts: f64,
+) -> Result<Vec<OpenLoopPoint>, IdentError> {
+    s.ws.iter()
+        .map(|&w| {
+            let period = 2.0 * std::f64::consts::PI / w;
+            let meas = (s.measure / period).ceil() * period;
+            let n = ((s.settle + meas) / s.synth.ts).round() as usize + 1;
+            let syn = SynthSettings {
+                rig: Rig::Full,
+                n,
+                ..s.synth
+            };
+            let a = s.amplitude;
+            let out = synthesize(truth, |t| a * (w * t).sin(), &syn);
+            let e = FreqEstSettings {
+                w: Some(w),
+                t_settle: s.settle,
+                ..*est
+            };
+            open_loop_point(&out.record, model, &e, floor_counts)
+        })
+        .collect()
+}
+
+/// One closed-loop validation point (`theta_ref -> theta`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ClosedLoopPoint {
+    pub w: f64,
+    pub measured: FreqPoint,
+    /// Model gain [dB] and phase [deg], when a model was given.
+    pub model_db: Option<f64>,
+    pub model_deg: Option<f64>,
+    pub err_db: Option<f64>,
+    pub err_deg: Option<f64>,
+}
+
+/// Gain and phase of `theta` relative to `theta_ref` (both sampled at `t`), compared with an
+/// optional closed-loop frequency response `model(w)`.
+pub fn closed_loop_point(
+    t: &[f64],
+    theta_ref: &[f64],
+    theta: &[f64],
+    est: &FreqEstSettings,
+    model: Option<&dyn Fn(f64) -> Complex<f64>>,
+) -> Result<ClosedLoopPoint, IdentError> {
+    let m = frequency_response(t, theta_ref, theta, est)?;
+    let g = model.map(|f| f(m.w));
+    Ok(ClosedLoopPoint {
+        w: m.w,
+        measured: m,
+        model_db: g.map(|g| 20.0 * g.norm().log10()),
+        model_deg: g.map(|g| g.arg().to_degrees()),
+        err_db: g.map(|g| m.gain_db() - 20.0 * g.norm().log10()),
+        err_deg: g.map(|g| wrap_pi(m.phase - g.arg()).to_degrees()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linear_response_matches_finite_difference_simulation_at_dc() {
+        // At w -> 0 the arm's gain is Km/Rm / Ks and alpha's is zero.
+        let p = Params::default();
+        let (gt, ga) = linear_response(&p, 1e-6);
+        assert!((gt.norm() - p.Km / p.Rm / p.Ks).abs() < 1e-6);
+        assert!(ga.norm() < 1e-5);
+    }
+
+    #[test]
+    fn linear_response_peaks_at_the_pendulum_resonance() {
+        // The down poles -0.5981 +- 15.6308i: |alpha/V| peaks near 15.6 rad/s.
+        let p = Params::default();
+        let (mut best, mut wbest) = (0.0, 0.0);
+        let mut w = 10.0;
+        while w < 20.0 {
+            let g = linear_response(&p, w).1.norm();
+            if g > best {
+                best = g;
+                wbest = w;
+            }
+            w += 0.001;
+        }
+        assert!((wbest - 15.6308).abs() < 0.05, "{wbest}");
+    }
+}

@@ -1,0 +1,182 @@
+//! Reading an experiment into a [`Record`]: MCAP logs written by `qube-runtime` (JSON
+//! messages on `/measurement` with `t, theta, alpha` and `/command` with `v_applied,
+//! theta_ref`, one of each per tick) or a CSV export with a header naming the columns
+//! `t, V, theta, alpha` (and optionally `theta_ref`; `v`/`v_applied` accepted for `V`).
+
+use super::{IdentError, Record};
+use std::path::Path;
+
+/// A record plus the reference channel (closed-loop experiments).
+#[derive(Debug, Clone, Default)]
+pub struct Experiment {
+    pub record: Record,
+    /// `theta_ref` per sample, when the log has it.
+    pub theta_ref: Option<Vec<f64>>,
+}
+
+/// Read an `.mcap` or `.csv` file by its extension.
+pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let bytes = std::fs::read(path)
+        .map_err(|e| IdentError::NotFound(format!("{}: cannot read: {e}", path.display())))?;
+    let exp = match ext.as_str() {
+        "mcap" => read_mcap(&bytes)
+            .map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?,
+        "csv" => read_csv(&String::from_utf8_lossy(&bytes))
+            .map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?,
+        _ => {
+            return Err(IdentError::NotFound(format!(
+                "{}: expected a .mcap or .csv file",
+                path.display()
+            )))
+        }
+    };
+    if exp.record.is_empty() {
+        return Err(IdentError::NotFound(format!(
+            "{}: no samples",
+            path.display()
+        )));
+    }
+    Ok(exp)
+}
+
+fn read_mcap(bytes: &[u8]) -> Result<Experiment, String> {
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| e.to_string())?;
+    let f = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64());
+    let (mut t, mut th, mut al) = (vec![], vec![], vec![]);
+    let (mut v, mut r) = (vec![], vec![]);
+    let mut have_ref = true;
+    for m in stream {
+        // A truncated log (crash) ends at the first damaged record: keep what came before.
+        let Ok(m) = m else { break };
+        let Ok(val) = serde_json::from_slice::<serde_json::Value>(&m.data) else {
+            continue;
+        };
+        match m.channel.topic.as_str() {
+            "/measurement" => {
+                t.push(f(&val, "t").unwrap_or(f64::NAN));
+                th.push(f(&val, "theta").unwrap_or(f64::NAN));
+                al.push(f(&val, "alpha").unwrap_or(f64::NAN));
+            }
+            "/command" => {
+                v.push(f(&val, "v_applied").unwrap_or(f64::NAN));
+                match f(&val, "theta_ref") {
+                    Some(x) => r.push(x),
+                    None => have_ref = false,
+                }
+            }
+            _ => {}
+        }
+    }
+    if t.is_empty() {
+        return Err("no /measurement messages".into());
+    }
+    if v.is_empty() {
+        return Err("no /command messages".into());
+    }
+    let n = t.len().min(v.len());
+    t.truncate(n);
+    th.truncate(n);
+    al.truncate(n);
+    v.truncate(n);
+    r.truncate(n);
+    Ok(Experiment {
+        record: Record {
+            t,
+            v,
+            theta: th,
+            alpha: al,
+        },
+        theta_ref: (have_ref && r.len() == n).then_some(r),
+    })
+}
+
+/// Parse CSV text with a header row.
+pub fn read_csv(text: &str) -> Result<Experiment, String> {
+    let mut lines = text
+        .lines()
+        .filter(|l| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+    let header = lines.next().ok_or("empty CSV")?;
+    let cols: Vec<String> = header
+        .split(',')
+        .map(|c| c.trim().to_ascii_lowercase())
+        .collect();
+    let find = |names: &[&str]| cols.iter().position(|c| names.contains(&c.as_str()));
+    let it = find(&["t", "time"]).ok_or("CSV needs a `t` column")?;
+    let iv = find(&["v", "v_applied", "voltage"]).ok_or("CSV needs a `V` column")?;
+    let ith = find(&["theta"]).ok_or("CSV needs a `theta` column")?;
+    let ial = find(&["alpha"]).ok_or("CSV needs an `alpha` column")?;
+    let ir = find(&["theta_ref"]);
+    let mut e = Experiment::default();
+    let mut r = vec![];
+    for (ln, line) in lines.enumerate() {
+        let vals: Result<Vec<f64>, _> = line.split(',').map(|c| c.trim().parse::<f64>()).collect();
+        let vals = vals.map_err(|_| format!("data row {}: not a number", ln + 1))?;
+        let get = |i: usize| {
+            vals.get(i)
+                .copied()
+                .ok_or_else(|| format!("data row {}: missing column", ln + 1))
+        };
+        e.record.t.push(get(it)?);
+        e.record.v.push(get(iv)?);
+        e.record.theta.push(get(ith)?);
+        e.record.alpha.push(get(ial)?);
+        if let Some(i) = ir {
+            r.push(get(i)?);
+        }
+    }
+    if ir.is_some() {
+        e.theta_ref = Some(r);
+    }
+    Ok(e)
+}
+
+/// Write a record (and optional reference) as CSV.
+pub fn to_csv(rec: &Record, theta_ref: Option<&[f64]>) -> String {
+    let mut s = String::from(if theta_ref.is_some() {
+        "t,V,theta,alpha,theta_ref\n"
+    } else {
+        "t,V,theta,alpha\n"
+    });
+    for k in 0..rec.len() {
+        s += &format!(
+            "{},{},{},{}",
+            rec.t[k], rec.v[k], rec.theta[k], rec.alpha[k]
+        );
+        if let Some(r) = theta_ref {
+            s += &format!(",{}", r[k]);
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_round_trip() {
+        let rec = Record {
+            t: vec![0.0, 0.002],
+            v: vec![1.0, -0.5],
+            theta: vec![0.1, 0.2],
+            alpha: vec![0.0, 0.003],
+        };
+        let e = read_csv(&to_csv(&rec, Some(&[0.5, 0.5]))).unwrap();
+        assert_eq!(e.record, rec);
+        assert_eq!(e.theta_ref, Some(vec![0.5, 0.5]));
+        assert!(read_csv("t,V,theta\n0,1,2\n")
+            .unwrap_err()
+            .contains("alpha"));
+        assert!(read_csv("t,V,theta,alpha\n0,x,2,3\n")
+            .unwrap_err()
+            .contains("row 1"));
+    }
+}

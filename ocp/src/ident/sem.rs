@@ -1,0 +1,431 @@
+//! The simulation-error method (report 2.3.6): fit parameters so that the nonlinear model,
+//! driven by the measured voltage, reproduces the measured angles.
+//!
+//! ```text
+//! min_p  1/2 sum_k [ w_alpha^2 (alpha_meas(k) - alpha_sim(k, p))^2
+//!                  + w_theta^2 (theta_meas(k) - theta_sim(k, p))^2 ]
+//! s.t.   p_lo <= p <= p_hi,   x_{k+1} = Phi(x_k, V_meas(k), p)  (RK2 or RK4 at Ts)
+//! ```
+//!
+//! The simulation error is a smooth function of `p` through the whole trajectory, so its
+//! Jacobian is the simulation sensitivity `S_k = dx_k/dp`, propagated exactly with the
+//! integrator's own derivatives: `S_{k+1} = A_d(x_k) S_k + dPhi/dp(x_k)` (`step_sens`,
+//! `step_param_sens`). Parameters are worked in log units, `p = p_warm exp(z)`, so the steps
+//! are relative and the very different magnitudes (1e-5 to 1e-3) do not matter; the bounds
+//! become a box on `z`. The solver is a projected Levenberg-Marquardt (a bounded Gauss-Newton
+//! with a trust region expressed by the damping, Marquardt-scaled): the normal equations
+//! `J'J` and `J'r` are accumulated during the simulation itself, so no `N x n` Jacobian is
+//! stored.
+//!
+//! The report fits alpha only (theta weight 0): on the rig theta shifts away from the cable's
+//! zero through static friction, which the model lacks, and fitting it degrades alpha.
+//!
+//! Uncertainty: `cov(p) = sigma^2 (J'J)^-1` in physical units with `sigma^2 = 2 cost /
+//! (N - n)`, assuming white residuals; quantisation and model error are not white, so treat
+//! the 95 % intervals as a lower bound on the true uncertainty.
+
+use super::{nrmse, IdentError, Record};
+use nalgebra::{DMatrix, DVector, Vector4};
+use qube_plant::integrate::{step_param_sens, step_sens};
+use qube_plant::{IdParam, Method, Model, Params, State};
+use serde::Serialize;
+
+/// How the simulation starts.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitialState {
+    /// Measured angles of the first sample, zero velocities (experiments start at rest).
+    AtRestFromData,
+    /// Measured angles and velocities from a line through the first `n` samples.
+    FromData { n: usize },
+    /// A given state.
+    Given([f64; 4]),
+}
+
+/// Settings of a SEM fit. Build with `Default` and adjust; [`SemSettings::validate`] runs at
+/// the start of [`sem`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SemSettings {
+    /// Parameters to fit (others stay at the warm start). Default: Jp, Jtot, Br, Bp.
+    pub params: Vec<IdParam>,
+    /// Bounds as factors of the warm start, per parameter: `[lo * p0, hi * p0]`.
+    pub bound_factors: (f64, f64),
+    /// Residual weights (alpha, theta); the report uses (1, 0).
+    pub w_alpha: f64,
+    pub w_theta: f64,
+    /// Integrator at the record's `Ts` (the report: RK2).
+    pub method: Method,
+    pub initial: InitialState,
+    pub max_iter: usize,
+    /// Stop when the relative cost decrease of an accepted step is below this.
+    pub tol_cost: f64,
+    /// Stop when the largest log-step is below this.
+    pub tol_step: f64,
+    /// Initial Levenberg-Marquardt damping (relative to the diagonal of `J'J`).
+    pub lambda0: f64,
+}
+
+impl Default for SemSettings {
+    fn default() -> Self {
+        Self {
+            params: vec![IdParam::Jp, IdParam::Jtot, IdParam::Br, IdParam::Bp],
+            bound_factors: (0.5, 2.0),
+            w_alpha: 1.0,
+            w_theta: 0.0,
+            method: Method::Rk2,
+            initial: InitialState::AtRestFromData,
+            max_iter: 50,
+            tol_cost: 1e-9,
+            tol_step: 1e-7,
+            lambda0: 1e-3,
+        }
+    }
+}
+
+impl SemSettings {
+    pub fn validate(&self) -> Result<(), IdentError> {
+        let bad = |m: String| Err(IdentError::Settings(m));
+        if self.params.is_empty() {
+            return bad("no parameter to fit".into());
+        }
+        for (i, p) in self.params.iter().enumerate() {
+            if self.params[..i].contains(p) {
+                return bad(format!("parameter {} listed twice", p.key()));
+            }
+        }
+        let (lo, hi) = self.bound_factors;
+        if !(lo > 0.0 && lo <= 1.0 && hi >= 1.0 && hi.is_finite()) {
+            return bad(format!(
+                "bound factors must satisfy 0 < lo <= 1 <= hi, got ({lo}, {hi})"
+            ));
+        }
+        if !(self.w_alpha >= 0.0 && self.w_theta >= 0.0 && self.w_alpha + self.w_theta > 0.0) {
+            return bad("weights must be >= 0 and not both zero".into());
+        }
+        if self.max_iter == 0
+            || !(self.tol_cost > 0.0)
+            || !(self.tol_step > 0.0)
+            || !(self.lambda0 > 0.0)
+        {
+            return bad("max_iter, tol_cost, tol_step and lambda0 must be > 0".into());
+        }
+        if let InitialState::FromData { n } = self.initial {
+            if n < 2 {
+                return bad("initial state from data needs n >= 2".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// How the fit ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SemStatus {
+    /// Relative cost decrease or step below tolerance.
+    Converged,
+    /// `max_iter` reached.
+    MaxIterations,
+    /// No decrease possible even with a very large damping (at a bound or a minimum within
+    /// numerical precision).
+    Stalled,
+}
+
+/// One fitted parameter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FittedParam {
+    pub param: IdParam,
+    pub warm: f64,
+    pub value: f64,
+    /// Standard deviation (linearised, white-residual assumption).
+    pub std: f64,
+    pub ci95: (f64, f64),
+    pub lower: f64,
+    pub upper: f64,
+    pub at_bound: bool,
+}
+
+/// Result of a SEM fit.
+#[derive(Debug, Clone, Serialize)]
+pub struct SemResult {
+    pub status: SemStatus,
+    pub iterations: usize,
+    /// `1/2 sum r^2` at the start and at the end.
+    pub cost_initial: f64,
+    pub cost: f64,
+    pub fitted: Vec<FittedParam>,
+    /// Parameter covariance in physical units (order of `fitted`).
+    #[serde(skip)]
+    pub covariance: DMatrix<f64>,
+    /// NRMSE of alpha and theta with the warm start and with the fit.
+    pub nrmse_alpha_initial: f64,
+    pub nrmse_theta_initial: f64,
+    pub nrmse_alpha: f64,
+    pub nrmse_theta: f64,
+    /// The warm start with the fitted values written in (save with `Params::save`).
+    #[serde(skip)]
+    pub params: Params,
+}
+
+/// Simulate the record's input with `p` from the settings' initial state; returns the states.
+pub fn simulate(rec: &Record, p: &Params, method: Method, initial: InitialState) -> Vec<State> {
+    let m = Model::new(p);
+    let ts = rec.ts();
+    let mut x = initial_state(rec, initial);
+    let mut out = Vec::with_capacity(rec.len());
+    for k in 0..rec.len() {
+        out.push(x);
+        x = qube_plant::integrate::step(&m, method, &x, rec.v[k], ts);
+    }
+    out
+}
+
+fn initial_state(rec: &Record, init: InitialState) -> State {
+    match init {
+        InitialState::AtRestFromData => State::new(rec.theta[0], rec.alpha[0], 0.0, 0.0),
+        InitialState::FromData { n } => {
+            let n = n.min(rec.len());
+            let (a0, b0) = super::line_fit(&rec.t[..n], &rec.theta[..n]);
+            let (a1, b1) = super::line_fit(&rec.t[..n], &rec.alpha[..n]);
+            let t0 = rec.t[0];
+            State::new(a0 + b0 * t0, a1 + b1 * t0, b0, b1)
+        }
+        InitialState::Given(x) => State::from(x),
+    }
+}
+
+/// Evaluation of cost, gradient `J'r` and Gauss-Newton matrix `J'J` in log units.
+struct Eval {
+    cost: f64,
+    jtj: DMatrix<f64>,
+    jtr: DVector<f64>,
+}
+
+/// Simulates with sensitivities and accumulates the normal equations. `sens` is scratch
+/// (one `Vector4` per parameter), preallocated by the caller.
+fn evaluate(
+    rec: &Record,
+    p: &Params,
+    s: &SemSettings,
+    want_derivs: bool,
+    sens: &mut [Vector4<f64>],
+) -> Eval {
+    let m = Model::new(p);
+    let ts = rec.ts();
+    let np = s.params.len();
+    let mut x = initial_state(rec, s.initial);
+    for v in sens.iter_mut() {
+        *v = Vector4::zeros();
+    }
+    let scale: Vec<f64> = s.params.iter().map(|q| q.get(p)).collect();
+    let mut jtj = DMatrix::zeros(np, np);
+    let mut jtr = DVector::zeros(np);
+    let mut cost = 0.0;
+    let (wa, wt) = (s.w_alpha, s.w_theta);
+    let mut ja = [0.0f64; 6];
+    let mut jt = [0.0f64; 6];
+    for k in 0..rec.len() {
+        let ra = wa * (x[1] - rec.alpha[k]);
+        let rt = wt * (x[0] - rec.theta[k]);
+        cost += 0.5 * (ra * ra + rt * rt);
+        if want_derivs {
+            for j in 0..np {
+                // d r / d z_j = w * dx/dp_j * p_j  (p = p0 exp z).
+                ja[j] = wa * sens[j][1] * scale[j];
+                jt[j] = wt * sens[j][0] * scale[j];
+            }
+            for a in 0..np {
+                jtr[a] += ja[a] * ra + jt[a] * rt;
+                for b in a..np {
+                    jtj[(a, b)] += ja[a] * ja[b] + jt[a] * jt[b];
+                }
+            }
+        }
+        if k + 1 == rec.len() {
+            break;
+        }
+        let u = rec.v[k];
+        if want_derivs {
+            let st = step_sens(&m, s.method, &x, u, ts);
+            for (j, q) in s.params.iter().enumerate() {
+                let d = step_param_sens(&m, s.method, &x, u, ts, *q);
+                sens[j] = st.a * sens[j] + d;
+            }
+            x = st.x;
+        } else {
+            x = qube_plant::integrate::step(&m, s.method, &x, u, ts);
+        }
+        if !x.iter().all(|v| v.is_finite()) {
+            cost = f64::INFINITY;
+            break;
+        }
+    }
+    for a in 0..np {
+        for b in 0..a {
+            jtj[(a, b)] = jtj[(b, a)];
+        }
+    }
+    Eval { cost, jtj, jtr }
+}
+
+fn with_values(warm: &Params, s: &SemSettings, p0: &[f64], z: &DVector<f64>) -> Params {
+    let mut p = *warm;
+    for (j, q) in s.params.iter().enumerate() {
+        q.set(&mut p, p0[j] * z[j].exp());
+    }
+    p
+}
+
+/// Fit the chosen parameters to a record, starting from (and bounded around) `warm`.
+pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, IdentError> {
+    s.validate()?;
+    rec.validate(20)?;
+    let np = s.params.len();
+    let p0: Vec<f64> = s.params.iter().map(|q| q.get(warm)).collect();
+    if let Some(j) = p0.iter().position(|v| !(*v > 0.0)) {
+        return Err(IdentError::Settings(format!(
+            "warm start of {} must be > 0 to bound it relatively, got {}",
+            s.params[j].key(),
+            p0[j]
+        )));
+    }
+    let (flo, fhi) = s.bound_factors;
+    let (zlo, zhi) = (flo.ln(), fhi.ln());
+    let mut sens = vec![Vector4::zeros(); np];
+    let mut z = DVector::zeros(np);
+    let mut p = *warm;
+    let mut ev = evaluate(rec, &p, s, true, &mut sens);
+    if !ev.cost.is_finite() {
+        return Err(IdentError::NotFound(
+            "the warm-start simulation diverges".into(),
+        ));
+    }
+    let cost_initial = ev.cost;
+    let sim0 = simulate(rec, warm, s.method, s.initial);
+    let mut lambda = s.lambda0;
+    let mut status = SemStatus::MaxIterations;
+    let mut iterations = 0;
+    'outer: for it in 0..s.max_iter {
+        iterations = it + 1;
+        // Active set: at a bound with the gradient pushing outwards, hold the parameter.
+        let free: Vec<bool> = (0..np)
+            .map(|j| {
+                !((z[j] <= zlo + 1e-12 && ev.jtr[j] > 0.0)
+                    || (z[j] >= zhi - 1e-12 && ev.jtr[j] < 0.0))
+            })
+            .collect();
+        loop {
+            let mut h = ev.jtj.clone();
+            let mut g = ev.jtr.clone();
+            for j in 0..np {
+                if free[j] {
+                    h[(j, j)] +=
+                        lambda * ev.jtj[(j, j)].max(1e-12 * ev.jtj.diagonal().max().max(1e-300));
+                } else {
+                    for i in 0..np {
+                        h[(i, j)] = 0.0;
+                        h[(j, i)] = 0.0;
+                    }
+                    h[(j, j)] = 1.0;
+                    g[j] = 0.0;
+                }
+            }
+            let Some(chol) = h.clone().cholesky() else {
+                lambda *= 10.0;
+                if lambda > 1e12 {
+                    status = SemStatus::Stalled;
+                    break 'outer;
+                }
+                continue;
+            };
+            let dz = -chol.solve(&g);
+            let mut zn = &z + &dz;
+            for j in 0..np {
+                zn[j] = zn[j].clamp(zlo, zhi);
+            }
+            let step = &zn - &z;
+            let pn = with_values(warm, s, &p0, &zn);
+            let cost_n = evaluate(rec, &pn, s, false, &mut sens).cost;
+            // Predicted decrease of the Gauss-Newton model along the projected step.
+            let pred = -(step.dot(&ev.jtr) + 0.5 * step.dot(&(&ev.jtj * &step)));
+            if cost_n.is_finite() && cost_n < ev.cost {
+                let rho = if pred > 0.0 {
+                    (ev.cost - cost_n) / pred
+                } else {
+                    1.0
+                };
+                lambda *= if rho > 0.75 {
+                    1.0 / 3.0
+                } else if rho < 0.25 {
+                    2.0
+                } else {
+                    1.0
+                };
+                lambda = lambda.max(1e-12);
+                let rel = (ev.cost - cost_n) / ev.cost;
+                z = zn;
+                p = pn;
+                ev = evaluate(rec, &p, s, true, &mut sens);
+                if rel < s.tol_cost || step.amax() < s.tol_step {
+                    status = SemStatus::Converged;
+                    break 'outer;
+                }
+                break;
+            }
+            if step.amax() < s.tol_step {
+                status = SemStatus::Converged;
+                break 'outer;
+            }
+            lambda *= 4.0;
+            if lambda > 1e12 {
+                status = SemStatus::Stalled;
+                break 'outer;
+            }
+        }
+    }
+    // Covariance in log units, then physical: cov_p = diag(p) cov_z diag(p).
+    let nres = rec.len() * (usize::from(s.w_alpha > 0.0) + usize::from(s.w_theta > 0.0));
+    let sigma2 = 2.0 * ev.cost / (nres.saturating_sub(np).max(1)) as f64;
+    let vals: Vec<f64> = (0..np).map(|j| p0[j] * z[j].exp()).collect();
+    let cov_z = ev
+        .jtj
+        .clone()
+        .try_inverse()
+        .unwrap_or_else(|| DMatrix::from_element(np, np, f64::INFINITY));
+    let mut cov = DMatrix::zeros(np, np);
+    for a in 0..np {
+        for b in 0..np {
+            cov[(a, b)] = sigma2 * cov_z[(a, b)] * vals[a] * vals[b];
+        }
+    }
+    let fitted = (0..np)
+        .map(|j| {
+            let std = cov[(j, j)].max(0.0).sqrt();
+            FittedParam {
+                param: s.params[j],
+                warm: p0[j],
+                value: vals[j],
+                std,
+                ci95: (vals[j] - 1.96 * std, vals[j] + 1.96 * std),
+                lower: p0[j] * flo,
+                upper: p0[j] * fhi,
+                at_bound: z[j] <= zlo + 1e-9 || z[j] >= zhi - 1e-9,
+            }
+        })
+        .collect();
+    let sim = simulate(rec, &p, s.method, s.initial);
+    let col = |xs: &[State], i: usize| xs.iter().map(|x| x[i]).collect::<Vec<f64>>();
+    Ok(SemResult {
+        status,
+        iterations,
+        cost_initial,
+        cost: ev.cost,
+        fitted,
+        covariance: cov,
+        nrmse_alpha_initial: nrmse(&rec.alpha, &col(&sim0, 1)),
+        nrmse_theta_initial: nrmse(&rec.theta, &col(&sim0, 0)),
+        nrmse_alpha: nrmse(&rec.alpha, &col(&sim, 1)),
+        nrmse_theta: nrmse(&rec.theta, &col(&sim, 0)),
+        params: p,
+    })
+}
