@@ -8,6 +8,7 @@
 pub mod device;
 pub mod freqest;
 pub mod integrate;
+pub mod linear;
 pub mod model;
 pub mod params;
 
