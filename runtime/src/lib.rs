@@ -1,1 +1,29 @@
-//! (crate root)
+//! `qube-runtime`: the real-time loop that runs the QUBE-Servo 2 (or its simulator).
+//!
+//! * [`rt`]: the 500 Hz loop, one code path for real time (absolute deadlines on a dedicated
+//!   thread) and simulated time (as fast as possible, bit-identical), per-phase timing.
+//! * [`supervisor`]: the mode state machine (swing-up, catch, balance, fall, fault) with
+//!   fallback to the stabiliser.
+//! * [`control`]: the controllers (PID with IFB anti-windup, PP/LQR plain and integral,
+//!   PID + state feedback, energy swing-up, open-loop replay) behind one trait, which is also
+//!   the MPC's slot.
+//! * [`estimate`]: the estimator trait and its implementations.
+//! * [`safety`]: clamp, travel trip, NaN / stale guards, watchdog; latched faults.
+//! * [`telemetry`]: lock-free queue to an MCAP logger thread.
+//! * [`signal`]: references and disturbances.
+
+// `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Fixed-size state loops read better indexed (x[i], k[i]) than zipped.
+#![allow(clippy::needless_range_loop)]
+
+pub mod control;
+pub mod estimate;
+pub mod rt;
+pub mod safety;
+pub mod signal;
+pub mod supervisor;
+pub mod telemetry;
+pub mod types;
+
+pub use types::{Fault, Mode, Reason, Transition};

@@ -1,0 +1,83 @@
+//! Controllers behind one small trait, so the supervisor can switch between them and an MPC
+//! (or anything else) can plug into the same slot as a trait object.
+//!
+//! Every controller works in model units (rad, rad/s, model volts). It returns a typed
+//! [`Outcome`]: a command, or a failure / budget overrun / completion that the supervisor acts
+//! on (fall back to the stabiliser). Controllers never allocate in [`Controller::update`].
+
+pub mod energy;
+pub mod pid;
+pub mod replay;
+pub mod state_feedback;
+
+pub use energy::{EnergySwingUp, EnergySwingUpConfig};
+pub use pid::{Pid, PidGains, PidPlusStateFeedback};
+pub use replay::{Replay, Trajectory, TrajectoryError};
+pub use state_feedback::StateFeedback;
+
+use qube_plant::State;
+
+/// What a controller sees each tick.
+#[derive(Debug, Clone, Copy)]
+pub struct ControlInput {
+    /// Time since the start of the run [s].
+    pub t: f64,
+    /// Tick index.
+    pub k: u64,
+    /// State estimate `[theta, alpha, theta_dot, alpha_dot]` (alpha unwrapped).
+    pub x: State,
+    /// Measured arm angle [rad] (with any additive theta disturbance).
+    pub theta_meas: f64,
+    /// Measured pendulum angle [rad].
+    pub alpha_meas: f64,
+    /// Arm reference [rad] and its rate [rad/s].
+    pub theta_ref: f64,
+    pub theta_ref_dot: f64,
+    /// The voltage applied on the previous tick (after the safety layer) [V].
+    pub u_prev: f64,
+    /// Saturation voltage the safety layer will clamp to [V] (for anti-windup).
+    pub vsat: f64,
+}
+
+/// A controller's typed result for one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Outcome {
+    /// Apply this voltage (model sign).
+    Command(f64),
+    /// The controller cannot produce a command (solver failure, bad input...).
+    Failed(&'static str),
+    /// The controller produced a command but missed its time budget; the supervisor uses it
+    /// for this tick and falls back.
+    OverBudget(f64),
+    /// The controller's job is done (e.g. a replayed sequence ended); hand over.
+    Finished,
+}
+
+/// A feedback law the supervisor can run.
+pub trait Controller: Send {
+    /// A short name for logs.
+    fn name(&self) -> &'static str;
+    /// Called when the controller is engaged, with the current estimate and time: reset
+    /// internal states (integrators, filters, the replay clock) for a bumpless start.
+    fn engage(&mut self, x: &State, t: f64);
+    /// Compute this tick's command.
+    fn update(&mut self, input: &ControlInput) -> Outcome;
+}
+
+impl Controller for Box<dyn Controller> {
+    fn name(&self) -> &'static str {
+        (**self).name()
+    }
+    fn engage(&mut self, x: &State, t: f64) {
+        (**self).engage(x, t)
+    }
+    fn update(&mut self, input: &ControlInput) -> Outcome {
+        (**self).update(input)
+    }
+}
+
+/// Saturate to `[-lim, lim]`.
+#[inline]
+pub(crate) fn sat(v: f64, lim: f64) -> f64 {
+    v.clamp(-lim, lim)
+}

@@ -1,0 +1,563 @@
+//! The loop: per tick `read -> estimate -> supervisor/controller -> safety -> write`, timing
+//! each phase, the wake-up latency and deadline misses.
+//!
+//! Two clocks, one code path ([`run`]): [`Clock::RealTime`] runs the loop on a dedicated
+//! thread with absolute deadlines every `Ts` (`clock_nanosleep(TIMER_ABSTIME)`; no sleeping
+//! when the device paces the loop itself), optionally SCHED_FIFO and mlockall;
+//! [`Clock::Simulated`] runs the same loop as fast as possible. Control decisions never read
+//! the wall clock in simulated time (the controller time budget is enforced in real time
+//! only), so simulated runs are bit-identical.
+//!
+//! Nothing on the tick allocates, locks, prints or does file I/O: buffers (timing samples,
+//! trace, transitions, faults) are preallocated for the run's length and telemetry goes
+//! through the lock-free queue of [`crate::telemetry`].
+
+pub mod clock;
+
+use crate::control::ControlInput;
+use crate::estimate::Estimator;
+use crate::safety::Safety;
+use crate::signal::{Disturbance, DisturbanceTarget, Signal};
+use crate::supervisor::Supervisor;
+use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming};
+use crate::types::{alpha_up, Fault, Mode, Transition};
+use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
+use qube_plant::State;
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Which clock drives the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockKind {
+    /// As fast as possible; bit-identical results.
+    #[default]
+    Simulated,
+    /// Absolute deadlines every `Ts` on a dedicated thread.
+    Realtime,
+}
+
+/// Real-time options.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RtOptions {
+    /// SCHED_FIFO priority for the loop thread (None: default scheduler).
+    pub fifo_priority: Option<i32>,
+    /// Lock the process's memory (no page faults on the tick).
+    pub mlock: bool,
+}
+
+impl Default for RtOptions {
+    fn default() -> Self {
+        Self {
+            fifo_priority: Some(80),
+            mlock: true,
+        }
+    }
+}
+
+/// The loop's clock with its options.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Clock {
+    Simulated,
+    RealTime(RtOptions),
+}
+
+/// One row of the in-memory trace (preallocated): what tests and the summary look at.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct TraceRow {
+    pub t: f64,
+    /// The true state when the device has one (simulator), else the estimate.
+    pub x: [f64; 4],
+    /// The estimate the controller used.
+    pub est: [f64; 4],
+    pub theta_ref: f64,
+    pub v_requested: f64,
+    pub v_applied: f64,
+    pub mode: Mode,
+}
+
+/// Everything the loop needs besides the device. Built by [`crate::scenario`] or by hand.
+pub struct Engine {
+    pub ts: f64,
+    pub signmap: SignMap,
+    /// Runs every tick (filtered derivative or EKF): valid at any pendulum angle.
+    pub estimator: Box<dyn Estimator>,
+    /// Optional upright observer (Luenberger / Kalman): reset from `estimator` on every
+    /// hand-over, used while upright.
+    pub balance_estimator: Option<Box<dyn Estimator>>,
+    pub supervisor: Supervisor,
+    pub safety: Safety,
+    pub reference: Signal,
+    pub disturbances: Vec<Disturbance>,
+    pub telemetry: Telemetry,
+    /// LED colours by mode are written on mode changes.
+    pub leds: bool,
+    state: EngineState,
+    pending: Option<TickRecord>,
+}
+
+struct EngineState {
+    u_prev: f64,
+    last_raw: Option<RawSample>,
+    last_mode: Mode,
+    motor_stopped: bool,
+    trace: Vec<TraceRow>,
+    tick_ns: Vec<u32>,
+    wake_ns: Vec<i64>,
+    faults: Vec<(f64, Fault)>,
+    deadline_misses: u64,
+    read_errors: u64,
+    write_errors: u64,
+    transitions_seen: usize,
+    ticks: u64,
+}
+
+/// Capacity of the fault record.
+pub const MAX_FAULTS: usize = 64;
+
+/// What the engine asks the loop to do with the device after a tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickOut {
+    /// Raw volts to write (device sign).
+    pub v_raw: f64,
+    /// LED colour to set with this write (on mode changes).
+    pub led: Option<[f32; 3]>,
+    /// Stop the motor instead of writing (fault latched).
+    pub stop_motor: bool,
+}
+
+/// LED colours of `QUBE_HARDWARE.md` section 2.
+pub fn led_for(mode: Mode) -> [f32; 3] {
+    match mode {
+        Mode::Idle | Mode::Fall => [1.0, 0.5, 0.0],
+        Mode::SwingUp => [0.0, 0.0, 1.0],
+        Mode::Catch | Mode::Balance | Mode::Track => [0.0, 1.0, 0.0],
+        Mode::Fault => [1.0, 0.0, 0.0],
+    }
+}
+
+impl Engine {
+    /// `capacity_ticks`: preallocation for the trace and timing buffers (the run's length).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        ts: f64,
+        signmap: SignMap,
+        estimator: Box<dyn Estimator>,
+        balance_estimator: Option<Box<dyn Estimator>>,
+        supervisor: Supervisor,
+        safety: Safety,
+        reference: Signal,
+        disturbances: Vec<Disturbance>,
+        telemetry: Telemetry,
+        capacity_ticks: usize,
+    ) -> Self {
+        Self {
+            ts,
+            signmap,
+            estimator,
+            balance_estimator,
+            supervisor,
+            safety,
+            reference,
+            disturbances,
+            telemetry,
+            leds: true,
+            state: EngineState {
+                u_prev: 0.0,
+                last_raw: None,
+                last_mode: Mode::Idle,
+                motor_stopped: false,
+                trace: Vec::with_capacity(capacity_ticks),
+                tick_ns: Vec::with_capacity(capacity_ticks),
+                wake_ns: Vec::with_capacity(capacity_ticks),
+                faults: Vec::with_capacity(MAX_FAULTS),
+                deadline_misses: 0,
+                read_errors: 0,
+                write_errors: 0,
+                transitions_seen: 0,
+                ticks: 0,
+            },
+            pending: None,
+        }
+    }
+
+    /// The trace of the run so far.
+    pub fn trace(&self) -> &[TraceRow] {
+        &self.state.trace
+    }
+
+    /// Per-tick compute time (wake-up to end of write) [ns].
+    pub fn tick_ns(&self) -> &[u32] {
+        &self.state.tick_ns
+    }
+
+    /// Per-tick wake-up latency [ns] (real time only).
+    pub fn wake_ns(&self) -> &[i64] {
+        &self.state.wake_ns
+    }
+
+    pub fn faults(&self) -> &[(f64, Fault)] {
+        &self.state.faults
+    }
+
+    pub fn deadline_misses(&self) -> u64 {
+        self.state.deadline_misses
+    }
+
+    pub fn ticks(&self) -> u64 {
+        self.state.ticks
+    }
+
+    pub fn read_errors(&self) -> u64 {
+        self.state.read_errors
+    }
+
+    pub fn write_errors(&self) -> u64 {
+        self.state.write_errors
+    }
+
+    fn note_fault(&mut self, t: f64, k: u64, f: Fault) {
+        if self.state.faults.len() < self.state.faults.capacity() {
+            self.state.faults.push((t, f));
+        }
+        self.telemetry.push(Record::Fault { t, k, fault: f });
+        self.supervisor.enter_fault(t, k, f);
+    }
+
+    /// One tick without the device: the sample (or read error) goes in, the command comes
+    /// out. `read_ns` and `wake_ns` are measured by the caller. Used by [`run`] and the
+    /// benches.
+    pub fn tick(
+        &mut self,
+        k: u64,
+        raw: Result<RawSample, DeviceError>,
+        true_state: Option<[f64; 4]>,
+        tick_start: Instant,
+        read_ns: u32,
+        wake_ns: i64,
+    ) -> TickOut {
+        let t = k as f64 * self.ts;
+        // --- measurement
+        let read_ok = raw.is_ok();
+        let raw_ref = raw.as_ref().ok();
+        self.safety.observe_sample(raw_ref);
+        if let Ok(r) = raw {
+            self.state.last_raw = Some(r);
+        } else {
+            self.state.read_errors += 1;
+        }
+        let sample = self.state.last_raw.unwrap_or_default();
+        let meas = self.signmap.to_model(&sample);
+        // --- disturbances and reference
+        let mut d_theta = 0.0;
+        let mut d_volt = 0.0;
+        for d in &self.disturbances {
+            match d.target {
+                DisturbanceTarget::Theta => d_theta += d.signal.value(t),
+                DisturbanceTarget::Voltage => d_volt += d.signal.value(t),
+            }
+        }
+        let (theta_ref, theta_ref_dot) = self.reference.eval(t);
+        let theta_c = meas.theta + d_theta;
+        // --- estimate
+        let t_est0 = Instant::now();
+        let x_main = self
+            .estimator
+            .update(theta_c, meas.alpha, self.state.u_prev);
+        let mode_before = self.supervisor.mode();
+        let x = match self.balance_estimator.as_mut() {
+            Some(b) if mode_before.is_upright() => b.update(theta_c, meas.alpha, self.state.u_prev),
+            _ => x_main,
+        };
+        let t_ctl0 = Instant::now();
+        // --- supervisor and controller
+        let vsat = self.safety.config().vsat;
+        let input = ControlInput {
+            t,
+            k,
+            x,
+            theta_meas: theta_c,
+            alpha_meas: meas.alpha,
+            theta_ref,
+            theta_ref_dot,
+            u_prev: self.state.u_prev,
+            vsat,
+        };
+        let est_finite = x.iter().all(|v| v.is_finite());
+        let decision = if self.safety.fault().is_some() {
+            None
+        } else {
+            Some(self.supervisor.step(&input))
+        };
+        let t_saf0 = Instant::now();
+        // --- safety
+        if let Some(f) = decision.and_then(|d| d.fault) {
+            self.safety.trip(f);
+        }
+        if !est_finite {
+            self.safety.trip(Fault::NonFiniteMeasurement);
+        }
+        let v_req = decision.map_or(0.0, |d| d.v);
+        let out = self.safety.apply(v_req, meas.theta, meas.alpha, raw_ref);
+        if let Some(f) = self.safety.fault() {
+            if self.supervisor.mode() != Mode::Fault {
+                self.note_fault(t, k, f);
+            }
+        }
+        let _ = out.new_fault;
+        let v_applied = out.v;
+        let v_written = if out.stop_motor {
+            0.0
+        } else {
+            (v_applied + d_volt).clamp(-vsat, vsat)
+        };
+        // Hand-over: restart the upright observer from the always-running estimate.
+        let mode = self.supervisor.mode();
+        if mode.is_upright() && !mode_before.is_upright() {
+            if let Some(b) = self.balance_estimator.as_mut() {
+                b.reset(&x_main);
+            }
+        }
+        // Transitions recorded during this step go to the log.
+        let trs = self.supervisor.transitions();
+        let n_tr = trs.len();
+        for i in self.state.transitions_seen..n_tr {
+            let tr: Transition = trs[i];
+            self.telemetry.push(Record::Transition(tr));
+        }
+        self.state.transitions_seen = n_tr;
+        let led = if self.leds && (mode != self.state.last_mode || k == 0) {
+            Some(led_for(mode))
+        } else {
+            None
+        };
+        self.state.last_mode = mode;
+        self.state.u_prev = v_written;
+        let stop_motor = out.stop_motor && !self.state.motor_stopped;
+        if out.stop_motor {
+            self.state.motor_stopped = true;
+        } else if self.safety.fault().is_none() {
+            self.state.motor_stopped = false;
+        }
+        let t_end = Instant::now();
+        let ns = |a: Instant, b: Instant| {
+            b.saturating_duration_since(a)
+                .as_nanos()
+                .min(u32::MAX as u128) as u32
+        };
+        let timing = TickTiming {
+            wake_ns,
+            read_ns,
+            estimate_ns: ns(t_est0, t_ctl0),
+            control_ns: ns(t_ctl0, t_saf0),
+            write_ns: 0,
+            total_ns: ns(tick_start, t_end),
+            deadline_miss: false,
+        };
+        let xs = true_state.unwrap_or([x[0], x[1], x[2], x[3]]);
+        if self.state.trace.len() < self.state.trace.capacity() {
+            self.state.trace.push(TraceRow {
+                t,
+                x: xs,
+                est: [x[0], x[1], x[2], x[3]],
+                theta_ref,
+                v_requested: v_req,
+                v_applied: v_written,
+                mode,
+            });
+        }
+        self.pending = Some(TickRecord {
+            k,
+            t,
+            true_state,
+            enc0: sample.enc0,
+            enc1: sample.enc1,
+            read_ok,
+            theta: meas.theta,
+            alpha: meas.alpha,
+            est: [x[0], x[1], x[2], x[3]],
+            theta_ref,
+            v_requested: v_req,
+            v_applied: v_written,
+            mode,
+            controller: decision.map_or("none", |d| d.controller),
+            timing,
+        });
+        TickOut {
+            v_raw: self.signmap.volts_to_raw(v_written),
+            led,
+            stop_motor,
+        }
+    }
+
+    /// After the write: complete the tick's timing and send its record.
+    pub fn finish_tick(
+        &mut self,
+        write_ok: bool,
+        write_ns: u32,
+        total_ns: u32,
+        deadline_miss: bool,
+    ) {
+        self.safety.observe_write(write_ok);
+        if !write_ok {
+            self.state.write_errors += 1;
+        }
+        if deadline_miss {
+            self.state.deadline_misses += 1;
+        }
+        if let Some(mut r) = self.pending.take() {
+            r.timing.write_ns = write_ns;
+            r.timing.total_ns = total_ns;
+            r.timing.deadline_miss = deadline_miss;
+            if self.state.tick_ns.len() < self.state.tick_ns.capacity() {
+                self.state.tick_ns.push(total_ns);
+                self.state.wake_ns.push(r.timing.wake_ns);
+            }
+            self.telemetry.push(Record::Tick(r));
+        }
+        self.state.ticks += 1;
+    }
+
+    /// Time of the last tick [s].
+    pub fn last_t(&self) -> f64 {
+        self.state.trace.last().map_or(0.0, |r| r.t)
+    }
+}
+
+/// Why the loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndReason {
+    /// All ticks ran.
+    Completed,
+    /// The stop flag was raised (SIGINT/SIGTERM or the caller).
+    Stopped,
+}
+
+/// What the loop reports besides the engine's buffers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopReport {
+    pub end: EndReason,
+    pub ticks: u64,
+    pub rt_notes: Vec<String>,
+    pub fifo: Option<i32>,
+    pub mlocked: bool,
+}
+
+/// Run `n_ticks` ticks of `engine` against `dev` on `clock`. Stops early (motor off) when
+/// `stop` is raised. The device is enabled at the start and always `safe_stop`ped at the end.
+pub fn run<D: QubeIo>(
+    dev: &mut D,
+    engine: &mut Engine,
+    n_ticks: u64,
+    clock: Clock,
+    stop: &AtomicBool,
+) -> Result<LoopReport, DeviceError> {
+    match clock {
+        Clock::Simulated => run_loop(dev, engine, n_ticks, None, stop, Default::default()),
+        Clock::RealTime(opts) => std::thread::scope(|s| {
+            let h = std::thread::Builder::new()
+                .name("qube-rt".into())
+                .spawn_scoped(s, move || {
+                    let setup = clock::setup_realtime(opts.fifo_priority, opts.mlock);
+                    run_loop(dev, engine, n_ticks, Some(()), stop, setup)
+                })
+                .map_err(|e| DeviceError::Open(format!("cannot spawn the RT thread: {e}")))?;
+            h.join()
+                .map_err(|_| DeviceError::Read("the RT thread panicked".into()))?
+        }),
+    }
+}
+
+fn run_loop<D: QubeIo>(
+    dev: &mut D,
+    engine: &mut Engine,
+    n_ticks: u64,
+    realtime: Option<()>,
+    stop: &AtomicBool,
+    setup: clock::RtSetup,
+) -> Result<LoopReport, DeviceError> {
+    let sleep = realtime.is_some() && !dev.paces_loop();
+    let ts_ns = (engine.ts * 1e9).round() as i64;
+    if let Err(e) = dev
+        .write(0.0, Some(led_for(Mode::Idle)))
+        .and_then(|_| dev.set_enable(true))
+    {
+        dev.safe_stop();
+        return Err(e);
+    }
+    let t0 = clock::now_ns() + ts_ns;
+    let mut end = EndReason::Completed;
+    let mut k = 0u64;
+    while k < n_ticks {
+        if stop.load(Ordering::Relaxed) {
+            end = EndReason::Stopped;
+            break;
+        }
+        let deadline = t0 + k as i64 * ts_ns;
+        let wake_ns = if sleep {
+            clock::sleep_until_ns(deadline);
+            clock::now_ns() - deadline
+        } else {
+            0
+        };
+        let tick_start = Instant::now();
+        let raw = dev.read();
+        let read_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        let ts = dev.true_state();
+        let out = engine.tick(k, raw, ts, tick_start, read_ns, wake_ns);
+        let tw = Instant::now();
+        let write_ok = if out.stop_motor {
+            dev.safe_stop();
+            true
+        } else if engine.safety.fault().is_some() {
+            // Motor already stopped; nothing to write.
+            true
+        } else {
+            dev.write(out.v_raw, out.led).is_ok()
+        };
+        let write_ns = tw.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        let total_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        let miss = realtime.is_some() && !dev.paces_loop() && clock::now_ns() > deadline + ts_ns;
+        if miss {
+            // Periods that passed without a write count towards the host watchdog.
+            let late = (clock::now_ns() - deadline) / ts_ns;
+            engine
+                .safety
+                .observe_missed_writes(late.saturating_sub(1).min(u32::MAX as i64) as u32);
+        }
+        engine.finish_tick(write_ok, write_ns, total_ns, miss);
+        k += 1;
+    }
+    dev.safe_stop();
+    let t_end = engine.last_t();
+    engine.telemetry.close(t_end);
+    Ok(LoopReport {
+        end,
+        ticks: k,
+        rt_notes: setup.notes,
+        fifo: setup.fifo,
+        mlocked: setup.mlocked,
+    })
+}
+
+/// Percentile of a sample (nearest rank), on a sorted copy. Not for the tick.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let r = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[r.clamp(1, sorted.len()) - 1]
+}
+
+/// The distance of the pendulum from upright [deg], wrapped.
+pub fn alpha_err_deg(alpha: f64) -> f64 {
+    alpha_up(alpha).abs().to_degrees()
+}
+
+/// Ensure `State` stays the fixed-size type the loop assumes.
+const _: fn() = || {
+    let _: State = State::zeros();
+};

@@ -1,0 +1,340 @@
+//! The safety layer beneath every controller: voltage clamp, arm-travel trip, NaN/inf and
+//! stale-measurement guards, host watchdog, device fault inputs. Faults latch: the motor stays
+//! off until [`Safety::reset`] is called explicitly (`QUBE_HARDWARE.md` section 2).
+
+use crate::types::Fault;
+use qube_plant::device::RawSample;
+use serde::{Deserialize, Serialize};
+
+/// Limits of the safety layer. Defaults follow `QUBE_HARDWARE.md` section 2.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetyConfig {
+    /// Voltage clamp [V] (the report's and Quanser's recommended 10 V).
+    pub vsat: f64,
+    /// Trip angle of the arm from centre [deg].
+    pub theta_trip_deg: f64,
+    /// Consecutive ticks without a fresh sample before a stale-measurement fault.
+    pub stale_ticks: u32,
+    /// Ticks without a successful write before the host watchdog stops the motor.
+    pub watchdog_ticks: u32,
+}
+
+impl Default for SafetyConfig {
+    fn default() -> Self {
+        Self {
+            vsat: 10.0,
+            theta_trip_deg: 120.0,
+            stale_ticks: 5,
+            watchdog_ticks: 5,
+        }
+    }
+}
+
+impl SafetyConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.vsat > 0.0 && self.vsat <= 15.0) {
+            return Err(format!(
+                "key `vsat`: must be in (0, 15] V (the device maximum), got {}",
+                self.vsat
+            ));
+        }
+        if !(self.theta_trip_deg > 0.0 && self.theta_trip_deg <= 180.0) {
+            return Err(format!(
+                "key `theta_trip_deg`: must be in (0, 180], got {}",
+                self.theta_trip_deg
+            ));
+        }
+        if self.stale_ticks == 0 {
+            return Err("key `stale_ticks`: must be >= 1".into());
+        }
+        if self.watchdog_ticks == 0 {
+            return Err("key `watchdog_ticks`: must be >= 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// What the safety layer decided this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SafetyOutput {
+    /// The voltage to apply (model sign), already clamped; 0 when faulted.
+    pub v: f64,
+    /// True if the request was clamped.
+    pub clamped: bool,
+    /// A fault latched on this tick.
+    pub new_fault: Option<Fault>,
+    /// True when the motor must be stopped (`safe_stop`) on this tick.
+    pub stop_motor: bool,
+}
+
+/// The safety layer's state.
+#[derive(Debug, Clone)]
+pub struct Safety {
+    cfg: SafetyConfig,
+    theta_trip: f64,
+    latched: Option<Fault>,
+    stale: u32,
+    since_write: u32,
+    last_t_hw: Option<f64>,
+    stall_warnings: u64,
+}
+
+impl Safety {
+    pub fn new(cfg: SafetyConfig) -> Self {
+        Self {
+            cfg,
+            theta_trip: cfg.theta_trip_deg.to_radians(),
+            latched: None,
+            stale: 0,
+            since_write: 0,
+            last_t_hw: None,
+            stall_warnings: 0,
+        }
+    }
+
+    pub fn config(&self) -> &SafetyConfig {
+        &self.cfg
+    }
+
+    /// The latched fault, if any.
+    pub fn fault(&self) -> Option<Fault> {
+        self.latched
+    }
+
+    /// Ticks on which the QUBE reported "stall detected" (command cut for that tick).
+    pub fn stall_warnings(&self) -> u64 {
+        self.stall_warnings
+    }
+
+    /// Clear a latched fault (an explicit operator action).
+    pub fn reset(&mut self) {
+        self.latched = None;
+        self.stale = 0;
+        self.since_write = 0;
+    }
+
+    /// Latch a fault from outside (e.g. a stop request or a failed stabiliser).
+    pub fn trip(&mut self, f: Fault) -> bool {
+        if self.latched.is_none() {
+            self.latched = Some(f);
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Book-keeping of the sample: `fresh` is false when the read failed or the device's
+    /// hardware timestamp did not advance.
+    pub fn observe_sample(&mut self, raw: Option<&RawSample>) -> bool {
+        let fresh = match raw {
+            None => false,
+            Some(r) => match (r.t_hw, self.last_t_hw) {
+                (Some(t), Some(t0)) => t > t0,
+                _ => true,
+            },
+        };
+        if let Some(r) = raw {
+            if r.t_hw.is_some() {
+                self.last_t_hw = r.t_hw;
+            }
+        }
+        if fresh {
+            self.stale = 0;
+        } else {
+            self.stale = self.stale.saturating_add(1);
+        }
+        fresh
+    }
+
+    /// Record the result of the previous write for the host watchdog.
+    pub fn observe_write(&mut self, ok: bool) {
+        if ok {
+            self.since_write = 0;
+        } else {
+            self.since_write = self.since_write.saturating_add(1);
+        }
+    }
+
+    /// Record ticks that passed without any write (an overrun of the loop in real time).
+    pub fn observe_missed_writes(&mut self, ticks: u32) {
+        self.since_write = self.since_write.saturating_add(ticks);
+    }
+
+    /// Decide the applied voltage from the request `v_req`, the measured angles and the raw
+    /// fault inputs.
+    pub fn apply(
+        &mut self,
+        v_req: f64,
+        theta: f64,
+        alpha: f64,
+        raw: Option<&RawSample>,
+    ) -> SafetyOutput {
+        let was = self.latched;
+        let mut cut = false;
+        if self.latched.is_none() {
+            let fault = if !theta.is_finite() || !alpha.is_finite() {
+                Some(Fault::NonFiniteMeasurement)
+            } else if self.stale >= self.cfg.stale_ticks {
+                Some(Fault::StaleMeasurement)
+            } else if self.since_write >= self.cfg.watchdog_ticks {
+                Some(Fault::Watchdog)
+            } else if theta.abs() > self.theta_trip {
+                Some(Fault::ThetaLimit)
+            } else if raw.is_some_and(|r| r.amp_fault) {
+                Some(Fault::AmplifierFault)
+            } else if raw.is_some_and(|r| r.stall_error) {
+                Some(Fault::StallError)
+            } else if !v_req.is_finite() {
+                Some(Fault::NonFiniteCommand)
+            } else {
+                None
+            };
+            if let Some(f) = fault {
+                self.latched = Some(f);
+            } else if raw.is_some_and(|r| r.stall_detected) {
+                // Spec: on stall detected, warn and cut the command (not a latched fault).
+                self.stall_warnings += 1;
+                cut = true;
+            }
+        }
+        let new_fault = if was.is_none() { self.latched } else { None };
+        if self.latched.is_some() {
+            return SafetyOutput {
+                v: 0.0,
+                clamped: false,
+                new_fault,
+                stop_motor: true,
+            };
+        }
+        if cut {
+            return SafetyOutput {
+                v: 0.0,
+                clamped: true,
+                new_fault: None,
+                stop_motor: false,
+            };
+        }
+        let v = v_req.clamp(-self.cfg.vsat, self.cfg.vsat);
+        SafetyOutput {
+            v,
+            clamped: v != v_req,
+            new_fault: None,
+            stop_motor: false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn raw() -> RawSample {
+        RawSample::default()
+    }
+
+    #[test]
+    fn clamps_and_trips_and_latches() {
+        let mut s = Safety::new(SafetyConfig::default());
+        let o = s.apply(12.0, 0.0, 0.0, Some(&raw()));
+        assert_eq!((o.v, o.clamped, o.new_fault), (10.0, true, None));
+        let o = s.apply(-3.0, 0.0, 0.0, Some(&raw()));
+        assert_eq!((o.v, o.clamped), (-3.0, false));
+        let o = s.apply(1.0, 121f64.to_radians(), 0.0, Some(&raw()));
+        assert_eq!(
+            (o.v, o.new_fault, o.stop_motor),
+            (0.0, Some(Fault::ThetaLimit), true)
+        );
+        // Latched: back inside the limits, still off, and no second "new" fault.
+        let o = s.apply(1.0, 0.0, 0.0, Some(&raw()));
+        assert_eq!((o.v, o.new_fault), (0.0, None));
+        assert_eq!(s.fault(), Some(Fault::ThetaLimit));
+        s.reset();
+        assert_eq!(s.apply(1.0, 0.0, 0.0, Some(&raw())).v, 1.0);
+    }
+
+    #[test]
+    fn nan_command_and_measurement_trip() {
+        let mut s = Safety::new(SafetyConfig::default());
+        assert_eq!(
+            s.apply(f64::NAN, 0.0, 0.0, None).new_fault,
+            Some(Fault::NonFiniteCommand)
+        );
+        let mut s = Safety::new(SafetyConfig::default());
+        assert_eq!(
+            s.apply(0.0, 0.0, f64::INFINITY, None).new_fault,
+            Some(Fault::NonFiniteMeasurement)
+        );
+    }
+
+    #[test]
+    fn stale_and_watchdog() {
+        let mut s = Safety::new(SafetyConfig::default());
+        for _ in 0..4 {
+            s.observe_sample(None);
+            assert_eq!(s.apply(1.0, 0.0, 0.0, None).new_fault, None);
+        }
+        s.observe_sample(None);
+        assert_eq!(
+            s.apply(1.0, 0.0, 0.0, None).new_fault,
+            Some(Fault::StaleMeasurement)
+        );
+
+        // A hardware timestamp that does not advance is stale too.
+        let mut s = Safety::new(SafetyConfig::default());
+        let r = RawSample {
+            t_hw: Some(1.0),
+            ..raw()
+        };
+        assert!(s.observe_sample(Some(&r)));
+        assert!(!s.observe_sample(Some(&r)));
+
+        let mut s = Safety::new(SafetyConfig::default());
+        for _ in 0..4 {
+            s.observe_write(false);
+        }
+        assert_eq!(s.apply(1.0, 0.0, 0.0, None).v, 1.0);
+        s.observe_write(false);
+        assert_eq!(
+            s.apply(1.0, 0.0, 0.0, None).new_fault,
+            Some(Fault::Watchdog)
+        );
+    }
+
+    #[test]
+    fn device_fault_inputs() {
+        let mut s = Safety::new(SafetyConfig::default());
+        let o = s.apply(
+            6.0,
+            0.0,
+            0.0,
+            Some(&RawSample {
+                stall_detected: true,
+                ..raw()
+            }),
+        );
+        assert_eq!((o.v, o.new_fault), (0.0, None));
+        assert_eq!(s.stall_warnings(), 1);
+        let o = s.apply(
+            6.0,
+            0.0,
+            0.0,
+            Some(&RawSample {
+                stall_error: true,
+                ..raw()
+            }),
+        );
+        assert_eq!(o.new_fault, Some(Fault::StallError));
+        let mut s = Safety::new(SafetyConfig::default());
+        let o = s.apply(
+            6.0,
+            0.0,
+            0.0,
+            Some(&RawSample {
+                amp_fault: true,
+                ..raw()
+            }),
+        );
+        assert_eq!(o.new_fault, Some(Fault::AmplifierFault));
+    }
+}

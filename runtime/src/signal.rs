@@ -1,0 +1,312 @@
+//! Reference and disturbance signals: step, square wave, sine, linear sine sweep (chirp).
+//! Each has a value and a time derivative (feed-forward for the arm-rate reference), both
+//! evaluated without allocation.
+
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// A scalar signal of time. Amplitudes and offsets in the unit of the target (rad or V).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Signal {
+    /// Constant `value`.
+    Constant { value: f64 },
+    /// `offset` before `t0`, `offset + amplitude` from `t0` on.
+    Step {
+        amplitude: f64,
+        #[serde(default)]
+        t0: f64,
+        #[serde(default)]
+        offset: f64,
+    },
+    /// `offset +- amplitude`, starting high, period `period_s`, from `t0` on (offset before).
+    Square {
+        amplitude: f64,
+        period_s: f64,
+        #[serde(default)]
+        t0: f64,
+        #[serde(default)]
+        offset: f64,
+    },
+    /// `offset + amplitude sin(2 pi f (t - t0))` from `t0` on (offset before).
+    Sine {
+        amplitude: f64,
+        freq_hz: f64,
+        #[serde(default)]
+        t0: f64,
+        #[serde(default)]
+        offset: f64,
+    },
+    /// Linear sweep from `f0_hz` at `t0` to `f1_hz` at `t1`:
+    /// `offset + amplitude sin(2 pi (f0 tau + (f1 - f0) tau^2 / (2 T)))`, `tau = t - t0`,
+    /// `T = t1 - t0`; holds the final frequency after `t1`.
+    Chirp {
+        amplitude: f64,
+        f0_hz: f64,
+        f1_hz: f64,
+        #[serde(default)]
+        t0: f64,
+        t1: f64,
+        #[serde(default)]
+        offset: f64,
+    },
+}
+
+impl Default for Signal {
+    fn default() -> Self {
+        Signal::Constant { value: 0.0 }
+    }
+}
+
+impl Signal {
+    /// Value and time derivative at `t`.
+    pub fn eval(&self, t: f64) -> (f64, f64) {
+        match *self {
+            Signal::Constant { value } => (value, 0.0),
+            Signal::Step {
+                amplitude,
+                t0,
+                offset,
+            } => (if t >= t0 { offset + amplitude } else { offset }, 0.0),
+            Signal::Square {
+                amplitude,
+                period_s,
+                t0,
+                offset,
+            } => {
+                if t < t0 {
+                    return (offset, 0.0);
+                }
+                let ph = ((t - t0) / period_s).fract();
+                (
+                    if ph < 0.5 {
+                        offset + amplitude
+                    } else {
+                        offset - amplitude
+                    },
+                    0.0,
+                )
+            }
+            Signal::Sine {
+                amplitude,
+                freq_hz,
+                t0,
+                offset,
+            } => {
+                if t < t0 {
+                    return (offset, 0.0);
+                }
+                let w = TAU * freq_hz;
+                let (s, c) = (w * (t - t0)).sin_cos();
+                (offset + amplitude * s, amplitude * w * c)
+            }
+            Signal::Chirp {
+                amplitude,
+                f0_hz,
+                f1_hz,
+                t0,
+                t1,
+                offset,
+            } => {
+                if t < t0 {
+                    return (offset, 0.0);
+                }
+                let big_t = t1 - t0;
+                let tau = t - t0;
+                let (phase, f) = if tau <= big_t {
+                    (
+                        TAU * (f0_hz * tau + (f1_hz - f0_hz) * tau * tau / (2.0 * big_t)),
+                        f0_hz + (f1_hz - f0_hz) * tau / big_t,
+                    )
+                } else {
+                    let ph_end = TAU * (f0_hz * big_t + (f1_hz - f0_hz) * big_t / 2.0);
+                    (ph_end + TAU * f1_hz * (tau - big_t), f1_hz)
+                };
+                let (s, c) = phase.sin_cos();
+                (offset + amplitude * s, amplitude * TAU * f * c)
+            }
+        }
+    }
+
+    /// Value only.
+    pub fn value(&self, t: f64) -> f64 {
+        self.eval(t).0
+    }
+
+    /// Finite numbers, positive periods and frequencies, `t1 > t0`.
+    pub fn validate(&self) -> Result<(), String> {
+        let fin = |k: &str, v: f64| {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("key `{k}`: must be finite"))
+            }
+        };
+        match *self {
+            Signal::Constant { value } => fin("value", value),
+            Signal::Step {
+                amplitude,
+                t0,
+                offset,
+            } => {
+                fin("amplitude", amplitude)?;
+                fin("t0", t0)?;
+                fin("offset", offset)
+            }
+            Signal::Square {
+                amplitude,
+                period_s,
+                t0,
+                offset,
+            } => {
+                fin("amplitude", amplitude)?;
+                fin("t0", t0)?;
+                fin("offset", offset)?;
+                if !(period_s > 0.0 && period_s.is_finite()) {
+                    return Err(format!("key `period_s`: must be > 0, got {period_s}"));
+                }
+                Ok(())
+            }
+            Signal::Sine {
+                amplitude,
+                freq_hz,
+                t0,
+                offset,
+            } => {
+                fin("amplitude", amplitude)?;
+                fin("t0", t0)?;
+                fin("offset", offset)?;
+                if !(freq_hz > 0.0 && freq_hz.is_finite()) {
+                    return Err(format!("key `freq_hz`: must be > 0, got {freq_hz}"));
+                }
+                Ok(())
+            }
+            Signal::Chirp {
+                amplitude,
+                f0_hz,
+                f1_hz,
+                t0,
+                t1,
+                offset,
+            } => {
+                fin("amplitude", amplitude)?;
+                fin("offset", offset)?;
+                fin("t0", t0)?;
+                if !(f0_hz >= 0.0 && f0_hz.is_finite()) {
+                    return Err(format!("key `f0_hz`: must be >= 0, got {f0_hz}"));
+                }
+                if !(f1_hz >= 0.0 && f1_hz.is_finite()) {
+                    return Err(format!("key `f1_hz`: must be >= 0, got {f1_hz}"));
+                }
+                if !(t1 > t0 && t1.is_finite()) {
+                    return Err(format!("key `t1`: must be finite and > t0, got {t1}"));
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Where a disturbance enters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DisturbanceTarget {
+    /// Added to the measured arm angle [rad] that the estimator and controllers see (the
+    /// report's 9.5 robustness test: a 1 Hz, 0.3 rad sine from t = 10 s).
+    Theta,
+    /// Added to the applied motor voltage [V] (an input disturbance; the sum is clamped to
+    /// Vsat again, as the amplifier would).
+    Voltage,
+}
+
+/// An additive disturbance.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Disturbance {
+    pub target: DisturbanceTarget,
+    #[serde(flatten)]
+    pub signal: Signal,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn derivatives_match_finite_differences() {
+        let sigs = [
+            Signal::Sine {
+                amplitude: 0.3,
+                freq_hz: 1.0,
+                t0: 10.0,
+                offset: 0.1,
+            },
+            Signal::Chirp {
+                amplitude: 0.5,
+                f0_hz: 0.1,
+                f1_hz: 2.0,
+                t0: 1.0,
+                t1: 31.0,
+                offset: 0.0,
+            },
+        ];
+        for s in sigs {
+            for &t in &[11.0, 12.3, 20.0, 33.0] {
+                let h = 1e-6;
+                let fd = (s.value(t + h) - s.value(t - h)) / (2.0 * h);
+                let (_, d) = s.eval(t);
+                assert!(
+                    (fd - d).abs() < 1e-5 * (1.0 + d.abs()),
+                    "{s:?} at {t}: {fd} vs {d}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn chirp_frequency_sweeps_linearly_and_is_continuous() {
+        let s = Signal::Chirp {
+            amplitude: 1.0,
+            f0_hz: 0.0,
+            f1_hz: 1.0,
+            t0: 0.0,
+            t1: 10.0,
+            offset: 0.0,
+        };
+        // Instantaneous frequency at t = 5 is 0.5 Hz: derivative amplitude 2 pi 0.5.
+        let (_, d) = s.eval(5.0);
+        let (v, _) = s.eval(5.0);
+        let amp = (d / (TAU * 0.5)).hypot(v);
+        assert!((amp - 1.0).abs() < 1e-9);
+        assert!((s.value(10.0 - 1e-9) - s.value(10.0 + 1e-9)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn square_and_step() {
+        let s = Signal::Square {
+            amplitude: 0.5,
+            period_s: 4.0,
+            t0: 1.0,
+            offset: 0.0,
+        };
+        assert_eq!(s.value(0.5), 0.0);
+        assert_eq!(s.value(1.5), 0.5);
+        assert_eq!(s.value(3.5), -0.5);
+        assert_eq!(s.value(5.5), 0.5);
+        let s = Signal::Step {
+            amplitude: 0.5,
+            t0: 2.0,
+            offset: 0.0,
+        };
+        assert_eq!((s.value(1.9), s.value(2.0)), (0.0, 0.5));
+        assert!(Signal::Square {
+            amplitude: 1.0,
+            period_s: 0.0,
+            t0: 0.0,
+            offset: 0.0
+        }
+        .validate()
+        .unwrap_err()
+        .contains("period_s"));
+    }
+}

@@ -1,0 +1,540 @@
+//! The supervisor: a state machine over the controllers.
+//!
+//! `Idle -> SwingUp -> Catch -> Balance -> (Fall -> SwingUp)`, `Track` for arm control with the
+//! pendulum hanging, and `Fault` (entered when the safety layer latches).
+//!
+//! * Hand-over to the stabiliser when the pendulum enters the catch window
+//!   (`|alpha_up| < catch_angle` and `|alpha_dot| < catch_rate`).
+//! * `Catch` becomes `Balance` once the stabiliser has held the pendulum for `settle_s`; in
+//!   `Balance` the balance controller runs (an MPC, say), or the stabiliser if there is none.
+//! * Fall back to the stabiliser whenever the active controller fails, finishes or misses its
+//!   budget (typed [`Outcome`]); the stabiliser runs on that same tick, so no sample is lost.
+//!   A balance controller that failed is not re-engaged until the next swing-up.
+//! * Detect a fall (`|alpha_up| > fall_angle` while upright) and swing up again after
+//!   `fall_hold_s`.
+//!
+//! Every transition is recorded with its reason into a buffer preallocated at construction;
+//! nothing here allocates per tick.
+
+use crate::control::{ControlInput, Controller, Outcome};
+use crate::types::{alpha_up, Fault, Mode, Reason, Transition};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Which mode the supervisor starts in after the start-up hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum StartMode {
+    /// Swing up from hanging, then catch and balance.
+    #[default]
+    SwingUp,
+    /// Start balancing as soon as the pendulum is in the catch window (starts near upright).
+    Balance,
+    /// Arm position control, pendulum hanging.
+    Track,
+}
+
+/// Supervisor settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorConfig {
+    pub start: StartMode,
+    /// Motor-off hold at start-up [s] (lets the estimator settle).
+    pub idle_s: f64,
+    /// Catch window half-width around upright [deg].
+    pub catch_angle_deg: f64,
+    /// Catch window bound on |alpha_dot| [rad/s].
+    pub catch_rate: f64,
+    /// Time in `Catch` before `Balance` [s].
+    pub settle_s: f64,
+    /// A pendulum further than this from upright while balancing has fallen [deg].
+    pub fall_angle_deg: f64,
+    /// Motor-off hold after a fall before swinging up again [s].
+    pub fall_hold_s: f64,
+    /// Time budget of the non-stabiliser controllers [us]; enforced in real time only (in
+    /// simulated time it would make runs depend on the host's speed).
+    pub budget_us: Option<f64>,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        Self {
+            start: StartMode::SwingUp,
+            idle_s: 0.01,
+            catch_angle_deg: 10.0,
+            catch_rate: 8.0,
+            settle_s: 0.5,
+            fall_angle_deg: 30.0,
+            fall_hold_s: 0.1,
+            budget_us: None,
+        }
+    }
+}
+
+impl SupervisorConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let nonneg = [
+            ("idle_s", self.idle_s),
+            ("settle_s", self.settle_s),
+            ("fall_hold_s", self.fall_hold_s),
+        ];
+        for (k, v) in nonneg {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("key `{k}`: must be finite and >= 0, got {v}"));
+            }
+        }
+        if !(self.catch_angle_deg > 0.0 && self.catch_angle_deg < 90.0) {
+            return Err(format!(
+                "key `catch_angle_deg`: must be in (0, 90), got {}",
+                self.catch_angle_deg
+            ));
+        }
+        if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
+            return Err(format!(
+                "key `catch_rate`: must be > 0, got {}",
+                self.catch_rate
+            ));
+        }
+        if !(self.fall_angle_deg > self.catch_angle_deg && self.fall_angle_deg <= 180.0) {
+            return Err(format!(
+                "key `fall_angle_deg`: must be in (catch_angle_deg, 180], got {}",
+                self.fall_angle_deg
+            ));
+        }
+        if let Some(b) = self.budget_us {
+            if !(b > 0.0 && b.is_finite()) {
+                return Err(format!("key `budget_us`: must be > 0, got {b}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The controllers the supervisor switches between. All optional except that a stack must
+/// be able to do something in its start mode (checked by [`Supervisor::new`]).
+#[derive(Default)]
+pub struct Controllers {
+    /// Swing-up: energy law, open-loop replay, or an MPC.
+    pub swingup: Option<Box<dyn Controller>>,
+    /// The stabiliser (LQR / pole placement): catches, and is the fallback of everything.
+    pub stabiliser: Option<Box<dyn Controller>>,
+    /// Balance controller after the catch has settled (e.g. an MPC); the stabiliser if None.
+    pub balance: Option<Box<dyn Controller>>,
+    /// Arm position control with the pendulum hanging (PID).
+    pub tracker: Option<Box<dyn Controller>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    SwingUp,
+    Stabiliser,
+    Balance,
+    Tracker,
+}
+
+/// Capacity of the transition record; later transitions are counted, not stored.
+pub const MAX_TRANSITIONS: usize = 4096;
+
+/// Result of one supervisor step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// The requested voltage (before the safety layer).
+    pub v: f64,
+    /// The mode after this step.
+    pub mode: Mode,
+    /// The name of the controller that produced `v` ("none" when the motor is off).
+    pub controller: &'static str,
+    /// A fault the supervisor asks the safety layer to latch (stabiliser failure).
+    pub fault: Option<Fault>,
+    /// Number of transitions recorded during this step (0, 1 or 2).
+    pub transitions: u8,
+}
+
+/// The supervisor state machine.
+pub struct Supervisor {
+    cfg: SupervisorConfig,
+    ctl: Controllers,
+    mode: Mode,
+    t_enter: f64,
+    catch_angle: f64,
+    fall_angle: f64,
+    balance_failed: bool,
+    transitions: Vec<Transition>,
+    dropped_transitions: u64,
+    first_catch: Option<f64>,
+    check_budget: bool,
+}
+
+impl Supervisor {
+    /// `check_budget`: enforce `budget_us` (real-time runs only).
+    pub fn new(
+        cfg: SupervisorConfig,
+        ctl: Controllers,
+        check_budget: bool,
+    ) -> Result<Self, String> {
+        cfg.validate()?;
+        match cfg.start {
+            StartMode::SwingUp if ctl.swingup.is_none() => {
+                return Err("start = \"swing_up\" needs a swing-up controller".into())
+            }
+            StartMode::SwingUp | StartMode::Balance if ctl.stabiliser.is_none() => {
+                return Err(
+                    "a stabiliser (balance controller) is required to catch and balance".into(),
+                )
+            }
+            StartMode::Track if ctl.tracker.is_none() => {
+                return Err("start = \"track\" needs a tracker (PID) controller".into())
+            }
+            _ => {}
+        }
+        Ok(Self {
+            catch_angle: cfg.catch_angle_deg.to_radians(),
+            fall_angle: cfg.fall_angle_deg.to_radians(),
+            cfg,
+            ctl,
+            mode: Mode::Idle,
+            t_enter: 0.0,
+            balance_failed: false,
+            transitions: Vec::with_capacity(MAX_TRANSITIONS),
+            dropped_transitions: 0,
+            first_catch: None,
+            check_budget,
+        })
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn config(&self) -> &SupervisorConfig {
+        &self.cfg
+    }
+
+    /// Every recorded transition, in order.
+    pub fn transitions(&self) -> &[Transition] {
+        &self.transitions
+    }
+
+    /// Transitions that did not fit in the preallocated record.
+    pub fn dropped_transitions(&self) -> u64 {
+        self.dropped_transitions
+    }
+
+    /// Time of the first hand-over to the stabiliser from a swing-up.
+    pub fn first_catch(&self) -> Option<f64> {
+        self.first_catch
+    }
+
+    fn record(&mut self, t: f64, k: u64, to: Mode, reason: Reason) {
+        let tr = Transition {
+            t,
+            k,
+            from: self.mode,
+            to,
+            reason,
+        };
+        if self.transitions.len() < self.transitions.capacity() {
+            self.transitions.push(tr);
+        } else {
+            self.dropped_transitions += 1;
+        }
+        self.mode = to;
+        self.t_enter = t;
+    }
+
+    fn role(&self, mode: Mode) -> Option<Role> {
+        match mode {
+            Mode::SwingUp => Some(Role::SwingUp),
+            Mode::Catch => Some(Role::Stabiliser),
+            Mode::Balance if self.ctl.balance.is_some() && !self.balance_failed => {
+                Some(Role::Balance)
+            }
+            Mode::Balance => Some(Role::Stabiliser),
+            Mode::Track => Some(Role::Tracker),
+            Mode::Idle | Mode::Fall | Mode::Fault => None,
+        }
+    }
+
+    fn ctrl(&mut self, r: Role) -> Option<&mut Box<dyn Controller>> {
+        match r {
+            Role::SwingUp => self.ctl.swingup.as_mut(),
+            Role::Stabiliser => self.ctl.stabiliser.as_mut(),
+            Role::Balance => self.ctl.balance.as_mut(),
+            Role::Tracker => self.ctl.tracker.as_mut(),
+        }
+    }
+
+    /// Enter `to`, engaging its controller (bumpless start) when the controller changes.
+    fn go(&mut self, inp: &ControlInput, to: Mode, reason: Reason) {
+        let before = self.role(self.mode);
+        if to == Mode::Catch && self.mode == Mode::SwingUp && self.first_catch.is_none() {
+            self.first_catch = Some(inp.t);
+        }
+        if to == Mode::SwingUp {
+            self.balance_failed = false;
+        }
+        self.record(inp.t, inp.k, to, reason);
+        let after = self.role(to);
+        if after != before {
+            if let Some(r) = after {
+                if let Some(c) = self.ctrl(r) {
+                    c.engage(&inp.x, inp.t);
+                }
+            }
+        }
+    }
+
+    /// The safety layer latched a fault: record it and stop commanding.
+    pub fn enter_fault(&mut self, t: f64, k: u64, f: Fault) {
+        if self.mode != Mode::Fault {
+            self.record(t, k, Mode::Fault, Reason::Fault(f));
+        }
+    }
+
+    /// An explicit reset after a fault: back to `Idle`, the start sequence runs again.
+    pub fn reset(&mut self, t: f64, k: u64) {
+        if self.mode == Mode::Fault {
+            self.record(t, k, Mode::Idle, Reason::Reset);
+        }
+    }
+
+    /// One tick: mode logic, then the active controller, with fallback.
+    pub fn step(&mut self, inp: &ControlInput) -> Decision {
+        let n0 = self.transitions.len() as u64 + self.dropped_transitions;
+        let au = alpha_up(inp.x[1]);
+        let in_catch = au.abs() < self.catch_angle && inp.x[3].abs() < self.cfg.catch_rate;
+        let t_in = inp.t - self.t_enter;
+        // 1. Mode logic.
+        match self.mode {
+            Mode::Idle if inp.t >= self.cfg.idle_s => match self.cfg.start {
+                StartMode::SwingUp => self.go(inp, Mode::SwingUp, Reason::Start),
+                StartMode::Balance if in_catch => self.go(inp, Mode::Catch, Reason::CatchWindow),
+                StartMode::Balance => {}
+                StartMode::Track => self.go(inp, Mode::Track, Reason::Start),
+            },
+            Mode::SwingUp if in_catch && self.ctl.stabiliser.is_some() => {
+                self.go(inp, Mode::Catch, Reason::CatchWindow)
+            }
+            Mode::Catch | Mode::Balance if au.abs() > self.fall_angle => {
+                self.go(inp, Mode::Fall, Reason::Fell)
+            }
+            Mode::Catch if t_in >= self.cfg.settle_s => {
+                self.go(inp, Mode::Balance, Reason::Settled)
+            }
+            Mode::Fall if t_in >= self.cfg.fall_hold_s => {
+                if self.ctl.swingup.is_some() {
+                    self.go(inp, Mode::SwingUp, Reason::Retry)
+                } else {
+                    self.go(inp, Mode::Idle, Reason::Retry)
+                }
+            }
+            _ => {}
+        }
+        // 2. The active controller, with fallback to the stabiliser.
+        let mut fault = None;
+        let mut v = 0.0;
+        let mut name = "none";
+        if let Some(role) = self.role(self.mode) {
+            let budget = if self.check_budget && role != Role::Stabiliser {
+                self.cfg.budget_us
+            } else {
+                None
+            };
+            let t0 = budget.map(|_| Instant::now());
+            let c = self.ctrl(role).expect("role implies controller");
+            name = c.name();
+            let out = c.update(inp);
+            let late = match (t0, budget) {
+                (Some(t0), Some(b)) => t0.elapsed().as_secs_f64() * 1e6 > b,
+                _ => false,
+            };
+            let fallback = match out {
+                Outcome::Command(u) if !late => {
+                    v = u;
+                    None
+                }
+                Outcome::Command(u) | Outcome::OverBudget(u) => {
+                    v = u;
+                    Some(Reason::OverBudget)
+                }
+                Outcome::Failed(s) => Some(Reason::ControllerFailed(s)),
+                Outcome::Finished => Some(Reason::Finished),
+            };
+            if let Some(reason) = fallback {
+                let is_failure = !matches!(reason, Reason::Finished);
+                match role {
+                    Role::Stabiliser => {
+                        if is_failure && !matches!(reason, Reason::OverBudget) {
+                            fault = Some(Fault::StabiliserFailed);
+                            v = 0.0;
+                        }
+                    }
+                    Role::Tracker => {
+                        self.go(inp, Mode::Idle, reason);
+                        v = 0.0;
+                        name = "none";
+                    }
+                    Role::SwingUp | Role::Balance => {
+                        if role == Role::Balance {
+                            self.balance_failed = true;
+                        }
+                        self.go(inp, Mode::Catch, reason);
+                        let s = self
+                            .ctl
+                            .stabiliser
+                            .as_mut()
+                            .expect("checked at construction");
+                        name = s.name();
+                        match s.update(inp) {
+                            Outcome::Command(u) | Outcome::OverBudget(u) => {
+                                // The late command of the failing controller is replaced too.
+                                v = u;
+                            }
+                            Outcome::Failed(_) | Outcome::Finished => {
+                                fault = Some(Fault::StabiliserFailed);
+                                v = 0.0;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let n1 = self.transitions.len() as u64 + self.dropped_transitions;
+        Decision {
+            v,
+            mode: self.mode,
+            controller: name,
+            fault,
+            transitions: (n1 - n0) as u8,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector4;
+    use qube_plant::State;
+    use std::f64::consts::PI;
+
+    struct Const(
+        &'static str,
+        Outcome,
+        std::sync::Arc<std::sync::atomic::AtomicU32>,
+    );
+    impl Controller for Const {
+        fn name(&self) -> &'static str {
+            self.0
+        }
+        fn engage(&mut self, _x: &State, _t: f64) {
+            self.2.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        fn update(&mut self, _i: &ControlInput) -> Outcome {
+            self.1
+        }
+    }
+
+    fn inp(t: f64, alpha: f64, ad: f64) -> ControlInput {
+        ControlInput {
+            t,
+            k: (t / 0.002) as u64,
+            x: Vector4::new(0.0, alpha, 0.0, ad),
+            theta_meas: 0.0,
+            alpha_meas: alpha,
+            theta_ref: 0.0,
+            theta_ref_dot: 0.0,
+            u_prev: 0.0,
+            vsat: 10.0,
+        }
+    }
+
+    fn stack(swing: Outcome) -> (Controllers, std::sync::Arc<std::sync::atomic::AtomicU32>) {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        (
+            Controllers {
+                swingup: Some(Box::new(Const("swing", swing, n.clone()))),
+                stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+                ..Default::default()
+            },
+            n,
+        )
+    }
+
+    #[test]
+    fn full_cycle_with_reasons() {
+        let (c, engaged) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        assert_eq!(s.step(&inp(0.0, 0.01, 0.0)).mode, Mode::Idle);
+        let d = s.step(&inp(0.02, 0.01, 0.0));
+        assert_eq!((d.mode, d.v, d.controller), (Mode::SwingUp, 3.0, "swing"));
+        // Near upright but too fast: no catch.
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, 20.0)).mode, Mode::SwingUp);
+        let d = s.step(&inp(1.002, PI + 0.05, 1.0));
+        assert_eq!((d.mode, d.v), (Mode::Catch, -1.0));
+        assert_eq!(s.first_catch(), Some(1.002));
+        assert_eq!(s.step(&inp(1.6, PI + 0.02, 0.0)).mode, Mode::Balance);
+        assert_eq!(s.step(&inp(2.0, PI + 0.7, 0.0)).mode, Mode::Fall);
+        assert_eq!(s.step(&inp(2.05, PI + 1.0, 0.0)).v, 0.0);
+        assert_eq!(s.step(&inp(2.2, 1.0, 0.0)).mode, Mode::SwingUp);
+        let modes: Vec<(Mode, Mode, Reason)> = s
+            .transitions()
+            .iter()
+            .map(|t| (t.from, t.to, t.reason))
+            .collect();
+        use Mode::*;
+        assert_eq!(
+            modes,
+            vec![
+                (Idle, SwingUp, Reason::Start),
+                (SwingUp, Catch, Reason::CatchWindow),
+                (Catch, Balance, Reason::Settled),
+                (Balance, Fall, Reason::Fell),
+                (Fall, SwingUp, Reason::Retry),
+            ]
+        );
+        // Engaged: swing, stab (catch), swing again. Balance reuses the stabiliser: no re-engage.
+        assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 3);
+    }
+
+    #[test]
+    fn failure_falls_back_to_stabiliser_on_the_same_tick() {
+        let (c, _) = stack(Outcome::Failed("solver diverged"));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.0, 0.0));
+        let d = s.step(&inp(0.02, 0.0, 0.0));
+        assert_eq!(
+            (d.mode, d.v, d.controller, d.transitions),
+            (Mode::Catch, -1.0, "stab", 2)
+        );
+        assert_eq!(
+            s.transitions()[1].reason,
+            Reason::ControllerFailed("solver diverged")
+        );
+
+        let (c, _) = stack(Outcome::OverBudget(7.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.02, 0.0, 0.0));
+        assert_eq!(s.transitions().last().unwrap().reason, Reason::OverBudget);
+    }
+
+    #[test]
+    fn stack_must_fit_start_mode() {
+        let cfg = SupervisorConfig {
+            start: StartMode::Track,
+            ..Default::default()
+        };
+        assert!(Supervisor::new(cfg, Controllers::default(), false)
+            .err()
+            .unwrap()
+            .contains("tracker"));
+        let cfg = SupervisorConfig {
+            catch_angle_deg: 40.0,
+            ..Default::default()
+        };
+        let (c, _) = stack(Outcome::Command(0.0));
+        assert!(Supervisor::new(cfg, c, false)
+            .err()
+            .unwrap()
+            .contains("fall_angle_deg"));
+    }
+}

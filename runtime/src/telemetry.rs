@@ -1,0 +1,643 @@
+//! Telemetry: the RT thread pushes `Copy` records into a bounded lock-free SPSC queue (rtrb);
+//! a logger thread pops them and writes MCAP with JSON-encoded messages and JSON schemas, so
+//! Foxglove and any MCAP reader open the file.
+//!
+//! * A full queue drops the record and counts it; the loop never blocks.
+//! * The writer finishes a chunk and flushes the file at least every [`FLUSH_PERIOD`], so
+//!   after a SIGKILL the MCAP streaming reader recovers everything but the last fraction of a
+//!   second; a normal end (including SIGINT/SIGTERM, which stop the loop) writes the summary
+//!   and the end magic.
+//! * Channels: `/true_state` (simulator only), `/measurement` (raw counts and converted),
+//!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
+//!   `/fault`, `/stats`; metadata records `params` and `scenario`.
+
+use crate::types::{Fault, Mode, Transition};
+use mcap::records::{MessageHeader, Metadata};
+use rtrb::{Consumer, Producer, RingBuffer};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// The logger finishes a chunk and flushes at least this often.
+pub const FLUSH_PERIOD: Duration = Duration::from_millis(500);
+
+/// Per-tick timing, nanoseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct TickTiming {
+    /// Wake-up latency: actual wake time minus the deadline (real time only; 0 otherwise).
+    pub wake_ns: i64,
+    pub read_ns: u32,
+    pub estimate_ns: u32,
+    pub control_ns: u32,
+    pub write_ns: u32,
+    /// Whole tick, from wake-up to the end of the write.
+    pub total_ns: u32,
+    /// The tick ended after the next deadline.
+    pub deadline_miss: bool,
+}
+
+/// Everything one tick produced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickRecord {
+    pub k: u64,
+    pub t: f64,
+    pub true_state: Option<[f64; 4]>,
+    pub enc0: i32,
+    pub enc1: i32,
+    pub read_ok: bool,
+    /// Converted measurement (model units, before any additive disturbance).
+    pub theta: f64,
+    pub alpha: f64,
+    /// The estimate the controller used.
+    pub est: [f64; 4],
+    pub theta_ref: f64,
+    pub v_requested: f64,
+    pub v_applied: f64,
+    pub mode: Mode,
+    pub controller: &'static str,
+    pub timing: TickTiming,
+}
+
+/// A telemetry record.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Record {
+    Tick(TickRecord),
+    Transition(Transition),
+    Fault {
+        t: f64,
+        k: u64,
+        fault: Fault,
+    },
+    /// Sent once at the end: the number of records the queue dropped.
+    End {
+        t: f64,
+        dropped: u64,
+    },
+}
+
+/// The RT side of the queue: never blocks, counts drops.
+pub struct Telemetry {
+    tx: Option<Producer<Record>>,
+    dropped: u64,
+}
+
+impl Telemetry {
+    /// A sink that discards everything (no log file).
+    pub fn disabled() -> Self {
+        Self {
+            tx: None,
+            dropped: 0,
+        }
+    }
+
+    /// Push without blocking; a full queue drops the record and counts it.
+    #[inline]
+    pub fn push(&mut self, r: Record) {
+        if let Some(tx) = self.tx.as_mut() {
+            if tx.push(r).is_err() {
+                self.dropped += 1;
+            }
+        }
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    /// End of run (not on the tick): wait for room for the final record, then close the queue.
+    pub fn close(&mut self, t: f64) {
+        if let Some(mut tx) = self.tx.take() {
+            let deadline = Instant::now() + Duration::from_secs(5);
+            let mut rec = Record::End {
+                t,
+                dropped: self.dropped,
+            };
+            loop {
+                match tx.push(rec) {
+                    Ok(()) => break,
+                    Err(rtrb::PushError::Full(r)) => {
+                        if Instant::now() > deadline {
+                            break;
+                        }
+                        rec = r;
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Telemetry {
+    fn drop(&mut self) {
+        self.close(f64::NAN);
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LogError {
+    #[error("{file}: {message}")]
+    Io { file: PathBuf, message: String },
+    #[error("{file}: MCAP: {message}")]
+    Mcap { file: PathBuf, message: String },
+}
+
+/// What the logger wrote.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct LogStats {
+    pub messages: u64,
+    pub chunks_flushed: u64,
+    /// Records the RT side dropped (from the final `End` record).
+    pub dropped: u64,
+}
+
+/// The logger thread's handle.
+pub struct Logger {
+    handle: Option<JoinHandle<Result<LogStats, LogError>>>,
+    path: PathBuf,
+}
+
+impl Logger {
+    /// Create the file, write the metadata, and start the logger thread with a queue of
+    /// `capacity` records. `metadata` is a list of (name, key/value map) records.
+    pub fn start(
+        path: &Path,
+        capacity: usize,
+        metadata: Vec<(String, BTreeMap<String, String>)>,
+    ) -> Result<(Telemetry, Logger), LogError> {
+        if let Some(dir) = path.parent() {
+            if !dir.as_os_str().is_empty() {
+                std::fs::create_dir_all(dir).map_err(|e| LogError::Io {
+                    file: path.into(),
+                    message: e.to_string(),
+                })?;
+            }
+        }
+        let file = File::create(path).map_err(|e| LogError::Io {
+            file: path.into(),
+            message: format!("cannot create: {e}"),
+        })?;
+        let mut w = McapLog::new(BufWriter::new(file), path)?;
+        for (name, m) in metadata {
+            w.metadata(&name, m)?;
+        }
+        w.flush()?;
+        let (tx, rx) = RingBuffer::new(capacity);
+        let handle = std::thread::Builder::new()
+            .name("qube-logger".into())
+            .spawn(move || logger_thread(rx, w))
+            .map_err(|e| LogError::Io {
+                file: path.into(),
+                message: format!("cannot spawn logger: {e}"),
+            })?;
+        Ok((
+            Telemetry {
+                tx: Some(tx),
+                dropped: 0,
+            },
+            Logger {
+                handle: Some(handle),
+                path: path.into(),
+            },
+        ))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Wait for the logger to drain the queue and finalise the file. Call after the RT side
+    /// was closed (or dropped).
+    pub fn finish(mut self) -> Result<LogStats, LogError> {
+        let h = self.handle.take().expect("finish called once");
+        h.join().unwrap_or_else(|_| {
+            Err(LogError::Io {
+                file: self.path.clone(),
+                message: "logger thread panicked".into(),
+            })
+        })
+    }
+}
+
+fn logger_thread(mut rx: Consumer<Record>, mut w: McapLog) -> Result<LogStats, LogError> {
+    let mut last_flush = Instant::now();
+    let mut stats = LogStats::default();
+    loop {
+        let mut got = 0usize;
+        while let Ok(r) = rx.pop() {
+            got += 1;
+            if let Record::End { dropped, .. } = r {
+                stats.dropped = dropped;
+            }
+            w.record(&r)?;
+            if last_flush.elapsed() >= FLUSH_PERIOD {
+                w.flush()?;
+                stats.chunks_flushed += 1;
+                last_flush = Instant::now();
+            }
+        }
+        if last_flush.elapsed() >= FLUSH_PERIOD {
+            w.flush()?;
+            stats.chunks_flushed += 1;
+            last_flush = Instant::now();
+        }
+        if got == 0 {
+            if rx.is_abandoned() && rx.is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    stats.messages = w.messages;
+    w.finish()?;
+    Ok(stats)
+}
+
+/// Channel ids, in the order they are created.
+#[derive(Debug, Clone, Copy)]
+struct Channels {
+    true_state: u16,
+    measurement: u16,
+    estimate: u16,
+    command: u16,
+    mode: u16,
+    transition: u16,
+    timing: u16,
+    fault: u16,
+    stats: u16,
+}
+
+struct McapLog {
+    w: mcap::Writer<BufWriter<File>>,
+    ch: Channels,
+    seq: u32,
+    buf: Vec<u8>,
+    messages: u64,
+    path: PathBuf,
+    last_mode: Option<Mode>,
+}
+
+fn num() -> serde_json::Value {
+    serde_json::json!({"type": "number"})
+}
+
+fn schema(title: &str, props: &[(&str, serde_json::Value)]) -> Vec<u8> {
+    let mut p = serde_json::Map::new();
+    for (k, v) in props {
+        p.insert((*k).to_string(), v.clone());
+    }
+    serde_json::to_vec(&serde_json::json!({"title": title, "type": "object", "properties": p}))
+        .expect("static schema")
+}
+
+impl McapLog {
+    fn new(out: BufWriter<File>, path: &Path) -> Result<Self, LogError> {
+        let me = |e: mcap::McapError| LogError::Mcap {
+            file: path.into(),
+            message: e.to_string(),
+        };
+        let mut w = mcap::WriteOptions::new()
+            .profile("")
+            .library("qube-runtime")
+            .compression(Some(mcap::Compression::Lz4))
+            .chunk_size(Some(1 << 20))
+            .create(out)
+            .map_err(me)?;
+        let s = serde_json::json!({"type": "string"});
+        let b = serde_json::json!({"type": "boolean"});
+        let i = serde_json::json!({"type": "integer"});
+        let mut add = |topic: &str,
+                       title: &str,
+                       props: &[(&str, serde_json::Value)]|
+         -> Result<u16, LogError> {
+            let sid = w
+                .add_schema(title, "jsonschema", &schema(title, props))
+                .map_err(me)?;
+            w.add_channel(sid, topic, "json", &BTreeMap::new())
+                .map_err(me)
+        };
+        let state_props = [
+            ("t", num()),
+            ("theta", num()),
+            ("alpha", num()),
+            ("theta_dot", num()),
+            ("alpha_dot", num()),
+        ];
+        let ch = Channels {
+            true_state: add("/true_state", "qube.TrueState", &state_props)?,
+            measurement: add(
+                "/measurement",
+                "qube.Measurement",
+                &[
+                    ("t", num()),
+                    ("enc0", i.clone()),
+                    ("enc1", i.clone()),
+                    ("theta", num()),
+                    ("alpha", num()),
+                    ("read_ok", b.clone()),
+                ],
+            )?,
+            estimate: add(
+                "/estimate",
+                "qube.Estimate",
+                &[
+                    ("t", num()),
+                    ("theta", num()),
+                    ("alpha", num()),
+                    ("theta_dot", num()),
+                    ("alpha_dot", num()),
+                    ("alpha_up", num()),
+                ],
+            )?,
+            command: add(
+                "/command",
+                "qube.Command",
+                &[
+                    ("t", num()),
+                    ("v_requested", num()),
+                    ("v_applied", num()),
+                    ("theta_ref", num()),
+                    ("controller", s.clone()),
+                ],
+            )?,
+            mode: add(
+                "/mode",
+                "qube.Mode",
+                &[("t", num()), ("mode", s.clone()), ("index", i.clone())],
+            )?,
+            transition: add(
+                "/transition",
+                "qube.Transition",
+                &[
+                    ("t", num()),
+                    ("k", i.clone()),
+                    ("from", s.clone()),
+                    ("to", s.clone()),
+                    ("reason", s.clone()),
+                ],
+            )?,
+            timing: add(
+                "/timing",
+                "qube.Timing",
+                &[
+                    ("t", num()),
+                    ("wake_us", num()),
+                    ("read_us", num()),
+                    ("estimate_us", num()),
+                    ("control_us", num()),
+                    ("write_us", num()),
+                    ("total_us", num()),
+                    ("deadline_miss", b.clone()),
+                ],
+            )?,
+            fault: add(
+                "/fault",
+                "qube.Fault",
+                &[("t", num()), ("k", i.clone()), ("fault", s.clone())],
+            )?,
+            stats: add("/stats", "qube.Stats", &[("t", num()), ("dropped", i)])?,
+        };
+        Ok(Self {
+            w,
+            ch,
+            seq: 0,
+            buf: Vec::with_capacity(512),
+            messages: 0,
+            path: path.into(),
+            last_mode: None,
+        })
+    }
+
+    fn err(&self, e: mcap::McapError) -> LogError {
+        LogError::Mcap {
+            file: self.path.clone(),
+            message: e.to_string(),
+        }
+    }
+
+    fn metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<(), LogError> {
+        self.w
+            .write_metadata(&Metadata {
+                name: name.into(),
+                metadata,
+            })
+            .map_err(|e| self.err(e))
+    }
+
+    fn msg<T: Serialize>(&mut self, channel: u16, t: f64, v: &T) -> Result<(), LogError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, v).map_err(|e| LogError::Io {
+            file: self.path.clone(),
+            message: e.to_string(),
+        })?;
+        let ns = if t.is_finite() && t > 0.0 {
+            (t * 1e9).round() as u64
+        } else {
+            0
+        };
+        self.seq = self.seq.wrapping_add(1);
+        let h = MessageHeader {
+            channel_id: channel,
+            sequence: self.seq,
+            log_time: ns,
+            publish_time: ns,
+        };
+        let buf = std::mem::take(&mut self.buf);
+        let r = self.w.write_to_known_channel(&h, &buf);
+        self.buf = buf;
+        r.map_err(|e| self.err(e))?;
+        self.messages += 1;
+        Ok(())
+    }
+
+    fn record(&mut self, r: &Record) -> Result<(), LogError> {
+        use serde_json::json;
+        let ch = self.ch;
+        match *r {
+            Record::Tick(ref x) => {
+                let t = x.t;
+                if let Some(s) = x.true_state {
+                    self.msg(ch.true_state, t, &json!({"t": t, "theta": s[0], "alpha": s[1], "theta_dot": s[2], "alpha_dot": s[3]}))?;
+                }
+                self.msg(
+                    ch.measurement,
+                    t,
+                    &json!({"t": t, "enc0": x.enc0, "enc1": x.enc1, "theta": x.theta, "alpha": x.alpha, "read_ok": x.read_ok}),
+                )?;
+                let e = x.est;
+                self.msg(
+                    ch.estimate,
+                    t,
+                    &json!({"t": t, "theta": e[0], "alpha": e[1], "theta_dot": e[2], "alpha_dot": e[3], "alpha_up": crate::types::alpha_up(e[1])}),
+                )?;
+                self.msg(
+                    ch.command,
+                    t,
+                    &json!({"t": t, "v_requested": x.v_requested, "v_applied": x.v_applied, "theta_ref": x.theta_ref, "controller": x.controller}),
+                )?;
+                if self.last_mode != Some(x.mode) || x.k % 50 == 0 {
+                    self.last_mode = Some(x.mode);
+                    self.msg(
+                        ch.mode,
+                        t,
+                        &json!({"t": t, "mode": x.mode.as_str(), "index": x.mode.index()}),
+                    )?;
+                }
+                let tm = x.timing;
+                self.msg(
+                    ch.timing,
+                    t,
+                    &json!({
+                        "t": t,
+                        "wake_us": tm.wake_ns as f64 * 1e-3,
+                        "read_us": tm.read_ns as f64 * 1e-3,
+                        "estimate_us": tm.estimate_ns as f64 * 1e-3,
+                        "control_us": tm.control_ns as f64 * 1e-3,
+                        "write_us": tm.write_ns as f64 * 1e-3,
+                        "total_us": tm.total_ns as f64 * 1e-3,
+                        "deadline_miss": tm.deadline_miss,
+                    }),
+                )?;
+            }
+            Record::Transition(tr) => {
+                self.msg(
+                    ch.transition,
+                    tr.t,
+                    &json!({"t": tr.t, "k": tr.k, "from": tr.from.as_str(), "to": tr.to.as_str(), "reason": tr.reason.to_string()}),
+                )?;
+                self.last_mode = Some(tr.to);
+                self.msg(
+                    ch.mode,
+                    tr.t,
+                    &json!({"t": tr.t, "mode": tr.to.as_str(), "index": tr.to.index()}),
+                )?;
+            }
+            Record::Fault { t, k, fault } => {
+                self.msg(
+                    ch.fault,
+                    t,
+                    &json!({"t": t, "k": k, "fault": fault.as_str()}),
+                )?;
+            }
+            Record::End { t, dropped } => {
+                let t = if t.is_finite() { t } else { 0.0 };
+                self.msg(ch.stats, t, &json!({"t": t, "dropped": dropped}))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), LogError> {
+        self.w.flush().map_err(|e| self.err(e))
+    }
+
+    fn finish(mut self) -> Result<(), LogError> {
+        self.w.finish().map_err(|e| LogError::Mcap {
+            file: self.path.clone(),
+            message: e.to_string(),
+        })?;
+        Ok(())
+    }
+}
+
+/// The series `qube plot` and the tests need, read back from a log (also from a truncated
+/// one: the streaming reader stops at the first damaged record).
+#[derive(Debug, Clone, Default)]
+pub struct LogData {
+    pub t: Vec<f64>,
+    pub theta: Vec<f64>,
+    pub alpha: Vec<f64>,
+    pub v_applied: Vec<f64>,
+    pub mode_t: Vec<f64>,
+    pub mode: Vec<Mode>,
+    pub transitions: Vec<(f64, String, String, String)>,
+    pub faults: Vec<(f64, String)>,
+    pub dropped: Option<u64>,
+    /// Total messages read.
+    pub messages: u64,
+    /// The reader hit a damaged or truncated record (expected after SIGKILL).
+    pub truncated: bool,
+    /// The metadata records by name.
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+}
+
+/// Read a log with the MCAP streaming reader.
+pub fn read_log(path: &Path) -> Result<LogData, LogError> {
+    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
+        file: path.into(),
+        message: format!("cannot read: {e}"),
+    })?;
+    let mut d = LogData::default();
+    let f = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+    let s = |v: &serde_json::Value, k: &str| {
+        v.get(k).and_then(|x| x.as_str()).unwrap_or("").to_string()
+    };
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| LogError::Mcap {
+            file: path.into(),
+            message: e.to_string(),
+        })?;
+    // Estimates of theta/alpha are paired with commands by time; both come from one tick.
+    let mut cmd_v = Vec::new();
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(_) => {
+                d.truncated = true;
+                break;
+            }
+        };
+        d.messages += 1;
+        let v: serde_json::Value = match serde_json::from_slice(&m.data) {
+            Ok(v) => v,
+            Err(_) => continue,
+        };
+        match m.channel.topic.as_str() {
+            "/measurement" => {
+                d.t.push(f(&v, "t"));
+                d.theta.push(f(&v, "theta"));
+                d.alpha.push(f(&v, "alpha"));
+            }
+            "/command" => cmd_v.push(f(&v, "v_applied")),
+            "/mode" => {
+                d.mode_t.push(f(&v, "t"));
+                d.mode
+                    .push(Mode::from_name(&s(&v, "mode")).unwrap_or_default());
+            }
+            "/transition" => {
+                d.transitions
+                    .push((f(&v, "t"), s(&v, "from"), s(&v, "to"), s(&v, "reason")))
+            }
+            "/fault" => d.faults.push((f(&v, "t"), s(&v, "fault"))),
+            "/stats" => d.dropped = v.get("dropped").and_then(|x| x.as_u64()),
+            _ => {}
+        }
+    }
+    let n = d.t.len().min(cmd_v.len());
+    d.t.truncate(n);
+    d.theta.truncate(n);
+    d.alpha.truncate(n);
+    cmd_v.truncate(n);
+    d.v_applied = cmd_v;
+    // Metadata is only reachable through the summary; best effort on complete files.
+    if let Ok(Some(summary)) = mcap::Summary::read(&bytes) {
+        for idx in &summary.metadata_indexes {
+            if let Ok(m) = summary_metadata(&bytes, idx) {
+                d.metadata.insert(m.name.clone(), m.metadata);
+            }
+        }
+    }
+    Ok(d)
+}
+
+fn summary_metadata(
+    bytes: &[u8],
+    idx: &mcap::records::MetadataIndex,
+) -> Result<Metadata, mcap::McapError> {
+    mcap::read::metadata(bytes, idx)
+}

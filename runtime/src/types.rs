@@ -1,0 +1,226 @@
+//! Small `Copy` types shared by the loop, the supervisor, the safety layer and the telemetry:
+//! they travel through the lock-free queue, so none of them owns heap memory.
+
+use serde::Serialize;
+
+/// Supervisor mode. The state machine is
+/// `Idle -> SwingUp -> Catch -> Balance -> (Fall -> SwingUp)`, plus `Track` (arm position
+/// control with the pendulum hanging) and the latched `Fault`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Motor at 0 V, waiting (start-up hold, or no controller can act).
+    #[default]
+    Idle,
+    /// The swing-up controller (energy law, open-loop replay or MPC) is active.
+    SwingUp,
+    /// Just handed over to the stabiliser; becomes `Balance` once it has settled.
+    Catch,
+    /// Balancing upright with the balance controller (the stabiliser unless an MPC is set).
+    Balance,
+    /// Arm position control with the pendulum hanging (section 6).
+    Track,
+    /// The pendulum left the balance window; motor off until the swing-up takes over.
+    Fall,
+    /// A safety fault is latched: motor off until an explicit reset.
+    Fault,
+}
+
+impl Mode {
+    /// Lower-case name, as in the logs and the summary.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Idle => "idle",
+            Mode::SwingUp => "swing_up",
+            Mode::Catch => "catch",
+            Mode::Balance => "balance",
+            Mode::Track => "track",
+            Mode::Fall => "fall",
+            Mode::Fault => "fault",
+        }
+    }
+
+    /// A small integer for plots (the order of the state machine).
+    pub fn index(self) -> u8 {
+        match self {
+            Mode::Idle => 0,
+            Mode::SwingUp => 1,
+            Mode::Catch => 2,
+            Mode::Balance => 3,
+            Mode::Track => 4,
+            Mode::Fall => 5,
+            Mode::Fault => 6,
+        }
+    }
+
+    /// The inverse of [`Mode::as_str`].
+    pub fn from_name(s: &str) -> Option<Mode> {
+        [
+            Mode::Idle,
+            Mode::SwingUp,
+            Mode::Catch,
+            Mode::Balance,
+            Mode::Track,
+            Mode::Fall,
+            Mode::Fault,
+        ]
+        .into_iter()
+        .find(|m| m.as_str() == s)
+    }
+
+    /// True in the modes where the pendulum is held upright.
+    pub fn is_upright(self) -> bool {
+        matches!(self, Mode::Catch | Mode::Balance)
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A latched safety fault. Only an explicit reset clears it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Fault {
+    /// |theta| exceeded the trip angle (arm travel limit).
+    ThetaLimit,
+    /// The controller asked for a NaN or infinite voltage.
+    NonFiniteCommand,
+    /// The measurement (or the estimate) is NaN or infinite.
+    NonFiniteMeasurement,
+    /// The device returned no fresh sample for too many ticks.
+    StaleMeasurement,
+    /// No successful write for the watchdog period.
+    Watchdog,
+    /// The amplifier reports a fault (over-temperature).
+    AmplifierFault,
+    /// The QUBE reports a prolonged stall (it disables the amplifier itself).
+    StallError,
+    /// The stabiliser (the last line of control) failed.
+    StabiliserFailed,
+    /// The run was stopped by a signal (SIGINT/SIGTERM) or the caller.
+    Stopped,
+}
+
+impl Fault {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Fault::ThetaLimit => "theta_limit",
+            Fault::NonFiniteCommand => "non_finite_command",
+            Fault::NonFiniteMeasurement => "non_finite_measurement",
+            Fault::StaleMeasurement => "stale_measurement",
+            Fault::Watchdog => "watchdog",
+            Fault::AmplifierFault => "amplifier_fault",
+            Fault::StallError => "stall_error",
+            Fault::StabiliserFailed => "stabiliser_failed",
+            Fault::Stopped => "stopped",
+        }
+    }
+}
+
+impl std::fmt::Display for Fault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Why the supervisor changed mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reason {
+    /// The start-up hold ended.
+    Start,
+    /// The pendulum entered the catch window.
+    CatchWindow,
+    /// The stabiliser held the pendulum in the window for the settle time.
+    Settled,
+    /// The pendulum left the fall window.
+    Fell,
+    /// The fall hold ended; swinging up again.
+    Retry,
+    /// The active controller reported a failure (the text says which).
+    ControllerFailed(&'static str),
+    /// The active controller exceeded its time budget.
+    OverBudget,
+    /// The active controller finished its job (e.g. the end of a replayed sequence).
+    Finished,
+    /// A safety fault was latched.
+    Fault(Fault),
+    /// An explicit reset cleared a fault.
+    Reset,
+}
+
+impl std::fmt::Display for Reason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Reason::Start => f.write_str("start"),
+            Reason::CatchWindow => f.write_str("entered catch window"),
+            Reason::Settled => f.write_str("settled"),
+            Reason::Fell => f.write_str("left fall window"),
+            Reason::Retry => f.write_str("retry swing-up"),
+            Reason::ControllerFailed(s) => write!(f, "controller failed: {s}"),
+            Reason::OverBudget => f.write_str("controller over budget"),
+            Reason::Finished => f.write_str("controller finished"),
+            Reason::Fault(x) => write!(f, "fault: {x}"),
+            Reason::Reset => f.write_str("reset"),
+        }
+    }
+}
+
+/// One recorded mode change.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Transition {
+    /// Time of the change [s] since the start of the run.
+    pub t: f64,
+    /// Tick index.
+    pub k: u64,
+    pub from: Mode,
+    pub to: Mode,
+    pub reason: Reason,
+}
+
+/// Wrap an angle to `[-pi, pi)`.
+#[inline]
+pub fn wrap_pi(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    a - TAU * ((a + PI) / TAU).floor()
+}
+
+/// Distance of the pendulum angle from upright, wrapped to `[-pi, pi)` (0 = upright).
+#[inline]
+pub fn alpha_up(alpha: f64) -> f64 {
+    wrap_pi(alpha - std::f64::consts::PI)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::PI;
+
+    #[test]
+    fn wrap_and_alpha_up() {
+        assert!((wrap_pi(3.0 * PI + 0.1) - (-PI + 0.1)).abs() < 1e-12);
+        assert!((wrap_pi(-0.2) + 0.2).abs() < 1e-15);
+        assert!((alpha_up(PI + 0.1) - 0.1).abs() < 1e-12);
+        assert!((alpha_up(-PI - 0.1) + 0.1).abs() < 1e-12);
+        assert!((alpha_up(3.0 * PI - 0.05) + 0.05).abs() < 1e-12);
+        assert!((alpha_up(0.0).abs() - PI).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mode_names_round_trip() {
+        for m in [
+            Mode::Idle,
+            Mode::SwingUp,
+            Mode::Catch,
+            Mode::Balance,
+            Mode::Track,
+            Mode::Fall,
+            Mode::Fault,
+        ] {
+            assert_eq!(Mode::from_name(m.as_str()), Some(m));
+        }
+    }
+}
