@@ -8,5 +8,6 @@
 //! `x_ref = [theta_ref, pi, 0, 0]`.
 
 pub mod linalg;
+pub mod ltv;
 pub mod place;
 pub mod riccati;

@@ -1,0 +1,564 @@
+//! The real-time-iteration LTV-MPC.
+//!
+//! The decision variables of the QP are deviations `dx_k = x_k - xbar_k`, `du_k = u_k - ubar_k`
+//! from a nominal trajectory `(xbar, ubar)` on the stage grid `t_k = t + k T`, `T =
+//! stage_ticks * ts`. Multiple shooting: each stage is linearised separately,
+//! `Phi(xbar_k + dx, ubar_k + du) ~ Phi(xbar_k, ubar_k) + A_k dx + B_k du`, with `A_k`, `B_k` the
+//! exact RK4 sensitivities over the stage, and the defect `c_k = Phi(xbar_k, ubar_k) - xbar_{k+1}`
+//! carries the nonlinearity that the nominal does not satisfy.
+//!
+//! One tick:
+//! 1. [`LtvMpc::feedback`] (after the sample): `x0 = x_hat - xbar_0`, one QP solve, `u = ubar_0 +
+//!    du_0`; the nominal takes the QP's step (one Gauss-Newton step per tick: the RTI scheme).
+//! 2. [`LtvMpc::prepare`] (before the next sample): shift the nominal by one tick, relinearise
+//!    along it, rebuild every QP stage in place. Nothing of this depends on the next estimate,
+//!    which only enters `x0`.
+//!
+//! Angles: alpha is unwrapped and the model is 2 pi periodic in it. The reference is moved as a
+//! whole (every stage by the same `2 pi n`) to the branch of the nominal, with hysteresis, and
+//! the estimate is moved by `2 pi m` to the branch of the nominal before it enters `x0`. The
+//! QP therefore only ever sees alpha errors of at most `pi + hysteresis`, never a 2 pi jump, and
+//! a wrapping estimator (alpha jumping between +pi and -pi) gives the same input as an
+//! unwrapped one.
+
+use super::artefact::QpArtefact;
+use super::dare::{dare, DareError};
+use super::reference::Reference;
+use super::settings::{LtvSettings, LtvSettingsError};
+use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
+use qube_ocp::qp::{
+    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, SoftBounds,
+};
+use qube_plant::integrate::steps_sens;
+use qube_plant::{Model, State};
+use std::f64::consts::{PI, TAU};
+use std::time::{Duration, Instant};
+
+/// A QP solver whose time limit the MPC sets to its budget.
+pub trait BudgetedSolver: QpSolver<4, 1> {
+    /// Stop (with `QpStatus::TimeLimit`) after `limit`; `None` = no limit.
+    fn set_time_limit(&mut self, limit: Option<Duration>);
+}
+
+impl BudgetedSolver for ClarabelSolver {
+    fn set_time_limit(&mut self, limit: Option<Duration>) {
+        let s = ClarabelSettings {
+            time_limit: limit,
+            ..*self.settings()
+        };
+        // the settings were valid and only the time limit changed
+        *self = ClarabelSolver::new(s).expect("valid Clarabel settings");
+    }
+}
+
+/// A boxed backend chosen at run time (CLI `--backend`, scenario files): `LtvMpc<DynSolver>`.
+pub struct DynSolver(pub Box<dyn BudgetedSolver + Send>);
+
+impl QpSolver<4, 1> for DynSolver {
+    fn solve(
+        &mut self,
+        qp: &OcpQp<4, 1>,
+        warm: Option<&OcpSolution<4, 1>>,
+        sol: &mut OcpSolution<4, 1>,
+    ) -> QpInfo {
+        self.0.solve(qp, warm, sol)
+    }
+    fn name(&self) -> &'static str {
+        self.0.name()
+    }
+}
+
+impl BudgetedSolver for DynSolver {
+    fn set_time_limit(&mut self, limit: Option<Duration>) {
+        self.0.set_time_limit(limit)
+    }
+}
+
+/// Why a tick did not produce an MPC input. The supervisor decides what to apply instead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum FallbackReason {
+    /// The solver hit its time limit or iteration limit, or the solve took longer than the budget.
+    Timeout,
+    /// The solver reports the QP infeasible (cannot happen with the soft theta bound unless the
+    /// data are broken; kept because a backend may say so).
+    Infeasible,
+    /// The solver failed numerically.
+    NumericalError,
+    /// The estimate (or the solution) is not finite.
+    NaN,
+    /// The estimate is too far from the reference for the linearisation to be trusted.
+    OutsideCatchSet,
+}
+
+/// The typed result of one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TickOutcome {
+    /// Apply `u` [V]; `iterations` and wall `time` of the QP solve.
+    Solved {
+        u: f64,
+        iterations: usize,
+        time: Duration,
+    },
+    /// Do not apply an MPC input.
+    Fallback { reason: FallbackReason },
+}
+
+impl TickOutcome {
+    /// The input when solved.
+    pub fn input(&self) -> Option<f64> {
+        match self {
+            TickOutcome::Solved { u, .. } => Some(*u),
+            TickOutcome::Fallback { .. } => None,
+        }
+    }
+}
+
+/// Errors in building the controller (never returned per tick: ticks return a [`TickOutcome`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LtvError {
+    #[error("LTV-MPC settings: {0}")]
+    Settings(#[from] LtvSettingsError),
+    #[error("terminal cost: DARE at the reference end point: {0}")]
+    Dare(#[from] DareError),
+    #[error("initial state is not finite")]
+    NotFinite,
+}
+
+/// The LTV-MPC with its preallocated QP, nominal trajectory and solver.
+pub struct LtvMpc<S: BudgetedSolver> {
+    model: Model,
+    settings: LtvSettings,
+    reference: Reference,
+    solver: S,
+    /// Stage weights, already multiplied by the stage length.
+    qd: Matrix4<f64>,
+    rd: f64,
+    /// Terminal weight (scaled DARE solution) and the LQR gain at the end point.
+    p_term: Matrix4<f64>,
+    k_term: RowVector4<f64>,
+    /// Nominal states `xbar_0..xbar_N` and inputs `ubar_0..ubar_{N-1}`.
+    xbar: Vec<State>,
+    ubar: Vec<f64>,
+    /// Scratch for the shift: one stage beyond the horizon.
+    xext: Vec<State>,
+    uext: Vec<f64>,
+    qp: OcpQp<4, 1>,
+    sol: OcpSolution<4, 1>,
+    warm: OcpSolution<4, 1>,
+    /// Time of stage 0 (the sample the next feedback belongs to).
+    t: f64,
+    /// The `2 pi n` added to the reference's alpha.
+    alpha_offset: f64,
+    initialised: bool,
+    prepared: bool,
+    /// The nominal belongs to the previous sample (a feedback happened since the last shift).
+    needs_shift: bool,
+    last_estimate: State,
+    last_info: Option<QpInfo>,
+    last_outcome: Option<TickOutcome>,
+}
+
+impl<S: BudgetedSolver> LtvMpc<S> {
+    /// Build the controller: validate the settings, design the terminal cost (DARE at the
+    /// reference end point), allocate everything, and give the solver its time budget.
+    pub fn new(
+        model: Model,
+        settings: LtvSettings,
+        reference: Reference,
+        mut solver: S,
+    ) -> Result<Self, LtvError> {
+        settings.validate()?;
+        let n = settings.horizon;
+        let tl = settings.stage_len();
+        let qd = Matrix4::from_diagonal(&Vector4::from(settings.q)) * tl;
+        let rd = settings.r * tl;
+        solver.set_time_limit(settings.realtime.then(|| settings.budget()));
+        let mut qp = OcpQp::new(n);
+        for st in qp.stages.iter_mut() {
+            st.q = qd;
+            st.r = Matrix1::new(rd);
+        }
+        let mut mpc = Self {
+            model,
+            settings,
+            reference,
+            solver,
+            qd,
+            rd,
+            p_term: Matrix4::zeros(),
+            k_term: RowVector4::zeros(),
+            xbar: vec![State::zeros(); n + 1],
+            ubar: vec![0.0; n],
+            xext: vec![State::zeros(); n + 2],
+            uext: vec![0.0; n + 1],
+            qp,
+            sol: OcpSolution::new(n),
+            warm: OcpSolution::new(n),
+            t: 0.0,
+            alpha_offset: 0.0,
+            initialised: false,
+            prepared: false,
+            needs_shift: false,
+            last_estimate: State::zeros(),
+            last_info: None,
+            last_outcome: None,
+        };
+        mpc.design_terminal()?;
+        Ok(mpc)
+    }
+
+    /// DARE of the stage-grid linearisation at the reference end point.
+    fn design_terminal(&mut self) -> Result<(), DareError> {
+        let (xe, ue) = self.reference.end_point();
+        let s = &self.settings;
+        let lin = steps_sens(&self.model, s.integrator, &xe, ue, s.ts, s.stage_ticks);
+        let d = dare(&lin.a, &lin.b, &self.qd, self.rd)?;
+        self.p_term = d.p * s.terminal_scale;
+        self.k_term = d.k;
+        Ok(())
+    }
+
+    pub fn settings(&self) -> &LtvSettings {
+        &self.settings
+    }
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+    pub fn reference(&self) -> &Reference {
+        &self.reference
+    }
+    pub fn solver(&self) -> &S {
+        &self.solver
+    }
+    pub fn solver_mut(&mut self) -> &mut S {
+        &mut self.solver
+    }
+    /// Time of the sample the next feedback belongs to.
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+    /// The terminal weight (DARE solution, scaled).
+    pub fn terminal_weight(&self) -> &Matrix4<f64> {
+        &self.p_term
+    }
+    /// The discrete LQR gain at the reference end point (`u = u_ref - K (x - x_ref)`).
+    pub fn terminal_gain(&self) -> &RowVector4<f64> {
+        &self.k_term
+    }
+    /// The QP as last built (after `feedback`, with its `x0`).
+    pub fn qp(&self) -> &OcpQp<4, 1> {
+        &self.qp
+    }
+    /// The nominal trajectory (states on the stage grid).
+    pub fn nominal_states(&self) -> &[State] {
+        &self.xbar
+    }
+    pub fn nominal_inputs(&self) -> &[f64] {
+        &self.ubar
+    }
+    /// The solver report of the last feedback that reached the solver.
+    pub fn last_info(&self) -> Option<&QpInfo> {
+        self.last_info.as_ref()
+    }
+    pub fn last_outcome(&self) -> Option<&TickOutcome> {
+        self.last_outcome.as_ref()
+    }
+    /// The `2 pi n` currently added to the reference's alpha.
+    pub fn alpha_offset(&self) -> f64 {
+        self.alpha_offset
+    }
+
+    /// Replace the reference (e.g. a new set-point) and redesign the terminal cost. The nominal
+    /// trajectory is kept (the next ticks converge to the new reference); call [`Self::reset`]
+    /// to restart it from the reference.
+    pub fn set_reference(&mut self, reference: Reference) -> Result<(), LtvError> {
+        let old = std::mem::replace(&mut self.reference, reference);
+        if let Err(e) = self.design_terminal() {
+            self.reference = old;
+            return Err(e.into());
+        }
+        self.prepared = false;
+        Ok(())
+    }
+
+    /// Restart at time `t` from the estimate `x`: the nominal becomes the reference from `t`
+    /// on (on the branch of `x`) with `xbar_0 = x`. Call it when the MPC takes over (from the
+    /// supervisor) and after a long fallback. Allocation-free.
+    pub fn reset(&mut self, t: f64, x: &State) -> Result<(), LtvError> {
+        if !x.iter().all(|v| v.is_finite()) || !t.is_finite() {
+            return Err(LtvError::NotFinite);
+        }
+        self.t = t;
+        let (xr0, _) = self.reference.sample(t);
+        self.alpha_offset = TAU * ((x[1] - xr0[1]) / TAU).round();
+        let tl = self.settings.stage_len();
+        for k in 0..=self.settings.horizon {
+            let (mut xr, ur) = self.reference.sample(t + k as f64 * tl);
+            xr[1] += self.alpha_offset;
+            self.xbar[k] = xr;
+            if k < self.settings.horizon {
+                self.ubar[k] = ur.clamp(-self.settings.vsat, self.settings.vsat);
+            }
+        }
+        self.xbar[0] = *x;
+        for v in self.sol.lam.iter_mut().chain(self.warm.lam.iter_mut()) {
+            *v = Vector4::zeros();
+        }
+        self.initialised = true;
+        self.prepared = false;
+        self.needs_shift = false;
+        self.last_estimate = *x;
+        Ok(())
+    }
+
+    /// The reference at time `tau` on the current branch.
+    #[inline]
+    fn ref_at(&self, tau: f64) -> (State, f64) {
+        let (mut xr, ur) = self.reference.sample(tau);
+        xr[1] += self.alpha_offset;
+        (xr, ur)
+    }
+
+    /// The input beyond the horizon used by the shift: the LQR of the end point once the
+    /// reference is there, the reference input before.
+    fn tail_input(&self, tau: f64, x: &State) -> f64 {
+        let (xr, ur) = self.ref_at(tau);
+        let u = if self.reference.at_end(tau) {
+            ur - (self.k_term * (x - xr))[0]
+        } else {
+            ur
+        };
+        u.clamp(-self.settings.vsat, self.settings.vsat)
+    }
+
+    /// Move the nominal forward by one tick (a fraction `1/stage_ticks` of a stage):
+    /// extend it by one stage (tail input, integrated), then interpolate states linearly and
+    /// take inputs piecewise constant at the shifted stage times.
+    fn shift(&mut self) {
+        let n = self.settings.horizon;
+        let s = self.settings;
+        let tl = s.stage_len();
+        self.xext[..=n].copy_from_slice(&self.xbar);
+        self.uext[..n].copy_from_slice(&self.ubar);
+        let t_tail = self.t + n as f64 * tl;
+        let u_tail = self.tail_input(t_tail, &self.xbar[n]);
+        self.uext[n] = u_tail;
+        self.xext[n + 1] = qube_plant::integrate::steps(
+            &self.model,
+            s.integrator,
+            &self.xbar[n],
+            u_tail,
+            s.ts,
+            s.stage_ticks,
+        );
+        let frac = 1.0 / s.stage_ticks as f64;
+        for k in 0..=n {
+            let tau = k as f64 + frac;
+            let i = ((tau + 1e-9).floor() as usize).min(n);
+            let w = (tau - i as f64).clamp(0.0, 1.0);
+            self.xbar[k] = if w == 0.0 {
+                self.xext[i]
+            } else {
+                self.xext[i] * (1.0 - w) + self.xext[i + 1] * w
+            };
+            if k < n {
+                self.ubar[k] = self.uext[i];
+            }
+        }
+        if s.stage_ticks == 1 {
+            // multipliers follow the stages
+            self.warm.lam.rotate_left(1);
+            self.warm.lam[n] = self.warm.lam[n - usize::from(n > 0)];
+        }
+        self.t += s.ts;
+    }
+
+    /// Keep the reference on the nominal's 2 pi branch, with hysteresis.
+    fn align_branch(&mut self) {
+        let (xr, _) = self.ref_at(self.t);
+        let e = self.xbar[0][1] - xr[1];
+        if e.abs() > PI + self.settings.branch_hysteresis {
+            self.alpha_offset += TAU * (e / TAU).round();
+        }
+    }
+
+    /// Preparation phase: shift, relinearise, rebuild every stage of the QP. Everything but
+    /// `x0`. Call it after applying the input of a tick, before the next sample. Calling it
+    /// twice without a feedback in between is harmless (the second call does nothing).
+    pub fn prepare(&mut self) {
+        if self.prepared {
+            return;
+        }
+        if !self.initialised {
+            // start from the reference at the current time
+            let (x0, _) = self.reference.sample(self.t);
+            self.reset(self.t, &x0)
+                .expect("reference samples are finite");
+        } else if self.needs_shift {
+            self.shift();
+            self.needs_shift = false;
+        }
+        self.align_branch();
+        self.build();
+        for (x, u) in self.warm.x.iter_mut().zip(self.warm.u.iter_mut()) {
+            *x = Vector4::zeros();
+            *u = Vector1::zeros();
+        }
+        self.warm.x[self.settings.horizon] = Vector4::zeros();
+        self.prepared = true;
+    }
+
+    /// Linearise along the nominal and write every stage (allocation-free).
+    fn build(&mut self) {
+        let s = self.settings;
+        let n = s.horizon;
+        let tl = s.stage_len();
+        let soft = |theta_nom: f64| {
+            let mut sb = SoftBounds::<4>::none();
+            sb.lo[0] = -s.theta_max - theta_nom;
+            sb.hi[0] = s.theta_max - theta_nom;
+            sb.l1[0] = s.theta_l1;
+            sb.l2[0] = s.theta_l2;
+            sb
+        };
+        for k in 0..n {
+            let (xr, ur) = self.ref_at(self.t + k as f64 * tl);
+            let xk = self.xbar[k];
+            let uk = self.ubar[k];
+            let lin = steps_sens(&self.model, s.integrator, &xk, uk, s.ts, s.stage_ticks);
+            let st = &mut self.qp.stages[k];
+            st.a = lin.a;
+            st.b = lin.b;
+            st.c = lin.x - self.xbar[k + 1];
+            st.q = self.qd;
+            st.r = Matrix1::new(self.rd);
+            st.qv = self.qd * (xk - xr);
+            st.rv = Vector1::new(self.rd * (uk - ur));
+            st.u_lo = Vector1::new(-s.vsat - uk);
+            st.u_hi = Vector1::new(s.vsat - uk);
+            st.soft = soft(xk[0]);
+        }
+        let (xr, _) = self.ref_at(self.t + n as f64 * tl);
+        let xn = self.xbar[n];
+        self.qp.terminal.q = self.p_term;
+        self.qp.terminal.qv = self.p_term * (xn - xr);
+        self.qp.terminal.soft = soft(xn[0]);
+    }
+
+    /// Feedback phase: insert the estimate and solve. Prepares first when the preparation was
+    /// skipped (so a tick is always complete), but the real-time split is `prepare()` after the
+    /// previous tick and only `feedback()` after the sample.
+    pub fn feedback(&mut self, x_hat: &State) -> TickOutcome {
+        if !x_hat.iter().all(|v| v.is_finite()) {
+            // Keep the nominal and the clock running: the next prepare shifts as usual.
+            if !self.initialised {
+                self.t += self.settings.ts;
+            } else {
+                if self.needs_shift {
+                    self.shift();
+                }
+                self.needs_shift = true;
+            }
+            self.prepared = false;
+            return self.finish(TickOutcome::Fallback {
+                reason: FallbackReason::NaN,
+            });
+        }
+        if !self.initialised {
+            let t = self.t;
+            self.reset(t, x_hat).expect("finite estimate");
+        }
+        self.prepare();
+        self.prepared = false;
+        self.needs_shift = true;
+        // the estimate onto the nominal's branch
+        let mut x = *x_hat;
+        x[1] -= TAU * ((x[1] - self.xbar[0][1]) / TAU).round();
+        self.last_estimate = x;
+        self.qp.x0 = x - self.xbar[0];
+
+        let (xr, _) = self.ref_at(self.t);
+        let outside = self
+            .settings
+            .max_alpha_error
+            .is_some_and(|m| (x[1] - xr[1]).abs() > m)
+            || self
+                .settings
+                .max_theta_error
+                .is_some_and(|m| (x[0] - xr[0]).abs() > m);
+        if outside {
+            return self.finish(TickOutcome::Fallback {
+                reason: FallbackReason::OutsideCatchSet,
+            });
+        }
+
+        let start = Instant::now();
+        let info = self.solver.solve(&self.qp, Some(&self.warm), &mut self.sol);
+        let elapsed = start.elapsed();
+        self.last_info = Some(info);
+        let reason = match info.status {
+            QpStatus::Solved if self.settings.realtime && elapsed > self.settings.budget() => {
+                Some(FallbackReason::Timeout)
+            }
+            QpStatus::Solved => None,
+            QpStatus::MaxIterations | QpStatus::TimeLimit => Some(FallbackReason::Timeout),
+            QpStatus::Infeasible => Some(FallbackReason::Infeasible),
+            QpStatus::NumericalError => Some(FallbackReason::NumericalError),
+        };
+        if let Some(reason) = reason {
+            return self.finish(TickOutcome::Fallback { reason });
+        }
+        let finite = self.sol.u.iter().all(|u| u[0].is_finite())
+            && self.sol.x.iter().all(|x| x.iter().all(|v| v.is_finite()));
+        if !finite {
+            return self.finish(TickOutcome::Fallback {
+                reason: FallbackReason::NaN,
+            });
+        }
+        // take the step
+        let vs = self.settings.vsat;
+        for (k, xb) in self.xbar.iter_mut().enumerate() {
+            *xb += self.sol.x[k];
+        }
+        for (k, ub) in self.ubar.iter_mut().enumerate() {
+            *ub = (*ub + self.sol.u[k][0]).clamp(-vs, vs);
+        }
+        self.warm.lam.copy_from_slice(&self.sol.lam);
+        let u = self.ubar[0];
+        self.finish(TickOutcome::Solved {
+            u,
+            iterations: info.iterations,
+            time: elapsed,
+        })
+    }
+
+    fn finish(&mut self, o: TickOutcome) -> TickOutcome {
+        self.last_outcome = Some(o);
+        o
+    }
+
+    /// A complete tick: feedback with `x_hat`, then the preparation of the next tick. (The
+    /// runtime should rather call `feedback` at the sample and `prepare` after writing the
+    /// input, so the preparation is not on the input's critical path.)
+    pub fn tick(&mut self, x_hat: &State) -> TickOutcome {
+        let o = self.feedback(x_hat);
+        self.prepare();
+        o
+    }
+
+    /// The exact QP of the last feedback (stage data, bounds, warm start), the estimate, the
+    /// settings and the outcome, as a serialisable artefact. Allocates: call it only on a tick
+    /// that failed, off the input's critical path (after the input is written).
+    pub fn capture_artefact(&self) -> QpArtefact {
+        QpArtefact::capture(
+            &self.qp,
+            Some(&self.warm),
+            &self.last_estimate,
+            self.t,
+            &self.settings,
+            self.last_outcome,
+            self.last_info.as_ref(),
+            self.solver.name(),
+        )
+    }
+}

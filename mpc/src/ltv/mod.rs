@@ -1,0 +1,23 @@
+//! The real-time LTV-MPC (issue 6): the nonlinear discrete model linearised along the shifted
+//! previous solution with exact RK4 sensitivities, one OCP-QP per tick (real-time iteration),
+//! split into a preparation phase before the sample and a feedback phase after it.
+//!
+//! - [`LtvMpc`]: the controller; [`LtvMpc::prepare`] and [`LtvMpc::feedback`] per tick, each
+//!   allocation-free; the typed [`TickOutcome`] with a [`FallbackReason`].
+//! - [`LtvSettings`]: grid (stage length a multiple of the tick, N stages), weights, |V| hard
+//!   bound, |theta| soft bound with an exact L1 penalty, time budget, catch set.
+//! - [`Reference`]: a time-indexed trajectory (FHOCP output) or an upright set-point. The
+//!   terminal cost is the DARE at its end point.
+//! - [`QpArtefact`]: the exact QP of a failed tick as JSON, re-solvable with any backend.
+
+mod artefact;
+mod controller;
+mod dare;
+mod reference;
+mod settings;
+
+pub use artefact::{ArtefactError, QpArtefact, ARTEFACT_VERSION};
+pub use controller::{BudgetedSolver, DynSolver, FallbackReason, LtvError, LtvMpc, TickOutcome};
+pub use dare::{dare, DareError, DareSolution};
+pub use reference::{hold_input, RefTrajectory, Reference, ReferenceError};
+pub use settings::{LtvSettings, LtvSettingsError};

@@ -1,0 +1,245 @@
+//! Settings of the LTV-MPC: grid, weights, constraints, time budget, catch set. Built once,
+//! validated by [`LtvSettings::validate`] (called by the controller's constructor).
+
+use qube_plant::Method;
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+
+/// A setting that makes no sense, named by its field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LtvSettingsError {
+    #[error("`{field}` = {value}: {problem}")]
+    Invalid {
+        field: &'static str,
+        value: f64,
+        problem: &'static str,
+    },
+}
+
+/// Settings of [`super::LtvMpc`].
+///
+/// Costs are written in continuous time (per second) and multiplied by the stage length, so the
+/// same weights mean the same thing on the 2 ms and on a 10 ms grid.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LtvSettings {
+    /// The loop's sample time (one tick) and the integrator step [s].
+    pub ts: f64,
+    /// Stage length in ticks: each stage lasts `stage_ticks * ts` with its input held.
+    pub stage_ticks: usize,
+    /// Number of stages N.
+    pub horizon: usize,
+    /// Integrator of the prediction model (RK4 by default; its sensitivities are exact).
+    pub integrator: Method,
+    /// State weights on `[theta, alpha, theta_dot, alpha_dot]` error [1/s per unit^2].
+    pub q: [f64; 4],
+    /// Input weight on the deviation from the reference input [1/(s V^2)].
+    pub r: f64,
+    /// Scale on the DARE terminal cost (1 = the infinite-horizon LQR cost-to-go).
+    pub terminal_scale: f64,
+    /// Hard input bound |V| <= vsat [V].
+    pub vsat: f64,
+    /// Soft arm-angle bound |theta| <= theta_max [rad] (finite: the bound is the point).
+    pub theta_max: f64,
+    /// L1 weight of the theta-bound slack (per stage, per rad). It makes the penalty exact:
+    /// larger than any multiplier of the bound, the soft solution equals the hard one whenever
+    /// the hard problem is feasible, and the QP is feasible always.
+    pub theta_l1: f64,
+    /// Quadratic weight of the theta-bound slack (keeps the slack well conditioned).
+    pub theta_l2: f64,
+    /// Share of the tick given to the QP solver, in (0, 1]. A solve that takes longer (or that
+    /// the solver stops for its time limit) is reported as `Timeout`.
+    pub budget_fraction: f64,
+    /// Enforce the budget on the wall clock (and pass it to the solver as its time limit).
+    /// `false` for simulations that do not run in real time (tests, campaigns), where the wall
+    /// clock says nothing about the plant.
+    pub realtime: bool,
+    /// Catch set of the MPC: when the estimate's alpha is further than this from the reference
+    /// (after branch alignment), the linearisation is not trusted and the tick falls back with
+    /// `OutsideCatchSet` [rad]. `None` disables the check.
+    pub max_alpha_error: Option<f64>,
+    /// Same for theta [rad].
+    pub max_theta_error: Option<f64>,
+    /// Hysteresis of the reference-branch choice: the reference's alpha moves to another 2 pi
+    /// branch only when the nominal is more than `pi + branch_hysteresis` away from it [rad].
+    pub branch_hysteresis: f64,
+}
+
+impl Default for LtvSettings {
+    fn default() -> Self {
+        Self {
+            ts: 2e-3,
+            stage_ticks: 1,
+            horizon: 50,
+            integrator: Method::Rk4,
+            q: [2.0, 40.0, 0.05, 0.5],
+            r: 1.0,
+            terminal_scale: 1.0,
+            vsat: 10.0,
+            theta_max: 120f64.to_radians(),
+            theta_l1: 100.0,
+            theta_l2: 1.0,
+            budget_fraction: 0.5,
+            realtime: true,
+            max_alpha_error: Some(1.2),
+            max_theta_error: None,
+            branch_hysteresis: 0.3,
+        }
+    }
+}
+
+impl LtvSettings {
+    /// Stage length `stage_ticks * ts` [s].
+    pub fn stage_len(&self) -> f64 {
+        self.stage_ticks as f64 * self.ts
+    }
+
+    /// Prediction horizon in seconds.
+    pub fn horizon_time(&self) -> f64 {
+        self.horizon as f64 * self.stage_len()
+    }
+
+    /// The QP solver's time budget, `budget_fraction * ts`.
+    pub fn budget(&self) -> Duration {
+        Duration::from_secs_f64(self.budget_fraction * self.ts)
+    }
+
+    pub fn validate(&self) -> Result<(), LtvSettingsError> {
+        let bad = |field, value, problem| {
+            Err(LtvSettingsError::Invalid {
+                field,
+                value,
+                problem,
+            })
+        };
+        if !(self.ts.is_finite() && self.ts > 0.0 && self.ts <= 0.1) {
+            return bad("ts", self.ts, "must be in (0, 0.1] s");
+        }
+        if self.stage_ticks == 0 || self.stage_ticks > 100 {
+            return bad("stage_ticks", self.stage_ticks as f64, "must be in 1..=100");
+        }
+        if self.horizon == 0 || self.horizon > 2000 {
+            return bad("horizon", self.horizon as f64, "must be in 1..=2000");
+        }
+        for (i, &q) in self.q.iter().enumerate() {
+            if !(q.is_finite() && q >= 0.0) {
+                const NAMES: [&str; 4] = [
+                    "q[0] (theta)",
+                    "q[1] (alpha)",
+                    "q[2] (theta_dot)",
+                    "q[3] (alpha_dot)",
+                ];
+                return bad(NAMES[i], q, "must be finite and >= 0");
+            }
+        }
+        if !(self.r.is_finite() && self.r > 0.0) {
+            return bad("r", self.r, "must be finite and > 0");
+        }
+        if !(self.terminal_scale.is_finite() && self.terminal_scale >= 0.0) {
+            return bad(
+                "terminal_scale",
+                self.terminal_scale,
+                "must be finite and >= 0",
+            );
+        }
+        if !(self.vsat.is_finite() && self.vsat > 0.0) {
+            return bad("vsat", self.vsat, "must be finite and > 0");
+        }
+        if !(self.theta_max.is_finite() && self.theta_max > 0.0) {
+            return bad("theta_max", self.theta_max, "must be finite and > 0");
+        }
+        if !(self.theta_l1.is_finite() && self.theta_l1 >= 0.0) {
+            return bad("theta_l1", self.theta_l1, "must be finite and >= 0");
+        }
+        if !(self.theta_l2.is_finite() && self.theta_l2 >= 0.0) {
+            return bad("theta_l2", self.theta_l2, "must be finite and >= 0");
+        }
+        if self.theta_l1 == 0.0 && self.theta_l2 == 0.0 {
+            return bad(
+                "theta_l1",
+                self.theta_l1,
+                "the theta bound needs a positive slack weight",
+            );
+        }
+        if !(self.budget_fraction > 0.0 && self.budget_fraction <= 1.0) {
+            return bad("budget_fraction", self.budget_fraction, "must be in (0, 1]");
+        }
+        if let Some(v) = self
+            .max_alpha_error
+            .filter(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return bad(
+                "max_alpha_error",
+                v,
+                "must be finite and > 0 (or absent: no check)",
+            );
+        }
+        if let Some(v) = self
+            .max_theta_error
+            .filter(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return bad(
+                "max_theta_error",
+                v,
+                "must be finite and > 0 (or absent: no check)",
+            );
+        }
+        if !(self.branch_hysteresis.is_finite()
+            && (0.0..std::f64::consts::PI).contains(&self.branch_hysteresis))
+        {
+            return bad(
+                "branch_hysteresis",
+                self.branch_hysteresis,
+                "must be in [0, pi)",
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_budget_is_a_fraction_of_the_tick() {
+        let s = LtvSettings::default();
+        s.validate().unwrap();
+        assert_eq!(s.budget(), Duration::from_micros(1000));
+        assert!((s.horizon_time() - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_fields_are_named() {
+        let mut s = LtvSettings::default();
+        s.budget_fraction = 1.5;
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("budget_fraction"), "{e}");
+        let s = LtvSettings {
+            r: f64::NAN,
+            ..Default::default()
+        };
+        assert!(s.validate().unwrap_err().to_string().contains("`r`"));
+        let s = LtvSettings {
+            stage_ticks: 0,
+            ..Default::default()
+        };
+        assert!(s
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("stage_ticks"));
+    }
+
+    #[test]
+    fn roundtrips_through_json() {
+        let s = LtvSettings {
+            horizon: 40,
+            stage_ticks: 5,
+            ..Default::default()
+        };
+        let j = serde_json::to_string(&s).unwrap();
+        let back: LtvSettings = serde_json::from_str(&j).unwrap();
+        assert_eq!(s, back);
+    }
+}
