@@ -7,7 +7,10 @@
 //! Sign convention everywhere: state feedback `u = -K (x - x_ref)` with
 //! `x_ref = [theta_ref, pi, 0, 0]`.
 
+pub mod kalman;
 pub mod linalg;
+pub mod lqr;
 pub mod ltv;
+pub mod pid;
 pub mod place;
 pub mod riccati;

@@ -1,0 +1,386 @@
+//! State-feedback design about an equilibrium: LQR (continuous and discrete), the
+//! integral-extended LQR of report 9.2 and pole placement (plain and integral-extended, 8.1.1
+//! and 9.1).
+//!
+//! **Conventions.** The state is `x = [theta, alpha, theta_dot, alpha_dot]`, the upright
+//! equilibrium `x_up = [0, pi, 0, 0]`, and every gain is used as `u = -K (x - x_ref)` with
+//! `x_ref = [theta_ref, pi, 0, 0]`. The integral-extended designs add the state
+//! `z = integral of (theta_ref - theta) dt` (so `z_dot = theta_ref - theta`) and use
+//! `u = -K5 [x - x_ref; z]` where `K5 = [K, k_z]`. For the report's weights `k_z > 0`: in
+//! steady state the other terms vanish and the integrator alone supplies the voltage that
+//! holds the arm against the cable stiffness, so `z` settles at `-u_ss / k_z`. (Controllers
+//! that integrate `theta - theta_ref` instead must flip the sign of `k_z`.)
+
+use crate::linalg::C64;
+use crate::place::{place, PlaceError};
+use crate::riccati::{care, dare, RiccatiError};
+use nalgebra::{DMatrix, Matrix2x4, Matrix4, RowVector4, SMatrix, Vector4};
+use qube_plant::{Model, Params};
+use std::f64::consts::PI;
+
+/// Errors of a state-feedback or observer design.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DesignError {
+    #[error(transparent)]
+    Riccati(#[from] RiccatiError),
+    #[error(transparent)]
+    Place(#[from] PlaceError),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// A linearisation `x_dot = A dx + B du`, `y = C dx` about an equilibrium, with its ZOH
+/// discretisation at the parameters' sample time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinearPlant {
+    /// The equilibrium state (`[0, pi, 0, 0]` upright, `0` down).
+    pub x_eq: Vector4<f64>,
+    pub a: Matrix4<f64>,
+    pub b: Vector4<f64>,
+    /// The two encoder outputs `[theta, alpha]`.
+    pub c: Matrix2x4<f64>,
+    /// Sample time of the discretisation.
+    pub ts: f64,
+    pub ad: Matrix4<f64>,
+    pub bd: Vector4<f64>,
+}
+
+impl LinearPlant {
+    /// Linearise the nonlinear model about `[0, alpha_eq, 0, 0]` with `u = 0` (analytic
+    /// Jacobians of `qube_plant::Model`), discretise with exact ZOH at `p.Ts`.
+    pub fn at(p: &Params, alpha_eq: f64) -> Self {
+        let x_eq = Vector4::new(0.0, alpha_eq, 0.0, 0.0);
+        let (_, a, b) = Model::new(p).jacobians(&x_eq, 0.0);
+        let (ad, bd) = qube_plant::integrate::zoh_siso(&a, &b, p.Ts);
+        let c = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
+        Self {
+            x_eq,
+            a,
+            b,
+            c,
+            ts: p.Ts,
+            ad,
+            bd,
+        }
+    }
+
+    /// The upright equilibrium `alpha = pi`.
+    pub fn upright(p: &Params) -> Self {
+        Self::at(p, PI)
+    }
+
+    /// The hanging equilibrium `alpha = 0`.
+    pub fn down(p: &Params) -> Self {
+        Self::at(p, 0.0)
+    }
+
+    /// Open-loop poles (eigenvalues of `A`).
+    pub fn poles(&self) -> Vec<C64> {
+        crate::linalg::eigenvalues(&dm(&self.a)).unwrap_or_default()
+    }
+
+    /// The integral-extended pair `(A5, B5)`: `z_dot = theta_ref - theta`, i.e. the fifth row
+    /// of `A5` is `[-1, 0, 0, 0, 0]` in deviation coordinates.
+    pub fn integral_extended(&self) -> (DMatrix<f64>, DMatrix<f64>) {
+        let mut a5 = DMatrix::<f64>::zeros(5, 5);
+        a5.view_mut((0, 0), (4, 4)).copy_from(&self.a);
+        a5[(4, 0)] = -1.0;
+        let mut b5 = DMatrix::<f64>::zeros(5, 1);
+        b5.view_mut((0, 0), (4, 1)).copy_from(&self.b);
+        (a5, b5)
+    }
+}
+
+/// Copy a fixed-size matrix into a `DMatrix`.
+pub fn dm<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> DMatrix<f64> {
+    DMatrix::from_column_slice(R, C, m.as_slice())
+}
+
+/// A state-feedback gain `u = -K (x - x_ref)` with its closed-loop poles.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gain<const N: usize> {
+    pub k: SMatrix<f64, 1, N>,
+    /// Eigenvalues of `A - B K` (continuous) or `Ad - Bd K` (discrete), sorted.
+    pub poles: Vec<C64>,
+}
+
+/// The report's LQR state weights in radians (8.1.2, normalised by 135 deg, 360 deg, 10 rad/s,
+/// 30 rad/s): `diag(1/45, 0.5, 0.01, 1/3)`; `R = 1` (100/10^2 normalised by 10 V).
+pub const REPORT_LQR_Q: [f64; 4] = [1.0 / 45.0, 0.5, 0.01, 1.0 / 3.0];
+/// The report's LQR input weight.
+pub const REPORT_LQR_R: f64 = 1.0;
+/// The fifth (integral) weight of the extended LQR (9.2).
+pub const REPORT_LQR_INTEGRAL_Q: f64 = 20.0;
+
+fn diag(v: &[f64]) -> Result<DMatrix<f64>, DesignError> {
+    if v.iter().any(|x| !x.is_finite() || *x < 0.0) {
+        return Err(DesignError::Invalid(format!(
+            "weights must be finite and >= 0: {v:?}"
+        )));
+    }
+    Ok(DMatrix::from_diagonal(
+        &nalgebra::DVector::from_column_slice(v),
+    ))
+}
+
+fn to_gain<const N: usize>(k: &DMatrix<f64>, poles: Vec<C64>) -> Gain<N> {
+    Gain {
+        k: SMatrix::<f64, 1, N>::from_iterator(k.iter().copied()),
+        poles,
+    }
+}
+
+/// Continuous LQR: minimise `int x^T Q x + R u^2` for `x_dot = A x + B u`, `Q = diag(q)`.
+pub fn lqr(plant: &LinearPlant, q: &[f64; 4], r: f64) -> Result<Gain<4>, DesignError> {
+    let s = care(
+        &dm(&plant.a),
+        &dm(&plant.b),
+        &diag(q)?,
+        &DMatrix::from_element(1, 1, r),
+    )?;
+    Ok(to_gain(&s.k, s.poles))
+}
+
+/// Discrete LQR on the ZOH model at `plant.ts`: minimise `sum x^T Qd x + Rd u^2` with the
+/// continuous weights sampled as `Qd = Q Ts`, `Rd = R Ts` (so that the discrete gain tends to
+/// the continuous one as `Ts -> 0`; the poles are reported in the z-plane).
+pub fn dlqr(plant: &LinearPlant, q: &[f64; 4], r: f64) -> Result<Gain<4>, DesignError> {
+    let ts = plant.ts;
+    let s = dare(
+        &dm(&plant.ad),
+        &dm(&plant.bd),
+        &(diag(q)? * ts),
+        &DMatrix::from_element(1, 1, r * ts),
+    )?;
+    Ok(to_gain(&s.k, s.poles))
+}
+
+/// Integral-extended continuous LQR (9.2): weights `diag(q, q_integral)` on `[x; z]`.
+pub fn lqr_integral(
+    plant: &LinearPlant,
+    q: &[f64; 4],
+    q_integral: f64,
+    r: f64,
+) -> Result<Gain<5>, DesignError> {
+    let (a5, b5) = plant.integral_extended();
+    let q5 = [q[0], q[1], q[2], q[3], q_integral];
+    let s = care(&a5, &b5, &diag(&q5)?, &DMatrix::from_element(1, 1, r))?;
+    Ok(to_gain(&s.k, s.poles))
+}
+
+/// Pole placement for the single voltage input (8.1.1).
+pub fn place_state(plant: &LinearPlant, poles: &[C64; 4]) -> Result<Gain<4>, DesignError> {
+    let p = place(&dm(&plant.a), &dm(&plant.b), poles)?;
+    Ok(to_gain(&p.k, p.poles))
+}
+
+/// Integral-extended pole placement (9.1): the four poles plus one for the integrator.
+pub fn place_integral(
+    plant: &LinearPlant,
+    poles: &[C64; 4],
+    extra: f64,
+) -> Result<Gain<5>, DesignError> {
+    let (a5, b5) = plant.integral_extended();
+    let mut all = poles.to_vec();
+    all.push(C64::new(extra, 0.0));
+    let p = place(&a5, &b5, &all)?;
+    Ok(to_gain(&p.k, p.poles))
+}
+
+/// The report's pole-placement poles `-[30, 20, 3.2 +- 2.4i]` (8.1.1).
+pub fn report_place_poles() -> [C64; 4] {
+    [
+        C64::new(-30.0, 0.0),
+        C64::new(-20.0, 0.0),
+        C64::new(-3.2, 2.4),
+        C64::new(-3.2, -2.4),
+    ]
+}
+
+/// Row-vector gain of a 4-state design, for the runtime.
+pub fn as_row(g: &Gain<4>) -> RowVector4<f64> {
+    g.k
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::linalg::pole_mismatch;
+
+    fn c(re: f64, im: f64) -> C64 {
+        C64::new(re, im)
+    }
+
+    fn assert_poles(got: &[C64], want: &[C64], tol: f64) {
+        let e = pole_mismatch(got, want);
+        assert!(e < tol, "poles {got:?} vs {want:?}: {e:e}");
+    }
+
+    #[test]
+    fn open_loop_poles_match_report() {
+        let p = Params::default();
+        assert_poles(
+            &LinearPlant::upright(&p).poles(),
+            &[
+                c(-15.8255, 0.0),
+                c(14.7571, 0.0),
+                c(-0.6484, 2.8278),
+                c(-0.6484, -2.8278),
+            ],
+            1e-4,
+        );
+        assert_poles(
+            &LinearPlant::down(&p).poles(),
+            &[
+                c(-0.5981, 15.6308),
+                c(-0.5981, -15.6308),
+                c(-0.5845, 2.7734),
+                c(-0.5845, -2.7734),
+            ],
+            1e-4,
+        );
+    }
+
+    #[test]
+    fn lqr_reproduces_report_poles_and_gain() {
+        let plant = LinearPlant::upright(&Params::default());
+        let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+        assert_poles(
+            &g.poles,
+            &[
+                c(-1.0902, 2.6766),
+                c(-1.0902, -2.6766),
+                c(-9.0871, 0.0),
+                c(-26.8665, 0.0),
+            ],
+            1e-4,
+        );
+        let want = [-1.1002, 18.5731, -0.3100, 1.4081];
+        for i in 0..4 {
+            assert!(
+                (g.k[i] - want[i]).abs() < 1e-4 * want[i].abs().max(1.0),
+                "K {}",
+                g.k
+            );
+        }
+    }
+
+    #[test]
+    fn lqr_gain_is_optimal_against_perturbations() {
+        // Independent check: the cost x0^T X x0 of the optimal gain is below that of nearby
+        // stabilising gains (cost of a gain from a Lyapunov solve).
+        let plant = LinearPlant::upright(&Params::default());
+        let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+        let q = diag(&REPORT_LQR_Q).unwrap();
+        let cost = |k: &RowVector4<f64>| {
+            let acl = dm(&(plant.a - plant.b * k));
+            let w = &q + dm(&(k.transpose() * k));
+            let x = crate::linalg::lyap_continuous(&acl, &w).unwrap();
+            x.trace()
+        };
+        let j0 = cost(&g.k);
+        for i in 0..4 {
+            for s in [-1.0, 1.0] {
+                let mut k = g.k;
+                k[i] += s * 1e-3 * g.k[i].abs().max(0.1);
+                assert!(cost(&k) > j0, "perturbing K[{i}] lowered the cost");
+            }
+        }
+    }
+
+    #[test]
+    fn discrete_lqr_is_close_to_continuous_at_2ms() {
+        let plant = LinearPlant::upright(&Params::default());
+        let gc = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+        let gd = dlqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+        assert!(gd.poles.iter().all(|p| p.norm() < 1.0));
+        // The z-plane poles map back close to the s-plane ones.
+        let back: Vec<C64> = gd.poles.iter().map(|z| z.ln() / plant.ts).collect();
+        assert_poles(&back, &gc.poles, 2e-2);
+        assert!(
+            (gd.k - gc.k).amax() < 0.05 * gc.k.amax(),
+            "{} vs {}",
+            gd.k,
+            gc.k
+        );
+    }
+
+    #[test]
+    fn integral_lqr_reproduces_report_poles() {
+        let plant = LinearPlant::upright(&Params::default());
+        let g = lqr_integral(&plant, &REPORT_LQR_Q, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_R).unwrap();
+        // The three slow poles of 9.2; the two fast ones are not pinned by the report.
+        let slow: Vec<C64> = g.poles.iter().copied().filter(|p| p.re > -5.0).collect();
+        assert_poles(
+            &slow,
+            &[c(-1.8962, 3.9480), c(-1.8962, -3.9480), c(-3.4778, 0.0)],
+            1e-4,
+        );
+        assert_eq!(g.poles.len(), 5);
+        assert!(g.poles.iter().all(|p| p.re < 0.0));
+        // Sign convention: z = int(theta_ref - theta), u = -K5 [dx; z]  =>  k_z > 0.
+        assert!(g.k[4] > 0.0, "{}", g.k);
+    }
+
+    #[test]
+    fn pole_placement_places_report_poles() {
+        let plant = LinearPlant::upright(&Params::default());
+        let want = report_place_poles();
+        let g = place_state(&plant, &want).unwrap();
+        assert_poles(&g.poles, &want, 1e-6);
+        let gi = place_integral(&plant, &want, -20.0).unwrap();
+        let mut w5 = want.to_vec();
+        w5.push(c(-20.0, 0.0));
+        // Two poles at -20: a Jordan chain for one input, verified to eps^(1/2) level.
+        assert_poles(&gi.poles, &w5, 1e-6);
+    }
+
+    #[test]
+    fn pole_placement_matches_ackermann_on_the_same_plant() {
+        // Independent derivation: Ackermann's formula K = e_n^T Wc^-1 phi(A). Fine here (the
+        // 4x4 controllability matrix is only moderately conditioned), and it must agree.
+        let plant = LinearPlant::upright(&Params::default());
+        let (a, b) = (plant.a, plant.b);
+        let wc = Matrix4::from_columns(&[b, a * b, a * a * b, a * a * a * b]);
+        let want = report_place_poles();
+        // phi(s) = prod (s - p_i), real coefficients.
+        let mut coef = vec![c(1.0, 0.0)];
+        for p in want {
+            let mut next = vec![c(0.0, 0.0); coef.len() + 1];
+            for (i, ci) in coef.iter().enumerate() {
+                next[i] += ci;
+                next[i + 1] -= ci * p;
+            }
+            coef = next;
+        }
+        let mut phi = Matrix4::zeros();
+        for ci in &coef {
+            phi = phi * a + Matrix4::identity() * ci.re;
+        }
+        let en = RowVector4::new(0.0, 0.0, 0.0, 1.0);
+        let k_ack = en * wc.try_inverse().unwrap() * phi;
+        let g = place_state(&plant, &want).unwrap();
+        assert!(
+            (g.k - k_ack).amax() < 1e-8 * k_ack.amax(),
+            "{} vs {}",
+            g.k,
+            k_ack
+        );
+    }
+
+    #[test]
+    fn gains_follow_the_parameters() {
+        let mut p = Params::default();
+        p.mp *= 1.2;
+        let plant = LinearPlant::upright(&p);
+        let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+        let g0 = lqr(
+            &LinearPlant::upright(&Params::default()),
+            &REPORT_LQR_Q,
+            REPORT_LQR_R,
+        )
+        .unwrap();
+        assert!((g.k - g0.k).amax() > 1e-3);
+        assert!(g.poles.iter().all(|p| p.re < 0.0));
+    }
+}
