@@ -1,0 +1,184 @@
+//! Device selection for scenarios: `[device]` in a scenario file, and opening what it says.
+//!
+//! ```toml
+//! [device]
+//! kind = "hil"            # or "spi"
+//! emulate = false         # true: the emulated HIL library / the emulated SPI peer
+//! [device.hil]
+//! board = "qube_servo2_usb"
+//! identifier = "0"
+//! [device.spi]
+//! path = "/dev/spidev0.0"
+//! latency = "one_frame"   # or "read_then_write"
+//! [device.sign]           # the raw<->model map (qube check tells which sign to flip)
+//! theta_sign = -1.0
+//! [device.safety]
+//! v_limit = 10.0
+//! ```
+
+use crate::emu_hil;
+use crate::hil::{HilBackend, HilConfig};
+use crate::safety::{SafeDevice, SafetyConfig};
+use crate::spi::emu::{EmuSpiPeer, PeerClock, PeerHandle};
+use crate::spi::{SpiBackend, SpiConfig};
+use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
+use serde::{Deserialize, Serialize};
+
+/// Which backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceKind {
+    /// USB through Quanser's HIL library.
+    #[default]
+    Hil,
+    /// SPI through the QFLEX 2 Embedded panel.
+    Spi,
+}
+
+impl std::str::FromStr for DeviceKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "hil" => Ok(Self::Hil),
+            "spi" => Ok(Self::Spi),
+            _ => Err(format!("unknown device `{s}` (expected hil or spi)")),
+        }
+    }
+}
+
+/// The `[device]` table of a scenario.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceConfig {
+    pub kind: DeviceKind,
+    /// Use the emulator instead of hardware (HIL: the emulated library, found next to the
+    /// executable or in the workspace target dir unless `hil.library` names one; SPI: the
+    /// emulated peer in simulated time, one period per tick).
+    pub emulate: bool,
+    pub hil: HilConfig,
+    pub spi: SpiConfig,
+    pub sign: SignMap,
+    pub safety: SafetyConfig,
+}
+
+impl DeviceConfig {
+    /// Check every field; the error names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        self.hil.validate()?;
+        self.spi.validate()?;
+        self.sign
+            .validate()
+            .map_err(|e| format!("[device.sign] {e}"))?;
+        self.safety.validate()
+    }
+
+    /// Parse a `[device]` table given as TOML text (the table's contents).
+    pub fn from_toml_str(text: &str) -> Result<Self, String> {
+        let c: Self = toml::from_str(text).map_err(|e| format!("[device]: {e}"))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The loop rate the safety period implies [Hz].
+    pub fn rate_hz(&self) -> f64 {
+        1.0 / self.safety.period_s
+    }
+}
+
+/// Any backend, as one concrete type (so `SafeDevice<AnyDevice>` needs no boxing).
+pub enum AnyDevice {
+    Hil(Box<HilBackend>),
+    #[cfg(target_os = "linux")]
+    Spi(SpiBackend<crate::spi::SpidevTransport>),
+    SpiEmu(SpiBackend<EmuSpiPeer>, PeerHandle),
+}
+
+macro_rules! each {
+    ($s:expr, $d:ident => $e:expr) => {
+        match $s {
+            AnyDevice::Hil($d) => $e,
+            #[cfg(target_os = "linux")]
+            AnyDevice::Spi($d) => $e,
+            AnyDevice::SpiEmu($d, _) => $e,
+        }
+    };
+}
+
+impl QubeIo for AnyDevice {
+    fn read(&mut self) -> Result<RawSample, DeviceError> {
+        each!(self, d => d.read())
+    }
+    fn write(&mut self, v_raw: f64, led: Option<[f32; 3]>) -> Result<(), DeviceError> {
+        each!(self, d => d.write(v_raw, led))
+    }
+    fn set_enable(&mut self, on: bool) -> Result<(), DeviceError> {
+        each!(self, d => d.set_enable(on))
+    }
+    fn zero_encoders(&mut self, arm: bool, pendulum: bool) -> Result<(), DeviceError> {
+        each!(self, d => d.zero_encoders(arm, pendulum))
+    }
+    fn safe_stop(&mut self) {
+        each!(self, d => d.safe_stop())
+    }
+    fn paces_loop(&self) -> bool {
+        each!(self, d => d.paces_loop())
+    }
+    fn name(&self) -> &str {
+        each!(self, d => d.name())
+    }
+    fn true_state(&self) -> Option<[f64; 4]> {
+        match self {
+            AnyDevice::SpiEmu(_, h) => Some(h.plant().state()),
+            _ => None,
+        }
+    }
+}
+
+/// Open the configured backend (no safety layer).
+pub fn open(cfg: &DeviceConfig) -> Result<AnyDevice, DeviceError> {
+    cfg.validate().map_err(DeviceError::Open)?;
+    match (cfg.kind, cfg.emulate) {
+        (DeviceKind::Hil, emulate) => {
+            let mut h = cfg.hil.clone();
+            if emulate && h.library.is_none() {
+                let p = emu_hil::locate().ok_or_else(|| {
+                    DeviceError::Open(format!(
+                        "emulated HIL library {} not found (build it with `cargo build -p qube-emu-hil`); looked in: {}",
+                        emu_hil::LIB_NAME,
+                        emu_hil::candidates().iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                    ))
+                })?;
+                h.library = Some(p.display().to_string());
+            }
+            Ok(AnyDevice::Hil(Box::new(HilBackend::open(
+                &h,
+                cfg.rate_hz(),
+            )?)))
+        }
+        (DeviceKind::Spi, true) => {
+            let (peer, handle) = EmuSpiPeer::new(
+                EmuSpiPeer::default_config(),
+                PeerClock::Stepped {
+                    dt: cfg.safety.period_s,
+                },
+            );
+            Ok(AnyDevice::SpiEmu(
+                SpiBackend::open(peer, cfg.spi.latency)?,
+                handle,
+            ))
+        }
+        #[cfg(target_os = "linux")]
+        (DeviceKind::Spi, false) => {
+            let t = crate::spi::SpidevTransport::open(&cfg.spi.path, cfg.spi.speed_hz)?;
+            Ok(AnyDevice::Spi(SpiBackend::open(t, cfg.spi.latency)?))
+        }
+        #[cfg(not(target_os = "linux"))]
+        (DeviceKind::Spi, false) => Err(DeviceError::Open("spidev is Linux only".into())),
+    }
+}
+
+/// Open the configured backend behind the safety state machine (state Disabled).
+pub fn open_safe(cfg: &DeviceConfig) -> Result<SafeDevice<AnyDevice>, DeviceError> {
+    let d = open(cfg)?;
+    SafeDevice::new(d, cfg.safety, cfg.sign)
+}

@@ -1,0 +1,525 @@
+//! The QUBE-Servo 2 (or 3) over USB through Quanser's HIL library, loaded at run time.
+//!
+//! Sequence (`QUBE_HARDWARE.md` 1.1.3, Quanser's own examples):
+//! - **open**: `hil_open(board, id)` -> AO0 = 0 V -> encoders 0 and 1 set to 0 -> LED red
+//!   (Disabled) -> DO0 as output, DO0 = 0 -> probe the HIL watchdog -> reader task on AI0,
+//!   ENC0-1, DI0-2, OTHER 14000 in OVERWRITE mode, started on `HARDWARE_CLOCK_0` at the
+//!   scenario's rate, infinite samples. The amplifier is *not* enabled by `open`: the spec's
+//!   safety rules (2.2) allow enabling only after 0 V is written and the fault inputs read
+//!   clear, which [`crate::safety::SafeDevice`] checks before calling `set_enable(true)`.
+//! - **each cycle**: `read()` blocks in `hil_task_read(task, 1, ...)` until the QUBE's clock
+//!   delivers the next sample, so the task paces the loop ([`QubeIo::paces_loop`] is true);
+//!   the overflow count is checked and the HIL watchdog reloaded; `write()` is one
+//!   `hil_write_analog` (plus `hil_write_other` for the LED when it changes).
+//! - **close, on every exit path**: AO0 = 0 -> LED red -> DO0 = 0 -> task stop -> task delete
+//!   -> `hil_close`. [`Drop`] runs it, so an error return, a panic (unwinding; never build with
+//!   `panic = "abort"`) or the runtime leaving its loop on its SIGINT/SIGTERM flag all close the
+//!   board. Only `kill -9` skips it; then the HIL watchdog (where supported) stops the motor.
+
+pub mod ffi;
+
+use ffi::{qerr, HilLib, TCard, TError, TTask};
+use qube_plant::device::{DeviceError, QubeIo, RawSample};
+use serde::{Deserialize, Serialize};
+use std::ffi::CString;
+
+/// Board types the backend accepts.
+pub const BOARDS: [&str; 2] = ["qube_servo2_usb", "qube_servo3_usb"];
+
+/// HIL backend settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HilConfig {
+    /// Board type: `qube_servo2_usb` or `qube_servo3_usb`.
+    pub board: String,
+    /// Board identifier: `"0"` = first device; a virtual QUBE URI such as
+    /// `0@tcpip://localhost:18921?nagle='off'` works the same way.
+    pub identifier: String,
+    /// Explicit library path, tried before `$QUANSER_HIL_LIB` and the default locations.
+    pub library: Option<String>,
+    /// Task buffer size in samples (default: one second's worth, like PAL).
+    pub samples_in_buffer: Option<u32>,
+    /// HIL watchdog timeout [s], used when the board supports the watchdog.
+    pub watchdog_timeout_s: f64,
+    /// More missed samples (OVERWRITE-mode overflows) than this makes `read` fail.
+    pub max_overflows: u32,
+}
+
+impl Default for HilConfig {
+    fn default() -> Self {
+        Self {
+            board: BOARDS[0].into(),
+            identifier: "0".into(),
+            library: None,
+            samples_in_buffer: None,
+            watchdog_timeout_s: 0.05,
+            max_overflows: 10,
+        }
+    }
+}
+
+impl HilConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !BOARDS.contains(&self.board.as_str()) {
+            return Err(format!(
+                "key `hil.board`: must be one of {BOARDS:?}, got `{}`",
+                self.board
+            ));
+        }
+        if self.identifier.is_empty() || self.identifier.contains('\0') {
+            return Err("key `hil.identifier`: must be a non-empty string".into());
+        }
+        if !(self.watchdog_timeout_s > 0.0 && self.watchdog_timeout_s <= 1.0) {
+            return Err(format!(
+                "key `hil.watchdog_timeout_s`: must be in (0, 1] s, got {}",
+                self.watchdog_timeout_s
+            ));
+        }
+        if self.samples_in_buffer == Some(0) {
+            return Err("key `hil.samples_in_buffer`: must be > 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// What the start-up probe found out about the board's watchdog.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WatchdogStatus {
+    /// Supported: started on enable, reloaded every cycle, stopped on disable.
+    Supported,
+    /// The board refused (negative return); the host watchdog is the only one.
+    Unsupported(String),
+}
+
+const AO: [u32; 1] = [0];
+const AI: [u32; 1] = [0];
+const DO: [u32; 1] = [0];
+const ENC: [u32; 2] = [0, 1];
+const DI: [u32; 3] = [0, 1, 2];
+const TACH: [u32; 1] = [14000];
+const LED: [u32; 3] = [11000, 11001, 11002];
+
+/// A QUBE over Quanser's HIL library.
+pub struct HilBackend {
+    lib: HilLib,
+    card: TCard,
+    task: TTask,
+    rate_hz: f64,
+    max_overflows: u32,
+    watchdog: WatchdogStatus,
+    watchdog_timeout: f64,
+    watchdog_running: bool,
+    enabled: bool,
+    overflows: u32,
+    samples: u64,
+    led: [f64; 3],
+    name: String,
+}
+
+// SAFETY: the card and task handles are plain handles into the HIL library, which has no
+// thread affinity; a `HilBackend` is used from one thread at a time (`&mut self`, and
+// `SafeDevice` serialises its watchdog thread behind a mutex).
+unsafe impl Send for HilBackend {}
+
+impl HilBackend {
+    /// Load the library, open the board and start the hardware-clocked reader task at `rate_hz`.
+    pub fn open(cfg: &HilConfig, rate_hz: f64) -> Result<Self, DeviceError> {
+        cfg.validate().map_err(DeviceError::Open)?;
+        if !(rate_hz > 0.0 && rate_hz <= 10_000.0) {
+            return Err(DeviceError::Open(format!(
+                "rate must be in (0, 10000] Hz, got {rate_hz}"
+            )));
+        }
+        let lib = HilLib::load(cfg.library.as_deref()).map_err(DeviceError::Open)?;
+        let board =
+            CString::new(cfg.board.as_str()).map_err(|e| DeviceError::Open(e.to_string()))?;
+        let ident =
+            CString::new(cfg.identifier.as_str()).map_err(|e| DeviceError::Open(e.to_string()))?;
+        let mut card: TCard = std::ptr::null_mut();
+        // SAFETY: valid C strings and an out-pointer.
+        let r = unsafe { (lib.fns.open)(board.as_ptr(), ident.as_ptr(), &mut card) };
+        if r < 0 {
+            let hint = match r {
+                qerr::BOARD_ALREADY_OPEN => {
+                    ": another process has this board open (only one may); close it, or power-cycle the QUBE \
+                     after a crash"
+                }
+                qerr::BOARD_NOT_FOUND => ": is the QUBE plugged in and powered, and the identifier right?",
+                _ => "",
+            };
+            return Err(DeviceError::Open(format!(
+                "hil_open(\"{}\", \"{}\") via {}: {}{hint}",
+                cfg.board,
+                cfg.identifier,
+                lib.path().display(),
+                lib.error_text(r)
+            )));
+        }
+        let mut b = Self {
+            lib,
+            card,
+            task: std::ptr::null_mut(),
+            rate_hz,
+            max_overflows: cfg.max_overflows,
+            watchdog: WatchdogStatus::Unsupported("not probed".into()),
+            watchdog_timeout: cfg.watchdog_timeout_s,
+            watchdog_running: false,
+            enabled: false,
+            overflows: 0,
+            samples: 0,
+            led: [1.0, 0.0, 0.0],
+            name: format!("hil:{}", cfg.board),
+        };
+        // From here on, an early return drops `b`, which runs the close sequence.
+        b.ck(b.ao(0.0), "hil_write_analog(AO0 = 0)")?;
+        b.ck(
+            unsafe { (b.lib.fns.set_encoder_counts)(b.card, ENC.as_ptr(), 2, [0i32; 2].as_ptr()) },
+            "hil_set_encoder_counts",
+        )?;
+        let r = b.write_led([1.0, 0.0, 0.0]);
+        b.ck(r, "hil_write_other(LED)")?;
+        let r = unsafe {
+            (b.lib.fns.set_digital_directions)(b.card, std::ptr::null(), 0, DO.as_ptr(), 1)
+        };
+        if r < 0 && r != qerr::NOT_SUPPORTED && r != qerr::FUNCTION_NOT_SUPPORTED {
+            b.ck(r, "hil_set_digital_directions")?;
+        }
+        b.ck(b.do0(false), "hil_write_digital(DO0 = 0)")?;
+        b.watchdog = b.probe_watchdog();
+        if let WatchdogStatus::Unsupported(why) = &b.watchdog {
+            // Start-up only (not the hot path): the operator should know which watchdog is active.
+            eprintln!(
+                "qube-hw: HIL watchdog unsupported on {} ({why}); relying on the host watchdog",
+                cfg.board
+            );
+        }
+        let n_buf = cfg
+            .samples_in_buffer
+            .unwrap_or((rate_hz.ceil() as u32).max(1));
+        let mut task: TTask = std::ptr::null_mut();
+        let r = unsafe {
+            (b.lib.fns.task_create_reader)(
+                b.card,
+                n_buf,
+                AI.as_ptr(),
+                1,
+                ENC.as_ptr(),
+                2,
+                DI.as_ptr(),
+                3,
+                TACH.as_ptr(),
+                1,
+                &mut task,
+            )
+        };
+        b.ck(r, "hil_task_create_reader")?;
+        b.task = task;
+        b.ck(
+            unsafe {
+                (b.lib.fns.task_set_buffer_overflow_mode)(
+                    b.task,
+                    ffi::BUFFER_MODE_OVERWRITE_ON_OVERFLOW,
+                )
+            },
+            "hil_task_set_buffer_overflow_mode(OVERWRITE)",
+        )?;
+        b.ck(
+            unsafe {
+                (b.lib.fns.task_start)(b.task, ffi::HARDWARE_CLOCK_0, rate_hz, ffi::INFINITE)
+            },
+            "hil_task_start",
+        )?;
+        Ok(b)
+    }
+
+    fn ck(&self, r: TError, what: &str) -> Result<(), DeviceError> {
+        if r < 0 {
+            Err(DeviceError::Open(format!(
+                "{what}: {}",
+                self.lib.error_text(r)
+            )))
+        } else {
+            Ok(())
+        }
+    }
+
+    fn ao(&self, v: f64) -> TError {
+        unsafe { (self.lib.fns.write_analog)(self.card, AO.as_ptr(), 1, [v].as_ptr()) }
+    }
+
+    fn do0(&self, on: bool) -> TError {
+        unsafe { (self.lib.fns.write_digital)(self.card, DO.as_ptr(), 1, [on as u8].as_ptr()) }
+    }
+
+    fn write_led(&mut self, rgb: [f64; 3]) -> TError {
+        self.led = rgb;
+        unsafe { (self.lib.fns.write_other)(self.card, LED.as_ptr(), 3, rgb.as_ptr()) }
+    }
+
+    /// Set AO0 = 0 V and DO0 = low as the expiration states, then start and stop the watchdog.
+    fn probe_watchdog(&mut self) -> WatchdogStatus {
+        let f = &self.lib.fns;
+        let ds = [ffi::DIGITAL_STATE_LOW];
+        let steps: [(&str, TError); 2] = unsafe {
+            [
+                (
+                    "hil_watchdog_set_analog_expiration_state",
+                    (f.watchdog_set_analog_expiration_state)(
+                        self.card,
+                        AO.as_ptr(),
+                        1,
+                        [0.0].as_ptr(),
+                    ),
+                ),
+                (
+                    "hil_watchdog_set_digital_expiration_state",
+                    (f.watchdog_set_digital_expiration_state)(
+                        self.card,
+                        DO.as_ptr(),
+                        1,
+                        ds.as_ptr(),
+                    ),
+                ),
+            ]
+        };
+        for (what, r) in steps {
+            if r < 0 {
+                return WatchdogStatus::Unsupported(format!("{what}: {}", self.lib.error_text(r)));
+            }
+        }
+        let r = unsafe { (f.watchdog_start)(self.card, self.watchdog_timeout) };
+        if r < 0 {
+            return WatchdogStatus::Unsupported(format!(
+                "hil_watchdog_start: {}",
+                self.lib.error_text(r)
+            ));
+        }
+        unsafe { (f.watchdog_stop)(self.card) };
+        WatchdogStatus::Supported
+    }
+
+    /// The watchdog probe's result.
+    pub fn watchdog(&self) -> &WatchdogStatus {
+        &self.watchdog
+    }
+
+    /// Samples missed so far (OVERWRITE-mode overflows).
+    pub fn overflows(&self) -> u32 {
+        self.overflows
+    }
+
+    /// Whether the amplifier is enabled (DO0 = 1).
+    pub fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// Samples read so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// Where the HIL library was loaded from.
+    pub fn library_path(&self) -> &std::path::Path {
+        self.lib.path()
+    }
+
+    fn err_text(&self, what: &str, r: TError) -> String {
+        format!("{what}: {}", self.lib.error_text(r))
+    }
+
+    /// The close sequence; idempotent. Drop calls it.
+    pub fn close(&mut self) {
+        if self.card.is_null() {
+            return;
+        }
+        self.safe_stop();
+        let f = &self.lib.fns;
+        unsafe {
+            if !self.task.is_null() {
+                (f.task_stop)(self.task);
+                (f.task_delete)(self.task);
+                self.task = std::ptr::null_mut();
+            }
+            (f.close)(self.card);
+        }
+        self.card = std::ptr::null_mut();
+    }
+}
+
+impl QubeIo for HilBackend {
+    fn read(&mut self) -> Result<RawSample, DeviceError> {
+        if self.card.is_null() {
+            return Err(DeviceError::Read("board is closed".into()));
+        }
+        let mut ai = [0.0f64; 1];
+        let mut enc = [0i32; 2];
+        let mut di = [0u8; 3];
+        let mut oth = [0.0f64; 1];
+        // SAFETY: buffers sized for one sample of the channels the task was created with.
+        let r = unsafe {
+            (self.lib.fns.task_read)(
+                self.task,
+                1,
+                ai.as_mut_ptr(),
+                enc.as_mut_ptr(),
+                di.as_mut_ptr(),
+                oth.as_mut_ptr(),
+            )
+        };
+        if r < 0 {
+            return Err(DeviceError::Read(self.err_text("hil_task_read", r)));
+        }
+        let ov = unsafe { (self.lib.fns.task_get_buffer_overflows)(self.task) };
+        if ov >= 0 {
+            self.overflows = ov as u32;
+            if self.overflows > self.max_overflows {
+                return Err(DeviceError::Read(format!(
+                    "{} samples missed (task buffer overflows > {}): the loop is too slow for {} Hz",
+                    self.overflows, self.max_overflows, self.rate_hz
+                )));
+            }
+        }
+        if self.watchdog_running {
+            let r = unsafe { (self.lib.fns.watchdog_reload)(self.card) };
+            if r == 0 {
+                return Err(DeviceError::Read(
+                    "HIL watchdog expired: the board has set AO0 = 0 and DO0 = 0".into(),
+                ));
+            } else if r < 0 {
+                return Err(DeviceError::Read(self.err_text("hil_watchdog_reload", r)));
+            }
+        }
+        self.samples += 1;
+        Ok(RawSample {
+            enc0: enc[0],
+            enc1: enc[1],
+            tach0_cps: Some(oth[0]),
+            current_a: ai[0],
+            amp_fault: di[0] != 0,
+            stall_detected: di[1] != 0,
+            stall_error: di[2] != 0,
+            t_hw: Some(self.samples as f64 / self.rate_hz),
+        })
+    }
+
+    fn write(&mut self, v_raw: f64, led: Option<[f32; 3]>) -> Result<(), DeviceError> {
+        if self.card.is_null() {
+            return Err(DeviceError::Write("board is closed".into()));
+        }
+        if !v_raw.is_finite() {
+            self.ao(0.0);
+            return Err(DeviceError::Write(format!(
+                "non-finite command {v_raw}; 0 V written"
+            )));
+        }
+        let r = self.ao(v_raw.clamp(-15.0, 15.0));
+        if r < 0 {
+            return Err(DeviceError::Write(self.err_text("hil_write_analog", r)));
+        }
+        if let Some(l) = led {
+            let rgb = l.map(|x| {
+                if x.is_finite() {
+                    x.clamp(0.0, 1.0) as f64
+                } else {
+                    0.0
+                }
+            });
+            if rgb != self.led {
+                let r = self.write_led(rgb);
+                if r < 0 {
+                    return Err(DeviceError::Write(self.err_text("hil_write_other(LED)", r)));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn set_enable(&mut self, on: bool) -> Result<(), DeviceError> {
+        if self.card.is_null() {
+            return Err(DeviceError::Write("board is closed".into()));
+        }
+        // Disabling writes 0 V too; enabling writes 0 V first.
+        let r = self.ao(0.0);
+        if r < 0 {
+            return Err(DeviceError::Write(
+                self.err_text("hil_write_analog(AO0 = 0)", r),
+            ));
+        }
+        let f = &self.lib.fns;
+        if on && self.watchdog == WatchdogStatus::Supported && !self.watchdog_running {
+            unsafe { (f.watchdog_clear)(self.card) };
+            let r = unsafe { (f.watchdog_start)(self.card, self.watchdog_timeout) };
+            if r < 0 {
+                return Err(DeviceError::Write(self.err_text("hil_watchdog_start", r)));
+            }
+            self.watchdog_running = true;
+        }
+        let r = self.do0(on);
+        if r < 0 {
+            return Err(DeviceError::Write(
+                self.err_text("hil_write_digital(DO0)", r),
+            ));
+        }
+        if !on && self.watchdog_running {
+            unsafe { (self.lib.fns.watchdog_stop)(self.card) };
+            self.watchdog_running = false;
+        }
+        self.enabled = on;
+        Ok(())
+    }
+
+    fn zero_encoders(&mut self, arm: bool, pendulum: bool) -> Result<(), DeviceError> {
+        let ch: Vec<u32> = [(arm, 0u32), (pendulum, 1)]
+            .iter()
+            .filter(|c| c.0)
+            .map(|c| c.1)
+            .collect();
+        if ch.is_empty() {
+            return Ok(());
+        }
+        let zeros = [0i32; 2];
+        let r = unsafe {
+            (self.lib.fns.set_encoder_counts)(
+                self.card,
+                ch.as_ptr(),
+                ch.len() as u32,
+                zeros.as_ptr(),
+            )
+        };
+        if r < 0 {
+            return Err(DeviceError::Write(
+                self.err_text("hil_set_encoder_counts", r),
+            ));
+        }
+        Ok(())
+    }
+
+    fn safe_stop(&mut self) {
+        if self.card.is_null() {
+            return;
+        }
+        // AO0 = 0 -> LED red -> DO0 = 0; errors ignored: this must never fail.
+        self.ao(0.0);
+        self.write_led([1.0, 0.0, 0.0]);
+        self.do0(false);
+        if self.watchdog_running {
+            unsafe { (self.lib.fns.watchdog_stop)(self.card) };
+            self.watchdog_running = false;
+        }
+        self.enabled = false;
+    }
+
+    fn paces_loop(&self) -> bool {
+        true
+    }
+
+    fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+impl Drop for HilBackend {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
