@@ -256,12 +256,8 @@ mod tests {
             1e-4,
         );
         let want = [-1.1002, 18.5731, -0.3100, 1.4081];
-        for i in 0..4 {
-            assert!(
-                (g.k[i] - want[i]).abs() < 1e-4 * want[i].abs().max(1.0),
-                "K {}",
-                g.k
-            );
+        for (k, w) in g.k.iter().zip(want) {
+            assert!((k - w).abs() < 1e-4 * w.abs().max(1.0), "K {}", g.k);
         }
     }
 
