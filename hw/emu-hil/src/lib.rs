@@ -1089,3 +1089,28 @@ pub unsafe extern "C" fn qube_emu_hil_state(card: *mut c_void, x: *mut f64) -> T
         Ok(0)
     })())
 }
+
+/// The handle of the open card with this board type and identifier name (the part before any
+/// `?`), or NULL. Tests use it to inspect the card a backend opened.
+#[no_mangle]
+pub unsafe extern "C" fn qube_emu_hil_card_by_ident(
+    card_type: *const c_char,
+    ident: *const c_char,
+) -> *mut c_void {
+    if card_type.is_null() || ident.is_null() {
+        return std::ptr::null_mut();
+    }
+    let board = CStr::from_ptr(card_type).to_string_lossy().into_owned();
+    let ident = CStr::from_ptr(ident).to_string_lossy().into_owned();
+    let name = ident.split('?').next().unwrap_or("");
+    let lock = lock_path(&board, name);
+    reg()
+        .as_ref()
+        .and_then(|r| {
+            r.cards
+                .iter()
+                .find(|(_, c)| c.lock == lock)
+                .map(|(&k, _)| k)
+        })
+        .unwrap_or(0) as *mut c_void
+}
