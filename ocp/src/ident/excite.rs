@@ -96,16 +96,18 @@ impl Excitation {
             sine_amplitude: 1.0,
             sine_w: w_res,
             sine_duration: 8.0,
-            saw_amplitude: 2.0,
+            saw_amplitude: 0.5,
             saw_period: 4.0,
         }
     }
 
-    /// A chirp over both resonances (0.2 to 4 Hz in 20 s, 1.5 V).
+    /// A chirp from just above the arm's resonance (0.44 Hz) through the pendulum's (2.5 Hz):
+    /// 0.7 to 4 Hz in 20 s at 0.8 V, so the arm stays within about +-1.2 rad (sweeping through
+    /// the arm resonance itself would drive it past the rig's +-120 deg).
     pub fn default_chirp() -> Self {
         Excitation::Chirp {
-            amplitude: 1.5,
-            w0: 2.0 * PI * 0.2,
+            amplitude: 0.8,
+            w0: 2.0 * PI * 0.7,
             w1: 2.0 * PI * 4.0,
             duration: 20.0,
         }

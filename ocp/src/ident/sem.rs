@@ -25,7 +25,7 @@
 //! the 95 % intervals as a lower bound on the true uncertainty.
 
 use super::{nrmse, IdentError, Record};
-use nalgebra::{DMatrix, DVector, Vector4};
+use nalgebra::{DMatrix, DVector, Matrix4, Vector4};
 use qube_plant::integrate::{step_param_sens, step_sens};
 use qube_plant::{IdParam, Method, Model, Params, State};
 use serde::Serialize;
@@ -56,6 +56,11 @@ pub struct SemSettings {
     /// Integrator at the record's `Ts` (the report: RK2).
     pub method: Method,
     pub initial: InitialState,
+    /// Also fit the initial state (all four components, unbounded), starting from `initial`.
+    /// On by default: an initial angle taken from one quantised, noisy sample is off by up to
+    /// a count or two, and the free oscillation that this offset starts in the simulation is
+    /// fitted by distorting `Bp` (2-3 % on a 20 s record otherwise).
+    pub fit_x0: bool,
     pub max_iter: usize,
     /// Stop when the relative cost decrease of an accepted step is below this.
     pub tol_cost: f64,
@@ -74,6 +79,7 @@ impl Default for SemSettings {
             w_theta: 0.0,
             method: Method::Rk2,
             initial: InitialState::AtRestFromData,
+            fit_x0: true,
             max_iter: 50,
             tol_cost: 1e-9,
             tol_step: 1e-7,
@@ -162,6 +168,8 @@ pub struct SemResult {
     pub nrmse_theta_initial: f64,
     pub nrmse_alpha: f64,
     pub nrmse_theta: f64,
+    /// The initial state used by the final simulation (fitted when `fit_x0`).
+    pub x0: [f64; 4],
     /// The warm start with the fitted values written in (save with `Params::save`).
     #[serde(skip)]
     pub params: Params,
@@ -206,33 +214,43 @@ struct Eval {
 fn evaluate(
     rec: &Record,
     p: &Params,
+    x0: &State,
     s: &SemSettings,
     want_derivs: bool,
     sens: &mut [Vector4<f64>],
 ) -> Eval {
     let m = Model::new(p);
     let ts = rec.ts();
-    let np = s.params.len();
-    let mut x = initial_state(rec, s.initial);
+    let npar = s.params.len();
+    let np = npar + if s.fit_x0 { 4 } else { 0 };
+    let mut x = *x0;
     for v in sens.iter_mut() {
         *v = Vector4::zeros();
     }
+    // dx_k/dx0 = A_{k-1} ... A_0, starting at the identity.
+    let mut sx0 = Matrix4::<f64>::identity();
     let scale: Vec<f64> = s.params.iter().map(|q| q.get(p)).collect();
     let mut jtj = DMatrix::zeros(np, np);
     let mut jtr = DVector::zeros(np);
     let mut cost = 0.0;
     let (wa, wt) = (s.w_alpha, s.w_theta);
-    let mut ja = [0.0f64; 6];
-    let mut jt = [0.0f64; 6];
+    let mut ja = [0.0f64; 10];
+    let mut jt = [0.0f64; 10];
     for k in 0..rec.len() {
         let ra = wa * (x[1] - rec.alpha[k]);
         let rt = wt * (x[0] - rec.theta[k]);
         cost += 0.5 * (ra * ra + rt * rt);
         if want_derivs {
-            for j in 0..np {
+            for j in 0..npar {
                 // d r / d z_j = w * dx/dp_j * p_j  (p = p0 exp z).
                 ja[j] = wa * sens[j][1] * scale[j];
                 jt[j] = wt * sens[j][0] * scale[j];
+            }
+            if s.fit_x0 {
+                for c in 0..4 {
+                    ja[npar + c] = wa * sx0[(1, c)];
+                    jt[npar + c] = wt * sx0[(0, c)];
+                }
             }
             for a in 0..np {
                 jtr[a] += ja[a] * ra + jt[a] * rt;
@@ -250,6 +268,9 @@ fn evaluate(
             for (j, q) in s.params.iter().enumerate() {
                 let d = step_param_sens(&m, s.method, &x, u, ts, *q);
                 sens[j] = st.a * sens[j] + d;
+            }
+            if s.fit_x0 {
+                sx0 = st.a * sx0;
             }
             x = st.x;
         } else {
@@ -276,11 +297,21 @@ fn with_values(warm: &Params, s: &SemSettings, p0: &[f64], z: &DVector<f64>) -> 
     p
 }
 
+fn x0_of(s: &SemSettings, base: &State, z: &DVector<f64>) -> State {
+    let n = s.params.len();
+    if s.fit_x0 {
+        State::new(z[n], z[n + 1], z[n + 2], z[n + 3])
+    } else {
+        *base
+    }
+}
+
 /// Fit the chosen parameters to a record, starting from (and bounded around) `warm`.
 pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, IdentError> {
     s.validate()?;
     rec.validate(20)?;
-    let np = s.params.len();
+    let npar = s.params.len();
+    let np = npar + if s.fit_x0 { 4 } else { 0 };
     let p0: Vec<f64> = s.params.iter().map(|q| q.get(warm)).collect();
     if let Some(j) = p0.iter().position(|v| !(*v > 0.0)) {
         return Err(IdentError::Settings(format!(
@@ -290,11 +321,23 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
         )));
     }
     let (flo, fhi) = s.bound_factors;
-    let (zlo, zhi) = (flo.ln(), fhi.ln());
-    let mut sens = vec![Vector4::zeros(); np];
+    let base_x0 = initial_state(rec, s.initial);
+    let (zlo, zhi): (Vec<f64>, Vec<f64>) = (0..np)
+        .map(|j| {
+            if j < npar {
+                (flo.ln(), fhi.ln())
+            } else {
+                (f64::NEG_INFINITY, f64::INFINITY)
+            }
+        })
+        .unzip();
+    let mut sens = vec![Vector4::zeros(); npar];
     let mut z = DVector::zeros(np);
+    for c in npar..np {
+        z[c] = base_x0[c - npar];
+    }
     let mut p = *warm;
-    let mut ev = evaluate(rec, &p, s, true, &mut sens);
+    let mut ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
     if !ev.cost.is_finite() {
         return Err(IdentError::NotFound(
             "the warm-start simulation diverges".into(),
@@ -310,8 +353,8 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
         // Active set: at a bound with the gradient pushing outwards, hold the parameter.
         let free: Vec<bool> = (0..np)
             .map(|j| {
-                !((z[j] <= zlo + 1e-12 && ev.jtr[j] > 0.0)
-                    || (z[j] >= zhi - 1e-12 && ev.jtr[j] < 0.0))
+                !((z[j] <= zlo[j] + 1e-12 && ev.jtr[j] > 0.0)
+                    || (z[j] >= zhi[j] - 1e-12 && ev.jtr[j] < 0.0))
             })
             .collect();
         loop {
@@ -341,11 +384,11 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
             let dz = -chol.solve(&g);
             let mut zn = &z + &dz;
             for j in 0..np {
-                zn[j] = zn[j].clamp(zlo, zhi);
+                zn[j] = zn[j].clamp(zlo[j], zhi[j]);
             }
             let step = &zn - &z;
             let pn = with_values(warm, s, &p0, &zn);
-            let cost_n = evaluate(rec, &pn, s, false, &mut sens).cost;
+            let cost_n = evaluate(rec, &pn, &x0_of(s, &base_x0, &zn), s, false, &mut sens).cost;
             // Predicted decrease of the Gauss-Newton model along the projected step.
             let pred = -(step.dot(&ev.jtr) + 0.5 * step.dot(&(&ev.jtj * &step)));
             if cost_n.is_finite() && cost_n < ev.cost {
@@ -365,14 +408,14 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
                 let rel = (ev.cost - cost_n) / ev.cost;
                 z = zn;
                 p = pn;
-                ev = evaluate(rec, &p, s, true, &mut sens);
-                if rel < s.tol_cost || step.amax() < s.tol_step {
+                ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
+                if rel < s.tol_cost || step.rows(0, npar).amax() < s.tol_step {
                     status = SemStatus::Converged;
                     break 'outer;
                 }
                 break;
             }
-            if step.amax() < s.tol_step {
+            if step.rows(0, npar).amax() < s.tol_step {
                 status = SemStatus::Converged;
                 break 'outer;
             }
@@ -386,19 +429,19 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
     // Covariance in log units, then physical: cov_p = diag(p) cov_z diag(p).
     let nres = rec.len() * (usize::from(s.w_alpha > 0.0) + usize::from(s.w_theta > 0.0));
     let sigma2 = 2.0 * ev.cost / (nres.saturating_sub(np).max(1)) as f64;
-    let vals: Vec<f64> = (0..np).map(|j| p0[j] * z[j].exp()).collect();
+    let vals: Vec<f64> = (0..npar).map(|j| p0[j] * z[j].exp()).collect();
     let cov_z = ev
         .jtj
         .clone()
         .try_inverse()
         .unwrap_or_else(|| DMatrix::from_element(np, np, f64::INFINITY));
-    let mut cov = DMatrix::zeros(np, np);
-    for a in 0..np {
-        for b in 0..np {
+    let mut cov = DMatrix::zeros(npar, npar);
+    for a in 0..npar {
+        for b in 0..npar {
             cov[(a, b)] = sigma2 * cov_z[(a, b)] * vals[a] * vals[b];
         }
     }
-    let fitted = (0..np)
+    let fitted = (0..npar)
         .map(|j| {
             let std = cov[(j, j)].max(0.0).sqrt();
             FittedParam {
@@ -409,11 +452,12 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
                 ci95: (vals[j] - 1.96 * std, vals[j] + 1.96 * std),
                 lower: p0[j] * flo,
                 upper: p0[j] * fhi,
-                at_bound: z[j] <= zlo + 1e-9 || z[j] >= zhi - 1e-9,
+                at_bound: z[j] <= zlo[j] + 1e-9 || z[j] >= zhi[j] - 1e-9,
             }
         })
         .collect();
-    let sim = simulate(rec, &p, s.method, s.initial);
+    let x0 = x0_of(s, &base_x0, &z);
+    let sim = simulate(rec, &p, s.method, InitialState::Given(x0.into()));
     let col = |xs: &[State], i: usize| xs.iter().map(|x| x[i]).collect::<Vec<f64>>();
     Ok(SemResult {
         status,
@@ -426,6 +470,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
         nrmse_theta_initial: nrmse(&rec.theta, &col(&sim0, 0)),
         nrmse_alpha: nrmse(&rec.alpha, &col(&sim, 1)),
         nrmse_theta: nrmse(&rec.theta, &col(&sim, 0)),
+        x0: x0.into(),
         params: p,
     })
 }
