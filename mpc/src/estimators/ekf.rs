@@ -1,0 +1,252 @@
+//! Continuous-discrete extended Kalman filter (report section 11).
+//!
+//! Prediction integrates the nonlinear model with RK4 over the sample (input held) and
+//! propagates the covariance with the *exact* Jacobian of that discrete map
+//! (`qube_plant::integrate::steps_sens`), so linearisation error is that of the discrete map
+//! itself; correction uses the two encoder angles:
+//!
+//! ```text
+//! x_pred = Phi(x, u)            A_k = dPhi/dx, B_k = dPhi/du
+//! P_pred = A_k P A_k^T + Qd     Qd = Ts/2 (A_k Q A_k^T + Q)   (trapezoidal Van Loan)
+//! K = P_pred C^T (C P_pred C^T + R)^-1
+//! x = x_pred + K (y - C x_pred),  P = (I - K C) P_pred (I - K C)^T + K R K^T   (Joseph form)
+//! ```
+//!
+//! `Q` is a continuous-time spectral density, like the report's `Q~` (it uses the
+//! generative estimate in the continuous filters of 8.2.3 as well, which is what reproduces
+//! its poles); `R` is the per-sample variance of the angle measurements. The model is the
+//! nonlinear one, valid at every angle, so the filter works hanging down, swinging and
+//! upright. The linearisation of the last prediction, `(A_k, B_k)`, is exposed for the MPC.
+
+use super::Estimator;
+use crate::kalman::{mat4, REPORT_Q_EKF, REPORT_R};
+use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
+use qube_plant::integrate::{steps_sens, Method, StepSens};
+use qube_plant::{Model, Params, State};
+
+/// EKF settings; `Default` is the report's section 11 filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EkfSettings {
+    /// Continuous process-noise density (default: section 11, symmetrised, see
+    /// [`crate::kalman::REPORT_Q_EKF`]).
+    pub q: Matrix4<f64>,
+    /// Measurement-noise covariance of `[theta, alpha]` (default `diag(7.84e-7, 7.84e-7)`).
+    pub r: Matrix2<f64>,
+    /// Initial covariance used by `reset` (default: angles known to a few encoder counts,
+    /// velocities to about 1 rad/s).
+    pub p0: Matrix4<f64>,
+    /// RK4 substeps per sample.
+    pub substeps: usize,
+    /// Sample time [s].
+    pub ts: f64,
+}
+
+impl Default for EkfSettings {
+    fn default() -> Self {
+        Self {
+            q: mat4(&REPORT_Q_EKF),
+            r: Matrix2::new(REPORT_R[0], 0.0, 0.0, REPORT_R[1]),
+            p0: Matrix4::from_diagonal(&Vector4::new(1e-5, 1e-5, 1.0, 1.0)),
+            substeps: 1,
+            ts: 2e-3,
+        }
+    }
+}
+
+impl EkfSettings {
+    /// The default settings at the sample time of `p`.
+    pub fn for_params(p: &Params) -> Self {
+        Self {
+            ts: p.Ts,
+            ..Self::default()
+        }
+    }
+
+    /// Check the settings (covariances symmetric PSD, `R` and `P0` positive definite).
+    pub fn validate(&self) -> Result<(), String> {
+        crate::kalman::check_covariance(&self.q, "EKF Q").map_err(|e| e.to_string())?;
+        crate::kalman::check_covariance(&self.p0, "EKF P0").map_err(|e| e.to_string())?;
+        if self.r.iter().any(|v| !v.is_finite())
+            || (self.r - self.r.transpose()).amax() > 0.0
+            || self.r.cholesky().is_none()
+        {
+            return Err("EKF R must be symmetric positive definite".into());
+        }
+        if self.substeps == 0 || !(self.ts > 0.0 && self.ts.is_finite()) {
+            return Err("EKF substeps must be >= 1 and ts > 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// The continuous-discrete EKF on the nonlinear model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ekf {
+    model: Model,
+    s: EkfSettings,
+    h: f64,
+    c: Matrix2x4<f64>,
+    x: State,
+    p: Matrix4<f64>,
+    a_k: Matrix4<f64>,
+    b_k: Vector4<f64>,
+    innovation: Vector2<f64>,
+}
+
+impl Ekf {
+    /// Build from parameters and validated settings; starts at rest hanging down.
+    pub fn new(params: &Params, settings: EkfSettings) -> Result<Self, String> {
+        settings.validate()?;
+        Ok(Self {
+            model: Model::new(params),
+            h: settings.ts / settings.substeps as f64,
+            c: Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0),
+            x: State::zeros(),
+            p: settings.p0,
+            a_k: Matrix4::identity(),
+            b_k: Vector4::zeros(),
+            innovation: Vector2::zeros(),
+            s: settings,
+        })
+    }
+
+    /// The state covariance after the last update.
+    pub fn covariance(&self) -> &Matrix4<f64> {
+        &self.p
+    }
+
+    /// `(A_k, B_k)`: the exact Jacobians of the discrete map used in the last prediction.
+    pub fn linearisation(&self) -> (&Matrix4<f64>, &Vector4<f64>) {
+        (&self.a_k, &self.b_k)
+    }
+
+    /// The discrete map and its Jacobians from the *current* estimate with input `u` held for
+    /// one sample (what the MPC needs for its first stage).
+    pub fn linearise_ahead(&self, u: f64) -> StepSens {
+        steps_sens(
+            &self.model,
+            Method::Rk4,
+            &self.x,
+            u,
+            self.h,
+            self.s.substeps,
+        )
+    }
+
+    /// The last innovation `y - C x_pred`.
+    pub fn innovation(&self) -> &Vector2<f64> {
+        &self.innovation
+    }
+
+    pub fn settings(&self) -> &EkfSettings {
+        &self.s
+    }
+}
+
+impl Estimator for Ekf {
+    fn reset(&mut self, x0: &State) {
+        self.x = *x0;
+        self.p = self.s.p0;
+        self.innovation = Vector2::zeros();
+    }
+
+    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
+        let pr = steps_sens(
+            &self.model,
+            Method::Rk4,
+            &self.x,
+            u_applied,
+            self.h,
+            self.s.substeps,
+        );
+        self.a_k = pr.a;
+        self.b_k = pr.b;
+        let a = pr.a;
+        let qd = (a * self.s.q * a.transpose() + self.s.q) * (0.5 * self.s.ts);
+        let pp = a * self.p * a.transpose() + qd;
+        // C P C^T is the top-left block, P C^T the first two columns.
+        let pct: Matrix4x2<f64> = pp.fixed_view::<4, 2>(0, 0).into_owned();
+        let s = pp.fixed_view::<2, 2>(0, 0).into_owned() + self.s.r;
+        let det = s[(0, 0)] * s[(1, 1)] - s[(0, 1)] * s[(1, 0)];
+        let sinv = Matrix2::new(s[(1, 1)], -s[(0, 1)], -s[(1, 0)], s[(0, 0)]) / det;
+        let k = pct * sinv;
+        self.innovation = y - Vector2::new(pr.x[0], pr.x[1]);
+        self.x = pr.x + k * self.innovation;
+        let ikc = Matrix4::identity() - k * self.c;
+        let p = ikc * pp * ikc.transpose() + k * self.s.r * k.transpose();
+        self.p = (p + p.transpose()) * 0.5;
+        &self.x
+    }
+
+    fn state(&self) -> &State {
+        &self.x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exposed_linearisation_is_the_discrete_jacobian() {
+        let p = Params::default();
+        let mut ekf = Ekf::new(&p, EkfSettings::for_params(&p)).unwrap();
+        let x0 = State::new(0.1, 2.0, -1.0, 3.0);
+        ekf.reset(&x0);
+        ekf.update(&Vector2::new(0.1, 2.0), 1.5);
+        let (a, b) = ekf.linearisation();
+        let m = Model::new(&p);
+        let e = 1e-6;
+        for j in 0..4 {
+            let mut xp = x0;
+            let mut xm = x0;
+            xp[j] += e;
+            xm[j] -= e;
+            let fd = (qube_plant::integrate::step(&m, Method::Rk4, &xp, 1.5, p.Ts)
+                - qube_plant::integrate::step(&m, Method::Rk4, &xm, 1.5, p.Ts))
+                / (2.0 * e);
+            assert!((a.column(j) - fd).amax() < 1e-6 * fd.amax().max(1e-3));
+        }
+        let fd = (qube_plant::integrate::step(&m, Method::Rk4, &x0, 1.5 + e, p.Ts)
+            - qube_plant::integrate::step(&m, Method::Rk4, &x0, 1.5 - e, p.Ts))
+            / (2.0 * e);
+        assert!((b - fd).amax() < 1e-6 * fd.amax());
+    }
+
+    #[test]
+    fn covariance_stays_symmetric_positive_definite() {
+        let p = Params::default();
+        let mut ekf = Ekf::new(&p, EkfSettings::for_params(&p)).unwrap();
+        ekf.reset(&State::new(0.0, 0.5, 0.0, 0.0));
+        let mut x = State::new(0.0, 0.5, 0.0, 0.0);
+        let m = Model::new(&p);
+        for k in 0..2000 {
+            let u = 3.0 * (k as f64 * 0.02).sin();
+            ekf.update(&Vector2::new(x[0], x[1]), u);
+            x = qube_plant::integrate::step(&m, Method::Rk4, &x, u, p.Ts);
+        }
+        let cov = ekf.covariance();
+        assert!((cov - cov.transpose()).amax() == 0.0);
+        assert!(cov.cholesky().is_some());
+    }
+
+    #[test]
+    fn invalid_settings_are_rejected() {
+        let p = Params::default();
+        let bad = EkfSettings {
+            substeps: 0,
+            ..EkfSettings::default()
+        };
+        assert!(Ekf::new(&p, bad).is_err());
+        let mut q = mat4(&REPORT_Q_EKF);
+        q[(1, 3)] = 2.44e-4;
+        assert!(Ekf::new(
+            &p,
+            EkfSettings {
+                q,
+                ..EkfSettings::default()
+            }
+        )
+        .is_err());
+    }
+}

@@ -1,0 +1,61 @@
+//! Discrete-time state estimators for the 500 Hz loop: filtered derivative, linear observers
+//! (Luenberger and steady-state Kalman, current form) and the continuous-discrete EKF.
+//!
+//! Every estimator is built once (all gains computed at construction) and then steps with
+//! fixed-size nalgebra types only: no allocation, no locking, no I/O per sample.
+//!
+//! **Timing convention.** `update(y_k, u_applied)` is called once per sample with the encoder
+//! angles `y_k = [theta, alpha]` measured at `t_k` and the voltage `u_applied` that was held
+//! over `[t_{k-1}, t_k)` (i.e. the previous output of the controller, after saturation). It
+//! returns the estimate of `x(t_k)` that the controller uses to compute the next input.
+//! Angles are unwrapped (alpha counts whole turns), as the device layer delivers them.
+
+mod ekf;
+mod fd;
+mod observer;
+
+pub use ekf::{Ekf, EkfSettings};
+pub use fd::FilteredDerivative;
+pub use observer::LinearObserver;
+
+use nalgebra::Vector2;
+use qube_plant::State;
+
+/// The one job of an estimator: turn encoder angles and applied inputs into a state estimate.
+pub trait Estimator {
+    /// Restart from a known state (e.g. at the hand-over to a stabiliser).
+    fn reset(&mut self, x0: &State);
+    /// One sample (see the module docs for the timing convention).
+    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State;
+    /// The current estimate.
+    fn state(&self) -> &State;
+}
+
+/// Which estimator a runtime wants, for selection from settings or the CLI.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EstimatorKind {
+    /// Filtered derivative of the measured angles (8.2.1).
+    Fd,
+    /// Luenberger observer around upright (8.2.2).
+    Luenberger,
+    /// Steady-state Kalman filter around upright (8.2.3).
+    Kalman,
+    /// Continuous-discrete extended Kalman filter on the nonlinear model (11).
+    Ekf,
+}
+
+impl std::str::FromStr for EstimatorKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "fd" => Ok(Self::Fd),
+            "luenberger" => Ok(Self::Luenberger),
+            "kalman" | "kf" => Ok(Self::Kalman),
+            "ekf" => Ok(Self::Ekf),
+            _ => Err(format!(
+                "unknown estimator `{s}` (expected fd, luenberger, kalman, ekf)"
+            )),
+        }
+    }
+}

@@ -1,0 +1,143 @@
+//! Linear observers in current (filter) form on the ZOH model about an equilibrium:
+//! the Luenberger observer (8.2.2) and the steady-state Kalman filter (8.2.3).
+//!
+//! ```text
+//! dx_pred = Ad dx_{k-1} + Bd u_applied
+//! dx_k    = dx_pred + L_c (dy_k - C dx_pred)        x_k = x_eq + dx_k
+//! ```
+//! Current form uses the measurement of the same sample (no one-sample delay, which matters
+//! for the fast upright pole at +14.8 rad/s). Deviation coordinates are about `x_eq`; on
+//! [`Estimator::reset`] the equilibrium's alpha is moved by whole turns to the branch nearest
+//! the initial state, so unwrapped encoder angles such as `alpha = -pi` or `3 pi` work.
+
+use super::Estimator;
+use crate::kalman::{kalman_discrete, luenberger_discrete, DiscreteObserverGain};
+use crate::linalg::C64;
+use crate::lqr::{DesignError, LinearPlant};
+use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
+use qube_plant::State;
+use std::f64::consts::PI;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearObserver {
+    ad: Matrix4<f64>,
+    bd: Vector4<f64>,
+    c: Matrix2x4<f64>,
+    lc: Matrix4x2<f64>,
+    x_eq: State,
+    dx: Vector4<f64>,
+    x: State,
+}
+
+impl LinearObserver {
+    /// From a plant and a designed discrete gain (current form `L_c`).
+    pub fn new(plant: &LinearPlant, gain: &DiscreteObserverGain) -> Self {
+        Self {
+            ad: plant.ad,
+            bd: plant.bd,
+            c: plant.c,
+            lc: gain.l_current,
+            x_eq: plant.x_eq,
+            dx: Vector4::zeros(),
+            x: plant.x_eq,
+        }
+    }
+
+    /// Discrete Luenberger observer with continuous-time error poles `poles` (mapped by
+    /// `z = exp(s Ts)`).
+    pub fn luenberger(plant: &LinearPlant, poles: &[C64; 4]) -> Result<Self, DesignError> {
+        Ok(Self::new(plant, &luenberger_discrete(plant, poles)?))
+    }
+
+    /// Discrete steady-state Kalman filter, the sampled version of the continuous design with
+    /// `Q`, `R` (see [`crate::kalman::kalman_discrete`]).
+    pub fn kalman(
+        plant: &LinearPlant,
+        q: &Matrix4<f64>,
+        r: &[f64; 2],
+    ) -> Result<Self, DesignError> {
+        Ok(Self::new(plant, &kalman_discrete(plant, q, r)?))
+    }
+
+    /// The current-form gain.
+    pub fn gain(&self) -> &Matrix4x2<f64> {
+        &self.lc
+    }
+
+    /// The equilibrium the deviations are taken about (after branch selection).
+    pub fn equilibrium(&self) -> &State {
+        &self.x_eq
+    }
+}
+
+impl Estimator for LinearObserver {
+    fn reset(&mut self, x0: &State) {
+        // Keep the equilibrium's alpha modulo 2 pi, on the branch nearest x0.
+        let turns = ((x0[1] - self.x_eq[1]) / (2.0 * PI)).round();
+        self.x_eq[1] += turns * 2.0 * PI;
+        self.dx = x0 - self.x_eq;
+        self.x = *x0;
+    }
+
+    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
+        let pred = self.ad * self.dx + self.bd * u_applied;
+        let dy = Vector2::new(y[0] - self.x_eq[0], y[1] - self.x_eq[1]);
+        self.dx = pred + self.lc * (dy - self.c * pred);
+        self.x = self.x_eq + self.dx;
+        &self.x
+    }
+
+    fn state(&self) -> &State {
+        &self.x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kalman::{mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R};
+    use qube_plant::Params;
+
+    /// Noise-free linear data: the error must decay like the designed poles.
+    fn converges(mut obs: LinearObserver, plant: &LinearPlant, steps: usize, tol: f64) {
+        let mut x = plant.x_eq + Vector4::new(0.02, -0.03, 0.5, -0.8);
+        obs.reset(&plant.x_eq);
+        for k in 0..steps {
+            let u = 0.5 * (k as f64 * 0.05).sin();
+            x = plant.x_eq + plant.ad * (x - plant.x_eq) + plant.bd * u;
+            obs.update(&Vector2::new(x[0], x[1]), u);
+        }
+        let e = (obs.state() - x).amax();
+        assert!(e < tol, "error {e}");
+    }
+
+    #[test]
+    fn observers_converge_on_the_linear_model() {
+        let p = Params::default();
+        let plant = LinearPlant::upright(&p);
+        // Luenberger poles at -100: e^{-100 t}, 0.2 s is 20 time constants.
+        converges(
+            LinearObserver::luenberger(&plant, &report_luenberger_poles()).unwrap(),
+            &plant,
+            100,
+            1e-6,
+        );
+        // Kalman poles at ~-6.3: 3 s is ~19 time constants.
+        converges(
+            LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap(),
+            &plant,
+            1500,
+            1e-6,
+        );
+    }
+
+    #[test]
+    fn reset_picks_the_nearest_upright_branch() {
+        let plant = LinearPlant::upright(&Params::default());
+        let mut obs = LinearObserver::luenberger(&plant, &report_luenberger_poles()).unwrap();
+        obs.reset(&State::new(0.0, -PI + 0.01, 0.0, 0.0));
+        assert!((obs.equilibrium()[1] + PI).abs() < 1e-12);
+        let x = *obs.update(&Vector2::new(0.0, -PI + 0.01), 0.0);
+        assert!((x[1] - (-PI + 0.01)).abs() < 1e-3, "{x}");
+    }
+}
