@@ -38,13 +38,13 @@ pub struct FrictionEstimate {
 /// - the ramp is slow enough to be quasi-static (report: 5e-3 V/s), the arm starts at rest at
 ///   the cable's zero (otherwise the spring adds `Ks theta0`);
 /// - the first-motion voltage is *late* by the voltage that moves the arm by the threshold
-///   plus up to one count: with the cable spring, about `(threshold + res) Ks Rm / Km`
-///   (0.015 V, 8 % of the 0.19 V breakaway at two counts, on a rig whose sliding friction
-///   equals its static friction; on the real rig, where the arm jumps at breakaway, much less);
+///   plus up to one count against the cable spring, `(threshold + res) Ks Rm / Km`, plus the
+///   viscous lag of the creep, `(Br + Km^2/Rm) slope / Ks` (together about 0.01 V, 4 % of the
+///   0.19 V breakaway, at two counts and 5e-3 V/s, on a rig whose sliding friction equals its
+///   static friction; on the real rig, where the arm jumps at breakaway, less);
 /// - the extrapolated voltage removes that lag by fitting the creep `theta = (Km/Rm V -
 ///   tau_s) / Ks` over the next `creep_span` of angle and intersecting it with `theta(0)`:
-///   it is exact for Coulomb friction with a quasi-static ramp, to within a few percent with
-///   quantisation.
+///   it keeps only the viscous lag (about 1 % at 5e-3 V/s).
 pub fn static_friction(
     rec: &Record,
     p: &Params,
@@ -186,9 +186,10 @@ pub struct MotorEstimate {
 /// Assumptions and accuracy:
 /// - inductance negligible (`5 Lm/Rm` = 0.7 ms < Ts) and a constant friction torque while
 ///   spinning: `tau_s` (pass 0 to ignore) is subtracted from the drive torque; ignoring a real
-///   0.96 mN m at 1.5 V biases `K` by 13 % and `Br` far more;
+///   0.96 mN m at 1.5 V biases `K` by 13 % and `Br` by tens of percent;
 /// - `Br` is the small difference `(Km/Rm)/K - Km^2/Rm` (Br is about 5 % of `Km^2/Rm` on the
-///   motor alone), so a 1 % error in `K` is about a 20 % error in `Br`: this experiment gives
+///   motor alone: in general `dBr/Br = -(Br + Km^2/Rm)/Br dK/K`), so a 1 % error in `K` is
+///   about a 20 % error in `Br` on the bare motor: this experiment gives
 ///   `Jm + Jh` well (a few percent) and `Br` only roughly; the arm experiment or the SEM gives
 ///   a better `Br`. `tau` from the 63.2 % crossing is good to a few percent at 2 ms sampling
 ///   (tau is about 33 ms); `tau_lag` is better.
@@ -278,8 +279,8 @@ pub struct PendulumEstimate {
 /// - small angles: the frequency of the real (`sin alpha`) pendulum falls with the amplitude
 ///   `A` as `wn (1 - A^2/16)`, so `mp lp^2 + Jp` comes out high by about `A^2/8` of the mean
 ///   amplitude used (0.4 % from 10 deg, 3 % from 30 deg);
-/// - viscous damping only; `Jp` is the small difference `jp_pivot - mp lp^2` (Jp is a third of
-///   the pivot inertia), so its relative error is three times that of `jp_pivot`; `Bp` is good
+/// - viscous damping only; `Jp` is the small difference `jp_pivot - mp lp^2` (Jp is about 15 %
+///   of the pivot inertia), so its relative error is about 6.5 times that of `jp_pivot`; `Bp` is good
 ///   to a few percent when many cycles are above the quantisation floor.
 pub fn pendulum_free_response(
     rec: &Record,
@@ -436,20 +437,8 @@ pub fn arm_step(
             });
     let jp = k0 + jp;
     let ts = rec.ts();
-    let (mut t_pk, mut peak) = (rec.t[jp], s * (rec.theta[jp] - th0));
-    if jp > k0 && jp + 1 < n {
-        let (a, b, c) = (
-            s * (rec.theta[jp - 1] - th0),
-            peak,
-            s * (rec.theta[jp + 1] - th0),
-        );
-        let den = a - 2.0 * b + c;
-        if den < 0.0 {
-            let d = (0.5 * (a - c) / den).clamp(-1.0, 1.0);
-            t_pk += d * ts;
-            peak = b - 0.25 * (a - c) * d;
-        }
-    }
+    let _ = ts;
+    let (t_pk, peak) = refine_peak(&rec.t, &rec.theta, th0, s, jp, k0, i_ss);
     let ss = s * theta_ss;
     let mp = (peak - ss) / ss;
     if mp <= 0.0 {
@@ -478,6 +467,50 @@ pub fn arm_step(
         jtot,
         br: 2.0 * xi * omega_n * jtot - p.Km * p.Km / p.Rm,
     })
+}
+
+/// Refine a quantised maximum: near the peak the arm moves less than a count for tens of
+/// milliseconds, so the first maximal sample is early. Fit a parabola by least squares to the
+/// contiguous samples within 6 counts of the maximum and take its vertex.
+fn refine_peak(
+    t: &[f64],
+    y: &[f64],
+    y0: f64,
+    s: f64,
+    jp: usize,
+    lo: usize,
+    hi: usize,
+) -> (f64, f64) {
+    let v = |j: usize| s * (y[j] - y0);
+    let top = v(jp);
+    let band = 6.0 * RES;
+    let mut a = jp;
+    while a > lo && v(a - 1) >= top - band {
+        a -= 1;
+    }
+    let mut b = jp;
+    while b + 1 < hi && v(b + 1) >= top - band {
+        b += 1;
+    }
+    if b - a < 2 {
+        return (t[jp], top);
+    }
+    let tc = t[jp];
+    let mut ata = nalgebra::Matrix3::<f64>::zeros();
+    let mut aty = nalgebra::Vector3::<f64>::zeros();
+    for j in a..=b {
+        let x = t[j] - tc;
+        let r = nalgebra::Vector3::new(1.0, x, x * x);
+        ata += r * r.transpose();
+        aty += r * v(j);
+    }
+    match ata.lu().solve(&aty) {
+        Some(c) if c[2] < 0.0 => {
+            let xv = (-c[1] / (2.0 * c[2])).clamp(t[a] - tc, t[b] - tc);
+            (tc + xv, c[0] + c[1] * xv + c[2] * xv * xv)
+        }
+        _ => (t[jp], top),
+    }
 }
 
 /// The first sample where `v` moves by more than half of its total change (final 10 % mean
