@@ -7,6 +7,7 @@
 //! Sign convention everywhere: state feedback `u = -K (x - x_ref)` with
 //! `x_ref = [theta_ref, pi, 0, 0]`.
 
+pub mod design;
 pub mod estimators;
 pub mod kalman;
 pub mod linalg;
@@ -15,3 +16,4 @@ pub mod ltv;
 pub mod pid;
 pub mod place;
 pub mod riccati;
+pub mod spec;

@@ -1,0 +1,274 @@
+//! Every design of the report from one `Params` and one [`DesignSpec`], as `qube design`
+//! prints it and as a runtime builds its controllers and estimators.
+//!
+//! Gains are used as `u = -K (x - x_ref)`, `x_ref = [theta_ref, pi, 0, 0]`; the integral
+//! designs as `u = -K5 [x - x_ref; z]`, `z = int(theta_ref - theta) dt`.
+
+use crate::estimators::{Ekf, EkfSettings, FilteredDerivative, LinearObserver};
+use crate::kalman::{self, mat4, DiscreteObserverGain, ObserverGain};
+use crate::linalg::C64;
+use crate::lqr::{self, Gain, LinearPlant};
+use crate::pid::{self, PidAnalysis, PidGains, TransferFunction};
+use crate::spec::DesignSpec;
+use nalgebra::{Matrix2, Vector4};
+use qube_plant::Params;
+use serde::Serialize;
+
+/// All designs.
+#[derive(Debug, Clone)]
+pub struct Designs {
+    pub plant: LinearPlant,
+    pub lqr: Gain<4>,
+    pub dlqr: Gain<4>,
+    pub lqr_integral: Gain<5>,
+    pub place: Gain<4>,
+    pub place_integral: Gain<5>,
+    pub luenberger: ObserverGain,
+    pub luenberger_discrete: DiscreteObserverGain,
+    pub kalman: ObserverGain,
+    pub kalman_discrete: DiscreteObserverGain,
+    pub pid: PidAnalysis,
+    /// The IFB gains that meet `spec.pid_spec` exactly.
+    pub pid_design: PidGains,
+    pub pid_design_analysis: PidAnalysis,
+    pub spec: DesignSpec,
+    params: Params,
+}
+
+/// What can go wrong computing the designs (the message names the design).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{design}: {message}")]
+pub struct DesignsError {
+    pub design: &'static str,
+    pub message: String,
+}
+
+fn ctx<E: std::fmt::Display>(design: &'static str) -> impl FnOnce(E) -> DesignsError {
+    move |e| DesignsError {
+        design,
+        message: e.to_string(),
+    }
+}
+
+impl Designs {
+    /// Compute every design.
+    pub fn compute(p: &Params, spec: &DesignSpec) -> Result<Self, DesignsError> {
+        let plant = LinearPlant::upright(p);
+        let l = &spec.lqr;
+        let place_poles = DesignSpec::poles(&spec.place.poles);
+        let obs_poles = DesignSpec::poles(&spec.luenberger.poles);
+        let q_kf = mat4(&spec.kalman.q);
+        let g = TransferFunction::theta_over_v_down(p);
+        let pid_design = pid::design_ifb(&g, &spec.pid_spec).map_err(ctx("pid_design"))?;
+        Ok(Self {
+            lqr: lqr::lqr(&plant, &l.q, l.r).map_err(ctx("lqr"))?,
+            dlqr: lqr::dlqr(&plant, &l.q, l.r).map_err(ctx("dlqr"))?,
+            lqr_integral: lqr::lqr_integral(&plant, &l.q, l.q_integral, l.r)
+                .map_err(ctx("lqr_integral"))?,
+            place: lqr::place_state(&plant, &place_poles).map_err(ctx("place"))?,
+            place_integral: lqr::place_integral(&plant, &place_poles, spec.place.integral_pole)
+                .map_err(ctx("place_integral"))?,
+            luenberger: kalman::luenberger(&plant, &obs_poles).map_err(ctx("luenberger"))?,
+            luenberger_discrete: kalman::luenberger_discrete(&plant, &obs_poles)
+                .map_err(ctx("luenberger_discrete"))?,
+            kalman: kalman::kalman_continuous(&plant, &q_kf, &spec.kalman.r)
+                .map_err(ctx("kalman"))?,
+            kalman_discrete: kalman::kalman_discrete(&plant, &q_kf, &spec.kalman.r)
+                .map_err(ctx("kalman_discrete"))?,
+            pid: pid::analyse(&g, &spec.pid).map_err(ctx("pid"))?,
+            pid_design_analysis: pid::analyse(&g, &pid_design).map_err(ctx("pid_design"))?,
+            pid_design,
+            plant,
+            spec: *spec,
+            params: *p,
+        })
+    }
+
+    /// The filtered-derivative estimator of the spec.
+    pub fn filtered_derivative(&self) -> FilteredDerivative {
+        FilteredDerivative::new(self.spec.filter.cutoff_hz, self.plant.ts)
+    }
+
+    /// The discrete Luenberger observer (current form).
+    pub fn luenberger_observer(&self) -> LinearObserver {
+        LinearObserver::new(&self.plant, &self.luenberger_discrete)
+    }
+
+    /// The discrete steady-state Kalman filter (current form).
+    pub fn kalman_observer(&self) -> LinearObserver {
+        LinearObserver::new(&self.plant, &self.kalman_discrete)
+    }
+
+    /// The EKF settings of the spec.
+    pub fn ekf_settings(&self) -> EkfSettings {
+        let e = &self.spec.ekf;
+        EkfSettings {
+            q: mat4(&e.q),
+            r: Matrix2::new(e.r[0], 0.0, 0.0, e.r[1]),
+            substeps: e.substeps,
+            ..EkfSettings::for_params(&self.params)
+        }
+    }
+
+    /// The EKF of the spec.
+    pub fn ekf(&self) -> Result<Ekf, DesignsError> {
+        Ekf::new(&self.params, self.ekf_settings()).map_err(|message| DesignsError {
+            design: "ekf",
+            message,
+        })
+    }
+
+    /// The JSON report of `qube design --json`.
+    pub fn report(&self) -> DesignReport {
+        let gain = |k: &[f64], poles: &[C64]| GainReport {
+            k: k.to_vec(),
+            poles: pairs(poles),
+        };
+        let obs = |l: &nalgebra::Matrix4x2<f64>, poles: &[C64]| ObserverReport {
+            l: (0..4).map(|i| vec![l[(i, 0)], l[(i, 1)]]).collect(),
+            poles: pairs(poles),
+        };
+        let pid = |a: &PidAnalysis| PidReport {
+            kp: a.gains.kp,
+            ki: a.gains.ki,
+            kd: a.gains.kd,
+            n: a.gains.n,
+            crossover_rad_s: a.crossover_rad_s,
+            phase_margin_deg: a.phase_margin_deg,
+            closed_loop_poles: pairs(&a.closed_loop_poles),
+            dominant_poles: pairs(&a.dominant),
+        };
+        DesignReport {
+            convention: "u = -K (x - x_ref), x = [theta, alpha, theta_dot, alpha_dot], x_ref = [theta_ref, pi, 0, 0]; \
+                         integral designs: u = -K [x - x_ref; z], z = int(theta_ref - theta) dt; observers: \
+                         xhat' = A xhat + B u + L (y - C xhat), y = [theta, alpha]",
+            open_loop_poles_up: pairs(&self.plant.poles()),
+            lqr: gain(self.lqr.k.as_slice(), &self.lqr.poles),
+            lqr_integral: gain(self.lqr_integral.k.as_slice(), &self.lqr_integral.poles),
+            place: gain(self.place.k.as_slice(), &self.place.poles),
+            place_integral: gain(self.place_integral.k.as_slice(), &self.place_integral.poles),
+            luenberger: obs(&self.luenberger.l, &self.luenberger.poles),
+            kalman: obs(&self.kalman.l, &self.kalman.poles),
+            discrete: DiscreteReport {
+                ts: self.plant.ts,
+                lqr: gain(self.dlqr.k.as_slice(), &self.dlqr.poles),
+                luenberger: obs(&self.luenberger_discrete.l_current, &self.luenberger_discrete.poles),
+                kalman: obs(&self.kalman_discrete.l_current, &self.kalman_discrete.poles),
+            },
+            pid: pid(&self.pid),
+            pid_design: pid(&self.pid_design_analysis),
+        }
+    }
+
+    /// The upright equilibrium the gains are about.
+    pub fn x_up(&self) -> Vector4<f64> {
+        self.plant.x_eq
+    }
+}
+
+fn pairs(p: &[C64]) -> Vec<[f64; 2]> {
+    p.iter().map(|c| [c.re, c.im]).collect()
+}
+
+/// A state-feedback gain in the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct GainReport {
+    #[serde(rename = "K")]
+    pub k: Vec<f64>,
+    pub poles: Vec<[f64; 2]>,
+}
+
+/// An observer gain in the report (`L` is 4x2, row per state).
+#[derive(Debug, Clone, Serialize)]
+pub struct ObserverReport {
+    #[serde(rename = "L")]
+    pub l: Vec<Vec<f64>>,
+    pub poles: Vec<[f64; 2]>,
+}
+
+/// The PID analysis in the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct PidReport {
+    #[serde(rename = "Kp")]
+    pub kp: f64,
+    #[serde(rename = "Ki")]
+    pub ki: f64,
+    #[serde(rename = "Kd")]
+    pub kd: f64,
+    #[serde(rename = "N")]
+    pub n: f64,
+    pub crossover_rad_s: f64,
+    pub phase_margin_deg: f64,
+    pub closed_loop_poles: Vec<[f64; 2]>,
+    pub dominant_poles: Vec<[f64; 2]>,
+}
+
+/// The discrete (sampled) designs the runtime runs; poles in the z-plane, observer gains in
+/// current form.
+#[derive(Debug, Clone, Serialize)]
+pub struct DiscreteReport {
+    pub ts: f64,
+    pub lqr: GainReport,
+    pub luenberger: ObserverReport,
+    pub kalman: ObserverReport,
+}
+
+/// The whole JSON report.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignReport {
+    pub convention: &'static str,
+    pub open_loop_poles_up: Vec<[f64; 2]>,
+    pub lqr: GainReport,
+    pub lqr_integral: GainReport,
+    pub place: GainReport,
+    pub place_integral: GainReport,
+    pub luenberger: ObserverReport,
+    pub kalman: ObserverReport,
+    pub discrete: DiscreteReport,
+    pub pid: PidReport,
+    pub pid_design: PidReport,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_designs_compute_and_serialise() {
+        let d = Designs::compute(&Params::default(), &DesignSpec::default()).unwrap();
+        let v = serde_json::to_value(d.report()).unwrap();
+        for key in ["lqr", "lqr_integral", "place", "place_integral"] {
+            assert!(
+                v[key]["K"].is_array() && v[key]["poles"].is_array(),
+                "{key}"
+            );
+        }
+        assert_eq!(v["lqr"]["K"].as_array().unwrap().len(), 4);
+        assert_eq!(v["lqr_integral"]["K"].as_array().unwrap().len(), 5);
+        assert_eq!(v["luenberger"]["L"].as_array().unwrap().len(), 4);
+        assert_eq!(v["kalman"]["L"][0].as_array().unwrap().len(), 2);
+        for key in [
+            "Kp",
+            "Ki",
+            "Kd",
+            "N",
+            "crossover_rad_s",
+            "phase_margin_deg",
+            "closed_loop_poles",
+        ] {
+            assert!(!v["pid"][key].is_null(), "pid.{key}");
+        }
+        assert!((v["lqr"]["K"][1].as_f64().unwrap() - 18.5731).abs() < 1e-3);
+        d.ekf().unwrap();
+    }
+
+    #[test]
+    fn a_bad_design_names_itself() {
+        let mut spec = DesignSpec::default();
+        // Not a covariance (bypassing the file validation, which would catch it first).
+        spec.kalman.q[0][0] = -1.0;
+        let e = Designs::compute(&Params::default(), &spec).unwrap_err();
+        assert_eq!(e.design, "kalman");
+        assert!(e.to_string().starts_with("kalman: "), "{e}");
+    }
+}
