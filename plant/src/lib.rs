@@ -11,6 +11,7 @@ pub mod integrate;
 pub mod linear;
 pub mod model;
 pub mod params;
+pub mod sim;
 
 pub use integrate::{Method, StepSens};
 pub use model::{IdParam, Model, State};
