@@ -55,7 +55,7 @@ impl ClarabelSettings {
 }
 
 /// Solves an OCP-QP with Clarabel.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct ClarabelSolver {
     settings: ClarabelSettings,
 }
@@ -69,14 +69,6 @@ impl ClarabelSolver {
 
     pub fn settings(&self) -> &ClarabelSettings {
         &self.settings
-    }
-}
-
-impl Default for ClarabelSolver {
-    fn default() -> Self {
-        Self {
-            settings: ClarabelSettings::default(),
-        }
     }
 }
 

@@ -30,9 +30,11 @@ use std::time::Duration;
 pub mod clarabel;
 pub mod dense;
 pub mod examples;
+pub mod riccati;
 mod sparse;
 
 pub use clarabel::{ClarabelSettings, ClarabelSolver};
+pub use riccati::{RiccatiIpm, RiccatiSettings};
 
 /// One stage `k < N` of an OCP-QP.
 #[derive(Debug, Clone, PartialEq)]

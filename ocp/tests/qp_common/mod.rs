@@ -25,8 +25,9 @@ fn psd<const N: usize>(g: &mut ChaCha8Rng, rank: usize, eps: f64) -> SMatrix<f64
 }
 
 /// A random OCP-QP with stable-ish dynamics, PSD costs (sometimes singular Q), input and state
-/// boxes and soft bounds chosen so that some of them are active. With `bounds = false`, no
-/// inequality at all.
+/// boxes and soft bounds chosen so that some of them are active. Feasible by construction: the
+/// state boxes are placed around a trajectory simulated with admissible random inputs. With
+/// `bounds = false`, no inequality at all.
 pub fn random_qp<const NX: usize, const NU: usize>(
     g: &mut ChaCha8Rng,
     n: usize,
@@ -34,35 +35,41 @@ pub fn random_qp<const NX: usize, const NU: usize>(
 ) -> OcpQp<NX, NU> {
     let mut qp = OcpQp::<NX, NU>::new(n);
     qp.x0 = SVector::from_fn(|_, _| g.random_range(-2.0..2.0));
-    let a0: SMatrix<f64, NX, NX> = SMatrix::identity() + mat::<NX, NX>(g, 0.25);
-    for st in qp.stages.iter_mut() {
+    let a0: SMatrix<f64, NX, NX> = SMatrix::identity() * 0.97 + mat::<NX, NX>(g, 0.2);
+    let mut xbar = qp.x0;
+    for (k, st) in qp.stages.iter_mut().enumerate() {
         st.a = a0 + mat::<NX, NX>(g, 0.05);
         st.b = mat::<NX, NU>(g, 1.0);
         st.c = SVector::from_fn(|_, _| g.random_range(-0.1..0.1));
         st.q = psd::<NX>(g, NX - 1, 0.0);
         st.r = psd::<NU>(g, NU, 0.1);
         st.s = mat::<NU, NX>(g, 0.05);
-        st.qv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
+        st.qv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0)) * 3.0;
         st.rv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
         if bounds {
             st.u_lo = SVector::repeat(-g.random_range(0.2..1.0));
             st.u_hi = SVector::repeat(g.random_range(0.2..1.0));
-            st.x_lo[0] = -g.random_range(1.5..3.0);
-            st.x_hi[0] = g.random_range(1.5..3.0);
-            if NX > 1 {
-                st.soft = SoftBounds::none();
-                st.soft.lo[1] = -1.0;
-                st.soft.hi[1] = 1.0;
-                st.soft.l1[1] = g.random_range(0.0..5.0);
-                st.soft.l2[1] = g.random_range(0.5..20.0);
+            if k > 0 {
+                st.x_lo[0] = xbar[0] - g.random_range(0.05..0.5);
+                st.x_hi[0] = xbar[0] + g.random_range(0.05..0.5);
+                if NX > 1 {
+                    st.soft = SoftBounds::none();
+                    st.soft.lo[1] = xbar[1] - g.random_range(0.0..0.3);
+                    st.soft.hi[1] = xbar[1] + g.random_range(0.0..0.3);
+                    st.soft.l1[1] = g.random_range(0.0..5.0);
+                    st.soft.l2[1] = g.random_range(0.5..20.0);
+                }
             }
+            let ubar: SVector<f64, NU> =
+                SVector::from_fn(|j, _| g.random_range(st.u_lo[j]..st.u_hi[j]));
+            xbar = st.a * xbar + st.b * ubar + st.c;
         }
     }
     qp.terminal.q = psd::<NX>(g, NX, 0.5) * 5.0;
     qp.terminal.qv = SVector::from_fn(|_, _| g.random_range(-1.0..1.0));
     if bounds {
-        qp.terminal.x_lo[0] = -2.0;
-        qp.terminal.x_hi[0] = 2.0;
+        qp.terminal.x_lo[0] = xbar[0] - 0.3;
+        qp.terminal.x_hi[0] = xbar[0] + 0.3;
     }
     qp
 }
