@@ -165,6 +165,7 @@ struct Card {
     led: [f64; 3],
     lock: PathBuf,
     lock_t: f64,
+    lock_ao0: f64,
     stats: EmuStats,
     task: Option<Task>,
     wd: Watchdog,
@@ -250,6 +251,7 @@ impl Card {
         );
         let _ = std::fs::write(&self.lock, s);
         self.lock_t = self.plant.time();
+        self.lock_ao0 = self.ao0;
     }
 
     fn set_ao0(&mut self, v: f64) {
@@ -263,12 +265,13 @@ impl Card {
             self.stats.first_ao0_before_enable = (!self.do0) as u8;
         }
         self.stats.ao_writes += 1;
-        let changed = (v - self.ao0).abs() > 0.25;
         self.ao0 = v;
         self.plant.set_voltage(v);
-        // The lock file carries the last command for the kill-mid-run check; rewrite it on a
-        // real change, at most every 20 ms of plant time.
-        if changed && self.plant.time() - self.lock_t >= 0.02 {
+        // The lock file carries the last command for the kill-mid-run check; rewrite it when
+        // the command moved by more than 0.25 V from what it records, at most every 20 ms of
+        // plant time (and at once when it returns to 0 V).
+        let moved = (v - self.lock_ao0).abs() > 0.25 || (v == 0.0 && self.lock_ao0 != 0.0);
+        if moved && (self.plant.time() - self.lock_t >= 0.02 || v == 0.0) {
             self.write_lock();
         }
     }
@@ -409,6 +412,7 @@ pub unsafe extern "C" fn hil_open(
         led: [1.0, 0.0, 0.0],
         lock,
         lock_t: f64::NEG_INFINITY,
+        lock_ao0: 0.0,
         stats,
         task: None,
         wd: Watchdog {
