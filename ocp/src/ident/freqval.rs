@@ -7,6 +7,11 @@
 //! (7, 9.3): the same for `theta_ref -> theta` with a controller, against a closed-loop
 //! transfer function supplied by the caller.
 //!
+//! The logged voltage is the sequence of samples `V(k Ts)`, but the plant sees it held over
+//! each sample: the fundamental of the held staircase is the sampled sine times
+//! `sinc(w Ts / 2) e^{-j w Ts / 2}` (half a sample of delay: 0.57 deg at 10 rad/s, 1.1 deg at
+//! 20). The model value a point is compared with includes that factor ([`zoh_factor`]).
+//!
 //! A point is only meaningful where the output's amplitude is well above the encoder
 //! quantisation (one count is 3.07 mrad): [`OpenLoopPoint::theta_valid`] and
 //! [`OpenLoopPoint::alpha_valid`] say so with a floor of `floor_counts` counts.
@@ -31,6 +36,13 @@ pub fn linear_response_at(p: &Params, x0: &State, w: f64) -> (Complex<f64>, Comp
         .solve(&bc)
         .unwrap_or_else(|| Vector4::repeat(Complex::new(f64::NAN, f64::NAN)));
     (x[0], x[1])
+}
+
+/// The fundamental of a zero-order hold at `w`: `sinc(w ts / 2) e^{-j w ts / 2}`.
+pub fn zoh_factor(w: f64, ts: f64) -> Complex<f64> {
+    let x = 0.5 * w * ts;
+    let mag = if x.abs() < 1e-12 { 1.0 } else { x.sin() / x };
+    Complex::from_polar(mag, -x)
 }
 
 /// `(theta/V, alpha/V)` of the model linearised hanging down.
@@ -74,6 +86,8 @@ pub fn open_loop_point(
     };
     let al = frequency_response(&rec.t, &rec.v, &rec.alpha, &est_w)?;
     let (gt, ga) = linear_response(model, th.w);
+    let z = zoh_factor(th.w, rec.ts());
+    let (gt, ga) = (gt * z, ga * z);
     let floor = floor_counts * ENCODER_RES;
     let db = |c: Complex<f64>| 20.0 * c.norm().log10();
     let te = wrap_pi(th.phase - gt.arg());
@@ -122,6 +136,12 @@ pub struct SweepSettings {
     pub ws: Vec<f64>,
     /// Sine amplitude [V].
     pub amplitude: f64,
+    /// Cap on the pendulum's predicted amplitude [rad]: near the lightly damped resonance
+    /// (xi = 0.038) a fixed voltage swings the pendulum far enough for the `sin alpha` and
+    /// coupling nonlinearities to shift the resonance (15 deg of phase error at 15.6 rad/s
+    /// with 0.1 V), so each frequency uses `min(amplitude, max_alpha / |G_alpha(jw)|)`, as one
+    /// lowers the amplitude near resonance on the rig. `f64::INFINITY` = no cap.
+    pub max_alpha: f64,
     /// Transient to discard [s] and steady-state duration to analyse [s] (rounded up to
     /// whole periods of each frequency).
     pub settle: f64,
@@ -148,7 +168,8 @@ pub fn simulated_open_loop(
                 n,
                 ..s.synth
             };
-            let a = s.amplitude;
+            let ga = linear_response(model, w).1.norm();
+            let a = s.amplitude.min(s.max_alpha / ga);
             let out = synthesize(truth, |t| a * (w * t).sin(), &syn);
             let e = FreqEstSettings {
                 w: Some(w),
