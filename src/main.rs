@@ -1,1 +1,56 @@
-fn main() {}
+//! `qube`: the command-line front end. Thin by design (DESIGN.md): parse, call library
+//! functions, print. Every subcommand lives in its own `src/cli/<name>.rs` with a clap `Args`
+//! struct and a `run` function returning `Result<(), String>`; errors print as one line.
+//!
+//! To add a command: one `pub mod` line in `mod cli`, one `Command` variant, one match arm.
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+mod cli {
+    pub mod plant;
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "qube", version, about = "Optimisation-based control of the Quanser QUBE-Servo 2")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print the default parameter file (TOML), or validate and print `--params FILE`.
+    Params(cli::plant::ParamsArgs),
+    /// Linearise about the down or up equilibrium: A, B, poles and zeros.
+    Linearize(cli::plant::LinearizeArgs),
+    /// Open-loop analysis (report section 5): both linearisations, dominant-pole figures.
+    Analyze(cli::plant::AnalyzeArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        // --help and --version print as usual; usage errors become one line.
+        Err(e) if !e.use_stderr() => e.exit(),
+        Err(e) => {
+            let msg = e.to_string();
+            let first = msg.lines().next().unwrap_or("error: bad arguments");
+            eprintln!("{first} (see `qube --help`)");
+            return ExitCode::from(2);
+        }
+    };
+    let result = match cli.command {
+        Command::Params(a) => cli::plant::run_params(a),
+        Command::Linearize(a) => cli::plant::run_linearize(a),
+        Command::Analyze(a) => cli::plant::run_analyze(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One clear line; never a panic or a backtrace for bad input.
+            eprintln!("error: {}", e.lines().next().unwrap_or("unknown error"));
+            ExitCode::FAILURE
+        }
+    }
+}
