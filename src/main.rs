@@ -12,7 +12,11 @@ mod cli {
 }
 
 #[derive(Debug, Parser)]
-#[command(name = "qube", version, about = "Optimisation-based control of the Quanser QUBE-Servo 2")]
+#[command(
+    name = "qube",
+    version,
+    about = "Optimisation-based control of the Quanser QUBE-Servo 2"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
