@@ -94,3 +94,97 @@ pub fn ensure_built() -> Result<PathBuf, String> {
         )
     })
 }
+
+/// What the emulated library saw for one card (layout identical to `qube_emu_hil::EmuStats`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EmuStats {
+    pub stale_pid: i32,
+    pub stale_ao0: f64,
+    pub stale_enabled: u8,
+    pub first_ao0: f64,
+    pub first_ao0_before_enable: u8,
+    pub ao_writes: u64,
+    pub max_abs_applied_v: f64,
+    pub samples: u64,
+    pub sim_time: f64,
+    pub enabled: u8,
+    pub ao0: f64,
+    pub overflows: i32,
+}
+
+/// The emulated library's test-only entry points for one open card: the true plant state
+/// (read and overwrite, e.g. the "hands" of `qube check --emulate`), statistics, fault
+/// injection. `dlopen` of the path the backend loaded returns the same image, so this sees the
+/// backend's card.
+pub struct EmuHilHandle {
+    lib: libloading::Library,
+    card: *mut std::ffi::c_void,
+}
+
+type FindFn = unsafe extern "C" fn(*const std::ffi::c_char, *const std::ffi::c_char) -> *mut std::ffi::c_void;
+type StateFn = unsafe extern "C" fn(*mut std::ffi::c_void, *mut f64) -> i32;
+type SetStateFn = unsafe extern "C" fn(*mut std::ffi::c_void, *const f64) -> i32;
+type StatsFn = unsafe extern "C" fn(*mut std::ffi::c_void, *mut EmuStats) -> i32;
+type InjectFn = unsafe extern "C" fn(*mut std::ffi::c_void, std::ffi::c_int, u8) -> i32;
+
+impl EmuHilHandle {
+    /// Attach to the open card `board`/`identifier` of the emulated library at `path`.
+    pub fn attach(path: &std::path::Path, board: &str, identifier: &str) -> Result<Self, String> {
+        // SAFETY: the emulated library has no initialisers with side effects.
+        let lib = unsafe { libloading::Library::new(path) }.map_err(|e| format!("{}: {e}", path.display()))?;
+        let card = unsafe {
+            let f = lib
+                .get::<FindFn>(b"qube_emu_hil_card_by_ident\0")
+                .map_err(|_| format!("{} is not the emulated HIL library", path.display()))?;
+            let b = std::ffi::CString::new(board).map_err(|e| e.to_string())?;
+            let i = std::ffi::CString::new(identifier).map_err(|e| e.to_string())?;
+            f(b.as_ptr(), i.as_ptr())
+        };
+        if card.is_null() {
+            return Err(format!("no open emulated card {board}/{identifier}"));
+        }
+        Ok(Self { lib, card })
+    }
+
+    fn sym<T>(&self, name: &[u8]) -> Result<libloading::Symbol<'_, T>, String> {
+        unsafe { self.lib.get::<T>(name) }.map_err(|e| e.to_string())
+    }
+
+    /// The true plant state `[theta, alpha, theta_dot, alpha_dot]` in model units.
+    pub fn state(&self) -> Result<[f64; 4], String> {
+        let f = self.sym::<StateFn>(b"qube_emu_hil_state\0")?;
+        let mut x = [0.0; 4];
+        match unsafe { f(self.card, x.as_mut_ptr()) } {
+            r if r < 0 => Err(format!("qube_emu_hil_state: {r}")),
+            _ => Ok(x),
+        }
+    }
+
+    /// Overwrite the true plant state.
+    pub fn set_state(&self, x: [f64; 4]) -> Result<(), String> {
+        let f = self.sym::<SetStateFn>(b"qube_emu_hil_set_state\0")?;
+        match unsafe { f(self.card, x.as_ptr()) } {
+            r if r < 0 => Err(format!("qube_emu_hil_set_state: {r}")),
+            _ => Ok(()),
+        }
+    }
+
+    pub fn stats(&self) -> Result<EmuStats, String> {
+        let f = self.sym::<StatsFn>(b"qube_emu_hil_stats\0")?;
+        let mut s = EmuStats::default();
+        match unsafe { f(self.card, &mut s) } {
+            r if r < 0 => Err(format!("qube_emu_hil_stats: {r}")),
+            _ => Ok(s),
+        }
+    }
+
+    /// Assert or clear the amplifier-fault input.
+    pub fn inject_amp_fault(&self, on: bool) -> Result<(), String> {
+        let f = self.sym::<InjectFn>(b"qube_emu_hil_inject\0")?;
+        match unsafe { f(self.card, 0, on as u8) } {
+            r if r < 0 => Err(format!("qube_emu_hil_inject: {r}")),
+            _ => Ok(()),
+        }
+    }
+}
