@@ -2,10 +2,9 @@
 //! Luenberger observer, the Kalman filter and the EKF (the last three from `qube-mpc`) are
 //! interchangeable.
 //!
-//! Linear observers designed around the upright equilibrium work in deviation coordinates;
-//! the adapters here feed them `alpha_up = wrap(alpha - pi)` and add `pi` back, so every
-//! estimator returns the full state `[theta, alpha, theta_dot, alpha_dot]` with alpha near the
-//! measured (unwrapped) value.
+//! Every estimator returns the full state `[theta, alpha, theta_dot, alpha_dot]` with alpha
+//! unwrapped (the linear observers of `qube-mpc` move their equilibrium to the branch of the
+//! state they are reset to).
 
 use qube_plant::State;
 
@@ -19,67 +18,49 @@ pub trait Estimator: Send {
     fn update(&mut self, theta: f64, alpha: f64, u_prev: f64) -> State;
 }
 
-/// Filtered derivative (report 8.2.1): each angle passes through `A s / (s + A)` discretised
-/// with Tustin, `y[k] = (2A (u[k] - u[k-1]) - (A Ts - 2) y[k-1]) / (A Ts + 2)` (the PAL
-/// `ddt_filter` of `QUBE_HARDWARE.md` 4.6). Works at any pendulum angle, so it is the default
-/// estimator for swing-up.
-#[derive(Debug, Clone)]
-pub struct FilteredDerivative {
-    c_in: [f64; 2],
-    c_fb: [f64; 2],
-    prev: [f64; 2],
-    vel: [f64; 2],
-    primed: bool,
+/// Any `qube-mpc` estimator (filtered derivative, Luenberger, Kalman, EKF) as a loop
+/// estimator. `qube_mpc::estimators::Estimator` takes the measurement as a vector and returns
+/// a reference; this adapter only reshapes the call (no allocation).
+pub struct MpcEstimator<E> {
+    inner: E,
+    name: &'static str,
 }
 
-impl FilteredDerivative {
-    /// Cut-off frequencies in rad/s for theta and alpha, sample time `ts`.
-    pub fn new(cutoff_theta: f64, cutoff_alpha: f64, ts: f64) -> Self {
-        let co = |a: f64| (2.0 * a / (a * ts + 2.0), (a * ts - 2.0) / (a * ts + 2.0));
-        let (i0, f0) = co(cutoff_theta);
-        let (i1, f1) = co(cutoff_alpha);
-        Self {
-            c_in: [i0, i1],
-            c_fb: [f0, f1],
-            prev: [0.0; 2],
-            vel: [0.0; 2],
-            primed: false,
-        }
+impl<E: qube_mpc::estimators::Estimator + Send> MpcEstimator<E> {
+    pub fn new(name: &'static str, inner: E) -> Self {
+        Self { inner, name }
+    }
+
+    pub fn inner(&self) -> &E {
+        &self.inner
     }
 }
 
-impl Estimator for FilteredDerivative {
+impl<E: qube_mpc::estimators::Estimator + Send> Estimator for MpcEstimator<E> {
     fn name(&self) -> &'static str {
-        "fd"
+        self.name
     }
     fn reset(&mut self, x0: &State) {
-        self.prev = [x0[0], x0[1]];
-        self.vel = [x0[2], x0[3]];
-        self.primed = true;
+        self.inner.reset(x0);
     }
-    fn update(&mut self, theta: f64, alpha: f64, _u_prev: f64) -> State {
-        let y = [theta, alpha];
-        if !self.primed {
-            self.prev = y;
-            self.primed = true;
-        }
-        for i in 0..2 {
-            self.vel[i] = self.c_in[i] * (y[i] - self.prev[i]) - self.c_fb[i] * self.vel[i];
-            self.prev[i] = y[i];
-        }
-        State::new(theta, alpha, self.vel[0], self.vel[1])
+    #[inline]
+    fn update(&mut self, theta: f64, alpha: f64, u_prev: f64) -> State {
+        *self
+            .inner
+            .update(&nalgebra::Vector2::new(theta, alpha), u_prev)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use qube_mpc::estimators::{Estimator as _, FilteredDerivative};
 
-    /// On a ramp the filtered derivative converges to the slope (unit DC gain of A s/(s+A)).
+    /// On a ramp the adapted filtered derivative converges to the slope.
     #[test]
-    fn fd_tracks_a_ramp() {
+    fn adapter_passes_through() {
         let ts = 0.002;
-        let mut fd = FilteredDerivative::new(50.0, 100.0, ts);
+        let mut fd = MpcEstimator::new("fd", FilteredDerivative::new(20.0, ts));
         let mut x = State::zeros();
         for k in 0..2000 {
             let t = k as f64 * ts;
@@ -89,25 +70,8 @@ mod tests {
             (x[2] - 0.5).abs() < 1e-9 && (x[3] + 2.0).abs() < 1e-9,
             "{x}"
         );
-    }
-
-    /// At a sine of frequency w the magnitude is A w / sqrt(A^2 + w^2) (Tustin warps little at
-    /// w << 2/Ts).
-    #[test]
-    fn fd_magnitude_matches_first_order_filter() {
-        let ts = 0.002;
-        let a = 50.0;
-        let w = 20.0;
-        let mut fd = FilteredDerivative::new(a, a, ts);
-        let mut peak: f64 = 0.0;
-        for k in 0..20000 {
-            let t = k as f64 * ts;
-            let x = fd.update((w * t).sin(), 0.0, 0.0);
-            if k > 10000 {
-                peak = peak.max(x[2].abs());
-            }
-        }
-        let want = a * w / (a * a + w * w).sqrt();
-        assert!((peak - want).abs() < 0.01 * want, "{peak} vs {want}");
+        assert_eq!(fd.name(), "fd");
+        fd.reset(&State::new(1.0, 2.0, 3.0, 4.0));
+        assert_eq!(fd.inner().state()[2], 3.0);
     }
 }

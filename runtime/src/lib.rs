@@ -20,7 +20,9 @@
 pub mod control;
 pub mod estimate;
 pub mod rt;
+pub mod runner;
 pub mod safety;
+pub mod scenario;
 pub mod signal;
 pub mod supervisor;
 pub mod telemetry;

@@ -45,6 +45,10 @@ pub struct SupervisorConfig {
     pub catch_angle_deg: f64,
     /// Catch window bound on |alpha_dot| [rad/s].
     pub catch_rate: f64,
+    /// Catch window bound on |theta_dot| [rad/s]: an arm swinging out fast when the pendulum
+    /// passes the top would carry the soft stabiliser past the travel limit, so that pass is
+    /// skipped and the swing-up brings the pendulum round again.
+    pub catch_arm_rate: f64,
     /// Time in `Catch` before `Balance` [s].
     pub settle_s: f64,
     /// A pendulum further than this from upright while balancing has fallen [deg].
@@ -63,6 +67,7 @@ impl Default for SupervisorConfig {
             idle_s: 0.01,
             catch_angle_deg: 10.0,
             catch_rate: 8.0,
+            catch_arm_rate: 20.0,
             settle_s: 0.5,
             fall_angle_deg: 30.0,
             fall_hold_s: 0.1,
@@ -302,7 +307,9 @@ impl Supervisor {
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
         let au = alpha_up(inp.x[1]);
-        let in_catch = au.abs() < self.catch_angle && inp.x[3].abs() < self.cfg.catch_rate;
+        let in_catch = au.abs() < self.catch_angle
+            && inp.x[3].abs() < self.cfg.catch_rate
+            && inp.x[2].abs() < self.cfg.catch_arm_rate;
         let t_in = inp.t - self.t_enter;
         // 1. Mode logic.
         match self.mode {

@@ -1,45 +1,60 @@
 //! Energy-based swing-up (report section 10) that actually swings the model up, with an
 //! arm-centring term that keeps the arm inside its travel.
 //!
-//! # The law
-//! `V = sat_Vmax( k_E (E - E_r) sign(alpha_dot cos alpha)  -  k_th theta  -  k_thd theta_dot )`
-//! with the pendulum energy `E = 1/2 J_pp alpha_dot^2 + m_p g l_p (1 - cos alpha)` (zero
-//! hanging, `J_pp = m_p l_p^2 + J_p`) and `E_r = 2 m_p g l_p` (upright at rest).
+//! # Why the report's law fails on this rig, and what we do instead
+//! The report designs `u = K (E - E_D) sign(alpha_dot cos alpha)` for the *arm acceleration*
+//! (`theta_dd = u`) and then applies it as a voltage. On the QUBE the arm is light against the
+//! pendulum (coupling `h / sqrt(J_tot J_pp) ~ 0.67`), so a voltage is far from an arm
+//! acceleration: the arm swings +-30 deg at the pendulum frequency, the pendulum-only energy
+//! `E` is no longer conserved over a swing (it reads ~1.2 `E_r` at the bottom and ~0.6 `E_r`
+//! at 90 deg in simulation), and a law in volts stalls at `E ~ 0.6 E_r` whatever its gain
+//! (tested: 3-8 V, 200-2000 V/J). With `K = 30` V/J the command at the bottom is at most
+//! `30 E_r ~ 0.9 V`, below what the static friction and back-EMF eat.
+//!
+//! So we make the report's assumption true: an inner inverse-dynamics step computes the voltage
+//! that produces a commanded arm acceleration `a` on the design model (eliminating `alpha_dd`
+//! from the two Euler-Lagrange rows):
+//! `V = [ (M11 - M12^2/J_pp) a + M12 r2 / J_pp - r1 ] / k_v`,
+//! `r1 = -b_1 theta_dot - K_s theta - 2 J_pp s c theta_dot alpha_dot + h s alpha_dot^2`,
+//! `r2 = -B_p alpha_dot - m_p g l_p s + J_pp s c theta_dot^2`.
+//! With `theta_dd = a` the pendulum obeys
+//! `J_pp alpha_dd = -h cos(alpha) a - m_p g l_p sin(alpha) + ...` and
+//! `dE/dt = -h cos(alpha) alpha_dot a` (plus the small `theta_dot^2` and `B_p` terms): the
+//! pendulum energy is a Lyapunov function again.
+//!
+//! # The law (outer loop, in arm acceleration)
+//! `a = sat_{a_max}( k_E (E - E_r) sign(alpha_dot cos alpha) ) - w_c^2 theta - 2 zeta w_c theta_dot`,
+//! then `V = sat_{v_limit}(inverse_dynamics(a))`, with `E = 1/2 J_pp alpha_dot^2 + m_p g l_p (1 -
+//! cos alpha)` (zero hanging, `J_pp = m_p l_p^2 + J_p`) and `E_r = 2 m_p g l_p`.
 //!
 //! # Sign, in our convention
-//! From the pendulum equation `J_pp alpha_dd + h cos(alpha) theta_dd = -m_p g l_p sin(alpha) - B_p
-//! alpha_dot` (`h = m_p l_p L_r`, the `theta_dot^2` term neglected as in the report),
-//! `dE/dt = -h cos(alpha) alpha_dot theta_dd - B_p alpha_dot^2`. A positive model voltage
-//! accelerates the arm positively (`theta_dd = b_th V`, `b_th > 0`), so
-//! `dE/dt = -h b_th cos(alpha) alpha_dot V`. With `E < E_r`, `k_E (E - E_r) < 0` and
-//! `V = k_E (E - E_r) sign(alpha_dot cos alpha)` has the sign of `-alpha_dot cos alpha`:
-//! `dE/dt = h b_th k_E (E_r - E) |alpha_dot cos alpha| >= 0`. Energy is pumped in below
-//! `E_r` and taken out above it; `QUBE_HARDWARE.md` 4.5 gives the same sign for Quanser's law
-//! in this convention. `sign(0)` is taken as +1 so a pendulum at rest a few counts off zero
-//! gets a first kick.
+//! `dE/dt = -h cos(alpha) alpha_dot a`. With `E < E_r`, `k_E (E - E_r) < 0` and the energy term
+//! has the sign of `-alpha_dot cos alpha`, so `dE/dt = h k_E (E_r - E) |alpha_dot cos alpha| >=
+//! 0`: energy is pumped in below `E_r` and taken out above it. A positive model voltage
+//! accelerates the arm positively (`QUBE_HARDWARE.md` 3.2), which is what the inverse dynamics
+//! assumes; 4.5 there gives the same sign for Quanser's law in this convention. `sign(0)` is
+//! taken as +1, so a pendulum at rest a few counts off zero gets a first kick.
 //!
-//! # Why the report's K = 30 cannot work, and the gain choice
-//! Read as volts per joule, `K = 30` commands at most `30 E_r ~ 0.9 V` at the bottom, and in
-//! the proportional band the energy error decays at the rate `h b_th K |alpha_dot cos alpha|`,
-//! which at `K = 30` is far below the losses (viscous `B_r`, back-EMF and the static friction
-//! of about `tau_s / k_v ~ 0.2 V`) once the swing is large. Read as m/s^2 per joule (Quanser's
-//! units), it is the ke of the workbook that "did not swing up" in the simulations of
-//! `QUBE_HARDWARE.md` 4.5. So we choose the gains from the model instead:
-//!
-//! * `V_max` (default 6 V): the largest pumping voltage, leaving `Vsat - V_max` for the
-//!   centring term before the 10 V clamp.
-//! * `k_E = V_max / (beta E_r)` with `beta = 0.2`: the law is bang-bang (fastest pumping, the
-//!   energy grows by roughly `h b_th V_max` times the average `|alpha_dot cos alpha|`) until
-//!   `E` is within 20 % of `E_r`, then proportional so the pendulum arrives at the top slowly
-//!   instead of overshooting it. Smaller `beta` overshoots the top, larger `beta` stalls
-//!   below it against the losses.
-//! * The centring PD. The pumping is an almost-square voltage at the pendulum frequency
-//!   `w_p = sqrt(m_p g l_p / J_pp)`, so the centring loop must be slower than `w_p` (otherwise it
-//!   cancels the pumping) but fast enough to pull back the drift the asymmetric pumping
-//!   creates. The arm loop `J_eff s^2 + (b_1 + k_v k_thd) s + (K_s + k_v k_th)` is designed
-//!   for a natural frequency `w_c = w_p / 3` and damping `zeta = 0.7`:
-//!   `k_th = (J_eff w_c^2 - K_s) / k_v` (at least 0), `k_thd = (2 zeta w_c J_eff - b_1) / k_v`
-//!   (at least 0), with `J_eff = J_tot - h^2 / J_pp` the arm inertia with the pendulum free.
+//! # Gain choice
+//! * `a_max = 0.5 g / L_r` (a pivot acceleration of half a g, ~58 rad/s^2): Astrom and Furuta's
+//!   analysis of this law shows the swing-up takes a few swings when the pivot acceleration is
+//!   a fraction of g, and a single swing above 4/3 g. Half a g needs about 3-5 V on the QUBE,
+//!   leaving margin to the 10 V clamp for the centring term and the back-EMF compensation, and
+//!   keeps the arm excursion of each pumping half-swing (`~ a_max / w_p^2`) small.
+//! * `k_E = a_max / (beta E_r)`, `beta = 0.2`: bang-bang (fastest pumping) until `E` is within
+//!   20 % of `E_r`, then proportional, so the pendulum approaches the top slowly instead of
+//!   going over it (smaller `beta` overshoots the top, larger stalls below it against the
+//!   losses). In volts this is about `k_E J_eff / k_v` ~ 10^3 V/J near the bottom.
+//! * Target `energy_ratio = 1.10` (aim 10 % above `E_r`): friction, back-EMF and the part of
+//!   the energy that sits in the arm make the loop settle a few percent *below* its target
+//!   (with the target at exactly `E_r` the pendulum circles at ~0.96 `E_r`, 20 deg short of the
+//!   top, in simulation). Over the +-10 % corners of `m_p`, `J_p`, `B_r`: 1.05 stalls short of
+//!   the top with +10 % `m_p`; 1.15 reaches its target with a light pendulum (-10 % `m_p`,
+//!   +10 % `J_p`) and then passes the top at ~9 rad/s, faster than the catch window admits;
+//!   1.10 is caught in every corner.
+//! * Centring: the arm loop `theta_dd = -w_c^2 theta - 2 zeta w_c theta_dot` must be slower
+//!   than the pendulum (`w_p = sqrt(m_p g l_p / J_pp)`, ~11 rad/s) or it cancels the pumping,
+//!   but strong enough to pull the drift back: `w_c = w_p / 3`, `zeta = 0.7`.
 //!
 //! [`EnergySwingUpConfig::design`] computes these from [`Params`]; the tests in
 //! `tests/scenario_swingup.rs` prove the result swings up, is caught within 5 s, balances
@@ -54,35 +69,37 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnergySwingUpConfig {
-    /// Energy gain [V/J].
+    /// Energy gain [rad/s^2 per J] (arm acceleration per joule of energy error).
     pub k_e: f64,
-    /// Saturation of the energy term [V].
-    pub v_max: f64,
-    /// Arm-centring proportional gain [V/rad].
-    pub k_theta: f64,
-    /// Arm-centring derivative gain [V s/rad].
-    pub k_theta_dot: f64,
+    /// Saturation of the energy term [rad/s^2].
+    pub acc_max: f64,
+    /// Arm-centring natural frequency [rad/s].
+    pub w_c: f64,
+    /// Arm-centring damping ratio.
+    pub zeta_c: f64,
     /// Target energy as a multiple of the upright energy `E_r` (1.0 = exactly upright).
     pub energy_ratio: f64,
-    /// Total output saturation [V] (the safety layer clamps again at Vsat).
+    /// Output saturation [V] (the safety layer clamps again at Vsat).
     pub v_limit: f64,
 }
 
-/// Design constants of [`EnergySwingUpConfig::design`] (see the module docs).
-pub const DEFAULT_V_MAX: f64 = 6.0;
+/// Pivot acceleration of the energy term, as a fraction of g.
+pub const DEFAULT_ACC_G: f64 = 0.5;
 /// Width of the proportional band as a fraction of `E_r`.
 pub const DEFAULT_BETA: f64 = 0.2;
 /// Centring loop natural frequency as a fraction of the pendulum frequency.
 pub const CENTRING_FREQ_RATIO: f64 = 1.0 / 3.0;
 /// Centring loop damping ratio.
 pub const CENTRING_ZETA: f64 = 0.7;
+/// Target energy as a multiple of `E_r` (see the module docs).
+pub const DEFAULT_ENERGY_RATIO: f64 = 1.10;
 
 impl EnergySwingUpConfig {
     /// The gains derived in the module docs from the design parameters.
     pub fn design(p: &Params) -> Self {
         Self::design_with(
             p,
-            DEFAULT_V_MAX,
+            DEFAULT_ACC_G,
             DEFAULT_BETA,
             CENTRING_FREQ_RATIO,
             CENTRING_ZETA,
@@ -90,20 +107,17 @@ impl EnergySwingUpConfig {
     }
 
     /// The same derivation with explicit design constants.
-    pub fn design_with(p: &Params, v_max: f64, beta: f64, freq_ratio: f64, zeta: f64) -> Self {
+    pub fn design_with(p: &Params, acc_g: f64, beta: f64, freq_ratio: f64, zeta: f64) -> Self {
         let m = Model::new(p);
         let er = m.upright_energy();
         let wp = (m.gp / m.jpp).sqrt();
-        let wc = freq_ratio * wp;
-        let j_eff = m.jtot - m.h * m.h / m.jpp;
-        let k_theta = ((j_eff * wc * wc - m.ks) / m.kv).max(0.0);
-        let k_theta_dot = ((2.0 * zeta * wc * j_eff - m.b1) / m.kv).max(0.0);
+        let acc_max = acc_g * p.g / p.Lr;
         Self {
-            k_e: v_max / (beta * er),
-            v_max,
-            k_theta,
-            k_theta_dot,
-            energy_ratio: 1.0,
+            k_e: acc_max / (beta * er),
+            acc_max,
+            w_c: freq_ratio * wp,
+            zeta_c: zeta,
+            energy_ratio: DEFAULT_ENERGY_RATIO,
             v_limit: p.Vsat,
         }
     }
@@ -112,9 +126,9 @@ impl EnergySwingUpConfig {
     pub fn validate(&self) -> Result<(), String> {
         for (k, v) in [
             ("k_e", self.k_e),
-            ("v_max", self.v_max),
-            ("k_theta", self.k_theta),
-            ("k_theta_dot", self.k_theta_dot),
+            ("acc_max", self.acc_max),
+            ("w_c", self.w_c),
+            ("zeta_c", self.zeta_c),
             ("energy_ratio", self.energy_ratio),
             ("v_limit", self.v_limit),
         ] {
@@ -122,8 +136,8 @@ impl EnergySwingUpConfig {
                 return Err(format!("key `{k}`: must be finite and >= 0, got {v}"));
             }
         }
-        if self.v_max <= 0.0 || self.v_limit <= 0.0 || self.k_e <= 0.0 {
-            return Err("keys `k_e`, `v_max`, `v_limit`: must be > 0".into());
+        if self.acc_max <= 0.0 || self.v_limit <= 0.0 || self.k_e <= 0.0 {
+            return Err("keys `k_e`, `acc_max`, `v_limit`: must be > 0".into());
         }
         Ok(())
     }
@@ -154,14 +168,34 @@ impl EnergySwingUp {
         self.model.pendulum_energy(x)
     }
 
-    /// The swing-up law.
+    /// The commanded arm acceleration (outer loop).
     #[inline]
-    pub fn law(&self, x: &State) -> f64 {
+    pub fn acceleration(&self, x: &State) -> f64 {
         let e = self.model.pendulum_energy(x);
         let s = (x[3] * x[1].cos()).signum();
-        let v_e = sat(self.cfg.k_e * (e - self.er) * s, self.cfg.v_max);
+        let a_e = sat(self.cfg.k_e * (e - self.er) * s, self.cfg.acc_max);
+        let wc = self.cfg.w_c;
+        a_e - wc * wc * x[0] - 2.0 * self.cfg.zeta_c * wc * x[2]
+    }
+
+    /// The voltage that gives arm acceleration `a` on the design model (inner loop).
+    #[inline]
+    pub fn inverse_dynamics(&self, x: &State, a: f64) -> f64 {
+        let m = &self.model;
+        let (s, c) = x[1].sin_cos();
+        let (td, ad) = (x[2], x[3]);
+        let m11 = m.jtot + m.jpp * s * s;
+        let m12 = m.h * c;
+        let r1 = -m.b1 * td - m.ks * x[0] - 2.0 * m.jpp * s * c * td * ad + m.h * s * ad * ad;
+        let r2 = -m.bp * ad - m.gp * s + m.jpp * s * c * td * td;
+        ((m11 - m12 * m12 / m.jpp) * a + m12 * r2 / m.jpp - r1) / m.kv
+    }
+
+    /// The swing-up law: outer energy/centring loop, inner inverse dynamics, saturation.
+    #[inline]
+    pub fn law(&self, x: &State) -> f64 {
         sat(
-            v_e - self.cfg.k_theta * x[0] - self.cfg.k_theta_dot * x[2],
+            self.inverse_dynamics(x, self.acceleration(x)),
             self.cfg.v_limit,
         )
     }
@@ -187,17 +221,39 @@ mod tests {
     use super::*;
     use nalgebra::Vector4;
 
-    /// The law's sign pumps energy in below E_r and out above it, on the model itself:
-    /// dE/dt from the model's accelerations has the predicted sign at arbitrary states.
+    /// The inverse dynamics is exact on the design model: the model's theta_dd under the
+    /// computed voltage equals the commanded acceleration.
+    #[test]
+    fn inverse_dynamics_gives_the_commanded_acceleration() {
+        let p = Params::default();
+        let c = EnergySwingUp::new(EnergySwingUpConfig::design(&p), &p);
+        let m = Model::new(&p);
+        for &(th, a, td, ad, acc) in &[
+            (0.3, 1.0, 2.0, -3.0, 20.0),
+            (-1.0, 2.5, -4.0, 6.0, -35.0),
+            (0.0, 4.0, 0.0, 0.0, 5.0),
+        ] {
+            let x = Vector4::new(th, a, td, ad);
+            let v = c.inverse_dynamics(&x, acc);
+            let f = m.f(&x, v);
+            assert!(
+                (f[2] - acc).abs() < 1e-9 * acc.abs().max(1.0),
+                "{} vs {acc}",
+                f[2]
+            );
+        }
+    }
+
+    /// The energy term's sign pumps energy in below E_r and out above it (dE/dt from the
+    /// model's accelerations, centring off, theta_dot = 0 so the neglected term vanishes).
     #[test]
     fn sign_pumps_energy_towards_er() {
         let p = Params::default();
         let mut cfg = EnergySwingUpConfig::design(&p);
-        cfg.k_theta = 0.0;
-        cfg.k_theta_dot = 0.0;
-        let c = EnergySwingUp::new(cfg, &p);
+        cfg.w_c = 0.0;
         let mut q = p;
         q.Bp = 0.0;
+        let c = EnergySwingUp::new(cfg, &q);
         let m = Model::new(&q);
         for &(a, ad) in &[
             (0.3, 2.0),
@@ -207,7 +263,6 @@ mod tests {
             (1.0, 0.5),
             (4.0, 6.0),
         ] {
-            // theta_dot = 0 so the neglected theta_dot^2 term vanishes.
             let x = Vector4::new(0.0, a, 0.0, ad);
             let u = c.law(&x);
             let fx = m.f(&x, u);
@@ -226,10 +281,8 @@ mod tests {
         let c = EnergySwingUpConfig::design(&p);
         c.validate().unwrap();
         let m = Model::new(&p);
-        let j_eff = m.jtot - m.h * m.h / m.jpp;
-        let wn = ((m.ks + m.kv * c.k_theta) / j_eff).sqrt();
         let wp = (m.gp / m.jpp).sqrt();
-        assert!(wn < 0.5 * wp, "{wn} vs {wp}");
-        assert!((c.k_e * DEFAULT_BETA * m.upright_energy() - c.v_max).abs() < 1e-12);
+        assert!(c.w_c < 0.5 * wp, "{} vs {wp}", c.w_c);
+        assert!((c.k_e * DEFAULT_BETA * m.upright_energy() - c.acc_max).abs() < 1e-9);
     }
 }

@@ -15,56 +15,8 @@
 //! the derivative filter by backward Euler (always stable, no ringing at `N = 20`).
 
 use super::{sat, ControlInput, Controller, Outcome, StateFeedback};
+pub use qube_mpc::pid::PidGains;
 use qube_plant::State;
-use serde::{Deserialize, Serialize};
-
-/// Parallel-form PID gains `Kp + Ki/s + Kd s / (1 + s Kd/(N Kp))`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PidGains {
-    pub kp: f64,
-    pub ki: f64,
-    pub kd: f64,
-    /// Derivative filter ratio (the report's N = 20).
-    #[serde(default = "default_n")]
-    pub n: f64,
-}
-
-fn default_n() -> f64 {
-    20.0
-}
-
-impl PidGains {
-    /// Check the gains make a realisable IFB PID (positive Kp and Ki, non-negative Kd, N > 0).
-    pub fn validate(&self) -> Result<(), String> {
-        for (k, v) in [
-            ("kp", self.kp),
-            ("ki", self.ki),
-            ("kd", self.kd),
-            ("n", self.n),
-        ] {
-            if !v.is_finite() {
-                return Err(format!("key `{k}`: must be finite"));
-            }
-        }
-        if self.kp <= 0.0 {
-            return Err(format!("key `kp`: must be > 0, got {}", self.kp));
-        }
-        if self.ki <= 0.0 {
-            return Err(format!(
-                "key `ki`: must be > 0 (the IFB form needs an integral), got {}",
-                self.ki
-            ));
-        }
-        if self.kd < 0.0 {
-            return Err(format!("key `kd`: must be >= 0, got {}", self.kd));
-        }
-        if self.n <= 0.0 {
-            return Err(format!("key `n`: must be > 0, got {}", self.n));
-        }
-        Ok(())
-    }
-}
 
 /// The IFB PID on theta.
 #[derive(Debug, Clone)]
@@ -236,13 +188,5 @@ mod tests {
         let td = 1.5 / 6.2;
         let tf = td / 20.0;
         assert!((v + 6.2 * td / (tf + 0.002) * 0.01).abs() < 1e-9);
-    }
-
-    #[test]
-    fn gains_validated() {
-        assert!(g().validate().is_ok());
-        let mut b = g();
-        b.ki = 0.0;
-        assert!(b.validate().unwrap_err().contains("ki"));
     }
 }

@@ -1,9 +1,10 @@
 //! Linear state feedback around the upright equilibrium, plain or integral-extended: the pole
 //! placement and LQR balance controllers of report sections 8 and 9.
 //!
-//! `u = -K (x - x_ref) - k_i z`, with `x_ref = [theta_ref, pi, 0, 0]`, the pendulum error
+//! `u = -K (x - x_ref) - k_z z`, with `x_ref = [theta_ref, pi, 0, 0]`, the pendulum error
 //! wrapped to `[-pi, pi)` (so the controller does not care how many turns alpha has made) and
-//! `z = integral of (theta - theta_ref)` for the extended designs. The gains come from
+//! `z = integral of (theta_ref - theta)` for the extended designs (the convention of
+//! `qube_mpc::lqr`: `K5 = [K, k_z]`). The gains come from
 //! `qube-mpc`'s design functions (see `crate::gains`); this type only applies them.
 //!
 //! The integrator is conditionally frozen while the requested voltage saturates in the
@@ -35,8 +36,8 @@ impl StateFeedback {
         }
     }
 
-    /// Integral-extended state feedback: `K` on the state and `k_i` on the integral of the
-    /// arm error `z_dot = theta - theta_ref`.
+    /// Integral-extended state feedback: `K` on the state and `k_z` on the integral of the
+    /// arm error `z_dot = theta_ref - theta`.
     pub fn with_integral(name: &'static str, k: [f64; 4], ki: f64, ts: f64) -> Self {
         Self {
             name,
@@ -93,8 +94,8 @@ impl Controller for StateFeedback {
             return Outcome::Failed("non-finite state-feedback output");
         }
         if let Some(ki) = self.ki {
-            let e = input.x[0] - input.theta_ref;
-            // The integrator's contribution to u is -ki z; integrating e changes u by -ki e ts.
+            let e = input.theta_ref - input.x[0];
+            // The integrator's contribution to u is -k_z z; integrating e changes u by -k_z e ts.
             // Freeze it when u is saturated and the change would push further into saturation.
             let pushes_out =
                 (u >= input.vsat && -ki * e > 0.0) || (u <= -input.vsat && -ki * e < 0.0);
@@ -140,15 +141,15 @@ mod tests {
 
     #[test]
     fn integrator_accumulates_and_freezes_in_saturation() {
-        let mut c = StateFeedback::with_integral("lqr_i", [0.0; 4], -5.0, 0.01);
-        let x = Vector4::new(0.2, PI, 0.0, 0.0); // e = 0.1
+        let mut c = StateFeedback::with_integral("lqr_i", [0.0; 4], 5.0, 0.01);
+        let x = Vector4::new(0.2, PI, 0.0, 0.0); // theta_ref - theta = -0.1
         for _ in 0..10 {
             c.update(&input(x));
         }
-        assert!((c.z - 0.01).abs() < 1e-12);
+        assert!((c.z + 0.01).abs() < 1e-12);
         // A huge integral gain saturates immediately: the integrator must stop.
-        let mut c = StateFeedback::with_integral("lqr_i", [0.0; 4], -1e5, 0.01);
-        c.z = 1.0;
+        let mut c = StateFeedback::with_integral("lqr_i", [0.0; 4], 1e5, 0.01);
+        c.z = -1.0;
         let z0 = c.z;
         c.update(&input(x));
         assert_eq!(c.z, z0);

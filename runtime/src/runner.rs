@@ -1,0 +1,242 @@
+//! Run a scenario end to end: build the engine and the device, start the logger, run the
+//! loop on the scenario's clock, finalise the log and summarise.
+
+use crate::rt::{self, percentile, Clock, EndReason, Engine, LoopReport};
+use crate::scenario::{ScenarioError, ScenarioFile};
+use crate::telemetry::{LogStats, Logger, Telemetry};
+use crate::types::{alpha_up, Mode};
+use qube_plant::device::QubeIo;
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+/// How to run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// MCAP log path (None: no log).
+    pub log: Option<PathBuf>,
+    /// Force the real-time clock.
+    pub realtime: bool,
+    /// Telemetry queue capacity in records (default 8192, ~16 s of ticks).
+    pub queue_capacity: Option<usize>,
+}
+
+/// Percentiles of a timing series [us].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// One transition as the summary prints it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TransitionSummary {
+    pub t_s: f64,
+    pub from: String,
+    pub to: String,
+    pub reason: String,
+}
+
+/// One fault.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FaultSummary {
+    pub t_s: f64,
+    pub fault: String,
+}
+
+/// The run summary (`qube run` prints it as a table or JSON).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub duration_s: f64,
+    pub clock: String,
+    pub end: EndReason,
+    /// The pendulum was handed over to the stabiliser from a swing-up (or, for a balance
+    /// start, the stabiliser engaged).
+    pub caught: bool,
+    pub t_catch_s: Option<f64>,
+    pub max_abs_theta_deg: f64,
+    pub max_abs_v: f64,
+    /// Distance of alpha from upright at the end, or null if not balancing.
+    pub final_alpha_err_deg: Option<f64>,
+    /// RMS of theta - theta_ref over the run [deg].
+    pub rms_theta_err_deg: f64,
+    pub deadline_misses: u64,
+    pub tick_us: Percentiles,
+    /// Wake-up latency (real time only).
+    pub wake_us: Option<Percentiles>,
+    pub transitions: Vec<TransitionSummary>,
+    pub faults: Vec<FaultSummary>,
+    pub dropped_records: u64,
+    pub ticks: u64,
+    pub log: Option<String>,
+    pub notes: Vec<String>,
+}
+
+/// The run's results.
+pub struct RunResult {
+    pub summary: Summary,
+    pub engine: Engine,
+    pub report: LoopReport,
+    pub log_stats: Option<LogStats>,
+}
+
+fn pct(v: &mut [f64]) -> Percentiles {
+    v.sort_by(|a, b| a.total_cmp(b));
+    Percentiles {
+        p50: percentile(v, 50.0),
+        p99: percentile(v, 99.0),
+        max: v.last().copied().unwrap_or(f64::NAN),
+    }
+}
+
+/// Summarise a finished engine.
+pub fn summarise(
+    name: &str,
+    engine: &Engine,
+    report: &LoopReport,
+    clock: Clock,
+    log: Option<String>,
+) -> Summary {
+    let tr = engine.trace();
+    let max_th = tr
+        .iter()
+        .map(|r| r.x[0].abs())
+        .fold(0.0, f64::max)
+        .to_degrees();
+    let max_v = tr.iter().map(|r| r.v_applied.abs()).fold(0.0, f64::max);
+    let rms = if tr.is_empty() {
+        0.0
+    } else {
+        (tr.iter()
+            .map(|r| (r.x[0] - r.theta_ref).powi(2))
+            .sum::<f64>()
+            / tr.len() as f64)
+            .sqrt()
+            .to_degrees()
+    };
+    let sup = &engine.supervisor;
+    let first_upright = sup
+        .transitions()
+        .iter()
+        .find(|t| t.to == Mode::Catch)
+        .map(|t| t.t);
+    let t_catch = sup.first_catch().or(first_upright);
+    let last = tr.last();
+    let final_err = last
+        .filter(|r| r.mode.is_upright())
+        .map(|r| alpha_up(r.x[1]).abs().to_degrees());
+    let mut ticks: Vec<f64> = engine.tick_ns().iter().map(|&n| n as f64 * 1e-3).collect();
+    let realtime = matches!(clock, Clock::RealTime(_));
+    let wake = if realtime {
+        let mut w: Vec<f64> = engine.wake_ns().iter().map(|&n| n as f64 * 1e-3).collect();
+        Some(pct(&mut w))
+    } else {
+        None
+    };
+    Summary {
+        scenario: name.to_string(),
+        duration_s: engine.ticks() as f64 * engine.ts,
+        clock: if realtime {
+            "realtime".into()
+        } else {
+            "simulated".into()
+        },
+        end: report.end,
+        caught: t_catch.is_some(),
+        t_catch_s: t_catch,
+        max_abs_theta_deg: max_th,
+        max_abs_v: max_v,
+        final_alpha_err_deg: final_err,
+        rms_theta_err_deg: rms,
+        deadline_misses: engine.deadline_misses(),
+        tick_us: pct(&mut ticks),
+        wake_us: wake,
+        transitions: sup
+            .transitions()
+            .iter()
+            .map(|t| TransitionSummary {
+                t_s: t.t,
+                from: t.from.to_string(),
+                to: t.to.to_string(),
+                reason: t.reason.to_string(),
+            })
+            .collect(),
+        faults: engine
+            .faults()
+            .iter()
+            .map(|(t, f)| FaultSummary {
+                t_s: *t,
+                fault: f.to_string(),
+            })
+            .collect(),
+        dropped_records: engine.telemetry.dropped(),
+        ticks: engine.ticks(),
+        log,
+        notes: report.rt_notes.clone(),
+    }
+}
+
+/// Run a loaded scenario on its simulator device.
+pub fn run_scenario(
+    sf: &ScenarioFile,
+    opts: &RunOptions,
+    stop: &AtomicBool,
+) -> Result<RunResult, ScenarioError> {
+    let mut dev = sf.build_sim()?;
+    run_scenario_on(sf, &mut dev, opts, stop)
+}
+
+/// Run a loaded scenario on any device (the CLI opens hardware devices with `qube-hw`).
+pub fn run_scenario_on<D: QubeIo>(
+    sf: &ScenarioFile,
+    dev: &mut D,
+    opts: &RunOptions,
+    stop: &AtomicBool,
+) -> Result<RunResult, ScenarioError> {
+    let file = sf.path.display().to_string();
+    let clock = sf.clock(opts.realtime);
+    let (telemetry, logger) = match &opts.log {
+        Some(p) => {
+            let (t, l) = Logger::start(p, opts.queue_capacity.unwrap_or(8192), sf.metadata())
+                .map_err(|e| ScenarioError::Io {
+                    file: p.display().to_string(),
+                    message: e.to_string(),
+                })?;
+            (t, Some(l))
+        }
+        None => (Telemetry::disabled(), None),
+    };
+    let mut engine = sf.build_engine(telemetry, matches!(clock, Clock::RealTime(_)))?;
+    let report = rt::run(dev, &mut engine, sf.n_ticks(), clock, stop).map_err(|e| {
+        ScenarioError::Invalid {
+            file: file.clone(),
+            message: format!("device: {e}"),
+        }
+    })?;
+    engine.telemetry.close(engine.last_t());
+    let log_stats = match logger {
+        Some(l) => {
+            let path = l.path().display().to_string();
+            Some(l.finish().map_err(|e| ScenarioError::Io {
+                file: path,
+                message: e.to_string(),
+            })?)
+        }
+        None => None,
+    };
+    let summary = summarise(
+        &sf.name(),
+        &engine,
+        &report,
+        clock,
+        opts.log.as_ref().map(|p| p.display().to_string()),
+    );
+    Ok(RunResult {
+        summary,
+        engine,
+        report,
+        log_stats,
+    })
+}

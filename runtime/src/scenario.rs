@@ -1,0 +1,789 @@
+//! Scenarios: a TOML file describing one run (plant, controller stack and gains source,
+//! reference, disturbances, duration, clock), validated with errors that name the file and
+//! the key. The schema is documented in `scenarios/README.md`.
+//!
+//! Gains are designed here from the scenario's *design* parameters with `qube-mpc`'s design
+//! functions (LQR, pole placement, integral-extended variants, Bode PID, observers); a
+//! scenario may instead give explicit gains, which are then data, not code.
+
+use crate::control::{
+    Controller, EnergySwingUp, EnergySwingUpConfig, Pid, PidGains, PidPlusStateFeedback, Replay,
+    StateFeedback, Trajectory,
+};
+use crate::estimate::{Estimator, MpcEstimator};
+use crate::rt::{Clock, ClockKind, Engine, RtOptions};
+use crate::safety::{Safety, SafetyConfig};
+use crate::signal::{Disturbance, Signal};
+use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
+use crate::telemetry::Telemetry;
+use qube_mpc::estimators::{Ekf, EkfSettings, FilteredDerivative, LinearObserver};
+use qube_mpc::kalman::{mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R};
+use qube_mpc::linalg::C64;
+use qube_mpc::lqr::{self, LinearPlant};
+use qube_mpc::pid::{PidSpec, TransferFunction};
+use qube_plant::sim::{SimConfig, SimDevice, Simulator};
+use qube_plant::Params;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A scenario problem; the message names the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("{file}: cannot read: {message}")]
+    Io { file: String, message: String },
+    #[error("{file}: {message}")]
+    Invalid { file: String, message: String },
+}
+
+/// The whole scenario file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Name for logs and the summary (default: the file stem).
+    #[serde(default)]
+    pub name: Option<String>,
+    #[serde(default)]
+    pub description: String,
+    /// Length of the run [s].
+    pub duration_s: f64,
+    #[serde(default)]
+    pub clock: ClockKind,
+    #[serde(default)]
+    pub realtime: RtOptions,
+    #[serde(default)]
+    pub plant: PlantSpec,
+    pub controller: ControllerSpec,
+    #[serde(default)]
+    pub supervisor: SupervisorConfig,
+    /// Safety limits (default: `vsat` from the parameters' `Vsat`, trip at 120 deg).
+    #[serde(default)]
+    pub safety: Option<SafetyConfig>,
+    /// Arm reference theta_ref(t) [rad].
+    #[serde(default)]
+    pub reference: Signal,
+    #[serde(default)]
+    pub disturbance: Vec<Disturbance>,
+}
+
+/// The plant: the design parameter set and the device.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSpec {
+    /// Parameter file (relative to the scenario file); default: `Params::default()`.
+    #[serde(default)]
+    pub params: Option<PathBuf>,
+    /// Inline overrides of parameter keys (e.g. `mp = 0.0264`) applied to the design set.
+    #[serde(default)]
+    pub overrides: toml::Table,
+    #[serde(default)]
+    pub device: DeviceSpec,
+}
+
+/// What the loop talks to. `sim` now; hardware backends are opened by the CLI from
+/// `qube-hw`'s device configuration.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum DeviceSpec {
+    /// The simulator (`qube_plant::sim::SimConfig`: friction, quantisation, noise, delay,
+    /// dropouts, initial state `x0`, parameter `mismatch` factors of the true plant, seed).
+    Sim(SimConfig),
+}
+
+impl Default for DeviceSpec {
+    fn default() -> Self {
+        DeviceSpec::Sim(SimConfig::default())
+    }
+}
+
+/// The controller stack and its gains sources.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSpec {
+    /// The estimator that runs every tick (must work at any angle in swing-up stacks).
+    #[serde(default)]
+    pub estimator: EstimatorSpec,
+    /// An upright observer used while catching/balancing, reset from `estimator` at hand-over.
+    #[serde(default)]
+    pub balance_estimator: Option<EstimatorSpec>,
+    #[serde(default)]
+    pub swingup: Option<SwingUpSpec>,
+    #[serde(default)]
+    pub stabiliser: Option<StabiliserSpec>,
+    #[serde(default)]
+    pub tracker: Option<TrackerSpec>,
+}
+
+/// Estimator choice.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum EstimatorSpec {
+    /// Filtered derivative (8.2.1).
+    Fd {
+        #[serde(default = "default_fd_cutoff")]
+        cutoff_hz: f64,
+    },
+    /// Luenberger observer around upright (8.2.2); poles `[re, im]` (default the report's).
+    Luenberger {
+        #[serde(default)]
+        poles: Option<Vec<[f64; 2]>>,
+    },
+    /// Steady-state Kalman filter around upright with the report's Q and R (8.2.3).
+    Kalman {},
+    /// Continuous-discrete EKF with the report's section-11 covariances.
+    Ekf {},
+}
+
+fn default_fd_cutoff() -> f64 {
+    FilteredDerivative::REPORT_CUTOFF_HZ
+}
+
+impl Default for EstimatorSpec {
+    fn default() -> Self {
+        EstimatorSpec::Fd {
+            cutoff_hz: default_fd_cutoff(),
+        }
+    }
+}
+
+/// Swing-up controller.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SwingUpSpec {
+    /// Energy swing-up; gains designed from the parameters, each key optional to override.
+    Energy {
+        #[serde(default)]
+        k_e: Option<f64>,
+        #[serde(default)]
+        acc_max: Option<f64>,
+        #[serde(default)]
+        w_c: Option<f64>,
+        #[serde(default)]
+        zeta_c: Option<f64>,
+        #[serde(default)]
+        energy_ratio: Option<f64>,
+    },
+    /// Open-loop replay of a trajectory JSON (`t`, `u`, `x`), path relative to the scenario.
+    Replay { file: PathBuf },
+}
+
+/// Stabiliser (balance) controller and its gains source.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum StabiliserSpec {
+    /// LQR (8.1.2): `Q = diag(q)`, `R = r` (default the report's weights), or explicit `k`.
+    Lqr {
+        #[serde(default)]
+        q: Option<[f64; 4]>,
+        #[serde(default)]
+        r: Option<f64>,
+        #[serde(default)]
+        k: Option<[f64; 4]>,
+    },
+    /// Pole placement (8.1.1): poles `[re, im]` (default the report's), or explicit `k`.
+    Pp {
+        #[serde(default)]
+        poles: Option<Vec<[f64; 2]>>,
+        #[serde(default)]
+        k: Option<[f64; 4]>,
+    },
+    /// Integral-extended LQR (9.2), or explicit `k5 = [K, k_z]` (`z_dot = theta_ref - theta`).
+    LqrIntegral {
+        #[serde(default)]
+        q: Option<[f64; 4]>,
+        #[serde(default)]
+        q_integral: Option<f64>,
+        #[serde(default)]
+        r: Option<f64>,
+        #[serde(default)]
+        k5: Option<[f64; 5]>,
+    },
+    /// Integral-extended pole placement (9.1): the four poles plus `extra` (default -20).
+    PpIntegral {
+        #[serde(default)]
+        poles: Option<Vec<[f64; 2]>>,
+        #[serde(default)]
+        extra: Option<f64>,
+        #[serde(default)]
+        k5: Option<[f64; 5]>,
+    },
+    /// Plain PP plus the section-6 PID on the arm (9.6).
+    PpPid {
+        #[serde(default)]
+        poles: Option<Vec<[f64; 2]>>,
+        #[serde(default)]
+        pid: PidSource,
+    },
+    /// Plain LQR plus the section-6 PID on the arm (9.6).
+    LqrPid {
+        #[serde(default)]
+        q: Option<[f64; 4]>,
+        #[serde(default)]
+        r: Option<f64>,
+        #[serde(default)]
+        pid: PidSource,
+    },
+}
+
+/// Arm position controller with the pendulum hanging (section 6).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TrackerSpec {
+    Pid {
+        #[serde(default)]
+        pid: PidSource,
+    },
+}
+
+/// PID gains: designed by the Bode criterion on the hanging model (default: the report's spec
+/// `wc = 4 rad/s`, `phi_m = 75 deg`, `Ti = 4 Td`, `N = 20`), or explicit.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PidSource {
+    #[serde(default)]
+    pub crossover_rad_s: Option<f64>,
+    #[serde(default)]
+    pub phase_margin_deg: Option<f64>,
+    #[serde(default)]
+    pub ti_over_td: Option<f64>,
+    #[serde(default)]
+    pub n: Option<f64>,
+    /// Explicit gains (all three), instead of the design.
+    #[serde(default)]
+    pub kp: Option<f64>,
+    #[serde(default)]
+    pub ki: Option<f64>,
+    #[serde(default)]
+    pub kd: Option<f64>,
+}
+
+/// The always-running estimator and the optional upright observer.
+pub type EstimatorPair = (Box<dyn Estimator>, Option<Box<dyn Estimator>>);
+
+/// A loaded, validated scenario file.
+#[derive(Debug, Clone)]
+pub struct ScenarioFile {
+    pub path: PathBuf,
+    pub text: String,
+    pub scenario: Scenario,
+    /// The design parameters (file + overrides).
+    pub design: Params,
+}
+
+impl ScenarioFile {
+    /// Load, parse and validate.
+    pub fn load(path: &Path) -> Result<Self, ScenarioError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+        Self::from_str(&text, path)
+    }
+
+    /// Parse and validate `text`; `path` names the file and anchors relative paths.
+    pub fn from_str(text: &str, path: &Path) -> Result<Self, ScenarioError> {
+        let file = path.display().to_string();
+        let bad = |message: String| ScenarioError::Invalid {
+            file: file.clone(),
+            message,
+        };
+        let scenario: Scenario = toml::from_str(text).map_err(|e| bad(one_line(&e)))?;
+        let design = design_params(&scenario.plant, path).map_err(&bad)?;
+        let sf = ScenarioFile {
+            path: path.to_path_buf(),
+            text: text.to_string(),
+            scenario,
+            design,
+        };
+        sf.validate().map_err(bad)?;
+        Ok(sf)
+    }
+
+    /// Relative paths in the scenario are relative to its directory.
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.path.parent().unwrap_or(Path::new(".")).join(p)
+        }
+    }
+
+    /// The scenario's name (the `name` key or the file stem).
+    pub fn name(&self) -> String {
+        self.scenario.name.clone().unwrap_or_else(|| {
+            self.path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "scenario".into())
+        })
+    }
+
+    /// The safety settings (Vsat of the design parameters by default).
+    pub fn safety(&self) -> SafetyConfig {
+        self.scenario.safety.unwrap_or(SafetyConfig {
+            vsat: self.design.Vsat,
+            ..SafetyConfig::default()
+        })
+    }
+
+    /// Number of ticks of the run.
+    pub fn n_ticks(&self) -> u64 {
+        (self.scenario.duration_s / self.design.Ts).round() as u64
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let s = &self.scenario;
+        if !(s.duration_s > 0.0 && s.duration_s.is_finite() && s.duration_s <= 24.0 * 3600.0) {
+            return Err(format!(
+                "key `duration_s`: must be in (0, 86400] s, got {}",
+                s.duration_s
+            ));
+        }
+        s.supervisor
+            .validate()
+            .map_err(|e| format!("[supervisor] {e}"))?;
+        self.safety()
+            .validate()
+            .map_err(|e| format!("[safety] {e}"))?;
+        s.reference
+            .validate()
+            .map_err(|e| format!("[reference] {e}"))?;
+        for (i, d) in s.disturbance.iter().enumerate() {
+            d.signal
+                .validate()
+                .map_err(|e| format!("[[disturbance]] #{}: {e}", i + 1))?;
+        }
+        match &s.plant.device {
+            DeviceSpec::Sim(c) => c.validate().map_err(|e| format!("[plant.device] {e}"))?,
+        }
+        let c = &s.controller;
+        validate_estimator(&c.estimator).map_err(|e| format!("[controller.estimator] {e}"))?;
+        if let Some(b) = &c.balance_estimator {
+            validate_estimator(b).map_err(|e| format!("[controller.balance_estimator] {e}"))?;
+        }
+        match s.supervisor.start {
+            StartMode::SwingUp if c.swingup.is_none() => {
+                return Err(
+                    "key `supervisor.start`: \"swing_up\" needs [controller.swingup]".into(),
+                )
+            }
+            StartMode::SwingUp | StartMode::Balance if c.stabiliser.is_none() => {
+                return Err("[controller.stabiliser] is required to catch and balance".into())
+            }
+            StartMode::Track if c.tracker.is_none() => {
+                return Err("key `supervisor.start`: \"track\" needs [controller.tracker]".into())
+            }
+            _ => {}
+        }
+        if c.swingup.is_some()
+            && matches!(
+                c.estimator,
+                EstimatorSpec::Luenberger { .. } | EstimatorSpec::Kalman {}
+            )
+        {
+            return Err(
+                "key `controller.estimator`: a linear observer around upright cannot estimate a swing-up; use fd or ekf \
+                 (and put the observer in `balance_estimator`)"
+                    .into(),
+            );
+        }
+        if let Some(SwingUpSpec::Replay { file }) = &c.swingup {
+            let p = self.resolve(file);
+            Trajectory::load(&p).map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
+        }
+        // Designing the gains is the final check (an infeasible design names its section).
+        self.build_controllers().map(|_| ())
+    }
+
+    /// The estimators (main, balance).
+    pub fn build_estimators(&self) -> Result<EstimatorPair, String> {
+        let c = &self.scenario.controller;
+        let main = build_estimator(&c.estimator, &self.design)
+            .map_err(|e| format!("[controller.estimator] {e}"))?;
+        let bal = match &c.balance_estimator {
+            Some(b) => Some(
+                build_estimator(b, &self.design)
+                    .map_err(|e| format!("[controller.balance_estimator] {e}"))?,
+            ),
+            None => None,
+        };
+        Ok((main, bal))
+    }
+
+    /// The controllers, with gains designed from the design parameters.
+    pub fn build_controllers(&self) -> Result<Controllers, String> {
+        let p = &self.design;
+        let ts = p.Ts;
+        let c = &self.scenario.controller;
+        let swingup: Option<Box<dyn Controller>> = match &c.swingup {
+            None => None,
+            Some(SwingUpSpec::Energy {
+                k_e,
+                acc_max,
+                w_c,
+                zeta_c,
+                energy_ratio,
+            }) => {
+                let mut cfg = EnergySwingUpConfig::design(p);
+                cfg.k_e = k_e.unwrap_or(cfg.k_e);
+                cfg.acc_max = acc_max.unwrap_or(cfg.acc_max);
+                cfg.w_c = w_c.unwrap_or(cfg.w_c);
+                cfg.zeta_c = zeta_c.unwrap_or(cfg.zeta_c);
+                cfg.energy_ratio = energy_ratio.unwrap_or(cfg.energy_ratio);
+                cfg.validate()
+                    .map_err(|e| format!("[controller.swingup] {e}"))?;
+                Some(Box::new(EnergySwingUp::new(cfg, p)))
+            }
+            Some(SwingUpSpec::Replay { file }) => {
+                let tr = Trajectory::load(&self.resolve(file))
+                    .map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
+                Some(Box::new(Replay::new(tr)))
+            }
+        };
+        let stabiliser = match &c.stabiliser {
+            None => None,
+            Some(s) => {
+                Some(build_stabiliser(s, p).map_err(|e| format!("[controller.stabiliser] {e}"))?)
+            }
+        };
+        let tracker: Option<Box<dyn Controller>> = match &c.tracker {
+            None => None,
+            Some(TrackerSpec::Pid { pid }) => Some(Box::new(Pid::new(
+                pid_gains(pid, p).map_err(|e| format!("[controller.tracker.pid] {e}"))?,
+                ts,
+            ))),
+        };
+        Ok(Controllers {
+            swingup,
+            stabiliser,
+            balance: None,
+            tracker,
+        })
+    }
+
+    /// The simulator device of a `sim` scenario (true plant = design x mismatch).
+    pub fn build_sim(&self) -> Result<SimDevice, ScenarioError> {
+        let DeviceSpec::Sim(cfg) = &self.scenario.plant.device;
+        let sim = Simulator::new(&self.design, cfg).map_err(|e| ScenarioError::Invalid {
+            file: self.path.display().to_string(),
+            message: format!("[plant.device] {e}"),
+        })?;
+        Ok(SimDevice::new(sim))
+    }
+
+    /// The engine (everything but the device). `check_budget`: enforce controller budgets
+    /// (real time only).
+    pub fn build_engine(
+        &self,
+        telemetry: Telemetry,
+        check_budget: bool,
+    ) -> Result<Engine, ScenarioError> {
+        let bad = |message: String| ScenarioError::Invalid {
+            file: self.path.display().to_string(),
+            message,
+        };
+        let (est, bal) = self.build_estimators().map_err(bad)?;
+        let ctl = self.build_controllers().map_err(bad)?;
+        let sup = Supervisor::new(self.scenario.supervisor, ctl, check_budget)
+            .map_err(|e| bad(format!("[supervisor] {e}")))?;
+        let signmap = match &self.scenario.plant.device {
+            DeviceSpec::Sim(c) => c.sign_map,
+        };
+        Ok(Engine::new(
+            self.design.Ts,
+            signmap,
+            est,
+            bal,
+            sup,
+            Safety::new(self.safety()),
+            self.scenario.reference,
+            self.scenario.disturbance.clone(),
+            telemetry,
+            self.n_ticks() as usize + 1,
+        ))
+    }
+
+    /// The clock, with `realtime` forcing real time.
+    pub fn clock(&self, force_realtime: bool) -> Clock {
+        if force_realtime || self.scenario.clock == ClockKind::Realtime {
+            Clock::RealTime(self.scenario.realtime)
+        } else {
+            Clock::Simulated
+        }
+    }
+
+    /// Metadata records for the log: the design parameters and the scenario text.
+    pub fn metadata(&self) -> Vec<(String, BTreeMap<String, String>)> {
+        let mut params = BTreeMap::new();
+        if let Ok(toml::Value::Table(t)) = toml::Value::try_from(self.design) {
+            for (k, v) in t {
+                params.insert(k, v.to_string());
+            }
+        }
+        let mut sc = BTreeMap::new();
+        sc.insert("name".into(), self.name());
+        sc.insert("file".into(), self.path.display().to_string());
+        sc.insert("toml".into(), self.text.clone());
+        vec![("params".into(), params), ("scenario".into(), sc)]
+    }
+}
+
+fn one_line(e: &toml::de::Error) -> String {
+    let msg = e.message().trim().to_string();
+    match e.span() {
+        Some(_) => {
+            let full = e.to_string();
+            let loc = full
+                .lines()
+                .next()
+                .unwrap_or("")
+                .trim()
+                .trim_end_matches(':')
+                .to_string();
+            if loc.is_empty() {
+                msg
+            } else {
+                format!("{loc}: {msg}")
+            }
+        }
+        None => msg,
+    }
+}
+
+fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, String> {
+    let base = match &spec.params {
+        Some(f) => {
+            let f = if f.is_absolute() {
+                f.clone()
+            } else {
+                scenario_path.parent().unwrap_or(Path::new(".")).join(f)
+            };
+            Params::load(&f).map_err(|e| format!("key `plant.params`: {e}"))?
+        }
+        None => Params::default(),
+    };
+    if spec.overrides.is_empty() {
+        return Ok(base);
+    }
+    let mut t = match toml::Value::try_from(base) {
+        Ok(toml::Value::Table(t)) => t,
+        _ => return Err("cannot serialise the parameters".into()),
+    };
+    for (k, v) in &spec.overrides {
+        t.insert(k.clone(), v.clone());
+    }
+    let text = toml::to_string(&t).map_err(|e| e.to_string())?;
+    Params::from_toml_str(&text, Path::new("[plant.overrides]")).map_err(|e| e.to_string())
+}
+
+fn validate_estimator(e: &EstimatorSpec) -> Result<(), String> {
+    match e {
+        EstimatorSpec::Fd { cutoff_hz } if !(*cutoff_hz > 0.0 && cutoff_hz.is_finite()) => {
+            Err(format!("key `cutoff_hz`: must be > 0, got {cutoff_hz}"))
+        }
+        EstimatorSpec::Luenberger { poles: Some(p) } if p.len() != 4 => {
+            Err(format!("key `poles`: need 4 poles, got {}", p.len()))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn poles4(p: &Option<Vec<[f64; 2]>>, default: [C64; 4]) -> Result<[C64; 4], String> {
+    match p {
+        None => Ok(default),
+        Some(v) if v.len() == 4 => {
+            if v.iter().flatten().any(|x| !x.is_finite()) {
+                return Err("key `poles`: must be finite".into());
+            }
+            Ok([
+                C64::new(v[0][0], v[0][1]),
+                C64::new(v[1][0], v[1][1]),
+                C64::new(v[2][0], v[2][1]),
+                C64::new(v[3][0], v[3][1]),
+            ])
+        }
+        Some(v) => Err(format!(
+            "key `poles`: need 4 poles [re, im], got {}",
+            v.len()
+        )),
+    }
+}
+
+fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, String> {
+    Ok(match e {
+        EstimatorSpec::Fd { cutoff_hz } => Box::new(MpcEstimator::new(
+            "fd",
+            FilteredDerivative::new(*cutoff_hz, p.Ts),
+        )),
+        EstimatorSpec::Luenberger { poles } => {
+            let plant = LinearPlant::upright(p);
+            let poles = poles4(poles, report_luenberger_poles())?;
+            Box::new(MpcEstimator::new(
+                "luenberger",
+                LinearObserver::luenberger(&plant, &poles).map_err(|e| e.to_string())?,
+            ))
+        }
+        EstimatorSpec::Kalman {} => {
+            let plant = LinearPlant::upright(p);
+            Box::new(MpcEstimator::new(
+                "kalman",
+                LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R)
+                    .map_err(|e| e.to_string())?,
+            ))
+        }
+        EstimatorSpec::Ekf {} => Box::new(MpcEstimator::new(
+            "ekf",
+            Ekf::new(p, EkfSettings::for_params(p))?,
+        )),
+    })
+}
+
+fn k4(g: &lqr::Gain<4>) -> [f64; 4] {
+    [g.k[0], g.k[1], g.k[2], g.k[3]]
+}
+
+fn check_k<const N: usize>(k: &[f64; N]) -> Result<(), String> {
+    if k.iter().any(|v| !v.is_finite()) {
+        return Err("explicit gain must be finite".into());
+    }
+    Ok(())
+}
+
+fn lqr_gain(q: &Option<[f64; 4]>, r: &Option<f64>, p: &Params) -> Result<[f64; 4], String> {
+    let plant = LinearPlant::upright(p);
+    let g = lqr::lqr(
+        &plant,
+        &q.unwrap_or(lqr::REPORT_LQR_Q),
+        r.unwrap_or(lqr::REPORT_LQR_R),
+    )
+    .map_err(|e| e.to_string())?;
+    Ok(k4(&g))
+}
+
+fn pp_gain(poles: &Option<Vec<[f64; 2]>>, p: &Params) -> Result<[f64; 4], String> {
+    let plant = LinearPlant::upright(p);
+    let g = lqr::place_state(&plant, &poles4(poles, lqr::report_place_poles())?)
+        .map_err(|e| e.to_string())?;
+    Ok(k4(&g))
+}
+
+/// PID gains from the Bode design on the hanging model, or explicit.
+pub fn pid_gains(s: &PidSource, p: &Params) -> Result<PidGains, String> {
+    let g = match (s.kp, s.ki, s.kd) {
+        (Some(kp), Some(ki), Some(kd)) => PidGains {
+            kp,
+            ki,
+            kd,
+            n: s.n.unwrap_or(PidSpec::REPORT.n),
+        },
+        (None, None, None) => {
+            let spec = PidSpec {
+                crossover_rad_s: s.crossover_rad_s.unwrap_or(PidSpec::REPORT.crossover_rad_s),
+                phase_margin_deg: s
+                    .phase_margin_deg
+                    .unwrap_or(PidSpec::REPORT.phase_margin_deg),
+                ti_over_td: s.ti_over_td.unwrap_or(PidSpec::REPORT.ti_over_td),
+                n: s.n.unwrap_or(PidSpec::REPORT.n),
+            };
+            qube_mpc::pid::design_ifb(&TransferFunction::theta_over_v_down(p), &spec)
+                .map_err(|e| e.to_string())?
+        }
+        _ => {
+            return Err(
+                "keys `kp`, `ki`, `kd`: give all three explicit gains or none (to design them)"
+                    .into(),
+            )
+        }
+    };
+    g.validate().map_err(|e| e.to_string())?;
+    Ok(g)
+}
+
+fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
+    let ts = p.Ts;
+    Ok(match s {
+        StabiliserSpec::Lqr { q, r, k } => {
+            let k = match k {
+                Some(k) => {
+                    check_k(k)?;
+                    *k
+                }
+                None => lqr_gain(q, r, p)?,
+            };
+            Box::new(StateFeedback::new("lqr", k, ts))
+        }
+        StabiliserSpec::Pp { poles, k } => {
+            let k = match k {
+                Some(k) => {
+                    check_k(k)?;
+                    *k
+                }
+                None => pp_gain(poles, p)?,
+            };
+            Box::new(StateFeedback::new("pp", k, ts))
+        }
+        StabiliserSpec::LqrIntegral {
+            q,
+            q_integral,
+            r,
+            k5,
+        } => {
+            let k5 = match k5 {
+                Some(k) => {
+                    check_k(k)?;
+                    *k
+                }
+                None => {
+                    let plant = LinearPlant::upright(p);
+                    let g = lqr::lqr_integral(
+                        &plant,
+                        &q.unwrap_or(lqr::REPORT_LQR_Q),
+                        q_integral.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
+                        r.unwrap_or(lqr::REPORT_LQR_R),
+                    )
+                    .map_err(|e| e.to_string())?;
+                    [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
+                }
+            };
+            Box::new(StateFeedback::with_integral(
+                "lqr_integral",
+                [k5[0], k5[1], k5[2], k5[3]],
+                k5[4],
+                ts,
+            ))
+        }
+        StabiliserSpec::PpIntegral { poles, extra, k5 } => {
+            let k5 = match k5 {
+                Some(k) => {
+                    check_k(k)?;
+                    *k
+                }
+                None => {
+                    let plant = LinearPlant::upright(p);
+                    let g = lqr::place_integral(
+                        &plant,
+                        &poles4(poles, lqr::report_place_poles())?,
+                        extra.unwrap_or(-20.0),
+                    )
+                    .map_err(|e| e.to_string())?;
+                    [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
+                }
+            };
+            Box::new(StateFeedback::with_integral(
+                "pp_integral",
+                [k5[0], k5[1], k5[2], k5[3]],
+                k5[4],
+                ts,
+            ))
+        }
+        StabiliserSpec::PpPid { poles, pid } => Box::new(PidPlusStateFeedback::new(
+            StateFeedback::new("pp", pp_gain(poles, p)?, ts),
+            Pid::new(pid_gains(pid, p).map_err(|e| format!("pid: {e}"))?, ts),
+        )),
+        StabiliserSpec::LqrPid { q, r, pid } => Box::new(PidPlusStateFeedback::new(
+            StateFeedback::new("lqr", lqr_gain(q, r, p)?, ts),
+            Pid::new(pid_gains(pid, p).map_err(|e| format!("pid: {e}"))?, ts),
+        )),
+    })
+}
