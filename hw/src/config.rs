@@ -182,3 +182,68 @@ pub fn open_safe(cfg: &DeviceConfig) -> Result<SafeDevice<AnyDevice>, DeviceErro
     let d = open(cfg)?;
     SafeDevice::new(d, cfg.safety, cfg.sign)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spi::SpiLatency;
+
+    #[test]
+    fn toml_table_round_trip_and_defaults() {
+        let c = DeviceConfig::from_toml_str(
+            r#"
+            kind = "spi"
+            emulate = true
+            [spi]
+            latency = "read_then_write"
+            [sign]
+            alpha_sign = -1.0
+            [safety]
+            v_limit = 8.0
+            "#,
+        )
+        .unwrap();
+        assert_eq!(c.kind, DeviceKind::Spi);
+        assert_eq!(c.spi.latency, SpiLatency::ReadThenWrite);
+        assert_eq!(c.spi.speed_hz, 1_000_000);
+        assert_eq!(c.sign.alpha_sign, -1.0);
+        assert_eq!(c.sign.theta_sign, -1.0, "spec default kept");
+        assert_eq!(c.safety.v_limit, 8.0);
+        assert_eq!(c.hil.board, "qube_servo2_usb");
+        assert!((c.rate_hz() - 500.0).abs() < 1e-9);
+        let back: DeviceConfig = toml::from_str(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn bad_tables_name_the_key() {
+        for (text, key) in [
+            ("[safety]\nv_limit = 16.0", "v_limit"),
+            ("[hil]\nboard = \"qube_servo1\"", "hil.board"),
+            ("[sign]\ntheta_sign = 2.0", "theta_sign"),
+            ("[spi]\nspeed_hz = 1", "spi.speed_hz"),
+            ("kind = \"usb\"", "kind"),
+            ("colour = 1", "colour"),
+        ] {
+            let e = DeviceConfig::from_toml_str(text).unwrap_err();
+            assert!(e.contains(key), "{text}: {e}");
+        }
+    }
+
+    #[test]
+    fn open_safe_emulated_spi() {
+        let c = DeviceConfig {
+            kind: DeviceKind::Spi,
+            emulate: true,
+            ..Default::default()
+        };
+        let mut d = open_safe(&c).unwrap();
+        assert_eq!(d.name(), "safe(spi)");
+        assert!(!d.paces_loop());
+        assert!(d.true_state().is_some());
+        d.read().unwrap();
+        d.arm().unwrap();
+        d.write(1.0, None).unwrap();
+        assert_eq!(d.last_applied(), 1.0);
+    }
+}

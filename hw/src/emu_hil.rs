@@ -122,7 +122,8 @@ pub struct EmuHilHandle {
     card: *mut std::ffi::c_void,
 }
 
-type FindFn = unsafe extern "C" fn(*const std::ffi::c_char, *const std::ffi::c_char) -> *mut std::ffi::c_void;
+type FindFn =
+    unsafe extern "C" fn(*const std::ffi::c_char, *const std::ffi::c_char) -> *mut std::ffi::c_void;
 type StateFn = unsafe extern "C" fn(*mut std::ffi::c_void, *mut f64) -> i32;
 type SetStateFn = unsafe extern "C" fn(*mut std::ffi::c_void, *const f64) -> i32;
 type StatsFn = unsafe extern "C" fn(*mut std::ffi::c_void, *mut EmuStats) -> i32;
@@ -132,7 +133,8 @@ impl EmuHilHandle {
     /// Attach to the open card `board`/`identifier` of the emulated library at `path`.
     pub fn attach(path: &std::path::Path, board: &str, identifier: &str) -> Result<Self, String> {
         // SAFETY: the emulated library has no initialisers with side effects.
-        let lib = unsafe { libloading::Library::new(path) }.map_err(|e| format!("{}: {e}", path.display()))?;
+        let lib = unsafe { libloading::Library::new(path) }
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         let card = unsafe {
             let f = lib
                 .get::<FindFn>(b"qube_emu_hil_card_by_ident\0")

@@ -414,3 +414,61 @@ fn kill_mid_run_next_open_succeeds_and_motor_commanded_zero() {
     drop(b);
     assert!(!lock.exists());
 }
+
+/// LQR balance through `SafeDevice<HilBackend>` over the emulated library (simulated time),
+/// from 0.1 rad off upright. K: CARE gain of the upright model, a test fixture.
+#[test]
+fn lqr_balances_through_emulated_hil() {
+    use qube_hw::emu_hil::EmuHilHandle;
+    use std::f64::consts::PI;
+    const K: [f64; 4] = [-1.1002, 18.5731, -0.3100, 1.4081];
+    const TS: f64 = 0.002;
+    let id = ident("lqr");
+    let c = cfg(&id, "clock=fast");
+    let b = HilBackend::open(&c, 1.0 / TS).unwrap();
+    let emu = EmuHilHandle::attach(&lib_path(), &c.board, &id).unwrap();
+    let sign = SignMap::default();
+    let mut d = SafeDevice::new(
+        b,
+        SafetyConfig {
+            host_watchdog: false,
+            ..Default::default()
+        },
+        sign,
+    )
+    .unwrap();
+    // Zeroed hanging at open; now hold the bob near upright.
+    emu.set_state([0.0, PI + 0.1, 0.0, 0.0]).unwrap();
+    d.arm().unwrap();
+    d.set_mode(SafeState::Balance).unwrap();
+    let a = 100.0;
+    let ddt =
+        |u: f64, u0: f64, y0: f64| (2.0 * a * (u - u0) - (a * TS - 2.0) * y0) / (a * TS + 2.0);
+    let (mut prev, mut thd, mut ald) = (None::<(f64, f64)>, 0.0, 0.0);
+    let (mut max_v, mut late) = (0.0f64, 0.0f64);
+    let n = 3000;
+    for k in 0..n {
+        let m = sign.to_model(&d.read().unwrap());
+        if let Some((t0, a0)) = prev {
+            thd = ddt(m.theta, t0, thd);
+            ald = ddt(m.alpha, a0, ald);
+        }
+        prev = Some((m.theta, m.alpha));
+        let x = [m.theta, m.alpha - PI, thd, ald];
+        let u: f64 = -K.iter().zip(x).map(|(k, x)| k * x).sum::<f64>();
+        d.write(sign.volts_to_raw(u), None).unwrap();
+        max_v = max_v.max(d.last_applied().abs());
+        if k > n - 500 {
+            late = late.max((emu.state().unwrap()[1] - PI).abs());
+        }
+    }
+    assert_eq!(d.state(), SafeState::Balance, "{:?}", d.fault());
+    assert!(late < 0.06, "|alpha - pi| in the last second {late}");
+    assert!(max_v > 0.5 && max_v <= 10.0, "{max_v}");
+    let st = emu.stats().unwrap();
+    assert!(
+        (st.sim_time - (n + 1) as f64 * TS).abs() < 1e-6,
+        "one period per read: {}",
+        st.sim_time
+    );
+}
