@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 mod cli {
+    pub mod design;
     pub mod plant;
 }
 
@@ -24,6 +25,10 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Feedback and observer design (LQR, pole placement, integral variants, Luenberger,
+    /// Kalman, PID) with closed-loop poles; gains are used as u = -K (x - x_ref),
+    /// x_ref = [theta_ref, pi, 0, 0].
+    Design(cli::design::DesignArgs),
     /// Print the default parameter file (TOML), or validate and print `--params FILE`.
     Params(cli::plant::ParamsArgs),
     /// Linearise about the down or up equilibrium: A, B, poles and zeros.
@@ -45,6 +50,7 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
+        Command::Design(a) => cli::design::run(a),
         Command::Params(a) => cli::plant::run_params(a),
         Command::Linearize(a) => cli::plant::run_linearize(a),
         Command::Analyze(a) => cli::plant::run_analyze(a),
