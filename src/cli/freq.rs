@@ -78,13 +78,16 @@ pub enum Kind {
     },
 }
 
-fn experiments(c: &Common) -> Result<Vec<(Record, Option<Vec<f64>>)>, String> {
+/// One experiment: its record and, for closed loop, its `theta_ref`.
+type Experiment = (Record, Option<Vec<f64>>);
+
+fn experiments(c: &Common) -> Result<Vec<Experiment>, String> {
     let mut out = vec![];
     for path in &c.logs {
         let e = read_experiment(path).map_err(|e| e.to_string())?;
         match c.segment {
             Some(seg) => {
-                if !(seg > c.settle) {
+                if seg.is_nan() || seg <= c.settle {
                     return Err(format!(
                         "--segment ({seg} s) must be longer than --settle ({} s)",
                         c.settle

@@ -345,7 +345,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         } => {
             let (rec, p) = load(&common)?;
             rec.validate(skip + 10).map_err(e)?;
-            if !(cutoff_hz > 0.0) {
+            if cutoff_hz.is_nan() || cutoff_hz <= 0.0 {
                 return Err(format!("--cutoff-hz must be > 0, got {cutoff_hz}"));
             }
             let ts = rec.ts();

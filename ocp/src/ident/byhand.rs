@@ -498,8 +498,8 @@ fn refine_peak(
     let tc = t[jp];
     let mut ata = nalgebra::Matrix3::<f64>::zeros();
     let mut aty = nalgebra::Vector3::<f64>::zeros();
-    for j in a..=b {
-        let x = t[j] - tc;
+    for (j, &tj) in t.iter().enumerate().take(b + 1).skip(a) {
+        let x = tj - tc;
         let r = nalgebra::Vector3::new(1.0, x, x * x);
         ata += r * r.transpose();
         aty += r * v(j);

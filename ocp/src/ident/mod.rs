@@ -16,6 +16,9 @@
 //! - [`noise`]: the generative process-noise estimate (8.2.3, 11).
 //! - [`plot`]: Bode figures with measured points, simulated points and model curves.
 
+// `!(x > 0.0)` is deliberate throughout: it rejects NaN along with non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod byhand;
 pub mod excite;
 pub mod freqval;
