@@ -9,6 +9,8 @@ use std::process::ExitCode;
 
 mod cli {
     pub mod design;
+    pub mod freq;
+    pub mod identify;
     pub mod plant;
 }
 
@@ -35,6 +37,11 @@ enum Command {
     Linearize(cli::plant::LinearizeArgs),
     /// Open-loop analysis (report section 5): both linearisations, dominant-pole figures.
     Analyze(cli::plant::AnalyzeArgs),
+    /// Identify parameters from a logged experiment (report 2.3): by-hand formulas, the
+    /// simulation-error method, or the generative process-noise estimate.
+    Identify(cli::identify::IdentifyArgs),
+    /// Frequency validation from sine experiments (report 4, 7, 9.3), with Bode plots.
+    Freq(cli::freq::FreqArgs),
 }
 
 fn main() -> ExitCode {
@@ -54,6 +61,8 @@ fn main() -> ExitCode {
         Command::Params(a) => cli::plant::run_params(a),
         Command::Linearize(a) => cli::plant::run_linearize(a),
         Command::Analyze(a) => cli::plant::run_analyze(a),
+        Command::Identify(a) => cli::identify::run(a),
+        Command::Freq(a) => cli::freq::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
