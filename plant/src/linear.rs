@@ -214,7 +214,7 @@ impl LinearModel {
 /// One point of a frequency response.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FreqPoint {
-    /// Frequency [rad/s].
+    /// Frequency \[rad/s\].
     pub omega: f64,
     /// Real part of `G(j omega)`.
     pub re: f64,
@@ -222,7 +222,7 @@ pub struct FreqPoint {
     pub im: f64,
     /// `20 log10 |G|`.
     pub mag_db: f64,
-    /// Unwrapped phase [deg].
+    /// Unwrapped phase \[deg\].
     pub phase_deg: f64,
 }
 
@@ -781,9 +781,9 @@ pub fn poly_roots(c: &[f64]) -> Vec<C64> {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MarginOptions {
-    /// Lowest frequency searched [rad/s].
+    /// Lowest frequency searched \[rad/s\].
     pub omega_min: f64,
-    /// Highest frequency searched [rad/s].
+    /// Highest frequency searched \[rad/s\].
     pub omega_max: f64,
     /// Log-spaced grid density; crossings are then refined by bisection to machine precision.
     /// The grid must be dense enough that the phase moves by less than 180 deg between points.
@@ -803,9 +803,9 @@ impl Default for MarginOptions {
 /// One crossing of the loop's frequency response.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Crossing {
-    /// Where it crosses [rad/s].
+    /// Where it crosses \[rad/s\].
     pub omega: f64,
-    /// Phase margin [deg] at a gain crossover (`|L| = 1`), or gain margin [dB] at a phase
+    /// Phase margin \[deg\] at a gain crossover (`|L| = 1`), or gain margin \[dB\] at a phase
     /// crossover (`arg L = -180 deg mod 360`).
     pub margin: f64,
 }
@@ -817,13 +817,13 @@ pub struct Margins {
     pub gain_crossings: Vec<Crossing>,
     /// Every phase crossover with its gain margin `-20 log10 |L|`.
     pub phase_crossings: Vec<Crossing>,
-    /// The smallest phase margin [deg] (None: no gain crossover in the range).
+    /// The smallest phase margin \[deg\] (None: no gain crossover in the range).
     pub phase_margin_deg: Option<f64>,
-    /// Where the smallest phase margin occurs [rad/s].
+    /// Where the smallest phase margin occurs \[rad/s\].
     pub gain_crossover: Option<f64>,
     /// The gain margin closest to 0 dB (None: no phase crossover in the range).
     pub gain_margin_db: Option<f64>,
-    /// Where that gain margin occurs [rad/s].
+    /// Where that gain margin occurs \[rad/s\].
     pub phase_crossover: Option<f64>,
 }
 

@@ -31,7 +31,7 @@
 //! Accuracy (unit test `substep_accuracy`: 3 s of +-10 V bang-bang at 1 Hz from rest, which
 //! swings the pendulum over the top, RK4, against 64 substeps; max angle / rate error):
 //!
-//! | substeps (Ts = 2 ms) | angle error [rad] | rate error [rad/s] |
+//! | substeps (Ts = 2 ms) | angle error \[rad\] | rate error \[rad/s\] |
 //! |---|---|---|
 //! | 1 (2 ms)    | 7.2e-3 | 1.1e-1 |
 //! | 2 (1 ms)    | 1.0e-3 | 1.6e-2 |
@@ -155,12 +155,12 @@ pub struct SimConfig {
     pub method: Method,
     /// Static friction on theta.
     pub friction: FrictionModel,
-    /// `|theta_dot|` below which the arm counts as still (friction models) [rad/s].
+    /// `|theta_dot|` below which the arm counts as still (friction models) \[rad/s\].
     pub stick_velocity: f64,
     /// Quantise the angles to encoder counts in [`Simulator::measurement`]. The raw device
     /// sample ([`Simulator::raw`], [`SimDevice`]) is always in integer counts.
     pub quantize: bool,
-    /// Standard deviations of the Gaussian noise on `[theta, alpha]` [rad].
+    /// Standard deviations of the Gaussian noise on `[theta, alpha]` \[rad\].
     pub noise_std: [f64; 2],
     /// Probability that a sample is stale (repeats the previous one).
     pub dropout_prob: f64,
@@ -281,11 +281,11 @@ impl SimConfig {
 /// Implementations must not allocate (they run inside the real-time loop when the simulator
 /// is the device).
 pub trait Disturbance: Send {
-    /// Voltage added to the (delayed) command before saturation [V].
+    /// Voltage added to the (delayed) command before saturation \[V\].
     fn voltage(&mut self, _t: f64, _x: &State) -> f64 {
         0.0
     }
-    /// Torques `[on theta, on alpha]` [N m].
+    /// Torques `[on theta, on alpha]` \[N m\].
     fn torque(&mut self, _t: f64, _x: &State) -> [f64; 2] {
         [0.0, 0.0]
     }
@@ -539,7 +539,7 @@ impl Simulator {
         self.x
     }
 
-    /// Simulated time [s] (`k Ts`).
+    /// Simulated time \[s\] (`k Ts`).
     pub fn time(&self) -> f64 {
         self.k as f64 * self.ts
     }
@@ -569,7 +569,7 @@ impl Simulator {
         &self.cfg
     }
 
-    /// Sample period [s].
+    /// Sample period \[s\].
     pub fn ts(&self) -> f64 {
         self.ts
     }
