@@ -19,6 +19,7 @@
 
 pub mod control;
 pub mod estimate;
+pub mod plot;
 pub mod rt;
 pub mod runner;
 pub mod safety;

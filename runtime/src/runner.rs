@@ -208,6 +208,8 @@ pub fn run_scenario_on<D: QubeIo>(
         }
         None => (Telemetry::disabled(), None),
     };
+    let mut telemetry = telemetry;
+    telemetry.set_block_when_full(matches!(clock, Clock::Simulated));
     let mut engine = sf.build_engine(telemetry, matches!(clock, Clock::RealTime(_)))?;
     let report = rt::run(dev, &mut engine, sf.n_ticks(), clock, stop).map_err(|e| {
         ScenarioError::Invalid {
@@ -239,4 +241,76 @@ pub fn run_scenario_on<D: QubeIo>(
         report,
         log_stats,
     })
+}
+
+/// A stop flag raised by SIGINT or SIGTERM: the loop finishes its tick, stops the motor and
+/// the logger finalises the file.
+pub fn stop_on_signals() -> Result<std::sync::Arc<AtomicBool>, String> {
+    let flag = std::sync::Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, flag.clone())
+            .map_err(|e| format!("cannot install the signal handler: {e}"))?;
+    }
+    Ok(flag)
+}
+
+impl Summary {
+    /// The human-readable table `qube run` prints.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let opt = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |x| format!("{x:.d$}"));
+        let _ = writeln!(s, "scenario             {}", self.scenario);
+        let _ = writeln!(
+            s,
+            "clock                {} ({} ticks, end: {:?})",
+            self.clock, self.ticks, self.end
+        );
+        let _ = writeln!(s, "duration_s           {:.3}", self.duration_s);
+        let _ = writeln!(s, "caught               {}", self.caught);
+        let _ = writeln!(s, "t_catch_s            {}", opt(self.t_catch_s, 3));
+        let _ = writeln!(s, "max_abs_theta_deg    {:.2}", self.max_abs_theta_deg);
+        let _ = writeln!(s, "max_abs_v            {:.3}", self.max_abs_v);
+        let _ = writeln!(
+            s,
+            "final_alpha_err_deg  {}",
+            opt(self.final_alpha_err_deg, 3)
+        );
+        let _ = writeln!(s, "rms_theta_err_deg    {:.3}", self.rms_theta_err_deg);
+        let _ = writeln!(s, "deadline_misses      {}", self.deadline_misses);
+        let _ = writeln!(
+            s,
+            "tick_us              p50 {:.1}  p99 {:.1}  max {:.1}",
+            self.tick_us.p50, self.tick_us.p99, self.tick_us.max
+        );
+        if let Some(w) = self.wake_us {
+            let _ = writeln!(
+                s,
+                "wake_us              p50 {:.1}  p99 {:.1}  max {:.1}",
+                w.p50, w.p99, w.max
+            );
+        }
+        let _ = writeln!(s, "dropped_records      {}", self.dropped_records);
+        let _ = writeln!(s, "transitions          {}", self.transitions.len());
+        for t in &self.transitions {
+            let _ = writeln!(
+                s,
+                "  {:>9.3} s  {:<9} -> {:<9} {}",
+                t.t_s, t.from, t.to, t.reason
+            );
+        }
+        let _ = writeln!(s, "faults               {}", self.faults.len());
+        for f in &self.faults {
+            let _ = writeln!(s, "  {:>9.3} s  {}", f.t_s, f.fault);
+        }
+        let _ = writeln!(
+            s,
+            "log                  {}",
+            self.log.as_deref().unwrap_or("-")
+        );
+        for n in &self.notes {
+            let _ = writeln!(s, "note: {n}");
+        }
+        s
+    }
 }

@@ -83,6 +83,7 @@ pub enum Record {
 pub struct Telemetry {
     tx: Option<Producer<Record>>,
     dropped: u64,
+    block_when_full: bool,
 }
 
 impl Telemetry {
@@ -91,15 +92,36 @@ impl Telemetry {
         Self {
             tx: None,
             dropped: 0,
+            block_when_full: false,
         }
     }
 
-    /// Push without blocking; a full queue drops the record and counts it.
+    /// In simulated time nothing is real-time, so a full queue may wait for the logger
+    /// (complete logs, same results); in real time it must drop (the default).
+    pub fn set_block_when_full(&mut self, block: bool) {
+        self.block_when_full = block;
+    }
+
+    /// Push without blocking; a full queue drops the record and counts it (unless
+    /// [`Telemetry::set_block_when_full`], for simulated time).
     #[inline]
     pub fn push(&mut self, r: Record) {
         if let Some(tx) = self.tx.as_mut() {
-            if tx.push(r).is_err() {
-                self.dropped += 1;
+            let mut r = r;
+            loop {
+                match tx.push(r) {
+                    Ok(()) => return,
+                    Err(rtrb::PushError::Full(back))
+                        if self.block_when_full && !tx.is_abandoned() =>
+                    {
+                        r = back;
+                        std::thread::yield_now();
+                    }
+                    Err(_) => {
+                        self.dropped += 1;
+                        return;
+                    }
+                }
             }
         }
     }
@@ -198,6 +220,7 @@ impl Logger {
             Telemetry {
                 tx: Some(tx),
                 dropped: 0,
+                block_when_full: false,
             },
             Logger {
                 handle: Some(handle),
@@ -552,6 +575,7 @@ pub struct LogData {
     pub theta: Vec<f64>,
     pub alpha: Vec<f64>,
     pub v_applied: Vec<f64>,
+    pub theta_ref: Vec<f64>,
     pub mode_t: Vec<f64>,
     pub mode: Vec<Mode>,
     pub transitions: Vec<(f64, String, String, String)>,
@@ -584,6 +608,7 @@ pub fn read_log(path: &Path) -> Result<LogData, LogError> {
         })?;
     // Estimates of theta/alpha are paired with commands by time; both come from one tick.
     let mut cmd_v = Vec::new();
+    let mut cmd_ref = Vec::new();
     for m in stream {
         let m = match m {
             Ok(m) => m,
@@ -603,7 +628,10 @@ pub fn read_log(path: &Path) -> Result<LogData, LogError> {
                 d.theta.push(f(&v, "theta"));
                 d.alpha.push(f(&v, "alpha"));
             }
-            "/command" => cmd_v.push(f(&v, "v_applied")),
+            "/command" => {
+                cmd_v.push(f(&v, "v_applied"));
+                cmd_ref.push(f(&v, "theta_ref"));
+            }
             "/mode" => {
                 d.mode_t.push(f(&v, "t"));
                 d.mode
@@ -623,7 +651,9 @@ pub fn read_log(path: &Path) -> Result<LogData, LogError> {
     d.theta.truncate(n);
     d.alpha.truncate(n);
     cmd_v.truncate(n);
+    cmd_ref.truncate(n);
     d.v_applied = cmd_v;
+    d.theta_ref = cmd_ref;
     // Metadata is only reachable through the summary; best effort on complete files.
     if let Ok(Some(summary)) = mcap::Summary::read(&bytes) {
         for idx in &summary.metadata_indexes {

@@ -1,0 +1,172 @@
+//! `qube plot`: theta (with its reference), alpha, the applied voltage and the supervisor
+//! mode against time, from an MCAP log, as a PNG (plotters' bitmap backend; text uses the
+//! system's sans-serif font through plotters' `ttf` feature, e.g. DejaVu on Debian).
+
+use crate::telemetry::LogData;
+use crate::types::Mode;
+use plotters::prelude::*;
+use std::path::Path;
+
+fn err<E: std::fmt::Display>(out: &Path) -> impl Fn(E) -> String + '_ {
+    move |e| format!("{}: cannot draw: {e}", out.display())
+}
+
+fn range(v: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for x in v.filter(|x| x.is_finite()) {
+        lo = lo.min(x);
+        hi = hi.max(x);
+    }
+    if !lo.is_finite() {
+        return (-1.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        return (lo - 1.0, hi + 1.0);
+    }
+    let p = (hi - lo) * pad;
+    (lo - p, hi + p)
+}
+
+/// Draw the four panels of `d` into `out` (PNG, 1200 x 1000).
+pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
+    if d.t.is_empty() {
+        return Err(format!(
+            "{}: the log has no measurements to plot",
+            out.display()
+        ));
+    }
+    if let Some(dir) = out.parent() {
+        if !dir.as_os_str().is_empty() {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+    }
+    let root = BitMapBackend::new(out, (1200, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(err(out))?;
+    let root = root.titled(title, ("sans-serif", 24)).map_err(err(out))?;
+    let panels = root.split_evenly((4, 1));
+    let t0 = d.t[0];
+    let t1 = *d.t.last().unwrap();
+    let tr = t0..t1.max(t0 + 1e-3);
+    let deg = |v: &[f64]| -> Vec<f64> { v.iter().map(|x| x.to_degrees()).collect() };
+    let theta = deg(&d.theta);
+    let theta_ref = deg(&d.theta_ref);
+    let alpha = deg(&d.alpha);
+
+    // theta
+    let (lo, hi) = range(theta.iter().chain(theta_ref.iter()).copied(), 0.05);
+    let mut c = ChartBuilder::on(&panels[0])
+        .margin(8)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(tr.clone(), lo..hi)
+        .map_err(err(out))?;
+    c.configure_mesh()
+        .y_desc("theta [deg]")
+        .draw()
+        .map_err(err(out))?;
+    c.draw_series(LineSeries::new(
+        d.t.iter().copied().zip(theta.iter().copied()),
+        &BLUE,
+    ))
+    .map_err(err(out))?
+    .label("theta")
+    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    if theta_ref.iter().any(|v| *v != 0.0) {
+        c.draw_series(LineSeries::new(
+            d.t.iter().copied().zip(theta_ref.iter().copied()),
+            &RED,
+        ))
+        .map_err(err(out))?
+        .label("theta_ref")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+    }
+    c.configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(err(out))?;
+
+    // alpha
+    let (lo, hi) = range(alpha.iter().copied(), 0.05);
+    let mut c = ChartBuilder::on(&panels[1])
+        .margin(8)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(tr.clone(), lo..hi)
+        .map_err(err(out))?;
+    c.configure_mesh()
+        .y_desc("alpha [deg] (0 down)")
+        .draw()
+        .map_err(err(out))?;
+    c.draw_series(LineSeries::new(
+        d.t.iter().copied().zip(alpha.iter().copied()),
+        &BLUE,
+    ))
+    .map_err(err(out))?;
+
+    // V
+    let (lo, hi) = range(d.v_applied.iter().copied(), 0.05);
+    let mut c = ChartBuilder::on(&panels[2])
+        .margin(8)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(tr.clone(), lo..hi)
+        .map_err(err(out))?;
+    c.configure_mesh()
+        .y_desc("V applied [V]")
+        .draw()
+        .map_err(err(out))?;
+    c.draw_series(LineSeries::new(
+        d.t.iter().copied().zip(d.v_applied.iter().copied()),
+        &BLACK,
+    ))
+    .map_err(err(out))?;
+
+    // mode (a step plot over the state machine's order)
+    let mut c = ChartBuilder::on(&panels[3])
+        .margin(8)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(tr.clone(), -0.5f64..6.5f64)
+        .map_err(err(out))?;
+    let names = [
+        Mode::Idle,
+        Mode::SwingUp,
+        Mode::Catch,
+        Mode::Balance,
+        Mode::Track,
+        Mode::Fall,
+        Mode::Fault,
+    ];
+    c.configure_mesh()
+        .x_desc("t [s]")
+        .y_desc("mode")
+        .y_labels(7)
+        .y_label_formatter(&|y| {
+            let i = y.round() as i64;
+            if (0..7).contains(&i) && (y - i as f64).abs() < 0.01 {
+                names[i as usize].as_str().to_string()
+            } else {
+                String::new()
+            }
+        })
+        .draw()
+        .map_err(err(out))?;
+    let mut pts = Vec::with_capacity(2 * d.mode.len() + 1);
+    for (i, (&t, &m)) in d.mode_t.iter().zip(&d.mode).enumerate() {
+        if i > 0 {
+            pts.push((t, pts.last().map_or(0.0, |p: &(f64, f64)| p.1)));
+        }
+        pts.push((t, m.index() as f64));
+    }
+    if let Some(&(_, y)) = pts.last() {
+        pts.push((t1, y));
+    }
+    c.draw_series(LineSeries::new(
+        pts,
+        ShapeStyle::from(&MAGENTA).stroke_width(2),
+    ))
+    .map_err(err(out))?;
+    root.present().map_err(err(out))?;
+    Ok(())
+}
