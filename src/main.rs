@@ -12,6 +12,8 @@ mod cli {
     pub mod freq;
     pub mod identify;
     pub mod plant;
+    pub mod plot;
+    pub mod run;
 }
 
 #[derive(Debug, Parser)]
@@ -42,6 +44,10 @@ enum Command {
     Identify(cli::identify::IdentifyArgs),
     /// Frequency validation from sine experiments (report 4, 7, 9.3), with Bode plots.
     Freq(cli::freq::FreqArgs),
+    /// Run a scenario (simulated or real time): MCAP log, plot and summary.
+    Run(cli::run::RunArgs),
+    /// Plot theta, alpha, V and the mode from an MCAP log.
+    Plot(cli::plot::PlotArgs),
 }
 
 fn main() -> ExitCode {
@@ -63,6 +69,8 @@ fn main() -> ExitCode {
         Command::Analyze(a) => cli::plant::run_analyze(a),
         Command::Identify(a) => cli::identify::run(a),
         Command::Freq(a) => cli::freq::run(a),
+        Command::Run(a) => cli::run::run(a),
+        Command::Plot(a) => cli::plot::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
