@@ -9,6 +9,7 @@ use std::process::ExitCode;
 
 mod cli {
     pub mod design;
+    pub mod fhocp;
     pub mod freq;
     pub mod identify;
     pub mod plant;
@@ -44,6 +45,8 @@ enum Command {
     Identify(cli::identify::IdentifyArgs),
     /// Frequency validation from sine experiments (report 4, 7, 9.3), with Bode plots.
     Freq(cli::freq::FreqArgs),
+    /// Optimal swing-up (report 12): multiple-shooting SQP, variants, trajectory file.
+    Fhocp(cli::fhocp::FhocpArgs),
     /// Run a scenario (simulated or real time): MCAP log, plot and summary.
     Run(cli::run::RunArgs),
     /// Plot theta, alpha, V and the mode from an MCAP log.
@@ -69,6 +72,7 @@ fn main() -> ExitCode {
         Command::Analyze(a) => cli::plant::run_analyze(a),
         Command::Identify(a) => cli::identify::run(a),
         Command::Freq(a) => cli::freq::run(a),
+        Command::Fhocp(a) => cli::fhocp::run(a),
         Command::Run(a) => cli::run::run(a),
         Command::Plot(a) => cli::plot::run(a),
     };

@@ -3,6 +3,7 @@
 //! The stage-structured [`qp::OcpQp`] is shared by the FHOCP's SQP and the LTV-MPC; solvers
 //! implement [`qp::QpSolver`].
 
-pub mod qp;
-pub mod nlp;
+pub mod fhocp;
 pub mod ident;
+pub mod nlp;
+pub mod qp;

@@ -11,4 +11,6 @@ pub mod shooting;
 pub mod sqp;
 
 pub use shooting::{IntervalSpec, QuadCost};
-pub use sqp::{HessianKind, IterLog, KktResiduals, MsOcp, Sqp, SqpError, SqpResult, SqpSettings, SqpStatus};
+pub use sqp::{
+    HessianKind, IterLog, KktResiduals, MsOcp, Sqp, SqpError, SqpResult, SqpSettings, SqpStatus,
+};

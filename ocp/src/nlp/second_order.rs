@@ -119,7 +119,11 @@ mod tests {
                 for i in 0..5 {
                     let fd = (gp[i] - gm[i]) / (2.0 * e);
                     let sc = fd.abs().max(h[(i, j)].abs()).max(1.0);
-                    assert!((fd - h[(i, j)]).abs() < 1e-6 * sc, "({i},{j}) at {x:?}: {} vs fd {fd}", h[(i, j)]);
+                    assert!(
+                        (fd - h[(i, j)]).abs() < 1e-6 * sc,
+                        "({i},{j}) at {x:?}: {} vs fd {fd}",
+                        h[(i, j)]
+                    );
                 }
             }
             assert_eq!(h, h.transpose());

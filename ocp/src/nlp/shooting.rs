@@ -113,7 +113,15 @@ fn embed(s: &SMatrix<f64, 4, 5>) -> Matrix5 {
 /// Hessian part is the Gauss-Newton term `S~' diag(2w) S~` (exact for the cost itself; the
 /// second-order sensitivity term is added by the adjoint pass).
 #[inline]
-fn add_cost(c: &QuadCost, x: &State, u: f64, s: &SMatrix<f64, 4, 5>, cost: &mut f64, grad: &mut Vector5, hess: &mut Matrix5) -> Vector4<f64> {
+fn add_cost(
+    c: &QuadCost,
+    x: &State,
+    u: f64,
+    s: &SMatrix<f64, 4, 5>,
+    cost: &mut f64,
+    grad: &mut Vector5,
+    hess: &mut Matrix5,
+) -> Vector4<f64> {
     *cost += c.value(x, u);
     let gx = c.grad_x(x);
     *grad += s.transpose() * gx;
@@ -218,7 +226,13 @@ pub fn eval_interval(
 }
 
 /// The end state and running cost of one interval, without derivatives (line search).
-pub fn simulate_interval(m: &Model, spec: &IntervalSpec, cost: &QuadCost, x: &State, u: f64) -> (State, f64) {
+pub fn simulate_interval(
+    m: &Model,
+    spec: &IntervalSpec,
+    cost: &QuadCost,
+    x: &State,
+    u: f64,
+) -> (State, f64) {
     let h = spec.h;
     let mut xj = *x;
     let mut c = 0.0;
@@ -313,7 +327,8 @@ mod tests {
                     let (mut zp, mut zm) = (z, z);
                     zp[j] += eps;
                     zm[j] -= eps;
-                    let fd = (lagr_grad(&m, &spec, &zp, &lam) - lagr_grad(&m, &spec, &zm, &lam)) / (2.0 * eps);
+                    let fd = (lagr_grad(&m, &spec, &zp, &lam) - lagr_grad(&m, &spec, &zm, &lam))
+                        / (2.0 * eps);
                     for i in 0..5 {
                         let sc = fd[i].abs().max(e.hess[(i, j)].abs()).max(1.0);
                         assert!(

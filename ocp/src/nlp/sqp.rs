@@ -24,7 +24,9 @@
 //! scaled as in IPOPT, divided by `s_d = max(1, mean |lam| / 100)`.
 
 use super::second_order::Matrix5;
-use super::shooting::{eval_interval, simulate_interval, IntervalEval, IntervalSpec, IntervalWorkspace, QuadCost};
+use super::shooting::{
+    eval_interval, simulate_interval, IntervalEval, IntervalSpec, IntervalWorkspace, QuadCost,
+};
 use crate::qp::{OcpQp, OcpSolution, QpSolver, QpStatus};
 use nalgebra::{Matrix4, SymmetricEigen, Vector1, Vector4};
 use qube_plant::{Model, State};
@@ -80,10 +82,15 @@ impl MsOcp {
             return bad(format!("substep length must be > 0, got {}", self.spec.h));
         }
         if !(self.u_lo <= self.u_hi) || self.u_lo.is_nan() {
-            return bad(format!("input bounds [{}, {}] are empty", self.u_lo, self.u_hi));
+            return bad(format!(
+                "input bounds [{}, {}] are empty",
+                self.u_lo, self.u_hi
+            ));
         }
         for i in 0..4 {
-            if !(self.x_lo[i] <= self.x_hi[i]) || !(self.xn_lo[i].max(self.x_lo[i]) <= self.xn_hi[i].min(self.x_hi[i])) {
+            if !(self.x_lo[i] <= self.x_hi[i])
+                || !(self.xn_lo[i].max(self.x_lo[i]) <= self.xn_hi[i].min(self.x_hi[i]))
+            {
                 return bad(format!("state bounds on component {i} are empty"));
             }
         }
@@ -103,7 +110,11 @@ impl MsOcp {
         let (tl, th) = self.terminal_bounds();
         let n = self.n;
         for (k, xk) in x.iter_mut().enumerate().skip(1) {
-            let (lo, hi) = if k == n { (tl, th) } else { (self.x_lo, self.x_hi) };
+            let (lo, hi) = if k == n {
+                (tl, th)
+            } else {
+                (self.x_lo, self.x_hi)
+            };
             *xk = xk.sup(&lo).inf(&hi);
         }
         for uk in u.iter_mut() {
@@ -111,11 +122,29 @@ impl MsOcp {
         }
     }
 
+    /// l1 norm of the state-bound violation of the nodes `1..=N`.
+    pub fn bound_violation(&self, x: &[State]) -> f64 {
+        let (tl, th) = self.terminal_bounds();
+        let mut v = 0.0;
+        for (k, xk) in x.iter().enumerate().skip(1) {
+            let (lo, hi) = if k == self.n {
+                (tl, th)
+            } else {
+                (self.x_lo, self.x_hi)
+            };
+            for i in 0..4 {
+                v += (xk[i] - hi[i]).max(lo[i] - xk[i]).max(0.0);
+            }
+        }
+        v
+    }
+
     /// Cost and l1 / max-norm defect of a trajectory (nodes may be inconsistent).
     pub fn cost_and_defects(&self, x: &[State], u: &[f64]) -> (f64, f64, f64) {
         let (mut f, mut c1, mut cinf) = (0.0, 0.0, 0.0f64);
         for k in 0..self.n {
-            let (xe, ck) = simulate_interval(&self.model, &self.spec, &self.stage_cost, &x[k], u[k]);
+            let (xe, ck) =
+                simulate_interval(&self.model, &self.spec, &self.stage_cost, &x[k], u[k]);
             f += ck;
             let d = xe - x[k + 1];
             c1 += d.abs().sum();
@@ -164,12 +193,51 @@ pub struct SqpSettings {
     /// Smallest step before the line search gives up.
     pub min_step: f64,
     pub time_limit: Option<Duration>,
+    /// Try the feedback rollout of each step first (see the module docs).
+    pub feedback_rollout: bool,
+    pub convexification: Convexification,
+    /// l1 penalty of the softened state bounds in the QP (0 = hard bounds). It must exceed
+    /// the bound multipliers for the penalty to be exact.
+    pub soft_state_l1: f64,
+    pub globalization: Globalization,
+    /// Project every Riccati cost-to-go matrix onto the PSD cone (more robust far from a
+    /// solution, at the price of a modified Hessian where `P_k` is indefinite); `false`
+    /// projects only after a reduced-Hessian clip.
+    pub project_cost_to_go: bool,
+    /// Below this KKT residual the cost-to-go is no longer projected (exact reduced Hessian
+    /// wherever it is positive definite: fast local convergence).
+    pub exact_below_kkt: f64,
+    /// Proximal weight `rho I` added to every Hessian block after a backtracking step
+    /// (`rho <- max(4 rho, prox_min)`; divided by 4 after each full step; 0 = off).
+    pub prox_min: f64,
+}
+
+/// Line-search acceptance rule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Globalization {
+    /// l1 merit function with penalty update and Armijo backtracking.
+    #[default]
+    Merit,
+    /// Filter line search on (infeasibility, cost).
+    Filter,
+}
+
+/// How indefinite Hessians are made acceptable to a convex QP solver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Convexification {
+    /// Riccati-based: modify only the reduced Hessian where it is not positive definite.
+    #[default]
+    Riccati,
+    /// Eigenvalue clipping of every 5 x 5 stage block.
+    StageClip,
 }
 
 impl Default for SqpSettings {
     fn default() -> Self {
         Self {
-            max_iter: 200,
+            max_iter: 1000,
             kkt_tol: 1e-6,
             hessian: HessianKind::Exact,
             min_eig: 1e-4,
@@ -177,6 +245,13 @@ impl Default for SqpSettings {
             backtrack: 0.5,
             min_step: 1e-10,
             time_limit: None,
+            feedback_rollout: true,
+            convexification: Convexification::Riccati,
+            soft_state_l1: 1e6,
+            globalization: Globalization::Merit,
+            project_cost_to_go: true,
+            exact_below_kkt: 10.0,
+            prox_min: 1.0,
         }
     }
 }
@@ -236,7 +311,9 @@ pub struct KktResiduals {
 
 impl KktResiduals {
     pub fn max(&self) -> f64 {
-        self.stationarity.max(self.feasibility).max(self.complementarity)
+        self.stationarity
+            .max(self.feasibility)
+            .max(self.complementarity)
     }
 }
 
@@ -281,6 +358,13 @@ pub struct Sqp<S> {
     lam: Vec<Vector4<f64>>,
     xt: Vec<State>,
     ut: Vec<f64>,
+    xr: Vec<State>,
+    ur: Vec<f64>,
+    gains: Vec<nalgebra::RowVector4<f64>>,
+    filter: Vec<(f64, f64)>,
+    project_all: bool,
+    /// Riccati matrices of the convexification (zero for stage clipping).
+    pmat: Vec<Matrix4<f64>>,
 }
 
 impl<S: QpSolver<4, 1>> Sqp<S> {
@@ -306,6 +390,12 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             lam: vec![Vector4::zeros(); n + 1],
             xt: vec![ocp.x0; n + 1],
             ut: vec![0.0; n],
+            xr: vec![ocp.x0; n + 1],
+            ur: vec![0.0; n],
+            gains: vec![nalgebra::RowVector4::zeros(); n],
+            pmat: vec![Matrix4::zeros(); n + 1],
+            filter: Vec::with_capacity(1024),
+            project_all: true,
             ocp,
             settings,
             qp_solver,
@@ -326,19 +416,35 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
 
     /// Set the initial guess (nodes `N + 1`, inputs `N`; multipliers reset to zero unless
     /// given). The guess is projected into the bounds and `x_0` set to `x0`.
-    pub fn set_guess(&mut self, x: &[State], u: &[f64], lam: Option<&[Vector4<f64>]>) -> Result<(), SqpError> {
+    pub fn set_guess(
+        &mut self,
+        x: &[State],
+        u: &[f64],
+        lam: Option<&[Vector4<f64>]>,
+    ) -> Result<(), SqpError> {
         let n = self.ocp.n;
         if x.len() != n + 1 {
-            return Err(SqpError::GuessSize { got: x.len(), expected: n + 1 });
+            return Err(SqpError::GuessSize {
+                got: x.len(),
+                expected: n + 1,
+            });
         }
         if u.len() != n {
-            return Err(SqpError::GuessSize { got: u.len(), expected: n });
+            return Err(SqpError::GuessSize {
+                got: u.len(),
+                expected: n,
+            });
         }
         self.x.copy_from_slice(x);
         self.u.copy_from_slice(u);
         match lam {
             Some(l) if l.len() == n + 1 => self.lam.copy_from_slice(l),
-            Some(l) => return Err(SqpError::GuessSize { got: l.len(), expected: n + 1 }),
+            Some(l) => {
+                return Err(SqpError::GuessSize {
+                    got: l.len(),
+                    expected: n + 1,
+                })
+            }
             None => self.lam.iter_mut().for_each(|l| *l = Vector4::zeros()),
         }
         self.ocp.project_guess(&mut self.x, &mut self.u);
@@ -352,7 +458,15 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let (mut f, mut c1, mut cinf) = (0.0, 0.0, 0.0f64);
         for k in 0..ocp.n {
             let lam = if exact { Some(&self.lam[k + 1]) } else { None };
-            let e = eval_interval(&ocp.model, &ocp.spec, &ocp.stage_cost, &self.x[k], self.u[k], lam, &mut self.ws);
+            let e = eval_interval(
+                &ocp.model,
+                &ocp.spec,
+                &ocp.stage_cost,
+                &self.x[k],
+                self.u[k],
+                lam,
+                &mut self.ws,
+            );
             f += e.cost;
             let d = e.x_end - self.x[k + 1];
             c1 += d.abs().sum();
@@ -371,31 +485,50 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let mut stat = 0.0f64;
         let mut comp = 0.0f64;
         let mut feas = cinf;
-        let check = |g: f64, v: f64, lo: f64, hi: f64, stat: &mut f64, comp: &mut f64, feas: &mut f64| {
-            *feas = feas.max(v - hi).max(lo - v);
-            if g < 0.0 && hi.is_finite() {
-                *comp = comp.max(-g * (hi - v).max(0.0));
-            } else if g > 0.0 && lo.is_finite() {
-                *comp = comp.max(g * (v - lo).max(0.0));
-            } else {
-                *stat = stat.max(g.abs());
-            }
-        };
+        let check =
+            |g: f64, v: f64, lo: f64, hi: f64, stat: &mut f64, comp: &mut f64, feas: &mut f64| {
+                *feas = feas.max(v - hi).max(lo - v);
+                if g < 0.0 && hi.is_finite() {
+                    *comp = comp.max(-g * (hi - v).max(0.0));
+                } else if g > 0.0 && lo.is_finite() {
+                    *comp = comp.max(g * (v - lo).max(0.0));
+                } else {
+                    *stat = stat.max(g.abs());
+                }
+            };
         let lam_mean = self.lam.iter().map(|l| l.abs().sum()).sum::<f64>() / (4 * (n + 1)) as f64;
         for k in 0..n {
             let e = &self.evals[k];
             let gu = e.grad[4] + e.b.dot(&self.lam[k + 1]);
-            check(gu, self.u[k], ocp.u_lo, ocp.u_hi, &mut stat, &mut comp, &mut feas);
+            check(
+                gu, self.u[k], ocp.u_lo, ocp.u_hi, &mut stat, &mut comp, &mut feas,
+            );
             if k > 0 {
                 let gx = e.grad.fixed_rows::<4>(0) + e.a.tr_mul(&self.lam[k + 1]) - self.lam[k];
                 for i in 0..4 {
-                    check(gx[i], self.x[k][i], ocp.x_lo[i], ocp.x_hi[i], &mut stat, &mut comp, &mut feas);
+                    check(
+                        gx[i],
+                        self.x[k][i],
+                        ocp.x_lo[i],
+                        ocp.x_hi[i],
+                        &mut stat,
+                        &mut comp,
+                        &mut feas,
+                    );
                 }
             }
         }
         let gn = ocp.terminal_cost.grad_x(&self.x[n]) - self.lam[n];
         for i in 0..4 {
-            check(gn[i], self.x[n][i], tl[i], th[i], &mut stat, &mut comp, &mut feas);
+            check(
+                gn[i],
+                self.x[n][i],
+                tl[i],
+                th[i],
+                &mut stat,
+                &mut comp,
+                &mut feas,
+            );
         }
         let sd = (lam_mean / 100.0).max(1.0);
         KktResiduals {
@@ -405,15 +538,65 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         }
     }
 
+    /// Time-varying LQR gains of the current QP (bounds ignored): `du = K dx` around the step.
+    fn feedback_gains(&mut self) {
+        let n = self.ocp.n;
+        let mut p = self.qp.terminal.q;
+        for k in (0..n).rev() {
+            let st = &self.qp.stages[k];
+            let pb = p * st.b;
+            let ruu = st.r[0] + st.b.dot(&pb);
+            let rux = st.s + pb.transpose() * st.a;
+            let kk = -rux / ruu;
+            self.gains[k] = kk;
+            p = st.q + st.a.transpose() * p * st.a - rux.transpose() * rux / ruu;
+            p = (p + p.transpose()) * 0.5;
+        }
+    }
+
+    /// The nonlinear rollout of the step with feedback: `u = u_k + t du_k + K_k (x~_k - x_k -
+    /// t dx_k)`, clamped to the input bounds. Fills `xr`, `ur`; returns the cost and the l1
+    /// violation of the state bounds (the defects are zero by construction).
+    fn rollout_trial(&mut self, t: f64) -> (f64, f64) {
+        let ocp = &self.ocp;
+        let n = ocp.n;
+        let (tl, th) = ocp.terminal_bounds();
+        self.xr[0] = ocp.x0;
+        let mut f = 0.0;
+        let mut viol = 0.0;
+        for k in 0..n {
+            let dev = self.xr[k] - self.x[k] - self.qp_sol.x[k] * t;
+            let u = (self.u[k] + self.qp_sol.u[k][0] * t + (self.gains[k] * dev)[0])
+                .clamp(ocp.u_lo, ocp.u_hi);
+            self.ur[k] = u;
+            let (xe, c) = simulate_interval(&ocp.model, &ocp.spec, &ocp.stage_cost, &self.xr[k], u);
+            f += c;
+            self.xr[k + 1] = xe;
+            let (lo, hi) = if k + 1 == n {
+                (tl, th)
+            } else {
+                (ocp.x_lo, ocp.x_hi)
+            };
+            for i in 0..4 {
+                viol += (xe[i] - hi[i]).max(lo[i] - xe[i]).max(0.0);
+            }
+        }
+        f += ocp.terminal_cost.value(&self.xr[n], 0.0);
+        (f, viol)
+    }
+
     /// Fill the QP in deviation variables from the evaluations.
-    fn build_qp(&mut self) {
+    fn build_qp(&mut self, rho: f64) {
         let ocp = &self.ocp;
         let n = ocp.n;
         let min_eig = self.settings.min_eig;
+        let riccati = self.settings.convexification == Convexification::Riccati;
+        let soft_l1 = self.settings.soft_state_l1;
         self.qp.x0 = ocp.x0 - self.x[0];
         for k in 0..n {
             let e = &self.evals[k];
-            let h = convexify(&e.hess, min_eig);
+            let hs = (e.hess + e.hess.transpose()) * 0.5 + Matrix5::identity() * rho;
+            let h = if riccati { hs } else { convexify(&hs, min_eig) };
             let st = &mut self.qp.stages[k];
             st.a = e.a;
             st.b = e.b;
@@ -425,15 +608,83 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             st.rv = Vector1::new(e.grad[4]);
             st.u_lo = Vector1::new(ocp.u_lo - self.u[k]);
             st.u_hi = Vector1::new(ocp.u_hi - self.u[k]);
-            st.x_lo = ocp.x_lo - self.x[k];
-            st.x_hi = ocp.x_hi - self.x[k];
+            soften(
+                &mut st.x_lo,
+                &mut st.x_hi,
+                &mut st.soft,
+                &ocp.x_lo,
+                &ocp.x_hi,
+                &self.x[k],
+                soft_l1,
+            );
         }
         let (tl, th) = ocp.terminal_bounds();
         let t = &mut self.qp.terminal;
-        t.q = Matrix4::from_diagonal(&(ocp.terminal_cost.wx * 2.0));
+        t.q = Matrix4::from_diagonal(&(ocp.terminal_cost.wx * 2.0)) + Matrix4::identity() * rho;
         t.qv = ocp.terminal_cost.grad_x(&self.x[n]);
-        t.x_lo = tl - self.x[n];
-        t.x_hi = th - self.x[n];
+        soften(
+            &mut t.x_lo,
+            &mut t.x_hi,
+            &mut t.soft,
+            &tl,
+            &th,
+            &self.x[n],
+            soft_l1,
+        );
+        if riccati {
+            self.riccati_convexify();
+        } else {
+            self.feedback_gains();
+            self.pmat.iter_mut().for_each(|p| *p = Matrix4::zeros());
+        }
+    }
+
+    /// Structure-exploiting convexification (after Verschueren et al., 2017): run the
+    /// Riccati recursion of the equality-constrained QP backwards, clip the reduced input
+    /// Hessian `R + B'PB` from below where it is not positive, and rewrite every stage cost as
+    /// `l_k + 1/2 x_{k+1}'P_{k+1}x_{k+1} - 1/2 x_k'P_k x_k` (with `x_{k+1} = A x + B u + c`).
+    /// The added terms telescope to a constant on the dynamics, so the QP is *unchanged* where
+    /// the reduced Hessian is positive definite, while each new stage block
+    /// `[Rux'Rux/Ruu, Rux'; Rux, Ruu]` is positive semidefinite. Dynamics multipliers of the
+    /// rewritten QP are mapped back by `lam_k = lam~_k + P_k dx_k` after the solve.
+    fn riccati_convexify(&mut self) {
+        let n = self.ocp.n;
+        let min_eig = self.settings.min_eig;
+        let mut p = self.qp.terminal.q;
+        self.pmat[n] = p;
+        self.qp.terminal.q = Matrix4::zeros();
+        for k in (0..n).rev() {
+            let st = &mut self.qp.stages[k];
+            let pb = p * st.b;
+            let mut ruu = st.r[0] + st.b.dot(&pb);
+            let rux = st.s + pb.transpose() * st.a;
+            let qxx = st.q + st.a.transpose() * p * st.a;
+            let clipped = ruu < min_eig;
+            if clipped {
+                ruu = ruu.abs().max(min_eig);
+            }
+            let pc = p * st.c;
+            st.qv += st.a.transpose() * pc;
+            st.rv[0] += st.b.dot(&pc);
+            let qt = rux.transpose() * rux / ruu;
+            st.q = qt;
+            st.s = rux;
+            st.r = Vector1::new(ruu);
+            self.gains[k] = -rux / ruu;
+            p = qxx - qt;
+            p = (p + p.transpose()) * 0.5;
+            // Keep the cost-to-go convex: an indefinite P would amplify itself backwards.
+            if (clipped || self.project_all)
+                && (p + Matrix4::identity() * (1e-12 * p.amax()))
+                    .cholesky()
+                    .is_none()
+            {
+                let eig = SymmetricEigen::new(p);
+                let d = eig.eigenvalues.map(|l| l.max(0.0));
+                p = eig.eigenvectors * Matrix4::from_diagonal(&d) * eig.eigenvectors.transpose();
+            }
+            self.pmat[k] = p;
+        }
     }
 
     /// Run the SQP from the current iterate. `log` receives one line per iteration.
@@ -441,9 +692,14 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let start = Instant::now();
         let n = self.ocp.n;
         let mut penalty: f64 = 0.0;
+        let mut rho: f64 = 0.0;
         let mut step = 1.0;
         let mut qp_its = 0usize;
         let (mut f, mut c1, mut cinf) = self.evaluate();
+        let mut v1 = self.ocp.bound_violation(&self.x);
+        self.filter.clear();
+        let theta_max = 1e4 * (c1 + v1).max(1.0);
+        let theta_min = 1e-4 * (c1 + v1).max(1.0);
         let mut it = 0usize;
         let finish = |status, it, qp_its, f, kkt| SqpResult {
             status,
@@ -478,13 +734,23 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     return finish(SqpStatus::TimeLimit, it, qp_its, f, kkt);
                 }
             }
-            self.build_qp();
+            let sw = std::env::var("SW")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(self.settings.exact_below_kkt);
+            self.project_all = self.settings.project_cost_to_go && kkt.max() > sw;
+            self.build_qp(rho);
             let info = self.qp_solver.solve(&self.qp, None, &mut self.qp_sol);
             qp_its += info.iterations;
             match info.status {
                 QpStatus::Solved => {}
                 QpStatus::Infeasible => return finish(SqpStatus::QpInfeasible, it, qp_its, f, kkt),
                 _ => return finish(SqpStatus::QpFailed, it, qp_its, f, kkt),
+            }
+            let use_rollout = self.settings.feedback_rollout;
+            for k in 0..=n {
+                let d = self.pmat[k] * self.qp_sol.x[k];
+                self.qp_sol.lam[k] += d;
             }
             let lam_max = self.qp_sol.lam.iter().map(|l| l.amax()).fold(0.0, f64::max);
             if penalty < 1.1 * lam_max {
@@ -494,27 +760,88 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             let mut df = 0.0;
             for k in 0..n {
                 let e = &self.evals[k];
-                df += e.grad.fixed_rows::<4>(0).dot(&self.qp_sol.x[k]) + e.grad[4] * self.qp_sol.u[k][0];
+                df += e.grad.fixed_rows::<4>(0).dot(&self.qp_sol.x[k])
+                    + e.grad[4] * self.qp_sol.u[k][0];
             }
-            df += self.ocp.terminal_cost.grad_x(&self.x[n]).dot(&self.qp_sol.x[n]);
-            let dphi = df - penalty * c1;
-            let phi0 = f + penalty * c1;
+            df += self
+                .ocp
+                .terminal_cost
+                .grad_x(&self.x[n])
+                .dot(&self.qp_sol.x[n]);
+            for k in 0..=n {
+                self.xt[k] = self.x[k] + self.qp_sol.x[k];
+            }
+            let v1_lin = self.ocp.bound_violation(&self.xt);
+            let dphi = df - penalty * c1 - penalty * (v1 - v1_lin);
+            let phi0 = f + penalty * (c1 + v1);
+            let th0 = c1 + v1;
+            let filter_mode = self.settings.globalization == Globalization::Filter;
+            // Filter (Waechter & Biegler 2005, without restoration phase): a trial is
+            // acceptable if no filter entry dominates it and it improves on the current point
+            // in infeasibility or cost; with small infeasibility and a descent direction for
+            // the cost (switching condition) the cost must satisfy Armijo instead.
+            let (gth, gf) = (1e-5, 1e-5);
+            let armijo = self.settings.armijo;
+            let switching = df < 0.0 && (-df) > 1e-4 * th0.max(1e-300).powf(1.1);
+            let accept = |ft: f64, tht: f64, t: f64, filter: &[(f64, f64)]| -> (bool, bool) {
+                if !(ft.is_finite() && tht.is_finite()) {
+                    return (false, false);
+                }
+                if filter_mode {
+                    if tht > theta_max {
+                        return (false, false);
+                    }
+                    if filter
+                        .iter()
+                        .any(|&(tj, fj)| !(tht < (1.0 - gth) * tj || ft < fj - gf * tj))
+                    {
+                        return (false, false);
+                    }
+                    if switching && th0 <= theta_min {
+                        (ft <= f + armijo * t * df, false)
+                    } else {
+                        (tht <= (1.0 - gth) * th0 || ft <= f - gf * th0, true)
+                    }
+                } else {
+                    let phit = ft + penalty * tht;
+                    (phit <= phi0 + armijo * t * dphi.min(0.0), false)
+                }
+            };
             let mut t = 1.0;
+            let mut augment = false;
             let accepted = loop {
+                if use_rollout {
+                    let (fr, vr) = self.rollout_trial(t);
+                    let (ok, aug) = accept(fr, vr, t, &self.filter);
+                    if ok {
+                        augment = aug;
+                        std::mem::swap(&mut self.xt, &mut self.xr);
+                        std::mem::swap(&mut self.ut, &mut self.ur);
+                        break true;
+                    }
+                }
                 for k in 0..=n {
                     self.xt[k] = self.x[k] + self.qp_sol.x[k] * t;
                 }
                 for k in 0..n {
                     self.ut[k] = self.u[k] + self.qp_sol.u[k][0] * t;
                 }
-                self.ocp.project_guess(&mut self.xt, &mut self.ut);
+                self.xt[0] = self.ocp.x0;
+                for uk in self.ut.iter_mut() {
+                    *uk = uk.clamp(self.ocp.u_lo, self.ocp.u_hi);
+                }
                 let (ft, ct1, _) = self.ocp.cost_and_defects(&self.xt, &self.ut);
-                let phit = ft + penalty * ct1;
-                if phit.is_finite() && phit <= phi0 + self.settings.armijo * t * dphi.min(0.0) {
+                let tht = ct1 + self.ocp.bound_violation(&self.xt);
+                let (ok, aug) = accept(ft, tht, t, &self.filter);
+                if ok {
+                    augment = aug;
                     break true;
                 }
-                // Accept tiny steps near convergence where rounding dominates the merit.
-                if (phit - phi0).abs() <= 1e-12 * phi0.abs().max(1.0) && dphi.abs() <= 1e-9 * phi0.abs().max(1.0) {
+                // Accept tiny steps near convergence where rounding dominates.
+                let phit = ft + penalty * tht;
+                if (phit - phi0).abs() <= 1e-12 * phi0.abs().max(1.0)
+                    && dphi.abs() <= 1e-9 * phi0.abs().max(1.0)
+                {
                     break true;
                 }
                 t *= self.settings.backtrack;
@@ -522,6 +849,9 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     break false;
                 }
             };
+            if augment {
+                self.filter.push(((1.0 - gth) * th0, f - gf * th0));
+            }
             if !accepted {
                 return finish(SqpStatus::LineSearchFailed, it, qp_its, f, kkt);
             }
@@ -532,9 +862,57 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                 self.lam[k] = l + (self.qp_sol.lam[k] - l) * t;
             }
             step = t;
+            // Proximal (Levenberg-Marquardt) weight: relax after full steps, stiffen after
+            // backtracking, only when enabled.
+            let pm = std::env::var("PM")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(self.settings.prox_min);
+            if pm > 0.0 {
+                rho = if t == 1.0 {
+                    rho / 4.0
+                } else {
+                    (rho * 4.0).max(pm)
+                };
+                if rho < 1e-3 * pm {
+                    rho = 0.0;
+                }
+            }
             it += 1;
             (f, c1, cinf) = self.evaluate();
+            v1 = self.ocp.bound_violation(&self.x);
         }
+    }
+}
+
+/// State bounds of the QP in deviation variables: hard when `l1` is zero, otherwise soft
+/// with an exact l1 penalty (so a QP linearised at an infeasible guess stays feasible).
+fn soften(
+    x_lo: &mut Vector4<f64>,
+    x_hi: &mut Vector4<f64>,
+    soft: &mut crate::qp::SoftBounds<4>,
+    lo: &Vector4<f64>,
+    hi: &Vector4<f64>,
+    x: &State,
+    l1: f64,
+) {
+    if l1 > 0.0 {
+        *x_lo = Vector4::repeat(f64::NEG_INFINITY);
+        *x_hi = Vector4::repeat(f64::INFINITY);
+        soft.lo = lo - x;
+        soft.hi = hi - x;
+        for i in 0..4 {
+            soft.l1[i] = if lo[i].is_finite() || hi[i].is_finite() {
+                l1
+            } else {
+                0.0
+            };
+            soft.l2[i] = 0.0;
+        }
+    } else {
+        *x_lo = lo - x;
+        *x_hi = hi - x;
+        *soft = crate::qp::SoftBounds::none();
     }
 }
 

@@ -1,0 +1,346 @@
+//! The report's finite-horizon swing-up problem (section 12) and its variants, solved by the
+//! multiple-shooting SQP of [`crate::nlp`].
+//!
+//! - [`Problem`]: the problem as data (TOML, validated; defaults = the report's problem).
+//! - [`solve`]: one SQP solve from an [`Init`] (zero, alpha ramp, or a saved trajectory)
+//!   with any QP backend; [`solve_default`] uses Clarabel.
+//! - [`multistart`]: several initial guesses solved in parallel (rayon), best kept.
+//! - [`min_time`]: the free-final-time variant by bisection on the horizon.
+//! - [`Trajectory`]: the output file (schema in [`trajectory`]), with
+//!   [`Trajectory::load`], [`Trajectory::voltage_at`], [`Trajectory::state_at`] for replay
+//!   and tracking.
+//!
+//! Substep bounds: the QP carries box bounds on the nodes only (its state bounds are per
+//! stage and cannot express a constraint on an RK4 substep state, which is a nonlinear
+//! function of `(x_k, u_k)`). `|theta| <= theta_max` is therefore imposed at the nodes and
+//! checked a posteriori on the re-simulation ([`Trajectory::resim`]`.max_abs_theta`).
+
+pub mod problem;
+pub mod trajectory;
+
+pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights};
+pub use trajectory::{Resim, Trajectory, TrajectoryError};
+
+use crate::nlp::{IterLog, MsOcp, Sqp, SqpError, SqpSettings, SqpStatus};
+use crate::qp::{ClarabelSolver, QpSolver};
+use nalgebra::Vector4;
+use qube_plant::{Params, State};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// Errors of the FHOCP layer (bad input; non-convergence is a status in the trajectory).
+#[derive(Debug, thiserror::Error)]
+pub enum FhocpError {
+    #[error(transparent)]
+    Sqp(#[from] SqpError),
+    #[error("initial-guess trajectory: {0}")]
+    Guess(String),
+    #[error("minimum time: {0}")]
+    MinTime(String),
+}
+
+/// Initial guess of a solve.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Init {
+    /// All nodes at `x0`, zero voltage.
+    Zero,
+    /// `alpha` ramping linearly from `x0` to the target over the horizon (with the matching
+    /// constant `alpha_dot`), zero voltage: an infeasible but informative multiple-shooting
+    /// guess.
+    Ramp,
+    /// Nodes and inputs from a saved trajectory (resampled in time when the grids differ).
+    Trajectory(Box<Trajectory>),
+    /// Explicit nodes and inputs.
+    Guess { x: Vec<State>, u: Vec<f64> },
+}
+
+impl Init {
+    pub fn label(&self) -> String {
+        match self {
+            Init::Zero => "zero".into(),
+            Init::Ramp => "ramp".into(),
+            Init::Trajectory(_) => "file".into(),
+            Init::Guess { .. } => "guess".into(),
+        }
+    }
+}
+
+/// Nodes and inputs of an initial guess for `problem`.
+pub fn initial_guess(problem: &Problem, init: &Init) -> Result<(Vec<State>, Vec<f64>), FhocpError> {
+    let n = problem.intervals;
+    let x0 = Vector4::from(problem.x0);
+    let target = Vector4::from(problem.target);
+    let tnode = |k: usize| k as f64 * problem.dt();
+    Ok(match init {
+        Init::Zero => (vec![x0; n + 1], vec![0.0; n]),
+        Init::Ramp => {
+            let rate = (target[1] - x0[1]) / problem.horizon;
+            let x = (0..=n)
+                .map(|k| {
+                    let mut xk = x0;
+                    xk[1] = x0[1] + rate * tnode(k);
+                    xk[3] = rate;
+                    xk
+                })
+                .collect();
+            (x, vec![0.0; n])
+        }
+        Init::Trajectory(tr) => {
+            tr.check().map_err(FhocpError::Guess)?;
+            if tr.u.len() == n && (tr.dt - problem.dt()).abs() <= 1e-12 * problem.dt() {
+                (
+                    tr.x.iter().map(|v| Vector4::from(*v)).collect(),
+                    tr.u.clone(),
+                )
+            } else {
+                let scale = tr.horizon() / problem.horizon;
+                let x = (0..=n)
+                    .map(|k| Vector4::from(tr.state_at(tnode(k) * scale)))
+                    .collect();
+                let u = (0..n)
+                    .map(|k| tr.voltage_at((tnode(k) + 0.5 * problem.dt()) * scale))
+                    .collect();
+                (x, u)
+            }
+        }
+        Init::Guess { x, u } => {
+            if x.len() != n + 1 || u.len() != n {
+                return Err(FhocpError::Guess(format!(
+                    "{} nodes and {} inputs, expected {} and {}",
+                    x.len(),
+                    u.len(),
+                    n + 1,
+                    n
+                )));
+            }
+            (x.clone(), u.clone())
+        }
+    })
+}
+
+/// Re-simulate `u` from `x0` on the substep grid.
+pub fn resimulate(ocp: &MsOcp, u: &[f64]) -> Resim {
+    let h = ocp.spec.h;
+    let m = ocp.spec.substeps;
+    let mut x = ocp.x0;
+    let mut xs = Vec::with_capacity(u.len() * m + 1);
+    let mut us = Vec::with_capacity(u.len() * m);
+    xs.push(x);
+    for &uk in u {
+        for _ in 0..m {
+            x = crate::nlp::shooting::rk4(&ocp.model, &x, uk, h);
+            xs.push(x);
+            us.push(uk);
+        }
+    }
+    let max_abs_theta = xs.iter().map(|v| v[0].abs()).fold(0.0, f64::max);
+    let max_abs_voltage = us.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    Resim {
+        dt: h,
+        t: (0..xs.len()).map(|i| i as f64 * h).collect(),
+        u: us,
+        x: xs.iter().map(|v| [v[0], v[1], v[2], v[3]]).collect(),
+        max_abs_theta,
+        max_abs_voltage,
+    }
+}
+
+/// Solve `problem` from `init` with the QP backend `qp`. `log` receives every SQP iteration.
+pub fn solve<S: QpSolver<4, 1>>(
+    problem: &Problem,
+    params: &Params,
+    init: &Init,
+    settings: SqpSettings,
+    qp: S,
+    log: impl FnMut(&IterLog),
+) -> Result<Trajectory, FhocpError> {
+    let ocp = problem.ocp(params);
+    let name = qp.name().to_string();
+    let mut sqp = Sqp::new(ocp, settings, qp)?;
+    let (x, u) = initial_guess(problem, init)?;
+    sqp.set_guess(&x, &u, None)?;
+    let res = sqp.solve(log);
+    let ocp = &sqp.ocp;
+    Ok(Trajectory {
+        status: res.status,
+        iterations: res.iterations,
+        solve_time_s: res.solve_time.as_secs_f64(),
+        cost: res.cost,
+        kkt: res.kkt,
+        init: init.label(),
+        qp_solver: name,
+        min_time_s: None,
+        dt: problem.dt(),
+        t: (0..=problem.intervals)
+            .map(|k| k as f64 * problem.dt())
+            .collect(),
+        u: sqp.u().to_vec(),
+        x: sqp.x().iter().map(|v| [v[0], v[1], v[2], v[3]]).collect(),
+        resim: resimulate(ocp, sqp.u()),
+        params: *params,
+        problem: problem.clone(),
+    })
+}
+
+/// [`solve`] with the default QP backend, Clarabel. (The native Riccati IPM is the
+/// faster backend (`crate::qp::RiccatiIpm`), but at the time of writing it stops with a non-`Solved` status on the
+/// first SQP subproblems of this problem (soft theta bounds with a large exact penalty, data
+/// scaled up to 1e4), so the SQP uses the robust backend by default; pass a
+/// `RiccatiIpm` to [`solve`] to use it.)
+pub fn solve_default(
+    problem: &Problem,
+    params: &Params,
+    init: &Init,
+    settings: SqpSettings,
+    log: impl FnMut(&IterLog),
+) -> Result<Trajectory, FhocpError> {
+    solve(
+        problem,
+        params,
+        init,
+        settings,
+        ClarabelSolver::default(),
+        log,
+    )
+}
+
+/// The `i`-th guess of a multi-start: 0 = zero, 1 = ramp, then ramps that overshoot or
+/// reach the target early (alpha reaching pi at a fraction of the horizon) and pumping
+/// voltage rollouts at different frequencies. Deterministic.
+pub fn multistart_guess(problem: &Problem, params: &Params, i: usize) -> Result<Init, FhocpError> {
+    Ok(match i {
+        0 => Init::Zero,
+        1 => Init::Ramp,
+        _ => {
+            let n = problem.intervals;
+            let j = i - 2;
+            if j % 2 == 0 {
+                // alpha ramp reaching the target at a fraction of the horizon, then holding.
+                let frac = [0.5, 0.3, 0.7, 0.2, 0.4, 0.6][(j / 2) % 6];
+                let x0 = Vector4::from(problem.x0);
+                let target = Vector4::from(problem.target);
+                let tr = frac * problem.horizon;
+                let rate = (target[1] - x0[1]) / tr;
+                let x = (0..=n)
+                    .map(|k| {
+                        let t = k as f64 * problem.dt();
+                        let mut xk = x0;
+                        if t < tr {
+                            xk[1] = x0[1] + rate * t;
+                            xk[3] = rate;
+                        } else {
+                            xk[1] = target[1];
+                        }
+                        xk
+                    })
+                    .collect();
+                Init::Guess { x, u: vec![0.0; n] }
+            } else {
+                // A pumping voltage at a multiple of the pendulum's natural frequency, rolled
+                // out through the model (a feasible guess).
+                let ocp = problem.ocp(params);
+                let f = [2.5, 2.2, 2.8, 2.0, 3.0, 2.4][(j / 2) % 6];
+                let amp = 0.5 * problem.voltage_max;
+                let u: Vec<f64> = (0..n)
+                    .map(|k| amp * (2.0 * std::f64::consts::PI * f * k as f64 * problem.dt()).sin())
+                    .collect();
+                let x = ocp.rollout(&u);
+                Init::Guess { x, u }
+            }
+        }
+    })
+}
+
+/// Solve from `starts` guesses in parallel and keep the best (solved first, then lowest cost).
+/// The returned trajectory's `solve_time_s` is the wall time of the whole multi-start.
+pub fn multistart(
+    problem: &Problem,
+    params: &Params,
+    starts: usize,
+    settings: SqpSettings,
+) -> Result<Trajectory, FhocpError> {
+    let t0 = Instant::now();
+    let starts = starts.max(1);
+    let results: Vec<Result<Trajectory, FhocpError>> = (0..starts)
+        .into_par_iter()
+        .map(|i| {
+            let init = multistart_guess(problem, params, i)?;
+            let mut tr = solve_default(problem, params, &init, settings, |_| {})?;
+            tr.init = format!("multistart:{i}");
+            Ok(tr)
+        })
+        .collect();
+    let mut best: Option<Trajectory> = None;
+    for r in results {
+        let tr = r?;
+        let better = match &best {
+            None => true,
+            Some(b) => {
+                let (sa, sb) = (
+                    tr.status == SqpStatus::Solved,
+                    b.status == SqpStatus::Solved,
+                );
+                (sa && !sb) || (sa == sb && tr.cost < b.cost)
+            }
+        };
+        if better {
+            best = Some(tr);
+        }
+    }
+    let mut best = best.expect("at least one start");
+    best.solve_time_s = t0.elapsed().as_secs_f64();
+    Ok(best)
+}
+
+/// A fixed-horizon terminal-constrained solve counts as feasible when it is solved to
+/// tolerance (its KKT feasibility includes the terminal equality).
+fn feasible(tr: &Trajectory, tol: f64) -> bool {
+    tr.status == SqpStatus::Solved && tr.kkt.feasibility <= tol
+}
+
+/// Minimum time: bisection on the horizon `T` in `[min_time.t_lo, min_time.t_hi]` with the
+/// feasibility of the terminal-constrained problem (`x_N = target`). Each solve is warm
+/// started from the last feasible solution (time-scaled). Returns the trajectory at the
+/// smallest feasible `T` found, with `min_time_s` set.
+///
+/// Feasibility is decided by the SQP converging; a failure at a `T` above the true minimum
+/// (a local failure, not infeasibility) makes the bracket conservative, never optimistic:
+/// every reported `T` has a verified trajectory.
+pub fn min_time(
+    problem: &Problem,
+    params: &Params,
+    settings: SqpSettings,
+    mut log: impl FnMut(f64, &Trajectory),
+) -> Result<Trajectory, FhocpError> {
+    let t0 = Instant::now();
+    let m = problem.min_time;
+    let mut lo = m.t_lo;
+    let mut hi = m.t_hi;
+    let tol = settings.kkt_tol.max(1e-9);
+    let solve_at = |t: f64, init: &Init| -> Result<Trajectory, FhocpError> {
+        let p = problem.min_time_problem(t);
+        solve_default(&p, params, init, settings, |_| {})
+    };
+    let mut best = solve_at(hi, &Init::Ramp)?;
+    log(hi, &best);
+    if !feasible(&best, tol) {
+        return Err(FhocpError::MinTime(format!(
+            "no feasible trajectory at the upper bracket t_hi = {hi} s (status {:?}); raise min_time.t_hi",
+            best.status
+        )));
+    }
+    while hi - lo > m.tol {
+        let mid = 0.5 * (lo + hi);
+        let tr = solve_at(mid, &Init::Trajectory(Box::new(best.clone())))?;
+        log(mid, &tr);
+        if feasible(&tr, tol) {
+            hi = mid;
+            best = tr;
+        } else {
+            lo = mid;
+        }
+    }
+    best.min_time_s = Some(hi);
+    best.solve_time_s = t0.elapsed().as_secs_f64();
+    Ok(best)
+}
