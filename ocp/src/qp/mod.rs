@@ -30,10 +30,14 @@ use std::time::Duration;
 pub mod clarabel;
 pub mod dense;
 pub mod examples;
+#[cfg(feature = "osqp")]
+pub mod osqp;
 pub mod riccati;
 mod sparse;
 
 pub use clarabel::{ClarabelSettings, ClarabelSolver};
+#[cfg(feature = "osqp")]
+pub use osqp::{OsqpSettings, OsqpSolver};
 pub use riccati::{RiccatiIpm, RiccatiSettings};
 
 /// One stage `k < N` of an OCP-QP.

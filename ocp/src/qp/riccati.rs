@@ -92,7 +92,7 @@ impl Default for RiccatiSettings {
     fn default() -> Self {
         Self {
             tol: 1e-8,
-            max_iter: 50,
+            max_iter: 100,
             time_limit: None,
             reg: 1e-10,
             step_fraction: 0.995,

@@ -240,6 +240,46 @@ impl SparseQp {
         }
     }
 
+    /// A starting point `(z, y)` from a solution: primal `x, u` with the optimal soft slacks,
+    /// equality duals `-lam`, inequality duals zero.
+    #[allow(dead_code)] // used by the `osqp` feature only
+    pub fn warm_vectors<const NX: usize, const NU: usize>(
+        &self,
+        qp: &OcpQp<NX, NU>,
+        ws: &OcpSolution<NX, NU>,
+    ) -> (Vec<f64>, Vec<f64>) {
+        let mut z = vec![0.0; self.n];
+        let mut y = vec![0.0; self.a.m];
+        let mut slack = self.ix(self.horizon) + NX;
+        for k in 0..=self.horizon {
+            for i in 0..NX {
+                z[self.ix(k) + i] = ws.x[k][i];
+                y[NX * k + i] = -ws.lam[k][i];
+            }
+            if k < self.horizon {
+                for j in 0..NU {
+                    z[self.iu(k) + j] = ws.u[k][j];
+                }
+            }
+            if k == 0 {
+                continue;
+            }
+            let sb = if k < self.horizon {
+                &qp.stages[k].soft
+            } else {
+                &qp.terminal.soft
+            };
+            for i in 0..NX {
+                if sb.active(i) {
+                    let x = ws.x[k][i];
+                    z[slack] = (x - sb.hi[i]).max(sb.lo[i] - x).max(0.0);
+                    slack += 1;
+                }
+            }
+        }
+        (z, y)
+    }
+
     /// Copy the primal `z` and the equality duals `y` (Lagrangian `f + y'(E z - e)`) into `sol`.
     pub fn extract<const NX: usize, const NU: usize>(
         &self,

@@ -1,0 +1,74 @@
+//! The QP backends on identical pendulum QPs (the report's FHOCP weights, linearised along a
+//! swing): N = 20, 50, 100, 250, cold (no warm start) and warm (started from the solution of
+//! the same QP with its inputs perturbed, as after one SQP / MPC step). Each backend runs at
+//! its default settings; Clarabel ignores warm starts, so only its cold case is measured.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use qube_ocp::qp::{examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiIpm};
+use std::hint::black_box;
+
+const HORIZONS: [usize; 4] = [20, 50, 100, 250];
+
+/// The warm start: the solution of the QP with every input shifted by 0.05 V.
+fn warm_start(qp: &OcpQp<4, 1>) -> OcpSolution<4, 1> {
+    let n = qp.horizon();
+    let mut sol = OcpSolution::new(n);
+    let info = ClarabelSolver::default().solve(qp, None, &mut sol);
+    assert_eq!(info.status, QpStatus::Solved);
+    for u in sol.u.iter_mut() {
+        u[0] += 0.05;
+    }
+    sol
+}
+
+fn bench_backend<S: QpSolver<4, 1>>(
+    c: &mut Criterion,
+    name: &str,
+    mut make: impl FnMut(usize) -> S,
+    warm: bool,
+) {
+    let mut group = c.benchmark_group(format!("qp/{name}/{}", if warm { "warm" } else { "cold" }));
+    group.sample_size(if warm { 60 } else { 30 });
+    for &n in &HORIZONS {
+        let qp = examples::pendulum_qp(n, 10);
+        let ws = warm_start(&qp);
+        let mut solver = make(n);
+        let mut sol = OcpSolution::new(n);
+        let info = solver.solve(&qp, if warm { Some(&ws) } else { None }, &mut sol);
+        assert_eq!(info.status, QpStatus::Solved, "{name} N={n}: {info:?}");
+        eprintln!("{name} N={n} warm={warm}: {} iterations", info.iterations);
+        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
+            b.iter(|| {
+                let info = solver.solve(
+                    black_box(&qp),
+                    if warm { Some(&ws) } else { None },
+                    &mut sol,
+                );
+                black_box(info.objective)
+            })
+        });
+    }
+    group.finish();
+}
+
+fn native(c: &mut Criterion) {
+    bench_backend(c, "native", RiccatiIpm::<4, 1>::new, false);
+    bench_backend(c, "native", RiccatiIpm::<4, 1>::new, true);
+}
+
+fn clarabel(c: &mut Criterion) {
+    bench_backend(c, "clarabel", |_| ClarabelSolver::default(), false);
+}
+
+#[cfg(feature = "osqp")]
+fn osqp(c: &mut Criterion) {
+    use qube_ocp::qp::OsqpSolver;
+    bench_backend(c, "osqp", |_| OsqpSolver::default(), false);
+    bench_backend(c, "osqp", |_| OsqpSolver::default(), true);
+}
+
+#[cfg(not(feature = "osqp"))]
+fn osqp(_: &mut Criterion) {}
+
+criterion_group!(benches, native, clarabel, osqp);
+criterion_main!(benches);

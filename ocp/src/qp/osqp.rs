@@ -1,0 +1,169 @@
+//! The OSQP backend (cargo feature `osqp`): the OCP-QP as `l <= A z <= u`.
+//!
+//! The flattened QP of [`super::sparse`] is passed as is: equality rows with `l = u`, the
+//! one-sided bound rows with `l = -inf`. OSQP (ADMM) is accurate only to its `eps` unless
+//! solution polishing succeeds, so it runs with polishing on. It sets up (allocates) its
+//! problem on every solve; a warm start is passed to OSQP's `warm_start` (primal from `x, u`
+//! and the optimal slacks, equality duals from `lam`).
+
+use super::sparse::SparseQp;
+use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
+use osqp::{CscMatrix, Problem, Settings, Status};
+use std::borrow::Cow;
+use std::time::{Duration, Instant};
+
+/// OSQP treats bounds beyond this as infinite.
+const OSQP_INF: f64 = 1e30;
+
+/// Errors in [`OsqpSettings`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OsqpSettingsError {
+    #[error("eps must be finite and in (0, 1), got {0}")]
+    Eps(f64),
+    #[error("max_iter must be at least 1")]
+    MaxIter,
+}
+
+/// Settings of [`OsqpSolver`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OsqpSettings {
+    /// Absolute and relative tolerance (`eps_abs = eps_rel`).
+    pub eps: f64,
+    pub max_iter: u32,
+    pub polish: bool,
+    pub time_limit: Option<Duration>,
+}
+
+impl Default for OsqpSettings {
+    fn default() -> Self {
+        Self {
+            eps: 1e-6,
+            max_iter: 20_000,
+            polish: true,
+            time_limit: None,
+        }
+    }
+}
+
+impl OsqpSettings {
+    pub fn validate(&self) -> Result<(), OsqpSettingsError> {
+        if !(self.eps.is_finite() && self.eps > 0.0 && self.eps < 1.0) {
+            return Err(OsqpSettingsError::Eps(self.eps));
+        }
+        if self.max_iter == 0 {
+            return Err(OsqpSettingsError::MaxIter);
+        }
+        Ok(())
+    }
+}
+
+/// Solves an OCP-QP with OSQP.
+#[derive(Debug, Clone, Default)]
+pub struct OsqpSolver {
+    settings: OsqpSettings,
+}
+
+impl OsqpSolver {
+    pub fn new(settings: OsqpSettings) -> Result<Self, OsqpSettingsError> {
+        settings.validate()?;
+        Ok(Self { settings })
+    }
+    pub fn settings(&self) -> &OsqpSettings {
+        &self.settings
+    }
+}
+
+impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for OsqpSolver {
+    fn solve(
+        &mut self,
+        qp: &OcpQp<NX, NU>,
+        warm: Option<&OcpSolution<NX, NU>>,
+        sol: &mut OcpSolution<NX, NU>,
+    ) -> QpInfo {
+        let t0 = Instant::now();
+        let sp = SparseQp::build(qp);
+        let p = CscMatrix {
+            nrows: sp.n,
+            ncols: sp.n,
+            indptr: Cow::Borrowed(&sp.p.colptr),
+            indices: Cow::Borrowed(&sp.p.rowval),
+            data: Cow::Borrowed(&sp.p.nzval),
+        };
+        let a = CscMatrix {
+            nrows: sp.a.m,
+            ncols: sp.n,
+            indptr: Cow::Borrowed(&sp.a.colptr),
+            indices: Cow::Borrowed(&sp.a.rowval),
+            data: Cow::Borrowed(&sp.a.nzval),
+        };
+        let l: Vec<f64> = (0..sp.a.m)
+            .map(|i| if i < sp.m_eq { sp.b[i] } else { -OSQP_INF })
+            .collect();
+        let u: Vec<f64> = sp.b.iter().map(|v| v.min(OSQP_INF)).collect();
+        let st = &self.settings;
+        let mut settings = Settings::default()
+            .verbose(false)
+            .eps_abs(st.eps)
+            .eps_rel(st.eps)
+            .eps_prim_inf(1e-6)
+            .eps_dual_inf(1e-6)
+            .max_iter(st.max_iter)
+            .polishing(st.polish)
+            .polish_refine_iter(10)
+            .warm_starting(true);
+        if let Some(tl) = st.time_limit {
+            settings = settings.time_limit(Some(tl));
+        }
+        let fail = |t0: Instant| QpInfo {
+            status: QpStatus::NumericalError,
+            iterations: 0,
+            solve_time: t0.elapsed(),
+            primal_residual: f64::INFINITY,
+            dual_residual: f64::INFINITY,
+            objective: f64::NAN,
+        };
+        let Ok(mut prob) = Problem::new(p, &sp.pv, a, &l, &u, &settings) else {
+            return fail(t0);
+        };
+        if let Some(ws) =
+            warm.filter(|ws| ws.x.len() == qp.horizon() + 1 && ws.u.len() == qp.horizon())
+        {
+            let (z, y) = sp.warm_vectors(qp, ws);
+            prob.warm_start(&z, &y);
+        }
+        let res = prob.solve();
+        let iterations = res.iter() as usize;
+        let (status, s) = match res {
+            Status::Solved(s) => (QpStatus::Solved, Some(s)),
+            Status::MaxIterationsReached(s) => (QpStatus::MaxIterations, Some(s)),
+            Status::TimeLimitReached(s) => (QpStatus::TimeLimit, Some(s)),
+            Status::SolvedInaccurate(s) => (QpStatus::NumericalError, Some(s)),
+            Status::PrimalInfeasible(_) | Status::DualInfeasible(_) => (QpStatus::Infeasible, None),
+            _ => (QpStatus::NumericalError, None),
+        };
+        let Some(s) = s else {
+            return QpInfo {
+                status,
+                iterations,
+                ..fail(t0)
+            };
+        };
+        let (z, y) = (s.x(), s.y());
+        if z.iter().chain(y.iter()).any(|v| !v.is_finite()) {
+            return fail(t0);
+        }
+        sp.extract(z, y, sol);
+        QpInfo {
+            status,
+            iterations,
+            solve_time: t0.elapsed(),
+            primal_residual: qp.primal_residual(sol),
+            dual_residual: sp.dual_residual(z, y),
+            objective: qp.objective(sol),
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        "osqp"
+    }
+}

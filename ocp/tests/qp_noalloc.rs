@@ -1,0 +1,73 @@
+//! `RiccatiIpm::solve` does not allocate once its workspace matches the horizon: a counting
+//! global allocator (this test binary only) sees zero allocations across cold and warm solves.
+
+use qube_ocp::qp::{examples, OcpSolution, QpSolver, QpStatus, RiccatiIpm, RiccatiSettings};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    /// Only allocations made by the test's own thread count (the harness has its own threads).
+    static MINE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn note() {
+    if MINE.with(|m| m.get()) {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+    }
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn solve_does_not_allocate() {
+    MINE.with(|m| m.set(true));
+    for &n in &[50usize, 250] {
+        let qp = examples::pendulum_qp(n, 5);
+        let settings = RiccatiSettings::builder()
+            .time_limit(Some(Duration::from_secs(10)))
+            .build()
+            .unwrap();
+        let mut solver = RiccatiIpm::<4, 1>::with_settings(n, settings).unwrap();
+        let mut sol = OcpSolution::new(n);
+        let mut warm = OcpSolution::new(n);
+        let before = ALLOCS.load(Ordering::SeqCst);
+        let cold = solver.solve(&qp, None, &mut sol);
+        let after_cold = ALLOCS.load(Ordering::SeqCst);
+        // (A derived `clone_from` allocates: copy element-wise.)
+        warm.x.copy_from_slice(&sol.x);
+        warm.u.copy_from_slice(&sol.u);
+        warm.lam.copy_from_slice(&sol.lam);
+        let mid = ALLOCS.load(Ordering::SeqCst);
+        let hot = solver.solve(&qp, Some(&warm), &mut sol);
+        let after_warm = ALLOCS.load(Ordering::SeqCst);
+        assert_eq!(cold.status, QpStatus::Solved);
+        assert_eq!(hot.status, QpStatus::Solved);
+        assert_eq!(after_cold - before, 0, "cold solve allocated (N={n})");
+        assert_eq!(after_warm - mid, 0, "warm solve allocated (N={n})");
+    }
+    // Sanity check of the counter itself: a Vec allocates.
+    let before = ALLOCS.load(Ordering::SeqCst);
+    let v: Vec<u64> = Vec::with_capacity(16);
+    std::hint::black_box(&v);
+    assert!(ALLOCS.load(Ordering::SeqCst) > before);
+}
