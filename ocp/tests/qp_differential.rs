@@ -33,6 +33,7 @@ fn reference<const NX: usize>(qp: &OcpQp<NX, 1>) -> OcpSolution<NX, 1> {
 
 /// Every backend except the reference, at tight tolerances.
 fn backends<const NX: usize>(n: usize) -> Vec<Box<dyn QpSolver<NX, 1>>> {
+    #[allow(unused_mut)] // pushed to under the `osqp` feature
     let mut v: Vec<Box<dyn QpSolver<NX, 1>>> = vec![Box::new(
         RiccatiIpm::<NX, 1>::with_settings(
             n,
