@@ -314,6 +314,10 @@ mod tests {
             1e-4,
         );
         assert_eq!(g.poles.len(), 5);
+        // The report prints the two fast ones as -9.0871 and -26.8665 (the values of the plain
+        // LQR); the extended design gives -9.0823 and -26.8670, within 1e-3.
+        let fast: Vec<C64> = g.poles.iter().copied().filter(|p| p.re <= -5.0).collect();
+        assert_poles(&fast, &[c(-9.0871, 0.0), c(-26.8665, 0.0)], 1e-3);
         assert!(g.poles.iter().all(|p| p.re < 0.0));
         // Sign convention: z = int(theta_ref - theta), u = -K5 [dx; z]  =>  k_z > 0.
         assert!(g.k[4] > 0.0, "{}", g.k);

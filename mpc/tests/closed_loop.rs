@@ -66,10 +66,13 @@ fn six_pairs(report_init: bool) {
         let mut fd: FilteredDerivative = d.filtered_derivative();
         let mut lu: LinearObserver = d.luenberger_observer();
         let mut kf: LinearObserver = d.kalman_observer();
-        let ests: [(&str, &mut dyn Estimator, State); 3] = [
+        // The EKF (section 11) is not one of the six pairs, but it must balance too.
+        let mut ekf = d.ekf().unwrap();
+        let ests: [(&str, &mut dyn Estimator, State); 4] = [
             ("FD", &mut fd, start),
             ("Luenberger", &mut lu, obs_start),
             ("KF", &mut kf, obs_start),
+            ("EKF", &mut ekf, obs_start),
         ];
         for (ename, est, reset) in ests {
             let o = balance(est, &k, &reset);
