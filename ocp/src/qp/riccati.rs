@@ -168,133 +168,57 @@ impl RiccatiSettingsBuilder {
     }
 }
 
-/// One family of inequalities on an `M`-vector, one-sided per component, each masked on or off.
-/// The constraint is `g = sgn * v + off (+ sigma for soft rows) >= 0`.
-#[derive(Debug, Clone, Copy)]
-struct Side<const M: usize> {
-    on: SVector<f64, M>,
-    off: SVector<f64, M>,
-    t: SVector<f64, M>,
-    z: SVector<f64, M>,
-    dt: SVector<f64, M>,
-    dz: SVector<f64, M>,
-    /// `dt_aff * dz_aff`, the Mehrotra second-order term.
-    cc: SVector<f64, M>,
+/// What an inequality row constrains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    /// Hard bound on `u[i]`: `g = sgn u_i + off`.
+    U,
+    /// Hard bound on `x[i]`: `g = sgn x_i + off`.
+    X,
+    /// Soft bound on `x[i]`: `g = sgn x_i + off + sigma_i`.
+    Soft,
+    /// Slack sign `g = sigma_i`.
+    Sig,
 }
 
-impl<const M: usize> Side<M> {
-    fn new() -> Self {
+/// One inequality row `g >= 0` with its slack `t` and multiplier `z`. Only finite bounds get a
+/// row, so the loops below touch active constraints only.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    kind: Kind,
+    i: usize,
+    sgn: f64,
+    off: f64,
+    t: f64,
+    z: f64,
+    dt: f64,
+    dz: f64,
+    /// `dt_aff * dz_aff`, the Mehrotra second-order term.
+    cc: f64,
+}
+
+impl Row {
+    fn new(kind: Kind, i: usize, sgn: f64, off: f64) -> Self {
         Self {
-            on: SVector::zeros(),
-            off: SVector::zeros(),
-            t: SVector::repeat(1.0),
-            z: SVector::zeros(),
-            dt: SVector::zeros(),
-            dz: SVector::zeros(),
-            cc: SVector::zeros(),
+            kind,
+            i,
+            sgn,
+            off,
+            t: 1.0,
+            z: 1.0,
+            dt: 0.0,
+            dz: 0.0,
+            cc: 0.0,
         }
     }
-    /// Mask and offset from a bound vector (`lower`: `g = v - b`, else `g = b - v`).
-    fn set_bound(&mut self, b: &SVector<f64, M>, enabled: bool) {
-        for i in 0..M {
-            let on = enabled && b[i].is_finite();
-            self.on[i] = if on { 1.0 } else { 0.0 };
-            self.off[i] = if on { b[i] } else { 0.0 };
-        }
-    }
-    fn count(&self) -> usize {
-        self.on.iter().filter(|&&v| v != 0.0).count()
-    }
-    /// `sum t z` over active rows.
-    fn tz(&self) -> f64 {
-        self.on.component_mul(&self.t).dot(&self.z)
-    }
-    fn zmax(&self) -> f64 {
-        self.on.component_mul(&self.z).amax()
-    }
-    /// The complementarity right-hand side `r_c` for the predictor or the corrector.
-    fn rc(&self, corr: bool, sigmu: f64) -> SVector<f64, M> {
-        let mut r = self.t.component_mul(&self.z);
+    /// The complementarity right-hand side `r_c` of the predictor or the corrector.
+    #[inline]
+    fn rc(&self, corr: bool, sigmu: f64) -> f64 {
         if corr {
-            r += self.cc - SVector::repeat(sigmu);
+            self.t * self.z + self.cc - sigmu
+        } else {
+            self.t * self.z
         }
-        r.component_mul(&self.on)
-    }
-    /// `D = z / t` on active rows.
-    fn d(&self) -> SVector<f64, M> {
-        self.on.component_mul(&self.z.component_div(&self.t))
-    }
-    /// Gradient coefficient `c = -z + (r_c + z r_p) / t` of each row (times its `a`), given `g`.
-    fn c(&self, g: &SVector<f64, M>, corr: bool, sigmu: f64) -> SVector<f64, M> {
-        let rp = g - self.t;
-        let rc = self.rc(corr, sigmu);
-        let mut c = SVector::zeros();
-        for i in 0..M {
-            if self.on[i] != 0.0 {
-                c[i] = -self.z[i] + (rc[i] + self.z[i] * rp[i]) / self.t[i];
-            }
-        }
-        c
-    }
-    /// Slack and multiplier steps given `g` and `a . dw` per row.
-    fn step(&mut self, g: &SVector<f64, M>, adw: &SVector<f64, M>, corr: bool, sigmu: f64) {
-        let rc = self.rc(corr, sigmu);
-        for i in 0..M {
-            if self.on[i] != 0.0 {
-                let dt = adw[i] + g[i] - self.t[i];
-                self.dt[i] = dt;
-                self.dz[i] = -(rc[i] + self.z[i] * dt) / self.t[i];
-            } else {
-                self.dt[i] = 0.0;
-                self.dz[i] = 0.0;
-            }
-        }
-    }
-    /// Largest `alpha <= amax` keeping `t + alpha dt >= 0` and `z + alpha dz >= 0`.
-    fn max_step(&self, mut amax: f64) -> f64 {
-        for i in 0..M {
-            if self.on[i] != 0.0 {
-                if self.dt[i] < 0.0 {
-                    amax = amax.min(-self.t[i] / self.dt[i]);
-                }
-                if self.dz[i] < 0.0 {
-                    amax = amax.min(-self.z[i] / self.dz[i]);
-                }
-            }
-        }
-        amax
-    }
-    /// `sum (t + a dt)(z + a dz)` over active rows.
-    fn tz_at(&self, a: f64) -> f64 {
-        let mut s = 0.0;
-        for i in 0..M {
-            s += self.on[i] * (self.t[i] + a * self.dt[i]) * (self.z[i] + a * self.dz[i]);
-        }
-        s
-    }
-    fn save_cc(&mut self) {
-        self.cc = self.dt.component_mul(&self.dz);
-    }
-    fn advance(&mut self, a: f64) {
-        self.t += self.dt * a;
-        self.z += self.dz * a;
-    }
-    /// Largest violation `max(0, t - g)` magnitude: the primal residual `|g - t|` on active rows.
-    fn rp_max(&self, g: &SVector<f64, M>) -> f64 {
-        (g - self.t).component_mul(&self.on).amax()
-    }
-    /// Start: `t = max(g, floor)`, `z = max(zest, floor)` on active rows, neutral elsewhere.
-    fn init(&mut self, g: &SVector<f64, M>, zest: &SVector<f64, M>, floor: f64) {
-        for i in 0..M {
-            if self.on[i] != 0.0 {
-                self.t[i] = g[i].max(floor);
-                self.z[i] = zest[i].max(floor);
-            } else {
-                self.t[i] = 1.0;
-                self.z[i] = 0.0;
-            }
-        }
-        self.cc = SVector::zeros();
     }
 }
 
@@ -310,14 +234,11 @@ struct Work<const NX: usize, const NU: usize> {
     lam_n: SVector<f64, NX>,
     /// Dynamics defect `A x + B u + c - x_next` (stage k < N).
     defect: SVector<f64, NX>,
-    ul: Side<NU>,
-    uh: Side<NU>,
-    xl: Side<NX>,
-    xh: Side<NX>,
-    // Soft bounds: `x + sig - lo >= 0`, `hi - x + sig >= 0`, `sig >= 0`.
-    sl: Side<NX>,
-    sh: Side<NX>,
-    ss: Side<NX>,
+    /// This stage's rows in the shared row list.
+    r0: usize,
+    r1: usize,
+    /// 1 where `x[i]` has a hard bound (warm start bookkeeping).
+    hard_x: SVector<f64, NX>,
     soft_on: SVector<f64, NX>,
     l1: SVector<f64, NX>,
     l2: SVector<f64, NX>,
@@ -349,13 +270,9 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             du: SVector::zeros(),
             lam_n: SVector::zeros(),
             defect: SVector::zeros(),
-            ul: Side::new(),
-            uh: Side::new(),
-            xl: Side::new(),
-            xh: Side::new(),
-            sl: Side::new(),
-            sh: Side::new(),
-            ss: Side::new(),
+            r0: 0,
+            r1: 0,
+            hard_x: SVector::zeros(),
             soft_on: SVector::zeros(),
             l1: SVector::zeros(),
             l2: SVector::zeros(),
@@ -375,166 +292,121 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
         }
     }
 
-    /// Load the masks and offsets of stage `k`'s inequalities.
-    #[allow(clippy::too_many_arguments)]
-    fn load_bounds(
-        &mut self,
-        u_lo: &SVector<f64, NU>,
-        u_hi: &SVector<f64, NU>,
-        has_u: bool,
-        x_lo: &SVector<f64, NX>,
-        x_hi: &SVector<f64, NX>,
-        soft: &SoftBounds<NX>,
-        has_x: bool,
-    ) {
-        self.ul.set_bound(u_lo, has_u);
-        self.uh.set_bound(u_hi, has_u);
-        self.xl.set_bound(x_lo, has_x);
-        self.xh.set_bound(x_hi, has_x);
-        let mut so = SVector::<f64, NX>::zeros();
-        for i in 0..NX {
-            if has_x && soft.active(i) {
-                so[i] = 1.0;
-            }
+    /// Constraint value of `row` at the current point.
+    #[inline]
+    fn g(&self, r: &Row) -> f64 {
+        match r.kind {
+            Kind::U => r.sgn * self.u[r.i] + r.off,
+            Kind::X => r.sgn * self.x[r.i] + r.off,
+            Kind::Soft => r.sgn * self.x[r.i] + r.off + self.sig[r.i],
+            Kind::Sig => self.sig[r.i],
         }
-        self.sl.set_bound(&soft.lo, true);
-        self.sh.set_bound(&soft.hi, true);
-        self.sl.on.component_mul_assign(&so);
-        self.sh.on.component_mul_assign(&so);
-        self.ss.on = so;
-        self.ss.off = SVector::zeros();
-        self.soft_on = so;
-        self.l1 = soft.l1.component_mul(&so);
-        self.l2 = soft.l2.component_mul(&so);
     }
 
-    // Constraint values g for the current point.
-    fn g_ul(&self) -> SVector<f64, NU> {
-        (self.u - self.ul.off).component_mul(&self.ul.on)
-    }
-    fn g_uh(&self) -> SVector<f64, NU> {
-        (self.uh.off - self.u).component_mul(&self.uh.on)
-    }
-    fn g_xl(&self) -> SVector<f64, NX> {
-        (self.x - self.xl.off).component_mul(&self.xl.on)
-    }
-    fn g_xh(&self) -> SVector<f64, NX> {
-        (self.xh.off - self.x).component_mul(&self.xh.on)
-    }
-    fn g_sl(&self) -> SVector<f64, NX> {
-        (self.x - self.sl.off + self.sig).component_mul(&self.sl.on)
-    }
-    fn g_sh(&self) -> SVector<f64, NX> {
-        (self.sh.off - self.x + self.sig).component_mul(&self.sh.on)
-    }
-    fn g_ss(&self) -> SVector<f64, NX> {
-        self.sig.component_mul(&self.ss.on)
+    /// `a . dw` of `row` for the current step.
+    #[inline]
+    fn adw(&self, r: &Row) -> f64 {
+        match r.kind {
+            Kind::U => r.sgn * self.du[r.i],
+            Kind::X => r.sgn * self.dx[r.i],
+            Kind::Soft => r.sgn * self.dx[r.i] + self.dsig[r.i],
+            Kind::Sig => self.dsig[r.i],
+        }
     }
 
-    fn count(&self) -> usize {
-        self.ul.count()
-            + self.uh.count()
-            + self.xl.count()
-            + self.xh.count()
-            + self.sl.count()
-            + self.sh.count()
-            + self.ss.count()
+    /// Add `v * a_row` to the (x, u, sigma) vectors.
+    #[inline]
+    fn scatter(
+        r: &Row,
+        v: f64,
+        gx: &mut SVector<f64, NX>,
+        gu: &mut SVector<f64, NU>,
+        gsig: &mut SVector<f64, NX>,
+    ) {
+        match r.kind {
+            Kind::U => gu[r.i] += r.sgn * v,
+            Kind::X => gx[r.i] += r.sgn * v,
+            Kind::Soft => {
+                gx[r.i] += r.sgn * v;
+                gsig[r.i] += v;
+            }
+            Kind::Sig => gsig[r.i] += v,
+        }
     }
-    fn tz(&self) -> f64 {
-        self.ul.tz()
-            + self.uh.tz()
-            + self.xl.tz()
-            + self.xh.tz()
-            + self.sl.tz()
-            + self.sh.tz()
-            + self.ss.tz()
-    }
-    fn zmax(&self) -> f64 {
-        self.ul
-            .zmax()
-            .max(self.uh.zmax())
-            .max(self.xl.zmax())
-            .max(self.xh.zmax())
-            .max(self.sl.zmax())
-            .max(self.sh.zmax())
-            .max(self.ss.zmax())
-    }
-    /// `G'z` restricted to x, u and sigma of this stage (`sum_j a_j z_j`).
-    fn gtz(&self) -> (SVector<f64, NX>, SVector<f64, NU>, SVector<f64, NX>) {
-        let on = |s: &Side<NX>| s.z.component_mul(&s.on);
-        let onu = |s: &Side<NU>| s.z.component_mul(&s.on);
-        let gx = on(&self.xl) - on(&self.xh) + on(&self.sl) - on(&self.sh);
-        let gu = onu(&self.ul) - onu(&self.uh);
-        let gsig = on(&self.sl) + on(&self.sh) + on(&self.ss);
-        (gx, gu, gsig)
-    }
-    /// `z'g0`: the inequalities' constant parts `g0 = g(0)` weighted by the multipliers.
-    fn zg0(&self) -> f64 {
-        let m = |s: &Side<NX>| s.z.component_mul(&s.on);
-        let mu = |s: &Side<NU>| s.z.component_mul(&s.on);
-        -mu(&self.ul).dot(&self.ul.off) + mu(&self.uh).dot(&self.uh.off)
-            - m(&self.xl).dot(&self.xl.off)
-            + m(&self.xh).dot(&self.xh.off)
-            - m(&self.sl).dot(&self.sl.off)
-            + m(&self.sh).dot(&self.sh.off)
-    }
-    fn rp_max(&self) -> f64 {
-        self.ul
-            .rp_max(&self.g_ul())
-            .max(self.uh.rp_max(&self.g_uh()))
-            .max(self.xl.rp_max(&self.g_xl()))
-            .max(self.xh.rp_max(&self.g_xh()))
-            .max(self.sl.rp_max(&self.g_sl()))
-            .max(self.sh.rp_max(&self.g_sh()))
-            .max(self.ss.rp_max(&self.g_ss()))
+
+    /// `G'z` restricted to this stage: (x, u, sigma) parts of `sum_j a_j z_j`.
+    fn gtz(&self, rows: &[Row]) -> (SVector<f64, NX>, SVector<f64, NU>, SVector<f64, NX>) {
+        let (mut gx, mut gu, mut gs) = (SVector::zeros(), SVector::zeros(), SVector::zeros());
+        for r in &rows[self.r0..self.r1] {
+            Self::scatter(r, r.z, &mut gx, &mut gu, &mut gs);
+        }
+        (gx, gu, gs)
     }
 
     /// Barrier diagonals and the soft-slack condensation of the Newton matrix.
-    fn hessian_terms(&mut self, reg: f64) {
-        let dl = self.sl.d();
-        let dh = self.sh.d();
-        let ds = self.ss.d();
-        let mut dxd = self.xl.d() + self.xh.d();
-        for i in 0..NX {
-            if self.soft_on[i] != 0.0 {
-                let hxs = dl[i] - dh[i];
-                let hss = self.l2[i] + dl[i] + dh[i] + ds[i] + reg;
-                self.hxs[i] = hxs;
-                self.hss[i] = hss;
-                dxd[i] += dl[i] + dh[i] - hxs * hxs / hss;
-            } else {
-                self.hxs[i] = 0.0;
-                self.hss[i] = 1.0;
+    fn hessian_terms(&mut self, rows: &[Row], reg: f64) {
+        let mut dxd = SVector::<f64, NX>::zeros();
+        let mut dud = SVector::<f64, NU>::zeros();
+        let mut hxs = SVector::<f64, NX>::zeros();
+        let mut hss = SVector::<f64, NX>::zeros();
+        for r in &rows[self.r0..self.r1] {
+            let d = r.z / r.t;
+            match r.kind {
+                Kind::U => dud[r.i] += d,
+                Kind::X => dxd[r.i] += d,
+                Kind::Soft => {
+                    dxd[r.i] += d;
+                    hxs[r.i] += r.sgn * d;
+                    hss[r.i] += d;
+                }
+                Kind::Sig => hss[r.i] += d,
             }
         }
-        self.dx_diag = dxd;
-        self.du_diag = self.ul.d() + self.uh.d();
-    }
-
-    /// The barrier/corrector parts of the Newton gradient for x and u (after condensing sigma).
-    fn grad_terms(&mut self, corr: bool, sigmu: f64) -> (SVector<f64, NX>, SVector<f64, NU>) {
-        let cxl = self.xl.c(&self.g_xl(), corr, sigmu);
-        let cxh = self.xh.c(&self.g_xh(), corr, sigmu);
-        let csl = self.sl.c(&self.g_sl(), corr, sigmu);
-        let csh = self.sh.c(&self.g_sh(), corr, sigmu);
-        let css = self.ss.c(&self.g_ss(), corr, sigmu);
-        let cul = self.ul.c(&self.g_ul(), corr, sigmu);
-        let cuh = self.uh.c(&self.g_uh(), corr, sigmu);
-        let mut gx = cxl - cxh + csl - csh;
         for i in 0..NX {
             if self.soft_on[i] != 0.0 {
-                let gs = self.l1[i] + self.l2[i] * self.sig[i] + csl[i] + csh[i] + css[i];
+                hss[i] += self.l2[i] + reg;
+                dxd[i] -= hxs[i] * hxs[i] / hss[i];
+            } else {
+                hss[i] = 1.0;
+            }
+        }
+        self.hxs = hxs;
+        self.hss = hss;
+        self.dx_diag = dxd;
+        self.du_diag = dud;
+    }
+
+    /// The barrier/corrector parts of the Newton gradient for x and u (after condensing sigma):
+    /// each row contributes `c = -z + (r_c + z (g - t)) / t` times its `a`.
+    fn grad_terms(
+        &mut self,
+        rows: &[Row],
+        corr: bool,
+        sigmu: f64,
+    ) -> (SVector<f64, NX>, SVector<f64, NU>) {
+        let (mut gx, mut gu, mut gsig) = (
+            SVector::zeros(),
+            SVector::zeros(),
+            SVector::<f64, NX>::zeros(),
+        );
+        for r in &rows[self.r0..self.r1] {
+            let c = -r.z + (r.rc(corr, sigmu) + r.z * (self.g(r) - r.t)) / r.t;
+            Self::scatter(r, c, &mut gx, &mut gu, &mut gsig);
+        }
+        for i in 0..NX {
+            if self.soft_on[i] != 0.0 {
+                let gs = self.l1[i] + self.l2[i] * self.sig[i] + gsig[i];
                 self.gs[i] = gs;
                 gx[i] -= self.hxs[i] * gs / self.hss[i];
             } else {
                 self.gs[i] = 0.0;
             }
         }
-        (gx, cul - cuh)
+        (gx, gu)
     }
 
     /// Recover the slack step and the inequality steps once `dx`, `du` are known.
-    fn ineq_steps(&mut self, corr: bool, sigmu: f64) {
+    fn ineq_steps(&mut self, rows: &mut [Row], corr: bool, sigmu: f64) {
         for i in 0..NX {
             self.dsig[i] = if self.soft_on[i] != 0.0 {
                 -(self.gs[i] + self.hxs[i] * self.dx[i]) / self.hss[i]
@@ -542,62 +414,18 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
                 0.0
             };
         }
-        let (dx, du, ds) = (self.dx, self.du, self.dsig);
-        let g = self.g_ul();
-        self.ul.step(&g, &du, corr, sigmu);
-        let g = self.g_uh();
-        self.uh.step(&g, &(-du), corr, sigmu);
-        let g = self.g_xl();
-        self.xl.step(&g, &dx, corr, sigmu);
-        let g = self.g_xh();
-        self.xh.step(&g, &(-dx), corr, sigmu);
-        let g = self.g_sl();
-        self.sl.step(&g, &(dx + ds), corr, sigmu);
-        let g = self.g_sh();
-        self.sh.step(&g, &(ds - dx), corr, sigmu);
-        let g = self.g_ss();
-        self.ss.step(&g, &ds, corr, sigmu);
+        for r in rows[self.r0..self.r1].iter_mut() {
+            let dt = self.adw(r) + self.g(r) - r.t;
+            r.dt = dt;
+            r.dz = -(r.rc(corr, sigmu) + r.z * dt) / r.t;
+        }
     }
 
-    fn max_step(&self, a: f64) -> f64 {
-        let a = self.ul.max_step(a);
-        let a = self.uh.max_step(a);
-        let a = self.xl.max_step(a);
-        let a = self.xh.max_step(a);
-        let a = self.sl.max_step(a);
-        let a = self.sh.max_step(a);
-        self.ss.max_step(a)
-    }
-    fn tz_at(&self, a: f64) -> f64 {
-        self.ul.tz_at(a)
-            + self.uh.tz_at(a)
-            + self.xl.tz_at(a)
-            + self.xh.tz_at(a)
-            + self.sl.tz_at(a)
-            + self.sh.tz_at(a)
-            + self.ss.tz_at(a)
-    }
-    fn save_cc(&mut self) {
-        self.ul.save_cc();
-        self.uh.save_cc();
-        self.xl.save_cc();
-        self.xh.save_cc();
-        self.sl.save_cc();
-        self.sh.save_cc();
-        self.ss.save_cc();
-    }
     fn advance(&mut self, a: f64) {
         self.x += self.dx * a;
         self.u += self.du * a;
         self.sig += self.dsig * a;
         self.lam += (self.lam_n - self.lam) * a;
-        self.ul.advance(a);
-        self.uh.advance(a);
-        self.xl.advance(a);
-        self.xh.advance(a);
-        self.sl.advance(a);
-        self.sh.advance(a);
-        self.ss.advance(a);
     }
 }
 
@@ -607,6 +435,8 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
 pub struct RiccatiIpm<const NX: usize, const NU: usize> {
     settings: RiccatiSettings,
     w: Vec<Work<NX, NU>>,
+    /// All inequality rows, stage after stage (capacity fixed for the horizon).
+    rows: Vec<Row>,
 }
 
 /// What the residual pass measured.
@@ -620,13 +450,15 @@ struct Resid {
     zmax: f64,
 }
 
+/// Most rows a stage can have: two per input, two hard and three soft rows per state.
+const fn rows_per_stage(nx: usize, nu: usize) -> usize {
+    2 * nu + 5 * nx
+}
+
 impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
     /// A solver with default settings and workspace for horizon `n`.
     pub fn new(n: usize) -> Self {
-        Self {
-            settings: RiccatiSettings::default(),
-            w: vec![Work::new(); n + 1],
-        }
+        Self::alloc(n, RiccatiSettings::default())
     }
 
     /// A solver with the given (validated) settings and workspace for horizon `n`.
@@ -635,10 +467,15 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         settings: RiccatiSettings,
     ) -> Result<Self, RiccatiSettingsError> {
         settings.validate()?;
-        Ok(Self {
+        Ok(Self::alloc(n, settings))
+    }
+
+    fn alloc(n: usize, settings: RiccatiSettings) -> Self {
+        Self {
             settings,
             w: vec![Work::new(); n + 1],
-        })
+            rows: Vec::with_capacity((n + 1) * rows_per_stage(NX, NU)),
+        }
     }
 
     pub fn settings(&self) -> &RiccatiSettings {
@@ -679,7 +516,6 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         let mut ds: f64 = 1.0;
         let mut ps: f64 = qp.x0.amax().max(1.0);
         let mut tz = 0.0;
-        let mut m = 0usize;
         let mut zmax: f64 = 0.0;
         for k in 0..=n {
             let (gx, gu) = if with_f {
@@ -688,17 +524,16 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 (SVector::zeros(), SVector::zeros())
             };
             let w = &self.w[k];
-            let (zx, zu, zs) = w.gtz();
+            let (zx, zu, zs) = w.gtz(&self.rows);
             let mut rx = gx - w.lam - zx;
             let mut ru = gu - zu;
             if k < n {
                 let st = &qp.stages[k];
                 let lam1 = self.w[k + 1].lam;
-                rx += st.a.transpose() * lam1;
-                ru += st.b.transpose() * lam1;
-                ds = ds
-                    .max((st.a.transpose() * lam1).amax())
-                    .max((st.b.transpose() * lam1).amax());
+                let (al, bl) = (st.a.transpose() * lam1, st.b.transpose() * lam1);
+                rx += al;
+                ru += bl;
+                ds = ds.max(al.amax()).max(bl.amax());
             }
             let f_sig = if with_f {
                 w.l1 + w.l2.component_mul(&w.sig)
@@ -713,10 +548,12 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 .max(w.lam.amax())
                 .max(zx.amax())
                 .max(zu.amax());
-            primal = primal.max(w.rp_max());
-            tz += w.tz();
-            m += w.count();
-            zmax = zmax.max(w.zmax());
+            zmax = zmax.max(w.lam.amax());
+            for r in &self.rows[w.r0..w.r1] {
+                primal = primal.max((w.g(r) - r.t).abs());
+                tz += r.t * r.z;
+                zmax = zmax.max(r.z);
+            }
             if k < n {
                 let st = &qp.stages[k];
                 let d = st.a * w.x + st.b * w.u + st.c - self.w[k + 1].x;
@@ -725,13 +562,14 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 self.w[k].defect = d;
             }
         }
+        let m = self.rows.len();
         Resid {
             dual,
             primal,
             mu: if m > 0 { tz / m as f64 } else { 0.0 },
             dual_scale: ds,
             primal_scale: ps,
-            zmax: zmax.max(self.w.iter().map(|w| w.lam.amax()).fold(0.0, f64::max)),
+            zmax,
         }
     }
 
@@ -745,19 +583,76 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         for k in 0..n {
             lam_m += self.w[k + 1].lam.dot(&qp.stages[k].c);
         }
-        let zg0: f64 = self.w.iter().map(|w| w.zg0()).sum();
+        // z'g0 with g0 = g(0): the rows' offsets.
+        let zg0: f64 = self.rows.iter().map(|r| r.z * r.off).sum();
         r.dual <= 1e-7 * norm && (lam_m - zg0) > 1e-7 * norm
+    }
+
+    /// Build the row list of stage `k` (within the preallocated capacity).
+    #[allow(clippy::too_many_arguments)]
+    fn push_rows(
+        rows: &mut Vec<Row>,
+        w: &mut Work<NX, NU>,
+        u_lo: &SVector<f64, NU>,
+        u_hi: &SVector<f64, NU>,
+        has_u: bool,
+        x_lo: &SVector<f64, NX>,
+        x_hi: &SVector<f64, NX>,
+        soft: &SoftBounds<NX>,
+        has_x: bool,
+    ) {
+        w.r0 = rows.len();
+        if has_u {
+            for i in 0..NU {
+                if u_lo[i].is_finite() {
+                    rows.push(Row::new(Kind::U, i, 1.0, -u_lo[i]));
+                }
+                if u_hi[i].is_finite() {
+                    rows.push(Row::new(Kind::U, i, -1.0, u_hi[i]));
+                }
+            }
+        }
+        w.hard_x = SVector::zeros();
+        w.soft_on = SVector::zeros();
+        if has_x {
+            for i in 0..NX {
+                if x_lo[i].is_finite() {
+                    rows.push(Row::new(Kind::X, i, 1.0, -x_lo[i]));
+                    w.hard_x[i] = 1.0;
+                }
+                if x_hi[i].is_finite() {
+                    rows.push(Row::new(Kind::X, i, -1.0, x_hi[i]));
+                    w.hard_x[i] = 1.0;
+                }
+                if soft.active(i) {
+                    w.soft_on[i] = 1.0;
+                    if soft.lo[i].is_finite() {
+                        rows.push(Row::new(Kind::Soft, i, 1.0, -soft.lo[i]));
+                    }
+                    if soft.hi[i].is_finite() {
+                        rows.push(Row::new(Kind::Soft, i, -1.0, soft.hi[i]));
+                    }
+                    rows.push(Row::new(Kind::Sig, i, 1.0, 0.0));
+                }
+            }
+        }
+        w.l1 = soft.l1.component_mul(&w.soft_on);
+        w.l2 = soft.l2.component_mul(&w.soft_on);
+        w.r1 = rows.len();
     }
 
     /// Load bounds and the starting point.
     fn initialise(&mut self, qp: &OcpQp<NX, NU>, warm: Option<&OcpSolution<NX, NU>>) {
         let n = qp.horizon();
         let floor = self.settings.warm_floor;
+        self.rows.clear();
         for k in 0..=n {
             let w = &mut self.w[k];
             if k < n {
                 let st = &qp.stages[k];
-                w.load_bounds(
+                Self::push_rows(
+                    &mut self.rows,
+                    w,
                     &st.u_lo,
                     &st.u_hi,
                     true,
@@ -769,7 +664,17 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             } else {
                 let t = &qp.terminal;
                 let inf = SVector::<f64, NU>::repeat(f64::INFINITY);
-                w.load_bounds(&(-inf), &inf, false, &t.x_lo, &t.x_hi, &t.soft, n > 0);
+                Self::push_rows(
+                    &mut self.rows,
+                    w,
+                    &(-inf),
+                    &inf,
+                    false,
+                    &t.x_lo,
+                    &t.x_hi,
+                    &t.soft,
+                    n > 0,
+                );
             }
             match warm {
                 Some(ws) => {
@@ -784,32 +689,22 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 }
             }
             // Optimal slack for the point: sigma = max(0, violation).
-            let mut sig = SVector::<f64, NX>::zeros();
-            for i in 0..NX {
-                if w.soft_on[i] != 0.0 {
-                    let v = (w.x[i] - w.sh.off[i]) * w.sh.on[i];
-                    let v = v.max((w.sl.off[i] - w.x[i]) * w.sl.on[i]);
-                    sig[i] = v.max(0.0);
+            w.sig = SVector::zeros();
+            for r in &self.rows[w.r0..w.r1] {
+                if r.kind == Kind::Soft {
+                    w.sig[r.i] = w.sig[r.i].max(-(r.sgn * w.x[r.i] + r.off));
                 }
             }
-            w.sig = sig;
         }
         if warm.is_none() {
             // Cold: slacks at least 1 and unit multipliers: a well-centred start.
-            for w in self.w.iter_mut() {
-                let (g1, g2, g3, g4) = (w.g_ul(), w.g_uh(), w.g_xl(), w.g_xh());
-                let (g5, g6, g7) = (w.g_sl(), w.g_sh(), w.g_ss());
-                let (onu, onx) = (
-                    SVector::<f64, NU>::repeat(1.0),
-                    SVector::<f64, NX>::repeat(1.0),
-                );
-                w.ul.init(&g1, &onu, 1.0);
-                w.uh.init(&g2, &onu, 1.0);
-                w.xl.init(&g3, &onx, 1.0);
-                w.xh.init(&g4, &onx, 1.0);
-                w.sl.init(&g5, &onx, 1.0);
-                w.sh.init(&g6, &onx, 1.0);
-                w.ss.init(&g7, &onx, 1.0);
+            for k in 0..=n {
+                let w = &self.w[k];
+                for r in self.rows[w.r0..w.r1].iter_mut() {
+                    r.t = w.g(r).max(1.0);
+                    r.z = 1.0;
+                    r.cc = 0.0;
+                }
             }
             return;
         }
@@ -824,33 +719,21 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 rx += st.a.transpose() * lam1;
                 ru += st.b.transpose() * lam1;
             }
-            let w = &mut self.w[k];
-            // ru = z_lo - z_hi on u; rx = z_xl - z_xh + z_sl - z_sh on x.
-            let pos_u = ru.map(|v| v.max(0.0));
-            let neg_u = ru.map(|v| (-v).max(0.0));
-            let mut pos_x = rx.map(|v| v.max(0.0));
-            let mut neg_x = rx.map(|v| (-v).max(0.0));
-            let (mut zsl, mut zsh, mut zss) =
-                (SVector::zeros(), SVector::zeros(), SVector::zeros());
-            for i in 0..NX {
-                if w.soft_on[i] != 0.0 && w.xl.on[i] == 0.0 && w.xh.on[i] == 0.0 {
-                    let cap = w.l1[i] + w.l2[i] * w.sig[i];
-                    zsl[i] = pos_x[i].min(cap);
-                    zsh[i] = neg_x[i].min(cap);
-                    zss[i] = cap - zsl[i] - zsh[i];
-                    pos_x[i] = 0.0;
-                    neg_x[i] = 0.0;
-                }
+            let w = &self.w[k];
+            // ru = z_lo - z_hi on u; rx = z_xl - z_xh (+ z_sl - z_sh) on x.
+            for r in self.rows[w.r0..w.r1].iter_mut() {
+                let i = r.i;
+                let zest = match r.kind {
+                    Kind::U => (r.sgn * ru[i]).max(0.0),
+                    Kind::X => (r.sgn * rx[i]).max(0.0),
+                    Kind::Soft | Kind::Sig if w.hard_x[i] != 0.0 => 0.0,
+                    Kind::Soft => (r.sgn * rx[i]).max(0.0).min(w.l1[i] + w.l2[i] * w.sig[i]),
+                    Kind::Sig => (w.l1[i] + w.l2[i] * w.sig[i] - rx[i].abs()).max(0.0),
+                };
+                r.t = w.g(r).max(floor);
+                r.z = zest.max(floor);
+                r.cc = 0.0;
             }
-            let (g1, g2, g3, g4) = (w.g_ul(), w.g_uh(), w.g_xl(), w.g_xh());
-            let (g5, g6, g7) = (w.g_sl(), w.g_sh(), w.g_ss());
-            w.ul.init(&g1, &pos_u, floor);
-            w.uh.init(&g2, &neg_u, floor);
-            w.xl.init(&g3, &pos_x, floor);
-            w.xh.init(&g4, &neg_x, floor);
-            w.sl.init(&g5, &zsl, floor);
-            w.sh.init(&g6, &zsh, floor);
-            w.ss.init(&g7, &zss, floor);
         }
     }
 
@@ -859,7 +742,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         let n = qp.horizon();
         let base = self.settings.reg;
         for w in self.w.iter_mut() {
-            w.hessian_terms(base);
+            w.hessian_terms(&self.rows, base);
         }
         let wn = &mut self.w[n];
         wn.p_mat = sym(&qp.terminal.q) + SMatrix::from_diagonal(&(wn.dx_diag.add_scalar(base)));
@@ -903,7 +786,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
     fn solve_step(&mut self, qp: &OcpQp<NX, NU>, corr: bool, sigmu: f64) {
         let n = qp.horizon();
         {
-            let (gxb, _) = self.w[n].grad_terms(corr, sigmu);
+            let (gxb, _) = self.w[n].grad_terms(&self.rows, corr, sigmu);
             let (gx, _) = Self::cost_grad(qp, &self.w[n], n);
             self.w[n].p_vec = gx + gxb;
         }
@@ -913,7 +796,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             let w = &mut head[k];
             let nx = &tail[0];
             let st = &qp.stages[k];
-            let (gxb, gub) = w.grad_terms(corr, sigmu);
+            let (gxb, gub) = w.grad_terms(&self.rows, corr, sigmu);
             let h = nx.p_mat * w.defect + nx.p_vec;
             let chol = w.chol.as_ref().expect("factorised");
             let kff = -chol.solve(&(gu + gub + st.b.transpose() * h));
@@ -933,8 +816,21 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         wn.du = SVector::zeros();
         wn.lam_n = wn.p_mat * wn.dx + wn.p_vec;
         for w in self.w.iter_mut() {
-            w.ineq_steps(corr, sigmu);
+            w.ineq_steps(&mut self.rows, corr, sigmu);
         }
+    }
+
+    /// Largest `alpha <= amax` keeping every `t + alpha dt >= 0` and `z + alpha dz >= 0`.
+    fn max_step(&self, mut amax: f64) -> f64 {
+        for r in &self.rows {
+            if r.dt < 0.0 {
+                amax = amax.min(-r.t / r.dt);
+            }
+            if r.dz < 0.0 {
+                amax = amax.min(-r.z / r.dz);
+            }
+        }
+        amax
     }
 
     fn write_solution(&self, qp: &OcpQp<NX, NU>, sol: &mut OcpSolution<NX, NU>) {
@@ -973,12 +869,13 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiIpm<NX, NU> {
         let t0 = Instant::now();
         let n = qp.horizon();
         if self.w.len() != n + 1 {
-            self.w = vec![Work::new(); n + 1];
+            *self = Self::alloc(n, self.settings);
         }
         let warm =
             warm.filter(|ws| ws.x.len() == n + 1 && ws.u.len() == n && ws.lam.len() == n + 1);
         self.initialise(qp, warm);
         let s = self.settings;
+        let m = self.rows.len();
         let mut status = QpStatus::MaxIterations;
         let mut iterations = 0;
         let mut last = self.residuals(qp, true);
@@ -1010,7 +907,6 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiIpm<NX, NU> {
                 status = QpStatus::NumericalError;
                 break;
             }
-            let m: usize = self.w.iter().map(|w| w.count()).sum();
             let alpha = if m == 0 {
                 // Pure equality-constrained LQ: one full Newton step is exact.
                 self.solve_step(qp, false, 0.0);
@@ -1018,22 +914,24 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiIpm<NX, NU> {
             } else {
                 // Predictor.
                 self.solve_step(qp, false, 0.0);
-                let a_aff = self.w.iter().fold(1.0, |a, w| w.max_step(a));
-                let mu_aff = self.w.iter().map(|w| w.tz_at(a_aff)).sum::<f64>() / m as f64;
-                let sigma = (mu_aff / r.mu).clamp(0.0, 1.0).powi(3);
-                for w in self.w.iter_mut() {
-                    w.save_cc();
+                let a_aff = self.max_step(1.0);
+                let mut tz_aff = 0.0;
+                for row in self.rows.iter_mut() {
+                    tz_aff += (row.t + a_aff * row.dt) * (row.z + a_aff * row.dz);
+                    row.cc = row.dt * row.dz;
                 }
+                let mu_aff = tz_aff / m as f64;
+                let sigma = (mu_aff / r.mu).clamp(0.0, 1.0).powi(3);
                 // Corrector (same factorisation).
                 self.solve_step(qp, true, sigma * r.mu);
-                let a_max = self
-                    .w
-                    .iter()
-                    .fold(1.0 / s.step_fraction, |a, w| w.max_step(a));
-                (s.step_fraction * a_max).min(1.0)
+                (s.step_fraction * self.max_step(1.0 / s.step_fraction)).min(1.0)
             };
             for w in self.w.iter_mut() {
                 w.advance(alpha);
+            }
+            for row in self.rows.iter_mut() {
+                row.t += alpha * row.dt;
+                row.z += alpha * row.dz;
             }
             iterations += 1;
             last = self.residuals(qp, true);
