@@ -12,23 +12,48 @@ fn check(sf: &ScenarioFile, label: &str) {
     let r = run_scenario(sf, &RunOptions::default(), &AtomicBool::new(false)).unwrap();
     let s = &r.summary;
     assert!(s.faults.is_empty(), "{label}: faults {:?}", s.faults);
-    let t_catch = s.t_catch_s.unwrap_or_else(|| panic!("{label}: never caught; transitions {:?}", s.transitions));
+    let t_catch = s
+        .t_catch_s
+        .unwrap_or_else(|| panic!("{label}: never caught; transitions {:?}", s.transitions));
     assert!(t_catch <= 5.0, "{label}: caught at {t_catch}");
     assert!(s.max_abs_v <= 10.0 + 1e-12, "{label}: |V| {}", s.max_abs_v);
-    assert!(s.max_abs_theta_deg <= 120.0, "{label}: |theta| {}", s.max_abs_theta_deg);
+    assert!(
+        s.max_abs_theta_deg <= 120.0,
+        "{label}: |theta| {}",
+        s.max_abs_theta_deg
+    );
     // Balanced for (at least) 10 s after the catch: upright mode, pendulum within the fall
     // window on the *true* state, no fall transition.
     let tr = r.engine.trace();
-    let after: Vec<_> = tr.iter().filter(|x| x.t > t_catch && x.t <= t_catch + 10.0).collect();
+    let after: Vec<_> = tr
+        .iter()
+        .filter(|x| x.t > t_catch && x.t <= t_catch + 10.0)
+        .collect();
     assert!(after.len() >= 4999, "{label}: run too short");
-    assert!(after.iter().all(|x| x.mode.is_upright()), "{label}: left upright modes; {:?}", s.transitions);
-    let worst = after.iter().skip(500).map(|x| alpha_up(x.x[1]).abs()).fold(0.0, f64::max).to_degrees();
-    assert!(worst < 10.0, "{label}: pendulum {worst:.1} deg from upright while balancing");
-    assert!(!s.transitions.iter().any(|t| t.to == Mode::Fall.to_string()), "{label}: fell");
+    assert!(
+        after.iter().all(|x| x.mode.is_upright()),
+        "{label}: left upright modes; {:?}",
+        s.transitions
+    );
+    let worst = after
+        .iter()
+        .skip(500)
+        .map(|x| alpha_up(x.x[1]).abs())
+        .fold(0.0, f64::max)
+        .to_degrees();
+    assert!(
+        worst < 10.0,
+        "{label}: pendulum {worst:.1} deg from upright while balancing"
+    );
+    assert!(
+        !s.transitions.iter().any(|t| t.to == Mode::Fall.to_string()),
+        "{label}: fell"
+    );
 }
 
 fn load() -> ScenarioFile {
-    ScenarioFile::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/swingup.toml")).unwrap()
+    ScenarioFile::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/swingup.toml"))
+        .unwrap()
 }
 
 #[test]

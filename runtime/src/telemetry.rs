@@ -671,3 +671,26 @@ fn summary_metadata(
 ) -> Result<Metadata, mcap::McapError> {
     mcap::read::metadata(bytes, idx)
 }
+
+/// True when the file ends with a complete summary and the end magic (a normal end, SIGINT or
+/// SIGTERM), false when it was cut short (SIGKILL, power loss).
+pub fn log_is_finalised(path: &Path) -> Result<bool, LogError> {
+    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
+        file: path.into(),
+        message: format!("cannot read: {e}"),
+    })?;
+    if !bytes.ends_with(mcap::MAGIC) {
+        return Ok(false);
+    }
+    // A strict pass of the streaming reader over the whole file must succeed too.
+    let stream = match mcap::MessageStream::new(&bytes) {
+        Ok(s) => s,
+        Err(_) => return Ok(false),
+    };
+    for m in stream {
+        if m.is_err() {
+            return Ok(false);
+        }
+    }
+    Ok(matches!(mcap::Summary::read(&bytes), Ok(Some(_))))
+}
