@@ -286,6 +286,25 @@ mod tests {
     }
 
     #[test]
+    fn lqr_agrees_with_newton_kleinman_from_the_placed_gain() {
+        // Independent solver: Kleinman's iteration K_{j+1} = R^-1 B^T X_j with
+        // (A - B K_j)^T X_j + X_j (A - B K_j) + Q + K_j^T R K_j = 0, started from the
+        // pole-placement gain (stabilising), converges to the stabilising CARE solution.
+        let plant = LinearPlant::upright(&Params::default());
+        let q = diag(&REPORT_LQR_Q).unwrap();
+        let mut k = place_state(&plant, &report_place_poles()).unwrap().k;
+        for _ in 0..30 {
+            let acl = dm(&(plant.a - plant.b * k));
+            let w = &q + dm(&(k.transpose() * k));
+            let x = crate::linalg::lyap_continuous(&acl, &w).unwrap();
+            let xb = &x * dm(&plant.b);
+            k = RowVector4::from_iterator(xb.iter().copied());
+        }
+        let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+        assert!((g.k - k).amax() < 1e-9 * g.k.amax(), "{} vs {}", g.k, k);
+    }
+
+    #[test]
     fn discrete_lqr_is_close_to_continuous_at_2ms() {
         let plant = LinearPlant::upright(&Params::default());
         let gc = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
