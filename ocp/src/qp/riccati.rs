@@ -234,6 +234,12 @@ struct Work<const NX: usize, const NU: usize> {
     lam_n: SVector<f64, NX>,
     /// Dynamics defect `A x + B u + c - x_next` (stage k < N).
     defect: SVector<f64, NX>,
+    /// Cost gradient at the current point (refreshed by the residual pass).
+    gx: SVector<f64, NX>,
+    gu: SVector<f64, NU>,
+    /// Symmetric parts of this stage's `Q`, `R` (copied once per solve).
+    qs: SMatrix<f64, NX, NX>,
+    rs: SMatrix<f64, NU, NU>,
     /// This stage's rows in the shared row list.
     r0: usize,
     r1: usize,
@@ -270,6 +276,10 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             du: SVector::zeros(),
             lam_n: SVector::zeros(),
             defect: SVector::zeros(),
+            gx: SVector::zeros(),
+            gu: SVector::zeros(),
+            qs: SMatrix::zeros(),
+            rs: SMatrix::zeros(),
             r0: 0,
             r1: 0,
             hard_x: SVector::zeros(),
@@ -496,14 +506,11 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         if k < qp.horizon() {
             let st: &Stage<NX, NU> = &qp.stages[k];
             (
-                sym_mul(&st.q, &w.x) + st.s.transpose() * w.u + st.qv,
-                sym_mul(&st.r, &w.u) + st.s * w.x + st.rv,
+                w.qs * w.x + st.s.transpose() * w.u + st.qv,
+                w.rs * w.u + st.s * w.x + st.rv,
             )
         } else {
-            (
-                sym_mul(&qp.terminal.q, &w.x) + qp.terminal.qv,
-                SVector::zeros(),
-            )
+            (w.qs * w.x + qp.terminal.qv, SVector::zeros())
         }
     }
 
@@ -523,6 +530,10 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             } else {
                 (SVector::zeros(), SVector::zeros())
             };
+            if with_f {
+                self.w[k].gx = gx;
+                self.w[k].gu = gu;
+            }
             let w = &self.w[k];
             let (zx, zu, zs) = w.gtz(&self.rows);
             let mut rx = gx - w.lam - zx;
@@ -649,6 +660,13 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         for k in 0..=n {
             let w = &mut self.w[k];
             if k < n {
+                w.qs = sym(&qp.stages[k].q);
+                w.rs = sym(&qp.stages[k].r);
+            } else {
+                w.qs = sym(&qp.terminal.q);
+                w.rs = SMatrix::zeros();
+            }
+            if k < n {
                 let st = &qp.stages[k];
                 Self::push_rows(
                     &mut self.rows,
@@ -745,7 +763,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             w.hessian_terms(&self.rows, base);
         }
         let wn = &mut self.w[n];
-        wn.p_mat = sym(&qp.terminal.q) + SMatrix::from_diagonal(&(wn.dx_diag.add_scalar(base)));
+        wn.p_mat = wn.qs + SMatrix::from_diagonal(&(wn.dx_diag.add_scalar(base)));
         for k in (0..n).rev() {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
@@ -753,7 +771,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             let st = &qp.stages[k];
             let pa = pn * st.a;
             let pb = pn * st.b;
-            let re0 = sym(&st.r) + st.b.transpose() * pb + SMatrix::from_diagonal(&w.du_diag);
+            let re0 = w.rs + st.b.transpose() * pb + SMatrix::from_diagonal(&w.du_diag);
             let ke = st.s + st.b.transpose() * pa;
             let mut reg = base;
             let chol = loop {
@@ -768,7 +786,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             };
             let Some(chol) = chol else { return false };
             let k_mat = -chol.solve(&ke);
-            let mut p = sym(&st.q)
+            let mut p = w.qs
                 + SMatrix::from_diagonal(&(w.dx_diag.add_scalar(base)))
                 + st.a.transpose() * pa
                 + ke.transpose() * k_mat;
@@ -787,13 +805,12 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         let n = qp.horizon();
         {
             let (gxb, _) = self.w[n].grad_terms(&self.rows, corr, sigmu);
-            let (gx, _) = Self::cost_grad(qp, &self.w[n], n);
-            self.w[n].p_vec = gx + gxb;
+            self.w[n].p_vec = self.w[n].gx + gxb;
         }
         for k in (0..n).rev() {
-            let (gx, gu) = Self::cost_grad(qp, &self.w[k], k);
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
+            let (gx, gu) = (w.gx, w.gu);
             let nx = &tail[0];
             let st = &qp.stages[k];
             let (gxb, gub) = w.grad_terms(&self.rows, corr, sigmu);
@@ -846,12 +863,6 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             }
         }
     }
-}
-
-/// `M v` with the symmetric part of `M`.
-#[inline]
-fn sym_mul<const M: usize>(a: &SMatrix<f64, M, M>, v: &SVector<f64, M>) -> SVector<f64, M> {
-    (a * v + a.transpose() * v) * 0.5
 }
 
 #[inline]
