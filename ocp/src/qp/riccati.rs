@@ -96,7 +96,7 @@ impl Default for RiccatiSettings {
             time_limit: None,
             reg: 1e-10,
             step_fraction: 0.995,
-            warm_floor: 1e-2,
+            warm_floor: 1e-1,
             infeas_z: 1e6,
         }
     }
