@@ -537,6 +537,36 @@ impl Ss {
             .collect()
     }
 
+    /// Stability margins of this system taken as a loop transfer function (see [`margins`]).
+    pub fn margins(&self, opts: &MarginOptions) -> Result<Margins, LinearError> {
+        margins(|w| self.freq(w), opts)
+    }
+
+    /// Unit-step response sampled every `dt` for `n` samples (`y_0` at t = 0), exact for the
+    /// linear system (ZOH discretisation of a constant input).
+    pub fn step_response(&self, dt: f64, n: usize) -> Result<Vec<f64>, LinearError> {
+        if !(dt > 0.0 && dt.is_finite()) {
+            return Err(LinearError::Option {
+                key: "dt",
+                problem: format!("must be > 0, got {dt}"),
+            });
+        }
+        let k = self.order();
+        let mut aug = DMatrix::<f64>::zeros(k + 1, k + 1);
+        aug.view_mut((0, 0), (k, k)).copy_from(&(&self.a * dt));
+        aug.view_mut((0, k), (k, 1)).copy_from(&(&self.b * dt));
+        let e = aug.exp();
+        let ad = e.view((0, 0), (k, k)).into_owned();
+        let bd = e.view((0, k), (k, 1)).into_owned();
+        let mut x = DVector::<f64>::zeros(k);
+        let mut y = Vec::with_capacity(n);
+        for _ in 0..n {
+            y.push((&self.c * &x)[0] + self.d);
+            x = &ad * x + &bd;
+        }
+        Ok(y)
+    }
+
     /// `other` after `self` (`y = other(self(u))`).
     pub fn series(&self, other: &Ss) -> Ss {
         let (n1, n2) = (self.order(), other.order());
@@ -1213,6 +1243,43 @@ mod tests {
         let z = kss.zeros();
         assert_eq!(z.len(), 1);
         assert!((z[0] - C64::new(-1.5, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn step_response_is_exact_and_the_dominant_pair_predicts_it() {
+        // First order 2/(s+3): y = 2/3 (1 - exp(-3t)).
+        let g = Tf::new(vec![2.0], vec![1.0, 3.0]).unwrap().to_ss().unwrap();
+        let y = g.step_response(0.01, 200).unwrap();
+        for (i, v) in y.iter().enumerate() {
+            let t = i as f64 * 0.01;
+            assert!((v - 2.0 / 3.0 * (1.0 - (-3.0 * t).exp())).abs() < 1e-12);
+        }
+        // theta/V: settles at the DC gain; the first peak lies near the dominant pair's peak
+        // time (the fast pendulum mode and the zeros shift it; the report's Fig. 21).
+        let m = model();
+        let lm = LinearModel::down(&m);
+        let y = lm.siso(Output::Theta).step_response(1e-3, 30_000).unwrap();
+        let dc = m.kv / m.ks;
+        assert!((y.last().unwrap() - dc).abs() < 1e-3 * dc);
+        let (ipk, ypk) = y
+            .iter()
+            .enumerate()
+            .take(3000)
+            .fold(
+                (0, f64::MIN),
+                |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc },
+            );
+        let f = lm.dominant().unwrap();
+        let tp = ipk as f64 * 1e-3;
+        assert!(
+            (tp - f.peak_time_s).abs() < 0.15,
+            "{tp} vs {}",
+            f.peak_time_s
+        );
+        let os = 100.0 * (ypk - dc) / dc;
+        assert!(os > 30.0 && os < 70.0, "{os}");
+        assert!(g.margins(&MarginOptions::default()).is_ok());
+        assert!(g.step_response(0.0, 3).is_err());
     }
 
     #[test]

@@ -213,8 +213,25 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<(), String> {
         }
         None => println!("Dominant down poles: no stable underdamped pair"),
     }
-    // The margins of theta/V itself (report Fig. 20), for reference.
+    // Cross-check against the exact linear step response of theta/V (report Fig. 21).
     let g = down_lm.siso(Output::Theta);
+    if let (Some(f), Ok(y)) = (dominant, g.step_response(1e-3, 30_000)) {
+        let dc = g.eval(C64::new(0.0, 0.0)).re;
+        let horizon = ((3.0 * f.peak_time_s / 1e-3) as usize).clamp(2, y.len());
+        let (ipk, ypk) = y[..horizon]
+            .iter()
+            .enumerate()
+            .fold((0, f64::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
+        if dc.is_finite() && dc != 0.0 {
+            println!(
+                "  (exact 4th-order theta/V step: peak {:.2} s, overshoot {:.1} %, DC gain {:.4} rad/V)",
+                ipk as f64 * 1e-3,
+                100.0 * (ypk - dc) / dc,
+                dc
+            );
+        }
+    }
+    // The margins of theta/V itself (report Fig. 20), for reference.
     if let Ok(m) = margins(|w| g.freq(w), &MarginOptions::default()) {
         let pm = m.phase_margin_deg.zip(m.gain_crossover);
         let gm = m.gain_margin_db.zip(m.phase_crossover);
