@@ -1,8 +1,8 @@
 //! Filtered derivative (report 8.2.1): each angle through `wc s / (s + wc)`, `wc = 2 pi 100`
 //! rad/s by default, angles passed through unfiltered.
 //!
-//! Discretised with the bilinear (Tustin) transform, the same as Quanser's `ddt` filter that
-//! the rig's own software applies, so simulation and hardware derivatives agree:
+//! Discretised with the bilinear (Tustin) transform, the same as Quanser's PAL `ddt_filter`
+//! (`QUBE_HARDWARE.md` 4.6), so our derivatives match the vendor software's:
 //! `v_k = ((2 - wc Ts) v_{k-1} + 2 wc (y_k - y_{k-1})) / (2 + wc Ts)`. At `Ts = 2 ms` and
 //! 100 Hz the discrete pole is at `z = 0.228`; the DC gain of the derivative is exact, so a
 //! ramp is differentiated without steady-state error.
