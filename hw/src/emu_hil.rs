@@ -59,8 +59,58 @@ pub fn locate() -> Option<PathBuf> {
     candidates().into_iter().find(|p| p.is_file())
 }
 
-/// Build the emulated library (once per process) and return its path.
+/// Newest modification time of the sources the emulated library is built from.
+fn newest_source() -> Option<std::time::SystemTime> {
+    fn walk(d: &std::path::Path, newest: &mut Option<std::time::SystemTime>) {
+        let Ok(rd) = std::fs::read_dir(d) else { return };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, newest);
+            } else if let Ok(t) = e.metadata().and_then(|m| m.modified()) {
+                *newest = Some(newest.map_or(t, |n: std::time::SystemTime| n.max(t)));
+            }
+        }
+    }
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let mut newest = None;
+    for d in [
+        root.join("src"),
+        root.join("emu-hil").join("src"),
+        root.join("../plant/src"),
+    ] {
+        walk(&d, &mut newest);
+    }
+    for f in [
+        root.join("Cargo.toml"),
+        root.join("emu-hil").join("Cargo.toml"),
+    ] {
+        if let Ok(t) = std::fs::metadata(f).and_then(|m| m.modified()) {
+            newest = Some(newest.map_or(t, |n: std::time::SystemTime| n.max(t)));
+        }
+    }
+    newest
+}
+
+/// The library in this workspace's target dir when it is newer than every source it is
+/// built from (then no cargo run is needed, which matters when other builds hold cargo's lock).
+fn up_to_date() -> Option<PathBuf> {
+    let lib = workspace_root()
+        .join("target")
+        .join(profile_dir())
+        .join(LIB_NAME);
+    let built = std::fs::metadata(&lib).and_then(|m| m.modified()).ok()?;
+    (built > newest_source()?).then_some(lib)
+}
+
+/// Build the emulated library (once per process, skipped when the built library is newer than
+/// its sources) and return its path.
 pub fn ensure_built() -> Result<PathBuf, String> {
+    if std::env::var_os("QUBE_EMU_HIL_LIB").is_none() {
+        if let Some(p) = up_to_date() {
+            return Ok(p);
+        }
+    }
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
     BUILT
         .get_or_init(|| {

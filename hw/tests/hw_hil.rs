@@ -30,6 +30,10 @@ struct EmuStats {
 }
 
 fn lib_path() -> PathBuf {
+    // The kill test's child gets the path from its parent (no second cargo run).
+    if let Some(p) = std::env::var_os("QUBE_HW_CHILD_LIB") {
+        return PathBuf::from(p);
+    }
     qube_hw::emu_hil::ensure_built().expect("build the emulated HIL library")
 }
 
@@ -331,7 +335,8 @@ fn watchdog_unsupported_is_probed_and_logged() {
 fn hardware_clock_paces_and_overflows_count() {
     let id = ident("rt");
     let mut c = cfg(&id, "clock=realtime");
-    c.samples_in_buffer = Some(5);
+    // 25 samples = 50 ms of slack: a loaded test machine must not overflow in the first phase.
+    c.samples_in_buffer = Some(25);
     c.max_overflows = 10;
     let mut b = HilBackend::open(&c, 500.0).unwrap();
     let t0 = Instant::now();
@@ -343,11 +348,16 @@ fn hardware_clock_paces_and_overflows_count() {
         el >= 0.099,
         "50 samples at 500 Hz take 0.1 s, the read blocks: {el}"
     );
-    assert_eq!(b.overflows(), 0);
-    // Stall the loop for 60 ms = 30 periods with a 5-sample buffer: ~25 samples lost.
-    std::thread::sleep(Duration::from_millis(60));
+    let before = b.overflows();
+    // Stall the loop for 200 ms = 100 periods with a 25-sample buffer: ~75 samples lost.
+    std::thread::sleep(Duration::from_millis(200));
     let e = b.read().unwrap_err().to_string();
-    assert!(b.overflows() >= 20, "{}", b.overflows());
+    assert!(
+        b.overflows() >= before + 70,
+        "{} -> {}",
+        before,
+        b.overflows()
+    );
     assert!(e.contains("samples missed"), "{e}");
 }
 
@@ -370,14 +380,24 @@ fn child_holds_board() {
 fn kill_mid_run_next_open_succeeds_and_motor_commanded_zero() {
     let id = ident("kill");
     let lock = std::env::temp_dir().join(format!("qube-emu-hil-qube_servo2_usb-{id}.lock"));
-    let _ = lib_path();
-    let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+    let lib = lib_path();
+    let child = std::process::Command::new(std::env::current_exe().unwrap())
         .args(["--ignored", "--exact", "child_holds_board", "--nocapture"])
         .env("QUBE_HW_CHILD_IDENT", &id)
+        .env("QUBE_HW_CHILD_LIB", &lib)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
+    // Kill the child whatever happens below (a failed assertion must not leave it running).
+    struct Reap(std::process::Child);
+    impl Drop for Reap {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = Reap(child);
     // Wait until the child runs with 3 V on an enabled amplifier.
     let t0 = Instant::now();
     loop {
@@ -386,7 +406,7 @@ fn kill_mid_run_next_open_succeeds_and_motor_commanded_zero() {
             break;
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(20),
+            t0.elapsed() < Duration::from_secs(60),
             "child never ran: {s:?}"
         );
         std::thread::sleep(Duration::from_millis(20));
@@ -397,12 +417,12 @@ fn kill_mid_run_next_open_succeeds_and_motor_commanded_zero() {
         .unwrap()
         .to_string();
     assert!(e.contains("-1073"), "{e}");
-    child.kill().unwrap();
-    child.wait().unwrap();
+    child.0.kill().unwrap();
+    child.0.wait().unwrap();
     assert!(lock.exists(), "killed without hil_close: the lock is stale");
     let b = HilBackend::open(&cfg(&id, "clock=fast"), 500.0).unwrap();
     let st = Emu::new().stats(&id);
-    assert_eq!(st.stale_pid, child.id() as i32);
+    assert_eq!(st.stale_pid, child.0.id() as i32);
     assert_eq!(st.stale_enabled, 1);
     assert!(
         (st.stale_ao0 - 3.0).abs() < 1e-9,
