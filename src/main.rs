@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 mod cli {
+    pub mod check;
     pub mod design;
     pub mod fhocp;
     pub mod freq;
@@ -40,6 +41,8 @@ enum Command {
     Linearize(cli::plant::LinearizeArgs),
     /// Open-loop analysis (report section 5): both linearisations, dominant-pole figures.
     Analyze(cli::plant::AnalyzeArgs),
+    /// Guided four-step sign check of a QUBE (HIL or SPI), or of the emulator with --emulate.
+    Check(cli::check::CheckArgs),
     /// Identify parameters from a logged experiment (report 2.3): by-hand formulas, the
     /// simulation-error method, or the generative process-noise estimate.
     Identify(cli::identify::IdentifyArgs),
@@ -70,6 +73,7 @@ fn main() -> ExitCode {
         Command::Params(a) => cli::plant::run_params(a),
         Command::Linearize(a) => cli::plant::run_linearize(a),
         Command::Analyze(a) => cli::plant::run_analyze(a),
+        Command::Check(a) => cli::check::run(a),
         Command::Identify(a) => cli::identify::run(a),
         Command::Freq(a) => cli::freq::run(a),
         Command::Fhocp(a) => cli::fhocp::run(a),
