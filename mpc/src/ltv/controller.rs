@@ -27,7 +27,8 @@ use super::reference::Reference;
 use super::settings::{LtvSettings, LtvSettingsError};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
 use qube_ocp::qp::{
-    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, SoftBounds,
+    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, RiccatiIpm,
+    RiccatiSettings, SoftBounds,
 };
 use qube_plant::integrate::steps_sens;
 use qube_plant::{Model, State};
@@ -48,6 +49,17 @@ impl BudgetedSolver for ClarabelSolver {
         };
         // the settings were valid and only the time limit changed
         *self = ClarabelSolver::new(s).expect("valid Clarabel settings");
+    }
+}
+
+impl BudgetedSolver for RiccatiIpm<4, 1> {
+    fn set_time_limit(&mut self, limit: Option<Duration>) {
+        let s = RiccatiSettings {
+            time_limit: limit,
+            ..*self.settings()
+        };
+        // the settings were valid and only the time limit changed; same horizon
+        *self = RiccatiIpm::with_settings(self.horizon(), s).expect("valid Riccati settings");
     }
 }
 
@@ -450,6 +462,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     /// previous tick and only `feedback()` after the sample.
     pub fn feedback(&mut self, x_hat: &State) -> TickOutcome {
         if !x_hat.iter().all(|v| v.is_finite()) {
+            self.last_estimate = *x_hat;
             // Keep the nominal and the clock running: the next prepare shifts as usual.
             if !self.initialised {
                 self.t += self.settings.ts;
@@ -493,7 +506,8 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         }
 
         let start = Instant::now();
-        let info = self.solver.solve(&self.qp, Some(&self.warm), &mut self.sol);
+        let warm = self.settings.warm_start.then_some(&self.warm);
+        let info = self.solver.solve(&self.qp, warm, &mut self.sol);
         let elapsed = start.elapsed();
         self.last_info = Some(info);
         let reason = match info.status {
@@ -552,7 +566,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn capture_artefact(&self) -> QpArtefact {
         QpArtefact::capture(
             &self.qp,
-            Some(&self.warm),
+            self.settings.warm_start.then_some(&self.warm),
             &self.last_estimate,
             self.t,
             &self.settings,

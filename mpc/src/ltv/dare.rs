@@ -112,12 +112,8 @@ mod tests {
         let q = Matrix4::from_diagonal(&Vector4::new(1.0 / 45.0, 0.5, 0.01, 1.0 / 3.0)) * ts;
         let sol = dare(&a, &b, &q, ts).unwrap();
         let want = [-1.1002, 18.5731, -0.3100, 1.4081];
-        for i in 0..4 {
-            assert!(
-                (sol.k[i] - want[i]).abs() < 0.01 * want[i].abs() + 2e-3,
-                "K = {}",
-                sol.k
-            );
+        for (k, w) in sol.k.iter().zip(want) {
+            assert!((k - w).abs() < 0.01 * w.abs() + 2e-3, "K = {}", sol.k);
         }
     }
 

@@ -14,10 +14,12 @@ mod artefact;
 mod controller;
 mod dare;
 mod reference;
+mod rescue;
 mod settings;
 
 pub use artefact::{ArtefactError, QpArtefact, ARTEFACT_VERSION};
 pub use controller::{BudgetedSolver, DynSolver, FallbackReason, LtvError, LtvMpc, TickOutcome};
 pub use dare::{dare, DareError, DareSolution};
 pub use reference::{hold_input, RefTrajectory, Reference, ReferenceError};
+pub use rescue::NativeWithRescue;
 pub use settings::{LtvSettings, LtvSettingsError};

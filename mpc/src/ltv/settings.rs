@@ -45,11 +45,19 @@ pub struct LtvSettings {
     /// larger than any multiplier of the bound, the soft solution equals the hard one whenever
     /// the hard problem is feasible, and the QP is feasible always.
     pub theta_l1: f64,
-    /// Quadratic weight of the theta-bound slack (keeps the slack well conditioned).
+    /// Quadratic weight of the theta-bound slack. Zero by default: the L1 term alone is the
+    /// exact penalty, and with both terms the native IPM was seen to stall (regression QP
+    /// `mpc/tests/ltv_data/riccati_soft_l1_l2_stall.json`).
     pub theta_l2: f64,
     /// Share of the tick given to the QP solver, in (0, 1]. A solve that takes longer (or that
     /// the solver stops for its time limit) is reported as `Timeout`.
     pub budget_fraction: f64,
+    /// Pass the previous solution (zero deviations, shifted multipliers) to the solver as its
+    /// warm start. Off by default: interior-point methods gain little from it, and the native
+    /// IPM was seen to stall on such a warm start during a swing-up catch (the captured QP is
+    /// the regression test `mpc/tests/ltv_data/riccati_warm_stall.json`; cold it solves in 11
+    /// iterations).
+    pub warm_start: bool,
     /// Enforce the budget on the wall clock (and pass it to the solver as its time limit).
     /// `false` for simulations that do not run in real time (tests, campaigns), where the wall
     /// clock says nothing about the plant.
@@ -72,14 +80,15 @@ impl Default for LtvSettings {
             stage_ticks: 1,
             horizon: 50,
             integrator: Method::Rk4,
-            q: [2.0, 40.0, 0.05, 0.5],
-            r: 1.0,
+            q: [10.0, 40.0, 0.05, 0.5],
+            r: 0.1,
             terminal_scale: 1.0,
             vsat: 10.0,
             theta_max: 120f64.to_radians(),
             theta_l1: 100.0,
-            theta_l2: 1.0,
+            theta_l2: 0.0,
             budget_fraction: 0.5,
+            warm_start: false,
             realtime: true,
             max_alpha_error: Some(1.2),
             max_theta_error: None,
@@ -211,8 +220,10 @@ mod tests {
 
     #[test]
     fn invalid_fields_are_named() {
-        let mut s = LtvSettings::default();
-        s.budget_fraction = 1.5;
+        let s = LtvSettings {
+            budget_fraction: 1.5,
+            ..Default::default()
+        };
         let e = s.validate().unwrap_err().to_string();
         assert!(e.contains("budget_fraction"), "{e}");
         let s = LtvSettings {

@@ -1,0 +1,70 @@
+//! The per-tick path (prepare + feedback) allocates nothing: a counting global allocator over
+//! many warm ticks along a swing-up reference, on the 2 ms grid and on a coarse grid, with the
+//! native solver.
+
+mod ltv_support;
+use ltv_support::*;
+use qube_mpc::ltv::{LtvMpc, LtvSettings, RefTrajectory, Reference};
+use qube_ocp::qp::RiccatiIpm;
+use qube_plant::{Model, Params};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        System.dealloc(p, l)
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.realloc(p, l, n)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn prepare_and_feedback_do_not_allocate() {
+    let r = swing_up_reference(3.0);
+    let m = Model::new(&Params::default());
+    let tr = RefTrajectory::new(&m, &r.t, &r.x, &r.u).unwrap();
+    for (ticks, n) in [(1, 50), (5, 40)] {
+        // realtime: the time-limit path (Instant) is exercised too
+        let s = LtvSettings {
+            stage_ticks: ticks,
+            horizon: n,
+            ..Default::default()
+        };
+        let mut mpc =
+            LtvMpc::new(m, s, Reference::Trajectory(tr.clone()), RiccatiIpm::new(n)).unwrap();
+        mpc.reset(0.0, &r.x[0]).unwrap();
+        // warm up: the first solves may size lazily
+        for i in 0..20 {
+            mpc.feedback(&r.x[i]);
+            mpc.prepare();
+        }
+        let before = ALLOCS.load(Ordering::Relaxed);
+        for i in 20..400 {
+            let x = r.x[i] + nalgebra::Vector4::new(1e-3, -2e-3, 0.01, -0.02);
+            let _ = std::hint::black_box(mpc.feedback(&x));
+            mpc.prepare();
+        }
+        // a NaN tick too
+        let _ = mpc.feedback(&nalgebra::Vector4::new(f64::NAN, 0.0, 0.0, 0.0));
+        mpc.prepare();
+        let after = ALLOCS.load(Ordering::Relaxed);
+        assert_eq!(
+            after - before,
+            0,
+            "{} allocations in 380 ticks (stage_ticks {ticks}, N {n})",
+            after - before
+        );
+    }
+}
