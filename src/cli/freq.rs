@@ -73,7 +73,7 @@ pub enum Kind {
         #[command(flatten)]
         common: Common,
         /// PID gains (the report's IFB form) for the model curve: Kp,Ki,Kd,N.
-        #[arg(long, value_delimiter = ',', num_args = 4, value_name = "KP,KI,KD,N")]
+        #[arg(long, value_delimiter = ',', value_name = "KP,KI,KD,N")]
         pid: Option<Vec<f64>>,
     },
 }
@@ -280,6 +280,12 @@ pub fn run(args: FreqArgs) -> Result<(), String> {
         Kind::Closed { common, pid } => {
             let p = crate::cli::plant::load_params(common.params.as_ref())?;
             let gains = match pid {
+                Some(v) if v.len() != 4 => {
+                    return Err(format!(
+                        "--pid needs four values KP,KI,KD,N, got {}",
+                        v.len()
+                    ));
+                }
                 Some(v) => {
                     let g = qube_mpc::pid::PidGains {
                         kp: v[0],

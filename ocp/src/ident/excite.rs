@@ -163,6 +163,6 @@ mod tests {
         assert!((e.value(1.0) - 15.6f64.sin()).abs() < 1e-12);
         assert!((e.value(2.0) + 2.0).abs() < 1e-12);
         assert!((e.value(4.0) - 0.0).abs() < 1e-12);
-        assert!((e.value(5.999) - 1.9995).abs() < 1e-9);
+        assert!((e.value(5.999) - 1.999).abs() < 1e-9);
     }
 }

@@ -243,4 +243,22 @@ mod tests {
         }
         assert!((wbest - 15.6308).abs() < 0.05, "{wbest}");
     }
+
+    #[test]
+    fn split_segments_cuts_a_sine_list_log() {
+        let ts = 2e-3;
+        let n = 15_000; // 30 s: three 10 s segments
+        let rec = Record {
+            t: (0..n).map(|k| k as f64 * ts).collect(),
+            v: vec![0.0; n],
+            theta: vec![0.0; n],
+            alpha: vec![0.0; n],
+        };
+        let parts = split_segments(&rec, 10.0);
+        assert_eq!(parts.len(), 3);
+        for (i, p) in parts.iter().enumerate() {
+            assert!((p.t[0] - 10.0 * i as f64).abs() < 1e-9);
+            assert_eq!(p.len(), 5000);
+        }
+    }
 }

@@ -110,7 +110,12 @@ fn draw<DB: DrawingBackend>(
     let root = root.titled(title, ("sans-serif", 24)).map_err(err)?;
     let (upper, lower) = root.split_vertically(390);
     let (w0, w1) = range(series, |s| &s.w);
-    let (w0, w1) = (w0.max(1e-6) * 0.9, w1.max(1e-6) * 1.1);
+    let (mut w0, mut w1) = (w0.max(1e-6) * 0.9, w1.max(1e-6) * 1.1);
+    // Span at least a decade, so the log axis has a labelled power of ten.
+    if w1 / w0 < 12.0 {
+        let c = (w0 * w1).sqrt();
+        (w0, w1) = (c / 12f64.sqrt(), c * 12f64.sqrt());
+    }
     for (area, is_mag) in [(&upper, true), (&lower, false)] {
         let (y0, y1) = if is_mag {
             range(series, |s| &s.db)
@@ -182,6 +187,6 @@ mod tests {
     #[test]
     fn unwrap_removes_jumps() {
         let u = unwrap_deg(&[-170.0, 175.0, 160.0, -175.0]);
-        assert_eq!(u, vec![-170.0, -185.0, -200.0, -175.0 - 360.0]);
+        assert_eq!(u, vec![-170.0, -185.0, -200.0, -175.0]);
     }
 }
