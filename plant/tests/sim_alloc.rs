@@ -1,26 +1,39 @@
 //! The simulator's stepping path must not allocate (it is the device inside the real-time
-//! loop). A counting global allocator proves it for every effect switched on.
+//! loop). A counting global allocator proves it for every effect switched on. Only the
+//! allocations of the measuring thread count (the test harness's own threads allocate too).
 
 use qube_plant::device::QubeIo;
 use qube_plant::sim::{Disturbance, FrictionModel, SimConfig, SimDevice, Simulator};
 use qube_plant::{Params, State};
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
 
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Const-initialised: reading it never allocates.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note() {
+    if COUNTING.with(|c| c.get()) {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+    }
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        note();
         System.alloc(layout)
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         System.dealloc(ptr, layout)
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        note();
         System.realloc(ptr, layout, new_size)
     }
 }
@@ -41,6 +54,13 @@ impl Disturbance for Wind {
 
 #[test]
 fn stepping_does_not_allocate() {
+    // The counter itself works: a deliberate allocation on this thread is seen.
+    let before = ALLOCS.load(Ordering::SeqCst);
+    COUNTING.with(|c| c.set(true));
+    let probe: Vec<u8> = Vec::with_capacity(16);
+    COUNTING.with(|c| c.set(false));
+    drop(probe);
+    assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 1);
     for friction in [
         FrictionModel::None,
         FrictionModel::DeadZone,
@@ -59,6 +79,7 @@ fn stepping_does_not_allocate() {
         let mut dev = SimDevice::new(sim);
         dev.set_enable(true).unwrap();
         let before = ALLOCS.load(Ordering::SeqCst);
+        COUNTING.with(|c| c.set(true));
         let mut acc = 0i64;
         for k in 0..5000 {
             let s = dev.read().unwrap();
@@ -72,6 +93,7 @@ fn stepping_does_not_allocate() {
                 dev.zero_encoders(true, false).unwrap();
             }
         }
+        COUNTING.with(|c| c.set(false));
         let after = ALLOCS.load(Ordering::SeqCst);
         assert_eq!(
             after - before,
