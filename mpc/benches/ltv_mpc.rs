@@ -1,0 +1,263 @@
+//! LTV-MPC speed.
+//!
+//! 1. `ltv_tick/*`: one full real-time-iteration tick (feedback: insert the estimate, solve;
+//!    preparation: shift, linearise with exact RK4 sensitivities, rebuild the QP) with N = 50 on
+//!    the 2 ms grid, along a closed-loop swing-up (mismatched plant tracking the swing-up
+//!    reference), with the native Riccati IPM. Besides criterion's estimate, the bench prints
+//!    the per-tick distribution (p50, p90, p99, max) over the whole swing-up, since the tail is
+//!    what matters for a 2 ms deadline.
+//! 2. `qp_backend/*`: native / Clarabel / OSQP (feature `osqp`) on identical QPs captured
+//!    along the same swing-up, N = 20, 50, 100.
+
+use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
+use nalgebra::Vector4;
+use qube_mpc::ltv::{
+    BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference, TickOutcome,
+};
+use qube_ocp::qp::{ClarabelSolver, OcpQp, OcpSolution, QpSolver, RiccatiIpm};
+use qube_plant::integrate::{step, steps_sens};
+use qube_plant::{Method, Model, Params, State};
+use std::f64::consts::PI;
+use std::time::{Duration, Instant};
+
+const TS: f64 = 2e-3;
+
+/// The swing-up reference of the tests (`mpc/tests/ltv_support`): energy pumping with the arm
+/// acceleration commanded through the design model, LQR within 20 deg of upright.
+fn swing_up_reference(duration: f64) -> (Vec<f64>, Vec<State>, Vec<f64>) {
+    let m = Model::new(&Params::default());
+    let s = steps_sens(
+        &m,
+        Method::Rk4,
+        &Vector4::new(0.0, PI, 0.0, 0.0),
+        0.0,
+        TS,
+        1,
+    );
+    let q = nalgebra::Matrix4::from_diagonal(&Vector4::new(1.0 / 45.0, 0.5, 0.01, 1.0 / 3.0)) * TS;
+    let k = qube_mpc::ltv::dare(&s.a, &s.b, &q, TS).unwrap().k;
+    let e_up = m.upright_energy();
+    let (vmax, ke, kc) = (8.0, 60.0, 80.0);
+    let wrap = |a: f64| a - 2.0 * PI * ((a + PI) / (2.0 * PI)).floor();
+    let mut x = Vector4::zeros();
+    let (mut t, mut xs, mut us) = (Vec::new(), Vec::new(), Vec::new());
+    let mut caught = false;
+    for i in 0..=(duration / TS).round() as usize {
+        caught |= wrap(x[1] - PI).abs() < 20f64.to_radians();
+        let u = if caught {
+            let e = Vector4::new(x[0], wrap(x[1] - PI), x[2], x[3]);
+            (-(k * e)[0]).clamp(-vmax, vmax)
+        } else {
+            let s = (x[3] * x[1].cos()).signum();
+            let a = (-ke * 20.0 * (e_up - m.pendulum_energy(&x)) / e_up * s).clamp(-ke, ke)
+                - kc * x[0]
+                - 0.5 * kc.sqrt() * x[2];
+            let f0 = m.f(&x, 0.0)[2];
+            ((a - f0) / (m.f(&x, 1.0)[2] - f0)).clamp(-vmax, vmax)
+        };
+        t.push(i as f64 * TS);
+        xs.push(x);
+        us.push(u);
+        x = step(&m, Method::Rk4, &x, u, TS);
+    }
+    (t, xs, us)
+}
+
+fn mismatched_model() -> Model {
+    let mut p = Params::default();
+    p.mp *= 1.1;
+    p.Jp *= 1.1;
+    p.Br *= 1.1;
+    p.Ks *= 1.1;
+    Model::new(&p)
+}
+
+fn reference() -> Reference {
+    let (t, x, u) = swing_up_reference(3.0);
+    let m = Model::new(&Params::default());
+    Reference::Trajectory(RefTrajectory::new(&m, &t, &x, &u).unwrap())
+}
+
+/// The closed-loop estimates of a swing-up (mismatched plant, exact state), recorded once so
+/// every timed tick sees the same sequence.
+fn closed_loop_estimates(settings: LtvSettings, ticks: usize) -> Vec<State> {
+    let m = Model::new(&Params::default());
+    let mut mpc = LtvMpc::new(
+        m,
+        settings,
+        reference(),
+        NativeWithRescue::new(settings.horizon),
+    )
+    .unwrap();
+    let plant = mismatched_model();
+    let mut x = Vector4::zeros();
+    mpc.reset(0.0, &x).unwrap();
+    let mut out = Vec::with_capacity(ticks);
+    for _ in 0..ticks {
+        out.push(x);
+        let u = mpc.feedback(&x).input().unwrap_or(0.0);
+        x = step(&plant, Method::Rk4, &x, u, TS);
+        mpc.prepare();
+    }
+    out
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> Duration {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Time every tick of `runs` passes over the swing-up and print the distribution.
+fn tick_distribution<S: BudgetedSolver>(
+    label: &str,
+    mut mpc: LtvMpc<S>,
+    est: &[State],
+    runs: usize,
+) {
+    let mut times = Vec::with_capacity(est.len() * runs);
+    let mut fallbacks = 0;
+    let mut iters = 0;
+    for _ in 0..runs {
+        mpc.reset(0.0, &est[0]).unwrap();
+        mpc.prepare();
+        for x in est {
+            let t0 = Instant::now();
+            let o = mpc.feedback(x);
+            mpc.prepare();
+            times.push(t0.elapsed());
+            match o {
+                TickOutcome::Solved { iterations, .. } => iters += iterations,
+                TickOutcome::Fallback { .. } => fallbacks += 1,
+            }
+        }
+    }
+    times.sort();
+    let us = |d: Duration| d.as_secs_f64() * 1e6;
+    println!(
+        "{label}: {} ticks: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us; mean QP iterations {:.1}; fallbacks {fallbacks}",
+        times.len(),
+        us(percentile(&times, 0.5)),
+        us(percentile(&times, 0.9)),
+        us(percentile(&times, 0.99)),
+        us(*times.last().unwrap()),
+        iters as f64 / (times.len() - fallbacks).max(1) as f64,
+    );
+}
+
+fn bench_tick(c: &mut Criterion) {
+    let m = Model::new(&Params::default());
+    let settings = LtvSettings {
+        realtime: false,
+        ..Default::default()
+    };
+    let est = closed_loop_estimates(settings, 1500);
+    tick_distribution(
+        "ltv_tick N=50 x 2 ms, native",
+        LtvMpc::new(m, settings, reference(), RiccatiIpm::new(50)).unwrap(),
+        &est,
+        3,
+    );
+    let coarse = LtvSettings {
+        realtime: false,
+        stage_ticks: 5,
+        horizon: 40,
+        ..Default::default()
+    };
+    let est_c = closed_loop_estimates(coarse, 1500);
+    tick_distribution(
+        "ltv_tick N=40 x 10 ms, native",
+        LtvMpc::new(m, coarse, reference(), RiccatiIpm::new(40)).unwrap(),
+        &est_c,
+        3,
+    );
+
+    let mut g = c.benchmark_group("ltv_tick");
+    for (name, s, e) in [("n50_2ms", settings, &est), ("n40_10ms", coarse, &est_c)] {
+        let mut mpc = LtvMpc::new(m, s, reference(), RiccatiIpm::new(s.horizon)).unwrap();
+        g.bench_function(BenchmarkId::new("native", name), |b| {
+            b.iter_custom(|iters| {
+                let mut total = Duration::ZERO;
+                let mut i = 0usize;
+                mpc.reset(0.0, &e[0]).unwrap();
+                mpc.prepare();
+                for _ in 0..iters {
+                    if i == e.len() {
+                        i = 0;
+                        mpc.reset(0.0, &e[0]).unwrap();
+                        mpc.prepare();
+                    }
+                    let t0 = Instant::now();
+                    black_box(mpc.feedback(&e[i]));
+                    mpc.prepare();
+                    total += t0.elapsed();
+                    i += 1;
+                }
+                total
+            })
+        });
+    }
+    g.finish();
+}
+
+/// QPs captured every 25 ticks along the closed-loop swing-up, with horizon `n` on the 2 ms grid.
+fn captured_qps(n: usize) -> Vec<OcpQp<4, 1>> {
+    let m = Model::new(&Params::default());
+    let s = LtvSettings {
+        realtime: false,
+        horizon: n,
+        ..Default::default()
+    };
+    let est = closed_loop_estimates(s, 1500);
+    let mut mpc = LtvMpc::new(m, s, reference(), NativeWithRescue::new(n)).unwrap();
+    mpc.reset(0.0, &est[0]).unwrap();
+    let mut qps = Vec::new();
+    for (i, x) in est.iter().enumerate() {
+        mpc.feedback(x);
+        if i % 25 == 0 {
+            qps.push(mpc.qp().clone());
+        }
+        mpc.prepare();
+    }
+    qps
+}
+
+fn bench_backends(c: &mut Criterion) {
+    let mut g = c.benchmark_group("qp_backend");
+    g.sample_size(20);
+    for n in [20, 50, 100] {
+        let qps = captured_qps(n);
+        let mut sol = OcpSolution::new(n);
+        let mut run = |name: &str, solver: &mut dyn QpSolver<4, 1>| {
+            // per-QP distribution over the captured set
+            let mut times: Vec<Duration> = qps
+                .iter()
+                .map(|qp| {
+                    let t0 = Instant::now();
+                    solver.solve(qp, None, &mut sol);
+                    t0.elapsed()
+                })
+                .collect();
+            times.sort();
+            println!(
+                "qp_backend {name} N={n}: {} QPs: p50 {:.1} us, p99 {:.1} us",
+                times.len(),
+                percentile(&times, 0.5).as_secs_f64() * 1e6,
+                percentile(&times, 0.99).as_secs_f64() * 1e6
+            );
+            g.bench_function(BenchmarkId::new(name.to_string(), n), |b| {
+                let mut i = 0;
+                b.iter(|| {
+                    i = (i + 1) % qps.len();
+                    black_box(solver.solve(&qps[i], None, &mut sol))
+                })
+            });
+        };
+        run("native", &mut RiccatiIpm::<4, 1>::new(n));
+        run("clarabel", &mut ClarabelSolver::default());
+        #[cfg(feature = "osqp")]
+        run("osqp", &mut qube_ocp::qp::OsqpSolver::default());
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_tick, bench_backends);
+criterion_main!(benches);
