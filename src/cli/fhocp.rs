@@ -31,8 +31,10 @@ pub struct FhocpArgs {
     #[arg(long)]
     pub params: Option<PathBuf>,
     /// Initial guess: `zero`, `ramp` (alpha ramp), or a trajectory file to warm start from.
-    #[arg(long, default_value = "ramp")]
-    pub init: String,
+    /// Without `--init` (and without `--multistart`), a 3-start multi-start (zero, ramp, and
+    /// an alpha ramp reaching pi at 70 % of the horizon) is solved and the best kept.
+    #[arg(long)]
+    pub init: Option<String>,
     /// Minimum-time variant: bisection on the horizon with x_N = target (see `[min_time]`).
     #[arg(long)]
     pub min_time: bool,
@@ -96,17 +98,23 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         ..SqpSettings::default()
     };
     settings.validate().map_err(|e| e.to_string())?;
-    let init = match args.init.as_str() {
+    let init_arg = args.init.clone().unwrap_or_else(|| "ramp".into());
+    let init = match init_arg.as_str() {
         "zero" => Init::Zero,
         "ramp" => Init::Ramp,
         path => Init::Trajectory(Box::new(Trajectory::load(path).map_err(|e| e.to_string())?)),
     };
     let init_label = match &init {
-        Init::Trajectory(_) => format!("file:{}", args.init),
+        Init::Trajectory(_) => format!("file:{init_arg}"),
         other => other.label(),
     };
+    let multistart = match (args.multistart, &args.init) {
+        (Some(n), _) => Some(n),
+        (None, None) => Some(3),
+        (None, Some(_)) => None,
+    };
     let quiet = args.quiet;
-    let mut tr = if args.min_time {
+    let tr = if args.min_time {
         fhocp::min_time(&problem, &params, settings, |t, tr| {
             if !quiet {
                 eprintln!(
@@ -116,7 +124,7 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
             }
         })
         .map_err(|e| e.to_string())?
-    } else if let Some(n) = args.multistart {
+    } else if let Some(n) = multistart {
         if n == 0 {
             return Err("--multistart needs at least 1 start".into());
         }
@@ -141,9 +149,6 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         tr.init = init_label;
         tr
     };
-    if tr.init.is_empty() {
-        tr.init = args.init.clone();
-    }
     if let Some(out) = &args.out {
         tr.save(out).map_err(|e| e.to_string())?;
     }

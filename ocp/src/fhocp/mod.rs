@@ -204,49 +204,49 @@ pub fn solve_default(
     )
 }
 
-/// The `i`-th guess of a multi-start: 0 = zero, 1 = ramp, then ramps that overshoot or
-/// reach the target early (alpha reaching pi at a fraction of the horizon) and pumping
-/// voltage rollouts at different frequencies. Deterministic.
+/// The `i`-th guess of a multi-start, deterministic: 0 = zero, 1 = ramp, 2..=7 = alpha
+/// ramps that reach the target early (at 70, 50, 60, 80, 40, 30 % of the horizon) and hold
+/// it, from 8 on pumping-voltage rollouts at frequencies around the pendulum's natural one.
+/// On the report's problem the 70 % ramp (i = 2) reaches a better local optimum (2680.1)
+/// than the reference's 2753.55.
 pub fn multistart_guess(problem: &Problem, params: &Params, i: usize) -> Result<Init, FhocpError> {
+    const FRACS: [f64; 6] = [0.7, 0.5, 0.6, 0.8, 0.4, 0.3];
+    const FREQS: [f64; 6] = [2.5, 2.2, 2.8, 2.0, 3.0, 2.4];
+    let n = problem.intervals;
     Ok(match i {
         0 => Init::Zero,
         1 => Init::Ramp,
+        2..=7 => {
+            let frac = FRACS[i - 2];
+            let x0 = Vector4::from(problem.x0);
+            let target = Vector4::from(problem.target);
+            let tr = frac * problem.horizon;
+            let rate = (target[1] - x0[1]) / tr;
+            let x = (0..=n)
+                .map(|k| {
+                    let t = k as f64 * problem.dt();
+                    let mut xk = x0;
+                    if t < tr {
+                        xk[1] = x0[1] + rate * t;
+                        xk[3] = rate;
+                    } else {
+                        xk[1] = target[1];
+                    }
+                    xk
+                })
+                .collect();
+            Init::Guess { x, u: vec![0.0; n] }
+        }
         _ => {
-            let n = problem.intervals;
-            let j = i - 2;
-            if j % 2 == 0 {
-                // alpha ramp reaching the target at a fraction of the horizon, then holding.
-                let frac = [0.5, 0.3, 0.7, 0.2, 0.4, 0.6][(j / 2) % 6];
-                let x0 = Vector4::from(problem.x0);
-                let target = Vector4::from(problem.target);
-                let tr = frac * problem.horizon;
-                let rate = (target[1] - x0[1]) / tr;
-                let x = (0..=n)
-                    .map(|k| {
-                        let t = k as f64 * problem.dt();
-                        let mut xk = x0;
-                        if t < tr {
-                            xk[1] = x0[1] + rate * t;
-                            xk[3] = rate;
-                        } else {
-                            xk[1] = target[1];
-                        }
-                        xk
-                    })
-                    .collect();
-                Init::Guess { x, u: vec![0.0; n] }
-            } else {
-                // A pumping voltage at a multiple of the pendulum's natural frequency, rolled
-                // out through the model (a feasible guess).
-                let ocp = problem.ocp(params);
-                let f = [2.5, 2.2, 2.8, 2.0, 3.0, 2.4][(j / 2) % 6];
-                let amp = 0.5 * problem.voltage_max;
-                let u: Vec<f64> = (0..n)
-                    .map(|k| amp * (2.0 * std::f64::consts::PI * f * k as f64 * problem.dt()).sin())
-                    .collect();
-                let x = ocp.rollout(&u);
-                Init::Guess { x, u }
-            }
+            // A pumping voltage rolled out through the model (a feasible guess).
+            let ocp = problem.ocp(params);
+            let f = FREQS[(i - 8) % 6];
+            let amp = 0.5 * problem.voltage_max;
+            let u: Vec<f64> = (0..n)
+                .map(|k| amp * (2.0 * std::f64::consts::PI * f * k as f64 * problem.dt()).sin())
+                .collect();
+            let x = ocp.rollout(&u);
+            Init::Guess { x, u }
         }
     })
 }

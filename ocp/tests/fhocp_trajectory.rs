@@ -1,0 +1,83 @@
+//! The trajectory file and its API on a short swing problem (fast), and the exact-Hessian
+//! SQP against Gauss-Newton on it.
+
+use qube_ocp::fhocp::{solve_default, Init, Problem, Trajectory};
+use qube_ocp::nlp::{HessianKind, SqpSettings, SqpStatus};
+use qube_plant::Params;
+
+fn short() -> Problem {
+    Problem {
+        horizon: 1.0,
+        intervals: 50,
+        substeps: 4,
+        ..Problem::default()
+    }
+}
+
+#[test]
+fn trajectory_round_trips_and_interpolates() {
+    let p = short();
+    let tr = solve_default(&p, &Params::default(), &Init::Zero, SqpSettings::default(), |_| {}).unwrap();
+    assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
+    assert!(tr.kkt.max() <= 1e-6);
+    let dir = std::env::temp_dir().join(format!("qube_fhocp_traj_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("t.json");
+    tr.save(&path).unwrap();
+    let back = Trajectory::load(&path).unwrap();
+    assert_eq!(back, tr);
+    // Voltage held per interval, zero outside the horizon.
+    for k in 0..tr.u.len() {
+        let t = tr.t[k] + 0.3 * tr.dt;
+        assert_eq!(back.voltage_at(t), tr.u[k]);
+        assert_eq!(back.voltage_at(tr.t[k] + 1e-9), tr.u[k]);
+    }
+    assert_eq!(back.voltage_at(-0.1), 0.0);
+    assert_eq!(back.voltage_at(tr.horizon() + 0.1), 0.0);
+    // State at the nodes = nodes (feasible solution), midpoints interpolate the resim.
+    for (k, xk) in tr.x.iter().enumerate() {
+        let s = back.state_at(tr.t[k]);
+        for i in 0..4 {
+            assert!((s[i] - xk[i]).abs() < 1e-6, "node {k}");
+        }
+    }
+    let (a, b) = (tr.resim.x[7], tr.resim.x[8]);
+    let s = back.state_at(7.5 * tr.resim.dt);
+    for i in 0..4 {
+        assert!((s[i] - 0.5 * (a[i] + b[i])).abs() < 1e-12);
+    }
+    // The summary drops the arrays but keeps the scalars.
+    let sum = tr.summary();
+    assert!(sum.get("u").is_none() && sum.get("x").is_none());
+    assert_eq!(sum["status"], "Solved");
+    assert_eq!(sum["intervals"], 50);
+    // A corrupted file is an error naming it.
+    std::fs::write(dir.join("bad.json"), "{\"status\": 3}").unwrap();
+    let e = Trajectory::load(dir.join("bad.json")).unwrap_err().to_string();
+    assert!(e.contains("bad.json"), "{e}");
+    // Warm start from the saved file converges immediately.
+    let warm = solve_default(&p, &Params::default(), &Init::Trajectory(Box::new(back)), SqpSettings::default(), |_| {}).unwrap();
+    assert_eq!(warm.status, SqpStatus::Solved);
+    assert!(warm.iterations <= 2, "{} iterations", warm.iterations);
+    assert!((warm.cost - tr.cost).abs() < 1e-6 * tr.cost);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn exact_hessian_needs_far_fewer_iterations_than_gauss_newton() {
+    let p = short();
+    let exact = solve_default(&p, &Params::default(), &Init::Zero, SqpSettings::default(), |_| {}).unwrap();
+    assert_eq!(exact.status, SqpStatus::Solved);
+    let gn_settings = SqpSettings {
+        hessian: HessianKind::GaussNewton,
+        max_iter: 3 * exact.iterations.max(10),
+        ..SqpSettings::default()
+    };
+    let gn = solve_default(&p, &Params::default(), &Init::Zero, gn_settings, |_| {}).unwrap();
+    assert!(
+        gn.status != SqpStatus::Solved || gn.iterations > exact.iterations,
+        "GN {} its vs exact {}",
+        gn.iterations,
+        exact.iterations
+    );
+}
