@@ -59,6 +59,6 @@ fn estimator_steps_do_not_allocate() {
     assert_eq!(steps_without_allocating(&mut ekf), 0, "ekf");
     // Sanity: the counter does count.
     let before = ALLOCS.load(Ordering::SeqCst);
-    let v = vec![1u8; 10];
+    let v: Vec<u8> = std::iter::repeat_n(1u8, 10).collect();
     assert!(ALLOCS.load(Ordering::SeqCst) > before && v.len() == 10);
 }
