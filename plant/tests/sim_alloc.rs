@@ -57,7 +57,7 @@ fn stepping_does_not_allocate() {
     // The counter itself works: a deliberate allocation on this thread is seen.
     let before = ALLOCS.load(Ordering::SeqCst);
     COUNTING.with(|c| c.set(true));
-    let probe: Vec<u8> = Vec::with_capacity(16);
+    let probe: Vec<u8> = std::hint::black_box(Vec::with_capacity(16));
     COUNTING.with(|c| c.set(false));
     drop(probe);
     assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 1);
