@@ -122,3 +122,53 @@ fn settings_are_validated() {
         .build()
         .is_ok());
 }
+
+#[test]
+fn time_limit_is_reported() {
+    let qp = examples::pendulum_qp(250, 0);
+    let settings = RiccatiSettings::builder()
+        .time_limit(Some(std::time::Duration::from_nanos(1)))
+        .build()
+        .unwrap();
+    let mut sol = OcpSolution::new(250);
+    let info = RiccatiIpm::<4, 1>::with_settings(250, settings)
+        .unwrap()
+        .solve(&qp, None, &mut sol);
+    assert_eq!(info.status, QpStatus::TimeLimit, "{info:?}");
+}
+
+#[test]
+fn singular_input_weight_is_regularised() {
+    // R = 0 and S = 0: the input enters the cost only linearly and through the dynamics, so
+    // R + B'PB can be singular at the last stage; the Newton-matrix regularisation copes.
+    let mut g = rng(14);
+    let mut qp = random_qp::<4, 1>(&mut g, 15, true);
+    for st in qp.stages.iter_mut() {
+        st.r[(0, 0)] = 0.0;
+        st.s = nalgebra::SMatrix::zeros();
+    }
+    qp.terminal.q = nalgebra::SMatrix::zeros();
+    let mut reference = OcpSolution::new(15);
+    assert_eq!(
+        tight_clarabel().solve(&qp, None, &mut reference).status,
+        QpStatus::Solved
+    );
+    let mut sol = OcpSolution::new(15);
+    let info = tight_ipm::<4>(15).solve(&qp, None, &mut sol);
+    assert_eq!(info.status, QpStatus::Solved, "{info:?}");
+    let fr = qp.objective(&reference);
+    assert!(
+        (info.objective - fr).abs() <= 1e-7 * (1.0 + fr.abs()),
+        "{} vs {fr}",
+        info.objective
+    );
+}
+
+#[test]
+fn resized_horizon_still_solves() {
+    let mut ipm = RiccatiIpm::<4, 1>::new(20);
+    let qp = examples::pendulum_qp(50, 0);
+    let mut sol = OcpSolution::new(50);
+    assert_eq!(ipm.solve(&qp, None, &mut sol).status, QpStatus::Solved);
+    assert_eq!(ipm.horizon(), 50);
+}

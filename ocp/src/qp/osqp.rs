@@ -5,6 +5,14 @@
 //! solution polishing succeeds, so it runs with polishing on. It sets up (allocates) its
 //! problem on every solve; a warm start is passed to OSQP's `warm_start` (primal from `x, u`
 //! and the optimal slacks, equality duals from `lam`).
+//!
+//! Building: `osqp-sys` 1.0 builds OSQP with CMake and its CMake fetches the QDLDL sources from
+//! GitHub at configure time. Without network access, point CMake at a local QDLDL source tree
+//! (e.g. the `c/qdldl` folder of the `qdldl` PyPI sdist) through a toolchain file:
+//! ```text
+//! echo 'set(FETCHCONTENT_SOURCE_DIR_QDLDL "/path/to/qdldl" CACHE PATH "" FORCE)' > qdldl.cmake
+//! CMAKE_TOOLCHAIN_FILE=$PWD/qdldl.cmake cargo test -p qube-ocp --features osqp
+//! ```
 
 use super::sparse::SparseQp;
 use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
