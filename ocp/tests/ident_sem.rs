@@ -157,3 +157,39 @@ fn bad_settings_are_errors() {
     };
     assert!(sem(&rec, &Params::default(), &s).is_err());
 }
+
+#[test]
+fn sem_on_the_plant_simulator_with_mismatch_quantisation_and_noise() {
+    // The crate's own "true plant" (qube_plant::sim): design = defaults, true = mismatched.
+    use qube_plant::sim::{Mismatch, SimConfig, Simulator};
+    let design = Params::default();
+    let cfg = SimConfig {
+        noise_std: [0.5 * ENCODER_RES, 0.5 * ENCODER_RES],
+        seed: 21,
+        mismatch: Mismatch {
+            Jp: 0.85,
+            Jtot: 1.18,
+            Br: 0.8,
+            Bp: 1.2,
+            ..Mismatch::default()
+        },
+        ..SimConfig::default()
+    };
+    let truth = cfg.mismatch.apply(&design);
+    let mut sim = Simulator::new(&design, &cfg).unwrap();
+    let e = Excitation::resonance_plus_sawtooth(15.6308);
+    let mut rec = Record::default();
+    for k in 0..10_000 {
+        let t = k as f64 * design.Ts;
+        let m = sim.measurement();
+        let v = e.value(t);
+        rec.t.push(t);
+        rec.v.push(v);
+        rec.theta.push(m.theta);
+        rec.alpha.push(m.alpha);
+        sim.step(v);
+    }
+    let res = sem(&rec, &design, &SemSettings::default()).unwrap();
+    assert_eq!(res.status, SemStatus::Converged);
+    check(&res, &truth, 0.02);
+}
