@@ -166,7 +166,10 @@ impl SignMap {
             }
         }
         if !(self.counts_per_rev > 0.0 && self.counts_per_rev.is_finite()) {
-            return Err(format!("key `counts_per_rev`: must be > 0, got {}", self.counts_per_rev));
+            return Err(format!(
+                "key `counts_per_rev`: must be > 0, got {}",
+                self.counts_per_rev
+            ));
         }
         if !self.theta_offset.is_finite() {
             return Err("key `theta_offset`: must be finite".into());
@@ -201,7 +204,11 @@ mod tests {
     fn counts_round_trip() {
         let m = SignMap::default();
         for c in [-3000, -1, 0, 1, 777, 40000] {
-            let y = m.to_model(&RawSample { enc0: c, enc1: c, ..Default::default() });
+            let y = m.to_model(&RawSample {
+                enc0: c,
+                enc1: c,
+                ..Default::default()
+            });
             // Nudge inside the count's quantisation cell before converting back.
             let k = m.rad_per_count();
             let (e0, e1) = m.counts_from_model(y.theta + 0.5 * k * m.theta_sign, y.alpha + 0.5 * k);

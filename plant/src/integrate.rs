@@ -119,7 +119,14 @@ pub fn steps(m: &Model, method: Method, x: &State, u: f64, h: f64, n: usize) -> 
 /// The partial derivative of one step with respect to a model parameter, `dPhi/dp` at fixed
 /// `(x, u)` (exact, stage by stage). Simulation sensitivities follow as
 /// `S_{k+1} = A_d S_k + dPhi/dp`.
-pub fn step_param_sens(m: &Model, method: Method, x: &State, u: f64, h: f64, p: IdParam) -> Vector4<f64> {
+pub fn step_param_sens(
+    m: &Model,
+    method: Method,
+    x: &State,
+    u: f64,
+    h: f64,
+    p: IdParam,
+) -> Vector4<f64> {
     match method {
         Method::Rk4 => {
             let k1 = m.f(x, u);
@@ -189,14 +196,19 @@ mod tests {
             let mut xm = x;
             xp[j] += e;
             xm[j] -= e;
-            let fd = (steps(&m, method, &xp, u, h, 10) - steps(&m, method, &xm, u, h, 10)) / (2.0 * e);
+            let fd =
+                (steps(&m, method, &xp, u, h, 10) - steps(&m, method, &xm, u, h, 10)) / (2.0 * e);
             for i in 0..4 {
                 let sc = fd[i].abs().max(s.a[(i, j)].abs()).max(1e-3);
-                assert!((s.a[(i, j)] - fd[i]).abs() < 1e-6 * sc, "{method:?} A {i}{j}");
+                assert!(
+                    (s.a[(i, j)] - fd[i]).abs() < 1e-6 * sc,
+                    "{method:?} A {i}{j}"
+                );
             }
         }
         let e = 1e-5;
-        let fd = (steps(&m, method, &x, u + e, h, 10) - steps(&m, method, &x, u - e, h, 10)) / (2.0 * e);
+        let fd =
+            (steps(&m, method, &x, u + e, h, 10) - steps(&m, method, &x, u - e, h, 10)) / (2.0 * e);
         for i in 0..4 {
             let sc = fd[i].abs().max(1e-3);
             assert!((s.b[i] - fd[i]).abs() < 1e-6 * sc, "{method:?} B {i}");
@@ -225,10 +237,14 @@ mod tests {
                 let (mut pp, mut pm) = (p0, p0);
                 ip.set(&mut pp, v * (1.0 + 1e-6));
                 ip.set(&mut pm, v * (1.0 - 1e-6));
-                let fd = (step(&Model::new(&pp), method, &x, 3.0, 2e-3) - step(&Model::new(&pm), method, &x, 3.0, 2e-3))
+                let fd = (step(&Model::new(&pp), method, &x, 3.0, 2e-3)
+                    - step(&Model::new(&pm), method, &x, 3.0, 2e-3))
                     / (2e-6 * v);
                 let sc = fd.amax().max(1e-12);
-                assert!((an - fd).amax() < 1e-6 * sc, "{method:?} {ip:?}: {an} vs {fd}");
+                assert!(
+                    (an - fd).amax() < 1e-6 * sc,
+                    "{method:?} {ip:?}: {an} vs {fd}"
+                );
             }
         }
     }

@@ -89,7 +89,9 @@ impl std::str::FromStr for IdParam {
         IdParam::ALL
             .into_iter()
             .find(|p| p.key().eq_ignore_ascii_case(s))
-            .ok_or_else(|| format!("unknown parameter `{s}` (expected one of Jp, Jtot, Br, Bp, Ks, Km)"))
+            .ok_or_else(|| {
+                format!("unknown parameter `{s}` (expected one of Jp, Jtot, Br, Bp, Ks, Km)")
+            })
     }
 }
 
@@ -139,7 +141,12 @@ impl Model {
     #[inline]
     pub fn mass(&self, alpha: f64) -> Matrix2<f64> {
         let (s, c) = alpha.sin_cos();
-        Matrix2::new(self.jtot + self.jpp * s * s, self.h * c, self.h * c, self.jpp)
+        Matrix2::new(
+            self.jtot + self.jpp * s * s,
+            self.h * c,
+            self.h * c,
+            self.jpp,
+        )
     }
 
     /// Generalised forces (everything but `M qdd`) for torque input `tau` on theta.
@@ -308,7 +315,12 @@ mod tests {
                 xm[j] -= h;
                 let fd = (m.f(&xp, u) - m.f(&xm, u)) / (2.0 * h);
                 for i in 0..4 {
-                    assert!(rel_close(jx[(i, j)], fd[i], 1e-6, 1e-3), "dx {i},{j}: {} vs {}", jx[(i, j)], fd[i]);
+                    assert!(
+                        rel_close(jx[(i, j)], fd[i], 1e-6, 1e-3),
+                        "dx {i},{j}: {} vs {}",
+                        jx[(i, j)],
+                        fd[i]
+                    );
                 }
             }
             let h = 1e-5;
@@ -347,12 +359,14 @@ mod tests {
 
     #[test]
     fn energy_balance_without_damping_or_input() {
-        let mut p = Params::default();
-        p.Br = 0.0;
-        p.Bp = 0.0;
-        p.Km = 0.0;
-        p.Kt = 0.0;
-        p.Km = 1e-12;
+        // No damping; a vanishing motor constant removes the back-EMF damping too.
+        let p = Params {
+            Br: 0.0,
+            Bp: 0.0,
+            Km: 1e-12,
+            Kt: 1e-12,
+            ..Params::default()
+        };
         let m = Model::new(&p);
         let x = Vector4::new(0.2, 2.0, 1.0, -3.0);
         // dE/dt = grad E . f must vanish for the conservative system.
@@ -360,6 +374,11 @@ mod tests {
         let fx = m.f(&x, 0.0);
         let de = (m.total_energy(&(x + fx * h)) - m.total_energy(&(x - fx * h))) / (2.0 * h);
         assert!(de.abs() < 1e-9, "{de}");
-        assert!((m.upright_energy() - m.pendulum_energy(&Vector4::new(0.0, std::f64::consts::PI, 0.0, 0.0))).abs() < 1e-15);
+        assert!(
+            (m.upright_energy()
+                - m.pendulum_energy(&Vector4::new(0.0, std::f64::consts::PI, 0.0, 0.0)))
+            .abs()
+                < 1e-15
+        );
     }
 }

@@ -277,7 +277,12 @@ fn one_line(e: &toml::de::Error) -> String {
         Some(_) => {
             let full = e.to_string();
             // The first line of the rendered error carries "line N, column M".
-            let loc = full.lines().next().unwrap_or("").trim().trim_end_matches(':');
+            let loc = full
+                .lines()
+                .next()
+                .unwrap_or("")
+                .trim()
+                .trim_end_matches(':');
             if loc.is_empty() {
                 msg
             } else {
@@ -305,8 +310,10 @@ mod tests {
 
     #[test]
     fn jtot_computed_when_absent() {
-        let mut p = Params::default();
-        p.Jtot = None;
+        let p = Params {
+            Jtot: None,
+            ..Params::default()
+        };
         let sum = p.mr * p.lr * p.lr + p.Jr + p.Jm + p.Jh + p.mp * p.Lr * p.Lr;
         assert_eq!(p.jtot(), sum);
         let text = p.to_toml();
@@ -336,10 +343,14 @@ mod tests {
 
     #[test]
     fn nonpositive_and_nonfinite_are_rejected() {
-        let text = Params::default().to_toml().replace("mp = 0.024", "mp = -0.024");
+        let text = Params::default()
+            .to_toml()
+            .replace("mp = 0.024", "mp = -0.024");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("`mp`") && e.contains("> 0"), "{e}");
-        let text = Params::default().to_toml().replace("Br = 0.00019485", "Br = nan");
+        let text = Params::default()
+            .to_toml()
+            .replace("Br = 0.00019485", "Br = nan");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("`Br`") && e.contains("finite"), "{e}");
         let text = Params::default().to_toml().replace("Jp = ", "Jp = \"x\" #");
