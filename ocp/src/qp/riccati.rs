@@ -195,6 +195,8 @@ struct Row {
     dz: f64,
     /// `dt_aff * dz_aff`, the Mehrotra second-order term.
     cc: f64,
+    /// Primal residual `g - t` at the current point (refreshed by the residual pass).
+    rp: f64,
 }
 
 impl Row {
@@ -209,6 +211,7 @@ impl Row {
             dt: 0.0,
             dz: 0.0,
             cc: 0.0,
+            rp: 0.0,
         }
     }
     /// The complementarity right-hand side `r_c` of the predictor or the corrector.
@@ -400,7 +403,7 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             SVector::<f64, NX>::zeros(),
         );
         for r in &rows[self.r0..self.r1] {
-            let c = -r.z + (r.rc(corr, sigmu) + r.z * (self.g(r) - r.t)) / r.t;
+            let c = -r.z + (r.rc(corr, sigmu) + r.z * r.rp) / r.t;
             Self::scatter(r, c, &mut gx, &mut gu, &mut gsig);
         }
         for i in 0..NX {
@@ -425,7 +428,7 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             };
         }
         for r in rows[self.r0..self.r1].iter_mut() {
-            let dt = self.adw(r) + self.g(r) - r.t;
+            let dt = self.adw(r) + r.rp;
             r.dt = dt;
             r.dz = -(r.rc(corr, sigmu) + r.z * dt) / r.t;
         }
@@ -560,8 +563,9 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 .max(zx.amax())
                 .max(zu.amax());
             zmax = zmax.max(w.lam.amax());
-            for r in &self.rows[w.r0..w.r1] {
-                primal = primal.max((w.g(r) - r.t).abs());
+            for r in self.rows[w.r0..w.r1].iter_mut() {
+                r.rp = w.g(r) - r.t;
+                primal = primal.max(r.rp.abs());
                 tz += r.t * r.z;
                 zmax = zmax.max(r.z);
             }
