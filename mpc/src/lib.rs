@@ -1,8 +1,10 @@
 //! `qube-mpc`: model-based feedback design, estimation and (in `ltv`) the LTV-MPC.
 //!
-//! Design ([`riccati`], [`lqr`], [`place`], [`pid`], [`kalman`], [`spec`]) runs once at
-//! setup on `DMatrix` and is computed from a [`qube_plant::Params`], never hard-coded.
-//! Estimation ([`estimators`]) is the per-tick, allocation-free, fixed-size part.
+//! Design ([`riccati`], [`lqr`], [`place`], [`pid`], [`kalman`], settings in [`spec`], all of
+//! it at once in [`design::Designs`]) runs once at setup on `DMatrix` and is computed from a
+//! [`qube_plant::Params`], never hard-coded. Estimation ([`estimators`]: filtered derivative,
+//! Luenberger, Kalman, EKF behind one [`estimators::Estimator`] trait) is the per-tick,
+//! allocation-free, fixed-size part.
 //!
 //! Sign convention everywhere: state feedback `u = -K (x - x_ref)` with
 //! `x_ref = [theta_ref, pi, 0, 0]`.

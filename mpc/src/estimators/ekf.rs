@@ -37,7 +37,7 @@ pub struct EkfSettings {
     pub p0: Matrix4<f64>,
     /// RK4 substeps per sample.
     pub substeps: usize,
-    /// Sample time [s].
+    /// Sample time, s.
     pub ts: f64,
 }
 
