@@ -238,9 +238,9 @@ pub fn analyse(g: &TransferFunction, gains: &PidGains) -> Result<PidAnalysis, Pi
 /// A Bode-criterion specification (report section 6).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PidSpec {
-    /// Wanted crossover `wc` [rad/s].
+    /// Wanted crossover `wc`, rad/s.
     pub crossover_rad_s: f64,
-    /// Wanted phase margin [deg].
+    /// Wanted phase margin, degrees.
     pub phase_margin_deg: f64,
     /// `Ti / Td` (the report's rule of thumb: 4, real coincident PID zeros).
     pub ti_over_td: f64,
