@@ -700,6 +700,46 @@ pub fn pid_gains(s: &PidSource, p: &Params) -> Result<PidGains, String> {
     Ok(g)
 }
 
+/// Default outer-loop spec around the stabilised upright plant (9.6): crossover 2 rad/s (well
+/// below the stabiliser's dominant poles), 60 deg phase margin (75 deg has no or unstable
+/// solutions on this loop), `Ti = 4 Td`, `N = 20`.
+pub const UPRIGHT_PID_SPEC: PidSpec = PidSpec {
+    crossover_rad_s: 2.0,
+    phase_margin_deg: 60.0,
+    ti_over_td: 4.0,
+    n: 20.0,
+};
+
+/// PID gains for the outer arm loop around `u = -K x` upright: Bode design on
+/// `-theta / v = -C (sI - A + BK)^-1 B` (the sign is applied by [`PidPlusStateFeedback`]), or
+/// explicit gains.
+pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidGains, String> {
+    if s.kp.is_some() || s.ki.is_some() || s.kd.is_some() {
+        return pid_gains(s, p);
+    }
+    let plant = LinearPlant::upright(p);
+    let kr = nalgebra::RowVector4::new(k[0], k[1], k[2], k[3]);
+    let acl = plant.a - plant.b * kr;
+    let tf = TransferFunction::from_state_space(
+        &acl,
+        &plant.b,
+        &nalgebra::RowVector4::new(-1.0, 0.0, 0.0, 0.0),
+    );
+    let spec = PidSpec {
+        crossover_rad_s: s
+            .crossover_rad_s
+            .unwrap_or(UPRIGHT_PID_SPEC.crossover_rad_s),
+        phase_margin_deg: s
+            .phase_margin_deg
+            .unwrap_or(UPRIGHT_PID_SPEC.phase_margin_deg),
+        ti_over_td: s.ti_over_td.unwrap_or(UPRIGHT_PID_SPEC.ti_over_td),
+        n: s.n.unwrap_or(UPRIGHT_PID_SPEC.n),
+    };
+    let g = qube_mpc::pid::design_ifb(&tf, &spec).map_err(|e| e.to_string())?;
+    g.validate().map_err(|e| e.to_string())?;
+    Ok(g)
+}
+
 fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
     let ts = p.Ts;
     Ok(match s {
@@ -777,13 +817,27 @@ fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller
                 ts,
             ))
         }
-        StabiliserSpec::PpPid { poles, pid } => Box::new(PidPlusStateFeedback::new(
-            StateFeedback::new("pp", pp_gain(poles, p)?, ts),
-            Pid::new(pid_gains(pid, p).map_err(|e| format!("pid: {e}"))?, ts),
-        )),
-        StabiliserSpec::LqrPid { q, r, pid } => Box::new(PidPlusStateFeedback::new(
-            StateFeedback::new("lqr", lqr_gain(q, r, p)?, ts),
-            Pid::new(pid_gains(pid, p).map_err(|e| format!("pid: {e}"))?, ts),
-        )),
+        StabiliserSpec::PpPid { poles, pid } => {
+            let k = pp_gain(poles, p)?;
+            Box::new(PidPlusStateFeedback::new(
+                StateFeedback::new("pp", k, ts),
+                Pid::new(
+                    pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
+                    ts,
+                ),
+                -1.0,
+            ))
+        }
+        StabiliserSpec::LqrPid { q, r, pid } => {
+            let k = lqr_gain(q, r, p)?;
+            Box::new(PidPlusStateFeedback::new(
+                StateFeedback::new("lqr", k, ts),
+                Pid::new(
+                    pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
+                    ts,
+                ),
+                -1.0,
+            ))
+        }
     })
 }

@@ -219,9 +219,9 @@ pub enum DisturbanceTarget {
     Voltage,
 }
 
-/// An additive disturbance.
+/// An additive disturbance. (No `deny_unknown_fields` here: serde cannot combine it with
+/// `flatten`; the flattened [`Signal`] rejects unknown keys itself.)
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct Disturbance {
     pub target: DisturbanceTarget,
     #[serde(flatten)]

@@ -6,6 +6,7 @@
 //! on (fall back to the stabiliser). Controllers never allocate in [`Controller::update`].
 
 pub mod energy;
+pub mod mpc;
 pub mod pid;
 pub mod replay;
 pub mod state_feedback;

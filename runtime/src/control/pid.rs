@@ -89,19 +89,33 @@ impl Controller for Pid {
     }
 }
 
-/// Section 9.6: a plain (non-extended) PP or LQR stabiliser plus the section-6 PID on the arm
-/// error, sharing one saturation (the IFB sees the total applied voltage). The stabiliser
-/// regulates `[theta - theta_ref, alpha_up, theta_dot - theta_ref_dot, alpha_dot]`; the PID adds
+/// Section 9.6: a plain (non-extended) PP or LQR stabiliser plus a PID on the arm error,
+/// sharing one saturation (the IFB sees the total applied voltage). The stabiliser regulates
+/// `[theta - theta_ref, alpha_up, theta_dot - theta_ref_dot, alpha_dot]`; the PID adds
 /// proportional, integral and derivative action on theta for fast references.
+///
+/// The PID is an *outer* loop around the stabilised upright plant, whose arm response to an
+/// added voltage has the opposite sign of the hanging plant's (DC gain of
+/// `theta / v = C (sI - A + BK)^-1 B` is negative; the integral-extended designs show the same:
+/// `k_z > 0` on `z = int(theta_ref - theta)` enters as `-k_z z`). So the PID enters with
+/// `sign = -1` and its gains must be designed on that loop (see
+/// `scenario::pid_gains_upright`): the section-6 gains (Kp = 6.2) added with either sign
+/// make the linearised closed loop unstable (rightmost poles at +4.8 and +7.4 rad/s).
 #[derive(Debug, Clone)]
 pub struct PidPlusStateFeedback {
     sf: StateFeedback,
     pid: Pid,
+    sign: f64,
 }
 
 impl PidPlusStateFeedback {
-    pub fn new(sf: StateFeedback, pid: Pid) -> Self {
-        Self { sf, pid }
+    /// `sign` is +1 or -1 (see the type docs: -1 around the upright stabilised loop).
+    pub fn new(sf: StateFeedback, pid: Pid, sign: f64) -> Self {
+        Self {
+            sf,
+            pid,
+            sign: if sign < 0.0 { -1.0 } else { 1.0 },
+        }
     }
 }
 
@@ -115,7 +129,12 @@ impl Controller for PidPlusStateFeedback {
     }
     fn update(&mut self, i: &ControlInput) -> Outcome {
         let us = self.sf.law(i);
-        let (u, _) = self.pid.step(i.theta_ref - i.x[0], i.x[0], us, i.vsat);
+        // With sign = -1 the PID sees the negated error and measurement, so its output (and
+        // its IFB state) is the negated PID of the arm error.
+        let s = self.sign;
+        let (u, _) = self
+            .pid
+            .step(s * (i.theta_ref - i.x[0]), s * i.x[0], us, i.vsat);
         if u.is_finite() {
             Outcome::Command(u)
         } else {

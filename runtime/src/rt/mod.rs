@@ -94,6 +94,9 @@ pub struct Engine {
     pub telemetry: Telemetry,
     /// LED colours by mode are written on mode changes.
     pub leds: bool,
+    /// Optional hook on the model-unit measurement before the estimator and the safety layer
+    /// see it (fault injection by `crate::campaign`, e.g. a NaN sample). None in normal runs.
+    pub measurement_hook: Option<Box<dyn MeasurementHook>>,
     state: EngineState,
     pending: Option<TickRecord>,
 }
@@ -112,6 +115,12 @@ struct EngineState {
     write_errors: u64,
     transitions_seen: usize,
     ticks: u64,
+}
+
+/// Alters the measurement of tick `k` in place (fault injection). Runs on the tick: must not
+/// allocate, lock or print.
+pub trait MeasurementHook: Send {
+    fn apply(&mut self, k: u64, meas: &mut qube_plant::device::Measurement);
 }
 
 /// Capacity of the fault record.
@@ -164,6 +173,7 @@ impl Engine {
             disturbances,
             telemetry,
             leds: true,
+            measurement_hook: None,
             state: EngineState {
                 u_prev: 0.0,
                 last_raw: None,
@@ -249,7 +259,10 @@ impl Engine {
             self.state.read_errors += 1;
         }
         let sample = self.state.last_raw.unwrap_or_default();
-        let meas = self.signmap.to_model(&sample);
+        let mut meas = self.signmap.to_model(&sample);
+        if let Some(h) = self.measurement_hook.as_mut() {
+            h.apply(k, &mut meas);
+        }
         // --- disturbances and reference
         let mut d_theta = 0.0;
         let mut d_volt = 0.0;
