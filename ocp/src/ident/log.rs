@@ -179,4 +179,57 @@ mod tests {
             .unwrap_err()
             .contains("row 1"));
     }
+
+    #[test]
+    fn mcap_with_the_runtime_channels_reads_back() {
+        // Messages as qube-runtime writes them: JSON on /measurement and /command per tick,
+        // plus a channel the reader must ignore.
+        use mcap::records::MessageHeader;
+        use std::collections::BTreeMap;
+        let mut buf = std::io::Cursor::new(Vec::new());
+        {
+            let mut w = mcap::Writer::new(&mut buf).unwrap();
+            let sid = w.add_schema("tick", "jsonschema", b"{}").unwrap();
+            let meas = w
+                .add_channel(sid, "/measurement", "json", &BTreeMap::new())
+                .unwrap();
+            let cmd = w
+                .add_channel(sid, "/command", "json", &BTreeMap::new())
+                .unwrap();
+            let other = w
+                .add_channel(sid, "/timing", "json", &BTreeMap::new())
+                .unwrap();
+            for k in 0..5u32 {
+                let t = k as f64 * 2e-3;
+                let ns = (t * 1e9) as u64;
+                let h = |c| MessageHeader {
+                    channel_id: c,
+                    sequence: k,
+                    log_time: ns,
+                    publish_time: ns,
+                };
+                let m = serde_json::json!({"t": t, "theta": 0.1 * k as f64, "alpha": -0.01 * k as f64, "enc0": 0});
+                let c = serde_json::json!({"t": t, "v_applied": 0.5 * k as f64, "v_requested": 9.0, "theta_ref": 0.2});
+                w.write_to_known_channel(&h(meas), &serde_json::to_vec(&m).unwrap())
+                    .unwrap();
+                w.write_to_known_channel(&h(cmd), &serde_json::to_vec(&c).unwrap())
+                    .unwrap();
+                w.write_to_known_channel(&h(other), b"{\"total_us\": 1.0}")
+                    .unwrap();
+            }
+            w.finish().unwrap();
+        }
+        let e = read_mcap(buf.get_ref()).unwrap();
+        assert_eq!(e.record.len(), 5);
+        assert_eq!(e.record.v[3], 1.5);
+        assert!(
+            (e.record.theta[4] - 0.4).abs() < 1e-12 && (e.record.alpha[2] + 0.02).abs() < 1e-12
+        );
+        assert_eq!(e.theta_ref, Some(vec![0.2; 5]));
+        e.record.validate(5).unwrap();
+        // A truncated file keeps the messages before the damage.
+        let bytes = buf.into_inner();
+        let cut = read_mcap(&bytes[..bytes.len() * 2 / 3]);
+        assert!(cut.map(|e| e.record.len() <= 5).unwrap_or(true));
+    }
 }

@@ -20,6 +20,15 @@
 //! The report fits alpha only (theta weight 0): on the rig theta shifts away from the cable's
 //! zero through static friction, which the model lacks, and fitting it degrades alpha.
 //!
+//! Accuracy (tests in `ocp/tests/ident_sem.rs`, 20 s at 2 ms, true plant 15-20 % off the warm
+//! start, quantisation and 0.5-count noise): within 0.2 % on Jp, Jtot, Br, Bp with the "sine
+//! at resonance + sawtooth" excitation, within 1 % with the chirp (Bp is the least determined:
+//! its 95 % interval is about +-1.8 % from a chirp). The model has no static friction: on the
+//! simulator with the dead-zone friction model the errors grow to about 2 %, and with
+//! Coulomb friction plus stiction (the arm sticks whenever the sawtooth is below the
+//! breakaway voltage) the fit is wrong (Br and Bp run into their bounds). On such data use
+//! larger voltages, or cut the record to where the arm moves.
+//!
 //! Uncertainty: `cov(p) = sigma^2 (J'J)^-1` in physical units with `sigma^2 = 2 cost /
 //! (N - n)`, assuming white residuals; quantisation and model error are not white, so treat
 //! the 95 % intervals as a lower bound on the true uncertainty.
