@@ -719,12 +719,21 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             }
         }
         if warm.is_none() {
-            // Cold: slacks at least 1 and unit multipliers: a well-centred start.
+            // Cold: slacks at least 1; multipliers scaled to the cost gradient at the start,
+            // `z0 = sqrt(max |grad f|)` clamped to [1, 1e3]. Unit multipliers are far from the
+            // optimum on the pendulum QPs (terminal weight 2e4, costates ~1e4) and cost about
+            // twice the iterations at N = 250.
+            let mut gmax: f64 = 0.0;
+            for k in 0..=n {
+                let (gx, gu) = Self::cost_grad(qp, &self.w[k], k);
+                gmax = gmax.max(gx.amax()).max(gu.amax());
+            }
+            let z0 = gmax.sqrt().clamp(1.0, 1e3);
             for k in 0..=n {
                 let w = &self.w[k];
                 for r in self.rows[w.r0..w.r1].iter_mut() {
                     r.t = w.g(r).max(1.0);
-                    r.z = 1.0;
+                    r.z = z0;
                     r.cc = 0.0;
                 }
             }
