@@ -5,7 +5,7 @@
 //! Every inequality is a box on one component (`u_k`, or `x_k` for k >= 1) or a soft bound with
 //! its slack `sigma >= 0` (`x + sigma >= lo`, `hi - x + sigma >= 0`, `sigma >= 0`). Each
 //! inequality `g_j(w) >= 0` gets a slack `t_j > 0` and a multiplier `z_j > 0`; infinite bounds
-//! get neither (they are masked out, no barrier term). The Newton system of the perturbed KKT
+//! get no row at all (no barrier term); the solver loops over the active rows only. The Newton system of the perturbed KKT
 //! conditions
 //! ```text
 //! grad f + E'lam - G'z = 0,   g(w) - t = 0,   t z = sigma mu,   dynamics
@@ -39,8 +39,11 @@
 //! yields `Infeasible`; divergence without one ends as `MaxIterations` / `NumericalError`.
 //! Dual infeasibility (an unbounded QP, possible only with singular costs) is not detected.
 //!
-//! # Warm start
-//! A warm start supplies `x, u, lam`. The bound multipliers are reconstructed from the
+//! # Cold and warm start
+//! Cold: `x_0 = x0`, everything else zero, slacks `t = max(g, 1)`, multipliers
+//! `z = sqrt(max |grad f|)` clamped to [1, 1e3] (scaled to the problem: unit multipliers cost
+//! twice the iterations on the pendulum QPs).
+//! Warm: a warm start supplies `x, u, lam`. The bound multipliers are reconstructed from the
 //! stationarity conditions at that point (`z_lo - z_hi = grad_u f + B'lam_{k+1}` etc.),
 //! clipped to at least `warm_floor`, and the slacks are `t = max(g, warm_floor)`.
 //!
