@@ -1,7 +1,7 @@
 //! The Clarabel backend: the OCP-QP in Clarabel's sparse conic form.
 //!
 //! `min 1/2 z'Pz + p'z  s.t.  A z + s = b,  s in K` with `K = ZeroCone(dynamics and x_0) x
-//! NonnegativeCone(box rows, soft-bound rows, slack signs)`, built by [`super::sparse`].
+//! NonnegativeCone(box rows, soft-bound rows, slack signs)`, built by the private `sparse` module.
 //! Clarabel is a general interior-point solver: robust, a reference for the native solver,
 //! not fast on this structure. It builds (allocates) its problem on every solve and ignores
 //! the warm start (its homogeneous embedding does not use one).

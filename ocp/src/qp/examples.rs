@@ -14,11 +14,11 @@ use nalgebra::{Matrix4, SVector, Vector4};
 use qube_plant::integrate::{step, step_sens};
 use qube_plant::{Method, Model, Params};
 
-/// Shooting interval of the example QPs [s].
+/// Shooting interval of the example QPs, in seconds.
 pub const DT: f64 = 0.02;
 /// RK4 substeps per interval.
 pub const SUBSTEPS: usize = 10;
-/// Soft bound on theta [rad] (about 120 deg).
+/// Soft bound on theta, in radians (about 120 deg).
 pub const THETA_MAX: f64 = 2.09;
 
 /// The nominal open-loop voltage of the swing at interval `k`: a pumping sine that saturates

@@ -1,6 +1,6 @@
 //! The OSQP backend (cargo feature `osqp`): the OCP-QP as `l <= A z <= u`.
 //!
-//! The flattened QP of [`super::sparse`] is passed as is: equality rows with `l = u`, the
+//! The flattened QP of the private `sparse` module is passed as is: equality rows with `l = u`, the
 //! one-sided bound rows with `l = -inf`. OSQP (ADMM) is accurate only to its `eps` unless
 //! solution polishing succeeds, so it runs with polishing on. It sets up (allocates) its
 //! problem on every solve; a warm start is passed to OSQP's `warm_start` (primal from `x, u`
