@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 mod cli {
+    pub mod campaign;
     pub mod check;
     pub mod design;
     pub mod fhocp;
@@ -50,6 +51,8 @@ enum Command {
     Freq(cli::freq::FreqArgs),
     /// Optimal swing-up (report 12): multiple-shooting SQP, variants, trajectory file.
     Fhocp(cli::fhocp::FhocpArgs),
+    /// Constraint-satisfaction campaign: randomised runs with faults in parallel; `merge` shards.
+    Campaign(cli::campaign::CampaignArgs),
     /// Run a scenario (simulated or real time): MCAP log, plot and summary.
     Run(cli::run::RunArgs),
     /// Plot theta, alpha, V and the mode from an MCAP log.
@@ -77,6 +80,7 @@ fn main() -> ExitCode {
         Command::Identify(a) => cli::identify::run(a),
         Command::Freq(a) => cli::freq::run(a),
         Command::Fhocp(a) => cli::fhocp::run(a),
+        Command::Campaign(a) => cli::campaign::run(a),
         Command::Run(a) => cli::run::run(a),
         Command::Plot(a) => cli::plot::run(a),
     };

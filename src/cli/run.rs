@@ -9,7 +9,15 @@ use std::path::PathBuf;
 #[derive(Debug, Args)]
 pub struct RunArgs {
     /// Scenario file (TOML, see scenarios/README.md).
-    pub file: PathBuf,
+    #[arg(required_unless_present = "from_campaign")]
+    pub file: Option<PathBuf>,
+    /// Replay run `--index` of this campaign file alone (with its injected faults), bit for
+    /// bit as inside the campaign.
+    #[arg(long, conflicts_with = "file", requires = "index")]
+    pub from_campaign: Option<PathBuf>,
+    /// Run index for `--from-campaign`.
+    #[arg(long, requires = "from_campaign")]
+    pub index: Option<u64>,
     /// MCAP log path (default: out/<scenario>.mcap).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -28,7 +36,11 @@ pub struct RunArgs {
 }
 
 pub fn run(a: RunArgs) -> Result<(), String> {
-    let sf = ScenarioFile::load(&a.file).map_err(|e| e.to_string())?;
+    if let (Some(c), Some(i)) = (&a.from_campaign, a.index) {
+        return run_from_campaign(&a, c, i);
+    }
+    let file = a.file.as_ref().ok_or("give a scenario file")?;
+    let sf = ScenarioFile::load(file).map_err(|e| e.to_string())?;
     let name = sf.name();
     let log = a
         .out
@@ -61,6 +73,57 @@ pub fn run(a: RunArgs) -> Result<(), String> {
             "plot                 {}",
             fig.as_ref().map_or("-".into(), |f| f.display().to_string())
         );
+    }
+    Ok(())
+}
+
+/// `--from-campaign FILE --index I`: the campaign module builds and runs the run (its
+/// scenario plus the fault wrappers); the log, plot and summary are as above.
+fn run_from_campaign(a: &RunArgs, campaign: &std::path::Path, index: u64) -> Result<(), String> {
+    let stem = campaign
+        .file_stem()
+        .map_or("campaign".into(), |s| s.to_string_lossy().into_owned());
+    let name = format!("{stem}_run{index}");
+    let log = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.mcap")));
+    let (_sf, r, outcome) = crate::cli::campaign::replay(campaign, index, &log)?;
+    let mut fig = None;
+    if !a.no_plot {
+        let f = a
+            .plot
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.png")));
+        let data = qube_runtime::telemetry::read_log(&log).map_err(|e| e.to_string())?;
+        qube_runtime::plot::plot_log(&data, &f, &name)?;
+        fig = Some(f);
+    }
+    if a.json {
+        let mut v = serde_json::to_value(&r.summary).map_err(|e| e.to_string())?;
+        v["plot"] = serde_json::json!(fig.as_ref().map(|f| f.display().to_string()));
+        v["campaign_outcome"] = serde_json::to_value(&outcome).map_err(|e| e.to_string())?;
+        println!("{v}");
+    } else {
+        print!("{}", r.summary.table());
+        println!(
+            "plot                 {}",
+            fig.as_ref().map_or("-".into(), |f| f.display().to_string())
+        );
+        println!(
+            "campaign outcome     success {}  safe {}  final {}  trace_hash {:016x}",
+            outcome.success, outcome.safe, outcome.final_state, outcome.trace_hash
+        );
+        for f in &outcome.faults {
+            println!(
+                "  fault {:<14} t {:.3} s  {} ticks (fired {})  {}",
+                f.kind.as_str(),
+                f.t_s,
+                f.ticks,
+                f.fired_ticks,
+                f.handled
+            );
+        }
     }
     Ok(())
 }

@@ -1,0 +1,207 @@
+//! Fault injection as wrappers around the pieces of a run, so the runtime's own code paths
+//! (safety layer, supervisor fallback) are what handles the faults:
+//!
+//! - [`FaultyDevice`] wraps any [`QubeIo`]: sensor dropout (the last sample is repeated with
+//!   its old hardware timestamp, as a device that has not produced a new sample) and stuck
+//!   encoder (one count freezes while the timestamps advance: invisible to the stale guard);
+//! - [`VoltagePulse`] is a simulator [`Disturbance`]: volts added at the amplifier input;
+//! - [`NanMeasurement`] is an engine [`MeasurementHook`]: the pendulum angle reads NaN;
+//! - [`TimeoutInjector`] wraps a [`Controller`]: the solver misses its budget
+//!   (`Outcome::OverBudget`) or, for the stabiliser, fails (`Outcome::Failed`).
+//!
+//! Each wrapper counts the ticks on which it actually altered something ("fired"), through a
+//! shared atomic so the count survives the wrapper being boxed inside the supervisor.
+
+use crate::control::{ControlInput, Controller, Outcome};
+use crate::rt::MeasurementHook;
+use qube_plant::device::{DeviceError, Measurement, QubeIo, RawSample};
+use qube_plant::sim::Disturbance;
+use qube_plant::State;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// Ticks on which a fault altered the run (shared with the wrapper).
+pub type FireCount = Arc<AtomicU64>;
+
+/// A device with injected sensor faults. `read` number `k` (0-based) is tick `k`.
+pub struct FaultyDevice<D: QubeIo> {
+    inner: D,
+    k: u64,
+    last: Option<RawSample>,
+    /// `[k0, k1)` of a dropout.
+    dropout: Option<(u64, u64, FireCount)>,
+    /// `[k0, k1)`, encoder (0 arm, 1 pendulum), frozen count.
+    stuck: Option<(u64, u64, u8, Option<i32>, FireCount)>,
+}
+
+impl<D: QubeIo> FaultyDevice<D> {
+    pub fn new(inner: D) -> Self {
+        Self {
+            inner,
+            k: 0,
+            last: None,
+            dropout: None,
+            stuck: None,
+        }
+    }
+
+    /// Repeat the last sample for `ticks` reads from read `k0` on.
+    pub fn with_dropout(mut self, k0: u64, ticks: u64, fired: FireCount) -> Self {
+        self.dropout = Some((k0, k0 + ticks, fired));
+        self
+    }
+
+    /// Freeze encoder `which` (0 arm, 1 pendulum) for `ticks` reads from read `k0` on.
+    pub fn with_stuck(mut self, k0: u64, ticks: u64, which: u8, fired: FireCount) -> Self {
+        self.stuck = Some((k0, k0 + ticks, which, None, fired));
+        self
+    }
+
+    pub fn inner(&self) -> &D {
+        &self.inner
+    }
+
+    pub fn inner_mut(&mut self) -> &mut D {
+        &mut self.inner
+    }
+}
+
+impl<D: QubeIo> QubeIo for FaultyDevice<D> {
+    fn read(&mut self) -> Result<RawSample, DeviceError> {
+        let k = self.k;
+        self.k += 1;
+        // The physics always advances; only what the loop sees changes.
+        let mut s = self.inner.read()?;
+        if let Some((k0, k1, which, frozen, fired)) = self.stuck.as_mut() {
+            if k >= *k0 && k < *k1 {
+                let enc = if *which == 0 {
+                    &mut s.enc0
+                } else {
+                    &mut s.enc1
+                };
+                let f = *frozen.get_or_insert(*enc);
+                if *enc != f {
+                    fired.fetch_add(1, Ordering::Relaxed);
+                }
+                // The tachometer (a separate sensor) keeps working when the arm encoder sticks.
+                *enc = f;
+            }
+        }
+        if let Some((k0, k1, fired)) = &self.dropout {
+            if k >= *k0 && k < *k1 {
+                if let Some(l) = self.last {
+                    fired.fetch_add(1, Ordering::Relaxed);
+                    return Ok(l);
+                }
+            }
+        }
+        self.last = Some(s);
+        Ok(s)
+    }
+    fn write(&mut self, v_raw: f64, led: Option<[f32; 3]>) -> Result<(), DeviceError> {
+        self.inner.write(v_raw, led)
+    }
+    fn set_enable(&mut self, on: bool) -> Result<(), DeviceError> {
+        self.inner.set_enable(on)
+    }
+    fn zero_encoders(&mut self, arm: bool, pendulum: bool) -> Result<(), DeviceError> {
+        self.inner.zero_encoders(arm, pendulum)
+    }
+    fn safe_stop(&mut self) {
+        self.inner.safe_stop()
+    }
+    fn paces_loop(&self) -> bool {
+        self.inner.paces_loop()
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn true_state(&self) -> Option<[f64; 4]> {
+        self.inner.true_state()
+    }
+}
+
+/// A rectangular voltage pulse on `[t0, t1)` at the amplifier input.
+pub struct VoltagePulse {
+    pub t0: f64,
+    pub t1: f64,
+    pub volts: f64,
+    pub fired: FireCount,
+    seen: bool,
+}
+
+impl VoltagePulse {
+    pub fn new(t0: f64, t1: f64, volts: f64, fired: FireCount) -> Self {
+        Self {
+            t0,
+            t1,
+            volts,
+            fired,
+            seen: false,
+        }
+    }
+}
+
+impl Disturbance for VoltagePulse {
+    fn voltage(&mut self, t: f64, _x: &State) -> f64 {
+        if t >= self.t0 && t < self.t1 {
+            if !self.seen {
+                self.seen = true;
+                self.fired.fetch_add(1, Ordering::Relaxed);
+            }
+            self.volts
+        } else {
+            0.0
+        }
+    }
+}
+
+/// The pendulum angle reads NaN on ticks `[k0, k1)`.
+pub struct NanMeasurement {
+    pub k0: u64,
+    pub k1: u64,
+    pub fired: FireCount,
+}
+
+impl MeasurementHook for NanMeasurement {
+    fn apply(&mut self, k: u64, meas: &mut Measurement) {
+        if k >= self.k0 && k < self.k1 {
+            meas.alpha = f64::NAN;
+            self.fired.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// A controller whose solver "times out" on ticks `[k0, k1)` while it is active: it returns
+/// its command as `OverBudget` (a late answer: the supervisor falls back to the stabiliser),
+/// or `Failed` when `fail` (for the stabiliser, whose failure latches a fault).
+pub struct TimeoutInjector {
+    pub inner: Box<dyn Controller>,
+    pub k0: u64,
+    pub k1: u64,
+    pub fail: bool,
+    pub fired: FireCount,
+}
+
+impl Controller for TimeoutInjector {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+    fn engage(&mut self, x: &State, t: f64) {
+        self.inner.engage(x, t)
+    }
+    fn update(&mut self, input: &ControlInput) -> Outcome {
+        let out = self.inner.update(input);
+        if input.k >= self.k0 && input.k < self.k1 {
+            if let Outcome::Command(u) = out {
+                self.fired.fetch_add(1, Ordering::Relaxed);
+                return if self.fail {
+                    Outcome::Failed("injected solver timeout")
+                } else {
+                    Outcome::OverBudget(u)
+                };
+            }
+        }
+        out
+    }
+}

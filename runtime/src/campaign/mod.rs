@@ -1,0 +1,33 @@
+//! Constraint-satisfaction campaigns: thousands of randomised closed-loop runs of a scenario
+//! in simulated time, in parallel, with injected faults, to show before touching hardware
+//! that a controller stack keeps |V| <= 10 V and |theta| <= 120 deg and catches the pendulum.
+//!
+//! * [`spec`]: the campaign file (base scenario, distributions, faults), per-run draws keyed
+//!   by `(seed, index)`;
+//! * [`fault`]: fault injection as wrappers (device, simulator disturbance, measurement hook,
+//!   controller), so the runtime's own safety layer and supervisor handle the faults;
+//! * [`exec`]: one run -> [`RunOutcome`]; a range of runs on the rayon pool;
+//! * [`report`]: aggregate (Wilson interval, quantiles, worst cases), shards and merge,
+//!   failure artefacts, table and plot.
+//!
+//! Typical use (what `qube campaign` does):
+//! ```no_run
+//! use qube_runtime::campaign::{self, Campaign};
+//! let c = Campaign::load("scenarios/campaigns/swingup_energy.toml".as_ref()).unwrap();
+//! let stop = std::sync::atomic::AtomicBool::new(false);
+//! let outs = campaign::run_range(&c, 0..c.spec.runs, &stop, &|_| {}).unwrap();
+//! let agg = campaign::aggregate(&c.name(), c.fingerprint, &outs, 0.0);
+//! println!("{}", agg.table());
+//! ```
+
+pub mod exec;
+pub mod fault;
+pub mod report;
+pub mod spec;
+
+pub use exec::{execute, run_range, shard_range, Executed, InjectedFault, RunOutcome};
+pub use report::{
+    aggregate, keep_failures, merge, plot_summary, wilson95, Aggregate, Artefact, Quantiles,
+    ShardResult,
+};
+pub use spec::{run_rng, Campaign, CampaignError, CampaignSpec, Dist, FaultKind, RunPlan};

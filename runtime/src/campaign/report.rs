@@ -1,0 +1,517 @@
+//! Aggregates of a campaign (success rate with a Wilson 95 % interval, quantiles, worst
+//! cases, fallbacks and faults by kind), shard results and their merge, failure artefacts,
+//! the summary table and plot.
+//!
+//! The aggregate is a pure function of the per-run outcomes sorted by index, so merging the
+//! shards of a campaign gives exactly the unsharded aggregate (apart from `wall_s`).
+
+use super::exec::{execute, RunOutcome};
+use super::spec::{Campaign, CampaignError};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+/// Wilson score interval for `k` successes in `n` trials at z = 1.96 (95 %).
+pub fn wilson95(k: u64, n: u64) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let n_f = n as f64;
+    let p = k as f64 / n_f;
+    let z2 = z * z;
+    let den = 1.0 + z2 / n_f;
+    let centre = (p + z2 / (2.0 * n_f)) / den;
+    let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt() / den;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// Nearest-rank quantiles.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Quantiles {
+    pub p50: Option<f64>,
+    pub p90: Option<f64>,
+    pub p99: Option<f64>,
+    pub max: Option<f64>,
+}
+
+impl Quantiles {
+    pub fn of(mut v: Vec<f64>) -> Self {
+        v.sort_by(|a, b| a.total_cmp(b));
+        let q = |p: f64| {
+            if v.is_empty() {
+                None
+            } else {
+                Some(crate::rt::percentile(&v, p))
+            }
+        };
+        Quantiles {
+            p50: q(50.0),
+            p90: q(90.0),
+            p99: q(99.0),
+            max: v.last().copied(),
+        }
+    }
+}
+
+/// A kept failing run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Artefact {
+    pub index: u64,
+    pub dir: String,
+    /// The run's scenario (plant, initial state, simulator seed) as a scenario file.
+    pub scenario: String,
+    pub log: String,
+    /// `run.json`: the drawn plan and the outcome.
+    pub run: String,
+    /// Command that replays the run including its injected faults.
+    pub replay: String,
+    pub why: String,
+    /// The logged re-run reproduced the campaign's run bit for bit (same trace hash).
+    pub replay_identical: bool,
+}
+
+/// Worst runs by one measure.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Worst {
+    pub index: u64,
+    pub value: f64,
+}
+
+/// The campaign aggregate (`--json` prints it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Aggregate {
+    pub campaign: String,
+    pub fingerprint: String,
+    pub runs: u64,
+    pub successes: u64,
+    pub success_rate: f64,
+    pub success_ci95: [f64; 2],
+    /// Runs ending balanced or with a latched fault, without violation.
+    pub safe_runs: u64,
+    /// Runs with any constraint violation.
+    pub constraint_violations: u64,
+    pub violation_ticks: u64,
+    pub worst_theta_excess_deg: f64,
+    pub worst_abs_theta_deg: f64,
+    pub worst_abs_theta_deg_before_trip: f64,
+    pub worst_abs_v: f64,
+    pub caught: u64,
+    pub t_catch_s: Quantiles,
+    pub max_abs_theta_deg: Quantiles,
+    pub max_abs_v: Quantiles,
+    pub falls: u64,
+    /// Supervisor fallbacks by reason (count of events).
+    pub fallbacks: BTreeMap<String, u64>,
+    /// Injected faults by kind (runs that got one).
+    pub faults: BTreeMap<String, u64>,
+    /// How each kind of fault was handled: kind -> handling -> runs.
+    pub fault_handling: BTreeMap<String, BTreeMap<String, u64>>,
+    /// Injected-fault runs that did not end in a safe state.
+    pub unsafe_fault_runs: u64,
+    /// Latched safety faults by kind (runs).
+    pub latched: BTreeMap<String, u64>,
+    /// Final states (runs).
+    pub final_states: BTreeMap<String, u64>,
+    pub worst_theta: Vec<Worst>,
+    pub slowest_catch: Vec<Worst>,
+    pub failed_indices_first: Vec<u64>,
+    /// Per-tick compute time over all runs (max of the per-run p99 / max) [us].
+    pub tick_us_p99_max: f64,
+    pub tick_us_max: f64,
+    pub wall_s: f64,
+    pub failures: Vec<Artefact>,
+}
+
+fn top(outs: &[RunOutcome], f: impl Fn(&RunOutcome) -> Option<f64>, n: usize) -> Vec<Worst> {
+    let mut v: Vec<Worst> = outs
+        .iter()
+        .filter_map(|o| {
+            f(o).map(|value| Worst {
+                index: o.index,
+                value,
+            })
+        })
+        .collect();
+    v.sort_by(|a, b| b.value.total_cmp(&a.value).then(a.index.cmp(&b.index)));
+    v.truncate(n);
+    v
+}
+
+/// Aggregate outcomes (any order; sorted by index here).
+pub fn aggregate(c_name: &str, fingerprint: u64, outs: &[RunOutcome], wall_s: f64) -> Aggregate {
+    let mut outs = outs.to_vec();
+    outs.sort_by_key(|o| o.index);
+    let n = outs.len() as u64;
+    let k = outs.iter().filter(|o| o.success).count() as u64;
+    let mut fallbacks = BTreeMap::new();
+    let mut faults = BTreeMap::new();
+    let mut handling: BTreeMap<String, BTreeMap<String, u64>> = BTreeMap::new();
+    let mut latched = BTreeMap::new();
+    let mut finals = BTreeMap::new();
+    let mut unsafe_fault = 0;
+    for o in &outs {
+        for (r, c) in &o.fallbacks {
+            *fallbacks.entry(r.clone()).or_insert(0) += *c as u64;
+        }
+        for f in &o.faults {
+            *faults.entry(f.kind.as_str().to_string()).or_insert(0) += 1;
+            *handling
+                .entry(f.kind.as_str().to_string())
+                .or_default()
+                .entry(f.handled.clone())
+                .or_insert(0) += 1;
+        }
+        if !o.faults.is_empty() && !o.safe {
+            unsafe_fault += 1;
+        }
+        if let Some(l) = &o.latched_fault {
+            *latched.entry(l.clone()).or_insert(0) += 1;
+        }
+        *finals.entry(o.final_state.clone()).or_insert(0) += 1;
+    }
+    let maxf = |f: &dyn Fn(&RunOutcome) -> f64| outs.iter().map(f).fold(0.0, f64::max);
+    Aggregate {
+        campaign: c_name.to_string(),
+        fingerprint: format!("{fingerprint:016x}"),
+        runs: n,
+        successes: k,
+        success_rate: if n == 0 { 0.0 } else { k as f64 / n as f64 },
+        success_ci95: wilson95(k, n),
+        safe_runs: outs.iter().filter(|o| o.safe).count() as u64,
+        constraint_violations: outs.iter().filter(|o| o.violation_ticks > 0).count() as u64,
+        violation_ticks: outs.iter().map(|o| o.violation_ticks).sum(),
+        worst_theta_excess_deg: maxf(&|o| o.worst_theta_excess_deg),
+        worst_abs_theta_deg: maxf(&|o| o.max_abs_theta_deg),
+        worst_abs_theta_deg_before_trip: maxf(&|o| o.max_abs_theta_deg_before_trip),
+        worst_abs_v: maxf(&|o| o.max_abs_v),
+        caught: outs.iter().filter(|o| o.caught).count() as u64,
+        t_catch_s: Quantiles::of(outs.iter().filter_map(|o| o.t_catch_s).collect()),
+        max_abs_theta_deg: Quantiles::of(outs.iter().map(|o| o.max_abs_theta_deg).collect()),
+        max_abs_v: Quantiles::of(outs.iter().map(|o| o.max_abs_v).collect()),
+        falls: outs.iter().map(|o| o.falls as u64).sum(),
+        fallbacks,
+        faults,
+        fault_handling: handling,
+        unsafe_fault_runs: unsafe_fault,
+        latched,
+        final_states: finals,
+        worst_theta: top(&outs, |o| Some(o.max_abs_theta_deg_before_trip), 5),
+        slowest_catch: top(&outs, |o| o.t_catch_s, 5),
+        failed_indices_first: outs
+            .iter()
+            .filter(|o| !o.success)
+            .take(20)
+            .map(|o| o.index)
+            .collect(),
+        tick_us_p99_max: maxf(&|o| o.tick_us_p99),
+        tick_us_max: maxf(&|o| o.tick_us_max),
+        wall_s,
+        failures: Vec::new(),
+    }
+}
+
+impl Aggregate {
+    /// Equal apart from wall-clock fields (wall time, tick timing) and the artefact list.
+    pub fn same_results(&self, o: &Aggregate) -> bool {
+        let strip = |a: &Aggregate| {
+            let mut a = a.clone();
+            a.wall_s = 0.0;
+            a.tick_us_max = 0.0;
+            a.tick_us_p99_max = 0.0;
+            a.failures.clear();
+            a
+        };
+        strip(self) == strip(o)
+    }
+
+    /// The human-readable table.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let o = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+        let _ = writeln!(s, "campaign                 {}", self.campaign);
+        let _ = writeln!(s, "runs                     {}", self.runs);
+        let _ = writeln!(
+            s,
+            "success_rate             {:.4}  (95% CI {:.4} .. {:.4}; {} runs)",
+            self.success_rate, self.success_ci95[0], self.success_ci95[1], self.successes
+        );
+        let _ = writeln!(s, "safe_runs                {}", self.safe_runs);
+        let _ = writeln!(
+            s,
+            "constraint_violations    {} runs ({} ticks, worst theta excess {:.2} deg)",
+            self.constraint_violations, self.violation_ticks, self.worst_theta_excess_deg
+        );
+        let _ = writeln!(
+            s,
+            "worst_abs_theta_deg      {:.2} (before any trip {:.2})",
+            self.worst_abs_theta_deg, self.worst_abs_theta_deg_before_trip
+        );
+        let _ = writeln!(s, "worst_abs_v              {:.3}", self.worst_abs_v);
+        let _ = writeln!(s, "caught                   {}", self.caught);
+        let q = |name: &str, q: &Quantiles, s: &mut String| {
+            let _ = writeln!(
+                s,
+                "{name:<24} p50 {}  p90 {}  p99 {}  max {}",
+                o(q.p50),
+                o(q.p90),
+                o(q.p99),
+                o(q.max)
+            );
+        };
+        q("t_catch_s", &self.t_catch_s, &mut s);
+        q("max_abs_theta_deg", &self.max_abs_theta_deg, &mut s);
+        q("max_abs_v", &self.max_abs_v, &mut s);
+        let _ = writeln!(s, "falls                    {}", self.falls);
+        let _ = writeln!(s, "final_states             {:?}", self.final_states);
+        let _ = writeln!(s, "latched_faults           {:?}", self.latched);
+        let _ = writeln!(s, "fallbacks                {:?}", self.fallbacks);
+        let _ = writeln!(
+            s,
+            "faults injected          {:?} ({} fault runs not safe)",
+            self.faults, self.unsafe_fault_runs
+        );
+        for (k, h) in &self.fault_handling {
+            for (how, n) in h {
+                let _ = writeln!(s, "  {k:<15} {n:>6}  {how}");
+            }
+        }
+        let w: Vec<String> = self
+            .worst_theta
+            .iter()
+            .map(|w| format!("#{} {:.1}", w.index, w.value))
+            .collect();
+        let _ = writeln!(s, "worst |theta| runs       {}", w.join(", "));
+        let w: Vec<String> = self
+            .slowest_catch
+            .iter()
+            .map(|w| format!("#{} {:.2} s", w.index, w.value))
+            .collect();
+        let _ = writeln!(s, "slowest catches          {}", w.join(", "));
+        let _ = writeln!(
+            s,
+            "tick_us                  max p99 {:.1}  max {:.1}",
+            self.tick_us_p99_max, self.tick_us_max
+        );
+        let _ = writeln!(s, "wall_s                   {:.2}", self.wall_s);
+        let _ = writeln!(s, "failures kept            {}", self.failures.len());
+        for a in &self.failures {
+            let _ = writeln!(
+                s,
+                "  #{:<7} {}  {}  (replay identical: {})",
+                a.index, a.why, a.dir, a.replay_identical
+            );
+        }
+        s
+    }
+}
+
+/// What one shard (or an unsharded run) writes: enough to merge into the full aggregate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardResult {
+    pub campaign: String,
+    pub campaign_file: String,
+    pub fingerprint: String,
+    pub runs_total: u64,
+    /// `[i, n]`, or None for an unsharded run.
+    pub shard: Option<[u64; 2]>,
+    pub wall_s: f64,
+    pub outcomes: Vec<RunOutcome>,
+    pub failures: Vec<Artefact>,
+}
+
+impl ShardResult {
+    pub fn load(path: &Path) -> Result<Self, String> {
+        let t = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        serde_json::from_str(&t).map_err(|e| format!("{}: not a shard result: {e}", path.display()))
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), String> {
+        if let Some(d) = path.parent() {
+            if !d.as_os_str().is_empty() {
+                std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+            }
+        }
+        let t = serde_json::to_string(self).map_err(|e| e.to_string())?;
+        std::fs::write(path, t).map_err(|e| format!("{}: {e}", path.display()))
+    }
+}
+
+/// Merge shard results of one campaign into its aggregate. Errors on shards of different
+/// campaigns and on overlapping indices; `wall_s` is the sum of the shards' wall times.
+pub fn merge(shards: &[ShardResult]) -> Result<Aggregate, String> {
+    let first = shards.first().ok_or("merge: no shard results given")?;
+    let mut outs = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    let mut wall = 0.0;
+    let mut failures = Vec::new();
+    for s in shards {
+        if s.fingerprint != first.fingerprint || s.runs_total != first.runs_total {
+            return Err(format!(
+                "merge: shard {:?} of {} (fingerprint {}) is not from the same campaign as {} ({})",
+                s.shard, s.campaign_file, s.fingerprint, first.campaign_file, first.fingerprint
+            ));
+        }
+        for o in &s.outcomes {
+            if !seen.insert(o.index) {
+                return Err(format!("merge: run {} appears in two shards", o.index));
+            }
+        }
+        outs.extend(s.outcomes.iter().cloned());
+        failures.extend(s.failures.iter().cloned());
+        wall += s.wall_s;
+    }
+    let fp = u64::from_str_radix(&first.fingerprint, 16).unwrap_or(0);
+    let mut a = aggregate(&first.campaign, fp, &outs, wall);
+    failures.sort_by_key(|f| f.index);
+    a.failures = failures;
+    Ok(a)
+}
+
+/// Re-run up to `max` failing runs (unsafe ones first, then by index) with an MCAP log and
+/// keep them in `out/run_<index>/`: `scenario.toml`, `run.mcap`, `run.json`.
+pub fn keep_failures(
+    c: &Campaign,
+    outs: &[RunOutcome],
+    out: &Path,
+    max: usize,
+) -> Result<Vec<Artefact>, CampaignError> {
+    let mut fails: Vec<&RunOutcome> = outs.iter().filter(|o| !o.success).collect();
+    fails.sort_by_key(|o| (o.safe, o.index));
+    fails.truncate(max);
+    let stop = AtomicBool::new(false);
+    let io = |p: &Path, e: std::io::Error| CampaignError::Io {
+        file: p.display().to_string(),
+        message: e.to_string(),
+    };
+    let mut arts = Vec::new();
+    for o in fails {
+        let dir = out.join(format!("run_{}", o.index));
+        std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        let log = dir.join("run.mcap");
+        let plan = c.plan(o.index);
+        let e = execute(c, &plan, Some(&log), &stop)?;
+        let sc = dir.join("scenario.toml");
+        std::fs::write(&sc, &e.scenario.text).map_err(|er| io(&sc, er))?;
+        let why = if o.violation_ticks > 0 {
+            format!("constraint violation ({} ticks)", o.violation_ticks)
+        } else if let Some(f) = &o.latched_fault {
+            format!("fault latched: {f}")
+        } else if !o.caught {
+            "not caught".to_string()
+        } else {
+            format!("ended {}", o.final_state)
+        };
+        let replay = format!(
+            "qube run --from-campaign {} --index {}",
+            c.path.display(),
+            o.index
+        );
+        let rj = dir.join("run.json");
+        let body = serde_json::json!({
+            "campaign": c.path.display().to_string(),
+            "campaign_seed": c.spec.seed,
+            "index": o.index,
+            "replay": replay,
+            "plan": plan,
+            "outcome": o,
+        });
+        std::fs::write(&rj, serde_json::to_string_pretty(&body).unwrap_or_default())
+            .map_err(|er| io(&rj, er))?;
+        arts.push(Artefact {
+            index: o.index,
+            dir: dir.display().to_string(),
+            scenario: sc.display().to_string(),
+            log: log.display().to_string(),
+            run: rj.display().to_string(),
+            replay,
+            why,
+            replay_identical: e.outcome.trace_hash == o.trace_hash,
+        });
+    }
+    Ok(arts)
+}
+
+/// Summary plot: histograms of t_catch and of max |theta| (PNG).
+pub fn plot_summary(a: &Aggregate, outs: &[RunOutcome], path: &Path) -> Result<(), String> {
+    use plotters::prelude::*;
+    if let Some(d) = path.parent() {
+        if !d.as_os_str().is_empty() {
+            std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+        }
+    }
+    let err = |e: &dyn std::fmt::Display| format!("{}: cannot draw: {e}", path.display());
+    let root = BitMapBackend::new(path, (1200, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let title = format!(
+        "{}: {} runs, success {:.1} % [{:.1}, {:.1}]",
+        a.campaign,
+        a.runs,
+        100.0 * a.success_rate,
+        100.0 * a.success_ci95[0],
+        100.0 * a.success_ci95[1]
+    );
+    let root = root
+        .titled(&title, ("sans-serif", 22))
+        .map_err(|e| err(&e))?;
+    let panels = root.split_evenly((1, 2));
+    let series: [(Vec<f64>, &str); 2] = [
+        (
+            outs.iter().filter_map(|o| o.t_catch_s).collect(),
+            "t_catch [s]",
+        ),
+        (
+            outs.iter()
+                .map(|o| o.max_abs_theta_deg_before_trip)
+                .collect(),
+            "max |theta| before any trip [deg]",
+        ),
+    ];
+    for (p, (v, label)) in panels.iter().zip(series.iter()) {
+        let bins = 40usize;
+        let (lo, hi) = v
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &x| {
+                (l.min(x), h.max(x))
+            });
+        let (lo, hi) = if lo.is_finite() && hi > lo {
+            (lo, hi)
+        } else if lo.is_finite() {
+            (lo - 0.5, lo + 0.5)
+        } else {
+            (0.0, 1.0)
+        };
+        let w = (hi - lo) / bins as f64;
+        let mut counts = vec![0u64; bins];
+        for &x in v {
+            let i = (((x - lo) / w) as usize).min(bins - 1);
+            counts[i] += 1;
+        }
+        let ymax = counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 1.05;
+        let mut ch = ChartBuilder::on(p)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(lo..hi, 0.0..ymax)
+            .map_err(|e| err(&e))?;
+        ch.configure_mesh()
+            .x_desc(*label)
+            .y_desc("runs")
+            .draw()
+            .map_err(|e| err(&e))?;
+        ch.draw_series(counts.iter().enumerate().map(|(i, &c)| {
+            let x0 = lo + i as f64 * w;
+            Rectangle::new([(x0, 0.0), (x0 + w, c as f64)], BLUE.mix(0.6).filled())
+        }))
+        .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// Default output directory of a campaign: `out/campaigns/<name>`.
+pub fn default_out(c: &Campaign) -> PathBuf {
+    PathBuf::from("out").join("campaigns").join(c.name())
+}

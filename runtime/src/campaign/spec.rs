@@ -1,0 +1,851 @@
+//! The campaign file: a base scenario plus distributions over the simulated plant, the initial
+//! state, the sensors, the input delay and the friction model, and fault injections, each
+//! with a probability. Schema: `scenarios/campaigns/README.md`.
+//!
+//! Every run's draws come from its own ChaCha8 stream keyed by `(seed, index)` and are taken
+//! in a fixed order whether or not a fault fires, so run `i` is the same inside the campaign,
+//! inside any shard and alone (`qube run --from-campaign FILE --index I`).
+
+use crate::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
+use qube_plant::sim::{FrictionModel, Mismatch, SimConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// A scalar distribution.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "dist", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Dist {
+    /// Always `value`.
+    Fixed { value: f64 },
+    /// Uniform on `[lo, hi]`.
+    Uniform { lo: f64, hi: f64 },
+    /// Gaussian, optionally truncated to `[lo, hi]` (by rejection, so the shape inside the
+    /// bounds is the Gaussian's).
+    Normal {
+        mean: f64,
+        std: f64,
+        #[serde(default)]
+        lo: Option<f64>,
+        #[serde(default)]
+        hi: Option<f64>,
+    },
+}
+
+impl Dist {
+    fn validate(&self) -> Result<(), String> {
+        let fin = |k: &str, v: f64| {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("`{k}` must be finite, got {v}"))
+            }
+        };
+        match *self {
+            Dist::Fixed { value } => fin("value", value),
+            Dist::Uniform { lo, hi } => {
+                fin("lo", lo)?;
+                fin("hi", hi)?;
+                if lo > hi {
+                    return Err(format!("`lo` ({lo}) must be <= `hi` ({hi})"));
+                }
+                Ok(())
+            }
+            Dist::Normal { mean, std, lo, hi } => {
+                fin("mean", mean)?;
+                fin("std", std)?;
+                if std < 0.0 {
+                    return Err(format!("`std` must be >= 0, got {std}"));
+                }
+                let l = lo.unwrap_or(f64::NEG_INFINITY);
+                let h = hi.unwrap_or(f64::INFINITY);
+                if lo.is_some_and(|v| v.is_nan()) || hi.is_some_and(|v| v.is_nan()) || l > h {
+                    return Err(format!(
+                        "bounds `lo`/`hi` must satisfy lo <= hi, got [{l}, {h}]"
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// Smallest and largest values the distribution can produce.
+    fn support(&self) -> (f64, f64) {
+        match *self {
+            Dist::Fixed { value } => (value, value),
+            Dist::Uniform { lo, hi } => (lo, hi),
+            Dist::Normal { mean, std, lo, hi } => {
+                if std == 0.0 {
+                    (mean, mean)
+                } else {
+                    (lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY))
+                }
+            }
+        }
+    }
+
+    /// One draw. Always consumes the same number of stream words for fixed and uniform
+    /// distributions; the truncated normal rejects (at most 64 tries, then clamps).
+    pub fn sample(&self, rng: &mut ChaCha8Rng) -> f64 {
+        match *self {
+            Dist::Fixed { value } => {
+                let _: f64 = rng.random();
+                value
+            }
+            Dist::Uniform { lo, hi } => lo + (hi - lo) * rng.random::<f64>(),
+            Dist::Normal { mean, std, lo, hi } => {
+                let l = lo.unwrap_or(f64::NEG_INFINITY);
+                let h = hi.unwrap_or(f64::INFINITY);
+                let mut v = mean;
+                for _ in 0..64 {
+                    let z: f64 = rng.sample(StandardNormal);
+                    v = mean + std * z;
+                    if v >= l && v <= h {
+                        return v;
+                    }
+                }
+                v.clamp(l, h)
+            }
+        }
+    }
+}
+
+/// An inclusive integer range drawn uniformly.
+pub type IntRange = [u64; 2];
+/// A time window [s] drawn uniformly.
+pub type Window = [f64; 2];
+
+/// Distributions over the simulator's parameter factors (true = design x factor).
+#[allow(non_snake_case)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamDists {
+    pub Jp: Option<Dist>,
+    pub Jtot: Option<Dist>,
+    pub Br: Option<Dist>,
+    pub Bp: Option<Dist>,
+    pub Ks: Option<Dist>,
+    pub Km: Option<Dist>,
+    pub Rm: Option<Dist>,
+    pub mp: Option<Dist>,
+    pub tau_s: Option<Dist>,
+}
+
+impl ParamDists {
+    fn entries(&self) -> [(&'static str, Option<Dist>); 9] {
+        [
+            ("Jp", self.Jp),
+            ("Jtot", self.Jtot),
+            ("Br", self.Br),
+            ("Bp", self.Bp),
+            ("Ks", self.Ks),
+            ("Km", self.Km),
+            ("Rm", self.Rm),
+            ("mp", self.mp),
+            ("tau_s", self.tau_s),
+        ]
+    }
+}
+
+/// Offsets added to the base scenario's initial state.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialDists {
+    /// [rad]
+    pub theta: Option<Dist>,
+    /// [rad]
+    pub alpha: Option<Dist>,
+    /// [rad/s]
+    pub theta_dot: Option<Dist>,
+    /// [rad/s]
+    pub alpha_dot: Option<Dist>,
+}
+
+/// Sensor noise and random stale samples of the simulator.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorDists {
+    /// Std of the Gaussian noise on theta [rad].
+    pub noise_theta: Option<Dist>,
+    /// Std of the Gaussian noise on alpha [rad].
+    pub noise_alpha: Option<Dist>,
+    /// Per-sample probability of a stale sample (the simulator's `dropout_prob`).
+    pub dropout_prob: Option<Dist>,
+}
+
+/// Input delay and friction model.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantDists {
+    /// Input delay in whole samples, uniform on the inclusive range.
+    pub delay_samples: Option<IntRange>,
+    /// Friction models chosen uniformly (default: the base scenario's).
+    pub friction: Option<Vec<FrictionModel>>,
+    /// `stick_velocity` of the friction models [rad/s].
+    pub stick_velocity: Option<Dist>,
+}
+
+/// Which encoder a stuck-encoder fault freezes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderChoice {
+    Arm,
+    #[default]
+    Pendulum,
+    /// Either, with equal probability.
+    Any,
+}
+
+/// Which controller an injected solver timeout hits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeoutTarget {
+    /// The swing-up controller (energy law, replay or MPC).
+    #[default]
+    Swingup,
+    /// The balance controller slot (an MPC); falls back to the stabiliser.
+    Balance,
+    /// The stabiliser itself: a failure of the last line of control (latches a fault).
+    Stabiliser,
+}
+
+/// A fault that starts at a random time in `window_s` and lasts a random number of ticks.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimedFault {
+    /// Probability that a run gets this fault.
+    pub prob: f64,
+    /// Start time window [s].
+    pub window_s: Window,
+    /// Duration in ticks (inclusive range).
+    pub ticks: IntRange,
+}
+
+/// Stuck encoder: one encoder's count freezes while the device keeps reporting fresh samples.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StuckFault {
+    pub prob: f64,
+    pub window_s: Window,
+    pub ticks: IntRange,
+    #[serde(default)]
+    pub encoder: EncoderChoice,
+}
+
+/// Solver timeout of a controller for some ticks.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimeoutFault {
+    pub prob: f64,
+    pub window_s: Window,
+    pub ticks: IntRange,
+    #[serde(default)]
+    pub controller: TimeoutTarget,
+}
+
+/// A voltage pulse at the amplifier input (before the plant's saturation), random sign.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VoltageFault {
+    pub prob: f64,
+    pub window_s: Window,
+    /// Pulse length [s].
+    pub duration_s: Window,
+    /// Magnitude [V].
+    pub amplitude_v: Window,
+}
+
+/// The fault injections.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FaultSpecs {
+    /// Sensor dropout: the device repeats its last sample (stale timestamp) for k ticks.
+    pub dropout: Option<TimedFault>,
+    pub stuck_encoder: Option<StuckFault>,
+    /// A NaN pendulum measurement for k ticks (a corrupted sample).
+    pub nan: Option<TimedFault>,
+    pub solver_timeout: Option<TimeoutFault>,
+    pub voltage: Option<VoltageFault>,
+}
+
+/// The campaign file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignSpec {
+    #[serde(default)]
+    pub name: Option<String>,
+    #[serde(default)]
+    pub description: String,
+    /// Base scenario, relative to the campaign file (must use the `sim` device).
+    pub base: PathBuf,
+    /// Number of runs.
+    pub runs: u64,
+    /// Master seed.
+    pub seed: u64,
+    /// Override of the base scenario's `duration_s`.
+    #[serde(default)]
+    pub duration_s: Option<f64>,
+    /// Failing runs kept as artefacts (scenario + MCAP log).
+    #[serde(default = "default_keep")]
+    pub keep_failures: usize,
+    /// Factors of the true plant's parameters.
+    #[serde(default)]
+    pub scale: ParamDists,
+    /// Absolute true values, turned into factors of the design value.
+    #[serde(default)]
+    pub absolute: ParamDists,
+    #[serde(default)]
+    pub initial: InitialDists,
+    #[serde(default)]
+    pub sensor: SensorDists,
+    #[serde(default)]
+    pub plant: PlantDists,
+    #[serde(default)]
+    pub faults: FaultSpecs,
+}
+
+fn default_keep() -> usize {
+    10
+}
+
+/// Kinds of injected faults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultKind {
+    Dropout,
+    StuckEncoder,
+    Nan,
+    SolverTimeout,
+    Voltage,
+}
+
+impl FaultKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FaultKind::Dropout => "dropout",
+            FaultKind::StuckEncoder => "stuck_encoder",
+            FaultKind::Nan => "nan",
+            FaultKind::SolverTimeout => "solver_timeout",
+            FaultKind::Voltage => "voltage",
+        }
+    }
+}
+
+/// One fault drawn for a run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FaultPlan {
+    pub kind: FaultKind,
+    /// First tick of the fault.
+    pub k0: u64,
+    /// Ticks it lasts (voltage: pulse length in ticks).
+    pub ticks: u64,
+    /// Stuck encoder: 0 = arm, 1 = pendulum. Timeout: 0 swing-up, 1 balance, 2 stabiliser.
+    pub which: u8,
+    /// Voltage pulse [V] (signed).
+    pub volts: f64,
+}
+
+/// Everything drawn for one run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunPlan {
+    pub index: u64,
+    /// The simulator's noise/dropout seed.
+    pub sim_seed: u64,
+    pub mismatch: Mismatch,
+    pub x0: [f64; 4],
+    pub noise_std: [f64; 2],
+    pub dropout_prob: f64,
+    pub delay_samples: usize,
+    pub friction: FrictionModel,
+    pub stick_velocity: f64,
+    pub faults: Vec<FaultPlan>,
+}
+
+/// A loaded, validated campaign with its base scenario.
+#[derive(Debug, Clone)]
+pub struct Campaign {
+    pub path: PathBuf,
+    pub text: String,
+    pub spec: CampaignSpec,
+    pub base: ScenarioFile,
+    /// FNV-1a of the campaign and base scenario texts: shard results must agree on it.
+    pub fingerprint: u64,
+}
+
+/// A campaign problem; the message names the file and the key.
+#[derive(Debug, thiserror::Error)]
+pub enum CampaignError {
+    #[error("{file}: cannot read: {message}")]
+    Io { file: String, message: String },
+    #[error("{file}: {message}")]
+    Invalid { file: String, message: String },
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+}
+
+/// SplitMix64 finaliser (mixes the master seed into the per-run streams).
+pub fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// FNV-1a over bytes.
+pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// FNV-1a offset basis.
+pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// The random stream of run `index`: ChaCha8 keyed by the mixed master seed, stream = index.
+pub fn run_rng(seed: u64, index: u64) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(splitmix64(seed));
+    r.set_stream(index);
+    r
+}
+
+impl Campaign {
+    /// Load, parse and validate the campaign and its base scenario.
+    pub fn load(path: &Path) -> Result<Self, CampaignError> {
+        let text = std::fs::read_to_string(path).map_err(|e| CampaignError::Io {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Self::from_str(&text, path)
+    }
+
+    /// Parse and validate `text`; `path` names the file and anchors the base path.
+    pub fn from_str(text: &str, path: &Path) -> Result<Self, CampaignError> {
+        let file = path.display().to_string();
+        let bad = |message: String| CampaignError::Invalid {
+            file: file.clone(),
+            message,
+        };
+        let spec: CampaignSpec = toml::from_str(text).map_err(|e| {
+            let loc = e.to_string();
+            let first = loc
+                .lines()
+                .next()
+                .unwrap_or("")
+                .trim()
+                .trim_end_matches(':');
+            bad(format!("{first}: {}", e.message().trim()))
+        })?;
+        let base_path = if spec.base.is_absolute() {
+            spec.base.clone()
+        } else {
+            path.parent().unwrap_or(Path::new(".")).join(&spec.base)
+        };
+        let base = ScenarioFile::load(&base_path).map_err(|e| bad(format!("key `base`: {e}")))?;
+        validate(&spec, &base).map_err(&bad)?;
+        let fingerprint = fnv1a(base.text.as_bytes(), fnv1a(text.as_bytes(), FNV_OFFSET));
+        Ok(Campaign {
+            path: path.to_path_buf(),
+            text: text.to_string(),
+            spec,
+            base,
+            fingerprint,
+        })
+    }
+
+    /// The campaign's name (the `name` key or the file stem).
+    pub fn name(&self) -> String {
+        self.spec.name.clone().unwrap_or_else(|| {
+            self.path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "campaign".into())
+        })
+    }
+
+    fn base_sim(&self) -> &SimConfig {
+        let DeviceSpec::Sim(c) = &self.base.scenario.plant.device;
+        c
+    }
+
+    /// Duration of each run [s].
+    pub fn duration_s(&self) -> f64 {
+        self.spec
+            .duration_s
+            .unwrap_or(self.base.scenario.duration_s)
+    }
+
+    /// Ticks of each run.
+    pub fn n_ticks(&self) -> u64 {
+        (self.duration_s() / self.base.design.Ts).round() as u64
+    }
+
+    /// Draw run `index` (deterministic in `(seed, index)`).
+    pub fn plan(&self, index: u64) -> RunPlan {
+        let s = &self.spec;
+        let base = self.base_sim();
+        let design = &self.base.design;
+        let mut rng = run_rng(s.seed, index);
+        let sim_seed: u64 = rng.random();
+        let mut m = base.mismatch;
+        let set = |name: &str, f: f64, m: &mut Mismatch| match name {
+            "Jp" => m.Jp = f,
+            "Jtot" => m.Jtot = f,
+            "Br" => m.Br = f,
+            "Bp" => m.Bp = f,
+            "Ks" => m.Ks = f,
+            "Km" => m.Km = f,
+            "Rm" => m.Rm = f,
+            "mp" => m.mp = f,
+            _ => m.tau_s = f,
+        };
+        for (name, d) in s.scale.entries() {
+            if let Some(d) = d {
+                let f = d.sample(&mut rng);
+                set(name, f, &mut m);
+            }
+        }
+        for (name, d) in s.absolute.entries() {
+            if let Some(d) = d {
+                let v = d.sample(&mut rng);
+                let nominal = design_value(design, name);
+                set(name, v / nominal, &mut m);
+            }
+        }
+        let mut x0 = base.x0;
+        let ini = [
+            s.initial.theta,
+            s.initial.alpha,
+            s.initial.theta_dot,
+            s.initial.alpha_dot,
+        ];
+        for (i, d) in ini.iter().enumerate() {
+            if let Some(d) = d {
+                x0[i] += d.sample(&mut rng);
+            }
+        }
+        let mut noise_std = base.noise_std;
+        if let Some(d) = s.sensor.noise_theta {
+            noise_std[0] = d.sample(&mut rng).max(0.0);
+        }
+        if let Some(d) = s.sensor.noise_alpha {
+            noise_std[1] = d.sample(&mut rng).max(0.0);
+        }
+        let mut dropout_prob = base.dropout_prob;
+        if let Some(d) = s.sensor.dropout_prob {
+            dropout_prob = d.sample(&mut rng).clamp(0.0, 0.999);
+        }
+        let mut delay_samples = base.delay_samples;
+        if let Some([lo, hi]) = s.plant.delay_samples {
+            delay_samples = rng.random_range(lo..=hi) as usize;
+        }
+        let mut friction = base.friction;
+        if let Some(list) = &s.plant.friction {
+            friction = list[rng.random_range(0..list.len())];
+        }
+        let mut stick_velocity = base.stick_velocity;
+        if let Some(d) = s.plant.stick_velocity {
+            stick_velocity = d.sample(&mut rng).max(1e-6);
+        }
+        let ts = design.Ts;
+        let mut faults = Vec::new();
+        let timed = |rng: &mut ChaCha8Rng, prob: f64, w: Window, t: IntRange| {
+            let hit = rng.random::<f64>() < prob;
+            let t0 = w[0] + (w[1] - w[0]) * rng.random::<f64>();
+            let n = rng.random_range(t[0]..=t[1]);
+            (hit, (t0 / ts).round() as u64, n)
+        };
+        if let Some(f) = &s.faults.dropout {
+            let (hit, k0, n) = timed(&mut rng, f.prob, f.window_s, f.ticks);
+            if hit {
+                faults.push(FaultPlan {
+                    kind: FaultKind::Dropout,
+                    k0,
+                    ticks: n,
+                    which: 0,
+                    volts: 0.0,
+                });
+            }
+        }
+        if let Some(f) = &s.faults.stuck_encoder {
+            let (hit, k0, n) = timed(&mut rng, f.prob, f.window_s, f.ticks);
+            let coin: bool = rng.random();
+            let which = match f.encoder {
+                EncoderChoice::Arm => 0,
+                EncoderChoice::Pendulum => 1,
+                EncoderChoice::Any => coin as u8,
+            };
+            if hit {
+                faults.push(FaultPlan {
+                    kind: FaultKind::StuckEncoder,
+                    k0,
+                    ticks: n,
+                    which,
+                    volts: 0.0,
+                });
+            }
+        }
+        if let Some(f) = &s.faults.nan {
+            let (hit, k0, n) = timed(&mut rng, f.prob, f.window_s, f.ticks);
+            if hit {
+                faults.push(FaultPlan {
+                    kind: FaultKind::Nan,
+                    k0,
+                    ticks: n,
+                    which: 1,
+                    volts: 0.0,
+                });
+            }
+        }
+        if let Some(f) = &s.faults.solver_timeout {
+            let (hit, k0, n) = timed(&mut rng, f.prob, f.window_s, f.ticks);
+            if hit {
+                faults.push(FaultPlan {
+                    kind: FaultKind::SolverTimeout,
+                    k0,
+                    ticks: n,
+                    which: f.controller as u8,
+                    volts: 0.0,
+                });
+            }
+        }
+        if let Some(f) = &s.faults.voltage {
+            let hit = rng.random::<f64>() < f.prob;
+            let w = f.window_s;
+            let t0 = w[0] + (w[1] - w[0]) * rng.random::<f64>();
+            let d = f.duration_s[0] + (f.duration_s[1] - f.duration_s[0]) * rng.random::<f64>();
+            let a = f.amplitude_v[0] + (f.amplitude_v[1] - f.amplitude_v[0]) * rng.random::<f64>();
+            let neg: bool = rng.random();
+            if hit {
+                faults.push(FaultPlan {
+                    kind: FaultKind::Voltage,
+                    k0: (t0 / ts).round() as u64,
+                    ticks: ((d / ts).round() as u64).max(1),
+                    which: 0,
+                    volts: if neg { -a } else { a },
+                });
+            }
+        }
+        RunPlan {
+            index,
+            sim_seed,
+            mismatch: m,
+            x0,
+            noise_std,
+            dropout_prob,
+            delay_samples,
+            friction,
+            stick_velocity,
+            faults,
+        }
+    }
+
+    /// The scenario of run `plan` (the base with its simulator settings replaced). `text` is
+    /// the scenario as TOML (with absolute paths), for logs and artefacts; pass `false` on
+    /// the hot path to skip serialising it.
+    pub fn scenario_for(&self, plan: &RunPlan, with_text: bool) -> ScenarioFile {
+        let mut sf = self.base.clone();
+        let DeviceSpec::Sim(cfg) = &mut sf.scenario.plant.device;
+        cfg.seed = plan.sim_seed;
+        cfg.mismatch = plan.mismatch;
+        cfg.x0 = plan.x0;
+        cfg.noise_std = plan.noise_std;
+        cfg.dropout_prob = plan.dropout_prob;
+        cfg.delay_samples = plan.delay_samples;
+        cfg.friction = plan.friction;
+        cfg.stick_velocity = plan.stick_velocity;
+        sf.scenario.duration_s = self.duration_s();
+        sf.scenario.name = Some(format!("{}_run{}", self.name(), plan.index));
+        if with_text {
+            let mut s = sf.scenario.clone();
+            if let Some(p) = &s.plant.params {
+                s.plant.params = Some(absolute(&sf.resolve(p)));
+            }
+            if let Some(crate::scenario::SwingUpSpec::Replay { file }) = &mut s.controller.swingup {
+                *file = absolute(&sf.resolve(file));
+            }
+            let body = toml::to_string(&s).unwrap_or_else(|e| format!("# cannot serialise: {e}\n"));
+            sf.text = format!(
+                "# Run {} of campaign {} (seed {}): the plant, initial state and simulator seed\n\
+                 # of that run. The injected faults are not expressible in a scenario file; replay\n\
+                 # them with `qube run --from-campaign {} --index {}`.\n{body}",
+                plan.index,
+                self.path.display(),
+                self.spec.seed,
+                self.path.display(),
+                plan.index
+            );
+        } else {
+            sf.text.clear();
+        }
+        sf
+    }
+}
+
+fn absolute(p: &Path) -> PathBuf {
+    std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf())
+}
+
+fn design_value(p: &qube_plant::Params, name: &str) -> f64 {
+    match name {
+        "Jp" => p.Jp,
+        "Jtot" => p.jtot(),
+        "Br" => p.Br,
+        "Bp" => p.Bp,
+        "Ks" => p.Ks,
+        "Km" => p.Km,
+        "Rm" => p.Rm,
+        "mp" => p.mp,
+        _ => p.tau_s,
+    }
+}
+
+fn check_prob(key: &str, p: f64) -> Result<(), String> {
+    if !(0.0..=1.0).contains(&p) {
+        return Err(format!("key `{key}`: must be in [0, 1], got {p}"));
+    }
+    Ok(())
+}
+
+fn check_window(key: &str, w: Window, dur: f64) -> Result<(), String> {
+    if !(w[0].is_finite() && w[1].is_finite() && w[0] >= 0.0 && w[0] <= w[1] && w[1] <= dur) {
+        return Err(format!(
+            "key `{key}`: need 0 <= lo <= hi <= duration ({dur} s), got [{}, {}]",
+            w[0], w[1]
+        ));
+    }
+    Ok(())
+}
+
+fn check_range(key: &str, r: IntRange, min: u64) -> Result<(), String> {
+    if r[0] > r[1] || r[0] < min {
+        return Err(format!(
+            "key `{key}`: need {min} <= lo <= hi, got [{}, {}]",
+            r[0], r[1]
+        ));
+    }
+    Ok(())
+}
+
+fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
+    if s.runs == 0 || s.runs > 100_000_000 {
+        return Err(format!("key `runs`: must be in 1..=1e8, got {}", s.runs));
+    }
+    let dur = s.duration_s.unwrap_or(base.scenario.duration_s);
+    if let Some(d) = s.duration_s {
+        if !(d > 0.0 && d.is_finite() && d <= 3600.0) {
+            return Err(format!("key `duration_s`: must be in (0, 3600] s, got {d}"));
+        }
+    }
+    if base.scenario.clock == crate::rt::ClockKind::Realtime {
+        return Err("key `base`: the base scenario must run on the simulated clock".into());
+    }
+    for (table, dists) in [("scale", &s.scale), ("absolute", &s.absolute)] {
+        for (name, d) in dists.entries() {
+            if let Some(d) = d {
+                d.validate()
+                    .map_err(|e| format!("key `{table}.{name}`: {e}"))?;
+                let (lo, _) = d.support();
+                if !(lo > 0.0) {
+                    return Err(format!(
+                        "key `{table}.{name}`: must stay > 0 (bound it: lo > 0), lower end {lo}"
+                    ));
+                }
+            }
+        }
+        for (name, _) in dists.entries() {
+            let both = s
+                .scale
+                .entries()
+                .iter()
+                .any(|(n, d)| *n == name && d.is_some())
+                && s.absolute
+                    .entries()
+                    .iter()
+                    .any(|(n, d)| *n == name && d.is_some());
+            if both {
+                return Err(format!(
+                    "key `absolute.{name}`: also in [scale]; give one of the two"
+                ));
+            }
+        }
+    }
+    let ini = [
+        ("initial.theta", s.initial.theta),
+        ("initial.alpha", s.initial.alpha),
+        ("initial.theta_dot", s.initial.theta_dot),
+        ("initial.alpha_dot", s.initial.alpha_dot),
+        ("sensor.noise_theta", s.sensor.noise_theta),
+        ("sensor.noise_alpha", s.sensor.noise_alpha),
+        ("sensor.dropout_prob", s.sensor.dropout_prob),
+        ("plant.stick_velocity", s.plant.stick_velocity),
+    ];
+    for (k, d) in ini {
+        if let Some(d) = d {
+            d.validate().map_err(|e| format!("key `{k}`: {e}"))?;
+        }
+    }
+    if let Some(r) = s.plant.delay_samples {
+        check_range("plant.delay_samples", r, 0)?;
+        if r[1] > 1000 {
+            return Err(format!(
+                "key `plant.delay_samples`: at most 1000, got {}",
+                r[1]
+            ));
+        }
+    }
+    if let Some(f) = &s.plant.friction {
+        if f.is_empty() {
+            return Err("key `plant.friction`: give at least one model".into());
+        }
+    }
+    let f = &s.faults;
+    let timed = [
+        ("faults.dropout", f.dropout.as_ref()),
+        ("faults.nan", f.nan.as_ref()),
+    ];
+    for (k, t) in timed {
+        if let Some(t) = t {
+            check_prob(&format!("{k}.prob"), t.prob)?;
+            check_window(&format!("{k}.window_s"), t.window_s, dur)?;
+            check_range(&format!("{k}.ticks"), t.ticks, 1)?;
+        }
+    }
+    if let Some(t) = &f.stuck_encoder {
+        check_prob("faults.stuck_encoder.prob", t.prob)?;
+        check_window("faults.stuck_encoder.window_s", t.window_s, dur)?;
+        check_range("faults.stuck_encoder.ticks", t.ticks, 1)?;
+    }
+    if let Some(t) = &f.solver_timeout {
+        check_prob("faults.solver_timeout.prob", t.prob)?;
+        check_window("faults.solver_timeout.window_s", t.window_s, dur)?;
+        check_range("faults.solver_timeout.ticks", t.ticks, 1)?;
+        let c = &base.scenario.controller;
+        let ok = match t.controller {
+            TimeoutTarget::Swingup => c.swingup.is_some(),
+            TimeoutTarget::Balance => false,
+            TimeoutTarget::Stabiliser => c.stabiliser.is_some(),
+        };
+        if !ok {
+            return Err(format!(
+                "key `faults.solver_timeout.controller`: the base scenario has no {:?} controller",
+                t.controller
+            ));
+        }
+    }
+    if let Some(v) = &f.voltage {
+        check_prob("faults.voltage.prob", v.prob)?;
+        check_window("faults.voltage.window_s", v.window_s, dur)?;
+        let ok = |w: Window| w[0].is_finite() && w[1].is_finite() && w[0] >= 0.0 && w[0] <= w[1];
+        if !ok(v.duration_s) || v.duration_s[1] <= 0.0 {
+            return Err("key `faults.voltage.duration_s`: need 0 <= lo <= hi, hi > 0".into());
+        }
+        if !ok(v.amplitude_v) || v.amplitude_v[1] > 24.0 {
+            return Err("key `faults.voltage.amplitude_v`: need 0 <= lo <= hi <= 24 V".into());
+        }
+    }
+    Ok(())
+}
