@@ -204,6 +204,62 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
     }
 }
 
+/// Name prefix of the MCAP attachments that hold failed-tick QP artefacts (the name is
+/// `mpc-qp-artefact-<tick>.json`).
+pub const ARTEFACT_ATTACHMENT_PREFIX: &str = "mpc-qp-artefact";
+/// Media type of those attachments.
+pub const ARTEFACT_MEDIA_TYPE: &str = "application/json";
+
+/// Write one artefact as an MCAP attachment (the logger thread calls this for everything that
+/// arrives on the [`ArtefactReceiver`]). `tick` names it; `log_time_ns` is the tick's time.
+pub fn write_artefact_attachment<W: std::io::Write + std::io::Seek>(
+    writer: &mut mcap::Writer<W>,
+    artefact: &QpArtefact,
+    tick: u64,
+    log_time_ns: u64,
+) -> Result<(), String> {
+    let data = artefact.to_json().into_bytes();
+    writer
+        .attach(&mcap::Attachment {
+            log_time: log_time_ns,
+            create_time: log_time_ns,
+            name: format!("{ARTEFACT_ATTACHMENT_PREFIX}-{tick}.json"),
+            media_type: ARTEFACT_MEDIA_TYPE.to_string(),
+            data: std::borrow::Cow::Owned(data),
+        })
+        .map_err(|e| format!("cannot write the QP artefact attachment: {e}"))
+}
+
+/// Every QP artefact attached to an MCAP log, in file order, with its attachment name. Scans
+/// the records linearly, so a log cut short by a crash (no summary, no end magic) still yields
+/// the artefacts written before the cut.
+pub fn read_artefacts_from_mcap(bytes: &[u8]) -> Result<Vec<(String, QpArtefact)>, String> {
+    let reader = mcap::read::LinearReader::new_with_options(
+        bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    )
+    .map_err(|e| format!("not an MCAP file: {e}"))?;
+    let mut out = Vec::new();
+    for rec in reader {
+        let rec = match rec {
+            Ok(r) => r,
+            // a truncated tail: keep what was read
+            Err(_) if !out.is_empty() => break,
+            Err(e) => return Err(format!("unreadable MCAP record: {e}")),
+        };
+        if let mcap::records::Record::Attachment { header, data, .. } = rec {
+            if header.name.starts_with(ARTEFACT_ATTACHMENT_PREFIX) {
+                let text = std::str::from_utf8(&data)
+                    .map_err(|_| format!("attachment `{}` is not UTF-8", header.name))?;
+                let a = QpArtefact::from_json(text)
+                    .map_err(|e| format!("attachment `{}`: {e}", header.name))?;
+                out.push((header.name, a));
+            }
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -266,6 +322,20 @@ mod tests {
         let a = rx.try_recv().expect("artefact of the failed tick");
         assert!(a.estimate().unwrap()[1].is_nan());
         assert!(rx.try_recv().is_err());
+
+        // through an MCAP file and back
+        let mut buf = std::io::Cursor::new(Vec::new());
+        {
+            let mut w = mcap::Writer::new(&mut buf).unwrap();
+            write_artefact_attachment(&mut w, &a, 1001, 2_002_000_000).unwrap();
+            write_artefact_attachment(&mut w, &a, 1002, 2_004_000_000).unwrap();
+            w.finish().unwrap();
+        }
+        let back = read_artefacts_from_mcap(buf.get_ref()).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(back[1].0, "mpc-qp-artefact-1002.json");
+        assert_eq!(back[0].1.qp, a.qp);
+        assert!(read_artefacts_from_mcap(b"not mcap").is_err());
     }
 
     #[test]
