@@ -189,3 +189,39 @@ fn bad_input_is_one_line_error() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("alpha"));
 }
+
+#[test]
+fn identify_noise_gives_a_covariance() {
+    let d = dir("noise");
+    let log = d.join("chirp.csv");
+    let s = SynthSettings {
+        noise_std: 0.5 * ENCODER_RES,
+        ..Default::default()
+    };
+    write(&log, &Params::default(), &Excitation::default_chirp(), &s);
+    for model in ["nonlinear", "linear"] {
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .args(["identify", "noise"])
+            .arg(&log)
+            .args(["--model", model, "--json"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let q: Vec<Vec<f64>> = serde_json::from_value(v["q"].clone()).unwrap();
+        assert_eq!(q.len(), 4);
+        for i in 0..4 {
+            assert!(q[i][i] > 0.0);
+            for j in 0..4 {
+                assert!((q[i][j] - q[j][i]).abs() <= 1e-12 * q[i][i].max(q[j][j]));
+            }
+        }
+        // The angles are measured, so their one-step errors are at the quantisation and
+        // noise level (a few counts^2), far below the velocities'.
+        assert!(
+            q[0][0] < 1e-4 && q[1][1] < 1e-4 && q[3][3] > q[1][1],
+            "{q:?}"
+        );
+    }
+}
