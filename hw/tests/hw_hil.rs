@@ -492,3 +492,38 @@ fn lqr_balances_through_emulated_hil() {
         st.sim_time
     );
 }
+
+/// The HIL watchdog (where the board supports it): started on enable, reloaded each read; a
+/// host that stops reading for longer than the timeout finds the board expired (AO0 = 0,
+/// DO0 = 0 set by the board itself) and `read` fails.
+#[test]
+fn hil_watchdog_expires_when_the_loop_stalls() {
+    let id = ident("wdexp");
+    let mut c = cfg(&id, "clock=realtime");
+    // Generous against a loaded test machine; the stall below is 2.5x longer.
+    c.watchdog_timeout_s = 0.2;
+    let mut b = HilBackend::open(&c, 500.0).unwrap();
+    assert_eq!(b.watchdog(), &WatchdogStatus::Supported);
+    b.set_enable(true).unwrap();
+    for _ in 0..10 {
+        b.read().unwrap();
+        b.write(2.0, None).unwrap();
+    }
+    let emu = qube_hw::emu_hil::EmuHilHandle::attach(&lib_path(), &c.board, &id).unwrap();
+    assert_eq!(emu.stats().unwrap().enabled, 1);
+    std::thread::sleep(Duration::from_millis(500));
+    let e = b.read().unwrap_err().to_string();
+    assert!(e.contains("watchdog expired"), "{e}");
+    let st = emu.stats().unwrap();
+    assert_eq!(
+        (st.enabled, st.ao0),
+        (0, 0.0),
+        "the board's expiration states: 0 V, amplifier off"
+    );
+    // Disable and re-enable clears it (hil_watchdog_clear) and the loop can go on.
+    b.set_enable(false).unwrap();
+    b.set_enable(true).unwrap();
+    b.read().unwrap();
+    b.write(1.0, None).unwrap();
+    assert_eq!(emu.stats().unwrap().ao0, 1.0);
+}

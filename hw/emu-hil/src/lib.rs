@@ -169,6 +169,7 @@ struct Card {
     stats: EmuStats,
     task: Option<Task>,
     wd: Watchdog,
+    t_open: Instant,
 }
 
 #[derive(Default)]
@@ -297,15 +298,18 @@ impl Card {
         }
     }
 
-    /// After the plant moved: fault injection, watchdog expiry, statistics.
-    fn after_advance(&mut self) {
-        let t = self.plant.time();
-        if let Some(ta) = self.opts.amp_fault_at {
-            if t >= ta {
-                self.plant.set_amp_fault(true);
-            }
+    /// The watchdog's clock: simulated time with the fast clock, wall-clock time otherwise.
+    fn wd_now(&self) -> f64 {
+        if self.opts.fast {
+            self.plant.time()
+        } else {
+            self.t_open.elapsed().as_secs_f64()
         }
-        if self.wd.running && !self.wd.expired && t > self.wd.deadline {
+    }
+
+    /// Expire the watchdog if its deadline passed: the board applies the expiration states.
+    fn check_watchdog(&mut self) {
+        if self.wd.running && !self.wd.expired && self.wd_now() > self.wd.deadline {
             // Expiration states: AO0 = 0 V, DO0 = low.
             self.wd.expired = true;
             self.ao0 = 0.0;
@@ -314,6 +318,17 @@ impl Card {
             self.plant.set_enable(false);
             self.write_lock();
         }
+    }
+
+    /// After the plant moved: fault injection, watchdog expiry, statistics.
+    fn after_advance(&mut self) {
+        let t = self.plant.time();
+        if let Some(ta) = self.opts.amp_fault_at {
+            if t >= ta {
+                self.plant.set_amp_fault(true);
+            }
+        }
+        self.check_watchdog();
         self.stats.max_abs_applied_v = self
             .stats
             .max_abs_applied_v
@@ -421,6 +436,7 @@ pub unsafe extern "C" fn hil_open(
             deadline: 0.0,
             expired: false,
         },
+        t_open: Instant::now(),
     };
     c.write_lock();
     if !c.lock.exists() {
@@ -477,6 +493,7 @@ pub unsafe extern "C" fn hil_write_analog(
         let mut g = reg();
         let c = card_of(&mut g, card)?;
         let (ch, v) = (slice(ch, n)?, slice(v, n)?);
+        c.check_watchdog();
         if c.wd.expired {
             return Err(QERR_WATCHDOG_EXPIRED);
         }
@@ -974,7 +991,7 @@ pub unsafe extern "C" fn hil_watchdog_start(card: *mut c_void, timeout: f64) -> 
         c.wd = Watchdog {
             running: true,
             timeout,
-            deadline: c.plant.time() + timeout,
+            deadline: c.wd_now() + timeout,
             expired: false,
         };
         Ok(0)
@@ -985,11 +1002,12 @@ pub unsafe extern "C" fn hil_watchdog_start(card: *mut c_void, timeout: f64) -> 
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_reload(card: *mut c_void) -> TError {
     wd_card(card, |c| {
+        c.check_watchdog();
         if c.wd.expired {
             return Ok(0);
         }
         if c.wd.running {
-            c.wd.deadline = c.plant.time() + c.wd.timeout;
+            c.wd.deadline = c.wd_now() + c.wd.timeout;
         }
         Ok(1)
     })

@@ -109,6 +109,7 @@ pub struct HilBackend {
     watchdog: WatchdogStatus,
     watchdog_timeout: f64,
     watchdog_running: bool,
+    watchdog_expired: bool,
     enabled: bool,
     overflows: u32,
     samples: u64,
@@ -164,6 +165,7 @@ impl HilBackend {
             watchdog: WatchdogStatus::Unsupported("not probed".into()),
             watchdog_timeout: cfg.watchdog_timeout_s,
             watchdog_running: false,
+            watchdog_expired: false,
             enabled: false,
             overflows: 0,
             samples: 0,
@@ -327,6 +329,14 @@ impl HilBackend {
         format!("{what}: {}", self.lib.error_text(r))
     }
 
+    /// After an expiry the board blocks output access until `hil_watchdog_clear`.
+    fn clear_expired_watchdog(&mut self) {
+        if self.watchdog_expired {
+            unsafe { (self.lib.fns.watchdog_clear)(self.card) };
+            self.watchdog_expired = false;
+        }
+    }
+
     /// The close sequence; idempotent. Drop calls it.
     pub fn close(&mut self) {
         if self.card.is_null() {
@@ -382,6 +392,10 @@ impl QubeIo for HilBackend {
         if self.watchdog_running {
             let r = unsafe { (self.lib.fns.watchdog_reload)(self.card) };
             if r == 0 {
+                // The board applied its expiration states; access stays blocked until cleared.
+                self.watchdog_running = false;
+                self.watchdog_expired = true;
+                self.enabled = false;
                 return Err(DeviceError::Read(
                     "HIL watchdog expired: the board has set AO0 = 0 and DO0 = 0".into(),
                 ));
@@ -438,6 +452,7 @@ impl QubeIo for HilBackend {
         if self.card.is_null() {
             return Err(DeviceError::Write("board is closed".into()));
         }
+        self.clear_expired_watchdog();
         // Disabling writes 0 V too; enabling writes 0 V first.
         let r = self.ao(0.0);
         if r < 0 {
@@ -498,6 +513,7 @@ impl QubeIo for HilBackend {
         if self.card.is_null() {
             return;
         }
+        self.clear_expired_watchdog();
         // AO0 = 0 -> LED red -> DO0 = 0; errors ignored: this must never fail.
         self.ao(0.0);
         self.write_led([1.0, 0.0, 0.0]);
