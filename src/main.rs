@@ -16,6 +16,7 @@ mod cli {
     pub mod identify;
     pub mod plant;
     pub mod plot;
+    pub mod qp;
     pub mod run;
 }
 
@@ -57,6 +58,8 @@ enum Command {
     Run(cli::run::RunArgs),
     /// Plot theta, alpha, V and the mode from an MCAP log.
     Plot(cli::plot::PlotArgs),
+    /// Re-solve the QP of a failed MPC tick from an MCAP log with any backend.
+    Qp(cli::qp::Args),
 }
 
 fn main() -> ExitCode {
@@ -83,6 +86,7 @@ fn main() -> ExitCode {
         Command::Campaign(a) => cli::campaign::run(a),
         Command::Run(a) => cli::run::run(a),
         Command::Plot(a) => cli::plot::run(a),
+        Command::Qp(a) => cli::qp::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
