@@ -8,7 +8,14 @@ use qube_plant::Params;
 #[test]
 fn report_problem_from_ramp_solves_to_kkt_tolerance_and_respects_bounds() {
     let p = Problem::default();
-    let tr = solve_default(&p, &Params::default(), &Init::Ramp, SqpSettings::default(), |_| {}).unwrap();
+    let tr = solve_default(
+        &p,
+        &Params::default(),
+        &Init::Ramp,
+        SqpSettings::default(),
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
     assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
     // The reference interior-point solver's local optima are 2753.55 (ramp guess) and
@@ -18,7 +25,11 @@ fn report_problem_from_ramp_solves_to_kkt_tolerance_and_respects_bounds() {
     // Bounds on the 2 ms re-simulation of every interval.
     assert!((tr.resim.dt - 2e-3).abs() < 1e-15);
     assert_eq!(tr.resim.x.len(), 2501);
-    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9, "{}", tr.resim.max_abs_voltage);
+    assert!(
+        tr.resim.max_abs_voltage <= 10.0 + 1e-9,
+        "{}",
+        tr.resim.max_abs_voltage
+    );
     assert!(
         tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6,
         "max theta {} deg",
@@ -28,11 +39,20 @@ fn report_problem_from_ramp_solves_to_kkt_tolerance_and_respects_bounds() {
     for (k, xk) in tr.x.iter().enumerate() {
         let r = tr.resim.x[10 * k];
         for i in 0..4 {
-            assert!((r[i] - xk[i]).abs() < 1e-6, "node {k} comp {i}: {} vs {}", r[i], xk[i]);
+            assert!(
+                (r[i] - xk[i]).abs() < 1e-6,
+                "node {k} comp {i}: {} vs {}",
+                r[i],
+                xk[i]
+            );
         }
     }
     let end = tr.resim.x.last().unwrap();
-    assert!((end[1] - std::f64::consts::PI).abs() < 0.05, "alpha(T) = {}", end[1]);
+    assert!(
+        (end[1] - std::f64::consts::PI).abs() < 0.05,
+        "alpha(T) = {}",
+        end[1]
+    );
 }
 
 #[test]
@@ -45,5 +65,9 @@ fn early_arrival_ramp_guess_beats_the_reference_optimum() {
     assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
     assert!(tr.cost <= 2753.55, "cost {}", tr.cost);
     assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
-    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6, "{}", tr.resim.max_abs_theta.to_degrees());
+    assert!(
+        tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6,
+        "{}",
+        tr.resim.max_abs_theta.to_degrees()
+    );
 }

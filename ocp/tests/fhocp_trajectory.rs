@@ -17,7 +17,14 @@ fn short() -> Problem {
 #[test]
 fn trajectory_round_trips_and_interpolates() {
     let p = short();
-    let tr = solve_default(&p, &Params::default(), &Init::Zero, SqpSettings::default(), |_| {}).unwrap();
+    let tr = solve_default(
+        &p,
+        &Params::default(),
+        &Init::Zero,
+        SqpSettings::default(),
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
     assert!(tr.kkt.max() <= 1e-6);
     let dir = std::env::temp_dir().join(format!("qube_fhocp_traj_{}", std::process::id()));
@@ -53,10 +60,19 @@ fn trajectory_round_trips_and_interpolates() {
     assert_eq!(sum["intervals"], 50);
     // A corrupted file is an error naming it.
     std::fs::write(dir.join("bad.json"), "{\"status\": 3}").unwrap();
-    let e = Trajectory::load(dir.join("bad.json")).unwrap_err().to_string();
+    let e = Trajectory::load(dir.join("bad.json"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("bad.json"), "{e}");
     // Warm start from the saved file converges immediately.
-    let warm = solve_default(&p, &Params::default(), &Init::Trajectory(Box::new(back)), SqpSettings::default(), |_| {}).unwrap();
+    let warm = solve_default(
+        &p,
+        &Params::default(),
+        &Init::Trajectory(Box::new(back)),
+        SqpSettings::default(),
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(warm.status, SqpStatus::Solved);
     assert!(warm.iterations <= 2, "{} iterations", warm.iterations);
     assert!((warm.cost - tr.cost).abs() < 1e-6 * tr.cost);
@@ -66,7 +82,14 @@ fn trajectory_round_trips_and_interpolates() {
 #[test]
 fn exact_hessian_needs_far_fewer_iterations_than_gauss_newton() {
     let p = short();
-    let exact = solve_default(&p, &Params::default(), &Init::Zero, SqpSettings::default(), |_| {}).unwrap();
+    let exact = solve_default(
+        &p,
+        &Params::default(),
+        &Init::Zero,
+        SqpSettings::default(),
+        |_| {},
+    )
+    .unwrap();
     assert_eq!(exact.status, SqpStatus::Solved);
     let gn_settings = SqpSettings {
         hessian: HessianKind::GaussNewton,
@@ -80,4 +103,29 @@ fn exact_hessian_needs_far_fewer_iterations_than_gauss_newton() {
         gn.iterations,
         exact.iterations
     );
+}
+
+#[test]
+fn terminal_equality_of_the_min_time_subproblem_is_met() {
+    // One horizon of the minimum-time bisection: x_N = [0, pi, 0, 0] in 1 s.
+    let p = Problem::default().min_time_problem(1.0);
+    let settings = SqpSettings {
+        stop_when_feasible: true,
+        max_iter: 400,
+        ..SqpSettings::default()
+    };
+    let tr = solve_default(&p, &Params::default(), &Init::Ramp, settings, |_| {}).unwrap();
+    assert!(matches!(tr.status, SqpStatus::Feasible | SqpStatus::Solved), "{:?}", tr.status);
+    let xn = tr.x.last().unwrap();
+    let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
+    for i in 0..4 {
+        assert!((xn[i] - target[i]).abs() <= 1e-6, "x_N[{i}] = {}", xn[i]);
+    }
+    // The re-simulated end state agrees (defects ~ 0) and the bounds hold.
+    let end = tr.resim.x.last().unwrap();
+    for i in 0..4 {
+        assert!((end[i] - target[i]).abs() <= 1e-5, "resim x_N[{i}] = {}", end[i]);
+    }
+    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
+    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
 }

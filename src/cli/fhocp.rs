@@ -135,7 +135,14 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
     } else {
         let log = progress(quiet);
         let r = match args.qp {
-            QpBackend::Clarabel => fhocp::solve(&problem, &params, &init, settings, ClarabelSolver::default(), log),
+            QpBackend::Clarabel => fhocp::solve(
+                &problem,
+                &params,
+                &init,
+                settings,
+                ClarabelSolver::default(),
+                log,
+            ),
             QpBackend::Riccati => fhocp::solve(
                 &problem,
                 &params,

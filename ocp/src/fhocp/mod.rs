@@ -292,10 +292,10 @@ pub fn multistart(
     Ok(best)
 }
 
-/// A fixed-horizon terminal-constrained solve counts as feasible when it is solved to
-/// tolerance (its KKT feasibility includes the terminal equality).
+/// A fixed-horizon terminal-constrained solve counts as feasible when its defects, bounds
+/// and terminal equality hold to tolerance (optimality is irrelevant for minimum time).
 fn feasible(tr: &Trajectory, tol: f64) -> bool {
-    tr.status == SqpStatus::Solved && tr.kkt.feasibility <= tol
+    matches!(tr.status, SqpStatus::Solved | SqpStatus::Feasible) && tr.kkt.feasibility <= tol
 }
 
 /// Minimum time: bisection on the horizon `T` in `[min_time.t_lo, min_time.t_hi]` with the
@@ -317,6 +317,11 @@ pub fn min_time(
     let mut lo = m.t_lo;
     let mut hi = m.t_hi;
     let tol = settings.kkt_tol.max(1e-9);
+    let settings = SqpSettings {
+        stop_when_feasible: true,
+        max_iter: settings.max_iter.min(300),
+        ..settings
+    };
     let solve_at = |t: f64, init: &Init| -> Result<Trajectory, FhocpError> {
         let p = problem.min_time_problem(t);
         solve_default(&p, params, init, settings, |_| {})

@@ -90,7 +90,7 @@ impl Trajectory {
     /// The voltage to apply at time `t`: `u[k]` on `[t_k, t_{k+1})`, 0 before 0 and from the
     /// end of the horizon on (the sequence is over; a stabiliser takes it from there).
     pub fn voltage_at(&self, t: f64) -> f64 {
-        if !(t >= 0.0) || t >= self.horizon() || self.u.is_empty() {
+        if t.is_nan() || t < 0.0 || t >= self.horizon() || self.u.is_empty() {
             return 0.0;
         }
         let k = ((t / self.dt) as usize).min(self.u.len() - 1);
@@ -110,7 +110,7 @@ impl Trajectory {
         if r.x.is_empty() {
             return [0.0; 4];
         }
-        if !(t > 0.0) {
+        if t.is_nan() || t <= 0.0 {
             return r.x[0];
         }
         let last = r.x.len() - 1;
@@ -188,7 +188,7 @@ impl Trajectory {
                 self.x.len()
             ));
         }
-        if !(self.dt > 0.0) || !(self.resim.dt > 0.0) {
+        if self.dt.is_nan() || self.dt <= 0.0 || self.resim.dt.is_nan() || self.resim.dt <= 0.0 {
             return Err("non-positive time step".into());
         }
         if self.resim.x.len() != self.resim.u.len() + 1 || self.resim.t.len() != self.resim.x.len()

@@ -2,26 +2,42 @@
 //!
 //! Each iteration linearises the interval maps at the current iterate (exact first- and
 //! second-order sensitivities, [`super::shooting`]), builds the shared [`OcpQp`] in deviation
-//! variables, solves it with any [`QpSolver`], and globalises with an l1 merit line search
-//! `phi(w) = f(w) + nu ||c(w)||_1` (c = defects; the bounds are linear and kept by the QP),
-//! penalty `nu >= 1.5 ||lam_QP||_inf`, Armijo backtracking. The multipliers move with the step:
-//! `lam <- lam + t (lam_QP - lam)`.
+//! variables, solves it with any [`QpSolver`], and globalises with a line search.
 //!
 //! **Hessian.** [`HessianKind::Exact`]: the Lagrangian Hessian per stage,
-//! `diag(cost'') + d^2(lam_{k+1}' Phi_k)/dz_k^2`, convexified block by block: a 5 x 5 block
-//! whose smallest eigenvalue is below `min_eig` is rebuilt from its eigen-decomposition with
-//! the eigenvalues clipped to `min_eig` (blocks that are already positive definite are left
-//! exact, so the iteration converges quadratically where the stage blocks are convex and
-//! stays a descent method everywhere). [`HessianKind::GaussNewton`] drops the multiplier
-//! term; on the swing-up problem it converges only linearly (the multipliers are large).
+//! `diag(cost'') + d^2(lam_{k+1}' Phi_k)/dz_k^2`. On the swing-up nearly every 5 x 5 stage
+//! block is strongly indefinite (eigenvalues of +-1e4 with the large multipliers), so
+//! block-wise eigenvalue clipping ([`Convexification::StageClip`]) destroys the curvature and
+//! the SQP crawls. The default [`Convexification::Riccati`] follows Verschueren et al. (2017):
+//! a backward Riccati recursion on the exact Hessian, clipping only the reduced input Hessian
+//! `R + B'PB` where it is not positive, and rewriting each stage cost with the telescoping
+//! terms `1/2 x_{k+1}'P_{k+1}x_{k+1} - 1/2 x_k'P_k x_k`: the QP is unchanged on the dynamics
+//! wherever its reduced Hessian is positive definite (so the exact-Hessian step and quadratic
+//! local convergence are kept) while every stage block becomes positive semidefinite (any
+//! convex backend works). Far from a solution (KKT residual above
+//! [`SqpSettings::exact_below_kkt`]) the cost-to-go matrices are also projected onto the PSD
+//! cone, which keeps the recursion bounded. [`HessianKind::GaussNewton`] drops the multiplier
+//! term (on the swing-up it converges only linearly: the multipliers are large).
+//!
+//! **Globalisation.** l1 merit `phi = f + nu (||c||_1 + ||bound violation||_1)` (c = defects),
+//! penalty `nu >= 1.5 ||lam_QP||_inf`, Armijo backtracking ([`Globalization::Merit`], the
+//! default), or a filter on (infeasibility, cost) ([`Globalization::Filter`]). Each step
+//! length is tried first as a *feedback rollout* ([`SqpSettings::feedback_rollout`]): the
+//! nonlinear model is simulated from `x0` with `u_k + t du_k + K_k (x~_k - x_k - t dx_k)`, `K_k`
+//! the Riccati gains of the QP, which gives a defect-free trial that follows the QP step to
+//! second order (the multiple-shooting trial `w + t dw` is tried next). A proximal term
+//! `rho I` on the Hessian blocks grows after backtracking and decays after full steps
+//! ([`SqpSettings::prox_min`]). State bounds are softened in the QP with an exact l1 penalty
+//! ([`SqpSettings::soft_state_l1`]) so that subproblems linearised at infeasible guesses
+//! stay feasible. The multipliers move with the step: `lam <- lam + t (lam_QP - lam)`.
 //!
 //! **Termination** on the KKT residuals at `(w, lam)` ([`KktResiduals`]): stationarity of the
 //! Lagrangian, primal feasibility (defects and bounds), complementarity of the bound
 //! multipliers. The bound multipliers are recovered from the stationarity residual: for a
 //! bounded component with Lagrangian gradient `g`, `mu = -g` is attributed to the bound on the
 //! side it pushes against (so stationarity holds exactly for it) and `mu * gap` is the
-//! complementarity; unbounded components contribute `|g|` to stationarity. Stationarity is
-//! scaled as in IPOPT, divided by `s_d = max(1, mean |lam| / 100)`.
+//! complementarity; unbounded components contribute `|g|` to stationarity. Stationarity and
+//! complementarity are scaled as in IPOPT, divided by `s_d = max(1, mean |lam| / 100)`.
 
 use super::second_order::Matrix5;
 use super::shooting::{
@@ -81,16 +97,18 @@ impl MsOcp {
         if !(self.spec.h.is_finite() && self.spec.h > 0.0) {
             return bad(format!("substep length must be > 0, got {}", self.spec.h));
         }
-        if !(self.u_lo <= self.u_hi) || self.u_lo.is_nan() {
+        if self.u_lo.is_nan() || self.u_hi.is_nan() || self.u_lo > self.u_hi {
             return bad(format!(
                 "input bounds [{}, {}] are empty",
                 self.u_lo, self.u_hi
             ));
         }
         for i in 0..4 {
-            if !(self.x_lo[i] <= self.x_hi[i])
-                || !(self.xn_lo[i].max(self.x_lo[i]) <= self.xn_hi[i].min(self.x_hi[i]))
-            {
+            let (lo, hi) = (
+                self.xn_lo[i].max(self.x_lo[i]),
+                self.xn_hi[i].min(self.x_hi[i]),
+            );
+            if lo.is_nan() || hi.is_nan() || self.x_lo[i] > self.x_hi[i] || lo > hi {
                 return bad(format!("state bounds on component {i} are empty"));
             }
         }
@@ -210,6 +228,9 @@ pub struct SqpSettings {
     /// Proximal weight `rho I` added to every Hessian block after a backtracking step
     /// (`rho <- max(4 rho, prox_min)`; divided by 4 after each full step; 0 = off).
     pub prox_min: f64,
+    /// Stop as soon as the iterate is feasible (feasibility problems, e.g. each horizon of
+    /// the minimum-time bisection), with status [`SqpStatus::Feasible`].
+    pub stop_when_feasible: bool,
 }
 
 /// Line-search acceptance rule.
@@ -252,6 +273,7 @@ impl Default for SqpSettings {
             project_cost_to_go: true,
             exact_below_kkt: 10.0,
             prox_min: 1.0,
+            stop_when_feasible: false,
         }
     }
 }
@@ -286,6 +308,8 @@ impl SqpSettings {
 pub enum SqpStatus {
     /// All KKT residuals below tolerance.
     Solved,
+    /// Feasible to tolerance and stopped there ([`SqpSettings::stop_when_feasible`]).
+    Feasible,
     MaxIterations,
     TimeLimit,
     /// No step satisfied the Armijo condition.
@@ -726,6 +750,9 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             if kkt.max() <= self.settings.kkt_tol {
                 return finish(SqpStatus::Solved, it, qp_its, f, kkt);
             }
+            if self.settings.stop_when_feasible && kkt.feasibility <= self.settings.kkt_tol {
+                return finish(SqpStatus::Feasible, it, qp_its, f, kkt);
+            }
             if it >= self.settings.max_iter {
                 return finish(SqpStatus::MaxIterations, it, qp_its, f, kkt);
             }
@@ -734,18 +761,28 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     return finish(SqpStatus::TimeLimit, it, qp_its, f, kkt);
                 }
             }
-            let sw = std::env::var("SW")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(self.settings.exact_below_kkt);
-            self.project_all = self.settings.project_cost_to_go && kkt.max() > sw;
-            self.build_qp(rho);
-            let info = self.qp_solver.solve(&self.qp, None, &mut self.qp_sol);
-            qp_its += info.iterations;
-            match info.status {
-                QpStatus::Solved => {}
-                QpStatus::Infeasible => return finish(SqpStatus::QpInfeasible, it, qp_its, f, kkt),
-                _ => return finish(SqpStatus::QpFailed, it, qp_its, f, kkt),
+            self.project_all =
+                self.settings.project_cost_to_go && kkt.max() > self.settings.exact_below_kkt;
+            // A failed subproblem (numerical trouble) is retried with a stiffer proximal
+            // term and the cost-to-go projection, which improve its conditioning; an
+            // infeasible one ends the solve.
+            let mut attempt = 0;
+            loop {
+                self.build_qp(rho);
+                let info = self.qp_solver.solve(&self.qp, None, &mut self.qp_sol);
+                qp_its += info.iterations;
+                match info.status {
+                    QpStatus::Solved => break,
+                    QpStatus::Infeasible => {
+                        return finish(SqpStatus::QpInfeasible, it, qp_its, f, kkt)
+                    }
+                    _ if attempt < 4 => {
+                        attempt += 1;
+                        rho = (rho * 10.0).max(self.settings.prox_min.max(1e-2));
+                        self.project_all = true;
+                    }
+                    _ => return finish(SqpStatus::QpFailed, it, qp_its, f, kkt),
+                }
             }
             let use_rollout = self.settings.feedback_rollout;
             for k in 0..=n {
@@ -864,10 +901,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             step = t;
             // Proximal (Levenberg-Marquardt) weight: relax after full steps, stiffen after
             // backtracking, only when enabled.
-            let pm = std::env::var("PM")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(self.settings.prox_min);
+            let pm = self.settings.prox_min;
             if pm > 0.0 {
                 rho = if t == 1.0 {
                     rho / 4.0
