@@ -114,6 +114,8 @@ fn tick_distribution<S: BudgetedSolver>(
     runs: usize,
 ) {
     let mut times = Vec::with_capacity(est.len() * runs);
+    let mut prep = Vec::with_capacity(est.len() * runs);
+    let mut fb = Vec::with_capacity(est.len() * runs);
     let mut fallbacks = 0;
     let mut iters = 0;
     for _ in 0..runs {
@@ -122,8 +124,12 @@ fn tick_distribution<S: BudgetedSolver>(
         for x in est {
             let t0 = Instant::now();
             let o = mpc.feedback(x);
+            let t1 = Instant::now();
             mpc.prepare();
-            times.push(t0.elapsed());
+            let t2 = Instant::now();
+            times.push(t2 - t0);
+            fb.push(t1 - t0);
+            prep.push(t2 - t1);
             match o {
                 TickOutcome::Solved { iterations, .. } => iters += iterations,
                 TickOutcome::Fallback { .. } => fallbacks += 1,
@@ -131,7 +137,16 @@ fn tick_distribution<S: BudgetedSolver>(
         }
     }
     times.sort();
+    prep.sort();
+    fb.sort();
     let us = |d: Duration| d.as_secs_f64() * 1e6;
+    println!(
+        "{label}: preparation (shift + linearise + build) p50 {:.1} us, p99 {:.1} us; feedback (QP solve) p50 {:.1} us, p99 {:.1} us",
+        us(percentile(&prep, 0.5)),
+        us(percentile(&prep, 0.99)),
+        us(percentile(&fb, 0.5)),
+        us(percentile(&fb, 0.99)),
+    );
     println!(
         "{label}: {} ticks: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us; mean QP iterations {:.1}; fallbacks {fallbacks}",
         times.len(),
