@@ -12,8 +12,27 @@ use std::sync::OnceLock;
 /// File name of the emulated library.
 pub const LIB_NAME: &str = "libqube_emu_hil.so";
 
-/// The workspace root (compile-time location of this crate's parent).
+/// The workspace root: found at run time by walking up from `$CARGO_MANIFEST_DIR` (cargo sets
+/// it for the tests it runs) or the current directory to the `Cargo.toml` with `[workspace]`;
+/// the compile-time location of this crate is the last resort (a shared target dir can hold a
+/// `qube-hw` built from another checkout, whose baked-in path may no longer exist).
 fn workspace_root() -> PathBuf {
+    let starts = [
+        std::env::var_os("CARGO_MANIFEST_DIR").map(PathBuf::from),
+        std::env::current_dir().ok(),
+    ];
+    for start in starts.into_iter().flatten() {
+        let mut d = Some(start.as_path());
+        while let Some(dir) = d {
+            let toml = dir.join("Cargo.toml");
+            if std::fs::read_to_string(&toml).is_ok_and(|t| t.contains("[workspace]"))
+                && dir.join("hw").join("emu-hil").is_dir()
+            {
+                return dir.to_path_buf();
+            }
+            d = dir.parent();
+        }
+    }
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
