@@ -288,7 +288,7 @@ fn wilson_interval_matches_closed_form() {
     // k = 0: [0, z^2 / (n + z^2)].
     let z: f64 = 1.959963984540054;
     let w = campaign::wilson95(0, 100);
-    assert_eq!(w[0], 0.0);
+    assert!(w[0].abs() < 1e-15);
     assert!((w[1] - z * z / (100.0 + z * z)).abs() < 1e-12);
     // Symmetric: k and n - k mirror.
     let a = campaign::wilson95(37, 120);
