@@ -89,3 +89,49 @@ fn simulated_runs_are_bit_identical() {
         assert_eq!(x.v_applied.to_bits(), y.v_applied.to_bits());
     }
 }
+
+/// Knocked off balance (a 0.15 s, 8 V voltage pulse at t = 6 s), the supervisor detects the
+/// fall, swings up again and catches it a second time; no fault.
+#[test]
+fn fall_is_detected_and_swung_up_again() {
+    let mut sf = load();
+    sf.scenario
+        .disturbance
+        .push(qube_runtime::signal::Disturbance {
+            target: qube_runtime::signal::DisturbanceTarget::Voltage,
+            signal: qube_runtime::signal::Signal::Pulse {
+                amplitude: 8.0,
+                t0: 6.0,
+                width_s: 0.15,
+                offset: 0.0,
+            },
+        });
+    let r = run_scenario(&sf, &RunOptions::default(), &AtomicBool::new(false)).unwrap();
+    let s = &r.summary;
+    let seq: Vec<(&str, &str)> = s
+        .transitions
+        .iter()
+        .map(|t| (t.from.as_str(), t.to.as_str()))
+        .collect();
+    assert!(s.faults.is_empty(), "faults {:?}; {seq:?}", s.faults);
+    let fall = s
+        .transitions
+        .iter()
+        .position(|t| t.to == "fall")
+        .unwrap_or_else(|| panic!("no fall: {seq:?}"));
+    assert!(s.transitions[fall].t_s > 6.0);
+    let rest = &s.transitions[fall..];
+    assert!(
+        rest.iter().any(|t| t.from == "fall" && t.to == "swing_up"),
+        "{seq:?}"
+    );
+    assert!(
+        rest.iter().any(|t| t.from == "swing_up" && t.to == "catch"),
+        "{seq:?}"
+    );
+    assert!(
+        s.final_alpha_err_deg.is_some_and(|e| e < 5.0),
+        "not balancing at the end: {seq:?}"
+    );
+    assert!(s.max_abs_theta_deg <= 120.0 && s.max_abs_v <= 10.0);
+}

@@ -19,6 +19,14 @@ pub enum Signal {
         #[serde(default)]
         offset: f64,
     },
+    /// `offset + amplitude` during `[t0, t0 + width_s)`, `offset` otherwise (a knock).
+    Pulse {
+        amplitude: f64,
+        t0: f64,
+        width_s: f64,
+        #[serde(default)]
+        offset: f64,
+    },
     /// `offset +- amplitude`, starting high, period `period_s`, from `t0` on (offset before).
     Square {
         amplitude: f64,
@@ -68,6 +76,19 @@ impl Signal {
                 t0,
                 offset,
             } => (if t >= t0 { offset + amplitude } else { offset }, 0.0),
+            Signal::Pulse {
+                amplitude,
+                t0,
+                width_s,
+                offset,
+            } => (
+                if t >= t0 && t < t0 + width_s {
+                    offset + amplitude
+                } else {
+                    offset
+                },
+                0.0,
+            ),
             Signal::Square {
                 amplitude,
                 period_s,
@@ -152,6 +173,20 @@ impl Signal {
                 fin("amplitude", amplitude)?;
                 fin("t0", t0)?;
                 fin("offset", offset)
+            }
+            Signal::Pulse {
+                amplitude,
+                t0,
+                width_s,
+                offset,
+            } => {
+                fin("amplitude", amplitude)?;
+                fin("t0", t0)?;
+                fin("offset", offset)?;
+                if !(width_s > 0.0 && width_s.is_finite()) {
+                    return Err(format!("key `width_s`: must be > 0, got {width_s}"));
+                }
+                Ok(())
             }
             Signal::Square {
                 amplitude,
