@@ -11,6 +11,7 @@ mod cli {
     pub mod campaign;
     pub mod check;
     pub mod design;
+    pub mod device;
     pub mod fhocp;
     pub mod freq;
     pub mod identify;

@@ -1,8 +1,12 @@
 //! `qube run FILE [--out LOG.mcap] [--realtime] [--plot FIG.png] [--json]`: run a scenario,
 //! write its MCAP log and plot, print the summary.
+//!
+//! `--device hil|spi [--emulate]` (or a `[device]` table in the file) runs the same scenario on
+//! a QUBE behind `qube_hw::SafeDevice` instead of the simulator (`crate::cli::device`).
 
 use clap::Args;
-use qube_runtime::runner::{run_scenario, stop_on_signals, RunOptions};
+use qube_plant::device::QubeIo;
+use qube_runtime::runner::{run_scenario, run_scenario_on, stop_on_signals, RunOptions};
 use qube_runtime::scenario::ScenarioFile;
 use std::path::PathBuf;
 
@@ -33,6 +37,18 @@ pub struct RunArgs {
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Run on a QUBE instead of the simulator: `hil` (USB) or `spi` (overrides the file's
+    /// `[device] kind`; settings come from its `[device]` table, see hw/README.md).
+    #[arg(long, conflicts_with = "from_campaign")]
+    pub device: Option<qube_hw::DeviceKind>,
+    /// With --device: the emulated HIL library / the emulated SPI peer (simulated time unless
+    /// the scenario or --realtime says real time).
+    #[arg(long, conflicts_with = "from_campaign")]
+    pub emulate: bool,
+    /// With --device hil: the board identifier (emulator options ride on it, e.g.
+    /// `"7?amp_fault_at=1.5"`).
+    #[arg(long, conflicts_with = "from_campaign")]
+    pub identifier: Option<String>,
 }
 
 pub fn run(a: RunArgs) -> Result<(), String> {
@@ -40,7 +56,13 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         return run_from_campaign(&a, c, i);
     }
     let file = a.file.as_ref().ok_or("give a scenario file")?;
-    let sf = ScenarioFile::load(file).map_err(|e| e.to_string())?;
+    let ov = crate::cli::device::DeviceOverrides {
+        kind: a.device,
+        emulate: a.emulate,
+        identifier: a.identifier.clone(),
+    };
+    let hw = crate::cli::device::load(file, &ov, a.realtime)?;
+    let sf: ScenarioFile = hw.sf;
     let name = sf.name();
     let log = a
         .out
@@ -49,10 +71,38 @@ pub fn run(a: RunArgs) -> Result<(), String> {
     let stop = stop_on_signals()?;
     let opts = RunOptions {
         log: Some(log.clone()),
-        realtime: a.realtime,
+        realtime: a.realtime || hw.force_realtime,
         queue_capacity: None,
     };
-    let r = run_scenario(&sf, &opts, &stop).map_err(|e| e.to_string())?;
+    let mut device_info = None;
+    let r = match &hw.device {
+        None => run_scenario(&sf, &opts, &stop).map_err(|e| e.to_string())?,
+        Some(cfg) => {
+            for n in &hw.notes {
+                eprintln!("note: {n}");
+            }
+            let mut dev = crate::cli::device::open(cfg, stop.clone())?;
+            let mut r = run_scenario_on(&sf, &mut dev, &opts, &stop).map_err(|e| e.to_string())?;
+            let fault = dev
+                .fault()
+                .map(|(k, f)| (k as f64 * sf.design.Ts, f.to_string()));
+            if let Some((t, f)) = &fault {
+                // The driver's own fault, next to the runtime's (they may name one cause twice).
+                r.summary.faults.push(qube_runtime::runner::FaultSummary {
+                    t_s: *t,
+                    fault: format!("device {}: {f}", dev.name()),
+                });
+            }
+            device_info = Some(serde_json::json!({
+                "name": dev.name(),
+                "state": format!("{:?}", dev.state()),
+                "fault": fault.as_ref().map(|(_, f)| f.clone()),
+                "fault_t_s": fault.as_ref().map(|(t, _)| *t),
+                "mode_changes": dev.mode_changes(),
+            }));
+            r
+        }
+    };
     let mut fig = None;
     if !a.no_plot {
         let f = a
@@ -66,6 +116,9 @@ pub fn run(a: RunArgs) -> Result<(), String> {
     if a.json {
         let mut v = serde_json::to_value(&r.summary).map_err(|e| e.to_string())?;
         v["plot"] = serde_json::json!(fig.as_ref().map(|f| f.display().to_string()));
+        if let Some(d) = &device_info {
+            v["device"] = d.clone();
+        }
         println!("{v}");
     } else {
         print!("{}", r.summary.table());
@@ -73,6 +126,14 @@ pub fn run(a: RunArgs) -> Result<(), String> {
             "plot                 {}",
             fig.as_ref().map_or("-".into(), |f| f.display().to_string())
         );
+        if let Some(d) = &device_info {
+            println!(
+                "device               {}  state {}  fault {}",
+                d["name"].as_str().unwrap_or("-"),
+                d["state"].as_str().unwrap_or("-"),
+                d["fault"].as_str().unwrap_or("none")
+            );
+        }
     }
     Ok(())
 }
