@@ -6,13 +6,9 @@
 //! problem on every solve; a warm start is passed to OSQP's `warm_start` (primal from `x, u`
 //! and the optimal slacks, equality duals from `lam`).
 //!
-//! Building: `osqp-sys` 1.0 builds OSQP with CMake and its CMake fetches the QDLDL sources from
-//! GitHub at configure time. Without network access, point CMake at a local QDLDL source tree
-//! (e.g. the `c/qdldl` folder of the `qdldl` PyPI sdist) through a toolchain file:
-//! ```text
-//! echo 'set(FETCHCONTENT_SOURCE_DIR_QDLDL "/path/to/qdldl" CACHE PATH "" FORCE)' > qdldl.cmake
-//! CMAKE_TOOLCHAIN_FILE=$PWD/qdldl.cmake cargo test -p qube-ocp --features osqp
-//! ```
+//! Building: `osqp` 0.6 (OSQP C 0.6.x) is used because `osqp-sys` 0.6 ships the complete OSQP C
+//! sources, QDLDL and AMD included, inside the crate; the build needs only a C compiler and
+//! `cmake`, no network access (`osqp-sys` 1.0 fetches QDLDL from GitHub at CMake configure time).
 
 use super::sparse::SparseQp;
 use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
@@ -116,9 +112,9 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for OsqpSolver {
             .eps_prim_inf(1e-6)
             .eps_dual_inf(1e-6)
             .max_iter(st.max_iter)
-            .polishing(st.polish)
+            .polish(st.polish)
             .polish_refine_iter(10)
-            .warm_starting(true);
+            .warm_start(true);
         if let Some(tl) = st.time_limit {
             settings = settings.time_limit(Some(tl));
         }
@@ -146,7 +142,10 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for OsqpSolver {
             Status::MaxIterationsReached(s) => (QpStatus::MaxIterations, Some(s)),
             Status::TimeLimitReached(s) => (QpStatus::TimeLimit, Some(s)),
             Status::SolvedInaccurate(s) => (QpStatus::NumericalError, Some(s)),
-            Status::PrimalInfeasible(_) | Status::DualInfeasible(_) => (QpStatus::Infeasible, None),
+            Status::PrimalInfeasible(_)
+            | Status::PrimalInfeasibleInaccurate(_)
+            | Status::DualInfeasible(_)
+            | Status::DualInfeasibleInaccurate(_) => (QpStatus::Infeasible, None),
             _ => (QpStatus::NumericalError, None),
         };
         let Some(s) = s else {
