@@ -47,6 +47,13 @@
 //! stationarity conditions at that point (`z_lo - z_hi = grad_u f + B'lam_{k+1}` etc.),
 //! clipped to at least `warm_floor`, and the slacks are `t = max(g, warm_floor)`.
 //!
+//! # Cost per iteration
+//! One factorisation (O(N) small fixed-size products) and two vector recursions. For `NU = 1`
+//! the `R + B'PB` block is inverted by one division (a compile-time branch on `NU`) instead of
+//! nalgebra's generic Cholesky; `1 / t` per row is computed once with the Newton matrix and
+//! reused by predictor and corrector. The fixed workload in `tests/qp_profile.rs` (N = 50, the
+//! benchmark QP) counts instructions with callgrind.
+//!
 //! # Allocation
 //! All workspace is sized in [`RiccatiIpm::new`] for a horizon; `solve` does not allocate
 //! when the QP has that horizon (checked by a counting-allocator test). A QP of another
@@ -200,6 +207,9 @@ struct Row {
     cc: f64,
     /// Primal residual `g - t` at the current point (refreshed by the residual pass).
     rp: f64,
+    /// `1 / t`, set with the Newton matrix: the predictor and the corrector then need no
+    /// division per row (four divisions per row and iteration saved).
+    tinv: f64,
 }
 
 impl Row {
@@ -215,10 +225,11 @@ impl Row {
             dz: 0.0,
             cc: 0.0,
             rp: 0.0,
+            tinv: 1.0,
         }
     }
     /// The complementarity right-hand side `r_c` of the predictor or the corrector.
-    #[inline]
+    #[inline(always)]
     fn rc(&self, corr: bool, sigmu: f64) -> f64 {
         if corr {
             self.t * self.z + self.cc - sigmu
@@ -269,7 +280,10 @@ struct Work<const NX: usize, const NU: usize> {
     k_mat: SMatrix<f64, NU, NX>,
     kff: SVector<f64, NU>,
     ke: SMatrix<f64, NU, NX>,
+    /// Factor of `Re = R + B'PB + D_u`: a Cholesky for `NU > 1`; for `NU = 1` (the pendulum)
+    /// just `1 / Re` in `re_inv1`, a division instead of nalgebra's generic 1x1 Cholesky.
     chol: Option<Cholesky<f64, Const<NU>>>,
+    re_inv1: f64,
 }
 
 impl<const NX: usize, const NU: usize> Work<NX, NU> {
@@ -305,11 +319,22 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             kff: SVector::zeros(),
             ke: SMatrix::zeros(),
             chol: None,
+            re_inv1: 0.0,
+        }
+    }
+
+    /// `Re^{-1} rhs` with the factor of [`RiccatiIpm::factorise`].
+    #[inline(always)]
+    fn re_solve<const C: usize>(&self, rhs: &SMatrix<f64, NU, C>) -> SMatrix<f64, NU, C> {
+        if NU == 1 {
+            rhs * self.re_inv1
+        } else {
+            self.chol.as_ref().expect("factorised").solve(rhs)
         }
     }
 
     /// Constraint value of `row` at the current point.
-    #[inline]
+    #[inline(always)]
     fn g(&self, r: &Row) -> f64 {
         match r.kind {
             Kind::U => r.sgn * self.u[r.i] + r.off,
@@ -320,7 +345,7 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
     }
 
     /// `a . dw` of `row` for the current step.
-    #[inline]
+    #[inline(always)]
     fn adw(&self, r: &Row) -> f64 {
         match r.kind {
             Kind::U => r.sgn * self.du[r.i],
@@ -330,8 +355,9 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
         }
     }
 
-    /// Add `v * a_row` to the (x, u, sigma) vectors.
-    #[inline]
+    /// Add `v * a_row` to the (x, u, sigma) vectors (called per row in every pass: inlined, the
+    /// out-of-line call cost about 4% of a solve).
+    #[inline(always)]
     fn scatter(
         r: &Row,
         v: f64,
@@ -360,13 +386,14 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
     }
 
     /// Barrier diagonals and the soft-slack condensation of the Newton matrix.
-    fn hessian_terms(&mut self, rows: &[Row], reg: f64) {
+    fn hessian_terms(&mut self, rows: &mut [Row], reg: f64) {
         let mut dxd = SVector::<f64, NX>::zeros();
         let mut dud = SVector::<f64, NU>::zeros();
         let mut hxs = SVector::<f64, NX>::zeros();
         let mut hss = SVector::<f64, NX>::zeros();
-        for r in &rows[self.r0..self.r1] {
-            let d = r.z / r.t;
+        for r in rows[self.r0..self.r1].iter_mut() {
+            r.tinv = 1.0 / r.t;
+            let d = r.z * r.tinv;
             match r.kind {
                 Kind::U => dud[r.i] += d,
                 Kind::X => dxd[r.i] += d,
@@ -406,7 +433,7 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             SVector::<f64, NX>::zeros(),
         );
         for r in &rows[self.r0..self.r1] {
-            let c = -r.z + (r.rc(corr, sigmu) + r.z * r.rp) / r.t;
+            let c = -r.z + (r.rc(corr, sigmu) + r.z * r.rp) * r.tinv;
             Self::scatter(r, c, &mut gx, &mut gu, &mut gsig);
         }
         for i in 0..NX {
@@ -433,7 +460,7 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
         for r in rows[self.r0..self.r1].iter_mut() {
             let dt = self.adw(r) + r.rp;
             r.dt = dt;
-            r.dz = -(r.rc(corr, sigmu) + r.z * dt) / r.t;
+            r.dz = -(r.rc(corr, sigmu) + r.z * dt) * r.tinv;
         }
     }
 
@@ -776,10 +803,13 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         let n = qp.horizon();
         let base = self.settings.reg;
         for w in self.w.iter_mut() {
-            w.hessian_terms(&self.rows, base);
+            w.hessian_terms(&mut self.rows, base);
         }
         let wn = &mut self.w[n];
-        wn.p_mat = wn.qs + SMatrix::from_diagonal(&(wn.dx_diag.add_scalar(base)));
+        wn.p_mat = wn.qs;
+        for i in 0..NX {
+            wn.p_mat[(i, i)] += wn.dx_diag[i] + base;
+        }
         for k in (0..n).rev() {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
@@ -787,30 +817,41 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             let st = &qp.stages[k];
             let pa = pn * st.a;
             let pb = pn * st.b;
-            let re0 = w.rs + st.b.transpose() * pb + SMatrix::from_diagonal(&w.du_diag);
+            let mut re0 = w.rs + st.b.transpose() * pb;
+            for i in 0..NU {
+                re0[(i, i)] += w.du_diag[i];
+            }
             let ke = st.s + st.b.transpose() * pa;
             let mut reg = base;
-            let chol = loop {
-                let re = re0 + SMatrix::<f64, NU, NU>::identity() * reg;
-                if let Some(c) = Cholesky::new(re) {
-                    break Some(c);
+            loop {
+                if NU == 1 {
+                    // Same acceptance as the Cholesky: a strictly positive pivot (false for NaN).
+                    let re = re0[(0, 0)] + reg;
+                    if re > 0.0 {
+                        w.re_inv1 = 1.0 / re;
+                        break;
+                    }
+                } else {
+                    let re = re0 + SMatrix::<f64, NU, NU>::identity() * reg;
+                    if let Some(c) = Cholesky::new(re) {
+                        w.chol = Some(c);
+                        break;
+                    }
                 }
                 reg = if reg == 0.0 { 1e-12 } else { reg * 100.0 };
                 if reg > 1e-2 {
-                    break None;
+                    return false;
                 }
-            };
-            let Some(chol) = chol else { return false };
-            let k_mat = -chol.solve(&ke);
-            let mut p = w.qs
-                + SMatrix::from_diagonal(&(w.dx_diag.add_scalar(base)))
-                + st.a.transpose() * pa
-                + ke.transpose() * k_mat;
+            }
+            let k_mat = -w.re_solve(&ke);
+            let mut p = w.qs + st.a.transpose() * pa + ke.transpose() * k_mat;
+            for i in 0..NX {
+                p[(i, i)] += w.dx_diag[i] + base;
+            }
             p = (p + p.transpose()) * 0.5;
             w.p_mat = p;
             w.k_mat = k_mat;
             w.ke = ke;
-            w.chol = Some(chol);
         }
         true
     }
@@ -831,8 +872,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             let st = &qp.stages[k];
             let (gxb, gub) = w.grad_terms(&self.rows, corr, sigmu);
             let h = nx.p_mat * w.defect + nx.p_vec;
-            let chol = w.chol.as_ref().expect("factorised");
-            let kff = -chol.solve(&(gu + gub + st.b.transpose() * h));
+            let kff = -w.re_solve(&(gu + gub + st.b.transpose() * h));
             w.p_vec = gx + gxb + st.a.transpose() * h + w.ke.transpose() * kff;
             w.kff = kff;
         }
