@@ -179,6 +179,27 @@ pub struct SimConfig {
     /// Report a tachometer reading (counts/s, exact theta_dot) in the raw sample, as the HIL
     /// backend does.
     pub tachometer: bool,
+    /// A link held by hand or a rubber band, as in the report's identification experiments
+    /// (2.3.4: arm held for the pendulum's free response; 2.3.5: pendulum held for the arm
+    /// step). Default: nothing held.
+    pub hold: Hold,
+}
+
+/// Which link of the rig is immobilised (the held link keeps its initial angle from `x0`,
+/// at zero rate). The static friction model acts on the arm only while nothing is held:
+/// with the arm held it has nothing to act on, and the pendulum-held arm step of 2.3.5 is
+/// modelled, as in the report, as a linear second-order system (no static friction).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Hold {
+    /// The full rig, both links free.
+    #[default]
+    None,
+    /// The arm is held at `x0[0]`: the pendulum swings about a fixed pivot.
+    Arm,
+    /// The pendulum is held to the arm at `x0[1]`: one rigid body on the motor shaft with
+    /// inertia `M(alpha0)[0, 0]` (`Jtot` at `alpha0 = 0`) and the cable spring.
+    Pendulum,
 }
 
 impl Default for SimConfig {
@@ -198,6 +219,7 @@ impl Default for SimConfig {
             mismatch: Mismatch::default(),
             sign_map: SignMap::default(),
             tachometer: true,
+            hold: Hold::None,
         }
     }
 }
@@ -424,10 +446,33 @@ impl Simulator {
             vm = vm.clamp(-self.params.Vsat, self.params.Vsat);
         }
         self.v_motor = vm;
-        let still = self.x[2].abs() < self.cfg.stick_velocity;
         let m = self.model;
         let h = self.h;
         let method = self.cfg.method;
+        match self.cfg.hold {
+            Hold::None => {}
+            Hold::Arm => {
+                self.stuck = true;
+                self.x[0] = self.cfg.x0[0];
+                self.x[2] = 0.0;
+                self.x = rk(method, &self.x, h, |x| {
+                    let (r, mass) = gen_forces(&m, x, vm, tau[0], tau[1]);
+                    Vector4::new(0.0, x[3], 0.0, r[1] / mass[(1, 1)])
+                });
+                return;
+            }
+            Hold::Pendulum => {
+                self.stuck = false;
+                self.x[1] = self.cfg.x0[1];
+                self.x[3] = 0.0;
+                self.x = rk(method, &self.x, h, |x| {
+                    let (r, mass) = gen_forces(&m, x, vm, tau[0], tau[1]);
+                    Vector4::new(x[2], 0.0, r[0] / mass[(0, 0)], 0.0)
+                });
+                return;
+            }
+        }
+        let still = self.x[2].abs() < self.cfg.stick_velocity;
         match self.cfg.friction {
             FrictionModel::None => {
                 self.stuck = false;

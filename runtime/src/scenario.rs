@@ -7,8 +7,8 @@
 //! scenario may instead give explicit gains, which are then data, not code.
 
 use crate::control::{
-    Controller, EnergySwingUp, EnergySwingUpConfig, Pid, PidGains, PidPlusStateFeedback, Replay,
-    StateFeedback, Trajectory,
+    Controller, EnergySwingUp, EnergySwingUpConfig, OpenLoop, OpenLoopSpec, Pid, PidGains,
+    PidPlusStateFeedback, Replay, StateFeedback, Trajectory,
 };
 use crate::estimate::{Estimator, MpcEstimator};
 use crate::rt::{Clock, ClockKind, Engine, RtOptions};
@@ -112,6 +112,10 @@ pub struct ControllerSpec {
     pub stabiliser: Option<StabiliserSpec>,
     #[serde(default)]
     pub tracker: Option<TrackerSpec>,
+    /// Open-loop voltage input `V(t)` for identification experiments; runs in the tracker's
+    /// slot (`supervisor.start = "track"`), through the same safety layer and log.
+    #[serde(default)]
+    pub openloop: Option<OpenLoopSpec>,
 }
 
 /// Estimator choice.
@@ -371,10 +375,29 @@ impl ScenarioFile {
             StartMode::SwingUp | StartMode::Balance if c.stabiliser.is_none() => {
                 return Err("[controller.stabiliser] is required to catch and balance".into())
             }
-            StartMode::Track if c.tracker.is_none() => {
-                return Err("key `supervisor.start`: \"track\" needs [controller.tracker]".into())
+            StartMode::Track if c.tracker.is_none() && c.openloop.is_none() => {
+                return Err(
+                    "key `supervisor.start`: \"track\" needs [controller.tracker] or [controller.openloop]"
+                        .into(),
+                )
             }
             _ => {}
+        }
+        if let Some(o) = &c.openloop {
+            if c.tracker.is_some() {
+                return Err(
+                    "[controller.openloop] and [controller.tracker] share the tracker slot: give one"
+                        .into(),
+                );
+            }
+            if s.supervisor.start != StartMode::Track {
+                return Err(
+                    "[controller.openloop] runs in the tracker slot: set `supervisor.start = \"track\"`"
+                        .into(),
+                );
+            }
+            o.validate()
+                .map_err(|e| format!("[controller.openloop] {e}"))?;
         }
         if c.swingup.is_some()
             && matches!(
@@ -448,6 +471,10 @@ impl ScenarioFile {
             }
         };
         let tracker: Option<Box<dyn Controller>> = match &c.tracker {
+            None if c.openloop.is_some() => Some(Box::new(
+                OpenLoop::new(c.openloop.clone().unwrap_or_default())
+                    .map_err(|e| format!("[controller.openloop] {e}"))?,
+            )),
             None => None,
             Some(TrackerSpec::Pid { pid }) => Some(Box::new(Pid::new(
                 pid_gains(pid, p).map_err(|e| format!("[controller.tracker.pid] {e}"))?,

@@ -1,4 +1,5 @@
-//! Reference and disturbance signals: step, square wave, sine, linear sine sweep (chirp).
+//! Reference, disturbance and open-loop input signals: step, pulse, square wave, sine,
+//! ramp, sawtooth, linear sine sweep (chirp).
 //! Each has a value and a time derivative (feed-forward for the arm-rate reference), both
 //! evaluated without allocation.
 
@@ -40,6 +41,27 @@ pub enum Signal {
     Sine {
         amplitude: f64,
         freq_hz: f64,
+        #[serde(default)]
+        t0: f64,
+        #[serde(default)]
+        offset: f64,
+    },
+    /// `offset + slope (t - t0)` from `t0` on, held at `offset + slope (t1 - t0)` after `t1`
+    /// (the report's slow voltage ramp for the breakaway voltage, 2.3.1).
+    Ramp {
+        slope: f64,
+        #[serde(default)]
+        t0: f64,
+        t1: f64,
+        #[serde(default)]
+        offset: f64,
+    },
+    /// `offset + amplitude (2 frac((t - t0) / period_s) - 1)` from `t0` on (offset before):
+    /// rises from `-amplitude` to `+amplitude` over each period, then drops (the slow
+    /// sawtooth of the report's 2.3.6 excitation).
+    Sawtooth {
+        amplitude: f64,
+        period_s: f64,
         #[serde(default)]
         t0: f64,
         #[serde(default)]
@@ -120,6 +142,35 @@ impl Signal {
                 let w = TAU * freq_hz;
                 let (s, c) = (w * (t - t0)).sin_cos();
                 (offset + amplitude * s, amplitude * w * c)
+            }
+            Signal::Ramp {
+                slope,
+                t0,
+                t1,
+                offset,
+            } => {
+                if t < t0 {
+                    (offset, 0.0)
+                } else if t < t1 {
+                    (offset + slope * (t - t0), slope)
+                } else {
+                    (offset + slope * (t1 - t0), 0.0)
+                }
+            }
+            Signal::Sawtooth {
+                amplitude,
+                period_s,
+                t0,
+                offset,
+            } => {
+                if t < t0 {
+                    return (offset, 0.0);
+                }
+                let ph = ((t - t0) / period_s).fract();
+                (
+                    offset + amplitude * (2.0 * ph - 1.0),
+                    2.0 * amplitude / period_s,
+                )
             }
             Signal::Chirp {
                 amplitude,
@@ -213,6 +264,34 @@ impl Signal {
                 fin("offset", offset)?;
                 if !(freq_hz > 0.0 && freq_hz.is_finite()) {
                     return Err(format!("key `freq_hz`: must be > 0, got {freq_hz}"));
+                }
+                Ok(())
+            }
+            Signal::Ramp {
+                slope,
+                t0,
+                t1,
+                offset,
+            } => {
+                fin("slope", slope)?;
+                fin("t0", t0)?;
+                fin("offset", offset)?;
+                if !(t1 > t0 && t1.is_finite()) {
+                    return Err(format!("key `t1`: must be finite and > t0, got {t1}"));
+                }
+                Ok(())
+            }
+            Signal::Sawtooth {
+                amplitude,
+                period_s,
+                t0,
+                offset,
+            } => {
+                fin("amplitude", amplitude)?;
+                fin("t0", t0)?;
+                fin("offset", offset)?;
+                if !(period_s > 0.0 && period_s.is_finite()) {
+                    return Err(format!("key `period_s`: must be > 0, got {period_s}"));
                 }
                 Ok(())
             }
@@ -314,6 +393,43 @@ mod tests {
         let amp = (d / (TAU * 0.5)).hypot(v);
         assert!((amp - 1.0).abs() < 1e-9);
         assert!((s.value(10.0 - 1e-9) - s.value(10.0 + 1e-9)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn ramp_and_sawtooth() {
+        let r = Signal::Ramp {
+            slope: 5e-3,
+            t0: 1.0,
+            t1: 41.0,
+            offset: 0.0,
+        };
+        assert_eq!(r.value(0.5), 0.0);
+        assert!((r.value(21.0) - 0.1).abs() < 1e-15);
+        assert_eq!(r.eval(21.0).1, 5e-3);
+        assert!((r.value(100.0) - 0.2).abs() < 1e-15);
+        let s = Signal::Sawtooth {
+            amplitude: 2.0,
+            period_s: 10.0,
+            t0: 0.0,
+            offset: 0.5,
+        };
+        assert!((s.value(0.0) + 1.5).abs() < 1e-12);
+        assert!((s.value(5.0) - 0.5).abs() < 1e-12);
+        assert!((s.value(12.5) + 0.5).abs() < 1e-12);
+        for &t in &[1.3, 7.7, 13.1] {
+            let h = 1e-6;
+            let fd = (s.value(t + h) - s.value(t - h)) / (2.0 * h);
+            assert!((fd - s.eval(t).1).abs() < 1e-6);
+        }
+        assert!(Signal::Ramp {
+            slope: 1.0,
+            t0: 2.0,
+            t1: 1.0,
+            offset: 0.0
+        }
+        .validate()
+        .unwrap_err()
+        .contains("t1"));
     }
 
     #[test]

@@ -584,3 +584,56 @@ fn sim_device_speaks_raw_conventions() {
     b.set_enable(true).unwrap();
     assert_eq!(b.output_raw(), 0.0);
 }
+
+#[test]
+fn held_links_follow_their_reduced_dynamics() {
+    let p = Params::default();
+    let m = Model::new(&p);
+    let ts = p.Ts;
+    // Pendulum held: Jtot th'' + b1 th' + Ks th = kv V, closed-form underdamped step.
+    let cfg = SimConfig {
+        hold: Hold::Pendulum,
+        substeps: 20,
+        ..ideal()
+    };
+    let mut sim = Simulator::new(&p, &cfg).unwrap();
+    let wn = (m.ks / m.jtot).sqrt();
+    let xi = m.b1 / (2.0 * (m.ks * m.jtot).sqrt());
+    let wd = wn * (1.0 - xi * xi).sqrt();
+    let ss = m.kv * 0.5 / m.ks;
+    for k in 1..=1500u64 {
+        sim.step(0.5);
+        let t = k as f64 * ts;
+        let y =
+            ss * (1.0 - (-xi * wn * t).exp() * ((wd * t).cos() + xi * wn / wd * (wd * t).sin()));
+        let x = sim.state();
+        assert!((x[0] - y).abs() < 1e-7 * (1.0 + ss), "{t}: {} vs {y}", x[0]);
+        assert_eq!((x[1], x[3]), (0.0, 0.0));
+    }
+    // Arm held: jpp al'' + Bp al' + gp sin(al) = 0 whatever the voltage; compare with a
+    // fine independent RK4 of that scalar ODE.
+    let cfg = SimConfig {
+        hold: Hold::Arm,
+        x0: [0.0, 0.3, 0.0, 0.0],
+        substeps: 20,
+        ..ideal()
+    };
+    let mut sim = Simulator::new(&p, &cfg).unwrap();
+    let f = |a: f64, w: f64| (w, (-m.bp * w - m.gp * a.sin()) / m.jpp);
+    let (mut a, mut w) = (0.3, 0.0);
+    let h = ts / 100.0;
+    for _ in 0..1000 {
+        sim.step(3.0);
+        for _ in 0..100 {
+            let k1 = f(a, w);
+            let k2 = f(a + 0.5 * h * k1.0, w + 0.5 * h * k1.1);
+            let k3 = f(a + 0.5 * h * k2.0, w + 0.5 * h * k2.1);
+            let k4 = f(a + h * k3.0, w + h * k3.1);
+            a += h / 6.0 * (k1.0 + 2.0 * k2.0 + 2.0 * k3.0 + k4.0);
+            w += h / 6.0 * (k1.1 + 2.0 * k2.1 + 2.0 * k3.1 + k4.1);
+        }
+        let x = sim.state();
+        assert_eq!((x[0], x[2]), (0.0, 0.0));
+        assert!((x[1] - a).abs() < 1e-8, "{} vs {a}", x[1]);
+    }
+}

@@ -1,0 +1,176 @@
+//! Open-loop voltage input `V(t)` for identification and open-loop validation experiments
+//! (report 2.3.1-2.3.6 and 4): a sum of [`Signal`]s, optionally followed by a list of sines
+//! of constant frequency, one per segment of `segment_s` seconds.
+//!
+//! The command still goes through the supervisor and the safety layer (saturation, theta
+//! trip, watchdog) and is logged like any other, so an experiment's log is read by
+//! `qube identify` / `qube freq` exactly like a closed-loop one. The controller ignores the
+//! state; it ends (hands over to `Idle`, motor off) after the last sine segment, or never
+//! when there are none.
+
+use super::{ControlInput, Controller, Outcome};
+use crate::signal::Signal;
+use qube_plant::State;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// A list of sine inputs at constant frequencies, back to back (report section 4): segment
+/// `i` covers `[t0 + i segment_s, t0 + (i + 1) segment_s)` and applies
+/// `offset + amplitude sin(2 pi f_i (t - t_i))`, `t_i` its start. Matches
+/// `qube freq open --segment segment_s` on a log that starts at `t = 0` when `t0 = 0`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sines {
+    pub amplitude: f64,
+    pub freqs_hz: Vec<f64>,
+    pub segment_s: f64,
+    #[serde(default)]
+    pub t0: f64,
+    #[serde(default)]
+    pub offset: f64,
+}
+
+impl Sines {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.amplitude.is_finite() && self.offset.is_finite() && self.t0.is_finite()) {
+            return Err("keys `amplitude`, `offset`, `t0`: must be finite".into());
+        }
+        if !(self.segment_s > 0.0 && self.segment_s.is_finite()) {
+            return Err(format!(
+                "key `segment_s`: must be > 0, got {}",
+                self.segment_s
+            ));
+        }
+        if self.freqs_hz.is_empty() {
+            return Err("key `freqs_hz`: give at least one frequency".into());
+        }
+        if let Some(f) = self.freqs_hz.iter().find(|f| !(**f > 0.0 && f.is_finite())) {
+            return Err(format!("key `freqs_hz`: must be > 0 and finite, got {f}"));
+        }
+        Ok(())
+    }
+
+    /// End of the last segment [s].
+    pub fn t_end(&self) -> f64 {
+        self.t0 + self.segment_s * self.freqs_hz.len() as f64
+    }
+
+    /// The value at `t`, `None` after the last segment (0 before `t0`).
+    pub fn value(&self, t: f64) -> Option<f64> {
+        if t < self.t0 {
+            return Some(0.0);
+        }
+        let i = ((t - self.t0) / self.segment_s).floor() as usize;
+        let f = *self.freqs_hz.get(i)?;
+        let ti = self.t0 + i as f64 * self.segment_s;
+        Some(self.offset + self.amplitude * (TAU * f * (t - ti)).sin())
+    }
+}
+
+/// The `[controller.openloop]` table: `input` signals are summed; `sines` is added on top.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenLoopSpec {
+    /// Signals summed into the voltage [V] (e.g. a sine at resonance plus a sawtooth).
+    #[serde(default)]
+    pub input: Vec<Signal>,
+    #[serde(default)]
+    pub sines: Option<Sines>,
+}
+
+impl OpenLoopSpec {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.input.is_empty() && self.sines.is_none() {
+            return Err("give `input` signals and/or `sines`".into());
+        }
+        for (i, s) in self.input.iter().enumerate() {
+            s.validate().map_err(|e| format!("input #{}: {e}", i + 1))?;
+        }
+        if let Some(s) = &self.sines {
+            s.validate().map_err(|e| format!("sines: {e}"))?;
+        }
+        Ok(())
+    }
+}
+
+/// The open-loop controller: `V(t)` from an [`OpenLoopSpec`], time measured from the start of
+/// the run (so the log's time axis is the signal's).
+#[derive(Debug, Clone)]
+pub struct OpenLoop {
+    spec: OpenLoopSpec,
+}
+
+impl OpenLoop {
+    /// Validates the spec; the signals are stored once (nothing is allocated per tick).
+    pub fn new(spec: OpenLoopSpec) -> Result<Self, String> {
+        spec.validate()?;
+        Ok(Self { spec })
+    }
+
+    /// The commanded voltage at `t`, `None` once the sine list is over.
+    pub fn value(&self, t: f64) -> Option<f64> {
+        let base: f64 = self.spec.input.iter().map(|s| s.value(t)).sum();
+        match &self.spec.sines {
+            Some(s) => s.value(t).map(|v| base + v),
+            None => Some(base),
+        }
+    }
+}
+
+impl Controller for OpenLoop {
+    fn name(&self) -> &'static str {
+        "openloop"
+    }
+    fn engage(&mut self, _x: &State, _t: f64) {}
+    fn update(&mut self, input: &ControlInput) -> Outcome {
+        match self.value(input.t) {
+            Some(v) => Outcome::Command(v),
+            None => Outcome::Finished,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sum_and_sine_segments() {
+        let ol = OpenLoop::new(OpenLoopSpec {
+            input: vec![
+                Signal::Constant { value: 0.25 },
+                Signal::Ramp {
+                    slope: 0.1,
+                    t0: 0.0,
+                    t1: 10.0,
+                    offset: 0.0,
+                },
+            ],
+            sines: Some(Sines {
+                amplitude: 2.0,
+                freqs_hz: vec![0.5, 2.0],
+                segment_s: 4.0,
+                t0: 0.0,
+                offset: 0.0,
+            }),
+        })
+        .unwrap();
+        // Segment 0 at 0.5 Hz: sin(2 pi 0.5 * 0.5) = 1.
+        assert!((ol.value(0.5).unwrap() - (0.25 + 0.05 + 2.0)).abs() < 1e-12);
+        // Segment 1 restarts its phase at t = 4: 2 Hz, t - 4 = 0.125 -> sin(pi/2) = 1.
+        assert!((ol.value(4.125).unwrap() - (0.25 + 0.4125 + 2.0)).abs() < 1e-12);
+        assert_eq!(ol.value(8.0), None);
+        assert!(OpenLoopSpec::default().validate().is_err());
+        let bad = OpenLoopSpec {
+            input: vec![],
+            sines: Some(Sines {
+                amplitude: 1.0,
+                freqs_hz: vec![1.0, -2.0],
+                segment_s: 1.0,
+                t0: 0.0,
+                offset: 0.0,
+            }),
+        };
+        assert!(bad.validate().unwrap_err().contains("freqs_hz"));
+    }
+}
