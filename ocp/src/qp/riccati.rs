@@ -376,15 +376,6 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
         }
     }
 
-    /// `G'z` restricted to this stage: (x, u, sigma) parts of `sum_j a_j z_j`.
-    fn gtz(&self, rows: &[Row]) -> (SVector<f64, NX>, SVector<f64, NU>, SVector<f64, NX>) {
-        let (mut gx, mut gu, mut gs) = (SVector::zeros(), SVector::zeros(), SVector::zeros());
-        for r in &rows[self.r0..self.r1] {
-            Self::scatter(r, r.z, &mut gx, &mut gu, &mut gs);
-        }
-        (gx, gu, gs)
-    }
-
     /// Barrier diagonals and the soft-slack condensation of the Newton matrix.
     fn hessian_terms(&mut self, rows: &mut [Row], reg: f64) {
         let mut dxd = SVector::<f64, NX>::zeros();
@@ -568,7 +559,19 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 self.w[k].gu = gu;
             }
             let w = &self.w[k];
-            let (zx, zu, zs) = w.gtz(&self.rows);
+            // One pass over the stage's rows: primal residuals, complementarity and `G'z`.
+            let (mut zx, mut zu, mut zs) = (
+                SVector::<f64, NX>::zeros(),
+                SVector::<f64, NU>::zeros(),
+                SVector::<f64, NX>::zeros(),
+            );
+            for r in self.rows[w.r0..w.r1].iter_mut() {
+                r.rp = w.g(r) - r.t;
+                primal = primal.max(r.rp.abs());
+                tz += r.t * r.z;
+                zmax = zmax.max(r.z);
+                Work::<NX, NU>::scatter(r, r.z, &mut zx, &mut zu, &mut zs);
+            }
             let mut rx = gx - w.lam - zx;
             let mut ru = gu - zu;
             if k < n {
@@ -593,12 +596,6 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
                 .max(zx.amax())
                 .max(zu.amax());
             zmax = zmax.max(w.lam.amax());
-            for r in self.rows[w.r0..w.r1].iter_mut() {
-                r.rp = w.g(r) - r.t;
-                primal = primal.max(r.rp.abs());
-                tz += r.t * r.z;
-                zmax = zmax.max(r.z);
-            }
             if k < n {
                 let st = &qp.stages[k];
                 let d = st.a * w.x + st.b * w.u + st.c - self.w[k + 1].x;
