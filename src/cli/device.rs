@@ -51,8 +51,16 @@ pub struct HwScenario {
 pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenario, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-    let mut table: toml::Table =
-        toml::from_str(&text).map_err(|e| format!("{}: {}", path.display(), e.message().trim()))?;
+    let mut table: toml::Table = match toml::from_str(&text) {
+        Ok(t) => t,
+        // The runtime's parser names the line and the key: let it report the problem.
+        Err(e) => {
+            return Err(match ScenarioFile::from_str(&text, path) {
+                Err(se) => se.to_string(),
+                Ok(_) => format!("{}: {}", path.display(), e.message().trim()),
+            })
+        }
+    };
     let dev_table = table.remove("device");
     let mut sf = match &dev_table {
         None => ScenarioFile::from_str(&text, path).map_err(|e| e.to_string())?,
