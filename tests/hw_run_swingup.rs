@@ -201,3 +201,27 @@ fn device_flag_errors_are_one_line() {
     assert!(err.contains("need --device"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
 }
+
+#[test]
+fn missing_hil_library_is_one_line_naming_the_paths() {
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .env("QUANSER_HIL_LIB", "/nonexistent/qube-test/libhil.so")
+        .args([
+            "run",
+            &scenario("swingup.toml"),
+            "--device",
+            "hil",
+            "--no-plot",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    let last = err.trim().lines().last().unwrap();
+    assert!(last.starts_with("error: cannot open device"), "{err}");
+    assert!(last.contains("/nonexistent/qube-test/libhil.so"), "{err}");
+    assert!(last.contains("/opt/quanser/lib/libhil.so"), "{err}");
+    // A real device never runs in simulated time.
+    assert!(err.contains("real-time clock"), "{err}");
+}
