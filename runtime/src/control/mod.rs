@@ -13,7 +13,7 @@ pub mod replay;
 pub mod state_feedback;
 
 pub use energy::{EnergySwingUp, EnergySwingUpConfig};
-pub use openloop::{OpenLoop, OpenLoopSpec, Sines};
+pub use openloop::{InputTerm, OpenLoop, OpenLoopSpec, Sines};
 pub use pid::{Pid, PidGains, PidPlusStateFeedback};
 pub use replay::{Replay, Trajectory, TrajectoryError};
 pub use state_feedback::StateFeedback;

@@ -67,13 +67,44 @@ impl Sines {
     }
 }
 
-/// The `[controller.openloop]` table: `input` signals are summed; `sines` is added on top.
+/// One term of the open-loop input: a [`Signal`] that contributes while `t < until_s` (always
+/// when `until_s` is absent), so terms sum (`sine + constant`) or follow each other (a sine up
+/// to 8 s, then a sawtooth from `t0 = 8`). (No `deny_unknown_fields`: serde cannot combine it
+/// with `flatten`; the flattened signal rejects unknown keys itself.)
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct InputTerm {
+    #[serde(flatten)]
+    pub signal: Signal,
+    #[serde(default)]
+    pub until_s: Option<f64>,
+}
+
+impl InputTerm {
+    /// The term's value at `t`.
+    pub fn value(&self, t: f64) -> f64 {
+        match self.until_s {
+            Some(u) if t >= u => 0.0,
+            _ => self.signal.value(t),
+        }
+    }
+}
+
+impl From<Signal> for InputTerm {
+    fn from(signal: Signal) -> Self {
+        Self {
+            signal,
+            until_s: None,
+        }
+    }
+}
+
+/// The `[controller.openloop]` table: `input` terms are summed; `sines` is added on top.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OpenLoopSpec {
-    /// Signals summed into the voltage [V] (e.g. a sine at resonance plus a sawtooth).
+    /// Terms summed into the voltage [V] (`[[controller.openloop.input]]` tables).
     #[serde(default)]
-    pub input: Vec<Signal>,
+    pub input: Vec<InputTerm>,
     #[serde(default)]
     pub sines: Option<Sines>,
 }
@@ -84,7 +115,14 @@ impl OpenLoopSpec {
             return Err("give `input` signals and/or `sines`".into());
         }
         for (i, s) in self.input.iter().enumerate() {
-            s.validate().map_err(|e| format!("input #{}: {e}", i + 1))?;
+            s.signal
+                .validate()
+                .map_err(|e| format!("input #{}: {e}", i + 1))?;
+            if let Some(u) = s.until_s {
+                if !u.is_finite() {
+                    return Err(format!("input #{}: key `until_s`: must be finite", i + 1));
+                }
+            }
         }
         if let Some(s) = &self.sines {
             s.validate().map_err(|e| format!("sines: {e}"))?;
@@ -138,12 +176,17 @@ mod tests {
     fn sum_and_sine_segments() {
         let ol = OpenLoop::new(OpenLoopSpec {
             input: vec![
-                Signal::Constant { value: 0.25 },
+                Signal::Constant { value: 0.25 }.into(),
                 Signal::Ramp {
                     slope: 0.1,
                     t0: 0.0,
                     t1: 10.0,
                     offset: 0.0,
+                }
+                .into(),
+                InputTerm {
+                    signal: Signal::Constant { value: 100.0 },
+                    until_s: Some(0.0),
                 },
             ],
             sines: Some(Sines {
