@@ -203,3 +203,35 @@ fn open_loop_frequency_validation_from_the_sine_list_scenario() {
     }
     assert!(valid >= 5, "{v}");
 }
+
+#[test]
+fn openloop_scenarios_are_validated_with_the_key_named() {
+    use qube_runtime::scenario::ScenarioFile;
+    let base = "duration_s = 1.0\n[supervisor]\nstart = \"%START%\"\n[[controller.openloop.input]]\n%SIG%\n";
+    let load = |start: &str, sig: &str| {
+        let text = base.replace("%START%", start).replace("%SIG%", sig);
+        ScenarioFile::from_str(&text, Path::new("x.toml")).map(|_| ())
+    };
+    assert!(load("track", "kind = \"ramp\"\nslope = 0.01\nt1 = 1.0").is_ok());
+    let e = load(
+        "balance",
+        "kind = \"ramp\"\nslope = 0.01\nt1 = 1.0\n[controller.stabiliser]\nkind = \"lqr\"",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("x.toml") && e.contains("openloop"), "{e}");
+    let e = load("track", "kind = \"ramp\"\nslope = 0.01\nt0 = 2.0\nt1 = 1.0")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("[controller.openloop]") && e.contains("t1"),
+        "{e}"
+    );
+    let e = load(
+        "track",
+        "kind = \"sawtooth\"\namplitude = 1.0\nperiod = 2.0",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("period"), "{e}");
+}
