@@ -3,7 +3,7 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::Vector4;
-use qube_ocp::fhocp::{solve, Init, Problem};
+use qube_ocp::fhocp::{solve, solve_default, Init, Problem};
 use qube_ocp::nlp::shooting::{eval_interval, IntervalWorkspace};
 use qube_ocp::nlp::SqpSettings;
 use qube_ocp::qp::ClarabelSolver;
@@ -75,6 +75,18 @@ fn bench_fhocp(c: &mut Criterion) {
                 &Init::Ramp,
                 SqpSettings::default(),
                 ClarabelSolver::default(),
+                |_| {},
+            )
+            .unwrap()
+        })
+    });
+    g.bench_function("report_problem_ramp_native_fallback", |b| {
+        b.iter(|| {
+            solve_default(
+                &p,
+                &Params::default(),
+                &Init::Ramp,
+                SqpSettings::default(),
                 |_| {},
             )
             .unwrap()

@@ -115,7 +115,11 @@ fn terminal_equality_of_the_min_time_subproblem_is_met() {
         ..SqpSettings::default()
     };
     let tr = solve_default(&p, &Params::default(), &Init::Ramp, settings, |_| {}).unwrap();
-    assert!(matches!(tr.status, SqpStatus::Feasible | SqpStatus::Solved), "{:?}", tr.status);
+    assert!(
+        matches!(tr.status, SqpStatus::Feasible | SqpStatus::Solved),
+        "{:?}",
+        tr.status
+    );
     let xn = tr.x.last().unwrap();
     let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
     for i in 0..4 {
@@ -124,7 +128,11 @@ fn terminal_equality_of_the_min_time_subproblem_is_met() {
     // The re-simulated end state agrees (defects ~ 0) and the bounds hold.
     let end = tr.resim.x.last().unwrap();
     for i in 0..4 {
-        assert!((end[i] - target[i]).abs() <= 1e-5, "resim x_N[{i}] = {}", end[i]);
+        assert!(
+            (end[i] - target[i]).abs() <= 1e-5,
+            "resim x_N[{i}] = {}",
+            end[i]
+        );
     }
     assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
     assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);

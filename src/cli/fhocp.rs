@@ -12,6 +12,8 @@ use std::path::PathBuf;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum QpBackend {
+    /// Native Riccati IPM, Clarabel for any subproblem it does not solve (the default).
+    Auto,
     Clarabel,
     Riccati,
 }
@@ -57,7 +59,7 @@ pub struct FhocpArgs {
     #[arg(long, value_enum, default_value = "exact")]
     pub hessian: HessianArg,
     /// QP backend.
-    #[arg(long, value_enum, default_value = "clarabel")]
+    #[arg(long, value_enum, default_value = "auto")]
     pub qp: QpBackend,
     /// No progress lines on stderr.
     #[arg(long)]
@@ -135,6 +137,7 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
     } else {
         let log = progress(quiet);
         let r = match args.qp {
+            QpBackend::Auto => fhocp::solve_default(&problem, &params, &init, settings, log),
             QpBackend::Clarabel => fhocp::solve(
                 &problem,
                 &params,

@@ -15,14 +15,16 @@
 //! function of `(x_k, u_k)`). `|theta| <= theta_max` is therefore imposed at the nodes and
 //! checked a posteriori on the re-simulation ([`Trajectory::resim`]`.max_abs_theta`).
 
+pub mod backend;
 pub mod problem;
 pub mod trajectory;
 
+pub use backend::NativeWithFallback;
 pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights};
 pub use trajectory::{Resim, Trajectory, TrajectoryError};
 
 use crate::nlp::{IterLog, MsOcp, Sqp, SqpError, SqpSettings, SqpStatus};
-use crate::qp::{ClarabelSolver, QpSolver};
+use crate::qp::QpSolver;
 use nalgebra::Vector4;
 use qube_plant::{Params, State};
 use rayon::prelude::*;
@@ -182,11 +184,9 @@ pub fn solve<S: QpSolver<4, 1>>(
     })
 }
 
-/// [`solve`] with the default QP backend, Clarabel. (The native Riccati IPM is the
-/// faster backend (`crate::qp::RiccatiIpm`), but at the time of writing it stops with a non-`Solved` status on the
-/// first SQP subproblems of this problem (soft theta bounds with a large exact penalty, data
-/// scaled up to 1e4), so the SQP uses the robust backend by default; pass a
-/// `RiccatiIpm` to [`solve`] to use it.)
+/// [`solve`] with the default QP backend, [`NativeWithFallback`]: the native Riccati IPM
+/// (solves every subproblem of the report's problem from the cold starts, and is the fast
+/// one), with Clarabel re-solving any subproblem the native solver does not report `Solved`.
 pub fn solve_default(
     problem: &Problem,
     params: &Params,
@@ -199,7 +199,7 @@ pub fn solve_default(
         params,
         init,
         settings,
-        ClarabelSolver::default(),
+        NativeWithFallback::new(problem.intervals),
         log,
     )
 }

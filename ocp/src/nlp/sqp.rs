@@ -353,6 +353,11 @@ pub struct IterLog {
     pub kkt: KktResiduals,
     pub qp_iterations: usize,
     pub penalty: f64,
+    /// Stages of the previous QP whose reduced input Hessian was clipped (Riccati
+    /// convexification), a measure of how far the QP Hessian is from the exact one.
+    pub clipped_stages: usize,
+    /// Stages of the previous QP whose cost-to-go matrix was projected onto the PSD cone.
+    pub projected_stages: usize,
 }
 
 /// Result of a solve (the solution itself is in [`Sqp::x`], [`Sqp::u`], [`Sqp::lam`]).
@@ -389,6 +394,9 @@ pub struct Sqp<S> {
     project_all: bool,
     /// Riccati matrices of the convexification (zero for stage clipping).
     pmat: Vec<Matrix4<f64>>,
+    /// Modification counts of the last convexification (see [`IterLog`]).
+    n_clipped: usize,
+    n_projected: usize,
 }
 
 impl<S: QpSolver<4, 1>> Sqp<S> {
@@ -420,6 +428,8 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             pmat: vec![Matrix4::zeros(); n + 1],
             filter: Vec::with_capacity(1024),
             project_all: true,
+            n_clipped: 0,
+            n_projected: 0,
             ocp,
             settings,
             qp_solver,
@@ -677,6 +687,8 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let mut p = self.qp.terminal.q;
         self.pmat[n] = p;
         self.qp.terminal.q = Matrix4::zeros();
+        self.n_clipped = 0;
+        self.n_projected = 0;
         for k in (0..n).rev() {
             let st = &mut self.qp.stages[k];
             let pb = p * st.b;
@@ -685,6 +697,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             let qxx = st.q + st.a.transpose() * p * st.a;
             let clipped = ruu < min_eig;
             if clipped {
+                self.n_clipped += 1;
                 ruu = ruu.abs().max(min_eig);
             }
             let pc = p * st.c;
@@ -703,6 +716,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     .cholesky()
                     .is_none()
             {
+                self.n_projected += 1;
                 let eig = SymmetricEigen::new(p);
                 let d = eig.eigenvalues.map(|l| l.max(0.0));
                 p = eig.eigenvectors * Matrix4::from_diagonal(&d) * eig.eigenvectors.transpose();
@@ -743,6 +757,8 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                 kkt,
                 qp_iterations: qp_its,
                 penalty,
+                clipped_stages: self.n_clipped,
+                projected_stages: self.n_projected,
             });
             if !f.is_finite() || !kkt.max().is_finite() {
                 return finish(SqpStatus::NumericalError, it, qp_its, f, kkt);

@@ -1,0 +1,53 @@
+//! The FHOCP's default QP backend: the native Riccati interior-point solver, with Clarabel
+//! as a fallback for any subproblem the native solver does not report `Solved`.
+//!
+//! Why: on the report's problem the native solver (`crate::qp::RiccatiIpm`) solves every SQP
+//! subproblem from the cold starts (measured: 363 SQP iterations from the alpha ramp, all
+//! `Solved`) and is several times faster per subproblem than Clarabel, but it is the younger
+//! code and its status on a badly conditioned subproblem is not guaranteed; a non-`Solved`
+//! status there should cost one Clarabel solve, not a failed SQP. An `Infeasible` report is
+//! also re-checked by Clarabel (the conic solver's certificate is the trusted one).
+
+use crate::qp::{ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, RiccatiIpm};
+
+/// Native first, Clarabel when the native status is not `Solved`.
+pub struct NativeWithFallback {
+    native: RiccatiIpm<4, 1>,
+    fallback: ClarabelSolver,
+    /// Subproblems the native solver did not solve (diagnostics).
+    pub fallbacks: usize,
+}
+
+impl NativeWithFallback {
+    /// Workspace sized for `n` intervals.
+    pub fn new(n: usize) -> Self {
+        Self {
+            native: RiccatiIpm::new(n),
+            fallback: ClarabelSolver::default(),
+            fallbacks: 0,
+        }
+    }
+}
+
+impl QpSolver<4, 1> for NativeWithFallback {
+    fn solve(
+        &mut self,
+        qp: &OcpQp<4, 1>,
+        warm: Option<&OcpSolution<4, 1>>,
+        sol: &mut OcpSolution<4, 1>,
+    ) -> QpInfo {
+        let info = self.native.solve(qp, warm, sol);
+        if info.status == QpStatus::Solved {
+            return info;
+        }
+        self.fallbacks += 1;
+        let mut fb = self.fallback.solve(qp, warm, sol);
+        fb.iterations += info.iterations;
+        fb.solve_time += info.solve_time;
+        fb
+    }
+
+    fn name(&self) -> &'static str {
+        "riccati+clarabel"
+    }
+}
