@@ -25,6 +25,7 @@ pub mod rt;
 pub mod runner;
 pub mod safety;
 pub mod scenario;
+pub mod scenario_mpc;
 pub mod signal;
 pub mod supervisor;
 pub mod telemetry;

@@ -197,20 +197,29 @@ pub fn run_scenario_on<D: QubeIo>(
 ) -> Result<RunResult, ScenarioError> {
     let file = sf.path.display().to_string();
     let clock = sf.clock(opts.realtime);
+    // The engine first: its MPC (if any) hands out the receiver of failed-tick QP artefacts,
+    // which the logger thread drains into MCAP attachments.
+    let (mut engine, artefacts) = sf
+        .build_engine_with_artefacts(Telemetry::disabled(), matches!(clock, Clock::RealTime(_)))?;
     let (telemetry, logger) = match &opts.log {
         Some(p) => {
-            let (t, l) = Logger::start(p, opts.queue_capacity.unwrap_or(8192), sf.metadata())
-                .map_err(|e| ScenarioError::Io {
-                    file: p.display().to_string(),
-                    message: e.to_string(),
-                })?;
+            let (t, l) = Logger::start_with_artefacts(
+                p,
+                opts.queue_capacity.unwrap_or(8192),
+                sf.metadata(),
+                artefacts,
+            )
+            .map_err(|e| ScenarioError::Io {
+                file: p.display().to_string(),
+                message: e.to_string(),
+            })?;
             (t, Some(l))
         }
         None => (Telemetry::disabled(), None),
     };
     let mut telemetry = telemetry;
     telemetry.set_block_when_full(matches!(clock, Clock::Simulated));
-    let mut engine = sf.build_engine(telemetry, matches!(clock, Clock::RealTime(_)))?;
+    engine.telemetry = telemetry;
     let report = rt::run(dev, &mut engine, sf.n_ticks(), clock, stop).map_err(|e| {
         ScenarioError::Invalid {
             file: file.clone(),

@@ -169,6 +169,9 @@ pub enum SwingUpSpec {
     },
     /// Open-loop replay of a trajectory JSON (`t`, `u`, `x`), path relative to the scenario.
     Replay { file: PathBuf },
+    /// LTV-MPC tracking a trajectory (`file`) or holding a set-point (`theta_ref`), see
+    /// [`crate::scenario_mpc`].
+    Mpc(crate::scenario_mpc::MpcSpec),
 }
 
 /// Stabiliser (balance) controller and its gains source.
@@ -436,6 +439,15 @@ impl ScenarioFile {
 
     /// The controllers, with gains designed from the design parameters.
     pub fn build_controllers(&self) -> Result<Controllers, String> {
+        self.build_controllers_with_artefacts().map(|(c, _)| c)
+    }
+
+    /// The controllers and the receivers of the MPC's failed-tick QP artefacts (empty without
+    /// an MPC); the logger drains them into MCAP attachments.
+    pub fn build_controllers_with_artefacts(
+        &self,
+    ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), String> {
+        let mut artefacts = Vec::new();
         let p = &self.design;
         let ts = p.Ts;
         let c = &self.scenario.controller;
@@ -463,6 +475,13 @@ impl ScenarioFile {
                     .map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
                 Some(Box::new(Replay::new(tr)))
             }
+            Some(SwingUpSpec::Mpc(spec)) => {
+                let realtime = self.scenario.clock == ClockKind::Realtime;
+                let (c, rx) = crate::scenario_mpc::build(spec, p, realtime, |f| self.resolve(f))
+                    .map_err(|e| format!("[controller.swingup] {e}"))?;
+                artefacts.push(rx);
+                Some(c)
+            }
         };
         let stabiliser = match &c.stabiliser {
             None => None,
@@ -481,12 +500,15 @@ impl ScenarioFile {
                 ts,
             ))),
         };
-        Ok(Controllers {
-            swingup,
-            stabiliser,
-            balance: None,
-            tracker,
-        })
+        Ok((
+            Controllers {
+                swingup,
+                stabiliser,
+                balance: None,
+                tracker,
+            },
+            artefacts,
+        ))
     }
 
     /// The simulator device of a `sim` scenario (true plant = design x mismatch).
@@ -506,28 +528,42 @@ impl ScenarioFile {
         telemetry: Telemetry,
         check_budget: bool,
     ) -> Result<Engine, ScenarioError> {
+        self.build_engine_with_artefacts(telemetry, check_budget)
+            .map(|(e, _)| e)
+    }
+
+    /// [`Self::build_engine`] and the MPC artefact receivers (see
+    /// [`Self::build_controllers_with_artefacts`]).
+    pub fn build_engine_with_artefacts(
+        &self,
+        telemetry: Telemetry,
+        check_budget: bool,
+    ) -> Result<(Engine, Vec<crate::control::mpc::ArtefactReceiver>), ScenarioError> {
         let bad = |message: String| ScenarioError::Invalid {
             file: self.path.display().to_string(),
             message,
         };
         let (est, bal) = self.build_estimators().map_err(bad)?;
-        let ctl = self.build_controllers().map_err(bad)?;
+        let (ctl, artefacts) = self.build_controllers_with_artefacts().map_err(bad)?;
         let sup = Supervisor::new(self.scenario.supervisor, ctl, check_budget)
             .map_err(|e| bad(format!("[supervisor] {e}")))?;
         let signmap = match &self.scenario.plant.device {
             DeviceSpec::Sim(c) => c.sign_map,
         };
-        Ok(Engine::new(
-            self.design.Ts,
-            signmap,
-            est,
-            bal,
-            sup,
-            Safety::new(self.safety()),
-            self.scenario.reference,
-            self.scenario.disturbance.clone(),
-            telemetry,
-            self.n_ticks() as usize + 1,
+        Ok((
+            Engine::new(
+                self.design.Ts,
+                signmap,
+                est,
+                bal,
+                sup,
+                Safety::new(self.safety()),
+                self.scenario.reference,
+                self.scenario.disturbance.clone(),
+                telemetry,
+                self.n_ticks() as usize + 1,
+            ),
+            artefacts,
         ))
     }
 

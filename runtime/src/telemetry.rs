@@ -191,6 +191,18 @@ impl Logger {
         capacity: usize,
         metadata: Vec<(String, BTreeMap<String, String>)>,
     ) -> Result<(Telemetry, Logger), LogError> {
+        Self::start_with_artefacts(path, capacity, metadata, Vec::new())
+    }
+
+    /// [`Self::start`], and the logger thread also drains the MPC's failed-tick QP artefacts
+    /// from `artefacts` into MCAP attachments (`mpc-qp-artefact-<tick>.json`), so the RT side
+    /// only pays a non-blocking channel send on failed ticks.
+    pub fn start_with_artefacts(
+        path: &Path,
+        capacity: usize,
+        metadata: Vec<(String, BTreeMap<String, String>)>,
+        artefacts: Vec<crate::control::mpc::ArtefactReceiver>,
+    ) -> Result<(Telemetry, Logger), LogError> {
         if let Some(dir) = path.parent() {
             if !dir.as_os_str().is_empty() {
                 std::fs::create_dir_all(dir).map_err(|e| LogError::Io {
@@ -211,7 +223,7 @@ impl Logger {
         let (tx, rx) = RingBuffer::new(capacity);
         let handle = std::thread::Builder::new()
             .name("qube-logger".into())
-            .spawn(move || logger_thread(rx, w))
+            .spawn(move || logger_thread(rx, w, artefacts))
             .map_err(|e| LogError::Io {
                 file: path.into(),
                 message: format!("cannot spawn logger: {e}"),
@@ -246,11 +258,16 @@ impl Logger {
     }
 }
 
-fn logger_thread(mut rx: Consumer<Record>, mut w: McapLog) -> Result<LogStats, LogError> {
+fn logger_thread(
+    mut rx: Consumer<Record>,
+    mut w: McapLog,
+    artefacts: Vec<crate::control::mpc::ArtefactReceiver>,
+) -> Result<LogStats, LogError> {
     let mut last_flush = Instant::now();
     let mut stats = LogStats::default();
     loop {
         let mut got = 0usize;
+        got += w.drain_artefacts(&artefacts)?;
         while let Ok(r) = rx.pop() {
             got += 1;
             if let Record::End { dropped, .. } = r {
@@ -275,6 +292,7 @@ fn logger_thread(mut rx: Consumer<Record>, mut w: McapLog) -> Result<LogStats, L
             std::thread::sleep(Duration::from_millis(2));
         }
     }
+    w.drain_artefacts(&artefacts)?;
     stats.messages = w.messages;
     w.finish()?;
     Ok(stats)
@@ -552,6 +570,32 @@ impl McapLog {
             }
         }
         Ok(())
+    }
+
+    /// Write every queued QP artefact as an attachment named by its tick (`t / 2 ms`).
+    fn drain_artefacts(
+        &mut self,
+        artefacts: &[crate::control::mpc::ArtefactReceiver],
+    ) -> Result<usize, LogError> {
+        let mut n = 0;
+        for rx in artefacts {
+            while let Ok(a) = rx.try_recv() {
+                let t = a.t.0;
+                let t_ns = if t.is_finite() && t >= 0.0 {
+                    (t * 1e9).round() as u64
+                } else {
+                    0
+                };
+                let tick = t_ns / 2_000_000;
+                crate::control::mpc::write_artefact_attachment(&mut self.w, &a, tick, t_ns)
+                    .map_err(|message| LogError::Mcap {
+                        file: self.path.clone(),
+                        message,
+                    })?;
+                n += 1;
+            }
+        }
+        Ok(n)
     }
 
     fn flush(&mut self) -> Result<(), LogError> {

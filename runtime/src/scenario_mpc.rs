@@ -1,0 +1,133 @@
+//! The LTV-MPC of `qube_mpc::ltv` as a scenario controller (`[controller.swingup] kind = "mpc"`).
+//!
+//! The reference is either a trajectory file (the FHOCP output, or any JSON with `t`, `u`, `x`)
+//! or an upright set-point `theta_ref`. A trajectory is resimulated on the loop's 2 ms grid from
+//! its first state with its inputs held (RK4 on the *design* model, the integrator the FHOCP
+//! itself uses), so the MPC sees a dynamically consistent reference at every tick and the
+//! compact trajectory files need no stored resimulation.
+//!
+//! The `[controller.swingup.settings]` table holds [`LtvSettings`] keys (unknown keys and bad
+//! values are errors naming the key). `realtime` defaults to the scenario's clock: in simulated
+//! time the wall clock says nothing about the plant, so the budget is not enforced unless the
+//! file sets `realtime = true` explicitly (which is how a timeout is injected in tests).
+
+use crate::control::mpc::{ArtefactReceiver, MpcController};
+use crate::control::{Controller, Trajectory};
+use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference};
+use qube_plant::integrate::step;
+use qube_plant::{Method, Model, Params, State};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// `[controller.swingup] kind = "mpc"`: reference and settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MpcSpec {
+    /// Trajectory reference (`t`, `u`, `x` JSON), relative to the scenario file.
+    #[serde(default)]
+    pub file: Option<PathBuf>,
+    /// Set-point reference: the arm at `theta_ref` [rad] with the pendulum up.
+    #[serde(default)]
+    pub theta_ref: Option<f64>,
+    /// [`LtvSettings`] keys; missing keys take the defaults.
+    #[serde(default)]
+    pub settings: toml::Table,
+}
+
+/// A trajectory on the tick grid: times, states (one more than inputs), inputs.
+pub type Resimulated = (Vec<f64>, Vec<State>, Vec<f64>);
+
+/// Resimulate `tr` on the `ts` grid: `u[k]` held over `[t[k], t[k+1])` (each interval must be
+/// a whole number of ticks), RK4 steps of `ts` on `model` from `x[0]` (or rest when `x` is
+/// empty). Returns (t, x, u) with one input per tick.
+pub fn resimulate(
+    model: &Model,
+    tr: &Trajectory,
+    ts: f64,
+) -> Result<Resimulated, String> {
+    let n = tr.u.len();
+    let mut x = match tr.x.first() {
+        Some(x0) => State::from(*x0),
+        None => State::zeros(),
+    };
+    let mut ts_out = vec![0.0];
+    let mut xs = vec![x];
+    let mut us = Vec::new();
+    let end = tr.t[0] + tr.duration();
+    for k in 0..n {
+        let t1 = if k + 1 < tr.t.len() { tr.t[k + 1] } else { end };
+        let len = t1 - tr.t[k];
+        let ticks = (len / ts).round();
+        if ticks < 1.0 || (ticks * ts - len).abs() > 1e-6 * ts {
+            return Err(format!(
+                "interval {k} lasts {len} s, not a whole number of {ts} s ticks"
+            ));
+        }
+        for _ in 0..ticks as usize {
+            x = step(model, Method::Rk4, &x, tr.u[k], ts);
+            us.push(tr.u[k]);
+            ts_out.push(us.len() as f64 * ts);
+            xs.push(x);
+        }
+    }
+    Ok((ts_out, xs, us))
+}
+
+/// The settings of `spec` with the clock's default for `realtime`.
+pub fn settings(spec: &MpcSpec, realtime_clock: bool) -> Result<LtvSettings, String> {
+    let mut s: LtvSettings = spec
+        .settings
+        .clone()
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("key `settings`: {}", e.message().trim()))?;
+    if !spec.settings.contains_key("realtime") {
+        s.realtime = realtime_clock;
+    }
+    s.validate().map_err(|e| match e {
+        qube_mpc::ltv::LtvSettingsError::Invalid {
+            field,
+            value,
+            problem,
+        } => format!("key `settings.{field}` = {value}: {problem}"),
+    })?;
+    Ok(s)
+}
+
+/// Build the MPC controller of `spec` on the design parameters; `resolve` maps the file path.
+pub fn build(
+    spec: &MpcSpec,
+    p: &Params,
+    realtime_clock: bool,
+    resolve: impl Fn(&Path) -> PathBuf,
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+    let s = settings(spec, realtime_clock)?;
+    let model = Model::new(p);
+    if (s.ts - p.Ts).abs() > 1e-12 {
+        return Err(format!(
+            "key `settings.ts` = {}: must equal the loop's sample time {}",
+            s.ts, p.Ts
+        ));
+    }
+    let reference = match (&spec.file, spec.theta_ref) {
+        (Some(f), None) => {
+            let tr = Trajectory::load(&resolve(f)).map_err(|e| format!("key `file`: {e}"))?;
+            let (t, x, u) =
+                resimulate(&model, &tr, s.ts).map_err(|e| format!("key `file`: {e}"))?;
+            Reference::Trajectory(
+                RefTrajectory::new(&model, &t, &x, &u).map_err(|e| format!("key `file`: {e}"))?,
+            )
+        }
+        (None, Some(th)) => {
+            Reference::set_point(&model, th).map_err(|e| format!("key `theta_ref`: {e}"))?
+        }
+        _ => {
+            return Err(
+                "give exactly one reference: `file` (trajectory) or `theta_ref` (set-point)".into(),
+            )
+        }
+    };
+    let mpc = LtvMpc::new(model, s, reference, NativeWithRescue::new(s.horizon))
+        .map_err(|e| e.to_string())?;
+    let (c, rx) = MpcController::new("mpc", mpc);
+    Ok((Box::new(c), rx))
+}
