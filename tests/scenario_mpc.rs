@@ -220,3 +220,39 @@ fn failed_tick_becomes_an_attachment_that_qp_replay_resolves() {
     assert!(stdout.contains("Solved"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Bad MPC settings are one-line errors naming the key.
+#[test]
+fn mpc_settings_errors_name_the_key() {
+    let text = std::fs::read_to_string(root().join("scenarios/swingup_mpc.toml")).unwrap();
+    let path = root().join("scenarios/swingup_mpc.toml");
+    let cases = [
+        ("horizon = 50", "horizon = 0", "settings.horizon"),
+        ("r = 0.1", "r = 0.1\nbogus = 1", "bogus"),
+        (
+            "budget_fraction = 0.5",
+            "budget_fraction = 2.0",
+            "settings.budget_fraction",
+        ),
+        (
+            "file = \"data/fhocp_default.json\"",
+            "file = \"data/fhocp_default.json\"\ntheta_ref = 0.5",
+            "exactly one reference",
+        ),
+        (
+            "file = \"data/fhocp_default.json\"",
+            "file = \"data/missing.json\"",
+            "key `file`",
+        ),
+    ];
+    for (from, to, want) in cases {
+        assert!(text.contains(from), "{from}");
+        let bad = text.replacen(from, to, 1);
+        let e = ScenarioFile::from_str(&bad, &path)
+            .err()
+            .unwrap_or_else(|| panic!("{to}: accepted"));
+        let msg = e.to_string();
+        assert!(msg.contains(want), "{to}: {msg}");
+        assert!(!msg.contains('\n'), "{to}: not one line: {msg}");
+    }
+}
