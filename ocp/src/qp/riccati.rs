@@ -377,11 +377,24 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
     }
 
     /// Barrier diagonals and the soft-slack condensation of the Newton matrix.
+    ///
+    /// Eliminating `dsig` from a soft component with the barrier weights `d_lo`, `d_hi` of
+    /// its two soft rows and `d_s` of `sig >= 0` adds to the x Hessian
+    /// `d_lo + d_hi - (d_lo - d_hi)^2 / h` with `h = d_lo + d_hi + d_s + l2 + reg`.
+    /// Written that way it is a difference of two numbers of size `d_lo` when a bound is
+    /// violated (its soft row active, `d_lo -> inf`, while `d_s -> 0`): the exact value
+    /// `~ d_s` drowns in rounding (`1e-16 d_lo`) and the Newton step goes wrong in the
+    /// violated components, which stalled the IPM at mu ~ 1e-4 on MPC QPs with an L1-soft
+    /// theta bound. The same quantity as a sum of positive terms,
+    /// `(4 d_lo d_hi + (d_lo + d_hi)(d_s + l2 + reg)) / h`, has no cancellation.
     fn hessian_terms(&mut self, rows: &mut [Row], reg: f64) {
         let mut dxd = SVector::<f64, NX>::zeros();
         let mut dud = SVector::<f64, NU>::zeros();
         let mut hxs = SVector::<f64, NX>::zeros();
         let mut hss = SVector::<f64, NX>::zeros();
+        let mut dlo = SVector::<f64, NX>::zeros();
+        let mut dhi = SVector::<f64, NX>::zeros();
+        let mut dsg = SVector::<f64, NX>::zeros();
         for r in rows[self.r0..self.r1].iter_mut() {
             r.tinv = 1.0 / r.t;
             let d = r.z * r.tinv;
@@ -389,17 +402,22 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
                 Kind::U => dud[r.i] += d,
                 Kind::X => dxd[r.i] += d,
                 Kind::Soft => {
-                    dxd[r.i] += d;
-                    hxs[r.i] += r.sgn * d;
-                    hss[r.i] += d;
+                    if r.sgn > 0.0 {
+                        dlo[r.i] += d;
+                    } else {
+                        dhi[r.i] += d;
+                    }
                 }
-                Kind::Sig => hss[r.i] += d,
+                Kind::Sig => dsg[r.i] += d,
             }
         }
         for i in 0..NX {
             if self.soft_on[i] != 0.0 {
-                hss[i] += self.l2[i] + reg;
-                dxd[i] -= hxs[i] * hxs[i] / hss[i];
+                let rest = dsg[i] + self.l2[i] + reg;
+                let h = dlo[i] + dhi[i] + rest;
+                hss[i] = h;
+                hxs[i] = dlo[i] - dhi[i];
+                dxd[i] += (4.0 * dlo[i] * dhi[i] + (dlo[i] + dhi[i]) * rest) / h;
             } else {
                 hss[i] = 1.0;
             }
@@ -890,6 +908,16 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         }
     }
 
+    /// Average complementarity `(t + a dt)'(z + a dz) / m` after a step of length `a`.
+    fn mu_at(&self, a: f64) -> f64 {
+        let tz: f64 = self
+            .rows
+            .iter()
+            .map(|r| (r.t + a * r.dt) * (r.z + a * r.dz))
+            .sum();
+        tz / self.rows.len().max(1) as f64
+    }
+
     /// Largest `alpha <= amax` keeping every `t + alpha dt >= 0` and `z + alpha dz >= 0`.
     fn max_step(&self, mut amax: f64) -> f64 {
         for r in &self.rows {
@@ -949,7 +977,12 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiIpm<NX, NU> {
                 status = QpStatus::NumericalError;
                 break;
             }
-            if r.dual <= s.tol * r.dual_scale && r.primal <= s.tol * r.primal_scale && r.mu <= s.tol
+            // The gap test is on the total `t'z = m mu` (the objective's distance to the dual
+            // bound), not the average: with m ~ 250 rows an average of 1e-8 left objectives
+            // 1e-6 above the optimum and trajectories 4e-4 away from Clarabel's.
+            if r.dual <= s.tol * r.dual_scale
+                && r.primal <= s.tol * r.primal_scale
+                && r.mu * m as f64 <= s.tol
             {
                 status = QpStatus::Solved;
                 break;
@@ -988,7 +1021,25 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiIpm<NX, NU> {
                 let sigma = (mu_aff / r.mu).clamp(0.0, 1.0).powi(3);
                 // Corrector (same factorisation).
                 self.solve_step(qp, true, sigma * r.mu);
-                (s.step_fraction * self.max_step(1.0 / s.step_fraction)).min(1.0)
+                let mut alpha = (s.step_fraction * self.max_step(1.0 / s.step_fraction)).min(1.0);
+                // Safeguard: Mehrotra's second-order term `dt_aff dz_aff` assumes the affine
+                // step is small next to `t, z`. Along a nearly flat direction of the reduced
+                // Hessian (the MPC's first input, R = 2e-4, both bounds 10 away with small
+                // multipliers) the affine step crosses the whole box, the term dwarfs `t z`,
+                // and the corrected step overshoots to the opposite bound: the iterates
+                // cycled between u = -9.9 and +9.9 with mu stuck at ~5e-4 until MaxIterations.
+                // When the corrected step does not reduce the complementarity, redo it with
+                // centring only (the same sigma, no second-order term), one extra vector pass.
+                // Only once the iterate is primal feasible: before that mu may rightly grow
+                // (infeasible starts, the Farkas divergence on infeasible QPs).
+                if r.primal <= s.tol.sqrt() * r.primal_scale && self.mu_at(alpha) > r.mu {
+                    for row in self.rows.iter_mut() {
+                        row.cc = 0.0;
+                    }
+                    self.solve_step(qp, true, sigma * r.mu);
+                    alpha = (s.step_fraction * self.max_step(1.0 / s.step_fraction)).min(1.0);
+                }
+                alpha
             };
             for w in self.w.iter_mut() {
                 w.advance(alpha);
