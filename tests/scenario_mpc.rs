@@ -256,3 +256,44 @@ fn mpc_settings_errors_name_the_key() {
         assert!(!msg.contains('\n'), "{to}: not one line: {msg}");
     }
 }
+
+/// `scenarios/mpc_balance.toml`: the set-point MPC balances after the LQR catch and follows the
+/// pi/6 step on theta (report 9.4), with the report's friction, no fallback.
+#[test]
+fn mpc_balance_follows_the_theta_step() {
+    let sf = ScenarioFile::load(&root().join("scenarios/mpc_balance.toml")).unwrap();
+    let r = run(&sf, None);
+    bounds_hold(&r, "mpc_balance");
+    assert!(
+        r.summary
+            .transitions
+            .iter()
+            .any(|t| t.to == Mode::Balance.to_string()),
+        "{:?}",
+        r.summary.transitions
+    );
+    assert_eq!(mpc_fallbacks(&r), 0, "{:?}", r.summary.transitions);
+    assert!(!r
+        .summary
+        .transitions
+        .iter()
+        .any(|t| t.to == Mode::Fall.to_string()));
+    let tr = r.engine.trace();
+    let tail: Vec<_> = tr.iter().filter(|x| x.t > 6.0).collect();
+    assert!(tail.len() > 900);
+    let mean_theta = tail.iter().map(|x| x.x[0]).sum::<f64>() / tail.len() as f64;
+    assert!(
+        (mean_theta - std::f64::consts::FRAC_PI_6).abs() < 2f64.to_radians(),
+        "theta settles at {} deg",
+        mean_theta.to_degrees()
+    );
+    let worst = tail
+        .iter()
+        .map(|x| alpha_up(x.x[1]).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 3f64.to_radians(),
+        "alpha {} deg",
+        worst.to_degrees()
+    );
+}

@@ -199,8 +199,8 @@ pub fn run_scenario_on<D: QubeIo>(
     let clock = sf.clock(opts.realtime);
     // The engine first: its MPC (if any) hands out the receiver of failed-tick QP artefacts,
     // which the logger thread drains into MCAP attachments.
-    let (mut engine, artefacts) = sf
-        .build_engine_with_artefacts(Telemetry::disabled(), matches!(clock, Clock::RealTime(_)))?;
+    let (mut engine, artefacts) =
+        sf.build_engine_with_artefacts(Telemetry::disabled(), matches!(clock, Clock::RealTime(_)))?;
     let (telemetry, logger) = match &opts.log {
         Some(p) => {
             let (t, l) = Logger::start_with_artefacts(

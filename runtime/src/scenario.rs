@@ -110,6 +110,10 @@ pub struct ControllerSpec {
     pub swingup: Option<SwingUpSpec>,
     #[serde(default)]
     pub stabiliser: Option<StabiliserSpec>,
+    /// Balance controller once the catch has settled (`kind = "mpc"`); the stabiliser when
+    /// absent.
+    #[serde(default)]
+    pub balance: Option<crate::scenario_mpc::BalanceSpec>,
     #[serde(default)]
     pub tracker: Option<TrackerSpec>,
     /// Open-loop voltage input `V(t)` for identification experiments; runs in the tracker's
@@ -477,8 +481,14 @@ impl ScenarioFile {
             }
             Some(SwingUpSpec::Mpc(spec)) => {
                 let realtime = self.scenario.clock == ClockKind::Realtime;
-                let (c, rx) = crate::scenario_mpc::build(spec, p, realtime, |f| self.resolve(f))
-                    .map_err(|e| format!("[controller.swingup] {e}"))?;
+                let (c, rx) = crate::scenario_mpc::build(
+                    spec,
+                    p,
+                    realtime,
+                    |f| self.resolve(f),
+                    "mpc-swingup",
+                )
+                .map_err(|e| format!("[controller.swingup] {e}"))?;
                 artefacts.push(rx);
                 Some(c)
             }
@@ -500,11 +510,21 @@ impl ScenarioFile {
                 ts,
             ))),
         };
+        let balance = match &c.balance {
+            None => None,
+            Some(b) => {
+                let realtime = self.scenario.clock == ClockKind::Realtime;
+                let (c, rx) = crate::scenario_mpc::build_balance(b, p, realtime)
+                    .map_err(|e| format!("[controller.balance] {e}"))?;
+                artefacts.push(rx);
+                Some(c)
+            }
+        };
         Ok((
             Controllers {
                 swingup,
                 stabiliser,
-                balance: None,
+                balance,
                 tracker,
             },
             artefacts,

@@ -40,11 +40,7 @@ pub type Resimulated = (Vec<f64>, Vec<State>, Vec<f64>);
 /// Resimulate `tr` on the `ts` grid: `u[k]` held over `[t[k], t[k+1])` (each interval must be
 /// a whole number of ticks), RK4 steps of `ts` on `model` from `x[0]` (or rest when `x` is
 /// empty). Returns (t, x, u) with one input per tick.
-pub fn resimulate(
-    model: &Model,
-    tr: &Trajectory,
-    ts: f64,
-) -> Result<Resimulated, String> {
+pub fn resimulate(model: &Model, tr: &Trajectory, ts: f64) -> Result<Resimulated, String> {
     let n = tr.u.len();
     let mut x = match tr.x.first() {
         Some(x0) => State::from(*x0),
@@ -93,12 +89,14 @@ pub fn settings(spec: &MpcSpec, realtime_clock: bool) -> Result<LtvSettings, Str
     Ok(s)
 }
 
-/// Build the MPC controller of `spec` on the design parameters; `resolve` maps the file path.
+/// Build the MPC controller of `spec` on the design parameters; `resolve` maps the file path;
+/// `name` is the controller's name in the log.
 pub fn build(
     spec: &MpcSpec,
     p: &Params,
     realtime_clock: bool,
     resolve: impl Fn(&Path) -> PathBuf,
+    name: &'static str,
 ) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
     let s = settings(spec, realtime_clock)?;
     let model = Model::new(p);
@@ -128,6 +126,38 @@ pub fn build(
     };
     let mpc = LtvMpc::new(model, s, reference, NativeWithRescue::new(s.horizon))
         .map_err(|e| e.to_string())?;
-    let (c, rx) = MpcController::new("mpc", mpc);
+    let (c, rx) = MpcController::new(name, mpc);
     Ok((Box::new(c), rx))
+}
+
+/// `[controller.balance] kind = "mpc"`: the balance controller after the catch has settled
+/// (the stabiliser stays the catcher and the fallback). A set-point MPC (`theta_ref`, default
+/// 0) that follows the scenario's `[reference]` on theta.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum BalanceSpec {
+    Mpc {
+        #[serde(default)]
+        theta_ref: Option<f64>,
+        #[serde(default)]
+        settings: toml::Table,
+    },
+}
+
+/// Build the balance MPC of `spec`.
+pub fn build_balance(
+    spec: &BalanceSpec,
+    p: &Params,
+    realtime_clock: bool,
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+    let BalanceSpec::Mpc {
+        theta_ref,
+        settings,
+    } = spec;
+    let s = MpcSpec {
+        file: None,
+        theta_ref: Some(theta_ref.unwrap_or(0.0)),
+        settings: settings.clone(),
+    };
+    build(&s, p, realtime_clock, |f| f.to_path_buf(), "mpc-balance")
 }
