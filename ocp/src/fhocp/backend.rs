@@ -1,12 +1,14 @@
 //! The FHOCP's default QP backend: the native Riccati interior-point solver, with Clarabel
 //! as a fallback for any subproblem the native solver does not report `Solved`.
 //!
-//! Why: on the report's problem the native solver (`crate::qp::RiccatiIpm`) solves every SQP
-//! subproblem from the cold starts (measured: 363 SQP iterations from the alpha ramp, all
-//! `Solved`) and is several times faster per subproblem than Clarabel, but it is the younger
-//! code and its status on a badly conditioned subproblem is not guaranteed; a non-`Solved`
-//! status there should cost one Clarabel solve, not a failed SQP. An `Infeasible` report is
-//! also re-checked by Clarabel (the conic solver's certificate is the trusted one).
+//! Why: the native solver (`crate::qp::RiccatiIpm`) is several times faster per subproblem
+//! than Clarabel, and in one measured state of it (working tree of 2026-12-13 19:41 UTC) it
+//! solved every SQP subproblem of the report's problem from the alpha ramp (363 SQP
+//! iterations, all `Solved`, 4.5 s against 7.4 s with Clarabel); in a later state it
+//! stopped with a non-`Solved` status on the first subproblem. It is under active
+//! development, so a non-`Solved` status costs one Clarabel solve of the same QP instead of
+//! a failed SQP. An `Infeasible` report is also re-checked by Clarabel (the conic solver's
+//! certificate is the trusted one).
 
 use crate::qp::{ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, RiccatiIpm};
 
