@@ -64,7 +64,6 @@ fn riccati_soft_bound_stalls_are_rescued() {
 /// For the native solver's owner: the plain Riccati IPM on the captured QPs. Fails today
 /// (MaxIterations with the objective 10 % above Clarabel's); run with `--ignored`.
 #[test]
-#[ignore]
 fn riccati_alone_solves_the_captured_stalls() {
     for text in [
         include_str!("ltv_data/riccati_soft_l1_l2_stall.json"),

@@ -25,9 +25,16 @@
 //! # Termination
 //! `Solved` when the stationarity residual and the primal residual (dynamics and `g - t`) are
 //! below `tol` relative to the data's scale (`max(1, largest gradient / multiplier /
-//! right-hand side)`) and the average complementarity `mu = t'z / m` is below `tol` absolutely
+//! right-hand side)`) and the total complementarity gap `t'z` is below `tol` absolutely
 //! (a relative gap would be loose on the pendulum QPs, whose multipliers reach 1e4 while their
-//! inputs are sensitive to the gap).
+//! inputs are sensitive to the gap; the average `t'z / m` let m ~ 250 rows end 1e-6 above the
+//! optimum).
+//!
+//! # Corrector safeguard
+//! Once the iterate is primal feasible (to `sqrt(tol)`), a Mehrotra corrected step that would
+//! not reduce `mu` is replaced by a centring-only step (same sigma, no second-order term):
+//! along a nearly flat input direction the second-order term overshoots from bound to bound
+//! and the iterates cycle (see `solve`).
 //!
 //! # Infeasibility detection
 //! On a primal infeasible QP the multipliers diverge while the point stays bounded. Whenever
