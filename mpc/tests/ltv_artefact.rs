@@ -61,8 +61,8 @@ fn riccati_soft_bound_stalls_are_rescued() {
     }
 }
 
-/// For the native solver's owner: the plain Riccati IPM on the captured QPs. Fails today
-/// (MaxIterations with the objective 10 % above Clarabel's); run with `--ignored`.
+/// The plain Riccati IPM on the captured QPs, which once stalled at MaxIterations with the
+/// objective 10 % above Clarabel's (a corrector limit cycle, fixed in `qube-ocp`): a regression test.
 #[test]
 fn riccati_alone_solves_the_captured_stalls() {
     for text in [

@@ -1,25 +1,20 @@
 //! Terminal cost of the LTV-MPC: the discrete algebraic Riccati equation at the reference end
-//! point, solved by the structure-preserving doubling algorithm (SDA).
+//! point, in the MPC's fixed-size types.
 //!
-//! Private to the MPC until the crate-level DARE/LQR lands; it is small, allocation-free
-//! (fixed-size 4x4 blocks) and converges quadratically, so it is cheap enough to rerun when the
-//! set-point changes. Why doubling and not the plain fixed-point iteration: on the 2 ms grid the
-//! upright model's fast unstable pole is only `exp(14.8 * 0.002) = 1.03` outside the unit circle,
-//! so `P <- Q + A'PA - ...` needs thousands of sweeps; doubling needs about 20.
+//! A thin adapter over the crate's [`crate::riccati::dare`] (structured doubling with PBH
+//! checks and a residual check), so the algorithm is written once. It runs at construction and
+//! when the reference changes, never per tick.
 
-use nalgebra::{Matrix1, Matrix4, RowVector4, Vector4};
+use crate::riccati::{self, RiccatiError};
+use nalgebra::{DMatrix, Matrix4, RowVector4, Vector4};
 
 /// Why the DARE could not be solved.
-#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DareError {
     #[error("R must be positive (got {0})")]
     NotPositiveR(f64),
-    #[error(
-        "a doubling step met a singular matrix (is (A, B) stabilisable and (A, Q) detectable?)"
-    )]
-    Singular,
-    #[error("no convergence in {0} doubling steps")]
-    NoConvergence(usize),
+    #[error(transparent)]
+    Riccati(#[from] RiccatiError),
 }
 
 /// The stabilising solution `P` of `P = Q + A'PA - A'PB (R + B'PB)^-1 B'PA` and its gain
@@ -40,30 +35,16 @@ pub fn dare(
     if !(r.is_finite() && r > 0.0) {
         return Err(DareError::NotPositiveR(r));
     }
-    let eye = Matrix4::identity();
-    let mut ak = *a;
-    let mut gk = b * b.transpose() / r;
-    let mut hk = (q + q.transpose()) * 0.5;
-    const MAX: usize = 60;
-    for _ in 0..MAX {
-        let w = (eye + gk * hk).try_inverse().ok_or(DareError::Singular)?;
-        let a_next = ak * w * ak;
-        let g_next = gk + ak * w * gk * ak.transpose();
-        let h_next = hk + ak.transpose() * hk * w * ak;
-        let change = (h_next - hk).amax() / h_next.amax().max(1e-300);
-        ak = a_next;
-        gk = (g_next + g_next.transpose()) * 0.5;
-        hk = (h_next + h_next.transpose()) * 0.5;
-        if !hk.iter().all(|v| v.is_finite()) {
-            return Err(DareError::Singular);
-        }
-        if change < 1e-14 {
-            let s = Matrix1::new(r) + b.transpose() * hk * b;
-            let k = (b.transpose() * hk * a) / s[0];
-            return Ok(DareSolution { p: hk, k });
-        }
-    }
-    Err(DareError::NoConvergence(MAX))
+    let sol = riccati::dare(
+        &DMatrix::from_column_slice(4, 4, a.as_slice()),
+        &DMatrix::from_column_slice(4, 1, b.as_slice()),
+        &DMatrix::from_column_slice(4, 4, q.as_slice()),
+        &DMatrix::from_element(1, 1, r),
+    )?;
+    Ok(DareSolution {
+        p: Matrix4::from_column_slice(sol.x.as_slice()),
+        k: RowVector4::from_column_slice(sol.k.as_slice()),
+    })
 }
 
 #[cfg(test)]
