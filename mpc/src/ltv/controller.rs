@@ -66,7 +66,10 @@ impl BudgetedSolver for RiccatiIpm<4, 1> {
 #[cfg(feature = "osqp")]
 impl BudgetedSolver for qube_ocp::qp::OsqpSolver {
     fn set_time_limit(&mut self, limit: Option<Duration>) {
-        let s = qube_ocp::qp::OsqpSettings { time_limit: limit, ..*self.settings() };
+        let s = qube_ocp::qp::OsqpSettings {
+            time_limit: limit,
+            ..*self.settings()
+        };
         *self = qube_ocp::qp::OsqpSolver::new(s).expect("valid OSQP settings");
     }
 }
