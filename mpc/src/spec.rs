@@ -282,13 +282,7 @@ impl DesignSpec {
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, DesignFileError> {
         let f: DesignFile = toml::from_str(text).map_err(|e| DesignFileError::Parse {
             file: file.to_path_buf(),
-            message: e
-                .to_string()
-                .lines()
-                .map(str::trim)
-                .filter(|l| !l.is_empty())
-                .collect::<Vec<_>>()
-                .join(" "),
+            message: qube_plant::params::toml_error_line(&e),
         })?;
         let s = Self::from_file(f);
         s.validate(file)?;

@@ -146,7 +146,7 @@ impl Params {
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ParamsError> {
         let p: Params = toml::from_str(text).map_err(|e| ParamsError::Parse {
             file: file.to_path_buf(),
-            message: one_line(&e),
+            message: toml_error_line(&e),
         })?;
         p.validate(file)?;
         Ok(p)
@@ -270,8 +270,10 @@ impl Params {
     }
 }
 
-/// TOML errors span several lines (with a source excerpt); keep the message on one line.
-fn one_line(e: &toml::de::Error) -> String {
+/// A TOML parse error on one line: its location ("TOML parse error at line N, column M") and
+/// message. The rendered error spans several lines with a source excerpt; every config file of
+/// the project (params, design, problem, scenario) reports through this.
+pub fn toml_error_line(e: &toml::de::Error) -> String {
     let msg = e.message().trim().to_string();
     match e.span() {
         Some(_) => {

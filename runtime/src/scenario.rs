@@ -299,7 +299,8 @@ impl ScenarioFile {
             file: file.clone(),
             message,
         };
-        let scenario: Scenario = toml::from_str(text).map_err(|e| bad(one_line(&e)))?;
+        let scenario: Scenario =
+            toml::from_str(text).map_err(|e| bad(qube_plant::params::toml_error_line(&e)))?;
         let design = design_params(&scenario.plant, path).map_err(&bad)?;
         let sf = ScenarioFile {
             path: path.to_path_buf(),
@@ -609,28 +610,6 @@ impl ScenarioFile {
         sc.insert("file".into(), self.path.display().to_string());
         sc.insert("toml".into(), self.text.clone());
         vec![("params".into(), params), ("scenario".into(), sc)]
-    }
-}
-
-fn one_line(e: &toml::de::Error) -> String {
-    let msg = e.message().trim().to_string();
-    match e.span() {
-        Some(_) => {
-            let full = e.to_string();
-            let loc = full
-                .lines()
-                .next()
-                .unwrap_or("")
-                .trim()
-                .trim_end_matches(':')
-                .to_string();
-            if loc.is_empty() {
-                msg
-            } else {
-                format!("{loc}: {msg}")
-            }
-        }
-        None => msg,
     }
 }
 

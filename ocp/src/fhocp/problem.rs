@@ -172,10 +172,7 @@ impl Problem {
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ProblemError> {
         let p: Problem = toml::from_str(text).map_err(|e| ProblemError::Parse {
             file: file.to_path_buf(),
-            message: e.message().trim().replace('\n', " ")
-                + &e.span()
-                    .map(|s| format!(" (at byte {})", s.start))
-                    .unwrap_or_default(),
+            message: qube_plant::params::toml_error_line(&e),
         })?;
         p.validate(file)?;
         Ok(p)
