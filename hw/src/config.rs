@@ -14,6 +14,8 @@
 //! theta_sign = -1.0
 //! [device.safety]
 //! v_limit = 10.0
+//! theta_trip_deg = 120.0
+//! tach_check_deg = 30.0   # encoder/tachometer disagreement that trips (0 = off)
 //! ```
 
 use crate::emu_hil;

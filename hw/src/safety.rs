@@ -21,6 +21,14 @@
 //! - stall detected: the command is cut to 0 V while it is asserted and a warning is counted;
 //!   stall error or amplifier fault: Fault;
 //! - a read or write error from the device: Fault;
+//! - encoder/tachometer disagreement: while the amplifier is on and the device reports a
+//!   tachometer, the arm angle integrated from the tachometer is compared with the encoder's
+//!   (a leaky accumulator of the per-tick difference, time constant `tach_check_tau_s`); more
+//!   than `tach_check_deg` apart latches Fault. A frozen or slipping arm encoder otherwise
+//!   defeats the travel trip (the campaign `stuck_arm_encoder` shows it), since the trip reads
+//!   the very encoder that froze. The tachometer of the QUBE-Servo 2 is derived from the same
+//!   encoder's pulses, so this catches a stale or wrong *count* (driver, zeroing, overflow,
+//!   transport), not a dead encoder disc, which stops both;
 //! - host watchdog: a thread calls the device's `safe_stop` when no write arrived for
 //!   `watchdog_ticks` periods (default 5 x 2 ms) while the amplifier is on, and Fault latches;
 //! - start-up: [`SafeDevice::calibrate`] zeroes the encoders only when both moved less than
@@ -63,6 +71,15 @@ pub struct SafetyConfig {
     pub stable_window_s: f64,
     /// Fault LED blink rate [Hz].
     pub blink_hz: f64,
+    /// Encoder/tachometer disagreement that latches Fault [deg]; 0 turns the check off.
+    /// The default leaves room for the tachometer's own filter lag (about
+    /// `omega * lag`, ~11 deg at 20 rad/s with 10 ms) while a frozen encoder under an arm
+    /// moving at 5 rad/s trips within about 0.11 s.
+    pub tach_check_deg: f64,
+    /// Time constant of the disagreement accumulator's leak [s]: it forgets slow tachometer
+    /// scale and bias errors. A frozen encoder settles at `omega * tau`, so with the defaults
+    /// any sustained arm speed above ~1 rad/s trips.
+    pub tach_check_tau_s: f64,
 }
 
 impl Default for SafetyConfig {
@@ -76,6 +93,8 @@ impl Default for SafetyConfig {
             stable_counts: 2,
             stable_window_s: 0.5,
             blink_hz: 2.0,
+            tach_check_deg: 30.0,
+            tach_check_tau_s: 0.5,
         }
     }
 }
@@ -120,6 +139,18 @@ impl SafetyConfig {
             return Err(format!(
                 "key `safety.blink_hz`: must be > 0, got {}",
                 self.blink_hz
+            ));
+        }
+        if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
+            return Err(format!(
+                "key `safety.tach_check_deg`: must be in [0, 180] (0 = off), got {}",
+                self.tach_check_deg
+            ));
+        }
+        if !(self.tach_check_tau_s >= self.period_s && self.tach_check_tau_s <= 60.0) {
+            return Err(format!(
+                "key `safety.tach_check_tau_s`: must be in [period_s, 60] s, got {}",
+                self.tach_check_tau_s
             ));
         }
         Ok(())
@@ -173,6 +204,37 @@ pub enum FaultCause {
     Watchdog(f64),
     #[error("device: {0}")]
     Device(String),
+    #[error(
+        "arm encoder and tachometer disagree by {disagreement_deg:.1} deg (limit {limit_deg:.1} deg): \
+         the encoder may be frozen or miscounting"
+    )]
+    EncoderTachMismatch {
+        disagreement_deg: f64,
+        limit_deg: f64,
+    },
+}
+
+/// The encoder/tachometer comparison: a leaky sum of (tachometer angle increment - encoder
+/// angle increment), the tachometer integrated by the trapezoid rule over each period.
+/// Summing increments telescopes the encoder's quantisation, so it never accumulates.
+#[derive(Debug, Clone, Copy, Default)]
+struct TachCheck {
+    prev: Option<(f64, f64)>,
+    err: f64,
+}
+
+impl TachCheck {
+    /// Feed one sample (theta [rad] from the encoder, omega [rad/s] from the tachometer);
+    /// returns the current disagreement [rad].
+    fn update(&mut self, theta: f64, omega: f64, cfg: &SafetyConfig) -> f64 {
+        if let Some((theta0, omega0)) = self.prev {
+            let decay = (-cfg.period_s / cfg.tach_check_tau_s).exp();
+            let d_tach = 0.5 * (omega + omega0) * cfg.period_s;
+            self.err = self.err * decay + (d_tach - (theta - theta0));
+        }
+        self.prev = Some((theta, omega));
+        self.err
+    }
 }
 
 /// What [`SafeDevice::calibrate`] saw.
@@ -216,6 +278,7 @@ pub struct SafeDevice<D: QubeIo + 'static> {
     last_applied: f64,
     last_sample: Option<RawSample>,
     theta_trip: f64,
+    tach: TachCheck,
     name: String,
     paces: bool,
     wd: Option<JoinHandle<()>>,
@@ -278,6 +341,7 @@ impl<D: QubeIo + 'static> SafeDevice<D> {
         Ok(Self {
             sh,
             theta_trip: cfg.theta_trip_deg.to_radians(),
+            tach: TachCheck::default(),
             cfg,
             sign,
             state: SafeState::Disabled,
@@ -537,7 +601,21 @@ impl<D: QubeIo + 'static> QubeIo for SafeDevice<D> {
             self.trip(&mut d, cause);
             return Ok(s);
         }
-        let theta = self.sign.to_model(&s).theta;
+        let m = self.sign.to_model(&s);
+        let theta = m.theta;
+        if let Some(omega) = m.theta_dot_tach.filter(|_| self.state.enabled()) {
+            let e = self.tach.update(theta, omega, &self.cfg);
+            if self.cfg.tach_check_deg > 0.0 && e.abs() > self.cfg.tach_check_deg.to_radians() {
+                let cause = FaultCause::EncoderTachMismatch {
+                    disagreement_deg: e.to_degrees(),
+                    limit_deg: self.cfg.tach_check_deg,
+                };
+                self.trip(&mut d, cause);
+                return Ok(s);
+            }
+        } else {
+            self.tach = TachCheck::default();
+        }
         if theta.abs() > self.theta_trip {
             let cause = FaultCause::ArmTravel {
                 theta_deg: theta.to_degrees(),

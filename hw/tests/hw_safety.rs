@@ -448,3 +448,87 @@ fn safe_stop_and_disarm() {
     assert_eq!(s.state(), SafeState::Disabled);
     assert!(!d.m().enabled);
 }
+
+/// Raw tachometer counts/s and encoder counts of an arm at model angle `theta` moving at
+/// `omega` (the default sign map: theta = -enc0, tach has enc0's sign).
+fn raw_arm(theta: f64, omega: f64) -> (i32, f64) {
+    let k = SignMap::default().rad_per_count();
+    ((-theta / k).round() as i32, -omega / k)
+}
+
+#[test]
+fn frozen_arm_encoder_trips_on_tachometer_disagreement() {
+    let (mut s, d) = armed(cfg());
+    // The arm turns at 5 rad/s by the tachometer while the encoder stays at 0.
+    let (_, tach) = raw_arm(0.0, 5.0);
+    d.m().sample.tach0_cps = Some(tach);
+    let mut ticks = 0;
+    while s.state() != SafeState::Fault && ticks < 1000 {
+        s.read().unwrap();
+        s.write(4.0, None).unwrap();
+        ticks += 1;
+    }
+    // 30 deg at 5 rad/s is 0.105 s = 53 ticks (the 0.5 s leak adds a few).
+    assert!((50..=60).contains(&ticks), "tripped after {ticks} ticks");
+    match s.fault() {
+        Some(FaultCause::EncoderTachMismatch {
+            disagreement_deg,
+            limit_deg,
+        }) => {
+            assert!(*disagreement_deg > 30.0 && *disagreement_deg < 32.0);
+            assert_eq!(*limit_deg, 30.0);
+        }
+        f => panic!("{f:?}"),
+    }
+    assert_eq!(d.m().v, 0.0);
+    assert!(!d.m().enabled);
+}
+
+#[test]
+fn consistent_encoder_and_tachometer_never_trip() {
+    let (mut s, d) = armed(cfg());
+    // A 110 deg, 1.5 Hz arm swing for 3 s: encoder quantised, tachometer exact.
+    let (amp, w) = (110f64.to_radians(), 1.5 * std::f64::consts::TAU);
+    for i in 0..1500 {
+        let t = i as f64 * 0.002;
+        let (enc, tach) = raw_arm(amp * (w * t).sin(), amp * w * (w * t).cos());
+        {
+            let mut m = d.m();
+            m.sample.enc0 = enc;
+            m.sample.tach0_cps = Some(tach);
+        }
+        s.read().unwrap();
+        s.write(1.0, None).unwrap();
+        assert_eq!(s.state(), SafeState::Armed, "tick {i}: {:?}", s.fault());
+    }
+}
+
+#[test]
+fn tachometer_check_off_or_without_tachometer() {
+    let (_, tach) = raw_arm(0.0, 5.0);
+    let off = SafetyConfig {
+        tach_check_deg: 0.0,
+        ..cfg()
+    };
+    let (mut s, d) = armed(off);
+    d.m().sample.tach0_cps = Some(tach);
+    for _ in 0..500 {
+        s.read().unwrap();
+    }
+    assert_eq!(s.state(), SafeState::Armed);
+    // A device without a tachometer (None) is not checked.
+    let (mut s, d) = armed(cfg());
+    d.m().sample.tach0_cps = None;
+    for _ in 0..500 {
+        s.read().unwrap();
+    }
+    assert_eq!(s.state(), SafeState::Armed);
+    let bad = SafetyConfig {
+        tach_check_deg: -1.0,
+        ..cfg()
+    };
+    let e = SafeDevice::new(Dev::default(), bad, SignMap::default())
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("safety.tach_check_deg"), "{e}");
+}
