@@ -1,6 +1,10 @@
 //! Run a scenario end to end: build the engine and the device, start the logger, run the
-//! loop on the scenario's clock, finalise the log and summarise.
+//! loop on the scenario's clock, summarise, and finalise the log with the summary as its
+//! `run_summary` metadata record (the same numbers `qube run` prints: outcome, read-to-write
+//! and post-write tick times, and each controller's statistics, e.g. the MPC's feedback,
+//! preparation and QP solve-time distributions, QP iterations and fallbacks by reason).
 
+use crate::control::ControllerStats;
 use crate::rt::{self, percentile, Clock, EndReason, Engine, LoopReport};
 use crate::scenario::{ScenarioError, ScenarioFile};
 use crate::telemetry::{LogStats, Logger, Telemetry};
@@ -63,11 +67,16 @@ pub struct Summary {
     /// RMS of theta - theta_ref over the run [deg].
     pub rms_theta_err_deg: f64,
     pub deadline_misses: u64,
+    /// Read-to-write time of the tick (wake-up to the end of the write) [us].
     pub tick_us: Percentiles,
+    /// The post-write phase (controllers' preparation for the next sample) [us].
+    pub post_write_us: Percentiles,
     /// Wake-up latency (real time only).
     pub wake_us: Option<Percentiles>,
     pub transitions: Vec<TransitionSummary>,
     pub faults: Vec<FaultSummary>,
+    /// Statistics of the controllers that report some (the MPC), in slot order.
+    pub controllers: Vec<ControllerStats>,
     pub dropped_records: u64,
     pub ticks: u64,
     pub log: Option<String>,
@@ -128,6 +137,11 @@ pub fn summarise(
         .filter(|r| r.mode.is_upright())
         .map(|r| alpha_up(r.x[1]).abs().to_degrees());
     let mut ticks: Vec<f64> = engine.tick_ns().iter().map(|&n| n as f64 * 1e-3).collect();
+    let mut post: Vec<f64> = engine
+        .post_write_ns()
+        .iter()
+        .map(|&n| n as f64 * 1e-3)
+        .collect();
     let realtime = matches!(clock, Clock::RealTime(_));
     let wake = if realtime {
         let mut w: Vec<f64> = engine.wake_ns().iter().map(|&n| n as f64 * 1e-3).collect();
@@ -152,6 +166,7 @@ pub fn summarise(
         rms_theta_err_deg: rms,
         deadline_misses: engine.deadline_misses(),
         tick_us: pct(&mut ticks),
+        post_write_us: pct(&mut post),
         wake_us: wake,
         transitions: sup
             .transitions()
@@ -171,6 +186,7 @@ pub fn summarise(
                 fault: f.to_string(),
             })
             .collect(),
+        controllers: sup.controller_stats(),
         dropped_records: engine.telemetry.dropped(),
         ticks: engine.ticks(),
         log,
@@ -227,16 +243,6 @@ pub fn run_scenario_on<D: QubeIo>(
         }
     })?;
     engine.telemetry.close(engine.last_t());
-    let log_stats = match logger {
-        Some(l) => {
-            let path = l.path().display().to_string();
-            Some(l.finish().map_err(|e| ScenarioError::Io {
-                file: path,
-                message: e.to_string(),
-            })?)
-        }
-        None => None,
-    };
     let summary = summarise(
         &sf.name(),
         &engine,
@@ -244,6 +250,19 @@ pub fn run_scenario_on<D: QubeIo>(
         clock,
         opts.log.as_ref().map(|p| p.display().to_string()),
     );
+    let log_stats = match logger {
+        Some(l) => {
+            let path = l.path().display().to_string();
+            Some(
+                l.finish_with_metadata(vec![summary.metadata_record()])
+                    .map_err(|e| ScenarioError::Io {
+                        file: path,
+                        message: e.to_string(),
+                    })?,
+            )
+        }
+        None => None,
+    };
     Ok(RunResult {
         summary,
         engine,
@@ -263,7 +282,25 @@ pub fn stop_on_signals() -> Result<std::sync::Arc<AtomicBool>, String> {
     Ok(flag)
 }
 
+/// Name of the MCAP metadata record that holds the run summary.
+pub const SUMMARY_METADATA: &str = "run_summary";
+
 impl Summary {
+    /// The `run_summary` metadata record: every top-level field of the JSON summary as a key
+    /// (scalars as JSON text, lists and objects as compact JSON), and `json` the whole summary.
+    pub fn metadata_record(&self) -> (String, std::collections::BTreeMap<String, String>) {
+        let mut m = std::collections::BTreeMap::new();
+        if let Ok(v) = serde_json::to_value(self) {
+            if let Some(o) = v.as_object() {
+                for (k, x) in o {
+                    m.insert(k.clone(), x.to_string());
+                }
+            }
+            m.insert("json".into(), v.to_string());
+        }
+        (SUMMARY_METADATA.into(), m)
+    }
+
     /// The human-readable table `qube run` prints.
     pub fn table(&self) -> String {
         use std::fmt::Write;
@@ -292,6 +329,11 @@ impl Summary {
             "tick_us              p50 {:.1}  p99 {:.1}  max {:.1}",
             self.tick_us.p50, self.tick_us.p99, self.tick_us.max
         );
+        let _ = writeln!(
+            s,
+            "post_write_us        p50 {:.1}  p99 {:.1}  max {:.1}",
+            self.post_write_us.p50, self.post_write_us.p99, self.post_write_us.max
+        );
         if let Some(w) = self.wake_us {
             let _ = writeln!(
                 s,
@@ -311,6 +353,12 @@ impl Summary {
         let _ = writeln!(s, "faults               {}", self.faults.len());
         for f in &self.faults {
             let _ = writeln!(s, "  {:>9.3} s  {}", f.t_s, f.fault);
+        }
+        if !self.controllers.is_empty() {
+            let _ = writeln!(s, "controllers          {}", self.controllers.len());
+            for c in &self.controllers {
+                s.push_str(&c.table());
+            }
         }
         let _ = writeln!(
             s,

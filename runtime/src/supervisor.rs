@@ -10,6 +10,13 @@
 //! * Fall back to the stabiliser whenever the active controller fails, finishes or misses its
 //!   budget (typed [`Outcome`]); the stabiliser runs on that same tick, so no sample is lost.
 //!   A balance controller that failed is not re-engaged until the next swing-up.
+//! * The stabiliser is trusted only in its catch set: a swing-up controller that *fails* (or
+//!   misses its budget) while the pendulum is outside the catch window gets the safe input
+//!   instead: the motor off (`Fall`, with the failure as the logged reason), then a new
+//!   swing-up after `fall_hold_s`. (A swing-up that *finishes*, e.g. the end of a replayed
+//!   sequence, hands over to the stabiliser as designed.)
+//! * [`Supervisor::after_write`] forwards the loop's post-write hook to the controllers whose
+//!   `update` ran on the tick (the MPC prepares its next sample there).
 //! * Detect a fall (`|alpha_up| > fall_angle` while upright) and swing up again after
 //!   `fall_hold_s`.
 //!
@@ -168,6 +175,8 @@ pub struct Supervisor {
     dropped_transitions: u64,
     first_catch: Option<f64>,
     check_budget: bool,
+    /// The controllers whose `update` ran on the current tick (for `after_write`).
+    ran: [Option<Role>; 2],
 }
 
 impl Supervisor {
@@ -204,6 +213,7 @@ impl Supervisor {
             dropped_transitions: 0,
             first_catch: None,
             check_budget,
+            ran: [None, None],
         })
     }
 
@@ -260,6 +270,41 @@ impl Supervisor {
         }
     }
 
+    fn ctrl_ref(&self, r: Role) -> Option<&dyn Controller> {
+        match r {
+            Role::SwingUp => self.ctl.swingup.as_deref(),
+            Role::Stabiliser => self.ctl.stabiliser.as_deref(),
+            Role::Balance => self.ctl.balance.as_deref(),
+            Role::Tracker => self.ctl.tracker.as_deref(),
+        }
+    }
+
+    /// The statistics of every controller that reports some, in slot order (swing-up,
+    /// stabiliser, balance, tracker). For the run summary; not for the tick.
+    pub fn controller_stats(&self) -> Vec<crate::control::ControllerStats> {
+        [
+            Role::SwingUp,
+            Role::Stabiliser,
+            Role::Balance,
+            Role::Tracker,
+        ]
+        .into_iter()
+        .filter_map(|r| self.ctrl_ref(r).and_then(|c| c.stats()))
+        .collect()
+    }
+
+    /// The loop's post-write hook: `after_write` of each controller whose `update` ran on this
+    /// tick (the failing one and the stabiliser on a fallback tick). Call once per tick, right
+    /// after the device write.
+    pub fn after_write(&mut self) {
+        let ran = std::mem::take(&mut self.ran);
+        for r in ran.into_iter().flatten() {
+            if let Some(c) = self.ctrl(r) {
+                c.after_write();
+            }
+        }
+    }
+
     fn ctrl(&mut self, r: Role) -> Option<&mut Box<dyn Controller>> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_mut(),
@@ -306,6 +351,7 @@ impl Supervisor {
     /// One tick: mode logic, then the active controller, with fallback.
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
+        self.ran = [None, None];
         let au = alpha_up(inp.x[1]);
         let in_catch = au.abs() < self.catch_angle
             && inp.x[3].abs() < self.cfg.catch_rate
@@ -351,6 +397,7 @@ impl Supervisor {
             let c = self.ctrl(role).expect("role implies controller");
             name = c.name();
             let out = c.update(inp);
+            self.ran[0] = Some(role);
             let late = match (t0, budget) {
                 (Some(t0), Some(b)) => t0.elapsed().as_secs_f64() * 1e6 > b,
                 _ => false,
@@ -381,11 +428,18 @@ impl Supervisor {
                         v = 0.0;
                         name = "none";
                     }
+                    Role::SwingUp if is_failure && !in_catch => {
+                        // Outside the stabiliser's catch set: the safe input (motor off).
+                        self.go(inp, Mode::Fall, reason);
+                        v = 0.0;
+                        name = "none";
+                    }
                     Role::SwingUp | Role::Balance => {
                         if role == Role::Balance {
                             self.balance_failed = true;
                         }
                         self.go(inp, Mode::Catch, reason);
+                        self.ran[1] = Some(Role::Stabiliser);
                         let s = self
                             .ctl
                             .stabiliser
@@ -505,10 +559,11 @@ mod tests {
 
     #[test]
     fn failure_falls_back_to_stabiliser_on_the_same_tick() {
+        // In the catch window on the swing-up's first tick (the mode logic ran before it).
         let (c, _) = stack(Outcome::Failed("solver diverged"));
         let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
         s.step(&inp(0.0, 0.0, 0.0));
-        let d = s.step(&inp(0.02, 0.0, 0.0));
+        let d = s.step(&inp(0.02, PI + 0.05, 0.0));
         assert_eq!(
             (d.mode, d.v, d.controller, d.transitions),
             (Mode::Catch, -1.0, "stab", 2)
@@ -520,8 +575,83 @@ mod tests {
 
         let (c, _) = stack(Outcome::OverBudget(7.0));
         let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
-        s.step(&inp(0.02, 0.0, 0.0));
+        let d = s.step(&inp(0.02, PI, 0.0));
+        assert_eq!((d.mode, d.v), (Mode::Catch, -1.0));
         assert_eq!(s.transitions().last().unwrap().reason, Reason::OverBudget);
+    }
+
+    #[test]
+    fn failure_outside_the_catch_set_stops_the_motor_and_retries() {
+        let (c, engaged) = stack(Outcome::Failed("solver diverged"));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.0, 0.0));
+        // hanging: the stabiliser is not trusted there
+        let d = s.step(&inp(0.02, 0.3, 0.0));
+        assert_eq!(
+            (d.mode, d.v, d.controller, d.transitions),
+            (Mode::Fall, 0.0, "none", 2)
+        );
+        let last = s.transitions().last().unwrap();
+        assert_eq!(
+            (last.from, last.to, last.reason),
+            (
+                Mode::SwingUp,
+                Mode::Fall,
+                Reason::ControllerFailed("solver diverged")
+            )
+        );
+        assert_eq!(s.step(&inp(0.05, 0.3, 0.0)).v, 0.0);
+        // after the hold, a new swing-up (engaged again), which fails again on that tick
+        let d = s.step(&inp(0.2, 0.3, 0.0));
+        assert_eq!((d.mode, d.v, d.transitions), (Mode::Fall, 0.0, 2));
+        let n = s.transitions().len();
+        assert_eq!(s.transitions()[n - 2].reason, Reason::Retry);
+        assert_eq!(s.transitions()[n - 2].to, Mode::SwingUp);
+        assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 2);
+        // The stabiliser never ran.
+        assert!(s.transitions().iter().all(|t| t.to != Mode::Catch));
+    }
+
+    /// `after_write` reaches the controllers that ran on the tick, and only those.
+    #[test]
+    fn after_write_reaches_the_controllers_that_ran() {
+        struct Count(
+            &'static str,
+            Outcome,
+            std::sync::Arc<std::sync::atomic::AtomicU32>,
+        );
+        impl Controller for Count {
+            fn name(&self) -> &'static str {
+                self.0
+            }
+            fn engage(&mut self, _x: &State, _t: f64) {}
+            fn update(&mut self, _i: &ControlInput) -> Outcome {
+                self.1
+            }
+            fn after_write(&mut self) {
+                self.2.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }
+        use std::sync::atomic::{AtomicU32, Ordering::Relaxed};
+        let sw = std::sync::Arc::new(AtomicU32::new(0));
+        let st = std::sync::Arc::new(AtomicU32::new(0));
+        let c = Controllers {
+            swingup: Some(Box::new(Count("swing", Outcome::Command(1.0), sw.clone()))),
+            stabiliser: Some(Box::new(Count("stab", Outcome::Command(0.0), st.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.0, 0.0)); // idle: nothing ran
+        s.after_write();
+        assert_eq!((sw.load(Relaxed), st.load(Relaxed)), (0, 0));
+        s.step(&inp(0.02, 0.0, 0.0));
+        s.after_write();
+        s.after_write(); // a second call on the same tick does nothing
+        assert_eq!((sw.load(Relaxed), st.load(Relaxed)), (1, 0));
+        s.step(&inp(0.04, PI, 0.0)); // catch: the stabiliser
+        s.after_write();
+        assert_eq!((sw.load(Relaxed), st.load(Relaxed)), (1, 1));
+        assert!(s.controller_stats().is_empty());
     }
 
     #[test]

@@ -9,7 +9,9 @@
 //!   and the end magic.
 //! * Channels: `/true_state` (simulator only), `/measurement` (raw counts and converted),
 //!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
-//!   `/fault`, `/stats`; metadata records `params` and `scenario`.
+//!   `/fault`, `/stats`; metadata records `params` and `scenario` at the start and, when the
+//!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
+//!   `run_summary`: outcome, timing, per-controller statistics).
 
 use crate::types::{Fault, Mode, Transition};
 use mcap::records::{MessageHeader, Metadata};
@@ -36,6 +38,8 @@ pub struct TickTiming {
     pub write_ns: u32,
     /// Whole tick, from wake-up to the end of the write.
     pub total_ns: u32,
+    /// The post-write phase after `total_ns` (controllers' preparation for the next sample).
+    pub post_write_ns: u32,
     /// The tick ended after the next deadline.
     pub deadline_miss: bool,
 }
@@ -181,7 +185,12 @@ pub struct LogStats {
 pub struct Logger {
     handle: Option<JoinHandle<Result<LogStats, LogError>>>,
     path: PathBuf,
+    /// End-of-run metadata for the logger thread; dropping it lets the thread finalise.
+    meta_tx: Option<std::sync::mpsc::Sender<MetadataRecord>>,
 }
+
+/// A metadata record: its name and key/value map.
+pub type MetadataRecord = (String, BTreeMap<String, String>);
 
 impl Logger {
     /// Create the file, write the metadata, and start the logger thread with a queue of
@@ -221,9 +230,10 @@ impl Logger {
         }
         w.flush()?;
         let (tx, rx) = RingBuffer::new(capacity);
+        let (meta_tx, meta_rx) = std::sync::mpsc::channel();
         let handle = std::thread::Builder::new()
             .name("qube-logger".into())
-            .spawn(move || logger_thread(rx, w, artefacts))
+            .spawn(move || logger_thread(rx, w, artefacts, meta_rx))
             .map_err(|e| LogError::Io {
                 file: path.into(),
                 message: format!("cannot spawn logger: {e}"),
@@ -237,6 +247,7 @@ impl Logger {
             Logger {
                 handle: Some(handle),
                 path: path.into(),
+                meta_tx: Some(meta_tx),
             },
         ))
     }
@@ -247,7 +258,22 @@ impl Logger {
 
     /// Wait for the logger to drain the queue and finalise the file. Call after the RT side
     /// was closed (or dropped).
-    pub fn finish(mut self) -> Result<LogStats, LogError> {
+    pub fn finish(self) -> Result<LogStats, LogError> {
+        self.finish_with_metadata(Vec::new())
+    }
+
+    /// [`Self::finish`], writing `metadata` records into the file before its summary (the
+    /// end-of-run summary of the runner). Not for the tick: it runs after the loop.
+    pub fn finish_with_metadata(
+        mut self,
+        metadata: Vec<MetadataRecord>,
+    ) -> Result<LogStats, LogError> {
+        if let Some(tx) = self.meta_tx.take() {
+            for m in metadata {
+                // a logger thread that already stopped on an error reports it on join
+                let _ = tx.send(m);
+            }
+        }
         let h = self.handle.take().expect("finish called once");
         h.join().unwrap_or_else(|_| {
             Err(LogError::Io {
@@ -262,6 +288,7 @@ fn logger_thread(
     mut rx: Consumer<Record>,
     mut w: McapLog,
     artefacts: Vec<crate::control::mpc::ArtefactReceiver>,
+    meta_rx: std::sync::mpsc::Receiver<MetadataRecord>,
 ) -> Result<LogStats, LogError> {
     let mut last_flush = Instant::now();
     let mut stats = LogStats::default();
@@ -293,6 +320,10 @@ fn logger_thread(
         }
     }
     w.drain_artefacts(&artefacts)?;
+    // The end-of-run records: waits until the `Logger` sends them or is dropped.
+    while let Ok((name, m)) = meta_rx.recv() {
+        w.metadata(&name, m)?;
+    }
     stats.messages = w.messages;
     w.finish()?;
     Ok(stats)
@@ -432,6 +463,7 @@ impl McapLog {
                     ("control_us", num()),
                     ("write_us", num()),
                     ("total_us", num()),
+                    ("post_write_us", num()),
                     ("deadline_miss", b.clone()),
                 ],
             )?,
@@ -540,6 +572,7 @@ impl McapLog {
                         "control_us": tm.control_ns as f64 * 1e-3,
                         "write_us": tm.write_ns as f64 * 1e-3,
                         "total_us": tm.total_ns as f64 * 1e-3,
+                        "post_write_us": tm.post_write_ns as f64 * 1e-3,
                         "deadline_miss": tm.deadline_miss,
                     }),
                 )?;

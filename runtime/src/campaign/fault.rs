@@ -190,6 +190,12 @@ impl Controller for TimeoutInjector {
     fn engage(&mut self, x: &State, t: f64) {
         self.inner.engage(x, t)
     }
+    fn after_write(&mut self) {
+        self.inner.after_write()
+    }
+    fn stats(&self) -> Option<crate::control::ControllerStats> {
+        self.inner.stats()
+    }
     fn update(&mut self, input: &ControlInput) -> Outcome {
         let out = self.inner.update(input);
         if input.k >= self.k0 && input.k < self.k1 {

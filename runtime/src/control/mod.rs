@@ -4,6 +4,12 @@
 //! Every controller works in model units (rad, rad/s, model volts). It returns a typed
 //! [`Outcome`]: a command, or a failure / budget overrun / completion that the supervisor acts
 //! on (fall back to the stabiliser). Controllers never allocate in [`Controller::update`].
+//!
+//! A tick has two controller phases: [`Controller::update`] between the read and the write
+//! (what the input depends on; its time is the read-to-write latency) and
+//! [`Controller::after_write`] right after the device write, in the same tick (work for the
+//! next sample, e.g. the MPC's real-time-iteration preparation). Controllers may report their
+//! statistics for the run summary through [`Controller::stats`].
 
 pub mod energy;
 pub mod mpc;
@@ -11,12 +17,14 @@ pub mod openloop;
 pub mod pid;
 pub mod replay;
 pub mod state_feedback;
+pub mod stats;
 
 pub use energy::{EnergySwingUp, EnergySwingUpConfig};
 pub use openloop::{InputTerm, OpenLoop, OpenLoopSpec, Sines};
 pub use pid::{Pid, PidGains, PidPlusStateFeedback};
 pub use replay::{Replay, Trajectory, TrajectoryError};
 pub use state_feedback::StateFeedback;
+pub use stats::{ControllerStats, Distribution, Histogram, OutcomeCounts};
 
 use qube_plant::State;
 
@@ -63,8 +71,16 @@ pub trait Controller: Send {
     /// Called when the controller is engaged, with the current estimate and time: reset
     /// internal states (integrators, filters, the replay clock) for a bumpless start.
     fn engage(&mut self, x: &State, t: f64);
-    /// Compute this tick's command.
+    /// Compute this tick's command (the feedback phase, on the read-to-write path).
     fn update(&mut self, input: &ControlInput) -> Outcome;
+    /// Called by the loop right after the device write of a tick on which this controller's
+    /// `update` ran, inside the same tick: work that prepares the next sample and does not
+    /// depend on it (the MPC's preparation phase). Must not allocate on a normal tick.
+    fn after_write(&mut self) {}
+    /// Statistics for the run summary (called once at the end of a run, not on the tick).
+    fn stats(&self) -> Option<ControllerStats> {
+        None
+    }
 }
 
 impl Controller for Box<dyn Controller> {
@@ -76,6 +92,12 @@ impl Controller for Box<dyn Controller> {
     }
     fn update(&mut self, input: &ControlInput) -> Outcome {
         (**self).update(input)
+    }
+    fn after_write(&mut self) {
+        (**self).after_write()
+    }
+    fn stats(&self) -> Option<ControllerStats> {
+        (**self).stats()
     }
 }
 

@@ -2,19 +2,24 @@
 //!
 //! - `engage` restarts the MPC at the current estimate; a trajectory reference starts its
 //!   clock there (t = 0 of the trajectory = the engage time).
-//! - `update` is the feedback phase (estimate in, QP solve, first input out) followed by the
-//!   preparation phase of the next tick. The [`Controller`] trait has no hook after the input
-//!   is written, so the preparation still sits inside `update`; a `post_write` hook in the
-//!   loop would take it off the input's critical path (`LtvMpc::prepare` is ready for that).
+//! - `update` is the feedback phase only (estimate in, QP solve, first input out): the input
+//!   leaves as soon as the QP is solved.
+//! - `after_write` (the loop calls it right after the device write, inside the same tick) is
+//!   the preparation phase for the next sample: shift, relinearise, rebuild the QP. It also
+//!   ships the artefact of a failed tick, so the allocation that costs is off the input's
+//!   path too. A loop that never calls `after_write` still works: the feedback prepares
+//!   first when the preparation was skipped (`LtvMpc::feedback`), at the cost of latency.
 //! - A set-point MPC follows `ControlInput::theta_ref` (the terminal DARE is recomputed when
 //!   it changes; allocation-free).
 //! - A tick that is not solved returns `Outcome::Failed(reason)` so the supervisor falls back
 //!   in the same tick, and its QP is captured as a [`QpArtefact`] and sent (non-blocking,
 //!   bounded; dropped and counted when full) to an [`ArtefactReceiver`] for the logger to write
 //!   as an MCAP attachment. Capturing allocates, on failed ticks only.
-//! - Per-tick times of the MPC (feedback + preparation) are kept in a fixed histogram for the
-//!   run summary ([`TickTimes`]).
+//! - Statistics for the run summary ([`Controller::stats`]): feedback and preparation times,
+//!   QP solve times and iterations of solved ticks (fixed histograms, filled without
+//!   allocating), and the outcome counts by fallback reason.
 
+use super::stats::{ControllerStats, Histogram, OutcomeCounts};
 use super::{ControlInput, Controller, Outcome};
 use qube_mpc::ltv::{BudgetedSolver, FallbackReason, LtvMpc, QpArtefact, Reference, TickOutcome};
 use qube_plant::State;
@@ -27,77 +32,35 @@ pub type ArtefactReceiver = Receiver<QpArtefact>;
 /// Capacity of the artefact queue: a burst of failures beyond it is counted, not stored.
 pub const ARTEFACT_QUEUE: usize = 64;
 
-/// Histogram of per-tick MPC times, 1 us bins up to 4 ms (longer ticks land in the last bin).
+/// Time histograms: 1 us bins up to 4 ms (two ticks); longer samples land in the last bin.
+const TIME_BINS: usize = 4000;
+/// Iteration histogram: one bin per iteration up to 1000.
+const ITER_BINS: usize = 1000;
+
+/// The MPC's per-tick statistics.
 #[derive(Debug, Clone)]
-pub struct TickTimes {
-    bins: Vec<u32>,
-    count: u64,
-    max_us: f64,
-    sum_us: f64,
+pub struct MpcStats {
+    /// `update` (feedback) wall time [us].
+    pub feedback_us: Histogram,
+    /// `after_write` preparation wall time [us].
+    pub preparation_us: Histogram,
+    /// QP solve wall time of solved ticks [us].
+    pub solve_us: Histogram,
+    /// QP iterations of solved ticks.
+    pub iterations: Histogram,
+    pub counts: OutcomeCounts,
 }
 
-impl TickTimes {
-    const BINS: usize = 4000;
-
+impl MpcStats {
     fn new() -> Self {
         Self {
-            bins: vec![0; Self::BINS],
-            count: 0,
-            max_us: 0.0,
-            sum_us: 0.0,
+            feedback_us: Histogram::new(TIME_BINS),
+            preparation_us: Histogram::new(TIME_BINS),
+            solve_us: Histogram::new(TIME_BINS),
+            iterations: Histogram::new(ITER_BINS),
+            counts: OutcomeCounts::default(),
         }
     }
-
-    #[inline]
-    fn add(&mut self, us: f64) {
-        let i = (us.max(0.0) as usize).min(Self::BINS - 1);
-        self.bins[i] += 1;
-        self.count += 1;
-        self.max_us = self.max_us.max(us);
-        self.sum_us += us;
-    }
-
-    pub fn count(&self) -> u64 {
-        self.count
-    }
-    pub fn max_us(&self) -> f64 {
-        self.max_us
-    }
-    pub fn mean_us(&self) -> f64 {
-        if self.count == 0 {
-            0.0
-        } else {
-            self.sum_us / self.count as f64
-        }
-    }
-    /// Upper edge of the bin holding quantile `p` in [0, 1] [us] (resolution 1 us).
-    pub fn percentile_us(&self, p: f64) -> f64 {
-        if self.count == 0 {
-            return 0.0;
-        }
-        let target = (p.clamp(0.0, 1.0) * self.count as f64).ceil().max(1.0) as u64;
-        let mut acc = 0u64;
-        for (i, &c) in self.bins.iter().enumerate() {
-            acc += c as u64;
-            if acc >= target {
-                return (i + 1) as f64;
-            }
-        }
-        self.max_us
-    }
-}
-
-/// Counts of the typed outcomes.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct OutcomeCounts {
-    pub solved: u64,
-    pub timeout: u64,
-    pub infeasible: u64,
-    pub numerical: u64,
-    pub nan: u64,
-    pub outside_catch_set: u64,
-    /// Artefacts that did not fit the queue.
-    pub artefacts_dropped: u64,
 }
 
 /// The LTV-MPC behind the loop's controller trait.
@@ -105,9 +68,10 @@ pub struct MpcController<S: BudgetedSolver + Send> {
     mpc: LtvMpc<S>,
     name: &'static str,
     tx: SyncSender<QpArtefact>,
-    counts: OutcomeCounts,
-    times: TickTimes,
+    stats: MpcStats,
     theta_ref: f64,
+    /// The last feedback failed and its artefact is not shipped yet.
+    artefact_pending: bool,
 }
 
 /// The supervisor's reason string for each fallback.
@@ -134,9 +98,9 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
                 mpc,
                 name,
                 tx,
-                counts: OutcomeCounts::default(),
-                times: TickTimes::new(),
+                stats: MpcStats::new(),
                 theta_ref,
+                artefact_pending: false,
             },
             rx,
         )
@@ -145,11 +109,28 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
     pub fn mpc(&self) -> &LtvMpc<S> {
         &self.mpc
     }
-    pub fn counts(&self) -> &OutcomeCounts {
-        &self.counts
+    pub fn mpc_mut(&mut self) -> &mut LtvMpc<S> {
+        &mut self.mpc
     }
-    pub fn tick_times(&self) -> &TickTimes {
-        &self.times
+    pub fn counts(&self) -> &OutcomeCounts {
+        &self.stats.counts
+    }
+    pub fn mpc_stats(&self) -> &MpcStats {
+        &self.stats
+    }
+
+    /// Capture the failed tick's QP and hand it to the logger (allocates; failed ticks only).
+    fn ship_artefact(&mut self) {
+        if !self.artefact_pending {
+            return;
+        }
+        self.artefact_pending = false;
+        match self.tx.try_send(self.mpc.capture_artefact()) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
+                self.stats.counts.artefacts_dropped += 1
+            }
+        }
     }
 }
 
@@ -159,11 +140,15 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
     }
 
     fn engage(&mut self, x: &State, _t: f64) {
+        // An artefact of the previous engagement still describes the QP it failed on.
+        self.ship_artefact();
         // A non-finite estimate cannot start the MPC; the first update then reports NaN.
         let _ = self.mpc.reset(0.0, x);
     }
 
     fn update(&mut self, input: &ControlInput) -> Outcome {
+        // Without an `after_write` since the last failure, the QP is still the failed one.
+        self.ship_artefact();
         let t0 = Instant::now();
         if self.theta_ref.is_finite()
             && input.theta_ref.is_finite()
@@ -177,30 +162,52 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         }
         let o = self.mpc.feedback(&input.x);
         let out = match o {
-            TickOutcome::Solved { u, .. } => {
-                self.counts.solved += 1;
+            TickOutcome::Solved {
+                u,
+                iterations,
+                time,
+            } => {
+                self.stats.counts.solved += 1;
+                self.stats.solve_us.add(time.as_secs_f64() * 1e6);
+                self.stats.iterations.add(iterations as f64);
                 Outcome::Command(u)
             }
             TickOutcome::Fallback { reason } => {
+                let c = &mut self.stats.counts;
                 match reason {
-                    FallbackReason::Timeout => self.counts.timeout += 1,
-                    FallbackReason::Infeasible => self.counts.infeasible += 1,
-                    FallbackReason::NumericalError => self.counts.numerical += 1,
-                    FallbackReason::NaN => self.counts.nan += 1,
-                    FallbackReason::OutsideCatchSet => self.counts.outside_catch_set += 1,
+                    FallbackReason::Timeout => c.timeout += 1,
+                    FallbackReason::Infeasible => c.infeasible += 1,
+                    FallbackReason::NumericalError => c.numerical += 1,
+                    FallbackReason::NaN => c.nan += 1,
+                    FallbackReason::OutsideCatchSet => c.outside_catch_set += 1,
                 }
-                match self.tx.try_send(self.mpc.capture_artefact()) {
-                    Ok(()) => {}
-                    Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
-                        self.counts.artefacts_dropped += 1
-                    }
-                }
+                self.artefact_pending = true;
                 Outcome::Failed(reason_str(reason))
             }
         };
-        self.mpc.prepare();
-        self.times.add(t0.elapsed().as_secs_f64() * 1e6);
+        self.stats.feedback_us.add(t0.elapsed().as_secs_f64() * 1e6);
         out
+    }
+
+    fn after_write(&mut self) {
+        self.ship_artefact();
+        let t0 = Instant::now();
+        self.mpc.prepare();
+        self.stats
+            .preparation_us
+            .add(t0.elapsed().as_secs_f64() * 1e6);
+    }
+
+    fn stats(&self) -> Option<ControllerStats> {
+        let s = &self.stats;
+        Some(ControllerStats {
+            name: self.name,
+            feedback_us: s.feedback_us.distribution(),
+            preparation_us: Some(s.preparation_us.distribution()),
+            solve_us: Some(s.solve_us.distribution()),
+            iterations: Some(s.iterations.distribution_int()),
+            outcomes: Some(s.counts),
+        })
     }
 }
 
@@ -307,18 +314,31 @@ mod tests {
                 }
                 o => panic!("tick {k}: {o:?}"),
             }
+            c.after_write();
         }
         assert!((x[0] - PI / 6.0).abs() < 0.02, "theta {x:?}");
         assert!((x[1] - PI).abs() < 0.02);
         assert_eq!(c.counts().solved, 1000);
-        assert_eq!(c.tick_times().count(), 1000);
-        assert!(c.tick_times().percentile_us(0.5) <= c.tick_times().percentile_us(0.99));
+        let st = c.stats().expect("the MPC reports statistics");
+        assert_eq!(st.feedback_us.count, 1000);
+        assert_eq!(st.preparation_us.unwrap().count, 1000);
+        assert_eq!(st.solve_us.unwrap().count, 1000);
+        let it = st.iterations.unwrap();
+        assert!(
+            it.p50 >= 1.0 && it.p50 <= it.p99 && it.p99 <= it.max,
+            "{it:?}"
+        );
+        assert!(st.feedback_us.p50 <= st.feedback_us.p99);
         let bad = Vector4::new(0.0, f64::NAN, 0.0, 0.0);
         assert_eq!(
             c.update(&input(bad, PI / 6.0)),
             Outcome::Failed("mpc: NaN estimate or solution")
         );
         assert_eq!(c.counts().nan, 1);
+        // shipped after the write, not on the input's path
+        assert!(rx.try_recv().is_err());
+        c.after_write();
+        assert_eq!(c.stats().unwrap().outcomes.unwrap().fallbacks(), 1);
         let a = rx.try_recv().expect("artefact of the failed tick");
         assert!(a.estimate().unwrap()[1].is_nan());
         assert!(rx.try_recv().is_err());
@@ -336,17 +356,5 @@ mod tests {
         assert_eq!(back[1].0, "mpc-qp-artefact-1002.json");
         assert_eq!(back[0].1.qp, a.qp);
         assert!(read_artefacts_from_mcap(b"not mcap").is_err());
-    }
-
-    #[test]
-    fn histogram_percentiles() {
-        let mut h = TickTimes::new();
-        for us in 1..=100 {
-            h.add(us as f64 - 0.5);
-        }
-        assert_eq!(h.percentile_us(0.5), 50.0);
-        assert_eq!(h.percentile_us(0.99), 99.0);
-        assert_eq!(h.percentile_us(1.0), 100.0);
-        assert!((h.mean_us() - 50.0).abs() < 1e-9);
     }
 }

@@ -1,5 +1,8 @@
-//! The loop: per tick `read -> estimate -> supervisor/controller -> safety -> write`, timing
-//! each phase, the wake-up latency and deadline misses.
+//! The loop: per tick `read -> estimate -> supervisor/controller -> safety -> write ->
+//! after_write`, timing each phase, the wake-up latency and deadline misses. The post-write
+//! phase ([`Engine::after_write`]) runs the controllers' preparation for the next sample (the
+//! MPC's real-time iteration) off the read-to-write path but inside the tick: a deadline miss
+//! counts it.
 //!
 //! Two clocks, one code path ([`run`]): [`Clock::RealTime`] runs the loop on a dedicated
 //! thread with absolute deadlines every `Ts` (`clock_nanosleep(TIMER_ABSTIME)`; no sleeping
@@ -108,6 +111,7 @@ struct EngineState {
     motor_stopped: bool,
     trace: Vec<TraceRow>,
     tick_ns: Vec<u32>,
+    post_ns: Vec<u32>,
     wake_ns: Vec<i64>,
     faults: Vec<(f64, Fault)>,
     deadline_misses: u64,
@@ -181,6 +185,7 @@ impl Engine {
                 motor_stopped: false,
                 trace: Vec::with_capacity(capacity_ticks),
                 tick_ns: Vec::with_capacity(capacity_ticks),
+                post_ns: Vec::with_capacity(capacity_ticks),
                 wake_ns: Vec::with_capacity(capacity_ticks),
                 faults: Vec::with_capacity(MAX_FAULTS),
                 deadline_misses: 0,
@@ -201,6 +206,11 @@ impl Engine {
     /// Per-tick compute time (wake-up to end of write) [ns].
     pub fn tick_ns(&self) -> &[u32] {
         &self.state.tick_ns
+    }
+
+    /// Per-tick time of the post-write phase ([`Engine::after_write`]) [ns].
+    pub fn post_write_ns(&self) -> &[u32] {
+        &self.state.post_ns
     }
 
     /// Per-tick wake-up latency [ns] (real time only).
@@ -366,6 +376,7 @@ impl Engine {
             estimate_ns: ns(t_est0, t_ctl0),
             control_ns: ns(t_ctl0, t_saf0),
             write_ns: 0,
+            post_write_ns: 0,
             total_ns: ns(tick_start, t_end),
             deadline_miss: false,
         };
@@ -405,7 +416,21 @@ impl Engine {
         }
     }
 
-    /// After the write: complete the tick's timing and send its record.
+    /// Right after the write, inside the tick: the controllers' post-write phase (the MPC
+    /// prepares the next sample). Returns its duration [ns], which goes into the tick's
+    /// record (`post_write_ns`) when [`Engine::finish_tick`] follows.
+    pub fn after_write(&mut self) -> u32 {
+        let t0 = Instant::now();
+        self.supervisor.after_write();
+        let ns = t0.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        if let Some(r) = self.pending.as_mut() {
+            r.timing.post_write_ns = ns;
+        }
+        ns
+    }
+
+    /// After the write (and [`Engine::after_write`]): complete the tick's timing and send its
+    /// record.
     pub fn finish_tick(
         &mut self,
         write_ok: bool,
@@ -426,6 +451,7 @@ impl Engine {
             r.timing.deadline_miss = deadline_miss;
             if self.state.tick_ns.len() < self.state.tick_ns.capacity() {
                 self.state.tick_ns.push(total_ns);
+                self.state.post_ns.push(r.timing.post_write_ns);
                 self.state.wake_ns.push(r.timing.wake_ns);
             }
             self.telemetry.push(Record::Tick(r));
@@ -533,6 +559,7 @@ fn run_loop<D: QubeIo>(
         };
         let write_ns = tw.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         let total_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        engine.after_write();
         let miss = realtime.is_some() && !dev.paces_loop() && clock::now_ns() > deadline + ts_ns;
         if miss {
             // Periods that passed without a write count towards the host watchdog.
