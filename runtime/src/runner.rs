@@ -211,12 +211,28 @@ pub fn run_scenario_on<D: QubeIo>(
     opts: &RunOptions,
     stop: &AtomicBool,
 ) -> Result<RunResult, ScenarioError> {
-    let file = sf.path.display().to_string();
     let clock = sf.clock(opts.realtime);
     // The engine first: its MPC (if any) hands out the receiver of failed-tick QP artefacts,
     // which the logger thread drains into MCAP attachments.
-    let (mut engine, artefacts) =
+    let (engine, artefacts) =
         sf.build_engine_with_artefacts(Telemetry::disabled(), matches!(clock, Clock::RealTime(_)))?;
+    run_engine_on(sf, dev, engine, artefacts, opts, stop)
+}
+
+/// Run an engine built from `sf` (e.g. by [`ScenarioFile::build_engine_from`] around an
+/// altered controller stack) on `dev`: logger, loop on the scenario's clock, summary.
+/// `artefacts` are the MPC artefact receivers the logger drains. The engine should have been
+/// built with `check_budget` = the clock being real time.
+pub fn run_engine_on<D: QubeIo>(
+    sf: &ScenarioFile,
+    dev: &mut D,
+    mut engine: Engine,
+    artefacts: Vec<crate::control::mpc::ArtefactReceiver>,
+    opts: &RunOptions,
+    stop: &AtomicBool,
+) -> Result<RunResult, ScenarioError> {
+    let file = sf.path.display().to_string();
+    let clock = sf.clock(opts.realtime);
     let (telemetry, logger) = match &opts.log {
         Some(p) => {
             let (t, l) = Logger::start_with_artefacts(

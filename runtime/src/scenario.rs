@@ -452,6 +452,16 @@ impl ScenarioFile {
     pub fn build_controllers_with_artefacts(
         &self,
     ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), String> {
+        self.build_controllers_for(self.scenario.clock == ClockKind::Realtime)
+    }
+
+    /// [`Self::build_controllers_with_artefacts`] for a run on the real-time clock or not
+    /// (`realtime`: the MPC's default for its `realtime` setting, i.e. whether it enforces its
+    /// QP budget on the wall clock; `qube run --realtime` forces it on).
+    pub fn build_controllers_for(
+        &self,
+        realtime: bool,
+    ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), String> {
         let mut artefacts = Vec::new();
         let p = &self.design;
         let ts = p.Ts;
@@ -481,7 +491,6 @@ impl ScenarioFile {
                 Some(Box::new(Replay::new(tr)))
             }
             Some(SwingUpSpec::Mpc(spec)) => {
-                let realtime = self.scenario.clock == ClockKind::Realtime;
                 let (c, rx) = crate::scenario_mpc::build(
                     spec,
                     p,
@@ -514,7 +523,6 @@ impl ScenarioFile {
         let balance = match &c.balance {
             None => None,
             Some(b) => {
-                let realtime = self.scenario.clock == ClockKind::Realtime;
                 let (c, rx) = crate::scenario_mpc::build_balance(b, p, realtime)
                     .map_err(|e| format!("[controller.balance] {e}"))?;
                 artefacts.push(rx);
@@ -560,31 +568,48 @@ impl ScenarioFile {
         telemetry: Telemetry,
         check_budget: bool,
     ) -> Result<(Engine, Vec<crate::control::mpc::ArtefactReceiver>), ScenarioError> {
+        let (ctl, artefacts) = self
+            .build_controllers_for(check_budget)
+            .map_err(|message| ScenarioError::Invalid {
+                file: self.path.display().to_string(),
+                message,
+            })?;
+        Ok((
+            self.build_engine_from(ctl, telemetry, check_budget)?,
+            artefacts,
+        ))
+    }
+
+    /// The engine around a given controller stack (the scenario's estimators, supervisor
+    /// settings, safety, reference and disturbances): for runs whose controllers are altered
+    /// after [`Self::build_controllers_for`], e.g. a fault-injecting QP solver in tests.
+    pub fn build_engine_from(
+        &self,
+        ctl: Controllers,
+        telemetry: Telemetry,
+        check_budget: bool,
+    ) -> Result<Engine, ScenarioError> {
         let bad = |message: String| ScenarioError::Invalid {
             file: self.path.display().to_string(),
             message,
         };
         let (est, bal) = self.build_estimators().map_err(bad)?;
-        let (ctl, artefacts) = self.build_controllers_with_artefacts().map_err(bad)?;
         let sup = Supervisor::new(self.scenario.supervisor, ctl, check_budget)
             .map_err(|e| bad(format!("[supervisor] {e}")))?;
         let signmap = match &self.scenario.plant.device {
             DeviceSpec::Sim(c) => c.sign_map,
         };
-        Ok((
-            Engine::new(
-                self.design.Ts,
-                signmap,
-                est,
-                bal,
-                sup,
-                Safety::new(self.safety()),
-                self.scenario.reference,
-                self.scenario.disturbance.clone(),
-                telemetry,
-                self.n_ticks() as usize + 1,
-            ),
-            artefacts,
+        Ok(Engine::new(
+            self.design.Ts,
+            signmap,
+            est,
+            bal,
+            sup,
+            Safety::new(self.safety()),
+            self.scenario.reference,
+            self.scenario.disturbance.clone(),
+            telemetry,
+            self.n_ticks() as usize + 1,
         ))
     }
 

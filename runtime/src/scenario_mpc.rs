@@ -13,7 +13,9 @@
 
 use crate::control::mpc::{ArtefactReceiver, MpcController};
 use crate::control::{Controller, Trajectory};
-use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference};
+use qube_mpc::ltv::{
+    BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference,
+};
 use qube_plant::integrate::step;
 use qube_plant::{Method, Model, Params, State};
 use serde::{Deserialize, Serialize};
@@ -98,6 +100,26 @@ pub fn build(
     resolve: impl Fn(&Path) -> PathBuf,
     name: &'static str,
 ) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+    build_with_solver(
+        spec,
+        p,
+        realtime_clock,
+        resolve,
+        name,
+        NativeWithRescue::new,
+    )
+}
+
+/// [`build`] with the QP solver made by `solver(horizon)` (the default is
+/// [`NativeWithRescue`]; tests wrap it, e.g. in a fault-injecting solver).
+pub fn build_with_solver<S: BudgetedSolver + Send + 'static>(
+    spec: &MpcSpec,
+    p: &Params,
+    realtime_clock: bool,
+    resolve: impl Fn(&Path) -> PathBuf,
+    name: &'static str,
+    solver: impl FnOnce(usize) -> S,
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
     let s = settings(spec, realtime_clock)?;
     let model = Model::new(p);
     if (s.ts - p.Ts).abs() > 1e-12 {
@@ -124,8 +146,7 @@ pub fn build(
             )
         }
     };
-    let mpc = LtvMpc::new(model, s, reference, NativeWithRescue::new(s.horizon))
-        .map_err(|e| e.to_string())?;
+    let mpc = LtvMpc::new(model, s, reference, solver(s.horizon)).map_err(|e| e.to_string())?;
     let (c, rx) = MpcController::new(name, mpc);
     Ok((Box::new(c), rx))
 }
@@ -150,6 +171,16 @@ pub fn build_balance(
     p: &Params,
     realtime_clock: bool,
 ) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+    build_balance_with_solver(spec, p, realtime_clock, NativeWithRescue::new)
+}
+
+/// [`build_balance`] with the QP solver made by `solver(horizon)`.
+pub fn build_balance_with_solver<S: BudgetedSolver + Send + 'static>(
+    spec: &BalanceSpec,
+    p: &Params,
+    realtime_clock: bool,
+    solver: impl FnOnce(usize) -> S,
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
     let BalanceSpec::Mpc {
         theta_ref,
         settings,
@@ -159,5 +190,12 @@ pub fn build_balance(
         theta_ref: Some(theta_ref.unwrap_or(0.0)),
         settings: settings.clone(),
     };
-    build(&s, p, realtime_clock, |f| f.to_path_buf(), "mpc-balance")
+    build_with_solver(
+        &s,
+        p,
+        realtime_clock,
+        |f| f.to_path_buf(),
+        "mpc-balance",
+        solver,
+    )
 }

@@ -605,7 +605,7 @@ impl McapLog {
         Ok(())
     }
 
-    /// Write every queued QP artefact as an attachment named by its tick (`t / 2 ms`).
+    /// Write every queued QP artefact as an attachment named by its loop tick.
     fn drain_artefacts(
         &mut self,
         artefacts: &[crate::control::mpc::ArtefactReceiver],
@@ -613,14 +613,12 @@ impl McapLog {
         let mut n = 0;
         for rx in artefacts {
             while let Ok(a) = rx.try_recv() {
-                let t = a.t.0;
-                let t_ns = if t.is_finite() && t >= 0.0 {
-                    (t * 1e9).round() as u64
+                let t_ns = if a.t.is_finite() && a.t >= 0.0 {
+                    (a.t * 1e9).round() as u64
                 } else {
                     0
                 };
-                let tick = t_ns / 2_000_000;
-                crate::control::mpc::write_artefact_attachment(&mut self.w, &a, tick, t_ns)
+                crate::control::mpc::write_artefact_attachment(&mut self.w, &a.artefact, a.k, t_ns)
                     .map_err(|message| LogError::Mcap {
                         file: self.path.clone(),
                         message,

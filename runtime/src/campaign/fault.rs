@@ -7,7 +7,10 @@
 //! - [`VoltagePulse`] is a simulator [`Disturbance`]: volts added at the amplifier input;
 //! - [`NanMeasurement`] is an engine [`MeasurementHook`]: the pendulum angle reads NaN;
 //! - [`TimeoutInjector`] wraps a [`Controller`]: the solver misses its budget
-//!   (`Outcome::OverBudget`) or, for the stabiliser, fails (`Outcome::Failed`).
+//!   (`Outcome::OverBudget`) or, for the stabiliser, fails (`Outcome::Failed`);
+//! - [`TimeoutSolver`] wraps the MPC's QP solver: chosen solves report the solver's time limit
+//!   (`QpStatus::TimeLimit`), so the MPC's own typed `Timeout` path (fallback reason, QP
+//!   artefact) is what the loop sees, in simulated time too.
 //!
 //! Each wrapper counts the ticks on which it actually altered something ("fired"), through a
 //! shared atomic so the count survives the wrapper being boxed inside the supervisor.
@@ -209,5 +212,59 @@ impl Controller for TimeoutInjector {
             }
         }
         out
+    }
+}
+
+/// A QP solver whose solves number `[n0, n1)` (0-based, counted from construction) come back
+/// as stopped by the time limit: the solve itself runs (same cost), only its status becomes
+/// `QpStatus::TimeLimit`, which the LTV-MPC reports as `FallbackReason::Timeout`.
+pub struct TimeoutSolver<S> {
+    pub inner: S,
+    pub n0: u64,
+    pub n1: u64,
+    pub fired: FireCount,
+    n: u64,
+}
+
+impl<S> TimeoutSolver<S> {
+    pub fn new(inner: S, n0: u64, n1: u64, fired: FireCount) -> Self {
+        Self {
+            inner,
+            n0,
+            n1,
+            fired,
+            n: 0,
+        }
+    }
+
+    /// Solves so far.
+    pub fn solves(&self) -> u64 {
+        self.n
+    }
+}
+
+impl<S: qube_ocp::qp::QpSolver<4, 1>> qube_ocp::qp::QpSolver<4, 1> for TimeoutSolver<S> {
+    fn solve(
+        &mut self,
+        qp: &qube_ocp::qp::OcpQp<4, 1>,
+        warm: Option<&qube_ocp::qp::OcpSolution<4, 1>>,
+        sol: &mut qube_ocp::qp::OcpSolution<4, 1>,
+    ) -> qube_ocp::qp::QpInfo {
+        let mut info = self.inner.solve(qp, warm, sol);
+        if self.n >= self.n0 && self.n < self.n1 {
+            info.status = qube_ocp::qp::QpStatus::TimeLimit;
+            self.fired.fetch_add(1, Ordering::Relaxed);
+        }
+        self.n += 1;
+        info
+    }
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+}
+
+impl<S: qube_mpc::ltv::BudgetedSolver> qube_mpc::ltv::BudgetedSolver for TimeoutSolver<S> {
+    fn set_time_limit(&mut self, limit: Option<std::time::Duration>) {
+        self.inner.set_time_limit(limit)
     }
 }

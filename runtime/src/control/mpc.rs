@@ -26,8 +26,17 @@ use qube_plant::State;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::time::Instant;
 
+/// A failed tick's artefact with the loop's tick index and time (the artefact's own `t` is
+/// the MPC's clock, which restarts at every engage).
+#[derive(Debug, Clone)]
+pub struct LoopArtefact {
+    pub k: u64,
+    pub t: f64,
+    pub artefact: QpArtefact,
+}
+
 /// Where the failed ticks' artefacts arrive (the logger side).
-pub type ArtefactReceiver = Receiver<QpArtefact>;
+pub type ArtefactReceiver = Receiver<LoopArtefact>;
 
 /// Capacity of the artefact queue: a burst of failures beyond it is counted, not stored.
 pub const ARTEFACT_QUEUE: usize = 64;
@@ -67,11 +76,14 @@ impl MpcStats {
 pub struct MpcController<S: BudgetedSolver + Send> {
     mpc: LtvMpc<S>,
     name: &'static str,
-    tx: SyncSender<QpArtefact>,
+    tx: SyncSender<LoopArtefact>,
     stats: MpcStats,
     theta_ref: f64,
     /// The last feedback failed and its artefact is not shipped yet.
     artefact_pending: bool,
+    /// Loop tick and time of the last feedback.
+    last_k: u64,
+    last_t: f64,
 }
 
 /// The supervisor's reason string for each fallback.
@@ -101,6 +113,8 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
                 stats: MpcStats::new(),
                 theta_ref,
                 artefact_pending: false,
+                last_k: 0,
+                last_t: 0.0,
             },
             rx,
         )
@@ -125,7 +139,12 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
             return;
         }
         self.artefact_pending = false;
-        match self.tx.try_send(self.mpc.capture_artefact()) {
+        let a = LoopArtefact {
+            k: self.last_k,
+            t: self.last_t,
+            artefact: self.mpc.capture_artefact(),
+        };
+        match self.tx.try_send(a) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                 self.stats.counts.artefacts_dropped += 1
@@ -150,6 +169,8 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         // Without an `after_write` since the last failure, the QP is still the failed one.
         self.ship_artefact();
         let t0 = Instant::now();
+        self.last_k = input.k;
+        self.last_t = input.t;
         if self.theta_ref.is_finite()
             && input.theta_ref.is_finite()
             && input.theta_ref != self.theta_ref
@@ -339,7 +360,9 @@ mod tests {
         assert!(rx.try_recv().is_err());
         c.after_write();
         assert_eq!(c.stats().unwrap().outcomes.unwrap().fallbacks(), 1);
-        let a = rx.try_recv().expect("artefact of the failed tick");
+        let la = rx.try_recv().expect("artefact of the failed tick");
+        assert_eq!(la.k, 0);
+        let a = la.artefact;
         assert!(a.estimate().unwrap()[1].is_nan());
         assert!(rx.try_recv().is_err());
 

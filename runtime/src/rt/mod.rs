@@ -316,11 +316,12 @@ impl Engine {
         };
         let t_saf0 = Instant::now();
         // --- safety
-        if let Some(f) = decision.and_then(|d| d.fault) {
-            self.safety.trip(f);
-        }
+        // The root cause first: a non-finite estimate also makes the stabiliser fail.
         if !est_finite {
             self.safety.trip(Fault::NonFiniteMeasurement);
+        }
+        if let Some(f) = decision.and_then(|d| d.fault) {
+            self.safety.trip(f);
         }
         let v_req = decision.map_or(0.0, |d| d.v);
         let out = self.safety.apply(v_req, meas.theta, meas.alpha, raw_ref);
