@@ -1,7 +1,10 @@
 //! `RiccatiIpm::solve` does not allocate once its workspace matches the horizon: a counting
 //! global allocator (this test binary only) sees zero allocations across cold and warm solves.
 
-use qube_ocp::qp::{examples, OcpSolution, QpSolver, QpStatus, RiccatiIpm, RiccatiSettings};
+use qube_ocp::qp::{
+    examples, ActiveSetSettings, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
+    RiccatiSettings,
+};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
@@ -64,6 +67,45 @@ fn solve_does_not_allocate() {
         assert_eq!(hot.status, QpStatus::Solved);
         assert_eq!(after_cold - before, 0, "cold solve allocated (N={n})");
         assert_eq!(after_warm - mid, 0, "warm solve allocated (N={n})");
+    }
+    // The active set: cold, warm, and the real-time split (prepare, then solve).
+    for &n in &[50usize, 250] {
+        let qp = examples::pendulum_qp(n, 5);
+        let settings = ActiveSetSettings {
+            time_limit: Some(Duration::from_secs(10)),
+            ..Default::default()
+        };
+        let mut solver = RiccatiActiveSet::<4, 1>::with_settings(n, settings).unwrap();
+        let mut sol = OcpSolution::new(n);
+        let mut warm = OcpSolution::new(n);
+        let before = ALLOCS.load(Ordering::SeqCst);
+        let cold = solver.solve(&qp, None, &mut sol);
+        let after_cold = ALLOCS.load(Ordering::SeqCst);
+        warm.x.copy_from_slice(&sol.x);
+        warm.u.copy_from_slice(&sol.u);
+        warm.lam.copy_from_slice(&sol.lam);
+        let mid = ALLOCS.load(Ordering::SeqCst);
+        let hot = solver.solve(&qp, Some(&warm), &mut sol);
+        solver.prepare(&qp, Some(&warm));
+        let split = solver.solve(&qp, Some(&warm), &mut sol);
+        let after_warm = ALLOCS.load(Ordering::SeqCst);
+        assert_eq!(cold.status, QpStatus::Solved);
+        assert_eq!(hot.status, QpStatus::Solved);
+        assert_eq!(split.status, QpStatus::Solved);
+        assert!(
+            cold.iterations > 1,
+            "the cold solve should change the working set"
+        );
+        assert_eq!(
+            after_cold - before,
+            0,
+            "active set: cold solve allocated (N={n})"
+        );
+        assert_eq!(
+            after_warm - mid,
+            0,
+            "active set: warm solve allocated (N={n})"
+        );
     }
     // Sanity check of the counter itself: a Vec allocates.
     let before = ALLOCS.load(Ordering::SeqCst);

@@ -21,12 +21,14 @@
 //!   and `lam_N = Q_N x_N + q_N + (bound mult.)`; `lam_k` is the gradient of the optimal
 //!   cost-to-go with respect to `x_k` (`lam_0` = sensitivity of the optimum to `x0`).
 //!
-//! Backends: [`riccati::RiccatiIpm`] (native, the default), [`clarabel::ClarabelSolver`],
-//! and `osqp::OsqpSolver` behind the `osqp` feature.
+//! Backends: [`riccati::RiccatiIpm`] (native interior point, the default),
+//! [`active_set::RiccatiActiveSet`] (native primal active set, the warm-started real-time
+//! one), [`clarabel::ClarabelSolver`], and `osqp::OsqpSolver` behind the `osqp` feature.
 
 use nalgebra::{SMatrix, SVector};
 use std::time::Duration;
 
+pub mod active_set;
 pub mod clarabel;
 pub mod dense;
 pub mod examples;
@@ -35,6 +37,7 @@ pub mod osqp;
 pub mod riccati;
 mod sparse;
 
+pub use active_set::{ActiveSetSettings, ActiveSetSettingsError, RiccatiActiveSet};
 pub use clarabel::{ClarabelSettings, ClarabelSolver};
 #[cfg(feature = "osqp")]
 pub use osqp::{OsqpSettings, OsqpSolver};
@@ -278,6 +281,12 @@ pub trait QpSolver<const NX: usize, const NU: usize> {
         warm: Option<&OcpSolution<NX, NU>>,
         sol: &mut OcpSolution<NX, NU>,
     ) -> QpInfo;
+    /// Real-time split: do now the work of the next [`QpSolver::solve`] that does not depend
+    /// on `qp.x0` (for the active set: the start working set's factorisation and backward
+    /// sweep), so that `solve` after the sample is mostly a forward sweep. The next `solve`
+    /// must get the same QP except for `x0` (and the same warm start); a solver that cannot
+    /// use this ignores it (the default). Must not allocate for the prepared horizon.
+    fn prepare(&mut self, _qp: &OcpQp<NX, NU>, _warm: Option<&OcpSolution<NX, NU>>) {}
     /// A short name for logs and benchmarks.
     fn name(&self) -> &'static str;
 }
