@@ -120,7 +120,14 @@ fn closed_loop_point_against_a_known_transfer_function() {
         ..Default::default()
     };
     let model = |w: f64| nalgebra::Complex::new(1.0, 0.0) / nalgebra::Complex::new(1.0, w / 5.0);
-    let q = closed_loop_point(&t, &r, &y, &est, Some(&model)).unwrap();
+    let q = closed_loop_point(&t, &r, &y, &est, Some(&model), 4.0).unwrap();
+    assert!(q.valid);
+    // 0.3 rad is ~98 counts: under a floor of 200 counts the point is flagged.
+    assert!(
+        !closed_loop_point(&t, &r, &y, &est, None, 200.0)
+            .unwrap()
+            .valid
+    );
     assert!(
         q.err_db.unwrap().abs() < 0.05 && q.err_deg.unwrap().abs() < 0.5,
         "{q:?}"

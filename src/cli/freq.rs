@@ -4,12 +4,16 @@
 
 use clap::{Args, Subcommand, ValueEnum};
 use nalgebra::Complex;
+use qube_mpc::closed_loop::{ArmLoop, LoopController, LoopEstimator};
+use qube_mpc::lqr::LinearPlant;
 use qube_ocp::ident::freqval::{
     closed_loop_point, linear_response, open_loop_point, split_segments, zoh_factor,
+    ClosedLoopPoint,
 };
 use qube_ocp::ident::log::read_experiment;
 use qube_ocp::ident::plot::{bode_figure, unwrap_deg, BodeSeries, Mark};
 use qube_ocp::ident::sem::{simulate, InitialState};
+use qube_ocp::ident::ss::StateSpace;
 use qube_ocp::ident::Record;
 use qube_plant::freqest::{FreqEstSettings, FreqMethod};
 use qube_plant::Method;
@@ -21,6 +25,39 @@ pub enum Estimator {
     Ls,
     /// FFT peak over whole periods.
     Fft,
+}
+
+/// Controllers of a closed-loop model curve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LoopKind {
+    /// Section 6/7: the IFB PID on the arm, pendulum hanging.
+    Pid,
+    /// Plain pole placement (8.1.1), upright.
+    Pp,
+    /// Plain LQR (8.1.2), upright.
+    Lqr,
+    /// Integral-extended pole placement (9.1).
+    PpIntegral,
+    /// Integral-extended LQR (9.2).
+    LqrIntegral,
+    /// Plain PP plus the outer PID (9.6).
+    PpPid,
+    /// Plain LQR plus the outer PID (9.6).
+    LqrPid,
+}
+
+/// Estimators of a closed-loop model curve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ObserverKind {
+    /// Filtered derivative (8.2.1), 100 Hz.
+    Fd,
+    /// Luenberger observer (8.2.2), the report's poles.
+    Luenberger,
+    /// Steady-state Kalman filter (8.2.3), the report's Q and R.
+    Kalman,
+    /// The true state; also the model of any linear observer on the exact model (the
+    /// reference does not excite its error) and so of the EKF near upright.
+    Exact,
 }
 
 /// Options shared by both validations.
@@ -68,13 +105,29 @@ pub enum Kind {
         #[arg(long)]
         simulate: bool,
     },
-    /// Closed loop (7, 9.3): theta_ref -> theta, against the PID loop when gains are given.
+    /// Closed loop (7, 9.3): theta_ref -> theta against the loop's model, rebuilt from the
+    /// design of the controller and estimator named in the log's scenario metadata (or by
+    /// `--controller` / `--observer` / `--pid`).
     Closed {
         #[command(flatten)]
         common: Common,
-        /// PID gains (the report's IFB form) for the model curve: Kp,Ki,Kd,N.
+        /// PID gains (the report's IFB form) for the model curve: Kp,Ki,Kd,N (instead of the
+        /// logged scenario's; implies `--controller pid` unless another is given).
         #[arg(long, value_delimiter = ',', value_name = "KP,KI,KD,N")]
         pid: Option<Vec<f64>>,
+        /// The controller of the model curve (default: the one the logged scenario ran).
+        #[arg(long, value_enum)]
+        controller: Option<LoopKind>,
+        /// The estimator of the model curve (default: the one the logged scenario ran).
+        #[arg(long, value_enum)]
+        observer: Option<ObserverKind>,
+        /// Arm amplitude below this many encoder counts is marked as under the floor.
+        #[arg(long, default_value_t = 4.0)]
+        floor_counts: f64,
+        /// Also rerun each logged scenario on the nonlinear simulator (no quantisation, no
+        /// noise) and estimate its points (the report's crosses).
+        #[arg(long)]
+        simulate: bool,
     },
 }
 
@@ -85,32 +138,36 @@ fn experiments(c: &Common) -> Result<Vec<Experiment>, String> {
     let mut out = vec![];
     for path in &c.logs {
         let e = read_experiment(path).map_err(|e| e.to_string())?;
-        match c.segment {
-            Some(seg) => {
-                if seg.is_nan() || seg <= c.settle {
-                    return Err(format!(
-                        "--segment ({seg} s) must be longer than --settle ({} s)",
-                        c.settle
-                    ));
-                }
-                let full = Record {
-                    t: e.record.t.clone(),
-                    v: e.theta_ref.clone().unwrap_or_else(|| e.record.v.clone()),
-                    theta: e.record.theta.clone(),
-                    alpha: e.record.alpha.clone(),
-                };
-                // Split the record, and the reference alongside it (carried in `v`).
-                let parts = split_segments(&e.record, seg);
-                let refs = split_segments(&full, seg);
-                for (r, q) in parts.into_iter().zip(refs) {
-                    let rr = e.theta_ref.as_ref().map(|_| q.v);
-                    out.push((r, rr));
-                }
-            }
-            None => out.push((e.record, e.theta_ref)),
-        }
+        out.extend(split(c, &e)?);
     }
     Ok(out)
+}
+
+/// One log as experiments: the whole of it, or its `--segment`s.
+fn split(c: &Common, e: &qube_ocp::ident::log::Experiment) -> Result<Vec<Experiment>, String> {
+    let Some(seg) = c.segment else {
+        return Ok(vec![(e.record.clone(), e.theta_ref.clone())]);
+    };
+    if seg.is_nan() || seg <= c.settle {
+        return Err(format!(
+            "--segment ({seg} s) must be longer than --settle ({} s)",
+            c.settle
+        ));
+    }
+    let full = Record {
+        t: e.record.t.clone(),
+        v: e.theta_ref.clone().unwrap_or_else(|| e.record.v.clone()),
+        theta: e.record.theta.clone(),
+        alpha: e.record.alpha.clone(),
+    };
+    // Split the record, and the reference alongside it (carried in `v`).
+    let parts = split_segments(&e.record, seg);
+    let refs = split_segments(&full, seg);
+    Ok(parts
+        .into_iter()
+        .zip(refs)
+        .map(|(r, q)| (r, e.theta_ref.as_ref().map(|_| q.v)))
+        .collect())
 }
 
 fn est(c: &Common, t0: f64) -> FreqEstSettings {
@@ -277,109 +334,616 @@ pub fn run(args: FreqArgs) -> Result<(), String> {
             }
             Ok(())
         }
-        Kind::Closed { common, pid } => {
-            let p = crate::cli::plant::load_params(common.params.as_ref())?;
-            let gains = match pid {
-                Some(v) if v.len() != 4 => {
-                    return Err(format!(
-                        "--pid needs four values KP,KI,KD,N, got {}",
-                        v.len()
-                    ));
-                }
-                Some(v) => {
-                    let g = qube_mpc::pid::PidGains {
-                        kp: v[0],
-                        ki: v[1],
-                        kd: v[2],
-                        n: v[3],
-                    };
-                    g.validate().map_err(|e| e.to_string())?;
-                    Some(g)
-                }
-                None => None,
+        Kind::Closed {
+            common,
+            pid,
+            controller,
+            observer,
+            floor_counts,
+            simulate: sim,
+        } => closed(&common, pid, controller, observer, floor_counts, sim),
+    }
+}
+
+/// The loop a closed-loop log ran, rebuilt from its design: the model curves.
+struct LoopModel {
+    label: String,
+    /// As run at `Ts` (what the sampled sine fit measures).
+    discrete: StateSpace,
+    /// The continuous-time design.
+    continuous: StateSpace,
+}
+
+impl LoopModel {
+    fn at(ss: &StateSpace, w: f64) -> Complex<f64> {
+        ArmLoop::theta_over_ref(ss, w).unwrap_or(Complex::new(f64::NAN, f64::NAN))
+    }
+}
+
+fn poles4(
+    p: &Option<Vec<[f64; 2]>>,
+    default: [qube_mpc::linalg::C64; 4],
+) -> Result<[qube_mpc::linalg::C64; 4], String> {
+    match p {
+        None => Ok(default),
+        Some(v) if v.len() == 4 => Ok(std::array::from_fn(|i| {
+            qube_mpc::linalg::C64::new(v[i][0], v[i][1])
+        })),
+        Some(v) => Err(format!("key `poles`: need 4 poles, got {}", v.len())),
+    }
+}
+
+fn k4<const N: usize>(g: &qube_mpc::lqr::Gain<N>) -> [f64; 4] {
+    [g.k[0], g.k[1], g.k[2], g.k[3]]
+}
+
+/// The controller as `qube_runtime::scenario` builds it (same design functions, defaults and
+/// explicit-gain keys); `spec` is the logged stabiliser when it is of kind `kind`.
+fn controller_of(
+    kind: LoopKind,
+    spec: Option<&qube_runtime::scenario::StabiliserSpec>,
+    pid_src: &qube_runtime::scenario::PidSource,
+    pid_gains: Option<qube_mpc::pid::PidGains>,
+    p: &qube_plant::Params,
+) -> Result<LoopController, String> {
+    use qube_mpc::lqr;
+    use qube_runtime::scenario::StabiliserSpec as S;
+    let up = LinearPlant::upright(p);
+    let e = |e: qube_mpc::lqr::DesignError| e.to_string();
+    let lqr4 = |q: &Option<[f64; 4]>, r: &Option<f64>| -> Result<[f64; 4], String> {
+        Ok(k4(&lqr::lqr(
+            &up,
+            &q.unwrap_or(lqr::REPORT_LQR_Q),
+            r.unwrap_or(lqr::REPORT_LQR_R),
+        )
+        .map_err(e)?))
+    };
+    let pp4 = |poles: &Option<Vec<[f64; 2]>>| -> Result<[f64; 4], String> {
+        Ok(k4(&lqr::place_state(
+            &up,
+            &poles4(poles, lqr::report_place_poles())?,
+        )
+        .map_err(e)?))
+    };
+    let outer = |k: &[f64; 4], src: &qube_runtime::scenario::PidSource| match pid_gains {
+        Some(g) => Ok(g),
+        None => {
+            qube_runtime::scenario::pid_gains_upright(src, p, k).map_err(|e| format!("pid: {e}"))
+        }
+    };
+    let none = qube_runtime::scenario::PidSource::default();
+    Ok(match (kind, spec) {
+        (LoopKind::Pid, _) => LoopController::Pid {
+            gains: match pid_gains {
+                Some(g) => g,
+                None => qube_runtime::scenario::pid_gains(pid_src, p)?,
+            },
+        },
+        (LoopKind::Lqr, Some(S::Lqr { q, r, k })) => LoopController::StateFeedback {
+            k: match k {
+                Some(k) => *k,
+                None => lqr4(q, r)?,
+            },
+            kz: None,
+        },
+        (LoopKind::Lqr, _) => LoopController::StateFeedback {
+            k: lqr4(&None, &None)?,
+            kz: None,
+        },
+        (LoopKind::Pp, Some(S::Pp { poles, k })) => LoopController::StateFeedback {
+            k: match k {
+                Some(k) => *k,
+                None => pp4(poles)?,
+            },
+            kz: None,
+        },
+        (LoopKind::Pp, _) => LoopController::StateFeedback {
+            k: pp4(&None)?,
+            kz: None,
+        },
+        (LoopKind::LqrIntegral, s) => {
+            let (q, qi, r, k5) = match s {
+                Some(S::LqrIntegral {
+                    q,
+                    q_integral,
+                    r,
+                    k5,
+                }) => (*q, *q_integral, *r, *k5),
+                _ => (None, None, None, None),
             };
-            let g_down = qube_mpc::pid::TransferFunction::theta_over_v_down(&p);
-            let ts = p.Ts;
-            let model = |w: f64| {
-                let gains = gains.expect("model used only with gains");
-                let l = gains.loop_at(&g_down, Complex::new(0.0, w)) * zoh_factor(w, ts);
-                l / (Complex::new(1.0, 0.0) + l)
+            let k5 = match k5 {
+                Some(k) => k,
+                None => {
+                    let g = lqr::lqr_integral(
+                        &up,
+                        &q.unwrap_or(lqr::REPORT_LQR_Q),
+                        qi.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
+                        r.unwrap_or(lqr::REPORT_LQR_R),
+                    )
+                    .map_err(e)?;
+                    std::array::from_fn(|i| g.k[i])
+                }
             };
-            let mut pts = vec![];
-            for (rec, r) in experiments(&common)? {
-                let r = r.ok_or("closed-loop validation needs theta_ref in the log (the /command channel or a theta_ref CSV column)")?;
-                let s = est(&common, rec.t[0]);
-                let m: Option<&dyn Fn(f64) -> Complex<f64>> =
-                    if gains.is_some() { Some(&model) } else { None };
-                pts.push(
-                    closed_loop_point(&rec.t, &r, &rec.theta, &s, m).map_err(|e| e.to_string())?,
+            LoopController::StateFeedback {
+                k: [k5[0], k5[1], k5[2], k5[3]],
+                kz: Some(k5[4]),
+            }
+        }
+        (LoopKind::PpIntegral, s) => {
+            let (poles, extra, k5) = match s {
+                Some(S::PpIntegral { poles, extra, k5 }) => (poles.clone(), *extra, *k5),
+                _ => (None, None, None),
+            };
+            let k5 = match k5 {
+                Some(k) => k,
+                None => {
+                    let g = lqr::place_integral(
+                        &up,
+                        &poles4(&poles, lqr::report_place_poles())?,
+                        extra.unwrap_or(-20.0),
+                    )
+                    .map_err(e)?;
+                    std::array::from_fn(|i| g.k[i])
+                }
+            };
+            LoopController::StateFeedback {
+                k: [k5[0], k5[1], k5[2], k5[3]],
+                kz: Some(k5[4]),
+            }
+        }
+        (LoopKind::PpPid, s) => {
+            let (poles, src) = match s {
+                Some(S::PpPid { poles, pid }) => (poles.clone(), *pid),
+                _ => (None, none),
+            };
+            let k = pp4(&poles)?;
+            LoopController::PidPlusStateFeedback {
+                k,
+                gains: outer(&k, &src)?,
+                sign: -1.0,
+            }
+        }
+        (LoopKind::LqrPid, s) => {
+            let (q, r, src) = match s {
+                Some(S::LqrPid { q, r, pid }) => (*q, *r, *pid),
+                _ => (None, None, none),
+            };
+            let k = lqr4(&q, &r)?;
+            LoopController::PidPlusStateFeedback {
+                k,
+                gains: outer(&k, &src)?,
+                sign: -1.0,
+            }
+        }
+    })
+}
+
+fn kind_of_stabiliser(s: &qube_runtime::scenario::StabiliserSpec) -> LoopKind {
+    use qube_runtime::scenario::StabiliserSpec as S;
+    match s {
+        S::Lqr { .. } => LoopKind::Lqr,
+        S::Pp { .. } => LoopKind::Pp,
+        S::LqrIntegral { .. } => LoopKind::LqrIntegral,
+        S::PpIntegral { .. } => LoopKind::PpIntegral,
+        S::PpPid { .. } => LoopKind::PpPid,
+        S::LqrPid { .. } => LoopKind::LqrPid,
+    }
+}
+
+fn estimator_of(
+    kind: ObserverKind,
+    spec: Option<&qube_runtime::scenario::EstimatorSpec>,
+    plant: &LinearPlant,
+) -> Result<LoopEstimator, String> {
+    use qube_mpc::kalman;
+    use qube_runtime::scenario::EstimatorSpec as E;
+    let e = |e: qube_mpc::lqr::DesignError| e.to_string();
+    Ok(match kind {
+        ObserverKind::Exact => LoopEstimator::Exact,
+        ObserverKind::Fd => LoopEstimator::FilteredDerivative {
+            cutoff_hz: match spec {
+                Some(E::Fd { cutoff_hz }) => *cutoff_hz,
+                _ => qube_mpc::estimators::FilteredDerivative::REPORT_CUTOFF_HZ,
+            },
+        },
+        ObserverKind::Luenberger => {
+            let poles = match spec {
+                Some(E::Luenberger { poles }) => poles4(poles, kalman::report_luenberger_poles())?,
+                _ => kalman::report_luenberger_poles(),
+            };
+            LoopEstimator::Observer {
+                l_current: kalman::luenberger_discrete(plant, &poles)
+                    .map_err(e)?
+                    .l_current,
+                l_continuous: kalman::luenberger(plant, &poles).map_err(e)?.l,
+            }
+        }
+        ObserverKind::Kalman => {
+            let q = kalman::mat4(&kalman::REPORT_Q_KF);
+            LoopEstimator::Observer {
+                l_current: kalman::kalman_discrete(plant, &q, &kalman::REPORT_R)
+                    .map_err(e)?
+                    .l_current,
+                l_continuous: kalman::kalman_continuous(plant, &q, &kalman::REPORT_R)
+                    .map_err(e)?
+                    .l,
+            }
+        }
+    })
+}
+
+/// What the log's scenario ran, as (controller kind, its stabiliser spec, PID source,
+/// estimator kind, estimator spec).
+struct Ran {
+    kind: LoopKind,
+    stabiliser: Option<qube_runtime::scenario::StabiliserSpec>,
+    pid: qube_runtime::scenario::PidSource,
+    observer: ObserverKind,
+    estimator: Option<qube_runtime::scenario::EstimatorSpec>,
+}
+
+fn ran(sf: &qube_runtime::scenario::ScenarioFile) -> Result<Ran, String> {
+    use qube_runtime::scenario::{EstimatorSpec as E, TrackerSpec};
+    use qube_runtime::supervisor::StartMode;
+    let c = &sf.scenario.controller;
+    if sf.scenario.supervisor.start == StartMode::Track {
+        return match &c.tracker {
+            Some(TrackerSpec::Pid { pid }) => Ok(Ran {
+                kind: LoopKind::Pid,
+                stabiliser: None,
+                pid: *pid,
+                observer: ObserverKind::Exact,
+                estimator: None,
+            }),
+            None => Err(
+                "the logged scenario has no closed-loop arm tracker (an open-loop experiment?)"
+                    .into(),
+            ),
+        };
+    }
+    let s = c
+        .stabiliser
+        .as_ref()
+        .ok_or("the logged scenario has no [controller.stabiliser]")?;
+    let est = c.balance_estimator.as_ref().unwrap_or(&c.estimator);
+    Ok(Ran {
+        kind: kind_of_stabiliser(s),
+        stabiliser: Some(s.clone()),
+        pid: Default::default(),
+        observer: match est {
+            E::Fd { .. } => ObserverKind::Fd,
+            E::Luenberger { .. } => ObserverKind::Luenberger,
+            E::Kalman {} => ObserverKind::Kalman,
+            E::Ekf {} => ObserverKind::Exact,
+        },
+        estimator: Some(est.clone()),
+    })
+}
+
+fn label(kind: LoopKind, obs: ObserverKind) -> String {
+    let k = kind
+        .to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_default();
+    if kind == LoopKind::Pid {
+        return k;
+    }
+    let o = obs
+        .to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_default();
+    format!("{k} + {o}")
+}
+
+/// Rebuild the loop of a log (its scenario metadata), with the CLI's overrides.
+fn loop_model(
+    sf: Option<&qube_runtime::scenario::ScenarioFile>,
+    params: &qube_plant::Params,
+    kind: Option<LoopKind>,
+    observer: Option<ObserverKind>,
+    pid: Option<qube_mpc::pid::PidGains>,
+) -> Result<Option<LoopModel>, String> {
+    let r = sf.map(ran).transpose()?;
+    let kind = match (kind, &r, pid) {
+        (Some(k), _, _) => k,
+        (None, Some(r), _) => r.kind,
+        (None, None, Some(_)) => LoopKind::Pid,
+        (None, None, None) => return Ok(None),
+    };
+    let same = r.as_ref().filter(|r| r.kind == kind);
+    let stab = same.and_then(|r| r.stabiliser.as_ref());
+    let pid_src = same.map(|r| r.pid).unwrap_or_default();
+    let controller = controller_of(kind, stab, &pid_src, pid, params)?;
+    let plant = if kind == LoopKind::Pid {
+        LinearPlant::down(params)
+    } else {
+        LinearPlant::upright(params)
+    };
+    let obs = match (kind, observer, &r) {
+        (LoopKind::Pid, _, _) => ObserverKind::Exact,
+        (_, Some(o), _) => o,
+        (_, None, Some(r)) => r.observer,
+        (_, None, None) => ObserverKind::Fd,
+    };
+    let est_spec = r
+        .as_ref()
+        .filter(|r| r.observer == obs)
+        .and_then(|r| r.estimator.as_ref());
+    let estimator = estimator_of(obs, est_spec, &plant)?;
+    let l = ArmLoop::new(plant, estimator, controller);
+    let discrete = l.discrete().map_err(|e| e.to_string())?;
+    let continuous = l.continuous().map_err(|e| e.to_string())?;
+    let ekf = matches!(
+        est_spec,
+        Some(qube_runtime::scenario::EstimatorSpec::Ekf {})
+    );
+    let label = if ekf {
+        format!("{} (ekf)", label(kind, obs))
+    } else {
+        label(kind, obs)
+    };
+    if !discrete.is_stable() {
+        return Err(format!("the {label} loop model is unstable at Ts"));
+    }
+    Ok(Some(LoopModel {
+        label,
+        discrete,
+        continuous,
+    }))
+}
+
+/// The logged scenario, rebuilt from the log's metadata (`None` for a CSV or a log without
+/// it).
+fn logged_scenario(
+    e: &qube_ocp::ident::log::Experiment,
+    path: &std::path::Path,
+) -> Result<Option<qube_runtime::scenario::ScenarioFile>, String> {
+    match e.scenario_toml() {
+        None => Ok(None),
+        Some(text) => qube_runtime::scenario::ScenarioFile::from_str(text, path)
+            .map(Some)
+            .map_err(|e| {
+                format!(
+                    "{}: cannot rebuild the logged scenario: {e}",
+                    path.display()
+                )
+            }),
+    }
+}
+
+/// Rerun a scenario on the nonlinear simulator without quantisation and noise; returns the
+/// same experiment shape as a log (theta = the true arm angle). The device interface is in
+/// encoder counts, so "without quantisation" means 2^24 counts per revolution (0.4 urad) on
+/// both sides of it (the simulated encoder and the loop's conversion).
+fn simulate_scenario(
+    sf: &qube_runtime::scenario::ScenarioFile,
+) -> Result<qube_ocp::ident::log::Experiment, String> {
+    let mut sf = sf.clone();
+    let qube_runtime::scenario::DeviceSpec::Sim(cfg) = &mut sf.scenario.plant.device;
+    cfg.quantize = false;
+    cfg.noise_std = [0.0, 0.0];
+    cfg.sign_map.counts_per_rev = 16_777_216.0;
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let res = qube_runtime::runner::run_scenario(&sf, &Default::default(), &stop)
+        .map_err(|e| e.to_string())?;
+    let tr = res.engine.trace();
+    Ok(qube_ocp::ident::log::Experiment {
+        record: Record {
+            t: tr.iter().map(|r| r.t).collect(),
+            v: tr.iter().map(|r| r.v_applied).collect(),
+            theta: tr.iter().map(|r| r.x[0]).collect(),
+            alpha: tr.iter().map(|r| r.x[1]).collect(),
+        },
+        theta_ref: Some(tr.iter().map(|r| r.theta_ref).collect()),
+        metadata: Default::default(),
+    })
+}
+
+fn closed(
+    common: &Common,
+    pid: Option<Vec<f64>>,
+    controller: Option<LoopKind>,
+    observer: Option<ObserverKind>,
+    floor_counts: f64,
+    sim: bool,
+) -> Result<(), String> {
+    let gains = match pid {
+        Some(v) if v.len() != 4 => {
+            return Err(format!(
+                "--pid needs four values KP,KI,KD,N, got {}",
+                v.len()
+            ));
+        }
+        Some(v) => {
+            let g = qube_mpc::pid::PidGains {
+                kp: v[0],
+                ki: v[1],
+                kd: v[2],
+                n: v[3],
+            };
+            g.validate().map_err(|e| e.to_string())?;
+            Some(g)
+        }
+        None => None,
+    };
+    let mut model: Option<LoopModel> = None;
+    let mut pts: Vec<ClosedLoopPoint> = vec![];
+    let mut sims: Vec<ClosedLoopPoint> = vec![];
+    for path in &common.logs {
+        let e = read_experiment(path).map_err(|e| e.to_string())?;
+        let sf = logged_scenario(&e, path)?;
+        let params = match (&common.params, &sf) {
+            (Some(_), _) | (None, None) => crate::cli::plant::load_params(common.params.as_ref())?,
+            (None, Some(sf)) => sf.design,
+        };
+        let m = loop_model(sf.as_ref(), &params, controller, observer, gains)?;
+        match (&model, m) {
+            (None, m) if pts.is_empty() => model = m,
+            (Some(a), Some(b)) if a.label != b.label => {
+                return Err(format!(
+                    "{}: the logs ran different loops ({} and {}); validate them separately",
+                    path.display(),
+                    a.label,
+                    b.label
+                ))
+            }
+            _ => {}
+        }
+        let f = model.as_ref().map(|m| {
+            let d = m.discrete.clone();
+            move |w: f64| LoopModel::at(&d, w)
+        });
+        let fm: Option<&dyn Fn(f64) -> Complex<f64>> =
+            f.as_ref().map(|f| f as &dyn Fn(f64) -> Complex<f64>);
+        let p0 = pts.len();
+        for (rec, r) in split(common, &e)? {
+            let r = r.ok_or_else(|| format!("{}: closed-loop validation needs theta_ref in the log (the /command channel or a theta_ref CSV column)", path.display()))?;
+            let s = est(common, rec.t[0]);
+            pts.push(
+                closed_loop_point(&rec.t, &r, &rec.theta, &s, fm, floor_counts)
+                    .map_err(|e| format!("{}: {e}", path.display()))?,
+            );
+        }
+        if sim {
+            let sf = sf.as_ref().ok_or_else(|| {
+                format!(
+                    "{}: --simulate needs the scenario in the log's metadata",
+                    path.display()
+                )
+            })?;
+            let se = simulate_scenario(sf)?;
+            for (i, (rec, r)) in split(common, &se)?.into_iter().enumerate() {
+                let r = r.unwrap_or_default();
+                // At the frequency found in the log's segment.
+                let s = FreqEstSettings {
+                    w: pts.get(p0 + i).map(|q| q.w),
+                    ..est(common, rec.t[0])
+                };
+                sims.push(
+                    closed_loop_point(&rec.t, &r, &rec.theta, &s, fm, 0.0)
+                        .map_err(|e| format!("{}: simulated: {e}", path.display()))?,
                 );
             }
-            if common.json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(&pts).map_err(|e| e.to_string())?
-                );
-            } else {
-                println!("closed-loop frequency validation: theta_ref -> theta");
-                for q in &pts {
-                    print!(
-                        "  w {:8.3} rad/s: {:+7.2} dB {:+7.1} deg",
-                        q.w,
-                        q.measured.gain_db(),
-                        q.measured.phase_deg()
-                    );
-                    if let (Some(a), Some(b), Some(c), Some(d)) =
-                        (q.model_db, q.model_deg, q.err_db, q.err_deg)
-                    {
-                        print!("  model {a:+7.2} dB {b:+7.1} deg  err {c:+.2} dB {d:+.1} deg");
-                    }
-                    println!();
-                }
-            }
-            if let Some(fig) = &common.plot {
-                let mut series = vec![];
-                let lo = pts.iter().map(|q| q.w).fold(f64::INFINITY, f64::min) / 2.0;
-                let hi = pts.iter().map(|q| q.w).fold(0.0, f64::max) * 2.0;
-                let mut mdeg = vec![];
-                let ws = log_grid(lo.max(1e-3), hi.max(lo * 4.0), 400);
-                if gains.is_some() {
-                    let g: Vec<Complex<f64>> = ws.iter().map(|&w| model(w)).collect();
-                    mdeg = unwrap_deg(&g.iter().map(|c| c.arg().to_degrees()).collect::<Vec<_>>());
-                    series.push(BodeSeries {
-                        label: "closed-loop model".into(),
-                        w: ws.clone(),
-                        db: g.iter().map(|c| 20.0 * c.norm().log10()).collect(),
-                        deg: mdeg.clone(),
-                        mark: Mark::Line,
-                        color: 0,
-                    });
-                }
-                series.push(BodeSeries {
-                    label: "measured".into(),
-                    w: pts.iter().map(|q| q.w).collect(),
-                    db: pts.iter().map(|q| q.measured.gain_db()).collect(),
-                    deg: pts
-                        .iter()
-                        .map(|q| {
-                            if mdeg.is_empty() {
-                                q.measured.phase_deg()
-                            } else {
-                                let i = ws.partition_point(|&x| x < q.w).min(ws.len() - 1);
-                                near(q.measured.phase_deg(), mdeg[i])
-                            }
-                        })
-                        .collect(),
-                    mark: Mark::Circle,
-                    color: 1,
-                });
-                bode_figure(
-                    fig,
-                    "Closed-loop frequency validation (theta_ref -> theta)",
-                    &series,
-                )?;
-            }
-            Ok(())
         }
     }
+    if common.json {
+        // Continuous-design poles [re, im] (the z-plane ones of the run model mapped back by
+        // ln z / Ts), so the transient a --settle must cover is visible.
+        let poles = model.as_ref().map(|m| {
+            let ts = m.discrete.ts.unwrap_or(1.0);
+            let mut v: Vec<[f64; 2]> = m
+                .discrete
+                .poles()
+                .iter()
+                .map(|z| {
+                    let s = z.ln() / ts;
+                    [s.re, s.im]
+                })
+                .collect();
+            v.sort_by(|a, b| b[0].total_cmp(&a[0]));
+            v
+        });
+        let v = serde_json::json!({
+            "model": model.as_ref().map(|m| m.label.clone()),
+            "model_poles_s": poles,
+            "measured": pts,
+            "simulated": sims,
+        });
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&v).map_err(|e| e.to_string())?
+        );
+    } else {
+        match &model {
+            Some(m) => println!(
+                "closed-loop frequency validation: theta_ref -> theta, {} (model: the loop as run at Ts)",
+                m.label
+            ),
+            None => println!("closed-loop frequency validation: theta_ref -> theta (no model: give --controller or --pid)"),
+        }
+        for q in &pts {
+            print!(
+                "  w {:8.3} rad/s: {:+7.2} dB {:+7.1} deg",
+                q.w,
+                q.measured.gain_db(),
+                q.measured.phase_deg()
+            );
+            if let (Some(a), Some(b), Some(c), Some(d)) =
+                (q.model_db, q.model_deg, q.err_db, q.err_deg)
+            {
+                print!("  model {a:+7.2} dB {b:+7.1} deg  err {c:+.2} dB {d:+.1} deg");
+            }
+            println!("{}", if q.valid { "" } else { " *" });
+        }
+        println!("  (* = arm amplitude below the quantisation floor of {floor_counts} counts)");
+    }
+    if let Some(fig) = &common.plot {
+        closed_plot(fig, model.as_ref(), &pts, &sims)?;
+    }
+    Ok(())
+}
+
+fn closed_plot(
+    fig: &std::path::Path,
+    model: Option<&LoopModel>,
+    pts: &[ClosedLoopPoint],
+    sims: &[ClosedLoopPoint],
+) -> Result<(), String> {
+    let mut series = vec![];
+    let lo = pts.iter().map(|q| q.w).fold(f64::INFINITY, f64::min) / 2.0;
+    let hi = pts.iter().map(|q| q.w).fold(0.0, f64::max) * 2.0;
+    let ws = log_grid(lo.max(1e-3), hi.max(lo * 4.0), 400);
+    let mut mdeg = vec![];
+    if let Some(m) = model {
+        for (ss, name, color) in [
+            (&m.discrete, "model (as run, Ts)", 0),
+            (&m.continuous, "model (continuous design)", 2),
+        ] {
+            let g: Vec<Complex<f64>> = ws.iter().map(|&w| LoopModel::at(ss, w)).collect();
+            let deg = unwrap_deg(&g.iter().map(|c| c.arg().to_degrees()).collect::<Vec<_>>());
+            if mdeg.is_empty() {
+                mdeg = deg.clone();
+            }
+            series.push(BodeSeries {
+                label: format!("{}: {name}", m.label),
+                w: ws.clone(),
+                db: g.iter().map(|c| 20.0 * c.norm().log10()).collect(),
+                deg,
+                mark: Mark::Line,
+                color,
+            });
+        }
+    }
+    let phase = |q: &ClosedLoopPoint| {
+        if mdeg.is_empty() {
+            q.measured.phase_deg()
+        } else {
+            let i = ws.partition_point(|&x| x < q.w).min(ws.len() - 1);
+            near(q.measured.phase_deg(), mdeg[i])
+        }
+    };
+    for (v, name, mark, color) in [
+        (pts, "measured", Mark::Circle, 0),
+        (sims, "simulated (nonlinear)", Mark::Cross, 1),
+    ] {
+        if v.is_empty() {
+            continue;
+        }
+        series.push(BodeSeries {
+            label: name.into(),
+            w: v.iter().map(|q| q.w).collect(),
+            db: v.iter().map(|q| q.measured.gain_db()).collect(),
+            deg: v.iter().map(phase).collect(),
+            mark,
+            color,
+        });
+    }
+    bode_figure(
+        fig,
+        &format!(
+            "Closed-loop frequency validation (theta_ref -> theta){}",
+            model.map(|m| format!(", {}", m.label)).unwrap_or_default()
+        ),
+        &series,
+    )
 }

@@ -191,20 +191,26 @@ pub struct ClosedLoopPoint {
     pub model_deg: Option<f64>,
     pub err_db: Option<f64>,
     pub err_deg: Option<f64>,
+    /// The arm's amplitude is above the quantisation floor of `floor_counts` counts.
+    pub valid: bool,
 }
 
 /// Gain and phase of `theta` relative to `theta_ref` (both sampled at `t`), compared with an
-/// optional closed-loop frequency response `model(w)`.
+/// optional closed-loop frequency response `model(w)` (for a loop run at `Ts`, its response at
+/// `z = e^{j w Ts}`: both signals are samples, so no hold factor applies). The point is
+/// `valid` when theta's amplitude exceeds `floor_counts` encoder counts.
 pub fn closed_loop_point(
     t: &[f64],
     theta_ref: &[f64],
     theta: &[f64],
     est: &FreqEstSettings,
     model: Option<&dyn Fn(f64) -> Complex<f64>>,
+    floor_counts: f64,
 ) -> Result<ClosedLoopPoint, IdentError> {
     let m = frequency_response(t, theta_ref, theta, est)?;
     let g = model.map(|f| f(m.w));
     Ok(ClosedLoopPoint {
+        valid: m.out_amplitude > floor_counts * ENCODER_RES,
         w: m.w,
         measured: m,
         model_db: g.map(|g| 20.0 * g.norm().log10()),

@@ -2,8 +2,11 @@
 //! messages on `/measurement` with `t, theta, alpha` and `/command` with `v_applied,
 //! theta_ref`, one of each per tick) or a CSV export with a header naming the columns
 //! `t, V, theta, alpha` (and optionally `theta_ref`; `v`/`v_applied` accepted for `V`).
+//! An MCAP log's metadata records (the runtime writes `params` and `scenario`, whose `toml`
+//! key is the scenario text) come along, so a validation can tell which controller ran.
 
 use super::{IdentError, Record};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 /// A record plus the reference channel (closed-loop experiments).
@@ -12,6 +15,39 @@ pub struct Experiment {
     pub record: Record,
     /// `theta_ref` per sample, when the log has it.
     pub theta_ref: Option<Vec<f64>>,
+    /// MCAP metadata records by name (empty for CSV).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+}
+
+impl Experiment {
+    /// The scenario text the runtime stored in the log (`scenario` metadata, key `toml`).
+    pub fn scenario_toml(&self) -> Option<&str> {
+        self.metadata
+            .get("scenario")
+            .and_then(|m| m.get("toml"))
+            .map(String::as_str)
+    }
+}
+
+/// The top-level metadata records of an MCAP file (a damaged tail ends the scan).
+fn read_mcap_metadata(bytes: &[u8]) -> BTreeMap<String, BTreeMap<String, String>> {
+    let mut out = BTreeMap::new();
+    let Ok(reader) = mcap::read::LinearReader::new_with_options(
+        bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    ) else {
+        return out;
+    };
+    for rec in reader {
+        match rec {
+            Ok(mcap::records::Record::Metadata(m)) => {
+                out.insert(m.name, m.metadata);
+            }
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
+    out
 }
 
 /// Read an `.mcap` or `.csv` file by its extension.
@@ -94,6 +130,7 @@ fn read_mcap(bytes: &[u8]) -> Result<Experiment, String> {
             alpha: al,
         },
         theta_ref: (have_ref && r.len() == n).then_some(r),
+        metadata: read_mcap_metadata(bytes),
     })
 }
 
@@ -199,6 +236,13 @@ mod tests {
             let other = w
                 .add_channel(sid, "/timing", "json", &BTreeMap::new())
                 .unwrap();
+            let mut sc = BTreeMap::new();
+            sc.insert("toml".to_string(), "name = \"x\"\n".to_string());
+            w.write_metadata(&mcap::records::Metadata {
+                name: "scenario".into(),
+                metadata: sc,
+            })
+            .unwrap();
             for k in 0..5u32 {
                 let t = k as f64 * 2e-3;
                 let ns = (t * 1e9) as u64;
@@ -226,6 +270,7 @@ mod tests {
             (e.record.theta[4] - 0.4).abs() < 1e-12 && (e.record.alpha[2] + 0.02).abs() < 1e-12
         );
         assert_eq!(e.theta_ref, Some(vec![0.2; 5]));
+        assert_eq!(e.scenario_toml(), Some("name = \"x\"\n"));
         e.record.validate(5).unwrap();
         // A truncated file keeps the messages before the damage.
         let bytes = buf.into_inner();
