@@ -1,22 +1,28 @@
 //! LTV-MPC speed.
 //!
 //! 1. `ltv_tick/*`: one full real-time-iteration tick (feedback: insert the estimate, solve;
-//!    preparation: shift, linearise with exact RK4 sensitivities, rebuild the QP) with N = 50 on
-//!    the 2 ms grid, along a closed-loop swing-up (mismatched plant tracking the swing-up
-//!    reference), with the native Riccati IPM. Besides criterion's estimate, the bench prints
-//!    the per-tick distribution (p50, p90, p99, max) over the whole swing-up, since the tail is
-//!    what matters for a 2 ms deadline.
-//! 2. `qp_backend/*`: native / Clarabel / OSQP (feature `osqp`) on identical QPs captured
-//!    along the same swing-up, N = 20, 50, 100.
+//!    preparation: shift, linearise with exact RK4 sensitivities, rebuild the QP, solver
+//!    preparation) with N = 50 on the 2 ms grid, along a closed-loop swing-up (mismatched
+//!    plant tracking the swing-up reference). Solvers: the default chain (warm-started active
+//!    set, then IPM, then Clarabel), the IPM-first chain (IPM, then Clarabel), the bare IPM
+//!    and the bare active set. Besides criterion's estimate, the bench prints the per-tick
+//!    distribution (p50, p90, p99, max) over the whole swing-up, since the tail is what matters
+//!    for a 2 ms deadline, with the QP iterations and the fallbacks by reason.
+//! 2. `qp_backend/*`: native IPM / active set / Clarabel / OSQP (feature `osqp`) on identical
+//!    QPs captured along the same swing-up, N = 20, 50, 100. The QPs are in deviations from
+//!    the nominal, so the active set's zero start is the MPC's warm start (the nominal's
+//!    saturated inputs are its start working set); the others start cold.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::Vector4;
+use qube_mpc::ltv::FallbackReason;
 use qube_mpc::ltv::{
     BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference, TickOutcome,
 };
-use qube_ocp::qp::{ClarabelSolver, OcpQp, OcpSolution, QpSolver, RiccatiIpm};
+use qube_ocp::qp::{ClarabelSolver, OcpQp, OcpSolution, QpSolver, RiccatiActiveSet, RiccatiIpm};
 use qube_plant::integrate::{step, steps_sens};
 use qube_plant::{Method, Model, Params, State};
+use std::collections::BTreeMap;
 use std::f64::consts::PI;
 use std::time::{Duration, Instant};
 
@@ -106,13 +112,15 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Time every tick of `runs` passes over the swing-up and print the distribution.
+/// Time every tick of `runs` passes over the swing-up and print the distribution. Returns the
+/// controller (for the solver's counters).
 fn tick_distribution<S: BudgetedSolver>(
     label: &str,
     mut mpc: LtvMpc<S>,
     est: &[State],
     runs: usize,
-) {
+) -> LtvMpc<S> {
+    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
     let mut times = Vec::with_capacity(est.len() * runs);
     let mut prep = Vec::with_capacity(est.len() * runs);
     let mut fb = Vec::with_capacity(est.len() * runs);
@@ -132,7 +140,11 @@ fn tick_distribution<S: BudgetedSolver>(
             prep.push(t2 - t1);
             match o {
                 TickOutcome::Solved { iterations, .. } => iters += iterations,
-                TickOutcome::Fallback { .. } => fallbacks += 1,
+                TickOutcome::Fallback { reason } => {
+                    fallbacks += 1;
+                    let r: FallbackReason = reason;
+                    *reasons.entry(format!("{r:?}")).or_default() += 1;
+                }
             }
         }
     }
@@ -156,6 +168,10 @@ fn tick_distribution<S: BudgetedSolver>(
         us(*times.last().unwrap()),
         iters as f64 / (times.len() - fallbacks).max(1) as f64,
     );
+    if !reasons.is_empty() {
+        println!("{label}: fallbacks by reason {reasons:?}");
+    }
+    mpc
 }
 
 fn bench_tick(c: &mut Criterion) {
@@ -165,8 +181,35 @@ fn bench_tick(c: &mut Criterion) {
         ..Default::default()
     };
     let est = closed_loop_estimates(settings, 1500);
+    let chain = tick_distribution(
+        "ltv_tick N=50 x 2 ms, active set + IPM + Clarabel (default)",
+        LtvMpc::new(m, settings, reference(), NativeWithRescue::new(50)).unwrap(),
+        &est,
+        3,
+    );
+    println!(
+        "  (chain: IPM took over {} times, Clarabel rescued {} times)",
+        chain.solver().ipm_rescues,
+        chain.solver().rescues
+    );
     tick_distribution(
-        "ltv_tick N=50 x 2 ms, native",
+        "ltv_tick N=50 x 2 ms, active set alone",
+        LtvMpc::new(m, settings, reference(), RiccatiActiveSet::new(50)).unwrap(),
+        &est,
+        3,
+    );
+    let chain = tick_distribution(
+        "ltv_tick N=50 x 2 ms, IPM + Clarabel",
+        LtvMpc::new(m, settings, reference(), NativeWithRescue::ipm_first(50)).unwrap(),
+        &est,
+        3,
+    );
+    println!(
+        "  (chain: Clarabel rescued {} times)",
+        chain.solver().rescues
+    );
+    tick_distribution(
+        "ltv_tick N=50 x 2 ms, IPM alone",
         LtvMpc::new(m, settings, reference(), RiccatiIpm::new(50)).unwrap(),
         &est,
         3,
@@ -179,7 +222,13 @@ fn bench_tick(c: &mut Criterion) {
     };
     let est_c = closed_loop_estimates(coarse, 1500);
     tick_distribution(
-        "ltv_tick N=40 x 10 ms, native",
+        "ltv_tick N=40 x 10 ms, active set + IPM + Clarabel (default)",
+        LtvMpc::new(m, coarse, reference(), NativeWithRescue::new(40)).unwrap(),
+        &est_c,
+        3,
+    );
+    tick_distribution(
+        "ltv_tick N=40 x 10 ms, IPM alone",
         LtvMpc::new(m, coarse, reference(), RiccatiIpm::new(40)).unwrap(),
         &est_c,
         3,
@@ -187,8 +236,8 @@ fn bench_tick(c: &mut Criterion) {
 
     let mut g = c.benchmark_group("ltv_tick");
     for (name, s, e) in [("n50_2ms", settings, &est), ("n40_10ms", coarse, &est_c)] {
-        let mut mpc = LtvMpc::new(m, s, reference(), RiccatiIpm::new(s.horizon)).unwrap();
-        g.bench_function(BenchmarkId::new("native", name), |b| {
+        let mut mpc = LtvMpc::new(m, s, reference(), NativeWithRescue::new(s.horizon)).unwrap();
+        g.bench_function(BenchmarkId::new("default", name), |b| {
             b.iter_custom(|iters| {
                 let mut total = Duration::ZERO;
                 let mut i = 0usize;
@@ -243,20 +292,26 @@ fn bench_backends(c: &mut Criterion) {
         let mut sol = OcpSolution::new(n);
         let mut run = |name: &str, solver: &mut dyn QpSolver<4, 1>| {
             // per-QP distribution over the captured set
+            let (mut unsolved, mut iters) = (0, 0);
             let mut times: Vec<Duration> = qps
                 .iter()
                 .map(|qp| {
                     let t0 = Instant::now();
-                    solver.solve(qp, None, &mut sol);
-                    t0.elapsed()
+                    let info = solver.solve(qp, None, &mut sol);
+                    let t = t0.elapsed();
+                    iters += info.iterations;
+                    unsolved += usize::from(info.status != qube_ocp::qp::QpStatus::Solved);
+                    t
                 })
                 .collect();
             times.sort();
             println!(
-                "qp_backend {name} N={n}: {} QPs: p50 {:.1} us, p99 {:.1} us",
+                "qp_backend {name} N={n}: {} QPs: p50 {:.1} us, p99 {:.1} us, max {:.1} us; mean iterations {:.1}; not solved {unsolved}",
                 times.len(),
                 percentile(&times, 0.5).as_secs_f64() * 1e6,
-                percentile(&times, 0.99).as_secs_f64() * 1e6
+                percentile(&times, 0.99).as_secs_f64() * 1e6,
+                times.last().unwrap().as_secs_f64() * 1e6,
+                iters as f64 / qps.len() as f64,
             );
             g.bench_function(BenchmarkId::new(name.to_string(), n), |b| {
                 let mut i = 0;
@@ -267,6 +322,7 @@ fn bench_backends(c: &mut Criterion) {
             });
         };
         run("native", &mut RiccatiIpm::<4, 1>::new(n));
+        run("active-set", &mut RiccatiActiveSet::<4, 1>::new(n));
         run("clarabel", &mut ClarabelSolver::default());
         #[cfg(feature = "osqp")]
         run("osqp", &mut qube_ocp::qp::OsqpSolver::default());

@@ -1,10 +1,12 @@
 //! The per-tick path (prepare + feedback) allocates nothing: a counting global allocator over
 //! many warm ticks along a swing-up reference, on the 2 ms grid and on a coarse grid, with the
-//! native solver.
+//! native IPM and with the default chain (active set first, its `prepare` included).
 
 mod ltv_support;
 use ltv_support::*;
-use qube_mpc::ltv::{LtvMpc, LtvSettings, RefTrajectory, Reference};
+use qube_mpc::ltv::{
+    BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference,
+};
 use qube_ocp::qp::RiccatiIpm;
 use qube_plant::{Model, Params};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -42,8 +44,21 @@ fn prepare_and_feedback_do_not_allocate() {
             horizon: n,
             ..Default::default()
         };
-        let mut mpc =
-            LtvMpc::new(m, s, Reference::Trajectory(tr.clone()), RiccatiIpm::new(n)).unwrap();
+        let ipm = LtvMpc::new(m, s, Reference::Trajectory(tr.clone()), RiccatiIpm::new(n)).unwrap();
+        check_ticks(ipm, &r, ticks, n);
+        let chain = LtvMpc::new(
+            m,
+            s,
+            Reference::Trajectory(tr.clone()),
+            NativeWithRescue::new(n),
+        )
+        .unwrap();
+        check_ticks(chain, &r, ticks, n);
+    }
+}
+
+fn check_ticks<S: BudgetedSolver>(mut mpc: LtvMpc<S>, r: &SwingRef, ticks: usize, n: usize) {
+    {
         mpc.reset(0.0, &r.x[0]).unwrap();
         // warm up: the first solves may size lazily
         for i in 0..20 {
@@ -63,8 +78,9 @@ fn prepare_and_feedback_do_not_allocate() {
         assert_eq!(
             after - before,
             0,
-            "{} allocations in 380 ticks (stage_ticks {ticks}, N {n})",
-            after - before
+            "{} allocations in 380 ticks (stage_ticks {ticks}, N {n}, {})",
+            after - before,
+            mpc.solver().name()
         );
     }
 }

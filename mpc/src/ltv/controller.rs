@@ -11,8 +11,9 @@
 //! 1. [`LtvMpc::feedback`] (after the sample): `x0 = x_hat - xbar_0`, one QP solve, `u = ubar_0 +
 //!    du_0`; the nominal takes the QP's step (one Gauss-Newton step per tick: the RTI scheme).
 //! 2. [`LtvMpc::prepare`] (before the next sample): shift the nominal by one tick, relinearise
-//!    along it, rebuild every QP stage in place. Nothing of this depends on the next estimate,
-//!    which only enters `x0`.
+//!    along it, rebuild every QP stage in place, and let the solver prepare
+//!    ([`QpSolver::prepare`]: the active set factorises for the working set the nominal
+//!    predicts). Nothing of this depends on the next estimate, which only enters `x0`.
 //!
 //! Angles: alpha is unwrapped and the model is 2 pi periodic in it. The reference is moved as a
 //! whole (every stage by the same `2 pi n`) to the branch of the nominal, with hysteresis, and
@@ -27,8 +28,8 @@ use super::reference::Reference;
 use super::settings::{LtvSettings, LtvSettingsError};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
 use qube_ocp::qp::{
-    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, RiccatiIpm,
-    RiccatiSettings, SoftBounds,
+    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus,
+    RiccatiActiveSet, RiccatiIpm, SoftBounds,
 };
 use qube_plant::integrate::steps_sens;
 use qube_plant::{Model, State};
@@ -54,12 +55,13 @@ impl BudgetedSolver for ClarabelSolver {
 
 impl BudgetedSolver for RiccatiIpm<4, 1> {
     fn set_time_limit(&mut self, limit: Option<Duration>) {
-        let s = RiccatiSettings {
-            time_limit: limit,
-            ..*self.settings()
-        };
-        // the settings were valid and only the time limit changed; same horizon
-        *self = RiccatiIpm::with_settings(self.horizon(), s).expect("valid Riccati settings");
+        RiccatiIpm::set_time_limit(self, limit);
+    }
+}
+
+impl BudgetedSolver for RiccatiActiveSet<4, 1> {
+    fn set_time_limit(&mut self, limit: Option<Duration>) {
+        RiccatiActiveSet::set_time_limit(self, limit);
     }
 }
 
@@ -85,6 +87,9 @@ impl QpSolver<4, 1> for DynSolver {
         sol: &mut OcpSolution<4, 1>,
     ) -> QpInfo {
         self.0.solve(qp, warm, sol)
+    }
+    fn prepare(&mut self, qp: &OcpQp<4, 1>, warm: Option<&OcpSolution<4, 1>>) {
+        self.0.prepare(qp, warm)
     }
     fn name(&self) -> &'static str {
         self.0.name()
@@ -279,6 +284,11 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn nominal_inputs(&self) -> &[f64] {
         &self.ubar
     }
+    /// The QP solution (deviations from the nominal before its step) of the last feedback that
+    /// reached the solver; pairs with [`Self::qp`].
+    pub fn last_solution(&self) -> &OcpSolution<4, 1> {
+        &self.sol
+    }
     /// The solver report of the last feedback that reached the solver.
     pub fn last_info(&self) -> Option<&QpInfo> {
         self.last_info.as_ref()
@@ -428,6 +438,11 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             *u = Vector1::zeros();
         }
         self.warm.x[self.settings.horizon] = Vector4::zeros();
+        // The solver's share of the preparation: everything that does not depend on x0 (for
+        // the active set, the factorisation of the predicted working set and the backward
+        // sweep), so the feedback is mostly a forward sweep and the checks.
+        let warm = self.settings.warm_start.then_some(&self.warm);
+        self.solver.prepare(&self.qp, warm);
         self.prepared = true;
     }
 

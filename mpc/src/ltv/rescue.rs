@@ -1,42 +1,84 @@
-//! A solver pair for robustness: the native Riccati IPM first, Clarabel when it does not
-//! converge.
+//! The MPC's solver chain: the warm-started Riccati active set first, then the native Riccati
+//! IPM, then Clarabel, each tried only while the tick's budget lasts.
 //!
-//! Why: the native IPM is the fast one but, on some of the MPC's soft-bounded QPs, it stops at
-//! its iteration limit away from the optimum (captured examples:
-//! `mpc/tests/ltv_data/riccati_*.json`), while Clarabel solves the same QPs in about 10
-//! iterations. In simulation (no real-time budget) the rescue turns those ticks into solved
-//! ones; in real time Clarabel is usually too slow for the rest of the budget and the tick
-//! stays a `Timeout` (the rescue is attempted only while time is left).
+//! Why this order: the active set uses the working set the nominal trajectory predicts (the
+//! previous solution shifted), so most ticks cost one factorisation (done in
+//! [`QpSolver::prepare`], before the sample) and one forward sweep. When it cannot finish (its
+//! iteration cap or time limit, a dependent kink set, a failed KKT verification: every such
+//! end is a typed status, never a wrong `Solved`), the IPM solves the same QP from scratch, and
+//! Clarabel is the last resort (about 10 iterations on the QPs where the IPM was seen to stall:
+//! `mpc/tests/ltv_data/riccati_*.json`). In simulation (no budget) every stage may run; in
+//! real time a later stage gets only what is left of the budget (and none when nothing is
+//! left: the tick is then a `Timeout`).
 
 use super::controller::BudgetedSolver;
 use qube_ocp::qp::{
-    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, RiccatiIpm,
+    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus,
+    RiccatiActiveSet, RiccatiIpm,
 };
 use std::time::{Duration, Instant};
 
-/// Native Riccati IPM with a Clarabel rescue.
+/// Active set (optional), native Riccati IPM, Clarabel: the default MPC solver.
 pub struct NativeWithRescue {
+    /// The first stage; `None` = start with the IPM (the chain before the active set).
+    pub active: Option<RiccatiActiveSet<4, 1>>,
     pub native: RiccatiIpm<4, 1>,
     pub backup: ClarabelSolver,
     limit: Option<Duration>,
-    /// How many solves the backup rescued.
+    /// How many solves the IPM took over from the active set (and solved).
+    pub ipm_rescues: usize,
+    /// How many solves Clarabel rescued.
     pub rescues: usize,
 }
 
 impl NativeWithRescue {
-    /// Workspace for horizon `n`, default settings of both solvers.
+    /// Workspace for horizon `n`: active set, IPM, Clarabel at their default settings.
     pub fn new(n: usize) -> Self {
         Self {
+            active: Some(RiccatiActiveSet::new(n)),
+            ..Self::ipm_first(n)
+        }
+    }
+
+    /// The IPM-first chain (IPM, then Clarabel), without the active set.
+    pub fn ipm_first(n: usize) -> Self {
+        Self {
+            active: None,
             native: RiccatiIpm::new(n),
             backup: ClarabelSolver::new(ClarabelSettings::default())
                 .expect("default settings are valid"),
             limit: None,
+            ipm_rescues: 0,
             rescues: 0,
+        }
+    }
+
+    /// What is left of the budget after `t0`: `Ok(None)` without a budget, `Err(())` when
+    /// nothing is left.
+    fn left(&self, t0: Instant) -> Result<Option<Duration>, ()> {
+        match self.limit {
+            Some(l) => match l.checked_sub(t0.elapsed()) {
+                Some(d) if !d.is_zero() => Ok(Some(d)),
+                _ => Err(()),
+            },
+            None => Ok(None),
         }
     }
 }
 
+/// An end from which a later stage cannot do better within the tick (`Infeasible` is a
+/// property of the QP: an IPM certificate is as good as Clarabel's).
+fn conclusive(s: QpStatus) -> bool {
+    matches!(s, QpStatus::Solved | QpStatus::Infeasible)
+}
+
 impl QpSolver<4, 1> for NativeWithRescue {
+    fn prepare(&mut self, qp: &OcpQp<4, 1>, warm: Option<&OcpSolution<4, 1>>) {
+        if let Some(a) = self.active.as_mut() {
+            a.prepare(qp, warm);
+        }
+    }
+
     fn solve(
         &mut self,
         qp: &OcpQp<4, 1>,
@@ -44,37 +86,65 @@ impl QpSolver<4, 1> for NativeWithRescue {
         sol: &mut OcpSolution<4, 1>,
     ) -> QpInfo {
         let t0 = Instant::now();
-        let info = self.native.solve(qp, warm, sol);
-        if matches!(
-            info.status,
-            QpStatus::Solved | QpStatus::Infeasible | QpStatus::TimeLimit
-        ) {
-            return info;
+        let mut iterations = 0;
+        let mut info = None;
+        if let Some(a) = self.active.as_mut() {
+            let i = a.solve(qp, warm, sol);
+            // The active set's `Infeasible` is an exact-penalty verdict, not a certificate:
+            // only a `Solved` ends the chain here.
+            if i.status == QpStatus::Solved {
+                return i;
+            }
+            iterations += i.iterations;
+            info = Some(i);
         }
-        let left = match self.limit {
-            Some(l) => match l.checked_sub(t0.elapsed()) {
-                Some(d) if !d.is_zero() => Some(d),
-                _ => return info,
-            },
-            None => None,
+        let Ok(left) = self.left(t0) else {
+            let mut i = info.expect("the active set ran");
+            i.solve_time = t0.elapsed();
+            if i.status != QpStatus::TimeLimit {
+                i.status = QpStatus::TimeLimit;
+            }
+            return i;
+        };
+        self.native.set_time_limit(left);
+        let mut i = self.native.solve(qp, warm, sol);
+        i.iterations += iterations;
+        iterations = i.iterations;
+        if conclusive(i.status) {
+            if i.status == QpStatus::Solved && info.is_some() {
+                self.ipm_rescues += 1;
+            }
+            i.solve_time = t0.elapsed();
+            return i;
+        }
+        let Ok(left) = self.left(t0) else {
+            i.solve_time = t0.elapsed();
+            return i;
         };
         self.backup.set_time_limit(left);
         let mut b = self.backup.solve(qp, warm, sol);
         if b.status == QpStatus::Solved {
             self.rescues += 1;
         }
-        b.iterations += info.iterations;
+        b.iterations += iterations;
         b.solve_time = t0.elapsed();
         b
     }
     fn name(&self) -> &'static str {
-        "riccati+clarabel"
+        if self.active.is_some() {
+            "active-set+riccati+clarabel"
+        } else {
+            "riccati+clarabel"
+        }
     }
 }
 
 impl BudgetedSolver for NativeWithRescue {
     fn set_time_limit(&mut self, limit: Option<Duration>) {
         self.limit = limit;
+        if let Some(a) = self.active.as_mut() {
+            a.set_time_limit(limit);
+        }
         self.native.set_time_limit(limit);
     }
 }

@@ -541,6 +541,12 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         &self.settings
     }
 
+    /// Change only the time limit, keeping the workspace (allocation-free, so a caller can
+    /// hand the solver the rest of a tick's budget every tick).
+    pub fn set_time_limit(&mut self, limit: Option<Duration>) {
+        self.settings.time_limit = limit;
+    }
+
     /// Horizon the workspace is sized for.
     pub fn horizon(&self) -> usize {
         self.w.len() - 1
