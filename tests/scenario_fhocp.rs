@@ -22,7 +22,8 @@ fn shipped_trajectory_is_the_reports_problem_solved() {
     assert_eq!(v["u"].as_array().unwrap().len(), 250);
     assert_eq!(v["x"].as_array().unwrap().len(), 251);
     let cost = v["cost"].as_f64().unwrap();
-    assert!(cost < 2755.0, "cost {cost}");
+    // Matches or beats the reference optimum of the issue (2753.55).
+    assert!(cost <= 2753.55, "cost {cost}");
     let umax = v["u"]
         .as_array()
         .unwrap()
@@ -41,7 +42,7 @@ fn fhocp_replay_reaches_catch_window_and_balances() {
     let t_catch = s
         .t_catch_s
         .unwrap_or_else(|| panic!("never caught; transitions {:?}", s.transitions));
-    // The plan reaches upright at ~2.3 s (of its 5 s horizon); the catch must come from the
+    // The plan reaches upright at ~1.8 s (of its 5 s horizon); the catch must come from the
     // replay itself, not from the hand-over at its end.
     assert!(t_catch < 3.0, "caught at {t_catch}");
     assert!(

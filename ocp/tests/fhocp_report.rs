@@ -1,27 +1,18 @@
-//! The report's FHOCP (section 12) solved to KKT tolerance from the alpha-ramp cold start,
-//! and the constraints checked on the 2 ms re-simulation.
+//! The report's FHOCP (section 12) solved to KKT tolerance from each cold start (alpha ramp
+//! and zero, single start, default settings), and the constraints checked on the 2 ms
+//! re-simulation. The reference interior-point solver's local optima are 2753.55 (ramp
+//! guess) and 2754.77 (zero guess); both starts must match or beat 2753.55.
 
-use qube_ocp::fhocp::{multistart_guess, solve_default, Init, Problem};
+use qube_ocp::fhocp::{
+    multistart_guess, solve_default, solve_with, Init, NativeWithFallback, Problem, Trajectory,
+};
 use qube_ocp::nlp::{SqpSettings, SqpStatus};
 use qube_plant::Params;
 
-#[test]
-fn report_problem_from_ramp_solves_to_kkt_tolerance_and_respects_bounds() {
-    let p = Problem::default();
-    let tr = solve_default(
-        &p,
-        &Params::default(),
-        &Init::Ramp,
-        SqpSettings::default(),
-        |_| {},
-    )
-    .unwrap();
+fn check_solution(tr: &Trajectory) {
     assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
     assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
-    // The reference interior-point solver's local optima are 2753.55 (ramp guess) and
-    // 2754.77 (zero guess); from the ramp this SQP lands in the 2754.77 one.
-    assert!(tr.cost <= 2754.78, "cost {}", tr.cost);
-    assert!(tr.cost > 2700.0, "cost {}", tr.cost);
+    assert!(tr.cost <= 2753.55, "cost {}", tr.cost);
     // Bounds on the 2 ms re-simulation of every interval.
     assert!((tr.resim.dt - 2e-3).abs() < 1e-15);
     assert_eq!(tr.resim.x.len(), 2501);
@@ -56,18 +47,58 @@ fn report_problem_from_ramp_solves_to_kkt_tolerance_and_respects_bounds() {
 }
 
 #[test]
+fn report_problem_from_ramp_solves_to_kkt_tolerance_and_beats_the_reference() {
+    let p = Problem::default();
+    let init = Init::Ramp;
+    let tr = solve_default(
+        &p,
+        &Params::default(),
+        &init,
+        SqpSettings::default(),
+        |_| {},
+    )
+    .unwrap();
+    check_solution(&tr);
+}
+
+#[test]
+fn report_problem_from_zero_solves_to_kkt_tolerance_and_beats_the_reference() {
+    let p = Problem::default();
+    let tr = solve_default(
+        &p,
+        &Params::default(),
+        &Init::Zero,
+        SqpSettings::default(),
+        |_| {},
+    )
+    .unwrap();
+    check_solution(&tr);
+}
+
+/// Without the horizon continuation the same SQP from the ramp lands in the reference's
+/// many-swing local optimum (2754.77): the continuation is what finds the better one.
+#[test]
+fn without_continuation_the_ramp_lands_in_the_many_swing_optimum() {
+    let p = Problem::default();
+    let tr = solve_with(
+        &p,
+        &Params::default(),
+        &Init::Ramp,
+        SqpSettings::default(),
+        false,
+        NativeWithFallback::new(p.intervals),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
+    assert!(tr.cost > 2753.55, "cost {}", tr.cost);
+}
+
+#[test]
 fn early_arrival_ramp_guess_beats_the_reference_optimum() {
     let p = Problem::default();
     let params = Params::default();
     let init = multistart_guess(&p, &params, 2).unwrap();
     let tr = solve_default(&p, &params, &init, SqpSettings::default(), |_| {}).unwrap();
-    assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
-    assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
-    assert!(tr.cost <= 2753.55, "cost {}", tr.cost);
-    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
-    assert!(
-        tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6,
-        "{}",
-        tr.resim.max_abs_theta.to_degrees()
-    );
+    check_solution(&tr);
 }

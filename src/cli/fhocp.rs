@@ -32,9 +32,9 @@ pub struct FhocpArgs {
     /// Parameter file (TOML, as `qube params` prints it).
     #[arg(long)]
     pub params: Option<PathBuf>,
-    /// Initial guess: `zero`, `ramp` (alpha ramp), or a trajectory file to warm start from.
-    /// Without `--init` (and without `--multistart`), a 3-start multi-start (zero, ramp, and
-    /// an alpha ramp reaching pi at 70 % of the horizon) is solved and the best kept.
+    /// Initial guess: `zero`, `ramp` (alpha ramp, the default), or a trajectory file to warm
+    /// start from. The cold starts go through the solver's horizon continuation (both reach
+    /// the same optimum, cost 2680.11, on the report's problem).
     #[arg(long)]
     pub init: Option<String>,
     /// Minimum-time variant: bisection on the horizon with x_N = target (see `[min_time]`).
@@ -70,12 +70,14 @@ fn progress(quiet: bool) -> impl FnMut(&IterLog) {
     move |l: &IterLog| {
         if !quiet {
             eprintln!(
-                "iter {:4}  cost {:14.6}  infeas {:9.2e}  step {:8.2e}  kkt {:9.2e}",
+                "iter {:4}  cost {:14.6}  infeas {:9.2e}  step {:8.2e}  kkt {:9.2e}  reg {:8.1e}{}",
                 l.iter,
                 l.cost,
                 l.infeasibility,
                 l.step,
-                l.kkt.max()
+                l.kkt.max(),
+                l.regularization,
+                if l.full_qp { "  qp" } else { "" }
             );
         }
     }
@@ -110,11 +112,7 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         Init::Trajectory(_) => format!("file:{init_arg}"),
         other => other.label(),
     };
-    let multistart = match (args.multistart, &args.init) {
-        (Some(n), _) => Some(n),
-        (None, None) => Some(3),
-        (None, Some(_)) => None,
-    };
+    let multistart = args.multistart;
     let quiet = args.quiet;
     let tr = if args.min_time {
         fhocp::min_time(&problem, &params, settings, |t, tr| {

@@ -3,7 +3,8 @@
 //!
 //! - [`Problem`]: the problem as data (TOML, validated; defaults = the report's problem).
 //! - [`solve`]: one SQP solve from an [`Init`] (zero, alpha ramp, or a saved trajectory)
-//!   with any QP backend; [`solve_default`] uses Clarabel.
+//!   with any QP backend, cold starts through a horizon continuation
+//!   ([`continuation_intervals`]); [`solve_default`] uses [`NativeWithFallback`].
 //! - [`multistart`]: several initial guesses solved in parallel (rayon), best kept.
 //! - [`min_time`]: the free-final-time variant by bisection on the horizon.
 //! - [`Trajectory`]: the output file (schema in [`trajectory`]), with
@@ -147,7 +148,45 @@ pub fn resimulate(ocp: &MsOcp, u: &[f64]) -> Resim {
     }
 }
 
-/// Solve `problem` from `init` with the QP backend `qp`. `log` receives every SQP iteration.
+/// Fraction of the horizon solved first by the horizon continuation of [`solve`]
+/// (see [`continuation_intervals`]).
+pub const CONTINUATION_FRACTION: f64 = 0.38;
+
+/// Intervals of the short-horizon problem the continuation of [`solve`] solves first, or
+/// `None` when it does not apply: only for the uninformative cold starts ([`Init::Zero`],
+/// [`Init::Ramp`]), without a terminal equality (the short problem would have to reach the
+/// target in less time), and when the target is an equilibrium with zero voltage (so the
+/// short solution followed by the target held is a defect-free full-horizon guess).
+///
+/// Why: on the report's problem the optimal swing-up arrives after ~1.8 s and then holds the
+/// equilibrium; solved on the whole 5 s horizon from a zero or ramp guess, a local method has
+/// room to pump slowly and lands in many-swing local optima (measured with this SQP:
+/// 2754.77 from the ramp, > 3500 from zero after 1000 iterations; the reference IPOPT finds
+/// 2753.55 and 2754.77). Solving the first `0.38 T` (1.9 s) first forces an early arrival.
+/// Measured sensitivity of the final cost to the short horizon, from zero and from the ramp
+/// alike: 1.6 s 2692.4, 1.7 s 2692.4, 1.8 s 2680.1, 1.9 s 2680.1, 2.0 s 2680.4, 2.1 s 2707.3,
+/// 2.2 s 2705.9, 2.5 s 2754.8 (every value of the plateau 1.6-2.2 s beats 2753.55).
+pub fn continuation_intervals(problem: &Problem, params: &Params, init: &Init) -> Option<usize> {
+    if !matches!(init, Init::Zero | Init::Ramp) || problem.terminal_constraint {
+        return None;
+    }
+    let target = Vector4::from(problem.target);
+    let model = qube_plant::Model::new(params);
+    if model.f(&target, 0.0).amax() > 1e-9 || target == Vector4::from(problem.x0) {
+        return None;
+    }
+    let n1 = (CONTINUATION_FRACTION * problem.intervals as f64).round() as usize;
+    (n1 >= 10 && n1 < problem.intervals).then_some(n1)
+}
+
+/// Solve `problem` from `init` with the QP backend `qp`. `log` receives every SQP iteration
+/// (of the continuation's short problem first, if any).
+///
+/// Cold starts go through a horizon continuation when [`continuation_intervals`] applies
+/// and `continuation` is true: the first `n1` intervals are solved from the first `n1`
+/// nodes of the guess (same cost, terminal cost at `t = n1 dt`), then the full problem from
+/// that solution followed by the target held with zero voltage. The reported iterations
+/// and time cover both solves.
 pub fn solve<S: QpSolver<4, 1>>(
     problem: &Problem,
     params: &Params,
@@ -156,17 +195,57 @@ pub fn solve<S: QpSolver<4, 1>>(
     qp: S,
     log: impl FnMut(&IterLog),
 ) -> Result<Trajectory, FhocpError> {
-    let ocp = problem.ocp(params);
+    solve_with(problem, params, init, settings, true, qp, log)
+}
+
+/// [`solve`] with the horizon continuation switchable.
+pub fn solve_with<S: QpSolver<4, 1>>(
+    problem: &Problem,
+    params: &Params,
+    init: &Init,
+    settings: SqpSettings,
+    continuation: bool,
+    mut qp: S,
+    mut log: impl FnMut(&IterLog),
+) -> Result<Trajectory, FhocpError> {
+    let t0 = Instant::now();
     let name = qp.name().to_string();
+    let (mut x, mut u) = initial_guess(problem, init)?;
+    let mut iterations = 0;
+    let n1 = if continuation {
+        continuation_intervals(problem, params, init)
+    } else {
+        None
+    };
+    if let Some(n1) = n1 {
+        let short = Problem {
+            intervals: n1,
+            horizon: n1 as f64 * problem.dt(),
+            ..problem.clone()
+        };
+        let mut sqp = Sqp::new(short.ocp(params), settings, qp)?;
+        sqp.set_guess(&x[..=n1], &u[..n1], None)?;
+        let res = sqp.solve(&mut log);
+        iterations += res.iterations;
+        if res.cost.is_finite() && sqp.x().iter().all(|v| v.iter().all(|c| c.is_finite())) {
+            let target = Vector4::from(problem.target);
+            x[..=n1].copy_from_slice(sqp.x());
+            u[..n1].copy_from_slice(sqp.u());
+            x[n1 + 1..].iter_mut().for_each(|v| *v = target);
+            u[n1..].iter_mut().for_each(|v| *v = 0.0);
+        }
+        qp = sqp.into_qp_solver();
+    }
+    let ocp = problem.ocp(params);
     let mut sqp = Sqp::new(ocp, settings, qp)?;
-    let (x, u) = initial_guess(problem, init)?;
     sqp.set_guess(&x, &u, None)?;
-    let res = sqp.solve(log);
+    let res = sqp.solve(&mut log);
+    iterations += res.iterations;
     let ocp = &sqp.ocp;
     Ok(Trajectory {
         status: res.status,
-        iterations: res.iterations,
-        solve_time_s: res.solve_time.as_secs_f64(),
+        iterations,
+        solve_time_s: t0.elapsed().as_secs_f64(),
         cost: res.cost,
         kkt: res.kkt,
         init: init.label(),

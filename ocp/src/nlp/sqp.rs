@@ -4,32 +4,55 @@
 //! second-order sensitivities, [`super::shooting`]), builds the shared [`OcpQp`] in deviation
 //! variables, solves it with any [`QpSolver`], and globalises with a line search.
 //!
-//! **Hessian.** [`HessianKind::Exact`]: the Lagrangian Hessian per stage,
-//! `diag(cost'') + d^2(lam_{k+1}' Phi_k)/dz_k^2`. On the swing-up nearly every 5 x 5 stage
-//! block is strongly indefinite (eigenvalues of +-1e4 with the large multipliers), so
-//! block-wise eigenvalue clipping ([`Convexification::StageClip`]) destroys the curvature and
-//! the SQP crawls. The default [`Convexification::Riccati`] follows Verschueren et al. (2017):
-//! a backward Riccati recursion on the exact Hessian, clipping only the reduced input Hessian
-//! `R + B'PB` where it is not positive, and rewriting each stage cost with the telescoping
-//! terms `1/2 x_{k+1}'P_{k+1}x_{k+1} - 1/2 x_k'P_k x_k`: the QP is unchanged on the dynamics
-//! wherever its reduced Hessian is positive definite (so the exact-Hessian step and quadratic
-//! local convergence are kept) while every stage block becomes positive semidefinite (any
-//! convex backend works). Far from a solution (KKT residual above
-//! [`SqpSettings::exact_below_kkt`]) the cost-to-go matrices are also projected onto the PSD
-//! cone, which keeps the recursion bounded. [`HessianKind::GaussNewton`] drops the multiplier
-//! term (on the swing-up it converges only linearly: the multipliers are large).
+//! **Hessian and step (default).** [`HessianKind::Exact`]: the Lagrangian Hessian per stage,
+//! `diag(cost'') + d^2(lam_{k+1}' Phi_k)/dz_k^2`; on the swing-up nearly every 5 x 5 stage
+//! block is strongly indefinite (eigenvalues of +-1e4 with the large multipliers), but what
+//! matters for a descent step is the *reduced* Hessian on the dynamics. The default
+//! [`Convexification::Inertia`] solves the equality-constrained QP (bounds dropped) by one
+//! backward Riccati recursion on the exact blocks: with one input per stage its pivots
+//! `R + B'PB` are those of a Cholesky factorisation of the reduced Hessian, so all positive
+//! means the exact Newton step with the right inertia; otherwise `delta I` is added to every
+//! block and `delta` searched as in IPOPT (Waechter & Biegler 2006, sec. 3.1: first
+//! `max(1e-20, delta_last / 3)` or [`SqpSettings::delta_init`], then x8, x100 the first
+//! time). When that step keeps every bound (the usual case: at the report's optimum no bound
+//! is active) it *is* the QP solution and no QP solver runs (the fast path, O(N), no
+//! allocation); otherwise the same regularised QP goes to the backend in the Riccati-rewritten
+//! convex form below. Measured on the report's problem (both cold starts, with the horizon
+//! continuation of `crate::fhocp::solve`): 89 / 38 iterations (ramp / zero) against
+//! 322 / 315 with the older [`Convexification::Riccati`], which projects the cost-to-go onto
+//! the PSD cone while the KKT residual is above [`SqpSettings::exact_below_kkt`] and so
+//! takes modified (non-Newton) steps in the long middle phase.
 //!
-//! **Globalisation.** l1 merit `phi = f + nu (||c||_1 + ||bound violation||_1)` (c = defects),
-//! penalty `nu >= 1.5 ||lam_QP||_inf`, Armijo backtracking ([`Globalization::Merit`], the
-//! default), or a filter on (infeasibility, cost) ([`Globalization::Filter`]). Each step
-//! length is tried first as a *feedback rollout* ([`SqpSettings::feedback_rollout`]): the
-//! nonlinear model is simulated from `x0` with `u_k + t du_k + K_k (x~_k - x_k - t dx_k)`, `K_k`
-//! the Riccati gains of the QP, which gives a defect-free trial that follows the QP step to
-//! second order (the multiple-shooting trial `w + t dw` is tried next). A proximal term
-//! `rho I` on the Hessian blocks grows after backtracking and decays after full steps
-//! ([`SqpSettings::prox_min`]). State bounds are softened in the QP with an exact l1 penalty
-//! ([`SqpSettings::soft_state_l1`]) so that subproblems linearised at infeasible guesses
-//! stay feasible. The multipliers move with the step: `lam <- lam + t (lam_QP - lam)`.
+//! [`Convexification::Riccati`] follows Verschueren et al. (2017): a backward Riccati
+//! recursion on the exact Hessian, clipping only the reduced input Hessian `R + B'PB` where
+//! it is not positive, and rewriting each stage cost with the telescoping terms
+//! `1/2 x_{k+1}'P_{k+1}x_{k+1} - 1/2 x_k'P_k x_k`: the QP is unchanged on the dynamics
+//! wherever its reduced Hessian is positive definite while every stage block becomes
+//! positive semidefinite (any convex backend works; the inertia mode uses the same rewrite
+//! for its bounded QPs). [`Convexification::StageClip`] clips every 5 x 5 block (destroys
+//! the curvature, crawls). [`HessianKind::GaussNewton`] drops the multiplier term (on the
+//! swing-up it converges only linearly: the multipliers are large).
+//!
+//! **Globalisation.** Filter line search on (infeasibility, cost) ([`Globalization::Filter`],
+//! the default, Waechter & Biegler 2005 without restoration), or l1 merit
+//! `phi = f + nu (||c||_1 + ||bound violation||_1)` with `nu >= 1.5 ||lam_QP||_inf` and
+//! Armijo backtracking ([`Globalization::Merit`]). Each step length is tried first as a
+//! *feedback rollout* ([`SqpSettings::feedback_rollout`]): the nonlinear model is simulated
+//! from `x0` with `u_k + t du_k + K_k (x~_k - x_k - t dx_k)`, `K_k` the Riccati gains of the
+//! step, which gives a defect-free trial that follows the QP step to second order (the
+//! multiple-shooting trial `w + t dw` is tried next). Measured (report's problem,
+//! iterations ramp / zero): filter + rollout 89 / 38; merit + rollout 108 / 88; filter
+//! without rollout 202 / 117; merit without rollout does not converge in 2 x 1000; rollout
+//! only once the l1 infeasibility is below 1 (0.01): 79 / 71 (117 / 117), slower in time.
+//! The gains are what make the rollout work through the unstable upright phase: the
+//! open-loop single-shooting adjoint grows like `1.34^k` backwards there (the up pole
+//! +14.76 1/s over 20 ms), so an adjoint (single-shooting) multiplier estimate was measured
+//! to blow up to 1e13 and is not used; the multipliers are the QP's,
+//! `lam <- lam + t (lam_QP - lam)`. An optional proximal term `rho I`
+//! ([`SqpSettings::prox_min`], off by default: it cost 10-20 % more iterations) grows after
+//! backtracking and decays after full steps. State bounds are softened in the QP with an
+//! exact l1 penalty ([`SqpSettings::soft_state_l1`]) so that subproblems linearised at
+//! infeasible guesses stay feasible.
 //!
 //! **Termination** on the KKT residuals at `(w, lam)` ([`KktResiduals`]): stationarity of the
 //! Lagrangian, primal feasibility (defects and bounds), complementarity of the bound
@@ -231,6 +254,11 @@ pub struct SqpSettings {
     /// Stop as soon as the iterate is feasible (feasibility problems, e.g. each horizon of
     /// the minimum-time bisection), with status [`SqpStatus::Feasible`].
     pub stop_when_feasible: bool,
+    /// First inertia-correction weight ([`Convexification::Inertia`]).
+    pub delta_init: f64,
+    /// The feedback rollout is tried only while the l1 infeasibility (defects plus bound
+    /// violation) is at most this (infinity = always, 0 = only from feasible iterates).
+    pub rollout_below_infeasibility: f64,
 }
 
 /// Line-search acceptance rule.
@@ -248,8 +276,13 @@ pub enum Globalization {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Convexification {
-    /// Riccati-based: modify only the reduced Hessian where it is not positive definite.
+    /// Inertia correction: the exact Hessian plus `delta I`, with `delta = 0` whenever every
+    /// Riccati pivot `R + B'PB` of the equality-constrained QP is positive (the reduced
+    /// Hessian is positive definite: the exact Newton step) and otherwise the smallest
+    /// `delta` of an IPOPT-style geometric search that makes them positive.
     #[default]
+    Inertia,
+    /// Riccati-based: modify only the reduced Hessian where it is not positive definite.
     Riccati,
     /// Eigenvalue clipping of every 5 x 5 stage block.
     StageClip,
@@ -267,13 +300,15 @@ impl Default for SqpSettings {
             min_step: 1e-10,
             time_limit: None,
             feedback_rollout: true,
-            convexification: Convexification::Riccati,
+            convexification: Convexification::Inertia,
             soft_state_l1: 1e6,
-            globalization: Globalization::Merit,
+            globalization: Globalization::Filter,
             project_cost_to_go: true,
             exact_below_kkt: 10.0,
-            prox_min: 1.0,
+            prox_min: 0.0,
             stop_when_feasible: false,
+            delta_init: 1e-4,
+            rollout_below_infeasibility: f64::INFINITY,
         }
     }
 }
@@ -298,6 +333,15 @@ impl SqpSettings {
         }
         if !(self.min_step > 0.0 && self.min_step < 1.0) {
             return bad("min_step must be in (0, 1)");
+        }
+        if !(self.delta_init > 0.0 && self.delta_init.is_finite()) {
+            return bad("delta_init must be > 0");
+        }
+        if !(self.prox_min >= 0.0 && self.prox_min.is_finite()) {
+            return bad("prox_min must be >= 0");
+        }
+        if self.rollout_below_infeasibility.is_nan() || self.rollout_below_infeasibility < 0.0 {
+            return bad("rollout_below_infeasibility must be >= 0");
         }
         Ok(())
     }
@@ -354,10 +398,16 @@ pub struct IterLog {
     pub qp_iterations: usize,
     pub penalty: f64,
     /// Stages of the previous QP whose reduced input Hessian was clipped (Riccati
-    /// convexification), a measure of how far the QP Hessian is from the exact one.
+    /// convexification), a measure of how far the QP Hessian is from the exact one; in the
+    /// inertia mode, the number of `delta` increases of the previous step.
     pub clipped_stages: usize,
     /// Stages of the previous QP whose cost-to-go matrix was projected onto the PSD cone.
     pub projected_stages: usize,
+    /// Regularisation `delta + rho` of the previous step (0 = exact Hessian).
+    pub regularization: f64,
+    /// The previous step needed the QP backend (a bound left by the equality-constrained
+    /// step, or a non-inertia convexification).
+    pub full_qp: bool,
 }
 
 /// Result of a solve (the solution itself is in [`Sqp::x`], [`Sqp::u`], [`Sqp::lam`]).
@@ -397,6 +447,11 @@ pub struct Sqp<S> {
     /// Modification counts of the last convexification (see [`IterLog`]).
     n_clipped: usize,
     n_projected: usize,
+    /// Cost-to-go gradients of the Newton recursion and its feed-forward inputs.
+    pvec: Vec<Vector4<f64>>,
+    kff: Vec<f64>,
+    /// Last inertia-correction weight (0 = none was needed).
+    delta_last: f64,
 }
 
 impl<S: QpSolver<4, 1>> Sqp<S> {
@@ -430,12 +485,20 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             project_all: true,
             n_clipped: 0,
             n_projected: 0,
+            pvec: vec![Vector4::zeros(); n + 1],
+            kff: vec![0.0; n],
+            delta_last: 0.0,
             ocp,
             settings,
             qp_solver,
         };
         s.ocp.project_guess(&mut s.x, &mut s.u);
         Ok(s)
+    }
+
+    /// Give the QP backend back (to reuse its workspace for another problem).
+    pub fn into_qp_solver(self) -> S {
+        self.qp_solver
     }
 
     pub fn x(&self) -> &[State] {
@@ -624,7 +687,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let ocp = &self.ocp;
         let n = ocp.n;
         let min_eig = self.settings.min_eig;
-        let riccati = self.settings.convexification == Convexification::Riccati;
+        let riccati = self.settings.convexification != Convexification::StageClip;
         let soft_l1 = self.settings.soft_state_l1;
         self.qp.x0 = ocp.x0 - self.x[0];
         for k in 0..n {
@@ -725,6 +788,119 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         }
     }
 
+    /// The equality-constrained QP step (bounds dropped) with the exact Hessian blocks plus
+    /// `delta I`, by one Riccati recursion (Newton step of the multiple-shooting KKT system).
+    /// Fills `qp_sol` (true multipliers, `lam_k = P_k dx_k + p_k`), `gains`, `pmat`. Returns
+    /// false when a pivot `R + B'PB` is not positive: the reduced Hessian is then not
+    /// positive definite (with one input per stage the pivots are exactly those of a
+    /// Cholesky factorisation of the reduced Hessian in backward stage order).
+    fn riccati_newton(&mut self, delta: f64) -> bool {
+        let ocp = &self.ocp;
+        let n = ocp.n;
+        let eye = Matrix4::identity() * delta;
+        let mut p = Matrix4::from_diagonal(&(ocp.terminal_cost.wx * 2.0)) + eye;
+        let mut pv = ocp.terminal_cost.grad_x(&self.x[n]);
+        self.pmat[n] = p;
+        self.pvec[n] = pv;
+        for k in (0..n).rev() {
+            let e = &self.evals[k];
+            let h = &e.hess;
+            let q = h.fixed_view::<4, 4>(0, 0) + eye;
+            let sx = h.fixed_view::<1, 4>(4, 0);
+            let pb = p * e.b;
+            let bpb = e.b.dot(&pb);
+            let ruu = h[(4, 4)] + delta + bpb;
+            // (NaN pivots fail too.)
+            let floor = 1e-10 * (h[(4, 4)].abs() + bpb.abs()).max(1e-6);
+            if ruu.is_nan() || ruu <= floor {
+                return false;
+            }
+            let pa = p * e.a;
+            let rux = sx + pb.tr_mul(&e.a);
+            let c = e.x_end - self.x[k + 1];
+            let pc = p * c + pv;
+            let ru = e.grad[4] + e.b.dot(&pc);
+            let qx = e.grad.fixed_rows::<4>(0) + e.a.tr_mul(&pc);
+            let kk = -rux / ruu;
+            let kf = -ru / ruu;
+            let pn = q + e.a.tr_mul(&pa) + rux.tr_mul(&kk);
+            p = (pn + pn.transpose()) * 0.5;
+            pv = qx + rux.transpose() * kf;
+            self.gains[k] = kk;
+            self.kff[k] = kf;
+            self.pmat[k] = p;
+            self.pvec[k] = pv;
+        }
+        let sol = &mut self.qp_sol;
+        let mut dx = ocp.x0 - self.x[0];
+        for k in 0..n {
+            let e = &self.evals[k];
+            let du = (self.gains[k] * dx)[0] + self.kff[k];
+            sol.x[k] = dx;
+            sol.u[k] = Vector1::new(du);
+            sol.lam[k] = self.pmat[k] * dx + self.pvec[k];
+            dx = e.a * dx + e.b * du + (e.x_end - self.x[k + 1]);
+        }
+        sol.x[n] = dx;
+        sol.lam[n] = self.pmat[n] * dx + self.pvec[n];
+        !dx.iter().any(|v| !v.is_finite())
+    }
+
+    /// True when the step in `qp_sol` keeps every bound of the QP (inputs, node states).
+    fn step_within_bounds(&self) -> bool {
+        let ocp = &self.ocp;
+        let n = ocp.n;
+        let (tl, th) = ocp.terminal_bounds();
+        let tol = 1e-9;
+        for k in 0..n {
+            let u = self.u[k] + self.qp_sol.u[k][0];
+            if u > ocp.u_hi + tol || u < ocp.u_lo - tol {
+                return false;
+            }
+        }
+        for k in 1..=n {
+            let x = self.x[k] + self.qp_sol.x[k];
+            let (lo, hi) = if k == n {
+                (tl, th)
+            } else {
+                (ocp.x_lo, ocp.x_hi)
+            };
+            for i in 0..4 {
+                if x[i] > hi[i] + tol || x[i] < lo[i] - tol {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// Inertia correction (Waechter & Biegler 2006, sec. 3.1): try `delta = 0`, else start
+    /// from `max(delta_min, delta_last / 3)` (or `delta_0`) and grow by 8 (100 the first
+    /// time) until every Riccati pivot is positive. Returns the `delta` used, leaving the
+    /// equality-constrained step in `qp_sol`, or `None` if no finite `delta` worked.
+    fn inertia_step(&mut self, base: f64) -> Option<f64> {
+        if self.riccati_newton(base) {
+            return Some(0.0);
+        }
+        let (d0, dmin, dmax) = (self.settings.delta_init, 1e-20, 1e40);
+        let mut delta = if self.delta_last == 0.0 {
+            d0
+        } else {
+            (self.delta_last / 3.0).max(dmin)
+        };
+        loop {
+            self.n_clipped += 1;
+            if self.riccati_newton(base + delta) {
+                self.delta_last = delta;
+                return Some(delta);
+            }
+            delta *= if self.delta_last == 0.0 { 100.0 } else { 8.0 };
+            if delta > dmax {
+                return None;
+            }
+        }
+    }
+
     /// Run the SQP from the current iterate. `log` receives one line per iteration.
     pub fn solve(&mut self, mut log: impl FnMut(&IterLog)) -> SqpResult {
         let start = Instant::now();
@@ -739,6 +915,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let theta_max = 1e4 * (c1 + v1).max(1.0);
         let theta_min = 1e-4 * (c1 + v1).max(1.0);
         let mut it = 0usize;
+        let (mut last_reg, mut last_full_qp) = (0.0, false);
         let finish = |status, it, qp_its, f, kkt| SqpResult {
             status,
             iterations: it,
@@ -759,6 +936,8 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                 penalty,
                 clipped_stages: self.n_clipped,
                 projected_stages: self.n_projected,
+                regularization: last_reg,
+                full_qp: last_full_qp,
             });
             if !f.is_finite() || !kkt.max().is_finite() {
                 return finish(SqpStatus::NumericalError, it, qp_its, f, kkt);
@@ -779,32 +958,53 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             }
             self.project_all =
                 self.settings.project_cost_to_go && kkt.max() > self.settings.exact_below_kkt;
-            // A failed subproblem (numerical trouble) is retried with a stiffer proximal
-            // term and the cost-to-go projection, which improve its conditioning; an
-            // infeasible one ends the solve.
-            let mut attempt = 0;
-            loop {
-                self.build_qp(rho);
-                let info = self.qp_solver.solve(&self.qp, None, &mut self.qp_sol);
-                qp_its += info.iterations;
-                match info.status {
-                    QpStatus::Solved => break,
-                    QpStatus::Infeasible => {
-                        return finish(SqpStatus::QpInfeasible, it, qp_its, f, kkt)
+            // Inertia mode: the equality-constrained Newton step by one Riccati recursion;
+            // the full QP (with the same regularised Hessian) only when it leaves a bound.
+            let mut need_qp = true;
+            let mut reg = rho;
+            if self.settings.convexification == Convexification::Inertia {
+                self.n_clipped = 0;
+                self.n_projected = 0;
+                self.project_all = false;
+                match self.inertia_step(rho) {
+                    Some(d) => {
+                        reg = rho + d;
+                        need_qp = !self.step_within_bounds();
                     }
-                    _ if attempt < 4 => {
-                        attempt += 1;
-                        rho = (rho * 10.0).max(self.settings.prox_min.max(1e-2));
-                        self.project_all = true;
-                    }
-                    _ => return finish(SqpStatus::QpFailed, it, qp_its, f, kkt),
+                    None => return finish(SqpStatus::QpFailed, it, qp_its, f, kkt),
                 }
             }
-            let use_rollout = self.settings.feedback_rollout;
-            for k in 0..=n {
-                let d = self.pmat[k] * self.qp_sol.x[k];
-                self.qp_sol.lam[k] += d;
+            if need_qp {
+                // A failed subproblem (numerical trouble) is retried with a stiffer proximal
+                // term and the cost-to-go projection, which improve its conditioning; an
+                // infeasible one ends the solve.
+                let mut attempt = 0;
+                loop {
+                    self.build_qp(reg);
+                    let info = self.qp_solver.solve(&self.qp, None, &mut self.qp_sol);
+                    qp_its += info.iterations;
+                    match info.status {
+                        QpStatus::Solved => break,
+                        QpStatus::Infeasible => {
+                            return finish(SqpStatus::QpInfeasible, it, qp_its, f, kkt)
+                        }
+                        _ if attempt < 4 => {
+                            attempt += 1;
+                            rho = (rho * 10.0).max(self.settings.prox_min.max(1e-2));
+                            reg = reg.max(rho);
+                            self.project_all = true;
+                        }
+                        _ => return finish(SqpStatus::QpFailed, it, qp_its, f, kkt),
+                    }
+                }
+                for k in 0..=n {
+                    let d = self.pmat[k] * self.qp_sol.x[k];
+                    self.qp_sol.lam[k] += d;
+                }
             }
+            (last_reg, last_full_qp) = (reg, need_qp);
+            let use_rollout = self.settings.feedback_rollout
+                && c1 + v1 <= self.settings.rollout_below_infeasibility;
             let lam_max = self.qp_sol.lam.iter().map(|l| l.amax()).fold(0.0, f64::max);
             if penalty < 1.1 * lam_max {
                 penalty = 1.5 * lam_max + 1e-3;
