@@ -7,16 +7,18 @@
 //!
 //! Two checks per point:
 //! - the **unquantised** rerun (`--simulate`: nonlinear simulator, 2^24 counts/rev, no
-//!   noise) against the model: within 0.1 dB and 1 deg (measured at most 0.013 dB and
-//!   0.12 deg): the model is the implementation, up to the small-angle linearisation;
+//!   noise) against the model: within 0.1 dB and 1 deg (measured over the full sweep at most
+//!   0.08 dB and 0.48 deg, the largest where the arm swings widest: small-angle
+//!   linearisation): the model is the implementation;
 //! - the **logged** run (quantised encoders) against the model, where theta is above the
 //!   4-count floor. The quantisation of alpha (3.07 mrad) makes the balancing loops chatter
 //!   (the filtered derivative turns one count in 2 ms into 1.2 rad/s), which biases the
 //!   describing-function gain of the loop; the bias is largest on the flank of the closed-loop
 //!   resonance. Measured over the full sweep (`full_sweep`, 0.5-12 rad/s): integral-extended
-//!   designs and the PID within 0.45 dB and 2.9 deg, hence the tolerances 0.5 dB and 3 deg;
-//!   the plain (non-extended) designs, whose arm is held only by the spring-weak `K_1` term
-//!   and wanders more under the chatter, within 0.8 dB and 7 deg, hence 1 dB and 8 deg.
+//!   designs within 0.46 dB and 2.6 deg, the PID within 0.001 dB and 0.02 deg (pendulum down,
+//!   no chatter), hence the tolerances 0.5 dB and 3 deg; the plain (non-extended) designs and
+//!   PP + PID (9.6), whose arm has no integral action on the quantisation's bias, within
+//!   0.76 dB and 6.7 deg, hence 1 dB and 8 deg.
 //!
 //! The reference amplitude falls with frequency (the closed-loop gain peaks at +10 dB and the
 //! pendulum swing grows with the arm's acceleration): [`amplitude`].
@@ -170,7 +172,7 @@ const TIGHT: (f64, f64) = (0.5, 3.0);
 const PLAIN: (f64, f64) = (1.0, 8.0);
 
 /// Every pair: scenario, model label, tolerance.
-const PAIRS: [(&str, &str, (f64, f64)); 12] = [
+const PAIRS: [(&str, &str, (f64, f64)); 13] = [
     ("freq_closed_lqr_integral_fd", "lqr-integral + fd", TIGHT), // figure 34
     (
         "freq_closed_pp_integral_luenberger",
@@ -199,6 +201,7 @@ const PAIRS: [(&str, &str, (f64, f64)); 12] = [
     ("freq_closed_lqr_fd", "lqr + fd", PLAIN),
     ("freq_closed_lqr_luenberger", "lqr + luenberger", PLAIN),
     ("freq_closed_lqr_kalman", "lqr + kalman", PLAIN),
+    ("freq_closed_pp_pid_fd", "pp-pid + fd", PLAIN), // 9.6
 ];
 
 fn pair(i: usize, ws: &[f64]) {
@@ -241,6 +244,11 @@ fn plain_designs_with_each_observer() {
     for i in 6..12 {
         pair(i, &[1.0, 4.0]);
     }
+}
+
+#[test]
+fn pp_plus_outer_pid_section_9_6() {
+    pair(12, &[1.0, 4.0]);
 }
 
 #[test]
@@ -338,7 +346,7 @@ fn overrides_mixed_logs_and_open_loop_logs() {
 /// The report's sweep for every pair (0.5-12 rad/s), with figures in the temp directory;
 /// prints the worst errors per pair (the numbers in the module docs and scenarios/README).
 #[test]
-#[ignore = "full sweep: 12 pairs x 6 frequencies, about a minute"]
+#[ignore = "full sweep: 13 pairs x 4-6 frequencies and the PID, about 80 s"]
 fn full_sweep() {
     let ws = [0.5, 1.0, 2.0, 4.0, 8.0, 12.0];
     let d = dir("sweep");
