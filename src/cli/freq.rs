@@ -895,9 +895,9 @@ fn closed_plot(
     let ws = log_grid(lo.max(1e-3), hi.max(lo * 4.0), 400);
     let mut mdeg = vec![];
     if let Some(m) = model {
-        for (ss, name, color) in [
-            (&m.discrete, "model (as run, Ts)", 0),
-            (&m.continuous, "model (continuous design)", 2),
+        for (ss, name, color, mark) in [
+            (&m.discrete, "model (as run, Ts)", 0, Mark::Line),
+            (&m.continuous, "model (continuous design)", 2, Mark::Dashed),
         ] {
             let g: Vec<Complex<f64>> = ws.iter().map(|&w| LoopModel::at(ss, w)).collect();
             let deg = unwrap_deg(&g.iter().map(|c| c.arg().to_degrees()).collect::<Vec<_>>());
@@ -909,7 +909,7 @@ fn closed_plot(
                 w: ws.clone(),
                 db: g.iter().map(|c| 20.0 * c.norm().log10()).collect(),
                 deg,
-                mark: Mark::Line,
+                mark,
                 color,
             });
         }

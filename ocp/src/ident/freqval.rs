@@ -5,7 +5,9 @@
 //! steady-state gain and phase of theta and alpha (by [`qube_plant::freqest`]) are compared
 //! with `G(jw) = C (jw I - A)^-1 B` of the linearisation at the hanging rest. Closed loop
 //! (7, 9.3): the same for `theta_ref -> theta` with a controller, against a closed-loop
-//! transfer function supplied by the caller.
+//! frequency response supplied by the caller (`qube freq closed` assembles it from the design
+//! with `qube_mpc::closed_loop::ArmLoop`, the loop as run at `Ts`, and evaluates it with
+//! [`super::ss::StateSpace`]: this crate does not know the controllers).
 //!
 //! The logged voltage is the sequence of samples `V(k Ts)`, but the plant sees it held over
 //! each sample: the fundamental of the held staircase is the sampled sine times

@@ -1,4 +1,5 @@
-//! Bode figures like the report's figures 18, 19, 26 and 34-37: model curves as lines,
+//! Bode figures like the report's figures 18, 19, 26 and 34-37: model curves as lines (solid or
+//! dashed),
 //! measured points as circles, simulated points as crosses; magnitude [dB] above, phase [deg]
 //! below, log frequency axis in rad/s. PNG or SVG by the file extension.
 
@@ -10,6 +11,9 @@ use std::path::Path;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mark {
     Line,
+    /// A dashed line (a second model curve over the first, e.g. the continuous design over
+    /// the loop as run).
+    Dashed,
     Circle,
     Cross,
 }
@@ -152,6 +156,9 @@ fn draw<DB: DrawingBackend>(
                 Mark::Line => chart
                     .draw_series(LineSeries::new(pts, c.stroke_width(2)))
                     .map_err(err)?,
+                Mark::Dashed => chart
+                    .draw_series(DashedLineSeries::new(pts, 8, 6, c.stroke_width(2)))
+                    .map_err(err)?,
                 Mark::Circle => chart
                     .draw_series(
                         pts.into_iter()
@@ -163,9 +170,19 @@ fn draw<DB: DrawingBackend>(
                     .map_err(err)?,
             };
             if is_mag {
-                anno.label(s.label.clone()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
+                // The legend shows each series as it is drawn.
+                let anno = anno.label(s.label.clone());
+                match s.mark {
+                    Mark::Line | Mark::Dashed => anno.legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                    }),
+                    Mark::Circle => {
+                        anno.legend(move |(x, y)| Circle::new((x + 10, y), 5, c.stroke_width(2)))
+                    }
+                    Mark::Cross => {
+                        anno.legend(move |(x, y)| Cross::new((x + 10, y), 5, c.stroke_width(2)))
+                    }
+                };
             }
         }
         if is_mag {
