@@ -297,3 +297,181 @@ fn mpc_balance_follows_the_theta_step() {
         worst.to_degrees()
     );
 }
+
+fn window(tr: &[qube_runtime::rt::TraceRow], t0: f64, t1: f64) -> Vec<&qube_runtime::rt::TraceRow> {
+    tr.iter().filter(|x| x.t >= t0 && x.t < t1).collect()
+}
+
+/// `scenarios/mpc_robustness.toml`: report 9.5's robustness test with the set-point MPC
+/// balancing (theta_ref = pi/6 from 1 s, a 1 Hz 0.3 rad sine on the measured arm angle from
+/// 10 s, dead-zone friction, quantised encoders). Before the disturbance the arm tracks pi/6
+/// closely; during it the arm's mean stays at pi/6 and the pendulum stays up, with no
+/// fallback and far from the limits. The same test with the report's extended LQR +
+/// Luenberger (`scenarios/robustness.toml`) saturates the input and swings the pendulum
+/// further: the MPC needs less than 6 V where the LQR hits 10 V.
+#[test]
+fn mpc_balance_robustness_of_9_5() {
+    let sf = ScenarioFile::load(&root().join("scenarios/mpc_robustness.toml")).unwrap();
+    let r = run(&sf, None);
+    bounds_hold(&r, "mpc_robustness");
+    assert_eq!(mpc_fallbacks(&r), 0, "{:?}", r.summary.transitions);
+    assert!(
+        !r.summary
+            .transitions
+            .iter()
+            .any(|t| t.to == Mode::Fall.to_string()),
+        "{:?}",
+        r.summary.transitions
+    );
+    let tr = r.engine.trace();
+    let pi6 = std::f64::consts::FRAC_PI_6;
+    // tracking before the disturbance: RMS and worst error of the true arm angle
+    let before = window(tr, 3.0, 10.0);
+    let rms = (before.iter().map(|x| (x.x[0] - pi6).powi(2)).sum::<f64>() / before.len() as f64)
+        .sqrt()
+        .to_degrees();
+    let worst = before
+        .iter()
+        .map(|x| (x.x[0] - pi6).abs())
+        .fold(0.0, f64::max)
+        .to_degrees();
+    assert!(
+        rms < 1.0 && worst < 2.5,
+        "before: rms {rms:.2} worst {worst:.2} deg"
+    );
+    // during: the mean stays at pi/6, the pendulum up
+    let during = window(tr, 12.0, 20.0);
+    let mean = during.iter().map(|x| x.x[0]).sum::<f64>() / during.len() as f64;
+    assert!(
+        (mean - pi6).abs() < 3f64.to_radians(),
+        "mean theta during the disturbance {:.2} deg",
+        mean.to_degrees()
+    );
+    let alpha = tr
+        .iter()
+        .filter(|x| x.t > 1.0)
+        .map(|x| alpha_up(x.x[1]).abs())
+        .fold(0.0, f64::max)
+        .to_degrees();
+    assert!(alpha < 15.0, "alpha {alpha:.1} deg from upright");
+    assert!(
+        r.summary.max_abs_v < 6.0,
+        "max |V| {:.2}",
+        r.summary.max_abs_v
+    );
+    assert!(r.summary.max_abs_theta_deg < 90.0);
+
+    // the report's scheme on the same test
+    let lqr = run(
+        &ScenarioFile::load(&root().join("scenarios/robustness.toml")).unwrap(),
+        None,
+    );
+    assert!(
+        lqr.summary.max_abs_v > r.summary.max_abs_v + 2.0,
+        "LQR {:.2} V vs MPC {:.2} V",
+        lqr.summary.max_abs_v,
+        r.summary.max_abs_v
+    );
+}
+
+/// `scenarios/mpc_steps.toml`: the set-point MPC follows theta_ref steps of pi/6 (up at 1 s
+/// and 5 s, down at 3 s and 7 s) on a plant 10 % off the design model (mp, Jp, Br, Ks), with
+/// dead-zone friction and quantised encoders: within 1.5 s of each step the arm is within
+/// 3 deg of the reference (no integral action: the cable spring and the friction leave ~2
+/// deg), the pendulum within 6 deg of upright throughout, no fallback, |V| < 10 V.
+#[test]
+fn mpc_balance_follows_pi_over_6_steps_under_mismatch() {
+    let sf = ScenarioFile::load(&root().join("scenarios/mpc_steps.toml")).unwrap();
+    let r = run(&sf, None);
+    bounds_hold(&r, "mpc_steps");
+    assert_eq!(mpc_fallbacks(&r), 0, "{:?}", r.summary.transitions);
+    assert!(
+        r.summary.max_abs_v < 10.0,
+        "saturated: {}",
+        r.summary.max_abs_v
+    );
+    let tr = r.engine.trace();
+    let pi6 = std::f64::consts::FRAC_PI_6;
+    for (ts, want) in [(1.0, pi6), (3.0, 0.0), (5.0, pi6), (7.0, 0.0)] {
+        let w = window(tr, ts + 1.5, ts + 2.0);
+        assert!(w.len() > 200);
+        assert!(w.iter().all(|x| (x.theta_ref - want).abs() < 1e-6));
+        let e = w
+            .iter()
+            .map(|x| (x.x[0] - want).abs())
+            .fold(0.0, f64::max)
+            .to_degrees();
+        assert!(e < 3.0, "step at {ts} s: error {e:.2} deg 1.5 s later");
+    }
+    let alpha = tr
+        .iter()
+        .filter(|x| x.t > 0.5)
+        .map(|x| alpha_up(x.x[1]).abs())
+        .fold(0.0, f64::max)
+        .to_degrees();
+    assert!(alpha < 6.0, "alpha {alpha:.1} deg from upright");
+    let o = r
+        .summary
+        .controllers
+        .iter()
+        .find(|c| c.name == "mpc-balance")
+        .and_then(|c| c.outcomes)
+        .expect("MPC statistics");
+    let balancing = tr.iter().filter(|x| x.mode == Mode::Balance).count() as u64;
+    assert_eq!(o.solved, balancing, "one solved QP per balance tick");
+}
+
+/// README's main job: `qube run scenarios/swingup_mpc.toml` prints the outcome (caught, time
+/// to catch, max |theta|, max |V|) and the MPC's statistics (feedback / preparation / QP-solve
+/// time distributions, iterations, fallbacks by reason), and writes the MCAP log (with the
+/// same summary as its `run_summary` metadata) and the plot.
+#[test]
+fn qube_run_swingup_mpc_prints_the_mpc_summary_and_writes_log_and_plot() {
+    let dir = std::env::temp_dir().join(format!("qube_run_swingup_mpc_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (log, fig) = (dir.join("swingup_mpc.mcap"), dir.join("swingup_mpc.png"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_qube"))
+        .arg("run")
+        .arg(root().join("scenarios/swingup_mpc.toml"))
+        .arg("--out")
+        .arg(&log)
+        .arg("--plot")
+        .arg(&fig)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for want in [
+        "caught               true",
+        "t_catch_s            ",
+        "max_abs_theta_deg",
+        "max_abs_v",
+        "post_write_us",
+        "  mpc-swingup",
+        "    feedback_us        p50 ",
+        "    preparation_us     p50 ",
+        "    qp_solve_us        p50 ",
+        "    qp_iterations      p50 ",
+        "fallbacks 0 (timeout 0  infeasible 0  numerical 0  nan 0  outside_catch_set 0)",
+    ] {
+        assert!(stdout.contains(want), "missing `{want}` in:\n{stdout}");
+    }
+    assert!(std::fs::metadata(&fig).unwrap().len() > 10_000, "plot");
+    let data = qube_runtime::telemetry::read_log(&log).unwrap();
+    let meta = &data.metadata[qube_runtime::runner::SUMMARY_METADATA];
+    let v: serde_json::Value = serde_json::from_str(&meta["json"]).unwrap();
+    assert_eq!(v["caught"], true);
+    let c = &v["controllers"][0];
+    assert_eq!(c["name"], "mpc-swingup");
+    let solved = c["outcomes"]["solved"].as_u64().unwrap();
+    // the swing-up MPC runs from the start (10 ms) to the catch: one solve per tick
+    let t_catch = v["t_catch_s"].as_f64().unwrap();
+    assert_eq!(solved, ((t_catch - 0.01) / 0.002).round() as u64);
+    assert_eq!(c["qp_solve_us"]["count"].as_u64(), Some(solved));
+    assert!(c["qp_solve_us"]["p50"].as_f64().unwrap() <= c["qp_solve_us"]["p99"].as_f64().unwrap());
+    let _ = std::fs::remove_dir_all(&dir);
+}

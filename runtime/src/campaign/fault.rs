@@ -258,6 +258,13 @@ impl<S: qube_ocp::qp::QpSolver<4, 1>> qube_ocp::qp::QpSolver<4, 1> for TimeoutSo
         self.n += 1;
         info
     }
+    fn prepare(
+        &mut self,
+        qp: &qube_ocp::qp::OcpQp<4, 1>,
+        warm: Option<&qube_ocp::qp::OcpSolution<4, 1>>,
+    ) {
+        self.inner.prepare(qp, warm)
+    }
     fn name(&self) -> &'static str {
         self.inner.name()
     }

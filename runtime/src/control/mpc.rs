@@ -41,8 +41,9 @@ pub type ArtefactReceiver = Receiver<LoopArtefact>;
 /// Capacity of the artefact queue: a burst of failures beyond it is counted, not stored.
 pub const ARTEFACT_QUEUE: usize = 64;
 
-/// Time histograms: 1 us bins up to 4 ms (two ticks); longer samples land in the last bin.
-const TIME_BINS: usize = 4000;
+/// Time histograms: 1 us bins up to 20 ms (ten ticks; 80 kB each); longer samples land in the
+/// last bin (their percentile reads 20000, the maximum stays exact).
+const TIME_BINS: usize = 20_000;
 /// Iteration histogram: one bin per iteration up to 1000.
 const ITER_BINS: usize = 1000;
 
@@ -225,8 +226,8 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
             name: self.name,
             feedback_us: s.feedback_us.distribution(),
             preparation_us: Some(s.preparation_us.distribution()),
-            solve_us: Some(s.solve_us.distribution()),
-            iterations: Some(s.iterations.distribution_int()),
+            qp_solve_us: Some(s.solve_us.distribution()),
+            qp_iterations: Some(s.iterations.distribution_int()),
             outcomes: Some(s.counts),
         })
     }
@@ -343,8 +344,8 @@ mod tests {
         let st = c.stats().expect("the MPC reports statistics");
         assert_eq!(st.feedback_us.count, 1000);
         assert_eq!(st.preparation_us.unwrap().count, 1000);
-        assert_eq!(st.solve_us.unwrap().count, 1000);
-        let it = st.iterations.unwrap();
+        assert_eq!(st.qp_solve_us.unwrap().count, 1000);
+        let it = st.qp_iterations.unwrap();
         assert!(
             it.p50 >= 1.0 && it.p50 <= it.p99 && it.p99 <= it.max,
             "{it:?}"

@@ -163,9 +163,9 @@ pub struct ControllerStats {
     /// Time of `after_write` (the preparation for the next sample, off that path) [us].
     pub preparation_us: Option<Distribution>,
     /// Wall time of the QP solves of solved ticks [us].
-    pub solve_us: Option<Distribution>,
+    pub qp_solve_us: Option<Distribution>,
     /// QP iterations of solved ticks.
-    pub iterations: Option<Distribution>,
+    pub qp_iterations: Option<Distribution>,
     /// Solved ticks and fallbacks by reason.
     pub outcomes: Option<OutcomeCounts>,
 }
@@ -180,10 +180,10 @@ impl ControllerStats {
         if let Some(d) = &self.preparation_us {
             let _ = writeln!(s, "    preparation_us     {}", d.line(1));
         }
-        if let Some(d) = &self.solve_us {
+        if let Some(d) = &self.qp_solve_us {
             let _ = writeln!(s, "    qp_solve_us        {}", d.line(1));
         }
-        if let Some(d) = &self.iterations {
+        if let Some(d) = &self.qp_iterations {
             let _ = writeln!(s, "    qp_iterations      {}", d.line(0));
         }
         if let Some(o) = &self.outcomes {
