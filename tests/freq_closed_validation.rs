@@ -343,6 +343,45 @@ fn overrides_mixed_logs_and_open_loop_logs() {
     assert!(e.contains("tracker"), "{e}");
 }
 
+#[test]
+fn csv_without_metadata_needs_an_explicit_model() {
+    // A CSV export has no scenario: no model curve unless one is named; `--controller pid`
+    // designs the default PID (the one the shipped scenario ran).
+    let d = dir("csv");
+    let log = run("freq_closed_pid", 4.0, &d);
+    let e = qube_ocp::ident::log::read_experiment(&log).unwrap();
+    let csv = d.join("pid.csv");
+    std::fs::write(
+        &csv,
+        qube_ocp::ident::log::to_csv(&e.record, e.theta_ref.as_deref()),
+    )
+    .unwrap();
+    let q = |extra: &[&str]| -> Value {
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .args(["freq", "closed"])
+            .arg(&csv)
+            .args(["--settle", "10", "--json"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let v = q(&[]);
+    assert!(
+        v["model"].is_null() && v["measured"][0]["err_db"].is_null(),
+        "{v}"
+    );
+    let v = q(&["--controller", "pid"]);
+    assert_eq!(v["model"], "pid");
+    let p = &v["measured"][0];
+    assert!(
+        f(p, "err_db").abs() < 0.5 && f(p, "err_deg").abs() < 3.0,
+        "{p}"
+    );
+}
+
 /// The report's sweep for every pair (0.5-12 rad/s), with figures in the temp directory;
 /// prints the worst errors per pair (the numbers in the module docs and scenarios/README).
 #[test]

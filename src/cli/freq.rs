@@ -771,7 +771,14 @@ fn closed(
     let mut sims: Vec<ClosedLoopPoint> = vec![];
     for path in &common.logs {
         let e = read_experiment(path).map_err(|e| e.to_string())?;
-        let sf = logged_scenario(&e, path)?;
+        // An explicit model does not need the logged scenario (which may name files that
+        // are not where the log is now).
+        let explicit = controller.is_some() || gains.is_some();
+        let sf = match logged_scenario(&e, path) {
+            Ok(sf) => sf,
+            Err(_) if explicit && !sim => None,
+            Err(e) => return Err(format!("{e} (give --controller, --observer or --pid)")),
+        };
         let params = match (&common.params, &sf) {
             (Some(_), _) | (None, None) => crate::cli::plant::load_params(common.params.as_ref())?,
             (None, Some(sf)) => sf.design,
