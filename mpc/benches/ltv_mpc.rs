@@ -126,6 +126,7 @@ fn tick_distribution<S: BudgetedSolver>(
     let mut fb = Vec::with_capacity(est.len() * runs);
     let mut fallbacks = 0;
     let mut iters = 0;
+    let mut max_iters = 0;
     for _ in 0..runs {
         mpc.reset(0.0, &est[0]).unwrap();
         mpc.prepare();
@@ -139,7 +140,10 @@ fn tick_distribution<S: BudgetedSolver>(
             fb.push(t1 - t0);
             prep.push(t2 - t1);
             match o {
-                TickOutcome::Solved { iterations, .. } => iters += iterations,
+                TickOutcome::Solved { iterations, .. } => {
+                    iters += iterations;
+                    max_iters = max_iters.max(iterations);
+                }
                 TickOutcome::Fallback { reason } => {
                     fallbacks += 1;
                     let r: FallbackReason = reason;
@@ -160,7 +164,7 @@ fn tick_distribution<S: BudgetedSolver>(
         us(percentile(&fb, 0.99)),
     );
     println!(
-        "{label}: {} ticks: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us; mean QP iterations {:.1}; fallbacks {fallbacks}",
+        "{label}: {} ticks: p50 {:.1} us, p90 {:.1} us, p99 {:.1} us, max {:.1} us; mean QP iterations {:.1} (max {max_iters}); fallbacks {fallbacks}",
         times.len(),
         us(percentile(&times, 0.5)),
         us(percentile(&times, 0.9)),

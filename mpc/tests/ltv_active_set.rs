@@ -68,6 +68,7 @@ fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
         ipm_took_over: 0,
         worse_than_clarabel: f64::NEG_INFINITY,
     };
+    let mut handed = 0;
     for i in 0..1500 {
         let (th, al) = plant.encoders();
         let xh = est.update(th, al);
@@ -93,9 +94,15 @@ fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
         // Agreement, or (on the flat QPs whose objective is ~1e-3, where Clarabel's absolute
         // gap tolerance moves its inputs by ~1e-5) a feasible point at least as good as
         // Clarabel's: the QP is strictly convex, so a lower objective is the closer point.
+        // A tick the active set handed to the IPM is held to the IPM's tolerance (objective
+        // within 1e-7 relative, as in `ocp/tests/qp_differential.rs`).
+        let now = mpc.solver().ipm_rescues + mpc.solver().rescues;
+        let ipm_tick = now > handed;
+        handed = now;
+        let slack = if ipm_tick { 1e-7 } else { 1e-12 };
         assert!(
-            d < 1e-6 || fa <= fc + 1e-12 * (1.0 + fc.abs()),
-            "tick {i}: primal differs from Clarabel by {d:e}, objective {fa} vs {fc}"
+            d < 1e-6 || fa <= fc + slack * (1.0 + fc.abs()),
+            "tick {i}: primal differs from Clarabel by {d:e}, objective {fa} vs {fc} (IPM tick: {ipm_tick})"
         );
         st.worse_than_clarabel = st.worse_than_clarabel.max(fa - fc);
         if qp
@@ -170,4 +177,47 @@ fn saturating_swing_up_solutions_are_optimal() {
     );
     assert!(st.multi_iteration_ticks > 0);
     assert!(st.theta_bound_ticks > 0, "theta never at its bound");
+}
+
+#[test]
+fn chain_hands_over_to_the_ipm_when_the_active_set_stops() {
+    use qube_mpc::ltv::BudgetedSolver;
+    use qube_ocp::qp::{examples, ActiveSetSettings, RiccatiActiveSet};
+    // An FHOCP-type QP far from the zero start: the active set needs many working-set changes.
+    let qp = examples::pendulum_qp(50, 25);
+    let mut chain = NativeWithRescue::new(50);
+    chain.active = Some(
+        RiccatiActiveSet::with_settings(
+            50,
+            ActiveSetSettings {
+                max_iter: 1,
+                ..Default::default()
+            },
+        )
+        .unwrap(),
+    );
+    chain.set_time_limit(None);
+    let mut sol = OcpSolution::new(50);
+    let info = chain.solve(&qp, None, &mut sol);
+    assert_eq!(info.status, QpStatus::Solved, "{info:?}");
+    assert_eq!(chain.ipm_rescues, 1);
+    assert_eq!(chain.rescues, 0);
+    let mut r = OcpSolution::new(50);
+    ClarabelSolver::new(ClarabelSettings {
+        tol: 1e-11,
+        ..Default::default()
+    })
+    .unwrap()
+    .solve(&qp, None, &mut r);
+    assert!(rel_diff(&sol, &r) < 1e-6);
+    // With a budget, the active set gets its share of it.
+    chain.set_time_limit(Some(std::time::Duration::from_micros(1000)));
+    assert_eq!(
+        chain.active.as_ref().unwrap().settings().time_limit,
+        Some(std::time::Duration::from_micros(300))
+    );
+    assert_eq!(
+        chain.native.settings().time_limit,
+        Some(std::time::Duration::from_micros(1000))
+    );
 }

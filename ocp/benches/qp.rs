@@ -1,10 +1,14 @@
 //! The QP backends on identical pendulum QPs (the report's FHOCP weights, linearised along a
 //! swing): N = 20, 50, 100, 250, cold (no warm start) and warm (started from the solution of
 //! the same QP with its inputs perturbed, as after one SQP / MPC step). Each backend runs at
-//! its default settings; Clarabel ignores warm starts, so only its cold case is measured.
+//! its default settings; Clarabel ignores warm starts, so only its cold case is measured. The
+//! active set's warm start keeps the perturbed solution's saturated inputs (those still at a
+//! bound after the 0.05 V shift are clipped back onto it).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use qube_ocp::qp::{examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiIpm};
+use qube_ocp::qp::{
+    examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
+};
 use std::hint::black_box;
 
 const HORIZONS: [usize; 4] = [20, 50, 100, 250];
@@ -56,6 +60,13 @@ fn native(c: &mut Criterion) {
     bench_backend(c, "native", RiccatiIpm::<4, 1>::new, true);
 }
 
+/// The active set: cold (zero start: nothing in the working set but what zero touches) and warm
+/// (the perturbed solution: its inputs at the bounds start the working set).
+fn active_set(c: &mut Criterion) {
+    bench_backend(c, "active-set", RiccatiActiveSet::<4, 1>::new, false);
+    bench_backend(c, "active-set", RiccatiActiveSet::<4, 1>::new, true);
+}
+
 fn clarabel(c: &mut Criterion) {
     bench_backend(c, "clarabel", |_| ClarabelSolver::default(), false);
 }
@@ -70,5 +81,5 @@ fn osqp(c: &mut Criterion) {
 #[cfg(not(feature = "osqp"))]
 fn osqp(_: &mut Criterion) {}
 
-criterion_group!(benches, native, clarabel, osqp);
+criterion_group!(benches, native, active_set, clarabel, osqp);
 criterion_main!(benches);

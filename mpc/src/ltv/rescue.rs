@@ -9,13 +9,22 @@
 //! Clarabel is the last resort (about 10 iterations on the QPs where the IPM was seen to stall:
 //! `mpc/tests/ltv_data/riccati_*.json`). In simulation (no budget) every stage may run; in
 //! real time a later stage gets only what is left of the budget (and none when nothing is
-//! left: the tick is then a `Timeout`).
+//! left: the tick is then a `Timeout`). The active set gets only a share of the budget
+//! ([`NativeWithRescue::active_share`]) and an iteration cap: it is a warm-start method whose
+//! cost grows with the number of working-set changes (one factorisation each), so on a QP far
+//! from its start working set (a reset, a large disturbance) the IPM, whose cost does not
+//! depend on the start, must still find time.
 
 use super::controller::BudgetedSolver;
 use qube_ocp::qp::{
-    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus,
-    RiccatiActiveSet, RiccatiIpm,
+    ActiveSetSettings, ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver,
+    QpStatus, RiccatiActiveSet, RiccatiIpm,
 };
+
+/// Iteration cap of the chain's active set: along the swing-ups of `mpc/tests/ltv_active_set.rs`
+/// a tick needs 1-3 (even with |V| <= 5 V saturating in long arcs); 100 factorisations at N = 50
+/// are about 1 ms, after which the IPM is the faster way.
+const ACTIVE_MAX_ITER: usize = 100;
 use std::time::{Duration, Instant};
 
 /// Active set (optional), native Riccati IPM, Clarabel: the default MPC solver.
@@ -25,6 +34,8 @@ pub struct NativeWithRescue {
     pub native: RiccatiIpm<4, 1>,
     pub backup: ClarabelSolver,
     limit: Option<Duration>,
+    /// Share of the budget the active set may use, in (0, 1].
+    active_share: f64,
     /// How many solves the IPM took over from the active set (and solved).
     pub ipm_rescues: usize,
     /// How many solves Clarabel rescued.
@@ -34,10 +45,39 @@ pub struct NativeWithRescue {
 impl NativeWithRescue {
     /// Workspace for horizon `n`: active set, IPM, Clarabel at their default settings.
     pub fn new(n: usize) -> Self {
+        let s = ActiveSetSettings {
+            max_iter: ACTIVE_MAX_ITER,
+            ..Default::default()
+        };
         Self {
-            active: Some(RiccatiActiveSet::new(n)),
+            active: Some(RiccatiActiveSet::with_settings(n, s).expect("valid settings")),
             ..Self::ipm_first(n)
         }
+    }
+
+    /// Share of the budget the active set may use (default 0.3: the IPM takes 0.2-0.4 ms on
+    /// the N = 50 QPs, so it still fits in the rest of a 1 ms budget). Values outside (0, 1]
+    /// are clamped into it.
+    pub fn set_active_share(&mut self, share: f64) {
+        self.active_share = if share.is_nan() {
+            0.3
+        } else {
+            share.clamp(1e-3, 1.0)
+        };
+        self.apply_limits();
+    }
+
+    pub fn active_share(&self) -> f64 {
+        self.active_share
+    }
+
+    fn apply_limits(&mut self) {
+        let share = self.active_share;
+        let limit = self.limit;
+        if let Some(a) = self.active.as_mut() {
+            a.set_time_limit(limit.map(|l| l.mul_f64(share)));
+        }
+        self.native.set_time_limit(limit);
     }
 
     /// The IPM-first chain (IPM, then Clarabel), without the active set.
@@ -48,6 +88,7 @@ impl NativeWithRescue {
             backup: ClarabelSolver::new(ClarabelSettings::default())
                 .expect("default settings are valid"),
             limit: None,
+            active_share: 0.3,
             ipm_rescues: 0,
             rescues: 0,
         }
@@ -142,9 +183,6 @@ impl QpSolver<4, 1> for NativeWithRescue {
 impl BudgetedSolver for NativeWithRescue {
     fn set_time_limit(&mut self, limit: Option<Duration>) {
         self.limit = limit;
-        if let Some(a) = self.active.as_mut() {
-            a.set_time_limit(limit);
-        }
-        self.native.set_time_limit(limit);
+        self.apply_limits();
     }
 }
