@@ -267,8 +267,10 @@ pub struct RiccatiActiveSet<const NX: usize, const NU: usize> {
     m: Vec<f64>,
     lfac: Vec<f64>,
     rhs: Vec<f64>,
-    /// The factorisation matches the current input working set and violated pieces.
-    fact_valid: bool,
+    /// Stages whose factorisation is stale: `P_k, K_k` for `k < dirty` must be recomputed
+    /// (0 = valid; a change at stage `k` invalidates `k` and every earlier stage, the later
+    /// ones stay: the recursion runs backward).
+    dirty: usize,
     /// `prepare` ran and its state (start point, factorisation, Schur matrix) awaits `solve`.
     prepared: bool,
     /// Size of `M` currently valid (kinks whose columns are built on the current factorisation).
@@ -299,7 +301,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             m: vec![0.0; mk * mk],
             lfac: vec![0.0; mk * mk],
             rhs: vec![0.0; mk],
-            fact_valid: false,
+            dirty: usize::MAX,
             prepared: false,
             m_built: 0,
         }
@@ -328,7 +330,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
         self.hinges.clear();
         self.kinks.clear();
         self.m_built = 0;
-        self.fact_valid = false;
+        self.dirty = usize::MAX;
         let mut ok = true;
         for k in 0..=n {
             let w = &mut self.w[k];
@@ -457,7 +459,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
 
     /// Effective stage data for the current working set (fixed inputs substituted, violated
     /// pieces added). Returns the Hessian part separately so the caller can tell whether the
-    /// factorisation must be redone (it is redone whenever `fact_valid` is false).
+    /// factorisation must be redone (it is redone for the stages marked `dirty`).
     fn effective(&mut self, qp: &OcpQp<NX, NU>) {
         let n = qp.horizon();
         for k in 0..=n {
@@ -497,12 +499,15 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
         }
     }
 
-    /// Backward matrix recursion for the current working set. False when a pivot is not
-    /// positive (the reduced problem is not strictly convex on the free inputs).
-    fn factorise(&mut self, qp: &OcpQp<NX, NU>) -> bool {
+    /// Backward matrix recursion for the current working set, from stage `from` (clamped to
+    /// N) down to 0; the later stages are kept. False when a pivot is not positive (the
+    /// reduced problem is not strictly convex on the free inputs).
+    fn factorise(&mut self, qp: &OcpQp<NX, NU>, from: usize) -> bool {
         let n = qp.horizon();
-        self.w[n].p_mat = self.w[n].qh;
-        for k in (0..n).rev() {
+        if from >= n {
+            self.w[n].p_mat = self.w[n].qh;
+        }
+        for k in (0..from.saturating_add(1).min(n)).rev() {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
             let pn = &tail[0].p_mat;
@@ -695,11 +700,11 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
     /// `x0`. Returns a status on failure.
     fn setup(&mut self, qp: &OcpQp<NX, NU>) -> Result<(), QpStatus> {
         self.effective(qp);
-        if !self.fact_valid {
-            if !self.factorise(qp) {
+        if self.dirty > 0 {
+            if !self.factorise(qp, self.dirty - 1) {
                 return Err(QpStatus::NumericalError);
             }
-            self.fact_valid = true;
+            self.dirty = 0;
             self.m_built = 0;
         }
         while self.m_built < self.kinks.len() {
@@ -727,7 +732,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                         self.hinges[idx].state = new;
                         self.drop_kink(l);
                         self.effective(qp);
-                        if !self.factorise(qp) {
+                        if !self.factorise(qp, usize::MAX) {
                             return Err(QpStatus::NumericalError);
                         }
                         self.m_built = 0;
@@ -993,7 +998,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                         } else {
                             w.u_lo[j]
                         };
-                        self.fact_valid = false;
+                        self.dirty = self.dirty.max(k + 1);
                     }
                     Block::Hinge(idx) => {
                         let h = self.hinges[idx];
@@ -1006,7 +1011,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                             return QpStatus::NumericalError;
                         }
                         if h.state == HState::Violated && h.l2 != 0.0 {
-                            self.fact_valid = false;
+                            self.dirty = self.dirty.max(h.k + 1);
                         }
                         self.hinges[idx].state = HState::Kink;
                         self.w[h.k].x[h.i] = h.b;
@@ -1051,7 +1056,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                         }
                         if !single {
                             self.w[k].us[j] = UState::Free;
-                            self.fact_valid = false;
+                            self.dirty = self.dirty.max(k + 1);
                         }
                     }
                 }
@@ -1071,7 +1076,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                 match at {
                     Block::Input(k, j, _) => {
                         self.w[k].us[j] = UState::Free;
-                        self.fact_valid = false;
+                        self.dirty = self.dirty.max(k + 1);
                     }
                     Block::Hinge(idx) => self.release_kink(idx),
                 }
@@ -1143,7 +1148,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                 if new != w.us[j] {
                     w.us[j] = new;
                     changed = true;
-                    self.fact_valid = false;
+                    self.dirty = self.dirty.max(k + 1);
                 }
             }
         }
@@ -1188,7 +1193,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                 HState::Kink
             };
             if (new == HState::Violated) != (h.state == HState::Violated) && h.l2 != 0.0 {
-                self.fact_valid = false;
+                self.dirty = self.dirty.max(h.k + 1);
             }
             self.hinges[idx].state = new;
             if new == HState::Kink {
@@ -1250,11 +1255,11 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                         if u >= w.u_hi[j] {
                             w.us[j] = UState::Hi;
                             w.u[j] = w.u_hi[j];
-                            self.fact_valid = false;
+                            self.dirty = self.dirty.max(k + 1);
                         } else if u <= w.u_lo[j] {
                             w.us[j] = UState::Lo;
                             w.u[j] = w.u_lo[j];
-                            self.fact_valid = false;
+                            self.dirty = self.dirty.max(k + 1);
                         } else {
                             w.u[j] = u;
                         }
@@ -1290,7 +1295,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                 HState::Inactive
             };
             if new != h.state && h.l2 != 0.0 {
-                self.fact_valid = false;
+                self.dirty = self.dirty.max(h.k + 1);
             }
             h.state = new;
         }
@@ -1306,7 +1311,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             HState::Inactive
         } else {
             if h.l2 != 0.0 {
-                self.fact_valid = false;
+                self.dirty = self.dirty.max(h.k + 1);
             }
             HState::Violated
         };
