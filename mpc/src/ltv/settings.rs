@@ -56,7 +56,10 @@ pub struct LtvSettings {
     /// warm start. Off by default: interior-point methods gain little from it, and the native
     /// IPM was seen to stall on such a warm start during a swing-up catch (the captured QP is
     /// the regression test `mpc/tests/ltv_data/riccati_warm_stall.json`; cold it solves in 11
-    /// iterations).
+    /// iterations). The default chain's active set does not need it: its start (zero
+    /// deviations, i.e. the nominal, which is the previous solution shifted) already carries
+    /// the previous working set through the bounds `-vsat - ubar` that are exactly 0 where the
+    /// nominal is saturated.
     pub warm_start: bool,
     /// Enforce the budget on the wall clock (and pass it to the solver as its time limit).
     /// `false` for simulations that do not run in real time (tests, campaigns), where the wall

@@ -33,15 +33,36 @@
 //!    `M = E H^-1 E'` built column by column from one homogeneous sweep per kink (on the fixed
 //!    factorisation, cached until it changes); a second sweep with the `nu` terms gives the
 //!    target point, its costates `lam_k = P_k x_k + p_k` and input gradients.
-//! 4. Primal active-set step from the current point to the target: the first inactive
-//!    constraint it would cross (an input bound, a hinge crossing its kink) blocks and joins
-//!    the working set. With no blocking, the target is accepted and the multipliers checked:
-//!    input bounds need the right sign of `dL/du`, kinks `0 <= nu <= l1`; every constraint with
-//!    a wrong sign leaves the working set (all at once; after a degenerate zero step only the
-//!    worst one, which restores the classic method's finite termination).
+//! 4. Working-set update, in two phases:
+//!    - *primal-dual* (the first `pdas_iter` iterations): every constraint the target violates
+//!      joins the working set (an input beyond its bound is fixed there; a hinge that crossed
+//!      its kink goes to the kink, or to its far piece when `nu + s` leaves `[0, l1]`), every
+//!      constraint with a wrong multiplier sign leaves (inputs: the sign of `dL/du`; kinks:
+//!      `0 <= nu <= l1`), all at once. No consistent point is needed, and from the nominal's
+//!      working set this usually ends after one or two targets. If nothing changes, the target
+//!      is optimal.
+//!    - *primal* (if the primal-dual phase did not converge; it can cycle): a consistent start
+//!      is built from the last target (inputs clipped onto their bounds, states simulated), then
+//!      the classic primal method: the first inactive constraint the step towards the target
+//!      would cross blocks and joins; with no blocking the target is accepted and the worst
+//!      wrong-signed constraint leaves. Each step is in the null space of the dynamics and the
+//!      working set, so a blocking constraint is independent of it, and the objective decreases
+//!      (finite termination without degeneracy; `max_iter` caps it).
 //!
-//! The start point (warm `x, u` or zeros, inputs clipped to their bounds) need not satisfy the
-//! dynamics: every target does, so the first unblocked step restores them.
+//! A working-set change at stage `k` refactorises stages `k..0` only (the recursion runs
+//! backward, the later `P_k` stay valid).
+//!
+//! # Start
+//! The warm `x, u` (or zeros) with the inputs clipped to their bounds: inputs at a bound and
+//! hinges at their kink (within `tol`) form the start working set, the other hinges start in
+//! the piece of their side. In the LTV-MPC the zero start is the nominal, whose saturated
+//! inputs sit exactly on their bounds: the previous working set, shifted.
+//!
+//! # Cost
+//! A solve costs O(changes of the working set) factorisations. That is what makes it the
+//! real-time solver (the nominal predicts the working set, so most MPC ticks need one target:
+//! about 6 us at N = 50 after `prepare`) and what limits it as a cold solver (hundreds of
+//! changes on the FHOCP's 20 ms QPs from a zero start: there the IPM is faster).
 //!
 //! # Verification
 //! `Solved` only after an independent check of the KKT conditions on the QP data: dynamics
@@ -49,7 +70,9 @@
 //! multipliers, hinge pieces consistent with the point, kink multipliers in `[0, l1]`.
 //! Anything else is a typed non-`Solved` status for the caller's fall-back (the LTV-MPC tries
 //! the IPM, then Clarabel): `MaxIterations`, `TimeLimit`, `NumericalError` (a singular block,
-//! more simultaneous kinks than `max_kinks`, a dependent kink set, or a failed verification).
+//! more simultaneous kinks than `max_kinks`, or a failed verification). A kink that is
+//! dependent on the others and the fixed inputs (a state no free input reaches) leaves the
+//! Schur complement for the piece of its side instead.
 //!
 //! # Allocation
 //! All workspace (stages, hinges, kink Schur matrix) is sized in [`RiccatiActiveSet::new`];
