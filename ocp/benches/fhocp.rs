@@ -1,17 +1,20 @@
-//! The report's FHOCP: one SQP iteration's parts (interval sensitivities with the exact
-//! Hessian, the QP) and the whole solve from the alpha-ramp cold start.
+//! The report's FHOCP: the whole solve from each cold start (alpha ramp, zero; default
+//! settings, single-threaded) and one SQP iteration's parts at a mid-solve iterate
+//! (interval sensitivities with the exact Hessian, the equality-constrained Riccati step, the
+//! QP backend on the same subproblem, one whole iteration).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::Vector4;
-use qube_ocp::fhocp::{solve, solve_default, Init, Problem};
+use qube_ocp::fhocp::{initial_guess, solve_default, Init, NativeWithFallback, Problem};
 use qube_ocp::nlp::shooting::{eval_interval, IntervalWorkspace};
-use qube_ocp::nlp::SqpSettings;
-use qube_ocp::qp::ClarabelSolver;
+use qube_ocp::nlp::{Sqp, SqpSettings};
+use qube_ocp::qp::{OcpSolution, QpSolver, RiccatiIpm};
 use qube_plant::Params;
 
 fn bench_fhocp(c: &mut Criterion) {
     let p = Problem::default();
-    let ocp = p.ocp(&Params::default());
+    let params = Params::default();
+    let ocp = p.ocp(&params);
     let mut ws = IntervalWorkspace::new(ocp.spec.substeps);
     let x = Vector4::new(0.3, 2.2, -1.5, 6.0);
     let lam = Vector4::new(3.0, -20.0, 0.7, -1.1);
@@ -41,57 +44,56 @@ fn bench_fhocp(c: &mut Criterion) {
             )
         })
     });
-    // All 250 intervals with the exact Hessian = the sensitivity part of one SQP iteration.
-    let xs = ocp.rollout(
-        &(0..p.intervals)
-            .map(|k| 5.0 * (k as f64 * 0.3).sin())
-            .collect::<Vec<_>>(),
-    );
-    c.bench_function("fhocp_all_intervals_exact_hessian_n250", |b| {
+
+    // A mid-solve iterate: 20 SQP iterations on the full horizon from the ramp.
+    let (x0, u0) = initial_guess(&p, &Init::Ramp).unwrap();
+    let mut sqp = Sqp::new(
+        ocp.clone(),
+        SqpSettings {
+            max_iter: 20,
+            ..SqpSettings::default()
+        },
+        NativeWithFallback::new(p.intervals),
+    )
+    .unwrap();
+    sqp.set_guess(&x0, &u0, None).unwrap();
+    sqp.solve(|_| {});
+    let (xm, um, lm) = (sqp.x().to_vec(), sqp.u().to_vec(), sqp.lam().to_vec());
+    c.bench_function("fhocp_iter_linearize_n250", |b| b.iter(|| sqp.linearize()));
+    sqp.linearize();
+    c.bench_function("fhocp_iter_equality_step_n250", |b| {
+        b.iter(|| sqp.equality_step())
+    });
+    let (delta, _) = sqp.equality_step().unwrap();
+    let qp = sqp.subproblem(delta).clone();
+    let mut ipm = RiccatiIpm::<4, 1>::new(p.intervals);
+    let mut sol = OcpSolution::new(p.intervals);
+    c.bench_function("fhocp_iter_qp_riccati_ipm_n250", |b| {
+        b.iter(|| ipm.solve(black_box(&qp), None, &mut sol))
+    });
+    let mut one = Sqp::new(
+        ocp.clone(),
+        SqpSettings {
+            max_iter: 1,
+            ..SqpSettings::default()
+        },
+        NativeWithFallback::new(p.intervals),
+    )
+    .unwrap();
+    c.bench_function("fhocp_one_sqp_iteration_n250", |b| {
         b.iter(|| {
-            let mut acc = 0.0;
-            for xk in xs.iter().take(p.intervals) {
-                acc += eval_interval(
-                    &ocp.model,
-                    &ocp.spec,
-                    &ocp.stage_cost,
-                    xk,
-                    1.0,
-                    Some(&lam),
-                    &mut ws,
-                )
-                .cost;
-            }
-            acc
+            one.set_guess(&xm, &um, Some(&lm)).unwrap();
+            one.solve(|_| {})
         })
     });
+
     let mut g = c.benchmark_group("fhocp_solve");
     g.sample_size(10);
-    g.bench_function("report_problem_ramp_clarabel", |b| {
-        b.iter(|| {
-            solve(
-                &p,
-                &Params::default(),
-                &Init::Ramp,
-                SqpSettings::default(),
-                ClarabelSolver::default(),
-                |_| {},
-            )
-            .unwrap()
-        })
-    });
-    g.bench_function("report_problem_ramp_native_fallback", |b| {
-        b.iter(|| {
-            solve_default(
-                &p,
-                &Params::default(),
-                &Init::Ramp,
-                SqpSettings::default(),
-                |_| {},
-            )
-            .unwrap()
-        })
-    });
+    for (name, init) in [("cold_ramp", Init::Ramp), ("cold_zero", Init::Zero)] {
+        g.bench_function(name, |b| {
+            b.iter(|| solve_default(&p, &params, &init, SqpSettings::default(), |_| {}).unwrap())
+        });
+    }
     g.finish();
 }
 

@@ -13,8 +13,11 @@
 //!
 //! Substep bounds: the QP carries box bounds on the nodes only (its state bounds are per
 //! stage and cannot express a constraint on an RK4 substep state, which is a nonlinear
-//! function of `(x_k, u_k)`). `|theta| <= theta_max` is therefore imposed at the nodes and
-//! checked a posteriori on the re-simulation ([`Trajectory::resim`]`.max_abs_theta`).
+//! function of `(x_k, u_k)`). `|theta| <= theta_max` is therefore imposed at the nodes,
+//! checked on the re-simulation ([`Trajectory::resim`]`.max_abs_theta`), and when that
+//! exceeds it, [`solve`] tightens the node bound by 1.2 x the excess and continues (a
+//! back-off; the reported KKT residuals are then those of the tightened problem). On the
+//! report's problem no bound is active and the back-off never runs.
 
 pub mod backend;
 pub mod problem;
@@ -239,9 +242,26 @@ pub fn solve_with<S: QpSolver<4, 1>>(
     let ocp = problem.ocp(params);
     let mut sqp = Sqp::new(ocp, settings, qp)?;
     sqp.set_guess(&x, &u, None)?;
-    let res = sqp.solve(&mut log);
+    let mut res = sqp.solve(&mut log);
     iterations += res.iterations;
-    let ocp = &sqp.ocp;
+    // Substep back-off: the QP bounds theta at the nodes only; when the re-simulation
+    // exceeds theta_max between nodes, tighten the node bound by 1.2 x the excess and
+    // continue from the current iterate (at most 4 times).
+    let th = problem.theta_max_deg.to_radians();
+    let mut resim = resimulate(&sqp.ocp, sqp.u());
+    for _ in 0..4 {
+        let excess = resim.max_abs_theta - th;
+        let converged = matches!(res.status, SqpStatus::Solved | SqpStatus::Feasible);
+        if !(excess > 1e-9 && th.is_finite() && converged) {
+            break;
+        }
+        let tight = (sqp.ocp.x_hi[0] - 1.2 * excess).max(0.5 * th);
+        sqp.ocp.x_hi[0] = tight;
+        sqp.ocp.x_lo[0] = -tight;
+        res = sqp.solve(&mut log);
+        iterations += res.iterations;
+        resim = resimulate(&sqp.ocp, sqp.u());
+    }
     Ok(Trajectory {
         status: res.status,
         iterations,
@@ -257,7 +277,7 @@ pub fn solve_with<S: QpSolver<4, 1>>(
             .collect(),
         u: sqp.u().to_vec(),
         x: sqp.x().iter().map(|v| [v[0], v[1], v[2], v[3]]).collect(),
-        resim: resimulate(ocp, sqp.u()),
+        resim,
         params: *params,
         problem: problem.clone(),
     })
@@ -374,7 +394,9 @@ pub fn multistart(
 /// A fixed-horizon terminal-constrained solve counts as feasible when its defects, bounds
 /// and terminal equality hold to tolerance (optimality is irrelevant for minimum time).
 fn feasible(tr: &Trajectory, tol: f64) -> bool {
-    matches!(tr.status, SqpStatus::Solved | SqpStatus::Feasible) && tr.kkt.feasibility <= tol
+    matches!(tr.status, SqpStatus::Solved | SqpStatus::Feasible)
+        && tr.kkt.feasibility <= tol
+        && tr.resim.max_abs_theta <= tr.problem.theta_max_deg.to_radians() + 1e-6
 }
 
 /// Minimum time: bisection on the horizon `T` in `[min_time.t_lo, min_time.t_hi]` with the

@@ -33,12 +33,26 @@ pub fn contracted_hessian(
     ju: &Vector4<f64>,
     w: &Vector4<f64>,
 ) -> Matrix5 {
-    let (s, c) = x[1].sin_cos();
+    contracted_hessian_sc(m, x, x[1].sin_cos(), acc, jx, ju, w)
+}
+
+/// [`contracted_hessian`] with `(sin alpha, cos alpha)` given (already computed with the
+/// Jacobians, [`super::kernel::jacobians`]).
+#[inline]
+pub fn contracted_hessian_sc(
+    m: &Model,
+    x: &State,
+    (s, c): (f64, f64),
+    acc: &Vector2<f64>,
+    jx: &Matrix4<f64>,
+    ju: &Vector4<f64>,
+    w: &Vector4<f64>,
+) -> Matrix5 {
     let (td, ad) = (x[2], x[3]);
     let jpp = m.jpp;
     let sc = s * c;
     let c2 = c * c - s * s;
-    let mass = m.mass(x[1]);
+    let mass = Matrix2::new(m.jtot + jpp * s * s, m.h * c, m.h * c, jpp);
     let det = mass[(0, 0)] * mass[(1, 1)] - mass[(0, 1)] * mass[(1, 0)];
     let (w2, w3) = (w[2], w[3]);
     // y = M^-1 w_hat (M symmetric).

@@ -13,7 +13,8 @@
 //! closed form. The first-order sensitivities are mathematically the same as
 //! `qube_plant::integrate::steps_sens` (checked in a test).
 
-use super::second_order::{contracted_hessian, Matrix5};
+use super::kernel;
+use super::second_order::{contracted_hessian_sc, Matrix5};
 use nalgebra::{Matrix4, SMatrix, SVector, Vector2, Vector4};
 use qube_plant::{Model, State};
 
@@ -71,6 +72,7 @@ struct StagePoint {
     jx: Matrix4<f64>,
     ju: Vector4<f64>,
     acc: Vector2<f64>,
+    sc: (f64, f64),
 }
 
 /// Per-interval scratch, sized once for the substep count.
@@ -136,6 +138,21 @@ fn add_cost(
     gx
 }
 
+/// `hd += D' Hf D` for a contracted model Hessian `Hf`, which is nonzero only in row and
+/// column 1 (alpha) and in the (theta_dot, alpha_dot) block
+/// ([`super::second_order::contracted_hessian`]): with `v` its row 1 and `D1`, `D23` rows 1
+/// and 2..4 of `D`, `D' Hf D = D1' w + w' D1 + D23' Hf_23 D23` with `w = v D - v_1/2 D1`
+/// (~150 multiplications instead of ~500 for the dense product).
+#[inline]
+fn add_congruence(hd: &mut Matrix5, hf: &Matrix5, d: &Matrix5) {
+    let d1 = d.fixed_view::<1, 5>(1, 0);
+    let w = hf.fixed_view::<1, 5>(1, 0) * d - d1 * (0.5 * hf[(1, 1)]);
+    let g = hf.fixed_view::<2, 2>(2, 2);
+    let d23 = d.fixed_view::<2, 5>(2, 0);
+    let o = d1.tr_mul(&w);
+    *hd += o + o.transpose() + d23.tr_mul(&(g * d23));
+}
+
 /// Evaluate one interval from `(x, u)`. With `lam = Some(lam_{k+1})` the Hessian includes the
 /// exact second-order term of `lam' Phi` (and of the substep costs); with `None` it is the
 /// Gauss-Newton Hessian of the cost.
@@ -172,7 +189,7 @@ pub fn eval_interval(
             let ch = RK4_C[i] * h;
             let xi = xj + kprev * ch;
             let dxi = s + dkprev * ch;
-            let (fk, jx, ju) = m.jacobians(&xi, u);
+            let (fk, jx, ju, sc) = kernel::jacobians(m, &xi, u);
             let mut dk = jx * dxi;
             for r in 0..4 {
                 dk[(r, 4)] += ju[r];
@@ -183,6 +200,7 @@ pub fn eval_interval(
             sp.jx = jx;
             sp.ju = ju;
             sp.acc = Vector2::new(fk[2], fk[3]);
+            sp.sc = sc;
             ksum += fk * RK4_W[i];
             dksum += dk * RK4_W[i];
             kprev = fk;
@@ -208,8 +226,8 @@ pub fn eval_interval(
             let kb1 = lb * (h / 6.0) + xb2 * (0.5 * h);
             let xb1 = st[0].jx.tr_mul(&kb1);
             for (sp, kb) in st.iter().zip([kb1, kb2, kb3, kb4]) {
-                let hf = contracted_hessian(m, &sp.xi, &sp.acc, &sp.jx, &sp.ju, &kb);
-                hd += sp.d.tr_mul(&(hf * sp.d));
+                let hf = contracted_hessian_sc(m, &sp.xi, sp.sc, &sp.acc, &sp.jx, &sp.ju, &kb);
+                add_congruence(&mut hd, &hf, &sp.d);
             }
             lb += xb1 + xb2 + xb3 + xb4;
         }
@@ -251,10 +269,10 @@ pub fn simulate_interval(
 /// One RK4 step with the same arithmetic as the sensitivity pass.
 #[inline]
 pub fn rk4(m: &Model, x: &State, u: f64, h: f64) -> State {
-    let k1 = m.f(x, u);
-    let k2 = m.f(&(x + k1 * (0.5 * h)), u);
-    let k3 = m.f(&(x + k2 * (0.5 * h)), u);
-    let k4 = m.f(&(x + k3 * h), u);
+    let k1 = kernel::f(m, x, u);
+    let k2 = kernel::f(m, &(x + k1 * (0.5 * h)), u);
+    let k3 = kernel::f(m, &(x + k2 * (0.5 * h)), u);
+    let k4 = kernel::f(m, &(x + k3 * h), u);
     x + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0)
 }
 

@@ -428,6 +428,8 @@ pub struct Sqp<S> {
     pub qp_solver: S,
     qp: OcpQp<4, 1>,
     qp_sol: OcpSolution<4, 1>,
+    /// Warm start of the QP backend: the equality-constrained step (inertia mode).
+    qp_warm: OcpSolution<4, 1>,
     evals: Vec<IntervalEval>,
     ws: IntervalWorkspace,
     /// Current iterate: nodes, inputs, dynamics multipliers (QP convention, `lam[k+1]` for
@@ -471,6 +473,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             ws: IntervalWorkspace::new(ocp.spec.substeps),
             qp: OcpQp::new(n),
             qp_sol: OcpSolution::new(n),
+            qp_warm: OcpSolution::new(n),
             evals: vec![zero; n],
             x: vec![ocp.x0; n + 1],
             u: vec![0.0; n],
@@ -494,6 +497,30 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         };
         s.ocp.project_guess(&mut s.x, &mut s.u);
         Ok(s)
+    }
+
+    /// Part of an iteration (benchmarks, tests): evaluate every interval with its
+    /// sensitivities (and the exact Hessian) at the current iterate; returns the cost and
+    /// the max-norm of the defects.
+    pub fn linearize(&mut self) -> (f64, f64) {
+        let (f, _, cinf) = self.evaluate();
+        (f, cinf)
+    }
+
+    /// Part of an iteration: the inertia-corrected equality-constrained Newton step at the
+    /// last [`Self::linearize`] (one or a few Riccati recursions); returns the `delta` used
+    /// and whether the step keeps every bound (then it is the QP solution).
+    pub fn equality_step(&mut self) -> Option<(f64, bool)> {
+        let d = self.inertia_step(0.0)?;
+        Some((d, self.step_within_bounds()))
+    }
+
+    /// Part of an iteration: the QP subproblem at the last [`Self::linearize`] with `reg I`
+    /// added to the Hessian, in the Riccati-rewritten convex form the backend gets.
+    pub fn subproblem(&mut self, reg: f64) -> &OcpQp<4, 1> {
+        self.project_all = false;
+        self.build_qp(reg);
+        &self.qp
     }
 
     /// Give the QP backend back (to reuse its workspace for another problem).
@@ -981,7 +1008,10 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                 let mut attempt = 0;
                 loop {
                     self.build_qp(reg);
-                    let info = self.qp_solver.solve(&self.qp, None, &mut self.qp_sol);
+                    self.qp_warm.clone_from(&self.qp_sol);
+                    let info =
+                        self.qp_solver
+                            .solve(&self.qp, Some(&self.qp_warm), &mut self.qp_sol);
                     qp_its += info.iterations;
                     match info.status {
                         QpStatus::Solved => break,
