@@ -296,6 +296,8 @@ pub struct RiccatiActiveSet<const NX: usize, const NU: usize> {
     dirty: usize,
     /// `prepare` ran and its state (start point, factorisation, Schur matrix) awaits `solve`.
     prepared: bool,
+    /// Relative stationarity residual of the last verification (reported in `QpInfo`).
+    verified_dual: Option<f64>,
     /// Size of `M` currently valid (kinks whose columns are built on the current factorisation).
     m_built: usize,
 }
@@ -326,6 +328,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             rhs: vec![0.0; mk],
             dirty: usize::MAX,
             prepared: false,
+            verified_dual: None,
             m_built: 0,
         }
     }
@@ -1119,8 +1122,9 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
     }
 
     /// The verdict on an accepted optimal point of the working set.
-    fn finish(&self, qp: &OcpQp<NX, NU>) -> QpStatus {
-        let (ok, _, _) = self.verify(qp);
+    fn finish(&mut self, qp: &OcpQp<NX, NU>) -> QpStatus {
+        let (ok, rd, _) = self.verify(qp);
+        self.verified_dual = Some(rd);
         if !ok {
             QpStatus::NumericalError
         } else if self.hard_violated() {
@@ -1398,6 +1402,7 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiActiveSet<NX,
         if self.w.len() != n + 1 {
             *self = Self::alloc(n, self.settings);
         }
+        self.verified_dual = None;
         let mut iterations = 0;
         let status = if self.prepared {
             // The start point of `prepare` differs from the loaded one only in x_0.
@@ -1421,7 +1426,11 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiActiveSet<NX,
         let (primal_residual, objective, dual_residual) = match status {
             QpStatus::Infeasible => (f64::INFINITY, f64::NAN, f64::INFINITY),
             _ => {
-                let (_, rd, _) = self.verify(qp);
+                // the verification of the final point already measured stationarity
+                let rd = match self.verified_dual.take() {
+                    Some(rd) => rd,
+                    None => self.verify(qp).1,
+                };
                 (qp.primal_residual(sol), qp.objective(sol), rd)
             }
         };
