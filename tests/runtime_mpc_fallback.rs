@@ -213,6 +213,20 @@ fn balance_timeout_falls_back_to_the_lqr_on_the_same_tick_and_stays_up() {
     assert_eq!(v["controllers"][0]["name"], "mpc-balance");
     assert_eq!(v["controllers"][0]["outcomes"]["timeout"], 1);
     assert_eq!(meta["caught"], "true");
+    // the per-tick solver channel: one message per MPC tick, the timeout on its tick
+    let solver = qube_runtime::telemetry::read_topic(&log, "/solver").unwrap();
+    assert_eq!(solver.len() as u64, n + 1);
+    let at = |kk: u64| {
+        solver
+            .iter()
+            .find(|m| m["k"].as_u64() == Some(kk))
+            .unwrap_or_else(|| panic!("no /solver message at tick {kk}"))
+    };
+    assert_eq!(at(k)["outcome"], "timeout");
+    assert_eq!(at(k)["controller"], "mpc-balance");
+    assert_eq!(at(k - 1)["outcome"], "solved");
+    assert!(at(k - 1)["iterations"].as_u64().unwrap() >= 1);
+    assert!(at(k - 1)["solve_us"].as_f64().unwrap() > 0.0);
     let _ = std::fs::remove_file(&log);
 }
 

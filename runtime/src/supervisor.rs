@@ -160,6 +160,10 @@ pub struct Decision {
     pub fault: Option<Fault>,
     /// Number of transitions recorded during this step (0, 1 or 2).
     pub transitions: u8,
+    /// The tick report of the controller that ran first on this step (the MPC's outcome,
+    /// QP iterations and solve time, also when it failed and the stabiliser took over), with
+    /// its name.
+    pub info: Option<(&'static str, crate::control::TickInfo)>,
 }
 
 /// The supervisor state machine.
@@ -387,6 +391,7 @@ impl Supervisor {
         let mut fault = None;
         let mut v = 0.0;
         let mut name = "none";
+        let mut info = None;
         if let Some(role) = self.role(self.mode) {
             let budget = if self.check_budget && role != Role::Stabiliser {
                 self.cfg.budget_us
@@ -397,6 +402,7 @@ impl Supervisor {
             let c = self.ctrl(role).expect("role implies controller");
             name = c.name();
             let out = c.update(inp);
+            info = c.tick_info().map(|i| (name, i));
             self.ran[0] = Some(role);
             let late = match (t0, budget) {
                 (Some(t0), Some(b)) => t0.elapsed().as_secs_f64() * 1e6 > b,
@@ -467,6 +473,7 @@ impl Supervisor {
             controller: name,
             fault,
             transitions: (n1 - n0) as u8,
+            info,
         }
     }
 }

@@ -9,7 +9,8 @@
 //!   and the end magic.
 //! * Channels: `/true_state` (simulator only), `/measurement` (raw counts and converted),
 //!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
-//!   `/fault`, `/stats`; metadata records `params` and `scenario` at the start and, when the
+//!   `/fault`, `/stats`, `/solver` (per tick of an MPC: outcome, QP iterations, solve
+//!   time); metadata records `params` and `scenario` at the start and, when the
 //!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
 //!   `run_summary`: outcome, timing, per-controller statistics).
 
@@ -64,6 +65,9 @@ pub struct TickRecord {
     pub mode: Mode,
     pub controller: &'static str,
     pub timing: TickTiming,
+    /// The tick report of an optimisation-based controller (name, outcome, QP iterations and
+    /// solve time); `/solver` channel.
+    pub solver: Option<(&'static str, crate::control::TickInfo)>,
 }
 
 /// A telemetry record.
@@ -341,6 +345,7 @@ struct Channels {
     timing: u16,
     fault: u16,
     stats: u16,
+    solver: u16,
 }
 
 struct McapLog {
@@ -472,7 +477,23 @@ impl McapLog {
                 "qube.Fault",
                 &[("t", num()), ("k", i.clone()), ("fault", s.clone())],
             )?,
-            stats: add("/stats", "qube.Stats", &[("t", num()), ("dropped", i)])?,
+            stats: add(
+                "/stats",
+                "qube.Stats",
+                &[("t", num()), ("dropped", i.clone())],
+            )?,
+            solver: add(
+                "/solver",
+                "qube.SolverTick",
+                &[
+                    ("t", num()),
+                    ("k", i.clone()),
+                    ("controller", s.clone()),
+                    ("outcome", s.clone()),
+                    ("iterations", i),
+                    ("solve_us", num()),
+                ],
+            )?,
         };
         Ok(Self {
             w,
@@ -560,6 +581,13 @@ impl McapLog {
                         &json!({"t": t, "mode": x.mode.as_str(), "index": x.mode.index()}),
                     )?;
                 }
+                if let Some((name, si)) = x.solver {
+                    self.msg(
+                        ch.solver,
+                        t,
+                        &json!({"t": t, "k": x.k, "controller": name, "outcome": si.outcome, "iterations": si.iterations, "solve_us": si.solve_ns as f64 * 1e-3}),
+                    )?;
+                }
                 let tm = x.timing;
                 self.msg(
                     ch.timing,
@@ -640,6 +668,31 @@ impl McapLog {
         })?;
         Ok(())
     }
+}
+
+/// The JSON messages of one channel (`/solver`, `/transition`, ...) in file order, from a
+/// complete or a truncated log. For tests and tools, not for the tick.
+pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, LogError> {
+    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
+        file: path.into(),
+        message: e.to_string(),
+    })?;
+    let mut out = Vec::new();
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| LogError::Mcap {
+            file: path.into(),
+            message: e.to_string(),
+        })?;
+    for m in stream {
+        let Ok(m) = m else { break };
+        if m.channel.topic == topic {
+            if let Ok(v) = serde_json::from_slice(&m.data) {
+                out.push(v);
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// The series `qube plot` and the tests need, read back from a log (also from a truncated

@@ -199,6 +199,9 @@ impl Controller for TimeoutInjector {
     fn stats(&self) -> Option<crate::control::ControllerStats> {
         self.inner.stats()
     }
+    fn tick_info(&self) -> Option<crate::control::TickInfo> {
+        self.inner.tick_info()
+    }
     fn update(&mut self, input: &ControlInput) -> Outcome {
         let out = self.inner.update(input);
         if input.k >= self.k0 && input.k < self.k1 {

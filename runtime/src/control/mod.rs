@@ -24,7 +24,7 @@ pub use openloop::{InputTerm, OpenLoop, OpenLoopSpec, Sines};
 pub use pid::{Pid, PidGains, PidPlusStateFeedback};
 pub use replay::{Replay, Trajectory, TrajectoryError};
 pub use state_feedback::StateFeedback;
-pub use stats::{ControllerStats, Distribution, Histogram, OutcomeCounts};
+pub use stats::{ControllerStats, Distribution, Histogram, OutcomeCounts, TickInfo};
 
 use qube_plant::State;
 
@@ -81,6 +81,11 @@ pub trait Controller: Send {
     fn stats(&self) -> Option<ControllerStats> {
         None
     }
+    /// What the last `update` did, for the per-tick log (optimisation-based controllers:
+    /// outcome, QP iterations, solve time). Called on the tick: must not allocate.
+    fn tick_info(&self) -> Option<TickInfo> {
+        None
+    }
 }
 
 impl Controller for Box<dyn Controller> {
@@ -98,6 +103,9 @@ impl Controller for Box<dyn Controller> {
     }
     fn stats(&self) -> Option<ControllerStats> {
         (**self).stats()
+    }
+    fn tick_info(&self) -> Option<TickInfo> {
+        (**self).tick_info()
     }
 }
 

@@ -19,7 +19,7 @@
 //!   QP solve times and iterations of solved ticks (fixed histograms, filled without
 //!   allocating), and the outcome counts by fallback reason.
 
-use super::stats::{ControllerStats, Histogram, OutcomeCounts};
+use super::stats::{ControllerStats, Histogram, OutcomeCounts, TickInfo};
 use super::{ControlInput, Controller, Outcome};
 use qube_mpc::ltv::{BudgetedSolver, FallbackReason, LtvMpc, QpArtefact, Reference, TickOutcome};
 use qube_plant::State;
@@ -85,6 +85,7 @@ pub struct MpcController<S: BudgetedSolver + Send> {
     /// Loop tick and time of the last feedback.
     last_k: u64,
     last_t: f64,
+    last_info: Option<TickInfo>,
 }
 
 /// The supervisor's reason string for each fallback.
@@ -116,6 +117,7 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
                 artefact_pending: false,
                 last_k: 0,
                 last_t: 0.0,
+                last_info: None,
             },
             rx,
         )
@@ -192,17 +194,56 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
                 self.stats.counts.solved += 1;
                 self.stats.solve_us.add(time.as_secs_f64() * 1e6);
                 self.stats.iterations.add(iterations as f64);
+                self.last_info = Some(TickInfo {
+                    outcome: "solved",
+                    iterations: iterations.min(u32::MAX as usize) as u32,
+                    solve_ns: time.as_nanos().min(u32::MAX as u128) as u32,
+                });
                 Outcome::Command(u)
             }
             TickOutcome::Fallback { reason } => {
                 let c = &mut self.stats.counts;
-                match reason {
-                    FallbackReason::Timeout => c.timeout += 1,
-                    FallbackReason::Infeasible => c.infeasible += 1,
-                    FallbackReason::NumericalError => c.numerical += 1,
-                    FallbackReason::NaN => c.nan += 1,
-                    FallbackReason::OutsideCatchSet => c.outside_catch_set += 1,
-                }
+                let outcome = match reason {
+                    FallbackReason::Timeout => {
+                        c.timeout += 1;
+                        "timeout"
+                    }
+                    FallbackReason::Infeasible => {
+                        c.infeasible += 1;
+                        "infeasible"
+                    }
+                    FallbackReason::NumericalError => {
+                        c.numerical += 1;
+                        "numerical_error"
+                    }
+                    FallbackReason::NaN => {
+                        c.nan += 1;
+                        "nan"
+                    }
+                    FallbackReason::OutsideCatchSet => {
+                        c.outside_catch_set += 1;
+                        "outside_catch_set"
+                    }
+                };
+                // the solver's report when a QP was solved (timeouts, solver failures)
+                let qp = matches!(
+                    reason,
+                    FallbackReason::Timeout
+                        | FallbackReason::Infeasible
+                        | FallbackReason::NumericalError
+                );
+                let (iterations, solve_ns) = match self.mpc.last_info() {
+                    Some(i) if qp => (
+                        i.iterations.min(u32::MAX as usize) as u32,
+                        i.solve_time.as_nanos().min(u32::MAX as u128) as u32,
+                    ),
+                    _ => (0, 0),
+                };
+                self.last_info = Some(TickInfo {
+                    outcome,
+                    iterations,
+                    solve_ns,
+                });
                 self.artefact_pending = true;
                 Outcome::Failed(reason_str(reason))
             }
@@ -218,6 +259,10 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         self.stats
             .preparation_us
             .add(t0.elapsed().as_secs_f64() * 1e6);
+    }
+
+    fn tick_info(&self) -> Option<TickInfo> {
+        self.last_info
     }
 
     fn stats(&self) -> Option<ControllerStats> {

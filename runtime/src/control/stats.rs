@@ -153,6 +153,18 @@ impl OutcomeCounts {
     }
 }
 
+/// One tick of an optimisation-based controller (the `/solver` channel of the log).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct TickInfo {
+    /// `solved` or the fallback reason (`timeout`, `infeasible`, `numerical_error`, `nan`,
+    /// `outside_catch_set`).
+    pub outcome: &'static str,
+    /// QP iterations (0 when no QP was solved).
+    pub iterations: u32,
+    /// QP solve wall time [ns] (0 when no QP was solved).
+    pub solve_ns: u32,
+}
+
 /// What a controller reports about its run (see [`super::Controller::stats`]).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ControllerStats {

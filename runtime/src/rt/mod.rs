@@ -409,6 +409,7 @@ impl Engine {
             mode,
             controller: decision.map_or("none", |d| d.controller),
             timing,
+            solver: decision.and_then(|d| d.info),
         });
         TickOut {
             v_raw: self.signmap.volts_to_raw(v_written),
