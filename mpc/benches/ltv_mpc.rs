@@ -218,6 +218,34 @@ fn bench_tick(c: &mut Criterion) {
         &est,
         3,
     );
+    // Stress: |V| <= 5 V against the 8 V reference, theta bound 50 deg, no catch-set check:
+    // the inputs saturate in long arcs and the theta bound binds, so the working set changes
+    // from tick to tick (the bench's default swing-up rarely saturates).
+    let stress = LtvSettings {
+        realtime: false,
+        vsat: 5.0,
+        theta_max: 50f64.to_radians(),
+        max_alpha_error: None,
+        ..Default::default()
+    };
+    let est_s = closed_loop_estimates(stress, 1500);
+    let chain = tick_distribution(
+        "ltv_tick N=50 x 2 ms, |V| <= 5 V stress, active set + IPM + Clarabel (default)",
+        LtvMpc::new(m, stress, reference(), NativeWithRescue::new(50)).unwrap(),
+        &est_s,
+        3,
+    );
+    println!(
+        "  (chain: IPM took over {} times, Clarabel rescued {} times)",
+        chain.solver().ipm_rescues,
+        chain.solver().rescues
+    );
+    tick_distribution(
+        "ltv_tick N=50 x 2 ms, |V| <= 5 V stress, IPM alone",
+        LtvMpc::new(m, stress, reference(), RiccatiIpm::new(50)).unwrap(),
+        &est_s,
+        3,
+    );
     let coarse = LtvSettings {
         realtime: false,
         stage_ticks: 5,

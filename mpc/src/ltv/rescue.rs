@@ -21,10 +21,13 @@ use qube_ocp::qp::{
     QpStatus, RiccatiActiveSet, RiccatiIpm,
 };
 
-/// Iteration cap of the chain's active set: along the swing-ups of `mpc/tests/ltv_active_set.rs`
-/// a tick needs 1-3 (even with |V| <= 5 V saturating in long arcs); 100 factorisations at N = 50
-/// are about 1 ms, after which the IPM is the faster way.
-const ACTIVE_MAX_ITER: usize = 100;
+/// Iteration cap of the chain's active set. Along the bench's swing-up every tick needs one
+/// target; in the |V| <= 5 V stress of `benches/ltv_mpc.rs` (long saturated arcs, theta at its
+/// bound, the working set changing by tens of constraints per tick) many need 10-100, at
+/// 5-10 us each, while the IPM takes 200-500 us whatever the change. Measured there (N = 50):
+/// cap 100 gave p90 374 us / p99 1012 us per tick, cap 20 gave p90 424 us / p99 636 us (IPM
+/// alone: p90 324 us / p99 819 us); the swing-up's own ticks are unaffected.
+const ACTIVE_MAX_ITER: usize = 20;
 use std::time::{Duration, Instant};
 
 /// Active set (optional), native Riccati IPM, Clarabel: the default MPC solver.
