@@ -68,3 +68,75 @@ fn fallback_backend_agrees_with_clarabel_on_the_linearised_swing_up_qp() {
     let (oa, ob) = (qp.objective(&sa), qp.objective(&sb));
     assert!((oa - ob).abs() <= 1e-6 * ob.abs().max(1.0), "{oa} vs {ob}");
 }
+
+/// The SQP's fast path (the inertia-corrected Riccati step with the bounds dropped) is the
+/// exact QP solution when it keeps the bounds: compared with Clarabel at a tight tolerance on
+/// the same subproblem (in the Riccati-rewritten convex form the backends get), near the
+/// report's optimum where the reduced Hessian is positive definite (delta = 0).
+#[test]
+fn fast_path_step_equals_the_qp_solution_of_the_subproblem() {
+    use qube_ocp::fhocp::{solve_default, Init};
+    use qube_ocp::nlp::{Sqp, SqpSettings};
+    let p = Problem::default();
+    let params = Params::default();
+    let tr = solve_default(&p, &params, &Init::Zero, SqpSettings::default(), |_| {}).unwrap();
+    let ocp = p.ocp(&params);
+    // A perturbed iterate near the optimum (nodes and inputs perturbed independently: small
+    // defects; a rollout of perturbed inputs would fall off the unstable upright).
+    let u: Vec<f64> =
+        tr.u.iter()
+            .enumerate()
+            .map(|(k, u)| u + 0.02 * (0.1 * k as f64).sin())
+            .collect();
+    let x: Vec<_> =
+        tr.x.iter()
+            .enumerate()
+            .map(|(k, v)| {
+                let mut xk = nalgebra::Vector4::from(*v);
+                if k > 0 {
+                    xk[1] += 1e-3 * (0.07 * k as f64).cos();
+                    xk[3] += 1e-2 * (0.05 * k as f64).sin();
+                }
+                xk
+            })
+            .collect();
+    // The optimum's multipliers: re-converge from the solution (a few iterations).
+    let mut sqp = Sqp::new(
+        ocp.clone(),
+        SqpSettings::default(),
+        NativeWithFallback::new(p.intervals),
+    )
+    .unwrap();
+    let xs: Vec<_> = tr.x.iter().map(|v| nalgebra::Vector4::from(*v)).collect();
+    sqp.set_guess(&xs, &tr.u, None).unwrap();
+    sqp.solve(|_| {});
+    let lam = sqp.lam().to_vec();
+    sqp.set_guess(&x, &u, Some(&lam)).unwrap();
+    sqp.linearize();
+    let (delta, within) = sqp.equality_step().unwrap();
+    assert_eq!(
+        delta, 0.0,
+        "reduced Hessian not positive definite near the optimum"
+    );
+    assert!(within, "the step leaves a bound");
+    let step = sqp.step().clone();
+    let qp = sqp.subproblem(delta).clone();
+    let mut cl = ClarabelSolver::new(ClarabelSettings {
+        tol: 1e-11,
+        ..ClarabelSettings::default()
+    })
+    .unwrap();
+    let mut sol = OcpSolution::new(p.intervals);
+    let info = cl.solve(&qp, None, &mut sol);
+    assert_eq!(info.status, QpStatus::Solved, "{info:?}");
+    let scale = sol.u.iter().map(|u| u[0].abs()).fold(1e-3, f64::max);
+    assert!(scale > 1e-3, "trivial step");
+    for k in 0..p.intervals {
+        assert!(
+            (step.u[k][0] - sol.u[k][0]).abs() <= 1e-5 * scale,
+            "du[{k}]: {} vs {}",
+            step.u[k][0],
+            sol.u[k][0]
+        );
+    }
+}

@@ -225,7 +225,8 @@ pub struct SqpSettings {
     /// Tolerance on every KKT residual.
     pub kkt_tol: f64,
     pub hessian: HessianKind,
-    /// Smallest eigenvalue a convexified stage block may keep.
+    /// Smallest eigenvalue a convexified stage block (or clipped reduced Hessian) may keep
+    /// ([`Convexification::StageClip`], [`Convexification::Riccati`]).
     pub min_eig: f64,
     /// Armijo sufficient-decrease constant.
     pub armijo: f64,
@@ -241,12 +242,12 @@ pub struct SqpSettings {
     /// the bound multipliers for the penalty to be exact.
     pub soft_state_l1: f64,
     pub globalization: Globalization,
-    /// Project every Riccati cost-to-go matrix onto the PSD cone (more robust far from a
-    /// solution, at the price of a modified Hessian where `P_k` is indefinite); `false`
-    /// projects only after a reduced-Hessian clip.
+    /// [`Convexification::Riccati`] only: project every Riccati cost-to-go matrix onto the
+    /// PSD cone (more robust far from a solution, at the price of a modified Hessian where
+    /// `P_k` is indefinite); `false` projects only after a reduced-Hessian clip.
     pub project_cost_to_go: bool,
-    /// Below this KKT residual the cost-to-go is no longer projected (exact reduced Hessian
-    /// wherever it is positive definite: fast local convergence).
+    /// [`Convexification::Riccati`] only: below this KKT residual the cost-to-go is no
+    /// longer projected (exact reduced Hessian wherever it is positive definite).
     pub exact_below_kkt: f64,
     /// Proximal weight `rho I` added to every Hessian block after a backtracking step
     /// (`rho <- max(4 rho, prox_min)`; divided by 4 after each full step; 0 = off).
@@ -513,6 +514,12 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
     pub fn equality_step(&mut self) -> Option<(f64, bool)> {
         let d = self.inertia_step(0.0)?;
         Some((d, self.step_within_bounds()))
+    }
+
+    /// The last step (QP primal-dual solution in deviation variables; dynamics multipliers
+    /// of the untransformed QP).
+    pub fn step(&self) -> &OcpSolution<4, 1> {
+        &self.qp_sol
     }
 
     /// Part of an iteration: the QP subproblem at the last [`Self::linearize`] with `reg I`
