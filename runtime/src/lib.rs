@@ -1,12 +1,14 @@
 //! `qube-runtime`: the real-time loop that runs the QUBE-Servo 2 (or its simulator).
 //!
 //! * [`rt`]: the 500 Hz loop, one code path for real time (absolute deadlines on a dedicated
-//!   thread) and simulated time (as fast as possible, bit-identical), per-phase timing.
+//!   thread) and simulated time (as fast as possible, bit-identical), per-phase timing; a
+//!   post-write phase in each tick for the controllers' preparation of the next sample (the
+//!   MPC's real-time iteration).
 //! * [`supervisor`]: the mode state machine (swing-up, catch, balance, fall, fault) with
 //!   fallback to the stabiliser.
 //! * [`control`]: the controllers (PID with IFB anti-windup, PP/LQR plain and integral,
-//!   PID + state feedback, energy swing-up, open-loop replay) behind one trait, which is also
-//!   the MPC's slot.
+//!   PID + state feedback, energy swing-up, open-loop replay, the LTV-MPC) behind one trait,
+//!   with optional per-tick and per-run statistics for the log and the run summary.
 //! * [`estimate`]: the estimator trait and its implementations.
 //! * [`safety`]: clamp, travel trip, NaN / stale guards, watchdog; latched faults.
 //! * [`telemetry`]: lock-free queue to an MCAP logger thread.
