@@ -137,3 +137,22 @@ fn terminal_equality_of_the_min_time_subproblem_is_met() {
     assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
     assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
 }
+
+/// Minimum time of the report's swing-up under |V| <= 10 V, |theta| <= 120 deg: an
+/// independent solver reports T* ~ 0.403 s. The bisection (tolerance 2 ms) must come within
+/// 10 ms of it with a verified trajectory (terminal state reached, bounds on the resim).
+#[test]
+fn minimum_time_is_close_to_the_independent_solver() {
+    let p = Problem::default();
+    let tr = qube_ocp::fhocp::min_time(&p, &Params::default(), SqpSettings::default(), |_, _| {})
+        .unwrap();
+    let t = tr.min_time_s.unwrap();
+    assert!((0.395..=0.413).contains(&t), "T = {t}");
+    let xn = tr.x.last().unwrap();
+    let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
+    for i in 0..4 {
+        assert!((xn[i] - target[i]).abs() <= 1e-6, "x_N[{i}] = {}", xn[i]);
+    }
+    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
+    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
+}
