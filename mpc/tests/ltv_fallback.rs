@@ -37,6 +37,9 @@ impl QpSolver<4, 1> for Flaky {
         self.calls += 1;
         info
     }
+    fn prepare(&mut self, qp: &OcpQp<4, 1>, warm: Option<&OcpSolution<4, 1>>) {
+        self.inner.prepare(qp, warm)
+    }
     fn name(&self) -> &'static str {
         "flaky-riccati"
     }
