@@ -1,0 +1,109 @@
+//! The loop's tick with the LTV-MPC allocates nothing: `Engine::tick` (estimate, supervisor,
+//! MPC feedback, safety), `Engine::after_write` (the MPC's preparation) and
+//! `Engine::finish_tick`, counted by a global allocator over the whole `swingup_mpc.toml` run
+//! (swing-up tracked by the MPC, the catch, the LQR balance) and over the balance MPC of
+//! `mpc_steps.toml` (theta_ref steps), on solved ticks. (Failed MPC ticks allocate their QP
+//! artefact after the write, by design; none occur in these runs, which the test checks.)
+//!
+//! Known exception, asserted as such: the tick on which a set-point MPC's theta_ref changes
+//! allocates inside `LtvMpc::set_reference` (the terminal DARE is recomputed through the
+//! dynamic-size `riccati::dare`, ~400 allocations). Only those ticks may allocate.
+
+use qube_plant::device::QubeIo;
+use qube_runtime::scenario::ScenarioFile;
+use qube_runtime::telemetry::Telemetry;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        System.dealloc(p, l)
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.realloc(p, l, n)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Run `name` tick by tick; returns the ticks that allocated inside the engine's tick phases
+/// (tick, count), the ticks on which theta_ref changed, and the number of ticks.
+fn count(name: &str) -> (Vec<(u64, usize)>, Vec<u64>, u64) {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
+    let sf = ScenarioFile::load(&p).unwrap();
+    let mut dev = sf.build_sim().unwrap();
+    let mut eng = sf.build_engine(Telemetry::disabled(), false).unwrap();
+    dev.set_enable(true).unwrap();
+    let n = sf.n_ticks();
+    let mut inside = Vec::new();
+    for k in 0..n {
+        let raw = dev.read();
+        let ts = dev.true_state();
+        let t = Instant::now();
+        let a0 = ALLOCS.load(Ordering::Relaxed);
+        let out = eng.tick(k, raw, ts, t, 0, 0);
+        let a1 = ALLOCS.load(Ordering::Relaxed);
+        let _ = dev.write(out.v_raw, out.led);
+        let a2 = ALLOCS.load(Ordering::Relaxed);
+        eng.after_write();
+        eng.finish_tick(true, 0, 0, false);
+        let a3 = ALLOCS.load(Ordering::Relaxed);
+        let d = (a1 - a0) + (a3 - a2);
+        if d > 0 {
+            inside.push((k, d));
+        }
+    }
+    let failed = eng
+        .supervisor
+        .transitions()
+        .iter()
+        .filter(|t| t.reason.to_string().contains("mpc:"))
+        .count();
+    assert_eq!(
+        failed,
+        0,
+        "{name}: MPC fallbacks {:?}",
+        eng.supervisor.transitions()
+    );
+    let stats = eng.supervisor.controller_stats();
+    let solved: u64 = stats
+        .iter()
+        .filter_map(|s| s.outcomes)
+        .map(|o| o.solved)
+        .sum();
+    assert!(solved > 500, "{name}: only {solved} MPC ticks");
+    let tr = eng.trace();
+    let steps = (1..tr.len())
+        .filter(|&i| tr[i].theta_ref != tr[i - 1].theta_ref)
+        .map(|i| i as u64)
+        .collect();
+    (inside, steps, n)
+}
+
+#[test]
+fn mpc_loop_ticks_do_not_allocate() {
+    let (allocs, steps, ticks) = count("swingup_mpc");
+    assert!(steps.is_empty());
+    assert!(
+        allocs.is_empty(),
+        "swingup_mpc: allocating ticks {allocs:?} of {ticks}"
+    );
+    let (allocs, steps, ticks) = count("mpc_steps");
+    assert_eq!(steps.len(), 4, "{steps:?}");
+    let other: Vec<_> = allocs.iter().filter(|(k, _)| !steps.contains(k)).collect();
+    assert!(
+        other.is_empty(),
+        "mpc_steps: allocating ticks {other:?} of {ticks}"
+    );
+}
