@@ -1015,7 +1015,10 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                 let mut attempt = 0;
                 loop {
                     self.build_qp(reg);
-                    self.qp_warm.clone_from(&self.qp_sol);
+                    // (Element-wise: the derived `clone_from` would allocate.)
+                    self.qp_warm.x.copy_from_slice(&self.qp_sol.x);
+                    self.qp_warm.u.copy_from_slice(&self.qp_sol.u);
+                    self.qp_warm.lam.copy_from_slice(&self.qp_sol.lam);
                     let info =
                         self.qp_solver
                             .solve(&self.qp, Some(&self.qp_warm), &mut self.qp_sol);
