@@ -93,6 +93,8 @@ pub enum ActiveSetSettingsError {
     MaxKinks(usize),
     #[error("hard-bound penalty must be finite and >= 1, got {0}")]
     HardPenalty(f64),
+    #[error("start snap must be finite and in [0, 1e-2], got {0}")]
+    StartSnap(f64),
 }
 
 /// Settings of [`RiccatiActiveSet`].
@@ -111,6 +113,11 @@ pub struct ActiveSetSettings {
     /// Primal-dual (several changes per iteration) steps before the primal method takes
     /// over; 0 = primal from the start.
     pub pdas_iter: usize,
+    /// Relative distance within which a start input counts as at its bound (and is moved onto
+    /// it) and a start state as at a kink. Looser than `tol` on purpose: a start that came
+    /// from another solver (the IPM stops ~1e-8 inside its bounds) keeps its working set;
+    /// the start is only a guess, the verification judges the end.
+    pub start_snap: f64,
 }
 
 impl Default for ActiveSetSettings {
@@ -122,6 +129,7 @@ impl Default for ActiveSetSettings {
             max_kinks: 32,
             hard_penalty: 1e8,
             pdas_iter: 4,
+            start_snap: 1e-6,
         }
     }
 }
@@ -139,6 +147,9 @@ impl ActiveSetSettings {
         }
         if !(self.hard_penalty.is_finite() && self.hard_penalty >= 1.0) {
             return Err(ActiveSetSettingsError::HardPenalty(self.hard_penalty));
+        }
+        if !(self.start_snap.is_finite() && (0.0..=1e-2).contains(&self.start_snap)) {
+            return Err(ActiveSetSettingsError::StartSnap(self.start_snap));
         }
         Ok(())
     }
@@ -351,7 +362,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
     /// when a bound pair is empty (`lo > hi`), which no point satisfies.
     fn load(&mut self, qp: &OcpQp<NX, NU>, warm: Option<&OcpSolution<NX, NU>>) -> bool {
         let n = qp.horizon();
-        let tol = self.settings.tol;
+        let snap = self.settings.start_snap;
         let hp = self.settings.hard_penalty;
         self.hinges.clear();
         self.kinks.clear();
@@ -393,10 +404,10 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                         // both bounds infinite on the same side cannot happen with lo <= hi
                         u = 0.0;
                     }
-                    w.us[j] = if lo.is_finite() && (u - lo).abs() <= tol * (1.0 + lo.abs()) {
+                    w.us[j] = if lo.is_finite() && (u - lo).abs() <= snap * (1.0 + lo.abs()) {
                         u = lo;
                         UState::Lo
-                    } else if hi.is_finite() && (u - hi).abs() <= tol * (1.0 + hi.abs()) {
+                    } else if hi.is_finite() && (u - hi).abs() <= snap * (1.0 + hi.abs()) {
                         u = hi;
                         UState::Hi
                     } else {
@@ -453,7 +464,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             w.h1 = self.hinges.len();
             for h in self.hinges[w.h0..w.h1].iter_mut() {
                 let s = h.s(w.x[h.i]);
-                h.state = if s.abs() <= tol * (1.0 + h.b.abs()) {
+                h.state = if s.abs() <= snap * (1.0 + h.b.abs()) {
                     HState::Kink
                 } else if s > 0.0 {
                     HState::Violated
