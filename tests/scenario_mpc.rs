@@ -456,6 +456,8 @@ fn qube_run_swingup_mpc_prints_the_mpc_summary_and_writes_log_and_plot() {
         "    preparation_us     p50 ",
         "    qp_solve_us        p50 ",
         "    qp_iterations      p50 ",
+        "    track_theta_deg    p50 ",
+        "    track_alpha_deg    p50 ",
         "fallbacks 0 (timeout 0  infeasible 0  numerical 0  nan 0  outside_catch_set 0)",
     ] {
         assert!(stdout.contains(want), "missing `{want}` in:\n{stdout}");
@@ -472,6 +474,16 @@ fn qube_run_swingup_mpc_prints_the_mpc_summary_and_writes_log_and_plot() {
     let t_catch = v["t_catch_s"].as_f64().unwrap();
     assert_eq!(solved, ((t_catch - 0.01) / 0.002).round() as u64);
     assert_eq!(c["qp_solve_us"]["count"].as_u64(), Some(solved));
-    assert!(c["qp_solve_us"]["p50"].as_f64().unwrap() <= c["qp_solve_us"]["p99"].as_f64().unwrap());
+    let solve = &c["qp_solve_us"];
+    assert!(solve["p50"].as_f64().unwrap() <= solve["p99"].as_f64().unwrap());
+    // the swing-up follows the FHOCP trajectory closely (nominal plant): a few degrees
+    assert!(
+        c["tracking_alpha_deg"]["max"].as_f64().unwrap() < 5.0,
+        "{c}"
+    );
+    assert!(
+        c["tracking_theta_deg"]["max"].as_f64().unwrap() < 6.0,
+        "{c}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

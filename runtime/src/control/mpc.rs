@@ -46,6 +46,9 @@ pub const ARTEFACT_QUEUE: usize = 64;
 const TIME_BINS: usize = 20_000;
 /// Iteration histogram: one bin per iteration up to 1000.
 const ITER_BINS: usize = 1000;
+/// Tracking-error histograms in 0.01 deg bins up to 180 deg.
+const TRACK_SCALE: f64 = 100.0;
+const TRACK_BINS: usize = 18_000;
 
 /// The MPC's per-tick statistics.
 #[derive(Debug, Clone)]
@@ -58,6 +61,9 @@ pub struct MpcStats {
     pub solve_us: Histogram,
     /// QP iterations of solved ticks.
     pub iterations: Histogram,
+    /// |theta - theta_ref|, |alpha - alpha_ref| of the estimate [0.01 deg].
+    pub track_theta: Histogram,
+    pub track_alpha: Histogram,
     pub counts: OutcomeCounts,
 }
 
@@ -68,6 +74,8 @@ impl MpcStats {
             preparation_us: Histogram::new(TIME_BINS),
             solve_us: Histogram::new(TIME_BINS),
             iterations: Histogram::new(ITER_BINS),
+            track_theta: Histogram::new(TRACK_BINS),
+            track_alpha: Histogram::new(TRACK_BINS),
             counts: OutcomeCounts::default(),
         }
     }
@@ -184,7 +192,15 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
                 self.theta_ref = input.theta_ref;
             }
         }
+        // the reference of this sample (the MPC's clock before the feedback moves it)
+        let (xr, _) = self.mpc.reference().sample(self.mpc.time());
         let o = self.mpc.feedback(&input.x);
+        if input.x.iter().all(|v| v.is_finite()) {
+            let e_th = (input.x[0] - xr[0]).abs().to_degrees();
+            let e_al = crate::types::wrap_pi(input.x[1] - xr[1]).abs().to_degrees();
+            self.stats.track_theta.add(e_th * TRACK_SCALE);
+            self.stats.track_alpha.add(e_al * TRACK_SCALE);
+        }
         let out = match o {
             TickOutcome::Solved {
                 u,
@@ -274,6 +290,8 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
             qp_solve_us: Some(s.solve_us.distribution()),
             qp_iterations: Some(s.iterations.distribution_int()),
             outcomes: Some(s.counts),
+            tracking_theta_deg: Some(s.track_theta.distribution().scaled(1.0 / TRACK_SCALE)),
+            tracking_alpha_deg: Some(s.track_alpha.distribution().scaled(1.0 / TRACK_SCALE)),
         })
     }
 }
@@ -373,8 +391,11 @@ mod tests {
         let (mut c, rx) = MpcController::new("mpc-balance", mpc);
         let mut x = Vector4::new(0.0, PI + 0.05, 0.0, 0.0);
         c.engage(&x, 0.0);
+        let (mut e_th, mut e_al) = (0.0f64, 0.0f64);
         for k in 0..1000 {
             let th_ref = if k < 300 { 0.0 } else { PI / 6.0 };
+            e_th = e_th.max((x[0] - th_ref).abs().to_degrees());
+            e_al = e_al.max((x[1] - PI).abs().to_degrees());
             match c.update(&input(x, th_ref)) {
                 Outcome::Command(u) => {
                     x = qube_plant::integrate::step(&m, qube_plant::Method::Rk4, &x, u, 2e-3)
@@ -396,6 +417,18 @@ mod tests {
             "{it:?}"
         );
         assert!(st.feedback_us.p50 <= st.feedback_us.p99);
+        // tracking against the MPC's own set-point, as computed here from the states
+        let ta = st.tracking_alpha_deg.unwrap();
+        assert!(
+            (ta.max - e_al).abs() < 1e-9 && e_al > 2.8,
+            "{ta:?} vs {e_al}"
+        );
+        let tt = st.tracking_theta_deg.unwrap();
+        assert!(
+            (tt.max - e_th).abs() < 1e-9 && e_th > 29.0,
+            "{tt:?} vs {e_th}"
+        );
+        assert!(tt.p50 < tt.p90 && tt.count == 1000, "{tt:?}");
         let bad = Vector4::new(0.0, f64::NAN, 0.0, 0.0);
         assert_eq!(
             c.update(&input(bad, PI / 6.0)),

@@ -111,6 +111,20 @@ impl Histogram {
     }
 }
 
+impl Distribution {
+    /// The same distribution in units `f` times larger (e.g. a histogram kept in 0.01 deg).
+    pub fn scaled(&self, f: f64) -> Distribution {
+        Distribution {
+            count: self.count,
+            mean: self.mean * f,
+            p50: self.p50 * f,
+            p90: self.p90 * f,
+            p99: self.p99 * f,
+            max: self.max * f,
+        }
+    }
+}
+
 /// Count, mean, nearest-rank percentiles and maximum of a series.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Distribution {
@@ -180,6 +194,11 @@ pub struct ControllerStats {
     pub qp_iterations: Option<Distribution>,
     /// Solved ticks and fallbacks by reason.
     pub outcomes: Option<OutcomeCounts>,
+    /// |theta - theta_ref| of the estimate against the controller's own reference (the
+    /// tracked trajectory or the set-point), on its ticks [deg].
+    pub tracking_theta_deg: Option<Distribution>,
+    /// |alpha - alpha_ref| (wrapped) likewise [deg].
+    pub tracking_alpha_deg: Option<Distribution>,
 }
 
 impl ControllerStats {
@@ -197,6 +216,12 @@ impl ControllerStats {
         }
         if let Some(d) = &self.qp_iterations {
             let _ = writeln!(s, "    qp_iterations      {}", d.line(0));
+        }
+        if let Some(d) = &self.tracking_theta_deg {
+            let _ = writeln!(s, "    track_theta_deg    {}", d.line(2));
+        }
+        if let Some(d) = &self.tracking_alpha_deg {
+            let _ = writeln!(s, "    track_alpha_deg    {}", d.line(2));
         }
         if let Some(o) = &self.outcomes {
             let _ = writeln!(
