@@ -61,6 +61,10 @@ pub struct FhocpArgs {
     /// QP backend.
     #[arg(long, value_enum, default_value = "auto")]
     pub qp: QpBackend,
+    /// Solve the cold starts on the full horizon directly, without the horizon continuation
+    /// (see `qube_ocp::fhocp::continuation_intervals`; for comparison).
+    #[arg(long)]
+    pub no_continuation: bool,
     /// No progress lines on stderr.
     #[arg(long)]
     pub quiet: bool,
@@ -134,21 +138,27 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         fhocp::multistart(&problem, &params, n, settings).map_err(|e| e.to_string())?
     } else {
         let log = progress(quiet);
+        let cont = !args.no_continuation;
+        let (p, pa, i) = (&problem, &params, &init);
         let r = match args.qp {
-            QpBackend::Auto => fhocp::solve_default(&problem, &params, &init, settings, log),
-            QpBackend::Clarabel => fhocp::solve(
-                &problem,
-                &params,
-                &init,
+            QpBackend::Auto => fhocp::solve_with(
+                p,
+                pa,
+                i,
                 settings,
-                ClarabelSolver::default(),
+                cont,
+                fhocp::NativeWithFallback::new(problem.intervals),
                 log,
             ),
-            QpBackend::Riccati => fhocp::solve(
-                &problem,
-                &params,
-                &init,
+            QpBackend::Clarabel => {
+                fhocp::solve_with(p, pa, i, settings, cont, ClarabelSolver::default(), log)
+            }
+            QpBackend::Riccati => fhocp::solve_with(
+                p,
+                pa,
+                i,
                 settings,
+                cont,
                 RiccatiIpm::<4, 1>::new(problem.intervals),
                 log,
             ),
