@@ -9,6 +9,10 @@
 //! - [`Reference`]: a time-indexed trajectory (FHOCP output) or an upright set-point. The
 //!   terminal cost is the DARE at its end point.
 //! - [`QpArtefact`]: the exact QP of a failed tick as JSON, re-solvable with any backend.
+//! - [`NativeWithRescue`]: the default solver chain, the warm-started Riccati active set
+//!   (`qube_ocp::qp::RiccatiActiveSet`, factorised in `prepare` for the working set the
+//!   nominal predicts, so the feedback is about a forward sweep), then the Riccati IPM, then
+//!   Clarabel, each within what is left of the budget.
 
 mod artefact;
 mod controller;
