@@ -827,104 +827,135 @@ pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidG
     Ok(g)
 }
 
+/// The gains a [`StabiliserSpec`] resolves to: the design functions with the report's defaults,
+/// or the explicit keys. The runtime builds its controller from these and `qube freq closed`
+/// its closed-loop model curve, so the curve is always that of the controller that ran.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StabiliserGains {
+    /// `u = -K (x - x_ref)`.
+    StateFeedback { name: &'static str, k: [f64; 4] },
+    /// State feedback plus the integral state `z_dot = theta_ref - theta` with gain `kz`.
+    Integral {
+        name: &'static str,
+        k: [f64; 4],
+        kz: f64,
+    },
+    /// Inner state feedback plus the outer PID on the arm, whose output enters with `sign`.
+    WithPid {
+        name: &'static str,
+        k: [f64; 4],
+        pid: PidGains,
+        sign: f64,
+    },
+}
+
+impl StabiliserSpec {
+    /// Resolve the gains (design or explicit), validated.
+    pub fn gains(&self, p: &Params) -> Result<StabiliserGains, String> {
+        Ok(match self {
+            StabiliserSpec::Lqr { q, r, k } => StabiliserGains::StateFeedback {
+                name: "lqr",
+                k: match k {
+                    Some(k) => {
+                        check_k(k)?;
+                        *k
+                    }
+                    None => lqr_gain(q, r, p)?,
+                },
+            },
+            StabiliserSpec::Pp { poles, k } => StabiliserGains::StateFeedback {
+                name: "pp",
+                k: match k {
+                    Some(k) => {
+                        check_k(k)?;
+                        *k
+                    }
+                    None => pp_gain(poles, p)?,
+                },
+            },
+            StabiliserSpec::LqrIntegral {
+                q,
+                q_integral,
+                r,
+                k5,
+            } => {
+                let k5 = match k5 {
+                    Some(k) => {
+                        check_k(k)?;
+                        *k
+                    }
+                    None => {
+                        let g = lqr::lqr_integral(
+                            &LinearPlant::upright(p),
+                            &q.unwrap_or(lqr::REPORT_LQR_Q),
+                            q_integral.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
+                            r.unwrap_or(lqr::REPORT_LQR_R),
+                        )
+                        .map_err(|e| e.to_string())?;
+                        [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
+                    }
+                };
+                StabiliserGains::Integral {
+                    name: "lqr_integral",
+                    k: [k5[0], k5[1], k5[2], k5[3]],
+                    kz: k5[4],
+                }
+            }
+            StabiliserSpec::PpIntegral { poles, extra, k5 } => {
+                let k5 = match k5 {
+                    Some(k) => {
+                        check_k(k)?;
+                        *k
+                    }
+                    None => {
+                        let g = lqr::place_integral(
+                            &LinearPlant::upright(p),
+                            &poles4(poles, lqr::report_place_poles())?,
+                            extra.unwrap_or(-20.0),
+                        )
+                        .map_err(|e| e.to_string())?;
+                        [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
+                    }
+                };
+                StabiliserGains::Integral {
+                    name: "pp_integral",
+                    k: [k5[0], k5[1], k5[2], k5[3]],
+                    kz: k5[4],
+                }
+            }
+            StabiliserSpec::PpPid { poles, pid } => {
+                let k = pp_gain(poles, p)?;
+                StabiliserGains::WithPid {
+                    name: "pp",
+                    k,
+                    pid: pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
+                    sign: -1.0,
+                }
+            }
+            StabiliserSpec::LqrPid { q, r, pid } => {
+                let k = lqr_gain(q, r, p)?;
+                StabiliserGains::WithPid {
+                    name: "lqr",
+                    k,
+                    pid: pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
+                    sign: -1.0,
+                }
+            }
+        })
+    }
+}
+
 fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
     let ts = p.Ts;
-    Ok(match s {
-        StabiliserSpec::Lqr { q, r, k } => {
-            let k = match k {
-                Some(k) => {
-                    check_k(k)?;
-                    *k
-                }
-                None => lqr_gain(q, r, p)?,
-            };
-            Box::new(StateFeedback::new("lqr", k, ts))
+    Ok(match s.gains(p)? {
+        StabiliserGains::StateFeedback { name, k } => Box::new(StateFeedback::new(name, k, ts)),
+        StabiliserGains::Integral { name, k, kz } => {
+            Box::new(StateFeedback::with_integral(name, k, kz, ts))
         }
-        StabiliserSpec::Pp { poles, k } => {
-            let k = match k {
-                Some(k) => {
-                    check_k(k)?;
-                    *k
-                }
-                None => pp_gain(poles, p)?,
-            };
-            Box::new(StateFeedback::new("pp", k, ts))
-        }
-        StabiliserSpec::LqrIntegral {
-            q,
-            q_integral,
-            r,
-            k5,
-        } => {
-            let k5 = match k5 {
-                Some(k) => {
-                    check_k(k)?;
-                    *k
-                }
-                None => {
-                    let plant = LinearPlant::upright(p);
-                    let g = lqr::lqr_integral(
-                        &plant,
-                        &q.unwrap_or(lqr::REPORT_LQR_Q),
-                        q_integral.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
-                        r.unwrap_or(lqr::REPORT_LQR_R),
-                    )
-                    .map_err(|e| e.to_string())?;
-                    [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
-                }
-            };
-            Box::new(StateFeedback::with_integral(
-                "lqr_integral",
-                [k5[0], k5[1], k5[2], k5[3]],
-                k5[4],
-                ts,
-            ))
-        }
-        StabiliserSpec::PpIntegral { poles, extra, k5 } => {
-            let k5 = match k5 {
-                Some(k) => {
-                    check_k(k)?;
-                    *k
-                }
-                None => {
-                    let plant = LinearPlant::upright(p);
-                    let g = lqr::place_integral(
-                        &plant,
-                        &poles4(poles, lqr::report_place_poles())?,
-                        extra.unwrap_or(-20.0),
-                    )
-                    .map_err(|e| e.to_string())?;
-                    [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
-                }
-            };
-            Box::new(StateFeedback::with_integral(
-                "pp_integral",
-                [k5[0], k5[1], k5[2], k5[3]],
-                k5[4],
-                ts,
-            ))
-        }
-        StabiliserSpec::PpPid { poles, pid } => {
-            let k = pp_gain(poles, p)?;
-            Box::new(PidPlusStateFeedback::new(
-                StateFeedback::new("pp", k, ts),
-                Pid::new(
-                    pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
-                    ts,
-                ),
-                -1.0,
-            ))
-        }
-        StabiliserSpec::LqrPid { q, r, pid } => {
-            let k = lqr_gain(q, r, p)?;
-            Box::new(PidPlusStateFeedback::new(
-                StateFeedback::new("lqr", k, ts),
-                Pid::new(
-                    pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
-                    ts,
-                ),
-                -1.0,
-            ))
-        }
+        StabiliserGains::WithPid { name, k, pid, sign } => Box::new(PidPlusStateFeedback::new(
+            StateFeedback::new(name, k, ts),
+            Pid::new(pid, ts),
+            sign,
+        )),
     })
 }

@@ -373,12 +373,10 @@ fn poles4(
     }
 }
 
-fn k4<const N: usize>(g: &qube_mpc::lqr::Gain<N>) -> [f64; 4] {
-    [g.k[0], g.k[1], g.k[2], g.k[3]]
-}
-
-/// The controller as `qube_runtime::scenario` builds it (same design functions, defaults and
-/// explicit-gain keys); `spec` is the logged stabiliser when it is of kind `kind`.
+/// The controller as the runtime built it: the logged stabiliser when it is of kind `kind`
+/// (else that kind with the report's defaults), resolved by the runtime's own
+/// [`StabiliserSpec::gains`](qube_runtime::scenario::StabiliserSpec::gains); `pid_gains`
+/// overrides the (outer) PID.
 fn controller_of(
     kind: LoopKind,
     spec: Option<&qube_runtime::scenario::StabiliserSpec>,
@@ -386,135 +384,55 @@ fn controller_of(
     pid_gains: Option<qube_mpc::pid::PidGains>,
     p: &qube_plant::Params,
 ) -> Result<LoopController, String> {
-    use qube_mpc::lqr;
-    use qube_runtime::scenario::StabiliserSpec as S;
-    let up = LinearPlant::upright(p);
-    let e = |e: qube_mpc::lqr::DesignError| e.to_string();
-    let lqr4 = |q: &Option<[f64; 4]>, r: &Option<f64>| -> Result<[f64; 4], String> {
-        Ok(k4(&lqr::lqr(
-            &up,
-            &q.unwrap_or(lqr::REPORT_LQR_Q),
-            r.unwrap_or(lqr::REPORT_LQR_R),
-        )
-        .map_err(e)?))
+    use qube_runtime::scenario::{StabiliserGains as G, StabiliserSpec as S};
+    let spec = match (kind, spec) {
+        (LoopKind::Pid, _) => {
+            return Ok(LoopController::Pid {
+                gains: match pid_gains {
+                    Some(g) => g,
+                    None => qube_runtime::scenario::pid_gains(pid_src, p)?,
+                },
+            })
+        }
+        (_, Some(s)) if kind_of_stabiliser(s) == kind => s.clone(),
+        (LoopKind::Lqr, _) => S::Lqr {
+            q: None,
+            r: None,
+            k: None,
+        },
+        (LoopKind::Pp, _) => S::Pp {
+            poles: None,
+            k: None,
+        },
+        (LoopKind::LqrIntegral, _) => S::LqrIntegral {
+            q: None,
+            q_integral: None,
+            r: None,
+            k5: None,
+        },
+        (LoopKind::PpIntegral, _) => S::PpIntegral {
+            poles: None,
+            extra: None,
+            k5: None,
+        },
+        (LoopKind::PpPid, _) => S::PpPid {
+            poles: None,
+            pid: Default::default(),
+        },
+        (LoopKind::LqrPid, _) => S::LqrPid {
+            q: None,
+            r: None,
+            pid: Default::default(),
+        },
     };
-    let pp4 = |poles: &Option<Vec<[f64; 2]>>| -> Result<[f64; 4], String> {
-        Ok(k4(&lqr::place_state(
-            &up,
-            &poles4(poles, lqr::report_place_poles())?,
-        )
-        .map_err(e)?))
-    };
-    let outer = |k: &[f64; 4], src: &qube_runtime::scenario::PidSource| match pid_gains {
-        Some(g) => Ok(g),
-        None => {
-            qube_runtime::scenario::pid_gains_upright(src, p, k).map_err(|e| format!("pid: {e}"))
-        }
-    };
-    let none = qube_runtime::scenario::PidSource::default();
-    Ok(match (kind, spec) {
-        (LoopKind::Pid, _) => LoopController::Pid {
-            gains: match pid_gains {
-                Some(g) => g,
-                None => qube_runtime::scenario::pid_gains(pid_src, p)?,
-            },
+    Ok(match spec.gains(p)? {
+        G::StateFeedback { k, .. } => LoopController::StateFeedback { k, kz: None },
+        G::Integral { k, kz, .. } => LoopController::StateFeedback { k, kz: Some(kz) },
+        G::WithPid { k, pid, sign, .. } => LoopController::PidPlusStateFeedback {
+            k,
+            gains: pid_gains.unwrap_or(pid),
+            sign,
         },
-        (LoopKind::Lqr, Some(S::Lqr { q, r, k })) => LoopController::StateFeedback {
-            k: match k {
-                Some(k) => *k,
-                None => lqr4(q, r)?,
-            },
-            kz: None,
-        },
-        (LoopKind::Lqr, _) => LoopController::StateFeedback {
-            k: lqr4(&None, &None)?,
-            kz: None,
-        },
-        (LoopKind::Pp, Some(S::Pp { poles, k })) => LoopController::StateFeedback {
-            k: match k {
-                Some(k) => *k,
-                None => pp4(poles)?,
-            },
-            kz: None,
-        },
-        (LoopKind::Pp, _) => LoopController::StateFeedback {
-            k: pp4(&None)?,
-            kz: None,
-        },
-        (LoopKind::LqrIntegral, s) => {
-            let (q, qi, r, k5) = match s {
-                Some(S::LqrIntegral {
-                    q,
-                    q_integral,
-                    r,
-                    k5,
-                }) => (*q, *q_integral, *r, *k5),
-                _ => (None, None, None, None),
-            };
-            let k5 = match k5 {
-                Some(k) => k,
-                None => {
-                    let g = lqr::lqr_integral(
-                        &up,
-                        &q.unwrap_or(lqr::REPORT_LQR_Q),
-                        qi.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
-                        r.unwrap_or(lqr::REPORT_LQR_R),
-                    )
-                    .map_err(e)?;
-                    std::array::from_fn(|i| g.k[i])
-                }
-            };
-            LoopController::StateFeedback {
-                k: [k5[0], k5[1], k5[2], k5[3]],
-                kz: Some(k5[4]),
-            }
-        }
-        (LoopKind::PpIntegral, s) => {
-            let (poles, extra, k5) = match s {
-                Some(S::PpIntegral { poles, extra, k5 }) => (poles.clone(), *extra, *k5),
-                _ => (None, None, None),
-            };
-            let k5 = match k5 {
-                Some(k) => k,
-                None => {
-                    let g = lqr::place_integral(
-                        &up,
-                        &poles4(&poles, lqr::report_place_poles())?,
-                        extra.unwrap_or(-20.0),
-                    )
-                    .map_err(e)?;
-                    std::array::from_fn(|i| g.k[i])
-                }
-            };
-            LoopController::StateFeedback {
-                k: [k5[0], k5[1], k5[2], k5[3]],
-                kz: Some(k5[4]),
-            }
-        }
-        (LoopKind::PpPid, s) => {
-            let (poles, src) = match s {
-                Some(S::PpPid { poles, pid }) => (poles.clone(), *pid),
-                _ => (None, none),
-            };
-            let k = pp4(&poles)?;
-            LoopController::PidPlusStateFeedback {
-                k,
-                gains: outer(&k, &src)?,
-                sign: -1.0,
-            }
-        }
-        (LoopKind::LqrPid, s) => {
-            let (q, r, src) = match s {
-                Some(S::LqrPid { q, r, pid }) => (*q, *r, *pid),
-                _ => (None, None, none),
-            };
-            let k = lqr4(&q, &r)?;
-            LoopController::PidPlusStateFeedback {
-                k,
-                gains: outer(&k, &src)?,
-                sign: -1.0,
-            }
-        }
     })
 }
 
