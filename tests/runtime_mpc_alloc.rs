@@ -5,9 +5,11 @@
 //! `mpc_steps.toml` (theta_ref steps), on solved ticks. (Failed MPC ticks allocate their QP
 //! artefact after the write, by design; none occur in these runs, which the test checks.)
 //!
-//! Known exception, asserted as such: the tick on which a set-point MPC's theta_ref changes
-//! allocates inside `LtvMpc::set_reference` (the terminal DARE is recomputed through the
-//! dynamic-size `riccati::dare`, ~400 allocations). Only those ticks may allocate.
+//! No exception: the ticks on which a set-point MPC's theta_ref changes call
+//! `LtvMpc::set_reference`, which keeps the terminal cost when the new end point linearises to
+//! the same pair (a theta step of an upright set-point does) and otherwise solves the DARE on
+//! fixed-size matrices, so those ticks allocate nothing either (they used to allocate ~376
+//! times through the dynamic-size `riccati::dare`).
 
 use qube_plant::device::QubeIo;
 use qube_runtime::scenario::ScenarioFile;
@@ -100,10 +102,10 @@ fn mpc_loop_ticks_do_not_allocate() {
         "swingup_mpc: allocating ticks {allocs:?} of {ticks}"
     );
     let (allocs, steps, ticks) = count("mpc_steps");
+    // the theta_ref steps happen (so set_reference is exercised), and no tick allocates
     assert_eq!(steps.len(), 4, "{steps:?}");
-    let other: Vec<_> = allocs.iter().filter(|(k, _)| !steps.contains(k)).collect();
     assert!(
-        other.is_empty(),
-        "mpc_steps: allocating ticks {other:?} of {ticks}"
+        allocs.is_empty(),
+        "mpc_steps: allocating ticks {allocs:?} of {ticks} (theta_ref steps at {steps:?})"
     );
 }

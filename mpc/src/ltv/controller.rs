@@ -23,7 +23,7 @@
 //! unwrapped one.
 
 use super::artefact::QpArtefact;
-use super::dare::{dare, DareError};
+use super::dare::{dare, dare_fixed, DareError};
 use super::reference::Reference;
 use super::settings::{LtvSettings, LtvSettingsError};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
@@ -164,6 +164,11 @@ pub struct LtvMpc<S: BudgetedSolver> {
     /// Terminal weight (scaled DARE solution) and the LQR gain at the end point.
     p_term: Matrix4<f64>,
     k_term: RowVector4<f64>,
+    /// The stage-grid linearisation `(A, B)` at the end point that `p_term`/`k_term` were
+    /// designed for. The DARE depends on the end point only through it (Q, R and the terminal
+    /// scale are fixed at construction), so a new reference whose end point linearises to the
+    /// same pair keeps the terminal cost; see [`Self::set_reference`].
+    term_lin: (Matrix4<f64>, Vector4<f64>),
     /// Nominal states `xbar_0..xbar_N` and inputs `ubar_0..ubar_{N-1}`.
     xbar: Vec<State>,
     ubar: Vec<f64>,
@@ -215,6 +220,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             rd,
             p_term: Matrix4::zeros(),
             k_term: RowVector4::zeros(),
+            term_lin: (Matrix4::zeros(), Vector4::zeros()),
             xbar: vec![State::zeros(); n + 1],
             ubar: vec![0.0; n],
             xext: vec![State::zeros(); n + 2],
@@ -231,19 +237,41 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             last_info: None,
             last_outcome: None,
         };
-        mpc.design_terminal()?;
+        // At construction: the crate's DARE, whose PBH checks name a bad mode in the error.
+        let (a, b) = mpc.end_point_linearisation();
+        let d = dare(&a, &b, &mpc.qd, mpc.rd)?;
+        mpc.set_terminal(a, b, d.p, d.k);
         Ok(mpc)
     }
 
-    /// DARE of the stage-grid linearisation at the reference end point.
-    fn design_terminal(&mut self) -> Result<(), DareError> {
+    /// Stage-grid linearisation `(A, B)` at the reference end point (allocation-free).
+    fn end_point_linearisation(&self) -> (Matrix4<f64>, Vector4<f64>) {
         let (xe, ue) = self.reference.end_point();
         let s = &self.settings;
         let lin = steps_sens(&self.model, s.integrator, &xe, ue, s.ts, s.stage_ticks);
-        let d = dare(&lin.a, &lin.b, &self.qd, self.rd)?;
-        self.p_term = d.p * s.terminal_scale;
-        self.k_term = d.k;
-        Ok(())
+        (lin.a, lin.b)
+    }
+
+    fn set_terminal(
+        &mut self,
+        a: Matrix4<f64>,
+        b: Vector4<f64>,
+        p: Matrix4<f64>,
+        k: RowVector4<f64>,
+    ) {
+        self.p_term = p * self.settings.terminal_scale;
+        self.k_term = k;
+        self.term_lin = (a, b);
+    }
+
+    /// True when `(a, b)` is the pair the current terminal cost was designed for, up to
+    /// rounding: every entry within `1e-12` of the pair's largest entry. The DARE solution is
+    /// a smooth function of `(A, B)` at a stabilisable pair, so such a difference moves `P` by
+    /// the same relative order times its condition (tested against a fresh DARE to `1e-9`).
+    fn same_terminal_linearisation(&self, a: &Matrix4<f64>, b: &Vector4<f64>) -> bool {
+        let (a0, b0) = &self.term_lin;
+        let tol = 1e-12 * a0.amax().max(b0.amax()).max(1.0);
+        (a - a0).amax() <= tol && (b - b0).amax() <= tol
     }
 
     pub fn settings(&self) -> &LtvSettings {
@@ -301,14 +329,37 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         self.alpha_offset
     }
 
-    /// Replace the reference (e.g. a new set-point) and redesign the terminal cost. The nominal
-    /// trajectory is kept (the next ticks converge to the new reference); call [`Self::reset`]
-    /// to restart it from the reference.
+    /// Replace the reference (e.g. a new set-point) and, when needed, redesign the terminal
+    /// cost. The nominal trajectory is kept (the next ticks converge to the new reference);
+    /// call [`Self::reset`] to restart it from the reference.
+    ///
+    /// Allocation-free, so the runtime may call it between the sample and the write (the
+    /// old reference is dropped here: freeing a trajectory's buffers is not an allocation,
+    /// and a set-point owns none):
+    /// - The end point is linearised on the stage grid and compared with the pair the terminal
+    ///   cost was designed for; if it is the same, the terminal cost is kept. This is the
+    ///   set-point step: the model depends on theta only through the cable-spring torque
+    ///   `kv u - ks theta`, which is affine, and the upright set-point holds `u = ks theta /
+    ///   kv`, so the end point `(theta, pi, 0, 0)` with its hold input linearises to the same
+    ///   `(A, B)` for every theta (up to rounding) and the DARE at the new end point is the
+    ///   old one. Comparing the linearisation rather than assuming the invariance keeps this
+    ///   correct for any model and any reference.
+    /// - Otherwise (a different end point, e.g. a trajectory ending elsewhere) the DARE is
+    ///   solved by [`dare_fixed`] (fixed-size structured doubling, no heap), in place, so the
+    ///   new terminal cost applies from this tick on.
+    ///
+    /// On an error the previous reference and terminal cost are kept.
     pub fn set_reference(&mut self, reference: Reference) -> Result<(), LtvError> {
         let old = std::mem::replace(&mut self.reference, reference);
-        if let Err(e) = self.design_terminal() {
-            self.reference = old;
-            return Err(e.into());
+        let (a, b) = self.end_point_linearisation();
+        if !self.same_terminal_linearisation(&a, &b) {
+            match dare_fixed(&a, &b, &self.qd, self.rd) {
+                Ok(d) => self.set_terminal(a, b, d.p, d.k),
+                Err(e) => {
+                    self.reference = old;
+                    return Err(e.into());
+                }
+            }
         }
         self.prepared = false;
         Ok(())
@@ -600,5 +651,32 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             self.last_info.as_ref(),
             self.solver.name(),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qube_ocp::qp::RiccatiIpm;
+    use qube_plant::Params;
+
+    /// When the stored end-point linearisation does not match (forced here: no reference of
+    /// this model ends at a different linearisation), `set_reference` recomputes the terminal
+    /// cost with the fixed-size DARE, and it equals the one built at construction.
+    #[test]
+    fn changed_linearisation_recomputes_the_terminal_cost() {
+        let m = Model::new(&Params::default());
+        let s = LtvSettings::default();
+        let r = Reference::set_point(&m, 0.4).unwrap();
+        let want = LtvMpc::new(m, s, r.clone(), RiccatiIpm::new(s.horizon)).unwrap();
+        let r0 = Reference::set_point(&m, 0.0).unwrap();
+        let mut mpc = LtvMpc::new(m, s, r0, RiccatiIpm::new(s.horizon)).unwrap();
+        mpc.term_lin.0[(1, 0)] += 1e-6;
+        mpc.p_term = Matrix4::zeros();
+        mpc.set_reference(r).unwrap();
+        let (pw, pg) = (want.terminal_weight(), mpc.terminal_weight());
+        assert!((pg - pw).amax() <= 1e-9 * pw.amax(), "{pg} vs {pw}");
+        assert!((mpc.terminal_gain() - want.terminal_gain()).amax() <= 1e-9);
+        assert_eq!(mpc.term_lin, want.term_lin);
     }
 }

@@ -1,9 +1,17 @@
 //! Terminal cost of the LTV-MPC: the discrete algebraic Riccati equation at the reference end
 //! point, in the MPC's fixed-size types.
 //!
-//! A thin adapter over the crate's [`crate::riccati::dare`] (structured doubling with PBH
-//! checks and a residual check), so the algorithm is written once. It runs at construction and
-//! when the reference changes, never per tick.
+//! Two entry points:
+//! - [`dare`]: a thin adapter over the crate's [`crate::riccati::dare`] (structured doubling
+//!   with PBH checks, Hewer refinement and a residual check). It allocates (dynamic-size
+//!   matrices) and runs at construction, where its PBH diagnostics name an unstabilisable or
+//!   undetectable mode.
+//! - [`dare_fixed`]: the same structured doubling on `Matrix4`/`Vector4` only, no heap. It runs
+//!   when the reference changes on the real-time path ([`crate::ltv::LtvMpc::set_reference`]),
+//!   where a tick must not allocate. It has no PBH pre-check; instead it accepts a result only
+//!   when the doubling converged, the relative residual is below `1e-9` and every closed-loop
+//!   pole is strictly inside the unit circle (the same acceptance test as `riccati::dare`), so
+//!   an unstabilisable pair is still an error, never a wrong gain.
 
 use crate::riccati::{self, RiccatiError};
 use nalgebra::{DMatrix, Matrix4, RowVector4, Vector4};
@@ -15,6 +23,9 @@ pub enum DareError {
     NotPositiveR(f64),
     #[error(transparent)]
     Riccati(#[from] RiccatiError),
+    /// The allocation-free solver ([`dare_fixed`]) did not reach an acceptable solution.
+    #[error("no stabilising solution: {0}")]
+    NoStabilisingSolution(&'static str),
 }
 
 /// The stabilising solution `P` of `P = Q + A'PA - A'PB (R + B'PB)^-1 B'PA` and its gain
@@ -45,6 +56,92 @@ pub fn dare(
         p: Matrix4::from_column_slice(sol.x.as_slice()),
         k: RowVector4::from_column_slice(sol.k.as_slice()),
     })
+}
+
+/// Relative residual accepted by [`dare_fixed`] (as in `riccati::dare`).
+const RESIDUAL_TOL: f64 = 1e-9;
+
+/// Relative residual of the DARE at `p` (Frobenius norms, scaled by the sizes of its terms).
+fn residual(a: &Matrix4<f64>, b: &Vector4<f64>, q: &Matrix4<f64>, r: f64, p: &Matrix4<f64>) -> f64 {
+    let atpa = a.transpose() * p * a;
+    let btpa = b.transpose() * p * a;
+    let s = r + (b.transpose() * p * b)[0];
+    let corr = btpa.transpose() * btpa / s;
+    let res = atpa - p - corr + q;
+    let scale = atpa.norm() + p.norm() + corr.norm() + q.norm();
+    res.norm() / scale.max(f64::MIN_POSITIVE)
+}
+
+#[inline]
+fn sym(m: &Matrix4<f64>) -> Matrix4<f64> {
+    (m + m.transpose()) * 0.5
+}
+
+/// Solve the DARE for a single-input, four-state system without touching the heap: the
+/// structured doubling algorithm (`A_{k+1} = A_k W^-1 A_k`, `G_{k+1} = G_k + A_k W^-1 G_k A_k'`,
+/// `H_{k+1} = H_k + A_k' H_k W^-1 A_k`, `W = I + G_k H_k`, from `A_0 = A`, `G_0 = B R^-1 B'`,
+/// `H_0 = Q`; `H_k` converges quadratically to the stabilising `P`) on fixed-size matrices.
+/// Accepted only with a relative residual below `1e-9` and a strictly stable closed loop.
+pub fn dare_fixed(
+    a: &Matrix4<f64>,
+    b: &Vector4<f64>,
+    q: &Matrix4<f64>,
+    r: f64,
+) -> Result<DareSolution, DareError> {
+    if !(r.is_finite() && r > 0.0) {
+        return Err(DareError::NotPositiveR(r));
+    }
+    if !(a
+        .iter()
+        .chain(b.iter())
+        .chain(q.iter())
+        .all(|v| v.is_finite()))
+    {
+        return Err(DareError::NoStabilisingSolution("data not finite"));
+    }
+    let eye = Matrix4::<f64>::identity();
+    let q = sym(q);
+    let (mut ak, mut gk, mut hk) = (*a, b * b.transpose() / r, q);
+    let mut converged = false;
+    for _ in 0..200 {
+        let lu = (eye + gk * hk).lu();
+        let (Some(wa), Some(wg)) = (lu.solve(&ak), lu.solve(&gk)) else {
+            return Err(DareError::NoStabilisingSolution(
+                "I + G H singular in doubling",
+            ));
+        };
+        let h_next = sym(&(hk + ak.transpose() * hk * wa));
+        let g_next = sym(&(gk + ak * wg * ak.transpose()));
+        let change = (h_next - hk).norm() / h_next.norm().max(1e-300);
+        ak *= wa;
+        gk = g_next;
+        hk = h_next;
+        if !hk.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        if change < 1e-14 || ak.norm() < 1e-300 {
+            converged = true;
+            break;
+        }
+    }
+    if !converged {
+        return Err(DareError::NoStabilisingSolution(
+            "doubling did not converge",
+        ));
+    }
+    let p = hk;
+    if residual(a, b, &q, r, &p) > RESIDUAL_TOL {
+        return Err(DareError::NoStabilisingSolution("residual too large"));
+    }
+    let s = r + (b.transpose() * p * b)[0];
+    let k = (b.transpose() * p * a) / s;
+    let poles = (a - b * k).complex_eigenvalues();
+    if !poles.iter().all(|l| l.norm() < 1.0) {
+        return Err(DareError::NoStabilisingSolution(
+            "closed-loop pole outside the unit circle",
+        ));
+    }
+    Ok(DareSolution { p, k })
 }
 
 #[cfg(test)]
@@ -104,6 +201,51 @@ mod tests {
         assert_eq!(
             dare(&a, &b, &Matrix4::identity(), 0.0),
             Err(DareError::NotPositiveR(0.0))
+        );
+    }
+
+    /// The allocation-free doubling agrees with the crate's DARE (PBH checks, Hewer
+    /// refinement) on the upright model, on the 2 ms grid and on a coarse grid.
+    #[test]
+    fn fixed_size_dare_matches_the_dynamic_one() {
+        for (ts, w) in [
+            (2e-3, [10.0, 40.0, 0.05, 0.5]),
+            (1e-2, [1.0 / 45.0, 0.5, 0.01, 1.0 / 3.0]),
+        ] {
+            let (a, b) = upright(ts);
+            let q = Matrix4::from_diagonal(&Vector4::from(w)) * ts;
+            let want = dare(&a, &b, &q, ts).unwrap();
+            let got = dare_fixed(&a, &b, &q, ts).unwrap();
+            assert!(
+                (got.p - want.p).amax() <= 1e-9 * want.p.amax(),
+                "P {} vs {}",
+                got.p,
+                want.p
+            );
+            assert!(
+                (got.k - want.k).amax() <= 1e-9 * want.k.amax(),
+                "K {}",
+                got.k
+            );
+        }
+    }
+
+    /// An unstable mode the input cannot reach has no stabilising solution: an error, not a
+    /// gain (the doubling still converges on the stable part, so it is the pole check that
+    /// catches it).
+    #[test]
+    fn fixed_size_dare_rejects_an_unstabilisable_pair() {
+        let a = Matrix4::from_diagonal(&Vector4::new(0.5, 0.9, 1.2, 0.3));
+        let b = Vector4::new(1.0, 1.0, 0.0, 1.0);
+        let q = Matrix4::identity();
+        assert!(matches!(
+            dare_fixed(&a, &b, &q, 1.0),
+            Err(DareError::NoStabilisingSolution(_))
+        ));
+        assert!(dare(&a, &b, &q, 1.0).is_err());
+        assert_eq!(
+            dare_fixed(&a, &b, &q, -1.0),
+            Err(DareError::NotPositiveR(-1.0))
         );
     }
 }

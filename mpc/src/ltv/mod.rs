@@ -23,7 +23,7 @@ mod settings;
 
 pub use artefact::{ArtefactError, QpArtefact, ARTEFACT_VERSION};
 pub use controller::{BudgetedSolver, DynSolver, FallbackReason, LtvError, LtvMpc, TickOutcome};
-pub use dare::{dare, DareError, DareSolution};
+pub use dare::{dare, dare_fixed, DareError, DareSolution};
 pub use reference::{hold_input, RefTrajectory, Reference, ReferenceError};
 pub use rescue::NativeWithRescue;
 pub use settings::{LtvSettings, LtvSettingsError};
