@@ -15,7 +15,8 @@
 //! error, never a silently wrong gain.
 
 use crate::linalg::{eigenvalues, lyap_continuous, lyap_discrete, uncontrollable_modes, C64};
-use nalgebra::DMatrix;
+use nalgebra::allocator::Allocator;
+use nalgebra::{DMatrix, DefaultAllocator, DimMin, OMatrix};
 
 /// Why a Riccati equation has no (computable) stabilising solution.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -257,6 +258,45 @@ fn dare_residual(
     res.norm() / scale.max(f64::MIN_POSITIVE)
 }
 
+/// The structured doubling algorithm for the DARE, written once for every size: `DMatrix`
+/// at design time, `Matrix4` in the MPC's loop (no heap). From `A_0 = A`, `G_0 = B R^-1 B'`,
+/// `H_0 = Q`: `W = I + G_k H_k`, `A_{k+1} = A_k W^-1 A_k`, `G_{k+1} = G_k + A_k W^-1 G_k A_k'`,
+/// `H_{k+1} = H_k + A_k' H_k W^-1 A_k`; `H_k` converges quadratically to the stabilising
+/// solution when one exists. The callers check the residual and the closed loop.
+pub fn doubling<D>(
+    a: OMatrix<f64, D, D>,
+    g: OMatrix<f64, D, D>,
+    h: OMatrix<f64, D, D>,
+) -> Result<OMatrix<f64, D, D>, &'static str>
+where
+    D: DimMin<D, Output = D>,
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
+    let symg = |m: OMatrix<f64, D, D>| (&m + m.transpose()) * 0.5;
+    let (nr, _) = a.shape_generic();
+    let eye = OMatrix::<f64, D, D>::identity_generic(nr, nr);
+    let (mut ak, mut gk, mut hk) = (a, g, h);
+    for _ in 0..200 {
+        let lu = (&eye + &gk * &hk).lu();
+        let (Some(wa), Some(wg)) = (lu.solve(&ak), lu.solve(&gk)) else {
+            return Err("I + G H singular in doubling");
+        };
+        let g_next = symg(&gk + &ak * &wg * ak.transpose());
+        let h_next = symg(&hk + ak.transpose() * &hk * &wa);
+        let change = (&h_next - &hk).norm() / h_next.norm().max(1e-300);
+        ak = &ak * &wa;
+        gk = g_next;
+        hk = h_next;
+        if !hk.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        if change < 1e-14 || ak.norm() < 1e-300 {
+            return Ok(hk);
+        }
+    }
+    Err("doubling did not converge")
+}
+
 /// Solve the DARE `A^T X A - X - A^T X B (R + B^T X B)^-1 B^T X A + Q = 0` for its
 /// stabilising solution.
 pub fn dare(
@@ -276,39 +316,8 @@ pub fn dare(
         |l| l.norm() >= 1.0 - 1e-10,
         |l| (l.norm() - 1.0).abs() <= 1e-10,
     )?;
-    let n = a.nrows();
-    let eye = DMatrix::<f64>::identity(n, n);
-    let (mut ak, mut gk, mut hk) = (a.clone(), sym(&(b * &rinv * b.transpose())), q.clone());
-    let mut converged = false;
-    for _ in 0..200 {
-        let w = &eye + &gk * &hk;
-        let wlu = w.lu();
-        let (Some(wa), Some(wg)) = (wlu.solve(&ak), wlu.solve(&gk)) else {
-            return Err(RiccatiError::NoStabilisingSolution(
-                "I + G H singular in doubling".into(),
-            ));
-        };
-        let a_next = &ak * &wa;
-        let g_next = sym(&(&gk + &ak * &wg * ak.transpose()));
-        let h_next = sym(&(&hk + ak.transpose() * &hk * &wa));
-        let change = (&h_next - &hk).norm() / h_next.norm().max(1e-300);
-        ak = a_next;
-        gk = g_next;
-        hk = h_next;
-        if !hk.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        if change < 1e-14 || ak.norm() < 1e-300 {
-            converged = true;
-            break;
-        }
-    }
-    if !converged {
-        return Err(RiccatiError::NoStabilisingSolution(
-            "doubling did not converge".into(),
-        ));
-    }
-    let mut x = hk;
+    let mut x = doubling(a.clone(), sym(&(b * &rinv * b.transpose())), q.clone())
+        .map_err(|m| RiccatiError::NoStabilisingSolution(m.into()))?;
     // Hewer refinement: X+ solves (A - B K)^T X+ (A - B K) - X+ + Q + K^T R K = 0.
     for _ in 0..3 {
         let s = &r + b.transpose() * &x * b;

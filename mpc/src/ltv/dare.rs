@@ -77,10 +77,8 @@ fn sym(m: &Matrix4<f64>) -> Matrix4<f64> {
     (m + m.transpose()) * 0.5
 }
 
-/// Solve the DARE for a single-input, four-state system without touching the heap: the
-/// structured doubling algorithm (`A_{k+1} = A_k W^-1 A_k`, `G_{k+1} = G_k + A_k W^-1 G_k A_k'`,
-/// `H_{k+1} = H_k + A_k' H_k W^-1 A_k`, `W = I + G_k H_k`, from `A_0 = A`, `G_0 = B R^-1 B'`,
-/// `H_0 = Q`; `H_k` converges quadratically to the stabilising `P`) on fixed-size matrices.
+/// Solve the DARE for a single-input, four-state system without touching the heap: the same
+/// [`doubling`](crate::riccati::doubling) as [`crate::riccati::dare`], on fixed-size matrices.
 /// Accepted only with a relative residual below `1e-9` and a strictly stable closed loop.
 pub fn dare_fixed(
     a: &Matrix4<f64>,
@@ -99,37 +97,9 @@ pub fn dare_fixed(
     {
         return Err(DareError::NoStabilisingSolution("data not finite"));
     }
-    let eye = Matrix4::<f64>::identity();
     let q = sym(q);
-    let (mut ak, mut gk, mut hk) = (*a, b * b.transpose() / r, q);
-    let mut converged = false;
-    for _ in 0..200 {
-        let lu = (eye + gk * hk).lu();
-        let (Some(wa), Some(wg)) = (lu.solve(&ak), lu.solve(&gk)) else {
-            return Err(DareError::NoStabilisingSolution(
-                "I + G H singular in doubling",
-            ));
-        };
-        let h_next = sym(&(hk + ak.transpose() * hk * wa));
-        let g_next = sym(&(gk + ak * wg * ak.transpose()));
-        let change = (h_next - hk).norm() / h_next.norm().max(1e-300);
-        ak *= wa;
-        gk = g_next;
-        hk = h_next;
-        if !hk.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        if change < 1e-14 || ak.norm() < 1e-300 {
-            converged = true;
-            break;
-        }
-    }
-    if !converged {
-        return Err(DareError::NoStabilisingSolution(
-            "doubling did not converge",
-        ));
-    }
-    let p = hk;
+    let p = crate::riccati::doubling(*a, b * b.transpose() / r, q)
+        .map_err(DareError::NoStabilisingSolution)?;
     if residual(a, b, &q, r, &p) > RESIDUAL_TOL {
         return Err(DareError::NoStabilisingSolution("residual too large"));
     }
