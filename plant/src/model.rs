@@ -141,6 +141,17 @@ impl Model {
     #[inline]
     pub fn mass(&self, alpha: f64) -> Matrix2<f64> {
         let (s, c) = alpha.sin_cos();
+        self.mass_sc(s, c)
+    }
+
+    /// [`Model::mass`] from `(sin alpha, cos alpha)`.
+    ///
+    /// Why the `_sc` forms: `sin_cos(alpha)` is the most expensive operation of a model
+    /// evaluation, and callers that evaluate many nearby points (the SQP's RK4 stage points)
+    /// can update it incrementally; every `_sc` form is the same formula as its plain twin,
+    /// which calls it.
+    #[inline]
+    pub fn mass_sc(&self, s: f64, c: f64) -> Matrix2<f64> {
         Matrix2::new(
             self.jtot + self.jpp * s * s,
             self.h * c,
@@ -153,6 +164,11 @@ impl Model {
     #[inline]
     fn rhs(&self, x: &State, u: f64, tau_extra: f64) -> Vector2<f64> {
         let (s, c) = x[1].sin_cos();
+        self.rhs_sc(x, u, tau_extra, s, c)
+    }
+
+    #[inline]
+    fn rhs_sc(&self, x: &State, u: f64, tau_extra: f64, s: f64, c: f64) -> Vector2<f64> {
         let (td, ad) = (x[2], x[3]);
         Vector2::new(
             self.kv * u - self.b1 * td - self.ks * x[0] - 2.0 * self.jpp * s * c * td * ad
@@ -172,7 +188,13 @@ impl Model {
     /// `x_dot = f(x, u)`.
     #[inline]
     pub fn f(&self, x: &State, u: f64) -> State {
-        let a = self.accel_with_torque(x, u, 0.0);
+        self.f_sc(x, u, x[1].sin_cos())
+    }
+
+    /// [`Model::f`] with `(sin alpha, cos alpha)` given.
+    #[inline]
+    pub fn f_sc(&self, x: &State, u: f64, (s, c): (f64, f64)) -> State {
+        let a = solve2(&self.mass_sc(s, c), &self.rhs_sc(x, u, 0.0, s, c));
         Vector4::new(x[2], x[3], a[0], a[1])
     }
 
@@ -185,11 +207,20 @@ impl Model {
 
     /// Analytic Jacobians `(df/dx, df/du)` and the value `f(x, u)`.
     pub fn jacobians(&self, x: &State, u: f64) -> (State, Matrix4<f64>, Vector4<f64>) {
-        let (s, c) = x[1].sin_cos();
+        self.jacobians_sc(x, u, x[1].sin_cos())
+    }
+
+    /// [`Model::jacobians`] with `(sin alpha, cos alpha)` given.
+    #[inline]
+    pub fn jacobians_sc(
+        &self,
+        x: &State,
+        u: f64,
+        (s, c): (f64, f64),
+    ) -> (State, Matrix4<f64>, Vector4<f64>) {
         let (td, ad) = (x[2], x[3]);
-        let m = self.mass(x[1]);
-        let minv = inv2(&m);
-        let a = minv * self.rhs(x, u, 0.0);
+        let minv = inv2(&self.mass_sc(s, c));
+        let a = minv * self.rhs_sc(x, u, 0.0, s, c);
         let jpp = self.jpp;
         let c2s2 = c * c - s * s;
         // d rhs / d x (2 x 4)
