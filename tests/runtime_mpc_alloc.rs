@@ -14,30 +14,11 @@
 use qube_plant::device::QubeIo;
 use qube_runtime::scenario::ScenarioFile;
 use qube_runtime::telemetry::Telemetry;
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.realloc(p, l, n)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
 
 /// Run `name` tick by tick; returns the ticks that allocated inside the engine's tick phases
 /// (tick, count), the ticks on which theta_ref changed, and the number of ticks.
@@ -53,14 +34,14 @@ fn count(name: &str) -> (Vec<(u64, usize)>, Vec<u64>, u64) {
         let raw = dev.read();
         let ts = dev.true_state();
         let t = Instant::now();
-        let a0 = ALLOCS.load(Ordering::Relaxed);
+        let a0 = qube_testkit::thread_allocations();
         let out = eng.tick(k, raw, ts, t, 0, 0);
-        let a1 = ALLOCS.load(Ordering::Relaxed);
+        let a1 = qube_testkit::thread_allocations();
         let _ = dev.write(out.v_raw, out.led);
-        let a2 = ALLOCS.load(Ordering::Relaxed);
+        let a2 = qube_testkit::thread_allocations();
         eng.after_write();
         eng.finish_tick(true, 0, 0, false);
-        let a3 = ALLOCS.load(Ordering::Relaxed);
+        let a3 = qube_testkit::thread_allocations();
         let d = (a1 - a0) + (a3 - a2);
         if d > 0 {
             inside.push((k, d));

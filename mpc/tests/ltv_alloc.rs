@@ -9,28 +9,9 @@ use qube_mpc::ltv::{
 };
 use qube_ocp::qp::RiccatiIpm;
 use qube_plant::{Model, Params};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.realloc(p, l, n)
-    }
-}
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
 
 #[test]
 fn prepare_and_feedback_do_not_allocate() {
@@ -65,7 +46,7 @@ fn check_ticks<S: BudgetedSolver>(mut mpc: LtvMpc<S>, r: &SwingRef, ticks: usize
             mpc.feedback(&r.x[i]);
             mpc.prepare();
         }
-        let before = ALLOCS.load(Ordering::Relaxed);
+        let before = qube_testkit::thread_allocations();
         for i in 20..400 {
             let x = r.x[i] + nalgebra::Vector4::new(1e-3, -2e-3, 0.01, -0.02);
             let _ = std::hint::black_box(mpc.feedback(&x));
@@ -74,7 +55,7 @@ fn check_ticks<S: BudgetedSolver>(mut mpc: LtvMpc<S>, r: &SwingRef, ticks: usize
         // a NaN tick too
         let _ = mpc.feedback(&nalgebra::Vector4::new(f64::NAN, 0.0, 0.0, 0.0));
         mpc.prepare();
-        let after = ALLOCS.load(Ordering::Relaxed);
+        let after = qube_testkit::thread_allocations();
         assert_eq!(
             after - before,
             0,

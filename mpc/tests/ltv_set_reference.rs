@@ -2,43 +2,18 @@
 //! write on the tick where a set-point's theta_ref changes), and the terminal cost it keeps
 //! or recomputes is the DARE at the new end point.
 //!
-//! Counted by a global allocator, like `ltv_alloc.rs`.
+//! Counted per thread by `qube_testkit::CountingAlloc`, like `ltv_alloc.rs`.
 
 use nalgebra::{Matrix4, Vector4};
 use qube_mpc::ltv::{dare, dare_fixed, LtvMpc, LtvSettings, NativeWithRescue, Reference};
 use qube_plant::integrate::steps_sens;
 use qube_plant::{Model, Params, State};
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::f64::consts::PI;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.realloc(p, l, n)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-/// The counter is global: the tests of this binary run one at a time so that one test's
-/// allocations never land in another's count.
-static SERIAL: Mutex<()> = Mutex::new(());
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
 
 fn allocs() -> usize {
-    ALLOCS.load(Ordering::Relaxed)
+    qube_testkit::thread_allocations()
 }
 
 /// The crate's (allocating, PBH-checked) DARE at a set-point's end point, scaled like the MPC's
@@ -57,7 +32,6 @@ fn upright(theta: f64) -> State {
 
 #[test]
 fn theta_steps_do_not_allocate_and_keep_the_exact_terminal_cost() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let m = Model::new(&Params::default());
     for (ticks, n) in [(1, 50), (5, 40)] {
         let s = LtvSettings {
@@ -135,7 +109,6 @@ fn theta_steps_do_not_allocate_and_keep_the_exact_terminal_cost() {
 /// upright rest, which a future reference could end at).
 #[test]
 fn fixed_size_dare_is_allocation_free_and_exact() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let m = Model::new(&Params::default());
     let s = LtvSettings::default();
     let tl = s.stage_len();

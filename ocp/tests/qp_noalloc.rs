@@ -5,45 +5,13 @@ use qube_ocp::qp::{
     examples, ActiveSetSettings, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
     RiccatiSettings,
 };
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    /// Only allocations made by the test's own thread count (the harness has its own threads).
-    static MINE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-fn note() {
-    if MINE.with(|m| m.get()) {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
 
 #[test]
 fn solve_does_not_allocate() {
-    MINE.with(|m| m.set(true));
     for &n in &[50usize, 250] {
         let qp = examples::pendulum_qp(n, 5);
         let settings = RiccatiSettings::builder()
@@ -53,16 +21,16 @@ fn solve_does_not_allocate() {
         let mut solver = RiccatiIpm::<4, 1>::with_settings(n, settings).unwrap();
         let mut sol = OcpSolution::new(n);
         let mut warm = OcpSolution::new(n);
-        let before = ALLOCS.load(Ordering::SeqCst);
+        let before = qube_testkit::thread_allocations();
         let cold = solver.solve(&qp, None, &mut sol);
-        let after_cold = ALLOCS.load(Ordering::SeqCst);
+        let after_cold = qube_testkit::thread_allocations();
         // (A derived `clone_from` allocates: copy element-wise.)
         warm.x.copy_from_slice(&sol.x);
         warm.u.copy_from_slice(&sol.u);
         warm.lam.copy_from_slice(&sol.lam);
-        let mid = ALLOCS.load(Ordering::SeqCst);
+        let mid = qube_testkit::thread_allocations();
         let hot = solver.solve(&qp, Some(&warm), &mut sol);
-        let after_warm = ALLOCS.load(Ordering::SeqCst);
+        let after_warm = qube_testkit::thread_allocations();
         assert_eq!(cold.status, QpStatus::Solved);
         assert_eq!(hot.status, QpStatus::Solved);
         assert_eq!(after_cold - before, 0, "cold solve allocated (N={n})");
@@ -78,17 +46,17 @@ fn solve_does_not_allocate() {
         let mut solver = RiccatiActiveSet::<4, 1>::with_settings(n, settings).unwrap();
         let mut sol = OcpSolution::new(n);
         let mut warm = OcpSolution::new(n);
-        let before = ALLOCS.load(Ordering::SeqCst);
+        let before = qube_testkit::thread_allocations();
         let cold = solver.solve(&qp, None, &mut sol);
-        let after_cold = ALLOCS.load(Ordering::SeqCst);
+        let after_cold = qube_testkit::thread_allocations();
         warm.x.copy_from_slice(&sol.x);
         warm.u.copy_from_slice(&sol.u);
         warm.lam.copy_from_slice(&sol.lam);
-        let mid = ALLOCS.load(Ordering::SeqCst);
+        let mid = qube_testkit::thread_allocations();
         let hot = solver.solve(&qp, Some(&warm), &mut sol);
         solver.prepare(&qp, Some(&warm));
         let split = solver.solve(&qp, Some(&warm), &mut sol);
-        let after_warm = ALLOCS.load(Ordering::SeqCst);
+        let after_warm = qube_testkit::thread_allocations();
         assert_eq!(cold.status, QpStatus::Solved);
         assert_eq!(hot.status, QpStatus::Solved);
         assert_eq!(split.status, QpStatus::Solved);
@@ -108,8 +76,8 @@ fn solve_does_not_allocate() {
         );
     }
     // Sanity check of the counter itself: a Vec allocates.
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = qube_testkit::thread_allocations();
     let v: Vec<u64> = Vec::with_capacity(16);
     std::hint::black_box(&v);
-    assert!(ALLOCS.load(Ordering::SeqCst) > before);
+    assert!(qube_testkit::thread_allocations() > before);
 }

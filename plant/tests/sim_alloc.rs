@@ -5,41 +5,9 @@
 use qube_plant::device::QubeIo;
 use qube_plant::sim::{Disturbance, FrictionModel, SimConfig, SimDevice, Simulator};
 use qube_plant::{Params, State};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Const-initialised: reading it never allocates.
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn note() {
-    if COUNTING.with(|c| c.get()) {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        System.realloc(ptr, layout, new_size)
-    }
-}
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
 
 struct Wind;
 
@@ -55,12 +23,10 @@ impl Disturbance for Wind {
 #[test]
 fn stepping_does_not_allocate() {
     // The counter itself works: a deliberate allocation on this thread is seen.
-    let before = ALLOCS.load(Ordering::SeqCst);
-    COUNTING.with(|c| c.set(true));
+    let before = qube_testkit::thread_allocations();
     let probe: Vec<u8> = std::hint::black_box(Vec::with_capacity(16));
-    COUNTING.with(|c| c.set(false));
     drop(probe);
-    assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 1);
+    assert_eq!(qube_testkit::thread_allocations() - before, 1);
     for friction in [
         FrictionModel::None,
         FrictionModel::DeadZone,
@@ -78,8 +44,7 @@ fn stepping_does_not_allocate() {
         sim.set_disturbance(Box::new(Wind));
         let mut dev = SimDevice::new(sim);
         dev.set_enable(true).unwrap();
-        let before = ALLOCS.load(Ordering::SeqCst);
-        COUNTING.with(|c| c.set(true));
+        let before = qube_testkit::thread_allocations();
         let mut acc = 0i64;
         for k in 0..5000 {
             let s = dev.read().unwrap();
@@ -93,8 +58,7 @@ fn stepping_does_not_allocate() {
                 dev.zero_encoders(true, false).unwrap();
             }
         }
-        COUNTING.with(|c| c.set(false));
-        let after = ALLOCS.load(Ordering::SeqCst);
+        let after = qube_testkit::thread_allocations();
         assert_eq!(
             after - before,
             0,
