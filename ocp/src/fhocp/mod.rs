@@ -18,6 +18,28 @@
 //! exceeds it, [`solve`] tightens the node bound by 1.2 x the excess and continues (a
 //! back-off; the reported KKT residuals are then those of the tightened problem). On the
 //! report's problem no bound is active and the back-off never runs.
+//!
+//! **Speed (measured 2026-12-13 on the 2-core machine while other builds ran; not yet at
+//! the 50 ms target from the ramp).** Ramp 88 SQP iterations (81 on the 95-interval
+//! continuation problem + 7), zero 38 (31 + 7), both to cost 2680.106421 at KKT 1e-6.
+//! Profile of the ramp solve (`perf`, release): `eval_interval` 46 %, `sin_cos` 18 %
+//! (almost all from its stage Jacobians), `simulate_interval` (line search) 10 %, the
+//! Riccati IPM about 15 %. Timed QP wrapper: 29 QP calls taking about 11 ms of 71 ms from
+//! the ramp (about 0.4 ms each on the 95-interval problem, 22 of them in its first 21
+//! iterations), 3 calls taking 1.3 ms of 30 ms from zero: even a free QP would leave the
+//! ramp near 60 ms; the gap is the iteration count times the linearisation (about 6 us
+//! per interval and iteration, line search included). Adopted: one `sin_cos` per RK4
+//! substep ([`crate::nlp::kernel::sin_cos_shift`]) and the structured stage products in
+//! `eval_interval`: same iterations and cost, ramp 71-81 -> 62-65 ms, zero 30-35 -> 25-26 ms
+//! (same-session alternating runs, medians of 5). Tried, not adopted (ramp iterations / ms,
+//! against 88 / 71 in the same session): IPM tolerance 1e-3, 1e-4, 1e-6 instead of 1e-8
+//! for every subproblem: 86 / 66, 87 / 67, 90 / 75 (within run-to-run noise); `delta_init`
+//! 1e-6 to 1: unchanged, 10: 90 (zero 43); inertia-correction decrease `delta_last / 1.5,
+//! / 10, / 30` instead of `/ 3`: 102, 94, 101; continuation fraction 0.34, 0.36, 0.40: 123
+//! (and cost 2692.4), 113, 130; the ramp time-compressed onto the short horizon instead of
+//! truncated: 1245 iterations, cost 7508.6. Not tried: warm-starting an active-set QP from
+//! the previous subproblem's working set, and truncating the Newton step at the first
+//! bound it crosses; both are bounded by the QP share above.
 
 pub mod backend;
 pub mod problem;

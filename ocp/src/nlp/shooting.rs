@@ -153,6 +153,33 @@ fn add_congruence(hd: &mut Matrix5, hf: &Matrix5, d: &Matrix5) {
     *hd += o + o.transpose() + d23.tr_mul(&(g * d23));
 }
 
+/// `d k / dz = J_x D + [0 | J_u]` for a stage with state sensitivity `dxi` (4 x 5), using
+/// the kinematic rows of the pendulum's Jacobian (`J_x` rows 0, 1 select `theta_dot`,
+/// `alpha_dot`; `J_u` rows 0, 1 are zero): half the multiplications of the dense product.
+#[inline]
+fn stage_sens(
+    jx: &Matrix4<f64>,
+    ju: &Vector4<f64>,
+    dxi: &SMatrix<f64, 4, 5>,
+) -> SMatrix<f64, 4, 5> {
+    let mut dk = SMatrix::<f64, 4, 5>::zeros();
+    dk.fixed_rows_mut::<2>(0).copy_from(&dxi.fixed_rows::<2>(2));
+    dk.fixed_rows_mut::<2>(2)
+        .copy_from(&(jx.fixed_rows::<2>(2) * dxi));
+    dk[(2, 4)] += ju[2];
+    dk[(3, 4)] += ju[3];
+    dk
+}
+
+/// `J_x' v` with the same structure as [`stage_sens`].
+#[inline]
+fn jt_mul(jx: &Matrix4<f64>, v: &Vector4<f64>) -> Vector4<f64> {
+    let mut r = jx.fixed_rows::<2>(2).tr_mul(&v.fixed_rows::<2>(2));
+    r[2] += v[0];
+    r[3] += v[1];
+    r
+}
+
 /// Evaluate one interval from `(x, u)`. With `lam = Some(lam_{k+1})` the Hessian includes the
 /// exact second-order term of `lam' Phi` (and of the substep costs); with `None` it is the
 /// Gauss-Newton Hessian of the cost.
@@ -185,15 +212,14 @@ pub fn eval_interval(
         let mut dkprev = SMatrix::<f64, 4, 5>::zeros();
         let mut ksum = Vector4::zeros();
         let mut dksum = SMatrix::<f64, 4, 5>::zeros();
+        let sc0 = xj[1].sin_cos();
         for i in 0..4 {
             let ch = RK4_C[i] * h;
             let xi = xj + kprev * ch;
             let dxi = s + dkprev * ch;
-            let (fk, jx, ju, sc) = kernel::jacobians(m, &xi, u);
-            let mut dk = jx * dxi;
-            for r in 0..4 {
-                dk[(r, 4)] += ju[r];
-            }
+            let sci = kernel::sin_cos_shift(sc0, xj[1], kprev[1] * ch);
+            let (fk, jx, ju, sc) = kernel::jacobians_sc(m, &xi, u, sci);
+            let dk = stage_sens(&jx, &ju, &dxi);
             let sp = &mut ws.stages[4 * j + i];
             sp.xi = xi;
             sp.d = embed(&dxi);
@@ -218,13 +244,13 @@ pub fn eval_interval(
             }
             let st = &ws.stages[4 * j..4 * j + 4];
             let kb4 = lb * (h / 6.0);
-            let xb4 = st[3].jx.tr_mul(&kb4);
+            let xb4 = jt_mul(&st[3].jx, &kb4);
             let kb3 = lb * (h / 3.0) + xb4 * h;
-            let xb3 = st[2].jx.tr_mul(&kb3);
+            let xb3 = jt_mul(&st[2].jx, &kb3);
             let kb2 = lb * (h / 3.0) + xb3 * (0.5 * h);
-            let xb2 = st[1].jx.tr_mul(&kb2);
+            let xb2 = jt_mul(&st[1].jx, &kb2);
             let kb1 = lb * (h / 6.0) + xb2 * (0.5 * h);
-            let xb1 = st[0].jx.tr_mul(&kb1);
+            let xb1 = jt_mul(&st[0].jx, &kb1);
             for (sp, kb) in st.iter().zip([kb1, kb2, kb3, kb4]) {
                 let hf = contracted_hessian_sc(m, &sp.xi, sp.sc, &sp.acc, &sp.jx, &sp.ju, &kb);
                 add_congruence(&mut hd, &hf, &sp.d);
@@ -269,10 +295,15 @@ pub fn simulate_interval(
 /// One RK4 step with the same arithmetic as the sensitivity pass.
 #[inline]
 pub fn rk4(m: &Model, x: &State, u: f64, h: f64) -> State {
-    let k1 = kernel::f(m, x, u);
-    let k2 = kernel::f(m, &(x + k1 * (0.5 * h)), u);
-    let k3 = kernel::f(m, &(x + k2 * (0.5 * h)), u);
-    let k4 = kernel::f(m, &(x + k3 * h), u);
+    let sc0 = x[1].sin_cos();
+    let stage = |k: &State, ch: f64| {
+        let sc = kernel::sin_cos_shift(sc0, x[1], k[1] * ch);
+        kernel::f_sc(m, &(x + k * ch), u, sc)
+    };
+    let k1 = kernel::f_sc(m, x, u, sc0);
+    let k2 = stage(&k1, 0.5 * h);
+    let k3 = stage(&k2, 0.5 * h);
+    let k4 = stage(&k3, h);
     x + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0)
 }
 
