@@ -41,7 +41,7 @@
 //! compare-and-swap (no syscall, no allocation), and it is contended only when the watchdog
 //! actually fires.
 
-use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
+use qube_plant::device::{DeviceError, EncoderTachCheck, QubeIo, RawSample, SignMap};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -214,29 +214,6 @@ pub enum FaultCause {
     },
 }
 
-/// The encoder/tachometer comparison: a leaky sum of (tachometer angle increment - encoder
-/// angle increment), the tachometer integrated by the trapezoid rule over each period.
-/// Summing increments telescopes the encoder's quantisation, so it never accumulates.
-#[derive(Debug, Clone, Copy, Default)]
-struct TachCheck {
-    prev: Option<(f64, f64)>,
-    err: f64,
-}
-
-impl TachCheck {
-    /// Feed one sample (theta [rad] from the encoder, omega [rad/s] from the tachometer);
-    /// returns the current disagreement [rad].
-    fn update(&mut self, theta: f64, omega: f64, cfg: &SafetyConfig) -> f64 {
-        if let Some((theta0, omega0)) = self.prev {
-            let decay = (-cfg.period_s / cfg.tach_check_tau_s).exp();
-            let d_tach = 0.5 * (omega + omega0) * cfg.period_s;
-            self.err = self.err * decay + (d_tach - (theta - theta0));
-        }
-        self.prev = Some((theta, omega));
-        self.err
-    }
-}
-
 /// What [`SafeDevice::calibrate`] saw.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Calibration {
@@ -278,7 +255,7 @@ pub struct SafeDevice<D: QubeIo + 'static> {
     last_applied: f64,
     last_sample: Option<RawSample>,
     theta_trip: f64,
-    tach: TachCheck,
+    tach: EncoderTachCheck,
     name: String,
     paces: bool,
     wd: Option<JoinHandle<()>>,
@@ -341,7 +318,7 @@ impl<D: QubeIo + 'static> SafeDevice<D> {
         Ok(Self {
             sh,
             theta_trip: cfg.theta_trip_deg.to_radians(),
-            tach: TachCheck::default(),
+            tach: EncoderTachCheck::new(cfg.tach_check_deg, cfg.tach_check_tau_s, cfg.period_s),
             cfg,
             sign,
             state: SafeState::Disabled,
@@ -604,8 +581,7 @@ impl<D: QubeIo + 'static> QubeIo for SafeDevice<D> {
         let m = self.sign.to_model(&s);
         let theta = m.theta;
         if let Some(omega) = m.theta_dot_tach.filter(|_| self.state.enabled()) {
-            let e = self.tach.update(theta, omega, &self.cfg);
-            if self.cfg.tach_check_deg > 0.0 && e.abs() > self.cfg.tach_check_deg.to_radians() {
+            if let Some(e) = self.tach.update(theta, omega) {
                 let cause = FaultCause::EncoderTachMismatch {
                     disagreement_deg: e.to_degrees(),
                     limit_deg: self.cfg.tach_check_deg,
@@ -614,7 +590,7 @@ impl<D: QubeIo + 'static> QubeIo for SafeDevice<D> {
                 return Ok(s);
             }
         } else {
-            self.tach = TachCheck::default();
+            self.tach.reset();
         }
         if theta.abs() > self.theta_trip {
             let cause = FaultCause::ArmTravel {

@@ -84,6 +84,61 @@ pub struct Measurement {
     pub current: f64,
 }
 
+/// Encoder/tachometer plausibility: the arm angle integrated from the tachometer against the
+/// encoder's, as a leaky sum of the per-tick difference of increments (the tachometer by the
+/// trapezoid rule). Summing increments telescopes the encoder's quantisation, so it never
+/// accumulates; the leak (time constant `tau_s`) forgets slow tachometer scale and bias
+/// errors. A frozen count under an arm moving at `omega` settles at `omega * tau_s`, so any
+/// sustained speed above `limit / tau_s` is caught, and a fast one within `limit / omega`.
+///
+/// Why: the arm-travel trip reads the encoder, so a frozen or miscounting arm encoder defeats
+/// it. The QUBE-Servo 2's tachometer is derived from the same encoder's pulses, so this
+/// catches a stale or wrong *count* (driver, zeroing, overflow, transport), not a dead encoder
+/// disc, which stops both. Used by both safety layers (the runtime's and the driver's).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EncoderTachCheck {
+    limit: f64,
+    decay: f64,
+    period: f64,
+    prev: Option<(f64, f64)>,
+    err: f64,
+}
+
+impl EncoderTachCheck {
+    /// `limit_deg` of disagreement trips (0 = off), leak `tau_s`, sample period `period_s`.
+    pub fn new(limit_deg: f64, tau_s: f64, period_s: f64) -> Self {
+        Self {
+            limit: limit_deg.to_radians(),
+            decay: (-period_s / tau_s).exp(),
+            period: period_s,
+            prev: None,
+            err: 0.0,
+        }
+    }
+
+    /// Feed one sample: `theta` [rad] from the encoder, `omega` [rad/s] from the tachometer.
+    /// Returns the disagreement [rad] when it exceeds the limit.
+    pub fn update(&mut self, theta: f64, omega: f64) -> Option<f64> {
+        if let Some((theta0, omega0)) = self.prev {
+            let d_tach = 0.5 * (omega + omega0) * self.period;
+            self.err = self.err * self.decay + (d_tach - (theta - theta0));
+        }
+        self.prev = Some((theta, omega));
+        (self.limit > 0.0 && self.err.abs() > self.limit).then_some(self.err)
+    }
+
+    /// The current disagreement [rad].
+    pub fn disagreement(&self) -> f64 {
+        self.err
+    }
+
+    /// Forget the history (the motor was off, or the tachometer is missing).
+    pub fn reset(&mut self) {
+        self.prev = None;
+        self.err = 0.0;
+    }
+}
+
 /// Raw-to-model sign and unit mapping, configurable per device. The default is the spec's
 /// (`QUBE_HARDWARE.md` 3.2): `theta = -2 pi enc0/2048`, `alpha = +2 pi enc1/2048`,
 /// `V_raw = -V_model`, `I_model = -I_raw`.

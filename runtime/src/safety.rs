@@ -3,7 +3,7 @@
 //! off until [`Safety::reset`] is called explicitly (`QUBE_HARDWARE.md` section 2).
 
 use crate::types::Fault;
-use qube_plant::device::RawSample;
+use qube_plant::device::{EncoderTachCheck, RawSample};
 use serde::{Deserialize, Serialize};
 
 /// Limits of the safety layer. Defaults follow `QUBE_HARDWARE.md` section 2.
@@ -18,6 +18,11 @@ pub struct SafetyConfig {
     pub stale_ticks: u32,
     /// Ticks without a successful write before the host watchdog stops the motor.
     pub watchdog_ticks: u32,
+    /// Encoder/tachometer disagreement that latches a fault [deg] (0 = off; checked only when
+    /// the device reports a tachometer): see [`EncoderTachCheck`].
+    pub tach_check_deg: f64,
+    /// Leak time constant of that check [s].
+    pub tach_check_tau_s: f64,
 }
 
 impl Default for SafetyConfig {
@@ -27,6 +32,8 @@ impl Default for SafetyConfig {
             theta_trip_deg: 120.0,
             stale_ticks: 5,
             watchdog_ticks: 5,
+            tach_check_deg: 30.0,
+            tach_check_tau_s: 0.5,
         }
     }
 }
@@ -50,6 +57,18 @@ impl SafetyConfig {
         }
         if self.watchdog_ticks == 0 {
             return Err("key `watchdog_ticks`: must be >= 1".into());
+        }
+        if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
+            return Err(format!(
+                "key `tach_check_deg`: must be in [0, 180] (0 = off), got {}",
+                self.tach_check_deg
+            ));
+        }
+        if !(self.tach_check_tau_s > 0.0 && self.tach_check_tau_s <= 60.0) {
+            return Err(format!(
+                "key `tach_check_tau_s`: must be in (0, 60] s, got {}",
+                self.tach_check_tau_s
+            ));
         }
         Ok(())
     }
@@ -78,11 +97,16 @@ pub struct Safety {
     since_write: u32,
     last_t_hw: Option<f64>,
     stall_warnings: u64,
+    tach: EncoderTachCheck,
+    tach_mismatch: bool,
 }
 
 impl Safety {
-    pub fn new(cfg: SafetyConfig) -> Self {
+    /// The layer for a loop of sample period `ts` [s] (the tachometer check integrates over it).
+    pub fn new(cfg: SafetyConfig, ts: f64) -> Self {
         Self {
+            tach: EncoderTachCheck::new(cfg.tach_check_deg, cfg.tach_check_tau_s, ts),
+            tach_mismatch: false,
             cfg,
             theta_trip: cfg.theta_trip_deg.to_radians(),
             latched: None,
@@ -109,6 +133,8 @@ impl Safety {
 
     /// Clear a latched fault (an explicit operator action).
     pub fn reset(&mut self) {
+        self.tach.reset();
+        self.tach_mismatch = false;
         self.latched = None;
         self.stale = 0;
         self.since_write = 0;
@@ -147,6 +173,18 @@ impl Safety {
         fresh
     }
 
+    /// Compare the measured arm angle with the tachometer's `theta_dot` (model units; `None`
+    /// when the device has none): a disagreement beyond `tach_check_deg` latches
+    /// [`Fault::EncoderTachMismatch`] on the next [`Safety::apply`].
+    pub fn observe_tach(&mut self, theta: f64, theta_dot_tach: Option<f64>) {
+        match theta_dot_tach {
+            Some(w) if theta.is_finite() && w.is_finite() && self.latched.is_none() => {
+                self.tach_mismatch |= self.tach.update(theta, w).is_some();
+            }
+            _ => self.tach.reset(),
+        }
+    }
+
     /// Record the result of the previous write for the host watchdog.
     pub fn observe_write(&mut self, ok: bool) {
         if ok {
@@ -181,6 +219,8 @@ impl Safety {
                 Some(Fault::Watchdog)
             } else if theta.abs() > self.theta_trip {
                 Some(Fault::ThetaLimit)
+            } else if self.tach_mismatch {
+                Some(Fault::EncoderTachMismatch)
             } else if raw.is_some_and(|r| r.amp_fault) {
                 Some(Fault::AmplifierFault)
             } else if raw.is_some_and(|r| r.stall_error) {
@@ -235,7 +275,7 @@ mod tests {
 
     #[test]
     fn clamps_and_trips_and_latches() {
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         let o = s.apply(12.0, 0.0, 0.0, Some(&raw()));
         assert_eq!((o.v, o.clamped, o.new_fault), (10.0, true, None));
         let o = s.apply(-3.0, 0.0, 0.0, Some(&raw()));
@@ -255,12 +295,12 @@ mod tests {
 
     #[test]
     fn nan_command_and_measurement_trip() {
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         assert_eq!(
             s.apply(f64::NAN, 0.0, 0.0, None).new_fault,
             Some(Fault::NonFiniteCommand)
         );
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         assert_eq!(
             s.apply(0.0, 0.0, f64::INFINITY, None).new_fault,
             Some(Fault::NonFiniteMeasurement)
@@ -269,7 +309,7 @@ mod tests {
 
     #[test]
     fn stale_and_watchdog() {
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         for _ in 0..4 {
             s.observe_sample(None);
             assert_eq!(s.apply(1.0, 0.0, 0.0, None).new_fault, None);
@@ -281,7 +321,7 @@ mod tests {
         );
 
         // A hardware timestamp that does not advance is stale too.
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         let r = RawSample {
             t_hw: Some(1.0),
             ..raw()
@@ -289,7 +329,7 @@ mod tests {
         assert!(s.observe_sample(Some(&r)));
         assert!(!s.observe_sample(Some(&r)));
 
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         for _ in 0..4 {
             s.observe_write(false);
         }
@@ -303,7 +343,7 @@ mod tests {
 
     #[test]
     fn device_fault_inputs() {
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         let o = s.apply(
             6.0,
             0.0,
@@ -325,7 +365,7 @@ mod tests {
             }),
         );
         assert_eq!(o.new_fault, Some(Fault::StallError));
-        let mut s = Safety::new(SafetyConfig::default());
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
         let o = s.apply(
             6.0,
             0.0,
@@ -336,5 +376,68 @@ mod tests {
             }),
         );
         assert_eq!(o.new_fault, Some(Fault::AmplifierFault));
+    }
+
+    #[test]
+    fn frozen_arm_encoder_trips_on_the_tachometer() {
+        let mut s = Safety::new(SafetyConfig::default(), 0.002);
+        // The arm turns at 5 rad/s by the tachometer, the encoder stays at 0.1 rad.
+        let mut tripped_at = None;
+        for k in 0..200 {
+            s.observe_tach(0.1, Some(5.0));
+            let o = s.apply(2.0, 0.1, 3.0, Some(&raw()));
+            if o.new_fault.is_some() {
+                assert_eq!(o.new_fault, Some(Fault::EncoderTachMismatch));
+                assert!(o.stop_motor && o.v == 0.0);
+                tripped_at = Some(k);
+                break;
+            }
+        }
+        // 30 deg at 5 rad/s: 0.105 s = 53 ticks (the 0.5 s leak adds a few).
+        let k = tripped_at.expect("never tripped");
+        assert!((50..=60).contains(&k), "tripped at tick {k}");
+        // Latched; a reset clears it and the history.
+        s.reset();
+        s.observe_tach(0.1, Some(0.0));
+        assert_eq!(s.apply(1.0, 0.1, 3.0, Some(&raw())).new_fault, None);
+    }
+
+    #[test]
+    fn consistent_encoder_and_tachometer_or_none_never_trip() {
+        let cfg = SafetyConfig::default();
+        let mut s = Safety::new(cfg, 0.002);
+        let k = std::f64::consts::TAU / 2048.0;
+        let (amp, w) = (1.9, 1.5 * std::f64::consts::TAU);
+        for i in 0..2000 {
+            let t = i as f64 * 0.002;
+            // Quantised encoder, exact tachometer, a 109 deg swing at 1.5 Hz.
+            let theta = ((amp * (w * t).sin()) / k).round() * k;
+            s.observe_tach(theta, Some(amp * w * (w * t).cos()));
+            assert_eq!(
+                s.apply(1.0, theta, 3.0, Some(&raw())).new_fault,
+                None,
+                "tick {i}"
+            );
+        }
+        // Without a tachometer nothing is checked; with the check off neither.
+        let mut s = Safety::new(cfg, 0.002);
+        let mut off = Safety::new(
+            SafetyConfig {
+                tach_check_deg: 0.0,
+                ..cfg
+            },
+            0.002,
+        );
+        for _ in 0..500 {
+            s.observe_tach(0.1, None);
+            off.observe_tach(0.1, Some(5.0));
+            assert_eq!(s.apply(1.0, 0.1, 3.0, Some(&raw())).new_fault, None);
+            assert_eq!(off.apply(1.0, 0.1, 3.0, Some(&raw())).new_fault, None);
+        }
+        let bad = SafetyConfig {
+            tach_check_deg: -1.0,
+            ..cfg
+        };
+        assert!(bad.validate().unwrap_err().contains("tach_check_deg"));
     }
 }

@@ -605,7 +605,7 @@ impl ScenarioFile {
             est,
             bal,
             sup,
-            Safety::new(self.safety()),
+            Safety::new(self.safety(), self.design.Ts),
             self.scenario.reference,
             self.scenario.disturbance.clone(),
             telemetry,

@@ -98,6 +98,9 @@ pub enum Fault {
     AmplifierFault,
     /// The QUBE reports a prolonged stall (it disables the amplifier itself).
     StallError,
+    /// The arm encoder and the tachometer disagree (a frozen or miscounting encoder, which
+    /// would otherwise defeat the theta trip).
+    EncoderTachMismatch,
     /// The stabiliser (the last line of control) failed.
     StabiliserFailed,
     /// The run was stopped by a signal (SIGINT/SIGTERM) or the caller.
@@ -114,6 +117,7 @@ impl Fault {
             Fault::Watchdog => "watchdog",
             Fault::AmplifierFault => "amplifier_fault",
             Fault::StallError => "stall_error",
+            Fault::EncoderTachMismatch => "encoder_tach_mismatch",
             Fault::StabiliserFailed => "stabiliser_failed",
             Fault::Stopped => "stopped",
         }

@@ -192,7 +192,7 @@ pub fn execute(
         est,
         bal,
         sup,
-        Safety::new(sf.safety()),
+        Safety::new(sf.safety(), ts),
         sf.scenario.reference,
         sf.scenario.disturbance.clone(),
         telemetry,

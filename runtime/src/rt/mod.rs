@@ -324,6 +324,7 @@ impl Engine {
             self.safety.trip(f);
         }
         let v_req = decision.map_or(0.0, |d| d.v);
+        self.safety.observe_tach(meas.theta, meas.theta_dot_tach);
         let out = self.safety.apply(v_req, meas.theta, meas.alpha, raw_ref);
         if let Some(f) = self.safety.fault() {
             if self.supervisor.mode() != Mode::Fault {
