@@ -31,7 +31,14 @@
 //! per interval and iteration, line search included). Adopted: one `sin_cos` per RK4
 //! substep ([`crate::nlp::kernel::sin_cos_shift`]) and the structured stage products in
 //! `eval_interval`: same iterations and cost, ramp 71-81 -> 62-65 ms, zero 30-35 -> 25-26 ms
-//! (same-session alternating runs, medians of 5). Tried, not adopted (ramp iterations / ms,
+//! (same-session alternating runs, medians of 5; `cargo bench --bench fhocp` afterwards:
+//! `fhocp_solve/cold_ramp` 65.5 ms, `cold_zero` 25.4 ms, `fhocp_iter_linearize_n250`
+//! 0.83 ms). Tried, not adopted: `RiccatiActiveSet` first (IPM on failure) warm-started
+//! from the Newton step: QP time 98 ms instead of 11 ms from the ramp; from zero deviations
+//! (the current iterate's working set): 69 ms. Early rejection of line-search trials
+//! (stop simulating once the partial cost and infeasibility already fail the filter): same
+//! iterates, no measurable gain (the rejected trials fail on the terminal cost). Reciprocal
+//! instead of divisions in `f` and the second-order term: within noise. (Ramp iterations / ms,
 //! against 88 / 71 in the same session): IPM tolerance 1e-3, 1e-4, 1e-6 instead of 1e-8
 //! for every subproblem: 86 / 66, 87 / 67, 90 / 75 (within run-to-run noise); `delta_init`
 //! 1e-6 to 1: unchanged, 10: 90 (zero 43); inertia-correction decrease `delta_last / 1.5,
