@@ -37,15 +37,15 @@
 //! from the Newton step: QP time 98 ms instead of 11 ms from the ramp; from zero deviations
 //! (the current iterate's working set): 69 ms. Early rejection of line-search trials
 //! (stop simulating once the partial cost and infeasibility already fail the filter): same
-//! iterates, no measurable gain (the rejected trials fail on the terminal cost). Reciprocal
-//! instead of divisions in `f` and the second-order term: within noise. (Ramp iterations / ms,
-//! against 88 / 71 in the same session): IPM tolerance 1e-3, 1e-4, 1e-6 instead of 1e-8
+//! iterates, no measurable gain (the line-search share of the profile stayed at 21 %). Reciprocal
+//! instead of divisions in `f` and the second-order term: within noise. Ramp iterations / ms,
+//! against 88 / 71 in the same session: IPM tolerance 1e-3, 1e-4, 1e-6 instead of 1e-8
 //! for every subproblem: 86 / 66, 87 / 67, 90 / 75 (within run-to-run noise); `delta_init`
 //! 1e-6 to 1: unchanged, 10: 90 (zero 43); inertia-correction decrease `delta_last / 1.5,
 //! / 10, / 30` instead of `/ 3`: 102, 94, 101; continuation fraction 0.34, 0.36, 0.40: 123
 //! (and cost 2692.4), 113, 130; the ramp time-compressed onto the short horizon instead of
-//! truncated: 1245 iterations, cost 7508.6. Not tried: warm-starting an active-set QP from
-//! the previous subproblem's working set, and truncating the Newton step at the first
+//! truncated: 1245 iterations, cost 7508.6. Not tried: the previous subproblem's QP solution
+//! itself as the active-set warm start, and truncating the Newton step at the first
 //! bound it crosses; both are bounded by the QP share above.
 
 pub mod backend;
