@@ -7,40 +7,9 @@ use qube_ocp::fhocp::{initial_guess, Init, Problem};
 use qube_ocp::nlp::{Sqp, SqpSettings};
 use qube_ocp::qp::RiccatiIpm;
 use qube_plant::Params;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    /// Only allocations made by the test's own thread count (the harness has its own threads).
-    static MINE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-fn note() {
-    if MINE.with(|m| m.get()) {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
 
 #[test]
 fn sqp_iterations_do_not_allocate() {
@@ -55,8 +24,7 @@ fn sqp_iterations_do_not_allocate() {
     sqp.set_guess(&x, &u, None).unwrap();
     let mut full_qp = 0;
     let mut fast = 0;
-    MINE.with(|m| m.set(true));
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = qube_testkit::thread_allocations();
     sqp.solve(|l| {
         if l.iter > 0 {
             if l.full_qp {
@@ -66,8 +34,7 @@ fn sqp_iterations_do_not_allocate() {
             }
         }
     });
-    let after = ALLOCS.load(Ordering::SeqCst);
-    MINE.with(|m| m.set(false));
+    let after = qube_testkit::thread_allocations();
     assert_eq!(after - before, 0, "allocations in Sqp::solve");
     // Both paths were exercised.
     assert!(full_qp > 0 && fast > 0, "full QP {full_qp}, fast {fast}");

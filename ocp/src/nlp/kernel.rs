@@ -1,50 +1,28 @@
-//! The pendulum's right-hand side and its Jacobians with one `sin_cos` per point.
+//! The pendulum's right-hand side and its Jacobians with one `sin_cos` per RK4 substep.
 //!
-//! Why: [`qube_plant::Model::f`] and [`qube_plant::Model::jacobians`] evaluate `sin_cos(alpha)`
-//! separately in the mass matrix and in the generalised forces (two or three calls per
-//! point), and the SQP evaluates 40 000 such points per iteration on the report's problem
+//! Why: the SQP evaluates 40 000 model points per iteration on the report's problem
 //! (250 intervals x 10 RK4 substeps x 4 stages, plus the line search), where `sin_cos` was
-//! measured at 20 % of the solve. These are the same formulas with the same operation order
-//! (the test checks them against the plant's to the last bits), computed from one
-//! `sin_cos`, which is also handed to the second-order term
-//! ([`super::second_order::contracted_hessian_sc`]). Within one RK4 substep the stage points
-//! get theirs from the substep start's by [`sin_cos_shift`] (one `sin_cos` per substep
-//! instead of four; measured with the next item at about 12 % off both cold solves).
+//! measured at 20 % of the solve. The model itself is the plant's ([`Model::f_sc`],
+//! [`Model::jacobians_sc`], which take `(sin alpha, cos alpha)`); this module hands the
+//! `sin_cos` along (also to the second-order term,
+//! [`super::second_order::contracted_hessian_sc`]) and, within one RK4 substep, gets the
+//! stage points' from the substep start's by [`sin_cos_shift`] (one `sin_cos` per substep
+//! instead of four; measured with the structured stage products at about 12 % off both cold
+//! solves).
 
-use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
+use nalgebra::{Matrix4, Vector4};
 use qube_plant::{Model, State};
-
-#[inline]
-fn mass(m: &Model, s: f64, c: f64) -> Matrix2<f64> {
-    Matrix2::new(m.jtot + m.jpp * s * s, m.h * c, m.h * c, m.jpp)
-}
-
-#[inline]
-fn rhs(m: &Model, x: &State, u: f64, s: f64, c: f64) -> Vector2<f64> {
-    let (td, ad) = (x[2], x[3]);
-    Vector2::new(
-        m.kv * u - m.b1 * td - m.ks * x[0] - 2.0 * m.jpp * s * c * td * ad + m.h * s * ad * ad,
-        -m.bp * ad - m.gp * s + m.jpp * s * c * td * td,
-    )
-}
 
 /// `x_dot = f(x, u)`, as [`Model::f`].
 #[inline]
 pub fn f(m: &Model, x: &State, u: f64) -> State {
-    f_sc(m, x, u, x[1].sin_cos())
+    m.f(x, u)
 }
 
 /// [`f`] with `(sin alpha, cos alpha)` given.
 #[inline]
-pub fn f_sc(m: &Model, x: &State, u: f64, (s, c): (f64, f64)) -> State {
-    let mm = mass(m, s, c);
-    let r = rhs(m, x, u, s, c);
-    let det = mm[(0, 0)] * mm[(1, 1)] - mm[(0, 1)] * mm[(1, 0)];
-    let a = Vector2::new(
-        (mm[(1, 1)] * r[0] - mm[(0, 1)] * r[1]) / det,
-        (mm[(0, 0)] * r[1] - mm[(1, 0)] * r[0]) / det,
-    );
-    Vector4::new(x[2], x[3], a[0], a[1])
+pub fn f_sc(m: &Model, x: &State, u: f64, sc: (f64, f64)) -> State {
+    m.f_sc(x, u, sc)
 }
 
 /// `(f, df/dx, df/du, (sin alpha, cos alpha))`, as [`Model::jacobians`].
@@ -53,49 +31,16 @@ pub fn jacobians(m: &Model, x: &State, u: f64) -> (State, Matrix4<f64>, Vector4<
     jacobians_sc(m, x, u, x[1].sin_cos())
 }
 
-/// [`jacobians`] with `(sin alpha, cos alpha)` given.
+/// [`jacobians`] with `(sin alpha, cos alpha)` given (and handed back).
 #[inline]
 pub fn jacobians_sc(
     m: &Model,
     x: &State,
     u: f64,
-    (s, c): (f64, f64),
+    sc: (f64, f64),
 ) -> (State, Matrix4<f64>, Vector4<f64>, (f64, f64)) {
-    let (td, ad) = (x[2], x[3]);
-    let mm = mass(m, s, c);
-    let det = mm[(0, 0)] * mm[(1, 1)] - mm[(0, 1)] * mm[(1, 0)];
-    let minv = Matrix2::new(mm[(1, 1)], -mm[(0, 1)], -mm[(1, 0)], mm[(0, 0)]) / det;
-    let a = minv * rhs(m, x, u, s, c);
-    let jpp = m.jpp;
-    let c2s2 = c * c - s * s;
-    let dr1 = [
-        -m.ks,
-        -2.0 * jpp * c2s2 * td * ad + m.h * c * ad * ad,
-        -m.b1 - 2.0 * jpp * s * c * ad,
-        -2.0 * jpp * s * c * td + 2.0 * m.h * s * ad,
-    ];
-    let dr2 = [
-        0.0,
-        -m.gp * c + jpp * c2s2 * td * td,
-        2.0 * jpp * s * c * td,
-        -m.bp,
-    ];
-    let dm_a = Vector2::new(2.0 * jpp * s * c * a[0] - m.h * s * a[1], -m.h * s * a[0]);
-    let mut jx = Matrix4::zeros();
-    jx[(0, 2)] = 1.0;
-    jx[(1, 3)] = 1.0;
-    for j in 0..4 {
-        let mut col = Vector2::new(dr1[j], dr2[j]);
-        if j == 1 {
-            col -= dm_a;
-        }
-        let da = minv * col;
-        jx[(2, j)] = da[0];
-        jx[(3, j)] = da[1];
-    }
-    let du = minv * Vector2::new(m.kv, 0.0);
-    let fx = Vector4::new(td, ad, a[0], a[1]);
-    (fx, jx, Vector4::new(0.0, 0.0, du[0], du[1]), (s, c))
+    let (fx, jx, ju) = m.jacobians_sc(x, u, sc);
+    (fx, jx, ju, sc)
 }
 
 /// `(sin(a + d), cos(a + d))` from `(sin a, cos a)` for a small increment `d`: the angle
@@ -131,42 +76,6 @@ mod tests {
                 let tol = 2.0 * f64::EPSILON * (1.0 + a.abs());
                 assert!((s - se).abs() < tol && (c - ce).abs() < tol, "a {a} d {d}");
             }
-        }
-    }
-
-    use super::*;
-    use qube_plant::Params;
-
-    #[test]
-    fn same_values_as_the_plant_model() {
-        let m = Model::new(&Params::default());
-        let pts = [
-            (Vector4::new(0.3, 1.1, -2.0, 5.0), 3.0),
-            (Vector4::new(-1.2, 3.0, 4.0, -7.0), -8.0),
-            (Vector4::new(0.7, -2.4, 1.5, 12.0), 6.5),
-            (Vector4::new(0.0, 0.0, 0.0, 0.0), 0.0),
-            (Vector4::new(2.0, 7.5, -11.0, 30.0), 10.0),
-        ];
-        for (x, u) in pts {
-            let fr = m.f(&x, u);
-            let (fj, jxr, jur) = m.jacobians(&x, u);
-            let ff = f(&m, &x, u);
-            let (fk, jx, ju, (s, c)) = jacobians(&m, &x, u);
-            let tol = |a: f64| 4.0 * f64::EPSILON * a.abs().max(1e-300);
-            for i in 0..4 {
-                assert!(
-                    (ff[i] - fr[i]).abs() <= tol(fr[i]),
-                    "f {i}: {} vs {}",
-                    ff[i],
-                    fr[i]
-                );
-                assert!((fk[i] - fj[i]).abs() <= tol(fj[i]));
-                assert!((ju[i] - jur[i]).abs() <= tol(jur[i]));
-                for j in 0..4 {
-                    assert!((jx[(i, j)] - jxr[(i, j)]).abs() <= tol(jxr[(i, j)]).max(1e-300));
-                }
-            }
-            assert_eq!((s, c), x[1].sin_cos());
         }
     }
 }
