@@ -103,16 +103,7 @@ pub fn run(a: RunArgs) -> Result<(), String> {
             r
         }
     };
-    let mut fig = None;
-    if !a.no_plot {
-        let f = a
-            .plot
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.png")));
-        let data = qube_runtime::telemetry::read_log(&log).map_err(|e| e.to_string())?;
-        qube_runtime::plot::plot_log(&data, &f, &name)?;
-        fig = Some(f);
-    }
+    let fig = write_plot(&a, &log, &name)?;
     if a.json {
         let mut v = serde_json::to_value(&r.summary).map_err(|e| e.to_string())?;
         v["plot"] = serde_json::json!(fig.as_ref().map(|f| f.display().to_string()));
@@ -122,10 +113,7 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         println!("{v}");
     } else {
         print!("{}", r.summary.table());
-        println!(
-            "plot                 {}",
-            fig.as_ref().map_or("-".into(), |f| f.display().to_string())
-        );
+        print_plot_line(fig.as_deref());
         if let Some(d) = &device_info {
             println!(
                 "device               {}  state {}  fault {}",
@@ -136,6 +124,27 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         }
     }
     Ok(())
+}
+
+/// The plot of the run's log (`--plot`, default `out/<name>.png`), unless `--no-plot`.
+fn write_plot(a: &RunArgs, log: &std::path::Path, name: &str) -> Result<Option<PathBuf>, String> {
+    if a.no_plot {
+        return Ok(None);
+    }
+    let f = a
+        .plot
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.png")));
+    let data = qube_runtime::telemetry::read_log(log).map_err(|e| e.to_string())?;
+    qube_runtime::plot::plot_log(&data, &f, name)?;
+    Ok(Some(f))
+}
+
+fn print_plot_line(fig: Option<&std::path::Path>) {
+    println!(
+        "plot                 {}",
+        fig.map_or("-".into(), |f| f.display().to_string())
+    );
 }
 
 /// `--from-campaign FILE --index I`: the campaign module builds and runs the run (its
@@ -150,16 +159,7 @@ fn run_from_campaign(a: &RunArgs, campaign: &std::path::Path, index: u64) -> Res
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.mcap")));
     let (_sf, r, outcome) = crate::cli::campaign::replay(campaign, index, &log)?;
-    let mut fig = None;
-    if !a.no_plot {
-        let f = a
-            .plot
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.png")));
-        let data = qube_runtime::telemetry::read_log(&log).map_err(|e| e.to_string())?;
-        qube_runtime::plot::plot_log(&data, &f, &name)?;
-        fig = Some(f);
-    }
+    let fig = write_plot(a, &log, &name)?;
     if a.json {
         let mut v = serde_json::to_value(&r.summary).map_err(|e| e.to_string())?;
         v["plot"] = serde_json::json!(fig.as_ref().map(|f| f.display().to_string()));
@@ -167,10 +167,7 @@ fn run_from_campaign(a: &RunArgs, campaign: &std::path::Path, index: u64) -> Res
         println!("{v}");
     } else {
         print!("{}", r.summary.table());
-        println!(
-            "plot                 {}",
-            fig.as_ref().map_or("-".into(), |f| f.display().to_string())
-        );
+        print_plot_line(fig.as_deref());
         println!(
             "campaign outcome     success {}  safe {}  final {}  trace_hash {:016x}",
             outcome.success, outcome.safe, outcome.final_state, outcome.trace_hash
