@@ -12,22 +12,6 @@ use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Refere
 use qube_ocp::qp::{ClarabelSettings, ClarabelSolver, OcpSolution, QpSolver, QpStatus};
 use qube_plant::{Model, Params};
 
-/// Max relative primal difference, `max |a - b| / max(1, max |b|)`.
-fn rel_diff(a: &OcpSolution<4, 1>, b: &OcpSolution<4, 1>) -> f64 {
-    let scale =
-        b.x.iter()
-            .map(|v| v.amax())
-            .chain(b.u.iter().map(|v| v.amax()))
-            .fold(1.0, f64::max);
-    let d =
-        a.x.iter()
-            .zip(&b.x)
-            .map(|(p, q)| (p - q).amax())
-            .chain(a.u.iter().zip(&b.u).map(|(p, q)| (p - q).amax()))
-            .fold(0.0, f64::max);
-    d / scale
-}
-
 struct Stats {
     ticks: usize,
     saturated_ticks: usize,
@@ -36,6 +20,18 @@ struct Stats {
     ipm_took_over: usize,
     /// Largest `f_chain - f_clarabel` seen.
     worse_than_clarabel: f64,
+}
+
+fn report(label: &str, st: &Stats) {
+    eprintln!(
+        "{label}: {} ticks, {} with a saturated input, {} with theta at its bound, {} with \
+         more than one iteration, {} handed to the IPM/Clarabel",
+        st.ticks,
+        st.saturated_ticks,
+        st.theta_bound_ticks,
+        st.multi_iteration_ticks,
+        st.ipm_took_over
+    );
 }
 
 fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
@@ -87,7 +83,7 @@ fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
         };
         let sol = mpc.last_solution();
         let qp = mpc.qp();
-        let d = rel_diff(sol, &reference);
+        let d = sol.primal_rel_diff(&reference);
         let (fa, fc) = (qp.objective(sol), qp.objective(&reference));
         let pr = qp.primal_residual(sol);
         assert!(pr < 1e-9, "tick {i}: primal residual {pr:e}");
@@ -136,15 +132,7 @@ fn default_swing_up_solutions_are_optimal() {
         ..Default::default()
     };
     let st = closed_loop(s, 8.0);
-    eprintln!(
-        "default: {} ticks, {} with a saturated input, {} with theta at its bound, {} with \
-         more than one iteration, {} handed to the IPM/Clarabel",
-        st.ticks,
-        st.saturated_ticks,
-        st.theta_bound_ticks,
-        st.multi_iteration_ticks,
-        st.ipm_took_over
-    );
+    report("default", &st);
     assert_eq!(st.ticks, 1500);
 }
 
@@ -160,15 +148,7 @@ fn saturating_swing_up_solutions_are_optimal() {
         ..Default::default()
     };
     let st = closed_loop(s, 8.0);
-    eprintln!(
-        "saturating: {} ticks, {} with a saturated input, {} with theta at its bound, {} with \
-         more than one iteration, {} handed to the IPM/Clarabel",
-        st.ticks,
-        st.saturated_ticks,
-        st.theta_bound_ticks,
-        st.multi_iteration_ticks,
-        st.ipm_took_over
-    );
+    report("saturating", &st);
     assert_eq!(st.ticks, 1500);
     assert!(
         st.saturated_ticks > 100,
@@ -209,7 +189,7 @@ fn chain_hands_over_to_the_ipm_when_the_active_set_stops() {
     })
     .unwrap()
     .solve(&qp, None, &mut r);
-    assert!(rel_diff(&sol, &r) < 1e-6);
+    assert!(sol.primal_rel_diff(&r) < 1e-6);
     // With a budget, the active set gets its share of it.
     chain.set_time_limit(Some(std::time::Duration::from_micros(1000)));
     assert_eq!(

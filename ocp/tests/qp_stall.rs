@@ -95,21 +95,6 @@ const CASES: [(&str, &str); 3] = [
     ("warm", include_str!("data/riccati_warm_stall.json")),
 ];
 
-/// Relative max-norm difference of the primal trajectories.
-fn primal_rel_diff(a: &OcpSolution<4, 1>, b: &OcpSolution<4, 1>) -> f64 {
-    let mut d: f64 = 0.0;
-    let mut s: f64 = 1.0;
-    for (xa, xb) in a.x.iter().zip(&b.x) {
-        d = d.max((xa - xb).amax());
-        s = s.max(xb.amax());
-    }
-    for (ua, ub) in a.u.iter().zip(&b.u) {
-        d = d.max((ua - ub).amax());
-        s = s.max(ub.amax());
-    }
-    d / s
-}
-
 #[test]
 fn captured_stalls_solve_and_match_clarabel() {
     for (name, text) in CASES {
@@ -133,7 +118,7 @@ fn captured_stalls_solve_and_match_clarabel() {
             // Default settings: solved, objective and first input as the MPC needs them.
             let mut sol = OcpSolution::new(n);
             let info = RiccatiIpm::<4, 1>::new(n).solve(&qp, ws, &mut sol);
-            let d = primal_rel_diff(&sol, &reference);
+            let d = sol.primal_rel_diff(&reference);
             eprintln!(
                 "{name} {how}: {:?} in {} it, obj {:.12e} (clarabel {:.12e}), primal rel diff {d:.2e}",
                 info.status, info.iterations, info.objective, ic.objective
@@ -153,7 +138,7 @@ fn captured_stalls_solve_and_match_clarabel() {
             let info = RiccatiIpm::<4, 1>::with_settings(n, settings)
                 .unwrap()
                 .solve(&qp, ws, &mut sol);
-            let d = primal_rel_diff(&sol, &reference);
+            let d = sol.primal_rel_diff(&reference);
             eprintln!(
                 "{name} {how} tol 1e-9: {:?} in {} it, primal rel diff {d:.2e}",
                 info.status, info.iterations

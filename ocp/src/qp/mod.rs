@@ -245,6 +245,32 @@ impl<const NX: usize, const NU: usize> OcpSolution<NX, NU> {
             lam: vec![SVector::zeros(); n + 1],
         }
     }
+
+    /// Max relative primal difference from `reference`, `max |self - ref| / max(1, max |ref|)`
+    /// over every state and input: how backends, warm starts and replays are compared.
+    pub fn primal_rel_diff(&self, reference: &Self) -> f64 {
+        let scale = reference
+            .x
+            .iter()
+            .map(|v| v.amax())
+            .chain(reference.u.iter().map(|v| v.amax()))
+            .fold(1.0, f64::max);
+        let d = self
+            .x
+            .iter()
+            .zip(&reference.x)
+            .map(|(p, q)| (p - q).amax())
+            .chain(self.u.iter().zip(&reference.u).map(|(p, q)| (p - q).amax()))
+            .fold(0.0, f64::max);
+        d / scale
+    }
+
+    /// Make the solution fit horizon `n` (allocates only when it does not already).
+    pub fn fit_horizon(&mut self, n: usize) {
+        if self.x.len() != n + 1 || self.u.len() != n || self.lam.len() != n + 1 {
+            *self = Self::new(n);
+        }
+    }
 }
 
 /// How a solve ended. A solver that does not converge returns a status, never an error.

@@ -946,9 +946,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
 
     fn write_solution(&self, qp: &OcpQp<NX, NU>, sol: &mut OcpSolution<NX, NU>) {
         let n = qp.horizon();
-        if sol.x.len() != n + 1 || sol.u.len() != n || sol.lam.len() != n + 1 {
-            *sol = OcpSolution::new(n);
-        }
+        sol.fit_horizon(n);
         for k in 0..=n {
             sol.x[k] = self.w[k].x;
             sol.lam[k] = self.w[k].lam;

@@ -94,23 +94,12 @@ pub fn infeasible_qp<const NX: usize, const NU: usize>(
     qp
 }
 
-/// Max relative difference of two primal solutions, `max |a - b| / max(1, max |b|)`.
+/// Max relative difference of two primal solutions ([`OcpSolution::primal_rel_diff`]).
 pub fn primal_rel_diff<const NX: usize, const NU: usize>(
     a: &OcpSolution<NX, NU>,
     b: &OcpSolution<NX, NU>,
 ) -> f64 {
-    let scale =
-        b.x.iter()
-            .map(|v| v.amax())
-            .chain(b.u.iter().map(|v| v.amax()))
-            .fold(1.0, f64::max);
-    let d =
-        a.x.iter()
-            .zip(&b.x)
-            .map(|(p, q)| (p - q).amax())
-            .chain(a.u.iter().zip(&b.u).map(|(p, q)| (p - q).amax()))
-            .fold(0.0, f64::max);
-    d / scale
+    a.primal_rel_diff(b)
 }
 
 /// Max relative difference of the dynamics multipliers.
