@@ -19,34 +19,35 @@
 //! back-off; the reported KKT residuals are then those of the tightened problem). On the
 //! report's problem no bound is active and the back-off never runs.
 //!
-//! **Speed (measured 2026-12-13 on the 2-core machine while other builds ran; not yet at
-//! the 50 ms target from the ramp).** Ramp 88 SQP iterations (81 on the 95-interval
-//! continuation problem + 7), zero 38 (31 + 7), both to cost 2680.106421 at KKT 1e-6.
-//! Profile of the ramp solve (`perf`, release): `eval_interval` 46 %, `sin_cos` 18 %
-//! (almost all from its stage Jacobians), `simulate_interval` (line search) 10 %, the
-//! Riccati IPM about 15 %. Timed QP wrapper: 29 QP calls taking about 11 ms of 71 ms from
-//! the ramp (about 0.4 ms each on the 95-interval problem, 22 of them in its first 21
-//! iterations), 3 calls taking 1.3 ms of 30 ms from zero: even a free QP would leave the
-//! ramp near 60 ms; the gap is the iteration count times the linearisation (about 6 us
-//! per interval and iteration, line search included). Adopted: one `sin_cos` per RK4
-//! substep ([`crate::nlp::kernel::sin_cos_shift`]) and the structured stage products in
-//! `eval_interval`: same iterations and cost, ramp 71-81 -> 62-65 ms, zero 30-35 -> 25-26 ms
-//! (same-session alternating runs, medians of 5; `cargo bench --bench fhocp` afterwards:
-//! `fhocp_solve/cold_ramp` 65.5 ms, `cold_zero` 25.4 ms, `fhocp_iter_linearize_n250`
-//! 0.83 ms). Tried, not adopted: `RiccatiActiveSet` first (IPM on failure) warm-started
-//! from the Newton step: QP time 98 ms instead of 11 ms from the ramp; from zero deviations
-//! (the current iterate's working set): 69 ms. Early rejection of line-search trials
-//! (stop simulating once the partial cost and infeasibility already fail the filter): same
-//! iterates, no measurable gain (the line-search share of the profile stayed at 21 %). Reciprocal
-//! instead of divisions in `f` and the second-order term: within noise. Ramp iterations / ms,
-//! against 88 / 71 in the same session: IPM tolerance 1e-3, 1e-4, 1e-6 instead of 1e-8
-//! for every subproblem: 86 / 66, 87 / 67, 90 / 75 (within run-to-run noise); `delta_init`
-//! 1e-6 to 1: unchanged, 10: 90 (zero 43); inertia-correction decrease `delta_last / 1.5,
-//! / 10, / 30` instead of `/ 3`: 102, 94, 101; continuation fraction 0.34, 0.36, 0.40: 123
-//! (and cost 2692.4), 113, 130; the ramp time-compressed onto the short horizon instead of
-//! truncated: 1245 iterations, cost 7508.6. Not tried: the previous subproblem's QP solution
-//! itself as the active-set warm start, and truncating the Newton step at the first
-//! bound it crosses; both are bounded by the QP share above.
+//! **Speed (measured 2026-12-13 on the 2-core machine, `cargo bench --bench fhocp`,
+//! criterion medians, single-threaded).** `fhocp_solve/cold_ramp` 38.1 ms (90 SQP
+//! iterations: 83 on the coarse 95-interval continuation problem + 7 on the exact one),
+//! `cold_zero` 18.2 ms (41 = 34 + 7), both to cost 2680.106421 at KKT 1e-6; target 50 ms.
+//! What got there, each measured on the same solve:
+//! - one `sin_cos` per RK4 substep ([`crate::nlp::kernel::sin_cos_shift`]) and the
+//!   structured stage products in `eval_interval`: ramp 71-81 -> 62-65 ms, zero 30-35 ->
+//!   25-26 ms;
+//! - the continuation's short problem on a coarse integrator ([`continuation_problem`]: 4
+//!   RK4 substeps of 5 ms instead of 10 of 2 ms): ramp 62.2 -> 37.0 ms, zero 25.2 -> 17.2 ms
+//!   (minimum of 5 in one session), same final iterate.
+//!
+//! Profile before the coarse continuation (ramp, `perf`): `eval_interval` 52 %, the
+//! line-search simulations 22 % (155 feedback rollouts and 72 multiple-shooting trials in 88
+//! iterations), `sin_cos` 6 %, the Riccati IPM about 10 % (29 calls of ~0.4 ms). Tried, not
+//! adopted (ramp iterations / ms against 88 / 62-71 in the same session): the
+//! `RiccatiActiveSet` first (IPM on failure) warm-started from the Newton step (QP time 98 ms
+//! instead of 11 ms); early rejection of line-search trials (same iterates, no gain);
+//! reciprocals instead of divisions (noise); IPM tolerance 1e-3 / 1e-4 / 1e-6 instead of 1e-8:
+//! 86 / 87 / 90 iterations (noise); `delta_init` 1e-6 to 1: unchanged, 10: 90; inertia
+//! decrease `/ 1.5, / 10, / 30` instead of `/ 3`: 102, 94, 101; continuation fraction 0.34,
+//! 0.36, 0.40: 123 (cost 2692.4), 113, 130; the ramp time-compressed onto the short horizon:
+//! 1245 iterations, cost 7508.6; the multiple-shooting trial skipped whenever the rollout is
+//! tried: 104 / 68.7 (zero 93); backtracking 0.3 / 0.7: 95 / 96; the merit function: 108 /
+//! 80.5 (zero 88); `target-cpu=native`, fat LTO with one codegen unit: within noise; the
+//! short problem solved to KKT 1e-3 or 1e-1 only: 1-2 iterations fewer, within noise.
+//! The SQP's path from these cold starts is sensitive to small changes (iteration counts
+//! move by +-10 % with any of the above), so only changes that cut the cost per iteration
+//! on every path were adopted.
 
 pub mod backend;
 pub mod problem;
@@ -211,13 +212,59 @@ pub fn continuation_intervals(problem: &Problem, params: &Params, init: &Init) -
     (n1 >= 10 && n1 < problem.intervals).then_some(n1)
 }
 
+/// Longest RK4 substep of the continuation's short problem ([`continuation_problem`]).
+pub const CONTINUATION_SUBSTEP_S: f64 = 5e-3;
+
+/// The short problem the horizon continuation of [`solve`] solves first: the first `n1`
+/// intervals of `problem` (same node cost, terminal cost at `t = n1 dt`), integrated with
+/// the fewest RK4 substeps per interval that keep each substep within
+/// [`CONTINUATION_SUBSTEP_S`] (never more than `problem.substeps`). With the cost summed on
+/// the substeps, its running weights are scaled by `substeps / coarse substeps` so that the
+/// sum approximates the same integral.
+///
+/// Why coarse: the short solution is only the initial guess of the full problem, which is
+/// then solved on its own exact integrator; it needs the right swing-up, not the last digit.
+/// On the report's problem (20 ms intervals: 4 substeps of 5 ms instead of 10 of 2 ms) the
+/// short problem's optimum is 2686.0779 instead of 2686.0693 and the full solve from it
+/// converges in the same 7 iterations to the same 2680.106421, while each short iteration
+/// costs about 40 % of an exact one. Measured (2026-12-13, same session, minimum of 5,
+/// ramp / zero): 10 substeps (exact) 62.2 / 25.2 ms, 5 substeps 43.7 / 18.0 ms, 4 substeps
+/// 37.6 / 17.3 ms, 3 substeps 33.6 / 14.2 ms, all to 2680.106421; 2 substeps (10 ms) 30.2 /
+/// 44.7 ms (from zero 116 iterations), 1 substep a worse optimum (2680.367).
+pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
+    let dt = problem.dt();
+    let coarse = ((dt / CONTINUATION_SUBSTEP_S) * (1.0 - 1e-9))
+        .ceil()
+        .clamp(1.0, problem.substeps as f64) as usize;
+    let mut short = Problem {
+        intervals: n1,
+        horizon: n1 as f64 * dt,
+        substeps: coarse,
+        ..problem.clone()
+    };
+    if problem.cost_on_substeps && coarse != problem.substeps {
+        let r = problem.substeps as f64 / coarse as f64;
+        let w = &mut short.weights;
+        for v in [
+            &mut w.theta,
+            &mut w.alpha,
+            &mut w.theta_dot,
+            &mut w.alpha_dot,
+            &mut w.voltage,
+        ] {
+            *v *= r;
+        }
+    }
+    short
+}
+
 /// Solve `problem` from `init` with the QP backend `qp`. `log` receives every SQP iteration
 /// (of the continuation's short problem first, if any).
 ///
 /// Cold starts go through a horizon continuation when [`continuation_intervals`] applies
 /// and `continuation` is true: the first `n1` intervals are solved from the first `n1`
-/// nodes of the guess (same cost, terminal cost at `t = n1 dt`), then the full problem from
-/// that solution followed by the target held with zero voltage. The reported iterations
+/// nodes of the guess on a coarser integrator ([`continuation_problem`]), then the full
+/// problem from that solution followed by the target held with zero voltage. The reported iterations
 /// and time cover both solves.
 pub fn solve<S: QpSolver<4, 1>>(
     problem: &Problem,
@@ -250,11 +297,7 @@ pub fn solve_with<S: QpSolver<4, 1>>(
         None
     };
     if let Some(n1) = n1 {
-        let short = Problem {
-            intervals: n1,
-            horizon: n1 as f64 * problem.dt(),
-            ..problem.clone()
-        };
+        let short = continuation_problem(problem, n1);
         let mut sqp = Sqp::new(short.ocp(params), settings, qp)?;
         sqp.set_guess(&x[..=n1], &u[..n1], None)?;
         let res = sqp.solve(&mut log);
@@ -483,4 +526,38 @@ pub fn min_time(
     best.min_time_s = Some(hi);
     best.solve_time_s = t0.elapsed().as_secs_f64();
     Ok(best)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn continuation_problem_is_the_short_horizon_on_5_ms_substeps() {
+        let p = Problem::default();
+        let s = continuation_problem(&p, 95);
+        assert_eq!((s.intervals, s.substeps), (95, 4));
+        assert!((s.dt() - p.dt()).abs() < 1e-15);
+        assert_eq!(s.weights, p.weights);
+        // Never finer than the problem itself, never below one substep.
+        let few = Problem {
+            substeps: 3,
+            ..p.clone()
+        };
+        assert_eq!(continuation_problem(&few, 95).substeps, 3);
+        let fine = Problem {
+            intervals: 2500,
+            ..p.clone()
+        };
+        assert_eq!(continuation_problem(&fine, 950).substeps, 1);
+        // A cost summed on the substeps keeps its scale: weights x 10 / 4.
+        let sub = Problem {
+            cost_on_substeps: true,
+            ..p.clone()
+        };
+        let s = continuation_problem(&sub, 95);
+        assert!((s.weights.voltage - 25.0).abs() < 1e-12);
+        assert!((s.weights.alpha - 2.5).abs() < 1e-12);
+        assert_eq!(s.terminal_weights, p.terminal_weights);
+    }
 }

@@ -18,7 +18,8 @@
 //! is active) it *is* the QP solution and no QP solver runs (the fast path, O(N), no
 //! allocation); otherwise the same regularised QP goes to the backend in the Riccati-rewritten
 //! convex form below. Measured on the report's problem (both cold starts, with the horizon
-//! continuation of `crate::fhocp::solve`): 89 / 38 iterations (ramp / zero) against
+//! continuation of `crate::fhocp::solve`, its short problem then on the exact integrator):
+//! 89 / 38 iterations (ramp / zero) against
 //! 322 / 315 with the older [`Convexification::Riccati`], which projects the cost-to-go onto
 //! the PSD cone while the KKT residual is above [`SqpSettings::exact_below_kkt`] and so
 //! takes modified (non-Newton) steps in the long middle phase.
@@ -40,8 +41,8 @@
 //! *feedback rollout* ([`SqpSettings::feedback_rollout`]): the nonlinear model is simulated
 //! from `x0` with `u_k + t du_k + K_k (x~_k - x_k - t dx_k)`, `K_k` the Riccati gains of the
 //! step, which gives a defect-free trial that follows the QP step to second order (the
-//! multiple-shooting trial `w + t dw` is tried next). Measured (report's problem,
-//! iterations ramp / zero): filter + rollout 89 / 38; merit + rollout 108 / 88; filter
+//! multiple-shooting trial `w + t dw` is tried next). Measured (report's problem, same
+//! continuation, iterations ramp / zero): filter + rollout 89 / 38; merit + rollout 108 / 88; filter
 //! without rollout 202 / 117; merit without rollout does not converge in 2 x 1000; rollout
 //! only once the l1 infeasibility is below 1 (0.01): 79 / 71 (117 / 117), slower in time.
 //! The gains are what make the rollout work through the unstable upright phase: the
