@@ -697,33 +697,68 @@ fn poles4(p: &Option<Vec<[f64; 2]>>, default: [C64; 4]) -> Result<[C64; 4], Stri
     }
 }
 
+/// An estimator's design, resolved from its [`EstimatorSpec`] with the report's defaults:
+/// what the runtime builds, and what `qube freq closed` models the loop with (so the two
+/// cannot disagree on a default).
+#[derive(Debug, Clone, PartialEq)]
+pub enum EstimatorDesign {
+    Fd {
+        cutoff_hz: f64,
+    },
+    /// Continuous-time observer poles around upright.
+    Luenberger {
+        poles: [C64; 4],
+    },
+    /// Process and measurement noise covariances of the steady-state filter around upright.
+    Kalman {
+        q: nalgebra::Matrix4<f64>,
+        r: [f64; 2],
+    },
+    Ekf,
+}
+
+impl EstimatorSpec {
+    /// Resolve the design (explicit keys or the report's defaults), validated.
+    pub fn design(&self) -> Result<EstimatorDesign, String> {
+        Ok(match self {
+            EstimatorSpec::Fd { cutoff_hz } => EstimatorDesign::Fd {
+                cutoff_hz: *cutoff_hz,
+            },
+            EstimatorSpec::Luenberger { poles } => EstimatorDesign::Luenberger {
+                poles: poles4(poles, report_luenberger_poles())?,
+            },
+            EstimatorSpec::Kalman {} => EstimatorDesign::Kalman {
+                q: mat4(&REPORT_Q_KF),
+                r: REPORT_R,
+            },
+            EstimatorSpec::Ekf {} => EstimatorDesign::Ekf,
+        })
+    }
+}
+
 fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, String> {
-    Ok(match e {
-        EstimatorSpec::Fd { cutoff_hz } => Box::new(MpcEstimator::new(
+    let observer = |name, o: Result<LinearObserver, lqr::DesignError>| {
+        o.map(|o| Box::new(MpcEstimator::new(name, o)) as Box<dyn Estimator>)
+            .map_err(|e| e.to_string())
+    };
+    match e.design()? {
+        EstimatorDesign::Fd { cutoff_hz } => Ok(Box::new(MpcEstimator::new(
             "fd",
-            FilteredDerivative::new(*cutoff_hz, p.Ts),
-        )),
-        EstimatorSpec::Luenberger { poles } => {
-            let plant = LinearPlant::upright(p);
-            let poles = poles4(poles, report_luenberger_poles())?;
-            Box::new(MpcEstimator::new(
-                "luenberger",
-                LinearObserver::luenberger(&plant, &poles).map_err(|e| e.to_string())?,
-            ))
-        }
-        EstimatorSpec::Kalman {} => {
-            let plant = LinearPlant::upright(p);
-            Box::new(MpcEstimator::new(
-                "kalman",
-                LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R)
-                    .map_err(|e| e.to_string())?,
-            ))
-        }
-        EstimatorSpec::Ekf {} => Box::new(MpcEstimator::new(
+            FilteredDerivative::new(cutoff_hz, p.Ts),
+        ))),
+        EstimatorDesign::Luenberger { poles } => observer(
+            "luenberger",
+            LinearObserver::luenberger(&LinearPlant::upright(p), &poles),
+        ),
+        EstimatorDesign::Kalman { q, r } => observer(
+            "kalman",
+            LinearObserver::kalman(&LinearPlant::upright(p), &q, &r),
+        ),
+        EstimatorDesign::Ekf => Ok(Box::new(MpcEstimator::new(
             "ekf",
             Ekf::new(p, EkfSettings::for_params(p))?,
-        )),
-    })
+        ))),
+    }
 }
 
 fn k4(g: &lqr::Gain<4>) -> [f64; 4] {

@@ -360,19 +360,6 @@ impl LoopModel {
     }
 }
 
-fn poles4(
-    p: &Option<Vec<[f64; 2]>>,
-    default: [qube_mpc::linalg::C64; 4],
-) -> Result<[qube_mpc::linalg::C64; 4], String> {
-    match p {
-        None => Ok(default),
-        Some(v) if v.len() == 4 => Ok(std::array::from_fn(|i| {
-            qube_mpc::linalg::C64::new(v[i][0], v[i][1])
-        })),
-        Some(v) => Err(format!("key `poles`: need 4 poles, got {}", v.len())),
-    }
-}
-
 /// The controller as the runtime built it: the logged stabiliser when it is of kind `kind`
 /// (else that kind with the report's defaults), resolved by the runtime's own
 /// [`StabiliserSpec::gains`](qube_runtime::scenario::StabiliserSpec::gains); `pid_gains`
@@ -448,45 +435,38 @@ fn kind_of_stabiliser(s: &qube_runtime::scenario::StabiliserSpec) -> LoopKind {
     }
 }
 
+/// The estimator as the runtime built it: the logged spec when it is of kind `kind` (else
+/// that kind with the report's defaults), resolved by the runtime's own
+/// [`EstimatorSpec::design`](qube_runtime::scenario::EstimatorSpec::design).
 fn estimator_of(
     kind: ObserverKind,
     spec: Option<&qube_runtime::scenario::EstimatorSpec>,
     plant: &LinearPlant,
 ) -> Result<LoopEstimator, String> {
     use qube_mpc::kalman;
-    use qube_runtime::scenario::EstimatorSpec as E;
+    use qube_runtime::scenario::{EstimatorDesign as D, EstimatorSpec as E};
+    let wanted = match kind {
+        ObserverKind::Exact => return Ok(LoopEstimator::Exact),
+        ObserverKind::Fd => E::default(),
+        ObserverKind::Luenberger => E::Luenberger { poles: None },
+        ObserverKind::Kalman => E::Kalman {},
+    };
+    let same_kind = |s: &&E| std::mem::discriminant(*s) == std::mem::discriminant(&wanted);
+    let spec = spec.filter(same_kind).unwrap_or(&wanted);
     let e = |e: qube_mpc::lqr::DesignError| e.to_string();
-    Ok(match kind {
-        ObserverKind::Exact => LoopEstimator::Exact,
-        ObserverKind::Fd => LoopEstimator::FilteredDerivative {
-            cutoff_hz: match spec {
-                Some(E::Fd { cutoff_hz }) => *cutoff_hz,
-                _ => qube_mpc::estimators::FilteredDerivative::REPORT_CUTOFF_HZ,
-            },
+    Ok(match spec.design()? {
+        D::Fd { cutoff_hz } => LoopEstimator::FilteredDerivative { cutoff_hz },
+        D::Luenberger { poles } => LoopEstimator::Observer {
+            l_current: kalman::luenberger_discrete(plant, &poles)
+                .map_err(e)?
+                .l_current,
+            l_continuous: kalman::luenberger(plant, &poles).map_err(e)?.l,
         },
-        ObserverKind::Luenberger => {
-            let poles = match spec {
-                Some(E::Luenberger { poles }) => poles4(poles, kalman::report_luenberger_poles())?,
-                _ => kalman::report_luenberger_poles(),
-            };
-            LoopEstimator::Observer {
-                l_current: kalman::luenberger_discrete(plant, &poles)
-                    .map_err(e)?
-                    .l_current,
-                l_continuous: kalman::luenberger(plant, &poles).map_err(e)?.l,
-            }
-        }
-        ObserverKind::Kalman => {
-            let q = kalman::mat4(&kalman::REPORT_Q_KF);
-            LoopEstimator::Observer {
-                l_current: kalman::kalman_discrete(plant, &q, &kalman::REPORT_R)
-                    .map_err(e)?
-                    .l_current,
-                l_continuous: kalman::kalman_continuous(plant, &q, &kalman::REPORT_R)
-                    .map_err(e)?
-                    .l,
-            }
-        }
+        D::Kalman { q, r } => LoopEstimator::Observer {
+            l_current: kalman::kalman_discrete(plant, &q, &r).map_err(e)?.l_current,
+            l_continuous: kalman::kalman_continuous(plant, &q, &r).map_err(e)?.l,
+        },
+        D::Ekf => return Err("the EKF has no linear closed-loop model".into()),
     })
 }
 
