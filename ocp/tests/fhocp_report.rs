@@ -102,3 +102,31 @@ fn early_arrival_ramp_guess_beats_the_reference_optimum() {
     let tr = solve_default(&p, &params, &init, SqpSettings::default(), |_| {}).unwrap();
     check_solution(&tr);
 }
+
+/// The terminal-equality variant (`x_N = [0, pi, 0, 0]`): the continuation's short problem
+/// drops the equality and its solution, followed by the target held, meets it, so both cold
+/// starts reach the unconstrained optimum's swing-up (2680.109) with the equality holding.
+#[test]
+fn terminal_equality_variant_from_both_cold_starts() {
+    let p = Problem {
+        terminal_constraint: true,
+        ..Problem::default()
+    };
+    for init in [Init::Ramp, Init::Zero] {
+        let tr = solve_default(
+            &p,
+            &Params::default(),
+            &init,
+            SqpSettings::default(),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
+        assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
+        assert!(tr.cost <= 2680.2, "{}: cost {}", init.label(), tr.cost);
+        let xn = tr.x.last().unwrap();
+        for (v, t) in xn.iter().zip(p.target) {
+            assert!((v - t).abs() <= 1e-6, "x_N {xn:?}");
+        }
+    }
+}

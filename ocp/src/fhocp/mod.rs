@@ -187,9 +187,12 @@ pub const CONTINUATION_FRACTION: f64 = 0.38;
 
 /// Intervals of the short-horizon problem the continuation of [`solve`] solves first, or
 /// `None` when it does not apply: only for the uninformative cold starts ([`Init::Zero`],
-/// [`Init::Ramp`]), without a terminal equality (the short problem would have to reach the
-/// target in less time), and when the target is an equilibrium with zero voltage (so the
-/// short solution followed by the target held is a defect-free full-horizon guess).
+/// [`Init::Ramp`]), and when the target is an equilibrium with zero voltage (so the short
+/// solution followed by the target held is a defect-free full-horizon guess, which also
+/// meets a terminal equality `x_N = target`: the short problem keeps the terminal cost and
+/// drops the equality, [`continuation_problem`]). With the terminal equality on the
+/// report's problem the continuation gives 2680.109 in 91 / 42 iterations (ramp / zero)
+/// where the full horizon from the ramp gives 2754.77 in 183.
 ///
 /// Why: on the report's problem the optimal swing-up arrives after ~1.8 s and then holds the
 /// equilibrium; solved on the whole 5 s horizon from a zero or ramp guess, a local method has
@@ -200,7 +203,7 @@ pub const CONTINUATION_FRACTION: f64 = 0.38;
 /// alike: 1.6 s 2692.4, 1.7 s 2692.4, 1.8 s 2680.1, 1.9 s 2680.1, 2.0 s 2680.4, 2.1 s 2707.3,
 /// 2.2 s 2705.9, 2.5 s 2754.8 (every value of the plateau 1.6-2.2 s beats 2753.55).
 pub fn continuation_intervals(problem: &Problem, params: &Params, init: &Init) -> Option<usize> {
-    if !matches!(init, Init::Zero | Init::Ramp) || problem.terminal_constraint {
+    if !matches!(init, Init::Zero | Init::Ramp) {
         return None;
     }
     let target = Vector4::from(problem.target);
@@ -216,7 +219,8 @@ pub fn continuation_intervals(problem: &Problem, params: &Params, init: &Init) -
 pub const CONTINUATION_SUBSTEP_S: f64 = 5e-3;
 
 /// The short problem the horizon continuation of [`solve`] solves first: the first `n1`
-/// intervals of `problem` (same node cost, terminal cost at `t = n1 dt`), integrated with
+/// intervals of `problem` (same node cost, terminal cost at `t = n1 dt`, no terminal
+/// equality), integrated with
 /// the fewest RK4 substeps per interval that keep each substep within
 /// [`CONTINUATION_SUBSTEP_S`] (never more than `problem.substeps`). With the cost summed on
 /// the substeps, its running weights are scaled by `substeps / coarse substeps` so that the
@@ -240,6 +244,7 @@ pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
         intervals: n1,
         horizon: n1 as f64 * dt,
         substeps: coarse,
+        terminal_constraint: false,
         ..problem.clone()
     };
     if problem.cost_on_substeps && coarse != problem.substeps {
@@ -501,8 +506,10 @@ pub fn min_time(
         ..settings
     };
     let solve_at = |t: f64, init: &Init| -> Result<Trajectory, FhocpError> {
+        // (No horizon continuation: each solve only has to be feasible.)
         let p = problem.min_time_problem(t);
-        solve_default(&p, params, init, settings, |_| {})
+        let qp = NativeWithFallback::new(p.intervals);
+        solve_with(&p, params, init, settings, false, qp, |_| {})
     };
     let mut best = solve_at(hi, &Init::Ramp)?;
     log(hi, &best);
@@ -559,5 +566,10 @@ mod tests {
         assert!((s.weights.voltage - 25.0).abs() < 1e-12);
         assert!((s.weights.alpha - 2.5).abs() < 1e-12);
         assert_eq!(s.terminal_weights, p.terminal_weights);
+        let tc = Problem {
+            terminal_constraint: true,
+            ..p.clone()
+        };
+        assert!(!continuation_problem(&tc, 95).terminal_constraint);
     }
 }
