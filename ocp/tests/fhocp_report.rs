@@ -9,6 +9,11 @@ use qube_ocp::fhocp::{
 use qube_ocp::nlp::{SqpSettings, SqpStatus};
 use qube_plant::Params;
 
+/// The problem `p` from `init` with the default params, settings and QP backend.
+fn solve(p: &Problem, init: &Init) -> Trajectory {
+    solve_default(p, &Params::default(), init, SqpSettings::default(), |_| {}).unwrap()
+}
+
 fn check_solution(tr: &Trajectory) {
     assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
     assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
@@ -50,28 +55,14 @@ fn check_solution(tr: &Trajectory) {
 fn report_problem_from_ramp_solves_to_kkt_tolerance_and_beats_the_reference() {
     let p = Problem::default();
     let init = Init::Ramp;
-    let tr = solve_default(
-        &p,
-        &Params::default(),
-        &init,
-        SqpSettings::default(),
-        |_| {},
-    )
-    .unwrap();
+    let tr = solve(&p, &init);
     check_solution(&tr);
 }
 
 #[test]
 fn report_problem_from_zero_solves_to_kkt_tolerance_and_beats_the_reference() {
     let p = Problem::default();
-    let tr = solve_default(
-        &p,
-        &Params::default(),
-        &Init::Zero,
-        SqpSettings::default(),
-        |_| {},
-    )
-    .unwrap();
+    let tr = solve(&p, &Init::Zero);
     check_solution(&tr);
 }
 
@@ -97,9 +88,8 @@ fn without_continuation_the_ramp_lands_in_the_many_swing_optimum() {
 #[test]
 fn early_arrival_ramp_guess_beats_the_reference_optimum() {
     let p = Problem::default();
-    let params = Params::default();
-    let init = multistart_guess(&p, &params, 2).unwrap();
-    let tr = solve_default(&p, &params, &init, SqpSettings::default(), |_| {}).unwrap();
+    let init = multistart_guess(&p, &Params::default(), 2).unwrap();
+    let tr = solve(&p, &init);
     check_solution(&tr);
 }
 
@@ -113,14 +103,7 @@ fn terminal_equality_variant_from_both_cold_starts() {
         ..Problem::default()
     };
     for init in [Init::Ramp, Init::Zero] {
-        let tr = solve_default(
-            &p,
-            &Params::default(),
-            &init,
-            SqpSettings::default(),
-            |_| {},
-        )
-        .unwrap();
+        let tr = solve(&p, &init);
         assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
         assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
         assert!(tr.cost <= 2680.2, "{}: cost {}", init.label(), tr.cost);
