@@ -113,3 +113,23 @@ fn terminal_equality_variant_from_both_cold_starts() {
         }
     }
 }
+
+/// Tighter arm bounds than the report's, from the ramp: the continuation's short problem
+/// keeps 120 deg and the full problem meets the tight bound from an existing swing-up (with
+/// the bound in the short problem, 50 deg ended in `LineSearchFailed` and 30 deg in a
+/// 3677.19 local optimum).
+#[test]
+fn tight_arm_bounds_from_the_ramp() {
+    for (th, best) in [(50.0, 2680.106421), (30.0, 2682.390250)] {
+        let p = Problem {
+            theta_max_deg: th,
+            ..Problem::default()
+        };
+        let tr = solve(&p, &Init::Ramp);
+        assert_eq!(tr.status, SqpStatus::Solved, "{th} deg: {:?}", tr.kkt);
+        assert!(tr.kkt.max() <= 1e-6, "{:?}", tr.kkt);
+        assert!((tr.cost - best).abs() < 1e-4, "{th} deg: cost {}", tr.cost);
+        let max = tr.resim.max_abs_theta.to_degrees();
+        assert!(max <= th + 1e-6, "{th} deg: resim max |theta| {max}");
+    }
+}

@@ -54,7 +54,7 @@ pub mod problem;
 pub mod trajectory;
 
 pub use backend::NativeWithFallback;
-pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights};
+pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights, REPORT_THETA_MAX_DEG};
 pub use trajectory::{Resim, Trajectory, TrajectoryError};
 
 use crate::nlp::{IterLog, MsOcp, Sqp, SqpError, SqpSettings, SqpStatus};
@@ -220,7 +220,7 @@ pub const CONTINUATION_SUBSTEP_S: f64 = 5e-3;
 
 /// The short problem the horizon continuation of [`solve`] solves first: the first `n1`
 /// intervals of `problem` (same node cost, terminal cost at `t = n1 dt`, no terminal
-/// equality), integrated with
+/// equality, an arm bound no tighter than the report's 120 deg), integrated with
 /// the fewest RK4 substeps per interval that keep each substep within
 /// [`CONTINUATION_SUBSTEP_S`] (never more than `problem.substeps`). With the cost summed on
 /// the substeps, its running weights are scaled by `substeps / coarse substeps` so that the
@@ -235,6 +235,16 @@ pub const CONTINUATION_SUBSTEP_S: f64 = 5e-3;
 /// ramp / zero): 10 substeps (exact) 62.2 / 25.2 ms, 5 substeps 43.7 / 18.0 ms, 4 substeps
 /// 37.6 / 17.3 ms, 3 substeps 33.6 / 14.2 ms, all to 2680.106421; 2 substeps (10 ms) 30.2 /
 /// 44.7 ms (from zero 116 iterations), 1 substep a worse optimum (2680.367).
+///
+/// Why the arm bound is relaxed to 120 deg: a tighter bound active along the short
+/// problem's early iterates (from the ramp, the first feedback rollouts swing the arm far
+/// out) is left to the full problem, which then starts from a swing-up that already exists.
+/// Measured from the ramp (zero): `theta_max_deg` 30 gave 3677.19 in 157 iterations (2682.39
+/// in 79) with the bound kept, 2682.39 in 91 (42) relaxed; 50 gave `LineSearchFailed` after
+/// 1017 (2680.106 in 97), 2680.106 in 90 (41); 90: 2680.106 either way. Dropping the bound
+/// altogether was worse where the voltage bound is tight: `voltage_max` 5 from zero took 1071
+/// iterations to 2707.18 instead of 100 to 2680.106 (the short optimum then swings the arm
+/// past 120 deg, which the full problem must undo).
 pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
     let dt = problem.dt();
     let coarse = ((dt / CONTINUATION_SUBSTEP_S) * (1.0 - 1e-9))
@@ -245,6 +255,7 @@ pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
         horizon: n1 as f64 * dt,
         substeps: coarse,
         terminal_constraint: false,
+        theta_max_deg: problem.theta_max_deg.max(REPORT_THETA_MAX_DEG),
         ..problem.clone()
     };
     if problem.cost_on_substeps && coarse != problem.substeps {
@@ -571,5 +582,13 @@ mod tests {
             ..p.clone()
         };
         assert!(!continuation_problem(&tc, 95).terminal_constraint);
+        // The arm bound: no tighter than the report's, a looser one kept.
+        for (th, short) in [(50.0, 120.0), (120.0, 120.0), (150.0, 150.0)] {
+            let q = Problem {
+                theta_max_deg: th,
+                ..p.clone()
+            };
+            assert_eq!(continuation_problem(&q, 95).theta_max_deg, short);
+        }
     }
 }

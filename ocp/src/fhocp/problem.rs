@@ -148,6 +148,9 @@ pub struct Problem {
     pub min_time: MinTime,
 }
 
+/// The report's arm bound `|theta| <= 120 deg` (section 12).
+pub const REPORT_THETA_MAX_DEG: f64 = 120.0;
+
 impl Default for Problem {
     fn default() -> Self {
         Self {
@@ -158,7 +161,7 @@ impl Default for Problem {
             target: [0.0, std::f64::consts::PI, 0.0, 0.0],
             cost_on_substeps: false,
             voltage_max: 10.0,
-            theta_max_deg: 120.0,
+            theta_max_deg: REPORT_THETA_MAX_DEG,
             terminal_constraint: false,
             weights: Weights::default(),
             terminal_weights: TerminalWeights::default(),
