@@ -124,10 +124,25 @@ struct Worst {
 fn validate(name: &str, label: &str, ws: &[f64], tol: (f64, f64), plot: Option<&Path>) -> Worst {
     let d = dir(name);
     let logs: Vec<PathBuf> = ws.iter().map(|&w| run(name, w, &d)).collect();
+    check(name, label, &logs, &[], ws, tol, plot)
+}
+
+/// `qube freq closed LOGS --settle 10 --simulate --json` (plus `extra`) and the checks of
+/// [`validate`] on each of its points, expected at `ws`.
+fn check(
+    name: &str,
+    label: &str,
+    logs: &[PathBuf],
+    extra: &[&str],
+    ws: &[f64],
+    tol: (f64, f64),
+    plot: Option<&Path>,
+) -> Worst {
     let mut cmd = Command::cargo_bin("qube").unwrap();
     cmd.args(["freq", "closed"])
-        .args(&logs)
-        .args(["--settle", "10", "--simulate", "--json"]);
+        .args(logs)
+        .args(["--settle", "10", "--simulate", "--json"])
+        .args(extra);
     if let Some(p) = plot {
         cmd.arg("--plot").arg(p);
     }
@@ -203,6 +218,41 @@ const PAIRS: [(&str, &str, (f64, f64)); 13] = [
     ("freq_closed_lqr_kalman", "lqr + kalman", PLAIN),
     ("freq_closed_pp_pid_fd", "pp-pid + fd", PLAIN), // 9.6
 ];
+
+/// Figure 34 as one run (`scenarios/freq_closed_sweep.toml`: `[reference_sines]` at 1, 4
+/// and 12 rad/s in 40 s segments) read back with `--segment 40`: the same points and
+/// tolerances as the one-frequency runs of the same design.
+#[test]
+fn figure_34_as_one_sweep_run_with_reference_sines() {
+    let name = "freq_closed_sweep";
+    let d = dir(name);
+    let log = d.join("sweep.mcap");
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .arg("run")
+        .arg(scenario(name))
+        .arg("--out")
+        .arg(&log)
+        .args(["--no-plot", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(s["end"], "completed", "{s}");
+    assert_eq!(s["faults"].as_array().unwrap().len(), 0, "{s}");
+    let plot = d.join("sweep.png");
+    let w = check(
+        name,
+        "lqr-integral + fd",
+        &[log],
+        &["--segment", "40"],
+        &[1.0, 4.0, 12.0],
+        TIGHT,
+        Some(&plot),
+    );
+    eprintln!("sweep: worst {w:?}");
+    assert!(std::fs::metadata(&plot).unwrap().len() > 10_000);
+}
 
 fn pair(i: usize, ws: &[f64]) {
     let (name, label, tol) = PAIRS[i];

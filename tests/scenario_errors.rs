@@ -44,6 +44,17 @@ fn errors_name_the_key() {
     ))
     .contains("period_s"));
     assert!(err(&format!("{OK}\n[plant.overrides]\nmp = -1.0\n")).contains("mp"));
+    let sines = "\n[reference_sines]\nfreqs_hz = [0.5, 1.0]\nsegment_s = 20.0\n";
+    let e = err(&format!("{OK}{sines}amplitudes = [0.1]\n"));
+    assert!(
+        e.contains("[reference_sines]") && e.contains("amplitudes"),
+        "{e}"
+    );
+    let e = err(&format!("{OK}{sines}"));
+    assert!(
+        e.contains("[reference_sines]") && e.contains("amplitude"),
+        "{e}"
+    );
     assert!(err(&format!(
         "{OK}\n[plant.device]\nkind = \"sim\"\nsubsteps = 0\n"
     ))

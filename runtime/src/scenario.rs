@@ -13,7 +13,7 @@ use crate::control::{
 use crate::estimate::{Estimator, MpcEstimator};
 use crate::rt::{Clock, ClockKind, Engine, RtOptions};
 use crate::safety::{Safety, SafetyConfig};
-use crate::signal::{Disturbance, Signal};
+use crate::signal::{Disturbance, Signal, Sines};
 use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
 use qube_mpc::estimators::{Ekf, EkfSettings, FilteredDerivative, LinearObserver};
@@ -62,6 +62,10 @@ pub struct Scenario {
     /// Arm reference theta_ref(t) [rad].
     #[serde(default)]
     pub reference: Signal,
+    /// Constant-frequency sines added to `reference`, one per segment: a closed-loop
+    /// frequency sweep in one run (`qube freq closed LOG --segment segment_s`).
+    #[serde(default)]
+    pub reference_sines: Option<Sines>,
     #[serde(default)]
     pub disturbance: Vec<Disturbance>,
 }
@@ -361,6 +365,9 @@ impl ScenarioFile {
         s.reference
             .validate()
             .map_err(|e| format!("[reference] {e}"))?;
+        if let Some(r) = &s.reference_sines {
+            r.validate().map_err(|e| format!("[reference_sines] {e}"))?;
+        }
         for (i, d) in s.disturbance.iter().enumerate() {
             d.signal
                 .validate()
@@ -607,6 +614,7 @@ impl ScenarioFile {
             sup,
             Safety::new(self.safety(), self.design.Ts),
             self.scenario.reference,
+            self.scenario.reference_sines.clone(),
             self.scenario.disturbance.clone(),
             telemetry,
             self.n_ticks() as usize + 1,

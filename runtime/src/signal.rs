@@ -6,6 +6,89 @@
 use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
+/// A list of sines at constant frequencies, back to back (report sections 4 and 7): segment
+/// `i` covers `[t0 + i segment_s, t0 + (i + 1) segment_s)` and is
+/// `offset + a_i sin(2 pi f_i (t - t_i))`, `t_i` its start, `a_i` the segment's entry of
+/// `amplitudes` or else `amplitude`. The open-loop input of a frequency experiment
+/// ([`crate::control::OpenLoopSpec::sines`]) or an arm reference added to the scenario's
+/// `[reference]` (`[reference_sines]`), read back with `qube freq open|closed --segment
+/// segment_s` when `t0 = 0`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sines {
+    #[serde(default)]
+    pub amplitude: f64,
+    /// One amplitude per frequency (instead of `amplitude`): a closed loop's gain varies
+    /// along a sweep.
+    #[serde(default)]
+    pub amplitudes: Option<Vec<f64>>,
+    pub freqs_hz: Vec<f64>,
+    pub segment_s: f64,
+    #[serde(default)]
+    pub t0: f64,
+    #[serde(default)]
+    pub offset: f64,
+}
+
+impl Sines {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.amplitude.is_finite() && self.offset.is_finite() && self.t0.is_finite()) {
+            return Err("keys `amplitude`, `offset`, `t0`: must be finite".into());
+        }
+        if !(self.segment_s > 0.0 && self.segment_s.is_finite()) {
+            return Err(format!(
+                "key `segment_s`: must be > 0, got {}",
+                self.segment_s
+            ));
+        }
+        if self.freqs_hz.is_empty() {
+            return Err("key `freqs_hz`: give at least one frequency".into());
+        }
+        if let Some(f) = self.freqs_hz.iter().find(|f| !(**f > 0.0 && f.is_finite())) {
+            return Err(format!("key `freqs_hz`: must be > 0 and finite, got {f}"));
+        }
+        if self.amplitudes.is_some() == (self.amplitude != 0.0) {
+            return Err("give one of `amplitude` (nonzero) or `amplitudes`".into());
+        }
+        if let Some(a) = &self.amplitudes {
+            if a.len() != self.freqs_hz.len() {
+                return Err(format!(
+                    "key `amplitudes`: one per frequency, got {} for {}",
+                    a.len(),
+                    self.freqs_hz.len()
+                ));
+            }
+            if a.iter().any(|v| !v.is_finite()) {
+                return Err("key `amplitudes`: must be finite".into());
+            }
+        }
+        Ok(())
+    }
+
+    /// End of the last segment [s].
+    pub fn t_end(&self) -> f64 {
+        self.t0 + self.segment_s * self.freqs_hz.len() as f64
+    }
+
+    /// Value and time derivative at `t`, `None` after the last segment (0 before `t0`).
+    pub fn eval(&self, t: f64) -> Option<(f64, f64)> {
+        if t < self.t0 {
+            return Some((0.0, 0.0));
+        }
+        let i = ((t - self.t0) / self.segment_s).floor() as usize;
+        let f = *self.freqs_hz.get(i)?;
+        let a = self.amplitudes.as_ref().map_or(self.amplitude, |v| v[i]);
+        let ti = self.t0 + i as f64 * self.segment_s;
+        let (s, c) = (TAU * f * (t - ti)).sin_cos();
+        Some((self.offset + a * s, a * TAU * f * c))
+    }
+
+    /// The value at `t`, `None` after the last segment (0 before `t0`).
+    pub fn value(&self, t: f64) -> Option<f64> {
+        self.eval(t).map(|(v, _)| v)
+    }
+}
+
 /// A scalar signal of time. Amplitudes and offsets in the unit of the target (rad or V).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
@@ -345,6 +428,40 @@ pub struct Disturbance {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sines_segments_amplitudes_and_derivative() {
+        let s = Sines {
+            amplitude: 0.0,
+            amplitudes: Some(vec![0.2, 0.05]),
+            freqs_hz: vec![0.5, 2.0],
+            segment_s: 4.0,
+            t0: 1.0,
+            offset: 0.1,
+        };
+        s.validate().unwrap();
+        assert_eq!(s.eval(0.5), Some((0.0, 0.0)));
+        // Each segment restarts at phase 0 with its own amplitude.
+        let (v, d) = s.eval(5.0 + 0.125).unwrap();
+        assert!((v - (0.1 + 0.05)).abs() < 1e-12 && d.abs() < 1e-12);
+        for t in [1.3, 3.7, 5.6, 8.2] {
+            let h = 1e-6;
+            let fd = (s.value(t + h).unwrap() - s.value(t - h).unwrap()) / (2.0 * h);
+            assert!((s.eval(t).unwrap().1 - fd).abs() < 1e-6, "t {t}");
+        }
+        assert_eq!(s.eval(9.0), None);
+        assert!((s.t_end() - 9.0).abs() < 1e-12);
+        let both = Sines {
+            amplitude: 0.1,
+            ..s.clone()
+        };
+        assert!(both.validate().unwrap_err().contains("amplitude"));
+        let short = Sines {
+            amplitudes: Some(vec![0.2]),
+            ..s
+        };
+        assert!(short.validate().unwrap_err().contains("amplitudes"));
+    }
 
     #[test]
     fn derivatives_match_finite_differences() {

@@ -194,6 +194,7 @@ pub fn execute(
         sup,
         Safety::new(sf.safety(), ts),
         sf.scenario.reference,
+        sf.scenario.reference_sines.clone(),
         sf.scenario.disturbance.clone(),
         telemetry,
         n_ticks as usize + 1,

@@ -10,62 +10,9 @@
 
 use super::{ControlInput, Controller, Outcome};
 use crate::signal::Signal;
+pub use crate::signal::Sines;
 use qube_plant::State;
 use serde::{Deserialize, Serialize};
-use std::f64::consts::TAU;
-
-/// A list of sine inputs at constant frequencies, back to back (report section 4): segment
-/// `i` covers `[t0 + i segment_s, t0 + (i + 1) segment_s)` and applies
-/// `offset + amplitude sin(2 pi f_i (t - t_i))`, `t_i` its start. Matches
-/// `qube freq open --segment segment_s` on a log that starts at `t = 0` when `t0 = 0`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Sines {
-    pub amplitude: f64,
-    pub freqs_hz: Vec<f64>,
-    pub segment_s: f64,
-    #[serde(default)]
-    pub t0: f64,
-    #[serde(default)]
-    pub offset: f64,
-}
-
-impl Sines {
-    pub fn validate(&self) -> Result<(), String> {
-        if !(self.amplitude.is_finite() && self.offset.is_finite() && self.t0.is_finite()) {
-            return Err("keys `amplitude`, `offset`, `t0`: must be finite".into());
-        }
-        if !(self.segment_s > 0.0 && self.segment_s.is_finite()) {
-            return Err(format!(
-                "key `segment_s`: must be > 0, got {}",
-                self.segment_s
-            ));
-        }
-        if self.freqs_hz.is_empty() {
-            return Err("key `freqs_hz`: give at least one frequency".into());
-        }
-        if let Some(f) = self.freqs_hz.iter().find(|f| !(**f > 0.0 && f.is_finite())) {
-            return Err(format!("key `freqs_hz`: must be > 0 and finite, got {f}"));
-        }
-        Ok(())
-    }
-
-    /// End of the last segment [s].
-    pub fn t_end(&self) -> f64 {
-        self.t0 + self.segment_s * self.freqs_hz.len() as f64
-    }
-
-    /// The value at `t`, `None` after the last segment (0 before `t0`).
-    pub fn value(&self, t: f64) -> Option<f64> {
-        if t < self.t0 {
-            return Some(0.0);
-        }
-        let i = ((t - self.t0) / self.segment_s).floor() as usize;
-        let f = *self.freqs_hz.get(i)?;
-        let ti = self.t0 + i as f64 * self.segment_s;
-        Some(self.offset + self.amplitude * (TAU * f * (t - ti)).sin())
-    }
-}
 
 /// One term of the open-loop input: a [`Signal`] that contributes while `t < until_s` (always
 /// when `until_s` is absent), so terms sum (`sine + constant`) or follow each other (a sine up
@@ -191,6 +138,7 @@ mod tests {
             ],
             sines: Some(Sines {
                 amplitude: 2.0,
+                amplitudes: None,
                 freqs_hz: vec![0.5, 2.0],
                 segment_s: 4.0,
                 t0: 0.0,
@@ -208,6 +156,7 @@ mod tests {
             input: vec![],
             sines: Some(Sines {
                 amplitude: 1.0,
+                amplitudes: None,
                 freqs_hz: vec![1.0, -2.0],
                 segment_s: 1.0,
                 t0: 0.0,

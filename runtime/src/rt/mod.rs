@@ -20,7 +20,7 @@ pub mod clock;
 use crate::control::ControlInput;
 use crate::estimate::Estimator;
 use crate::safety::Safety;
-use crate::signal::{Disturbance, DisturbanceTarget, Signal};
+use crate::signal::{Disturbance, DisturbanceTarget, Signal, Sines};
 use crate::supervisor::Supervisor;
 use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming};
 use crate::types::{alpha_up, Fault, Mode, Transition};
@@ -93,6 +93,9 @@ pub struct Engine {
     pub supervisor: Supervisor,
     pub safety: Safety,
     pub reference: Signal,
+    /// Constant-frequency sines added to `reference`, one per segment (a closed-loop
+    /// frequency sweep in one run); nothing is added after the last segment.
+    pub reference_sines: Option<Sines>,
     pub disturbances: Vec<Disturbance>,
     pub telemetry: Telemetry,
     /// LED colours by mode are written on mode changes.
@@ -162,6 +165,7 @@ impl Engine {
         supervisor: Supervisor,
         safety: Safety,
         reference: Signal,
+        reference_sines: Option<Sines>,
         disturbances: Vec<Disturbance>,
         telemetry: Telemetry,
         capacity_ticks: usize,
@@ -174,6 +178,7 @@ impl Engine {
             supervisor,
             safety,
             reference,
+            reference_sines,
             disturbances,
             telemetry,
             leds: true,
@@ -282,7 +287,11 @@ impl Engine {
                 DisturbanceTarget::Voltage => d_volt += d.signal.value(t),
             }
         }
-        let (theta_ref, theta_ref_dot) = self.reference.eval(t);
+        let (mut theta_ref, mut theta_ref_dot) = self.reference.eval(t);
+        if let Some((v, d)) = self.reference_sines.as_ref().and_then(|s| s.eval(t)) {
+            theta_ref += v;
+            theta_ref_dot += d;
+        }
         let theta_c = meas.theta + d_theta;
         // --- estimate
         let t_est0 = Instant::now();
