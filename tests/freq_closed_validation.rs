@@ -86,24 +86,25 @@ fn run(name: &str, w: f64, d: &Path) -> PathBuf {
     let toml = d.join(format!("{name}_{w}.toml"));
     std::fs::write(&toml, out).unwrap();
     let log = d.join(format!("{name}_{w}.mcap"));
+    qube_run(&toml, &log, &format!("{name} at {w}"));
+    log
+}
+
+/// `qube run SCENARIO --out LOG`, which must complete without a fault.
+fn qube_run(scenario: &Path, log: &Path, what: &str) {
     let o = Command::cargo_bin("qube")
         .unwrap()
         .arg("run")
-        .arg(&toml)
+        .arg(scenario)
         .arg("--out")
-        .arg(&log)
+        .arg(log)
         .args(["--no-plot", "--json"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s: Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(s["end"], "completed", "{name} at {w}: {s}");
-    assert_eq!(
-        s["faults"].as_array().unwrap().len(),
-        0,
-        "{name} at {w}: {s}"
-    );
-    log
+    assert_eq!(s["end"], "completed", "{what}: {s}");
+    assert_eq!(s["faults"].as_array().unwrap().len(), 0, "{what}: {s}");
 }
 
 fn f(v: &Value, k: &str) -> f64 {
@@ -227,19 +228,7 @@ fn figure_34_as_one_sweep_run_with_reference_sines() {
     let name = "freq_closed_sweep";
     let d = dir(name);
     let log = d.join("sweep.mcap");
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .arg("run")
-        .arg(scenario(name))
-        .arg("--out")
-        .arg(&log)
-        .args(["--no-plot", "--json"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let s: Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(s["end"], "completed", "{s}");
-    assert_eq!(s["faults"].as_array().unwrap().len(), 0, "{s}");
+    qube_run(&scenario(name), &log, name);
     let plot = d.join("sweep.png");
     let w = check(
         name,
