@@ -1118,16 +1118,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                     Block::Hinge(idx) => self.release_kink(idx),
                 }
             } else {
-                let mut l = 0;
-                while l < self.kinks.len() {
-                    let idx = self.kinks[l];
-                    let h = &self.hinges[idx];
-                    if h.nu < -thr || h.nu > h.l1 + thr {
-                        self.release_kink(idx);
-                    } else {
-                        l += 1;
-                    }
-                }
+                self.release_wrong_kinks(thr);
             }
         }
     }
@@ -1191,17 +1182,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             }
         }
         // Hinges: leave kinks with wrong multipliers, enter kinks where the target crossed.
-        let mut l = 0;
-        while l < self.kinks.len() {
-            let idx = self.kinks[l];
-            let h = &self.hinges[idx];
-            if h.nu < -thr || h.nu > h.l1 + thr {
-                self.release_kink(idx);
-                changed = true;
-            } else {
-                l += 1;
-            }
-        }
+        changed |= self.release_wrong_kinks(thr);
         // A hinge whose target crossed its kink: the primal-dual rule with unit weight,
         // `nu~ = nu + s` (`nu = 0` inactive, `l1` violated), gives the kink for
         // `0 <= nu~ <= l1` and the far piece otherwise.
@@ -1337,6 +1318,24 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             }
             h.state = new;
         }
+    }
+
+    /// Release every kink whose multiplier is outside `[0, l1]` by more than `thr`; true if
+    /// any was.
+    fn release_wrong_kinks(&mut self, thr: f64) -> bool {
+        let mut released = false;
+        let mut l = 0;
+        while l < self.kinks.len() {
+            let idx = self.kinks[l];
+            let h = &self.hinges[idx];
+            if h.nu < -thr || h.nu > h.l1 + thr {
+                self.release_kink(idx);
+                released = true;
+            } else {
+                l += 1;
+            }
+        }
+        released
     }
 
     /// Move a kink with a wrong multiplier to the piece its sign points to.
