@@ -134,6 +134,38 @@ impl QubeIo for AnyDevice {
             _ => None,
         }
     }
+    fn skipped_samples(&self) -> u64 {
+        each!(self, d => d.skipped_samples())
+    }
+}
+
+impl AnyDevice {
+    /// What the backend set up that the operator should see in the run summary: the HIL
+    /// watchdog's expiration states (or why it is unsupported), the task's overflow mode and
+    /// the card-specific options. None for SPI (no watchdog is documented there).
+    pub fn setup_summary(&self) -> Option<String> {
+        match self {
+            AnyDevice::Hil(h) => Some(format!(
+                "{}; task buffer {}{}",
+                h.watchdog(),
+                match h.overflow_mode() {
+                    crate::hil::ffi::buffer_mode::SYNCHRONIZE => "SYNCHRONIZE (virtual QUBE)",
+                    _ => "OVERWRITE",
+                },
+                h.card_options()
+                    .map_or(String::new(), |o| format!("; card options \"{o}\""))
+            )),
+            _ => None,
+        }
+    }
+
+    /// Task buffer overflows (samples lost before they were read), HIL only.
+    pub fn overflows(&self) -> Option<u32> {
+        match self {
+            AnyDevice::Hil(h) => Some(h.overflows()),
+            _ => None,
+        }
+    }
 }
 
 /// Open the configured backend (no safety layer).

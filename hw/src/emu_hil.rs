@@ -180,6 +180,14 @@ pub struct EmuStats {
     pub enabled: u8,
     pub ao0: f64,
     pub overflows: i32,
+    /// `hil_set_card_specific_options` calls that succeeded.
+    pub options_calls: u32,
+    /// The task's buffer overflow mode (-1 until set).
+    pub overflow_mode: i32,
+    /// The digital expiration state the watchdog was given (-1 until set).
+    pub wd_digital_state: i32,
+    /// Injected stalls (`stall_at` / `stall_ms`) that happened.
+    pub stalls: u32,
 }
 
 /// The emulated library's test-only entry points for one open card: the true plant state

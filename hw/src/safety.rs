@@ -254,6 +254,7 @@ pub struct SafeDevice<D: QubeIo + 'static> {
     ticks: u64,
     last_applied: f64,
     last_sample: Option<RawSample>,
+    skipped: u64,
     theta_trip: f64,
     tach: EncoderTachCheck,
     name: String,
@@ -328,6 +329,7 @@ impl<D: QubeIo + 'static> SafeDevice<D> {
             ticks: 0,
             last_applied: 0.0,
             last_sample: None,
+            skipped: 0,
             name,
             paces,
             wd,
@@ -571,6 +573,8 @@ impl<D: QubeIo + 'static> QubeIo for SafeDevice<D> {
         };
         self.ticks += 1;
         self.last_sample = Some(s);
+        // Cached here, under the lock the read already holds.
+        self.skipped = d.skipped_samples();
         if self.state == SafeState::Fault || self.state == SafeState::Calibrating {
             return Ok(s);
         }
@@ -678,6 +682,10 @@ impl<D: QubeIo + 'static> QubeIo for SafeDevice<D> {
 
     fn true_state(&self) -> Option<[f64; 4]> {
         self.sh.lock().true_state()
+    }
+
+    fn skipped_samples(&self) -> u64 {
+        self.skipped
     }
 }
 

@@ -69,6 +69,12 @@ pub trait QubeIo: Send {
     fn true_state(&self) -> Option<[f64; 4]> {
         None
     }
+    /// Samples the device read past so far to hand back the newest one (a hardware-clocked
+    /// backend whose buffer filled while the loop stalled). Cumulative; 0 for devices that
+    /// never queue samples.
+    fn skipped_samples(&self) -> u64 {
+        0
+    }
 }
 
 /// A measurement in model units.

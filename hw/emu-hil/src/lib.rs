@@ -1,24 +1,60 @@
 //! An emulated Quanser HIL library: a `cdylib` exporting the `hil_*` C symbols that
-//! `qube-hw`'s HIL backend uses, with the same semantics, backed by `qube_hw::emu::EmuPlant`
-//! in the device's raw conventions (raw counts, `V_raw = -V_model`, +-15 V, stall detected when
-//! stalled with more than 5 V, stall error after 3 s, injectable amplifier fault).
+//! `qube-hw`'s HIL backend uses, with the semantics Quanser's `hil.h` and `quanser_messages.h`
+//! document and Quanser's own error codes (`qube_hw::hil::ffi::qerr`, each checked against
+//! `quanser_errors.h`), backed by `qube_hw::emu::EmuPlant` in the device's raw conventions (raw
+//! counts, `V_raw = -V_model`, +-15 V, stall detected when stalled with more than 5 V, stall
+//! error after 3 s, injectable amplifier fault).
 //!
 //! The backend loads it through exactly the same path as the real `libhil.so`: point
 //! `QUANSER_HIL_LIB` (or `[device.hil] library`) at `target/<profile>/libqube_emu_hil.so`
 //! (`cargo build -p qube-emu-hil` builds it; `qube_hw::emu_hil::ensure_built` does that for
 //! tests).
 //!
-//! Boards: `qube_servo2_usb` and `qube_servo3_usb`; any identifier, each identifier its own
-//! board. Options ride on the identifier as a query string (`"0?clock=fast&amp_fault_at=1.5"`)
-//! so parallel tests do not race on environment variables; the environment variables
-//! `QUBE_EMU_HIL_CLOCK` (`fast` | `realtime`, default realtime) and `QUBE_EMU_HIL_AMP_FAULT`
-//! (seconds of simulated time) set the defaults. Options:
-//! - `clock=fast|realtime`: `fast` advances the plant by one period per `hil_task_read`
-//!   without sleeping (simulated time); `realtime` blocks until the sample's wall-clock time.
+//! **Boards**: `qube_servo2_usb` and `qube_servo3_usb` (anything else: -179
+//! `QERR_UNRECOGNIZED_BOARD_TYPE`). Each identifier is its own board. An identifier of the form
+//! `<id>@tcpip://...` is a *virtual* QUBE (Quanser Interactive Labs): its reader task accepts
+//! the simulated-card buffer modes WAIT (3) and SYNCHRONIZE (4), which a hardware card refuses
+//! (-6 `QERR_NOT_SUPPORTED`; `hil.h`: "not supported by hardware cards").
+//!
+//! **Options** ride on the identifier as a query string, after the URI's own options when there
+//! is one (`"0?clock=fast&amp_fault_at=1.5"`, `"0@tcpip://localhost:18921?nagle='off'&clock=fast"`;
+//! `&` or `,` separate them), so parallel tests do not race on environment variables; the
+//! environment variables `QUBE_EMU_HIL_CLOCK` (`fast` | `realtime`, default realtime) and
+//! `QUBE_EMU_HIL_AMP_FAULT` (seconds of simulated time) set the defaults. An unknown option is
+//! -401 `QERR_INVALID_BOARD_IDENTIFIER`, a bad value -22 `QERR_INVALID_URI_OPTION_VALUE`.
+//! - `clock=fast|realtime`: `fast` advances the plant by one period per sample read without
+//!   sleeping (simulated time: nothing ever queues); `realtime` produces sample k at
+//!   `start + k / rate` on the wall clock, so a reader that stalls finds samples queued.
 //! - `amp_fault_at=<s>`: assert the amplifier-fault input from that simulated time on.
-//! - `read_fail_at=<n>`: `hil_task_read` fails from the n-th sample on (a lost USB link).
+//! - `read_fail_at=<n>`: `hil_task_read` fails from the n-th sample on with -1160
+//!   `QERR_DEVICE_DISCONNECTED` (a lost USB link).
 //! - `end_stop_deg=<deg>`: mechanical end stops (default 137 deg), e.g. small to stall the motor.
-//! - `watchdog=0`: the board does not support the watchdog (`hil_watchdog_*` return -94).
+//! - `watchdog=0`: no watchdog (each `hil_watchdog_*` returns its own "function not supported
+//!   by this particular card" code, -591 .. -599); `watchdog=tristate`: the board accepts only
+//!   tri-state as the digital expiration state and answers -602
+//!   `QERR_DIGITAL_EXPIRATION_STATE_NOT_TRISTATE` otherwise.
+//! - `stall_at=<s>`, `stall_ms=<ms>`: the first `hil_write_analog` at or after that simulated
+//!   time takes `stall_ms` of wall-clock time (a stalled loop; the reader task runs on).
+//!
+//! **Buffer overflow modes** (`hil_task_set_buffer_overflow_mode`): ERROR (0, the default: a
+//! full buffer makes every later read fail with -111 `QERR_BUFFER_OVERFLOW`), OVERWRITE (1:
+//! the oldest samples are lost and counted by `hil_task_get_buffer_overflows`), and for a virtual
+//! board WAIT (3) and SYNCHRONIZE (4): the simulated plant waits for the reader, so a read
+//! blocks until its sample is produced, nothing is overwritten and nothing queues after a
+//! stall. DISCARD (2) is not emulated (-6); any other value is -1080 `QERR_INVALID_BUFFER_MODE`.
+//!
+//! **Card-specific options** (`hil_set_card_specific_options`): the QUBE-Servo 3 takes the
+//! options of Quanser's Python library (`deadband_compensation`, `pwm_en`, `enc0_velocity`,
+//! `enc1_velocity`, `min_diode_compensation`, `max_diode_compensation`; unknown: -573, bad
+//! value: -574); with `pwm_en=1` analog output 0 is not available (-133, as the QS3 manual says
+//! that the PWM output then replaces it). The QUBE-Servo 2 takes none (-573 for any option).
+//!
+//! **Watchdog**: expiration states AO0 = 0 V (any other voltage: -601) and DO0 = low or
+//! tri-state (high: -1051; `watchdog=tristate` boards: low is -602). On expiry AO0 goes to 0 V
+//! and DO0 to its state (tri-state leaves the enable line floating; the emulator treats the
+//! amplifier as disabled, which the QUBE's behaviour is not documented to guarantee), and
+//! writes are ignored until `hil_watchdog_clear` (Quanser documents that access is blocked, not
+//! which code a write returns).
 //!
 //! **One open only, across processes.** Each open board holds a lock file
 //! `$QUBE_EMU_HIL_LOCK_DIR` (default the temp dir) `/qube-emu-hil-<board>-<id>.lock` holding
@@ -27,15 +63,20 @@
 //! When the owner died without closing (killed mid-run), the lock is stale: the next open
 //! succeeds, records what the dead session last commanded ([`EmuStats::stale_ao0`]), and the
 //! emulator records the new session's first AO0 write ([`EmuStats::first_ao0`]), which the HIL
-//! backend's open sequence makes 0 V before anything is enabled.
+//! backend's open sequence makes 0 V before anything is enabled. A lock file that cannot be
+//! written is -110 `QERR_UNABLE_TO_LOCK_DEVICE`.
 //!
-//! Error codes -1073, -108, -94 and -6 are Quanser's (see `QUBE_HARDWARE.md` 1.1.4); the
-//! others below are the emulator's own choice, each with a message from
-//! `msg_get_error_messageA`.
+//! **Messages**: `msg_get_error_messageA` behaves as `quanser_messages.h` says: with a buffer
+//! it returns the number of characters copied (truncated to fit, NUL-terminated), with a NULL
+//! buffer the message's length (truncated to `length`), and for a code it has no message for
+//! -172 `QERR_ERROR_MESSAGE_NOT_FOUND`. The messages are short paraphrases of Quanser's.
 
 #![allow(clippy::missing_safety_doc)]
 
 use qube_hw::emu::{EmuPlant, EmuPlantConfig};
+pub use qube_hw::emu_hil::EmuStats;
+use qube_hw::hil::ffi::qerr::*;
+use qube_hw::hil::ffi::{buffer_mode, digital_state};
 use std::collections::HashMap;
 use std::ffi::{c_char, c_int, c_void, CStr};
 use std::path::PathBuf;
@@ -44,33 +85,112 @@ use std::time::{Duration, Instant};
 
 pub type TError = c_int;
 
-pub const QERR_INVALID_ARGUMENT: TError = -1;
-pub const QERR_NOT_SUPPORTED: TError = -6;
-pub const QERR_INVALID_HANDLE: TError = -7;
-pub const QERR_COMMUNICATION_FAILED: TError = -44;
-pub const QERR_FUNCTION_NOT_SUPPORTED: TError = -94;
-pub const QERR_BOARD_NOT_FOUND: TError = -108;
-pub const QERR_TASK_NOT_RUNNING: TError = -200;
-pub const QERR_CHANNEL_INVALID: TError = -201;
-pub const QERR_BOARD_ALREADY_OPEN: TError = -1073;
-pub const QERR_WATCHDOG_EXPIRED: TError = -1091;
-pub const QERR_LOCK_FILE: TError = -1200;
+/// The message for a code this library returns (paraphrasing `quanser_errors.h`).
+fn message(code: TError) -> Option<&'static str> {
+    Some(match code {
+        INVALID_ARGUMENT => "An argument is invalid.",
+        NOT_SUPPORTED => "The option or operation is not supported here.",
+        STRING_TOO_SMALL => "The string buffer is too small for the result.",
+        INVALID_URI_OPTION_VALUE => "A URI option has an invalid value.",
+        INVALID_CARD_HANDLE => "The t_card handle is not a valid card.",
+        CARD_ARGUMENT_IS_NULL => "The card argument to hil_open is NULL.",
+        CARD_TYPE_ARGUMENT_IS_NULL => "The card type argument to hil_open is NULL.",
+        MISSING_ANALOG_INPUTS => "Analog input channels are missing although their number is nonzero.",
+        MISSING_ANALOG_OUTPUTS => "Analog output channels are missing although their number is nonzero.",
+        MISSING_ENCODER_INPUTS => "Encoder input channels are missing although their number is nonzero.",
+        MISSING_DIGITAL_INPUTS => "Digital input channels are missing although their number is nonzero.",
+        MISSING_DIGITAL_OUTPUTS => "Digital output channels are missing although their number is nonzero.",
+        MISSING_OTHER_INPUTS => "Other input channels are missing although their number is nonzero.",
+        MISSING_OTHER_OUTPUTS => "Other output channels are missing although their number is nonzero.",
+        TASK_ARGUMENT_IS_NULL => "The task argument is NULL.",
+        INVALID_TASK_HANDLE => "The task handle is invalid.",
+        UNABLE_TO_LOCK_DEVICE => "Exclusive access to the device could not be obtained.",
+        BUFFER_OVERFLOW => "The task buffer overflowed: samples were not read fast enough.",
+        INVALID_ANALOG_INPUT_CHANNEL => "An analog input channel number is not valid.",
+        INVALID_ENCODER_INPUT_CHANNEL => "An encoder input channel number is not valid.",
+        INVALID_DIGITAL_INPUT_CHANNEL => "A digital input channel number is not valid.",
+        INVALID_OTHER_INPUT_CHANNEL => "An other input channel number is not valid.",
+        INVALID_ANALOG_OUTPUT_CHANNEL => "An analog output channel number is not valid.",
+        INVALID_PWM_OUTPUT_CHANNEL => "A PWM output channel number is not valid.",
+        INVALID_DIGITAL_OUTPUT_CHANNEL => "A digital output channel number is not valid.",
+        INVALID_OTHER_OUTPUT_CHANNEL => "An other output channel number is not valid.",
+        CLOCK_NOT_SUPPORTED => "The clock is not supported by this board.",
+        CLOCK_FREQUENCY_NOT_POSITIVE => "The clock frequency is zero or negative.",
+        CLOCK_FREQUENCY_TOO_HIGH => "The clock frequency is too high for this clock.",
+        MISSING_ANALOG_INPUT_BUFFER => "No buffer was given for the analog inputs.",
+        MISSING_ENCODER_INPUT_BUFFER => "No buffer was given for the encoder inputs.",
+        MISSING_DIGITAL_INPUT_BUFFER => "No buffer was given for the digital inputs.",
+        MISSING_OTHER_INPUT_BUFFER => "No buffer was given for the other inputs.",
+        MISSING_ANALOG_OUTPUT_BUFFER => "No values were given for the analog outputs.",
+        MISSING_DIGITAL_OUTPUT_BUFFER => "No values were given for the digital outputs.",
+        MISSING_OTHER_OUTPUT_BUFFER => "No values were given for the other outputs.",
+        UNRECOGNIZED_BOARD_TYPE => "The board type is not recognized.",
+        INVALID_NUMBER_OF_SAMPLES_IN_BUFFER => "The task buffer must hold more than zero samples.",
+        CARD_IDENTIFIER_ARGUMENT_IS_NULL => "The card identifier argument is NULL.",
+        INVALID_BOARD_IDENTIFIER => "The board identifier is not valid.",
+        CARD_SPECIFIC_OPTION_NOT_RECOGNIZED => "A card-specific option is not recognized.",
+        CARD_SPECIFIC_OPTION_VALUE_NOT_RECOGNIZED => "The value of a card-specific option is not recognized.",
+        HIL_WATCHDOG_SET_ANALOG_EXPIRATION_STATE_NOT_SUPPORTED => "This card does not support hil_watchdog_set_analog_expiration_state.",
+        HIL_WATCHDOG_SET_DIGITAL_EXPIRATION_STATE_NOT_SUPPORTED => "This card does not support hil_watchdog_set_digital_expiration_state.",
+        HIL_WATCHDOG_START => "This card does not support hil_watchdog_start.",
+        HIL_WATCHDOG_STOP => "This card does not support hil_watchdog_stop.",
+        HIL_WATCHDOG_RELOAD => "This card does not support hil_watchdog_reload.",
+        HIL_WATCHDOG_CLEAR => "This card does not support hil_watchdog_clear.",
+        ANALOG_EXPIRATION_STATE_NOT_ZERO => "This board can only reset the analog outputs to zero on watchdog expiry.",
+        DIGITAL_EXPIRATION_STATE_NOT_TRISTATE => "This board can only tri-state the digital outputs on watchdog expiry.",
+        DIGITAL_EXPIRATION_STATE_NOT_ZERO => "This board can only reset the digital outputs to zero on watchdog expiry.",
+        BOARD_ALREADY_OPEN => "The board is already open in another process; it allows one at a time.",
+        INVALID_BUFFER_MODE => "The buffer mode is invalid.",
+        DEVICE_DISCONNECTED => "The device was disconnected (outside intervention, firmware error or insufficient power).",
+        _ => return None,
+    })
+}
 
-fn message(code: TError) -> &'static str {
-    match code {
-        QERR_INVALID_ARGUMENT => "An invalid argument was passed",
-        QERR_NOT_SUPPORTED => "The operation is not supported",
-        QERR_INVALID_HANDLE => "The card or task handle is invalid",
-        QERR_COMMUNICATION_FAILED => "Communication with the board failed (emulated USB link loss)",
-        QERR_FUNCTION_NOT_SUPPORTED => "The function is not supported by this board",
-        QERR_BOARD_NOT_FOUND => "The board type is unknown or the board was not found",
-        QERR_TASK_NOT_RUNNING => "The task has not been started",
-        QERR_CHANNEL_INVALID => "A channel number is not valid for this board",
-        QERR_BOARD_ALREADY_OPEN => "The board is already open by another process or handle",
-        QERR_WATCHDOG_EXPIRED => "The watchdog has expired; call hil_watchdog_clear",
-        QERR_LOCK_FILE => "The emulator could not create its lock file",
-        _ => "Unknown error",
+/// The channel kinds, each with Quanser's codes for missing channels and a missing buffer.
+#[derive(Clone, Copy)]
+enum Kind {
+    AnalogIn,
+    EncoderIn,
+    DigitalIn,
+    OtherIn,
+    AnalogOut,
+    DigitalOut,
+    OtherOut,
+}
+
+impl Kind {
+    fn missing_channels(self) -> TError {
+        match self {
+            Kind::AnalogIn => MISSING_ANALOG_INPUTS,
+            Kind::EncoderIn => MISSING_ENCODER_INPUTS,
+            Kind::DigitalIn => MISSING_DIGITAL_INPUTS,
+            Kind::OtherIn => MISSING_OTHER_INPUTS,
+            Kind::AnalogOut => MISSING_ANALOG_OUTPUTS,
+            Kind::DigitalOut => MISSING_DIGITAL_OUTPUTS,
+            Kind::OtherOut => MISSING_OTHER_OUTPUTS,
+        }
     }
+    fn missing_buffer(self) -> TError {
+        match self {
+            Kind::AnalogIn => MISSING_ANALOG_INPUT_BUFFER,
+            Kind::EncoderIn => MISSING_ENCODER_INPUT_BUFFER,
+            Kind::DigitalIn => MISSING_DIGITAL_INPUT_BUFFER,
+            Kind::OtherIn => MISSING_OTHER_INPUT_BUFFER,
+            Kind::AnalogOut => MISSING_ANALOG_OUTPUT_BUFFER,
+            Kind::DigitalOut => MISSING_DIGITAL_OUTPUT_BUFFER,
+            Kind::OtherOut => MISSING_OTHER_OUTPUT_BUFFER,
+        }
+    }
+}
+
+/// What the board answers to the watchdog functions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum WatchdogKind {
+    None,
+    /// Accepts DO0 = low or tri-state.
+    Normal,
+    /// Accepts only tri-state (-602 otherwise).
+    TristateOnly,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -79,10 +199,14 @@ struct Options {
     amp_fault_at: Option<f64>,
     read_fail_at: Option<u64>,
     end_stop_deg: Option<f64>,
-    watchdog: bool,
+    watchdog: WatchdogKind,
+    stall_at: Option<f64>,
+    stall_ms: f64,
 }
 
-fn parse_options(ident: &str) -> Result<(String, Options), TError> {
+/// Split an identifier into the board's name (lock key), whether it is virtual, and the
+/// emulator's options. The URI's own options (`nagle`) are accepted and ignored.
+fn parse_identifier(ident: &str) -> Result<(String, bool, Options), TError> {
     let mut o = Options {
         fast: std::env::var("QUBE_EMU_HIL_CLOCK")
             .map(|v| v.eq_ignore_ascii_case("fast"))
@@ -92,48 +216,54 @@ fn parse_options(ident: &str) -> Result<(String, Options), TError> {
             .and_then(|v| v.parse().ok()),
         read_fail_at: None,
         end_stop_deg: Some(137.0),
-        watchdog: true,
+        watchdog: WatchdogKind::Normal,
+        stall_at: None,
+        stall_ms: 0.0,
     };
+    let is_virtual = ident.contains("@tcpip://");
     let (name, query) = match ident.split_once('?') {
         Some((n, q)) => (n.to_string(), q),
         None => (ident.to_string(), ""),
     };
-    for kv in query.split('&').filter(|s| !s.is_empty()) {
-        let (k, v) = kv.split_once('=').ok_or(QERR_INVALID_ARGUMENT)?;
-        let num = || v.parse::<f64>().map_err(|_| QERR_INVALID_ARGUMENT);
+    if name.is_empty() {
+        return Err(INVALID_BOARD_IDENTIFIER);
+    }
+    for kv in query.split(['&', ',']).filter(|s| !s.is_empty()) {
+        let (k, v) = kv.split_once('=').ok_or(INVALID_BOARD_IDENTIFIER)?;
+        let num = || {
+            v.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or(INVALID_URI_OPTION_VALUE)
+        };
         match k {
-            "clock" => o.fast = v == "fast",
+            "nagle" if is_virtual => {}
+            "clock" => {
+                o.fast = match v {
+                    "fast" => true,
+                    "realtime" => false,
+                    _ => return Err(INVALID_URI_OPTION_VALUE),
+                }
+            }
             "amp_fault_at" => o.amp_fault_at = Some(num()?),
-            "read_fail_at" => o.read_fail_at = Some(v.parse().map_err(|_| QERR_INVALID_ARGUMENT)?),
+            "read_fail_at" => {
+                o.read_fail_at = Some(v.parse().map_err(|_| INVALID_URI_OPTION_VALUE)?)
+            }
             "end_stop_deg" => o.end_stop_deg = Some(num()?),
-            "watchdog" => o.watchdog = v != "0",
-            _ => return Err(QERR_INVALID_ARGUMENT),
+            "watchdog" => {
+                o.watchdog = match v {
+                    "0" => WatchdogKind::None,
+                    "1" => WatchdogKind::Normal,
+                    "tristate" => WatchdogKind::TristateOnly,
+                    _ => return Err(INVALID_URI_OPTION_VALUE),
+                }
+            }
+            "stall_at" => o.stall_at = Some(num()?),
+            "stall_ms" => o.stall_ms = num()?.max(0.0),
+            _ => return Err(INVALID_BOARD_IDENTIFIER),
         }
     }
-    Ok((name, o))
-}
-
-/// What the emulator saw, for tests (`qube_emu_hil_stats`).
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct EmuStats {
-    /// PID of a dead previous owner whose stale lock this open replaced, else 0.
-    pub stale_pid: i32,
-    /// AO0 the dead owner last commanded (NaN when there was no stale lock).
-    pub stale_ao0: f64,
-    /// Whether the dead owner had the amplifier enabled.
-    pub stale_enabled: u8,
-    /// The first AO0 written in this session (NaN until one is).
-    pub first_ao0: f64,
-    /// Whether that first AO0 write came before any DO0 = 1.
-    pub first_ao0_before_enable: u8,
-    pub ao_writes: u64,
-    pub max_abs_applied_v: f64,
-    pub samples: u64,
-    pub sim_time: f64,
-    pub enabled: u8,
-    pub ao0: f64,
-    pub overflows: i32,
+    Ok((name, is_virtual, o))
 }
 
 struct Task {
@@ -142,11 +272,16 @@ struct Task {
     di: Vec<u32>,
     oth: Vec<u32>,
     buffer: u32,
+    mode: c_int,
     running: bool,
     rate: f64,
     start: Instant,
+    /// Wall-clock time the simulated plant waited for the reader (SYNCHRONIZE / WAIT).
+    paused: Duration,
     consumed: u64,
     overflows: i32,
+    /// ERROR mode: the buffer overflowed; every later read fails.
+    overflowed: bool,
 }
 
 struct Watchdog {
@@ -154,15 +289,21 @@ struct Watchdog {
     timeout: f64,
     deadline: f64,
     expired: bool,
+    analog_set: bool,
+    digital: Option<c_int>,
 }
 
 struct Card {
     board: String,
+    is_virtual: bool,
     plant: EmuPlant,
     opts: Options,
     ao0: f64,
     do0: bool,
     led: [f64; 3],
+    pwm_en: bool,
+    options: String,
+    stalled: bool,
     lock: PathBuf,
     lock_t: f64,
     lock_ao0: f64,
@@ -310,10 +451,10 @@ impl Card {
     /// Expire the watchdog if its deadline passed: the board applies the expiration states.
     fn check_watchdog(&mut self) {
         if self.wd.running && !self.wd.expired && self.wd_now() > self.wd.deadline {
-            // Expiration states: AO0 = 0 V, DO0 = low.
             self.wd.expired = true;
             self.ao0 = 0.0;
             self.plant.set_voltage(0.0);
+            // Low and tri-state both leave the amplifier off here (see the module docs).
             self.do0 = false;
             self.plant.set_enable(false);
             self.write_lock();
@@ -334,35 +475,92 @@ impl Card {
             .max_abs_applied_v
             .max(self.plant.applied_voltage().abs());
     }
+
+    /// Apply card-specific options (`hil_set_card_specific_options`).
+    fn set_options(&mut self, text: &str) -> Result<(), TError> {
+        let qs3 = self.board == "qube_servo3_usb";
+        let mut pwm_en = self.pwm_en;
+        for kv in text
+            .split([';', ','])
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+        {
+            let (k, v) = kv
+                .split_once('=')
+                .ok_or(CARD_SPECIFIC_OPTION_NOT_RECOGNIZED)?;
+            match k {
+                "pwm_en" if qs3 => {
+                    pwm_en = match v {
+                        "0" => false,
+                        "1" => true,
+                        _ => return Err(CARD_SPECIFIC_OPTION_VALUE_NOT_RECOGNIZED),
+                    }
+                }
+                "deadband_compensation"
+                | "enc0_velocity"
+                | "enc1_velocity"
+                | "min_diode_compensation"
+                | "max_diode_compensation"
+                    if qs3 =>
+                {
+                    v.parse::<f64>()
+                        .ok()
+                        .filter(|x| x.is_finite() && *x >= 0.0)
+                        .ok_or(CARD_SPECIFIC_OPTION_VALUE_NOT_RECOGNIZED)?;
+                }
+                _ => return Err(CARD_SPECIFIC_OPTION_NOT_RECOGNIZED),
+            }
+        }
+        self.pwm_en = pwm_en;
+        if !self.options.is_empty() {
+            self.options.push('\n');
+        }
+        self.options.push_str(text);
+        self.stats.options_calls += 1;
+        Ok(())
+    }
 }
 
 fn card_of(r: &mut Option<Registry>, h: *mut c_void) -> Result<&mut Card, TError> {
     let id = h as usize;
     r.as_mut()
         .and_then(|r| r.cards.get_mut(&id))
-        .ok_or(QERR_INVALID_HANDLE)
+        .ok_or(INVALID_CARD_HANDLE)
 }
 
 fn code(r: Result<TError, TError>) -> TError {
     r.unwrap_or_else(|e| e)
 }
 
-unsafe fn slice<'a, T>(p: *const T, n: u32) -> Result<&'a [T], TError> {
+/// A channel list: NULL with a nonzero count is Quanser's "missing channels" code.
+unsafe fn channels<'a>(p: *const u32, n: u32, k: Kind) -> Result<&'a [u32], TError> {
     if n == 0 {
         return Ok(&[]);
     }
     if p.is_null() {
-        return Err(QERR_INVALID_ARGUMENT);
+        return Err(k.missing_channels());
     }
     Ok(std::slice::from_raw_parts(p, n as usize))
 }
 
-unsafe fn slice_mut<'a, T>(p: *mut T, n: usize) -> Result<&'a mut [T], TError> {
+/// The values for `n` output channels: NULL is Quanser's "missing buffer" code.
+unsafe fn values<'a, T>(p: *const T, n: usize, k: Kind) -> Result<&'a [T], TError> {
+    if n == 0 {
+        return Ok(&[]);
+    }
+    if p.is_null() {
+        return Err(k.missing_buffer());
+    }
+    Ok(std::slice::from_raw_parts(p, n))
+}
+
+/// The buffer for `n` input values: NULL is Quanser's "missing buffer" code.
+unsafe fn buffer<'a, T>(p: *mut T, n: usize, k: Kind) -> Result<&'a mut [T], TError> {
     if n == 0 {
         return Ok(&mut []);
     }
     if p.is_null() {
-        return Err(QERR_INVALID_ARGUMENT);
+        return Err(k.missing_buffer());
     }
     Ok(std::slice::from_raw_parts_mut(p, n))
 }
@@ -373,15 +571,21 @@ pub unsafe extern "C" fn hil_open(
     ident: *const c_char,
     card: *mut *mut c_void,
 ) -> TError {
-    if card_type.is_null() || ident.is_null() || card.is_null() {
-        return QERR_INVALID_ARGUMENT;
+    if card_type.is_null() {
+        return CARD_TYPE_ARGUMENT_IS_NULL;
+    }
+    if ident.is_null() {
+        return CARD_IDENTIFIER_ARGUMENT_IS_NULL;
+    }
+    if card.is_null() {
+        return CARD_ARGUMENT_IS_NULL;
     }
     let board = CStr::from_ptr(card_type).to_string_lossy().into_owned();
     let ident = CStr::from_ptr(ident).to_string_lossy().into_owned();
     if board != "qube_servo2_usb" && board != "qube_servo3_usb" {
-        return QERR_BOARD_NOT_FOUND;
+        return UNRECOGNIZED_BOARD_TYPE;
     }
-    let (name, opts) = match parse_options(&ident) {
+    let (name, is_virtual, opts) = match parse_identifier(&ident) {
         Ok(x) => x,
         Err(e) => return e,
     };
@@ -389,25 +593,18 @@ pub unsafe extern "C" fn hil_open(
     let r = g.get_or_insert_with(Registry::default);
     let lock = lock_path(&board, &name);
     if r.cards.values().any(|c| c.lock == lock) {
-        return QERR_BOARD_ALREADY_OPEN;
+        return BOARD_ALREADY_OPEN;
     }
     let mut stats = EmuStats {
-        stale_pid: 0,
         stale_ao0: f64::NAN,
-        stale_enabled: 0,
         first_ao0: f64::NAN,
-        first_ao0_before_enable: 0,
-        ao_writes: 0,
-        max_abs_applied_v: 0.0,
-        samples: 0,
-        sim_time: 0.0,
-        enabled: 0,
-        ao0: 0.0,
-        overflows: 0,
+        overflow_mode: -1,
+        wd_digital_state: -1,
+        ..Default::default()
     };
     if let Some(li) = read_lock(&lock) {
         if li.pid != std::process::id() as i32 && pid_alive(li.pid) {
-            return QERR_BOARD_ALREADY_OPEN;
+            return BOARD_ALREADY_OPEN;
         }
         // Stale: the owner died without hil_close.
         stats.stale_pid = li.pid;
@@ -420,11 +617,15 @@ pub unsafe extern "C" fn hil_open(
     };
     let mut c = Card {
         board,
+        is_virtual,
         plant: EmuPlant::new(cfg),
         opts,
         ao0: 0.0,
         do0: false,
         led: [1.0, 0.0, 0.0],
+        pwm_en: false,
+        options: String::new(),
+        stalled: false,
         lock,
         lock_t: f64::NEG_INFINITY,
         lock_ao0: 0.0,
@@ -435,12 +636,14 @@ pub unsafe extern "C" fn hil_open(
             timeout: 0.0,
             deadline: 0.0,
             expired: false,
+            analog_set: false,
+            digital: None,
         },
         t_open: Instant::now(),
     };
     c.write_lock();
     if !c.lock.exists() {
-        return QERR_LOCK_FILE;
+        return UNABLE_TO_LOCK_DEVICE;
     }
     r.next += 1;
     let id = r.next;
@@ -453,7 +656,7 @@ pub unsafe extern "C" fn hil_open(
 pub unsafe extern "C" fn hil_close(card: *mut c_void) -> TError {
     let mut g = reg();
     let Some(r) = g.as_mut() else {
-        return QERR_INVALID_HANDLE;
+        return INVALID_CARD_HANDLE;
     };
     match r.cards.remove(&(card as usize)) {
         Some(mut c) => {
@@ -462,7 +665,7 @@ pub unsafe extern "C" fn hil_close(card: *mut c_void) -> TError {
             let _ = std::fs::remove_file(&c.lock);
             0
         }
-        None => QERR_INVALID_HANDLE,
+        None => INVALID_CARD_HANDLE,
     }
 }
 
@@ -482,6 +685,41 @@ pub unsafe extern "C" fn hil_is_valid(card: *mut c_void) -> u8 {
     card_of(&mut reg(), card).is_ok() as u8
 }
 
+/// `options_size` is the most characters used from `options` (`hil.h`); the string may end
+/// earlier with a NUL.
+#[no_mangle]
+pub unsafe extern "C" fn hil_set_card_specific_options(
+    card: *mut c_void,
+    options: *const c_char,
+    options_size: usize,
+) -> TError {
+    code((|| {
+        let mut g = reg();
+        let c = card_of(&mut g, card)?;
+        if options.is_null() {
+            return Err(INVALID_ARGUMENT);
+        }
+        let bytes = std::slice::from_raw_parts(options as *const u8, options_size.min(4096));
+        let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+        let text = std::str::from_utf8(&bytes[..end]).map_err(|_| INVALID_ARGUMENT)?;
+        c.set_options(text)?;
+        Ok(0)
+    })())
+}
+
+/// A stall injected by `stall_at` / `stall_ms`: decided under the lock, slept outside it.
+fn take_stall(card: *mut c_void) -> Option<Duration> {
+    let mut g = reg();
+    let c = card_of(&mut g, card).ok()?;
+    let at = c.opts.stall_at?;
+    if c.stalled || c.plant.time() < at {
+        return None;
+    }
+    c.stalled = true;
+    c.stats.stalls += 1;
+    Some(Duration::from_secs_f64(c.opts.stall_ms * 1e-3))
+}
+
 #[no_mangle]
 pub unsafe extern "C" fn hil_write_analog(
     card: *mut c_void,
@@ -489,18 +727,23 @@ pub unsafe extern "C" fn hil_write_analog(
     n: u32,
     v: *const f64,
 ) -> TError {
+    if let Some(d) = take_stall(card) {
+        std::thread::sleep(d);
+    }
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let (ch, v) = (slice(ch, n)?, slice(v, n)?);
+        let ch = channels(ch, n, Kind::AnalogOut)?;
+        let v = values(v, ch.len(), Kind::AnalogOut)?;
+        if ch.iter().any(|&k| k != 0 || c.pwm_en) {
+            return Err(INVALID_ANALOG_OUTPUT_CHANNEL);
+        }
         c.check_watchdog();
         if c.wd.expired {
-            return Err(QERR_WATCHDOG_EXPIRED);
+            // Access is blocked until hil_watchdog_clear: the outputs keep their states.
+            return Ok(0);
         }
-        for (&k, &x) in ch.iter().zip(v) {
-            if k != 0 {
-                return Err(QERR_CHANNEL_INVALID);
-            }
+        for &x in v {
             c.set_ao0(x);
         }
         Ok(0)
@@ -517,14 +760,15 @@ pub unsafe extern "C" fn hil_write_digital(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let (ch, v) = (slice(ch, n)?, slice(v, n)?);
-        if c.wd.expired {
-            return Err(QERR_WATCHDOG_EXPIRED);
+        let ch = channels(ch, n, Kind::DigitalOut)?;
+        let v = values(v, ch.len(), Kind::DigitalOut)?;
+        if ch.iter().any(|&k| k != 0) {
+            return Err(INVALID_DIGITAL_OUTPUT_CHANNEL);
         }
-        for (&k, &x) in ch.iter().zip(v) {
-            if k != 0 {
-                return Err(QERR_CHANNEL_INVALID);
-            }
+        if c.wd.expired {
+            return Ok(0);
+        }
+        for &x in v {
             c.set_do0(x != 0);
         }
         Ok(0)
@@ -541,12 +785,13 @@ pub unsafe extern "C" fn hil_write_other(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let (ch, v) = (slice(ch, n)?, slice(v, n)?);
+        let ch = channels(ch, n, Kind::OtherOut)?;
+        let v = values(v, ch.len(), Kind::OtherOut)?;
+        if ch.iter().any(|&k| !(11000..=11002).contains(&k)) {
+            return Err(INVALID_OTHER_OUTPUT_CHANNEL);
+        }
         for (&k, &x) in ch.iter().zip(v) {
-            match k {
-                11000..=11002 => c.led[(k - 11000) as usize] = x.clamp(0.0, 1.0),
-                _ => return Err(QERR_CHANNEL_INVALID),
-            }
+            c.led[(k - 11000) as usize] = x.clamp(0.0, 1.0);
         }
         Ok(0)
     })())
@@ -569,7 +814,7 @@ pub unsafe extern "C" fn hil_write(
     oth_buf: *const f64,
 ) -> TError {
     if npwm != 0 {
-        return QERR_CHANNEL_INVALID;
+        return INVALID_PWM_OUTPUT_CHANNEL;
     }
     for r in [
         hil_write_analog(card, ao, nao, ao_buf),
@@ -593,14 +838,14 @@ pub unsafe extern "C" fn hil_read_encoder(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let ch = slice(ch, n)?;
-        let out = slice_mut(out, n as usize)?;
+        let ch = channels(ch, n, Kind::EncoderIn)?;
+        let out = buffer(out, ch.len(), Kind::EncoderIn)?;
         let s = c.plant.sample();
         for (o, &k) in out.iter_mut().zip(ch) {
             *o = match k {
                 0 => s.enc0,
                 1 => s.enc1,
-                _ => return Err(QERR_CHANNEL_INVALID),
+                _ => return Err(INVALID_ENCODER_INPUT_CHANNEL),
             };
         }
         Ok(0)
@@ -617,15 +862,15 @@ pub unsafe extern "C" fn hil_read_digital(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let ch = slice(ch, n)?;
-        let out = slice_mut(out, n as usize)?;
+        let ch = channels(ch, n, Kind::DigitalIn)?;
+        let out = buffer(out, ch.len(), Kind::DigitalIn)?;
         let s = c.plant.sample();
         for (o, &k) in out.iter_mut().zip(ch) {
             *o = match k {
                 0 => s.amp_fault,
                 1 => s.stall_detected,
                 2 => s.stall_error,
-                _ => return Err(QERR_CHANNEL_INVALID),
+                _ => return Err(INVALID_DIGITAL_INPUT_CHANNEL),
             } as u8;
         }
         Ok(0)
@@ -642,11 +887,11 @@ pub unsafe extern "C" fn hil_read_analog(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let ch = slice(ch, n)?;
-        let out = slice_mut(out, n as usize)?;
+        let ch = channels(ch, n, Kind::AnalogIn)?;
+        let out = buffer(out, ch.len(), Kind::AnalogIn)?;
         for (o, &k) in out.iter_mut().zip(ch) {
             if k != 0 {
-                return Err(QERR_CHANNEL_INVALID);
+                return Err(INVALID_ANALOG_INPUT_CHANNEL);
             }
             *o = c.plant.sample().current_a;
         }
@@ -664,10 +909,12 @@ pub unsafe extern "C" fn hil_read_other(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let ch = slice(ch, n)?;
-        let out = slice_mut(out, n as usize)?;
+        let ch = channels(ch, n, Kind::OtherIn)?;
+        let out = buffer(out, ch.len(), Kind::OtherIn)?;
         for (o, &k) in out.iter_mut().zip(ch) {
-            *o = c.channel_value_other(k).ok_or(QERR_CHANNEL_INVALID)?;
+            *o = c
+                .channel_value_other(k)
+                .ok_or(INVALID_OTHER_INPUT_CHANNEL)?;
         }
         Ok(0)
     })())
@@ -683,12 +930,13 @@ pub unsafe extern "C" fn hil_set_encoder_counts(
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        let (ch, v) = (slice(ch, n)?, slice(counts, n)?);
+        let ch = channels(ch, n, Kind::EncoderIn)?;
+        let v = values(counts, ch.len(), Kind::EncoderIn)?;
         for (&k, &x) in ch.iter().zip(v) {
             match k {
                 0 => c.plant.preset_encoders(Some(x), None),
                 1 => c.plant.preset_encoders(None, Some(x)),
-                _ => return Err(QERR_CHANNEL_INVALID),
+                _ => return Err(INVALID_ENCODER_INPUT_CHANNEL),
             }
         }
         Ok(0)
@@ -706,9 +954,13 @@ pub unsafe extern "C" fn hil_set_digital_directions(
     code((|| {
         let mut g = reg();
         card_of(&mut g, card)?;
-        let (i, o) = (slice(inp, nin)?, slice(out, nout)?);
-        if i.iter().any(|&k| k > 2) || o.iter().any(|&k| k != 0) {
-            return Err(QERR_CHANNEL_INVALID);
+        let i = channels(inp, nin, Kind::DigitalIn)?;
+        let o = channels(out, nout, Kind::DigitalOut)?;
+        if i.iter().any(|&k| k > 2) {
+            return Err(INVALID_DIGITAL_INPUT_CHANNEL);
+        }
+        if o.iter().any(|&k| k != 0) {
+            return Err(INVALID_DIGITAL_OUTPUT_CHANNEL);
         }
         Ok(0)
     })())
@@ -717,7 +969,7 @@ pub unsafe extern "C" fn hil_set_digital_directions(
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_create_reader(
     card: *mut c_void,
-    buffer: u32,
+    buffer_size: u32,
     ai: *const u32,
     nai: u32,
     enc: *const u32,
@@ -729,34 +981,44 @@ pub unsafe extern "C" fn hil_task_create_reader(
     task: *mut *mut c_void,
 ) -> TError {
     code((|| {
-        if task.is_null() || buffer == 0 {
-            return Err(QERR_INVALID_ARGUMENT);
-        }
         let mut g = reg();
         let c = card_of(&mut g, card)?;
+        if task.is_null() {
+            return Err(TASK_ARGUMENT_IS_NULL);
+        }
+        if buffer_size == 0 {
+            return Err(INVALID_NUMBER_OF_SAMPLES_IN_BUFFER);
+        }
         if c.task.is_some() {
-            return Err(QERR_NOT_SUPPORTED);
+            // One task per card is all the emulator does.
+            return Err(NOT_SUPPORTED);
         }
         let t = Task {
-            ai: slice(ai, nai)?.to_vec(),
-            enc: slice(enc, nenc)?.to_vec(),
-            di: slice(di, ndi)?.to_vec(),
-            oth: slice(oth, noth)?.to_vec(),
-            buffer,
+            ai: channels(ai, nai, Kind::AnalogIn)?.to_vec(),
+            enc: channels(enc, nenc, Kind::EncoderIn)?.to_vec(),
+            di: channels(di, ndi, Kind::DigitalIn)?.to_vec(),
+            oth: channels(oth, noth, Kind::OtherIn)?.to_vec(),
+            buffer: buffer_size,
+            mode: buffer_mode::ERROR_ON_OVERFLOW,
             running: false,
             rate: 0.0,
             start: Instant::now(),
+            paused: Duration::ZERO,
             consumed: 0,
             overflows: 0,
+            overflowed: false,
         };
-        if t.ai.iter().any(|&k| k != 0)
-            || t.enc.iter().any(|&k| k > 1)
-            || t.di.iter().any(|&k| k > 2)
-        {
-            return Err(QERR_CHANNEL_INVALID);
+        if t.ai.iter().any(|&k| k != 0) {
+            return Err(INVALID_ANALOG_INPUT_CHANNEL);
+        }
+        if t.enc.iter().any(|&k| k > 1) {
+            return Err(INVALID_ENCODER_INPUT_CHANNEL);
+        }
+        if t.di.iter().any(|&k| k > 2) {
+            return Err(INVALID_DIGITAL_INPUT_CHANNEL);
         }
         if t.oth.iter().any(|&k| c.channel_value_other(k).is_none()) {
-            return Err(QERR_CHANNEL_INVALID);
+            return Err(INVALID_OTHER_INPUT_CHANNEL);
         }
         c.task = Some(t);
         *task = (card as usize | TASK_BIT) as *mut c_void;
@@ -772,13 +1034,16 @@ fn with_task<R>(
     task: *mut c_void,
     f: impl FnOnce(&mut Card) -> Result<R, TError>,
 ) -> Result<R, TError> {
+    if task.is_null() {
+        return Err(TASK_ARGUMENT_IS_NULL);
+    }
     if (task as usize) & TASK_BIT == 0 {
-        return Err(QERR_INVALID_HANDLE);
+        return Err(INVALID_TASK_HANDLE);
     }
     let mut g = reg();
-    let c = card_of(&mut g, task_card(task))?;
+    let c = card_of(&mut g, task_card(task)).map_err(|_| INVALID_TASK_HANDLE)?;
     if c.task.is_none() {
-        return Err(QERR_INVALID_HANDLE);
+        return Err(INVALID_TASK_HANDLE);
     }
     f(c)
 }
@@ -788,12 +1053,22 @@ pub unsafe extern "C" fn hil_task_set_buffer_overflow_mode(
     task: *mut c_void,
     mode: c_int,
 ) -> TError {
-    code(with_task(task, |_| {
-        if (0..=3).contains(&mode) {
-            Ok(0)
-        } else {
-            Err(QERR_INVALID_ARGUMENT)
+    code(with_task(task, |c| {
+        let ok = match mode {
+            buffer_mode::ERROR_ON_OVERFLOW | buffer_mode::OVERWRITE_ON_OVERFLOW => true,
+            // hil.h: "not supported by hardware cards, only for use by simulated cards".
+            buffer_mode::WAIT_ON_OVERFLOW | buffer_mode::SYNCHRONIZE => c.is_virtual,
+            buffer_mode::DISCARD_ON_OVERFLOW => false,
+            _ => return Err(INVALID_BUFFER_MODE),
+        };
+        if !ok {
+            return Err(NOT_SUPPORTED);
         }
+        c.stats.overflow_mode = mode;
+        if let Some(t) = c.task.as_mut() {
+            t.mode = mode;
+        }
+        Ok(0)
     }))
 }
 
@@ -806,15 +1081,20 @@ pub unsafe extern "C" fn hil_task_start(
 ) -> TError {
     code(with_task(task, |c| {
         if clock != 0 {
-            return Err(QERR_NOT_SUPPORTED);
+            return Err(CLOCK_NOT_SUPPORTED);
         }
-        if !(freq > 0.0 && freq <= 10_000.0) {
-            return Err(QERR_INVALID_ARGUMENT);
+        if freq.is_nan() || freq <= 0.0 {
+            return Err(CLOCK_FREQUENCY_NOT_POSITIVE);
         }
-        let t = c.task.as_mut().ok_or(QERR_INVALID_HANDLE)?;
+        if freq > 10_000.0 {
+            return Err(CLOCK_FREQUENCY_TOO_HIGH);
+        }
+        let t = c.task.as_mut().ok_or(INVALID_TASK_HANDLE)?;
         t.rate = freq;
         t.start = Instant::now();
+        t.paused = Duration::ZERO;
         t.consumed = 0;
+        t.overflowed = false;
         t.running = true;
         Ok(0)
     }))
@@ -850,8 +1130,11 @@ pub unsafe extern "C" fn hil_task_get_buffer_overflows(task: *mut c_void) -> c_i
     }))
 }
 
-/// Block until each sample's time (real-time clock) or not at all (fast clock), advance the
-/// plant to it and copy the channels out, sample-major like the real library.
+/// Read `num` samples, sample-major like the real library. Each sample is produced at its time
+/// on the task's clock (real-time clock: blocks until then; fast clock: at once): `hil.h`'s
+/// `hil_task_read` blocks until the requested samples are in the buffer, so samples queued
+/// behind a stalled reader come back without blocking. Returns the number of samples read,
+/// fewer when the task is stopped.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_read(
     task: *mut c_void,
@@ -862,23 +1145,38 @@ pub unsafe extern "C" fn hil_task_read(
     oth: *mut f64,
 ) -> TError {
     code((|| {
-        for k in 0..num as usize {
+        let (nai, nenc, ndi, noth) = with_task(task, |c| {
+            let t = c.task.as_ref().ok_or(INVALID_TASK_HANDLE)?;
+            Ok((t.ai.len(), t.enc.len(), t.di.len(), t.oth.len()))
+        })?;
+        let n = num as usize;
+        let ai = buffer(ai, n * nai, Kind::AnalogIn)?;
+        let enc = buffer(enc, n * nenc, Kind::EncoderIn)?;
+        let di = buffer(di, n * ndi, Kind::DigitalIn)?;
+        let oth = buffer(oth, n * noth, Kind::OtherIn)?;
+        for k in 0..n {
             // Phase 1: when is the next sample due (lock released while sleeping)?
-            let (due, fast) = with_task(task, |c| {
-                let t = c.task.as_ref().ok_or(QERR_INVALID_HANDLE)?;
+            let due = with_task(task, |c| {
+                let fast = c.opts.fast;
+                let t = c.task.as_ref().ok_or(INVALID_TASK_HANDLE)?;
                 if !t.running {
-                    return Err(QERR_TASK_NOT_RUNNING);
+                    return Ok(None);
                 }
-                if let Some(n) = c.opts.read_fail_at {
-                    if t.consumed + 1 >= n {
-                        return Err(QERR_COMMUNICATION_FAILED);
+                if t.overflowed {
+                    return Err(BUFFER_OVERFLOW);
+                }
+                if let Some(f) = c.opts.read_fail_at {
+                    if t.consumed + 1 >= f {
+                        return Err(DEVICE_DISCONNECTED);
                     }
                 }
-                Ok((
-                    t.start + Duration::from_secs_f64((t.consumed + 1) as f64 / t.rate),
-                    c.opts.fast,
-                ))
+                let due =
+                    t.start + t.paused + Duration::from_secs_f64((t.consumed + 1) as f64 / t.rate);
+                Ok(Some((due, fast)))
             })?;
+            let Some((due, fast)) = due else {
+                return Ok(k as TError);
+            };
             if !fast {
                 let now = Instant::now();
                 if due > now {
@@ -887,46 +1185,54 @@ pub unsafe extern "C" fn hil_task_read(
             }
             // Phase 2: produce the sample.
             with_task(task, |c| {
-                let t = c.task.as_mut().ok_or(QERR_INVALID_HANDLE)?;
+                let t = c.task.as_mut().ok_or(INVALID_TASK_HANDLE)?;
                 let period = 1.0 / t.rate;
                 let mut advance = period;
                 if !fast {
-                    // OVERWRITE mode: samples older than the buffer are lost and counted.
-                    let behind = (Instant::now().saturating_duration_since(due).as_secs_f64()
-                        * t.rate) as u64;
-                    if behind > t.buffer as u64 {
-                        let lost = behind - t.buffer as u64;
-                        t.overflows = t.overflows.saturating_add(lost as i32);
-                        t.consumed += lost;
-                        advance += lost as f64 * period;
+                    let late = Instant::now().saturating_duration_since(due);
+                    match t.mode {
+                        buffer_mode::SYNCHRONIZE | buffer_mode::WAIT_ON_OVERFLOW => {
+                            // The simulated plant waited for the reader: nothing queued.
+                            t.paused += late;
+                        }
+                        _ => {
+                            // Samples older than the buffer are lost (OVERWRITE: counted;
+                            // ERROR: the read fails and so will every later one).
+                            let behind = (late.as_secs_f64() * t.rate) as u64;
+                            if behind > t.buffer as u64 {
+                                let lost = behind - t.buffer as u64;
+                                if t.mode == buffer_mode::ERROR_ON_OVERFLOW {
+                                    t.overflowed = true;
+                                    return Err(BUFFER_OVERFLOW);
+                                }
+                                t.overflows = t.overflows.saturating_add(lost as i32);
+                                t.consumed += lost;
+                                advance += lost as f64 * period;
+                            }
+                        }
                     }
                 }
                 t.consumed += 1;
-                let (nai, nenc, ndi, noth) = (t.ai.len(), t.enc.len(), t.di.len(), t.oth.len());
                 let (ach, ech, dch, och) =
                     (t.ai.clone(), t.enc.clone(), t.di.clone(), t.oth.clone());
                 c.plant.advance(advance);
                 c.after_advance();
                 c.stats.samples += 1;
                 let s = c.plant.sample();
-                let ai = slice_mut(ai.wrapping_add(k * nai), nai)?;
-                for (o, _) in ai.iter_mut().zip(&ach) {
+                for (o, _) in ai[k * nai..(k + 1) * nai].iter_mut().zip(&ach) {
                     *o = s.current_a;
                 }
-                let enc = slice_mut(enc.wrapping_add(k * nenc), nenc)?;
-                for (o, &ch) in enc.iter_mut().zip(&ech) {
+                for (o, &ch) in enc[k * nenc..(k + 1) * nenc].iter_mut().zip(&ech) {
                     *o = if ch == 0 { s.enc0 } else { s.enc1 };
                 }
-                let di = slice_mut(di.wrapping_add(k * ndi), ndi)?;
-                for (o, &ch) in di.iter_mut().zip(&dch) {
+                for (o, &ch) in di[k * ndi..(k + 1) * ndi].iter_mut().zip(&dch) {
                     *o = match ch {
                         0 => s.amp_fault,
                         1 => s.stall_detected,
                         _ => s.stall_error,
                     } as u8;
                 }
-                let oth = slice_mut(oth.wrapping_add(k * noth), noth)?;
-                for (o, &ch) in oth.iter_mut().zip(&och) {
+                for (o, &ch) in oth[k * noth..(k + 1) * noth].iter_mut().zip(&och) {
                     *o = c.channel_value_other(ch).unwrap_or(0.0);
                 }
                 Ok(())
@@ -936,12 +1242,18 @@ pub unsafe extern "C" fn hil_task_read(
     })())
 }
 
-fn wd_card(card: *mut c_void, f: impl FnOnce(&mut Card) -> Result<TError, TError>) -> TError {
+/// A watchdog call: `unsupported` is the function's own "not supported by this particular
+/// card" code, returned when the board has no watchdog.
+fn wd_card(
+    card: *mut c_void,
+    unsupported: TError,
+    f: impl FnOnce(&mut Card) -> Result<TError, TError>,
+) -> TError {
     code((|| {
         let mut g = reg();
         let c = card_of(&mut g, card)?;
-        if !c.opts.watchdog {
-            return Err(QERR_FUNCTION_NOT_SUPPORTED);
+        if c.opts.watchdog == WatchdogKind::None {
+            return Err(unsupported);
         }
         f(c)
     })())
@@ -954,15 +1266,23 @@ pub unsafe extern "C" fn hil_watchdog_set_analog_expiration_state(
     n: u32,
     v: *const f64,
 ) -> TError {
-    let ok = slice(ch, n).and_then(|ch| {
-        slice(v, n).map(|v| ch.iter().all(|&k| k == 0) && v.iter().all(|&x| x == 0.0))
-    });
-    // Like most boards, only the safe state (0 V) is accepted.
-    wd_card(card, |_| match ok {
-        Ok(true) => Ok(0),
-        Ok(false) => Err(QERR_NOT_SUPPORTED),
-        Err(e) => Err(e),
-    })
+    wd_card(
+        card,
+        HIL_WATCHDOG_SET_ANALOG_EXPIRATION_STATE_NOT_SUPPORTED,
+        |c| {
+            let ch = channels(ch, n, Kind::AnalogOut)?;
+            let v = values(v, ch.len(), Kind::AnalogOut)?;
+            if ch.iter().any(|&k| k != 0) {
+                return Err(INVALID_ANALOG_OUTPUT_CHANNEL);
+            }
+            // Like most boards, only the safe state (0 V).
+            if v.iter().any(|&x| x != 0.0) {
+                return Err(ANALOG_EXPIRATION_STATE_NOT_ZERO);
+            }
+            c.wd.analog_set = true;
+            Ok(0)
+        },
+    )
 }
 
 #[no_mangle]
@@ -972,28 +1292,45 @@ pub unsafe extern "C" fn hil_watchdog_set_digital_expiration_state(
     n: u32,
     v: *const c_int,
 ) -> TError {
-    let ok = slice(ch, n).and_then(|ch| {
-        slice(v, n).map(|v| ch.iter().all(|&k| k == 0) && v.iter().all(|&x| x == 0))
-    });
-    wd_card(card, |_| match ok {
-        Ok(true) => Ok(0),
-        Ok(false) => Err(QERR_NOT_SUPPORTED),
-        Err(e) => Err(e),
-    })
+    wd_card(
+        card,
+        HIL_WATCHDOG_SET_DIGITAL_EXPIRATION_STATE_NOT_SUPPORTED,
+        |c| {
+            let ch = channels(ch, n, Kind::DigitalOut)?;
+            let v = values(v, ch.len(), Kind::DigitalOut)?;
+            if ch.iter().any(|&k| k != 0) {
+                return Err(INVALID_DIGITAL_OUTPUT_CHANNEL);
+            }
+            for &s in v {
+                match (c.opts.watchdog, s) {
+                    (WatchdogKind::TristateOnly, digital_state::TRISTATE) => {}
+                    (WatchdogKind::TristateOnly, _) => {
+                        return Err(DIGITAL_EXPIRATION_STATE_NOT_TRISTATE)
+                    }
+                    (_, digital_state::LOW | digital_state::TRISTATE) => {}
+                    (_, digital_state::HIGH | digital_state::NO_CHANGE) => {
+                        return Err(DIGITAL_EXPIRATION_STATE_NOT_ZERO)
+                    }
+                    _ => return Err(INVALID_ARGUMENT),
+                }
+                c.wd.digital = Some(s);
+                c.stats.wd_digital_state = s;
+            }
+            Ok(0)
+        },
+    )
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_start(card: *mut c_void, timeout: f64) -> TError {
-    wd_card(card, |c| {
+    wd_card(card, HIL_WATCHDOG_START, |c| {
         if !(timeout > 0.0 && timeout.is_finite()) {
-            return Err(QERR_INVALID_ARGUMENT);
+            return Err(INVALID_ARGUMENT);
         }
-        c.wd = Watchdog {
-            running: true,
-            timeout,
-            deadline: c.wd_now() + timeout,
-            expired: false,
-        };
+        c.wd.running = true;
+        c.wd.timeout = timeout;
+        c.wd.deadline = c.wd_now() + timeout;
+        c.wd.expired = false;
         Ok(0)
     })
 }
@@ -1001,7 +1338,7 @@ pub unsafe extern "C" fn hil_watchdog_start(card: *mut c_void, timeout: f64) -> 
 /// 1 when reloaded in time, 0 when it had already expired.
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_reload(card: *mut c_void) -> TError {
-    wd_card(card, |c| {
+    wd_card(card, HIL_WATCHDOG_RELOAD, |c| {
         c.check_watchdog();
         if c.wd.expired {
             return Ok(0);
@@ -1015,7 +1352,7 @@ pub unsafe extern "C" fn hil_watchdog_reload(card: *mut c_void) -> TError {
 
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_stop(card: *mut c_void) -> TError {
-    wd_card(card, |c| {
+    wd_card(card, HIL_WATCHDOG_STOP, |c| {
         c.wd.running = false;
         Ok(0)
     })
@@ -1023,13 +1360,15 @@ pub unsafe extern "C" fn hil_watchdog_stop(card: *mut c_void) -> TError {
 
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_clear(card: *mut c_void) -> TError {
-    wd_card(card, |c| {
+    wd_card(card, HIL_WATCHDOG_CLEAR, |c| {
         c.wd.expired = false;
         c.wd.running = false;
         Ok(0)
     })
 }
 
+/// `quanser_messages.h`: the number of characters copied into `buf`; with a NULL `buf`, the
+/// message's length (truncated to `len`); a negative code when there is no message.
 #[no_mangle]
 pub unsafe extern "C" fn msg_get_error_messageA(
     _locale: *const c_char,
@@ -1037,14 +1376,20 @@ pub unsafe extern "C" fn msg_get_error_messageA(
     buf: *mut c_char,
     len: usize,
 ) -> TError {
-    if buf.is_null() || len == 0 {
-        return QERR_INVALID_ARGUMENT;
+    let Some(m) = message(err) else {
+        return ERROR_MESSAGE_NOT_FOUND;
+    };
+    let m = m.as_bytes();
+    if buf.is_null() {
+        return m.len().min(len) as TError;
     }
-    let m = message(err).as_bytes();
+    if len == 0 {
+        return STRING_TOO_SMALL;
+    }
     let n = m.len().min(len - 1);
     std::ptr::copy_nonoverlapping(m.as_ptr() as *const c_char, buf, n);
     *buf.add(n) = 0;
-    0
+    n as TError
 }
 
 // ---- test-only exports (not part of Quanser's API) ----
@@ -1054,7 +1399,7 @@ pub unsafe extern "C" fn msg_get_error_messageA(
 pub unsafe extern "C" fn qube_emu_hil_stats(card: *mut c_void, out: *mut EmuStats) -> TError {
     code((|| {
         if out.is_null() {
-            return Err(QERR_INVALID_ARGUMENT);
+            return Err(INVALID_ARGUMENT);
         }
         let mut g = reg();
         let c = card_of(&mut g, card)?;
@@ -1065,6 +1410,31 @@ pub unsafe extern "C" fn qube_emu_hil_stats(card: *mut c_void, out: *mut EmuStat
         s.overflows = c.task.as_ref().map_or(0, |t| t.overflows);
         *out = s;
         Ok(0)
+    })())
+}
+
+/// The card-specific options this card received, one call per line; returns the number of
+/// bytes copied (NUL-terminated, truncated to fit), or with a NULL `buf` the length.
+#[no_mangle]
+pub unsafe extern "C" fn qube_emu_hil_card_options(
+    card: *mut c_void,
+    buf: *mut c_char,
+    len: usize,
+) -> TError {
+    code((|| {
+        let mut g = reg();
+        let c = card_of(&mut g, card)?;
+        let m = c.options.as_bytes();
+        if buf.is_null() {
+            return Ok(m.len() as TError);
+        }
+        if len == 0 {
+            return Err(STRING_TOO_SMALL);
+        }
+        let n = m.len().min(len - 1);
+        std::ptr::copy_nonoverlapping(m.as_ptr() as *const c_char, buf, n);
+        *buf.add(n) = 0;
+        Ok(n as TError)
     })())
 }
 
@@ -1082,7 +1452,7 @@ pub unsafe extern "C" fn qube_emu_hil_inject(card: *mut c_void, what: c_int, on:
         let c = card_of(&mut g, card)?;
         match what {
             0 => c.plant.set_amp_fault(on != 0),
-            _ => return Err(QERR_INVALID_ARGUMENT),
+            _ => return Err(INVALID_ARGUMENT),
         }
         Ok(0)
     })())
@@ -1092,7 +1462,7 @@ pub unsafe extern "C" fn qube_emu_hil_inject(card: *mut c_void, what: c_int, on:
 #[no_mangle]
 pub unsafe extern "C" fn qube_emu_hil_set_state(card: *mut c_void, x: *const f64) -> TError {
     code((|| {
-        let x = slice(x, 4)?;
+        let x = values(x, 4, Kind::OtherOut)?;
         let mut g = reg();
         let c = card_of(&mut g, card)?;
         c.plant.set_state([x[0], x[1], x[2], x[3]]);
@@ -1104,7 +1474,7 @@ pub unsafe extern "C" fn qube_emu_hil_set_state(card: *mut c_void, x: *const f64
 #[no_mangle]
 pub unsafe extern "C" fn qube_emu_hil_state(card: *mut c_void, x: *mut f64) -> TError {
     code((|| {
-        let x = slice_mut(x, 4)?;
+        let x = buffer(x, 4, Kind::OtherIn)?;
         let mut g = reg();
         let c = card_of(&mut g, card)?;
         x.copy_from_slice(&c.plant.state());
@@ -1135,4 +1505,45 @@ pub unsafe extern "C" fn qube_emu_hil_card_by_ident(
                 .map(|(&k, _)| k)
         })
         .unwrap_or(0) as *mut c_void
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_message_belongs_to_a_quanser_code() {
+        // The messages are for checked Quanser codes only.
+        for &c in ALL {
+            if let Some(m) = message(c) {
+                assert!(!m.is_empty(), "{c}");
+            }
+        }
+        assert!(message(-1).is_none(), "-1 is OUT_OF_MEMORY, never returned");
+    }
+
+    #[test]
+    fn identifiers_virtual_and_options() {
+        let (n, v, o) =
+            parse_identifier("0@tcpip://localhost:18921?nagle='off'&clock=fast").unwrap();
+        assert_eq!(n, "0@tcpip://localhost:18921");
+        assert!(v && o.fast);
+        let (_, v, o) = parse_identifier("7?watchdog=tristate,stall_at=1.5,stall_ms=30").unwrap();
+        assert!(!v);
+        assert_eq!(o.watchdog, WatchdogKind::TristateOnly);
+        assert_eq!((o.stall_at, o.stall_ms), (Some(1.5), 30.0));
+        assert_eq!(
+            parse_identifier("7?colour=red").err(),
+            Some(INVALID_BOARD_IDENTIFIER)
+        );
+        assert_eq!(
+            parse_identifier("7?clock=slow").err(),
+            Some(INVALID_URI_OPTION_VALUE)
+        );
+        assert_eq!(
+            parse_identifier("7?nagle='off'").err(),
+            Some(INVALID_BOARD_IDENTIFIER),
+            "nagle is a URI option: only with an @tcpip:// identifier"
+        );
+    }
 }
