@@ -19,6 +19,10 @@ fn open_probes_id_then_reset_frame() {
     let (b, h) = open(SpiLatency::OneFrame);
     let log = h.log();
     assert_eq!(log.id_probes, 1);
+    assert_eq!(
+        log.probe_bytes, 2,
+        "the data sheet's mode-0 probe: 2 bytes, then chip select may go high"
+    );
     assert_eq!(log.reset_frames, 1);
     assert_eq!(log.last_motor_word, 0x0000, "amplifier off after reset");
     assert_eq!(log.led, [999, 0, 0], "red LED");
@@ -227,4 +231,24 @@ fn host_watchdog_over_spi_cuts_the_motor_word() {
     assert!(!h.plant().enabled());
     let _ = d.read();
     assert_eq!(d.state(), SafeState::Fault);
+}
+
+/// The peer answers the data sheet's 2-byte mode-0 probe with the device ID 777 (0x0309) and
+/// refuses transfers that are neither the probe nor a 17-byte frame.
+#[test]
+fn peer_answers_the_two_byte_id_probe() {
+    use qube_hw::spi::{codec, SpiTransport};
+    let (mut peer, h) = EmuSpiPeer::new(EmuSpiPeer::default_config(), PeerClock::Stepped { dt: TS });
+    let mut rx = [0u8; 2];
+    peer.transfer(&codec::ID_PROBE, &mut rx).unwrap();
+    assert_eq!(rx, [0x03, 0x09]);
+    assert_eq!(codec::reply_id(&rx), 777);
+    assert_eq!((h.log().id_probes, h.log().probe_bytes), (1, 2));
+    let mut rx5 = [0u8; 5];
+    assert!(peer.transfer(&[0u8; 5], &mut rx5).is_err());
+    let mut rx2 = [0u8; 2];
+    assert!(
+        peer.transfer(&[0x01, 0x00], &mut rx2).is_err(),
+        "2 bytes in mode 1 are no probe"
+    );
 }

@@ -9,6 +9,10 @@
 
 /// Bytes in one full-duplex frame.
 pub const FRAME_LEN: usize = 17;
+/// The identification probe: mode 0 and the padding byte. The data sheet: in mode 0 only
+/// bytes 0-1 are exchanged (the device ID comes back in them) and chip select may then go
+/// high (`QUBE_HARDWARE.md` 1.2.3).
+pub const ID_PROBE: [u8; 2] = [Mode::ReadId as u8, 0x00];
 /// The device ID the QUBE returns in MISO bytes 0-1 (0x0309).
 pub const DEVICE_ID: u16 = 777;
 /// Largest duty magnitude (x10 percent) the motor word accepts.
@@ -321,7 +325,7 @@ pub fn decode_command(f: &[u8; FRAME_LEN]) -> Command {
 }
 
 /// The device ID in MISO bytes 0-1.
-pub fn reply_id(f: &[u8; FRAME_LEN]) -> u16 {
+pub fn reply_id(f: &[u8]) -> u16 {
     (f[0] as u16) << 8 | f[1] as u16
 }
 

@@ -28,7 +28,10 @@ pub enum PeerClock {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PeerLog {
     pub frames: u64,
+    /// Mode-0 ID probes.
     pub id_probes: u64,
+    /// Bytes in the last ID probe (the data sheet's probe is 2).
+    pub probe_bytes: usize,
     pub reset_frames: u64,
     /// Largest |raw volts| the amplifier applied.
     pub max_abs_applied_v: f64,
@@ -99,8 +102,23 @@ impl EmuSpiPeer {
 }
 
 impl SpiTransport for EmuSpiPeer {
-    fn transfer(&mut self, tx: &[u8; FRAME_LEN], rx: &mut [u8; FRAME_LEN]) -> Result<(), String> {
-        let c: Command = codec::decode_command(tx);
+    /// A 2-byte mode-0 exchange is the ID probe; anything else must be a 17-byte frame (whose
+    /// mode 0 also answers only the ID, as the data sheet's chip may raise chip select after
+    /// byte 1).
+    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), String> {
+        if tx.len() != rx.len() {
+            return Err(format!("tx {} bytes, rx {} bytes", tx.len(), rx.len()));
+        }
+        let frame: &[u8; FRAME_LEN] = match tx.len() {
+            2 if tx[0] == codec::Mode::ReadId as u8 => &[0; FRAME_LEN],
+            FRAME_LEN => tx.try_into().map_err(|_| "frame length".to_string())?,
+            n => {
+                return Err(format!(
+                    "a {n}-byte transfer: the QUBE takes the 2-byte ID probe or a {FRAME_LEN}-byte frame"
+                ))
+            }
+        };
+        let c: Command = codec::decode_command(frame);
         let mut plant = self
             .h
             .plant
@@ -115,7 +133,8 @@ impl SpiTransport for EmuSpiPeer {
         let bad = *self.h.bad_id.lock().map_err(|_| "poisoned".to_string())?;
         if c.mode == Mode::ReadId {
             log.id_probes += 1;
-            *rx = [0; FRAME_LEN];
+            log.probe_bytes = tx.len();
+            rx.fill(0);
             let id = bad.unwrap_or(codec::DEVICE_ID);
             rx[0] = (id >> 8) as u8;
             rx[1] = id as u8;
@@ -131,13 +150,13 @@ impl SpiTransport for EmuSpiPeer {
             stall_detected: s.stall_detected,
             stall_error: s.stall_error,
         };
-        *rx = codec::encode_reply(
+        rx.copy_from_slice(&codec::encode_reply(
             s.enc0,
             s.enc1,
             codec::cps_to_tach(s.tach0_cps.unwrap_or(0.0)),
             st,
             codec::amps_to_current(s.current_a),
-        );
+        ));
         if let Some(id) = bad {
             rx[0] = (id >> 8) as u8;
             rx[1] = id as u8;

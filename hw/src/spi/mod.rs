@@ -1,7 +1,7 @@
 //! The QUBE-Servo 2 over SPI (QFLEX 2 Embedded panel) from an embedded Linux host.
 //!
 //! [`codec`] is the pure frame codec; [`SpiTransport`] is the one thing a bus has to do
-//! (exchange a 17-byte frame); [`SpidevTransport`] is Linux spidev (mode 2, 1 MHz, 8 bits);
+//! (exchange bytes in one chip-select window: the 2-byte ID probe or a 17-byte frame); [`SpidevTransport`] is Linux spidev (mode 2, 1 MHz, 8 bits);
 //! [`emu::EmuSpiPeer`] is an emulated QUBE behind the same trait; [`SpiBackend`] turns any
 //! transport into a [`QubeIo`] device with either latency option of the spec (1.2.5).
 
@@ -12,10 +12,10 @@ use codec::{Command, FRAME_LEN};
 use qube_plant::device::{DeviceError, QubeIo, RawSample};
 use serde::{Deserialize, Serialize};
 
-/// A full-duplex bus that exchanges one frame inside one chip-select window.
+/// A full-duplex bus that exchanges bytes inside one chip-select window.
 pub trait SpiTransport: Send {
-    /// Send `tx` on MOSI while filling `rx` from MISO.
-    fn transfer(&mut self, tx: &[u8; FRAME_LEN], rx: &mut [u8; FRAME_LEN]) -> Result<(), String>;
+    /// Send `tx` on MOSI while filling `rx` (the same length) from MISO.
+    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), String>;
 }
 
 /// How commands and samples share frames (`QUBE_HARDWARE.md` 1.2.5).
@@ -94,7 +94,7 @@ impl SpidevTransport {
 
 #[cfg(target_os = "linux")]
 impl SpiTransport for SpidevTransport {
-    fn transfer(&mut self, tx: &[u8; FRAME_LEN], rx: &mut [u8; FRAME_LEN]) -> Result<(), String> {
+    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), String> {
         let mut t = spidev::SpidevTransfer::read_write(tx, rx);
         self.dev.transfer(&mut t).map_err(|e| e.to_string())
     }
@@ -113,7 +113,7 @@ pub struct SpiBackend<T: SpiTransport> {
 }
 
 impl<T: SpiTransport> SpiBackend<T> {
-    /// Start-up: probe the ID (mode 0), then Quanser's reset frame (mask 0x7F: LEDs off,
+    /// Start-up: probe the ID (the data sheet's 2-byte mode-0 exchange), then Quanser's reset frame (mask 0x7F: LEDs off,
     /// encoders preset to 0, motor word 0x0000 = amplifier off, which clears a stall error),
     /// then a normal frame with the amplifier still off and the LED red.
     pub fn open(bus: T, latency: SpiLatency) -> Result<Self, DeviceError> {
@@ -127,9 +127,12 @@ impl<T: SpiTransport> SpiBackend<T> {
             frames: 0,
             stopped: false,
         };
-        b.xfer(&Command::read_id())
-            .map_err(|e| DeviceError::Check(e.to_string()))?;
-        let id = codec::reply_id(&b.rx);
+        let mut id_rx = [0u8; 2];
+        b.frames += 1;
+        b.bus
+            .transfer(&codec::ID_PROBE, &mut id_rx)
+            .map_err(|e| DeviceError::Check(format!("SPI ID probe: {e}")))?;
+        let id = codec::reply_id(&id_rx);
         if id != codec::DEVICE_ID {
             return Err(DeviceError::Check(codec::FrameError::BadId(id).to_string()));
         }
