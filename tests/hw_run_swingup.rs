@@ -225,3 +225,64 @@ fn missing_hil_library_is_one_line_naming_the_paths() {
     // A real device never runs in simulated time.
     assert!(err.contains("real-time clock"), "{err}");
 }
+
+/// A loop that stalls (the emulated library holds one `hil_write_analog` for 40 ms of wall
+/// time, 1 s into its simulated time) finds ~20 samples queued in the HIL task buffer. The
+/// backend reads past them and the loop acts on the newest; the run summary, the device info
+/// and the MCAP log's `/timing` channel report the skipped samples. Real time (the emulator's
+/// `clock=realtime`), with the host watchdog off and a board without a watchdog, so that the
+/// stall (or a loaded test machine) does not end the run: at the defaults a 40 ms stall trips
+/// the host watchdog, as it should.
+#[test]
+fn stalled_loop_skips_queued_samples_and_reports_them() {
+    let dir = scratch("stall");
+    let text = std::fs::read_to_string(root().join("scenarios/swingup_hil.toml"))
+        .unwrap()
+        .replace("duration_s = 20.0", "duration_s = 1.5")
+        .replace("clock = \"simulated\"", "clock = \"realtime\"")
+        .replace("[device.safety]", "[device.safety]\nhost_watchdog = false");
+    assert!(text.contains("host_watchdog = false"), "{text}");
+    let file = dir.join("stall.toml");
+    std::fs::write(&file, text).unwrap();
+    let (v, log) = run(
+        "stall",
+        &[
+            &file.display().to_string(),
+            "--identifier",
+            "stall?stall_at=1.0&stall_ms=40&watchdog=0",
+        ],
+    );
+    println!(
+        "stall: skipped {} device {}",
+        v["skipped_samples"], v["device"]
+    );
+    assert_eq!(v["end"], "completed", "{v}");
+    assert_eq!(v["clock"], "realtime");
+    // ~20 from the injected stall; a loaded machine may add a few stalls of its own.
+    let skipped = v["skipped_samples"].as_u64().unwrap();
+    assert!(skipped >= 12, "~20 samples queued: {v}");
+    assert_eq!(v["device"]["skipped_samples"].as_u64(), Some(skipped));
+    assert_eq!(v["device"]["overflows"].as_u64(), Some(0));
+    assert!(
+        v["device"]["setup"]
+            .as_str()
+            .unwrap()
+            .contains("HIL watchdog unsupported"),
+        "{v}"
+    );
+    let timing = qube_runtime::telemetry::read_topic(&log, "/timing").unwrap();
+    let per_tick: Vec<u64> = timing
+        .iter()
+        .map(|m| m["skipped"].as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        per_tick.iter().sum::<u64>(),
+        skipped,
+        "the log has them too"
+    );
+    let most = per_tick.iter().copied().max().unwrap();
+    assert!(
+        most >= 12,
+        "the stall's samples are read past on the tick after it: {most}"
+    );
+}

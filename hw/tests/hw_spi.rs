@@ -238,7 +238,8 @@ fn host_watchdog_over_spi_cuts_the_motor_word() {
 #[test]
 fn peer_answers_the_two_byte_id_probe() {
     use qube_hw::spi::{codec, SpiTransport};
-    let (mut peer, h) = EmuSpiPeer::new(EmuSpiPeer::default_config(), PeerClock::Stepped { dt: TS });
+    let (mut peer, h) =
+        EmuSpiPeer::new(EmuSpiPeer::default_config(), PeerClock::Stepped { dt: TS });
     let mut rx = [0u8; 2];
     peer.transfer(&codec::ID_PROBE, &mut rx).unwrap();
     assert_eq!(rx, [0x03, 0x09]);

@@ -67,6 +67,9 @@ pub struct Summary {
     /// RMS of theta - theta_ref over the run [deg].
     pub rms_theta_err_deg: f64,
     pub deadline_misses: u64,
+    /// Queued samples a hardware-clocked device read past after stalls, to hand the loop the
+    /// newest sample (`/timing` `skipped` says on which ticks).
+    pub skipped_samples: u64,
     /// Read-to-write time of the tick (wake-up to the end of the write) [us].
     pub tick_us: Percentiles,
     /// The post-write phase (controllers' preparation for the next sample) [us].
@@ -165,6 +168,7 @@ pub fn summarise(
         final_alpha_err_deg: final_err,
         rms_theta_err_deg: rms,
         deadline_misses: engine.deadline_misses(),
+        skipped_samples: engine.skipped_samples(),
         tick_us: pct(&mut ticks),
         post_write_us: pct(&mut post),
         wake_us: wake,
@@ -340,6 +344,9 @@ impl Summary {
         );
         let _ = writeln!(s, "rms_theta_err_deg    {:.3}", self.rms_theta_err_deg);
         let _ = writeln!(s, "deadline_misses      {}", self.deadline_misses);
+        if self.skipped_samples > 0 {
+            let _ = writeln!(s, "skipped_samples      {}", self.skipped_samples);
+        }
         let _ = writeln!(
             s,
             "tick_us              p50 {:.1}  p99 {:.1}  max {:.1}",

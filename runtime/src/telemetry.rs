@@ -43,6 +43,9 @@ pub struct TickTiming {
     pub post_write_ns: u32,
     /// The tick ended after the next deadline.
     pub deadline_miss: bool,
+    /// Queued samples the device read past to hand this tick the newest one (a
+    /// hardware-clocked device after a stall, `QubeIo::skipped_samples`); 0 normally.
+    pub skipped: u32,
 }
 
 /// Everything one tick produced.
@@ -470,6 +473,7 @@ impl McapLog {
                     ("total_us", num()),
                     ("post_write_us", num()),
                     ("deadline_miss", b.clone()),
+                    ("skipped", i.clone()),
                 ],
             )?,
             fault: add(
@@ -602,6 +606,7 @@ impl McapLog {
                         "total_us": tm.total_ns as f64 * 1e-3,
                         "post_write_us": tm.post_write_ns as f64 * 1e-3,
                         "deadline_miss": tm.deadline_miss,
+                        "skipped": tm.skipped,
                     }),
                 )?;
             }

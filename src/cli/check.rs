@@ -155,6 +155,10 @@ fn load_config(a: &CheckArgs) -> Result<DeviceConfig, String> {
         // Own board name and simulated time for the emulated library.
         c.hil.identifier = format!("check-{}?clock=fast", std::process::id());
     }
+    if c.emulate && c.hil.identifier.contains("clock=fast") {
+        // Simulated time: nothing queues behind the reader, so no catch-up after a stall.
+        c.hil.catch_up = false;
+    }
     if a.library.is_some() {
         c.hil.library = a.library.clone();
     }
@@ -290,6 +294,10 @@ pub fn run(a: CheckArgs) -> Result<(), String> {
         s.alpha_sign,
         s.volt_sign
     );
+    if let Some(setup) = dev.with_device(|d| d.setup_summary()) {
+        // Which watchdog protects the run (and its expiration states), the task mode, options.
+        println!("device setup: {setup}");
+    }
     let k_deg = s.rad_per_count().to_degrees();
     // The emulators run in simulated time: no host pacing needed.
     let paces = dev.paces_loop() || cfg.emulate;

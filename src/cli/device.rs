@@ -139,6 +139,11 @@ pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenar
             let clock = if simulated { "fast" } else { "realtime" };
             cfg.hil.identifier = format!("{}{sep}clock={clock}", cfg.hil.identifier);
         }
+        if cfg.hil.identifier.contains("clock=fast") {
+            // Simulated time: nothing queues behind the reader, so no catch-up after a stall
+            // (the catch-up counts samples on the wall clock).
+            cfg.hil.catch_up = false;
+        }
     }
     if simulated && cfg.safety.host_watchdog && !explicit("safety", "host_watchdog") {
         // The host watchdog watches the wall clock; in simulated time a scheduler hiccup of
@@ -231,6 +236,17 @@ impl HwDevice {
         self.mode_changes
     }
 
+    /// What the backend set up (HIL: the watchdog's expiration states, the task's buffer mode,
+    /// card-specific options), for the run summary.
+    pub fn setup_summary(&self) -> Option<String> {
+        self.dev.with_device(|d| d.setup_summary())
+    }
+
+    /// HIL task buffer overflows (samples lost before they were read).
+    pub fn overflows(&self) -> Option<u32> {
+        self.dev.with_device(|d| d.overflows())
+    }
+
     fn apply_mode(&mut self) {
         if let Some(w) = self.want {
             let s = self.dev.state();
@@ -293,6 +309,10 @@ impl QubeIo for HwDevice {
 
     fn true_state(&self) -> Option<[f64; 4]> {
         self.dev.true_state()
+    }
+
+    fn skipped_samples(&self) -> u64 {
+        self.dev.skipped_samples()
     }
 }
 

@@ -99,6 +99,9 @@ pub fn run(a: RunArgs) -> Result<(), String> {
                 "fault": fault.as_ref().map(|(_, f)| f.clone()),
                 "fault_t_s": fault.as_ref().map(|(t, _)| *t),
                 "mode_changes": dev.mode_changes(),
+                "setup": dev.setup_summary(),
+                "skipped_samples": dev.skipped_samples(),
+                "overflows": dev.overflows(),
             }));
             r
         }
@@ -121,6 +124,9 @@ pub fn run(a: RunArgs) -> Result<(), String> {
                 d["state"].as_str().unwrap_or("-"),
                 d["fault"].as_str().unwrap_or("none")
             );
+            if let Some(setup) = d["setup"].as_str() {
+                println!("device setup         {setup}");
+            }
         }
     }
     Ok(())

@@ -118,6 +118,7 @@ struct EngineState {
     wake_ns: Vec<i64>,
     faults: Vec<(f64, Fault)>,
     deadline_misses: u64,
+    skipped_samples: u64,
     read_errors: u64,
     write_errors: u64,
     transitions_seen: usize,
@@ -194,6 +195,7 @@ impl Engine {
                 wake_ns: Vec::with_capacity(capacity_ticks),
                 faults: Vec::with_capacity(MAX_FAULTS),
                 deadline_misses: 0,
+                skipped_samples: 0,
                 read_errors: 0,
                 write_errors: 0,
                 transitions_seen: 0,
@@ -225,6 +227,21 @@ impl Engine {
 
     pub fn faults(&self) -> &[(f64, Fault)] {
         &self.state.faults
+    }
+
+    /// Samples the device read past after stalls (see [`Engine::note_skipped`]).
+    pub fn skipped_samples(&self) -> u64 {
+        self.state.skipped_samples
+    }
+
+    /// The device read past `n` queued samples to deliver this tick's (after a stall): goes
+    /// into the tick's record (`/timing` `skipped`) and the run's total. Call after
+    /// [`Engine::tick`], before [`Engine::finish_tick`].
+    pub fn note_skipped(&mut self, n: u32) {
+        self.state.skipped_samples += n as u64;
+        if let Some(r) = self.pending.as_mut() {
+            r.timing.skipped = r.timing.skipped.saturating_add(n);
+        }
     }
 
     pub fn deadline_misses(&self) -> u64 {
@@ -390,6 +407,7 @@ impl Engine {
             post_write_ns: 0,
             total_ns: ns(tick_start, t_end),
             deadline_miss: false,
+            skipped: 0,
         };
         let xs = true_state.unwrap_or([x[0], x[1], x[2], x[3]]);
         if self.state.trace.len() < self.state.trace.capacity() {
@@ -540,6 +558,7 @@ fn run_loop<D: QubeIo>(
         return Err(e);
     }
     let t0 = clock::now_ns() + ts_ns;
+    let mut skipped_seen = dev.skipped_samples();
     let mut end = EndReason::Completed;
     let mut k = 0u64;
     while k < n_ticks {
@@ -559,6 +578,11 @@ fn run_loop<D: QubeIo>(
         let read_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         let ts = dev.true_state();
         let out = engine.tick(k, raw, ts, tick_start, read_ns, wake_ns);
+        let skipped = dev.skipped_samples();
+        if skipped != skipped_seen {
+            engine.note_skipped(skipped.saturating_sub(skipped_seen).min(u32::MAX as u64) as u32);
+            skipped_seen = skipped;
+        }
         let tw = Instant::now();
         let write_ok = if out.stop_motor {
             dev.safe_stop();
