@@ -51,10 +51,10 @@
 //!
 //! **Watchdog**: expiration states AO0 = 0 V (any other voltage: -601) and DO0 = low or
 //! tri-state (high: -1051; `watchdog=tristate` boards: low is -602). On expiry AO0 goes to 0 V
-//! and DO0 to its state (tri-state leaves the enable line floating; the emulator treats the
-//! amplifier as disabled, which the QUBE's behaviour is not documented to guarantee), and
-//! writes are ignored until `hil_watchdog_clear` (Quanser documents that access is blocked, not
-//! which code a write returns).
+//! and DO0 to its state, each only if it was configured (`hil.h`). Tri-state leaves the enable
+//! line floating; the emulator treats the amplifier as disabled, which the QUBE's behaviour is
+//! not documented to guarantee. Writes are ignored until `hil_watchdog_clear` (Quanser
+//! documents that access is blocked, not which code a write returns).
 //!
 //! **One open only, across processes.** Each open board holds a lock file
 //! `$QUBE_EMU_HIL_LOCK_DIR` (default the temp dir) `/qube-emu-hil-<board>-<id>.lock` holding
@@ -452,11 +452,16 @@ impl Card {
     fn check_watchdog(&mut self) {
         if self.wd.running && !self.wd.expired && self.wd_now() > self.wd.deadline {
             self.wd.expired = true;
-            self.ao0 = 0.0;
-            self.plant.set_voltage(0.0);
-            // Low and tri-state both leave the amplifier off here (see the module docs).
-            self.do0 = false;
-            self.plant.set_enable(false);
+            // hil.h: outputs without a configured expiration state are not reconfigured.
+            if self.wd.analog_set {
+                self.ao0 = 0.0;
+                self.plant.set_voltage(0.0);
+            }
+            if self.wd.digital.is_some() {
+                // Low and tri-state both leave the amplifier off here (see the module docs).
+                self.do0 = false;
+                self.plant.set_enable(false);
+            }
             self.write_lock();
         }
     }
