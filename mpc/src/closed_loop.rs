@@ -30,7 +30,7 @@
 use crate::lqr::LinearPlant;
 use crate::pid::PidGains;
 use nalgebra::{Complex, DMatrix, DVector, Matrix4x2};
-use qube_ocp::ident::ss::{StateSpace, StateSpaceError};
+use qube_plant::lti::{StateSpace, StateSpaceError};
 
 /// How the controller gets the state.
 #[derive(Debug, Clone, Copy, PartialEq)]

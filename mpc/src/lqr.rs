@@ -47,10 +47,10 @@ pub struct LinearPlant {
 
 impl LinearPlant {
     /// Linearise the nonlinear model about `[0, alpha_eq, 0, 0]` with `u = 0` (analytic
-    /// Jacobians, `qube_plant::linear::LinearModel`), discretise with exact ZOH at `p.Ts`.
+    /// Jacobians, `qube_plant::lti::LinearModel`), discretise with exact ZOH at `p.Ts`.
     pub fn at(p: &Params, alpha_eq: f64) -> Self {
         let x_eq = Vector4::new(0.0, alpha_eq, 0.0, 0.0);
-        let lin = qube_plant::linear::LinearModel::linearize(&Model::new(p), &x_eq, 0.0);
+        let lin = qube_plant::lti::LinearModel::linearize(&Model::new(p), &x_eq, 0.0);
         let (a, b) = (lin.a, lin.b);
         let (ad, bd) = qube_plant::integrate::zoh_siso(&a, &b, p.Ts);
         let c = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);

@@ -3,7 +3,7 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use qube_plant::device::QubeIo;
-use qube_plant::linear::{LinearModel, Output};
+use qube_plant::lti::{LinearModel, Output};
 use qube_plant::sim::{FrictionModel, SimConfig, SimDevice, Simulator};
 use qube_plant::{Model, Params};
 

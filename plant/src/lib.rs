@@ -2,13 +2,13 @@
 //!
 //! Parameters ([`Params`]), the nonlinear Euler-Lagrange model of the report's section 2.2
 //! ([`Model`]), Runge-Kutta integrators with exact sensitivities ([`integrate`]), linear
-//! analysis ([`linear`]), the simulator that plays the "true" plant ([`sim`]) and the device
+//! analysis ([`lti`]), the simulator that plays the "true" plant ([`sim`]) and the device
 //! I/O trait that the simulator and the QUBE backends implement ([`device`]).
 
 pub mod device;
 pub mod freqest;
 pub mod integrate;
-pub mod linear;
+pub mod lti;
 pub mod model;
 pub mod params;
 pub mod sim;

@@ -7,15 +7,14 @@ use nalgebra::Complex;
 use qube_mpc::closed_loop::{ArmLoop, LoopController, LoopEstimator};
 use qube_mpc::lqr::LinearPlant;
 use qube_ocp::ident::freqval::{
-    closed_loop_point, linear_response, open_loop_point, split_segments, zoh_factor,
-    ClosedLoopPoint,
+    closed_loop_point, open_loop_point, split_segments, ClosedLoopPoint,
 };
 use qube_ocp::ident::log::read_experiment;
 use qube_ocp::ident::plot::{bode_figure, unwrap_deg, BodeSeries, Mark};
 use qube_ocp::ident::sem::{simulate, InitialState};
-use qube_ocp::ident::ss::StateSpace;
 use qube_ocp::ident::Record;
 use qube_plant::freqest::{FreqEstSettings, FreqMethod};
+use qube_plant::lti::{linear_response, zoh_factor, StateSpace};
 use qube_plant::Method;
 use std::path::PathBuf;
 

@@ -9,9 +9,7 @@
 //! Everything is recomputed from the parameters on every call (nothing is cached).
 
 use clap::{Args, ValueEnum};
-use qube_plant::linear::{
-    margins, Equilibrium, LinearModel, MarginOptions, Output, StepFigures, C64,
-};
+use qube_plant::lti::{margins, Equilibrium, LinearModel, MarginOptions, Output, StepFigures, C64};
 use qube_plant::{Model, Params};
 use serde::Serialize;
 use std::path::PathBuf;

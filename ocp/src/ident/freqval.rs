@@ -7,12 +7,12 @@
 //! (7, 9.3): the same for `theta_ref -> theta` with a controller, against a closed-loop
 //! frequency response supplied by the caller (`qube freq closed` assembles it from the design
 //! with `qube_mpc::closed_loop::ArmLoop`, the loop as run at `Ts`, and evaluates it with
-//! [`super::ss::StateSpace`]: this crate does not know the controllers).
+//! [`qube_plant::lti::StateSpace`]: this crate does not know the controllers).
 //!
 //! The logged voltage is the sequence of samples `V(k Ts)`, but the plant sees it held over
 //! each sample: the fundamental of the held staircase is the sampled sine times
 //! `sinc(w Ts / 2) e^{-j w Ts / 2}` (half a sample of delay: 0.57 deg at 10 rad/s, 1.1 deg at
-//! 20). The model value a point is compared with includes that factor ([`zoh_factor`]).
+//! 20). The model value a point is compared with includes that factor ([`qube_plant::lti::zoh_factor`]).
 //!
 //! A point is only meaningful where the output's amplitude is well above the encoder
 //! quantisation (one count is 3.07 mrad): [`OpenLoopPoint::theta_valid`] and
@@ -20,37 +20,11 @@
 
 use super::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
 use super::{IdentError, Record};
-use nalgebra::{Complex, Matrix4, Vector4};
+use nalgebra::Complex;
 use qube_plant::freqest::{frequency_response, wrap_pi, FreqEstSettings, FreqPoint};
-use qube_plant::{Model, Params, State};
+use qube_plant::lti::{linear_response, zoh_factor};
+use qube_plant::Params;
 use serde::Serialize;
-
-/// `(theta/V, alpha/V)` of the linearisation at `x0`, `u = 0` at angular frequency `w`.
-pub fn linear_response_at(p: &Params, x0: &State, w: f64) -> (Complex<f64>, Complex<f64>) {
-    let m = Model::new(p);
-    let (_, a, b) = m.jacobians(x0, 0.0);
-    let jw = Complex::new(0.0, w);
-    let ac: Matrix4<Complex<f64>> = a.map(|v| Complex::new(v, 0.0));
-    let mat = Matrix4::<Complex<f64>>::identity() * jw - ac;
-    let bc: Vector4<Complex<f64>> = b.map(|v| Complex::new(v, 0.0));
-    let x = mat
-        .lu()
-        .solve(&bc)
-        .unwrap_or_else(|| Vector4::repeat(Complex::new(f64::NAN, f64::NAN)));
-    (x[0], x[1])
-}
-
-/// The fundamental of a zero-order hold at `w`: `sinc(w ts / 2) e^{-j w ts / 2}`.
-pub fn zoh_factor(w: f64, ts: f64) -> Complex<f64> {
-    let x = 0.5 * w * ts;
-    let mag = if x.abs() < 1e-12 { 1.0 } else { x.sin() / x };
-    Complex::from_polar(mag, -x)
-}
-
-/// `(theta/V, alpha/V)` of the model linearised hanging down.
-pub fn linear_response(p: &Params, w: f64) -> (Complex<f64>, Complex<f64>) {
-    linear_response_at(p, &State::zeros(), w)
-}
 
 /// One open-loop validation point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -225,32 +199,6 @@ pub fn closed_loop_point(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn linear_response_matches_finite_difference_simulation_at_dc() {
-        // At w -> 0 the arm's gain is Km/Rm / Ks and alpha's is zero.
-        let p = Params::default();
-        let (gt, ga) = linear_response(&p, 1e-6);
-        assert!((gt.norm() - p.Km / p.Rm / p.Ks).abs() < 1e-6);
-        assert!(ga.norm() < 1e-5);
-    }
-
-    #[test]
-    fn linear_response_peaks_at_the_pendulum_resonance() {
-        // The down poles -0.5981 +- 15.6308i: |alpha/V| peaks near 15.6 rad/s.
-        let p = Params::default();
-        let (mut best, mut wbest) = (0.0, 0.0);
-        let mut w = 10.0;
-        while w < 20.0 {
-            let g = linear_response(&p, w).1.norm();
-            if g > best {
-                best = g;
-                wbest = w;
-            }
-            w += 0.001;
-        }
-        assert!((wbest - 15.6308).abs() < 0.05, "{wbest}");
-    }
 
     #[test]
     fn split_segments_cuts_a_sine_list_log() {

@@ -14,8 +14,6 @@
 //! - [`excite`]: the experiments' input signals (ramp, step, sine, chirp, sine at resonance +
 //!   sawtooth) and [`synth`]: a reference "true plant" to generate data from them.
 //! - [`noise`]: the generative process-noise estimate (8.2.3, 11).
-//! - [`ss`]: frequency response of a continuous or sampled state-space model (the
-//!   closed-loop model curves).
 //! - [`plot`]: Bode figures with measured points, simulated points and model curves.
 
 // `!(x > 0.0)` is deliberate throughout: it rejects NaN along with non-positive values.
@@ -28,7 +26,6 @@ pub mod log;
 pub mod noise;
 pub mod plot;
 pub mod sem;
-pub mod ss;
 pub mod synth;
 
 use qube_plant::freqest::FreqEstError;

@@ -1,0 +1,170 @@
+//! The plant linearised about any operating point, with the report's analysis (section 5) as
+//! methods: poles, transmission zeros, frequency response, dominant-pole figures, ZOH.
+
+use super::poly::sort_roots;
+use super::{dominant_pole, FreqPoint, Ss, StepFigures, C64};
+use crate::integrate::zoh_siso;
+use crate::model::{Model, State};
+use nalgebra::{Matrix2x4, Matrix4, Vector4};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// The two equilibria of the pendulum with the arm at theta = 0 and zero input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Equilibrium {
+    /// Hanging, alpha = 0 (stable).
+    Down,
+    /// Upright, alpha = pi (unstable).
+    Up,
+}
+
+impl Equilibrium {
+    /// The equilibrium state `[0, alpha_eq, 0, 0]`.
+    pub fn state(self) -> State {
+        match self {
+            Equilibrium::Down => Vector4::zeros(),
+            Equilibrium::Up => Vector4::new(0.0, PI, 0.0, 0.0),
+        }
+    }
+
+    /// `down` or `up` (as printed and parsed).
+    pub fn name(self) -> &'static str {
+        match self {
+            Equilibrium::Down => "down",
+            Equilibrium::Up => "up",
+        }
+    }
+}
+
+impl std::str::FromStr for Equilibrium {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "down" => Ok(Equilibrium::Down),
+            "up" => Ok(Equilibrium::Up),
+            _ => Err(format!(
+                "unknown equilibrium `{s}` (expected `down` or `up`)"
+            )),
+        }
+    }
+}
+
+/// Which measured output a SISO channel refers to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Output {
+    /// Arm angle theta (row 0 of `C`).
+    Theta,
+    /// Pendulum angle alpha (row 1 of `C`).
+    Alpha,
+}
+
+impl Output {
+    fn row(self) -> usize {
+        match self {
+            Output::Theta => 0,
+            Output::Alpha => 1,
+        }
+    }
+}
+
+/// The plant linearised about `(x0, u0)`: `dx' = A dx + B du + f0`, `y = C x`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinearModel {
+    /// `df/dx` at the operating point.
+    pub a: Matrix4<f64>,
+    /// `df/du` at the operating point.
+    pub b: Vector4<f64>,
+    /// Output map: row 0 theta, row 1 alpha.
+    pub c: Matrix2x4<f64>,
+    /// The operating point.
+    pub at: OperatingPoint,
+    /// `f(x0, u0)`: zero at an equilibrium, the drift of the affine model elsewhere.
+    pub f0: State,
+}
+
+/// Where a [`LinearModel`] was taken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatingPoint {
+    pub x: State,
+    pub u: f64,
+    /// Set when the point is one of the named equilibria.
+    pub equilibrium: Option<Equilibrium>,
+}
+
+impl LinearModel {
+    /// Linearise about any `(x, u)` with the model's analytic Jacobians.
+    pub fn linearize(model: &Model, x: &State, u: f64) -> Self {
+        let (f0, a, b) = model.jacobians(x, u);
+        let mut c = Matrix2x4::zeros();
+        c[(0, 0)] = 1.0;
+        c[(1, 1)] = 1.0;
+        Self {
+            a,
+            b,
+            c,
+            at: OperatingPoint {
+                x: *x,
+                u,
+                equilibrium: None,
+            },
+            f0,
+        }
+    }
+
+    /// Linearise about one of the named equilibria (zero input).
+    pub fn at_equilibrium(model: &Model, eq: Equilibrium) -> Self {
+        let mut lm = Self::linearize(model, &eq.state(), 0.0);
+        lm.at.equilibrium = Some(eq);
+        lm
+    }
+
+    /// About the hanging equilibrium, alpha = 0.
+    pub fn down(model: &Model) -> Self {
+        Self::at_equilibrium(model, Equilibrium::Down)
+    }
+
+    /// About the upright equilibrium, alpha = pi.
+    pub fn up(model: &Model) -> Self {
+        Self::at_equilibrium(model, Equilibrium::Up)
+    }
+
+    /// Eigenvalues of `A`, sorted (modulus descending, then positive imaginary part first).
+    pub fn poles(&self) -> Vec<C64> {
+        let ev = self.a.complex_eigenvalues();
+        let mut v: Vec<C64> = ev.iter().copied().collect();
+        sort_roots(&mut v);
+        v
+    }
+
+    /// The SISO channel `V -> output` as a general state-space system.
+    pub fn siso(&self, out: Output) -> Ss {
+        Ss::from_fixed(&self.a, &self.b, &self.c.row(out.row()).transpose(), 0.0)
+    }
+
+    /// Transmission zeros of `V -> output`, sorted like the poles.
+    pub fn zeros(&self, out: Output) -> Vec<C64> {
+        self.siso(out).zeros()
+    }
+
+    /// `G(j omega)` of `V -> output`.
+    pub fn freq_response(&self, out: Output, omega: f64) -> C64 {
+        self.siso(out).freq(omega)
+    }
+
+    /// Bode data of `V -> output` at the given frequencies (phase unwrapped, see module docs).
+    pub fn bode(&self, out: Output, omegas: &[f64]) -> Vec<FreqPoint> {
+        self.siso(out).bode(omegas)
+    }
+
+    /// Second-order step-response figures from the dominant pole pair (report section 5).
+    pub fn dominant(&self) -> Option<StepFigures> {
+        dominant_pole(&self.poles()).and_then(StepFigures::from_pole)
+    }
+
+    /// Exact ZOH discretisation over `ts`: `(A_d, B_d)`.
+    pub fn discretize(&self, ts: f64) -> (Matrix4<f64>, Vector4<f64>) {
+        zoh_siso(&self.a, &self.b, ts)
+    }
+}
