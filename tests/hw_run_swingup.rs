@@ -91,7 +91,7 @@ fn swingup_catches_and_balances_through_the_emulated_hil_library() {
     let (v, log) = run("hil", &[&scenario("swingup_hil.toml")]);
     assert_caught_and_balanced("emulated HIL", &v);
     assert!(v["device"]["name"].as_str().unwrap().contains("hil"), "{v}");
-    let data = qube_runtime::telemetry::read_log(&log).unwrap();
+    let data = qube_plant::log::read_log(&log).unwrap();
     assert_eq!(data.t.len() as u64, v["ticks"].as_u64().unwrap());
 }
 
@@ -149,7 +149,7 @@ fn amplifier_fault_from_the_hil_emulator_latches_fault_at_0_v() {
         v["transitions"].as_array().unwrap().last().unwrap()["to"],
         "fault"
     );
-    let data = qube_runtime::telemetry::read_log(&log).unwrap();
+    let data = qube_plant::log::read_log(&log).unwrap();
     assert_eq!(*data.v_applied.last().unwrap(), 0.0, "0 V after the fault");
     assert!(
         data.faults.iter().any(|(_, f)| f.contains("amplifier")),

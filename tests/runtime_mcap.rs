@@ -1,7 +1,7 @@
 //! MCAP logs survive the ways a run can end: SIGKILL mid-run leaves everything but the last
 //! second readable by the streaming reader; SIGINT finalises the file (summary, end magic).
 
-use qube_runtime::telemetry::{log_is_finalised, read_log};
+use qube_plant::log::{log_is_finalised, read_log};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

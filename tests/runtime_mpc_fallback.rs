@@ -204,7 +204,7 @@ fn balance_timeout_falls_back_to_the_lqr_on_the_same_tick_and_stays_up() {
     let arts = read_artefacts_from_mcap(&bytes).unwrap();
     assert_eq!(arts.len(), 1, "one failed tick, one artefact");
     assert_eq!(arts[0].0, format!("mpc-qp-artefact-{k}.json"));
-    let data = qube_runtime::telemetry::read_log(&log).unwrap();
+    let data = qube_plant::log::read_log(&log).unwrap();
     let meta = data
         .metadata
         .get(SUMMARY_METADATA)
@@ -214,7 +214,7 @@ fn balance_timeout_falls_back_to_the_lqr_on_the_same_tick_and_stays_up() {
     assert_eq!(v["controllers"][0]["outcomes"]["timeout"], 1);
     assert_eq!(meta["caught"], "true");
     // the per-tick solver channel: one message per MPC tick, the timeout on its tick
-    let solver = qube_runtime::telemetry::read_topic(&log, "/solver").unwrap();
+    let solver = qube_plant::log::read_topic(&log, "/solver").unwrap();
     assert_eq!(solver.len() as u64, n + 1);
     let at = |kk: u64| {
         solver

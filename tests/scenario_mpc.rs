@@ -463,7 +463,7 @@ fn qube_run_swingup_mpc_prints_the_mpc_summary_and_writes_log_and_plot() {
         assert!(stdout.contains(want), "missing `{want}` in:\n{stdout}");
     }
     assert!(std::fs::metadata(&fig).unwrap().len() > 10_000, "plot");
-    let data = qube_runtime::telemetry::read_log(&log).unwrap();
+    let data = qube_plant::log::read_log(&log).unwrap();
     let meta = &data.metadata[qube_runtime::runner::SUMMARY_METADATA];
     let v: serde_json::Value = serde_json::from_str(&meta["json"]).unwrap();
     assert_eq!(v["caught"], true);

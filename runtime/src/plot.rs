@@ -2,9 +2,9 @@
 //! mode against time, from an MCAP log, as a PNG (plotters' bitmap backend; text uses the
 //! system's sans-serif font through plotters' `ttf` feature, e.g. DejaVu on Debian).
 
-use crate::telemetry::LogData;
 use crate::types::Mode;
 use plotters::prelude::*;
+use qube_plant::log::LogData;
 use std::path::Path;
 
 fn err<E: std::fmt::Display>(out: &Path) -> impl Fn(E) -> String + '_ {
@@ -153,11 +153,11 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
         .draw()
         .map_err(err(out))?;
     let mut pts = Vec::with_capacity(2 * d.mode.len() + 1);
-    for (i, (&t, &m)) in d.mode_t.iter().zip(&d.mode).enumerate() {
+    for (i, (&t, m)) in d.mode_t.iter().zip(&d.mode).enumerate() {
         if i > 0 {
             pts.push((t, pts.last().map_or(0.0, |p: &(f64, f64)| p.1)));
         }
-        pts.push((t, m.index() as f64));
+        pts.push((t, Mode::from_name(m).unwrap_or_default().index() as f64));
     }
     if let Some(&(_, y)) = pts.last() {
         pts.push((t1, y));

@@ -12,10 +12,12 @@
 //!   `/fault`, `/stats`, `/solver` (per tick of an MPC: outcome, QP iterations, solve
 //!   time); metadata records `params` and `scenario` at the start and, when the
 //!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
-//!   `run_summary`: outcome, timing, per-controller statistics).
+//!   `run_summary`: outcome, timing, per-controller statistics). The channel names are
+//!   [`qube_plant::log::topic`]; [`qube_plant::log`] reads the file back.
 
 use crate::types::{Fault, Mode, Transition};
 use mcap::records::{MessageHeader, Metadata};
+use qube_plant::log::topic;
 use rtrb::{Consumer, Producer, RingBuffer};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -171,13 +173,8 @@ impl Drop for Telemetry {
     }
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum LogError {
-    #[error("{file}: {message}")]
-    Io { file: PathBuf, message: String },
-    #[error("{file}: MCAP: {message}")]
-    Mcap { file: PathBuf, message: String },
-}
+/// Log I/O errors: one type for the writer here and the reader in [`qube_plant::log`].
+pub use qube_plant::log::LogError;
 
 /// What the logger wrote.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
@@ -408,9 +405,9 @@ impl McapLog {
             ("alpha_dot", num()),
         ];
         let ch = Channels {
-            true_state: add("/true_state", "qube.TrueState", &state_props)?,
+            true_state: add(topic::TRUE_STATE, "qube.TrueState", &state_props)?,
             measurement: add(
-                "/measurement",
+                topic::MEASUREMENT,
                 "qube.Measurement",
                 &[
                     ("t", num()),
@@ -422,7 +419,7 @@ impl McapLog {
                 ],
             )?,
             estimate: add(
-                "/estimate",
+                topic::ESTIMATE,
                 "qube.Estimate",
                 &[
                     ("t", num()),
@@ -434,7 +431,7 @@ impl McapLog {
                 ],
             )?,
             command: add(
-                "/command",
+                topic::COMMAND,
                 "qube.Command",
                 &[
                     ("t", num()),
@@ -445,12 +442,12 @@ impl McapLog {
                 ],
             )?,
             mode: add(
-                "/mode",
+                topic::MODE,
                 "qube.Mode",
                 &[("t", num()), ("mode", s.clone()), ("index", i.clone())],
             )?,
             transition: add(
-                "/transition",
+                topic::TRANSITION,
                 "qube.Transition",
                 &[
                     ("t", num()),
@@ -461,7 +458,7 @@ impl McapLog {
                 ],
             )?,
             timing: add(
-                "/timing",
+                topic::TIMING,
                 "qube.Timing",
                 &[
                     ("t", num()),
@@ -477,17 +474,17 @@ impl McapLog {
                 ],
             )?,
             fault: add(
-                "/fault",
+                topic::FAULT,
                 "qube.Fault",
                 &[("t", num()), ("k", i.clone()), ("fault", s.clone())],
             )?,
             stats: add(
-                "/stats",
+                topic::STATS,
                 "qube.Stats",
                 &[("t", num()), ("dropped", i.clone())],
             )?,
             solver: add(
-                "/solver",
+                topic::SOLVER,
                 "qube.SolverTick",
                 &[
                     ("t", num()),
@@ -673,157 +670,4 @@ impl McapLog {
         })?;
         Ok(())
     }
-}
-
-/// The JSON messages of one channel (`/solver`, `/transition`, ...) in file order, from a
-/// complete or a truncated log. For tests and tools, not for the tick.
-pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, LogError> {
-    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
-        file: path.into(),
-        message: e.to_string(),
-    })?;
-    let mut out = Vec::new();
-    let stream =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| LogError::Mcap {
-            file: path.into(),
-            message: e.to_string(),
-        })?;
-    for m in stream {
-        let Ok(m) = m else { break };
-        if m.channel.topic == topic {
-            if let Ok(v) = serde_json::from_slice(&m.data) {
-                out.push(v);
-            }
-        }
-    }
-    Ok(out)
-}
-
-/// The series `qube plot` and the tests need, read back from a log (also from a truncated
-/// one: the streaming reader stops at the first damaged record).
-#[derive(Debug, Clone, Default)]
-pub struct LogData {
-    pub t: Vec<f64>,
-    pub theta: Vec<f64>,
-    pub alpha: Vec<f64>,
-    pub v_applied: Vec<f64>,
-    pub theta_ref: Vec<f64>,
-    pub mode_t: Vec<f64>,
-    pub mode: Vec<Mode>,
-    pub transitions: Vec<(f64, String, String, String)>,
-    pub faults: Vec<(f64, String)>,
-    pub dropped: Option<u64>,
-    /// Total messages read.
-    pub messages: u64,
-    /// The reader hit a damaged or truncated record (expected after SIGKILL).
-    pub truncated: bool,
-    /// The metadata records by name.
-    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
-}
-
-/// Read a log with the MCAP streaming reader.
-pub fn read_log(path: &Path) -> Result<LogData, LogError> {
-    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
-        file: path.into(),
-        message: format!("cannot read: {e}"),
-    })?;
-    let mut d = LogData::default();
-    let f = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
-    let s = |v: &serde_json::Value, k: &str| {
-        v.get(k).and_then(|x| x.as_str()).unwrap_or("").to_string()
-    };
-    let stream =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| LogError::Mcap {
-            file: path.into(),
-            message: e.to_string(),
-        })?;
-    // Estimates of theta/alpha are paired with commands by time; both come from one tick.
-    let mut cmd_v = Vec::new();
-    let mut cmd_ref = Vec::new();
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(_) => {
-                d.truncated = true;
-                break;
-            }
-        };
-        d.messages += 1;
-        let v: serde_json::Value = match serde_json::from_slice(&m.data) {
-            Ok(v) => v,
-            Err(_) => continue,
-        };
-        match m.channel.topic.as_str() {
-            "/measurement" => {
-                d.t.push(f(&v, "t"));
-                d.theta.push(f(&v, "theta"));
-                d.alpha.push(f(&v, "alpha"));
-            }
-            "/command" => {
-                cmd_v.push(f(&v, "v_applied"));
-                cmd_ref.push(f(&v, "theta_ref"));
-            }
-            "/mode" => {
-                d.mode_t.push(f(&v, "t"));
-                d.mode
-                    .push(Mode::from_name(&s(&v, "mode")).unwrap_or_default());
-            }
-            "/transition" => {
-                d.transitions
-                    .push((f(&v, "t"), s(&v, "from"), s(&v, "to"), s(&v, "reason")))
-            }
-            "/fault" => d.faults.push((f(&v, "t"), s(&v, "fault"))),
-            "/stats" => d.dropped = v.get("dropped").and_then(|x| x.as_u64()),
-            _ => {}
-        }
-    }
-    let n = d.t.len().min(cmd_v.len());
-    d.t.truncate(n);
-    d.theta.truncate(n);
-    d.alpha.truncate(n);
-    cmd_v.truncate(n);
-    cmd_ref.truncate(n);
-    d.v_applied = cmd_v;
-    d.theta_ref = cmd_ref;
-    // Metadata is only reachable through the summary; best effort on complete files.
-    if let Ok(Some(summary)) = mcap::Summary::read(&bytes) {
-        for idx in &summary.metadata_indexes {
-            if let Ok(m) = summary_metadata(&bytes, idx) {
-                d.metadata.insert(m.name.clone(), m.metadata);
-            }
-        }
-    }
-    Ok(d)
-}
-
-fn summary_metadata(
-    bytes: &[u8],
-    idx: &mcap::records::MetadataIndex,
-) -> Result<Metadata, mcap::McapError> {
-    mcap::read::metadata(bytes, idx)
-}
-
-/// True when the file ends with a complete summary and the end magic (a normal end, SIGINT or
-/// SIGTERM), false when it was cut short (SIGKILL, power loss).
-pub fn log_is_finalised(path: &Path) -> Result<bool, LogError> {
-    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
-        file: path.into(),
-        message: format!("cannot read: {e}"),
-    })?;
-    if !bytes.ends_with(mcap::MAGIC) {
-        return Ok(false);
-    }
-    // A strict pass of the streaming reader over the whole file must succeed too.
-    let stream = match mcap::MessageStream::new(&bytes) {
-        Ok(s) => s,
-        Err(_) => return Ok(false),
-    };
-    for m in stream {
-        if m.is_err() {
-            return Ok(false);
-        }
-    }
-    Ok(matches!(mcap::Summary::read(&bytes), Ok(Some(_))))
 }

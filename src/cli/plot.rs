@@ -13,7 +13,7 @@ pub struct PlotArgs {
 }
 
 pub fn run(a: PlotArgs) -> Result<(), String> {
-    let data = qube_runtime::telemetry::read_log(&a.log).map_err(|e| e.to_string())?;
+    let data = qube_plant::log::read_log(&a.log).map_err(|e| e.to_string())?;
     let out = a.out.unwrap_or_else(|| a.log.with_extension("png"));
     let title = data
         .metadata

@@ -141,7 +141,7 @@ fn write_plot(a: &RunArgs, log: &std::path::Path, name: &str) -> Result<Option<P
         .plot
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.png")));
-    let data = qube_runtime::telemetry::read_log(log).map_err(|e| e.to_string())?;
+    let data = qube_plant::log::read_log(log).map_err(|e| e.to_string())?;
     qube_runtime::plot::plot_log(&data, &f, name)?;
     Ok(Some(f))
 }

@@ -1,11 +1,12 @@
-//! Reading an experiment into a [`Record`]: MCAP logs written by `qube-runtime` (JSON
-//! messages on `/measurement` with `t, theta, alpha` and `/command` with `v_applied,
-//! theta_ref`, one of each per tick) or a CSV export with a header naming the columns
+//! Reading an experiment into a [`Record`]: MCAP logs written by `qube-runtime` (read by
+//! [`qube_plant::log`]: JSON messages on `/measurement` with `t, theta, alpha` and `/command`
+//! with `v_applied, theta_ref`, one of each per tick) or a CSV export with a header naming the columns
 //! `t, V, theta, alpha` (and optionally `theta_ref`; `v`/`v_applied` accepted for `V`).
 //! An MCAP log's metadata records (the runtime writes `params` and `scenario`, whose `toml`
 //! key is the scenario text) come along, so a validation can tell which controller ran.
 
 use super::{IdentError, Record};
+use qube_plant::log::topic;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -27,27 +28,6 @@ impl Experiment {
             .and_then(|m| m.get("toml"))
             .map(String::as_str)
     }
-}
-
-/// The top-level metadata records of an MCAP file (a damaged tail ends the scan).
-fn read_mcap_metadata(bytes: &[u8]) -> BTreeMap<String, BTreeMap<String, String>> {
-    let mut out = BTreeMap::new();
-    let Ok(reader) = mcap::read::LinearReader::new_with_options(
-        bytes,
-        mcap::read::Options::IgnoreEndMagic.into(),
-    ) else {
-        return out;
-    };
-    for rec in reader {
-        match rec {
-            Ok(mcap::records::Record::Metadata(m)) => {
-                out.insert(m.name, m.metadata);
-            }
-            Ok(_) => {}
-            Err(_) => break,
-        }
-    }
-    out
 }
 
 /// Read an `.mcap` or `.csv` file by its extension.
@@ -80,57 +60,25 @@ pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
     Ok(exp)
 }
 
+/// An MCAP log through the one log reader ([`qube_plant::log::decode`]).
 fn read_mcap(bytes: &[u8]) -> Result<Experiment, String> {
-    let stream =
-        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| e.to_string())?;
-    let f = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64());
-    let (mut t, mut th, mut al) = (vec![], vec![], vec![]);
-    let (mut v, mut r) = (vec![], vec![]);
-    let mut have_ref = true;
-    for m in stream {
-        // A truncated log (crash) ends at the first damaged record: keep what came before.
-        let Ok(m) = m else { break };
-        let Ok(val) = serde_json::from_slice::<serde_json::Value>(&m.data) else {
-            continue;
-        };
-        match m.channel.topic.as_str() {
-            "/measurement" => {
-                t.push(f(&val, "t").unwrap_or(f64::NAN));
-                th.push(f(&val, "theta").unwrap_or(f64::NAN));
-                al.push(f(&val, "alpha").unwrap_or(f64::NAN));
-            }
-            "/command" => {
-                v.push(f(&val, "v_applied").unwrap_or(f64::NAN));
-                match f(&val, "theta_ref") {
-                    Some(x) => r.push(x),
-                    None => have_ref = false,
-                }
-            }
-            _ => {}
-        }
+    let d = qube_plant::log::decode(bytes).map_err(|e| e.to_string())?;
+    if d.measurements == 0 {
+        return Err(format!("no {} messages", topic::MEASUREMENT));
     }
-    if t.is_empty() {
-        return Err("no /measurement messages".into());
+    if d.commands == 0 {
+        return Err(format!("no {} messages", topic::COMMAND));
     }
-    if v.is_empty() {
-        return Err("no /command messages".into());
-    }
-    let n = t.len().min(v.len());
-    t.truncate(n);
-    th.truncate(n);
-    al.truncate(n);
-    v.truncate(n);
-    r.truncate(n);
+    let theta_ref = d.theta_ref_complete.then_some(d.theta_ref);
     Ok(Experiment {
         record: Record {
-            t,
-            v,
-            theta: th,
-            alpha: al,
+            t: d.t,
+            v: d.v_applied,
+            theta: d.theta,
+            alpha: d.alpha,
         },
-        theta_ref: (have_ref && r.len() == n).then_some(r),
-        metadata: read_mcap_metadata(bytes),
+        theta_ref,
+        metadata: d.metadata,
     })
 }
 
