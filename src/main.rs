@@ -7,6 +7,8 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+mod figures;
+
 mod cli {
     pub mod campaign;
     pub mod check;

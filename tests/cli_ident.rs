@@ -1,9 +1,9 @@
 //! `qube identify` and `qube freq` end to end on CSV exports of synthetic experiments.
 
 use assert_cmd::Command;
-use qube_ocp::ident::excite::Excitation;
-use qube_ocp::ident::log::to_csv;
-use qube_ocp::ident::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
+use qube_ident::excite::Excitation;
+use qube_ident::log::to_csv;
+use qube_ident::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
 use qube_plant::Params;
 use std::path::PathBuf;
 

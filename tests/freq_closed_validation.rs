@@ -388,11 +388,11 @@ fn csv_without_metadata_needs_an_explicit_model() {
     // designs the default PID (the one the shipped scenario ran).
     let d = dir("csv");
     let log = run("freq_closed_pid", 4.0, &d);
-    let e = qube_ocp::ident::log::read_experiment(&log).unwrap();
+    let e = qube_ident::log::read_experiment(&log).unwrap();
     let csv = d.join("pid.csv");
     std::fs::write(
         &csv,
-        qube_ocp::ident::log::to_csv(&e.record, e.theta_ref.as_deref()),
+        qube_ident::log::to_csv(&e.record, e.theta_ref.as_deref()),
     )
     .unwrap();
     let q = |extra: &[&str]| -> Value {

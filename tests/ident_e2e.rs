@@ -1,7 +1,7 @@
 //! The identification experiments end to end: each shipped scenario runs open loop through
 //! `qube run` (supervisor, safety layer, simulator device, MCAP log), and `qube identify` /
 //! `qube freq open` recover the true plant's parameters from the log within the accuracy
-//! their rustdoc states (`qube_ocp::ident::byhand`, `sem`, `freqval`).
+//! their rustdoc states (`qube_ident::byhand`, `sem`, `freqval`).
 
 use assert_cmd::Command;
 use qube_plant::{Model, Params};

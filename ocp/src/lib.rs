@@ -4,6 +4,5 @@
 //! implement [`qp::QpSolver`].
 
 pub mod fhocp;
-pub mod ident;
 pub mod nlp;
 pub mod qp;

@@ -1,18 +1,16 @@
 //! `qube freq {open|closed} LOG... [--plot FIG.png|svg] [--json]`: frequency validation from
 //! sine experiments (report sections 4, 7, 9.3). Thin: read each log, estimate gain and phase
-//! (`qube_plant::freqest`), compare with the model (`qube_ocp::ident::freqval`), plot.
+//! (`qube_plant::freqest`), compare with the model (`qube_ident::freqval`), plot.
 
+use crate::figures::bode::{bode_figure, unwrap_deg, BodeSeries, Mark};
 use clap::{Args, Subcommand, ValueEnum};
 use nalgebra::Complex;
+use qube_ident::freqval::{closed_loop_point, open_loop_point, split_segments, ClosedLoopPoint};
+use qube_ident::log::read_experiment;
+use qube_ident::sem::{simulate, InitialState};
+use qube_ident::Record;
 use qube_mpc::closed_loop::{ArmLoop, LoopController, LoopEstimator};
 use qube_mpc::lqr::LinearPlant;
-use qube_ocp::ident::freqval::{
-    closed_loop_point, open_loop_point, split_segments, ClosedLoopPoint,
-};
-use qube_ocp::ident::log::read_experiment;
-use qube_ocp::ident::plot::{bode_figure, unwrap_deg, BodeSeries, Mark};
-use qube_ocp::ident::sem::{simulate, InitialState};
-use qube_ocp::ident::Record;
 use qube_plant::freqest::{FreqEstSettings, FreqMethod};
 use qube_plant::lti::{linear_response, zoh_factor, StateSpace};
 use qube_plant::Method;
@@ -143,7 +141,7 @@ fn experiments(c: &Common) -> Result<Vec<Experiment>, String> {
 }
 
 /// One log as experiments: the whole of it, or its `--segment`s.
-fn split(c: &Common, e: &qube_ocp::ident::log::Experiment) -> Result<Vec<Experiment>, String> {
+fn split(c: &Common, e: &qube_ident::log::Experiment) -> Result<Vec<Experiment>, String> {
     let Some(seg) = c.segment else {
         return Ok(vec![(e.record.clone(), e.theta_ref.clone())]);
     };
@@ -292,7 +290,7 @@ pub fn run(args: FreqArgs) -> Result<(), String> {
                         color: 1,
                     },
                 ];
-                let pick = |v: &[qube_ocp::ident::freqval::OpenLoopPoint],
+                let pick = |v: &[qube_ident::freqval::OpenLoopPoint],
                             th: bool,
                             label: &str,
                             mark,
@@ -592,7 +590,7 @@ fn loop_model(
 /// The logged scenario, rebuilt from the log's metadata (`None` for a CSV or a log without
 /// it).
 fn logged_scenario(
-    e: &qube_ocp::ident::log::Experiment,
+    e: &qube_ident::log::Experiment,
     path: &std::path::Path,
 ) -> Result<Option<qube_runtime::scenario::ScenarioFile>, String> {
     match e.scenario_toml() {
@@ -614,7 +612,7 @@ fn logged_scenario(
 /// both sides of it (the simulated encoder and the loop's conversion).
 fn simulate_scenario(
     sf: &qube_runtime::scenario::ScenarioFile,
-) -> Result<qube_ocp::ident::log::Experiment, String> {
+) -> Result<qube_ident::log::Experiment, String> {
     let mut sf = sf.clone();
     let qube_runtime::scenario::DeviceSpec::Sim(cfg) = &mut sf.scenario.plant.device;
     cfg.quantize = false;
@@ -624,7 +622,7 @@ fn simulate_scenario(
     let res = qube_runtime::runner::run_scenario(&sf, &Default::default(), &stop)
         .map_err(|e| e.to_string())?;
     let tr = res.engine.trace();
-    Ok(qube_ocp::ident::log::Experiment {
+    Ok(qube_ident::log::Experiment {
         record: Record {
             t: tr.iter().map(|r| r.t).collect(),
             v: tr.iter().map(|r| r.v_applied).collect(),

@@ -1,13 +1,13 @@
 //! `qube identify {friction|stiffness|motor|pendulum|arm|sem|noise} LOG [...]`: identify
 //! parameters from a logged experiment (report 2.3 and 8.2.3/11). Thin: read the log into a
-//! `Record`, call `qube_ocp::ident` (the noise estimate: `qube_mpc::kalman`), print.
+//! `Record`, call `qube_ident` (the noise estimate: `qube_mpc::kalman`), print.
 
 use clap::{Args, Subcommand, ValueEnum};
-use qube_ocp::ident::byhand::{self, RES};
-use qube_ocp::ident::log::read_experiment;
-use qube_ocp::ident::noise::measured_states;
-use qube_ocp::ident::sem::{sem, InitialState, SemSettings};
-use qube_ocp::ident::Record;
+use qube_ident::byhand::{self, RES};
+use qube_ident::log::read_experiment;
+use qube_ident::noise::measured_states;
+use qube_ident::sem::{sem, InitialState, SemSettings};
+use qube_ident::Record;
 use qube_plant::{IdParam, Method, Model, Params, State};
 use std::path::PathBuf;
 
@@ -189,7 +189,7 @@ fn emit<T: serde::Serialize>(json: bool, value: &T, text: String) -> Result<(), 
 
 /// `qube identify ...`.
 pub fn run(args: IdentifyArgs) -> Result<(), String> {
-    let e = |x: qube_ocp::ident::IdentError| x.to_string();
+    let e = |x: qube_ident::IdentError| x.to_string();
     match args.kind {
         Kind::Friction {
             common,

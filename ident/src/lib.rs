@@ -1,8 +1,10 @@
-//! Identification of the plant's parameters from experiments (report section 2.3) and
+//! `qube-ident`: identification of the plant's parameters from experiments (report section 2.3) and
 //! frequency-domain validation of the identified model (sections 4, 7, 9.3).
 //!
 //! Everything works on arrays of samples ([`Record`]: `t, V, theta, alpha` at a uniform `Ts`),
-//! so it is testable without logs; the CLI turns an MCAP or CSV log into a `Record`.
+//! so it is testable without logs; [`log`] turns an MCAP log (read by `qube_plant::log`) or a
+//! CSV file into a `Record`. It depends on `qube-plant` only; its Bode figures are drawn by the
+//! CLI (`src/figures/bode.rs`).
 //!
 //! - [`byhand`]: the report's by-hand formulas, one per experiment (2.3.1-2.3.5): static
 //!   friction from a slow ramp, cable stiffness from a step equilibrium, the motor's first-order
@@ -14,7 +16,6 @@
 //! - [`excite`]: the experiments' input signals (ramp, step, sine, chirp, sine at resonance +
 //!   sawtooth) and [`synth`]: a reference "true plant" to generate data from them.
 //! - [`noise`]: the generative process-noise estimate (8.2.3, 11).
-//! - [`plot`]: Bode figures with measured points, simulated points and model curves.
 
 // `!(x > 0.0)` is deliberate throughout: it rejects NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -24,7 +25,6 @@ pub mod excite;
 pub mod freqval;
 pub mod log;
 pub mod noise;
-pub mod plot;
 pub mod sem;
 pub mod synth;
 

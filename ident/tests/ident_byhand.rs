@@ -1,10 +1,10 @@
 //! By-hand identification (report 2.3.1-2.3.5) on synthetic experiments from a "true" plant
 //! whose parameters differ from the defaults; each method must land within the accuracy its
-//! assumptions allow (documented on each function in `qube_ocp::ident::byhand`).
+//! assumptions allow (documented on each function in `qube_ident::byhand`).
 
-use qube_ocp::ident::byhand::*;
-use qube_ocp::ident::excite::Excitation;
-use qube_ocp::ident::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
+use qube_ident::byhand::*;
+use qube_ident::excite::Excitation;
+use qube_ident::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
 use qube_plant::{Model, Params};
 
 fn truth() -> Params {

@@ -2,10 +2,10 @@
 //! by up to 20 %, with encoder quantisation and measurement noise: it must recover Jp, Jtot,
 //! Br and Bp within 2 % (the done-when).
 
-use qube_ocp::ident::excite::Excitation;
-use qube_ocp::ident::sem::{sem, SemSettings, SemStatus};
-use qube_ocp::ident::synth::{synthesize, SynthSettings, ENCODER_RES};
-use qube_ocp::ident::Record;
+use qube_ident::excite::Excitation;
+use qube_ident::sem::{sem, SemSettings, SemStatus};
+use qube_ident::synth::{synthesize, SynthSettings, ENCODER_RES};
+use qube_ident::Record;
 use qube_plant::{IdParam, Method, Model, Params};
 
 fn truth() -> Params {
@@ -31,7 +31,7 @@ fn experiment(p: &Params, e: &Excitation, n: usize, seed: u64) -> Record {
     rec
 }
 
-fn check(res: &qube_ocp::ident::sem::SemResult, truth: &Params, tol: f64) {
+fn check(res: &qube_ident::sem::SemResult, truth: &Params, tol: f64) {
     for f in &res.fitted {
         let t = f.param.get(truth);
         let rel = (f.value - t) / t;

@@ -3,9 +3,9 @@
 //! Also one sensitivity pass (simulation with the normal equations), the per-iteration cost.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use qube_ocp::ident::excite::Excitation;
-use qube_ocp::ident::sem::{sem, SemSettings};
-use qube_ocp::ident::synth::{synthesize, SynthSettings, ENCODER_RES};
+use qube_ident::excite::Excitation;
+use qube_ident::sem::{sem, SemSettings};
+use qube_ident::synth::{synthesize, SynthSettings, ENCODER_RES};
 use qube_plant::Params;
 
 fn bench(c: &mut Criterion) {

@@ -2,8 +2,8 @@
 //! (encoder quantisation, measurement noise, small amplitude) against the linear model's Bode
 //! values, within 0.5 dB and 3 deg wherever the response is above the quantisation floor.
 
-use qube_ocp::ident::freqval::{closed_loop_point, simulated_open_loop, SweepSettings};
-use qube_ocp::ident::synth::{SynthSettings, ENCODER_RES};
+use qube_ident::freqval::{closed_loop_point, simulated_open_loop, SweepSettings};
+use qube_ident::synth::{SynthSettings, ENCODER_RES};
 use qube_plant::freqest::{FreqEstSettings, FreqMethod};
 use qube_plant::Params;
 
