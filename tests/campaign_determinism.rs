@@ -2,7 +2,7 @@
 //! count; run `i` alone (also logged, also through `qube run --from-campaign`) is bit for bit
 //! run `i` of the campaign; merging two shards gives the unsharded aggregate.
 
-use qube_runtime::campaign::{self, Campaign, ShardResult};
+use qube_campaign::{self as campaign, Campaign, ShardResult};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 

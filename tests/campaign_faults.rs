@@ -8,7 +8,7 @@
 //! pendulum that fell when its encoder stuck): those are allowed only if the run has no
 //! violation, and are counted.
 
-use qube_runtime::campaign::{self, Campaign, FaultKind};
+use qube_campaign::{self as campaign, Campaign, FaultKind};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 

@@ -1,7 +1,7 @@
 //! The done-when campaign: `swingup_energy.toml` with 10 000 runs (about 30 s on 2 idle cores
 //! in a release build; `cargo test --release --test campaign_full -- --ignored`).
 
-use qube_runtime::campaign::{self, Campaign};
+use qube_campaign::{self as campaign, Campaign};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 

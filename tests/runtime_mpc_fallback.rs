@@ -9,7 +9,7 @@
 //! time limit, so the MPC's own path (typed `Timeout`, failed-tick QP artefact in the MCAP log)
 //! is exercised in simulated time. The NaN is the campaign's [`NanMeasurement`] hook.
 
-use qube_runtime::campaign::fault::{NanMeasurement, TimeoutSolver};
+use qube_campaign::fault::{NanMeasurement, TimeoutSolver};
 use qube_runtime::control::mpc::read_artefacts_from_mcap;
 use qube_runtime::rt::TraceRow;
 use qube_runtime::runner::{run_engine_on, RunOptions, RunResult, SUMMARY_METADATA};

@@ -19,10 +19,8 @@
 // Fixed-size state loops read better indexed (x[i], k[i]) than zipped.
 #![allow(clippy::needless_range_loop)]
 
-pub mod campaign;
 pub mod control;
 pub mod estimate;
-pub mod plot;
 pub mod rt;
 pub mod runner;
 pub mod safety;

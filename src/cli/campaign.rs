@@ -4,7 +4,7 @@
 
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use qube_runtime::campaign::{self, Aggregate, Campaign, RunOutcome, ShardResult};
+use qube_campaign::{self as campaign, Aggregate, Campaign, RunOutcome, ShardResult};
 use qube_runtime::runner::RunResult;
 use qube_runtime::scenario::ScenarioFile;
 use std::io::IsTerminal;
@@ -168,7 +168,7 @@ pub fn run(a: CampaignArgs) -> Result<(), String> {
         let t = serde_json::to_string_pretty(&agg).map_err(|e| e.to_string())?;
         let p = out.join("aggregate.json");
         std::fs::write(&p, t).map_err(|e| format!("{}: {e}", p.display()))?;
-        campaign::plot_summary(&agg, &outs, &out.join("summary.png"))?;
+        crate::figures::campaign::plot_summary(&agg, &outs, &out.join("summary.png"))?;
     }
     print(&agg, a.json)
 }

@@ -25,7 +25,7 @@ pub fn run(a: PlotArgs) -> Result<(), String> {
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default()
         });
-    qube_runtime::plot::plot_log(&data, &out, &title)?;
+    crate::figures::log::plot_log(&data, &out, &title)?;
     println!("{}", out.display());
     Ok(())
 }

@@ -142,7 +142,7 @@ fn write_plot(a: &RunArgs, log: &std::path::Path, name: &str) -> Result<Option<P
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.png")));
     let data = qube_plant::log::read_log(log).map_err(|e| e.to_string())?;
-    qube_runtime::plot::plot_log(&data, &f, name)?;
+    crate::figures::log::plot_log(&data, &f, name)?;
     Ok(Some(f))
 }
 

@@ -2,9 +2,9 @@
 //! mode against time, from an MCAP log, as a PNG (plotters' bitmap backend; text uses the
 //! system's sans-serif font through plotters' `ttf` feature, e.g. DejaVu on Debian).
 
-use crate::types::Mode;
 use plotters::prelude::*;
 use qube_plant::log::LogData;
+use qube_runtime::Mode;
 use std::path::Path;
 
 fn err<E: std::fmt::Display>(out: &Path) -> impl Fn(E) -> String + '_ {

@@ -1,4 +1,4 @@
-//! Constraint-satisfaction campaigns: thousands of randomised closed-loop runs of a scenario
+//! `qube-campaign`: constraint-satisfaction campaigns: thousands of randomised closed-loop runs of a scenario
 //! in simulated time, in parallel, with injected faults, to show before touching hardware
 //! that a controller stack keeps |V| <= 10 V and |theta| <= 120 deg and catches the pendulum.
 //!
@@ -8,17 +8,21 @@
 //!   controller), so the runtime's own safety layer and supervisor handle the faults;
 //! * [`exec`]: one run -> [`RunOutcome`]; a range of runs on the rayon pool;
 //! * [`report`]: aggregate (Wilson interval, quantiles, worst cases), shards and merge,
-//!   failure artefacts, table and plot.
+//!   failure artefacts and the table (the summary figure is drawn by the CLI,
+//!   `src/figures/campaign.rs`).
 //!
 //! Typical use (what `qube campaign` does):
 //! ```no_run
-//! use qube_runtime::campaign::{self, Campaign};
+//! use qube_campaign::{self as campaign, Campaign};
 //! let c = Campaign::load("scenarios/campaigns/swingup_energy.toml".as_ref()).unwrap();
 //! let stop = std::sync::atomic::AtomicBool::new(false);
 //! let outs = campaign::run_range(&c, 0..c.spec.runs, &stop, &|_| {}).unwrap();
 //! let agg = campaign::aggregate(&c.name(), c.fingerprint, &outs, 0.0);
 //! println!("{}", agg.table());
 //! ```
+
+// `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod exec;
 pub mod fault;
@@ -27,7 +31,6 @@ pub mod spec;
 
 pub use exec::{execute, run_range, shard_range, Executed, InjectedFault, RunOutcome};
 pub use report::{
-    aggregate, keep_failures, merge, plot_summary, wilson95, Aggregate, Artefact, Quantiles,
-    ShardResult,
+    aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, Quantiles, ShardResult,
 };
 pub use spec::{run_rng, Campaign, CampaignError, CampaignSpec, Dist, FaultKind, RunPlan};

@@ -3,7 +3,7 @@
 //! run of the balance campaign. The whole-campaign time is `runs x per-run / threads`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use qube_runtime::campaign::{execute, Campaign};
+use qube_campaign::{execute, Campaign};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 

@@ -6,8 +6,8 @@
 //! in a fixed order whether or not a fault fires, so run `i` is the same inside the campaign,
 //! inside any shard and alone (`qube run --from-campaign FILE --index I`).
 
-use crate::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
 use qube_plant::sim::{FrictionModel, Mismatch, SimConfig};
+use qube_runtime::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -664,7 +664,9 @@ impl Campaign {
             if let Some(p) = &s.plant.params {
                 s.plant.params = Some(absolute(&sf.resolve(p)));
             }
-            if let Some(crate::scenario::SwingUpSpec::Replay { file }) = &mut s.controller.swingup {
+            if let Some(qube_runtime::scenario::SwingUpSpec::Replay { file }) =
+                &mut s.controller.swingup
+            {
                 *file = absolute(&sf.resolve(file));
             }
             let body = toml::to_string(&s).unwrap_or_else(|e| format!("# cannot serialise: {e}\n"));
@@ -740,7 +742,7 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
             return Err(format!("key `duration_s`: must be in (0, 3600] s, got {d}"));
         }
     }
-    if base.scenario.clock == crate::rt::ClockKind::Realtime {
+    if base.scenario.clock == qube_runtime::rt::ClockKind::Realtime {
         return Err("key `base`: the base scenario must run on the simulated clock".into());
     }
     for (table, dists) in [("scale", &s.scale), ("absolute", &s.absolute)] {

@@ -15,11 +15,11 @@
 //! Each wrapper counts the ticks on which it actually altered something ("fired"), through a
 //! shared atomic so the count survives the wrapper being boxed inside the supervisor.
 
-use crate::control::{ControlInput, Controller, Outcome};
-use crate::rt::MeasurementHook;
 use qube_plant::device::{DeviceError, Measurement, QubeIo, RawSample};
 use qube_plant::sim::Disturbance;
 use qube_plant::State;
+use qube_runtime::control::{ControlInput, Controller, Outcome};
+use qube_runtime::rt::MeasurementHook;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
@@ -196,10 +196,10 @@ impl Controller for TimeoutInjector {
     fn after_write(&mut self) {
         self.inner.after_write()
     }
-    fn stats(&self) -> Option<crate::control::ControllerStats> {
+    fn stats(&self) -> Option<qube_runtime::control::ControllerStats> {
         self.inner.stats()
     }
-    fn tick_info(&self) -> Option<crate::control::TickInfo> {
+    fn tick_info(&self) -> Option<qube_runtime::control::TickInfo> {
         self.inner.tick_info()
     }
     fn update(&mut self, input: &ControlInput) -> Outcome {

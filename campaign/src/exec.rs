@@ -2,17 +2,17 @@
 //! simulated time, and reduce it to a [`RunOutcome`]. Runs execute in parallel on the current
 //! rayon pool; results are collected by index, so they do not depend on the thread count.
 
-use super::fault::{FaultyDevice, FireCount, NanMeasurement, TimeoutInjector, VoltagePulse};
-use super::spec::{fnv1a, Campaign, CampaignError, FaultKind, FaultPlan, RunPlan, FNV_OFFSET};
-use crate::control::Controller;
-use crate::rt::{self, Clock, Engine};
-use crate::runner::{summarise, RunResult};
-use crate::safety::Safety;
-use crate::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
-use crate::supervisor::Supervisor;
-use crate::telemetry::{Logger, Telemetry};
-use crate::types::{Mode, Reason};
+use crate::fault::{FaultyDevice, FireCount, NanMeasurement, TimeoutInjector, VoltagePulse};
+use crate::spec::{fnv1a, Campaign, CampaignError, FaultKind, FaultPlan, RunPlan, FNV_OFFSET};
 use qube_plant::sim::{SimDevice, Simulator};
+use qube_runtime::control::Controller;
+use qube_runtime::rt::{self, Clock, Engine};
+use qube_runtime::runner::{summarise, RunResult};
+use qube_runtime::safety::Safety;
+use qube_runtime::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
+use qube_runtime::supervisor::Supervisor;
+use qube_runtime::telemetry::{Logger, Telemetry};
+use qube_runtime::types::{Mode, Reason};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
