@@ -60,6 +60,7 @@ pub fn unwrap_deg(deg: &[f64]) -> Vec<f64> {
 
 /// Write a Bode figure to `path` (`.png` or `.svg`).
 pub fn bode_figure(path: &Path, title: &str, series: &[BodeSeries]) -> Result<(), String> {
+    super::register_fonts();
     let ext = path
         .extension()
         .and_then(|e| e.to_str())

@@ -7,6 +7,7 @@ use std::path::Path;
 /// Summary plot: histograms of t_catch and of max |theta| (PNG).
 pub fn plot_summary(a: &Aggregate, outs: &[RunOutcome], path: &Path) -> Result<(), String> {
     use plotters::prelude::*;
+    super::register_fonts();
     if let Some(d) = path.parent() {
         if !d.as_os_str().is_empty() {
             std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;

@@ -1,6 +1,6 @@
 //! `qube plot`: theta (with its reference), alpha, the applied voltage and the supervisor
-//! mode against time, from an MCAP log, as a PNG (plotters' bitmap backend; text uses the
-//! system's sans-serif font through plotters' `ttf` feature, e.g. DejaVu on Debian).
+//! mode against time, from an MCAP log, as a PNG (plotters' bitmap backend; text in the embedded
+//! DejaVu Sans, see [`super::register_fonts`]).
 
 use plotters::prelude::*;
 use qube_plant::log::LogData;
@@ -29,6 +29,7 @@ fn range(v: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
 
 /// Draw the four panels of `d` into `out` (PNG, 1200 x 1000).
 pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
+    super::register_fonts();
     if d.t.is_empty() {
         return Err(format!(
             "{}: the log has no measurements to plot",

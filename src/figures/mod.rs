@@ -4,7 +4,24 @@
 //! - [`bode`]: Bode figures of the frequency validation (`qube freq`);
 //! - [`campaign`]: the campaign summary (`qube campaign`);
 //! - [`log`]: a run's log against time (`qube run`, `qube plot`).
+//!
+//! Text is drawn with DejaVu Sans embedded in the binary (the `dejavu` crate, registered with
+//! plotters' `ab_glyph` font backend), so drawing needs no system font library or font files.
 
 pub mod bode;
 pub mod campaign;
 pub mod log;
+
+/// Register the embedded DejaVu Sans as plotters' `sans-serif` family (once; every figure
+/// calls this before drawing text).
+pub fn register_fonts() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        plotters::style::register_font(
+            "sans-serif",
+            plotters::style::FontStyle::Normal,
+            dejavu::sans::regular(),
+        )
+        .unwrap_or_else(|_| panic!("the embedded DejaVu Sans is a valid TrueType font"));
+    });
+}
