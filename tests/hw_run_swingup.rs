@@ -270,7 +270,7 @@ fn stalled_loop_skips_queued_samples_and_reports_them() {
             .contains("HIL watchdog unsupported"),
         "{v}"
     );
-    let timing = qube_runtime::telemetry::read_topic(&log, "/timing").unwrap();
+    let timing = qube_plant::log::read_topic(&log, "/timing").unwrap();
     let per_tick: Vec<u64> = timing
         .iter()
         .map(|m| m["skipped"].as_u64().unwrap())
