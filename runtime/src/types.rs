@@ -154,6 +154,9 @@ pub enum Reason {
     Fault(Fault),
     /// An explicit reset cleared a fault.
     Reset,
+    /// The active (optimisation-based) controller's phase made the tick miss its deadline:
+    /// the supervisor falls back as for [`Reason::OverBudget`] (see `crate::rt::miss`).
+    DeadlineMiss(Phase),
 }
 
 impl std::fmt::Display for Reason {
@@ -169,7 +172,61 @@ impl std::fmt::Display for Reason {
             Reason::Finished => f.write_str("controller finished"),
             Reason::Fault(x) => write!(f, "fault: {x}"),
             Reason::Reset => f.write_str("reset"),
+            Reason::DeadlineMiss(p) => write!(f, "deadline miss in {p}"),
         }
+    }
+}
+
+/// A phase of the loop's tick, in the order the tick runs them: what a deadline miss is
+/// attributed to (`crate::rt::miss`) and what the per-tick timing measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    /// The wake-up itself: the time from the deadline to the moment the loop runs.
+    Wake,
+    /// The device read.
+    Read,
+    /// The estimator(s).
+    Estimate,
+    /// The supervisor and the active controller (the MPC's feedback solve).
+    Decide,
+    /// The device write.
+    Write,
+    /// The post-write phase: the controllers' preparation of the next sample.
+    Prepare,
+}
+
+impl Phase {
+    /// Every phase, in tick order (the index of [`Phase::index`]).
+    pub const ALL: [Phase; 6] = [
+        Phase::Wake,
+        Phase::Read,
+        Phase::Estimate,
+        Phase::Decide,
+        Phase::Write,
+        Phase::Prepare,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Wake => "wake",
+            Phase::Read => "read",
+            Phase::Estimate => "estimate",
+            Phase::Decide => "decide",
+            Phase::Write => "write",
+            Phase::Prepare => "prepare",
+        }
+    }
+
+    /// Position in [`Phase::ALL`].
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+impl std::fmt::Display for Phase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 
@@ -211,6 +268,17 @@ mod tests {
         assert!((alpha_up(-PI - 0.1) + 0.1).abs() < 1e-12);
         assert!((alpha_up(3.0 * PI - 0.05) + 0.05).abs() < 1e-12);
         assert!((alpha_up(0.0).abs() - PI).abs() < 1e-12);
+    }
+
+    #[test]
+    fn phase_index_is_the_order_of_all() {
+        for (i, p) in Phase::ALL.into_iter().enumerate() {
+            assert_eq!(p.index(), i);
+        }
+        assert_eq!(
+            Reason::DeadlineMiss(Phase::Prepare).to_string(),
+            "deadline miss in prepare"
+        );
     }
 
     #[test]
