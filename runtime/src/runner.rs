@@ -8,7 +8,7 @@ use crate::control::ControllerStats;
 use crate::rt::{self, percentile, Clock, EndReason, Engine, LoopReport};
 use crate::scenario::{ScenarioError, ScenarioFile};
 use crate::telemetry::{LogStats, Logger, Telemetry};
-use crate::types::{alpha_up, Mode};
+use crate::types::{alpha_up, Mode, Phase};
 use qube_plant::device::QubeIo;
 use serde::Serialize;
 use std::path::PathBuf;
@@ -30,7 +30,44 @@ pub struct RunOptions {
 pub struct Percentiles {
     pub p50: f64,
     pub p99: f64,
+    pub p999: f64,
     pub max: f64,
+}
+
+/// The deadline misses by the phase charged with them (`crate::rt::miss`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+pub struct MissesByPhase {
+    pub wake: u64,
+    pub read: u64,
+    pub estimate: u64,
+    pub decide: u64,
+    pub write: u64,
+    pub prepare: u64,
+}
+
+/// The worst (latest-ending) deadline miss.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WorstMiss {
+    pub t_s: f64,
+    pub k: u64,
+    pub phase: String,
+    /// How far past its deadline the tick ended [us].
+    pub late_us: f64,
+}
+
+/// What the real-time set-up achieved (real-time runs).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RealtimeSummary {
+    /// SCHED_FIFO priority granted (None: the default scheduler).
+    pub fifo_priority: Option<i32>,
+    pub mlocked: bool,
+    /// The CPU the loop thread was pinned to.
+    pub cpu: Option<usize>,
+    /// The wake-up's spin margin [us] (None: the device paces the loop).
+    pub spin_margin_us: Option<f64>,
+    /// Page faults of the loop thread from the first tick to the last.
+    pub minor_faults: u64,
+    pub major_faults: u64,
 }
 
 /// One transition as the summary prints it.
@@ -67,12 +104,19 @@ pub struct Summary {
     /// RMS of theta - theta_ref over the run [deg].
     pub rms_theta_err_deg: f64,
     pub deadline_misses: u64,
+    /// Runs of consecutive missed ticks (one stall of the machine makes one burst).
+    pub miss_bursts: u64,
+    /// The misses by the phase charged with them.
+    pub misses_by_phase: MissesByPhase,
+    pub worst_miss: Option<WorstMiss>,
     /// Read-to-write time of the tick (wake-up to the end of the write) [us].
     pub tick_us: Percentiles,
     /// The post-write phase (controllers' preparation for the next sample) [us].
     pub post_write_us: Percentiles,
     /// Wake-up latency (real time only).
     pub wake_us: Option<Percentiles>,
+    /// The real-time set-up (real time only).
+    pub realtime: Option<RealtimeSummary>,
     pub transitions: Vec<TransitionSummary>,
     pub faults: Vec<FaultSummary>,
     /// Statistics of the controllers that report some (the MPC), in slot order.
@@ -96,6 +140,7 @@ fn pct(v: &mut [f64]) -> Percentiles {
     Percentiles {
         p50: percentile(v, 50.0),
         p99: percentile(v, 99.0),
+        p999: percentile(v, 99.9),
         max: v.last().copied().unwrap_or(f64::NAN),
     }
 }
@@ -149,6 +194,21 @@ pub fn summarise(
     } else {
         None
     };
+    let m = engine.misses();
+    let misses_by_phase = MissesByPhase {
+        wake: m.count(Phase::Wake),
+        read: m.count(Phase::Read),
+        estimate: m.count(Phase::Estimate),
+        decide: m.count(Phase::Decide),
+        write: m.count(Phase::Write),
+        prepare: m.count(Phase::Prepare),
+    };
+    let worst_miss = m.worst().map(|w| WorstMiss {
+        t_s: w.t,
+        k: w.k,
+        phase: w.phase.to_string(),
+        late_us: w.late_ns as f64 * 1e-3,
+    });
     Summary {
         scenario: name.to_string(),
         duration_s: engine.ticks() as f64 * engine.ts,
@@ -165,9 +225,20 @@ pub fn summarise(
         final_alpha_err_deg: final_err,
         rms_theta_err_deg: rms,
         deadline_misses: engine.deadline_misses(),
+        miss_bursts: m.bursts(),
+        misses_by_phase,
+        worst_miss,
         tick_us: pct(&mut ticks),
         post_write_us: pct(&mut post),
         wake_us: wake,
+        realtime: realtime.then_some(RealtimeSummary {
+            fifo_priority: report.fifo,
+            mlocked: report.mlocked,
+            cpu: report.cpu,
+            spin_margin_us: report.spin_margin_us,
+            minor_faults: report.page_faults.0,
+            major_faults: report.page_faults.1,
+        }),
         transitions: sup
             .transitions()
             .iter()
@@ -233,6 +304,17 @@ pub fn run_engine_on<D: QubeIo>(
 ) -> Result<RunResult, ScenarioError> {
     let file = sf.path.display().to_string();
     let clock = sf.clock(opts.realtime);
+    // The loop's CPU, reserved before the logger starts so that it (and every other thread
+    // started from here) keeps off it (crate::rt::placement).
+    let _reservation = match clock {
+        Clock::RealTime(o) => Some(rt::placement::reserve_loop_cpu(o.loop_cpu().map_err(
+            |e| ScenarioError::Invalid {
+                file: file.clone(),
+                message: format!("[realtime] {e}"),
+            },
+        )?)),
+        Clock::Simulated => None,
+    };
     let (telemetry, logger) = match &opts.log {
         Some(p) => {
             let (t, l) = Logger::start_with_artefacts(
@@ -340,6 +422,26 @@ impl Summary {
         );
         let _ = writeln!(s, "rms_theta_err_deg    {:.3}", self.rms_theta_err_deg);
         let _ = writeln!(s, "deadline_misses      {}", self.deadline_misses);
+        if self.deadline_misses > 0 {
+            let m = &self.misses_by_phase;
+            let _ = writeln!(
+                s,
+                "  bursts             {} (runs of consecutive missed ticks)",
+                self.miss_bursts
+            );
+            let _ = writeln!(
+                s,
+                "  by phase           wake {}  read {}  estimate {}  decide {}  write {}  prepare {}",
+                m.wake, m.read, m.estimate, m.decide, m.write, m.prepare
+            );
+        }
+        if let Some(w) = &self.worst_miss {
+            let _ = writeln!(
+                s,
+                "  worst              {:.1} us late at {:.3} s (tick {}, {})",
+                w.late_us, w.t_s, w.k, w.phase
+            );
+        }
         let _ = writeln!(
             s,
             "tick_us              p50 {:.1}  p99 {:.1}  max {:.1}",
@@ -353,8 +455,21 @@ impl Summary {
         if let Some(w) = self.wake_us {
             let _ = writeln!(
                 s,
-                "wake_us              p50 {:.1}  p99 {:.1}  max {:.1}",
-                w.p50, w.p99, w.max
+                "wake_us              p50 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}",
+                w.p50, w.p99, w.p999, w.max
+            );
+        }
+        if let Some(r) = &self.realtime {
+            let opt = |v: Option<String>| v.unwrap_or_else(|| "no".into());
+            let _ = writeln!(
+                s,
+                "realtime             fifo {}  mlock {}  cpu {}  spin_margin_us {}  page_faults {} minor {} major",
+                opt(r.fifo_priority.map(|p| p.to_string())),
+                if r.mlocked { "yes" } else { "no" },
+                opt(r.cpu.map(|c| c.to_string())),
+                opt(r.spin_margin_us.map(|m| m.to_string())),
+                r.minor_faults,
+                r.major_faults
             );
         }
         let _ = writeln!(s, "dropped_records      {}", self.dropped_records);

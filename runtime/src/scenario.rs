@@ -343,6 +343,19 @@ impl ScenarioFile {
         })
     }
 
+    /// The same scenario run for `duration_s` instead (`qube run --duration`, e.g. a
+    /// ten-minute soak of a shipped scenario without editing it).
+    pub fn with_duration(mut self, duration_s: f64) -> Result<Self, ScenarioError> {
+        if !(duration_s > 0.0 && duration_s.is_finite() && duration_s <= 24.0 * 3600.0) {
+            return Err(ScenarioError::Invalid {
+                file: self.path.display().to_string(),
+                message: format!("--duration: must be in (0, 86400] s, got {duration_s}"),
+            });
+        }
+        self.scenario.duration_s = duration_s;
+        Ok(self)
+    }
+
     /// Number of ticks of the run.
     pub fn n_ticks(&self) -> u64 {
         (self.scenario.duration_s / self.design.Ts).round() as u64
@@ -356,6 +369,9 @@ impl ScenarioFile {
                 s.duration_s
             ));
         }
+        s.realtime
+            .validate(self.design.Ts)
+            .map_err(|e| format!("[realtime] {e}"))?;
         s.supervisor
             .validate()
             .map_err(|e| format!("[supervisor] {e}"))?;

@@ -15,6 +15,10 @@
 //!   instead: the motor off (`Fall`, with the failure as the logged reason), then a new
 //!   swing-up after `fall_hold_s`. (A swing-up that *finishes*, e.g. the end of a replayed
 //!   sequence, hands over to the stabiliser as designed.)
+//! * A deadline miss charged to the decide or prepare phase of the swing-up or balance
+//!   controller ([`Supervisor::deadline_missed`]) is a budget overrun seen by the loop: on the
+//!   next tick the supervisor falls back as above (reason `deadline miss in <phase>`); misses
+//!   charged to other phases, or to the stabiliser or tracker, change nothing (`crate::rt::miss`).
 //! * [`Supervisor::after_write`] forwards the loop's post-write hook to the controllers whose
 //!   `update` ran on the tick (the MPC prepares its next sample there).
 //! * Detect a fall (`|alpha_up| > fall_angle` while upright) and swing up again after
@@ -24,7 +28,7 @@
 //! nothing here allocates per tick.
 
 use crate::control::{ControlInput, Controller, Outcome};
-use crate::types::{alpha_up, Fault, Mode, Reason, Transition};
+use crate::types::{alpha_up, Fault, Mode, Phase, Reason, Transition};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -181,6 +185,10 @@ pub struct Supervisor {
     check_budget: bool,
     /// The controllers whose `update` ran on the current tick (for `after_write`).
     ran: [Option<Role>; 2],
+    /// The controller that ran first on the last tick (what a deadline miss is charged to).
+    last_active: Option<Role>,
+    /// A deadline miss of `Role`'s decide or prepare phase, acted on at the next step.
+    pending_miss: Option<(Role, Phase)>,
 }
 
 impl Supervisor {
@@ -218,6 +226,8 @@ impl Supervisor {
             first_catch: None,
             check_budget,
             ran: [None, None],
+            last_active: None,
+            pending_miss: None,
         })
     }
 
@@ -338,6 +348,17 @@ impl Supervisor {
         }
     }
 
+    /// The loop's last tick missed its deadline, charged to `phase` (`crate::rt::miss`). A
+    /// miss in the decide or prepare phase of the swing-up or balance controller makes the
+    /// next step fall back from it (as for a budget overrun); anything else holds.
+    pub fn deadline_missed(&mut self, phase: Phase) {
+        if matches!(phase, Phase::Decide | Phase::Prepare) {
+            if let Some(r @ (Role::SwingUp | Role::Balance)) = self.last_active {
+                self.pending_miss = Some((r, phase));
+            }
+        }
+    }
+
     /// The safety layer latched a fault: record it and stop commanding.
     pub fn enter_fault(&mut self, t: f64, k: u64, f: Fault) {
         if self.mode != Mode::Fault {
@@ -356,6 +377,7 @@ impl Supervisor {
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
         self.ran = [None, None];
+        self.last_active = None;
         let au = alpha_up(inp.x[1]);
         let in_catch = au.abs() < self.catch_angle
             && inp.x[3].abs() < self.cfg.catch_rate
@@ -387,6 +409,20 @@ impl Supervisor {
             }
             _ => {}
         }
+        // A deadline miss of the controller that is still active: fall back before it runs.
+        if let Some((r, phase)) = self.pending_miss.take() {
+            if self.role(self.mode) == Some(r) {
+                let reason = Reason::DeadlineMiss(phase);
+                match r {
+                    Role::Balance => {
+                        self.balance_failed = true;
+                        self.go(inp, Mode::Catch, reason);
+                    }
+                    Role::SwingUp if in_catch => self.go(inp, Mode::Catch, reason),
+                    _ => self.go(inp, Mode::Fall, reason),
+                }
+            }
+        }
         // 2. The active controller, with fallback to the stabiliser.
         let mut fault = None;
         let mut v = 0.0;
@@ -404,6 +440,7 @@ impl Supervisor {
             let out = c.update(inp);
             info = c.tick_info().map(|i| (name, i));
             self.ran[0] = Some(role);
+            self.last_active = Some(role);
             let late = match (t0, budget) {
                 (Some(t0), Some(b)) => t0.elapsed().as_secs_f64() * 1e6 > b,
                 _ => false,
@@ -617,6 +654,81 @@ mod tests {
         assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 2);
         // The stabiliser never ran.
         assert!(s.transitions().iter().all(|t| t.to != Mode::Catch));
+    }
+
+    #[test]
+    fn deadline_miss_of_the_swing_up_falls_back_and_others_hold() {
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.3, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::SwingUp);
+        // The machine's misses hold: wake-up, read, estimate, write.
+        for p in [Phase::Wake, Phase::Read, Phase::Estimate, Phase::Write] {
+            s.deadline_missed(p);
+            let d = s.step(&inp(0.03, 0.3, 0.0));
+            assert_eq!((d.mode, d.v, d.transitions), (Mode::SwingUp, 3.0, 0), "{p}");
+        }
+        // The swing-up's own prepare phase, outside the catch window: motor off, then retry.
+        s.deadline_missed(Phase::Prepare);
+        let d = s.step(&inp(0.04, 0.3, 0.0));
+        assert_eq!((d.mode, d.v, d.controller), (Mode::Fall, 0.0, "none"));
+        let last = *s.transitions().last().unwrap();
+        assert_eq!(
+            (last.from, last.to, last.reason),
+            (
+                Mode::SwingUp,
+                Mode::Fall,
+                Reason::DeadlineMiss(Phase::Prepare)
+            )
+        );
+        // No controller ran in Fall: a miss there is nobody's, and holds.
+        s.deadline_missed(Phase::Decide);
+        assert_eq!(s.step(&inp(0.05, 0.3, 0.0)).transitions, 0);
+        assert_eq!(s.step(&inp(0.2, 0.3, 0.0)).mode, Mode::SwingUp);
+
+        // The stabiliser's misses hold.
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.3, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(0.03, PI, 0.0)).mode, Mode::Catch);
+        s.deadline_missed(Phase::Decide);
+        let d = s.step(&inp(0.04, PI, 0.0));
+        assert_eq!(
+            (d.mode, d.controller, d.transitions),
+            (Mode::Catch, "stab", 0)
+        );
+    }
+
+    #[test]
+    fn deadline_miss_of_the_balance_controller_hands_over_for_good() {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let c = Controllers {
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            balance: Some(Box::new(Const("bal", Outcome::Command(2.0), n))),
+            ..Default::default()
+        };
+        let cfg = SupervisorConfig {
+            start: StartMode::Balance,
+            settle_s: 0.01,
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(cfg, c, false).unwrap();
+        s.step(&inp(0.0, PI, 0.0));
+        assert_eq!(s.step(&inp(0.02, PI, 0.0)).mode, Mode::Catch);
+        let d = s.step(&inp(0.04, PI, 0.0));
+        assert_eq!((d.mode, d.controller), (Mode::Balance, "bal"));
+        s.deadline_missed(Phase::Decide);
+        let d = s.step(&inp(0.05, PI, 0.0));
+        assert_eq!((d.mode, d.v, d.controller), (Mode::Catch, -1.0, "stab"));
+        assert_eq!(
+            s.transitions().last().unwrap().reason,
+            Reason::DeadlineMiss(Phase::Decide)
+        );
+        // Settled again: the stabiliser keeps balancing (the balance controller stays off
+        // until the next swing-up).
+        let d = s.step(&inp(0.07, PI, 0.0));
+        assert_eq!((d.mode, d.controller), (Mode::Balance, "stab"));
     }
 
     /// `after_write` reaches the controllers that ran on the tick, and only those.

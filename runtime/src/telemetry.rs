@@ -10,7 +10,8 @@
 //! * Channels: `/true_state` (simulator only), `/measurement` (raw counts and converted),
 //!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
 //!   `/fault`, `/stats`, `/solver` (per tick of an MPC: outcome, QP iterations, solve
-//!   time); metadata records `params` and `scenario` at the start and, when the
+//!   time), `/deadline_miss` (every missed deadline: the phase charged, how late, each phase's
+//!   time; `crate::rt::miss`); metadata records `params` and `scenario` at the start and, when the
 //!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
 //!   `run_summary`: outcome, timing, per-controller statistics).
 
@@ -80,6 +81,8 @@ pub enum Record {
         k: u64,
         fault: Fault,
     },
+    /// A deadline miss, charged to a phase.
+    Miss(crate::rt::miss::MissEvent),
     /// Sent once at the end: the number of records the queue dropped.
     End {
         t: f64,
@@ -235,13 +238,14 @@ impl Logger {
         w.flush()?;
         let (tx, rx) = RingBuffer::new(capacity);
         let (meta_tx, meta_rx) = std::sync::mpsc::channel();
-        let handle = std::thread::Builder::new()
-            .name("qube-logger".into())
-            .spawn(move || logger_thread(rx, w, artefacts, meta_rx))
-            .map_err(|e| LogError::Io {
-                file: path.into(),
-                message: format!("cannot spawn logger: {e}"),
-            })?;
+        // Off the loop's CPU (crate::rt::placement).
+        let handle = crate::rt::placement::spawn_non_loop("qube-logger", move || {
+            logger_thread(rx, w, artefacts, meta_rx)
+        })
+        .map_err(|e| LogError::Io {
+            file: path.into(),
+            message: format!("cannot spawn logger: {e}"),
+        })?;
         Ok((
             Telemetry {
                 tx: Some(tx),
@@ -346,6 +350,7 @@ struct Channels {
     fault: u16,
     stats: u16,
     solver: u16,
+    miss: u16,
 }
 
 struct McapLog {
@@ -490,8 +495,24 @@ impl McapLog {
                     ("k", i.clone()),
                     ("controller", s.clone()),
                     ("outcome", s.clone()),
-                    ("iterations", i),
+                    ("iterations", i.clone()),
                     ("solve_us", num()),
+                ],
+            )?,
+            miss: add(
+                "/deadline_miss",
+                "qube.DeadlineMiss",
+                &[
+                    ("t", num()),
+                    ("k", i),
+                    ("phase", s.clone()),
+                    ("late_us", num()),
+                    ("wake_us", num()),
+                    ("read_us", num()),
+                    ("estimate_us", num()),
+                    ("decide_us", num()),
+                    ("write_us", num()),
+                    ("prepare_us", num()),
                 ],
             )?,
         };
@@ -623,6 +644,26 @@ impl McapLog {
                     ch.fault,
                     t,
                     &json!({"t": t, "k": k, "fault": fault.as_str()}),
+                )?;
+            }
+            Record::Miss(e) => {
+                let us = |ns: i64| ns as f64 * 1e-3;
+                let tm = e.timing;
+                self.msg(
+                    ch.miss,
+                    e.t,
+                    &json!({
+                        "t": e.t,
+                        "k": e.k,
+                        "phase": e.phase.as_str(),
+                        "late_us": us(e.late_ns),
+                        "wake_us": us(tm.wake_ns),
+                        "read_us": us(tm.read_ns as i64),
+                        "estimate_us": us(tm.estimate_ns as i64),
+                        "decide_us": us(tm.control_ns as i64),
+                        "write_us": us(tm.write_ns as i64),
+                        "prepare_us": us(tm.post_write_ns as i64),
+                    }),
                 )?;
             }
             Record::End { t, dropped } => {

@@ -5,17 +5,27 @@
 //! counts it.
 //!
 //! Two clocks, one code path ([`run`]): [`Clock::RealTime`] runs the loop on a dedicated
-//! thread with absolute deadlines every `Ts` (`clock_nanosleep(TIMER_ABSTIME)`; no sleeping
-//! when the device paces the loop itself), optionally SCHED_FIFO and mlockall;
+//! thread with absolute deadlines every `Ts` (`clock_nanosleep(TIMER_ABSTIME)` to a margin
+//! before the deadline, then a spin: [`clock::Waker`]; no sleeping when the device paces the
+//! loop itself), pinned to its CPU ([`placement`]), SCHED_FIFO and mlockall when permitted;
 //! [`Clock::Simulated`] runs the same loop as fast as possible. Control decisions never read
 //! the wall clock in simulated time (the controller time budget is enforced in real time
 //! only), so simulated runs are bit-identical.
+//!
+//! Every deadline miss is charged to a tick [`Phase`], logged and counted ([`miss`]); the
+//! supervisor holds or falls back according to the phase. [`check`] is the machine check
+//! (`qube rt-check`): the same thread set-up and wake-up path without a device.
 //!
 //! Nothing on the tick allocates, locks, prints or does file I/O: buffers (timing samples,
 //! trace, transitions, faults) are preallocated for the run's length and telemetry goes
 //! through the lock-free queue of [`crate::telemetry`].
 
+pub mod check;
 pub mod clock;
+pub mod miss;
+pub mod placement;
+
+pub use crate::types::Phase;
 
 use crate::control::ControlInput;
 use crate::estimate::Estimator;
@@ -41,22 +51,68 @@ pub enum ClockKind {
     Realtime,
 }
 
-/// Real-time options.
+/// Real-time options (`[realtime]`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RtOptions {
-    /// SCHED_FIFO priority for the loop thread (None: default scheduler).
+    /// SCHED_FIFO priority for the loop thread, 1..=99 (None: default scheduler).
     pub fifo_priority: Option<i32>,
     /// Lock the process's memory (no page faults on the tick).
     pub mlock: bool,
+    /// The loop sleeps to this long before each deadline and spins the rest [us] (0: sleep
+    /// to the deadline). The default covers the measured p99.9 of the sleep's overshoot on
+    /// the lab PC kind (`docs/benchmarks.md`); `qube rt-check` measures a machine's.
+    pub spin_margin_us: f64,
+    /// The loop thread's CPU: an index, `"auto"` (the highest CPU the process may use, when
+    /// it may use two or more, and only with SCHED_FIFO granted) or `"none"` (not pinned).
+    /// The other qube threads keep off it.
+    pub cpu: placement::LoopCpu,
 }
+
+/// Default of [`RtOptions::spin_margin_us`] (see `docs/benchmarks.md`, "Wake-up").
+pub const DEFAULT_SPIN_MARGIN_US: f64 = 100.0;
 
 impl Default for RtOptions {
     fn default() -> Self {
         Self {
             fifo_priority: Some(80),
             mlock: true,
+            spin_margin_us: DEFAULT_SPIN_MARGIN_US,
+            cpu: placement::LoopCpu::Auto,
         }
+    }
+}
+
+impl RtOptions {
+    /// Check the values for a loop of period `ts` [s] (the CPU is checked against the
+    /// machine when a real-time run starts: [`RtOptions::loop_cpu`]).
+    pub fn validate(&self, ts: f64) -> Result<(), String> {
+        if let Some(p) = self.fifo_priority {
+            if !(1..=99).contains(&p) {
+                return Err(format!("key `fifo_priority`: must be in 1..=99, got {p}"));
+            }
+        }
+        let half = 0.5 * ts * 1e6;
+        let m = self.spin_margin_us;
+        if !(m.is_finite() && m >= 0.0 && m <= half) {
+            return Err(format!(
+                "key `spin_margin_us`: must be in [0, {half}] us (half the period), got {m}"
+            ));
+        }
+        Ok(())
+    }
+
+    /// The loop's CPU on this machine (None: unpinned); an index the process may not use is
+    /// an error naming the key.
+    pub fn loop_cpu(&self) -> Result<Option<usize>, String> {
+        let allowed = placement::current_affinity()
+            .map_err(|e| format!("key `cpu`: cannot read the CPU affinity: {e}"))?;
+        self.cpu.resolve(&allowed)
+    }
+
+    /// The waker for these options.
+    pub fn waker(&self) -> clock::Waker {
+        clock::Waker::new((self.spin_margin_us * 1e3).round() as i64)
     }
 }
 
@@ -118,6 +174,7 @@ struct EngineState {
     wake_ns: Vec<i64>,
     faults: Vec<(f64, Fault)>,
     deadline_misses: u64,
+    misses: miss::MissLog,
     read_errors: u64,
     write_errors: u64,
     transitions_seen: usize,
@@ -194,6 +251,7 @@ impl Engine {
                 wake_ns: Vec::with_capacity(capacity_ticks),
                 faults: Vec::with_capacity(MAX_FAULTS),
                 deadline_misses: 0,
+                misses: miss::MissLog::default(),
                 read_errors: 0,
                 write_errors: 0,
                 transitions_seen: 0,
@@ -229,6 +287,22 @@ impl Engine {
 
     pub fn deadline_misses(&self) -> u64 {
         self.state.deadline_misses
+    }
+
+    /// The deadline misses per phase and the worst one.
+    pub fn misses(&self) -> &miss::MissLog {
+        &self.state.misses
+    }
+
+    /// Touch the preallocated per-tick buffers (trace, timing) so that their pages are
+    /// present before the first tick: without `mlockall` the first write to each page would
+    /// fault on the tick. Not for the tick.
+    pub fn prefault_buffers(&mut self) {
+        let s = &mut self.state;
+        clock::prefault_spare(&mut s.trace);
+        clock::prefault_spare(&mut s.tick_ns);
+        clock::prefault_spare(&mut s.post_ns);
+        clock::prefault_spare(&mut s.wake_ns);
     }
 
     pub fn ticks(&self) -> u64 {
@@ -461,6 +535,9 @@ impl Engine {
             r.timing.write_ns = write_ns;
             r.timing.total_ns = total_ns;
             r.timing.deadline_miss = deadline_miss;
+            if deadline_miss {
+                self.note_miss(r.k, r.t, r.timing);
+            }
             if self.state.tick_ns.len() < self.state.tick_ns.capacity() {
                 self.state.tick_ns.push(total_ns);
                 self.state.post_ns.push(r.timing.post_write_ns);
@@ -469,6 +546,16 @@ impl Engine {
             self.telemetry.push(Record::Tick(r));
         }
         self.state.ticks += 1;
+    }
+
+    /// A deadline miss: charge it to a phase, log it, let the supervisor respond
+    /// ([`miss`]).
+    fn note_miss(&mut self, k: u64, t: f64, timing: TickTiming) {
+        let ts_ns = (self.ts * 1e9).round() as i64;
+        let e = miss::MissEvent::new(k, t, timing, ts_ns);
+        self.state.misses.note(e);
+        self.telemetry.push(Record::Miss(e));
+        self.supervisor.deadline_missed(e.phase);
     }
 
     /// Time of the last tick [s].
@@ -495,6 +582,12 @@ pub struct LoopReport {
     pub rt_notes: Vec<String>,
     pub fifo: Option<i32>,
     pub mlocked: bool,
+    /// The CPU the loop thread was pinned to (real time).
+    pub cpu: Option<usize>,
+    /// The spin margin of the wake-up [us] (real time, when the loop sleeps).
+    pub spin_margin_us: Option<f64>,
+    /// Page faults (minor, major) of the loop thread from the first tick to the last.
+    pub page_faults: (u64, u64),
 }
 
 /// Run `n_ticks` ticks of `engine` against `dev` on `clock`. Stops early (motor off) when
@@ -508,29 +601,65 @@ pub fn run<D: QubeIo>(
 ) -> Result<LoopReport, DeviceError> {
     match clock {
         Clock::Simulated => run_loop(dev, engine, n_ticks, None, stop, Default::default()),
-        Clock::RealTime(opts) => std::thread::scope(|s| {
-            let h = std::thread::Builder::new()
-                .name("qube-rt".into())
-                .spawn_scoped(s, move || {
-                    let setup = clock::setup_realtime(opts.fifo_priority, opts.mlock);
-                    run_loop(dev, engine, n_ticks, Some(()), stop, setup)
-                })
-                .map_err(|e| DeviceError::Open(format!("cannot spawn the RT thread: {e}")))?;
-            h.join()
-                .map_err(|_| DeviceError::Read("the RT thread panicked".into()))?
-        }),
+        Clock::RealTime(opts) => {
+            engine.prefault_buffers();
+            on_loop_thread(&opts, |setup| {
+                run_loop(dev, engine, n_ticks, Some(opts.waker()), stop, setup)
+            })
+            .map_err(DeviceError::Open)?
+        }
     }
+}
+
+/// Run `f` on the loop thread (`qube-rt`): the CPU of `opts` reserved (the calling thread and
+/// the threads it starts keep off it), the thread pinned to it, SCHED_FIFO and mlockall as
+/// permitted (what was achieved, and why not, in the [`clock::RtSetup`] `f` gets). An
+/// unavailable `[realtime] cpu` leaves the loop unpinned with a note (the runner refuses it
+/// before it gets here). `Err`: the thread could not be started or panicked.
+pub fn on_loop_thread<R: Send>(
+    opts: &RtOptions,
+    f: impl FnOnce(clock::RtSetup) -> R + Send,
+) -> Result<R, String> {
+    let (cpu, note) = match opts.loop_cpu() {
+        Ok(c) => (c, None),
+        Err(e) => (
+            None,
+            Some(format!("[realtime] {e}; the loop runs unpinned")),
+        ),
+    };
+    let _reservation = placement::reserve_loop_cpu(cpu);
+    let (prio, mlock, opts) = (opts.fifo_priority, opts.mlock, *opts);
+    std::thread::scope(|s| {
+        let h = std::thread::Builder::new()
+            .name("qube-rt".into())
+            .spawn_scoped(s, move || {
+                let explicit = matches!(opts.cpu, placement::LoopCpu::Cpu(_));
+                let mut setup = clock::setup_loop_thread(cpu, explicit, prio, mlock);
+                setup.notes.extend(note);
+                f(setup)
+            })
+            .map_err(|e| format!("cannot spawn the RT thread: {e}"))?;
+        h.join().map_err(|_| "the RT thread panicked".to_string())
+    })
+}
+
+/// The tick ending at `end_ns` missed its deadline `deadline_ns` (period `ts_ns`): it ended
+/// after the next one.
+#[inline]
+pub fn is_deadline_miss(end_ns: i64, deadline_ns: i64, ts_ns: i64) -> bool {
+    end_ns > deadline_ns + ts_ns
 }
 
 fn run_loop<D: QubeIo>(
     dev: &mut D,
     engine: &mut Engine,
     n_ticks: u64,
-    realtime: Option<()>,
+    waker: Option<clock::Waker>,
     stop: &AtomicBool,
     setup: clock::RtSetup,
 ) -> Result<LoopReport, DeviceError> {
-    let sleep = realtime.is_some() && !dev.paces_loop();
+    let realtime = waker.is_some();
+    let sleep = realtime && !dev.paces_loop();
     let ts_ns = (engine.ts * 1e9).round() as i64;
     if let Err(e) = dev
         .write(0.0, Some(led_for(Mode::Idle)))
@@ -540,6 +669,7 @@ fn run_loop<D: QubeIo>(
         return Err(e);
     }
     let t0 = clock::now_ns() + ts_ns;
+    let faults0 = clock::thread_page_faults();
     let mut end = EndReason::Completed;
     let mut k = 0u64;
     while k < n_ticks {
@@ -548,11 +678,9 @@ fn run_loop<D: QubeIo>(
             break;
         }
         let deadline = t0 + k as i64 * ts_ns;
-        let wake_ns = if sleep {
-            clock::sleep_until_ns(deadline);
-            clock::now_ns() - deadline
-        } else {
-            0
+        let wake_ns = match waker {
+            Some(w) if sleep => w.wait_until(deadline).latency_ns,
+            _ => 0,
         };
         let tick_start = Instant::now();
         let raw = dev.read();
@@ -572,17 +700,21 @@ fn run_loop<D: QubeIo>(
         let write_ns = tw.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         let total_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         engine.after_write();
-        let miss = realtime.is_some() && !dev.paces_loop() && clock::now_ns() > deadline + ts_ns;
+        let t_end = clock::now_ns();
+        let miss = sleep && is_deadline_miss(t_end, deadline, ts_ns);
+        engine.finish_tick(write_ok, write_ns, total_ns, miss);
         if miss {
-            // Periods that passed without a write count towards the host watchdog.
-            let late = (clock::now_ns() - deadline) / ts_ns;
+            // The whole periods that passed without a write count towards the host watchdog,
+            // which the next tick checks (after `finish_tick`, whose successful write would
+            // otherwise clear them): a stall of `watchdog_ticks` periods latches `watchdog`.
+            let late = (t_end - deadline) / ts_ns;
             engine
                 .safety
                 .observe_missed_writes(late.saturating_sub(1).min(u32::MAX as i64) as u32);
         }
-        engine.finish_tick(write_ok, write_ns, total_ns, miss);
         k += 1;
     }
+    let faults1 = clock::thread_page_faults();
     dev.safe_stop();
     let t_end = engine.last_t();
     engine.telemetry.close(t_end);
@@ -592,6 +724,9 @@ fn run_loop<D: QubeIo>(
         rt_notes: setup.notes,
         fifo: setup.fifo,
         mlocked: setup.mlocked,
+        cpu: setup.cpu,
+        spin_margin_us: waker.filter(|_| sleep).map(|w| w.margin_ns() as f64 * 1e-3),
+        page_faults: (faults1.0 - faults0.0, faults1.1 - faults0.1),
     })
 }
 
@@ -600,7 +735,8 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
-    let r = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    // p * n / 100, not (p / 100) * n: 99.9 / 100 is not exact and would round the rank up.
+    let r = (p * sorted.len() as f64 / 100.0).ceil() as usize;
     sorted[r.clamp(1, sorted.len()) - 1]
 }
 
