@@ -18,6 +18,7 @@ mod cli {
     pub mod plant;
     pub mod plot;
     pub mod qp;
+    pub mod rt_check;
     pub mod run;
 }
 
@@ -61,6 +62,9 @@ enum Command {
     Plot(cli::plot::PlotArgs),
     /// Re-solve the QP of a failed MPC tick from an MCAP log with any backend.
     Qp(cli::qp::Args),
+    /// Machine check before a real-time run: wake-up latency histogram, deadline misses,
+    /// SCHED_FIFO / mlockall, CPU governor, SMT, isolcpus, a verdict for 500 Hz and advice.
+    RtCheck(cli::rt_check::RtCheckArgs),
 }
 
 fn main() -> ExitCode {
@@ -88,6 +92,7 @@ fn main() -> ExitCode {
         Command::Run(a) => cli::run::run(a),
         Command::Plot(a) => cli::plot::run(a),
         Command::Qp(a) => cli::qp::run(a),
+        Command::RtCheck(a) => cli::rt_check::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -28,6 +28,9 @@ pub struct RunArgs {
     /// Run on the real-time clock (absolute 2 ms deadlines) whatever the scenario says.
     #[arg(long)]
     pub realtime: bool,
+    /// Run for this long instead of the scenario's `duration_s` [s] (e.g. a soak).
+    #[arg(long, conflicts_with = "from_campaign")]
+    pub duration: Option<f64>,
     /// Plot path (default: out/<scenario>.png).
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -62,7 +65,10 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         identifier: a.identifier.clone(),
     };
     let hw = crate::cli::device::load(file, &ov, a.realtime)?;
-    let sf: ScenarioFile = hw.sf;
+    let sf: ScenarioFile = match a.duration {
+        Some(d) => hw.sf.with_duration(d).map_err(|e| e.to_string())?,
+        None => hw.sf,
+    };
     let name = sf.name();
     let log = a
         .out

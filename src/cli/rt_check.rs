@@ -1,0 +1,88 @@
+//! `qube rt-check [--duration S] [--json]`: the machine check before a real-time run (what
+//! `cyclictest` is for RT kernels): the loop's wake-up path on its thread set-up, without a
+//! device; the latency histogram, deadline misses, what was granted, the machine's CPU
+//! settings, a verdict for 500 Hz and advice (`qube_runtime::rt::check`).
+//!
+//! The `[realtime]` settings come from `--config FILE` (a scenario) or the defaults; the
+//! flags override them one by one, which is how `docs/benchmarks.md` compares the choices.
+
+use clap::Args;
+use qube_runtime::rt::check::{check, CheckOptions};
+use qube_runtime::rt::placement::LoopCpu;
+use qube_runtime::rt::RtOptions;
+use qube_runtime::scenario::ScenarioFile;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct RtCheckArgs {
+    /// How long to run the loop [s].
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Take `[realtime]` and the period from this scenario file.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The loop's CPU: an index, `auto` or `none` (overrides `[realtime] cpu`).
+    #[arg(long)]
+    pub cpu: Option<LoopCpu>,
+    /// Spin margin before each deadline [us] (0: plain sleep; overrides `[realtime]
+    /// spin_margin_us`).
+    #[arg(long)]
+    pub spin_margin_us: Option<f64>,
+    /// SCHED_FIFO priority (overrides `[realtime] fifo_priority`).
+    #[arg(long, conflicts_with = "no_fifo")]
+    pub fifo_priority: Option<i32>,
+    /// Run with the default scheduler.
+    #[arg(long)]
+    pub no_fifo: bool,
+    /// Do not lock memory.
+    #[arg(long)]
+    pub no_mlock: bool,
+    /// Busy compute on every tick [us], a stand-in for the controller.
+    #[arg(long, default_value_t = 0.0)]
+    pub load_us: f64,
+}
+
+pub fn run(a: RtCheckArgs) -> Result<(), String> {
+    let (mut rt, ts) = match &a.config {
+        Some(p) => {
+            let sf = ScenarioFile::load(p).map_err(|e| e.to_string())?;
+            (sf.scenario.realtime, sf.design.Ts)
+        }
+        None => (RtOptions::default(), qube_plant::Params::default().Ts),
+    };
+    if let Some(c) = a.cpu {
+        rt.cpu = c;
+    }
+    if let Some(m) = a.spin_margin_us {
+        rt.spin_margin_us = m;
+    }
+    if let Some(p) = a.fifo_priority {
+        rt.fifo_priority = Some(p);
+    }
+    if a.no_fifo {
+        rt.fifo_priority = None;
+    }
+    if a.no_mlock {
+        rt.mlock = false;
+    }
+    let opts = CheckOptions {
+        duration_s: a.duration,
+        ts,
+        rt,
+        load_us: a.load_us,
+    };
+    opts.validate()?;
+    // `[realtime] cpu` must name a CPU this process may use.
+    rt.loop_cpu().map_err(|e| format!("[realtime] {e}"))?;
+    let stop = qube_runtime::runner::stop_on_signals()?;
+    let r = check(&opts, &stop)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&r).map_err(|e| e.to_string())?);
+    } else {
+        print!("{}", r.table());
+    }
+    Ok(())
+}
