@@ -111,6 +111,10 @@ fn json_report_follows_the_flags() {
     );
     assert!(v["advice"].is_array());
     // Asked for no SCHED_FIFO and no mlock: the advice does not blame the machine for them.
+    assert_eq!(t["fifo_requested"], Value::Null);
+    assert_eq!(t["mlock_requested"], false);
+    let advice = v["advice"].to_string();
+    assert!(!advice.contains("was refused"), "{advice}");
     assert!(v["suggested_spin_margin_us"].as_f64().unwrap() >= 20.0);
 }
 

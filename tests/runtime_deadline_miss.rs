@@ -7,8 +7,8 @@
 //! * the swing-up's slow decide phase outside the catch window: motor off (`fall`), then a new
 //!   swing-up;
 //! * a slow device read of 3 ms: hold (no transition, no fault);
-//! * a stall of 15 ms (more than `watchdog_ticks` = 5 periods without a write): the host
-//!   watchdog latches `watchdog` and stops the motor.
+//! * a stall of 15 ms (more than `watchdog_ticks` = 5 periods without a write): hold too; the
+//!   ticks behind it run late (one burst of misses) until the loop is back on its grid.
 //!
 //! Each run is 0.3-0.4 s of wall time; the runs take turns (one real-time loop at a time).
 
@@ -19,7 +19,7 @@ use qube_runtime::rt::Phase;
 use qube_runtime::runner::{run_engine_on, RunOptions, RunResult};
 use qube_runtime::scenario::ScenarioFile;
 use qube_runtime::telemetry::{read_topic, Telemetry};
-use qube_runtime::{Fault, Mode, Reason};
+use qube_runtime::{Mode, Reason};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Mutex;
@@ -320,21 +320,23 @@ fn a_slow_read_holds() {
 }
 
 #[test]
-fn a_stall_longer_than_the_watchdog_latches_it() {
+fn a_stall_longer_than_the_watchdog_period_holds_too() {
     let at = 60;
     let (r, misses) = run("stall", BALANCE, |_, _| {}, Some((at, 15.0)));
     assert_eq!(miss_at(&misses, at)["phase"], "read");
-    // The ticks behind the stall run late too (the loop catches up with its grid): one burst.
+    // The ticks behind the stall run late too (the loop catches up with its grid): one burst,
+    // the catch-up ticks charged to their late wake-up.
     assert!(r.summary.deadline_misses >= 2, "{:?}", r.summary);
     assert!(r.summary.miss_bursts >= 1);
-    let f: Vec<Fault> = r.engine.faults().iter().map(|(_, f)| *f).collect();
-    assert_eq!(f.first(), Some(&Fault::Watchdog), "{f:?}");
-    let t_fault = r.engine.faults()[0].0;
+    assert_eq!(miss_at(&misses, at + 1)["phase"], "wake");
+    // 15 ms without a write (7 periods, more than watchdog_ticks = 5): the loop holds, the
+    // stabiliser keeps the pendulum up (on hardware the driver's own watchdog would have
+    // stopped the motor during the stall).
+    assert!(r.summary.faults.is_empty(), "{:?}", r.summary.faults);
+    let tr = reasons(&r);
     assert!(
-        (t_fault - (at + 1) as f64 * 0.002).abs() < 1e-9,
-        "{t_fault}"
+        tr.iter().all(|t| !matches!(t.3, Reason::DeadlineMiss(_))),
+        "{tr:?}"
     );
-    assert!(r.engine.trace()[(at + 2) as usize..]
-        .iter()
-        .all(|row| row.v_applied == 0.0));
+    assert!(r.summary.final_alpha_err_deg.unwrap() < 10.0);
 }

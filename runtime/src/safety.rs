@@ -194,11 +194,6 @@ impl Safety {
         }
     }
 
-    /// Record ticks that passed without any write (an overrun of the loop in real time).
-    pub fn observe_missed_writes(&mut self, ticks: u32) {
-        self.since_write = self.since_write.saturating_add(ticks);
-    }
-
     /// Decide the applied voltage from the request `v_req`, the measured angles and the raw
     /// fault inputs.
     pub fn apply(

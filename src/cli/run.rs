@@ -80,6 +80,17 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         realtime: a.realtime || hw.force_realtime,
         queue_capacity: None,
     };
+    // Reserve the loop's CPU before anything starts a thread (the device driver's watchdog,
+    // the logger): they inherit an affinity without it (qube_runtime::rt::placement).
+    let _loop_cpu = match sf.clock(opts.realtime) {
+        qube_runtime::rt::Clock::RealTime(o) => {
+            Some(qube_runtime::rt::placement::reserve_loop_cpu(
+                o.loop_cpu()
+                    .map_err(|e| format!("{}: [realtime] {e}", file.display()))?,
+            ))
+        }
+        qube_runtime::rt::Clock::Simulated => None,
+    };
     let mut device_info = None;
     let r = match &hw.device {
         None => run_scenario(&sf, &opts, &stop).map_err(|e| e.to_string())?,

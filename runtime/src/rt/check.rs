@@ -147,8 +147,11 @@ pub struct TimingRun {
     pub sleep_overshoot: LatencyStats,
     /// Sleeps that returned after the deadline (the spin could not absorb them).
     pub overslept: u64,
-    /// SCHED_FIFO priority granted.
+    /// SCHED_FIFO priority asked for, and granted.
+    pub fifo_requested: Option<i32>,
     pub fifo: Option<i32>,
+    /// mlockall asked for, and granted.
+    pub mlock_requested: bool,
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
@@ -202,7 +205,9 @@ pub fn run_timing(opts: &CheckOptions, stop: &AtomicBool) -> Result<TimingRun, S
             wake_histogram: histogram(&wake),
             sleep_overshoot: LatencyStats::from_ns(&over),
             overslept,
+            fifo_requested: opts.rt.fifo_priority,
             fifo: setup.fifo,
+            mlock_requested: opts.rt.mlock,
             mlocked: setup.mlocked,
             cpu: setup.cpu,
             spin_margin_us: waker.margin_ns() as f64 * 1e-3,
@@ -474,14 +479,14 @@ pub fn suggested_spin_margin_us(overshoot: &LatencyStats) -> f64 {
 /// Concrete advice for this machine and run (empty: nothing to improve that qube can see).
 pub fn advice(m: &MachineInfo, r: &TimingRun, v: &Verdict) -> Vec<String> {
     let mut a = Vec::new();
-    if r.fifo.is_none() {
+    if r.fifo.is_none() && r.fifo_requested.is_some() {
         a.push(
             "SCHED_FIFO was refused: run as root, or `sudo setcap cap_sys_nice,cap_ipc_lock+ep \
              target/release/qube`, or give the user `rtprio 99` in /etc/security/limits.conf"
                 .to_string(),
         );
     }
-    if !r.mlocked {
+    if !r.mlocked && r.mlock_requested {
         a.push(
             "mlockall was refused: run as root, or grant CAP_IPC_LOCK (setcap above), or set \
              `memlock unlimited` in /etc/security/limits.conf"
@@ -676,14 +681,20 @@ impl CheckReport {
         let _ = writeln!(
             s,
             "sched_fifo           {}",
-            t.fifo.map_or("not granted".to_string(), |p| format!(
-                "granted (priority {p})"
-            ))
+            match (t.fifo, t.fifo_requested) {
+                (Some(p), _) => format!("granted (priority {p})"),
+                (None, Some(p)) => format!("not granted (priority {p} asked)"),
+                (None, None) => "not asked".to_string(),
+            }
         );
         let _ = writeln!(
             s,
             "mlockall             {}",
-            if t.mlocked { "granted" } else { "not granted" }
+            match (t.mlocked, t.mlock_requested) {
+                (true, _) => "granted",
+                (false, true) => "not granted",
+                (false, false) => "not asked",
+            }
         );
         let _ = writeln!(s, "loop_cpu             {}", or_na(&t.cpu));
         let _ = writeln!(
@@ -914,7 +925,9 @@ mod tests {
             wake_histogram: vec![],
             sleep_overshoot: dist(1000, 5.0, &[]),
             overslept: 0,
+            fifo_requested: Some(80),
             fifo,
+            mlock_requested: true,
             mlocked: fifo.is_some(),
             cpu,
             spin_margin_us: 100.0,

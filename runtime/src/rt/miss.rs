@@ -11,10 +11,13 @@
 //!
 //! What the loop does about a miss (the response, tested in `tests/runtime_deadline_miss.rs`):
 //! * Always: the late command is written as soon as it is ready; until then the device holds
-//!   the previous one (zero-order hold). Every whole period that passed without a write counts
-//!   towards the host watchdog (`[safety] watchdog_ticks`), which stops the motor and latches
-//!   `watchdog` when the device went too long without a command. The next tick's deadline
-//!   stays on the original grid (`t0 + k Ts`): a late tick does not shift the schedule.
+//!   the previous one (zero-order hold). The next tick's deadline stays on the original grid
+//!   (`t0 + k Ts`), so the ticks behind a long stall run at once until the loop is back on it
+//!   (they miss too: one *burst*). The runtime's host watchdog (`[safety] watchdog_ticks`)
+//!   counts failed writes, not stalls: when a stalled loop runs again it writes again, and
+//!   stopping the motor then would only drop the pendulum. What guards the motor *during* a
+//!   stall is the device's own watchdog (`hw`: the driver's watchdog thread stops the motor
+//!   after `watchdog_ticks x period_s` without a write; the HIL board's watchdog).
 //! * A miss charged to `wake`, `read`, `estimate` or `write` (the machine, the device, the
 //!   estimator every stack has): the supervisor *holds* its mode.
 //! * A miss charged to `decide` or `prepare` while an optimisation-based controller (the

@@ -60,7 +60,7 @@ pub struct RtOptions {
     /// Lock the process's memory (no page faults on the tick).
     pub mlock: bool,
     /// The loop sleeps to this long before each deadline and spins the rest [us] (0: sleep
-    /// to the deadline). The default covers the measured p99.9 of the sleep's overshoot on
+    /// to the deadline). The default is twice the measured p99 of the sleep's overshoot on
     /// the lab PC kind (`docs/benchmarks.md`); `qube rt-check` measures a machine's.
     pub spin_margin_us: f64,
     /// The loop thread's CPU: an index, `"auto"` (the highest CPU the process may use, when
@@ -103,10 +103,14 @@ impl RtOptions {
     }
 
     /// The loop's CPU on this machine (None: unpinned); an index the process may not use is
-    /// an error naming the key.
+    /// an error naming the key. The CPUs the process may use are the calling thread's plus
+    /// the loop CPU already reserved (which the reservation took from the caller).
     pub fn loop_cpu(&self) -> Result<Option<usize>, String> {
-        let allowed = placement::current_affinity()
+        let mut allowed = placement::current_affinity()
             .map_err(|e| format!("key `cpu`: cannot read the CPU affinity: {e}"))?;
+        if let Some(c) = placement::loop_cpu() {
+            allowed = allowed.with(c);
+        }
         self.cpu.resolve(&allowed)
     }
 
@@ -700,18 +704,10 @@ fn run_loop<D: QubeIo>(
         let write_ns = tw.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         let total_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         engine.after_write();
-        let t_end = clock::now_ns();
-        let miss = sleep && is_deadline_miss(t_end, deadline, ts_ns);
+        // A late tick holds (`miss`): its write went out late, the device held the previous
+        // command meanwhile, and the host watchdog counts failed writes, not stalls.
+        let miss = sleep && is_deadline_miss(clock::now_ns(), deadline, ts_ns);
         engine.finish_tick(write_ok, write_ns, total_ns, miss);
-        if miss {
-            // The whole periods that passed without a write count towards the host watchdog,
-            // which the next tick checks (after `finish_tick`, whose successful write would
-            // otherwise clear them): a stall of `watchdog_ticks` periods latches `watchdog`.
-            let late = (t_end - deadline) / ts_ns;
-            engine
-                .safety
-                .observe_missed_writes(late.saturating_sub(1).min(u32::MAX as i64) as u32);
-        }
         k += 1;
     }
     let faults1 = clock::thread_page_faults();

@@ -31,6 +31,15 @@ impl CpuSet {
         self.0.is_empty()
     }
 
+    /// The set with `cpu`.
+    pub fn with(&self, cpu: usize) -> CpuSet {
+        let mut v = self.0.clone();
+        if let Err(i) = v.binary_search(&cpu) {
+            v.insert(i, cpu);
+        }
+        CpuSet(v)
+    }
+
     /// The set without `cpu`.
     pub fn without(&self, cpu: usize) -> CpuSet {
         CpuSet(self.0.iter().copied().filter(|&c| c != cpu).collect())
@@ -310,6 +319,9 @@ mod tests {
         assert_eq!(CpuSet::parse_list("\n").unwrap().to_list(), "");
         assert!(CpuSet::parse_list("3-1").is_none());
         assert!(CpuSet::parse_list("x").is_none());
+        assert_eq!(s.with(4).to_list(), "0-4,6,8-9");
+        assert_eq!(s.with(6), s);
+        assert_eq!(s.without(2).to_list(), "0-1,3,6,8-9");
     }
 
     #[test]
@@ -363,8 +375,9 @@ mod tests {
         }
         // A reservation made on a scratch thread: the non-loop thread it spawns avoids the CPU.
         let c = *allowed.0.last().unwrap();
-        let (inherited, spawned, after) = std::thread::spawn(move || {
+        let (inherited, spawned, after, resolved_after) = std::thread::spawn(move || {
             let r = reserve_loop_cpu(Some(c));
+            let resolved_after = crate::rt::RtOptions::default().loop_cpu().unwrap();
             let inherited = std::thread::spawn(|| current_affinity().unwrap())
                 .join()
                 .unwrap();
@@ -373,11 +386,21 @@ mod tests {
                 .join()
                 .unwrap();
             drop(r);
-            (inherited, spawned, current_affinity().unwrap())
+            (
+                inherited,
+                spawned,
+                current_affinity().unwrap(),
+                resolved_after,
+            )
         })
         .join()
         .unwrap();
         assert!(!inherited.contains(c), "{inherited:?}");
+        assert_eq!(
+            resolved_after,
+            Some(c),
+            "\"auto\" still finds the reserved CPU"
+        );
         assert!(!spawned.contains(c), "{spawned:?}");
         assert_eq!(after, allowed, "the reservation restores the affinity");
     }
