@@ -109,6 +109,9 @@ pub struct Summary {
     /// The misses by the phase charged with them.
     pub misses_by_phase: MissesByPhase,
     pub worst_miss: Option<WorstMiss>,
+    /// Queued samples a hardware-clocked device read past after stalls, to hand the loop the
+    /// newest sample (`/timing` `skipped` says on which ticks).
+    pub skipped_samples: u64,
     /// Read-to-write time of the tick (wake-up to the end of the write) [us].
     pub tick_us: Percentiles,
     /// The post-write phase (controllers' preparation for the next sample) [us].
@@ -228,6 +231,7 @@ pub fn summarise(
         miss_bursts: m.bursts(),
         misses_by_phase,
         worst_miss,
+        skipped_samples: engine.skipped_samples(),
         tick_us: pct(&mut ticks),
         post_write_us: pct(&mut post),
         wake_us: wake,
@@ -441,6 +445,9 @@ impl Summary {
                 "  worst              {:.1} us late at {:.3} s (tick {}, {})",
                 w.late_us, w.t_s, w.k, w.phase
             );
+        }
+        if self.skipped_samples > 0 {
+            let _ = writeln!(s, "skipped_samples      {}", self.skipped_samples);
         }
         let _ = writeln!(
             s,

@@ -144,6 +144,7 @@ mod tests {
             post_write_ns: ph[4],
             total_ns: ph[0] + ph[1] + ph[2] + ph[3] + 1_000,
             deadline_miss: true,
+            ..TickTiming::default()
         }
     }
 
