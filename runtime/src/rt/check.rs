@@ -938,6 +938,25 @@ mod tests {
         }
     }
 
+    fn assert_contains(text: &str, wants: &[&str]) {
+        for want in wants {
+            assert!(text.contains(want), "missing {want:?} in\n{text}");
+        }
+    }
+
+    fn table_of(timing: TimingRun, machine: MachineInfo, verdict: Verdict) -> String {
+        CheckReport {
+            duration_s: timing.ticks as f64 * 0.002,
+            period_us: 2000.0,
+            suggested_spin_margin_us: 20.0,
+            timing,
+            machine,
+            verdict,
+            advice: vec![],
+        }
+        .table()
+    }
+
     #[test]
     fn probe_reads_a_bare_metal_tree_and_advises() {
         let root = std::env::temp_dir().join(format!("qube-rtcheck-bm-{}", std::process::id()));
@@ -1002,26 +1021,18 @@ mod tests {
         let r = run(Some(3), None, dist(1000, 8.0, &[]));
         let v = verdict(&r.wake, r.ticks, 0, 0.002, 0.0);
         let a = advice(&m, &r, &v).join("\n");
-        for want in [
-            "SCHED_FIFO was refused",
-            "mlockall was refused",
-            "governor `powersave`",
-            "isolcpus=3 nohz_full=3",
-            "shares its core with CPU(s) 2",
-        ] {
-            assert!(a.contains(want), "missing {want:?} in\n{a}");
-        }
+        assert_contains(
+            &a,
+            &[
+                "SCHED_FIFO was refused",
+                "mlockall was refused",
+                "governor `powersave`",
+                "isolcpus=3 nohz_full=3",
+                "shares its core with CPU(s) 2",
+            ],
+        );
         assert!(!a.contains("virtual machine"), "{a}");
-        let table = CheckReport {
-            duration_s: 2.0,
-            period_us: 2000.0,
-            suggested_spin_margin_us: 20.0,
-            timing: r,
-            machine: m,
-            verdict: v,
-            advice: vec![],
-        }
-        .table();
+        let table = table_of(r, m, v);
         assert!(table.contains("governor powersave"), "{table}");
         assert!(table.contains("isolcpus             none"), "{table}");
         assert!(
@@ -1051,27 +1062,19 @@ mod tests {
         let v = verdict(&r.wake, 300_000, 175, 0.002, 0.0);
         assert_eq!(v.level, Level::Marginal);
         let a = advice(&m, &r, &v).join("\n");
-        for want in [
-            "virtual machine",
-            "PREEMPT_RT",
-            "`[realtime] cpu = 1`",
-            "load average 3.50 on 2 CPUs",
-            "deep CPU idle states",
-        ] {
-            assert!(a.contains(want), "missing {want:?} in\n{a}");
-        }
+        assert_contains(
+            &a,
+            &[
+                "virtual machine",
+                "PREEMPT_RT",
+                "`[realtime] cpu = 1`",
+                "load average 3.50 on 2 CPUs",
+                "deep CPU idle states",
+            ],
+        );
         assert!(!a.contains("SCHED_FIFO was refused"), "{a}");
         assert!(!a.contains("governor `"), "{a}");
-        let table = CheckReport {
-            duration_s: 600.0,
-            period_us: 2000.0,
-            suggested_spin_margin_us: 20.0,
-            timing: r,
-            machine: m,
-            verdict: v,
-            advice: vec![],
-        }
-        .table();
+        let table = table_of(r, m, v);
         assert!(table.contains("frequency scaling not available"), "{table}");
         assert!(
             table.contains("boost                not available"),
