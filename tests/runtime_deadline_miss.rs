@@ -13,12 +13,13 @@
 //! Each run is 0.3-0.4 s of wall time; the runs take turns (one real-time loop at a time).
 
 use qube_plant::device::{DeviceError, QubeIo, RawSample};
+use qube_plant::log::read_topic;
 use qube_plant::State;
 use qube_runtime::control::{ControlInput, Controller, Outcome};
 use qube_runtime::rt::Phase;
 use qube_runtime::runner::{run_engine_on, RunOptions, RunResult};
 use qube_runtime::scenario::ScenarioFile;
-use qube_runtime::telemetry::{read_topic, Telemetry};
+use qube_runtime::telemetry::Telemetry;
 use qube_runtime::{Mode, Reason};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;

@@ -161,7 +161,7 @@ pub struct Engine {
     /// LED colours by mode are written on mode changes.
     pub leds: bool,
     /// Optional hook on the model-unit measurement before the estimator and the safety layer
-    /// see it (fault injection by `crate::campaign`, e.g. a NaN sample). None in normal runs.
+    /// see it (fault injection by `qube-campaign`, e.g. a NaN sample). None in normal runs.
     pub measurement_hook: Option<Box<dyn MeasurementHook>>,
     state: EngineState,
     pending: Option<TickRecord>,
