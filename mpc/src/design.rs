@@ -4,8 +4,8 @@
 //! Gains are used as `u = -K (x - x_ref)`, `x_ref = [theta_ref, pi, 0, 0]`; the integral
 //! designs as `u = -K5 [x - x_ref; z]`, `z = int(theta_ref - theta) dt`.
 
-use crate::estimators::{Ekf, EkfSettings, FilteredDerivative, LinearObserver};
-use crate::kalman::{self, mat4, DiscreteObserverGain, ObserverGain};
+use crate::estimators::{DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver};
+use crate::kalman::{self, mat4, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
 use crate::linalg::C64;
 use crate::lqr::{self, Gain, LinearPlant};
 use crate::pid::{self, PidAnalysis, PidGains, TransferFunction};
@@ -27,6 +27,8 @@ pub struct Designs {
     pub luenberger_discrete: DiscreteObserverGain,
     pub kalman: ObserverGain,
     pub kalman_discrete: DiscreteObserverGain,
+    /// The offset-free filter: the report's Kalman design with an input-disturbance state.
+    pub kalman_offset_free: DisturbanceObserverGain,
     pub pid: PidAnalysis,
     /// The IFB gains that meet `spec.pid_spec` exactly.
     pub pid_design: PidGains,
@@ -75,6 +77,13 @@ impl Designs {
                 .map_err(ctx("kalman"))?,
             kalman_discrete: kalman::kalman_discrete(&plant, &q_kf, &spec.kalman.r)
                 .map_err(ctx("kalman_discrete"))?,
+            kalman_offset_free: kalman::kalman_input_disturbance(
+                &plant,
+                &q_kf,
+                &spec.kalman.r,
+                spec.kalman.q_disturbance,
+            )
+            .map_err(ctx("kalman_offset_free"))?,
             pid: pid::analyse(&g, &spec.pid).map_err(ctx("pid"))?,
             pid_design_analysis: pid::analyse(&g, &pid_design).map_err(ctx("pid_design"))?,
             pid_design,
@@ -97,6 +106,11 @@ impl Designs {
     /// The discrete steady-state Kalman filter (current form).
     pub fn kalman_observer(&self) -> LinearObserver {
         LinearObserver::new(&self.plant, &self.kalman_discrete)
+    }
+
+    /// The offset-free Kalman filter (current form, with its input-disturbance estimate).
+    pub fn offset_free_kalman_observer(&self) -> DisturbanceObserver {
+        DisturbanceObserver::new(&self.plant, &self.kalman_offset_free)
     }
 
     /// The EKF settings of the spec.
@@ -154,6 +168,15 @@ impl Designs {
                 lqr: gain(self.dlqr.k.as_slice(), &self.dlqr.poles),
                 luenberger: obs(&self.luenberger_discrete.l_current, &self.luenberger_discrete.poles),
                 kalman: obs(&self.kalman_discrete.l_current, &self.kalman_discrete.poles),
+                kalman_offset_free: ObserverReport {
+                    l: (0..5)
+                        .map(|i| {
+                            let l = &self.kalman_offset_free.l_current;
+                            vec![l[(i, 0)], l[(i, 1)]]
+                        })
+                        .collect(),
+                    poles: pairs(&self.kalman_offset_free.poles),
+                },
             },
             pid: pid(&self.pid),
             pid_design: pid(&self.pid_design_analysis),
@@ -178,7 +201,7 @@ pub struct GainReport {
     pub poles: Vec<[f64; 2]>,
 }
 
-/// An observer gain in the report (`L` is 4x2, row per state).
+/// An observer gain in the report (`L` is 4x2, or 5x2 with a disturbance state, row per state).
 #[derive(Debug, Clone, Serialize)]
 pub struct ObserverReport {
     #[serde(rename = "L")]
@@ -211,6 +234,8 @@ pub struct DiscreteReport {
     pub lqr: GainReport,
     pub luenberger: ObserverReport,
     pub kalman: ObserverReport,
+    /// The offset-free filter, states `[theta, alpha, theta_dot, alpha_dot, d]`.
+    pub kalman_offset_free: ObserverReport,
 }
 
 /// The whole JSON report.
@@ -260,6 +285,13 @@ mod tests {
         }
         assert!((v["lqr"]["K"][1].as_f64().unwrap() - 18.5731).abs() < 1e-3);
         d.ekf().unwrap();
+        assert_eq!(
+            v["discrete"]["kalman_offset_free"]["L"]
+                .as_array()
+                .unwrap()
+                .len(),
+            5
+        );
     }
 
     #[test]

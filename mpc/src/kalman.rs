@@ -8,7 +8,7 @@ use crate::linalg::C64;
 use crate::lqr::{dm, DesignError, LinearPlant};
 use crate::place::place_observer;
 use crate::riccati::{care, dare};
-use nalgebra::{DMatrix, Matrix2, Matrix4, Matrix4x2, Vector4};
+use nalgebra::{DMatrix, Matrix2, Matrix2x5, Matrix4, Matrix4x2, Matrix5, Matrix5x2, Vector4, Vector5};
 use qube_plant::integrate::{steps, Method};
 use qube_plant::{Model, State};
 
@@ -159,15 +159,22 @@ pub fn kalman_continuous(
 
 /// Van Loan: `Qd = int_0^Ts exp(A t) Q exp(A^T t) dt`.
 pub fn van_loan_qd(a: &Matrix4<f64>, q: &Matrix4<f64>, ts: f64) -> Matrix4<f64> {
-    let mut m = DMatrix::<f64>::zeros(8, 8);
-    m.view_mut((0, 0), (4, 4)).copy_from(&(-a * ts));
-    m.view_mut((0, 4), (4, 4)).copy_from(&(q * ts));
-    m.view_mut((4, 4), (4, 4)).copy_from(&(a.transpose() * ts));
+    let qd = van_loan_qd_dyn(&dm(a), &dm(q), ts);
+    Matrix4::from_fn(|i, j| qd[(i, j)])
+}
+
+/// [`van_loan_qd`] for any state dimension.
+pub fn van_loan_qd_dyn(a: &DMatrix<f64>, q: &DMatrix<f64>, ts: f64) -> DMatrix<f64> {
+    let n = a.nrows();
+    let mut m = DMatrix::<f64>::zeros(2 * n, 2 * n);
+    m.view_mut((0, 0), (n, n)).copy_from(&(-a * ts));
+    m.view_mut((0, n), (n, n)).copy_from(&(q * ts));
+    m.view_mut((n, n), (n, n)).copy_from(&(a.transpose() * ts));
     let e = m.exp();
-    let m12 = e.fixed_view::<4, 4>(0, 4).into_owned();
-    let m22 = e.fixed_view::<4, 4>(4, 4).into_owned();
+    let m12 = e.view((0, n), (n, n)).into_owned();
+    let m22 = e.view((n, n), (n, n)).into_owned();
     let qd = m22.transpose() * m12;
-    (qd + qd.transpose()) * 0.5
+    (&qd + qd.transpose()) * 0.5
 }
 
 /// Discrete steady-state Kalman filter for general `Qd`, `Rd` on `(Ad, C)`: `P` (a priori)
@@ -211,6 +218,113 @@ pub fn kalman_discrete(
     let qd = van_loan_qd(&plant.a, q, plant.ts);
     let rd = Matrix2::new(r[0], 0.0, 0.0, r[1]) / plant.ts;
     kalman_discrete_with(plant, &qd, &rd)
+}
+
+/// The default process-noise density of the input-disturbance state [V^2/s]: the disturbance
+/// is modelled as a random walk that moves by about the Coulomb friction step of the arm in
+/// a tenth of a second. The arm's static friction `tau_s` (report Table 1) is
+/// `tau_s Rm / Km ~ 0.19 V` at the amplifier input; when the arm reverses, the friction flips
+/// by twice that, so `q_d = (2 * 0.19 V)^2 / 0.1 s ~ 1.5 V^2/s`. (The report's `Q` of 8.2.3
+/// was estimated from a run where the friction is part of the process noise of the rates; the
+/// disturbance state takes that part out as a low-frequency input.)
+pub const DEFAULT_Q_DISTURBANCE: f64 = 1.5;
+
+/// A discrete steady-state Kalman filter on the plant augmented with a constant (random-walk)
+/// input disturbance `d` in volts, in current form: the offset-free filter.
+///
+/// ```text
+/// z = [dx; d]     z+ = Ad_z z + Bd_z u + w,   Ad_z = [[Ad, Bd], [0, 1]],  Bd_z = [Bd; 0]
+/// y = C_z z = [theta, alpha]
+/// ```
+/// `Ad_z` is the exact ZOH of `A_z = [[A, B], [0, 0]]` (the disturbance is held over the sample
+/// like the input). A controller that applies `u = u_fb - d_hat` makes the plant see `u_fb`
+/// plus an estimation error that vanishes in steady state, so a constant input disturbance
+/// (friction holding the arm, a motor offset, a model error acting through the input) leaves
+/// no steady-state offset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisturbanceObserverGain {
+    /// `Ad_z` (5x5).
+    pub ad: Matrix5<f64>,
+    /// `Bd_z` (5).
+    pub bd: Vector5<f64>,
+    /// `C_z` (2x5).
+    pub c: Matrix2x5<f64>,
+    /// Current-form gain `L_c` (5x2): `z = z_pred + L_c (y - C_z z_pred)`.
+    pub l_current: Matrix5x2<f64>,
+    /// z-plane error poles (eigenvalues of `Ad_z - Ad_z L_c C_z`), sorted.
+    pub poles: Vec<C64>,
+}
+
+/// The input-disturbance model of `plant` (`Ad_z`, `Bd_z`, `C_z`, and the continuous `A_z`).
+pub fn input_disturbance_model(
+    plant: &LinearPlant,
+) -> (Matrix5<f64>, Vector5<f64>, Matrix2x5<f64>, Matrix5<f64>) {
+    let mut ad = Matrix5::zeros();
+    ad.fixed_view_mut::<4, 4>(0, 0).copy_from(&plant.ad);
+    ad.fixed_view_mut::<4, 1>(0, 4).copy_from(&plant.bd);
+    ad[(4, 4)] = 1.0;
+    let mut a = Matrix5::zeros();
+    a.fixed_view_mut::<4, 4>(0, 0).copy_from(&plant.a);
+    a.fixed_view_mut::<4, 1>(0, 4).copy_from(&plant.b);
+    let mut bd = Vector5::zeros();
+    bd.fixed_rows_mut::<4>(0).copy_from(&plant.bd);
+    let mut c = Matrix2x5::zeros();
+    c.fixed_view_mut::<2, 4>(0, 0).copy_from(&plant.c);
+    (ad, bd, c, a)
+}
+
+/// Whether the disturbance state is observable: the Hautus test of the augmented pair at its
+/// only new mode `z = 1`, `rank [[Ad - I, Bd], [C, 0]] = 5`, i.e. the plant has no
+/// transmission zero at `z = 1` from the input to the two angles (a constant input must move
+/// the angles). The plant's own modes are observable from the two encoders.
+pub fn input_disturbance_observable(plant: &LinearPlant) -> bool {
+    let (ad, _, c, _) = input_disturbance_model(plant);
+    let mut h = DMatrix::<f64>::zeros(7, 5);
+    h.view_mut((0, 0), (5, 5))
+        .copy_from(&(ad - Matrix5::identity()));
+    h.view_mut((5, 0), (2, 5)).copy_from(&c);
+    let sv = h.singular_values();
+    sv.min() > 1e-9 * sv.max()
+}
+
+/// The offset-free filter: the discrete equivalent of the continuous design on the augmented
+/// model with the report's `Q` (4x4) on the plant states, `q_d` on the disturbance, and `R`,
+/// discretised like [`kalman_discrete`] (`Qd` by Van Loan on `A_z`, `Rd = R / Ts`).
+pub fn kalman_input_disturbance(
+    plant: &LinearPlant,
+    q: &Matrix4<f64>,
+    r: &[f64; 2],
+    q_d: f64,
+) -> Result<DisturbanceObserverGain, DesignError> {
+    check_covariance(q, "Q")?;
+    if !(q_d.is_finite() && q_d > 0.0) {
+        return Err(DesignError::Invalid(format!(
+            "q_disturbance: must be finite and > 0, got {q_d}"
+        )));
+    }
+    if !input_disturbance_observable(plant) {
+        return Err(DesignError::Invalid(
+            "the input disturbance is not observable from the two angles (zero at z = 1)".into(),
+        ));
+    }
+    let (ad, bd, c, a) = input_disturbance_model(plant);
+    let mut qz = DMatrix::<f64>::zeros(5, 5);
+    qz.view_mut((0, 0), (4, 4)).copy_from(q);
+    qz[(4, 4)] = q_d;
+    let qd = van_loan_qd_dyn(&dm(&a), &qz, plant.ts);
+    let rd = Matrix2::new(r[0], 0.0, 0.0, r[1]) / plant.ts;
+    let s = dare(&dm(&ad.transpose()), &dm(&c.transpose()), &qd, &dm(&rd))?;
+    let p = Matrix5::from_fn(|i, j| s.x[(i, j)]);
+    let sinv = (c * p * c.transpose() + rd)
+        .try_inverse()
+        .ok_or_else(|| DesignError::Invalid("innovation covariance singular".into()))?;
+    Ok(DisturbanceObserverGain {
+        ad,
+        bd,
+        c,
+        l_current: p * c.transpose() * sinv,
+        poles: s.poles,
+    })
 }
 
 /// Errors of the generative estimate.

@@ -18,6 +18,7 @@
 //! [kalman]
 //! q = [[...4 numbers...], ...]            # 4x4 process noise (8.2.3)
 //! r = [7.84e-7, 7.84e-7]
+//! q_disturbance = 1.5                     # input-disturbance noise of the offset-free filter, V^2/s
 //!
 //! [pid]                                   # gains to analyse (section 6)
 //! kp = 6.2
@@ -40,7 +41,9 @@
 //! cutoff_hz = 100.0
 //! ```
 
-use crate::kalman::{report_luenberger_poles, REPORT_Q_EKF, REPORT_Q_KF, REPORT_R};
+use crate::kalman::{
+    report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_EKF, REPORT_Q_KF, REPORT_R,
+};
 use crate::linalg::C64;
 use crate::lqr::{report_place_poles, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_Q, REPORT_LQR_R};
 use crate::pid::{PidGains, PidSpec};
@@ -127,6 +130,9 @@ impl Default for ObserverSpec {
 pub struct NoiseSpec {
     pub q: [[f64; 4]; 4],
     pub r: [f64; 2],
+    /// Process-noise density of the input-disturbance state of the offset-free filter
+    /// [V^2/s] (see [`crate::kalman::DEFAULT_Q_DISTURBANCE`]).
+    pub q_disturbance: f64,
 }
 
 /// The EKF settings of the file.
@@ -166,6 +172,7 @@ impl Default for FilterSpec {
 struct KalmanSection {
     q: [[f64; 4]; 4],
     r: [f64; 2],
+    q_disturbance: f64,
 }
 
 impl Default for KalmanSection {
@@ -173,6 +180,7 @@ impl Default for KalmanSection {
         Self {
             q: REPORT_Q_KF,
             r: REPORT_R,
+            q_disturbance: DEFAULT_Q_DISTURBANCE,
         }
     }
 }
@@ -260,6 +268,7 @@ impl DesignSpec {
             kalman: NoiseSpec {
                 q: f.kalman.q,
                 r: f.kalman.r,
+                q_disturbance: f.kalman.q_disturbance,
             },
             pid: PidGains {
                 kp: f.pid.kp,
@@ -392,6 +401,13 @@ impl DesignSpec {
                 Ok(())
             };
         check_cov("kalman", &self.kalman.q, &self.kalman.r)?;
+        finite("kalman.q_disturbance".into(), self.kalman.q_disturbance)?;
+        if self.kalman.q_disturbance <= 0.0 {
+            return Err(bad(
+                "kalman.q_disturbance".into(),
+                format!("must be > 0, got {}", self.kalman.q_disturbance),
+            ));
+        }
         check_cov("ekf", &self.ekf.q, &self.ekf.r)?;
         if self.ekf.substeps == 0 {
             return Err(bad("ekf.substeps".into(), "must be >= 1".into()));
@@ -480,6 +496,10 @@ mod tests {
             e.contains("ekf.q") && e.contains("positive semidefinite"),
             "{e}"
         );
+        let e = parse("[kalman]\nq_disturbance = 0.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("kalman.q_disturbance"), "{e}");
         let e = parse("[pid]\nkp = 0.0\n").unwrap_err().to_string();
         assert!(e.contains("pid.kp"), "{e}");
         let e = parse("[lqr]\nr = \"x\"\n").unwrap_err().to_string();

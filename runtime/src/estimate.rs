@@ -16,6 +16,11 @@ pub trait Estimator: Send {
     /// One sample: the measured angles `y = (theta, alpha)` and the input applied over the
     /// previous period. Returns the estimate at this sample.
     fn update(&mut self, theta: f64, alpha: f64, u_prev: f64) -> State;
+    /// The estimated input disturbance [V] after the last update (the offset-free Kalman
+    /// filter's; 0 for estimators without a disturbance model). The state feedback cancels it.
+    fn input_disturbance(&self) -> f64 {
+        0.0
+    }
 }
 
 /// Any `qube-mpc` estimator (filtered derivative, Luenberger, Kalman, EKF) as a loop
@@ -48,6 +53,10 @@ impl<E: qube_mpc::estimators::Estimator + Send> Estimator for MpcEstimator<E> {
         *self
             .inner
             .update(&nalgebra::Vector2::new(theta, alpha), u_prev)
+    }
+    #[inline]
+    fn input_disturbance(&self) -> f64 {
+        self.inner.input_disturbance()
     }
 }
 

@@ -16,8 +16,12 @@ use crate::safety::{Safety, SafetyConfig};
 use crate::signal::{Disturbance, Signal, Sines};
 use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
-use qube_mpc::estimators::{Ekf, EkfSettings, FilteredDerivative, LinearObserver};
-use qube_mpc::kalman::{mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R};
+use qube_mpc::estimators::{
+    DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
+};
+use qube_mpc::kalman::{
+    mat4, report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
+};
 use qube_mpc::linalg::C64;
 use qube_mpc::lqr::{self, LinearPlant};
 use qube_mpc::pid::{PidSpec, TransferFunction};
@@ -140,10 +144,31 @@ pub enum EstimatorSpec {
         #[serde(default)]
         poles: Option<Vec<[f64; 2]>>,
     },
-    /// Steady-state Kalman filter around upright with the report's Q and R (8.2.3).
-    Kalman {},
+    /// Steady-state Kalman filter around upright with the report's Q and R (8.2.3): by default
+    /// the offset-free variant (an input-disturbance state the state feedback cancels);
+    /// `variant = "report"` is the report's plain filter.
+    Kalman {
+        #[serde(default)]
+        variant: KalmanVariant,
+        /// Process-noise density of the disturbance state [V^2/s] (offset-free variant only;
+        /// default [`qube_mpc::kalman::DEFAULT_Q_DISTURBANCE`]).
+        #[serde(default)]
+        q_disturbance: Option<f64>,
+    },
     /// Continuous-discrete EKF with the report's section-11 covariances.
     Ekf {},
+}
+
+/// Which steady-state Kalman filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KalmanVariant {
+    /// The report's filter augmented with a constant input disturbance (volts at the
+    /// amplifier input), which the state feedback cancels: balances with static friction.
+    #[default]
+    OffsetFree,
+    /// The report's plain filter (8.2.3).
+    Report,
 }
 
 fn default_fd_cutoff() -> f64 {
@@ -417,7 +442,7 @@ impl ScenarioFile {
         if c.swingup.is_some()
             && matches!(
                 c.estimator,
-                EstimatorSpec::Luenberger { .. } | EstimatorSpec::Kalman {}
+                EstimatorSpec::Luenberger { .. } | EstimatorSpec::Kalman { .. }
             )
         {
             return Err(
@@ -722,6 +747,12 @@ pub enum EstimatorDesign {
         q: nalgebra::Matrix4<f64>,
         r: [f64; 2],
     },
+    /// The same with an input-disturbance state of process-noise density `q_d` [V^2/s].
+    KalmanOffsetFree {
+        q: nalgebra::Matrix4<f64>,
+        r: [f64; 2],
+        q_d: f64,
+    },
     Ekf,
 }
 
@@ -735,10 +766,36 @@ impl EstimatorSpec {
             EstimatorSpec::Luenberger { poles } => EstimatorDesign::Luenberger {
                 poles: poles4(poles, report_luenberger_poles())?,
             },
-            EstimatorSpec::Kalman {} => EstimatorDesign::Kalman {
+            EstimatorSpec::Kalman {
+                variant: KalmanVariant::Report,
+                q_disturbance: Some(_),
+            } => {
+                return Err(
+                    "key `q_disturbance`: only the offset-free variant has a disturbance state"
+                        .into(),
+                )
+            }
+            EstimatorSpec::Kalman {
+                variant: KalmanVariant::Report,
+                q_disturbance: None,
+            } => EstimatorDesign::Kalman {
                 q: mat4(&REPORT_Q_KF),
                 r: REPORT_R,
             },
+            EstimatorSpec::Kalman {
+                variant: KalmanVariant::OffsetFree,
+                q_disturbance,
+            } => {
+                let q_d = q_disturbance.unwrap_or(DEFAULT_Q_DISTURBANCE);
+                if !(q_d.is_finite() && q_d > 0.0) {
+                    return Err(format!("key `q_disturbance`: must be > 0, got {q_d}"));
+                }
+                EstimatorDesign::KalmanOffsetFree {
+                    q: mat4(&REPORT_Q_KF),
+                    r: REPORT_R,
+                    q_d,
+                }
+            }
             EstimatorSpec::Ekf {} => EstimatorDesign::Ekf,
         })
     }
@@ -762,6 +819,11 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
             "kalman",
             LinearObserver::kalman(&LinearPlant::upright(p), &q, &r),
         ),
+        EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
+            DisturbanceObserver::kalman(&LinearPlant::upright(p), &q, &r, q_d)
+                .map(|o| Box::new(MpcEstimator::new("kalman", o)) as Box<dyn Estimator>)
+                .map_err(|e| e.to_string())
+        }
         EstimatorDesign::Ekf => Ok(Box::new(MpcEstimator::new(
             "ekf",
             Ekf::new(p, EkfSettings::for_params(p))?,

@@ -446,7 +446,11 @@ fn estimator_of(
         ObserverKind::Exact => return Ok(LoopEstimator::Exact),
         ObserverKind::Fd => E::default(),
         ObserverKind::Luenberger => E::Luenberger { poles: None },
-        ObserverKind::Kalman => E::Kalman {},
+        // The report's filter (8.2.3), whose loop the report's figures show.
+        ObserverKind::Kalman => E::Kalman {
+            variant: qube_runtime::scenario::KalmanVariant::Report,
+            q_disturbance: None,
+        },
     };
     let same_kind = |s: &&E| std::mem::discriminant(*s) == std::mem::discriminant(&wanted);
     let spec = spec.filter(same_kind).unwrap_or(&wanted);
@@ -463,6 +467,13 @@ fn estimator_of(
             l_current: kalman::kalman_discrete(plant, &q, &r).map_err(e)?.l_current,
             l_continuous: kalman::kalman_continuous(plant, &q, &r).map_err(e)?.l,
         },
+        D::KalmanOffsetFree { .. } => {
+            return Err(
+                "the offset-free Kalman filter has no linear closed-loop model yet; \
+                 run the scenario with `variant = \"report\"` in its kalman estimator"
+                    .into(),
+            )
+        }
         D::Ekf => return Err("the EKF has no linear closed-loop model".into()),
     })
 }
@@ -508,7 +519,7 @@ fn ran(sf: &qube_runtime::scenario::ScenarioFile) -> Result<Ran, String> {
         observer: match est {
             E::Fd { .. } => ObserverKind::Fd,
             E::Luenberger { .. } => ObserverKind::Luenberger,
-            E::Kalman {} => ObserverKind::Kalman,
+            E::Kalman { .. } => ObserverKind::Kalman,
             E::Ekf {} => ObserverKind::Exact,
         },
         estimator: Some(est.clone()),

@@ -10,10 +10,12 @@
 //! returns the estimate of `x(t_k)` that the controller uses to compute the next input.
 //! Angles are unwrapped (alpha counts whole turns), as the device layer delivers them.
 
+mod disturbance;
 mod ekf;
 mod fd;
 mod observer;
 
+pub use disturbance::DisturbanceObserver;
 pub use ekf::{Ekf, EkfSettings};
 pub use fd::FilteredDerivative;
 pub use observer::LinearObserver;
@@ -29,6 +31,11 @@ pub trait Estimator {
     fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State;
     /// The current estimate.
     fn state(&self) -> &State;
+    /// The estimated input disturbance [V] (what the plant adds to the applied voltage), for
+    /// a controller that cancels it; 0 for estimators without a disturbance model.
+    fn input_disturbance(&self) -> f64 {
+        0.0
+    }
 }
 
 /// Which estimator a runtime wants, for selection from settings or the CLI.

@@ -48,6 +48,9 @@ pub struct ControlInput {
     pub u_prev: f64,
     /// Saturation voltage the safety layer will clamp to [V] (for anti-windup).
     pub vsat: f64,
+    /// The estimator's input-disturbance estimate [V] (the offset-free Kalman filter; 0
+    /// otherwise): the state feedback subtracts it, so the plant sees the feedback command.
+    pub u_dist: f64,
 }
 
 /// A controller's typed result for one tick.

@@ -371,6 +371,7 @@ mod tests {
             theta_ref_dot: 0.0,
             u_prev: 0.0,
             vsat: 10.0,
+            u_dist: 0.0,
         }
     }
 

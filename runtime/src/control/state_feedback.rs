@@ -1,11 +1,15 @@
 //! Linear state feedback around the upright equilibrium, plain or integral-extended: the pole
 //! placement and LQR balance controllers of report sections 8 and 9.
 //!
-//! `u = -K (x - x_ref) - k_z z`, with `x_ref = [theta_ref, pi, 0, 0]`, the pendulum error
+//! `u = -K (x - x_ref) - k_z z - d_hat`, with `x_ref = [theta_ref, pi, 0, 0]`, the pendulum error
 //! wrapped to `[-pi, pi)` (so the controller does not care how many turns alpha has made) and
 //! `z = integral of (theta_ref - theta)` for the extended designs (the convention of
 //! `qube_mpc::lqr`: `K5 = [K, k_z]`). The gains come from
 //! `qube-mpc`'s design functions (see `crate::gains`); this type only applies them.
+//!
+//! `d_hat` is the estimator's input-disturbance estimate ([`ControlInput::u_dist`]: the
+//! offset-free Kalman filter's, 0 for the other estimators); cancelling it makes the loop
+//! offset-free against a constant input disturbance such as the arm's static friction.
 //!
 //! The integrator is conditionally frozen while the requested voltage saturates in the
 //! direction the integrator would push it further (a standard anti-windup for state feedback).
@@ -75,7 +79,7 @@ impl StateFeedback {
         if let Some(ki) = self.ki {
             u -= ki * self.z;
         }
-        u
+        u - input.u_dist
     }
 }
 
@@ -124,6 +128,7 @@ mod tests {
             theta_ref_dot: 0.0,
             u_prev: 0.0,
             vsat: 10.0,
+            u_dist: 0.0,
         }
     }
 
@@ -137,6 +142,17 @@ mod tests {
         let want = -(k[0] * 0.2 + k[1] * 0.05 + k[2] * 0.2 + k[3] * -0.4);
         assert!((c.law(&input(x1)) - want).abs() < 1e-12);
         assert!((c.law(&input(x2)) - want).abs() < 1e-9);
+    }
+
+    #[test]
+    fn input_disturbance_estimate_is_cancelled() {
+        let k = [-1.0, 20.0, -0.3, 1.4];
+        let c = StateFeedback::new("lqr", k, 0.002);
+        let x = Vector4::new(0.3, PI + 0.05, 0.2, -0.4);
+        let mut i = input(x);
+        let u0 = c.law(&i);
+        i.u_dist = 0.25;
+        assert!((c.law(&i) - (u0 - 0.25)).abs() < 1e-12);
     }
 
     #[test]

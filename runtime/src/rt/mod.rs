@@ -316,9 +316,12 @@ impl Engine {
             .estimator
             .update(theta_c, meas.alpha, self.state.u_prev);
         let mode_before = self.supervisor.mode();
-        let x = match self.balance_estimator.as_mut() {
-            Some(b) if mode_before.is_upright() => b.update(theta_c, meas.alpha, self.state.u_prev),
-            _ => x_main,
+        let (x, u_dist) = match self.balance_estimator.as_mut() {
+            Some(b) if mode_before.is_upright() => (
+                b.update(theta_c, meas.alpha, self.state.u_prev),
+                b.input_disturbance(),
+            ),
+            _ => (x_main, self.estimator.input_disturbance()),
         };
         let t_ctl0 = Instant::now();
         // --- supervisor and controller
@@ -333,6 +336,7 @@ impl Engine {
             theta_ref_dot,
             u_prev: self.state.u_prev,
             vsat,
+            u_dist,
         };
         let est_finite = x.iter().all(|v| v.is_finite());
         let decision = if self.safety.fault().is_some() {

@@ -1,0 +1,219 @@
+//! The offset-free Kalman filter: the steady-state filter of 8.2.3 on the upright model
+//! augmented with an input-disturbance state (see [`crate::kalman::kalman_input_disturbance`]),
+//! current form, deviation coordinates about upright like [`super::LinearObserver`]:
+//!
+//! ```text
+//! z_pred = Ad_z z_{k-1} + Bd_z u_applied        z = [dx; d]
+//! z_k    = z_pred + L_c (dy_k - C_z z_pred)     x_k = x_eq + dx_k
+//! ```
+//! The disturbance estimate `d` [V] is what the arm's static friction, a motor offset or a
+//! model error does at the amplifier input; [`Estimator::input_disturbance`] hands it to the
+//! state feedback, which subtracts it from its command. Without that, the report's filter
+//! (which has no model of stiction) lets the estimate drift while the arm sticks, and the
+//! LQR walks the arm to its limit under Coulomb friction.
+
+use super::Estimator;
+use crate::kalman::{kalman_input_disturbance, DisturbanceObserverGain};
+use crate::lqr::{DesignError, LinearPlant};
+use nalgebra::{Matrix2x5, Matrix4, Matrix5, Matrix5x2, Vector2, Vector4, Vector5};
+use qube_plant::State;
+use std::f64::consts::PI;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisturbanceObserver {
+    ad: Matrix5<f64>,
+    bd: Vector5<f64>,
+    c: Matrix2x5<f64>,
+    lc: Matrix5x2<f64>,
+    x_eq: State,
+    z: Vector5<f64>,
+    x: State,
+}
+
+impl DisturbanceObserver {
+    /// From a plant and a designed gain.
+    pub fn new(plant: &LinearPlant, gain: &DisturbanceObserverGain) -> Self {
+        Self {
+            ad: gain.ad,
+            bd: gain.bd,
+            c: gain.c,
+            lc: gain.l_current,
+            x_eq: plant.x_eq,
+            z: Vector5::zeros(),
+            x: plant.x_eq,
+        }
+    }
+
+    /// The offset-free Kalman filter with the plant-state noise `q`, disturbance noise `q_d`
+    /// and measurement noise `r` (see [`kalman_input_disturbance`]).
+    pub fn kalman(
+        plant: &LinearPlant,
+        q: &Matrix4<f64>,
+        r: &[f64; 2],
+        q_d: f64,
+    ) -> Result<Self, DesignError> {
+        Ok(Self::new(plant, &kalman_input_disturbance(plant, q, r, q_d)?))
+    }
+
+    /// The current-form gain (5x2).
+    pub fn gain(&self) -> &Matrix5x2<f64> {
+        &self.lc
+    }
+
+    /// The equilibrium the deviations are taken about (after branch selection).
+    pub fn equilibrium(&self) -> &State {
+        &self.x_eq
+    }
+}
+
+impl Estimator for DisturbanceObserver {
+    /// The state as given, the disturbance estimate back to zero.
+    fn reset(&mut self, x0: &State) {
+        let turns = ((x0[1] - self.x_eq[1]) / (2.0 * PI)).round();
+        self.x_eq[1] += turns * 2.0 * PI;
+        let dx = x0 - self.x_eq;
+        self.z = Vector5::new(dx[0], dx[1], dx[2], dx[3], 0.0);
+        self.x = *x0;
+    }
+
+    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
+        let pred = self.ad * self.z + self.bd * u_applied;
+        let dy = Vector2::new(y[0] - self.x_eq[0], y[1] - self.x_eq[1]);
+        self.z = pred + self.lc * (dy - self.c * pred);
+        self.x = self.x_eq + Vector4::new(self.z[0], self.z[1], self.z[2], self.z[3]);
+        &self.x
+    }
+
+    fn state(&self) -> &State {
+        &self.x
+    }
+
+    fn input_disturbance(&self) -> f64 {
+        self.z[4]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimators::LinearObserver;
+    use crate::kalman::{
+        input_disturbance_observable, mat4, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
+    };
+    use crate::lqr::{lqr, REPORT_LQR_Q, REPORT_LQR_R};
+    use nalgebra::{DMatrix, DVector, RowVector4};
+    use qube_plant::Params;
+
+    fn setup() -> (LinearPlant, RowVector4<f64>) {
+        let plant = LinearPlant::upright(&Params::default());
+        let k = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap().k;
+        (plant, RowVector4::new(k[0], k[1], k[2], k[3]))
+    }
+
+    #[test]
+    fn disturbance_is_observable_and_the_filter_is_stable() {
+        let (plant, _) = setup();
+        assert!(input_disturbance_observable(&plant));
+        let g = crate::kalman::kalman_input_disturbance(
+            &plant,
+            &mat4(&REPORT_Q_KF),
+            &REPORT_R,
+            DEFAULT_Q_DISTURBANCE,
+        )
+        .unwrap();
+        assert_eq!(g.poles.len(), 5);
+        assert!(g.poles.iter().all(|z| z.norm() < 1.0), "{:?}", g.poles);
+        // The error dynamics of the current form, (I - L_c C) Ad, has the same eigenvalues.
+        let e = (Matrix5::identity() - g.l_current * g.c) * g.ad;
+        let ev = crate::linalg::eigenvalues(&crate::lqr::dm(&e)).unwrap();
+        assert!(crate::linalg::pole_mismatch(&ev, &g.poles) < 1e-8, "{ev:?}");
+        // Without a disturbance-noise density the design is refused with the key's name.
+        let e = crate::kalman::kalman_input_disturbance(&plant, &mat4(&REPORT_Q_KF), &REPORT_R, 0.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("q_disturbance"), "{e}");
+    }
+
+    /// LQR on the linear discrete model with a constant input disturbance `d0`: the report's
+    /// filter settles where the closed form of the loop's fixed point says (an arm offset of
+    /// tens of degrees per volt), the offset-free filter (with `u = -K x_hat - d_hat`) at
+    /// `x = 0`, `d_hat = d0`, whose closed form is that fixed point.
+    #[test]
+    fn constant_input_disturbance_leaves_no_offset() {
+        let (plant, k) = setup();
+        let (ad, bd, c) = (plant.ad, plant.bd, plant.c);
+        let d0 = 0.2;
+        let n = 20_000;
+        // The report's filter.
+        let mut plain = LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
+        plain.reset(&plant.x_eq);
+        let mut x = Vector4::zeros();
+        let mut u = 0.0;
+        for _ in 0..n {
+            x = ad * x + bd * (u + d0);
+            let y = c * x;
+            let xh = plain.update(&Vector2::new(y[0], y[1] + PI), u) - plant.x_eq;
+            u = -(k * xh)[0];
+        }
+        // Fixed point of [x; xh]: x = Ad x + Bd (u + d0), xh = (I - Lc C)(Ad xh + Bd u) + Lc C x,
+        // u = -K xh.
+        let lc = *plain.gain();
+        let ilc = Matrix4::identity() - lc * c;
+        let mut m = DMatrix::<f64>::zeros(8, 8);
+        let mut rhs = DVector::<f64>::zeros(8);
+        let bk = bd * k;
+        m.view_mut((0, 0), (4, 4))
+            .copy_from(&(Matrix4::identity() - ad));
+        m.view_mut((0, 4), (4, 4)).copy_from(&bk);
+        rhs.rows_mut(0, 4).copy_from(&(bd * d0));
+        m.view_mut((4, 0), (4, 4)).copy_from(&(-(lc * c)));
+        m.view_mut((4, 4), (4, 4))
+            .copy_from(&(Matrix4::identity() - ilc * (ad - bk)));
+        let fixed = m.lu().solve(&rhs).unwrap();
+        for i in 0..4 {
+            assert!(
+                (x[i] - fixed[i]).abs() < 1e-9 * fixed.amax().max(1.0),
+                "state {i}: {} vs closed form {}",
+                x[i],
+                fixed[i]
+            );
+        }
+        assert!(x[0].abs() > 0.1, "the plain filter's arm offset {}", x[0]);
+        // The offset-free filter.
+        let mut of = DisturbanceObserver::kalman(
+            &plant,
+            &mat4(&REPORT_Q_KF),
+            &REPORT_R,
+            DEFAULT_Q_DISTURBANCE,
+        )
+        .unwrap();
+        of.reset(&plant.x_eq);
+        let mut x = Vector4::zeros();
+        let mut u = 0.0;
+        for _ in 0..n {
+            x = ad * x + bd * (u + d0);
+            let y = c * x;
+            let xh = of.update(&Vector2::new(y[0], y[1] + PI), u) - plant.x_eq;
+            u = -(k * xh)[0] - of.input_disturbance();
+        }
+        assert!(x.amax() < 1e-9, "offset {x}");
+        assert!((of.input_disturbance() - d0).abs() < 1e-9);
+        assert!((u + d0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn reset_starts_without_disturbance_on_the_nearest_branch() {
+        let (plant, _) = setup();
+        let mut of = DisturbanceObserver::kalman(
+            &plant,
+            &mat4(&REPORT_Q_KF),
+            &REPORT_R,
+            DEFAULT_Q_DISTURBANCE,
+        )
+        .unwrap();
+        of.reset(&State::new(0.1, -PI + 0.02, 0.5, 0.0));
+        assert!((of.equilibrium()[1] + PI).abs() < 1e-12);
+        assert_eq!(of.input_disturbance(), 0.0);
+        assert_eq!(of.state()[2], 0.5);
+    }
+}
