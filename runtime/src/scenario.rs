@@ -199,6 +199,15 @@ pub enum SwingUpSpec {
         zeta_c: Option<f64>,
         #[serde(default)]
         energy_ratio: Option<f64>,
+        /// `"adaptive"` (default: the target learns from the swings that were not caught, the
+        /// energy term fades out near the arm's travel limit) or `"fixed"` (the constant
+        /// `energy_ratio`, the law as first shipped).
+        #[serde(default)]
+        law: Option<crate::control::energy::EnergyLaw>,
+        #[serde(default)]
+        adapt_gain: Option<f64>,
+        #[serde(default)]
+        arm_gate_deg: Option<[f64; 2]>,
     },
     /// Open-loop replay of a trajectory JSON (`t`, `u`, `x`), path relative to the scenario.
     Replay { file: PathBuf },
@@ -506,6 +515,9 @@ impl ScenarioFile {
                 w_c,
                 zeta_c,
                 energy_ratio,
+                law,
+                adapt_gain,
+                arm_gate_deg,
             }) => {
                 let mut cfg = EnergySwingUpConfig::design(p);
                 cfg.k_e = k_e.unwrap_or(cfg.k_e);
@@ -513,6 +525,9 @@ impl ScenarioFile {
                 cfg.w_c = w_c.unwrap_or(cfg.w_c);
                 cfg.zeta_c = zeta_c.unwrap_or(cfg.zeta_c);
                 cfg.energy_ratio = energy_ratio.unwrap_or(cfg.energy_ratio);
+                cfg.law = law.unwrap_or(cfg.law);
+                cfg.adapt_gain = adapt_gain.unwrap_or(cfg.adapt_gain);
+                cfg.arm_gate_deg = arm_gate_deg.unwrap_or(cfg.arm_gate_deg);
                 cfg.validate()
                     .map_err(|e| format!("[controller.swingup] {e}"))?;
                 Some(Box::new(EnergySwingUp::new(cfg, p)))

@@ -56,6 +56,11 @@ pub struct SupervisorConfig {
     /// passes the top would carry the soft stabiliser past the travel limit, so that pass is
     /// skipped and the swing-up brings the pendulum round again.
     pub catch_arm_rate: f64,
+    /// Catch window bound on |alpha_dot| [rad/s] for a pendulum moving *away* from upright
+    /// (`alpha_up alpha_dot > 0`, it has passed the top): catching it takes the stabiliser's
+    /// full voltage to turn it round, which on a heavy arm runs the arm out of travel, so such
+    /// a pass is left to the swing-up unless it is this slow.
+    pub catch_receding_rate: f64,
     /// Time in `Catch` before `Balance` [s].
     pub settle_s: f64,
     /// A pendulum further than this from upright while balancing has fallen [deg].
@@ -75,6 +80,7 @@ impl Default for SupervisorConfig {
             catch_angle_deg: 10.0,
             catch_rate: 8.0,
             catch_arm_rate: 20.0,
+            catch_receding_rate: 3.0,
             settle_s: 0.5,
             fall_angle_deg: 30.0,
             fall_hold_s: 0.1,
@@ -99,6 +105,12 @@ impl SupervisorConfig {
             return Err(format!(
                 "key `catch_angle_deg`: must be in (0, 90), got {}",
                 self.catch_angle_deg
+            ));
+        }
+        if !(self.catch_receding_rate >= 0.0 && self.catch_receding_rate.is_finite()) {
+            return Err(format!(
+                "key `catch_receding_rate`: must be finite and >= 0, got {}",
+                self.catch_receding_rate
             ));
         }
         if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
@@ -357,8 +369,10 @@ impl Supervisor {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
         self.ran = [None, None];
         let au = alpha_up(inp.x[1]);
+        let receding = au * inp.x[3] > 0.0;
         let in_catch = au.abs() < self.catch_angle
             && inp.x[3].abs() < self.cfg.catch_rate
+            && (!receding || inp.x[3].abs() < self.cfg.catch_receding_rate)
             && inp.x[2].abs() < self.cfg.catch_arm_rate;
         let t_in = inp.t - self.t_enter;
         // 1. Mode logic.

@@ -56,14 +56,41 @@
 //!   than the pendulum (`w_p = sqrt(m_p g l_p / J_pp)`, ~11 rad/s) or it cancels the pumping,
 //!   but strong enough to pull the drift back: `w_c = w_p / 3`, `zeta = 0.7`.
 //!
+//! # Adapting the target to the plant (the default, `law = "adaptive"`)
+//! No fixed `energy_ratio` suits every plant of a +-10 % spread: the loop settles below its
+//! target by an amount that depends on the true pendulum mass, the motor constant, the
+//! resistance and the input delay (a heavy pendulum on a weak motor stalls ~25 deg short of
+//! the top at 1.10, a light one passes the top faster than the catch window admits at 1.20).
+//! So the target learns from what the pendulum does, in the units the law measures (design
+//! energy, from the estimate):
+//! * a **turning point** in the upper half (`alpha_dot` changes sign with `|alpha_up| < 90
+//!   deg`, i.e. the pendulum fell short by `|alpha_up|`) has the energy
+//!   `E_obs = m_p g l_p (1 + cos alpha_up)`;
+//! * a **pass over the top** (`alpha_up` changes sign) at rate `w` has
+//!   `E_obs = E_r + 1/2 J_pp w^2`.
+//!
+//! Either event moves the target by `adapt_gain (E_r - E_obs)`, clamped to `[0.9, 1.6] E_r`:
+//! the pendulum is steered to arrive at the top at rest. The observation is mostly geometric
+//! (the turning angle), so it is right whatever the true parameters; the events are the
+//! swings that were not caught, so the target stops moving once a swing is. The learned target
+//! is kept across engagements (a swing-up after a fall starts from what this plant needed).
+//! The adaptive law also **gates the energy term by the arm angle**: full below
+//! `arm_gate_deg[0]` (45 deg), fading linearly to zero at `arm_gate_deg[1]` (90 deg), so that
+//! an arm dragged out by a pendulum circling over the top is pulled back by the centring term
+//! alone before it reaches the 120 deg trip.
+//!
+//! `law = "fixed"` is the law as first shipped: the constant `energy_ratio`, no arm gate.
+//!
 //! [`EnergySwingUpConfig::design`] computes these from [`Params`]; the tests in
 //! `tests/scenario_swingup.rs` prove the result swings up, is caught within 5 s, balances
 //! for 10 s with `|V| <= 10 V` and `|theta| <= 120 deg`, also with +-10 % error in `m_p`, `J_p`
 //! and `B_r` between the design model and the simulated plant.
 
 use super::{sat, ControlInput, Controller, Outcome};
+use crate::types::wrap_pi;
 use qube_plant::{Model, Params, State};
 use serde::{Deserialize, Serialize};
+use std::f64::consts::FRAC_PI_2;
 
 /// Tuning of the energy swing-up. Build with [`EnergySwingUpConfig::design`] and adjust.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -81,7 +108,45 @@ pub struct EnergySwingUpConfig {
     pub energy_ratio: f64,
     /// Output saturation [V] (the safety layer clamps again at Vsat).
     pub v_limit: f64,
+    /// How the energy target is chosen (see the module docs).
+    #[serde(default)]
+    pub law: EnergyLaw,
+    /// Fraction of an observed energy miss corrected per event (`law = "adaptive"`).
+    #[serde(default = "default_adapt_gain")]
+    pub adapt_gain: f64,
+    /// `|theta|` [deg] where the energy term starts to fade and where it is off
+    /// (`law = "adaptive"`).
+    #[serde(default = "default_arm_gate")]
+    pub arm_gate_deg: [f64; 2],
 }
+
+fn default_arm_gate() -> [f64; 2] {
+    DEFAULT_ARM_GATE_DEG
+}
+
+/// Which swing-up law.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnergyLaw {
+    /// Start at `energy_ratio E_r` and learn the target from the pendulum's turning points
+    /// and passes over the top; the energy term fades out as the arm nears its travel limit.
+    #[default]
+    Adaptive,
+    /// The constant `energy_ratio E_r`, no arm gate (the law as first shipped).
+    Fixed,
+}
+
+/// Arm angles [deg] between which the adaptive law fades its energy term out.
+pub const DEFAULT_ARM_GATE_DEG: [f64; 2] = [45.0, 90.0];
+
+fn default_adapt_gain() -> f64 {
+    DEFAULT_ADAPT_GAIN
+}
+
+/// Fraction of an energy miss corrected per observed swing.
+pub const DEFAULT_ADAPT_GAIN: f64 = 0.7;
+/// Bounds of the adapted target as multiples of `E_r`.
+pub const TARGET_RANGE: (f64, f64) = (0.9, 1.6);
 
 /// Pivot acceleration of the energy term, as a fraction of g.
 pub const DEFAULT_ACC_G: f64 = 0.5;
@@ -119,6 +184,9 @@ impl EnergySwingUpConfig {
             zeta_c: zeta,
             energy_ratio: DEFAULT_ENERGY_RATIO,
             v_limit: p.Vsat,
+            law: EnergyLaw::Adaptive,
+            adapt_gain: DEFAULT_ADAPT_GAIN,
+            arm_gate_deg: DEFAULT_ARM_GATE_DEG,
         }
     }
 
@@ -131,6 +199,7 @@ impl EnergySwingUpConfig {
             ("zeta_c", self.zeta_c),
             ("energy_ratio", self.energy_ratio),
             ("v_limit", self.v_limit),
+            ("adapt_gain", self.adapt_gain),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("key `{k}`: must be finite and >= 0, got {v}"));
@@ -138,6 +207,18 @@ impl EnergySwingUpConfig {
         }
         if self.acc_max <= 0.0 || self.v_limit <= 0.0 || self.k_e <= 0.0 {
             return Err("keys `k_e`, `acc_max`, `v_limit`: must be > 0".into());
+        }
+        let [g0, g1] = self.arm_gate_deg;
+        if !(g0.is_finite() && g1.is_finite() && 0.0 <= g0 && g0 < g1) {
+            return Err(format!(
+                "key `arm_gate_deg`: must be [start, end] with 0 <= start < end, got [{g0}, {g1}]"
+            ));
+        }
+        if self.adapt_gain > 1.0 {
+            return Err(format!(
+                "key `adapt_gain`: must be in [0, 1] (the fraction of a miss corrected), got {}",
+                self.adapt_gain
+            ));
         }
         Ok(())
     }
@@ -148,15 +229,57 @@ impl EnergySwingUpConfig {
 pub struct EnergySwingUp {
     cfg: EnergySwingUpConfig,
     model: Model,
+    /// The energy target of the law [J].
     er: f64,
+    /// The upright energy `E_r` of the design model [J].
+    e_up: f64,
+    /// `alpha_up` and `alpha_dot` of the previous update (None right after engaging).
+    prev: Option<(f64, f64)>,
 }
 
 impl EnergySwingUp {
     /// `p` is the *design* model (it may differ from the simulated plant).
     pub fn new(cfg: EnergySwingUpConfig, p: &Params) -> Self {
         let model = Model::new(p);
-        let er = cfg.energy_ratio * model.upright_energy();
-        Self { cfg, model, er }
+        let e_up = model.upright_energy();
+        Self {
+            er: cfg.energy_ratio * e_up,
+            cfg,
+            model,
+            e_up,
+            prev: None,
+        }
+    }
+
+    /// The current energy target as a multiple of `E_r`.
+    pub fn target_ratio(&self) -> f64 {
+        self.er / self.e_up
+    }
+
+    /// Learn the target from a turning point in the upper half or a pass over the top
+    /// (module docs). Called once per update with the estimate.
+    #[inline]
+    fn adapt(&mut self, x: &State) {
+        let au = wrap_pi(x[1] - std::f64::consts::PI);
+        let ad = x[3];
+        if let Some((au0, ad0)) = self.prev {
+            let upper = au.abs() < FRAC_PI_2 && au0.abs() < FRAC_PI_2;
+            let observed = if upper && au0 * au < 0.0 {
+                // Over the top at |alpha_dot|.
+                Some(self.e_up + 0.5 * self.model.jpp * ad * ad)
+            } else if upper && ad0 * ad < 0.0 {
+                // Turned back |alpha_up| short of the top.
+                Some(self.model.gp * (1.0 + au.cos()))
+            } else {
+                None
+            };
+            if let Some(e_obs) = observed {
+                let (lo, hi) = TARGET_RANGE;
+                self.er = (self.er + self.cfg.adapt_gain * (self.e_up - e_obs))
+                    .clamp(lo * self.e_up, hi * self.e_up);
+            }
+        }
+        self.prev = Some((au, ad));
     }
 
     pub fn config(&self) -> &EnergySwingUpConfig {
@@ -173,7 +296,12 @@ impl EnergySwingUp {
     pub fn acceleration(&self, x: &State) -> f64 {
         let e = self.model.pendulum_energy(x);
         let s = (x[3] * x[1].cos()).signum();
-        let a_e = sat(self.cfg.k_e * (e - self.er) * s, self.cfg.acc_max);
+        let mut a_e = sat(self.cfg.k_e * (e - self.er) * s, self.cfg.acc_max);
+        if self.cfg.law == EnergyLaw::Adaptive {
+            let [g0, g1] = self.cfg.arm_gate_deg;
+            let th = x[0].abs().to_degrees();
+            a_e *= ((g1 - th) / (g1 - g0)).clamp(0.0, 1.0);
+        }
         let wc = self.cfg.w_c;
         a_e - wc * wc * x[0] - 2.0 * self.cfg.zeta_c * wc * x[2]
     }
@@ -205,8 +333,14 @@ impl Controller for EnergySwingUp {
     fn name(&self) -> &'static str {
         "energy"
     }
-    fn engage(&mut self, _x: &State, _t: f64) {}
+    fn engage(&mut self, _x: &State, _t: f64) {
+        // The learned target stays: it is what this plant needs.
+        self.prev = None;
+    }
     fn update(&mut self, i: &ControlInput) -> Outcome {
+        if self.cfg.law == EnergyLaw::Adaptive && i.x.iter().all(|v| v.is_finite()) {
+            self.adapt(&i.x);
+        }
         let u = self.law(&i.x);
         if u.is_finite() {
             Outcome::Command(u)
