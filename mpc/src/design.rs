@@ -4,7 +4,9 @@
 //! Gains are used as `u = -K (x - x_ref)`, `x_ref = [theta_ref, pi, 0, 0]`; the integral
 //! designs as `u = -K5 [x - x_ref; z]`, `z = int(theta_ref - theta) dt`.
 
-use crate::estimators::{DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver};
+use crate::estimators::{
+    DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
+};
 use crate::kalman::{self, mat4, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
 use crate::linalg::C64;
 use crate::lqr::{self, Gain, LinearPlant};

@@ -8,7 +8,9 @@ use crate::linalg::C64;
 use crate::lqr::{dm, DesignError, LinearPlant};
 use crate::place::place_observer;
 use crate::riccati::{care, dare};
-use nalgebra::{DMatrix, Matrix2, Matrix2x5, Matrix4, Matrix4x2, Matrix5, Matrix5x2, Vector4, Vector5};
+use nalgebra::{
+    DMatrix, Matrix2, Matrix2x5, Matrix4, Matrix4x2, Matrix5, Matrix5x2, Vector4, Vector5,
+};
 use qube_plant::integrate::{steps, Method};
 use qube_plant::{Model, State};
 

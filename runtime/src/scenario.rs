@@ -116,6 +116,11 @@ pub struct ControllerSpec {
     pub balance_estimator: Option<EstimatorSpec>,
     #[serde(default)]
     pub swingup: Option<SwingUpSpec>,
+    /// The swing-up after a fall (or after the swing-up failed outside the catch window).
+    /// Default: the energy law with designed gains when `swingup` is a replay or an MPC
+    /// (planned from rest hanging down), the swing-up itself when it is the energy law.
+    #[serde(default)]
+    pub recovery: Option<SwingUpSpec>,
     #[serde(default)]
     pub stabiliser: Option<StabiliserSpec>,
     /// Balance controller once the catch has settled (`kind = "mpc"`); the stabiliser when
@@ -214,6 +219,22 @@ pub enum SwingUpSpec {
     /// LTV-MPC tracking a trajectory (`file`) or holding a set-point (`theta_ref`), see
     /// [`crate::scenario_mpc`].
     Mpc(crate::scenario_mpc::MpcSpec),
+}
+
+impl SwingUpSpec {
+    /// The energy swing-up with every gain designed from the parameters.
+    pub fn default_energy() -> Self {
+        SwingUpSpec::Energy {
+            k_e: None,
+            acc_max: None,
+            w_c: None,
+            zeta_c: None,
+            energy_ratio: None,
+            law: None,
+            adapt_gain: None,
+            arm_gate_deg: None,
+        }
+    }
 }
 
 /// Stabiliser (balance) controller and its gains source.
@@ -507,48 +528,66 @@ impl ScenarioFile {
         let p = &self.design;
         let ts = p.Ts;
         let c = &self.scenario.controller;
-        let swingup: Option<Box<dyn Controller>> = match &c.swingup {
+        let mut swingup_of = |spec: &SwingUpSpec,
+                              section: &str,
+                              mpc_name: &'static str|
+         -> Result<Box<dyn Controller>, String> {
+            Ok(match spec {
+                SwingUpSpec::Energy {
+                    k_e,
+                    acc_max,
+                    w_c,
+                    zeta_c,
+                    energy_ratio,
+                    law,
+                    adapt_gain,
+                    arm_gate_deg,
+                } => {
+                    let mut cfg = EnergySwingUpConfig::design(p);
+                    cfg.k_e = k_e.unwrap_or(cfg.k_e);
+                    cfg.acc_max = acc_max.unwrap_or(cfg.acc_max);
+                    cfg.w_c = w_c.unwrap_or(cfg.w_c);
+                    cfg.zeta_c = zeta_c.unwrap_or(cfg.zeta_c);
+                    cfg.energy_ratio = energy_ratio.unwrap_or(cfg.energy_ratio);
+                    cfg.law = law.unwrap_or(cfg.law);
+                    cfg.adapt_gain = adapt_gain.unwrap_or(cfg.adapt_gain);
+                    cfg.arm_gate_deg = arm_gate_deg.unwrap_or(cfg.arm_gate_deg);
+                    cfg.validate().map_err(|e| format!("[{section}] {e}"))?;
+                    Box::new(EnergySwingUp::new(cfg, p))
+                }
+                SwingUpSpec::Replay { file } => {
+                    let tr = Trajectory::load(&self.resolve(file))
+                        .map_err(|e| format!("key `{section}.file`: {e}"))?;
+                    Box::new(Replay::new(tr))
+                }
+                SwingUpSpec::Mpc(spec) => {
+                    let (c, rx) = crate::scenario_mpc::build(
+                        spec,
+                        p,
+                        realtime,
+                        |f| self.resolve(f),
+                        mpc_name,
+                    )
+                    .map_err(|e| format!("[{section}] {e}"))?;
+                    artefacts.push(rx);
+                    c
+                }
+            })
+        };
+        let swingup = match &c.swingup {
             None => None,
-            Some(SwingUpSpec::Energy {
-                k_e,
-                acc_max,
-                w_c,
-                zeta_c,
-                energy_ratio,
-                law,
-                adapt_gain,
-                arm_gate_deg,
-            }) => {
-                let mut cfg = EnergySwingUpConfig::design(p);
-                cfg.k_e = k_e.unwrap_or(cfg.k_e);
-                cfg.acc_max = acc_max.unwrap_or(cfg.acc_max);
-                cfg.w_c = w_c.unwrap_or(cfg.w_c);
-                cfg.zeta_c = zeta_c.unwrap_or(cfg.zeta_c);
-                cfg.energy_ratio = energy_ratio.unwrap_or(cfg.energy_ratio);
-                cfg.law = law.unwrap_or(cfg.law);
-                cfg.adapt_gain = adapt_gain.unwrap_or(cfg.adapt_gain);
-                cfg.arm_gate_deg = arm_gate_deg.unwrap_or(cfg.arm_gate_deg);
-                cfg.validate()
-                    .map_err(|e| format!("[controller.swingup] {e}"))?;
-                Some(Box::new(EnergySwingUp::new(cfg, p)))
-            }
-            Some(SwingUpSpec::Replay { file }) => {
-                let tr = Trajectory::load(&self.resolve(file))
-                    .map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
-                Some(Box::new(Replay::new(tr)))
-            }
-            Some(SwingUpSpec::Mpc(spec)) => {
-                let (c, rx) = crate::scenario_mpc::build(
-                    spec,
-                    p,
-                    realtime,
-                    |f| self.resolve(f),
-                    "mpc-swingup",
-                )
-                .map_err(|e| format!("[controller.swingup] {e}"))?;
-                artefacts.push(rx);
-                Some(c)
-            }
+            Some(s) => Some(swingup_of(s, "controller.swingup", "mpc-swingup")?),
+        };
+        let recovery = match (&c.recovery, &c.swingup) {
+            (Some(r), _) => Some(swingup_of(r, "controller.recovery", "mpc-recovery")?),
+            // A replay or a trajectory-tracking MPC starts from rest hanging down: after a
+            // fall the energy law (designed gains) swings up from whatever state it is in.
+            (None, Some(SwingUpSpec::Replay { .. } | SwingUpSpec::Mpc(_))) => Some(swingup_of(
+                &SwingUpSpec::default_energy(),
+                "controller.recovery",
+                "",
+            )?),
+            (None, _) => None,
         };
         let stabiliser = match &c.stabiliser {
             None => None,
@@ -582,6 +621,7 @@ impl ScenarioFile {
                 stabiliser,
                 balance,
                 tracker,
+                recovery,
             },
             artefacts,
         ))

@@ -18,7 +18,10 @@
 //! * [`Supervisor::after_write`] forwards the loop's post-write hook to the controllers whose
 //!   `update` ran on the tick (the MPC prepares its next sample there).
 //! * Detect a fall (`|alpha_up| > fall_angle` while upright) and swing up again after
-//!   `fall_hold_s`.
+//!   `fall_hold_s`, with the *recovery* swing-up when the stack has one: an open-loop replay
+//!   or a trajectory-tracking MPC is planned from rest hanging down, which a fallen pendulum
+//!   is not, so those stacks swing up again with the energy law (any state), and the primary
+//!   swing-up runs again only after a start or a reset.
 //!
 //! Every transition is recorded with its reason into a buffer preallocated at construction;
 //! nothing here allocates per tick.
@@ -146,11 +149,15 @@ pub struct Controllers {
     pub balance: Option<Box<dyn Controller>>,
     /// Arm position control with the pendulum hanging (PID).
     pub tracker: Option<Box<dyn Controller>>,
+    /// Swing-up after a fall (or after the swing-up failed outside the catch set); the
+    /// swing-up itself if None.
+    pub recovery: Option<Box<dyn Controller>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Role {
     SwingUp,
+    Recovery,
     Stabiliser,
     Balance,
     Tracker,
@@ -187,6 +194,8 @@ pub struct Supervisor {
     catch_angle: f64,
     fall_angle: f64,
     balance_failed: bool,
+    /// In `SwingUp` after a fall: the recovery swing-up runs.
+    recovering: bool,
     transitions: Vec<Transition>,
     dropped_transitions: u64,
     first_catch: Option<f64>,
@@ -225,6 +234,7 @@ impl Supervisor {
             mode: Mode::Idle,
             t_enter: 0.0,
             balance_failed: false,
+            recovering: false,
             transitions: Vec::with_capacity(MAX_TRANSITIONS),
             dropped_transitions: 0,
             first_catch: None,
@@ -275,6 +285,7 @@ impl Supervisor {
 
     fn role(&self, mode: Mode) -> Option<Role> {
         match mode {
+            Mode::SwingUp if self.recovering && self.ctl.recovery.is_some() => Some(Role::Recovery),
             Mode::SwingUp => Some(Role::SwingUp),
             Mode::Catch => Some(Role::Stabiliser),
             Mode::Balance if self.ctl.balance.is_some() && !self.balance_failed => {
@@ -289,6 +300,7 @@ impl Supervisor {
     fn ctrl_ref(&self, r: Role) -> Option<&dyn Controller> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_deref(),
+            Role::Recovery => self.ctl.recovery.as_deref(),
             Role::Stabiliser => self.ctl.stabiliser.as_deref(),
             Role::Balance => self.ctl.balance.as_deref(),
             Role::Tracker => self.ctl.tracker.as_deref(),
@@ -296,13 +308,14 @@ impl Supervisor {
     }
 
     /// The statistics of every controller that reports some, in slot order (swing-up,
-    /// stabiliser, balance, tracker). For the run summary; not for the tick.
+    /// stabiliser, balance, tracker, recovery). For the run summary; not for the tick.
     pub fn controller_stats(&self) -> Vec<crate::control::ControllerStats> {
         [
             Role::SwingUp,
             Role::Stabiliser,
             Role::Balance,
             Role::Tracker,
+            Role::Recovery,
         ]
         .into_iter()
         .filter_map(|r| self.ctrl_ref(r).and_then(|c| c.stats()))
@@ -324,6 +337,7 @@ impl Supervisor {
     fn ctrl(&mut self, r: Role) -> Option<&mut Box<dyn Controller>> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_mut(),
+            Role::Recovery => self.ctl.recovery.as_mut(),
             Role::Stabiliser => self.ctl.stabiliser.as_mut(),
             Role::Balance => self.ctl.balance.as_mut(),
             Role::Tracker => self.ctl.tracker.as_mut(),
@@ -338,6 +352,8 @@ impl Supervisor {
         }
         if to == Mode::SwingUp {
             self.balance_failed = false;
+            // After a fall the recovery swing-up; after a start or a reset the primary one.
+            self.recovering = self.mode == Mode::Fall;
         }
         self.record(inp.t, inp.k, to, reason);
         let after = self.role(to);
@@ -448,13 +464,13 @@ impl Supervisor {
                         v = 0.0;
                         name = "none";
                     }
-                    Role::SwingUp if is_failure && !in_catch => {
+                    Role::SwingUp | Role::Recovery if is_failure && !in_catch => {
                         // Outside the stabiliser's catch set: the safe input (motor off).
                         self.go(inp, Mode::Fall, reason);
                         v = 0.0;
                         name = "none";
                     }
-                    Role::SwingUp | Role::Balance => {
+                    Role::SwingUp | Role::Recovery | Role::Balance => {
                         if role == Role::Balance {
                             self.balance_failed = true;
                         }
@@ -577,6 +593,63 @@ mod tests {
         );
         // Engaged: swing, stab (catch), swing again. Balance reuses the stabiliser: no re-engage.
         assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 3);
+    }
+
+    /// After a fall the recovery swing-up runs (a replay cannot start from a swinging
+    /// pendulum); after a fault and a reset the primary one again.
+    #[test]
+    fn a_fall_swings_up_again_with_the_recovery_controller() {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let c = Controllers {
+            swingup: Some(Box::new(Const("replay", Outcome::Command(3.0), n.clone()))),
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            recovery: Some(Box::new(Const("energy", Outcome::Command(2.0), n.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.01, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.01, 0.0)).controller, "replay");
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, -1.0)).mode, Mode::Catch);
+        assert_eq!(s.step(&inp(1.2, PI + 0.7, 0.0)).mode, Mode::Fall);
+        let d = s.step(&inp(1.4, 1.0, 0.0));
+        assert_eq!((d.mode, d.controller, d.v), (Mode::SwingUp, "energy", 2.0));
+        assert_eq!(s.step(&inp(1.402, 1.1, 0.0)).controller, "energy");
+        // Caught again by the stabiliser, as from the primary swing-up.
+        assert_eq!(s.step(&inp(2.0, PI - 0.05, 1.0)).mode, Mode::Catch);
+        assert_eq!(s.first_catch(), Some(1.0));
+        s.enter_fault(2.1, 1050, Fault::ThetaLimit);
+        s.reset(2.2, 1100);
+        s.step(&inp(2.2, 0.0, 0.0));
+        assert_eq!(s.step(&inp(2.202, 0.0, 0.0)).controller, "replay");
+        // A swing-up failing outside the catch set also comes back through the recovery.
+        let c = Controllers {
+            swingup: Some(Box::new(Const(
+                "mpc",
+                Outcome::Failed("qp failed"),
+                n.clone(),
+            ))),
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            recovery: Some(Box::new(Const("energy", Outcome::Command(2.0), n.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.0, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::Fall);
+        let d = s.step(&inp(0.2, 0.3, 0.0));
+        assert_eq!((d.mode, d.controller, d.v), (Mode::SwingUp, "energy", 2.0));
+    }
+
+    /// A pendulum passing the top and moving away faster than `catch_receding_rate` is left
+    /// to the swing-up; approaching at the same rate, it is caught.
+    #[test]
+    fn a_receding_pendulum_is_not_caught() {
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.01, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.01, 0.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, 5.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.002, PI - 0.05, -5.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.004, PI + 0.05, -5.0)).mode, Mode::Catch);
     }
 
     #[test]

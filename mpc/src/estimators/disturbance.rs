@@ -52,7 +52,10 @@ impl DisturbanceObserver {
         r: &[f64; 2],
         q_d: f64,
     ) -> Result<Self, DesignError> {
-        Ok(Self::new(plant, &kalman_input_disturbance(plant, q, r, q_d)?))
+        Ok(Self::new(
+            plant,
+            &kalman_input_disturbance(plant, q, r, q_d)?,
+        ))
     }
 
     /// The current-form gain (5x2).
@@ -128,9 +131,10 @@ mod tests {
         let ev = crate::linalg::eigenvalues(&crate::lqr::dm(&e)).unwrap();
         assert!(crate::linalg::pole_mismatch(&ev, &g.poles) < 1e-8, "{ev:?}");
         // Without a disturbance-noise density the design is refused with the key's name.
-        let e = crate::kalman::kalman_input_disturbance(&plant, &mat4(&REPORT_Q_KF), &REPORT_R, 0.0)
-            .unwrap_err()
-            .to_string();
+        let e =
+            crate::kalman::kalman_input_disturbance(&plant, &mat4(&REPORT_Q_KF), &REPORT_R, 0.0)
+                .unwrap_err()
+                .to_string();
         assert!(e.contains("q_disturbance"), "{e}");
     }
 
