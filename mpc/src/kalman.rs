@@ -223,13 +223,17 @@ pub fn kalman_discrete(
 }
 
 /// The default process-noise density of the input-disturbance state [V^2/s]: the disturbance
-/// is modelled as a random walk that moves by about the Coulomb friction step of the arm in
-/// a tenth of a second. The arm's static friction `tau_s` (report Table 1) is
-/// `tau_s Rm / Km ~ 0.19 V` at the amplifier input; when the arm reverses, the friction flips
-/// by twice that, so `q_d = (2 * 0.19 V)^2 / 0.1 s ~ 1.5 V^2/s`. (The report's `Q` of 8.2.3
-/// was estimated from a run where the friction is part of the process noise of the rates; the
-/// disturbance state takes that part out as a low-frequency input.)
-pub const DEFAULT_Q_DISTURBANCE: f64 = 1.5;
+/// is a random walk fast enough to follow what the state feedback meets in the lab, not only a
+/// constant. Its scale is the arm's static friction, `tau_s Rm / Km ~ 0.19 V` at the amplifier
+/// input, which flips by twice that when the arm reverses: `(2 * 0.19 V)^2 / 0.1 s ~ 1.5 V^2/s`
+/// follows the flips in about 0.1 s and already balances the `balance_kalman_lqr` campaign
+/// (every fault-free run, either friction model). While catching a swinging pendulum on a
+/// +-10 % plant the state also absorbs the model error, which takes a faster estimate: with the
+/// `swingup_energy` campaign's 1532 fault-free runs (2000 as shipped) the theta trips after a
+/// catch fall from 28 (0.5) to 14 (1.5), 10 (5), 7 (20) and 6 (60), while the fault-free
+/// balance runs stay 305/305 at 20. The default is 20 (the disturbance follows a friction
+/// flip in ~7 ms); the report's `Q` of 8.2.3 is kept for the plant states.
+pub const DEFAULT_Q_DISTURBANCE: f64 = 20.0;
 
 /// A discrete steady-state Kalman filter on the plant augmented with a constant (random-walk)
 /// input disturbance `d` in volts, in current form: the offset-free filter.

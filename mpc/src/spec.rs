@@ -18,7 +18,7 @@
 //! [kalman]
 //! q = [[...4 numbers...], ...]            # 4x4 process noise (8.2.3)
 //! r = [7.84e-7, 7.84e-7]
-//! q_disturbance = 1.5                     # input-disturbance noise of the offset-free filter, V^2/s
+//! q_disturbance = 20.0                    # input-disturbance noise of the offset-free filter, V^2/s
 //!
 //! [pid]                                   # gains to analyse (section 6)
 //! kp = 6.2
