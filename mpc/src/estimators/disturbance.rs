@@ -17,7 +17,6 @@ use crate::kalman::{kalman_input_disturbance, DisturbanceObserverGain};
 use crate::lqr::{DesignError, LinearPlant};
 use nalgebra::{Matrix2x5, Matrix4, Matrix5, Matrix5x2, Vector2, Vector4, Vector5};
 use qube_plant::State;
-use std::f64::consts::PI;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct DisturbanceObserver {
@@ -72,8 +71,7 @@ impl DisturbanceObserver {
 impl Estimator for DisturbanceObserver {
     /// The state as given, the disturbance estimate back to zero.
     fn reset(&mut self, x0: &State) {
-        let turns = ((x0[1] - self.x_eq[1]) / (2.0 * PI)).round();
-        self.x_eq[1] += turns * 2.0 * PI;
+        super::nearest_branch(&mut self.x_eq, x0);
         let dx = x0 - self.x_eq;
         self.z = Vector5::new(dx[0], dx[1], dx[2], dx[3], 0.0);
         self.x = *x0;
@@ -106,6 +104,7 @@ mod tests {
     use crate::lqr::{lqr, REPORT_LQR_Q, REPORT_LQR_R};
     use nalgebra::{DMatrix, DVector, RowVector4};
     use qube_plant::Params;
+    use std::f64::consts::PI;
 
     fn setup() -> (LinearPlant, RowVector4<f64>) {
         let plant = LinearPlant::upright(&Params::default());
@@ -147,18 +146,23 @@ mod tests {
         let (plant, k) = setup();
         let (ad, bd, c) = (plant.ad, plant.bd, plant.c);
         let d0 = 0.2;
-        let n = 20_000;
+        // The linear loop with u = -K x_hat (- d_hat when `cancel`) for 40 s: (x, u) at the end.
+        let simulate = |est: &mut dyn Estimator, cancel: bool| {
+            let mut x = Vector4::zeros();
+            let mut u = 0.0;
+            for _ in 0..20_000 {
+                x = ad * x + bd * (u + d0);
+                let y = c * x;
+                let xh = est.update(&Vector2::new(y[0], y[1] + PI), u) - plant.x_eq;
+                let d = if cancel { est.input_disturbance() } else { 0.0 };
+                u = -(k * xh)[0] - d;
+            }
+            (x, u)
+        };
         // The report's filter.
         let mut plain = LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
         plain.reset(&plant.x_eq);
-        let mut x = Vector4::zeros();
-        let mut u = 0.0;
-        for _ in 0..n {
-            x = ad * x + bd * (u + d0);
-            let y = c * x;
-            let xh = plain.update(&Vector2::new(y[0], y[1] + PI), u) - plant.x_eq;
-            u = -(k * xh)[0];
-        }
+        let (x, _) = simulate(&mut plain, false);
         // Fixed point of [x; xh]: x = Ad x + Bd (u + d0), xh = (I - Lc C)(Ad xh + Bd u) + Lc C x,
         // u = -K xh.
         let lc = *plain.gain();
@@ -192,14 +196,7 @@ mod tests {
         )
         .unwrap();
         of.reset(&plant.x_eq);
-        let mut x = Vector4::zeros();
-        let mut u = 0.0;
-        for _ in 0..n {
-            x = ad * x + bd * (u + d0);
-            let y = c * x;
-            let xh = of.update(&Vector2::new(y[0], y[1] + PI), u) - plant.x_eq;
-            u = -(k * xh)[0] - of.input_disturbance();
-        }
+        let (x, u) = simulate(&mut of, true);
         assert!(x.amax() < 1e-9, "offset {x}");
         assert!((of.input_disturbance() - d0).abs() < 1e-9);
         assert!((u + d0).abs() < 1e-9);

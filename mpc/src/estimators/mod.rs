@@ -38,6 +38,13 @@ pub trait Estimator {
     }
 }
 
+/// Move the upright equilibrium's alpha by whole turns to the branch nearest `x0` (the linear
+/// observers work in deviations about it, while the encoder angles are unwrapped).
+pub(crate) fn nearest_branch(x_eq: &mut State, x0: &State) {
+    let turns = ((x0[1] - x_eq[1]) / (2.0 * std::f64::consts::PI)).round();
+    x_eq[1] += turns * 2.0 * std::f64::consts::PI;
+}
+
 /// Which estimator a runtime wants, for selection from settings or the CLI.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]

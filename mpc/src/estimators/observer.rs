@@ -16,7 +16,6 @@ use crate::linalg::C64;
 use crate::lqr::{DesignError, LinearPlant};
 use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use qube_plant::State;
-use std::f64::consts::PI;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinearObserver {
@@ -73,8 +72,7 @@ impl LinearObserver {
 impl Estimator for LinearObserver {
     fn reset(&mut self, x0: &State) {
         // Keep the equilibrium's alpha modulo 2 pi, on the branch nearest x0.
-        let turns = ((x0[1] - self.x_eq[1]) / (2.0 * PI)).round();
-        self.x_eq[1] += turns * 2.0 * PI;
+        super::nearest_branch(&mut self.x_eq, x0);
         self.dx = x0 - self.x_eq;
         self.x = *x0;
     }
@@ -97,6 +95,7 @@ mod tests {
     use super::*;
     use crate::kalman::{mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R};
     use qube_plant::Params;
+    use std::f64::consts::PI;
 
     /// Noise-free linear data: the error must decay like the designed poles.
     fn converges(mut obs: LinearObserver, plant: &LinearPlant, steps: usize, tol: f64) {
