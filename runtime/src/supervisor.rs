@@ -22,7 +22,10 @@
 //! * [`Supervisor::after_write`] forwards the loop's post-write hook to the controllers whose
 //!   `update` ran on the tick (the MPC prepares its next sample there).
 //! * Detect a fall (`|alpha_up| > fall_angle` while upright) and swing up again after
-//!   `fall_hold_s`.
+//!   `fall_hold_s`, with the *recovery* swing-up when the stack has one: an open-loop replay
+//!   or a trajectory-tracking MPC is planned from rest hanging down, which a fallen pendulum
+//!   is not, so those stacks swing up again with the energy law (any state), and the primary
+//!   swing-up runs again only after a start or a reset.
 //!
 //! Every transition is recorded with its reason into a buffer preallocated at construction;
 //! nothing here allocates per tick.
@@ -60,6 +63,11 @@ pub struct SupervisorConfig {
     /// passes the top would carry the soft stabiliser past the travel limit, so that pass is
     /// skipped and the swing-up brings the pendulum round again.
     pub catch_arm_rate: f64,
+    /// Catch window bound on |alpha_dot| [rad/s] for a pendulum moving *away* from upright
+    /// (`alpha_up alpha_dot > 0`, it has passed the top): catching it takes the stabiliser's
+    /// full voltage to turn it round, which on a heavy arm runs the arm out of travel, so such
+    /// a pass is left to the swing-up unless it is this slow.
+    pub catch_receding_rate: f64,
     /// Time in `Catch` before `Balance` [s].
     pub settle_s: f64,
     /// A pendulum further than this from upright while balancing has fallen [deg].
@@ -79,6 +87,7 @@ impl Default for SupervisorConfig {
             catch_angle_deg: 10.0,
             catch_rate: 8.0,
             catch_arm_rate: 20.0,
+            catch_receding_rate: 3.0,
             settle_s: 0.5,
             fall_angle_deg: 30.0,
             fall_hold_s: 0.1,
@@ -103,6 +112,12 @@ impl SupervisorConfig {
             return Err(format!(
                 "key `catch_angle_deg`: must be in (0, 90), got {}",
                 self.catch_angle_deg
+            ));
+        }
+        if !(self.catch_receding_rate >= 0.0 && self.catch_receding_rate.is_finite()) {
+            return Err(format!(
+                "key `catch_receding_rate`: must be finite and >= 0, got {}",
+                self.catch_receding_rate
             ));
         }
         if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
@@ -138,11 +153,15 @@ pub struct Controllers {
     pub balance: Option<Box<dyn Controller>>,
     /// Arm position control with the pendulum hanging (PID).
     pub tracker: Option<Box<dyn Controller>>,
+    /// Swing-up after a fall (or after the swing-up failed outside the catch set); the
+    /// swing-up itself if None.
+    pub recovery: Option<Box<dyn Controller>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Role {
     SwingUp,
+    Recovery,
     Stabiliser,
     Balance,
     Tracker,
@@ -179,6 +198,8 @@ pub struct Supervisor {
     catch_angle: f64,
     fall_angle: f64,
     balance_failed: bool,
+    /// In `SwingUp` after a fall: the recovery swing-up runs.
+    recovering: bool,
     transitions: Vec<Transition>,
     dropped_transitions: u64,
     first_catch: Option<f64>,
@@ -221,6 +242,7 @@ impl Supervisor {
             mode: Mode::Idle,
             t_enter: 0.0,
             balance_failed: false,
+            recovering: false,
             transitions: Vec::with_capacity(MAX_TRANSITIONS),
             dropped_transitions: 0,
             first_catch: None,
@@ -273,6 +295,7 @@ impl Supervisor {
 
     fn role(&self, mode: Mode) -> Option<Role> {
         match mode {
+            Mode::SwingUp if self.recovering && self.ctl.recovery.is_some() => Some(Role::Recovery),
             Mode::SwingUp => Some(Role::SwingUp),
             Mode::Catch => Some(Role::Stabiliser),
             Mode::Balance if self.ctl.balance.is_some() && !self.balance_failed => {
@@ -287,6 +310,7 @@ impl Supervisor {
     fn ctrl_ref(&self, r: Role) -> Option<&dyn Controller> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_deref(),
+            Role::Recovery => self.ctl.recovery.as_deref(),
             Role::Stabiliser => self.ctl.stabiliser.as_deref(),
             Role::Balance => self.ctl.balance.as_deref(),
             Role::Tracker => self.ctl.tracker.as_deref(),
@@ -294,13 +318,14 @@ impl Supervisor {
     }
 
     /// The statistics of every controller that reports some, in slot order (swing-up,
-    /// stabiliser, balance, tracker). For the run summary; not for the tick.
+    /// stabiliser, balance, tracker, recovery). For the run summary; not for the tick.
     pub fn controller_stats(&self) -> Vec<crate::control::ControllerStats> {
         [
             Role::SwingUp,
             Role::Stabiliser,
             Role::Balance,
             Role::Tracker,
+            Role::Recovery,
         ]
         .into_iter()
         .filter_map(|r| self.ctrl_ref(r).and_then(|c| c.stats()))
@@ -322,6 +347,7 @@ impl Supervisor {
     fn ctrl(&mut self, r: Role) -> Option<&mut Box<dyn Controller>> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_mut(),
+            Role::Recovery => self.ctl.recovery.as_mut(),
             Role::Stabiliser => self.ctl.stabiliser.as_mut(),
             Role::Balance => self.ctl.balance.as_mut(),
             Role::Tracker => self.ctl.tracker.as_mut(),
@@ -336,6 +362,8 @@ impl Supervisor {
         }
         if to == Mode::SwingUp {
             self.balance_failed = false;
+            // After a fall the recovery swing-up; after a start or a reset the primary one.
+            self.recovering = self.mode == Mode::Fall;
         }
         self.record(inp.t, inp.k, to, reason);
         let after = self.role(to);
@@ -379,8 +407,10 @@ impl Supervisor {
         self.ran = [None, None];
         self.last_active = None;
         let au = alpha_up(inp.x[1]);
+        let receding = au * inp.x[3] > 0.0;
         let in_catch = au.abs() < self.catch_angle
             && inp.x[3].abs() < self.cfg.catch_rate
+            && (!receding || inp.x[3].abs() < self.cfg.catch_receding_rate)
             && inp.x[2].abs() < self.cfg.catch_arm_rate;
         let t_in = inp.t - self.t_enter;
         // 1. Mode logic.
@@ -471,13 +501,13 @@ impl Supervisor {
                         v = 0.0;
                         name = "none";
                     }
-                    Role::SwingUp if is_failure && !in_catch => {
+                    Role::SwingUp | Role::Recovery if is_failure && !in_catch => {
                         // Outside the stabiliser's catch set: the safe input (motor off).
                         self.go(inp, Mode::Fall, reason);
                         v = 0.0;
                         name = "none";
                     }
-                    Role::SwingUp | Role::Balance => {
+                    Role::SwingUp | Role::Recovery | Role::Balance => {
                         if role == Role::Balance {
                             self.balance_failed = true;
                         }
@@ -550,6 +580,7 @@ mod tests {
             theta_ref_dot: 0.0,
             u_prev: 0.0,
             vsat: 10.0,
+            u_dist: 0.0,
         }
     }
 
@@ -599,6 +630,63 @@ mod tests {
         );
         // Engaged: swing, stab (catch), swing again. Balance reuses the stabiliser: no re-engage.
         assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 3);
+    }
+
+    /// After a fall the recovery swing-up runs (a replay cannot start from a swinging
+    /// pendulum); after a fault and a reset the primary one again.
+    #[test]
+    fn a_fall_swings_up_again_with_the_recovery_controller() {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let c = Controllers {
+            swingup: Some(Box::new(Const("replay", Outcome::Command(3.0), n.clone()))),
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            recovery: Some(Box::new(Const("energy", Outcome::Command(2.0), n.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.01, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.01, 0.0)).controller, "replay");
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, -1.0)).mode, Mode::Catch);
+        assert_eq!(s.step(&inp(1.2, PI + 0.7, 0.0)).mode, Mode::Fall);
+        let d = s.step(&inp(1.4, 1.0, 0.0));
+        assert_eq!((d.mode, d.controller, d.v), (Mode::SwingUp, "energy", 2.0));
+        assert_eq!(s.step(&inp(1.402, 1.1, 0.0)).controller, "energy");
+        // Caught again by the stabiliser, as from the primary swing-up.
+        assert_eq!(s.step(&inp(2.0, PI - 0.05, 1.0)).mode, Mode::Catch);
+        assert_eq!(s.first_catch(), Some(1.0));
+        s.enter_fault(2.1, 1050, Fault::ThetaLimit);
+        s.reset(2.2, 1100);
+        s.step(&inp(2.2, 0.0, 0.0));
+        assert_eq!(s.step(&inp(2.202, 0.0, 0.0)).controller, "replay");
+        // A swing-up failing outside the catch set also comes back through the recovery.
+        let c = Controllers {
+            swingup: Some(Box::new(Const(
+                "mpc",
+                Outcome::Failed("qp failed"),
+                n.clone(),
+            ))),
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            recovery: Some(Box::new(Const("energy", Outcome::Command(2.0), n.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.0, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::Fall);
+        let d = s.step(&inp(0.2, 0.3, 0.0));
+        assert_eq!((d.mode, d.controller, d.v), (Mode::SwingUp, "energy", 2.0));
+    }
+
+    /// A pendulum passing the top and moving away faster than `catch_receding_rate` is left
+    /// to the swing-up; approaching at the same rate, it is caught.
+    #[test]
+    fn a_receding_pendulum_is_not_caught() {
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.01, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.01, 0.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, 5.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.002, PI - 0.05, -5.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.004, PI + 0.05, -5.0)).mode, Mode::Catch);
     }
 
     #[test]
