@@ -9,13 +9,24 @@
 use qube_plant::State;
 
 /// An estimator of the full state from the two encoder angles.
+///
+/// A tick is [`Estimator::predict`] (once per sample period since the last tick: more after
+/// the device skipped samples) then [`Estimator::correct`] with the channels the measurement
+/// validation accepted ([`crate::validate`]); a channel it rejected is predicted on the model.
 pub trait Estimator: Send {
     fn name(&self) -> &'static str;
     /// Restart from a known state (e.g. at hand-over to the stabiliser).
     fn reset(&mut self, x0: &State);
+    /// Time update by one sample period with `u_prev` held over it; returns the prediction.
+    fn predict(&mut self, u_prev: f64) -> State;
+    /// Measurement update with the angles marked `valid`; returns the estimate.
+    fn correct(&mut self, theta: f64, alpha: f64, valid: [bool; 2]) -> State;
     /// One sample: the measured angles `y = (theta, alpha)` and the input applied over the
     /// previous period. Returns the estimate at this sample.
-    fn update(&mut self, theta: f64, alpha: f64, u_prev: f64) -> State;
+    fn update(&mut self, theta: f64, alpha: f64, u_prev: f64) -> State {
+        self.predict(u_prev);
+        self.correct(theta, alpha, [true, true])
+    }
     /// The estimated input disturbance [V] after the last update (the offset-free Kalman
     /// filter's; 0 for estimators without a disturbance model). The state feedback cancels it.
     fn input_disturbance(&self) -> f64 {
@@ -49,10 +60,15 @@ impl<E: qube_mpc::estimators::Estimator + Send> Estimator for MpcEstimator<E> {
         self.inner.reset(x0);
     }
     #[inline]
-    fn update(&mut self, theta: f64, alpha: f64, u_prev: f64) -> State {
+    fn predict(&mut self, u_prev: f64) -> State {
+        self.inner.predict(u_prev);
+        *self.inner.state()
+    }
+    #[inline]
+    fn correct(&mut self, theta: f64, alpha: f64, valid: [bool; 2]) -> State {
         *self
             .inner
-            .update(&nalgebra::Vector2::new(theta, alpha), u_prev)
+            .correct(&nalgebra::Vector2::new(theta, alpha), valid)
     }
     #[inline]
     fn input_disturbance(&self) -> f64 {

@@ -77,10 +77,22 @@ impl Estimator for DisturbanceObserver {
         self.x = *x0;
     }
 
-    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
-        let pred = self.ad * self.z + self.bd * u_applied;
+    fn predict(&mut self, u_applied: f64) {
+        self.z = self.ad * self.z + self.bd * u_applied;
+        self.x = self.x_eq + Vector4::new(self.z[0], self.z[1], self.z[2], self.z[3]);
+    }
+
+    /// A channel that is not valid gets no innovation (as in [`super::LinearObserver`]): the
+    /// prediction, disturbance included, stands for it.
+    fn correct(&mut self, y: &Vector2<f64>, valid: [bool; 2]) -> &State {
         let dy = Vector2::new(y[0] - self.x_eq[0], y[1] - self.x_eq[1]);
-        self.z = pred + self.lc * (dy - self.c * pred);
+        let mut e = dy - self.c * self.z;
+        for j in 0..2 {
+            if !valid[j] {
+                e[j] = 0.0;
+            }
+        }
+        self.z += self.lc * e;
         self.x = self.x_eq + Vector4::new(self.z[0], self.z[1], self.z[2], self.z[3]);
         &self.x
     }

@@ -133,7 +133,7 @@ impl Ekf {
         )
     }
 
-    /// The last innovation `y - C x_pred`.
+    /// The last innovation `y - C x_pred` (0 for a channel the last correction did not use).
     pub fn innovation(&self) -> &Vector2<f64> {
         &self.innovation
     }
@@ -150,7 +150,7 @@ impl Estimator for Ekf {
         self.innovation = Vector2::zeros();
     }
 
-    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
+    fn predict(&mut self, u_applied: f64) {
         let pr = steps_sens(
             &self.model,
             Method::Rk4,
@@ -163,18 +163,45 @@ impl Estimator for Ekf {
         self.b_k = pr.b;
         let a = pr.a;
         let qd = (a * self.s.q * a.transpose() + self.s.q) * (0.5 * self.s.ts);
-        let pp = a * self.p * a.transpose() + qd;
-        // C P C^T is the top-left block, P C^T the first two columns.
-        let pct: Matrix4x2<f64> = pp.fixed_view::<4, 2>(0, 0).into_owned();
-        let s = pp.fixed_view::<2, 2>(0, 0).into_owned() + self.s.r;
-        let det = s[(0, 0)] * s[(1, 1)] - s[(0, 1)] * s[(1, 0)];
-        let sinv = Matrix2::new(s[(1, 1)], -s[(0, 1)], -s[(1, 0)], s[(0, 0)]) / det;
-        let k = pct * sinv;
-        self.innovation = y - Vector2::new(pr.x[0], pr.x[1]);
-        self.x = pr.x + k * self.innovation;
-        let ikc = Matrix4::identity() - k * self.c;
-        let p = ikc * pp * ikc.transpose() + k * self.s.r * k.transpose();
-        self.p = (p + p.transpose()) * 0.5;
+        self.p = a * self.p * a.transpose() + qd;
+        self.x = pr.x;
+    }
+
+    /// Both angles: the joint update; one angle: the scalar update with its own variance
+    /// (exact for the diagonal `R` of the defaults); none: the prediction stands.
+    fn correct(&mut self, y: &Vector2<f64>, valid: [bool; 2]) -> &State {
+        let pp = self.p;
+        match valid {
+            [true, true] => {
+                // C P C^T is the top-left block, P C^T the first two columns.
+                let pct: Matrix4x2<f64> = pp.fixed_view::<4, 2>(0, 0).into_owned();
+                let s = pp.fixed_view::<2, 2>(0, 0).into_owned() + self.s.r;
+                let det = s[(0, 0)] * s[(1, 1)] - s[(0, 1)] * s[(1, 0)];
+                let sinv = Matrix2::new(s[(1, 1)], -s[(0, 1)], -s[(1, 0)], s[(0, 0)]) / det;
+                let k = pct * sinv;
+                self.innovation = y - Vector2::new(self.x[0], self.x[1]);
+                self.x += k * self.innovation;
+                let ikc = Matrix4::identity() - k * self.c;
+                let p = ikc * pp * ikc.transpose() + k * self.s.r * k.transpose();
+                self.p = (p + p.transpose()) * 0.5;
+            }
+            [false, false] => self.innovation = Vector2::zeros(),
+            _ => {
+                let j = if valid[0] { 0 } else { 1 };
+                let r = self.s.r[(j, j)];
+                let k: Vector4<f64> = pp.column(j) / (pp[(j, j)] + r);
+                let e = y[j] - self.x[j];
+                self.innovation = Vector2::zeros();
+                self.innovation[j] = e;
+                self.x += k * e;
+                let mut ikc = Matrix4::<f64>::identity();
+                for i in 0..4 {
+                    ikc[(i, j)] -= k[i];
+                }
+                let p: Matrix4<f64> = ikc * pp * ikc.transpose() + (k * k.transpose()) * r;
+                self.p = (p + p.transpose()) * 0.5;
+            }
+        }
         &self.x
     }
 
@@ -248,5 +275,45 @@ mod tests {
             }
         )
         .is_err());
+    }
+
+    /// The one-angle update is the joint update with the other angle's variance made
+    /// enormous; none valid leaves the RK4 prediction.
+    #[test]
+    fn one_channel_update_is_the_limit_of_the_joint_update() {
+        let p = Params::default();
+        let x0 = State::new(0.1, 2.0, -1.0, 3.0);
+        let y = Vector2::new(0.1003, 1.998);
+        for j in 0..2 {
+            let mut one = Ekf::new(&p, EkfSettings::for_params(&p)).unwrap();
+            let mut r = EkfSettings::for_params(&p).r;
+            r[(1 - j, 1 - j)] = 1e12;
+            let mut joint = Ekf::new(
+                &p,
+                EkfSettings {
+                    r,
+                    ..EkfSettings::for_params(&p)
+                },
+            )
+            .unwrap();
+            for e in [&mut one, &mut joint] {
+                e.reset(&x0);
+                e.predict(1.5);
+            }
+            let mut valid = [false; 2];
+            valid[j] = true;
+            let a = *one.correct(&y, valid);
+            let b = *joint.correct(&y, [true, true]);
+            assert!((a - b).amax() < 1e-9, "channel {j}: {a} vs {b}");
+            assert!((one.covariance() - joint.covariance()).amax() < 1e-9);
+            assert!(one.covariance().cholesky().is_some());
+        }
+        let mut ekf = Ekf::new(&p, EkfSettings::for_params(&p)).unwrap();
+        ekf.reset(&x0);
+        ekf.predict(1.5);
+        let x = *ekf.correct(&y, [false, false]);
+        let m = Model::new(&p);
+        let want = qube_plant::integrate::step(&m, Method::Rk4, &x0, 1.5, p.Ts);
+        assert!((x - want).amax() < 1e-12, "{x} vs {want}");
     }
 }

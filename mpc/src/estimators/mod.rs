@@ -24,11 +24,27 @@ use nalgebra::Vector2;
 use qube_plant::State;
 
 /// The one job of an estimator: turn encoder angles and applied inputs into a state estimate.
+///
+/// A sample is a time update ([`Estimator::predict`]) followed by a measurement update
+/// ([`Estimator::correct`]); [`Estimator::update`] does both with both angles. The split lets
+/// the loop ride through a sample it rejected (a NaN, a stale or implausible reading, a frozen
+/// count): it predicts on the model without that channel, and several predictions in a row
+/// cover samples that were rejected or skipped (a device catching up after a stall).
 pub trait Estimator {
     /// Restart from a known state (e.g. at the hand-over to a stabiliser).
     fn reset(&mut self, x0: &State);
-    /// One sample (see the module docs for the timing convention).
-    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State;
+    /// Time update only: advance the estimate by one sample period on the model with
+    /// `u_applied` held over it. Afterwards [`Estimator::state`] is the prediction.
+    fn predict(&mut self, u_applied: f64);
+    /// Measurement update of the prediction with the channels of `y = [theta, alpha]` marked
+    /// `valid` (none valid: the prediction stands). Call after one or more
+    /// [`Estimator::predict`]s.
+    fn correct(&mut self, y: &Vector2<f64>, valid: [bool; 2]) -> &State;
+    /// One sample with both angles (see the module docs for the timing convention).
+    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
+        self.predict(u_applied);
+        self.correct(y, [true, true])
+    }
     /// The current estimate.
     fn state(&self) -> &State;
     /// The estimated input disturbance [V] (what the plant adds to the applied voltage), for

@@ -9,6 +9,8 @@
 //! for the fast upright pole at +14.8 rad/s). Deviation coordinates are about `x_eq`; on
 //! [`Estimator::reset`] the equilibrium's alpha is moved by whole turns to the branch nearest
 //! the initial state, so unwrapped encoder angles such as `alpha = -pi` or `3 pi` work.
+//! A channel that is not valid ([`Estimator::correct`]) gets no innovation: the prediction
+//! stands for it.
 
 use super::Estimator;
 use crate::kalman::{kalman_discrete, luenberger_discrete, DiscreteObserverGain};
@@ -77,10 +79,23 @@ impl Estimator for LinearObserver {
         self.x = *x0;
     }
 
-    fn update(&mut self, y: &Vector2<f64>, u_applied: f64) -> &State {
-        let pred = self.ad * self.dx + self.bd * u_applied;
+    fn predict(&mut self, u_applied: f64) {
+        self.dx = self.ad * self.dx + self.bd * u_applied;
+        self.x = self.x_eq + self.dx;
+    }
+
+    /// With a channel missing, its innovation is zeroed and the designed gain applied to the
+    /// other (for the few samples of a ride-through; the steady-state gain is designed for
+    /// both angles).
+    fn correct(&mut self, y: &Vector2<f64>, valid: [bool; 2]) -> &State {
         let dy = Vector2::new(y[0] - self.x_eq[0], y[1] - self.x_eq[1]);
-        self.dx = pred + self.lc * (dy - self.c * pred);
+        let mut e = dy - self.c * self.dx;
+        for j in 0..2 {
+            if !valid[j] {
+                e[j] = 0.0;
+            }
+        }
+        self.dx += self.lc * e;
         self.x = self.x_eq + self.dx;
         &self.x
     }
@@ -138,5 +153,28 @@ mod tests {
         assert!((obs.equilibrium()[1] + PI).abs() < 1e-12);
         let x = *obs.update(&Vector2::new(0.0, -PI + 0.01), 0.0);
         assert!((x[1] - (-PI + 0.01)).abs() < 1e-3, "{x}");
+    }
+
+    /// With no valid channel the observer is its model; with one, the other channel's
+    /// innovation is zero (exactly the prediction's value for it before the gain).
+    #[test]
+    fn correction_uses_only_the_valid_channels() {
+        let plant = LinearPlant::upright(&Params::default());
+        let mut obs = LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
+        let x0 = plant.x_eq + Vector4::new(0.01, -0.02, 0.3, -0.4);
+        obs.reset(&x0);
+        let mut dx = x0 - plant.x_eq;
+        for _ in 0..7 {
+            obs.predict(0.5);
+            obs.correct(&Vector2::new(f64::NAN, f64::NAN), [false, false]);
+            dx = plant.ad * dx + plant.bd * 0.5;
+        }
+        assert!((obs.state() - (plant.x_eq + dx)).amax() < 1e-15);
+        obs.predict(0.2);
+        let pred = *obs.state() - plant.x_eq;
+        let y = Vector2::new(plant.x_eq[0] + 0.02, f64::NAN);
+        let x = *obs.correct(&y, [true, false]) - plant.x_eq;
+        let want = pred + obs.gain().column(0) * (0.02 - pred[0]);
+        assert!((x - want).amax() < 1e-15, "{x} vs {want}");
     }
 }
