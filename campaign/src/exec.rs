@@ -35,8 +35,9 @@ pub struct InjectedFault {
     /// Ticks on which it actually altered the run (0: e.g. the target controller was not
     /// active then, or the run had already stopped).
     pub fired_ticks: u64,
-    /// The first response after the injection (`latched:<fault>`, `fallback:<reason>`,
-    /// `fell`, or `none`), then the run's final state.
+    /// The first response after the injection (`ridden_through`: the validation rejected the
+    /// samples and the estimators predicted through them without a latch; `latched:<fault>`,
+    /// `fallback:<reason>`, `fell`, or `none`), then the run's final state.
     pub handled: String,
 }
 
@@ -193,6 +194,7 @@ pub fn execute(
         bal,
         sup,
         Safety::new(sf.safety(), ts),
+        sf.build_validator().map_err(&bad)?,
         sf.scenario.reference,
         sf.scenario.reference_sines.clone(),
         sf.scenario.disturbance.clone(),
@@ -355,18 +357,20 @@ fn outcome(
                         },
                     )
                 });
-            let first = match (fault_t, tr_t) {
-                (Some(a), Some(b)) => {
-                    if a.0 <= b.0 {
-                        a.1
-                    } else {
-                        b.1
-                    }
-                }
-                (Some(a), None) => a.1,
-                (None, Some(b)) => b.1,
-                (None, None) => "none".to_string(),
-            };
+            // A run of rejected samples from the fault's start to the end of its window
+            // (plus the ride-through) that did not latch: the estimators predicted through it.
+            let k_end = f.k0 + f.ticks + engine.validator.ride_through_ticks() as u64;
+            let ride_t = engine
+                .rejection_episodes()
+                .iter()
+                .find(|e| e.k >= f.k0 && e.k <= k_end)
+                .filter(|e| !e.latched)
+                .map(|e| (e.t, "ridden_through".to_string()));
+            let first = [fault_t, tr_t, ride_t]
+                .into_iter()
+                .flatten()
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .map_or_else(|| "none".to_string(), |a| a.1);
             InjectedFault {
                 kind: f.kind,
                 t_s: f.k0 as f64 * ts,

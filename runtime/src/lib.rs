@@ -10,7 +10,9 @@
 //!   PID + state feedback, energy swing-up, open-loop replay, the LTV-MPC) behind one trait,
 //!   with optional per-tick and per-run statistics for the log and the run summary.
 //! * [`estimate`]: the estimator trait and its implementations.
-//! * [`safety`]: clamp, travel trip, NaN / stale guards, watchdog; latched faults.
+//! * [`validate`]: measurement validation in front of the estimators (stale, non-finite,
+//!   implausible jumps, frozen counts), ride-through on the model, latch beyond the window.
+//! * [`safety`]: clamp, travel trip, NaN guards, watchdog; latched faults.
 //! * [`telemetry`]: lock-free queue to an MCAP logger thread.
 //! * [`signal`]: references and disturbances.
 
@@ -30,5 +32,6 @@ pub mod signal;
 pub mod supervisor;
 pub mod telemetry;
 pub mod types;
+pub mod validate;
 
 pub use types::{Fault, Mode, Reason, Transition};

@@ -112,6 +112,9 @@ pub struct Summary {
     /// Queued samples a hardware-clocked device read past after stalls, to hand the loop the
     /// newest sample (`/timing` `skipped` says on which ticks).
     pub skipped_samples: u64,
+    /// The measurement validation: rejected samples (ticks with an angle rejected), by
+    /// cause (angle-ticks), and the ride-throughs.
+    pub validation: ValidationSummary,
     /// Read-to-write time of the tick (wake-up to the end of the write) [us].
     pub tick_us: Percentiles,
     /// The post-write phase (controllers' preparation for the next sample) [us].
@@ -128,6 +131,38 @@ pub struct Summary {
     pub ticks: u64,
     pub log: Option<String>,
     pub notes: Vec<String>,
+}
+
+/// The measurement validation's part of the summary.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ValidationSummary {
+    /// Ticks on which an angle was rejected (stale, NaN, implausible jump, frozen count) and
+    /// predicted on the model instead.
+    pub rejected_samples: u64,
+    /// Rejected angle-ticks by cause.
+    pub rejected_by_cause: std::collections::BTreeMap<String, u64>,
+    /// Rejections that ended with valid samples inside the ride-through window.
+    pub ridden_through: u64,
+    /// The longest of those [ticks].
+    pub longest_ride_through: u32,
+    /// The window [ticks]: a longer rejection latches its fault.
+    pub ride_through_ticks: u32,
+}
+
+impl ValidationSummary {
+    pub fn of(engine: &Engine) -> Self {
+        let v = engine.validation();
+        ValidationSummary {
+            rejected_samples: v.rejected_samples,
+            rejected_by_cause: v
+                .by_cause()
+                .map(|(c, n)| (c.as_str().to_string(), n))
+                .collect(),
+            ridden_through: v.ridden_through,
+            longest_ride_through: v.longest_ride_through,
+            ride_through_ticks: engine.validator.ride_through_ticks(),
+        }
+    }
 }
 
 /// The run's results.
@@ -232,6 +267,7 @@ pub fn summarise(
         misses_by_phase,
         worst_miss,
         skipped_samples: engine.skipped_samples(),
+        validation: ValidationSummary::of(engine),
         tick_us: pct(&mut ticks),
         post_write_us: pct(&mut post),
         wake_us: wake,
@@ -449,6 +485,16 @@ impl Summary {
         if self.skipped_samples > 0 {
             let _ = writeln!(s, "skipped_samples      {}", self.skipped_samples);
         }
+        let v = &self.validation;
+        let _ = writeln!(
+            s,
+            "rejected_samples     {} {:?} (ridden through {}, longest {} of {} ticks)",
+            v.rejected_samples,
+            v.rejected_by_cause,
+            v.ridden_through,
+            v.longest_ride_through,
+            v.ride_through_ticks
+        );
         let _ = writeln!(
             s,
             "tick_us              p50 {:.1}  p99 {:.1}  max {:.1}",

@@ -1,8 +1,11 @@
-//! The safety layer beneath every controller: voltage clamp, arm-travel trip, NaN/inf and
-//! stale-measurement guards, host watchdog, device fault inputs. Faults latch: the motor stays
-//! off until [`Safety::reset`] is called explicitly (`QUBE_HARDWARE.md` section 2).
+//! The safety layer beneath every controller: voltage clamp, arm-travel trip, NaN/inf guards,
+//! host watchdog, device fault inputs. Faults latch: the motor stays off until
+//! [`Safety::reset`] is called explicitly (`QUBE_HARDWARE.md` section 2). Bad samples (stale,
+//! NaN, implausible, frozen) are the measurement validation's ([`crate::validate`]), which
+//! rides through them for `ride_through_ticks` and then latches its fault here.
 
 use crate::types::Fault;
+use crate::validate::ValidationConfig;
 use qube_plant::device::{EncoderTachCheck, RawSample};
 use serde::{Deserialize, Serialize};
 
@@ -14,8 +17,10 @@ pub struct SafetyConfig {
     pub vsat: f64,
     /// Trip angle of the arm from centre [deg].
     pub theta_trip_deg: f64,
-    /// Consecutive ticks without a fresh sample before a stale-measurement fault.
-    pub stale_ticks: u32,
+    /// Ticks in a row an angle may be rejected by the measurement validation (stale, NaN,
+    /// implausible, frozen count) while the estimators predict through it; one more latches
+    /// the rejection's fault. Default 10 (20 ms at 500 Hz).
+    pub ride_through_ticks: u32,
     /// Ticks without a successful write before the host watchdog stops the motor.
     pub watchdog_ticks: u32,
     /// Encoder/tachometer disagreement that latches a fault [deg] (0 = off; checked only when
@@ -23,6 +28,8 @@ pub struct SafetyConfig {
     pub tach_check_deg: f64,
     /// Leak time constant of that check [s].
     pub tach_check_tau_s: f64,
+    /// The measurement validation's thresholds (`[safety.validation]`).
+    pub validation: ValidationConfig,
 }
 
 impl Default for SafetyConfig {
@@ -30,10 +37,11 @@ impl Default for SafetyConfig {
         Self {
             vsat: 10.0,
             theta_trip_deg: 120.0,
-            stale_ticks: 5,
+            ride_through_ticks: 10,
             watchdog_ticks: 5,
             tach_check_deg: 30.0,
             tach_check_tau_s: 0.5,
+            validation: ValidationConfig::default(),
         }
     }
 }
@@ -52,8 +60,11 @@ impl SafetyConfig {
                 self.theta_trip_deg
             ));
         }
-        if self.stale_ticks == 0 {
-            return Err("key `stale_ticks`: must be >= 1".into());
+        if self.ride_through_ticks > 500 {
+            return Err(format!(
+                "key `ride_through_ticks`: must be <= 500 (1 s at 500 Hz), got {}",
+                self.ride_through_ticks
+            ));
         }
         if self.watchdog_ticks == 0 {
             return Err("key `watchdog_ticks`: must be >= 1".into());
@@ -70,7 +81,7 @@ impl SafetyConfig {
                 self.tach_check_tau_s
             ));
         }
-        Ok(())
+        self.validation.validate()
     }
 }
 
@@ -93,9 +104,7 @@ pub struct Safety {
     cfg: SafetyConfig,
     theta_trip: f64,
     latched: Option<Fault>,
-    stale: u32,
     since_write: u32,
-    last_t_hw: Option<f64>,
     stall_warnings: u64,
     tach: EncoderTachCheck,
     tach_mismatch: bool,
@@ -110,9 +119,7 @@ impl Safety {
             cfg,
             theta_trip: cfg.theta_trip_deg.to_radians(),
             latched: None,
-            stale: 0,
             since_write: 0,
-            last_t_hw: None,
             stall_warnings: 0,
         }
     }
@@ -136,7 +143,6 @@ impl Safety {
         self.tach.reset();
         self.tach_mismatch = false;
         self.latched = None;
-        self.stale = 0;
         self.since_write = 0;
     }
 
@@ -148,29 +154,6 @@ impl Safety {
         } else {
             false
         }
-    }
-
-    /// Book-keeping of the sample: `fresh` is false when the read failed or the device's
-    /// hardware timestamp did not advance.
-    pub fn observe_sample(&mut self, raw: Option<&RawSample>) -> bool {
-        let fresh = match raw {
-            None => false,
-            Some(r) => match (r.t_hw, self.last_t_hw) {
-                (Some(t), Some(t0)) => t > t0,
-                _ => true,
-            },
-        };
-        if let Some(r) = raw {
-            if r.t_hw.is_some() {
-                self.last_t_hw = r.t_hw;
-            }
-        }
-        if fresh {
-            self.stale = 0;
-        } else {
-            self.stale = self.stale.saturating_add(1);
-        }
-        fresh
     }
 
     /// Compare the measured arm angle with the tachometer's `theta_dot` (model units; `None`
@@ -208,8 +191,6 @@ impl Safety {
         if self.latched.is_none() {
             let fault = if !theta.is_finite() || !alpha.is_finite() {
                 Some(Fault::NonFiniteMeasurement)
-            } else if self.stale >= self.cfg.stale_ticks {
-                Some(Fault::StaleMeasurement)
             } else if self.since_write >= self.cfg.watchdog_ticks {
                 Some(Fault::Watchdog)
             } else if theta.abs() > self.theta_trip {
@@ -303,27 +284,7 @@ mod tests {
     }
 
     #[test]
-    fn stale_and_watchdog() {
-        let mut s = Safety::new(SafetyConfig::default(), 0.002);
-        for _ in 0..4 {
-            s.observe_sample(None);
-            assert_eq!(s.apply(1.0, 0.0, 0.0, None).new_fault, None);
-        }
-        s.observe_sample(None);
-        assert_eq!(
-            s.apply(1.0, 0.0, 0.0, None).new_fault,
-            Some(Fault::StaleMeasurement)
-        );
-
-        // A hardware timestamp that does not advance is stale too.
-        let mut s = Safety::new(SafetyConfig::default(), 0.002);
-        let r = RawSample {
-            t_hw: Some(1.0),
-            ..raw()
-        };
-        assert!(s.observe_sample(Some(&r)));
-        assert!(!s.observe_sample(Some(&r)));
-
+    fn watchdog() {
         let mut s = Safety::new(SafetyConfig::default(), 0.002);
         for _ in 0..4 {
             s.observe_write(false);
@@ -334,6 +295,11 @@ mod tests {
             s.apply(1.0, 0.0, 0.0, None).new_fault,
             Some(Fault::Watchdog)
         );
+        let bad = SafetyConfig {
+            ride_through_ticks: 1000,
+            ..SafetyConfig::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("ride_through_ticks"));
     }
 
     #[test]

@@ -16,6 +16,7 @@ use crate::safety::{Safety, SafetyConfig};
 use crate::signal::{Disturbance, Signal, Sines};
 use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
+use crate::validate::MeasurementValidator;
 use qube_mpc::estimators::{
     DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
 };
@@ -709,12 +710,30 @@ impl ScenarioFile {
             bal,
             sup,
             Safety::new(self.safety(), self.design.Ts),
+            self.build_validator().map_err(bad)?,
             self.scenario.reference,
             self.scenario.reference_sines.clone(),
             self.scenario.disturbance.clone(),
             telemetry,
             self.n_ticks() as usize + 1,
         ))
+    }
+
+    /// The measurement validation (`[safety]` `ride_through_ticks` and `[safety.validation]`)
+    /// on the design parameters and the device's encoder resolution.
+    pub fn build_validator(&self) -> Result<MeasurementValidator, String> {
+        let signmap = match &self.scenario.plant.device {
+            DeviceSpec::Sim(c) => c.sign_map,
+        };
+        let s = self.safety();
+        MeasurementValidator::new(
+            s.validation,
+            s.ride_through_ticks,
+            &self.design,
+            self.design.Ts,
+            signmap.rad_per_count(),
+        )
+        .map_err(|e| format!("[safety] {e}"))
     }
 
     /// The clock, with `realtime` forcing real time.

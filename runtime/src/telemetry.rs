@@ -11,7 +11,9 @@
 //!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
 //!   `/fault`, `/stats`, `/solver` (per tick of an MPC: outcome, QP iterations, solve
 //!   time), `/deadline_miss` (every missed deadline: the phase charged, how late, each phase's
-//!   time; `crate::rt::miss`); metadata records `params` and `scenario` at the start and, when the
+//!   time; `crate::rt::miss`), `/validation` (ticks on which the measurement validation
+//!   rejected an angle or ended a ride-through); metadata records `params` and `scenario` at
+//!   the start and, when the
 //!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
 //!   `run_summary`: outcome, timing, per-controller statistics). The channel names are
 //!   [`qube_plant::log::topic`]; [`qube_plant::log`] reads the file back.
@@ -76,10 +78,30 @@ pub struct TickRecord {
     pub solver: Option<(&'static str, crate::control::TickInfo)>,
 }
 
+/// A tick on which the measurement validation rejected an angle or ended a ride-through.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValidationRecord {
+    pub t: f64,
+    pub k: u64,
+    /// Per angle `[theta, alpha]`: used for the measurement update.
+    pub valid: [bool; 2],
+    pub cause: [Option<crate::validate::Rejection>; 2],
+    /// Consecutive rejected ticks per angle.
+    pub run: [u32; 2],
+    /// The ride-through that ended on this tick [ticks].
+    pub ridden_through: Option<u32>,
+    /// The tested deviation and its bound per angle [rad] (NaN: no test ran).
+    pub residual: [f64; 2],
+    pub bound: [f64; 2],
+    /// The fault this tick latched (the rejection outlasted the window).
+    pub latched: Option<Fault>,
+}
+
 /// A telemetry record.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Record {
     Tick(TickRecord),
+    Validation(ValidationRecord),
     Transition(Transition),
     Fault {
         t: f64,
@@ -351,6 +373,7 @@ struct Channels {
     stats: u16,
     solver: u16,
     miss: u16,
+    validation: u16,
 }
 
 struct McapLog {
@@ -505,7 +528,7 @@ impl McapLog {
                 "qube.DeadlineMiss",
                 &[
                     ("t", num()),
-                    ("k", i),
+                    ("k", i.clone()),
                     ("phase", s.clone()),
                     ("late_us", num()),
                     ("wake_us", num()),
@@ -514,6 +537,26 @@ impl McapLog {
                     ("decide_us", num()),
                     ("write_us", num()),
                     ("prepare_us", num()),
+                ],
+            )?,
+            validation: add(
+                topic::VALIDATION,
+                "qube.Validation",
+                &[
+                    ("t", num()),
+                    ("k", i.clone()),
+                    ("theta_ok", b.clone()),
+                    ("alpha_ok", b.clone()),
+                    ("theta_cause", s.clone()),
+                    ("alpha_cause", s.clone()),
+                    ("theta_run", i.clone()),
+                    ("alpha_run", i.clone()),
+                    ("ridden_through", i),
+                    ("theta_residual", num()),
+                    ("alpha_residual", num()),
+                    ("theta_bound", num()),
+                    ("alpha_bound", num()),
+                    ("latched", s.clone()),
                 ],
             )?,
         };
@@ -625,6 +668,31 @@ impl McapLog {
                         "post_write_us": tm.post_write_ns as f64 * 1e-3,
                         "deadline_miss": tm.deadline_miss,
                         "skipped": tm.skipped,
+                    }),
+                )?;
+            }
+            Record::Validation(v) => {
+                let cause = |c: Option<crate::validate::Rejection>| c.map(|c| c.as_str());
+                // JSON has no NaN: a test that did not run is null.
+                let fin = |x: f64| x.is_finite().then_some(x);
+                self.msg(
+                    ch.validation,
+                    v.t,
+                    &json!({
+                        "t": v.t,
+                        "k": v.k,
+                        "theta_ok": v.valid[0],
+                        "alpha_ok": v.valid[1],
+                        "theta_cause": cause(v.cause[0]),
+                        "alpha_cause": cause(v.cause[1]),
+                        "theta_run": v.run[0],
+                        "alpha_run": v.run[1],
+                        "ridden_through": v.ridden_through,
+                        "theta_residual": fin(v.residual[0]),
+                        "alpha_residual": fin(v.residual[1]),
+                        "theta_bound": fin(v.bound[0]),
+                        "alpha_bound": fin(v.bound[1]),
+                        "latched": v.latched.map(|f| f.as_str()),
                     }),
                 )?;
             }

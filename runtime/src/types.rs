@@ -88,10 +88,17 @@ pub enum Fault {
     ThetaLimit,
     /// The controller asked for a NaN or infinite voltage.
     NonFiniteCommand,
-    /// The measurement (or the estimate) is NaN or infinite.
+    /// The measurement (for longer than the ride-through window) or the estimate is NaN or
+    /// infinite.
     NonFiniteMeasurement,
-    /// The device returned no fresh sample for too many ticks.
+    /// The device returned no fresh sample for longer than the ride-through window.
     StaleMeasurement,
+    /// The angles jumped further than any input can move them, for longer than the
+    /// ride-through window (a miscounting encoder or transport).
+    ImplausibleMeasurement,
+    /// An encoder count stayed frozen while the model predicted motion, for longer than the
+    /// ride-through window.
+    EncoderFrozen,
     /// No successful write for the watchdog period.
     Watchdog,
     /// The amplifier reports a fault (over-temperature).
@@ -114,6 +121,8 @@ impl Fault {
             Fault::NonFiniteCommand => "non_finite_command",
             Fault::NonFiniteMeasurement => "non_finite_measurement",
             Fault::StaleMeasurement => "stale_measurement",
+            Fault::ImplausibleMeasurement => "implausible_measurement",
+            Fault::EncoderFrozen => "encoder_frozen",
             Fault::Watchdog => "watchdog",
             Fault::AmplifierFault => "amplifier_fault",
             Fault::StallError => "stall_error",

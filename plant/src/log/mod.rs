@@ -36,6 +36,9 @@ pub mod topic {
     pub const STATS: &str = "/stats";
     /// Per-tick report of an optimisation-based controller.
     pub const SOLVER: &str = "/solver";
+    /// The measurement validation: every tick that rejected an angle, and the tick that ended
+    /// a ride-through.
+    pub const VALIDATION: &str = "/validation";
 }
 
 /// Reading or writing a log file failed.

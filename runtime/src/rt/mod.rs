@@ -1,5 +1,5 @@
-//! The loop: per tick `read -> estimate -> supervisor/controller -> safety -> write ->
-//! after_write`, timing each phase, the wake-up latency and deadline misses. The post-write
+//! The loop: per tick `read -> validate -> estimate -> supervisor/controller -> safety ->
+//! write -> after_write`, timing each phase, the wake-up latency and deadline misses. The post-write
 //! phase ([`Engine::after_write`]) runs the controllers' preparation for the next sample (the
 //! MPC's real-time iteration) off the read-to-write path but inside the tick: a deadline miss
 //! counts it.
@@ -32,8 +32,9 @@ use crate::estimate::Estimator;
 use crate::safety::Safety;
 use crate::signal::{Disturbance, DisturbanceTarget, Signal, Sines};
 use crate::supervisor::Supervisor;
-use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming};
+use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming, ValidationRecord};
 use crate::types::{alpha_up, Fault, Mode, Transition};
+use crate::validate::{MeasurementValidator, SampleIn, ValidationStats, Verdict};
 use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
 use qube_plant::State;
 use serde::{Deserialize, Serialize};
@@ -163,6 +164,8 @@ pub struct Engine {
     /// Optional hook on the model-unit measurement before the estimator and the safety layer
     /// see it (fault injection by `qube-campaign`, e.g. a NaN sample). None in normal runs.
     pub measurement_hook: Option<Box<dyn MeasurementHook>>,
+    /// The measurement validation in front of the estimators (see [`crate::validate`]).
+    pub validator: MeasurementValidator,
     state: EngineState,
     pending: Option<TickRecord>,
 }
@@ -177,9 +180,15 @@ struct EngineState {
     post_ns: Vec<u32>,
     wake_ns: Vec<i64>,
     faults: Vec<(f64, Fault)>,
+    /// Rejection episodes: (start, ticks, cause, latched), preallocated.
+    episodes: Vec<Episode>,
+    /// The estimate the controller used on the previous tick.
+    x_prev: State,
     deadline_misses: u64,
     misses: miss::MissLog,
     skipped_samples: u64,
+    /// Samples the device skipped before this tick's (set by [`Engine::note_skipped`]).
+    skipped_pending: u32,
     read_errors: u64,
     write_errors: u64,
     transitions_seen: usize,
@@ -194,6 +203,26 @@ pub trait MeasurementHook: Send {
 
 /// Capacity of the fault record.
 pub const MAX_FAULTS: usize = 64;
+
+/// Capacity of the rejection-episode record; later episodes are counted in the validation
+/// statistics only.
+pub const MAX_EPISODES: usize = 256;
+
+/// A run of ticks on which the measurement validation rejected an angle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Episode {
+    /// Time of the first rejected tick [s].
+    pub t: f64,
+    pub k: u64,
+    /// Rejected ticks in a row (the longer of the two angles').
+    pub ticks: u32,
+    /// The first rejection's cause.
+    pub cause: crate::validate::Rejection,
+    /// Still running at the end of the run (neither ridden through nor latched).
+    pub open: bool,
+    /// It outlasted the ride-through window and latched its fault.
+    pub latched: bool,
+}
 
 /// What the engine asks the loop to do with the device after a tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -226,6 +255,7 @@ impl Engine {
         balance_estimator: Option<Box<dyn Estimator>>,
         supervisor: Supervisor,
         safety: Safety,
+        validator: MeasurementValidator,
         reference: Signal,
         reference_sines: Option<Sines>,
         disturbances: Vec<Disturbance>,
@@ -245,6 +275,7 @@ impl Engine {
             telemetry,
             leds: true,
             measurement_hook: None,
+            validator,
             state: EngineState {
                 u_prev: 0.0,
                 last_raw: None,
@@ -255,9 +286,12 @@ impl Engine {
                 post_ns: Vec::with_capacity(capacity_ticks),
                 wake_ns: Vec::with_capacity(capacity_ticks),
                 faults: Vec::with_capacity(MAX_FAULTS),
+                episodes: Vec::with_capacity(MAX_EPISODES),
+                x_prev: State::zeros(),
                 deadline_misses: 0,
                 misses: miss::MissLog::default(),
                 skipped_samples: 0,
+                skipped_pending: 0,
                 read_errors: 0,
                 write_errors: 0,
                 transitions_seen: 0,
@@ -296,14 +330,23 @@ impl Engine {
         self.state.skipped_samples
     }
 
-    /// The device read past `n` queued samples to deliver this tick's (after a stall): goes
-    /// into the tick's record (`/timing` `skipped`) and the run's total. Call after
-    /// [`Engine::tick`], before [`Engine::finish_tick`].
+    /// The device read past `n` queued samples to deliver the coming tick's (after a stall):
+    /// the estimators and the validation account for the `1 + n` periods since the previous
+    /// sample, and `n` goes into the tick's record (`/timing` `skipped`) and the run's total.
+    /// Call after the read, before [`Engine::tick`].
     pub fn note_skipped(&mut self, n: u32) {
         self.state.skipped_samples += n as u64;
-        if let Some(r) = self.pending.as_mut() {
-            r.timing.skipped = r.timing.skipped.saturating_add(n);
-        }
+        self.state.skipped_pending = self.state.skipped_pending.saturating_add(n);
+    }
+
+    /// The measurement validation's counts so far.
+    pub fn validation(&self) -> &ValidationStats {
+        self.validator.stats()
+    }
+
+    /// The runs of rejected samples so far (at most [`MAX_EPISODES`]).
+    pub fn rejection_episodes(&self) -> &[Episode] {
+        &self.state.episodes
     }
 
     pub fn deadline_misses(&self) -> u64 {
@@ -338,6 +381,44 @@ impl Engine {
         self.state.write_errors
     }
 
+    /// Book-keeping of a verdict: the rejection episodes, and the `/validation` record of a
+    /// tick that rejected an angle or ended a ride-through.
+    fn note_verdict(&mut self, t: f64, k: u64, v: &Verdict) {
+        let run = v.run[0].max(v.run[1]);
+        let eps = &mut self.state.episodes;
+        if v.rejected() {
+            let cause = v.cause[0].or(v.cause[1]).expect("a rejected angle has a cause");
+            if let Some(e) = eps.last_mut().filter(|e| e.open) {
+                e.ticks = e.ticks.max(run);
+                e.latched |= v.latch.is_some();
+            } else if eps.len() < eps.capacity() {
+                eps.push(Episode {
+                    t,
+                    k,
+                    ticks: run,
+                    cause,
+                    open: true,
+                    latched: v.latch.is_some(),
+                });
+            }
+        } else if let Some(e) = eps.last_mut().filter(|e| e.open) {
+            e.open = false;
+        }
+        if v.rejected() || v.ridden_through.is_some() {
+            self.telemetry.push(Record::Validation(ValidationRecord {
+                t,
+                k,
+                valid: v.valid,
+                cause: v.cause,
+                run: v.run,
+                ridden_through: v.ridden_through,
+                residual: v.residual,
+                bound: v.bound,
+                latched: v.latch,
+            }));
+        }
+    }
+
     fn note_fault(&mut self, t: f64, k: u64, f: Fault) {
         if self.state.faults.len() < self.state.faults.capacity() {
             self.state.faults.push((t, f));
@@ -362,7 +443,6 @@ impl Engine {
         // --- measurement
         let read_ok = raw.is_ok();
         let raw_ref = raw.as_ref().ok();
-        self.safety.observe_sample(raw_ref);
         if let Ok(r) = raw {
             self.state.last_raw = Some(r);
         } else {
@@ -388,19 +468,46 @@ impl Engine {
             theta_ref_dot += d;
         }
         let theta_c = meas.theta + d_theta;
-        // --- estimate
+        // --- validate and estimate: predict over the periods since the last sample, correct
+        // with the angles the validation accepted.
         let t_est0 = Instant::now();
+        let skipped = std::mem::take(&mut self.state.skipped_pending);
+        let periods = 1 + skipped;
+        let mode_before = self.supervisor.mode();
+        let upright = mode_before.is_upright();
+        for _ in 0..periods {
+            self.estimator.predict(self.state.u_prev);
+            if let Some(b) = self.balance_estimator.as_mut().filter(|_| upright) {
+                b.predict(self.state.u_prev);
+            }
+        }
+        let verdict = self.validator.check(&SampleIn {
+            periods,
+            raw: raw_ref,
+            y: [theta_c, meas.alpha],
+            x_prev: self.state.x_prev,
+            u_prev: self.state.u_prev,
+        });
+        self.note_verdict(t, k, &verdict);
         let x_main = self
             .estimator
-            .update(theta_c, meas.alpha, self.state.u_prev);
-        let mode_before = self.supervisor.mode();
+            .correct(theta_c, meas.alpha, verdict.valid);
         let (x, u_dist) = match self.balance_estimator.as_mut() {
-            Some(b) if mode_before.is_upright() => (
-                b.update(theta_c, meas.alpha, self.state.u_prev),
+            Some(b) if upright => (
+                b.correct(theta_c, meas.alpha, verdict.valid),
                 b.input_disturbance(),
             ),
             _ => (x_main, self.estimator.input_disturbance()),
         };
+        // What the controllers and the safety layer read for a rejected angle: the estimate.
+        let theta_used = if verdict.valid[0] { theta_c } else { x[0] };
+        let alpha_used = if verdict.valid[1] { meas.alpha } else { x[1] };
+        let theta_trip = if verdict.valid[0] {
+            meas.theta
+        } else {
+            x[0] - d_theta
+        };
+        self.state.x_prev = x;
         let t_ctl0 = Instant::now();
         // --- supervisor and controller
         let vsat = self.safety.config().vsat;
@@ -408,8 +515,8 @@ impl Engine {
             t,
             k,
             x,
-            theta_meas: theta_c,
-            alpha_meas: meas.alpha,
+            theta_meas: theta_used,
+            alpha_meas: alpha_used,
             theta_ref,
             theta_ref_dot,
             u_prev: self.state.u_prev,
@@ -424,7 +531,11 @@ impl Engine {
         };
         let t_saf0 = Instant::now();
         // --- safety
-        // The root cause first: a non-finite estimate also makes the stabiliser fail.
+        // The root cause first: a rejection beyond the ride-through window, then a non-finite
+        // estimate (which also makes the stabiliser fail).
+        if let Some(f) = verdict.latch {
+            self.safety.trip(f);
+        }
         if !est_finite {
             self.safety.trip(Fault::NonFiniteMeasurement);
         }
@@ -433,7 +544,7 @@ impl Engine {
         }
         let v_req = decision.map_or(0.0, |d| d.v);
         self.safety.observe_tach(meas.theta, meas.theta_dot_tach);
-        let out = self.safety.apply(v_req, meas.theta, meas.alpha, raw_ref);
+        let out = self.safety.apply(v_req, theta_trip, alpha_used, raw_ref);
         if let Some(f) = self.safety.fault() {
             if self.supervisor.mode() != Mode::Fault {
                 self.note_fault(t, k, f);
@@ -489,7 +600,7 @@ impl Engine {
             post_write_ns: 0,
             total_ns: ns(tick_start, t_end),
             deadline_miss: false,
-            skipped: 0,
+            skipped,
         };
         let xs = true_state.unwrap_or([x[0], x[1], x[2], x[3]]);
         if self.state.trace.len() < self.state.trace.capacity() {
@@ -713,12 +824,12 @@ fn run_loop<D: QubeIo>(
         let raw = dev.read();
         let read_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         let ts = dev.true_state();
-        let out = engine.tick(k, raw, ts, tick_start, read_ns, wake_ns);
         let skipped = dev.skipped_samples();
         if skipped != skipped_seen {
             engine.note_skipped(skipped.saturating_sub(skipped_seen).min(u32::MAX as u64) as u32);
             skipped_seen = skipped;
         }
+        let out = engine.tick(k, raw, ts, tick_start, read_ns, wake_ns);
         let tw = Instant::now();
         let write_ok = if out.stop_motor {
             dev.safe_stop();
