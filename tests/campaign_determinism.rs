@@ -206,6 +206,7 @@ fn cli_campaign_json_and_merge() {
         "runs",
         "success_rate",
         "success_ci95",
+        "by_fault_class",
         "constraint_violations",
         "worst_abs_theta_deg",
         "worst_abs_v",
@@ -218,6 +219,12 @@ fn cli_campaign_json_and_merge() {
         assert!(full.get(k).is_some(), "--json lacks `{k}`");
     }
     assert_eq!(full["runs"], 40);
+    let classes = &full["by_fault_class"];
+    let by_class: u64 = ["no_fault", "transient", "persistent"]
+        .iter()
+        .map(|c| classes[c]["runs"].as_u64().expect("class runs"))
+        .sum();
+    assert_eq!(by_class, 40, "{classes}");
     for k in ["p50", "p90", "p99", "max"] {
         assert!(full["t_catch_s"].get(k).is_some());
     }
@@ -241,6 +248,7 @@ fn cli_campaign_json_and_merge() {
         "runs",
         "successes",
         "success_ci95",
+        "by_fault_class",
         "t_catch_s",
         "faults",
         "fallbacks",

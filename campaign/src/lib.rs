@@ -7,7 +7,8 @@
 //! * [`fault`]: fault injection as wrappers (device, simulator disturbance, measurement hook,
 //!   controller), so the runtime's own safety layer and supervisor handle the faults;
 //! * [`exec`]: one run -> [`RunOutcome`]; a range of runs on the rayon pool;
-//! * [`report`]: aggregate (Wilson interval, quantiles, worst cases), shards and merge,
+//! * [`report`]: aggregate (Wilson interval, success by fault class, quantiles, worst cases),
+//!   shards and merge,
 //!   failure artefacts and the table (the summary figure is drawn by the CLI,
 //!   `src/figures/campaign.rs`).
 //!
@@ -31,6 +32,7 @@ pub mod spec;
 
 pub use exec::{execute, run_range, shard_range, Executed, InjectedFault, RunOutcome};
 pub use report::{
-    aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, Quantiles, ShardResult,
+    aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, ClassStats, FaultClass, Quantiles,
+    ShardResult, TRANSIENT_TICKS,
 };
 pub use spec::{run_rng, Campaign, CampaignError, CampaignSpec, Dist, FaultKind, RunPlan};

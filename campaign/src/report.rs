@@ -5,8 +5,8 @@
 //! The aggregate is a pure function of the per-run outcomes sorted by index, so merging the
 //! shards of a campaign gives exactly the unsharded aggregate (apart from `wall_s`).
 
-use crate::exec::{execute, RunOutcome};
-use crate::spec::{Campaign, CampaignError};
+use crate::exec::{execute, InjectedFault, RunOutcome};
+use crate::spec::{Campaign, CampaignError, FaultKind};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -79,6 +79,93 @@ pub struct Worst {
     pub value: f64,
 }
 
+/// Longest fault, in ticks, that still counts as transient (dropout, NaN, frozen count, late
+/// solver): the issue's definition, equal to the default ride-through window of the runtime's
+/// measurement validation (`[safety] ride_through_ticks`, 20 ms). A voltage pulse is always
+/// transient.
+pub const TRANSIENT_TICKS: u64 = 10;
+
+/// Which faults a run got: none, only transient ones, or at least one persistent one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultClass {
+    /// No injected fault.
+    None,
+    /// Every injected fault lasts at most [`TRANSIENT_TICKS`] or is a voltage pulse.
+    Transient,
+    /// At least one longer fault.
+    Persistent,
+}
+
+impl FaultClass {
+    /// The class of a run's injected faults (as planned, whether or not they fired).
+    pub fn of(faults: &[InjectedFault]) -> Self {
+        if faults.is_empty() {
+            FaultClass::None
+        } else if faults
+            .iter()
+            .all(|f| f.kind == FaultKind::Voltage || f.ticks <= TRANSIENT_TICKS)
+        {
+            FaultClass::Transient
+        } else {
+            FaultClass::Persistent
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FaultClass::None => "no_fault",
+            FaultClass::Transient => "transient",
+            FaultClass::Persistent => "persistent",
+        }
+    }
+}
+
+/// Success and safety of the runs of one [`FaultClass`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClassStats {
+    pub runs: u64,
+    pub successes: u64,
+    /// 0 when there are no runs.
+    pub success_rate: f64,
+    /// Wilson score interval ([0, 1] when there are no runs).
+    pub success_ci95: [f64; 2],
+    pub safe_runs: u64,
+    pub constraint_violations: u64,
+    /// The failed runs by final state (`balanced` means caught and balancing but with a
+    /// violation).
+    pub failures: BTreeMap<String, u64>,
+}
+
+impl ClassStats {
+    fn of<'a>(outs: impl Iterator<Item = &'a RunOutcome>) -> Self {
+        let (mut n, mut k, mut safe, mut viol) = (0, 0, 0, 0);
+        let mut failures = BTreeMap::new();
+        for o in outs {
+            n += 1;
+            k += o.success as u64;
+            safe += o.safe as u64;
+            viol += (o.violation_ticks > 0) as u64;
+            if !o.success {
+                let why = match &o.latched_fault {
+                    Some(f) => format!("latched:{f}"),
+                    None => o.final_state.clone(),
+                };
+                *failures.entry(why).or_insert(0) += 1;
+            }
+        }
+        ClassStats {
+            runs: n,
+            successes: k,
+            success_rate: if n == 0 { 0.0 } else { k as f64 / n as f64 },
+            success_ci95: wilson95(k, n),
+            safe_runs: safe,
+            constraint_violations: viol,
+            failures,
+        }
+    }
+}
+
 /// The campaign aggregate (`--json` prints it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
@@ -88,6 +175,9 @@ pub struct Aggregate {
     pub successes: u64,
     pub success_rate: f64,
     pub success_ci95: [f64; 2],
+    /// Success split by the class of the injected faults: `no_fault`, `transient`,
+    /// `persistent` (see [`FaultClass`]); every class is present, possibly with 0 runs.
+    pub by_fault_class: BTreeMap<String, ClassStats>,
     /// Runs ending balanced or with a latched fault, without violation.
     pub safe_runs: u64,
     /// Runs with any constraint violation.
@@ -179,6 +269,13 @@ pub fn aggregate(c_name: &str, fingerprint: u64, outs: &[RunOutcome], wall_s: f6
         successes: k,
         success_rate: if n == 0 { 0.0 } else { k as f64 / n as f64 },
         success_ci95: wilson95(k, n),
+        by_fault_class: [FaultClass::None, FaultClass::Transient, FaultClass::Persistent]
+            .into_iter()
+            .map(|c| {
+                let st = ClassStats::of(outs.iter().filter(|o| FaultClass::of(&o.faults) == c));
+                (c.as_str().to_string(), st)
+            })
+            .collect(),
         safe_runs: outs.iter().filter(|o| o.safe).count() as u64,
         constraint_violations: outs.iter().filter(|o| o.violation_ticks > 0).count() as u64,
         violation_ticks: outs.iter().map(|o| o.violation_ticks).sum(),
@@ -238,6 +335,24 @@ impl Aggregate {
             "success_rate             {:.4}  (95% CI {:.4} .. {:.4}; {} runs)",
             self.success_rate, self.success_ci95[0], self.success_ci95[1], self.successes
         );
+        for c in [FaultClass::None, FaultClass::Transient, FaultClass::Persistent] {
+            if let Some(st) = self.by_fault_class.get(c.as_str()) {
+                let _ = writeln!(
+                    s,
+                    "  {:<22} {:.4}  (95% CI {:.4} .. {:.4}; {}/{} runs, {} safe)",
+                    c.as_str(),
+                    st.success_rate,
+                    st.success_ci95[0],
+                    st.success_ci95[1],
+                    st.successes,
+                    st.runs,
+                    st.safe_runs
+                );
+                if !st.failures.is_empty() {
+                    let _ = writeln!(s, "    failures {:?}", st.failures);
+                }
+            }
+        }
         let _ = writeln!(s, "safe_runs                {}", self.safe_runs);
         let _ = writeln!(
             s,
@@ -437,4 +552,94 @@ pub fn keep_failures(
 /// Default output directory of a campaign: `out/campaigns/<name>`.
 pub fn default_out(c: &Campaign) -> PathBuf {
     PathBuf::from("out").join("campaigns").join(c.name())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fault(kind: FaultKind, ticks: u64) -> InjectedFault {
+        InjectedFault {
+            kind,
+            t_s: 1.0,
+            ticks,
+            fired_ticks: ticks,
+            handled: "none -> balanced".into(),
+        }
+    }
+
+    fn run(index: u64, success: bool, faults: Vec<InjectedFault>) -> RunOutcome {
+        RunOutcome {
+            index,
+            success,
+            safe: true,
+            caught: true,
+            t_catch_s: Some(1.0),
+            final_state: if success { "balanced" } else { "fault_latched" }.into(),
+            latched_fault: (!success).then(|| "stale_measurement".to_string()),
+            max_abs_theta_deg: 10.0,
+            max_abs_theta_deg_before_trip: 10.0,
+            max_abs_v: 5.0,
+            violation_ticks: 0,
+            worst_theta_excess_deg: 0.0,
+            worst_v_excess: 0.0,
+            falls: 0,
+            faults,
+            fallbacks: BTreeMap::new(),
+            tick_us_p99: 1.0,
+            tick_us_max: 2.0,
+            trace_hash: index,
+        }
+    }
+
+    #[test]
+    fn fault_classes_follow_the_issue_definition() {
+        use FaultKind::*;
+        assert_eq!(FaultClass::of(&[]), FaultClass::None);
+        for k in [Dropout, StuckEncoder, Nan, SolverTimeout] {
+            assert_eq!(FaultClass::of(&[fault(k, 10)]), FaultClass::Transient);
+            assert_eq!(FaultClass::of(&[fault(k, 11)]), FaultClass::Persistent);
+        }
+        // A voltage pulse is transient whatever its length; one long fault makes the run
+        // persistent.
+        assert_eq!(
+            FaultClass::of(&[fault(Voltage, 50), fault(Nan, 2)]),
+            FaultClass::Transient
+        );
+        assert_eq!(
+            FaultClass::of(&[fault(Voltage, 5), fault(StuckEncoder, 200)]),
+            FaultClass::Persistent
+        );
+    }
+
+    #[test]
+    fn aggregate_splits_success_by_fault_class_with_wilson_intervals() {
+        let mut outs = Vec::new();
+        for i in 0..10 {
+            outs.push(run(i, i != 0, vec![]));
+        }
+        for i in 10..14 {
+            outs.push(run(i, i < 13, vec![fault(FaultKind::Nan, 2)]));
+        }
+        outs.push(run(14, false, vec![fault(FaultKind::StuckEncoder, 300)]));
+        let a = aggregate("t", 0, &outs, 0.0);
+        let c = &a.by_fault_class;
+        assert_eq!(c.len(), 3);
+        let none = &c["no_fault"];
+        assert_eq!((none.runs, none.successes), (10, 9));
+        assert_eq!(none.success_ci95, wilson95(9, 10));
+        assert_eq!(none.failures["latched:stale_measurement"], 1);
+        assert_eq!((c["transient"].runs, c["transient"].successes), (4, 3));
+        let p = &c["persistent"];
+        assert_eq!((p.runs, p.successes, p.success_rate), (1, 0, 0.0));
+        // The classes partition the runs.
+        let total: u64 = c.values().map(|s| s.runs).sum();
+        assert_eq!(total, a.runs);
+        let t = a.table();
+        assert!(t.contains("transient") && t.contains("persistent"), "{t}");
+        // An empty class reports its interval as [0, 1].
+        let a = aggregate("t", 0, &outs[..10], 0.0);
+        assert_eq!(a.by_fault_class["persistent"].runs, 0);
+        assert_eq!(a.by_fault_class["persistent"].success_ci95, [0.0, 1.0]);
+    }
 }
