@@ -77,6 +77,11 @@ pub struct SupervisorConfig {
     /// Time budget of the non-stabiliser controllers [us]; enforced in real time only (in
     /// simulated time it would make runs depend on the host's speed).
     pub budget_us: Option<f64>,
+    /// Ticks in a row the running stabiliser may fail (a late or failed solve) while its last
+    /// good command is held; one more latches `stabiliser_failed`. A single late answer of a
+    /// balancing stabiliser is a transient a real loop rides through (20 ms of a held command
+    /// do not drop a balanced pendulum); 0 latches on the first failure.
+    pub stabiliser_hold_ticks: u32,
 }
 
 impl Default for SupervisorConfig {
@@ -92,6 +97,7 @@ impl Default for SupervisorConfig {
             fall_angle_deg: 30.0,
             fall_hold_s: 0.1,
             budget_us: None,
+            stabiliser_hold_ticks: 10,
         }
     }
 }
@@ -136,6 +142,12 @@ impl SupervisorConfig {
             if !(b > 0.0 && b.is_finite()) {
                 return Err(format!("key `budget_us`: must be > 0, got {b}"));
             }
+        }
+        if self.stabiliser_hold_ticks > 500 {
+            return Err(format!(
+                "key `stabiliser_hold_ticks`: must be <= 500, got {}",
+                self.stabiliser_hold_ticks
+            ));
         }
         Ok(())
     }
@@ -210,6 +222,12 @@ pub struct Supervisor {
     last_active: Option<Role>,
     /// A deadline miss of `Role`'s decide or prepare phase, acted on at the next step.
     pending_miss: Option<(Role, Phase)>,
+    /// The running stabiliser's last good command and its failed ticks since (see
+    /// `stabiliser_hold_ticks`).
+    stab_last_v: f64,
+    stab_failed_run: u32,
+    /// Ticks on which a failed stabiliser's last command was held.
+    stabiliser_holds: u64,
 }
 
 impl Supervisor {
@@ -250,6 +268,9 @@ impl Supervisor {
             ran: [None, None],
             last_active: None,
             pending_miss: None,
+            stab_last_v: 0.0,
+            stab_failed_run: 0,
+            stabiliser_holds: 0,
         })
     }
 
@@ -269,6 +290,12 @@ impl Supervisor {
     /// Transitions that did not fit in the preallocated record.
     pub fn dropped_transitions(&self) -> u64 {
         self.dropped_transitions
+    }
+
+    /// Ticks on which the running stabiliser failed and its last good command was held
+    /// (`stabiliser_hold_ticks`).
+    pub fn stabiliser_holds(&self) -> u64 {
+        self.stabiliser_holds
     }
 
     /// Time of the first hand-over to the stabiliser from a swing-up.
@@ -368,6 +395,8 @@ impl Supervisor {
         self.record(inp.t, inp.k, to, reason);
         let after = self.role(to);
         if after != before {
+            // A newly engaged stabiliser has no good command to hold yet.
+            self.stab_failed_run = self.cfg.stabiliser_hold_ticks;
             if let Some(r) = after {
                 if let Some(c) = self.ctrl(r) {
                     c.engage(&inp.x, inp.t);
@@ -487,13 +516,24 @@ impl Supervisor {
                 Outcome::Failed(s) => Some(Reason::ControllerFailed(s)),
                 Outcome::Finished => Some(Reason::Finished),
             };
+            if role == Role::Stabiliser && fallback.is_none() {
+                self.stab_last_v = v;
+                self.stab_failed_run = 0;
+            }
             if let Some(reason) = fallback {
                 let is_failure = !matches!(reason, Reason::Finished);
                 match role {
                     Role::Stabiliser => {
                         if is_failure && !matches!(reason, Reason::OverBudget) {
-                            fault = Some(Fault::StabiliserFailed);
-                            v = 0.0;
+                            // Hold the last good command through a short failure.
+                            self.stab_failed_run = self.stab_failed_run.saturating_add(1);
+                            if self.stab_failed_run <= self.cfg.stabiliser_hold_ticks {
+                                v = self.stab_last_v;
+                                self.stabiliser_holds += 1;
+                            } else {
+                                fault = Some(Fault::StabiliserFailed);
+                                v = 0.0;
+                            }
                         }
                     }
                     Role::Tracker => {
@@ -687,6 +727,75 @@ mod tests {
         assert_eq!(s.step(&inp(1.0, PI + 0.05, 5.0)).mode, Mode::SwingUp);
         assert_eq!(s.step(&inp(1.002, PI - 0.05, -5.0)).mode, Mode::SwingUp);
         assert_eq!(s.step(&inp(1.004, PI + 0.05, -5.0)).mode, Mode::Catch);
+    }
+
+    /// A stabiliser that fails on ticks `[k0, k1)` and commands `v` otherwise.
+    struct FailsOn(u64, u64, f64);
+    impl Controller for FailsOn {
+        fn name(&self) -> &'static str {
+            "stab"
+        }
+        fn engage(&mut self, _x: &State, _t: f64) {}
+        fn update(&mut self, i: &ControlInput) -> Outcome {
+            if i.k >= self.0 && i.k < self.1 {
+                Outcome::Failed("injected")
+            } else {
+                Outcome::Command(self.2 + i.k as f64 * 1e-3)
+            }
+        }
+    }
+
+    /// A balancing stabiliser that fails for up to `stabiliser_hold_ticks` holds its last
+    /// good command and goes on; one failed tick more latches `stabiliser_failed`.
+    #[test]
+    fn a_short_stabiliser_failure_holds_its_last_command() {
+        let balance = SupervisorConfig {
+            start: StartMode::Balance,
+            ..SupervisorConfig::default()
+        };
+        for (fail_ticks, latches) in [(1u64, false), (10, false), (11, true)] {
+            let c = Controllers {
+                stabiliser: Some(Box::new(FailsOn(500, 500 + fail_ticks, 1.0))),
+                ..Default::default()
+            };
+            let mut s = Supervisor::new(balance, c, false).unwrap();
+            let mut latched = None;
+            for k in 0..600u64 {
+                let d = s.step(&inp(k as f64 * 0.002, PI, 0.0));
+                if k > 20 {
+                    assert!(d.mode.is_upright(), "tick {k}: {d:?}");
+                }
+                if (500..500 + fail_ticks.min(10)).contains(&k) {
+                    // The command of tick 499 is held.
+                    assert_eq!((d.v, d.fault), (1.0 + 499e-3, None), "tick {k}");
+                }
+                if d.fault.is_some() {
+                    latched = Some((k, d.fault.unwrap(), d.v));
+                    break;
+                }
+                if k >= 500 + fail_ticks {
+                    assert_eq!(d.v, 1.0 + k as f64 * 1e-3);
+                }
+            }
+            if latches {
+                assert_eq!(latched, Some((510, Fault::StabiliserFailed, 0.0)));
+            } else {
+                assert_eq!(latched, None);
+                assert_eq!(s.stabiliser_holds(), fail_ticks);
+            }
+        }
+        // A stabiliser failing on its first tick has nothing to hold: it latches at once.
+        let c = Controllers {
+            stabiliser: Some(Box::new(FailsOn(0, 1000, 1.0))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(balance, c, false).unwrap();
+        let first = (0..50u64)
+            .map(|k| s.step(&inp(k as f64 * 0.002, PI, 0.0)))
+            .find(|d| d.fault.is_some())
+            .expect("latches");
+        assert_eq!((first.fault, first.v), (Some(Fault::StabiliserFailed), 0.0));
+        assert_eq!(s.stabiliser_holds(), 0);
     }
 
     #[test]
