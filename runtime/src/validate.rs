@@ -104,7 +104,11 @@ pub struct ValidationConfig {
     /// Rate uncertainty of the prediction of a held count, beyond the rate's quantisation
     /// [rad/s]: the allowance grows by this times the hold's length.
     pub frozen_rate_tol: f64,
-    /// Relative uncertainty of the model's terms in that prediction (parameter spread).
+    /// Relative uncertainty of the model's terms in that prediction (parameter spread, the
+    /// sub-count offset of the held angle, input delay), < 1: the allowance is this fraction
+    /// of the summed size of the terms, so only a prediction whose terms agree is trusted.
+    /// 0.7 keeps a balanced pendulum (whose arm motion and gravity nearly cancel) from ever
+    /// tripping the test on the shipped +-10 % campaigns.
     pub frozen_model_tol: f64,
     /// Factor on the design's static friction torque `tau_s` that may hold the arm still
     /// against the motor torque in the arm's frozen-count test.
@@ -118,7 +122,7 @@ impl Default for ValidationConfig {
             accel_margin: 2.0,
             frozen_counts: 3.0,
             frozen_rate_tol: 0.5,
-            frozen_model_tol: 0.3,
+            frozen_model_tol: 0.7,
             friction_margin: 3.0,
         }
     }
@@ -146,6 +150,13 @@ impl ValidationConfig {
                 return Err(format!("key `validation.{k}`: must be >= 0, got {v}"));
             }
         }
+        if self.frozen_model_tol >= 1.0 {
+            // The allowance would cover every prediction: the test could never fire.
+            return Err(format!(
+                "key `validation.frozen_model_tol`: must be < 1, got {}",
+                self.frozen_model_tol
+            ));
+        }
         Ok(())
     }
 }
@@ -158,7 +169,7 @@ pub struct SampleIn<'a> {
     pub periods: u32,
     /// The raw sample (None: the read failed).
     pub raw: Option<&'a RawSample>,
-    /// `[theta, alpha]` in model units, as the estimators would get them.
+    /// The encoder angles `[theta, alpha]` in model units (before any test signal is added).
     pub y: [f64; 2],
     /// The estimate the controller used on the previous tick.
     pub x_prev: State,

@@ -481,10 +481,12 @@ impl Engine {
                 b.predict(self.state.u_prev);
             }
         }
+        // The encoders are validated, not the test signal added to the arm angle (a step of
+        // a `theta` disturbance is no sensor fault).
         let verdict = self.validator.check(&SampleIn {
             periods,
             raw: raw_ref,
-            y: [theta_c, meas.alpha],
+            y: [meas.theta, meas.alpha],
             x_prev: self.state.x_prev,
             u_prev: self.state.u_prev,
         });
