@@ -3,6 +3,9 @@
 //! |V| <= 10 V and |theta| <= 120 deg until the trip, the fault must really have altered the
 //! run, and the run must end balancing, idle, or with the motor stopped by a latched fault.
 //!
+//! A NaN sample or a dropout of up to 10 ticks is ridden through (`handled` starts with
+//! `ridden_through`, nothing latches); a longer dropout latches `stale_measurement`.
+//!
 //! The balance stack is held to that strictly. The swing-up stack also has runs that end
 //! still swinging up after the fault (the supervisor's retry loop, within the limits, e.g. a
 //! pendulum that fell when its encoder stuck): those are allowed only if the run has no
@@ -104,9 +107,24 @@ fn check(base: &str, runs: u64, strict: bool) {
             "{base} {name}: only {fired}/{runs} injections fired"
         );
         if kind == FaultKind::Nan || (kind == FaultKind::Dropout && strict) {
-            // A NaN always latches a fault; so does a dropout of >= 5 ticks while balancing.
-            let latched = outs.iter().filter(|o| o.latched_fault.is_some()).count();
-            assert!(latched > 0, "{name}: no latched fault");
+            // The measurement validation rides through up to `ride_through_ticks` (10) bad
+            // samples on the model; a longer dropout latches `stale_measurement`.
+            for o in &outs {
+                let f = &o.faults[0];
+                if f.fired_ticks == 0 {
+                    continue;
+                }
+                if f.ticks <= 10 {
+                    assert_eq!(o.latched_fault, None, "{base} {name}: {o:?}");
+                    assert!(f.handled.starts_with("ridden_through"), "{o:?}");
+                } else if kind == FaultKind::Dropout {
+                    assert_eq!(
+                        o.latched_fault.as_deref(),
+                        Some("stale_measurement"),
+                        "{o:?}"
+                    );
+                }
+            }
         }
     }
     assert!(
