@@ -18,7 +18,11 @@ use std::sync::atomic::AtomicBool;
 const TRANSIENT: [(&str, &str, &str); 6] = [
     ("single NaN", "nan", "window_s = {W}\nticks = [1, 1]"),
     ("short dropout", "dropout", "window_s = {W}\nticks = [1, 4]"),
-    ("5-10 stale samples", "dropout", "window_s = {W}\nticks = [5, 10]"),
+    (
+        "5-10 stale samples",
+        "dropout",
+        "window_s = {W}\nticks = [5, 10]",
+    ),
     (
         "frozen pendulum count",
         "stuck_encoder",
@@ -163,8 +167,7 @@ fn a_stuck_pendulum_encoder_ends_safe() {
         assert!(o.safe, "run {} ends unsafe: {o:?}", o.index);
         assert_eq!(o.violation_ticks, 0);
         assert!(
-            o.final_state == "balanced"
-                || o.latched_fault.as_deref() == Some("encoder_frozen"),
+            o.final_state == "balanced" || o.latched_fault.as_deref() == Some("encoder_frozen"),
             "run {}: {o:?}",
             o.index
         );

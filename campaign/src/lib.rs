@@ -32,7 +32,7 @@ pub mod spec;
 
 pub use exec::{execute, run_range, shard_range, Executed, InjectedFault, RunOutcome};
 pub use report::{
-    aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, ClassStats, FaultClass, Quantiles,
-    ShardResult, TRANSIENT_TICKS,
+    aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, ClassStats, FaultClass,
+    Quantiles, ShardResult, TRANSIENT_TICKS,
 };
 pub use spec::{run_rng, Campaign, CampaignError, CampaignSpec, Dist, FaultKind, RunPlan};

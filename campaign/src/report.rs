@@ -98,6 +98,13 @@ pub enum FaultClass {
 }
 
 impl FaultClass {
+    /// Every class, in the order of the table.
+    pub const ALL: [FaultClass; 3] = [
+        FaultClass::None,
+        FaultClass::Transient,
+        FaultClass::Persistent,
+    ];
+
     /// The class of a run's injected faults (as planned, whether or not they fired).
     pub fn of(faults: &[InjectedFault]) -> Self {
         if faults.is_empty() {
@@ -269,7 +276,7 @@ pub fn aggregate(c_name: &str, fingerprint: u64, outs: &[RunOutcome], wall_s: f6
         successes: k,
         success_rate: if n == 0 { 0.0 } else { k as f64 / n as f64 },
         success_ci95: wilson95(k, n),
-        by_fault_class: [FaultClass::None, FaultClass::Transient, FaultClass::Persistent]
+        by_fault_class: FaultClass::ALL
             .into_iter()
             .map(|c| {
                 let st = ClassStats::of(outs.iter().filter(|o| FaultClass::of(&o.faults) == c));
@@ -335,7 +342,7 @@ impl Aggregate {
             "success_rate             {:.4}  (95% CI {:.4} .. {:.4}; {} runs)",
             self.success_rate, self.success_ci95[0], self.success_ci95[1], self.successes
         );
-        for c in [FaultClass::None, FaultClass::Transient, FaultClass::Persistent] {
+        for c in FaultClass::ALL {
             if let Some(st) = self.by_fault_class.get(c.as_str()) {
                 let _ = writeln!(
                     s,

@@ -514,9 +514,8 @@ impl MeasurementValidator {
         if j == 1 {
             // Pendulum held at alpha_f, driven by the measured arm.
             let (sf, cf) = t.y.sin_cos();
-            let acc = (-m.gp * sf + m.jpp * sf * cf * s.x_prev[2] * s.x_prev[2]
-                - m.bp * h.rate0)
-                / m.jpp;
+            let acc =
+                (-m.gp * sf + m.jpp * sf * cf * s.x_prev[2] * s.x_prev[2] - m.bp * h.rate0) / m.jpp;
             for _ in 0..periods {
                 h.d_rate += acc * ts;
                 h.d += h.d_rate * ts;
@@ -600,7 +599,10 @@ mod tests {
         // The pendulum swinging at up to 15 rad/s, the arm at up to 3 rad/s.
         let y = |k: u64| {
             let t = k as f64 * TS;
-            [quant(0.5 * (3.0 * t).sin()), quant(1.0 + 1.5 * (10.0 * t).sin())]
+            [
+                quant(0.5 * (3.0 * t).sin()),
+                quant(1.0 + 1.5 * (10.0 * t).sin()),
+            ]
         };
         let x = |k: u64| {
             let t = k as f64 * TS;
@@ -704,7 +706,11 @@ mod tests {
         let mut first = None;
         for k in 0..400u64 {
             let t = k as f64 * TS;
-            let a = if k >= 300 { alpha(300.0 * TS) } else { alpha(t) };
+            let a = if k >= 300 {
+                alpha(300.0 * TS)
+            } else {
+                alpha(t)
+            };
             let r = raw(k);
             let x = State::new(0.0, alpha(t), 0.0, 4.8 * (6.0 * t).cos());
             let d = v.check(&sample(&r, [0.0, quant(a)], x));

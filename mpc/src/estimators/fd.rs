@@ -171,13 +171,19 @@ mod tests {
         assert!((x[1] - y(53)[1]).abs() < 1e-12, "{x}");
         for k in 54..60 {
             let x = *fd.update(&y(k), 0.0);
-            assert!((x[2] - 3.0).abs() < 1e-9 && (x[3] + 1.5).abs() < 1e-9, "{x}");
+            assert!(
+                (x[2] - 3.0).abs() < 1e-9 && (x[3] + 1.5).abs() < 1e-9,
+                "{x}"
+            );
         }
         // Several predictions then one correction (samples skipped by the device): the same.
         for _ in 0..3 {
             fd.predict(0.0);
         }
         let x = *fd.correct(&y(62), [true, true]);
-        assert!((x[2] - 3.0).abs() < 1e-9 && (x[3] + 1.5).abs() < 1e-9, "{x}");
+        assert!(
+            (x[2] - 3.0).abs() < 1e-9 && (x[3] + 1.5).abs() < 1e-9,
+            "{x}"
+        );
     }
 }

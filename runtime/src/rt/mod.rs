@@ -387,7 +387,9 @@ impl Engine {
         let run = v.run[0].max(v.run[1]);
         let eps = &mut self.state.episodes;
         if v.rejected() {
-            let cause = v.cause[0].or(v.cause[1]).expect("a rejected angle has a cause");
+            let cause = v.cause[0]
+                .or(v.cause[1])
+                .expect("a rejected angle has a cause");
             if let Some(e) = eps.last_mut().filter(|e| e.open) {
                 e.ticks = e.ticks.max(run);
                 e.latched |= v.latch.is_some();
@@ -491,9 +493,7 @@ impl Engine {
             u_prev: self.state.u_prev,
         });
         self.note_verdict(t, k, &verdict);
-        let x_main = self
-            .estimator
-            .correct(theta_c, meas.alpha, verdict.valid);
+        let x_main = self.estimator.correct(theta_c, meas.alpha, verdict.valid);
         let (x, u_dist) = match self.balance_estimator.as_mut() {
             Some(b) if upright => (
                 b.correct(theta_c, meas.alpha, verdict.valid),
