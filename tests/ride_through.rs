@@ -125,13 +125,21 @@ fn stays_up(stack: &Stack, runs: u64) {
             );
             assert_eq!(o.violation_ticks, 0);
         }
+        // A balanced pendulum's count often holds for 5-10 ticks by itself: a frozen count
+        // alters only some runs.
+        let need = if table == "stuck_encoder" {
+            3
+        } else {
+            runs * 8 / 10
+        };
         assert!(
-            fired * 10 >= runs * 8,
+            fired >= need,
             "{} {label}: only {fired}/{runs} injections fired",
             stack.base
         );
-        // The sensor faults go through the measurement validation's ride-through.
-        if matches!(table, "nan" | "dropout" | "stuck_encoder") {
+        // The stale and NaN samples go through the measurement validation's ride-through (a
+        // short frozen count of a balanced pendulum is what the model predicts: accepted).
+        if matches!(table, "nan" | "dropout") {
             assert!(
                 ridden * 10 >= fired * 8,
                 "{} {label}: {ridden} of {fired} fired faults ridden through",
@@ -151,10 +159,10 @@ fn transient_faults_are_ridden_through_by_the_mpc_stack() {
     stays_up(&MPC, 8);
 }
 
-/// A pendulum encoder stuck for 0.5-1 s while the MPC stack balances: the validation sees a
-/// count that holds while the model predicts motion, rides through it and latches
-/// `encoder_frozen` when it persists; the run ends safe (balancing, or the motor stopped by the
-/// latch), never still swinging up after a fall it followed.
+/// A pendulum encoder stuck for 0.5-1 s while the MPC stack balances ends safe: balancing, or
+/// the motor stopped by a latch (`encoder_frozen` when the validation sees the count hold while
+/// the model predicts motion; `implausible_measurement` when the count jumps on release by more
+/// than any input can move the pendulum), never still swinging up after a fall it followed.
 #[test]
 fn a_stuck_pendulum_encoder_ends_safe() {
     let body = "window_s = [3.5, 5.0]\nticks = [250, 500]\nencoder = \"pendulum\"";
@@ -167,7 +175,11 @@ fn a_stuck_pendulum_encoder_ends_safe() {
         assert!(o.safe, "run {} ends unsafe: {o:?}", o.index);
         assert_eq!(o.violation_ticks, 0);
         assert!(
-            o.final_state == "balanced" || o.latched_fault.as_deref() == Some("encoder_frozen"),
+            o.final_state == "balanced"
+                || matches!(
+                    o.latched_fault.as_deref(),
+                    Some("encoder_frozen" | "implausible_measurement")
+                ),
             "run {}: {o:?}",
             o.index
         );

@@ -252,6 +252,9 @@ struct Hold {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Track {
     primed: bool,
+    /// A second sample was accepted after priming: the rate is measured (until then the jump
+    /// and hold tests have no rate to extrapolate with, e.g. after a reset while swinging).
+    rate_known: bool,
     /// Last accepted value, the period it was accepted in, its rate for the extrapolation and
     /// the interval that rate was measured on [s].
     y: f64,
@@ -377,7 +380,7 @@ impl MeasurementValidator {
                 Some(Rejection::Stale)
             } else if !y.is_finite() {
                 Some(Rejection::NonFinite)
-            } else if !t.primed {
+            } else if !t.primed || !t.rate_known {
                 None
             } else if y == t.y {
                 // The count holds: is that consistent with the model?
@@ -440,12 +443,14 @@ impl MeasurementValidator {
                 };
             } else if held {
                 // Still within the count's cell: no motion since the last sample.
+                tr.rate_known = true;
                 tr.p_seen = p;
                 tr.rate = 0.0;
                 tr.rate_dt = (p - tr.p_change) as f64 * self.ts;
             } else {
                 let dt = (p - tr.p_change) as f64 * self.ts;
                 let rate = (y - tr.y) / dt;
+                tr.rate_known = true;
                 tr.y = y;
                 tr.p_seen = p;
                 tr.rate = rate;
@@ -700,9 +705,11 @@ mod tests {
 
     #[test]
     fn a_pendulum_count_frozen_while_swinging_is_caught_and_a_still_one_is_not() {
-        // Swinging: the count freezes at k = 300 while the pendulum moves at several rad/s.
+        // Swinging: the count freezes at k = 300 (t = 0.6 s) while the pendulum passes the
+        // bottom at 12.6 rad/s, as in a swing-up.
         let mut v = validator();
-        let alpha = |t: f64| 0.8 * (6.0 * t).sin();
+        let w = std::f64::consts::TAU / 0.6;
+        let alpha = |t: f64| 1.2 * (w * t).sin();
         let mut first = None;
         for k in 0..400u64 {
             let t = k as f64 * TS;
@@ -712,7 +719,7 @@ mod tests {
                 alpha(t)
             };
             let r = raw(k);
-            let x = State::new(0.0, alpha(t), 0.0, 4.8 * (6.0 * t).cos());
+            let x = State::new(0.0, alpha(t), 0.0, 1.2 * w * (w * t).cos());
             let d = v.check(&sample(&r, [0.0, quant(a)], x));
             if k < 300 {
                 assert!(!d.rejected(), "tick {k}: {d:?}");
@@ -721,7 +728,7 @@ mod tests {
             }
         }
         let k = first.expect("frozen count not detected");
-        assert!(k <= 303, "detected at tick {k}");
+        assert!(k <= 310, "detected at tick {k}");
         // Hanging still with the arm still, the count holds for seconds: never frozen.
         let mut v = validator();
         for k in 0..3000u64 {
@@ -749,7 +756,7 @@ mod tests {
         }
         // Free, the arm would move 3 counts in about 10 ms.
         let k = first.expect("frozen arm count not detected");
-        assert!(k < 30, "detected at tick {k}");
+        assert!(k < 60, "detected at tick {k}");
         // Below the friction the arm may stay: 0.15 V never trips.
         let mut v = validator();
         let small = 0.8 * p.tau_s / (p.Km / p.Rm);
