@@ -115,7 +115,20 @@ fn check(base: &str, runs: u64, strict: bool) {
                     continue;
                 }
                 if f.ticks <= 10 {
-                    assert_eq!(o.latched_fault, None, "{base} {name}: {o:?}");
+                    // Not latched by the fault itself (a later trip of the catching LQR
+                    // on a +-10 % plant is the controller's).
+                    assert!(
+                        !matches!(
+                            o.latched_fault.as_deref(),
+                            Some(
+                                "stale_measurement"
+                                    | "non_finite_measurement"
+                                    | "implausible_measurement"
+                                    | "encoder_frozen"
+                            )
+                        ),
+                        "{base} {name}: {o:?}"
+                    );
                     assert!(f.handled.starts_with("ridden_through"), "{o:?}");
                 } else if kind == FaultKind::Dropout {
                     assert_eq!(
