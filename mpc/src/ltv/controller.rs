@@ -365,6 +365,30 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         Ok(())
     }
 
+    /// Change the stage weights `q` and `r` while running (a live retune): validated like the
+    /// settings, the terminal cost redesigned at the current reference end point with the
+    /// fixed-size DARE ([`dare_fixed`], no heap), applied from the next preparation on. The
+    /// nominal trajectory is kept. Allocation-free, so the runtime may call it between ticks.
+    ///
+    /// On an error (invalid weights, DARE failure) nothing changes.
+    pub fn set_weights(&mut self, q: [f64; 4], r: f64) -> Result<(), LtvError> {
+        let mut s = self.settings;
+        s.q = q;
+        s.r = r;
+        s.validate()?;
+        let tl = s.stage_len();
+        let qd = Matrix4::from_diagonal(&Vector4::from(q)) * tl;
+        let rd = r * tl;
+        let (a, b) = self.end_point_linearisation();
+        let d = dare_fixed(&a, &b, &qd, rd)?;
+        self.settings = s;
+        self.qd = qd;
+        self.rd = rd;
+        self.set_terminal(a, b, d.p, d.k);
+        self.prepared = false;
+        Ok(())
+    }
+
     /// Restart at time `t` from the estimate `x`: the nominal becomes the reference from `t`
     /// on (on the branch of `x`) with `xbar_0 = x`. Call it when the MPC takes over (from the
     /// supervisor) and after a long fallback. Allocation-free.
@@ -678,5 +702,36 @@ mod tests {
         assert!((pg - pw).amax() <= 1e-9 * pw.amax(), "{pg} vs {pw}");
         assert!((mpc.terminal_gain() - want.terminal_gain()).amax() <= 1e-9);
         assert_eq!(mpc.term_lin, want.term_lin);
+    }
+
+    /// A live retune gives the terminal cost and the stage weights of an MPC built with the
+    /// new weights (the construction's DARE is the dynamic-size one, so this checks the
+    /// fixed-size one too); invalid weights change nothing.
+    #[test]
+    fn set_weights_matches_a_controller_built_with_them() {
+        let m = Model::new(&Params::default());
+        let s = LtvSettings::default();
+        let r = Reference::set_point(&m, 0.2).unwrap();
+        let (q2, r2) = ([20.0, 60.0, 0.1, 1.0], 0.3);
+        let s2 = LtvSettings { q: q2, r: r2, ..s };
+        let want = LtvMpc::new(m, s2, r.clone(), RiccatiIpm::new(s.horizon)).unwrap();
+        let mut mpc = LtvMpc::new(m, s, r, RiccatiIpm::new(s.horizon)).unwrap();
+        let x = State::new(0.0, std::f64::consts::PI + 0.05, 0.0, 0.0);
+        mpc.reset(0.0, &x).unwrap();
+        mpc.prepare();
+        let p_before = *mpc.terminal_weight();
+        assert!(mpc.set_weights(q2, 0.0).is_err());
+        assert_eq!(*mpc.terminal_weight(), p_before);
+        assert_eq!(mpc.settings().r, s.r);
+        mpc.set_weights(q2, r2).unwrap();
+        let (pw, pg) = (want.terminal_weight(), mpc.terminal_weight());
+        assert!((pg - pw).amax() <= 1e-9 * pw.amax(), "{pg} vs {pw}");
+        assert!((mpc.terminal_gain() - want.terminal_gain()).amax() <= 1e-9);
+        assert_eq!((mpc.settings().q, mpc.settings().r), (q2, r2));
+        // the next feedback rebuilds the stages with the new weights
+        assert!(mpc.feedback(&x).input().is_some());
+        let tl = s.stage_len();
+        assert!((mpc.qp().stages[0].q[(1, 1)] - q2[1] * tl).abs() < 1e-15);
+        assert!((mpc.qp().stages[3].r[(0, 0)] - r2 * tl).abs() < 1e-15);
     }
 }
