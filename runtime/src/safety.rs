@@ -99,6 +99,8 @@ pub struct Safety {
     stall_warnings: u64,
     tach: EncoderTachCheck,
     tach_mismatch: bool,
+    /// The limits the layer was built with: a live change may lower them, never raise them.
+    ceiling: SafetyConfig,
 }
 
 impl Safety {
@@ -114,11 +116,35 @@ impl Safety {
             since_write: 0,
             last_t_hw: None,
             stall_warnings: 0,
+            ceiling: cfg,
         }
     }
 
     pub fn config(&self) -> &SafetyConfig {
         &self.cfg
+    }
+
+    /// The limits the layer was built with (the scenario file's): the ceiling of
+    /// [`Self::set_limits`].
+    pub fn ceiling(&self) -> &SafetyConfig {
+        &self.ceiling
+    }
+
+    /// Change the voltage clamp [V] and the arm trip angle [deg] while running (live
+    /// steering), each within `(0, the value the layer was built with]`: a limit can be
+    /// lowered and restored, never raised above the file's. A trip angle below the arm's
+    /// present angle trips on the next tick. Between ticks; allocation-free.
+    pub fn set_limits(&mut self, vsat: f64, theta_trip_deg: f64) -> Result<(), &'static str> {
+        if !(vsat > 0.0 && vsat <= self.ceiling.vsat) {
+            return Err("vsat must be in (0, the file's vsat]");
+        }
+        if !(theta_trip_deg > 0.0 && theta_trip_deg <= self.ceiling.theta_trip_deg) {
+            return Err("theta_trip_deg must be in (0, the file's theta_trip_deg]");
+        }
+        self.cfg.vsat = vsat;
+        self.cfg.theta_trip_deg = theta_trip_deg;
+        self.theta_trip = theta_trip_deg.to_radians();
+        Ok(())
     }
 
     /// The latched fault, if any.

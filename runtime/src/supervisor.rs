@@ -23,7 +23,7 @@
 //! Every transition is recorded with its reason into a buffer preallocated at construction;
 //! nothing here allocates per tick.
 
-use crate::control::{ControlInput, Controller, Outcome};
+use crate::control::{ControlInput, Controller, Outcome, Plan, Tuning};
 use crate::types::{alpha_up, Fault, Mode, Reason, Transition};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -181,6 +181,8 @@ pub struct Supervisor {
     check_budget: bool,
     /// The controllers whose `update` ran on the current tick (for `after_write`).
     ran: [Option<Role>; 2],
+    /// Stay in `Idle` until released (a live run that waits for the operator's start).
+    hold: bool,
 }
 
 impl Supervisor {
@@ -218,6 +220,7 @@ impl Supervisor {
             first_catch: None,
             check_budget,
             ran: [None, None],
+            hold: false,
         })
     }
 
@@ -352,6 +355,103 @@ impl Supervisor {
         }
     }
 
+    /// Hold in `Idle` (the motor off) until [`Self::release`]: a live run that waits for the
+    /// operator's start. Takes effect at the next step.
+    pub fn hold(&mut self) {
+        self.hold = true;
+    }
+
+    /// End a [`Self::hold`]: the start sequence runs at the next step. `Err` when not held.
+    pub fn release(&mut self) -> Result<(), &'static str> {
+        if !self.hold {
+            return Err("already started");
+        }
+        self.hold = false;
+        Ok(())
+    }
+
+    /// True while held in `Idle`.
+    pub fn is_held(&self) -> bool {
+        self.hold
+    }
+
+    /// The operator's re-swing: the motor off (`Fall`, reason `operator: re-swing`) and, after
+    /// `fall_hold_s`, a new swing-up, as after a fall. Refused in a latched fault, while held,
+    /// and without a swing-up controller. Between ticks; allocation-free.
+    pub fn reswing(&mut self, t: f64, k: u64) -> Result<(), &'static str> {
+        if self.ctl.swingup.is_none() {
+            return Err("no swing-up controller in this stack");
+        }
+        match self.mode {
+            Mode::Fault => Err("a fault is latched"),
+            Mode::Idle if self.hold => Err("not started"),
+            _ => {
+                self.record(t, k, Mode::Fall, Reason::Operator("re-swing"));
+                Ok(())
+            }
+        }
+    }
+
+    /// The plan of the controller of the current mode (the 3D scene's ghosts); `false` when it
+    /// has none. At the scene's rate, on the tick: allocation-free.
+    pub fn plan(&self, out: &mut Plan) -> bool {
+        self.role(self.mode)
+            .and_then(|r| self.ctrl_ref(r))
+            .is_some_and(|c| c.plan(out))
+    }
+
+    /// Retune the controllers named `name` (every slot whose controller has that name; all
+    /// slots that accept `t` when `name` is None). Returns how many accepted, or the first
+    /// refusal when none did. Between ticks; allocation-free.
+    pub fn tune(&mut self, name: Option<&str>, t: Tuning) -> Result<usize, &'static str> {
+        let mut n = 0;
+        let mut err = "no controller of that name";
+        for r in [
+            Role::SwingUp,
+            Role::Stabiliser,
+            Role::Balance,
+            Role::Tracker,
+        ] {
+            if let Some(c) = self.ctrl(r) {
+                if name.is_some_and(|x| x != c.name()) {
+                    continue;
+                }
+                match c.tune(t) {
+                    Ok(()) => n += 1,
+                    Err(e) => err = e,
+                }
+            }
+        }
+        if n == 0 {
+            Err(err)
+        } else {
+            Ok(n)
+        }
+    }
+
+    /// The stabiliser's name ("none" without one).
+    pub fn stabiliser_name(&self) -> &'static str {
+        self.ctl.stabiliser.as_ref().map_or("none", |c| c.name())
+    }
+
+    /// Put `c` in the stabiliser's slot and return the one it replaces. When the stabiliser
+    /// is the active controller, `c` is engaged at `x`, `t` (bumpless start) and runs from
+    /// the next step. Between ticks; moves boxes, allocates nothing.
+    pub fn replace_stabiliser(
+        &mut self,
+        c: Box<dyn Controller>,
+        x: &qube_plant::State,
+        t: f64,
+    ) -> Option<Box<dyn Controller>> {
+        let old = self.ctl.stabiliser.replace(c);
+        if self.role(self.mode) == Some(Role::Stabiliser) {
+            if let Some(s) = self.ctl.stabiliser.as_mut() {
+                s.engage(x, t);
+            }
+        }
+        old
+    }
+
     /// One tick: mode logic, then the active controller, with fallback.
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
@@ -363,7 +463,7 @@ impl Supervisor {
         let t_in = inp.t - self.t_enter;
         // 1. Mode logic.
         match self.mode {
-            Mode::Idle if inp.t >= self.cfg.idle_s => match self.cfg.start {
+            Mode::Idle if inp.t >= self.cfg.idle_s && !self.hold => match self.cfg.start {
                 StartMode::SwingUp => self.go(inp, Mode::SwingUp, Reason::Start),
                 StartMode::Balance if in_catch => self.go(inp, Mode::Catch, Reason::CatchWindow),
                 StartMode::Balance => {}

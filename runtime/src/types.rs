@@ -154,6 +154,8 @@ pub enum Reason {
     Fault(Fault),
     /// An explicit reset cleared a fault.
     Reset,
+    /// The operator asked for it (a live command; the text says which).
+    Operator(&'static str),
 }
 
 impl std::fmt::Display for Reason {
@@ -169,6 +171,7 @@ impl std::fmt::Display for Reason {
             Reason::Finished => f.write_str("controller finished"),
             Reason::Fault(x) => write!(f, "fault: {x}"),
             Reason::Reset => f.write_str("reset"),
+            Reason::Operator(s) => write!(f, "operator: {s}"),
         }
     }
 }

@@ -15,6 +15,7 @@ pub mod energy;
 pub mod mpc;
 pub mod openloop;
 pub mod pid;
+pub mod plan;
 pub mod replay;
 pub mod state_feedback;
 pub mod stats;
@@ -22,6 +23,7 @@ pub mod stats;
 pub use energy::{EnergySwingUp, EnergySwingUpConfig};
 pub use openloop::{InputTerm, OpenLoop, OpenLoopSpec, Sines};
 pub use pid::{Pid, PidGains, PidPlusStateFeedback};
+pub use plan::{Plan, Tuning, PLAN_POINTS};
 pub use replay::{Replay, Trajectory, TrajectoryError};
 pub use state_feedback::StateFeedback;
 pub use stats::{ControllerStats, Distribution, Histogram, OutcomeCounts, TickInfo};
@@ -86,6 +88,17 @@ pub trait Controller: Send {
     fn tick_info(&self) -> Option<TickInfo> {
         None
     }
+    /// The plan after the last tick (predicted path and reference) for the 3D scene; `false`
+    /// when the controller plans nothing. Called on the tick at the scene's rate: must not
+    /// allocate.
+    fn plan(&self, _out: &mut Plan) -> bool {
+        false
+    }
+    /// Retune while running (live steering), between ticks: must not allocate. The default
+    /// refuses.
+    fn tune(&mut self, _t: Tuning) -> Result<(), &'static str> {
+        Err("this controller has no such tuning")
+    }
 }
 
 impl Controller for Box<dyn Controller> {
@@ -106,6 +119,12 @@ impl Controller for Box<dyn Controller> {
     }
     fn tick_info(&self) -> Option<TickInfo> {
         (**self).tick_info()
+    }
+    fn plan(&self, out: &mut Plan) -> bool {
+        (**self).plan(out)
+    }
+    fn tune(&mut self, t: Tuning) -> Result<(), &'static str> {
+        (**self).tune(t)
     }
 }
 

@@ -20,7 +20,7 @@
 //!   allocating), and the outcome counts by fallback reason.
 
 use super::stats::{ControllerStats, Histogram, OutcomeCounts, TickInfo};
-use super::{ControlInput, Controller, Outcome};
+use super::{ControlInput, Controller, Outcome, Plan, Tuning, PLAN_POINTS};
 use qube_mpc::ltv::{BudgetedSolver, FallbackReason, LtvMpc, QpArtefact, Reference, TickOutcome};
 use qube_plant::State;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
@@ -279,6 +279,44 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
 
     fn tick_info(&self) -> Option<TickInfo> {
         self.last_info
+    }
+
+    /// The nominal after the preparation (the prediction from the next sample on, which the
+    /// next feedback corrects) and the reference on its branch, resampled to the plan's points.
+    fn plan(&self, out: &mut Plan) -> bool {
+        let xs = self.mpc.nominal_states();
+        let n = xs.len().saturating_sub(1);
+        if n == 0 {
+            return false;
+        }
+        let tl = self.mpc.settings().stage_len();
+        let t0 = self.mpc.time();
+        let off = self.mpc.alpha_offset();
+        for i in 0..PLAN_POINTS {
+            let k = Plan::stage_of(i, n);
+            let (xr, _) = self.mpc.reference().sample(t0 + k as f64 * tl);
+            out.predicted[i] = [xs[k][0] as f32, xs[k][1] as f32];
+            out.reference[i] = [xr[0] as f32, (xr[1] + off) as f32];
+        }
+        out.n = PLAN_POINTS as u8;
+        out.dt = (n as f64 * tl / (PLAN_POINTS - 1) as f64) as f32;
+        true
+    }
+
+    fn tune(&mut self, t: Tuning) -> Result<(), &'static str> {
+        match t {
+            Tuning::MpcWeights { q, r } => {
+                let s = *self.mpc.settings();
+                self.mpc
+                    .set_weights(q.unwrap_or(s.q), r.unwrap_or(s.r))
+                    .map_err(|e| match e {
+                        qube_mpc::ltv::LtvError::Settings(_) => {
+                            "invalid MPC weights (q finite and >= 0, r finite and > 0)"
+                        }
+                        _ => "no terminal cost for these weights (the DARE failed)",
+                    })
+            }
+        }
     }
 
     fn stats(&self) -> Option<ControllerStats> {
