@@ -11,7 +11,8 @@
 //!   with optional per-tick and per-run statistics for the log and the run summary.
 //! * [`estimate`]: the estimator trait and its implementations.
 //! * [`safety`]: clamp, travel trip, NaN / stale guards, watchdog; latched faults.
-//! * [`telemetry`]: lock-free queue to an MCAP logger thread.
+//! * [`telemetry`]: lock-free queue to an MCAP logger thread; the channels, the 3D scene.
+//! * [`live`]: the Foxglove WebSocket server of `qube run --live`: watch and steer the loop.
 //! * [`signal`]: references and disturbances.
 
 // `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
@@ -21,6 +22,7 @@
 
 pub mod control;
 pub mod estimate;
+pub mod live;
 pub mod rt;
 pub mod runner;
 pub mod safety;

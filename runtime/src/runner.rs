@@ -23,6 +23,10 @@ pub struct RunOptions {
     pub realtime: bool,
     /// Telemetry queue capacity in records (default 8192, ~16 s of ticks).
     pub queue_capacity: Option<usize>,
+    /// Serve the run live to Foxglove ([`crate::live`]).
+    pub live: Option<crate::live::LiveSpec>,
+    /// Called with the live server's address once it listens, before the loop starts.
+    pub live_started: Option<fn(&str)>,
 }
 
 /// Percentiles of a timing series [us].
@@ -84,6 +88,8 @@ pub struct Summary {
     pub ticks: u64,
     pub log: Option<String>,
     pub notes: Vec<String>,
+    /// The live server's report (`qube run --live`).
+    pub live: Option<crate::live::LiveSummary>,
 }
 
 /// The run's results.
@@ -195,6 +201,7 @@ pub fn summarise(
         ticks: engine.ticks(),
         log,
         notes: report.rt_notes.clone(),
+        live: None,
     }
 }
 
@@ -239,11 +246,12 @@ pub fn run_engine_on<D: QubeIo>(
     let clock = sf.clock(opts.realtime);
     let (telemetry, logger) = match &opts.log {
         Some(p) => {
-            let (t, l) = Logger::start_with_artefacts(
+            let (t, l) = Logger::start_with_scene(
                 p,
                 opts.queue_capacity.unwrap_or(8192),
                 sf.metadata(),
                 artefacts,
+                crate::telemetry::scene::SceneGeometry::from_params(&sf.design),
             )
             .map_err(|e| ScenarioError::Io {
                 file: p.display().to_string(),
@@ -256,20 +264,44 @@ pub fn run_engine_on<D: QubeIo>(
     let mut telemetry = telemetry;
     telemetry.set_block_when_full(matches!(clock, Clock::Simulated));
     engine.telemetry = telemetry;
-    let report = rt::run(dev, &mut engine, sf.n_ticks(), clock, stop).map_err(|e| {
-        ScenarioError::Invalid {
-            file: file.clone(),
-            message: format!("device: {e}"),
+    let live = match &opts.live {
+        Some(spec) => {
+            let l = crate::live::Live::start(sf, spec, &mut engine).map_err(|message| {
+                ScenarioError::Invalid {
+                    file: file.clone(),
+                    message,
+                }
+            })?;
+            if let Some(f) = opts.live_started {
+                f(l.url());
+            }
+            Some(l)
         }
-    })?;
+        None => None,
+    };
+    let report = rt::run(dev, &mut engine, sf.n_ticks(), clock, stop);
     engine.telemetry.close(engine.last_t());
-    let summary = summarise(
+    // The server stops with the run, also when the device failed.
+    let (live, live_notes) = match live {
+        Some(l) => {
+            let notes = l.notes().to_vec();
+            (Some(l.finish()), notes)
+        }
+        None => (None, Vec::new()),
+    };
+    let report = report.map_err(|e| ScenarioError::Invalid {
+        file: file.clone(),
+        message: format!("device: {e}"),
+    })?;
+    let mut summary = summarise(
         &sf.name(),
         &engine,
         &report,
         clock,
         opts.log.as_ref().map(|p| p.display().to_string()),
     );
+    summary.live = live;
+    summary.notes.extend(live_notes);
     let log_stats = match logger {
         Some(l) => {
             let path = l.path().display().to_string();
@@ -365,6 +397,20 @@ impl Summary {
             );
         }
         let _ = writeln!(s, "dropped_records      {}", self.dropped_records);
+        if let Some(l) = &self.live {
+            let _ = writeln!(
+                s,
+                "live                 {}  clients {} (max {} at once)  messages {}  dropped_records {}  commands {} applied, {} refused, {} rejected",
+                l.url,
+                l.clients,
+                l.max_clients,
+                l.messages,
+                l.dropped_records,
+                l.commands_applied,
+                l.commands_refused,
+                l.commands_rejected
+            );
+        }
         let _ = writeln!(s, "transitions          {}", self.transitions.len());
         for t in &self.transitions {
             let _ = writeln!(

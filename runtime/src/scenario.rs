@@ -68,6 +68,9 @@ pub struct Scenario {
     pub reference_sines: Option<Sines>,
     #[serde(default)]
     pub disturbance: Vec<Disturbance>,
+    /// Serve the run live to Foxglove (`qube run --live` without the table uses the defaults).
+    #[serde(default)]
+    pub live: Option<crate::live::LiveSpec>,
 }
 
 /// The plant: the design parameter set and the device.
@@ -429,6 +432,9 @@ impl ScenarioFile {
         if let Some(SwingUpSpec::Replay { file }) = &c.swingup {
             let p = self.resolve(file);
             Trajectory::load(&p).map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
+        }
+        if let Some(l) = &s.live {
+            l.validate(self).map_err(|e| format!("[live] {e}"))?;
         }
         // Designing the gains is the final check (an infeasible design names its section).
         self.build_controllers().map(|_| ())
@@ -988,7 +994,8 @@ impl StabiliserSpec {
     }
 }
 
-fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
+/// The stabiliser controller of `s`, designed on `p` (also the live run's alternatives).
+pub fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
     let ts = p.Ts;
     Ok(match s.gains(p)? {
         StabiliserGains::StateFeedback { name, k } => Box::new(StateFeedback::new(name, k, ts)),

@@ -14,10 +14,16 @@
 //!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
 //!   `run_summary`: outcome, timing, per-controller statistics). The channel names are
 //!   [`qube_plant::log::topic`]; [`qube_plant::log`] reads the file back.
+//! * The 3D scene (`/scene`, `/tf`, [`scene`]) at the scene's rate and the live steering events
+//!   (`/live/events`); every channel is defined once in [`channels`], which the live server
+//!   ([`crate::live`]) shares, and the loop may feed a second queue to it (a *tap*,
+//!   [`Telemetry::set_tap`]) that drops and counts on its own.
+
+pub mod channels;
+pub mod scene;
 
 use crate::types::{Fault, Mode, Transition};
 use mcap::records::{MessageHeader, Metadata};
-use qube_plant::log::topic;
 use rtrb::{Consumer, Producer, RingBuffer};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -90,6 +96,15 @@ pub enum Record {
         t: f64,
         dropped: u64,
     },
+    /// The active controller's plan at the scene's rate (drives `/scene` and `/tf`; the tick
+    /// record of the same `k` comes first).
+    Plan {
+        t: f64,
+        k: u64,
+        plan: crate::control::Plan,
+    },
+    /// A live steering command the loop applied or refused (`/live/events`).
+    Live(crate::live::LiveEvent),
 }
 
 /// The RT side of the queue: never blocks, counts drops.
@@ -97,6 +112,9 @@ pub struct Telemetry {
     tx: Option<Producer<Record>>,
     dropped: u64,
     block_when_full: bool,
+    /// A second consumer (the live server): never waits, drops and counts on its own.
+    tap: Option<Producer<Record>>,
+    tap_dropped: u64,
 }
 
 impl Telemetry {
@@ -106,7 +124,26 @@ impl Telemetry {
             tx: None,
             dropped: 0,
             block_when_full: false,
+            tap: None,
+            tap_dropped: 0,
         }
+    }
+
+    /// Also send every record to `tap` (the live server's queue). The tap never blocks, in
+    /// simulated time either: a full tap drops the record and counts it
+    /// ([`Telemetry::tap_dropped`]).
+    pub fn set_tap(&mut self, tap: Producer<Record>) {
+        self.tap = Some(tap);
+    }
+
+    /// Records the tap dropped.
+    pub fn tap_dropped(&self) -> u64 {
+        self.tap_dropped
+    }
+
+    /// True when some consumer (log or tap) takes records.
+    pub fn is_active(&self) -> bool {
+        self.tx.is_some() || self.tap.is_some()
     }
 
     /// In simulated time nothing is real-time, so a full queue may wait for the logger
@@ -119,6 +156,11 @@ impl Telemetry {
     /// [`Telemetry::set_block_when_full`], for simulated time).
     #[inline]
     pub fn push(&mut self, r: Record) {
+        if let Some(tap) = self.tap.as_mut() {
+            if tap.push(r).is_err() {
+                self.tap_dropped += 1;
+            }
+        }
         if let Some(tx) = self.tx.as_mut() {
             let mut r = r;
             loop {
@@ -143,27 +185,28 @@ impl Telemetry {
         self.dropped
     }
 
-    /// End of run (not on the tick): wait for room for the final record, then close the queue.
+    /// End of run (not on the tick): wait for room for the final record, then close the queue
+    /// (and the tap's, which gets its own drop count).
     pub fn close(&mut self, t: f64) {
-        if let Some(mut tx) = self.tx.take() {
-            let deadline = Instant::now() + Duration::from_secs(5);
-            let mut rec = Record::End {
-                t,
-                dropped: self.dropped,
-            };
-            loop {
-                match tx.push(rec) {
-                    Ok(()) => break,
-                    Err(rtrb::PushError::Full(r)) => {
-                        if Instant::now() > deadline {
-                            break;
-                        }
-                        rec = r;
-                        std::thread::sleep(Duration::from_millis(1));
-                    }
-                }
-            }
+        if let Some(tx) = self.tx.take() {
+            push_end(tx, t, self.dropped, Duration::from_secs(5));
         }
+        if let Some(tap) = self.tap.take() {
+            push_end(tap, t, self.tap_dropped, Duration::from_secs(1));
+        }
+    }
+}
+
+/// Push the final record, waiting up to `wait` for room; dropping `tx` closes the queue.
+fn push_end(mut tx: Producer<Record>, t: f64, dropped: u64, wait: Duration) {
+    let deadline = Instant::now() + wait;
+    let mut rec = Record::End { t, dropped };
+    while let Err(rtrb::PushError::Full(r)) = tx.push(rec) {
+        if Instant::now() > deadline || tx.is_abandoned() {
+            break;
+        }
+        rec = r;
+        std::thread::sleep(Duration::from_millis(1));
     }
 }
 
@@ -216,6 +259,24 @@ impl Logger {
         metadata: Vec<(String, BTreeMap<String, String>)>,
         artefacts: Vec<crate::control::mpc::ArtefactReceiver>,
     ) -> Result<(Telemetry, Logger), LogError> {
+        Self::start_with_scene(
+            path,
+            capacity,
+            metadata,
+            artefacts,
+            scene::SceneGeometry::default(),
+        )
+    }
+
+    /// [`Self::start_with_artefacts`], the 3D scene drawn with `geometry` (the run's `Lr`,
+    /// `Lp`).
+    pub fn start_with_scene(
+        path: &Path,
+        capacity: usize,
+        metadata: Vec<(String, BTreeMap<String, String>)>,
+        artefacts: Vec<crate::control::mpc::ArtefactReceiver>,
+        geometry: scene::SceneGeometry,
+    ) -> Result<(Telemetry, Logger), LogError> {
         if let Some(dir) = path.parent() {
             if !dir.as_os_str().is_empty() {
                 std::fs::create_dir_all(dir).map_err(|e| LogError::Io {
@@ -228,7 +289,7 @@ impl Logger {
             file: path.into(),
             message: format!("cannot create: {e}"),
         })?;
-        let mut w = McapLog::new(BufWriter::new(file), path)?;
+        let mut w = McapLog::new(BufWriter::new(file), path, geometry)?;
         for (name, m) in metadata {
             w.metadata(&name, m)?;
         }
@@ -247,6 +308,8 @@ impl Logger {
                 tx: Some(tx),
                 dropped: 0,
                 block_when_full: false,
+                tap: None,
+                tap_dropped: 0,
             },
             Logger {
                 handle: Some(handle),
@@ -333,46 +396,22 @@ fn logger_thread(
     Ok(stats)
 }
 
-/// Channel ids, in the order they are created.
-#[derive(Debug, Clone, Copy)]
-struct Channels {
-    true_state: u16,
-    measurement: u16,
-    estimate: u16,
-    command: u16,
-    mode: u16,
-    transition: u16,
-    timing: u16,
-    fault: u16,
-    stats: u16,
-    solver: u16,
-}
-
 struct McapLog {
     w: mcap::Writer<BufWriter<File>>,
-    ch: Channels,
+    /// MCAP channel id of each [`channels::Topic`], by index.
+    ch: Vec<u16>,
+    enc: channels::Encoder,
     seq: u32,
-    buf: Vec<u8>,
     messages: u64,
     path: PathBuf,
-    last_mode: Option<Mode>,
-}
-
-fn num() -> serde_json::Value {
-    serde_json::json!({"type": "number"})
-}
-
-fn schema(title: &str, props: &[(&str, serde_json::Value)]) -> Vec<u8> {
-    let mut p = serde_json::Map::new();
-    for (k, v) in props {
-        p.insert((*k).to_string(), v.clone());
-    }
-    serde_json::to_vec(&serde_json::json!({"title": title, "type": "object", "properties": p}))
-        .expect("static schema")
 }
 
 impl McapLog {
-    fn new(out: BufWriter<File>, path: &Path) -> Result<Self, LogError> {
+    fn new(
+        out: BufWriter<File>,
+        path: &Path,
+        geometry: scene::SceneGeometry,
+    ) -> Result<Self, LogError> {
         let me = |e: mcap::McapError| LogError::Mcap {
             file: path.into(),
             message: e.to_string(),
@@ -384,126 +423,23 @@ impl McapLog {
             .chunk_size(Some(1 << 20))
             .create(out)
             .map_err(me)?;
-        let s = serde_json::json!({"type": "string"});
-        let b = serde_json::json!({"type": "boolean"});
-        let i = serde_json::json!({"type": "integer"});
-        let mut add = |topic: &str,
-                       title: &str,
-                       props: &[(&str, serde_json::Value)]|
-         -> Result<u16, LogError> {
+        let mut ch = Vec::new();
+        for d in channels::channel_defs() {
             let sid = w
-                .add_schema(title, "jsonschema", &schema(title, props))
+                .add_schema(&d.schema_name, &d.schema_encoding, &d.schema)
                 .map_err(me)?;
-            w.add_channel(sid, topic, "json", &BTreeMap::new())
-                .map_err(me)
-        };
-        let state_props = [
-            ("t", num()),
-            ("theta", num()),
-            ("alpha", num()),
-            ("theta_dot", num()),
-            ("alpha_dot", num()),
-        ];
-        let ch = Channels {
-            true_state: add(topic::TRUE_STATE, "qube.TrueState", &state_props)?,
-            measurement: add(
-                topic::MEASUREMENT,
-                "qube.Measurement",
-                &[
-                    ("t", num()),
-                    ("enc0", i.clone()),
-                    ("enc1", i.clone()),
-                    ("theta", num()),
-                    ("alpha", num()),
-                    ("read_ok", b.clone()),
-                ],
-            )?,
-            estimate: add(
-                topic::ESTIMATE,
-                "qube.Estimate",
-                &[
-                    ("t", num()),
-                    ("theta", num()),
-                    ("alpha", num()),
-                    ("theta_dot", num()),
-                    ("alpha_dot", num()),
-                    ("alpha_up", num()),
-                ],
-            )?,
-            command: add(
-                topic::COMMAND,
-                "qube.Command",
-                &[
-                    ("t", num()),
-                    ("v_requested", num()),
-                    ("v_applied", num()),
-                    ("theta_ref", num()),
-                    ("controller", s.clone()),
-                ],
-            )?,
-            mode: add(
-                topic::MODE,
-                "qube.Mode",
-                &[("t", num()), ("mode", s.clone()), ("index", i.clone())],
-            )?,
-            transition: add(
-                topic::TRANSITION,
-                "qube.Transition",
-                &[
-                    ("t", num()),
-                    ("k", i.clone()),
-                    ("from", s.clone()),
-                    ("to", s.clone()),
-                    ("reason", s.clone()),
-                ],
-            )?,
-            timing: add(
-                topic::TIMING,
-                "qube.Timing",
-                &[
-                    ("t", num()),
-                    ("wake_us", num()),
-                    ("read_us", num()),
-                    ("estimate_us", num()),
-                    ("control_us", num()),
-                    ("write_us", num()),
-                    ("total_us", num()),
-                    ("post_write_us", num()),
-                    ("deadline_miss", b.clone()),
-                    ("skipped", i.clone()),
-                ],
-            )?,
-            fault: add(
-                topic::FAULT,
-                "qube.Fault",
-                &[("t", num()), ("k", i.clone()), ("fault", s.clone())],
-            )?,
-            stats: add(
-                topic::STATS,
-                "qube.Stats",
-                &[("t", num()), ("dropped", i.clone())],
-            )?,
-            solver: add(
-                topic::SOLVER,
-                "qube.SolverTick",
-                &[
-                    ("t", num()),
-                    ("k", i.clone()),
-                    ("controller", s.clone()),
-                    ("outcome", s.clone()),
-                    ("iterations", i),
-                    ("solve_us", num()),
-                ],
-            )?,
-        };
+            ch.push(
+                w.add_channel(sid, d.topic.name(), &d.message_encoding, &BTreeMap::new())
+                    .map_err(me)?,
+            );
+        }
         Ok(Self {
             w,
             ch,
+            enc: channels::Encoder::new(geometry),
             seq: 0,
-            buf: Vec::with_capacity(512),
             messages: 0,
             path: path.into(),
-            last_mode: None,
         })
     }
 
@@ -523,116 +459,40 @@ impl McapLog {
             .map_err(|e| self.err(e))
     }
 
-    fn msg<T: Serialize>(&mut self, channel: u16, t: f64, v: &T) -> Result<(), LogError> {
-        self.buf.clear();
-        serde_json::to_writer(&mut self.buf, v).map_err(|e| LogError::Io {
-            file: self.path.clone(),
-            message: e.to_string(),
-        })?;
-        let ns = if t.is_finite() && t > 0.0 {
-            (t * 1e9).round() as u64
-        } else {
-            0
-        };
-        self.seq = self.seq.wrapping_add(1);
-        let h = MessageHeader {
-            channel_id: channel,
-            sequence: self.seq,
-            log_time: ns,
-            publish_time: ns,
-        };
-        let buf = std::mem::take(&mut self.buf);
-        let r = self.w.write_to_known_channel(&h, &buf);
-        self.buf = buf;
-        r.map_err(|e| self.err(e))?;
-        self.messages += 1;
-        Ok(())
-    }
-
     fn record(&mut self, r: &Record) -> Result<(), LogError> {
-        use serde_json::json;
-        let ch = self.ch;
-        match *r {
-            Record::Tick(ref x) => {
-                let t = x.t;
-                if let Some(s) = x.true_state {
-                    self.msg(ch.true_state, t, &json!({"t": t, "theta": s[0], "alpha": s[1], "theta_dot": s[2], "alpha_dot": s[3]}))?;
-                }
-                self.msg(
-                    ch.measurement,
-                    t,
-                    &json!({"t": t, "enc0": x.enc0, "enc1": x.enc1, "theta": x.theta, "alpha": x.alpha, "read_ok": x.read_ok}),
-                )?;
-                let e = x.est;
-                self.msg(
-                    ch.estimate,
-                    t,
-                    &json!({"t": t, "theta": e[0], "alpha": e[1], "theta_dot": e[2], "alpha_dot": e[3], "alpha_up": crate::types::alpha_up(e[1])}),
-                )?;
-                self.msg(
-                    ch.command,
-                    t,
-                    &json!({"t": t, "v_requested": x.v_requested, "v_applied": x.v_applied, "theta_ref": x.theta_ref, "controller": x.controller}),
-                )?;
-                if self.last_mode != Some(x.mode) || x.k % 50 == 0 {
-                    self.last_mode = Some(x.mode);
-                    self.msg(
-                        ch.mode,
-                        t,
-                        &json!({"t": t, "mode": x.mode.as_str(), "index": x.mode.index()}),
-                    )?;
-                }
-                if let Some((name, si)) = x.solver {
-                    self.msg(
-                        ch.solver,
-                        t,
-                        &json!({"t": t, "k": x.k, "controller": name, "outcome": si.outcome, "iterations": si.iterations, "solve_us": si.solve_ns as f64 * 1e-3}),
-                    )?;
-                }
-                let tm = x.timing;
-                self.msg(
-                    ch.timing,
-                    t,
-                    &json!({
-                        "t": t,
-                        "wake_us": tm.wake_ns as f64 * 1e-3,
-                        "read_us": tm.read_ns as f64 * 1e-3,
-                        "estimate_us": tm.estimate_ns as f64 * 1e-3,
-                        "control_us": tm.control_ns as f64 * 1e-3,
-                        "write_us": tm.write_ns as f64 * 1e-3,
-                        "total_us": tm.total_ns as f64 * 1e-3,
-                        "post_write_us": tm.post_write_ns as f64 * 1e-3,
-                        "deadline_miss": tm.deadline_miss,
-                        "skipped": tm.skipped,
-                    }),
-                )?;
-            }
-            Record::Transition(tr) => {
-                self.msg(
-                    ch.transition,
-                    tr.t,
-                    &json!({"t": tr.t, "k": tr.k, "from": tr.from.as_str(), "to": tr.to.as_str(), "reason": tr.reason.to_string()}),
-                )?;
-                self.last_mode = Some(tr.to);
-                self.msg(
-                    ch.mode,
-                    tr.t,
-                    &json!({"t": tr.t, "mode": tr.to.as_str(), "index": tr.to.index()}),
-                )?;
-            }
-            Record::Fault { t, k, fault } => {
-                self.msg(
-                    ch.fault,
-                    t,
-                    &json!({"t": t, "k": k, "fault": fault.as_str()}),
-                )?;
-            }
-            Record::End { t, dropped } => {
-                let t = if t.is_finite() { t } else { 0.0 };
-                self.msg(ch.stats, t, &json!({"t": t, "dropped": dropped}))?;
-            }
-        }
-        Ok(())
+        let Self {
+            w,
+            ch,
+            enc,
+            seq,
+            messages,
+            path,
+        } = self;
+        enc.encode(
+            r,
+            |_| true,
+            |topic, t, data| {
+                let ns = if t.is_finite() && t > 0.0 {
+                    (t * 1e9).round() as u64
+                } else {
+                    0
+                };
+                *seq = seq.wrapping_add(1);
+                let h = MessageHeader {
+                    channel_id: ch[topic.index()],
+                    sequence: *seq,
+                    log_time: ns,
+                    publish_time: ns,
+                };
+                w.write_to_known_channel(&h, data)
+                    .map_err(|e| LogError::Mcap {
+                        file: path.clone(),
+                        message: e.to_string(),
+                    })?;
+                *messages += 1;
+                Ok(())
+            },
+        )
     }
 
     /// Write every queued QP artefact as an attachment named by its loop tick.

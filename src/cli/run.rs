@@ -3,6 +3,9 @@
 //!
 //! `--device hil|spi [--emulate]` (or a `[device]` table in the file) runs the same scenario on
 //! a QUBE behind `qube_hw::SafeDevice` instead of the simulator (`crate::cli::device`).
+//!
+//! `--live [ADDR]` (or a `[live]` table) serves the run to Foxglove while it runs
+//! (`qube_runtime::live`): every log channel, the 3D scene, and live steering.
 
 use clap::Args;
 use qube_plant::device::QubeIo;
@@ -49,6 +52,16 @@ pub struct RunArgs {
     /// `"7?amp_fault_at=1.5"`).
     #[arg(long, conflicts_with = "from_campaign")]
     pub identifier: Option<String>,
+    /// Serve the run live to Foxglove (WebSocket, "Open connection" in the app) on ADDR
+    /// (default 127.0.0.1:8765; port 0 picks one); settings from the file's `[live]` table.
+    #[arg(
+        long,
+        value_name = "ADDR",
+        num_args = 0..=1,
+        default_missing_value = qube_runtime::live::DEFAULT_ADDR,
+        conflicts_with = "from_campaign"
+    )]
+    pub live: Option<String>,
 }
 
 pub fn run(a: RunArgs) -> Result<(), String> {
@@ -69,10 +82,28 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("{name}.mcap")));
     let stop = stop_on_signals()?;
+    let live = match (&a.live, &sf.scenario.live) {
+        (None, None) => None,
+        (addr, spec) => {
+            let mut spec = spec.clone().unwrap_or_default();
+            if let Some(addr) = addr {
+                qube_runtime::live::config::parse_addr(addr).map_err(|_| {
+                    format!(
+                        "--live {addr}: expected host:port, e.g. {} (put --live after the scenario file)",
+                        qube_runtime::live::DEFAULT_ADDR
+                    )
+                })?;
+                spec.addr = addr.clone();
+            }
+            Some(spec)
+        }
+    };
     let opts = RunOptions {
         log: Some(log.clone()),
         realtime: a.realtime || hw.force_realtime,
         queue_capacity: None,
+        live,
+        live_started: Some(|url| eprintln!("live: serving {url} (Foxglove: Open connection)")),
     };
     let mut device_info = None;
     let r = match &hw.device {

@@ -103,6 +103,12 @@ pub struct Engine {
     /// Optional hook on the model-unit measurement before the estimator and the safety layer
     /// see it (fault injection by `crate::campaign`, e.g. a NaN sample). None in normal runs.
     pub measurement_hook: Option<Box<dyn MeasurementHook>>,
+    /// Optional changes applied at the start of each tick (live steering, [`crate::live`]).
+    /// None in normal runs.
+    pub command_hook: Option<Box<dyn CommandHook>>,
+    /// Ticks between two plan records (the 3D scene's rate); 0: none. Only sent when the
+    /// telemetry has a consumer.
+    pub scene_every: u32,
     state: EngineState,
     pending: Option<TickRecord>,
 }
@@ -123,7 +129,18 @@ struct EngineState {
     write_errors: u64,
     transitions_seen: usize,
     ticks: u64,
+    /// A command asked the loop to stop (the motor gets 0 V on that tick).
+    stop_requested: bool,
 }
+
+/// Changes applied at a tick boundary, before the tick's estimate and control (the live
+/// server's commands, [`crate::live`]). Runs on the tick: must not allocate, lock or block.
+pub trait CommandHook: Send {
+    fn before_tick(&mut self, engine: &mut Engine, k: u64, t: f64);
+}
+
+/// The 3D scene's default rate [Hz] (the plots get every tick).
+pub const SCENE_HZ: f64 = 30.0;
 
 /// Alters the measurement of tick `k` in place (fault injection). Runs on the tick: must not
 /// allocate, lock or print.
@@ -184,6 +201,8 @@ impl Engine {
             telemetry,
             leds: true,
             measurement_hook: None,
+            command_hook: None,
+            scene_every: (1.0 / (SCENE_HZ * ts)).round().max(1.0) as u32,
             state: EngineState {
                 u_prev: 0.0,
                 last_raw: None,
@@ -200,6 +219,7 @@ impl Engine {
                 write_errors: 0,
                 transitions_seen: 0,
                 ticks: 0,
+                stop_requested: false,
             },
             pending: None,
         }
@@ -260,6 +280,17 @@ impl Engine {
         self.state.write_errors
     }
 
+    /// Stop the run as a signal does, from a tick's command: this tick commands 0 V and the
+    /// loop ends at the next tick boundary.
+    pub fn request_stop(&mut self) {
+        self.state.stop_requested = true;
+    }
+
+    /// A command asked the loop to stop.
+    pub fn stop_requested(&self) -> bool {
+        self.state.stop_requested
+    }
+
     fn note_fault(&mut self, t: f64, k: u64, f: Fault) {
         if self.state.faults.len() < self.state.faults.capacity() {
             self.state.faults.push((t, f));
@@ -281,6 +312,11 @@ impl Engine {
         wake_ns: i64,
     ) -> TickOut {
         let t = k as f64 * self.ts;
+        // --- commands at the tick boundary
+        if let Some(mut h) = self.command_hook.take() {
+            h.before_tick(self, k, t);
+            self.command_hook = Some(h);
+        }
         // --- measurement
         let read_ok = raw.is_ok();
         let raw_ref = raw.as_ref().ok();
@@ -335,7 +371,7 @@ impl Engine {
             vsat,
         };
         let est_finite = x.iter().all(|v| v.is_finite());
-        let decision = if self.safety.fault().is_some() {
+        let decision = if self.safety.fault().is_some() || self.state.stop_requested {
             None
         } else {
             Some(self.supervisor.step(&input))
@@ -359,7 +395,7 @@ impl Engine {
         }
         let _ = out.new_fault;
         let v_applied = out.v;
-        let v_written = if out.stop_motor {
+        let v_written = if out.stop_motor || self.state.stop_requested {
             0.0
         } else {
             (v_applied + d_volt).clamp(-vsat, vsat)
@@ -485,6 +521,18 @@ impl Engine {
                 self.state.wake_ns.push(r.timing.wake_ns);
             }
             self.telemetry.push(Record::Tick(r));
+            if self.scene_every > 0
+                && r.k % self.scene_every as u64 == 0
+                && self.telemetry.is_active()
+            {
+                let mut plan = crate::control::Plan::default();
+                self.supervisor.plan(&mut plan);
+                self.telemetry.push(Record::Plan {
+                    t: r.t,
+                    k: r.k,
+                    plan,
+                });
+            }
         }
         self.state.ticks += 1;
     }
@@ -501,7 +549,7 @@ impl Engine {
 pub enum EndReason {
     /// All ticks ran.
     Completed,
-    /// The stop flag was raised (SIGINT/SIGTERM or the caller).
+    /// The stop flag was raised (SIGINT/SIGTERM or the caller), or a command asked to stop.
     Stopped,
 }
 
@@ -562,7 +610,7 @@ fn run_loop<D: QubeIo>(
     let mut end = EndReason::Completed;
     let mut k = 0u64;
     while k < n_ticks {
-        if stop.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Relaxed) || engine.stop_requested() {
             end = EndReason::Stopped;
             break;
         }

@@ -1,0 +1,463 @@
+//! Live steering commands: what a client may ask, how a request is validated against the
+//! scenario's limits, and the event the loop answers with.
+//!
+//! A request arrives as JSON on the client channel `/live/command` or as a Foxglove parameter;
+//! both become the same [`Request`] here ([`Steerable::parse`], [`Steerable::from_parameter`])
+//! and are validated once ([`Steerable::validate`]) before they reach the loop. The loop applies
+//! a [`Command`] at a tick boundary and answers with a [`LiveEvent`] (applied, or refused with a
+//! reason when the loop's state does not allow it), which goes to the log and to the clients on
+//! `/live/events`.
+
+use serde::Deserialize;
+
+/// One validated change. `Copy` and heap-free: it crosses the lock-free queue into the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// Hold the arm reference at this angle [rad]; `None`: the scenario's reference again.
+    ThetaRef(Option<f64>),
+    /// Leave the start-up hold (`[live] wait_for_start`).
+    Start,
+    /// End the run as Ctrl-C does: 0 V on this tick, the loop stops at the next boundary and
+    /// the log is finalised.
+    Stop,
+    /// Motor off and a new swing-up after the fall hold.
+    Reswing,
+    /// Switch the stabiliser to choice `index` (0 is the scenario's own).
+    Stabiliser { index: u8, name: &'static str },
+    /// New MPC stage weights for the MPC named `controller` (every MPC when `None`); `None`
+    /// keeps a weight.
+    MpcWeights {
+        controller: Option<&'static str>,
+        q: Option<[f64; 4]>,
+        r: Option<f64>,
+    },
+    /// The safety layer's voltage clamp [V], at most the file's.
+    Vsat(f64),
+    /// The safety layer's arm trip angle [deg], at most the file's.
+    ThetaTrip(f64),
+}
+
+impl Command {
+    /// The command's name, as in requests and events.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Command::ThetaRef(_) => "theta_ref_deg",
+            Command::Start => "start",
+            Command::Stop => "stop",
+            Command::Reswing => "reswing",
+            Command::Stabiliser { .. } => "stabiliser",
+            Command::MpcWeights { .. } => "mpc_weights",
+            Command::Vsat(_) => "vsat",
+            Command::ThetaTrip(_) => "theta_trip_deg",
+        }
+    }
+
+    /// The command's value for the event (edge units: degrees).
+    pub fn value_json(&self) -> serde_json::Value {
+        use serde_json::json;
+        match *self {
+            Command::ThetaRef(v) => json!(v.map(f64::to_degrees)),
+            Command::Start | Command::Stop | Command::Reswing => serde_json::Value::Null,
+            Command::Stabiliser { name, .. } => json!(name),
+            Command::MpcWeights { controller, q, r } => {
+                json!({"controller": controller, "q": q, "r": r})
+            }
+            Command::Vsat(v) | Command::ThetaTrip(v) => json!(v),
+        }
+    }
+}
+
+/// A validated command with the number the server gave it (events answer by it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Request {
+    pub seq: u32,
+    pub cmd: Command,
+}
+
+/// What the loop did with a request, at tick `k` (time `t`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveEvent {
+    pub t: f64,
+    pub k: u64,
+    pub seq: u32,
+    pub command: Command,
+    /// `Err(reason)`: refused by the loop (e.g. "a fault is latched").
+    pub outcome: Result<(), &'static str>,
+}
+
+impl LiveEvent {
+    /// The `/live/events` message (schema `qube.LiveEvent`).
+    pub fn json(&self) -> serde_json::Value {
+        event_json(
+            self.t,
+            Some(self.k),
+            self.seq,
+            self.command.name(),
+            self.command.value_json(),
+            match self.outcome {
+                Ok(()) => "applied",
+                Err(_) => "refused",
+            },
+            self.outcome.err().unwrap_or(""),
+        )
+    }
+}
+
+/// An event message: `result` is `applied`, `refused` (by the loop) or `rejected` (by the
+/// server's validation; such requests never reach the loop).
+pub fn event_json(
+    t: f64,
+    k: Option<u64>,
+    seq: u32,
+    command: &str,
+    value: serde_json::Value,
+    result: &str,
+    reason: &str,
+) -> serde_json::Value {
+    serde_json::json!({
+        "t": t, "k": k, "seq": seq, "command": command, "value": value,
+        "result": result, "reason": reason,
+    })
+}
+
+/// A request as a client writes it on `/live/command` (schema `qube.LiveCommand`):
+/// `{"cmd": "theta_ref_deg", "value": 20}`, `{"cmd": "stop"}`,
+/// `{"cmd": "mpc_weights", "controller": "mpc-balance", "q": [10, 40, 0.05, 0.5], "r": 0.1}`.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawRequest {
+    pub cmd: String,
+    #[serde(default)]
+    pub value: serde_json::Value,
+    #[serde(default)]
+    pub controller: Option<String>,
+    #[serde(default)]
+    pub q: Option<[f64; 4]>,
+    #[serde(default)]
+    pub r: Option<f64>,
+}
+
+/// The JSON schema of [`RawRequest`] (what a Foxglove publish panel shows).
+pub fn request_schema() -> serde_json::Value {
+    serde_json::json!({
+        "title": "qube.LiveCommand",
+        "type": "object",
+        "properties": {
+            "cmd": {"type": "string", "enum": [
+                "theta_ref_deg", "start", "stop", "reswing", "stabiliser", "mpc_weights",
+                "vsat", "theta_trip_deg"]},
+            "value": {},
+            "controller": {"type": "string"},
+            "q": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
+            "r": {"type": "number"}
+        },
+        "required": ["cmd"]
+    })
+}
+
+/// What a client may change in this run, and within which limits (the scenario's).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Steerable {
+    /// Largest |theta_ref| a client may set [deg].
+    pub theta_ref_max_deg: f64,
+    /// The stabiliser choices by name; 0 is the scenario's own (`file`).
+    pub stabilisers: Vec<&'static str>,
+    /// The MPCs of the stack with their weights as built: (name, q, r).
+    pub mpcs: Vec<super::MpcWeights>,
+    /// The file's voltage clamp and arm trip: the ceilings of the live limits.
+    pub vsat_max: f64,
+    pub theta_trip_max_deg: f64,
+}
+
+/// Why a request was not accepted (sent back to the client as an error status).
+pub type Rejection = String;
+
+impl Steerable {
+    /// Parse a `/live/command` message.
+    pub fn parse(payload: &[u8]) -> Result<RawRequest, Rejection> {
+        serde_json::from_slice(payload).map_err(|e| format!("not a qube.LiveCommand: {e}"))
+    }
+
+    /// The request a parameter change stands for (`None`: not a steering parameter).
+    pub fn from_parameter(&self, name: &str, value: serde_json::Value) -> Option<RawRequest> {
+        let req = |cmd: &str, value| RawRequest {
+            cmd: cmd.into(),
+            value,
+            ..Default::default()
+        };
+        match name {
+            "theta_ref_deg" | "stabiliser" | "vsat" | "theta_trip_deg" => Some(req(name, value)),
+            // `file` gives the arm reference back to the scenario
+            "theta_ref_source" => Some(match value.as_str() {
+                Some("file") => req("theta_ref_deg", serde_json::Value::Null),
+                _ => req("theta_ref_source", value),
+            }),
+            // shows the run's state; set to start, stop or reswing
+            "run" => Some(req(
+                value.as_str().unwrap_or("(not a string)"),
+                serde_json::Value::Null,
+            )),
+            _ => {
+                let (mpc, key) = name.rsplit_once('.')?;
+                let mpc = self.mpcs.iter().find(|m| m.0 == mpc)?.0;
+                let mut r = req("mpc_weights", serde_json::Value::Null);
+                r.controller = Some(mpc.to_string());
+                match key {
+                    "q" => r.q = Some(serde_json::from_value(value).ok()?),
+                    "r" => r.r = Some(value.as_f64()?),
+                    _ => return None,
+                }
+                Some(r)
+            }
+        }
+    }
+
+    /// Check a request against the limits; the command the loop will apply.
+    pub fn validate(&self, r: &RawRequest) -> Result<Command, Rejection> {
+        let number = |what: &str| {
+            r.value
+                .as_f64()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| format!("{what}: expected a finite number, got {}", r.value))
+        };
+        let none_else = |c: Command| {
+            if r.controller.is_some() || r.q.is_some() || r.r.is_some() {
+                Err(format!("{}: only `value` goes with this command", c.name()))
+            } else {
+                Ok(c)
+            }
+        };
+        match r.cmd.as_str() {
+            "theta_ref_deg" => {
+                if r.value.is_null() {
+                    return none_else(Command::ThetaRef(None));
+                }
+                let v = number("theta_ref_deg")?;
+                if v.abs() > self.theta_ref_max_deg {
+                    return Err(format!(
+                        "theta_ref_deg = {v}: beyond the live limit +-{} deg ([live] theta_ref_max_deg)",
+                        self.theta_ref_max_deg
+                    ));
+                }
+                none_else(Command::ThetaRef(Some(v.to_radians())))
+            }
+            "start" => none_else(Command::Start),
+            "stop" => none_else(Command::Stop),
+            "reswing" => none_else(Command::Reswing),
+            "stabiliser" => {
+                let name = r.value.as_str().unwrap_or("");
+                let index = self
+                    .stabilisers
+                    .iter()
+                    .position(|s| *s == name)
+                    .ok_or_else(|| {
+                        format!(
+                            "stabiliser `{name}`: not one of {:?} ([live] stabilisers)",
+                            self.stabilisers
+                        )
+                    })?;
+                none_else(Command::Stabiliser {
+                    index: index as u8,
+                    name: self.stabilisers[index],
+                })
+            }
+            "mpc_weights" => {
+                if self.mpcs.is_empty() {
+                    return Err("mpc_weights: this stack has no MPC".into());
+                }
+                let controller = match r.controller.as_deref() {
+                    None => None,
+                    Some(c) => Some(
+                        self.mpcs
+                            .iter()
+                            .find(|m| m.0 == c)
+                            .ok_or_else(|| {
+                                let names: Vec<_> = self.mpcs.iter().map(|m| m.0).collect();
+                                format!(
+                                    "mpc_weights: no MPC named `{c}` (this stack has {names:?})"
+                                )
+                            })?
+                            .0,
+                    ),
+                };
+                if r.q.is_none() && r.r.is_none() {
+                    return Err("mpc_weights: give `q` (4 numbers) and/or `r`".into());
+                }
+                if let Some(q) = r.q {
+                    if q.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
+                        return Err(format!("mpc_weights: q = {q:?}: must be finite and >= 0"));
+                    }
+                }
+                if let Some(x) = r.r {
+                    if !(x.is_finite() && x > 0.0) {
+                        return Err(format!("mpc_weights: r = {x}: must be finite and > 0"));
+                    }
+                }
+                if !r.value.is_null() {
+                    return Err("mpc_weights: give `q` and `r`, not `value`".into());
+                }
+                Ok(Command::MpcWeights {
+                    controller,
+                    q: r.q,
+                    r: r.r,
+                })
+            }
+            "vsat" => {
+                let v = number("vsat")?;
+                if !(v > 0.0 && v <= self.vsat_max) {
+                    return Err(format!(
+                        "vsat = {v}: must be in (0, {}] V (never above the file's)",
+                        self.vsat_max
+                    ));
+                }
+                none_else(Command::Vsat(v))
+            }
+            "theta_trip_deg" => {
+                let v = number("theta_trip_deg")?;
+                if !(v > 0.0 && v <= self.theta_trip_max_deg) {
+                    return Err(format!(
+                        "theta_trip_deg = {v}: must be in (0, {}] deg (never above the file's)",
+                        self.theta_trip_max_deg
+                    ));
+                }
+                none_else(Command::ThetaTrip(v))
+            }
+            "theta_ref_source" => Err(
+                "theta_ref_source: set it to `file` to follow the scenario's reference \
+                 (theta_ref_deg holds an angle)"
+                    .into(),
+            ),
+            other => Err(format!(
+                "unknown command `{other}` (theta_ref_deg, start, stop, reswing, stabiliser, \
+                 mpc_weights, vsat, theta_trip_deg)"
+            )),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn steerable() -> Steerable {
+        Steerable {
+            theta_ref_max_deg: 45.0,
+            stabilisers: vec!["file", "lqr", "pp"],
+            mpcs: vec![("mpc-swingup", [10.0, 40.0, 0.05, 0.5], 0.1)],
+            vsat_max: 10.0,
+            theta_trip_max_deg: 120.0,
+        }
+    }
+
+    fn v(s: &Steerable, text: &str) -> Result<Command, Rejection> {
+        s.validate(&Steerable::parse(text.as_bytes())?)
+    }
+
+    #[test]
+    fn requests_become_commands_within_the_files_limits() {
+        let s = steerable();
+        let c = v(&s, r#"{"cmd": "theta_ref_deg", "value": 20}"#).unwrap();
+        assert_eq!(c, Command::ThetaRef(Some(20f64.to_radians())));
+        assert_eq!(
+            v(&s, r#"{"cmd": "theta_ref_deg", "value": null}"#),
+            Ok(Command::ThetaRef(None))
+        );
+        let e = v(&s, r#"{"cmd": "theta_ref_deg", "value": 50}"#).unwrap_err();
+        assert!(e.contains("theta_ref_max_deg"), "{e}");
+        assert_eq!(v(&s, r#"{"cmd": "stop"}"#), Ok(Command::Stop));
+        assert!(v(&s, r#"{"cmd": "stop", "q": [1,1,1,1]}"#).is_err());
+        assert_eq!(
+            v(&s, r#"{"cmd": "stabiliser", "value": "pp"}"#),
+            Ok(Command::Stabiliser {
+                index: 2,
+                name: "pp"
+            })
+        );
+        assert!(v(&s, r#"{"cmd": "stabiliser", "value": "pid"}"#)
+            .unwrap_err()
+            .contains("[live] stabilisers"));
+        // limits: lower only
+        assert_eq!(
+            v(&s, r#"{"cmd": "vsat", "value": 6}"#),
+            Ok(Command::Vsat(6.0))
+        );
+        assert!(v(&s, r#"{"cmd": "vsat", "value": 10.5}"#)
+            .unwrap_err()
+            .contains("never above"));
+        assert!(v(&s, r#"{"cmd": "vsat", "value": 0}"#).is_err());
+        assert!(v(&s, r#"{"cmd": "theta_trip_deg", "value": 121}"#).is_err());
+        assert_eq!(
+            v(&s, r#"{"cmd": "theta_trip_deg", "value": 90}"#),
+            Ok(Command::ThetaTrip(90.0))
+        );
+        // MPC weights: named or all, validated like the settings
+        assert_eq!(
+            v(&s, r#"{"cmd": "mpc_weights", "r": 0.2}"#),
+            Ok(Command::MpcWeights {
+                controller: None,
+                q: None,
+                r: Some(0.2)
+            })
+        );
+        assert!(v(
+            &s,
+            r#"{"cmd": "mpc_weights", "controller": "mpc-balance", "r": 0.2}"#
+        )
+        .unwrap_err()
+        .contains("no MPC named"));
+        assert!(v(&s, r#"{"cmd": "mpc_weights", "q": [1, -1, 0, 0]}"#).is_err());
+        assert!(v(&s, r#"{"cmd": "mpc_weights", "r": 0}"#).is_err());
+        assert!(v(&s, r#"{"cmd": "mpc_weights"}"#).is_err());
+        assert!(v(&s, r#"{"cmd": "jump"}"#)
+            .unwrap_err()
+            .contains("unknown command"));
+        assert!(v(&s, r#"{"cmd": "stop", "extra": 1}"#).is_err());
+        assert!(v(&s, "not json").is_err());
+    }
+
+    #[test]
+    fn parameters_map_to_the_same_requests() {
+        let s = steerable();
+        let p = |n: &str, x| s.from_parameter(n, x).and_then(|r| s.validate(&r).ok());
+        assert_eq!(
+            p("theta_ref_deg", json!(-10.0)),
+            Some(Command::ThetaRef(Some(-(10f64.to_radians()))))
+        );
+        assert_eq!(p("run", json!("reswing")), Some(Command::Reswing));
+        assert_eq!(
+            p("theta_ref_source", json!("file")),
+            Some(Command::ThetaRef(None))
+        );
+        assert_eq!(p("theta_ref_source", json!("live")), None);
+        assert_eq!(
+            p("mpc-swingup.q", json!([1.0, 2.0, 3.0, 4.0])),
+            Some(Command::MpcWeights {
+                controller: Some("mpc-swingup"),
+                q: Some([1.0, 2.0, 3.0, 4.0]),
+                r: None
+            })
+        );
+        assert!(p("mpc-swingup.r", json!(0.5)).is_some());
+        assert!(s.from_parameter("mpc-other.r", json!(0.5)).is_none());
+        assert!(s.from_parameter("unrelated", json!(1)).is_none());
+        assert_eq!(p("run", json!(3)), None);
+    }
+
+    #[test]
+    fn events_say_what_happened() {
+        let e = LiveEvent {
+            t: 1.5,
+            k: 750,
+            seq: 3,
+            command: Command::ThetaRef(Some(0.25)),
+            outcome: Err("a fault is latched"),
+        };
+        let j = e.json();
+        assert_eq!(j["result"], "refused");
+        assert_eq!(j["reason"], "a fault is latched");
+        assert_eq!(j["command"], "theta_ref_deg");
+        assert!((j["value"].as_f64().unwrap() - 0.25f64.to_degrees()).abs() < 1e-12);
+        assert_eq!(j["k"], 750);
+    }
+}

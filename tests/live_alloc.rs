@@ -1,0 +1,223 @@
+//! Live steering on the loop's thread allocates nothing: the commands a client can send
+//! (MPC weights, theta_ref, a stabiliser switch, lowered limits, re-swing, stop), applied by
+//! the steering hook at tick boundaries, the events they answer with and the scene's plan
+//! records pushed into the telemetry's tap, counted by a global allocator over whole runs of
+//! `swingup_mpc.toml` (MPC swing-up, LQR catch) and `swingup.toml` (energy swing-up). Each
+//! command also does what it says (the arm follows, the clamp holds, the re-swing swings up).
+
+use qube_plant::device::QubeIo;
+use qube_runtime::live::hook::SteeringHook;
+use qube_runtime::live::{Command, Request};
+use qube_runtime::scenario::{ScenarioFile, StabiliserSpec};
+use qube_runtime::telemetry::{Record, Telemetry};
+use qube_runtime::Mode;
+use std::path::Path;
+use std::time::Instant;
+
+#[global_allocator]
+static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
+
+struct Outcome {
+    allocating: Vec<(u64, usize)>,
+    events: Vec<(u64, &'static str, Result<(), &'static str>)>,
+    plans: usize,
+    trace: Vec<qube_runtime::rt::TraceRow>,
+    stopped_at: Option<u64>,
+    transitions: Vec<qube_runtime::Transition>,
+}
+
+/// Run `name` tick by tick with `cmds` (tick, command) queued into the steering hook.
+fn run(name: &str, cmds: &[(u64, Command)]) -> Outcome {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
+    let sf = ScenarioFile::load(&p).unwrap();
+    let mut dev = sf.build_sim().unwrap();
+    let mut eng = sf.build_engine(Telemetry::disabled(), false).unwrap();
+    let (tap_tx, mut tap) = rtrb::RingBuffer::new(1 << 16);
+    eng.telemetry.set_tap(tap_tx);
+    let choices = vec![
+        None,
+        Some(
+            qube_runtime::scenario::build_stabiliser(
+                &StabiliserSpec::Pp {
+                    poles: None,
+                    k: None,
+                },
+                &sf.design,
+            )
+            .unwrap(),
+        ),
+    ];
+    let (mut tx, rx) = rtrb::RingBuffer::new(64);
+    eng.command_hook = Some(Box::new(SteeringHook::new(rx, eng.reference, choices)));
+    dev.set_enable(true).unwrap();
+    let mut out = Outcome {
+        allocating: vec![],
+        events: vec![],
+        plans: 0,
+        trace: vec![],
+        stopped_at: None,
+        transitions: vec![],
+    };
+    for k in 0..sf.n_ticks() {
+        if eng.stop_requested() {
+            out.stopped_at = Some(k);
+            break;
+        }
+        for (i, (kc, c)) in cmds.iter().enumerate() {
+            if *kc == k {
+                tx.push(Request {
+                    seq: i as u32,
+                    cmd: *c,
+                })
+                .unwrap();
+            }
+        }
+        let raw = dev.read();
+        let ts = dev.true_state();
+        let t = Instant::now();
+        let a0 = qube_testkit::thread_allocations();
+        let o = eng.tick(k, raw, ts, t, 0, 0);
+        let a1 = qube_testkit::thread_allocations();
+        let _ = dev.write(o.v_raw, o.led);
+        let a2 = qube_testkit::thread_allocations();
+        eng.after_write();
+        eng.finish_tick(true, 0, 0, false);
+        let a3 = qube_testkit::thread_allocations();
+        let d = (a1 - a0) + (a3 - a2);
+        if d > 0 {
+            out.allocating.push((k, d));
+        }
+        while let Ok(r) = tap.pop() {
+            match r {
+                Record::Live(e) => out.events.push((e.k, e.command.name(), e.outcome)),
+                Record::Plan { plan, .. } if plan.n > 0 => out.plans += 1,
+                _ => {}
+            }
+        }
+    }
+    out.trace = eng.trace().to_vec();
+    out.transitions = eng.supervisor.transitions().to_vec();
+    out
+}
+
+#[test]
+fn steering_the_mpc_run_allocates_nothing_and_acts() {
+    let cmds = [
+        (
+            100,
+            Command::MpcWeights {
+                controller: None,
+                q: Some([12.0, 45.0, 0.05, 0.5]),
+                r: Some(0.12),
+            },
+        ),
+        (2000, Command::ThetaRef(Some(0.3))),
+        (2600, Command::Vsat(3.0)),
+        (
+            3000,
+            Command::Stabiliser {
+                index: 1,
+                name: "pp",
+            },
+        ),
+        (3500, Command::ThetaRef(None)),
+        (
+            4000,
+            Command::Stabiliser {
+                index: 0,
+                name: "file",
+            },
+        ),
+        (4500, Command::Stop),
+    ];
+    let o = run("live_mpc", &cmds);
+    assert!(
+        o.allocating.is_empty(),
+        "allocating ticks {:?}",
+        o.allocating
+    );
+    assert_eq!(o.events.len(), cmds.len(), "{:?}", o.events);
+    for (e, c) in o.events.iter().zip(&cmds) {
+        assert_eq!(
+            e.0, c.0,
+            "applied at the tick boundary it was queued before"
+        );
+        assert_eq!(e.2, Ok(()), "{e:?}");
+    }
+    assert!(o.plans > 50, "the MPC's plans reach the scene: {}", o.plans);
+    let tr = &o.trace;
+    // caught and balancing by the MPC; the arm followed theta_ref = 0.3 rad: reached within
+    // 1 s, and held around it (the simulator's Coulomb friction makes it limit-cycle a little)
+    let mean = |a: usize, b: usize| tr[a..b].iter().map(|r| r.x[0]).sum::<f64>() / (b - a) as f64;
+    assert_eq!(tr[2000].mode, Mode::Balance);
+    let reach = (2000..2500).find(|&k| (tr[k].x[0] - 0.3).abs() < 0.02);
+    assert!(reach.is_some(), "theta at 2500: {}", tr[2500].x[0]);
+    assert!(
+        (mean(2300, 3000) - 0.3).abs() < 0.06,
+        "{}",
+        mean(2300, 3000)
+    );
+    assert!((tr[2500].theta_ref - 0.3).abs() < 1e-12);
+    // the lowered clamp holds from its tick on
+    let vmax = tr[2600..4500]
+        .iter()
+        .map(|r| r.v_applied.abs())
+        .fold(0.0, f64::max);
+    assert!(vmax <= 3.0 + 1e-12 && vmax > 0.0, "{vmax}");
+    assert_eq!(
+        tr[4400].mode,
+        Mode::Balance,
+        "balanced through the switches"
+    );
+    // the file's reference (0) again
+    assert!(mean(3900, 4500).abs() < 0.06, "{}", mean(3900, 4500));
+    assert_eq!(tr[4400].theta_ref, 0.0);
+    // stop: 0 V on its tick, then the loop ends at the next boundary
+    assert_eq!(o.stopped_at, Some(4501));
+    assert_eq!(tr[4500].v_applied, 0.0);
+}
+
+#[test]
+fn reswing_and_limits_in_the_energy_run_allocate_nothing() {
+    let cmds = [
+        (3000, Command::Reswing),
+        (3001, Command::Reswing),
+        (5000, Command::ThetaRef(Some(0.2))),
+        (6000, Command::ThetaTrip(5.0)),
+        (6100, Command::Reswing),
+    ];
+    let o = run("swingup", &cmds);
+    assert!(
+        o.allocating.is_empty(),
+        "allocating ticks {:?}",
+        o.allocating
+    );
+    let first_catch = o
+        .transitions
+        .iter()
+        .find(|t| t.to == Mode::Catch)
+        .expect("caught")
+        .k;
+    assert!(first_catch < 3000, "{first_catch}");
+    let r: Vec<_> = o.events.iter().map(|e| (e.0, e.2)).collect();
+    assert_eq!(r[0], (3000, Ok(())));
+    // the operator's re-swing: motor off, then a new swing-up and a new catch
+    let i = o
+        .transitions
+        .iter()
+        .position(|t| t.k == 3000 && t.to == Mode::Fall)
+        .expect("re-swing transition");
+    assert_eq!(o.transitions[i].reason.to_string(), "operator: re-swing");
+    assert!(o.transitions[i..]
+        .iter()
+        .any(|t| t.to == Mode::SwingUp && t.k > 3000));
+    assert!(o.transitions[i..]
+        .iter()
+        .any(|t| t.to == Mode::Catch && t.k < 6000));
+    // the lowered trip angle trips at once; a re-swing is then refused
+    assert!(o
+        .transitions
+        .iter()
+        .any(|t| t.to == Mode::Fault && (6000..6010).contains(&t.k)));
+    assert_eq!(r[4], (6100, Err("a fault is latched")));
+}
