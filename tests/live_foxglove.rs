@@ -613,3 +613,108 @@ fn live_works_with_the_emulated_spi_device() {
     assert_eq!(s["device"]["state"], "Disabled", "{s}");
     assert_eq!(s["live"]["commands_applied"], 1);
 }
+
+/// The figure of docs/benchmarks.md: the real-time `swingup_mpc.toml` run (10 s) without
+/// `--live` and with one client subscribed to every channel and reading all, alternately,
+/// `QUBE_LIVE_PAIRS` pairs (default 3). The medians of the runs' tick p99 (read-to-write) must
+/// agree within 5 us; the deadline misses of both are printed (on a shared virtual machine the
+/// wake-up misses by milliseconds now and then, with or without a client).
+/// Long and sensitive to the machine's load: `cargo test --release --test live_foxglove --
+/// --ignored --nocapture`.
+#[test]
+#[ignore]
+fn live_tick_timing_matches_a_run_without_live() {
+    let dir = scratch("timing");
+    let sc = root().join("scenarios/swingup_mpc.toml");
+    let sc = sc.to_str().unwrap();
+    let plain = || {
+        let o = Command::new(env!("CARGO_BIN_EXE_qube"))
+            .current_dir(&dir)
+            .args(["run", sc, "--realtime", "--json", "--no-plot", "--out"])
+            .arg(dir.join("plain.mcap"))
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        serde_json::from_slice::<Value>(&o.stdout).unwrap()
+    };
+    let live = || {
+        let run = start(&dir, &[sc, "--realtime"]);
+        let mut c = Fox::connect(&run.url);
+        c.wait_advertised(TOPICS.len());
+        c.subscribe(&[]);
+        let mut n = 0u64;
+        loop {
+            match c.next() {
+                Err(_) => break,
+                Ok(Some(In::Data { .. })) => n += 1,
+                _ => {}
+            }
+        }
+        let s = finish(run);
+        (s, n)
+    };
+    let pairs: usize = std::env::var("QUBE_LIVE_PAIRS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
+    let (mut p99_plain, mut p99_live) = (Vec::new(), Vec::new());
+    let (mut miss_plain, mut miss_live) = (0u64, 0u64);
+    for i in 0..pairs {
+        let a = plain();
+        let (b, received) = live();
+        let f = |s: &Value, k: &str, q: &str| s[k][q].as_f64().unwrap();
+        println!(
+            "pair {i}: plain tick p50 {:.2} p99 {:.2} max {:.1} us, wake p99 {:.1} us, misses {} | \
+             live tick p50 {:.2} p99 {:.2} max {:.1} us, wake p99 {:.1} us, misses {}, \
+             client received {received} of {} messages, queue dropped {}",
+            f(&a, "tick_us", "p50"),
+            f(&a, "tick_us", "p99"),
+            f(&a, "tick_us", "max"),
+            f(&a, "wake_us", "p99"),
+            a["deadline_misses"],
+            f(&b, "tick_us", "p50"),
+            f(&b, "tick_us", "p99"),
+            f(&b, "tick_us", "max"),
+            f(&b, "wake_us", "p99"),
+            b["deadline_misses"],
+            b["live"]["messages"],
+            b["live"]["dropped_records"],
+        );
+        p99_plain.push(f(&a, "tick_us", "p99"));
+        p99_live.push(f(&b, "tick_us", "p99"));
+        miss_plain += a["deadline_misses"].as_u64().unwrap();
+        miss_live += b["deadline_misses"].as_u64().unwrap();
+        assert_eq!(b["live"]["dropped_records"], 0);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mp, ml) = (median(&mut p99_plain), median(&mut p99_live));
+    println!(
+        "median tick p99: plain {mp:.2} us, live {ml:.2} us (diff {:+.2}); deadline misses: plain {miss_plain}, live {miss_live}",
+        ml - mp
+    );
+    assert!((ml - mp).abs() <= 5.0, "tick p99 {ml} vs {mp}");
+}
+
+/// `--live` mistakes are one clear line: the address took the file, an address that is none.
+#[test]
+fn live_flag_mistakes_are_named() {
+    let sc = root().join("scenarios/swingup.toml");
+    let sc = sc.to_str().unwrap();
+    let err = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_qube"))
+            .arg("run")
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).trim().to_string()
+    };
+    let e = err(&["--live", sc]);
+    assert!(e.contains("put --live after the scenario file"), "{e}");
+    assert_eq!(e.lines().count(), 1, "{e}");
+    let e = err(&[sc, "--live", "8765"]);
+    assert!(e.contains("--live 8765: expected host:port"), "{e}");
+}

@@ -15,8 +15,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Scenario file (TOML, see scenarios/README.md).
-    #[arg(required_unless_present = "from_campaign")]
+    /// Scenario file (TOML, see scenarios/README.md). Required unless --from-campaign.
     pub file: Option<PathBuf>,
     /// Replay run `--index` of this campaign file alone (with its injected faults), bit for
     /// bit as inside the campaign.
@@ -68,7 +67,16 @@ pub fn run(a: RunArgs) -> Result<(), String> {
     if let (Some(c), Some(i)) = (&a.from_campaign, a.index) {
         return run_from_campaign(&a, c, i);
     }
-    let file = a.file.as_ref().ok_or("give a scenario file")?;
+    let file = match (&a.file, &a.live) {
+        (Some(f), _) => f,
+        // `--live FILE`: the optional address took the file
+        (None, Some(l)) if std::path::Path::new(l).is_file() => {
+            return Err(format!(
+                "--live took `{l}` as its address: put --live after the scenario file"
+            ))
+        }
+        (None, _) => return Err("give a scenario file (or --from-campaign FILE --index I)".into()),
+    };
     let ov = crate::cli::device::DeviceOverrides {
         kind: a.device,
         emulate: a.emulate,

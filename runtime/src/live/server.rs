@@ -32,6 +32,9 @@ pub const COMMAND_TOPIC: &str = "/live/command";
 /// How long the server keeps serving after the run's last record, so clients receive it.
 const LINGER: Duration = Duration::from_millis(300);
 
+/// The longest the server waits for its clients to close at the end of the run.
+const STOP_WAIT: Duration = Duration::from_secs(2);
+
 /// Counters of the server (read by the run summary).
 #[derive(Debug, Default)]
 pub struct Stats {
@@ -534,7 +537,12 @@ impl Server {
         self.shared.abandon();
         std::thread::sleep(LINGER);
         if let Some(h) = lock(&self.shared.handle).take() {
-            h.stop().wait_blocking();
+            // A graceful stop waits for the clients' tasks; a client that stopped reading
+            // must not hold the end of the run, so the wait is bounded (then they are aborted).
+            let stop = h.stop();
+            if let Some(rt) = self.rt.as_ref() {
+                let _ = rt.block_on(async { tokio::time::timeout(STOP_WAIT, stop.wait()).await });
+            }
         }
         self.ctx.take();
         if let Some(rt) = self.rt.take() {
