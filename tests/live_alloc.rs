@@ -12,7 +12,8 @@ use qube_runtime::scenario::{ScenarioFile, StabiliserSpec};
 use qube_runtime::telemetry::{Record, Telemetry};
 use qube_runtime::Mode;
 use std::path::Path;
-use std::time::Instant;
+
+mod common;
 
 #[global_allocator]
 static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
@@ -72,18 +73,7 @@ fn run(name: &str, cmds: &[(u64, Command)]) -> Outcome {
                 .unwrap();
             }
         }
-        let raw = dev.read();
-        let ts = dev.true_state();
-        let t = Instant::now();
-        let a0 = qube_testkit::thread_allocations();
-        let o = eng.tick(k, raw, ts, t, 0, 0);
-        let a1 = qube_testkit::thread_allocations();
-        let _ = dev.write(o.v_raw, o.led);
-        let a2 = qube_testkit::thread_allocations();
-        eng.after_write();
-        eng.finish_tick(true, 0, 0, false);
-        let a3 = qube_testkit::thread_allocations();
-        let d = (a1 - a0) + (a3 - a2);
+        let d = common::counted_tick(&mut dev, &mut eng, k);
         if d > 0 {
             out.allocating.push((k, d));
         }

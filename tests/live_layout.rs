@@ -32,18 +32,7 @@ fn the_shipped_layout_draws_existing_channels_and_fields() {
     // topic -> JSON schema properties (empty for the protobuf channels)
     let mut fields: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for d in channel_defs() {
-        let props = if d.schema_encoding == "jsonschema" {
-            let s: Value = serde_json::from_slice(&d.schema).unwrap();
-            s["properties"]
-                .as_object()
-                .unwrap()
-                .keys()
-                .cloned()
-                .collect()
-        } else {
-            vec![]
-        };
-        fields.insert(d.topic.name().to_string(), props);
+        fields.insert(d.topic.name().to_string(), d.fields());
     }
     let check_path = |p: &str| {
         let topic = fields

@@ -15,7 +15,8 @@ use qube_plant::device::QubeIo;
 use qube_runtime::scenario::ScenarioFile;
 use qube_runtime::telemetry::Telemetry;
 use std::path::Path;
-use std::time::Instant;
+
+mod common;
 
 #[global_allocator]
 static GLOBAL: qube_testkit::CountingAlloc = qube_testkit::CountingAlloc;
@@ -31,18 +32,7 @@ fn count(name: &str) -> (Vec<(u64, usize)>, Vec<u64>, u64) {
     let n = sf.n_ticks();
     let mut inside = Vec::new();
     for k in 0..n {
-        let raw = dev.read();
-        let ts = dev.true_state();
-        let t = Instant::now();
-        let a0 = qube_testkit::thread_allocations();
-        let out = eng.tick(k, raw, ts, t, 0, 0);
-        let a1 = qube_testkit::thread_allocations();
-        let _ = dev.write(out.v_raw, out.led);
-        let a2 = qube_testkit::thread_allocations();
-        eng.after_write();
-        eng.finish_tick(true, 0, 0, false);
-        let a3 = qube_testkit::thread_allocations();
-        let d = (a1 - a0) + (a3 - a2);
+        let d = common::counted_tick(&mut dev, &mut eng, k);
         if d > 0 {
             inside.push((k, d));
         }

@@ -83,36 +83,27 @@ fn bench(c: &mut Criterion) {
     let mut enc = Encoder::new(SceneGeometry::from_params(&sf.design));
     let mut g = c.benchmark_group("server_encode");
     g.bench_function("tick_all_channels", |b| {
-        b.iter(|| {
-            let mut bytes = 0usize;
-            enc.encode(
-                black_box(&tick_rec),
-                |_| true,
-                |_, _, m| {
-                    bytes += m.len();
-                    Ok::<(), ()>(())
-                },
-            )
-            .unwrap();
-            bytes
-        })
+        b.iter(|| encoded_bytes(&mut enc, black_box(&tick_rec)))
     });
     g.bench_function("scene_and_tf", |b| {
-        b.iter(|| {
-            let mut bytes = 0usize;
-            enc.encode(
-                black_box(&plan_rec),
-                |_| true,
-                |_, _, m| {
-                    bytes += m.len();
-                    Ok::<(), ()>(())
-                },
-            )
-            .unwrap();
-            bytes
-        })
+        b.iter(|| encoded_bytes(&mut enc, black_box(&plan_rec)))
     });
     g.finish();
+}
+
+/// Encode `r` into every channel it feeds; the bytes it made.
+fn encoded_bytes(enc: &mut Encoder, r: &Record) -> usize {
+    let mut bytes = 0usize;
+    enc.encode(
+        r,
+        |_| true,
+        |_, _, m| {
+            bytes += m.len();
+            Ok::<(), ()>(())
+        },
+    )
+    .unwrap();
+    bytes
 }
 
 criterion_group!(benches, bench);

@@ -88,6 +88,23 @@ pub struct ChannelDef {
     pub message_encoding: String,
 }
 
+impl ChannelDef {
+    /// The property names of a JSON-schema channel (empty for the protobuf ones).
+    pub fn fields(&self) -> Vec<String> {
+        if self.schema_encoding != "jsonschema" {
+            return Vec::new();
+        }
+        serde_json::from_slice::<Value>(&self.schema)
+            .ok()
+            .and_then(|s| {
+                s["properties"]
+                    .as_object()
+                    .map(|o| o.keys().cloned().collect())
+            })
+            .unwrap_or_default()
+    }
+}
+
 fn num() -> Value {
     json!({"type": "number"})
 }
