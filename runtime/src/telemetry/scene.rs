@@ -213,6 +213,23 @@ impl SceneBuilder {
         }
     }
 
+    /// The arm and the pendulum as entities in their frames `[arm, pendulum]` (ids = frames).
+    fn in_frames(&self, t: f64, frames: [&str; 2], c: Color) -> [SceneEntity; 2] {
+        let mut arm = self.entity(t, frames[0], frames[0]);
+        arm.cylinders.push(self.arm_cylinder(
+            V3::new(self.g.lr / 2.0, 0.0, HUB),
+            UnitQuaternion::identity(),
+            c,
+        ));
+        let mut pend = self.entity(t, frames[1], frames[1]);
+        pend.cylinders.push(self.pendulum_cylinder(
+            V3::new(0.0, 0.0, -self.g.lp / 2.0),
+            UnitQuaternion::identity(),
+            c,
+        ));
+        [arm, pend]
+    }
+
     /// The scene at time `t` with the active controller's plan (`plan.n == 0`: none).
     pub fn scene(&self, t: f64, plan: &Plan) -> SceneUpdate {
         let s = self.last;
@@ -256,30 +273,9 @@ impl SceneBuilder {
             color: Some(mode),
             text: format!("{}  t = {t:.2} s", s.mode.as_str()),
         });
-        let mut arm = self.entity(t, "arm", "arm");
-        arm.cylinders.push(self.arm_cylinder(
-            V3::new(self.g.lr / 2.0, 0.0, HUB),
-            UnitQuaternion::identity(),
-            mode,
-        ));
-        let mut pend = self.entity(t, "pendulum", "pendulum");
-        pend.cylinders.push(self.pendulum_cylinder(
-            V3::new(0.0, 0.0, -self.g.lp / 2.0),
-            UnitQuaternion::identity(),
-            mode,
-        ));
-        let mut est_arm = self.entity(t, "arm_estimate", "arm_estimate");
-        est_arm.cylinders.push(self.arm_cylinder(
-            V3::new(self.g.lr / 2.0, 0.0, HUB),
-            UnitQuaternion::identity(),
-            ghost,
-        ));
-        let mut est_pend = self.entity(t, "pendulum_estimate", "pendulum_estimate");
-        est_pend.cylinders.push(self.pendulum_cylinder(
-            V3::new(0.0, 0.0, -self.g.lp / 2.0),
-            UnitQuaternion::identity(),
-            ghost,
-        ));
+        // the arm and the pendulum in their own frames (measured, and the estimate's ghost)
+        let [arm, pend] = self.in_frames(t, ["arm", "pendulum"], mode);
+        let [est_arm, est_pend] = self.in_frames(t, ["arm_estimate", "pendulum_estimate"], ghost);
         let mut theta_ref = self.entity(t, "base", "theta_ref");
         if s.theta_ref.is_finite() {
             theta_ref.lines.push(
