@@ -27,12 +27,16 @@ struct Outcome {
     transitions: Vec<qube_runtime::Transition>,
 }
 
-/// Run `name` tick by tick with `cmds` (tick, command) queued into the steering hook.
-fn run(name: &str, cmds: &[(u64, Command)]) -> Outcome {
+/// Run `name` tick by tick with `cmds` (tick, command) queued into the steering hook; `hold`:
+/// the supervisor waits for a start (`[live] wait_for_start`).
+fn run(name: &str, cmds: &[(u64, Command)], hold: bool) -> Outcome {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
     let sf = ScenarioFile::load(&p).unwrap();
     let mut dev = sf.build_sim().unwrap();
     let mut eng = sf.build_engine(Telemetry::disabled(), false).unwrap();
+    if hold {
+        eng.supervisor.hold();
+    }
     let (tap_tx, mut tap) = rtrb::RingBuffer::new(1 << 16);
     eng.telemetry.set_tap(tap_tx);
     let choices = vec![
@@ -120,7 +124,7 @@ fn steering_the_mpc_run_allocates_nothing_and_acts() {
         ),
         (4500, Command::Stop),
     ];
-    let o = run("live_mpc", &cmds);
+    let o = run("live_mpc", &cmds, false);
     assert!(
         o.allocating.is_empty(),
         "allocating ticks {:?}",
@@ -170,13 +174,15 @@ fn steering_the_mpc_run_allocates_nothing_and_acts() {
 #[test]
 fn reswing_and_limits_in_the_energy_run_allocate_nothing() {
     let cmds = [
+        (100, Command::Start),
+        (150, Command::Start),
         (3000, Command::Reswing),
         (3001, Command::Reswing),
         (5000, Command::ThetaRef(Some(0.2))),
         (6000, Command::ThetaTrip(5.0)),
         (6100, Command::Reswing),
     ];
-    let o = run("swingup", &cmds);
+    let o = run("swingup", &cmds, true);
     assert!(
         o.allocating.is_empty(),
         "allocating ticks {:?}",
@@ -190,7 +196,17 @@ fn reswing_and_limits_in_the_energy_run_allocate_nothing() {
         .k;
     assert!(first_catch < 3000, "{first_catch}");
     let r: Vec<_> = o.events.iter().map(|e| (e.0, e.2)).collect();
-    assert_eq!(r[0], (3000, Ok(())));
+    // held in idle with the motor off until the start; a second start is refused
+    assert_eq!(r[0], (100, Ok(())));
+    assert_eq!(r[1], (150, Err("already started")));
+    assert_eq!(
+        (o.transitions[0].k, o.transitions[0].to),
+        (100, Mode::SwingUp)
+    );
+    assert!(o.trace[..100]
+        .iter()
+        .all(|t| t.v_applied == 0.0 && t.mode == Mode::Idle));
+    assert_eq!(r[2], (3000, Ok(())));
     // the operator's re-swing: motor off, then a new swing-up and a new catch
     let i = o
         .transitions
@@ -209,5 +225,5 @@ fn reswing_and_limits_in_the_energy_run_allocate_nothing() {
         .transitions
         .iter()
         .any(|t| t.to == Mode::Fault && (6000..6010).contains(&t.k)));
-    assert_eq!(r[4], (6100, Err("a fault is latched")));
+    assert_eq!(r[6], (6100, Err("a fault is latched")));
 }
