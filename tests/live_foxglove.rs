@@ -9,6 +9,9 @@
 //! device.
 
 use prost::Message as _;
+use qube_plant::log::topic;
+use qube_runtime::live::COMMAND_TOPIC;
+use qube_runtime::telemetry::channels::Topic;
 use serde_json::{json, Value};
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader};
@@ -234,7 +237,7 @@ impl Fox {
 
     fn advertise_command(&mut self) {
         self.send(json!({"op": "advertise", "channels": [
-            {"id": 7, "topic": "/live/command", "encoding": "json", "schemaName": "qube.LiveCommand"}
+            {"id": 7, "topic": COMMAND_TOPIC, "encoding": "json", "schemaName": "qube.LiveCommand"}
         ]}));
     }
 
@@ -246,22 +249,13 @@ impl Fox {
     }
 }
 
-/// Every channel of the log, and what each message must decode to.
-const TOPICS: [&str; 13] = [
-    "/true_state",
-    "/measurement",
-    "/estimate",
-    "/command",
-    "/mode",
-    "/transition",
-    "/timing",
-    "/fault",
-    "/stats",
-    "/solver",
-    "/live/events",
-    "/scene",
-    "/tf",
-];
+/// Every channel of the log (the live server advertises the same, from the same definitions).
+fn topics() -> Vec<&'static str> {
+    Topic::ALL.iter().map(|t| t.name()).collect()
+}
+
+/// Channels a run need not publish on: no fault, and (on an idle machine) no deadline miss.
+const MAYBE_SILENT: [&str; 2] = [topic::FAULT, topic::DEADLINE_MISS];
 
 /// Decode one message by its channel; the JSON value for JSON channels.
 fn decode(chan: &Chan, payload: &[u8]) -> Option<Value> {
@@ -280,14 +274,14 @@ fn decode(chan: &Chan, payload: &[u8]) -> Option<Value> {
         }
         "protobuf" => {
             match chan.topic.as_str() {
-                "/scene" => {
+                topic::SCENE => {
                     let s = foxglove::messages::SceneUpdate::decode(payload).unwrap();
                     let ids: Vec<&str> = s.entities.iter().map(|e| e.id.as_str()).collect();
                     for id in ["body", "arm", "pendulum", "pendulum_estimate", "prediction"] {
                         assert!(ids.contains(&id), "{ids:?}");
                     }
                 }
-                "/tf" => {
+                topic::TRANSFORMS => {
                     let f = foxglove::messages::FrameTransforms::decode(payload).unwrap();
                     assert!(f.transforms.iter().any(|t| t.child_frame_id == "pendulum"));
                 }
@@ -307,10 +301,13 @@ fn live_run_streams_every_channel_obeys_and_stops_cleanly() {
     let sc = root().join("scenarios/live_mpc.toml");
     let run = start(&dir, &[sc.to_str().unwrap(), "--realtime"]);
     let mut fox = Fox::connect(&run.url);
-    fox.wait_advertised(TOPICS.len());
-    let topics: Vec<&str> = fox.chans.values().map(|c| c.topic.as_str()).collect();
-    for t in TOPICS {
-        assert!(topics.contains(&t), "{t} not advertised: {topics:?}");
+    fox.wait_advertised(Topic::ALL.len());
+    let advertised: Vec<&str> = fox.chans.values().map(|c| c.topic.as_str()).collect();
+    for t in topics() {
+        assert!(
+            advertised.contains(&t),
+            "{t} not advertised: {advertised:?}"
+        );
     }
     fox.subscribe(&[]);
     fox.advertise_command();
@@ -340,7 +337,7 @@ fn live_run_streams_every_channel_obeys_and_stops_cleanly() {
             In::Data { chan, ts, payload } => {
                 *seen.entry(chan.topic.clone()).or_default() += 1;
                 let v = decode(&chan, &payload);
-                if chan.topic == "/scene" {
+                if chan.topic == topic::SCENE {
                     let s = foxglove::messages::SceneUpdate::decode(&payload[..]).unwrap();
                     let p = s.entities.iter().find(|e| e.id == "prediction").unwrap();
                     if !p.lines.is_empty() {
@@ -357,13 +354,13 @@ fn live_run_streams_every_channel_obeys_and_stops_cleanly() {
                     );
                 }
                 match chan.topic.as_str() {
-                    "/measurement" => {
+                    topic::MEASUREMENT => {
                         theta = v["theta"].as_f64().unwrap();
                         t_meas = v["t"].as_f64().unwrap();
                     }
-                    "/command" => last_cmd = v,
-                    "/live/events" => events.push(v),
-                    "/mode" if step == 0 && v["mode"] == "balance" => {
+                    topic::COMMAND => last_cmd = v,
+                    topic::LIVE_EVENTS => events.push(v),
+                    topic::MODE if step == 0 && v["mode"] == "balance" => {
                         fox.send(json!({"op": "setParameters", "id": "p1",
                             "parameters": [{"name": "theta_ref_deg", "value": 20.0}]}));
                         // refused by the server: above the file's 10 V
@@ -402,12 +399,15 @@ fn live_run_streams_every_channel_obeys_and_stops_cleanly() {
     );
     let s = finish(run);
     println!("summary live {}", s["live"]);
-    // every channel decoded, except the fault channel (no fault in this run)
-    for t in TOPICS {
+    // every channel decoded, except those with nothing to say in this run
+    for t in topics() {
         let n = seen.get(t).copied().unwrap_or(0);
-        assert!(n > 0 || t == "/fault", "no {t} message: {seen:?}");
+        assert!(
+            n > 0 || MAYBE_SILENT.contains(&t),
+            "no {t} message: {seen:?}"
+        );
     }
-    assert!(seen["/measurement"] > 1000, "{seen:?}");
+    assert!(seen[topic::MEASUREMENT] > 1000, "{seen:?}");
     assert!(plans > 10, "the scene shows the MPC's prediction: {plans}");
     // the parameter was answered with its applied value
     let p = &ack["parameters"].as_array().unwrap();
@@ -446,10 +446,10 @@ fn live_run_streams_every_channel_obeys_and_stops_cleanly() {
     assert!(l["commands_rejected"].as_u64().unwrap() >= 1, "{l}");
     // a clean log, with the steering events and the scene in it
     let log = dir.join("run.mcap");
-    assert!(qube_runtime::telemetry::log_is_finalised(&log).unwrap());
-    let ev = qube_runtime::telemetry::read_topic(&log, "/live/events").unwrap();
+    assert!(qube_plant::log::log_is_finalised(&log).unwrap());
+    let ev = qube_plant::log::read_topic(&log, topic::LIVE_EVENTS).unwrap();
     assert!(ev.iter().any(|e| e["command"] == "stop"), "{ev:?}");
-    let d = qube_runtime::telemetry::read_log(&log).unwrap();
+    let d = qube_plant::log::read_log(&log).unwrap();
     assert!(!d.truncated);
     assert_eq!(d.v_applied.last().copied(), Some(0.0));
     assert!(d.metadata.contains_key("run_summary"));
@@ -465,7 +465,7 @@ fn clients_come_and_go_and_a_stalled_one_does_not_stall_the_loop() {
     // the client that never reads: subscribed to everything, a 4 kB receive buffer, its
     // socket never drained during the run
     let mut stalled = Fox::connect_with(&run.url, Some(4096));
-    stalled.wait_advertised(TOPICS.len());
+    stalled.wait_advertised(Topic::ALL.len());
     stalled.subscribe(&[]);
     let url = run.url.clone();
     let churn: Vec<_> = (0..20)
@@ -474,8 +474,8 @@ fn clients_come_and_go_and_a_stalled_one_does_not_stall_the_loop() {
             std::thread::spawn(move || {
                 std::thread::sleep(Duration::from_millis(40 * i));
                 let mut c = Fox::connect(&url);
-                c.wait_advertised(TOPICS.len());
-                c.subscribe(&["/measurement", "/scene", "/timing"]);
+                c.wait_advertised(Topic::ALL.len());
+                c.subscribe(&[topic::MEASUREMENT, topic::SCENE, topic::TIMING]);
                 let mut n = 0;
                 let t0 = Instant::now();
                 while n < 200 && t0.elapsed() < Duration::from_secs(10) {
@@ -499,8 +499,13 @@ fn clients_come_and_go_and_a_stalled_one_does_not_stall_the_loop() {
         "each client got data: {got:?}"
     );
     let mut c = Fox::connect(&run.url);
-    c.wait_advertised(TOPICS.len());
-    c.subscribe(&["/fault", "/live/events", "/measurement", "/mode"]);
+    c.wait_advertised(Topic::ALL.len());
+    c.subscribe(&[
+        topic::FAULT,
+        topic::LIVE_EVENTS,
+        topic::MEASUREMENT,
+        topic::MODE,
+    ]);
     c.advertise_command();
     let mut fault = Value::Null;
     let mut stop_sent = false;
@@ -512,9 +517,9 @@ fn clients_come_and_go_and_a_stalled_one_does_not_stall_the_loop() {
             Err(_) => break,
             Ok(Some(In::Data { chan, payload, .. })) => {
                 let v = decode(&chan, &payload).unwrap();
-                balance |= chan.topic == "/mode" && v["mode"] == "balance";
+                balance |= chan.topic == topic::MODE && v["mode"] == "balance";
                 // once balancing, wait a second more, then trip: the arm is off centre
-                if chan.topic == "/measurement"
+                if chan.topic == topic::MEASUREMENT
                     && balance
                     && !sent_trip
                     && v["t"].as_f64().unwrap() > 3.5
@@ -523,7 +528,7 @@ fn clients_come_and_go_and_a_stalled_one_does_not_stall_the_loop() {
                     c.command(json!({"cmd": "theta_trip_deg", "value": (th / 2.0).max(0.05)}));
                     sent_trip = true;
                 }
-                if chan.topic == "/fault" {
+                if chan.topic == topic::FAULT {
                     fault = v;
                     if !stop_sent {
                         c.command(json!({"cmd": "stop"}));
@@ -585,8 +590,8 @@ fn live_works_with_the_emulated_spi_device() {
         ],
     );
     let mut c = Fox::connect(&run.url);
-    c.wait_advertised(TOPICS.len());
-    c.subscribe(&["/measurement", "/mode"]);
+    c.wait_advertised(Topic::ALL.len());
+    c.subscribe(&[topic::MEASUREMENT, topic::MODE]);
     c.advertise_command();
     let mut n = 0;
     let mut moved = false;
@@ -594,7 +599,7 @@ fn live_works_with_the_emulated_spi_device() {
     loop {
         match c.next() {
             Err(_) => break,
-            Ok(Some(In::Data { chan, payload, .. })) if chan.topic == "/measurement" => {
+            Ok(Some(In::Data { chan, payload, .. })) if chan.topic == topic::MEASUREMENT => {
                 let v = decode(&chan, &payload).unwrap();
                 n += 1;
                 moved |= v["enc1"].as_i64().unwrap().abs() > 100;
@@ -640,7 +645,7 @@ fn live_tick_timing_matches_a_run_without_live() {
     let live = || {
         let run = start(&dir, &[sc, "--realtime"]);
         let mut c = Fox::connect(&run.url);
-        c.wait_advertised(TOPICS.len());
+        c.wait_advertised(Topic::ALL.len());
         c.subscribe(&[]);
         let mut n = 0u64;
         loop {

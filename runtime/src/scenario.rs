@@ -16,8 +16,12 @@ use crate::safety::{Safety, SafetyConfig};
 use crate::signal::{Disturbance, Signal, Sines};
 use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
-use qube_mpc::estimators::{Ekf, EkfSettings, FilteredDerivative, LinearObserver};
-use qube_mpc::kalman::{mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R};
+use qube_mpc::estimators::{
+    DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
+};
+use qube_mpc::kalman::{
+    mat4, report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
+};
 use qube_mpc::linalg::C64;
 use qube_mpc::lqr::{self, LinearPlant};
 use qube_mpc::pid::{PidSpec, TransferFunction};
@@ -115,6 +119,11 @@ pub struct ControllerSpec {
     pub balance_estimator: Option<EstimatorSpec>,
     #[serde(default)]
     pub swingup: Option<SwingUpSpec>,
+    /// The swing-up after a fall (or after the swing-up failed outside the catch window).
+    /// Default: the energy law with designed gains when `swingup` is a replay or an MPC
+    /// (planned from rest hanging down), the swing-up itself when it is the energy law.
+    #[serde(default)]
+    pub recovery: Option<SwingUpSpec>,
     #[serde(default)]
     pub stabiliser: Option<StabiliserSpec>,
     /// Balance controller once the catch has settled (`kind = "mpc"`); the stabiliser when
@@ -143,10 +152,31 @@ pub enum EstimatorSpec {
         #[serde(default)]
         poles: Option<Vec<[f64; 2]>>,
     },
-    /// Steady-state Kalman filter around upright with the report's Q and R (8.2.3).
-    Kalman {},
+    /// Steady-state Kalman filter around upright with the report's Q and R (8.2.3): by default
+    /// the offset-free variant (an input-disturbance state the state feedback cancels);
+    /// `variant = "report"` is the report's plain filter.
+    Kalman {
+        #[serde(default)]
+        variant: KalmanVariant,
+        /// Process-noise density of the disturbance state [V^2/s] (offset-free variant only;
+        /// default [`qube_mpc::kalman::DEFAULT_Q_DISTURBANCE`]).
+        #[serde(default)]
+        q_disturbance: Option<f64>,
+    },
     /// Continuous-discrete EKF with the report's section-11 covariances.
     Ekf {},
+}
+
+/// Which steady-state Kalman filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KalmanVariant {
+    /// The report's filter augmented with a constant input disturbance (volts at the
+    /// amplifier input), which the state feedback cancels: balances with static friction.
+    #[default]
+    OffsetFree,
+    /// The report's plain filter (8.2.3).
+    Report,
 }
 
 fn default_fd_cutoff() -> f64 {
@@ -177,12 +207,37 @@ pub enum SwingUpSpec {
         zeta_c: Option<f64>,
         #[serde(default)]
         energy_ratio: Option<f64>,
+        /// `"adaptive"` (default: the target learns from the swings that were not caught, the
+        /// energy term fades out near the arm's travel limit) or `"fixed"` (the constant
+        /// `energy_ratio`, the law as first shipped).
+        #[serde(default)]
+        law: Option<crate::control::energy::EnergyLaw>,
+        #[serde(default)]
+        adapt_gain: Option<f64>,
+        #[serde(default)]
+        arm_gate_deg: Option<[f64; 2]>,
     },
     /// Open-loop replay of a trajectory JSON (`t`, `u`, `x`), path relative to the scenario.
     Replay { file: PathBuf },
     /// LTV-MPC tracking a trajectory (`file`) or holding a set-point (`theta_ref`), see
     /// [`crate::scenario_mpc`].
     Mpc(crate::scenario_mpc::MpcSpec),
+}
+
+impl SwingUpSpec {
+    /// The energy swing-up with every gain designed from the parameters.
+    pub fn default_energy() -> Self {
+        SwingUpSpec::Energy {
+            k_e: None,
+            acc_max: None,
+            w_c: None,
+            zeta_c: None,
+            energy_ratio: None,
+            law: None,
+            adapt_gain: None,
+            arm_gate_deg: None,
+        }
+    }
 }
 
 /// Stabiliser (balance) controller and its gains source.
@@ -346,6 +401,19 @@ impl ScenarioFile {
         })
     }
 
+    /// The same scenario run for `duration_s` instead (`qube run --duration`, e.g. a
+    /// ten-minute soak of a shipped scenario without editing it).
+    pub fn with_duration(mut self, duration_s: f64) -> Result<Self, ScenarioError> {
+        if !(duration_s > 0.0 && duration_s.is_finite() && duration_s <= 24.0 * 3600.0) {
+            return Err(ScenarioError::Invalid {
+                file: self.path.display().to_string(),
+                message: format!("--duration: must be in (0, 86400] s, got {duration_s}"),
+            });
+        }
+        self.scenario.duration_s = duration_s;
+        Ok(self)
+    }
+
     /// Number of ticks of the run.
     pub fn n_ticks(&self) -> u64 {
         (self.scenario.duration_s / self.design.Ts).round() as u64
@@ -359,6 +427,9 @@ impl ScenarioFile {
                 s.duration_s
             ));
         }
+        s.realtime
+            .validate(self.design.Ts)
+            .map_err(|e| format!("[realtime] {e}"))?;
         s.supervisor
             .validate()
             .map_err(|e| format!("[supervisor] {e}"))?;
@@ -420,7 +491,7 @@ impl ScenarioFile {
         if c.swingup.is_some()
             && matches!(
                 c.estimator,
-                EstimatorSpec::Luenberger { .. } | EstimatorSpec::Kalman {}
+                EstimatorSpec::Luenberger { .. } | EstimatorSpec::Kalman { .. }
             )
         {
             return Err(
@@ -479,42 +550,66 @@ impl ScenarioFile {
         let p = &self.design;
         let ts = p.Ts;
         let c = &self.scenario.controller;
-        let swingup: Option<Box<dyn Controller>> = match &c.swingup {
+        let mut swingup_of = |spec: &SwingUpSpec,
+                              section: &str,
+                              mpc_name: &'static str|
+         -> Result<Box<dyn Controller>, String> {
+            Ok(match spec {
+                SwingUpSpec::Energy {
+                    k_e,
+                    acc_max,
+                    w_c,
+                    zeta_c,
+                    energy_ratio,
+                    law,
+                    adapt_gain,
+                    arm_gate_deg,
+                } => {
+                    let mut cfg = EnergySwingUpConfig::design(p);
+                    cfg.k_e = k_e.unwrap_or(cfg.k_e);
+                    cfg.acc_max = acc_max.unwrap_or(cfg.acc_max);
+                    cfg.w_c = w_c.unwrap_or(cfg.w_c);
+                    cfg.zeta_c = zeta_c.unwrap_or(cfg.zeta_c);
+                    cfg.energy_ratio = energy_ratio.unwrap_or(cfg.energy_ratio);
+                    cfg.law = law.unwrap_or(cfg.law);
+                    cfg.adapt_gain = adapt_gain.unwrap_or(cfg.adapt_gain);
+                    cfg.arm_gate_deg = arm_gate_deg.unwrap_or(cfg.arm_gate_deg);
+                    cfg.validate().map_err(|e| format!("[{section}] {e}"))?;
+                    Box::new(EnergySwingUp::new(cfg, p))
+                }
+                SwingUpSpec::Replay { file } => {
+                    let tr = Trajectory::load(&self.resolve(file))
+                        .map_err(|e| format!("key `{section}.file`: {e}"))?;
+                    Box::new(Replay::new(tr))
+                }
+                SwingUpSpec::Mpc(spec) => {
+                    let (c, rx) = crate::scenario_mpc::build(
+                        spec,
+                        p,
+                        realtime,
+                        |f| self.resolve(f),
+                        mpc_name,
+                    )
+                    .map_err(|e| format!("[{section}] {e}"))?;
+                    artefacts.push(rx);
+                    c
+                }
+            })
+        };
+        let swingup = match &c.swingup {
             None => None,
-            Some(SwingUpSpec::Energy {
-                k_e,
-                acc_max,
-                w_c,
-                zeta_c,
-                energy_ratio,
-            }) => {
-                let mut cfg = EnergySwingUpConfig::design(p);
-                cfg.k_e = k_e.unwrap_or(cfg.k_e);
-                cfg.acc_max = acc_max.unwrap_or(cfg.acc_max);
-                cfg.w_c = w_c.unwrap_or(cfg.w_c);
-                cfg.zeta_c = zeta_c.unwrap_or(cfg.zeta_c);
-                cfg.energy_ratio = energy_ratio.unwrap_or(cfg.energy_ratio);
-                cfg.validate()
-                    .map_err(|e| format!("[controller.swingup] {e}"))?;
-                Some(Box::new(EnergySwingUp::new(cfg, p)))
-            }
-            Some(SwingUpSpec::Replay { file }) => {
-                let tr = Trajectory::load(&self.resolve(file))
-                    .map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
-                Some(Box::new(Replay::new(tr)))
-            }
-            Some(SwingUpSpec::Mpc(spec)) => {
-                let (c, rx) = crate::scenario_mpc::build(
-                    spec,
-                    p,
-                    realtime,
-                    |f| self.resolve(f),
-                    "mpc-swingup",
-                )
-                .map_err(|e| format!("[controller.swingup] {e}"))?;
-                artefacts.push(rx);
-                Some(c)
-            }
+            Some(s) => Some(swingup_of(s, "controller.swingup", "mpc-swingup")?),
+        };
+        let recovery = match (&c.recovery, &c.swingup) {
+            (Some(r), _) => Some(swingup_of(r, "controller.recovery", "mpc-recovery")?),
+            // A replay or a trajectory-tracking MPC starts from rest hanging down: after a
+            // fall the energy law (designed gains) swings up from whatever state it is in.
+            (None, Some(SwingUpSpec::Replay { .. } | SwingUpSpec::Mpc(_))) => Some(swingup_of(
+                &SwingUpSpec::default_energy(),
+                "controller.recovery",
+                "",
+            )?),
+            (None, _) => None,
         };
         let stabiliser = match &c.stabiliser {
             None => None,
@@ -548,6 +643,7 @@ impl ScenarioFile {
                 stabiliser,
                 balance,
                 tracker,
+                recovery,
             },
             artefacts,
         ))
@@ -728,6 +824,12 @@ pub enum EstimatorDesign {
         q: nalgebra::Matrix4<f64>,
         r: [f64; 2],
     },
+    /// The same with an input-disturbance state of process-noise density `q_d` [V^2/s].
+    KalmanOffsetFree {
+        q: nalgebra::Matrix4<f64>,
+        r: [f64; 2],
+        q_d: f64,
+    },
     Ekf,
 }
 
@@ -741,10 +843,36 @@ impl EstimatorSpec {
             EstimatorSpec::Luenberger { poles } => EstimatorDesign::Luenberger {
                 poles: poles4(poles, report_luenberger_poles())?,
             },
-            EstimatorSpec::Kalman {} => EstimatorDesign::Kalman {
+            EstimatorSpec::Kalman {
+                variant: KalmanVariant::Report,
+                q_disturbance: Some(_),
+            } => {
+                return Err(
+                    "key `q_disturbance`: only the offset-free variant has a disturbance state"
+                        .into(),
+                )
+            }
+            EstimatorSpec::Kalman {
+                variant: KalmanVariant::Report,
+                q_disturbance: None,
+            } => EstimatorDesign::Kalman {
                 q: mat4(&REPORT_Q_KF),
                 r: REPORT_R,
             },
+            EstimatorSpec::Kalman {
+                variant: KalmanVariant::OffsetFree,
+                q_disturbance,
+            } => {
+                let q_d = q_disturbance.unwrap_or(DEFAULT_Q_DISTURBANCE);
+                if !(q_d.is_finite() && q_d > 0.0) {
+                    return Err(format!("key `q_disturbance`: must be > 0, got {q_d}"));
+                }
+                EstimatorDesign::KalmanOffsetFree {
+                    q: mat4(&REPORT_Q_KF),
+                    r: REPORT_R,
+                    q_d,
+                }
+            }
             EstimatorSpec::Ekf {} => EstimatorDesign::Ekf,
         })
     }
@@ -768,6 +896,11 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
             "kalman",
             LinearObserver::kalman(&LinearPlant::upright(p), &q, &r),
         ),
+        EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
+            DisturbanceObserver::kalman(&LinearPlant::upright(p), &q, &r, q_d)
+                .map(|o| Box::new(MpcEstimator::new("kalman", o)) as Box<dyn Estimator>)
+                .map_err(|e| e.to_string())
+        }
         EstimatorDesign::Ekf => Ok(Box::new(MpcEstimator::new(
             "ekf",
             Ekf::new(p, EkfSettings::for_params(p))?,

@@ -15,16 +15,23 @@
 //!   instead: the motor off (`Fall`, with the failure as the logged reason), then a new
 //!   swing-up after `fall_hold_s`. (A swing-up that *finishes*, e.g. the end of a replayed
 //!   sequence, hands over to the stabiliser as designed.)
+//! * A deadline miss charged to the decide or prepare phase of the swing-up or balance
+//!   controller ([`Supervisor::deadline_missed`]) is a budget overrun seen by the loop: on the
+//!   next tick the supervisor falls back as above (reason `deadline miss in <phase>`); misses
+//!   charged to other phases, or to the stabiliser or tracker, change nothing (`crate::rt::miss`).
 //! * [`Supervisor::after_write`] forwards the loop's post-write hook to the controllers whose
 //!   `update` ran on the tick (the MPC prepares its next sample there).
 //! * Detect a fall (`|alpha_up| > fall_angle` while upright) and swing up again after
-//!   `fall_hold_s`.
+//!   `fall_hold_s`, with the *recovery* swing-up when the stack has one: an open-loop replay
+//!   or a trajectory-tracking MPC is planned from rest hanging down, which a fallen pendulum
+//!   is not, so those stacks swing up again with the energy law (any state), and the primary
+//!   swing-up runs again only after a start or a reset.
 //!
 //! Every transition is recorded with its reason into a buffer preallocated at construction;
 //! nothing here allocates per tick.
 
 use crate::control::{ControlInput, Controller, Outcome, Plan, Tuning};
-use crate::types::{alpha_up, Fault, Mode, Reason, Transition};
+use crate::types::{alpha_up, Fault, Mode, Phase, Reason, Transition};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -56,6 +63,11 @@ pub struct SupervisorConfig {
     /// passes the top would carry the soft stabiliser past the travel limit, so that pass is
     /// skipped and the swing-up brings the pendulum round again.
     pub catch_arm_rate: f64,
+    /// Catch window bound on |alpha_dot| [rad/s] for a pendulum moving *away* from upright
+    /// (`alpha_up alpha_dot > 0`, it has passed the top): catching it takes the stabiliser's
+    /// full voltage to turn it round, which on a heavy arm runs the arm out of travel, so such
+    /// a pass is left to the swing-up unless it is this slow.
+    pub catch_receding_rate: f64,
     /// Time in `Catch` before `Balance` [s].
     pub settle_s: f64,
     /// A pendulum further than this from upright while balancing has fallen [deg].
@@ -75,6 +87,7 @@ impl Default for SupervisorConfig {
             catch_angle_deg: 10.0,
             catch_rate: 8.0,
             catch_arm_rate: 20.0,
+            catch_receding_rate: 3.0,
             settle_s: 0.5,
             fall_angle_deg: 30.0,
             fall_hold_s: 0.1,
@@ -99,6 +112,12 @@ impl SupervisorConfig {
             return Err(format!(
                 "key `catch_angle_deg`: must be in (0, 90), got {}",
                 self.catch_angle_deg
+            ));
+        }
+        if !(self.catch_receding_rate >= 0.0 && self.catch_receding_rate.is_finite()) {
+            return Err(format!(
+                "key `catch_receding_rate`: must be finite and >= 0, got {}",
+                self.catch_receding_rate
             ));
         }
         if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
@@ -134,11 +153,15 @@ pub struct Controllers {
     pub balance: Option<Box<dyn Controller>>,
     /// Arm position control with the pendulum hanging (PID).
     pub tracker: Option<Box<dyn Controller>>,
+    /// Swing-up after a fall (or after the swing-up failed outside the catch set); the
+    /// swing-up itself if None.
+    pub recovery: Option<Box<dyn Controller>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Role {
     SwingUp,
+    Recovery,
     Stabiliser,
     Balance,
     Tracker,
@@ -175,6 +198,8 @@ pub struct Supervisor {
     catch_angle: f64,
     fall_angle: f64,
     balance_failed: bool,
+    /// In `SwingUp` after a fall: the recovery swing-up runs.
+    recovering: bool,
     transitions: Vec<Transition>,
     dropped_transitions: u64,
     first_catch: Option<f64>,
@@ -183,6 +208,10 @@ pub struct Supervisor {
     ran: [Option<Role>; 2],
     /// Stay in `Idle` until released (a live run that waits for the operator's start).
     hold: bool,
+    /// The controller that ran first on the last tick (what a deadline miss is charged to).
+    last_active: Option<Role>,
+    /// A deadline miss of `Role`'s decide or prepare phase, acted on at the next step.
+    pending_miss: Option<(Role, Phase)>,
 }
 
 impl Supervisor {
@@ -215,12 +244,15 @@ impl Supervisor {
             mode: Mode::Idle,
             t_enter: 0.0,
             balance_failed: false,
+            recovering: false,
             transitions: Vec::with_capacity(MAX_TRANSITIONS),
             dropped_transitions: 0,
             first_catch: None,
             check_budget,
             ran: [None, None],
             hold: false,
+            last_active: None,
+            pending_miss: None,
         })
     }
 
@@ -266,6 +298,7 @@ impl Supervisor {
 
     fn role(&self, mode: Mode) -> Option<Role> {
         match mode {
+            Mode::SwingUp if self.recovering && self.ctl.recovery.is_some() => Some(Role::Recovery),
             Mode::SwingUp => Some(Role::SwingUp),
             Mode::Catch => Some(Role::Stabiliser),
             Mode::Balance if self.ctl.balance.is_some() && !self.balance_failed => {
@@ -280,6 +313,7 @@ impl Supervisor {
     fn ctrl_ref(&self, r: Role) -> Option<&dyn Controller> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_deref(),
+            Role::Recovery => self.ctl.recovery.as_deref(),
             Role::Stabiliser => self.ctl.stabiliser.as_deref(),
             Role::Balance => self.ctl.balance.as_deref(),
             Role::Tracker => self.ctl.tracker.as_deref(),
@@ -287,13 +321,14 @@ impl Supervisor {
     }
 
     /// The statistics of every controller that reports some, in slot order (swing-up,
-    /// stabiliser, balance, tracker). For the run summary; not for the tick.
+    /// stabiliser, balance, tracker, recovery). For the run summary; not for the tick.
     pub fn controller_stats(&self) -> Vec<crate::control::ControllerStats> {
         [
             Role::SwingUp,
             Role::Stabiliser,
             Role::Balance,
             Role::Tracker,
+            Role::Recovery,
         ]
         .into_iter()
         .filter_map(|r| self.ctrl_ref(r).and_then(|c| c.stats()))
@@ -315,6 +350,7 @@ impl Supervisor {
     fn ctrl(&mut self, r: Role) -> Option<&mut Box<dyn Controller>> {
         match r {
             Role::SwingUp => self.ctl.swingup.as_mut(),
+            Role::Recovery => self.ctl.recovery.as_mut(),
             Role::Stabiliser => self.ctl.stabiliser.as_mut(),
             Role::Balance => self.ctl.balance.as_mut(),
             Role::Tracker => self.ctl.tracker.as_mut(),
@@ -329,6 +365,8 @@ impl Supervisor {
         }
         if to == Mode::SwingUp {
             self.balance_failed = false;
+            // After a fall the recovery swing-up; after a start or a reset the primary one.
+            self.recovering = self.mode == Mode::Fall;
         }
         self.record(inp.t, inp.k, to, reason);
         let after = self.role(to);
@@ -337,6 +375,17 @@ impl Supervisor {
                 if let Some(c) = self.ctrl(r) {
                     c.engage(&inp.x, inp.t);
                 }
+            }
+        }
+    }
+
+    /// The loop's last tick missed its deadline, charged to `phase` (`crate::rt::miss`). A
+    /// miss in the decide or prepare phase of the swing-up or balance controller makes the
+    /// next step fall back from it (as for a budget overrun); anything else holds.
+    pub fn deadline_missed(&mut self, phase: Phase) {
+        if matches!(phase, Phase::Decide | Phase::Prepare) {
+            if let Some(r @ (Role::SwingUp | Role::Balance)) = self.last_active {
+                self.pending_miss = Some((r, phase));
             }
         }
     }
@@ -456,9 +505,12 @@ impl Supervisor {
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
         self.ran = [None, None];
+        self.last_active = None;
         let au = alpha_up(inp.x[1]);
+        let receding = au * inp.x[3] > 0.0;
         let in_catch = au.abs() < self.catch_angle
             && inp.x[3].abs() < self.cfg.catch_rate
+            && (!receding || inp.x[3].abs() < self.cfg.catch_receding_rate)
             && inp.x[2].abs() < self.cfg.catch_arm_rate;
         let t_in = inp.t - self.t_enter;
         // 1. Mode logic.
@@ -487,6 +539,20 @@ impl Supervisor {
             }
             _ => {}
         }
+        // A deadline miss of the controller that is still active: fall back before it runs.
+        if let Some((r, phase)) = self.pending_miss.take() {
+            if self.role(self.mode) == Some(r) {
+                let reason = Reason::DeadlineMiss(phase);
+                match r {
+                    Role::Balance => {
+                        self.balance_failed = true;
+                        self.go(inp, Mode::Catch, reason);
+                    }
+                    Role::SwingUp if in_catch => self.go(inp, Mode::Catch, reason),
+                    _ => self.go(inp, Mode::Fall, reason),
+                }
+            }
+        }
         // 2. The active controller, with fallback to the stabiliser.
         let mut fault = None;
         let mut v = 0.0;
@@ -504,6 +570,7 @@ impl Supervisor {
             let out = c.update(inp);
             info = c.tick_info().map(|i| (name, i));
             self.ran[0] = Some(role);
+            self.last_active = Some(role);
             let late = match (t0, budget) {
                 (Some(t0), Some(b)) => t0.elapsed().as_secs_f64() * 1e6 > b,
                 _ => false,
@@ -534,13 +601,13 @@ impl Supervisor {
                         v = 0.0;
                         name = "none";
                     }
-                    Role::SwingUp if is_failure && !in_catch => {
+                    Role::SwingUp | Role::Recovery if is_failure && !in_catch => {
                         // Outside the stabiliser's catch set: the safe input (motor off).
                         self.go(inp, Mode::Fall, reason);
                         v = 0.0;
                         name = "none";
                     }
-                    Role::SwingUp | Role::Balance => {
+                    Role::SwingUp | Role::Recovery | Role::Balance => {
                         if role == Role::Balance {
                             self.balance_failed = true;
                         }
@@ -613,6 +680,7 @@ mod tests {
             theta_ref_dot: 0.0,
             u_prev: 0.0,
             vsat: 10.0,
+            u_dist: 0.0,
         }
     }
 
@@ -662,6 +730,63 @@ mod tests {
         );
         // Engaged: swing, stab (catch), swing again. Balance reuses the stabiliser: no re-engage.
         assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 3);
+    }
+
+    /// After a fall the recovery swing-up runs (a replay cannot start from a swinging
+    /// pendulum); after a fault and a reset the primary one again.
+    #[test]
+    fn a_fall_swings_up_again_with_the_recovery_controller() {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let c = Controllers {
+            swingup: Some(Box::new(Const("replay", Outcome::Command(3.0), n.clone()))),
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            recovery: Some(Box::new(Const("energy", Outcome::Command(2.0), n.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.01, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.01, 0.0)).controller, "replay");
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, -1.0)).mode, Mode::Catch);
+        assert_eq!(s.step(&inp(1.2, PI + 0.7, 0.0)).mode, Mode::Fall);
+        let d = s.step(&inp(1.4, 1.0, 0.0));
+        assert_eq!((d.mode, d.controller, d.v), (Mode::SwingUp, "energy", 2.0));
+        assert_eq!(s.step(&inp(1.402, 1.1, 0.0)).controller, "energy");
+        // Caught again by the stabiliser, as from the primary swing-up.
+        assert_eq!(s.step(&inp(2.0, PI - 0.05, 1.0)).mode, Mode::Catch);
+        assert_eq!(s.first_catch(), Some(1.0));
+        s.enter_fault(2.1, 1050, Fault::ThetaLimit);
+        s.reset(2.2, 1100);
+        s.step(&inp(2.2, 0.0, 0.0));
+        assert_eq!(s.step(&inp(2.202, 0.0, 0.0)).controller, "replay");
+        // A swing-up failing outside the catch set also comes back through the recovery.
+        let c = Controllers {
+            swingup: Some(Box::new(Const(
+                "mpc",
+                Outcome::Failed("qp failed"),
+                n.clone(),
+            ))),
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            recovery: Some(Box::new(Const("energy", Outcome::Command(2.0), n.clone()))),
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.0, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::Fall);
+        let d = s.step(&inp(0.2, 0.3, 0.0));
+        assert_eq!((d.mode, d.controller, d.v), (Mode::SwingUp, "energy", 2.0));
+    }
+
+    /// A pendulum passing the top and moving away faster than `catch_receding_rate` is left
+    /// to the swing-up; approaching at the same rate, it is caught.
+    #[test]
+    fn a_receding_pendulum_is_not_caught() {
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.01, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.01, 0.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.0, PI + 0.05, 5.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.002, PI - 0.05, -5.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(1.004, PI + 0.05, -5.0)).mode, Mode::Catch);
     }
 
     #[test]
@@ -717,6 +842,81 @@ mod tests {
         assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 2);
         // The stabiliser never ran.
         assert!(s.transitions().iter().all(|t| t.to != Mode::Catch));
+    }
+
+    #[test]
+    fn deadline_miss_of_the_swing_up_falls_back_and_others_hold() {
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.3, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::SwingUp);
+        // The machine's misses hold: wake-up, read, estimate, write.
+        for p in [Phase::Wake, Phase::Read, Phase::Estimate, Phase::Write] {
+            s.deadline_missed(p);
+            let d = s.step(&inp(0.03, 0.3, 0.0));
+            assert_eq!((d.mode, d.v, d.transitions), (Mode::SwingUp, 3.0, 0), "{p}");
+        }
+        // The swing-up's own prepare phase, outside the catch window: motor off, then retry.
+        s.deadline_missed(Phase::Prepare);
+        let d = s.step(&inp(0.04, 0.3, 0.0));
+        assert_eq!((d.mode, d.v, d.controller), (Mode::Fall, 0.0, "none"));
+        let last = *s.transitions().last().unwrap();
+        assert_eq!(
+            (last.from, last.to, last.reason),
+            (
+                Mode::SwingUp,
+                Mode::Fall,
+                Reason::DeadlineMiss(Phase::Prepare)
+            )
+        );
+        // No controller ran in Fall: a miss there is nobody's, and holds.
+        s.deadline_missed(Phase::Decide);
+        assert_eq!(s.step(&inp(0.05, 0.3, 0.0)).transitions, 0);
+        assert_eq!(s.step(&inp(0.2, 0.3, 0.0)).mode, Mode::SwingUp);
+
+        // The stabiliser's misses hold.
+        let (c, _) = stack(Outcome::Command(3.0));
+        let mut s = Supervisor::new(SupervisorConfig::default(), c, false).unwrap();
+        s.step(&inp(0.0, 0.3, 0.0));
+        assert_eq!(s.step(&inp(0.02, 0.3, 0.0)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&inp(0.03, PI, 0.0)).mode, Mode::Catch);
+        s.deadline_missed(Phase::Decide);
+        let d = s.step(&inp(0.04, PI, 0.0));
+        assert_eq!(
+            (d.mode, d.controller, d.transitions),
+            (Mode::Catch, "stab", 0)
+        );
+    }
+
+    #[test]
+    fn deadline_miss_of_the_balance_controller_hands_over_for_good() {
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let c = Controllers {
+            stabiliser: Some(Box::new(Const("stab", Outcome::Command(-1.0), n.clone()))),
+            balance: Some(Box::new(Const("bal", Outcome::Command(2.0), n))),
+            ..Default::default()
+        };
+        let cfg = SupervisorConfig {
+            start: StartMode::Balance,
+            settle_s: 0.01,
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(cfg, c, false).unwrap();
+        s.step(&inp(0.0, PI, 0.0));
+        assert_eq!(s.step(&inp(0.02, PI, 0.0)).mode, Mode::Catch);
+        let d = s.step(&inp(0.04, PI, 0.0));
+        assert_eq!((d.mode, d.controller), (Mode::Balance, "bal"));
+        s.deadline_missed(Phase::Decide);
+        let d = s.step(&inp(0.05, PI, 0.0));
+        assert_eq!((d.mode, d.v, d.controller), (Mode::Catch, -1.0, "stab"));
+        assert_eq!(
+            s.transitions().last().unwrap().reason,
+            Reason::DeadlineMiss(Phase::Decide)
+        );
+        // Settled again: the stabiliser keeps balancing (the balance controller stays off
+        // until the next swing-up).
+        let d = s.step(&inp(0.07, PI, 0.0));
+        assert_eq!((d.mode, d.controller), (Mode::Balance, "stab"));
     }
 
     /// `after_write` reaches the controllers that ran on the tick, and only those.

@@ -10,7 +10,8 @@
 //! * Channels: `/true_state` (simulator only), `/measurement` (raw counts and converted),
 //!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
 //!   `/fault`, `/stats`, `/solver` (per tick of an MPC: outcome, QP iterations, solve
-//!   time); metadata records `params` and `scenario` at the start and, when the
+//!   time), `/deadline_miss` (every missed deadline: the phase charged, how late, each phase's
+//!   time; `crate::rt::miss`); metadata records `params` and `scenario` at the start and, when the
 //!   run ends normally, the records given to [`Logger::finish_with_metadata`] (the runner's
 //!   `run_summary`: outcome, timing, per-controller statistics). The channel names are
 //!   [`qube_plant::log::topic`]; [`qube_plant::log`] reads the file back.
@@ -91,6 +92,8 @@ pub enum Record {
         k: u64,
         fault: Fault,
     },
+    /// A deadline miss, charged to a phase.
+    Miss(crate::rt::miss::MissEvent),
     /// Sent once at the end: the number of records the queue dropped.
     End {
         t: f64,
@@ -296,13 +299,14 @@ impl Logger {
         w.flush()?;
         let (tx, rx) = RingBuffer::new(capacity);
         let (meta_tx, meta_rx) = std::sync::mpsc::channel();
-        let handle = std::thread::Builder::new()
-            .name("qube-logger".into())
-            .spawn(move || logger_thread(rx, w, artefacts, meta_rx))
-            .map_err(|e| LogError::Io {
-                file: path.into(),
-                message: format!("cannot spawn logger: {e}"),
-            })?;
+        // Off the loop's CPU (crate::rt::placement).
+        let handle = crate::rt::placement::spawn_non_loop("qube-logger", move || {
+            logger_thread(rx, w, artefacts, meta_rx)
+        })
+        .map_err(|e| LogError::Io {
+            file: path.into(),
+            message: format!("cannot spawn logger: {e}"),
+        })?;
         Ok((
             Telemetry {
                 tx: Some(tx),

@@ -30,6 +30,9 @@ pub struct RunArgs {
     /// Run on the real-time clock (absolute 2 ms deadlines) whatever the scenario says.
     #[arg(long)]
     pub realtime: bool,
+    /// Run for this long instead of the scenario's `duration_s` [s] (e.g. a soak).
+    #[arg(long, conflicts_with = "from_campaign")]
+    pub duration: Option<f64>,
     /// Plot path (default: out/<scenario>.png).
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -83,7 +86,10 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         identifier: a.identifier.clone(),
     };
     let hw = crate::cli::device::load(file, &ov, a.realtime)?;
-    let sf: ScenarioFile = hw.sf;
+    let sf: ScenarioFile = match a.duration {
+        Some(d) => hw.sf.with_duration(d).map_err(|e| e.to_string())?,
+        None => hw.sf,
+    };
     let name = sf.name();
     let log = a
         .out
@@ -112,6 +118,17 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         queue_capacity: None,
         live,
         live_started: Some(|url| eprintln!("live: serving {url} (Foxglove: Open connection)")),
+    };
+    // Reserve the loop's CPU before anything starts a thread (the device driver's watchdog,
+    // the logger): they inherit an affinity without it (qube_runtime::rt::placement).
+    let _loop_cpu = match sf.clock(opts.realtime) {
+        qube_runtime::rt::Clock::RealTime(o) => {
+            Some(qube_runtime::rt::placement::reserve_loop_cpu(
+                o.loop_cpu()
+                    .map_err(|e| format!("{}: [realtime] {e}", file.display()))?,
+            ))
+        }
+        qube_runtime::rt::Clock::Simulated => None,
     };
     let mut device_info = None;
     let r = match &hw.device {

@@ -453,6 +453,10 @@ impl Server {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("qube-live-ws")
+            // Off the loop's CPU (crate::rt::placement); a refusal leaves it where it is.
+            .on_thread_start(|| {
+                let _ = crate::rt::placement::keep_off_loop_cpu();
+            })
             .enable_io()
             .enable_time()
             .build()
@@ -515,10 +519,9 @@ impl Server {
         *lock(&shared.handle) = Some(handle);
         let sh = shared.clone();
         let geometry = setup.geometry;
-        let drain = std::thread::Builder::new()
-            .name("qube-live".into())
-            .spawn(move || drain(rx, sh, geometry))
-            .map_err(|e| format!("cannot spawn the live drain thread: {e}"))?;
+        let drain =
+            crate::rt::placement::spawn_non_loop("qube-live", move || drain(rx, sh, geometry))
+                .map_err(|e| format!("cannot spawn the live drain thread: {e}"))?;
         Ok(Self {
             rt: Some(rt),
             ctx: Some(ctx),

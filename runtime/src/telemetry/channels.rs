@@ -26,6 +26,7 @@ pub enum Topic {
     Fault,
     Stats,
     Solver,
+    DeadlineMiss,
     LiveEvents,
     Scene,
     Transforms,
@@ -33,7 +34,7 @@ pub enum Topic {
 
 impl Topic {
     /// Every channel, in definition order (`Topic::ALL[t.index()] == t`).
-    pub const ALL: [Topic; 13] = [
+    pub const ALL: [Topic; 14] = [
         Topic::TrueState,
         Topic::Measurement,
         Topic::Estimate,
@@ -44,6 +45,7 @@ impl Topic {
         Topic::Fault,
         Topic::Stats,
         Topic::Solver,
+        Topic::DeadlineMiss,
         Topic::LiveEvents,
         Topic::Scene,
         Topic::Transforms,
@@ -53,8 +55,8 @@ impl Topic {
         self as usize
     }
 
-    /// The topic's name in the log and on the live server (the log's readers know the qube
-    /// channels by [`qube_plant::log::topic`]).
+    /// The topic's name in the log and on the live server ([`qube_plant::log::topic`], which
+    /// the log's readers use).
     pub fn name(self) -> &'static str {
         use qube_plant::log::topic;
         match self {
@@ -68,9 +70,10 @@ impl Topic {
             Topic::Fault => topic::FAULT,
             Topic::Stats => topic::STATS,
             Topic::Solver => topic::SOLVER,
-            Topic::LiveEvents => "/live/events",
-            Topic::Scene => "/scene",
-            Topic::Transforms => "/tf",
+            Topic::DeadlineMiss => topic::DEADLINE_MISS,
+            Topic::LiveEvents => topic::LIVE_EVENTS,
+            Topic::Scene => topic::SCENE,
+            Topic::Transforms => topic::TRANSFORMS,
         }
     }
 }
@@ -245,6 +248,22 @@ pub fn channel_defs() -> Vec<ChannelDef> {
             ],
         ),
         json_channel(
+            Topic::DeadlineMiss,
+            "qube.DeadlineMiss",
+            &[
+                ("t", num()),
+                ("k", i.clone()),
+                ("phase", s.clone()),
+                ("late_us", num()),
+                ("wake_us", num()),
+                ("read_us", num()),
+                ("estimate_us", num()),
+                ("decide_us", num()),
+                ("write_us", num()),
+                ("prepare_us", num()),
+            ],
+        ),
+        json_channel(
             Topic::LiveEvents,
             "qube.LiveEvent",
             &[
@@ -387,6 +406,27 @@ impl Encoder {
                     Topic::Fault,
                     t,
                     &json!({"t": t, "k": k, "fault": fault.as_str()}),
+                )?;
+            }
+            Record::Miss(e) => {
+                let us = |ns: i64| ns as f64 * 1e-3;
+                let tm = e.timing;
+                send(
+                    buf,
+                    Topic::DeadlineMiss,
+                    e.t,
+                    &json!({
+                        "t": e.t,
+                        "k": e.k,
+                        "phase": e.phase.as_str(),
+                        "late_us": us(e.late_ns),
+                        "wake_us": us(tm.wake_ns),
+                        "read_us": us(tm.read_ns as i64),
+                        "estimate_us": us(tm.estimate_ns as i64),
+                        "decide_us": us(tm.control_ns as i64),
+                        "write_us": us(tm.write_ns as i64),
+                        "prepare_us": us(tm.post_write_ns as i64),
+                    }),
                 )?;
             }
             Record::End { t, dropped } => {
