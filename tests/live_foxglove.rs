@@ -622,10 +622,12 @@ fn live_works_with_the_emulated_spi_device() {
 /// The figure of docs/benchmarks.md: the real-time `swingup_mpc.toml` run (10 s) without
 /// `--live` and with one client subscribed to every channel and reading all, alternately,
 /// `QUBE_LIVE_PAIRS` pairs (default 3). The medians of the runs' tick p99 (read-to-write) must
-/// agree within 5 us; the deadline misses of both are printed (on a shared virtual machine the
-/// wake-up misses by milliseconds now and then, with or without a client).
-/// Long and sensitive to the machine's load: `cargo test --release --test live_foxglove --
-/// --ignored --nocapture`.
+/// agree within 5 us, and no deadline miss of a live run may be charged to a phase of the
+/// loop's own work (read, estimate, decide, write, prepare: where the command hook and the
+/// tap's push run); the misses charged to the wake-up (the host's scheduling, which `--live`
+/// does not touch: its threads keep off the loop's CPU) are printed for both runs, as is the
+/// machine's load. Long and sensitive to the machine's load: `cargo test --release -p qube
+/// --test live_foxglove -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn live_tick_timing_matches_a_run_without_live() {
@@ -658,37 +660,56 @@ fn live_tick_timing_matches_a_run_without_live() {
         let s = finish(run);
         (s, n)
     };
+    let load = || {
+        std::fs::read_to_string("/proc/loadavg")
+            .map(|l| l.split_whitespace().next().unwrap_or("?").to_string())
+            .unwrap_or_else(|_| "?".into())
+    };
     let pairs: usize = std::env::var("QUBE_LIVE_PAIRS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
     let (mut p99_plain, mut p99_live) = (Vec::new(), Vec::new());
-    let (mut miss_plain, mut miss_live) = (0u64, 0u64);
+    let (mut wake_plain, mut wake_live) = (0u64, 0u64);
+    let (mut own_plain, mut own_live) = (0u64, 0u64);
+    // the misses charged to the wake-up, and to the loop's own phases
+    let misses = |s: &Value| {
+        let m = &s["misses_by_phase"];
+        let own = ["read", "estimate", "decide", "write", "prepare"]
+            .iter()
+            .map(|p| m[p].as_u64().unwrap())
+            .sum::<u64>();
+        (m["wake"].as_u64().unwrap(), own)
+    };
     for i in 0..pairs {
+        let l0 = load();
         let a = plain();
         let (b, received) = live();
         let f = |s: &Value, k: &str, q: &str| s[k][q].as_f64().unwrap();
+        let (wa, oa) = misses(&a);
+        let (wb, ob) = misses(&b);
         println!(
-            "pair {i}: plain tick p50 {:.2} p99 {:.2} max {:.1} us, wake p99 {:.1} us, misses {} | \
-             live tick p50 {:.2} p99 {:.2} max {:.1} us, wake p99 {:.1} us, misses {}, \
-             client received {received} of {} messages, queue dropped {}",
+            "pair {i} (load {l0} -> {}): plain tick p50 {:.2} p99 {:.2} max {:.1} us, wake p99 {:.1} us, \
+             misses wake {wa} own {oa} | live tick p50 {:.2} p99 {:.2} max {:.1} us, wake p99 {:.1} us, \
+             misses wake {wb} own {ob}, client received {received} of {} messages, queue dropped {}",
+            load(),
             f(&a, "tick_us", "p50"),
             f(&a, "tick_us", "p99"),
             f(&a, "tick_us", "max"),
             f(&a, "wake_us", "p99"),
-            a["deadline_misses"],
             f(&b, "tick_us", "p50"),
             f(&b, "tick_us", "p99"),
             f(&b, "tick_us", "max"),
             f(&b, "wake_us", "p99"),
-            b["deadline_misses"],
             b["live"]["messages"],
             b["live"]["dropped_records"],
         );
         p99_plain.push(f(&a, "tick_us", "p99"));
         p99_live.push(f(&b, "tick_us", "p99"));
-        miss_plain += a["deadline_misses"].as_u64().unwrap();
-        miss_live += b["deadline_misses"].as_u64().unwrap();
+        wake_plain += wa;
+        wake_live += wb;
+        own_plain += oa;
+        own_live += ob;
         assert_eq!(b["live"]["dropped_records"], 0);
     }
     let median = |v: &mut Vec<f64>| {
@@ -697,10 +718,12 @@ fn live_tick_timing_matches_a_run_without_live() {
     };
     let (mp, ml) = (median(&mut p99_plain), median(&mut p99_live));
     println!(
-        "median tick p99: plain {mp:.2} us, live {ml:.2} us (diff {:+.2}); deadline misses: plain {miss_plain}, live {miss_live}",
+        "median tick p99: plain {mp:.2} us, live {ml:.2} us (diff {:+.2}); deadline misses \
+         (wake / own phases): plain {wake_plain} / {own_plain}, live {wake_live} / {own_live}",
         ml - mp
     );
     assert!((ml - mp).abs() <= 5.0, "tick p99 {ml} vs {mp}");
+    assert_eq!(own_live, 0, "deadline misses in the loop's own phases with --live");
 }
 
 /// `--live` mistakes are one clear line: the address took the file, an address that is none.
