@@ -723,7 +723,10 @@ fn live_tick_timing_matches_a_run_without_live() {
         ml - mp
     );
     assert!((ml - mp).abs() <= 5.0, "tick p99 {ml} vs {mp}");
-    assert_eq!(own_live, 0, "deadline misses in the loop's own phases with --live");
+    assert_eq!(
+        own_live, 0,
+        "deadline misses in the loop's own phases with --live"
+    );
 }
 
 /// `--live` mistakes are one clear line: the address took the file, an address that is none.

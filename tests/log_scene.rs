@@ -53,7 +53,7 @@ fn a_log_without_live_has_the_3d_scene() {
     assert_eq!(schema, "foxglove.FrameTransforms");
     // 1.5 s at the scene's 30 Hz (every 17th tick of 2 ms): 45 of each, not one per tick
     let every = (1.0 / (qube_runtime::rt::SCENE_HZ * sf.design.Ts)).round() as usize;
-    let expect = (750 + every - 1) / every;
+    let expect = 750_usize.div_ceil(every);
     assert_eq!(scene.len(), expect, "every {every} ticks");
     assert_eq!(tf.len(), expect);
 
