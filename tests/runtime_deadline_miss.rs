@@ -167,7 +167,7 @@ fn run(
     let opts = RunOptions {
         log: Some(log.clone()),
         realtime: true,
-        queue_capacity: None,
+        ..Default::default()
     };
     let r = run_engine_on(
         &sf,
@@ -178,7 +178,7 @@ fn run(
         &AtomicBool::new(false),
     )
     .unwrap();
-    let misses = read_topic(&log, "/deadline_miss").unwrap();
+    let misses = read_topic(&log, qube_plant::log::topic::DEADLINE_MISS).unwrap();
     let _ = std::fs::remove_file(&log);
     (r, misses)
 }

@@ -13,7 +13,8 @@
 //! * [`validate`]: measurement validation in front of the estimators (stale, non-finite,
 //!   implausible jumps, frozen counts), ride-through on the model, latch beyond the window.
 //! * [`safety`]: clamp, travel trip, NaN guards, watchdog; latched faults.
-//! * [`telemetry`]: lock-free queue to an MCAP logger thread.
+//! * [`telemetry`]: lock-free queue to an MCAP logger thread; the channels, the 3D scene.
+//! * [`live`]: the Foxglove WebSocket server of `qube run --live`: watch and steer the loop.
 //! * [`signal`]: references and disturbances.
 
 // `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
@@ -23,6 +24,7 @@
 
 pub mod control;
 pub mod estimate;
+pub mod live;
 pub mod rt;
 pub mod runner;
 pub mod safety;

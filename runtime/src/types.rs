@@ -163,6 +163,8 @@ pub enum Reason {
     Fault(Fault),
     /// An explicit reset cleared a fault.
     Reset,
+    /// The operator asked for it (a live command; the text says which).
+    Operator(&'static str),
     /// The active (optimisation-based) controller's phase made the tick miss its deadline:
     /// the supervisor falls back as for [`Reason::OverBudget`] (see `crate::rt::miss`).
     DeadlineMiss(Phase),
@@ -181,6 +183,7 @@ impl std::fmt::Display for Reason {
             Reason::Finished => f.write_str("controller finished"),
             Reason::Fault(x) => write!(f, "fault: {x}"),
             Reason::Reset => f.write_str("reset"),
+            Reason::Operator(s) => write!(f, "operator: {s}"),
             Reason::DeadlineMiss(p) => write!(f, "deadline miss in {p}"),
         }
     }

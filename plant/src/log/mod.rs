@@ -39,6 +39,14 @@ pub mod topic {
     /// The measurement validation: every tick that rejected an angle, and the tick that ended
     /// a ride-through.
     pub const VALIDATION: &str = "/validation";
+    /// Every missed deadline: the phase charged, how late, each phase's time.
+    pub const DEADLINE_MISS: &str = "/deadline_miss";
+    /// Live commands (`qube run --live`) with their answers.
+    pub const LIVE_EVENTS: &str = "/live/events";
+    /// The 3D scene of the QUBE (`foxglove.SceneUpdate`, protobuf).
+    pub const SCENE: &str = "/scene";
+    /// The scene's frame transforms (`foxglove.FrameTransforms`, protobuf).
+    pub const TRANSFORMS: &str = "/tf";
 }
 
 /// Reading or writing a log file failed.
