@@ -155,20 +155,21 @@ pub fn step_param_sens(
 
 /// Exact zero-order-hold discretisation of `x_dot = A x + B u` over `ts`:
 /// `exp([[A, B], [0, 0]] ts) = [[Ad, Bd], [0, I]]`.
+/// Non-finite or overflowing input is an error, never a hang ([`crate::lti::eig::expm`]).
 pub fn zoh<const N: usize, const M: usize>(
     a: &SMatrix<f64, N, N>,
     b: &SMatrix<f64, N, M>,
     ts: f64,
-) -> (SMatrix<f64, N, N>, SMatrix<f64, N, M>) {
+) -> Result<(SMatrix<f64, N, N>, SMatrix<f64, N, M>), crate::lti::NumericError> {
     let n = N + M;
     let mut aug = nalgebra::DMatrix::<f64>::zeros(n, n);
     aug.view_mut((0, 0), (N, N)).copy_from(&(a * ts));
     aug.view_mut((0, N), (N, M)).copy_from(&(b * ts));
-    let e = aug.exp();
-    (
+    let e = crate::lti::eig::expm(&aug)?;
+    Ok((
         e.fixed_view::<N, N>(0, 0).into_owned(),
         e.fixed_view::<N, M>(0, N).into_owned(),
-    )
+    ))
 }
 
 /// A convenience for `x_dot = A x + B u` with a vector input (`M = 1`).
@@ -176,7 +177,7 @@ pub fn zoh_siso<const N: usize>(
     a: &SMatrix<f64, N, N>,
     b: &SVector<f64, N>,
     ts: f64,
-) -> (SMatrix<f64, N, N>, SVector<f64, N>) {
+) -> Result<(SMatrix<f64, N, N>, SVector<f64, N>), crate::lti::NumericError> {
     zoh::<N, 1>(a, b, ts)
 }
 
@@ -265,7 +266,7 @@ mod tests {
         // x_dot = -a x + b u  =>  Ad = exp(-a T), Bd = b/a (1 - exp(-a T)).
         let a = SMatrix::<f64, 1, 1>::new(-3.0);
         let b = SMatrix::<f64, 1, 1>::new(2.0);
-        let (ad, bd) = zoh(&a, &b, 0.1);
+        let (ad, bd) = zoh(&a, &b, 0.1).unwrap();
         assert!((ad[0] - (-0.3f64).exp()).abs() < 1e-14);
         assert!((bd[0] - 2.0 / 3.0 * (1.0 - (-0.3f64).exp())).abs() < 1e-14);
     }

@@ -9,6 +9,7 @@
 pub mod device;
 pub mod freqest;
 pub mod integrate;
+pub mod limits;
 pub mod log;
 pub mod lti;
 pub mod model;

@@ -4,6 +4,7 @@
 //! report; the Rust field names therefore keep the report's capitalisation.
 #![allow(non_snake_case)]
 
+use crate::limits::{plant as lim, short, Limit, OutOfRange};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -20,12 +21,12 @@ pub enum ParamsError {
     /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
     #[error("{file}: {message}")]
     Parse { file: PathBuf, message: String },
-    /// A value is present but physically meaningless.
-    #[error("{file}: key `{key}`: {problem}")]
+    /// A value is outside its physical range (the message names key, value and range).
+    #[error("{file}: {source}")]
     Invalid {
         file: PathBuf,
-        key: &'static str,
-        problem: String,
+        #[source]
+        source: OutOfRange,
     },
 }
 
@@ -177,72 +178,68 @@ impl Params {
         format!("{DEFAULT_HEADER}\n{body}")
     }
 
-    /// Check every value; the error names the key and the problem.
+    /// Check every value against its physical range ([`Params::limits`]); the error names
+    /// the file, the key, the value and the allowed range.
     pub fn validate(&self, file: &Path) -> Result<(), ParamsError> {
-        let bad = |key: &'static str, problem: String| ParamsError::Invalid {
+        self.check().map_err(|source| ParamsError::Invalid {
             file: file.to_path_buf(),
-            key,
-            problem,
-        };
-        for (key, v) in self.fields() {
-            if !v.is_finite() {
-                return Err(bad(key, format!("must be finite, got {v}")));
-            }
-        }
-        // Quantities that must be strictly positive for the model to make sense.
-        let positive = [
-            ("mp", self.mp),
-            ("Lr", self.Lr),
-            ("Lp", self.Lp),
-            ("lp", self.lp),
-            ("Rm", self.Rm),
-            ("Km", self.Km),
-            ("Kt", self.Kt),
-            ("g", self.g),
-            ("Vsat", self.Vsat),
-            ("Ts", self.Ts),
-            ("Jtot", self.jtot()),
-        ];
-        for (key, v) in positive {
-            if v <= 0.0 {
-                return Err(bad(key, format!("must be > 0, got {v}")));
-            }
-        }
-        // Quantities that may be zero (a massless arm, no damping) but never negative.
-        let nonneg = [
-            ("mr", self.mr),
-            ("lr", self.lr),
-            ("Jr", self.Jr),
-            ("Jp", self.Jp),
-            ("Jm", self.Jm),
-            ("Jh", self.Jh),
-            ("Br", self.Br),
-            ("Bp", self.Bp),
-            ("Ks", self.Ks),
-            ("tau_s", self.tau_s),
-            ("Lm", self.Lm),
-        ];
-        for (key, v) in nonneg {
-            if v < 0.0 {
-                return Err(bad(key, format!("must be >= 0, got {v}")));
-            }
+            source,
+        })
+    }
+
+    /// [`Params::validate`] without a file: the first key out of its range.
+    pub fn check(&self) -> Result<(), OutOfRange> {
+        for ((key, v), (_, limit)) in self.fields().into_iter().zip(Self::limits()) {
+            limit.check(key, v)?;
         }
         // The mass matrix must be positive definite at alpha = 0 (where it is smallest).
         let h = self.mp * self.lp * self.Lr;
-        if self.jtot() * self.jp_pivot() - h * h <= 0.0 {
-            return Err(bad(
+        let det = self.jtot() * self.jp_pivot();
+        if det <= h * h {
+            return Err(OutOfRange::new(
                 "Jtot",
+                short(self.jtot()),
                 format!(
-                    "mass matrix not positive definite: Jtot*(mp lp^2 + Jp) = {:.4e} <= (mp lp Lr)^2 = {:.4e}",
-                    self.jtot() * self.jp_pivot(),
-                    h * h
+                    "mass matrix not positive definite: Jtot*(mp lp^2 + Jp) = {} <= (mp lp Lr)^2 = {}",
+                    short(det),
+                    short(h * h)
                 ),
+                "Jtot*(mp lp^2 + Jp) > (mp lp Lr)^2",
             ));
         }
         Ok(())
     }
 
-    fn fields(&self) -> [(&'static str, f64); 22] {
+    /// The physical range of every key, in file order (see [`crate::limits::plant`]).
+    pub fn limits() -> [(&'static str, Limit); 22] {
+        [
+            ("mr", lim::MASS),
+            ("mp", lim::MASS_POS),
+            ("Lr", lim::LENGTH),
+            ("Lp", lim::LENGTH),
+            ("lr", lim::LENGTH_NONNEG),
+            ("lp", lim::LENGTH),
+            ("Jr", lim::INERTIA),
+            ("Jp", lim::INERTIA),
+            ("Jm", lim::INERTIA),
+            ("Jh", lim::INERTIA),
+            ("Br", lim::DAMPING),
+            ("Bp", lim::DAMPING),
+            ("Ks", lim::STIFFNESS),
+            ("g", lim::GRAVITY),
+            ("tau_s", lim::TORQUE),
+            ("Rm", lim::RESISTANCE),
+            ("Km", lim::MOTOR_CONSTANT),
+            ("Kt", lim::MOTOR_CONSTANT.unit("N m/A")),
+            ("Lm", lim::INDUCTANCE),
+            ("Vsat", lim::VSAT),
+            ("Ts", lim::TS),
+            ("Jtot", lim::INERTIA_POS),
+        ]
+    }
+
+    /// Every key and its value, in file order (`Jtot` as used: given or computed).
+    pub fn fields(&self) -> [(&'static str, f64); 22] {
         [
             ("mr", self.mr),
             ("mp", self.mp),
@@ -349,14 +346,134 @@ mod tests {
             .to_toml()
             .replace("mp = 0.024", "mp = -0.024");
         let e = parse(&text).unwrap_err().to_string();
-        assert!(e.contains("`mp`") && e.contains("> 0"), "{e}");
+        assert_eq!(e, "p.toml: mp = -0.024: must be > 0 (allowed (0, 10] kg)");
         let text = Params::default()
             .to_toml()
             .replace("Br = 0.00019485", "Br = nan");
         let e = parse(&text).unwrap_err().to_string();
-        assert!(e.contains("`Br`") && e.contains("finite"), "{e}");
+        assert!(e.contains("Br = NaN: not a number"), "{e}");
         let text = Params::default().to_toml().replace("Jp = ", "Jp = \"x\" #");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("Jp") || e.contains("line"), "{e}");
+    }
+
+    /// The cases of issue 15 that were accepted (or hung `qube linearize`): each refused with
+    /// its key, its value in short form and the allowed range.
+    #[test]
+    fn out_of_range_values_of_issue_15_are_refused() {
+        for (key, value, shown, problem) in [
+            ("Km", "1e300", "1e300", "too large"),
+            ("Vsat", "100.0", "100", "above the QUBE-Servo 2 driver's 15 V"),
+            ("Ts", "1e-300", "1e-300", "too small"),
+            ("Ts", "1e300", "1e300", "too slow to control the pendulum"),
+            ("mp", "1e300", "1e300", "too large"),
+            ("Rm", "1e-300", "1e-300", "too small"),
+            ("g", "1e10", "1e10", "too large"),
+            ("Br", "-1.0", "-1", "must be >= 0"),
+            ("Jtot", "1e300", "1e300", "too large"),
+        ] {
+            let text: String = Params::default()
+                .to_toml()
+                .lines()
+                .map(|l| {
+                    if l.starts_with(&format!("{key} =")) {
+                        format!("{key} = {value}\n")
+                    } else {
+                        format!("{l}\n")
+                    }
+                })
+                .collect();
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(
+                e.starts_with(&format!("p.toml: {key} = {shown}: {problem} (allowed ")),
+                "{e}"
+            );
+            assert!(!e.contains('\n') && e.len() < 200, "{e}");
+        }
+    }
+
+    mod props {
+        use super::*;
+        use proptest::prelude::*;
+
+        proptest! {
+            #![proptest_config(ProptestConfig::with_cases(256))]
+
+            /// Any finite in-range value of one key builds (the others at their defaults),
+            /// unless it breaks the mass matrix, which is then the named problem.
+            #[test]
+            fn any_in_range_value_builds(i in 0usize..22, t in 0.0..=1.0f64) {
+                let (key, limit) = Params::limits()[i];
+                // Log-uniform inside the range (most limits span decades).
+                let (lo, hi) = (limit.lo().max(limit.hi() * 1e-12), limit.hi());
+                let v = (lo.ln() + t * (hi.ln() - lo.ln())).exp().clamp(limit.lo(), hi);
+                prop_assume!(limit.contains(v));
+                let mut p = Params::default();
+                set(&mut p, key, v);
+                match p.check() {
+                    Ok(()) => {}
+                    Err(e) => prop_assert!(e.key == "Jtot" && e.problem.contains("mass matrix"), "{e}"),
+                }
+            }
+
+            /// Any out-of-range value of any key is refused with that key in the message.
+            #[test]
+            fn any_out_of_range_value_is_refused_by_name(i in 0usize..21, v in any::<f64>()) {
+                let (key, limit) = Params::limits()[i];
+                prop_assume!(!limit.contains(v));
+                let mut p = Params::default();
+                set(&mut p, key, v);
+                let e = p.check().unwrap_err();
+                prop_assert_eq!(e.key.as_str(), key);
+                let prefix = format!("{key} = ");
+                prop_assert!(e.to_string().starts_with(&prefix));
+            }
+
+            /// No f64 in any key panics the reader, the model or the linearisation.
+            #[test]
+            fn no_value_panics(i in 0usize..22, v in any::<f64>()) {
+                let (key, _) = Params::limits()[i];
+                let mut text = String::new();
+                for (k, x) in Params::default().fields() {
+                    let x = if k == key { v } else { x };
+                    let shown = if x.is_nan() { "nan".to_string() } else if x.is_infinite() {
+                        if x > 0.0 { "inf".into() } else { "-inf".into() }
+                    } else { format!("{x:e}") };
+                    text.push_str(&format!("{k} = {shown}\n"));
+                }
+                if let Ok(p) = parse(&text) {
+                    let lm = crate::lti::LinearModel::up(&crate::Model::new(&p));
+                    prop_assert!(lm.poles().is_ok());
+                }
+            }
+        }
+
+        fn set(p: &mut Params, key: &str, v: f64) {
+            match key {
+                "mr" => p.mr = v,
+                "mp" => p.mp = v,
+                "Lr" => p.Lr = v,
+                "Lp" => p.Lp = v,
+                "lr" => p.lr = v,
+                "lp" => p.lp = v,
+                "Jr" => p.Jr = v,
+                "Jp" => p.Jp = v,
+                "Jm" => p.Jm = v,
+                "Jh" => p.Jh = v,
+                "Br" => p.Br = v,
+                "Bp" => p.Bp = v,
+                "Ks" => p.Ks = v,
+                "g" => p.g = v,
+                "tau_s" => p.tau_s = v,
+                "Rm" => p.Rm = v,
+                "Km" => p.Km = v,
+                "Kt" => p.Kt = v,
+                "Lm" => p.Lm = v,
+                "Vsat" => p.Vsat = v,
+                "Ts" => p.Ts = v,
+                "Jtot" => p.Jtot = Some(v),
+                _ => unreachable!("{key}"),
+            }
+        }
     }
 }

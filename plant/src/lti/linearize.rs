@@ -1,6 +1,7 @@
 //! The plant linearised about any operating point, with the report's analysis (section 5) as
 //! methods: poles, transmission zeros, frequency response, dominant-pole figures, ZOH.
 
+use super::eig::{eigenvalues, NumericError};
 use super::poly::sort_roots;
 use super::{dominant_pole, FreqPoint, Ss, StepFigures, C64};
 use crate::integrate::zoh_siso;
@@ -131,11 +132,10 @@ impl LinearModel {
     }
 
     /// Eigenvalues of `A`, sorted (modulus descending, then positive imaginary part first).
-    pub fn poles(&self) -> Vec<C64> {
-        let ev = self.a.complex_eigenvalues();
-        let mut v: Vec<C64> = ev.iter().copied().collect();
+    pub fn poles(&self) -> Result<Vec<C64>, NumericError> {
+        let mut v = eigenvalues(&self.a)?;
         sort_roots(&mut v);
-        v
+        Ok(v)
     }
 
     /// The SISO channel `V -> output` as a general state-space system.
@@ -144,7 +144,7 @@ impl LinearModel {
     }
 
     /// Transmission zeros of `V -> output`, sorted like the poles.
-    pub fn zeros(&self, out: Output) -> Vec<C64> {
+    pub fn zeros(&self, out: Output) -> Result<Vec<C64>, NumericError> {
         self.siso(out).zeros()
     }
 
@@ -154,17 +154,17 @@ impl LinearModel {
     }
 
     /// Bode data of `V -> output` at the given frequencies (phase unwrapped, see module docs).
-    pub fn bode(&self, out: Output, omegas: &[f64]) -> Vec<FreqPoint> {
+    pub fn bode(&self, out: Output, omegas: &[f64]) -> Result<Vec<FreqPoint>, NumericError> {
         self.siso(out).bode(omegas)
     }
 
     /// Second-order step-response figures from the dominant pole pair (report section 5).
-    pub fn dominant(&self) -> Option<StepFigures> {
-        dominant_pole(&self.poles()).and_then(StepFigures::from_pole)
+    pub fn dominant(&self) -> Result<Option<StepFigures>, NumericError> {
+        Ok(dominant_pole(&self.poles()?).and_then(StepFigures::from_pole))
     }
 
     /// Exact ZOH discretisation over `ts`: `(A_d, B_d)`.
-    pub fn discretize(&self, ts: f64) -> (Matrix4<f64>, Vector4<f64>) {
+    pub fn discretize(&self, ts: f64) -> Result<(Matrix4<f64>, Vector4<f64>), NumericError> {
         zoh_siso(&self.a, &self.b, ts)
     }
 }

@@ -31,6 +31,7 @@
 
 use nalgebra::Complex;
 
+pub mod eig;
 pub mod freq;
 pub mod linearize;
 pub mod margins;
@@ -40,6 +41,7 @@ pub mod state_space;
 pub mod step;
 pub mod tf;
 
+pub use eig::NumericError;
 pub use freq::{linear_response, linear_response_at, zoh_factor, FreqPoint};
 pub use linearize::{Equilibrium, LinearModel, OperatingPoint, Output};
 pub use margins::{margins, Crossing, MarginOptions, Margins};
@@ -67,6 +69,9 @@ pub enum LinearError {
     /// An option is out of range.
     #[error("invalid option `{key}`: {problem}")]
     Option { key: &'static str, problem: String },
+    /// A bounded decomposition failed (non-finite matrix, no convergence).
+    #[error(transparent)]
+    Numeric(#[from] NumericError),
 }
 
 #[cfg(test)]

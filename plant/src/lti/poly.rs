@@ -1,6 +1,7 @@
 //! Real polynomials (descending coefficients) and the deterministic handling of roots
 //! (sorting, snapping near-zero roots, eigenvalues of a dynamic matrix).
 
+use super::eig::{eigenvalues, NumericError};
 use super::{C64, ROOT_SNAP};
 use nalgebra::DMatrix;
 
@@ -25,23 +26,14 @@ pub(crate) fn snap_roots(v: &mut [C64], scale: f64) {
     }
 }
 
-pub(crate) fn spectral_radius(a: &DMatrix<f64>) -> f64 {
-    if a.nrows() == 0 {
-        return 0.0;
-    }
-    a.complex_eigenvalues()
-        .iter()
-        .map(|z| z.norm())
-        .fold(0.0, f64::max)
+pub(crate) fn spectral_radius(a: &DMatrix<f64>) -> Result<f64, NumericError> {
+    Ok(eigenvalues(a)?.iter().map(|z| z.norm()).fold(0.0, f64::max))
 }
 
-pub(crate) fn eig_sorted(a: &DMatrix<f64>) -> Vec<C64> {
-    if a.nrows() == 0 {
-        return Vec::new();
-    }
-    let mut v: Vec<C64> = a.complex_eigenvalues().iter().copied().collect();
+pub(crate) fn eig_sorted(a: &DMatrix<f64>) -> Result<Vec<C64>, NumericError> {
+    let mut v = eigenvalues(a)?;
     sort_roots(&mut v);
-    v
+    Ok(v)
 }
 
 pub(crate) fn trim_leading(mut v: Vec<f64>) -> Vec<f64> {
@@ -83,12 +75,13 @@ pub fn poly_from_roots(roots: &[C64]) -> Vec<f64> {
     c.into_iter().map(|z| z.re).collect()
 }
 
-/// Roots of a real polynomial (descending coefficients) as eigenvalues of its companion matrix.
-pub fn poly_roots(c: &[f64]) -> Vec<C64> {
+/// Roots of a real polynomial (descending coefficients) as eigenvalues of its companion
+/// matrix (bounded: non-finite coefficients or a non-converging iteration are errors).
+pub fn poly_roots(c: &[f64]) -> Result<Vec<C64>, NumericError> {
     let c = trim_leading(c.to_vec());
     let n = c.len() - 1;
     if n == 0 {
-        return Vec::new();
+        return Ok(Vec::new());
     }
     let mut a = DMatrix::zeros(n, n);
     for j in 0..n {
@@ -97,7 +90,7 @@ pub fn poly_roots(c: &[f64]) -> Vec<C64> {
     for i in 1..n {
         a[(i, i - 1)] = 1.0;
     }
-    let mut z = eig_sorted(&a);
+    let mut z = eig_sorted(&a)?;
     // Exact trailing zero coefficients are exact roots at the origin.
     let nzero = c.iter().rev().take_while(|&&v| v == 0.0).count();
     if nzero > 0 {
@@ -107,5 +100,5 @@ pub fn poly_roots(c: &[f64]) -> Vec<C64> {
         }
         sort_roots(&mut z);
     }
-    z
+    Ok(z)
 }

@@ -2,6 +2,7 @@
 //! analysis reuse: series, parallel, feedback, evaluation at any `s`, poles, zeros, Bode data
 //! with continuous phase, margins, exact step response.
 
+use super::eig::{symmetric_eigen, NumericError};
 use super::poly::{eig_sorted, poly_from_roots, snap_roots, sort_roots, spectral_radius};
 use super::{margins, FreqPoint, LinearError, MarginOptions, Margins, Tf, C64};
 use nalgebra::{DMatrix, DVector, RowDVector, SMatrix, SVector};
@@ -113,7 +114,7 @@ impl Ss {
     }
 
     /// Eigenvalues of `A`, sorted.
-    pub fn poles(&self) -> Vec<C64> {
+    pub fn poles(&self) -> Result<Vec<C64>, NumericError> {
         eig_sorted(&self.a)
     }
 
@@ -140,15 +141,15 @@ impl Ss {
 
     /// Transmission zeros, sorted like the poles; roots within `ROOT_SNAP` of the origin
     /// (relative to the spectral radius of `A`) are exact zeros (see module docs).
-    pub fn zeros(&self) -> Vec<C64> {
+    pub fn zeros(&self) -> Result<Vec<C64>, NumericError> {
         let n = self.order();
         let Some((r, m)) = self.relative_degree() else {
-            return Vec::new();
+            return Ok(Vec::new());
         };
         let mut z = if r == 0 {
             // G = D + C (sI-A)^-1 B: zeros are the eigenvalues of A - B C / D.
             let az = &self.a - (&self.b * &self.c) / m;
-            eig_sorted(&az)
+            eig_sorted(&az)?
         } else if r == n {
             Vec::new()
         } else {
@@ -173,45 +174,45 @@ impl Ss {
             for qi in &q {
                 proj -= qi.transpose() * qi;
             }
-            let se = proj.symmetric_eigen();
+            let (values, vectors) = symmetric_eigen(&proj)?;
             let cols: Vec<DVector<f64>> = (0..n)
-                .filter(|&i| se.eigenvalues[i] > 0.5)
-                .map(|i| se.eigenvectors.column(i).into_owned())
+                .filter(|&i| values[i] > 0.5)
+                .map(|i| vectors.column(i).into_owned())
                 .collect();
             let nmat = DMatrix::from_columns(&cols);
             let zd = nmat.transpose() * acl * &nmat;
-            eig_sorted(&zd)
+            eig_sorted(&zd)?
         };
-        snap_roots(&mut z, spectral_radius(&self.a));
+        snap_roots(&mut z, spectral_radius(&self.a)?);
         sort_roots(&mut z);
-        z
+        Ok(z)
     }
 
     /// The transfer function `k prod(s - z_i) / prod(s - p_i)`, from the zeros, the poles and
     /// the first non-zero Markov parameter.
-    pub fn tf(&self) -> Tf {
-        let den = poly_from_roots(&self.poles());
-        match self.relative_degree() {
+    pub fn tf(&self) -> Result<Tf, NumericError> {
+        let den = poly_from_roots(&self.poles()?);
+        Ok(match self.relative_degree() {
             None => Tf {
                 num: vec![0.0],
                 den,
             },
             Some((_, k)) => {
-                let num: Vec<f64> = poly_from_roots(&self.zeros())
+                let num: Vec<f64> = poly_from_roots(&self.zeros()?)
                     .into_iter()
                     .map(|c| c * k)
                     .collect();
                 Tf { num, den }
             }
-        }
+        })
     }
 
     /// Frequency response with continuous phase (see module docs).
-    pub fn bode(&self, omegas: &[f64]) -> Vec<FreqPoint> {
-        let poles = self.poles();
-        let zeros = self.zeros();
+    pub fn bode(&self, omegas: &[f64]) -> Result<Vec<FreqPoint>, NumericError> {
+        let poles = self.poles()?;
+        let zeros = self.zeros()?;
         let k = self.relative_degree().map(|(_, k)| k).unwrap_or(0.0);
-        omegas
+        Ok(omegas
             .iter()
             .map(|&w| {
                 let g = self.freq(w);
@@ -233,7 +234,7 @@ impl Ss {
                     phase_deg: phase.to_degrees(),
                 }
             })
-            .collect()
+            .collect())
     }
 
     /// Stability margins of this system taken as a loop transfer function (see [`margins`]).
@@ -254,7 +255,7 @@ impl Ss {
         let mut aug = DMatrix::<f64>::zeros(k + 1, k + 1);
         aug.view_mut((0, 0), (k, k)).copy_from(&(&self.a * dt));
         aug.view_mut((0, k), (k, 1)).copy_from(&(&self.b * dt));
-        let e = aug.exp();
+        let e = super::eig::expm(&aug)?;
         let ad = e.view((0, 0), (k, k)).into_owned();
         let bd = e.view((0, k), (k, 1)).into_owned();
         let mut x = DVector::<f64>::zeros(k);

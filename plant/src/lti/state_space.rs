@@ -101,16 +101,18 @@ impl StateSpace {
     }
 
     /// Eigenvalues of `A` (poles of the model, s- or z-plane).
-    pub fn poles(&self) -> Vec<Complex<f64>> {
-        self.a.complex_eigenvalues().iter().copied().collect()
+    pub fn poles(&self) -> Result<Vec<Complex<f64>>, super::NumericError> {
+        super::eig::eigenvalues(&self.a)
     }
 
     /// Asymptotically stable: every pole in the open left half plane (continuous) or inside
-    /// the unit circle (discrete).
+    /// the unit circle (discrete); false when the poles cannot be computed.
     pub fn is_stable(&self) -> bool {
-        self.poles().iter().all(|p| match self.ts {
-            None => p.re < 0.0,
-            Some(_) => p.norm() < 1.0,
+        self.poles().is_ok_and(|p| {
+            p.iter().all(|p| match self.ts {
+                None => p.re < 0.0,
+                Some(_) => p.norm() < 1.0,
+            })
         })
     }
 }

@@ -24,7 +24,7 @@ fn assert_roots(got: &[C64], want: &[(f64, f64)], decimals: i32) {
 
 #[test]
 fn down_poles_match_report() {
-    let p = LinearModel::down(&model()).poles();
+    let p = LinearModel::down(&model()).poles().unwrap();
     assert_roots(
         &p,
         &[
@@ -39,7 +39,7 @@ fn down_poles_match_report() {
 
 #[test]
 fn up_poles_match_report() {
-    let p = LinearModel::up(&model()).poles();
+    let p = LinearModel::up(&model()).poles().unwrap();
     assert_roots(
         &p,
         &[
@@ -55,14 +55,14 @@ fn up_poles_match_report() {
 #[test]
 fn theta_zeros_match_report_and_closed_form() {
     let m = model();
-    let z = LinearModel::down(&m).zeros(Output::Theta);
+    let z = LinearModel::down(&m).zeros(Output::Theta).unwrap();
     assert_roots(&z, &[(-0.0294, 11.4262), (-0.0294, -11.4262)], 4);
     // Closed form: the theta/V numerator is kv (Jpp s^2 + Bp s + mp lp g) at alpha = 0.
     let re = -m.bp / (2.0 * m.jpp);
     let im = (m.gp / m.jpp - re * re).sqrt();
     assert!((z[0] - C64::new(re, im)).norm() < 1e-9 * im, "{z:?}");
     // Upright: gravity flips sign, the zeros become real +-sqrt(gp/Jpp) (nearly).
-    let zu = LinearModel::up(&m).zeros(Output::Theta);
+    let zu = LinearModel::up(&m).zeros(Output::Theta).unwrap();
     let disc = (m.bp * m.bp + 4.0 * m.jpp * m.gp).sqrt();
     let want = [
         (-m.bp + disc) / (2.0 * m.jpp),
@@ -79,7 +79,7 @@ fn theta_zeros_match_report_and_closed_form() {
 #[test]
 fn alpha_has_a_double_zero_at_the_origin() {
     for lm in [LinearModel::down(&model()), LinearModel::up(&model())] {
-        let z = lm.zeros(Output::Alpha);
+        let z = lm.zeros(Output::Alpha).unwrap();
         assert_eq!(z, vec![C64::new(0.0, 0.0); 2]);
         // +40 dB/decade at low frequency (report Fig. 19).
         let g1 = lm.freq_response(Output::Alpha, 1e-3).norm();
@@ -90,7 +90,7 @@ fn alpha_has_a_double_zero_at_the_origin() {
 
 #[test]
 fn dominant_figures_match_report() {
-    let f = LinearModel::down(&model()).dominant().unwrap();
+    let f = LinearModel::down(&model()).dominant().unwrap().unwrap();
     assert_eq!(r(f.omega_n, 2), 2.83);
     assert_eq!(r(f.xi, 3), 0.206);
     assert_eq!(r(f.peak_time_s, 2), 1.13);
@@ -100,31 +100,31 @@ fn dominant_figures_match_report() {
     assert_eq!(r(f.settling_time_s, 2), 7.87);
     assert_eq!(r(4.6 / (r(f.xi, 3) * r(f.omega_n, 2)), 2), 7.89);
     // Unstable upright model: the dominant stable pole is the slow complex pair.
-    assert!(LinearModel::up(&model()).dominant().is_some());
+    assert!(LinearModel::up(&model()).dominant().unwrap().is_some());
 }
 
 #[test]
 fn poles_follow_physics_when_params_change() {
-    let base = LinearModel::down(&model()).poles();
+    let base = LinearModel::down(&model()).poles().unwrap();
     let slow = |p: &[C64]| p[2].im;
     let fast = |p: &[C64]| p[0].im;
     let mut p = Params::default();
     p.Jtot = Some(1.2 * p.jtot());
-    let heavier = LinearModel::down(&Model::new(&p)).poles();
+    let heavier = LinearModel::down(&Model::new(&p)).poles().unwrap();
     assert!(slow(&heavier) < slow(&base) - 0.1, "{heavier:?}");
     let mut p = Params::default();
     p.Ks *= 1.5;
-    let stiffer = LinearModel::down(&Model::new(&p)).poles();
+    let stiffer = LinearModel::down(&Model::new(&p)).poles().unwrap();
     assert!(slow(&stiffer) > slow(&base) + 0.1);
     // Longer pendulum (larger pivot inertia, same mass): lower pendulum frequency.
     let mut p = Params::default();
     p.Jp *= 2.0;
-    let longer = LinearModel::down(&Model::new(&p)).poles();
+    let longer = LinearModel::down(&Model::new(&p)).poles().unwrap();
     assert!(fast(&longer) < fast(&base) - 0.5);
     // More pendulum damping moves the fast pair left.
     let mut p = Params::default();
     p.Bp *= 3.0;
-    let damped = LinearModel::down(&Model::new(&p)).poles();
+    let damped = LinearModel::down(&Model::new(&p)).poles().unwrap();
     assert!(damped[0].re < base[0].re - 0.1);
 }
 
@@ -149,7 +149,7 @@ fn freq_response_matches_transfer_function_and_dc_gain() {
     let m = model();
     let lm = LinearModel::down(&m);
     let ss = lm.siso(Output::Theta);
-    let tf = ss.tf();
+    let tf = ss.tf().unwrap();
     for w in [0.1, 1.0, 2.77, 11.4, 15.6, 100.0] {
         let a = ss.freq(w);
         let b = tf.freq(w);
@@ -163,11 +163,11 @@ fn freq_response_matches_transfer_function_and_dc_gain() {
     let omegas: Vec<f64> = (0..400)
         .map(|i| 10f64.powf(-2.0 + 5.0 * i as f64 / 399.0))
         .collect();
-    let b = lm.bode(Output::Theta, &omegas);
+    let b = lm.bode(Output::Theta, &omegas).unwrap();
     assert!(b[0].phase_deg.abs() < 1.0);
     assert!((b.last().unwrap().phase_deg + 180.0).abs() < 1.0);
     // Coarse grid gives the same unwrapped phase at shared frequencies.
-    let coarse = lm.bode(Output::Theta, &[omegas[0], omegas[200], omegas[399]]);
+    let coarse = lm.bode(Output::Theta, &[omegas[0], omegas[200], omegas[399]]).unwrap();
     assert_eq!(coarse[1].phase_deg, b[200].phase_deg);
     for p in &b {
         let g = C64::new(p.re, p.im);
@@ -244,7 +244,7 @@ fn series_feedback_and_realisation_agree_with_rational_algebra() {
         assert!((par - (k.eval(s) + g.eval(s))).norm() < 1e-9 * par.norm());
     }
     // Closed-loop poles = roots of den_k den_g + num_k num_g.
-    let gt = g.tf();
+    let gt = g.tf().unwrap();
     let num = poly_mul(&k.num, &gt.num);
     let den = poly_mul(&k.den, &gt.den);
     let n = den.len();
@@ -252,8 +252,8 @@ fn series_feedback_and_realisation_agree_with_rational_algebra() {
     for (i, c) in num.iter().enumerate() {
         char_poly[n - num.len() + i] += c;
     }
-    let want = poly_roots(&char_poly);
-    let got = closed.poles();
+    let want = poly_roots(&char_poly).unwrap();
+    let got = closed.poles().unwrap();
     for (a, b) in got.iter().zip(&want) {
         assert!(
             (a - b).norm() < 1e-6 * b.norm().max(1.0),
@@ -261,7 +261,7 @@ fn series_feedback_and_realisation_agree_with_rational_algebra() {
         );
     }
     // Zeros of a biproper Tf through its realisation (D != 0 branch).
-    let z = kss.zeros();
+    let z = kss.zeros().unwrap();
     assert_eq!(z.len(), 1);
     assert!((z[0] - C64::new(-1.5, 0.0)).norm() < 1e-12);
 }
@@ -287,7 +287,7 @@ fn step_response_is_exact_and_the_dominant_pair_predicts_it() {
             (0, f64::MIN),
             |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc },
         );
-    let f = lm.dominant().unwrap();
+    let f = lm.dominant().unwrap().unwrap();
     let tp = ipk as f64 * 1e-3;
     assert!(
         (tp - f.peak_time_s).abs() < 0.15,
@@ -309,7 +309,7 @@ fn poly_roots_and_from_roots_invert() {
         C64::new(0.0, 0.0),
     ];
     let c = poly_from_roots(&roots);
-    let mut back = poly_roots(&c);
+    let mut back = poly_roots(&c).unwrap();
     let mut want = roots.to_vec();
     sort_roots(&mut back);
     sort_roots(&mut want);
@@ -334,7 +334,7 @@ fn poly_roots_and_from_roots_invert() {
 #[test]
 fn zoh_of_the_linear_model_matches_small_step_integration() {
     let lm = LinearModel::down(&model());
-    let (ad, bd) = lm.discretize(2e-3);
+    let (ad, bd) = lm.discretize(2e-3).unwrap();
     // Integrate the linear ODE with tiny Euler-free RK4 steps as an independent check.
     let mut x = Vector4::new(0.1, -0.05, 0.2, 0.3);
     let x0 = x;

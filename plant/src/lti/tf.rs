@@ -1,5 +1,6 @@
 //! Rational SISO transfer functions.
 
+use super::eig::NumericError;
 use super::poly::{horner, poly_from_roots, poly_mul, poly_roots, trim_leading};
 use super::{LinearError, Ss, C64};
 use nalgebra::{DMatrix, DVector, RowDVector};
@@ -48,12 +49,12 @@ impl Tf {
     }
 
     /// Roots of the denominator, sorted.
-    pub fn poles(&self) -> Vec<C64> {
+    pub fn poles(&self) -> Result<Vec<C64>, NumericError> {
         poly_roots(&self.den)
     }
 
     /// Roots of the numerator, sorted.
-    pub fn zeros(&self) -> Vec<C64> {
+    pub fn zeros(&self) -> Result<Vec<C64>, NumericError> {
         poly_roots(&self.num)
     }
 

@@ -493,7 +493,7 @@ fn settings_are_validated_with_the_key_named() {
     assert!(Simulator::new(&bad, &SimConfig::default())
         .unwrap_err()
         .to_string()
-        .contains("`mp`"));
+        .contains("mp = -1: must be > 0"));
     // TOML: defaults fill in, unknown keys are rejected.
     let cfg = SimConfig::from_toml_str(
         "friction = \"coulomb\"\ndelay_samples = 2\n[mismatch]\nJtot = 1.1\n",
