@@ -425,7 +425,7 @@ mod tests {
     use qube_plant::Params;
 
     fn up() -> LinearPlant {
-        LinearPlant::upright(&Params::default())
+        LinearPlant::upright(&Params::default()).unwrap()
     }
 
     fn k5(g: &crate::lqr::Gain<5>) -> LoopController {
@@ -459,7 +459,7 @@ mod tests {
         let ss = ArmLoop::new(p, LoopEstimator::Exact, k5(&g))
             .continuous()
             .unwrap();
-        let poles = ss.poles();
+        let poles = ss.poles().unwrap();
         assert_eq!(poles.len(), 5);
         for want in &g.poles {
             let d = poles
@@ -595,11 +595,11 @@ mod tests {
         // L / (1 + L) of `PidGains::loop_at`; the discrete one within the ZOH's half-sample
         // delay of it.
         let prm = Params::default();
-        let p = LinearPlant::down(&prm);
+        let p = LinearPlant::down(&prm).unwrap();
         let gains = PidGains::REPORT;
         let l = ArmLoop::new(p, LoopEstimator::Exact, LoopController::Pid { gains });
         let (sd, sc) = (l.discrete().unwrap(), l.continuous().unwrap());
-        let tf = crate::pid::TransferFunction::theta_over_v_down(&prm);
+        let tf = crate::pid::TransferFunction::theta_over_v_down(&prm).unwrap();
         for w in [0.5, 2.0, 6.0] {
             let lw = gains.loop_at(&tf, Complex::new(0.0, w));
             let want = lw / (1.0 + lw);

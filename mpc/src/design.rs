@@ -57,12 +57,12 @@ fn ctx<E: std::fmt::Display>(design: &'static str) -> impl FnOnce(E) -> DesignsE
 impl Designs {
     /// Compute every design.
     pub fn compute(p: &Params, spec: &DesignSpec) -> Result<Self, DesignsError> {
-        let plant = LinearPlant::upright(p);
+        let plant = LinearPlant::upright(p).map_err(ctx("plant"))?;
         let l = &spec.lqr;
         let place_poles = DesignSpec::poles(&spec.place.poles);
         let obs_poles = DesignSpec::poles(&spec.luenberger.poles);
         let q_kf = mat4(&spec.kalman.q);
-        let g = TransferFunction::theta_over_v_down(p);
+        let g = TransferFunction::theta_over_v_down(p).map_err(ctx("pid_design"))?;
         let pid_design = pid::design_ifb(&g, &spec.pid_spec).map_err(ctx("pid_design"))?;
         Ok(Self {
             lqr: lqr::lqr(&plant, &l.q, l.r).map_err(ctx("lqr"))?,

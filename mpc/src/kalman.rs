@@ -427,7 +427,7 @@ mod tests {
 
     #[test]
     fn luenberger_places_report_poles() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let want = report_luenberger_poles();
         let g = luenberger(&plant, &want).unwrap();
         let acl = plant.a - g.l * plant.c;
@@ -442,7 +442,7 @@ mod tests {
 
     #[test]
     fn continuous_kalman_reproduces_report_poles() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let g = kalman_continuous(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
         let want = [
             c(-6.2600, 7.4266),
@@ -457,7 +457,7 @@ mod tests {
 
     #[test]
     fn discrete_kalman_is_the_sampled_continuous_design() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let q = mat4(&REPORT_Q_KF);
         let gc = kalman_continuous(&plant, &q, &REPORT_R).unwrap();
         let gd = kalman_discrete(&plant, &q, &REPORT_R).unwrap();
@@ -474,7 +474,7 @@ mod tests {
 
     #[test]
     fn van_loan_matches_quadrature() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let q = mat4(&REPORT_Q_KF);
         let ts = 0.01;
         let qd = van_loan_qd(&plant.a, &q, ts);
@@ -508,7 +508,7 @@ mod tests {
     #[test]
     fn generative_estimates_recover_the_injected_noise() {
         let p = Params::default();
-        let plant = LinearPlant::upright(&p);
+        let plant = LinearPlant::upright(&p).unwrap();
         let model = Model::new(&p);
         let q_true = mat4(&REPORT_Q_EKF) * 1e-2;
         let l = q_true.cholesky().unwrap().l();

@@ -27,6 +27,9 @@ pub enum DesignError {
     Place(#[from] PlaceError),
     #[error("{0}")]
     Invalid(String),
+    /// The linearisation or its discretisation could not be computed (bounded numerics).
+    #[error(transparent)]
+    Numeric(#[from] qube_plant::lti::NumericError),
 }
 
 /// A linearisation `x_dot = A dx + B du`, `y = C dx` about an equilibrium, with its ZOH
@@ -48,13 +51,14 @@ pub struct LinearPlant {
 impl LinearPlant {
     /// Linearise the nonlinear model about `[0, alpha_eq, 0, 0]` with `u = 0` (analytic
     /// Jacobians, `qube_plant::lti::LinearModel`), discretise with exact ZOH at `p.Ts`.
-    pub fn at(p: &Params, alpha_eq: f64) -> Self {
+    /// Parameters whose matrices overflow are an error, never a hang.
+    pub fn at(p: &Params, alpha_eq: f64) -> Result<Self, qube_plant::lti::NumericError> {
         let x_eq = Vector4::new(0.0, alpha_eq, 0.0, 0.0);
         let lin = qube_plant::lti::LinearModel::linearize(&Model::new(p), &x_eq, 0.0);
         let (a, b) = (lin.a, lin.b);
-        let (ad, bd) = qube_plant::integrate::zoh_siso(&a, &b, p.Ts);
+        let (ad, bd) = qube_plant::integrate::zoh_siso(&a, &b, p.Ts)?;
         let c = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
-        Self {
+        Ok(Self {
             x_eq,
             a,
             b,
@@ -62,16 +66,16 @@ impl LinearPlant {
             ts: p.Ts,
             ad,
             bd,
-        }
+        })
     }
 
     /// The upright equilibrium `alpha = pi`.
-    pub fn upright(p: &Params) -> Self {
+    pub fn upright(p: &Params) -> Result<Self, qube_plant::lti::NumericError> {
         Self::at(p, PI)
     }
 
     /// The hanging equilibrium `alpha = 0`.
-    pub fn down(p: &Params) -> Self {
+    pub fn down(p: &Params) -> Result<Self, qube_plant::lti::NumericError> {
         Self::at(p, 0.0)
     }
 
@@ -221,7 +225,7 @@ mod tests {
     fn open_loop_poles_match_report() {
         let p = Params::default();
         assert_poles(
-            &LinearPlant::upright(&p).poles(),
+            &LinearPlant::upright(&p).unwrap().poles(),
             &[
                 c(-15.8255, 0.0),
                 c(14.7571, 0.0),
@@ -231,7 +235,7 @@ mod tests {
             1e-4,
         );
         assert_poles(
-            &LinearPlant::down(&p).poles(),
+            &LinearPlant::down(&p).unwrap().poles(),
             &[
                 c(-0.5981, 15.6308),
                 c(-0.5981, -15.6308),
@@ -244,7 +248,7 @@ mod tests {
 
     #[test]
     fn lqr_reproduces_report_poles_and_gain() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
         assert_poles(
             &g.poles,
@@ -266,7 +270,7 @@ mod tests {
     fn lqr_gain_is_optimal_against_perturbations() {
         // Independent check: the cost x0^T X x0 of the optimal gain is below that of nearby
         // stabilising gains (cost of a gain from a Lyapunov solve).
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
         let q = diag(&REPORT_LQR_Q).unwrap();
         let cost = |k: &RowVector4<f64>| {
@@ -290,7 +294,7 @@ mod tests {
         // Independent solver: Kleinman's iteration K_{j+1} = R^-1 B^T X_j with
         // (A - B K_j)^T X_j + X_j (A - B K_j) + Q + K_j^T R K_j = 0, started from the
         // pole-placement gain (stabilising), converges to the stabilising CARE solution.
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let q = diag(&REPORT_LQR_Q).unwrap();
         let mut k = place_state(&plant, &report_place_poles()).unwrap().k;
         for _ in 0..30 {
@@ -306,7 +310,7 @@ mod tests {
 
     #[test]
     fn discrete_lqr_is_close_to_continuous_at_2ms() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let gc = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
         let gd = dlqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
         assert!(gd.poles.iter().all(|p| p.norm() < 1.0));
@@ -323,7 +327,7 @@ mod tests {
 
     #[test]
     fn integral_lqr_reproduces_report_poles() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let g = lqr_integral(&plant, &REPORT_LQR_Q, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_R).unwrap();
         // The three slow poles of 9.2; the two fast ones are not pinned by the report.
         let slow: Vec<C64> = g.poles.iter().copied().filter(|p| p.re > -5.0).collect();
@@ -344,7 +348,7 @@ mod tests {
 
     #[test]
     fn pole_placement_places_report_poles() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let want = report_place_poles();
         let g = place_state(&plant, &want).unwrap();
         assert_poles(&g.poles, &want, 1e-6);
@@ -359,7 +363,7 @@ mod tests {
     fn pole_placement_matches_ackermann_on_the_same_plant() {
         // Independent derivation: Ackermann's formula K = e_n^T Wc^-1 phi(A). Fine here (the
         // 4x4 controllability matrix is only moderately conditioned), and it must agree.
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let (a, b) = (plant.a, plant.b);
         let wc = Matrix4::from_columns(&[b, a * b, a * a * b, a * a * a * b]);
         let want = report_place_poles();
@@ -392,10 +396,10 @@ mod tests {
     fn gains_follow_the_parameters() {
         let mut p = Params::default();
         p.mp *= 1.2;
-        let plant = LinearPlant::upright(&p);
+        let plant = LinearPlant::upright(&p).unwrap();
         let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
         let g0 = lqr(
-            &LinearPlant::upright(&Params::default()),
+            &LinearPlant::upright(&Params::default()).unwrap(),
             &REPORT_LQR_Q,
             REPORT_LQR_R,
         )

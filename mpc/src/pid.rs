@@ -62,9 +62,13 @@ impl TransferFunction {
     }
 
     /// `theta / V` of the model linearised hanging down.
-    pub fn theta_over_v_down(p: &Params) -> Self {
-        let lin = LinearPlant::down(p);
-        Self::from_state_space(&lin.a, &lin.b, &RowVector4::new(1.0, 0.0, 0.0, 0.0))
+    pub fn theta_over_v_down(p: &Params) -> Result<Self, qube_plant::lti::NumericError> {
+        let lin = LinearPlant::down(p)?;
+        Ok(Self::from_state_space(
+            &lin.a,
+            &lin.b,
+            &RowVector4::new(1.0, 0.0, 0.0, 0.0),
+        ))
     }
 
     pub fn eval(&self, s: C64) -> C64 {
@@ -376,12 +380,12 @@ mod tests {
     use crate::linalg::pole_mismatch;
 
     fn g() -> TransferFunction {
-        TransferFunction::theta_over_v_down(&Params::default())
+        TransferFunction::theta_over_v_down(&Params::default()).unwrap()
     }
 
     #[test]
     fn transfer_function_matches_the_state_space_model() {
-        let lin = LinearPlant::down(&Params::default());
+        let lin = LinearPlant::down(&Params::default()).unwrap();
         let tf = g();
         for w in [0.3, 4.0, 11.0, 50.0] {
             let s = C64::new(0.0, w);

@@ -48,7 +48,11 @@ fn bench_sim(c: &mut Criterion) {
     c.bench_function("linear_analysis_down_poles_zeros", |b| {
         b.iter(|| {
             let lm = LinearModel::down(black_box(&m));
-            (lm.poles(), lm.zeros(Output::Theta), lm.zeros(Output::Alpha))
+            (
+                lm.poles().unwrap(),
+                lm.zeros(Output::Theta).unwrap(),
+                lm.zeros(Output::Alpha).unwrap(),
+            )
         })
     });
 }

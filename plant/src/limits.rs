@@ -400,7 +400,8 @@ pub mod common {
     /// A rate [rad/s] (the motor's no-load speed is ~570 rad/s).
     pub const RATE: Limit = Limit::above(0.0, 1e4).unit("rad/s");
     /// Worker threads.
-    pub const THREADS: Limit = Limit::closed(1.0, work::MAX_THREADS).why("more threads than any machine");
+    pub const THREADS: Limit =
+        Limit::closed(1.0, work::MAX_THREADS).why("more threads than any machine");
     /// Solver iterations.
     pub const ITERATIONS: Limit = Limit::closed(1.0, work::MAX_ITER).why("unbounded work");
     /// A relative or absolute solver tolerance: below 1e-14 is below double precision.
@@ -428,7 +429,14 @@ mod tests {
         assert_eq!(short(f64::INFINITY), "inf");
         assert_eq!(short(f64::NAN), "NaN");
         assert_eq!(short(0.0), "0");
-        for v in [1e300, 2.7e-3, 123456789.0, -1e-7, f64::MAX, f64::MIN_POSITIVE] {
+        for v in [
+            1e300,
+            2.7e-3,
+            123456789.0,
+            -1e-7,
+            f64::MAX,
+            f64::MIN_POSITIVE,
+        ] {
             assert_eq!(short(v).parse::<f64>().unwrap(), v);
         }
     }
@@ -457,8 +465,13 @@ mod tests {
         assert_eq!(e.problem, "too small");
         assert!(plant::TS.check("Ts", f64::NAN).is_err());
         assert!(plant::TS.check("Ts", 2e-3).is_ok());
-        let e = common::THREADS.check_int("--threads", 100_000usize).unwrap_err();
-        assert_eq!(e.to_string(), "--threads = 100000: more threads than any machine (allowed [1, 1024])");
+        let e = common::THREADS
+            .check_int("--threads", 100_000usize)
+            .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "--threads = 100000: more threads than any machine (allowed [1, 1024])"
+        );
         let e = common::WEIGHT.check_each("q", &[1.0, -2.0]).unwrap_err();
         assert_eq!(e.key, "q[1]");
     }

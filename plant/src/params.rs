@@ -363,7 +363,12 @@ mod tests {
     fn out_of_range_values_of_issue_15_are_refused() {
         for (key, value, shown, problem) in [
             ("Km", "1e300", "1e300", "too large"),
-            ("Vsat", "100.0", "100", "above the QUBE-Servo 2 driver's 15 V"),
+            (
+                "Vsat",
+                "100.0",
+                "100",
+                "above the QUBE-Servo 2 driver's 15 V",
+            ),
             ("Ts", "1e-300", "1e-300", "too small"),
             ("Ts", "1e300", "1e300", "too slow to control the pendulum"),
             ("mp", "1e300", "1e300", "too large"),

@@ -884,14 +884,13 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
         ))),
         EstimatorDesign::Luenberger { poles } => observer(
             "luenberger",
-            LinearObserver::luenberger(&LinearPlant::upright(p), &poles),
+            LinearObserver::luenberger(&upright(p)?, &poles),
         ),
-        EstimatorDesign::Kalman { q, r } => observer(
-            "kalman",
-            LinearObserver::kalman(&LinearPlant::upright(p), &q, &r),
-        ),
+        EstimatorDesign::Kalman { q, r } => {
+            observer("kalman", LinearObserver::kalman(&upright(p)?, &q, &r))
+        }
         EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
-            DisturbanceObserver::kalman(&LinearPlant::upright(p), &q, &r, q_d)
+            DisturbanceObserver::kalman(&upright(p)?, &q, &r, q_d)
                 .map(|o| Box::new(MpcEstimator::new("kalman", o)) as Box<dyn Estimator>)
                 .map_err(|e| e.to_string())
         }
@@ -900,6 +899,11 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
             Ekf::new(p, EkfSettings::for_params(p))?,
         ))),
     }
+}
+
+/// The upright linearisation of `p` (bounded numerics: an overflowing model is an error).
+fn upright(p: &Params) -> Result<LinearPlant, String> {
+    LinearPlant::upright(p).map_err(|e| e.to_string())
 }
 
 fn k4(g: &lqr::Gain<4>) -> [f64; 4] {
@@ -914,7 +918,7 @@ fn check_k<const N: usize>(k: &[f64; N]) -> Result<(), String> {
 }
 
 fn lqr_gain(q: &Option<[f64; 4]>, r: &Option<f64>, p: &Params) -> Result<[f64; 4], String> {
-    let plant = LinearPlant::upright(p);
+    let plant = upright(p)?;
     let g = lqr::lqr(
         &plant,
         &q.unwrap_or(lqr::REPORT_LQR_Q),
@@ -925,7 +929,7 @@ fn lqr_gain(q: &Option<[f64; 4]>, r: &Option<f64>, p: &Params) -> Result<[f64; 4
 }
 
 fn pp_gain(poles: &Option<Vec<[f64; 2]>>, p: &Params) -> Result<[f64; 4], String> {
-    let plant = LinearPlant::upright(p);
+    let plant = upright(p)?;
     let g = lqr::place_state(&plant, &poles4(poles, lqr::report_place_poles())?)
         .map_err(|e| e.to_string())?;
     Ok(k4(&g))
@@ -949,8 +953,11 @@ pub fn pid_gains(s: &PidSource, p: &Params) -> Result<PidGains, String> {
                 ti_over_td: s.ti_over_td.unwrap_or(PidSpec::REPORT.ti_over_td),
                 n: s.n.unwrap_or(PidSpec::REPORT.n),
             };
-            qube_mpc::pid::design_ifb(&TransferFunction::theta_over_v_down(p), &spec)
-                .map_err(|e| e.to_string())?
+            qube_mpc::pid::design_ifb(
+                &TransferFunction::theta_over_v_down(p).map_err(|e| e.to_string())?,
+                &spec,
+            )
+            .map_err(|e| e.to_string())?
         }
         _ => {
             return Err(
@@ -980,7 +987,7 @@ pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidG
     if s.kp.is_some() || s.ki.is_some() || s.kd.is_some() {
         return pid_gains(s, p);
     }
-    let plant = LinearPlant::upright(p);
+    let plant = upright(p)?;
     let kr = nalgebra::RowVector4::new(k[0], k[1], k[2], k[3]);
     let acl = plant.a - plant.b * kr;
     let tf = TransferFunction::from_state_space(
@@ -1062,7 +1069,7 @@ impl StabiliserSpec {
                     }
                     None => {
                         let g = lqr::lqr_integral(
-                            &LinearPlant::upright(p),
+                            &upright(p)?,
                             &q.unwrap_or(lqr::REPORT_LQR_Q),
                             q_integral.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
                             r.unwrap_or(lqr::REPORT_LQR_R),
@@ -1085,7 +1092,7 @@ impl StabiliserSpec {
                     }
                     None => {
                         let g = lqr::place_integral(
-                            &LinearPlant::upright(p),
+                            &upright(p)?,
                             &poles4(poles, lqr::report_place_poles())?,
                             extra.unwrap_or(-20.0),
                         )

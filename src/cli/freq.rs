@@ -564,7 +564,8 @@ fn loop_model(
         LinearPlant::down(params)
     } else {
         LinearPlant::upright(params)
-    };
+    }
+    .map_err(|e| e.to_string())?;
     let obs = match (kind, observer, &r) {
         (LoopKind::Pid, _, _) => ObserverKind::Exact,
         (_, Some(o), _) => o,
@@ -747,6 +748,7 @@ fn closed(
             let mut v: Vec<[f64; 2]> = m
                 .discrete
                 .poles()
+                .unwrap_or_default()
                 .iter()
                 .map(|z| {
                     let s = z.ln() / ts;

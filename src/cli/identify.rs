@@ -358,7 +358,8 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
                 }
                 NoiseModel::Linear => {
                     let (_, a, b) = Model::new(&p).jacobians(&State::zeros(), 0.0);
-                    let (f, g) = qube_plant::integrate::zoh_siso(&a, &b, ts);
+                    let (f, g) =
+                        qube_plant::integrate::zoh_siso(&a, &b, ts).map_err(|e| e.to_string())?;
                     qube_mpc::kalman::generative_q_linear(&f, &g, &State::zeros(), &x, u)
                 }
             }

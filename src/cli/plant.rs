@@ -104,19 +104,22 @@ fn pairs(v: &[C64]) -> Vec<[f64; 2]> {
     v.iter().map(|z| [z.re, z.im]).collect()
 }
 
-fn report(params: &Params, eq: Equilibrium) -> (LinearModel, LinearReport) {
+fn report(params: &Params, eq: Equilibrium) -> Result<(LinearModel, LinearReport), String> {
     let lm = LinearModel::at_equilibrium(&Model::new(params), eq);
+    let e = |err: qube_plant::lti::NumericError| {
+        format!("model at the {} equilibrium: {err}", eq.name())
+    };
     let r = LinearReport {
         at: eq.name(),
         a: (0..4)
             .map(|i| (0..4).map(|j| lm.a[(i, j)]).collect())
             .collect(),
         b: (0..4).map(|i| vec![lm.b[i]]).collect(),
-        poles: pairs(&lm.poles()),
-        zeros_theta: pairs(&lm.zeros(Output::Theta)),
-        zeros_alpha: pairs(&lm.zeros(Output::Alpha)),
+        poles: pairs(&lm.poles().map_err(e)?),
+        zeros_theta: pairs(&lm.zeros(Output::Theta).map_err(e)?),
+        zeros_alpha: pairs(&lm.zeros(Output::Alpha).map_err(e)?),
     };
-    (lm, r)
+    Ok((lm, r))
 }
 
 fn fmt_c(z: &[f64; 2]) -> String {
@@ -166,7 +169,7 @@ fn print_table(r: &LinearReport) {
 /// `qube linearize`.
 pub fn run_linearize(args: LinearizeArgs) -> Result<(), String> {
     let p = load_params(args.params.as_ref())?;
-    let (_, r) = report(&p, args.at.into());
+    let (_, r) = report(&p, args.at.into())?;
     if args.json {
         println!("{}", serde_json::to_string(&r).map_err(|e| e.to_string())?);
     } else {
@@ -185,9 +188,9 @@ struct AnalyzeReport {
 /// `qube analyze`.
 pub fn run_analyze(args: AnalyzeArgs) -> Result<(), String> {
     let p = load_params(args.params.as_ref())?;
-    let (down_lm, down) = report(&p, Equilibrium::Down);
-    let (_, up) = report(&p, Equilibrium::Up);
-    let dominant = down_lm.dominant();
+    let (down_lm, down) = report(&p, Equilibrium::Down)?;
+    let (_, up) = report(&p, Equilibrium::Up)?;
+    let dominant = down_lm.dominant().map_err(|e| e.to_string())?;
     if args.json {
         let r = AnalyzeReport { down, up, dominant };
         println!("{}", serde_json::to_string(&r).map_err(|e| e.to_string())?);

@@ -107,7 +107,7 @@ mod tests {
     use std::f64::consts::PI;
 
     fn setup() -> (LinearPlant, RowVector4<f64>) {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let k = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap().k;
         (plant, RowVector4::new(k[0], k[1], k[2], k[3]))
     }

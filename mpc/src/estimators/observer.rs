@@ -113,7 +113,7 @@ mod tests {
     #[test]
     fn observers_converge_on_the_linear_model() {
         let p = Params::default();
-        let plant = LinearPlant::upright(&p);
+        let plant = LinearPlant::upright(&p).unwrap();
         // Luenberger poles at -100: e^{-100 t}, 0.2 s is 20 time constants.
         converges(
             LinearObserver::luenberger(&plant, &report_luenberger_poles()).unwrap(),
@@ -132,7 +132,7 @@ mod tests {
 
     #[test]
     fn reset_picks_the_nearest_upright_branch() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let mut obs = LinearObserver::luenberger(&plant, &report_luenberger_poles()).unwrap();
         obs.reset(&State::new(0.0, -PI + 0.01, 0.0, 0.0));
         assert!((obs.equilibrium()[1] + PI).abs() < 1e-12);

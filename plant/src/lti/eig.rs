@@ -62,12 +62,11 @@ where
     }
     let d = to_dmatrix(m);
     finite(&d, "eigenvalues")?;
-    let schur = Schur::try_new(d, f64::EPSILON, MAX_ITERATIONS).ok_or(
-        NumericError::NoConvergence {
+    let schur =
+        Schur::try_new(d, f64::EPSILON, MAX_ITERATIONS).ok_or(NumericError::NoConvergence {
             what: "eigenvalues",
             iterations: MAX_ITERATIONS,
-        },
-    )?;
+        })?;
     let ev: Vec<C64> = schur.complex_eigenvalues().iter().copied().collect();
     if ev.iter().all(|z| z.re.is_finite() && z.im.is_finite()) {
         Ok(ev)
@@ -101,7 +100,9 @@ where
 }
 
 /// Eigenvalues of a real symmetric matrix.
-pub fn symmetric_eigenvalues<R, C, S>(m: &Matrix<f64, R, C, S>) -> Result<DVector<f64>, NumericError>
+pub fn symmetric_eigenvalues<R, C, S>(
+    m: &Matrix<f64, R, C, S>,
+) -> Result<DVector<f64>, NumericError>
 where
     R: Dim,
     C: Dim,
@@ -133,7 +134,8 @@ pub fn svd(m: &DMatrix<f64>) -> Result<(DMatrix<f64>, DVector<f64>, DMatrix<f64>
         what: "singular values",
         iterations: MAX_ITERATIONS,
     };
-    let s = SVD::try_new(m.clone(), true, true, f64::EPSILON, MAX_ITERATIONS).ok_or(fail.clone())?;
+    let s =
+        SVD::try_new(m.clone(), true, true, f64::EPSILON, MAX_ITERATIONS).ok_or(fail.clone())?;
     match (s.u, s.v_t) {
         (Some(u), Some(vt)) => Ok((u, s.singular_values, vt)),
         _ => Err(fail),
@@ -182,7 +184,9 @@ mod tests {
         assert!(symmetric_eigenvalues(&m).is_err());
         assert!(singular_values(&to_dmatrix(&m)).is_err());
         // Entries near the overflow threshold: the iteration overflows inside and must stop.
-        let big = Matrix4::from_fn(|i, j| if (i + j) % 2 == 0 { 1e300 } else { -1e300 } * (i as f64 + 1.0));
+        let big = Matrix4::from_fn(
+            |i, j| if (i + j) % 2 == 0 { 1e300 } else { -1e300 } * (i as f64 + 1.0),
+        );
         let _ = eigenvalues(&big);
         let _ = singular_values(&to_dmatrix(&big));
         let mut inf = DMatrix::<f64>::identity(3, 3);

@@ -167,7 +167,9 @@ fn freq_response_matches_transfer_function_and_dc_gain() {
     assert!(b[0].phase_deg.abs() < 1.0);
     assert!((b.last().unwrap().phase_deg + 180.0).abs() < 1.0);
     // Coarse grid gives the same unwrapped phase at shared frequencies.
-    let coarse = lm.bode(Output::Theta, &[omegas[0], omegas[200], omegas[399]]).unwrap();
+    let coarse = lm
+        .bode(Output::Theta, &[omegas[0], omegas[200], omegas[399]])
+        .unwrap();
     assert_eq!(coarse[1].phase_deg, b[200].phase_deg);
     for p in &b {
         let g = C64::new(p.re, p.im);
