@@ -82,11 +82,7 @@ pub fn settings(spec: &MpcSpec, realtime_clock: bool) -> Result<LtvSettings, Str
         s.realtime = realtime_clock;
     }
     s.validate().map_err(|e| match e {
-        qube_mpc::ltv::LtvSettingsError::Invalid {
-            field,
-            value,
-            problem,
-        } => format!("key `settings.{field}` = {value}: {problem}"),
+        qube_mpc::ltv::LtvSettingsError::Invalid(e) => e.under_key("settings").to_string(),
     })?;
     Ok(s)
 }
@@ -124,8 +120,9 @@ pub fn build_with_solver<S: BudgetedSolver + Send + 'static>(
     let model = Model::new(p);
     if (s.ts - p.Ts).abs() > 1e-12 {
         return Err(format!(
-            "key `settings.ts` = {}: must equal the loop's sample time {}",
-            s.ts, p.Ts
+            "settings.ts = {}: must equal the loop's sample time (allowed {})",
+            qube_plant::limits::short(s.ts),
+            qube_plant::limits::short(p.Ts)
         ));
     }
     let reference = match (&spec.file, spec.theta_ref) {

@@ -1,19 +1,17 @@
 //! Settings of the LTV-MPC: grid, weights, constraints, time budget, catch set. Built once,
 //! validated by [`LtvSettings::validate`] (called by the controller's constructor).
 
+use qube_plant::limits::OutOfRange;
 use qube_plant::Method;
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
-/// A setting that makes no sense, named by its field.
+/// A setting outside its documented range: the key, the value in short form and the allowed
+/// range ([`OutOfRange`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LtvSettingsError {
-    #[error("`{field}` = {value}: {problem}")]
-    Invalid {
-        field: &'static str,
-        value: f64,
-        problem: &'static str,
-    },
+    #[error(transparent)]
+    Invalid(#[from] OutOfRange),
 }
 
 /// Settings of [`super::LtvMpc`].
@@ -116,95 +114,42 @@ impl LtvSettings {
         Duration::from_secs_f64(self.budget_fraction * self.ts)
     }
 
+    /// Check every key against its documented range ([`qube_plant::limits`]): voltages no
+    /// higher than the driver applies, the arm bound within its travel, weights inside double
+    /// precision's comfort, grid sizes that bound the QP's memory and work.
     pub fn validate(&self) -> Result<(), LtvSettingsError> {
-        let bad = |field, value, problem| {
-            Err(LtvSettingsError::Invalid {
-                field,
-                value,
-                problem,
-            })
-        };
-        if !(self.ts.is_finite() && self.ts > 0.0 && self.ts <= 0.1) {
-            return bad("ts", self.ts, "must be in (0, 0.1] s");
-        }
-        if self.stage_ticks == 0 || self.stage_ticks > 100 {
-            return bad("stage_ticks", self.stage_ticks as f64, "must be in 1..=100");
-        }
-        if self.horizon == 0 || self.horizon > 2000 {
-            return bad("horizon", self.horizon as f64, "must be in 1..=2000");
-        }
-        for (i, &q) in self.q.iter().enumerate() {
-            if !(q.is_finite() && q >= 0.0) {
-                const NAMES: [&str; 4] = [
-                    "q[0] (theta)",
-                    "q[1] (alpha)",
-                    "q[2] (theta_dot)",
-                    "q[3] (alpha_dot)",
-                ];
-                return bad(NAMES[i], q, "must be finite and >= 0");
-            }
-        }
-        if !(self.r.is_finite() && self.r > 0.0) {
-            return bad("r", self.r, "must be finite and > 0");
-        }
-        if !(self.terminal_scale.is_finite() && self.terminal_scale >= 0.0) {
-            return bad(
-                "terminal_scale",
-                self.terminal_scale,
-                "must be finite and >= 0",
-            );
-        }
-        if !(self.vsat.is_finite() && self.vsat > 0.0) {
-            return bad("vsat", self.vsat, "must be finite and > 0");
-        }
-        if !(self.theta_max.is_finite() && self.theta_max > 0.0) {
-            return bad("theta_max", self.theta_max, "must be finite and > 0");
-        }
-        if !(self.theta_l1.is_finite() && self.theta_l1 >= 0.0) {
-            return bad("theta_l1", self.theta_l1, "must be finite and >= 0");
-        }
-        if !(self.theta_l2.is_finite() && self.theta_l2 >= 0.0) {
-            return bad("theta_l2", self.theta_l2, "must be finite and >= 0");
-        }
+        use qube_plant::limits::{common, plant, Limit};
+        use std::f64::consts::PI;
+        /// Stages of one QP: 2000 keep its matrices in the tens of MB.
+        const HORIZON: Limit = Limit::closed(1.0, 2000.0).why("the QP would not fit a tick");
+        const STAGE_TICKS: Limit = Limit::closed(1.0, 100.0).why("a stage longer than 100 ticks");
+        const SCALE: Limit = Limit::closed(0.0, 1e6);
+        const FRACTION: Limit = Limit::above(0.0, 1.0);
+        const ALPHA_ERROR: Limit = Limit::above(0.0, 2.0 * PI).unit("rad");
+        const HYSTERESIS: Limit = Limit::below(0.0, PI).unit("rad");
+        plant::TS.check("ts", self.ts)?;
+        STAGE_TICKS.check_int("stage_ticks", self.stage_ticks)?;
+        HORIZON.check_int("horizon", self.horizon)?;
+        common::WEIGHT.check_each("q", &self.q)?;
+        common::WEIGHT_POS.check("r", self.r)?;
+        SCALE.check("terminal_scale", self.terminal_scale)?;
+        common::VOLTAGE.check("vsat", self.vsat)?;
+        common::THETA_RAD.check("theta_max", self.theta_max)?;
+        common::WEIGHT.check("theta_l1", self.theta_l1)?;
+        common::WEIGHT.check("theta_l2", self.theta_l2)?;
         if self.theta_l1 == 0.0 && self.theta_l2 == 0.0 {
-            return bad(
+            return Err(OutOfRange::new(
                 "theta_l1",
-                self.theta_l1,
+                "0",
                 "the theta bound needs a positive slack weight",
-            );
+                "theta_l1 > 0 or theta_l2 > 0",
+            )
+            .into());
         }
-        if !(self.budget_fraction > 0.0 && self.budget_fraction <= 1.0) {
-            return bad("budget_fraction", self.budget_fraction, "must be in (0, 1]");
-        }
-        if let Some(v) = self
-            .max_alpha_error
-            .filter(|v| !(v.is_finite() && *v > 0.0))
-        {
-            return bad(
-                "max_alpha_error",
-                v,
-                "must be finite and > 0 (or absent: no check)",
-            );
-        }
-        if let Some(v) = self
-            .max_theta_error
-            .filter(|v| !(v.is_finite() && *v > 0.0))
-        {
-            return bad(
-                "max_theta_error",
-                v,
-                "must be finite and > 0 (or absent: no check)",
-            );
-        }
-        if !(self.branch_hysteresis.is_finite()
-            && (0.0..std::f64::consts::PI).contains(&self.branch_hysteresis))
-        {
-            return bad(
-                "branch_hysteresis",
-                self.branch_hysteresis,
-                "must be in [0, pi)",
-            );
-        }
+        FRACTION.check("budget_fraction", self.budget_fraction)?;
+        ALPHA_ERROR.check_opt("max_alpha_error", self.max_alpha_error)?;
+        common::THETA_RAD.check_opt("max_theta_error", self.max_theta_error)?;
+        HYSTERESIS.check("branch_hysteresis", self.branch_hysteresis)?;
         Ok(())
     }
 }
@@ -233,7 +178,7 @@ mod tests {
             r: f64::NAN,
             ..Default::default()
         };
-        assert!(s.validate().unwrap_err().to_string().contains("`r`"));
+        assert!(s.validate().unwrap_err().to_string().starts_with("r = NaN"));
         let s = LtvSettings {
             stage_ticks: 0,
             ..Default::default()
@@ -243,6 +188,44 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("stage_ticks"));
+    }
+
+    /// Issue 15: a voltage the driver cannot apply, an arm bound beyond its travel and an
+    /// overflowing weight are refused, each with its key, short value and range.
+    #[test]
+    fn out_of_hardware_range_settings_are_refused() {
+        for (s, want) in [
+            (
+                LtvSettings {
+                    vsat: 1e9,
+                    ..Default::default()
+                },
+                "vsat = 1e9: above the QUBE-Servo 2 driver's 15 V (allowed (0, 15] V)",
+            ),
+            (
+                LtvSettings {
+                    theta_max: 100.0,
+                    ..Default::default()
+                },
+                "theta_max = 100: beyond the arm's half-turn travel (allowed (0, 3.141592653589793] rad)",
+            ),
+            (
+                LtvSettings {
+                    q: [1e308, 40.0, 0.05, 0.5],
+                    ..Default::default()
+                },
+                "q[0] = 1e308: too large (allowed [0, 1e8])",
+            ),
+            (
+                LtvSettings {
+                    ts: 1e-300,
+                    ..Default::default()
+                },
+                "ts = 1e-300: too small (allowed [0.0001, 0.1] s)",
+            ),
+        ] {
+            assert_eq!(s.validate().unwrap_err().to_string(), want);
+        }
     }
 
     #[test]
