@@ -47,6 +47,7 @@ use crate::kalman::{
 use crate::linalg::C64;
 use crate::lqr::{report_place_poles, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_Q, REPORT_LQR_R};
 use crate::pid::{PidGains, PidSpec};
+use qube_plant::limits::{short, Limit, OutOfRange};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -61,11 +62,12 @@ pub enum DesignFileError {
     },
     #[error("{file}: {message}")]
     Parse { file: PathBuf, message: String },
-    #[error("{file}: key `{key}`: {problem}")]
+    /// A value outside its documented range (the message names table, key, value, range).
+    #[error("{file}: {source}")]
     Invalid {
         file: PathBuf,
-        key: String,
-        problem: String,
+        #[source]
+        source: OutOfRange,
     },
 }
 
@@ -313,141 +315,115 @@ impl DesignSpec {
         p.map(|[re, im]| C64::new(re, im))
     }
 
-    /// Check every value; the error names the key.
+    /// Check every value against its documented range ([`qube_plant::limits`]); the error
+    /// names the file, the table, the key, the value in short form and the allowed range.
     pub fn validate(&self, file: &Path) -> Result<(), DesignFileError> {
-        let bad = |key: String, problem: String| DesignFileError::Invalid {
+        self.check().map_err(|source| DesignFileError::Invalid {
             file: file.to_path_buf(),
-            key,
-            problem,
-        };
-        let finite = |key: String, v: f64| -> Result<(), DesignFileError> {
-            if v.is_finite() {
-                Ok(())
-            } else {
-                Err(bad(key, format!("must be finite, got {v}")))
-            }
-        };
-        for (i, v) in self.lqr.q.iter().enumerate() {
-            finite(format!("lqr.q[{i}]"), *v)?;
-            if *v < 0.0 {
-                return Err(bad(format!("lqr.q[{i}]"), format!("must be >= 0, got {v}")));
-            }
-        }
-        for (key, v) in [
-            ("lqr.r", self.lqr.r),
-            ("lqr.q_integral", self.lqr.q_integral),
-        ] {
-            finite(key.into(), v)?;
-        }
-        if self.lqr.r <= 0.0 {
-            return Err(bad(
-                "lqr.r".into(),
-                format!("must be > 0, got {}", self.lqr.r),
-            ));
-        }
-        if self.lqr.q_integral < 0.0 {
-            return Err(bad(
-                "lqr.q_integral".into(),
-                format!("must be >= 0, got {}", self.lqr.q_integral),
-            ));
-        }
-        let check_poles = |section: &str, p: &[[f64; 2]; 4]| -> Result<(), DesignFileError> {
+            source,
+        })
+    }
+
+    /// [`DesignSpec::validate`] without a file: the first key out of its range.
+    pub fn check(&self) -> Result<(), OutOfRange> {
+        use qube_plant::limits::common::{FREQ_HZ, RATE, WEIGHT, WEIGHT_POS};
+        /// A continuous-time pole [rad/s]: stable, and no faster than 1e5 rad/s (two decades
+        /// beyond the 500 Hz loop's Nyquist rate; faster poles only amplify noise and make the
+        /// gains overflow).
+        const POLE_RE: Limit = Limit::below(-1e5, 0.0)
+            .unit("rad/s")
+            .why("must be < 0 (a stable pole)");
+        const POLE_IM: Limit = Limit::closed(-1e5, 1e5).unit("rad/s");
+        /// A covariance entry (the report's are 1e-7 .. 1).
+        const COV: Limit = Limit::closed(-1e8, 1e8);
+        const COV_POS: Limit = Limit::above(0.0, 1e8);
+        const Q_DISTURBANCE: Limit = Limit::above(0.0, 1e8).unit("V^2/s");
+        const SUBSTEPS: Limit = Limit::closed(1.0, 1000.0).why("unbounded work per tick");
+        const GAIN: Limit = Limit::above(0.0, 1e6);
+        const RATIO: Limit = Limit::above(0.0, 1e4);
+        const PHASE: Limit = Limit::open(0.0, 180.0).unit("deg");
+        let lqr = |e: OutOfRange| e.in_table("lqr");
+        WEIGHT.check_each("q", &self.lqr.q).map_err(lqr)?;
+        WEIGHT_POS.check("r", self.lqr.r).map_err(lqr)?;
+        WEIGHT.check("q_integral", self.lqr.q_integral).map_err(lqr)?;
+        let check_poles = |section: &str, p: &[[f64; 2]; 4]| -> Result<(), OutOfRange> {
             for (i, [re, im]) in p.iter().enumerate() {
-                finite(format!("{section}.poles[{i}]"), *re)?;
-                finite(format!("{section}.poles[{i}]"), *im)?;
-                if *re >= 0.0 {
-                    return Err(bad(
-                        format!("{section}.poles[{i}]"),
-                        format!("real part must be < 0, got {re}"),
-                    ));
+                let key = format!("poles[{i}]");
+                let t = |e: OutOfRange| e.in_table(section);
+                // A pole at or right of the axis is "must be < 0", not "too large".
+                if re.is_finite() && *re >= 0.0 {
+                    return Err(OutOfRange::new(
+                        key,
+                        format!("[{}, {}]", short(*re), short(*im)),
+                        "real part must be < 0 (a stable pole)",
+                        POLE_RE.allowed(),
+                    )
+                    .in_table(section));
                 }
+                POLE_RE.check(&format!("{key}[0]"), *re).map_err(t)?;
+                POLE_IM.check(&format!("{key}[1]"), *im).map_err(t)?;
                 if *im != 0.0 && !p.iter().any(|[r2, i2]| r2 == re && *i2 == -im) {
-                    return Err(bad(
-                        format!("{section}.poles[{i}]"),
-                        format!("complex pole {re} {im:+}i needs its conjugate in the list"),
-                    ));
+                    return Err(OutOfRange::new(
+                        key,
+                        format!("[{}, {}]", short(*re), short(*im)),
+                        format!(
+                            "complex pole {} {:+}i needs its conjugate in the list",
+                            short(*re),
+                            short(*im)
+                        ),
+                        "real poles or conjugate pairs",
+                    )
+                    .in_table(section));
                 }
             }
             Ok(())
         };
         check_poles("place", &self.place.poles)?;
         check_poles("luenberger", &self.luenberger.poles)?;
-        finite("place.integral_pole".into(), self.place.integral_pole)?;
-        if self.place.integral_pole >= 0.0 {
-            return Err(bad(
-                "place.integral_pole".into(),
-                format!("must be < 0, got {}", self.place.integral_pole),
-            ));
-        }
-        let check_cov =
-            |section: &str, q: &[[f64; 4]; 4], r: &[f64; 2]| -> Result<(), DesignFileError> {
-                for (i, row) in q.iter().enumerate() {
-                    for (j, v) in row.iter().enumerate() {
-                        finite(format!("{section}.q[{i}][{j}]"), *v)?;
-                    }
-                }
-                if let Err(e) = crate::kalman::check_covariance(&crate::kalman::mat4(q), "q") {
-                    return Err(bad(format!("{section}.q"), e.to_string()));
-                }
-                for (i, v) in r.iter().enumerate() {
-                    finite(format!("{section}.r[{i}]"), *v)?;
-                    if *v <= 0.0 {
-                        return Err(bad(
-                            format!("{section}.r[{i}]"),
-                            format!("must be > 0, got {v}"),
-                        ));
-                    }
-                }
-                Ok(())
-            };
+        POLE_RE
+            .check("integral_pole", self.place.integral_pole)
+            .map_err(|e| e.in_table("place"))?;
+        let check_cov = |section: &str, q: &[[f64; 4]; 4], r: &[f64; 2]| {
+            let t = |e: OutOfRange| e.in_table(section);
+            for (i, row) in q.iter().enumerate() {
+                COV.check_each(&format!("q[{i}]"), row).map_err(t)?;
+            }
+            if let Err(e) = crate::kalman::check_covariance(&crate::kalman::mat4(q), "q") {
+                return Err(OutOfRange::new(
+                    "q",
+                    "(matrix)",
+                    e.to_string(),
+                    "a symmetric positive semidefinite 4x4 matrix",
+                )
+                .in_table(section));
+            }
+            COV_POS.check_each("r", r).map_err(t)
+        };
         check_cov("kalman", &self.kalman.q, &self.kalman.r)?;
-        finite("kalman.q_disturbance".into(), self.kalman.q_disturbance)?;
-        if self.kalman.q_disturbance <= 0.0 {
-            return Err(bad(
-                "kalman.q_disturbance".into(),
-                format!("must be > 0, got {}", self.kalman.q_disturbance),
-            ));
-        }
+        Q_DISTURBANCE
+            .check("q_disturbance", self.kalman.q_disturbance)
+            .map_err(|e| e.in_table("kalman"))?;
         check_cov("ekf", &self.ekf.q, &self.ekf.r)?;
-        if self.ekf.substeps == 0 {
-            return Err(bad("ekf.substeps".into(), "must be >= 1".into()));
-        }
-        for (key, v) in [
-            ("pid.kp", self.pid.kp),
-            ("pid.ki", self.pid.ki),
-            ("pid.kd", self.pid.kd),
-            ("pid.n", self.pid.n),
-        ] {
-            finite(key.into(), v)?;
-            if v <= 0.0 {
-                return Err(bad(key.into(), format!("must be > 0, got {v}")));
-            }
-        }
+        SUBSTEPS
+            .check_int("substeps", self.ekf.substeps)
+            .map_err(|e| e.in_table("ekf"))?;
+        let pid = |e: OutOfRange| e.in_table("pid");
+        GAIN.check("kp", self.pid.kp).map_err(pid)?;
+        GAIN.check("ki", self.pid.ki).map_err(pid)?;
+        GAIN.check("kd", self.pid.kd).map_err(pid)?;
+        RATIO.check("n", self.pid.n).map_err(pid)?;
         let ps = &self.pid_spec;
-        for (key, v) in [
-            ("pid_spec.crossover_rad_s", ps.crossover_rad_s),
-            ("pid_spec.ti_over_td", ps.ti_over_td),
-            ("pid_spec.n", ps.n),
-        ] {
-            finite(key.into(), v)?;
-            if v <= 0.0 {
-                return Err(bad(key.into(), format!("must be > 0, got {v}")));
-            }
-        }
-        finite("pid_spec.phase_margin_deg".into(), ps.phase_margin_deg)?;
-        if !(ps.phase_margin_deg > 0.0 && ps.phase_margin_deg < 180.0) {
-            return Err(bad(
-                "pid_spec.phase_margin_deg".into(),
-                format!("must be in (0, 180), got {}", ps.phase_margin_deg),
-            ));
-        }
-        finite("filter.cutoff_hz".into(), self.filter.cutoff_hz)?;
-        if self.filter.cutoff_hz <= 0.0 {
-            return Err(bad(
-                "filter.cutoff_hz".into(),
-                format!("must be > 0, got {}", self.filter.cutoff_hz),
-            ));
-        }
+        let spec = |e: OutOfRange| e.in_table("pid_spec");
+        RATE.check("crossover_rad_s", ps.crossover_rad_s)
+            .map_err(spec)?;
+        PHASE
+            .check("phase_margin_deg", ps.phase_margin_deg)
+            .map_err(spec)?;
+        RATIO.check("ti_over_td", ps.ti_over_td).map_err(spec)?;
+        RATIO.check("n", ps.n).map_err(spec)?;
+        FREQ_HZ
+            .check("cutoff_hz", self.filter.cutoff_hz)
+            .map_err(|e| e.in_table("filter"))?;
         Ok(())
     }
 }
@@ -481,28 +457,62 @@ mod tests {
         let e = parse("[lqr]\nq = [1.0, -1.0, 0.0, 0.0]\n")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("d.toml") && e.contains("lqr.q[1]"), "{e}");
+        assert!(e.starts_with("d.toml: [lqr] q[1] = -1: must be >= 0"), "{e}");
         let e = parse("[place]\npoles = [[-1.0, 1.0], [-2.0, 0.0], [-3.0, 0.0], [-4.0, 0.0]]\n")
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("place.poles[0]") && e.contains("conjugate"),
+            e.contains("[place] poles[0]") && e.contains("conjugate"),
             "{e}"
         );
         let e = parse("[ekf]\nq = [[1.0, 2.0, 0.0, 0.0], [2.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]\n")
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("ekf.q") && e.contains("positive semidefinite"),
+            e.contains("[ekf] q") && e.contains("positive semidefinite"),
             "{e}"
         );
         let e = parse("[kalman]\nq_disturbance = 0.0\n")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("kalman.q_disturbance"), "{e}");
+        assert!(e.contains("[kalman] q_disturbance = 0"), "{e}");
         let e = parse("[pid]\nkp = 0.0\n").unwrap_err().to_string();
-        assert!(e.contains("pid.kp"), "{e}");
+        assert!(e.contains("[pid] kp = 0: must be > 0"), "{e}");
         let e = parse("[lqr]\nr = \"x\"\n").unwrap_err().to_string();
         assert!(e.contains("d.toml"), "{e}");
+    }
+
+    /// Issue 15: `q_integral = 1.8e308` panicked the design; now it and its kin are refused
+    /// before any design runs, one line each.
+    #[test]
+    fn overflowing_and_unstable_values_are_refused_in_one_line() {
+        for (text, want) in [
+            (
+                "[lqr]\nq_integral = 1.7e308\n",
+                "d.toml: [lqr] q_integral = 1.7e308: too large (allowed [0, 1e8])",
+            ),
+            (
+                "[lqr]\nr = 1e-300\n",
+                "d.toml: [lqr] r = 1e-300: too small (allowed [1e-8, 1e8])",
+            ),
+            (
+                "[place]\nintegral_pole = 5.0\n",
+                "d.toml: [place] integral_pole = 5: must be < 0 (a stable pole) (allowed [-100000, 0) rad/s)",
+            ),
+            (
+                "[luenberger]\npoles = [[-1e300, 0.0], [-2.0, 0.0], [-3.0, 0.0], [-4.0, 0.0]]\n",
+                "d.toml: [luenberger] poles[0][0] = -1e300: too small (allowed [-100000, 0) rad/s)",
+            ),
+            (
+                "[kalman]\nr = [1e300, 1.0]\n",
+                "d.toml: [kalman] r[0] = 1e300: too large (allowed (0, 1e8])",
+            ),
+            (
+                "[ekf]\nsubsteps = 1000000000000\n",
+                "d.toml: [ekf] substeps = 1000000000000: unbounded work per tick (allowed [1, 1000])",
+            ),
+        ] {
+            assert_eq!(parse(text).unwrap_err().to_string(), want);
+        }
     }
 }
