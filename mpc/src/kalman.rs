@@ -128,7 +128,8 @@ pub fn check_covariance(q: &Matrix4<f64>, what: &str) -> Result<(), DesignError>
     if (q - q.transpose()).amax() > 1e-12 * q.amax().max(1e-300) {
         return Err(DesignError::Invalid(format!("{what}: not symmetric")));
     }
-    let ev = q.symmetric_eigenvalues();
+    let ev = qube_plant::lti::eig::symmetric_eigenvalues(q)
+        .map_err(|e| DesignError::Invalid(format!("{what}: {e}")))?;
     if ev.iter().any(|v| *v < -1e-12 * q.amax()) {
         return Err(DesignError::Invalid(format!(
             "{what}: not positive semidefinite (smallest eigenvalue {:.3e})",
@@ -289,8 +290,7 @@ pub fn input_disturbance_observable(plant: &LinearPlant) -> bool {
     h.view_mut((0, 0), (5, 5))
         .copy_from(&(ad - Matrix5::identity()));
     h.view_mut((5, 0), (2, 5)).copy_from(&c);
-    let sv = h.singular_values();
-    sv.min() > 1e-9 * sv.max()
+    qube_plant::lti::eig::singular_values(&h).is_ok_and(|sv| sv.min() > 1e-9 * sv.max())
 }
 
 /// The offset-free filter: the discrete equivalent of the continuous design on the augmented

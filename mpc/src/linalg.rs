@@ -11,15 +11,10 @@ pub type C64 = Complex<f64>;
 
 /// Eigenvalues of a real square matrix, sorted by real part then imaginary part (ascending).
 ///
-/// Returns `None` if the Schur iteration does not converge (never seen on well-scaled
-/// matrices, but it is a possibility we report instead of panicking).
+/// Returns `None` for a non-finite matrix or when the Schur iteration does not converge
+/// within its bound (the bounded routine of [`qube_plant::lti::eig`]), instead of hanging.
 pub fn eigenvalues(m: &DMatrix<f64>) -> Option<Vec<C64>> {
-    assert!(m.is_square(), "eigenvalues of a non-square matrix");
-    if m.nrows() == 0 {
-        return Some(Vec::new());
-    }
-    let schur = m.clone().try_schur(1e-15, 100_000)?;
-    let mut ev: Vec<C64> = schur.complex_eigenvalues().iter().copied().collect();
+    let mut ev = qube_plant::lti::eig::eigenvalues(m).ok()?;
     sort_poles(&mut ev);
     Some(ev)
 }
@@ -65,7 +60,10 @@ pub fn pole_mismatch(actual: &[C64], wanted: &[C64]) -> f64 {
 /// The smallest singular value of a complex matrix relative to its largest (a rank test that
 /// is scale-free: `0` means rank deficient).
 fn relative_min_singular_value(m: &DMatrix<C64>) -> f64 {
-    let sv = m.clone().svd(false, false).singular_values;
+    // Bounded; a matrix it cannot decompose (non-finite) counts as rank deficient.
+    let Ok(sv) = qube_plant::lti::eig::singular_values(m) else {
+        return 0.0;
+    };
     let max = sv.iter().cloned().fold(0.0_f64, f64::max);
     let min = sv.iter().cloned().fold(f64::INFINITY, f64::min);
     if max == 0.0 {

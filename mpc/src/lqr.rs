@@ -221,6 +221,19 @@ mod tests {
         assert!(e < tol, "poles {got:?} vs {want:?}: {e:e}");
     }
 
+    /// Issue 15: parameters no validator saw (`Km = 1e300`, a NaN) make the linearisation an
+    /// error, not a hang in the eigenvalue or exponential routines.
+    #[test]
+    fn overflowing_parameters_are_a_numeric_error() {
+        for km in [1e300, f64::NAN, f64::INFINITY] {
+            let p = Params {
+                Km: km,
+                ..Params::default()
+            };
+            assert!(LinearPlant::upright(&p).is_err(), "Km = {km}");
+        }
+    }
+
     #[test]
     fn open_loop_poles_match_report() {
         let p = Params::default();

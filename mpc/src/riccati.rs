@@ -88,7 +88,8 @@ fn check_weights(q: &DMatrix<f64>, r: &DMatrix<f64>) -> Result<DMatrix<f64>, Ric
     if (q - q.transpose()).amax() > 1e-12 * scale_q {
         return Err(RiccatiError::QNotPsd);
     }
-    let qe = sym(q).symmetric_eigenvalues();
+    let qe = qube_plant::lti::eig::symmetric_eigenvalues(&sym(q))
+        .map_err(|e| RiccatiError::NoStabilisingSolution(e.to_string()))?;
     if qe.iter().any(|v| *v < -1e-12 * scale_q) {
         return Err(RiccatiError::QNotPsd);
     }
@@ -194,10 +195,16 @@ pub fn care(
         .copy_from(&(-(w.view((0, 0), (n, n)) + &eye)));
     rhs.view_mut((n, 0), (n, n))
         .copy_from(&(-w.view((n, 0), (n, n))));
-    let x0 = lhs
-        .svd(true, true)
-        .solve(&rhs, 1e-14)
-        .map_err(|e| RiccatiError::NoStabilisingSolution(e.to_string()))?;
+    let x0 = nalgebra::SVD::try_new(
+        lhs,
+        true,
+        true,
+        f64::EPSILON,
+        qube_plant::lti::eig::MAX_ITERATIONS,
+    )
+    .ok_or_else(|| RiccatiError::NoStabilisingSolution("SVD did not converge".into()))?
+    .solve(&rhs, 1e-14)
+    .map_err(|e| RiccatiError::NoStabilisingSolution(e.to_string()))?;
     let mut x = sym(&x0);
     // Newton-Kleinman refinement: (A - G X)^T X+ + X+ (A - G X) + Q + X G X = 0.
     for _ in 0..4 {
@@ -365,6 +372,30 @@ mod tests {
 
     fn m(r: usize, c: usize, v: &[f64]) -> DMatrix<f64> {
         DMatrix::from_row_slice(r, c, v)
+    }
+
+    /// Issue 15: weights and models near the overflow threshold (a design file's 1.7e308,
+    /// a parameter of 1e300) end in a typed error, never a hang or a panic; non-finite ones
+    /// are refused up front.
+    #[test]
+    fn overflowing_and_non_finite_data_are_errors() {
+        let a = m(2, 2, &[0.0, 1.0, 2.0, -0.5]);
+        let b = m(2, 1, &[0.0, 1.0]);
+        let eye = DMatrix::<f64>::identity(2, 2);
+        let r = m(1, 1, &[1.0]);
+        for big in [1e150, 1e300, 1.7e308] {
+            let q = &eye * big;
+            let _ = care(&a, &b, &q, &r);
+            let _ = dare(&a, &b, &q, &r);
+            let _ = care(&(&a * big), &b, &eye, &r);
+            let _ = dare(&(&a * big), &b, &eye, &r);
+            let _ = care(&a, &b, &eye, &m(1, 1, &[1.0 / big]));
+        }
+        for bad in [f64::NAN, f64::INFINITY] {
+            let q = m(2, 2, &[bad, 0.0, 0.0, 1.0]);
+            assert!(care(&a, &b, &q, &r).is_err());
+            assert!(dare(&a, &b, &q, &r).is_err());
+        }
     }
 
     #[test]

@@ -345,7 +345,9 @@ impl DesignSpec {
         let lqr = |e: OutOfRange| e.in_table("lqr");
         WEIGHT.check_each("q", &self.lqr.q).map_err(lqr)?;
         WEIGHT_POS.check("r", self.lqr.r).map_err(lqr)?;
-        WEIGHT.check("q_integral", self.lqr.q_integral).map_err(lqr)?;
+        WEIGHT
+            .check("q_integral", self.lqr.q_integral)
+            .map_err(lqr)?;
         let check_poles = |section: &str, p: &[[f64; 2]; 4]| -> Result<(), OutOfRange> {
             for (i, [re, im]) in p.iter().enumerate() {
                 let key = format!("poles[{i}]");
@@ -457,7 +459,10 @@ mod tests {
         let e = parse("[lqr]\nq = [1.0, -1.0, 0.0, 0.0]\n")
             .unwrap_err()
             .to_string();
-        assert!(e.starts_with("d.toml: [lqr] q[1] = -1: must be >= 0"), "{e}");
+        assert!(
+            e.starts_with("d.toml: [lqr] q[1] = -1: must be >= 0"),
+            "{e}"
+        );
         let e = parse("[place]\npoles = [[-1.0, 1.0], [-2.0, 0.0], [-3.0, 0.0], [-4.0, 0.0]]\n")
             .unwrap_err()
             .to_string();

@@ -105,7 +105,8 @@ pub fn dare_fixed(
     }
     let s = r + (b.transpose() * p * b)[0];
     let k = (b.transpose() * p * a) / s;
-    let poles = (a - b * k).complex_eigenvalues();
+    let poles = qube_plant::lti::eig::eigenvalues(&(a - b * k))
+        .map_err(|_| DareError::NoStabilisingSolution("closed-loop eigenvalues"))?;
     if !poles.iter().all(|l| l.norm() < 1.0) {
         return Err(DareError::NoStabilisingSolution(
             "closed-loop pole outside the unit circle",
