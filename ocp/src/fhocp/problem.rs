@@ -33,6 +33,7 @@
 
 use crate::nlp::{IntervalSpec, MsOcp, QuadCost};
 use nalgebra::Vector4;
+use qube_plant::limits::{short, Limit, OutOfRange};
 use qube_plant::{Model, Params};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -48,11 +49,12 @@ pub enum ProblemError {
     },
     #[error("{file}: {message}")]
     Parse { file: PathBuf, message: String },
-    #[error("{file}: key `{key}`: {problem}")]
+    /// A value outside its documented range (the message names table, key, value, range).
+    #[error("{file}: {source}")]
     Invalid {
         file: PathBuf,
-        key: &'static str,
-        problem: String,
+        #[source]
+        source: OutOfRange,
     },
 }
 
@@ -194,73 +196,101 @@ impl Problem {
         toml::to_string(self).expect("Problem always serialises")
     }
 
-    /// Check every value; the error names the key.
+    /// Check every value against its documented range ([`qube_plant::limits`]), before any
+    /// allocation: voltages no higher than the driver applies, the arm bound within its
+    /// travel, a grid whose NLP fits in memory and solves in minutes. The error names the
+    /// file, the table, the key, the value in short form and the allowed range.
     pub fn validate(&self, file: &Path) -> Result<(), ProblemError> {
-        let bad = |key: &'static str, problem: String| ProblemError::Invalid {
+        self.check().map_err(|source| ProblemError::Invalid {
             file: file.to_path_buf(),
-            key,
-            problem,
-        };
-        let pos = |key: &'static str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
+            source,
+        })
+    }
+
+    /// [`Problem::validate`] without a file: the first key out of its range.
+    pub fn check(&self) -> Result<(), OutOfRange> {
+        use qube_plant::limits::common::{THETA_DEG, VOLTAGE, WEIGHT};
+        /// Horizons and times [s]: a swing-up takes seconds; a minute is generous.
+        const HORIZON: Limit = Limit::above(0.0, 60.0).unit("s");
+        /// Control intervals: the NLP holds a few dense blocks per interval, and the SQP's
+        /// KKT systems grow with it; 5000 is 20 times the report's 250.
+        const INTERVALS: Limit = Limit::closed(1.0, 5000.0).why("the NLP would not fit in memory");
+        const SUBSTEPS: Limit = Limit::closed(1.0, 1000.0).why("unbounded work per interval");
+        /// Integration steps of one NLP evaluation (intervals x substeps).
+        const STEPS: f64 = 1e6;
+        /// A state entry (angles in rad, rates in rad/s): the motor's no-load speed is about
+        /// 570 rad/s.
+        const STATE: Limit = Limit::closed(-1e3, 1e3);
+        const TOL: Limit = Limit::above(0.0, 1.0);
+        HORIZON.check("horizon", self.horizon)?;
+        INTERVALS.check_int("intervals", self.intervals)?;
+        SUBSTEPS.check_int("substeps", self.substeps)?;
+        let steps = |key: &str, n: usize, k: usize| {
+            if (n as f64) * (k as f64) > STEPS {
+                Err(OutOfRange::new(
+                    key,
+                    k.to_string(),
+                    format!("{n} intervals x {k} substeps is more than 1e6 steps per evaluation"),
+                    "intervals x substeps <= 1e6",
+                ))
             } else {
-                Err(bad(key, format!("must be finite and > 0, got {v}")))
+                Ok(())
             }
         };
-        let nonneg = |key: &'static str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                Err(bad(key, format!("must be finite and >= 0, got {v}")))
-            }
-        };
-        pos("horizon", self.horizon)?;
-        if self.intervals == 0 {
-            return Err(bad("intervals", "must be >= 1".into()));
-        }
-        if self.substeps == 0 {
-            return Err(bad("substeps", "must be >= 1".into()));
-        }
-        if self.x0.iter().any(|v| !v.is_finite()) {
-            return Err(bad("x0", "must be finite".into()));
-        }
-        if self.target.iter().any(|v| !v.is_finite()) {
-            return Err(bad("target", "must be finite".into()));
-        }
-        pos("voltage_max", self.voltage_max)?;
-        pos("theta_max_deg", self.theta_max_deg)?;
+        steps("substeps", self.intervals, self.substeps)?;
+        STATE.check_each("x0", &self.x0)?;
+        STATE.check_each("target", &self.target)?;
+        VOLTAGE.check("voltage_max", self.voltage_max)?;
+        THETA_DEG.check("theta_max_deg", self.theta_max_deg)?;
         if self.x0[0].abs() > self.theta_max_deg.to_radians() {
-            return Err(bad("x0", "theta of x0 violates theta_max_deg".into()));
-        }
-        let w = &self.weights;
-        nonneg("weights.theta", w.theta)?;
-        nonneg("weights.alpha", w.alpha)?;
-        nonneg("weights.theta_dot", w.theta_dot)?;
-        nonneg("weights.alpha_dot", w.alpha_dot)?;
-        nonneg("weights.voltage", w.voltage)?;
-        let t = &self.terminal_weights;
-        nonneg("terminal_weights.theta", t.theta)?;
-        nonneg("terminal_weights.alpha", t.alpha)?;
-        nonneg("terminal_weights.theta_dot", t.theta_dot)?;
-        nonneg("terminal_weights.alpha_dot", t.alpha_dot)?;
-        let m = &self.min_time;
-        if m.intervals == 0 {
-            return Err(bad("min_time.intervals", "must be >= 1".into()));
-        }
-        if m.substeps == 0 {
-            return Err(bad("min_time.substeps", "must be >= 1".into()));
-        }
-        pos("min_time.t_lo", m.t_lo)?;
-        pos("min_time.t_hi", m.t_hi)?;
-        if m.t_hi <= m.t_lo {
-            return Err(bad(
-                "min_time.t_hi",
-                format!("must exceed t_lo = {}", m.t_lo),
+            return Err(OutOfRange::new(
+                "x0[0]",
+                short(self.x0[0]),
+                "theta of x0 violates theta_max_deg",
+                format!("|x0[0]| <= {} rad", short(self.theta_max_deg.to_radians())),
             ));
         }
-        pos("min_time.tol", m.tol)?;
-        nonneg("min_time.voltage_weight", m.voltage_weight)?;
+        let w = &self.weights;
+        let tw = |e: OutOfRange| e.in_table("weights");
+        for (key, v) in [
+            ("theta", w.theta),
+            ("alpha", w.alpha),
+            ("theta_dot", w.theta_dot),
+            ("alpha_dot", w.alpha_dot),
+            ("voltage", w.voltage),
+        ] {
+            WEIGHT.check(key, v).map_err(tw)?;
+        }
+        let t = &self.terminal_weights;
+        let tt = |e: OutOfRange| e.in_table("terminal_weights");
+        for (key, v) in [
+            ("theta", t.theta),
+            ("alpha", t.alpha),
+            ("theta_dot", t.theta_dot),
+            ("alpha_dot", t.alpha_dot),
+        ] {
+            WEIGHT.check(key, v).map_err(tt)?;
+        }
+        let m = &self.min_time;
+        let tm = |e: OutOfRange| e.in_table("min_time");
+        INTERVALS.check_int("intervals", m.intervals).map_err(tm)?;
+        SUBSTEPS.check_int("substeps", m.substeps).map_err(tm)?;
+        steps("substeps", m.intervals, m.substeps).map_err(tm)?;
+        HORIZON.check("t_lo", m.t_lo).map_err(tm)?;
+        HORIZON.check("t_hi", m.t_hi).map_err(tm)?;
+        if m.t_hi <= m.t_lo {
+            return Err(OutOfRange::new(
+                "t_hi",
+                short(m.t_hi),
+                format!("must exceed t_lo = {}", short(m.t_lo)),
+                "t_lo < t_hi <= 60 s",
+            )
+            .in_table("min_time"));
+        }
+        TOL.check("tol", m.tol).map_err(tm)?;
+        WEIGHT
+            .check("voltage_weight", m.voltage_weight)
+            .map_err(tm)?;
         Ok(())
     }
 
@@ -358,14 +388,56 @@ mod tests {
     #[test]
     fn errors_name_file_and_key() {
         let e = parse("horizon = -1.0").unwrap_err().to_string();
-        assert!(e.contains("fh.toml") && e.contains("`horizon`"), "{e}");
+        assert_eq!(e, "fh.toml: horizon = -1: must be > 0 (allowed (0, 60] s)");
         let e = parse("[weights]\nvoltage = -2.0").unwrap_err().to_string();
-        assert!(e.contains("weights.voltage"), "{e}");
+        assert!(e.contains("[weights] voltage = -2: must be >= 0"), "{e}");
         let e = parse("horizn = 5.0").unwrap_err().to_string();
         assert!(e.contains("fh.toml") && e.contains("horizn"), "{e}");
         let e = parse("[min_time]\nt_lo = 2.0\nt_hi = 1.0")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("min_time.t_hi"), "{e}");
+        assert!(
+            e.contains("[min_time] t_hi = 1: must exceed t_lo = 2"),
+            "{e}"
+        );
+    }
+
+    /// Issue 15: huge grids (which allocated until the process aborted), a voltage the
+    /// driver cannot apply (a plan of 27 V) and an arm bound beyond its travel are refused
+    /// before any work, one line each.
+    #[test]
+    fn out_of_range_problems_are_refused_before_any_work() {
+        for (text, want) in [
+            (
+                "intervals = 100000000000",
+                "fh.toml: intervals = 100000000000: the NLP would not fit in memory (allowed [1, 5000])",
+            ),
+            (
+                "substeps = 9223372036854775807",
+                "fh.toml: substeps = 9223372036854775807: unbounded work per interval (allowed [1, 1000])",
+            ),
+            (
+                "intervals = 5000\nsubsteps = 1000",
+                "fh.toml: substeps = 1000: 5000 intervals x 1000 substeps is more than 1e6 steps per evaluation (allowed intervals x substeps <= 1e6)",
+            ),
+            (
+                "voltage_max = 27.0",
+                "fh.toml: voltage_max = 27: above the QUBE-Servo 2 driver's 15 V (allowed (0, 15] V)",
+            ),
+            (
+                "theta_max_deg = 1e300",
+                "fh.toml: theta_max_deg = 1e300: beyond the arm's half-turn travel (allowed (0, 180] deg)",
+            ),
+            (
+                "horizon = 1e300",
+                "fh.toml: horizon = 1e300: too large (allowed (0, 60] s)",
+            ),
+            (
+                "[min_time]\nintervals = 0",
+                "fh.toml: [min_time] intervals = 0: too small (allowed [1, 5000])",
+            ),
+        ] {
+            assert_eq!(parse(text).unwrap_err().to_string(), want);
+        }
     }
 }
