@@ -15,6 +15,7 @@ mod cli {
     pub mod design;
     pub mod device;
     pub mod fhocp;
+    pub mod flags;
     pub mod freq;
     pub mod identify;
     pub mod plant;

@@ -20,10 +20,10 @@ pub struct CampaignArgs {
     /// Campaign file (TOML).
     pub file: Option<PathBuf>,
     /// Override the number of runs.
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::runs)]
     pub runs: Option<u64>,
     /// Worker threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::threads)]
     pub threads: Option<usize>,
     /// Run only shard I of N (0-based), e.g. `--shard 0/4`; writes a shard result JSON.
     #[arg(long)]
@@ -32,7 +32,7 @@ pub struct CampaignArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Failing runs kept as artefacts (default: the campaign's `keep_failures`).
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::keep)]
     pub keep: Option<usize>,
     /// Print the aggregate as one JSON object.
     #[arg(long)]

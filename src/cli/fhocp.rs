@@ -41,7 +41,7 @@ pub struct FhocpArgs {
     #[arg(long)]
     pub min_time: bool,
     /// Solve from N initial guesses in parallel and keep the best.
-    #[arg(long)]
+    #[arg(long, value_parser = super::flags::multistart)]
     pub multistart: Option<usize>,
     /// Write the trajectory (JSON) here.
     #[arg(long)]
@@ -50,10 +50,10 @@ pub struct FhocpArgs {
     #[arg(long)]
     pub json: bool,
     /// SQP iteration limit.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = super::flags::iterations)]
     pub max_iter: usize,
     /// KKT tolerance.
-    #[arg(long, default_value_t = 1e-6)]
+    #[arg(long, default_value_t = 1e-6, value_parser = super::flags::tolerance)]
     pub tol: f64,
     /// Hessian of the QP subproblems.
     #[arg(long, value_enum, default_value = "exact")]

@@ -129,7 +129,7 @@ pub enum Kind {
         w_theta: f64,
         #[arg(long, value_enum, default_value = "rk2")]
         integrator: Integrator,
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, default_value_t = 50, value_parser = super::flags::iterations)]
         max_iter: usize,
         /// Do not fit the initial state (start at rest at the first measured angles).
         #[arg(long)]
