@@ -81,9 +81,52 @@ impl DeviceConfig {
         Ok(c)
     }
 
+    /// The `[device]` table of a whole file's `text`, or None without one. A value of the
+    /// wrong type is named by its table, key and value as written (`[device.safety] v_limit
+    /// = "ten": invalid type: string "ten", expected f64`), which a deserialiser of the table
+    /// alone cannot do (it no longer knows where the value was).
+    pub fn from_file_text(text: &str) -> Result<Option<Self>, String> {
+        #[derive(Deserialize)]
+        struct File {
+            device: Option<DeviceConfig>,
+        }
+        let f: File = toml::from_str(text).map_err(|e| keyed_error(text, &e))?;
+        if let Some(c) = &f.device {
+            c.validate()?;
+        }
+        Ok(f.device)
+    }
+
     /// The loop rate the safety period implies [Hz].
     pub fn rate_hz(&self) -> f64 {
         1.0 / self.safety.period_s
+    }
+}
+
+/// A TOML error as one line naming the table, the key and the value where it points.
+fn keyed_error(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message().trim();
+    let Some(span) = e.span() else {
+        return format!("[device]: {message}");
+    };
+    let start = span.start.min(text.len());
+    let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
+    let line_end = text[start..].find('\n').map_or(text.len(), |i| start + i);
+    let line = text[line_start..line_end].trim();
+    let table = text[..line_start]
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with('['))
+        .map(|l| l.split('#').next().unwrap_or(l).trim())
+        .unwrap_or("[device]");
+    match line.split_once('=') {
+        Some((key, value)) if !line.starts_with('[') => {
+            let value = value.split('#').next().unwrap_or(value).trim();
+            let value: String = value.chars().take(40).collect();
+            format!("{table} {} = {value}: {message}", key.trim())
+        }
+        _ => format!("{table}: {message}"),
     }
 }
 
@@ -221,6 +264,26 @@ pub fn open_safe(cfg: &DeviceConfig) -> Result<SafeDevice<AnyDevice>, DeviceErro
 mod tests {
     use super::*;
     use crate::spi::SpiLatency;
+
+    /// Issue 15: `[device]: invalid type ...` did not say which key; now the table, the key
+    /// and the value as written are named.
+    #[test]
+    fn wrong_types_name_table_key_and_value() {
+        let file =
+            "name = \"x\"\n[device]\nkind = \"hil\"\n[device.safety]\nv_limit = \"ten\" # volts\n";
+        assert_eq!(
+            DeviceConfig::from_file_text(file).unwrap_err(),
+            "[device.safety] v_limit = \"ten\": invalid type: string \"ten\", expected f64"
+        );
+        let file = "[device]\nkind = \"hil\"\n[device.hil]\nboard = 5\n";
+        assert_eq!(
+            DeviceConfig::from_file_text(file).unwrap_err(),
+            "[device.hil] board = 5: invalid type: integer `5`, expected a string"
+        );
+        assert_eq!(DeviceConfig::from_file_text("name = \"x\"\n"), Ok(None));
+        let ok = DeviceConfig::from_file_text("[device]\nkind = \"spi\"\n").unwrap();
+        assert_eq!(ok.unwrap().kind, DeviceKind::Spi);
+    }
 
     #[test]
     fn toml_table_round_trip_and_defaults() {

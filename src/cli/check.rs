@@ -138,10 +138,12 @@ fn load_config(a: &CheckArgs) -> Result<DeviceConfig, String> {
             let v: toml::Value =
                 toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
             match v.get("device") {
-                Some(d) => d
-                    .clone()
-                    .try_into::<DeviceConfig>()
-                    .map_err(|e| format!("{}: [device]: {e}", p.display()))?,
+                Some(d) => d.clone().try_into::<DeviceConfig>().map_err(|e| {
+                    match DeviceConfig::from_file_text(&text) {
+                        Err(keyed) => format!("{}: {keyed}", p.display()),
+                        Ok(_) => format!("{}: [device]: {}", p.display(), e.message().trim()),
+                    }
+                })?,
                 None => return Err(format!("{}: no [device] table", p.display())),
             }
         }

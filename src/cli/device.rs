@@ -86,10 +86,14 @@ pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenar
         });
     }
     let mut cfg = match &dev_table {
-        Some(v) => v
-            .clone()
-            .try_into::<DeviceConfig>()
-            .map_err(|e| format!("{}: [device]: {}", path.display(), e.message().trim()))?,
+        Some(v) => {
+            v.clone()
+                .try_into::<DeviceConfig>()
+                .map_err(|_| match DeviceConfig::from_file_text(&text) {
+                    Err(keyed) => format!("{}: {keyed}", path.display()),
+                    Ok(_) => format!("{}: [device]: invalid table", path.display()),
+                })?
+        }
         None => DeviceConfig::default(),
     };
     let explicit = |section: &str, key: &str| {
