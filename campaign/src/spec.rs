@@ -40,7 +40,10 @@ impl Dist {
             if v.is_finite() {
                 Ok(())
             } else {
-                Err(format!("`{k}` must be finite, got {v}"))
+                Err(format!(
+                    "`{k}` must be finite, got {}",
+                    qube_plant::limits::short(v)
+                ))
             }
         };
         match *self {
@@ -57,7 +60,10 @@ impl Dist {
                 fin("mean", mean)?;
                 fin("std", std)?;
                 if std < 0.0 {
-                    return Err(format!("`std` must be >= 0, got {std}"));
+                    return Err(format!(
+                        "`std` must be >= 0, got {}",
+                        qube_plant::limits::short(std)
+                    ));
                 }
                 let l = lo.unwrap_or(f64::NEG_INFINITY);
                 let h = hi.unwrap_or(f64::INFINITY);
@@ -707,7 +713,10 @@ fn design_value(p: &qube_plant::Params, name: &str) -> f64 {
 
 fn check_prob(key: &str, p: f64) -> Result<(), String> {
     if !(0.0..=1.0).contains(&p) {
-        return Err(format!("key `{key}`: must be in [0, 1], got {p}"));
+        return Err(format!(
+            "key `{key}`: must be in [0, 1], got {}",
+            qube_plant::limits::short(p)
+        ));
     }
     Ok(())
 }
@@ -739,7 +748,10 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
     let dur = s.duration_s.unwrap_or(base.scenario.duration_s);
     if let Some(d) = s.duration_s {
         if !(d > 0.0 && d.is_finite() && d <= 3600.0) {
-            return Err(format!("key `duration_s`: must be in (0, 3600] s, got {d}"));
+            return Err(format!(
+                "key `duration_s`: must be in (0, 3600] s, got {}",
+                qube_plant::limits::short(d)
+            ));
         }
     }
     if base.scenario.clock == qube_runtime::rt::ClockKind::Realtime {

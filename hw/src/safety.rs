@@ -105,19 +105,19 @@ impl SafetyConfig {
         if !(self.v_limit > 0.0 && self.v_limit <= V_CEILING) {
             return Err(format!(
                 "key `safety.v_limit`: must be in (0, {V_CEILING}] V, got {}",
-                self.v_limit
+                qube_plant::limits::short(self.v_limit)
             ));
         }
         if !(self.theta_trip_deg > 0.0 && self.theta_trip_deg <= 180.0) {
             return Err(format!(
                 "key `safety.theta_trip_deg`: must be in (0, 180], got {}",
-                self.theta_trip_deg
+                qube_plant::limits::short(self.theta_trip_deg)
             ));
         }
         if !(self.period_s > 0.0 && self.period_s <= 0.1) {
             return Err(format!(
                 "key `safety.period_s`: must be in (0, 0.1] s, got {}",
-                self.period_s
+                qube_plant::limits::short(self.period_s)
             ));
         }
         if self.watchdog_ticks == 0 {
@@ -132,25 +132,25 @@ impl SafetyConfig {
         if !(self.stable_window_s >= self.period_s && self.stable_window_s <= 10.0) {
             return Err(format!(
                 "key `safety.stable_window_s`: must be in [period_s, 10] s, got {}",
-                self.stable_window_s
+                qube_plant::limits::short(self.stable_window_s)
             ));
         }
         if !(self.blink_hz > 0.0 && self.blink_hz.is_finite()) {
             return Err(format!(
                 "key `safety.blink_hz`: must be > 0, got {}",
-                self.blink_hz
+                qube_plant::limits::short(self.blink_hz)
             ));
         }
         if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
             return Err(format!(
                 "key `safety.tach_check_deg`: must be in [0, 180] (0 = off), got {}",
-                self.tach_check_deg
+                qube_plant::limits::short(self.tach_check_deg)
             ));
         }
         if !(self.tach_check_tau_s >= self.period_s && self.tach_check_tau_s <= 60.0) {
             return Err(format!(
                 "key `safety.tach_check_tau_s`: must be in [period_s, 60] s, got {}",
-                self.tach_check_tau_s
+                qube_plant::limits::short(self.tach_check_tau_s)
             ));
         }
         Ok(())

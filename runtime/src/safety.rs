@@ -43,13 +43,13 @@ impl SafetyConfig {
         if !(self.vsat > 0.0 && self.vsat <= 15.0) {
             return Err(format!(
                 "key `vsat`: must be in (0, 15] V (the device maximum), got {}",
-                self.vsat
+                qube_plant::limits::short(self.vsat)
             ));
         }
         if !(self.theta_trip_deg > 0.0 && self.theta_trip_deg <= 180.0) {
             return Err(format!(
                 "key `theta_trip_deg`: must be in (0, 180], got {}",
-                self.theta_trip_deg
+                qube_plant::limits::short(self.theta_trip_deg)
             ));
         }
         if self.stale_ticks == 0 {
@@ -61,13 +61,13 @@ impl SafetyConfig {
         if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
             return Err(format!(
                 "key `tach_check_deg`: must be in [0, 180] (0 = off), got {}",
-                self.tach_check_deg
+                qube_plant::limits::short(self.tach_check_deg)
             ));
         }
         if !(self.tach_check_tau_s > 0.0 && self.tach_check_tau_s <= 60.0) {
             return Err(format!(
                 "key `tach_check_tau_s`: must be in (0, 60] s, got {}",
-                self.tach_check_tau_s
+                qube_plant::limits::short(self.tach_check_tau_s)
             ));
         }
         Ok(())

@@ -404,7 +404,10 @@ impl ScenarioFile {
         if !(duration_s > 0.0 && duration_s.is_finite() && duration_s <= 24.0 * 3600.0) {
             return Err(ScenarioError::Invalid {
                 file: self.path.display().to_string(),
-                message: format!("--duration: must be in (0, 86400] s, got {duration_s}"),
+                message: format!(
+                    "--duration: must be in (0, 86400] s, got {}",
+                    qube_plant::limits::short(duration_s)
+                ),
             });
         }
         self.scenario.duration_s = duration_s;
@@ -421,7 +424,7 @@ impl ScenarioFile {
         if !(s.duration_s > 0.0 && s.duration_s.is_finite() && s.duration_s <= 24.0 * 3600.0) {
             return Err(format!(
                 "key `duration_s`: must be in (0, 86400] s, got {}",
-                s.duration_s
+                qube_plant::limits::short(s.duration_s)
             ));
         }
         s.realtime
@@ -771,7 +774,10 @@ fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, Strin
 fn validate_estimator(e: &EstimatorSpec) -> Result<(), String> {
     match e {
         EstimatorSpec::Fd { cutoff_hz } if !(*cutoff_hz > 0.0 && cutoff_hz.is_finite()) => {
-            Err(format!("key `cutoff_hz`: must be > 0, got {cutoff_hz}"))
+            Err(format!(
+                "key `cutoff_hz`: must be > 0, got {}",
+                qube_plant::limits::short(*cutoff_hz)
+            ))
         }
         EstimatorSpec::Luenberger { poles: Some(p) } if p.len() != 4 => {
             Err(format!("key `poles`: need 4 poles, got {}", p.len()))
@@ -859,7 +865,10 @@ impl EstimatorSpec {
             } => {
                 let q_d = q_disturbance.unwrap_or(DEFAULT_Q_DISTURBANCE);
                 if !(q_d.is_finite() && q_d > 0.0) {
-                    return Err(format!("key `q_disturbance`: must be > 0, got {q_d}"));
+                    return Err(format!(
+                        "key `q_disturbance`: must be > 0, got {}",
+                        qube_plant::limits::short(q_d)
+                    ));
                 }
                 EstimatorDesign::KalmanOffsetFree {
                     q: mat4(&REPORT_Q_KF),

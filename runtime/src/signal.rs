@@ -38,14 +38,17 @@ impl Sines {
         if !(self.segment_s > 0.0 && self.segment_s.is_finite()) {
             return Err(format!(
                 "key `segment_s`: must be > 0, got {}",
-                self.segment_s
+                qube_plant::limits::short(self.segment_s)
             ));
         }
         if self.freqs_hz.is_empty() {
             return Err("key `freqs_hz`: give at least one frequency".into());
         }
         if let Some(f) = self.freqs_hz.iter().find(|f| !(**f > 0.0 && f.is_finite())) {
-            return Err(format!("key `freqs_hz`: must be > 0 and finite, got {f}"));
+            return Err(format!(
+                "key `freqs_hz`: must be > 0 and finite, got {}",
+                qube_plant::limits::short(*f)
+            ));
         }
         if self.amplitudes.is_some() == (self.amplitude != 0.0) {
             return Err("give one of `amplitude` (nonzero) or `amplitudes`".into());
@@ -318,7 +321,10 @@ impl Signal {
                 fin("t0", t0)?;
                 fin("offset", offset)?;
                 if !(width_s > 0.0 && width_s.is_finite()) {
-                    return Err(format!("key `width_s`: must be > 0, got {width_s}"));
+                    return Err(format!(
+                        "key `width_s`: must be > 0, got {}",
+                        qube_plant::limits::short(width_s)
+                    ));
                 }
                 Ok(())
             }
@@ -332,7 +338,10 @@ impl Signal {
                 fin("t0", t0)?;
                 fin("offset", offset)?;
                 if !(period_s > 0.0 && period_s.is_finite()) {
-                    return Err(format!("key `period_s`: must be > 0, got {period_s}"));
+                    return Err(format!(
+                        "key `period_s`: must be > 0, got {}",
+                        qube_plant::limits::short(period_s)
+                    ));
                 }
                 Ok(())
             }
@@ -346,7 +355,10 @@ impl Signal {
                 fin("t0", t0)?;
                 fin("offset", offset)?;
                 if !(freq_hz > 0.0 && freq_hz.is_finite()) {
-                    return Err(format!("key `freq_hz`: must be > 0, got {freq_hz}"));
+                    return Err(format!(
+                        "key `freq_hz`: must be > 0, got {}",
+                        qube_plant::limits::short(freq_hz)
+                    ));
                 }
                 Ok(())
             }
@@ -360,7 +372,10 @@ impl Signal {
                 fin("t0", t0)?;
                 fin("offset", offset)?;
                 if !(t1 > t0 && t1.is_finite()) {
-                    return Err(format!("key `t1`: must be finite and > t0, got {t1}"));
+                    return Err(format!(
+                        "key `t1`: must be finite and > t0, got {}",
+                        qube_plant::limits::short(t1)
+                    ));
                 }
                 Ok(())
             }
@@ -374,7 +389,10 @@ impl Signal {
                 fin("t0", t0)?;
                 fin("offset", offset)?;
                 if !(period_s > 0.0 && period_s.is_finite()) {
-                    return Err(format!("key `period_s`: must be > 0, got {period_s}"));
+                    return Err(format!(
+                        "key `period_s`: must be > 0, got {}",
+                        qube_plant::limits::short(period_s)
+                    ));
                 }
                 Ok(())
             }
@@ -390,13 +408,22 @@ impl Signal {
                 fin("offset", offset)?;
                 fin("t0", t0)?;
                 if !(f0_hz >= 0.0 && f0_hz.is_finite()) {
-                    return Err(format!("key `f0_hz`: must be >= 0, got {f0_hz}"));
+                    return Err(format!(
+                        "key `f0_hz`: must be >= 0, got {}",
+                        qube_plant::limits::short(f0_hz)
+                    ));
                 }
                 if !(f1_hz >= 0.0 && f1_hz.is_finite()) {
-                    return Err(format!("key `f1_hz`: must be >= 0, got {f1_hz}"));
+                    return Err(format!(
+                        "key `f1_hz`: must be >= 0, got {}",
+                        qube_plant::limits::short(f1_hz)
+                    ));
                 }
                 if !(t1 > t0 && t1.is_finite()) {
-                    return Err(format!("key `t1`: must be finite and > t0, got {t1}"));
+                    return Err(format!(
+                        "key `t1`: must be finite and > t0, got {}",
+                        qube_plant::limits::short(t1)
+                    ));
                 }
                 Ok(())
             }

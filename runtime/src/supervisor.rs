@@ -105,36 +105,42 @@ impl SupervisorConfig {
         ];
         for (k, v) in nonneg {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("key `{k}`: must be finite and >= 0, got {v}"));
+                return Err(format!(
+                    "key `{k}`: must be finite and >= 0, got {}",
+                    qube_plant::limits::short(v)
+                ));
             }
         }
         if !(self.catch_angle_deg > 0.0 && self.catch_angle_deg < 90.0) {
             return Err(format!(
                 "key `catch_angle_deg`: must be in (0, 90), got {}",
-                self.catch_angle_deg
+                qube_plant::limits::short(self.catch_angle_deg)
             ));
         }
         if !(self.catch_receding_rate >= 0.0 && self.catch_receding_rate.is_finite()) {
             return Err(format!(
                 "key `catch_receding_rate`: must be finite and >= 0, got {}",
-                self.catch_receding_rate
+                qube_plant::limits::short(self.catch_receding_rate)
             ));
         }
         if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
             return Err(format!(
                 "key `catch_rate`: must be > 0, got {}",
-                self.catch_rate
+                qube_plant::limits::short(self.catch_rate)
             ));
         }
         if !(self.fall_angle_deg > self.catch_angle_deg && self.fall_angle_deg <= 180.0) {
             return Err(format!(
                 "key `fall_angle_deg`: must be in (catch_angle_deg, 180], got {}",
-                self.fall_angle_deg
+                qube_plant::limits::short(self.fall_angle_deg)
             ));
         }
         if let Some(b) = self.budget_us {
             if !(b > 0.0 && b.is_finite()) {
-                return Err(format!("key `budget_us`: must be > 0, got {b}"));
+                return Err(format!(
+                    "key `budget_us`: must be > 0, got {}",
+                    qube_plant::limits::short(b)
+                ));
             }
         }
         Ok(())

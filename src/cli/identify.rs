@@ -346,7 +346,10 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             let (rec, p) = load(&common)?;
             rec.validate(skip + 10).map_err(e)?;
             if cutoff_hz.is_nan() || cutoff_hz <= 0.0 {
-                return Err(format!("--cutoff-hz must be > 0, got {cutoff_hz}"));
+                return Err(format!(
+                    "--cutoff-hz must be > 0, got {}",
+                    qube_plant::limits::short(cutoff_hz)
+                ));
             }
             let ts = rec.ts();
             let wc = 2.0 * std::f64::consts::PI * cutoff_hz;

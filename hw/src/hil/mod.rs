@@ -103,7 +103,7 @@ impl HilConfig {
         if !(self.watchdog_timeout_s > 0.0 && self.watchdog_timeout_s <= 1.0) {
             return Err(format!(
                 "key `hil.watchdog_timeout_s`: must be in (0, 1] s, got {}",
-                self.watchdog_timeout_s
+                qube_plant::limits::short(self.watchdog_timeout_s)
             ));
         }
         if self.samples_in_buffer == Some(0) {

@@ -202,7 +202,10 @@ impl EnergySwingUpConfig {
             ("adapt_gain", self.adapt_gain),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("key `{k}`: must be finite and >= 0, got {v}"));
+                return Err(format!(
+                    "key `{k}`: must be finite and >= 0, got {}",
+                    qube_plant::limits::short(v)
+                ));
             }
         }
         if self.acc_max <= 0.0 || self.v_limit <= 0.0 || self.k_e <= 0.0 {
@@ -217,7 +220,7 @@ impl EnergySwingUpConfig {
         if self.adapt_gain > 1.0 {
             return Err(format!(
                 "key `adapt_gain`: must be in [0, 1] (the fraction of a miss corrected), got {}",
-                self.adapt_gain
+                qube_plant::limits::short(self.adapt_gain)
             ));
         }
         Ok(())

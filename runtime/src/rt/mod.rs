@@ -89,7 +89,7 @@ impl RtOptions {
     pub fn validate(&self, ts: f64) -> Result<(), String> {
         if let Some(p) = self.fifo_priority {
             if !(1..=99).contains(&p) {
-                return Err(format!("key `fifo_priority`: must be in 1..=99, got {p}"));
+                return Err(format!("key `fifo_priority`: must be in 1..=99, got {}", p));
             }
         }
         let half = 0.5 * ts * 1e6;
