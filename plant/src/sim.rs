@@ -274,8 +274,18 @@ impl SimConfig {
                 format!("must be <= 10000, got {}", self.delay_samples),
             );
         }
-        if self.x0.iter().any(|v| !v.is_finite()) {
-            return bad("x0", "must be finite".into());
+        // A start the rig can be in: angles within a thousand radians (the pendulum may have
+        // turned over many times), rates within 1e3 rad/s (the motor's no-load speed is about
+        // 570 rad/s); 1e300 only overflows the integrator.
+        const X0: crate::limits::Limit = crate::limits::Limit::closed(-1e3, 1e3);
+        if let Err(e) = X0.check_each("x0", &self.x0) {
+            return bad(
+                "x0",
+                format!(
+                    "{} = {}: {} (allowed {})",
+                    e.key, e.value, e.problem, e.allowed
+                ),
+            );
         }
         for (key, v) in self.mismatch.fields() {
             if !(v > 0.0 && v.is_finite()) {

@@ -637,3 +637,22 @@ fn held_links_follow_their_reduced_dynamics() {
         assert!((x[1] - a).abs() < 1e-8, "{} vs {a}", x[1]);
     }
 }
+
+/// Issue 15: a start of `x0 = [1e300, ...]` was accepted and overflowed the integrator.
+#[test]
+fn a_start_the_rig_cannot_be_in_is_refused() {
+    let c = SimConfig {
+        x0: [1e300, 0.0, 0.0, 0.0],
+        ..SimConfig::default()
+    };
+    let e = c.validate().unwrap_err().to_string();
+    assert_eq!(
+        e,
+        "simulator setting `x0`: x0[0] = 1e300: too large (allowed [-1000, 1000])"
+    );
+    let ok = SimConfig {
+        x0: [0.1, 3.0, -2.0, 50.0],
+        ..SimConfig::default()
+    };
+    ok.validate().unwrap();
+}
