@@ -67,7 +67,7 @@ pub enum DesignFileError {
     Invalid {
         file: PathBuf,
         #[source]
-        source: OutOfRange,
+        source: Box<OutOfRange>,
     },
 }
 
@@ -320,7 +320,7 @@ impl DesignSpec {
     pub fn validate(&self, file: &Path) -> Result<(), DesignFileError> {
         self.check().map_err(|source| DesignFileError::Invalid {
             file: file.to_path_buf(),
-            source,
+            source: Box::new(source),
         })
     }
 

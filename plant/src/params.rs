@@ -26,7 +26,7 @@ pub enum ParamsError {
     Invalid {
         file: PathBuf,
         #[source]
-        source: OutOfRange,
+        source: Box<OutOfRange>,
     },
 }
 
@@ -183,7 +183,7 @@ impl Params {
     pub fn validate(&self, file: &Path) -> Result<(), ParamsError> {
         self.check().map_err(|source| ParamsError::Invalid {
             file: file.to_path_buf(),
-            source,
+            source: Box::new(source),
         })
     }
 

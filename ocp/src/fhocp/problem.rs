@@ -54,7 +54,7 @@ pub enum ProblemError {
     Invalid {
         file: PathBuf,
         #[source]
-        source: OutOfRange,
+        source: Box<OutOfRange>,
     },
 }
 
@@ -203,7 +203,7 @@ impl Problem {
     pub fn validate(&self, file: &Path) -> Result<(), ProblemError> {
         self.check().map_err(|source| ProblemError::Invalid {
             file: file.to_path_buf(),
-            source,
+            source: Box::new(source),
         })
     }
 

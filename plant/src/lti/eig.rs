@@ -127,8 +127,11 @@ where
     Ok(svd.singular_values)
 }
 
+/// `(U, sigma, V^T)`.
+pub type Svd = (DMatrix<f64>, DVector<f64>, DMatrix<f64>);
+
 /// The full SVD `(U, sigma, V^T)` of a real matrix.
-pub fn svd(m: &DMatrix<f64>) -> Result<(DMatrix<f64>, DVector<f64>, DMatrix<f64>), NumericError> {
+pub fn svd(m: &DMatrix<f64>) -> Result<Svd, NumericError> {
     finite(m, "singular values")?;
     let fail = NumericError::NoConvergence {
         what: "singular values",
