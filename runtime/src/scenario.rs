@@ -408,7 +408,10 @@ impl ScenarioFile {
         if !(duration_s > 0.0 && duration_s.is_finite() && duration_s <= 24.0 * 3600.0) {
             return Err(ScenarioError::Invalid {
                 file: self.path.display().to_string(),
-                message: format!("--duration: must be in (0, 86400] s, got {duration_s}"),
+                message: format!(
+                    "--duration: must be in (0, 86400] s, got {}",
+                    qube_plant::limits::short(duration_s)
+                ),
             });
         }
         self.scenario.duration_s = duration_s;
@@ -425,7 +428,7 @@ impl ScenarioFile {
         if !(s.duration_s > 0.0 && s.duration_s.is_finite() && s.duration_s <= 24.0 * 3600.0) {
             return Err(format!(
                 "key `duration_s`: must be in (0, 86400] s, got {}",
-                s.duration_s
+                qube_plant::limits::short(s.duration_s)
             ));
         }
         s.realtime
@@ -796,7 +799,10 @@ fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, Strin
 fn validate_estimator(e: &EstimatorSpec) -> Result<(), String> {
     match e {
         EstimatorSpec::Fd { cutoff_hz } if !(*cutoff_hz > 0.0 && cutoff_hz.is_finite()) => {
-            Err(format!("key `cutoff_hz`: must be > 0, got {cutoff_hz}"))
+            Err(format!(
+                "key `cutoff_hz`: must be > 0, got {}",
+                qube_plant::limits::short(*cutoff_hz)
+            ))
         }
         EstimatorSpec::Luenberger { poles: Some(p) } if p.len() != 4 => {
             Err(format!("key `poles`: need 4 poles, got {}", p.len()))
@@ -884,7 +890,10 @@ impl EstimatorSpec {
             } => {
                 let q_d = q_disturbance.unwrap_or(DEFAULT_Q_DISTURBANCE);
                 if !(q_d.is_finite() && q_d > 0.0) {
-                    return Err(format!("key `q_disturbance`: must be > 0, got {q_d}"));
+                    return Err(format!(
+                        "key `q_disturbance`: must be > 0, got {}",
+                        qube_plant::limits::short(q_d)
+                    ));
                 }
                 EstimatorDesign::KalmanOffsetFree {
                     q: mat4(&REPORT_Q_KF),
@@ -909,14 +918,13 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
         ))),
         EstimatorDesign::Luenberger { poles } => observer(
             "luenberger",
-            LinearObserver::luenberger(&LinearPlant::upright(p), &poles),
+            LinearObserver::luenberger(&upright(p)?, &poles),
         ),
-        EstimatorDesign::Kalman { q, r } => observer(
-            "kalman",
-            LinearObserver::kalman(&LinearPlant::upright(p), &q, &r),
-        ),
+        EstimatorDesign::Kalman { q, r } => {
+            observer("kalman", LinearObserver::kalman(&upright(p)?, &q, &r))
+        }
         EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
-            DisturbanceObserver::kalman(&LinearPlant::upright(p), &q, &r, q_d)
+            DisturbanceObserver::kalman(&upright(p)?, &q, &r, q_d)
                 .map(|o| Box::new(MpcEstimator::new("kalman", o)) as Box<dyn Estimator>)
                 .map_err(|e| e.to_string())
         }
@@ -925,6 +933,11 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
             Ekf::new(p, EkfSettings::for_params(p))?,
         ))),
     }
+}
+
+/// The upright linearisation of `p` (bounded numerics: an overflowing model is an error).
+fn upright(p: &Params) -> Result<LinearPlant, String> {
+    LinearPlant::upright(p).map_err(|e| e.to_string())
 }
 
 fn k4(g: &lqr::Gain<4>) -> [f64; 4] {
@@ -939,7 +952,7 @@ fn check_k<const N: usize>(k: &[f64; N]) -> Result<(), String> {
 }
 
 fn lqr_gain(q: &Option<[f64; 4]>, r: &Option<f64>, p: &Params) -> Result<[f64; 4], String> {
-    let plant = LinearPlant::upright(p);
+    let plant = upright(p)?;
     let g = lqr::lqr(
         &plant,
         &q.unwrap_or(lqr::REPORT_LQR_Q),
@@ -950,7 +963,7 @@ fn lqr_gain(q: &Option<[f64; 4]>, r: &Option<f64>, p: &Params) -> Result<[f64; 4
 }
 
 fn pp_gain(poles: &Option<Vec<[f64; 2]>>, p: &Params) -> Result<[f64; 4], String> {
-    let plant = LinearPlant::upright(p);
+    let plant = upright(p)?;
     let g = lqr::place_state(&plant, &poles4(poles, lqr::report_place_poles())?)
         .map_err(|e| e.to_string())?;
     Ok(k4(&g))
@@ -974,8 +987,11 @@ pub fn pid_gains(s: &PidSource, p: &Params) -> Result<PidGains, String> {
                 ti_over_td: s.ti_over_td.unwrap_or(PidSpec::REPORT.ti_over_td),
                 n: s.n.unwrap_or(PidSpec::REPORT.n),
             };
-            qube_mpc::pid::design_ifb(&TransferFunction::theta_over_v_down(p), &spec)
-                .map_err(|e| e.to_string())?
+            qube_mpc::pid::design_ifb(
+                &TransferFunction::theta_over_v_down(p).map_err(|e| e.to_string())?,
+                &spec,
+            )
+            .map_err(|e| e.to_string())?
         }
         _ => {
             return Err(
@@ -1005,7 +1021,7 @@ pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidG
     if s.kp.is_some() || s.ki.is_some() || s.kd.is_some() {
         return pid_gains(s, p);
     }
-    let plant = LinearPlant::upright(p);
+    let plant = upright(p)?;
     let kr = nalgebra::RowVector4::new(k[0], k[1], k[2], k[3]);
     let acl = plant.a - plant.b * kr;
     let tf = TransferFunction::from_state_space(
@@ -1087,7 +1103,7 @@ impl StabiliserSpec {
                     }
                     None => {
                         let g = lqr::lqr_integral(
-                            &LinearPlant::upright(p),
+                            &upright(p)?,
                             &q.unwrap_or(lqr::REPORT_LQR_Q),
                             q_integral.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
                             r.unwrap_or(lqr::REPORT_LQR_R),
@@ -1110,7 +1126,7 @@ impl StabiliserSpec {
                     }
                     None => {
                         let g = lqr::place_integral(
-                            &LinearPlant::upright(p),
+                            &upright(p)?,
                             &poles4(poles, lqr::report_place_poles())?,
                             extra.unwrap_or(-20.0),
                         )

@@ -129,7 +129,7 @@ pub enum Kind {
         w_theta: f64,
         #[arg(long, value_enum, default_value = "rk2")]
         integrator: Integrator,
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, default_value_t = 50, value_parser = super::flags::iterations)]
         max_iter: usize,
         /// Do not fit the initial state (start at rest at the first measured angles).
         #[arg(long)]
@@ -346,7 +346,10 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             let (rec, p) = load(&common)?;
             rec.validate(skip + 10).map_err(e)?;
             if cutoff_hz.is_nan() || cutoff_hz <= 0.0 {
-                return Err(format!("--cutoff-hz must be > 0, got {cutoff_hz}"));
+                return Err(format!(
+                    "--cutoff-hz must be > 0, got {}",
+                    qube_plant::limits::short(cutoff_hz)
+                ));
             }
             let ts = rec.ts();
             let wc = 2.0 * std::f64::consts::PI * cutoff_hz;
@@ -358,7 +361,8 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
                 }
                 NoiseModel::Linear => {
                     let (_, a, b) = Model::new(&p).jacobians(&State::zeros(), 0.0);
-                    let (f, g) = qube_plant::integrate::zoh_siso(&a, &b, ts);
+                    let (f, g) =
+                        qube_plant::integrate::zoh_siso(&a, &b, ts).map_err(|e| e.to_string())?;
                     qube_mpc::kalman::generative_q_linear(&f, &g, &State::zeros(), &x, u)
                 }
             }

@@ -493,7 +493,7 @@ fn settings_are_validated_with_the_key_named() {
     assert!(Simulator::new(&bad, &SimConfig::default())
         .unwrap_err()
         .to_string()
-        .contains("`mp`"));
+        .contains("mp = -1: must be > 0"));
     // TOML: defaults fill in, unknown keys are rejected.
     let cfg = SimConfig::from_toml_str(
         "friction = \"coulomb\"\ndelay_samples = 2\n[mismatch]\nJtot = 1.1\n",
@@ -636,4 +636,23 @@ fn held_links_follow_their_reduced_dynamics() {
         assert_eq!((x[0], x[2]), (0.0, 0.0));
         assert!((x[1] - a).abs() < 1e-8, "{} vs {a}", x[1]);
     }
+}
+
+/// Issue 15: a start of `x0 = [1e300, ...]` was accepted and overflowed the integrator.
+#[test]
+fn a_start_the_rig_cannot_be_in_is_refused() {
+    let c = SimConfig {
+        x0: [1e300, 0.0, 0.0, 0.0],
+        ..SimConfig::default()
+    };
+    let e = c.validate().unwrap_err().to_string();
+    assert_eq!(
+        e,
+        "simulator setting `x0`: x0[0] = 1e300: too large (allowed [-1000, 1000])"
+    );
+    let ok = SimConfig {
+        x0: [0.1, 3.0, -2.0, 50.0],
+        ..SimConfig::default()
+    };
+    ok.validate().unwrap();
 }
