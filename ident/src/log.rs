@@ -37,13 +37,18 @@ pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
-    let bytes = std::fs::read(path)
-        .map_err(|e| IdentError::NotFound(format!("{}: cannot read: {e}", path.display())))?;
     let exp = match ext.as_str() {
-        "mcap" => read_mcap(&bytes)
-            .map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?,
-        "csv" => read_csv(&String::from_utf8_lossy(&bytes))
-            .map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?,
+        // Streamed through the bounded log reader: no size limit, no whole-file buffer.
+        "mcap" => {
+            let d = qube_plant::log::read_log(path)
+                .map_err(|e| IdentError::NotFound(e.to_string()))?;
+            from_log(d).map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?
+        }
+        "csv" => {
+            let text = qube_plant::files::read_text(path, qube_plant::files::CSV_LIMIT)
+                .map_err(|e| IdentError::NotFound(e.to_string()))?;
+            read_csv(&text).map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?
+        }
         _ => {
             return Err(IdentError::NotFound(format!(
                 "{}: expected a .mcap or .csv file",
@@ -60,9 +65,18 @@ pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
     Ok(exp)
 }
 
-/// An MCAP log through the one log reader ([`qube_plant::log::decode`]).
-fn read_mcap(bytes: &[u8]) -> Result<Experiment, String> {
-    let d = qube_plant::log::decode(bytes).map_err(|e| e.to_string())?;
+/// An MCAP log's bytes through the one log reader ([`qube_plant::log::decode`]).
+pub fn read_mcap(bytes: &[u8]) -> Result<Experiment, String> {
+    from_log(qube_plant::log::decode(bytes).map_err(|e| e.to_string())?)
+}
+
+/// The experiment in a decoded log.
+fn from_log(d: qube_plant::log::LogData) -> Result<Experiment, String> {
+    if let Some(damage) = &d.end.damage {
+        if d.measurements == 0 {
+            return Err(format!("damaged MCAP log before any sample ({damage})"));
+        }
+    }
     if d.measurements == 0 {
         return Err(format!("no {} messages", topic::MEASUREMENT));
     }

@@ -7,6 +7,7 @@
 //! log format and its one reader ([`log`]).
 
 pub mod device;
+pub mod files;
 pub mod freqest;
 pub mod integrate;
 pub mod log;

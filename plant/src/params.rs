@@ -10,13 +10,12 @@ use std::path::{Path, PathBuf};
 /// Errors from loading, parsing or validating a parameter file.
 #[derive(Debug, thiserror::Error)]
 pub enum ParamsError {
-    /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
-    Io {
-        file: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] crate::files::ReadError),
+    /// The file could not be written.
+    #[error(transparent)]
+    Write(#[from] crate::files::WriteError),
     /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
     #[error("{file}: {message}")]
     Parse { file: PathBuf, message: String },
@@ -144,9 +143,9 @@ impl Params {
 
     /// Parse a TOML document; `file` names the source in error messages.
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ParamsError> {
-        let p: Params = toml::from_str(text).map_err(|e| ParamsError::Parse {
+        let p: Params = crate::files::from_toml(text).map_err(|e| ParamsError::Parse {
             file: file.to_path_buf(),
-            message: toml_error_line(&e),
+            message: e.to_string(),
         })?;
         p.validate(file)?;
         Ok(p)
@@ -155,20 +154,14 @@ impl Params {
     /// Load and validate a parameter file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ParamsError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ParamsError::Io {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_text(path, crate::files::TOML_LIMIT)?;
         Self::from_toml_str(&text, path)
     }
 
     /// Write as TOML with the explanatory header.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), ParamsError> {
         let path = path.as_ref();
-        std::fs::write(path, self.to_toml()).map_err(|source| ParamsError::Io {
-            file: path.to_path_buf(),
-            source,
-        })
+        Ok(crate::files::write_file(path, self.to_toml())?)
     }
 
     /// TOML text with a header explaining the defaults.

@@ -53,17 +53,22 @@ pub fn run(args: Args) -> Result<(), String> {
 }
 
 fn load(path: &PathBuf) -> Result<Vec<(String, QpArtefact)>, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+    use qube_plant::files::{read_text, JSON_LIMIT};
     if path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("json"))
     {
-        let text =
-            std::str::from_utf8(&bytes).map_err(|_| format!("{}: not UTF-8", path.display()))?;
-        let a = QpArtefact::from_json(text).map_err(|e| format!("{}: {e}", path.display()))?;
+        let text = read_text(path, JSON_LIMIT).map_err(|e| e.to_string())?;
+        let a = QpArtefact::from_json(&text).map_err(|e| format!("{}: {e}", path.display()))?;
         return Ok(vec![(path.display().to_string(), a)]);
     }
-    qube_runtime::control::mpc::read_artefacts_from_mcap(&bytes)
+    // Streamed through the bounded log reader (every record at most MCAP_RECORD_LIMIT).
+    let (atts, _) = qube_plant::log::read_attachments_from(
+        path,
+        qube_runtime::control::mpc::ARTEFACT_ATTACHMENT_PREFIX,
+    )
+    .map_err(|e| e.to_string())?;
+    qube_runtime::control::mpc::parse_artefact_attachments(atts)
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 

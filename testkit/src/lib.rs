@@ -15,6 +15,10 @@
 //! solver.solve(&qp, None, &mut sol);
 //! assert_eq!(qube_testkit::thread_allocations() - before, 0);
 //! ```
+//!
+//! [`mcap_bytes`] cuts and damages MCAP files at the byte level for the log readers' tests.
+
+pub mod mcap_bytes;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;

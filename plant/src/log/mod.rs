@@ -5,14 +5,28 @@
 //! The log is JSON messages on the [`topic`] channels, one of each per tick on
 //! `/measurement` (`t, enc0, enc1, theta, alpha, read_ok`) and `/command` (`t, v_requested,
 //! v_applied, theta_ref, controller`), plus metadata records (`params`, `scenario` with the
-//! scenario text under `toml`, and at a normal end the run summary). Reading uses the MCAP
-//! streaming reader, so a log cut short (crash, SIGKILL) reads back up to its first damaged
-//! record. It lives here, below the runtime and the identification, so that both read one
-//! format in one place without depending on each other.
+//! scenario text under `toml`, and at a normal end the run summary). Every reader goes
+//! through [`scan`]: streamed from the file, every record bounded by
+//! [`crate::files::MCAP_RECORD_LIMIT`], so a log cut short (crash, SIGKILL) reads back up to
+//! its first damaged record and a bogus length is damage, not an allocation. The writer's
+//! file is a [`SealedFile`] (a complete MCAP file after every flush); [`recover`] rewrites a
+//! damaged or unfinished log as a finished, indexed one. It lives here, below the runtime and
+//! the identification, so that both read one format in one place without depending on each
+//! other.
 
-use mcap::records::Metadata;
+use crate::files::{open_input, ReadError};
+use mcap::records::Record;
 use std::collections::BTreeMap;
+use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
+
+mod recover;
+mod scan;
+mod sealed;
+
+pub use recover::{recover, RecoverReport};
+pub use scan::{scan, ScanEnd, ScanError, Topics};
+pub use sealed::SealedFile;
 
 /// The channel names (MCAP topics) of the runtime's log.
 pub mod topic {
@@ -41,10 +55,36 @@ pub mod topic {
 /// Reading or writing a log file failed.
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
+    /// The input could not be opened or read (or is not a regular file).
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// An output could not be created or written.
     #[error("{file}: {message}")]
     Io { file: PathBuf, message: String },
+    /// The file is not an MCAP log (or the MCAP writer failed).
     #[error("{file}: MCAP: {message}")]
     Mcap { file: PathBuf, message: String },
+}
+
+impl LogError {
+    fn scan(file: &Path, e: ScanError) -> Self {
+        match e {
+            ScanError::Io(source) => LogError::Read(ReadError::Io {
+                file: file.into(),
+                source,
+            }),
+            ScanError::NotMcap(message) => LogError::Mcap {
+                file: file.into(),
+                message: format!("not an MCAP log ({message})"),
+            },
+        }
+    }
+}
+
+/// A log file opened for one streamed pass.
+fn open_log(path: &Path) -> Result<BufReader<std::fs::File>, LogError> {
+    let (f, _) = open_input(path)?;
+    Ok(BufReader::with_capacity(1 << 16, f))
 }
 
 /// The series `qube plot`, the identification and the tests need, read back from a log
@@ -70,15 +110,18 @@ pub struct LogData {
     pub commands: usize,
     /// Every `/command` message carried a numeric `theta_ref`.
     pub theta_ref_complete: bool,
-    /// The reader hit a damaged or truncated record (expected after SIGKILL).
+    /// The reader hit a damaged or truncated record, or the file ended before its data end
+    /// record (an unfinished log; a killed run's log ends properly since `SealedFile`).
     pub truncated: bool,
+    /// How the pass ended (complete, or where and why it stopped).
+    pub end: ScanEnd,
     /// The metadata records by name.
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
 }
 
-/// Decode a log's bytes: one pass of the streaming reader over the messages, measurements and
-/// commands paired by tick (truncated to the shorter of the two), and the metadata records.
-pub fn decode(bytes: &[u8]) -> Result<LogData, mcap::McapError> {
+/// Decode a log from `src` in one streamed pass: the messages, measurements and commands
+/// paired by tick (truncated to the shorter of the two), and the metadata records.
+pub fn decode<R: Read>(src: R) -> Result<LogData, ScanError> {
     let mut d = LogData {
         theta_ref_complete: true,
         ..LogData::default()
@@ -87,25 +130,27 @@ pub fn decode(bytes: &[u8]) -> Result<LogData, mcap::McapError> {
     let s = |v: &serde_json::Value, k: &str| {
         v.get(k).and_then(|x| x.as_str()).unwrap_or("").to_string()
     };
-    let stream =
-        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
     // Measurements are paired with commands by order; both come from one tick.
     let mut cmd_v = Vec::new();
     let mut cmd_ref = Vec::new();
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(_) => {
-                d.truncated = true;
-                break;
+    let end = scan(src, |rec, topics| {
+        let (header, data) = match rec {
+            Record::Message { header, data } => (header, data),
+            Record::Metadata(m) => {
+                d.metadata.insert(m.name.clone(), m.metadata.clone());
+                return;
             }
+            _ => return,
         };
         d.messages += 1;
-        let v: serde_json::Value = match serde_json::from_slice(&m.data) {
-            Ok(v) => v,
-            Err(_) => continue,
+        let Some(topic) = topics.get(&header.channel_id) else {
+            return;
         };
-        match m.channel.topic.as_str() {
+        let v: serde_json::Value = match serde_json::from_slice(data) {
+            Ok(v) => v,
+            Err(_) => return,
+        };
+        match topic.as_str() {
             topic::MEASUREMENT => {
                 d.t.push(f(&v, "t"));
                 d.theta.push(f(&v, "theta"));
@@ -133,7 +178,9 @@ pub fn decode(bytes: &[u8]) -> Result<LogData, mcap::McapError> {
             topic::STATS => d.dropped = v.get("dropped").and_then(|x| x.as_u64()),
             _ => {}
         }
-    }
+    })?;
+    d.truncated = end.damage.is_some() || !end.complete;
+    d.end = end;
     d.measurements = d.t.len();
     d.commands = cmd_v.len();
     let n = d.t.len().min(cmd_v.len());
@@ -144,88 +191,84 @@ pub fn decode(bytes: &[u8]) -> Result<LogData, mcap::McapError> {
     cmd_ref.truncate(n);
     d.v_applied = cmd_v;
     d.theta_ref = cmd_ref;
-    d.metadata = read_metadata(bytes);
     Ok(d)
 }
 
-/// The top-level metadata records of an MCAP file by name (a damaged tail ends the scan, so
-/// a truncated log keeps the records written before the damage).
-pub fn read_metadata(bytes: &[u8]) -> BTreeMap<String, BTreeMap<String, String>> {
+/// The metadata records of an MCAP stream by name (a damaged tail ends the scan, so a
+/// truncated log keeps the records written before the damage).
+pub fn read_metadata<R: Read>(src: R) -> BTreeMap<String, BTreeMap<String, String>> {
     let mut out = BTreeMap::new();
-    let Ok(reader) = mcap::read::LinearReader::new_with_options(
-        bytes,
-        mcap::read::Options::IgnoreEndMagic.into(),
-    ) else {
-        return out;
-    };
-    for rec in reader {
-        match rec {
-            Ok(mcap::records::Record::Metadata(Metadata { name, metadata })) => {
-                out.insert(name, metadata);
-            }
-            Ok(_) => {}
-            Err(_) => break,
+    let _ = scan(src, |rec, _| {
+        if let Record::Metadata(m) = rec {
+            out.insert(m.name.clone(), m.metadata.clone());
         }
-    }
+    });
     out
 }
 
-/// Read a log file with the MCAP streaming reader ([`decode`]).
+/// Read a log file ([`decode`], streamed).
 pub fn read_log(path: &Path) -> Result<LogData, LogError> {
-    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
-        file: path.into(),
-        message: format!("cannot read: {e}"),
-    })?;
-    decode(&bytes).map_err(|e| LogError::Mcap {
-        file: path.into(),
-        message: e.to_string(),
-    })
+    decode(open_log(path)?).map_err(|e| LogError::scan(path, e))
 }
 
 /// The JSON messages of one channel (`/solver`, `/transition`, ...) in file order, from a
 /// complete or a truncated log. For tests and tools, not for the tick.
 pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, LogError> {
-    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
-        file: path.into(),
-        message: e.to_string(),
-    })?;
     let mut out = Vec::new();
-    let stream =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| LogError::Mcap {
-            file: path.into(),
-            message: e.to_string(),
-        })?;
-    for m in stream {
-        let Ok(m) = m else { break };
-        if m.channel.topic == topic {
-            if let Ok(v) = serde_json::from_slice(&m.data) {
-                out.push(v);
+    scan(open_log(path)?, |rec, topics| {
+        if let Record::Message { header, data } = rec {
+            if topics.get(&header.channel_id).is_some_and(|t| t == topic) {
+                if let Ok(v) = serde_json::from_slice(data) {
+                    out.push(v);
+                }
             }
         }
-    }
+    })
+    .map_err(|e| LogError::scan(path, e))?;
     Ok(out)
+}
+
+/// The attachments whose name starts with `prefix`, in file order (name, bytes), and how the
+/// pass ended (a truncated log yields those written before the damage).
+pub fn read_attachments<R: Read>(
+    src: R,
+    prefix: &str,
+) -> Result<(Vec<(String, Vec<u8>)>, ScanEnd), ScanError> {
+    let mut out = Vec::new();
+    let end = scan(src, |rec, _| {
+        if let Record::Attachment { header, data, .. } = rec {
+            if header.name.starts_with(prefix) {
+                out.push((header.name.clone(), data.to_vec()));
+            }
+        }
+    })?;
+    Ok((out, end))
+}
+
+/// [`read_attachments`] of a log file.
+pub fn read_attachments_from(
+    path: &Path,
+    prefix: &str,
+) -> Result<(Vec<(String, Vec<u8>)>, ScanEnd), LogError> {
+    read_attachments(open_log(path)?, prefix).map_err(|e| LogError::scan(path, e))
 }
 
 /// True when the file ends with a complete summary and the end magic (a normal end, SIGINT or
 /// SIGTERM), false when it was cut short (SIGKILL, power loss).
 pub fn log_is_finalised(path: &Path) -> Result<bool, LogError> {
-    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
+    // A strict pass first: every record whole, up to the data end.
+    let end = scan(open_log(path)?, |_, _| {}).map_err(|e| LogError::scan(path, e))?;
+    if !end.complete || end.damage.is_some() {
+        return Ok(false);
+    }
+    let (mut f, size) = open_input(path)?;
+    let mut bytes = Vec::with_capacity(size as usize);
+    f.read_to_end(&mut bytes).map_err(|source| ReadError::Io {
         file: path.into(),
-        message: format!("cannot read: {e}"),
+        source,
     })?;
     if !bytes.ends_with(mcap::MAGIC) {
         return Ok(false);
-    }
-    // A strict pass of the streaming reader over the whole file must succeed too.
-    let stream = match mcap::MessageStream::new(&bytes) {
-        Ok(s) => s,
-        Err(_) => return Ok(false),
-    };
-    for m in stream {
-        if m.is_err() {
-            return Ok(false);
-        }
     }
     Ok(matches!(mcap::Summary::read(&bytes), Ok(Some(_))))
 }

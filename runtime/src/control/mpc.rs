@@ -322,34 +322,28 @@ pub fn write_artefact_attachment<W: std::io::Write + std::io::Seek>(
         .map_err(|e| format!("cannot write the QP artefact attachment: {e}"))
 }
 
-/// Every QP artefact attached to an MCAP log, in file order, with its attachment name. Scans
-/// the records linearly, so a log cut short by a crash (no summary, no end magic) still yields
-/// the artefacts written before the cut.
+/// Every QP artefact attached to an MCAP log, in file order, with its attachment name. Read by
+/// the bounded log scan ([`qube_plant::log::read_attachments`]), so a log cut short by a crash
+/// (no summary, no end magic) still yields the artefacts written before the cut, and a bogus
+/// record length is damage rather than an allocation.
 pub fn read_artefacts_from_mcap(bytes: &[u8]) -> Result<Vec<(String, QpArtefact)>, String> {
-    let reader = mcap::read::LinearReader::new_with_options(
-        bytes,
-        mcap::read::Options::IgnoreEndMagic.into(),
-    )
-    .map_err(|e| format!("not an MCAP file: {e}"))?;
-    let mut out = Vec::new();
-    for rec in reader {
-        let rec = match rec {
-            Ok(r) => r,
-            // a truncated tail: keep what was read
-            Err(_) if !out.is_empty() => break,
-            Err(e) => return Err(format!("unreadable MCAP record: {e}")),
-        };
-        if let mcap::records::Record::Attachment { header, data, .. } = rec {
-            if header.name.starts_with(ARTEFACT_ATTACHMENT_PREFIX) {
-                let text = std::str::from_utf8(&data)
-                    .map_err(|_| format!("attachment `{}` is not UTF-8", header.name))?;
-                let a = QpArtefact::from_json(text)
-                    .map_err(|e| format!("attachment `{}`: {e}", header.name))?;
-                out.push((header.name, a));
-            }
-        }
-    }
-    Ok(out)
+    let (atts, _end) = qube_plant::log::read_attachments(bytes, ARTEFACT_ATTACHMENT_PREFIX)
+        .map_err(|e| e.to_string())?;
+    parse_artefact_attachments(atts)
+}
+
+/// The artefacts in `(name, bytes)` attachments (from [`qube_plant::log::read_attachments`]).
+pub fn parse_artefact_attachments(
+    atts: Vec<(String, Vec<u8>)>,
+) -> Result<Vec<(String, QpArtefact)>, String> {
+    atts.into_iter()
+        .map(|(name, data)| {
+            let text = std::str::from_utf8(&data)
+                .map_err(|_| format!("attachment `{name}` is not UTF-8"))?;
+            let a = QpArtefact::from_json(text).map_err(|e| format!("attachment `{name}`: {e}"))?;
+            Ok((name, a))
+        })
+        .collect()
 }
 
 #[cfg(test)]
