@@ -1,6 +1,8 @@
 //! `qube`: the command-line front end. Thin by design (DESIGN.md): parse, call library
 //! functions, print. Every subcommand lives in its own `src/cli/<name>.rs` with a clap `Args`
-//! struct and a `run` function returning `Result<(), String>`; errors print as one line.
+//! struct and a `run` function returning `Result<(), String>` (or `Result<(), Failure>` when it
+//! knows the failure's class); errors print as one line, and the exit code is the class's
+//! (`cli::exit`, README "Exit codes").
 //!
 //! To add a command: one `pub mod` line in `mod cli`, one `Command` variant, one match arm.
 
@@ -14,9 +16,11 @@ mod cli {
     pub mod check;
     pub mod design;
     pub mod device;
+    pub mod exit;
     pub mod fhocp;
     pub mod freq;
     pub mod identify;
+    pub mod log;
     pub mod plant;
     pub mod plot;
     pub mod qp;
@@ -64,12 +68,16 @@ enum Command {
     Plot(cli::plot::PlotArgs),
     /// Re-solve the QP of a failed MPC tick from an MCAP log with any backend.
     Qp(cli::qp::Args),
+    /// MCAP log tools: `recover` a killed run's log as a finished, indexed file; `check` how a
+    /// log ends.
+    Log(cli::log::Args),
     /// Machine check before a real-time run: wake-up latency histogram, deadline misses,
     /// SCHED_FIFO / mlockall, CPU governor, SMT, isolcpus, a verdict for 500 Hz and advice.
     RtCheck(cli::rt_check::RtCheckArgs),
 }
 
 fn main() -> ExitCode {
+    cli::exit::guard_stdout();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         // --help and --version print as usual; usage errors become one line.
@@ -78,30 +86,25 @@ fn main() -> ExitCode {
             let msg = e.to_string();
             let first = msg.lines().next().unwrap_or("error: bad arguments");
             eprintln!("{first} (see `qube --help`)");
-            return ExitCode::from(2);
+            return ExitCode::from(cli::exit::Code::Usage as u8);
         }
     };
-    let result = match cli.command {
-        Command::Design(a) => cli::design::run(a),
-        Command::Params(a) => cli::plant::run_params(a),
-        Command::Linearize(a) => cli::plant::run_linearize(a),
-        Command::Analyze(a) => cli::plant::run_analyze(a),
-        Command::Check(a) => cli::check::run(a),
-        Command::Identify(a) => cli::identify::run(a),
-        Command::Freq(a) => cli::freq::run(a),
+    use cli::exit::Failure;
+    let result: Result<(), Failure> = match cli.command {
+        Command::Design(a) => cli::design::run(a).map_err(Failure::from),
+        Command::Params(a) => cli::plant::run_params(a).map_err(Failure::from),
+        Command::Linearize(a) => cli::plant::run_linearize(a).map_err(Failure::from),
+        Command::Analyze(a) => cli::plant::run_analyze(a).map_err(Failure::from),
+        Command::Check(a) => cli::check::run(a).map_err(Failure::from),
+        Command::Identify(a) => cli::identify::run(a).map_err(Failure::from),
+        Command::Freq(a) => cli::freq::run(a).map_err(Failure::from),
         Command::Fhocp(a) => cli::fhocp::run(a),
         Command::Campaign(a) => cli::campaign::run(a),
         Command::Run(a) => cli::run::run(a),
-        Command::Plot(a) => cli::plot::run(a),
-        Command::Qp(a) => cli::qp::run(a),
-        Command::RtCheck(a) => cli::rt_check::run(a),
+        Command::Plot(a) => cli::plot::run(a).map_err(Failure::from),
+        Command::Qp(a) => cli::qp::run(a).map_err(Failure::from),
+        Command::Log(a) => cli::log::run(a),
+        Command::RtCheck(a) => cli::rt_check::run(a).map_err(Failure::from),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            // One clear line; never a panic or a backtrace for bad input.
-            eprintln!("error: {}", e.lines().next().unwrap_or("unknown error"));
-            ExitCode::FAILURE
-        }
-    }
+    cli::exit::finish(result)
 }

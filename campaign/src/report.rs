@@ -324,7 +324,8 @@ pub struct ShardResult {
 
 impl ShardResult {
     pub fn load(path: &Path) -> Result<Self, String> {
-        let t = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let t = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)
+            .map_err(|e| e.to_string())?;
         serde_json::from_str(&t).map_err(|e| format!("{}: not a shard result: {e}", path.display()))
     }
 
@@ -341,6 +342,23 @@ impl ShardResult {
 
 /// Merge shard results of one campaign into its aggregate. Errors on shards of different
 /// campaigns and on overlapping indices; `wall_s` is the sum of the shards' wall times.
+/// The runs of the campaign that none of `shards` holds (by index, at most `limit` of them)
+/// and their count: a merge of 1 shard of 2 is not the campaign's aggregate.
+pub fn missing_runs(shards: &[ShardResult], limit: usize) -> (u64, Vec<u64>) {
+    let total = shards.iter().map(|s| s.runs_total).max().unwrap_or(0);
+    let seen: std::collections::BTreeSet<u64> = shards
+        .iter()
+        .flat_map(|s| s.outcomes.iter().map(|o| o.index))
+        .filter(|&i| i < total)
+        .collect();
+    let missing = total - seen.len() as u64;
+    let first = (0..total)
+        .filter(|i| !seen.contains(i))
+        .take(limit)
+        .collect();
+    (missing, first)
+}
+
 pub fn merge(shards: &[ShardResult]) -> Result<Aggregate, String> {
     let first = shards.first().ok_or("merge: no shard results given")?;
     let mut outs = Vec::new();

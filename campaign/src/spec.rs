@@ -377,6 +377,9 @@ pub struct Campaign {
 /// A campaign problem; the message names the file and the key.
 #[derive(Debug, thiserror::Error)]
 pub enum CampaignError {
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
     #[error("{file}: cannot read: {message}")]
     Io { file: String, message: String },
     #[error("{file}: {message}")]
@@ -415,10 +418,7 @@ pub fn run_rng(seed: u64, index: u64) -> ChaCha8Rng {
 impl Campaign {
     /// Load, parse and validate the campaign and its base scenario.
     pub fn load(path: &Path) -> Result<Self, CampaignError> {
-        let text = std::fs::read_to_string(path).map_err(|e| CampaignError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)?;
         Self::from_str(&text, path)
     }
 

@@ -40,8 +40,8 @@ pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
     let exp = match ext.as_str() {
         // Streamed through the bounded log reader: no size limit, no whole-file buffer.
         "mcap" => {
-            let d = qube_plant::log::read_log(path)
-                .map_err(|e| IdentError::NotFound(e.to_string()))?;
+            let d =
+                qube_plant::log::read_log(path).map_err(|e| IdentError::NotFound(e.to_string()))?;
             from_log(d).map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?
         }
         "csv" => {

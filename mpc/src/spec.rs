@@ -53,6 +53,9 @@ use std::path::{Path, PathBuf};
 /// Errors from loading or validating a design file.
 #[derive(Debug, thiserror::Error)]
 pub enum DesignFileError {
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
     #[error("{file}: cannot read: {source}")]
     Io {
         file: PathBuf,
@@ -301,10 +304,7 @@ impl DesignSpec {
     /// Load and validate a design file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, DesignFileError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| DesignFileError::Io {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)?;
         Self::from_toml_str(&text, path)
     }
 

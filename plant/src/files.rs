@@ -315,13 +315,18 @@ mod tests {
         };
         let e = read_bytes(&p, small).unwrap_err();
         assert!(
-            e.to_string().contains("too large for a test file (2000 bytes; at most 1000)"),
+            e.to_string()
+                .contains("too large for a test file (2000 bytes; at most 1000)"),
             "{e}"
         );
         assert_eq!(read_bytes(&p, TOML_LIMIT).unwrap().len(), 2000);
         std::fs::write(&p, b"a = 1\n\xff\xfe").unwrap();
         let e = read_text(&p, TOML_LIMIT).unwrap_err();
-        assert!(e.to_string().contains("not UTF-8 text (invalid byte at offset 6)"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("not UTF-8 text (invalid byte at offset 6)"),
+            "{e}"
+        );
         let e = write_file(&d.join("no/such/dir/x"), b"x").unwrap_err();
         assert!(e.to_string().contains("cannot write"), "{e}");
         let _ = std::fs::remove_dir_all(&d);
@@ -354,9 +359,14 @@ mod tests {
         let e = from_toml::<Doc>("name = \"a\"\n[device.safety]\nv_limit = \"ten\"\n").unwrap_err();
         assert_eq!(e.line_col.map(|l| l.0), Some(3));
         assert_eq!(e.key.as_deref(), Some("device.safety.v_limit"));
-        assert!(e.to_string().starts_with("line 3, column 11: key `device.safety.v_limit`: invalid type"), "{e}");
-        let e = from_toml::<Doc>("name = \"a\"\n[device.safety]\nv_limit = 1.0\nx0 = [1.0, \"b\"]\n")
-            .unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("line 3, column 11: key `device.safety.v_limit`: invalid type"),
+            "{e}"
+        );
+        let e =
+            from_toml::<Doc>("name = \"a\"\n[device.safety]\nv_limit = 1.0\nx0 = [1.0, \"b\"]\n")
+                .unwrap_err();
         assert_eq!(e.key.as_deref(), Some("device.safety.x0[1]"), "{e}");
         let e = from_toml::<Doc>("name = \"a\"\n[device.safety]\nv_limit = 1.0\nbogus = 2\n")
             .unwrap_err();
@@ -371,9 +381,14 @@ mod tests {
         for good in ["swingup", "run_3.v2", "a b", "ünï", "..x"] {
             assert_eq!(output_stem(good), Ok(good));
         }
-        for bad in ["../../x", "/abs/x", "a/b", "..", ".", "", " ", "a\\b", "x\0y"] {
+        for bad in [
+            "../../x", "/abs/x", "a/b", "..", ".", "", " ", "a\\b", "x\0y",
+        ] {
             let e = output_stem(bad).unwrap_err();
-            assert!(e.to_string().contains("not a plain file name"), "{bad}: {e}");
+            assert!(
+                e.to_string().contains("not a plain file name"),
+                "{bad}: {e}"
+            );
         }
     }
 }

@@ -374,14 +374,38 @@ pub fn run_engine_on<D: QubeIo>(
 }
 
 /// A stop flag raised by SIGINT or SIGTERM: the loop finishes its tick, stops the motor and
-/// the logger finalises the file.
+/// the logger finalises the file. [`stop_signal`] then tells which signal it was.
 pub fn stop_on_signals() -> Result<std::sync::Arc<AtomicBool>, String> {
     let flag = std::sync::Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, flag.clone())
-            .map_err(|e| format!("cannot install the signal handler: {e}"))?;
+    for (sig, seen) in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM]
+        .into_iter()
+        .zip(signals_seen())
+    {
+        for f in [&flag, seen] {
+            signal_hook::flag::register(sig, f.clone())
+                .map_err(|e| format!("cannot install the signal handler: {e}"))?;
+        }
     }
     Ok(flag)
+}
+
+/// One flag per signal of [`stop_on_signals`] (SIGINT, SIGTERM), raised when it arrives.
+fn signals_seen() -> &'static [std::sync::Arc<AtomicBool>; 2] {
+    static SEEN: std::sync::OnceLock<[std::sync::Arc<AtomicBool>; 2]> = std::sync::OnceLock::new();
+    SEEN.get_or_init(Default::default)
+}
+
+/// The signal that raised the [`stop_on_signals`] flag (SIGTERM if both came), if any: the
+/// CLI exits 128 + its number after a clean stop, as shells expect of an interrupted tool.
+pub fn stop_signal() -> Option<i32> {
+    let [int, term] = signals_seen();
+    if term.load(std::sync::atomic::Ordering::SeqCst) {
+        Some(signal_hook::consts::SIGTERM)
+    } else if int.load(std::sync::atomic::Ordering::SeqCst) {
+        Some(signal_hook::consts::SIGINT)
+    } else {
+        None
+    }
 }
 
 /// Name of the MCAP metadata record that holds the run summary.

@@ -36,6 +36,9 @@ use std::path::{Path, PathBuf};
 pub enum ScenarioError {
     #[error("{file}: cannot read: {message}")]
     Io { file: String, message: String },
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
     #[error("{file}: {message}")]
     Invalid { file: String, message: String },
 }
@@ -343,11 +346,7 @@ pub struct ScenarioFile {
 impl ScenarioFile {
     /// Load, parse and validate.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
+        let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)?;
         Self::from_str(&text, path)
     }
 
@@ -360,6 +359,10 @@ impl ScenarioFile {
         };
         let scenario: Scenario =
             toml::from_str(text).map_err(|e| bad(qube_plant::params::toml_error_line(&e)))?;
+        if let Some(name) = &scenario.name {
+            // out/<name>.mcap and out/<name>.png must stay inside out/.
+            qube_plant::files::output_stem(name).map_err(|e| bad(format!("key `name`: {e}")))?;
+        }
         let design = design_params(&scenario.plant, path).map_err(&bad)?;
         let sf = ScenarioFile {
             path: path.to_path_buf(),

@@ -3,10 +3,14 @@
 //! Foxglove and any MCAP reader open the file.
 //!
 //! * A full queue drops the record and counts it; the loop never blocks.
-//! * The writer finishes a chunk and flushes the file at least every [`FLUSH_PERIOD`], so
-//!   after a SIGKILL the MCAP streaming reader recovers everything but the last fraction of a
-//!   second; a normal end (including SIGINT/SIGTERM, which stop the loop) writes the summary
-//!   and the end magic.
+//! * The file is a [`SealedFile`]: the writer builds each chunk in memory (seeking disabled)
+//!   and every flush writes whole chunks followed by a provisional end (data end, footer, end
+//!   magic), so after a SIGKILL the file is a complete MCAP file that every reader opens, the
+//!   strict ones included; only the messages since the last flush are lost. The logger flushes
+//!   as soon as the first records arrive (a run killed in its first second keeps its first
+//!   ticks) and then at least every [`FLUSH_PERIOD`]. A normal end (including SIGINT/SIGTERM,
+//!   which stop the loop) writes the summary and the indexes; `qube log recover` indexes a
+//!   killed one.
 //! * Channels: `/true_state` (simulator only), `/measurement` (raw counts and converted),
 //!   `/estimate`, `/command` (requested and applied), `/mode`, `/transition`, `/timing`,
 //!   `/fault`, `/stats`, `/solver` (per tick of an MPC: outcome, QP iterations, solve
@@ -18,18 +22,18 @@
 
 use crate::types::{Fault, Mode, Transition};
 use mcap::records::{MessageHeader, Metadata};
+use mcap::write::NoSeek;
 use qube_plant::log::topic;
+use qube_plant::log::SealedFile;
 use rtrb::{Consumer, Producer, RingBuffer};
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// The logger finishes a chunk and flushes at least this often.
-pub const FLUSH_PERIOD: Duration = Duration::from_millis(500);
+/// The logger finishes a chunk and flushes at least this often: what a SIGKILL can cost.
+pub const FLUSH_PERIOD: Duration = Duration::from_millis(100);
 
 /// Per-tick timing, nanoseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
@@ -227,11 +231,11 @@ impl Logger {
                 })?;
             }
         }
-        let file = File::create(path).map_err(|e| LogError::Io {
+        let file = SealedFile::create(path).map_err(|e| LogError::Io {
             file: path.into(),
-            message: format!("cannot create: {e}"),
+            message: format!("cannot write: {e}"),
         })?;
-        let mut w = McapLog::new(BufWriter::new(file), path)?;
+        let mut w = McapLog::new(NoSeek::new(file), path)?;
         for (name, m) in metadata {
             w.metadata(&name, m)?;
         }
@@ -300,6 +304,8 @@ fn logger_thread(
 ) -> Result<LogStats, LogError> {
     let mut last_flush = Instant::now();
     let mut stats = LogStats::default();
+    // The first records go to disk at once: a run killed in its first period keeps them.
+    let mut first = true;
     loop {
         let mut got = 0usize;
         got += w.drain_artefacts(&artefacts)?;
@@ -315,7 +321,8 @@ fn logger_thread(
                 last_flush = Instant::now();
             }
         }
-        if last_flush.elapsed() >= FLUSH_PERIOD {
+        if last_flush.elapsed() >= FLUSH_PERIOD || (first && got > 0) {
+            first &= got == 0;
             w.flush()?;
             stats.chunks_flushed += 1;
             last_flush = Instant::now();
@@ -354,7 +361,7 @@ struct Channels {
 }
 
 struct McapLog {
-    w: mcap::Writer<BufWriter<File>>,
+    w: mcap::Writer<NoSeek<SealedFile>>,
     ch: Channels,
     seq: u32,
     buf: Vec<u8>,
@@ -377,7 +384,7 @@ fn schema(title: &str, props: &[(&str, serde_json::Value)]) -> Vec<u8> {
 }
 
 impl McapLog {
-    fn new(out: BufWriter<File>, path: &Path) -> Result<Self, LogError> {
+    fn new(out: NoSeek<SealedFile>, path: &Path) -> Result<Self, LogError> {
         let me = |e: mcap::McapError| LogError::Mcap {
             file: path.into(),
             message: e.to_string(),
@@ -386,6 +393,9 @@ impl McapLog {
             .profile("")
             .library("qube-runtime")
             .compression(Some(mcap::Compression::Lz4))
+            // Chunks are built in memory and written whole (SealedFile); a flush ends one
+            // early, this bounds one between flushes.
+            .disable_seeking(true)
             .chunk_size(Some(1 << 20))
             .create(out)
             .map_err(me)?;
@@ -709,6 +719,13 @@ impl McapLog {
             file: self.path.clone(),
             message: e.to_string(),
         })?;
-        Ok(())
+        self.w
+            .into_inner()
+            .into_inner()
+            .finish()
+            .map_err(|e| LogError::Io {
+                file: self.path,
+                message: format!("cannot write: {e}"),
+            })
     }
 }

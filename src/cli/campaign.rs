@@ -2,6 +2,7 @@
 //! [--quiet]`: run a constraint-satisfaction campaign (see `scenarios/campaigns/README.md`);
 //! `qube campaign merge A.json B.json ...`: combine shard results into the aggregate.
 
+use crate::cli::exit::{Code, Failure};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use qube_campaign::{self as campaign, Aggregate, Campaign, RunOutcome, ShardResult};
@@ -78,21 +79,43 @@ fn print(a: &Aggregate, json: bool) -> Result<(), String> {
     Ok(())
 }
 
-pub fn run(a: CampaignArgs) -> Result<(), String> {
+/// `merge` exits [`Code::Partial`] without an aggregate when runs of the campaign are in none
+/// of the shards given.
+pub fn run(a: CampaignArgs) -> Result<(), Failure> {
     if let Some(CampaignCommand::Merge { files, json, out }) = a.command {
         let shards = files
             .iter()
             .map(|f| ShardResult::load(f))
-            .collect::<Result<Vec<_>, _>>()?;
-        let agg = campaign::merge(&shards)?;
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| Failure::new(Code::BadInput, e))?;
+        let agg = campaign::merge(&shards).map_err(|e| Failure::new(Code::BadInput, e))?;
+        let (missing, first) = campaign::report::missing_runs(&shards, 5);
+        if missing > 0 {
+            return Err(Failure::new(
+                Code::Partial,
+                format!(
+                    "merge: {missing} of the campaign's {} runs are in none of the {} shard(s) given (first missing: {first:?}); no aggregate of a partial campaign: give every shard",
+                    agg.runs + missing,
+                    shards.len()
+                ),
+            ));
+        }
         if let Some(o) = out {
             let t = serde_json::to_string_pretty(&agg).map_err(|e| e.to_string())?;
-            std::fs::write(&o, t).map_err(|e| format!("{}: {e}", o.display()))?;
+            qube_plant::files::write_file(&o, t)
+                .map_err(|e| Failure::new(Code::Io, e.to_string()))?;
         }
-        return print(&agg, json);
+        return Ok(print(&agg, json)?);
     }
-    let file = a.file.ok_or("give a campaign file (or `merge FILES...`)")?;
-    let mut c = Campaign::load(&file).map_err(|e| e.to_string())?;
+    run_campaign(a)
+}
+
+fn run_campaign(a: CampaignArgs) -> Result<(), Failure> {
+    let file = a.file.ok_or(Failure::new(
+        Code::Usage,
+        "give a campaign file (or `merge FILES...`)",
+    ))?;
+    let mut c = Campaign::load(&file).map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
     if let Some(n) = a.runs {
         if n == 0 {
             return Err("--runs: must be >= 1".into());
@@ -142,7 +165,11 @@ pub fn run(a: CampaignArgs) -> Result<(), String> {
         .map_err(|e| e.to_string())?;
     pb.finish_and_clear();
     if stop.load(Ordering::Relaxed) {
-        return Err("interrupted: the campaign did not finish".into());
+        let sig = qube_runtime::runner::stop_signal().unwrap_or(2);
+        return Err(Failure::stopped_by(
+            sig,
+            format!("interrupted by signal {sig}: the campaign did not finish"),
+        ));
     }
     let wall = t0.elapsed().as_secs_f64();
     let keep = a.keep.unwrap_or(c.spec.keep_failures);
@@ -167,10 +194,10 @@ pub fn run(a: CampaignArgs) -> Result<(), String> {
     if shard.is_none() {
         let t = serde_json::to_string_pretty(&agg).map_err(|e| e.to_string())?;
         let p = out.join("aggregate.json");
-        std::fs::write(&p, t).map_err(|e| format!("{}: {e}", p.display()))?;
+        qube_plant::files::write_file(&p, t).map_err(|e| e.to_string())?;
         crate::figures::campaign::plot_summary(&agg, &outs, &out.join("summary.png"))?;
     }
-    print(&agg, a.json)
+    Ok(print(&agg, a.json)?)
 }
 
 /// `qube run --from-campaign FILE --index I`: run `I` of the campaign alone, with its faults,

@@ -49,8 +49,8 @@ pub struct HwScenario {
 /// Load `path`; take out its `[device]` table; apply the overrides. Without a `[device]`
 /// table and without `--device`, the scenario runs on its simulator.
 pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenario, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+    let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)
+        .map_err(|e| e.to_string())?;
     let mut table: toml::Table = match toml::from_str(&text) {
         Ok(t) => t,
         // The runtime's parser names the line and the key: let it report the problem.
@@ -86,10 +86,18 @@ pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenar
         });
     }
     let mut cfg = match &dev_table {
-        Some(v) => v
-            .clone()
-            .try_into::<DeviceConfig>()
-            .map_err(|e| format!("{}: [device]: {}", path.display(), e.message().trim()))?,
+        // The error names the key inside [device] (`device.safety.v_limit`).
+        Some(v) => serde_path_to_error::deserialize::<_, DeviceConfig>(v.clone()).map_err(|e| {
+            let key = match e.path().to_string().as_str() {
+                "." | "" => "device".to_string(),
+                k => format!("device.{k}"),
+            };
+            format!(
+                "{}: key `{key}`: {}",
+                path.display(),
+                e.into_inner().message().trim()
+            )
+        })?,
         None => DeviceConfig::default(),
     };
     let explicit = |section: &str, key: &str| {

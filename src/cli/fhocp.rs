@@ -3,9 +3,10 @@
 //! summary on stdout (`--json`: the trajectory file's summary object), the trajectory with
 //! `--out` (schema: `qube_ocp::fhocp::trajectory`).
 
+use crate::cli::exit::{load_failure, Code, Failure};
 use clap::{Args, ValueEnum};
 use qube_ocp::fhocp::{self, Init, Problem, Trajectory};
-use qube_ocp::nlp::{HessianKind, IterLog, SqpSettings};
+use qube_ocp::nlp::{HessianKind, IterLog, SqpSettings, SqpStatus};
 use qube_ocp::qp::{ClarabelSolver, RiccatiIpm};
 use qube_plant::Params;
 use std::path::PathBuf;
@@ -87,13 +88,15 @@ fn progress(quiet: bool) -> impl FnMut(&IterLog) {
     }
 }
 
-pub fn run(args: FhocpArgs) -> Result<(), String> {
+/// Exits [`Code::NotConverged`] when the solve ends without a solution (the trajectory is
+/// still written with `--out`, its `status` saying so, and the summary printed).
+pub fn run(args: FhocpArgs) -> Result<(), Failure> {
     let problem = match &args.problem {
-        Some(p) => Problem::load(p).map_err(|e| e.to_string())?,
+        Some(p) => Problem::load(p).map_err(|e| load_failure(&e))?,
         None => Problem::default(),
     };
     let params = match &args.params {
-        Some(p) => Params::load(p).map_err(|e| e.to_string())?,
+        Some(p) => Params::load(p).map_err(|e| load_failure(&e))?,
         None => Params::default(),
     };
     let settings = SqpSettings {
@@ -105,12 +108,16 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         },
         ..SqpSettings::default()
     };
-    settings.validate().map_err(|e| e.to_string())?;
+    settings
+        .validate()
+        .map_err(|e| Failure::new(Code::Usage, e.to_string()))?;
     let init_arg = args.init.clone().unwrap_or_else(|| "ramp".into());
     let init = match init_arg.as_str() {
         "zero" => Init::Zero,
         "ramp" => Init::Ramp,
-        path => Init::Trajectory(Box::new(Trajectory::load(path).map_err(|e| e.to_string())?)),
+        path => Init::Trajectory(Box::new(
+            Trajectory::load(path).map_err(|e| load_failure(&e))?,
+        )),
     };
     let init_label = match &init {
         Init::Trajectory(_) => format!("file:{init_arg}"),
@@ -130,7 +137,10 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         .map_err(|e| e.to_string())?
     } else if let Some(n) = multistart {
         if n == 0 {
-            return Err("--multistart needs at least 1 start".into());
+            return Err(Failure::new(
+                Code::Usage,
+                "--multistart needs at least 1 start",
+            ));
         }
         if !quiet {
             eprintln!("multi-start: {n} initial guesses in parallel");
@@ -168,7 +178,7 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
         tr
     };
     if let Some(out) = &args.out {
-        tr.save(out).map_err(|e| e.to_string())?;
+        tr.save(out).map_err(|e| load_failure(&e))?;
     }
     if args.json {
         println!("{}", tr.summary());
@@ -194,5 +204,21 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
             println!("trajectory    {}", out.display());
         }
     }
-    Ok(())
+    if matches!(tr.status, SqpStatus::Solved | SqpStatus::Feasible) {
+        Ok(())
+    } else {
+        Err(Failure::new(
+            Code::NotConverged,
+            format!(
+                "the solve ended {:?} after {} iterations: no solution{}",
+                tr.status,
+                tr.iterations,
+                args.out.as_ref().map_or(String::new(), |o| format!(
+                    " ({} holds the last iterate, status {:?})",
+                    o.display(),
+                    tr.status
+                ))
+            ),
+        ))
+    }
 }

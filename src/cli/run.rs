@@ -4,6 +4,7 @@
 //! `--device hil|spi [--emulate]` (or a `[device]` table in the file) runs the same scenario on
 //! a QUBE behind `qube_hw::SafeDevice` instead of the simulator (`crate::cli::device`).
 
+use crate::cli::exit::{Code, Failure};
 use clap::Args;
 use qube_plant::device::QubeIo;
 use qube_runtime::runner::{run_scenario, run_scenario_on, stop_on_signals, RunOptions};
@@ -54,9 +55,11 @@ pub struct RunArgs {
     pub identifier: Option<String>,
 }
 
-pub fn run(a: RunArgs) -> Result<(), String> {
+/// Exits [`Code::BadInput`] for a scenario that cannot be run, 128 + the signal after a run
+/// stopped by SIGINT/SIGTERM (the motor stopped, the log finished, the summary printed).
+pub fn run(a: RunArgs) -> Result<(), Failure> {
     if let (Some(c), Some(i)) = (&a.from_campaign, a.index) {
-        return run_from_campaign(&a, c, i);
+        return Ok(run_from_campaign(&a, c, i)?);
     }
     let file = a.file.as_ref().ok_or("give a scenario file")?;
     let ov = crate::cli::device::DeviceOverrides {
@@ -64,9 +67,13 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         emulate: a.emulate,
         identifier: a.identifier.clone(),
     };
-    let hw = crate::cli::device::load(file, &ov, a.realtime)?;
+    let hw = crate::cli::device::load(file, &ov, a.realtime)
+        .map_err(|e| Failure::new(Code::BadInput, e))?;
     let sf: ScenarioFile = match a.duration {
-        Some(d) => hw.sf.with_duration(d).map_err(|e| e.to_string())?,
+        Some(d) => hw
+            .sf
+            .with_duration(d)
+            .map_err(|e| Failure::new(Code::Usage, e.to_string()))?,
         None => hw.sf,
     };
     let name = sf.name();
@@ -146,7 +153,17 @@ pub fn run(a: RunArgs) -> Result<(), String> {
             }
         }
     }
-    Ok(())
+    match qube_runtime::runner::stop_signal() {
+        Some(sig) => Err(Failure::stopped_by(
+            sig,
+            format!(
+                "stopped by signal {sig} after {:.3} s; the motor was stopped and {} finished",
+                r.summary.duration_s,
+                log.display()
+            ),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// The plot of the run's log (`--plot`, default `out/<name>.png`), unless `--no-plot`.

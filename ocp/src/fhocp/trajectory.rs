@@ -6,7 +6,7 @@
 //!   "status": "Solved" | "MaxIterations" | "TimeLimit" | "LineSearchFailed" | "QpInfeasible" | "QpFailed" | "NumericalError",
 //!   "iterations": int,              // SQP iterations
 //!   "solve_time_s": float,          // wall time of the solve
-//!   "cost": float,                  // objective at the solution
+//!   "cost": float | null,           // objective at the solution (null: not finite)
 //!   "kkt": { "stationarity": f, "feasibility": f, "complementarity": f },
 //!   "init": "zero" | "ramp" | "file:<path>" | "multistart:<k>",
 //!   "qp_solver": "clarabel" | "riccati-ipm" | ...,
@@ -16,6 +16,7 @@
 //!   "u": [float; N],                // voltage held over [t[k], t[k+1])
 //!   "x": [[theta, alpha, theta_dot, alpha_dot]; N+1],   // shooting nodes
 //!   "resim": {                      // re-simulation from x0 with u held, on the RK4 substep
+//!                                   //   (optional when read: re-derived from u if absent)
 //!     "dt": float,                  //   grid (2 ms for the report's problem)
 //!     "t": [float; N*M+1], "u": [float; N*M], "x": [[f64; 4]; N*M+1],
 //!     "max_abs_theta": float, "max_abs_voltage": float
@@ -36,12 +37,12 @@ use std::path::{Path, PathBuf};
 /// Errors from reading or writing a trajectory file.
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
-    #[error("{file}: cannot read or write: {source}")]
-    Io {
-        file: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
+    /// The file could not be written.
+    #[error(transparent)]
+    Write(#[from] qube_plant::files::WriteError),
     #[error("{file}: not a trajectory file: {message}")]
     Parse { file: PathBuf, message: String },
     #[error("{file}: inconsistent trajectory: {problem}")]
@@ -49,7 +50,7 @@ pub enum TrajectoryError {
 }
 
 /// The re-simulation on the substep grid.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Resim {
     pub dt: f64,
@@ -67,6 +68,8 @@ pub struct Trajectory {
     pub status: SqpStatus,
     pub iterations: usize,
     pub solve_time_s: f64,
+    /// NaN after a failed solve: written as `null` (JSON has no NaN) and read back as NaN.
+    #[serde(deserialize_with = "f64_or_null")]
     pub cost: f64,
     pub kkt: KktResiduals,
     pub init: String,
@@ -76,6 +79,9 @@ pub struct Trajectory {
     pub t: Vec<f64>,
     pub u: Vec<f64>,
     pub x: Vec<[f64; 4]>,
+    /// Absent in compact files (`scenarios/data/fhocp_default.json`): [`Trajectory::load`]
+    /// re-derives it from `u`, the problem and the parameters.
+    #[serde(default)]
     pub resim: Resim,
     pub params: Params,
     pub problem: Problem,
@@ -148,34 +154,55 @@ impl Trajectory {
     }
 
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), TrajectoryError> {
-        let path = path.as_ref();
         let text = serde_json::to_string(self).expect("Trajectory always serialises");
-        std::fs::write(path, text).map_err(|source| TrajectoryError::Io {
-            file: path.to_path_buf(),
-            source,
-        })
+        Ok(qube_plant::files::write_file(path.as_ref(), text)?)
     }
 
-    /// Read and check a trajectory file.
+    /// Read and check a trajectory file (at most [`qube_plant::files::JSON_LIMIT`]); the
+    /// embedded parameters and problem are validated, and a missing `resim` is re-derived.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, TrajectoryError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Io {
-            file: path.to_path_buf(),
-            source,
-        })?;
-        let tr: Trajectory = serde_json::from_str(&text).map_err(|e| TrajectoryError::Parse {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        tr.check().map_err(|problem| TrajectoryError::Invalid {
-            file: path.to_path_buf(),
+        let text = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)?;
+        Self::from_json(&text, path)
+    }
+
+    /// [`Self::load`] of JSON text; `file` names the source in error messages.
+    pub fn from_json(text: &str, file: &Path) -> Result<Self, TrajectoryError> {
+        let invalid = |problem: String| TrajectoryError::Invalid {
+            file: file.to_path_buf(),
             problem,
+        };
+        let de = &mut serde_json::Deserializer::from_str(text);
+        let mut tr: Trajectory =
+            serde_path_to_error::deserialize(de).map_err(|e| TrajectoryError::Parse {
+                file: file.to_path_buf(),
+                message: match e.path().to_string().as_str() {
+                    "." | "" => e.into_inner().to_string(),
+                    key => format!("key `{key}`: {}", e.into_inner()),
+                },
+            })?;
+        tr.params.validate(file).map_err(|e| {
+            invalid(format!(
+                "embedded params: {}",
+                strip_file(&e.to_string(), file)
+            ))
         })?;
+        tr.problem.validate(file).map_err(|e| {
+            invalid(format!(
+                "embedded problem: {}",
+                strip_file(&e.to_string(), file)
+            ))
+        })?;
+        if tr.resim.x.is_empty() && tr.resim.u.is_empty() && tr.resim.t.is_empty() {
+            tr.check_nodes().map_err(invalid)?;
+            tr.resim = super::resimulate(&tr.problem.ocp(&tr.params), &tr.u);
+        }
+        tr.check().map_err(invalid)?;
         Ok(tr)
     }
 
-    /// Consistency of the array sizes and values.
-    pub fn check(&self) -> Result<(), String> {
+    /// The node arrays alone (sizes, time running forward on the `dt` grid, finite values).
+    fn check_nodes(&self) -> Result<(), String> {
         let n = self.u.len();
         if n == 0 {
             return Err("no intervals".into());
@@ -188,22 +215,54 @@ impl Trajectory {
                 self.x.len()
             ));
         }
-        if self.dt.is_nan() || self.dt <= 0.0 || self.resim.dt.is_nan() || self.resim.dt <= 0.0 {
-            return Err("non-positive time step".into());
+        if !(self.dt.is_finite() && self.dt > 0.0) {
+            return Err(format!("time step dt = {:e} s is not positive", self.dt));
         }
-        if self.resim.x.len() != self.resim.u.len() + 1 || self.resim.t.len() != self.resim.x.len()
-        {
-            return Err("resim arrays have inconsistent lengths".into());
+        // t[k] = k dt to rounding: reversed, shuffled or unevenly spaced times are refused
+        // (voltage_at indexes u by t / dt).
+        for (k, &t) in self.t.iter().enumerate() {
+            let want = k as f64 * self.dt;
+            if !t.is_finite() || (t - want).abs() > 1e-6 * self.dt.max(want.abs()) {
+                return Err(format!(
+                    "t[{k}] = {t:e} s, expected k dt = {want:e} s (times must run forward on the dt grid)"
+                ));
+            }
         }
         let finite = self
             .u
             .iter()
             .chain(self.x.iter().flatten())
-            .chain(self.resim.x.iter().flatten())
             .all(|v| v.is_finite());
         if !finite {
-            return Err("non-finite values".into());
+            return Err("non-finite values in u or x".into());
         }
         Ok(())
     }
+
+    /// Consistency of the array sizes and values.
+    pub fn check(&self) -> Result<(), String> {
+        self.check_nodes()?;
+        if !(self.resim.dt.is_finite() && self.resim.dt > 0.0) {
+            return Err("non-positive resim time step".into());
+        }
+        if self.resim.x.len() != self.resim.u.len() + 1 || self.resim.t.len() != self.resim.x.len()
+        {
+            return Err("resim arrays have inconsistent lengths".into());
+        }
+        if !self.resim.x.iter().flatten().all(|v| v.is_finite()) {
+            return Err("non-finite values in resim".into());
+        }
+        Ok(())
+    }
+}
+
+/// `text` without a leading `file: ` (an embedded section's error names the file already).
+fn strip_file(text: &str, file: &Path) -> String {
+    let prefix = format!("{}: ", file.display());
+    text.strip_prefix(&prefix).unwrap_or(text).to_string()
+}
+
+/// An `f64` that may be written as `null` (serde_json writes NaN and infinities so).
+fn f64_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }

@@ -163,8 +163,14 @@ pub(crate) mod tests {
         let (n, end) = count(&b[..b.len() / 2]);
         assert!(n > 0 && n < 1000, "{n}");
         assert!(!end.complete, "{end:?}");
-        assert!(matches!(scan(&b"not mcap"[..], |_, _| {}), Err(ScanError::NotMcap(_))));
-        assert!(matches!(scan(&[][..], |_, _| {}), Err(ScanError::NotMcap(_)) | Ok(_)));
+        assert!(matches!(
+            scan(&b"not mcap"[..], |_, _| {}),
+            Err(ScanError::NotMcap(_))
+        ));
+        assert!(matches!(
+            scan(&[][..], |_, _| {}),
+            Err(ScanError::NotMcap(_)) | Ok(_)
+        ));
     }
 
     /// A record length of 2^40 inside a compressed chunk is damage, not a 1 TB allocation.

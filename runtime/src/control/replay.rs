@@ -14,12 +14,9 @@ use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
-    #[error("{file}: cannot read: {source}")]
-    Io {
-        file: String,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
     #[error("{file}: {message}")]
     Parse { file: String, message: String },
     #[error("{file}: key `{key}`: {problem}")]
@@ -43,10 +40,7 @@ impl Trajectory {
     /// Load and validate a trajectory JSON file.
     pub fn load(path: &Path) -> Result<Self, TrajectoryError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Io {
-            file: file.clone(),
-            source,
-        })?;
+        let text = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)?;
         let tr: Trajectory = serde_json::from_str(&text).map_err(|e| TrajectoryError::Parse {
             file: file.clone(),
             message: e.to_string(),
