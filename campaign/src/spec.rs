@@ -437,7 +437,7 @@ impl Campaign {
                 .unwrap_or("")
                 .trim()
                 .trim_end_matches(':');
-            bad(format!("{first}: {}", e.message().trim()))
+            bad(format!("{first}: {}", qube_plant::files::one_line(e.message())))
         })?;
         let base_path = if spec.base.is_absolute() {
             spec.base.clone()

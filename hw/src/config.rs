@@ -76,7 +76,9 @@ impl DeviceConfig {
 
     /// Parse a `[device]` table given as TOML text (the table's contents).
     pub fn from_toml_str(text: &str) -> Result<Self, String> {
-        let c: Self = toml::from_str(text).map_err(|e| format!("[device]: {e}"))?;
+        // The error names the line and the key (`[device]: line 3, column 11: key
+        // `safety.v_limit`: invalid type ...`).
+        let c: Self = qube_plant::files::from_toml(text).map_err(|e| format!("[device]: {e}"))?;
         c.validate()?;
         Ok(c)
     }

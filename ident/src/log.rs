@@ -133,6 +133,21 @@ pub fn read_csv(text: &str) -> Result<Experiment, String> {
     if ir.is_some() {
         e.theta_ref = Some(r);
     }
+    if e.record.t.is_empty() {
+        return Err("no data rows".into());
+    }
+    let rows = [&e.record.t, &e.record.v, &e.record.theta, &e.record.alpha];
+    if let Some(k) = (0..e.record.t.len()).find(|&k| rows.iter().any(|c| !c[k].is_finite())) {
+        return Err(format!("data row {}: not a finite number", k + 1));
+    }
+    if let Some(k) = e.record.t.windows(2).position(|w| !(w[1] > w[0])) {
+        return Err(format!(
+            "data row {}: t = {} s does not follow t = {} s (time must increase)",
+            k + 2,
+            e.record.t[k + 1],
+            e.record.t[k]
+        ));
+    }
     Ok(e)
 }
 

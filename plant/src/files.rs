@@ -221,6 +221,17 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     (line, col)
 }
 
+/// A parser's message on one line (the TOML parser's span several: "invalid string\nexpected
+/// `\"`, `'`"): its non-empty lines trimmed and joined by "; ".
+pub fn one_line(message: &str) -> String {
+    message
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
 /// Deserialise TOML `text` as `T`; the error names the line, the column and the dotted key of
 /// the first problem.
 pub fn from_toml<T: DeserializeOwned>(text: &str) -> Result<T, TomlError> {
@@ -232,7 +243,7 @@ pub fn from_toml<T: DeserializeOwned>(text: &str) -> Result<T, TomlError> {
         TomlError {
             line_col: inner.span().map(|s| line_col(text, s.start)),
             key,
-            message: inner.message().trim().to_string(),
+            message: one_line(inner.message()),
         }
     })
 }

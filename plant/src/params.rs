@@ -267,7 +267,7 @@ impl Params {
 /// message. The rendered error spans several lines with a source excerpt; every config file of
 /// the project (params, design, problem, scenario) reports through this.
 pub fn toml_error_line(e: &toml::de::Error) -> String {
-    let msg = e.message().trim().to_string();
+    let msg = crate::files::one_line(e.message());
     match e.span() {
         Some(_) => {
             let full = e.to_string();
