@@ -92,9 +92,9 @@ fn main() -> ExitCode {
     use cli::exit::Failure;
     let result: Result<(), Failure> = match cli.command {
         Command::Design(a) => cli::design::run(a).map_err(Failure::from),
-        Command::Params(a) => cli::plant::run_params(a).map_err(Failure::from),
-        Command::Linearize(a) => cli::plant::run_linearize(a).map_err(Failure::from),
-        Command::Analyze(a) => cli::plant::run_analyze(a).map_err(Failure::from),
+        Command::Params(a) => cli::plant::run_params(a),
+        Command::Linearize(a) => cli::plant::run_linearize(a),
+        Command::Analyze(a) => cli::plant::run_analyze(a),
         Command::Check(a) => cli::check::run(a).map_err(Failure::from),
         Command::Identify(a) => cli::identify::run(a).map_err(Failure::from),
         Command::Freq(a) => cli::freq::run(a).map_err(Failure::from),

@@ -94,8 +94,15 @@ fn text(b: &[u8]) -> String {
 
 /// An error is one line and names the file.
 fn one_line_naming(e: &str, file: &Path) {
-    assert!(!e.contains('\n') || e.lines().count() == 1, "multi-line: {e}");
-    assert!(e.contains(&file.display().to_string()), "does not name {}: {e}", file.display());
+    assert!(
+        !e.contains('\n') || e.lines().count() == 1,
+        "multi-line: {e}"
+    );
+    assert!(
+        e.contains(&file.display().to_string()),
+        "does not name {}: {e}",
+        file.display()
+    );
 }
 
 // ---------------------------------------------------------------------------------------
@@ -177,14 +184,27 @@ fn readers() -> Vec<(&'static str, Reader, Vec<u8>, PathBuf)> {
             .unwrap();
         let sid = w.add_schema("m", "jsonschema", b"{}").unwrap();
         let m = w
-            .add_channel(sid, qube_plant::log::topic::MEASUREMENT, "json", &Default::default())
+            .add_channel(
+                sid,
+                qube_plant::log::topic::MEASUREMENT,
+                "json",
+                &Default::default(),
+            )
             .unwrap();
         let c = w
-            .add_channel(sid, qube_plant::log::topic::COMMAND, "json", &Default::default())
+            .add_channel(
+                sid,
+                qube_plant::log::topic::COMMAND,
+                "json",
+                &Default::default(),
+            )
             .unwrap();
         for k in 0..200u32 {
             for (ch, body) in [
-                (m, format!("{{\"t\":{},\"theta\":0.1,\"alpha\":3.1}}", k as f64 * 0.002)),
+                (
+                    m,
+                    format!("{{\"t\":{},\"theta\":0.1,\"alpha\":3.1}}", k as f64 * 0.002),
+                ),
                 (c, "{\"v_applied\":1.0,\"theta_ref\":0.0}".to_string()),
             ] {
                 let h = mcap::records::MessageHeader {
@@ -207,19 +227,72 @@ fn readers() -> Vec<(&'static str, Reader, Vec<u8>, PathBuf)> {
         w.finish().unwrap();
     }
     let csv_seed: String = std::iter::once("t,V,theta,alpha,theta_ref\n".to_string())
-        .chain((0..100).map(|k| format!("{},{},{},{},0\n", k as f64 * 0.002, 1.0, 0.01 * k as f64, 0.0)))
+        .chain((0..100).map(|k| {
+            format!(
+                "{},{},{},{},0\n",
+                k as f64 * 0.002,
+                1.0,
+                0.01 * k as f64,
+                0.0
+            )
+        }))
         .collect();
     let here = |rel: &str| root().join(rel);
     vec![
-        ("params", params as Reader, qube_plant::Params::default().to_toml().into_bytes(), here("params.toml")),
-        ("scenario", scenario, read("scenarios/balance_fd_lqr.toml"), here("scenarios/s.toml")),
-        ("scenario", scenario, read("scenarios/swingup_mpc.toml"), here("scenarios/s.toml")),
-        ("campaign", campaign, read("scenarios/campaigns/balance_fd_lqr.toml"), here("scenarios/campaigns/c.toml")),
-        ("design", design, b"[lqr]\nQ = [1.0, 1.0, 1.0, 1.0]\nR = 1.0\n".to_vec(), here("d.toml")),
-        ("problem", problem, qube_ocp::fhocp::Problem::default().to_toml().into_bytes(), here("p.toml")),
-        ("trajectory", trajectory, read("scenarios/data/fhocp_default.json"), here("t.json")),
-        ("device", device, b"kind = \"hil\"\n[safety]\nv_limit = 10.0\n[hil]\nidentifier = \"0\"\n".to_vec(), here("d.toml")),
-        ("artefact", artefact, b"{\"version\": 1, \"t\": [0.1], \"qp\": {\"stages\": []}}".to_vec(), here("a.json")),
+        (
+            "params",
+            params as Reader,
+            qube_plant::Params::default().to_toml().into_bytes(),
+            here("params.toml"),
+        ),
+        (
+            "scenario",
+            scenario,
+            read("scenarios/balance_fd_lqr.toml"),
+            here("scenarios/s.toml"),
+        ),
+        (
+            "scenario",
+            scenario,
+            read("scenarios/swingup_mpc.toml"),
+            here("scenarios/s.toml"),
+        ),
+        (
+            "campaign",
+            campaign,
+            read("scenarios/campaigns/balance_fd_lqr.toml"),
+            here("scenarios/campaigns/c.toml"),
+        ),
+        (
+            "design",
+            design,
+            b"[lqr]\nQ = [1.0, 1.0, 1.0, 1.0]\nR = 1.0\n".to_vec(),
+            here("d.toml"),
+        ),
+        (
+            "problem",
+            problem,
+            qube_ocp::fhocp::Problem::default().to_toml().into_bytes(),
+            here("p.toml"),
+        ),
+        (
+            "trajectory",
+            trajectory,
+            read("scenarios/data/fhocp_default.json"),
+            here("t.json"),
+        ),
+        (
+            "device",
+            device,
+            b"kind = \"hil\"\n[safety]\nv_limit = 10.0\n[hil]\nidentifier = \"0\"\n".to_vec(),
+            here("d.toml"),
+        ),
+        (
+            "artefact",
+            artefact,
+            b"{\"version\": 1, \"t\": [0.1], \"qp\": {\"stages\": []}}".to_vec(),
+            here("a.json"),
+        ),
         ("mcap", mcap_log, log.into_inner(), here("l.mcap")),
         ("csv", csv, csv_seed.into_bytes(), here("e.csv")),
     ]
@@ -254,7 +327,10 @@ fn mutated_files_are_read_or_refused_in_one_line() {
             let b = mutate(&seed, &edits);
             if let Err(e) = r(&b, file) {
                 prop_assert!(e.lines().count() <= 1, "{name}: multi-line error: {e}");
-                prop_assert!(e.contains("fuzz-input"), "{name}: error without the file: {e}");
+                prop_assert!(
+                    e.contains("fuzz-input"),
+                    "{name}: error without the file: {e}"
+                );
             }
             Ok(())
         });

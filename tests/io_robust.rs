@@ -39,8 +39,7 @@ fn code_and_err(o: &std::process::Output) -> (i32, String) {
 fn a_full_stdout_is_one_line_and_exit_4_a_closed_one_is_quiet() {
     let full = std::fs::OpenOptions::new().write(true).open("/dev/full");
     if let Ok(full) = full {
-        let o = Command::cargo_bin("qube")
-            .unwrap()
+        let o = std::process::Command::new(assert_cmd::cargo::cargo_bin("qube"))
             .arg("params")
             .stdout(full)
             .output()
@@ -74,17 +73,54 @@ fn devices_fifos_and_missing_files_are_refused_at_once() {
         .status()
         .is_ok_and(|s| s.success());
     let mut cases: Vec<(Vec<String>, i32, &str)> = vec![
-        (vec!["params".into(), "--params".into(), "/dev/zero".into()], 3, "not a regular file"),
-        (vec!["run".into(), "/dev/zero".into()], 3, "not a regular file"),
-        (vec!["plot".into(), "/dev/zero".into()], 1, "not a regular file"),
-        (vec!["fhocp".into(), "--problem".into(), "/dev/zero".into()], 3, "not a regular file"),
-        (vec!["fhocp".into(), "--problem".into(), "/no/such.toml".into()], 4, "cannot read"),
-        (vec!["log".into(), "check".into(), "/dev/zero".into()], 3, "not a regular file"),
-        (vec!["log".into(), "recover".into(), "/no/such.mcap".into(), "/tmp/x.mcap".into()], 4, "cannot read"),
+        (
+            vec!["params".into(), "--params".into(), "/dev/zero".into()],
+            3,
+            "not a regular file",
+        ),
+        (
+            vec!["run".into(), "/dev/zero".into()],
+            3,
+            "not a regular file",
+        ),
+        (
+            vec!["plot".into(), "/dev/zero".into()],
+            1,
+            "not a regular file",
+        ),
+        (
+            vec!["fhocp".into(), "--problem".into(), "/dev/zero".into()],
+            3,
+            "not a regular file",
+        ),
+        (
+            vec!["fhocp".into(), "--problem".into(), "/no/such.toml".into()],
+            4,
+            "cannot read",
+        ),
+        (
+            vec!["log".into(), "check".into(), "/dev/zero".into()],
+            3,
+            "not a regular file",
+        ),
+        (
+            vec![
+                "log".into(),
+                "recover".into(),
+                "/no/such.mcap".into(),
+                "/tmp/x.mcap".into(),
+            ],
+            4,
+            "cannot read",
+        ),
     ];
     if have_fifo {
         let f = fifo.display().to_string();
-        cases.push((vec!["params".into(), "--params".into(), f.clone()], 3, "a FIFO"));
+        cases.push((
+            vec!["params".into(), "--params".into(), f.clone()],
+            3,
+            "a FIFO",
+        ));
         cases.push((vec!["run".into(), f], 3, "a FIFO"));
     }
     for (args, want, msg) in cases {
@@ -92,7 +128,11 @@ fn devices_fifos_and_missing_files_are_refused_at_once() {
         let t0 = Instant::now();
         let o = qube(&a);
         let (code, err) = code_and_err(&o);
-        assert!(t0.elapsed() < Duration::from_secs(60), "{args:?} took {:?}", t0.elapsed());
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "{args:?} took {:?}",
+            t0.elapsed()
+        );
         assert!(err.contains(msg), "{args:?}: {err}");
         if want != 1 {
             assert_eq!(code, want, "{args:?}: {err}");
@@ -110,13 +150,18 @@ fn a_scenario_name_cannot_leave_the_output_directory() {
         let f = d.join("s.toml");
         std::fs::write(
             &f,
-            format!("name = \"{name}\"\nduration_s = 0.1\n[controller.stabiliser]\nkind = \"lqr\"\n"),
+            format!(
+                "name = \"{name}\"\nduration_s = 0.1\n[controller.stabiliser]\nkind = \"lqr\"\n"
+            ),
         )
         .unwrap();
         let o = qube(&["run", f.to_str().unwrap(), "--no-plot"]);
         let (code, err) = code_and_err(&o);
         assert_eq!(code, 3, "{name}: {err}");
-        assert!(err.contains("key `name`") && err.contains("not a plain file name"), "{err}");
+        assert!(
+            err.contains("key `name`") && err.contains("not a plain file name"),
+            "{err}"
+        );
     }
     let _ = std::fs::remove_dir_all(&d);
 }
@@ -142,7 +187,14 @@ fn device_errors_name_the_key() {
 fn fhocp_without_a_solution_exits_5_and_its_file_reads_back() {
     let d = tmp("fhocp");
     let out = d.join("t.json");
-    let o = qube(&["fhocp", "--quiet", "--max-iter", "2", "--out", out.to_str().unwrap()]);
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--max-iter",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let (code, err) = code_and_err(&o);
     assert_eq!(code, 5, "{err}");
     assert!(err.contains("MaxIterations"), "{err}");
@@ -150,11 +202,23 @@ fn fhocp_without_a_solution_exits_5_and_its_file_reads_back() {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(v["status"], "MaxIterations");
-    let o = qube(&["fhocp", "--quiet", "--max-iter", "2", "--init", out.to_str().unwrap()]);
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--max-iter",
+        "2",
+        "--init",
+        out.to_str().unwrap(),
+    ]);
     let (code, err) = code_and_err(&o);
     assert!(code == 0 || code == 5, "{err}");
     // The shipped compact trajectory warm-starts the solver (no `resim` in the file).
-    let o = qube(&["fhocp", "--quiet", "--init", "scenarios/data/fhocp_default.json"]);
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--init",
+        "scenarios/data/fhocp_default.json",
+    ]);
     let (code, err) = code_and_err(&o);
     assert_eq!(code, 0, "{err}");
     let _ = std::fs::remove_dir_all(&d);
@@ -163,7 +227,13 @@ fn fhocp_without_a_solution_exits_5_and_its_file_reads_back() {
 fn realtime_run(log: &Path, signal: &str) -> std::process::Output {
     let mut c = std::process::Command::new(assert_cmd::cargo::cargo_bin("qube"))
         .current_dir(root())
-        .args(["run", "scenarios/balance_fd_lqr.toml", "--realtime", "--no-plot", "--out"])
+        .args([
+            "run",
+            "scenarios/balance_fd_lqr.toml",
+            "--realtime",
+            "--no-plot",
+            "--out",
+        ])
         .arg(log)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -176,9 +246,7 @@ fn realtime_run(log: &Path, signal: &str) -> std::process::Output {
         .unwrap()
         .success();
     assert!(ok);
-    let o = c.wait_with_output().unwrap();
-    let _ = c.kill();
-    o
+    c.wait_with_output().unwrap()
 }
 
 /// The Python `mcap` package's default reader, when python3 and the package are there.
@@ -192,7 +260,9 @@ fn python_mcap_messages(log: &Path) -> Option<usize> {
     if !o.status.success() {
         let err = String::from_utf8_lossy(&o.stderr);
         if err.contains("No module named") {
-            eprintln!("skipping the Python reader: python3 has no `mcap` package (pip install mcap)");
+            eprintln!(
+                "skipping the Python reader: python3 has no `mcap` package (pip install mcap)"
+            );
             return None;
         }
         panic!("the Python mcap reader failed on {}: {err}", log.display());
@@ -215,15 +285,20 @@ fn a_log_killed_by_sigkill_reads_everywhere_and_recovers_indexed() {
     assert_eq!(o.status.code(), None, "killed by the signal");
     // qube's reader: the first 1.5 s less at most one flush period (0.1 s).
     let data = qube_plant::log::read_log(&log).unwrap();
-    assert!(data.measurements >= 600, "{} measurements", data.measurements);
+    let messages = data.messages as usize;
+    assert!(
+        data.measurements >= 600,
+        "{} measurements",
+        data.measurements
+    );
     assert!(data.end.damage.is_none(), "{:?}", data.end);
     assert!(data.metadata.contains_key("scenario"));
     // The mcap crate's strict reader (end magic and every record checked).
     let bytes = std::fs::read(&log).unwrap();
     let strict = strict_messages(&bytes);
-    assert_eq!(strict, data.messages);
+    assert_eq!(strict, messages);
     if let Some(n) = python_mcap_messages(&log) {
-        assert_eq!(n, data.messages);
+        assert_eq!(n, messages);
     }
     assert!(!qube_plant::log::log_is_finalised(&log).unwrap());
     let (code, _) = code_and_err(&qube(&["log", "check", log.to_str().unwrap()]));
@@ -239,7 +314,7 @@ fn a_log_killed_by_sigkill_reads_everywhere_and_recovers_indexed() {
     assert_eq!(code, 0, "{err}");
     let b = std::fs::read(&fixed).unwrap();
     let s = mcap::Summary::read(&b).unwrap().expect("an indexed file");
-    assert_eq!(s.stats.unwrap().message_count as usize, data.messages);
+    assert_eq!(s.stats.unwrap().message_count as usize, messages);
     assert!(qube_plant::log::log_is_finalised(&fixed).unwrap());
     let (code, _) = code_and_err(&qube(&["log", "check", fixed.to_str().unwrap()]));
     assert_eq!(code, 0);
@@ -267,7 +342,13 @@ fn sigterm_stops_cleanly_and_exits_143() {
 fn a_bogus_record_length_in_a_compressed_chunk_is_damage_not_an_abort() {
     let d = tmp("bogus");
     let good = d.join("good.mcap");
-    let o = qube(&["run", "scenarios/balance_fd_lqr.toml", "--no-plot", "--out", good.to_str().unwrap()]);
+    let o = qube(&[
+        "run",
+        "scenarios/balance_fd_lqr.toml",
+        "--no-plot",
+        "--out",
+        good.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let b = std::fs::read(&good).unwrap();
     let bad_bytes = qube_testkit::mcap_bytes::with_bogus_inner_length(&b, 1 << 40);
@@ -275,7 +356,12 @@ fn a_bogus_record_length_in_a_compressed_chunk_is_damage_not_an_abort() {
     std::fs::write(&bad, &bad_bytes).unwrap();
     let png = d.join("p.png");
     for args in [
-        vec!["plot", bad.to_str().unwrap(), "--out", png.to_str().unwrap()],
+        vec![
+            "plot",
+            bad.to_str().unwrap(),
+            "--out",
+            png.to_str().unwrap(),
+        ],
         vec!["qp", "replay", bad.to_str().unwrap()],
         vec!["identify", "pendulum", bad.to_str().unwrap()],
         vec!["log", "check", bad.to_str().unwrap()],

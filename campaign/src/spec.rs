@@ -437,7 +437,10 @@ impl Campaign {
                 .unwrap_or("")
                 .trim()
                 .trim_end_matches(':');
-            bad(format!("{first}: {}", qube_plant::files::one_line(e.message())))
+            bad(format!(
+                "{first}: {}",
+                qube_plant::files::one_line(e.message())
+            ))
         })?;
         let base_path = if spec.base.is_absolute() {
             spec.base.clone()

@@ -8,6 +8,7 @@
 //!
 //! Everything is recomputed from the parameters on every call (nothing is cached).
 
+use crate::cli::exit::{load_failure, Failure};
 use clap::{Args, ValueEnum};
 use qube_plant::lti::{margins, Equilibrium, LinearModel, MarginOptions, Output, StepFigures, C64};
 use qube_plant::{Model, Params};
@@ -77,11 +78,20 @@ pub fn load_params(path: Option<&PathBuf>) -> Result<Params, String> {
     }
 }
 
+/// [`load_params`] with the failure's class (a file that is not there: I/O; one that cannot be
+/// used: bad input).
+fn params_input(path: Option<&PathBuf>) -> Result<Params, Failure> {
+    match path {
+        Some(p) => Params::load(p).map_err(|e| load_failure(&e)),
+        None => Ok(Params::default()),
+    }
+}
+
 /// `qube params`.
-pub fn run_params(args: ParamsArgs) -> Result<(), String> {
-    let p = load_params(args.params.as_ref())?;
+pub fn run_params(args: ParamsArgs) -> Result<(), Failure> {
+    let p = params_input(args.params.as_ref())?;
     if let Some(out) = &args.out {
-        p.save(out).map_err(|e| e.to_string())?;
+        p.save(out).map_err(|e| load_failure(&e))?;
     }
     print!("{}", p.to_toml());
     Ok(())
@@ -164,8 +174,8 @@ fn print_table(r: &LinearReport) {
 }
 
 /// `qube linearize`.
-pub fn run_linearize(args: LinearizeArgs) -> Result<(), String> {
-    let p = load_params(args.params.as_ref())?;
+pub fn run_linearize(args: LinearizeArgs) -> Result<(), Failure> {
+    let p = params_input(args.params.as_ref())?;
     let (_, r) = report(&p, args.at.into());
     if args.json {
         println!("{}", serde_json::to_string(&r).map_err(|e| e.to_string())?);
@@ -183,8 +193,8 @@ struct AnalyzeReport {
 }
 
 /// `qube analyze`.
-pub fn run_analyze(args: AnalyzeArgs) -> Result<(), String> {
-    let p = load_params(args.params.as_ref())?;
+pub fn run_analyze(args: AnalyzeArgs) -> Result<(), Failure> {
+    let p = params_input(args.params.as_ref())?;
     let (down_lm, down) = report(&p, Equilibrium::Down);
     let (_, up) = report(&p, Equilibrium::Up);
     let dominant = down_lm.dominant();
