@@ -332,11 +332,12 @@ impl ShardResult {
     pub fn save(&self, path: &Path) -> Result<(), String> {
         if let Some(d) = path.parent() {
             if !d.as_os_str().is_empty() {
-                std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+                std::fs::create_dir_all(d)
+                    .map_err(|e| format!("{}: cannot create the directory: {e}", d.display()))?;
             }
         }
         let t = serde_json::to_string(self).map_err(|e| e.to_string())?;
-        std::fs::write(path, t).map_err(|e| format!("{}: {e}", path.display()))
+        qube_plant::files::write_file(path, t).map_err(|e| e.to_string())
     }
 }
 

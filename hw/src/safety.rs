@@ -192,7 +192,8 @@ impl SafeState {
 /// Why Fault latched.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FaultCause {
-    #[error("arm travel: |theta| = {theta_deg:.1} deg > {limit_deg:.1} deg")]
+    /// `theta_deg` is the signed arm angle (the message prints its magnitude after `|theta|`).
+    #[error("arm travel: theta = {theta_deg:+.1} deg, |theta| > {limit_deg:.1} deg")]
     ArmTravel { theta_deg: f64, limit_deg: f64 },
     #[error("non-finite command {0}")]
     NonFiniteCommand(f64),

@@ -134,14 +134,17 @@ fn prompt(hands: &Hands, text: &str) -> Result<(), String> {
 fn load_config(a: &CheckArgs) -> Result<DeviceConfig, String> {
     let mut c = match &a.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let v: toml::Value =
-                toml::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+            let text = qube_plant::files::read_text(p, qube_plant::files::TOML_LIMIT)
+                .map_err(|e| e.to_string())?;
+            let v: toml::Value = toml::from_str(&text).map_err(|e| {
+                format!(
+                    "{}: {}",
+                    p.display(),
+                    qube_plant::params::toml_error_line(&e)
+                )
+            })?;
             match v.get("device") {
-                Some(d) => d
-                    .clone()
-                    .try_into::<DeviceConfig>()
-                    .map_err(|e| format!("{}: [device]: {e}", p.display()))?,
+                Some(d) => crate::cli::device::device_table(d, p)?,
                 None => return Err(format!("{}: no [device] table", p.display())),
             }
         }

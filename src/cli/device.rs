@@ -48,6 +48,22 @@ pub struct HwScenario {
 
 /// Load `path`; take out its `[device]` table; apply the overrides. Without a `[device]`
 /// table and without `--device`, the scenario runs on its simulator.
+/// A file's `[device]` table as settings; the error names the key inside it
+/// (`device.safety.v_limit`).
+pub fn device_table(v: &toml::Value, path: &Path) -> Result<DeviceConfig, String> {
+    serde_path_to_error::deserialize::<_, DeviceConfig>(v.clone()).map_err(|e| {
+        let key = match e.path().to_string().as_str() {
+            "." | "" => "device".to_string(),
+            k => format!("device.{k}"),
+        };
+        format!(
+            "{}: key `{key}`: {}",
+            path.display(),
+            qube_plant::files::one_line(e.into_inner().message())
+        )
+    })
+}
+
 pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenario, String> {
     let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)
         .map_err(|e| e.to_string())?;
@@ -86,18 +102,7 @@ pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenar
         });
     }
     let mut cfg = match &dev_table {
-        // The error names the key inside [device] (`device.safety.v_limit`).
-        Some(v) => serde_path_to_error::deserialize::<_, DeviceConfig>(v.clone()).map_err(|e| {
-            let key = match e.path().to_string().as_str() {
-                "." | "" => "device".to_string(),
-                k => format!("device.{k}"),
-            };
-            format!(
-                "{}: key `{key}`: {}",
-                path.display(),
-                e.into_inner().message().trim()
-            )
-        })?,
+        Some(v) => device_table(v, path)?,
         None => DeviceConfig::default(),
     };
     let explicit = |section: &str, key: &str| {

@@ -383,7 +383,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             if let Some(out) = &common.out {
                 let doc = toml::to_string(&serde_json::json!({ "q": rows }))
                     .map_err(|e| e.to_string())?;
-                std::fs::write(out, doc).map_err(|e| format!("{}: {e}", out.display()))?;
+                qube_plant::files::write_file(out, doc).map_err(|e| e.to_string())?;
             }
             emit(common.json, &serde_json::json!({ "q": rows }), text)
         }
