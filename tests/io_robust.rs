@@ -225,7 +225,7 @@ fn fhocp_without_a_solution_exits_5_and_its_file_reads_back() {
 }
 
 fn realtime_run(log: &Path, signal: &str) -> std::process::Output {
-    let mut c = std::process::Command::new(assert_cmd::cargo::cargo_bin("qube"))
+    let c = std::process::Command::new(assert_cmd::cargo::cargo_bin("qube"))
         .current_dir(root())
         .args([
             "run",
@@ -271,10 +271,12 @@ fn python_mcap_messages(log: &Path) -> Option<usize> {
 }
 
 fn strict_messages(b: &[u8]) -> usize {
-    mcap::MessageStream::new(b)
-        .expect("a strict MCAP reader opens it")
-        .map(|m| m.expect("every message whole"))
-        .count()
+    let mut n = 0;
+    for m in mcap::MessageStream::new(b).expect("a strict MCAP reader opens it") {
+        m.expect("every message whole");
+        n += 1;
+    }
+    n
 }
 
 #[test]

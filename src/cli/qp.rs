@@ -52,7 +52,7 @@ pub fn run(args: Args) -> Result<(), String> {
     }
 }
 
-fn load(path: &PathBuf) -> Result<Vec<(String, QpArtefact)>, String> {
+fn load(path: &std::path::Path) -> Result<Vec<(String, QpArtefact)>, String> {
     use qube_plant::files::{read_text, JSON_LIMIT};
     if path
         .extension()

@@ -228,12 +228,15 @@ pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, Lo
     Ok(out)
 }
 
+/// Attachments by name and bytes, in file order.
+pub type Attachments = Vec<(String, Vec<u8>)>;
+
 /// The attachments whose name starts with `prefix`, in file order (name, bytes), and how the
 /// pass ended (a truncated log yields those written before the damage).
 pub fn read_attachments<R: Read>(
     src: R,
     prefix: &str,
-) -> Result<(Vec<(String, Vec<u8>)>, ScanEnd), ScanError> {
+) -> Result<(Attachments, ScanEnd), ScanError> {
     let mut out = Vec::new();
     let end = scan(src, |rec, _| {
         if let Record::Attachment { header, data, .. } = rec {
@@ -249,7 +252,7 @@ pub fn read_attachments<R: Read>(
 pub fn read_attachments_from(
     path: &Path,
     prefix: &str,
-) -> Result<(Vec<(String, Vec<u8>)>, ScanEnd), LogError> {
+) -> Result<(Attachments, ScanEnd), LogError> {
     read_attachments(open_log(path)?, prefix).map_err(|e| LogError::scan(path, e))
 }
 

@@ -150,10 +150,11 @@ mod tests {
         assert!(r.messages > 0 && r.messages < 5000, "{r:?}");
         assert!(!r.input.complete);
         let b = std::fs::read(&out).unwrap();
-        let strict = mcap::MessageStream::new(&b)
-            .unwrap()
-            .map(|m| m.unwrap())
-            .count();
+        let mut strict = 0;
+        for m in mcap::MessageStream::new(&b).unwrap() {
+            m.unwrap();
+            strict += 1;
+        }
         assert_eq!(strict as u64, r.messages);
         let s = mcap::Summary::read(&b).unwrap().expect("indexed");
         assert_eq!(s.stats.unwrap().message_count, r.messages);

@@ -128,10 +128,12 @@ mod tests {
     }
 
     fn strict_messages(b: &[u8]) -> usize {
-        mcap::MessageStream::new(b)
-            .unwrap()
-            .map(|m| m.unwrap())
-            .count()
+        let mut n = 0;
+        for m in mcap::MessageStream::new(b).unwrap() {
+            m.unwrap();
+            n += 1;
+        }
+        n
     }
 
     #[test]
