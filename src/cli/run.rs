@@ -7,6 +7,7 @@
 //! `--live [ADDR]` (or a `[live]` table) serves the run to Foxglove while it runs
 //! (`qube_runtime::live`): every log channel, the 3D scene, and live steering.
 
+use crate::cli::exit::{Code, Failure};
 use clap::Args;
 use qube_plant::device::QubeIo;
 use qube_runtime::runner::{run_scenario, run_scenario_on, stop_on_signals, RunOptions};
@@ -66,16 +67,19 @@ pub struct RunArgs {
     pub live: Option<String>,
 }
 
-pub fn run(a: RunArgs) -> Result<(), String> {
+/// Exits [`Code::BadInput`] for a scenario that cannot be run, 128 + the signal after a run
+/// stopped by SIGINT/SIGTERM (the motor stopped, the log finished, the summary printed).
+pub fn run(a: RunArgs) -> Result<(), Failure> {
     if let (Some(c), Some(i)) = (&a.from_campaign, a.index) {
-        return run_from_campaign(&a, c, i);
+        return Ok(run_from_campaign(&a, c, i)?);
     }
     let file = match (&a.file, &a.live) {
         (Some(f), _) => f,
         // `--live FILE`: the optional address took the file
         (None, Some(l)) if std::path::Path::new(l).is_file() => {
-            return Err(format!(
-                "--live took `{l}` as its address: put --live after the scenario file"
+            return Err(crate::cli::exit::Failure::new(
+                crate::cli::exit::Code::Usage,
+                format!("--live took `{l}` as its address: put --live after the scenario file"),
             ))
         }
         (None, _) => return Err("give a scenario file (or --from-campaign FILE --index I)".into()),
@@ -85,9 +89,13 @@ pub fn run(a: RunArgs) -> Result<(), String> {
         emulate: a.emulate,
         identifier: a.identifier.clone(),
     };
-    let hw = crate::cli::device::load(file, &ov, a.realtime)?;
+    let hw = crate::cli::device::load(file, &ov, a.realtime)
+        .map_err(|e| Failure::new(Code::BadInput, e))?;
     let sf: ScenarioFile = match a.duration {
-        Some(d) => hw.sf.with_duration(d).map_err(|e| e.to_string())?,
+        Some(d) => hw
+            .sf
+            .with_duration(d)
+            .map_err(|e| Failure::new(Code::Usage, e.to_string()))?,
         None => hw.sf,
     };
     let name = sf.name();
@@ -185,7 +193,17 @@ pub fn run(a: RunArgs) -> Result<(), String> {
             }
         }
     }
-    Ok(())
+    match qube_runtime::runner::stop_signal() {
+        Some(sig) => Err(Failure::stopped_by(
+            sig,
+            format!(
+                "stopped by signal {sig} after {:.3} s; the motor was stopped and {} finished",
+                r.summary.duration_s,
+                log.display()
+            ),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// The plot of the run's log (`--plot`, default `out/<name>.png`), unless `--no-plot`.

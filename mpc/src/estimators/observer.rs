@@ -159,7 +159,7 @@ mod tests {
     /// innovation is zero (exactly the prediction's value for it before the gain).
     #[test]
     fn correction_uses_only_the_valid_channels() {
-        let plant = LinearPlant::upright(&Params::default());
+        let plant = LinearPlant::upright(&Params::default()).unwrap();
         let mut obs = LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
         let x0 = plant.x_eq + Vector4::new(0.01, -0.02, 0.3, -0.4);
         obs.reset(&x0);
