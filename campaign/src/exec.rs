@@ -119,7 +119,7 @@ pub fn execute(
         })
     };
     let DeviceSpec::Sim(cfg) = &sf.scenario.plant.device;
-    let sim = Simulator::new(&sf.design, cfg)
+    let sim = Simulator::new(&sf.sim_params(), cfg)
         .map_err(|e| bad(format!("run {}: [plant.device] {e}", plan.index)))?;
     let mut sim_dev = SimDevice::new(sim);
     let fired: Vec<FireCount> = plan.faults.iter().map(|_| counter()).collect();

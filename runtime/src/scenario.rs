@@ -84,6 +84,13 @@ pub struct PlantSpec {
     /// Inline overrides of parameter keys (e.g. `mp = 0.0264`) applied to the design set.
     #[serde(default)]
     pub overrides: toml::Table,
+    /// `[plant.true]`: the simulated plant by absolute values (parameter keys, e.g.
+    /// `Jp = 1.9e-5`), the design set's values for the keys not given; the device's
+    /// `mismatch` factors then multiply them. This is how a scenario rehearses an experiment
+    /// on a given unit (`qube run FILE --params TRUE.toml` fills it with every key of a
+    /// parameter file). Empty: the simulated plant is the design set.
+    #[serde(default, rename = "true")]
+    pub true_plant: toml::Table,
     #[serde(default)]
     pub device: DeviceSpec,
 }
@@ -361,6 +368,7 @@ impl ScenarioFile {
         let scenario: Scenario =
             toml::from_str(text).map_err(|e| bad(qube_plant::params::toml_error_line(&e)))?;
         let design = design_params(&scenario.plant, path).map_err(&bad)?;
+        true_params(&design, &scenario.plant.true_plant).map_err(&bad)?;
         let sf = ScenarioFile {
             path: path.to_path_buf(),
             text: text.to_string(),
@@ -409,6 +417,30 @@ impl ScenarioFile {
         }
         self.scenario.duration_s = duration_s;
         Ok(self)
+    }
+
+    /// The same scenario on a simulated plant given by absolute values (`qube run --params
+    /// TRUE.toml`): every key of `p` goes into `[plant.true]`, replacing what the file had.
+    /// The design set (and so every controller designed from it) stays the file's.
+    pub fn with_true_params(mut self, p: &Params) -> Result<Self, ScenarioError> {
+        let bad = |message: String| ScenarioError::Invalid {
+            file: self.path.display().to_string(),
+            message,
+        };
+        let table = match toml::Value::try_from(*p) {
+            Ok(toml::Value::Table(t)) => t,
+            _ => return Err(bad("cannot serialise the true parameters".into())),
+        };
+        true_params(&self.design, &table).map_err(bad)?;
+        self.scenario.plant.true_plant = table;
+        Ok(self)
+    }
+
+    /// The simulated plant's parameters before the device's `mismatch` factors: the design
+    /// set with the `[plant.true]` keys written in (validated when the file was loaded).
+    pub fn sim_params(&self) -> Params {
+        true_params(&self.design, &self.scenario.plant.true_plant)
+            .expect("[plant.true] is validated when the scenario is built")
     }
 
     /// Number of ticks of the run.
@@ -643,10 +675,11 @@ impl ScenarioFile {
         ))
     }
 
-    /// The simulator device of a `sim` scenario (true plant = design x mismatch).
+    /// The simulator device of a `sim` scenario (true plant = [`Self::sim_params`] x
+    /// mismatch).
     pub fn build_sim(&self) -> Result<SimDevice, ScenarioError> {
         let DeviceSpec::Sim(cfg) = &self.scenario.plant.device;
-        let sim = Simulator::new(&self.design, cfg).map_err(|e| ScenarioError::Invalid {
+        let sim = Simulator::new(&self.sim_params(), cfg).map_err(|e| ScenarioError::Invalid {
             file: self.path.display().to_string(),
             message: format!("[plant.device] {e}"),
         })?;
@@ -738,7 +771,18 @@ impl ScenarioFile {
         sc.insert("name".into(), self.name());
         sc.insert("file".into(), self.path.display().to_string());
         sc.insert("toml".into(), self.text.clone());
-        vec![("params".into(), params), ("scenario".into(), sc)]
+        let mut out = vec![("params".into(), params), ("scenario".into(), sc)];
+        if !self.scenario.plant.true_plant.is_empty() {
+            // The simulated unit, so a log says which plant it was recorded on.
+            let mut tp = BTreeMap::new();
+            if let Ok(toml::Value::Table(t)) = toml::Value::try_from(self.sim_params()) {
+                for (k, v) in t {
+                    tp.insert(k, v.to_string());
+                }
+            }
+            out.push(("plant_true".into(), tp));
+        }
+        out
     }
 }
 
@@ -766,6 +810,43 @@ fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, Strin
     }
     let text = toml::to_string(&t).map_err(|e| e.to_string())?;
     Params::from_toml_str(&text, Path::new("[plant.overrides]")).map_err(|e| e.to_string())
+}
+
+/// The design set with the absolute `[plant.true]` keys written in; errors name the key.
+fn true_params(design: &Params, keys: &toml::Table) -> Result<Params, String> {
+    if keys.is_empty() {
+        return Ok(*design);
+    }
+    let mut t = match toml::Value::try_from(*design) {
+        Ok(toml::Value::Table(t)) => t,
+        _ => return Err("cannot serialise the parameters".into()),
+    };
+    for (k, v) in keys {
+        if !(t.contains_key(k) || k == "Jtot") {
+            return Err(format!(
+                "[plant.true]: key `{k}`: not a parameter (see `qube params`)"
+            ));
+        }
+        let v = match v {
+            toml::Value::Integer(i) => toml::Value::Float(*i as f64),
+            toml::Value::Float(_) => v.clone(),
+            _ => {
+                return Err(format!(
+                    "[plant.true]: key `{k}`: must be a number, got {v}"
+                ))
+            }
+        };
+        t.insert(k.clone(), v);
+    }
+    let text = toml::to_string(&t).map_err(|e| e.to_string())?;
+    let p = Params::from_toml_str(&text, Path::new("[plant.true]")).map_err(|e| e.to_string())?;
+    if p.Ts != design.Ts {
+        return Err(format!(
+            "[plant.true]: key `Ts`: the loop samples the simulated plant at the design's Ts = {} s, got {}",
+            design.Ts, p.Ts
+        ));
+    }
+    Ok(p)
 }
 
 fn validate_estimator(e: &EstimatorSpec) -> Result<(), String> {

@@ -48,6 +48,11 @@ pub struct RunArgs {
     /// the scenario or --realtime says real time).
     #[arg(long, conflicts_with = "from_campaign")]
     pub emulate: bool,
+    /// The simulated plant by absolute values: a parameter file (as `qube params` prints
+    /// it) that fills the scenario's `[plant.true]` table, to rehearse an experiment on a
+    /// given unit. The design set the controllers use stays the scenario's.
+    #[arg(long, value_name = "TRUE.toml", conflicts_with_all = ["from_campaign", "device"])]
+    pub params: Option<PathBuf>,
     /// With --device hil: the board identifier (emulator options ride on it, e.g.
     /// `"7?amp_fault_at=1.5"`).
     #[arg(long, conflicts_with = "from_campaign")]
@@ -68,6 +73,19 @@ pub fn run(a: RunArgs) -> Result<(), String> {
     let sf: ScenarioFile = match a.duration {
         Some(d) => hw.sf.with_duration(d).map_err(|e| e.to_string())?,
         None => hw.sf,
+    };
+    let sf = match &a.params {
+        Some(p) if hw.device.is_some() => {
+            return Err(format!(
+                "--params {}: sets the simulated plant; on a QUBE the plant is the unit",
+                p.display()
+            ))
+        }
+        Some(p) => {
+            let truth = qube_plant::Params::load(p).map_err(|e| e.to_string())?;
+            sf.with_true_params(&truth).map_err(|e| e.to_string())?
+        }
+        None => sf,
     };
     let name = sf.name();
     let log = a
