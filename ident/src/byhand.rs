@@ -34,7 +34,8 @@ pub struct FrictionEstimate {
 /// the motor torque `Km/Rm V` equals the static friction.
 ///
 /// Motion is detected when `|theta - theta(0)|` exceeds `threshold` (default in the CLI: two
-/// encoder counts). Assumptions and accuracy:
+/// encoder counts), on a centred 50 ms moving mean of theta so that noise does not trigger it.
+/// Assumptions and accuracy:
 /// - the ramp is slow enough to be quasi-static (report: 5e-3 V/s), the arm starts at rest at
 ///   the cable's zero (otherwise the spring adds `Ks theta0`);
 /// - the first-motion voltage is *late* by the voltage that moves the arm by the threshold
@@ -57,9 +58,12 @@ pub fn static_friction(
             "threshold ({threshold}) must be > 0 and below the creep span ({creep_span})"
         )));
     }
-    let th0 = rec.theta[0];
-    let i = rec
-        .theta
+    // Motion is detected on a centred 25-sample (50 ms) moving mean: encoder noise (and
+    // single-count flicker at a count boundary) then cannot cross the threshold early, and a
+    // centred mean adds no lag.
+    let smooth = moving_mean(&rec.theta, 12);
+    let th0 = smooth[0];
+    let i = smooth
         .iter()
         .position(|&th| (th - th0).abs() > threshold)
         .ok_or_else(|| {
@@ -70,8 +74,8 @@ pub fn static_friction(
     let kv = p.Km / p.Rm;
     let v_first = rec.v[i].abs();
     // Creep: samples from first motion until |theta - theta0| exceeds creep_span.
-    let sgn = (rec.theta[i] - th0).signum();
-    let j = rec.theta[i..]
+    let sgn = (smooth[i] - th0).signum();
+    let j = smooth[i..]
         .iter()
         .position(|&th| (th - th0).abs() > creep_span)
         .map(|j| i + j)
@@ -102,8 +106,23 @@ pub struct StiffnessEstimate {
     pub theta_eq: f64,
     /// Mean voltage over the equilibrium window [V].
     pub v: f64,
-    /// `Ks = (Km/Rm V - tau_s) / theta_eq` (friction opposing the approach) [N m/rad].
+    /// The point estimate [N m/rad]: [`Self::ks_both_sides`] when the response overshot,
+    /// otherwise [`Self::ks_settled_side`].
     pub ks: f64,
+    /// `Ks = (Km/Rm V - s tau_s) / theta_eq` with `s` the direction of the last motion into
+    /// the rest point (friction opposing it): exact for a creeping approach.
+    pub ks_settled_side: f64,
+    /// Direction of the last motion before the arm came to rest, relative to the voltage's
+    /// sign: `+1` from below (still approaching), `-1` from above (after an overshoot).
+    pub settled_from: i8,
+    /// `Ks = Km/Rm V / theta_c` from the centre `theta_c` of the arm's oscillation, fitted to
+    /// the turning points from both sides (`None` without an overshoot).
+    pub ks_both_sides: Option<f64>,
+    /// The static friction implied by the same fit, `Ks f` with `f` the half-width of the
+    /// centres of the up- and down-going half-cycles [N m].
+    pub tau_s_both_sides: Option<f64>,
+    /// Turning points used (step start and final rest included).
+    pub turning_points: usize,
     /// The interval of `Ks` consistent with any resting point in the static-friction band,
     /// `(Km/Rm V -+ tau_s) / theta_eq`.
     pub ks_band: (f64, f64),
@@ -114,14 +133,25 @@ pub struct StiffnessEstimate {
 ///
 /// `theta_eq` is the mean over the last `window` seconds relative to the mean before the
 /// step (or the first sample). Assumptions and accuracy:
-/// - the response has settled by the last window (the arm's slow mode decays with a time
-///   constant of about 1.7 s: record at least 10 s);
+/// - the arm starts at rest at the cable's zero and the response has settled by the last
+///   window (the arm's slow mode decays with a time constant of about 1.7 s: record at least
+///   10 s);
 /// - static friction makes the rest point anywhere in the band where `|Km/Rm V - Ks theta|
-///   <= tau_s`: the formula assumes the arm came to rest at the band's edge while still
-///   approaching (friction opposing). After an overshoot it may rest inside the band, so the
-///   estimate is only known to lie in `ks_band`, +-`tau_s / (Km/Rm V)`, about +-19 % at 1 V;
-///   a larger step narrows it. Without friction (`tau_s = 0`) it is exact up to quantisation
-///   (one count in 1.9 rad: 0.2 %).
+///   <= tau_s`, so one rest point only places `Ks` in `ks_band`, +-`tau_s / (Km/Rm V)`
+///   (about +-19 % at 1 V). The report's formula assumes the arm came to rest at the band's
+///   edge while still approaching; `ks_settled_side` takes the friction sign of the side the
+///   arm actually settled from, which is right for a creeping approach but not after an
+///   oscillation;
+/// - after an oscillation, each half-cycle between two turning points `P_i -> P_{i+1}` of a
+///   second-order arm with Coulomb friction is a free response about the centre
+///   `theta_c -+ f` (`f = tau_s / Ks`, sign by the direction of motion): `P_{i+1} = (1 + r)
+///   (theta_c -+ f) - r P_i`, `r` the half-cycle decay. The least-squares fit of `(theta_c,
+///   f, r)` to three or more half-cycles (or of `(theta_c, r)` with the given `tau_s` to the
+///   two of a single overshoot, the usual case) gives the centre where the cable balances the
+///   motor, so `ks_both_sides` does not depend on where in the band the arm stopped
+///   (measured on unseen plants: `tests/ident_unseen_plants.rs`). The free pendulum's
+///   coupling makes it approximate. Without friction (`tau_s = 0`) every estimate is exact
+///   up to quantisation (one count in 1.9 rad: 0.2 %).
 pub fn cable_stiffness(
     rec: &Record,
     p: &Params,
@@ -147,14 +177,181 @@ pub fn cable_stiffness(
     }
     let kv = p.Km / p.Rm;
     let s = v.signum();
-    let ks = (kv * v - s * tau_s) / theta_eq;
+    // Turning points of s * (theta - th0): reversals by more than a few counts.
+    let y: Vec<f64> = rec.theta[ks_step..i0]
+        .iter()
+        .map(|th| s * (th - th0))
+        .collect();
+    let tp = turning_points(&y, 4.0 * RES);
+    let mut pts = vec![0.0];
+    pts.extend(tp.iter().copied());
+    let rest = s * theta_eq;
+    // The last motion into the rest: from below when the previous turning point is below it.
+    let last = *pts.last().unwrap_or(&0.0);
+    let settled_from: i8 = if (rest - last).abs() < 2.0 * RES && pts.len() >= 2 {
+        if pts[pts.len() - 2] < rest {
+            1
+        } else {
+            -1
+        }
+    } else if last < rest {
+        1
+    } else {
+        -1
+    };
+    if (rest - last).abs() >= 2.0 * RES {
+        pts.push(rest);
+    }
+    let ks_settled_side = (kv * v - s * f64::from(settled_from) * tau_s) / theta_eq;
+    let both = centre_fit(&pts, tau_s / (kv * v.abs()));
+    let ks_both_sides = both.map(|(c, _)| kv * v.abs() / c);
+    let tau_s_both_sides = both.map(|(c, f)| f * kv * v.abs() / c);
     let a = (kv * v - s * tau_s) / theta_eq;
     let b = (kv * v + s * tau_s) / theta_eq;
     Ok(StiffnessEstimate {
         theta_eq,
         v,
-        ks,
+        ks: ks_both_sides.unwrap_or(ks_settled_side),
+        ks_settled_side,
+        settled_from,
+        ks_both_sides,
+        tau_s_both_sides,
+        turning_points: pts.len(),
         ks_band: (a.min(b), a.max(b)),
+    })
+}
+
+/// Values of `y` at its reversals by more than `h` (the first motion is upwards).
+fn turning_points(y: &[f64], h: f64) -> Vec<f64> {
+    let mut out = vec![];
+    let mut dir = 1.0;
+    let mut ext = f64::NEG_INFINITY;
+    for &v in y {
+        if dir * v > dir * ext || ext == f64::NEG_INFINITY {
+            ext = v;
+        } else if dir * (ext - v) > h {
+            out.push(ext);
+            dir = -dir;
+            ext = v;
+        }
+    }
+    out
+}
+
+/// Least-squares centre `theta_c` and friction offset `f` of a Coulomb-damped second-order
+/// oscillation from its turning points `P_0..P_m` (`P_0` the start, moving up first):
+/// `P_{i+1} = A - d_i B - r P_i` with `A = (1 + r) theta_c`, `B = (1 + r) f`, `d_i = +-1`.
+/// With three or more half-cycles all of `(theta_c, f, r)` are fitted; with two, `f =
+/// phi theta_c` from the known friction ratio `phi = tau_s / (Km/Rm V)` closes the system.
+/// `None` with fewer half-cycles or a fit outside `0 < r < 1`, `theta_c > 0`.
+fn centre_fit(pts: &[f64], phi: f64) -> Option<(f64, f64)> {
+    let m = pts.len().checked_sub(1)?;
+    let (c, f, r) = match m {
+        0 | 1 => return None,
+        2 => {
+            // P1 = (1 + r) theta_c (1 - phi), P2 = (1 + r) theta_c (1 + phi) - r P1.
+            let (p1, p2) = (pts[1], pts[2]);
+            if !(phi >= 0.0 && phi < 1.0 && p1 > 0.0) {
+                return None;
+            }
+            let r = (1.0 + phi) / (1.0 - phi) - p2 / p1;
+            let c = p1 / ((1.0 - phi) * (1.0 + r));
+            (c, phi * c, r)
+        }
+        _ => {
+            let mut ata = nalgebra::Matrix3::<f64>::zeros();
+            let mut aty = nalgebra::Vector3::<f64>::zeros();
+            for i in 0..m {
+                let d = if i % 2 == 0 { 1.0 } else { -1.0 };
+                let row = nalgebra::Vector3::new(1.0, -d, -pts[i]);
+                ata += row * row.transpose();
+                aty += row * pts[i + 1];
+            }
+            let x = ata.lu().solve(&aty)?;
+            (x[0] / (1.0 + x[2]), x[1] / (1.0 + x[2]), x[2])
+        }
+    };
+    (r > 0.0 && r < 1.0 && c > 0.0).then_some((c, f))
+}
+
+/// Cable stiffness from rests approached from both sides (2.3.2).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BothSidesStiffness {
+    /// The voltage of the two holds [V].
+    pub v: f64,
+    /// Rest angles (relative to the start) reached from below and from above [rad].
+    pub theta_below: f64,
+    pub theta_above: f64,
+    /// `Ks = Km/Rm V / ((theta_below + theta_above) / 2)` [N m/rad].
+    pub ks: f64,
+    /// `tau_s = Ks (theta_above - theta_below) / 2` [N m].
+    pub tau_s: f64,
+}
+
+/// Cable stiffness from two holds at the same voltage, one reached by a slow rise and one by
+/// a slow fall (`scenarios/ident_stiffness_both_sides.toml`). A creeping arm stops at the
+/// edge of the static-friction band on the side it comes from, `Ks theta = Km/Rm V -+
+/// tau_s`, so the mean of the two rests is the cable's balance: `Ks` does not depend on
+/// `tau_s`, and the half-difference gives `tau_s` too.
+///
+/// Holds are runs of constant voltage at least `window` long; the last `window` seconds of
+/// the last rising-approach and the last falling-approach hold at the same voltage (within 1
+/// %) are used. Assumptions and accuracy: the ramps are slow enough to be quasi-static (the
+/// shipped 0.025 V/s lags the rest by about `b1 rate / Ks`, 0.2 % of the angle), the arm starts
+/// at rest at the cable's zero; measured on unseen plants in `tests/ident_unseen_plants.rs`.
+pub fn cable_stiffness_both_sides(
+    rec: &Record,
+    p: &Params,
+    window: f64,
+) -> Result<BothSidesStiffness, IdentError> {
+    rec.validate(10)?;
+    let ts = rec.ts();
+    let need = (window / ts).round().max(5.0) as usize;
+    // Runs of constant voltage: (start, end exclusive).
+    let mut runs = vec![];
+    let mut a = 0;
+    for k in 1..=rec.len() {
+        if k == rec.len() || (rec.v[k] - rec.v[k - 1]).abs() > 1e-9 {
+            if k - a >= need && a > 0 {
+                runs.push((a, k));
+            }
+            a = k;
+        }
+    }
+    let th0 = rec.theta[0];
+    let hold = |&(a, b): &(usize, usize)| {
+        let v = rec.v[a];
+        let from_below = rec.v[a - 1] < v;
+        let theta = mean(&rec.theta[b - need..b]) - th0;
+        (v, from_below, theta)
+    };
+    let holds: Vec<(f64, bool, f64)> = runs.iter().map(hold).collect();
+    let above = holds.iter().rev().find(|h| !h.1);
+    let below = above.and_then(|ab| {
+        holds
+            .iter()
+            .rev()
+            .find(|h| h.1 && (h.0 - ab.0).abs() <= 0.01 * ab.0.abs())
+    });
+    let (Some(&(v, _, th_a)), Some(&(_, _, th_b))) = (above, below) else {
+        return Err(IdentError::NotFound(format!(
+            "need two holds of at least {window} s at the same voltage, one reached rising and one falling (scenarios/ident_stiffness_both_sides.toml)"
+        )));
+    };
+    let centre = 0.5 * (th_a + th_b);
+    if !(centre.abs() > 10.0 * RES) || centre.signum() != v.signum() {
+        return Err(IdentError::NotFound(
+            "the arm did not move with the holds' voltage: not a stiffness experiment".into(),
+        ));
+    }
+    let kv = p.Km / p.Rm;
+    let ks = kv * v / centre;
+    Ok(BothSidesStiffness {
+        v,
+        theta_below: th_b,
+        theta_above: th_a,
+        ks,
+        tau_s: ks * (th_a - th_b).abs() / 2.0,
     })
 }
 
@@ -175,8 +372,11 @@ pub struct MotorEstimate {
     pub tau_lag: f64,
     /// `Br = (Km/Rm dV - tau_s) / omega_ss - Km^2/Rm` [N m s/rad].
     pub br: f64,
-    /// `Jm + Jh = tau (Br + Km^2/Rm)` [kg m^2].
+    /// `Jm + Jh = tau_lag (Br + Km^2/Rm)` [kg m^2] (the lag estimate of the time constant:
+    /// the 63.2 % crossing reads a differentiated, quantised speed).
     pub jmh: f64,
+    /// `Jm + Jh = tau (Br + Km^2/Rm)` with the 63.2 % crossing (the report's) [kg m^2].
+    pub jmh_63: f64,
 }
 
 /// The motor-only step (arm removed, 2.3.3): `theta_dot / V = K / (1 + s tau)` with
@@ -192,7 +392,8 @@ pub struct MotorEstimate {
 ///   about a 20 % error in `Br` on the bare motor: this experiment gives
 ///   `Jm + Jh` well (a few percent) and `Br` only roughly; the arm experiment or the SEM gives
 ///   a better `Br`. `tau` from the 63.2 % crossing is good to a few percent at 2 ms sampling
-///   (tau is about 33 ms); `tau_lag` is better.
+///   (tau is about 33 ms, and a few samples of a quantised derivative decide the crossing);
+///   `tau_lag`, from the whole steady-state ramp, is better, so `jmh` uses it.
 pub fn motor_step(
     rec: &Record,
     p: &Params,
@@ -240,7 +441,8 @@ pub fn motor_step(
         tau,
         tau_lag,
         br: b1 - p.Km * p.Km / p.Rm,
-        jmh: tau * b1,
+        jmh: tau_lag * b1,
+        jmh_63: tau * b1,
     })
 }
 
@@ -528,6 +730,23 @@ fn find_step(v: &[f64]) -> Result<(usize, f64), IdentError> {
         .position(|&x| (x - v0).abs() > 0.5 * dv.abs())
         .ok_or_else(|| IdentError::NotFound("no voltage step in the record".into()))?;
     Ok((k, dv))
+}
+
+/// Mean of `y` over a centred window of `2 m + 1` samples (shrunk at the ends).
+fn moving_mean(y: &[f64], m: usize) -> Vec<f64> {
+    let n = y.len();
+    let mut cum = Vec::with_capacity(n + 1);
+    cum.push(0.0);
+    for &v in y {
+        cum.push(cum.last().unwrap() + v);
+    }
+    (0..n)
+        .map(|k| {
+            let a = k.saturating_sub(m);
+            let b = (k + m).min(n - 1);
+            (cum[b + 1] - cum[a]) / (b + 1 - a) as f64
+        })
+        .collect()
 }
 
 /// Least-squares slope of `y` over a centred window of `2 m + 1` samples (shrunk at the ends).

@@ -17,21 +17,28 @@
 //! `J'J` and `J'r` are accumulated during the simulation itself, so no `N x n` Jacobian is
 //! stored.
 //!
-//! The report fits alpha only (theta weight 0): on the rig theta shifts away from the cable's
-//! zero through static friction, which the model lacks, and fitting it degrades alpha.
+//! Defaults (chosen on units drawn +-25 % from the report, `tests/ident_unseen_plants.rs`):
+//! the fit starts from the report's values and fits `Jp, Jtot, Br, Bp` *and* `Ks` (a unit's
+//! cable stiffness is as unknown as the rest, and a wrong fixed `Ks` biases the others), with
+//! both angles weighted equally. The report fits alpha only (theta weight 0): on the rig theta
+//! shifts away from the cable's zero through static friction, which the model lacks, and
+//! fitting it degraded alpha there. On a unit's own simulation, alpha alone left `Bp` 2.6-4.4 %
+//! off on the shipped sine + sawtooth (its interval missing the truth), both angles 0.2 %. On
+//! a rig whose arm sticks, cut the record to where the arm moves, or pass `w_theta = 0`.
 //!
-//! Accuracy (tests in `ocp/tests/ident_sem.rs`, 20 s at 2 ms, true plant 15-20 % off the warm
-//! start, quantisation and 0.5-count noise): within 0.2 % on Jp, Jtot, Br, Bp with the "sine
-//! at resonance + sawtooth" excitation, within 1 % with the chirp (Bp is the least determined:
-//! its 95 % interval is about +-1.8 % from a chirp). The model has no static friction: on the
-//! simulator with the dead-zone friction model the errors grow to about 2 %, and with
-//! Coulomb friction plus stiction (the arm sticks whenever the sawtooth is below the
-//! breakaway voltage) the fit is wrong (Br and Bp run into their bounds). On such data use
-//! larger voltages, or cut the record to where the arm moves.
+//! Accuracy on 12 unseen units x 2 noise seeds (1.5 mrad noise, quantised, through the shipped
+//! scenarios; figures in `docs/identification.md`): every parameter within 2 % on the sine +
+//! sawtooth and on the chirp. The model has no static friction: on the simulator with the
+//! dead-zone friction model the errors grow to about 2 %, and with Coulomb friction plus
+//! stiction (the arm sticks whenever the sawtooth is below the breakaway voltage) the fit is
+//! wrong. On such data use larger voltages, or cut the record to where the arm moves.
 //!
-//! Uncertainty: `cov(p) = sigma^2 (J'J)^-1` in physical units with `sigma^2 = 2 cost /
-//! (N - n)`, assuming white residuals; quantisation and model error are not white, so treat
-//! the 95 % intervals as a lower bound on the true uncertainty.
+//! Uncertainty: the Newey-West sandwich `H^-1 S H^-1` (`H = J'J`, `S` the residual gradients'
+//! covariance with `hac_lag` samples of autocorrelation), in physical units. Quantisation and
+//! model error make the residuals coloured, and the white-residual `sigma^2 (J'J)^-1` (still
+//! available as `hac_lag = 0`) then held the truth in far fewer than 95 % of the cases. Each
+//! parameter whose 95 % interval is wider than `warn_rel_ci` (5 %) is named in
+//! `SemResult::warnings`: the log does not excite it enough to identify it.
 
 use super::{nrmse, IdentError, Record};
 use nalgebra::{DMatrix, DVector, Matrix4, Vector4};
@@ -77,15 +84,28 @@ pub struct SemSettings {
     pub tol_step: f64,
     /// Initial Levenberg-Marquardt damping (relative to the diagonal of `J'J`).
     pub lambda0: f64,
+    /// Lag window of the residual autocorrelation in the covariance (Newey-West, samples):
+    /// the residuals of a quantised, noisy record are not white, and `sigma^2 (J'J)^-1`
+    /// then understates the uncertainty. 0 = the white-residual formula.
+    pub hac_lag: usize,
+    /// Warn when a parameter's 95 % interval is wider than this fraction of its value (the
+    /// log does not excite it enough to identify it).
+    pub warn_rel_ci: f64,
 }
 
 impl Default for SemSettings {
     fn default() -> Self {
         Self {
-            params: vec![IdParam::Jp, IdParam::Jtot, IdParam::Br, IdParam::Bp],
+            params: vec![
+                IdParam::Jp,
+                IdParam::Jtot,
+                IdParam::Br,
+                IdParam::Bp,
+                IdParam::Ks,
+            ],
             bound_factors: (0.5, 2.0),
             w_alpha: 1.0,
-            w_theta: 0.0,
+            w_theta: 1.0,
             method: Method::Rk2,
             initial: InitialState::AtRestFromData,
             fit_x0: true,
@@ -93,6 +113,8 @@ impl Default for SemSettings {
             tol_cost: 1e-9,
             tol_step: 1e-7,
             lambda0: 1e-3,
+            hac_lag: 100,
+            warn_rel_ci: 0.05,
         }
     }
 }
@@ -123,6 +145,9 @@ impl SemSettings {
             || !(self.lambda0 > 0.0)
         {
             return bad("max_iter, tol_cost, tol_step and lambda0 must be > 0".into());
+        }
+        if !(self.warn_rel_ci > 0.0) {
+            return bad(format!("warn_rel_ci must be > 0, got {}", self.warn_rel_ci));
         }
         if let InitialState::FromData { n } = self.initial {
             if n < 2 {
@@ -182,6 +207,9 @@ pub struct SemResult {
     /// The warm start with the fitted values written in (save with `Params::save`).
     #[serde(skip)]
     pub params: Params,
+    /// What the fit cannot vouch for: a parameter the log does not excite enough (95 %
+    /// interval wider than `warn_rel_ci`), at a bound, or not separable from another one.
+    pub warnings: Vec<String>,
 }
 
 /// Simulate the record's input with `p` from the settings' initial state; returns the states.
@@ -227,6 +255,7 @@ fn evaluate(
     s: &SemSettings,
     want_derivs: bool,
     sens: &mut [Vector4<f64>],
+    mut rows: Option<&mut Vec<DVector<f64>>>,
 ) -> Eval {
     let m = Model::new(p);
     let ts = rec.ts();
@@ -266,6 +295,9 @@ fn evaluate(
                 for b in a..np {
                     jtj[(a, b)] += ja[a] * ja[b] + jt[a] * jt[b];
                 }
+            }
+            if let Some(rows) = rows.as_deref_mut() {
+                rows.push(DVector::from_fn(np, |a, _| ja[a] * ra + jt[a] * rt));
             }
         }
         if k + 1 == rec.len() {
@@ -346,7 +378,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
         z[c] = base_x0[c - npar];
     }
     let mut p = *warm;
-    let mut ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
+    let mut ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens, None);
     if !ev.cost.is_finite() {
         return Err(IdentError::NotFound(
             "the warm-start simulation diverges".into(),
@@ -397,7 +429,16 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
             }
             let step = &zn - &z;
             let pn = with_values(warm, s, &p0, &zn);
-            let cost_n = evaluate(rec, &pn, &x0_of(s, &base_x0, &zn), s, false, &mut sens).cost;
+            let cost_n = evaluate(
+                rec,
+                &pn,
+                &x0_of(s, &base_x0, &zn),
+                s,
+                false,
+                &mut sens,
+                None,
+            )
+            .cost;
             // Predicted decrease of the Gauss-Newton model along the projected step.
             let pred = -(step.dot(&ev.jtr) + 0.5 * step.dot(&(&ev.jtj * &step)));
             if cost_n.is_finite() && cost_n < ev.cost {
@@ -417,7 +458,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
                 let rel = (ev.cost - cost_n) / ev.cost;
                 z = zn;
                 p = pn;
-                ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
+                ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens, None);
                 if rel < s.tol_cost || step.rows(0, npar).amax() < s.tol_step {
                     status = SemStatus::Converged;
                     break 'outer;
@@ -435,22 +476,27 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
             }
         }
     }
-    // Covariance in log units, then physical: cov_p = diag(p) cov_z diag(p).
-    let nres = rec.len() * (usize::from(s.w_alpha > 0.0) + usize::from(s.w_theta > 0.0));
-    let sigma2 = 2.0 * ev.cost / (nres.saturating_sub(np).max(1)) as f64;
+    // Covariance in log units (sandwich with the residuals' autocorrelation), then physical:
+    // cov_p = diag(p) cov_z diag(p).
+    let mut rows = Vec::with_capacity(rec.len());
+    let evf = evaluate(
+        rec,
+        &p,
+        &x0_of(s, &base_x0, &z),
+        s,
+        true,
+        &mut sens,
+        Some(&mut rows),
+    );
     let vals: Vec<f64> = (0..npar).map(|j| p0[j] * z[j].exp()).collect();
-    let cov_z = ev
-        .jtj
-        .clone()
-        .try_inverse()
-        .unwrap_or_else(|| DMatrix::from_element(np, np, f64::INFINITY));
+    let cov_z = covariance(&evf.jtj, &rows, evf.cost, s);
     let mut cov = DMatrix::zeros(npar, npar);
     for a in 0..npar {
         for b in 0..npar {
-            cov[(a, b)] = sigma2 * cov_z[(a, b)] * vals[a] * vals[b];
+            cov[(a, b)] = cov_z[(a, b)] * vals[a] * vals[b];
         }
     }
-    let fitted = (0..npar)
+    let fitted: Vec<FittedParam> = (0..npar)
         .map(|j| {
             let std = cov[(j, j)].max(0.0).sqrt();
             FittedParam {
@@ -465,6 +511,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
             }
         })
         .collect();
+    let warnings = warnings(&fitted, &cov, s.warn_rel_ci);
     let x0 = x0_of(s, &base_x0, &z);
     let sim = simulate(rec, &p, s.method, InitialState::Given(x0.into()));
     let col = |xs: &[State], i: usize| xs.iter().map(|x| x[i]).collect::<Vec<f64>>();
@@ -481,5 +528,88 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
         nrmse_theta: nrmse(&rec.theta, &col(&sim, 0)),
         x0: x0.into(),
         params: p,
+        warnings,
     })
+}
+
+/// Parameter covariance in log units. With `hac_lag = L > 0` the Newey-West sandwich
+/// `H^-1 S H^-1`, `H = J'J`, `S = sum_{|l| <= L} (1 - |l|/(L+1)) sum_k g_k g_{k+l}'` with
+/// `g_k` the gradient of sample `k`'s squared residuals: consistent when the residuals are
+/// correlated over up to `L` samples (quantisation of a slowly moving angle, unmodelled
+/// dynamics), where `sigma^2 H^-1` is too small. `L = 0`: `sigma^2 H^-1`, `sigma^2 = 2 cost /
+/// (N - n)`.
+fn covariance(
+    jtj: &DMatrix<f64>,
+    rows: &[DVector<f64>],
+    cost: f64,
+    s: &SemSettings,
+) -> DMatrix<f64> {
+    let np = jtj.nrows();
+    let Some(hinv) = inverse(jtj) else {
+        return DMatrix::from_element(np, np, f64::INFINITY);
+    };
+    if s.hac_lag == 0 {
+        let nres = rows.len() * (usize::from(s.w_alpha > 0.0) + usize::from(s.w_theta > 0.0));
+        let sigma2 = 2.0 * cost / (nres.saturating_sub(np).max(1)) as f64;
+        return hinv * sigma2;
+    }
+    let n = rows.len();
+    let mut meat = DMatrix::<f64>::zeros(np, np);
+    for l in 0..=s.hac_lag.min(n.saturating_sub(1)) {
+        let w = 1.0 - l as f64 / (s.hac_lag + 1) as f64;
+        let mut c = DMatrix::<f64>::zeros(np, np);
+        for k in 0..n - l {
+            c.ger(1.0, &rows[k], &rows[k + l], 1.0);
+        }
+        if l == 0 {
+            meat += c;
+        } else {
+            meat += (&c + c.transpose()) * w;
+        }
+    }
+    // Small-sample correction as in `sigma^2 = 2 cost / (N - n)`.
+    let dof = n as f64 / (n.saturating_sub(np).max(1)) as f64;
+    &hinv * meat * &hinv * dof
+}
+
+/// Inverse of the small dense Gauss-Newton matrix; `None` when singular or not finite.
+fn inverse(m: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    m.clone()
+        .try_inverse()
+        .filter(|inv| inv.iter().all(|v| v.is_finite()))
+}
+
+/// The fit's caveats: weakly excited, at a bound, or nearly collinear parameters.
+fn warnings(fitted: &[FittedParam], cov: &DMatrix<f64>, warn_rel_ci: f64) -> Vec<String> {
+    let mut out = vec![];
+    for (j, f) in fitted.iter().enumerate() {
+        let half = 1.96 * f.std / f.value.abs();
+        if !half.is_finite() || half > warn_rel_ci {
+            out.push(format!(
+                "{} is not excited enough by this log to be identified: 95 % interval +-{:.1} % (limit {:.1} %)",
+                f.param.key(),
+                100.0 * half,
+                100.0 * warn_rel_ci
+            ));
+        }
+        if f.at_bound {
+            out.push(format!(
+                "{} ended at its bound [{:.4e}, {:.4e}]: the log, the model or the warm start is off",
+                f.param.key(),
+                f.lower,
+                f.upper
+            ));
+        }
+        for (i, g) in fitted.iter().enumerate().take(j) {
+            let r = cov[(i, j)] / (cov[(i, i)] * cov[(j, j)]).sqrt();
+            if r.abs() > 0.995 {
+                out.push(format!(
+                    "{} and {} are not separable in this log (correlation {r:+.4})",
+                    g.param.key(),
+                    f.param.key()
+                ));
+            }
+        }
+    }
+    out
 }

@@ -193,3 +193,25 @@ fn sem_on_the_plant_simulator_with_mismatch_quantisation_and_noise() {
     assert_eq!(res.status, SemStatus::Converged);
     check(&res, &truth, 0.02);
 }
+
+#[test]
+fn a_log_that_does_not_excite_the_pendulum_warns() {
+    // A slow 0.5 V step: the arm moves, the pendulum barely swings (no resonance passed), so
+    // Bp and Jp cannot be told apart from the data and the fit says so.
+    let p_true = truth();
+    let e = Excitation::Step {
+        amplitude: 0.5,
+        t0: 0.2,
+    };
+    let rec = experiment(&p_true, &e, 1500, 3);
+    let res = sem(&rec, &Params::default(), &SemSettings::default()).unwrap();
+    assert!(
+        res.warnings.iter().any(|w| w.starts_with("Bp ")),
+        "{:?}",
+        res.warnings
+    );
+    // The shipped chirp excites everything: no warning.
+    let rec = experiment(&p_true, &Excitation::default_chirp(), 10000, 3);
+    let res = sem(&rec, &Params::default(), &SemSettings::default()).unwrap();
+    assert!(res.warnings.is_empty(), "{:?}", res.warnings);
+}
