@@ -16,6 +16,8 @@
 //! - [`excite`]: the experiments' input signals (ramp, step, sine, chirp, sine at resonance +
 //!   sawtooth) and [`synth`]: a reference "true plant" to generate data from them.
 //! - [`noise`]: the generative process-noise estimate (8.2.3, 11).
+//! - [`plan`]: the next experiment placed on the unit's own resonance (sine frequency, chirp
+//!   band, amplitudes within limits) from the parameters a first log gave.
 
 // `!(x > 0.0)` is deliberate throughout: it rejects NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -25,6 +27,7 @@ pub mod excite;
 pub mod freqval;
 pub mod log;
 pub mod noise;
+pub mod plan;
 pub mod sem;
 pub mod synth;
 
