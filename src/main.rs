@@ -17,6 +17,7 @@ mod cli {
     pub mod fhocp;
     pub mod freq;
     pub mod identify;
+    pub mod identify_all;
     pub mod plant;
     pub mod plot;
     pub mod qp;

@@ -1,4 +1,5 @@
-//! `qube identify {friction|stiffness|motor|pendulum|arm|sem|noise} LOG [...]`: identify
+//! `qube identify {friction|stiffness|stiffness-both|motor|pendulum|arm|sem|plan|noise|all} LOG
+//! [...]`: identify
 //! parameters from a logged experiment (report 2.3 and 8.2.3/11). Thin: read the log into a
 //! `Record`, call `qube_ident` (the noise estimate: `qube_mpc::kalman`), print.
 
@@ -46,6 +47,33 @@ pub enum Integrator {
     Rk4,
 }
 
+/// `qube identify all`.
+#[derive(Debug, Args)]
+pub struct AllArgs {
+    /// The experiments' logs (`qube run scenarios/ident_*.toml`), any subset, any order.
+    #[arg(value_name = "LOG", required = true)]
+    pub logs: Vec<PathBuf>,
+    /// The current parameters: compared with, and the warm start and known constants.
+    #[arg(long, value_name = "FILE")]
+    pub params: Option<PathBuf>,
+    /// Write the combined parameter file.
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+    /// Draw the model against the SEM log's measurement (PNG).
+    #[arg(long, value_name = "FIG.png")]
+    pub plot: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum PlanKindArg {
+    /// The report's sine at the (unit's) pendulum resonance, then a sawtooth.
+    SineSawtooth,
+    /// A chirp over the unit's band.
+    Chirp,
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum NoiseModel {
     /// Nonlinear one-step prediction (section 11).
@@ -76,6 +104,15 @@ pub enum Kind {
         tau_s: Option<f64>,
         /// Equilibrium window at the end of the record [s].
         #[arg(long, default_value_t = 2.0)]
+        window: f64,
+    },
+    /// Cable stiffness (and tau_s) from two rests at the same voltage, reached rising and
+    /// falling (`scenarios/ident_stiffness_both_sides.toml`): independent of static friction.
+    StiffnessBoth {
+        #[command(flatten)]
+        common: Common,
+        /// Length of each hold's averaging window [s].
+        #[arg(long, default_value_t = 3.0)]
         window: f64,
     },
     /// First-order motor step, arm removed (2.3.3): K, tau -> Br and Jm + Jh.
@@ -112,8 +149,10 @@ pub enum Kind {
     Sem {
         #[command(flatten)]
         common: Common,
-        /// Parameters to fit, comma-separated (Jp, Jtot, Br, Bp, Ks, Km).
-        #[arg(long, value_delimiter = ',', default_value = "Jp,Jtot,Br,Bp")]
+        /// Parameters to fit, comma-separated (Jp, Jtot, Br, Bp, Ks, Km). Default: Jp, Jtot,
+        /// Br, Bp and Ks (a unit's cable stiffness is as unknown as the rest; the report
+        /// fitted the first four from by-hand warm starts).
+        #[arg(long, value_delimiter = ',', default_value = "Jp,Jtot,Br,Bp,Ks")]
         fit: Vec<String>,
         /// Lower bound as a factor of the warm start.
         #[arg(long, default_value_t = 0.5)]
@@ -124,8 +163,9 @@ pub enum Kind {
         /// Weight of the alpha error.
         #[arg(long, default_value_t = 1.0)]
         w_alpha: f64,
-        /// Weight of the theta error (the report: 0).
-        #[arg(long, default_value_t = 0.0)]
+        /// Weight of the theta error (default 1: both angles; the report: 0, against the
+        /// arm's offset by static friction on the rig).
+        #[arg(long, default_value_t = 1.0)]
         w_theta: f64,
         #[arg(long, value_enum, default_value = "rk2")]
         integrator: Integrator,
@@ -135,6 +175,25 @@ pub enum Kind {
         #[arg(long)]
         fixed_x0: bool,
     },
+    /// Plan the next experiment on this unit: the SEM (default settings) on a first log,
+    /// the unit's resonances from it, and a scenario whose sine sits on the unit's pendulum
+    /// resonance (or whose chirp sweeps the unit's band), amplitudes within the limits the
+    /// shipped experiments reach on the report's plant.
+    Plan {
+        #[command(flatten)]
+        common: Common,
+        /// The experiment to write.
+        #[arg(long, value_enum, default_value = "sine-sawtooth")]
+        kind: PlanKindArg,
+        /// Where to write the scenario (default: print it).
+        #[arg(long, value_name = "FILE")]
+        scenario: Option<PathBuf>,
+    },
+    /// Every method on the given logs (each recognised by the scenario name stored in it):
+    /// the estimates side by side and against the current parameter file, implausible ones
+    /// flagged and left out, the combined parameter file (`--out`) and the SEM log's model
+    /// against its measurement (`--plot`).
+    All(AllArgs),
     /// Generative process-noise covariance Q (8.2.3, 11).
     Noise {
         #[command(flatten)]
@@ -163,6 +222,27 @@ fn load(c: &Common) -> Result<(Record, Params), String> {
     Ok((rec, p))
 }
 
+/// A by-hand estimate that is not positive is an error (the log is not this experiment, or
+/// the experiment did not work); one more than 3x away from the current value is a warning.
+fn plausible(log: &std::path::Path, est: &[(&str, f64, f64)]) -> Result<(), String> {
+    for &(k, v, cur) in est {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(format!(
+                "{}: {k} came out {v:.4e}, not positive: this log is not that experiment, or the experiment did not work",
+                log.display()
+            ));
+        }
+        if cur > 0.0 && !(v / cur > 1.0 / 3.0 && v / cur < 3.0) {
+            eprintln!(
+                "warning: {}: {k} = {v:.4e} is {:.3}x the current {cur:.4e}: implausible, check that the log is that experiment",
+                log.display(),
+                v / cur
+            );
+        }
+    }
+    Ok(())
+}
+
 fn save(c: &Common, p: &Params) -> Result<(), String> {
     if let Some(out) = &c.out {
         let file = std::path::Path::new("identified parameters");
@@ -187,8 +267,34 @@ fn emit<T: serde::Serialize>(json: bool, value: &T, text: String) -> Result<(), 
     Ok(())
 }
 
-/// `qube identify ...`.
+impl Kind {
+    /// The one log of a single-log command.
+    fn log(&self) -> Option<&std::path::Path> {
+        match self {
+            Kind::Friction { common, .. }
+            | Kind::Stiffness { common, .. }
+            | Kind::StiffnessBoth { common, .. }
+            | Kind::Motor { common, .. }
+            | Kind::Pendulum { common, .. }
+            | Kind::Arm { common, .. }
+            | Kind::Sem { common, .. }
+            | Kind::Plan { common, .. }
+            | Kind::Noise { common, .. } => Some(&common.log),
+            Kind::All(_) => None,
+        }
+    }
+}
+
+/// `qube identify ...`: errors name the log.
 pub fn run(args: IdentifyArgs) -> Result<(), String> {
+    let log = args.kind.log().map(|l| l.display().to_string());
+    run_kind(args).map_err(|m| match log {
+        Some(l) if !m.starts_with(&l) => format!("{l}: {m}"),
+        _ => m,
+    })
+}
+
+fn run_kind(args: IdentifyArgs) -> Result<(), String> {
     let e = |x: qube_ident::IdentError| x.to_string();
     match args.kind {
         Kind::Friction {
@@ -199,6 +305,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             let (rec, mut p) = load(&common)?;
             let r = byhand::static_friction(&rec, &p, threshold_counts * RES, creep_counts * RES)
                 .map_err(e)?;
+            plausible(&common.log, &[("tau_s", r.tau_s, p.tau_s)])?;
             p.tau_s = r.tau_s;
             let text = format!(
                 "static friction (2.3.1)\n  first motion at t = {:.3} s, |V| = {:.4} V -> tau_s = {:.4e} N m\n  extrapolated breakaway: {}\n",
@@ -221,11 +328,40 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             let (rec, mut p) = load(&common)?;
             let r =
                 byhand::cable_stiffness(&rec, &p, tau_s.unwrap_or(p.tau_s), window).map_err(e)?;
+            plausible(&common.log, &[("Ks", r.ks, p.Ks)])?;
             p.Ks = r.ks;
             let text = format!(
-                "cable stiffness (2.3.2)\n  theta_eq = {:.4} rad at V = {:.4} V -> Ks = {:.4e} N m/rad\n  band allowed by static friction: [{:.4e}, {:.4e}]\n",
-                r.theta_eq, r.v, r.ks, r.ks_band.0, r.ks_band.1
+                "cable stiffness (2.3.2)\n  theta_eq = {:.4} rad at V = {:.4} V, settled from {} -> Ks = {:.4e} N m/rad ({})\n  from the settling side: {:.4e}; from both sides ({} turning points): {}\n  band allowed by static friction: [{:.4e}, {:.4e}]\n",
+                r.theta_eq,
+                r.v,
+                if r.settled_from > 0 { "below" } else { "above" },
+                r.ks,
+                if r.ks_both_sides.is_some() { "centre of the oscillation" } else { "settling side" },
+                r.ks_settled_side,
+                r.turning_points,
+                match (r.ks_both_sides, r.tau_s_both_sides) {
+                    (Some(k), Some(t)) => format!("{k:.4e} (tau_s {t:.3e} N m)"),
+                    _ => "fewer than three half-cycles".into(),
+                },
+                r.ks_band.0,
+                r.ks_band.1
             );
+            emit(common.json, &r, text)?;
+            save(&common, &p)
+        }
+        Kind::StiffnessBoth { common, window } => {
+            let (rec, mut p) = load(&common)?;
+            let r = byhand::cable_stiffness_both_sides(&rec, &p, window).map_err(e)?;
+            let text = format!(
+                "cable stiffness from both sides (2.3.2)\n  rests at V = {:.4} V: theta {:.4} rad from below, {:.4} rad from above\n  Ks = {:.4e} N m/rad, tau_s = {:.4e} N m\n",
+                r.v, r.theta_below, r.theta_above, r.ks, r.tau_s
+            );
+            plausible(
+                &common.log,
+                &[("Ks", r.ks, p.Ks), ("tau_s", r.tau_s, p.tau_s)],
+            )?;
+            p.Ks = r.ks;
+            p.tau_s = r.tau_s;
             emit(common.json, &r, text)?;
             save(&common, &p)
         }
@@ -236,11 +372,12 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         } => {
             let (rec, mut p) = load(&common)?;
             let r = byhand::motor_step(&rec, &p, tau_s, half_window).map_err(e)?;
+            plausible(&common.log, &[("Jm + Jh", r.jmh, p.Jm + p.Jh)])?;
             p.Br = r.br.max(0.0);
             p.Jm = (r.jmh - p.Jh).max(0.0);
             let text = format!(
-                "motor step (2.3.3)\n  step {:+.3} V at t = {:.3} s, steady speed {:.3} rad/s\n  K = {:.4} rad/s/V, tau (63.2 %) = {:.4} s, tau (lag) = {:.4} s\n  Br = {:.4e} N m s/rad, Jm + Jh = {:.4e} kg m^2\n",
-                r.dv, r.t_step, r.omega_ss, r.k, r.tau, r.tau_lag, r.br, r.jmh
+                "motor step (2.3.3)\n  step {:+.3} V at t = {:.3} s, steady speed {:.3} rad/s\n  K = {:.4} rad/s/V, tau (63.2 %) = {:.4} s, tau (lag) = {:.4} s\n  Br = {:.4e} N m s/rad, Jm + Jh = {:.4e} kg m^2 (from the lag; {:.4e} from the 63.2 % crossing)\n",
+                r.dv, r.t_step, r.omega_ss, r.k, r.tau, r.tau_lag, r.br, r.jmh, r.jmh_63
             );
             emit(common.json, &r, text)?;
             save(&common, &p)
@@ -248,6 +385,7 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         Kind::Pendulum { common, min_counts } => {
             let (rec, mut p) = load(&common)?;
             let r = byhand::pendulum_free_response(&rec, &p, min_counts * RES).map_err(e)?;
+            plausible(&common.log, &[("Jp", r.jp, p.Jp), ("Bp", r.bp, p.Bp)])?;
             p.Jp = r.jp.max(0.0);
             p.Bp = r.bp.max(0.0);
             let text = format!(
@@ -260,6 +398,14 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
         Kind::Arm { common, ks, window } => {
             let (rec, mut p) = load(&common)?;
             let r = byhand::arm_step(&rec, &p, ks, window).map_err(e)?;
+            plausible(
+                &common.log,
+                &[
+                    ("Ks", r.ks, p.Ks),
+                    ("Jtot", r.jtot, p.jtot()),
+                    ("Br", r.br, p.Br),
+                ],
+            )?;
             p.Jtot = Some(r.jtot);
             p.Br = r.br.max(0.0);
             p.Ks = r.ks;
@@ -325,18 +471,72 @@ pub fn run(args: IdentifyArgs) -> Result<(), String> {
             );
             for f in &r.fitted {
                 text += &format!(
-                    "  {:<5} {:.5e}  (warm {:.5e}, 95 % CI [{:.5e}, {:.5e}]{})\n",
+                    "  {:<5} {:.5e}  (warm {:.5e}, 95 % CI [{:.5e}, {:.5e}] = +-{:.2} %{})\n",
                     f.param.key(),
                     f.value,
                     f.warm,
                     f.ci95.0,
                     f.ci95.1,
+                    100.0 * 1.96 * f.std / f.value.abs(),
                     if f.at_bound { ", AT BOUND" } else { "" }
                 );
+            }
+            for w in &r.warnings {
+                eprintln!("warning: {w}");
             }
             emit(common.json, &r, text)?;
             save(&common, &r.params)
         }
+        Kind::Plan {
+            common,
+            kind,
+            scenario,
+        } => {
+            let (rec, p) = load(&common)?;
+            let r = sem(&rec, &p, &SemSettings::default()).map_err(e)?;
+            for w in &r.warnings {
+                eprintln!("warning: {w}");
+            }
+            let plan = qube_ident::plan::plan(&r.params, &qube_ident::plan::PlanLimits::shipped())?;
+            let kind = match kind {
+                PlanKindArg::SineSawtooth => qube_ident::plan::PlanKind::SineSawtooth,
+                PlanKindArg::Chirp => qube_ident::plan::PlanKind::Chirp,
+            };
+            let toml =
+                qube_ident::plan::scenario_toml(&plan, kind, &format!("{}", common.log.display()));
+            let mut text = format!(
+                "unit from the first log (SEM, {:?}): pendulum {:.4} Hz (xi {:.4}){}\n  next: sine {:.4} V at {:.5} Hz (alpha +-{:.3} rad, theta +-{:.3} rad), chirp {:.3}-{:.3} Hz at {:.3} V\n",
+                r.status,
+                plan.sine_hz,
+                plan.resonances.pendulum.xi,
+                plan.resonances
+                    .arm
+                    .map(|m| format!(", arm {:.4} Hz (xi {:.3})", m.omega_d / (2.0 * std::f64::consts::PI), m.xi))
+                    .unwrap_or_default(),
+                plan.sine_amplitude,
+                plan.sine_hz,
+                plan.alpha_amplitude,
+                plan.theta_amplitude,
+                plan.chirp_f0_hz,
+                plan.chirp_f1_hz,
+                plan.chirp_amplitude
+            );
+            match &scenario {
+                Some(f) => {
+                    std::fs::write(f, &toml).map_err(|e| format!("{}: {e}", f.display()))?;
+                    text += &format!("wrote {}\n", f.display());
+                }
+                None if !common.json => text += &toml,
+                None => {}
+            }
+            emit(
+                common.json,
+                &serde_json::json!({ "plan": plan, "sem": r, "scenario": toml }),
+                text,
+            )?;
+            save(&common, &r.params)
+        }
+        Kind::All(a) => crate::cli::identify_all::run(a),
         Kind::Noise {
             common,
             model,

@@ -4,12 +4,14 @@
 //! - [`bode`]: Bode figures of the frequency validation (`qube freq`);
 //! - [`campaign`]: the campaign summary (`qube campaign`);
 //! - [`log`]: a run's log against time (`qube run`, `qube plot`).
+//! - [`ident`]: the identified model against the measurement (`qube identify all`).
 //!
 //! Text is drawn with DejaVu Sans embedded in the binary (the `dejavu` crate, registered with
 //! plotters' `ab_glyph` font backend), so drawing needs no system font library or font files.
 
 pub mod bode;
 pub mod campaign;
+pub mod ident;
 pub mod log;
 
 /// Register the embedded DejaVu Sans as plotters' `sans-serif` family (once; every figure
