@@ -148,10 +148,12 @@ pub struct StiffnessEstimate {
 ///   (theta_c -+ f) - r P_i`, `r` the half-cycle decay. The least-squares fit of `(theta_c,
 ///   f, r)` to three or more half-cycles (or of `(theta_c, r)` with the given `tau_s` to the
 ///   two of a single overshoot, the usual case) gives the centre where the cable balances the
-///   motor, so `ks_both_sides` does not depend on where in the band the arm stopped
-///   (measured on unseen plants: `tests/ident_unseen_plants.rs`). The free pendulum's
-///   coupling makes it approximate. Without friction (`tau_s = 0`) every estimate is exact
-///   up to quantisation (one count in 1.9 rad: 0.2 %).
+///   motor, so `ks_both_sides` would not depend on where in the band the arm stopped. But
+///   the free pendulum, set swinging by the step, shakes the arm within the band: measured on
+///   12 unseen units (`tests/ident_unseen_plants.rs`) the centre estimate was -9 .. +14 %
+///   off and the settling side -25 .. +15 %, while the band always held the truth. For `Ks`
+///   to 1 % use [`cable_stiffness_both_sides`]. Without friction (`tau_s = 0`) every estimate
+///   is exact up to quantisation (one count in 1.9 rad: 0.2 %).
 pub fn cable_stiffness(
     rec: &Record,
     p: &Params,
@@ -251,7 +253,7 @@ fn centre_fit(pts: &[f64], phi: f64) -> Option<(f64, f64)> {
         2 => {
             // P1 = (1 + r) theta_c (1 - phi), P2 = (1 + r) theta_c (1 + phi) - r P1.
             let (p1, p2) = (pts[1], pts[2]);
-            if !(phi >= 0.0 && phi < 1.0 && p1 > 0.0) {
+            if !((0.0..1.0).contains(&phi) && p1 > 0.0) {
                 return None;
             }
             let r = (1.0 + phi) / (1.0 - phi) - p2 / p1;

@@ -27,8 +27,8 @@
 //! a rig whose arm sticks, cut the record to where the arm moves, or pass `w_theta = 0`.
 //!
 //! Accuracy on 12 unseen units x 2 noise seeds (1.5 mrad noise, quantised, through the shipped
-//! scenarios; figures in `docs/identification.md`): every parameter within 2 % on the sine +
-//! sawtooth and on the chirp. The model has no static friction: on the simulator with the
+//! scenarios; figures in `docs/identification.md`): every parameter within 0.5 % on the sine +
+//! sawtooth; on the chirp within 0.4 % except Bp (within 1.8 %). The model has no static friction: on the simulator with the
 //! dead-zone friction model the errors grow to about 2 %, and with Coulomb friction plus
 //! stiction (the arm sticks whenever the sawtooth is below the breakaway voltage) the fit is
 //! wrong. On such data use larger voltages, or cut the record to where the arm moves.
@@ -36,7 +36,8 @@
 //! Uncertainty: the Newey-West sandwich `H^-1 S H^-1` (`H = J'J`, `S` the residual gradients'
 //! covariance with `hac_lag` samples of autocorrelation), in physical units. Quantisation and
 //! model error make the residuals coloured, and the white-residual `sigma^2 (J'J)^-1` (still
-//! available as `hac_lag = 0`) then held the truth in far fewer than 95 % of the cases. Each
+//! available as `hac_lag = 0`) held the truth in 95 of 240 cases on those units, the sandwich in
+//! 240 of 240. Each
 //! parameter whose 95 % interval is wider than `warn_rel_ci` (5 %) is named in
 //! `SemResult::warnings`: the log does not excite it enough to identify it.
 
