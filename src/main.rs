@@ -21,6 +21,7 @@ mod cli {
     pub mod flags;
     pub mod freq;
     pub mod identify;
+    pub mod identify_all;
     pub mod log;
     pub mod plant;
     pub mod plot;
