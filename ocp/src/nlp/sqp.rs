@@ -261,6 +261,23 @@ pub struct SqpSettings {
     /// The feedback rollout is tried only while the l1 infeasibility (defects plus bound
     /// violation) is at most this (infinity = always, 0 = only from feasible iterates).
     pub rollout_below_infeasibility: f64,
+    /// Reject every line-search trial whose state-bound violation (l1, nodes `1..=N`)
+    /// exceeds the current iterate's: from a guess within the bounds the iterates then keep
+    /// them (the multiple-shooting trial `w + t dw` between two points within the node
+    /// bounds does; a feedback rollout that leaves them is not taken).
+    ///
+    /// Why: with the filter, a trial that trades a large defect for a bound violation is
+    /// acceptable, and once the arm bound is violated the soft-bound multipliers (the l1
+    /// penalty, [`SqpSettings::soft_state_l1`]) make the exact Hessian so indefinite that the
+    /// inertia correction damps every later step (measured on re-plans from states with the
+    /// arm moving towards its bound: `delta` ~ 1e4 for hundreds of iterations). Off by
+    /// default: the report's cold solves pass through bound-violating iterates on their way.
+    pub monotone_bounds: bool,
+    /// With soft state bounds ([`SqpSettings::soft_state_l1`] > 0), retry a subproblem the
+    /// QP backend calls infeasible as a numerical failure (stiffer proximal term) instead of
+    /// ending with [`SqpStatus::QpInfeasible`]: such a subproblem is always feasible. Off by
+    /// default (the report's solves never meet one).
+    pub retry_infeasible_qp: bool,
 }
 
 /// Line-search acceptance rule.
@@ -311,6 +328,8 @@ impl Default for SqpSettings {
             stop_when_feasible: false,
             delta_init: 1e-4,
             rollout_below_infeasibility: f64::INFINITY,
+            monotone_bounds: false,
+            retry_infeasible_qp: false,
         }
     }
 }
@@ -456,6 +475,8 @@ pub struct Sqp<S> {
     kff: Vec<f64>,
     /// Last inertia-correction weight (0 = none was needed).
     delta_last: f64,
+    /// Horizon and substeps the workspace was sized for ([`Sqp::set_problem`]).
+    capacity: (usize, usize),
 }
 
 impl<S: QpSolver<4, 1>> Sqp<S> {
@@ -493,6 +514,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
             pvec: vec![Vector4::zeros(); n + 1],
             kff: vec![0.0; n],
             delta_last: 0.0,
+            capacity: (n, ocp.spec.substeps),
             ocp,
             settings,
             qp_solver,
@@ -529,6 +551,57 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         self.project_all = false;
         self.build_qp(reg);
         &self.qp
+    }
+
+    /// Replace the problem, keeping the workspace: a new initial state, plant, cost, bounds
+    /// or a shorter horizon (at most the intervals and substeps the solver was built for).
+    /// No allocation (the vectors shrink and regrow within their capacity). The guess is
+    /// kept (truncated or extended with its last node and input) and projected into the new
+    /// bounds; the multipliers are reset to zero.
+    ///
+    /// Why: a planner re-solves the same problem from a new state many times; building a
+    /// new [`Sqp`] each time allocates its whole workspace.
+    pub fn set_problem(&mut self, ocp: MsOcp) -> Result<(), SqpError> {
+        ocp.validate()?;
+        let (cap_n, cap_m) = self.capacity;
+        if ocp.n > cap_n || ocp.spec.substeps > cap_m {
+            return Err(SqpError::Problem(format!(
+                "{} intervals of {} substeps exceed the workspace ({cap_n} intervals of {cap_m})",
+                ocp.n, ocp.spec.substeps
+            )));
+        }
+        let n = ocp.n;
+        let (xl, ul) = (
+            *self.x.last().expect("n + 1 >= 1 nodes"),
+            self.u.last().copied().unwrap_or(0.0),
+        );
+        let zero4 = Vector4::zeros();
+        let zero_eval = self.evals[0];
+        self.qp.stages.resize(n, crate::qp::Stage::zeros());
+        for sol in [&mut self.qp_sol, &mut self.qp_warm] {
+            sol.x.resize(n + 1, zero4);
+            sol.u.resize(n, Vector1::zeros());
+            sol.lam.resize(n + 1, zero4);
+        }
+        self.evals.resize(n, zero_eval);
+        self.x.resize(n + 1, xl);
+        self.u.resize(n, ul);
+        self.lam.resize(n + 1, zero4);
+        self.lam.iter_mut().for_each(|l| *l = zero4);
+        for v in [&mut self.xt, &mut self.xr] {
+            v.resize(n + 1, zero4);
+        }
+        for v in [&mut self.ut, &mut self.ur] {
+            v.resize(n, 0.0);
+        }
+        self.gains.resize(n, nalgebra::RowVector4::zeros());
+        self.pmat.resize(n + 1, Matrix4::zeros());
+        self.pvec.resize(n + 1, zero4);
+        self.kff.resize(n, 0.0);
+        self.delta_last = 0.0;
+        self.ocp = ocp;
+        self.ocp.project_guess(&mut self.x, &mut self.u);
+        Ok(())
     }
 
     /// Give the QP backend back (to reuse its workspace for another problem).
@@ -1014,6 +1087,8 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                 // term and the cost-to-go projection, which improve its conditioning; an
                 // infeasible one ends the solve.
                 let mut attempt = 0;
+                let soft_qp =
+                    self.settings.soft_state_l1 > 0.0 && self.settings.retry_infeasible_qp;
                 loop {
                     self.build_qp(reg);
                     // (Element-wise: the derived `clone_from` would allocate.)
@@ -1026,7 +1101,10 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     qp_its += info.iterations;
                     match info.status {
                         QpStatus::Solved => break,
-                        QpStatus::Infeasible => {
+                        // With every state bound softened the subproblem is feasible (only
+                        // the dynamics and the input boxes are hard), so an infeasibility
+                        // report is numerical trouble, retried like it.
+                        QpStatus::Infeasible if !(soft_qp && attempt < 4) => {
                             return finish(SqpStatus::QpInfeasible, it, qp_its, f, kkt)
                         }
                         _ if attempt < 4 => {
@@ -1101,12 +1179,18 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     (phit <= phi0 + armijo * t * dphi.min(0.0), false)
                 }
             };
+            let monotone = self.settings.monotone_bounds;
+            let bounds_ok = |vt: f64| !monotone || vt <= v1 * (1.0 + 1e-9) + 1e-12;
             let mut t = 1.0;
             let mut augment = false;
             let accepted = loop {
                 if use_rollout {
                     let (fr, vr) = self.rollout_trial(t);
-                    let (ok, aug) = accept(fr, vr, t, &self.filter);
+                    let (ok, aug) = if bounds_ok(vr) {
+                        accept(fr, vr, t, &self.filter)
+                    } else {
+                        (false, false)
+                    };
                     if ok {
                         augment = aug;
                         std::mem::swap(&mut self.xt, &mut self.xr);
@@ -1125,8 +1209,13 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
                     *uk = uk.clamp(self.ocp.u_lo, self.ocp.u_hi);
                 }
                 let (ft, ct1, _) = self.ocp.cost_and_defects(&self.xt, &self.ut);
-                let tht = ct1 + self.ocp.bound_violation(&self.xt);
-                let (ok, aug) = accept(ft, tht, t, &self.filter);
+                let vt = self.ocp.bound_violation(&self.xt);
+                let tht = ct1 + vt;
+                let (ok, aug) = if bounds_ok(vt) {
+                    accept(ft, tht, t, &self.filter)
+                } else {
+                    (false, false)
+                };
                 if ok {
                     augment = aug;
                     break true;
