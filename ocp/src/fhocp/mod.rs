@@ -7,6 +7,9 @@
 //!   ([`continuation_intervals`]); [`solve_default`] uses [`NativeWithFallback`].
 //! - [`multistart`]: several initial guesses solved in parallel (rayon), best kept.
 //! - [`min_time`]: the free-final-time variant by bisection on the horizon.
+//! - [`Replanner`]: warm re-solves from any state with a deadline, from the current plan
+//!   shifted or the nearest node of a [`PlanLibrary`] ([`replan`], [`library`]): the API of a
+//!   planner beside the loop.
 //! - [`Trajectory`]: the output file (schema in [`trajectory`]), with
 //!   [`Trajectory::load`], [`Trajectory::voltage_at`], [`Trajectory::state_at`] for replay
 //!   and tracking.
@@ -50,11 +53,17 @@
 //! on every path were adopted.
 
 pub mod backend;
+pub mod library;
 pub mod problem;
+pub mod replan;
 pub mod trajectory;
 
 pub use backend::NativeWithFallback;
+pub use library::{Frame, LibraryError, Metric, Neighbour, PlanLibrary};
 pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights, REPORT_THETA_MAX_DEG};
+pub use replan::{
+    ReplanError, ReplanOutcome, ReplanSettings, ReplanStatus, Replanner, Request, Start, StartUsed,
+};
 pub use trajectory::{Resim, Trajectory, TrajectoryError};
 
 use crate::nlp::{IterLog, MsOcp, Sqp, SqpError, SqpSettings, SqpStatus};
@@ -156,28 +165,92 @@ pub fn initial_guess(problem: &Problem, init: &Init) -> Result<(Vec<State>, Vec<
 
 /// Re-simulate `u` from `x0` on the substep grid.
 pub fn resimulate(ocp: &MsOcp, u: &[f64]) -> Resim {
-    let h = ocp.spec.h;
     let m = ocp.spec.substeps;
+    let mut r = Resim {
+        dt: ocp.spec.h,
+        t: Vec::with_capacity(u.len() * m + 1),
+        u: Vec::with_capacity(u.len() * m),
+        x: Vec::with_capacity(u.len() * m + 1),
+        max_abs_theta: 0.0,
+        max_abs_voltage: 0.0,
+    };
+    resimulate_into(ocp, u, m, None, &mut r);
+    r
+}
+
+/// Re-simulate `u` from `x0` with `substeps` RK4 steps per control interval into `out`
+/// (its vectors are refilled in place: no allocation within their capacity). With
+/// `nodes = Some(x)` every interval starts from its node `x_k` instead of where the previous
+/// one ended (the plan's fine grid without the open-loop drift: see
+/// [`replan`](crate::fhocp::replan)).
+pub fn resimulate_into(
+    ocp: &MsOcp,
+    u: &[f64],
+    substeps: usize,
+    nodes: Option<&[State]>,
+    out: &mut Resim,
+) {
+    let m = substeps.max(1);
+    let h = ocp.spec.h * ocp.spec.substeps as f64 / m as f64;
     let mut x = ocp.x0;
-    let mut xs = Vec::with_capacity(u.len() * m + 1);
-    let mut us = Vec::with_capacity(u.len() * m);
-    xs.push(x);
-    for &uk in u {
+    out.dt = h;
+    out.t.clear();
+    out.u.clear();
+    out.x.clear();
+    out.t.push(0.0);
+    out.x.push([x[0], x[1], x[2], x[3]]);
+    let (mut th, mut v) = (x[0].abs(), 0.0f64);
+    for (k, &uk) in u.iter().enumerate() {
+        if let Some(nodes) = nodes {
+            x = nodes[k];
+        }
         for _ in 0..m {
             x = crate::nlp::shooting::rk4(&ocp.model, &x, uk, h);
-            xs.push(x);
-            us.push(uk);
+            out.t.push(out.x.len() as f64 * h);
+            out.x.push([x[0], x[1], x[2], x[3]]);
+            out.u.push(uk);
+            th = th.max(x[0].abs());
         }
+        v = v.max(uk.abs());
     }
-    let max_abs_theta = xs.iter().map(|v| v[0].abs()).fold(0.0, f64::max);
-    let max_abs_voltage = us.iter().map(|v| v.abs()).fold(0.0, f64::max);
-    Resim {
-        dt: h,
-        t: (0..xs.len()).map(|i| i as f64 * h).collect(),
-        u: us,
-        x: xs.iter().map(|v| [v[0], v[1], v[2], v[3]]).collect(),
-        max_abs_theta,
-        max_abs_voltage,
+    out.max_abs_theta = th;
+    out.max_abs_voltage = v;
+}
+
+/// Substep back-off: the QP bounds theta at the nodes only; while the re-simulation (with
+/// `substeps` RK4 steps per interval, into `resim`; from the nodes when `from_nodes`, see
+/// [`resimulate_into`]) exceeds `theta_max` between nodes, tighten the node bound by 1.2 x
+/// the excess and continue from the current iterate (at most 4 times). `res` is the last
+/// solve's result, updated; `iterations` counts the extra ones.
+#[allow(clippy::too_many_arguments)]
+pub fn back_off<S: QpSolver<4, 1>>(
+    sqp: &mut Sqp<S>,
+    theta_max: f64,
+    substeps: usize,
+    from_nodes: bool,
+    resim: &mut Resim,
+    res: &mut crate::nlp::SqpResult,
+    iterations: &mut usize,
+    log: &mut impl FnMut(&IterLog),
+) {
+    let th = theta_max;
+    let resim_of = |sqp: &Sqp<S>, resim: &mut Resim| {
+        let nodes = from_nodes.then(|| sqp.x());
+        resimulate_into(&sqp.ocp, sqp.u(), substeps, nodes, resim);
+    };
+    resim_of(sqp, resim);
+    for _ in 0..4 {
+        let excess = resim.max_abs_theta - th;
+        let converged = matches!(res.status, SqpStatus::Solved | SqpStatus::Feasible);
+        if !(excess > 1e-9 && th.is_finite() && converged) {
+            break;
+        }
+        let tight = (sqp.ocp.x_hi[0] - 1.2 * excess).max(0.5 * th);
+        sqp.ocp.x_hi[0] = tight;
+        sqp.ocp.x_lo[0] = -tight;
+        *res = sqp.solve(&mut *log);
+        *iterations += res.iterations;
+        resim_of(sqp, resim);
     }
 }
 
@@ -247,20 +320,31 @@ pub const CONTINUATION_SUBSTEP_S: f64 = 5e-3;
 /// past 120 deg, which the full problem must undo).
 pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
     let dt = problem.dt();
-    let coarse = ((dt / CONTINUATION_SUBSTEP_S) * (1.0 - 1e-9))
-        .ceil()
-        .clamp(1.0, problem.substeps as f64) as usize;
-    let mut short = Problem {
+    Problem {
         intervals: n1,
         horizon: n1 as f64 * dt,
-        substeps: coarse,
         terminal_constraint: false,
         theta_max_deg: problem.theta_max_deg.max(REPORT_THETA_MAX_DEG),
+        ..coarsened(problem, CONTINUATION_SUBSTEP_S)
+    }
+}
+
+/// `problem` on the fewest RK4 substeps per interval that keep each within `max_substep`
+/// seconds (never more than `problem.substeps`, at least one); a cost summed on the
+/// substeps has its running weights scaled by `substeps / coarse substeps` so that the sum
+/// approximates the same integral.
+pub fn coarsened(problem: &Problem, max_substep: f64) -> Problem {
+    let dt = problem.dt();
+    let coarse = ((dt / max_substep) * (1.0 - 1e-9))
+        .ceil()
+        .clamp(1.0, problem.substeps as f64) as usize;
+    let mut p = Problem {
+        substeps: coarse,
         ..problem.clone()
     };
     if problem.cost_on_substeps && coarse != problem.substeps {
         let r = problem.substeps as f64 / coarse as f64;
-        let w = &mut short.weights;
+        let w = &mut p.weights;
         for v in [
             &mut w.theta,
             &mut w.alpha,
@@ -271,7 +355,7 @@ pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
             *v *= r;
         }
     }
-    short
+    p
 }
 
 /// Solve `problem` from `init` with the QP backend `qp`. `log` receives every SQP iteration
@@ -332,32 +416,44 @@ pub fn solve_with<S: QpSolver<4, 1>>(
     sqp.set_guess(&x, &u, None)?;
     let mut res = sqp.solve(&mut log);
     iterations += res.iterations;
-    // Substep back-off: the QP bounds theta at the nodes only; when the re-simulation
-    // exceeds theta_max between nodes, tighten the node bound by 1.2 x the excess and
-    // continue from the current iterate (at most 4 times).
     let th = problem.theta_max_deg.to_radians();
+    let m = sqp.ocp.spec.substeps;
     let mut resim = resimulate(&sqp.ocp, sqp.u());
-    for _ in 0..4 {
-        let excess = resim.max_abs_theta - th;
-        let converged = matches!(res.status, SqpStatus::Solved | SqpStatus::Feasible);
-        if !(excess > 1e-9 && th.is_finite() && converged) {
-            break;
-        }
-        let tight = (sqp.ocp.x_hi[0] - 1.2 * excess).max(0.5 * th);
-        sqp.ocp.x_hi[0] = tight;
-        sqp.ocp.x_lo[0] = -tight;
-        res = sqp.solve(&mut log);
-        iterations += res.iterations;
-        resim = resimulate(&sqp.ocp, sqp.u());
-    }
-    Ok(Trajectory {
+    back_off(
+        &mut sqp,
+        th,
+        m,
+        false,
+        &mut resim,
+        &mut res,
+        &mut iterations,
+        &mut log,
+    );
+    let mut tr = trajectory_of(&sqp, &res, resim, problem, params);
+    tr.iterations = iterations;
+    tr.solve_time_s = t0.elapsed().as_secs_f64();
+    tr.init = init.label();
+    tr.qp_solver = name;
+    Ok(tr)
+}
+
+/// The trajectory of the solver's current iterate (`iterations`, `solve_time_s`, `init` to
+/// be set by the caller).
+pub fn trajectory_of<S: QpSolver<4, 1>>(
+    sqp: &Sqp<S>,
+    res: &crate::nlp::SqpResult,
+    resim: Resim,
+    problem: &Problem,
+    params: &Params,
+) -> Trajectory {
+    Trajectory {
         status: res.status,
-        iterations,
-        solve_time_s: t0.elapsed().as_secs_f64(),
+        iterations: res.iterations,
+        solve_time_s: res.solve_time.as_secs_f64(),
         cost: res.cost,
         kkt: res.kkt,
-        init: init.label(),
-        qp_solver: name,
+        init: String::new(),
+        qp_solver: sqp.qp_solver.name().to_string(),
         min_time_s: None,
         dt: problem.dt(),
         t: (0..=problem.intervals)
@@ -368,7 +464,7 @@ pub fn solve_with<S: QpSolver<4, 1>>(
         resim,
         params: *params,
         problem: problem.clone(),
-    })
+    }
 }
 
 /// [`solve`] with the default QP backend, [`NativeWithFallback`]: the native Riccati IPM

@@ -311,6 +311,22 @@ impl Problem {
         }
     }
 
+    /// The problem a planner re-solves from arbitrary states ([`super::Replanner`]): the
+    /// report's cost, bounds and integrator (RK4, 2 ms) on a 2 s horizon (100 intervals of
+    /// 20 ms).
+    ///
+    /// Why shorter than the report's 5 s: an iteration costs 40 % as much, and the plans
+    /// are the same where it matters, since after the swing-up (about 1.8 s from rest, less
+    /// from most other states) the report's horizon only holds the upright at no cost.
+    /// Figures in `docs/benchmarks.md`.
+    pub fn replanning() -> Self {
+        Self {
+            horizon: 2.0,
+            intervals: 100,
+            ..Self::default()
+        }
+    }
+
     /// The fixed-horizon, terminal-constrained problem of the minimum-time search at `t`.
     pub fn min_time_problem(&self, t: f64) -> Problem {
         let m = &self.min_time;
