@@ -6,7 +6,9 @@
 //!   with any QP backend, cold starts through a horizon continuation
 //!   ([`continuation_intervals`]); [`solve_default`] uses [`NativeWithFallback`].
 //! - [`multistart`]: several initial guesses solved in parallel (rayon), best kept.
-//! - [`min_time`]: the free-final-time variant by bisection on the horizon.
+//! - [`min_time`](min_time()): the free-final-time variant by a square-root-law search on the
+//!   horizon ([`mod@min_time`]); [`min_time_bisection`], the plain bisection, is its
+//!   independent check.
 //! - [`Replanner`]: warm re-solves from any state with a deadline, from the current plan
 //!   shifted or the nearest node of a [`PlanLibrary`] ([`replan`], [`library`]): the API of a
 //!   planner beside the loop.
@@ -54,12 +56,14 @@
 
 pub mod backend;
 pub mod library;
+pub mod min_time;
 pub mod problem;
 pub mod replan;
 pub mod trajectory;
 
 pub use backend::NativeWithFallback;
 pub use library::{Frame, LibraryError, Metric, Neighbour, PlanLibrary};
+pub use min_time::{min_time, min_time_search, SearchStep};
 pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights, REPORT_THETA_MAX_DEG};
 pub use replan::{
     ReplanError, ReplanOutcome, ReplanSettings, ReplanStatus, Replanner, Request, Start, StartUsed,
@@ -596,7 +600,7 @@ fn feasible(tr: &Trajectory, tol: f64) -> bool {
 /// Feasibility is decided by the SQP converging (and the re-simulation keeping the bounds); a failure at a `T` above the true minimum
 /// (a local failure, not infeasibility) makes the bracket conservative, never optimistic:
 /// every reported `T` has a verified trajectory.
-pub fn min_time(
+pub fn min_time_bisection(
     problem: &Problem,
     params: &Params,
     settings: SqpSettings,

@@ -27,7 +27,8 @@
 //! substeps = 4
 //! t_lo = 0.2
 //! t_hi = 1.0
-//! tol = 0.002
+//! tol = 0.002             # bracket width of the bisection (min_time_bisection)
+//! rel_tol = 0.0005          # the search stops within this fraction of its T* estimate
 //! voltage_weight = 0.001
 //! ```
 
@@ -113,6 +114,9 @@ pub struct MinTime {
     pub t_hi: f64,
     /// Bracket width at which the bisection stops [s].
     pub tol: f64,
+    /// The search stops when its last feasible horizon is within this fraction of its
+    /// `T*` estimate.
+    pub rel_tol: f64,
     /// Small voltage weight that keeps each fixed-T problem well posed.
     pub voltage_weight: f64,
 }
@@ -125,6 +129,7 @@ impl Default for MinTime {
             t_lo: 0.2,
             t_hi: 1.0,
             tol: 2e-3,
+            rel_tol: 5e-4,
             voltage_weight: 1e-3,
         }
     }
@@ -260,6 +265,7 @@ impl Problem {
             ));
         }
         pos("min_time.tol", m.tol)?;
+        pos("min_time.rel_tol", m.rel_tol)?;
         nonneg("min_time.voltage_weight", m.voltage_weight)?;
         Ok(())
     }
