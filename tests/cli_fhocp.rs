@@ -80,3 +80,67 @@ fn fhocp_bad_problem_file_is_one_error_line_naming_the_key() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/t.json"));
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
+    let d = tmpdir("x0");
+    let prob = d.join("short.toml");
+    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let out = d.join("traj.json");
+    // Arm displaced, pendulum past upright and moving: degrees and deg/s at the edge.
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args([
+            "fhocp",
+            "--quiet",
+            "--json",
+            "--x0",
+            "-20,200,30,-60",
+            "--problem",
+        ])
+        .arg(&prob)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(sum["status"], "Solved");
+    let tr = qube_ocp::fhocp::Trajectory::load(&out).unwrap();
+    let x0 = [-20f64, 200.0, 30.0, -60.0].map(f64::to_radians);
+    for i in 0..4 {
+        assert!((tr.x[0][i] - x0[i]).abs() < 1e-12, "{:?}", tr.x[0]);
+    }
+    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-9);
+    // The same state from that file as the neighbouring solution: no seed solve needed.
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args([
+            "fhocp",
+            "--quiet",
+            "--json",
+            "--x0",
+            "-18,195,30,-50",
+            "--problem",
+        ])
+        .arg(&prob)
+        .arg("--init")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(sum["status"], "Solved");
+    for (x0, what) in [("1,2,3", "four numbers"), ("130,0,0,0", "theta_max_deg")] {
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .args(["fhocp", "--x0", x0])
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(e.trim().lines().count(), 1, "{e}");
+        assert!(e.contains("--x0") && e.contains(what), "{e}");
+    }
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -2,9 +2,18 @@
 //! multiple-shooting SQP; progress (iteration, cost, infeasibility, step, KKT) on stderr, a
 //! summary on stdout (`--json`: the trajectory file's summary object), the trajectory with
 //! `--out` (schema: `qube_ocp::fhocp::trajectory`).
+//!
+//! From a state other than the problem's rest (`--x0`, or a problem file whose `x0` is not
+//! where the `--init` trajectory starts) the solve is a re-plan (`qube_ocp::fhocp::replan`):
+//! warm-started from the nearest node of the `--init` trajectory (or, without one, of the
+//! plan from the problem's own `x0`, solved first), with the target on the upright the
+//! guess goes to.
 
 use clap::{Args, ValueEnum};
-use qube_ocp::fhocp::{self, Init, Problem, Trajectory};
+use qube_ocp::fhocp::{
+    self, Init, PlanLibrary, Problem, ReplanSettings, ReplanStatus, Replanner, Request, Start,
+    Trajectory,
+};
 use qube_ocp::nlp::{HessianKind, IterLog, SqpSettings};
 use qube_ocp::qp::{ClarabelSolver, RiccatiIpm};
 use qube_plant::Params;
@@ -37,7 +46,13 @@ pub struct FhocpArgs {
     /// the same optimum, cost 2680.11, on the report's problem).
     #[arg(long)]
     pub init: Option<String>,
-    /// Minimum-time variant: bisection on the horizon with x_N = target (see `[min_time]`).
+    /// Initial state `theta,alpha,theta_dot,alpha_dot` in deg and deg/s (alpha = 0 hanging,
+    /// 180 upright, unwrapped) instead of the problem's `x0`: a re-plan, warm-started from
+    /// the nearest node of the `--init` trajectory or (without one) of the plan from the
+    /// problem's own `x0`, to the upright that guess goes to. Example: `--x0 30,-150,0,200`.
+    #[arg(long, allow_hyphen_values = true)]
+    pub x0: Option<String>,
+    /// Minimum-time variant: the horizon search with x_N = target (see `[min_time]`).
     #[arg(long)]
     pub min_time: bool,
     /// Solve from N initial guesses in parallel and keep the best.
@@ -70,6 +85,67 @@ pub struct FhocpArgs {
     pub quiet: bool,
 }
 
+/// The re-plan of `problem` (its `x0`) from the `--init` trajectory or, without one, from
+/// the plan from `file_problem`'s own `x0`.
+fn replan_from(
+    file_problem: &Problem,
+    problem: &Problem,
+    params: &Params,
+    init: &Init,
+    settings: SqpSettings,
+    quiet: bool,
+) -> Result<Trajectory, String> {
+    let rs = ReplanSettings {
+        sqp: SqpSettings {
+            monotone_bounds: true,
+            retry_infeasible_qp: true,
+            ..settings
+        },
+        ..ReplanSettings::default()
+    };
+    let mut rp = match init {
+        Init::Trajectory(tr) => {
+            let mirror = Replanner::mirror_symmetric(file_problem);
+            let mut lib = PlanLibrary::new(file_problem.dt(), rs.metric, mirror);
+            lib.push(tr).map_err(|e| format!("--init: {e}"))?;
+            Replanner::with_library(file_problem, params, rs, lib)
+        }
+        _ => {
+            if !quiet {
+                eprintln!("re-plan: solving the plan from the problem's x0 first");
+            }
+            Replanner::new(file_problem, params, rs)
+        }
+    }
+    .map_err(|e| e.to_string())?;
+    let mut out = rp.new_plan();
+    let x0 = nalgebra::Vector4::from(problem.x0);
+    let deg = problem
+        .x0
+        .map(|v| format!("{:.1}", v.to_degrees()))
+        .join(",");
+    let o = rp.replan_logged(&Request::new(x0, Start::Library), &mut out, progress(quiet));
+    if !quiet {
+        eprintln!(
+            "re-plan: {:?} from {:?}, {} start(s), {} homotopy steps, {} iterations, {:.1} ms",
+            o.status,
+            o.start,
+            o.attempts,
+            o.homotopy_steps,
+            o.iterations,
+            o.solve_time.as_secs_f64() * 1e3
+        );
+    }
+    match o.status {
+        ReplanStatus::Solved => Ok(out),
+        ReplanStatus::OutsideArmBound | ReplanStatus::ArmBoundUnavoidable => Err(format!(
+            "re-plan from x0 = {deg} (deg, deg/s): {:?}: |theta| <= {} deg cannot hold",
+            o.status, problem.theta_max_deg
+        )),
+        s => Err(format!("re-plan from x0 = {deg} (deg, deg/s): {s:?}")),
+    }
+}
+
 fn progress(quiet: bool) -> impl FnMut(&IterLog) {
     move |l: &IterLog| {
         if !quiet {
@@ -87,11 +163,40 @@ fn progress(quiet: bool) -> impl FnMut(&IterLog) {
     }
 }
 
+/// `--x0` in deg and deg/s to the model's rad and rad/s.
+fn parse_x0(text: &str) -> Result<[f64; 4], String> {
+    let bad = || {
+        format!(
+            "--x0 `{text}`: expected four numbers theta,alpha,theta_dot,alpha_dot in deg and deg/s"
+        )
+    };
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|s| s.trim().parse::<f64>().map_err(|_| bad()))
+        .collect::<Result<_, _>>()?;
+    if v.len() != 4 || v.iter().any(|x| !x.is_finite()) {
+        return Err(bad());
+    }
+    Ok([v[0], v[1], v[2], v[3]].map(f64::to_radians))
+}
+
 pub fn run(args: FhocpArgs) -> Result<(), String> {
-    let problem = match &args.problem {
+    let mut problem = match &args.problem {
         Some(p) => Problem::load(p).map_err(|e| e.to_string())?,
         None => Problem::default(),
     };
+    // The problem as given (its x0 seeds a re-plan) and the re-plan's initial state.
+    let file_problem = problem.clone();
+    if let Some(text) = &args.x0 {
+        problem.x0 = parse_x0(text)?;
+        if problem.x0[0].abs() > problem.theta_max_deg.to_radians() {
+            return Err(format!(
+                "--x0: theta {:.1} deg is beyond theta_max_deg = {} deg",
+                problem.x0[0].to_degrees(),
+                problem.theta_max_deg
+            ));
+        }
+    }
     let params = match &args.params {
         Some(p) => Params::load(p).map_err(|e| e.to_string())?,
         None => Params::default(),
@@ -118,7 +223,21 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
     };
     let multistart = args.multistart;
     let quiet = args.quiet;
-    let tr = if args.min_time {
+    let replan = !args.min_time
+        && multistart.is_none()
+        && match &init {
+            Init::Trajectory(tr) => tr.x.first() != Some(&problem.x0),
+            _ => args.x0.is_some(),
+        };
+    let tr = if replan {
+        if matches!(init_arg.as_str(), "zero" | "ramp") && args.init.is_some() {
+            return Err(
+                "--x0 re-plans from a trajectory: give --init a trajectory file or leave it out"
+                    .into(),
+            );
+        }
+        replan_from(&file_problem, &problem, &params, &init, settings, quiet)?
+    } else if args.min_time {
         fhocp::min_time(&problem, &params, settings, |t, tr| {
             if !quiet {
                 eprintln!(
@@ -164,9 +283,13 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
             ),
         };
         let mut tr = r.map_err(|e| e.to_string())?;
-        tr.init = init_label;
+        tr.init = init_label.clone();
         tr
     };
+    let mut tr = tr;
+    if replan {
+        tr.init = format!("{}:{}", tr.init, init_label);
+    }
     if let Some(out) = &args.out {
         tr.save(out).map_err(|e| e.to_string())?;
     }
