@@ -13,6 +13,7 @@
 //!   re-planned from the plan library (the seed plan, shifted and mirrored).
 
 use nalgebra::Vector4;
+use qube_ocp::fhocp::library::anchor_states;
 use qube_ocp::fhocp::{
     Problem, ReplanOutcome, ReplanSettings, ReplanStatus, Replanner, Request, Start, Trajectory,
 };
@@ -107,12 +108,26 @@ fn main() {
     let seed = arg("--seed", 1);
     let params = Params::default();
     let t = Instant::now();
-    let mut rp = Replanner::new(&Problem::replanning(), &params, ReplanSettings::default())
-        .expect("the seed plan solves");
+    let settings = ReplanSettings {
+        brake_rate: arg("--brake-rate", 3) as f64,
+        ..ReplanSettings::default()
+    };
+    let mut rp =
+        Replanner::new(&Problem::replanning(), &params, settings).expect("the seed plan solves");
     println!(
         "setup (seed plan from rest) {:.1} ms",
         t.elapsed().as_secs_f64() * 1e3
     );
+    let grow = arg("--grow", 0) as usize;
+    if grow > 0 {
+        let anchors = anchor_states(grow, 90f64.to_radians(), 10.0);
+        let t = Instant::now();
+        let k = rp.extend_library(&anchors);
+        println!(
+            "library grown by {k}/{grow} plans in {:.1} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
+    }
     let mut plan = rp.new_plan();
     let o = rp.replan(&Request::new(Vector4::zeros(), Start::Library), &mut plan);
     assert_eq!(o.status, ReplanStatus::Solved);

@@ -340,3 +340,101 @@ fn the_library_round_trips_and_grows() {
     assert!(e.contains("bad.json"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// States of the 1000-state cold sweep (`examples/replan_sweep.rs`, seed 1) that once failed:
+/// arms moving fast, towards the bound or through the centre, the pendulum near hanging.
+/// They take the longer direct solve, braking or a longer polish.
+#[test]
+fn hard_states_of_the_cold_sweep_solve() {
+    let mut rp = replanner();
+    let mut out = rp.new_plan();
+    for x0 in [
+        [
+            1.4962133746508521,
+            0.5586292806708362,
+            8.912554050361674,
+            -4.403016422712662,
+        ],
+        [
+            0.9546949495429009,
+            0.5111098125703211,
+            7.992153093235,
+            -2.4138537208781097,
+        ],
+        [
+            -1.3487047815783748,
+            -0.8656067699613521,
+            -9.622853847755302,
+            3.867239809030192,
+        ],
+        [
+            -0.09101185926492304,
+            0.319333197015538,
+            7.203719792896134,
+            -0.9566252621639926,
+        ],
+        [
+            0.9785233452108217,
+            0.5099866038072398,
+            7.349650902700766,
+            -7.960373278364514,
+        ],
+    ] {
+        let x0 = Vector4::from(x0);
+        let o = rp.replan(&Request::new(x0, Start::Library), &mut out);
+        let what = format!("{x0:?}");
+        assert_eq!(o.status, ReplanStatus::Solved, "{what}: {o:?}");
+        check_plan(&out, &x0, &what);
+    }
+}
+
+#[test]
+fn full_braking_stops_the_arm_inside_the_bound() {
+    let model = Model::new(&Params::default());
+    let x0 = Vector4::new(1.0, 0.4, 8.0, -2.0);
+    let (mut x, mut u) = (vec![State::zeros(); 101], vec![0.0; 100]);
+    let k = qube_ocp::fhocp::replan::brake(&model, &x0, 10.0, 0.02, 4, &mut x, &mut u);
+    assert!(k >= 1 && k < 20, "{k} intervals");
+    assert_eq!(x[0], x0);
+    assert!(u[..k].iter().all(|&v| v == -10.0));
+    // Still moving outwards until the last interval, stopped (rate reversed) after it.
+    assert!(x[..k].iter().all(|s| s[2] > 0.0));
+    assert!(x[k][2] <= 0.0);
+    assert!(x[k][0] > x0[0] && x[k][0] < 120f64.to_radians());
+    // It agrees with the feasibility check that uses the same braking.
+    let p = Problem::replanning();
+    assert!(qube_ocp::fhocp::replan::arm_bound_reachable(
+        &model,
+        &x0,
+        120f64.to_radians(),
+        p.voltage_max,
+        p.dt(),
+        4
+    ));
+}
+
+/// The cold figure: 1000 arbitrary states of the distribution (seed 1),
+/// every re-plan Solved within the bounds on the 2 ms re-simulation. Slow (a minute in
+/// release): `cargo test --release -p qube-ocp --test fhocp_replan -- --ignored`.
+#[test]
+#[ignore]
+fn every_one_of_1000_arbitrary_states_replans() {
+    let mut rp = replanner();
+    let mut out = rp.new_plan();
+    let mut failed = Vec::new();
+    for x0 in arbitrary_states(1000, 1) {
+        let o = rp.replan(&Request::new(x0, Start::Library), &mut out);
+        let th = out.problem.theta_max_deg.to_radians();
+        let within = out.resim.max_abs_theta <= th + 1e-9
+            && out.resim.max_abs_voltage <= out.problem.voltage_max + 1e-9;
+        if o.status != ReplanStatus::Solved || !within {
+            failed.push(format!("{x0:?}: {o:?}"));
+        }
+    }
+    assert!(
+        failed.is_empty(),
+        "{} failed:\n{}",
+        failed.len(),
+        failed.join("\n")
+    );
+}

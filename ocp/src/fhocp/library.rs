@@ -309,6 +309,34 @@ impl PlanLibrary {
     }
 }
 
+/// `count` states spread evenly over the box `|theta| <= theta_max`, any alpha in
+/// `[-pi, pi)`, `|theta_dot|, |alpha_dot| <= rate_max` (the Halton sequence in bases 2, 3, 5,
+/// 7, deterministic): initial states for [`super::Replanner::extend_library`], so that every
+/// region of the box has plans through it. Why a low-discrepancy sequence rather than random
+/// states: for a few tens of anchors it leaves no large hole in four dimensions.
+pub fn anchor_states(count: usize, theta_max: f64, rate_max: f64) -> Vec<State> {
+    fn halton(mut i: usize, base: usize) -> f64 {
+        let (mut f, mut r) = (1.0, 0.0);
+        while i > 0 {
+            f /= base as f64;
+            r += f * (i % base) as f64;
+            i /= base;
+        }
+        r
+    }
+    (1..=count)
+        .map(|i| {
+            let s = |b: usize| 2.0 * halton(i, b) - 1.0;
+            Vector4::new(
+                s(2) * theta_max,
+                s(3) * PI,
+                s(5) * rate_max,
+                s(7) * rate_max,
+            )
+        })
+        .collect()
+}
+
 /// Anything a warm start can be sampled from: a state and a held input at a time from its
 /// start, for times within its horizon.
 pub trait GuessSource {

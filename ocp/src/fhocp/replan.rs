@@ -23,14 +23,23 @@
 //! grid) and the node bound is backed off as in [`super::solve`].
 //!
 //! # The algorithm
-//! 1. A warm start ([`Start`]): the current plan shifted by the elapsed time, or the nearest
-//!    node of the [`PlanLibrary`] (every node of every stored plan, shifted and mirrored),
-//!    whose tail is the guess (the target held past its end).
-//! 2. A direct SQP solve from it (at most [`ReplanSettings::direct_max_iter`] iterations).
-//! 3. If that fails, a homotopy in the initial state: from the start's own state (where the
-//!    guess is optimal) to `x0` in steps, each warm-started from the last, the step doubled
-//!    after a success and halved after a failure.
-//! 4. If that fails too and the start was the current plan, the same from the library.
+//! 1. The warm starts ([`Start`]), in order: the current plan shifted by the elapsed time;
+//!    the nearest node of the [`PlanLibrary`] (every node of every stored plan, shifted and
+//!    mirrored) towards each of the three uprights around `x0`, nearest first, whose tail is
+//!    the guess (the target held past its end); for an arm moving outwards faster than
+//!    [`ReplanSettings::brake_rate`], full braking ([`brake`]) followed by the library plan
+//!    from where braking ends.
+//! 2. A direct SQP solve from each (at most [`ReplanSettings::direct_max_iter`] iterations)
+//!    until one solves.
+//! 3. If none does, a longer direct solve from each ([`ReplanSettings::long_max_iter`]).
+//! 4. If none does, a homotopy in the initial state from each library start: from the
+//!    start's own state (where the guess is optimal) to `x0` in steps, each warm-started from
+//!    the last, the step doubled after a success and halved after a failure.
+//!
+//! The searches run on a coarser integrator and the plan is polished on the problem's own
+//! ([`ReplanSettings::coarse_substep_s`]). A richer library than the seed plan (grown with
+//! [`Replanner::extend_library`] from [`super::library::anchor_states`]) makes the first
+//! start succeed more often; `docs/benchmarks.md` has the distributions.
 //!
 //! Every solve runs under the request's deadline ([`ReplanStatus::DeadlineExceeded`]). After
 //! [`Replanner::new`] nothing allocates as long as the horizon stays the same and the native
@@ -79,6 +88,11 @@ pub struct ReplanSettings {
     pub sqp: SqpSettings,
     /// Iteration cap of the direct solve from the warm start.
     pub direct_max_iter: usize,
+    /// Iteration cap of the second, longer direct solve from each warm start, after every
+    /// direct solve failed. Why: the slow cases are mostly arms moving fast towards their
+    /// bound, where the SQP's steps stay cut by the active soft bound for tens of
+    /// iterations but do converge; a homotopy from such a start rarely does better.
+    pub long_max_iter: usize,
     /// Iteration cap of each homotopy step.
     pub homotopy_max_iter: usize,
     /// Smallest homotopy step (fraction of the way from the start's state to `x0`).
@@ -95,6 +109,9 @@ pub struct ReplanSettings {
     /// to about six digits, so the polish takes one to three iterations.
     pub coarse_substep_s: f64,
     pub polish_max_iter: usize,
+    /// Outward arm rate [rad/s] from which full braking ([`brake`]) is a warm start (after
+    /// the library's).
+    pub brake_rate: f64,
 }
 
 impl Default for ReplanSettings {
@@ -106,12 +123,14 @@ impl Default for ReplanSettings {
                 ..SqpSettings::default()
             },
             direct_max_iter: 40,
+            long_max_iter: 250,
             homotopy_max_iter: 25,
             homotopy_min_step: 1.0 / 64.0,
             resim_dt: 2e-3,
             metric: Metric::default(),
             coarse_substep_s: 5e-3,
-            polish_max_iter: 20,
+            polish_max_iter: 60,
+            brake_rate: 3.0,
         }
     }
 }
@@ -126,7 +145,17 @@ impl ReplanSettings {
                 self.coarse_substep_s
             ));
         }
-        if self.direct_max_iter == 0 || self.homotopy_max_iter == 0 || self.polish_max_iter == 0 {
+        if !(self.brake_rate >= 0.0) {
+            return bad(format!("brake_rate must be >= 0, got {}", self.brake_rate));
+        }
+        if [
+            self.direct_max_iter,
+            self.long_max_iter,
+            self.homotopy_max_iter,
+            self.polish_max_iter,
+        ]
+        .contains(&0)
+        {
             return bad("iteration caps must be >= 1".into());
         }
         if !(self.homotopy_min_step > 0.0 && self.homotopy_min_step <= 1.0) {
@@ -221,6 +250,13 @@ pub enum StartUsed {
         node: usize,
         distance: f64,
     },
+    /// Full braking for `intervals`, then library `plan` from `node` (the arm was moving
+    /// outwards fast: see [`brake`]).
+    Brake {
+        intervals: usize,
+        plan: usize,
+        node: usize,
+    },
 }
 
 /// What a re-plan did (the plan itself is written into the caller's [`Trajectory`]).
@@ -273,6 +309,42 @@ pub fn arm_bound_reachable(
     true
 }
 
+/// Full braking from `x0` on the control grid: `x[k + 1]` from `x[k]` with
+/// `u[k] = -voltage_max sign(theta_dot(x0))` on `substeps` RK4 steps, `x[0] = x0`, until the
+/// arm has stopped (its rate changed sign) or `u` is full; returns the intervals braked.
+///
+/// Why a warm start: from a state with the arm moving outwards fast, the arm bound is the
+/// whole problem for the first few tenths of a second and every library plan (all planned
+/// from slow arms) violates it at once; the SQP then spends hundreds of iterations with its
+/// steps cut by the violated soft bounds. Braking first is feasible by construction (the
+/// check of [`arm_bound_reachable`] passed), and the library plan from where braking ends
+/// supplies the swing-up.
+pub fn brake(
+    model: &Model,
+    x0: &State,
+    voltage_max: f64,
+    dt: f64,
+    substeps: usize,
+    x: &mut [State],
+    u: &mut [f64],
+) -> usize {
+    let h = dt / substeps as f64;
+    let dir = x0[2].signum();
+    let v = -voltage_max * dir;
+    x[0] = *x0;
+    let mut k = 0;
+    while k < u.len() && k + 1 < x.len() && x[k][2] * dir > 0.0 {
+        let mut y = x[k];
+        for _ in 0..substeps {
+            y = crate::nlp::shooting::rk4(model, &y, v, h);
+        }
+        u[k] = v;
+        x[k + 1] = y;
+        k += 1;
+    }
+    k
+}
+
 /// A warm start of a re-plan: where its guess comes from, the upright it goes to, its own
 /// initial state (in x0's frame) and its library distance.
 #[derive(Clone, Copy)]
@@ -285,14 +357,28 @@ struct Candidate<'a> {
 
 #[derive(Clone, Copy)]
 enum Source<'a> {
-    Shifted { plan: &'a Trajectory, elapsed: f64 },
+    Shifted {
+        plan: &'a Trajectory,
+        elapsed: f64,
+    },
     Library(super::library::Neighbour),
+    /// Full braking for `intervals` control intervals (the arm moving outwards), then the
+    /// library plan from the neighbour of the state braking ends in.
+    Brake {
+        intervals: usize,
+        then: super::library::Neighbour,
+    },
 }
 
 impl Candidate<'_> {
     fn used(&self) -> StartUsed {
         match self.source {
             Source::Shifted { .. } => StartUsed::Shifted,
+            Source::Brake { intervals, then } => StartUsed::Brake {
+                intervals,
+                plan: then.plan,
+                node: then.node,
+            },
             Source::Library(nb) => StartUsed::Library {
                 plan: nb.plan,
                 node: nb.node,
@@ -444,6 +530,11 @@ impl Replanner {
         }
     }
 
+    /// RK4 substeps per interval of the search's coarse integrator.
+    fn coarse_substeps(&self) -> usize {
+        super::coarsened(&self.problem, self.settings.coarse_substep_s).substeps
+    }
+
     fn resim_substeps(&self) -> usize {
         (self.problem.dt() / self.settings.resim_dt).round() as usize
     }
@@ -504,7 +595,8 @@ impl Replanner {
             return finish(outcome);
         }
         // The candidates: the shifted plan first, then the library's nearest node towards
-        // each of the three uprights around x0 (nearest first).
+        // each of the three uprights around x0 (nearest first), then braking (an arm moving
+        // outwards fast).
         let mut cands: [Option<Candidate>; 5] = [None; 5];
         let mut nc = 0;
         if let Start::Shifted { plan, elapsed } = req.start {
@@ -543,16 +635,54 @@ impl Replanner {
             let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
             a.distance.total_cmp(&b.distance)
         });
-        for homotopy in [false, true] {
+        if req.x0[0] * req.x0[2] > 0.0 && req.x0[2].abs() >= self.settings.brake_rate {
+            let (h, m) = (self.coarse_substeps(), n);
+            let v = self.problem.voltage_max;
+            let kb = brake(
+                &model,
+                &req.x0,
+                v,
+                dt,
+                h,
+                &mut self.xg[..=m],
+                &mut self.ug[..m],
+            );
+            let end = self.xg[kb];
+            if let Some(then) = self.library.nearest(&end, None, |_| false) {
+                cands[nc] = Some(Candidate {
+                    source: Source::Brake {
+                        intervals: kb,
+                        then,
+                    },
+                    target: self.library.target(&then),
+                    xs: req.x0,
+                    distance: 0.0,
+                });
+                nc += 1;
+            }
+        }
+        let (direct, long) = (self.settings.direct_max_iter, self.settings.long_max_iter);
+        for (cap, homotopy) in [(direct, false), (long, false), (0, true)] {
             for c in cands[..nc].iter().flatten() {
-                self.fill(c, n);
+                // Braking starts at x0 itself: no homotopy to run.
+                if homotopy && matches!(c.source, Source::Brake { .. }) {
+                    continue;
+                }
+                self.xg[0] = req.x0;
+                self.fill(&model, c, n);
                 outcome.start = c.used();
                 outcome.attempts += usize::from(!homotopy);
+                let cap = if homotopy {
+                    self.settings.homotopy_max_iter
+                } else {
+                    cap
+                };
                 let r = self.solve_from_guess(
                     req,
                     &params,
                     n,
                     c,
+                    cap,
                     homotopy,
                     &mut outcome,
                     out,
@@ -584,9 +714,30 @@ impl Replanner {
     }
 
     /// Write a candidate's guess into `xg`, `ug` (`n` intervals).
-    fn fill(&mut self, c: &Candidate, n: usize) {
+    fn fill(&mut self, model: &Model, c: &Candidate, n: usize) {
         let dt = self.problem.dt();
         match c.source {
+            Source::Brake { intervals, then } => {
+                let (h, v) = (self.coarse_substeps(), self.problem.voltage_max);
+                let x0 = self.xg[0];
+                let kb = brake(model, &x0, v, dt, h, &mut self.xg[..=n], &mut self.ug[..n]);
+                debug_assert_eq!(kb, intervals);
+                let end = self.xg[kb];
+                let view = PlanView {
+                    plan: &self.library.plans[then.plan],
+                    dt: self.library.dt,
+                };
+                fill_guess(
+                    &view,
+                    then.node as f64 * self.library.dt,
+                    then.frame,
+                    &c.target,
+                    dt,
+                    &mut self.xg[kb..=n],
+                    &mut self.ug[kb..n],
+                );
+                self.xg[kb] = end;
+            }
             Source::Shifted { plan, elapsed } => fill_guess(
                 plan,
                 elapsed,
@@ -695,6 +846,7 @@ impl Replanner {
         params: &Params,
         n: usize,
         c: &Candidate,
+        cap: usize,
         homotopy: bool,
         outcome: &mut ReplanOutcome,
         out: &mut Trajectory,
@@ -703,8 +855,7 @@ impl Replanner {
         let (x0, xs, target) = (req.x0, c.xs, &c.target);
         let problem = self.request_problem(&x0, target, n, true);
         if !homotopy {
-            let direct = self.settings.direct_max_iter;
-            return match self.solve_once(&problem, params, direct, req.deadline, outcome, log) {
+            return match self.solve_once(&problem, params, cap, req.deadline, outcome, log) {
                 Err(s) => Some(s),
                 Ok(res) if res.status == SqpStatus::Solved => {
                     self.finish_plan(&problem, params, res, req.deadline, outcome, out, log)
@@ -717,7 +868,6 @@ impl Replanner {
         self.ub[..n].copy_from_slice(&self.ug[..n]);
         // Homotopy x0(s) = xs + s (x0 - xs), s: 0 -> 1, from the guess (optimal at s = 0).
         let (mut s_done, mut step) = (0.0f64, 0.5f64);
-        let cap = self.settings.homotopy_max_iter;
         loop {
             let s = (s_done + step).min(1.0);
             let xh = xs + (x0 - xs) * s;
@@ -851,6 +1001,7 @@ impl Replanner {
         out.init.push_str(match outcome.start {
             StartUsed::Shifted => "replan:shifted",
             StartUsed::Library { .. } => "replan:library",
+            StartUsed::Brake { .. } => "replan:brake",
             StartUsed::None => "replan",
         });
         out.qp_solver.clear();
