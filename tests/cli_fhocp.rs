@@ -144,3 +144,64 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
     }
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn fhocp_min_time_reports_the_free_final_time_optimum() {
+    // T* = 0.40269 s of the report's [min_time] grid (verified by the fine bisection of
+    // ocp/tests/fhocp_min_time.rs); the search's T is a verified horizon within 0.1 %.
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--min-time", "--quiet", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let t = sum["min_time_s"].as_f64().unwrap();
+    assert!(
+        t >= 0.40269 * (1.0 - 2e-5) && t <= 0.40269 * 1.001,
+        "T = {t}"
+    );
+    assert!((sum["horizon_s"].as_f64().unwrap() - t).abs() < 1e-12);
+}
+
+#[test]
+fn fhocp_problem_file_from_an_arbitrary_state_warm_starts_from_init() {
+    // The problem file's x0 is a swinging state with the arm displaced; --init is a plan
+    // from rest on the same grid: a re-plan from the nearest node of that plan.
+    let d = tmpdir("init");
+    let rest = d.join("rest.toml");
+    std::fs::write(&rest, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let plan = d.join("rest.json");
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--quiet", "--problem"])
+        .arg(&rest)
+        .arg("--out")
+        .arg(&plan)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let moving = d.join("moving.toml");
+    std::fs::write(
+        &moving,
+        "horizon = 1.0\nintervals = 50\nsubsteps = 4\nx0 = [0.5, 2.0, -3.0, 6.0]\n",
+    )
+    .unwrap();
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--quiet", "--json", "--problem"])
+        .arg(&moving)
+        .arg("--init")
+        .arg(&plan)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(sum["status"], "Solved");
+    assert!(
+        sum["init"].as_str().unwrap().starts_with("replan:"),
+        "{sum}"
+    );
+    assert!(sum["resim"]["max_abs_theta"].as_f64().unwrap() <= 120f64.to_radians() + 1e-9);
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -305,7 +305,7 @@ pub fn run(args: FhocpArgs) -> Result<(), String> {
             tr.kkt.stationarity, tr.kkt.feasibility, tr.kkt.complementarity
         );
         if let Some(t) = tr.min_time_s {
-            println!("minimum time  {t:.4} s");
+            println!("minimum time  {t:.6} s");
         }
         println!(
             "resim         max |theta| {:.2} deg, max |V| {:.3} V, alpha(T) {:.2} deg",

@@ -8,7 +8,8 @@
 //!   "solve_time_s": float,          // wall time of the solve
 //!   "cost": float,                  // objective at the solution
 //!   "kkt": { "stationarity": f, "feasibility": f, "complementarity": f },
-//!   "init": "zero" | "ramp" | "file:<path>" | "multistart:<k>",
+//!   "init": "zero" | "ramp" | "file:<path>" | "multistart:<k>" | "min-time"
+//!         | "replan:{shifted|library|brake}[:<the CLI's init>]",
 //!   "qp_solver": "clarabel" | "riccati-ipm" | ...,
 //!   "min_time_s": float | null,     // T* of the minimum-time variant, else null
 //!   "dt": float,                    // control interval [s]
