@@ -108,8 +108,8 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
     assert_eq!(sum["status"], "Solved");
     let tr = qube_ocp::fhocp::Trajectory::load(&out).unwrap();
     let x0 = [-20f64, 200.0, 30.0, -60.0].map(f64::to_radians);
-    for i in 0..4 {
-        assert!((tr.x[0][i] - x0[i]).abs() < 1e-12, "{:?}", tr.x[0]);
+    for (a, b) in tr.x[0].iter().zip(&x0) {
+        assert!((a - b).abs() < 1e-12, "{:?}", tr.x[0]);
     }
     assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-9);
     // The same state from that file as the neighbouring solution: no seed solve needed.
@@ -158,7 +158,7 @@ fn fhocp_min_time_reports_the_free_final_time_optimum() {
     let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let t = sum["min_time_s"].as_f64().unwrap();
     assert!(
-        t >= 0.40269 * (1.0 - 2e-5) && t <= 0.40269 * 1.001,
+        (0.40269 * (1.0 - 2e-5)..=0.40269 * 1.001).contains(&t),
         "T = {t}"
     );
     assert!((sum["horizon_s"].as_f64().unwrap() - t).abs() < 1e-12);

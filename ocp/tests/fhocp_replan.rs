@@ -394,7 +394,7 @@ fn full_braking_stops_the_arm_inside_the_bound() {
     let x0 = Vector4::new(1.0, 0.4, 8.0, -2.0);
     let (mut x, mut u) = (vec![State::zeros(); 101], vec![0.0; 100]);
     let k = qube_ocp::fhocp::replan::brake(&model, &x0, 10.0, 0.02, 4, &mut x, &mut u);
-    assert!(k >= 1 && k < 20, "{k} intervals");
+    assert!((1..20).contains(&k), "{k} intervals");
     assert_eq!(x[0], x0);
     assert!(u[..k].iter().all(|&v| v == -10.0));
     // Still moving outwards until the last interval, stopped (rate reversed) after it.

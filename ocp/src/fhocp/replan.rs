@@ -145,7 +145,7 @@ impl ReplanSettings {
                 self.coarse_substep_s
             ));
         }
-        if !(self.brake_rate >= 0.0) {
+        if self.brake_rate.is_nan() || self.brake_rate < 0.0 {
             return bad(format!("brake_rate must be >= 0, got {}", self.brake_rate));
         }
         if [
