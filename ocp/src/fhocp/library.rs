@@ -109,6 +109,14 @@ impl Default for Metric {
 }
 
 impl Metric {
+    /// Every scale finite and positive.
+    pub fn check(&self) -> Result<(), String> {
+        if self.scale.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err("metric scales must be finite and > 0".into());
+        }
+        Ok(())
+    }
+
     /// Squared distance of `x` from `node` seen through `frame`.
     #[inline]
     fn distance2(&self, x: &State, node: &State, frame: &Frame) -> f64 {
@@ -284,14 +292,7 @@ impl PlanLibrary {
         if !(self.dt.is_finite() && self.dt > 0.0) {
             return bad(format!("dt must be > 0, got {}", self.dt));
         }
-        if self
-            .metric
-            .scale
-            .iter()
-            .any(|s| !(s.is_finite() && *s > 0.0))
-        {
-            return bad("metric scales must be finite and > 0".into());
-        }
+        self.metric.check().map_err(LibraryError::Invalid)?;
         for (i, p) in self.plans.iter().enumerate() {
             if p.u.is_empty() || p.x.len() != p.u.len() + 1 {
                 return bad(format!(

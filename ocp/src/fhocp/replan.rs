@@ -171,14 +171,7 @@ impl ReplanSettings {
                 self.resim_dt
             ));
         }
-        if self
-            .metric
-            .scale
-            .iter()
-            .any(|s| !(s.is_finite() && *s > 0.0))
-        {
-            return bad("metric scales must be finite and > 0".into());
-        }
+        self.metric.check().map_err(ReplanError::Settings)?;
         Ok(())
     }
 }
@@ -723,19 +716,7 @@ impl Replanner {
                 let kb = brake(model, &x0, v, dt, h, &mut self.xg[..=n], &mut self.ug[..n]);
                 debug_assert_eq!(kb, intervals);
                 let end = self.xg[kb];
-                let view = PlanView {
-                    plan: &self.library.plans[then.plan],
-                    dt: self.library.dt,
-                };
-                fill_guess(
-                    &view,
-                    then.node as f64 * self.library.dt,
-                    then.frame,
-                    &c.target,
-                    dt,
-                    &mut self.xg[kb..=n],
-                    &mut self.ug[kb..n],
-                );
+                self.fill_from_library(&then, &c.target, kb, n);
                 self.xg[kb] = end;
             }
             Source::Shifted { plan, elapsed } => fill_guess(
@@ -747,22 +728,32 @@ impl Replanner {
                 &mut self.xg[..=n],
                 &mut self.ug[..n],
             ),
-            Source::Library(nb) => {
-                let view = PlanView {
-                    plan: &self.library.plans[nb.plan],
-                    dt: self.library.dt,
-                };
-                fill_guess(
-                    &view,
-                    nb.node as f64 * self.library.dt,
-                    nb.frame,
-                    &c.target,
-                    dt,
-                    &mut self.xg[..=n],
-                    &mut self.ug[..n],
-                );
-            }
+            Source::Library(nb) => self.fill_from_library(&nb, &c.target, 0, n),
         }
+    }
+
+    /// Nodes `from..=n` and inputs `from..n` of the guess from the library plan's tail at
+    /// `nb`, seen through its frame.
+    fn fill_from_library(
+        &mut self,
+        nb: &super::library::Neighbour,
+        target: &State,
+        from: usize,
+        n: usize,
+    ) {
+        let view = PlanView {
+            plan: &self.library.plans[nb.plan],
+            dt: self.library.dt,
+        };
+        fill_guess(
+            &view,
+            nb.node as f64 * self.library.dt,
+            nb.frame,
+            target,
+            self.problem.dt(),
+            &mut self.xg[from..=n],
+            &mut self.ug[from..n],
+        );
     }
 
     /// Why a request is refused without a solve (`None`: it is well-formed).
