@@ -27,7 +27,8 @@
 //! substeps = 4
 //! t_lo = 0.2
 //! t_hi = 1.0
-//! tol = 0.002
+//! tol = 0.002             # bracket width of the bisection (min_time_bisection)
+//! rel_tol = 0.0005          # the search stops within this fraction of its T* estimate
 //! voltage_weight = 0.001
 //! ```
 
@@ -118,6 +119,9 @@ pub struct MinTime {
     pub t_hi: f64,
     /// Bracket width at which the bisection stops [s].
     pub tol: f64,
+    /// The search stops when its last feasible horizon is within this fraction of its
+    /// `T*` estimate.
+    pub rel_tol: f64,
     /// Small voltage weight that keeps each fixed-T problem well posed.
     pub voltage_weight: f64,
 }
@@ -130,6 +134,7 @@ impl Default for MinTime {
             t_lo: 0.2,
             t_hi: 1.0,
             tol: 2e-3,
+            rel_tol: 5e-4,
             voltage_weight: 1e-3,
         }
     }
@@ -288,6 +293,7 @@ impl Problem {
             .in_table("min_time"));
         }
         TOL.check("tol", m.tol).map_err(tm)?;
+        TOL.check("rel_tol", m.rel_tol).map_err(tm)?;
         WEIGHT
             .check("voltage_weight", m.voltage_weight)
             .map_err(tm)?;
@@ -338,6 +344,22 @@ impl Problem {
             x_hi: Vector4::new(th, inf, inf, inf),
             xn_lo,
             xn_hi,
+        }
+    }
+
+    /// The problem a planner re-solves from arbitrary states ([`super::Replanner`]): the
+    /// report's cost, bounds and integrator (RK4, 2 ms) on a 2 s horizon (100 intervals of
+    /// 20 ms).
+    ///
+    /// Why shorter than the report's 5 s: an iteration costs 40 % as much, and the plans
+    /// are the same where it matters, since after the swing-up (about 1.8 s from rest, less
+    /// from most other states) the report's horizon only holds the upright at no cost.
+    /// Figures in `docs/benchmarks.md`.
+    pub fn replanning() -> Self {
+        Self {
+            horizon: 2.0,
+            intervals: 100,
+            ..Self::default()
         }
     }
 
