@@ -3,14 +3,14 @@
 //! rayon pool; results are collected by index, so they do not depend on the thread count.
 
 use crate::fault::{FaultyDevice, FireCount, NanMeasurement, TimeoutInjector, VoltagePulse};
-use crate::spec::{fnv1a, Campaign, CampaignError, FaultKind, FaultPlan, RunPlan, FNV_OFFSET};
+use crate::spec::{Campaign, CampaignError, FaultKind, FaultPlan, RunPlan};
 use qube_plant::sim::{SimDevice, Simulator};
 use qube_runtime::control::Controller;
 use qube_runtime::rt::{self, Clock, Engine};
 use qube_runtime::runner::{summarise, RunResult};
 use qube_runtime::safety::Safety;
 use qube_runtime::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
-use qube_runtime::supervisor::Supervisor;
+use qube_runtime::supervisor::{Controllers, Supervisor};
 use qube_runtime::telemetry::{Logger, Telemetry};
 use qube_runtime::types::{Mode, Reason};
 use rayon::prelude::*;
@@ -103,12 +103,28 @@ fn counter() -> FireCount {
     Arc::new(AtomicU64::new(0))
 }
 
+/// Alters the controller stack a run's scenario builds (e.g. puts one's own controller into
+/// the swing-up slot) before the faults are wired around it and the supervisor takes it:
+/// campaigns of a controller that is not in a scenario file ([`execute_with`]).
+pub type StackHook<'a> = dyn Fn(&ScenarioFile, &mut Controllers) -> Result<(), String> + Sync + 'a;
+
 /// Run `plan` of `c` in simulated time, with an MCAP log at `log` if given.
 pub fn execute(
     c: &Campaign,
     plan: &RunPlan,
     log: Option<&Path>,
     stop: &AtomicBool,
+) -> Result<Executed, CampaignError> {
+    execute_with(c, plan, log, stop, None)
+}
+
+/// [`execute`] with the controller stack altered by `stack` (see [`StackHook`]).
+pub fn execute_with(
+    c: &Campaign,
+    plan: &RunPlan,
+    log: Option<&Path>,
+    stop: &AtomicBool,
+    stack: Option<&StackHook<'_>>,
 ) -> Result<Executed, CampaignError> {
     let sf = c.scenario_for(plan, log.is_some());
     let file = sf.path.display().to_string();
@@ -167,6 +183,9 @@ pub fn execute(
     // The engine, as `ScenarioFile::build_engine` builds it, with the timeout wrapper.
     let (est, bal) = sf.build_estimators().map_err(&bad)?;
     let mut ctl = sf.build_controllers().map_err(&bad)?;
+    if let Some(hook) = stack {
+        hook(&sf, &mut ctl).map_err(|e| bad(format!("run {}: {e}", plan.index)))?;
+    }
     if let Some((f, n)) = timeout {
         let wrap = |inner: Box<dyn Controller>, fail: bool| -> Box<dyn Controller> {
             Box::new(TimeoutInjector {
@@ -239,33 +258,6 @@ pub fn execute(
             log_stats,
         },
     })
-}
-
-fn hash_trace(engine: &Engine) -> u64 {
-    let mut h = FNV_OFFSET;
-    for r in engine.trace() {
-        let mut buf = [0u8; 8 * 12 + 1];
-        let vals = [
-            r.t,
-            r.x[0],
-            r.x[1],
-            r.x[2],
-            r.x[3],
-            r.est[0],
-            r.est[1],
-            r.est[2],
-            r.est[3],
-            r.theta_ref,
-            r.v_requested,
-            r.v_applied,
-        ];
-        for (i, v) in vals.iter().enumerate() {
-            buf[i * 8..i * 8 + 8].copy_from_slice(&v.to_bits().to_le_bytes());
-        }
-        buf[96] = r.mode.index();
-        h = fnv1a(&buf, h);
-    }
-    h
 }
 
 fn outcome(
@@ -406,7 +398,7 @@ fn outcome(
         fallbacks,
         tick_us_p99: p99,
         tick_us_max: tmax,
-        trace_hash: hash_trace(engine),
+        trace_hash: qube_runtime::runner::trace_hash(engine),
     }
 }
 
@@ -426,11 +418,22 @@ pub fn run_range(
     stop: &AtomicBool,
     progress: &(dyn Fn(bool) + Sync),
 ) -> Result<Vec<RunOutcome>, CampaignError> {
+    run_range_with(c, range, stop, progress, None)
+}
+
+/// [`run_range`] with every run's controller stack altered by `stack` (see [`StackHook`]).
+pub fn run_range_with(
+    c: &Campaign,
+    range: std::ops::Range<u64>,
+    stop: &AtomicBool,
+    progress: &(dyn Fn(bool) + Sync),
+    stack: Option<&StackHook<'_>>,
+) -> Result<Vec<RunOutcome>, CampaignError> {
     range
         .into_par_iter()
         .map(|i| {
             let plan = c.plan(i);
-            let e = execute(c, &plan, None, stop)?;
+            let e = execute_with(c, &plan, None, stop, stack)?;
             progress(e.outcome.success);
             Ok(e.outcome)
         })

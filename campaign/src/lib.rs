@@ -29,7 +29,10 @@ pub mod fault;
 pub mod report;
 pub mod spec;
 
-pub use exec::{execute, run_range, shard_range, Executed, InjectedFault, RunOutcome};
+pub use exec::{
+    execute, execute_with, run_range, run_range_with, shard_range, Executed, InjectedFault,
+    RunOutcome, StackHook,
+};
 pub use report::{
     aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, Quantiles, ShardResult,
 };

@@ -393,17 +393,8 @@ pub fn splitmix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// FNV-1a over bytes.
-pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
-    for &b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
-}
-
-/// FNV-1a offset basis.
-pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+/// The FNV-1a hash of the fingerprint and the run streams: the runtime's (one definition).
+pub use qube_runtime::runner::{fnv1a, FNV_OFFSET};
 
 /// The random stream of run `index`: ChaCha8 keyed by the mixed master seed, stream = index.
 pub fn run_rng(seed: u64, index: u64) -> ChaCha8Rng {

@@ -126,6 +126,9 @@ pub struct Summary {
     pub controllers: Vec<ControllerStats>,
     pub dropped_records: u64,
     pub ticks: u64,
+    /// [`trace_hash`] of the run: equal hashes = bit-identical runs (campaigns compare runs
+    /// by it; a scripted run compares with `qube run --json` by it).
+    pub trace_hash: u64,
     pub log: Option<String>,
     pub notes: Vec<String>,
 }
@@ -264,9 +267,52 @@ pub fn summarise(
         controllers: sup.controller_stats(),
         dropped_records: engine.telemetry.dropped(),
         ticks: engine.ticks(),
+        trace_hash: trace_hash(engine),
         log,
         notes: report.rt_notes.clone(),
     }
+}
+
+/// FNV-1a offset basis ([`fnv1a`]).
+pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a of `bytes`, continuing from `h` ([`FNV_OFFSET`] to start).
+pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// FNV-1a over the bits of every trace row (time, true state, estimate, reference,
+/// requested and applied voltage, mode): equal hashes = bit-identical runs, whichever front
+/// end (CLI, campaign, a script) ran them.
+pub fn trace_hash(engine: &Engine) -> u64 {
+    let mut h = FNV_OFFSET;
+    for r in engine.trace() {
+        let mut buf = [0u8; 8 * 12 + 1];
+        let vals = [
+            r.t,
+            r.x[0],
+            r.x[1],
+            r.x[2],
+            r.x[3],
+            r.est[0],
+            r.est[1],
+            r.est[2],
+            r.est[3],
+            r.theta_ref,
+            r.v_requested,
+            r.v_applied,
+        ];
+        for (i, v) in vals.iter().enumerate() {
+            buf[i * 8..i * 8 + 8].copy_from_slice(&v.to_bits().to_le_bytes());
+        }
+        buf[96] = r.mode.index();
+        h = fnv1a(&buf, h);
+    }
+    h
 }
 
 /// Run a loaded scenario on its simulator device.
