@@ -207,6 +207,125 @@ pub fn read_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, Lo
     Ok(out)
 }
 
+/// One field of a channel over its messages.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Column {
+    /// Numbers (booleans as 0/1; NaN where a message lacks the field or holds another type).
+    Number(Vec<f64>),
+    /// Strings (other non-numeric values as their compact JSON text; "" where missing).
+    Text(Vec<String>),
+}
+
+impl Column {
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        match self {
+            Column::Number(v) => v.len(),
+            Column::Text(v) => v.len(),
+        }
+    }
+
+    /// No rows.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Every channel of a log as columns: `channels[topic][field]`, one row per message in file
+/// order (a script's or a notebook's view of a run; [`read_log`] is the tick-paired subset the
+/// plots use).
+#[derive(Debug, Clone, Default)]
+pub struct Channels {
+    /// Topic -> field -> column. A field's type is that of its first non-null value.
+    pub channels: BTreeMap<String, BTreeMap<String, Column>>,
+    /// The metadata records by name.
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// The reader hit a damaged or truncated record (expected after SIGKILL).
+    pub truncated: bool,
+}
+
+fn json_number(v: &serde_json::Value) -> Option<f64> {
+    match v {
+        serde_json::Value::Number(n) => n.as_f64(),
+        serde_json::Value::Bool(b) => Some(f64::from(u8::from(*b))),
+        _ => None,
+    }
+}
+
+fn json_text(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::String(s) => s.clone(),
+        serde_json::Value::Null => String::new(),
+        other => other.to_string(),
+    }
+}
+
+/// Decode every channel of a log's bytes into columns ([`Channels`]).
+pub fn decode_channels(bytes: &[u8]) -> Result<Channels, mcap::McapError> {
+    let mut out = Channels::default();
+    // Rows per topic so far: a field first seen late is padded for the rows before it.
+    let mut rows: BTreeMap<String, usize> = BTreeMap::new();
+    let stream =
+        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(_) => {
+                out.truncated = true;
+                break;
+            }
+        };
+        let Ok(serde_json::Value::Object(obj)) = serde_json::from_slice(&m.data) else {
+            continue;
+        };
+        let topic = m.channel.topic.clone();
+        let n = rows.entry(topic.clone()).or_insert(0);
+        let cols = out.channels.entry(topic).or_default();
+        for (k, v) in &obj {
+            if !cols.contains_key(k) {
+                if v.is_null() {
+                    continue;
+                }
+                let col = match json_number(v) {
+                    Some(_) => Column::Number(vec![f64::NAN; *n]),
+                    None => Column::Text(vec![String::new(); *n]),
+                };
+                cols.insert(k.clone(), col);
+            }
+        }
+        for (k, col) in cols.iter_mut() {
+            let v = obj.get(k);
+            match col {
+                Column::Number(c) => c.push(v.and_then(json_number).unwrap_or(f64::NAN)),
+                Column::Text(c) => c.push(v.map(json_text).unwrap_or_default()),
+            }
+        }
+        *n += 1;
+    }
+    out.metadata = read_metadata(bytes);
+    Ok(out)
+}
+
+/// Read every channel of a log file as columns ([`decode_channels`]).
+///
+/// ```no_run
+/// use qube_plant::log::{read_channels, Column};
+/// let ch = read_channels(std::path::Path::new("out/swingup_mpc.mcap")).unwrap();
+/// if let Some(Column::Number(theta)) = ch.channels["/measurement"].get("theta") {
+///     println!("{} samples, last theta {:.3} rad", theta.len(), theta[theta.len() - 1]);
+/// }
+/// ```
+pub fn read_channels(path: &Path) -> Result<Channels, LogError> {
+    let bytes = std::fs::read(path).map_err(|e| LogError::Io {
+        file: path.into(),
+        message: format!("cannot read: {e}"),
+    })?;
+    decode_channels(&bytes).map_err(|e| LogError::Mcap {
+        file: path.into(),
+        message: e.to_string(),
+    })
+}
+
 /// True when the file ends with a complete summary and the end magic (a normal end, SIGINT or
 /// SIGTERM), false when it was cut short (SIGKILL, power loss).
 pub fn log_is_finalised(path: &Path) -> Result<bool, LogError> {
