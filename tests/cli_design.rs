@@ -159,7 +159,7 @@ fn bad_files_are_one_line_errors() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(
-        err.contains("bad.toml") && err.contains("lqr.q[1]"),
+        err.contains("bad.toml") && err.contains("[lqr] q[1] = -2"),
         "{err}"
     );
     let d = tmp("unknown.toml", "[kalman]\nqq = 1\n");

@@ -68,7 +68,7 @@ fn fhocp_bad_problem_file_is_one_error_line_naming_the_key() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(e.trim().lines().count(), 1, "{e}");
     assert!(
-        e.contains("bad.toml") && e.contains("weights.voltage"),
+        e.contains("bad.toml") && e.contains("[weights] voltage = -3"),
         "{e}"
     );
     let o = Command::cargo_bin("qube")

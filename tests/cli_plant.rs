@@ -195,10 +195,7 @@ fn bad_files_give_one_line_errors() {
         &default_toml().replace("mp = 0.024", "mp = -0.024"),
     );
     let e = one_line_error(&qube(&["analyze", "--params", p.to_str().unwrap()]));
-    assert!(
-        e.contains("neg.toml") && e.contains("`mp`") && e.contains("-0.024"),
-        "{e}"
-    );
+    assert!(e.contains("neg.toml") && e.contains("mp = -0.024"), "{e}");
 
     let p = temp_file("garbage.toml", "mr = 0.095\nthis is not toml [\n");
     let e = one_line_error(&qube(&[

@@ -93,7 +93,8 @@ fn sigint_finalises_the_log() {
     std::thread::sleep(Duration::from_millis(2500));
     signal(&child, "-INT");
     let status = child.wait().unwrap();
-    assert!(status.success(), "qube run exited with {status}");
+    // A run stopped by SIGINT exits 130 after a clean stop (README, exit codes).
+    assert_eq!(status.code(), Some(130), "qube run exited with {status}");
     assert!(
         log_is_finalised(&log).unwrap(),
         "SIGINT must leave a finalised MCAP file"

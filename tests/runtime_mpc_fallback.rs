@@ -230,37 +230,35 @@ fn balance_timeout_falls_back_to_the_lqr_on_the_same_tick_and_stays_up() {
     let _ = std::fs::remove_file(&log);
 }
 
-/// Balance MPC, a NaN pendulum sample on tick 1500: the MPC reports `NaN` and the supervisor
-/// falls back on that tick; the safety layer latches its non-finite-measurement fault on the
-/// same tick and stops the motor (it does not trust a controller fed a NaN estimate). No
-/// non-finite or out-of-range input is ever applied.
+/// Balance MPC, a NaN pendulum sample on tick 1500: the measurement validation rejects it and
+/// the estimator predicts through it on the model (a ride-through, issue 14), so the MPC never
+/// sees a NaN estimate, keeps balancing, and no fault latches. No non-finite or out-of-range
+/// input is ever applied.
 #[test]
-fn balance_nan_falls_back_on_the_tick_and_stops_the_motor_safely() {
+fn balance_nan_sample_is_ridden_through_and_the_mpc_keeps_balancing() {
     let sf = scenario("mpc_balance");
     let k = 1500;
     let (r, fired) = run(&sf, Inject::Nan { k }, None);
     assert_eq!(fired, 1);
     assert!(tick_of(&r, Mode::Balance) < k, "the MPC was balancing");
-    let (kf, from, to) = fallback_tick(&r, "mpc: NaN estimate");
-    assert_eq!((kf, from, to), (k, Mode::Balance, Mode::Catch));
-    let fault = r.engine.faults().first().copied().expect("a latched fault");
-    assert_eq!(fault.1.to_string(), "non_finite_measurement");
+    assert!(r.engine.faults().is_empty(), "{:?}", r.engine.faults());
     assert!(
-        (fault.0 - k as f64 * sf.design.Ts).abs() < 1e-9,
-        "{fault:?}"
+        !r.engine
+            .supervisor
+            .transitions()
+            .iter()
+            .any(|t| t.k >= k && t.from == Mode::Balance),
+        "the MPC kept balancing: {:?}",
+        r.summary.transitions
     );
     let tr = r.engine.trace();
     inputs_bounded(tr);
-    assert!(
-        tr[k as usize..].iter().all(|x| x.v_applied == 0.0),
-        "motor stopped"
-    );
-    assert!(tr[..k as usize]
+    assert!(tr
         .iter()
         .skip(10)
         .all(|x| alpha_up(x.x[1]).abs() < 10f64.to_radians()));
     let o = r.summary.controllers[0].outcomes.unwrap();
-    assert_eq!((r.summary.controllers[0].name, o.nan), ("mpc-balance", 1));
+    assert_eq!((r.summary.controllers[0].name, o.nan), ("mpc-balance", 0));
 }
 
 /// Swing-up MPC (swingup_mpc.toml): QP solve 500 (1 s into the swing-up, pendulum far from
@@ -303,19 +301,15 @@ fn swingup_timeout_outside_the_catch_set_gets_the_safe_input() {
         .any(|t| t.k > k && t.to == Mode::SwingUp));
 }
 
-/// Swing-up MPC, a NaN sample mid-swing: fallback reason on the tick, fault latched on the
-/// tick, motor off from there.
+/// Swing-up MPC, a NaN sample mid-swing: ridden through on the model, no fault, and the
+/// swing-up goes on to the catch and the balance.
 #[test]
-fn swingup_nan_stops_the_motor_safely() {
+fn swingup_nan_sample_is_ridden_through_and_the_pendulum_is_caught() {
     let sf = scenario("swingup_mpc");
     let k = 600;
     let (r, fired) = run(&sf, Inject::Nan { k }, None);
     assert_eq!(fired, 1);
-    let (kf, from, _) = fallback_tick(&r, "mpc: NaN estimate");
-    assert_eq!((kf, from), (k, Mode::SwingUp));
-    let fault = r.engine.faults().first().copied().expect("a latched fault");
-    assert_eq!(fault.1.to_string(), "non_finite_measurement");
-    let tr = r.engine.trace();
-    inputs_bounded(tr);
-    assert!(tr[k as usize..].iter().all(|x| x.v_applied == 0.0));
+    assert!(r.engine.faults().is_empty(), "{:?}", r.engine.faults());
+    assert!(tick_of(&r, Mode::Balance) > k, "caught after the NaN");
+    inputs_bounded(r.engine.trace());
 }

@@ -309,22 +309,23 @@ impl Limit {
         if self.contains(f) {
             Ok(v)
         } else {
-            let shown = v.into().1;
+            let shown = v.into().1.to_string();
             Err(OutOfRange::new(key, shown, self.problem(f), self.allowed()))
         }
     }
 }
 
-/// An integer as checked by [`Limit::check_int`]: its value as f64 and as printed (so a huge
-/// `u64` is printed exactly, not rounded).
+/// An integer as checked by [`Limit::check_int`]: its value as f64 and exactly (so a huge
+/// `u64` is printed exactly, not rounded). Heap-free: it is only printed when refused, so a
+/// check of valid settings on the loop thread (a live retune) allocates nothing.
 #[doc(hidden)]
-pub struct IntValue(f64, String);
+pub struct IntValue(f64, i128);
 
 macro_rules! int_value {
     ($($t:ty),*) => {$(
         impl From<$t> for IntValue {
             fn from(v: $t) -> Self {
-                IntValue(v as f64, v.to_string())
+                IntValue(v as f64, v as i128)
             }
         }
     )*};

@@ -60,6 +60,8 @@ pub fn dare(
 
 /// Relative residual accepted by [`dare_fixed`] (as in `riccati::dare`).
 const RESIDUAL_TOL: f64 = 1e-9;
+/// Bound on the closed-loop Schur iterations (the same as the plant's bounded eigenvalues).
+const SCHUR_MAX_ITERATIONS: usize = qube_plant::lti::eig::MAX_ITERATIONS;
 
 /// Relative residual of the DARE at `p` (Frobenius norms, scaled by the sizes of its terms).
 fn residual(a: &Matrix4<f64>, b: &Vector4<f64>, q: &Matrix4<f64>, r: f64, p: &Matrix4<f64>) -> f64 {
@@ -105,8 +107,11 @@ pub fn dare_fixed(
     }
     let s = r + (b.transpose() * p * b)[0];
     let k = (b.transpose() * p * a) / s;
-    let poles = qube_plant::lti::eig::eigenvalues(&(a - b * k))
-        .map_err(|_| DareError::NoStabilisingSolution("closed-loop eigenvalues"))?;
+    // Fixed-size Schur with an iteration bound: bounded and heap-free (the loop retunes the
+    // MPC's terminal cost through this at run time).
+    let poles = nalgebra::linalg::Schur::try_new(a - b * k, f64::EPSILON, SCHUR_MAX_ITERATIONS)
+        .ok_or(DareError::NoStabilisingSolution("closed-loop eigenvalues"))?
+        .complex_eigenvalues();
     if !poles.iter().all(|l| l.norm() < 1.0) {
         return Err(DareError::NoStabilisingSolution(
             "closed-loop pole outside the unit circle",
