@@ -875,8 +875,8 @@ mod tests {
                     // The command of tick 499 is held.
                     assert_eq!((d.v, d.fault), (1.0 + 499e-3, None), "tick {k}");
                 }
-                if d.fault.is_some() {
-                    latched = Some((k, d.fault.unwrap(), d.v));
+                if let Some(f) = d.fault {
+                    latched = Some((k, f, d.v));
                     break;
                 }
                 if k >= 500 + fail_ticks {

@@ -676,13 +676,8 @@ mod tests {
                 v.check(&sample(&r, yn, x))
             };
             assert!(!d.valid[1]);
-            let want = if i == 11 {
-                Some(Fault::NonFiniteMeasurement)
-            } else if i > 10 {
-                None
-            } else {
-                None
-            };
+            // The fault latches once, on the first tick beyond the window.
+            let want = (i == 11).then_some(Fault::NonFiniteMeasurement);
             if i <= 10 {
                 assert_eq!(d.latch, None, "tick {i}");
             } else {
