@@ -12,8 +12,8 @@
 //! - [`Replanner`]: warm re-solves from any state with a deadline, from the current plan
 //!   shifted or the nearest node of a [`PlanLibrary`] ([`replan`], [`library`]): the API of a
 //!   planner beside the loop.
-//! - [`Trajectory`]: the output file (schema in [`trajectory`]), with
-//!   [`Trajectory::load`], [`Trajectory::voltage_at`], [`Trajectory::state_at`] for replay
+//! - [`Trajectory`]: the output file (schema in [`trajectory`]; exports to CSV, NumPy and
+//!   MATLAB in [`export`]), with [`Trajectory::load`], [`Trajectory::voltage_at`], [`Trajectory::state_at`] for replay
 //!   and tracking.
 //!
 //! Substep bounds: the QP carries box bounds on the nodes only (its state bounds are per
@@ -55,6 +55,7 @@
 //! on every path were adopted.
 
 pub mod backend;
+pub mod export;
 pub mod library;
 pub mod min_time;
 pub mod problem;
@@ -62,6 +63,7 @@ pub mod replan;
 pub mod trajectory;
 
 pub use backend::NativeWithFallback;
+pub use export::Format;
 pub use library::{Frame, LibraryError, Metric, Neighbour, PlanLibrary};
 pub use min_time::{min_time, min_time_search, SearchStep};
 pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights, REPORT_THETA_MAX_DEG};

@@ -29,6 +29,7 @@
 //! [`Trajectory::voltage_at`] and [`Trajectory::state_at`] answer "what to apply / where the
 //! plant should be" at any time; [`Trajectory::summary`] is the object minus the arrays.
 
+use super::export::Format;
 use super::problem::Problem;
 use crate::nlp::{KktResiduals, SqpStatus};
 use qube_plant::Params;
@@ -159,22 +160,24 @@ impl Trajectory {
         Ok(qube_plant::files::write_file(path.as_ref(), text)?)
     }
 
+    /// Write in `format` ([`super::export`]: JSON, CSV, NPZ, MAT).
+    pub fn save_as(&self, path: impl AsRef<Path>, format: Format) -> Result<(), TrajectoryError> {
+        super::export::save(self, path.as_ref(), format)
+    }
+
     /// Read and check a trajectory file (at most [`qube_plant::files::JSON_LIMIT`]); the
     /// embedded parameters and problem are validated, and a missing `resim` is re-derived.
+    /// The reader follows the extension (`.csv`, `.npz`, `.mat`: the exports of
+    /// [`super::export`]); any other file is JSON.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, TrajectoryError> {
         let path = path.as_ref();
-        let text = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)?;
-        Self::from_json(&text, path)
+        super::export::load(path, Format::from_path(path).unwrap_or(Format::Json))
     }
 
     /// [`Self::load`] of JSON text; `file` names the source in error messages.
     pub fn from_json(text: &str, file: &Path) -> Result<Self, TrajectoryError> {
-        let invalid = |problem: String| TrajectoryError::Invalid {
-            file: file.to_path_buf(),
-            problem,
-        };
         let de = &mut serde_json::Deserializer::from_str(text);
-        let mut tr: Trajectory =
+        let tr: Trajectory =
             serde_path_to_error::deserialize(de).map_err(|e| TrajectoryError::Parse {
                 file: file.to_path_buf(),
                 message: match e.path().to_string().as_str() {
@@ -182,6 +185,18 @@ impl Trajectory {
                     key => format!("key `{key}`: {}", e.into_inner()),
                 },
             })?;
+        tr.validated(file)
+    }
+
+    /// The checks of [`Self::load`] on a parsed trajectory (every reader ends here, see
+    /// [`super::export`]): the embedded parameters and problem validated, a missing `resim`
+    /// re-derived from `u`, the arrays consistent.
+    pub fn validated(mut self, file: &Path) -> Result<Self, TrajectoryError> {
+        let invalid = |problem: String| TrajectoryError::Invalid {
+            file: file.to_path_buf(),
+            problem,
+        };
+        let tr = &mut self;
         tr.params.validate(file).map_err(|e| {
             invalid(format!(
                 "embedded params: {}",
@@ -199,7 +214,7 @@ impl Trajectory {
             tr.resim = super::resimulate(&tr.problem.ocp(&tr.params), &tr.u);
         }
         tr.check().map_err(invalid)?;
-        Ok(tr)
+        Ok(self)
     }
 
     /// The node arrays alone (sizes, time running forward on the `dt` grid, finite values).
