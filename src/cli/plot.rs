@@ -1,18 +1,34 @@
-//! `qube plot LOG.mcap --out FIG.png`: theta, alpha, V and the mode against time.
+//! `qube plot LOG.mcap --out FIG.png`: theta, alpha, V and the mode against time;
+//! `qube plot TRAJ.json|csv|npz|mat --out FIG.png|svg`: a saved swing-up sequence, the
+//! figure of `qube fhocp --plot` ([`crate::figures::trajectory`]).
 
 use clap::Args;
 use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct PlotArgs {
-    /// MCAP log written by `qube run` (a truncated log is plotted up to its last full chunk).
+    /// MCAP log written by `qube run` (a truncated log is plotted up to its last full chunk),
+    /// or a trajectory written by `qube fhocp` (`.json`, `.csv`, `.npz`, `.mat`).
     pub log: PathBuf,
-    /// Output PNG (default: the log path with .png).
+    /// Output PNG (default: the input path with .png; a trajectory may also go to .svg).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
 pub fn run(a: PlotArgs) -> Result<(), String> {
+    if qube_ocp::fhocp::Format::from_path(&a.log).is_some() {
+        let tr = qube_ocp::fhocp::Trajectory::load(&a.log).map_err(|e| e.to_string())?;
+        let out = a.out.unwrap_or_else(|| a.log.with_extension("png"));
+        let label = a
+            .log
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let m = [crate::figures::trajectory::Member { tr: &tr, label }];
+        crate::figures::trajectory::plot_trajectories(&m, &out, &m[0].label)?;
+        println!("{}", out.display());
+        return Ok(());
+    }
     let data = qube_plant::log::read_log(&a.log).map_err(|e| e.to_string())?;
     let out = a.out.unwrap_or_else(|| a.log.with_extension("png"));
     let title = data

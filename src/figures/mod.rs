@@ -5,6 +5,8 @@
 //! - [`campaign`]: the campaign summary (`qube campaign`);
 //! - [`log`]: a run's log against time (`qube run`, `qube plot`).
 //! - [`ident`]: the identified model against the measurement (`qube identify all`).
+//! - [`trajectory`]: a swing-up sequence or a family of them (`qube fhocp --plot`, `qube plot
+//!   TRAJ`).
 //!
 //! Text is drawn with DejaVu Sans embedded in the binary (the `dejavu` crate, registered with
 //! plotters' `ab_glyph` font backend), so drawing needs no system font library or font files.
@@ -13,6 +15,7 @@ pub mod bode;
 pub mod campaign;
 pub mod ident;
 pub mod log;
+pub mod trajectory;
 
 /// Register the embedded DejaVu Sans as plotters' `sans-serif` family (once; every figure
 /// calls this before drawing text).

@@ -12,6 +12,8 @@
 //! - [`Replanner`]: warm re-solves from any state with a deadline, from the current plan
 //!   shifted or the nearest node of a [`PlanLibrary`] ([`replan`], [`library`]): the API of a
 //!   planner beside the loop.
+//! - [`sweep`]: families over plant parameters and problem keys, solved in parallel, each
+//!   point warm-started from a solved neighbour ([`sweep::solve_grid`]).
 //! - [`Trajectory`]: the output file (schema in [`trajectory`]; exports to CSV, NumPy and
 //!   MATLAB in [`export`]), with [`Trajectory::load`], [`Trajectory::voltage_at`], [`Trajectory::state_at`] for replay
 //!   and tracking.
@@ -60,6 +62,7 @@ pub mod library;
 pub mod min_time;
 pub mod problem;
 pub mod replan;
+pub mod sweep;
 pub mod trajectory;
 
 pub use backend::NativeWithFallback;
