@@ -205,3 +205,181 @@ fn fhocp_problem_file_from_an_arbitrary_state_warm_starts_from_init() {
     assert!(sum["resim"]["max_abs_theta"].as_f64().unwrap() <= 120f64.to_radians() + 1e-9);
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
+    let d = tmpdir("export");
+    let prob = d.join("short.toml");
+    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let json = d.join("traj.json");
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--quiet", "--problem"])
+        .arg(&prob)
+        .arg("--out")
+        .arg(&json)
+        .arg("--plot")
+        .arg(d.join("fig.svg"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::metadata(d.join("fig.svg")).unwrap().len() > 20_000);
+    let reference = qube_ocp::fhocp::Trajectory::load(&json).unwrap();
+    for (name, by_flag) in [("csv", false), ("npz", true), ("mat", false)] {
+        // The format by the extension, or by --format on a file named otherwise.
+        let out = if by_flag {
+            d.join(format!("traj_{name}.bin"))
+        } else {
+            d.join(format!("traj.{name}"))
+        };
+        let mut cmd = Command::cargo_bin("qube").unwrap();
+        cmd.args(["fhocp", "--quiet", "--problem"])
+            .arg(&prob)
+            .arg("--init")
+            .arg(&json)
+            .arg("--out")
+            .arg(&out);
+        if by_flag {
+            cmd.args(["--format", name]);
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let read = if by_flag {
+            let p = d.join(format!("traj.{name}"));
+            std::fs::rename(&out, &p).unwrap();
+            p
+        } else {
+            out
+        };
+        let back = qube_ocp::fhocp::Trajectory::load(&read).unwrap();
+        assert_eq!(back.u.len(), reference.u.len());
+        // Warm start from the export: at the optimum at once.
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .args(["fhocp", "--quiet", "--json", "--problem"])
+            .arg(&prob)
+            .arg("--init")
+            .arg(&read)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let warm: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert!(warm["iterations"].as_u64().unwrap() <= 2, "{name}: {warm}");
+        // qube plot draws a saved sequence.
+        let png = d.join(format!("plot_{name}.png"));
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .arg("plot")
+            .arg(&read)
+            .arg("--out")
+            .arg(&png)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(std::fs::metadata(&png).unwrap().len() > 20_000);
+    }
+    let csv = std::fs::read_to_string(d.join("traj.csv")).unwrap();
+    assert!(csv
+        .lines()
+        .any(|l| l == "t,u,theta,alpha,theta_dot,alpha_dot"));
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn fhocp_sweep_writes_points_table_and_family_and_refuses_bad_keys() {
+    let d = tmpdir("sweep");
+    let prob = d.join("short.toml");
+    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let out = d.join("family");
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--quiet", "--problem"])
+        .arg(&prob)
+        .args([
+            "--sweep",
+            "mp=0.0216:0.0264:3",
+            "--sweep",
+            "voltage_max=8:10:2",
+        ])
+        .args(["--format", "csv", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("6/6 solved"), "{stdout}");
+    let table = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let mut lines = table.lines();
+    assert!(lines
+        .next()
+        .unwrap()
+        .starts_with("point,mp,voltage_max,status,cost,t_upright_s,max_abs_theta_deg,max_abs_v"));
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 6);
+    for (k, r) in rows.iter().enumerate() {
+        let f: Vec<&str> = r.split(',').collect();
+        assert_eq!(f[3], "Solved", "{r}");
+        let vmax: f64 = f[2].parse().unwrap();
+        assert!(f[7].parse::<f64>().unwrap() <= vmax + 1e-9, "{r}");
+        let tr = qube_ocp::fhocp::Trajectory::load(out.join(format!("point_{k:04}.csv"))).unwrap();
+        assert_eq!(
+            tr.params.mp.to_bits(),
+            f[1].parse::<f64>().unwrap().to_bits()
+        );
+        assert_eq!(tr.problem.voltage_max, vmax);
+    }
+    assert!(std::fs::metadata(out.join("family.png")).unwrap().len() > 20_000);
+    for (flag, want) in [
+        ("mq=1:2:3", "unknown key `mq` (allowed: horizon"),
+        ("theta_max_deg=90:200:3", "theta_max_deg = 200"),
+        ("mp=1:2", "expected KEY=LO:HI:N"),
+    ] {
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .args(["fhocp", "--sweep", flag])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(e.trim().lines().count(), 1, "{e}");
+        assert!(e.contains(flag) && e.contains(want), "{e}");
+    }
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn fhocp_check_replays_and_tracks_a_sequence_over_a_campaign() {
+    // The shipped sequence over 4 runs of the MPC campaign's spread: the MPC-tracked runs
+    // reach the catch window (the campaign's documented result); the open loop is counted.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--quiet", "--json", "--check"])
+        .arg(root.join("scenarios/data/fhocp_default.json"))
+        .arg("--campaign")
+        .arg(root.join("scenarios/campaigns/swingup_mpc.toml"))
+        .args(["--runs", "4"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let r = v["results"].as_array().unwrap();
+    assert_eq!(r.len(), 2);
+    assert_eq!(r[0]["mode"], "open_loop");
+    assert_eq!(r[1]["mode"], "mpc_tracked");
+    for m in r {
+        assert_eq!(m["runs"], 4);
+        let ci = m["reached_ci95"].as_array().unwrap();
+        let rate = m["reached_rate"].as_f64().unwrap();
+        assert!(ci[0].as_f64().unwrap() <= rate && rate <= ci[1].as_f64().unwrap());
+    }
+    assert!(r[1]["reached"].as_u64().unwrap() >= 3, "{v}");
+    let o = Command::cargo_bin("qube")
+        .unwrap()
+        .args(["fhocp", "--check", "/nonexistent/t.json", "--campaign"])
+        .arg(root.join("scenarios/campaigns/swingup_mpc.toml"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/t.json"));
+}

@@ -9,11 +9,16 @@
 //! plan from the problem's own `x0`, solved first), with the target on the upright the
 //! guess goes to.
 
+/// `--sweep` and `--check`: families of sequences and their robustness.
+#[path = "fhocp_offline.rs"]
+mod offline;
+
 use crate::cli::exit::{load_failure, Code, Failure};
+use crate::figures::trajectory::{plot_trajectories, Member};
 use clap::{Args, ValueEnum};
 use qube_ocp::fhocp::{
-    self, Init, PlanLibrary, Problem, ReplanSettings, ReplanStatus, Replanner, Request, Start,
-    Trajectory,
+    self, Format, Init, PlanLibrary, Problem, ReplanSettings, ReplanStatus, Replanner, Request,
+    Start, Trajectory,
 };
 use qube_ocp::nlp::{HessianKind, IterLog, SqpSettings, SqpStatus};
 use qube_ocp::qp::{ClarabelSolver, RiccatiIpm};
@@ -26,6 +31,25 @@ pub enum QpBackend {
     Auto,
     Clarabel,
     Riccati,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    Json,
+    Csv,
+    Npz,
+    Mat,
+}
+
+impl From<FormatArg> for Format {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Json => Format::Json,
+            FormatArg::Csv => Format::Csv,
+            FormatArg::Npz => Format::Npz,
+            FormatArg::Mat => Format::Mat,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -59,9 +83,36 @@ pub struct FhocpArgs {
     /// Solve from N initial guesses in parallel and keep the best.
     #[arg(long, value_parser = super::flags::multistart)]
     pub multistart: Option<usize>,
-    /// Write the trajectory (JSON) here.
+    /// Write the trajectory here (format by `--format` or the extension: .json, .csv,
+    /// .npz, .mat; see `qube_ocp::fhocp::export`). With `--sweep`: the output directory
+    /// (default `out/sweep`).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Format of `--out` (and of a sweep's point files); default: the extension of `--out`,
+    /// else JSON.
+    #[arg(long, value_enum)]
+    pub format: Option<FormatArg>,
+    /// Draw the report's section-12 figure of the solution (or of a sweep's family) here
+    /// (.png or .svg).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// A family over a grid: `KEY=LO:HI:N` (repeatable; plant parameters such as mp, Km, and
+    /// the problem keys horizon, voltage_max, theta_max_deg, weights.*, terminal_weights.*).
+    /// Solved in parallel, each point warm-started from a solved neighbour; one file per point,
+    /// a table (printed, and sweep.csv / sweep.json) and the family's figure in `--out`.
+    #[arg(long, value_name = "KEY=LO:HI:N")]
+    pub sweep: Vec<String>,
+    /// Check a saved sequence instead of solving: replay it open loop and tracked by the
+    /// LTV-MPC over the plant spread of `--campaign`, and report how often each reaches the
+    /// catch window.
+    #[arg(long, value_name = "TRAJ", requires = "campaign")]
+    pub check: Option<PathBuf>,
+    /// Campaign file of `--check` (its base scenario's stack with the swing-up slot replaced).
+    #[arg(long, requires = "check")]
+    pub campaign: Option<PathBuf>,
+    /// Runs of `--check` per mode (default: the campaign's `runs`).
+    #[arg(long, requires = "check")]
+    pub runs: Option<u64>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -184,6 +235,9 @@ fn parse_x0(text: &str) -> Result<[f64; 4], String> {
 /// Exits [`Code::NotConverged`] when the solve ends without a solution (the trajectory is
 /// still written with `--out`, its `status` saying so, and the summary printed).
 pub fn run(args: FhocpArgs) -> Result<(), Failure> {
+    if let (Some(traj), Some(campaign)) = (&args.check, &args.campaign) {
+        return offline::check(traj, campaign, args.runs, args.json, args.quiet);
+    }
     let mut problem = match &args.problem {
         Some(p) => Problem::load(p).map_err(|e| load_failure(&e))?,
         None => Problem::default(),
@@ -219,6 +273,9 @@ pub fn run(args: FhocpArgs) -> Result<(), Failure> {
     settings
         .validate()
         .map_err(|e| Failure::new(Code::Usage, e.to_string()))?;
+    if !args.sweep.is_empty() {
+        return offline::sweep(&args, &problem, &params, settings);
+    }
     let init_arg = args.init.clone().unwrap_or_else(|| "ramp".into());
     let init = match init_arg.as_str() {
         "zero" => Init::Zero,
@@ -306,7 +363,19 @@ pub fn run(args: FhocpArgs) -> Result<(), Failure> {
         tr.init = format!("{}:{}", tr.init, init_label);
     }
     if let Some(out) = &args.out {
-        tr.save(out).map_err(|e| load_failure(&e))?;
+        let format = args
+            .format
+            .map(Format::from)
+            .or_else(|| Format::from_path(out))
+            .unwrap_or(Format::Json);
+        tr.save_as(out, format).map_err(|e| load_failure(&e))?;
+    }
+    if let Some(fig) = &args.plot {
+        let m = [Member {
+            tr: &tr,
+            label: "fhocp".into(),
+        }];
+        plot_trajectories(&m, fig, "qube fhocp").map_err(|e| Failure::new(Code::Io, e))?;
     }
     if args.json {
         println!("{}", tr.summary());
@@ -330,6 +399,9 @@ pub fn run(args: FhocpArgs) -> Result<(), Failure> {
         );
         if let Some(out) = &args.out {
             println!("trajectory    {}", out.display());
+        }
+        if let Some(fig) = &args.plot {
+            println!("figure        {}", fig.display());
         }
     }
     if matches!(tr.status, SqpStatus::Solved | SqpStatus::Feasible) {
