@@ -244,7 +244,7 @@ pub enum CheckMode {
 pub struct CheckResult {
     pub mode: CheckMode,
     pub runs: u64,
-    /// Runs that entered the catch window while the sequence ran (t_catch <= idle + horizon).
+    /// Runs that entered the catch window while the sequence ran (t_catch < idle + horizon).
     pub reached: u64,
     pub reached_rate: f64,
     pub reached_ci95: [f64; 2],
@@ -307,7 +307,10 @@ pub fn check(
         c.spec.runs = n;
     }
     let stop = qube_runtime::runner::stop_on_signals()?;
+    // A catch on the sequence's last tick or later is the hand-over after it ended (or the
+    // recovery swing-up's), not the sequence reaching the window.
     let idle = c.base.scenario.supervisor.idle_s;
+    let ts = c.base.design.Ts;
     let mut results = Vec::new();
     for mode in [CheckMode::OpenLoop, CheckMode::MpcTracked] {
         let cm = campaign_for(&c, traj, mode).map_err(|e| Failure::new(Code::BadInput, e))?;
@@ -333,7 +336,7 @@ pub fn check(
         let n = outs.len() as u64;
         let reached = outs
             .iter()
-            .filter(|o| o.t_catch_s.is_some_and(|t| t <= idle + tr.horizon() + 1e-9))
+            .filter(|o| o.t_catch_s.is_some_and(|t| t < idle + tr.horizon() - 0.5 * ts))
             .count() as u64;
         results.push(CheckResult {
             mode,

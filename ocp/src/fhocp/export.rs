@@ -268,33 +268,36 @@ fn states(x: &[[f64; 4]]) -> ndarray::Array2<f64> {
 }
 
 fn to_npz(tr: &Trajectory) -> Vec<u8> {
-    use ndarray::{arr0, Array1};
     let mut w = ndarray_npy::NpzWriter::new(Cursor::new(Vec::new()));
-    let r = &tr.resim;
-    let m = meta(tr);
-    let res: Result<(), ndarray_npy::WriteNpzError> = (|| {
-        w.add_array("t", &Array1::from(tr.t.clone()))?;
-        w.add_array("u", &Array1::from(tr.u.clone()))?;
-        w.add_array("x", &states(&tr.x))?;
-        w.add_array("resim_t", &Array1::from(r.t.clone()))?;
-        w.add_array("resim_u", &Array1::from(r.u.clone()))?;
-        w.add_array("resim_x", &states(&r.x))?;
-        let mut l = Vec::new();
-        leaves("", &m, &mut l);
-        for (k, v) in l {
-            if v.len() == 1 {
-                w.add_array(k, &arr0(v[0]))?;
-            } else {
-                w.add_array(k, &Array1::from(v))?;
-            }
-        }
-        w.add_array("meta_json", &Array1::from(m.to_string().into_bytes()))?;
-        Ok(())
-    })();
-    res.expect("writing an NPZ archive to memory cannot fail");
+    add_npz_arrays(&mut w, tr).expect("writing an NPZ archive to memory cannot fail");
     w.finish()
         .expect("writing an NPZ archive to memory cannot fail")
         .into_inner()
+}
+
+fn add_npz_arrays(
+    w: &mut ndarray_npy::NpzWriter<Cursor<Vec<u8>>>,
+    tr: &Trajectory,
+) -> Result<(), ndarray_npy::WriteNpzError> {
+    use ndarray::{arr0, Array1};
+    let r = &tr.resim;
+    let m = meta(tr);
+    w.add_array("t", &Array1::from(tr.t.clone()))?;
+    w.add_array("u", &Array1::from(tr.u.clone()))?;
+    w.add_array("x", &states(&tr.x))?;
+    w.add_array("resim_t", &Array1::from(r.t.clone()))?;
+    w.add_array("resim_u", &Array1::from(r.u.clone()))?;
+    w.add_array("resim_x", &states(&r.x))?;
+    let mut l = Vec::new();
+    leaves("", &m, &mut l);
+    for (k, v) in l {
+        if v.len() == 1 {
+            w.add_array(k, &arr0(v[0]))?;
+        } else {
+            w.add_array(k, &Array1::from(v))?;
+        }
+    }
+    w.add_array("meta_json", &Array1::from(m.to_string().into_bytes()))
 }
 
 fn from_npz(bytes: &[u8], file: &Path) -> Result<Trajectory, TrajectoryError> {
