@@ -336,7 +336,10 @@ pub fn check(
         let n = outs.len() as u64;
         let reached = outs
             .iter()
-            .filter(|o| o.t_catch_s.is_some_and(|t| t < idle + tr.horizon() - 0.5 * ts))
+            .filter(|o| {
+                o.t_catch_s
+                    .is_some_and(|t| t < idle + tr.horizon() - 0.5 * ts)
+            })
             .count() as u64;
         results.push(CheckResult {
             mode,

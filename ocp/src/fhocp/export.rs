@@ -98,13 +98,16 @@ pub fn meta(tr: &Trajectory) -> Value {
     v
 }
 
+/// The re-simulation's `t`, `u`, `x` as read from a file.
+type ResimArrays = (Vec<f64>, Vec<f64>, Vec<[f64; 4]>);
+
 /// The trajectory of `meta` with the arrays put back (`resim` arrays empty: re-derived).
 fn from_parts(
     mut meta: Value,
     t: Vec<f64>,
     u: Vec<f64>,
     x: Vec<[f64; 4]>,
-    resim: Option<(Vec<f64>, Vec<f64>, Vec<[f64; 4]>)>,
+    resim: Option<ResimArrays>,
     file: &Path,
 ) -> Result<Trajectory, TrajectoryError> {
     let o = meta
