@@ -28,9 +28,11 @@ pub const THETA_TOL_RAD: f64 = 2.0 * std::f64::consts::TAU / 2048.0;
 /// One injected fault and what became of it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InjectedFault {
+    /// Which fault.
     pub kind: FaultKind,
     /// Start [s].
     pub t_s: f64,
+    /// How long it lasted [ticks].
     pub ticks: u64,
     /// Ticks on which it actually altered the run (0: e.g. the target controller was not
     /// active then, or the run had already stopped).
@@ -44,16 +46,20 @@ pub struct InjectedFault {
 /// A run reduced to the numbers the campaign aggregates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunOutcome {
+    /// Index of the run in the campaign (its draws are keyed by `(seed, index)`).
     pub index: u64,
     /// Caught, balancing at the end, no fault latched, no constraint violation.
     pub success: bool,
     /// No constraint violation, and the run ends in a safe state: balancing, motor stopped
     /// by a latched fault, or idle (motor at 0 V, e.g. a balance-only stack after a fall).
     pub safe: bool,
+    /// The stabiliser took over from the swing-up (or engaged, for a balance start).
     pub caught: bool,
+    /// Time of the catch [s] (`None`: not caught).
     pub t_catch_s: Option<f64>,
     /// `balanced`, `fault_latched`, or the final mode.
     pub final_state: String,
+    /// The fault the runtime latched (`None`: none).
     pub latched_fault: Option<String>,
     /// Max |theta| of the true plant over the whole run (including coasting after a trip).
     pub max_abs_theta_deg: f64,
@@ -69,11 +75,13 @@ pub struct RunOutcome {
     pub worst_v_excess: f64,
     /// Transitions to `fall`.
     pub falls: u32,
+    /// The faults injected into the run, with their effect.
     pub faults: Vec<InjectedFault>,
     /// Supervisor fallbacks by reason.
     pub fallbacks: BTreeMap<String, u32>,
     /// Per-tick compute time (wall clock; the only non-deterministic fields) [us].
     pub tick_us_p99: f64,
+    /// Largest per-tick compute time [us] (wall clock; not deterministic).
     pub tick_us_max: f64,
     /// FNV-1a over every trace row's bits: equal hashes = bit-identical runs.
     pub trace_hash: u64,
@@ -94,9 +102,13 @@ impl RunOutcome {
 
 /// An executed run: its outcome and the runtime's own result (summary, engine, log stats).
 pub struct Executed {
+    /// What was drawn for the run.
     pub plan: RunPlan,
+    /// The run's scenario (the base with the draws applied).
     pub scenario: ScenarioFile,
+    /// What the campaign aggregates.
     pub outcome: RunOutcome,
+    /// The runtime's own result.
     pub result: RunResult,
 }
 

@@ -38,6 +38,7 @@ pub struct FaultyDevice<D: QubeIo> {
 }
 
 impl<D: QubeIo> FaultyDevice<D> {
+    /// `inner` without any fault (add them with the `with_*` methods).
     pub fn new(inner: D) -> Self {
         Self {
             inner,
@@ -60,10 +61,12 @@ impl<D: QubeIo> FaultyDevice<D> {
         self
     }
 
+    /// The wrapped device.
     pub fn inner(&self) -> &D {
         &self.inner
     }
 
+    /// The wrapped device, mutable.
     pub fn inner_mut(&mut self) -> &mut D {
         &mut self.inner
     }
@@ -126,14 +129,19 @@ impl<D: QubeIo> QubeIo for FaultyDevice<D> {
 
 /// A rectangular voltage pulse on `[t0, t1)` at the amplifier input.
 pub struct VoltagePulse {
+    /// Start of the pulse [s].
     pub t0: f64,
+    /// End of the pulse [s].
     pub t1: f64,
+    /// Voltage added [V] (signed).
     pub volts: f64,
+    /// Ticks on which the pulse altered the input.
     pub fired: FireCount,
     seen: bool,
 }
 
 impl VoltagePulse {
+    /// A pulse of `volts` [V] on `[t0, t1)` [s].
     pub fn new(t0: f64, t1: f64, volts: f64, fired: FireCount) -> Self {
         Self {
             t0,
@@ -161,8 +169,11 @@ impl Disturbance for VoltagePulse {
 
 /// The pendulum angle reads NaN on ticks `[k0, k1)`.
 pub struct NanMeasurement {
+    /// First tick with a NaN.
     pub k0: u64,
+    /// First tick after the NaNs.
     pub k1: u64,
+    /// Ticks on which it altered the measurement.
     pub fired: FireCount,
 }
 
@@ -179,10 +190,15 @@ impl MeasurementHook for NanMeasurement {
 /// its command as `OverBudget` (a late answer: the supervisor falls back to the stabiliser),
 /// or `Failed` when `fail` (for the stabiliser, whose failure latches a fault).
 pub struct TimeoutInjector {
+    /// The controller that times out.
     pub inner: Box<dyn Controller>,
+    /// First tick of the timeout.
     pub k0: u64,
+    /// First tick after it.
     pub k1: u64,
+    /// Report `Failed` instead of `OverBudget`.
     pub fail: bool,
+    /// Ticks on which it altered the controller's answer.
     pub fired: FireCount,
 }
 
@@ -222,14 +238,19 @@ impl Controller for TimeoutInjector {
 /// as stopped by the time limit: the solve itself runs (same cost), only its status becomes
 /// `QpStatus::TimeLimit`, which the LTV-MPC reports as `FallbackReason::Timeout`.
 pub struct TimeoutSolver<S> {
+    /// The real solver.
     pub inner: S,
+    /// First solve reported as timed out (0-based).
     pub n0: u64,
+    /// First solve after the timeouts.
     pub n1: u64,
+    /// Solves whose status was altered.
     pub fired: FireCount,
     n: u64,
 }
 
 impl<S> TimeoutSolver<S> {
+    /// `inner` with solves `[n0, n1)` reported as timed out.
     pub fn new(inner: S, n0: u64, n1: u64, fired: FireCount) -> Self {
         Self {
             inner,

@@ -22,6 +22,7 @@
 //! println!("{}", agg.table());
 //! ```
 
+#![warn(missing_docs)]
 // `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 

@@ -30,13 +30,18 @@ pub fn wilson95(k: u64, n: u64) -> [f64; 2] {
 /// Nearest-rank quantiles.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Quantiles {
+    /// Median (`None`: no values).
     pub p50: Option<f64>,
+    /// 90th percentile.
     pub p90: Option<f64>,
+    /// 99th percentile.
     pub p99: Option<f64>,
+    /// Largest value.
     pub max: Option<f64>,
 }
 
 impl Quantiles {
+    /// The quantiles of `v` (NaNs sort last).
     pub fn of(mut v: Vec<f64>) -> Self {
         v.sort_by(|a, b| a.total_cmp(b));
         let q = |p: f64| {
@@ -58,15 +63,19 @@ impl Quantiles {
 /// A kept failing run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Artefact {
+    /// Index of the run.
     pub index: u64,
+    /// Directory the artefact was written to.
     pub dir: String,
     /// The run's scenario (plant, initial state, simulator seed) as a scenario file.
     pub scenario: String,
+    /// The run's MCAP log.
     pub log: String,
     /// `run.json`: the drawn plan and the outcome.
     pub run: String,
     /// Command that replays the run including its injected faults.
     pub replay: String,
+    /// Why the run failed (the failed conditions, one phrase each).
     pub why: String,
     /// The logged re-run reproduced the campaign's run bit for bit (same trace hash).
     pub replay_identical: bool,
@@ -75,7 +84,9 @@ pub struct Artefact {
 /// Worst runs by one measure.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Worst {
+    /// Index of the run.
     pub index: u64,
+    /// The measure's value for it.
     pub value: f64,
 }
 
@@ -119,6 +130,7 @@ impl FaultClass {
         }
     }
 
+    /// The class's name in the aggregate (`no_fault`, `transient`, `persistent`).
     pub fn as_str(self) -> &'static str {
         match self {
             FaultClass::None => "no_fault",
@@ -131,13 +143,17 @@ impl FaultClass {
 /// Success and safety of the runs of one [`FaultClass`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClassStats {
+    /// Runs of this class.
     pub runs: u64,
+    /// Successful runs of this class.
     pub successes: u64,
     /// 0 when there are no runs.
     pub success_rate: f64,
     /// Wilson score interval ([0, 1] when there are no runs).
     pub success_ci95: [f64; 2],
+    /// Runs of this class ending in a safe state without violation.
     pub safe_runs: u64,
+    /// Runs of this class with any constraint violation.
     pub constraint_violations: u64,
     /// The failed runs by final state (`balanced` means caught and balancing but with a
     /// violation).
@@ -176,11 +192,17 @@ impl ClassStats {
 /// The campaign aggregate (`--json` prints it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
+    /// The campaign's name.
     pub campaign: String,
+    /// FNV-1a of the campaign and base scenario texts (shards must agree on it).
     pub fingerprint: String,
+    /// Runs aggregated.
     pub runs: u64,
+    /// Successful runs (caught, balancing at the end, no fault latched, no violation).
     pub successes: u64,
+    /// `successes / runs`.
     pub success_rate: f64,
+    /// Wilson score 95 % interval of the success rate.
     pub success_ci95: [f64; 2],
     /// Success split by the class of the injected faults: `no_fault`, `transient`,
     /// `persistent` (see [`FaultClass`]); every class is present, possibly with 0 runs.
@@ -189,15 +211,25 @@ pub struct Aggregate {
     pub safe_runs: u64,
     /// Runs with any constraint violation.
     pub constraint_violations: u64,
+    /// Ticks violating a constraint, over every run.
     pub violation_ticks: u64,
+    /// Worst excess of |theta| over the trip angle without a trip [deg].
     pub worst_theta_excess_deg: f64,
+    /// Largest |theta| of any run [deg] (including coasting after a trip).
     pub worst_abs_theta_deg: f64,
+    /// Largest |theta| of any run while no fault was latched [deg].
     pub worst_abs_theta_deg_before_trip: f64,
+    /// Largest |V| written by any run [V].
     pub worst_abs_v: f64,
+    /// Runs that caught the pendulum.
     pub caught: u64,
+    /// Catch times [s] of the runs that caught.
     pub t_catch_s: Quantiles,
+    /// Per-run largest |theta| [deg].
     pub max_abs_theta_deg: Quantiles,
+    /// Per-run largest |V| [V].
     pub max_abs_v: Quantiles,
+    /// Falls over every run.
     pub falls: u64,
     /// Supervisor fallbacks by reason (count of events).
     pub fallbacks: BTreeMap<String, u64>,
@@ -211,13 +243,19 @@ pub struct Aggregate {
     pub latched: BTreeMap<String, u64>,
     /// Final states (runs).
     pub final_states: BTreeMap<String, u64>,
+    /// The runs with the largest |theta|.
     pub worst_theta: Vec<Worst>,
+    /// The runs that caught slowest.
     pub slowest_catch: Vec<Worst>,
+    /// The first failed runs' indices.
     pub failed_indices_first: Vec<u64>,
     /// Per-tick compute time over all runs (max of the per-run p99 / max) [us].
     pub tick_us_p99_max: f64,
+    /// Largest per-tick compute time of any run [us].
     pub tick_us_max: f64,
+    /// Wall time of the campaign [s].
     pub wall_s: f64,
+    /// The kept failing runs.
     pub failures: Vec<Artefact>,
 }
 
@@ -433,24 +471,33 @@ impl Aggregate {
 /// What one shard (or an unsharded run) writes: enough to merge into the full aggregate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ShardResult {
+    /// The campaign's name.
     pub campaign: String,
+    /// The campaign file, as given.
     pub campaign_file: String,
+    /// FNV-1a of the campaign and base scenario texts (merging checks it).
     pub fingerprint: String,
+    /// Runs of the whole campaign (all shards).
     pub runs_total: u64,
     /// `[i, n]`, or None for an unsharded run.
     pub shard: Option<[u64; 2]>,
+    /// Wall time of this shard [s].
     pub wall_s: f64,
+    /// Every run of this shard.
     pub outcomes: Vec<RunOutcome>,
+    /// The failing runs this shard kept.
     pub failures: Vec<Artefact>,
 }
 
 impl ShardResult {
+    /// Read a shard result (JSON).
     pub fn load(path: &Path) -> Result<Self, String> {
         let t = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)
             .map_err(|e| e.to_string())?;
         serde_json::from_str(&t).map_err(|e| format!("{}: not a shard result: {e}", path.display()))
     }
 
+    /// Write the shard result as JSON (the parent directory is created).
     pub fn save(&self, path: &Path) -> Result<(), String> {
         if let Some(d) = path.parent() {
             if !d.as_os_str().is_empty() {
@@ -482,6 +529,8 @@ pub fn missing_runs(shards: &[ShardResult], limit: usize) -> (u64, Vec<u64>) {
     (missing, first)
 }
 
+/// The aggregate of the shards of one campaign: checks they share the fingerprint, cover
+/// every run once, then aggregates as one unsharded run would (identical result).
 pub fn merge(shards: &[ShardResult]) -> Result<Aggregate, String> {
     let first = shards.first().ok_or("merge: no shard results given")?;
     let mut outs = Vec::new();

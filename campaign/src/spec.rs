@@ -19,16 +19,28 @@ use std::path::{Path, PathBuf};
 #[serde(tag = "dist", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Dist {
     /// Always `value`.
-    Fixed { value: f64 },
+    Fixed {
+        /// The value.
+        value: f64,
+    },
     /// Uniform on `[lo, hi]`.
-    Uniform { lo: f64, hi: f64 },
+    Uniform {
+        /// Lower bound.
+        lo: f64,
+        /// Upper bound.
+        hi: f64,
+    },
     /// Gaussian, optionally truncated to `[lo, hi]` (by rejection, so the shape inside the
     /// bounds is the Gaussian's).
     Normal {
+        /// Mean.
         mean: f64,
+        /// Standard deviation.
         std: f64,
+        /// Lower truncation bound (`None`: none).
         #[serde(default)]
         lo: Option<f64>,
+        /// Upper truncation bound (`None`: none).
         #[serde(default)]
         hi: Option<f64>,
     },
@@ -128,14 +140,23 @@ pub type Window = [f64; 2];
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ParamDists {
+    /// Factor on `Jp` (TOML `[scale] Jp` or absolute `[absolute] Jp`; default: not drawn).
     pub Jp: Option<Dist>,
+    /// Factor on `Jtot`.
     pub Jtot: Option<Dist>,
+    /// Factor on the arm damping `Br`.
     pub Br: Option<Dist>,
+    /// Factor on the pendulum damping `Bp`.
     pub Bp: Option<Dist>,
+    /// Factor on the cable stiffness `Ks`.
     pub Ks: Option<Dist>,
+    /// Factor on the motor constant `Km` (and `Kt`).
     pub Km: Option<Dist>,
+    /// Factor on the motor resistance `Rm`.
     pub Rm: Option<Dist>,
+    /// Factor on the pendulum mass `mp`.
     pub mp: Option<Dist>,
+    /// Factor on the static friction torque `tau_s`.
     pub tau_s: Option<Dist>,
 }
 
@@ -197,7 +218,9 @@ pub struct PlantDists {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum EncoderChoice {
+    /// The arm encoder (enc0).
     Arm,
+    /// The pendulum encoder (enc1), the default.
     #[default]
     Pendulum,
     /// Either, with equal probability.
@@ -233,9 +256,13 @@ pub struct TimedFault {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StuckFault {
+    /// Probability that a run gets this fault.
     pub prob: f64,
+    /// Start time window [s].
     pub window_s: Window,
+    /// How long the count stays frozen [ticks] (inclusive range).
     pub ticks: IntRange,
+    /// Which encoder (TOML `encoder`: `arm`, `pendulum` (default) or `any`).
     #[serde(default)]
     pub encoder: EncoderChoice,
 }
@@ -244,9 +271,13 @@ pub struct StuckFault {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TimeoutFault {
+    /// Probability that a run gets this fault.
     pub prob: f64,
+    /// Start time window [s].
     pub window_s: Window,
+    /// How long the solver times out [ticks] (inclusive range).
     pub ticks: IntRange,
+    /// Which controller (TOML `controller`: `swingup` (default), `balance` or `stabiliser`).
     #[serde(default)]
     pub controller: TimeoutTarget,
 }
@@ -255,7 +286,9 @@ pub struct TimeoutFault {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VoltageFault {
+    /// Probability that a run gets this fault.
     pub prob: f64,
+    /// Start time window [s].
     pub window_s: Window,
     /// Pulse length [s].
     pub duration_s: Window,
@@ -269,10 +302,13 @@ pub struct VoltageFault {
 pub struct FaultSpecs {
     /// Sensor dropout: the device repeats its last sample (stale timestamp) for k ticks.
     pub dropout: Option<TimedFault>,
+    /// Stuck encoder: a count freezes while samples stay fresh (TOML `[faults.stuck_encoder]`).
     pub stuck_encoder: Option<StuckFault>,
     /// A NaN pendulum measurement for k ticks (a corrupted sample).
     pub nan: Option<TimedFault>,
+    /// A controller's solver times out for some ticks (TOML `[faults.solver_timeout]`).
     pub solver_timeout: Option<TimeoutFault>,
+    /// A voltage pulse at the amplifier input (TOML `[faults.voltage]`).
     pub voltage: Option<VoltageFault>,
 }
 
@@ -280,8 +316,10 @@ pub struct FaultSpecs {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CampaignSpec {
+    /// Name in the report (TOML `name`, default the file stem).
     #[serde(default)]
     pub name: Option<String>,
+    /// Free text (TOML `description`, default empty).
     #[serde(default)]
     pub description: String,
     /// Base scenario, relative to the campaign file (must use the `sim` device).
@@ -302,12 +340,16 @@ pub struct CampaignSpec {
     /// Absolute true values, turned into factors of the design value.
     #[serde(default)]
     pub absolute: ParamDists,
+    /// Offsets of the initial state (TOML `[initial]`).
     #[serde(default)]
     pub initial: InitialDists,
+    /// Sensor noise and stale samples (TOML `[sensor]`).
     #[serde(default)]
     pub sensor: SensorDists,
+    /// Input delay and friction model (TOML `[plant]`).
     #[serde(default)]
     pub plant: PlantDists,
+    /// Fault injections (TOML `[faults]`, default none).
     #[serde(default)]
     pub faults: FaultSpecs,
 }
@@ -320,14 +362,20 @@ fn default_keep() -> usize {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FaultKind {
+    /// Sensor dropout: the device repeats its last sample.
     Dropout,
+    /// A frozen encoder count.
     StuckEncoder,
+    /// A NaN pendulum measurement.
     Nan,
+    /// A controller's solver times out.
     SolverTimeout,
+    /// A voltage pulse at the amplifier input.
     Voltage,
 }
 
 impl FaultKind {
+    /// The kind's name in reports (the TOML table's name).
     pub fn as_str(self) -> &'static str {
         match self {
             FaultKind::Dropout => "dropout",
@@ -342,6 +390,7 @@ impl FaultKind {
 /// One fault drawn for a run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FaultPlan {
+    /// Which fault.
     pub kind: FaultKind,
     /// First tick of the fault.
     pub k0: u64,
@@ -356,25 +405,38 @@ pub struct FaultPlan {
 /// Everything drawn for one run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunPlan {
+    /// Index of the run.
     pub index: u64,
     /// The simulator's noise/dropout seed.
     pub sim_seed: u64,
+    /// Factors of the true plant's parameters.
     pub mismatch: Mismatch,
+    /// Initial state `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s].
     pub x0: [f64; 4],
+    /// Std of the sensor noise on theta and alpha [rad].
     pub noise_std: [f64; 2],
+    /// Per-sample probability of a stale sample.
     pub dropout_prob: f64,
+    /// Input delay [samples].
     pub delay_samples: usize,
+    /// Friction model of the simulator.
     pub friction: FrictionModel,
+    /// `stick_velocity` of the friction model [rad/s].
     pub stick_velocity: f64,
+    /// The faults injected.
     pub faults: Vec<FaultPlan>,
 }
 
 /// A loaded, validated campaign with its base scenario.
 #[derive(Debug, Clone)]
 pub struct Campaign {
+    /// The campaign file.
     pub path: PathBuf,
+    /// Its text (the fingerprint covers it).
     pub text: String,
+    /// The parsed campaign.
     pub spec: CampaignSpec,
+    /// The base scenario, loaded and validated.
     pub base: ScenarioFile,
     /// FNV-1a of the campaign and base scenario texts: shard results must agree on it.
     pub fingerprint: u64,
@@ -386,10 +448,23 @@ pub enum CampaignError {
     /// The file could not be read (or is not a regular file, or is too large).
     #[error(transparent)]
     Read(#[from] qube_plant::files::ReadError),
+    /// The file could not be read.
     #[error("{file}: cannot read: {message}")]
-    Io { file: String, message: String },
+    Io {
+        /// The campaign file.
+        file: String,
+        /// The operating system's error.
+        message: String,
+    },
+    /// TOML error, unknown key, or a value out of range.
     #[error("{file}: {message}")]
-    Invalid { file: String, message: String },
+    Invalid {
+        /// The campaign file.
+        file: String,
+        /// What is wrong; names the key.
+        message: String,
+    },
+    /// The base scenario is invalid.
     #[error(transparent)]
     Scenario(#[from] ScenarioError),
 }

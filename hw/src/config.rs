@@ -52,14 +52,20 @@ impl std::str::FromStr for DeviceKind {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DeviceConfig {
+    /// Which backend (TOML `[device] kind`: `hil`, the default, or `spi`).
     pub kind: DeviceKind,
     /// Use the emulator instead of hardware (HIL: the emulated library, found next to the
     /// executable or in the workspace target dir unless `hil.library` names one; SPI: the
     /// emulated peer in simulated time, one period per tick).
     pub emulate: bool,
+    /// The HIL backend's settings (TOML `[device.hil]`).
     pub hil: HilConfig,
+    /// The SPI backend's settings (TOML `[device.spi]`).
     pub spi: SpiConfig,
+    /// Raw-to-model conventions: encoder resolution and signs (TOML `[device.sign]`, default
+    /// the QUBE-Servo 2's).
     pub sign: SignMap,
+    /// The driver's safety limits (TOML `[device.safety]`).
     pub safety: SafetyConfig,
 }
 
@@ -134,9 +140,12 @@ fn keyed_error(text: &str, e: &toml::de::Error) -> String {
 
 /// Any backend, as one concrete type (so `SafeDevice<AnyDevice>` needs no boxing).
 pub enum AnyDevice {
+    /// USB through Quanser's HIL library (or its emulation).
     Hil(Box<HilBackend>),
+    /// QFLEX 2 Embedded over spidev.
     #[cfg(target_os = "linux")]
     Spi(SpiBackend<crate::spi::SpidevTransport>),
+    /// The SPI backend against the emulated peer (the handle reaches the emulated plant).
     SpiEmu(SpiBackend<EmuSpiPeer>, PeerHandle),
 }
 

@@ -75,6 +75,7 @@ pub struct EmuPlant {
 }
 
 impl EmuPlant {
+    /// An emulated plant at rest hanging down, amplifier off.
     pub fn new(cfg: EmuPlantConfig) -> Self {
         let mut sign = cfg.sign;
         sign.theta_offset = 0.0;
@@ -118,6 +119,7 @@ impl EmuPlant {
         self.enabled = on;
     }
 
+    /// The amplifier is enabled.
     pub fn enabled(&self) -> bool {
         self.enabled
     }
@@ -236,6 +238,7 @@ impl EmuPlant {
         self.t
     }
 
+    /// The settings it was built with.
     pub fn config(&self) -> &EmuPlantConfig {
         &self.cfg
     }

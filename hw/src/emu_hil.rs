@@ -168,17 +168,29 @@ pub fn ensure_built() -> Result<PathBuf, String> {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct EmuStats {
+    /// PID of the dead session whose stale lock this open took over (0: none).
     pub stale_pid: i32,
+    /// AO0 [raw V] the dead session last commanded (NaN: none).
     pub stale_ao0: f64,
+    /// The dead session had the amplifier enabled (1) or not (0).
     pub stale_enabled: u8,
+    /// The first AO0 written by this session [raw V] (NaN: none yet).
     pub first_ao0: f64,
+    /// That first write came before the amplifier was enabled (1).
     pub first_ao0_before_enable: u8,
+    /// AO writes so far.
     pub ao_writes: u64,
+    /// Largest |voltage| the emulated amplifier applied [raw V].
     pub max_abs_applied_v: f64,
+    /// Samples the reader task produced.
     pub samples: u64,
+    /// Simulated time [s].
     pub sim_time: f64,
+    /// The amplifier is enabled now (1).
     pub enabled: u8,
+    /// The AO0 being applied now [raw V].
     pub ao0: f64,
+    /// Samples lost to a full task buffer.
     pub overflows: i32,
     /// `hil_set_card_specific_options` calls that succeeded.
     pub options_calls: u32,
@@ -249,6 +261,7 @@ impl EmuHilHandle {
         }
     }
 
+    /// The card's statistics.
     pub fn stats(&self) -> Result<EmuStats, String> {
         let f = self.sym::<StatsFn>(b"qube_emu_hil_stats\0")?;
         let mut s = EmuStats::default();

@@ -10,6 +10,7 @@
 //!
 //! Facts and their evidence: `../shared/hardware/QUBE_HARDWARE.md`.
 
+#![warn(missing_docs)]
 pub mod config;
 pub mod emu;
 pub mod emu_hil;

@@ -160,11 +160,17 @@ impl SafetyConfig {
 /// The driver states of the spec.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum SafeState {
+    /// Amplifier off, 0 V; the only state [`SafeDevice::arm`] starts from (red LED).
     Disabled,
+    /// Amplifier off, zeroing the encoders on a still rig (white LED).
     Calibrating,
+    /// Amplifier on, commands passed through clamped (amber LED).
     Armed,
+    /// Amplifier on, swinging up (blue LED).
     SwingUp,
+    /// Amplifier on, balancing (green LED).
     Balance,
+    /// Latched: amplifier off, 0 V, red LED blinking; only a reset leaves it.
     Fault,
 }
 
@@ -194,23 +200,36 @@ impl SafeState {
 pub enum FaultCause {
     /// `theta_deg` is the signed arm angle (the message prints its magnitude after `|theta|`).
     #[error("arm travel: theta = {theta_deg:+.1} deg, |theta| > {limit_deg:.1} deg")]
-    ArmTravel { theta_deg: f64, limit_deg: f64 },
+    ArmTravel {
+        /// Signed arm angle [deg].
+        theta_deg: f64,
+        /// The trip angle [deg].
+        limit_deg: f64,
+    },
+    /// A NaN or infinite command.
     #[error("non-finite command {0}")]
     NonFiniteCommand(f64),
+    /// The QUBE reported a stall error and disabled its amplifier.
     #[error("stall error (stalled above 5 V for ~3 s; the QUBE disabled its amplifier)")]
     StallError,
+    /// The amplifier reported a fault.
     #[error("amplifier fault (over-temperature shutdown)")]
     AmpFault,
+    /// No command reached the device within the watchdog's timeout [ms].
     #[error("host watchdog: no command for more than {0} ms")]
     Watchdog(f64),
+    /// The device reported an error (read or write failed).
     #[error("device: {0}")]
     Device(String),
     #[error(
         "arm encoder and tachometer disagree by {disagreement_deg:.1} deg (limit {limit_deg:.1} deg): \
          the encoder may be frozen or miscounting"
     )]
+    /// The arm encoder and the integrated tachometer disagree.
     EncoderTachMismatch {
+        /// How far apart they are [deg].
         disagreement_deg: f64,
+        /// The limit [deg].
         limit_deg: f64,
     },
 }
@@ -222,6 +241,7 @@ pub struct Calibration {
     pub arm_spread: i32,
     /// Spread of the pendulum encoder [counts].
     pub pendulum_spread: i32,
+    /// Samples in the calibration window.
     pub samples: usize,
 }
 
@@ -337,6 +357,7 @@ impl<D: QubeIo + 'static> SafeDevice<D> {
         })
     }
 
+    /// The current state.
     pub fn state(&self) -> SafeState {
         self.state
     }
@@ -356,10 +377,12 @@ impl<D: QubeIo + 'static> SafeDevice<D> {
         self.last_applied
     }
 
+    /// The limits.
     pub fn config(&self) -> &SafetyConfig {
         &self.cfg
     }
 
+    /// The raw-to-model conventions.
     pub fn sign(&self) -> &SignMap {
         &self.sign
     }

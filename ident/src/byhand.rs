@@ -283,6 +283,7 @@ pub struct BothSidesStiffness {
     pub v: f64,
     /// Rest angles (relative to the start) reached from below and from above [rad].
     pub theta_below: f64,
+    /// See `theta_below` [rad].
     pub theta_above: f64,
     /// `Ks = Km/Rm V / ((theta_below + theta_above) / 2)` [N m/rad].
     pub ks: f64,
@@ -360,6 +361,7 @@ pub fn cable_stiffness_both_sides(
 /// First-order motor estimate (2.3.3).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MotorEstimate {
+    /// Time of the voltage step [s].
     pub t_step: f64,
     /// Voltage step [V].
     pub dv: f64,
@@ -465,6 +467,7 @@ pub struct PendulumEstimate {
     pub bp: f64,
     /// Number of zero crossings and of extrema used.
     pub crossings: usize,
+    /// See `crossings`.
     pub extrema: usize,
 }
 
@@ -567,7 +570,9 @@ pub fn pendulum_free_response(
 /// Second-order arm step estimate (2.3.5).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ArmEstimate {
+    /// Time of the voltage step [s].
     pub t_step: f64,
+    /// Voltage step [V].
     pub dv: f64,
     /// Steady state relative to the start [rad].
     pub theta_ss: f64,
@@ -577,7 +582,9 @@ pub struct ArmEstimate {
     pub overshoot: f64,
     /// Peak time after the step [s].
     pub t_peak: f64,
+    /// Damping ratio from the overshoot.
     pub xi: f64,
+    /// Natural frequency [rad/s] from the peak time and `xi`.
     pub omega_n: f64,
     /// `Ks = (Km/Rm) / mu` [N m/rad].
     pub ks: f64,

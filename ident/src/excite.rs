@@ -14,26 +14,50 @@ use std::f64::consts::PI;
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Excitation {
     /// `slope (t - t0)` for `t >= t0`, zero before (report 2.3.1 uses 5e-3 V/s).
-    Ramp { slope: f64, t0: f64 },
+    Ramp {
+        /// Slope [V/s].
+        slope: f64,
+        /// Start [s].
+        t0: f64,
+    },
     /// `amplitude` for `t >= t0`, zero before.
-    Step { amplitude: f64, t0: f64 },
+    Step {
+        /// Height [V].
+        amplitude: f64,
+        /// Time of the step [s].
+        t0: f64,
+    },
     /// `amplitude sin(w t)`, `w` in rad/s.
-    Sine { amplitude: f64, w: f64 },
+    Sine {
+        /// Amplitude [V].
+        amplitude: f64,
+        /// Frequency [rad/s].
+        w: f64,
+    },
     /// Linear chirp from `w0` to `w1` rad/s over `[0, duration]` (then held at `w1`):
     /// `amplitude sin(w0 t + (w1 - w0) t^2 / (2 duration))`.
     Chirp {
+        /// Amplitude [V].
         amplitude: f64,
+        /// Start frequency [rad/s].
         w0: f64,
+        /// End frequency [rad/s].
         w1: f64,
+        /// Length of the sweep [s].
         duration: f64,
     },
     /// `sine_amplitude sin(sine_w t)` for `t < sine_duration`, then a symmetric sawtooth
     /// (rising ramp from `-saw_amplitude` to `+saw_amplitude` each `saw_period`).
     SineThenSawtooth {
+        /// Sine amplitude [V].
         sine_amplitude: f64,
+        /// Sine frequency [rad/s].
         sine_w: f64,
+        /// How long the sine lasts [s].
         sine_duration: f64,
+        /// Sawtooth amplitude [V].
         saw_amplitude: f64,
+        /// Sawtooth period [s].
         saw_period: f64,
     },
 }

@@ -29,21 +29,31 @@ use serde::Serialize;
 /// One open-loop validation point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct OpenLoopPoint {
+    /// Frequency [rad/s].
     pub w: f64,
+    /// Measured `theta / V` at `w`.
     pub theta: FreqPoint,
+    /// Measured `alpha / V` at `w`.
     pub alpha: FreqPoint,
     /// Model gain [dB] and phase [deg] (phase unwrapped near the measured one).
     pub model_theta_db: f64,
+    /// See `model_theta_db`.
     pub model_theta_deg: f64,
+    /// Model gain of `alpha / V` [dB].
     pub model_alpha_db: f64,
+    /// Model phase of `alpha / V` [deg].
     pub model_alpha_deg: f64,
     /// Measured minus model: dB, and degrees wrapped to (-180, 180].
     pub theta_err_db: f64,
+    /// See `theta_err_db`.
     pub theta_err_deg: f64,
+    /// Measured minus model gain of `alpha / V` [dB].
     pub alpha_err_db: f64,
+    /// Measured minus model phase of `alpha / V` [deg], wrapped.
     pub alpha_err_deg: f64,
     /// Output amplitude above the quantisation floor.
     pub theta_valid: bool,
+    /// See `theta_valid`.
     pub alpha_valid: bool,
 }
 
@@ -121,6 +131,7 @@ pub struct SweepSettings {
     /// Transient to discard [s] and steady-state duration to analyse [s] (rounded up to
     /// whole periods of each frequency).
     pub settle: f64,
+    /// See `settle`.
     pub measure: f64,
     /// Simulator options (rig is forced to `Full`, `n` is computed).
     pub synth: SynthSettings,
@@ -160,12 +171,17 @@ pub fn simulated_open_loop(
 /// One closed-loop validation point (`theta_ref -> theta`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ClosedLoopPoint {
+    /// Frequency [rad/s].
     pub w: f64,
+    /// Measured `theta / theta_ref` at `w`.
     pub measured: FreqPoint,
     /// Model gain [dB] and phase [deg], when a model was given.
     pub model_db: Option<f64>,
+    /// See `model_db`.
     pub model_deg: Option<f64>,
+    /// Measured minus model gain [dB] (`None` without a model).
     pub err_db: Option<f64>,
+    /// Measured minus model phase [deg], wrapped (`None` without a model).
     pub err_deg: Option<f64>,
     /// The arm's amplitude is above the quantisation floor of `floor_counts` counts.
     pub valid: bool,

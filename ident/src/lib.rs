@@ -19,6 +19,7 @@
 //! - [`plan`]: the next experiment placed on the unit's own resonance (sine frequency, chirp
 //!   band, amplitudes within limits) from the parameters a first log gave.
 
+#![warn(missing_docs)]
 // `!(x > 0.0)` is deliberate throughout: it rejects NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
@@ -37,25 +38,37 @@ use qube_plant::freqest::FreqEstError;
 /// converge is a status in its result, not an error).
 #[derive(Debug, thiserror::Error)]
 pub enum IdentError {
+    /// The record's channels have different lengths.
     #[error("record channels have different lengths (t {t}, V {v}, theta {theta}, alpha {alpha})")]
     LengthMismatch {
+        /// Samples of `t`.
         t: usize,
+        /// Samples of `V`.
         v: usize,
+        /// Samples of `theta`.
         theta: usize,
+        /// Samples of `alpha`.
         alpha: usize,
     },
+    /// The record is too short (samples, samples needed).
     #[error("record too short: {0} samples, need at least {1}")]
     TooShort(usize, usize),
+    /// Sample times are not finite, strictly increasing and uniform (first bad sample).
     #[error("sample times must be finite, strictly increasing and uniform (sample {0})")]
     BadTime(usize),
+    /// A channel has a NaN or infinite value (channel, sample).
     #[error("non-finite value in channel `{0}` at sample {1}")]
     NonFinite(&'static str, usize),
+    /// The feature an estimate needs is not in the data (no step, no crossing, ...).
     #[error("{0}")]
     NotFound(String),
+    /// A setting is out of range (the message names it).
     #[error("invalid settings: {0}")]
     Settings(String),
+    /// A frequency estimate failed.
     #[error(transparent)]
     Freq(#[from] FreqEstError),
+    /// The parameters are invalid.
     #[error(transparent)]
     Params(#[from] qube_plant::ParamsError),
 }
@@ -67,9 +80,13 @@ pub enum IdentError {
 /// the encoder readings at `t[k]`, as the runtime logs them.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Record {
+    /// Sample times [s], uniform.
     pub t: Vec<f64>,
+    /// Voltage [V] held over `[t[k], t[k+1])`.
     pub v: Vec<f64>,
+    /// Arm angle [rad].
     pub theta: Vec<f64>,
+    /// Pendulum angle [rad] (0 hanging down).
     pub alpha: Vec<f64>,
 }
 
@@ -79,6 +96,7 @@ impl Record {
         self.t.len()
     }
 
+    /// No samples.
     pub fn is_empty(&self) -> bool {
         self.t.is_empty()
     }

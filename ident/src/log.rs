@@ -13,6 +13,7 @@ use std::path::Path;
 /// A record plus the reference channel (closed-loop experiments).
 #[derive(Debug, Clone, Default)]
 pub struct Experiment {
+    /// The samples `t, V, theta, alpha`.
     pub record: Record,
     /// `theta_ref` per sample, when the log has it.
     pub theta_ref: Option<Vec<f64>>,

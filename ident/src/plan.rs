@@ -15,7 +15,9 @@ use std::f64::consts::PI;
 /// A lightly damped mode: natural frequency and damping ratio.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Mode {
+    /// Natural frequency [rad/s].
     pub omega_n: f64,
+    /// Damping ratio.
     pub xi: f64,
     /// Damped frequency `omega_n sqrt(1 - xi^2)` [rad/s].
     pub omega_d: f64,
@@ -24,6 +26,7 @@ pub struct Mode {
 /// The modes of the plant hanging down: the pendulum's and the arm's on the cable spring.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Resonances {
+    /// The pendulum's mode.
     pub pendulum: Mode,
     /// `None` when the arm's mode is overdamped (no cable spring to speak of).
     pub arm: Option<Mode>,
@@ -59,6 +62,7 @@ pub fn resonances(p: &Params) -> Option<Resonances> {
 pub struct PlanLimits {
     /// Largest sine / chirp amplitude [V] (the shipped: 1 V sine, 0.8 V chirp).
     pub v_sine: f64,
+    /// Largest chirp amplitude [V].
     pub v_chirp: f64,
     /// Largest steady-state alpha amplitude of the linear model at the sine [rad].
     pub alpha_max: f64,
@@ -84,6 +88,7 @@ impl PlanLimits {
         }
     }
 
+    /// Check the limits (finite, positive; the message names the key).
     pub fn validate(&self) -> Result<(), String> {
         for (k, v) in [
             ("v_sine", self.v_sine),
@@ -102,17 +107,23 @@ impl PlanLimits {
 /// The next experiment, placed on the unit.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ExperimentPlan {
+    /// The modes the plan is placed on.
     pub resonances: Resonances,
     /// Sine at the pendulum's damped resonance [Hz], its amplitude [V] and the predicted
     /// steady-state amplitudes of alpha and theta [rad].
     pub sine_hz: f64,
+    /// See `sine_hz` [V].
     pub sine_amplitude: f64,
+    /// See `sine_hz` [rad].
     pub alpha_amplitude: f64,
+    /// See `sine_hz` [rad].
     pub theta_amplitude: f64,
     /// Chirp band [Hz] (the shipped 0.7-4 Hz scaled by the unit's pendulum frequency) and
     /// amplitude [V].
     pub chirp_f0_hz: f64,
+    /// See `chirp_f0_hz` [Hz].
     pub chirp_f1_hz: f64,
+    /// See `chirp_f0_hz` [V].
     pub chirp_amplitude: f64,
 }
 

@@ -54,7 +54,10 @@ pub enum InitialState {
     /// Measured angles of the first sample, zero velocities (experiments start at rest).
     AtRestFromData,
     /// Measured angles and velocities from a line through the first `n` samples.
-    FromData { n: usize },
+    FromData {
+        /// Samples of the line fit.
+        n: usize,
+    },
     /// A given state.
     Given([f64; 4]),
 }
@@ -69,15 +72,18 @@ pub struct SemSettings {
     pub bound_factors: (f64, f64),
     /// Residual weights (alpha, theta); the report uses (1, 0).
     pub w_alpha: f64,
+    /// See `w_alpha`.
     pub w_theta: f64,
     /// Integrator at the record's `Ts` (the report: RK2).
     pub method: Method,
+    /// The simulation's initial state (default: measured angles, zero rates).
     pub initial: InitialState,
     /// Also fit the initial state (all four components, unbounded), starting from `initial`.
     /// On by default: an initial angle taken from one quantised, noisy sample is off by up to
     /// a count or two, and the free oscillation that this offset starts in the simulation is
     /// fitted by distorting `Bp` (2-3 % on a 20 s record otherwise).
     pub fit_x0: bool,
+    /// Levenberg-Marquardt iteration cap (default 50).
     pub max_iter: usize,
     /// Stop when the relative cost decrease of an accepted step is below this.
     pub tol_cost: f64,
@@ -121,6 +127,7 @@ impl Default for SemSettings {
 }
 
 impl SemSettings {
+    /// Check the settings (known parameters, positive bounds and tolerances).
     pub fn validate(&self) -> Result<(), IdentError> {
         let bad = |m: String| Err(IdentError::Settings(m));
         if self.params.is_empty() {
@@ -175,33 +182,47 @@ pub enum SemStatus {
 /// One fitted parameter.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct FittedParam {
+    /// The parameter.
     pub param: IdParam,
+    /// Its warm-start value.
     pub warm: f64,
+    /// The fitted value.
     pub value: f64,
     /// Standard deviation (linearised, white-residual assumption).
     pub std: f64,
+    /// 95 % confidence interval (`value +- 1.96 std`).
     pub ci95: (f64, f64),
+    /// Lower bound of the fit.
     pub lower: f64,
+    /// Upper bound of the fit.
     pub upper: f64,
+    /// The fit ended at a bound (the interval is then not meaningful).
     pub at_bound: bool,
 }
 
 /// Result of a SEM fit.
 #[derive(Debug, Clone, Serialize)]
 pub struct SemResult {
+    /// How the fit ended.
     pub status: SemStatus,
+    /// Levenberg-Marquardt iterations.
     pub iterations: usize,
     /// `1/2 sum r^2` at the start and at the end.
     pub cost_initial: f64,
+    /// See `cost_initial`.
     pub cost: f64,
+    /// The fitted parameters.
     pub fitted: Vec<FittedParam>,
     /// Parameter covariance in physical units (order of `fitted`).
     #[serde(skip)]
     pub covariance: DMatrix<f64>,
     /// NRMSE of alpha and theta with the warm start and with the fit.
     pub nrmse_alpha_initial: f64,
+    /// See `nrmse_alpha_initial`.
     pub nrmse_theta_initial: f64,
+    /// NRMSE of alpha with the fit.
     pub nrmse_alpha: f64,
+    /// NRMSE of theta with the fit.
     pub nrmse_theta: f64,
     /// The initial state used by the final simulation (fitted when `fit_x0`).
     pub x0: [f64; 4],

@@ -28,12 +28,16 @@ pub enum Rig {
     /// `Jtot` with the cable spring (2.3.5).
     PendulumHeld,
     /// Motor and hub only, arm removed: inertia `jmh`, no cable spring (2.3.3).
-    MotorOnly { jmh: f64 },
+    MotorOnly {
+        /// Motor and hub inertia [kg m^2].
+        jmh: f64,
+    },
 }
 
 /// Settings of a synthetic experiment.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SynthSettings {
+    /// Which rig configuration.
     pub rig: Rig,
     /// Sample time [s].
     pub ts: f64,
@@ -51,6 +55,7 @@ pub struct SynthSettings {
     /// Standard deviation of white measurement noise on theta and alpha, added before
     /// quantisation [rad].
     pub noise_std: f64,
+    /// Seed of the noise.
     pub seed: u64,
 }
 
@@ -73,7 +78,9 @@ impl Default for SynthSettings {
 /// A synthetic record and the true (unquantised, noise-free) states at the sample times.
 #[derive(Debug, Clone)]
 pub struct Synth {
+    /// The record (quantised and noisy as configured).
     pub record: Record,
+    /// The true states at the sample times.
     pub truth: Vec<State>,
 }
 

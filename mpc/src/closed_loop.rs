@@ -39,11 +39,16 @@ pub enum LoopEstimator {
     Exact,
     /// Angles passed through, rates by the filtered derivative `wc s / (s + wc)` at
     /// `cutoff_hz` (Tustin at `Ts` in the discrete model).
-    FilteredDerivative { cutoff_hz: f64 },
+    FilteredDerivative {
+        /// Cutoff of the derivative filter [Hz].
+        cutoff_hz: f64,
+    },
     /// Linear observer: current-form discrete gain `l_current` (the one the runtime runs) and
     /// the continuous gain `l_continuous` for the continuous model.
     Observer {
+        /// Discrete current-form observer gain (4x2, columns theta, alpha), for the sampled loop.
         l_current: Matrix4x2<f64>,
+        /// Continuous observer gain, for the continuous-time loop.
         l_continuous: Matrix4x2<f64>,
     },
 }
@@ -53,14 +58,25 @@ pub enum LoopEstimator {
 pub enum LoopController {
     /// `u = -K (xhat - [theta_ref, 0, theta_ref_dot, 0]) - k_z z`, `z' = theta_ref - thetahat`
     /// (`k_z = None`: plain state feedback).
-    StateFeedback { k: [f64; 4], kz: Option<f64> },
+    StateFeedback {
+        /// State-feedback gain `K` on `[theta, alpha, theta_dot, alpha_dot]` [V/rad, V s/rad].
+        k: [f64; 4],
+        /// Integral gain `k_z` [V/(rad s)] on `z`; `None` for plain state feedback.
+        kz: Option<f64>,
+    },
     /// The report's IFB PID on the measured arm angle (section 6).
-    Pid { gains: PidGains },
+    Pid {
+        /// The PID gains (report section 6 notation).
+        gains: PidGains,
+    },
     /// Section 9.6: plain state feedback plus the PID on the estimated arm angle entering with
     /// `sign` (-1 around the upright loop).
     PidPlusStateFeedback {
+        /// State-feedback gain `K` (report section 8.1).
         k: [f64; 4],
+        /// Gains of the arm-angle PID.
         gains: PidGains,
+        /// Sign with which the PID output enters (-1 around the upright loop).
         sign: f64,
     },
 }
@@ -68,8 +84,11 @@ pub enum LoopController {
 /// Plant, estimator and controller of one arm loop.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ArmLoop {
+    /// The linearised plant (continuous and ZOH-discretised).
     pub plant: LinearPlant,
+    /// How the controller gets its state.
     pub estimator: LoopEstimator,
+    /// The control law.
     pub controller: LoopController,
 }
 
@@ -178,6 +197,7 @@ fn sf_law(b: &Builder, k: &[f64; 4], xhat: &[Form; 4]) -> Form {
 }
 
 impl ArmLoop {
+    /// A loop of `plant`, `estimator` and `controller`.
     pub fn new(plant: LinearPlant, estimator: LoopEstimator, controller: LoopController) -> Self {
         Self {
             plant,

@@ -19,22 +19,35 @@ use serde::Serialize;
 /// All designs.
 #[derive(Debug, Clone)]
 pub struct Designs {
+    /// The model linearised upright (`x_eq = [0, pi, 0, 0]`), continuous and discretised at `Ts`.
     pub plant: LinearPlant,
+    /// Continuous LQR gain with the design file's `[lqr]` weights (report section 8.1.2).
     pub lqr: Gain<4>,
+    /// Discrete LQR gain at `Ts` with the same weights (what the runtime runs).
     pub dlqr: Gain<4>,
+    /// Extended LQR with the integral state `z = int(theta_ref - theta)` (report section 9.2).
     pub lqr_integral: Gain<5>,
+    /// Pole-placement gain for the `[place]` poles (report section 8.1.1).
     pub place: Gain<4>,
+    /// Extended pole placement with the integral pole (report section 9.1).
     pub place_integral: Gain<5>,
+    /// Continuous Luenberger observer gain for the `[luenberger]` poles (report section 8.2.2).
     pub luenberger: ObserverGain,
+    /// Its discrete current-form counterpart at `Ts`.
     pub luenberger_discrete: DiscreteObserverGain,
+    /// Continuous steady-state Kalman gain for the `[kalman]` covariances (report section 8.2.3).
     pub kalman: ObserverGain,
+    /// Its discrete current-form counterpart at `Ts`.
     pub kalman_discrete: DiscreteObserverGain,
     /// The offset-free filter: the report's Kalman design with an input-disturbance state.
     pub kalman_offset_free: DisturbanceObserverGain,
+    /// Analysis of the `[pid]` gains on the arm loop hanging down (report section 6).
     pub pid: PidAnalysis,
     /// The IFB gains that meet `spec.pid_spec` exactly.
     pub pid_design: PidGains,
+    /// Analysis of `pid_design` (it meets the spec: crossover and phase margin).
     pub pid_design_analysis: PidAnalysis,
+    /// The settings every design above was computed with.
     pub spec: DesignSpec,
     params: Params,
 }
@@ -43,7 +56,9 @@ pub struct Designs {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{design}: {message}")]
 pub struct DesignsError {
+    /// Which design failed (`lqr`, `place`, `kalman`, `pid`, ...).
     pub design: &'static str,
+    /// Why.
     pub message: String,
 }
 
@@ -198,33 +213,45 @@ fn pairs(p: &[C64]) -> Vec<[f64; 2]> {
 /// A state-feedback gain in the report.
 #[derive(Debug, Clone, Serialize)]
 pub struct GainReport {
+    /// The gain `K` [V/rad, V/rad, V s/rad, V s/rad] (and [V/(rad s)] on `z`).
     #[serde(rename = "K")]
     pub k: Vec<f64>,
+    /// Closed-loop poles `[re, im]` (continuous [1/s], or z-plane when discrete).
     pub poles: Vec<[f64; 2]>,
 }
 
 /// An observer gain in the report (`L` is 4x2, or 5x2 with a disturbance state, row per state).
 #[derive(Debug, Clone, Serialize)]
 pub struct ObserverReport {
+    /// The gain `L`, one row per state, columns theta and alpha.
     #[serde(rename = "L")]
     pub l: Vec<Vec<f64>>,
+    /// Observer poles `[re, im]` (eigenvalues of `A - L C`, or z-plane when discrete).
     pub poles: Vec<[f64; 2]>,
 }
 
 /// The PID analysis in the report.
 #[derive(Debug, Clone, Serialize)]
 pub struct PidReport {
+    /// Proportional gain `Kp` [V/rad].
     #[serde(rename = "Kp")]
     pub kp: f64,
+    /// Integral gain `Ki` [V/(rad s)].
     #[serde(rename = "Ki")]
     pub ki: f64,
+    /// Derivative gain `Kd` [V s/rad].
     #[serde(rename = "Kd")]
     pub kd: f64,
+    /// Derivative filter factor `N` (filter pole at `-N / Td`).
     #[serde(rename = "N")]
     pub n: f64,
+    /// The first 0 dB crossing of the loop gain [rad/s].
     pub crossover_rad_s: f64,
+    /// Phase margin at that crossing [deg].
     pub phase_margin_deg: f64,
+    /// Every closed-loop pole `[re, im]` [1/s].
     pub closed_loop_poles: Vec<[f64; 2]>,
+    /// The dominant closed-loop pair `[re, im]` [1/s].
     pub dominant_poles: Vec<[f64; 2]>,
 }
 
@@ -232,9 +259,13 @@ pub struct PidReport {
 /// current form.
 #[derive(Debug, Clone, Serialize)]
 pub struct DiscreteReport {
+    /// Sample time `Ts` [s] of the discretisation.
     pub ts: f64,
+    /// Discrete LQR gain and its z-plane poles.
     pub lqr: GainReport,
+    /// Discrete current-form Luenberger gain and its z-plane poles.
     pub luenberger: ObserverReport,
+    /// Discrete current-form Kalman gain and its z-plane poles.
     pub kalman: ObserverReport,
     /// The offset-free filter, states `[theta, alpha, theta_dot, alpha_dot, d]`.
     pub kalman_offset_free: ObserverReport,
@@ -243,16 +274,27 @@ pub struct DiscreteReport {
 /// The whole JSON report.
 #[derive(Debug, Clone, Serialize)]
 pub struct DesignReport {
+    /// The sign convention of every gain (`u = -K (x - x_ref)`).
     pub convention: &'static str,
+    /// Poles of the model linearised upright `[re, im]` [1/s] (one unstable).
     pub open_loop_poles_up: Vec<[f64; 2]>,
+    /// Continuous LQR (report section 8.1.2).
     pub lqr: GainReport,
+    /// Extended LQR with integral action (report section 9.2).
     pub lqr_integral: GainReport,
+    /// Pole placement (report section 8.1.1).
     pub place: GainReport,
+    /// Extended pole placement (report section 9.1).
     pub place_integral: GainReport,
+    /// Continuous Luenberger observer (report section 8.2.2).
     pub luenberger: ObserverReport,
+    /// Continuous Kalman filter (report section 8.2.3).
     pub kalman: ObserverReport,
+    /// The sampled designs the runtime runs.
     pub discrete: DiscreteReport,
+    /// Analysis of the `[pid]` gains (report section 6).
     pub pid: PidReport,
+    /// The PID designed for `[pid_spec]` by the Bode criterion, and its analysis.
     pub pid_design: PidReport,
 }
 

@@ -336,8 +336,15 @@ pub fn kalman_input_disturbance(
 /// Errors of the generative estimate.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GenerativeError {
+    /// Too few samples, or inputs and transitions do not match.
     #[error("need at least 2 samples of x and as many inputs as transitions (x: {nx}, u: {nu})")]
-    Length { nx: usize, nu: usize },
+    Length {
+        /// State samples given.
+        nx: usize,
+        /// Inputs given.
+        nu: usize,
+    },
+    /// The data has a NaN or infinite value at this sample.
     #[error("non-finite data at sample {0}")]
     NonFinite(usize),
 }

@@ -9,6 +9,7 @@
 //! Sign convention everywhere: state feedback `u = -K (x - x_ref)` with
 //! `x_ref = [theta_ref, pi, 0, 0]`.
 
+#![warn(missing_docs)]
 pub mod closed_loop;
 pub mod design;
 pub mod estimators;

@@ -21,10 +21,13 @@ use std::f64::consts::PI;
 /// Errors of a state-feedback or observer design.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DesignError {
+    /// The Riccati equation has no stabilising solution.
     #[error(transparent)]
     Riccati(#[from] RiccatiError),
+    /// The poles cannot be placed.
     #[error(transparent)]
     Place(#[from] PlaceError),
+    /// The inputs are inconsistent (the message says how).
     #[error("{0}")]
     Invalid(String),
     /// The linearisation or its discretisation could not be computed (bounded numerics).
@@ -38,13 +41,17 @@ pub enum DesignError {
 pub struct LinearPlant {
     /// The equilibrium state (`[0, pi, 0, 0]` upright, `0` down).
     pub x_eq: Vector4<f64>,
+    /// Continuous state matrix `A` of the linearisation.
     pub a: Matrix4<f64>,
+    /// Continuous input vector `B` [per V].
     pub b: Vector4<f64>,
     /// The two encoder outputs `[theta, alpha]`.
     pub c: Matrix2x4<f64>,
     /// Sample time of the discretisation.
     pub ts: f64,
+    /// ZOH-discretised `Ad = exp(A Ts)`.
     pub ad: Matrix4<f64>,
+    /// ZOH-discretised input vector `Bd`.
     pub bd: Vector4<f64>,
 }
 
@@ -104,6 +111,7 @@ pub fn dm<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> DMatrix<f64
 /// A state-feedback gain `u = -K (x - x_ref)` with its closed-loop poles.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Gain<const N: usize> {
+    /// The gain row `K` (`u = -K (x - x_ref)`) [V per unit of each state].
     pub k: SMatrix<f64, 1, N>,
     /// Eigenvalues of `A - B K` (continuous) or `Ad - Bd K` (discrete), sorted.
     pub poles: Vec<C64>,

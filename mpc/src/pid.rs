@@ -33,10 +33,18 @@ use qube_plant::Params;
 /// Errors of the PID design or analysis.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PidError {
+    /// A gain or setting is not finite or not positive.
     #[error("invalid PID setting: {0}")]
     Invalid(String),
+    /// The loop gain never crosses 0 dB in the scanned band.
     #[error("the loop never crosses 0 dB between {lo} and {hi} rad/s")]
-    NoCrossover { lo: f64, hi: f64 },
+    NoCrossover {
+        /// Bottom of the scanned band [rad/s].
+        lo: f64,
+        /// Top of the scanned band [rad/s].
+        hi: f64,
+    },
+    /// The equations of the Bode criterion have no solution for the spec.
     #[error("the Bode-criterion equations have no solution: {0}")]
     NoSolution(String),
 }
@@ -44,7 +52,9 @@ pub enum PidError {
 /// A rational transfer function, coefficients highest power first.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TransferFunction {
+    /// Numerator coefficients, highest power of `s` first.
     pub num: Vec<f64>,
+    /// Denominator coefficients, highest power of `s` first.
     pub den: Vec<f64>,
 }
 
@@ -71,6 +81,7 @@ impl TransferFunction {
         ))
     }
 
+    /// The frequency response at complex `s`.
     pub fn eval(&self, s: C64) -> C64 {
         poly_eval(&self.num, s) / poly_eval(&self.den, s)
     }
@@ -84,8 +95,11 @@ impl TransferFunction {
 /// PID gains in the report's parallel notation, plus the derivative-filter factor `N`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PidGains {
+    /// Proportional gain `Kp` [V/rad] (TOML `[pid] kp`, default 6.2).
     pub kp: f64,
+    /// Integral gain `Ki` [V/(rad s)] (TOML `[pid] ki`, default 6.3).
     pub ki: f64,
+    /// Derivative gain `Kd` [V s/rad] (TOML `[pid] kd`, default 1.5).
     pub kd: f64,
     /// Derivative filter: pole at `s = -N / Td`.
     pub n: f64,
@@ -100,13 +114,16 @@ impl PidGains {
         n: 20.0,
     };
 
+    /// Integral time `Ti = Kp / Ki` [s].
     pub fn ti(&self) -> f64 {
         self.kp / self.ki
     }
+    /// Derivative time `Td = Kd / Kp` [s].
     pub fn td(&self) -> f64 {
         self.kd / self.kp
     }
 
+    /// Check every gain is finite and positive.
     pub fn validate(&self) -> Result<(), PidError> {
         for (k, v) in [
             ("Kp", self.kp),
@@ -147,6 +164,7 @@ impl PidGains {
 /// What the analysis of given gains reports.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PidAnalysis {
+    /// The analysed gains.
     pub gains: PidGains,
     /// The first (lowest) 0 dB crossing of `|L(j w)|`.
     pub crossover_rad_s: f64,
@@ -261,6 +279,7 @@ impl PidSpec {
         n: 20.0,
     };
 
+    /// Check the spec's values are finite and positive.
     pub fn validate(&self) -> Result<(), PidError> {
         let ok = |v: f64| v.is_finite() && v > 0.0;
         if !ok(self.crossover_rad_s) || !ok(self.ti_over_td) || !ok(self.n) {

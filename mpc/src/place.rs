@@ -25,19 +25,29 @@ use nalgebra::{DMatrix, DVector};
 /// Why a placement failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlaceError {
+    /// The matrices' sizes do not agree.
     #[error("matrix dimensions do not agree: {0}")]
     Dimensions(String),
+    /// The wanted poles are not finite or not closed under complex conjugation.
     #[error("wanted poles must be finite and closed under complex conjugation")]
     NotConjugate,
+    /// A wanted pole equals an open-loop pole (the placement is singular there).
     #[error("wanted pole {re} {im:+}i coincides with an open-loop pole (choose a different one)")]
-    OpenLoopPole { re: f64, im: f64 },
+    OpenLoopPole {
+        /// Real part of the pole [1/s].
+        re: f64,
+        /// Imaginary part of the pole [1/s].
+        im: f64,
+    },
     #[error(
         "the pair is not controllable enough to place these poles (eigenvector matrix singular)"
     )]
+    /// The pair is not controllable enough for these poles.
     Singular,
     #[error(
         "placed poles miss the wanted ones by {0:.3e} (relative), the placement is ill-conditioned"
     )]
+    /// The placement missed the wanted poles by this relative error.
     Inaccurate(f64),
 }
 

@@ -21,16 +21,32 @@ use nalgebra::{DMatrix, DefaultAllocator, DimMin, OMatrix};
 /// Why a Riccati equation has no (computable) stabilising solution.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RiccatiError {
+    /// The matrices' sizes do not agree.
     #[error("matrix dimensions do not agree: {0}")]
     Dimensions(String),
+    /// `R` is not positive definite.
     #[error("R is not positive definite")]
     RNotPositiveDefinite,
+    /// `Q` is not symmetric positive semidefinite.
     #[error("Q is not symmetric positive semidefinite")]
     QNotPsd,
+    /// A mode cannot be moved by the input.
     #[error("the pair (A, B) is not stabilisable: mode {re:.6} {im:+.6}i cannot be moved")]
-    Unstabilisable { re: f64, im: f64 },
+    Unstabilisable {
+        /// Real part of the mode's eigenvalue.
+        re: f64,
+        /// Imaginary part of the mode's eigenvalue.
+        im: f64,
+    },
+    /// A mode on the stability boundary is not seen by `Q`.
     #[error("mode {re:.6} {im:+.6}i on the stability boundary is not seen by Q (undetectable)")]
-    Undetectable { re: f64, im: f64 },
+    Undetectable {
+        /// Real part of the mode's eigenvalue.
+        re: f64,
+        /// Imaginary part of the mode's eigenvalue.
+        im: f64,
+    },
+    /// The iteration found no stabilising solution (the message says why).
     #[error("no stabilising solution: {0}")]
     NoStabilisingSolution(String),
 }

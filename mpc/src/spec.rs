@@ -57,18 +57,29 @@ pub enum DesignFileError {
     /// The file could not be read (or is not a regular file, or is too large).
     #[error(transparent)]
     Read(#[from] qube_plant::files::ReadError),
+    /// The file could not be read.
     #[error("{file}: cannot read: {source}")]
     Io {
+        /// The design file.
         file: PathBuf,
+        /// The operating system's error.
         #[source]
         source: std::io::Error,
     },
+    /// TOML syntax error, unknown key or wrong type.
     #[error("{file}: {message}")]
-    Parse { file: PathBuf, message: String },
+    Parse {
+        /// The design file.
+        file: PathBuf,
+        /// The TOML error (line, key, problem).
+        message: String,
+    },
     /// A value outside its documented range (the message names table, key, value, range).
     #[error("{file}: {source}")]
     Invalid {
+        /// The design file.
         file: PathBuf,
+        /// Which key is out of its range, with value and range.
         #[source]
         source: Box<OutOfRange>,
     },
@@ -78,8 +89,13 @@ pub enum DesignFileError {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LqrSpec {
+    /// Diagonal of `Q` on `[theta, alpha, theta_dot, alpha_dot]` (TOML `[lqr] q`, default the
+    /// report's `[1/45, 0.5, 0.01, 1/3]`, section 8.1.2).
     pub q: [f64; 4],
+    /// Input weight `R` [1/V^2] (TOML `[lqr] r`, default 1).
     pub r: f64,
+    /// Weight on the integral state `z` of the extended LQR (TOML `[lqr] q_integral`,
+    /// default 20, section 9.2).
     pub q_integral: f64,
 }
 
@@ -101,7 +117,10 @@ fn to_pairs(p: &[C64; 4]) -> [[f64; 2]; 4] {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlaceSpec {
+    /// Closed-loop poles `[re, im]` [1/s] (TOML `[place] poles`, default the report's
+    /// section 8.1.1 poles).
     pub poles: [[f64; 2]; 4],
+    /// Pole of the integral state [1/s] (TOML `[place] integral_pole`, default -20, section 9.1).
     pub integral_pole: f64,
 }
 
@@ -118,6 +137,8 @@ impl Default for PlaceSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ObserverSpec {
+    /// Observer poles `[re, im]` [1/s] (TOML `[luenberger] poles`, default the report's
+    /// section 8.2.2 poles).
     pub poles: [[f64; 2]; 4],
 }
 
@@ -133,7 +154,10 @@ impl Default for ObserverSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NoiseSpec {
+    /// Process-noise covariance `Q` (4x4, TOML `[kalman] q`, default the report's section 8.2.3).
     pub q: [[f64; 4]; 4],
+    /// Measurement-noise variances of theta and alpha [rad^2] (TOML `[kalman] r`, default
+    /// `7.84e-7` each: the encoders' quantisation).
     pub r: [f64; 2],
     /// Process-noise density of the input-disturbance state of the offset-free filter
     /// [V^2/s] (see [`crate::kalman::DEFAULT_Q_DISTURBANCE`]).
@@ -144,8 +168,12 @@ pub struct NoiseSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EkfSpec {
+    /// Process-noise covariance `Q` (4x4, TOML `[ekf] q`, default the report's section 11,
+    /// symmetrised).
     pub q: [[f64; 4]; 4],
+    /// Measurement-noise variances of theta and alpha [rad^2] (TOML `[ekf] r`, default `7.84e-7`).
     pub r: [f64; 2],
+    /// RK4 substeps of the EKF's prediction per sample (TOML `[ekf] substeps`, default 1).
     pub substeps: usize,
 }
 
@@ -163,6 +191,7 @@ impl Default for EkfSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FilterSpec {
+    /// Cutoff of the filtered derivative [Hz] (TOML `[filter] cutoff_hz`, default 100).
     pub cutoff_hz: f64,
 }
 
@@ -248,13 +277,21 @@ struct DesignFile {
 /// Every design setting; `Default` is the report.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DesignSpec {
+    /// LQR weights (`[lqr]`).
     pub lqr: LqrSpec,
+    /// Pole-placement poles (`[place]`).
     pub place: PlaceSpec,
+    /// Luenberger poles (`[luenberger]`).
     pub luenberger: ObserverSpec,
+    /// Kalman covariances (`[kalman]`).
     pub kalman: NoiseSpec,
+    /// PID gains to analyse (`[pid]`).
     pub pid: PidGains,
+    /// Bode-criterion spec of the PID design (`[pid_spec]`).
     pub pid_spec: PidSpec,
+    /// EKF settings (`[ekf]`).
     pub ekf: EkfSpec,
+    /// Filtered-derivative settings (`[filter]`).
     pub filter: FilterSpec,
 }
 

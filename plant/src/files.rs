@@ -60,24 +60,40 @@ pub enum ReadError {
     /// The operating system refused (missing, permission, is a directory, ...).
     #[error("{}: cannot read: {source}", file.display())]
     Io {
+        /// The file that could not be read.
         file: PathBuf,
+        /// The operating system's error.
         #[source]
         source: std::io::Error,
     },
     /// A FIFO, socket or device: opening could block and reading could never end.
     #[error("{}: not a regular file ({kind}); qube reads its inputs from regular files only", file.display())]
-    NotAFile { file: PathBuf, kind: &'static str },
+    NotAFile {
+        /// The file that is not a regular file.
+        file: PathBuf,
+        /// What it is instead ("a directory", "a FIFO", "a socket", ...).
+        kind: &'static str,
+    },
     /// Larger than its kind allows.
     #[error("{}: too large for a {what} ({size} bytes; at most {limit})", file.display())]
     TooLarge {
+        /// The file that is too large.
         file: PathBuf,
+        /// What kind of input it was read as (the limit depends on it).
         what: &'static str,
+        /// Its size [bytes].
         size: u64,
+        /// The largest size accepted for this kind [bytes].
         limit: u64,
     },
     /// A text file that is not UTF-8.
     #[error("{}: not UTF-8 text (invalid byte at offset {offset})", file.display())]
-    NotUtf8 { file: PathBuf, offset: usize },
+    NotUtf8 {
+        /// The file that is not UTF-8.
+        file: PathBuf,
+        /// Byte offset of the first invalid UTF-8 sequence.
+        offset: usize,
+    },
 }
 
 impl ReadError {
@@ -92,7 +108,9 @@ impl ReadError {
 #[derive(Debug, thiserror::Error)]
 #[error("{}: cannot write: {source}", file.display())]
 pub struct WriteError {
+    /// The file that could not be written.
     pub file: PathBuf,
+    /// The operating system's error.
     #[source]
     pub source: std::io::Error,
 }
@@ -252,7 +270,9 @@ pub fn from_toml<T: DeserializeOwned>(text: &str) -> Result<T, TomlError> {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("`{name}` is not a plain file name ({why}): an output named after it would leave its directory; use letters, digits, `-`, `_` and `.`")]
 pub struct NameError {
+    /// The rejected name, as given.
     pub name: String,
+    /// Why it is rejected (empty, a path separator, `..`, a control character, ...).
     pub why: &'static str,
 }
 

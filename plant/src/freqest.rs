@@ -24,18 +24,30 @@ use std::f64::consts::PI;
 /// Errors from the estimators (bad input data, never a numerical status).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FreqEstError {
+    /// `t` and the signal have different lengths (`t`, signal).
     #[error("t and signal lengths differ ({0} vs {1})")]
     LengthMismatch(usize, usize),
+    /// The steady-state window holds too few samples (found, needed).
     #[error("too few samples in the steady-state window ({0}; need at least {1})")]
     TooShort(usize, usize),
+    /// Sample times are not strictly increasing and finite.
     #[error("sample times must be strictly increasing and finite")]
     BadTime,
+    /// The frequency (rad/s) is not finite and positive.
     #[error("frequency must be finite and > 0, got {0}")]
     BadFrequency(f64),
+    /// The window is shorter than one period of `w` [rad/s] (`periods` is how many it holds).
     #[error("the window holds less than one period ({periods:.2}) at {w} rad/s")]
-    LessThanOnePeriod { w: f64, periods: f64 },
+    LessThanOnePeriod {
+        /// The frequency [rad/s].
+        w: f64,
+        /// How many periods of it the window holds.
+        periods: f64,
+    },
+    /// The input has no amplitude at this frequency [rad/s]: the ratio `Y/U` is undefined.
     #[error("the input has no amplitude at {0} rad/s")]
     NoInput(f64),
+    /// The signal contains a NaN or an infinite sample.
     #[error("signal contains non-finite values")]
     NonFinite,
 }
@@ -44,8 +56,12 @@ pub enum FreqEstError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FreqMethod {
+    /// Linear least squares at the known (or FFT-estimated) frequency: uses every sample,
+    /// tolerates a non-integer number of periods and (detrended) a slow drift. The default.
     #[default]
     LeastSquares,
+    /// Spectral peak of the input, window cut to whole periods, DFT at that frequency: exact for
+    /// a pure periodic tone without a model of the signal.
     FftPeak,
 }
 
@@ -54,9 +70,11 @@ pub enum FreqMethod {
 pub struct SineFit {
     /// Angular frequency [rad/s].
     pub w: f64,
+    /// Amplitude of the sine term [unit of the signal] (non-negative).
     pub amplitude: f64,
     /// Phase [rad] in `(-pi, pi]` of the sine term at `t = 0`.
     pub phase: f64,
+    /// Constant offset [unit of the signal].
     pub offset: f64,
     /// Linear drift [unit/s] (zero unless detrended).
     pub slope: f64,
@@ -107,9 +125,11 @@ pub struct FreqPoint {
 }
 
 impl FreqPoint {
+    /// Gain `20 log10 |Y/U|` [dB], the Bode magnitude.
     pub fn gain_db(&self) -> f64 {
         20.0 * self.gain.log10()
     }
+    /// Phase of `Y/U` [deg], the Bode phase (wrapped like `phase`).
     pub fn phase_deg(&self) -> f64 {
         self.phase.to_degrees()
     }

@@ -6,6 +6,7 @@
 //! I/O trait that the simulator and the QUBE backends implement ([`device`]); the runtime's
 //! log format and its one reader ([`log`]).
 
+#![warn(missing_docs)]
 pub mod device;
 pub mod files;
 pub mod freqest;

@@ -24,15 +24,22 @@ pub type State = Vector4<f64>;
 /// The parameters the model can be differentiated with respect to (for identification).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum IdParam {
+    /// Pendulum inertia term `Jp` [kg m^2] (pivot inertia `mp lp^2 + Jp`).
     Jp,
+    /// Total arm-axis inertia `Jtot` [kg m^2] at alpha = 0.
     Jtot,
+    /// Arm joint viscous damping `Br` [N m s/rad].
     Br,
+    /// Pendulum joint viscous damping `Bp` [N m s/rad].
     Bp,
+    /// Encoder cable stiffness `Ks` [N m/rad].
     Ks,
+    /// Motor back-EMF/torque constant `Km` [V s/rad].
     Km,
 }
 
 impl IdParam {
+    /// Every identifiable parameter, in the order of the identification's parameter vector.
     pub const ALL: [IdParam; 6] = [
         IdParam::Jp,
         IdParam::Jtot,
@@ -116,11 +123,14 @@ pub struct Model {
     pub kv: f64,
     /// Kept for parameter sensitivities.
     pub br: f64,
+    /// Back-EMF constant `Km` [V s/rad] (kept for parameter sensitivities).
     pub km: f64,
+    /// Motor resistance `Rm` [ohm] (kept for parameter sensitivities).
     pub rm: f64,
 }
 
 impl Model {
+    /// The coefficients of the report's section 2.2 model for these parameters.
     pub fn new(p: &Params) -> Self {
         Self {
             jtot: p.jtot(),

@@ -19,11 +19,18 @@ pub enum ParamsError {
     Write(#[from] crate::files::WriteError),
     /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
     #[error("{file}: {message}")]
-    Parse { file: PathBuf, message: String },
+    Parse {
+        /// The params file.
+        file: PathBuf,
+        /// The TOML error (line, key, problem).
+        message: String,
+    },
     /// A value is outside its physical range (the message names key, value and range).
     #[error("{file}: {source}")]
     Invalid {
+        /// The params file.
         file: PathBuf,
+        /// Which key is out of its range, with value and range.
         #[source]
         source: Box<OutOfRange>,
     },

@@ -77,15 +77,23 @@ pub enum FrictionModel {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Mismatch {
+    /// Factor on `Jp` (TOML key `Jp`, default 1).
     pub Jp: f64,
+    /// Factor on `Jtot` (TOML key `Jtot`, default 1).
     pub Jtot: f64,
+    /// Factor on the arm damping `Br` (TOML key `Br`, default 1).
     pub Br: f64,
+    /// Factor on the pendulum damping `Bp` (TOML key `Bp`, default 1).
     pub Bp: f64,
+    /// Factor on the cable stiffness `Ks` (TOML key `Ks`, default 1).
     pub Ks: f64,
     /// Scales `Km` and `Kt` together (one motor constant in the model).
     pub Km: f64,
+    /// Factor on the motor resistance `Rm` (TOML key `Rm`, default 1).
     pub Rm: f64,
+    /// Factor on the pendulum mass `mp` (TOML key `mp`, default 1).
     pub mp: f64,
+    /// Factor on the static friction torque `tau_s` (TOML key `tau_s`, default 1).
     pub tau_s: f64,
 }
 
@@ -229,10 +237,20 @@ impl Default for SimConfig {
 pub enum SimError {
     /// A setting is out of range.
     #[error("simulator setting `{key}`: {problem}")]
-    Invalid { key: &'static str, problem: String },
+    Invalid {
+        /// The setting's key.
+        key: &'static str,
+        /// What is wrong with its value.
+        problem: String,
+    },
     /// The settings file could not be parsed.
     #[error("{file}: {message}")]
-    Parse { file: String, message: String },
+    Parse {
+        /// The settings file.
+        file: String,
+        /// The TOML error (line, key, problem).
+        message: String,
+    },
     /// The (true) parameters are invalid.
     #[error(transparent)]
     Params(#[from] ParamsError),

@@ -6,6 +6,7 @@
 //! `error: `. Long calls (solves, runs, campaigns) release the GIL; a Python controller takes
 //! it back for its callback only ([`PyController`]).
 
+#![warn(missing_docs)]
 use numpy::{Complex64, PyArray1, PyArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyAttributeError, PyException, PyValueError};

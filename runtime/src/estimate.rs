@@ -14,6 +14,7 @@ use qube_plant::State;
 /// the device skipped samples) then [`Estimator::correct`] with the channels the measurement
 /// validation accepted ([`crate::validate`]); a channel it rejected is predicted on the model.
 pub trait Estimator: Send {
+    /// The estimator's name for logs and the summary.
     fn name(&self) -> &'static str;
     /// Restart from a known state (e.g. at hand-over to the stabiliser).
     fn reset(&mut self, x0: &State);
@@ -43,10 +44,12 @@ pub struct MpcEstimator<E> {
 }
 
 impl<E: qube_mpc::estimators::Estimator + Send> MpcEstimator<E> {
+    /// Wrap `inner` under `name`.
     pub fn new(name: &'static str, inner: E) -> Self {
         Self { inner, name }
     }
 
+    /// The wrapped estimator.
     pub fn inner(&self) -> &E {
         &self.inner
     }

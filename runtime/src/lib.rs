@@ -17,6 +17,7 @@
 //! * [`live`]: the Foxglove WebSocket server of `qube run --live`: watch and steer the loop.
 //! * [`signal`]: references and disturbances.
 
+#![warn(missing_docs)]
 // `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 // Fixed-size state loops read better indexed (x[i], k[i]) than zipped.

@@ -32,28 +32,43 @@ pub struct RunOptions {
 /// Percentiles of a timing series [us].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Percentiles {
+    /// Median [us].
     pub p50: f64,
+    /// 99th percentile [us].
     pub p99: f64,
+    /// 99.9th percentile [us].
     pub p999: f64,
+    /// Largest value [us].
     pub max: f64,
 }
 
 /// The deadline misses by the phase charged with them (`crate::rt::miss`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
 pub struct MissesByPhase {
+    /// Misses charged to the wake-up (the thread woke late).
     pub wake: u64,
+    /// Misses charged to reading the device.
     pub read: u64,
+    /// Misses charged to the estimator.
     pub estimate: u64,
+    /// Misses charged to the supervisor and controller (the decision).
     pub decide: u64,
+    /// Misses charged to writing the device.
     pub write: u64,
+    /// Misses charged to the post-write preparation of the next sample (the MPC's real-time
+    /// iteration).
     pub prepare: u64,
 }
 
 /// The worst (latest-ending) deadline miss.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct WorstMiss {
+    /// Time of the tick [s] from the start of the run.
     pub t_s: f64,
+    /// Tick index.
     pub k: u64,
+    /// The phase charged with the miss (`wake`, `read`, `estimate`, `decide`, `write`,
+    /// `prepare`).
     pub phase: String,
     /// How far past its deadline the tick ended [us].
     pub late_us: f64,
@@ -64,6 +79,7 @@ pub struct WorstMiss {
 pub struct RealtimeSummary {
     /// SCHED_FIFO priority granted (None: the default scheduler).
     pub fifo_priority: Option<i32>,
+    /// The process's memory is locked (`mlockall`): no page faults from swapping.
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
@@ -71,47 +87,63 @@ pub struct RealtimeSummary {
     pub spin_margin_us: Option<f64>,
     /// Page faults of the loop thread from the first tick to the last.
     pub minor_faults: u64,
+    /// Major page faults of the loop thread (disk reads: each one a likely miss).
     pub major_faults: u64,
 }
 
 /// One transition as the summary prints it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TransitionSummary {
+    /// Time of the transition [s].
     pub t_s: f64,
+    /// Mode before.
     pub from: String,
+    /// Mode after.
     pub to: String,
+    /// Why (the supervisor's reason text).
     pub reason: String,
 }
 
 /// One fault.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FaultSummary {
+    /// Time the fault latched [s].
     pub t_s: f64,
+    /// The fault's name.
     pub fault: String,
 }
 
 /// The run summary (`qube run` prints it as a table or JSON).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
+    /// The scenario's name.
     pub scenario: String,
+    /// Length of the run [s] (shorter than the scenario's when it ended early).
     pub duration_s: f64,
+    /// `simulated` or `realtime`.
     pub clock: String,
+    /// Why the run ended.
     pub end: EndReason,
     /// The pendulum was handed over to the stabiliser from a swing-up (or, for a balance
     /// start, the stabiliser engaged).
     pub caught: bool,
+    /// Time of the catch [s] (`None` if never caught).
     pub t_catch_s: Option<f64>,
+    /// Largest `|theta|` over the run [deg] (the report's bound is 120).
     pub max_abs_theta_deg: f64,
+    /// Largest `|V|` applied over the run [V] (the amplifier's bound is 10).
     pub max_abs_v: f64,
     /// Distance of alpha from upright at the end, or null if not balancing.
     pub final_alpha_err_deg: Option<f64>,
     /// RMS of theta - theta_ref over the run [deg].
     pub rms_theta_err_deg: f64,
+    /// Ticks that ended after their deadline.
     pub deadline_misses: u64,
     /// Runs of consecutive missed ticks (one stall of the machine makes one burst).
     pub miss_bursts: u64,
     /// The misses by the phase charged with them.
     pub misses_by_phase: MissesByPhase,
+    /// The worst miss (`None` without misses).
     pub worst_miss: Option<WorstMiss>,
     /// Queued samples a hardware-clocked device read past after stalls, to hand the loop the
     /// newest sample (`/timing` `skipped` says on which ticks).
@@ -127,16 +159,22 @@ pub struct Summary {
     pub wake_us: Option<Percentiles>,
     /// The real-time set-up (real time only).
     pub realtime: Option<RealtimeSummary>,
+    /// Every supervisor transition, in order.
     pub transitions: Vec<TransitionSummary>,
+    /// Every latched fault, in order.
     pub faults: Vec<FaultSummary>,
     /// Statistics of the controllers that report some (the MPC), in slot order.
     pub controllers: Vec<ControllerStats>,
+    /// Telemetry records the queue dropped (0 unless the logger fell behind).
     pub dropped_records: u64,
+    /// Ticks run.
     pub ticks: u64,
     /// [`trace_hash`] of the run: equal hashes = bit-identical runs (campaigns compare runs
     /// by it; a scripted run compares with `qube run --json` by it).
     pub trace_hash: u64,
+    /// The MCAP log written (`None`: no log).
     pub log: Option<String>,
+    /// Notes of the set-up (defaults applied, hardware facts), one line each.
     pub notes: Vec<String>,
     /// The live server's report (`qube run --live`).
     pub live: Option<crate::live::LiveSummary>,
@@ -159,6 +197,7 @@ pub struct ValidationSummary {
 }
 
 impl ValidationSummary {
+    /// The validation's figures of a finished run.
     pub fn of(engine: &Engine) -> Self {
         let v = engine.validation();
         ValidationSummary {
@@ -176,9 +215,13 @@ impl ValidationSummary {
 
 /// The run's results.
 pub struct RunResult {
+    /// The summary.
     pub summary: Summary,
+    /// The engine (its buffers hold the trace of a simulated run).
     pub engine: Engine,
+    /// The loop's timing report.
     pub report: LoopReport,
+    /// What the logger wrote (`None`: no log).
     pub log_stats: Option<LogStats>,
 }
 

@@ -47,6 +47,7 @@ impl Default for SafetyConfig {
 }
 
 impl SafetyConfig {
+    /// Check the limits' ranges (the message names the key).
     pub fn validate(&self) -> Result<(), String> {
         if !(self.vsat > 0.0 && self.vsat <= 15.0) {
             return Err(format!(
@@ -127,6 +128,7 @@ impl Safety {
         }
     }
 
+    /// The limits as configured (the live ceiling).
     pub fn config(&self) -> &SafetyConfig {
         &self.cfg
     }

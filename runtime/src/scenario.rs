@@ -35,13 +35,25 @@ use std::path::{Path, PathBuf};
 /// A scenario problem; the message names the key.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
+    /// The file could not be read.
     #[error("{file}: cannot read: {message}")]
-    Io { file: String, message: String },
+    Io {
+        /// The scenario file.
+        file: String,
+        /// The operating system's error.
+        message: String,
+    },
     /// The file could not be read (or is not a regular file, or is too large).
     #[error(transparent)]
     Read(#[from] qube_plant::files::ReadError),
+    /// TOML error, unknown key, or a value out of range or inconsistent.
     #[error("{file}: {message}")]
-    Invalid { file: String, message: String },
+    Invalid {
+        /// The scenario file.
+        file: String,
+        /// What is wrong; names the key.
+        message: String,
+    },
 }
 
 /// The whole scenario file.
@@ -51,17 +63,23 @@ pub struct Scenario {
     /// Name for logs and the summary (default: the file stem).
     #[serde(default)]
     pub name: Option<String>,
+    /// Free text for the summary and the log (TOML `description`, default empty).
     #[serde(default)]
     pub description: String,
     /// Length of the run [s].
     pub duration_s: f64,
+    /// Simulated time (as fast as possible) or real time (TOML `clock`, default `simulated`).
     #[serde(default)]
     pub clock: ClockKind,
+    /// Real-time set-up: priority, CPU, memory locking (TOML `[realtime]`).
     #[serde(default)]
     pub realtime: RtOptions,
+    /// Design parameters and the device (TOML `[plant]`).
     #[serde(default)]
     pub plant: PlantSpec,
+    /// The controller stack and its gains (TOML `[controller]`).
     pub controller: ControllerSpec,
+    /// Mode machine settings: catch window, fall and settle thresholds (TOML `[supervisor]`).
     #[serde(default)]
     pub supervisor: SupervisorConfig,
     /// Safety limits (default: `vsat` from the parameters' `Vsat`, trip at 120 deg).
@@ -74,6 +92,7 @@ pub struct Scenario {
     /// frequency sweep in one run (`qube freq closed LOG --segment segment_s`).
     #[serde(default)]
     pub reference_sines: Option<Sines>,
+    /// Input disturbances added to the plant's voltage (TOML `[[disturbance]]`, default none).
     #[serde(default)]
     pub disturbance: Vec<Disturbance>,
     /// Serve the run live to Foxglove (`qube run --live` without the table uses the defaults).
@@ -98,6 +117,7 @@ pub struct PlantSpec {
     /// parameter file). Empty: the simulated plant is the design set.
     #[serde(default, rename = "true")]
     pub true_plant: toml::Table,
+    /// What the loop talks to (TOML `[plant.device]`, default the simulator).
     #[serde(default)]
     pub device: DeviceSpec,
 }
@@ -128,6 +148,7 @@ pub struct ControllerSpec {
     /// An upright observer used while catching/balancing, reset from `estimator` at hand-over.
     #[serde(default)]
     pub balance_estimator: Option<EstimatorSpec>,
+    /// Swing-up controller (TOML `[controller.swingup]`); `None`: the run starts balancing.
     #[serde(default)]
     pub swingup: Option<SwingUpSpec>,
     /// The swing-up after a fall (or after the swing-up failed outside the catch window).
@@ -135,12 +156,15 @@ pub struct ControllerSpec {
     /// (planned from rest hanging down), the swing-up itself when it is the energy law.
     #[serde(default)]
     pub recovery: Option<SwingUpSpec>,
+    /// Balance controller (TOML `[controller.stabiliser]`, default the LQR with the report's
+    /// weights).
     #[serde(default)]
     pub stabiliser: Option<StabiliserSpec>,
     /// Balance controller once the catch has settled (`kind = "mpc"`); the stabiliser when
     /// absent.
     #[serde(default)]
     pub balance: Option<crate::scenario_mpc::BalanceSpec>,
+    /// Arm tracker with the pendulum hanging (TOML `[controller.tracker]`).
     #[serde(default)]
     pub tracker: Option<TrackerSpec>,
     /// Open-loop voltage input `V(t)` for identification experiments; runs in the tracker's
@@ -155,11 +179,13 @@ pub struct ControllerSpec {
 pub enum EstimatorSpec {
     /// Filtered derivative (8.2.1).
     Fd {
+        /// Filter cutoff [Hz] (default 100, the report's).
         #[serde(default = "default_fd_cutoff")]
         cutoff_hz: f64,
     },
     /// Luenberger observer around upright (8.2.2); poles `[re, im]` (default the report's).
     Luenberger {
+        /// Observer poles `[re, im]` [1/s] (default the report's section 8.2.2 poles).
         #[serde(default)]
         poles: Option<Vec<[f64; 2]>>,
     },
@@ -167,6 +193,7 @@ pub enum EstimatorSpec {
     /// the offset-free variant (an input-disturbance state the state feedback cancels);
     /// `variant = "report"` is the report's plain filter.
     Kalman {
+        /// `offset_free` (default) or `report`.
         #[serde(default)]
         variant: KalmanVariant,
         /// Process-noise density of the disturbance state [V^2/s] (offset-free variant only;
@@ -208,14 +235,20 @@ impl Default for EstimatorSpec {
 pub enum SwingUpSpec {
     /// Energy swing-up; gains designed from the parameters, each key optional to override.
     Energy {
+        /// Energy gain [rad/s^2 per J] (default: designed from the parameters).
         #[serde(default)]
         k_e: Option<f64>,
+        /// Saturation of the energy term [rad/s^2] (default: designed).
         #[serde(default)]
         acc_max: Option<f64>,
+        /// Arm-centring natural frequency [rad/s] (default: designed).
         #[serde(default)]
         w_c: Option<f64>,
+        /// Arm-centring damping ratio (default: designed).
         #[serde(default)]
         zeta_c: Option<f64>,
+        /// Target energy as a multiple of the upright energy (1.0 = exactly upright; default:
+        /// designed).
         #[serde(default)]
         energy_ratio: Option<f64>,
         /// `"adaptive"` (default: the target learns from the swings that were not caught, the
@@ -223,13 +256,19 @@ pub enum SwingUpSpec {
         /// `energy_ratio`, the law as first shipped).
         #[serde(default)]
         law: Option<crate::control::energy::EnergyLaw>,
+        /// Fraction of an observed energy miss corrected per swing (`law = "adaptive"`).
         #[serde(default)]
         adapt_gain: Option<f64>,
+        /// `|theta|` [deg] where the energy term starts to fade and where it is off
+        /// (`law = "adaptive"`).
         #[serde(default)]
         arm_gate_deg: Option<[f64; 2]>,
     },
     /// Open-loop replay of a trajectory JSON (`t`, `u`, `x`), path relative to the scenario.
-    Replay { file: PathBuf },
+    Replay {
+        /// The trajectory JSON, relative to the scenario file.
+        file: PathBuf,
+    },
     /// LTV-MPC tracking a trajectory (`file`) or holding a set-point (`theta_ref`), see
     /// [`crate::scenario_mpc`].
     Mpc(crate::scenario_mpc::MpcSpec),
@@ -257,53 +296,70 @@ impl SwingUpSpec {
 pub enum StabiliserSpec {
     /// LQR (8.1.2): `Q = diag(q)`, `R = r` (default the report's weights), or explicit `k`.
     Lqr {
+        /// Diagonal of `Q` on `[theta, alpha, theta_dot, alpha_dot]` (default the report's).
         #[serde(default)]
         q: Option<[f64; 4]>,
+        /// Input weight `R` (default 1).
         #[serde(default)]
         r: Option<f64>,
+        /// Explicit gain `K` [V/rad, V s/rad] instead of the design.
         #[serde(default)]
         k: Option<[f64; 4]>,
     },
     /// Pole placement (8.1.1): poles `[re, im]` (default the report's), or explicit `k`.
     Pp {
+        /// Closed-loop poles `[re, im]` [1/s] (default the report's section 8.1.1 poles).
         #[serde(default)]
         poles: Option<Vec<[f64; 2]>>,
+        /// Explicit gain `K` instead of the design.
         #[serde(default)]
         k: Option<[f64; 4]>,
     },
     /// Integral-extended LQR (9.2), or explicit `k5 = [K, k_z]` (`z_dot = theta_ref - theta`).
     LqrIntegral {
+        /// Diagonal of `Q` (default the report's).
         #[serde(default)]
         q: Option<[f64; 4]>,
+        /// Weight on the integral state (default 20, the report's).
         #[serde(default)]
         q_integral: Option<f64>,
+        /// Input weight `R` (default 1).
         #[serde(default)]
         r: Option<f64>,
+        /// Explicit gain `[K, k_z]` instead of the design.
         #[serde(default)]
         k5: Option<[f64; 5]>,
     },
     /// Integral-extended pole placement (9.1): the four poles plus `extra` (default -20).
     PpIntegral {
+        /// The four poles `[re, im]` [1/s] (default the report's).
         #[serde(default)]
         poles: Option<Vec<[f64; 2]>>,
+        /// Pole of the integral state [1/s] (default -20).
         #[serde(default)]
         extra: Option<f64>,
+        /// Explicit gain `[K, k_z]` instead of the design.
         #[serde(default)]
         k5: Option<[f64; 5]>,
     },
     /// Plain PP plus the section-6 PID on the arm (9.6).
     PpPid {
+        /// Poles `[re, im]` of the inner state feedback (default the report's).
         #[serde(default)]
         poles: Option<Vec<[f64; 2]>>,
+        /// The outer arm PID.
         #[serde(default)]
         pid: PidSource,
     },
     /// Plain LQR plus the section-6 PID on the arm (9.6).
     LqrPid {
+        /// Diagonal of `Q` of the inner LQR (default the report's).
         #[serde(default)]
         q: Option<[f64; 4]>,
+        /// Input weight `R` of the inner LQR (default 1).
         #[serde(default)]
         r: Option<f64>,
+        /// The outer arm PID.
         #[serde(default)]
         pid: PidSource,
     },
@@ -313,7 +369,9 @@ pub enum StabiliserSpec {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum TrackerSpec {
+    /// The report's IFB PID on the arm angle (section 6).
     Pid {
+        /// Its gains (TOML keys of [`PidSource`]).
         #[serde(default)]
         pid: PidSource,
     },
@@ -324,19 +382,25 @@ pub enum TrackerSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PidSource {
+    /// Wanted crossover [rad/s] (default 4).
     #[serde(default)]
     pub crossover_rad_s: Option<f64>,
+    /// Wanted phase margin [deg] (default 75).
     #[serde(default)]
     pub phase_margin_deg: Option<f64>,
+    /// `Ti / Td` (default 4: coincident real PID zeros).
     #[serde(default)]
     pub ti_over_td: Option<f64>,
+    /// Derivative filter factor `N` (default 20).
     #[serde(default)]
     pub n: Option<f64>,
     /// Explicit gains (all three), instead of the design.
     #[serde(default)]
     pub kp: Option<f64>,
+    /// Explicit integral gain `Ki` [V/(rad s)].
     #[serde(default)]
     pub ki: Option<f64>,
+    /// Explicit derivative gain `Kd` [V s/rad].
     #[serde(default)]
     pub kd: Option<f64>,
 }
@@ -347,8 +411,11 @@ pub type EstimatorPair = (Box<dyn Estimator>, Option<Box<dyn Estimator>>);
 /// A loaded, validated scenario file.
 #[derive(Debug, Clone)]
 pub struct ScenarioFile {
+    /// The file it was loaded from.
     pub path: PathBuf,
+    /// The file's text (written into the log's metadata).
     pub text: String,
+    /// The parsed scenario.
     pub scenario: Scenario,
     /// The design parameters (file + overrides).
     pub design: Params,
@@ -921,24 +988,33 @@ fn poles4(p: &Option<Vec<[f64; 2]>>, default: [C64; 4]) -> Result<[C64; 4], Stri
 /// cannot disagree on a default).
 #[derive(Debug, Clone, PartialEq)]
 pub enum EstimatorDesign {
+    /// Filtered derivative (report section 8.2.1).
     Fd {
+        /// Cutoff [Hz].
         cutoff_hz: f64,
     },
     /// Continuous-time observer poles around upright.
     Luenberger {
+        /// Four poles [1/s].
         poles: [C64; 4],
     },
     /// Process and measurement noise covariances of the steady-state filter around upright.
     Kalman {
+        /// Process noise covariance.
         q: nalgebra::Matrix4<f64>,
+        /// Measurement noise variances of theta and alpha [rad^2].
         r: [f64; 2],
     },
     /// The same with an input-disturbance state of process-noise density `q_d` [V^2/s].
     KalmanOffsetFree {
+        /// Process noise covariance of the pendulum states.
         q: nalgebra::Matrix4<f64>,
+        /// Measurement noise variances of theta and alpha [rad^2].
         r: [f64; 2],
+        /// Process-noise density of the disturbance state [V^2/s].
         q_d: f64,
     },
+    /// The EKF (report section 11), settings from the design file.
     Ekf,
 }
 
@@ -1134,18 +1210,30 @@ pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidG
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum StabiliserGains {
     /// `u = -K (x - x_ref)`.
-    StateFeedback { name: &'static str, k: [f64; 4] },
+    StateFeedback {
+        /// The design's name for the summary (`lqr`, `pp`, ...).
+        name: &'static str,
+        /// The gain `K` [V/rad, V s/rad].
+        k: [f64; 4],
+    },
     /// State feedback plus the integral state `z_dot = theta_ref - theta` with gain `kz`.
     Integral {
+        /// The design's name for the summary.
         name: &'static str,
+        /// The gain `K`.
         k: [f64; 4],
+        /// The integral gain `k_z` [V/(rad s)].
         kz: f64,
     },
     /// Inner state feedback plus the outer PID on the arm, whose output enters with `sign`.
     WithPid {
+        /// The design's name for the summary.
         name: &'static str,
+        /// The inner gain `K`.
         k: [f64; 4],
+        /// The outer PID's gains.
         pid: PidGains,
+        /// Sign of the PID's output (-1 around the upright loop).
         sign: f64,
     },
 }

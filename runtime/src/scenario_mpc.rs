@@ -154,9 +154,12 @@ pub fn build_with_solver<S: BudgetedSolver + Send + 'static>(
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum BalanceSpec {
+    /// The set-point LTV-MPC.
     Mpc {
+        /// The set-point arm angle [rad] (TOML `theta_ref`, default 0).
         #[serde(default)]
         theta_ref: Option<f64>,
+        /// The MPC's settings (TOML keys of `qube_mpc::ltv::LtvSettings`, default its defaults).
         #[serde(default)]
         settings: toml::Table,
     },

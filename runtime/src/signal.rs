@@ -16,21 +16,27 @@ use std::f64::consts::TAU;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Sines {
+    /// Amplitude of every segment (TOML `amplitude`, default 0; see `amplitudes`).
     #[serde(default)]
     pub amplitude: f64,
     /// One amplitude per frequency (instead of `amplitude`): a closed loop's gain varies
     /// along a sweep.
     #[serde(default)]
     pub amplitudes: Option<Vec<f64>>,
+    /// The frequencies [Hz], one per segment (TOML `freqs_hz`).
     pub freqs_hz: Vec<f64>,
+    /// Length of each segment [s] (TOML `segment_s`).
     pub segment_s: f64,
+    /// Start of the first segment [s] (TOML `t0`, default 0).
     #[serde(default)]
     pub t0: f64,
+    /// Constant added throughout (TOML `offset`, default 0).
     #[serde(default)]
     pub offset: f64,
 }
 
 impl Sines {
+    /// Check the values (finite, positive frequencies and segment, one amplitude per frequency).
     pub fn validate(&self) -> Result<(), String> {
         if !(self.amplitude.is_finite() && self.offset.is_finite() && self.t0.is_finite()) {
             return Err("keys `amplitude`, `offset`, `t0`: must be finite".into());
@@ -97,48 +103,70 @@ impl Sines {
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Signal {
     /// Constant `value`.
-    Constant { value: f64 },
+    Constant {
+        /// The value.
+        value: f64,
+    },
     /// `offset` before `t0`, `offset + amplitude` from `t0` on.
     Step {
+        /// Height of the step.
         amplitude: f64,
+        /// Time of the step [s] (default 0).
         #[serde(default)]
         t0: f64,
+        /// Value before the step (default 0).
         #[serde(default)]
         offset: f64,
     },
     /// `offset + amplitude` during `[t0, t0 + width_s)`, `offset` otherwise (a knock).
     Pulse {
+        /// Height of the pulse.
         amplitude: f64,
+        /// Start of the pulse [s].
         t0: f64,
+        /// Width of the pulse [s].
         width_s: f64,
+        /// Value outside the pulse (default 0).
         #[serde(default)]
         offset: f64,
     },
     /// `offset +- amplitude`, starting high, period `period_s`, from `t0` on (offset before).
     Square {
+        /// Half the peak-to-peak swing.
         amplitude: f64,
+        /// Period [s].
         period_s: f64,
+        /// Start [s] (default 0).
         #[serde(default)]
         t0: f64,
+        /// Centre value (default 0).
         #[serde(default)]
         offset: f64,
     },
     /// `offset + amplitude sin(2 pi f (t - t0))` from `t0` on (offset before).
     Sine {
+        /// Amplitude.
         amplitude: f64,
+        /// Frequency [Hz].
         freq_hz: f64,
+        /// Start [s] (default 0).
         #[serde(default)]
         t0: f64,
+        /// Centre value (default 0).
         #[serde(default)]
         offset: f64,
     },
     /// `offset + slope (t - t0)` from `t0` on, held at `offset + slope (t1 - t0)` after `t1`
     /// (the report's slow voltage ramp for the breakaway voltage, 2.3.1).
     Ramp {
+        /// Slope [unit/s].
         slope: f64,
+        /// Start of the ramp [s] (default 0).
         #[serde(default)]
         t0: f64,
+        /// End of the ramp [s]; the value is held after it.
         t1: f64,
+        /// Value before the ramp (default 0).
         #[serde(default)]
         offset: f64,
     },
@@ -146,10 +174,14 @@ pub enum Signal {
     /// rises from `-amplitude` to `+amplitude` over each period, then drops (the slow
     /// sawtooth of the report's 2.3.6 excitation).
     Sawtooth {
+        /// Amplitude.
         amplitude: f64,
+        /// Period [s].
         period_s: f64,
+        /// Start [s] (default 0).
         #[serde(default)]
         t0: f64,
+        /// Centre value (default 0).
         #[serde(default)]
         offset: f64,
     },
@@ -157,12 +189,18 @@ pub enum Signal {
     /// `offset + amplitude sin(2 pi (f0 tau + (f1 - f0) tau^2 / (2 T)))`, `tau = t - t0`,
     /// `T = t1 - t0`; holds the final frequency after `t1`.
     Chirp {
+        /// Amplitude.
         amplitude: f64,
+        /// Frequency at `t0` [Hz].
         f0_hz: f64,
+        /// Frequency at `t1` [Hz].
         f1_hz: f64,
+        /// Start of the sweep [s] (default 0).
         #[serde(default)]
         t0: f64,
+        /// End of the sweep [s].
         t1: f64,
+        /// Centre value (default 0).
         #[serde(default)]
         offset: f64,
     },
@@ -447,7 +485,9 @@ pub enum DisturbanceTarget {
 /// `flatten`; the flattened [`Signal`] rejects unknown keys itself.)
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Disturbance {
+    /// What the disturbance is added to (TOML `target`: `theta` [rad] or `voltage` [V]).
     pub target: DisturbanceTarget,
+    /// The signal (TOML `kind` and its keys, as in `[reference]`).
     #[serde(flatten)]
     pub signal: Signal,
 }

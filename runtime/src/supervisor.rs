@@ -52,6 +52,8 @@ pub enum StartMode {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SupervisorConfig {
+    /// What the run starts with (TOML `[supervisor] start`: `swing_up`, default, `balance` or
+    /// `track`).
     pub start: StartMode,
     /// Motor-off hold at start-up [s] (lets the estimator settle).
     pub idle_s: f64,
@@ -103,6 +105,8 @@ impl Default for SupervisorConfig {
 }
 
 impl SupervisorConfig {
+    /// Check the values (finite, non-negative durations and thresholds; the message names the
+    /// key).
     pub fn validate(&self) -> Result<(), String> {
         let nonneg = [
             ("idle_s", self.idle_s),
@@ -283,10 +287,12 @@ impl Supervisor {
         })
     }
 
+    /// The current mode.
     pub fn mode(&self) -> Mode {
         self.mode
     }
 
+    /// The settings.
     pub fn config(&self) -> &SupervisorConfig {
         &self.cfg
     }

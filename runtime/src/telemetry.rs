@@ -48,9 +48,13 @@ pub const FLUSH_PERIOD: Duration = Duration::from_millis(100);
 pub struct TickTiming {
     /// Wake-up latency: actual wake time minus the deadline (real time only; 0 otherwise).
     pub wake_ns: i64,
+    /// Reading the device.
     pub read_ns: u32,
+    /// The estimator.
     pub estimate_ns: u32,
+    /// Supervisor and controller.
     pub control_ns: u32,
+    /// Writing the device.
     pub write_ns: u32,
     /// Whole tick, from wake-up to the end of the write.
     pub total_ns: u32,
@@ -66,22 +70,35 @@ pub struct TickTiming {
 /// Everything one tick produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TickRecord {
+    /// Tick index.
     pub k: u64,
+    /// Time of the tick [s].
     pub t: f64,
+    /// The simulator's true state (`None` on hardware).
     pub true_state: Option<[f64; 4]>,
+    /// Raw arm encoder count.
     pub enc0: i32,
+    /// Raw pendulum encoder count.
     pub enc1: i32,
+    /// The device read succeeded.
     pub read_ok: bool,
     /// Converted measurement (model units, before any additive disturbance).
     pub theta: f64,
+    /// Converted pendulum angle [rad] (0 hanging down).
     pub alpha: f64,
     /// The estimate the controller used.
     pub est: [f64; 4],
+    /// The arm reference [rad].
     pub theta_ref: f64,
+    /// The voltage the controller asked for [V].
     pub v_requested: f64,
+    /// The voltage the safety layer let through [V].
     pub v_applied: f64,
+    /// The supervisor's mode.
     pub mode: Mode,
+    /// The active controller's name.
     pub controller: &'static str,
+    /// The tick's phase timings.
     pub timing: TickTiming,
     /// The tick report of an optimisation-based controller (name, outcome, QP iterations and
     /// solve time); `/solver` channel.
@@ -91,10 +108,13 @@ pub struct TickRecord {
 /// A tick on which the measurement validation rejected an angle or ended a ride-through.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValidationRecord {
+    /// Time of the tick [s].
     pub t: f64,
+    /// Tick index.
     pub k: u64,
     /// Per angle `[theta, alpha]`: used for the measurement update.
     pub valid: [bool; 2],
+    /// Why each angle was rejected (`None`: valid).
     pub cause: [Option<crate::validate::Rejection>; 2],
     /// Consecutive rejected ticks per angle.
     pub run: [u32; 2],
@@ -102,6 +122,7 @@ pub struct ValidationRecord {
     pub ridden_through: Option<u32>,
     /// The tested deviation and its bound per angle [rad] (NaN: no test ran).
     pub residual: [f64; 2],
+    /// See `residual`.
     pub bound: [f64; 2],
     /// The fault this tick latched (the rejection outlasted the window).
     pub latched: Option<Fault>,
@@ -110,26 +131,38 @@ pub struct ValidationRecord {
 /// A telemetry record.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Record {
+    /// One tick.
     Tick(TickRecord),
+    /// A measurement-validation event.
     Validation(ValidationRecord),
+    /// A supervisor transition.
     Transition(Transition),
+    /// A latched fault.
     Fault {
+        /// Time [s].
         t: f64,
+        /// Tick index.
         k: u64,
+        /// The fault.
         fault: Fault,
     },
     /// A deadline miss, charged to a phase.
     Miss(crate::rt::miss::MissEvent),
     /// Sent once at the end: the number of records the queue dropped.
     End {
+        /// Time [s].
         t: f64,
+        /// Records dropped.
         dropped: u64,
     },
     /// The active controller's plan at the scene's rate (drives `/scene` and `/tf`; the tick
     /// record of the same `k` comes first).
     Plan {
+        /// Time [s].
         t: f64,
+        /// Tick index.
         k: u64,
+        /// The plan.
         plan: crate::control::Plan,
     },
     /// A live steering command the loop applied or refused (`/live/events`).
@@ -210,6 +243,7 @@ impl Telemetry {
         }
     }
 
+    /// Records the queue dropped so far (the real-time side never blocks on a full queue).
     pub fn dropped(&self) -> u64 {
         self.dropped
     }
@@ -251,7 +285,9 @@ pub use qube_plant::log::LogError;
 /// What the logger wrote.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 pub struct LogStats {
+    /// MCAP messages written.
     pub messages: u64,
+    /// MCAP chunks flushed.
     pub chunks_flushed: u64,
     /// Records the RT side dropped (from the final `End` record).
     pub dropped: u64,
@@ -349,6 +385,7 @@ impl Logger {
         ))
     }
 
+    /// The log file being written.
     pub fn path(&self) -> &Path {
         &self.path
     }

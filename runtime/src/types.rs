@@ -115,6 +115,7 @@ pub enum Fault {
 }
 
 impl Fault {
+    /// The fault's name in logs and the summary.
     pub fn as_str(self) -> &'static str {
         match self {
             Fault::ThetaLimit => "theta_limit",
@@ -219,6 +220,7 @@ impl Phase {
         Phase::Prepare,
     ];
 
+    /// The phase's name in logs and the summary.
     pub fn as_str(self) -> &'static str {
         match self {
             Phase::Wake => "wake",
@@ -249,8 +251,11 @@ pub struct Transition {
     pub t: f64,
     /// Tick index.
     pub k: u64,
+    /// Mode before.
     pub from: Mode,
+    /// Mode after.
     pub to: Mode,
+    /// Why.
     pub reason: Reason,
 }
 

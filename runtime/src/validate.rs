@@ -57,6 +57,7 @@ pub enum Rejection {
 }
 
 impl Rejection {
+    /// Every cause, in the order of the summary's table.
     pub const ALL: [Rejection; 4] = [
         Rejection::Stale,
         Rejection::NonFinite,
@@ -64,6 +65,7 @@ impl Rejection {
         Rejection::Frozen,
     ];
 
+    /// The cause's name in logs and the summary.
     pub fn as_str(self) -> &'static str {
         match self {
             Rejection::Stale => "stale",
@@ -129,6 +131,7 @@ impl Default for ValidationConfig {
 }
 
 impl ValidationConfig {
+    /// Check the values (finite, positive bounds; the message names the key).
     pub fn validate(&self) -> Result<(), String> {
         let pos = [
             ("jump_counts", self.jump_counts),
@@ -193,6 +196,7 @@ pub struct Verdict {
     pub ridden_through: Option<u32>,
     /// Per angle: the tested deviation and its bound [rad] (NaN where no test ran).
     pub residual: [f64; 2],
+    /// See `residual`.
     pub bound: [f64; 2],
 }
 
@@ -321,10 +325,12 @@ impl MeasurementValidator {
         })
     }
 
+    /// The settings.
     pub fn config(&self) -> &ValidationConfig {
         &self.cfg
     }
 
+    /// The counts so far.
     pub fn stats(&self) -> &ValidationStats {
         &self.stats
     }

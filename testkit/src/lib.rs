@@ -18,6 +18,7 @@
 //!
 //! [`mcap_bytes`] cuts and damages MCAP files at the byte level for the log readers' tests.
 
+#![warn(missing_docs)]
 pub mod mcap_bytes;
 
 use std::alloc::{GlobalAlloc, Layout, System};

@@ -71,6 +71,7 @@
 //! buffer the message's length (truncated to `length`), and for a code it has no message for
 //! -172 `QERR_ERROR_MESSAGE_NOT_FOUND`. The messages are short paraphrases of Quanser's.
 
+#![warn(missing_docs)]
 #![allow(clippy::missing_safety_doc)]
 
 use qube_hw::emu::{EmuPlant, EmuPlantConfig};
@@ -83,6 +84,7 @@ use std::path::PathBuf;
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+/// Quanser's `t_error`: 0 or positive on success, a negative `QERR_*` code on failure.
 pub type TError = c_int;
 
 /// The message for a code this library returns (paraphrasing `quanser_errors.h`).
@@ -570,6 +572,8 @@ unsafe fn buffer<'a, T>(p: *mut T, n: usize, k: Kind) -> Result<&'a mut [T], TEr
     Ok(std::slice::from_raw_parts_mut(p, n))
 }
 
+/// `hil_open(card_type, card_identifier, &card)`: open the emulated board (one open per
+/// board and identifier across processes, see the crate docs); writes the handle to `card`.
 #[no_mangle]
 pub unsafe extern "C" fn hil_open(
     card_type: *const c_char,
@@ -657,6 +661,7 @@ pub unsafe extern "C" fn hil_open(
     0
 }
 
+/// `hil_close(card)`: motor to 0 V, amplifier off, release the board's lock.
 #[no_mangle]
 pub unsafe extern "C" fn hil_close(card: *mut c_void) -> TError {
     let mut g = reg();
@@ -674,6 +679,7 @@ pub unsafe extern "C" fn hil_close(card: *mut c_void) -> TError {
     }
 }
 
+/// `hil_close_all()`: close every card this process opened.
 #[no_mangle]
 pub unsafe extern "C" fn hil_close_all() -> TError {
     let mut g = reg();
@@ -685,6 +691,7 @@ pub unsafe extern "C" fn hil_close_all() -> TError {
     0
 }
 
+/// `hil_is_valid(card)`: 1 if `card` is an open handle, else 0.
 #[no_mangle]
 pub unsafe extern "C" fn hil_is_valid(card: *mut c_void) -> u8 {
     card_of(&mut reg(), card).is_ok() as u8
@@ -725,6 +732,7 @@ fn take_stall(card: *mut c_void) -> Option<Duration> {
     Some(Duration::from_secs_f64(c.opts.stall_ms * 1e-3))
 }
 
+/// `hil_write_analog(card, channels, n, buffer)`: AO0 is the motor voltage [raw V].
 #[no_mangle]
 pub unsafe extern "C" fn hil_write_analog(
     card: *mut c_void,
@@ -755,6 +763,7 @@ pub unsafe extern "C" fn hil_write_analog(
     })())
 }
 
+/// `hil_write_digital(card, channels, n, buffer)`: DO0 is the amplifier enable.
 #[no_mangle]
 pub unsafe extern "C" fn hil_write_digital(
     card: *mut c_void,
@@ -780,6 +789,7 @@ pub unsafe extern "C" fn hil_write_digital(
     })())
 }
 
+/// `hil_write_other(card, channels, n, buffer)`: the LED colour channels.
 #[no_mangle]
 pub unsafe extern "C" fn hil_write_other(
     card: *mut c_void,
@@ -802,6 +812,7 @@ pub unsafe extern "C" fn hil_write_other(
     })())
 }
 
+/// `hil_write(card, ...)`: analog, PWM, digital and other outputs in one call.
 #[no_mangle]
 pub unsafe extern "C" fn hil_write(
     card: *mut c_void,
@@ -833,6 +844,7 @@ pub unsafe extern "C" fn hil_write(
     0
 }
 
+/// `hil_read_encoder(card, channels, n, buffer)`: encoder 0 (arm) and 1 (pendulum) [counts].
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_encoder(
     card: *mut c_void,
@@ -857,6 +869,7 @@ pub unsafe extern "C" fn hil_read_encoder(
     })())
 }
 
+/// `hil_read_digital(card, channels, n, buffer)`: the amplifier's fault inputs.
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_digital(
     card: *mut c_void,
@@ -882,6 +895,7 @@ pub unsafe extern "C" fn hil_read_digital(
     })())
 }
 
+/// `hil_read_analog(card, channels, n, buffer)`: the motor current sense.
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_analog(
     card: *mut c_void,
@@ -904,6 +918,7 @@ pub unsafe extern "C" fn hil_read_analog(
     })())
 }
 
+/// `hil_read_other(card, channels, n, buffer)`: the tachometer and status channels.
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_other(
     card: *mut c_void,
@@ -925,6 +940,7 @@ pub unsafe extern "C" fn hil_read_other(
     })())
 }
 
+/// `hil_set_encoder_counts(card, channels, n, buffer)`: zero (or preset) the encoder counts.
 #[no_mangle]
 pub unsafe extern "C" fn hil_set_encoder_counts(
     card: *mut c_void,
@@ -948,6 +964,8 @@ pub unsafe extern "C" fn hil_set_encoder_counts(
     })())
 }
 
+/// `hil_set_digital_directions(card, inputs, n_in, outputs, n_out)`: configure DO0 as an
+/// output.
 #[no_mangle]
 pub unsafe extern "C" fn hil_set_digital_directions(
     card: *mut c_void,
@@ -971,6 +989,8 @@ pub unsafe extern "C" fn hil_set_digital_directions(
     })())
 }
 
+/// `hil_task_create_reader(card, samples_in_buffer, channels..., &task)`: a hardware-clocked
+/// reader task that queues one sample per period.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_create_reader(
     card: *mut c_void,
@@ -1053,6 +1073,7 @@ fn with_task<R>(
     f(c)
 }
 
+/// `hil_task_set_buffer_overflow_mode(task, mode)`: what the task does when its buffer fills.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_set_buffer_overflow_mode(
     task: *mut c_void,
@@ -1077,6 +1098,7 @@ pub unsafe extern "C" fn hil_task_set_buffer_overflow_mode(
     }))
 }
 
+/// `hil_task_start(task, clock, frequency, samples)`: start sampling at `frequency` [Hz].
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_start(
     task: *mut c_void,
@@ -1105,6 +1127,7 @@ pub unsafe extern "C" fn hil_task_start(
     }))
 }
 
+/// `hil_task_stop(task)`: stop sampling.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_stop(task: *mut c_void) -> TError {
     code(with_task(task, |c| {
@@ -1115,11 +1138,13 @@ pub unsafe extern "C" fn hil_task_stop(task: *mut c_void) -> TError {
     }))
 }
 
+/// `hil_task_flush(task)`: no-op for a reader (there is nothing to flush).
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_flush(task: *mut c_void) -> TError {
     code(with_task(task, |_| Ok(0)))
 }
 
+/// `hil_task_delete(task)`: delete the task.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_delete(task: *mut c_void) -> TError {
     code(with_task(task, |c| {
@@ -1128,6 +1153,7 @@ pub unsafe extern "C" fn hil_task_delete(task: *mut c_void) -> TError {
     }))
 }
 
+/// `hil_task_get_buffer_overflows(task)`: samples lost to a full buffer so far.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_get_buffer_overflows(task: *mut c_void) -> c_int {
     code(with_task(task, |c| {
@@ -1264,6 +1290,8 @@ fn wd_card(
     })())
 }
 
+/// `hil_watchdog_set_analog_expiration_state(card, channels, n, volts)`: the AO values the
+/// watchdog writes on expiry (0 V).
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_set_analog_expiration_state(
     card: *mut c_void,
@@ -1290,6 +1318,8 @@ pub unsafe extern "C" fn hil_watchdog_set_analog_expiration_state(
     )
 }
 
+/// `hil_watchdog_set_digital_expiration_state(card, channels, n, states)`: the DO states on
+/// expiry (amplifier enable low).
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_set_digital_expiration_state(
     card: *mut c_void,
@@ -1326,6 +1356,7 @@ pub unsafe extern "C" fn hil_watchdog_set_digital_expiration_state(
     )
 }
 
+/// `hil_watchdog_start(card, timeout)`: arm the watchdog with `timeout` [s].
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_start(card: *mut c_void, timeout: f64) -> TError {
     wd_card(card, HIL_WATCHDOG_START, |c| {
@@ -1355,6 +1386,7 @@ pub unsafe extern "C" fn hil_watchdog_reload(card: *mut c_void) -> TError {
     })
 }
 
+/// `hil_watchdog_stop(card)`: disarm the watchdog.
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_stop(card: *mut c_void) -> TError {
     wd_card(card, HIL_WATCHDOG_STOP, |c| {
@@ -1363,6 +1395,8 @@ pub unsafe extern "C" fn hil_watchdog_stop(card: *mut c_void) -> TError {
     })
 }
 
+/// `hil_watchdog_clear(card)`: reload the watchdog (and, after an expiry, unblock the
+/// outputs).
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_clear(card: *mut c_void) -> TError {
     wd_card(card, HIL_WATCHDOG_CLEAR, |c| {

@@ -10,12 +10,19 @@ use libloading::Library;
 use std::ffi::{c_char, c_int, c_void};
 use std::path::PathBuf;
 
+/// `t_card`: an open board's handle.
 pub type TCard = *mut c_void;
+/// `t_task`: a task's handle.
 pub type TTask = *mut c_void;
+/// `t_error`: 0 or positive on success, a negative `QERR_*` code on failure.
 pub type TError = c_int;
+/// `t_boolean`: 0 false, anything else true.
 pub type TBoolean = u8;
+/// `t_clock`: a hardware or system clock index.
 pub type TClock = c_int;
+/// `t_buffer_overflow_mode`: see [`buffer_mode`].
 pub type TBufferOverflowMode = c_int;
+/// `t_digital_state`: see [`digital_state`].
 pub type TDigitalState = c_int;
 
 /// `HARDWARE_CLOCK_0` (`hil.h`, `t_clock`).
@@ -44,9 +51,13 @@ pub mod buffer_mode {
 /// `t_digital_state` (`hil.h`): the states a digital output can be given on watchdog expiry.
 pub mod digital_state {
     use super::TDigitalState;
+    /// Driven low.
     pub const LOW: TDigitalState = 0;
+    /// Driven high.
     pub const HIGH: TDigitalState = 1;
+    /// High impedance.
     pub const TRISTATE: TDigitalState = 2;
+    /// Left as it is.
     pub const NO_CHANGE: TDigitalState = 3;
 }
 
@@ -214,6 +225,7 @@ type MsgFn = unsafe extern "C" fn(*const c_char, TError, *mut c_char, usize) -> 
 
 /// A loaded HIL library.
 pub struct HilLib {
+    /// The entry points.
     pub fns: Fns,
     msg: Option<MsgFn>,
     path: PathBuf,

@@ -90,6 +90,7 @@ impl Default for HilConfig {
 }
 
 impl HilConfig {
+    /// Check the settings (known board, ranges; the message names the key).
     pub fn validate(&self) -> Result<(), String> {
         if !BOARDS.contains(&self.board.as_str()) {
             return Err(format!(

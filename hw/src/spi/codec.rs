@@ -67,6 +67,7 @@ pub enum Mode {
 /// Everything the host sends in one frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Command {
+    /// Read the ID only, or a full command.
     pub mode: Mode,
     /// Write mask (bit 7 is always sent as 0).
     pub mask: u8,
@@ -127,12 +128,16 @@ impl Command {
 /// Status byte (MISO byte 11).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Status {
+    /// The amplifier reports a fault (over-temperature).
     pub amp_fault: bool,
+    /// A stall is being detected (stalled with more than 5 V).
     pub stall_detected: bool,
+    /// The stall lasted ~3 s: the QUBE disabled its amplifier.
     pub stall_error: bool,
 }
 
 impl Status {
+    /// Decode the status byte.
     pub fn from_byte(b: u8) -> Self {
         Self {
             amp_fault: b & 0x01 != 0,
@@ -140,6 +145,7 @@ impl Status {
             stall_error: b & 0x04 != 0,
         }
     }
+    /// Encode the status byte.
     pub fn to_byte(self) -> u8 {
         self.amp_fault as u8 | (self.stall_detected as u8) << 1 | (self.stall_error as u8) << 2
     }
@@ -148,6 +154,7 @@ impl Status {
 /// Everything the QUBE returns in one frame, decoded.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reply {
+    /// Device ID (the QUBE-Servo 2's is checked on open).
     pub device_id: u16,
     /// Arm encoder, counts (sign-extended from 24 bits).
     pub enc0: i32,
@@ -157,6 +164,7 @@ pub struct Reply {
     pub tach_raw: u32,
     /// Tachometer in counts/s (0 when stopped).
     pub tach_cps: f64,
+    /// Fault bits.
     pub status: Status,
     /// The raw current-sense word.
     pub current_raw: u16,

@@ -19,7 +19,10 @@ use std::time::Instant;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PeerClock {
     /// `dt` seconds per motor-writing frame.
-    Stepped { dt: f64 },
+    Stepped {
+        /// Time step per frame [s].
+        dt: f64,
+    },
     /// Wall-clock time between frames (capped at 0.1 s per frame).
     RealTime,
 }
@@ -27,11 +30,13 @@ pub enum PeerClock {
 /// What the peer saw, for assertions.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PeerLog {
+    /// Frames exchanged.
     pub frames: u64,
     /// Mode-0 ID probes.
     pub id_probes: u64,
     /// Bytes in the last ID probe (the data sheet's probe is 2).
     pub probe_bytes: usize,
+    /// Frames with the reset write mask.
     pub reset_frames: u64,
     /// Largest |raw volts| the amplifier applied.
     pub max_abs_applied_v: f64,
@@ -54,6 +59,7 @@ impl PeerHandle {
     pub fn plant(&self) -> MutexGuard<'_, EmuPlant> {
         self.plant.lock().unwrap_or_else(|p| p.into_inner())
     }
+    /// What the peer saw so far.
     pub fn log(&self) -> PeerLog {
         *self.log.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -96,6 +102,7 @@ impl EmuSpiPeer {
         }
     }
 
+    /// A handle on the emulated device (clone it before the backend takes the peer).
     pub fn handle(&self) -> PeerHandle {
         self.h.clone()
     }

@@ -54,6 +54,7 @@ impl Default for SpiConfig {
 }
 
 impl SpiConfig {
+    /// Check the settings (a path, a known latency option; the message names the key).
     pub fn validate(&self) -> Result<(), String> {
         if self.path.is_empty() {
             return Err("key `spi.path`: must not be empty".into());
@@ -193,6 +194,7 @@ impl<T: SpiTransport> SpiBackend<T> {
         &self.bus
     }
 
+    /// The transport, mutable.
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.bus
     }

@@ -138,6 +138,7 @@ impl Ekf {
         &self.innovation
     }
 
+    /// The settings the filter was built with.
     pub fn settings(&self) -> &EkfSettings {
         &self.s
     }

@@ -16,6 +16,8 @@ use super::Estimator;
 use nalgebra::Vector2;
 use qube_plant::State;
 
+/// Angles passed through, rates by a Tustin-discretised filtered derivative
+/// `wc s / (s + wc)` of each angle (report section 8.2.1): the simplest estimator, no model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FilteredDerivative {
     /// `2 wc / (2 + wc Ts)`.

@@ -19,6 +19,8 @@ use crate::lqr::{DesignError, LinearPlant};
 use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use qube_plant::State;
 
+/// A discrete linear observer in current form (Luenberger or steady-state Kalman gain,
+/// report sections 8.2.2-8.2.3): predict with the ZOH model, correct with the encoders.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinearObserver {
     ad: Matrix4<f64>,

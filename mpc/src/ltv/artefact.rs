@@ -188,25 +188,38 @@ impl From<&TickOutcome> for OutcomeData {
 /// Errors in reading an artefact.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ArtefactError {
+    /// An array has the wrong number of entries.
     #[error("artefact: {what} has {got} entries, expected {want}")]
     Shape {
+        /// Which array.
         what: String,
+        /// Entries expected.
         want: usize,
+        /// Entries found.
         got: usize,
     },
+    /// The JSON could not be parsed.
     #[error("artefact: {0}")]
     Json(String),
     #[error(
         "artefact: version {0} is not supported (this build reads version {ARTEFACT_VERSION})"
     )]
+    /// The artefact's format version is not the one this build reads.
     Version(u32),
+    /// The warm start's horizon differs from the QP's.
     #[error("artefact: the warm start has horizon {got}, the QP {want}")]
-    WarmHorizon { want: usize, got: usize },
+    WarmHorizon {
+        /// The QP's horizon.
+        want: usize,
+        /// The warm start's horizon.
+        got: usize,
+    },
 }
 
 /// Everything needed to reproduce a tick's QP solve offline.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct QpArtefact {
+    /// Format version ([`ARTEFACT_VERSION`] when written by this build).
     pub version: u32,
     /// The backend that ran the tick.
     pub solver: String,
@@ -214,10 +227,15 @@ pub struct QpArtefact {
     pub t: Num,
     /// The estimate as it entered the QP (after branch alignment).
     pub estimate: Mat,
+    /// The LTV-MPC settings of the tick.
     pub settings: LtvSettings,
+    /// The tick's outcome, if the tick finished.
     pub outcome: Option<OutcomeData>,
+    /// The QP solver's report, if the solver ran.
     pub info: Option<InfoData>,
+    /// The QP as it was handed to the solver.
     pub qp: QpData,
+    /// The warm start the solver was given, if any.
     pub warm: Option<SolutionData>,
 }
 
@@ -365,10 +383,12 @@ impl QpArtefact {
         }
     }
 
+    /// The artefact as JSON (what [`QpArtefact::from_json`] reads).
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("an artefact always serialises")
     }
 
+    /// Read an artefact back; checks the version and the arrays' shapes.
     pub fn from_json(text: &str) -> Result<Self, ArtefactError> {
         let a: Self = serde_json::from_str(text).map_err(|e| ArtefactError::Json(e.to_string()))?;
         if a.version != ARTEFACT_VERSION {

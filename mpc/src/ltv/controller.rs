@@ -123,12 +123,18 @@ pub enum FallbackReason {
 pub enum TickOutcome {
     /// Apply `u` [V]; `iterations` and wall `time` of the QP solve.
     Solved {
+        /// Voltage to apply [V].
         u: f64,
+        /// QP solver iterations.
         iterations: usize,
+        /// Wall time of the QP solve.
         time: Duration,
     },
     /// Do not apply an MPC input.
-    Fallback { reason: FallbackReason },
+    Fallback {
+        /// Why not.
+        reason: FallbackReason,
+    },
 }
 
 impl TickOutcome {
@@ -144,10 +150,13 @@ impl TickOutcome {
 /// Errors in building the controller (never returned per tick: ticks return a [`TickOutcome`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LtvError {
+    /// A setting is out of range.
     #[error("LTV-MPC settings: {0}")]
     Settings(#[from] LtvSettingsError),
+    /// The DARE of the terminal cost failed at the reference's end point.
     #[error("terminal cost: DARE at the reference end point: {0}")]
     Dare(#[from] DareError),
+    /// The initial state has a NaN or infinite entry.
     #[error("initial state is not finite")]
     NotFinite,
 }
@@ -274,18 +283,23 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         (a - a0).amax() <= tol && (b - b0).amax() <= tol
     }
 
+    /// The settings in use.
     pub fn settings(&self) -> &LtvSettings {
         &self.settings
     }
+    /// The nonlinear model the QP is linearised from.
     pub fn model(&self) -> &Model {
         &self.model
     }
+    /// The reference being tracked.
     pub fn reference(&self) -> &Reference {
         &self.reference
     }
+    /// The QP solver.
     pub fn solver(&self) -> &S {
         &self.solver
     }
+    /// The QP solver, mutable (to change its limits between ticks).
     pub fn solver_mut(&mut self) -> &mut S {
         &mut self.solver
     }
@@ -309,6 +323,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn nominal_states(&self) -> &[State] {
         &self.xbar
     }
+    /// The nominal inputs (one per stage) [V].
     pub fn nominal_inputs(&self) -> &[f64] {
         &self.ubar
     }
@@ -321,6 +336,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn last_info(&self) -> Option<&QpInfo> {
         self.last_info.as_ref()
     }
+    /// The outcome of the last tick (`None` before the first).
     pub fn last_outcome(&self) -> Option<&TickOutcome> {
         self.last_outcome.as_ref()
     }

@@ -19,8 +19,10 @@ use nalgebra::{DMatrix, Matrix4, RowVector4, Vector4};
 /// Why the DARE could not be solved.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DareError {
+    /// `R` is not positive.
     #[error("R must be positive (got {0})")]
     NotPositiveR(f64),
+    /// The underlying Riccati solver failed.
     #[error(transparent)]
     Riccati(#[from] RiccatiError),
     /// The allocation-free solver ([`dare_fixed`]) did not reach an acceptable solution.
@@ -32,7 +34,9 @@ pub enum DareError {
 /// `K = (R + B'PB)^-1 B'PA` (so `u = -K x`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DareSolution {
+    /// The stabilising solution `P` (the terminal cost-to-go).
     pub p: Matrix4<f64>,
+    /// The gain `K` (`u = -K x`).
     pub k: RowVector4<f64>,
 }
 

@@ -11,14 +11,26 @@ use std::f64::consts::PI;
 /// Errors in building a reference.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ReferenceError {
+    /// A trajectory needs at least two samples.
     #[error("a trajectory needs at least 2 samples, got {0}")]
     TooShort(usize),
+    /// The arrays' lengths do not fit together.
     #[error("trajectory has {t} times, {x} states and {u} inputs (need t.len() == x.len() and u.len() >= x.len() - 1)")]
-    Lengths { t: usize, x: usize, u: usize },
+    Lengths {
+        /// Times given.
+        t: usize,
+        /// States given.
+        x: usize,
+        /// Inputs given.
+        u: usize,
+    },
+    /// Times are not uniformly spaced and increasing (the first sample that is off).
     #[error("trajectory times must be uniformly spaced and increasing (sample {0} is off)")]
     NotUniform(usize),
+    /// A sample has a NaN or infinite value.
     #[error("trajectory sample {0} is not finite")]
     NotFinite(usize),
+    /// The set-point arm angle is not finite.
     #[error("set-point theta must be finite, got {0}")]
     SetPoint(f64),
 }
@@ -84,9 +96,11 @@ impl RefTrajectory {
         })
     }
 
+    /// Time of the first sample [s].
     pub fn t0(&self) -> f64 {
         self.t0
     }
+    /// Sample interval [s].
     pub fn dt(&self) -> f64 {
         self.dt
     }
@@ -94,9 +108,11 @@ impl RefTrajectory {
     pub fn t_end(&self) -> f64 {
         self.t0 + (self.x.len() - 1) as f64 * self.dt
     }
+    /// The reference states, one per sample.
     pub fn states(&self) -> &[State] {
         &self.x
     }
+    /// The reference inputs [V], one per interval.
     pub fn inputs(&self) -> &[f64] {
         &self.u
     }
@@ -129,7 +145,12 @@ impl RefTrajectory {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Reference {
     /// Balance upright (alpha = pi) with the arm at `theta` [rad].
-    SetPoint { theta: f64, u: f64 },
+    SetPoint {
+        /// Arm angle of the set point [rad].
+        theta: f64,
+        /// The input that holds the pendulum there [V] (non-zero against the cable stiffness).
+        u: f64,
+    },
     /// Track a time-indexed trajectory.
     Trajectory(RefTrajectory),
 }

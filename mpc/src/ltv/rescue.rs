@@ -34,7 +34,9 @@ use std::time::{Duration, Instant};
 pub struct NativeWithRescue {
     /// The first stage; `None` = start with the IPM (the chain before the active set).
     pub active: Option<RiccatiActiveSet<4, 1>>,
+    /// The native Riccati interior point (the second stage).
     pub native: RiccatiIpm<4, 1>,
+    /// Clarabel (the last stage, when both native solvers fail).
     pub backup: ClarabelSolver,
     limit: Option<Duration>,
     /// Share of the budget the active set may use, in (0, 1].
@@ -70,6 +72,7 @@ impl NativeWithRescue {
         self.apply_limits();
     }
 
+    /// Share of the tick's time budget the active set may use (in `[1e-3, 1]`).
     pub fn active_share(&self) -> f64 {
         self.active_share
     }

@@ -10,6 +10,7 @@ use std::time::Duration;
 /// range ([`OutOfRange`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LtvSettingsError {
+    /// A setting is out of its range.
     #[error(transparent)]
     Invalid(#[from] OutOfRange),
 }

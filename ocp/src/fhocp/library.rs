@@ -25,14 +25,24 @@ use std::path::{Path, PathBuf};
 /// Errors of the plan library (bad input; files).
 #[derive(Debug, thiserror::Error)]
 pub enum LibraryError {
+    /// The library file could not be read or written.
     #[error("{file}: cannot read or write: {source}")]
     Io {
+        /// The library file.
         file: PathBuf,
+        /// The operating system's error.
         #[source]
         source: std::io::Error,
     },
+    /// The file is not a plan library.
     #[error("{file}: not a plan library: {message}")]
-    Parse { file: PathBuf, message: String },
+    Parse {
+        /// The library file.
+        file: PathBuf,
+        /// What is wrong with it (JSON error, or an inconsistent plan).
+        message: String,
+    },
+    /// Inconsistent settings or plans (the message says which).
     #[error("plan library: {0}")]
     Invalid(String),
 }
@@ -41,7 +51,9 @@ pub enum LibraryError {
 /// alpha shifted by a multiple of `2 pi`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Frame {
+    /// The stored plan is mirrored: `(x, V) -> (-x, -V)`.
     pub mirrored: bool,
+    /// Then alpha is shifted by this multiple of `2 pi` [rad].
     pub alpha_offset: f64,
 }
 
@@ -133,17 +145,24 @@ impl Metric {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LibraryPlan {
+    /// Shooting nodes `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s], `N + 1` of them.
     pub x: Vec<[f64; 4]>,
+    /// Voltages [V] held over each of the `N` intervals.
     pub u: Vec<f64>,
+    /// The upright state the plan ends at (alpha = pi plus a multiple of `2 pi`).
     pub target: [f64; 4],
+    /// The plan's FHOCP cost (for choosing between equally near plans).
     pub cost: f64,
 }
 
 /// The answer to a query: which node of which plan, in which frame, how far.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Neighbour {
+    /// Index of the plan in [`PlanLibrary::plans`].
     pub plan: usize,
+    /// Index of the nearest node within that plan.
     pub node: usize,
+    /// How the stored plan maps onto the query's state.
     pub frame: Frame,
     /// In units of [`Metric::scale`].
     pub distance: f64,
@@ -155,9 +174,11 @@ pub struct Neighbour {
 pub struct PlanLibrary {
     /// Control interval of every plan [s].
     pub dt: f64,
+    /// Distance metric of [`PlanLibrary::nearest`] (weights on the state's components).
     pub metric: Metric,
     /// Use the mirrored copies (only valid for a target with `theta = 0`, zero rates).
     pub mirror: bool,
+    /// The stored plans, all on the grid `dt`.
     pub plans: Vec<LibraryPlan>,
 }
 
@@ -259,6 +280,7 @@ impl PlanLibrary {
         nb.frame.state(&Vector4::from(self.plans[nb.plan].target))
     }
 
+    /// Write the library as JSON (the file [`PlanLibrary::load`] reads).
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), LibraryError> {
         let path = path.as_ref();
         let text = serde_json::to_string(self).expect("PlanLibrary always serialises");
@@ -341,8 +363,11 @@ pub fn anchor_states(count: usize, theta_max: f64, rate_max: f64) -> Vec<State> 
 /// Anything a warm start can be sampled from: a state and a held input at a time from its
 /// start, for times within its horizon.
 pub trait GuessSource {
+    /// Length of the source [s]: times past it are held at the end.
     fn horizon(&self) -> f64;
+    /// State `[theta, alpha, theta_dot, alpha_dot]` at time `t` [s] from the source's start.
     fn state_at(&self, t: f64) -> State;
+    /// Input [V] applied at time `t` [s] from the source's start.
     fn input_at(&self, t: f64) -> f64;
 }
 
@@ -360,7 +385,9 @@ impl GuessSource for Trajectory {
 
 /// A library plan with its grid.
 pub struct PlanView<'a> {
+    /// The plan.
     pub plan: &'a LibraryPlan,
+    /// Its control interval [s] (the library's `dt`).
     pub dt: f64,
 }
 

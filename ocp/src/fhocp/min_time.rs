@@ -94,9 +94,13 @@ pub const PHASE2_MAX_ITER: usize = 30;
 pub struct SearchStep {
     /// 1 or 2.
     pub phase: u8,
+    /// Horizon `T` tried [s].
     pub t: f64,
+    /// The SQP's status at this horizon.
     pub status: SqpStatus,
+    /// SQP iterations of this solve.
     pub iterations: usize,
+    /// `x_N = target` was reached under the bounds (the bisection's test).
     pub feasible: bool,
     /// `J'(t)` (phase 1).
     pub slope: f64,

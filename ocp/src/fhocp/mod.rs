@@ -80,10 +80,13 @@ use std::time::Instant;
 /// Errors of the FHOCP layer (bad input; non-convergence is a status in the trajectory).
 #[derive(Debug, thiserror::Error)]
 pub enum FhocpError {
+    /// The SQP problem or settings are invalid.
     #[error(transparent)]
     Sqp(#[from] SqpError),
+    /// The initial guess cannot be used (wrong size, unreadable trajectory file).
     #[error("initial-guess trajectory: {0}")]
     Guess(String),
+    /// The minimum-time search cannot start (bad bracket, infeasible `t_hi`).
     #[error("minimum time: {0}")]
     MinTime(String),
 }
@@ -100,10 +103,16 @@ pub enum Init {
     /// Nodes and inputs from a saved trajectory (resampled in time when the grids differ).
     Trajectory(Box<Trajectory>),
     /// Explicit nodes and inputs.
-    Guess { x: Vec<State>, u: Vec<f64> },
+    Guess {
+        /// Shooting nodes, `intervals + 1` of them.
+        x: Vec<State>,
+        /// Voltages [V], `intervals` of them.
+        u: Vec<f64>,
+    },
 }
 
 impl Init {
+    /// The `init` label written into the trajectory file (`zero`, `ramp`, `file:<path>`, ...).
     pub fn label(&self) -> String {
         match self {
             Init::Zero => "zero".into(),

@@ -45,18 +45,29 @@ pub enum ProblemError {
     /// The file could not be read (or is not a regular file, or is too large).
     #[error(transparent)]
     Read(#[from] qube_plant::files::ReadError),
+    /// The file could not be read.
     #[error("{file}: cannot read: {source}")]
     Io {
+        /// The problem file.
         file: PathBuf,
+        /// The operating system's error.
         #[source]
         source: std::io::Error,
     },
+    /// TOML syntax error, unknown key or wrong type.
     #[error("{file}: {message}")]
-    Parse { file: PathBuf, message: String },
+    Parse {
+        /// The problem file.
+        file: PathBuf,
+        /// The TOML error (line, key, problem).
+        message: String,
+    },
     /// A value outside its documented range (the message names table, key, value, range).
     #[error("{file}: {source}")]
     Invalid {
+        /// The problem file.
         file: PathBuf,
+        /// Which key is out of its range, with value and range.
         #[source]
         source: Box<OutOfRange>,
     },
@@ -66,10 +77,15 @@ pub enum ProblemError {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Weights {
+    /// Weight on `theta^2` [1/rad^2] (TOML `[weights] theta`, default 1).
     pub theta: f64,
+    /// Weight on `(alpha - target)^2` [1/rad^2] (TOML `[weights] alpha`, default 1).
     pub alpha: f64,
+    /// Weight on `theta_dot^2` [s^2/rad^2] (TOML `[weights] theta_dot`, default 0).
     pub theta_dot: f64,
+    /// Weight on `alpha_dot^2` [s^2/rad^2] (TOML `[weights] alpha_dot`, default 0).
     pub alpha_dot: f64,
+    /// Weight on `V^2` [1/V^2] (TOML `[weights] voltage`, default 10, the report's `R`).
     pub voltage: f64,
 }
 
@@ -89,9 +105,13 @@ impl Default for Weights {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TerminalWeights {
+    /// Terminal weight on `theta^2` (TOML `[terminal_weights] theta`, default 10).
     pub theta: f64,
+    /// Terminal weight on `(alpha - pi)^2` (TOML `[terminal_weights] alpha`, default 1e4).
     pub alpha: f64,
+    /// Terminal weight on `theta_dot^2` (TOML `[terminal_weights] theta_dot`, default 0).
     pub theta_dot: f64,
+    /// Terminal weight on `alpha_dot^2` (TOML `[terminal_weights] alpha_dot`, default 0).
     pub alpha_dot: f64,
 }
 
@@ -112,10 +132,13 @@ impl Default for TerminalWeights {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MinTime {
+    /// Control intervals of each fixed-`T` solve (TOML `[min_time] intervals`, default 50).
     pub intervals: usize,
+    /// RK4 substeps per interval (TOML `[min_time] substeps`, default 4).
     pub substeps: usize,
     /// Bisection bracket [s]; `t_hi` must be feasible.
     pub t_lo: f64,
+    /// Upper end of the bracket [s] (TOML `[min_time] t_hi`, default 1.0; `t_lo` default 0.2).
     pub t_hi: f64,
     /// Bracket width at which the bisection stops [s].
     pub tol: f64,
@@ -144,17 +167,34 @@ impl Default for MinTime {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Problem {
+    /// Horizon `T` [s] (TOML `horizon`, default 5, the report's section 12).
     pub horizon: f64,
+    /// Control intervals `N`; the voltage is held over each `T / N` (TOML `intervals`,
+    /// default 250, i.e. 20 ms).
     pub intervals: usize,
+    /// RK4 substeps per interval (TOML `substeps`, default 10, i.e. 2 ms: the loop's `Ts`).
     pub substeps: usize,
+    /// Initial state `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s] (TOML `x0`, default
+    /// hanging at rest, all zero).
     pub x0: [f64; 4],
+    /// Target state (TOML `target`, default upright at rest `[0, pi, 0, 0]`).
     pub target: [f64; 4],
+    /// Count the running cost at every substep instead of at the nodes only (TOML
+    /// `cost_on_substeps`, default false).
     pub cost_on_substeps: bool,
+    /// Input bound `|V| <= voltage_max` [V] (TOML `voltage_max`, default 10, the amplifier's).
     pub voltage_max: f64,
+    /// Arm bound `|theta| <= theta_max_deg` [deg] on every node (TOML `theta_max_deg`, default
+    /// 120, the report's).
     pub theta_max_deg: f64,
+    /// Impose `x_N = target` as a constraint, not only through the terminal cost (TOML
+    /// `terminal_constraint`, default false).
     pub terminal_constraint: bool,
+    /// Running-cost weights (TOML table `[weights]`).
     pub weights: Weights,
+    /// Terminal-cost weights (TOML table `[terminal_weights]`).
     pub terminal_weights: TerminalWeights,
+    /// The minimum-time variant's settings (TOML table `[min_time]`).
     pub min_time: MinTime,
 }
 
@@ -191,12 +231,14 @@ impl Problem {
         Ok(p)
     }
 
+    /// Read and validate a problem file (TOML; every key optional, defaults as above).
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ProblemError> {
         let path = path.as_ref();
         let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)?;
         Self::from_toml_str(&text, path)
     }
 
+    /// The problem as TOML (the file [`Problem::load`] reads back to the same value).
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("Problem always serialises")
     }

@@ -64,18 +64,26 @@ use std::time::{Duration, Instant};
 /// Errors of the re-planner (bad input or setup; a failed solve is a [`ReplanStatus`]).
 #[derive(Debug, thiserror::Error)]
 pub enum ReplanError {
+    /// The problem is invalid.
     #[error(transparent)]
     Problem(#[from] super::ProblemError),
+    /// The SQP problem or settings are invalid.
     #[error(transparent)]
     Sqp(#[from] SqpError),
+    /// The FHOCP setup failed.
     #[error(transparent)]
     Fhocp(#[from] FhocpError),
+    /// The plan library could not be read or is inconsistent.
     #[error(transparent)]
     Library(#[from] LibraryError),
+    /// A re-plan setting is out of range (the message names it).
     #[error("re-plan settings: {0}")]
     Settings(String),
+    /// A request is malformed (the message says how).
     #[error("re-plan request: {0}")]
     Request(String),
+    /// The seed plan, from the problem's own `x0`, did not solve: there is nothing to re-plan
+    /// from.
     #[error("the plan from the problem's own x0 did not solve (status {0:?})")]
     Seed(SqpStatus),
 }
@@ -108,6 +116,7 @@ pub struct ReplanSettings {
     /// iteration costs about 40 % of an exact one and the coarse optimum is the exact one
     /// to about six digits, so the polish takes one to three iterations.
     pub coarse_substep_s: f64,
+    /// SQP iteration cap of the polish on the problem's own integrator (default 60).
     pub polish_max_iter: usize,
     /// Outward arm rate [rad/s] from which full braking ([`brake`]) is a warm start (after
     /// the library's).
@@ -136,6 +145,7 @@ impl Default for ReplanSettings {
 }
 
 impl ReplanSettings {
+    /// Check the settings against the control interval `dt` [s] (`resim_dt` must divide it).
     pub fn validate(&self, dt: f64) -> Result<(), ReplanError> {
         self.sqp.validate()?;
         let bad = |s: String| Err(ReplanError::Settings(s));
@@ -183,7 +193,12 @@ pub enum Start<'a> {
     /// `elapsed + k dt` (`elapsed`: time since the plan's start at which `x0` holds, i.e.
     /// including the expected solve time when `x0` is a prediction), its target held past its
     /// end; the new plan goes to the same upright.
-    Shifted { plan: &'a Trajectory, elapsed: f64 },
+    Shifted {
+        /// The plan being followed.
+        plan: &'a Trajectory,
+        /// Time since the plan's start at which `x0` holds [s].
+        elapsed: f64,
+    },
     /// The nearest node of the library ([`PlanLibrary::nearest`]).
     Library,
 }
@@ -195,6 +210,7 @@ pub struct Request<'a> {
     pub x0: State,
     /// New plant parameters (`None`: the replanner's).
     pub params: Option<&'a Params>,
+    /// Where the warm start comes from.
     pub start: Start<'a>,
     /// Horizon in control intervals (`None`: the problem's; at most that).
     pub intervals: Option<usize>,
@@ -236,18 +252,27 @@ pub enum ReplanStatus {
 /// Which start the returned plan came from.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum StartUsed {
+    /// Nothing planned (the request was refused before any solve).
     None,
+    /// The shifted current plan ([`Start::Shifted`]).
     Shifted,
+    /// A library node ([`Start::Library`]).
     Library {
+        /// Index of the library plan.
         plan: usize,
+        /// Index of its node the plan started from.
         node: usize,
+        /// Distance of that node from `x0` in the library metric.
         distance: f64,
     },
     /// Full braking for `intervals`, then library `plan` from `node` (the arm was moving
     /// outwards fast: see [`brake`]).
     Brake {
+        /// Control intervals of full braking before the library plan.
         intervals: usize,
+        /// Index of the library plan.
         plan: usize,
+        /// Index of its node the plan continued from.
         node: usize,
     },
 }
@@ -255,7 +280,9 @@ pub enum StartUsed {
 /// What a re-plan did (the plan itself is written into the caller's [`Trajectory`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReplanOutcome {
+    /// How the re-plan ended.
     pub status: ReplanStatus,
+    /// Which warm start the plan came from.
     pub start: StartUsed,
     /// Direct solves tried (one per warm start until one solved).
     pub attempts: usize,
@@ -263,8 +290,11 @@ pub struct ReplanOutcome {
     pub homotopy_steps: usize,
     /// SQP iterations over every solve.
     pub iterations: usize,
+    /// Wall time of the whole re-plan (every attempt).
     pub solve_time: Duration,
+    /// FHOCP cost of the plan (NaN when none).
     pub cost: f64,
+    /// KKT residuals of the last solve.
     pub kkt: KktResiduals,
     /// On the re-simulation.
     pub max_abs_theta: f64,
@@ -455,9 +485,11 @@ impl Replanner {
         t[0] == 0.0 && t[2] == 0.0 && t[3] == 0.0
     }
 
+    /// The problem every plan solves (its `x0` replaced per request).
     pub fn problem(&self) -> &Problem {
         &self.problem
     }
+    /// The library of warm starts.
     pub fn library(&self) -> &PlanLibrary {
         &self.library
     }

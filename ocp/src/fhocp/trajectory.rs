@@ -44,21 +44,39 @@ pub enum TrajectoryError {
     /// The file could not be written.
     #[error(transparent)]
     Write(#[from] qube_plant::files::WriteError),
+    /// The file is not a trajectory (JSON error or wrong schema).
     #[error("{file}: not a trajectory file: {message}")]
-    Parse { file: PathBuf, message: String },
+    Parse {
+        /// The trajectory file.
+        file: PathBuf,
+        /// The JSON error.
+        message: String,
+    },
+    /// The trajectory's arrays do not fit together.
     #[error("{file}: inconsistent trajectory: {problem}")]
-    Invalid { file: PathBuf, problem: String },
+    Invalid {
+        /// The trajectory file.
+        file: PathBuf,
+        /// What is inconsistent (array lengths, grid, times).
+        problem: String,
+    },
 }
 
 /// The re-simulation on the substep grid.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Resim {
+    /// Substep [s] of the re-simulation grid (2 ms for the report's problem).
     pub dt: f64,
+    /// Times [s] of the substep grid, `N M + 1` of them.
     pub t: Vec<f64>,
+    /// Voltage [V] held over each substep.
     pub u: Vec<f64>,
+    /// States `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s] on the substep grid.
     pub x: Vec<[f64; 4]>,
+    /// Largest `|theta|` [rad] of the re-simulation (the arm-bound check).
     pub max_abs_theta: f64,
+    /// Largest `|V|` [V] of the re-simulation (the input-bound check).
     pub max_abs_voltage: f64,
 }
 
@@ -66,25 +84,39 @@ pub struct Resim {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Trajectory {
+    /// How the SQP ended.
     pub status: SqpStatus,
+    /// SQP iterations.
     pub iterations: usize,
+    /// Wall time of the solve [s].
     pub solve_time_s: f64,
     /// NaN after a failed solve: written as `null` (JSON has no NaN) and read back as NaN.
     #[serde(deserialize_with = "f64_or_null")]
     pub cost: f64,
+    /// KKT residuals at the returned point.
     pub kkt: KktResiduals,
+    /// Where the initial guess came from (`zero`, `ramp`, `file:<path>`, `multistart:<k>`,
+    /// `min-time`, `replan:...`).
     pub init: String,
+    /// The QP backend of the SQP (`riccati-ipm`, `clarabel`, ...).
     pub qp_solver: String,
+    /// `T*` [s] of the minimum-time variant; `None` for a fixed horizon.
     pub min_time_s: Option<f64>,
+    /// Control interval [s].
     pub dt: f64,
+    /// Node times [s], `t[0] = 0`, `t[N]` = the horizon.
     pub t: Vec<f64>,
+    /// Voltage [V] held over `[t[k], t[k+1])`.
     pub u: Vec<f64>,
+    /// Shooting nodes `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s].
     pub x: Vec<[f64; 4]>,
     /// Absent in compact files (`scenarios/data/fhocp_default.json`): [`Trajectory::load`]
     /// re-derives it from `u`, the problem and the parameters.
     #[serde(default)]
     pub resim: Resim,
+    /// The plant parameters the problem was solved for.
     pub params: Params,
+    /// The problem that was solved.
     pub problem: Problem,
 }
 
@@ -154,6 +186,7 @@ impl Trajectory {
         v
     }
 
+    /// Write the trajectory as JSON (the schema above; `cost` NaN as `null`).
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), TrajectoryError> {
         let text = serde_json::to_string(self).expect("Trajectory always serialises");
         Ok(qube_plant::files::write_file(path.as_ref(), text)?)

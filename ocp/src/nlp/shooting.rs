@@ -24,22 +24,29 @@ pub type Vector5 = SVector<f64, 5>;
 /// A diagonal quadratic cost `sum_i wx_i (x_i - xref_i)^2 + wu (u - uref)^2`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QuadCost {
+    /// Weights on `(x - xref)^2`, per state component.
     pub wx: Vector4<f64>,
+    /// Reference state.
     pub xref: Vector4<f64>,
+    /// Weight on `(u - uref)^2`.
     pub wu: f64,
+    /// Reference input [V].
     pub uref: f64,
 }
 
 impl QuadCost {
+    /// The cost at `(x, u)`.
     #[inline]
     pub fn value(&self, x: &State, u: f64) -> f64 {
         let d = x - self.xref;
         self.wx.component_mul(&d).dot(&d) + self.wu * (u - self.uref) * (u - self.uref)
     }
+    /// Its gradient with respect to `x`.
     #[inline]
     pub fn grad_x(&self, x: &State) -> Vector4<f64> {
         (x - self.xref).component_mul(&self.wx) * 2.0
     }
+    /// Its derivative with respect to `u`.
     #[inline]
     pub fn grad_u(&self, u: f64) -> f64 {
         2.0 * self.wu * (u - self.uref)
@@ -83,6 +90,7 @@ pub struct IntervalWorkspace {
 }
 
 impl IntervalWorkspace {
+    /// Workspace for an interval of `substeps` RK4 steps (allocated once, reused per solve).
     pub fn new(substeps: usize) -> Self {
         Self {
             stages: vec![StagePoint::default(); 4 * substeps],
@@ -94,7 +102,9 @@ impl IntervalWorkspace {
 /// How the running cost is counted on an interval.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IntervalSpec {
+    /// Length of one substep [s] (interval length / `substeps`).
     pub h: f64,
+    /// RK4 substeps per interval.
     pub substeps: usize,
     /// Cost at every substep point (the fine grid) instead of at the node only.
     pub cost_on_substeps: bool,

@@ -82,34 +82,53 @@ use std::time::{Duration, Instant};
 /// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct MsOcp {
+    /// The nonlinear model of the plant (the report's section 2.2).
     pub model: Model,
+    /// Horizon in control intervals `N`.
     pub n: usize,
+    /// Interval length, substeps and where the running cost is counted.
     pub spec: IntervalSpec,
+    /// Fixed initial state.
     pub x0: State,
+    /// Running cost `l(x, u)`.
     pub stage_cost: QuadCost,
     /// Terminal cost (its `wu` is unused).
     pub terminal_cost: QuadCost,
+    /// Lower input bound [V].
     pub u_lo: f64,
+    /// Upper input bound [V].
     pub u_hi: f64,
+    /// Lower state bounds on nodes `1..=N` (`-inf`: none).
     pub x_lo: Vector4<f64>,
+    /// Upper state bounds on nodes `1..=N` (`+inf`: none).
     pub x_hi: Vector4<f64>,
     /// Extra bounds on the terminal node (equal bounds = terminal equality constraint).
     pub xn_lo: Vector4<f64>,
+    /// Upper terminal bounds (see `xn_lo`).
     pub xn_hi: Vector4<f64>,
 }
 
 /// Errors in building an SQP problem or settings (not convergence failures).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SqpError {
+    /// The problem is inconsistent (the message says what).
     #[error("invalid problem: {0}")]
     Problem(String),
+    /// A setting is out of range (the message names it).
     #[error("invalid settings: {0}")]
     Settings(String),
+    /// The initial guess has the wrong length.
     #[error("initial guess has {got} nodes/inputs, expected {expected}")]
-    GuessSize { got: usize, expected: usize },
+    GuessSize {
+        /// Nodes/inputs the guess has.
+        got: usize,
+        /// Nodes/inputs the horizon needs.
+        expected: usize,
+    },
 }
 
 impl MsOcp {
+    /// Check sizes, bounds and weights (finite, `u_lo <= u_hi`, non-negative weights).
     pub fn validate(&self) -> Result<(), SqpError> {
         let bad = |s: String| Err(SqpError::Problem(s));
         if self.n == 0 {
@@ -222,9 +241,11 @@ pub enum HessianKind {
 /// SQP settings (validated by [`Sqp::new`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SqpSettings {
+    /// SQP iteration cap (default 1000).
     pub max_iter: usize,
     /// Tolerance on every KKT residual.
     pub kkt_tol: f64,
+    /// Which Hessian the QP subproblems use (default exact, convexified).
     pub hessian: HessianKind,
     /// Smallest eigenvalue a convexified stage block (or clipped reduced Hessian) may keep
     /// ([`Convexification::StageClip`], [`Convexification::Riccati`]).
@@ -235,13 +256,16 @@ pub struct SqpSettings {
     pub backtrack: f64,
     /// Smallest step before the line search gives up.
     pub min_step: f64,
+    /// Stop with [`SqpStatus::TimeLimit`] when the solve exceeds this (default none).
     pub time_limit: Option<Duration>,
     /// Try the feedback rollout of each step first (see the module docs).
     pub feedback_rollout: bool,
+    /// How an indefinite Hessian is made convex (default [`Convexification::Inertia`]).
     pub convexification: Convexification,
     /// l1 penalty of the softened state bounds in the QP (0 = hard bounds). It must exceed
     /// the bound multipliers for the penalty to be exact.
     pub soft_state_l1: f64,
+    /// Line search or filter (default [`Globalization::Filter`]).
     pub globalization: Globalization,
     /// [`Convexification::Riccati`] only: project every Riccati cost-to-go matrix onto the
     /// PSD cone (more robust far from a solution, at the price of a modified Hessian where
@@ -335,6 +359,7 @@ impl Default for SqpSettings {
 }
 
 impl SqpSettings {
+    /// Check every setting's range.
     pub fn validate(&self) -> Result<(), SqpError> {
         let bad = |s: &str| Err(SqpError::Settings(s.into()));
         if self.max_iter == 0 {
@@ -375,7 +400,9 @@ pub enum SqpStatus {
     Solved,
     /// Feasible to tolerance and stopped there ([`SqpSettings::stop_when_feasible`]).
     Feasible,
+    /// The iteration cap was reached first.
     MaxIterations,
+    /// The time limit was reached first.
     TimeLimit,
     /// No step satisfied the Armijo condition.
     LineSearchFailed,
@@ -399,6 +426,7 @@ pub struct KktResiduals {
 }
 
 impl KktResiduals {
+    /// The largest of the three residuals (what is compared with the tolerance).
     pub fn max(&self) -> f64 {
         self.stationarity
             .max(self.feasibility)
@@ -409,14 +437,19 @@ impl KktResiduals {
 /// One line of the iteration log.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IterLog {
+    /// Iteration number (0: the initial guess).
     pub iter: usize,
+    /// Cost at the iterate.
     pub cost: f64,
     /// Max-norm of the defects.
     pub infeasibility: f64,
     /// Accepted step length of the previous iteration (1 at iteration 0).
     pub step: f64,
+    /// KKT residuals at the iterate.
     pub kkt: KktResiduals,
+    /// Iterations the QP solver took.
     pub qp_iterations: usize,
+    /// Penalty parameter of the l1 merit function (the line-search globalisation).
     pub penalty: f64,
     /// Stages of the previous QP whose reduced input Hessian was clipped (Riccati
     /// convexification), a measure of how far the QP Hessian is from the exact one; in the
@@ -434,18 +467,27 @@ pub struct IterLog {
 /// Result of a solve (the solution itself is in [`Sqp::x`], [`Sqp::u`], [`Sqp::lam`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SqpResult {
+    /// How the solve ended.
     pub status: SqpStatus,
+    /// SQP iterations.
     pub iterations: usize,
+    /// QP iterations over all SQP iterations.
     pub qp_iterations: usize,
+    /// Wall time of the solve.
     pub solve_time: Duration,
+    /// Cost at the returned point.
     pub cost: f64,
+    /// KKT residuals at the returned point.
     pub kkt: KktResiduals,
 }
 
 /// The SQP solver with its workspace, sized once for the problem's horizon.
 pub struct Sqp<S> {
+    /// The problem (change it with [`Sqp::set_problem`] to keep the workspace).
     pub ocp: MsOcp,
+    /// The settings.
     pub settings: SqpSettings,
+    /// The QP backend.
     pub qp_solver: S,
     qp: OcpQp<4, 1>,
     qp_sol: OcpSolution<4, 1>,
@@ -480,6 +522,7 @@ pub struct Sqp<S> {
 }
 
 impl<S: QpSolver<4, 1>> Sqp<S> {
+    /// A solver for `ocp`, its workspace sized for the horizon; checks problem and settings.
     pub fn new(ocp: MsOcp, settings: SqpSettings, qp_solver: S) -> Result<Self, SqpError> {
         ocp.validate()?;
         settings.validate()?;
@@ -609,12 +652,15 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         self.qp_solver
     }
 
+    /// The shooting nodes of the last solve (`N + 1`).
     pub fn x(&self) -> &[State] {
         &self.x
     }
+    /// The inputs of the last solve (`N`) [V].
     pub fn u(&self) -> &[f64] {
         &self.u
     }
+    /// The dynamics multipliers (costates) of the last solve (`N + 1`).
     pub fn lam(&self) -> &[Vector4<f64>] {
         &self.lam
     }

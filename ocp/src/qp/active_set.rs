@@ -85,14 +85,19 @@ use std::time::{Duration, Instant};
 /// Errors in [`ActiveSetSettings`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ActiveSetSettingsError {
+    /// The tolerance is not finite or not in (0, 1e-3].
     #[error("tolerance must be finite and in (0, 1e-3], got {0}")]
     Tolerance(f64),
+    /// `max_iter` is 0.
     #[error("max_iter must be at least 1")]
     MaxIter,
+    /// `max_kinks` is outside 1..=256.
     #[error("max_kinks must be in 1..=256, got {0}")]
     MaxKinks(usize),
+    /// The hard-bound penalty is not finite or below 1.
     #[error("hard-bound penalty must be finite and >= 1, got {0}")]
     HardPenalty(f64),
+    /// The start snap is not finite or not in [0, 1e-2].
     #[error("start snap must be finite and in [0, 1e-2], got {0}")]
     StartSnap(f64),
 }
@@ -135,6 +140,7 @@ impl Default for ActiveSetSettings {
 }
 
 impl ActiveSetSettings {
+    /// Check every setting's range.
     pub fn validate(&self) -> Result<(), ActiveSetSettingsError> {
         if !(self.tol.is_finite() && self.tol > 0.0 && self.tol <= 1e-3) {
             return Err(ActiveSetSettingsError::Tolerance(self.tol));
@@ -319,6 +325,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
         Self::alloc(n, ActiveSetSettings::default())
     }
 
+    /// Workspace for horizon `n` with the given settings (checked).
     pub fn with_settings(
         n: usize,
         settings: ActiveSetSettings,
@@ -344,6 +351,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
         }
     }
 
+    /// The settings in use.
     pub fn settings(&self) -> &ActiveSetSettings {
         &self.settings
     }

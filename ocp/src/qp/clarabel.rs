@@ -17,8 +17,10 @@ use std::time::{Duration, Instant};
 /// Errors in Clarabel settings.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ClarabelSettingsError {
+    /// The tolerance is not finite or not in (0, 1).
     #[error("tolerance must be finite and in (0, 1), got {0}")]
     Tolerance(f64),
+    /// `max_iter` is 0.
     #[error("max_iter must be at least 1")]
     MaxIter,
 }
@@ -28,7 +30,9 @@ pub enum ClarabelSettingsError {
 pub struct ClarabelSettings {
     /// Feasibility and (absolute and relative) gap tolerance.
     pub tol: f64,
+    /// Interior-point iteration cap (default 200).
     pub max_iter: u32,
+    /// Stop with `TimeLimit` when a solve exceeds this (default none).
     pub time_limit: Option<Duration>,
 }
 
@@ -43,6 +47,7 @@ impl Default for ClarabelSettings {
 }
 
 impl ClarabelSettings {
+    /// Check every setting's range.
     pub fn validate(&self) -> Result<(), ClarabelSettingsError> {
         if !(self.tol.is_finite() && self.tol > 0.0 && self.tol < 1.0) {
             return Err(ClarabelSettingsError::Tolerance(self.tol));
@@ -67,6 +72,7 @@ impl ClarabelSolver {
         Ok(Self { settings })
     }
 
+    /// The settings in use.
     pub fn settings(&self) -> &ClarabelSettings {
         &self.settings
     }

@@ -46,18 +46,29 @@ pub use riccati::{RiccatiIpm, RiccatiSettings};
 /// One stage `k < N` of an OCP-QP.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Stage<const NX: usize, const NU: usize> {
+    /// Dynamics `A_k`.
     pub a: SMatrix<f64, NX, NX>,
+    /// Dynamics `B_k`.
     pub b: SMatrix<f64, NX, NU>,
+    /// Dynamics offset `c_k`.
     pub c: SVector<f64, NX>,
+    /// State Hessian `Q_k` (its symmetric part is used; positive semidefinite).
     pub q: SMatrix<f64, NX, NX>,
+    /// Cross term `S_k` (cost `u_k'S_k x_k`).
     pub s: SMatrix<f64, NU, NX>,
+    /// Input Hessian `R_k`.
     pub r: SMatrix<f64, NU, NU>,
+    /// Linear state cost `q_k`.
     pub qv: SVector<f64, NX>,
+    /// Linear input cost `r_k`.
     pub rv: SVector<f64, NU>,
+    /// Lower input bound `u_lo_k` (`-inf`: none).
     pub u_lo: SVector<f64, NU>,
+    /// Upper input bound `u_hi_k` (`+inf`: none).
     pub u_hi: SVector<f64, NU>,
     /// Hard bounds on `x_k` (ignored for k = 0, which is fixed to `x0`). +-inf = none.
     pub x_lo: SVector<f64, NX>,
+    /// Upper hard bound on `x_k` (see `x_lo`).
     pub x_hi: SVector<f64, NX>,
     /// Soft bounds on `x_k` with their penalties; +-inf bound or zero weights = none.
     pub soft: SoftBounds<NX>,
@@ -67,13 +78,18 @@ pub struct Stage<const NX: usize, const NU: usize> {
 /// With `l1` larger than the largest multiplier the penalty is exact.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SoftBounds<const NX: usize> {
+    /// Lower soft bound.
     pub lo: SVector<f64, NX>,
+    /// Upper soft bound.
     pub hi: SVector<f64, NX>,
+    /// Linear penalty on the slack (exact when larger than the largest multiplier).
     pub l1: SVector<f64, NX>,
+    /// Quadratic penalty on the slack.
     pub l2: SVector<f64, NX>,
 }
 
 impl<const NX: usize> SoftBounds<NX> {
+    /// No soft bounds (infinite bounds, zero weights).
     pub fn none() -> Self {
         Self {
             lo: SVector::repeat(f64::NEG_INFINITY),
@@ -112,14 +128,20 @@ impl<const NX: usize, const NU: usize> Stage<NX, NU> {
 /// The terminal stage `k = N`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Terminal<const NX: usize> {
+    /// Terminal Hessian `Q_N`.
     pub q: SMatrix<f64, NX, NX>,
+    /// Linear terminal cost `q_N`.
     pub qv: SVector<f64, NX>,
+    /// Lower hard bound on `x_N` (`-inf`: none).
     pub x_lo: SVector<f64, NX>,
+    /// Upper hard bound on `x_N` (`+inf`: none).
     pub x_hi: SVector<f64, NX>,
+    /// Soft bounds on `x_N`.
     pub soft: SoftBounds<NX>,
 }
 
 impl<const NX: usize> Terminal<NX> {
+    /// No cost, no bounds.
     pub fn zeros() -> Self {
         Self {
             q: SMatrix::zeros(),
@@ -134,8 +156,11 @@ impl<const NX: usize> Terminal<NX> {
 /// A whole OCP-QP. Built once at the horizon length and refilled in place each time.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OcpQp<const NX: usize, const NU: usize> {
+    /// Fixed initial state.
     pub x0: SVector<f64, NX>,
+    /// Stages `0..N`.
     pub stages: Vec<Stage<NX, NU>>,
+    /// Stage `N`.
     pub terminal: Terminal<NX>,
 }
 
@@ -238,6 +263,7 @@ pub struct OcpSolution<const NX: usize, const NU: usize> {
 }
 
 impl<const NX: usize, const NU: usize> OcpSolution<NX, NU> {
+    /// A zero solution for horizon `n` (sized once, refilled by each solve).
     pub fn new(n: usize) -> Self {
         Self {
             x: vec![SVector::zeros(); n + 1],
@@ -276,18 +302,26 @@ impl<const NX: usize, const NU: usize> OcpSolution<NX, NU> {
 /// How a solve ended. A solver that does not converge returns a status, never an error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum QpStatus {
+    /// Converged to tolerance.
     Solved,
+    /// The iteration cap was reached first.
     MaxIterations,
+    /// The time limit was reached first.
     TimeLimit,
+    /// The constraints cannot be met (infeasibility certificate or threshold).
     Infeasible,
+    /// NaN, infinity or a failed factorisation.
     NumericalError,
 }
 
 /// What a solve reports besides the solution.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QpInfo {
+    /// How the solve ended.
     pub status: QpStatus,
+    /// Iterations taken.
     pub iterations: usize,
+    /// Wall time of the solve.
     pub solve_time: Duration,
     /// Max-norm of the equality and bound violation.
     pub primal_residual: f64,

@@ -22,8 +22,10 @@ const OSQP_INF: f64 = 1e30;
 /// Errors in [`OsqpSettings`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum OsqpSettingsError {
+    /// `eps` is not finite or not in (0, 1).
     #[error("eps must be finite and in (0, 1), got {0}")]
     Eps(f64),
+    /// `max_iter` is 0.
     #[error("max_iter must be at least 1")]
     MaxIter,
 }
@@ -33,8 +35,12 @@ pub enum OsqpSettingsError {
 pub struct OsqpSettings {
     /// Absolute and relative tolerance (`eps_abs = eps_rel`).
     pub eps: f64,
+    /// ADMM iteration cap (default 20 000).
     pub max_iter: u32,
+    /// Polish the ADMM solution by solving the equality-constrained QP on its active set
+    /// (default true: more accurate multipliers).
     pub polish: bool,
+    /// Stop with `TimeLimit` when a solve exceeds this (default none).
     pub time_limit: Option<Duration>,
 }
 
@@ -50,6 +56,7 @@ impl Default for OsqpSettings {
 }
 
 impl OsqpSettings {
+    /// Check every setting's range.
     pub fn validate(&self) -> Result<(), OsqpSettingsError> {
         if !(self.eps.is_finite() && self.eps > 0.0 && self.eps < 1.0) {
             return Err(OsqpSettingsError::Eps(self.eps));
@@ -68,10 +75,12 @@ pub struct OsqpSolver {
 }
 
 impl OsqpSolver {
+    /// A solver with validated settings.
     pub fn new(settings: OsqpSettings) -> Result<Self, OsqpSettingsError> {
         settings.validate()?;
         Ok(Self { settings })
     }
+    /// The settings in use.
     pub fn settings(&self) -> &OsqpSettings {
         &self.settings
     }

@@ -73,16 +73,22 @@ use std::time::{Duration, Instant};
 /// Errors in [`RiccatiSettings`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RiccatiSettingsError {
+    /// The tolerance is not finite or not in (0, 1).
     #[error("tolerance must be finite and in (0, 1), got {0}")]
     Tolerance(f64),
+    /// `max_iter` is 0.
     #[error("max_iter must be at least 1")]
     MaxIter,
+    /// The regularisation is not finite or not in [0, 1).
     #[error("regularisation must be finite and in [0, 1), got {0}")]
     Reg(f64),
+    /// The step fraction is not in (0, 1).
     #[error("step fraction must be in (0, 1), got {0}")]
     StepFraction(f64),
+    /// The warm-start floor is not finite and positive.
     #[error("warm-start floor must be finite and positive, got {0}")]
     WarmFloor(f64),
+    /// The infeasibility threshold is not finite or not above 1.
     #[error("infeasibility threshold must be finite and > 1, got {0}")]
     InfeasZ(f64),
 }
@@ -92,6 +98,7 @@ pub enum RiccatiSettingsError {
 pub struct RiccatiSettings {
     /// Relative tolerance on stationarity, primal residual and complementarity.
     pub tol: f64,
+    /// Interior-point iteration cap (default 100).
     pub max_iter: usize,
     /// Stop with `TimeLimit` when a solve exceeds this (checked once per iteration).
     pub time_limit: Option<Duration>,
@@ -120,9 +127,11 @@ impl Default for RiccatiSettings {
 }
 
 impl RiccatiSettings {
+    /// A builder starting from the defaults.
     pub fn builder() -> RiccatiSettingsBuilder {
         RiccatiSettingsBuilder(Self::default())
     }
+    /// Check every setting's range.
     pub fn validate(&self) -> Result<(), RiccatiSettingsError> {
         if !(self.tol.is_finite() && self.tol > 0.0 && self.tol < 1.0) {
             return Err(RiccatiSettingsError::Tolerance(self.tol));
@@ -151,34 +160,42 @@ impl RiccatiSettings {
 pub struct RiccatiSettingsBuilder(RiccatiSettings);
 
 impl RiccatiSettingsBuilder {
+    /// Set [`RiccatiSettings::tol`].
     pub fn tol(mut self, v: f64) -> Self {
         self.0.tol = v;
         self
     }
+    /// Set [`RiccatiSettings::max_iter`].
     pub fn max_iter(mut self, v: usize) -> Self {
         self.0.max_iter = v;
         self
     }
+    /// Set [`RiccatiSettings::time_limit`].
     pub fn time_limit(mut self, v: Option<Duration>) -> Self {
         self.0.time_limit = v;
         self
     }
+    /// Set [`RiccatiSettings::reg`].
     pub fn reg(mut self, v: f64) -> Self {
         self.0.reg = v;
         self
     }
+    /// Set [`RiccatiSettings::step_fraction`].
     pub fn step_fraction(mut self, v: f64) -> Self {
         self.0.step_fraction = v;
         self
     }
+    /// Set [`RiccatiSettings::warm_floor`].
     pub fn warm_floor(mut self, v: f64) -> Self {
         self.0.warm_floor = v;
         self
     }
+    /// Set [`RiccatiSettings::infeas_z`].
     pub fn infeas_z(mut self, v: f64) -> Self {
         self.0.infeas_z = v;
         self
     }
+    /// The settings, validated.
     pub fn build(self) -> Result<RiccatiSettings, RiccatiSettingsError> {
         self.0.validate()?;
         Ok(self.0)
@@ -537,6 +554,7 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         }
     }
 
+    /// The settings in use.
     pub fn settings(&self) -> &RiccatiSettings {
         &self.settings
     }

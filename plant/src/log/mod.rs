@@ -71,10 +71,20 @@ pub enum LogError {
     Read(#[from] ReadError),
     /// An output could not be created or written.
     #[error("{file}: {message}")]
-    Io { file: PathBuf, message: String },
+    Io {
+        /// The output file.
+        file: PathBuf,
+        /// The operating system's error, as text.
+        message: String,
+    },
     /// The file is not an MCAP log (or the MCAP writer failed).
     #[error("{file}: MCAP: {message}")]
-    Mcap { file: PathBuf, message: String },
+    Mcap {
+        /// The log file.
+        file: PathBuf,
+        /// The MCAP reader's (or writer's) error, as text.
+        message: String,
+    },
 }
 
 impl LogError {
@@ -102,22 +112,32 @@ fn open_log(path: &Path) -> Result<BufReader<std::fs::File>, LogError> {
 /// (also from a truncated one: the streaming reader stops at the first damaged record).
 #[derive(Debug, Clone, Default)]
 pub struct LogData {
+    /// Tick times [s] of the paired measurement/command samples, from the start of the run.
     pub t: Vec<f64>,
+    /// Arm angle theta [rad] per sample (model convention, positive counter-clockwise).
     pub theta: Vec<f64>,
+    /// Pendulum angle alpha [rad] per sample (0 hanging down, pi upright).
     pub alpha: Vec<f64>,
+    /// The voltage applied to the motor after the safety layer [V] per sample.
     pub v_applied: Vec<f64>,
     /// `theta_ref` per sample; NaN where a `/command` message has none.
     pub theta_ref: Vec<f64>,
+    /// Times [s] of the `/mode` messages (one per mode change), paired with `mode`.
     pub mode_t: Vec<f64>,
     /// The `/mode` messages' mode names (the runtime's `Mode::as_str`).
     pub mode: Vec<String>,
+    /// Supervisor transitions `(t [s], from, to, reason)` from `/transition`.
     pub transitions: Vec<(f64, String, String, String)>,
+    /// Latched faults `(t [s], fault name)` from `/fault`.
     pub faults: Vec<(f64, String)>,
+    /// Records the telemetry queue dropped (end-of-run `/stats`); `None` when the log has no
+    /// stats record (a truncated log).
     pub dropped: Option<u64>,
     /// Total messages read.
     pub messages: u64,
     /// `/measurement` and `/command` messages read (before pairing them by tick).
     pub measurements: usize,
+    /// `/command` messages read (see `measurements`).
     pub commands: usize,
     /// Every `/command` message carried a numeric `theta_ref`.
     pub theta_ref_complete: bool,

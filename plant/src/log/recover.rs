@@ -16,10 +16,15 @@ use std::path::Path;
 /// What [`recover`] copied.
 #[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize)]
 pub struct RecoverReport {
+    /// Messages copied.
     pub messages: u64,
+    /// Channel records copied.
     pub channels: u64,
+    /// Schema records copied.
     pub schemas: u64,
+    /// Metadata records copied.
     pub metadata: u64,
+    /// Attachments copied.
     pub attachments: u64,
     /// Messages dropped because their channel was never declared before them.
     pub orphan_messages: u64,

@@ -38,8 +38,10 @@ impl ScanEnd {
 /// The stream is not an MCAP log at all, or could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
+    /// Reading the stream failed.
     #[error("cannot read: {0}")]
     Io(#[from] std::io::Error),
+    /// The bytes are not an MCAP file (the reason: bad magic, bad record, ...).
     #[error("not an MCAP file ({0})")]
     NotMcap(String),
 }

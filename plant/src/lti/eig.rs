@@ -22,11 +22,16 @@ pub const MAX_ITERATIONS: usize = 10_000;
 pub enum NumericError {
     /// The matrix has a NaN or infinite entry (from parameters or weights out of range).
     #[error("{what}: the matrix has a NaN or infinite entry")]
-    NonFinite { what: &'static str },
+    NonFinite {
+        /// Which decomposition was asked for (for the message).
+        what: &'static str,
+    },
     /// The iteration did not converge within its bound.
     #[error("{what}: no convergence within {iterations} iterations (badly scaled matrix)")]
     NoConvergence {
+        /// Which decomposition was asked for (for the message).
         what: &'static str,
+        /// The iteration bound that was reached.
         iterations: usize,
     },
 }

@@ -68,7 +68,12 @@ pub enum LinearError {
     NonFinite(&'static str),
     /// An option is out of range.
     #[error("invalid option `{key}`: {problem}")]
-    Option { key: &'static str, problem: String },
+    Option {
+        /// The option's name.
+        key: &'static str,
+        /// What is wrong with its value.
+        problem: String,
+    },
     /// A bounded decomposition failed (non-finite matrix, no convergence).
     #[error(transparent)]
     Numeric(#[from] NumericError),

@@ -12,9 +12,13 @@ use std::f64::consts::PI;
 /// (dynamic size; for analysis, not for the real-time path).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ss {
+    /// State matrix `A` (n x n).
     pub a: DMatrix<f64>,
+    /// Input vector `B` (n).
     pub b: DVector<f64>,
+    /// Output row `C` (n).
     pub c: RowDVector<f64>,
+    /// Feed-through `D`.
     pub d: f64,
 }
 

@@ -13,9 +13,13 @@ use nalgebra::{Complex, DMatrix};
 /// `x_{k+1} = A x_k + B u_k, y_k = C x_k + D u_k` (`ts = Some(Ts)`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct StateSpace {
+    /// State matrix `A` (n x n).
     pub a: DMatrix<f64>,
+    /// Input matrix `B` (n x m).
     pub b: DMatrix<f64>,
+    /// Output matrix `C` (p x n).
     pub c: DMatrix<f64>,
+    /// Feed-through `D` (p x m).
     pub d: DMatrix<f64>,
     /// Sample time of a discrete model; `None` for continuous time.
     pub ts: Option<f64>,

@@ -10,10 +10,15 @@ use std::f64::consts::PI;
 /// `100 exp(-pi xi / sqrt(1 - xi^2))`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StepFigures {
+    /// Natural frequency `omega_n` [rad/s] of the pole pair.
     pub omega_n: f64,
+    /// Damping ratio `xi` (dimensionless).
     pub xi: f64,
+    /// Peak time `pi / omega_d` [s] of the underdamped pair.
     pub peak_time_s: f64,
+    /// 1 % settling time `4.6 / (xi omega_n)` [s], the report's definition.
     pub settling_time_s: f64,
+    /// Percent overshoot of the step response [%].
     pub overshoot_pct: f64,
 }
 

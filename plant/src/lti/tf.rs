@@ -9,7 +9,9 @@ use serde::{Deserialize, Serialize};
 /// A rational SISO transfer function, coefficients in *descending* powers of `s`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Tf {
+    /// Numerator coefficients, highest power of `s` first.
     pub num: Vec<f64>,
+    /// Denominator coefficients, highest power of `s` first (monic is not required).
     pub den: Vec<f64>,
 }
 

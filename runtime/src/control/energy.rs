@@ -285,6 +285,7 @@ impl EnergySwingUp {
         self.prev = Some((au, ad));
     }
 
+    /// The law's gains and targets.
     pub fn config(&self) -> &EnergySwingUpConfig {
         &self.cfg
     }

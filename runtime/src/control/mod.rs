@@ -45,6 +45,7 @@ pub struct ControlInput {
     pub alpha_meas: f64,
     /// Arm reference [rad] and its rate [rad/s].
     pub theta_ref: f64,
+    /// Rate of the arm reference [rad/s].
     pub theta_ref_dot: f64,
     /// The voltage applied on the previous tick (after the safety layer) [V].
     pub u_prev: f64,

@@ -30,8 +30,11 @@ use std::time::Instant;
 /// the MPC's clock, which restarts at every engage).
 #[derive(Debug, Clone)]
 pub struct LoopArtefact {
+    /// The loop's tick index.
     pub k: u64,
+    /// The loop's time of the tick [s].
     pub t: f64,
+    /// The QP as the MPC saw it (reproducible offline: `qube mpc replay`).
     pub artefact: QpArtefact,
 }
 
@@ -63,7 +66,9 @@ pub struct MpcStats {
     pub iterations: Histogram,
     /// |theta - theta_ref|, |alpha - alpha_ref| of the estimate [0.01 deg].
     pub track_theta: Histogram,
+    /// See `track_theta`.
     pub track_alpha: Histogram,
+    /// Solved ticks and fallbacks by reason.
     pub counts: OutcomeCounts,
 }
 
@@ -131,15 +136,19 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
         )
     }
 
+    /// The LTV-MPC.
     pub fn mpc(&self) -> &LtvMpc<S> {
         &self.mpc
     }
+    /// The LTV-MPC, mutable (retuning between ticks).
     pub fn mpc_mut(&mut self) -> &mut LtvMpc<S> {
         &mut self.mpc
     }
+    /// Solved ticks and fallbacks by reason so far.
     pub fn counts(&self) -> &OutcomeCounts {
         &self.stats.counts
     }
+    /// The statistics so far.
     pub fn mpc_stats(&self) -> &MpcStats {
         &self.stats
     }

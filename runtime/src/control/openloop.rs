@@ -20,8 +20,10 @@ use serde::{Deserialize, Serialize};
 /// with `flatten`; the flattened signal rejects unknown keys itself.)
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InputTerm {
+    /// The voltage term [V] (TOML `kind` and its keys, as in `[reference]`).
     #[serde(flatten)]
     pub signal: Signal,
+    /// Time from which the term is zero [s] (TOML `until_s`, default: never).
     #[serde(default)]
     pub until_s: Option<f64>,
 }
@@ -52,11 +54,13 @@ pub struct OpenLoopSpec {
     /// Terms summed into the voltage [V] (`[[controller.openloop.input]]` tables).
     #[serde(default)]
     pub input: Vec<InputTerm>,
+    /// A sine sweep added to the input (TOML `[controller.openloop.sines]`, default none).
     #[serde(default)]
     pub sines: Option<Sines>,
 }
 
 impl OpenLoopSpec {
+    /// Check that there is an input and that every term is valid.
     pub fn validate(&self) -> Result<(), String> {
         if self.input.is_empty() && self.sines.is_none() {
             return Err("give `input` signals and/or `sines`".into());

@@ -36,7 +36,12 @@ impl Plan {
 pub enum Tuning {
     /// The MPC's stage weights: `q` on `[theta, alpha, theta_dot, alpha_dot]`, `r` on the
     /// input; `None` keeps the current one.
-    MpcWeights { q: Option<[f64; 4]>, r: Option<f64> },
+    MpcWeights {
+        /// Weights on `[theta, alpha, theta_dot, alpha_dot]`.
+        q: Option<[f64; 4]>,
+        /// Weight on the input.
+        r: Option<f64>,
+    },
 }
 
 #[cfg(test)]

@@ -12,17 +12,28 @@ use qube_plant::State;
 use serde::Deserialize;
 use std::path::Path;
 
+/// Why a trajectory file cannot be replayed.
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
     /// The file could not be read (or is not a regular file, or is too large).
     #[error(transparent)]
     Read(#[from] qube_plant::files::ReadError),
+    /// The file is not a trajectory JSON.
     #[error("{file}: {message}")]
-    Parse { file: String, message: String },
+    Parse {
+        /// The trajectory file.
+        file: String,
+        /// The JSON error.
+        message: String,
+    },
+    /// A key's value is inconsistent (lengths, grid, not finite).
     #[error("{file}: key `{key}`: {problem}")]
     Invalid {
+        /// The trajectory file.
         file: String,
+        /// The key (`t`, `u`, `x`).
         key: &'static str,
+        /// What is wrong.
         problem: String,
     },
 }
@@ -30,8 +41,12 @@ pub enum TrajectoryError {
 /// An input sequence with its time grid (and optionally the planned states).
 #[derive(Debug, Clone, Deserialize)]
 pub struct Trajectory {
+    /// Node times [s], increasing from 0.
     pub t: Vec<f64>,
+    /// Voltage [V] held over `[t[k], t[k+1])`.
     pub u: Vec<f64>,
+    /// The planned states `[theta, alpha, theta_dot, alpha_dot]` at `t` (optional; drive the
+    /// plan display and the catch check).
     #[serde(default)]
     pub x: Vec<[f64; 4]>,
 }
@@ -111,6 +126,7 @@ pub struct Replay {
 }
 
 impl Replay {
+    /// A replay of `tr`, started at the tick it is engaged.
     pub fn new(tr: Trajectory) -> Self {
         let end = tr.duration();
         Self {

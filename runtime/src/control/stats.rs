@@ -43,12 +43,15 @@ impl Histogram {
         self.sum += v;
     }
 
+    /// Samples added.
     pub fn count(&self) -> u64 {
         self.count
     }
+    /// Largest sample.
     pub fn max(&self) -> f64 {
         self.max
     }
+    /// Mean of the samples (0 without samples).
     pub fn mean(&self) -> f64 {
         if self.count == 0 {
             0.0
@@ -128,11 +131,17 @@ impl Distribution {
 /// Count, mean, nearest-rank percentiles and maximum of a series.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Distribution {
+    /// Samples.
     pub count: u64,
+    /// Mean.
     pub mean: f64,
+    /// Median (nearest rank).
     pub p50: f64,
+    /// 90th percentile.
     pub p90: f64,
+    /// 99th percentile.
     pub p99: f64,
+    /// Largest.
     pub max: f64,
 }
 
@@ -150,11 +159,17 @@ impl Distribution {
 /// `TickOutcome`): solved ticks and fallbacks by reason.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct OutcomeCounts {
+    /// Ticks whose QP solved (the MPC's input was applied).
     pub solved: u64,
+    /// Fallbacks: time or iteration limit, or over the tick's budget.
     pub timeout: u64,
+    /// Fallbacks: the QP was infeasible.
     pub infeasible: u64,
+    /// Fallbacks: the solver failed numerically.
     pub numerical: u64,
+    /// Fallbacks: the estimate or the solution was not finite.
     pub nan: u64,
+    /// Fallbacks: the estimate was outside the set where the linearisation is trusted.
     pub outside_catch_set: u64,
     /// Failed-tick artefacts that did not fit the logger's queue (not stored in the log).
     pub artefacts_dropped: u64,

@@ -23,12 +23,20 @@ pub enum Command {
     /// Motor off and a new swing-up after the fall hold.
     Reswing,
     /// Switch the stabiliser to choice `index` (0 is the scenario's own).
-    Stabiliser { index: u8, name: &'static str },
+    Stabiliser {
+        /// Index of the choice (0: the scenario's own).
+        index: u8,
+        /// Its name.
+        name: &'static str,
+    },
     /// New MPC stage weights for the MPC named `controller` (every MPC when `None`); `None`
     /// keeps a weight.
     MpcWeights {
+        /// The MPC to retune (`None`: every MPC).
         controller: Option<&'static str>,
+        /// New weights on `[theta, alpha, theta_dot, alpha_dot]` (`None`: keep).
         q: Option<[f64; 4]>,
+        /// New input weight (`None`: keep).
         r: Option<f64>,
     },
     /// The safety layer's voltage clamp [V], at most the file's.
@@ -70,16 +78,22 @@ impl Command {
 /// A validated command with the number the server gave it (events answer by it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Request {
+    /// The server's number for the request.
     pub seq: u32,
+    /// The command.
     pub cmd: Command,
 }
 
 /// What the loop did with a request, at tick `k` (time `t`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LiveEvent {
+    /// Time of the tick it was handled on [s].
     pub t: f64,
+    /// Tick index.
     pub k: u64,
+    /// The request's number.
     pub seq: u32,
+    /// The command.
     pub command: Command,
     /// `Err(reason)`: refused by the loop (e.g. "a fault is latched").
     pub outcome: Result<(), &'static str>,
@@ -126,13 +140,18 @@ pub fn event_json(
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawRequest {
+    /// The command's name (`theta_ref_deg`, `stop`, `reswing`, `stabiliser`, `mpc_weights`, ...).
     pub cmd: String,
+    /// Its value (a number or a name, per command).
     #[serde(default)]
     pub value: serde_json::Value,
+    /// The MPC to retune (`mpc_weights`).
     #[serde(default)]
     pub controller: Option<String>,
+    /// New stage weights on the states (`mpc_weights`).
     #[serde(default)]
     pub q: Option<[f64; 4]>,
+    /// New input weight (`mpc_weights`).
     #[serde(default)]
     pub r: Option<f64>,
 }
@@ -166,6 +185,7 @@ pub struct Steerable {
     pub mpcs: Vec<super::MpcWeights>,
     /// The file's voltage clamp and arm trip: the ceilings of the live limits.
     pub vsat_max: f64,
+    /// See `vsat_max`.
     pub theta_trip_max_deg: f64,
 }
 

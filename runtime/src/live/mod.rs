@@ -38,6 +38,7 @@ pub struct LiveSummary {
     pub url: String,
     /// Clients that connected during the run, and the most at once.
     pub clients: u64,
+    /// Most clients connected at once.
     pub max_clients: usize,
     /// Messages handed to the clients' queues.
     pub messages: u64,
@@ -46,7 +47,9 @@ pub struct LiveSummary {
     /// Steering requests the loop applied, refused (its state did not allow them), and that
     /// the server rejected (invalid or beyond the file's limits).
     pub commands_applied: u64,
+    /// See `commands_applied`.
     pub commands_refused: u64,
+    /// See `commands_applied`.
     pub commands_rejected: u64,
 }
 

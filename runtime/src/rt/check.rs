@@ -45,6 +45,7 @@ pub struct CheckOptions {
 }
 
 impl CheckOptions {
+    /// Check the options' ranges (the message names the option).
     pub fn validate(&self) -> Result<(), String> {
         if !(self.ts > 0.0 && self.ts <= 1.0) {
             return Err(format!("period: must be in (0, 1] s, got {}", self.ts));
@@ -71,11 +72,17 @@ impl CheckOptions {
 /// Percentiles of a latency sample [us].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
 pub struct LatencyStats {
+    /// Samples.
     pub n: u64,
+    /// Mean [us].
     pub mean_us: f64,
+    /// Median [us].
     pub p50_us: f64,
+    /// 99th percentile [us].
     pub p99_us: f64,
+    /// 99.9th percentile [us].
     pub p999_us: f64,
+    /// Largest [us].
     pub max_us: f64,
 }
 
@@ -106,8 +113,11 @@ impl LatencyStats {
 /// One bin of the latency histogram: `[lo_us, hi_us)` (`hi_us` None: no upper edge).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct HistogramBin {
+    /// Lower edge [us].
     pub lo_us: f64,
+    /// Upper edge [us] (`None`: the last, open bin).
     pub hi_us: Option<f64>,
+    /// Samples in the bin.
     pub count: u64,
 }
 
@@ -138,10 +148,13 @@ pub fn histogram(samples_ns: &[i64]) -> Vec<HistogramBin> {
 /// The measured part of the check.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TimingRun {
+    /// Ticks run.
     pub ticks: u64,
+    /// Ticks that ended after their deadline.
     pub deadline_misses: u64,
     /// Wake-up latency: from the deadline to the moment the loop runs.
     pub wake: LatencyStats,
+    /// The wake-up latency as a histogram.
     pub wake_histogram: Vec<HistogramBin>,
     /// How late the sleep returned relative to `deadline - spin margin`.
     pub sleep_overshoot: LatencyStats,
@@ -149,16 +162,21 @@ pub struct TimingRun {
     pub overslept: u64,
     /// SCHED_FIFO priority asked for, and granted.
     pub fifo_requested: Option<i32>,
+    /// The priority granted (`None`: the default scheduler).
     pub fifo: Option<i32>,
     /// mlockall asked for, and granted.
     pub mlock_requested: bool,
+    /// Memory was locked.
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
+    /// The wake-up's spin margin [us]: the sleep ends this early and the rest is spun.
     pub spin_margin_us: f64,
+    /// The busy compute of each tick [us] (the option).
     pub load_us: f64,
     /// Minor and major page faults of the loop thread during the ticks.
     pub minor_faults: u64,
+    /// Major page faults of the loop thread (disk reads).
     pub major_faults: u64,
     /// What the set-up could not do, and why.
     pub notes: Vec<String>,
@@ -222,11 +240,17 @@ pub fn run_timing(opts: &CheckOptions, stop: &AtomicBool) -> Result<TimingRun, S
 /// Frequency scaling of one CPU (`/sys/devices/system/cpu/cpuN/cpufreq`); None: not exposed.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CpuFreq {
+    /// CPU number.
     pub cpu: usize,
+    /// The cpufreq driver (`intel_pstate`, `acpi-cpufreq`, ...).
     pub driver: Option<String>,
+    /// The governor (`performance` keeps the clock steady).
     pub governor: Option<String>,
+    /// Lowest allowed frequency [kHz].
     pub min_khz: Option<u64>,
+    /// Highest allowed frequency [kHz].
     pub max_khz: Option<u64>,
+    /// Current frequency [kHz].
     pub cur_khz: Option<u64>,
     /// The SMT siblings of this CPU (itself included), `thread_siblings_list`.
     pub siblings: Option<String>,
@@ -235,18 +259,22 @@ pub struct CpuFreq {
 /// What the machine says about itself (sysfs and procfs; None: not available).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MachineInfo {
+    /// Kernel version string (`/proc/version`).
     pub kernel: Option<String>,
     /// The kernel's preemption model from its version string: `PREEMPT_RT`,
     /// `PREEMPT_DYNAMIC`, `PREEMPT` or `none`.
     pub preempt: Option<String>,
     /// The CPU reports a hypervisor (a virtual machine).
     pub virtualised: Option<bool>,
+    /// The online CPUs (`/sys/devices/system/cpu/online`).
     pub cpus_online: Option<String>,
     /// The CPUs this process may use.
     pub cpus_allowed: String,
+    /// Frequency scaling per allowed CPU.
     pub cpufreq: Vec<CpuFreq>,
     /// Turbo / boost (`cpufreq/boost`), when exposed.
     pub boost: Option<String>,
+    /// The cpuidle governor (deep idle states add wake-up latency).
     pub cpuidle_governor: Option<String>,
     /// SMT control (`on`, `off`, `forceoff`, `notsupported`, `notimplemented`).
     pub smt_control: Option<String>,
@@ -258,6 +286,7 @@ pub struct MachineInfo {
     pub cmdline_options: Vec<String>,
     /// RT throttling: `sched_rt_runtime_us` of `sched_rt_period_us` (-1: off).
     pub rt_runtime_us: Option<i64>,
+    /// See `rt_runtime_us`.
     pub rt_period_us: Option<i64>,
     /// The 1, 5 and 15 minute load averages.
     pub loadavg: Option<[f64; 3]>,
@@ -385,6 +414,7 @@ pub enum Level {
 }
 
 impl Level {
+    /// `ready`, `marginal` or `unfit`.
     pub fn as_str(self) -> &'static str {
         match self {
             Level::Ready => "ready",
@@ -397,13 +427,17 @@ impl Level {
 /// The verdict for the loop's rate.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Verdict {
+    /// The level.
     pub level: Level,
+    /// The loop's rate [Hz].
     pub rate_hz: f64,
+    /// The loop's period [us].
     pub period_us: f64,
     /// The period left for the tick's compute after the p99.9 wake-up (and `load_us`) [us].
     pub margin_p999_us: f64,
     /// The same after the worst wake-up [us] (negative: that tick missed).
     pub margin_max_us: f64,
+    /// Deadline misses per 10 000 ticks.
     pub misses_per_10k: f64,
     /// Why it is not `ready` (empty when it is).
     pub reasons: Vec<String>,
@@ -598,13 +632,19 @@ pub fn advice(m: &MachineInfo, r: &TimingRun, v: &Verdict) -> Vec<String> {
 /// The whole check.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CheckReport {
+    /// Length of the timing run [s].
     pub duration_s: f64,
+    /// The loop's period [us].
     pub period_us: f64,
+    /// What the timing run measured.
     pub timing: TimingRun,
+    /// What the machine says about itself.
     pub machine: MachineInfo,
+    /// The verdict for the loop's rate.
     pub verdict: Verdict,
     /// The spin margin that would cover this run's sleep overshoot [us].
     pub suggested_spin_margin_us: f64,
+    /// What to change on this machine, one line each.
     pub advice: Vec<String>,
 }
 

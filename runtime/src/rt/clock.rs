@@ -78,6 +78,7 @@ impl Waker {
         }
     }
 
+    /// The spin margin [ns]: the sleep ends this early and the rest is spun.
     pub fn margin_ns(&self) -> i64 {
         self.margin_ns
     }
@@ -141,7 +142,9 @@ pub fn prefault_stack() {
 /// What the real-time set-up achieved, for the run's messages.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RtSetup {
+    /// The SCHED_FIFO priority granted (`None`: the default scheduler).
     pub fifo: Option<i32>,
+    /// Memory was locked (`mlockall`).
     pub mlocked: bool,
     /// The CPU the loop thread is pinned to.
     pub cpu: Option<usize>,

@@ -35,7 +35,9 @@ use serde::Serialize;
 /// One deadline miss.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MissEvent {
+    /// Tick index.
     pub k: u64,
+    /// Time of the tick [s].
     pub t: f64,
     /// The phase charged with the miss.
     pub phase: Phase,
@@ -95,6 +97,7 @@ pub struct MissLog {
 }
 
 impl MissLog {
+    /// Count a miss (by phase, bursts, the worst).
     pub fn note(&mut self, e: MissEvent) {
         self.counts[e.phase.index()] += 1;
         // A miss right after a missed tick belongs to the same burst (one stall makes the
@@ -110,6 +113,7 @@ impl MissLog {
         }
     }
 
+    /// Every miss counted.
     pub fn total(&self) -> u64 {
         self.counts.iter().sum()
     }

@@ -124,40 +124,54 @@ impl RtOptions {
 /// The loop's clock with its options.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Clock {
+    /// As fast as possible, deterministic (bit-identical runs): tests, campaigns.
     Simulated,
+    /// Absolute deadlines on a dedicated thread, with the real-time set-up given.
     RealTime(RtOptions),
 }
 
 /// One row of the in-memory trace (preallocated): what tests and the summary look at.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct TraceRow {
+    /// Time of the tick [s].
     pub t: f64,
     /// The true state when the device has one (simulator), else the estimate.
     pub x: [f64; 4],
     /// The estimate the controller used.
     pub est: [f64; 4],
+    /// The arm reference [rad].
     pub theta_ref: f64,
+    /// The voltage the controller asked for [V].
     pub v_requested: f64,
+    /// The voltage the safety layer let through [V].
     pub v_applied: f64,
+    /// The supervisor's mode.
     pub mode: Mode,
 }
 
 /// Everything the loop needs besides the device. Built by [`crate::scenario`] or by hand.
 pub struct Engine {
+    /// Sample time `Ts` [s] (the QUBE's 2 ms).
     pub ts: f64,
+    /// Encoder counts and voltage signs between the device's raw and the model's conventions.
     pub signmap: SignMap,
     /// Runs every tick (filtered derivative or EKF): valid at any pendulum angle.
     pub estimator: Box<dyn Estimator>,
     /// Optional upright observer (Luenberger / Kalman): reset from `estimator` on every
     /// hand-over, used while upright.
     pub balance_estimator: Option<Box<dyn Estimator>>,
+    /// The mode machine and its controllers.
     pub supervisor: Supervisor,
+    /// The safety layer: voltage clamp, arm trip, fault latch.
     pub safety: Safety,
+    /// The arm reference `theta_ref(t)` [rad].
     pub reference: Signal,
     /// Constant-frequency sines added to `reference`, one per segment (a closed-loop
     /// frequency sweep in one run); nothing is added after the last segment.
     pub reference_sines: Option<Sines>,
+    /// Disturbances added to the measured arm angle or the applied voltage.
     pub disturbances: Vec<Disturbance>,
+    /// The telemetry sink (MCAP log and live server), fed by a lock-free queue.
     pub telemetry: Telemetry,
     /// LED colours by mode are written on mode changes.
     pub leds: bool,
@@ -206,6 +220,7 @@ struct EngineState {
 /// Changes applied at a tick boundary, before the tick's estimate and control (the live
 /// server's commands, [`crate::live`]). Runs on the tick: must not allocate, lock or block.
 pub trait CommandHook: Send {
+    /// Apply the changes for tick `k` at time `t` [s].
     fn before_tick(&mut self, engine: &mut Engine, k: u64, t: f64);
 }
 
@@ -215,6 +230,7 @@ pub const SCENE_HZ: f64 = 30.0;
 /// Alters the measurement of tick `k` in place (fault injection). Runs on the tick: must not
 /// allocate, lock or print.
 pub trait MeasurementHook: Send {
+    /// Alter tick `k`'s measurement in place.
     fn apply(&mut self, k: u64, meas: &mut qube_plant::device::Measurement);
 }
 
@@ -230,6 +246,7 @@ pub const MAX_EPISODES: usize = 256;
 pub struct Episode {
     /// Time of the first rejected tick [s].
     pub t: f64,
+    /// Index of the first rejected tick.
     pub k: u64,
     /// Rejected ticks in a row (the longer of the two angles').
     pub ticks: u32,
@@ -341,6 +358,7 @@ impl Engine {
         &self.state.wake_ns
     }
 
+    /// The latched faults with their times [s].
     pub fn faults(&self) -> &[(f64, Fault)] {
         &self.state.faults
     }
@@ -369,6 +387,7 @@ impl Engine {
         &self.state.episodes
     }
 
+    /// Ticks that ended after their deadline.
     pub fn deadline_misses(&self) -> u64 {
         self.state.deadline_misses
     }
@@ -389,14 +408,17 @@ impl Engine {
         clock::prefault_spare(&mut s.wake_ns);
     }
 
+    /// Ticks run.
     pub fn ticks(&self) -> u64 {
         self.state.ticks
     }
 
+    /// Ticks whose device read failed.
     pub fn read_errors(&self) -> u64 {
         self.state.read_errors
     }
 
+    /// Ticks whose device write failed.
     pub fn write_errors(&self) -> u64 {
         self.state.write_errors
     }
@@ -764,10 +786,15 @@ pub enum EndReason {
 /// What the loop reports besides the engine's buffers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoopReport {
+    /// Why the loop ended.
     pub end: EndReason,
+    /// Ticks run.
     pub ticks: u64,
+    /// What the real-time set-up could not do, one line each.
     pub rt_notes: Vec<String>,
+    /// The SCHED_FIFO priority granted (`None`: the default scheduler).
     pub fifo: Option<i32>,
+    /// Memory was locked (`mlockall`).
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to (real time).
     pub cpu: Option<usize>,

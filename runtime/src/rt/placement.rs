@@ -19,14 +19,17 @@ use std::sync::atomic::{AtomicI64, Ordering};
 pub struct CpuSet(pub Vec<usize>);
 
 impl CpuSet {
+    /// The CPU is in the set.
     pub fn contains(&self, cpu: usize) -> bool {
         self.0.binary_search(&cpu).is_ok()
     }
 
+    /// Number of CPUs.
     pub fn len(&self) -> usize {
         self.0.len()
     }
 
+    /// No CPU.
     pub fn is_empty(&self) -> bool {
         self.0.is_empty()
     }

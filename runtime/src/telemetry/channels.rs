@@ -16,20 +16,35 @@ use serde_json::{json, Value};
 /// The channels, in the order their definitions are listed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Topic {
+    /// `/true_state`: the simulator's state.
     TrueState,
+    /// `/measurement`: encoder counts and angles.
     Measurement,
+    /// `/estimate`: the estimator's state.
     Estimate,
+    /// `/command`: requested and applied voltage, reference, controller.
     Command,
+    /// `/mode`: the supervisor's mode changes.
     Mode,
+    /// `/transition`: transitions with their reason.
     Transition,
+    /// `/timing`: per-tick phase timings.
     Timing,
+    /// `/fault`: latched faults.
     Fault,
+    /// `/stats`: end-of-run statistics.
     Stats,
+    /// `/solver`: the optimisation-based controllers' tick reports.
     Solver,
+    /// `/deadline_miss`: deadline misses by phase.
     DeadlineMiss,
+    /// `/validation`: measurement-validation events.
     Validation,
+    /// `/live/events`: what the loop did with live requests.
     LiveEvents,
+    /// `/scene`: the 3D scene (Foxglove `SceneUpdate`).
     Scene,
+    /// `/tf`: frame transforms for the 3D scene.
     Transforms,
 }
 
@@ -53,6 +68,7 @@ impl Topic {
         Topic::Transforms,
     ];
 
+    /// Position in [`Topic::ALL`].
     pub fn index(self) -> usize {
         self as usize
     }
@@ -84,11 +100,13 @@ impl Topic {
 /// One channel's definition.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChannelDef {
+    /// The topic.
     pub topic: Topic,
     /// Schema name, e.g. `qube.Measurement` or `foxglove.SceneUpdate`.
     pub schema_name: String,
     /// `jsonschema` or `protobuf`.
     pub schema_encoding: String,
+    /// The schema's bytes (JSON schema text or a protobuf descriptor set).
     pub schema: Vec<u8>,
     /// `json` or `protobuf`.
     pub message_encoding: String,
@@ -315,6 +333,7 @@ pub struct Encoder {
 }
 
 impl Encoder {
+    /// An encoder for a rig of the given geometry.
     pub fn new(geometry: SceneGeometry) -> Self {
         Self {
             buf: Vec::with_capacity(4096),

@@ -40,6 +40,7 @@ impl Default for SceneGeometry {
 }
 
 impl SceneGeometry {
+    /// The arm and pendulum lengths of `p` [m].
     pub fn from_params(p: &qube_plant::Params) -> Self {
         Self { lr: p.Lr, lp: p.Lp }
     }
@@ -119,6 +120,7 @@ fn along_x() -> UnitQuaternion<f64> {
 }
 
 impl SceneBuilder {
+    /// A scene builder for the given geometry.
     pub fn new(g: SceneGeometry) -> Self {
         Self {
             g,
