@@ -283,7 +283,7 @@ pub struct BothSidesStiffness {
     pub v: f64,
     /// Rest angles (relative to the start) reached from below and from above [rad].
     pub theta_below: f64,
-    /// See `theta_below` [rad].
+    /// Rest angle reached from above, relative to the start [rad].
     pub theta_above: f64,
     /// `Ks = Km/Rm V / ((theta_below + theta_above) / 2)` [N m/rad].
     pub ks: f64,
@@ -467,7 +467,7 @@ pub struct PendulumEstimate {
     pub bp: f64,
     /// Number of zero crossings and of extrema used.
     pub crossings: usize,
-    /// See `crossings`.
+    /// Number of extrema used.
     pub extrema: usize,
 }
 

@@ -37,7 +37,7 @@ pub struct OpenLoopPoint {
     pub alpha: FreqPoint,
     /// Model gain [dB] and phase [deg] (phase unwrapped near the measured one).
     pub model_theta_db: f64,
-    /// See `model_theta_db`.
+    /// Model phase of `theta / V` [deg], unwrapped near the measured one.
     pub model_theta_deg: f64,
     /// Model gain of `alpha / V` [dB].
     pub model_alpha_db: f64,
@@ -45,7 +45,7 @@ pub struct OpenLoopPoint {
     pub model_alpha_deg: f64,
     /// Measured minus model: dB, and degrees wrapped to (-180, 180].
     pub theta_err_db: f64,
-    /// See `theta_err_db`.
+    /// Measured minus model phase of `theta / V` [deg], wrapped to (-180, 180].
     pub theta_err_deg: f64,
     /// Measured minus model gain of `alpha / V` [dB].
     pub alpha_err_db: f64,
@@ -53,7 +53,7 @@ pub struct OpenLoopPoint {
     pub alpha_err_deg: f64,
     /// Output amplitude above the quantisation floor.
     pub theta_valid: bool,
-    /// See `theta_valid`.
+    /// The alpha amplitude is above the quantisation floor.
     pub alpha_valid: bool,
 }
 
@@ -131,7 +131,7 @@ pub struct SweepSettings {
     /// Transient to discard [s] and steady-state duration to analyse [s] (rounded up to
     /// whole periods of each frequency).
     pub settle: f64,
-    /// See `settle`.
+    /// Steady-state duration to analyse [s] (rounded up to whole periods).
     pub measure: f64,
     /// Simulator options (rig is forced to `Full`, `n` is computed).
     pub synth: SynthSettings,
@@ -177,7 +177,7 @@ pub struct ClosedLoopPoint {
     pub measured: FreqPoint,
     /// Model gain [dB] and phase [deg], when a model was given.
     pub model_db: Option<f64>,
-    /// See `model_db`.
+    /// Model phase [deg] (`None` without a model).
     pub model_deg: Option<f64>,
     /// Measured minus model gain [dB] (`None` without a model).
     pub err_db: Option<f64>,

@@ -112,18 +112,18 @@ pub struct ExperimentPlan {
     /// Sine at the pendulum's damped resonance [Hz], its amplitude [V] and the predicted
     /// steady-state amplitudes of alpha and theta [rad].
     pub sine_hz: f64,
-    /// See `sine_hz` [V].
+    /// Amplitude of the sine [V].
     pub sine_amplitude: f64,
-    /// See `sine_hz` [rad].
+    /// Predicted steady-state alpha amplitude at the sine [rad].
     pub alpha_amplitude: f64,
-    /// See `sine_hz` [rad].
+    /// Predicted steady-state theta amplitude at the sine [rad].
     pub theta_amplitude: f64,
     /// Chirp band [Hz] (the shipped 0.7-4 Hz scaled by the unit's pendulum frequency) and
     /// amplitude [V].
     pub chirp_f0_hz: f64,
-    /// See `chirp_f0_hz` [Hz].
+    /// Upper end of the chirp band [Hz].
     pub chirp_f1_hz: f64,
-    /// See `chirp_f0_hz` [V].
+    /// Amplitude of the chirp [V].
     pub chirp_amplitude: f64,
 }
 

@@ -72,7 +72,7 @@ pub struct SemSettings {
     pub bound_factors: (f64, f64),
     /// Residual weights (alpha, theta); the report uses (1, 0).
     pub w_alpha: f64,
-    /// See `w_alpha`.
+    /// Residual weight of theta (default 1).
     pub w_theta: f64,
     /// Integrator at the record's `Ts` (the report: RK2).
     pub method: Method,
@@ -209,7 +209,7 @@ pub struct SemResult {
     pub iterations: usize,
     /// `1/2 sum r^2` at the start and at the end.
     pub cost_initial: f64,
-    /// See `cost_initial`.
+    /// `1/2 sum r^2` at the end.
     pub cost: f64,
     /// The fitted parameters.
     pub fitted: Vec<FittedParam>,
@@ -218,7 +218,7 @@ pub struct SemResult {
     pub covariance: DMatrix<f64>,
     /// NRMSE of alpha and theta with the warm start and with the fit.
     pub nrmse_alpha_initial: f64,
-    /// See `nrmse_alpha_initial`.
+    /// NRMSE of theta with the warm start.
     pub nrmse_theta_initial: f64,
     /// NRMSE of alpha with the fit.
     pub nrmse_alpha: f64,

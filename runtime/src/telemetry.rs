@@ -122,7 +122,7 @@ pub struct ValidationRecord {
     pub ridden_through: Option<u32>,
     /// The tested deviation and its bound per angle [rad] (NaN: no test ran).
     pub residual: [f64; 2],
-    /// See `residual`.
+    /// The bound each deviation was tested against [rad] (NaN: no test ran).
     pub bound: [f64; 2],
     /// The fault this tick latched (the rejection outlasted the window).
     pub latched: Option<Fault>,

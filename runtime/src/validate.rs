@@ -196,7 +196,7 @@ pub struct Verdict {
     pub ridden_through: Option<u32>,
     /// Per angle: the tested deviation and its bound [rad] (NaN where no test ran).
     pub residual: [f64; 2],
-    /// See `residual`.
+    /// The bound each deviation was tested against [rad] (NaN: no test ran).
     pub bound: [f64; 2],
 }
 

@@ -869,7 +869,8 @@ pub unsafe extern "C" fn hil_read_encoder(
     })())
 }
 
-/// `hil_read_digital(card, channels, n, buffer)`: the amplifier's fault inputs.
+/// `hil_read_digital(card, channels, n, buffer)`: the amplifier fault (0), stall detected (1)
+/// and stall error (2) inputs.
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_digital(
     card: *mut c_void,
@@ -895,7 +896,7 @@ pub unsafe extern "C" fn hil_read_digital(
     })())
 }
 
-/// `hil_read_analog(card, channels, n, buffer)`: the motor current sense.
+/// `hil_read_analog(card, channels, n, buffer)`: channel 0, the motor current [A].
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_analog(
     card: *mut c_void,
@@ -918,7 +919,8 @@ pub unsafe extern "C" fn hil_read_analog(
     })())
 }
 
-/// `hil_read_other(card, channels, n, buffer)`: the tachometer and status channels.
+/// `hil_read_other(card, channels, n, buffer)`: the tachometer [counts/s] (14000; 14001 the
+/// pendulum's on a QUBE-Servo 3) and the LED colours read back (11000-11002).
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_other(
     card: *mut c_void,
@@ -989,8 +991,8 @@ pub unsafe extern "C" fn hil_set_digital_directions(
     })())
 }
 
-/// `hil_task_create_reader(card, samples_in_buffer, channels..., &task)`: a hardware-clocked
-/// reader task that queues one sample per period.
+/// `hil_task_create_reader(card, buffer_size, analog, encoder, digital, other channels, &task)`:
+/// a hardware-clocked reader task that queues one sample per period.
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_create_reader(
     card: *mut c_void,

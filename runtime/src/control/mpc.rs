@@ -66,7 +66,7 @@ pub struct MpcStats {
     pub iterations: Histogram,
     /// |theta - theta_ref|, |alpha - alpha_ref| of the estimate [0.01 deg].
     pub track_theta: Histogram,
-    /// See `track_theta`.
+    /// |alpha - alpha_ref| of the estimate [0.01 deg].
     pub track_alpha: Histogram,
     /// Solved ticks and fallbacks by reason.
     pub counts: OutcomeCounts,

@@ -185,7 +185,7 @@ pub struct Steerable {
     pub mpcs: Vec<super::MpcWeights>,
     /// The file's voltage clamp and arm trip: the ceilings of the live limits.
     pub vsat_max: f64,
-    /// See `vsat_max`.
+    /// The file's arm trip [deg]: the ceiling of the live trip angle.
     pub theta_trip_max_deg: f64,
 }
 

@@ -47,9 +47,9 @@ pub struct LiveSummary {
     /// Steering requests the loop applied, refused (its state did not allow them), and that
     /// the server rejected (invalid or beyond the file's limits).
     pub commands_applied: u64,
-    /// See `commands_applied`.
+    /// Requests the loop refused (its state did not allow them).
     pub commands_refused: u64,
-    /// See `commands_applied`.
+    /// Requests the server rejected (invalid or beyond the file's limits).
     pub commands_rejected: u64,
 }
 

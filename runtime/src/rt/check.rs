@@ -286,7 +286,7 @@ pub struct MachineInfo {
     pub cmdline_options: Vec<String>,
     /// RT throttling: `sched_rt_runtime_us` of `sched_rt_period_us` (-1: off).
     pub rt_runtime_us: Option<i64>,
-    /// See `rt_runtime_us`.
+    /// `sched_rt_period_us` (see `rt_runtime_us`).
     pub rt_period_us: Option<i64>,
     /// The 1, 5 and 15 minute load averages.
     pub loadavg: Option<[f64; 3]>,
