@@ -12,13 +12,20 @@
 //!   failure artefacts and the table (the summary figure is drawn by the CLI,
 //!   `src/figures/campaign.rs`).
 //!
-//! Typical use (what `qube campaign` does):
-//! ```no_run
+//! Typical use (what `qube campaign` does; here the first 4 of the shipped swing-up
+//! campaign's 1000 runs): every run keeps `|V| <= 10 V`, and a run is reproducible from its
+//! index alone (same trace hash when run again).
+//! ```
 //! use qube_campaign::{self as campaign, Campaign};
-//! let c = Campaign::load("scenarios/campaigns/swingup_energy.toml".as_ref()).unwrap();
+//! let c = Campaign::load("../scenarios/campaigns/swingup_energy.toml".as_ref()).unwrap();
 //! let stop = std::sync::atomic::AtomicBool::new(false);
-//! let outs = campaign::run_range(&c, 0..c.spec.runs, &stop, &|_| {}).unwrap();
+//! let outs = campaign::run_range(&c, 0..4, &stop, &|_| {}).unwrap();
 //! let agg = campaign::aggregate(&c.name(), c.fingerprint, &outs, 0.0);
+//! assert_eq!(agg.runs, 4);
+//! assert!(agg.worst_abs_v <= 10.0 + 1e-9);
+//! let again = campaign::run_range(&c, 2..3, &stop, &|_| {}).unwrap();
+//! let first = outs.iter().find(|o| o.index == 2).unwrap();
+//! assert_eq!(again[0].trace_hash, first.trace_hash);
 //! println!("{}", agg.table());
 //! ```
 

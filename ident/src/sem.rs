@@ -370,6 +370,30 @@ fn x0_of(s: &SemSettings, base: &State, z: &DVector<f64>) -> State {
 }
 
 /// Fit the chosen parameters to a record, starting from (and bounded around) `warm`.
+///
+/// The report's simulation error method (section 2.3.6) on a synthetic chirp experiment whose
+/// "true" pendulum has 15 % more `Jp` and 18 % less `Bp` than the warm start, with encoder
+/// quantisation: both come back within 2 %.
+///
+/// ```
+/// use qube_ident::excite::Excitation;
+/// use qube_ident::sem::{sem, SemSettings, SemStatus};
+/// use qube_ident::synth::{synthesize, SynthSettings};
+/// use qube_plant::{IdParam, Params};
+/// let mut truth = Params::default();
+/// truth.Jp *= 1.15;
+/// truth.Bp *= 0.82;
+/// let chirp = Excitation::default_chirp();
+/// let rec = synthesize(&truth, |t| chirp.value(t), &SynthSettings { n: 5000, ..Default::default() })
+///     .record;
+/// let settings = SemSettings { params: vec![IdParam::Jp, IdParam::Bp], ..Default::default() };
+/// let fit = sem(&rec, &Params::default(), &settings).unwrap();
+/// assert_eq!(fit.status, SemStatus::Converged);
+/// for f in &fit.fitted {
+///     let rel = (f.value - f.param.get(&truth)) / f.param.get(&truth);
+///     assert!(rel.abs() < 0.02, "{:?}: {:+.2} %", f.param, 100.0 * rel);
+/// }
+/// ```
 pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, IdentError> {
     s.validate()?;
     rec.validate(20)?;

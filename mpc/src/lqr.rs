@@ -144,6 +144,19 @@ fn to_gain<const N: usize>(k: &DMatrix<f64>, poles: Vec<C64>) -> Gain<N> {
 }
 
 /// Continuous LQR: minimise `int x^T Q x + R u^2` for `x_dot = A x + B u`, `Q = diag(q)`.
+///
+/// The report's design (section 8.1.2): `Q = diag(1/45, 0.5, 0.01, 1/3)`, `R = 1` gives
+/// `K = [-1.1002, 18.5731, -0.3100, 1.4081]` and a stable closed loop.
+///
+/// ```
+/// use qube_mpc::lqr::{lqr, LinearPlant, REPORT_LQR_Q, REPORT_LQR_R};
+/// let plant = LinearPlant::upright(&qube_plant::Params::default()).unwrap();
+/// let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
+/// for (k, want) in g.k.iter().zip([-1.1002, 18.5731, -0.3100, 1.4081]) {
+///     assert!((k - want).abs() < 1e-4 * want.abs().max(1.0), "K = {}", g.k);
+/// }
+/// assert!(g.poles.iter().all(|p| p.re < 0.0));
+/// ```
 pub fn lqr(plant: &LinearPlant, q: &[f64; 4], r: f64) -> Result<Gain<4>, DesignError> {
     let s = care(
         &dm(&plant.a),
@@ -182,6 +195,20 @@ pub fn lqr_integral(
 }
 
 /// Pole placement for the single voltage input (8.1.1).
+///
+/// The report's poles (`-30, -20, -3.2 +- 2.4i`) are placed exactly: the eigenvalues of
+/// `A - B K` are the wanted ones.
+///
+/// ```
+/// use qube_mpc::lqr::{place_state, report_place_poles, LinearPlant};
+/// let plant = LinearPlant::upright(&qube_plant::Params::default()).unwrap();
+/// let wanted = report_place_poles();
+/// let g = place_state(&plant, &wanted).unwrap();
+/// let got = (plant.a - plant.b * g.k).complex_eigenvalues();
+/// for w in wanted {
+///     assert!(got.iter().any(|z| (z - w).norm() < 1e-6 * w.norm()), "{w} not in {got}");
+/// }
+/// ```
 pub fn place_state(plant: &LinearPlant, poles: &[C64; 4]) -> Result<Gain<4>, DesignError> {
     let p = place(&dm(&plant.a), &dm(&plant.b), poles)?;
     Ok(to_gain(&p.k, p.poles))

@@ -42,6 +42,24 @@ pub enum ParamsError {
 /// 8, gains of 8 and 9): Table 1 for the geometry and the motor, the simulation-error-method
 /// results of 2.3.7 for `Jp`, `Jtot`, `Br`, `Bp`, and `Ks = 2.7e-3` (the printed 2.6e-3 misses
 /// the reported slow down-poles by about 2 %).
+///
+/// Load (here from text; [`Params::load`] reads a file), edit, and linearise upright: the
+/// report's open-loop poles (section 8), one of them unstable at +14.757 1/s.
+///
+/// ```
+/// use qube_plant::lti::LinearModel;
+/// use qube_plant::{Model, Params};
+/// let mut p = Params::from_toml_str(&Params::default().to_toml(), "params.toml".as_ref()).unwrap();
+/// assert_eq!(p, Params::default());
+/// let up = LinearModel::up(&Model::new(&p)).poles().unwrap();
+/// let unstable = up.iter().map(|z| z.re).fold(f64::MIN, f64::max);
+/// assert!((unstable - 14.7571).abs() < 1e-3, "{unstable}");
+/// // A heavier pendulum (+10 % mp, same Jp) falls faster: its gravity torque grows more
+/// // than its pivot inertia.
+/// p.mp *= 1.1;
+/// let heavier = LinearModel::up(&Model::new(&p)).poles().unwrap();
+/// assert!(heavier.iter().map(|z| z.re).fold(f64::MIN, f64::max) > unstable);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Params {

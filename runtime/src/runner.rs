@@ -402,6 +402,29 @@ pub fn trace_hash(engine: &Engine) -> u64 {
 }
 
 /// Run a loaded scenario on its simulator device.
+///
+/// The report's energy swing-up (section 10) with the LQR catch, 6 s in simulated time, logged
+/// to MCAP and read back as arrays ([`qube_plant::log::read_log`]):
+///
+/// ```
+/// use qube_runtime::runner::{run_scenario, RunOptions};
+/// use qube_runtime::scenario::ScenarioFile;
+/// use std::sync::atomic::AtomicBool;
+/// let sf = ScenarioFile::load("../scenarios/swingup.toml".as_ref())
+///     .unwrap()
+///     .with_duration(6.0)
+///     .unwrap();
+/// let log = std::env::temp_dir().join(format!("qube_doc_run_{}.mcap", std::process::id()));
+/// let opts = RunOptions { log: Some(log.clone()), ..RunOptions::default() };
+/// let r = run_scenario(&sf, &opts, &AtomicBool::new(false)).unwrap();
+/// let s = &r.summary;
+/// assert!(s.caught && s.t_catch_s.unwrap() < 6.0);
+/// assert!(s.max_abs_v <= 10.0 && s.max_abs_theta_deg <= 120.0);
+/// let d = qube_plant::log::read_log(&log).unwrap();
+/// assert_eq!(d.t.len() as u64, s.ticks);
+/// assert!(d.v_applied.iter().zip(r.engine.trace()).all(|(v, row)| *v == row.v_applied));
+/// std::fs::remove_file(&log).unwrap();
+/// ```
 pub fn run_scenario(
     sf: &ScenarioFile,
     opts: &RunOptions,

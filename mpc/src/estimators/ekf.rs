@@ -79,7 +79,30 @@ impl EkfSettings {
     }
 }
 
-/// The continuous-discrete EKF on the nonlinear model.
+/// The continuous-discrete EKF on the nonlinear model (report section 11).
+///
+/// From the encoder angles alone it recovers the rates: a free swing of the hanging pendulum,
+/// the filter started with the rate unknown (zero), tracks `alpha_dot` within 0.05 rad/s
+/// after half a second.
+///
+/// ```
+/// use nalgebra::{Vector2, Vector4};
+/// use qube_mpc::estimators::{Ekf, EkfSettings, Estimator};
+/// use qube_plant::integrate::{step, Method};
+/// use qube_plant::{Model, Params};
+/// let p = Params::default();
+/// let m = Model::new(&p);
+/// let mut ekf = Ekf::new(&p, EkfSettings::for_params(&p)).unwrap();
+/// let mut x = Vector4::new(0.0, 0.3, 0.0, 2.0);
+/// ekf.reset(&Vector4::new(0.0, 0.3, 0.0, 0.0));
+/// for _ in 0..250 {
+///     x = step(&m, Method::Rk4, &x, 0.0, p.Ts);
+///     ekf.predict(0.0);
+///     ekf.correct(&Vector2::new(x[0], x[1]), [true, true]);
+/// }
+/// let err = ekf.state() - x;
+/// assert!(err[3].abs() < 0.05, "alpha_dot error {}", err[3]);
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ekf {
     model: Model,

@@ -162,6 +162,32 @@ pub enum LtvError {
 }
 
 /// The LTV-MPC with its preallocated QP, nominal trajectory and solver.
+///
+/// Balancing at a set point from an offset, 2 s on the nonlinear model: every tick solves and
+/// the pendulum settles upright with the arm at the set point.
+///
+/// ```
+/// use nalgebra::Vector4;
+/// use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, Reference, TickOutcome};
+/// use qube_plant::integrate::{step, Method};
+/// use qube_plant::{Model, Params};
+/// use std::f64::consts::PI;
+/// let m = Model::new(&Params::default());
+/// let s = LtvSettings { realtime: false, ..LtvSettings::default() };
+/// let reference = Reference::set_point(&m, 0.0).unwrap();
+/// let mut mpc = LtvMpc::new(m, s, reference, NativeWithRescue::new(s.horizon)).unwrap();
+/// let mut x = Vector4::new(0.1, PI - 0.05, 0.0, 0.0);
+/// mpc.reset(0.0, &x).unwrap();
+/// for _ in 0..(2.0 / s.ts) as usize {
+///     let TickOutcome::Solved { u, .. } = mpc.feedback(&x) else {
+///         panic!("fallback at {x}");
+///     };
+///     assert!(u.abs() <= s.vsat);
+///     x = step(&m, Method::Rk4, &x, u, s.ts);
+///     mpc.prepare();
+/// }
+/// assert!((x[1] - PI).abs() < 0.01 && x[0].abs() < 0.05, "x(2 s) = {x}");
+/// ```
 pub struct LtvMpc<S: BudgetedSolver> {
     model: Model,
     settings: LtvSettings,

@@ -483,6 +483,26 @@ pub fn trajectory_of<S: QpSolver<4, 1>>(
 /// [`solve`] with the default QP backend, [`NativeWithFallback`]: the native Riccati IPM
 /// (solves every subproblem of the report's problem from the cold starts, and is the fast
 /// one), with Clarabel re-solving any subproblem the native solver does not report `Solved`.
+///
+/// The report's swing-up (section 12) on a 3 s horizon of 100 intervals, from hanging at rest
+/// to upright under `|V| <= 10 V`, `|theta| <= 120 deg`:
+///
+/// ```
+/// use qube_ocp::fhocp::{solve_default, Init, Problem};
+/// use qube_ocp::nlp::{SqpSettings, SqpStatus};
+/// use std::f64::consts::PI;
+/// let problem = Problem { horizon: 3.0, intervals: 100, ..Problem::default() };
+/// let params = qube_plant::Params::default();
+/// let tr = solve_default(&problem, &params, &Init::Ramp, SqpSettings::default(), |_| {})
+///     .unwrap();
+/// assert_eq!(tr.status, SqpStatus::Solved);
+/// assert!(tr.kkt.max() <= SqpSettings::default().kkt_tol);
+/// // The re-simulation with the inputs held keeps the bounds and ends upright.
+/// assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
+/// assert!(tr.resim.max_abs_theta.to_degrees() <= 120.0 + 0.5);
+/// let x_end = tr.resim.x.last().unwrap();
+/// assert!((x_end[1] - PI).abs() < 0.1, "alpha(T) = {}", x_end[1]);
+/// ```
 pub fn solve_default(
     problem: &Problem,
     params: &Params,
