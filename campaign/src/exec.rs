@@ -22,7 +22,7 @@ use std::sync::Arc;
 
 /// Tolerance of the theta constraint check: the trip acts on the measured (quantised, noisy)
 /// angle, so the true angle may exceed the trip angle by up to about a count before the trip
-/// fires. Two encoder counts [rad].
+/// fires. Two encoder counts \[rad\].
 pub const THETA_TOL_RAD: f64 = 2.0 * std::f64::consts::TAU / 2048.0;
 
 /// One injected fault and what became of it.
@@ -30,9 +30,9 @@ pub const THETA_TOL_RAD: f64 = 2.0 * std::f64::consts::TAU / 2048.0;
 pub struct InjectedFault {
     /// Which fault.
     pub kind: FaultKind,
-    /// Start [s].
+    /// Start \[s\].
     pub t_s: f64,
-    /// How long it lasted [ticks].
+    /// How long it lasted \[ticks\].
     pub ticks: u64,
     /// Ticks on which it actually altered the run (0: e.g. the target controller was not
     /// active then, or the run had already stopped).
@@ -55,7 +55,7 @@ pub struct RunOutcome {
     pub safe: bool,
     /// The stabiliser took over from the swing-up (or engaged, for a balance start).
     pub caught: bool,
-    /// Time of the catch [s] (`None`: not caught).
+    /// Time of the catch \[s\] (`None`: not caught).
     pub t_catch_s: Option<f64>,
     /// `balanced`, `fault_latched`, or the final mode.
     pub final_state: String,
@@ -69,9 +69,9 @@ pub struct RunOutcome {
     pub max_abs_v: f64,
     /// Ticks violating |V| <= vsat, or |theta| <= trip (+ [`THETA_TOL_RAD`]) without the trip.
     pub violation_ticks: u64,
-    /// Worst excess of |theta| over the trip angle without the trip [deg] (0 if none).
+    /// Worst excess of |theta| over the trip angle without the trip \[deg\] (0 if none).
     pub worst_theta_excess_deg: f64,
-    /// Worst excess of |V| over vsat [V] (0 if none).
+    /// Worst excess of |V| over vsat \[V\] (0 if none).
     pub worst_v_excess: f64,
     /// Transitions to `fall`.
     pub falls: u32,
@@ -79,9 +79,9 @@ pub struct RunOutcome {
     pub faults: Vec<InjectedFault>,
     /// Supervisor fallbacks by reason.
     pub fallbacks: BTreeMap<String, u32>,
-    /// Per-tick compute time (wall clock; the only non-deterministic fields) [us].
+    /// Per-tick compute time (wall clock; the only non-deterministic fields) \[us\].
     pub tick_us_p99: f64,
-    /// Largest per-tick compute time [us] (wall clock; not deterministic).
+    /// Largest per-tick compute time \[us\] (wall clock; not deterministic).
     pub tick_us_max: f64,
     /// FNV-1a over every trace row's bits: equal hashes = bit-identical runs.
     pub trace_hash: u64,

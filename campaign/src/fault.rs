@@ -129,11 +129,11 @@ impl<D: QubeIo> QubeIo for FaultyDevice<D> {
 
 /// A rectangular voltage pulse on `[t0, t1)` at the amplifier input.
 pub struct VoltagePulse {
-    /// Start of the pulse [s].
+    /// Start of the pulse \[s\].
     pub t0: f64,
-    /// End of the pulse [s].
+    /// End of the pulse \[s\].
     pub t1: f64,
-    /// Voltage added [V] (signed).
+    /// Voltage added \[V\] (signed).
     pub volts: f64,
     /// Ticks on which the pulse altered the input.
     pub fired: FireCount,
@@ -141,7 +141,7 @@ pub struct VoltagePulse {
 }
 
 impl VoltagePulse {
-    /// A pulse of `volts` [V] on `[t0, t1)` [s].
+    /// A pulse of `volts` \[V\] on `[t0, t1)` \[s\].
     pub fn new(t0: f64, t1: f64, volts: f64, fired: FireCount) -> Self {
         Self {
             t0,

@@ -213,21 +213,21 @@ pub struct Aggregate {
     pub constraint_violations: u64,
     /// Ticks violating a constraint, over every run.
     pub violation_ticks: u64,
-    /// Worst excess of |theta| over the trip angle without a trip [deg].
+    /// Worst excess of |theta| over the trip angle without a trip \[deg\].
     pub worst_theta_excess_deg: f64,
-    /// Largest |theta| of any run [deg] (including coasting after a trip).
+    /// Largest |theta| of any run \[deg\] (including coasting after a trip).
     pub worst_abs_theta_deg: f64,
-    /// Largest |theta| of any run while no fault was latched [deg].
+    /// Largest |theta| of any run while no fault was latched \[deg\].
     pub worst_abs_theta_deg_before_trip: f64,
-    /// Largest |V| written by any run [V].
+    /// Largest |V| written by any run \[V\].
     pub worst_abs_v: f64,
     /// Runs that caught the pendulum.
     pub caught: u64,
-    /// Catch times [s] of the runs that caught.
+    /// Catch times \[s\] of the runs that caught.
     pub t_catch_s: Quantiles,
-    /// Per-run largest |theta| [deg].
+    /// Per-run largest |theta| \[deg\].
     pub max_abs_theta_deg: Quantiles,
-    /// Per-run largest |V| [V].
+    /// Per-run largest |V| \[V\].
     pub max_abs_v: Quantiles,
     /// Falls over every run.
     pub falls: u64,
@@ -249,11 +249,11 @@ pub struct Aggregate {
     pub slowest_catch: Vec<Worst>,
     /// The first failed runs' indices.
     pub failed_indices_first: Vec<u64>,
-    /// Per-tick compute time over all runs (max of the per-run p99 / max) [us].
+    /// Per-tick compute time over all runs (max of the per-run p99 / max) \[us\].
     pub tick_us_p99_max: f64,
-    /// Largest per-tick compute time of any run [us].
+    /// Largest per-tick compute time of any run \[us\].
     pub tick_us_max: f64,
-    /// Wall time of the campaign [s].
+    /// Wall time of the campaign \[s\].
     pub wall_s: f64,
     /// The kept failing runs.
     pub failures: Vec<Artefact>,
@@ -481,7 +481,7 @@ pub struct ShardResult {
     pub runs_total: u64,
     /// `[i, n]`, or None for an unsharded run.
     pub shard: Option<[u64; 2]>,
-    /// Wall time of this shard [s].
+    /// Wall time of this shard \[s\].
     pub wall_s: f64,
     /// Every run of this shard.
     pub outcomes: Vec<RunOutcome>,

@@ -132,7 +132,7 @@ impl Dist {
 
 /// An inclusive integer range drawn uniformly.
 pub type IntRange = [u64; 2];
-/// A time window [s] drawn uniformly.
+/// A time window \[s\] drawn uniformly.
 pub type Window = [f64; 2];
 
 /// Distributions over the simulator's parameter factors (true = design x factor).
@@ -180,9 +180,9 @@ impl ParamDists {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitialDists {
-    /// [rad]
+    /// \[rad\]
     pub theta: Option<Dist>,
-    /// [rad]
+    /// \[rad\]
     pub alpha: Option<Dist>,
     /// [rad/s]
     pub theta_dot: Option<Dist>,
@@ -194,9 +194,9 @@ pub struct InitialDists {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensorDists {
-    /// Std of the Gaussian noise on theta [rad].
+    /// Std of the Gaussian noise on theta \[rad\].
     pub noise_theta: Option<Dist>,
-    /// Std of the Gaussian noise on alpha [rad].
+    /// Std of the Gaussian noise on alpha \[rad\].
     pub noise_alpha: Option<Dist>,
     /// Per-sample probability of a stale sample (the simulator's `dropout_prob`).
     pub dropout_prob: Option<Dist>,
@@ -246,7 +246,7 @@ pub enum TimeoutTarget {
 pub struct TimedFault {
     /// Probability that a run gets this fault.
     pub prob: f64,
-    /// Start time window [s].
+    /// Start time window \[s\].
     pub window_s: Window,
     /// Duration in ticks (inclusive range).
     pub ticks: IntRange,
@@ -258,9 +258,9 @@ pub struct TimedFault {
 pub struct StuckFault {
     /// Probability that a run gets this fault.
     pub prob: f64,
-    /// Start time window [s].
+    /// Start time window \[s\].
     pub window_s: Window,
-    /// How long the count stays frozen [ticks] (inclusive range).
+    /// How long the count stays frozen \[ticks\] (inclusive range).
     pub ticks: IntRange,
     /// Which encoder (TOML `encoder`: `arm`, `pendulum` (default) or `any`).
     #[serde(default)]
@@ -273,9 +273,9 @@ pub struct StuckFault {
 pub struct TimeoutFault {
     /// Probability that a run gets this fault.
     pub prob: f64,
-    /// Start time window [s].
+    /// Start time window \[s\].
     pub window_s: Window,
-    /// How long the solver times out [ticks] (inclusive range).
+    /// How long the solver times out \[ticks\] (inclusive range).
     pub ticks: IntRange,
     /// Which controller (TOML `controller`: `swingup` (default), `balance` or `stabiliser`).
     #[serde(default)]
@@ -288,11 +288,11 @@ pub struct TimeoutFault {
 pub struct VoltageFault {
     /// Probability that a run gets this fault.
     pub prob: f64,
-    /// Start time window [s].
+    /// Start time window \[s\].
     pub window_s: Window,
-    /// Pulse length [s].
+    /// Pulse length \[s\].
     pub duration_s: Window,
-    /// Magnitude [V].
+    /// Magnitude \[V\].
     pub amplitude_v: Window,
 }
 
@@ -398,7 +398,7 @@ pub struct FaultPlan {
     pub ticks: u64,
     /// Stuck encoder: 0 = arm, 1 = pendulum. Timeout: 0 swing-up, 1 balance, 2 stabiliser.
     pub which: u8,
-    /// Voltage pulse [V] (signed).
+    /// Voltage pulse \[V\] (signed).
     pub volts: f64,
 }
 
@@ -413,11 +413,11 @@ pub struct RunPlan {
     pub mismatch: Mismatch,
     /// Initial state `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s].
     pub x0: [f64; 4],
-    /// Std of the sensor noise on theta and alpha [rad].
+    /// Std of the sensor noise on theta and alpha \[rad\].
     pub noise_std: [f64; 2],
     /// Per-sample probability of a stale sample.
     pub dropout_prob: f64,
-    /// Input delay [samples].
+    /// Input delay \[samples\].
     pub delay_samples: usize,
     /// Friction model of the simulator.
     pub friction: FrictionModel,
@@ -546,7 +546,7 @@ impl Campaign {
         c
     }
 
-    /// Duration of each run [s].
+    /// Duration of each run \[s\].
     pub fn duration_s(&self) -> f64 {
         self.spec
             .duration_s

@@ -105,7 +105,7 @@ impl DeviceConfig {
         Ok(f.device)
     }
 
-    /// The loop rate the safety period implies [Hz].
+    /// The loop rate the safety period implies \[Hz\].
     pub fn rate_hz(&self) -> f64 {
         1.0 / self.safety.period_s
     }

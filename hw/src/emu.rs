@@ -24,17 +24,17 @@ pub struct EmuPlantConfig {
     pub sign: SignMap,
     /// Initial state in model units `[theta, alpha, theta_dot, alpha_dot]`.
     pub x0: [f64; 4],
-    /// Amplifier saturation [V] (15 V on HIL; the SPI duty cycle reaches the 24 V supply).
+    /// Amplifier saturation \[V\] (15 V on HIL; the SPI duty cycle reaches the 24 V supply).
     pub v_max: f64,
-    /// Integration sub-step [s].
+    /// Integration sub-step \[s\].
     pub substep: f64,
-    /// Mechanical end stops at +-this arm angle [rad] from the start position, if any.
+    /// Mechanical end stops at +-this arm angle \[rad\] from the start position, if any.
     pub end_stop_rad: Option<f64>,
     /// Below this arm speed [rad/s] with more than `stall_volts` applied, the motor counts as stalled.
     pub stall_speed: f64,
-    /// Voltage above which a stalled motor raises "stall detected" [V].
+    /// Voltage above which a stalled motor raises "stall detected" \[V\].
     pub stall_volts: f64,
-    /// Time of continuous stall before "stall error" [s].
+    /// Time of continuous stall before "stall error" \[s\].
     pub stall_error_s: f64,
     /// Simulate static (Coulomb) friction `Params::tau_s` on the arm.
     pub friction: bool,
@@ -233,7 +233,7 @@ impl EmuPlant {
         self.x = State::from(x);
     }
 
-    /// Simulated time [s].
+    /// Simulated time \[s\].
     pub fn time(&self) -> f64 {
         self.t
     }

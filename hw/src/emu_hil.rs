@@ -184,7 +184,7 @@ pub struct EmuStats {
     pub max_abs_applied_v: f64,
     /// Samples the reader task produced.
     pub samples: u64,
-    /// Simulated time [s].
+    /// Simulated time \[s\].
     pub sim_time: f64,
     /// The amplifier is enabled now (1).
     pub enabled: u8,

@@ -55,11 +55,11 @@ pub const V_CEILING: f64 = 15.0;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
-    /// Command clamp [V] (model and raw volts alike), in (0, 15].
+    /// Command clamp \[V\] (model and raw volts alike), in (0, 15].
     pub v_limit: f64,
-    /// Arm-travel trip [deg] from the calibrated centre, in (0, 180].
+    /// Arm-travel trip \[deg\] from the calibrated centre, in (0, 180].
     pub theta_trip_deg: f64,
-    /// Control period [s] (the watchdog and the blink count in periods).
+    /// Control period \[s\] (the watchdog and the blink count in periods).
     pub period_s: f64,
     /// Host watchdog: periods without a write before `safe_stop`.
     pub watchdog_ticks: u32,
@@ -67,16 +67,16 @@ pub struct SafetyConfig {
     pub host_watchdog: bool,
     /// Encoders must change by fewer counts than this over `stable_window_s` before zeroing.
     pub stable_counts: i32,
-    /// Stability window [s].
+    /// Stability window \[s\].
     pub stable_window_s: f64,
-    /// Fault LED blink rate [Hz].
+    /// Fault LED blink rate \[Hz\].
     pub blink_hz: f64,
-    /// Encoder/tachometer disagreement that latches Fault [deg]; 0 turns the check off.
+    /// Encoder/tachometer disagreement that latches Fault \[deg\]; 0 turns the check off.
     /// The default leaves room for the tachometer's own filter lag (about
     /// `omega * lag`, ~11 deg at 20 rad/s with 10 ms) while a frozen encoder under an arm
     /// moving at 5 rad/s trips within about 0.11 s.
     pub tach_check_deg: f64,
-    /// Time constant of the disagreement accumulator's leak [s]: it forgets slow tachometer
+    /// Time constant of the disagreement accumulator's leak \[s\]: it forgets slow tachometer
     /// scale and bias errors. A frozen encoder settles at `omega * tau`, so with the defaults
     /// any sustained arm speed above ~1 rad/s trips.
     pub tach_check_tau_s: f64,
@@ -201,9 +201,9 @@ pub enum FaultCause {
     /// `theta_deg` is the signed arm angle (the message prints its magnitude after `|theta|`).
     #[error("arm travel: theta = {theta_deg:+.1} deg, |theta| > {limit_deg:.1} deg")]
     ArmTravel {
-        /// Signed arm angle [deg].
+        /// Signed arm angle \[deg\].
         theta_deg: f64,
-        /// The trip angle [deg].
+        /// The trip angle \[deg\].
         limit_deg: f64,
     },
     /// A NaN or infinite command.
@@ -215,7 +215,7 @@ pub enum FaultCause {
     /// The amplifier reported a fault.
     #[error("amplifier fault (over-temperature shutdown)")]
     AmpFault,
-    /// No command reached the device within the watchdog's timeout [ms].
+    /// No command reached the device within the watchdog's timeout \[ms\].
     #[error("host watchdog: no command for more than {0} ms")]
     Watchdog(f64),
     /// The device reported an error (read or write failed).
@@ -227,9 +227,9 @@ pub enum FaultCause {
     )]
     /// The arm encoder and the integrated tachometer disagree.
     EncoderTachMismatch {
-        /// How far apart they are [deg].
+        /// How far apart they are \[deg\].
         disagreement_deg: f64,
-        /// The limit [deg].
+        /// The limit \[deg\].
         limit_deg: f64,
     },
 }
@@ -237,9 +237,9 @@ pub enum FaultCause {
 /// What [`SafeDevice::calibrate`] saw.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Calibration {
-    /// Spread (max - min) of the arm encoder over the window [counts].
+    /// Spread (max - min) of the arm encoder over the window \[counts\].
     pub arm_spread: i32,
-    /// Spread of the pendulum encoder [counts].
+    /// Spread of the pendulum encoder \[counts\].
     pub pendulum_spread: i32,
     /// Samples in the calibration window.
     pub samples: usize,

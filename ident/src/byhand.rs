@@ -11,18 +11,18 @@ use qube_plant::Params;
 use serde::Serialize;
 use std::f64::consts::PI;
 
-/// Encoder resolution [rad] (2048 counts per revolution).
+/// Encoder resolution \[rad\] (2048 counts per revolution).
 pub const RES: f64 = 2.0 * PI / 2048.0;
 
 /// Static friction estimate from a slow voltage ramp (2.3.1).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct FrictionEstimate {
-    /// Time at which theta first left its initial value by more than the threshold [s].
+    /// Time at which theta first left its initial value by more than the threshold \[s\].
     pub t_motion: f64,
-    /// |V| at that time [V].
+    /// |V| at that time \[V\].
     pub v_first_motion: f64,
     /// Breakaway voltage from extrapolating the quasi-static creep `theta(V)` back to the
-    /// initial angle [V] (`None` when the creep is not linear enough to extrapolate).
+    /// initial angle \[V\] (`None` when the creep is not linear enough to extrapolate).
     pub v_extrapolated: Option<f64>,
     /// `tau_s = Km/Rm V_breakaway` with the first-motion voltage (the report's) [N m].
     pub tau_s: f64,
@@ -102,9 +102,9 @@ pub fn static_friction(
 /// Cable stiffness estimate from a step equilibrium (2.3.2).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct StiffnessEstimate {
-    /// Equilibrium angle relative to the angle before the step [rad].
+    /// Equilibrium angle relative to the angle before the step \[rad\].
     pub theta_eq: f64,
-    /// Mean voltage over the equilibrium window [V].
+    /// Mean voltage over the equilibrium window \[V\].
     pub v: f64,
     /// The point estimate [N m/rad]: [`Self::ks_both_sides`] when the response overshot,
     /// otherwise [`Self::ks_settled_side`].
@@ -279,11 +279,11 @@ fn centre_fit(pts: &[f64], phi: f64) -> Option<(f64, f64)> {
 /// Cable stiffness from rests approached from both sides (2.3.2).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct BothSidesStiffness {
-    /// The voltage of the two holds [V].
+    /// The voltage of the two holds \[V\].
     pub v: f64,
-    /// Rest angles (relative to the start) reached from below and from above [rad].
+    /// Rest angles (relative to the start) reached from below and from above \[rad\].
     pub theta_below: f64,
-    /// Rest angle reached from above, relative to the start [rad].
+    /// Rest angle reached from above, relative to the start \[rad\].
     pub theta_above: f64,
     /// `Ks = Km/Rm V / ((theta_below + theta_above) / 2)` [N m/rad].
     pub ks: f64,
@@ -361,18 +361,18 @@ pub fn cable_stiffness_both_sides(
 /// First-order motor estimate (2.3.3).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MotorEstimate {
-    /// Time of the voltage step [s].
+    /// Time of the voltage step \[s\].
     pub t_step: f64,
-    /// Voltage step [V].
+    /// Voltage step \[V\].
     pub dv: f64,
     /// Steady-state speed [rad/s] (slope of a line through theta over the last 40 %).
     pub omega_ss: f64,
     /// Gain `K = omega_ss / dV` [rad/s/V].
     pub k: f64,
-    /// Time constant from the 63.2 % crossing of the speed [s] (the report's).
+    /// Time constant from the 63.2 % crossing of the speed \[s\] (the report's).
     pub tau: f64,
     /// Time constant from the lag of the steady-state ramp `theta = omega_ss (t - t_step -
-    /// tau)` [s]: insensitive to the derivative's noise.
+    /// tau)` \[s\]: insensitive to the derivative's noise.
     pub tau_lag: f64,
     /// `Br = (Km/Rm dV - tau_s) / omega_ss - Km^2/Rm` [N m s/rad].
     pub br: f64,
@@ -570,17 +570,17 @@ pub fn pendulum_free_response(
 /// Second-order arm step estimate (2.3.5).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ArmEstimate {
-    /// Time of the voltage step [s].
+    /// Time of the voltage step \[s\].
     pub t_step: f64,
-    /// Voltage step [V].
+    /// Voltage step \[V\].
     pub dv: f64,
-    /// Steady state relative to the start [rad].
+    /// Steady state relative to the start \[rad\].
     pub theta_ss: f64,
     /// `mu = theta_ss / V` [rad/V].
     pub mu: f64,
     /// Overshoot `(theta_peak - theta_ss) / theta_ss`.
     pub overshoot: f64,
-    /// Peak time after the step [s].
+    /// Peak time after the step \[s\].
     pub t_peak: f64,
     /// Damping ratio from the overshoot.
     pub xi: f64,

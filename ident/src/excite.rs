@@ -17,19 +17,19 @@ pub enum Excitation {
     Ramp {
         /// Slope [V/s].
         slope: f64,
-        /// Start [s].
+        /// Start \[s\].
         t0: f64,
     },
     /// `amplitude` for `t >= t0`, zero before.
     Step {
-        /// Height [V].
+        /// Height \[V\].
         amplitude: f64,
-        /// Time of the step [s].
+        /// Time of the step \[s\].
         t0: f64,
     },
     /// `amplitude sin(w t)`, `w` in rad/s.
     Sine {
-        /// Amplitude [V].
+        /// Amplitude \[V\].
         amplitude: f64,
         /// Frequency [rad/s].
         w: f64,
@@ -37,27 +37,27 @@ pub enum Excitation {
     /// Linear chirp from `w0` to `w1` rad/s over `[0, duration]` (then held at `w1`):
     /// `amplitude sin(w0 t + (w1 - w0) t^2 / (2 duration))`.
     Chirp {
-        /// Amplitude [V].
+        /// Amplitude \[V\].
         amplitude: f64,
         /// Start frequency [rad/s].
         w0: f64,
         /// End frequency [rad/s].
         w1: f64,
-        /// Length of the sweep [s].
+        /// Length of the sweep \[s\].
         duration: f64,
     },
     /// `sine_amplitude sin(sine_w t)` for `t < sine_duration`, then a symmetric sawtooth
     /// (rising ramp from `-saw_amplitude` to `+saw_amplitude` each `saw_period`).
     SineThenSawtooth {
-        /// Sine amplitude [V].
+        /// Sine amplitude \[V\].
         sine_amplitude: f64,
         /// Sine frequency [rad/s].
         sine_w: f64,
-        /// How long the sine lasts [s].
+        /// How long the sine lasts \[s\].
         sine_duration: f64,
-        /// Sawtooth amplitude [V].
+        /// Sawtooth amplitude \[V\].
         saw_amplitude: f64,
-        /// Sawtooth period [s].
+        /// Sawtooth period \[s\].
         saw_period: f64,
     },
 }

@@ -35,21 +35,21 @@ pub struct OpenLoopPoint {
     pub theta: FreqPoint,
     /// Measured `alpha / V` at `w`.
     pub alpha: FreqPoint,
-    /// Model gain [dB] and phase [deg] (phase unwrapped near the measured one).
+    /// Model gain \[dB\] and phase \[deg\] (phase unwrapped near the measured one).
     pub model_theta_db: f64,
-    /// Model phase of `theta / V` [deg], unwrapped near the measured one.
+    /// Model phase of `theta / V` \[deg\], unwrapped near the measured one.
     pub model_theta_deg: f64,
-    /// Model gain of `alpha / V` [dB].
+    /// Model gain of `alpha / V` \[dB\].
     pub model_alpha_db: f64,
-    /// Model phase of `alpha / V` [deg].
+    /// Model phase of `alpha / V` \[deg\].
     pub model_alpha_deg: f64,
     /// Measured minus model: dB, and degrees wrapped to (-180, 180].
     pub theta_err_db: f64,
-    /// Measured minus model phase of `theta / V` [deg], wrapped to (-180, 180].
+    /// Measured minus model phase of `theta / V` \[deg\], wrapped to (-180, 180].
     pub theta_err_deg: f64,
-    /// Measured minus model gain of `alpha / V` [dB].
+    /// Measured minus model gain of `alpha / V` \[dB\].
     pub alpha_err_db: f64,
-    /// Measured minus model phase of `alpha / V` [deg], wrapped.
+    /// Measured minus model phase of `alpha / V` \[deg\], wrapped.
     pub alpha_err_deg: f64,
     /// Output amplitude above the quantisation floor.
     pub theta_valid: bool,
@@ -120,18 +120,18 @@ pub fn split_segments(rec: &Record, segment: f64) -> Vec<Record> {
 pub struct SweepSettings {
     /// Angular frequencies [rad/s].
     pub ws: Vec<f64>,
-    /// Sine amplitude [V].
+    /// Sine amplitude \[V\].
     pub amplitude: f64,
-    /// Cap on the pendulum's predicted amplitude [rad]: near the lightly damped resonance
+    /// Cap on the pendulum's predicted amplitude \[rad\]: near the lightly damped resonance
     /// (xi = 0.038) a fixed voltage swings the pendulum far enough for the `sin alpha` and
     /// coupling nonlinearities to shift the resonance (15 deg of phase error at 15.6 rad/s
     /// with 0.1 V), so each frequency uses `min(amplitude, max_alpha / |G_alpha(jw)|)`, as one
     /// lowers the amplitude near resonance on the rig. `f64::INFINITY` = no cap.
     pub max_alpha: f64,
-    /// Transient to discard [s] and steady-state duration to analyse [s] (rounded up to
+    /// Transient to discard \[s\] and steady-state duration to analyse \[s\] (rounded up to
     /// whole periods of each frequency).
     pub settle: f64,
-    /// Steady-state duration to analyse [s] (rounded up to whole periods).
+    /// Steady-state duration to analyse \[s\] (rounded up to whole periods).
     pub measure: f64,
     /// Simulator options (rig is forced to `Full`, `n` is computed).
     pub synth: SynthSettings,
@@ -175,13 +175,13 @@ pub struct ClosedLoopPoint {
     pub w: f64,
     /// Measured `theta / theta_ref` at `w`.
     pub measured: FreqPoint,
-    /// Model gain [dB] and phase [deg], when a model was given.
+    /// Model gain \[dB\] and phase \[deg\], when a model was given.
     pub model_db: Option<f64>,
-    /// Model phase [deg] (`None` without a model).
+    /// Model phase \[deg\] (`None` without a model).
     pub model_deg: Option<f64>,
-    /// Measured minus model gain [dB] (`None` without a model).
+    /// Measured minus model gain \[dB\] (`None` without a model).
     pub err_db: Option<f64>,
-    /// Measured minus model phase [deg], wrapped (`None` without a model).
+    /// Measured minus model phase \[deg\], wrapped (`None` without a model).
     pub err_deg: Option<f64>,
     /// The arm's amplitude is above the quantisation floor of `floor_counts` counts.
     pub valid: bool,

@@ -73,20 +73,20 @@ pub enum IdentError {
     Params(#[from] qube_plant::ParamsError),
 }
 
-/// One experiment's samples: time [s], motor voltage [V], arm angle theta [rad] and pendulum
-/// angle alpha [rad] (alpha = 0 hanging down), at a uniform sample time.
+/// One experiment's samples: time \[s\], motor voltage \[V\], arm angle theta \[rad\] and pendulum
+/// angle alpha \[rad\] (alpha = 0 hanging down), at a uniform sample time.
 ///
 /// `v[k]` is the voltage applied (held) over `[t[k], t[k+1])`, and `theta[k]`, `alpha[k]` are
 /// the encoder readings at `t[k]`, as the runtime logs them.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Record {
-    /// Sample times [s], uniform.
+    /// Sample times \[s\], uniform.
     pub t: Vec<f64>,
-    /// Voltage [V] held over `[t[k], t[k+1])`.
+    /// Voltage \[V\] held over `[t[k], t[k+1])`.
     pub v: Vec<f64>,
-    /// Arm angle [rad].
+    /// Arm angle \[rad\].
     pub theta: Vec<f64>,
-    /// Pendulum angle [rad] (0 hanging down).
+    /// Pendulum angle \[rad\] (0 hanging down).
     pub alpha: Vec<f64>,
 }
 

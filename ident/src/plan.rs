@@ -60,13 +60,13 @@ pub fn resonances(p: &Params) -> Option<Resonances> {
 /// Limits of the planned excitation.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct PlanLimits {
-    /// Largest sine / chirp amplitude [V] (the shipped: 1 V sine, 0.8 V chirp).
+    /// Largest sine / chirp amplitude \[V\] (the shipped: 1 V sine, 0.8 V chirp).
     pub v_sine: f64,
-    /// Largest chirp amplitude [V].
+    /// Largest chirp amplitude \[V\].
     pub v_chirp: f64,
-    /// Largest steady-state alpha amplitude of the linear model at the sine [rad].
+    /// Largest steady-state alpha amplitude of the linear model at the sine \[rad\].
     pub alpha_max: f64,
-    /// Largest steady-state theta amplitude of the linear model at the sine [rad].
+    /// Largest steady-state theta amplitude of the linear model at the sine \[rad\].
     pub theta_max: f64,
 }
 
@@ -109,21 +109,21 @@ impl PlanLimits {
 pub struct ExperimentPlan {
     /// The modes the plan is placed on.
     pub resonances: Resonances,
-    /// Sine at the pendulum's damped resonance [Hz], its amplitude [V] and the predicted
-    /// steady-state amplitudes of alpha and theta [rad].
+    /// Sine at the pendulum's damped resonance \[Hz\], its amplitude \[V\] and the predicted
+    /// steady-state amplitudes of alpha and theta \[rad\].
     pub sine_hz: f64,
-    /// Amplitude of the sine [V].
+    /// Amplitude of the sine \[V\].
     pub sine_amplitude: f64,
-    /// Predicted steady-state alpha amplitude at the sine [rad].
+    /// Predicted steady-state alpha amplitude at the sine \[rad\].
     pub alpha_amplitude: f64,
-    /// Predicted steady-state theta amplitude at the sine [rad].
+    /// Predicted steady-state theta amplitude at the sine \[rad\].
     pub theta_amplitude: f64,
-    /// Chirp band [Hz] (the shipped 0.7-4 Hz scaled by the unit's pendulum frequency) and
-    /// amplitude [V].
+    /// Chirp band \[Hz\] (the shipped 0.7-4 Hz scaled by the unit's pendulum frequency) and
+    /// amplitude \[V\].
     pub chirp_f0_hz: f64,
-    /// Upper end of the chirp band [Hz].
+    /// Upper end of the chirp band \[Hz\].
     pub chirp_f1_hz: f64,
-    /// Amplitude of the chirp [V].
+    /// Amplitude of the chirp \[V\].
     pub chirp_amplitude: f64,
 }
 

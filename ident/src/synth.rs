@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use std::f64::consts::PI;
 
-/// Encoder resolution [rad]: 2048 counts per revolution.
+/// Encoder resolution \[rad\]: 2048 counts per revolution.
 pub const ENCODER_RES: f64 = 2.0 * PI / 2048.0;
 
 /// Which mechanical configuration the experiment runs on (report 2.3.1-2.3.6).
@@ -39,7 +39,7 @@ pub enum Rig {
 pub struct SynthSettings {
     /// Which rig configuration.
     pub rig: Rig,
-    /// Sample time [s].
+    /// Sample time \[s\].
     pub ts: f64,
     /// RK4 substeps per sample.
     pub substeps: usize,
@@ -53,7 +53,7 @@ pub struct SynthSettings {
     /// Quantise theta and alpha to encoder counts.
     pub quantise: bool,
     /// Standard deviation of white measurement noise on theta and alpha, added before
-    /// quantisation [rad].
+    /// quantisation \[rad\].
     pub noise_std: f64,
     /// Seed of the noise.
     pub seed: u64,

@@ -40,7 +40,7 @@ pub enum LoopEstimator {
     /// Angles passed through, rates by the filtered derivative `wc s / (s + wc)` at
     /// `cutoff_hz` (Tustin at `Ts` in the discrete model).
     FilteredDerivative {
-        /// Cutoff of the derivative filter [Hz].
+        /// Cutoff of the derivative filter \[Hz\].
         cutoff_hz: f64,
     },
     /// Linear observer: current-form discrete gain `l_current` (the one the runtime runs) and

@@ -247,7 +247,7 @@ pub struct PidReport {
     pub n: f64,
     /// The first 0 dB crossing of the loop gain [rad/s].
     pub crossover_rad_s: f64,
-    /// Phase margin at that crossing [deg].
+    /// Phase margin at that crossing \[deg\].
     pub phase_margin_deg: f64,
     /// Every closed-loop pole `[re, im]` [1/s].
     pub closed_loop_poles: Vec<[f64; 2]>,
@@ -259,7 +259,7 @@ pub struct PidReport {
 /// current form.
 #[derive(Debug, Clone, Serialize)]
 pub struct DiscreteReport {
-    /// Sample time `Ts` [s] of the discretisation.
+    /// Sample time `Ts` \[s\] of the discretisation.
     pub ts: f64,
     /// Discrete LQR gain and its z-plane poles.
     pub lqr: GainReport,

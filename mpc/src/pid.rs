@@ -114,11 +114,11 @@ impl PidGains {
         n: 20.0,
     };
 
-    /// Integral time `Ti = Kp / Ki` [s].
+    /// Integral time `Ti = Kp / Ki` \[s\].
     pub fn ti(&self) -> f64 {
         self.kp / self.ki
     }
-    /// Derivative time `Td = Kd / Kp` [s].
+    /// Derivative time `Td = Kd / Kp` \[s\].
     pub fn td(&self) -> f64 {
         self.kd / self.kp
     }

@@ -191,7 +191,7 @@ impl Default for EkfSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FilterSpec {
-    /// Cutoff of the filtered derivative [Hz] (TOML `[filter] cutoff_hz`, default 100).
+    /// Cutoff of the filtered derivative \[Hz\] (TOML `[filter] cutoff_hz`, default 100).
     pub cutoff_hz: f64,
 }
 

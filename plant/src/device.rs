@@ -80,13 +80,13 @@ pub trait QubeIo: Send {
 /// A measurement in model units.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Measurement {
-    /// Arm angle [rad], CCW from above positive.
+    /// Arm angle \[rad\], CCW from above positive.
     pub theta: f64,
-    /// Pendulum angle [rad], unwrapped, 0 hanging down.
+    /// Pendulum angle \[rad\], unwrapped, 0 hanging down.
     pub alpha: f64,
     /// Arm velocity from the tachometer [rad/s], where there is one.
     pub theta_dot_tach: Option<f64>,
-    /// Motor current in the model's sign [A].
+    /// Motor current in the model's sign \[A\].
     pub current: f64,
 }
 
@@ -122,8 +122,8 @@ impl EncoderTachCheck {
         }
     }
 
-    /// Feed one sample: `theta` [rad] from the encoder, `omega` [rad/s] from the tachometer.
-    /// Returns the disagreement [rad] when it exceeds the limit.
+    /// Feed one sample: `theta` \[rad\] from the encoder, `omega` [rad/s] from the tachometer.
+    /// Returns the disagreement \[rad\] when it exceeds the limit.
     pub fn update(&mut self, theta: f64, omega: f64) -> Option<f64> {
         if let Some((theta0, omega0)) = self.prev {
             let d_tach = 0.5 * (omega + omega0) * self.period;
@@ -133,7 +133,7 @@ impl EncoderTachCheck {
         (self.limit > 0.0 && self.err.abs() > self.limit).then_some(self.err)
     }
 
-    /// The current disagreement [rad].
+    /// The current disagreement \[rad\].
     pub fn disagreement(&self) -> f64 {
         self.err
     }
@@ -161,7 +161,7 @@ pub struct SignMap {
     pub volt_sign: f64,
     /// `I_model = current_sign * I_raw`.
     pub current_sign: f64,
-    /// Arm centre offset [rad] from calibration.
+    /// Arm centre offset \[rad\] from calibration.
     pub theta_offset: f64,
 }
 

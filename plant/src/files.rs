@@ -81,9 +81,9 @@ pub enum ReadError {
         file: PathBuf,
         /// What kind of input it was read as (the limit depends on it).
         what: &'static str,
-        /// Its size [bytes].
+        /// Its size \[bytes\].
         size: u64,
-        /// The largest size accepted for this kind [bytes].
+        /// The largest size accepted for this kind \[bytes\].
         limit: u64,
     },
     /// A text file that is not UTF-8.

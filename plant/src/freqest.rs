@@ -72,7 +72,7 @@ pub struct SineFit {
     pub w: f64,
     /// Amplitude of the sine term [unit of the signal] (non-negative).
     pub amplitude: f64,
-    /// Phase [rad] in `(-pi, pi]` of the sine term at `t = 0`.
+    /// Phase \[rad\] in `(-pi, pi]` of the sine term at `t = 0`.
     pub phase: f64,
     /// Constant offset [unit of the signal].
     pub offset: f64,
@@ -89,7 +89,7 @@ pub struct FreqEstSettings {
     pub method: FreqMethod,
     /// Known input frequency [rad/s]; `None` = estimate it from the input's spectral peak.
     pub w: Option<f64>,
-    /// Samples with `t < t_settle` are the transient and are discarded [s].
+    /// Samples with `t < t_settle` are the transient and are discarded \[s\].
     pub t_settle: f64,
     /// Fit a linear drift too (least squares only).
     pub detrend: bool,
@@ -113,7 +113,7 @@ pub struct FreqPoint {
     pub w: f64,
     /// `|Y| / |U|`.
     pub gain: f64,
-    /// `arg Y - arg U` [rad] in `(-pi, pi]`.
+    /// `arg Y - arg U` \[rad\] in `(-pi, pi]`.
     pub phase: f64,
     /// Output amplitude (to judge it against the quantisation floor).
     pub out_amplitude: f64,
@@ -125,11 +125,11 @@ pub struct FreqPoint {
 }
 
 impl FreqPoint {
-    /// Gain `20 log10 |Y/U|` [dB], the Bode magnitude.
+    /// Gain `20 log10 |Y/U|` \[dB\], the Bode magnitude.
     pub fn gain_db(&self) -> f64 {
         20.0 * self.gain.log10()
     }
-    /// Phase of `Y/U` [deg], the Bode phase (wrapped like `phase`).
+    /// Phase of `Y/U` \[deg\], the Bode phase (wrapped like `phase`).
     pub fn phase_deg(&self) -> f64 {
         self.phase.to_degrees()
     }

@@ -23,19 +23,19 @@ use std::fmt;
 /// can travel.
 pub mod hardware {
     /// The driver's analog-output range, ±15 V: the hard ceiling of every voltage setting
-    /// (`QUBE_HARDWARE.md` §0 "Motor command", §2 "Voltage clamp", [P] QS3-MAN / [S] SYSML).
+    /// (`QUBE_HARDWARE.md` §0 "Motor command", §2 "Voltage clamp", \[P\] QS3-MAN / \[S\] SYSML).
     pub const V_MAX: f64 = 15.0;
     /// Quanser's recommended range and the report's bound, the default of every limit.
     pub const V_RECOMMENDED: f64 = 10.0;
     /// The arm cannot travel further than half a turn from centre (the end stops are at
     /// about ±110–150°, `QUBE_HARDWARE.md` §2 "Arm travel"): the ceiling of arm bounds and
-    /// trip angles [deg].
+    /// trip angles \[deg\].
     pub const THETA_MAX_DEG: f64 = 180.0;
     /// The fastest loop the hardware serves: Quanser's examples run the USB task at 1 kHz;
-    /// 10 kHz leaves a decade of margin [s].
+    /// 10 kHz leaves a decade of margin \[s\].
     pub const TS_MIN: f64 = 1e-4;
     /// The slowest sample time that still controls the pendulum (its upright pole is at
-    /// about 12 rad/s) [s].
+    /// about 12 rad/s) \[s\].
     pub const TS_MAX: f64 = 0.1;
 }
 
@@ -338,13 +338,13 @@ int_value!(u8, u16, u32, u64, usize, i32, i64);
 /// and every identification experiment (the motor alone, a nearly massless pendulum) fits.
 pub mod plant {
     use super::{hardware, Limit};
-    /// Masses [kg] (the report: 0.095, 0.024).
+    /// Masses \[kg\] (the report: 0.095, 0.024).
     pub const MASS: Limit = Limit::closed(0.0, 10.0).unit("kg");
-    /// The pendulum's mass must be positive [kg].
+    /// The pendulum's mass must be positive \[kg\].
     pub const MASS_POS: Limit = Limit::above(0.0, 10.0).unit("kg");
-    /// Link lengths [m] (the report: 0.085, 0.129).
+    /// Link lengths \[m\] (the report: 0.085, 0.129).
     pub const LENGTH: Limit = Limit::above(0.0, 2.0).unit("m");
-    /// Centre-of-mass distances [m]; the arm's may be 0.
+    /// Centre-of-mass distances \[m\]; the arm's may be 0.
     pub const LENGTH_NONNEG: Limit = Limit::closed(0.0, 2.0).unit("m");
     /// Inertias [kg m^2] (the report: 1e-6 .. 3e-4).
     pub const INERTIA: Limit = Limit::closed(0.0, 1.0).unit("kg m^2");
@@ -358,17 +358,17 @@ pub mod plant {
     pub const GRAVITY: Limit = Limit::closed(1.0, 30.0).unit("m/s^2");
     /// Static friction torque [N m] (the report: 9.6e-4).
     pub const TORQUE: Limit = Limit::closed(0.0, 10.0).unit("N m");
-    /// Motor resistance [ohm] (the report: 8.4).
+    /// Motor resistance \[ohm\] (the report: 8.4).
     pub const RESISTANCE: Limit = Limit::closed(0.01, 1000.0).unit("ohm");
     /// Motor constants [V s/rad], [N m/A] (the report: 0.042).
     pub const MOTOR_CONSTANT: Limit = Limit::closed(1e-4, 10.0).unit("V s/rad");
-    /// Rotor inductance [H] (the report: 1.16e-3).
+    /// Rotor inductance \[H\] (the report: 1.16e-3).
     pub const INDUCTANCE: Limit = Limit::closed(0.0, 1.0).unit("H");
-    /// Saturation voltage [V]: no more than the driver applies.
+    /// Saturation voltage \[V\]: no more than the driver applies.
     pub const VSAT: Limit = Limit::above(0.0, hardware::V_MAX)
         .unit("V")
         .why("above the QUBE-Servo 2 driver's 15 V");
-    /// Sample time [s].
+    /// Sample time \[s\].
     pub const TS: Limit = Limit::closed(hardware::TS_MIN, hardware::TS_MAX)
         .unit("s")
         .why("too slow to control the pendulum");
@@ -377,15 +377,15 @@ pub mod plant {
 /// Ranges shared by controller and solver settings.
 pub mod common {
     use super::{hardware, work, Limit};
-    /// A voltage bound or limit [V].
+    /// A voltage bound or limit \[V\].
     pub const VOLTAGE: Limit = Limit::above(0.0, hardware::V_MAX)
         .unit("V")
         .why("above the QUBE-Servo 2 driver's 15 V");
-    /// An arm bound or trip angle [deg].
+    /// An arm bound or trip angle \[deg\].
     pub const THETA_DEG: Limit = Limit::above(0.0, hardware::THETA_MAX_DEG)
         .unit("deg")
         .why("beyond the arm's half-turn travel");
-    /// An arm bound [rad].
+    /// An arm bound \[rad\].
     pub const THETA_RAD: Limit = Limit::above(0.0, std::f64::consts::PI)
         .unit("rad")
         .why("beyond the arm's half-turn travel");
@@ -394,9 +394,9 @@ pub mod common {
     pub const WEIGHT: Limit = Limit::closed(0.0, 1e8);
     /// A weight that must be positive (R).
     pub const WEIGHT_POS: Limit = Limit::closed(1e-8, 1e8);
-    /// A duration of a run or a signal's time [s].
+    /// A duration of a run or a signal's time \[s\].
     pub const TIME: Limit = Limit::closed(0.0, 86_400.0).unit("s");
-    /// A frequency [Hz] (10 kHz: beyond any sample rate of the rig).
+    /// A frequency \[Hz\] (10 kHz: beyond any sample rate of the rig).
     pub const FREQ_HZ: Limit = Limit::above(0.0, 1e4).unit("Hz");
     /// A rate [rad/s] (the motor's no-load speed is ~570 rad/s).
     pub const RATE: Limit = Limit::above(0.0, 1e4).unit("rad/s");

@@ -125,7 +125,7 @@ pub struct Model {
     pub br: f64,
     /// Back-EMF constant `Km` [V s/rad] (kept for parameter sensitivities).
     pub km: f64,
-    /// Motor resistance `Rm` [ohm] (kept for parameter sensitivities).
+    /// Motor resistance `Rm` \[ohm\] (kept for parameter sensitivities).
     pub rm: f64,
 }
 

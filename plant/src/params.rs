@@ -63,17 +63,17 @@ pub enum ParamsError {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Params {
-    /// Rod (horizontal arm) mass [kg].
+    /// Rod (horizontal arm) mass \[kg\].
     pub mr: f64,
-    /// Pendulum mass [kg].
+    /// Pendulum mass \[kg\].
     pub mp: f64,
-    /// Length of the horizontal arm, pivot to pendulum joint [m].
+    /// Length of the horizontal arm, pivot to pendulum joint \[m\].
     pub Lr: f64,
-    /// Length of the pendulum [m].
+    /// Length of the pendulum \[m\].
     pub Lp: f64,
-    /// Arm pivot to arm centre of mass [m].
+    /// Arm pivot to arm centre of mass \[m\].
     pub lr: f64,
-    /// Pendulum pivot to pendulum centre of mass [m].
+    /// Pendulum pivot to pendulum centre of mass \[m\].
     pub lp: f64,
     /// Arm moment of inertia about its centre of mass [kg m^2].
     pub Jr: f64,
@@ -93,17 +93,17 @@ pub struct Params {
     pub g: f64,
     /// Static friction torque on theta [N m] (simulator effect, not in the design model).
     pub tau_s: f64,
-    /// Motor terminal resistance [ohm].
+    /// Motor terminal resistance \[ohm\].
     pub Rm: f64,
     /// Back-EMF constant [V s/rad]; the report's model uses it for the torque too.
     pub Km: f64,
     /// Torque constant [N m/A].
     pub Kt: f64,
-    /// Rotor inductance [H] (neglected in the model: 5 Lm/Rm << Ts).
+    /// Rotor inductance \[H\] (neglected in the model: 5 Lm/Rm << Ts).
     pub Lm: f64,
-    /// Saturation voltage [V].
+    /// Saturation voltage \[V\].
     pub Vsat: f64,
-    /// Sampling time [s].
+    /// Sampling time \[s\].
     pub Ts: f64,
     /// Whole theta-axis inertia with the pendulum down, `mr lr^2 + Jr + Jm + Jh + mp Lr^2`
     /// [kg m^2]. Used as is when given (the SEM identifies it directly); computed when absent.

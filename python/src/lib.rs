@@ -4,7 +4,7 @@
 //! FHOCP solve, scenario run, campaign and log reader), converted to numpy arrays and dicts.
 //! Errors are raised as `qube.QubeError` with the one-line message the CLI prints after
 //! `error: `. Long calls (solves, runs, campaigns) release the GIL; a Python controller takes
-//! it back for its callback only ([`PyController`]).
+//! it back for its callback only (`PyController`).
 
 #![warn(missing_docs)]
 use numpy::{Complex64, PyArray1, PyArrayMethods};

@@ -28,7 +28,7 @@ pub trait Estimator: Send {
         self.predict(u_prev);
         self.correct(theta, alpha, [true, true])
     }
-    /// The estimated input disturbance [V] after the last update (the offset-free Kalman
+    /// The estimated input disturbance \[V\] after the last update (the offset-free Kalman
     /// filter's; 0 for estimators without a disturbance model). The state feedback cancels it.
     fn input_disturbance(&self) -> f64 {
         0.0

@@ -29,16 +29,16 @@ pub struct RunOptions {
     pub live_started: Option<fn(&str)>,
 }
 
-/// Percentiles of a timing series [us].
+/// Percentiles of a timing series \[us\].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Percentiles {
-    /// Median [us].
+    /// Median \[us\].
     pub p50: f64,
-    /// 99th percentile [us].
+    /// 99th percentile \[us\].
     pub p99: f64,
-    /// 99.9th percentile [us].
+    /// 99.9th percentile \[us\].
     pub p999: f64,
-    /// Largest value [us].
+    /// Largest value \[us\].
     pub max: f64,
 }
 
@@ -63,14 +63,14 @@ pub struct MissesByPhase {
 /// The worst (latest-ending) deadline miss.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct WorstMiss {
-    /// Time of the tick [s] from the start of the run.
+    /// Time of the tick \[s\] from the start of the run.
     pub t_s: f64,
     /// Tick index.
     pub k: u64,
     /// The phase charged with the miss (`wake`, `read`, `estimate`, `decide`, `write`,
     /// `prepare`).
     pub phase: String,
-    /// How far past its deadline the tick ended [us].
+    /// How far past its deadline the tick ended \[us\].
     pub late_us: f64,
 }
 
@@ -83,7 +83,7 @@ pub struct RealtimeSummary {
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
-    /// The wake-up's spin margin [us] (None: the device paces the loop).
+    /// The wake-up's spin margin \[us\] (None: the device paces the loop).
     pub spin_margin_us: Option<f64>,
     /// Page faults of the loop thread from the first tick to the last.
     pub minor_faults: u64,
@@ -94,7 +94,7 @@ pub struct RealtimeSummary {
 /// One transition as the summary prints it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TransitionSummary {
-    /// Time of the transition [s].
+    /// Time of the transition \[s\].
     pub t_s: f64,
     /// Mode before.
     pub from: String,
@@ -107,7 +107,7 @@ pub struct TransitionSummary {
 /// One fault.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FaultSummary {
-    /// Time the fault latched [s].
+    /// Time the fault latched \[s\].
     pub t_s: f64,
     /// The fault's name.
     pub fault: String,
@@ -118,7 +118,7 @@ pub struct FaultSummary {
 pub struct Summary {
     /// The scenario's name.
     pub scenario: String,
-    /// Length of the run [s] (shorter than the scenario's when it ended early).
+    /// Length of the run \[s\] (shorter than the scenario's when it ended early).
     pub duration_s: f64,
     /// `simulated` or `realtime`.
     pub clock: String,
@@ -127,15 +127,15 @@ pub struct Summary {
     /// The pendulum was handed over to the stabiliser from a swing-up (or, for a balance
     /// start, the stabiliser engaged).
     pub caught: bool,
-    /// Time of the catch [s] (`None` if never caught).
+    /// Time of the catch \[s\] (`None` if never caught).
     pub t_catch_s: Option<f64>,
-    /// Largest `|theta|` over the run [deg] (the report's bound is 120).
+    /// Largest `|theta|` over the run \[deg\] (the report's bound is 120).
     pub max_abs_theta_deg: f64,
-    /// Largest `|V|` applied over the run [V] (the amplifier's bound is 10).
+    /// Largest `|V|` applied over the run \[V\] (the amplifier's bound is 10).
     pub max_abs_v: f64,
     /// Distance of alpha from upright at the end, or null if not balancing.
     pub final_alpha_err_deg: Option<f64>,
-    /// RMS of theta - theta_ref over the run [deg].
+    /// RMS of theta - theta_ref over the run \[deg\].
     pub rms_theta_err_deg: f64,
     /// Ticks that ended after their deadline.
     pub deadline_misses: u64,
@@ -151,9 +151,9 @@ pub struct Summary {
     /// The measurement validation: rejected samples (ticks with an angle rejected), by
     /// cause (angle-ticks), and the ride-throughs.
     pub validation: ValidationSummary,
-    /// Read-to-write time of the tick (wake-up to the end of the write) [us].
+    /// Read-to-write time of the tick (wake-up to the end of the write) \[us\].
     pub tick_us: Percentiles,
-    /// The post-write phase (controllers' preparation for the next sample) [us].
+    /// The post-write phase (controllers' preparation for the next sample) \[us\].
     pub post_write_us: Percentiles,
     /// Wake-up latency (real time only).
     pub wake_us: Option<Percentiles>,
@@ -190,9 +190,9 @@ pub struct ValidationSummary {
     pub rejected_by_cause: std::collections::BTreeMap<String, u64>,
     /// Rejections that ended with valid samples inside the ride-through window.
     pub ridden_through: u64,
-    /// The longest of those [ticks].
+    /// The longest of those \[ticks\].
     pub longest_ride_through: u32,
-    /// The window [ticks]: a longer rejection latches its fault.
+    /// The window \[ticks\]: a longer rejection latches its fault.
     pub ride_through_ticks: u32,
 }
 

@@ -13,9 +13,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
-    /// Voltage clamp [V] (the report's and Quanser's recommended 10 V).
+    /// Voltage clamp \[V\] (the report's and Quanser's recommended 10 V).
     pub vsat: f64,
-    /// Trip angle of the arm from centre [deg].
+    /// Trip angle of the arm from centre \[deg\].
     pub theta_trip_deg: f64,
     /// Ticks in a row an angle may be rejected by the measurement validation (stale, NaN,
     /// implausible, frozen count) while the estimators predict through it; one more latches
@@ -23,10 +23,10 @@ pub struct SafetyConfig {
     pub ride_through_ticks: u32,
     /// Ticks without a successful write before the host watchdog stops the motor.
     pub watchdog_ticks: u32,
-    /// Encoder/tachometer disagreement that latches a fault [deg] (0 = off; checked only when
+    /// Encoder/tachometer disagreement that latches a fault \[deg\] (0 = off; checked only when
     /// the device reports a tachometer): see [`EncoderTachCheck`].
     pub tach_check_deg: f64,
-    /// Leak time constant of that check [s].
+    /// Leak time constant of that check \[s\].
     pub tach_check_tau_s: f64,
     /// The measurement validation's thresholds (`[safety.validation]`).
     pub validation: ValidationConfig,
@@ -114,7 +114,7 @@ pub struct Safety {
 }
 
 impl Safety {
-    /// The layer for a loop of sample period `ts` [s] (the tachometer check integrates over it).
+    /// The layer for a loop of sample period `ts` \[s\] (the tachometer check integrates over it).
     pub fn new(cfg: SafetyConfig, ts: f64) -> Self {
         Self {
             tach: EncoderTachCheck::new(cfg.tach_check_deg, cfg.tach_check_tau_s, ts),
@@ -139,7 +139,7 @@ impl Safety {
         &self.ceiling
     }
 
-    /// Change the voltage clamp [V] and the arm trip angle [deg] while running (live
+    /// Change the voltage clamp \[V\] and the arm trip angle \[deg\] while running (live
     /// steering), each within `(0, the value the layer was built with]`: a limit can be
     /// lowered and restored, never raised above the file's. A trip angle below the arm's
     /// present angle trips on the next tick. Between ticks; allocation-free.

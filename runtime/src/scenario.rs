@@ -66,7 +66,7 @@ pub struct Scenario {
     /// Free text for the summary and the log (TOML `description`, default empty).
     #[serde(default)]
     pub description: String,
-    /// Length of the run [s].
+    /// Length of the run \[s\].
     pub duration_s: f64,
     /// Simulated time (as fast as possible) or real time (TOML `clock`, default `simulated`).
     #[serde(default)]
@@ -85,7 +85,7 @@ pub struct Scenario {
     /// Safety limits (default: `vsat` from the parameters' `Vsat`, trip at 120 deg).
     #[serde(default)]
     pub safety: Option<SafetyConfig>,
-    /// Arm reference theta_ref(t) [rad].
+    /// Arm reference theta_ref(t) \[rad\].
     #[serde(default)]
     pub reference: Signal,
     /// Constant-frequency sines added to `reference`, one per segment: a closed-loop
@@ -179,7 +179,7 @@ pub struct ControllerSpec {
 pub enum EstimatorSpec {
     /// Filtered derivative (8.2.1).
     Fd {
-        /// Filter cutoff [Hz] (default 100, the report's).
+        /// Filter cutoff \[Hz\] (default 100, the report's).
         #[serde(default = "default_fd_cutoff")]
         cutoff_hz: f64,
     },
@@ -259,7 +259,7 @@ pub enum SwingUpSpec {
         /// Fraction of an observed energy miss corrected per swing (`law = "adaptive"`).
         #[serde(default)]
         adapt_gain: Option<f64>,
-        /// `|theta|` [deg] where the energy term starts to fade and where it is off
+        /// `|theta|` \[deg\] where the energy term starts to fade and where it is off
         /// (`law = "adaptive"`).
         #[serde(default)]
         arm_gate_deg: Option<[f64; 2]>,
@@ -385,7 +385,7 @@ pub struct PidSource {
     /// Wanted crossover [rad/s] (default 4).
     #[serde(default)]
     pub crossover_rad_s: Option<f64>,
-    /// Wanted phase margin [deg] (default 75).
+    /// Wanted phase margin \[deg\] (default 75).
     #[serde(default)]
     pub phase_margin_deg: Option<f64>,
     /// `Ti / Td` (default 4: coincident real PID zeros).
@@ -990,7 +990,7 @@ fn poles4(p: &Option<Vec<[f64; 2]>>, default: [C64; 4]) -> Result<[C64; 4], Stri
 pub enum EstimatorDesign {
     /// Filtered derivative (report section 8.2.1).
     Fd {
-        /// Cutoff [Hz].
+        /// Cutoff \[Hz\].
         cutoff_hz: f64,
     },
     /// Continuous-time observer poles around upright.

@@ -28,7 +28,7 @@ pub struct MpcSpec {
     /// Trajectory reference (`t`, `u`, `x` JSON), relative to the scenario file.
     #[serde(default)]
     pub file: Option<PathBuf>,
-    /// Set-point reference: the arm at `theta_ref` [rad] with the pendulum up.
+    /// Set-point reference: the arm at `theta_ref` \[rad\] with the pendulum up.
     #[serde(default)]
     pub theta_ref: Option<f64>,
     /// [`LtvSettings`] keys; missing keys take the defaults.
@@ -156,7 +156,7 @@ pub fn build_with_solver<S: BudgetedSolver + Send + 'static>(
 pub enum BalanceSpec {
     /// The set-point LTV-MPC.
     Mpc {
-        /// The set-point arm angle [rad] (TOML `theta_ref`, default 0).
+        /// The set-point arm angle \[rad\] (TOML `theta_ref`, default 0).
         #[serde(default)]
         theta_ref: Option<f64>,
         /// The MPC's settings (TOML keys of `qube_mpc::ltv::LtvSettings`, default its defaults).

@@ -23,11 +23,11 @@ pub struct Sines {
     /// along a sweep.
     #[serde(default)]
     pub amplitudes: Option<Vec<f64>>,
-    /// The frequencies [Hz], one per segment (TOML `freqs_hz`).
+    /// The frequencies \[Hz\], one per segment (TOML `freqs_hz`).
     pub freqs_hz: Vec<f64>,
-    /// Length of each segment [s] (TOML `segment_s`).
+    /// Length of each segment \[s\] (TOML `segment_s`).
     pub segment_s: f64,
-    /// Start of the first segment [s] (TOML `t0`, default 0).
+    /// Start of the first segment \[s\] (TOML `t0`, default 0).
     #[serde(default)]
     pub t0: f64,
     /// Constant added throughout (TOML `offset`, default 0).
@@ -74,7 +74,7 @@ impl Sines {
         Ok(())
     }
 
-    /// End of the last segment [s].
+    /// End of the last segment \[s\].
     pub fn t_end(&self) -> f64 {
         self.t0 + self.segment_s * self.freqs_hz.len() as f64
     }
@@ -111,7 +111,7 @@ pub enum Signal {
     Step {
         /// Height of the step.
         amplitude: f64,
-        /// Time of the step [s] (default 0).
+        /// Time of the step \[s\] (default 0).
         #[serde(default)]
         t0: f64,
         /// Value before the step (default 0).
@@ -122,9 +122,9 @@ pub enum Signal {
     Pulse {
         /// Height of the pulse.
         amplitude: f64,
-        /// Start of the pulse [s].
+        /// Start of the pulse \[s\].
         t0: f64,
-        /// Width of the pulse [s].
+        /// Width of the pulse \[s\].
         width_s: f64,
         /// Value outside the pulse (default 0).
         #[serde(default)]
@@ -134,9 +134,9 @@ pub enum Signal {
     Square {
         /// Half the peak-to-peak swing.
         amplitude: f64,
-        /// Period [s].
+        /// Period \[s\].
         period_s: f64,
-        /// Start [s] (default 0).
+        /// Start \[s\] (default 0).
         #[serde(default)]
         t0: f64,
         /// Centre value (default 0).
@@ -147,9 +147,9 @@ pub enum Signal {
     Sine {
         /// Amplitude.
         amplitude: f64,
-        /// Frequency [Hz].
+        /// Frequency \[Hz\].
         freq_hz: f64,
-        /// Start [s] (default 0).
+        /// Start \[s\] (default 0).
         #[serde(default)]
         t0: f64,
         /// Centre value (default 0).
@@ -161,10 +161,10 @@ pub enum Signal {
     Ramp {
         /// Slope [unit/s].
         slope: f64,
-        /// Start of the ramp [s] (default 0).
+        /// Start of the ramp \[s\] (default 0).
         #[serde(default)]
         t0: f64,
-        /// End of the ramp [s]; the value is held after it.
+        /// End of the ramp \[s\]; the value is held after it.
         t1: f64,
         /// Value before the ramp (default 0).
         #[serde(default)]
@@ -176,9 +176,9 @@ pub enum Signal {
     Sawtooth {
         /// Amplitude.
         amplitude: f64,
-        /// Period [s].
+        /// Period \[s\].
         period_s: f64,
-        /// Start [s] (default 0).
+        /// Start \[s\] (default 0).
         #[serde(default)]
         t0: f64,
         /// Centre value (default 0).
@@ -191,14 +191,14 @@ pub enum Signal {
     Chirp {
         /// Amplitude.
         amplitude: f64,
-        /// Frequency at `t0` [Hz].
+        /// Frequency at `t0` \[Hz\].
         f0_hz: f64,
-        /// Frequency at `t1` [Hz].
+        /// Frequency at `t1` \[Hz\].
         f1_hz: f64,
-        /// Start of the sweep [s] (default 0).
+        /// Start of the sweep \[s\] (default 0).
         #[serde(default)]
         t0: f64,
-        /// End of the sweep [s].
+        /// End of the sweep \[s\].
         t1: f64,
         /// Centre value (default 0).
         #[serde(default)]
@@ -473,10 +473,10 @@ impl Signal {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DisturbanceTarget {
-    /// Added to the measured arm angle [rad] that the estimator and controllers see (the
+    /// Added to the measured arm angle \[rad\] that the estimator and controllers see (the
     /// report's 9.5 robustness test: a 1 Hz, 0.3 rad sine from t = 10 s).
     Theta,
-    /// Added to the applied motor voltage [V] (an input disturbance; the sum is clamped to
+    /// Added to the applied motor voltage \[V\] (an input disturbance; the sum is clamped to
     /// Vsat again, as the amplifier would).
     Voltage,
 }
@@ -485,7 +485,7 @@ pub enum DisturbanceTarget {
 /// `flatten`; the flattened [`Signal`] rejects unknown keys itself.)
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Disturbance {
-    /// What the disturbance is added to (TOML `target`: `theta` [rad] or `voltage` [V]).
+    /// What the disturbance is added to (TOML `target`: `theta` \[rad\] or `voltage` \[V\]).
     pub target: DisturbanceTarget,
     /// The signal (TOML `kind` and its keys, as in `[reference]`).
     #[serde(flatten)]

@@ -55,9 +55,9 @@ pub struct SupervisorConfig {
     /// What the run starts with (TOML `[supervisor] start`: `swing_up`, default, `balance` or
     /// `track`).
     pub start: StartMode,
-    /// Motor-off hold at start-up [s] (lets the estimator settle).
+    /// Motor-off hold at start-up \[s\] (lets the estimator settle).
     pub idle_s: f64,
-    /// Catch window half-width around upright [deg].
+    /// Catch window half-width around upright \[deg\].
     pub catch_angle_deg: f64,
     /// Catch window bound on |alpha_dot| [rad/s].
     pub catch_rate: f64,
@@ -70,13 +70,13 @@ pub struct SupervisorConfig {
     /// full voltage to turn it round, which on a heavy arm runs the arm out of travel, so such
     /// a pass is left to the swing-up unless it is this slow.
     pub catch_receding_rate: f64,
-    /// Time in `Catch` before `Balance` [s].
+    /// Time in `Catch` before `Balance` \[s\].
     pub settle_s: f64,
-    /// A pendulum further than this from upright while balancing has fallen [deg].
+    /// A pendulum further than this from upright while balancing has fallen \[deg\].
     pub fall_angle_deg: f64,
-    /// Motor-off hold after a fall before swinging up again [s].
+    /// Motor-off hold after a fall before swinging up again \[s\].
     pub fall_hold_s: f64,
-    /// Time budget of the non-stabiliser controllers [us]; enforced in real time only (in
+    /// Time budget of the non-stabiliser controllers \[us\]; enforced in real time only (in
     /// simulated time it would make runs depend on the host's speed).
     pub budget_us: Option<f64>,
     /// Ticks in a row the running stabiliser may fail (a late or failed solve) while its last

@@ -72,7 +72,7 @@ pub struct TickTiming {
 pub struct TickRecord {
     /// Tick index.
     pub k: u64,
-    /// Time of the tick [s].
+    /// Time of the tick \[s\].
     pub t: f64,
     /// The simulator's true state (`None` on hardware).
     pub true_state: Option<[f64; 4]>,
@@ -84,15 +84,15 @@ pub struct TickRecord {
     pub read_ok: bool,
     /// Converted measurement (model units, before any additive disturbance).
     pub theta: f64,
-    /// Converted pendulum angle [rad] (0 hanging down).
+    /// Converted pendulum angle \[rad\] (0 hanging down).
     pub alpha: f64,
     /// The estimate the controller used.
     pub est: [f64; 4],
-    /// The arm reference [rad].
+    /// The arm reference \[rad\].
     pub theta_ref: f64,
-    /// The voltage the controller asked for [V].
+    /// The voltage the controller asked for \[V\].
     pub v_requested: f64,
-    /// The voltage the safety layer let through [V].
+    /// The voltage the safety layer let through \[V\].
     pub v_applied: f64,
     /// The supervisor's mode.
     pub mode: Mode,
@@ -108,7 +108,7 @@ pub struct TickRecord {
 /// A tick on which the measurement validation rejected an angle or ended a ride-through.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValidationRecord {
-    /// Time of the tick [s].
+    /// Time of the tick \[s\].
     pub t: f64,
     /// Tick index.
     pub k: u64,
@@ -118,11 +118,11 @@ pub struct ValidationRecord {
     pub cause: [Option<crate::validate::Rejection>; 2],
     /// Consecutive rejected ticks per angle.
     pub run: [u32; 2],
-    /// The ride-through that ended on this tick [ticks].
+    /// The ride-through that ended on this tick \[ticks\].
     pub ridden_through: Option<u32>,
-    /// The tested deviation and its bound per angle [rad] (NaN: no test ran).
+    /// The tested deviation and its bound per angle \[rad\] (NaN: no test ran).
     pub residual: [f64; 2],
-    /// The bound each deviation was tested against [rad] (NaN: no test ran).
+    /// The bound each deviation was tested against \[rad\] (NaN: no test ran).
     pub bound: [f64; 2],
     /// The fault this tick latched (the rejection outlasted the window).
     pub latched: Option<Fault>,
@@ -139,7 +139,7 @@ pub enum Record {
     Transition(Transition),
     /// A latched fault.
     Fault {
-        /// Time [s].
+        /// Time \[s\].
         t: f64,
         /// Tick index.
         k: u64,
@@ -150,7 +150,7 @@ pub enum Record {
     Miss(crate::rt::miss::MissEvent),
     /// Sent once at the end: the number of records the queue dropped.
     End {
-        /// Time [s].
+        /// Time \[s\].
         t: f64,
         /// Records dropped.
         dropped: u64,
@@ -158,7 +158,7 @@ pub enum Record {
     /// The active controller's plan at the scene's rate (drives `/scene` and `/tf`; the tick
     /// record of the same `k` comes first).
     Plan {
-        /// Time [s].
+        /// Time \[s\].
         t: f64,
         /// Tick index.
         k: u64,

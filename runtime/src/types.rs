@@ -247,7 +247,7 @@ impl std::fmt::Display for Phase {
 /// One recorded mode change.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Transition {
-    /// Time of the change [s] since the start of the run.
+    /// Time of the change \[s\] since the start of the run.
     pub t: f64,
     /// Tick index.
     pub k: u64,

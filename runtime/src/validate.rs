@@ -95,12 +95,12 @@ impl Rejection {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ValidationConfig {
-    /// Quantisation and noise allowance of the jump test [counts].
+    /// Quantisation and noise allowance of the jump test \[counts\].
     pub jump_counts: f64,
     /// Factor on the model's acceleration bound in the jump test (parameter spread,
     /// unmodelled friction and disturbances).
     pub accel_margin: f64,
-    /// A held count is frozen when the model predicts it moved further than this [counts]
+    /// A held count is frozen when the model predicts it moved further than this \[counts\]
     /// (plus the uncertainty terms below); 0 turns the frozen-count test off.
     pub frozen_counts: f64,
     /// Rate uncertainty of the prediction of a held count, beyond the rate's quantisation
@@ -176,7 +176,7 @@ pub struct SampleIn<'a> {
     pub y: [f64; 2],
     /// The estimate the controller used on the previous tick.
     pub x_prev: State,
-    /// The voltage applied over the period(s) before this sample [V].
+    /// The voltage applied over the period(s) before this sample \[V\].
     pub u_prev: f64,
 }
 
@@ -194,9 +194,9 @@ pub struct Verdict {
     /// This tick ended a ride-through: every angle is valid again after this many rejected
     /// ticks (the longest run).
     pub ridden_through: Option<u32>,
-    /// Per angle: the tested deviation and its bound [rad] (NaN where no test ran).
+    /// Per angle: the tested deviation and its bound \[rad\] (NaN where no test ran).
     pub residual: [f64; 2],
-    /// The bound each deviation was tested against [rad] (NaN: no test ran).
+    /// The bound each deviation was tested against \[rad\] (NaN: no test ran).
     pub bound: [f64; 2],
 }
 
@@ -216,7 +216,7 @@ pub struct ValidationStats {
     pub rejected_by_cause: [u64; 4],
     /// Ride-throughs: rejections that ended with valid samples inside the window.
     pub ridden_through: u64,
-    /// The longest ride-through [ticks].
+    /// The longest ride-through \[ticks\].
     pub longest_ride_through: u32,
 }
 
@@ -335,7 +335,7 @@ impl MeasurementValidator {
         &self.stats
     }
 
-    /// The ride-through window [ticks].
+    /// The ride-through window \[ticks\].
     pub fn ride_through_ticks(&self) -> u32 {
         self.ride_through
     }

@@ -29,7 +29,7 @@ pub struct CampaignArgs {
     /// Run only shard I of N (0-based), e.g. `--shard 0/4`; writes a shard result JSON.
     #[arg(long)]
     pub shard: Option<String>,
-    /// Output directory (default: out/campaigns/<name>).
+    /// Output directory (default: out/campaigns/NAME, the campaign's name).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Failing runs kept as artefacts (default: the campaign's `keep_failures`).

@@ -25,16 +25,16 @@ pub struct RunArgs {
     /// Run index for `--from-campaign`.
     #[arg(long, requires = "from_campaign")]
     pub index: Option<u64>,
-    /// MCAP log path (default: out/<scenario>.mcap).
+    /// MCAP log path (default: out/SCENARIO.mcap, the scenario's name).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Run on the real-time clock (absolute 2 ms deadlines) whatever the scenario says.
     #[arg(long)]
     pub realtime: bool,
-    /// Run for this long instead of the scenario's `duration_s` [s] (e.g. a soak).
+    /// Run for this long instead of the scenario's `duration_s` \[s\] (e.g. a soak).
     #[arg(long, conflicts_with = "from_campaign")]
     pub duration: Option<f64>,
-    /// Plot path (default: out/<scenario>.png).
+    /// Plot path (default: out/SCENARIO.png).
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// Do not write the plot.

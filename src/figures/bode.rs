@@ -1,6 +1,6 @@
 //! Bode figures like the report's figures 18, 19, 26 and 34-37: model curves as lines (solid or
 //! dashed),
-//! measured points as circles, simulated points as crosses; magnitude [dB] above, phase [deg]
+//! measured points as circles, simulated points as crosses; magnitude \[dB\] above, phase \[deg\]
 //! below, log frequency axis in rad/s. PNG or SVG by the file extension.
 
 use plotters::coord::Shift;

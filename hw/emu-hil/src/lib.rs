@@ -844,7 +844,7 @@ pub unsafe extern "C" fn hil_write(
     0
 }
 
-/// `hil_read_encoder(card, channels, n, buffer)`: encoder 0 (arm) and 1 (pendulum) [counts].
+/// `hil_read_encoder(card, channels, n, buffer)`: encoder 0 (arm) and 1 (pendulum) \[counts\].
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_encoder(
     card: *mut c_void,
@@ -896,7 +896,7 @@ pub unsafe extern "C" fn hil_read_digital(
     })())
 }
 
-/// `hil_read_analog(card, channels, n, buffer)`: channel 0, the motor current [A].
+/// `hil_read_analog(card, channels, n, buffer)`: channel 0, the motor current \[A\].
 #[no_mangle]
 pub unsafe extern "C" fn hil_read_analog(
     card: *mut c_void,
@@ -1100,7 +1100,7 @@ pub unsafe extern "C" fn hil_task_set_buffer_overflow_mode(
     }))
 }
 
-/// `hil_task_start(task, clock, frequency, samples)`: start sampling at `frequency` [Hz].
+/// `hil_task_start(task, clock, frequency, samples)`: start sampling at `frequency` \[Hz\].
 #[no_mangle]
 pub unsafe extern "C" fn hil_task_start(
     task: *mut c_void,
@@ -1358,7 +1358,7 @@ pub unsafe extern "C" fn hil_watchdog_set_digital_expiration_state(
     )
 }
 
-/// `hil_watchdog_start(card, timeout)`: arm the watchdog with `timeout` [s].
+/// `hil_watchdog_start(card, timeout)`: arm the watchdog with `timeout` \[s\].
 #[no_mangle]
 pub unsafe extern "C" fn hil_watchdog_start(card: *mut c_void, timeout: f64) -> TError {
     wd_card(card, HIL_WATCHDOG_START, |c| {

@@ -68,7 +68,7 @@ pub struct HilConfig {
     pub library: Option<String>,
     /// Task buffer size in samples (default: one second's worth, like PAL).
     pub samples_in_buffer: Option<u32>,
-    /// HIL watchdog timeout [s], used when the board supports the watchdog.
+    /// HIL watchdog timeout \[s\], used when the board supports the watchdog.
     pub watchdog_timeout_s: f64,
     /// More missed samples (OVERWRITE-mode overflows) than this makes `read` fail.
     pub max_overflows: u32,

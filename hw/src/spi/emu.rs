@@ -20,7 +20,7 @@ use std::time::Instant;
 pub enum PeerClock {
     /// `dt` seconds per motor-writing frame.
     Stepped {
-        /// Time step per frame [s].
+        /// Time step per frame \[s\].
         dt: f64,
     },
     /// Wall-clock time between frames (capped at 0.1 s per frame).

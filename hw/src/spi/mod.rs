@@ -37,7 +37,7 @@ pub enum SpiLatency {
 pub struct SpiConfig {
     /// spidev device node.
     pub path: String,
-    /// Bus clock [Hz] (Quanser's examples: 1 MHz).
+    /// Bus clock \[Hz\] (Quanser's examples: 1 MHz).
     pub speed_hz: u32,
     /// Latency option.
     pub latency: SpiLatency,

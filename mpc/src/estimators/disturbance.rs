@@ -18,7 +18,7 @@ use crate::lqr::{DesignError, LinearPlant};
 use nalgebra::{Matrix2x5, Matrix4, Matrix5, Matrix5x2, Vector2, Vector4, Vector5};
 use qube_plant::State;
 
-/// The offset-free Kalman filter: the pendulum states plus an input disturbance `d` [V]
+/// The offset-free Kalman filter: the pendulum states plus an input disturbance `d` \[V\]
 /// (`V_effective = V + d`), predicted and corrected in current form each tick; the
 /// disturbance estimate lets the controller cancel a constant input offset.
 #[derive(Debug, Clone, PartialEq)]

@@ -47,7 +47,7 @@ pub trait Estimator {
     }
     /// The current estimate.
     fn state(&self) -> &State;
-    /// The estimated input disturbance [V] (what the plant adds to the applied voltage), for
+    /// The estimated input disturbance \[V\] (what the plant adds to the applied voltage), for
     /// a controller that cancels it; 0 for estimators without a disturbance model.
     fn input_disturbance(&self) -> f64 {
         0.0

@@ -223,7 +223,7 @@ pub struct QpArtefact {
     pub version: u32,
     /// The backend that ran the tick.
     pub solver: String,
-    /// Time of the sample [s].
+    /// Time of the sample \[s\].
     pub t: Num,
     /// The estimate as it entered the QP (after branch alignment).
     pub estimate: Mat,

@@ -121,9 +121,9 @@ pub enum FallbackReason {
 /// The typed result of one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum TickOutcome {
-    /// Apply `u` [V]; `iterations` and wall `time` of the QP solve.
+    /// Apply `u` \[V\]; `iterations` and wall `time` of the QP solve.
     Solved {
-        /// Voltage to apply [V].
+        /// Voltage to apply \[V\].
         u: f64,
         /// QP solver iterations.
         iterations: usize,
@@ -349,7 +349,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn nominal_states(&self) -> &[State] {
         &self.xbar
     }
-    /// The nominal inputs (one per stage) [V].
+    /// The nominal inputs (one per stage) \[V\].
     pub fn nominal_inputs(&self) -> &[f64] {
         &self.ubar
     }

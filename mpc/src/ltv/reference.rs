@@ -96,11 +96,11 @@ impl RefTrajectory {
         })
     }
 
-    /// Time of the first sample [s].
+    /// Time of the first sample \[s\].
     pub fn t0(&self) -> f64 {
         self.t0
     }
-    /// Sample interval [s].
+    /// Sample interval \[s\].
     pub fn dt(&self) -> f64 {
         self.dt
     }
@@ -112,7 +112,7 @@ impl RefTrajectory {
     pub fn states(&self) -> &[State] {
         &self.x
     }
-    /// The reference inputs [V], one per interval.
+    /// The reference inputs \[V\], one per interval.
     pub fn inputs(&self) -> &[f64] {
         &self.u
     }
@@ -144,11 +144,11 @@ impl RefTrajectory {
 /// The reference of the MPC.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Reference {
-    /// Balance upright (alpha = pi) with the arm at `theta` [rad].
+    /// Balance upright (alpha = pi) with the arm at `theta` \[rad\].
     SetPoint {
-        /// Arm angle of the set point [rad].
+        /// Arm angle of the set point \[rad\].
         theta: f64,
-        /// The input that holds the pendulum there [V] (non-zero against the cable stiffness).
+        /// The input that holds the pendulum there \[V\] (non-zero against the cable stiffness).
         u: f64,
     },
     /// Track a time-indexed trajectory.

@@ -22,7 +22,7 @@ pub enum LtvSettingsError {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LtvSettings {
-    /// The loop's sample time (one tick) and the integrator step [s].
+    /// The loop's sample time (one tick) and the integrator step \[s\].
     pub ts: f64,
     /// Stage length in ticks: each stage lasts `stage_ticks * ts` with its input held.
     pub stage_ticks: usize,
@@ -36,9 +36,9 @@ pub struct LtvSettings {
     pub r: f64,
     /// Scale on the DARE terminal cost (1 = the infinite-horizon LQR cost-to-go).
     pub terminal_scale: f64,
-    /// Hard input bound |V| <= vsat [V].
+    /// Hard input bound |V| <= vsat \[V\].
     pub vsat: f64,
-    /// Soft arm-angle bound |theta| <= theta_max [rad] (finite: the bound is the point).
+    /// Soft arm-angle bound |theta| <= theta_max \[rad\] (finite: the bound is the point).
     pub theta_max: f64,
     /// L1 weight of the theta-bound slack (per stage, per rad). It makes the penalty exact:
     /// larger than any multiplier of the bound, the soft solution equals the hard one whenever
@@ -66,12 +66,12 @@ pub struct LtvSettings {
     pub realtime: bool,
     /// Catch set of the MPC: when the estimate's alpha is further than this from the reference
     /// (after branch alignment), the linearisation is not trusted and the tick falls back with
-    /// `OutsideCatchSet` [rad]. `None` disables the check.
+    /// `OutsideCatchSet` \[rad\]. `None` disables the check.
     pub max_alpha_error: Option<f64>,
-    /// Same for theta [rad].
+    /// Same for theta \[rad\].
     pub max_theta_error: Option<f64>,
     /// Hysteresis of the reference-branch choice: the reference's alpha moves to another 2 pi
-    /// branch only when the nominal is more than `pi + branch_hysteresis` away from it [rad].
+    /// branch only when the nominal is more than `pi + branch_hysteresis` away from it \[rad\].
     pub branch_hysteresis: f64,
 }
 
@@ -100,7 +100,7 @@ impl Default for LtvSettings {
 }
 
 impl LtvSettings {
-    /// Stage length `stage_ticks * ts` [s].
+    /// Stage length `stage_ticks * ts` \[s\].
     pub fn stage_len(&self) -> f64 {
         self.stage_ticks as f64 * self.ts
     }

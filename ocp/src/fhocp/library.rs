@@ -53,7 +53,7 @@ pub enum LibraryError {
 pub struct Frame {
     /// The stored plan is mirrored: `(x, V) -> (-x, -V)`.
     pub mirrored: bool,
-    /// Then alpha is shifted by this multiple of `2 pi` [rad].
+    /// Then alpha is shifted by this multiple of `2 pi` \[rad\].
     pub alpha_offset: f64,
 }
 
@@ -147,7 +147,7 @@ impl Metric {
 pub struct LibraryPlan {
     /// Shooting nodes `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s], `N + 1` of them.
     pub x: Vec<[f64; 4]>,
-    /// Voltages [V] held over each of the `N` intervals.
+    /// Voltages \[V\] held over each of the `N` intervals.
     pub u: Vec<f64>,
     /// The upright state the plan ends at (alpha = pi plus a multiple of `2 pi`).
     pub target: [f64; 4],
@@ -172,7 +172,7 @@ pub struct Neighbour {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlanLibrary {
-    /// Control interval of every plan [s].
+    /// Control interval of every plan \[s\].
     pub dt: f64,
     /// Distance metric of [`PlanLibrary::nearest`] (weights on the state's components).
     pub metric: Metric,
@@ -363,11 +363,11 @@ pub fn anchor_states(count: usize, theta_max: f64, rate_max: f64) -> Vec<State> 
 /// Anything a warm start can be sampled from: a state and a held input at a time from its
 /// start, for times within its horizon.
 pub trait GuessSource {
-    /// Length of the source [s]: times past it are held at the end.
+    /// Length of the source \[s\]: times past it are held at the end.
     fn horizon(&self) -> f64;
-    /// State `[theta, alpha, theta_dot, alpha_dot]` at time `t` [s] from the source's start.
+    /// State `[theta, alpha, theta_dot, alpha_dot]` at time `t` \[s\] from the source's start.
     fn state_at(&self, t: f64) -> State;
-    /// Input [V] applied at time `t` [s] from the source's start.
+    /// Input \[V\] applied at time `t` \[s\] from the source's start.
     fn input_at(&self, t: f64) -> f64;
 }
 
@@ -387,7 +387,7 @@ impl GuessSource for Trajectory {
 pub struct PlanView<'a> {
     /// The plan.
     pub plan: &'a LibraryPlan,
-    /// Its control interval [s] (the library's `dt`).
+    /// Its control interval \[s\] (the library's `dt`).
     pub dt: f64,
 }
 

@@ -94,7 +94,7 @@ pub const PHASE2_MAX_ITER: usize = 30;
 pub struct SearchStep {
     /// 1 or 2.
     pub phase: u8,
-    /// Horizon `T` tried [s].
+    /// Horizon `T` tried \[s\].
     pub t: f64,
     /// The SQP's status at this horizon.
     pub status: SqpStatus,

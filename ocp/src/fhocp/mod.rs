@@ -106,7 +106,7 @@ pub enum Init {
     Guess {
         /// Shooting nodes, `intervals + 1` of them.
         x: Vec<State>,
-        /// Voltages [V], `intervals` of them.
+        /// Voltages \[V\], `intervals` of them.
         u: Vec<f64>,
     },
 }
@@ -195,7 +195,7 @@ pub fn resimulate(ocp: &MsOcp, u: &[f64]) -> Resim {
 /// (its vectors are refilled in place: no allocation within their capacity). With
 /// `nodes = Some(x)` every interval starts from its node `x_k` instead of where the previous
 /// one ended (the plan's fine grid without the open-loop drift: see
-/// [`replan`](crate::fhocp::replan)).
+/// [`replan`]).
 pub fn resimulate_into(
     ocp: &MsOcp,
     u: &[f64],

@@ -136,11 +136,11 @@ pub struct MinTime {
     pub intervals: usize,
     /// RK4 substeps per interval (TOML `[min_time] substeps`, default 4).
     pub substeps: usize,
-    /// Bisection bracket [s]; `t_hi` must be feasible.
+    /// Bisection bracket \[s\]; `t_hi` must be feasible.
     pub t_lo: f64,
-    /// Upper end of the bracket [s] (TOML `[min_time] t_hi`, default 1.0; `t_lo` default 0.2).
+    /// Upper end of the bracket \[s\] (TOML `[min_time] t_hi`, default 1.0; `t_lo` default 0.2).
     pub t_hi: f64,
-    /// Bracket width at which the bisection stops [s].
+    /// Bracket width at which the bisection stops \[s\].
     pub tol: f64,
     /// The search stops when its last feasible horizon is within this fraction of its
     /// `T*` estimate.
@@ -167,7 +167,7 @@ impl Default for MinTime {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Problem {
-    /// Horizon `T` [s] (TOML `horizon`, default 5, the report's section 12).
+    /// Horizon `T` \[s\] (TOML `horizon`, default 5, the report's section 12).
     pub horizon: f64,
     /// Control intervals `N`; the voltage is held over each `T / N` (TOML `intervals`,
     /// default 250, i.e. 20 ms).
@@ -182,9 +182,9 @@ pub struct Problem {
     /// Count the running cost at every substep instead of at the nodes only (TOML
     /// `cost_on_substeps`, default false).
     pub cost_on_substeps: bool,
-    /// Input bound `|V| <= voltage_max` [V] (TOML `voltage_max`, default 10, the amplifier's).
+    /// Input bound `|V| <= voltage_max` \[V\] (TOML `voltage_max`, default 10, the amplifier's).
     pub voltage_max: f64,
-    /// Arm bound `|theta| <= theta_max_deg` [deg] on every node (TOML `theta_max_deg`, default
+    /// Arm bound `|theta| <= theta_max_deg` \[deg\] on every node (TOML `theta_max_deg`, default
     /// 120, the report's).
     pub theta_max_deg: f64,
     /// Impose `x_N = target` as a constraint, not only through the terminal cost (TOML
@@ -342,7 +342,7 @@ impl Problem {
         Ok(())
     }
 
-    /// Control interval length [s].
+    /// Control interval length \[s\].
     pub fn dt(&self) -> f64 {
         self.horizon / self.intervals as f64
     }

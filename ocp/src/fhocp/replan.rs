@@ -105,12 +105,12 @@ pub struct ReplanSettings {
     pub homotopy_max_iter: usize,
     /// Smallest homotopy step (fraction of the way from the start's state to `x0`).
     pub homotopy_min_step: f64,
-    /// Re-simulation step of the output and of the bound check [s] (the loop's sample time;
+    /// Re-simulation step of the output and of the bound check \[s\] (the loop's sample time;
     /// it must divide the control interval).
     pub resim_dt: f64,
     /// Nearest-node metric of the plan library.
     pub metric: Metric,
-    /// Longest RK4 substep of the search [s]: the warm starts and the homotopy are solved
+    /// Longest RK4 substep of the search \[s\]: the warm starts and the homotopy are solved
     /// on this coarser integrator ([`super::coarsened`]), then the plan is polished on the
     /// problem's own (at most [`ReplanSettings::polish_max_iter`] iterations). Why: a coarse
     /// iteration costs about 40 % of an exact one and the coarse optimum is the exact one
@@ -145,7 +145,7 @@ impl Default for ReplanSettings {
 }
 
 impl ReplanSettings {
-    /// Check the settings against the control interval `dt` [s] (`resim_dt` must divide it).
+    /// Check the settings against the control interval `dt` \[s\] (`resim_dt` must divide it).
     pub fn validate(&self, dt: f64) -> Result<(), ReplanError> {
         self.sqp.validate()?;
         let bad = |s: String| Err(ReplanError::Settings(s));
@@ -196,7 +196,7 @@ pub enum Start<'a> {
     Shifted {
         /// The plan being followed.
         plan: &'a Trajectory,
-        /// Time since the plan's start at which `x0` holds [s].
+        /// Time since the plan's start at which `x0` holds \[s\].
         elapsed: f64,
     },
     /// The nearest node of the library ([`PlanLibrary::nearest`]).

@@ -66,17 +66,17 @@ pub enum TrajectoryError {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Resim {
-    /// Substep [s] of the re-simulation grid (2 ms for the report's problem).
+    /// Substep \[s\] of the re-simulation grid (2 ms for the report's problem).
     pub dt: f64,
-    /// Times [s] of the substep grid, `N M + 1` of them.
+    /// Times \[s\] of the substep grid, `N M + 1` of them.
     pub t: Vec<f64>,
-    /// Voltage [V] held over each substep.
+    /// Voltage \[V\] held over each substep.
     pub u: Vec<f64>,
     /// States `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s] on the substep grid.
     pub x: Vec<[f64; 4]>,
-    /// Largest `|theta|` [rad] of the re-simulation (the arm-bound check).
+    /// Largest `|theta|` \[rad\] of the re-simulation (the arm-bound check).
     pub max_abs_theta: f64,
-    /// Largest `|V|` [V] of the re-simulation (the input-bound check).
+    /// Largest `|V|` \[V\] of the re-simulation (the input-bound check).
     pub max_abs_voltage: f64,
 }
 
@@ -88,7 +88,7 @@ pub struct Trajectory {
     pub status: SqpStatus,
     /// SQP iterations.
     pub iterations: usize,
-    /// Wall time of the solve [s].
+    /// Wall time of the solve \[s\].
     pub solve_time_s: f64,
     /// NaN after a failed solve: written as `null` (JSON has no NaN) and read back as NaN.
     #[serde(deserialize_with = "f64_or_null")]
@@ -100,13 +100,13 @@ pub struct Trajectory {
     pub init: String,
     /// The QP backend of the SQP (`riccati-ipm`, `clarabel`, ...).
     pub qp_solver: String,
-    /// `T*` [s] of the minimum-time variant; `None` for a fixed horizon.
+    /// `T*` \[s\] of the minimum-time variant; `None` for a fixed horizon.
     pub min_time_s: Option<f64>,
-    /// Control interval [s].
+    /// Control interval \[s\].
     pub dt: f64,
-    /// Node times [s], `t[0] = 0`, `t[N]` = the horizon.
+    /// Node times \[s\], `t[0] = 0`, `t[N]` = the horizon.
     pub t: Vec<f64>,
-    /// Voltage [V] held over `[t[k], t[k+1])`.
+    /// Voltage \[V\] held over `[t[k], t[k+1])`.
     pub u: Vec<f64>,
     /// Shooting nodes `[theta, alpha, theta_dot, alpha_dot]` [rad, rad/s].
     pub x: Vec<[f64; 4]>,
@@ -121,7 +121,7 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
-    /// Horizon length [s].
+    /// Horizon length \[s\].
     pub fn horizon(&self) -> f64 {
         *self.t.last().unwrap_or(&0.0)
     }

@@ -30,7 +30,7 @@ pub struct QuadCost {
     pub xref: Vector4<f64>,
     /// Weight on `(u - uref)^2`.
     pub wu: f64,
-    /// Reference input [V].
+    /// Reference input \[V\].
     pub uref: f64,
 }
 
@@ -102,7 +102,7 @@ impl IntervalWorkspace {
 /// How the running cost is counted on an interval.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IntervalSpec {
-    /// Length of one substep [s] (interval length / `substeps`).
+    /// Length of one substep \[s\] (interval length / `substeps`).
     pub h: f64,
     /// RK4 substeps per interval.
     pub substeps: usize,

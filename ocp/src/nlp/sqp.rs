@@ -94,9 +94,9 @@ pub struct MsOcp {
     pub stage_cost: QuadCost,
     /// Terminal cost (its `wu` is unused).
     pub terminal_cost: QuadCost,
-    /// Lower input bound [V].
+    /// Lower input bound \[V\].
     pub u_lo: f64,
-    /// Upper input bound [V].
+    /// Upper input bound \[V\].
     pub u_hi: f64,
     /// Lower state bounds on nodes `1..=N` (`-inf`: none).
     pub x_lo: Vector4<f64>,
@@ -656,7 +656,7 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
     pub fn x(&self) -> &[State] {
         &self.x
     }
-    /// The inputs of the last solve (`N`) [V].
+    /// The inputs of the last solve (`N`) \[V\].
     pub fn u(&self) -> &[f64] {
         &self.u
     }

@@ -112,17 +112,17 @@ fn open_log(path: &Path) -> Result<BufReader<std::fs::File>, LogError> {
 /// (also from a truncated one: the streaming reader stops at the first damaged record).
 #[derive(Debug, Clone, Default)]
 pub struct LogData {
-    /// Tick times [s] of the paired measurement/command samples, from the start of the run.
+    /// Tick times \[s\] of the paired measurement/command samples, from the start of the run.
     pub t: Vec<f64>,
-    /// Arm angle theta [rad] per sample (model convention, positive counter-clockwise).
+    /// Arm angle theta \[rad\] per sample (model convention, positive counter-clockwise).
     pub theta: Vec<f64>,
-    /// Pendulum angle alpha [rad] per sample (0 hanging down, pi upright).
+    /// Pendulum angle alpha \[rad\] per sample (0 hanging down, pi upright).
     pub alpha: Vec<f64>,
-    /// The voltage applied to the motor after the safety layer [V] per sample.
+    /// The voltage applied to the motor after the safety layer \[V\] per sample.
     pub v_applied: Vec<f64>,
     /// `theta_ref` per sample; NaN where a `/command` message has none.
     pub theta_ref: Vec<f64>,
-    /// Times [s] of the `/mode` messages (one per mode change), paired with `mode`.
+    /// Times \[s\] of the `/mode` messages (one per mode change), paired with `mode`.
     pub mode_t: Vec<f64>,
     /// The `/mode` messages' mode names (the runtime's `Mode::as_str`).
     pub mode: Vec<String>,

@@ -90,7 +90,7 @@ pub struct LinearModel {
 pub struct OperatingPoint {
     /// State `[theta, alpha, theta_dot, alpha_dot]` [rad, rad, rad/s, rad/s] of the point.
     pub x: State,
-    /// Input voltage [V] of the point.
+    /// Input voltage \[V\] of the point.
     pub u: f64,
     /// Set when the point is one of the named equilibria.
     pub equilibrium: Option<Equilibrium>,

@@ -6,7 +6,7 @@
 //!   `C` 2x4 selecting theta and alpha), with the report's analysis as methods;
 //! - [`Ss`] and [`Tf`]: small general SISO state-space / transfer-function types (dynamic
 //!   size) that the PID design and any loop analysis reuse (series, feedback, evaluation at
-//!   any `s`, poles, zeros), and [`margins`], which takes the loop as a closure `omega -> L(j omega)`
+//!   any `s`, poles, zeros), and [`margins()`], which takes the loop as a closure `omega -> L(j omega)`
 //!   so that any loop (state-space, rational, with delays) can be analysed.
 //!
 //! Numerical notes (why it is done this way):

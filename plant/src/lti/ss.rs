@@ -241,7 +241,7 @@ impl Ss {
             .collect())
     }
 
-    /// Stability margins of this system taken as a loop transfer function (see [`margins`]).
+    /// Stability margins of this system taken as a loop transfer function (see [`margins()`](crate::lti::margins::margins)).
     pub fn margins(&self, opts: &MarginOptions) -> Result<Margins, LinearError> {
         margins(|w| self.freq(w), opts)
     }

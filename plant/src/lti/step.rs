@@ -14,9 +14,9 @@ pub struct StepFigures {
     pub omega_n: f64,
     /// Damping ratio `xi` (dimensionless).
     pub xi: f64,
-    /// Peak time `pi / omega_d` [s] of the underdamped pair.
+    /// Peak time `pi / omega_d` \[s\] of the underdamped pair.
     pub peak_time_s: f64,
-    /// 1 % settling time `4.6 / (xi omega_n)` [s], the report's definition.
+    /// 1 % settling time `4.6 / (xi omega_n)` \[s\], the report's definition.
     pub settling_time_s: f64,
     /// Percent overshoot of the step response [%].
     pub overshoot_pct: f64,

@@ -106,7 +106,7 @@ pub struct EnergySwingUpConfig {
     pub zeta_c: f64,
     /// Target energy as a multiple of the upright energy `E_r` (1.0 = exactly upright).
     pub energy_ratio: f64,
-    /// Output saturation [V] (the safety layer clamps again at Vsat).
+    /// Output saturation \[V\] (the safety layer clamps again at Vsat).
     pub v_limit: f64,
     /// How the energy target is chosen (see the module docs).
     #[serde(default)]
@@ -114,7 +114,7 @@ pub struct EnergySwingUpConfig {
     /// Fraction of an observed energy miss corrected per event (`law = "adaptive"`).
     #[serde(default = "default_adapt_gain")]
     pub adapt_gain: f64,
-    /// `|theta|` [deg] where the energy term starts to fade and where it is off
+    /// `|theta|` \[deg\] where the energy term starts to fade and where it is off
     /// (`law = "adaptive"`).
     #[serde(default = "default_arm_gate")]
     pub arm_gate_deg: [f64; 2],
@@ -136,7 +136,7 @@ pub enum EnergyLaw {
     Fixed,
 }
 
-/// Arm angles [deg] between which the adaptive law fades its energy term out.
+/// Arm angles \[deg\] between which the adaptive law fades its energy term out.
 pub const DEFAULT_ARM_GATE_DEG: [f64; 2] = [45.0, 90.0];
 
 fn default_adapt_gain() -> f64 {

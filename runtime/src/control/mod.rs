@@ -33,25 +33,25 @@ use qube_plant::State;
 /// What a controller sees each tick.
 #[derive(Debug, Clone, Copy)]
 pub struct ControlInput {
-    /// Time since the start of the run [s].
+    /// Time since the start of the run \[s\].
     pub t: f64,
     /// Tick index.
     pub k: u64,
     /// State estimate `[theta, alpha, theta_dot, alpha_dot]` (alpha unwrapped).
     pub x: State,
-    /// Measured arm angle [rad] (with any additive theta disturbance).
+    /// Measured arm angle \[rad\] (with any additive theta disturbance).
     pub theta_meas: f64,
-    /// Measured pendulum angle [rad].
+    /// Measured pendulum angle \[rad\].
     pub alpha_meas: f64,
-    /// Arm reference [rad] and its rate [rad/s].
+    /// Arm reference \[rad\] and its rate [rad/s].
     pub theta_ref: f64,
     /// Rate of the arm reference [rad/s].
     pub theta_ref_dot: f64,
-    /// The voltage applied on the previous tick (after the safety layer) [V].
+    /// The voltage applied on the previous tick (after the safety layer) \[V\].
     pub u_prev: f64,
-    /// Saturation voltage the safety layer will clamp to [V] (for anti-windup).
+    /// Saturation voltage the safety layer will clamp to \[V\] (for anti-windup).
     pub vsat: f64,
-    /// The estimator's input-disturbance estimate [V] (the offset-free Kalman filter; 0
+    /// The estimator's input-disturbance estimate \[V\] (the offset-free Kalman filter; 0
     /// otherwise): the state feedback subtracts it, so the plant sees the feedback command.
     pub u_dist: f64,
 }

@@ -32,7 +32,7 @@ use std::time::Instant;
 pub struct LoopArtefact {
     /// The loop's tick index.
     pub k: u64,
-    /// The loop's time of the tick [s].
+    /// The loop's time of the tick \[s\].
     pub t: f64,
     /// The QP as the MPC saw it (reproducible offline: `qube mpc replay`).
     pub artefact: QpArtefact,
@@ -56,11 +56,11 @@ const TRACK_BINS: usize = 18_000;
 /// The MPC's per-tick statistics.
 #[derive(Debug, Clone)]
 pub struct MpcStats {
-    /// `update` (feedback) wall time [us].
+    /// `update` (feedback) wall time \[us\].
     pub feedback_us: Histogram,
-    /// `after_write` preparation wall time [us].
+    /// `after_write` preparation wall time \[us\].
     pub preparation_us: Histogram,
-    /// QP solve wall time of solved ticks [us].
+    /// QP solve wall time of solved ticks \[us\].
     pub solve_us: Histogram,
     /// QP iterations of solved ticks.
     pub iterations: Histogram,

@@ -20,10 +20,10 @@ use serde::{Deserialize, Serialize};
 /// with `flatten`; the flattened signal rejects unknown keys itself.)
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct InputTerm {
-    /// The voltage term [V] (TOML `kind` and its keys, as in `[reference]`).
+    /// The voltage term \[V\] (TOML `kind` and its keys, as in `[reference]`).
     #[serde(flatten)]
     pub signal: Signal,
-    /// Time from which the term is zero [s] (TOML `until_s`, default: never).
+    /// Time from which the term is zero \[s\] (TOML `until_s`, default: never).
     #[serde(default)]
     pub until_s: Option<f64>,
 }
@@ -51,7 +51,7 @@ impl From<Signal> for InputTerm {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OpenLoopSpec {
-    /// Terms summed into the voltage [V] (`[[controller.openloop.input]]` tables).
+    /// Terms summed into the voltage \[V\] (`[[controller.openloop.input]]` tables).
     #[serde(default)]
     pub input: Vec<InputTerm>,
     /// A sine sweep added to the input (TOML `[controller.openloop.sines]`, default none).

@@ -33,7 +33,7 @@ pub struct Pid {
 }
 
 impl Pid {
-    /// The report's IFB PID (section 6) with anti-windup, discretised at `ts` [s].
+    /// The report's IFB PID (section 6) with anti-windup, discretised at `ts` \[s\].
     pub fn new(g: PidGains, ts: f64) -> Self {
         let ti = g.kp / g.ki;
         let td = g.kd / g.kp;

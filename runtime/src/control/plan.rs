@@ -11,11 +11,11 @@ pub const PLAN_POINTS: usize = 11;
 pub struct Plan {
     /// Valid points in `predicted` and `reference`.
     pub n: u8,
-    /// Time between points [s].
+    /// Time between points \[s\].
     pub dt: f32,
-    /// Predicted `(theta, alpha)` [rad].
+    /// Predicted `(theta, alpha)` \[rad\].
     pub predicted: [[f32; 2]; PLAN_POINTS],
-    /// The reference `(theta, alpha)` at the same times [rad] (the FHOCP swing-up or the
+    /// The reference `(theta, alpha)` at the same times \[rad\] (the FHOCP swing-up or the
     /// set-point).
     pub reference: [[f32; 2]; PLAN_POINTS],
 }

@@ -41,9 +41,9 @@ pub enum TrajectoryError {
 /// An input sequence with its time grid (and optionally the planned states).
 #[derive(Debug, Clone, Deserialize)]
 pub struct Trajectory {
-    /// Node times [s], increasing from 0.
+    /// Node times \[s\], increasing from 0.
     pub t: Vec<f64>,
-    /// Voltage [V] held over `[t[k], t[k+1])`.
+    /// Voltage \[V\] held over `[t[k], t[k+1])`.
     pub u: Vec<f64>,
     /// The planned states `[theta, alpha, theta_dot, alpha_dot]` at `t` (optional; drive the
     /// plan display and the catch check).

@@ -190,7 +190,7 @@ pub struct TickInfo {
     pub outcome: &'static str,
     /// QP iterations (0 when no QP was solved).
     pub iterations: u32,
-    /// QP solve wall time [ns] (0 when no QP was solved).
+    /// QP solve wall time \[ns\] (0 when no QP was solved).
     pub solve_ns: u32,
 }
 
@@ -199,20 +199,20 @@ pub struct TickInfo {
 pub struct ControllerStats {
     /// The controller's log name.
     pub name: &'static str,
-    /// Time of `update` (the feedback phase: on the read-to-write path) [us].
+    /// Time of `update` (the feedback phase: on the read-to-write path) \[us\].
     pub feedback_us: Distribution,
-    /// Time of `after_write` (the preparation for the next sample, off that path) [us].
+    /// Time of `after_write` (the preparation for the next sample, off that path) \[us\].
     pub preparation_us: Option<Distribution>,
-    /// Wall time of the QP solves of solved ticks [us].
+    /// Wall time of the QP solves of solved ticks \[us\].
     pub qp_solve_us: Option<Distribution>,
     /// QP iterations of solved ticks.
     pub qp_iterations: Option<Distribution>,
     /// Solved ticks and fallbacks by reason.
     pub outcomes: Option<OutcomeCounts>,
     /// |theta - theta_ref| of the estimate against the controller's own reference (the
-    /// tracked trajectory or the set-point), on its ticks [deg].
+    /// tracked trajectory or the set-point), on its ticks \[deg\].
     pub tracking_theta_deg: Option<Distribution>,
-    /// |alpha - alpha_ref| (wrapped) likewise [deg].
+    /// |alpha - alpha_ref| (wrapped) likewise \[deg\].
     pub tracking_alpha_deg: Option<Distribution>,
 }
 

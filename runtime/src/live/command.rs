@@ -13,7 +13,7 @@ use serde::Deserialize;
 /// One validated change. `Copy` and heap-free: it crosses the lock-free queue into the loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
-    /// Hold the arm reference at this angle [rad]; `None`: the scenario's reference again.
+    /// Hold the arm reference at this angle \[rad\]; `None`: the scenario's reference again.
     ThetaRef(Option<f64>),
     /// Leave the start-up hold (`[live] wait_for_start`).
     Start,
@@ -39,9 +39,9 @@ pub enum Command {
         /// New input weight (`None`: keep).
         r: Option<f64>,
     },
-    /// The safety layer's voltage clamp [V], at most the file's.
+    /// The safety layer's voltage clamp \[V\], at most the file's.
     Vsat(f64),
-    /// The safety layer's arm trip angle [deg], at most the file's.
+    /// The safety layer's arm trip angle \[deg\], at most the file's.
     ThetaTrip(f64),
 }
 
@@ -87,7 +87,7 @@ pub struct Request {
 /// What the loop did with a request, at tick `k` (time `t`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LiveEvent {
-    /// Time of the tick it was handled on [s].
+    /// Time of the tick it was handled on \[s\].
     pub t: f64,
     /// Tick index.
     pub k: u64,
@@ -177,7 +177,7 @@ pub fn request_schema() -> serde_json::Value {
 /// What a client may change in this run, and within which limits (the scenario's).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Steerable {
-    /// Largest |theta_ref| a client may set [deg].
+    /// Largest |theta_ref| a client may set \[deg\].
     pub theta_ref_max_deg: f64,
     /// The stabiliser choices by name; 0 is the scenario's own (`file`).
     pub stabilisers: Vec<&'static str>,
@@ -185,7 +185,7 @@ pub struct Steerable {
     pub mpcs: Vec<super::MpcWeights>,
     /// The file's voltage clamp and arm trip: the ceilings of the live limits.
     pub vsat_max: f64,
-    /// The file's arm trip [deg]: the ceiling of the live trip angle.
+    /// The file's arm trip \[deg\]: the ceiling of the live trip angle.
     pub theta_trip_max_deg: f64,
 }
 

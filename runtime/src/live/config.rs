@@ -15,12 +15,12 @@ pub struct LiveSpec {
     /// server has no authentication: a non-loopback address lets anyone on that network steer
     /// the QUBE (the run prints a note).
     pub addr: String,
-    /// Rate of the 3D scene (`/scene`, `/tf`) in the log and live [Hz]; the plot channels get
+    /// Rate of the 3D scene (`/scene`, `/tf`) in the log and live \[Hz\]; the plot channels get
     /// every tick.
     pub scene_hz: f64,
     /// Accept steering (parameters and `/live/command`); `false`: watch only.
     pub steer: bool,
-    /// Largest |theta_ref| a client may set [deg]; below the safety trip angle.
+    /// Largest |theta_ref| a client may set \[deg\]; below the safety trip angle.
     pub theta_ref_max_deg: f64,
     /// Hold the motor off in `Idle` until a client sends `start`.
     pub wait_for_start: bool,

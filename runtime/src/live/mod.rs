@@ -6,7 +6,7 @@
 //! made on a log works live and vice versa.
 //!
 //! The loop never waits for the network: it pushes its records into a second lock-free queue
-//! (the telemetry's tap), which a server thread drains ([`server`]); a full queue drops and
+//! (the telemetry's tap), which a server thread drains (`server`); a full queue drops and
 //! counts, and each client has its own bounded backlog. Steering goes the other way: requests
 //! (`/live/command` messages or parameter sets) are validated on the server's side against the
 //! scenario's limits ([`command::Steerable`]), queued lock-free into the loop and applied at a

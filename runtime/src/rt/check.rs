@@ -23,7 +23,7 @@ use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// The wake-up latency p99 a machine must reach for the verdict "ready" [us] (issue 21's
+/// The wake-up latency p99 a machine must reach for the verdict "ready" \[us\] (issue 21's
 /// target on the 2-core lab PC kind).
 pub const TARGET_WAKE_P99_US: f64 = 50.0;
 /// The deadline-miss rate a machine must stay within for "ready", per 10 000 ticks.
@@ -34,13 +34,13 @@ pub const UNFIT_MISSES_PER_10K: f64 = 10.0;
 /// What to check.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CheckOptions {
-    /// How long [s].
+    /// How long \[s\].
     pub duration_s: f64,
-    /// The loop period [s] (the QUBE's 2 ms).
+    /// The loop period \[s\] (the QUBE's 2 ms).
     pub ts: f64,
     /// The loop's real-time set-up (as in a scenario's `[realtime]`).
     pub rt: RtOptions,
-    /// A busy compute on every tick [us] (0: wake-up only).
+    /// A busy compute on every tick \[us\] (0: wake-up only).
     pub load_us: f64,
 }
 
@@ -69,20 +69,20 @@ impl CheckOptions {
     }
 }
 
-/// Percentiles of a latency sample [us].
+/// Percentiles of a latency sample \[us\].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
 pub struct LatencyStats {
     /// Samples.
     pub n: u64,
-    /// Mean [us].
+    /// Mean \[us\].
     pub mean_us: f64,
-    /// Median [us].
+    /// Median \[us\].
     pub p50_us: f64,
-    /// 99th percentile [us].
+    /// 99th percentile \[us\].
     pub p99_us: f64,
-    /// 99.9th percentile [us].
+    /// 99.9th percentile \[us\].
     pub p999_us: f64,
-    /// Largest [us].
+    /// Largest \[us\].
     pub max_us: f64,
 }
 
@@ -113,15 +113,15 @@ impl LatencyStats {
 /// One bin of the latency histogram: `[lo_us, hi_us)` (`hi_us` None: no upper edge).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct HistogramBin {
-    /// Lower edge [us].
+    /// Lower edge \[us\].
     pub lo_us: f64,
-    /// Upper edge [us] (`None`: the last, open bin).
+    /// Upper edge \[us\] (`None`: the last, open bin).
     pub hi_us: Option<f64>,
     /// Samples in the bin.
     pub count: u64,
 }
 
-/// Edges of the histogram [us], roughly logarithmic (1-2-5).
+/// Edges of the histogram \[us\], roughly logarithmic (1-2-5).
 pub const HISTOGRAM_EDGES_US: [f64; 14] = [
     0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0,
 ];
@@ -170,9 +170,9 @@ pub struct TimingRun {
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
-    /// The wake-up's spin margin [us]: the sleep ends this early and the rest is spun.
+    /// The wake-up's spin margin \[us\]: the sleep ends this early and the rest is spun.
     pub spin_margin_us: f64,
-    /// The busy compute of each tick [us] (the option).
+    /// The busy compute of each tick \[us\] (the option).
     pub load_us: f64,
     /// Minor and major page faults of the loop thread during the ticks.
     pub minor_faults: u64,
@@ -246,11 +246,11 @@ pub struct CpuFreq {
     pub driver: Option<String>,
     /// The governor (`performance` keeps the clock steady).
     pub governor: Option<String>,
-    /// Lowest allowed frequency [kHz].
+    /// Lowest allowed frequency \[kHz\].
     pub min_khz: Option<u64>,
-    /// Highest allowed frequency [kHz].
+    /// Highest allowed frequency \[kHz\].
     pub max_khz: Option<u64>,
-    /// Current frequency [kHz].
+    /// Current frequency \[kHz\].
     pub cur_khz: Option<u64>,
     /// The SMT siblings of this CPU (itself included), `thread_siblings_list`.
     pub siblings: Option<String>,
@@ -429,13 +429,13 @@ impl Level {
 pub struct Verdict {
     /// The level.
     pub level: Level,
-    /// The loop's rate [Hz].
+    /// The loop's rate \[Hz\].
     pub rate_hz: f64,
-    /// The loop's period [us].
+    /// The loop's period \[us\].
     pub period_us: f64,
-    /// The period left for the tick's compute after the p99.9 wake-up (and `load_us`) [us].
+    /// The period left for the tick's compute after the p99.9 wake-up (and `load_us`) \[us\].
     pub margin_p999_us: f64,
-    /// The same after the worst wake-up [us] (negative: that tick missed).
+    /// The same after the worst wake-up \[us\] (negative: that tick missed).
     pub margin_max_us: f64,
     /// Deadline misses per 10 000 ticks.
     pub misses_per_10k: f64,
@@ -444,7 +444,7 @@ pub struct Verdict {
 }
 
 /// The verdict from a wake-up distribution, the misses in `ticks` ticks and the period `ts`
-/// [s] with `load_us` of compute per tick.
+/// \[s\] with `load_us` of compute per tick.
 ///
 /// * `unfit`: more than [`UNFIT_MISSES_PER_10K`] misses per 10 000 ticks, or the p99.9
 ///   wake-up leaves the tick less than a quarter of the period;
@@ -499,13 +499,13 @@ pub fn verdict(wake: &LatencyStats, ticks: u64, misses: u64, ts: f64, load_us: f
     }
 }
 
-/// The largest spin margin [`suggested_spin_margin_us`] proposes [us]: a sleep that
+/// The largest spin margin [`suggested_spin_margin_us`] proposes \[us\]: a sleep that
 /// overshoots by more is the CPU being taken away (the host, a higher-priority task), which
 /// no spin absorbs, and a longer spin only burns the CPU.
 pub const MAX_SUGGESTED_SPIN_MARGIN_US: f64 = 500.0;
 
 /// The spin margin that covers the measured sleep overshoot (its p99.9 plus half again,
-/// rounded up to 10 us, in [20, [`MAX_SUGGESTED_SPIN_MARGIN_US`]]) [us].
+/// rounded up to 10 us, in [20, [`MAX_SUGGESTED_SPIN_MARGIN_US`]]) \[us\].
 pub fn suggested_spin_margin_us(overshoot: &LatencyStats) -> f64 {
     ((overshoot.p999_us * 1.5 / 10.0).ceil() * 10.0).clamp(20.0, MAX_SUGGESTED_SPIN_MARGIN_US)
 }
@@ -632,9 +632,9 @@ pub fn advice(m: &MachineInfo, r: &TimingRun, v: &Verdict) -> Vec<String> {
 /// The whole check.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CheckReport {
-    /// Length of the timing run [s].
+    /// Length of the timing run \[s\].
     pub duration_s: f64,
-    /// The loop's period [us].
+    /// The loop's period \[us\].
     pub period_us: f64,
     /// What the timing run measured.
     pub timing: TimingRun,
@@ -642,7 +642,7 @@ pub struct CheckReport {
     pub machine: MachineInfo,
     /// The verdict for the loop's rate.
     pub verdict: Verdict,
-    /// The spin margin that would cover this run's sleep overshoot [us].
+    /// The spin margin that would cover this run's sleep overshoot \[us\].
     pub suggested_spin_margin_us: f64,
     /// What to change on this machine, one line each.
     pub advice: Vec<String>,

@@ -51,11 +51,11 @@ pub fn sleep_until_ns(deadline_ns: i64) {
 /// One wake-up of [`Waker::wait_until`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct WakeUp {
-    /// When the loop got going, relative to the deadline [ns] (>= 0 up to clock resolution;
+    /// When the loop got going, relative to the deadline \[ns\] (>= 0 up to clock resolution;
     /// the wake-up latency).
     pub latency_ns: i64,
     /// How late the sleep itself returned, relative to the time it was asked to end (the
-    /// deadline minus the margin) [ns]: the margin must cover this for the spin to absorb it.
+    /// deadline minus the margin) \[ns\]: the margin must cover this for the spin to absorb it.
     pub sleep_overshoot_ns: i64,
     /// The sleep returned after the deadline although a spin margin was set: the spin could
     /// not help (always false without a margin).
@@ -78,7 +78,7 @@ impl Waker {
         }
     }
 
-    /// The spin margin [ns]: the sleep ends this early and the rest is spun.
+    /// The spin margin \[ns\]: the sleep ends this early and the rest is spun.
     pub fn margin_ns(&self) -> i64 {
         self.margin_ns
     }

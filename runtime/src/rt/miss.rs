@@ -37,18 +37,18 @@ use serde::Serialize;
 pub struct MissEvent {
     /// Tick index.
     pub k: u64,
-    /// Time of the tick [s].
+    /// Time of the tick \[s\].
     pub t: f64,
     /// The phase charged with the miss.
     pub phase: Phase,
     /// How far past its deadline (one period after the tick's own deadline) the tick ended
-    /// [ns], from the phase durations.
+    /// \[ns\], from the phase durations.
     pub late_ns: i64,
     /// The tick's timing (every phase).
     pub timing: TickTiming,
 }
 
-/// Durations of the six phases of a tick [ns], in [`Phase::ALL`] order.
+/// Durations of the six phases of a tick \[ns\], in [`Phase::ALL`] order.
 pub fn phase_durations(tm: &TickTiming) -> [i64; 6] {
     [
         tm.wake_ns.max(0),

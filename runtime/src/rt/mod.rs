@@ -60,7 +60,7 @@ pub struct RtOptions {
     pub fifo_priority: Option<i32>,
     /// Lock the process's memory (no page faults on the tick).
     pub mlock: bool,
-    /// The loop sleeps to this long before each deadline and spins the rest [us] (0: sleep
+    /// The loop sleeps to this long before each deadline and spins the rest \[us\] (0: sleep
     /// to the deadline). The default is twice the measured p99 of the sleep's overshoot on
     /// the lab PC kind (`docs/benchmarks.md`); `qube rt-check` measures a machine's.
     pub spin_margin_us: f64,
@@ -85,7 +85,7 @@ impl Default for RtOptions {
 }
 
 impl RtOptions {
-    /// Check the values for a loop of period `ts` [s] (the CPU is checked against the
+    /// Check the values for a loop of period `ts` \[s\] (the CPU is checked against the
     /// machine when a real-time run starts: [`RtOptions::loop_cpu`]).
     pub fn validate(&self, ts: f64) -> Result<(), String> {
         if let Some(p) = self.fifo_priority {
@@ -133,17 +133,17 @@ pub enum Clock {
 /// One row of the in-memory trace (preallocated): what tests and the summary look at.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct TraceRow {
-    /// Time of the tick [s].
+    /// Time of the tick \[s\].
     pub t: f64,
     /// The true state when the device has one (simulator), else the estimate.
     pub x: [f64; 4],
     /// The estimate the controller used.
     pub est: [f64; 4],
-    /// The arm reference [rad].
+    /// The arm reference \[rad\].
     pub theta_ref: f64,
-    /// The voltage the controller asked for [V].
+    /// The voltage the controller asked for \[V\].
     pub v_requested: f64,
-    /// The voltage the safety layer let through [V].
+    /// The voltage the safety layer let through \[V\].
     pub v_applied: f64,
     /// The supervisor's mode.
     pub mode: Mode,
@@ -151,7 +151,7 @@ pub struct TraceRow {
 
 /// Everything the loop needs besides the device. Built by [`crate::scenario`] or by hand.
 pub struct Engine {
-    /// Sample time `Ts` [s] (the QUBE's 2 ms).
+    /// Sample time `Ts` \[s\] (the QUBE's 2 ms).
     pub ts: f64,
     /// Encoder counts and voltage signs between the device's raw and the model's conventions.
     pub signmap: SignMap,
@@ -164,7 +164,7 @@ pub struct Engine {
     pub supervisor: Supervisor,
     /// The safety layer: voltage clamp, arm trip, fault latch.
     pub safety: Safety,
-    /// The arm reference `theta_ref(t)` [rad].
+    /// The arm reference `theta_ref(t)` \[rad\].
     pub reference: Signal,
     /// Constant-frequency sines added to `reference`, one per segment (a closed-loop
     /// frequency sweep in one run); nothing is added after the last segment.
@@ -220,11 +220,11 @@ struct EngineState {
 /// Changes applied at a tick boundary, before the tick's estimate and control (the live
 /// server's commands, [`crate::live`]). Runs on the tick: must not allocate, lock or block.
 pub trait CommandHook: Send {
-    /// Apply the changes for tick `k` at time `t` [s].
+    /// Apply the changes for tick `k` at time `t` \[s\].
     fn before_tick(&mut self, engine: &mut Engine, k: u64, t: f64);
 }
 
-/// The 3D scene's default rate [Hz] (the plots get every tick).
+/// The 3D scene's default rate \[Hz\] (the plots get every tick).
 pub const SCENE_HZ: f64 = 30.0;
 
 /// Alters the measurement of tick `k` in place (fault injection). Runs on the tick: must not
@@ -244,7 +244,7 @@ pub const MAX_EPISODES: usize = 256;
 /// A run of ticks on which the measurement validation rejected an angle.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Episode {
-    /// Time of the first rejected tick [s].
+    /// Time of the first rejected tick \[s\].
     pub t: f64,
     /// Index of the first rejected tick.
     pub k: u64,
@@ -343,22 +343,22 @@ impl Engine {
         &self.state.trace
     }
 
-    /// Per-tick compute time (wake-up to end of write) [ns].
+    /// Per-tick compute time (wake-up to end of write) \[ns\].
     pub fn tick_ns(&self) -> &[u32] {
         &self.state.tick_ns
     }
 
-    /// Per-tick time of the post-write phase ([`Engine::after_write`]) [ns].
+    /// Per-tick time of the post-write phase ([`Engine::after_write`]) \[ns\].
     pub fn post_write_ns(&self) -> &[u32] {
         &self.state.post_ns
     }
 
-    /// Per-tick wake-up latency [ns] (real time only).
+    /// Per-tick wake-up latency \[ns\] (real time only).
     pub fn wake_ns(&self) -> &[i64] {
         &self.state.wake_ns
     }
 
-    /// The latched faults with their times [s].
+    /// The latched faults with their times \[s\].
     pub fn faults(&self) -> &[(f64, Fault)] {
         &self.state.faults
     }
@@ -700,7 +700,7 @@ impl Engine {
     }
 
     /// Right after the write, inside the tick: the controllers' post-write phase (the MPC
-    /// prepares the next sample). Returns its duration [ns], which goes into the tick's
+    /// prepares the next sample). Returns its duration \[ns\], which goes into the tick's
     /// record (`post_write_ns`) when [`Engine::finish_tick`] follows.
     pub fn after_write(&mut self) -> u32 {
         let t0 = Instant::now();
@@ -767,7 +767,7 @@ impl Engine {
         self.supervisor.deadline_missed(e.phase);
     }
 
-    /// Time of the last tick [s].
+    /// Time of the last tick \[s\].
     pub fn last_t(&self) -> f64 {
         self.state.trace.last().map_or(0.0, |r| r.t)
     }
@@ -798,7 +798,7 @@ pub struct LoopReport {
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to (real time).
     pub cpu: Option<usize>,
-    /// The spin margin of the wake-up [us] (real time, when the loop sleeps).
+    /// The spin margin of the wake-up \[us\] (real time, when the loop sleeps).
     pub spin_margin_us: Option<f64>,
     /// Page faults (minor, major) of the loop thread from the first tick to the last.
     pub page_faults: (u64, u64),
@@ -952,7 +952,7 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[r.clamp(1, sorted.len()) - 1]
 }
 
-/// The distance of the pendulum from upright [deg], wrapped.
+/// The distance of the pendulum from upright \[deg\], wrapped.
 pub fn alpha_err_deg(alpha: f64) -> f64 {
     alpha_up(alpha).abs().to_degrees()
 }

@@ -344,7 +344,7 @@ impl Encoder {
 
     /// Encode `r` into the messages it stands for, calling `out(topic, t, bytes)` for each
     /// channel `wants` accepts (a live server skips channels no client subscribed to); `t`
-    /// is the message's time since the start of the run [s].
+    /// is the message's time since the start of the run \[s\].
     pub fn encode<E>(
         &mut self,
         r: &Record,

@@ -23,7 +23,7 @@ use foxglove::messages::{
 };
 use nalgebra::{UnitQuaternion, Vector3 as V3};
 
-/// The QUBE's dimensions the scene draws [m].
+/// The QUBE's dimensions the scene draws \[m\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SceneGeometry {
     /// Arm length (pivot to pendulum pivot).
@@ -40,7 +40,7 @@ impl Default for SceneGeometry {
 }
 
 impl SceneGeometry {
-    /// The arm and pendulum lengths of `p` [m].
+    /// The arm and pendulum lengths of `p` \[m\].
     pub fn from_params(p: &qube_plant::Params) -> Self {
         Self { lr: p.Lr, lp: p.Lp }
     }
