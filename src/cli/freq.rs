@@ -67,10 +67,10 @@ pub struct Common {
     /// Model parameters (default: the built-in set).
     #[arg(long, value_name = "FILE")]
     pub params: Option<PathBuf>,
-    /// Length of each constant-frequency segment in a log \[s\] (default: the whole log).
+    /// Length of each constant-frequency segment in a log, in s (default: the whole log).
     #[arg(long, value_name = "S")]
     pub segment: Option<f64>,
-    /// Transient discarded at the start of each experiment or segment \[s\].
+    /// Transient discarded at the start of each experiment or segment (s).
     #[arg(long, default_value_t = 10.0)]
     pub settle: f64,
     #[arg(long, value_enum, default_value = "ls")]

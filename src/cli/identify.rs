@@ -27,10 +27,10 @@ pub struct Common {
     /// Print the result as JSON instead of text.
     #[arg(long)]
     pub json: bool,
-    /// Only use samples from this time on \[s\].
+    /// Only use samples from this time on (s).
     #[arg(long, value_name = "S")]
     pub from: Option<f64>,
-    /// Only use samples up to this time \[s\].
+    /// Only use samples up to this time (s).
     #[arg(long, value_name = "S")]
     pub to: Option<f64>,
 }
@@ -91,7 +91,7 @@ pub enum Kind {
         /// Motion threshold [encoder counts].
         #[arg(long, default_value_t = 2.0)]
         threshold_counts: f64,
-        /// Span of the creep fitted for the extrapolated breakaway \[counts\].
+        /// Span of the creep fitted for the extrapolated breakaway (counts).
         #[arg(long, default_value_t = 30.0)]
         creep_counts: f64,
     },
@@ -102,7 +102,7 @@ pub enum Kind {
         /// Static friction to subtract [N m] (default: tau_s of the params).
         #[arg(long)]
         tau_s: Option<f64>,
-        /// Equilibrium window at the end of the record \[s\].
+        /// Equilibrium window at the end of the record (s).
         #[arg(long, default_value_t = 2.0)]
         window: f64,
     },
@@ -111,7 +111,7 @@ pub enum Kind {
     StiffnessBoth {
         #[command(flatten)]
         common: Common,
-        /// Length of each hold's averaging window \[s\].
+        /// Length of each hold's averaging window (s).
         #[arg(long, default_value_t = 3.0)]
         window: f64,
     },
@@ -122,7 +122,7 @@ pub enum Kind {
         /// Friction torque while spinning [N m] (0 = ignore).
         #[arg(long, default_value_t = 0.0)]
         tau_s: f64,
-        /// Half-width of the speed's local slope \[samples\].
+        /// Half-width of the speed's local slope (samples).
         #[arg(long, default_value_t = 3)]
         half_window: usize,
     },
@@ -130,7 +130,7 @@ pub enum Kind {
     Pendulum {
         #[command(flatten)]
         common: Common,
-        /// Smallest half-cycle amplitude used \[counts\].
+        /// Smallest half-cycle amplitude used (counts).
         #[arg(long, default_value_t = 8.0)]
         min_counts: f64,
     },
@@ -141,7 +141,7 @@ pub enum Kind {
         /// Known cable stiffness [N m/rad] (default: from the steady state).
         #[arg(long)]
         ks: Option<f64>,
-        /// Steady-state window at the end of the record \[s\].
+        /// Steady-state window at the end of the record (s).
         #[arg(long, default_value_t = 2.0)]
         window: f64,
     },
@@ -200,7 +200,7 @@ pub enum Kind {
         common: Common,
         #[arg(long, value_enum, default_value = "nonlinear")]
         model: NoiseModel,
-        /// Cut-off of the filtered derivative for the velocities \[Hz\].
+        /// Cut-off of the filtered derivative for the velocities (Hz).
         #[arg(long, default_value_t = 25.0)]
         cutoff_hz: f64,
         /// Samples skipped at the start while the filter settles.

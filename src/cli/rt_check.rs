@@ -15,7 +15,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct RtCheckArgs {
-    /// How long to run the loop \[s\].
+    /// How long to run the loop (s).
     #[arg(long, default_value_t = 10.0)]
     pub duration: f64,
     /// Print one JSON object.
@@ -27,7 +27,7 @@ pub struct RtCheckArgs {
     /// The loop's CPU: an index, `auto` or `none` (overrides `[realtime] cpu`).
     #[arg(long)]
     pub cpu: Option<LoopCpu>,
-    /// Spin margin before each deadline \[us\] (0: plain sleep; overrides `[realtime]
+    /// Spin margin before each deadline, in us (0: plain sleep; overrides `[realtime]
     /// spin_margin_us`).
     #[arg(long)]
     pub spin_margin_us: Option<f64>,
@@ -40,7 +40,7 @@ pub struct RtCheckArgs {
     /// Do not lock memory.
     #[arg(long)]
     pub no_mlock: bool,
-    /// Busy compute on every tick \[us\], a stand-in for the controller.
+    /// Busy compute on every tick (us), a stand-in for the controller.
     #[arg(long, default_value_t = 0.0)]
     pub load_us: f64,
 }

@@ -31,7 +31,7 @@ pub struct RunArgs {
     /// Run on the real-time clock (absolute 2 ms deadlines) whatever the scenario says.
     #[arg(long)]
     pub realtime: bool,
-    /// Run for this long instead of the scenario's `duration_s` \[s\] (e.g. a soak).
+    /// Run for this long instead of the scenario's `duration_s`, in s (e.g. a soak).
     #[arg(long, conflicts_with = "from_campaign")]
     pub duration: Option<f64>,
     /// Plot path (default: out/SCENARIO.png).
