@@ -148,7 +148,8 @@ pub struct ControllerSpec {
     /// An upright observer used while catching/balancing, reset from `estimator` at hand-over.
     #[serde(default)]
     pub balance_estimator: Option<EstimatorSpec>,
-    /// Swing-up controller (TOML `[controller.swingup]`); `None`: the run starts balancing.
+    /// Swing-up controller (TOML `[controller.swingup]`); required when the run starts with
+    /// `swing_up` (`[supervisor] start`, the default).
     #[serde(default)]
     pub swingup: Option<SwingUpSpec>,
     /// The swing-up after a fall (or after the swing-up failed outside the catch window).
@@ -156,8 +157,8 @@ pub struct ControllerSpec {
     /// (planned from rest hanging down), the swing-up itself when it is the energy law.
     #[serde(default)]
     pub recovery: Option<SwingUpSpec>,
-    /// Balance controller (TOML `[controller.stabiliser]`, default the LQR with the report's
-    /// weights).
+    /// The catcher, balance controller and last fallback (TOML `[controller.stabiliser]`);
+    /// required when the run starts with `swing_up` or `balance`.
     #[serde(default)]
     pub stabiliser: Option<StabiliserSpec>,
     /// Balance controller once the catch has settled (`kind = "mpc"`); the stabiliser when

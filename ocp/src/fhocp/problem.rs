@@ -85,7 +85,7 @@ pub struct Weights {
     pub theta_dot: f64,
     /// Weight on `alpha_dot^2` [s^2/rad^2] (TOML `[weights] alpha_dot`, default 0).
     pub alpha_dot: f64,
-    /// Weight on `V^2` [1/V^2] (TOML `[weights] voltage`, default 10, the report's `R`).
+    /// Weight on `V^2` [1/V^2] (TOML `[weights] voltage`, default 10).
     pub voltage: f64,
 }
 
