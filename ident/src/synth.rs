@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use std::f64::consts::PI;
 
-/// Encoder resolution [rad]: 2048 counts per revolution.
+/// Encoder resolution \[rad\]: 2048 counts per revolution.
 pub const ENCODER_RES: f64 = 2.0 * PI / 2048.0;
 
 /// Which mechanical configuration the experiment runs on (report 2.3.1-2.3.6).
@@ -28,14 +28,18 @@ pub enum Rig {
     /// `Jtot` with the cable spring (2.3.5).
     PendulumHeld,
     /// Motor and hub only, arm removed: inertia `jmh`, no cable spring (2.3.3).
-    MotorOnly { jmh: f64 },
+    MotorOnly {
+        /// Motor and hub inertia [kg m^2].
+        jmh: f64,
+    },
 }
 
 /// Settings of a synthetic experiment.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SynthSettings {
+    /// Which rig configuration.
     pub rig: Rig,
-    /// Sample time [s].
+    /// Sample time \[s\].
     pub ts: f64,
     /// RK4 substeps per sample.
     pub substeps: usize,
@@ -49,8 +53,9 @@ pub struct SynthSettings {
     /// Quantise theta and alpha to encoder counts.
     pub quantise: bool,
     /// Standard deviation of white measurement noise on theta and alpha, added before
-    /// quantisation [rad].
+    /// quantisation \[rad\].
     pub noise_std: f64,
+    /// Seed of the noise.
     pub seed: u64,
 }
 
@@ -73,7 +78,9 @@ impl Default for SynthSettings {
 /// A synthetic record and the true (unquantised, noise-free) states at the sample times.
 #[derive(Debug, Clone)]
 pub struct Synth {
+    /// The record (quantised and noisy as configured).
     pub record: Record,
+    /// The true states at the sample times.
     pub truth: Vec<State>,
 }
 

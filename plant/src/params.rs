@@ -19,11 +19,18 @@ pub enum ParamsError {
     Write(#[from] crate::files::WriteError),
     /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
     #[error("{file}: {message}")]
-    Parse { file: PathBuf, message: String },
+    Parse {
+        /// The params file.
+        file: PathBuf,
+        /// The TOML error (line, key, problem).
+        message: String,
+    },
     /// A value is outside its physical range (the message names key, value and range).
     #[error("{file}: {source}")]
     Invalid {
+        /// The params file.
         file: PathBuf,
+        /// Which key is out of its range, with value and range.
         #[source]
         source: Box<OutOfRange>,
     },
@@ -35,20 +42,38 @@ pub enum ParamsError {
 /// 8, gains of 8 and 9): Table 1 for the geometry and the motor, the simulation-error-method
 /// results of 2.3.7 for `Jp`, `Jtot`, `Br`, `Bp`, and `Ks = 2.7e-3` (the printed 2.6e-3 misses
 /// the reported slow down-poles by about 2 %).
+///
+/// Load (here from text; [`Params::load`] reads a file), edit, and linearise upright: the
+/// report's open-loop poles (section 8), one of them unstable at +14.757 1/s.
+///
+/// ```
+/// use qube_plant::lti::LinearModel;
+/// use qube_plant::{Model, Params};
+/// let mut p = Params::from_toml_str(&Params::default().to_toml(), "params.toml".as_ref()).unwrap();
+/// assert_eq!(p, Params::default());
+/// let up = LinearModel::up(&Model::new(&p)).poles().unwrap();
+/// let unstable = up.iter().map(|z| z.re).fold(f64::MIN, f64::max);
+/// assert!((unstable - 14.7571).abs() < 1e-3, "{unstable}");
+/// // A heavier pendulum (+10 % mp, same Jp) falls faster: its gravity torque grows more
+/// // than its pivot inertia.
+/// p.mp *= 1.1;
+/// let heavier = LinearModel::up(&Model::new(&p)).poles().unwrap();
+/// assert!(heavier.iter().map(|z| z.re).fold(f64::MIN, f64::max) > unstable);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Params {
-    /// Rod (horizontal arm) mass [kg].
+    /// Rod (horizontal arm) mass \[kg\].
     pub mr: f64,
-    /// Pendulum mass [kg].
+    /// Pendulum mass \[kg\].
     pub mp: f64,
-    /// Length of the horizontal arm, pivot to pendulum joint [m].
+    /// Length of the horizontal arm, pivot to pendulum joint \[m\].
     pub Lr: f64,
-    /// Length of the pendulum [m].
+    /// Length of the pendulum \[m\].
     pub Lp: f64,
-    /// Arm pivot to arm centre of mass [m].
+    /// Arm pivot to arm centre of mass \[m\].
     pub lr: f64,
-    /// Pendulum pivot to pendulum centre of mass [m].
+    /// Pendulum pivot to pendulum centre of mass \[m\].
     pub lp: f64,
     /// Arm moment of inertia about its centre of mass [kg m^2].
     pub Jr: f64,
@@ -68,17 +93,17 @@ pub struct Params {
     pub g: f64,
     /// Static friction torque on theta [N m] (simulator effect, not in the design model).
     pub tau_s: f64,
-    /// Motor terminal resistance [ohm].
+    /// Motor terminal resistance \[ohm\].
     pub Rm: f64,
     /// Back-EMF constant [V s/rad]; the report's model uses it for the torque too.
     pub Km: f64,
     /// Torque constant [N m/A].
     pub Kt: f64,
-    /// Rotor inductance [H] (neglected in the model: 5 Lm/Rm << Ts).
+    /// Rotor inductance \[H\] (neglected in the model: 5 Lm/Rm << Ts).
     pub Lm: f64,
-    /// Saturation voltage [V].
+    /// Saturation voltage \[V\].
     pub Vsat: f64,
-    /// Sampling time [s].
+    /// Sampling time \[s\].
     pub Ts: f64,
     /// Whole theta-axis inertia with the pendulum down, `mr lr^2 + Jr + Jm + Jh + mp Lr^2`
     /// [kg m^2]. Used as is when given (the SEM identifies it directly); computed when absent.

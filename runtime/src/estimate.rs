@@ -14,6 +14,7 @@ use qube_plant::State;
 /// the device skipped samples) then [`Estimator::correct`] with the channels the measurement
 /// validation accepted ([`crate::validate`]); a channel it rejected is predicted on the model.
 pub trait Estimator: Send {
+    /// The estimator's name for logs and the summary.
     fn name(&self) -> &'static str;
     /// Restart from a known state (e.g. at hand-over to the stabiliser).
     fn reset(&mut self, x0: &State);
@@ -27,7 +28,7 @@ pub trait Estimator: Send {
         self.predict(u_prev);
         self.correct(theta, alpha, [true, true])
     }
-    /// The estimated input disturbance [V] after the last update (the offset-free Kalman
+    /// The estimated input disturbance \[V\] after the last update (the offset-free Kalman
     /// filter's; 0 for estimators without a disturbance model). The state feedback cancels it.
     fn input_disturbance(&self) -> f64 {
         0.0
@@ -43,10 +44,12 @@ pub struct MpcEstimator<E> {
 }
 
 impl<E: qube_mpc::estimators::Estimator + Send> MpcEstimator<E> {
+    /// Wrap `inner` under `name`.
     pub fn new(name: &'static str, inner: E) -> Self {
         Self { inner, name }
     }
 
+    /// The wrapped estimator.
     pub fn inner(&self) -> &E {
         &self.inner
     }

@@ -29,33 +29,48 @@ pub struct RunOptions {
     pub live_started: Option<fn(&str)>,
 }
 
-/// Percentiles of a timing series [us].
+/// Percentiles of a timing series \[us\].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Percentiles {
+    /// Median \[us\].
     pub p50: f64,
+    /// 99th percentile \[us\].
     pub p99: f64,
+    /// 99.9th percentile \[us\].
     pub p999: f64,
+    /// Largest value \[us\].
     pub max: f64,
 }
 
 /// The deadline misses by the phase charged with them (`crate::rt::miss`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
 pub struct MissesByPhase {
+    /// Misses charged to the wake-up (the thread woke late).
     pub wake: u64,
+    /// Misses charged to reading the device.
     pub read: u64,
+    /// Misses charged to the estimator.
     pub estimate: u64,
+    /// Misses charged to the supervisor and controller (the decision).
     pub decide: u64,
+    /// Misses charged to writing the device.
     pub write: u64,
+    /// Misses charged to the post-write preparation of the next sample (the MPC's real-time
+    /// iteration).
     pub prepare: u64,
 }
 
 /// The worst (latest-ending) deadline miss.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct WorstMiss {
+    /// Time of the tick \[s\] from the start of the run.
     pub t_s: f64,
+    /// Tick index.
     pub k: u64,
+    /// The phase charged with the miss (`wake`, `read`, `estimate`, `decide`, `write`,
+    /// `prepare`).
     pub phase: String,
-    /// How far past its deadline the tick ended [us].
+    /// How far past its deadline the tick ended \[us\].
     pub late_us: f64,
 }
 
@@ -64,54 +79,71 @@ pub struct WorstMiss {
 pub struct RealtimeSummary {
     /// SCHED_FIFO priority granted (None: the default scheduler).
     pub fifo_priority: Option<i32>,
+    /// The process's memory is locked (`mlockall`): no page faults from swapping.
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
-    /// The wake-up's spin margin [us] (None: the device paces the loop).
+    /// The wake-up's spin margin \[us\] (None: the device paces the loop).
     pub spin_margin_us: Option<f64>,
     /// Page faults of the loop thread from the first tick to the last.
     pub minor_faults: u64,
+    /// Major page faults of the loop thread (disk reads: each one a likely miss).
     pub major_faults: u64,
 }
 
 /// One transition as the summary prints it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TransitionSummary {
+    /// Time of the transition \[s\].
     pub t_s: f64,
+    /// Mode before.
     pub from: String,
+    /// Mode after.
     pub to: String,
+    /// Why (the supervisor's reason text).
     pub reason: String,
 }
 
 /// One fault.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FaultSummary {
+    /// Time the fault latched \[s\].
     pub t_s: f64,
+    /// The fault's name.
     pub fault: String,
 }
 
 /// The run summary (`qube run` prints it as a table or JSON).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
+    /// The scenario's name.
     pub scenario: String,
+    /// Length of the run \[s\] (shorter than the scenario's when it ended early).
     pub duration_s: f64,
+    /// `simulated` or `realtime`.
     pub clock: String,
+    /// Why the run ended.
     pub end: EndReason,
     /// The pendulum was handed over to the stabiliser from a swing-up (or, for a balance
     /// start, the stabiliser engaged).
     pub caught: bool,
+    /// Time of the catch \[s\] (`None` if never caught).
     pub t_catch_s: Option<f64>,
+    /// Largest `|theta|` over the run \[deg\] (the report's bound is 120).
     pub max_abs_theta_deg: f64,
+    /// Largest `|V|` applied over the run \[V\] (the amplifier's bound is 10).
     pub max_abs_v: f64,
     /// Distance of alpha from upright at the end, or null if not balancing.
     pub final_alpha_err_deg: Option<f64>,
-    /// RMS of theta - theta_ref over the run [deg].
+    /// RMS of theta - theta_ref over the run \[deg\].
     pub rms_theta_err_deg: f64,
+    /// Ticks that ended after their deadline.
     pub deadline_misses: u64,
     /// Runs of consecutive missed ticks (one stall of the machine makes one burst).
     pub miss_bursts: u64,
     /// The misses by the phase charged with them.
     pub misses_by_phase: MissesByPhase,
+    /// The worst miss (`None` without misses).
     pub worst_miss: Option<WorstMiss>,
     /// Queued samples a hardware-clocked device read past after stalls, to hand the loop the
     /// newest sample (`/timing` `skipped` says on which ticks).
@@ -119,24 +151,30 @@ pub struct Summary {
     /// The measurement validation: rejected samples (ticks with an angle rejected), by
     /// cause (angle-ticks), and the ride-throughs.
     pub validation: ValidationSummary,
-    /// Read-to-write time of the tick (wake-up to the end of the write) [us].
+    /// Read-to-write time of the tick (wake-up to the end of the write) \[us\].
     pub tick_us: Percentiles,
-    /// The post-write phase (controllers' preparation for the next sample) [us].
+    /// The post-write phase (controllers' preparation for the next sample) \[us\].
     pub post_write_us: Percentiles,
     /// Wake-up latency (real time only).
     pub wake_us: Option<Percentiles>,
     /// The real-time set-up (real time only).
     pub realtime: Option<RealtimeSummary>,
+    /// Every supervisor transition, in order.
     pub transitions: Vec<TransitionSummary>,
+    /// Every latched fault, in order.
     pub faults: Vec<FaultSummary>,
     /// Statistics of the controllers that report some (the MPC), in slot order.
     pub controllers: Vec<ControllerStats>,
+    /// Telemetry records the queue dropped (0 unless the logger fell behind).
     pub dropped_records: u64,
+    /// Ticks run.
     pub ticks: u64,
     /// [`trace_hash`] of the run: equal hashes = bit-identical runs (campaigns compare runs
     /// by it; a scripted run compares with `qube run --json` by it).
     pub trace_hash: u64,
+    /// The MCAP log written (`None`: no log).
     pub log: Option<String>,
+    /// Notes of the set-up (defaults applied, hardware facts), one line each.
     pub notes: Vec<String>,
     /// The live server's report (`qube run --live`).
     pub live: Option<crate::live::LiveSummary>,
@@ -152,13 +190,14 @@ pub struct ValidationSummary {
     pub rejected_by_cause: std::collections::BTreeMap<String, u64>,
     /// Rejections that ended with valid samples inside the ride-through window.
     pub ridden_through: u64,
-    /// The longest of those [ticks].
+    /// The longest of those \[ticks\].
     pub longest_ride_through: u32,
-    /// The window [ticks]: a longer rejection latches its fault.
+    /// The window \[ticks\]: a longer rejection latches its fault.
     pub ride_through_ticks: u32,
 }
 
 impl ValidationSummary {
+    /// The validation's figures of a finished run.
     pub fn of(engine: &Engine) -> Self {
         let v = engine.validation();
         ValidationSummary {
@@ -176,9 +215,13 @@ impl ValidationSummary {
 
 /// The run's results.
 pub struct RunResult {
+    /// The summary.
     pub summary: Summary,
+    /// The engine (its buffers hold the trace of a simulated run).
     pub engine: Engine,
+    /// The loop's timing report.
     pub report: LoopReport,
+    /// What the logger wrote (`None`: no log).
     pub log_stats: Option<LogStats>,
 }
 
@@ -359,6 +402,29 @@ pub fn trace_hash(engine: &Engine) -> u64 {
 }
 
 /// Run a loaded scenario on its simulator device.
+///
+/// The report's energy swing-up (section 10) with the LQR catch, 6 s in simulated time, logged
+/// to MCAP and read back as arrays ([`qube_plant::log::read_log`]):
+///
+/// ```
+/// use qube_runtime::runner::{run_scenario, RunOptions};
+/// use qube_runtime::scenario::ScenarioFile;
+/// use std::sync::atomic::AtomicBool;
+/// let sf = ScenarioFile::load("../scenarios/swingup.toml".as_ref())
+///     .unwrap()
+///     .with_duration(6.0)
+///     .unwrap();
+/// let log = std::env::temp_dir().join(format!("qube_doc_run_{}.mcap", std::process::id()));
+/// let opts = RunOptions { log: Some(log.clone()), ..RunOptions::default() };
+/// let r = run_scenario(&sf, &opts, &AtomicBool::new(false)).unwrap();
+/// let s = &r.summary;
+/// assert!(s.caught && s.t_catch_s.unwrap() < 6.0);
+/// assert!(s.max_abs_v <= 10.0 && s.max_abs_theta_deg <= 120.0);
+/// let d = qube_plant::log::read_log(&log).unwrap();
+/// assert_eq!(d.t.len() as u64, s.ticks);
+/// assert!(d.v_applied.iter().zip(r.engine.trace()).all(|(v, row)| *v == row.v_applied));
+/// std::fs::remove_file(&log).unwrap();
+/// ```
 pub fn run_scenario(
     sf: &ScenarioFile,
     opts: &RunOptions,

@@ -57,6 +57,7 @@ pub enum Rejection {
 }
 
 impl Rejection {
+    /// Every cause, in the order of the summary's table.
     pub const ALL: [Rejection; 4] = [
         Rejection::Stale,
         Rejection::NonFinite,
@@ -64,6 +65,7 @@ impl Rejection {
         Rejection::Frozen,
     ];
 
+    /// The cause's name in logs and the summary.
     pub fn as_str(self) -> &'static str {
         match self {
             Rejection::Stale => "stale",
@@ -93,12 +95,12 @@ impl Rejection {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ValidationConfig {
-    /// Quantisation and noise allowance of the jump test [counts].
+    /// Quantisation and noise allowance of the jump test \[counts\].
     pub jump_counts: f64,
     /// Factor on the model's acceleration bound in the jump test (parameter spread,
     /// unmodelled friction and disturbances).
     pub accel_margin: f64,
-    /// A held count is frozen when the model predicts it moved further than this [counts]
+    /// A held count is frozen when the model predicts it moved further than this \[counts\]
     /// (plus the uncertainty terms below); 0 turns the frozen-count test off.
     pub frozen_counts: f64,
     /// Rate uncertainty of the prediction of a held count, beyond the rate's quantisation
@@ -129,6 +131,7 @@ impl Default for ValidationConfig {
 }
 
 impl ValidationConfig {
+    /// Check the values (finite, positive bounds; the message names the key).
     pub fn validate(&self) -> Result<(), String> {
         let pos = [
             ("jump_counts", self.jump_counts),
@@ -173,7 +176,7 @@ pub struct SampleIn<'a> {
     pub y: [f64; 2],
     /// The estimate the controller used on the previous tick.
     pub x_prev: State,
-    /// The voltage applied over the period(s) before this sample [V].
+    /// The voltage applied over the period(s) before this sample \[V\].
     pub u_prev: f64,
 }
 
@@ -191,8 +194,9 @@ pub struct Verdict {
     /// This tick ended a ride-through: every angle is valid again after this many rejected
     /// ticks (the longest run).
     pub ridden_through: Option<u32>,
-    /// Per angle: the tested deviation and its bound [rad] (NaN where no test ran).
+    /// Per angle: the tested deviation and its bound \[rad\] (NaN where no test ran).
     pub residual: [f64; 2],
+    /// The bound each deviation was tested against \[rad\] (NaN: no test ran).
     pub bound: [f64; 2],
 }
 
@@ -212,7 +216,7 @@ pub struct ValidationStats {
     pub rejected_by_cause: [u64; 4],
     /// Ride-throughs: rejections that ended with valid samples inside the window.
     pub ridden_through: u64,
-    /// The longest ride-through [ticks].
+    /// The longest ride-through \[ticks\].
     pub longest_ride_through: u32,
 }
 
@@ -321,15 +325,17 @@ impl MeasurementValidator {
         })
     }
 
+    /// The settings.
     pub fn config(&self) -> &ValidationConfig {
         &self.cfg
     }
 
+    /// The counts so far.
     pub fn stats(&self) -> &ValidationStats {
         &self.stats
     }
 
-    /// The ride-through window [ticks].
+    /// The ride-through window \[ticks\].
     pub fn ride_through_ticks(&self) -> u32 {
         self.ride_through
     }

@@ -121,14 +121,20 @@ pub enum FallbackReason {
 /// The typed result of one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum TickOutcome {
-    /// Apply `u` [V]; `iterations` and wall `time` of the QP solve.
+    /// Apply `u` \[V\]; `iterations` and wall `time` of the QP solve.
     Solved {
+        /// Voltage to apply \[V\].
         u: f64,
+        /// QP solver iterations.
         iterations: usize,
+        /// Wall time of the QP solve.
         time: Duration,
     },
     /// Do not apply an MPC input.
-    Fallback { reason: FallbackReason },
+    Fallback {
+        /// Why not.
+        reason: FallbackReason,
+    },
 }
 
 impl TickOutcome {
@@ -144,15 +150,44 @@ impl TickOutcome {
 /// Errors in building the controller (never returned per tick: ticks return a [`TickOutcome`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LtvError {
+    /// A setting is out of range.
     #[error("LTV-MPC settings: {0}")]
     Settings(#[from] LtvSettingsError),
+    /// The DARE of the terminal cost failed at the reference's end point.
     #[error("terminal cost: DARE at the reference end point: {0}")]
     Dare(#[from] DareError),
+    /// The initial state has a NaN or infinite entry.
     #[error("initial state is not finite")]
     NotFinite,
 }
 
 /// The LTV-MPC with its preallocated QP, nominal trajectory and solver.
+///
+/// Balancing at a set point from an offset, 2 s on the nonlinear model: every tick solves and
+/// the pendulum settles upright with the arm at the set point.
+///
+/// ```
+/// use nalgebra::Vector4;
+/// use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, Reference, TickOutcome};
+/// use qube_plant::integrate::{step, Method};
+/// use qube_plant::{Model, Params};
+/// use std::f64::consts::PI;
+/// let m = Model::new(&Params::default());
+/// let s = LtvSettings { realtime: false, ..LtvSettings::default() };
+/// let reference = Reference::set_point(&m, 0.0).unwrap();
+/// let mut mpc = LtvMpc::new(m, s, reference, NativeWithRescue::new(s.horizon)).unwrap();
+/// let mut x = Vector4::new(0.1, PI - 0.05, 0.0, 0.0);
+/// mpc.reset(0.0, &x).unwrap();
+/// for _ in 0..(2.0 / s.ts) as usize {
+///     let TickOutcome::Solved { u, .. } = mpc.feedback(&x) else {
+///         panic!("fallback at {x}");
+///     };
+///     assert!(u.abs() <= s.vsat);
+///     x = step(&m, Method::Rk4, &x, u, s.ts);
+///     mpc.prepare();
+/// }
+/// assert!((x[1] - PI).abs() < 0.01 && x[0].abs() < 0.05, "x(2 s) = {x}");
+/// ```
 pub struct LtvMpc<S: BudgetedSolver> {
     model: Model,
     settings: LtvSettings,
@@ -274,18 +309,23 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         (a - a0).amax() <= tol && (b - b0).amax() <= tol
     }
 
+    /// The settings in use.
     pub fn settings(&self) -> &LtvSettings {
         &self.settings
     }
+    /// The nonlinear model the QP is linearised from.
     pub fn model(&self) -> &Model {
         &self.model
     }
+    /// The reference being tracked.
     pub fn reference(&self) -> &Reference {
         &self.reference
     }
+    /// The QP solver.
     pub fn solver(&self) -> &S {
         &self.solver
     }
+    /// The QP solver, mutable (to change its limits between ticks).
     pub fn solver_mut(&mut self) -> &mut S {
         &mut self.solver
     }
@@ -309,6 +349,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn nominal_states(&self) -> &[State] {
         &self.xbar
     }
+    /// The nominal inputs (one per stage) \[V\].
     pub fn nominal_inputs(&self) -> &[f64] {
         &self.ubar
     }
@@ -321,6 +362,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn last_info(&self) -> Option<&QpInfo> {
         self.last_info.as_ref()
     }
+    /// The outcome of the last tick (`None` before the first).
     pub fn last_outcome(&self) -> Option<&TickOutcome> {
         self.last_outcome.as_ref()
     }

@@ -85,10 +85,13 @@ use std::time::Instant;
 /// Errors of the FHOCP layer (bad input; non-convergence is a status in the trajectory).
 #[derive(Debug, thiserror::Error)]
 pub enum FhocpError {
+    /// The SQP problem or settings are invalid.
     #[error(transparent)]
     Sqp(#[from] SqpError),
+    /// The initial guess cannot be used (wrong size, unreadable trajectory file).
     #[error("initial-guess trajectory: {0}")]
     Guess(String),
+    /// The minimum-time search cannot start (bad bracket, infeasible `t_hi`).
     #[error("minimum time: {0}")]
     MinTime(String),
 }
@@ -105,10 +108,16 @@ pub enum Init {
     /// Nodes and inputs from a saved trajectory (resampled in time when the grids differ).
     Trajectory(Box<Trajectory>),
     /// Explicit nodes and inputs.
-    Guess { x: Vec<State>, u: Vec<f64> },
+    Guess {
+        /// Shooting nodes, `intervals + 1` of them.
+        x: Vec<State>,
+        /// Voltages \[V\], `intervals` of them.
+        u: Vec<f64>,
+    },
 }
 
 impl Init {
+    /// The `init` label written into the trajectory file (`zero`, `ramp`, `file:<path>`, ...).
     pub fn label(&self) -> String {
         match self {
             Init::Zero => "zero".into(),
@@ -191,7 +200,7 @@ pub fn resimulate(ocp: &MsOcp, u: &[f64]) -> Resim {
 /// (its vectors are refilled in place: no allocation within their capacity). With
 /// `nodes = Some(x)` every interval starts from its node `x_k` instead of where the previous
 /// one ended (the plan's fine grid without the open-loop drift: see
-/// [`replan`](crate::fhocp::replan)).
+/// [`replan`]).
 pub fn resimulate_into(
     ocp: &MsOcp,
     u: &[f64],
@@ -479,6 +488,26 @@ pub fn trajectory_of<S: QpSolver<4, 1>>(
 /// [`solve`] with the default QP backend, [`NativeWithFallback`]: the native Riccati IPM
 /// (solves every subproblem of the report's problem from the cold starts, and is the fast
 /// one), with Clarabel re-solving any subproblem the native solver does not report `Solved`.
+///
+/// The report's swing-up (section 12) on a 3 s horizon of 100 intervals, from hanging at rest
+/// to upright under `|V| <= 10 V`, `|theta| <= 120 deg`:
+///
+/// ```
+/// use qube_ocp::fhocp::{solve_default, Init, Problem};
+/// use qube_ocp::nlp::{SqpSettings, SqpStatus};
+/// use std::f64::consts::PI;
+/// let problem = Problem { horizon: 3.0, intervals: 100, ..Problem::default() };
+/// let params = qube_plant::Params::default();
+/// let tr = solve_default(&problem, &params, &Init::Ramp, SqpSettings::default(), |_| {})
+///     .unwrap();
+/// assert_eq!(tr.status, SqpStatus::Solved);
+/// assert!(tr.kkt.max() <= SqpSettings::default().kkt_tol);
+/// // The re-simulation with the inputs held keeps the bounds and ends upright.
+/// assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
+/// assert!(tr.resim.max_abs_theta.to_degrees() <= 120.0 + 0.5);
+/// let x_end = tr.resim.x.last().unwrap();
+/// assert!((x_end[1] - PI).abs() < 0.1, "alpha(T) = {}", x_end[1]);
+/// ```
 pub fn solve_default(
     problem: &Problem,
     params: &Params,

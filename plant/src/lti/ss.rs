@@ -12,9 +12,13 @@ use std::f64::consts::PI;
 /// (dynamic size; for analysis, not for the real-time path).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ss {
+    /// State matrix `A` (n x n).
     pub a: DMatrix<f64>,
+    /// Input vector `B` (n).
     pub b: DVector<f64>,
+    /// Output row `C` (n).
     pub c: RowDVector<f64>,
+    /// Feed-through `D`.
     pub d: f64,
 }
 
@@ -237,7 +241,7 @@ impl Ss {
             .collect())
     }
 
-    /// Stability margins of this system taken as a loop transfer function (see [`margins`]).
+    /// Stability margins of this system taken as a loop transfer function (see [`margins()`](crate::lti::margins::margins)).
     pub fn margins(&self, opts: &MarginOptions) -> Result<Margins, LinearError> {
         margins(|w| self.freq(w), opts)
     }

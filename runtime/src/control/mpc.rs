@@ -30,8 +30,11 @@ use std::time::Instant;
 /// the MPC's clock, which restarts at every engage).
 #[derive(Debug, Clone)]
 pub struct LoopArtefact {
+    /// The loop's tick index.
     pub k: u64,
+    /// The loop's time of the tick \[s\].
     pub t: f64,
+    /// The QP as the MPC saw it (reproducible offline: `qube mpc replay`).
     pub artefact: QpArtefact,
 }
 
@@ -53,17 +56,19 @@ const TRACK_BINS: usize = 18_000;
 /// The MPC's per-tick statistics.
 #[derive(Debug, Clone)]
 pub struct MpcStats {
-    /// `update` (feedback) wall time [us].
+    /// `update` (feedback) wall time \[us\].
     pub feedback_us: Histogram,
-    /// `after_write` preparation wall time [us].
+    /// `after_write` preparation wall time \[us\].
     pub preparation_us: Histogram,
-    /// QP solve wall time of solved ticks [us].
+    /// QP solve wall time of solved ticks \[us\].
     pub solve_us: Histogram,
     /// QP iterations of solved ticks.
     pub iterations: Histogram,
     /// |theta - theta_ref|, |alpha - alpha_ref| of the estimate [0.01 deg].
     pub track_theta: Histogram,
+    /// |alpha - alpha_ref| of the estimate [0.01 deg].
     pub track_alpha: Histogram,
+    /// Solved ticks and fallbacks by reason.
     pub counts: OutcomeCounts,
 }
 
@@ -131,15 +136,19 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
         )
     }
 
+    /// The LTV-MPC.
     pub fn mpc(&self) -> &LtvMpc<S> {
         &self.mpc
     }
+    /// The LTV-MPC, mutable (retuning between ticks).
     pub fn mpc_mut(&mut self) -> &mut LtvMpc<S> {
         &mut self.mpc
     }
+    /// Solved ticks and fallbacks by reason so far.
     pub fn counts(&self) -> &OutcomeCounts {
         &self.stats.counts
     }
+    /// The statistics so far.
     pub fn mpc_stats(&self) -> &MpcStats {
         &self.stats
     }

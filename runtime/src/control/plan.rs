@@ -11,11 +11,11 @@ pub const PLAN_POINTS: usize = 11;
 pub struct Plan {
     /// Valid points in `predicted` and `reference`.
     pub n: u8,
-    /// Time between points [s].
+    /// Time between points \[s\].
     pub dt: f32,
-    /// Predicted `(theta, alpha)` [rad].
+    /// Predicted `(theta, alpha)` \[rad\].
     pub predicted: [[f32; 2]; PLAN_POINTS],
-    /// The reference `(theta, alpha)` at the same times [rad] (the FHOCP swing-up or the
+    /// The reference `(theta, alpha)` at the same times \[rad\] (the FHOCP swing-up or the
     /// set-point).
     pub reference: [[f32; 2]; PLAN_POINTS],
 }
@@ -36,7 +36,12 @@ impl Plan {
 pub enum Tuning {
     /// The MPC's stage weights: `q` on `[theta, alpha, theta_dot, alpha_dot]`, `r` on the
     /// input; `None` keeps the current one.
-    MpcWeights { q: Option<[f64; 4]>, r: Option<f64> },
+    MpcWeights {
+        /// Weights on `[theta, alpha, theta_dot, alpha_dot]`.
+        q: Option<[f64; 4]>,
+        /// Weight on the input.
+        r: Option<f64>,
+    },
 }
 
 #[cfg(test)]

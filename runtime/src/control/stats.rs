@@ -43,12 +43,15 @@ impl Histogram {
         self.sum += v;
     }
 
+    /// Samples added.
     pub fn count(&self) -> u64 {
         self.count
     }
+    /// Largest sample.
     pub fn max(&self) -> f64 {
         self.max
     }
+    /// Mean of the samples (0 without samples).
     pub fn mean(&self) -> f64 {
         if self.count == 0 {
             0.0
@@ -128,11 +131,17 @@ impl Distribution {
 /// Count, mean, nearest-rank percentiles and maximum of a series.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Distribution {
+    /// Samples.
     pub count: u64,
+    /// Mean.
     pub mean: f64,
+    /// Median (nearest rank).
     pub p50: f64,
+    /// 90th percentile.
     pub p90: f64,
+    /// 99th percentile.
     pub p99: f64,
+    /// Largest.
     pub max: f64,
 }
 
@@ -150,11 +159,17 @@ impl Distribution {
 /// `TickOutcome`): solved ticks and fallbacks by reason.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct OutcomeCounts {
+    /// Ticks whose QP solved (the MPC's input was applied).
     pub solved: u64,
+    /// Fallbacks: time or iteration limit, or over the tick's budget.
     pub timeout: u64,
+    /// Fallbacks: the QP was infeasible.
     pub infeasible: u64,
+    /// Fallbacks: the solver failed numerically.
     pub numerical: u64,
+    /// Fallbacks: the estimate or the solution was not finite.
     pub nan: u64,
+    /// Fallbacks: the estimate was outside the set where the linearisation is trusted.
     pub outside_catch_set: u64,
     /// Failed-tick artefacts that did not fit the logger's queue (not stored in the log).
     pub artefacts_dropped: u64,
@@ -175,7 +190,7 @@ pub struct TickInfo {
     pub outcome: &'static str,
     /// QP iterations (0 when no QP was solved).
     pub iterations: u32,
-    /// QP solve wall time [ns] (0 when no QP was solved).
+    /// QP solve wall time \[ns\] (0 when no QP was solved).
     pub solve_ns: u32,
 }
 
@@ -184,20 +199,20 @@ pub struct TickInfo {
 pub struct ControllerStats {
     /// The controller's log name.
     pub name: &'static str,
-    /// Time of `update` (the feedback phase: on the read-to-write path) [us].
+    /// Time of `update` (the feedback phase: on the read-to-write path) \[us\].
     pub feedback_us: Distribution,
-    /// Time of `after_write` (the preparation for the next sample, off that path) [us].
+    /// Time of `after_write` (the preparation for the next sample, off that path) \[us\].
     pub preparation_us: Option<Distribution>,
-    /// Wall time of the QP solves of solved ticks [us].
+    /// Wall time of the QP solves of solved ticks \[us\].
     pub qp_solve_us: Option<Distribution>,
     /// QP iterations of solved ticks.
     pub qp_iterations: Option<Distribution>,
     /// Solved ticks and fallbacks by reason.
     pub outcomes: Option<OutcomeCounts>,
     /// |theta - theta_ref| of the estimate against the controller's own reference (the
-    /// tracked trajectory or the set-point), on its ticks [deg].
+    /// tracked trajectory or the set-point), on its ticks \[deg\].
     pub tracking_theta_deg: Option<Distribution>,
-    /// |alpha - alpha_ref| (wrapped) likewise [deg].
+    /// |alpha - alpha_ref| (wrapped) likewise \[deg\].
     pub tracking_alpha_deg: Option<Distribution>,
 }
 

@@ -6,7 +6,7 @@
 //! made on a log works live and vice versa.
 //!
 //! The loop never waits for the network: it pushes its records into a second lock-free queue
-//! (the telemetry's tap), which a server thread drains ([`server`]); a full queue drops and
+//! (the telemetry's tap), which a server thread drains (`server`); a full queue drops and
 //! counts, and each client has its own bounded backlog. Steering goes the other way: requests
 //! (`/live/command` messages or parameter sets) are validated on the server's side against the
 //! scenario's limits ([`command::Steerable`]), queued lock-free into the loop and applied at a
@@ -38,6 +38,7 @@ pub struct LiveSummary {
     pub url: String,
     /// Clients that connected during the run, and the most at once.
     pub clients: u64,
+    /// Most clients connected at once.
     pub max_clients: usize,
     /// Messages handed to the clients' queues.
     pub messages: u64,
@@ -46,7 +47,9 @@ pub struct LiveSummary {
     /// Steering requests the loop applied, refused (its state did not allow them), and that
     /// the server rejected (invalid or beyond the file's limits).
     pub commands_applied: u64,
+    /// Requests the loop refused (its state did not allow them).
     pub commands_refused: u64,
+    /// Requests the server rejected (invalid or beyond the file's limits).
     pub commands_rejected: u64,
 }
 

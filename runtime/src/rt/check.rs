@@ -23,7 +23,7 @@ use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// The wake-up latency p99 a machine must reach for the verdict "ready" [us] (issue 21's
+/// The wake-up latency p99 a machine must reach for the verdict "ready" \[us\] (issue 21's
 /// target on the 2-core lab PC kind).
 pub const TARGET_WAKE_P99_US: f64 = 50.0;
 /// The deadline-miss rate a machine must stay within for "ready", per 10 000 ticks.
@@ -34,17 +34,18 @@ pub const UNFIT_MISSES_PER_10K: f64 = 10.0;
 /// What to check.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CheckOptions {
-    /// How long [s].
+    /// How long \[s\].
     pub duration_s: f64,
-    /// The loop period [s] (the QUBE's 2 ms).
+    /// The loop period \[s\] (the QUBE's 2 ms).
     pub ts: f64,
     /// The loop's real-time set-up (as in a scenario's `[realtime]`).
     pub rt: RtOptions,
-    /// A busy compute on every tick [us] (0: wake-up only).
+    /// A busy compute on every tick \[us\] (0: wake-up only).
     pub load_us: f64,
 }
 
 impl CheckOptions {
+    /// Check the options' ranges (the message names the option).
     pub fn validate(&self) -> Result<(), String> {
         if !(self.ts > 0.0 && self.ts <= 1.0) {
             return Err(format!("period: must be in (0, 1] s, got {}", self.ts));
@@ -68,14 +69,20 @@ impl CheckOptions {
     }
 }
 
-/// Percentiles of a latency sample [us].
+/// Percentiles of a latency sample \[us\].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
 pub struct LatencyStats {
+    /// Samples.
     pub n: u64,
+    /// Mean \[us\].
     pub mean_us: f64,
+    /// Median \[us\].
     pub p50_us: f64,
+    /// 99th percentile \[us\].
     pub p99_us: f64,
+    /// 99.9th percentile \[us\].
     pub p999_us: f64,
+    /// Largest \[us\].
     pub max_us: f64,
 }
 
@@ -106,12 +113,15 @@ impl LatencyStats {
 /// One bin of the latency histogram: `[lo_us, hi_us)` (`hi_us` None: no upper edge).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct HistogramBin {
+    /// Lower edge \[us\].
     pub lo_us: f64,
+    /// Upper edge \[us\] (`None`: the last, open bin).
     pub hi_us: Option<f64>,
+    /// Samples in the bin.
     pub count: u64,
 }
 
-/// Edges of the histogram [us], roughly logarithmic (1-2-5).
+/// Edges of the histogram \[us\], roughly logarithmic (1-2-5).
 pub const HISTOGRAM_EDGES_US: [f64; 14] = [
     0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0,
 ];
@@ -138,10 +148,13 @@ pub fn histogram(samples_ns: &[i64]) -> Vec<HistogramBin> {
 /// The measured part of the check.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TimingRun {
+    /// Ticks run.
     pub ticks: u64,
+    /// Ticks that ended after their deadline.
     pub deadline_misses: u64,
     /// Wake-up latency: from the deadline to the moment the loop runs.
     pub wake: LatencyStats,
+    /// The wake-up latency as a histogram.
     pub wake_histogram: Vec<HistogramBin>,
     /// How late the sleep returned relative to `deadline - spin margin`.
     pub sleep_overshoot: LatencyStats,
@@ -149,16 +162,21 @@ pub struct TimingRun {
     pub overslept: u64,
     /// SCHED_FIFO priority asked for, and granted.
     pub fifo_requested: Option<i32>,
+    /// The priority granted (`None`: the default scheduler).
     pub fifo: Option<i32>,
     /// mlockall asked for, and granted.
     pub mlock_requested: bool,
+    /// Memory was locked.
     pub mlocked: bool,
     /// The CPU the loop thread was pinned to.
     pub cpu: Option<usize>,
+    /// The wake-up's spin margin \[us\]: the sleep ends this early and the rest is spun.
     pub spin_margin_us: f64,
+    /// The busy compute of each tick \[us\] (the option).
     pub load_us: f64,
     /// Minor and major page faults of the loop thread during the ticks.
     pub minor_faults: u64,
+    /// Major page faults of the loop thread (disk reads).
     pub major_faults: u64,
     /// What the set-up could not do, and why.
     pub notes: Vec<String>,
@@ -222,11 +240,17 @@ pub fn run_timing(opts: &CheckOptions, stop: &AtomicBool) -> Result<TimingRun, S
 /// Frequency scaling of one CPU (`/sys/devices/system/cpu/cpuN/cpufreq`); None: not exposed.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CpuFreq {
+    /// CPU number.
     pub cpu: usize,
+    /// The cpufreq driver (`intel_pstate`, `acpi-cpufreq`, ...).
     pub driver: Option<String>,
+    /// The governor (`performance` keeps the clock steady).
     pub governor: Option<String>,
+    /// Lowest allowed frequency \[kHz\].
     pub min_khz: Option<u64>,
+    /// Highest allowed frequency \[kHz\].
     pub max_khz: Option<u64>,
+    /// Current frequency \[kHz\].
     pub cur_khz: Option<u64>,
     /// The SMT siblings of this CPU (itself included), `thread_siblings_list`.
     pub siblings: Option<String>,
@@ -235,18 +259,22 @@ pub struct CpuFreq {
 /// What the machine says about itself (sysfs and procfs; None: not available).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct MachineInfo {
+    /// Kernel version string (`/proc/version`).
     pub kernel: Option<String>,
     /// The kernel's preemption model from its version string: `PREEMPT_RT`,
     /// `PREEMPT_DYNAMIC`, `PREEMPT` or `none`.
     pub preempt: Option<String>,
     /// The CPU reports a hypervisor (a virtual machine).
     pub virtualised: Option<bool>,
+    /// The online CPUs (`/sys/devices/system/cpu/online`).
     pub cpus_online: Option<String>,
     /// The CPUs this process may use.
     pub cpus_allowed: String,
+    /// Frequency scaling per allowed CPU.
     pub cpufreq: Vec<CpuFreq>,
     /// Turbo / boost (`cpufreq/boost`), when exposed.
     pub boost: Option<String>,
+    /// The cpuidle governor (deep idle states add wake-up latency).
     pub cpuidle_governor: Option<String>,
     /// SMT control (`on`, `off`, `forceoff`, `notsupported`, `notimplemented`).
     pub smt_control: Option<String>,
@@ -258,6 +286,7 @@ pub struct MachineInfo {
     pub cmdline_options: Vec<String>,
     /// RT throttling: `sched_rt_runtime_us` of `sched_rt_period_us` (-1: off).
     pub rt_runtime_us: Option<i64>,
+    /// `sched_rt_period_us` (see `rt_runtime_us`).
     pub rt_period_us: Option<i64>,
     /// The 1, 5 and 15 minute load averages.
     pub loadavg: Option<[f64; 3]>,
@@ -385,6 +414,7 @@ pub enum Level {
 }
 
 impl Level {
+    /// `ready`, `marginal` or `unfit`.
     pub fn as_str(self) -> &'static str {
         match self {
             Level::Ready => "ready",
@@ -397,20 +427,24 @@ impl Level {
 /// The verdict for the loop's rate.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Verdict {
+    /// The level.
     pub level: Level,
+    /// The loop's rate \[Hz\].
     pub rate_hz: f64,
+    /// The loop's period \[us\].
     pub period_us: f64,
-    /// The period left for the tick's compute after the p99.9 wake-up (and `load_us`) [us].
+    /// The period left for the tick's compute after the p99.9 wake-up (and `load_us`) \[us\].
     pub margin_p999_us: f64,
-    /// The same after the worst wake-up [us] (negative: that tick missed).
+    /// The same after the worst wake-up \[us\] (negative: that tick missed).
     pub margin_max_us: f64,
+    /// Deadline misses per 10 000 ticks.
     pub misses_per_10k: f64,
     /// Why it is not `ready` (empty when it is).
     pub reasons: Vec<String>,
 }
 
 /// The verdict from a wake-up distribution, the misses in `ticks` ticks and the period `ts`
-/// [s] with `load_us` of compute per tick.
+/// \[s\] with `load_us` of compute per tick.
 ///
 /// * `unfit`: more than [`UNFIT_MISSES_PER_10K`] misses per 10 000 ticks, or the p99.9
 ///   wake-up leaves the tick less than a quarter of the period;
@@ -465,13 +499,13 @@ pub fn verdict(wake: &LatencyStats, ticks: u64, misses: u64, ts: f64, load_us: f
     }
 }
 
-/// The largest spin margin [`suggested_spin_margin_us`] proposes [us]: a sleep that
+/// The largest spin margin [`suggested_spin_margin_us`] proposes \[us\]: a sleep that
 /// overshoots by more is the CPU being taken away (the host, a higher-priority task), which
 /// no spin absorbs, and a longer spin only burns the CPU.
 pub const MAX_SUGGESTED_SPIN_MARGIN_US: f64 = 500.0;
 
 /// The spin margin that covers the measured sleep overshoot (its p99.9 plus half again,
-/// rounded up to 10 us, in [20, [`MAX_SUGGESTED_SPIN_MARGIN_US`]]) [us].
+/// rounded up to 10 us, in [20, [`MAX_SUGGESTED_SPIN_MARGIN_US`]]) \[us\].
 pub fn suggested_spin_margin_us(overshoot: &LatencyStats) -> f64 {
     ((overshoot.p999_us * 1.5 / 10.0).ceil() * 10.0).clamp(20.0, MAX_SUGGESTED_SPIN_MARGIN_US)
 }
@@ -598,13 +632,19 @@ pub fn advice(m: &MachineInfo, r: &TimingRun, v: &Verdict) -> Vec<String> {
 /// The whole check.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CheckReport {
+    /// Length of the timing run \[s\].
     pub duration_s: f64,
+    /// The loop's period \[us\].
     pub period_us: f64,
+    /// What the timing run measured.
     pub timing: TimingRun,
+    /// What the machine says about itself.
     pub machine: MachineInfo,
+    /// The verdict for the loop's rate.
     pub verdict: Verdict,
-    /// The spin margin that would cover this run's sleep overshoot [us].
+    /// The spin margin that would cover this run's sleep overshoot \[us\].
     pub suggested_spin_margin_us: f64,
+    /// What to change on this machine, one line each.
     pub advice: Vec<String>,
 }
 

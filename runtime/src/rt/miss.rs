@@ -35,18 +35,20 @@ use serde::Serialize;
 /// One deadline miss.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MissEvent {
+    /// Tick index.
     pub k: u64,
+    /// Time of the tick \[s\].
     pub t: f64,
     /// The phase charged with the miss.
     pub phase: Phase,
     /// How far past its deadline (one period after the tick's own deadline) the tick ended
-    /// [ns], from the phase durations.
+    /// \[ns\], from the phase durations.
     pub late_ns: i64,
     /// The tick's timing (every phase).
     pub timing: TickTiming,
 }
 
-/// Durations of the six phases of a tick [ns], in [`Phase::ALL`] order.
+/// Durations of the six phases of a tick \[ns\], in [`Phase::ALL`] order.
 pub fn phase_durations(tm: &TickTiming) -> [i64; 6] {
     [
         tm.wake_ns.max(0),
@@ -95,6 +97,7 @@ pub struct MissLog {
 }
 
 impl MissLog {
+    /// Count a miss (by phase, bursts, the worst).
     pub fn note(&mut self, e: MissEvent) {
         self.counts[e.phase.index()] += 1;
         // A miss right after a missed tick belongs to the same burst (one stall makes the
@@ -110,6 +113,7 @@ impl MissLog {
         }
     }
 
+    /// Every miss counted.
     pub fn total(&self) -> u64 {
         self.counts.iter().sum()
     }
