@@ -36,9 +36,13 @@ use std::path::{Path, PathBuf};
 /// A file format of a trajectory export.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Format {
+    /// The trajectory file of [`super::trajectory`].
     Json,
+    /// Header row and one row per node, metadata in a `# meta:` line.
     Csv,
+    /// NumPy's uncompressed `.npz` archive.
     Npz,
+    /// A MATLAB MAT-file (level 5).
     Mat,
 }
 
@@ -52,6 +56,7 @@ const BINARY_LIMIT: Limit = Limit {
 pub const CSV_HEADER: &str = "t,u,theta,alpha,theta_dot,alpha_dot";
 
 impl Format {
+    /// Every format, in the order of the CLI's help.
     pub const ALL: [Format; 4] = [Format::Json, Format::Csv, Format::Npz, Format::Mat];
 
     /// The name on the command line and the file extension.

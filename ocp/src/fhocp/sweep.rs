@@ -42,24 +42,43 @@ pub const MAX_POINTS: usize = 10_000;
 /// A sweep specification that cannot be used; the message names the flag's text and key.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SweepError {
+    /// Not of the form `KEY=LO:HI:N`.
     #[error("--sweep `{spec}`: expected KEY=LO:HI:N (N >= 1 points from LO to HI)")]
-    Syntax { spec: String },
+    Syntax {
+        /// The flag's text.
+        spec: String,
+    },
+    /// A key that is neither a problem key nor a parameter.
     #[error("--sweep `{spec}`: unknown key `{key}` (allowed: {allowed})")]
     UnknownKey {
+        /// The flag's text.
         spec: String,
+        /// The key given.
         key: String,
+        /// The allowed keys, comma-separated.
         allowed: String,
     },
+    /// An end of the range outside the key's documented range.
     #[error("--sweep `{spec}`: {source}")]
     OutOfRange {
+        /// The flag's text.
         spec: String,
+        /// The key, value and allowed range.
         #[source]
         source: Box<OutOfRange>,
     },
+    /// The same key in two flags.
     #[error("--sweep: key `{key}` given twice")]
-    Duplicate { key: String },
+    Duplicate {
+        /// The key.
+        key: String,
+    },
+    /// A grid of more than [`MAX_POINTS`] points.
     #[error("--sweep: {points} points, at most {MAX_POINTS}")]
-    TooMany { points: usize },
+    TooMany {
+        /// The grid's size.
+        points: usize,
+    },
 }
 
 /// The plant-parameter keys (the numeric fields of [`Params`], `Jtot` included).
@@ -81,7 +100,9 @@ pub fn param_keys() -> Vec<String> {
 /// One swept key and its values.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Axis {
+    /// The key (a problem key or a parameter).
     pub key: String,
+    /// Its values, `LO` to `HI`, evenly spaced.
     pub values: Vec<f64>,
 }
 
@@ -213,13 +234,16 @@ pub struct Point {
     pub index: Vec<usize>,
     /// The swept values, in the order of the axes.
     pub values: Vec<f64>,
+    /// The point's problem.
     pub problem: Problem,
+    /// The point's plant parameters.
     pub params: Params,
     /// The point (flat index into the result) whose solution started this one; `None` for
     /// the centre, solved cold.
     pub warm_from: Option<usize>,
     /// The warm start did not end `Solved` and the point was solved again cold.
     pub cold_fallback: bool,
+    /// The solution.
     pub tr: Trajectory,
 }
 
