@@ -1249,10 +1249,14 @@ impl StabiliserSpec {
 /// The stabiliser controller of `s`, designed on `p` (also the live run's alternatives).
 pub fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
     let ts = p.Ts;
+    // The model the stabiliser predicts its catch on (`Controller::predicted_excursion`).
+    let model = qube_plant::Model::new(p);
     Ok(match s.gains(p)? {
-        StabiliserGains::StateFeedback { name, k } => Box::new(StateFeedback::new(name, k, ts)),
+        StabiliserGains::StateFeedback { name, k } => {
+            Box::new(StateFeedback::new(name, k, ts).with_model(model))
+        }
         StabiliserGains::Integral { name, k, kz } => {
-            Box::new(StateFeedback::with_integral(name, k, kz, ts))
+            Box::new(StateFeedback::with_integral(name, k, kz, ts).with_model(model))
         }
         StabiliserGains::WithPid { name, k, pid, sign } => Box::new(PidPlusStateFeedback::new(
             StateFeedback::new(name, k, ts),

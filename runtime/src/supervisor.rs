@@ -4,7 +4,10 @@
 //! pendulum hanging, and `Fault` (entered when the safety layer latches).
 //!
 //! * Hand-over to the stabiliser when the pendulum enters the catch window
-//!   (`|alpha_up| < catch_angle` and `|alpha_dot| < catch_rate`).
+//!   (`|alpha_up| < catch_angle` and `|alpha_dot| < catch_rate`, with the arm-rate and
+//!   receding-rate bounds) and the stabiliser predicts its catch keeps the arm within
+//!   `catch_theta_max_deg` ([`Controller::predicted_excursion`]); a refused pass stays
+//!   refused until the pendulum leaves the window.
 //! * `Catch` becomes `Balance` once the stabiliser has held the pendulum for `settle_s`; in
 //!   `Balance` the balance controller runs (an MPC, say), or the stabiliser if there is none.
 //! * Fall back to the stabiliser whenever the active controller fails, finishes or misses its
@@ -68,6 +71,13 @@ pub struct SupervisorConfig {
     /// full voltage to turn it round, which on a heavy arm runs the arm out of travel, so such
     /// a pass is left to the swing-up unless it is this slow.
     pub catch_receding_rate: f64,
+    /// A swing is handed to the stabiliser only when the stabiliser predicts (on its model of
+    /// the closed loop, [`Controller::predicted_excursion`]) that the arm stays within this
+    /// `|theta|` [deg] while it catches: a pendulum that arrives at the top with the arm far
+    /// out and still moving outward would carry the catch into the travel limit, so that pass
+    /// is left to the swing-up, which brings the arm back and the pendulum round again.
+    /// Stabilisers without a model are not asked.
+    pub catch_theta_max_deg: f64,
     /// Time in `Catch` before `Balance` [s].
     pub settle_s: f64,
     /// A pendulum further than this from upright while balancing has fallen [deg].
@@ -93,6 +103,7 @@ impl Default for SupervisorConfig {
             catch_rate: 8.0,
             catch_arm_rate: 20.0,
             catch_receding_rate: 3.0,
+            catch_theta_max_deg: 90.0,
             settle_s: 0.5,
             fall_angle_deg: 30.0,
             fall_hold_s: 0.1,
@@ -127,6 +138,12 @@ impl SupervisorConfig {
             return Err(format!(
                 "key `catch_receding_rate`: must be finite and >= 0, got {}",
                 qube_plant::limits::short(self.catch_receding_rate)
+            ));
+        }
+        if !(self.catch_theta_max_deg > 0.0 && self.catch_theta_max_deg <= 180.0) {
+            return Err(format!(
+                "key `catch_theta_max_deg`: must be in (0, 180], got {}",
+                qube_plant::limits::short(self.catch_theta_max_deg)
             ));
         }
         if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
@@ -214,6 +231,9 @@ pub struct Supervisor {
     mode: Mode,
     t_enter: f64,
     catch_angle: f64,
+    catch_theta_max: f64,
+    /// The current pass through the catch window was refused (see `admit_catch`).
+    pass_refused: bool,
     fall_angle: f64,
     balance_failed: bool,
     /// In `SwingUp` after a fall: the recovery swing-up runs.
@@ -262,6 +282,8 @@ impl Supervisor {
         }
         Ok(Self {
             catch_angle: cfg.catch_angle_deg.to_radians(),
+            catch_theta_max: cfg.catch_theta_max_deg.to_radians(),
+            pass_refused: false,
             fall_angle: cfg.fall_angle_deg.to_radians(),
             cfg,
             ctl,
@@ -536,6 +558,25 @@ impl Supervisor {
         old
     }
 
+    /// In the catch window while swinging up: hand over if there is a stabiliser and it
+    /// predicts a catch at `inp` within `catch_theta_max_deg` (or has no model to predict
+    /// with). A pass refused once stays refused until the pendulum leaves the window: the
+    /// prediction runs on the estimate, whose rates jitter by a count per filter period, so
+    /// a pass at the edge would otherwise be caught on its luckiest tick.
+    fn admit_catch(&mut self, inp: &ControlInput) -> bool {
+        if self.pass_refused {
+            return false;
+        }
+        let Some(s) = self.ctl.stabiliser.as_ref() else {
+            return false;
+        };
+        let ok = s
+            .predicted_excursion(inp)
+            .is_none_or(|peak| peak <= self.catch_theta_max);
+        self.pass_refused = !ok;
+        ok
+    }
+
     /// One tick: mode logic, then the active controller, with fallback.
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
@@ -547,6 +588,10 @@ impl Supervisor {
             && inp.x[3].abs() < self.cfg.catch_rate
             && (!receding || inp.x[3].abs() < self.cfg.catch_receding_rate)
             && inp.x[2].abs() < self.cfg.catch_arm_rate;
+        if au.abs() >= self.catch_angle {
+            self.pass_refused = false;
+        }
+        let catch_now = self.mode == Mode::SwingUp && in_catch && self.admit_catch(inp);
         let t_in = inp.t - self.t_enter;
         // 1. Mode logic.
         match self.mode {
@@ -556,9 +601,7 @@ impl Supervisor {
                 StartMode::Balance => {}
                 StartMode::Track => self.go(inp, Mode::Track, Reason::Start),
             },
-            Mode::SwingUp if in_catch && self.ctl.stabiliser.is_some() => {
-                self.go(inp, Mode::Catch, Reason::CatchWindow)
-            }
+            Mode::SwingUp if catch_now => self.go(inp, Mode::Catch, Reason::CatchWindow),
             Mode::Catch | Mode::Balance if au.abs() > self.fall_angle => {
                 self.go(inp, Mode::Fall, Reason::Fell)
             }
@@ -776,6 +819,56 @@ mod tests {
         );
         // Engaged: swing, stab (catch), swing again. Balance reuses the stabiliser: no re-engage.
         assert_eq!(engaged.load(std::sync::atomic::Ordering::Relaxed), 3);
+    }
+
+    /// A stabiliser that predicts `|theta|` = the state's own `|theta| * 2` (a stand-in
+    /// model: the catch doubles the arm's offset).
+    struct Predicts(std::sync::Arc<std::sync::atomic::AtomicU32>);
+    impl Controller for Predicts {
+        fn name(&self) -> &'static str {
+            "stab"
+        }
+        fn engage(&mut self, _x: &State, _t: f64) {}
+        fn update(&mut self, _i: &ControlInput) -> Outcome {
+            Outcome::Command(-1.0)
+        }
+        fn predicted_excursion(&self, i: &ControlInput) -> Option<f64> {
+            self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            Some(2.0 * i.x[0].abs())
+        }
+    }
+
+    /// A pass whose predicted catch leaves `catch_theta_max_deg` is left to the swing-up, and
+    /// stays refused while the pendulum is in the window even when a later tick's estimate
+    /// would pass; the next pass is caught.
+    #[test]
+    fn a_catch_predicted_past_the_arm_limit_skips_the_pass() {
+        let asked = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let c = Controllers {
+            swingup: Some(Box::new(Const("swing", Outcome::Command(3.0), n.clone()))),
+            stabiliser: Some(Box::new(Predicts(asked.clone()))),
+            ..Default::default()
+        };
+        let cfg = SupervisorConfig::default();
+        let max = cfg.catch_theta_max_deg.to_radians();
+        let mut s = Supervisor::new(cfg, c, false).unwrap();
+        let at = |t: f64, theta: f64, alpha: f64| {
+            let mut i = inp(t, alpha, 1.0);
+            i.x[0] = theta;
+            i
+        };
+        s.step(&at(0.0, 0.0, 0.01));
+        assert_eq!(s.step(&at(0.02, 0.0, 0.01)).mode, Mode::SwingUp);
+        // Far out: the predicted catch passes the limit.
+        assert_eq!(s.step(&at(1.0, 0.6 * max, PI - 0.1)).mode, Mode::SwingUp);
+        // Same pass, the estimate now says the catch would fit: still refused, not asked.
+        let asked0 = asked.load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(s.step(&at(1.002, 0.4 * max, PI - 0.09)).mode, Mode::SwingUp);
+        assert_eq!(asked.load(std::sync::atomic::Ordering::Relaxed), asked0);
+        // The pendulum leaves the window and comes back with the arm nearer the centre.
+        assert_eq!(s.step(&at(1.2, 0.4 * max, PI - 0.5)).mode, Mode::SwingUp);
+        assert_eq!(s.step(&at(1.8, 0.4 * max, PI - 0.1)).mode, Mode::Catch);
     }
 
     /// After a fall the recovery swing-up runs (a replay cannot start from a swinging

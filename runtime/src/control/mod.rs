@@ -102,6 +102,13 @@ pub trait Controller: Send {
     fn tune(&mut self, _t: Tuning) -> Result<(), &'static str> {
         Err("this controller has no such tuning")
     }
+    /// The largest `|theta|` [rad] this controller predicts the arm reaches if it is engaged
+    /// now at `input`'s state (on its own model of the closed loop), or None when it has no
+    /// such model. The supervisor hands a swing over to the stabiliser only when this stays
+    /// within `[supervisor] catch_theta_max_deg`. Called on the tick: must not allocate.
+    fn predicted_excursion(&self, _input: &ControlInput) -> Option<f64> {
+        None
+    }
 }
 
 impl Controller for Box<dyn Controller> {
@@ -128,6 +135,9 @@ impl Controller for Box<dyn Controller> {
     }
     fn tune(&mut self, t: Tuning) -> Result<(), &'static str> {
         (**self).tune(t)
+    }
+    fn predicted_excursion(&self, input: &ControlInput) -> Option<f64> {
+        (**self).predicted_excursion(input)
     }
 }
 

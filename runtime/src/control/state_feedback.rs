@@ -13,10 +13,33 @@
 //!
 //! The integrator is conditionally frozen while the requested voltage saturates in the
 //! direction the integrator would push it further (a standard anti-windup for state feedback).
+//!
+//! With the design model of the plant ([`StateFeedback::with_model`]) the controller predicts
+//! the arm's excursion if it were engaged now ([`Controller::predicted_excursion`]): the
+//! nonlinear model under this saturated law, run forward over [`PREDICTION_S`] (RK2 at the
+//! loop's period). A swing that arrives at the top with the arm far out and still moving
+//! outward, or so fast that turning the pendulum takes the full voltage, cannot be caught
+//! inside the arm's travel by this gain (the catching LQR of the energy stack tripped the
+//! 120 deg limit within 0.1-0.6 s of such catches); the supervisor leaves those passes to the
+//! swing-up. The prediction is nonlinear because the hard catches are the ones that lean the
+//! pendulum 20-30 deg, where the linearisation is optimistic.
 
 use super::{ControlInput, Controller, Outcome};
 use crate::types::alpha_up;
-use qube_plant::State;
+use qube_plant::integrate::{self, Method};
+use qube_plant::{Model, State};
+use std::f64::consts::FRAC_PI_2;
+
+/// Horizon of the excursion prediction [s]: past the peak of the arm's swing-out and return
+/// under the catching designs (slowest poles ~ -1 +- 2.7j rad/s).
+pub const PREDICTION_S: f64 = 1.0;
+
+/// The model the excursion prediction runs on.
+#[derive(Debug, Clone, Copy)]
+struct Prediction {
+    model: Model,
+    steps: usize,
+}
 
 /// `u = -K (x - x_ref) - k_i z`.
 #[derive(Debug, Clone)]
@@ -26,6 +49,7 @@ pub struct StateFeedback {
     ki: Option<f64>,
     z: f64,
     ts: f64,
+    model: Option<Prediction>,
 }
 
 impl StateFeedback {
@@ -37,6 +61,7 @@ impl StateFeedback {
             ki: None,
             z: 0.0,
             ts,
+            model: None,
         }
     }
 
@@ -49,7 +74,16 @@ impl StateFeedback {
             ki: Some(ki),
             z: 0.0,
             ts,
+            model: None,
         }
+    }
+
+    /// Give the controller the model of the plant it stabilises (the design model), for
+    /// [`Controller::predicted_excursion`].
+    pub fn with_model(mut self, model: Model) -> Self {
+        let steps = (PREDICTION_S / self.ts).ceil() as usize;
+        self.model = Some(Prediction { model, steps });
+        self
     }
 
     /// The state gain.
@@ -109,6 +143,43 @@ impl Controller for StateFeedback {
         }
         Outcome::Command(u)
     }
+
+    /// The largest `|theta|` of the model under this law from `input`'s state (module docs);
+    /// infinite when the prediction loses the pendulum (beyond 90 deg from upright). The
+    /// integrator starts at zero on engagement and is left out.
+    fn predicted_excursion(&self, input: &ControlInput) -> Option<f64> {
+        let m = self.model.as_ref()?;
+        let mut x = input.x;
+        if !x.iter().all(|v| v.is_finite()) {
+            return Some(f64::INFINITY);
+        }
+        let mut peak = x[0].abs();
+        for _ in 0..m.steps {
+            let dx = [
+                x[0] - input.theta_ref,
+                alpha_up(x[1]),
+                x[2] - input.theta_ref_dot,
+                x[3],
+            ];
+            if !(dx[1].abs() < FRAC_PI_2) {
+                return Some(f64::INFINITY);
+            }
+            let u = -(0..4).map(|i| self.k[i] * dx[i]).sum::<f64>();
+            x = integrate::step(
+                &m.model,
+                Method::Rk2,
+                &x,
+                u.clamp(-input.vsat, input.vsat),
+                self.ts,
+            );
+            peak = peak.max(x[0].abs());
+        }
+        Some(if peak.is_finite() {
+            peak
+        } else {
+            f64::INFINITY
+        })
+    }
 }
 
 #[cfg(test)]
@@ -153,6 +224,31 @@ mod tests {
         let u0 = c.law(&i);
         i.u_dist = 0.25;
         assert!((c.law(&i) - (u0 - 0.25)).abs() < 1e-12);
+    }
+
+    /// The catching LQR of the energy stack on the design model: a pendulum near upright
+    /// with the arm centred is predicted to stay well inside the travel; the same pendulum
+    /// with the arm at 57 deg moving outward at 5 rad/s (the state at the catches that
+    /// tripped the 120 deg limit in the energy campaign) is predicted beyond 90 deg; a state
+    /// the law cannot hold is lost (infinite); no model, no prediction.
+    #[test]
+    fn predicted_excursion_sees_the_arm_run_out_of_travel() {
+        let p = qube_plant::Params::default();
+        let plant = qube_mpc::lqr::LinearPlant::upright(&p).unwrap();
+        let g = qube_mpc::lqr::lqr(&plant, &[2.0, 1.0, 0.2, 0.3], 1.0).unwrap();
+        let k = [g.k[0], g.k[1], g.k[2], g.k[3]];
+        let plain = StateFeedback::new("lqr", k, p.Ts);
+        let c = plain.clone().with_model(Model::new(&p));
+        let mut i = input(Vector4::new(0.0, PI - 0.1, 0.0, 1.0));
+        i.theta_ref = 0.0;
+        assert_eq!(plain.predicted_excursion(&i), None);
+        let near = c.predicted_excursion(&i).unwrap();
+        assert!(near < 45f64.to_radians(), "{}", near.to_degrees());
+        i.x = Vector4::new(1.0, PI - 0.17, 5.0, 1.0);
+        let out = c.predicted_excursion(&i).unwrap();
+        assert!(out > 90f64.to_radians(), "{}", out.to_degrees());
+        i.x = Vector4::new(0.0, PI - 1.2, 0.0, -8.0);
+        assert_eq!(c.predicted_excursion(&i), Some(f64::INFINITY));
     }
 
     #[test]
