@@ -58,16 +58,16 @@ pub fn step_sens(m: &Model, method: Method, x: &State, u: f64, h: f64) -> StepSe
             let (kx1, ku1) = (j1, b1);
             let x2 = x + k1 * (0.5 * h);
             let (k2, j2, b2) = m.jacobians(&x2, u);
-            let kx2 = j2 * (eye + kx1 * (0.5 * h));
-            let ku2 = j2 * (ku1 * (0.5 * h)) + b2;
+            let kx2 = jac_mul(&j2, &(eye + kx1 * (0.5 * h)));
+            let ku2 = jac_mul(&j2, &(ku1 * (0.5 * h))) + b2;
             let x3 = x + k2 * (0.5 * h);
             let (k3, j3, b3) = m.jacobians(&x3, u);
-            let kx3 = j3 * (eye + kx2 * (0.5 * h));
-            let ku3 = j3 * (ku2 * (0.5 * h)) + b3;
+            let kx3 = jac_mul(&j3, &(eye + kx2 * (0.5 * h)));
+            let ku3 = jac_mul(&j3, &(ku2 * (0.5 * h))) + b3;
             let x4 = x + k3 * h;
             let (k4, j4, b4) = m.jacobians(&x4, u);
-            let kx4 = j4 * (eye + kx3 * h);
-            let ku4 = j4 * (ku3 * h) + b4;
+            let kx4 = jac_mul(&j4, &(eye + kx3 * h));
+            let ku4 = jac_mul(&j4, &(ku3 * h)) + b4;
             let w = h / 6.0;
             StepSens {
                 x: x + (k1 + (k2 + k3) * 2.0 + k4) * w,
@@ -79,8 +79,8 @@ pub fn step_sens(m: &Model, method: Method, x: &State, u: f64, h: f64) -> StepSe
             let (k1, j1, b1) = m.jacobians(x, u);
             let x2 = x + k1 * h;
             let (k2, j2, b2) = m.jacobians(&x2, u);
-            let kx2 = j2 * (eye + j1 * h);
-            let ku2 = j2 * (b1 * h) + b2;
+            let kx2 = jac_mul(&j2, &(eye + j1 * h));
+            let ku2 = jac_mul(&j2, &(b1 * h)) + b2;
             StepSens {
                 x: x + (k1 + k2) * (0.5 * h),
                 a: eye + (j1 + kx2) * (0.5 * h),
@@ -92,18 +92,51 @@ pub fn step_sens(m: &Model, method: Method, x: &State, u: f64, h: f64) -> StepSe
 
 /// `n` steps of length `h` with `u` held (one shooting interval), with composed sensitivities.
 pub fn steps_sens(m: &Model, method: Method, x: &State, u: f64, h: f64, n: usize) -> StepSens {
-    let mut acc = StepSens {
-        x: *x,
-        a: Matrix4::identity(),
-        b: Vector4::zeros(),
-    };
-    for _ in 0..n {
+    if n == 0 {
+        return StepSens {
+            x: *x,
+            a: Matrix4::identity(),
+            b: Vector4::zeros(),
+        };
+    }
+    // The first step is the composition's start (`A I`, `A 0 + B` are `A`, `B`): one step
+    // per stage (the LTV-MPC's `stage_ticks = 1`) costs one `step_sens` and no products.
+    let mut acc = step_sens(m, method, x, u, h);
+    for _ in 1..n {
         let s = step_sens(m, method, &acc.x, u, h);
         acc.b = s.a * acc.b + s.b;
         acc.a = s.a * acc.a;
         acc.x = s.x;
     }
     acc
+}
+
+/// `J M` for a state Jacobian `J = df/dx` of [`Model::jacobians`], whose first two rows are
+/// the kinematic rows `[0 0 1 0]`, `[0 0 0 1]` (`d theta/dt = theta_dot`, `d alpha/dt =
+/// alpha_dot`): those rows of the product are the last two rows of `M`, and only the two
+/// dynamic rows take a product. The dynamic rows sum in nalgebra's order (`((j0 m0 + j1 m1) +
+/// j2 m2) + j3 m3`), so the result has the bits of `J * M` for finite `M` (at most the sign
+/// of a zero differs in the kinematic rows). Half the multiplications of the dense product
+/// in the RK4 sensitivities, which the LTV-MPC evaluates 50 times a tick.
+#[inline(always)]
+fn jac_mul<const C: usize>(j: &Matrix4<f64>, m: &SMatrix<f64, 4, C>) -> SMatrix<f64, 4, C> {
+    debug_assert!(
+        j.row(0) == nalgebra::RowVector4::new(0.0, 0.0, 1.0, 0.0)
+            && j.row(1) == nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0),
+        "jac_mul: not a state Jacobian of the model"
+    );
+    let mut r = SMatrix::<f64, 4, C>::zeros();
+    for c in 0..C {
+        r[(0, c)] = m[(2, c)];
+        r[(1, c)] = m[(3, c)];
+        for i in 2..4 {
+            r[(i, c)] = j[(i, 0)] * m[(0, c)]
+                + j[(i, 1)] * m[(1, c)]
+                + j[(i, 2)] * m[(2, c)]
+                + j[(i, 3)] * m[(3, c)];
+        }
+    }
+    r
 }
 
 /// `n` steps of length `h` with `u` held.
@@ -185,6 +218,46 @@ pub fn zoh_siso<const N: usize>(
 mod tests {
     use super::*;
     use crate::params::Params;
+
+    /// The structured products equal nalgebra's dense ones exactly (value for value; only a
+    /// zero's sign may differ), and the composed `steps_sens` equals the composition started
+    /// from `(I, 0)`: the LTV-MPC and the campaigns keep their bits.
+    #[test]
+    fn structured_products_equal_the_dense_ones() {
+        let m = Model::new(&Params::default());
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        for _ in 0..500 {
+            let x = Vector4::new(rnd() * 2.0, rnd() * 7.0, rnd() * 20.0, rnd() * 40.0);
+            let u = rnd() * 10.0;
+            let (_, j, _) = m.jacobians(&x, u);
+            let mm = Matrix4::from_fn(|_, _| rnd() * 3.0);
+            let v = Vector4::from_fn(|_, _| rnd());
+            assert_eq!(jac_mul(&j, &mm), j * mm);
+            assert_eq!(jac_mul(&j, &v), j * v);
+            for method in [Method::Rk4, Method::Rk2] {
+                for n in 0..4 {
+                    let mut acc = StepSens {
+                        x,
+                        a: Matrix4::identity(),
+                        b: Vector4::zeros(),
+                    };
+                    for _ in 0..n {
+                        let s = step_sens(&m, method, &acc.x, u, 2e-3);
+                        acc.b = s.a * acc.b + s.b;
+                        acc.a = s.a * acc.a;
+                        acc.x = s.x;
+                    }
+                    assert_eq!(steps_sens(&m, method, &x, u, 2e-3, n), acc);
+                }
+            }
+        }
+    }
 
     fn fd_check(method: Method) {
         let m = Model::new(&Params::default());
