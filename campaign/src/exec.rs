@@ -139,6 +139,44 @@ pub fn execute_with(
     stop: &AtomicBool,
     stack: Option<&StackHook<'_>>,
 ) -> Result<Executed, CampaignError> {
+    let r = simulate(c, plan, log, stop, stack)?;
+    let summary = summarise(
+        &r.scenario.name(),
+        &r.engine,
+        &r.report,
+        Clock::Simulated,
+        log.map(|p| p.display().to_string()),
+    );
+    Ok(Executed {
+        plan: plan.clone(),
+        scenario: r.scenario,
+        outcome: r.outcome,
+        result: RunResult {
+            summary,
+            engine: r.engine,
+            report: r.report,
+            log_stats: r.log_stats,
+        },
+    })
+}
+
+/// A simulated run before its summary (which only [`execute_with`]'s callers need: the
+/// campaign itself keeps the outcome alone).
+struct Simulated {
+    scenario: ScenarioFile,
+    engine: Engine,
+    report: rt::LoopReport,
+    log_stats: Option<qube_runtime::telemetry::LogStats>,
+    outcome: RunOutcome,
+}
+
+fn simulate(
+    c: &Campaign,
+    plan: &RunPlan,
+    log: Option<&Path>,
+    stop: &AtomicBool,
+    stack: Option<&StackHook<'_>>,
+) -> Result<Simulated, CampaignError> {
     let sf = c.scenario_for(plan, log.is_some());
     let file = sf.path.display().to_string();
     let bad = |message: String| {
@@ -232,6 +270,8 @@ pub fn execute_with(
         telemetry,
         n_ticks as usize + 1,
     );
+    // Without a log nothing reads the per-phase times: only each tick's total is measured.
+    engine.phase_timing = log.is_some();
     if let Some((f, n)) = nan {
         engine.measurement_hook = Some(Box::new(NanMeasurement {
             k0: f.k0,
@@ -252,25 +292,20 @@ pub fn execute_with(
         }
         None => None,
     };
-    let summary = summarise(
-        &sf.name(),
-        &engine,
-        &report,
-        Clock::Simulated,
-        log.map(|p| p.display().to_string()),
-    );
     let fired: Vec<u64> = fired.iter().map(|f| f.load(Ordering::Relaxed)).collect();
-    let outcome = outcome(plan, &sf, &engine, &fired, summary.t_catch_s);
-    Ok(Executed {
-        plan: plan.clone(),
+    let outcome = outcome(
+        plan,
+        &sf,
+        &engine,
+        &fired,
+        qube_runtime::runner::t_catch(&engine),
+    );
+    Ok(Simulated {
         scenario: sf,
+        engine,
+        report,
+        log_stats,
         outcome,
-        result: RunResult {
-            summary,
-            engine,
-            report,
-            log_stats,
-        },
     })
 }
 
@@ -449,9 +484,9 @@ pub fn run_range_with(
         .into_par_iter()
         .map(|i| {
             let plan = c.plan(i);
-            let e = execute_with(c, &plan, None, stop, stack)?;
-            progress(e.outcome.success);
-            Ok(e.outcome)
+            let o = simulate(c, &plan, None, stop, stack)?.outcome;
+            progress(o.success);
+            Ok(o)
         })
         .collect()
 }

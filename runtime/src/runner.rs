@@ -235,6 +235,18 @@ fn pct(v: &mut [f64]) -> Percentiles {
     }
 }
 
+/// Time of the first catch [s]: the supervisor's first swing-up -> catch, else the first
+/// entry into catch (a run that starts upright).
+pub fn t_catch(engine: &Engine) -> Option<f64> {
+    let sup = &engine.supervisor;
+    sup.first_catch().or_else(|| {
+        sup.transitions()
+            .iter()
+            .find(|t| t.to == Mode::Catch)
+            .map(|t| t.t)
+    })
+}
+
 /// Summarise a finished engine.
 pub fn summarise(
     name: &str,
@@ -261,12 +273,7 @@ pub fn summarise(
             .to_degrees()
     };
     let sup = &engine.supervisor;
-    let first_upright = sup
-        .transitions()
-        .iter()
-        .find(|t| t.to == Mode::Catch)
-        .map(|t| t.t);
-    let t_catch = sup.first_catch().or(first_upright);
+    let t_catch = t_catch(engine);
     let last = tr.last();
     let final_err = last
         .filter(|r| r.mode.is_upright())
