@@ -186,6 +186,11 @@ pub struct Engine {
     /// Ticks between two plan records (the 3D scene's rate); 0: none. Only sent when the
     /// telemetry has a consumer.
     pub scene_every: u32,
+    /// Time each phase of the tick (read, estimate, control, write, post-write) for the
+    /// tick records. Off, only each tick's total is measured (`tick_ns`): the clock reads
+    /// cost a fifth of a simulated energy swing-up tick, and a campaign run without a log
+    /// keeps nothing but the totals. On by default.
+    pub phase_timing: bool,
     state: EngineState,
     pending: Option<TickRecord>,
 }
@@ -312,6 +317,7 @@ impl Engine {
             validator,
             command_hook: None,
             scene_every: (1.0 / (SCENE_HZ * ts)).round().max(1.0) as u32,
+            phase_timing: true,
             state: EngineState {
                 u_prev: 0.0,
                 last_raw: None,
@@ -530,7 +536,8 @@ impl Engine {
         let theta_c = meas.theta + d_theta;
         // --- validate and estimate: predict over the periods since the last sample, correct
         // with the angles the validation accepted.
-        let t_est0 = Instant::now();
+        let clock = |on: bool| if on { Instant::now() } else { tick_start };
+        let t_est0 = clock(self.phase_timing);
         let skipped = std::mem::take(&mut self.state.skipped_pending);
         let periods = 1 + skipped;
         let mode_before = self.supervisor.mode();
@@ -568,7 +575,7 @@ impl Engine {
             x[0] - d_theta
         };
         self.state.x_prev = x;
-        let t_ctl0 = Instant::now();
+        let t_ctl0 = clock(self.phase_timing);
         // --- supervisor and controller
         let vsat = self.safety.config().vsat;
         let input = ControlInput {
@@ -589,7 +596,7 @@ impl Engine {
         } else {
             Some(self.supervisor.step(&input))
         };
-        let t_saf0 = Instant::now();
+        let t_saf0 = clock(self.phase_timing);
         // --- safety
         // The root cause first: a rejection beyond the ride-through window, then a non-finite
         // estimate (which also makes the stabiliser fail).
@@ -645,7 +652,7 @@ impl Engine {
         } else if self.safety.fault().is_none() {
             self.state.motor_stopped = false;
         }
-        let t_end = Instant::now();
+        let t_end = clock(self.phase_timing);
         let ns = |a: Instant, b: Instant| {
             b.saturating_duration_since(a)
                 .as_nanos()
@@ -703,6 +710,10 @@ impl Engine {
     /// prepares the next sample). Returns its duration \[ns\], which goes into the tick's
     /// record (`post_write_ns`) when [`Engine::finish_tick`] follows.
     pub fn after_write(&mut self) -> u32 {
+        if !self.phase_timing {
+            self.supervisor.after_write();
+            return 0;
+        }
         let t0 = Instant::now();
         self.supervisor.after_write();
         let ns = t0.elapsed().as_nanos().min(u32::MAX as u128) as u32;
@@ -898,8 +909,13 @@ fn run_loop<D: QubeIo>(
             _ => 0,
         };
         let tick_start = Instant::now();
+        let phases = engine.phase_timing;
         let raw = dev.read();
-        let read_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        let read_ns = if phases {
+            tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32
+        } else {
+            0
+        };
         let ts = dev.true_state();
         let skipped = dev.skipped_samples();
         if skipped != skipped_seen {
@@ -907,7 +923,7 @@ fn run_loop<D: QubeIo>(
             skipped_seen = skipped;
         }
         let out = engine.tick(k, raw, ts, tick_start, read_ns, wake_ns);
-        let tw = Instant::now();
+        let tw = if phases { Instant::now() } else { tick_start };
         let write_ok = if out.stop_motor {
             dev.safe_stop();
             true
@@ -917,7 +933,11 @@ fn run_loop<D: QubeIo>(
         } else {
             dev.write(out.v_raw, out.led).is_ok()
         };
-        let write_ns = tw.elapsed().as_nanos().min(u32::MAX as u128) as u32;
+        let write_ns = if phases {
+            tw.elapsed().as_nanos().min(u32::MAX as u128) as u32
+        } else {
+            0
+        };
         let total_ns = tick_start.elapsed().as_nanos().min(u32::MAX as u128) as u32;
         engine.after_write();
         // A late tick holds (`miss`): its write went out late, the device held the previous
