@@ -309,3 +309,63 @@ fn wilson_interval_matches_closed_form() {
         "{c:?}"
     );
 }
+
+/// Trace hashes and success of fixed runs of the two swing-up campaigns (no fault, each
+/// fault class, failing runs), pinned from the code before the campaign path was made fast
+/// (issue 14: lean outcome path, structured RK4 sensitivities, one codegen unit): every run
+/// stays bit for bit what it was. A deliberate change of a controller, estimator, the
+/// validation or the simulator changes them: re-pin from the failure message.
+const PINNED: [(&str, [(u64, u64, bool); 10]); 2] = [
+    (
+        "swingup_energy.toml",
+        [
+            (0, 0x49813d99abc5d69e, true),
+            (1, 0x971190710225caf3, true),
+            (2, 0x8c569a1a65874bc4, true),
+            (3, 0xd3315d529cc08802, true),
+            (9, 0xd6a1f345a8f0a5b7, true),
+            (10, 0x648354d701806b8e, true),
+            (13, 0x9b487b066de74731, true),
+            (22, 0x02651c63352d9bfe, false),
+            (28, 0x0110161049d62638, false),
+            (62, 0x47996daed99a2f97, false),
+        ],
+    ),
+    (
+        "swingup_mpc.toml",
+        [
+            (0, 0xcdda010a2550abc1, true),
+            (1, 0xa1662e0079b988ba, true),
+            (2, 0x45ccc0d1fbb4afc6, true),
+            (3, 0xc183fcee9c394bd9, true),
+            (9, 0xf54963b8dfb65c9b, true),
+            (10, 0xc456105152a19e95, true),
+            (13, 0x1b4eafddd7f2f7e6, true),
+            (62, 0x07128bf761dfa1b3, false),
+            (111, 0x2afd5b55b527b185, false),
+            (143, 0x84f54311b4bc3e2d, false),
+        ],
+    ),
+];
+
+#[test]
+fn pinned_runs_keep_their_bits() {
+    let mut got = Vec::new();
+    let mut differ = false;
+    for (file, pins) in PINNED {
+        let c = load(file);
+        for (i, hash, success) in pins {
+            let o = run_on(&c, 1, i..i + 1).remove(0);
+            differ |= o.trace_hash != hash || o.success != success;
+            got.push(format!(
+                "{file} ({i}, 0x{:016x}, {}),",
+                o.trace_hash, o.success
+            ));
+        }
+    }
+    assert!(
+        !differ,
+        "runs differ from the pinned ones; now:\n{}",
+        got.join("\n")
+    );
+}
