@@ -315,7 +315,10 @@ fn wilson_interval_matches_closed_form() {
 /// (issue 14: lean outcome path, structured RK4 sensitivities, one codegen unit): every run
 /// stays bit for bit what it was. A deliberate change of a controller, estimator, the
 /// validation or the simulator changes them: re-pin from the failure message.
-const PINNED: [(&str, [(u64, u64, bool); 10]); 2] = [
+/// (run index, trace hash, success).
+type Pin = (u64, u64, bool);
+
+const PINNED: [(&str, [Pin; 10]); 2] = [
     (
         "swingup_energy.toml",
         [
