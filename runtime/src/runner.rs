@@ -235,7 +235,7 @@ fn pct(v: &mut [f64]) -> Percentiles {
     }
 }
 
-/// Time of the first catch [s]: the supervisor's first swing-up -> catch, else the first
+/// Time of the first catch \[s\]: the supervisor's first swing-up -> catch, else the first
 /// entry into catch (a run that starts upright).
 pub fn t_catch(engine: &Engine) -> Option<f64> {
     let sup = &engine.supervisor;

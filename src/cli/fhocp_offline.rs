@@ -26,7 +26,7 @@ pub struct SweepRow {
     pub values: serde_json::Map<String, serde_json::Value>,
     pub status: SqpStatus,
     pub cost: f64,
-    /// First entry of the 2 ms re-simulation into the supervisor's catch window [s].
+    /// First entry of the 2 ms re-simulation into the supervisor's catch window \[s\].
     pub t_upright_s: Option<f64>,
     pub max_abs_theta_deg: f64,
     pub max_abs_v: f64,

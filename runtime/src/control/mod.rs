@@ -103,7 +103,7 @@ pub trait Controller: Send {
     fn tune(&mut self, _t: Tuning) -> Result<(), &'static str> {
         Err("this controller has no such tuning")
     }
-    /// The largest `|theta|` [rad] this controller predicts the arm reaches if it is engaged
+    /// The largest `|theta|` \[rad\] this controller predicts the arm reaches if it is engaged
     /// now at `input`'s state (on its own model of the closed loop), or None when it has no
     /// such model. The supervisor hands a swing over to the stabiliser only when this stays
     /// within `[supervisor] catch_theta_max_deg`. Called on the tick: must not allocate.

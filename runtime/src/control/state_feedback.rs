@@ -30,7 +30,7 @@ use qube_plant::integrate::{self, Method};
 use qube_plant::{Model, State};
 use std::f64::consts::FRAC_PI_2;
 
-/// Horizon of the excursion prediction [s]: past the peak of the arm's swing-out and return
+/// Horizon of the excursion prediction \[s\]: past the peak of the arm's swing-out and return
 /// under the catching designs (slowest poles ~ -1 +- 2.7j rad/s).
 pub const PREDICTION_S: f64 = 1.0;
 
