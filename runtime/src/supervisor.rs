@@ -116,6 +116,20 @@ impl Default for SupervisorConfig {
 }
 
 impl SupervisorConfig {
+    /// Whether a state (pendulum angle `alpha` \[rad\], arm rate `theta_dot` and pendulum rate
+    /// `alpha_dot` \[rad/s\]) is in the catch window: the pendulum within `catch_angle_deg` of
+    /// upright and slower than `catch_rate` (than `catch_receding_rate` when it moves away from
+    /// the top), the arm slower than `catch_arm_rate`. The supervisor hands a swing-up to the
+    /// stabiliser only here; offline tools ask the same of a planned trajectory.
+    pub fn in_catch_window(&self, alpha: f64, theta_dot: f64, alpha_dot: f64) -> bool {
+        let au = alpha_up(alpha);
+        let receding = au * alpha_dot > 0.0;
+        au.abs() < self.catch_angle_deg.to_radians()
+            && alpha_dot.abs() < self.catch_rate
+            && (!receding || alpha_dot.abs() < self.catch_receding_rate)
+            && theta_dot.abs() < self.catch_arm_rate
+    }
+
     /// Check the values (finite, non-negative durations and thresholds; the message names the
     /// key).
     pub fn validate(&self) -> Result<(), String> {
@@ -589,11 +603,7 @@ impl Supervisor {
         self.ran = [None, None];
         self.last_active = None;
         let au = alpha_up(inp.x[1]);
-        let receding = au * inp.x[3] > 0.0;
-        let in_catch = au.abs() < self.catch_angle
-            && inp.x[3].abs() < self.cfg.catch_rate
-            && (!receding || inp.x[3].abs() < self.cfg.catch_receding_rate)
-            && inp.x[2].abs() < self.cfg.catch_arm_rate;
+        let in_catch = self.cfg.in_catch_window(inp.x[1], inp.x[2], inp.x[3]);
         if au.abs() >= self.catch_angle {
             self.pass_refused = false;
         }

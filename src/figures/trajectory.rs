@@ -11,24 +11,13 @@ use qube_ocp::fhocp::Trajectory;
 use qube_runtime::supervisor::SupervisorConfig;
 use std::path::Path;
 
-/// The supervisor's catch window on a planned state (the test of `Supervisor::step`: near
-/// upright, slow, and not receding fast, the arm slow).
-pub fn in_catch_window(cfg: &SupervisorConfig, x: &[f64; 4]) -> bool {
-    let au = qube_runtime::types::alpha_up(x[1]);
-    let receding = au * x[3] > 0.0;
-    au.abs() < cfg.catch_angle_deg.to_radians()
-        && x[3].abs() < cfg.catch_rate
-        && (!receding || x[3].abs() < cfg.catch_receding_rate)
-        && x[2].abs() < cfg.catch_arm_rate
-}
-
 /// The first time the re-simulation of `tr` is in the catch window of `cfg` (the catch a
 /// replay hands over at), if it gets there.
 pub fn catch_time(tr: &Trajectory, cfg: &SupervisorConfig) -> Option<f64> {
     let r = &tr.resim;
     r.t.iter()
         .zip(&r.x)
-        .find(|(_, x)| in_catch_window(cfg, x))
+        .find(|(_, x)| cfg.in_catch_window(x[1], x[2], x[3]))
         .map(|(t, _)| *t)
 }
 
