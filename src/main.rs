@@ -1,8 +1,9 @@
 //! `qube`: the command-line front end. Thin by design (DESIGN.md): parse, call library
 //! functions, print. Every subcommand lives in its own `src/cli/<name>.rs` with a clap `Args`
-//! struct and a `run` function returning `Result<(), String>` (or `Result<(), Failure>` when it
-//! knows the failure's class); errors print as one line, and the exit code is the class's
-//! (`cli::exit`, README "Exit codes").
+//! struct and a `run` function returning `Result<(), Failure>` (a `String` error converts to
+//! the general class; input files map through `cli::exit::load_failure`/`read_failure`);
+//! errors print as one line, and the exit code is the class's (`cli::exit`, README "Exit
+//! codes").
 //!
 //! To add a command: one `pub mod` line in `mod cli`, one `Command` variant, one match arm.
 
@@ -93,20 +94,20 @@ fn main() -> ExitCode {
     };
     use cli::exit::Failure;
     let result: Result<(), Failure> = match cli.command {
-        Command::Design(a) => cli::design::run(a).map_err(Failure::from),
+        Command::Design(a) => cli::design::run(a),
         Command::Params(a) => cli::plant::run_params(a),
         Command::Linearize(a) => cli::plant::run_linearize(a),
         Command::Analyze(a) => cli::plant::run_analyze(a),
-        Command::Check(a) => cli::check::run(a).map_err(Failure::from),
-        Command::Identify(a) => cli::identify::run(a).map_err(Failure::from),
-        Command::Freq(a) => cli::freq::run(a).map_err(Failure::from),
+        Command::Check(a) => cli::check::run(a),
+        Command::Identify(a) => cli::identify::run(a),
+        Command::Freq(a) => cli::freq::run(a),
         Command::Fhocp(a) => cli::fhocp::run(a),
         Command::Campaign(a) => cli::campaign::run(a),
         Command::Run(a) => cli::run::run(a),
-        Command::Plot(a) => cli::plot::run(a).map_err(Failure::from),
-        Command::Qp(a) => cli::qp::run(a).map_err(Failure::from),
+        Command::Plot(a) => cli::plot::run(a),
+        Command::Qp(a) => cli::qp::run(a),
         Command::Log(a) => cli::log::run(a),
-        Command::RtCheck(a) => cli::rt_check::run(a).map_err(Failure::from),
+        Command::RtCheck(a) => cli::rt_check::run(a),
     };
     cli::exit::finish(result)
 }

@@ -129,14 +129,15 @@ fn bad_values_are_one_line_errors() {
         (vec!["--fifo-priority", "0"], "key `fifo_priority`"),
         (
             vec!["--cpu", "4096"],
-            "[realtime] key `cpu`: CPU 4096 is not available",
+            "--cpu: key `cpu`: CPU 4096 is not available",
         ),
         (vec!["--load-us", "2500"], "--load-us"),
     ] {
         let mut a = vec!["rt-check"];
         a.extend(args.iter());
         let out = qube(&a);
-        assert!(!out.status.success(), "{a:?}");
+        // A flag out of range is a usage error (README, "Exit codes").
+        assert_eq!(out.status.code(), Some(2), "{a:?}");
         let e = String::from_utf8(out.stderr).unwrap();
         assert_eq!(e.lines().count(), 1, "{e}");
         assert!(e.contains(want), "{a:?}: {e}");

@@ -85,7 +85,7 @@ fn devices_fifos_and_missing_files_are_refused_at_once() {
         ),
         (
             vec!["plot".into(), "/dev/zero".into()],
-            1,
+            3,
             "not a regular file",
         ),
         (
@@ -114,6 +114,87 @@ fn devices_fifos_and_missing_files_are_refused_at_once() {
             "cannot read",
         ),
     ];
+    // Every command tells a missing input (4) from one that is there but cannot be used (3).
+    let v = |a: &[&str]| a.iter().map(|s| s.to_string()).collect::<Vec<String>>();
+    for (args, want, msg) in [
+        (v(&["run", "/no/such.toml"]), 4, "cannot read"),
+        (v(&["campaign", "/no/such.toml"]), 4, "cannot read"),
+        (
+            v(&["design", "--params", "/dev/zero"]),
+            3,
+            "not a regular file",
+        ),
+        (
+            v(&["design", "--design", "/no/such.toml"]),
+            4,
+            "cannot read",
+        ),
+        (v(&["identify", "motor", "/no/such.mcap"]), 4, "cannot read"),
+        (
+            v(&["identify", "motor", "/dev/zero"]),
+            3,
+            "expected a .mcap or .csv",
+        ),
+        (v(&["identify", "all", "/no/such.mcap"]), 4, "cannot read"),
+        (v(&["freq", "open", "/no/such.mcap"]), 4, "cannot read"),
+        (v(&["freq", "closed", "/no/such.csv"]), 4, "cannot read"),
+        (v(&["plot", "/no/such.mcap"]), 4, "cannot read"),
+        (v(&["plot", "/no/such.json"]), 4, "cannot read"),
+        (v(&["qp", "replay", "/no/such.mcap"]), 4, "cannot read"),
+        (v(&["qp", "replay", "/no/such.json"]), 4, "cannot read"),
+        (
+            v(&["check", "--device", "spi", "--config", "/no/such.toml"]),
+            4,
+            "cannot read",
+        ),
+        (
+            v(&["check", "--device", "spi", "--config", "/dev/zero"]),
+            3,
+            "not a regular file",
+        ),
+        (
+            v(&["rt-check", "--config", "/dev/zero"]),
+            3,
+            "not a regular file",
+        ),
+        (
+            v(&["rt-check", "--config", "/no/such.toml"]),
+            4,
+            "cannot read",
+        ),
+    ] {
+        cases.push((args, want, msg));
+    }
+    let garbage = d.join("garbage.json");
+    std::fs::write(&garbage, "{").unwrap();
+    let g = garbage.display().to_string();
+    cases.push((v(&["qp", "replay", &g]), 3, "garbage.json"));
+    cases.push((v(&["plot", &g]), 3, "garbage.json"));
+    // Flags out of range are usage errors (2), with numbers in short form.
+    cases.push((v(&["rt-check", "--duration", "1e300"]), 2, "got 1e300"));
+    cases.push((
+        v(&["rt-check", "--cpu", "9999"]),
+        2,
+        "--cpu: key `cpu`: CPU 9999",
+    ));
+    let scenario = root()
+        .join("scenarios/mpc_balance.toml")
+        .display()
+        .to_string();
+    cases.push((
+        v(&["run", &scenario, "--live", "1.1.1.1:99999"]),
+        2,
+        "--live",
+    ));
+    // An empty log is refused naming the log, not the figure it would have made.
+    let empty = d.join("empty.mcap");
+    std::fs::write(&empty, "").unwrap();
+    let e = empty.display().to_string();
+    cases.push((
+        v(&["plot", &e]),
+        3,
+        "empty.mcap: the log has no measurements",
+    ));
     if have_fifo {
         let f = fifo.display().to_string();
         cases.push((

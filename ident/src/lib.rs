@@ -71,6 +71,13 @@ pub enum IdentError {
     /// The parameters are invalid.
     #[error(transparent)]
     Params(#[from] qube_plant::ParamsError),
+    /// The input file could not be read (missing, not a regular file, too large, not UTF-8):
+    /// the reader's error, with the operating system's in its source chain.
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
+    /// The MCAP log could not be read or is not an MCAP log.
+    #[error(transparent)]
+    Log(#[from] qube_plant::log::LogError),
 }
 
 /// One experiment's samples: time \[s\], motor voltage \[V\], arm angle theta \[rad\] and pendulum

@@ -41,13 +41,11 @@ pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
     let exp = match ext.as_str() {
         // Streamed through the bounded log reader: no size limit, no whole-file buffer.
         "mcap" => {
-            let d =
-                qube_plant::log::read_log(path).map_err(|e| IdentError::NotFound(e.to_string()))?;
+            let d = qube_plant::log::read_log(path)?;
             from_log(d).map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?
         }
         "csv" => {
-            let text = qube_plant::files::read_text(path, qube_plant::files::CSV_LIMIT)
-                .map_err(|e| IdentError::NotFound(e.to_string()))?;
+            let text = qube_plant::files::read_text(path, qube_plant::files::CSV_LIMIT)?;
             read_csv(&text).map_err(|m| IdentError::NotFound(format!("{}: {m}", path.display())))?
         }
         _ => {

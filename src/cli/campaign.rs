@@ -115,7 +115,7 @@ fn run_campaign(a: CampaignArgs) -> Result<(), Failure> {
         Code::Usage,
         "give a campaign file (or `merge FILES...`)",
     ))?;
-    let mut c = Campaign::load(&file).map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
+    let mut c = Campaign::load(&file).map_err(|e| crate::cli::exit::load_failure(&e))?;
     if let Some(n) = a.runs {
         if n == 0 {
             return Err("--runs: must be >= 1".into());

@@ -14,6 +14,7 @@
 //! `--emulate` (or `QUBE_EMULATE=1`) runs it non-interactively against the emulator (the
 //! emulated HIL library or the emulated SPI peer), whose "hands" move the arm and the bob.
 
+use crate::cli::exit::{read_failure, Code, Failure};
 use clap::Args;
 use qube_hw::spi::emu::PeerHandle;
 use qube_hw::{AnyDevice, DeviceConfig, DeviceKind, SafeDevice, SafeState};
@@ -131,21 +132,22 @@ fn prompt(hands: &Hands, text: &str) -> Result<(), String> {
     Ok(())
 }
 
-fn load_config(a: &CheckArgs) -> Result<DeviceConfig, String> {
+fn load_config(a: &CheckArgs) -> Result<DeviceConfig, Failure> {
     let mut c = match &a.config {
         Some(p) => {
             let text = qube_plant::files::read_text(p, qube_plant::files::TOML_LIMIT)
-                .map_err(|e| e.to_string())?;
+                .map_err(|e| read_failure(&e))?;
+            let bad = |m: String| Failure::new(Code::BadInput, m);
             let v: toml::Value = toml::from_str(&text).map_err(|e| {
-                format!(
+                bad(format!(
                     "{}: {}",
                     p.display(),
                     qube_plant::params::toml_error_line(&e)
-                )
+                ))
             })?;
             match v.get("device") {
-                Some(d) => crate::cli::device::device_table(d, p)?,
-                None => return Err(format!("{}: no [device] table", p.display())),
+                Some(d) => crate::cli::device::device_table(d, p).map_err(bad)?,
+                None => return Err(bad(format!("{}: no [device] table", p.display()))),
             }
         }
         None => DeviceConfig::default(),
@@ -254,7 +256,7 @@ fn verdict(ok: bool, fix: &str) -> String {
     }
 }
 
-pub fn run(a: CheckArgs) -> Result<(), String> {
+pub fn run(a: CheckArgs) -> Result<(), Failure> {
     let cfg = load_config(&a)?;
     let mut dev = qube_hw::open_safe(&cfg).map_err(|e| e.to_string())?;
     let hands = if !cfg.emulate {
@@ -466,6 +468,6 @@ pub fn run(a: CheckArgs) -> Result<(), String> {
         println!(
             "fix the earliest failing step first: later steps assume the earlier signs are right"
         );
-        Err(format!("sign check failed in {failed} check(s); apply the fixes printed above and run it again"))
+        Err(format!("sign check failed in {failed} check(s); apply the fixes printed above and run it again").into())
     }
 }

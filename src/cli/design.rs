@@ -1,10 +1,10 @@
 //! `qube design`: every feedback and observer gain of the report, computed from a parameter
 //! file and an optional design file, with the closed-loop poles.
 
+use crate::cli::exit::{load_failure, Failure};
 use clap::Args;
 use qube_mpc::design::{DesignReport, Designs, GainReport, ObserverReport, PidReport};
 use qube_mpc::spec::DesignSpec;
-use qube_plant::Params;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -31,13 +31,10 @@ pub struct DesignArgs {
     pub json: bool,
 }
 
-pub fn run(args: DesignArgs) -> Result<(), String> {
-    let params = match &args.params {
-        Some(f) => Params::load(f).map_err(|e| e.to_string())?,
-        None => Params::default(),
-    };
+pub fn run(args: DesignArgs) -> Result<(), Failure> {
+    let params = crate::cli::plant::load_params(args.params.as_ref())?;
     let spec = match &args.design {
-        Some(f) => DesignSpec::load(f).map_err(|e| e.to_string())?,
+        Some(f) => DesignSpec::load(f).map_err(|e| load_failure(&e))?,
         None => DesignSpec::default(),
     };
     let designs = Designs::compute(&params, &spec).map_err(|e| e.to_string())?;

@@ -64,9 +64,24 @@ pub fn device_table(v: &toml::Value, path: &Path) -> Result<DeviceConfig, String
     })
 }
 
-pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenario, String> {
+pub fn load(
+    path: &Path,
+    o: &DeviceOverrides,
+    realtime: bool,
+) -> Result<HwScenario, crate::cli::exit::Failure> {
+    use crate::cli::exit::{read_failure, Code, Failure};
     let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| read_failure(&e))?;
+    parse(path, text, o, realtime).map_err(|e| Failure::new(Code::BadInput, e))
+}
+
+/// [`load`] after the read: the file's content (every error names the file and the key).
+fn parse(
+    path: &Path,
+    text: String,
+    o: &DeviceOverrides,
+    realtime: bool,
+) -> Result<HwScenario, String> {
     let mut table: toml::Table = match toml::from_str(&text) {
         Ok(t) => t,
         // The runtime's parser names the line and the key: let it report the problem.

@@ -94,6 +94,18 @@ pub fn load_failure(e: &(dyn std::error::Error + 'static)) -> Failure {
     Failure::new(Code::BadInput, e.to_string())
 }
 
+/// A log reader's or writer's error: [`Code::Io`] when the operating system refused (an input
+/// that cannot be read, an output that cannot be written), [`Code::BadInput`] when the input
+/// is not a readable MCAP log.
+pub fn log_failure(e: qube_plant::log::LogError) -> Failure {
+    use qube_plant::log::LogError;
+    match &e {
+        LogError::Read(r) => read_failure(r),
+        LogError::Io { .. } => Failure::new(Code::Io, e.to_string()),
+        LogError::Mcap { .. } => Failure::new(Code::BadInput, e.to_string()),
+    }
+}
+
 /// Write errors on stdout end the program here, not in a panic: EPIPE (`qube ... | head`)
 /// quietly with the shell's SIGPIPE status 141, others (`> /dev/full`) with one line and
 /// [`Code::Io`]. `println!` panics with "failed printing to stdout: ..." on such an error; the

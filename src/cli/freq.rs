@@ -2,6 +2,7 @@
 //! sine experiments (report sections 4, 7, 9.3). Thin: read each log, estimate gain and phase
 //! (`qube_plant::freqest`), compare with the model (`qube_ident::freqval`), plot.
 
+use crate::cli::exit::{load_failure, Code, Failure};
 use crate::figures::bode::{bode_figure, unwrap_deg, BodeSeries, Mark};
 use clap::{Args, Subcommand, ValueEnum};
 use nalgebra::Complex;
@@ -131,10 +132,10 @@ pub enum Kind {
 /// One experiment: its record and, for closed loop, its `theta_ref`.
 type Experiment = (Record, Option<Vec<f64>>);
 
-fn experiments(c: &Common) -> Result<Vec<Experiment>, String> {
+fn experiments(c: &Common) -> Result<Vec<Experiment>, Failure> {
     let mut out = vec![];
     for path in &c.logs {
-        let e = read_experiment(path).map_err(|e| e.to_string())?;
+        let e = read_experiment(path).map_err(|e| load_failure(&e))?;
         out.extend(split(c, &e)?);
     }
     Ok(out)
@@ -192,7 +193,7 @@ fn near(deg: f64, model: f64) -> f64 {
 }
 
 /// `qube freq ...`.
-pub fn run(args: FreqArgs) -> Result<(), String> {
+pub fn run(args: FreqArgs) -> Result<(), Failure> {
     match args.kind {
         Kind::Open {
             common,
@@ -653,12 +654,12 @@ fn closed(
     observer: Option<ObserverKind>,
     floor_counts: f64,
     sim: bool,
-) -> Result<(), String> {
+) -> Result<(), Failure> {
     let gains = match pid {
         Some(v) if v.len() != 4 => {
-            return Err(format!(
-                "--pid needs four values KP,KI,KD,N, got {}",
-                v.len()
+            return Err(Failure::new(
+                Code::Usage,
+                format!("--pid needs four values KP,KI,KD,N, got {}", v.len()),
             ));
         }
         Some(v) => {
@@ -677,14 +678,14 @@ fn closed(
     let mut pts: Vec<ClosedLoopPoint> = vec![];
     let mut sims: Vec<ClosedLoopPoint> = vec![];
     for path in &common.logs {
-        let e = read_experiment(path).map_err(|e| e.to_string())?;
+        let e = read_experiment(path).map_err(|e| load_failure(&e))?;
         // An explicit model does not need the logged scenario (which may name files that
         // are not where the log is now).
         let explicit = controller.is_some() || gains.is_some();
         let sf = match logged_scenario(&e, path) {
             Ok(sf) => sf,
             Err(_) if explicit && !sim => None,
-            Err(e) => return Err(format!("{e} (give --controller, --observer or --pid)")),
+            Err(e) => return Err(format!("{e} (give --controller, --observer or --pid)").into()),
         };
         let params = match (&common.params, &sf) {
             (Some(_), _) | (None, None) => crate::cli::plant::load_params(common.params.as_ref())?,
@@ -699,7 +700,8 @@ fn closed(
                     path.display(),
                     a.label,
                     b.label
-                ))
+                )
+                .into())
             }
             _ => {}
         }

@@ -3,6 +3,7 @@
 //! parameters from a logged experiment (report 2.3 and 8.2.3/11). Thin: read the log into a
 //! `Record`, call `qube_ident` (the noise estimate: `qube_mpc::kalman`), print.
 
+use crate::cli::exit::{load_failure, Code, Failure};
 use clap::{Args, Subcommand, ValueEnum};
 use qube_ident::byhand::{self, RES};
 use qube_ident::log::read_experiment;
@@ -209,9 +210,9 @@ pub enum Kind {
     },
 }
 
-fn load(c: &Common) -> Result<(Record, Params), String> {
+fn load(c: &Common) -> Result<(Record, Params), Failure> {
     let p = crate::cli::plant::load_params(c.params.as_ref())?;
-    let exp = read_experiment(&c.log).map_err(|e| e.to_string())?;
+    let exp = read_experiment(&c.log).map_err(|e| load_failure(&e))?;
     let mut rec = exp.record;
     if c.from.is_some() || c.to.is_some() {
         rec = rec.window(
@@ -243,11 +244,11 @@ fn plausible(log: &std::path::Path, est: &[(&str, f64, f64)]) -> Result<(), Stri
     Ok(())
 }
 
-fn save(c: &Common, p: &Params) -> Result<(), String> {
+fn save(c: &Common, p: &Params) -> Result<(), Failure> {
     if let Some(out) = &c.out {
         let file = std::path::Path::new("identified parameters");
         p.validate(file).map_err(|e| e.to_string())?;
-        p.save(out).map_err(|e| e.to_string())?;
+        p.save(out).map_err(|e| load_failure(&e))?;
         if !c.json {
             println!("wrote {}", out.display());
         }
@@ -255,7 +256,7 @@ fn save(c: &Common, p: &Params) -> Result<(), String> {
     Ok(())
 }
 
-fn emit<T: serde::Serialize>(json: bool, value: &T, text: String) -> Result<(), String> {
+fn emit<T: serde::Serialize>(json: bool, value: &T, text: String) -> Result<(), Failure> {
     if json {
         println!(
             "{}",
@@ -286,15 +287,18 @@ impl Kind {
 }
 
 /// `qube identify ...`: errors name the log.
-pub fn run(args: IdentifyArgs) -> Result<(), String> {
+pub fn run(args: IdentifyArgs) -> Result<(), Failure> {
     let log = args.kind.log().map(|l| l.display().to_string());
-    run_kind(args).map_err(|m| match log {
-        Some(l) if !m.starts_with(&l) => format!("{l}: {m}"),
-        _ => m,
+    run_kind(args).map_err(|mut f| {
+        match log {
+            Some(l) if !f.message.starts_with(&l) => f.message = format!("{l}: {}", f.message),
+            _ => {}
+        }
+        f
     })
 }
 
-fn run_kind(args: IdentifyArgs) -> Result<(), String> {
+fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
     let e = |x: qube_ident::IdentError| x.to_string();
     match args.kind {
         Kind::Friction {
@@ -546,9 +550,12 @@ fn run_kind(args: IdentifyArgs) -> Result<(), String> {
             let (rec, p) = load(&common)?;
             rec.validate(skip + 10).map_err(e)?;
             if cutoff_hz.is_nan() || cutoff_hz <= 0.0 {
-                return Err(format!(
-                    "--cutoff-hz must be > 0, got {}",
-                    qube_plant::limits::short(cutoff_hz)
+                return Err(Failure::new(
+                    Code::Usage,
+                    format!(
+                        "--cutoff-hz must be > 0, got {}",
+                        qube_plant::limits::short(cutoff_hz)
+                    ),
                 ));
             }
             let ts = rec.ts();

@@ -14,6 +14,7 @@
 //! step; `Jtot`, `Br` from the arm step; `Jp`, `Bp` from the free pendulum); `Jm` from the
 //! motor step.
 
+use crate::cli::exit::{load_failure, Code, Failure};
 use crate::cli::identify::AllArgs;
 use qube_ident::byhand::{self, RES};
 use qube_ident::log::read_experiment;
@@ -132,12 +133,13 @@ fn pick(est: &[Estimate], param: &str, methods: &[&str]) -> Option<f64> {
     })
 }
 
-pub fn run(a: AllArgs) -> Result<(), String> {
+pub fn run(a: AllArgs) -> Result<(), Failure> {
     let p = crate::cli::plant::load_params(a.params.as_ref())?;
     let mut logs: Vec<(Experiment, Record, std::path::PathBuf)> = vec![];
     for path in &a.logs {
-        let exp = read_experiment(path).map_err(|e| e.to_string())?;
-        let kind = classify(path, exp.scenario_toml())?;
+        let exp = read_experiment(path).map_err(|e| load_failure(&e))?;
+        let kind =
+            classify(path, exp.scenario_toml()).map_err(|e| Failure::new(Code::BadInput, e))?;
         logs.push((kind, exp.record, path.clone()));
     }
     logs.sort_by_key(|(k, _, _)| *k as u8);

@@ -2,9 +2,8 @@
 //! power loss) rewritten as a finished, indexed file (`qube_plant::log::recover`); `qube log
 //! check LOG`: how a log ends (finished, or where it was cut), exit 0 only for a finished one.
 
-use crate::cli::exit::{read_failure, Code, Failure};
+use crate::cli::exit::{log_failure, Code, Failure};
 use clap::{Args as ClapArgs, Subcommand};
-use qube_plant::log::LogError;
 use std::path::PathBuf;
 
 #[derive(Debug, ClapArgs)]
@@ -30,18 +29,10 @@ pub enum LogCommand {
     },
 }
 
-fn failure(e: LogError) -> Failure {
-    match &e {
-        LogError::Read(r) => read_failure(r),
-        LogError::Io { .. } => Failure::new(Code::Io, e.to_string()),
-        LogError::Mcap { .. } => Failure::new(Code::BadInput, e.to_string()),
-    }
-}
-
 pub fn run(a: Args) -> Result<(), Failure> {
     match a.command {
         LogCommand::Recover { input, output } => {
-            let r = qube_plant::log::recover(&input, &output).map_err(failure)?;
+            let r = qube_plant::log::recover(&input, &output).map_err(log_failure)?;
             println!(
                 "{}: {}; wrote {}: {} messages on {} channels, {} metadata, {} attachments{}",
                 input.display(),
@@ -63,8 +54,8 @@ pub fn run(a: Args) -> Result<(), Failure> {
             Ok(())
         }
         LogCommand::Check { log } => {
-            let d = qube_plant::log::read_log(&log).map_err(failure)?;
-            let finished = qube_plant::log::log_is_finalised(&log).map_err(failure)?;
+            let d = qube_plant::log::read_log(&log).map_err(log_failure)?;
+            let finished = qube_plant::log::log_is_finalised(&log).map_err(log_failure)?;
             println!(
                 "{}: {}, {} messages ({} measurements), {}",
                 log.display(),

@@ -70,17 +70,9 @@ pub struct AnalyzeArgs {
     pub json: bool,
 }
 
-/// Load `--params FILE` or fall back to the defaults; errors are one line naming file and key.
-pub fn load_params(path: Option<&PathBuf>) -> Result<Params, String> {
-    match path {
-        Some(p) => Params::load(p).map_err(|e| e.to_string()),
-        None => Ok(Params::default()),
-    }
-}
-
-/// [`load_params`] with the failure's class (a file that is not there: I/O; one that cannot be
-/// used: bad input).
-fn params_input(path: Option<&PathBuf>) -> Result<Params, Failure> {
+/// Load `--params FILE` or fall back to the defaults; errors are one line naming file and key,
+/// with the failure's class (a file that is not there: I/O; one that cannot be used: bad input).
+pub fn load_params(path: Option<&PathBuf>) -> Result<Params, Failure> {
     match path {
         Some(p) => Params::load(p).map_err(|e| load_failure(&e)),
         None => Ok(Params::default()),
@@ -89,7 +81,7 @@ fn params_input(path: Option<&PathBuf>) -> Result<Params, Failure> {
 
 /// `qube params`.
 pub fn run_params(args: ParamsArgs) -> Result<(), Failure> {
-    let p = params_input(args.params.as_ref())?;
+    let p = load_params(args.params.as_ref())?;
     if let Some(out) = &args.out {
         p.save(out).map_err(|e| load_failure(&e))?;
     }
@@ -178,7 +170,7 @@ fn print_table(r: &LinearReport) {
 
 /// `qube linearize`.
 pub fn run_linearize(args: LinearizeArgs) -> Result<(), Failure> {
-    let p = params_input(args.params.as_ref())?;
+    let p = load_params(args.params.as_ref())?;
     let (_, r) = report(&p, args.at.into())?;
     if args.json {
         println!("{}", serde_json::to_string(&r).map_err(|e| e.to_string())?);
@@ -197,7 +189,7 @@ struct AnalyzeReport {
 
 /// `qube analyze`.
 pub fn run_analyze(args: AnalyzeArgs) -> Result<(), Failure> {
-    let p = params_input(args.params.as_ref())?;
+    let p = load_params(args.params.as_ref())?;
     let (down_lm, down) = report(&p, Equilibrium::Down)?;
     let (_, up) = report(&p, Equilibrium::Up)?;
     let dominant = down_lm.dominant().map_err(|e| e.to_string())?;

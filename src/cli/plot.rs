@@ -2,6 +2,7 @@
 //! `qube plot TRAJ.json|csv|npz|mat --out FIG.png|svg`: a saved swing-up sequence, the
 //! figure of `qube fhocp --plot` ([`crate::figures::trajectory`]).
 
+use crate::cli::exit::{load_failure, log_failure, Code, Failure};
 use clap::Args;
 use std::path::PathBuf;
 
@@ -15,9 +16,9 @@ pub struct PlotArgs {
     pub out: Option<PathBuf>,
 }
 
-pub fn run(a: PlotArgs) -> Result<(), String> {
+pub fn run(a: PlotArgs) -> Result<(), Failure> {
     if qube_ocp::fhocp::Format::from_path(&a.log).is_some() {
-        let tr = qube_ocp::fhocp::Trajectory::load(&a.log).map_err(|e| e.to_string())?;
+        let tr = qube_ocp::fhocp::Trajectory::load(&a.log).map_err(|e| load_failure(&e))?;
         let out = a.out.unwrap_or_else(|| a.log.with_extension("png"));
         let label = a
             .log
@@ -29,7 +30,11 @@ pub fn run(a: PlotArgs) -> Result<(), String> {
         println!("{}", out.display());
         return Ok(());
     }
-    let data = qube_plant::log::read_log(&a.log).map_err(|e| e.to_string())?;
+    let data = qube_plant::log::read_log(&a.log).map_err(log_failure)?;
+    if data.t.is_empty() {
+        let m = format!("{}: the log has no measurements to plot", a.log.display());
+        return Err(Failure::new(Code::BadInput, m));
+    }
     let out = a.out.unwrap_or_else(|| a.log.with_extension("png"));
     let title = data
         .metadata

@@ -1,6 +1,7 @@
 //! `qube qp replay LOG.mcap [--index N] [--backend native|clarabel|osqp]`: re-solve the QP of
 //! a failed MPC tick, captured in the log as an attachment (or given as a `.json` artefact).
 
+use crate::cli::exit::{log_failure, read_failure, Code, Failure};
 use clap::{Args as ClapArgs, Subcommand, ValueEnum};
 use qube_mpc::ltv::{BudgetedSolver, NativeWithRescue, QpArtefact};
 use qube_ocp::qp::{ClarabelSolver, RiccatiIpm};
@@ -46,20 +47,21 @@ pub struct ReplayArgs {
     pub cold: bool,
 }
 
-pub fn run(args: Args) -> Result<(), String> {
+pub fn run(args: Args) -> Result<(), Failure> {
     match args.command {
         QpCommand::Replay(a) => replay(a),
     }
 }
 
-fn load(path: &std::path::Path) -> Result<Vec<(String, QpArtefact)>, String> {
+fn load(path: &std::path::Path) -> Result<Vec<(String, QpArtefact)>, Failure> {
     use qube_plant::files::{read_text, JSON_LIMIT};
+    let bad = |e: String| Failure::new(Code::BadInput, format!("{}: {e}", path.display()));
     if path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("json"))
     {
-        let text = read_text(path, JSON_LIMIT).map_err(|e| e.to_string())?;
-        let a = QpArtefact::from_json(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        let text = read_text(path, JSON_LIMIT).map_err(|e| read_failure(&e))?;
+        let a = QpArtefact::from_json(&text).map_err(|e| bad(e.to_string()))?;
         return Ok(vec![(path.display().to_string(), a)]);
     }
     // Streamed through the bounded log reader (every record at most MCAP_RECORD_LIMIT).
@@ -67,9 +69,8 @@ fn load(path: &std::path::Path) -> Result<Vec<(String, QpArtefact)>, String> {
         path,
         qube_runtime::control::mpc::ARTEFACT_ATTACHMENT_PREFIX,
     )
-    .map_err(|e| e.to_string())?;
-    qube_runtime::control::mpc::parse_artefact_attachments(atts)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    .map_err(log_failure)?;
+    qube_runtime::control::mpc::parse_artefact_attachments(atts).map_err(|e| bad(e.to_string()))
 }
 
 fn solver(b: Backend, n: usize) -> Result<Box<dyn BudgetedSolver>, String> {
@@ -86,22 +87,26 @@ fn solver(b: Backend, n: usize) -> Result<Box<dyn BudgetedSolver>, String> {
     })
 }
 
-fn replay(a: ReplayArgs) -> Result<(), String> {
+fn replay(a: ReplayArgs) -> Result<(), Failure> {
     solver(a.backend, 1)?; // an unavailable backend fails before any output
     let all = load(&a.log)?;
     if all.is_empty() {
         return Err(format!(
             "{}: no QP artefacts in this log (no MPC tick failed)",
             a.log.display()
-        ));
+        )
+        .into());
     }
     let picked: Vec<(usize, &(String, QpArtefact))> = match a.index {
         Some(i) if i < all.len() => vec![(i, &all[i])],
         Some(i) => {
-            return Err(format!(
-                "--index {i}: the log has {} artefacts (0..{})",
-                all.len(),
-                all.len() - 1
+            return Err(Failure::new(
+                Code::Usage,
+                format!(
+                    "--index {i}: the log has {} artefacts (0..{})",
+                    all.len(),
+                    all.len() - 1
+                ),
             ))
         }
         None => all.iter().enumerate().collect(),
@@ -127,9 +132,10 @@ fn replay(a: ReplayArgs) -> Result<(), String> {
             (Some(o), None) => format!("{o:?} (did not reach the solver)"),
             _ => "no outcome recorded".into(),
         };
-        let (info, sol) = art
-            .replay(&mut *s)
-            .map_err(|e| format!("artefact {i} ({name}): {e}"))?;
+        let (info, sol) = art.replay(&mut *s).map_err(|e| {
+            let m = format!("{}: artefact {i} ({name}): {e}", a.log.display());
+            Failure::new(Code::BadInput, m)
+        })?;
         println!(
             "[{i}] {name}: t = {:.3} s, N = {n}, warm start: {}",
             art.t.0,

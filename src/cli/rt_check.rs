@@ -6,6 +6,7 @@
 //! The `[realtime]` settings come from `--config FILE` (a scenario) or the defaults; the
 //! flags override them one by one, which is how `docs/benchmarks.md` compares the choices.
 
+use crate::cli::exit::{load_failure, Code, Failure};
 use clap::Args;
 use qube_runtime::rt::check::{check, CheckOptions};
 use qube_runtime::rt::placement::LoopCpu;
@@ -45,10 +46,10 @@ pub struct RtCheckArgs {
     pub load_us: f64,
 }
 
-pub fn run(a: RtCheckArgs) -> Result<(), String> {
+pub fn run(a: RtCheckArgs) -> Result<(), Failure> {
     let (mut rt, ts) = match &a.config {
         Some(p) => {
-            let sf = ScenarioFile::load(p).map_err(|e| e.to_string())?;
+            let sf = ScenarioFile::load(p).map_err(|e| load_failure(&e))?;
             (sf.scenario.realtime, sf.design.Ts)
         }
         None => (RtOptions::default(), qube_plant::Params::default().Ts),
@@ -74,9 +75,13 @@ pub fn run(a: RtCheckArgs) -> Result<(), String> {
         rt,
         load_us: a.load_us,
     };
-    opts.validate()?;
-    // `[realtime] cpu` must name a CPU this process may use.
-    rt.loop_cpu().map_err(|e| format!("[realtime] {e}"))?;
+    // The flags' values are usage errors; the file's were checked when it was loaded.
+    opts.validate().map_err(|e| Failure::new(Code::Usage, e))?;
+    // `[realtime] cpu` must name a CPU this process may use: a flag's or the file's.
+    rt.loop_cpu().map_err(|e| match (&a.cpu, &a.config) {
+        (None, Some(p)) => Failure::new(Code::BadInput, format!("{}: [realtime] {e}", p.display())),
+        _ => Failure::new(Code::Usage, format!("--cpu: {e}")),
+    })?;
     let stop = qube_runtime::runner::stop_on_signals()?;
     let r = check(&opts, &stop)?;
     if a.json {

@@ -94,8 +94,7 @@ pub fn run(a: RunArgs) -> Result<(), Failure> {
         emulate: a.emulate,
         identifier: a.identifier.clone(),
     };
-    let hw = crate::cli::device::load(file, &ov, a.realtime)
-        .map_err(|e| Failure::new(Code::BadInput, e))?;
+    let hw = crate::cli::device::load(file, &ov, a.realtime)?;
     let sf: ScenarioFile = match a.duration {
         Some(d) => hw
             .sf
@@ -133,9 +132,12 @@ pub fn run(a: RunArgs) -> Result<(), Failure> {
             let mut spec = spec.clone().unwrap_or_default();
             if let Some(addr) = addr {
                 qube_runtime::live::config::parse_addr(addr).map_err(|_| {
-                    format!(
-                        "--live {addr}: expected host:port, e.g. {} (put --live after the scenario file)",
-                        qube_runtime::live::DEFAULT_ADDR
+                    Failure::new(
+                        Code::Usage,
+                        format!(
+                            "--live {addr}: expected host:port, e.g. {} (put --live after the scenario file)",
+                            qube_runtime::live::DEFAULT_ADDR
+                        ),
                     )
                 })?;
                 spec.addr = addr.clone();
@@ -153,12 +155,14 @@ pub fn run(a: RunArgs) -> Result<(), Failure> {
     // Reserve the loop's CPU before anything starts a thread (the device driver's watchdog,
     // the logger): they inherit an affinity without it (qube_runtime::rt::placement).
     let _loop_cpu = match sf.clock(opts.realtime) {
-        qube_runtime::rt::Clock::RealTime(o) => {
-            Some(qube_runtime::rt::placement::reserve_loop_cpu(
-                o.loop_cpu()
-                    .map_err(|e| format!("{}: [realtime] {e}", file.display()))?,
-            ))
-        }
+        qube_runtime::rt::Clock::RealTime(o) => Some(
+            qube_runtime::rt::placement::reserve_loop_cpu(o.loop_cpu().map_err(|e| {
+                Failure::new(
+                    Code::BadInput,
+                    format!("{}: [realtime] {e}", file.display()),
+                )
+            })?),
+        ),
         qube_runtime::rt::Clock::Simulated => None,
     };
     let mut device_info = None;

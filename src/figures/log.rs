@@ -31,10 +31,8 @@ fn range(v: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
 pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
     super::register_fonts();
     if d.t.is_empty() {
-        return Err(format!(
-            "{}: the log has no measurements to plot",
-            out.display()
-        ));
+        // The caller names the log (`qube plot` checks before drawing); this is the figure.
+        return Err(format!("{}: no measurements to draw", out.display()));
     }
     if let Some(dir) = out.parent() {
         if !dir.as_os_str().is_empty() {

@@ -47,20 +47,25 @@ pub struct CheckOptions {
 impl CheckOptions {
     /// Check the options' ranges (the message names the option).
     pub fn validate(&self) -> Result<(), String> {
+        use qube_plant::limits::short;
         if !(self.ts > 0.0 && self.ts <= 1.0) {
-            return Err(format!("period: must be in (0, 1] s, got {}", self.ts));
+            return Err(format!(
+                "period: must be in (0, 1] s, got {}",
+                short(self.ts)
+            ));
         }
         if !(self.duration_s >= self.ts && self.duration_s <= 24.0 * 3600.0) {
             return Err(format!(
                 "--duration: must be in [{}, 86400] s, got {}",
-                self.ts, self.duration_s
+                self.ts,
+                short(self.duration_s)
             ));
         }
         if !(self.load_us >= 0.0 && self.load_us < self.ts * 1e6) {
             return Err(format!(
                 "--load-us: must be in [0, {}) us, got {}",
                 self.ts * 1e6,
-                self.load_us
+                short(self.load_us)
             ));
         }
         self.rt
