@@ -402,11 +402,24 @@ pub fn solve_with<S: QpSolver<4, 1>>(
     init: &Init,
     settings: SqpSettings,
     continuation: bool,
+    qp: S,
+    log: impl FnMut(&IterLog),
+) -> Result<Trajectory, FhocpError> {
+    solve_keeping(problem, params, init, settings, continuation, qp, log).map(|(tr, _)| tr)
+}
+
+/// [`solve_with`], returning the solver too: its multipliers ([`Sqp::lam`]) and workspace
+/// start the solves of neighbouring problems ([`Sqp::solve_from`], [`sweep`]).
+pub fn solve_keeping<S: QpSolver<4, 1>>(
+    problem: &Problem,
+    params: &Params,
+    init: &Init,
+    settings: SqpSettings,
+    continuation: bool,
     mut qp: S,
     mut log: impl FnMut(&IterLog),
-) -> Result<Trajectory, FhocpError> {
+) -> Result<(Trajectory, Sqp<S>), FhocpError> {
     let t0 = Instant::now();
-    let name = qp.name().to_string();
     let (mut x, mut u) = initial_guess(problem, init)?;
     let mut iterations = 0;
     let n1 = if continuation {
@@ -432,13 +445,32 @@ pub fn solve_with<S: QpSolver<4, 1>>(
     let ocp = problem.ocp(params);
     let mut sqp = Sqp::new(ocp, settings, qp)?;
     sqp.set_guess(&x, &u, None)?;
-    let mut res = sqp.solve(&mut log);
+    let res = sqp.solve(&mut log);
     iterations += res.iterations;
+    let mut tr = finish_solve(&mut sqp, res, problem, params, iterations, t0, log);
+    tr.init = init.label();
+    Ok((tr, sqp))
+}
+
+/// The trajectory of a solve that ended in `sqp` with `res`: the substep back-off
+/// ([`back_off`], on the problem's own integrator), then [`trajectory_of`] with the
+/// iterations (`iterations` before the back-off's are added) and the wall time since `t0`
+/// (`init` to be set by the caller). The tail every FHOCP solve shares, cold
+/// ([`solve_keeping`]) or warm from a neighbour ([`sweep`]).
+pub fn finish_solve<S: QpSolver<4, 1>>(
+    sqp: &mut Sqp<S>,
+    mut res: crate::nlp::SqpResult,
+    problem: &Problem,
+    params: &Params,
+    mut iterations: usize,
+    t0: Instant,
+    mut log: impl FnMut(&IterLog),
+) -> Trajectory {
     let th = problem.theta_max_deg.to_radians();
     let m = sqp.ocp.spec.substeps;
     let mut resim = resimulate(&sqp.ocp, sqp.u());
     back_off(
-        &mut sqp,
+        sqp,
         th,
         m,
         false,
@@ -447,12 +479,10 @@ pub fn solve_with<S: QpSolver<4, 1>>(
         &mut iterations,
         &mut log,
     );
-    let mut tr = trajectory_of(&sqp, &res, resim, problem, params);
+    let mut tr = trajectory_of(sqp, &res, resim, problem, params);
     tr.iterations = iterations;
     tr.solve_time_s = t0.elapsed().as_secs_f64();
-    tr.init = init.label();
-    tr.qp_solver = name;
-    Ok(tr)
+    tr
 }
 
 /// The trajectory of the solver's current iterate (`iterations`, `solve_time_s`, `init` to

@@ -41,7 +41,10 @@
 //! [`Replanner::extend_library`] from [`super::library::anchor_states`]) makes the first
 //! start succeed more often; `docs/benchmarks.md` has the distributions.
 //!
-//! Every solve runs under the request's deadline ([`ReplanStatus::DeadlineExceeded`]). After
+//! Every solve is one [`Sqp::solve_from`] in the re-planner's workspace (the warm-start path
+//! of [`super::sweep`] too): the direct solves and the homotopy steps from a primal guess, the
+//! polish from the coarse solution with its multipliers. Every solve runs under the request's
+//! deadline ([`ReplanStatus::DeadlineExceeded`]). After
 //! [`Replanner::new`] nothing allocates as long as the horizon stays the same and the native
 //! QP solver solves every subproblem (its Clarabel fallback allocates; a changed horizon
 //! resizes the native solver's workspace once), which `tests/fhocp_replan_noalloc.rs` checks
@@ -53,7 +56,9 @@ use super::library::{
 use super::problem::Problem;
 use super::trajectory::{Resim, Trajectory};
 use super::{back_off, solve_default, FhocpError, Init};
-use crate::nlp::{IterLog, KktResiduals, Sqp, SqpError, SqpResult, SqpSettings, SqpStatus};
+use crate::nlp::{
+    IterLog, KktResiduals, Sqp, SqpError, SqpResult, SqpSettings, SqpStatus, WarmStart,
+};
 use crate::qp::RiccatiIpm;
 use nalgebra::Vector4;
 use qube_plant::{Model, Params, State};
@@ -837,22 +842,21 @@ impl Replanner {
         outcome: &mut ReplanOutcome,
         log: &mut impl FnMut(&IterLog),
     ) -> Result<SqpResult, ReplanStatus> {
-        self.sqp
-            .set_problem(problem.ocp(params))
-            .map_err(|_| ReplanStatus::Failed(SqpStatus::NumericalError))?;
-        self.sqp
-            .set_guess(
-                &self.xg[..=problem.intervals],
-                &self.ug[..problem.intervals],
-                None,
-            )
-            .map_err(|_| ReplanStatus::Failed(SqpStatus::NumericalError))?;
         self.sqp.settings.max_iter = max_iter;
         self.sqp.settings.time_limit = Self::remaining(deadline);
         if self.sqp.settings.time_limit == Some(Duration::ZERO) {
             return Err(ReplanStatus::DeadlineExceeded);
         }
-        let res = self.sqp.solve(&mut *log);
+        let n = problem.intervals;
+        let from = WarmStart {
+            x: &self.xg[..=n],
+            u: &self.ug[..n],
+            lam: None,
+        };
+        let res = self
+            .sqp
+            .solve_from(problem.ocp(params), from, &mut *log)
+            .map_err(|_| ReplanStatus::Failed(SqpStatus::NumericalError))?;
         outcome.iterations += res.iterations;
         if res.status == SqpStatus::TimeLimit {
             return Err(ReplanStatus::DeadlineExceeded);
@@ -957,20 +961,20 @@ impl Replanner {
             self.lb[..=n].copy_from_slice(self.sqp.lam());
             self.xg[..=n].copy_from_slice(self.sqp.x());
             self.ug[..n].copy_from_slice(self.sqp.u());
-            if self.sqp.set_problem(exact.ocp(params)).is_err()
-                || self
-                    .sqp
-                    .set_guess(&self.xg[..=n], &self.ug[..n], Some(&self.lb[..=n]))
-                    .is_err()
-            {
-                return Some(ReplanStatus::Failed(SqpStatus::NumericalError));
-            }
             self.sqp.settings.max_iter = self.settings.polish_max_iter;
             self.sqp.settings.time_limit = Self::remaining(deadline);
             if self.sqp.settings.time_limit == Some(Duration::ZERO) {
                 return Some(ReplanStatus::DeadlineExceeded);
             }
-            res = self.sqp.solve(&mut *log);
+            let from = WarmStart {
+                x: &self.xg[..=n],
+                u: &self.ug[..n],
+                lam: Some(&self.lb[..=n]),
+            };
+            res = match self.sqp.solve_from(exact.ocp(params), from, &mut *log) {
+                Ok(r) => r,
+                Err(_) => return Some(ReplanStatus::Failed(SqpStatus::NumericalError)),
+            };
             outcome.iterations += res.iterations;
             if res.status == SqpStatus::TimeLimit {
                 return Some(ReplanStatus::DeadlineExceeded);

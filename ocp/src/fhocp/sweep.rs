@@ -9,13 +9,23 @@
 //! centre starts from a solved plan of a problem one grid step away. A warm start that does not
 //! end `Solved` is solved again cold, and the point says so ([`Point::cold_fallback`]).
 //!
+//! Warm start: the parent's nodes, inputs *and dynamics multipliers* ([`Point::lam`]) through
+//! [`Sqp::solve_from`], the path the [`super::Replanner`] uses as well, in a workspace each
+//! rayon worker keeps. Why the multipliers: the SQP's Hessian is the exact Lagrangian's, so
+//! a primal-only start takes its first steps with the cost Hessian alone and needs about as
+//! many iterations as a cold solve (`docs/benchmarks.md` has both). Each point depends only on
+//! its problem and its parent, so the grid is the same on any number of threads.
+//!
 //! Keys ([`ALLOWED_PROBLEM_KEYS`] and every numeric field of [`qube_plant::Params`]):
 //! `horizon` changes the number of intervals at the problem's control interval `dt`; the other
 //! problem keys and every parameter are set as given. Each value of the grid is checked
 //! against the documented ranges before any solve.
 
-use super::{solve_with, FhocpError, Init, NativeWithFallback, Problem, Trajectory};
-use crate::nlp::{SqpSettings, SqpStatus};
+use super::{
+    initial_guess, solve_keeping, FhocpError, Init, NativeWithFallback, Problem, Trajectory,
+};
+use crate::nlp::{Sqp, SqpSettings, SqpStatus, WarmStart};
+use nalgebra::Vector4;
 use qube_plant::limits::OutOfRange;
 use qube_plant::Params;
 use rayon::prelude::*;
@@ -245,6 +255,9 @@ pub struct Point {
     pub cold_fallback: bool,
     /// The solution.
     pub tr: Trajectory,
+    /// The dynamics multipliers at the solution ([`Sqp::lam`], `N + 1`): with the nodes and
+    /// inputs of [`Point::tr`], the warm start of the point's neighbours.
+    pub lam: Vec<Vector4<f64>>,
 }
 
 /// The grid's flat index of a multi-index (last axis fastest).
@@ -261,8 +274,80 @@ fn unflat(mut k: usize, dims: &[usize]) -> Vec<usize> {
     idx
 }
 
+/// The SQP workspace a rayon worker reuses from point to point (a new one when a point's
+/// horizon does not fit it).
+type Workspace = Option<Sqp<NativeWithFallback>>;
+
+/// Solve `p` from the solved neighbour `nb` through [`Sqp::solve_from`] (the warm-start path
+/// the [`super::Replanner`] uses too): its nodes, inputs and multipliers when the two share
+/// the control grid (every key but `horizon`), else its plan resampled onto `p`'s grid
+/// ([`super::initial_guess`]) with zero multipliers (a costate does not carry over to
+/// another horizon).
+fn solve_warm(
+    p: &Problem,
+    pa: &Params,
+    nb: &Point,
+    settings: SqpSettings,
+    ws: &mut Workspace,
+) -> Result<(Trajectory, Vec<Vector4<f64>>), FhocpError> {
+    let t0 = std::time::Instant::now();
+    let ocp = p.ocp(pa);
+    let fits = |s: &Sqp<NativeWithFallback>| {
+        let (n, m) = s.capacity();
+        p.intervals <= n && ocp.spec.substeps <= m
+    };
+    if !ws.as_ref().is_some_and(fits) {
+        let qp = NativeWithFallback::new(p.intervals);
+        *ws = Some(Sqp::new(ocp.clone(), settings, qp)?);
+    }
+    let sqp = ws.as_mut().expect("a workspace was just made");
+    sqp.settings = settings;
+    let (x, u) = initial_guess(p, &Init::Trajectory(Box::new(nb.tr.clone())))?;
+    let same_grid = nb.lam.len() == x.len() && nb.tr.u.len() == u.len();
+    let from = WarmStart {
+        x: &x,
+        u: &u,
+        lam: same_grid.then_some(&nb.lam[..]),
+    };
+    // The search on the coarse integrator of the horizon continuation, the polish on the
+    // problem's own from the coarse solution and its multipliers (as the Replanner does);
+    // if either does not solve, the problem's own integrator from the neighbour.
+    let coarse = super::coarsened(p, super::CONTINUATION_SUBSTEP_S);
+    let mut its = 0;
+    let mut polished = None;
+    if coarse.substeps < p.substeps {
+        let r = sqp.solve_from(coarse.ocp(pa), from, |_| {})?;
+        its += r.iterations;
+        if r.status == SqpStatus::Solved {
+            let (xc, uc, lc) = (sqp.x().to_vec(), sqp.u().to_vec(), sqp.lam().to_vec());
+            let polish = WarmStart {
+                x: &xc,
+                u: &uc,
+                lam: Some(&lc),
+            };
+            let r = sqp.solve_from(ocp.clone(), polish, |_| {})?;
+            its += r.iterations;
+            polished = (r.status == SqpStatus::Solved).then_some(r);
+        }
+    }
+    let res = match polished {
+        Some(r) => r,
+        None => {
+            let r = sqp.solve_from(ocp, from, |_| {})?;
+            its += r.iterations;
+            r
+        }
+    };
+    let tr = super::finish_solve(sqp, res, p, pa, its, t0, |_| {});
+    Ok((tr, sqp.lam().to_vec()))
+}
+
 /// The solve of every point of `axes` around `problem` and `params`, in the order of the
 /// grid (last axis fastest); `cold` is the centre's initial guess.
+///
+/// Each point depends only on its problem and its parent's solution (the workspace a worker
+/// reuses carries nothing over, [`Sqp::solve_from`]), so the result is the same on any
+/// number of threads.
 pub fn solve_grid(
     problem: &Problem,
     params: &Params,
@@ -290,16 +375,10 @@ pub fn solve_grid(
         q[j] = if q[j] > centre[j] { q[j] - 1 } else { q[j] + 1 };
         Some(flat(&q, &dims))
     };
-    let solve_one = |p: &Problem, pa: &Params, init: &Init| {
-        solve_with(
-            p,
-            pa,
-            init,
-            settings,
-            true,
-            NativeWithFallback::new(p.intervals),
-            |_| {},
-        )
+    let solve_cold = |p: &Problem, pa: &Params| {
+        let qp = NativeWithFallback::new(p.intervals);
+        let (tr, sqp) = solve_keeping(p, pa, cold, settings, true, qp, |_| {})?;
+        Ok::<_, FhocpError>((tr, sqp.lam().to_vec()))
     };
     let mut done: Vec<Option<Point>> = (0..total).map(|_| None).collect();
     let max_gen =
@@ -310,17 +389,17 @@ pub fn solve_grid(
             .collect();
         let solved: Vec<Result<Point, FhocpError>> = members
             .par_iter()
-            .map(|&k| {
+            .map_init(Workspace::default, |ws, &k| {
                 let (index, values, p, pa) = setup(k)?;
                 let from = parent(&index);
-                let (tr, fallback) = match from.and_then(|j| done[j].as_ref()) {
-                    None => (solve_one(&p, &pa, cold)?, false),
+                let ((tr, lam), fallback) = match from.and_then(|j| done[j].as_ref()) {
+                    None => (solve_cold(&p, &pa)?, false),
                     Some(nb) => {
-                        let warm = solve_one(&p, &pa, &Init::Trajectory(Box::new(nb.tr.clone())))?;
-                        if warm.status == SqpStatus::Solved {
+                        let warm = solve_warm(&p, &pa, nb, settings, ws)?;
+                        if warm.0.status == SqpStatus::Solved {
                             (warm, false)
                         } else {
-                            (solve_one(&p, &pa, cold)?, true)
+                            (solve_cold(&p, &pa)?, true)
                         }
                     }
                 };
@@ -337,6 +416,7 @@ pub fn solve_grid(
                     warm_from: if fallback { None } else { from },
                     cold_fallback: fallback,
                     tr,
+                    lam,
                 })
             })
             .collect();
@@ -439,7 +519,7 @@ mod tests {
         }
         // A warm point reaches the optimum a cold solve of the same problem reaches.
         let q = &pts[5];
-        let c = solve_with(
+        let c = super::super::solve_with(
             &q.problem,
             &q.params,
             &Init::Ramp,
@@ -461,5 +541,47 @@ mod tests {
             q.tr.iterations,
             c.iterations
         );
+        // The point is its parent's warm start (nodes, inputs, multipliers) solved again in
+        // a new workspace, bit for bit: the workspace a worker reuses carries nothing over.
+        let nb = &pts[q.warm_from.unwrap()];
+        let (tr, lam) =
+            solve_warm(&q.problem, &q.params, nb, SqpSettings::default(), &mut None).unwrap();
+        assert_eq!(tr.status, SqpStatus::Solved);
+        assert_eq!(
+            (tr.cost.to_bits(), tr.iterations, &tr.u),
+            (q.tr.cost.to_bits(), q.tr.iterations, &q.tr.u)
+        );
+        assert_eq!(lam, q.lam);
+    }
+
+    #[test]
+    fn the_grid_is_the_same_on_one_and_on_three_threads() {
+        let (p, pa) = (short(), Params::default());
+        let axes = parse_axes(
+            &["mp=0.0216:0.0264:3".into(), "Km=0.0378:0.0462:3".into()],
+            &p,
+            &pa,
+        )
+        .unwrap();
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| solve_grid(&p, &pa, &axes, &Init::Ramp, SqpSettings::default()))
+                .unwrap()
+        };
+        let (one, three) = (on(1), on(3));
+        assert_eq!(one.len(), 9);
+        for (a, b) in one.iter().zip(&three) {
+            assert_eq!(a.tr.status, SqpStatus::Solved, "{:?}", a.index);
+            assert_eq!(a.tr.cost.to_bits(), b.tr.cost.to_bits(), "{:?}", a.index);
+            assert_eq!((&a.tr.x, &a.tr.u), (&b.tr.x, &b.tr.u), "{:?}", a.index);
+            assert_eq!(a.lam, b.lam, "{:?}", a.index);
+            assert_eq!(
+                (a.tr.iterations, a.warm_from, a.cold_fallback),
+                (b.tr.iterations, b.warm_from, b.cold_fallback)
+            );
+        }
     }
 }

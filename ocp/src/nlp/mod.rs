@@ -15,4 +15,5 @@ pub mod sqp;
 pub use shooting::{IntervalSpec, QuadCost};
 pub use sqp::{
     HessianKind, IterLog, KktResiduals, MsOcp, Sqp, SqpError, SqpResult, SqpSettings, SqpStatus,
+    WarmStart,
 };

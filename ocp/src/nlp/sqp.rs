@@ -481,6 +481,27 @@ pub struct SqpResult {
     pub kkt: KktResiduals,
 }
 
+/// Where a solve starts: the nodes (`N + 1`), inputs (`N`) and, when known, the dynamics
+/// multipliers (`N + 1`, QP convention as [`Sqp::lam`]) of a solved neighbouring problem, or
+/// a primal guess (`lam = None`: multipliers zero). Borrowed, so that a planner passes its own
+/// preallocated buffers.
+///
+/// This is everything of an SQP iterate that carries over to another problem: the filter and
+/// the merit penalty are rebuilt by every [`Sqp::solve`], the QP backends in use solve each
+/// subproblem without a warm start, and the bound multipliers are recovered from the
+/// stationarity residual at each iterate (module docs). The multipliers matter: the exact
+/// Hessian is the Lagrangian's, so from zero multipliers the first steps are cost-Hessian
+/// steps, far from Newton's at a neighbour's optimum.
+#[derive(Debug, Clone, Copy)]
+pub struct WarmStart<'a> {
+    /// Shooting nodes, `N + 1`.
+    pub x: &'a [State],
+    /// Voltages \[V\], `N`.
+    pub u: &'a [f64],
+    /// Dynamics multipliers, `N + 1` (`None`: zero).
+    pub lam: Option<&'a [Vector4<f64>]>,
+}
+
 /// The SQP solver with its workspace, sized once for the problem's horizon.
 pub struct Sqp<S> {
     /// The problem (change it with [`Sqp::set_problem`] to keep the workspace).
@@ -600,7 +621,8 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
     /// or a shorter horizon (at most the intervals and substeps the solver was built for).
     /// No allocation (the vectors shrink and regrow within their capacity). The guess is
     /// kept (truncated or extended with its last node and input) and projected into the new
-    /// bounds; the multipliers are reset to zero.
+    /// bounds; the multipliers, the last step and the inertia correction are reset to zero
+    /// (as in a new solver).
     ///
     /// Why: a planner re-solves the same problem from a new state many times; building a
     /// new [`Sqp`] each time allocates its whole workspace.
@@ -621,10 +643,15 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let zero4 = Vector4::zeros();
         let zero_eval = self.evals[0];
         self.qp.stages.resize(n, crate::qp::Stage::zeros());
+        // Zeroed, not only resized: the last step is the QP backend's warm start of the
+        // first subproblem outside the inertia mode, and must not carry over.
         for sol in [&mut self.qp_sol, &mut self.qp_warm] {
             sol.x.resize(n + 1, zero4);
             sol.u.resize(n, Vector1::zeros());
             sol.lam.resize(n + 1, zero4);
+            sol.x.iter_mut().for_each(|v| *v = zero4);
+            sol.u.iter_mut().for_each(|v| *v = Vector1::zeros());
+            sol.lam.iter_mut().for_each(|v| *v = zero4);
         }
         self.evals.resize(n, zero_eval);
         self.x.resize(n + 1, xl);
@@ -645,6 +672,29 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         self.ocp = ocp;
         self.ocp.project_guess(&mut self.x, &mut self.u);
         Ok(())
+    }
+
+    /// Solve `ocp` from `from` in this workspace: [`Self::set_problem`], [`Self::set_guess`],
+    /// [`Self::solve`] under the current settings. The one warm-start path of the FHOCP layer:
+    /// each point of a sweep from its solved neighbour, each re-plan from its guess and its
+    /// polish from the coarse solution (`crate::fhocp::sweep`, `crate::fhocp::Replanner`).
+    /// The iterate depends only on `ocp`, `from` and the settings, never on what the
+    /// workspace solved before. No allocation within the workspace's capacity.
+    pub fn solve_from(
+        &mut self,
+        ocp: MsOcp,
+        from: WarmStart<'_>,
+        log: impl FnMut(&IterLog),
+    ) -> Result<SqpResult, SqpError> {
+        self.set_problem(ocp)?;
+        self.set_guess(from.x, from.u, from.lam)?;
+        Ok(self.solve(log))
+    }
+
+    /// Intervals and RK4 substeps per interval the workspace was sized for (the largest
+    /// problem [`Self::set_problem`] takes).
+    pub fn capacity(&self) -> (usize, usize) {
+        self.capacity
     }
 
     /// Give the QP backend back (to reuse its workspace for another problem).
