@@ -109,6 +109,68 @@ def test_fhocp_variant_and_warm_start(tmp_path, cli):
         qube.fhocp(problem={"horizon": -1.0})
 
 
+def test_mat_and_npz_exports_read_by_scipy_and_numpy(tmp_path, cli):
+    """The .mat and .npz of `qube fhocp` read by independent readers (SciPy's loadmat, NumPy's
+    load): names, shapes and values against the JSON export of the same (deterministic) solve."""
+    import scipy.io
+
+    files = {}
+    for ext in ("json", "mat", "npz"):
+        files[ext] = tmp_path / f"traj.{ext}"
+        cli("fhocp", "--quiet", "--out", files[ext])
+    ref = json.loads(files["json"].read_text())
+    n = len(ref["u"])
+    t, u, x = np.array(ref["t"]), np.array(ref["u"]), np.array(ref["x"])
+    rs = ref["resim"]
+    rt, ru, rx = np.array(rs["t"]), np.array(rs["u"]), np.array(rs["x"])
+    assert n == 250 and x.shape == (n + 1, 4) and rx.shape == (10 * n + 1, 4)
+    # Three solves of one problem: everything but the measured solve time is the same.
+    solver_keys = ("status", "cost", "iterations", "kkt", "init", "qp_solver")
+
+    # As MATLAB's `load` sees it: every variable a 2-D matrix (shapes), structs as records.
+    m = scipy.io.loadmat(files["mat"])
+    names = {k for k in m if not k.startswith("__")}
+    assert names == {
+        "t", "u", "x", "u_ts", "resim_t", "resim_u", "resim_x",
+        "params", "problem", "solver", "meta_json",
+    }, names
+    shapes = {k: np.shape(m[k]) for k in ("t", "u", "x", "u_ts", "resim_t", "resim_u", "resim_x")}
+    assert shapes == {
+        "t": (n + 1, 1), "u": (n, 1), "x": (n + 1, 4), "u_ts": (n, 2),
+        "resim_t": (10 * n + 1, 1), "resim_u": (10 * n, 1), "resim_x": (10 * n + 1, 4),
+    }, shapes
+    for k, v in (("t", t), ("u", u), ("resim_t", rt), ("resim_u", ru)):
+        assert np.array_equal(m[k][:, 0], v), k
+    assert np.array_equal(m["x"], x) and np.array_equal(m["resim_x"], rx)
+    # The From Workspace matrix [t u]: times of the N intervals' starts, the held voltages.
+    assert np.array_equal(m["u_ts"], np.column_stack([t[:n], u]))
+    # The structs with scalars as Python values (scipy's `simplify_cells`).
+    m = scipy.io.loadmat(files["mat"], simplify_cells=True)
+    for k, v in ref["params"].items():
+        assert m["params"][k] == v, k
+    assert m["problem"]["horizon"] == ref["problem"]["horizon"] == 5.0
+    assert m["problem"]["voltage_max"] == ref["problem"]["voltage_max"]
+    assert m["problem"]["weights"]["voltage"] == ref["problem"]["weights"]["voltage"]
+    assert ref["status"] == "Solved"
+    assert {k: m["solver"][k] for k in solver_keys} == {k: ref[k] for k in solver_keys}
+    meta = json.loads(m["meta_json"])
+    assert meta["params"] == ref["params"] and meta["problem"] == ref["problem"]
+    assert {k: meta[k] for k in solver_keys} == {k: ref[k] for k in solver_keys}
+
+    with np.load(files["npz"]) as z:
+        assert {"t", "u", "x", "resim_t", "resim_u", "resim_x", "meta_json"} <= set(z.files)
+        assert z["t"].shape == (n + 1,) and z["u"].shape == (n,) and z["x"].shape == (n + 1, 4)
+        assert np.array_equal(z["t"], t) and np.array_equal(z["u"], u)
+        assert np.array_equal(z["x"], x) and np.array_equal(z["resim_x"], rx)
+        assert np.array_equal(z["resim_t"], rt) and np.array_equal(z["resim_u"], ru)
+        for k, v in ref["params"].items():
+            assert z[f"params.{k}"] == v, k
+        assert z["cost"] == ref["cost"] and z["kkt.stationarity"] == ref["kkt"]["stationarity"]
+        assert z["problem.weights.voltage"] == ref["problem"]["weights"]["voltage"]
+        meta = json.loads(z["meta_json"].tobytes())
+        assert meta["params"] == ref["params"] and meta["problem"] == ref["problem"]
+
+
 def test_min_time_matches_cli(cli):
     ref = cli.json("fhocp", "--quiet", "--min-time")
     tr = qube.min_time()
