@@ -555,6 +555,23 @@ mod tests {
     }
 
     #[test]
+    fn a_horizon_axis_warm_starts_across_grids() {
+        // Neighbours on other control grids: the plan resampled, no multipliers; a longer
+        // horizon than the worker's workspace gets a new one.
+        let (p, pa) = (short(), Params::default());
+        let axes = parse_axes(&["horizon=0.8:1.2:3".into()], &p, &pa).unwrap();
+        let pts = solve_grid(&p, &pa, &axes, &Init::Ramp, SqpSettings::default()).unwrap();
+        let n: Vec<usize> = pts.iter().map(|q| q.tr.u.len()).collect();
+        assert_eq!(n, vec![20, 25, 30]);
+        for q in &pts {
+            assert_eq!(q.tr.status, SqpStatus::Solved, "{:?}", q.index);
+            assert_eq!(q.lam.len(), q.tr.x.len());
+            assert!(!q.cold_fallback, "{:?}", q.index);
+        }
+        assert_eq!((pts[0].warm_from, pts[2].warm_from), (Some(1), Some(1)));
+    }
+
+    #[test]
     fn the_grid_is_the_same_on_one_and_on_three_threads() {
         let (p, pa) = (short(), Params::default());
         let axes = parse_axes(
