@@ -150,7 +150,7 @@ pub struct StiffnessEstimate {
 ///   two of a single overshoot, the usual case) gives the centre where the cable balances the
 ///   motor, so `ks_both_sides` would not depend on where in the band the arm stopped. But
 ///   the free pendulum, set swinging by the step, shakes the arm within the band: measured on
-///   12 unseen units (`tests/ident_unseen_plants.rs`) the centre estimate was -9 .. +14 %
+///   12 unseen units (`tests/scenario/unseen_plants.rs`) the centre estimate was -9 .. +14 %
 ///   off and the settling side -25 .. +15 %, while the band always held the truth. For `Ks`
 ///   to 1 % use [`cable_stiffness_both_sides`]. Without friction (`tau_s = 0`) every estimate
 ///   is exact up to quantisation (one count in 1.9 rad: 0.2 %).
@@ -301,7 +301,7 @@ pub struct BothSidesStiffness {
 /// the last rising-approach and the last falling-approach hold at the same voltage (within 1
 /// %) are used. Assumptions and accuracy: the ramps are slow enough to be quasi-static (the
 /// shipped 0.025 V/s lags the rest by about `b1 rate / Ks`, 0.2 % of the angle), the arm starts
-/// at rest at the cable's zero; measured on unseen plants in `tests/ident_unseen_plants.rs`.
+/// at rest at the cable's zero; measured on unseen plants in `tests/scenario/unseen_plants.rs`.
 pub fn cable_stiffness_both_sides(
     rec: &Record,
     p: &Params,

@@ -17,7 +17,7 @@
 //! `J'J` and `J'r` are accumulated during the simulation itself, so no `N x n` Jacobian is
 //! stored.
 //!
-//! Defaults (chosen on units drawn +-25 % from the report, `tests/ident_unseen_plants.rs`):
+//! Defaults (chosen on units drawn +-25 % from the report, `tests/scenario/unseen_plants.rs`):
 //! the fit starts from the report's values and fits `Jp, Jtot, Br, Bp` *and* `Ks` (a unit's
 //! cable stiffness is as unknown as the rest, and a wrong fixed `Ks` biases the others), with
 //! both angles weighted equally. The report fits alpha only (theta weight 0): on the rig theta

@@ -82,7 +82,7 @@
 //! `law = "fixed"` is the law as first shipped: the constant `energy_ratio`, no arm gate.
 //!
 //! [`EnergySwingUpConfig::design`] computes these from [`Params`]; the tests in
-//! `tests/scenario_swingup.rs` prove the result swings up, is caught within 5 s, balances
+//! `tests/scenario/swingup.rs` prove the result swings up, is caught within 5 s, balances
 //! for 10 s with `|V| <= 10 V` and `|theta| <= 120 deg`, also with +-10 % error in `m_p`, `J_p`
 //! and `B_r` between the design model and the simulated plant.
 

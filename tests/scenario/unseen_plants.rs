@@ -5,8 +5,8 @@
 //! does), encoder quantisation and 1.5 mrad of Gaussian noise on both angles, then identified
 //! with the default settings starting from the report's values.
 //!
-//! The default run checks three units; `cargo test --release --test ident_unseen_plants --
-//! --ignored --nocapture` runs twelve units with two noise seeds each and prints the table
+//! The default run checks three units; `cargo test --release --test scenario --
+//! --ignored --nocapture unseen_plants::` runs twelve units with two noise seeds each and prints the table
 //! quoted in `docs/identification.md`.
 
 use qube_ident::byhand::{self, RES};

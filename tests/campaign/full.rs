@@ -1,5 +1,5 @@
 //! The done-when campaign: `swingup_energy.toml` with 10 000 runs (about 30 s on 2 idle cores
-//! in a release build; `cargo test --release --test campaign_full -- --ignored`).
+//! in a release build; `cargo test --release --test campaign -- --ignored full::`).
 
 use qube_campaign::{self as campaign, Campaign};
 use std::path::PathBuf;

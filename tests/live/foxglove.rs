@@ -629,7 +629,7 @@ fn live_works_with_the_emulated_spi_device() {
 /// tap's push run); the misses charged to the wake-up (the host's scheduling, which `--live`
 /// does not touch: its threads keep off the loop's CPU) are printed for both runs, as is the
 /// machine's load. Long and sensitive to the machine's load: `cargo test --release -p qube
-/// --test live_foxglove -- --ignored --nocapture`.
+/// --test live -- --ignored --nocapture live_tick_timing`.
 #[test]
 #[ignore]
 fn live_tick_timing_matches_a_run_without_live() {
