@@ -91,7 +91,7 @@ fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
         // gap tolerance moves its inputs by ~1e-5) a feasible point at least as good as
         // Clarabel's: the QP is strictly convex, so a lower objective is the closer point.
         // A tick the active set handed to the IPM is held to the IPM's tolerance (objective
-        // within 1e-7 relative, as in `ocp/tests/qp_differential.rs`).
+        // within 1e-7 relative, as in `ocp/tests/qp/differential.rs`).
         let now = mpc.solver().ipm_rescues + mpc.solver().rescues;
         let ipm_tick = now > handed;
         handed = now;

@@ -148,7 +148,7 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
 #[test]
 fn fhocp_min_time_reports_the_free_final_time_optimum() {
     // T* = 0.40269 s of the report's [min_time] grid (verified by the fine bisection of
-    // ocp/tests/fhocp_min_time.rs); the search's T is a verified horizon within 0.1 %.
+    // ocp/tests/fhocp/min_time.rs); the search's T is a verified horizon within 0.1 %.
     let o = Command::cargo_bin("qube")
         .unwrap()
         .args(["fhocp", "--min-time", "--quiet", "--json"])

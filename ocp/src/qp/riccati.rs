@@ -58,7 +58,7 @@
 //! One factorisation (O(N) small fixed-size products) and two vector recursions. For `NU = 1`
 //! the `R + B'PB` block is inverted by one division (a compile-time branch on `NU`) instead of
 //! nalgebra's generic Cholesky; `1 / t` per row is computed once with the Newton matrix and
-//! reused by predictor and corrector. The fixed workload in `tests/qp_profile.rs` (N = 50, the
+//! reused by predictor and corrector. The fixed workload in `tests/qp/profile.rs` (N = 50, the
 //! benchmark QP) counts instructions with callgrind.
 //!
 //! # Allocation

@@ -415,7 +415,7 @@ fn full_braking_stops_the_arm_inside_the_bound() {
 
 /// The cold figure: 1000 arbitrary states of the distribution (seed 1),
 /// every re-plan Solved within the bounds on the 2 ms re-simulation. Slow (a minute in
-/// release): `cargo test --release -p qube-ocp --test fhocp_replan -- --ignored`.
+/// release): `cargo test --release -p qube-ocp --test fhocp -- --ignored replan::`.
 #[test]
 #[ignore]
 fn every_one_of_1000_arbitrary_states_replans() {

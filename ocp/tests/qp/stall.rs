@@ -87,12 +87,15 @@ fn load(text: &str) -> (OcpQp<4, 1>, Option<OcpSolution<4, 1>>) {
 }
 
 const CASES: [(&str, &str); 3] = [
-    ("soft_l1", include_str!("data/riccati_soft_l1_stall.json")),
+    (
+        "soft_l1",
+        include_str!("../data/riccati_soft_l1_stall.json"),
+    ),
     (
         "soft_l1_l2",
-        include_str!("data/riccati_soft_l1_l2_stall.json"),
+        include_str!("../data/riccati_soft_l1_l2_stall.json"),
     ),
-    ("warm", include_str!("data/riccati_warm_stall.json")),
+    ("warm", include_str!("../data/riccati_warm_stall.json")),
 ];
 
 #[test]

@@ -1,7 +1,6 @@
 //! The native Riccati IPM against the dense KKT reference and Clarabel.
 
-mod qp_common;
-use qp_common::*;
+use crate::common::*;
 use qube_ocp::qp::{
     dense, examples, ClarabelSettings, ClarabelSolver, OcpSolution, QpSolver, QpStatus, RiccatiIpm,
     RiccatiSettings,

@@ -2,7 +2,7 @@
 //! |V| <= 10 V, |theta| <= 120 deg, x_N = [0, pi, 0, 0]) by the two-phase search of
 //! `qube_ocp::fhocp::min_time`, against the free-final-time optimum `T* = 0.40269 s` of the
 //! same grid. `T*` is verified independently by the ignored test (a bisection to 1 us with
-//! warm starts, `cargo test -p qube-ocp --release --test fhocp_min_time -- --ignored`), and
+//! warm starts, `cargo test -p qube-ocp --release --test fhocp -- --ignored min_time::`), and
 //! the envelope derivative the search rests on against finite differences of the optimum.
 
 use qube_ocp::fhocp::min_time::{horizon_slope, soft_problem, TERMINAL_WEIGHT};

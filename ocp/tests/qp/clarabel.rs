@@ -1,7 +1,6 @@
 //! The Clarabel backend against the dense KKT reference and on the pendulum QP.
 
-mod qp_common;
-use qp_common::*;
+use crate::common::*;
 use qube_ocp::qp::{dense, examples, ClarabelSolver, OcpSolution, QpSolver, QpStatus};
 
 #[test]

@@ -2,7 +2,8 @@
 //! answer as the first and agrees with Clarabel. `#[ignore]`d because its purpose is also to be
 //! the fixed workload for instruction counting (the solve count is fixed, unlike criterion's):
 //! ```text
-//! valgrind --tool=callgrind target/debug/deps/qp_profile-* --ignored --test-threads=1
+//! cargo test -p qube-ocp --test qp --no-run   # names the binary, target/debug/deps/qp-HASH
+//! valgrind --tool=callgrind target/debug/deps/qp-HASH --ignored --test-threads=1 profile::
 //! callgrind_annotate --inclusive=yes callgrind.out.* | grep profile_
 //! ```
 //! `profile_warm_50` / `profile_cold_50` then hold the instructions of `REPS` solves.

@@ -8,8 +8,7 @@
 //! solution's working set solves in one iteration) and the real-time split (`prepare` then
 //! `solve` equals `solve`).
 
-mod qp_common;
-use qp_common::*;
+use crate::common::*;
 use qube_ocp::qp::{
     dense, examples, ActiveSetSettings, ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution,
     QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,

@@ -10,8 +10,7 @@
 //! "Agree" means primal (x, u) within 1e-6 relative (`max |a - b| / max(1, max |b|)`) with every
 //! backend at tight tolerances; Clarabel is the reference.
 
-mod qp_common;
-use qp_common::*;
+use crate::common::*;
 use qube_ocp::qp::{
     dense, examples, ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus,
     RiccatiIpm, RiccatiSettings,
