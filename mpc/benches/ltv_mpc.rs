@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 const TS: f64 = 2e-3;
 
-/// The swing-up reference of the tests (`mpc/tests/ltv_support`): energy pumping with the arm
+/// The swing-up reference of the tests (`mpc/tests/common`): energy pumping with the arm
 /// acceleration commanded through the design model, LQR within 20 deg of upright.
 fn swing_up_reference(duration: f64) -> (Vec<f64>, Vec<State>, Vec<f64>) {
     let m = Model::new(&Params::default());

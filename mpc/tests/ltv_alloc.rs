@@ -2,8 +2,8 @@
 //! many warm ticks along a swing-up reference, on the 2 ms grid and on a coarse grid, with the
 //! native IPM and with the default chain (active set first, its `prepare` included).
 
-mod ltv_support;
-use ltv_support::*;
+mod common;
+use common::*;
 use qube_mpc::ltv::{
     BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference,
 };

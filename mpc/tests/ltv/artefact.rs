@@ -9,7 +9,7 @@ use qube_ocp::qp::{ClarabelSolver, QpStatus, RiccatiIpm};
 /// `Timeout`). The MPC now solves cold by default; this QP must solve cold and match Clarabel.
 #[test]
 fn riccati_warm_stall_solves_cold_and_matches_clarabel() {
-    let a = QpArtefact::from_json(include_str!("ltv_data/riccati_warm_stall.json")).unwrap();
+    let a = QpArtefact::from_json(include_str!("../ltv_data/riccati_warm_stall.json")).unwrap();
     assert!(a.warm.is_some());
     assert!(
         !LtvSettings::default().warm_start,
@@ -52,8 +52,8 @@ fn check_default_solver_agrees_with_clarabel(a: &QpArtefact) {
 #[test]
 fn riccati_soft_bound_stalls_are_rescued() {
     for text in [
-        include_str!("ltv_data/riccati_soft_l1_l2_stall.json"),
-        include_str!("ltv_data/riccati_soft_l1_stall.json"),
+        include_str!("../ltv_data/riccati_soft_l1_l2_stall.json"),
+        include_str!("../ltv_data/riccati_soft_l1_stall.json"),
     ] {
         let a = QpArtefact::from_json(text).unwrap();
         assert!(a.warm.is_none());
@@ -66,8 +66,8 @@ fn riccati_soft_bound_stalls_are_rescued() {
 #[test]
 fn riccati_alone_solves_the_captured_stalls() {
     for text in [
-        include_str!("ltv_data/riccati_soft_l1_l2_stall.json"),
-        include_str!("ltv_data/riccati_soft_l1_stall.json"),
+        include_str!("../ltv_data/riccati_soft_l1_l2_stall.json"),
+        include_str!("../ltv_data/riccati_soft_l1_stall.json"),
     ] {
         let a = QpArtefact::from_json(text).unwrap();
         let (i, _) = a

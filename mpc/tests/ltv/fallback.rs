@@ -3,8 +3,7 @@
 //! artefact that re-solves with another backend to the same answer; and with the LQR applied
 //! on the failed ticks (what the supervisor does) the pendulum stays up.
 
-mod ltv_support;
-use ltv_support::*;
+use crate::common::*;
 use nalgebra::Vector4;
 use qube_mpc::ltv::{
     BudgetedSolver, FallbackReason, LtvMpc, LtvSettings, NativeWithRescue, QpArtefact, Reference,

@@ -2,8 +2,7 @@
 //! report's robustness test of 9.5 (a 1 Hz, 0.3 rad sine disturbance entering while the arm
 //! tracks theta_ref = pi/6; here added to the theta measurement).
 
-mod ltv_support;
-use ltv_support::*;
+use crate::common::*;
 use nalgebra::Vector4;
 use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, Reference, TickOutcome};
 use qube_plant::{Model, Params};

@@ -4,11 +4,10 @@
 //! report does) fails to catch, while the LTV-MPC tracking the same sequence catches and
 //! balances, with |V| <= 10 V and |theta| <= 120 deg throughout.
 //!
-//! The reference is the fixture's FHOCP-like swing-up on the design model (see `ltv_support`:
+//! The reference is the fixture's FHOCP-like swing-up on the design model (see `tests/common`:
 //! the FHOCP code had not landed when this was written).
 
-mod ltv_support;
-use ltv_support::*;
+use crate::common::*;
 use nalgebra::Vector4;
 use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference};
 use qube_plant::{Model, Params};

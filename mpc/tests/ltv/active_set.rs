@@ -6,8 +6,7 @@
 //! arcs and the soft theta bound binds (working-set changes, kinks), so that the test covers
 //! more than the one-iteration warm case.
 
-mod ltv_support;
-use ltv_support::*;
+use crate::common::*;
 use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference, TickOutcome};
 use qube_ocp::qp::{ClarabelSettings, ClarabelSolver, OcpSolution, QpSolver, QpStatus};
 use qube_plant::{Model, Params};

@@ -2,8 +2,7 @@
 //! (-pi, pi] (so the upright estimate jumps between +pi and -pi every few ticks) nor an upright
 //! reached on another 2 pi branch may produce a jump, a NaN or a QP failure.
 
-mod ltv_support;
-use ltv_support::*;
+use crate::common::*;
 use nalgebra::Vector4;
 use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, Reference, TickOutcome};
 use qube_plant::{Model, Params, State};
