@@ -3,7 +3,7 @@
 //! Each takes the experiment's [`Record`] and the known constants (`Km`, `Rm`, `mp`, `lp`,
 //! `g` from a [`Params`]) and applies the report's formulas. What each method assumes, and
 //! so how close it can get, is documented on the function; the tests in
-//! `ocp/tests/ident_byhand.rs` check each against a synthetic true plant within exactly
+//! `ident/tests/ident/byhand.rs` check each against a synthetic true plant within exactly
 //! those limits.
 
 use super::{line_fit, mean, IdentError, Record};
