@@ -11,7 +11,7 @@
 //! | Balance | on | clamped | green |
 //! | Fault (latched) | off | 0 | red blinking at `blink_hz` (in software, on each write) |
 //!
-//! Rules, each with a test in `hw/tests/hw_safety.rs`:
+//! Rules, each with a test in `hw/tests/hw/safety.rs`:
 //! - enable ([`SafeDevice::arm`]) only from Disabled, after 0 V is written and a fresh sample
 //!   shows all fault inputs clear;
 //! - every command is clamped to `+-v_limit` (default 10 V, never above 15 V, validated);

@@ -396,7 +396,12 @@ fn kill_mid_run_next_open_succeeds_and_motor_commanded_zero() {
     let lock = std::env::temp_dir().join(format!("qube-emu-hil-qube_servo2_usb-{id}.lock"));
     let lib = lib_path();
     let child = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--ignored", "--exact", "child_holds_board", "--nocapture"])
+        .args([
+            "--ignored",
+            "--exact",
+            "hil::child_holds_board",
+            "--nocapture",
+        ])
         .env("QUBE_HW_CHILD_IDENT", &id)
         .env("QUBE_HW_CHILD_LIB", &lib)
         .stdout(std::process::Stdio::null())
