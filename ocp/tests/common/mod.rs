@@ -1,8 +1,13 @@
-//! Shared generators for the QP integration tests.
+//! Shared generators and checks of the QP and FHOCP integration tests.
 #![allow(dead_code)]
 
 use nalgebra::{SMatrix, SVector};
-use qube_ocp::qp::{OcpQp, OcpSolution, SoftBounds};
+use qube_ocp::fhocp::{solve_default, Init, Problem, Trajectory};
+use qube_ocp::nlp::{SqpSettings, SqpStatus};
+use qube_ocp::qp::{
+    examples, ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, SoftBounds,
+};
+use qube_plant::Params;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -115,4 +120,63 @@ pub fn dual_rel_diff<const NX: usize, const NU: usize>(
         .map(|(p, q)| (p - q).amax())
         .fold(0.0, f64::max);
     d / scale
+}
+
+/// Primal agreement with the reference, relative ([`primal_rel_diff`]).
+pub const AGREE: f64 = 1e-6;
+
+/// The reference solution: Clarabel at a tight tolerance (1e-11), which must solve the QP.
+pub fn reference<const NX: usize, const NU: usize>(qp: &OcpQp<NX, NU>) -> OcpSolution<NX, NU> {
+    let mut sol = OcpSolution::new(qp.horizon());
+    let mut clarabel = ClarabelSolver::new(ClarabelSettings {
+        tol: 1e-11,
+        ..Default::default()
+    })
+    .unwrap();
+    let info = clarabel.solve(qp, None, &mut sol);
+    assert_eq!(info.status, QpStatus::Solved, "clarabel: {info:?}");
+    sol
+}
+
+/// The linearised pendulum QPs along a swing, each with its label: N = 50 from four points of
+/// the swing, and N = 250 from the start.
+pub fn pendulum_swing_qps() -> Vec<(OcpQp<4, 1>, String)> {
+    let mut v: Vec<_> = [0usize, 25, 60, 100]
+        .iter()
+        .map(|&start| {
+            (
+                examples::pendulum_qp(50, start),
+                format!("pendulum N=50 start={start}"),
+            )
+        })
+        .collect();
+    v.push((examples::pendulum_qp(250, 0), "pendulum N=250".to_string()));
+    v
+}
+
+/// The FHOCP `p` from `init` on the report's plant with the default QP backend, quietly.
+pub fn solve_nominal(p: &Problem, init: &Init, settings: SqpSettings) -> Trajectory {
+    solve_default(p, &Params::default(), init, settings, |_| {}).unwrap()
+}
+
+/// Solved or feasible, and [`check_at_target_within_bounds`].
+pub fn check_reaches_target(tr: &Trajectory) {
+    assert!(
+        matches!(tr.status, SqpStatus::Feasible | SqpStatus::Solved),
+        "{:?}",
+        tr.status
+    );
+    check_at_target_within_bounds(tr);
+}
+
+/// At x_N = [0, pi, 0, 0] within 1e-6, |V| <= 10 V and |theta| <= 120 deg on the 2 ms
+/// re-simulation.
+pub fn check_at_target_within_bounds(tr: &Trajectory) {
+    let xn = tr.x.last().unwrap();
+    let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
+    for i in 0..4 {
+        assert!((xn[i] - target[i]).abs() <= 1e-6, "x_N[{i}] = {}", xn[i]);
+    }
+    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
+    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
 }

@@ -2,6 +2,9 @@
 //! backend, minimum time, warm re-plans and the trajectory file. One test binary for all of
 //! them (linking is what a test binary costs).
 
+#[path = "../common/mod.rs"]
+mod common;
+
 mod backend;
 mod min_time;
 mod replan;

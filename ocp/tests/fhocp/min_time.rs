@@ -5,6 +5,7 @@
 //! warm starts, `cargo test -p qube-ocp --release --test fhocp -- --ignored min_time::`), and
 //! the envelope derivative the search rests on against finite differences of the optimum.
 
+use crate::common::check_reaches_target;
 use qube_ocp::fhocp::min_time::{horizon_slope, soft_problem, TERMINAL_WEIGHT};
 use qube_ocp::fhocp::{initial_guess, min_time, min_time_bisection, Init, Problem};
 use qube_ocp::nlp::{Sqp, SqpSettings, SqpStatus};
@@ -13,21 +14,6 @@ use qube_plant::Params;
 
 /// The grid's free-final-time optimum, from the ignored bisection below.
 const T_STAR: f64 = 0.40269;
-
-fn check_reaches_target(tr: &qube_ocp::fhocp::Trajectory) {
-    assert!(
-        matches!(tr.status, SqpStatus::Feasible | SqpStatus::Solved),
-        "{:?}",
-        tr.status
-    );
-    let xn = tr.x.last().unwrap();
-    let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
-    for i in 0..4 {
-        assert!((xn[i] - target[i]).abs() <= 1e-6, "x_N[{i}] = {}", xn[i]);
-    }
-    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
-    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
-}
 
 #[test]
 fn minimum_time_is_within_0_1_percent_of_the_free_final_time_optimum() {

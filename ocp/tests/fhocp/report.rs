@@ -4,14 +4,14 @@
 //! guess) and 2754.77 (zero guess); both starts must match or beat 2753.55.
 
 use qube_ocp::fhocp::{
-    multistart_guess, solve_default, solve_with, Init, NativeWithFallback, Problem, Trajectory,
+    multistart_guess, solve_with, Init, NativeWithFallback, Problem, Trajectory,
 };
 use qube_ocp::nlp::{SqpSettings, SqpStatus};
 use qube_plant::Params;
 
 /// The problem `p` from `init` with the default params, settings and QP backend.
 fn solve(p: &Problem, init: &Init) -> Trajectory {
-    solve_default(p, &Params::default(), init, SqpSettings::default(), |_| {}).unwrap()
+    crate::common::solve_nominal(p, init, SqpSettings::default())
 }
 
 fn check_solution(tr: &Trajectory) {

@@ -1,7 +1,8 @@
 //! The trajectory file and its API on a short swing problem (fast), and the exact-Hessian
 //! SQP against Gauss-Newton on it.
 
-use qube_ocp::fhocp::{solve_default, Init, Problem, Trajectory};
+use crate::common::{check_at_target_within_bounds, check_reaches_target, solve_nominal};
+use qube_ocp::fhocp::{Init, Problem, Trajectory};
 use qube_ocp::nlp::{HessianKind, SqpSettings, SqpStatus};
 use qube_plant::Params;
 
@@ -17,14 +18,7 @@ fn short() -> Problem {
 #[test]
 fn trajectory_round_trips_and_interpolates() {
     let p = short();
-    let tr = solve_default(
-        &p,
-        &Params::default(),
-        &Init::Zero,
-        SqpSettings::default(),
-        |_| {},
-    )
-    .unwrap();
+    let tr = solve_nominal(&p, &Init::Zero, SqpSettings::default());
     assert_eq!(tr.status, SqpStatus::Solved, "{:?}", tr.kkt);
     assert!(tr.kkt.max() <= 1e-6);
     let dir = std::env::temp_dir().join(format!("qube_fhocp_traj_{}", std::process::id()));
@@ -65,14 +59,11 @@ fn trajectory_round_trips_and_interpolates() {
         .to_string();
     assert!(e.contains("bad.json"), "{e}");
     // Warm start from the saved file converges immediately.
-    let warm = solve_default(
+    let warm = solve_nominal(
         &p,
-        &Params::default(),
         &Init::Trajectory(Box::new(back)),
         SqpSettings::default(),
-        |_| {},
-    )
-    .unwrap();
+    );
     assert_eq!(warm.status, SqpStatus::Solved);
     assert!(warm.iterations <= 2, "{} iterations", warm.iterations);
     assert!((warm.cost - tr.cost).abs() < 1e-6 * tr.cost);
@@ -82,21 +73,14 @@ fn trajectory_round_trips_and_interpolates() {
 #[test]
 fn exact_hessian_needs_far_fewer_iterations_than_gauss_newton() {
     let p = short();
-    let exact = solve_default(
-        &p,
-        &Params::default(),
-        &Init::Zero,
-        SqpSettings::default(),
-        |_| {},
-    )
-    .unwrap();
+    let exact = solve_nominal(&p, &Init::Zero, SqpSettings::default());
     assert_eq!(exact.status, SqpStatus::Solved);
     let gn_settings = SqpSettings {
         hessian: HessianKind::GaussNewton,
         max_iter: 3 * exact.iterations.max(10),
         ..SqpSettings::default()
     };
-    let gn = solve_default(&p, &Params::default(), &Init::Zero, gn_settings, |_| {}).unwrap();
+    let gn = solve_nominal(&p, &Init::Zero, gn_settings);
     assert!(
         gn.status != SqpStatus::Solved || gn.iterations > exact.iterations,
         "GN {} its vs exact {}",
@@ -114,18 +98,11 @@ fn terminal_equality_of_the_min_time_subproblem_is_met() {
         max_iter: 400,
         ..SqpSettings::default()
     };
-    let tr = solve_default(&p, &Params::default(), &Init::Ramp, settings, |_| {}).unwrap();
-    assert!(
-        matches!(tr.status, SqpStatus::Feasible | SqpStatus::Solved),
-        "{:?}",
-        tr.status
-    );
-    let xn = tr.x.last().unwrap();
+    let tr = solve_nominal(&p, &Init::Ramp, settings);
+    // At the target within the bounds on the re-simulation, whose end state agrees too
+    // (defects ~ 0).
+    check_reaches_target(&tr);
     let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
-    for i in 0..4 {
-        assert!((xn[i] - target[i]).abs() <= 1e-6, "x_N[{i}] = {}", xn[i]);
-    }
-    // The re-simulated end state agrees (defects ~ 0) and the bounds hold.
     let end = tr.resim.x.last().unwrap();
     for i in 0..4 {
         assert!(
@@ -134,8 +111,6 @@ fn terminal_equality_of_the_min_time_subproblem_is_met() {
             end[i]
         );
     }
-    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
-    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
 }
 
 /// Minimum time of the report's swing-up under |V| <= 10 V, |theta| <= 120 deg: an
@@ -148,11 +123,5 @@ fn minimum_time_is_close_to_the_independent_solver() {
         .unwrap();
     let t = tr.min_time_s.unwrap();
     assert!((0.395..=0.413).contains(&t), "T = {t}");
-    let xn = tr.x.last().unwrap();
-    let target = [0.0, std::f64::consts::PI, 0.0, 0.0];
-    for i in 0..4 {
-        assert!((xn[i] - target[i]).abs() <= 1e-6, "x_N[{i}] = {}", xn[i]);
-    }
-    assert!(tr.resim.max_abs_voltage <= 10.0 + 1e-9);
-    assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-6);
+    check_at_target_within_bounds(&tr);
 }

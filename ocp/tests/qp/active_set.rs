@@ -10,11 +10,9 @@
 
 use crate::common::*;
 use qube_ocp::qp::{
-    dense, examples, ActiveSetSettings, ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution,
-    QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
+    dense, examples, ActiveSetSettings, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet,
+    RiccatiIpm,
 };
-
-const AGREE: f64 = 1e-6;
 
 /// The random family without its hard state boxes (soft bounds and input boxes stay).
 fn soft_only<const NX: usize, const NU: usize>(mut qp: OcpQp<NX, NU>) -> OcpQp<NX, NU> {
@@ -45,18 +43,6 @@ fn check_or_typed<const NX: usize, const NU: usize>(qp: &OcpQp<NX, NU>, what: &s
     let d = primal_rel_diff(&sol, &r);
     assert!(d < AGREE, "{what}: Solved but primal differs by {d:e}");
     true
-}
-
-fn reference<const NX: usize, const NU: usize>(qp: &OcpQp<NX, NU>) -> OcpSolution<NX, NU> {
-    let mut sol = OcpSolution::new(qp.horizon());
-    let mut clarabel = ClarabelSolver::new(ClarabelSettings {
-        tol: 1e-11,
-        ..Default::default()
-    })
-    .unwrap();
-    let info = clarabel.solve(qp, None, &mut sol);
-    assert_eq!(info.status, QpStatus::Solved, "clarabel: {info:?}");
-    sol
 }
 
 fn check<const NX: usize, const NU: usize>(qp: &OcpQp<NX, NU>, what: &str) -> usize {
@@ -125,13 +111,9 @@ fn hard_state_bounds_solved_or_typed() {
 
 #[test]
 fn pendulum_qps_along_a_swing_agree() {
-    for &start in &[0usize, 25, 60, 100] {
-        check(
-            &examples::pendulum_qp(50, start),
-            &format!("pendulum N=50 start={start}"),
-        );
+    for (qp, what) in pendulum_swing_qps() {
+        check(&qp, &what);
     }
-    check(&examples::pendulum_qp(250, 0), "pendulum N=250");
 }
 
 #[test]

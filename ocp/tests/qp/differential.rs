@@ -12,23 +12,9 @@
 
 use crate::common::*;
 use qube_ocp::qp::{
-    dense, examples, ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus,
-    RiccatiIpm, RiccatiSettings,
+    dense, examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiIpm,
+    RiccatiSettings,
 };
-
-const AGREE: f64 = 1e-6;
-
-fn reference<const NX: usize>(qp: &OcpQp<NX, 1>) -> OcpSolution<NX, 1> {
-    let mut sol = OcpSolution::new(qp.horizon());
-    let mut clarabel = ClarabelSolver::new(ClarabelSettings {
-        tol: 1e-11,
-        ..Default::default()
-    })
-    .unwrap();
-    let info = clarabel.solve(qp, None, &mut sol);
-    assert_eq!(info.status, QpStatus::Solved, "clarabel: {info:?}");
-    sol
-}
 
 /// Every backend except the reference, at tight tolerances.
 fn backends<const NX: usize>(n: usize) -> Vec<Box<dyn QpSolver<NX, 1>>> {
@@ -125,13 +111,9 @@ fn random_qps_have_active_bounds() {
 
 #[test]
 fn pendulum_qps_along_a_swing_agree() {
-    for &start in &[0usize, 25, 60, 100] {
-        check_agree(
-            &examples::pendulum_qp(50, start),
-            &format!("pendulum N=50 start={start}"),
-        );
+    for (qp, what) in pendulum_swing_qps() {
+        check_agree(&qp, &what);
     }
-    check_agree(&examples::pendulum_qp(250, 0), "pendulum N=250");
 }
 
 #[test]
