@@ -4,7 +4,7 @@
 
 use qube_ident::byhand::*;
 use qube_ident::excite::Excitation;
-use qube_ident::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
+use qube_ident::synth::{synthesize, Rig, Synth, SynthSettings, ENCODER_RES};
 use qube_plant::{Model, Params};
 
 fn truth() -> Params {
@@ -16,6 +16,11 @@ fn truth() -> Params {
     p.Ks *= 1.1;
     p.tau_s *= 1.2;
     p
+}
+
+/// The synthetic experiment on `p` with `s`: a voltage step of `amplitude` at `t0`.
+fn step_experiment(p: &Params, amplitude: f64, t0: f64, s: &SynthSettings) -> Synth {
+    synthesize(p, |t| Excitation::Step { amplitude, t0 }.value(t), s)
 }
 
 fn rel(a: f64, b: f64) -> f64 {
@@ -67,17 +72,7 @@ fn cable_stiffness_from_step_equilibrium() {
         n: 15_000,
         ..Default::default()
     };
-    let out = synthesize(
-        &p,
-        |t| {
-            Excitation::Step {
-                amplitude: 1.0,
-                t0: 0.5,
-            }
-            .value(t)
-        },
-        &s,
-    );
+    let out = step_experiment(&p, 1.0, 0.5, &s);
     let e = cable_stiffness(&out.record, &Params::default(), 0.0, 2.0).unwrap();
     assert!(rel(e.ks, p.Ks).abs() < 0.005, "{e:?} vs {}", p.Ks);
     // With static friction: the truth lies in the band the formula allows.
@@ -85,17 +80,7 @@ fn cable_stiffness_from_step_equilibrium() {
         static_friction: true,
         ..s
     };
-    let out = synthesize(
-        &p,
-        |t| {
-            Excitation::Step {
-                amplitude: 1.0,
-                t0: 0.5,
-            }
-            .value(t)
-        },
-        &s,
-    );
+    let out = step_experiment(&p, 1.0, 0.5, &s);
     let e = cable_stiffness(&out.record, &Params::default(), p.tau_s, 2.0).unwrap();
     eprintln!("{e:?} true {}", p.Ks);
     let (lo, hi) = e.ks_band;
@@ -115,17 +100,7 @@ fn motor_first_order_step() {
         n: 1500,
         ..Default::default()
     };
-    let out = synthesize(
-        &p,
-        |t| {
-            Excitation::Step {
-                amplitude: 1.5,
-                t0: 0.2,
-            }
-            .value(t)
-        },
-        &s,
-    );
+    let out = step_experiment(&p, 1.5, 0.2, &s);
     let e = motor_step(&out.record, &Params::default(), 0.0, 3).unwrap();
     let m = Model::new(&p);
     eprintln!(
@@ -149,17 +124,7 @@ fn motor_first_order_step() {
         static_friction: true,
         ..s
     };
-    let out = synthesize(
-        &p,
-        |t| {
-            Excitation::Step {
-                amplitude: 1.5,
-                t0: 0.2,
-            }
-            .value(t)
-        },
-        &s,
-    );
+    let out = step_experiment(&p, 1.5, 0.2, &s);
     let e = motor_step(&out.record, &Params::default(), p.tau_s, 3).unwrap();
     assert!(
         rel(e.br, p.Br).abs() < 0.1 && rel(e.jmh, jmh).abs() < 0.04,
@@ -200,17 +165,7 @@ fn arm_second_order_step_with_pendulum_held() {
         n: 8000,
         ..Default::default()
     };
-    let out = synthesize(
-        &p,
-        |t| {
-            Excitation::Step {
-                amplitude: 0.5,
-                t0: 0.5,
-            }
-            .value(t)
-        },
-        &s,
-    );
+    let out = step_experiment(&p, 0.5, 0.5, &s);
     let e = arm_step(&out.record, &Params::default(), None, 2.0).unwrap();
     let m = Model::new(&p);
     eprintln!("{e:?} true jtot {} br {} ks {}", m.jtot, p.Br, p.Ks);
@@ -223,17 +178,7 @@ fn arm_second_order_step_with_pendulum_held() {
         rig: Rig::Full,
         ..s
     };
-    let out = synthesize(
-        &p,
-        |t| {
-            Excitation::Step {
-                amplitude: 0.5,
-                t0: 0.5,
-            }
-            .value(t)
-        },
-        &s,
-    );
+    let out = step_experiment(&p, 0.5, 0.5, &s);
     let e = arm_step(&out.record, &Params::default(), None, 2.0).unwrap();
     eprintln!("free pendulum: {e:?}");
     assert!(rel(e.jtot, m.jtot).abs() < 0.05, "{}", e.jtot);
