@@ -88,6 +88,21 @@ fn ident(name: &str) -> String {
     format!("{name}-{}", std::process::id())
 }
 
+/// The board `id` opened with `opts` at 500 Hz behind the safety layer without the host
+/// watchdog.
+fn without_host_watchdog(id: &str, opts: &str) -> SafeDevice<HilBackend> {
+    let b = HilBackend::open(&cfg(id, opts), 500.0).unwrap();
+    SafeDevice::new(
+        b,
+        SafetyConfig {
+            host_watchdog: false,
+            ..Default::default()
+        },
+        SignMap::default(),
+    )
+    .unwrap()
+}
+
 fn cfg(id: &str, opts: &str) -> HilConfig {
     HilConfig {
         identifier: if opts.is_empty() {
@@ -213,16 +228,7 @@ fn unknown_board_and_bad_config() {
 #[test]
 fn read_failure_latches_fault_with_library_text() {
     let id = ident("rdfail");
-    let b = HilBackend::open(&cfg(&id, "clock=fast&read_fail_at=50"), 500.0).unwrap();
-    let mut d = SafeDevice::new(
-        b,
-        SafetyConfig {
-            host_watchdog: false,
-            ..Default::default()
-        },
-        SignMap::default(),
-    )
-    .unwrap();
+    let mut d = without_host_watchdog(&id, "clock=fast&read_fail_at=50");
     d.arm().unwrap();
     let mut n = 0;
     let e = loop {
@@ -299,16 +305,7 @@ fn stall_error_after_three_seconds_and_clear_by_disable() {
 #[test]
 fn amplifier_fault_is_a_fault() {
     let id = ident("amp");
-    let b = HilBackend::open(&cfg(&id, "clock=fast&amp_fault_at=0.5"), 500.0).unwrap();
-    let mut d = SafeDevice::new(
-        b,
-        SafetyConfig {
-            host_watchdog: false,
-            ..Default::default()
-        },
-        SignMap::default(),
-    )
-    .unwrap();
+    let mut d = without_host_watchdog(&id, "clock=fast&amp_fault_at=0.5");
     d.arm().unwrap();
     for _ in 0..400 {
         d.read().unwrap();
@@ -318,16 +315,7 @@ fn amplifier_fault_is_a_fault() {
     assert_eq!(d.fault(), Some(&FaultCause::AmpFault));
     // The test-only symbol injects it too.
     let id2 = ident("amp2");
-    let b = HilBackend::open(&cfg(&id2, "clock=fast"), 500.0).unwrap();
-    let mut d = SafeDevice::new(
-        b,
-        SafetyConfig {
-            host_watchdog: false,
-            ..Default::default()
-        },
-        SignMap::default(),
-    )
-    .unwrap();
+    let mut d = without_host_watchdog(&id2, "clock=fast");
     Emu::new().inject_amp_fault(&id2, true);
     assert!(d.arm().is_err(), "no enable with the fault input asserted");
     assert_eq!(Emu::new().stats(&id2).enabled, 0);
