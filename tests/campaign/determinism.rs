@@ -2,6 +2,7 @@
 //! count; run `i` alone (also logged, also through `qube run --from-campaign`) is bit for bit
 //! run `i` of the campaign; merging two shards gives the unsharded aggregate.
 
+use crate::common::success_json;
 use qube_campaign::{self as campaign, Campaign, ShardResult};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -97,12 +98,7 @@ fn replayed_failing_run_is_bit_identical() {
         .arg(dir.join("cli.mcap"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = success_json(&out);
     assert_eq!(
         v["campaign_outcome"]["trace_hash"].as_u64(),
         Some(fail.trace_hash),
@@ -194,12 +190,7 @@ fn cli_campaign_json_and_merge() {
             .args(extra)
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+        success_json(&out)
     };
     let full = run(&[]);
     for k in [
@@ -238,12 +229,7 @@ fn cli_campaign_json_and_merge() {
         .arg(dir.join("shard_1_of_2.json"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let merged: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let merged = success_json(&out);
     for k in [
         "runs",
         "successes",

@@ -2,6 +2,9 @@
 //! ride-through of transient faults, and the long done-when campaign (ignored). One test
 //! binary for all of them, because each binary links the whole workspace.
 
+#[path = "../common/mod.rs"]
+mod common;
+
 mod determinism;
 mod faults;
 mod full;

@@ -1,34 +1,9 @@
 //! `qube design` end to end: the JSON reproduces the report's gains and poles, a design file
 //! or a parameter file changes them, bad files give one-line errors naming file and key.
 
+use crate::common::{complex_pairs as poles, json, qube};
 use serde_json::Value;
 use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn qube(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_qube"))
-        .args(args)
-        .output()
-        .expect("run qube")
-}
-
-fn json(args: &[&str]) -> Value {
-    let out = qube(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("one JSON object")
-}
-
-fn poles(v: &Value) -> Vec<(f64, f64)> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|z| (z[0].as_f64().unwrap(), z[1].as_f64().unwrap()))
-        .collect()
-}
 
 /// Every wanted pole has a got pole within `tol` (relative).
 fn has_poles(v: &Value, want: &[(f64, f64)], tol: f64) {

@@ -2,6 +2,9 @@
 //! go, through the binary) and checks its output, exit code and files. One test binary for all
 //! of them, because each binary links the whole workspace and CI's time goes to linking.
 
+#[path = "../common/mod.rs"]
+mod common;
+
 mod design;
 mod fhocp;
 mod freq_closed;

@@ -1,34 +1,10 @@
 //! `qube params | linearize | analyze` end to end: the JSON numbers reproduce the report,
 //! a perturbed parameter file changes them as physics says, bad files give one-line errors.
 
+use crate::common::{complex_pairs as roots, json, qube};
 use serde_json::Value;
 use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn qube(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_qube"))
-        .args(args)
-        .output()
-        .expect("run qube")
-}
-
-fn json(args: &[&str]) -> Value {
-    let out = qube(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("one JSON object")
-}
-
-fn roots(v: &Value) -> Vec<(f64, f64)> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|z| (z[0].as_f64().unwrap(), z[1].as_f64().unwrap()))
-        .collect()
-}
+use std::process::Output;
 
 fn r4(x: f64) -> f64 {
     (x * 1e4).round() / 1e4

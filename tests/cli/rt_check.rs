@@ -1,15 +1,8 @@
 //! `qube rt-check` end to end: a short run prints every field of the machine check (text and
 //! JSON), the flags reach the loop, bad values are one-line errors.
 
+use crate::common::qube;
 use serde_json::Value;
-use std::process::{Command, Output};
-
-fn qube(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_qube"))
-        .args(args)
-        .output()
-        .expect("run qube")
-}
 
 #[test]
 fn text_report_has_every_field() {

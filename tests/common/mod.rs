@@ -1,8 +1,86 @@
-//! Helpers shared by the workspace tests (each test crate that needs one says `mod common;`).
+//! Helpers shared by the workspace tests (each test binary that needs one says `mod common;`,
+//! or `#[path = "../common/mod.rs"] mod common;` from a `tests/<topic>/main.rs`).
+// Each binary uses a part of them.
+#![allow(dead_code)]
 
 use qube_plant::device::QubeIo;
 use qube_runtime::rt::Engine;
+use qube_runtime::runner::Summary;
+use qube_runtime::scenario::ScenarioFile;
+use qube_runtime::signal::{Disturbance, DisturbanceTarget, Signal};
+use serde_json::Value;
+use std::process::{Command, Output};
 use std::time::Instant;
+
+/// Run the `qube` binary of this build with `args`.
+pub fn qube(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_qube"))
+        .args(args)
+        .output()
+        .expect("run qube")
+}
+
+/// Run `qube` with `args`, which must succeed, and parse its stdout as one JSON object.
+pub fn json(args: &[&str]) -> Value {
+    let out = qube(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("one JSON object")
+}
+
+/// The stdout of a `qube` run that must have succeeded (else its stderr is the failure), as
+/// one JSON object.
+pub fn success_json(out: &Output) -> Value {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// A JSON list of complex numbers as `[re, im]` pairs (poles, zeros, eigenvalues).
+pub fn complex_pairs(v: &Value) -> Vec<(f64, f64)> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|z| (z[0].as_f64().unwrap(), z[1].as_f64().unwrap()))
+        .collect()
+}
+
+/// Add an 8 V, 0.15 s voltage pulse at `t0` s to the scenario's disturbances: enough to
+/// knock a balanced pendulum over.
+pub fn knock_over_at(sf: &mut ScenarioFile, t0: f64) {
+    sf.scenario.disturbance.push(Disturbance {
+        target: DisturbanceTarget::Voltage,
+        signal: Signal::Pulse {
+            amplitude: 8.0,
+            t0,
+            width_s: 0.15,
+            offset: 0.0,
+        },
+    });
+}
+
+/// The run's supervisor transitions as (from, to), once it is asserted that the run had no
+/// fault, and the index of its first fall, which must exist.
+pub fn transitions_with_a_fall(s: &Summary) -> (Vec<(&str, &str)>, usize) {
+    let seq: Vec<(&str, &str)> = s
+        .transitions
+        .iter()
+        .map(|t| (t.from.as_str(), t.to.as_str()))
+        .collect();
+    assert!(s.faults.is_empty(), "faults {:?}; {seq:?}", s.faults);
+    let fall = s
+        .transitions
+        .iter()
+        .position(|t| t.to == "fall")
+        .unwrap_or_else(|| panic!("no fall: {seq:?}"));
+    (seq, fall)
+}
 
 /// One tick of `eng` against `dev` as the loop runs it (read, tick, write, post-write, finish),
 /// returning the allocations the engine's phases made on this thread (the device's read and

@@ -3,6 +3,9 @@
 //! robust controllers, the log's contents, and identification on the logs of unseen plants.
 //! One test binary for all of them, because each binary links the whole workspace.
 
+#[path = "../common/mod.rs"]
+mod common;
+
 mod errors;
 mod fhocp;
 mod log_scene;

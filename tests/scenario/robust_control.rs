@@ -3,6 +3,7 @@
 //! energy swing-up catches a heavy pendulum on a weak motor (the fixed law stalls below the
 //! top), and a replay stack knocked off balance swings up again with the energy law.
 
+use crate::common::{knock_over_at, transitions_with_a_fall};
 use qube_plant::sim::FrictionModel;
 use qube_runtime::runner::{run_scenario, RunOptions, RunResult};
 use qube_runtime::scenario::{DeviceSpec, EstimatorSpec, KalmanVariant, ScenarioFile, SwingUpSpec};
@@ -123,30 +124,10 @@ fn adaptive_energy_target_catches_a_heavy_pendulum_on_a_weak_motor() {
 #[test]
 fn replay_stack_swings_up_again_after_a_fall() {
     let mut sf = load("swingup_fhocp.toml");
-    sf.scenario
-        .disturbance
-        .push(qube_runtime::signal::Disturbance {
-            target: qube_runtime::signal::DisturbanceTarget::Voltage,
-            signal: qube_runtime::signal::Signal::Pulse {
-                amplitude: 8.0,
-                t0: 5.0,
-                width_s: 0.15,
-                offset: 0.0,
-            },
-        });
+    knock_over_at(&mut sf, 5.0);
     let r = run(&sf);
     let s = &r.summary;
-    let seq: Vec<(&str, &str)> = s
-        .transitions
-        .iter()
-        .map(|t| (t.from.as_str(), t.to.as_str()))
-        .collect();
-    assert!(s.faults.is_empty(), "faults {:?}; {seq:?}", s.faults);
-    let fall = s
-        .transitions
-        .iter()
-        .position(|t| t.to == "fall")
-        .unwrap_or_else(|| panic!("no fall: {seq:?}"));
+    let (seq, fall) = transitions_with_a_fall(s);
     let rest = &s.transitions[fall..];
     assert!(
         rest.iter().any(|t| t.from == "swing_up" && t.to == "catch"),

@@ -2,6 +2,7 @@
 //! off hanging, caught within 5 s, then balanced for 10 s, |V| <= 10 V and |theta| <= 120 deg
 //! throughout; also with +-10 % error in mp, Jp and Br between design and simulated plant.
 
+use crate::common::{knock_over_at, transitions_with_a_fall};
 use qube_runtime::runner::{run_scenario, RunOptions};
 use qube_runtime::scenario::{DeviceSpec, ScenarioFile};
 use qube_runtime::types::{alpha_up, Mode};
@@ -95,30 +96,10 @@ fn simulated_runs_are_bit_identical() {
 #[test]
 fn fall_is_detected_and_swung_up_again() {
     let mut sf = load();
-    sf.scenario
-        .disturbance
-        .push(qube_runtime::signal::Disturbance {
-            target: qube_runtime::signal::DisturbanceTarget::Voltage,
-            signal: qube_runtime::signal::Signal::Pulse {
-                amplitude: 8.0,
-                t0: 6.0,
-                width_s: 0.15,
-                offset: 0.0,
-            },
-        });
+    knock_over_at(&mut sf, 6.0);
     let r = run_scenario(&sf, &RunOptions::default(), &AtomicBool::new(false)).unwrap();
     let s = &r.summary;
-    let seq: Vec<(&str, &str)> = s
-        .transitions
-        .iter()
-        .map(|t| (t.from.as_str(), t.to.as_str()))
-        .collect();
-    assert!(s.faults.is_empty(), "faults {:?}; {seq:?}", s.faults);
-    let fall = s
-        .transitions
-        .iter()
-        .position(|t| t.to == "fall")
-        .unwrap_or_else(|| panic!("no fall: {seq:?}"));
+    let (seq, fall) = transitions_with_a_fall(s);
     assert!(s.transitions[fall].t_s > 6.0);
     let rest = &s.transitions[fall..];
     assert!(
