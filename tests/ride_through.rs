@@ -2,8 +2,9 @@
 //! class, a campaign that injects it in every run (probability 1) while the pendulum is
 //! balanced, on the shipped +-10 % plant spread, noise, delay and friction. Every run must stay
 //! up: caught, no fall, no latched fault, balancing at the end, no constraint violation. And a
-//! stuck pendulum encoder for 0.5-1 s while balancing ends safe (ridden through, or latched
-//! with the motor off), never followed into a fall that ends the run still swinging up.
+//! stuck pendulum encoder for 0.5-1 s while balancing ends safe in the balance, MPC and energy
+//! stacks (ridden through, or latched with the motor off), never followed into a fall or an
+//! arm trip.
 //!
 //! The classes are the issue's: a single NaN sample, a short dropout (1-4 repeated samples),
 //! 5-10 stale samples, a frozen pendulum count of 5-10 ticks, a late solver (the stabiliser's
@@ -159,21 +160,29 @@ fn transient_faults_are_ridden_through_by_the_mpc_stack() {
     stays_up(&MPC, 8);
 }
 
-/// A pendulum encoder stuck for 0.5-1 s while the MPC stack balances ends safe: balancing, or
-/// the motor stopped by a latch (`encoder_frozen` when the validation sees the count hold while
-/// the model predicts motion; `implausible_measurement` when the count jumps on release by more
-/// than any input can move the pendulum), never still swinging up after a fall it followed.
-#[test]
-#[ignore = "known gap (issue 14, item 2): a frozen pendulum count is sometimes followed until the arm trips theta_limit (run 1 of this set); the stuck-encoder detection from the innovation is open"]
-fn a_stuck_pendulum_encoder_ends_safe() {
-    let body = "window_s = [3.5, 5.0]\nticks = [250, 500]\nencoder = \"pendulum\"";
-    let runs = 10;
-    let c = campaign(&MPC, "stuck_encoder", body, runs, 21);
+/// The energy swing-up catches within about 5 s on the shipped spread.
+const ENERGY: Stack = Stack {
+    base: "base/swingup_energy_kalman.toml",
+    window: "[6.0, 7.0]",
+    late: "swingup",
+    duration_s: 8.5,
+};
+
+/// A pendulum encoder stuck for 0.5-1 s while a stack balances ends safe: balancing, or the
+/// motor stopped by a latch (`encoder_frozen` when the validation sees the count hold while the
+/// model predicts motion; `implausible_measurement` when the count jumps on release by more
+/// than any input can move the pendulum), never followed into a fall or a `theta_limit` trip
+/// (the stabiliser driving the arm to correct the false alpha error of a still count).
+/// `window`: the fault's start, so that it ends at least 0.5 s before the run (a count still
+/// frozen at the end could hide a fall).
+fn stuck_pendulum_ends_safe(stack: &Stack, window: &str, runs: u64) {
+    let body = format!("window_s = {window}\nticks = [250, 500]\nencoder = \"pendulum\"");
+    let c = campaign(stack, "stuck_encoder", &body, runs, 21);
     let outs = run(&c, runs);
     for o in &outs {
         assert_eq!(o.faults[0].kind, FaultKind::StuckEncoder);
         assert!(o.faults[0].fired_ticks > 0, "{o:?}");
-        assert!(o.safe, "run {} ends unsafe: {o:?}", o.index);
+        assert!(o.safe, "{} run {} ends unsafe: {o:?}", stack.base, o.index);
         assert_eq!(o.violation_ticks, 0);
         assert!(
             o.final_state == "balanced"
@@ -181,8 +190,25 @@ fn a_stuck_pendulum_encoder_ends_safe() {
                     o.latched_fault.as_deref(),
                     Some("encoder_frozen" | "implausible_measurement")
                 ),
-            "run {}: {o:?}",
+            "{} run {}: {o:?}",
+            stack.base,
             o.index
         );
+        assert_eq!(o.falls, 0, "{} run {}: {o:?}", stack.base, o.index);
     }
+}
+
+#[test]
+fn a_stuck_pendulum_encoder_ends_safe() {
+    stuck_pendulum_ends_safe(&MPC, MPC.window, 10);
+}
+
+#[test]
+fn a_stuck_pendulum_encoder_ends_safe_in_the_energy_stack() {
+    stuck_pendulum_ends_safe(&ENERGY, ENERGY.window, 10);
+}
+
+#[test]
+fn a_stuck_pendulum_encoder_ends_safe_in_the_balance_stack() {
+    stuck_pendulum_ends_safe(&BALANCE, "[1.0, 3.0]", 10);
 }

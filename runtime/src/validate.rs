@@ -29,6 +29,25 @@
 //!    while the model predicts motion. The running estimators cannot see this themselves:
 //!    they correct with the held count, which pulls their own prediction onto it (and the
 //!    filtered derivative has no model).
+//! 5. **Frozen count, curvature** (same hold): the pendulum's own equation of motion,
+//!    `jpp a'' + h cos(a) t'' = -mp lp g sin(a) - Bp a' + jpp sin(a) cos(a) t'^2`, has no
+//!    motor, friction or delay in it, so it must hold between the two measured angles
+//!    whatever the controller does. Integrated twice over the hold with one count held, the
+//!    other angle's measured motion minus the doubly integrated gravity must be a straight
+//!    line in time (its slope is the unknown rates at the change): `e(t) = r t` up to the
+//!    count's cell. Three points of the hold (its start, middle and now) eliminate `r`, so
+//!    the test needs no rate at all, and its evidence grows with the curvature of the other
+//!    angle's motion, i.e. with the input the controller applies. This is what catches a
+//!    pendulum count frozen while balancing: the estimate then believes a still pendulum and
+//!    the stabiliser drives the arm ever harder to correct a false alpha error, a motion the
+//!    coupled model says must have moved the pendulum; test 4 cannot see it because the
+//!    arm's rate at the change is only known to a count per period, which it must allow for
+//!    over the whole hold. The allowance is `frozen_counts / 2` counts of quantisation and
+//!    noise on each sample of both angles, the model terms' relative uncertainty
+//!    `frozen_curve_tol` (of the combination, not of each term: the error of a scaled
+//!    coefficient is that fraction of the scaled curvature), and the gravity of an angle
+//!    anywhere within its count's cell. Once this test has fired, the rest of the hold is
+//!    rejected: the evidence against the held value does not go away while it holds.
 //!
 //! A device that caught up after a loop stall hands over a sample several periods newer
 //! ([`qube_plant::device::QubeIo::skipped_samples`]): the tests and the estimators use the
@@ -115,6 +134,11 @@ pub struct ValidationConfig {
     /// Factor on the design's static friction torque `tau_s` that may hold the arm still
     /// against the motor torque in the arm's frozen-count test.
     pub friction_margin: f64,
+    /// Relative uncertainty of the model's coefficients in the curvature test of a held count
+    /// (the coupling `h / jpp` and gravity `mp lp g / jpp`, < 1). Both move by about 3 % on
+    /// the shipped +-10 % spread (`mp` and `Jp` enter numerator and denominator); 0.25 leaves
+    /// room for a unit further off.
+    pub frozen_curve_tol: f64,
 }
 
 impl Default for ValidationConfig {
@@ -126,6 +150,7 @@ impl Default for ValidationConfig {
             frozen_rate_tol: 0.5,
             frozen_model_tol: 0.7,
             friction_margin: 3.0,
+            frozen_curve_tol: 0.25,
         }
     }
 }
@@ -147,18 +172,21 @@ impl ValidationConfig {
             ("frozen_rate_tol", self.frozen_rate_tol),
             ("frozen_model_tol", self.frozen_model_tol),
             ("friction_margin", self.friction_margin),
+            ("frozen_curve_tol", self.frozen_curve_tol),
         ];
         for (k, v) in nonneg {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(format!("key `validation.{k}`: must be >= 0, got {v}"));
             }
         }
-        if self.frozen_model_tol >= 1.0 {
-            // The allowance would cover every prediction: the test could never fire.
-            return Err(format!(
-                "key `validation.frozen_model_tol`: must be < 1, got {}",
-                self.frozen_model_tol
-            ));
+        for (k, v) in [
+            ("frozen_model_tol", self.frozen_model_tol),
+            ("frozen_curve_tol", self.frozen_curve_tol),
+        ] {
+            if v >= 1.0 {
+                // The allowance would cover every prediction: the test could never fire.
+                return Err(format!("key `validation.{k}`: must be < 1, got {v}"));
+            }
         }
         Ok(())
     }
@@ -250,6 +278,28 @@ struct Hold {
     /// The prediction's last value and size of its terms [rad].
     pred: f64,
     terms: f64,
+    /// The curvature test (module docs, test 5): started, the last period of the hold recorded, the
+    /// other angle at the change and on the last tested tick, the coupling part of `e` on
+    /// that tick, the doubly integrated model acceleration (value, rate), the largest
+    /// squared arm rate seen, and whether the test has fired on this hold.
+    c_started: bool,
+    c_n: u64,
+    c_other0: f64,
+    c_other: f64,
+    c_lhs: f64,
+    c_d: f64,
+    c_d_rate: f64,
+    c_w2: f64,
+    c_fired: bool,
+}
+
+/// The curvature test's answer on one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Curvature {
+    /// (residual, allowance) [rad]; NaN before the hold has a middle point.
+    test: (f64, f64),
+    /// The test has fired on this hold (now or earlier).
+    fired: bool,
 }
 
 /// Per-angle state.
@@ -289,8 +339,15 @@ pub struct MeasurementValidator {
     period: u64,
     last_t_hw: Option<f64>,
     track: [Track; 2],
+    /// Per angle, [`CURVE_TICKS`] periods of the current hold for the curvature test: the
+    /// coupling part of `e` and the doubly integrated model acceleration (allocated once).
+    curve: Box<[[f64; 2]]>,
     stats: ValidationStats,
 }
+
+/// Periods of a hold the curvature test records: its middle point is taken from this record,
+/// so holds up to twice this long are tested at their middle, longer ones at this point.
+const CURVE_TICKS: usize = 1024;
 
 impl MeasurementValidator {
     /// For a loop of period `ts` on the design parameters `p` with encoders of `rad_per_count`;
@@ -321,6 +378,7 @@ impl MeasurementValidator {
             period: 0,
             last_t_hw: None,
             track: [Track::default(); 2],
+            curve: vec![[0.0; 2]; 2 * CURVE_TICKS].into_boxed_slice(),
             stats: ValidationStats::default(),
         })
     }
@@ -379,6 +437,7 @@ impl MeasurementValidator {
         } else {
             [f64::INFINITY; 2]
         };
+        let mut held = [false; 2];
         for j in 0..2 {
             let y = s.y[j];
             let t = prev[j];
@@ -391,6 +450,7 @@ impl MeasurementValidator {
             } else if y == t.y {
                 // The count holds: is that consistent with the model?
                 let (r, b) = self.hold_test(j, s, &prev, periods);
+                held[j] = true;
                 v.residual[j] = r;
                 v.bound[j] = b;
                 (self.cfg.frozen_counts > 0.0 && !(r.abs() <= b)).then_some(Rejection::Frozen)
@@ -406,6 +466,21 @@ impl MeasurementValidator {
             };
             v.cause[j] = cause;
             v.valid[j] = cause.is_none();
+        }
+        // The curvature test of a held count reads the other angle of this tick: only once
+        // that angle is accepted (a glitch of one encoder must not condemn the other's hold).
+        if self.cfg.frozen_counts > 0.0 {
+            for j in 0..2 {
+                if !held[j] {
+                    continue;
+                }
+                let c = self.curvature_test(j, s, &prev, v.valid[1 - j]);
+                if c.fired {
+                    v.cause[j] = Some(Rejection::Frozen);
+                    v.valid[j] = false;
+                    (v.residual[j], v.bound[j]) = c.test;
+                }
+            }
         }
         // Book-keeping after both decisions (each test used the other angle's previous state).
         let mut latch = None;
@@ -491,6 +566,112 @@ impl MeasurementValidator {
             self.last_t_hw = Some(t);
         }
         fresh
+    }
+
+    /// The curvature test of angle `j`'s held count (see the module docs, test 5): record
+    /// this tick's point of the hold (when the other angle of this tick was accepted) and test
+    /// it against the hold's start and middle. Runs after [`Self::hold_test`] has started the
+    /// hold.
+    fn curvature_test(
+        &mut self,
+        j: usize,
+        s: &SampleIn,
+        prev: &[Track; 2],
+        other_ok: bool,
+    ) -> Curvature {
+        let m = self.model;
+        let ts = self.ts;
+        let q = self.q;
+        let cfg = self.cfg;
+        let o = prev[1 - j];
+        let tr = &mut self.track[j];
+        let n = self.period - tr.p_change;
+        let held = tr.y;
+        let h = &mut tr.hold;
+        let rec = &mut self.curve[j * CURVE_TICKS..(j + 1) * CURVE_TICKS];
+        if !h.c_started {
+            // First tested tick of this hold: the record starts at the change.
+            h.c_started = true;
+            h.c_other0 = o.y;
+            h.c_other = o.y;
+            rec[0] = [0.0; 2];
+        }
+        let none = Curvature {
+            test: (f64::NAN, f64::NAN),
+            fired: h.c_fired,
+        };
+        if !other_ok {
+            // Nothing to record; the next tested tick interpolates over this one.
+            return none;
+        }
+        let other = s.y[1 - j];
+        // The pendulum angle of the coupling and gravity: the held count, or the measured
+        // pendulum under a held arm (whose rate is then ~0: no centripetal term).
+        let alpha = if j == 1 { held } else { other };
+        let (sa, ca) = alpha.sin_cos();
+        let kc = m.h * ca / m.jpp;
+        let w2 = if j == 1 {
+            s.x_prev[2] * s.x_prev[2]
+        } else {
+            0.0
+        };
+        h.c_w2 = h.c_w2.max(w2);
+        let acc = (-m.gp * sa + m.jpp * sa * ca * w2) / m.jpp;
+        // The other angle's part of `e`: the coupled arm motion under a held pendulum, the
+        // pendulum's own motion under a held arm; with the pendulum measured, its damping
+        // `-Bp/jpp a'` integrates exactly to the change of angle.
+        let lhs = if j == 1 {
+            kc * (other - h.c_other0)
+        } else {
+            other - h.c_other0
+        };
+        let damp = if j == 1 {
+            0.0
+        } else {
+            -m.bp / m.jpp * (other - h.c_other)
+        };
+        // Position before rate (Stoermer-Verlet): the second difference of `d` over three
+        // samples is `acc` at the middle one times `ts^2`, as the samples' own second
+        // difference is; the other order lags the acceleration by a period, an error of
+        // `ts` times the rate's change that a fast swing would show as curvature.
+        let gap = n.saturating_sub(h.c_n).max(1);
+        for i in 1..=gap {
+            let f = i as f64 / gap as f64;
+            h.c_d += h.c_d_rate * ts;
+            h.c_d_rate += acc * ts + damp / gap as f64;
+            let k = (h.c_n + i) as usize;
+            if k < CURVE_TICKS {
+                rec[k] = [h.c_lhs + (lhs - h.c_lhs) * f, h.c_d];
+            }
+        }
+        h.c_n = n;
+        h.c_lhs = lhs;
+        h.c_other = other;
+        let mid = ((n / 2) as usize).min(CURVE_TICKS - 1);
+        if mid == 0 {
+            return none;
+        }
+        // e(0) = 0, e(t_m), e(t_n): `e_n - rho e_m` is free of the linear term.
+        let (tn, tm) = (n as f64 * ts, mid as f64 * ts);
+        let rho = tn / tm;
+        let [lhs_m, d_m] = rec[mid];
+        let lhs_c = lhs - rho * lhs_m;
+        let d_c = h.c_d - rho * d_m;
+        let resid = lhs_c - d_c;
+        // Quantisation and noise: weights 1, rho, rho - 1 on the samples of both angles.
+        let meas = cfg.frozen_counts * q * (1.0 + kc.abs()) * rho;
+        let model = cfg.frozen_curve_tol * (if j == 1 { lhs_c.abs() } else { 0.0 } + d_c.abs());
+        // Gravity and centripetal terms of an angle anywhere in its cell: an acceleration
+        // error of at most `a_q`, which the combination weighs by `t_n (t_n - t_m) / 2`.
+        let a_q = (m.gp / m.jpp + h.c_w2) * q;
+        let band = meas + model + 0.5 * a_q * tn * (tn - tm);
+        if !(resid.abs() <= band) {
+            h.c_fired = true;
+        }
+        Curvature {
+            test: (resid, band),
+            fired: h.c_fired,
+        }
     }
 
     /// Advance the prediction of angle `j`'s held count by `periods` and return (predicted
@@ -615,31 +796,46 @@ mod tests {
         }
     }
 
+    /// A physical trajectory for the tests: the arm prescribed as `(t, t', t'')` of time, the
+    /// pendulum from `(a0, a0')` on the model's equation of motion driven by it. Each tick's
+    /// true state.
+    fn trajectory(a0: [f64; 2], arm: impl Fn(f64) -> [f64; 3], ticks: u64) -> Vec<State> {
+        let m = Model::new(&Params::default());
+        let mut a = a0;
+        (0..ticks)
+            .map(|k| {
+                let t = k as f64 * TS;
+                let th = arm(t);
+                let x = State::new(th[0], a[0], th[1], a[1]);
+                a = pendulum_step(&m, a, th[1], th[2], TS);
+                x
+            })
+            .collect()
+    }
+
     #[test]
     fn smooth_motion_is_accepted_and_glitches_are_rejected() {
         let mut v = validator();
-        // The pendulum swinging at up to 15 rad/s, the arm at up to 3 rad/s.
-        let y = |k: u64| {
-            let t = k as f64 * TS;
-            [
-                quant(0.5 * (3.0 * t).sin()),
-                quant(1.0 + 1.5 * (10.0 * t).sin()),
-            ]
-        };
-        let x = |k: u64| {
-            let t = k as f64 * TS;
-            State::new(0.0, 0.0, 1.5 * (3.0 * t).cos(), 15.0 * (10.0 * t).cos())
-        };
-        for k in 0..2000 {
-            let r = raw(k);
-            let mut yk = y(k);
+        // The arm at up to 1.5 rad/s, the pendulum swinging over the top at up to 15 rad/s.
+        let xs = trajectory(
+            [1.0, 15.0],
+            |t| {
+                let s = (3.0 * t).sin_cos();
+                [0.5 * s.0, 1.5 * s.1, -4.5 * s.0]
+            },
+            2000,
+        );
+        assert!(xs.iter().any(|x| x[3].abs() > 14.0));
+        for (k, x) in xs.iter().enumerate() {
+            let r = raw(k as u64);
+            let mut yk = [quant(x[0]), quant(x[1])];
             if k == 700 {
                 yk[1] += 200.0 * q();
             }
             if k == 1300 {
                 yk[0] -= 40.0 * q();
             }
-            let d = v.check(&sample(&r, yk, x(k)));
+            let d = v.check(&sample(&r, yk, *x));
             match k {
                 700 => assert_eq!(d.cause, [None, Some(Rejection::Implausible)], "{d:?}"),
                 1300 => assert_eq!(d.cause, [Some(Rejection::Implausible), None], "{d:?}"),
@@ -694,22 +890,23 @@ mod tests {
 
     #[test]
     fn skipped_periods_widen_the_jump_bound() {
-        // The pendulum moving at 8 rad/s: a sample 6 periods later is 48 mrad further, which
-        // is an implausible jump for one period but not for six.
+        // The pendulum swinging through the bottom at 10 rad/s under a still arm: a sample 6
+        // periods later is ~60 mrad further, which is an implausible jump for one period but
+        // not for six.
         let mut a = validator();
         let mut b = validator();
-        let x = State::new(0.0, 0.0, 0.0, 8.0);
-        let y = |k: u64| [0.0, quant(8.0 * k as f64 * TS)];
+        let xs = trajectory([-0.5, 10.0], |_| [0.0; 3], 57);
+        let y = |k: usize| [0.0, quant(xs[k][1])];
         for k in 0..50 {
-            let r = raw(k);
-            a.check(&sample(&r, y(k), x));
-            b.check(&sample(&r, y(k), x));
+            let r = raw(k as u64);
+            a.check(&sample(&r, y(k), xs[k]));
+            b.check(&sample(&r, y(k), xs[k]));
         }
         let r = raw(56);
-        let one = a.check(&sample(&r, y(56), x));
+        let one = a.check(&sample(&r, y(56), xs[49]));
         let six = b.check(&SampleIn {
             periods: 7,
-            ..sample(&r, y(56), x)
+            ..sample(&r, y(56), xs[49])
         });
         assert_eq!(one.cause[1], Some(Rejection::Implausible), "{one:?}");
         assert!(!six.rejected(), "{six:?}");
@@ -717,30 +914,27 @@ mod tests {
 
     #[test]
     fn a_pendulum_count_frozen_while_swinging_is_caught_and_a_still_one_is_not() {
-        // Swinging: the count freezes at k = 300 (t = 0.6 s) while the pendulum passes the
-        // bottom at 12.6 rad/s, as in a swing-up.
+        // Swinging freely under a still arm (+-1.2 rad): the count freezes while the pendulum
+        // passes the bottom at about 12.6 rad/s, as in a swing-up.
         let mut v = tight_validator();
-        let w = std::f64::consts::TAU / 0.6;
-        let alpha = |t: f64| 1.2 * (w * t).sin();
+        let xs = trajectory([-1.2, 0.0], |_| [0.0; 3], 500);
+        let k_f = (250..500)
+            .find(|&k| xs[k - 1][1] < 0.0 && xs[k][1] >= 0.0)
+            .unwrap();
+        assert!(xs[k_f][3] > 12.0, "{}", xs[k_f]);
         let mut first = None;
-        for k in 0..400u64 {
-            let t = k as f64 * TS;
-            let a = if k >= 300 {
-                alpha(300.0 * TS)
-            } else {
-                alpha(t)
-            };
-            let r = raw(k);
-            let x = State::new(0.0, alpha(t), 0.0, 1.2 * w * (w * t).cos());
-            let d = v.check(&sample(&r, [0.0, quant(a)], x));
-            if k < 300 {
+        for (k, x) in xs.iter().enumerate() {
+            let a = xs[k.min(k_f)][1];
+            let r = raw(k as u64);
+            let d = v.check(&sample(&r, [0.0, quant(a)], *x));
+            if k < k_f {
                 assert!(!d.rejected(), "tick {k}: {d:?}");
             } else if d.cause[1] == Some(Rejection::Frozen) && first.is_none() {
                 first = Some(k);
             }
         }
         let k = first.expect("frozen count not detected");
-        assert!(k <= 310, "detected at tick {k}");
+        assert!(k <= k_f + 10, "detected at tick {k} (frozen at {k_f})");
         // Hanging still with the arm still, the count holds for seconds: never frozen.
         let mut v = validator();
         for k in 0..3000u64 {
@@ -784,6 +978,123 @@ mod tests {
         }
     }
 
+    /// The pendulum's equation of motion driven by a prescribed arm: `(a, a')` after `dt` from
+    /// `(a, a')` with the arm's `(t', t'')` (RK4 in 10 substeps, `t'` and `t''` held).
+    fn pendulum_step(m: &Model, a: [f64; 2], w: f64, acc_arm: f64, dt: f64) -> [f64; 2] {
+        let f = |x: [f64; 2]| {
+            let (s, c) = x[0].sin_cos();
+            let add = (-m.bp * x[1] - m.gp * s + m.jpp * s * c * w * w - m.h * c * acc_arm) / m.jpp;
+            [x[1], add]
+        };
+        let h = dt / 10.0;
+        let mut x = a;
+        for _ in 0..10 {
+            let k1 = f(x);
+            let k2 = f([x[0] + 0.5 * h * k1[0], x[1] + 0.5 * h * k1[1]]);
+            let k3 = f([x[0] + 0.5 * h * k2[0], x[1] + 0.5 * h * k2[1]]);
+            let k4 = f([x[0] + h * k3[0], x[1] + h * k3[1]]);
+            for i in 0..2 {
+                x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+            }
+        }
+        x
+    }
+
+    /// The curvature test (module docs, test 5) against the closed form of a pendulum held
+    /// still near upright: `h cos(a) t'' = -mp lp g sin(a) + jpp sin(a) cos(a) t'^2`, the
+    /// only arm motion under which the pendulum stays in its count. That arm motion is
+    /// accepted for 1.5 s; the same count held while the arm accelerates at 5 or 20 rad/s^2
+    /// (a stabiliser correcting a false alpha error) is frozen within 0.2 s, and only by
+    /// the curvature test (the default rate and model tolerances cover it for test 4).
+    #[test]
+    fn a_pendulum_count_held_while_the_arm_accelerates_is_frozen_unless_gravity_explains_it() {
+        let p = Params::default();
+        let m = Model::new(&p);
+        // 1.5 counts past upright, in the middle of the count's cell.
+        let a = std::f64::consts::PI + 1.5 * q();
+        let af = quant(a);
+        assert!(af < a && a < af + q());
+        let (sa, ca) = a.sin_cos();
+        // The consistent arm: no rejection.
+        let mut v = validator();
+        let (mut th, mut w) = (0.0f64, 0.0f64);
+        for k in 0..750u64 {
+            let r = raw(k);
+            let d = v.check(&sample(&r, [quant(th), af], State::new(th, a, w, 0.0)));
+            assert!(!d.rejected(), "tick {k}: {d:?}");
+            let acc = (-m.gp * sa + m.jpp * sa * ca * w * w) / (m.h * ca);
+            th += w * TS + 0.5 * acc * TS * TS;
+            w += acc * TS;
+        }
+        assert!(th.abs() > 0.3, "the arm moved {th} rad");
+        // The arm accelerating with the pendulum count frozen.
+        for acc in [5.0, 20.0] {
+            let mut v = validator();
+            let mut first = None;
+            let (mut th, mut w) = (0.0f64, 0.0f64);
+            for k in 0..200u64 {
+                let r = raw(k);
+                let d = v.check(&sample(&r, [quant(th), af], State::new(th, af, w, 0.0)));
+                if d.cause[1] == Some(Rejection::Frozen) && first.is_none() {
+                    first = Some(k);
+                }
+                if first.is_some() {
+                    // The rest of the hold stays rejected, and latches after the window.
+                    assert_eq!(d.cause[1], Some(Rejection::Frozen), "tick {k}");
+                }
+                if k == first.map_or(u64::MAX, |f| f + 10) {
+                    assert_eq!(d.latch, Some(Fault::EncoderFrozen));
+                }
+                assert!(d.valid[0]);
+                th += w * TS + 0.5 * acc * TS * TS;
+                w += acc * TS;
+            }
+            let k = first.expect("frozen count not detected");
+            assert!(k <= 100, "{acc} rad/s^2: detected at tick {k}");
+        }
+    }
+
+    /// The same test for a held arm count, read through the measured pendulum: a pendulum
+    /// swinging freely under an arm held still is accepted for 3 s; an arm count frozen
+    /// while the arm accelerates at 5 rad/s^2 is caught from the pendulum's response alone
+    /// (no drive: test 4's motor model sees nothing).
+    #[test]
+    fn an_arm_count_frozen_while_the_pendulum_responds_is_caught() {
+        let m = Model::new(&Params::default());
+        let mut v = validator();
+        let mut x = [0.8f64, 0.0];
+        for k in 0..1500u64 {
+            let r = raw(k);
+            let d = v.check(&sample(
+                &r,
+                [quant(0.1), quant(x[0])],
+                State::new(0.1, x[0], 0.0, x[1]),
+            ));
+            assert!(!d.rejected(), "tick {k}: {d:?}");
+            x = pendulum_step(&m, x, 0.0, 0.0, TS);
+        }
+        let mut v = validator();
+        let mut first = None;
+        let (mut th, mut w, acc) = (0.1f64, 0.0f64, 5.0);
+        let mut x = [0.0f64, 0.0];
+        for k in 0..300u64 {
+            let r = raw(k);
+            let y = [quant(if k < 20 { th } else { 0.1 }), quant(x[0])];
+            let d = v.check(&sample(&r, y, State::new(0.1, x[0], 0.0, x[1])));
+            if k < 20 {
+                assert!(!d.rejected(), "tick {k}: {d:?}");
+            } else if d.cause[0] == Some(Rejection::Frozen) && first.is_none() {
+                first = Some(k);
+            }
+            let a = if k < 20 { 0.0 } else { acc };
+            x = pendulum_step(&m, x, w, a, TS);
+            th += w * TS + 0.5 * a * TS * TS;
+            w += a * TS;
+        }
+        let k = first.expect("frozen arm count not detected");
+        assert!(k <= 150, "detected at tick {k}");
+    }
+
     #[test]
     fn settings_are_validated() {
         let bad = ValidationConfig {
@@ -797,5 +1108,10 @@ mod tests {
             ..ValidationConfig::default()
         };
         assert!(bad.validate().unwrap_err().contains("frozen_rate_tol"));
+        let bad = ValidationConfig {
+            frozen_curve_tol: 1.0,
+            ..ValidationConfig::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("frozen_curve_tol"));
     }
 }
