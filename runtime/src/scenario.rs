@@ -835,8 +835,8 @@ impl ScenarioFile {
     /// The measurement validation (`[safety]` `ride_through_ticks` and `[safety.validation]`)
     /// on the design parameters and the device's encoder resolution.
     pub fn build_validator(&self) -> Result<MeasurementValidator, String> {
-        let signmap = match &self.scenario.plant.device {
-            DeviceSpec::Sim(c) => c.sign_map,
+        let (signmap, hold) = match &self.scenario.plant.device {
+            DeviceSpec::Sim(c) => (c.sign_map, c.hold),
         };
         let s = self.safety();
         MeasurementValidator::new(
@@ -846,6 +846,7 @@ impl ScenarioFile {
             self.design.Ts,
             signmap.rad_per_count(),
         )
+        .map(|v| v.with_link_held(hold))
         .map_err(|e| format!("[safety] {e}"))
     }
 

@@ -342,6 +342,9 @@ pub struct MeasurementValidator {
     /// Per angle, [`CURVE_TICKS`] periods of the current hold for the curvature test: the
     /// coupling part of `e` and the doubly integrated model acceleration (allocated once).
     curve: Box<[[f64; 2]]>,
+    /// Per angle, whether the frozen-count tests (4 and 5) apply: not with a link held
+    /// ([`Self::with_link_held`]), where a count that holds is the experiment.
+    frozen_tests: [bool; 2],
     stats: ValidationStats,
 }
 
@@ -379,8 +382,20 @@ impl MeasurementValidator {
             last_t_hw: None,
             track: [Track::default(); 2],
             curve: vec![[0.0; 2]; 2 * CURVE_TICKS].into_boxed_slice(),
+            frozen_tests: [true; 2],
             stats: ValidationStats::default(),
         })
+    }
+
+    /// The rig of an identification experiment with one link immobilised
+    /// ([`qube_plant::sim::Hold`]): the frozen-count tests judge a held count by the free
+    /// rig's equations of motion, which a held link does not follow (its count holds because
+    /// it is held; with the pendulum held to the arm, the pendulum's own equation is not the
+    /// arm's). So with a link held they are off for both angles; the stale, non-finite and
+    /// implausible-jump tests stay.
+    pub fn with_link_held(mut self, hold: qube_plant::sim::Hold) -> Self {
+        self.frozen_tests = [hold == qube_plant::sim::Hold::None; 2];
+        self
     }
 
     /// The settings.
@@ -453,7 +468,8 @@ impl MeasurementValidator {
                 held[j] = true;
                 v.residual[j] = r;
                 v.bound[j] = b;
-                (self.cfg.frozen_counts > 0.0 && !(r.abs() <= b)).then_some(Rejection::Frozen)
+                let on = self.cfg.frozen_counts > 0.0 && self.frozen_tests[j];
+                (on && !(r.abs() <= b)).then_some(Rejection::Frozen)
             } else {
                 let h = (self.period - t.p_seen) as f64 * self.ts;
                 let pred = t.y + t.rate * h;
@@ -471,7 +487,7 @@ impl MeasurementValidator {
         // that angle is accepted (a glitch of one encoder must not condemn the other's hold).
         if self.cfg.frozen_counts > 0.0 {
             for j in 0..2 {
-                if !held[j] {
+                if !held[j] || !self.frozen_tests[j] {
                     continue;
                 }
                 let c = self.curvature_test(j, s, &prev, v.valid[1 - j]);
@@ -1051,6 +1067,17 @@ mod tests {
             }
             let k = first.expect("frozen count not detected");
             assert!(k <= 100, "{acc} rad/s^2: detected at tick {k}");
+        }
+        // The pendulum held to the arm (an identification experiment, `hold = "pendulum"`):
+        // the same held count under the same arm motion is the experiment, not a fault.
+        let mut v = validator().with_link_held(qube_plant::sim::Hold::Pendulum);
+        let (mut th, mut w) = (0.0f64, 0.0f64);
+        for k in 0..200u64 {
+            let r = raw(k);
+            let d = v.check(&sample(&r, [quant(th), af], State::new(th, af, w, 0.0)));
+            assert!(!d.rejected(), "held pendulum, tick {k}: {d:?}");
+            th += w * TS + 0.5 * 20.0 * TS * TS;
+            w += 20.0 * TS;
         }
     }
 

@@ -215,10 +215,20 @@ fn load(c: &Common) -> Result<(Record, Params), Failure> {
     let exp = read_experiment(&c.log).map_err(|e| load_failure(&e))?;
     let mut rec = exp.record;
     if c.from.is_some() || c.to.is_some() {
-        rec = rec.window(
+        let (from, to) = (
             c.from.unwrap_or(f64::NEG_INFINITY),
             c.to.unwrap_or(f64::INFINITY),
         );
+        let short = qube_plant::limits::short;
+        if from.is_nan() || to.is_nan() || from >= to {
+            let m = format!(
+                "--from {} --to {}: the window must be a time interval, from before to",
+                short(from),
+                short(to)
+            );
+            return Err(Failure::new(Code::Usage, m));
+        }
+        rec = rec.window(from, to);
     }
     Ok((rec, p))
 }
@@ -290,8 +300,13 @@ impl Kind {
 pub fn run(args: IdentifyArgs) -> Result<(), Failure> {
     let log = args.kind.log().map(|l| l.display().to_string());
     run_kind(args).map_err(|mut f| {
+        // An I/O failure names its own file (the log that cannot be read, the output that
+        // cannot be written); a usage error names its flag.
+        let names_itself = matches!(f.code, Code::Io | Code::Usage);
         match log {
-            Some(l) if !f.message.starts_with(&l) => f.message = format!("{l}: {}", f.message),
+            Some(l) if !names_itself && !f.message.starts_with(&l) => {
+                f.message = format!("{l}: {}", f.message)
+            }
             _ => {}
         }
         f

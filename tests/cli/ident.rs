@@ -188,6 +188,23 @@ fn bad_input_is_one_line_error() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("alpha"));
+    // A window that is not an interval is a usage error naming the flags, not an empty record
+    // (and NaN is not silently ignored).
+    let ok = d.join("ok.csv");
+    std::fs::write(&ok, "t,V,theta,alpha\n0,0,0,0\n0.002,1,0,0\n").unwrap();
+    for window in [["1.5", "0.5"], ["nan", "2"], ["0", "nan"]] {
+        let o = Command::cargo_bin("qube")
+            .unwrap()
+            .args(["identify", "motor"])
+            .arg(&ok)
+            .args(["--from", window[0], "--to", window[1]])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{window:?}: {err}");
+        assert!(err.contains("--from") && err.contains("window"), "{err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+    }
 }
 
 #[test]
