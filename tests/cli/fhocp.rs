@@ -1,7 +1,7 @@
 //! `qube fhocp` end to end on a short problem (fast): JSON summary on stdout, progress on
 //! stderr, trajectory file; bad input is one error line.
 
-use assert_cmd::Command;
+use crate::common::{one_error_line, path, qube, succeeded, success_json};
 
 fn tmpdir(tag: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("qube_cli_fhocp_{tag}_{}", std::process::id()));
@@ -15,15 +15,17 @@ fn fhocp_solves_a_short_problem_and_writes_the_trajectory() {
     let prob = d.join("short.toml");
     std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
     let out = d.join("traj.json");
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--problem"])
-        .arg(&prob)
-        .args(["--init", "zero", "--json", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = qube(&[
+        "fhocp",
+        "--problem",
+        path(&prob),
+        "--init",
+        "zero",
+        "--json",
+        "--out",
+        path(&out),
+    ]);
+    succeeded(&o);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(
         stderr.contains("iter") && stderr.contains("cost") && stderr.contains("infeas"),
@@ -39,16 +41,16 @@ fn fhocp_solves_a_short_problem_and_writes_the_trajectory() {
     assert_eq!(file["x"].as_array().unwrap().len(), 51);
     assert_eq!(file["cost"], sum["cost"]);
     // Warm start from the file: converged at once.
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--quiet", "--json", "--problem"])
-        .arg(&prob)
-        .arg("--init")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let warm: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--json",
+        "--problem",
+        path(&prob),
+        "--init",
+        path(&out),
+    ]);
+    let warm = success_json(&o);
     assert!(warm["iterations"].as_u64().unwrap() <= 2, "{warm}");
     std::fs::remove_dir_all(&d).ok();
 }
@@ -58,24 +60,13 @@ fn fhocp_bad_problem_file_is_one_error_line_naming_the_key() {
     let d = tmpdir("bad");
     let prob = d.join("bad.toml");
     std::fs::write(&prob, "horizon = 1.0\n[weights]\nvoltage = -3.0\n").unwrap();
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--problem"])
-        .arg(&prob)
-        .output()
-        .unwrap();
-    assert!(!o.status.success());
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    let o = qube(&["fhocp", "--problem", path(&prob)]);
+    let e = one_error_line(&o);
     assert!(
         e.contains("bad.toml") && e.contains("[weights] voltage = -3"),
         "{e}"
     );
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--init", "/nonexistent/t.json"])
-        .output()
-        .unwrap();
+    let o = qube(&["fhocp", "--init", "/nonexistent/t.json"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/t.json"));
     std::fs::remove_dir_all(&d).ok();
@@ -88,23 +79,18 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
     std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
     let out = d.join("traj.json");
     // Arm displaced, pendulum past upright and moving: degrees and deg/s at the edge.
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args([
-            "fhocp",
-            "--quiet",
-            "--json",
-            "--x0",
-            "-20,200,30,-60",
-            "--problem",
-        ])
-        .arg(&prob)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--json",
+        "--x0",
+        "-20,200,30,-60",
+        "--problem",
+        path(&prob),
+        "--out",
+        path(&out),
+    ]);
+    let sum = success_json(&o);
     assert_eq!(sum["status"], "Solved");
     let tr = qube_ocp::fhocp::Trajectory::load(&out).unwrap();
     let x0 = [-20f64, 200.0, 30.0, -60.0].map(f64::to_radians);
@@ -113,33 +99,22 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
     }
     assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-9);
     // The same state from that file as the neighbouring solution: no seed solve needed.
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args([
-            "fhocp",
-            "--quiet",
-            "--json",
-            "--x0",
-            "-18,195,30,-50",
-            "--problem",
-        ])
-        .arg(&prob)
-        .arg("--init")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--json",
+        "--x0",
+        "-18,195,30,-50",
+        "--problem",
+        path(&prob),
+        "--init",
+        path(&out),
+    ]);
+    let sum = success_json(&o);
     assert_eq!(sum["status"], "Solved");
     for (x0, what) in [("1,2,3", "four numbers"), ("130,0,0,0", "theta_max_deg")] {
-        let o = Command::cargo_bin("qube")
-            .unwrap()
-            .args(["fhocp", "--x0", x0])
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        let e = String::from_utf8_lossy(&o.stderr);
-        assert_eq!(e.trim().lines().count(), 1, "{e}");
+        let o = qube(&["fhocp", "--x0", x0]);
+        let e = one_error_line(&o);
         assert!(e.contains("--x0") && e.contains(what), "{e}");
     }
     std::fs::remove_dir_all(&d).ok();
@@ -149,13 +124,8 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
 fn fhocp_min_time_reports_the_free_final_time_optimum() {
     // T* = 0.40269 s of the report's [min_time] grid (verified by the fine bisection of
     // ocp/tests/fhocp/min_time.rs); the search's T is a verified horizon within 0.1 %.
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--min-time", "--quiet", "--json"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = qube(&["fhocp", "--min-time", "--quiet", "--json"]);
+    let sum = success_json(&o);
     let t = sum["min_time_s"].as_f64().unwrap();
     assert!(
         (0.40269 * (1.0 - 2e-5)..=0.40269 * 1.001).contains(&t),
@@ -172,31 +142,31 @@ fn fhocp_problem_file_from_an_arbitrary_state_warm_starts_from_init() {
     let rest = d.join("rest.toml");
     std::fs::write(&rest, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
     let plan = d.join("rest.json");
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--quiet", "--problem"])
-        .arg(&rest)
-        .arg("--out")
-        .arg(&plan)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--problem",
+        path(&rest),
+        "--out",
+        path(&plan),
+    ]);
+    succeeded(&o);
     let moving = d.join("moving.toml");
     std::fs::write(
         &moving,
         "horizon = 1.0\nintervals = 50\nsubsteps = 4\nx0 = [0.5, 2.0, -3.0, 6.0]\n",
     )
     .unwrap();
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--quiet", "--json", "--problem"])
-        .arg(&moving)
-        .arg("--init")
-        .arg(&plan)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--json",
+        "--problem",
+        path(&moving),
+        "--init",
+        path(&plan),
+    ]);
+    let sum = success_json(&o);
     assert_eq!(sum["status"], "Solved");
     assert!(
         sum["init"].as_str().unwrap().starts_with("replan:"),
@@ -212,17 +182,17 @@ fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
     let prob = d.join("short.toml");
     std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
     let json = d.join("traj.json");
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--quiet", "--problem"])
-        .arg(&prob)
-        .arg("--out")
-        .arg(&json)
-        .arg("--plot")
-        .arg(d.join("fig.svg"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--problem",
+        path(&prob),
+        "--out",
+        path(&json),
+        "--plot",
+        path(&d.join("fig.svg")),
+    ]);
+    succeeded(&o);
     assert!(std::fs::metadata(d.join("fig.svg")).unwrap().len() > 20_000);
     let reference = qube_ocp::fhocp::Trajectory::load(&json).unwrap();
     for (name, by_flag) in [("csv", false), ("npz", true), ("mat", false)] {
@@ -232,18 +202,20 @@ fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
         } else {
             d.join(format!("traj.{name}"))
         };
-        let mut cmd = Command::cargo_bin("qube").unwrap();
-        cmd.args(["fhocp", "--quiet", "--problem"])
-            .arg(&prob)
-            .arg("--init")
-            .arg(&json)
-            .arg("--out")
-            .arg(&out);
+        let mut args = vec![
+            "fhocp",
+            "--quiet",
+            "--problem",
+            path(&prob),
+            "--init",
+            path(&json),
+            "--out",
+            path(&out),
+        ];
         if by_flag {
-            cmd.args(["--format", name]);
+            args.extend(["--format", name]);
         }
-        let o = cmd.output().unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        succeeded(&qube(&args));
         let read = if by_flag {
             let p = d.join(format!("traj.{name}"));
             std::fs::rename(&out, &p).unwrap();
@@ -254,28 +226,21 @@ fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
         let back = qube_ocp::fhocp::Trajectory::load(&read).unwrap();
         assert_eq!(back.u.len(), reference.u.len());
         // Warm start from the export: at the optimum at once.
-        let o = Command::cargo_bin("qube")
-            .unwrap()
-            .args(["fhocp", "--quiet", "--json", "--problem"])
-            .arg(&prob)
-            .arg("--init")
-            .arg(&read)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let warm: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let o = qube(&[
+            "fhocp",
+            "--quiet",
+            "--json",
+            "--problem",
+            path(&prob),
+            "--init",
+            path(&read),
+        ]);
+        let warm = success_json(&o);
         assert!(warm["iterations"].as_u64().unwrap() <= 2, "{name}: {warm}");
         // qube plot draws a saved sequence.
         let png = d.join(format!("plot_{name}.png"));
-        let o = Command::cargo_bin("qube")
-            .unwrap()
-            .arg("plot")
-            .arg(&read)
-            .arg("--out")
-            .arg(&png)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let o = qube(&["plot", path(&read), "--out", path(&png)]);
+        succeeded(&o);
         assert!(std::fs::metadata(&png).unwrap().len() > 20_000);
     }
     let csv = std::fs::read_to_string(d.join("traj.csv")).unwrap();
@@ -291,21 +256,21 @@ fn fhocp_sweep_writes_points_table_and_family_and_refuses_bad_keys() {
     let prob = d.join("short.toml");
     std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
     let out = d.join("family");
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--quiet", "--problem"])
-        .arg(&prob)
-        .args([
-            "--sweep",
-            "mp=0.0216:0.0264:3",
-            "--sweep",
-            "voltage_max=8:10:2",
-        ])
-        .args(["--format", "csv", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--problem",
+        path(&prob),
+        "--sweep",
+        "mp=0.0216:0.0264:3",
+        "--sweep",
+        "voltage_max=8:10:2",
+        "--format",
+        "csv",
+        "--out",
+        path(&out),
+    ]);
+    succeeded(&o);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("6/6 solved"), "{stdout}");
     let table = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
@@ -334,14 +299,9 @@ fn fhocp_sweep_writes_points_table_and_family_and_refuses_bad_keys() {
         ("theta_max_deg=90:200:3", "theta_max_deg = 200"),
         ("mp=1:2", "expected KEY=LO:HI:N"),
     ] {
-        let o = Command::cargo_bin("qube")
-            .unwrap()
-            .args(["fhocp", "--sweep", flag])
-            .output()
-            .unwrap();
+        let o = qube(&["fhocp", "--sweep", flag]);
         assert_eq!(o.status.code(), Some(2));
-        let e = String::from_utf8_lossy(&o.stderr);
-        assert_eq!(e.trim().lines().count(), 1, "{e}");
+        let e = one_error_line(&o);
         assert!(e.contains(flag) && e.contains(want), "{e}");
     }
     std::fs::remove_dir_all(&d).ok();
@@ -352,17 +312,18 @@ fn fhocp_check_replays_and_tracks_a_sequence_over_a_campaign() {
     // The shipped sequence over 4 runs of the MPC campaign's spread: the MPC-tracked runs
     // reach the catch window (the campaign's documented result); the open loop is counted.
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--quiet", "--json", "--check"])
-        .arg(root.join("scenarios/data/fhocp_default.json"))
-        .arg("--campaign")
-        .arg(root.join("scenarios/campaigns/swingup_mpc.toml"))
-        .args(["--runs", "4"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let o = qube(&[
+        "fhocp",
+        "--quiet",
+        "--json",
+        "--check",
+        path(&root.join("scenarios/data/fhocp_default.json")),
+        "--campaign",
+        path(&root.join("scenarios/campaigns/swingup_mpc.toml")),
+        "--runs",
+        "4",
+    ]);
+    let v = success_json(&o);
     let r = v["results"].as_array().unwrap();
     assert_eq!(r.len(), 2);
     assert_eq!(r[0]["mode"], "open_loop");
@@ -374,12 +335,13 @@ fn fhocp_check_replays_and_tracks_a_sequence_over_a_campaign() {
         assert!(ci[0].as_f64().unwrap() <= rate && rate <= ci[1].as_f64().unwrap());
     }
     assert!(r[1]["reached"].as_u64().unwrap() >= 3, "{v}");
-    let o = Command::cargo_bin("qube")
-        .unwrap()
-        .args(["fhocp", "--check", "/nonexistent/t.json", "--campaign"])
-        .arg(root.join("scenarios/campaigns/swingup_mpc.toml"))
-        .output()
-        .unwrap();
+    let o = qube(&[
+        "fhocp",
+        "--check",
+        "/nonexistent/t.json",
+        "--campaign",
+        path(&root.join("scenarios/campaigns/swingup_mpc.toml")),
+    ]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/t.json"));
 }

@@ -42,6 +42,28 @@ pub fn success_json(out: &Output) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// Assert that a `qube` run succeeded (else its stderr is the failure).
+pub fn succeeded(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The stderr of a `qube` run that must have failed with exactly one line of error.
+pub fn one_error_line(out: &Output) -> String {
+    assert!(!out.status.success(), "expected a failure");
+    let e = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    e
+}
+
+/// A test file's path as a command-line argument (the temporary directories are UTF-8).
+pub fn path(p: &std::path::Path) -> &str {
+    p.to_str().expect("a UTF-8 path")
+}
+
 /// A JSON list of complex numbers as `[re, im]` pairs (poles, zeros, eigenvalues).
 pub fn complex_pairs(v: &Value) -> Vec<(f64, f64)> {
     v.as_array()
