@@ -572,6 +572,46 @@ unsafe fn buffer<'a, T>(p: *mut T, n: usize, k: Kind) -> Result<&'a mut [T], TEr
     Ok(std::slice::from_raw_parts_mut(p, n))
 }
 
+/// The body every `hil_read_*` shares: the card, the channel list and the caller's buffer
+/// checked (Quanser's codes for each), then `read` fills the buffer.
+unsafe fn read_into<T>(
+    card: *mut c_void,
+    ch: *const u32,
+    n: u32,
+    out: *mut T,
+    kind: Kind,
+    read: impl FnOnce(&mut Card, &[u32], &mut [T]) -> Result<(), TError>,
+) -> TError {
+    code((|| {
+        let mut g = reg();
+        let c = card_of(&mut g, card)?;
+        let ch = channels(ch, n, kind)?;
+        let out = buffer(out, ch.len(), kind)?;
+        read(c, ch, out)?;
+        Ok(0)
+    })())
+}
+
+/// The body every `hil_write_*` (and `hil_set_encoder_counts`) shares: the card, the channel
+/// list and the caller's values checked, then `write` applies them.
+unsafe fn write_from<T>(
+    card: *mut c_void,
+    ch: *const u32,
+    n: u32,
+    v: *const T,
+    kind: Kind,
+    write: impl FnOnce(&mut Card, &[u32], &[T]) -> Result<(), TError>,
+) -> TError {
+    code((|| {
+        let mut g = reg();
+        let c = card_of(&mut g, card)?;
+        let ch = channels(ch, n, kind)?;
+        let v = values(v, ch.len(), kind)?;
+        write(c, ch, v)?;
+        Ok(0)
+    })())
+}
+
 /// `hil_open(card_type, card_identifier, &card)`: open the emulated board (one open per
 /// board and identifier across processes, see the crate docs); writes the handle to `card`.
 #[no_mangle]
@@ -743,24 +783,20 @@ pub unsafe extern "C" fn hil_write_analog(
     if let Some(d) = take_stall(card) {
         std::thread::sleep(d);
     }
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::AnalogOut)?;
-        let v = values(v, ch.len(), Kind::AnalogOut)?;
+    write_from(card, ch, n, v, Kind::AnalogOut, |c, ch, v| {
         if ch.iter().any(|&k| k != 0 || c.pwm_en) {
             return Err(INVALID_ANALOG_OUTPUT_CHANNEL);
         }
         c.check_watchdog();
         if c.wd.expired {
             // Access is blocked until hil_watchdog_clear: the outputs keep their states.
-            return Ok(0);
+            return Ok(());
         }
         for &x in v {
             c.set_ao0(x);
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_write_digital(card, channels, n, buffer)`: DO0 is the amplifier enable.
@@ -771,22 +807,18 @@ pub unsafe extern "C" fn hil_write_digital(
     n: u32,
     v: *const u8,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::DigitalOut)?;
-        let v = values(v, ch.len(), Kind::DigitalOut)?;
+    write_from(card, ch, n, v, Kind::DigitalOut, |c, ch, v| {
         if ch.iter().any(|&k| k != 0) {
             return Err(INVALID_DIGITAL_OUTPUT_CHANNEL);
         }
         if c.wd.expired {
-            return Ok(0);
+            return Ok(());
         }
         for &x in v {
             c.set_do0(x != 0);
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_write_other(card, channels, n, buffer)`: the LED colour channels.
@@ -797,19 +829,15 @@ pub unsafe extern "C" fn hil_write_other(
     n: u32,
     v: *const f64,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::OtherOut)?;
-        let v = values(v, ch.len(), Kind::OtherOut)?;
+    write_from(card, ch, n, v, Kind::OtherOut, |c, ch, v| {
         if ch.iter().any(|&k| !(11000..=11002).contains(&k)) {
             return Err(INVALID_OTHER_OUTPUT_CHANNEL);
         }
         for (&k, &x) in ch.iter().zip(v) {
             c.led[(k - 11000) as usize] = x.clamp(0.0, 1.0);
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_write(card, ...)`: analog, PWM, digital and other outputs in one call.
@@ -852,11 +880,7 @@ pub unsafe extern "C" fn hil_read_encoder(
     n: u32,
     out: *mut i32,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::EncoderIn)?;
-        let out = buffer(out, ch.len(), Kind::EncoderIn)?;
+    read_into(card, ch, n, out, Kind::EncoderIn, |c, ch, out| {
         let s = c.plant.sample();
         for (o, &k) in out.iter_mut().zip(ch) {
             *o = match k {
@@ -865,8 +889,8 @@ pub unsafe extern "C" fn hil_read_encoder(
                 _ => return Err(INVALID_ENCODER_INPUT_CHANNEL),
             };
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_read_digital(card, channels, n, buffer)`: the amplifier fault (0), stall detected (1)
@@ -878,11 +902,7 @@ pub unsafe extern "C" fn hil_read_digital(
     n: u32,
     out: *mut u8,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::DigitalIn)?;
-        let out = buffer(out, ch.len(), Kind::DigitalIn)?;
+    read_into(card, ch, n, out, Kind::DigitalIn, |c, ch, out| {
         let s = c.plant.sample();
         for (o, &k) in out.iter_mut().zip(ch) {
             *o = match k {
@@ -892,8 +912,8 @@ pub unsafe extern "C" fn hil_read_digital(
                 _ => return Err(INVALID_DIGITAL_INPUT_CHANNEL),
             } as u8;
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_read_analog(card, channels, n, buffer)`: channel 0, the motor current \[A\].
@@ -904,19 +924,15 @@ pub unsafe extern "C" fn hil_read_analog(
     n: u32,
     out: *mut f64,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::AnalogIn)?;
-        let out = buffer(out, ch.len(), Kind::AnalogIn)?;
+    read_into(card, ch, n, out, Kind::AnalogIn, |c, ch, out| {
         for (o, &k) in out.iter_mut().zip(ch) {
             if k != 0 {
                 return Err(INVALID_ANALOG_INPUT_CHANNEL);
             }
             *o = c.plant.sample().current_a;
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_read_other(card, channels, n, buffer)`: the tachometer [counts/s] (14000; 14001 the
@@ -928,18 +944,14 @@ pub unsafe extern "C" fn hil_read_other(
     n: u32,
     out: *mut f64,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::OtherIn)?;
-        let out = buffer(out, ch.len(), Kind::OtherIn)?;
+    read_into(card, ch, n, out, Kind::OtherIn, |c, ch, out| {
         for (o, &k) in out.iter_mut().zip(ch) {
             *o = c
                 .channel_value_other(k)
                 .ok_or(INVALID_OTHER_INPUT_CHANNEL)?;
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_set_encoder_counts(card, channels, n, buffer)`: zero (or preset) the encoder counts.
@@ -950,11 +962,7 @@ pub unsafe extern "C" fn hil_set_encoder_counts(
     n: u32,
     counts: *const i32,
 ) -> TError {
-    code((|| {
-        let mut g = reg();
-        let c = card_of(&mut g, card)?;
-        let ch = channels(ch, n, Kind::EncoderIn)?;
-        let v = values(counts, ch.len(), Kind::EncoderIn)?;
+    write_from(card, ch, n, counts, Kind::EncoderIn, |c, ch, v| {
         for (&k, &x) in ch.iter().zip(v) {
             match k {
                 0 => c.plant.preset_encoders(Some(x), None),
@@ -962,8 +970,8 @@ pub unsafe extern "C" fn hil_set_encoder_counts(
                 _ => return Err(INVALID_ENCODER_INPUT_CHANNEL),
             }
         }
-        Ok(0)
-    })())
+        Ok(())
+    })
 }
 
 /// `hil_set_digital_directions(card, inputs, n_in, outputs, n_out)`: configure DO0 as an
