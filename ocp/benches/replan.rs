@@ -19,8 +19,8 @@ use nalgebra::Vector4;
 use qube_ocp::fhocp::library::anchor_states;
 use qube_ocp::fhocp::{Problem, ReplanSettings, ReplanStatus, Replanner, Request, Start};
 use qube_plant::{Params, State};
+use qube_testkit::replan_states;
 use rand::{Rng, SeedableRng};
-use std::f64::consts::PI;
 use std::time::{Duration, Instant};
 
 const STATES: usize = 200;
@@ -72,12 +72,7 @@ fn bench_replan(c: &mut Criterion) {
     let warm: Vec<(f64, State)> = (0..STATES)
         .map(|_| {
             let te = rng.random_range(0.0..1.8);
-            let d = Vector4::new(
-                rng.random_range(-10f64..10.0).to_radians(),
-                rng.random_range(-10f64..10.0).to_radians(),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            );
+            let d = Vector4::from(replan_states::perturbation(&mut rng));
             (te, Vector4::from(plan.state_at(te)) + d)
         })
         .collect();
@@ -107,14 +102,7 @@ fn bench_replan(c: &mut Criterion) {
 
     rp.extend_library(&anchor_states(48, 90f64.to_radians(), 10.0));
     let cold: Vec<State> = (0..STATES)
-        .map(|_| {
-            State::new(
-                rng.random_range(-90f64..90.0).to_radians(),
-                rng.random_range(-PI..PI),
-                rng.random_range(-10.0..10.0),
-                rng.random_range(-10.0..10.0),
-            )
-        })
+        .map(|_| State::from(replan_states::arbitrary_state(&mut rng)))
         .collect();
     let mut g = c.benchmark_group("replan_cold");
     g.sample_size(20);

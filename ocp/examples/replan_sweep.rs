@@ -18,8 +18,8 @@ use qube_ocp::fhocp::{
     Problem, ReplanOutcome, ReplanSettings, ReplanStatus, Replanner, Request, Start, Trajectory,
 };
 use qube_plant::{Params, State};
+use qube_testkit::replan_states;
 use rand::{Rng, SeedableRng};
-use std::f64::consts::PI;
 use std::time::Instant;
 
 fn thread_cpu_s() -> f64 {
@@ -136,12 +136,7 @@ fn main() {
     let mut warm = Stats::default();
     for _ in 0..warm_n {
         let te = rng.random_range(0.0..1.8);
-        let d = Vector4::new(
-            rng.random_range(-10f64..10.0).to_radians(),
-            rng.random_range(-10f64..10.0).to_radians(),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        );
+        let d = Vector4::from(replan_states::perturbation(&mut rng));
         let x0 = Vector4::from(plan.state_at(te)) + d;
         let start = Start::Shifted {
             plan: &plan,
@@ -156,12 +151,7 @@ fn main() {
     }
     let mut cold = Stats::default();
     for _ in 0..cold_n {
-        let x0 = State::new(
-            rng.random_range(-90f64..90.0).to_radians(),
-            rng.random_range(-PI..PI),
-            rng.random_range(-10.0..10.0),
-            rng.random_range(-10.0..10.0),
-        );
+        let x0 = State::from(replan_states::arbitrary_state(&mut rng));
         let (w, c) = (Instant::now(), thread_cpu_s());
         let o = rp.replan(&Request::new(x0, Start::Library), &mut out);
         cold.add(&x0, &o, &out, w.elapsed().as_secs_f64(), thread_cpu_s() - c);

@@ -16,10 +16,12 @@
 //! assert_eq!(qube_testkit::thread_allocations() - before, 0);
 //! ```
 //!
-//! [`mcap_bytes`] cuts and damages MCAP files at the byte level for the log readers' tests.
+//! [`mcap_bytes`] cuts and damages MCAP files at the byte level for the log readers' tests;
+//! [`replan_states`] draws the re-plan figures' state sets.
 
 #![warn(missing_docs)]
 pub mod mcap_bytes;
+pub mod replan_states;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;

@@ -13,6 +13,7 @@ use qube_ocp::fhocp::{
 };
 use qube_ocp::nlp::SqpStatus;
 use qube_plant::{Model, Params, State};
+use qube_testkit::replan_states;
 use rand::{Rng, SeedableRng};
 use std::f64::consts::PI;
 use std::time::{Duration, Instant};
@@ -77,14 +78,7 @@ fn check_plan(tr: &Trajectory, x0: &State, what: &str) {
 fn arbitrary_states(n: usize, seed: u64) -> Vec<State> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     (0..n)
-        .map(|_| {
-            State::new(
-                rng.random_range(-90f64..90.0).to_radians(),
-                rng.random_range(-PI..PI),
-                rng.random_range(-10.0..10.0),
-                rng.random_range(-10.0..10.0),
-            )
-        })
+        .map(|_| State::from(replan_states::arbitrary_state(&mut rng)))
         .collect()
 }
 
@@ -100,12 +94,7 @@ fn warm_replans_from_states_near_the_shifted_plan() {
     let mut out = rp.new_plan();
     for i in 0..12 {
         let te = (rng.random_range(0.0..1.8f64) / 0.02).round() * 0.02;
-        let d = Vector4::new(
-            rng.random_range(-10f64..10.0).to_radians(),
-            rng.random_range(-10f64..10.0).to_radians(),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        );
+        let d = Vector4::from(replan_states::perturbation(&mut rng));
         let x0 = Vector4::from(plan.state_at(te)) + d;
         let start = Start::Shifted {
             plan: &plan,
