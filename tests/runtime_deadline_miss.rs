@@ -12,7 +12,7 @@
 //!
 //! Each run is 0.3-0.4 s of wall time; the runs take turns (one real-time loop at a time).
 
-use qube_plant::device::{DeviceError, QubeIo, RawSample};
+use qube_plant::device::{DeviceError, QubeIo, RawSample, ReadFilter, ReadHook};
 use qube_plant::log::read_topic;
 use qube_plant::State;
 use qube_runtime::control::{ControlInput, Controller, Outcome};
@@ -67,42 +67,20 @@ impl Controller for Slow {
     }
 }
 
-/// A device whose read `at` takes `ms`.
-struct SlowRead<D> {
-    inner: D,
+/// A device read `at` takes `ms` (a hook in front of the simulator).
+struct SlowRead {
     n: u64,
     at: u64,
     ms: f64,
 }
 
-impl<D: QubeIo> QubeIo for SlowRead<D> {
-    fn read(&mut self) -> Result<RawSample, DeviceError> {
+impl ReadHook for SlowRead {
+    fn read<D: QubeIo>(&mut self, inner: &mut D) -> Result<RawSample, DeviceError> {
         if self.n == self.at {
             spin(self.ms);
         }
         self.n += 1;
-        self.inner.read()
-    }
-    fn write(&mut self, v_raw: f64, led: Option<[f32; 3]>) -> Result<(), DeviceError> {
-        self.inner.write(v_raw, led)
-    }
-    fn set_enable(&mut self, on: bool) -> Result<(), DeviceError> {
-        self.inner.set_enable(on)
-    }
-    fn zero_encoders(&mut self, arm: bool, pendulum: bool) -> Result<(), DeviceError> {
-        self.inner.zero_encoders(arm, pendulum)
-    }
-    fn safe_stop(&mut self) {
-        self.inner.safe_stop()
-    }
-    fn paces_loop(&self) -> bool {
-        self.inner.paces_loop()
-    }
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-    fn true_state(&self) -> Option<[f64; 4]> {
-        self.inner.true_state()
+        inner.read()
     }
 }
 
@@ -157,12 +135,7 @@ fn run(
         .build_engine_from(ctl, Telemetry::disabled(), true)
         .unwrap();
     let (at, ms) = slow_read.unwrap_or((u64::MAX, 0.0));
-    let mut dev = SlowRead {
-        inner: sf.build_sim().unwrap(),
-        n: 0,
-        at,
-        ms,
-    };
+    let mut dev = ReadFilter::new(sf.build_sim().unwrap(), SlowRead { n: 0, at, ms });
     let log = log_path(name);
     let opts = RunOptions {
         log: Some(log.clone()),

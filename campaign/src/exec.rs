@@ -2,7 +2,9 @@
 //! simulated time, and reduce it to a [`RunOutcome`]. Runs execute in parallel on the current
 //! rayon pool; results are collected by index, so they do not depend on the thread count.
 
-use crate::fault::{FaultyDevice, FireCount, NanMeasurement, TimeoutInjector, VoltagePulse};
+use crate::fault::{
+    FaultyDevice, FireCount, NanMeasurement, SensorFaults, TimeoutInjector, VoltagePulse,
+};
 use crate::spec::{Campaign, CampaignError, FaultKind, FaultPlan, RunPlan};
 use qube_plant::sim::{SimDevice, Simulator};
 use qube_runtime::control::Controller;
@@ -211,13 +213,14 @@ fn simulate(
             FaultKind::SolverTimeout => timeout = Some((f, n.clone())),
         }
     }
-    let mut dev = FaultyDevice::new(sim_dev);
+    let mut faults = SensorFaults::new();
     for (f, n) in dev_faults {
-        dev = match f.kind {
-            FaultKind::Dropout => dev.with_dropout(f.k0, f.ticks, n),
-            _ => dev.with_stuck(f.k0, f.ticks, f.which, n),
+        faults = match f.kind {
+            FaultKind::Dropout => faults.with_dropout(f.k0, f.ticks, n),
+            _ => faults.with_stuck(f.k0, f.ticks, f.which, n),
         };
     }
+    let mut dev = FaultyDevice::new(sim_dev, faults);
     // Telemetry: none on the campaign's hot path; a log for artefacts and replays.
     let (telemetry, logger) = match log {
         Some(p) => {

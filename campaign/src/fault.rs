@@ -1,7 +1,7 @@
 //! Fault injection as wrappers around the pieces of a run, so the runtime's own code paths
 //! (safety layer, supervisor fallback) are what handles the faults:
 //!
-//! - [`FaultyDevice`] wraps any [`QubeIo`]: sensor dropout (the last sample is repeated with
+//! - [`SensorFaults`] is a [`ReadHook`] in front of any [`QubeIo`] ([`FaultyDevice`]): sensor dropout (the last sample is repeated with
 //!   its old hardware timestamp, as a device that has not produced a new sample) and stuck
 //!   encoder (one count freezes while the timestamps advance: invisible to the stale guard);
 //! - [`VoltagePulse`] is a simulator [`Disturbance`]: volts added at the amplifier input;
@@ -15,7 +15,7 @@
 //! Each wrapper counts the ticks on which it actually altered something ("fired"), through a
 //! shared atomic so the count survives the wrapper being boxed inside the supervisor.
 
-use qube_plant::device::{DeviceError, Measurement, QubeIo, RawSample};
+use qube_plant::device::{DeviceError, Measurement, QubeIo, RawSample, ReadFilter, ReadHook};
 use qube_plant::sim::Disturbance;
 use qube_plant::State;
 use qube_runtime::control::{ControlInput, Controller, Outcome};
@@ -26,9 +26,10 @@ use std::sync::Arc;
 /// Ticks on which a fault altered the run (shared with the wrapper).
 pub type FireCount = Arc<AtomicU64>;
 
-/// A device with injected sensor faults. `read` number `k` (0-based) is tick `k`.
-pub struct FaultyDevice<D: QubeIo> {
-    inner: D,
+/// Sensor faults injected into the reads of a device (a [`ReadHook`]; [`FaultyDevice`] is a
+/// device read through it). Read number `k` (0-based) is tick `k`.
+#[derive(Default)]
+pub struct SensorFaults {
     k: u64,
     last: Option<RawSample>,
     /// `[k0, k1)` of a dropout.
@@ -37,16 +38,13 @@ pub struct FaultyDevice<D: QubeIo> {
     stuck: Option<(u64, u64, u8, Option<i32>, FireCount)>,
 }
 
-impl<D: QubeIo> FaultyDevice<D> {
-    /// `inner` without any fault (add them with the `with_*` methods).
-    pub fn new(inner: D) -> Self {
-        Self {
-            inner,
-            k: 0,
-            last: None,
-            dropout: None,
-            stuck: None,
-        }
+/// A device with injected sensor faults.
+pub type FaultyDevice<D> = ReadFilter<D, SensorFaults>;
+
+impl SensorFaults {
+    /// No fault (add them with the `with_*` methods).
+    pub fn new() -> Self {
+        Self::default()
     }
 
     /// Repeat the last sample for `ticks` reads from read `k0` on.
@@ -60,24 +58,14 @@ impl<D: QubeIo> FaultyDevice<D> {
         self.stuck = Some((k0, k0 + ticks, which, None, fired));
         self
     }
-
-    /// The wrapped device.
-    pub fn inner(&self) -> &D {
-        &self.inner
-    }
-
-    /// The wrapped device, mutable.
-    pub fn inner_mut(&mut self) -> &mut D {
-        &mut self.inner
-    }
 }
 
-impl<D: QubeIo> QubeIo for FaultyDevice<D> {
-    fn read(&mut self) -> Result<RawSample, DeviceError> {
+impl ReadHook for SensorFaults {
+    fn read<D: QubeIo>(&mut self, inner: &mut D) -> Result<RawSample, DeviceError> {
         let k = self.k;
         self.k += 1;
         // The physics always advances; only what the loop sees changes.
-        let mut s = self.inner.read()?;
+        let mut s = inner.read()?;
         if let Some((k0, k1, which, frozen, fired)) = self.stuck.as_mut() {
             if k >= *k0 && k < *k1 {
                 let enc = if *which == 0 {
@@ -103,27 +91,6 @@ impl<D: QubeIo> QubeIo for FaultyDevice<D> {
         }
         self.last = Some(s);
         Ok(s)
-    }
-    fn write(&mut self, v_raw: f64, led: Option<[f32; 3]>) -> Result<(), DeviceError> {
-        self.inner.write(v_raw, led)
-    }
-    fn set_enable(&mut self, on: bool) -> Result<(), DeviceError> {
-        self.inner.set_enable(on)
-    }
-    fn zero_encoders(&mut self, arm: bool, pendulum: bool) -> Result<(), DeviceError> {
-        self.inner.zero_encoders(arm, pendulum)
-    }
-    fn safe_stop(&mut self) {
-        self.inner.safe_stop()
-    }
-    fn paces_loop(&self) -> bool {
-        self.inner.paces_loop()
-    }
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-    fn true_state(&self) -> Option<[f64; 4]> {
-        self.inner.true_state()
     }
 }
 

@@ -77,6 +77,74 @@ pub trait QubeIo: Send {
     }
 }
 
+/// A change to what a device reads, and to nothing else (fault injection, a test's slow
+/// read): the hook gets the wrapped device and returns the sample the loop sees.
+/// [`ReadFilter`] puts one in front of a device and passes every other call through.
+pub trait ReadHook: Send {
+    /// The sample the loop sees on this read, from `inner` (which the hook should read once:
+    /// the simulator's physics advances on each read).
+    fn read<D: QubeIo>(&mut self, inner: &mut D) -> Result<RawSample, DeviceError>;
+}
+
+/// A device whose reads go through a [`ReadHook`]; writes, enable, zeroing, stop and the
+/// device's own reports (name, pacing, true state, skipped samples) are the wrapped device's.
+pub struct ReadFilter<D, H> {
+    inner: D,
+    hook: H,
+}
+
+impl<D: QubeIo, H: ReadHook> ReadFilter<D, H> {
+    /// `inner` read through `hook`.
+    pub fn new(inner: D, hook: H) -> Self {
+        Self { inner, hook }
+    }
+
+    /// The wrapped device.
+    pub fn inner(&self) -> &D {
+        &self.inner
+    }
+
+    /// The wrapped device, mutable.
+    pub fn inner_mut(&mut self) -> &mut D {
+        &mut self.inner
+    }
+
+    /// The hook.
+    pub fn hook(&self) -> &H {
+        &self.hook
+    }
+}
+
+impl<D: QubeIo, H: ReadHook> QubeIo for ReadFilter<D, H> {
+    fn read(&mut self) -> Result<RawSample, DeviceError> {
+        self.hook.read(&mut self.inner)
+    }
+    fn write(&mut self, v_raw: f64, led: Option<[f32; 3]>) -> Result<(), DeviceError> {
+        self.inner.write(v_raw, led)
+    }
+    fn set_enable(&mut self, on: bool) -> Result<(), DeviceError> {
+        self.inner.set_enable(on)
+    }
+    fn zero_encoders(&mut self, arm: bool, pendulum: bool) -> Result<(), DeviceError> {
+        self.inner.zero_encoders(arm, pendulum)
+    }
+    fn safe_stop(&mut self) {
+        self.inner.safe_stop()
+    }
+    fn paces_loop(&self) -> bool {
+        self.inner.paces_loop()
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn true_state(&self) -> Option<[f64; 4]> {
+        self.inner.true_state()
+    }
+    fn skipped_samples(&self) -> u64 {
+        self.inner.skipped_samples()
+    }
+}
+
 /// A measurement in model units.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Measurement {
