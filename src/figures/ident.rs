@@ -4,9 +4,7 @@
 use plotters::prelude::*;
 use std::path::Path;
 
-fn err<E: std::fmt::Display>(out: &Path) -> impl Fn(E) -> String + '_ {
-    move |e| format!("{}: cannot draw: {e}", out.display())
-}
+use super::{cannot_draw as err, draw_legend, finite_extent, time_chart};
 
 /// One angle measured and simulated.
 pub struct FitPanel<'a> {
@@ -29,20 +27,10 @@ pub fn plot_fit(out: &Path, title: &str, t: &[f64], panels: &[FitPanel]) -> Resu
     for (area, p) in areas.iter().zip(panels) {
         let deg = |v: &[f64]| v.iter().map(|x| x.to_degrees()).collect::<Vec<f64>>();
         let (m, s) = (deg(p.measured), deg(p.model));
-        let (lo, hi) = m
-            .iter()
-            .chain(&s)
-            .filter(|v| v.is_finite())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
-                (a.min(v), b.max(v))
-            });
+        let (lo, hi) = finite_extent(m.iter().chain(&s).copied())
+            .unwrap_or((f64::INFINITY, f64::NEG_INFINITY));
         let pad = ((hi - lo) * 0.05).max(1e-3);
-        let mut c = ChartBuilder::on(area)
-            .margin(8)
-            .x_label_area_size(30)
-            .y_label_area_size(60)
-            .build_cartesian_2d(tr.clone(), (lo - pad)..(hi + pad))
-            .map_err(err(out))?;
+        let mut c = time_chart(area, tr.clone(), (lo - pad)..(hi + pad), 30).map_err(err(out))?;
         c.configure_mesh()
             .x_desc("t [s]")
             .y_desc(format!("{} [deg]", p.label))
@@ -56,11 +44,7 @@ pub fn plot_fit(out: &Path, title: &str, t: &[f64], panels: &[FitPanel]) -> Resu
             .map_err(err(out))?
             .label("model")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-        c.configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()
-            .map_err(err(out))?;
+        draw_legend(&mut c).map_err(err(out))?;
     }
     root.present().map_err(err(out))
 }

@@ -7,19 +7,12 @@ use qube_plant::log::LogData;
 use qube_runtime::Mode;
 use std::path::Path;
 
-fn err<E: std::fmt::Display>(out: &Path) -> impl Fn(E) -> String + '_ {
-    move |e| format!("{}: cannot draw: {e}", out.display())
-}
+use super::{cannot_draw as err, draw_legend, finite_extent, time_chart};
 
 fn range(v: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for x in v.filter(|x| x.is_finite()) {
-        lo = lo.min(x);
-        hi = hi.max(x);
-    }
-    if !lo.is_finite() {
+    let Some((lo, hi)) = finite_extent(v) else {
         return (-1.0, 1.0);
-    }
+    };
     if hi - lo < 1e-9 {
         return (lo - 1.0, hi + 1.0);
     }
@@ -53,12 +46,7 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
 
     // theta
     let (lo, hi) = range(theta.iter().chain(theta_ref.iter()).copied(), 0.05);
-    let mut c = ChartBuilder::on(&panels[0])
-        .margin(8)
-        .x_label_area_size(30)
-        .y_label_area_size(60)
-        .build_cartesian_2d(tr.clone(), lo..hi)
-        .map_err(err(out))?;
+    let mut c = time_chart(&panels[0], tr.clone(), lo..hi, 30).map_err(err(out))?;
     c.configure_mesh()
         .y_desc("theta [deg]")
         .draw()
@@ -79,20 +67,11 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
         .label("theta_ref")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
     }
-    c.configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()
-        .map_err(err(out))?;
+    draw_legend(&mut c).map_err(err(out))?;
 
     // alpha
     let (lo, hi) = range(alpha.iter().copied(), 0.05);
-    let mut c = ChartBuilder::on(&panels[1])
-        .margin(8)
-        .x_label_area_size(30)
-        .y_label_area_size(60)
-        .build_cartesian_2d(tr.clone(), lo..hi)
-        .map_err(err(out))?;
+    let mut c = time_chart(&panels[1], tr.clone(), lo..hi, 30).map_err(err(out))?;
     c.configure_mesh()
         .y_desc("alpha [deg] (0 down)")
         .draw()
@@ -105,12 +84,7 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
 
     // V
     let (lo, hi) = range(d.v_applied.iter().copied(), 0.05);
-    let mut c = ChartBuilder::on(&panels[2])
-        .margin(8)
-        .x_label_area_size(30)
-        .y_label_area_size(60)
-        .build_cartesian_2d(tr.clone(), lo..hi)
-        .map_err(err(out))?;
+    let mut c = time_chart(&panels[2], tr.clone(), lo..hi, 30).map_err(err(out))?;
     c.configure_mesh()
         .y_desc("V applied [V]")
         .draw()
@@ -122,12 +96,7 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
     .map_err(err(out))?;
 
     // mode (a step plot over the state machine's order)
-    let mut c = ChartBuilder::on(&panels[3])
-        .margin(8)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(tr.clone(), -0.5f64..6.5f64)
-        .map_err(err(out))?;
+    let mut c = time_chart(&panels[3], tr.clone(), -0.5f64..6.5f64, 40).map_err(err(out))?;
     let names = [
         Mode::Idle,
         Mode::SwingUp,

@@ -68,14 +68,9 @@ pub fn plot_trajectories(members: &[Member<'_>], out: &Path, title: &str) -> Res
 }
 
 fn span(v: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for x in v.filter(|x| x.is_finite()) {
-        lo = lo.min(x);
-        hi = hi.max(x);
-    }
-    if !lo.is_finite() {
+    let Some((lo, hi)) = super::finite_extent(v) else {
         return (-1.0, 1.0);
-    }
+    };
     let p = ((hi - lo) * 0.06).max(1e-3);
     (lo - p, hi + p)
 }
