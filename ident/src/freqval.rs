@@ -21,7 +21,8 @@
 use super::synth::{synthesize, Rig, SynthSettings, ENCODER_RES};
 use super::{IdentError, Record};
 use nalgebra::Complex;
-use qube_plant::freqest::{frequency_response, wrap_pi, FreqEstSettings, FreqPoint};
+use qube_plant::angle::wrap_pi;
+use qube_plant::freqest::{frequency_response, FreqEstSettings, ToneResponse};
 use qube_plant::lti::{linear_response, zoh_factor};
 use qube_plant::Params;
 use serde::Serialize;
@@ -32,9 +33,9 @@ pub struct OpenLoopPoint {
     /// Frequency [rad/s].
     pub w: f64,
     /// Measured `theta / V` at `w`.
-    pub theta: FreqPoint,
+    pub theta: ToneResponse,
     /// Measured `alpha / V` at `w`.
-    pub alpha: FreqPoint,
+    pub alpha: ToneResponse,
     /// Model gain \[dB\] and phase \[deg\] (phase unwrapped near the measured one).
     pub model_theta_db: f64,
     /// Model phase of `theta / V` \[deg\], unwrapped near the measured one.
@@ -174,7 +175,7 @@ pub struct ClosedLoopPoint {
     /// Frequency [rad/s].
     pub w: f64,
     /// Measured `theta / theta_ref` at `w`.
-    pub measured: FreqPoint,
+    pub measured: ToneResponse,
     /// Model gain \[dB\] and phase \[deg\], when a model was given.
     pub model_db: Option<f64>,
     /// Model phase \[deg\] (`None` without a model).

@@ -16,8 +16,9 @@
 //!
 //! Both estimate the ratio `Y/U` of the complex amplitudes, so the input amplitude and phase
 //! need not be known. Phases are radians in `(-pi, pi]`; compare with a model by wrapping the
-//! difference ([`wrap_pi`]).
+//! difference ([`crate::angle::wrap_pi`]).
 
+use crate::angle::wrap_pi;
 use nalgebra::{Complex, Matrix4, Vector4};
 use std::f64::consts::PI;
 
@@ -106,9 +107,11 @@ impl Default for FreqEstSettings {
     }
 }
 
-/// Gain and phase of one output relative to the input at one frequency.
+/// Gain and phase of one output relative to the input at one frequency, as measured from a
+/// tone, with the amplitudes that judge the measurement. Its point on a Bode plot, in the form
+/// the model's responses take, is [`ToneResponse::point`] (a [`crate::lti::FreqPoint`]).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct FreqPoint {
+pub struct ToneResponse {
     /// Angular frequency [rad/s].
     pub w: f64,
     /// `|Y| / |U|`.
@@ -124,7 +127,7 @@ pub struct FreqPoint {
     pub out_residual_rms: f64,
 }
 
-impl FreqPoint {
+impl ToneResponse {
     /// Gain `20 log10 |Y/U|` \[dB\], the Bode magnitude.
     pub fn gain_db(&self) -> f64 {
         20.0 * self.gain.log10()
@@ -133,15 +136,18 @@ impl FreqPoint {
     pub fn phase_deg(&self) -> f64 {
         self.phase.to_degrees()
     }
-}
-
-/// Wrap an angle to `(-pi, pi]`.
-pub fn wrap_pi(a: f64) -> f64 {
-    let mut r = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if r <= -PI {
-        r += 2.0 * PI;
+    /// The measured `Y/U` as a point of a frequency response, comparable with the model's
+    /// ([`crate::lti::Ss::bode`]); the phase stays wrapped to `(-pi, pi]`.
+    pub fn point(&self) -> crate::lti::FreqPoint {
+        let g = Complex::from_polar(self.gain, self.phase);
+        crate::lti::FreqPoint {
+            omega: self.w,
+            re: g.re,
+            im: g.im,
+            mag_db: self.gain_db(),
+            phase_deg: self.phase_deg(),
+        }
     }
-    r
 }
 
 fn check(t: &[f64], y: &[f64]) -> Result<(), FreqEstError> {
@@ -335,7 +341,7 @@ pub fn frequency_response(
     u: &[f64],
     y: &[f64],
     s: &FreqEstSettings,
-) -> Result<FreqPoint, FreqEstError> {
+) -> Result<ToneResponse, FreqEstError> {
     check(t, u)?;
     check(t, y)?;
     let i0 = t.partition_point(|&ti| ti < s.t_settle);
@@ -361,7 +367,7 @@ pub fn frequency_response(
             if fu.amplitude <= 0.0 {
                 return Err(FreqEstError::NoInput(w));
             }
-            Ok(FreqPoint {
+            Ok(ToneResponse {
                 w,
                 gain: fy.amplitude / fu.amplitude,
                 phase: wrap_pi(fy.phase - fu.phase),
@@ -398,7 +404,7 @@ pub fn frequency_response(
                 let e = yi - my - z.re;
                 ss += e * e;
             }
-            Ok(FreqPoint {
+            Ok(ToneResponse {
                 w,
                 gain: ratio.norm(),
                 phase: wrap_pi(ratio.arg()),
@@ -435,18 +441,6 @@ mod tests {
             .map(|&t| quant(g * (w * t + 0.3 + phi).sin() + 0.05 + 0.002 * t + nd.sample(&mut rng)))
             .collect();
         (t, u, y)
-    }
-
-    #[test]
-    fn wrap_is_in_range() {
-        for a in [-7.0, -PI, -1.0, 0.0, 1.0, PI, 4.0, 13.0] {
-            let r = wrap_pi(a);
-            assert!(r > -PI && r <= PI);
-            assert!(
-                ((a - r) / (2.0 * PI)).fract().abs() < 1e-12
-                    || ((a - r) / (2.0 * PI)).fract().abs() > 1.0 - 1e-12
-            );
-        }
     }
 
     #[test]
@@ -500,6 +494,34 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_measured_tone_is_the_models_point_of_the_response() {
+        // y = G u for G = 2 / (s + 3) simulated exactly (steady-state sine): the measured
+        // point equals the model's frequency-response point.
+        let g = crate::lti::Tf::new(vec![2.0], vec![1.0, 3.0]).unwrap();
+        let w = 4.0;
+        let gj = g.freq(w);
+        let t: Vec<f64> = (0..4000).map(|i| i as f64 * 1e-3).collect();
+        let u: Vec<f64> = t.iter().map(|&t| (w * t).sin()).collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|&t| gj.norm() * (w * t + gj.arg()).sin())
+            .collect();
+        let s = FreqEstSettings {
+            w: Some(w),
+            ..FreqEstSettings::default()
+        };
+        let p = frequency_response(&t, &u, &y, &s).unwrap().point();
+        let model = g.to_ss().unwrap().bode(&[w]).unwrap()[0];
+        assert_eq!(p.omega, model.omega);
+        assert!(
+            (p.re - model.re).abs() < 1e-9 && (p.im - model.im).abs() < 1e-9,
+            "{p:?} {model:?}"
+        );
+        assert!((p.mag_db - model.mag_db).abs() < 1e-8);
+        assert!((p.phase_deg - model.phase_deg).abs() < 1e-7);
     }
 
     #[test]

@@ -7,6 +7,7 @@
 //! log format and its one reader ([`log`]).
 
 #![warn(missing_docs)]
+pub mod angle;
 pub mod device;
 pub mod files;
 pub mod freqest;

@@ -259,17 +259,10 @@ pub struct Transition {
     pub reason: Reason,
 }
 
-/// Wrap an angle to `[-pi, pi)`.
-#[inline]
-pub fn wrap_pi(a: f64) -> f64 {
-    use std::f64::consts::{PI, TAU};
-    a - TAU * ((a + PI) / TAU).floor()
-}
-
 /// Distance of the pendulum angle from upright, wrapped to `[-pi, pi)` (0 = upright).
 #[inline]
 pub fn alpha_up(alpha: f64) -> f64 {
-    wrap_pi(alpha - std::f64::consts::PI)
+    qube_plant::angle::wrap_pi_closed_below(alpha - std::f64::consts::PI)
 }
 
 #[cfg(test)]
@@ -279,12 +272,11 @@ mod tests {
 
     #[test]
     fn wrap_and_alpha_up() {
-        assert!((wrap_pi(3.0 * PI + 0.1) - (-PI + 0.1)).abs() < 1e-12);
-        assert!((wrap_pi(-0.2) + 0.2).abs() < 1e-15);
         assert!((alpha_up(PI + 0.1) - 0.1).abs() < 1e-12);
         assert!((alpha_up(-PI - 0.1) + 0.1).abs() < 1e-12);
         assert!((alpha_up(3.0 * PI - 0.05) + 0.05).abs() < 1e-12);
-        assert!((alpha_up(0.0).abs() - PI).abs() < 1e-12);
+        // Hanging exactly down reads -pi (the `[-pi, pi)` convention logs and controllers keep).
+        assert_eq!(alpha_up(0.0), -PI);
     }
 
     #[test]

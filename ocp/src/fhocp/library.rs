@@ -83,16 +83,7 @@ impl Frame {
     }
 }
 
-/// `a` wrapped to `(-pi, pi]`.
-#[inline]
-pub fn wrap_pi(a: f64) -> f64 {
-    let w = a - 2.0 * PI * (a / (2.0 * PI)).round();
-    if w <= -PI {
-        w + 2.0 * PI
-    } else {
-        w
-    }
-}
+pub use qube_plant::angle::wrap_pi;
 
 /// The upright `alpha = pi + 2 pi k` nearest to `alpha`.
 #[inline]

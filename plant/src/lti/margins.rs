@@ -1,6 +1,7 @@
 //! Gain and phase margins of any loop given as `omega -> L(j omega)`.
 
 use super::{LinearError, C64};
+use crate::angle::wrap_pi;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -52,16 +53,6 @@ pub struct Margins {
     pub gain_margin_db: Option<f64>,
     /// Where that gain margin occurs \[rad/s\].
     pub phase_crossover: Option<f64>,
-}
-
-pub(crate) fn wrap_pi(x: f64) -> f64 {
-    // to (-pi, pi]
-    let y = x - 2.0 * PI * (x / (2.0 * PI)).round();
-    if y <= -PI {
-        y + 2.0 * PI
-    } else {
-        y
-    }
 }
 
 /// Gain and phase margins of the loop `L(j omega)` given as a closure, searched on a log grid

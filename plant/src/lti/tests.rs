@@ -1,9 +1,9 @@
-use super::margins::wrap_pi;
 use super::poly::*;
 use super::*;
+use crate::angle::wrap_pi;
 use crate::model::Model;
 use crate::params::Params;
-use nalgebra::Vector4;
+use nalgebra::{DMatrix, Vector4};
 
 fn model() -> Model {
     Model::new(&Params::default())

@@ -87,7 +87,7 @@
 //! and `B_r` between the design model and the simulated plant.
 
 use super::{sat, ControlInput, Controller, Outcome};
-use crate::types::wrap_pi;
+use crate::types::alpha_up;
 use qube_plant::{Model, Params, State};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::FRAC_PI_2;
@@ -263,7 +263,7 @@ impl EnergySwingUp {
     /// (module docs). Called once per update with the estimate.
     #[inline]
     fn adapt(&mut self, x: &State) {
-        let au = wrap_pi(x[1] - std::f64::consts::PI);
+        let au = alpha_up(x[1]);
         let ad = x[3];
         if let Some((au0, ad0)) = self.prev {
             let upper = au.abs() < FRAC_PI_2 && au0.abs() < FRAC_PI_2;

@@ -206,7 +206,9 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         let o = self.mpc.feedback(&input.x);
         if input.x.iter().all(|v| v.is_finite()) {
             let e_th = (input.x[0] - xr[0]).abs().to_degrees();
-            let e_al = crate::types::wrap_pi(input.x[1] - xr[1]).abs().to_degrees();
+            let e_al = qube_plant::angle::wrap_pi(input.x[1] - xr[1])
+                .abs()
+                .to_degrees();
             self.stats.track_theta.add(e_th * TRACK_SCALE);
             self.stats.track_alpha.add(e_al * TRACK_SCALE);
         }
