@@ -44,46 +44,15 @@
 use crate::kalman::{
     report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_EKF, REPORT_Q_KF, REPORT_R,
 };
-use crate::linalg::C64;
 use crate::lqr::{report_place_poles, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_Q, REPORT_LQR_R};
 use crate::pid::{PidGains, PidSpec};
 use qube_plant::limits::{short, Limit, OutOfRange};
+use qube_plant::lti::C64;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// Errors from loading or validating a design file.
-#[derive(Debug, thiserror::Error)]
-pub enum DesignFileError {
-    /// The file could not be read (or is not a regular file, or is too large).
-    #[error(transparent)]
-    Read(#[from] qube_plant::files::ReadError),
-    /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
-    Io {
-        /// The design file.
-        file: PathBuf,
-        /// The operating system's error.
-        #[source]
-        source: std::io::Error,
-    },
-    /// TOML syntax error, unknown key or wrong type.
-    #[error("{file}: {message}")]
-    Parse {
-        /// The design file.
-        file: PathBuf,
-        /// The TOML error (line, key, problem).
-        message: String,
-    },
-    /// A value outside its documented range (the message names table, key, value, range).
-    #[error("{file}: {source}")]
-    Invalid {
-        /// The design file.
-        file: PathBuf,
-        /// Which key is out of its range, with value and range.
-        #[source]
-        source: Box<OutOfRange>,
-    },
-}
+/// Errors from loading or validating a design file (the one settings-file error).
+pub type DesignFileError = qube_plant::files::SettingsError;
 
 /// LQR weights.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -331,10 +300,8 @@ impl DesignSpec {
 
     /// Parse and validate a TOML document; `file` names the source in errors.
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, DesignFileError> {
-        let f: DesignFile = toml::from_str(text).map_err(|e| DesignFileError::Parse {
-            file: file.to_path_buf(),
-            message: qube_plant::params::toml_error_line(&e),
-        })?;
+        let f: DesignFile = toml::from_str(text)
+            .map_err(|e| DesignFileError::parse(file, qube_plant::params::toml_error_line(&e)))?;
         let s = Self::from_file(f);
         s.validate(file)?;
         Ok(s)
@@ -355,10 +322,8 @@ impl DesignSpec {
     /// Check every value against its documented range ([`qube_plant::limits`]); the error
     /// names the file, the table, the key, the value in short form and the allowed range.
     pub fn validate(&self, file: &Path) -> Result<(), DesignFileError> {
-        self.check().map_err(|source| DesignFileError::Invalid {
-            file: file.to_path_buf(),
-            source: Box::new(source),
-        })
+        self.check()
+            .map_err(|source| DesignFileError::invalid(file, source))
     }
 
     /// [`DesignSpec::validate`] without a file: the first key out of its range.

@@ -201,6 +201,55 @@ pub fn write_file(path: &Path, bytes: impl AsRef<[u8]>) -> Result<(), WriteError
     })
 }
 
+/// Errors of a settings file (TOML with documented ranges: parameters, design files, FHOCP
+/// problems), written once for every crate that reads one: the file could not be read (or
+/// written), its TOML does not parse, or a value is out of its range. Every message names
+/// the file.
+#[derive(Debug, thiserror::Error)]
+pub enum SettingsError {
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// The file could not be written.
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
+    #[error("{file}: {message}")]
+    Parse {
+        /// The settings file.
+        file: PathBuf,
+        /// The TOML error (line, key, problem).
+        message: String,
+    },
+    /// A value outside its documented range (the message names table, key, value, range).
+    #[error("{file}: {source}")]
+    Invalid {
+        /// The settings file.
+        file: PathBuf,
+        /// Which key is out of its range, with value and range.
+        #[source]
+        source: Box<crate::limits::OutOfRange>,
+    },
+}
+
+impl SettingsError {
+    /// A parse error of `file`.
+    pub fn parse(file: &Path, message: String) -> Self {
+        Self::Parse {
+            file: file.to_path_buf(),
+            message,
+        }
+    }
+
+    /// A value of `file` out of its range.
+    pub fn invalid(file: &Path, source: crate::limits::OutOfRange) -> Self {
+        Self::Invalid {
+            file: file.to_path_buf(),
+            source: Box::new(source),
+        }
+    }
+}
+
 /// A TOML document that does not deserialise: where and what.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{}", self.render())]

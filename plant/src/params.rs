@@ -6,35 +6,10 @@
 
 use crate::limits::{plant as lim, short, Limit, OutOfRange};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// Errors from loading, parsing or validating a parameter file.
-#[derive(Debug, thiserror::Error)]
-pub enum ParamsError {
-    /// The file could not be read (or is not a regular file, or is too large).
-    #[error(transparent)]
-    Read(#[from] crate::files::ReadError),
-    /// The file could not be written.
-    #[error(transparent)]
-    Write(#[from] crate::files::WriteError),
-    /// TOML syntax error, unknown key, missing key or wrong type (the message names the key).
-    #[error("{file}: {message}")]
-    Parse {
-        /// The params file.
-        file: PathBuf,
-        /// The TOML error (line, key, problem).
-        message: String,
-    },
-    /// A value is outside its physical range (the message names key, value and range).
-    #[error("{file}: {source}")]
-    Invalid {
-        /// The params file.
-        file: PathBuf,
-        /// Which key is out of its range, with value and range.
-        #[source]
-        source: Box<OutOfRange>,
-    },
-}
+/// Errors from loading, parsing or validating a parameter file (the one settings-file error).
+pub type ParamsError = crate::files::SettingsError;
 
 /// Every physical constant of the rig, SI units.
 ///
@@ -169,10 +144,8 @@ impl Params {
 
     /// Parse a TOML document; `file` names the source in error messages.
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ParamsError> {
-        let p: Params = crate::files::from_toml(text).map_err(|e| ParamsError::Parse {
-            file: file.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        let p: Params =
+            crate::files::from_toml(text).map_err(|e| ParamsError::parse(file, e.to_string()))?;
         p.validate(file)?;
         Ok(p)
     }
@@ -199,10 +172,8 @@ impl Params {
     /// Check every value against its physical range ([`Params::limits`]); the error names
     /// the file, the key, the value and the allowed range.
     pub fn validate(&self, file: &Path) -> Result<(), ParamsError> {
-        self.check().map_err(|source| ParamsError::Invalid {
-            file: file.to_path_buf(),
-            source: Box::new(source),
-        })
+        self.check()
+            .map_err(|source| ParamsError::invalid(file, source))
     }
 
     /// [`Params::validate`] without a file: the first key out of its range.

@@ -37,41 +37,10 @@ use nalgebra::Vector4;
 use qube_plant::limits::{short, Limit, OutOfRange};
 use qube_plant::{Model, Params};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// Errors from loading or validating a problem file.
-#[derive(Debug, thiserror::Error)]
-pub enum ProblemError {
-    /// The file could not be read (or is not a regular file, or is too large).
-    #[error(transparent)]
-    Read(#[from] qube_plant::files::ReadError),
-    /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
-    Io {
-        /// The problem file.
-        file: PathBuf,
-        /// The operating system's error.
-        #[source]
-        source: std::io::Error,
-    },
-    /// TOML syntax error, unknown key or wrong type.
-    #[error("{file}: {message}")]
-    Parse {
-        /// The problem file.
-        file: PathBuf,
-        /// The TOML error (line, key, problem).
-        message: String,
-    },
-    /// A value outside its documented range (the message names table, key, value, range).
-    #[error("{file}: {source}")]
-    Invalid {
-        /// The problem file.
-        file: PathBuf,
-        /// Which key is out of its range, with value and range.
-        #[source]
-        source: Box<OutOfRange>,
-    },
-}
+/// Errors from loading or validating a problem file (the one settings-file error).
+pub type ProblemError = qube_plant::files::SettingsError;
 
 /// Running-cost weights on `(x - target)^2` and `V^2`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -223,10 +192,8 @@ impl Default for Problem {
 impl Problem {
     /// Parse and validate TOML; `file` names the source in errors.
     pub fn from_toml_str(text: &str, file: &Path) -> Result<Self, ProblemError> {
-        let p: Problem = toml::from_str(text).map_err(|e| ProblemError::Parse {
-            file: file.to_path_buf(),
-            message: qube_plant::params::toml_error_line(&e),
-        })?;
+        let p: Problem = toml::from_str(text)
+            .map_err(|e| ProblemError::parse(file, qube_plant::params::toml_error_line(&e)))?;
         p.validate(file)?;
         Ok(p)
     }
@@ -248,10 +215,8 @@ impl Problem {
     /// travel, a grid whose NLP fits in memory and solves in minutes. The error names the
     /// file, the table, the key, the value in short form and the allowed range.
     pub fn validate(&self, file: &Path) -> Result<(), ProblemError> {
-        self.check().map_err(|source| ProblemError::Invalid {
-            file: file.to_path_buf(),
-            source: Box::new(source),
-        })
+        self.check()
+            .map_err(|source| ProblemError::invalid(file, source))
     }
 
     /// [`Problem::validate`] without a file: the first key out of its range.
