@@ -9,7 +9,8 @@
 //! repository root) prints the run's summary line and the campaign's success count.
 
 use qube_campaign::{self as campaign, Campaign};
-use qube_mpc::lqr::{lqr, LinearPlant};
+use qube_mpc::lqr::lqr;
+use qube_plant::lti::LinearPlant;
 use qube_plant::State;
 use qube_runtime::control::{ControlInput, Controller, Outcome};
 use qube_runtime::runner::{run_engine_on, RunOptions};

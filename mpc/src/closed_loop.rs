@@ -27,9 +27,9 @@
 //! the section-7 PID) in deviation coordinates; saturation and the anti-windup freezing are
 //! inactive for the small sines of a frequency validation.
 
-use crate::lqr::LinearPlant;
 use crate::pid::PidGains;
 use nalgebra::{Complex, DMatrix, DVector, Matrix4x2};
+use qube_plant::lti::LinearPlant;
 use qube_plant::lti::{StateSpace, StateSpaceError};
 
 /// How the controller gets the state.
@@ -619,7 +619,7 @@ mod tests {
         let gains = PidGains::REPORT;
         let l = ArmLoop::new(p, LoopEstimator::Exact, LoopController::Pid { gains });
         let (sd, sc) = (l.discrete().unwrap(), l.continuous().unwrap());
-        let tf = crate::pid::TransferFunction::theta_over_v_down(&prm).unwrap();
+        let tf = crate::pid::theta_over_v_down(&prm).unwrap();
         for w in [0.5, 2.0, 6.0] {
             let lw = gains.loop_at(&tf, Complex::new(0.0, w));
             let want = lw / (1.0 + lw);

@@ -8,11 +8,12 @@ use crate::estimators::{
     DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
 };
 use crate::kalman::{self, mat4, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
-use crate::linalg::C64;
-use crate::lqr::{self, Gain, LinearPlant};
-use crate::pid::{self, PidAnalysis, PidGains, TransferFunction};
+use crate::lqr::{self, Gain};
+use crate::pid::{self, PidAnalysis, PidGains};
 use crate::spec::DesignSpec;
 use nalgebra::{Matrix2, Vector4};
+use qube_plant::lti::LinearPlant;
+use qube_plant::lti::C64;
 use qube_plant::Params;
 use serde::Serialize;
 
@@ -77,7 +78,7 @@ impl Designs {
         let place_poles = DesignSpec::poles(&spec.place.poles);
         let obs_poles = DesignSpec::poles(&spec.luenberger.poles);
         let q_kf = mat4(&spec.kalman.q);
-        let g = TransferFunction::theta_over_v_down(p).map_err(ctx("pid_design"))?;
+        let g = pid::theta_over_v_down(p).map_err(ctx("pid_design"))?;
         let pid_design = pid::design_ifb(&g, &spec.pid_spec).map_err(ctx("pid_design"))?;
         Ok(Self {
             lqr: lqr::lqr(&plant, &l.q, l.r).map_err(ctx("lqr"))?,

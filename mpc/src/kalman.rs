@@ -4,14 +4,15 @@
 //!
 //! Outputs are the two encoder angles, `C = [[1, 0, 0, 0], [0, 1, 0, 0]]`.
 
-use crate::linalg::C64;
-use crate::lqr::{dm, DesignError, LinearPlant};
+use crate::lqr::{dm, DesignError};
 use crate::place::place_observer;
 use crate::riccati::{care, dare};
 use nalgebra::{
     DMatrix, Matrix2, Matrix2x5, Matrix4, Matrix4x2, Matrix5, Matrix5x2, Vector4, Vector5,
 };
 use qube_plant::integrate::{steps, Method};
+use qube_plant::lti::LinearPlant;
+use qube_plant::lti::C64;
 use qube_plant::{Model, State};
 
 /// The report's measurement-noise covariance (8.2.3): the encoder quantisation variance
@@ -413,7 +414,7 @@ pub fn generative_q_nonlinear(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::linalg::pole_mismatch;
+    use qube_plant::lti::pole_mismatch;
     use qube_plant::Params;
     use rand::{Rng, SeedableRng};
 
@@ -438,12 +439,13 @@ mod tests {
         let want = report_luenberger_poles();
         let g = luenberger(&plant, &want).unwrap();
         let acl = plant.a - g.l * plant.c;
-        let ev = crate::linalg::eigenvalues(&dm(&acl)).unwrap();
+        let ev = qube_plant::lti::eig_by_real_part(&dm(&acl)).unwrap();
         assert!(pole_mismatch(&ev, &want) < 1e-6, "{ev:?}");
         let d = luenberger_discrete(&plant, &want).unwrap();
         let z: Vec<C64> = want.iter().map(|s| (s * plant.ts).exp()).collect();
-        let ev = crate::linalg::eigenvalues(&dm(&(plant.ad - plant.ad * d.l_current * plant.c)))
-            .unwrap();
+        let ev =
+            qube_plant::lti::eig_by_real_part(&dm(&(plant.ad - plant.ad * d.l_current * plant.c)))
+                .unwrap();
         assert!(pole_mismatch(&ev, &z) < 1e-6, "{ev:?}");
     }
 

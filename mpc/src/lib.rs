@@ -14,7 +14,6 @@ pub mod closed_loop;
 pub mod design;
 pub mod estimators;
 pub mod kalman;
-pub mod linalg;
 pub mod lqr;
 pub mod ltv;
 pub mod pid;

@@ -11,12 +11,10 @@
 //! holds the arm against the cable stiffness, so `z` settles at `-u_ss / k_z`. (Controllers
 //! that integrate `theta - theta_ref` instead must flip the sign of `k_z`.)
 
-use crate::linalg::C64;
 use crate::place::{place, PlaceError};
 use crate::riccati::{care, dare, RiccatiError};
-use nalgebra::{DMatrix, Matrix2x4, Matrix4, RowVector4, SMatrix, Vector4};
-use qube_plant::{Model, Params};
-use std::f64::consts::PI;
+use nalgebra::{DMatrix, RowVector4, SMatrix};
+use qube_plant::lti::{LinearPlant, C64};
 
 /// Errors of a state-feedback or observer design.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -33,74 +31,6 @@ pub enum DesignError {
     /// The linearisation or its discretisation could not be computed (bounded numerics).
     #[error(transparent)]
     Numeric(#[from] qube_plant::lti::NumericError),
-}
-
-/// A linearisation `x_dot = A dx + B du`, `y = C dx` about an equilibrium, with its ZOH
-/// discretisation at the parameters' sample time.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LinearPlant {
-    /// The equilibrium state (`[0, pi, 0, 0]` upright, `0` down).
-    pub x_eq: Vector4<f64>,
-    /// Continuous state matrix `A` of the linearisation.
-    pub a: Matrix4<f64>,
-    /// Continuous input vector `B` [per V].
-    pub b: Vector4<f64>,
-    /// The two encoder outputs `[theta, alpha]`.
-    pub c: Matrix2x4<f64>,
-    /// Sample time of the discretisation.
-    pub ts: f64,
-    /// ZOH-discretised `Ad = exp(A Ts)`.
-    pub ad: Matrix4<f64>,
-    /// ZOH-discretised input vector `Bd`.
-    pub bd: Vector4<f64>,
-}
-
-impl LinearPlant {
-    /// Linearise the nonlinear model about `[0, alpha_eq, 0, 0]` with `u = 0` (analytic
-    /// Jacobians, `qube_plant::lti::LinearModel`), discretise with exact ZOH at `p.Ts`.
-    /// Parameters whose matrices overflow are an error, never a hang.
-    pub fn at(p: &Params, alpha_eq: f64) -> Result<Self, qube_plant::lti::NumericError> {
-        let x_eq = Vector4::new(0.0, alpha_eq, 0.0, 0.0);
-        let lin = qube_plant::lti::LinearModel::linearize(&Model::new(p), &x_eq, 0.0);
-        let (a, b) = (lin.a, lin.b);
-        let (ad, bd) = qube_plant::integrate::zoh_siso(&a, &b, p.Ts)?;
-        let c = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
-        Ok(Self {
-            x_eq,
-            a,
-            b,
-            c,
-            ts: p.Ts,
-            ad,
-            bd,
-        })
-    }
-
-    /// The upright equilibrium `alpha = pi`.
-    pub fn upright(p: &Params) -> Result<Self, qube_plant::lti::NumericError> {
-        Self::at(p, PI)
-    }
-
-    /// The hanging equilibrium `alpha = 0`.
-    pub fn down(p: &Params) -> Result<Self, qube_plant::lti::NumericError> {
-        Self::at(p, 0.0)
-    }
-
-    /// Open-loop poles (eigenvalues of `A`).
-    pub fn poles(&self) -> Vec<C64> {
-        crate::linalg::eigenvalues(&dm(&self.a)).unwrap_or_default()
-    }
-
-    /// The integral-extended pair `(A5, B5)`: `z_dot = theta_ref - theta`, i.e. the fifth row
-    /// of `A5` is `[-1, 0, 0, 0, 0]` in deviation coordinates.
-    pub fn integral_extended(&self) -> (DMatrix<f64>, DMatrix<f64>) {
-        let mut a5 = DMatrix::<f64>::zeros(5, 5);
-        a5.view_mut((0, 0), (4, 4)).copy_from(&self.a);
-        a5[(4, 0)] = -1.0;
-        let mut b5 = DMatrix::<f64>::zeros(5, 1);
-        b5.view_mut((0, 0), (4, 1)).copy_from(&self.b);
-        (a5, b5)
-    }
 }
 
 /// Copy a fixed-size matrix into a `DMatrix`.
@@ -149,7 +79,8 @@ fn to_gain<const N: usize>(k: &DMatrix<f64>, poles: Vec<C64>) -> Gain<N> {
 /// `K = [-1.1002, 18.5731, -0.3100, 1.4081]` and a stable closed loop.
 ///
 /// ```
-/// use qube_mpc::lqr::{lqr, LinearPlant, REPORT_LQR_Q, REPORT_LQR_R};
+/// use qube_mpc::lqr::{lqr, REPORT_LQR_Q, REPORT_LQR_R};
+/// use qube_plant::lti::LinearPlant;
 /// let plant = LinearPlant::upright(&qube_plant::Params::default()).unwrap();
 /// let g = lqr(&plant, &REPORT_LQR_Q, REPORT_LQR_R).unwrap();
 /// for (k, want) in g.k.iter().zip([-1.1002, 18.5731, -0.3100, 1.4081]) {
@@ -200,7 +131,8 @@ pub fn lqr_integral(
 /// `A - B K` are the wanted ones.
 ///
 /// ```
-/// use qube_mpc::lqr::{place_state, report_place_poles, LinearPlant};
+/// use qube_mpc::lqr::{place_state, report_place_poles};
+/// use qube_plant::lti::LinearPlant;
 /// let plant = LinearPlant::upright(&qube_plant::Params::default()).unwrap();
 /// let wanted = report_place_poles();
 /// let g = place_state(&plant, &wanted).unwrap();
@@ -245,7 +177,9 @@ pub fn as_row(g: &Gain<4>) -> RowVector4<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::linalg::pole_mismatch;
+    use nalgebra::Matrix4;
+    use qube_plant::lti::pole_mismatch;
+    use qube_plant::Params;
 
     fn c(re: f64, im: f64) -> C64 {
         C64::new(re, im)
@@ -324,7 +258,7 @@ mod tests {
         let cost = |k: &RowVector4<f64>| {
             let acl = dm(&(plant.a - plant.b * k));
             let w = &q + dm(&(k.transpose() * k));
-            let x = crate::linalg::lyap_continuous(&acl, &w).unwrap();
+            let x = qube_plant::lti::lyap_continuous(&acl, &w).unwrap();
             x.trace()
         };
         let j0 = cost(&g.k);
@@ -348,7 +282,7 @@ mod tests {
         for _ in 0..30 {
             let acl = dm(&(plant.a - plant.b * k));
             let w = &q + dm(&(k.transpose() * k));
-            let x = crate::linalg::lyap_continuous(&acl, &w).unwrap();
+            let x = qube_plant::lti::lyap_continuous(&acl, &w).unwrap();
             let xb = &x * dm(&plant.b);
             k = RowVector4::from_iterator(xb.iter().copied());
         }

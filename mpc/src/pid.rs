@@ -25,10 +25,10 @@
 //! what they do: closed-loop dominant poles -1.258 +- 10.990i (the report rounds to
 //! -1.24 +- 11i).
 
-use crate::linalg::{charpoly, poly_add, poly_eval, poly_mul, poly_roots, sort_poles, C64};
-use crate::lqr::{dm, LinearPlant};
-use nalgebra::{Matrix4, RowVector4};
-use qube_plant::Params;
+use qube_plant::lti::{
+    poly_add, poly_mul, poly_roots, sort_by_real_part, LinearModel, NumericError, Output, Tf, C64,
+};
+use qube_plant::{Model, Params};
 
 /// Errors of the PID design or analysis.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -49,47 +49,11 @@ pub enum PidError {
     NoSolution(String),
 }
 
-/// A rational transfer function, coefficients highest power first.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TransferFunction {
-    /// Numerator coefficients, highest power of `s` first.
-    pub num: Vec<f64>,
-    /// Denominator coefficients, highest power of `s` first.
-    pub den: Vec<f64>,
-}
-
-impl TransferFunction {
-    /// `c (s I - A)^-1 b` via `num = det(sI - A + b c) - det(sI - A)`.
-    pub fn from_state_space(
-        a: &Matrix4<f64>,
-        b: &nalgebra::Vector4<f64>,
-        c: &RowVector4<f64>,
-    ) -> Self {
-        let den = charpoly(&dm(a));
-        let pert = charpoly(&dm(&(a - b * c)));
-        let num: Vec<f64> = pert.iter().zip(&den).map(|(p, d)| p - d).collect();
-        Self { num, den }
-    }
-
-    /// `theta / V` of the model linearised hanging down.
-    pub fn theta_over_v_down(p: &Params) -> Result<Self, qube_plant::lti::NumericError> {
-        let lin = LinearPlant::down(p)?;
-        Ok(Self::from_state_space(
-            &lin.a,
-            &lin.b,
-            &RowVector4::new(1.0, 0.0, 0.0, 0.0),
-        ))
-    }
-
-    /// The frequency response at complex `s`.
-    pub fn eval(&self, s: C64) -> C64 {
-        poly_eval(&self.num, s) / poly_eval(&self.den, s)
-    }
-
-    /// Zeros (roots of the numerator).
-    pub fn zeros(&self) -> Vec<C64> {
-        poly_roots(&self.num).unwrap_or_default()
-    }
+/// `theta / V` of the model linearised hanging down, from its zeros, poles and high-frequency
+/// gain ([`qube_plant::lti::Ss::tf`]), not from the difference of two characteristic polynomials (which cancels
+/// in its leading coefficients).
+pub fn theta_over_v_down(p: &Params) -> Result<Tf, NumericError> {
+    LinearModel::down(&Model::new(p)).siso(Output::Theta).tf()
 }
 
 /// PID gains in the report's parallel notation, plus the derivative-filter factor `N`.
@@ -141,7 +105,7 @@ impl PidGains {
     }
 
     /// The report's loop transfer function `L(s)` (IFB form) at `s`.
-    pub fn loop_at(&self, g: &TransferFunction, s: C64) -> C64 {
+    pub fn loop_at(&self, g: &Tf, s: C64) -> C64 {
         let (kp, ti, td, n) = (self.kp, self.ti(), self.td(), self.n);
         let gs = g.eval(s);
         let pi = kp * (1.0 + s * ti) / (s * ti);
@@ -150,7 +114,7 @@ impl PidGains {
     }
 
     /// Closed-loop characteristic polynomial: `d s Ti (1 + s Td/N) + n [Kp (1 + s Ti)(1 + s Td/N) + Kp Td Ti s^2]`.
-    pub fn closed_loop_poly(&self, g: &TransferFunction) -> Vec<f64> {
+    pub fn closed_loop_poly(&self, g: &Tf) -> Vec<f64> {
         let (kp, ti, td, n) = (self.kp, self.ti(), self.td(), self.n);
         let lhs = poly_mul(&g.den, &[ti * td / n, ti, 0.0]);
         let ctrl = poly_add(
@@ -221,7 +185,7 @@ fn phase_margin(l: C64) -> f64 {
 }
 
 /// Crossover, phase margin and closed-loop poles of the IFB loop with the given gains.
-pub fn analyse(g: &TransferFunction, gains: &PidGains) -> Result<PidAnalysis, PidError> {
+pub fn analyse(g: &Tf, gains: &PidGains) -> Result<PidAnalysis, PidError> {
     gains.validate()?;
     let lw = |w: f64| gains.loop_at(g, C64::new(0.0, w));
     let cross = crossings(|w| lw(w).norm().ln());
@@ -230,7 +194,7 @@ pub fn analyse(g: &TransferFunction, gains: &PidGains) -> Result<PidAnalysis, Pi
         hi: SCAN_HI,
     })?;
     let mut poles = poly_roots(&gains.closed_loop_poly(g)).unwrap_or_default();
-    sort_poles(&mut poles);
+    sort_by_real_part(&mut poles);
     let rightmost = |v: &mut Vec<C64>| {
         v.sort_by(|a, b| b.re.partial_cmp(&a.re).unwrap_or(std::cmp::Ordering::Equal));
     };
@@ -311,7 +275,7 @@ fn gains_from(kp: f64, td: f64, spec: &PidSpec) -> PidGains {
 /// with `x = wc Td`, `r = Ti/Td`, the PID phase is `atan(x - 1/(r x))`, so
 /// `x = (tan phi + sqrt(tan^2 phi + 4/r)) / 2` with `phi = phi_m - 180 deg - arg G(j wc)`, and
 /// `Kp = 1 / (|G(j wc)| sqrt(1 + (x - 1/(r x))^2))`.
-pub fn design_ideal(g: &TransferFunction, spec: &PidSpec) -> Result<PidGains, PidError> {
+pub fn design_ideal(g: &Tf, spec: &PidSpec) -> Result<PidGains, PidError> {
     spec.validate()?;
     let wc = spec.crossover_rad_s;
     let gj = g.eval(C64::new(0.0, wc));
@@ -340,7 +304,7 @@ pub fn design_ideal(g: &TransferFunction, spec: &PidSpec) -> Result<PidGains, Pi
 /// `|L(j wc)| = 1`, `arg L(j wc) = phi_m - 180 deg` for `(Kp, Td)` by Newton's method on
 /// `(ln Kp, ln Td)`, started from [`design_ideal`]. The result meets the spec exactly (checked
 /// by [`analyse`]).
-pub fn design_ifb(g: &TransferFunction, spec: &PidSpec) -> Result<PidGains, PidError> {
+pub fn design_ifb(g: &Tf, spec: &PidSpec) -> Result<PidGains, PidError> {
     let start = design_ideal(g, spec)?;
     let wc = C64::new(0.0, spec.crossover_rad_s);
     let target = C64::new(0.0, (spec.phase_margin_deg - 180.0).to_radians());
@@ -396,10 +360,11 @@ pub fn design_ifb(g: &TransferFunction, spec: &PidSpec) -> Result<PidGains, PidE
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::linalg::pole_mismatch;
+    use qube_plant::lti::pole_mismatch;
+    use qube_plant::lti::LinearPlant;
 
-    fn g() -> TransferFunction {
-        TransferFunction::theta_over_v_down(&Params::default()).unwrap()
+    fn g() -> Tf {
+        theta_over_v_down(&Params::default()).unwrap()
     }
 
     #[test]
@@ -413,7 +378,10 @@ mod tests {
             assert!((x[0] - tf.eval(s)).norm() < 1e-10 * x[0].norm());
         }
         // The report's complex zeros of theta/V (section 5).
-        let z = tf.zeros();
+        // Degree 2 over degree 4 (relative degree 2), with no round-off leading coefficients
+        // standing in for the cancelled s^4 and s^3 terms of a polynomial difference.
+        assert_eq!((tf.num.len(), tf.den.len()), (3, 5), "{tf:?}");
+        let z = tf.zeros().unwrap();
         assert!(
             pole_mismatch(
                 &z,

@@ -19,8 +19,8 @@
 //! defective matrix can be computed to, and then the characteristic polynomial of `A - B K`
 //! must also match the wanted one to `1e-8` relative); otherwise an error is returned.
 
-use crate::linalg::{charpoly, eigenvalues, pole_mismatch, C64};
 use nalgebra::{DMatrix, DVector};
+use qube_plant::lti::{charpoly, eig_by_real_part, pole_mismatch, C64};
 
 /// Why a placement failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -188,7 +188,7 @@ pub fn place(a: &DMatrix<f64>, b: &DMatrix<f64>, poles: &[C64]) -> Result<Placem
         return Err(PlaceError::Singular);
     }
     let acl = a - b * &k;
-    let placed = eigenvalues(&acl).ok_or(PlaceError::Singular)?;
+    let placed = eig_by_real_part(&acl).map_err(|_| PlaceError::Singular)?;
     let mismatch = pole_mismatch(&placed, poles);
     // Eigenvalues of a Jordan block of length L are only computable to eps^(1/L); there the
     // characteristic polynomial (well conditioned) is the real check.

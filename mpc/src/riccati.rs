@@ -14,9 +14,11 @@
 //! result: a relative residual below `1e-9` and a stable closed loop. Anything else is an
 //! error, never a silently wrong gain.
 
-use crate::linalg::{eigenvalues, lyap_continuous, lyap_discrete, uncontrollable_modes, C64};
 use nalgebra::allocator::Allocator;
 use nalgebra::{DMatrix, DefaultAllocator, DimMin, OMatrix};
+use qube_plant::lti::{
+    eig_by_real_part, lyap_continuous, lyap_discrete, uncontrollable_modes, C64,
+};
 
 /// Why a Riccati equation has no (computable) stabilising solution.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -241,7 +243,8 @@ pub fn care(
     let residual = care_residual(a, &g, &q, &x);
     let k = &rinv * b.transpose() * &x;
     let acl = a - b * &k;
-    let poles = eigenvalues(&acl)
+    let poles = eig_by_real_part(&acl)
+        .ok()
         .ok_or_else(|| RiccatiError::NoStabilisingSolution("eigenvalues".into()))?;
     if residual > RESIDUAL_TOL {
         return Err(RiccatiError::NoStabilisingSolution(format!(
@@ -361,7 +364,8 @@ pub fn dare(
         .try_inverse()
         .ok_or_else(|| RiccatiError::NoStabilisingSolution("R + B^T X B singular".into()))?;
     let k = si * b.transpose() * &x * a;
-    let poles = eigenvalues(&(a - b * &k))
+    let poles = eig_by_real_part(&(a - b * &k))
+        .ok()
         .ok_or_else(|| RiccatiError::NoStabilisingSolution("eigenvalues".into()))?;
     if residual > RESIDUAL_TOL {
         return Err(RiccatiError::NoStabilisingSolution(format!(

@@ -23,9 +23,10 @@ use qube_mpc::estimators::{
 use qube_mpc::kalman::{
     mat4, report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
 };
-use qube_mpc::linalg::C64;
-use qube_mpc::lqr::{self, LinearPlant};
-use qube_mpc::pid::{PidSpec, TransferFunction};
+use qube_mpc::lqr;
+use qube_mpc::pid::PidSpec;
+use qube_plant::lti::LinearPlant;
+use qube_plant::lti::C64;
 use qube_plant::sim::{SimConfig, SimDevice, Simulator};
 use qube_plant::Params;
 use serde::{Deserialize, Serialize};
@@ -1150,7 +1151,7 @@ pub fn pid_gains(s: &PidSource, p: &Params) -> Result<PidGains, String> {
                 n: s.n.unwrap_or(PidSpec::REPORT.n),
             };
             qube_mpc::pid::design_ifb(
-                &TransferFunction::theta_over_v_down(p).map_err(|e| e.to_string())?,
+                &qube_mpc::pid::theta_over_v_down(p).map_err(|e| e.to_string())?,
                 &spec,
             )
             .map_err(|e| e.to_string())?
@@ -1186,11 +1187,14 @@ pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidG
     let plant = upright(p)?;
     let kr = nalgebra::RowVector4::new(k[0], k[1], k[2], k[3]);
     let acl = plant.a - plant.b * kr;
-    let tf = TransferFunction::from_state_space(
+    let tf = qube_plant::lti::Ss::from_fixed(
         &acl,
         &plant.b,
-        &nalgebra::RowVector4::new(-1.0, 0.0, 0.0, 0.0),
-    );
+        &nalgebra::Vector4::new(-1.0, 0.0, 0.0, 0.0),
+        0.0,
+    )
+    .tf()
+    .map_err(|e| e.to_string())?;
     let spec = PidSpec {
         crossover_rad_s: s
             .crossover_rad_s

@@ -14,8 +14,9 @@
 
 use super::Estimator;
 use crate::kalman::{kalman_input_disturbance, DisturbanceObserverGain};
-use crate::lqr::{DesignError, LinearPlant};
+use crate::lqr::DesignError;
 use nalgebra::{Matrix2x5, Matrix4, Matrix5, Matrix5x2, Vector2, Vector4, Vector5};
+use qube_plant::lti::LinearPlant;
 use qube_plant::State;
 
 /// The offset-free Kalman filter: the pendulum states plus an input disturbance `d` \[V\]
@@ -142,8 +143,11 @@ mod tests {
         assert!(g.poles.iter().all(|z| z.norm() < 1.0), "{:?}", g.poles);
         // The error dynamics of the current form, (I - L_c C) Ad, has the same eigenvalues.
         let e = (Matrix5::identity() - g.l_current * g.c) * g.ad;
-        let ev = crate::linalg::eigenvalues(&crate::lqr::dm(&e)).unwrap();
-        assert!(crate::linalg::pole_mismatch(&ev, &g.poles) < 1e-8, "{ev:?}");
+        let ev = qube_plant::lti::eig_by_real_part(&crate::lqr::dm(&e)).unwrap();
+        assert!(
+            qube_plant::lti::pole_mismatch(&ev, &g.poles) < 1e-8,
+            "{ev:?}"
+        );
         // Without a disturbance-noise density the design is refused with the key's name.
         let e =
             crate::kalman::kalman_input_disturbance(&plant, &mat4(&REPORT_Q_KF), &REPORT_R, 0.0)

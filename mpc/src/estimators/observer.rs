@@ -14,9 +14,10 @@
 
 use super::Estimator;
 use crate::kalman::{kalman_discrete, luenberger_discrete, DiscreteObserverGain};
-use crate::linalg::C64;
-use crate::lqr::{DesignError, LinearPlant};
+use crate::lqr::DesignError;
 use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
+use qube_plant::lti::LinearPlant;
+use qube_plant::lti::C64;
 use qube_plant::State;
 
 /// A discrete linear observer in current form (Luenberger or steady-state Kalman gain,

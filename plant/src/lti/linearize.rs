@@ -6,7 +6,8 @@ use super::poly::sort_roots;
 use super::{dominant_pole, FreqPoint, Ss, StepFigures, C64};
 use crate::integrate::zoh_siso;
 use crate::model::{Model, State};
-use nalgebra::{Matrix2x4, Matrix4, Vector4};
+use crate::params::Params;
+use nalgebra::{DMatrix, Matrix2x4, Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -168,5 +169,74 @@ impl LinearModel {
     /// Exact ZOH discretisation over `ts`: `(A_d, B_d)`.
     pub fn discretize(&self, ts: f64) -> Result<(Matrix4<f64>, Vector4<f64>), NumericError> {
         zoh_siso(&self.a, &self.b, ts)
+    }
+}
+
+/// A linearisation `x_dot = A dx + B du`, `y = C dx` about an equilibrium, with its ZOH
+/// discretisation at the parameters' sample time: what the state-feedback and observer
+/// designs of `qube-mpc` work on (the fixed-size pair of a [`LinearModel`] with its sampled
+/// counterpart).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinearPlant {
+    /// The equilibrium state (`[0, pi, 0, 0]` upright, `0` down).
+    pub x_eq: Vector4<f64>,
+    /// Continuous state matrix `A` of the linearisation.
+    pub a: Matrix4<f64>,
+    /// Continuous input vector `B` [per V].
+    pub b: Vector4<f64>,
+    /// The two encoder outputs `[theta, alpha]`.
+    pub c: Matrix2x4<f64>,
+    /// Sample time of the discretisation.
+    pub ts: f64,
+    /// ZOH-discretised `Ad = exp(A Ts)`.
+    pub ad: Matrix4<f64>,
+    /// ZOH-discretised input vector `Bd`.
+    pub bd: Vector4<f64>,
+}
+
+impl LinearPlant {
+    /// Linearise the nonlinear model about `[0, alpha_eq, 0, 0]` with `u = 0` (analytic
+    /// Jacobians, [`LinearModel`]), discretise with exact ZOH at `p.Ts`.
+    /// Parameters whose matrices overflow are an error, never a hang.
+    pub fn at(p: &Params, alpha_eq: f64) -> Result<Self, NumericError> {
+        let x_eq = Vector4::new(0.0, alpha_eq, 0.0, 0.0);
+        let lin = LinearModel::linearize(&Model::new(p), &x_eq, 0.0);
+        let (ad, bd) = lin.discretize(p.Ts)?;
+        Ok(Self {
+            x_eq,
+            a: lin.a,
+            b: lin.b,
+            c: lin.c,
+            ts: p.Ts,
+            ad,
+            bd,
+        })
+    }
+
+    /// The upright equilibrium `alpha = pi`.
+    pub fn upright(p: &Params) -> Result<Self, NumericError> {
+        Self::at(p, PI)
+    }
+
+    /// The hanging equilibrium `alpha = 0`.
+    pub fn down(p: &Params) -> Result<Self, NumericError> {
+        Self::at(p, 0.0)
+    }
+
+    /// Open-loop poles (eigenvalues of `A`).
+    pub fn poles(&self) -> Vec<C64> {
+        super::eig_by_real_part(&DMatrix::from_column_slice(4, 4, self.a.as_slice()))
+            .unwrap_or_default()
+    }
+
+    /// The integral-extended pair `(A5, B5)`: `z_dot = theta_ref - theta`, i.e. the fifth row
+    /// of `A5` is `[-1, 0, 0, 0, 0]` in deviation coordinates.
+    pub fn integral_extended(&self) -> (DMatrix<f64>, DMatrix<f64>) {
+        let mut a5 = DMatrix::<f64>::zeros(5, 5);
+        a5.view_mut((0, 0), (4, 4)).copy_from(&self.a);
+        a5[(4, 0)] = -1.0;
+        let mut b5 = DMatrix::<f64>::zeros(5, 1);
+        b5.view_mut((0, 0), (4, 1)).copy_from(&self.b);
+        (a5, b5)
     }
 }

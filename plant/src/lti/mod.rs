@@ -25,7 +25,8 @@
 //!
 //! Files by concern: [`linearize`] (the plant's [`LinearModel`] at an operating point),
 //! [`ss`] (SISO [`Ss`]), [`state_space`] (MIMO, continuous or sampled [`StateSpace`]),
-//! [`tf`] ([`Tf`]), [`poly`] (polynomials and root handling), [`freq`] (frequency
+//! [`tf`] ([`Tf`]), [`poly`] (polynomials and root handling), [`lyap`] (Lyapunov
+//! equations and the PBH controllability test the designs check with), [`freq`] (frequency
 //! response points and the model's response to sines), [`margins`](mod@margins) and [`step`] (the
 //! second-order step-response figures).
 
@@ -34,6 +35,7 @@ use nalgebra::Complex;
 pub mod eig;
 pub mod freq;
 pub mod linearize;
+pub mod lyap;
 pub mod margins;
 pub mod poly;
 pub mod ss;
@@ -43,9 +45,13 @@ pub mod tf;
 
 pub use eig::NumericError;
 pub use freq::{linear_response, linear_response_at, zoh_factor, FreqPoint};
-pub use linearize::{Equilibrium, LinearModel, OperatingPoint, Output};
+pub use linearize::{Equilibrium, LinearModel, LinearPlant, OperatingPoint, Output};
+pub use lyap::{lyap_continuous, lyap_discrete, uncontrollable_modes};
 pub use margins::{margins, Crossing, MarginOptions, Margins};
-pub use poly::{poly_from_roots, poly_roots, sort_roots};
+pub use poly::{
+    charpoly, eig_by_real_part, pole_mismatch, poly_add, poly_eval, poly_from_roots, poly_mul,
+    poly_roots, sort_by_real_part, sort_roots,
+};
 pub use ss::Ss;
 pub use state_space::{StateSpace, StateSpaceError};
 pub use step::{dominant_pole, StepFigures};

@@ -351,3 +351,20 @@ fn zoh_of_the_linear_model_matches_small_step_integration() {
     }
     assert!((ad * x0 + bd * 1.5 - x).norm() < 1e-12);
 }
+
+#[test]
+fn charpoly_matches_the_eigenvalues_and_the_polynomial_helpers_agree() {
+    let a = DMatrix::from_row_slice(3, 3, &[1.0, 2.0, 0.0, 0.0, 3.0, 1.0, 4.0, 0.0, -2.0]);
+    let p = charpoly(&a);
+    let ev = eig_by_real_part(&a).unwrap();
+    for l in &ev {
+        assert!(poly_eval(&p, *l).norm() < 1e-9, "{l}");
+    }
+    let r = poly_roots(&p).unwrap();
+    assert!(pole_mismatch(&r, &ev) < 1e-9);
+    assert_eq!(poly_mul(&[1.0, 2.0], &[1.0, -3.0]), vec![1.0, -1.0, -6.0]);
+    assert_eq!(poly_add(&[1.0, 2.0, 3.0], &[1.0, 1.0]), vec![1.0, 3.0, 4.0]);
+    assert!(pole_mismatch(&[C64::new(1.0, 0.0)], &[C64::new(1.0, 1e-9)]) < 1e-8);
+    // Real part ascending, then imaginary part.
+    assert!(ev.windows(2).all(|w| w[0].re <= w[1].re));
+}

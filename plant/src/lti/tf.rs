@@ -1,7 +1,7 @@
 //! Rational SISO transfer functions.
 
 use super::eig::NumericError;
-use super::poly::{horner, poly_from_roots, poly_mul, poly_roots, trim_leading};
+use super::poly::{poly_eval, poly_from_roots, poly_mul, poly_roots, trim_leading};
 use super::{LinearError, Ss, C64};
 use nalgebra::{DMatrix, DVector, RowDVector};
 use serde::{Deserialize, Serialize};
@@ -42,7 +42,7 @@ impl Tf {
 
     /// Evaluate at `s` (Horner).
     pub fn eval(&self, s: C64) -> C64 {
-        horner(&self.num, s) / horner(&self.den, s)
+        poly_eval(&self.num, s) / poly_eval(&self.den, s)
     }
 
     /// `G(j omega)`.

@@ -234,7 +234,7 @@ mod tests {
     #[test]
     fn predicted_excursion_sees_the_arm_run_out_of_travel() {
         let p = qube_plant::Params::default();
-        let plant = qube_mpc::lqr::LinearPlant::upright(&p).unwrap();
+        let plant = qube_plant::lti::LinearPlant::upright(&p).unwrap();
         let g = qube_mpc::lqr::lqr(&plant, &[2.0, 1.0, 0.2, 0.3], 1.0).unwrap();
         let k = [g.k[0], g.k[1], g.k[2], g.k[3]];
         let plain = StateFeedback::new("lqr", k, p.Ts);
