@@ -1,9 +1,9 @@
-use super::margins::wrap_pi;
 use super::poly::*;
 use super::*;
+use crate::angle::wrap_pi;
 use crate::model::Model;
 use crate::params::Params;
-use nalgebra::Vector4;
+use nalgebra::{DMatrix, Vector4};
 
 fn model() -> Model {
     Model::new(&Params::default())
@@ -350,4 +350,21 @@ fn zoh_of_the_linear_model_matches_small_step_integration() {
         x += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
     }
     assert!((ad * x0 + bd * 1.5 - x).norm() < 1e-12);
+}
+
+#[test]
+fn charpoly_matches_the_eigenvalues_and_the_polynomial_helpers_agree() {
+    let a = DMatrix::from_row_slice(3, 3, &[1.0, 2.0, 0.0, 0.0, 3.0, 1.0, 4.0, 0.0, -2.0]);
+    let p = charpoly(&a);
+    let ev = eig_by_real_part(&a).unwrap();
+    for l in &ev {
+        assert!(poly_eval(&p, *l).norm() < 1e-9, "{l}");
+    }
+    let r = poly_roots(&p).unwrap();
+    assert!(pole_mismatch(&r, &ev) < 1e-9);
+    assert_eq!(poly_mul(&[1.0, 2.0], &[1.0, -3.0]), vec![1.0, -1.0, -6.0]);
+    assert_eq!(poly_add(&[1.0, 2.0, 3.0], &[1.0, 1.0]), vec![1.0, 3.0, 4.0]);
+    assert!(pole_mismatch(&[C64::new(1.0, 0.0)], &[C64::new(1.0, 1e-9)]) < 1e-8);
+    // Real part ascending, then imaginary part.
+    assert!(ev.windows(2).all(|w| w[0].re <= w[1].re));
 }
