@@ -5,6 +5,7 @@
 //! [`SignMap`] is the single place where raw values become model units and back
 //! (`../shared/hardware/QUBE_HARDWARE.md` section 3.2).
 
+use crate::files::KeyError;
 use serde::{Deserialize, Serialize};
 
 /// One sample as the device reports it, in its own units and signs.
@@ -283,7 +284,7 @@ impl SignMap {
     }
 
     /// Check the map is usable: signs are +-1, counts positive, offset finite.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), KeyError> {
         for (k, v) in [
             ("theta_sign", self.theta_sign),
             ("alpha_sign", self.alpha_sign),
@@ -291,17 +292,17 @@ impl SignMap {
             ("current_sign", self.current_sign),
         ] {
             if v != 1.0 && v != -1.0 {
-                return Err(format!("key `{k}`: must be 1 or -1, got {v}"));
+                return Err(KeyError::new(k, format!("must be 1 or -1, got {v}")));
             }
         }
         if !(self.counts_per_rev > 0.0 && self.counts_per_rev.is_finite()) {
-            return Err(format!(
-                "key `counts_per_rev`: must be > 0, got {}",
-                self.counts_per_rev
+            return Err(KeyError::new(
+                "counts_per_rev",
+                format!("must be > 0, got {}", self.counts_per_rev),
             ));
         }
         if !self.theta_offset.is_finite() {
-            return Err("key `theta_offset`: must be finite".into());
+            return Err(KeyError::new("theta_offset", "must be finite"));
         }
         Ok(())
     }

@@ -266,6 +266,28 @@ pub fn from_toml<T: DeserializeOwned>(text: &str) -> Result<T, TomlError> {
     })
 }
 
+/// A value a reader refuses, by its key: the one shape of a settings error
+/// (`key `safety.vsat`: must be in (0, 15] V, got 16`). The key is dotted within the table
+/// the reader was given; the caller that knows the table or the file adds them.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("key `{key}`: {problem}")]
+pub struct KeyError {
+    /// The key as the file spells it (`hil.board`, `q[2]`).
+    pub key: String,
+    /// What is wrong with its value (`must be >= 1, got 0`).
+    pub problem: String,
+}
+
+impl KeyError {
+    /// The refusal of `key`'s value.
+    pub fn new(key: impl Into<String>, problem: impl Into<String>) -> Self {
+        Self {
+            key: key.into(),
+            problem: problem.into(),
+        }
+    }
+}
+
 /// Why a name cannot name an output file.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("`{name}` is not a plain file name ({why}): an output named after it would leave its directory; use letters, digits, `-`, `_` and `.`")]

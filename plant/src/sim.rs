@@ -311,7 +311,7 @@ impl SimConfig {
             }
         }
         if let Err(problem) = self.sign_map.validate() {
-            return bad("sign_map", problem);
+            return bad("sign_map", problem.to_string());
         }
         Ok(())
     }
