@@ -13,7 +13,7 @@
 //! [device.sign]           # the raw<->model map (qube check tells which sign to flip)
 //! theta_sign = -1.0
 //! [device.safety]
-//! v_limit = 10.0
+//! vsat = 10.0           # the host's [safety] key; `v_limit` is read too (deprecated)
 //! theta_trip_deg = 120.0
 //! tach_check_deg = 30.0   # encoder/tachometer disagreement that trips (0 = off)
 //! ```
@@ -24,6 +24,7 @@ use crate::safety::{SafeDevice, SafetyConfig};
 use crate::spi::emu::{EmuSpiPeer, PeerClock, PeerHandle};
 use crate::spi::{SpiBackend, SpiConfig};
 use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
+use qube_plant::files::{KeyError, TomlError};
 use serde::{Deserialize, Serialize};
 
 /// Which backend.
@@ -69,72 +70,65 @@ pub struct DeviceConfig {
     pub safety: SafetyConfig,
 }
 
+/// A `[device]` table that cannot be used; the message names the key.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A value out of range or inconsistent (the key is dotted within `[device]`:
+    /// `safety.vsat`, `hil.board`).
+    #[error(transparent)]
+    Invalid(#[from] KeyError),
+    /// The raw-to-model map `[device.sign]` is unusable.
+    #[error("[device.sign] {0}")]
+    Sign(#[source] KeyError),
+    /// The table's TOML text does not deserialise (a wrong type, an unknown key): the line,
+    /// the key and the parser's message.
+    #[error("[device]: {0}")]
+    Toml(#[source] TomlError),
+    /// The table, already parsed as part of a file, does not deserialise: the key is the
+    /// file's (`device.safety.vsat`).
+    #[error("{0}")]
+    Table(#[source] TomlError),
+}
+
 impl DeviceConfig {
     /// Check every field; the error names the key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         self.hil.validate()?;
         self.spi.validate()?;
-        self.sign
-            .validate()
-            .map_err(|e| format!("[device.sign] {e}"))?;
-        self.safety.validate()
+        self.sign.validate().map_err(ConfigError::Sign)?;
+        Ok(self.safety.validate()?)
     }
 
     /// Parse a `[device]` table given as TOML text (the table's contents).
-    pub fn from_toml_str(text: &str) -> Result<Self, String> {
+    pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
         // The error names the line and the key (`[device]: line 3, column 11: key
-        // `safety.v_limit`: invalid type ...`).
-        let c: Self = qube_plant::files::from_toml(text).map_err(|e| format!("[device]: {e}"))?;
+        // `safety.vsat`: invalid type ...`).
+        let c: Self = qube_plant::files::from_toml(text).map_err(ConfigError::Toml)?;
         c.validate()?;
         Ok(c)
     }
 
-    /// The `[device]` table of a whole file's `text`, or None without one. A value of the
-    /// wrong type is named by its table, key and value as written (`[device.safety] v_limit
-    /// = "ten": invalid type: string "ten", expected f64`), which a deserialiser of the table
-    /// alone cannot do (it no longer knows where the value was).
-    pub fn from_file_text(text: &str) -> Result<Option<Self>, String> {
-        #[derive(Deserialize)]
-        struct File {
-            device: Option<DeviceConfig>,
-        }
-        let f: File = toml::from_str(text).map_err(|e| keyed_error(text, &e))?;
-        if let Some(c) = &f.device {
-            c.validate()?;
-        }
-        Ok(f.device)
+    /// The `[device]` table of a file already parsed (a scenario's, the config of `qube
+    /// check`): the one reader of a device table in a file. Not validated: the command line's
+    /// overrides come first, then [`DeviceConfig::validate`]. The error names the key as the
+    /// file spells it (`device.safety.vsat`).
+    pub fn from_value(v: &toml::Value) -> Result<Self, ConfigError> {
+        serde_path_to_error::deserialize::<_, DeviceConfig>(v.clone()).map_err(|e| {
+            let key = match e.path().to_string().as_str() {
+                "." | "" => "device".to_string(),
+                k => format!("device.{k}"),
+            };
+            ConfigError::Table(TomlError {
+                line_col: None,
+                key: Some(key),
+                message: qube_plant::files::one_line(e.into_inner().message()),
+            })
+        })
     }
 
     /// The loop rate the safety period implies \[Hz\].
     pub fn rate_hz(&self) -> f64 {
         1.0 / self.safety.period_s
-    }
-}
-
-/// A TOML error as one line naming the table, the key and the value where it points.
-fn keyed_error(text: &str, e: &toml::de::Error) -> String {
-    let message = e.message().trim();
-    let Some(span) = e.span() else {
-        return format!("[device]: {message}");
-    };
-    let start = span.start.min(text.len());
-    let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
-    let line_end = text[start..].find('\n').map_or(text.len(), |i| start + i);
-    let line = text[line_start..line_end].trim();
-    let table = text[..line_start]
-        .lines()
-        .rev()
-        .map(str::trim)
-        .find(|l| l.starts_with('['))
-        .map(|l| l.split('#').next().unwrap_or(l).trim())
-        .unwrap_or("[device]");
-    match line.split_once('=') {
-        Some((key, value)) if !line.starts_with('[') => {
-            let value = value.split('#').next().unwrap_or(value).trim();
-            let value: String = value.chars().take(40).collect();
-            format!("{table} {} = {value}: {message}", key.trim())
-        }
-        _ => format!("{table}: {message}"),
     }
 }
 
@@ -224,7 +218,8 @@ impl AnyDevice {
 
 /// Open the configured backend (no safety layer).
 pub fn open(cfg: &DeviceConfig) -> Result<AnyDevice, DeviceError> {
-    cfg.validate().map_err(DeviceError::Open)?;
+    cfg.validate()
+        .map_err(|e| DeviceError::Open(e.to_string()))?;
     match (cfg.kind, cfg.emulate) {
         (DeviceKind::Hil, emulate) => {
             let mut h = cfg.hil.clone();
@@ -276,24 +271,49 @@ mod tests {
     use super::*;
     use crate::spi::SpiLatency;
 
-    /// Issue 15: `[device]: invalid type ...` did not say which key; now the table, the key
-    /// and the value as written are named.
+    /// Issue 15: `[device]: invalid type ...` did not say which key; the file's key is named
+    /// (as written: the deprecated `v_limit` too).
     #[test]
-    fn wrong_types_name_table_key_and_value() {
-        let file =
-            "name = \"x\"\n[device]\nkind = \"hil\"\n[device.safety]\nv_limit = \"ten\" # volts\n";
+    fn wrong_types_name_the_key() {
+        let table = |file: &str| toml::from_str::<toml::Table>(file).unwrap()["device"].clone();
+        let file = "name = \"x\"\n[device]\nkind = \"hil\"\n[device.safety]\nv_limit = \"ten\"\n";
+        let e = DeviceConfig::from_value(&table(file)).unwrap_err();
         assert_eq!(
-            DeviceConfig::from_file_text(file).unwrap_err(),
-            "[device.safety] v_limit = \"ten\": invalid type: string \"ten\", expected f64"
+            e.to_string(),
+            "key `device.safety.v_limit`: invalid type: string \"ten\", expected f64"
+        );
+        assert!(
+            matches!(&e, ConfigError::Table(t) if t.key.as_deref() == Some("device.safety.v_limit"))
         );
         let file = "[device]\nkind = \"hil\"\n[device.hil]\nboard = 5\n";
         assert_eq!(
-            DeviceConfig::from_file_text(file).unwrap_err(),
-            "[device.hil] board = 5: invalid type: integer `5`, expected a string"
+            DeviceConfig::from_value(&table(file))
+                .unwrap_err()
+                .to_string(),
+            "key `device.hil.board`: invalid type: integer `5`, expected a string"
         );
-        assert_eq!(DeviceConfig::from_file_text("name = \"x\"\n"), Ok(None));
-        let ok = DeviceConfig::from_file_text("[device]\nkind = \"spi\"\n").unwrap();
-        assert_eq!(ok.unwrap().kind, DeviceKind::Spi);
+        let ok = DeviceConfig::from_value(&table("[device]\nkind = \"spi\"\n")).unwrap();
+        assert_eq!(ok.kind, DeviceKind::Spi);
+    }
+
+    /// One schema with the host's `[safety]`: `vsat`; the driver's former `v_limit` still
+    /// loads, and both at once is an error.
+    #[test]
+    fn vsat_is_the_key_and_v_limit_an_alias() {
+        let c = DeviceConfig::from_toml_str("[safety]\nvsat = 7.0\n").unwrap();
+        assert_eq!(c.safety.vsat, 7.0);
+        let c = DeviceConfig::from_toml_str("[safety]\nv_limit = 6.0\n").unwrap();
+        assert_eq!(c.safety.vsat, 6.0);
+        assert!(DeviceConfig::from_toml_str("[safety]\nvsat = 7.0\nv_limit = 6.0\n").is_err());
+        let e = DeviceConfig::from_toml_str("[safety]\nvsat = 16.0\n").unwrap_err();
+        assert_eq!(
+            e,
+            ConfigError::Invalid(KeyError::new("safety.vsat", "must be in (0, 15] V, got 16"))
+        );
+        assert_eq!(
+            e.to_string(),
+            "key `safety.vsat`: must be in (0, 15] V, got 16"
+        );
     }
 
     #[test]
@@ -307,7 +327,7 @@ mod tests {
             [sign]
             alpha_sign = -1.0
             [safety]
-            v_limit = 8.0
+            vsat = 8.0
             "#,
         )
         .unwrap();
@@ -316,7 +336,7 @@ mod tests {
         assert_eq!(c.spi.speed_hz, 1_000_000);
         assert_eq!(c.sign.alpha_sign, -1.0);
         assert_eq!(c.sign.theta_sign, -1.0, "spec default kept");
-        assert_eq!(c.safety.v_limit, 8.0);
+        assert_eq!(c.safety.vsat, 8.0);
         assert_eq!(c.hil.board, "qube_servo2_usb");
         assert!((c.rate_hz() - 500.0).abs() < 1e-9);
         let back: DeviceConfig = toml::from_str(&toml::to_string(&c).unwrap()).unwrap();
@@ -326,14 +346,14 @@ mod tests {
     #[test]
     fn bad_tables_name_the_key() {
         for (text, key) in [
-            ("[safety]\nv_limit = 16.0", "v_limit"),
+            ("[safety]\nv_limit = 16.0", "vsat"),
             ("[hil]\nboard = \"qube_servo1\"", "hil.board"),
             ("[sign]\ntheta_sign = 2.0", "theta_sign"),
             ("[spi]\nspeed_hz = 1", "spi.speed_hz"),
             ("kind = \"usb\"", "kind"),
             ("colour = 1", "colour"),
         ] {
-            let e = DeviceConfig::from_toml_str(text).unwrap_err();
+            let e = DeviceConfig::from_toml_str(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");
         }
     }

@@ -7,7 +7,7 @@
 //! `HilConfig::library` or in `QUANSER_HIL_LIB`).
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 /// File name of the emulated library.
 pub const LIB_NAME: &str = "libqube_emu_hil.so";
@@ -122,15 +122,72 @@ fn up_to_date() -> Option<PathBuf> {
     (built > newest_source()?).then_some(lib)
 }
 
+/// The emulated HIL library could not be built, found or called.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum EmuHilError {
+    /// cargo could not be started.
+    #[error("cannot run cargo to build qube-emu-hil: {0}")]
+    Cargo(#[source] Arc<std::io::Error>),
+    /// `cargo build -p qube-emu-hil` failed; its standard error.
+    #[error("cargo build -p qube-emu-hil failed: {stderr}")]
+    BuildFailed {
+        /// What cargo printed.
+        stderr: String,
+    },
+    /// The library is not where a build puts it.
+    #[error("{LIB_NAME} not found after building; looked in: {}", looked_in.join(", "))]
+    NotFound {
+        /// The paths searched.
+        looked_in: Vec<String>,
+    },
+    /// The library at `path` could not be loaded.
+    #[error("{}: {source}", path.display())]
+    Load {
+        /// The library file.
+        path: PathBuf,
+        /// The loader's error.
+        #[source]
+        source: Arc<libloading::Error>,
+    },
+    /// The library at `path` lacks the emulator's entry points.
+    #[error("{} is not the emulated HIL library", path.display())]
+    NotEmulator {
+        /// The library file.
+        path: PathBuf,
+    },
+    /// A board or identifier holds a NUL byte.
+    #[error(transparent)]
+    Nul(#[from] std::ffi::NulError),
+    /// No card of that board and identifier is open in this process.
+    #[error("no open emulated card {board}/{identifier}")]
+    NoCard {
+        /// The board type.
+        board: String,
+        /// The board identifier.
+        identifier: String,
+    },
+    /// An entry point is missing.
+    #[error("{0}")]
+    Symbol(#[source] Arc<libloading::Error>),
+    /// An entry point returned an error code.
+    #[error("{call}: {code}")]
+    Call {
+        /// The entry point.
+        call: &'static str,
+        /// What it returned (< 0).
+        code: i32,
+    },
+}
+
 /// Build the emulated library (once per process, skipped when the built library is newer than
 /// its sources) and return its path.
-pub fn ensure_built() -> Result<PathBuf, String> {
+pub fn ensure_built() -> Result<PathBuf, EmuHilError> {
     if std::env::var_os("QUBE_EMU_HIL_LIB").is_none() {
         if let Some(p) = up_to_date() {
             return Ok(p);
         }
     }
-    static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
+    static BUILT: OnceLock<Result<(), EmuHilError>> = OnceLock::new();
     BUILT
         .get_or_init(|| {
             let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
@@ -140,27 +197,20 @@ pub fn ensure_built() -> Result<PathBuf, String> {
             if profile_dir() == "release" {
                 cmd.arg("--release");
             }
-            let out = cmd
-                .output()
-                .map_err(|e| format!("cannot run cargo to build qube-emu-hil: {e}"))?;
+            let out = cmd.output().map_err(|e| EmuHilError::Cargo(Arc::new(e)))?;
             if !out.status.success() {
-                return Err(format!(
-                    "cargo build -p qube-emu-hil failed: {}",
-                    String::from_utf8_lossy(&out.stderr)
-                ));
+                return Err(EmuHilError::BuildFailed {
+                    stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+                });
             }
             Ok(())
         })
         .clone()?;
-    locate().ok_or_else(|| {
-        format!(
-            "{LIB_NAME} not found after building; looked in: {}",
-            candidates()
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        )
+    locate().ok_or_else(|| EmuHilError::NotFound {
+        looked_in: candidates()
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect(),
     })
 }
 
@@ -220,62 +270,85 @@ type InjectFn = unsafe extern "C" fn(*mut std::ffi::c_void, std::ffi::c_int, u8)
 
 impl EmuHilHandle {
     /// Attach to the open card `board`/`identifier` of the emulated library at `path`.
-    pub fn attach(path: &std::path::Path, board: &str, identifier: &str) -> Result<Self, String> {
+    pub fn attach(
+        path: &std::path::Path,
+        board: &str,
+        identifier: &str,
+    ) -> Result<Self, EmuHilError> {
         // SAFETY: the emulated library has no initialisers with side effects.
-        let lib = unsafe { libloading::Library::new(path) }
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+        let lib = unsafe { libloading::Library::new(path) }.map_err(|e| EmuHilError::Load {
+            path: path.to_path_buf(),
+            source: Arc::new(e),
+        })?;
         let card = unsafe {
             let f = lib
                 .get::<FindFn>(b"qube_emu_hil_card_by_ident\0")
-                .map_err(|_| format!("{} is not the emulated HIL library", path.display()))?;
-            let b = std::ffi::CString::new(board).map_err(|e| e.to_string())?;
-            let i = std::ffi::CString::new(identifier).map_err(|e| e.to_string())?;
+                .map_err(|_| EmuHilError::NotEmulator {
+                    path: path.to_path_buf(),
+                })?;
+            let b = std::ffi::CString::new(board)?;
+            let i = std::ffi::CString::new(identifier)?;
             f(b.as_ptr(), i.as_ptr())
         };
         if card.is_null() {
-            return Err(format!("no open emulated card {board}/{identifier}"));
+            return Err(EmuHilError::NoCard {
+                board: board.to_string(),
+                identifier: identifier.to_string(),
+            });
         }
         Ok(Self { lib, card })
     }
 
-    fn sym<T>(&self, name: &[u8]) -> Result<libloading::Symbol<'_, T>, String> {
-        unsafe { self.lib.get::<T>(name) }.map_err(|e| e.to_string())
+    fn sym<T>(&self, name: &[u8]) -> Result<libloading::Symbol<'_, T>, EmuHilError> {
+        unsafe { self.lib.get::<T>(name) }.map_err(|e| EmuHilError::Symbol(Arc::new(e)))
     }
 
     /// The true plant state `[theta, alpha, theta_dot, alpha_dot]` in model units.
-    pub fn state(&self) -> Result<[f64; 4], String> {
+    pub fn state(&self) -> Result<[f64; 4], EmuHilError> {
         let f = self.sym::<StateFn>(b"qube_emu_hil_state\0")?;
         let mut x = [0.0; 4];
         match unsafe { f(self.card, x.as_mut_ptr()) } {
-            r if r < 0 => Err(format!("qube_emu_hil_state: {r}")),
+            r if r < 0 => Err(EmuHilError::Call {
+                call: "qube_emu_hil_state",
+                code: r,
+            }),
             _ => Ok(x),
         }
     }
 
     /// Overwrite the true plant state.
-    pub fn set_state(&self, x: [f64; 4]) -> Result<(), String> {
+    pub fn set_state(&self, x: [f64; 4]) -> Result<(), EmuHilError> {
         let f = self.sym::<SetStateFn>(b"qube_emu_hil_set_state\0")?;
         match unsafe { f(self.card, x.as_ptr()) } {
-            r if r < 0 => Err(format!("qube_emu_hil_set_state: {r}")),
+            r if r < 0 => Err(EmuHilError::Call {
+                call: "qube_emu_hil_set_state",
+                code: r,
+            }),
             _ => Ok(()),
         }
     }
 
     /// The card's statistics.
-    pub fn stats(&self) -> Result<EmuStats, String> {
+    pub fn stats(&self) -> Result<EmuStats, EmuHilError> {
         let f = self.sym::<StatsFn>(b"qube_emu_hil_stats\0")?;
         let mut s = EmuStats::default();
         match unsafe { f(self.card, &mut s) } {
-            r if r < 0 => Err(format!("qube_emu_hil_stats: {r}")),
+            r if r < 0 => Err(EmuHilError::Call {
+                call: "qube_emu_hil_stats",
+                code: r,
+            }),
             _ => Ok(s),
         }
     }
 
     /// Assert or clear the amplifier-fault input.
-    pub fn inject_amp_fault(&self, on: bool) -> Result<(), String> {
+    pub fn inject_amp_fault(&self, on: bool) -> Result<(), EmuHilError> {
         let f = self.sym::<InjectFn>(b"qube_emu_hil_inject\0")?;
         match unsafe { f(self.card, 0, on as u8) } {
-            r if r < 0 => Err(format!("qube_emu_hil_inject: {r}")),
+            r if r < 0 => Err(EmuHilError::Call {
+                call: "qube_emu_hil_inject",
+                code: r,
+            }),
             _ => Ok(()),
         }
     }

@@ -14,7 +14,7 @@
 //! Rules, each with a test in `hw/tests/hw/safety.rs`:
 //! - enable ([`SafeDevice::arm`]) only from Disabled, after 0 V is written and a fresh sample
 //!   shows all fault inputs clear;
-//! - every command is clamped to `+-v_limit` (default 10 V, never above 15 V, validated);
+//! - every command is clamped to `+-vsat` (default 10 V, never above 15 V, validated);
 //! - a NaN or infinite command writes 0 V and latches Fault;
 //! - `|theta| > theta_trip_deg` (default 120 deg from the calibrated centre) writes 0 V and
 //!   latches Fault;
@@ -42,6 +42,7 @@
 //! actually fires.
 
 use qube_plant::device::{DeviceError, EncoderTachCheck, QubeIo, RawSample, SignMap};
+use qube_plant::files::KeyError;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -55,8 +56,11 @@ pub const V_CEILING: f64 = 15.0;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
-    /// Command clamp \[V\] (model and raw volts alike), in (0, 15].
-    pub v_limit: f64,
+    /// Command clamp \[V\] (model and raw volts alike), in (0, 15]: TOML `vsat`, the key of
+    /// the host's `[safety]` too. `v_limit`, this table's name for it before one schema,
+    /// is still read (deprecated).
+    #[serde(alias = "v_limit")]
+    pub vsat: f64,
     /// Arm-travel trip \[deg\] from the calibrated centre, in (0, 180].
     pub theta_trip_deg: f64,
     /// Control period \[s\] (the watchdog and the blink count in periods).
@@ -85,7 +89,7 @@ pub struct SafetyConfig {
 impl Default for SafetyConfig {
     fn default() -> Self {
         Self {
-            v_limit: 10.0,
+            vsat: 10.0,
             theta_trip_deg: 120.0,
             period_s: 0.002,
             watchdog_ticks: 5,
@@ -101,56 +105,77 @@ impl Default for SafetyConfig {
 
 impl SafetyConfig {
     /// Check every field; the error names the key.
-    pub fn validate(&self) -> Result<(), String> {
-        if !(self.v_limit > 0.0 && self.v_limit <= V_CEILING) {
-            return Err(format!(
-                "key `safety.v_limit`: must be in (0, {V_CEILING}] V, got {}",
-                qube_plant::limits::short(self.v_limit)
+    pub fn validate(&self) -> Result<(), KeyError> {
+        if !(self.vsat > 0.0 && self.vsat <= V_CEILING) {
+            return Err(KeyError::new(
+                "safety.vsat",
+                format!(
+                    "must be in (0, {V_CEILING}] V, got {}",
+                    qube_plant::limits::short(self.vsat)
+                ),
             ));
         }
         if !(self.theta_trip_deg > 0.0 && self.theta_trip_deg <= 180.0) {
-            return Err(format!(
-                "key `safety.theta_trip_deg`: must be in (0, 180], got {}",
-                qube_plant::limits::short(self.theta_trip_deg)
+            return Err(KeyError::new(
+                "safety.theta_trip_deg",
+                format!(
+                    "must be in (0, 180], got {}",
+                    qube_plant::limits::short(self.theta_trip_deg)
+                ),
             ));
         }
         if !(self.period_s > 0.0 && self.period_s <= 0.1) {
-            return Err(format!(
-                "key `safety.period_s`: must be in (0, 0.1] s, got {}",
-                qube_plant::limits::short(self.period_s)
+            return Err(KeyError::new(
+                "safety.period_s",
+                format!(
+                    "must be in (0, 0.1] s, got {}",
+                    qube_plant::limits::short(self.period_s)
+                ),
             ));
         }
         if self.watchdog_ticks == 0 {
-            return Err("key `safety.watchdog_ticks`: must be >= 1".into());
+            return Err(KeyError::new("safety.watchdog_ticks", "must be >= 1"));
         }
         if self.stable_counts < 1 {
-            return Err(format!(
-                "key `safety.stable_counts`: must be >= 1, got {}",
-                self.stable_counts
+            return Err(KeyError::new(
+                "safety.stable_counts",
+                format!("must be >= 1, got {}", self.stable_counts),
             ));
         }
         if !(self.stable_window_s >= self.period_s && self.stable_window_s <= 10.0) {
-            return Err(format!(
-                "key `safety.stable_window_s`: must be in [period_s, 10] s, got {}",
-                qube_plant::limits::short(self.stable_window_s)
+            return Err(KeyError::new(
+                "safety.stable_window_s",
+                format!(
+                    "must be in [period_s, 10] s, got {}",
+                    qube_plant::limits::short(self.stable_window_s)
+                ),
             ));
         }
         if !(self.blink_hz > 0.0 && self.blink_hz.is_finite()) {
-            return Err(format!(
-                "key `safety.blink_hz`: must be > 0, got {}",
-                qube_plant::limits::short(self.blink_hz)
+            return Err(KeyError::new(
+                "safety.blink_hz",
+                format!(
+                    "must be > 0, got {}",
+                    qube_plant::limits::short(self.blink_hz)
+                ),
             ));
         }
         if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
-            return Err(format!(
-                "key `safety.tach_check_deg`: must be in [0, 180] (0 = off), got {}",
-                qube_plant::limits::short(self.tach_check_deg)
+            return Err(KeyError::new(
+                "safety.tach_check_deg",
+                format!(
+                    "must be in [0, 180] (0 = off), got {}",
+                    qube_plant::limits::short(self.tach_check_deg)
+                ),
             ));
         }
         if !(self.tach_check_tau_s >= self.period_s && self.tach_check_tau_s <= 60.0) {
-            return Err(format!(
-                "key `safety.tach_check_tau_s`: must be in [period_s, 60] s, got {}",
-                qube_plant::limits::short(self.tach_check_tau_s)
+            return Err(KeyError::new(
+                "safety.tach_check_tau_s",
+                format!(
+                    "must be in [period_s, 60] s, got {}",
+                    qube_plant::limits::short(self.tach_check_tau_s)
+                ),
             ));
         }
         Ok(())
@@ -287,8 +312,10 @@ impl<D: QubeIo + 'static> SafeDevice<D> {
     /// Wrap `dev`: validate the settings, write 0 V, disable the amplifier, LED red, and start
     /// the host watchdog thread (when configured).
     pub fn new(mut dev: D, cfg: SafetyConfig, sign: SignMap) -> Result<Self, DeviceError> {
-        cfg.validate().map_err(DeviceError::Check)?;
-        sign.validate().map_err(DeviceError::Check)?;
+        cfg.validate()
+            .map_err(|e| DeviceError::Check(e.to_string()))?;
+        sign.validate()
+            .map_err(|e| DeviceError::Check(e.to_string()))?;
         dev.write(0.0, Some(SafeState::Disabled.led()))?;
         dev.set_enable(false)?;
         let name = format!("safe({})", dev.name());
@@ -649,7 +676,7 @@ impl<D: QubeIo + 'static> QubeIo for SafeDevice<D> {
             )));
         }
         let v = if self.state.enabled() && !self.stall_cut {
-            v_raw.clamp(-self.cfg.v_limit, self.cfg.v_limit)
+            v_raw.clamp(-self.cfg.vsat, self.cfg.vsat)
         } else {
             0.0
         };

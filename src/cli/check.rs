@@ -14,7 +14,7 @@
 //! `--emulate` (or `QUBE_EMULATE=1`) runs it non-interactively against the emulator (the
 //! emulated HIL library or the emulated SPI peer), whose "hands" move the arm and the bob.
 
-use crate::cli::exit::{read_failure, Code, Failure};
+use crate::cli::exit::{Code, Failure};
 use clap::Args;
 use qube_hw::spi::emu::PeerHandle;
 use qube_hw::{AnyDevice, DeviceConfig, DeviceKind, SafeDevice, SafeState};
@@ -111,8 +111,8 @@ impl Hands {
                 Ok(())
             }
             Hands::Hil(h) => {
-                let x = get(h.state()?);
-                h.set_state(x)
+                let x = get(h.state().map_err(|e| e.to_string())?);
+                h.set_state(x).map_err(|e| e.to_string())
             }
         }
     }
@@ -134,22 +134,16 @@ fn prompt(hands: &Hands, text: &str) -> Result<(), String> {
 
 fn load_config(a: &CheckArgs) -> Result<DeviceConfig, Failure> {
     let mut c = match &a.config {
-        Some(p) => {
-            let text = qube_plant::files::read_text(p, qube_plant::files::TOML_LIMIT)
-                .map_err(|e| read_failure(&e))?;
-            let bad = |m: String| Failure::new(Code::BadInput, m);
-            let v: toml::Value = toml::from_str(&text).map_err(|e| {
-                bad(format!(
-                    "{}: {}",
-                    p.display(),
-                    qube_plant::params::toml_error_line(&e)
+        Some(p) => match crate::cli::device::read_device_file(p)?.device {
+            Some(d) => crate::cli::device::device_table(&d, p)
+                .map_err(|m| Failure::new(Code::BadInput, m))?,
+            None => {
+                return Err(Failure::new(
+                    Code::BadInput,
+                    format!("{}: no [device] table", p.display()),
                 ))
-            })?;
-            match v.get("device") {
-                Some(d) => crate::cli::device::device_table(d, p).map_err(bad)?,
-                None => return Err(bad(format!("{}: no [device] table", p.display()))),
             }
-        }
+        },
         None => DeviceConfig::default(),
     };
     c.kind = a.device;
@@ -179,7 +173,8 @@ fn load_config(a: &CheckArgs) -> Result<DeviceConfig, Failure> {
     if let Some(s) = a.volt_sign {
         c.sign.volt_sign = s;
     }
-    c.validate()?;
+    // A flag's value or the file's: one general class (as before the error was typed).
+    c.validate().map_err(|e| Failure::from(e.to_string()))?;
     Ok(c)
 }
 
@@ -282,11 +277,14 @@ pub fn run(a: CheckArgs) -> Result<(), Failure> {
                     }
                 });
                 let path = path.ok_or("emulated HIL backend missing")?;
-                Hands::Hil(qube_hw::emu_hil::EmuHilHandle::attach(
-                    &path,
-                    &cfg.hil.board,
-                    &cfg.hil.identifier,
-                )?)
+                Hands::Hil(
+                    qube_hw::emu_hil::EmuHilHandle::attach(
+                        &path,
+                        &cfg.hil.board,
+                        &cfg.hil.identifier,
+                    )
+                    .map_err(|e| Failure::from(e.to_string()))?,
+                )
             }
         }
     };

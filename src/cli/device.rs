@@ -14,6 +14,7 @@
 //!   on every mode change ([`qube_runtime::rt::led_for`]), and a latched driver Fault (or a
 //!   motor stop by the runtime's own safety layer) raises the stop flag so the run ends.
 
+use crate::cli::exit::{read_failure, Code, Failure};
 use qube_hw::{AnyDevice, DeviceConfig, DeviceKind, FaultCause, SafeDevice, SafeState};
 use qube_plant::device::{DeviceError, QubeIo, RawSample};
 use qube_runtime::rt::led_for;
@@ -46,53 +47,61 @@ pub struct HwScenario {
     pub notes: Vec<String>,
 }
 
-/// Load `path`; take out its `[device]` table; apply the overrides. Without a `[device]`
-/// table and without `--device`, the scenario runs on its simulator.
-/// A file's `[device]` table as settings; the error names the key inside it
-/// (`device.safety.v_limit`).
-pub fn device_table(v: &toml::Value, path: &Path) -> Result<DeviceConfig, String> {
-    serde_path_to_error::deserialize::<_, DeviceConfig>(v.clone()).map_err(|e| {
-        let key = match e.path().to_string().as_str() {
-            "." | "" => "device".to_string(),
-            k => format!("device.{k}"),
-        };
-        format!(
-            "{}: key `{key}`: {}",
-            path.display(),
-            qube_plant::files::one_line(e.into_inner().message())
-        )
-    })
+/// A file that may carry a `[device]` table, read and split (`qube run`, `qube check`).
+pub struct DeviceFile {
+    /// The whole file as written.
+    pub text: String,
+    /// Its top-level table without `[device]`.
+    pub rest: toml::Table,
+    /// The `[device]` table, if there is one.
+    pub device: Option<toml::Value>,
 }
 
-pub fn load(
-    path: &Path,
-    o: &DeviceOverrides,
-    realtime: bool,
-) -> Result<HwScenario, crate::cli::exit::Failure> {
-    use crate::cli::exit::{read_failure, Code, Failure};
+/// The one reader of a file's `[device]` table: read `path` ([`Code::Io`] when the operating
+/// system refuses) and split off the table. A TOML syntax error names the file, the line and
+/// the key ([`Code::BadInput`]).
+pub fn read_device_file(path: &Path) -> Result<DeviceFile, Failure> {
     let text = qube_plant::files::read_text(path, qube_plant::files::TOML_LIMIT)
         .map_err(|e| read_failure(&e))?;
-    parse(path, text, o, realtime).map_err(|e| Failure::new(Code::BadInput, e))
+    let mut rest: toml::Table = toml::from_str(&text).map_err(|e| {
+        Failure::new(
+            Code::BadInput,
+            format!(
+                "{}: {}",
+                path.display(),
+                qube_plant::params::toml_error_line(&e)
+            ),
+        )
+    })?;
+    let device = rest.remove("device");
+    Ok(DeviceFile { text, rest, device })
+}
+
+/// A file's `[device]` table as settings (not yet validated: the overrides come first); the
+/// error names the file and the key inside it (`device.safety.vsat`).
+pub fn device_table(v: &toml::Value, path: &Path) -> Result<DeviceConfig, String> {
+    DeviceConfig::from_value(v).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Load `path`; take out its `[device]` table; apply the overrides. Without a `[device]`
+/// table and without `--device`, the scenario runs on its simulator.
+pub fn load(path: &Path, o: &DeviceOverrides, realtime: bool) -> Result<HwScenario, Failure> {
+    let file = read_device_file(path)?;
+    parse(path, file, o, realtime).map_err(|e| Failure::new(Code::BadInput, e))
 }
 
 /// [`load`] after the read: the file's content (every error names the file and the key).
 fn parse(
     path: &Path,
-    text: String,
+    file: DeviceFile,
     o: &DeviceOverrides,
     realtime: bool,
 ) -> Result<HwScenario, String> {
-    let mut table: toml::Table = match toml::from_str(&text) {
-        Ok(t) => t,
-        // The runtime's parser names the line and the key: let it report the problem.
-        Err(e) => {
-            return Err(match ScenarioFile::from_str(&text, path) {
-                Err(se) => se.to_string(),
-                Ok(_) => format!("{}: {}", path.display(), e.message().trim()),
-            })
-        }
-    };
-    let dev_table = table.remove("device");
+    let DeviceFile {
+        text,
+        rest: table,
+        device: dev_table,
+    } = file;
     let mut sf = match &dev_table {
         None => ScenarioFile::from_str(&text, path).map_err(|e| e.to_string())?,
         Some(_) => {

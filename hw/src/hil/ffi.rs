@@ -185,9 +185,9 @@ macro_rules! hil_fns {
         #[allow(missing_docs)]
         pub struct Fns { $( pub $field: unsafe extern "C" fn($($arg),*) -> $ret, )* }
         impl Fns {
-            unsafe fn load(lib: &Library) -> Result<Self, String> {
+            unsafe fn load(lib: &Library) -> Result<Self, (&'static str, libloading::Error)> {
                 Ok(Self { $( $field: *lib.get::<unsafe extern "C" fn($($arg),*) -> $ret>(concat!($name, "\0").as_bytes())
-                    .map_err(|e| format!("symbol `{}` missing: {e}", $name))?, )* })
+                    .map_err(|e| ($name, e))?, )* })
             }
         }
     };
@@ -223,6 +223,32 @@ hil_fns! {
 
 type MsgFn = unsafe extern "C" fn(*const c_char, TError, *mut c_char, usize) -> TError;
 
+/// The HIL library could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum HilLibError {
+    /// A library was found but lacks an entry point.
+    #[error("{}: symbol `{symbol}` missing: {source}", path.display())]
+    MissingSymbol {
+        /// The library file.
+        path: PathBuf,
+        /// The entry point.
+        symbol: &'static str,
+        /// The loader's error.
+        #[source]
+        source: libloading::Error,
+    },
+    /// No candidate loaded; each with why.
+    #[error(
+        "Quanser HIL library not found; looked for: {}. Install the Quanser SDK (see the README, \
+         'Running on a real QUBE') or set {LIB_ENV} to libhil.so",
+        tried.join("; ")
+    )]
+    NotFound {
+        /// Each candidate and the loader's error (`/usr/lib/libhil.so (cannot open ...)`).
+        tried: Vec<String>,
+    },
+}
+
 /// A loaded HIL library.
 pub struct HilLib {
     /// The entry points.
@@ -235,15 +261,20 @@ pub struct HilLib {
 
 impl HilLib {
     /// Probe the candidates in order; the error names every one and why it failed.
-    pub fn load(explicit: Option<&str>) -> Result<Self, String> {
+    pub fn load(explicit: Option<&str>) -> Result<Self, HilLibError> {
         let mut tried = Vec::new();
         for p in candidates(explicit) {
             // SAFETY: loading a shared library runs its initialisers; these are the HIL SDK (or
             // our emulator), which is what the user asked for.
             match unsafe { Library::new(&p) } {
                 Ok(lib) => {
-                    let fns =
-                        unsafe { Fns::load(&lib) }.map_err(|e| format!("{}: {e}", p.display()))?;
+                    let fns = unsafe { Fns::load(&lib) }.map_err(|(symbol, source)| {
+                        HilLibError::MissingSymbol {
+                            path: p.clone(),
+                            symbol,
+                            source,
+                        }
+                    })?;
                     // msg_get_error_messageA may live in libhil or in libquanser_common.
                     let mut msg: Option<MsgFn> =
                         unsafe { lib.get::<MsgFn>(b"msg_get_error_messageA\0") }
@@ -280,11 +311,7 @@ impl HilLib {
                 Err(e) => tried.push(format!("{} ({e})", p.display())),
             }
         }
-        Err(format!(
-            "Quanser HIL library not found; looked for: {}. Install the Quanser SDK (see the README, \
-             'Running on a real QUBE') or set {LIB_ENV} to libhil.so",
-            tried.join("; ")
-        ))
+        Err(HilLibError::NotFound { tried })
     }
 
     /// Where the library was loaded from.

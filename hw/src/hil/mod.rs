@@ -30,6 +30,7 @@ pub mod ffi;
 
 use ffi::{buffer_mode, digital_state, qerr, HilLib, TBufferOverflowMode, TCard, TError, TTask};
 use qube_plant::device::{DeviceError, QubeIo, RawSample};
+use qube_plant::files::KeyError;
 use serde::{Deserialize, Serialize};
 use std::ffi::CString;
 use std::time::{Duration, Instant};
@@ -91,24 +92,30 @@ impl Default for HilConfig {
 
 impl HilConfig {
     /// Check the settings (known board, ranges; the message names the key).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), KeyError> {
         if !BOARDS.contains(&self.board.as_str()) {
-            return Err(format!(
-                "key `hil.board`: must be one of {BOARDS:?}, got `{}`",
-                self.board
+            return Err(KeyError::new(
+                "hil.board",
+                format!("must be one of {BOARDS:?}, got `{}`", self.board),
             ));
         }
         if self.identifier.is_empty() || self.identifier.contains('\0') {
-            return Err("key `hil.identifier`: must be a non-empty string".into());
+            return Err(KeyError::new(
+                "hil.identifier",
+                "must be a non-empty string",
+            ));
         }
         if !(self.watchdog_timeout_s > 0.0 && self.watchdog_timeout_s <= 1.0) {
-            return Err(format!(
-                "key `hil.watchdog_timeout_s`: must be in (0, 1] s, got {}",
-                qube_plant::limits::short(self.watchdog_timeout_s)
+            return Err(KeyError::new(
+                "hil.watchdog_timeout_s",
+                format!(
+                    "must be in (0, 1] s, got {}",
+                    qube_plant::limits::short(self.watchdog_timeout_s)
+                ),
             ));
         }
         if self.samples_in_buffer == Some(0) {
-            return Err("key `hil.samples_in_buffer`: must be > 0".into());
+            return Err(KeyError::new("hil.samples_in_buffer", "must be > 0"));
         }
         Ok(())
     }
@@ -231,13 +238,15 @@ unsafe impl Send for HilBackend {}
 impl HilBackend {
     /// Load the library, open the board and start the hardware-clocked reader task at `rate_hz`.
     pub fn open(cfg: &HilConfig, rate_hz: f64) -> Result<Self, DeviceError> {
-        cfg.validate().map_err(DeviceError::Open)?;
+        cfg.validate()
+            .map_err(|e| DeviceError::Open(e.to_string()))?;
         if !(rate_hz > 0.0 && rate_hz <= 10_000.0) {
             return Err(DeviceError::Open(format!(
                 "rate must be in (0, 10000] Hz, got {rate_hz}"
             )));
         }
-        let lib = HilLib::load(cfg.library.as_deref()).map_err(DeviceError::Open)?;
+        let lib =
+            HilLib::load(cfg.library.as_deref()).map_err(|e| DeviceError::Open(e.to_string()))?;
         let board =
             CString::new(cfg.board.as_str()).map_err(|e| DeviceError::Open(e.to_string()))?;
         let ident =

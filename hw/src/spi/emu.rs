@@ -10,7 +10,7 @@
 //! effect (on the wire the MISO encoder bytes leave before the motor bytes arrive).
 
 use super::codec::{self, Command, Mode, Status, FRAME_LEN};
-use super::SpiTransport;
+use super::{SpiTransport, TransferError};
 use crate::emu::{EmuPlant, EmuPlantConfig};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
@@ -112,32 +112,23 @@ impl SpiTransport for EmuSpiPeer {
     /// A 2-byte mode-0 exchange is the ID probe; anything else must be a 17-byte frame (whose
     /// mode 0 also answers only the ID, as the data sheet's chip may raise chip select after
     /// byte 1).
-    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), String> {
+    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), TransferError> {
         if tx.len() != rx.len() {
-            return Err(format!("tx {} bytes, rx {} bytes", tx.len(), rx.len()));
+            return Err(TransferError::Lengths {
+                tx: tx.len(),
+                rx: rx.len(),
+            });
         }
         let frame: &[u8; FRAME_LEN] = match tx.len() {
             2 if tx[0] == codec::Mode::ReadId as u8 => &[0; FRAME_LEN],
-            FRAME_LEN => tx.try_into().map_err(|_| "frame length".to_string())?,
-            n => {
-                return Err(format!(
-                    "a {n}-byte transfer: the QUBE takes the 2-byte ID probe or a {FRAME_LEN}-byte frame"
-                ))
-            }
+            FRAME_LEN => tx.try_into().map_err(|_| TransferError::Size(tx.len()))?,
+            n => return Err(TransferError::Size(n)),
         };
         let c: Command = codec::decode_command(frame);
-        let mut plant = self
-            .h
-            .plant
-            .lock()
-            .map_err(|_| "emulated peer poisoned".to_string())?;
-        let mut log = self
-            .h
-            .log
-            .lock()
-            .map_err(|_| "emulated peer poisoned".to_string())?;
+        let mut plant = self.h.plant.lock().map_err(|_| TransferError::Poisoned)?;
+        let mut log = self.h.log.lock().map_err(|_| TransferError::Poisoned)?;
         log.frames += 1;
-        let bad = *self.h.bad_id.lock().map_err(|_| "poisoned".to_string())?;
+        let bad = *self.h.bad_id.lock().map_err(|_| TransferError::Poisoned)?;
         if c.mode == Mode::ReadId {
             log.id_probes += 1;
             log.probe_bytes = tx.len();

@@ -10,12 +10,35 @@ pub mod emu;
 
 use codec::{Command, FRAME_LEN};
 use qube_plant::device::{DeviceError, QubeIo, RawSample};
+use qube_plant::files::KeyError;
 use serde::{Deserialize, Serialize};
 
 /// A full-duplex bus that exchanges bytes inside one chip-select window.
 pub trait SpiTransport: Send {
     /// Send `tx` on MOSI while filling `rx` (the same length) from MISO.
-    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), String>;
+    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), TransferError>;
+}
+
+/// Why an SPI exchange failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TransferError {
+    /// The operating system's spidev refused.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// `tx` and `rx` differ in length.
+    #[error("tx {tx} bytes, rx {rx} bytes")]
+    Lengths {
+        /// Bytes to send.
+        tx: usize,
+        /// Bytes to receive.
+        rx: usize,
+    },
+    /// Neither the 2-byte ID probe nor a whole frame.
+    #[error("a {0}-byte transfer: the QUBE takes the 2-byte ID probe or a {FRAME_LEN}-byte frame")]
+    Size(usize),
+    /// The emulated peer's state was poisoned by a panic in another thread.
+    #[error("emulated peer poisoned")]
+    Poisoned,
 }
 
 /// How commands and samples share frames (`QUBE_HARDWARE.md` 1.2.5).
@@ -55,14 +78,14 @@ impl Default for SpiConfig {
 
 impl SpiConfig {
     /// Check the settings (a path, a known latency option; the message names the key).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), KeyError> {
         if self.path.is_empty() {
-            return Err("key `spi.path`: must not be empty".into());
+            return Err(KeyError::new("spi.path", "must not be empty"));
         }
         if !(10_000..=20_000_000).contains(&self.speed_hz) {
-            return Err(format!(
-                "key `spi.speed_hz`: must be in 10 kHz..20 MHz, got {}",
-                self.speed_hz
+            return Err(KeyError::new(
+                "spi.speed_hz",
+                format!("must be in 10 kHz..20 MHz, got {}", self.speed_hz),
             ));
         }
         Ok(())
@@ -95,9 +118,9 @@ impl SpidevTransport {
 
 #[cfg(target_os = "linux")]
 impl SpiTransport for SpidevTransport {
-    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), String> {
+    fn transfer(&mut self, tx: &[u8], rx: &mut [u8]) -> Result<(), TransferError> {
         let mut t = spidev::SpidevTransfer::read_write(tx, rx);
-        self.dev.transfer(&mut t).map_err(|e| e.to_string())
+        Ok(self.dev.transfer(&mut t)?)
     }
 }
 

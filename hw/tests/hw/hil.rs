@@ -281,7 +281,7 @@ fn stall_error_after_three_seconds_and_clear_by_disable() {
     let b = HilBackend::open(&cfg(&id, "clock=fast&end_stop_deg=20"), 500.0).unwrap();
     let c = SafetyConfig {
         host_watchdog: false,
-        v_limit: 15.0,
+        vsat: 15.0,
         ..Default::default()
     };
     let mut d = SafeDevice::new(b, c, SignMap::default()).unwrap();

@@ -93,15 +93,12 @@ fn armed(c: SafetyConfig) -> (SafeDevice<Dev>, Dev) {
 #[test]
 fn config_validation_never_above_15v() {
     for bad in [0.0, -1.0, 15.01, 24.0, f64::NAN] {
-        let c = SafetyConfig {
-            v_limit: bad,
-            ..cfg()
-        };
+        let c = SafetyConfig { vsat: bad, ..cfg() };
         assert!(c.validate().is_err(), "{bad}");
         assert!(SafeDevice::new(Dev::default(), c, SignMap::default()).is_err());
     }
     assert!(SafetyConfig {
-        v_limit: 15.0,
+        vsat: 15.0,
         ..cfg()
     }
     .validate()
@@ -120,12 +117,12 @@ fn config_validation_never_above_15v() {
     .is_err());
     assert!(SafetyConfig::default().validate().is_ok());
     let e = SafetyConfig {
-        v_limit: 20.0,
+        vsat: 20.0,
         ..cfg()
     }
     .validate()
     .unwrap_err();
-    assert!(e.contains("v_limit"), "{e}");
+    assert_eq!(e.key, "safety.vsat", "{e}");
 }
 
 #[test]
@@ -184,10 +181,7 @@ fn voltage_clamp_default_and_configured() {
     assert_eq!(d.m().v, -10.0);
     s.write(3.5, None).unwrap();
     assert_eq!(d.m().v, 3.5);
-    let (mut s, d) = armed(SafetyConfig {
-        v_limit: 5.0,
-        ..cfg()
-    });
+    let (mut s, d) = armed(SafetyConfig { vsat: 5.0, ..cfg() });
     s.write(7.0, None).unwrap();
     assert_eq!(d.m().v, 5.0);
     assert_eq!(s.last_applied(), 5.0);
