@@ -7,6 +7,7 @@
 use crate::types::Fault;
 use crate::validate::ValidationConfig;
 use qube_plant::device::{EncoderTachCheck, RawSample};
+use qube_plant::files::KeyError;
 use serde::{Deserialize, Serialize};
 
 /// Limits of the safety layer. Defaults follow `QUBE_HARDWARE.md` section 2.
@@ -48,38 +49,53 @@ impl Default for SafetyConfig {
 
 impl SafetyConfig {
     /// Check the limits' ranges (the message names the key).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), KeyError> {
         if !(self.vsat > 0.0 && self.vsat <= 15.0) {
-            return Err(format!(
-                "key `vsat`: must be in (0, 15] V (the device maximum), got {}",
-                qube_plant::limits::short(self.vsat)
+            return Err(KeyError::new(
+                "vsat",
+                format!(
+                    "must be in (0, 15] V (the device maximum), got {}",
+                    qube_plant::limits::short(self.vsat)
+                ),
             ));
         }
         if !(self.theta_trip_deg > 0.0 && self.theta_trip_deg <= 180.0) {
-            return Err(format!(
-                "key `theta_trip_deg`: must be in (0, 180], got {}",
-                qube_plant::limits::short(self.theta_trip_deg)
+            return Err(KeyError::new(
+                "theta_trip_deg",
+                format!(
+                    "must be in (0, 180], got {}",
+                    qube_plant::limits::short(self.theta_trip_deg)
+                ),
             ));
         }
         if self.ride_through_ticks > 500 {
-            return Err(format!(
-                "key `ride_through_ticks`: must be <= 500 (1 s at 500 Hz), got {}",
-                self.ride_through_ticks
+            return Err(KeyError::new(
+                "ride_through_ticks",
+                format!(
+                    "must be <= 500 (1 s at 500 Hz), got {}",
+                    self.ride_through_ticks
+                ),
             ));
         }
         if self.watchdog_ticks == 0 {
-            return Err("key `watchdog_ticks`: must be >= 1".into());
+            return Err(KeyError::new("watchdog_ticks", "must be >= 1"));
         }
         if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
-            return Err(format!(
-                "key `tach_check_deg`: must be in [0, 180] (0 = off), got {}",
-                qube_plant::limits::short(self.tach_check_deg)
+            return Err(KeyError::new(
+                "tach_check_deg",
+                format!(
+                    "must be in [0, 180] (0 = off), got {}",
+                    qube_plant::limits::short(self.tach_check_deg)
+                ),
             ));
         }
         if !(self.tach_check_tau_s > 0.0 && self.tach_check_tau_s <= 60.0) {
-            return Err(format!(
-                "key `tach_check_tau_s`: must be in (0, 60] s, got {}",
-                qube_plant::limits::short(self.tach_check_tau_s)
+            return Err(KeyError::new(
+                "tach_check_tau_s",
+                format!(
+                    "must be in (0, 60] s, got {}",
+                    qube_plant::limits::short(self.tach_check_tau_s)
+                ),
             ));
         }
         self.validation.validate()
@@ -327,7 +343,7 @@ mod tests {
             ride_through_ticks: 1000,
             ..SafetyConfig::default()
         };
-        assert!(bad.validate().unwrap_err().contains("ride_through_ticks"));
+        assert_eq!(bad.validate().unwrap_err().key, "ride_through_ticks");
     }
 
     #[test]
@@ -427,6 +443,6 @@ mod tests {
             tach_check_deg: -1.0,
             ..cfg
         };
-        assert!(bad.validate().unwrap_err().contains("tach_check_deg"));
+        assert_eq!(bad.validate().unwrap_err().key, "tach_check_deg");
     }
 }

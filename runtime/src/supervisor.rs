@@ -35,6 +35,7 @@
 
 use crate::control::{ControlInput, Controller, Outcome, Plan, Tuning};
 use crate::types::{alpha_up, Fault, Mode, Phase, Reason, Transition};
+use qube_plant::files::KeyError;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -132,7 +133,7 @@ impl SupervisorConfig {
 
     /// Check the values (finite, non-negative durations and thresholds; the message names the
     /// key).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), KeyError> {
         let nonneg = [
             ("idle_s", self.idle_s),
             ("settle_s", self.settle_s),
@@ -140,54 +141,72 @@ impl SupervisorConfig {
         ];
         for (k, v) in nonneg {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!(
-                    "key `{k}`: must be finite and >= 0, got {}",
-                    qube_plant::limits::short(v)
+                return Err(KeyError::new(
+                    format!("{k}"),
+                    format!(
+                        "must be finite and >= 0, got {}",
+                        qube_plant::limits::short(v)
+                    ),
                 ));
             }
         }
         if !(self.catch_angle_deg > 0.0 && self.catch_angle_deg < 90.0) {
-            return Err(format!(
-                "key `catch_angle_deg`: must be in (0, 90), got {}",
-                qube_plant::limits::short(self.catch_angle_deg)
+            return Err(KeyError::new(
+                "catch_angle_deg",
+                format!(
+                    "must be in (0, 90), got {}",
+                    qube_plant::limits::short(self.catch_angle_deg)
+                ),
             ));
         }
         if !(self.catch_receding_rate >= 0.0 && self.catch_receding_rate.is_finite()) {
-            return Err(format!(
-                "key `catch_receding_rate`: must be finite and >= 0, got {}",
-                qube_plant::limits::short(self.catch_receding_rate)
+            return Err(KeyError::new(
+                "catch_receding_rate",
+                format!(
+                    "must be finite and >= 0, got {}",
+                    qube_plant::limits::short(self.catch_receding_rate)
+                ),
             ));
         }
         if !(self.catch_theta_max_deg > 0.0 && self.catch_theta_max_deg <= 180.0) {
-            return Err(format!(
-                "key `catch_theta_max_deg`: must be in (0, 180], got {}",
-                qube_plant::limits::short(self.catch_theta_max_deg)
+            return Err(KeyError::new(
+                "catch_theta_max_deg",
+                format!(
+                    "must be in (0, 180], got {}",
+                    qube_plant::limits::short(self.catch_theta_max_deg)
+                ),
             ));
         }
         if !(self.catch_rate > 0.0 && self.catch_rate.is_finite()) {
-            return Err(format!(
-                "key `catch_rate`: must be > 0, got {}",
-                qube_plant::limits::short(self.catch_rate)
+            return Err(KeyError::new(
+                "catch_rate",
+                format!(
+                    "must be > 0, got {}",
+                    qube_plant::limits::short(self.catch_rate)
+                ),
             ));
         }
         if !(self.fall_angle_deg > self.catch_angle_deg && self.fall_angle_deg <= 180.0) {
-            return Err(format!(
-                "key `fall_angle_deg`: must be in (catch_angle_deg, 180], got {}",
-                qube_plant::limits::short(self.fall_angle_deg)
+            return Err(KeyError::new(
+                "fall_angle_deg",
+                format!(
+                    "must be in (catch_angle_deg, 180], got {}",
+                    qube_plant::limits::short(self.fall_angle_deg)
+                ),
             ));
         }
         if let Some(b) = self.budget_us {
             if !(b > 0.0 && b.is_finite()) {
-                return Err(format!(
-                    "key `budget_us`: must be > 0, got {}",
-                    qube_plant::limits::short(b)
+                return Err(KeyError::new(
+                    "budget_us",
+                    format!("must be > 0, got {}", qube_plant::limits::short(b)),
                 ));
             }
         }
         if self.stabiliser_hold_ticks > 500 {
-            return Err(format!(
-                "key `stabiliser_hold_ticks`: must be <= 500, got {}",
-                self.stabiliser_hold_ticks
+            return Err(KeyError::new(
+                "stabiliser_hold_ticks",
+                format!("must be <= 500, got {}", self.stabiliser_hold_ticks),
             ));
         }
         Ok(())
@@ -276,26 +295,37 @@ pub struct Supervisor {
     stabiliser_holds: u64,
 }
 
+/// A supervisor that cannot be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SupervisorError {
+    /// A `[supervisor]` value out of range.
+    #[error(transparent)]
+    Config(#[from] KeyError),
+    /// The start mode swings up but there is no swing-up controller.
+    #[error("start = \"swing_up\" needs a swing-up controller")]
+    NoSwingUp,
+    /// The start mode catches or balances but there is no stabiliser.
+    #[error("a stabiliser (balance controller) is required to catch and balance")]
+    NoStabiliser,
+    /// The start mode tracks but there is no tracker.
+    #[error("start = \"track\" needs a tracker (PID) controller")]
+    NoTracker,
+}
+
 impl Supervisor {
     /// `check_budget`: enforce `budget_us` (real-time runs only).
     pub fn new(
         cfg: SupervisorConfig,
         ctl: Controllers,
         check_budget: bool,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, SupervisorError> {
         cfg.validate()?;
         match cfg.start {
-            StartMode::SwingUp if ctl.swingup.is_none() => {
-                return Err("start = \"swing_up\" needs a swing-up controller".into())
-            }
+            StartMode::SwingUp if ctl.swingup.is_none() => return Err(SupervisorError::NoSwingUp),
             StartMode::SwingUp | StartMode::Balance if ctl.stabiliser.is_none() => {
-                return Err(
-                    "a stabiliser (balance controller) is required to catch and balance".into(),
-                )
+                return Err(SupervisorError::NoStabiliser)
             }
-            StartMode::Track if ctl.tracker.is_none() => {
-                return Err("start = \"track\" needs a tracker (PID) controller".into())
-            }
+            StartMode::Track if ctl.tracker.is_none() => return Err(SupervisorError::NoTracker),
             _ => {}
         }
         Ok(Self {
@@ -1191,18 +1221,19 @@ mod tests {
             start: StartMode::Track,
             ..Default::default()
         };
-        assert!(Supervisor::new(cfg, Controllers::default(), false)
+        let e = Supervisor::new(cfg, Controllers::default(), false)
             .err()
-            .unwrap()
-            .contains("tracker"));
+            .unwrap();
+        assert_eq!(e, SupervisorError::NoTracker);
+        assert!(e.to_string().contains("tracker"));
         let cfg = SupervisorConfig {
             catch_angle_deg: 40.0,
             ..Default::default()
         };
         let (c, _) = stack(Outcome::Command(0.0));
-        assert!(Supervisor::new(cfg, c, false)
-            .err()
-            .unwrap()
-            .contains("fall_angle_deg"));
+        assert!(matches!(
+            Supervisor::new(cfg, c, false).err().unwrap(),
+            SupervisorError::Config(KeyError { key, .. }) if key == "fall_angle_deg"
+        ));
     }
 }

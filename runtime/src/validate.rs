@@ -57,6 +57,7 @@
 
 use crate::types::Fault;
 use qube_plant::device::RawSample;
+use qube_plant::files::KeyError;
 use qube_plant::sim::DEVICE_CLIP_V;
 use qube_plant::{Model, Params, State};
 use serde::{Deserialize, Serialize};
@@ -157,14 +158,17 @@ impl Default for ValidationConfig {
 
 impl ValidationConfig {
     /// Check the values (finite, positive bounds; the message names the key).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), KeyError> {
         let pos = [
             ("jump_counts", self.jump_counts),
             ("accel_margin", self.accel_margin),
         ];
         for (k, v) in pos {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("key `validation.{k}`: must be > 0, got {v}"));
+                return Err(KeyError::new(
+                    format!("validation.{k}"),
+                    format!("must be > 0, got {v}"),
+                ));
             }
         }
         let nonneg = [
@@ -176,7 +180,10 @@ impl ValidationConfig {
         ];
         for (k, v) in nonneg {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("key `validation.{k}`: must be >= 0, got {v}"));
+                return Err(KeyError::new(
+                    format!("validation.{k}"),
+                    format!("must be >= 0, got {v}"),
+                ));
             }
         }
         for (k, v) in [
@@ -185,7 +192,10 @@ impl ValidationConfig {
         ] {
             if v >= 1.0 {
                 // The allowance would cover every prediction: the test could never fire.
-                return Err(format!("key `validation.{k}`: must be < 1, got {v}"));
+                return Err(KeyError::new(
+                    format!("validation.{k}"),
+                    format!("must be < 1, got {v}"),
+                ));
             }
         }
         Ok(())
@@ -352,6 +362,20 @@ pub struct MeasurementValidator {
 /// so holds up to twice this long are tested at their middle, longer ones at this point.
 const CURVE_TICKS: usize = 1024;
 
+/// A measurement validation that cannot be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ValidatorError {
+    /// A `[safety.validation]` value out of range.
+    #[error(transparent)]
+    Config(#[from] KeyError),
+    /// The loop's sample time is not positive.
+    #[error("sample time must be > 0, got {0}")]
+    SampleTime(f64),
+    /// The encoders' resolution is not positive.
+    #[error("encoder resolution must be > 0 rad/count, got {0}")]
+    Resolution(f64),
+}
+
 impl MeasurementValidator {
     /// For a loop of period `ts` on the design parameters `p` with encoders of `rad_per_count`;
     /// `ride_through_ticks` rejected ticks in a row are ridden through, one more latches.
@@ -361,15 +385,13 @@ impl MeasurementValidator {
         p: &Params,
         ts: f64,
         rad_per_count: f64,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, ValidatorError> {
         cfg.validate()?;
         if !(ts > 0.0 && ts.is_finite()) {
-            return Err(format!("sample time must be > 0, got {ts}"));
+            return Err(ValidatorError::SampleTime(ts));
         }
         if !(rad_per_count > 0.0 && rad_per_count.is_finite()) {
-            return Err(format!(
-                "encoder resolution must be > 0 rad/count, got {rad_per_count}"
-            ));
+            return Err(ValidatorError::Resolution(rad_per_count));
         }
         Ok(Self {
             cfg,
@@ -1129,16 +1151,25 @@ mod tests {
             ..ValidationConfig::default()
         };
         let e = MeasurementValidator::new(bad, 10, &Params::default(), TS, q()).unwrap_err();
-        assert!(e.contains("validation.jump_counts"), "{e}");
+        assert!(
+            matches!(&e, ValidatorError::Config(k) if k.key == "validation.jump_counts"),
+            "{e}"
+        );
         let bad = ValidationConfig {
             frozen_rate_tol: f64::NAN,
             ..ValidationConfig::default()
         };
-        assert!(bad.validate().unwrap_err().contains("frozen_rate_tol"));
+        assert_eq!(
+            bad.validate().unwrap_err().key,
+            "validation.frozen_rate_tol"
+        );
         let bad = ValidationConfig {
             frozen_curve_tol: 1.0,
             ..ValidationConfig::default()
         };
-        assert!(bad.validate().unwrap_err().contains("frozen_curve_tol"));
+        assert_eq!(
+            bad.validate().unwrap_err().key,
+            "validation.frozen_curve_tol"
+        );
     }
 }

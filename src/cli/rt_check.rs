@@ -8,8 +8,8 @@
 
 use crate::cli::exit::{load_failure, Code, Failure};
 use clap::Args;
-use qube_runtime::rt::check::{check, CheckOptions};
-use qube_runtime::rt::placement::LoopCpu;
+use qube_runtime::rt::check::{check, CheckOptions, RtCheckError};
+use qube_runtime::rt::placement::{CpuError, LoopCpu};
 use qube_runtime::rt::RtOptions;
 use qube_runtime::scenario::ScenarioFile;
 use std::path::PathBuf;
@@ -76,14 +76,29 @@ pub fn run(a: RtCheckArgs) -> Result<(), Failure> {
         load_us: a.load_us,
     };
     // The flags' values are usage errors; the file's were checked when it was loaded.
-    opts.validate().map_err(|e| Failure::new(Code::Usage, e))?;
-    // `[realtime] cpu` must name a CPU this process may use: a flag's or the file's.
-    rt.loop_cpu().map_err(|e| match (&a.cpu, &a.config) {
-        (None, Some(p)) => Failure::new(Code::BadInput, format!("{}: [realtime] {e}", p.display())),
-        _ => Failure::new(Code::Usage, format!("--cpu: {e}")),
+    opts.validate()
+        .map_err(|e| Failure::new(Code::Usage, e.to_string()))?;
+    // `[realtime] cpu` must name a CPU this process may use: a flag's, the file's or the
+    // default's. Only a CPU that is not available is the flag's or the file's fault.
+    rt.loop_cpu().map_err(|e| match (&e, &a.cpu, &a.config) {
+        (CpuError::Affinity(io), ..) => {
+            Failure::new(Code::Io, format!("cannot read the CPU affinity: {io}"))
+        }
+        (CpuError::Unavailable { .. }, Some(_), _) => {
+            Failure::new(Code::Usage, format!("--cpu: {e}"))
+        }
+        (CpuError::Unavailable { .. }, None, Some(p)) => {
+            Failure::new(Code::BadInput, format!("{}: [realtime] {e}", p.display()))
+        }
+        (CpuError::Unavailable { .. }, None, None) => {
+            Failure::new(Code::Failed, format!("[realtime] {e} (the default)"))
+        }
     })?;
     let stop = qube_runtime::runner::stop_on_signals()?;
-    let r = check(&opts, &stop)?;
+    let r = check(&opts, &stop).map_err(|e| match e {
+        RtCheckError::Affinity(_) => Failure::new(Code::Io, e.to_string()),
+        _ => Failure::from(e.to_string()),
+    })?;
     if a.json {
         println!("{}", serde_json::to_string(&r).map_err(|e| e.to_string())?);
     } else {

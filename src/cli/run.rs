@@ -157,10 +157,12 @@ pub fn run(a: RunArgs) -> Result<(), Failure> {
     let _loop_cpu = match sf.clock(opts.realtime) {
         qube_runtime::rt::Clock::RealTime(o) => Some(
             qube_runtime::rt::placement::reserve_loop_cpu(o.loop_cpu().map_err(|e| {
-                Failure::new(
-                    Code::BadInput,
-                    format!("{}: [realtime] {e}", file.display()),
-                )
+                // The operating system's refusal is no fault of the file.
+                let code = match e {
+                    qube_runtime::rt::placement::CpuError::Affinity(_) => Code::Io,
+                    qube_runtime::rt::placement::CpuError::Unavailable { .. } => Code::BadInput,
+                };
+                Failure::new(code, format!("{}: [realtime] {e}", file.display()))
             })?),
         ),
         qube_runtime::rt::Clock::Simulated => None,

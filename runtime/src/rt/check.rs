@@ -19,6 +19,7 @@
 use super::clock::{self, prefault_spare};
 use super::placement::CpuSet;
 use super::{is_deadline_miss, percentile, RtOptions};
+use qube_plant::files::KeyError;
 use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -44,33 +45,60 @@ pub struct CheckOptions {
     pub load_us: f64,
 }
 
+/// The machine check could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum RtCheckError {
+    /// An option out of range: the option (`--duration`, `period`) and the problem.
+    #[error("{option}: {problem}")]
+    Option {
+        /// The option as the command line spells it.
+        option: &'static str,
+        /// What is wrong with its value.
+        problem: String,
+    },
+    /// A `[realtime]` value out of range.
+    #[error("[realtime] {0}")]
+    Realtime(#[source] KeyError),
+    /// The operating system refused to tell which CPUs the process may use.
+    #[error("cannot read the CPU affinity: {0}")]
+    Affinity(#[source] std::io::Error),
+    /// The loop thread could not be run.
+    #[error(transparent)]
+    Thread(#[from] super::RtError),
+}
+
 impl CheckOptions {
     /// Check the options' ranges (the message names the option).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), RtCheckError> {
         use qube_plant::limits::short;
+        let bad = |option, problem| Err(RtCheckError::Option { option, problem });
         if !(self.ts > 0.0 && self.ts <= 1.0) {
-            return Err(format!(
-                "period: must be in (0, 1] s, got {}",
-                short(self.ts)
-            ));
+            return bad(
+                "period",
+                format!("must be in (0, 1] s, got {}", short(self.ts)),
+            );
         }
         if !(self.duration_s >= self.ts && self.duration_s <= 24.0 * 3600.0) {
-            return Err(format!(
-                "--duration: must be in [{}, 86400] s, got {}",
-                self.ts,
-                short(self.duration_s)
-            ));
+            return bad(
+                "--duration",
+                format!(
+                    "must be in [{}, 86400] s, got {}",
+                    self.ts,
+                    short(self.duration_s)
+                ),
+            );
         }
         if !(self.load_us >= 0.0 && self.load_us < self.ts * 1e6) {
-            return Err(format!(
-                "--load-us: must be in [0, {}) us, got {}",
-                self.ts * 1e6,
-                short(self.load_us)
-            ));
+            return bad(
+                "--load-us",
+                format!(
+                    "must be in [0, {}) us, got {}",
+                    self.ts * 1e6,
+                    short(self.load_us)
+                ),
+            );
         }
-        self.rt
-            .validate(self.ts)
-            .map_err(|e| format!("[realtime] {e}"))
+        self.rt.validate(self.ts).map_err(RtCheckError::Realtime)
     }
 }
 
@@ -188,7 +216,7 @@ pub struct TimingRun {
 }
 
 /// Run the loop's timing path for `opts.duration_s` (or until `stop`).
-pub fn run_timing(opts: &CheckOptions, stop: &AtomicBool) -> Result<TimingRun, String> {
+pub fn run_timing(opts: &CheckOptions, stop: &AtomicBool) -> Result<TimingRun, RtCheckError> {
     opts.validate()?;
     let ts_ns = (opts.ts * 1e9).round() as i64;
     let n = (opts.duration_s / opts.ts).round() as usize;
@@ -240,6 +268,7 @@ pub fn run_timing(opts: &CheckOptions, stop: &AtomicBool) -> Result<TimingRun, S
             notes: setup.notes,
         }
     })
+    .map_err(RtCheckError::Thread)
 }
 
 /// Frequency scaling of one CPU (`/sys/devices/system/cpu/cpuN/cpufreq`); None: not exposed.
@@ -654,9 +683,8 @@ pub struct CheckReport {
 }
 
 /// Run the check on this machine.
-pub fn check(opts: &CheckOptions, stop: &AtomicBool) -> Result<CheckReport, String> {
-    let allowed = super::placement::current_affinity()
-        .map_err(|e| format!("cannot read the CPU affinity: {e}"))?;
+pub fn check(opts: &CheckOptions, stop: &AtomicBool) -> Result<CheckReport, RtCheckError> {
+    let allowed = super::placement::current_affinity().map_err(RtCheckError::Affinity)?;
     let timing = run_timing(opts, stop)?;
     let machine = MachineInfo::probe(Path::new("/"), &allowed);
     let v = verdict(
@@ -1150,8 +1178,12 @@ mod tests {
             load_us: 5000.0,
             ..opts
         };
-        assert!(run_timing(&bad, &AtomicBool::new(false))
-            .unwrap_err()
-            .contains("--load-us"));
+        assert!(matches!(
+            run_timing(&bad, &AtomicBool::new(false)).unwrap_err(),
+            RtCheckError::Option {
+                option: "--load-us",
+                ..
+            }
+        ));
     }
 }

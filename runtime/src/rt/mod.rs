@@ -36,6 +36,7 @@ use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming, ValidationReco
 use crate::types::{alpha_up, Fault, Mode, Transition};
 use crate::validate::{MeasurementValidator, SampleIn, ValidationStats, Verdict};
 use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
+use qube_plant::files::KeyError;
 use qube_plant::State;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -87,17 +88,21 @@ impl Default for RtOptions {
 impl RtOptions {
     /// Check the values for a loop of period `ts` \[s\] (the CPU is checked against the
     /// machine when a real-time run starts: [`RtOptions::loop_cpu`]).
-    pub fn validate(&self, ts: f64) -> Result<(), String> {
+    pub fn validate(&self, ts: f64) -> Result<(), KeyError> {
         if let Some(p) = self.fifo_priority {
             if !(1..=99).contains(&p) {
-                return Err(format!("key `fifo_priority`: must be in 1..=99, got {}", p));
+                return Err(KeyError::new(
+                    "fifo_priority",
+                    format!("must be in 1..=99, got {}", p),
+                ));
             }
         }
         let half = 0.5 * ts * 1e6;
         let m = self.spin_margin_us;
         if !(m.is_finite() && m >= 0.0 && m <= half) {
-            return Err(format!(
-                "key `spin_margin_us`: must be in [0, {half}] us (half the period), got {m}"
+            return Err(KeyError::new(
+                "spin_margin_us",
+                format!("must be in [0, {half}] us (half the period), got {m}"),
             ));
         }
         Ok(())
@@ -106,9 +111,8 @@ impl RtOptions {
     /// The loop's CPU on this machine (None: unpinned); an index the process may not use is
     /// an error naming the key. The CPUs the process may use are the calling thread's plus
     /// the loop CPU already reserved (which the reservation took from the caller).
-    pub fn loop_cpu(&self) -> Result<Option<usize>, String> {
-        let mut allowed = placement::current_affinity()
-            .map_err(|e| format!("key `cpu`: cannot read the CPU affinity: {e}"))?;
+    pub fn loop_cpu(&self) -> Result<Option<usize>, placement::CpuError> {
+        let mut allowed = placement::current_affinity().map_err(placement::CpuError::Affinity)?;
         if let Some(c) = placement::loop_cpu() {
             allowed = allowed.with(c);
         }
@@ -831,9 +835,20 @@ pub fn run<D: QubeIo>(
             on_loop_thread(&opts, |setup| {
                 run_loop(dev, engine, n_ticks, Some(opts.waker()), stop, setup)
             })
-            .map_err(DeviceError::Open)?
+            .map_err(|e| DeviceError::Open(e.to_string()))?
         }
     }
+}
+
+/// The loop thread could not be run.
+#[derive(Debug, thiserror::Error)]
+pub enum RtError {
+    /// The operating system refused a new thread.
+    #[error("cannot spawn the RT thread: {0}")]
+    Spawn(#[source] std::io::Error),
+    /// The loop thread panicked.
+    #[error("the RT thread panicked")]
+    Panicked,
 }
 
 /// Run `f` on the loop thread (`qube-rt`): the CPU of `opts` reserved (the calling thread and
@@ -844,7 +859,7 @@ pub fn run<D: QubeIo>(
 pub fn on_loop_thread<R: Send>(
     opts: &RtOptions,
     f: impl FnOnce(clock::RtSetup) -> R + Send,
-) -> Result<R, String> {
+) -> Result<R, RtError> {
     let (cpu, note) = match opts.loop_cpu() {
         Ok(c) => (c, None),
         Err(e) => (
@@ -863,8 +878,8 @@ pub fn on_loop_thread<R: Send>(
                 setup.notes.extend(note);
                 f(setup)
             })
-            .map_err(|e| format!("cannot spawn the RT thread: {e}"))?;
-        h.join().map_err(|_| "the RT thread panicked".to_string())
+            .map_err(RtError::Spawn)?;
+        h.join().map_err(|_| RtError::Panicked)
     })
 }
 

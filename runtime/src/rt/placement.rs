@@ -153,10 +153,26 @@ pub enum LoopCpu {
     Cpu(usize),
 }
 
+/// Why the loop's CPU cannot be chosen.
+#[derive(Debug, thiserror::Error)]
+pub enum CpuError {
+    /// `[realtime] cpu` (or `--cpu`) names a CPU this process may not use.
+    #[error("key `cpu`: CPU {cpu} is not available to this process (it may use CPUs {allowed})")]
+    Unavailable {
+        /// The CPU asked for.
+        cpu: usize,
+        /// The CPUs the process may use, as a list (`0-3,6`).
+        allowed: String,
+    },
+    /// The operating system refused to tell which CPUs the process may use.
+    #[error("key `cpu`: cannot read the CPU affinity: {0}")]
+    Affinity(#[source] std::io::Error),
+}
+
 impl LoopCpu {
     /// The CPU to pin to, given the CPUs the process may use; an unavailable index is an
     /// error naming the key.
-    pub fn resolve(self, allowed: &CpuSet) -> Result<Option<usize>, String> {
+    pub fn resolve(self, allowed: &CpuSet) -> Result<Option<usize>, CpuError> {
         match self {
             LoopCpu::Unpinned => Ok(None),
             LoopCpu::Auto => Ok(if allowed.len() >= 2 {
@@ -165,10 +181,10 @@ impl LoopCpu {
                 None
             }),
             LoopCpu::Cpu(c) if allowed.contains(c) => Ok(Some(c)),
-            LoopCpu::Cpu(c) => Err(format!(
-                "key `cpu`: CPU {c} is not available to this process (it may use CPUs {})",
-                allowed.to_list()
-            )),
+            LoopCpu::Cpu(c) => Err(CpuError::Unavailable {
+                cpu: c,
+                allowed: allowed.to_list(),
+            }),
         }
     }
 }
@@ -330,11 +346,13 @@ mod tests {
     #[test]
     fn loop_cpu_resolves_against_the_allowed_set() {
         let two = CpuSet(vec![0, 1]);
-        assert_eq!(LoopCpu::Auto.resolve(&two), Ok(Some(1)));
-        assert_eq!(LoopCpu::Auto.resolve(&CpuSet(vec![3])), Ok(None));
-        assert_eq!(LoopCpu::Unpinned.resolve(&two), Ok(None));
-        assert_eq!(LoopCpu::Cpu(0).resolve(&two), Ok(Some(0)));
+        assert_eq!(LoopCpu::Auto.resolve(&two).unwrap(), Some(1));
+        assert_eq!(LoopCpu::Auto.resolve(&CpuSet(vec![3])).unwrap(), None);
+        assert_eq!(LoopCpu::Unpinned.resolve(&two).unwrap(), None);
+        assert_eq!(LoopCpu::Cpu(0).resolve(&two).unwrap(), Some(0));
         let e = LoopCpu::Cpu(5).resolve(&two).unwrap_err();
+        assert!(matches!(e, CpuError::Unavailable { cpu: 5, .. }));
+        let e = e.to_string();
         assert!(
             e.contains("key `cpu`") && e.contains("CPU 5") && e.contains("0-1"),
             "{e}"
