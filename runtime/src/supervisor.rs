@@ -142,7 +142,7 @@ impl SupervisorConfig {
         for (k, v) in nonneg {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(KeyError::new(
-                    format!("{k}"),
+                    k,
                     format!(
                         "must be finite and >= 0, got {}",
                         qube_plant::limits::short(v)
