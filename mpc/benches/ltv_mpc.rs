@@ -7,7 +7,9 @@
 //!    set, then IPM, then Clarabel), the IPM-first chain (IPM, then Clarabel), the bare IPM
 //!    and the bare active set. Besides criterion's estimate, the bench prints the per-tick
 //!    distribution (p50, p90, p99, max) over the whole swing-up, since the tail is what matters
-//!    for a 2 ms deadline, with the QP iterations and the fallbacks by reason.
+//!    for a 2 ms deadline, with the QP iterations and the fallbacks by reason. The default
+//!    linearisation (the shifted Jacobian refresh, `JacobianRefresh::Shifted`) and the exact
+//!    one of every stage at every tick (`every_tick`) side by side.
 //! 2. `qp_backend/*`: native IPM / active set / Clarabel / OSQP (feature `osqp`) on identical
 //!    QPs captured along the same swing-up, N = 20, 50, 100. The QPs are in deviations from
 //!    the nominal, so the active set's zero start is the MPC's warm start (the nominal's
@@ -17,7 +19,8 @@ use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criteri
 use nalgebra::Vector4;
 use qube_mpc::ltv::FallbackReason;
 use qube_mpc::ltv::{
-    BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference, TickOutcome,
+    BudgetedSolver, JacobianRefresh, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory,
+    Reference, TickOutcome,
 };
 use qube_ocp::qp::{ClarabelSolver, OcpQp, OcpSolution, QpSolver, RiccatiActiveSet, RiccatiIpm};
 use qube_plant::integrate::{step, steps_sens};
@@ -175,6 +178,13 @@ fn tick_distribution<S: BudgetedSolver>(
     if !reasons.is_empty() {
         println!("{label}: fallbacks by reason {reasons:?}");
     }
+    let c = mpc.jacobian_counts();
+    println!(
+        "{label}: stage sensitivities recomputed {} of {} ({:.1} %)",
+        c.refreshed,
+        c.stages,
+        100.0 * c.refreshed as f64 / c.stages.max(1) as f64
+    );
     mpc
 }
 
@@ -195,6 +205,16 @@ fn bench_tick(c: &mut Criterion) {
         "  (chain: IPM took over {} times, Clarabel rescued {} times)",
         chain.solver().ipm_rescues,
         chain.solver().rescues
+    );
+    let every = LtvSettings {
+        jacobian_refresh: JacobianRefresh::EveryTick,
+        ..settings
+    };
+    tick_distribution(
+        "ltv_tick N=50 x 2 ms, default chain, every_tick Jacobians",
+        LtvMpc::new(m, every, reference(), NativeWithRescue::new(50)).unwrap(),
+        &est,
+        3,
     );
     tick_distribution(
         "ltv_tick N=50 x 2 ms, active set alone",
@@ -267,9 +287,13 @@ fn bench_tick(c: &mut Criterion) {
     );
 
     let mut g = c.benchmark_group("ltv_tick");
-    for (name, s, e) in [("n50_2ms", settings, &est), ("n40_10ms", coarse, &est_c)] {
+    for (id, name, s, e) in [
+        ("default", "n50_2ms", settings, &est),
+        ("every_tick", "n50_2ms", every, &est),
+        ("default", "n40_10ms", coarse, &est_c),
+    ] {
         let mut mpc = LtvMpc::new(m, s, reference(), NativeWithRescue::new(s.horizon)).unwrap();
-        g.bench_function(BenchmarkId::new("default", name), |b| {
+        g.bench_function(BenchmarkId::new(id, name), |b| {
             b.iter_custom(|iters| {
                 let mut total = Duration::ZERO;
                 let mut i = 0usize;

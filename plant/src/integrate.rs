@@ -5,7 +5,7 @@
 //! model's analytic Jacobians. They are what multiple shooting, the EKF and the LTV-MPC need:
 //! `A_d = dPhi/dx`, `B_d = dPhi/du`, and `dPhi/dp` for identification.
 
-use crate::model::{IdParam, Model, State};
+use crate::model::{sin_cos_shift, IdParam, Model, State};
 use nalgebra::{Matrix4, SMatrix, SVector, Vector4};
 
 /// Which explicit Runge-Kutta scheme to use.
@@ -30,20 +30,73 @@ pub struct StepSens {
     pub b: Vector4<f64>,
 }
 
+/// The model at the start of a step: `f(x, u)`, the Jacobians `df/dx`, `df/du` and
+/// `(sin alpha, cos alpha)`, for [`steps_from`] and [`steps_sens_from`] (whose callers may
+/// need the start's Jacobians themselves: the LTV-MPC compares them to decide whether a
+/// stage's sensitivities must be recomputed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StartEval {
+    /// `f(x, u)`.
+    pub f: State,
+    /// `df/dx` at `(x, u)`.
+    pub jx: Matrix4<f64>,
+    /// `df/du` at `(x, u)`.
+    pub ju: Vector4<f64>,
+    /// `(sin alpha, cos alpha)` of `x`.
+    pub sc: (f64, f64),
+}
+
+impl StartEval {
+    /// Evaluate the model at `(x, u)` (one `sin_cos`).
+    #[inline]
+    pub fn new(m: &Model, x: &State, u: f64) -> Self {
+        let sc = x[1].sin_cos();
+        let (f, jx, ju) = m.jacobians_sc(x, u, sc);
+        Self { f, jx, ju, sc }
+    }
+}
+
+/// `(sin alpha, cos alpha)` of a step's stage points from the step start's by
+/// [`sin_cos_shift`] (the points differ in alpha by at most `h |alpha_dot|`).
+#[inline(always)]
+fn shifted_sin_cos(x0: &State, sc0: (f64, f64)) -> impl Fn(&State) -> (f64, f64) {
+    let a0 = x0[1];
+    move |xi: &State| sin_cos_shift(sc0, a0, xi[1] - a0)
+}
+
+/// The exact `(sin alpha, cos alpha)` of every point.
+#[inline(always)]
+fn exact_sin_cos(xi: &State) -> (f64, f64) {
+    xi[1].sin_cos()
+}
+
 /// One step of length `h` with `u` held.
 #[inline]
 pub fn step(m: &Model, method: Method, x: &State, u: f64, h: f64) -> State {
+    step_with(m, method, x, u, h, m.f(x, u), exact_sin_cos)
+}
+
+/// One step from its start's `k1 = f(x, u)`, the stage points' `sin_cos` from `sc`.
+#[inline(always)]
+fn step_with(
+    m: &Model,
+    method: Method,
+    x: &State,
+    u: f64,
+    h: f64,
+    k1: State,
+    sc: impl Fn(&State) -> (f64, f64),
+) -> State {
+    let f = |xi: &State| m.f_sc(xi, u, sc(xi));
     match method {
         Method::Rk4 => {
-            let k1 = m.f(x, u);
-            let k2 = m.f(&(x + k1 * (0.5 * h)), u);
-            let k3 = m.f(&(x + k2 * (0.5 * h)), u);
-            let k4 = m.f(&(x + k3 * h), u);
+            let k2 = f(&(x + k1 * (0.5 * h)));
+            let k3 = f(&(x + k2 * (0.5 * h)));
+            let k4 = f(&(x + k3 * h));
             x + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0)
         }
         Method::Rk2 => {
-            let k1 = m.f(x, u);
-            let k2 = m.f(&(x + k1 * h), u);
+            let k2 = f(&(x + k1 * h));
             x + (k1 + k2) * (0.5 * h)
         }
     }
@@ -51,21 +104,36 @@ pub fn step(m: &Model, method: Method, x: &State, u: f64, h: f64) -> State {
 
 /// One step of length `h` with its exact sensitivities `A_d`, `B_d`.
 pub fn step_sens(m: &Model, method: Method, x: &State, u: f64, h: f64) -> StepSens {
+    step_sens_with(m, method, x, u, h, m.jacobians(x, u), exact_sin_cos)
+}
+
+/// [`step_sens`] from the start's `(f, df/dx, df/du)`, the stage points' `sin_cos` from `sc`.
+#[inline(always)]
+fn step_sens_with(
+    m: &Model,
+    method: Method,
+    x: &State,
+    u: f64,
+    h: f64,
+    start: (State, Matrix4<f64>, Vector4<f64>),
+    sc: impl Fn(&State) -> (f64, f64),
+) -> StepSens {
     let eye = Matrix4::identity();
+    let jac = |xi: &State| m.jacobians_sc(xi, u, sc(xi));
     match method {
         Method::Rk4 => {
-            let (k1, j1, b1) = m.jacobians(x, u);
+            let (k1, j1, b1) = start;
             let (kx1, ku1) = (j1, b1);
             let x2 = x + k1 * (0.5 * h);
-            let (k2, j2, b2) = m.jacobians(&x2, u);
+            let (k2, j2, b2) = jac(&x2);
             let kx2 = jac_mul(&j2, &(eye + kx1 * (0.5 * h)));
             let ku2 = jac_mul(&j2, &(ku1 * (0.5 * h))) + b2;
             let x3 = x + k2 * (0.5 * h);
-            let (k3, j3, b3) = m.jacobians(&x3, u);
+            let (k3, j3, b3) = jac(&x3);
             let kx3 = jac_mul(&j3, &(eye + kx2 * (0.5 * h)));
             let ku3 = jac_mul(&j3, &(ku2 * (0.5 * h))) + b3;
             let x4 = x + k3 * h;
-            let (k4, j4, b4) = m.jacobians(&x4, u);
+            let (k4, j4, b4) = jac(&x4);
             let kx4 = jac_mul(&j4, &(eye + kx3 * h));
             let ku4 = jac_mul(&j4, &(ku3 * h)) + b4;
             let w = h / 6.0;
@@ -76,9 +144,9 @@ pub fn step_sens(m: &Model, method: Method, x: &State, u: f64, h: f64) -> StepSe
             }
         }
         Method::Rk2 => {
-            let (k1, j1, b1) = m.jacobians(x, u);
+            let (k1, j1, b1) = start;
             let x2 = x + k1 * h;
-            let (k2, j2, b2) = m.jacobians(&x2, u);
+            let (k2, j2, b2) = jac(&x2);
             let kx2 = jac_mul(&j2, &(eye + j1 * h));
             let ku2 = jac_mul(&j2, &(b1 * h)) + b2;
             StepSens {
@@ -101,14 +169,70 @@ pub fn steps_sens(m: &Model, method: Method, x: &State, u: f64, h: f64, n: usize
     }
     // The first step is the composition's start (`A I`, `A 0 + B` are `A`, `B`): one step
     // per stage (the LTV-MPC's `stage_ticks = 1`) costs one `step_sens` and no products.
-    let mut acc = step_sens(m, method, x, u, h);
+    compose(n, step_sens(m, method, x, u, h), |xs| {
+        step_sens(m, method, xs, u, h)
+    })
+}
+
+/// The sensitivities of `n` steps from the first one's and those of each further step.
+#[inline(always)]
+fn compose(n: usize, first: StepSens, next: impl Fn(&State) -> StepSens) -> StepSens {
+    let mut acc = first;
     for _ in 1..n {
-        let s = step_sens(m, method, &acc.x, u, h);
+        let s = next(&acc.x);
         acc.b = s.a * acc.b + s.b;
         acc.a = s.a * acc.a;
         acc.x = s.x;
     }
     acc
+}
+
+/// [`steps`] (`n >= 1` steps) from the first step's start evaluation `e`, with one `sin_cos`
+/// a step: the stage points' come from their step start's by [`sin_cos_shift`]. The same
+/// arithmetic as [`steps`] but for those few-ulp differences of `sin`, `cos` (not its bits).
+/// For the LTV-MPC, which needs the start's Jacobians anyway and evaluates 50 stages a tick.
+pub fn steps_from(
+    m: &Model,
+    method: Method,
+    x: &State,
+    u: f64,
+    h: f64,
+    n: usize,
+    e: &StartEval,
+) -> State {
+    if n == 0 {
+        return *x;
+    }
+    let mut xn = step_with(m, method, x, u, h, e.f, shifted_sin_cos(x, e.sc));
+    for _ in 1..n {
+        let sc0 = xn[1].sin_cos();
+        let k1 = m.f_sc(&xn, u, sc0);
+        xn = step_with(m, method, &xn, u, h, k1, shifted_sin_cos(&xn, sc0));
+    }
+    xn
+}
+
+/// [`steps_sens`] likewise: from the first step's start evaluation `e`, one `sin_cos` a step.
+/// The exact sensitivities of [`steps_from`]'s map (to the same few ulp).
+pub fn steps_sens_from(
+    m: &Model,
+    method: Method,
+    x: &State,
+    u: f64,
+    h: f64,
+    n: usize,
+    e: &StartEval,
+) -> StepSens {
+    if n == 0 {
+        return steps_sens(m, method, x, u, h, 0);
+    }
+    let near = |xs: &State, sc0: (f64, f64), start| {
+        step_sens_with(m, method, xs, u, h, start, shifted_sin_cos(xs, sc0))
+    };
+    compose(n, near(x, e.sc, (e.f, e.jx, e.ju)), |xs| {
+        let sc0 = xs[1].sin_cos();
+        near(xs, sc0, m.jacobians_sc(xs, u, sc0))
+    })
 }
 
 /// `J M` for a state Jacobian `J = df/dx` of [`Model::jacobians`], whose first two rows are
@@ -254,6 +378,40 @@ mod tests {
                         acc.x = s.x;
                     }
                     assert_eq!(steps_sens(&m, method, &x, u, 2e-3, n), acc);
+                }
+            }
+        }
+    }
+
+    /// The one-`sin_cos`-a-step forms equal the plain ones to a few ulp, with and without
+    /// sensitivities, on several steps and both methods, including fast swings whose stage
+    /// points are more than 0.1 rad apart (where the shift falls back to `sin_cos`).
+    #[test]
+    fn steps_from_a_start_evaluation_equal_the_plain_steps() {
+        let m = Model::new(&Params::default());
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-13 * a.abs().max(b.abs()).max(1.0);
+        for (x, u) in [
+            (Vector4::new(0.3, 2.2, -1.5, 6.0), 4.0),
+            (Vector4::new(-1.0, -7.5, 12.0, -30.0), -9.0),
+            (Vector4::new(0.0, 3.1, 0.0, 120.0), 0.0),
+        ] {
+            for method in [Method::Rk4, Method::Rk2] {
+                for n in 0..4 {
+                    let e = StartEval::new(&m, &x, u);
+                    let h = if x[3].abs() > 100.0 { 5e-3 } else { 2e-3 };
+                    let (fast, plain) = (
+                        steps_sens_from(&m, method, &x, u, h, n, &e),
+                        steps_sens(&m, method, &x, u, h, n),
+                    );
+                    let xs = steps_from(&m, method, &x, u, h, n, &e);
+                    for i in 0..4 {
+                        assert!(close(fast.x[i], plain.x[i]), "{method:?} {n} x{i}");
+                        assert!(close(xs[i], plain.x[i]), "{method:?} {n} steps x{i}");
+                        assert!(close(fast.b[i], plain.b[i]), "{method:?} {n} b{i}");
+                        for j in 0..4 {
+                            assert!(close(fast.a[(i, j)], plain.a[(i, j)]), "{method:?} a{i}{j}");
+                        }
+                    }
                 }
             }
         }

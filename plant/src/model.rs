@@ -326,6 +326,29 @@ fn solve2(m: &Matrix2<f64>, r: &Vector2<f64>) -> Vector2<f64> {
     )
 }
 
+/// `(sin(a + d), cos(a + d))` from `(sin a, cos a)` for a small increment `d`: the angle
+/// addition with Taylor polynomials of `sin d`, `cos d` (truncation below 3e-19 for
+/// `|d| <= 0.1`), `sin_cos` beyond that.
+///
+/// Why: the RK4 stage points of one substep differ from its start only by `c_i h k_i`
+/// (`|d|` is a few 1e-2 at the fastest swings with 2 ms substeps), and `sin_cos` is the most
+/// expensive operation of a model evaluation (measured at 18 % of the FHOCP's SQP solve with
+/// one call per stage point, and the largest single cost of an LTV-MPC tick); this makes it
+/// one call per substep (the SQP's kernel, [`crate::integrate::steps_sens_from`]).
+#[inline]
+pub fn sin_cos_shift((s, c): (f64, f64), a: f64, d: f64) -> (f64, f64) {
+    if d.abs() > 0.1 {
+        return (a + d).sin_cos();
+    }
+    // Horner in d^2 with the reciprocal factorials (multiplications, no divisions).
+    const S: [f64; 4] = [1.0 / 6.0, 1.0 / 120.0, 1.0 / 5040.0, 1.0 / 362880.0];
+    const C: [f64; 5] = [0.5, 1.0 / 24.0, 1.0 / 720.0, 1.0 / 40320.0, 1.0 / 3628800.0];
+    let d2 = d * d;
+    let sd = d - d * d2 * (S[0] - d2 * (S[1] - d2 * (S[2] - d2 * S[3])));
+    let cd = 1.0 - d2 * (C[0] - d2 * (C[1] - d2 * (C[2] - d2 * (C[3] - d2 * C[4]))));
+    (s * cd + c * sd, c * cd - s * sd)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -341,6 +364,18 @@ mod tests {
 
     fn rel_close(a: f64, b: f64, tol: f64, scale: f64) -> bool {
         (a - b).abs() <= tol * (a.abs().max(b.abs()).max(scale))
+    }
+
+    #[test]
+    fn sin_cos_shift_matches_sin_cos() {
+        for &a in &[0.0, 0.7, -2.4, 3.1, 7.5, -12.0] {
+            for &d in &[0.0, 1e-8, -3e-4, 0.02, -0.06, 0.1, -0.1, 0.3] {
+                let (s, c) = sin_cos_shift(f64::sin_cos(a), a, d);
+                let (se, ce) = (a + d).sin_cos();
+                let tol = 2.0 * f64::EPSILON * (1.0 + a.abs());
+                assert!((s - se).abs() < tol && (c - ce).abs() < tol, "a {a} d {d}");
+            }
+        }
     }
 
     #[test]

@@ -5,7 +5,10 @@
 //! stage_ticks * ts`. Multiple shooting: each stage is linearised separately,
 //! `Phi(xbar_k + dx, ubar_k + du) ~ Phi(xbar_k, ubar_k) + A_k dx + B_k du`, with `A_k`, `B_k` the
 //! exact RK4 sensitivities over the stage, and the defect `c_k = Phi(xbar_k, ubar_k) - xbar_{k+1}`
-//! carries the nonlinearity that the nominal does not satisfy.
+//! carries the nonlinearity that the nominal does not satisfy. The defects are computed at every
+//! tick; the sensitivities either too (`jacobian_refresh = "every_tick"`) or, by default, only
+//! where a stage's Jacobians moved since they were last computed (a multi-level real-time
+//! iteration: [`JacobianRefresh::Shifted`]).
 //!
 //! One tick:
 //! 1. [`LtvMpc::feedback`] (after the sample): `x0 = x_hat - xbar_0`, one QP solve, `u = ubar_0 +
@@ -25,13 +28,13 @@
 use super::artefact::QpArtefact;
 use super::dare::{dare, dare_fixed, DareError};
 use super::reference::Reference;
-use super::settings::{LtvSettings, LtvSettingsError};
+use super::settings::{JacobianRefresh, LtvSettings, LtvSettingsError};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
 use qube_ocp::qp::{
     ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus,
     RiccatiActiveSet, RiccatiIpm, SoftBounds,
 };
-use qube_plant::integrate::steps_sens;
+use qube_plant::integrate::{steps_from, steps_sens, steps_sens_from, StartEval};
 use qube_plant::{Model, State};
 use std::f64::consts::{PI, TAU};
 use std::time::{Duration, Instant};
@@ -161,6 +164,42 @@ pub enum LtvError {
     NotFinite,
 }
 
+/// One stage's sensitivities with the point they belong to, for [`JacobianRefresh::Shifted`].
+#[derive(Debug, Clone, Copy)]
+struct StageLin {
+    /// `A_k`, `B_k` (exact RK4 sensitivities at the linearisation point).
+    a: Matrix4<f64>,
+    b: Vector4<f64>,
+    /// The continuous Jacobians `df/dx`, `df/du` at the linearisation point: what a stage's
+    /// new point is compared with.
+    jx: Matrix4<f64>,
+    ju: Vector4<f64>,
+    /// False when the stage has no sensitivities yet (start, reset, the stage new at the end).
+    valid: bool,
+}
+
+impl StageLin {
+    fn none() -> Self {
+        Self {
+            a: Matrix4::zeros(),
+            b: Vector4::zeros(),
+            jx: Matrix4::zeros(),
+            ju: Vector4::zeros(),
+            valid: false,
+        }
+    }
+}
+
+/// How many stage linearisations the controller made, and how many of them computed the
+/// exact sensitivities ([`JacobianRefresh`]); counted since construction.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct JacobianCounts {
+    /// Stages built (horizon times the preparations).
+    pub stages: u64,
+    /// Stages whose sensitivities were computed (all of them with `every_tick`).
+    pub refreshed: u64,
+}
+
 /// The LTV-MPC with its preallocated QP, nominal trajectory and solver.
 ///
 /// Balancing at a set point from an offset, 2 s on the nonlinear model: every tick solves and
@@ -210,6 +249,11 @@ pub struct LtvMpc<S: BudgetedSolver> {
     /// Scratch for the shift: one stage beyond the horizon.
     xext: Vec<State>,
     uext: Vec<f64>,
+    /// Per stage: the sensitivities in use and their point ([`JacobianRefresh::Shifted`]), a
+    /// ring: stage `k` is at `(lin_head + k) % horizon`, so the shift moves no data.
+    lin: Vec<StageLin>,
+    lin_head: usize,
+    counts: JacobianCounts,
     qp: OcpQp<4, 1>,
     sol: OcpSolution<4, 1>,
     warm: OcpSolution<4, 1>,
@@ -260,6 +304,9 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             ubar: vec![0.0; n],
             xext: vec![State::zeros(); n + 2],
             uext: vec![0.0; n + 1],
+            lin: vec![StageLin::none(); n],
+            lin_head: 0,
+            counts: JacobianCounts::default(),
             qp,
             sol: OcpSolution::new(n),
             warm: OcpSolution::new(n),
@@ -370,6 +417,10 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     pub fn alpha_offset(&self) -> f64 {
         self.alpha_offset
     }
+    /// Stage linearisations made and how many computed the exact sensitivities.
+    pub fn jacobian_counts(&self) -> JacobianCounts {
+        self.counts
+    }
 
     /// Replace the reference (e.g. a new set-point) and, when needed, redesign the terminal
     /// cost. The nominal trajectory is kept (the next ticks converge to the new reference);
@@ -451,6 +502,9 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             }
         }
         self.xbar[0] = *x;
+        for l in self.lin.iter_mut() {
+            l.valid = false;
+        }
         for v in self.sol.lam.iter_mut().chain(self.warm.lam.iter_mut()) {
             *v = Vector4::zeros();
         }
@@ -520,6 +574,13 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             self.warm.lam.rotate_left(1);
             self.warm.lam[n] = self.warm.lam[n - usize::from(n > 0)];
         }
+        // The kept sensitivities follow their stage: one stage on when a tick is a stage; on a
+        // finer grid (a tick a fraction of a stage) each stage keeps its own, the nearest in
+        // time. The stage new at the end has none.
+        if s.stage_ticks == 1 {
+            self.lin[self.lin_head].valid = false;
+            self.lin_head = (self.lin_head + 1) % n;
+        }
         self.t += s.ts;
     }
 
@@ -580,11 +641,11 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             let (xr, ur) = self.ref_at(self.t + k as f64 * tl);
             let xk = self.xbar[k];
             let uk = self.ubar[k];
-            let lin = steps_sens(&self.model, s.integrator, &xk, uk, s.ts, s.stage_ticks);
+            let (a, b, x_next) = self.linearise(k, &xk, uk);
             let st = &mut self.qp.stages[k];
-            st.a = lin.a;
-            st.b = lin.b;
-            st.c = lin.x - self.xbar[k + 1];
+            st.a = a;
+            st.b = b;
+            st.c = x_next - self.xbar[k + 1];
             st.q = self.qd;
             st.r = Matrix1::new(self.rd);
             st.qv = self.qd * (xk - xr);
@@ -598,6 +659,43 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         self.qp.terminal.q = self.p_term;
         self.qp.terminal.qv = self.p_term * (xn - xr);
         self.qp.terminal.soft = soft(xn[0]);
+    }
+
+    /// Stage `k`'s `(A_k, B_k, Phi(x, u))` at the nominal point `(x, u)`, by the settings'
+    /// [`JacobianRefresh`]: the state is always the exact RK4 forward step, the sensitivities
+    /// are exact or the ones the stage kept, when its Jacobians moved by no more than `tol`.
+    fn linearise(&mut self, k: usize, x: &State, u: f64) -> (Matrix4<f64>, Vector4<f64>, State) {
+        let s = &self.settings;
+        self.counts.stages += 1;
+        let (tol, fresh) = match s.jacobian_refresh {
+            JacobianRefresh::EveryTick => {
+                self.counts.refreshed += 1;
+                let lin = steps_sens(&self.model, s.integrator, x, u, s.ts, s.stage_ticks);
+                return (lin.a, lin.b, lin.x);
+            }
+            JacobianRefresh::Shifted { tol, fresh_stages } => (tol, fresh_stages),
+        };
+        let m = &self.model;
+        let e = StartEval::new(m, x, u);
+        let l = &mut self.lin[(self.lin_head + k) % s.horizon];
+        let keep = k >= fresh
+            && l.valid
+            && s.ts * (e.jx - l.jx).amax() <= tol
+            && s.ts * (e.ju - l.ju).amax() <= tol;
+        if keep {
+            let xn = steps_from(m, s.integrator, x, u, s.ts, s.stage_ticks, &e);
+            return (l.a, l.b, xn);
+        }
+        self.counts.refreshed += 1;
+        let lin = steps_sens_from(m, s.integrator, x, u, s.ts, s.stage_ticks, &e);
+        *l = StageLin {
+            a: lin.a,
+            b: lin.b,
+            jx: e.jx,
+            ju: e.ju,
+            valid: true,
+        };
+        (lin.a, lin.b, lin.x)
     }
 
     /// Feedback phase: insert the estimate and solve. Prepares first when the preparation was
@@ -744,6 +842,61 @@ mod tests {
         assert!((pg - pw).amax() <= 1e-9 * pw.amax(), "{pg} vs {pw}");
         assert!((mpc.terminal_gain() - want.terminal_gain()).amax() <= 1e-9);
         assert_eq!(mpc.term_lin, want.term_lin);
+    }
+
+    /// With a zero tolerance and no fresh stages, the shifted refresh recomputes every stage
+    /// whose Jacobians moved at all, so it builds the QPs of the every-tick linearisation (to
+    /// the few ulp of its one `sin_cos` a step) along a balance from an offset on a mismatched
+    /// plant (both fed the same states).
+    #[test]
+    fn shifted_refresh_with_zero_tolerance_builds_the_exact_qps() {
+        use qube_plant::integrate::{step, Method};
+        let m = Model::new(&Params::default());
+        let base = LtvSettings {
+            realtime: false,
+            ..LtvSettings::default()
+        };
+        let exact = LtvSettings {
+            jacobian_refresh: JacobianRefresh::EveryTick,
+            ..base
+        };
+        let zero = LtvSettings {
+            jacobian_refresh: JacobianRefresh::Shifted {
+                tol: 0.0,
+                fresh_stages: 0,
+            },
+            ..base
+        };
+        let r = Reference::set_point(&m, 0.0).unwrap();
+        let mut a = LtvMpc::new(m, exact, r.clone(), RiccatiIpm::new(base.horizon)).unwrap();
+        let mut b = LtvMpc::new(m, zero, r, RiccatiIpm::new(base.horizon)).unwrap();
+        let mut p = Params::default();
+        p.mp *= 1.1;
+        let plant = Model::new(&p);
+        let mut x = State::new(0.2, std::f64::consts::PI - 0.1, 0.0, 0.0);
+        a.reset(0.0, &x).unwrap();
+        b.reset(0.0, &x).unwrap();
+        for _ in 0..200 {
+            let (ua, ub) = (
+                a.feedback(&x).input().unwrap(),
+                b.feedback(&x).input().unwrap(),
+            );
+            assert!((ua - ub).abs() <= 1e-9, "{ua} vs {ub}");
+            x = step(&plant, Method::Rk4, &x, ua, base.ts);
+            a.prepare();
+            b.prepare();
+            for (sa, sb) in a.qp().stages.iter().zip(&b.qp().stages) {
+                let d = (sa.a - sb.a)
+                    .amax()
+                    .max((sa.b - sb.b).amax())
+                    .max((sa.c - sb.c).amax());
+                assert!(d <= 1e-10, "{d:e}");
+            }
+        }
+        let (ca, cb) = (a.jacobian_counts(), b.jacobian_counts());
+        assert_eq!(ca.stages, cb.stages);
+        assert_eq!(ca.refreshed, ca.stages);
+        assert!(cb.refreshed > cb.stages * 9 / 10, "{cb:?}");
     }
 
     /// A live retune gives the terminal cost and the stage weights of an MPC built with the

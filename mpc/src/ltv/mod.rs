@@ -22,8 +22,10 @@ mod rescue;
 mod settings;
 
 pub use artefact::{ArtefactError, QpArtefact, ARTEFACT_VERSION};
-pub use controller::{BudgetedSolver, DynSolver, FallbackReason, LtvError, LtvMpc, TickOutcome};
+pub use controller::{
+    BudgetedSolver, DynSolver, FallbackReason, JacobianCounts, LtvError, LtvMpc, TickOutcome,
+};
 pub use dare::{dare, dare_fixed, DareError, DareSolution};
 pub use reference::{hold_input, RefTrajectory, Reference, ReferenceError};
 pub use rescue::NativeWithRescue;
-pub use settings::{LtvSettings, LtvSettingsError};
+pub use settings::{JacobianRefresh, LtvSettings, LtvSettingsError};

@@ -15,6 +15,62 @@ pub enum LtvSettingsError {
     Invalid(#[from] OutOfRange),
 }
 
+/// How the stage Jacobians `A_k`, `B_k` of the QP are brought up to date each tick (TOML key
+/// `jacobian_refresh`).
+///
+/// The defects `c_k = Phi(xbar_k, ubar_k) - xbar_{k+1}` are always exact (one RK4 forward step
+/// per stage): they carry the nonlinearity, and with them a converged nominal satisfies the
+/// model whatever the Jacobians. The Jacobians only shape the QP's step. Their exact RK4
+/// sensitivities cost about three times a forward step, 50 times a tick, and most of an MPC
+/// tick, while along the real-time iteration the nominal of a stage moves little from one
+/// tick to the next (the shift moves the stage grid by a whole stage when `stage_ticks = 1`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum JacobianRefresh {
+    /// The exact RK4 sensitivities of every stage at every tick: the plain real-time
+    /// iteration (TOML `jacobian_refresh = "every_tick"`).
+    EveryTick,
+    /// A multi-level real-time iteration (TOML `jacobian_refresh = { shifted = { tol = 0.002,
+    /// fresh_stages = 2 } }`, either key optional): each stage keeps the sensitivities of the
+    /// stage it shifted from, with the continuous model Jacobians `df/dx`, `df/du` of the
+    /// point they were computed at, and recomputes them only where the Jacobians at its new
+    /// nominal point differ from those by more than `tol` in `ts max |df/dx - df/dx_lin|`,
+    /// `ts max |df/du - df/du_lin|` (to first order in `ts`, the change of the entries of
+    /// `A_k - I` and `B_k` per integrator step). The first `fresh_stages` stages and the
+    /// stage new at the horizon's end are always recomputed.
+    Shifted {
+        /// Tolerance on the change of the stage's Jacobians (see above), `[0, 1]`; 0 recomputes
+        /// every stage whose point moved at all.
+        #[serde(default = "JacobianRefresh::default_tol")]
+        tol: f64,
+        /// Stages at the start of the horizon always recomputed, `[0, 2000]`.
+        #[serde(default = "JacobianRefresh::default_fresh_stages")]
+        fresh_stages: usize,
+    },
+}
+
+impl JacobianRefresh {
+    fn default_tol() -> f64 {
+        2e-3
+    }
+    fn default_fresh_stages() -> usize {
+        2
+    }
+    /// The shifted refresh with its default tolerance and fresh stages.
+    pub fn shifted() -> Self {
+        JacobianRefresh::Shifted {
+            tol: Self::default_tol(),
+            fresh_stages: Self::default_fresh_stages(),
+        }
+    }
+}
+
+impl Default for JacobianRefresh {
+    fn default() -> Self {
+        Self::shifted()
+    }
+}
+
 /// Settings of [`super::LtvMpc`].
 ///
 /// Costs are written in continuous time (per second) and multiplied by the stage length, so the
@@ -73,6 +129,8 @@ pub struct LtvSettings {
     /// Hysteresis of the reference-branch choice: the reference's alpha moves to another 2 pi
     /// branch only when the nominal is more than `pi + branch_hysteresis` away from it \[rad\].
     pub branch_hysteresis: f64,
+    /// How the stage Jacobians are refreshed each tick ([`JacobianRefresh`]).
+    pub jacobian_refresh: JacobianRefresh,
 }
 
 impl Default for LtvSettings {
@@ -95,6 +153,7 @@ impl Default for LtvSettings {
             max_alpha_error: Some(1.2),
             max_theta_error: None,
             branch_hysteresis: 0.3,
+            jacobian_refresh: JacobianRefresh::default(),
         }
     }
 }
@@ -151,6 +210,12 @@ impl LtvSettings {
         ALPHA_ERROR.check_opt("max_alpha_error", self.max_alpha_error)?;
         common::THETA_RAD.check_opt("max_theta_error", self.max_theta_error)?;
         HYSTERESIS.check("branch_hysteresis", self.branch_hysteresis)?;
+        if let JacobianRefresh::Shifted { tol, fresh_stages } = self.jacobian_refresh {
+            const TOL: Limit = Limit::closed(0.0, 1.0);
+            const FRESH: Limit = Limit::closed(0.0, 2000.0).why("more stages than a horizon has");
+            TOL.check("jacobian_refresh.shifted.tol", tol)?;
+            FRESH.check_int("jacobian_refresh.shifted.fresh_stages", fresh_stages)?;
+        }
         Ok(())
     }
 }
@@ -227,6 +292,63 @@ mod tests {
         ] {
             assert_eq!(s.validate().unwrap_err().to_string(), want);
         }
+    }
+
+    /// The shifted refresh's keys are validated with their names.
+    #[test]
+    fn shifted_refresh_settings_are_validated() {
+        let s = LtvSettings {
+            jacobian_refresh: JacobianRefresh::Shifted {
+                tol: -1.0,
+                fresh_stages: 2,
+            },
+            ..LtvSettings::default()
+        };
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.starts_with("jacobian_refresh.shifted.tol = -1"), "{e}");
+        let s = LtvSettings {
+            jacobian_refresh: JacobianRefresh::Shifted {
+                tol: 1e-3,
+                fresh_stages: 5000,
+            },
+            ..LtvSettings::default()
+        };
+        let e = s.validate().unwrap_err().to_string();
+        assert!(
+            e.starts_with("jacobian_refresh.shifted.fresh_stages = 5000"),
+            "{e}"
+        );
+    }
+
+    /// The TOML forms of the key: the exact linearisation by name, the shifted refresh with
+    /// its defaults or its keys; an unknown form names the allowed ones.
+    #[test]
+    fn jacobian_refresh_reads_from_toml() {
+        let read = |t: &str| toml::from_str::<LtvSettings>(t).map(|s| s.jacobian_refresh);
+        assert_eq!(read("").unwrap(), JacobianRefresh::shifted());
+        assert_eq!(
+            read("jacobian_refresh = \"every_tick\"").unwrap(),
+            JacobianRefresh::EveryTick
+        );
+        assert_eq!(
+            read("jacobian_refresh = { shifted = {} }").unwrap(),
+            JacobianRefresh::shifted()
+        );
+        assert_eq!(
+            read("jacobian_refresh = { shifted = { tol = 0.01, fresh_stages = 4 } }").unwrap(),
+            JacobianRefresh::Shifted {
+                tol: 0.01,
+                fresh_stages: 4
+            }
+        );
+        let e = read("jacobian_refresh = \"sometimes\"")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("every_tick") && e.contains("shifted"), "{e}");
+        let e = read("jacobian_refresh = { shifted = { tole = 1 } }")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tole"), "{e}");
     }
 
     #[test]

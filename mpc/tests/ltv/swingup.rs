@@ -9,7 +9,10 @@
 
 use crate::common::*;
 use nalgebra::Vector4;
-use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference};
+use qube_mpc::ltv::{
+    JacobianRefresh, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference,
+};
+use qube_plant::integrate::{steps, steps_sens};
 use qube_plant::{Model, Params};
 
 fn check(settings: LtvSettings, mismatch: [f64; 4]) {
@@ -59,6 +62,85 @@ fn mpc_catches_where_open_loop_replay_fails_2ms_grid() {
     };
     check(s, [0.1, 0.1, 0.1, 0.1]);
     check(s, [0.1, -0.1, 0.1, -0.1]);
+}
+
+/// The exact every-tick linearisation (the plain real-time iteration) catches too.
+#[test]
+fn mpc_with_every_tick_jacobians_catches() {
+    let s = LtvSettings {
+        realtime: false,
+        jacobian_refresh: JacobianRefresh::EveryTick,
+        ..Default::default()
+    };
+    check(s, [0.1, 0.1, 0.1, 0.1]);
+}
+
+/// The default shifted Jacobian refresh along the swing-up on a mismatched plant (encoder
+/// quantisation, filtered-derivative velocities), checked against the exact linearisation at
+/// every tick and stage: every defect is the exact RK4 forward step and the fresh stages carry
+/// the exact sensitivities (both to rounding); a kept stage's `A_k`, `B_k` differ from the
+/// exact ones at its nominal point by at most `3 tol` (the tolerance bounds the change of
+/// `ts df/dx` at the stage's start, to which `A_k - I` is equal to first order in ts; the RK4
+/// stage points move the Jacobian further: seen up to 2.1 tol); some stages are kept.
+#[test]
+fn shifted_jacobians_stay_close_to_the_exact_sensitivities() {
+    let r = swing_up_reference(4.0);
+    let m = Model::new(&Params::default());
+    let s = LtvSettings {
+        realtime: false,
+        ..Default::default()
+    };
+    let JacobianRefresh::Shifted { tol, fresh_stages } = s.jacobian_refresh else {
+        panic!("the default is the shifted refresh");
+    };
+    let tr = RefTrajectory::new(&m, &r.t, &r.x, &r.u).unwrap();
+    let mut mpc = LtvMpc::new(
+        m,
+        s,
+        Reference::Trajectory(tr),
+        NativeWithRescue::new(s.horizon),
+    )
+    .unwrap();
+    let mut plant = Plant::new(&mismatched([0.1, -0.1, 0.1, -0.1]), Vector4::zeros());
+    let mut est = Estimator::new();
+    let (th, al) = plant.encoders();
+    mpc.reset(0.0, &est.update(th, al)).unwrap();
+    let (mut worst_a, mut worst_b) = (0.0f64, 0.0f64);
+    for _ in 0..(2.0 / TS) as usize {
+        let (th, al) = plant.encoders();
+        let u = mpc.feedback(&est.update(th, al)).input().expect("solved");
+        plant.step(u);
+        mpc.prepare();
+        let (xs, us) = (mpc.nominal_states(), mpc.nominal_inputs());
+        for (k, st) in mpc.qp().stages.iter().enumerate() {
+            let exact = steps_sens(&m, s.integrator, &xs[k], us[k], TS, 1);
+            let fwd = steps(&m, s.integrator, &xs[k], us[k], TS, 1);
+            let ec = (st.c - (fwd - xs[k + 1])).amax();
+            assert!(ec <= 1e-12, "stage {k}: defect off by {ec:e}");
+            let (ea, eb) = ((st.a - exact.a).amax(), (st.b - exact.b).amax());
+            if k < fresh_stages {
+                assert!(ea <= 1e-12 && eb <= 1e-12, "fresh stage {k}: {ea:e} {eb:e}");
+            }
+            worst_a = worst_a.max(ea);
+            worst_b = worst_b.max(eb);
+        }
+    }
+    let c = mpc.jacobian_counts();
+    assert!(
+        worst_a <= 3.0 * tol && worst_b <= 3.0 * tol,
+        "{worst_a:e} {worst_b:e}"
+    );
+    assert!(
+        c.refreshed * 10 < c.stages * 9,
+        "{} of {} stages recomputed",
+        c.refreshed,
+        c.stages
+    );
+    assert!(
+        upright_err(plant.x[1]).abs() < 10f64.to_radians(),
+        "not caught: {:?}",
+        plant.x
+    );
 }
 
 #[test]

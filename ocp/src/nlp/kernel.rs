@@ -43,39 +43,6 @@ pub fn jacobians_sc(
     (fx, jx, ju, sc)
 }
 
-/// `(sin(a + d), cos(a + d))` from `(sin a, cos a)` for a small increment `d`: the angle
-/// addition with Taylor polynomials of `sin d`, `cos d` (truncation below 3e-19 for
-/// `|d| <= 0.1`), `sin_cos` beyond that.
-///
-/// Why: the RK4 stage points of one substep differ from its start only by `c_i h k_i`
-/// (`|d|` is a few 1e-2 at the fastest swings with 2 ms substeps), and `sin_cos` was
-/// measured at 18 % of the whole solve with one call per stage point; this makes it one
-/// call per substep.
-#[inline]
-pub fn sin_cos_shift((s, c): (f64, f64), a: f64, d: f64) -> (f64, f64) {
-    if d.abs() > 0.1 {
-        return (a + d).sin_cos();
-    }
-    // Horner in d^2 with the reciprocal factorials (multiplications, no divisions).
-    const S: [f64; 4] = [1.0 / 6.0, 1.0 / 120.0, 1.0 / 5040.0, 1.0 / 362880.0];
-    const C: [f64; 5] = [0.5, 1.0 / 24.0, 1.0 / 720.0, 1.0 / 40320.0, 1.0 / 3628800.0];
-    let d2 = d * d;
-    let sd = d - d * d2 * (S[0] - d2 * (S[1] - d2 * (S[2] - d2 * S[3])));
-    let cd = 1.0 - d2 * (C[0] - d2 * (C[1] - d2 * (C[2] - d2 * (C[3] - d2 * C[4]))));
-    (s * cd + c * sd, c * cd - s * sd)
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn sin_cos_shift_matches_sin_cos() {
-        for &a in &[0.0, 0.7, -2.4, 3.1, 7.5, -12.0] {
-            for &d in &[0.0, 1e-8, -3e-4, 0.02, -0.06, 0.1, -0.1, 0.3] {
-                let (s, c) = super::sin_cos_shift(f64::sin_cos(a), a, d);
-                let (se, ce) = (a + d).sin_cos();
-                let tol = 2.0 * f64::EPSILON * (1.0 + a.abs());
-                assert!((s - se).abs() < tol && (c - ce).abs() < tol, "a {a} d {d}");
-            }
-        }
-    }
-}
+/// `(sin(a + d), cos(a + d))` from `(sin a, cos a)` for a small `d`
+/// ([`qube_plant::model::sin_cos_shift`]: the model's, shared with the LTV-MPC's steps).
+pub use qube_plant::model::sin_cos_shift;
