@@ -34,7 +34,7 @@ use qube_ocp::qp::{
     ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus,
     RiccatiActiveSet, RiccatiIpm, SoftBounds,
 };
-use qube_plant::integrate::{steps_from, steps_sens, steps_sens_from, StartEval};
+use qube_plant::integrate::{steps, steps_from, steps_sens, steps_sens_from, StartEval};
 use qube_plant::{Model, State};
 use std::f64::consts::{PI, TAU};
 use std::time::{Duration, Instant};
@@ -174,6 +174,9 @@ struct StageLin {
     /// new point is compared with.
     jx: Matrix4<f64>,
     ju: Vector4<f64>,
+    /// The stage's length in ticks they were computed for (the first stage shortens between
+    /// grid points).
+    ticks: usize,
     /// False when the stage has no sensitivities yet (start, reset, the stage new at the end).
     valid: bool,
 }
@@ -185,6 +188,7 @@ impl StageLin {
             b: Vector4::zeros(),
             jx: Matrix4::zeros(),
             ju: Vector4::zeros(),
+            ticks: 0,
             valid: false,
         }
     }
@@ -259,6 +263,9 @@ pub struct LtvMpc<S: BudgetedSolver> {
     warm: OcpSolution<4, 1>,
     /// Time of stage 0 (the sample the next feedback belongs to).
     t: f64,
+    /// Ticks since the stage grid's last point, `< stage_ticks`: stage 0 lasts `stage_ticks -
+    /// phase` ticks, every other stage `stage_ticks` (always 0 with one tick a stage).
+    phase: usize,
     /// The `2 pi n` added to the reference's alpha.
     alpha_offset: f64,
     initialised: bool,
@@ -311,6 +318,7 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             sol: OcpSolution::new(n),
             warm: OcpSolution::new(n),
             t: 0.0,
+            phase: 0,
             alpha_offset: 0.0,
             initialised: false,
             prepared: false,
@@ -330,7 +338,8 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     fn end_point_linearisation(&self) -> (Matrix4<f64>, Vector4<f64>) {
         let (xe, ue) = self.reference.end_point();
         let s = &self.settings;
-        let lin = steps_sens(&self.model, s.integrator, &xe, ue, s.ts, s.stage_ticks);
+        let (h, m) = s.stage_integration(s.stage_ticks);
+        let lin = steps_sens(&self.model, s.integrator, &xe, ue, h, m);
         (lin.a, lin.b)
     }
 
@@ -379,6 +388,25 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     /// Time of the sample the next feedback belongs to.
     pub fn time(&self) -> f64 {
         self.t
+    }
+    /// Start time of stage `k` (`k = horizon`: the horizon's end) of the nominal: the stage
+    /// grid stays fixed between its points, so the first stage is the rest of the current
+    /// one ([`LtvSettings::stage_ticks`]).
+    pub fn stage_time(&self, k: usize) -> f64 {
+        if k == 0 {
+            return self.t;
+        }
+        let st = self.settings.stage_ticks;
+        self.t + ((st - self.phase) + (k - 1) * st) as f64 * self.settings.ts
+    }
+    /// Length of stage `k` in ticks.
+    fn ticks_of(&self, k: usize) -> usize {
+        let st = self.settings.stage_ticks;
+        if k == 0 {
+            st - self.phase
+        } else {
+            st
+        }
     }
     /// The terminal weight (DARE solution, scaled).
     pub fn terminal_weight(&self) -> &Matrix4<f64> {
@@ -490,11 +518,11 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             return Err(LtvError::NotFinite);
         }
         self.t = t;
+        self.phase = 0;
         let (xr0, _) = self.reference.sample(t);
         self.alpha_offset = TAU * ((x[1] - xr0[1]) / TAU).round();
-        let tl = self.settings.stage_len();
         for k in 0..=self.settings.horizon {
-            let (mut xr, ur) = self.reference.sample(t + k as f64 * tl);
+            let (mut xr, ur) = self.reference.sample(self.stage_time(k));
             xr[1] += self.alpha_offset;
             self.xbar[k] = xr;
             if k < self.settings.horizon {
@@ -535,52 +563,37 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         u.clamp(-self.settings.vsat, self.settings.vsat)
     }
 
-    /// Move the nominal forward by one tick (a fraction `1/stage_ticks` of a stage):
-    /// extend it by one stage (tail input, integrated), then interpolate states linearly and
-    /// take inputs piecewise constant at the shifted stage times.
+    /// Move the nominal forward by one tick. Between two points of the stage grid the first
+    /// stage loses a tick (its start moves one tick along it on the model, its input held)
+    /// and every other stage stays. At a grid point the nominal moves by one stage: extended
+    /// by one stage (tail input, integrated), every state, input, kept sensitivity and
+    /// multiplier moves one stage on.
     fn shift(&mut self) {
         let n = self.settings.horizon;
         let s = self.settings;
-        let tl = s.stage_len();
+        if self.phase + 1 < s.stage_ticks {
+            let (h, m) = s.stage_integration(1);
+            self.xbar[0] = steps(&self.model, s.integrator, &self.xbar[0], self.ubar[0], h, m);
+            self.phase += 1;
+            self.t += s.ts;
+            return;
+        }
         self.xext[..=n].copy_from_slice(&self.xbar);
         self.uext[..n].copy_from_slice(&self.ubar);
-        let t_tail = self.t + n as f64 * tl;
+        let t_tail = self.stage_time(n);
         let u_tail = self.tail_input(t_tail, &self.xbar[n]);
         self.uext[n] = u_tail;
-        self.xext[n + 1] = qube_plant::integrate::steps(
-            &self.model,
-            s.integrator,
-            &self.xbar[n],
-            u_tail,
-            s.ts,
-            s.stage_ticks,
-        );
-        let frac = 1.0 / s.stage_ticks as f64;
-        for k in 0..=n {
-            let tau = k as f64 + frac;
-            let i = ((tau + 1e-9).floor() as usize).min(n);
-            let w = (tau - i as f64).clamp(0.0, 1.0);
-            self.xbar[k] = if w == 0.0 {
-                self.xext[i]
-            } else {
-                self.xext[i] * (1.0 - w) + self.xext[i + 1] * w
-            };
-            if k < n {
-                self.ubar[k] = self.uext[i];
-            }
-        }
-        if s.stage_ticks == 1 {
-            // multipliers follow the stages
-            self.warm.lam.rotate_left(1);
-            self.warm.lam[n] = self.warm.lam[n - usize::from(n > 0)];
-        }
-        // The kept sensitivities follow their stage: one stage on when a tick is a stage; on a
-        // finer grid (a tick a fraction of a stage) each stage keeps its own, the nearest in
-        // time. The stage new at the end has none.
-        if s.stage_ticks == 1 {
-            self.lin[self.lin_head].valid = false;
-            self.lin_head = (self.lin_head + 1) % n;
-        }
+        let (h, m) = s.stage_integration(s.stage_ticks);
+        self.xext[n + 1] = steps(&self.model, s.integrator, &self.xbar[n], u_tail, h, m);
+        self.xbar.copy_from_slice(&self.xext[1..]);
+        self.ubar.copy_from_slice(&self.uext[1..]);
+        // multipliers follow the stages
+        self.warm.lam.rotate_left(1);
+        self.warm.lam[n] = self.warm.lam[n - usize::from(n > 0)];
+        // the kept sensitivities follow their stage; the stage new at the end has none
+        self.lin[self.lin_head].valid = false;
+        self.lin_head = (self.lin_head + 1) % n;
+        self.phase = 0;
         self.t += s.ts;
     }
 
@@ -628,7 +641,6 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     fn build(&mut self) {
         let s = self.settings;
         let n = s.horizon;
-        let tl = s.stage_len();
         let soft = |theta_nom: f64| {
             let mut sb = SoftBounds::<4>::none();
             sb.lo[0] = -s.theta_max - theta_nom;
@@ -638,23 +650,31 @@ impl<S: BudgetedSolver> LtvMpc<S> {
             sb
         };
         for k in 0..n {
-            let (xr, ur) = self.ref_at(self.t + k as f64 * tl);
+            let ticks = self.ticks_of(k);
+            let (xr, ur) = self.ref_at(self.stage_time(k));
             let xk = self.xbar[k];
             let uk = self.ubar[k];
-            let (a, b, x_next) = self.linearise(k, &xk, uk);
+            let (a, b, x_next) = self.linearise(k, &xk, uk, ticks);
+            // a shorter first stage weighs its share of a stage
+            let (qd, rd) = if ticks == s.stage_ticks {
+                (self.qd, self.rd)
+            } else {
+                let len = ticks as f64 * s.ts;
+                (Matrix4::from_diagonal(&Vector4::from(s.q)) * len, s.r * len)
+            };
             let st = &mut self.qp.stages[k];
             st.a = a;
             st.b = b;
             st.c = x_next - self.xbar[k + 1];
-            st.q = self.qd;
-            st.r = Matrix1::new(self.rd);
-            st.qv = self.qd * (xk - xr);
-            st.rv = Vector1::new(self.rd * (uk - ur));
+            st.q = qd;
+            st.r = Matrix1::new(rd);
+            st.qv = qd * (xk - xr);
+            st.rv = Vector1::new(rd * (uk - ur));
             st.u_lo = Vector1::new(-s.vsat - uk);
             st.u_hi = Vector1::new(s.vsat - uk);
             st.soft = soft(xk[0]);
         }
-        let (xr, _) = self.ref_at(self.t + n as f64 * tl);
+        let (xr, _) = self.ref_at(self.stage_time(n));
         let xn = self.xbar[n];
         self.qp.terminal.q = self.p_term;
         self.qp.terminal.qv = self.p_term * (xn - xr);
@@ -664,13 +684,20 @@ impl<S: BudgetedSolver> LtvMpc<S> {
     /// Stage `k`'s `(A_k, B_k, Phi(x, u))` at the nominal point `(x, u)`, by the settings'
     /// [`JacobianRefresh`]: the state is always the exact RK4 forward step, the sensitivities
     /// are exact or the ones the stage kept, when its Jacobians moved by no more than `tol`.
-    fn linearise(&mut self, k: usize, x: &State, u: f64) -> (Matrix4<f64>, Vector4<f64>, State) {
+    fn linearise(
+        &mut self,
+        k: usize,
+        x: &State,
+        u: f64,
+        ticks: usize,
+    ) -> (Matrix4<f64>, Vector4<f64>, State) {
         let s = &self.settings;
+        let (h, steps) = s.stage_integration(ticks);
         self.counts.stages += 1;
         let (tol, fresh) = match s.jacobian_refresh {
             JacobianRefresh::EveryTick => {
                 self.counts.refreshed += 1;
-                let lin = steps_sens(&self.model, s.integrator, x, u, s.ts, s.stage_ticks);
+                let lin = steps_sens(&self.model, s.integrator, x, u, h, steps);
                 return (lin.a, lin.b, lin.x);
             }
             JacobianRefresh::Shifted { tol, fresh_stages } => (tol, fresh_stages),
@@ -680,19 +707,21 @@ impl<S: BudgetedSolver> LtvMpc<S> {
         let l = &mut self.lin[(self.lin_head + k) % s.horizon];
         let keep = k >= fresh
             && l.valid
+            && l.ticks == ticks
             && s.ts * (e.jx - l.jx).amax() <= tol
             && s.ts * (e.ju - l.ju).amax() <= tol;
         if keep {
-            let xn = steps_from(m, s.integrator, x, u, s.ts, s.stage_ticks, &e);
+            let xn = steps_from(m, s.integrator, x, u, h, steps, &e);
             return (l.a, l.b, xn);
         }
         self.counts.refreshed += 1;
-        let lin = steps_sens_from(m, s.integrator, x, u, s.ts, s.stage_ticks, &e);
+        let lin = steps_sens_from(m, s.integrator, x, u, h, steps, &e);
         *l = StageLin {
             a: lin.a,
             b: lin.b,
             jx: e.jx,
             ju: e.ju,
+            ticks,
             valid: true,
         };
         (lin.a, lin.b, lin.x)

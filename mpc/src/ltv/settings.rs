@@ -36,8 +36,11 @@ pub enum JacobianRefresh {
     /// point they were computed at, and recomputes them only where the Jacobians at its new
     /// nominal point differ from those by more than `tol` in `ts max |df/dx - df/dx_lin|`,
     /// `ts max |df/du - df/du_lin|` (to first order in `ts`, the change of the entries of
-    /// `A_k - I` and `B_k` per integrator step). The first `fresh_stages` stages and the
-    /// stage new at the horizon's end are always recomputed.
+    /// `A_k - I` and `B_k` per tick; a stage of longer integrator steps, `stage_steps`, keeps
+    /// the same per-tick tolerance: measured, a tolerance per step refreshed a third more
+    /// stages for no change in the catch). The first `fresh_stages` stages, the stage new at
+    /// the horizon's end and a first stage shorter than the one it kept are always
+    /// recomputed.
     Shifted {
         /// Tolerance on the change of the stage's Jacobians (see above), `[0, 1]`; 0 recomputes
         /// every stage whose point moved at all.
@@ -80,8 +83,19 @@ impl Default for JacobianRefresh {
 pub struct LtvSettings {
     /// The loop's sample time (one tick) and the integrator step \[s\].
     pub ts: f64,
-    /// Stage length in ticks: each stage lasts `stage_ticks * ts` with its input held.
+    /// Stage length in ticks: each stage lasts `stage_ticks * ts` with its input held. The
+    /// stage grid stays fixed in time between its points: at a tick between two grid points
+    /// the first stage is the rest of the current stage (fewer ticks), the others keep their
+    /// times, so their nominal points, references and kept sensitivities carry over; the
+    /// grid moves by a whole stage when the tick reaches its next point.
     pub stage_ticks: usize,
+    /// Integrator steps over a full stage (a shorter first stage takes its share, rounded
+    /// up). `None` (the default) takes one step per tick, the loop's own discretisation; with
+    /// fewer, a step lasts `stage_ticks * ts / stage_steps`. The prediction's integration is
+    /// the controller's choice: RK4 over 4 ms errs by far less than the +-10 % a real unit
+    /// is off the model, and one step a stage halves the model evaluations of
+    /// `stage_ticks = 2`.
+    pub stage_steps: Option<usize>,
     /// Number of stages N.
     pub horizon: usize,
     /// Integrator of the prediction model (RK4 by default; its sensitivities are exact).
@@ -138,6 +152,7 @@ impl Default for LtvSettings {
         Self {
             ts: 2e-3,
             stage_ticks: 1,
+            stage_steps: None,
             horizon: 50,
             integrator: Method::Rk4,
             q: [10.0, 40.0, 0.05, 0.5],
@@ -164,7 +179,20 @@ impl LtvSettings {
         self.stage_ticks as f64 * self.ts
     }
 
-    /// Prediction horizon in seconds.
+    /// The integrator of a stage of `ticks` ticks: `(step length, steps)` (see
+    /// [`Self::stage_steps`]).
+    pub fn stage_integration(&self, ticks: usize) -> (f64, usize) {
+        match self.stage_steps {
+            None => (self.ts, ticks),
+            Some(n) => {
+                let steps = (ticks * n).div_ceil(self.stage_ticks).max(1);
+                (ticks as f64 * self.ts / steps as f64, steps)
+            }
+        }
+    }
+
+    /// Prediction horizon in seconds (at a grid point; between two, the first stage is
+    /// shorter).
     pub fn horizon_time(&self) -> f64 {
         self.horizon as f64 * self.stage_len()
     }
@@ -190,6 +218,10 @@ impl LtvSettings {
         plant::TS.check("ts", self.ts)?;
         STAGE_TICKS.check_int("stage_ticks", self.stage_ticks)?;
         HORIZON.check_int("horizon", self.horizon)?;
+        if let Some(n) = self.stage_steps {
+            const STEPS: Limit = Limit::closed(1.0, 100.0).why("more than 100 steps a stage");
+            STEPS.check_int("stage_steps", n)?;
+        }
         common::WEIGHT.check_each("q", &self.q)?;
         common::WEIGHT_POS.check("r", self.r)?;
         SCALE.check("terminal_scale", self.terminal_scale)?;
@@ -292,6 +324,37 @@ mod tests {
         ] {
             assert_eq!(s.validate().unwrap_err().to_string(), want);
         }
+    }
+
+    /// One integrator step a tick unless `stage_steps` says otherwise; a shorter first stage
+    /// takes its share of the steps, rounded up; the key is validated with its name.
+    #[test]
+    fn stage_integration_follows_stage_steps() {
+        let s = LtvSettings {
+            stage_ticks: 2,
+            ..Default::default()
+        };
+        assert_eq!(s.stage_integration(2), (2e-3, 2));
+        assert_eq!(s.stage_integration(1), (2e-3, 1));
+        let one = LtvSettings {
+            stage_steps: Some(1),
+            ..s
+        };
+        assert_eq!(one.stage_integration(2), (4e-3, 1));
+        assert_eq!(one.stage_integration(1), (2e-3, 1));
+        let three = LtvSettings {
+            stage_ticks: 5,
+            stage_steps: Some(3),
+            ..s
+        };
+        assert_eq!(three.stage_integration(5).1, 3);
+        assert_eq!(three.stage_integration(2).1, 2);
+        let bad = LtvSettings {
+            stage_steps: Some(0),
+            ..s
+        };
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.starts_with("stage_steps = 0"), "{e}");
     }
 
     /// The shifted refresh's keys are validated with their names.

@@ -84,12 +84,31 @@ fn mpc_with_every_tick_jacobians_catches() {
 /// stage points move the Jacobian further: seen up to 2.1 tol); some stages are kept.
 #[test]
 fn shifted_jacobians_stay_close_to_the_exact_sensitivities() {
-    let r = swing_up_reference(4.0);
-    let m = Model::new(&Params::default());
-    let s = LtvSettings {
+    check_shifted(LtvSettings {
         realtime: false,
         ..Default::default()
-    };
+    });
+}
+
+/// The same on the swing-up campaign's grid (stages of 4 ms, one RK4 step each): the grid
+/// stays put between its points (the first stage is one tick at every other tick), so a
+/// stage's kept sensitivities stay at its time, and the defects are the exact forward steps
+/// over each stage's own length. The per-tick tolerance allows a larger error on a 4 ms
+/// step (bound below: about 1 % of `A_k - I`).
+#[test]
+fn shifted_jacobians_on_a_fixed_4ms_stage_grid() {
+    check_shifted(LtvSettings {
+        realtime: false,
+        stage_ticks: 2,
+        stage_steps: Some(1),
+        horizon: 25,
+        ..Default::default()
+    });
+}
+
+fn check_shifted(s: LtvSettings) {
+    let r = swing_up_reference(4.0);
+    let m = Model::new(&Params::default());
     let JacobianRefresh::Shifted { tol, fresh_stages } = s.jacobian_refresh else {
         panic!("the default is the shifted refresh");
     };
@@ -106,15 +125,24 @@ fn shifted_jacobians_stay_close_to_the_exact_sensitivities() {
     let (th, al) = plant.encoders();
     mpc.reset(0.0, &est.update(th, al)).unwrap();
     let (mut worst_a, mut worst_b) = (0.0f64, 0.0f64);
-    for _ in 0..(2.0 / TS) as usize {
+    let ticks_run = (2.0 / TS) as usize;
+    let mut short_first = 0;
+    for _ in 0..ticks_run {
         let (th, al) = plant.encoders();
         let u = mpc.feedback(&est.update(th, al)).input().expect("solved");
         plant.step(u);
         mpc.prepare();
         let (xs, us) = (mpc.nominal_states(), mpc.nominal_inputs());
         for (k, st) in mpc.qp().stages.iter().enumerate() {
-            let exact = steps_sens(&m, s.integrator, &xs[k], us[k], TS, 1);
-            let fwd = steps(&m, s.integrator, &xs[k], us[k], TS, 1);
+            let ticks = ((mpc.stage_time(k + 1) - mpc.stage_time(k)) / TS).round() as usize;
+            assert!(
+                ticks == s.stage_ticks || (k == 0 && ticks >= 1),
+                "stage {k}: {ticks}"
+            );
+            short_first += usize::from(ticks < s.stage_ticks);
+            let (h, n) = s.stage_integration(ticks);
+            let exact = steps_sens(&m, s.integrator, &xs[k], us[k], h, n);
+            let fwd = steps(&m, s.integrator, &xs[k], us[k], h, n);
             let ec = (st.c - (fwd - xs[k + 1])).amax();
             assert!(ec <= 1e-12, "stage {k}: defect off by {ec:e}");
             let (ea, eb) = ((st.a - exact.a).amax(), (st.b - exact.b).amax());
@@ -125,9 +153,25 @@ fn shifted_jacobians_stay_close_to_the_exact_sensitivities() {
             worst_b = worst_b.max(eb);
         }
     }
-    let c = mpc.jacobian_counts();
+    // one tick in `stage_ticks` is at a grid point
+    let at_points = ticks_run - short_first;
     assert!(
-        worst_a <= 3.0 * tol && worst_b <= 3.0 * tol,
+        at_points.abs_diff(ticks_run / s.stage_ticks) <= 1,
+        "{short_first}"
+    );
+    let c = mpc.jacobian_counts();
+    // The tolerance is per tick (`ts df/dx`); a stage's step of `r` ticks scales the kept
+    // error of `A_k - I` by `r` to first order and moves the RK4 points `r` times as far:
+    // seen 2.1 tol with 2 ms steps, 11 tol with 4 ms steps.
+    let (h, _) = s.stage_integration(s.stage_ticks);
+    let r = h / TS;
+    let bound = if r > 1.0 {
+        4.0 * r * r * tol
+    } else {
+        3.0 * tol
+    };
+    assert!(
+        worst_a <= bound && worst_b <= bound,
         "{worst_a:e} {worst_b:e}"
     );
     assert!(
@@ -141,6 +185,20 @@ fn shifted_jacobians_stay_close_to_the_exact_sensitivities() {
         "not caught: {:?}",
         plant.x
     );
+}
+
+/// The swing-up campaign's controller: 25 stages of 4 ms, one RK4 step a stage.
+#[test]
+fn mpc_catches_where_open_loop_replay_fails_4ms_stages_one_step() {
+    let s = LtvSettings {
+        realtime: false,
+        stage_ticks: 2,
+        stage_steps: Some(1),
+        horizon: 25,
+        ..Default::default()
+    };
+    check(s, [0.1, 0.1, 0.1, 0.1]);
+    check(s, [0.1, -0.1, 0.1, -0.1]);
 }
 
 #[test]

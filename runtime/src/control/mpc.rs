@@ -298,17 +298,16 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         if n == 0 {
             return false;
         }
-        let tl = self.mpc.settings().stage_len();
         let t0 = self.mpc.time();
         let off = self.mpc.alpha_offset();
         for i in 0..PLAN_POINTS {
             let k = Plan::stage_of(i, n);
-            let (xr, _) = self.mpc.reference().sample(t0 + k as f64 * tl);
+            let (xr, _) = self.mpc.reference().sample(self.mpc.stage_time(k));
             out.predicted[i] = [xs[k][0] as f32, xs[k][1] as f32];
             out.reference[i] = [xr[0] as f32, (xr[1] + off) as f32];
         }
         out.n = PLAN_POINTS as u8;
-        out.dt = (n as f64 * tl / (PLAN_POINTS - 1) as f64) as f32;
+        out.dt = ((self.mpc.stage_time(n) - t0) / (PLAN_POINTS - 1) as f64) as f32;
         true
     }
 
