@@ -17,6 +17,12 @@
 //! its poles); `R` is the per-sample variance of the angle measurements. The model is the
 //! nonlinear one, valid at every angle, so the filter works hanging down, swinging and
 //! upright. The linearisation of the last prediction, `(A_k, B_k)`, is exposed for the MPC.
+//!
+//! Start: a filter that was never [`Estimator::reset`] does not know where the pendulum is
+//! (a balance run starts upright, a swing-up hanging). Like [`super::FilteredDerivative`], it
+//! takes each angle from its first accepted sample with zero rate, and says so in the
+//! covariance: the angle known to the sample's variance `R`, the rate to `P0`'s, no
+//! correlation with anything yet. A reset, which states the whole state, primes both.
 
 use super::Estimator;
 use crate::kalman::{mat4, REPORT_Q_EKF, REPORT_R};
@@ -114,10 +120,13 @@ pub struct Ekf {
     a_k: Matrix4<f64>,
     b_k: Vector4<f64>,
     innovation: Vector2<f64>,
+    /// Per angle: the estimate holds a measurement of it (see the module docs, Start).
+    primed: [bool; 2],
 }
 
 impl Ekf {
-    /// Build from parameters and validated settings; starts at rest hanging down.
+    /// Build from parameters and validated settings. The filter starts at rest hanging down
+    /// until each angle's first sample (or a reset) primes it (module docs, Start).
     pub fn new(params: &Params, settings: EkfSettings) -> Result<Self, String> {
         settings.validate()?;
         Ok(Self {
@@ -129,6 +138,7 @@ impl Ekf {
             a_k: Matrix4::identity(),
             b_k: Vector4::zeros(),
             innovation: Vector2::zeros(),
+            primed: [false; 2],
             s: settings,
         })
     }
@@ -165,6 +175,23 @@ impl Ekf {
     pub fn settings(&self) -> &EkfSettings {
         &self.s
     }
+
+    /// Start angle `j` (0 theta, 1 alpha) from its first sample `y` with zero rate: the angle
+    /// known to the measurement's variance, the rate to `P0`'s, uncorrelated.
+    fn prime(&mut self, j: usize, y: f64) {
+        let (a, r) = (j, j + 2);
+        self.x[a] = y;
+        self.x[r] = 0.0;
+        for i in 0..4 {
+            for k in [a, r] {
+                self.p[(i, k)] = 0.0;
+                self.p[(k, i)] = 0.0;
+            }
+        }
+        self.p[(a, a)] = self.s.r[(j, j)];
+        self.p[(r, r)] = self.s.p0[(r, r)];
+        self.primed[j] = true;
+    }
 }
 
 impl Estimator for Ekf {
@@ -172,6 +199,7 @@ impl Estimator for Ekf {
         self.x = *x0;
         self.p = self.s.p0;
         self.innovation = Vector2::zeros();
+        self.primed = [true; 2];
     }
 
     fn predict(&mut self, u_applied: f64) {
@@ -194,6 +222,23 @@ impl Estimator for Ekf {
     /// Both angles: the joint update; one angle: the scalar update with its own variance
     /// (exact for the diagonal `R` of the defaults); none: the prediction stands.
     fn correct(&mut self, y: &Vector2<f64>, valid: [bool; 2]) -> &State {
+        // an angle's first sample primes it instead of correcting an estimate that knows
+        // nothing of it
+        let mut valid = valid;
+        let mut primed_now = [false; 2];
+        for j in 0..2 {
+            if valid[j] && !self.primed[j] && y[j].is_finite() {
+                self.prime(j, y[j]);
+                valid[j] = false;
+                primed_now[j] = true;
+            }
+        }
+        if primed_now != [false; 2] {
+            self.innovation = Vector2::zeros();
+            if valid == [false, false] {
+                return &self.x;
+            }
+        }
         let pp = self.p;
         match valid {
             [true, true] => {
@@ -262,6 +307,46 @@ mod tests {
             - qube_plant::integrate::step(&m, Method::Rk4, &x0, 1.5 - e, p.Ts))
             / (2.0 * e);
         assert!((b - fd).amax() < 1e-6 * fd.amax());
+    }
+
+    /// A filter never reset takes each angle from its first sample with zero rate (a balance
+    /// run starts near upright, 3 rad from the filter's hanging start), with the angle's
+    /// variance that of the sample and the rate's that of P0; a later sample corrects as
+    /// usual, and an angle not yet sampled is primed by its own first sample.
+    #[test]
+    fn first_sample_primes_an_angle_with_zero_rate() {
+        let p = Params::default();
+        let s = EkfSettings::for_params(&p);
+        let mut ekf = Ekf::new(&p, s).unwrap();
+        ekf.predict(0.0);
+        let y = Vector2::new(0.02, 3.03);
+        let x = *ekf.correct(&y, [false, true]);
+        assert_eq!((x[1], x[3]), (3.03, 0.0));
+        let cov = *ekf.covariance();
+        assert_eq!((cov[(1, 1)], cov[(3, 3)]), (s.r[(1, 1)], s.p0[(3, 3)]));
+        for i in 0..4 {
+            for k in [1, 3] {
+                if i != k {
+                    assert_eq!((cov[(i, k)], cov[(k, i)]), (0.0, 0.0), "P[{i}, {k}]");
+                }
+            }
+        }
+        // theta was not valid: still the start; its first sample primes it next tick
+        assert_eq!(x[0], 0.0);
+        ekf.predict(0.0);
+        let x = *ekf.correct(&y, [true, true]);
+        assert_eq!((x[0], x[2]), (0.02, 0.0));
+        assert!(
+            (x[1] - 3.03).abs() < 1e-4,
+            "alpha corrected as usual: {}",
+            x[1]
+        );
+        assert!(ekf.covariance().cholesky().is_some());
+        // a reset states the whole state: its next sample corrects
+        ekf.reset(&State::new(0.0, 3.0, 0.0, 0.0));
+        ekf.predict(0.0);
+        let x = *ekf.correct(&y, [true, true]);
+        assert!(x[1] > 3.0 && x[1] < 3.03 && x[3] != 0.0, "{x}");
     }
 
     #[test]
