@@ -227,7 +227,7 @@ fn mpc_settings_errors_name_the_key() {
     let text = std::fs::read_to_string(root().join("scenarios/swingup_mpc.toml")).unwrap();
     let path = root().join("scenarios/swingup_mpc.toml");
     let cases = [
-        ("horizon = 50", "horizon = 0", "settings.horizon"),
+        ("horizon = 25", "horizon = 0", "settings.horizon"),
         ("r = 0.1", "r = 0.1\nbogus = 1", "bogus"),
         (
             "budget_fraction = 0.5",
