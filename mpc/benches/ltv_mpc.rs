@@ -286,10 +286,22 @@ fn bench_tick(c: &mut Criterion) {
         3,
     );
 
+    // the swing-up campaign's controller (scenarios/swingup_mpc.toml): 25 stages of 4 ms,
+    // one RK4 step a stage
+    let grid4 = LtvSettings {
+        realtime: false,
+        stage_ticks: 2,
+        stage_steps: Some(1),
+        horizon: 25,
+        ..Default::default()
+    };
+    let est_4 = closed_loop_estimates(grid4, 1500);
+
     let mut g = c.benchmark_group("ltv_tick");
     for (id, name, s, e) in [
         ("default", "n50_2ms", settings, &est),
         ("every_tick", "n50_2ms", every, &est),
+        ("default", "n25_4ms_1step", grid4, &est_4),
         ("default", "n40_10ms", coarse, &est_c),
     ] {
         let mut mpc = LtvMpc::new(m, s, reference(), NativeWithRescue::new(s.horizon)).unwrap();
