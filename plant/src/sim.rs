@@ -191,6 +191,56 @@ pub struct SimConfig {
     /// (2.3.4: arm held for the pendulum's free response; 2.3.5: pendulum held for the arm
     /// step). Default: nothing held.
     pub hold: Hold,
+    /// Pushes on the pendulum (TOML `[[plant.device.push]]`, default none): torque pulses a
+    /// hand or a flick would give, the disturbance a recovery is tested against. Simulator
+    /// only.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub push: Vec<Push>,
+}
+
+/// A torque pulse on the pendulum joint: `torque_nm` held over `[t_s, t_s + duration_s)` (in
+/// the direction of positive alpha). Its impulse `torque_nm * duration_s` \[N m s\] changes
+/// the pendulum's angular momentum by as much.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Push {
+    /// Start of the pulse \[s\] (>= 0).
+    pub t_s: f64,
+    /// Length of the pulse \[s\] (> 0, at most 1 s).
+    pub duration_s: f64,
+    /// Torque on the pendulum \[N m\] (signed, |torque| <= 1).
+    pub torque_nm: f64,
+}
+
+impl Push {
+    /// The torque at time `t` \[N m\].
+    #[inline]
+    pub fn torque_at(&self, t: f64) -> f64 {
+        if t >= self.t_s && t < self.t_s + self.duration_s {
+            self.torque_nm
+        } else {
+            0.0
+        }
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if !(self.t_s >= 0.0 && self.t_s.is_finite()) {
+            return Err(format!("t_s must be finite and >= 0, got {}", self.t_s));
+        }
+        if !(self.duration_s > 0.0 && self.duration_s <= 1.0) {
+            return Err(format!(
+                "duration_s must be in (0, 1], got {}",
+                self.duration_s
+            ));
+        }
+        if !(self.torque_nm.abs() <= 1.0) {
+            return Err(format!(
+                "torque_nm must be in [-1, 1] N m, got {}",
+                self.torque_nm
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Which link of the rig is immobilised (the held link keeps its initial angle from `x0`,
@@ -228,6 +278,7 @@ impl Default for SimConfig {
             sign_map: SignMap::default(),
             tachometer: true,
             hold: Hold::None,
+            push: Vec::new(),
         }
     }
 }
@@ -312,6 +363,11 @@ impl SimConfig {
         }
         if let Err(problem) = self.sign_map.validate() {
             return bad("sign_map", problem.to_string());
+        }
+        for (i, p) in self.push.iter().enumerate() {
+            if let Err(e) = p.check() {
+                return bad("push", format!("entry {i}: {e}"));
+            }
         }
         Ok(())
     }
@@ -462,10 +518,13 @@ impl Simulator {
 
     /// One substep of length `h` from time `t` with the delayed command `v`.
     fn substep(&mut self, t: f64, v: f64) {
-        let (dv, tau) = match self.disturbance.as_mut() {
+        let (dv, mut tau) = match self.disturbance.as_mut() {
             Some(d) => (d.voltage(t, &self.x), d.torque(t, &self.x)),
             None => (0.0, [0.0, 0.0]),
         };
+        for p in &self.cfg.push {
+            tau[1] += p.torque_at(t);
+        }
         let mut vm = v + dv;
         if !vm.is_finite() {
             vm = 0.0;

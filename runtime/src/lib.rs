@@ -16,6 +16,7 @@
 //! * [`telemetry`]: lock-free queue to an MCAP logger thread; the channels, the 3D scene.
 //! * [`live`]: the Foxglove WebSocket server of `qube run --live`: watch and steer the loop.
 //! * [`signal`]: references and disturbances.
+//! * [`replan`]: the FHOCP re-planned online beside the loop (`[replan]`), handed to the MPC.
 
 #![warn(missing_docs)]
 // `!(x > 0.0)` is deliberate in validation code: it rejects NaN as well.
@@ -27,6 +28,7 @@ pub mod control;
 pub mod estimate;
 pub mod live;
 pub mod rt;
+pub mod replan;
 pub mod runner;
 pub mod safety;
 pub mod scenario;

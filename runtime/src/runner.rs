@@ -165,6 +165,10 @@ pub struct Summary {
     pub faults: Vec<FaultSummary>,
     /// Statistics of the controllers that report some (the MPC), in slot order.
     pub controllers: Vec<ControllerStats>,
+    /// Plans of the online re-planner applied (`[replan]`; 0 without).
+    pub replans: u64,
+    /// Plans of the online re-planner discarded: late, failed or over budget.
+    pub replans_discarded: u64,
     /// Telemetry records the queue dropped (0 unless the logger fell behind).
     pub dropped_records: u64,
     /// Ticks run.
@@ -357,6 +361,8 @@ pub fn summarise(
             })
             .collect(),
         controllers: sup.controller_stats(),
+        replans: sup.replan_counts().map_or(0, |c| c.applied),
+        replans_discarded: sup.replan_counts().map_or(0, |c| c.discarded),
         dropped_records: engine.telemetry.dropped(),
         ticks: engine.ticks(),
         trace_hash: trace_hash(engine),
@@ -659,6 +665,13 @@ impl Summary {
         }
         if self.skipped_samples > 0 {
             let _ = writeln!(s, "skipped_samples      {}", self.skipped_samples);
+        }
+        if self.replans + self.replans_discarded > 0 {
+            let _ = writeln!(
+                s,
+                "replans              {} applied, {} discarded",
+                self.replans, self.replans_discarded
+            );
         }
         let v = &self.validation;
         let _ = writeln!(

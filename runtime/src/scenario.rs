@@ -99,6 +99,9 @@ pub struct Scenario {
     /// Serve the run live to Foxglove (`qube run --live` without the table uses the defaults).
     #[serde(default)]
     pub live: Option<crate::live::LiveSpec>,
+    /// Re-plan the swing-up online (TOML `[replan]`, default off): [`crate::replan`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replan: Option<crate::replan::ReplanConfig>,
 }
 
 /// The plant: the design parameter set and the device.
@@ -558,6 +561,10 @@ impl ScenarioFile {
         match &s.plant.device {
             DeviceSpec::Sim(c) => c.validate().map_err(|e| format!("[plant.device] {e}"))?,
         }
+        if let Some(r) = &s.replan {
+            crate::replan::check_stack(r, s.controller.swingup.as_ref())
+                .map_err(|e| e.to_string())?;
+        }
         let c = &s.controller;
         validate_estimator(&c.estimator).map_err(|e| format!("[controller.estimator] {e}"))?;
         if let Some(b) = &c.balance_estimator {
@@ -745,6 +752,21 @@ impl ScenarioFile {
                 Some(c)
             }
         };
+        let (recovery, replan) = match &self.scenario.replan {
+            Some(r) if r.enabled => {
+                let (c, rx, tr) = crate::replan::build_recovery(
+                    r,
+                    p,
+                    c.swingup.as_ref(),
+                    recovery,
+                    realtime,
+                )
+                .map_err(|e| e.to_string())?;
+                artefacts.push(rx);
+                (Some(c), Some(tr))
+            }
+            _ => (recovery, None),
+        };
         Ok((
             Controllers {
                 swingup,
@@ -752,6 +774,7 @@ impl ScenarioFile {
                 balance,
                 tracker,
                 recovery,
+                replan,
             },
             artefacts,
         ))

@@ -228,6 +228,9 @@ pub struct Controllers {
     /// Swing-up after a fall (or after the swing-up failed outside the catch set); the
     /// swing-up itself if None.
     pub recovery: Option<Box<dyn Controller>>,
+    /// When to re-plan (`[replan]`): the recovery then re-plans after a fall, on a large
+    /// tracking error, at a start away from rest and on request ([`crate::replan`]).
+    pub replan: Option<crate::replan::ReplanTriggers>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -293,6 +296,8 @@ pub struct Supervisor {
     stab_failed_run: u32,
     /// Ticks on which a failed stabiliser's last command was held.
     stabiliser_holds: u64,
+    /// When to re-plan (None: the stack does not).
+    triggers: Option<crate::replan::ReplanTriggers>,
 }
 
 /// A supervisor that cannot be built.
@@ -320,6 +325,7 @@ impl Supervisor {
         check_budget: bool,
     ) -> Result<Self, SupervisorError> {
         cfg.validate()?;
+        let triggers = ctl.replan;
         match cfg.start {
             StartMode::SwingUp if ctl.swingup.is_none() => return Err(SupervisorError::NoSwingUp),
             StartMode::SwingUp | StartMode::Balance if ctl.stabiliser.is_none() => {
@@ -350,6 +356,7 @@ impl Supervisor {
             stab_last_v: 0.0,
             stab_failed_run: 0,
             stabiliser_holds: 0,
+            triggers,
         })
     }
 
@@ -470,8 +477,12 @@ impl Supervisor {
         }
         if to == Mode::SwingUp {
             self.balance_failed = false;
-            // After a fall the recovery swing-up; after a start or a reset the primary one.
-            self.recovering = self.mode == Mode::Fall;
+            // After a fall the recovery swing-up; after a start or a reset the primary one,
+            // unless the stack re-plans and the start is away from rest.
+            self.recovering = self.mode == Mode::Fall
+                || (reason == Reason::Start
+                    && self.triggers.is_some_and(|tr| !tr.at_rest(&inp.x))
+                    && self.replanner().is_some());
         }
         self.record(inp.t, inp.k, to, reason);
         let after = self.role(to);
@@ -484,6 +495,66 @@ impl Supervisor {
                 }
             }
         }
+        if to == Mode::SwingUp && self.recovering && self.triggers.is_some() {
+            let why = if reason == Reason::Start {
+                crate::replan::ReplanReason::Start
+            } else {
+                crate::replan::ReplanReason::Fall
+            };
+            if let Some(p) = self.replanner() {
+                let _ = p.request(why, inp);
+            }
+        }
+    }
+
+    /// The recovery's re-planning hand-over, if it re-plans.
+    fn replanner(&mut self) -> Option<&mut dyn crate::replan::Replanning> {
+        self.ctl.recovery.as_mut().and_then(|c| c.replanning())
+    }
+
+    /// The re-plan triggers that are not a transition: a requested time (during a swing-up
+    /// the recovery takes over and re-plans from here) and the recovery's tracking error.
+    fn replan_checks(&mut self, inp: &ControlInput) {
+        let Some(mut tr) = self.triggers else {
+            return;
+        };
+        use crate::replan::ReplanReason;
+        if tr.request_due(inp.t) && self.mode == Mode::SwingUp && self.replanner().is_some() {
+            if !self.recovering {
+                self.recovering = true;
+                if let Some(c) = self.ctl.recovery.as_mut() {
+                    c.engage(&inp.x, inp.t);
+                }
+            }
+            if let Some(p) = self.replanner() {
+                let _ = p.request(ReplanReason::Request, inp);
+            }
+        }
+        if self.role(self.mode) == Some(Role::Recovery) {
+            if let Some(p) = self.replanner() {
+                if p.tracking_error()
+                    .is_some_and(|e| tr.tracking_exceeded(inp.t, e))
+                {
+                    let _ = p.request(ReplanReason::Tracking, inp);
+                }
+            }
+        }
+        self.triggers = Some(tr);
+    }
+
+    /// The oldest re-plan event not taken yet (the engine logs them). Allocation-free.
+    pub fn take_replan_event(&mut self) -> Option<crate::replan::ReplanEvent> {
+        self.replanner().and_then(|p| p.take_event())
+    }
+
+    /// The re-plans handled so far (None: the stack does not re-plan).
+    pub fn replan_counts(&self) -> Option<crate::replan::ReplanCounts> {
+        self.triggers?;
+        self.ctl
+            .recovery
+            .as_ref()
+            .and_then(|c| c.replanning_ref())
+            .map(|p| p.counts())
     }
 
     /// The loop's last tick missed its deadline, charged to `phase` (`crate::rt::miss`). A
@@ -663,6 +734,7 @@ impl Supervisor {
             }
             _ => {}
         }
+        self.replan_checks(inp);
         // A deadline miss of the controller that is still active: fall back before it runs.
         if let Some((r, phase)) = self.pending_miss.take() {
             if self.role(self.mode) == Some(r) {

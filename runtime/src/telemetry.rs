@@ -167,6 +167,8 @@ pub enum Record {
     },
     /// A live steering command the loop applied or refused (`/live/events`).
     Live(crate::live::LiveEvent),
+    /// A plan of the online re-planner, applied or discarded (`/replan`).
+    Replan(crate::replan::ReplanEvent),
 }
 
 /// The RT side of the queue: never blocks, counts drops.

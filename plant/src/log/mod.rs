@@ -55,6 +55,9 @@ pub mod topic {
     pub const VALIDATION: &str = "/validation";
     /// Every missed deadline: the phase charged, how late, each phase's time.
     pub const DEADLINE_MISS: &str = "/deadline_miss";
+    /// Every plan of the online re-planner: reason, verdict (applied or why discarded),
+    /// solver status, solve time, cost, iterations.
+    pub const REPLAN: &str = "/replan";
     /// Live commands (`qube run --live`) with their answers.
     pub const LIVE_EVENTS: &str = "/live/events";
     /// The 3D scene of the QUBE (`foxglove.SceneUpdate`, protobuf).

@@ -110,6 +110,14 @@ pub trait Controller: Send {
     fn predicted_excursion(&self, _input: &ControlInput) -> Option<f64> {
         None
     }
+    /// The controller's re-planning hand-over ([`crate::replan`]), if it re-plans.
+    fn replanning(&mut self) -> Option<&mut dyn crate::replan::Replanning> {
+        None
+    }
+    /// [`Self::replanning`], shared.
+    fn replanning_ref(&self) -> Option<&dyn crate::replan::Replanning> {
+        None
+    }
 }
 
 impl Controller for Box<dyn Controller> {
@@ -139,6 +147,12 @@ impl Controller for Box<dyn Controller> {
     }
     fn predicted_excursion(&self, input: &ControlInput) -> Option<f64> {
         (**self).predicted_excursion(input)
+    }
+    fn replanning(&mut self) -> Option<&mut dyn crate::replan::Replanning> {
+        (**self).replanning()
+    }
+    fn replanning_ref(&self) -> Option<&dyn crate::replan::Replanning> {
+        (**self).replanning_ref()
     }
 }
 

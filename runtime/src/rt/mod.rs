@@ -643,6 +643,9 @@ impl Engine {
             self.telemetry.push(Record::Transition(tr));
         }
         self.state.transitions_seen = n_tr;
+        while let Some(e) = self.supervisor.take_replan_event() {
+            self.telemetry.push(Record::Replan(e));
+        }
         let led = if self.leds && (mode != self.state.last_mode || k == 0) {
             Some(led_for(mode))
         } else {

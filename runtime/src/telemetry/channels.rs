@@ -42,6 +42,8 @@ pub enum Topic {
     Validation,
     /// `/live/events`: what the loop did with live requests.
     LiveEvents,
+    /// `/replan`: the online re-planner's plans.
+    Replan,
     /// `/scene`: the 3D scene (Foxglove `SceneUpdate`).
     Scene,
     /// `/tf`: frame transforms for the 3D scene.
@@ -50,7 +52,7 @@ pub enum Topic {
 
 impl Topic {
     /// Every channel, in definition order (`Topic::ALL[t.index()] == t`).
-    pub const ALL: [Topic; 15] = [
+    pub const ALL: [Topic; 16] = [
         Topic::TrueState,
         Topic::Measurement,
         Topic::Estimate,
@@ -64,6 +66,7 @@ impl Topic {
         Topic::DeadlineMiss,
         Topic::Validation,
         Topic::LiveEvents,
+        Topic::Replan,
         Topic::Scene,
         Topic::Transforms,
     ];
@@ -91,6 +94,7 @@ impl Topic {
             Topic::DeadlineMiss => topic::DEADLINE_MISS,
             Topic::Validation => topic::VALIDATION,
             Topic::LiveEvents => topic::LIVE_EVENTS,
+            Topic::Replan => topic::REPLAN,
             Topic::Scene => topic::SCENE,
             Topic::Transforms => topic::TRANSFORMS,
         }
@@ -310,11 +314,29 @@ pub fn channel_defs() -> Vec<ChannelDef> {
             &[
                 ("t", num()),
                 ("k", i.clone()),
-                ("seq", i),
+                ("seq", i.clone()),
                 ("command", s.clone()),
                 ("value", any),
                 ("result", s.clone()),
-                ("reason", s),
+                ("reason", s.clone()),
+            ],
+        ),
+        json_channel(
+            Topic::Replan,
+            "qube.Replan",
+            &[
+                ("t", num()),
+                ("k", i.clone()),
+                ("k_request", i.clone()),
+                ("k_start", i.clone()),
+                ("reason", s.clone()),
+                ("verdict", s.clone()),
+                ("status", s.clone()),
+                ("start", s),
+                ("iterations", i),
+                ("solve_us", num()),
+                ("cpu_us", num()),
+                ("cost", num()),
             ],
         ),
         sdk_channel::<foxglove::messages::SceneUpdate>(Topic::Scene),
@@ -502,6 +524,26 @@ impl Encoder {
                 send(buf, Topic::Stats, t, &json!({"t": t, "dropped": dropped}))?;
             }
             Record::Live(ev) => send(buf, Topic::LiveEvents, ev.t, &ev.json())?,
+            Record::Replan(e) => send(
+                buf,
+                Topic::Replan,
+                e.t,
+                &json!({
+                    "t": e.t,
+                    "k": e.k,
+                    "k_request": e.k_request,
+                    "k_start": e.k_start,
+                    "reason": e.reason.as_str(),
+                    "verdict": e.verdict,
+                    "status": e.status,
+                    "start": e.start,
+                    "iterations": e.iterations,
+                    "solve_us": e.solve_us,
+                    "cpu_us": e.cpu_us,
+                    // JSON has no NaN: no plan, no cost.
+                    "cost": e.cost.is_finite().then_some(e.cost),
+                }),
+            )?,
             Record::Plan { t, ref plan, .. } => {
                 if wants(Topic::Scene) {
                     buf.clear();
