@@ -77,6 +77,10 @@ pub struct RunOutcome {
     pub worst_v_excess: f64,
     /// Transitions to `fall`.
     pub falls: u32,
+    /// From the first fall to the next hand-over to the stabiliser \[s\] (None: no fall, or
+    /// not caught again).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recatch_s: Option<f64>,
     /// The faults injected into the run, with their effect.
     pub faults: Vec<InjectedFault>,
     /// Supervisor fallbacks by reason.
@@ -359,6 +363,16 @@ fn outcome(
             _ => {}
         }
     }
+    let recatch_s = trs
+        .iter()
+        .position(|t| t.reason == Reason::Fell)
+        .and_then(|i| {
+            let t_fell = trs[i].t;
+            trs[i..]
+                .iter()
+                .find(|t| t.to == Mode::Catch)
+                .map(|t| t.t - t_fell)
+        });
     let latched = engine.safety.fault();
     let last_mode = tr.last().map_or(Mode::Idle, |r| r.mode);
     let final_state = if latched.is_some() {
@@ -448,6 +462,7 @@ fn outcome(
         worst_theta_excess_deg: w_th,
         worst_v_excess: w_v,
         falls,
+        recatch_s,
         faults,
         fallbacks,
         tick_us_p99: p99,

@@ -189,6 +189,39 @@ impl ClassStats {
     }
 }
 
+/// The bound of [`Recovery::recaught_within`] \[s\] (issue 17: caught again within 3 s of
+/// the fall).
+pub const RECATCH_WITHIN_S: f64 = 3.0;
+
+/// How the runs that fell recovered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recovery {
+    /// Runs with at least one fall.
+    pub runs_fell: u64,
+    /// Of those, runs handed to the stabiliser again after their first fall.
+    pub recaught: u64,
+    /// Of those, within [`RECATCH_WITHIN_S`] of the fall.
+    pub recaught_within: u64,
+    /// Time from the first fall to the next catch \[s\] of the runs caught again.
+    pub recatch_s: Quantiles,
+}
+
+impl Recovery {
+    fn of(outs: &[RunOutcome]) -> Option<Self> {
+        let fell: Vec<&RunOutcome> = outs.iter().filter(|o| o.falls > 0).collect();
+        if fell.is_empty() {
+            return None;
+        }
+        let times: Vec<f64> = fell.iter().filter_map(|o| o.recatch_s).collect();
+        Some(Recovery {
+            runs_fell: fell.len() as u64,
+            recaught: times.len() as u64,
+            recaught_within: times.iter().filter(|t| **t <= RECATCH_WITHIN_S).count() as u64,
+            recatch_s: Quantiles::of(times),
+        })
+    }
+}
+
 /// The campaign aggregate (`--json` prints it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
@@ -231,6 +264,9 @@ pub struct Aggregate {
     pub max_abs_v: Quantiles,
     /// Falls over every run.
     pub falls: u64,
+    /// The runs that fell and how they recovered (None when no run fell).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recovery: Option<Recovery>,
     /// Supervisor fallbacks by reason (count of events).
     pub fallbacks: BTreeMap<String, u64>,
     /// Injected faults by kind (runs that got one).
@@ -333,6 +369,7 @@ pub fn aggregate(c_name: &str, fingerprint: u64, outs: &[RunOutcome], wall_s: f6
         max_abs_theta_deg: Quantiles::of(outs.iter().map(|o| o.max_abs_theta_deg).collect()),
         max_abs_v: Quantiles::of(outs.iter().map(|o| o.max_abs_v).collect()),
         falls: outs.iter().map(|o| o.falls as u64).sum(),
+        recovery: Recovery::of(&outs),
         fallbacks,
         faults,
         fault_handling: handling,
@@ -425,6 +462,14 @@ impl Aggregate {
         q("max_abs_theta_deg", &self.max_abs_theta_deg, &mut s);
         q("max_abs_v", &self.max_abs_v, &mut s);
         let _ = writeln!(s, "falls                    {}", self.falls);
+        if let Some(r) = &self.recovery {
+            let _ = writeln!(
+                s,
+                "recovery                 {} runs fell, {} caught again, {} within {} s",
+                r.runs_fell, r.recaught, r.recaught_within, RECATCH_WITHIN_S
+            );
+            q("recatch_s", &r.recatch_s, &mut s);
+        }
         let _ = writeln!(s, "final_states             {:?}", self.final_states);
         let _ = writeln!(s, "latched_faults           {:?}", self.latched);
         let _ = writeln!(s, "fallbacks                {:?}", self.fallbacks);
@@ -659,6 +704,7 @@ mod tests {
             worst_theta_excess_deg: 0.0,
             worst_v_excess: 0.0,
             falls: 0,
+            recatch_s: None,
             faults,
             fallbacks: BTreeMap::new(),
             tick_us_p99: 1.0,

@@ -352,6 +352,23 @@ pub struct CampaignSpec {
     /// Fault injections (TOML `[faults]`, default none).
     #[serde(default)]
     pub faults: FaultSpecs,
+    /// A push on the pendulum in every run (TOML `[push]`, default none): replaces the base
+    /// scenario's `[[plant.device.push]]`.
+    #[serde(default)]
+    pub push: Option<PushDists>,
+}
+
+/// `[push]`: one torque pulse on the pendulum per run, its time, length and size uniform in
+/// the windows, its sign a coin flip.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PushDists {
+    /// Window of the push's start \[s\].
+    pub t_s: Window,
+    /// Window of its length \[s\].
+    pub duration_s: Window,
+    /// Window of its size `|torque|` \[N m\].
+    pub torque_nm: Window,
 }
 
 fn default_keep() -> usize {
@@ -425,6 +442,9 @@ pub struct RunPlan {
     pub stick_velocity: f64,
     /// The faults injected.
     pub faults: Vec<FaultPlan>,
+    /// The push on the pendulum (`[push]`; None: the base scenario's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub push: Option<qube_plant::sim::Push>,
 }
 
 /// A loaded, validated campaign with its base scenario.
@@ -704,6 +724,19 @@ impl Campaign {
                 });
             }
         }
+        // Drawn last, so campaigns without `[push]` draw what they always drew.
+        let push = s.push.map(|p| {
+            let mut u = |w: Window| w[0] + (w[1] - w[0]) * rng.random::<f64>();
+            let t_s = u(p.t_s);
+            let duration_s = u(p.duration_s);
+            let size = u(p.torque_nm);
+            let neg: bool = rng.random();
+            qube_plant::sim::Push {
+                t_s,
+                duration_s,
+                torque_nm: if neg { -size } else { size },
+            }
+        });
         RunPlan {
             index,
             sim_seed,
@@ -715,6 +748,7 @@ impl Campaign {
             friction,
             stick_velocity,
             faults,
+            push,
         }
     }
 
@@ -732,6 +766,9 @@ impl Campaign {
         cfg.delay_samples = plan.delay_samples;
         cfg.friction = plan.friction;
         cfg.stick_velocity = plan.stick_velocity;
+        if let Some(p) = plan.push {
+            cfg.push = vec![p];
+        }
         sf.scenario.duration_s = self.duration_s();
         sf.scenario.name = Some(format!("{}_run{}", self.name(), plan.index));
         if with_text {
@@ -916,6 +953,22 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
             return Err(format!(
                 "key `faults.solver_timeout.controller`: the base scenario has no {:?} controller",
                 t.controller
+            ));
+        }
+    }
+    if let Some(p) = &s.push {
+        check_window("push.t_s", p.t_s, dur)?;
+        let ok = |w: Window, hi: f64| w[0].is_finite() && w[0] > 0.0 && w[0] <= w[1] && w[1] <= hi;
+        if !ok(p.duration_s, 1.0) {
+            return Err(format!(
+                "key `push.duration_s`: need 0 < lo <= hi <= 1 s, got [{}, {}]",
+                p.duration_s[0], p.duration_s[1]
+            ));
+        }
+        if !ok(p.torque_nm, 1.0) {
+            return Err(format!(
+                "key `push.torque_nm`: need 0 < lo <= hi <= 1 N m, got [{}, {}]",
+                p.torque_nm[0], p.torque_nm[1]
             ));
         }
     }

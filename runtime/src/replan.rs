@@ -110,6 +110,9 @@ pub struct ReplanConfig {
     pub rest_angle_deg: f64,
     /// ... and with both rates below this [rad/s] (default 0.5).
     pub rest_rate: f64,
+    /// Arm bound of the plans \[deg\] (default 90): below the safety layer's trip (120), so
+    /// that the MPC's tracking error on a plan at its bound does not trip the loop.
+    pub theta_max_deg: f64,
     /// Plans from sampled anchor states added to the library at set-up (default 0: the seed
     /// plan from rest only; each costs tens of ms at set-up).
     pub anchors: usize,
@@ -132,6 +135,7 @@ impl Default for ReplanConfig {
             min_interval_s: 0.3,
             rest_angle_deg: 3.0,
             rest_rate: 0.5,
+            theta_max_deg: 90.0,
             anchors: 0,
             request_at_s: Vec::new(),
         }
@@ -184,6 +188,12 @@ impl ReplanConfig {
                 return bad(key, format!("must be finite and >= 0, got {}", s(v)));
             }
         }
+        if !(self.theta_max_deg >= 10.0 && self.theta_max_deg <= 120.0) {
+            return bad(
+                "theta_max_deg",
+                format!("must be in [10, 120], got {}", s(self.theta_max_deg)),
+            );
+        }
         if self.anchors > 500 {
             return bad("anchors", format!("must be <= 500, got {}", self.anchors));
         }
@@ -222,6 +232,10 @@ impl ReplanConfig {
         }
     }
 }
+
+/// The re-planned MPC's soft arm bound is the plans' bound plus this \[deg\] (at most the
+/// swing-up MPC's own).
+pub const MPC_THETA_MARGIN_DEG: f64 = 15.0;
 
 /// Requested re-plans a scenario may list (later ones are ignored).
 pub const MAX_REQUESTS: usize = 32;
@@ -305,6 +319,9 @@ pub trait Replanning {
     fn tracking_error(&self) -> Option<[f64; 2]>;
     /// The oldest plan event not taken yet.
     fn take_event(&mut self) -> Option<ReplanEvent>;
+    /// A plan is tracked and its reference has reached its end (the upright it goes to): the
+    /// MPC is holding the pendulum there.
+    fn plan_ended(&self) -> bool;
     /// Plans handled so far.
     fn counts(&self) -> ReplanCounts;
 }
@@ -438,8 +455,11 @@ pub struct Planner {
 impl Planner {
     /// The re-planner on the 2 s re-planning problem for the design parameters `p`, its
     /// library seeded with the plan from rest and `anchors` plans from sampled states.
-    pub fn new(p: &Params, anchors: usize) -> Result<Self, ReplanError> {
-        let problem = Problem::replanning();
+    pub fn new(p: &Params, theta_max_deg: f64, anchors: usize) -> Result<Self, ReplanError> {
+        let problem = Problem {
+            theta_max_deg,
+            ..Problem::replanning()
+        };
         let mut rp = Replanner::new(&problem, p, ReplanSettings::default())?;
         if anchors > 0 {
             let theta_max = 0.75 * problem.theta_max_deg.to_radians();
@@ -937,6 +957,11 @@ impl Replanning for ReplanningMpc {
     fn counts(&self) -> ReplanCounts {
         self.counts
     }
+
+    fn plan_ended(&self) -> bool {
+        let m = self.mpc.mpc();
+        matches!(self.phase, Phase::Tracking { .. }) && m.reference().at_end(m.time())
+    }
 }
 
 /// The driver `cfg` asks for on a run on the real-time clock (`realtime`) or not.
@@ -992,9 +1017,13 @@ pub fn build_recovery(
     let fallback = fallback.ok_or_else(|| {
         ReplanSetupError::Stack("needs a recovery swing-up to fall back on".into())
     })?;
-    let settings = crate::scenario_mpc::settings(spec, realtime)
+    let mut settings = crate::scenario_mpc::settings(spec, realtime)
         .map_err(|e| ReplanSetupError::Stack(format!("[controller.swingup] {e}")))?;
-    let planner = Planner::new(p, cfg.anchors)?;
+    // The MPC's soft arm bound a little beyond the plans': it pushes back before the trip.
+    settings.theta_max = settings
+        .theta_max
+        .min((cfg.theta_max_deg + MPC_THETA_MARGIN_DEG).to_radians());
+    let planner = Planner::new(p, cfg.theta_max_deg, cfg.anchors)?;
     let driver = driver_for(cfg, planner, realtime)?;
     let (c, rx) = ReplanningMpc::new(p, settings, cfg, fallback, driver)?;
     Ok((Box::new(c), rx, cfg.triggers()))

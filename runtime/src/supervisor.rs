@@ -531,6 +531,12 @@ impl Supervisor {
             }
         }
         if self.role(self.mode) == Some(Role::Recovery) {
+            // A plan tracked to its end holds the pendulum upright: a pass refused on the way
+            // (the arm far out) would stay refused for as long as it is held there, so the
+            // stabiliser is asked again.
+            if self.replanner().is_some_and(|p| p.plan_ended()) {
+                self.pass_refused = false;
+            }
             if let Some(p) = self.replanner() {
                 if p.tracking_error()
                     .is_some_and(|e| tr.tracking_exceeded(inp.t, e))
