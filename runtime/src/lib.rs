@@ -27,8 +27,8 @@
 pub mod control;
 pub mod estimate;
 pub mod live;
-pub mod rt;
 pub mod replan;
+pub mod rt;
 pub mod runner;
 pub mod safety;
 pub mod scenario;

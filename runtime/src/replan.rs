@@ -145,7 +145,8 @@ impl Default for ReplanConfig {
 impl ReplanConfig {
     /// Check every value; the error names the key.
     pub fn validate(&self) -> Result<(), ReplanSetupError> {
-        let bad = |key: &'static str, problem: String| Err(ReplanSetupError::Invalid { key, problem });
+        let bad =
+            |key: &'static str, problem: String| Err(ReplanSetupError::Invalid { key, problem });
         let s = qube_plant::limits::short;
         if !(1..=1000).contains(&self.latency_ticks) {
             return bad(
@@ -406,7 +407,10 @@ fn thread_cpu() -> Duration {
     };
     // SAFETY: `ts` is a valid timespec for the call to write.
     unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    Duration::new(ts.tv_sec.max(0) as u64, ts.tv_nsec.clamp(0, 999_999_999) as u32)
+    Duration::new(
+        ts.tv_sec.max(0) as u64,
+        ts.tv_nsec.clamp(0, 999_999_999) as u32,
+    )
 }
 
 /// One request to the planner (`Copy`: it crosses to the worker without allocating).
@@ -588,7 +592,10 @@ impl ThreadDriver {
 
     /// [`Self::spawn`] with `delay` of sleep added to every solve: a planner forced slow
     /// (tests of the loop's independence).
-    pub fn spawn_with_delay(mut planner: Planner, delay: Duration) -> Result<Self, ReplanSetupError> {
+    pub fn spawn_with_delay(
+        mut planner: Planner,
+        delay: Duration,
+    ) -> Result<Self, ReplanSetupError> {
         let (req_tx, mut req_rx) = RingBuffer::<PlanRequest>::new(1);
         let (mut res_tx, res_rx) = RingBuffer::<Box<PlanResult>>::new(1);
         let stop = Arc::new(AtomicBool::new(false));
@@ -771,8 +778,7 @@ impl ReplanningMpc {
             let r = res.reference.take().expect("checked");
             let m = self.mpc.mpc_mut();
             let tau = (input.k - req.k_start) as f64 * self.ts;
-            if m.set_reference(Reference::Trajectory(r)).is_ok() && m.reset(tau, &input.x).is_ok()
-            {
+            if m.set_reference(Reference::Trajectory(r)).is_ok() && m.reset(tau, &input.x).is_ok() {
                 self.phase = Phase::Tracking {
                     id: res.id,
                     k_start: req.k_start,
@@ -1027,4 +1033,155 @@ pub fn build_recovery(
     let driver = driver_for(cfg, planner, realtime)?;
     let (c, rx) = ReplanningMpc::new(p, settings, cfg, fallback, driver)?;
     Ok((Box::new(c), rx, cfg.triggers()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{EnergySwingUp, EnergySwingUpConfig};
+
+    fn input(x: State, k: u64) -> ControlInput {
+        ControlInput {
+            t: k as f64 * 2e-3,
+            k,
+            x,
+            theta_meas: x[0],
+            alpha_meas: x[1],
+            theta_ref: 0.0,
+            theta_ref_dot: 0.0,
+            u_prev: 0.0,
+            vsat: 10.0,
+            u_dist: 0.0,
+        }
+    }
+
+    fn controller(driver: Box<dyn PlanDriver>, p: &Params) -> ReplanningMpc {
+        let fallback = Box::new(EnergySwingUp::new(EnergySwingUpConfig::design(p), p));
+        let s = LtvSettings {
+            realtime: false,
+            ..Default::default()
+        };
+        ReplanningMpc::new(p, s, &ReplanConfig::default(), fallback, driver)
+            .unwrap()
+            .0
+    }
+
+    /// A planner forced slow (300 ms per plan, the budget is 25 + 2 ticks): the loop's ticks
+    /// never wait for it (each returns at once, the motor held off, then the energy law), and
+    /// the plan, when it comes, is discarded as late and counted.
+    #[test]
+    fn a_slow_planner_is_not_waited_for_and_its_late_plan_is_discarded() {
+        let p = Params::default();
+        let planner = Planner::new(&p, 90.0, 0).unwrap();
+        let driver = ThreadDriver::spawn_with_delay(planner, Duration::from_millis(300)).unwrap();
+        let mut c = controller(Box::new(driver), &p);
+        let m = Model::new(&p);
+        let mut x = State::new(0.0, 0.3, 0.0, 0.0);
+        c.engage(&x, 0.0);
+        assert_eq!(c.name(), "energy");
+        c.request(ReplanReason::Request, &input(x, 0)).unwrap();
+        assert_eq!(
+            c.request(ReplanReason::Request, &input(x, 0)),
+            Err("a re-plan is in flight")
+        );
+        let mut worst = Duration::ZERO;
+        let mut names = Vec::new();
+        for k in 0..300 {
+            let t0 = Instant::now();
+            let o = c.update(&input(x, k));
+            worst = worst.max(t0.elapsed());
+            let Outcome::Command(u) = o else {
+                panic!("tick {k}: {o:?}")
+            };
+            c.after_write();
+            names.push(c.name());
+            x = step(&m, Method::Rk4, &x, u, 2e-3);
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // Far below the planner's 300 ms: no tick waited for it.
+        assert!(worst < Duration::from_millis(50), "{worst:?}");
+        assert_eq!(names[0], "replan-wait");
+        assert_eq!(names[299], "energy");
+        let e = c.take_event().expect("the late plan was handled");
+        assert_eq!((e.verdict, e.reason), ("late", ReplanReason::Request));
+        assert!(e.k > e.k_start + 2, "{e:?}");
+        assert!(c.take_event().is_none());
+        let n = c.counts();
+        assert_eq!(
+            (n.requested, n.applied, n.discarded, n.refused),
+            (1, 0, 1, 1)
+        );
+    }
+
+    /// The inline driver releases a plan exactly at its start tick; solved from a displaced
+    /// hanging state it is applied, and the MPC tracks it from there.
+    #[test]
+    fn an_inline_plan_is_applied_at_its_start_tick() {
+        let p = Params::default();
+        let planner = Planner::new(&p, 90.0, 0).unwrap();
+        let mut c = controller(Box::new(InlineDriver::new(planner)), &p);
+        let m = Model::new(&p);
+        let mut x = State::new(0.2, 0.5, 0.0, 1.0);
+        c.engage(&x, 0.0);
+        c.request(ReplanReason::Start, &input(x, 0)).unwrap();
+        let mut max_up = f64::INFINITY;
+        for k in 0..1200u64 {
+            let Outcome::Command(u) = c.update(&input(x, k)) else {
+                panic!("tick {k}")
+            };
+            if k < 25 {
+                assert_eq!((u, c.name()), (0.0, "replan-wait"), "tick {k}");
+            } else {
+                assert_eq!(c.name(), "mpc-replan", "tick {k}");
+            }
+            c.after_write();
+            x = step(&m, Method::Rk4, &x, u, 2e-3);
+            if k > 1100 {
+                max_up = max_up.min(crate::types::alpha_up(x[1]).abs());
+            }
+        }
+        let e = c.take_event().unwrap();
+        assert_eq!(
+            (e.verdict, e.status, e.k, e.k_start),
+            ("applied", "solved", 25, 25)
+        );
+        assert!(c.plan_ended());
+        // On the design model the plan is tracked up: upright at the end.
+        assert!(crate::types::alpha_up(x[1]).abs() < 0.05, "{x:?}");
+        assert!(max_up < 0.05);
+    }
+
+    #[test]
+    fn config_errors_name_the_key() {
+        let bad = |f: fn(&mut ReplanConfig), key: &str| {
+            let mut c = ReplanConfig::default();
+            f(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(&format!("key `{key}`")), "{e}");
+        };
+        bad(|c| c.latency_ticks = 0, "latency_ticks");
+        bad(|c| c.max_iterations = 0, "max_iterations");
+        bad(|c| c.tracking_alpha_deg = f64::NAN, "tracking_alpha_deg");
+        bad(|c| c.request_at_s = vec![1.0, -2.0], "request_at_s");
+        assert!(ReplanConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn triggers_rate_limit_and_fire_requests_once() {
+        let cfg = ReplanConfig {
+            request_at_s: vec![2.0, 1.0],
+            ..Default::default()
+        };
+        let mut t = cfg.triggers();
+        assert!(t.at_rest(&State::new(0.01, 2.0 * PI + 0.01, 0.1, 0.0)));
+        assert!(!t.at_rest(&State::new(0.0, 0.2, 0.0, 0.0)));
+        let big = [0.0, 40f64.to_radians()];
+        assert!(!t.tracking_exceeded(0.0, [0.1, 0.1]));
+        assert!(t.tracking_exceeded(0.0, big));
+        assert!(!t.tracking_exceeded(0.1, big));
+        assert!(t.tracking_exceeded(0.31, big));
+        assert!(!t.request_due(0.5));
+        assert!(t.request_due(1.0) && !t.request_due(1.5));
+        assert!(t.request_due(3.0) && !t.request_due(4.0));
+    }
 }

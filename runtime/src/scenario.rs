@@ -754,14 +754,9 @@ impl ScenarioFile {
         };
         let (recovery, replan) = match &self.scenario.replan {
             Some(r) if r.enabled => {
-                let (c, rx, tr) = crate::replan::build_recovery(
-                    r,
-                    p,
-                    c.swingup.as_ref(),
-                    recovery,
-                    realtime,
-                )
-                .map_err(|e| e.to_string())?;
+                let (c, rx, tr) =
+                    crate::replan::build_recovery(r, p, c.swingup.as_ref(), recovery, realtime)
+                        .map_err(|e| e.to_string())?;
                 artefacts.push(rx);
                 (Some(c), Some(tr))
             }

@@ -487,3 +487,100 @@ fn qube_run_swingup_mpc_prints_the_mpc_summary_and_writes_log_and_plot() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Issue 17: `scenarios/recover_mpc.toml`. Swung up and balancing, the push at 5 s makes the
+/// pendulum fall; the recovery re-plans online (inline driver: reproducible) and the plan,
+/// tracked by the LTV-MPC, brings it back into the catch window within 3 s of the fall, the
+/// arm within the trip and the input within the amplifier's bound; the re-plan is counted and
+/// on the `/replan` channel.
+#[test]
+fn recover_mpc_recatches_after_the_push() {
+    let sf = ScenarioFile::load(&root().join("scenarios/recover_mpc.toml")).unwrap();
+    let log = std::env::temp_dir().join(format!("qube_recover_{}.mcap", std::process::id()));
+    let r = run(&sf, Some(log.clone()));
+    let s = &r.summary;
+    let trs = &s.transitions;
+    let fall = trs
+        .iter()
+        .find(|t| t.to == Mode::Fall.to_string())
+        .expect("the push makes it fall");
+    assert!(fall.t_s > 5.0 && fall.t_s < 5.5, "{trs:?}");
+    let again = trs
+        .iter()
+        .find(|t| t.t_s > fall.t_s && t.to == Mode::Catch.to_string())
+        .expect("caught again");
+    let recatch = again.t_s - fall.t_s;
+    assert!(recatch < 3.0, "re-caught {recatch} s after the fall");
+    assert!(s.max_abs_theta_deg < 110.0, "{}", s.max_abs_theta_deg);
+    assert!(s.max_abs_v <= 10.0 + 1e-9);
+    assert!(s.final_alpha_err_deg.is_some_and(|e| e < 5.0), "{s:?}");
+    assert!(s.replans >= 1, "{}", s.replans);
+    assert_eq!(s.replans_discarded, 0);
+    let events = qube_plant::log::read_topic(&log, qube_plant::log::topic::REPLAN).unwrap();
+    assert_eq!(events.len() as u64, s.replans + s.replans_discarded);
+    let e = &events[0];
+    assert_eq!(e["reason"], "fall");
+    assert_eq!(
+        (e["verdict"].as_str(), e["status"].as_str()),
+        (Some("applied"), Some("solved"))
+    );
+    assert!(e["iterations"].as_u64().unwrap() >= 1 && e["cost"].as_f64().unwrap() > 0.0);
+    assert_eq!(
+        e["k_start"].as_u64().unwrap() - e["k_request"].as_u64().unwrap(),
+        25
+    );
+    // Reproducible: the same run twice is bit-identical.
+    assert_eq!(run(&sf, None).summary.trace_hash, s.trace_hash);
+    let _ = std::fs::remove_file(&log);
+}
+
+/// Bad `[replan]` keys are one-line errors naming the table and the key.
+#[test]
+fn replan_errors_name_the_key() {
+    let path = root().join("scenarios/recover_mpc.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let cases = [
+        (
+            "latency_ticks = 25",
+            "latency_ticks = 0",
+            "[replan] key `latency_ticks`",
+        ),
+        (
+            "budget_ms = 200.0",
+            "budget_ms = -1.0",
+            "[replan] key `budget_ms`",
+        ),
+        (
+            "theta_max_deg = 75.0",
+            "theta_max_deg = 170.0",
+            "[replan] key `theta_max_deg`",
+        ),
+        (
+            "latency_ticks = 25",
+            "latency_ticks = 25\nbogus = 1",
+            "bogus",
+        ),
+        (
+            "latency_ticks = 25",
+            "latency_ticks = 25\ndriver = \"fast\"",
+            "driver",
+        ),
+        (
+            "[replan]\n",
+            "[replan]\nanchors = 1000\n",
+            "[replan] key `anchors`",
+        ),
+        ("t_s = 5.0", "t_s = -1.0", "push"),
+    ];
+    for (from, to, want) in cases {
+        assert!(text.contains(from), "{from}");
+        let bad = text.replacen(from, to, 1);
+        let e = ScenarioFile::from_str(&bad, &path)
+            .err()
+            .unwrap_or_else(|| panic!("{to}: accepted"));
+        let msg = e.to_string();
+        assert!(msg.contains(want), "{to}: {msg}");
+        assert!(msg.starts_with(&path.display().to_string()), "{msg}");
+        assert!(!msg.contains('\n'), "{to}: not one line: {msg}");
+    }
+}
