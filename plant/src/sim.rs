@@ -233,7 +233,7 @@ impl Push {
                 self.duration_s
             ));
         }
-        if !(self.torque_nm.abs() <= 1.0) {
+        if self.torque_nm.is_nan() || self.torque_nm.abs() > 1.0 {
             return Err(format!(
                 "torque_nm must be in [-1, 1] N m, got {}",
                 self.torque_nm

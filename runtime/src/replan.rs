@@ -212,12 +212,10 @@ impl ReplanConfig {
     /// The triggers the supervisor checks.
     pub fn triggers(&self) -> ReplanTriggers {
         let mut req = [f64::INFINITY; MAX_REQUESTS];
-        let mut n = 0;
         let mut times = self.request_at_s.clone();
         times.sort_by(f64::total_cmp);
-        for t in times.into_iter().take(MAX_REQUESTS) {
-            req[n] = t;
-            n += 1;
+        for (slot, t) in req.iter_mut().zip(times) {
+            *slot = t;
         }
         ReplanTriggers {
             rest_angle: self.rest_angle_deg.to_radians(),
