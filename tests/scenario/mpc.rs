@@ -245,14 +245,21 @@ fn mpc_settings_errors_name_the_key() {
             "key `file`",
         ),
     ];
-    for (from, to, want) in cases {
+    one_line_errors(&path, &text, &cases);
+}
+
+/// Each `(from, to, want)`: the file `text` with `from` replaced by `to` is refused with one
+/// line that names `path` and contains `want`.
+fn one_line_errors(path: &Path, text: &str, cases: &[(&str, &str, &str)]) {
+    for &(from, to, want) in cases {
         assert!(text.contains(from), "{from}");
         let bad = text.replacen(from, to, 1);
-        let e = ScenarioFile::from_str(&bad, &path)
+        let e = ScenarioFile::from_str(&bad, path)
             .err()
             .unwrap_or_else(|| panic!("{to}: accepted"));
         let msg = e.to_string();
         assert!(msg.contains(want), "{to}: {msg}");
+        assert!(msg.starts_with(&path.display().to_string()), "{msg}");
         assert!(!msg.contains('\n'), "{to}: not one line: {msg}");
     }
 }
@@ -572,15 +579,5 @@ fn replan_errors_name_the_key() {
         ),
         ("t_s = 5.0", "t_s = -1.0", "push"),
     ];
-    for (from, to, want) in cases {
-        assert!(text.contains(from), "{from}");
-        let bad = text.replacen(from, to, 1);
-        let e = ScenarioFile::from_str(&bad, &path)
-            .err()
-            .unwrap_or_else(|| panic!("{to}: accepted"));
-        let msg = e.to_string();
-        assert!(msg.contains(want), "{to}: {msg}");
-        assert!(msg.starts_with(&path.display().to_string()), "{msg}");
-        assert!(!msg.contains('\n'), "{to}: not one line: {msg}");
-    }
+    one_line_errors(&path, &text, &cases);
 }
