@@ -534,7 +534,7 @@ fn recover_mpc_recatches_after_the_push() {
     assert!(e["iterations"].as_u64().unwrap() >= 1 && e["cost"].as_f64().unwrap() > 0.0);
     assert_eq!(
         e["k_start"].as_u64().unwrap() - e["k_request"].as_u64().unwrap(),
-        25
+        15
     );
     // Reproducible: the same run twice is bit-identical.
     assert_eq!(run(&sf, None).summary.trace_hash, s.trace_hash);
@@ -548,7 +548,7 @@ fn replan_errors_name_the_key() {
     let text = std::fs::read_to_string(&path).unwrap();
     let cases = [
         (
-            "latency_ticks = 25",
+            "latency_ticks = 15",
             "latency_ticks = 0",
             "[replan] key `latency_ticks`",
         ),
@@ -563,13 +563,13 @@ fn replan_errors_name_the_key() {
             "[replan] key `theta_max_deg`",
         ),
         (
-            "latency_ticks = 25",
-            "latency_ticks = 25\nbogus = 1",
+            "latency_ticks = 15",
+            "latency_ticks = 15\nbogus = 1",
             "bogus",
         ),
         (
-            "latency_ticks = 25",
-            "latency_ticks = 25\ndriver = \"fast\"",
+            "latency_ticks = 15",
+            "latency_ticks = 15\ndriver = \"fast\"",
             "driver",
         ),
         (
