@@ -257,7 +257,13 @@ fn topics() -> Vec<&'static str> {
 /// Channels a run need not publish on: no fault, and (on an idle machine) no deadline miss.
 /// Channels that carry messages only when something happens (a fault, a missed deadline, a
 /// rejected measurement).
-const MAYBE_SILENT: [&str; 3] = [topic::FAULT, topic::DEADLINE_MISS, topic::VALIDATION];
+const MAYBE_SILENT: [&str; 4] = [
+    topic::FAULT,
+    topic::DEADLINE_MISS,
+    topic::VALIDATION,
+    // live_mpc.toml has no [replan]
+    topic::REPLAN,
+];
 
 /// Decode one message by its channel; the JSON value for JSON channels.
 fn decode(chan: &Chan, payload: &[u8]) -> Option<Value> {

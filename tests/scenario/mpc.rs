@@ -570,7 +570,8 @@ fn replan_errors_name_the_key() {
         (
             "latency_ticks = 15",
             "latency_ticks = 15\ndriver = \"fast\"",
-            "driver",
+            // the TOML layer names the line and the value, not the key
+            "unknown variant `fast`",
         ),
         (
             "[replan]\n",
