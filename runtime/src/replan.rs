@@ -280,7 +280,7 @@ pub struct ReplanTriggers {
 impl ReplanTriggers {
     /// True when `x` is hanging rest within the `rest_*` bounds.
     pub fn at_rest(&self, x: &State) -> bool {
-        let a = crate::types::wrap_pi(x[1]);
+        let a = qube_plant::angle::wrap_pi(x[1]);
         x[0].abs() <= self.rest_angle
             && a.abs() <= self.rest_angle
             && x[2].abs() <= self.rest_rate
@@ -851,7 +851,7 @@ impl Controller for ReplanningMpc {
                 let off = m.alpha_offset();
                 self.tracking_error = Some([
                     input.x[0] - xr[0],
-                    crate::types::wrap_pi(input.x[1] - xr[1] - off),
+                    qube_plant::angle::wrap_pi(input.x[1] - xr[1] - off),
                 ]);
                 self.mpc_ran = true;
                 self.mpc.update(input)
