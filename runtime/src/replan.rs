@@ -39,7 +39,6 @@ use qube_plant::integrate::step;
 use qube_plant::{Method, Model, Params, State};
 use rtrb::{Consumer, Producer, RingBuffer};
 use serde::{Deserialize, Serialize};
-use std::f64::consts::PI;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -702,7 +701,7 @@ pub struct ReplanningMpc {
 
 impl ReplanningMpc {
     /// A re-planning recovery: the trajectory MPC with `settings` on the design parameters
-    /// `p` (its first reference the planner's seed plan, replaced by every applied plan),
+    /// `p` (its reference replaced by every applied plan),
     /// `fallback` when no plan is there, plans from `driver`.
     pub fn new(
         p: &Params,
@@ -713,16 +712,14 @@ impl ReplanningMpc {
     ) -> Result<(Self, ArtefactReceiver), ReplanSetupError> {
         cfg.validate()?;
         let model = Model::new(p);
-        // A placeholder reference until the first plan: hanging to upright is never tracked
-        // from it (the controller waits for a plan or runs the fallback).
-        let t = [0.0, p.Ts];
-        let x = [State::zeros(), State::new(0.0, PI, 0.0, 0.0)];
-        let r = RefTrajectory::new(&model, &t, &x, &[0.0])
+        // Until the first plan the MPC holds the upright set point, which it never tracks:
+        // the controller waits for a plan or runs the fallback.
+        let upright = Reference::set_point(&model, 0.0)
             .map_err(|e| ReplanSetupError::Stack(e.to_string()))?;
         let mpc = LtvMpc::new(
             model,
             settings,
-            Reference::Trajectory(r),
+            upright,
             NativeWithRescue::new(settings.horizon),
         )
         .map_err(|e| ReplanSetupError::Stack(e.to_string()))?;
@@ -1037,6 +1034,7 @@ pub fn build_recovery(
 mod tests {
     use super::*;
     use crate::control::{EnergySwingUp, EnergySwingUpConfig};
+    use std::f64::consts::PI;
 
     fn input(x: State, k: u64) -> ControlInput {
         ControlInput {
