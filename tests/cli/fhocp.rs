@@ -9,11 +9,27 @@ fn tmpdir(tag: &str) -> std::path::PathBuf {
     d
 }
 
+/// The short problem of these tests (1 s, 50 intervals of 4 RK4 steps) as `short.toml` in
+/// a fresh temporary directory `tag`; returns the directory and the file.
+fn short_problem(tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let d = tmpdir(tag);
+    let prob = d.join("short.toml");
+    std::fs::write(&prob, SHORT).unwrap();
+    (d, prob)
+}
+
+/// `qube fhocp --quiet --problem PROB` with `args` after it.
+fn fhocp_quiet(prob: &std::path::Path, args: &[&str]) -> std::process::Output {
+    let mut all = vec!["fhocp", "--quiet", "--problem", path(prob)];
+    all.extend_from_slice(args);
+    qube(&all)
+}
+
+const SHORT: &str = "horizon = 1.0\nintervals = 50\nsubsteps = 4\n";
+
 #[test]
 fn fhocp_solves_a_short_problem_and_writes_the_trajectory() {
-    let d = tmpdir("ok");
-    let prob = d.join("short.toml");
-    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let (d, prob) = short_problem("ok");
     let out = d.join("traj.json");
     let o = qube(&[
         "fhocp",
@@ -41,15 +57,7 @@ fn fhocp_solves_a_short_problem_and_writes_the_trajectory() {
     assert_eq!(file["x"].as_array().unwrap().len(), 51);
     assert_eq!(file["cost"], sum["cost"]);
     // Warm start from the file: converged at once.
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--json",
-        "--problem",
-        path(&prob),
-        "--init",
-        path(&out),
-    ]);
+    let o = fhocp_quiet(&prob, &["--json", "--init", path(&out)]);
     let warm = success_json(&o);
     assert!(warm["iterations"].as_u64().unwrap() <= 2, "{warm}");
     std::fs::remove_dir_all(&d).ok();
@@ -74,22 +82,13 @@ fn fhocp_bad_problem_file_is_one_error_line_naming_the_key() {
 
 #[test]
 fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
-    let d = tmpdir("x0");
-    let prob = d.join("short.toml");
-    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let (d, prob) = short_problem("x0");
     let out = d.join("traj.json");
     // Arm displaced, pendulum past upright and moving: degrees and deg/s at the edge.
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--json",
-        "--x0",
-        "-20,200,30,-60",
-        "--problem",
-        path(&prob),
-        "--out",
-        path(&out),
-    ]);
+    let o = fhocp_quiet(
+        &prob,
+        &["--json", "--x0", "-20,200,30,-60", "--out", path(&out)],
+    );
     let sum = success_json(&o);
     assert_eq!(sum["status"], "Solved");
     let tr = qube_ocp::fhocp::Trajectory::load(&out).unwrap();
@@ -99,17 +98,10 @@ fn fhocp_replans_from_a_given_state_and_refuses_a_bad_one() {
     }
     assert!(tr.resim.max_abs_theta <= 120f64.to_radians() + 1e-9);
     // The same state from that file as the neighbouring solution: no seed solve needed.
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--json",
-        "--x0",
-        "-18,195,30,-50",
-        "--problem",
-        path(&prob),
-        "--init",
-        path(&out),
-    ]);
+    let o = fhocp_quiet(
+        &prob,
+        &["--json", "--x0", "-18,195,30,-50", "--init", path(&out)],
+    );
     let sum = success_json(&o);
     assert_eq!(sum["status"], "Solved");
     for (x0, what) in [("1,2,3", "four numbers"), ("130,0,0,0", "theta_max_deg")] {
@@ -140,32 +132,13 @@ fn fhocp_problem_file_from_an_arbitrary_state_warm_starts_from_init() {
     // from rest on the same grid: a re-plan from the nearest node of that plan.
     let d = tmpdir("init");
     let rest = d.join("rest.toml");
-    std::fs::write(&rest, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    std::fs::write(&rest, SHORT).unwrap();
     let plan = d.join("rest.json");
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--problem",
-        path(&rest),
-        "--out",
-        path(&plan),
-    ]);
+    let o = fhocp_quiet(&rest, &["--out", path(&plan)]);
     succeeded(&o);
     let moving = d.join("moving.toml");
-    std::fs::write(
-        &moving,
-        "horizon = 1.0\nintervals = 50\nsubsteps = 4\nx0 = [0.5, 2.0, -3.0, 6.0]\n",
-    )
-    .unwrap();
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--json",
-        "--problem",
-        path(&moving),
-        "--init",
-        path(&plan),
-    ]);
+    std::fs::write(&moving, format!("{SHORT}x0 = [0.5, 2.0, -3.0, 6.0]\n")).unwrap();
+    let o = fhocp_quiet(&moving, &["--json", "--init", path(&plan)]);
     let sum = success_json(&o);
     assert_eq!(sum["status"], "Solved");
     assert!(
@@ -178,20 +151,12 @@ fn fhocp_problem_file_from_an_arbitrary_state_warm_starts_from_init() {
 
 #[test]
 fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
-    let d = tmpdir("export");
-    let prob = d.join("short.toml");
-    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let (d, prob) = short_problem("export");
     let json = d.join("traj.json");
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--problem",
-        path(&prob),
-        "--out",
-        path(&json),
-        "--plot",
-        path(&d.join("fig.svg")),
-    ]);
+    let o = fhocp_quiet(
+        &prob,
+        &["--out", path(&json), "--plot", path(&d.join("fig.svg"))],
+    );
     succeeded(&o);
     assert!(std::fs::metadata(d.join("fig.svg")).unwrap().len() > 20_000);
     let reference = qube_ocp::fhocp::Trajectory::load(&json).unwrap();
@@ -226,15 +191,7 @@ fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
         let back = qube_ocp::fhocp::Trajectory::load(&read).unwrap();
         assert_eq!(back.u.len(), reference.u.len());
         // Warm start from the export: at the optimum at once.
-        let o = qube(&[
-            "fhocp",
-            "--quiet",
-            "--json",
-            "--problem",
-            path(&prob),
-            "--init",
-            path(&read),
-        ]);
+        let o = fhocp_quiet(&prob, &["--json", "--init", path(&read)]);
         let warm = success_json(&o);
         assert!(warm["iterations"].as_u64().unwrap() <= 2, "{name}: {warm}");
         // qube plot draws a saved sequence.
@@ -252,24 +209,21 @@ fn fhocp_exports_every_format_plots_and_reads_each_back_with_init() {
 
 #[test]
 fn fhocp_sweep_writes_points_table_and_family_and_refuses_bad_keys() {
-    let d = tmpdir("sweep");
-    let prob = d.join("short.toml");
-    std::fs::write(&prob, "horizon = 1.0\nintervals = 50\nsubsteps = 4\n").unwrap();
+    let (d, prob) = short_problem("sweep");
     let out = d.join("family");
-    let o = qube(&[
-        "fhocp",
-        "--quiet",
-        "--problem",
-        path(&prob),
-        "--sweep",
-        "mp=0.0216:0.0264:3",
-        "--sweep",
-        "voltage_max=8:10:2",
-        "--format",
-        "csv",
-        "--out",
-        path(&out),
-    ]);
+    let o = fhocp_quiet(
+        &prob,
+        &[
+            "--sweep",
+            "mp=0.0216:0.0264:3",
+            "--sweep",
+            "voltage_max=8:10:2",
+            "--format",
+            "csv",
+            "--out",
+            path(&out),
+        ],
+    );
     succeeded(&o);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("6/6 solved"), "{stdout}");
