@@ -211,6 +211,32 @@ pub struct RunStats {
     pub alphas: Vec<f64>,
 }
 
+impl RunStats {
+    /// Count a tick's outcome; the MPC's input when it solved, `None` on a fallback (the
+    /// first one is recorded with the MPC's artefact).
+    pub fn tally<S: BudgetedSolver>(
+        &mut self,
+        tick: usize,
+        o: TickOutcome,
+        mpc: &LtvMpc<S>,
+    ) -> Option<f64> {
+        match o {
+            TickOutcome::Solved { u, .. } => {
+                self.solved += 1;
+                Some(u)
+            }
+            TickOutcome::Fallback { reason } => {
+                self.fallbacks += 1;
+                if self.first_fallback.is_none() {
+                    self.first_fallback = Some((tick, format!("{reason:?}")));
+                    self.first_artefact = Some(mpc.capture_artefact());
+                }
+                None
+            }
+        }
+    }
+}
+
 /// Run the MPC in closed loop on `plant` for `duration` seconds. On a fallback tick the LQR is
 /// applied when within 30 deg of upright, else 0 V (what the supervisor will do).
 pub fn run_mpc<S: BudgetedSolver>(
@@ -232,25 +258,13 @@ pub fn run_mpc<S: BudgetedSolver>(
         let mut xh = est.update(th, al);
         hook(i, &mut xh);
         let o = mpc.feedback(&xh);
-        let u = match o {
-            TickOutcome::Solved { u, .. } => {
-                st.solved += 1;
-                u
+        let u = st.tally(i, o, mpc).unwrap_or_else(|| {
+            if xh.iter().all(|v| v.is_finite()) && upright_err(xh[1]).abs() < 30f64.to_radians() {
+                lqr_input(&k, &xh, 0.0, 10.0)
+            } else {
+                0.0
             }
-            TickOutcome::Fallback { reason } => {
-                st.fallbacks += 1;
-                if st.first_fallback.is_none() {
-                    st.first_fallback = Some((i, format!("{reason:?}")));
-                    st.first_artefact = Some(mpc.capture_artefact());
-                }
-                if xh.iter().all(|v| v.is_finite()) && upright_err(xh[1]).abs() < 30f64.to_radians()
-                {
-                    lqr_input(&k, &xh, 0.0, 10.0)
-                } else {
-                    0.0
-                }
-            }
-        };
+        });
         st.max_v = st.max_v.max(u.abs());
         plant.step(u);
         st.max_theta = st.max_theta.max(plant.x[0].abs());

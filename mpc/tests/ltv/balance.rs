@@ -4,7 +4,7 @@
 
 use crate::common::*;
 use nalgebra::Vector4;
-use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, Reference, TickOutcome};
+use qube_mpc::ltv::{LtvMpc, LtvSettings, NativeWithRescue, Reference};
 use qube_plant::{Model, Params};
 use std::f64::consts::PI;
 
@@ -54,20 +54,8 @@ fn run_steps(
             }
         }
         let xh = est.update(th, al);
-        let u = match mpc.feedback(&xh) {
-            TickOutcome::Solved { u, .. } => {
-                st.solved += 1;
-                u
-            }
-            TickOutcome::Fallback { reason } => {
-                st.fallbacks += 1;
-                if st.first_fallback.is_none() {
-                    st.first_fallback = Some((i, format!("{reason:?}")));
-                    st.first_artefact = Some(mpc.capture_artefact());
-                }
-                0.0
-            }
-        };
+        let o = mpc.feedback(&xh);
+        let u = st.tally(i, o, &mpc).unwrap_or(0.0);
         st.max_v = st.max_v.max(u.abs());
         plant.step(u);
         st.max_theta = st.max_theta.max(plant.x[0].abs());
