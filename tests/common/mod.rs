@@ -104,6 +104,25 @@ pub fn transitions_with_a_fall(s: &Summary) -> (Vec<(&str, &str)>, usize) {
     (seq, fall)
 }
 
+/// Assert that a run fell, then swung up and was caught again after its first fall, balances
+/// at the end (within 5 deg of upright) and kept |theta| <= 120 deg and |V| <= 10 V; returns
+/// the transitions and the index of the fall for further checks.
+pub fn assert_swung_up_again(s: &Summary) -> (Vec<(&str, &str)>, usize) {
+    let (seq, fall) = transitions_with_a_fall(s);
+    assert!(
+        s.transitions[fall..]
+            .iter()
+            .any(|t| t.from == "swing_up" && t.to == "catch"),
+        "{seq:?}"
+    );
+    assert!(
+        s.final_alpha_err_deg.is_some_and(|e| e < 5.0),
+        "not balancing at the end: {seq:?}"
+    );
+    assert!(s.max_abs_theta_deg <= 120.0 && s.max_abs_v <= 10.0);
+    (seq, fall)
+}
+
 /// One tick of `eng` against `dev` as the loop runs it (read, tick, write, post-write, finish),
 /// returning the allocations the engine's phases made on this thread (the device's read and
 /// write are not counted). Needs `qube_testkit::CountingAlloc` as the global allocator.

@@ -3,7 +3,7 @@
 //! energy swing-up catches a heavy pendulum on a weak motor (the fixed law stalls below the
 //! top), and a replay stack knocked off balance swings up again with the energy law.
 
-use crate::common::{knock_over_at, transitions_with_a_fall};
+use crate::common::{assert_swung_up_again, knock_over_at};
 use qube_plant::sim::FrictionModel;
 use qube_runtime::runner::{run_scenario, RunOptions, RunResult};
 use qube_runtime::scenario::{DeviceSpec, EstimatorSpec, KalmanVariant, ScenarioFile, SwingUpSpec};
@@ -126,16 +126,5 @@ fn replay_stack_swings_up_again_after_a_fall() {
     let mut sf = load("swingup_fhocp.toml");
     knock_over_at(&mut sf, 5.0);
     let r = run(&sf);
-    let s = &r.summary;
-    let (seq, fall) = transitions_with_a_fall(s);
-    let rest = &s.transitions[fall..];
-    assert!(
-        rest.iter().any(|t| t.from == "swing_up" && t.to == "catch"),
-        "{seq:?}"
-    );
-    assert!(
-        s.final_alpha_err_deg.is_some_and(|e| e < 5.0),
-        "not balancing at the end: {seq:?}"
-    );
-    assert!(s.max_abs_theta_deg <= 120.0 && s.max_abs_v <= 10.0);
+    assert_swung_up_again(&r.summary);
 }

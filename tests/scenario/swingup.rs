@@ -2,7 +2,7 @@
 //! off hanging, caught within 5 s, then balanced for 10 s, |V| <= 10 V and |theta| <= 120 deg
 //! throughout; also with +-10 % error in mp, Jp and Br between design and simulated plant.
 
-use crate::common::{knock_over_at, transitions_with_a_fall};
+use crate::common::{assert_swung_up_again, knock_over_at};
 use qube_runtime::runner::{run_scenario, RunOptions};
 use qube_runtime::scenario::{DeviceSpec, ScenarioFile};
 use qube_runtime::types::{alpha_up, Mode};
@@ -99,20 +99,12 @@ fn fall_is_detected_and_swung_up_again() {
     knock_over_at(&mut sf, 6.0);
     let r = run_scenario(&sf, &RunOptions::default(), &AtomicBool::new(false)).unwrap();
     let s = &r.summary;
-    let (seq, fall) = transitions_with_a_fall(s);
+    let (seq, fall) = assert_swung_up_again(s);
     assert!(s.transitions[fall].t_s > 6.0);
-    let rest = &s.transitions[fall..];
     assert!(
-        rest.iter().any(|t| t.from == "fall" && t.to == "swing_up"),
+        s.transitions[fall..]
+            .iter()
+            .any(|t| t.from == "fall" && t.to == "swing_up"),
         "{seq:?}"
     );
-    assert!(
-        rest.iter().any(|t| t.from == "swing_up" && t.to == "catch"),
-        "{seq:?}"
-    );
-    assert!(
-        s.final_alpha_err_deg.is_some_and(|e| e < 5.0),
-        "not balancing at the end: {seq:?}"
-    );
-    assert!(s.max_abs_theta_deg <= 120.0 && s.max_abs_v <= 10.0);
 }
