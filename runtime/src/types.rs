@@ -190,8 +190,9 @@ impl std::fmt::Display for Reason {
     }
 }
 
-/// A phase of the loop's tick, in the order the tick runs them: what a deadline miss is
-/// attributed to (`crate::rt::miss`) and what the per-tick timing measures.
+/// A timed phase of the loop's tick, in the order the tick runs them: what a deadline miss
+/// is attributed to (`crate::rt::miss`) and what the per-tick timing measures. The tick's
+/// phases are named in `crate::rt`; `guard` and `record` are bookkeeping and not timed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Phase {
@@ -199,7 +200,8 @@ pub enum Phase {
     Wake,
     /// The device read.
     Read,
-    /// The estimator(s).
+    /// The measurement validation and the estimator(s) (the tick's `validate` and
+    /// `estimate` phases).
     Estimate,
     /// The supervisor and the active controller (the MPC's feedback solve).
     Decide,

@@ -4,8 +4,9 @@
 //!
 //! A tick misses its deadline when it ends (after the post-write phase) later than one period
 //! after its deadline. Its time line is `wake latency + read + estimate + decide + write +
-//! prepare` (plus the safety layer and bookkeeping, a few microseconds, counted in none); the
-//! phase with the largest duration is the one the miss is charged to. A wake-up that is
+//! prepare`, the tick's phases of [`crate::rt`] (`estimate` includes the validation; the
+//! `guard` and `record` phases and the read's conversion, a few microseconds, are counted in
+//! none); the phase with the largest duration is the one the miss is charged to. A wake-up that is
 //! 1.5 ms late is the machine's doing even if the preparation then crosses the line; a
 //! preparation of 1.8 ms after a 30 us wake-up is the controller's.
 //!

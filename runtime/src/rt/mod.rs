@@ -1,8 +1,20 @@
-//! The loop: per tick `read -> validate -> estimate -> supervisor/controller -> safety ->
-//! write -> after_write`, timing each phase, the wake-up latency and deadline misses. The post-write
-//! phase ([`Engine::after_write`]) runs the controllers' preparation for the next sample (the
-//! MPC's real-time iteration) off the read-to-write path but inside the tick: a deadline miss
-//! counts it.
+//! The loop. A tick is a short sequence of named phases, each a private method of
+//! [`Engine`] with one job (the commands at the tick boundary first):
+//!
+//! | phase | method | job | timed as ([`Phase`]) |
+//! |---|---|---|---|
+//! | read | `Engine::read` (after the loop's device read) | the sample in model units, the hook, the test signals | `read` (the device read) |
+//! | validate | `Engine::validate` | the measurement validation's verdict | `estimate` |
+//! | estimate | `Engine::estimate` | predict over the periods since the last sample, correct with the accepted angles | `estimate` |
+//! | decide | `Engine::decide` | the supervisor and its active controller | `decide` |
+//! | guard | `Engine::guard` | the safety layer: trips, clamp, the voltage disturbance | none (bookkeeping) |
+//! | write | `Engine::write`, then the loop's device write | the command, the LED, the held input | `write` (the device write) |
+//! | prepare | [`Engine::after_write`] | the controllers' preparation of the next sample (the MPC's real-time iteration) | `prepare` |
+//! | record | `Engine::record`, [`Engine::finish_tick`] | events, trace row, the tick's record | none (bookkeeping) |
+//!
+//! The loop also times the wake-up (`wake`). The preparation runs off the read-to-write path
+//! but inside the tick: a deadline miss counts it, and is charged to the longest timed phase
+//! ([`miss`]).
 //!
 //! Two clocks, one code path ([`run`]): [`Clock::RealTime`] runs the loop on a dedicated
 //! thread with absolute deadlines every `Ts` (`clock_nanosleep(TIMER_ABSTIME)` to a margin
@@ -31,11 +43,11 @@ use crate::control::ControlInput;
 use crate::estimate::Estimator;
 use crate::safety::Safety;
 use crate::signal::{Disturbance, DisturbanceTarget, Signal, Sines};
-use crate::supervisor::Supervisor;
+use crate::supervisor::{Decision, Supervisor};
 use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming, ValidationRecord};
-use crate::types::{alpha_up, Fault, Mode, Transition};
+use crate::types::{alpha_up, Fault, Mode};
 use crate::validate::{MeasurementValidator, SampleIn, ValidationStats, Verdict};
-use qube_plant::device::{DeviceError, QubeIo, RawSample, SignMap};
+use qube_plant::device::{DeviceError, Measurement, QubeIo, RawSample, SignMap};
 use qube_plant::files::KeyError;
 use qube_plant::State;
 use serde::{Deserialize, Serialize};
@@ -278,6 +290,61 @@ pub struct TickOut {
     pub stop_motor: bool,
 }
 
+/// The read phase's output: the tick's sample in model units and its test signals.
+struct Reading {
+    t: f64,
+    k: u64,
+    /// The device read succeeded (else `sample` is the last good one).
+    read_ok: bool,
+    /// This tick's raw sample (None: the read failed).
+    raw: Option<RawSample>,
+    /// The sample used: this tick's, or the last good one after a failed read.
+    sample: RawSample,
+    /// `sample` in model units, after the measurement hook.
+    meas: Measurement,
+    /// The arm angle the estimators see: measured plus the `theta` disturbance \[rad\].
+    theta_c: f64,
+    /// The `theta` disturbance \[rad\] and the voltage disturbance \[V\] of this tick.
+    d_theta: f64,
+    d_volt: f64,
+    /// The arm reference and its rate.
+    theta_ref: f64,
+    theta_ref_dot: f64,
+}
+
+/// The estimate phase's output.
+struct Estimate {
+    /// The estimate the controllers use (the upright observer's while upright).
+    x: State,
+    /// The always-running estimator's.
+    x_main: State,
+    /// The estimated input disturbance \[V\].
+    u_dist: f64,
+    /// The angles the controllers and the safety layer read: measured if accepted, else
+    /// estimated (`theta_trip` without the test signal).
+    theta_used: f64,
+    alpha_used: f64,
+    theta_trip: f64,
+}
+
+/// The guard phase's output.
+struct Guarded {
+    /// The voltage the controller asked for \[V\].
+    v_req: f64,
+    /// The voltage to write (model sign) \[V\].
+    v_written: f64,
+    /// The safety layer stops the motor.
+    stop_motor: bool,
+}
+
+/// Nanoseconds from `a` to `b`, saturated to `u32`.
+#[inline]
+fn ns(a: Instant, b: Instant) -> u32 {
+    b.saturating_duration_since(a)
+        .as_nanos()
+        .min(u32::MAX as u128) as u32
+}
+
 /// LED colours of `QUBE_HARDWARE.md` section 2.
 pub fn led_for(mode: Mode) -> [f32; 3] {
     match mode {
@@ -495,6 +562,14 @@ impl Engine {
     /// One tick without the device: the sample (or read error) goes in, the command comes
     /// out. `read_ns` and `wake_ns` are measured by the caller. Used by [`run`] and the
     /// benches.
+    ///
+    /// The tick is a sequence of named phases, each a method below: the live commands at the
+    /// tick boundary, then [`Engine::read`], [`Engine::validate`], [`Engine::estimate`],
+    /// [`Engine::decide`], [`Engine::guard`], [`Engine::write`] (the command the loop
+    /// writes) and [`Engine::record`]; the loop writes, [`Engine::after_write`] is the
+    /// `prepare` phase and [`Engine::finish_tick`] completes the record. The timed phases
+    /// are those of [`Phase`]: `estimate` covers validate and estimate, `decide` the
+    /// supervisor and its controller; guard and record are bookkeeping, counted in none.
     pub fn tick(
         &mut self,
         k: u64,
@@ -505,25 +580,70 @@ impl Engine {
         wake_ns: i64,
     ) -> TickOut {
         let t = k as f64 * self.ts;
-        // --- commands at the tick boundary
+        self.apply_commands(k, t);
+        let r = self.read(k, t, raw);
+        let t_est0 = self.stamp(tick_start);
+        let (verdict, periods) = self.validate(&r);
+        let mode_before = self.supervisor.mode();
+        let e = self.estimate(&r, &verdict, periods, mode_before.is_upright());
+        let t_ctl0 = self.stamp(tick_start);
+        let decision = self.decide(&r, &e);
+        let t_saf0 = self.stamp(tick_start);
+        let g = self.guard(&r, &e, verdict.latch, decision);
+        self.hand_over(mode_before, &e.x_main);
+        let mode = self.supervisor.mode();
+        let out = self.write(k, mode, &g);
+        let timing = TickTiming {
+            wake_ns,
+            read_ns,
+            estimate_ns: ns(t_est0, t_ctl0),
+            control_ns: ns(t_ctl0, t_saf0),
+            write_ns: 0,
+            post_write_ns: 0,
+            total_ns: 0,
+            deadline_miss: false,
+            skipped: periods - 1,
+        };
+        self.record(&r, &e, &g, decision, mode, true_state, tick_start, timing);
+        out
+    }
+
+    /// The clock for a phase boundary: now, or `tick_start` when the phases are not timed
+    /// ([`Engine::phase_timing`]).
+    #[inline]
+    fn stamp(&self, tick_start: Instant) -> Instant {
+        if self.phase_timing {
+            Instant::now()
+        } else {
+            tick_start
+        }
+    }
+
+    /// Commands at the tick boundary: the command hook (live steering) alters the engine
+    /// before anything of this tick is computed.
+    #[inline]
+    fn apply_commands(&mut self, k: u64, t: f64) {
         if let Some(mut h) = self.command_hook.take() {
             h.before_tick(self, k, t);
             self.command_hook = Some(h);
         }
-        // --- measurement
+    }
+
+    /// Read: the device's sample (the last good one after a failed read) in model units, the
+    /// measurement hook applied, and the tick's test signals (disturbances, reference).
+    #[inline]
+    fn read(&mut self, k: u64, t: f64, raw: Result<RawSample, DeviceError>) -> Reading {
         let read_ok = raw.is_ok();
-        let raw_ref = raw.as_ref().ok();
-        if let Ok(r) = raw {
-            self.state.last_raw = Some(r);
-        } else {
-            self.state.read_errors += 1;
+        let raw = raw.ok();
+        match raw {
+            Some(r) => self.state.last_raw = Some(r),
+            None => self.state.read_errors += 1,
         }
         let sample = self.state.last_raw.unwrap_or_default();
         let mut meas = self.signmap.to_model(&sample);
         if let Some(h) = self.measurement_hook.as_mut() {
             h.apply(k, &mut meas);
         }
-        // --- disturbances and reference
         let mut d_theta = 0.0;
         let mut d_volt = 0.0;
         for d in &self.disturbances {
@@ -537,180 +657,232 @@ impl Engine {
             theta_ref += v;
             theta_ref_dot += d;
         }
-        let theta_c = meas.theta + d_theta;
-        // --- validate and estimate: predict over the periods since the last sample, correct
-        // with the angles the validation accepted.
-        let clock = |on: bool| if on { Instant::now() } else { tick_start };
-        let t_est0 = clock(self.phase_timing);
-        let skipped = std::mem::take(&mut self.state.skipped_pending);
-        let periods = 1 + skipped;
-        let mode_before = self.supervisor.mode();
-        let upright = mode_before.is_upright();
+        Reading {
+            t,
+            k,
+            read_ok,
+            raw,
+            sample,
+            theta_c: meas.theta + d_theta,
+            meas,
+            d_theta,
+            d_volt,
+            theta_ref,
+            theta_ref_dot,
+        }
+    }
+
+    /// Validate: the measurement validation's verdict on the encoder angles (not on the test
+    /// signal added to the arm angle: a step of a `theta` disturbance is no sensor fault),
+    /// and its bookkeeping. Also returns the sample periods since the previous tick (1, more
+    /// after the device skipped samples).
+    #[inline]
+    fn validate(&mut self, r: &Reading) -> (Verdict, u32) {
+        let periods = 1 + std::mem::take(&mut self.state.skipped_pending);
+        let verdict = self.validator.check(&SampleIn {
+            periods,
+            raw: r.raw.as_ref(),
+            y: [r.meas.theta, r.meas.alpha],
+            x_prev: self.state.x_prev,
+            u_prev: self.state.u_prev,
+        });
+        self.note_verdict(r.t, r.k, &verdict);
+        (verdict, periods)
+    }
+
+    /// Estimate: predict over the `periods` since the last sample, correct with the angles
+    /// the validation accepted; the upright observer runs (and is used) while `upright`.
+    /// What the controllers and the safety layer read for a rejected angle is the estimate.
+    #[inline]
+    fn estimate(&mut self, r: &Reading, v: &Verdict, periods: u32, upright: bool) -> Estimate {
         for _ in 0..periods {
             self.estimator.predict(self.state.u_prev);
             if let Some(b) = self.balance_estimator.as_mut().filter(|_| upright) {
                 b.predict(self.state.u_prev);
             }
         }
-        // The encoders are validated, not the test signal added to the arm angle (a step of
-        // a `theta` disturbance is no sensor fault).
-        let verdict = self.validator.check(&SampleIn {
-            periods,
-            raw: raw_ref,
-            y: [meas.theta, meas.alpha],
-            x_prev: self.state.x_prev,
-            u_prev: self.state.u_prev,
-        });
-        self.note_verdict(t, k, &verdict);
-        let x_main = self.estimator.correct(theta_c, meas.alpha, verdict.valid);
+        let x_main = self.estimator.correct(r.theta_c, r.meas.alpha, v.valid);
         let (x, u_dist) = match self.balance_estimator.as_mut() {
             Some(b) if upright => (
-                b.correct(theta_c, meas.alpha, verdict.valid),
+                b.correct(r.theta_c, r.meas.alpha, v.valid),
                 b.input_disturbance(),
             ),
             _ => (x_main, self.estimator.input_disturbance()),
         };
-        // What the controllers and the safety layer read for a rejected angle: the estimate.
-        let theta_used = if verdict.valid[0] { theta_c } else { x[0] };
-        let alpha_used = if verdict.valid[1] { meas.alpha } else { x[1] };
-        let theta_trip = if verdict.valid[0] {
-            meas.theta
-        } else {
-            x[0] - d_theta
-        };
-        self.state.x_prev = x;
-        let t_ctl0 = clock(self.phase_timing);
-        // --- supervisor and controller
-        let vsat = self.safety.config().vsat;
-        let input = ControlInput {
-            t,
-            k,
+        Estimate {
             x,
-            theta_meas: theta_used,
-            alpha_meas: alpha_used,
-            theta_ref,
-            theta_ref_dot,
-            u_prev: self.state.u_prev,
-            vsat,
+            x_main,
             u_dist,
-        };
-        let est_finite = x.iter().all(|v| v.is_finite());
-        let decision = if self.safety.fault().is_some() || self.state.stop_requested {
-            None
-        } else {
-            Some(self.supervisor.step(&input))
-        };
-        let t_saf0 = clock(self.phase_timing);
-        // --- safety
-        // The root cause first: a rejection beyond the ride-through window, then a non-finite
-        // estimate (which also makes the stabiliser fail).
-        if let Some(f) = verdict.latch {
+            theta_used: if v.valid[0] { r.theta_c } else { x[0] },
+            alpha_used: if v.valid[1] { r.meas.alpha } else { x[1] },
+            theta_trip: if v.valid[0] {
+                r.meas.theta
+            } else {
+                x[0] - r.d_theta
+            },
+        }
+    }
+
+    /// Decide: the supervisor and its active controller on the estimate (none once a fault
+    /// is latched or a stop was asked for).
+    #[inline]
+    fn decide(&mut self, r: &Reading, e: &Estimate) -> Option<Decision> {
+        self.state.x_prev = e.x;
+        if self.safety.fault().is_some() || self.state.stop_requested {
+            return None;
+        }
+        Some(self.supervisor.step(&ControlInput {
+            t: r.t,
+            k: r.k,
+            x: e.x,
+            theta_meas: e.theta_used,
+            alpha_meas: e.alpha_used,
+            theta_ref: r.theta_ref,
+            theta_ref_dot: r.theta_ref_dot,
+            u_prev: self.state.u_prev,
+            vsat: self.safety.config().vsat,
+            u_dist: e.u_dist,
+        }))
+    }
+
+    /// Guard: the safety layer. Trips the faults of this tick, the root cause first (a
+    /// rejection beyond the ride-through window, then a non-finite estimate, which also makes
+    /// the stabiliser fail, then the controller's), clamps the request and adds the voltage
+    /// disturbance to what is written.
+    #[inline]
+    fn guard(
+        &mut self,
+        r: &Reading,
+        e: &Estimate,
+        latch: Option<Fault>,
+        decision: Option<Decision>,
+    ) -> Guarded {
+        if let Some(f) = latch {
             self.safety.trip(f);
         }
-        if !est_finite {
+        if !e.x.iter().all(|v| v.is_finite()) {
             self.safety.trip(Fault::NonFiniteMeasurement);
         }
         if let Some(f) = decision.and_then(|d| d.fault) {
             self.safety.trip(f);
         }
         let v_req = decision.map_or(0.0, |d| d.v);
-        self.safety.observe_tach(meas.theta, meas.theta_dot_tach);
-        let out = self.safety.apply(v_req, theta_trip, alpha_used, raw_ref);
+        self.safety
+            .observe_tach(r.meas.theta, r.meas.theta_dot_tach);
+        let out = self
+            .safety
+            .apply(v_req, e.theta_trip, e.alpha_used, r.raw.as_ref());
         if let Some(f) = self.safety.fault() {
             if self.supervisor.mode() != Mode::Fault {
-                self.note_fault(t, k, f);
+                self.note_fault(r.t, r.k, f);
             }
         }
-        let _ = out.new_fault;
-        let v_applied = out.v;
+        let vsat = self.safety.config().vsat;
         let v_written = if out.stop_motor || self.state.stop_requested {
             0.0
         } else {
-            (v_applied + d_volt).clamp(-vsat, vsat)
+            (out.v + r.d_volt).clamp(-vsat, vsat)
         };
-        // Hand-over: restart the upright observer from the always-running estimate.
-        let mode = self.supervisor.mode();
-        if mode.is_upright() && !mode_before.is_upright() {
+        Guarded {
+            v_req,
+            v_written,
+            stop_motor: out.stop_motor,
+        }
+    }
+
+    /// Hand-over: restart the upright observer from the always-running estimate `x_main`
+    /// when the mode turned upright on this tick (it was `mode_before`).
+    #[inline]
+    fn hand_over(&mut self, mode_before: Mode, x_main: &State) {
+        if self.supervisor.mode().is_upright() && !mode_before.is_upright() {
             if let Some(b) = self.balance_estimator.as_mut() {
-                b.reset(&x_main);
+                b.reset(x_main);
             }
         }
-        // Transitions recorded during this step go to the log.
-        let trs = self.supervisor.transitions();
-        let n_tr = trs.len();
-        for i in self.state.transitions_seen..n_tr {
-            let tr: Transition = trs[i];
-            self.telemetry.push(Record::Transition(tr));
-        }
-        self.state.transitions_seen = n_tr;
-        while let Some(e) = self.supervisor.take_replan_event() {
-            self.telemetry.push(Record::Replan(e));
-        }
+    }
+
+    /// Write: what the loop is to do with the device (the volts in device sign, the LED
+    /// colour on a mode change, a motor stop once when a fault latches), and the input held
+    /// for the next tick's prediction.
+    #[inline]
+    fn write(&mut self, k: u64, mode: Mode, g: &Guarded) -> TickOut {
         let led = if self.leds && (mode != self.state.last_mode || k == 0) {
             Some(led_for(mode))
         } else {
             None
         };
         self.state.last_mode = mode;
-        self.state.u_prev = v_written;
-        let stop_motor = out.stop_motor && !self.state.motor_stopped;
-        if out.stop_motor {
+        self.state.u_prev = g.v_written;
+        let stop_motor = g.stop_motor && !self.state.motor_stopped;
+        if g.stop_motor {
             self.state.motor_stopped = true;
         } else if self.safety.fault().is_none() {
             self.state.motor_stopped = false;
         }
-        let t_end = clock(self.phase_timing);
-        let ns = |a: Instant, b: Instant| {
-            b.saturating_duration_since(a)
-                .as_nanos()
-                .min(u32::MAX as u128) as u32
-        };
-        let timing = TickTiming {
-            wake_ns,
-            read_ns,
-            estimate_ns: ns(t_est0, t_ctl0),
-            control_ns: ns(t_ctl0, t_saf0),
-            write_ns: 0,
-            post_write_ns: 0,
-            total_ns: ns(tick_start, t_end),
-            deadline_miss: false,
-            skipped,
-        };
-        let xs = true_state.unwrap_or([x[0], x[1], x[2], x[3]]);
+        TickOut {
+            v_raw: self.signmap.volts_to_raw(g.v_written),
+            led,
+            stop_motor,
+        }
+    }
+
+    /// Record: the supervisor's transitions and re-plan events to the log, the tick's total
+    /// time so far, the trace row, and the tick's record (sent by [`Engine::finish_tick`]
+    /// once the write and the preparation are timed).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn record(
+        &mut self,
+        r: &Reading,
+        e: &Estimate,
+        g: &Guarded,
+        decision: Option<Decision>,
+        mode: Mode,
+        true_state: Option<[f64; 4]>,
+        tick_start: Instant,
+        mut timing: TickTiming,
+    ) {
+        let trs = self.supervisor.transitions();
+        let n_tr = trs.len();
+        for tr in &trs[self.state.transitions_seen..n_tr] {
+            self.telemetry.push(Record::Transition(*tr));
+        }
+        self.state.transitions_seen = n_tr;
+        while let Some(ev) = self.supervisor.take_replan_event() {
+            self.telemetry.push(Record::Replan(ev));
+        }
+        timing.total_ns = ns(tick_start, self.stamp(tick_start));
+        let x = e.x;
+        let est = [x[0], x[1], x[2], x[3]];
         if self.state.trace.len() < self.state.trace.capacity() {
             self.state.trace.push(TraceRow {
-                t,
-                x: xs,
-                est: [x[0], x[1], x[2], x[3]],
-                theta_ref,
-                v_requested: v_req,
-                v_applied: v_written,
+                t: r.t,
+                x: true_state.unwrap_or(est),
+                est,
+                theta_ref: r.theta_ref,
+                v_requested: g.v_req,
+                v_applied: g.v_written,
                 mode,
             });
         }
         self.pending = Some(TickRecord {
-            k,
-            t,
+            k: r.k,
+            t: r.t,
             true_state,
-            enc0: sample.enc0,
-            enc1: sample.enc1,
-            read_ok,
-            theta: meas.theta,
-            alpha: meas.alpha,
-            est: [x[0], x[1], x[2], x[3]],
-            theta_ref,
-            v_requested: v_req,
-            v_applied: v_written,
+            enc0: r.sample.enc0,
+            enc1: r.sample.enc1,
+            read_ok: r.read_ok,
+            theta: r.meas.theta,
+            alpha: r.meas.alpha,
+            est,
+            theta_ref: r.theta_ref,
+            v_requested: g.v_req,
+            v_applied: g.v_written,
             mode,
             controller: decision.map_or("none", |d| d.controller),
             timing,
             solver: decision.and_then(|d| d.info),
         });
-        TickOut {
-            v_raw: self.signmap.volts_to_raw(v_written),
-            led,
-            stop_motor,
-        }
     }
 
     /// Right after the write, inside the tick: the controllers' post-write phase (the MPC
@@ -999,3 +1171,4 @@ pub fn alpha_err_deg(alpha: f64) -> f64 {
 const _: fn() = || {
     let _: State = State::zeros();
 };
+
