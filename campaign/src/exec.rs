@@ -263,20 +263,21 @@ fn simulate(
     let sup = Supervisor::new(sf.scenario.supervisor, ctl, false)
         .map_err(|e| bad(format!("[supervisor] {e}")))?;
     let n_ticks = c.n_ticks();
-    let mut engine = Engine::new(
-        ts,
-        cfg.sign_map,
-        est,
-        bal,
-        sup,
-        Safety::new(sf.safety(), ts),
-        sf.build_validator().map_err(&bad)?,
-        sf.scenario.reference,
-        sf.scenario.reference_sines.clone(),
-        sf.scenario.disturbance.clone(),
-        telemetry,
-        n_ticks as usize + 1,
-    );
+    let mut engine = Engine::builder()
+        .sample_time(ts)
+        .sign_map(cfg.sign_map)
+        .estimator(est)
+        .balance_estimator(bal)
+        .supervisor(sup)
+        .safety(Safety::new(sf.safety(), ts))
+        .validator(sf.build_validator().map_err(&bad)?)
+        .reference(sf.scenario.reference)
+        .reference_sines(sf.scenario.reference_sines.clone())
+        .disturbances(sf.scenario.disturbance.clone())
+        .telemetry(telemetry)
+        .capacity_ticks(n_ticks as usize + 1)
+        .build()
+        .map_err(|e| bad(e.to_string()))?;
     // Without a log nothing reads the per-phase times: only each tick's total is measured.
     engine.phase_timing = log.is_some();
     if let Some((f, n)) = nan {

@@ -835,20 +835,21 @@ impl ScenarioFile {
         let signmap = match &self.scenario.plant.device {
             DeviceSpec::Sim(c) => c.sign_map,
         };
-        Ok(Engine::new(
-            self.design.Ts,
-            signmap,
-            est,
-            bal,
-            sup,
-            Safety::new(self.safety(), self.design.Ts),
-            self.build_validator().map_err(bad)?,
-            self.scenario.reference,
-            self.scenario.reference_sines.clone(),
-            self.scenario.disturbance.clone(),
-            telemetry,
-            self.n_ticks() as usize + 1,
-        ))
+        Engine::builder()
+            .sample_time(self.design.Ts)
+            .sign_map(signmap)
+            .estimator(est)
+            .balance_estimator(bal)
+            .supervisor(sup)
+            .safety(Safety::new(self.safety(), self.design.Ts))
+            .validator(self.build_validator().map_err(bad)?)
+            .reference(self.scenario.reference)
+            .reference_sines(self.scenario.reference_sines.clone())
+            .disturbances(self.scenario.disturbance.clone())
+            .telemetry(telemetry)
+            .capacity_ticks(self.n_ticks() as usize + 1)
+            .build()
+            .map_err(|e| bad(e.to_string()))
     }
 
     /// The measurement validation (`[safety]` `ride_through_ticks` and `[safety.validation]`)

@@ -238,6 +238,174 @@ struct EngineState {
     stop_requested: bool,
 }
 
+impl EngineState {
+    /// Nothing run yet; the per-tick buffers preallocated for `capacity_ticks` ticks.
+    fn new(capacity_ticks: usize) -> Self {
+        Self {
+            u_prev: 0.0,
+            last_raw: None,
+            last_mode: Mode::Idle,
+            motor_stopped: false,
+            trace: Vec::with_capacity(capacity_ticks),
+            tick_ns: Vec::with_capacity(capacity_ticks),
+            post_ns: Vec::with_capacity(capacity_ticks),
+            wake_ns: Vec::with_capacity(capacity_ticks),
+            faults: Vec::with_capacity(MAX_FAULTS),
+            episodes: Vec::with_capacity(MAX_EPISODES),
+            x_prev: State::zeros(),
+            deadline_misses: 0,
+            misses: miss::MissLog::default(),
+            skipped_samples: 0,
+            skipped_pending: 0,
+            read_errors: 0,
+            write_errors: 0,
+            transitions_seen: 0,
+            ticks: 0,
+            stop_requested: false,
+        }
+    }
+}
+
+/// A part [`EngineBuilder::build`] cannot do without, or a value it refuses.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EngineError {
+    /// A required part was not given (its builder method's name).
+    #[error("engine: no {0} given")]
+    Missing(&'static str),
+    /// The sample time is not a positive finite number of seconds.
+    #[error("engine: sample time must be > 0 s and finite, got {0}")]
+    SampleTime(f64),
+}
+
+/// Builds an [`Engine`] part by part: the sample time, the estimator, the supervisor, the
+/// safety layer, the measurement validation and the run's length are required (a missing
+/// one is an [`EngineError::Missing`]); the rest default to nothing added (no upright
+/// observer, a zero reference, no sines, no disturbances, telemetry disabled, the device's
+/// default sign map).
+#[must_use]
+#[derive(Default)]
+pub struct EngineBuilder {
+    ts: Option<f64>,
+    signmap: SignMap,
+    estimator: Option<Box<dyn Estimator>>,
+    balance_estimator: Option<Box<dyn Estimator>>,
+    supervisor: Option<Supervisor>,
+    safety: Option<Safety>,
+    validator: Option<MeasurementValidator>,
+    reference: Signal,
+    reference_sines: Option<Sines>,
+    disturbances: Vec<Disturbance>,
+    telemetry: Option<Telemetry>,
+    capacity_ticks: Option<usize>,
+}
+
+impl EngineBuilder {
+    /// Sample time `Ts` \[s\] (required).
+    pub fn sample_time(mut self, ts: f64) -> Self {
+        self.ts = Some(ts);
+        self
+    }
+
+    /// Encoder counts and voltage signs of the device (default: [`SignMap::default`]).
+    pub fn sign_map(mut self, signmap: SignMap) -> Self {
+        self.signmap = signmap;
+        self
+    }
+
+    /// The estimator that runs every tick (required).
+    pub fn estimator(mut self, e: Box<dyn Estimator>) -> Self {
+        self.estimator = Some(e);
+        self
+    }
+
+    /// The upright observer, reset from the estimator on every hand-over (default: none).
+    pub fn balance_estimator(mut self, e: Option<Box<dyn Estimator>>) -> Self {
+        self.balance_estimator = e;
+        self
+    }
+
+    /// The mode machine and its controllers (required).
+    pub fn supervisor(mut self, s: Supervisor) -> Self {
+        self.supervisor = Some(s);
+        self
+    }
+
+    /// The safety layer (required).
+    pub fn safety(mut self, s: Safety) -> Self {
+        self.safety = Some(s);
+        self
+    }
+
+    /// The measurement validation (required).
+    pub fn validator(mut self, v: MeasurementValidator) -> Self {
+        self.validator = Some(v);
+        self
+    }
+
+    /// The arm reference (default: 0).
+    pub fn reference(mut self, r: Signal) -> Self {
+        self.reference = r;
+        self
+    }
+
+    /// Sines added to the reference (default: none).
+    pub fn reference_sines(mut self, s: Option<Sines>) -> Self {
+        self.reference_sines = s;
+        self
+    }
+
+    /// Disturbances on the arm angle or the voltage (default: none).
+    pub fn disturbances(mut self, d: Vec<Disturbance>) -> Self {
+        self.disturbances = d;
+        self
+    }
+
+    /// The telemetry sink (default: [`Telemetry::disabled`]).
+    pub fn telemetry(mut self, t: Telemetry) -> Self {
+        self.telemetry = Some(t);
+        self
+    }
+
+    /// Preallocation of the trace and timing buffers: the run's length in ticks
+    /// (required; ticks beyond it run but are not kept).
+    pub fn capacity_ticks(mut self, n: usize) -> Self {
+        self.capacity_ticks = Some(n);
+        self
+    }
+
+    /// The engine, with LEDs on, no hooks, phase timing on and the 3D scene at
+    /// [`SCENE_HZ`].
+    pub fn build(self) -> Result<Engine, EngineError> {
+        let ts = self.ts.ok_or(EngineError::Missing("sample_time"))?;
+        if !(ts > 0.0 && ts.is_finite()) {
+            return Err(EngineError::SampleTime(ts));
+        }
+        let capacity_ticks = self
+            .capacity_ticks
+            .ok_or(EngineError::Missing("capacity_ticks"))?;
+        Ok(Engine {
+            ts,
+            signmap: self.signmap,
+            estimator: self.estimator.ok_or(EngineError::Missing("estimator"))?,
+            balance_estimator: self.balance_estimator,
+            supervisor: self.supervisor.ok_or(EngineError::Missing("supervisor"))?,
+            safety: self.safety.ok_or(EngineError::Missing("safety"))?,
+            reference: self.reference,
+            reference_sines: self.reference_sines,
+            disturbances: self.disturbances,
+            telemetry: self.telemetry.unwrap_or_else(Telemetry::disabled),
+            leds: true,
+            measurement_hook: None,
+            validator: self.validator.ok_or(EngineError::Missing("validator"))?,
+            command_hook: None,
+            scene_every: (1.0 / (SCENE_HZ * ts)).round().max(1.0) as u32,
+            phase_timing: true,
+            state: EngineState::new(capacity_ticks),
+            pending: None,
+        })
+    }
+}
+
 /// Changes applied at a tick boundary, before the tick's estimate and control (the live
 /// server's commands, [`crate::live`]). Runs on the tick: must not allocate, lock or block.
 pub trait CommandHook: Send {
@@ -356,63 +524,9 @@ pub fn led_for(mode: Mode) -> [f32; 3] {
 }
 
 impl Engine {
-    /// `capacity_ticks`: preallocation for the trace and timing buffers (the run's length).
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        ts: f64,
-        signmap: SignMap,
-        estimator: Box<dyn Estimator>,
-        balance_estimator: Option<Box<dyn Estimator>>,
-        supervisor: Supervisor,
-        safety: Safety,
-        validator: MeasurementValidator,
-        reference: Signal,
-        reference_sines: Option<Sines>,
-        disturbances: Vec<Disturbance>,
-        telemetry: Telemetry,
-        capacity_ticks: usize,
-    ) -> Self {
-        Self {
-            ts,
-            signmap,
-            estimator,
-            balance_estimator,
-            supervisor,
-            safety,
-            reference,
-            reference_sines,
-            disturbances,
-            telemetry,
-            leds: true,
-            measurement_hook: None,
-            validator,
-            command_hook: None,
-            scene_every: (1.0 / (SCENE_HZ * ts)).round().max(1.0) as u32,
-            phase_timing: true,
-            state: EngineState {
-                u_prev: 0.0,
-                last_raw: None,
-                last_mode: Mode::Idle,
-                motor_stopped: false,
-                trace: Vec::with_capacity(capacity_ticks),
-                tick_ns: Vec::with_capacity(capacity_ticks),
-                post_ns: Vec::with_capacity(capacity_ticks),
-                wake_ns: Vec::with_capacity(capacity_ticks),
-                faults: Vec::with_capacity(MAX_FAULTS),
-                episodes: Vec::with_capacity(MAX_EPISODES),
-                x_prev: State::zeros(),
-                deadline_misses: 0,
-                misses: miss::MissLog::default(),
-                skipped_samples: 0,
-                skipped_pending: 0,
-                read_errors: 0,
-                write_errors: 0,
-                transitions_seen: 0,
-                ticks: 0,
-                stop_requested: false,
-            },
-            pending: None,
-        }
+    /// The builder: the required parts, then any others (see [`EngineBuilder`]).
+    pub fn builder() -> EngineBuilder {
+        EngineBuilder::default()
     }
 
     /// The trace of the run so far.
@@ -1172,3 +1286,29 @@ const _: fn() = || {
     let _: State = State::zeros();
 };
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The builder names the first missing part and refuses a bad sample time.
+    #[test]
+    fn builder_requires_its_parts() {
+        let err = |b: EngineBuilder| b.build().err().expect("an incomplete engine");
+        assert_eq!(err(Engine::builder()), EngineError::Missing("sample_time"));
+        assert_eq!(
+            err(Engine::builder().sample_time(0.0)),
+            EngineError::SampleTime(0.0)
+        );
+        assert!(matches!(
+            err(Engine::builder().sample_time(f64::NAN)),
+            EngineError::SampleTime(_)
+        ));
+        assert_eq!(
+            err(Engine::builder().sample_time(0.002)),
+            EngineError::Missing("capacity_ticks")
+        );
+        let e = err(Engine::builder().sample_time(0.002).capacity_ticks(10));
+        assert_eq!(e, EngineError::Missing("estimator"));
+        assert_eq!(e.to_string(), "engine: no estimator given");
+    }
+}
