@@ -9,7 +9,6 @@
 //! * [`control`]: the controllers (PID with IFB anti-windup, PP/LQR plain and integral,
 //!   PID + state feedback, energy swing-up, open-loop replay, the LTV-MPC) behind one trait,
 //!   with optional per-tick and per-run statistics for the log and the run summary.
-//! * [`estimate`]: the estimator trait and its implementations.
 //! * [`validate`]: measurement validation in front of the estimators (stale, non-finite,
 //!   implausible jumps, frozen counts), ride-through on the model, latch beyond the window.
 //! * [`safety`]: clamp, travel trip, NaN guards, watchdog; latched faults.
@@ -25,7 +24,6 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod control;
-pub mod estimate;
 pub mod live;
 pub mod replan;
 pub mod rt;

@@ -10,7 +10,6 @@ use crate::control::{
     Controller, EnergySwingUp, EnergySwingUpConfig, OpenLoop, OpenLoopSpec, Pid, PidGains,
     PidPlusStateFeedback, Replay, StateFeedback, Trajectory,
 };
-use crate::estimate::{Estimator, MpcEstimator};
 use crate::rt::{Clock, ClockKind, Engine, RtOptions};
 use crate::safety::{Safety, SafetyConfig};
 use crate::signal::{Disturbance, Signal, Sines};
@@ -18,7 +17,7 @@ use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
 use crate::validate::MeasurementValidator;
 use qube_mpc::estimators::{
-    DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
+    DisturbanceObserver, Ekf, EkfSettings, Estimator, FilteredDerivative, LinearObserver,
 };
 use qube_mpc::kalman::{
     mat4, report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
@@ -1089,31 +1088,24 @@ impl EstimatorSpec {
 }
 
 fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, String> {
-    let observer = |name, o: Result<LinearObserver, lqr::DesignError>| {
-        o.map(|o| Box::new(MpcEstimator::new(name, o)) as Box<dyn Estimator>)
-            .map_err(|e| e.to_string())
-    };
+    fn boxed<E: Estimator + 'static>(e: E) -> Box<dyn Estimator> {
+        Box::new(e)
+    }
+    let err = |e: lqr::DesignError| e.to_string();
     match e.design()? {
-        EstimatorDesign::Fd { cutoff_hz } => Ok(Box::new(MpcEstimator::new(
-            "fd",
-            FilteredDerivative::new(cutoff_hz, p.Ts),
-        ))),
-        EstimatorDesign::Luenberger { poles } => observer(
-            "luenberger",
-            LinearObserver::luenberger(&upright(p)?, &poles),
-        ),
-        EstimatorDesign::Kalman { q, r } => {
-            observer("kalman", LinearObserver::kalman(&upright(p)?, &q, &r))
-        }
+        EstimatorDesign::Fd { cutoff_hz } => Ok(boxed(FilteredDerivative::new(cutoff_hz, p.Ts))),
+        EstimatorDesign::Luenberger { poles } => LinearObserver::luenberger(&upright(p)?, &poles)
+            .map(boxed)
+            .map_err(err),
+        EstimatorDesign::Kalman { q, r } => LinearObserver::kalman(&upright(p)?, &q, &r)
+            .map(boxed)
+            .map_err(err),
         EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
             DisturbanceObserver::kalman(&upright(p)?, &q, &r, q_d)
-                .map(|o| Box::new(MpcEstimator::new("kalman", o)) as Box<dyn Estimator>)
-                .map_err(|e| e.to_string())
+                .map(boxed)
+                .map_err(err)
         }
-        EstimatorDesign::Ekf => Ok(Box::new(MpcEstimator::new(
-            "ekf",
-            Ekf::new(p, EkfSettings::for_params(p))?,
-        ))),
+        EstimatorDesign::Ekf => Ok(boxed(Ekf::new(p, EkfSettings::for_params(p))?)),
     }
 }
 

@@ -1,6 +1,6 @@
 //! Measurement validation in front of every estimator: each tick's two encoder angles are
 //! checked before the estimators see them, and a rejected angle is predicted on the model
-//! instead ([`crate::estimate::Estimator::correct`] without that channel) for a ride-through
+//! instead ([`qube_mpc::estimators::Estimator::correct`] without that channel) for a ride-through
 //! window; only a rejection that outlasts the window latches a fault.
 //!
 //! Why: one bad sample (a NaN from the transport, a repeated stale frame, a glitch of a

@@ -73,6 +73,10 @@ impl DisturbanceObserver {
 }
 
 impl Estimator for DisturbanceObserver {
+    fn name(&self) -> &'static str {
+        "kalman"
+    }
+
     /// The state as given, the disturbance estimate back to zero.
     fn reset(&mut self, x0: &State) {
         super::nearest_branch(&mut self.x_eq, x0);

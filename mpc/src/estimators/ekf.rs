@@ -195,6 +195,10 @@ impl Ekf {
 }
 
 impl Estimator for Ekf {
+    fn name(&self) -> &'static str {
+        "ekf"
+    }
+
     fn reset(&mut self, x0: &State) {
         self.x = *x0;
         self.p = self.s.p0;

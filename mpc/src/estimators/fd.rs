@@ -61,6 +61,10 @@ impl FilteredDerivative {
 }
 
 impl Estimator for FilteredDerivative {
+    fn name(&self) -> &'static str {
+        "fd"
+    }
+
     fn reset(&mut self, x0: &State) {
         self.x = *x0;
         self.prev = Vector2::new(x0[0], x0[1]);

@@ -30,7 +30,12 @@ use qube_plant::State;
 /// the loop ride through a sample it rejected (a NaN, a stale or implausible reading, a frozen
 /// count): it predicts on the model without that channel, and several predictions in a row
 /// cover samples that were rejected or skipped (a device catching up after a stall).
-pub trait Estimator {
+///
+/// The runtime's loop holds its estimators as `Box<dyn Estimator>` (hence `Send`: the loop
+/// runs on its own thread) and calls them on every tick: no method allocates.
+pub trait Estimator: Send {
+    /// The estimator's name for logs and the summary (`fd`, `luenberger`, `kalman`, `ekf`).
+    fn name(&self) -> &'static str;
     /// Restart from a known state (e.g. at the hand-over to a stabiliser).
     fn reset(&mut self, x0: &State);
     /// Time update only: advance the estimate by one sample period on the model with

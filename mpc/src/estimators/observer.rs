@@ -31,10 +31,12 @@ pub struct LinearObserver {
     x_eq: State,
     dx: Vector4<f64>,
     x: State,
+    name: &'static str,
 }
 
 impl LinearObserver {
-    /// From a plant and a designed discrete gain (current form `L_c`).
+    /// From a plant and a designed discrete gain (current form `L_c`), named `observer`
+    /// (see [`LinearObserver::named`]).
     pub fn new(plant: &LinearPlant, gain: &DiscreteObserverGain) -> Self {
         Self {
             ad: plant.ad,
@@ -44,13 +46,19 @@ impl LinearObserver {
             x_eq: plant.x_eq,
             dx: Vector4::zeros(),
             x: plant.x_eq,
+            name: "observer",
         }
+    }
+
+    /// The same observer under `name` (its [`Estimator::name`]).
+    pub fn named(self, name: &'static str) -> Self {
+        Self { name, ..self }
     }
 
     /// Discrete Luenberger observer with continuous-time error poles `poles` (mapped by
     /// `z = exp(s Ts)`).
     pub fn luenberger(plant: &LinearPlant, poles: &[C64; 4]) -> Result<Self, DesignError> {
-        Ok(Self::new(plant, &luenberger_discrete(plant, poles)?))
+        Ok(Self::new(plant, &luenberger_discrete(plant, poles)?).named("luenberger"))
     }
 
     /// Discrete steady-state Kalman filter, the sampled version of the continuous design with
@@ -60,7 +68,7 @@ impl LinearObserver {
         q: &Matrix4<f64>,
         r: &[f64; 2],
     ) -> Result<Self, DesignError> {
-        Ok(Self::new(plant, &kalman_discrete(plant, q, r)?))
+        Ok(Self::new(plant, &kalman_discrete(plant, q, r)?).named("kalman"))
     }
 
     /// The current-form gain.
@@ -75,6 +83,10 @@ impl LinearObserver {
 }
 
 impl Estimator for LinearObserver {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
     fn reset(&mut self, x0: &State) {
         // Keep the equilibrium's alpha modulo 2 pi, on the branch nearest x0.
         super::nearest_branch(&mut self.x_eq, x0);

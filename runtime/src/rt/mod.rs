@@ -40,13 +40,14 @@ pub mod placement;
 pub use crate::types::Phase;
 
 use crate::control::ControlInput;
-use crate::estimate::Estimator;
 use crate::safety::Safety;
 use crate::signal::{Disturbance, DisturbanceTarget, Signal, Sines};
 use crate::supervisor::{Decision, Supervisor};
 use crate::telemetry::{Record, Telemetry, TickRecord, TickTiming, ValidationRecord};
 use crate::types::{alpha_up, Fault, Mode};
 use crate::validate::{MeasurementValidator, SampleIn, ValidationStats, Verdict};
+use nalgebra::Vector2;
+use qube_mpc::estimators::Estimator;
 use qube_plant::device::{DeviceError, Measurement, QubeIo, RawSample, SignMap};
 use qube_plant::files::KeyError;
 use qube_plant::State;
@@ -815,12 +816,10 @@ impl Engine {
                 b.predict(self.state.u_prev);
             }
         }
-        let x_main = self.estimator.correct(r.theta_c, r.meas.alpha, v.valid);
+        let y = Vector2::new(r.theta_c, r.meas.alpha);
+        let x_main = *self.estimator.correct(&y, v.valid);
         let (x, u_dist) = match self.balance_estimator.as_mut() {
-            Some(b) if upright => (
-                b.correct(r.theta_c, r.meas.alpha, v.valid),
-                b.input_disturbance(),
-            ),
+            Some(b) if upright => (*b.correct(&y, v.valid), b.input_disturbance()),
             _ => (x_main, self.estimator.input_disturbance()),
         };
         Estimate {
