@@ -31,6 +31,7 @@ pub mod runner;
 pub mod safety;
 pub mod scenario;
 pub mod scenario_mpc;
+pub mod settings;
 pub mod signal;
 pub mod supervisor;
 pub mod telemetry;

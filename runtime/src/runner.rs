@@ -509,10 +509,10 @@ pub fn run_engine_on<D: QubeIo>(
     engine.telemetry = telemetry;
     let live = match &opts.live {
         Some(spec) => {
-            let l = crate::live::Live::start(sf, spec, &mut engine).map_err(|message| {
+            let l = crate::live::Live::start(sf, spec, &mut engine).map_err(|e| {
                 ScenarioError::Invalid {
                     file: file.clone(),
-                    message,
+                    message: e.to_string(),
                 }
             })?;
             if let Some(f) = opts.live_started {
@@ -568,19 +568,23 @@ pub fn run_engine_on<D: QubeIo>(
 
 /// A stop flag raised by SIGINT or SIGTERM: the loop finishes its tick, stops the motor and
 /// the logger finalises the file. [`stop_signal`] then tells which signal it was.
-pub fn stop_on_signals() -> Result<std::sync::Arc<AtomicBool>, String> {
+pub fn stop_on_signals() -> Result<std::sync::Arc<AtomicBool>, SignalHandlerError> {
     let flag = std::sync::Arc::new(AtomicBool::new(false));
     for (sig, seen) in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM]
         .into_iter()
         .zip(signals_seen())
     {
         for f in [&flag, seen] {
-            signal_hook::flag::register(sig, f.clone())
-                .map_err(|e| format!("cannot install the signal handler: {e}"))?;
+            signal_hook::flag::register(sig, f.clone()).map_err(SignalHandlerError)?;
         }
     }
     Ok(flag)
 }
+
+/// The operating system refused the SIGINT/SIGTERM handler of [`stop_on_signals`].
+#[derive(Debug, thiserror::Error)]
+#[error("cannot install the signal handler: {0}")]
+pub struct SignalHandlerError(#[source] pub std::io::Error);
 
 /// One flag per signal of [`stop_on_signals`] (SIGINT, SIGTERM), raised when it arrives.
 fn signals_seen() -> &'static [std::sync::Arc<AtomicBool>; 2] {

@@ -3,6 +3,7 @@
 //! Each has a value and a time derivative (feed-forward for the arm-rate reference), both
 //! evaluated without allocation.
 
+use crate::settings::{self, KeyError, SettingsError};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
@@ -37,38 +38,47 @@ pub struct Sines {
 
 impl Sines {
     /// Check the values (finite, positive frequencies and segment, one amplitude per frequency).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), SettingsError> {
         if !(self.amplitude.is_finite() && self.offset.is_finite() && self.t0.is_finite()) {
-            return Err("keys `amplitude`, `offset`, `t0`: must be finite".into());
+            return Err(SettingsError::Keys {
+                keys: &["amplitude", "offset", "t0"],
+                problem: "must be finite",
+            });
         }
-        if !(self.segment_s > 0.0 && self.segment_s.is_finite()) {
-            return Err(format!(
-                "key `segment_s`: must be > 0, got {}",
-                qube_plant::limits::short(self.segment_s)
-            ));
-        }
+        settings::positive("segment_s", self.segment_s)?;
         if self.freqs_hz.is_empty() {
-            return Err("key `freqs_hz`: give at least one frequency".into());
+            return Err(KeyError::new("freqs_hz", "give at least one frequency").into());
         }
         if let Some(f) = self.freqs_hz.iter().find(|f| !(**f > 0.0 && f.is_finite())) {
-            return Err(format!(
-                "key `freqs_hz`: must be > 0 and finite, got {}",
-                qube_plant::limits::short(*f)
-            ));
+            return Err(KeyError::new(
+                "freqs_hz",
+                format!(
+                    "must be > 0 and finite, got {}",
+                    qube_plant::limits::short(*f)
+                ),
+            )
+            .into());
         }
         if self.amplitudes.is_some() == (self.amplitude != 0.0) {
-            return Err("give one of `amplitude` (nonzero) or `amplitudes`".into());
+            return Err(SettingsError::OneOf(
+                "`amplitude` (nonzero)",
+                "`amplitudes`",
+            ));
         }
         if let Some(a) = &self.amplitudes {
             if a.len() != self.freqs_hz.len() {
-                return Err(format!(
-                    "key `amplitudes`: one per frequency, got {} for {}",
-                    a.len(),
-                    self.freqs_hz.len()
-                ));
+                return Err(KeyError::new(
+                    "amplitudes",
+                    format!(
+                        "one per frequency, got {} for {}",
+                        a.len(),
+                        self.freqs_hz.len()
+                    ),
+                )
+                .into());
             }
             if a.iter().any(|v| !v.is_finite()) {
-                return Err("key `amplitudes`: must be finite".into());
+                return Err(KeyError::new("amplitudes", "must be finite").into());
             }
         }
         Ok(())
@@ -329,145 +339,110 @@ impl Signal {
         self.eval(t).0
     }
 
-    /// Finite numbers, positive periods and frequencies, `t1 > t0`.
-    pub fn validate(&self) -> Result<(), String> {
-        let fin = |k: &str, v: f64| {
-            if v.is_finite() {
-                Ok(())
-            } else {
-                Err(format!("key `{k}`: must be finite"))
-            }
-        };
-        match *self {
-            Signal::Constant { value } => fin("value", value),
-            Signal::Step {
-                amplitude,
-                t0,
-                offset,
-            } => {
-                fin("amplitude", amplitude)?;
-                fin("t0", t0)?;
-                fin("offset", offset)
-            }
-            Signal::Pulse {
-                amplitude,
-                t0,
-                width_s,
-                offset,
-            } => {
-                fin("amplitude", amplitude)?;
-                fin("t0", t0)?;
-                fin("offset", offset)?;
-                if !(width_s > 0.0 && width_s.is_finite()) {
-                    return Err(format!(
-                        "key `width_s`: must be > 0, got {}",
-                        qube_plant::limits::short(width_s)
-                    ));
+    /// Finite numbers, positive periods and frequencies, `t1 > t0`: each variant names its
+    /// keys by kind, and the checks run in that order (finite, positive, non-negative, end).
+    pub fn validate(&self) -> Result<(), KeyError> {
+        let (finite, positive, non_negative, end): (Keys, Keys, Keys, Option<(f64, f64)>) =
+            match *self {
+                Signal::Constant { value } => (&[("value", value)], &[], &[], None),
+                Signal::Step {
+                    amplitude,
+                    t0,
+                    offset,
+                } => (
+                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
+                    &[],
+                    &[],
+                    None,
+                ),
+                Signal::Pulse {
+                    amplitude,
+                    t0,
+                    width_s: p,
+                    offset,
+                } => (
+                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
+                    &[("width_s", p)],
+                    &[],
+                    None,
+                ),
+                Signal::Square {
+                    amplitude,
+                    period_s: p,
+                    t0,
+                    offset,
                 }
-                Ok(())
-            }
-            Signal::Square {
-                amplitude,
-                period_s,
-                t0,
-                offset,
-            } => {
-                fin("amplitude", amplitude)?;
-                fin("t0", t0)?;
-                fin("offset", offset)?;
-                if !(period_s > 0.0 && period_s.is_finite()) {
-                    return Err(format!(
-                        "key `period_s`: must be > 0, got {}",
-                        qube_plant::limits::short(period_s)
-                    ));
-                }
-                Ok(())
-            }
-            Signal::Sine {
-                amplitude,
-                freq_hz,
-                t0,
-                offset,
-            } => {
-                fin("amplitude", amplitude)?;
-                fin("t0", t0)?;
-                fin("offset", offset)?;
-                if !(freq_hz > 0.0 && freq_hz.is_finite()) {
-                    return Err(format!(
-                        "key `freq_hz`: must be > 0, got {}",
-                        qube_plant::limits::short(freq_hz)
-                    ));
-                }
-                Ok(())
-            }
-            Signal::Ramp {
-                slope,
-                t0,
-                t1,
-                offset,
-            } => {
-                fin("slope", slope)?;
-                fin("t0", t0)?;
-                fin("offset", offset)?;
-                if !(t1 > t0 && t1.is_finite()) {
-                    return Err(format!(
-                        "key `t1`: must be finite and > t0, got {}",
-                        qube_plant::limits::short(t1)
-                    ));
-                }
-                Ok(())
-            }
-            Signal::Sawtooth {
-                amplitude,
-                period_s,
-                t0,
-                offset,
-            } => {
-                fin("amplitude", amplitude)?;
-                fin("t0", t0)?;
-                fin("offset", offset)?;
-                if !(period_s > 0.0 && period_s.is_finite()) {
-                    return Err(format!(
-                        "key `period_s`: must be > 0, got {}",
-                        qube_plant::limits::short(period_s)
-                    ));
-                }
-                Ok(())
-            }
-            Signal::Chirp {
-                amplitude,
-                f0_hz,
-                f1_hz,
-                t0,
-                t1,
-                offset,
-            } => {
-                fin("amplitude", amplitude)?;
-                fin("offset", offset)?;
-                fin("t0", t0)?;
-                if !(f0_hz >= 0.0 && f0_hz.is_finite()) {
-                    return Err(format!(
-                        "key `f0_hz`: must be >= 0, got {}",
-                        qube_plant::limits::short(f0_hz)
-                    ));
-                }
-                if !(f1_hz >= 0.0 && f1_hz.is_finite()) {
-                    return Err(format!(
-                        "key `f1_hz`: must be >= 0, got {}",
-                        qube_plant::limits::short(f1_hz)
-                    ));
-                }
-                if !(t1 > t0 && t1.is_finite()) {
-                    return Err(format!(
-                        "key `t1`: must be finite and > t0, got {}",
-                        qube_plant::limits::short(t1)
-                    ));
-                }
-                Ok(())
-            }
+                | Signal::Sawtooth {
+                    amplitude,
+                    period_s: p,
+                    t0,
+                    offset,
+                } => (
+                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
+                    &[("period_s", p)],
+                    &[],
+                    None,
+                ),
+                Signal::Sine {
+                    amplitude,
+                    freq_hz,
+                    t0,
+                    offset,
+                } => (
+                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
+                    &[("freq_hz", freq_hz)],
+                    &[],
+                    None,
+                ),
+                Signal::Ramp {
+                    slope,
+                    t0,
+                    t1,
+                    offset,
+                } => (
+                    &[("slope", slope), ("t0", t0), ("offset", offset)],
+                    &[],
+                    &[],
+                    Some((t0, t1)),
+                ),
+                Signal::Chirp {
+                    amplitude,
+                    f0_hz,
+                    f1_hz,
+                    t0,
+                    t1,
+                    offset,
+                } => (
+                    &[("amplitude", amplitude), ("offset", offset), ("t0", t0)],
+                    &[],
+                    &[("f0_hz", f0_hz), ("f1_hz", f1_hz)],
+                    Some((t0, t1)),
+                ),
+            };
+        for &(k, v) in finite {
+            settings::finite(k, v)?;
+        }
+        for &(k, v) in positive {
+            settings::positive(k, v)?;
+        }
+        for &(k, v) in non_negative {
+            settings::non_negative(k, v)?;
+        }
+        match end {
+            Some((t0, t1)) if !(t1 > t0 && t1.is_finite()) => Err(KeyError::new(
+                "t1",
+                format!(
+                    "must be finite and > t0, got {}",
+                    qube_plant::limits::short(t1)
+                ),
+            )),
+            _ => Ok(()),
         }
     }
 }
+
+/// Named values of a signal, checked alike.
+type Keys<'a> = &'a [(&'static str, f64)];
 
 /// Where a disturbance enters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -522,12 +497,20 @@ mod tests {
             amplitude: 0.1,
             ..s.clone()
         };
-        assert!(both.validate().unwrap_err().contains("amplitude"));
+        assert!(both
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("amplitude"));
         let short = Sines {
             amplitudes: Some(vec![0.2]),
             ..s
         };
-        assert!(short.validate().unwrap_err().contains("amplitudes"));
+        assert!(short
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("amplitudes"));
     }
 
     #[test]
@@ -613,6 +596,7 @@ mod tests {
         }
         .validate()
         .unwrap_err()
+        .to_string()
         .contains("t1"));
     }
 
@@ -642,6 +626,7 @@ mod tests {
         }
         .validate()
         .unwrap_err()
+        .to_string()
         .contains("period_s"));
     }
 }

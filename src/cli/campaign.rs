@@ -210,7 +210,7 @@ pub fn replay(
     // Any index is a well-defined run (a campaign run with `--runs N` beyond the file's count
     // replays the same way).
     let c = Campaign::load(file).map_err(|e| e.to_string())?;
-    let stop = qube_runtime::runner::stop_on_signals()?;
+    let stop = qube_runtime::runner::stop_on_signals().map_err(|e| e.to_string())?;
     let plan = c.plan(index);
     let e = campaign::execute(&c, &plan, Some(log), &stop).map_err(|e| e.to_string())?;
     Ok((e.scenario, e.result, e.outcome))

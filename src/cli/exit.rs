@@ -67,6 +67,12 @@ impl From<String> for Failure {
     }
 }
 
+impl From<qube_runtime::runner::SignalHandlerError> for Failure {
+    fn from(e: qube_runtime::runner::SignalHandlerError) -> Self {
+        Self::new(Code::Failed, e.to_string())
+    }
+}
+
 impl From<&str> for Failure {
     fn from(message: &str) -> Self {
         Self::new(Code::Failed, message)

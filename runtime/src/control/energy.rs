@@ -87,6 +87,7 @@
 //! and `B_r` between the design model and the simulated plant.
 
 use super::{sat, ControlInput, Controller, Outcome};
+use crate::settings::{KeyError, SettingsError};
 use crate::types::alpha_up;
 use qube_plant::{Model, Params, State};
 use serde::{Deserialize, Serialize};
@@ -191,7 +192,7 @@ impl EnergySwingUpConfig {
     }
 
     /// All gains finite and non-negative, saturations positive.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), SettingsError> {
         for (k, v) in [
             ("k_e", self.k_e),
             ("acc_max", self.acc_max),
@@ -202,26 +203,39 @@ impl EnergySwingUpConfig {
             ("adapt_gain", self.adapt_gain),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!(
-                    "key `{k}`: must be finite and >= 0, got {}",
-                    qube_plant::limits::short(v)
-                ));
+                return Err(KeyError::new(
+                    k,
+                    format!(
+                        "must be finite and >= 0, got {}",
+                        qube_plant::limits::short(v)
+                    ),
+                )
+                .into());
             }
         }
         if self.acc_max <= 0.0 || self.v_limit <= 0.0 || self.k_e <= 0.0 {
-            return Err("keys `k_e`, `acc_max`, `v_limit`: must be > 0".into());
+            return Err(SettingsError::Keys {
+                keys: &["k_e", "acc_max", "v_limit"],
+                problem: "must be > 0",
+            });
         }
         let [g0, g1] = self.arm_gate_deg;
         if !(g0.is_finite() && g1.is_finite() && 0.0 <= g0 && g0 < g1) {
-            return Err(format!(
-                "key `arm_gate_deg`: must be [start, end] with 0 <= start < end, got [{g0}, {g1}]"
-            ));
+            return Err(KeyError::new(
+                "arm_gate_deg",
+                format!("must be [start, end] with 0 <= start < end, got [{g0}, {g1}]"),
+            )
+            .into());
         }
         if self.adapt_gain > 1.0 {
-            return Err(format!(
-                "key `adapt_gain`: must be in [0, 1] (the fraction of a miss corrected), got {}",
-                qube_plant::limits::short(self.adapt_gain)
-            ));
+            return Err(KeyError::new(
+                "adapt_gain",
+                format!(
+                    "must be in [0, 1] (the fraction of a miss corrected), got {}",
+                    qube_plant::limits::short(self.adapt_gain)
+                ),
+            )
+            .into());
         }
         Ok(())
     }

@@ -21,7 +21,7 @@ pub mod state_feedback;
 pub mod stats;
 
 pub use energy::{EnergySwingUp, EnergySwingUpConfig};
-pub use openloop::{InputTerm, OpenLoop, OpenLoopSpec, Sines};
+pub use openloop::{InputTerm, OpenLoop, OpenLoopError, OpenLoopSpec, Sines};
 pub use pid::{Pid, PidGains, PidPlusStateFeedback};
 pub use plan::{Plan, Tuning, PLAN_POINTS};
 pub use replay::{Replay, Trajectory, TrajectoryError};

@@ -9,6 +9,7 @@
 //! when there are none.
 
 use super::{ControlInput, Controller, Outcome};
+use crate::settings::{self, KeyError, SettingsError};
 use crate::signal::Signal;
 pub use crate::signal::Sines;
 use qube_plant::State;
@@ -61,25 +62,44 @@ pub struct OpenLoopSpec {
 
 impl OpenLoopSpec {
     /// Check that there is an input and that every term is valid.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), OpenLoopError> {
         if self.input.is_empty() && self.sines.is_none() {
-            return Err("give `input` signals and/or `sines`".into());
+            return Err(OpenLoopError::NoInput);
         }
         for (i, s) in self.input.iter().enumerate() {
-            s.signal
-                .validate()
-                .map_err(|e| format!("input #{}: {e}", i + 1))?;
+            let term = |source| OpenLoopError::Input {
+                index: i + 1,
+                source,
+            };
+            s.signal.validate().map_err(term)?;
             if let Some(u) = s.until_s {
-                if !u.is_finite() {
-                    return Err(format!("input #{}: key `until_s`: must be finite", i + 1));
-                }
+                settings::finite("until_s", u).map_err(term)?;
             }
         }
         if let Some(s) = &self.sines {
-            s.validate().map_err(|e| format!("sines: {e}"))?;
+            s.validate().map_err(OpenLoopError::Sines)?;
         }
         Ok(())
     }
+}
+
+/// Why an [`OpenLoopSpec`] is refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum OpenLoopError {
+    /// Neither input signals nor sines.
+    #[error("give `input` signals and/or `sines`")]
+    NoInput,
+    /// An input term's value (`index` counts from 1).
+    #[error("input #{index}: {source}")]
+    Input {
+        /// The term, from 1.
+        index: usize,
+        /// Its refused key.
+        source: KeyError,
+    },
+    /// The sine sweep's values.
+    #[error("sines: {0}")]
+    Sines(SettingsError),
 }
 
 /// The open-loop controller: `V(t)` from an [`OpenLoopSpec`], time measured from the start of
@@ -91,7 +111,7 @@ pub struct OpenLoop {
 
 impl OpenLoop {
     /// Validates the spec; the signals are stored once (nothing is allocated per tick).
-    pub fn new(spec: OpenLoopSpec) -> Result<Self, String> {
+    pub fn new(spec: OpenLoopSpec) -> Result<Self, OpenLoopError> {
         spec.validate()?;
         Ok(Self { spec })
     }
@@ -167,6 +187,6 @@ mod tests {
                 offset: 0.0,
             }),
         };
-        assert!(bad.validate().unwrap_err().contains("freqs_hz"));
+        assert!(bad.validate().unwrap_err().to_string().contains("freqs_hz"));
     }
 }

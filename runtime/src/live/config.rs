@@ -2,6 +2,7 @@
 //! the scene's rate, and what a client may steer within which limits.
 
 use crate::scenario::{ScenarioFile, StabiliserSpec};
+use crate::settings::KeyError;
 use serde::{Deserialize, Serialize};
 
 /// The default address: the Foxglove app's default connection (`ws://localhost:8765`).
@@ -72,8 +73,13 @@ pub fn stabiliser_kind(s: &StabiliserSpec) -> &'static str {
 }
 
 /// Split `host:port` (`[::1]:8765` for IPv6).
-pub fn parse_addr(addr: &str) -> Result<(String, u16), String> {
-    let bad = || format!("key `addr`: expected host:port (e.g. {DEFAULT_ADDR}), got `{addr}`");
+pub fn parse_addr(addr: &str) -> Result<(String, u16), KeyError> {
+    let bad = || {
+        KeyError::new(
+            "addr",
+            format!("expected host:port (e.g. {DEFAULT_ADDR}), got `{addr}`"),
+        )
+    };
     let (host, port) = addr.rsplit_once(':').ok_or_else(bad)?;
     let host = host.trim_start_matches('[').trim_end_matches(']');
     if host.is_empty() || host.contains('/') {
@@ -83,6 +89,32 @@ pub fn parse_addr(addr: &str) -> Result<(String, u16), String> {
     Ok((host.to_string(), port))
 }
 
+/// Why a `[live]` table is refused (the caller adds `[live]`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum LiveConfigError {
+    /// One key's value.
+    #[error(transparent)]
+    Key(#[from] KeyError),
+    /// Two choices of `stabilisers` of the same kind (`index` counts from 1).
+    #[error("key `stabilisers` #{index}: `{kind}` twice (each choice is named by its kind)")]
+    StabiliserTwice {
+        /// The second one, from 1.
+        index: usize,
+        /// Their kind.
+        kind: &'static str,
+    },
+    /// A choice of `stabilisers` cannot be built.
+    #[error("key `stabilisers` #{index} ({kind}): {message}")]
+    Stabiliser {
+        /// The choice, from 1.
+        index: usize,
+        /// Its kind.
+        kind: &'static str,
+        /// Why its design failed.
+        message: String,
+    },
+}
+
 impl LiveSpec {
     /// Ticks between two scene messages at the loop's sample time `ts`.
     pub fn scene_every(&self, ts: f64) -> u32 {
@@ -90,52 +122,69 @@ impl LiveSpec {
     }
 
     /// Check the table against the scenario (messages name the key; the caller adds `[live]`).
-    pub fn validate(&self, sf: &ScenarioFile) -> Result<(), String> {
+    pub fn validate(&self, sf: &ScenarioFile) -> Result<(), LiveConfigError> {
         parse_addr(&self.addr)?;
         let ts = sf.design.Ts;
         if !(self.scene_hz > 0.0 && self.scene_hz <= 1.0 / ts) {
-            return Err(format!(
-                "key `scene_hz`: must be in (0, {}] (the loop's rate), got {}",
-                1.0 / ts,
-                self.scene_hz
-            ));
+            return Err(KeyError::new(
+                "scene_hz",
+                format!(
+                    "must be in (0, {}] (the loop's rate), got {}",
+                    1.0 / ts,
+                    self.scene_hz
+                ),
+            )
+            .into());
         }
         let trip = sf.safety().theta_trip_deg;
         if !(self.theta_ref_max_deg >= 0.0 && self.theta_ref_max_deg < trip) {
-            return Err(format!(
-                "key `theta_ref_max_deg`: must be in [0, {trip}) (below the safety trip angle), got {}",
-                self.theta_ref_max_deg
-            ));
+            return Err(KeyError::new(
+                "theta_ref_max_deg",
+                format!(
+                    "must be in [0, {trip}) (below the safety trip angle), got {}",
+                    self.theta_ref_max_deg
+                ),
+            )
+            .into());
         }
         if !(64..=1 << 22).contains(&self.queue) {
-            return Err(format!(
-                "key `queue`: must be in 64..=4194304 records, got {}",
-                self.queue
-            ));
+            return Err(KeyError::new(
+                "queue",
+                format!("must be in 64..=4194304 records, got {}", self.queue),
+            )
+            .into());
         }
         if !(16..=1 << 20).contains(&self.backlog) {
-            return Err(format!(
-                "key `backlog`: must be in 16..=1048576 messages, got {}",
-                self.backlog
-            ));
+            return Err(KeyError::new(
+                "backlog",
+                format!("must be in 16..=1048576 messages, got {}", self.backlog),
+            )
+            .into());
         }
         let mut seen = vec!["file"];
         for (i, s) in self.stabilisers.iter().enumerate() {
             let k = stabiliser_kind(s);
             if seen.contains(&k) {
-                return Err(format!(
-                    "key `stabilisers` #{}: `{k}` twice (each choice is named by its kind)",
-                    i + 1
-                ));
+                return Err(LiveConfigError::StabiliserTwice {
+                    index: i + 1,
+                    kind: k,
+                });
             }
             seen.push(k);
-            crate::scenario::build_stabiliser(s, &sf.design)
-                .map_err(|e| format!("key `stabilisers` #{} ({k}): {e}", i + 1))?;
+            crate::scenario::build_stabiliser(s, &sf.design).map_err(|message| {
+                LiveConfigError::Stabiliser {
+                    index: i + 1,
+                    kind: k,
+                    message,
+                }
+            })?;
         }
         if self.wait_for_start && !self.steer {
-            return Err(
-                "key `wait_for_start`: needs `steer = true` (nobody could send the start)".into(),
-            );
+            return Err(KeyError::new(
+                "wait_for_start",
+                "needs `steer = true` (nobody could send the start)",
+            )
+            .into());
         }
         Ok(())
     }
@@ -152,6 +201,7 @@ mod tests {
         assert_eq!(parse_addr("[::1]:0"), Ok(("::1".into(), 0)));
         assert!(parse_addr("scenarios/x.toml")
             .unwrap_err()
+            .to_string()
             .contains("host:port"));
         assert!(parse_addr("localhost:99999").is_err());
         let sf = ScenarioFile::load(
@@ -160,7 +210,7 @@ mod tests {
         .unwrap();
         LiveSpec::default().validate(&sf).unwrap();
         let bad = |s: LiveSpec, key: &str| {
-            let e = s.validate(&sf).unwrap_err();
+            let e = s.validate(&sf).unwrap_err().to_string();
             assert!(e.contains(key), "{e}");
         };
         bad(

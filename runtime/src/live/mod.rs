@@ -64,11 +64,11 @@ pub struct Live {
 pub type MpcWeights = (&'static str, [f64; 4], f64);
 
 /// The MPCs of the scenario's stack with their weights as built.
-fn mpc_weights(sf: &ScenarioFile, realtime: bool) -> Result<Vec<MpcWeights>, String> {
+fn mpc_weights(sf: &ScenarioFile, realtime: bool) -> Result<Vec<MpcWeights>, LiveError> {
     let c = &sf.scenario.controller;
     let mut out = Vec::new();
     if let Some(SwingUpSpec::Mpc(spec)) = &c.swingup {
-        let s = crate::scenario_mpc::settings(spec, realtime)?;
+        let s = crate::scenario_mpc::settings(spec, realtime).map_err(LiveError::Mpc)?;
         out.push(("mpc-swingup", s.q, s.r));
     }
     if let Some(BalanceSpec::Mpc {
@@ -81,19 +81,48 @@ fn mpc_weights(sf: &ScenarioFile, realtime: bool) -> Result<Vec<MpcWeights>, Str
             theta_ref: Some(theta_ref.unwrap_or(0.0)),
             settings: settings.clone(),
         };
-        let s = crate::scenario_mpc::settings(&spec, realtime)?;
+        let s = crate::scenario_mpc::settings(&spec, realtime).map_err(LiveError::Mpc)?;
         out.push(("mpc-balance", s.q, s.r));
     }
     Ok(out)
+}
+
+/// Why the live server could not be set up for a run; the text names `[live]` and the key.
+#[derive(Debug, thiserror::Error)]
+pub enum LiveError {
+    /// The `[live]` table is refused.
+    #[error("[live] {0}")]
+    Config(#[from] config::LiveConfigError),
+    /// The address is not `host:port`.
+    #[error("[live] {0}")]
+    Addr(#[from] crate::settings::KeyError),
+    /// A stabiliser choice cannot be built.
+    #[error("[live] key `stabilisers`: {0}")]
+    Stabiliser(String),
+    /// The stack's MPC settings are refused.
+    #[error("{0}")]
+    Mpc(String),
+    /// The server could not start on the address.
+    #[error("[live] key `addr` = {addr}: {source}")]
+    Server {
+        /// The address asked for.
+        addr: String,
+        /// Why it could not be served.
+        source: server::ServerError,
+    },
 }
 
 impl Live {
     /// Serve `sf`'s run on `spec.addr` and attach to `engine` (built from `sf`, with its
     /// telemetry in place): the tap into the telemetry, the steering hook, the scene's rate,
     /// and the start-up hold. Not for the tick. Errors name `[live]` and the key.
-    pub fn start(sf: &ScenarioFile, spec: &LiveSpec, engine: &mut Engine) -> Result<Live, String> {
-        spec.validate(sf).map_err(|e| format!("[live] {e}"))?;
-        let (host, port) = config::parse_addr(&spec.addr).map_err(|e| format!("[live] {e}"))?;
+    pub fn start(
+        sf: &ScenarioFile,
+        spec: &LiveSpec,
+        engine: &mut Engine,
+    ) -> Result<Live, LiveError> {
+        spec.validate(sf)?;
+        let (host, port) = config::parse_addr(&spec.addr)?;
         let mut notes = Vec::new();
         let loopback = host == "localhost"
             || host
@@ -118,7 +147,7 @@ impl Live {
                     names.push(config::stabiliser_kind(s));
                     choices.push(Some(
                         crate::scenario::build_stabiliser(s, &sf.design)
-                            .map_err(|e| format!("[live] key `stabilisers`: {e}"))?,
+                            .map_err(LiveError::Stabiliser)?,
                     ));
                 }
             }
@@ -152,8 +181,10 @@ impl Live {
             geometry: SceneGeometry::from_params(&sf.design),
             steer,
         };
-        let server = server::Server::start(setup, tap_rx)
-            .map_err(|e| format!("[live] key `addr` = {}: {e}", spec.addr))?;
+        let server = server::Server::start(setup, tap_rx).map_err(|source| LiveError::Server {
+            addr: spec.addr.clone(),
+            source,
+        })?;
         engine.telemetry.set_tap(tap_tx);
         engine.scene_every = spec.scene_every(sf.design.Ts);
         let shown = if host.contains(':') {

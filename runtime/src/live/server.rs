@@ -447,9 +447,31 @@ pub(crate) struct Server {
     pub port: u16,
 }
 
+/// Why the live server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The server's async runtime could not start.
+    #[error("cannot start the live server's runtime: {0}")]
+    Runtime(#[source] std::io::Error),
+    /// A log channel could not be advertised.
+    #[error("live channel {topic}: {message}")]
+    Channel {
+        /// The channel's topic.
+        topic: &'static str,
+        /// The server library's reason.
+        message: String,
+    },
+    /// The address could not be served (bound).
+    #[error("cannot serve: {0}")]
+    Serve(String),
+    /// The drain thread could not be started.
+    #[error("cannot spawn the live drain thread: {0}")]
+    Spawn(#[source] std::io::Error),
+}
+
 impl Server {
     /// Bind, advertise the log's channels and start the drain thread on `rx`.
-    pub fn start(setup: ServerSetup, rx: Consumer<Record>) -> Result<Self, String> {
+    pub fn start(setup: ServerSetup, rx: Consumer<Record>) -> Result<Self, ServerError> {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("qube-live-ws")
@@ -460,7 +482,7 @@ impl Server {
             .enable_io()
             .enable_time()
             .build()
-            .map_err(|e| format!("cannot start the live server's runtime: {e}"))?;
+            .map_err(ServerError::Runtime)?;
         let ctx = Context::new();
         let mut channels = Vec::new();
         for d in channel_defs() {
@@ -469,7 +491,10 @@ impl Server {
                     .message_encoding(d.message_encoding.clone())
                     .schema(Schema::new(d.schema_name, d.schema_encoding, d.schema))
                     .build_raw()
-                    .map_err(|e| format!("live channel {}: {e}", d.topic.name()))?,
+                    .map_err(|e| ServerError::Channel {
+                        topic: d.topic.name(),
+                        message: e.to_string(),
+                    })?,
             );
         }
         let stats = Arc::new(Stats::default());
@@ -514,14 +539,14 @@ impl Server {
         }
         let handle = server
             .start_blocking()
-            .map_err(|e| format!("cannot serve: {e}"))?;
+            .map_err(|e| ServerError::Serve(e.to_string()))?;
         let port = handle.port();
         *lock(&shared.handle) = Some(handle);
         let sh = shared.clone();
         let geometry = setup.geometry;
         let drain =
             crate::rt::placement::spawn_non_loop("qube-live", move || drain(rx, sh, geometry))
-                .map_err(|e| format!("cannot spawn the live drain thread: {e}"))?;
+                .map_err(ServerError::Spawn)?;
         Ok(Self {
             rt: Some(rt),
             ctx: Some(ctx),

@@ -199,16 +199,21 @@ impl std::fmt::Display for LoopCpu {
     }
 }
 
+/// A `[realtime] cpu` that is neither an index, `"auto"` nor `"none"` (the text given).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("expected a CPU index, \"auto\" or \"none\", got \"{0}\"")]
+pub struct LoopCpuParseError(pub String);
+
 impl std::str::FromStr for LoopCpu {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = LoopCpuParseError;
+    fn from_str(s: &str) -> Result<Self, LoopCpuParseError> {
         match s {
             "auto" => Ok(LoopCpu::Auto),
             "none" => Ok(LoopCpu::Unpinned),
             _ => s
                 .parse::<usize>()
                 .map(LoopCpu::Cpu)
-                .map_err(|_| format!("expected a CPU index, \"auto\" or \"none\", got \"{s}\"")),
+                .map_err(|_| LoopCpuParseError(s.to_string())),
         }
     }
 }
