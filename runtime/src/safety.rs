@@ -4,6 +4,7 @@
 //! NaN, implausible, frozen) are the measurement validation's ([`crate::validate`]), which
 //! rides through them for `ride_through_ticks` and then latches its fault here.
 
+use crate::settings::require;
 use crate::types::Fault;
 use crate::validate::ValidationConfig;
 use qube_plant::device::{EncoderTachCheck, RawSample};
@@ -50,24 +51,19 @@ impl Default for SafetyConfig {
 impl SafetyConfig {
     /// Check the limits' ranges (the message names the key).
     pub fn validate(&self) -> Result<(), KeyError> {
-        if !(self.vsat > 0.0 && self.vsat <= 15.0) {
-            return Err(KeyError::new(
-                "vsat",
-                format!(
-                    "must be in (0, 15] V (the device maximum), got {}",
-                    qube_plant::limits::short(self.vsat)
-                ),
-            ));
-        }
-        if !(self.theta_trip_deg > 0.0 && self.theta_trip_deg <= 180.0) {
-            return Err(KeyError::new(
-                "theta_trip_deg",
-                format!(
-                    "must be in (0, 180], got {}",
-                    qube_plant::limits::short(self.theta_trip_deg)
-                ),
-            ));
-        }
+        let (vsat, trip) = (self.vsat, self.theta_trip_deg);
+        require(
+            "vsat",
+            vsat,
+            vsat > 0.0 && vsat <= 15.0,
+            "in (0, 15] V (the device maximum)",
+        )?;
+        require(
+            "theta_trip_deg",
+            trip,
+            trip > 0.0 && trip <= 180.0,
+            "in (0, 180]",
+        )?;
         if self.ride_through_ticks > 500 {
             return Err(KeyError::new(
                 "ride_through_ticks",
@@ -80,24 +76,19 @@ impl SafetyConfig {
         if self.watchdog_ticks == 0 {
             return Err(KeyError::new("watchdog_ticks", "must be >= 1"));
         }
-        if !(self.tach_check_deg >= 0.0 && self.tach_check_deg <= 180.0) {
-            return Err(KeyError::new(
-                "tach_check_deg",
-                format!(
-                    "must be in [0, 180] (0 = off), got {}",
-                    qube_plant::limits::short(self.tach_check_deg)
-                ),
-            ));
-        }
-        if !(self.tach_check_tau_s > 0.0 && self.tach_check_tau_s <= 60.0) {
-            return Err(KeyError::new(
-                "tach_check_tau_s",
-                format!(
-                    "must be in (0, 60] s, got {}",
-                    qube_plant::limits::short(self.tach_check_tau_s)
-                ),
-            ));
-        }
+        let (tach, tau) = (self.tach_check_deg, self.tach_check_tau_s);
+        require(
+            "tach_check_deg",
+            tach,
+            (0.0..=180.0).contains(&tach),
+            "in [0, 180] (0 = off)",
+        )?;
+        require(
+            "tach_check_tau_s",
+            tau,
+            tau > 0.0 && tau <= 60.0,
+            "in (0, 60] s",
+        )?;
         self.validation.validate()
     }
 }
@@ -349,37 +340,18 @@ mod tests {
     #[test]
     fn device_fault_inputs() {
         let mut s = Safety::new(SafetyConfig::default(), 0.002);
-        let o = s.apply(
-            6.0,
-            0.0,
-            0.0,
-            Some(&RawSample {
-                stall_detected: true,
-                ..raw()
-            }),
-        );
+        let with = |s: &mut Safety, set: fn(&mut RawSample)| {
+            let mut r = raw();
+            set(&mut r);
+            s.apply(6.0, 0.0, 0.0, Some(&r))
+        };
+        let o = with(&mut s, |r| r.stall_detected = true);
         assert_eq!((o.v, o.new_fault), (0.0, None));
         assert_eq!(s.stall_warnings(), 1);
-        let o = s.apply(
-            6.0,
-            0.0,
-            0.0,
-            Some(&RawSample {
-                stall_error: true,
-                ..raw()
-            }),
-        );
+        let o = with(&mut s, |r| r.stall_error = true);
         assert_eq!(o.new_fault, Some(Fault::StallError));
         let mut s = Safety::new(SafetyConfig::default(), 0.002);
-        let o = s.apply(
-            6.0,
-            0.0,
-            0.0,
-            Some(&RawSample {
-                amp_fault: true,
-                ..raw()
-            }),
-        );
+        let o = with(&mut s, |r| r.amp_fault = true);
         assert_eq!(o.new_fault, Some(Fault::AmplifierFault));
     }
 

@@ -32,6 +32,18 @@ fn quoted(keys: &[&str]) -> String {
         .join(", ")
 }
 
+/// `ok` (the caller's test of `v`), else the refusal of `key`: `must be {rule}, got {v}`.
+pub fn require(key: &str, v: f64, ok: bool, rule: &str) -> Result<(), KeyError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(KeyError::new(
+            key,
+            format!("must be {rule}, got {}", short(v)),
+        ))
+    }
+}
+
 /// `v` is finite, else the refusal of `key`.
 pub fn finite(key: &str, v: f64) -> Result<(), KeyError> {
     if v.is_finite() {
@@ -43,11 +55,7 @@ pub fn finite(key: &str, v: f64) -> Result<(), KeyError> {
 
 /// `v` is finite and > 0, else the refusal of `key` naming the value.
 pub fn positive(key: &str, v: f64) -> Result<(), KeyError> {
-    if v > 0.0 && v.is_finite() {
-        Ok(())
-    } else {
-        Err(KeyError::new(key, format!("must be > 0, got {}", short(v))))
-    }
+    require(key, v, v > 0.0 && v.is_finite(), "> 0")
 }
 
 /// `v` is finite and >= 0, else the refusal of `key` naming the value.

@@ -342,83 +342,66 @@ impl Signal {
     /// Finite numbers, positive periods and frequencies, `t1 > t0`: each variant names its
     /// keys by kind, and the checks run in that order (finite, positive, non-negative, end).
     pub fn validate(&self) -> Result<(), KeyError> {
-        let (finite, positive, non_negative, end): (Keys, Keys, Keys, Option<(f64, f64)>) =
-            match *self {
-                Signal::Constant { value } => (&[("value", value)], &[], &[], None),
-                Signal::Step {
-                    amplitude,
-                    t0,
-                    offset,
-                } => (
-                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
-                    &[],
-                    &[],
-                    None,
-                ),
-                Signal::Pulse {
-                    amplitude,
-                    t0,
-                    width_s: p,
-                    offset,
-                } => (
-                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
-                    &[("width_s", p)],
-                    &[],
-                    None,
-                ),
-                Signal::Square {
-                    amplitude,
-                    period_s: p,
-                    t0,
-                    offset,
-                }
-                | Signal::Sawtooth {
-                    amplitude,
-                    period_s: p,
-                    t0,
-                    offset,
-                } => (
-                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
-                    &[("period_s", p)],
-                    &[],
-                    None,
-                ),
-                Signal::Sine {
-                    amplitude,
-                    freq_hz,
-                    t0,
-                    offset,
-                } => (
-                    &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
-                    &[("freq_hz", freq_hz)],
-                    &[],
-                    None,
-                ),
-                Signal::Ramp {
-                    slope,
-                    t0,
-                    t1,
-                    offset,
-                } => (
-                    &[("slope", slope), ("t0", t0), ("offset", offset)],
-                    &[],
-                    &[],
-                    Some((t0, t1)),
-                ),
-                Signal::Chirp {
-                    amplitude,
-                    f0_hz,
-                    f1_hz,
-                    t0,
-                    t1,
-                    offset,
-                } => (
-                    &[("amplitude", amplitude), ("offset", offset), ("t0", t0)],
-                    &[],
-                    &[("f0_hz", f0_hz), ("f1_hz", f1_hz)],
-                    Some((t0, t1)),
-                ),
-            };
+        use Signal::*;
+        // Every signal's level and start are finite (the chirp's in its own order).
+        let finite: Keys = match *self {
+            Constant { value } => &[("value", value)],
+            Ramp {
+                slope, t0, offset, ..
+            } => &[("slope", slope), ("t0", t0), ("offset", offset)],
+            Chirp {
+                amplitude,
+                t0,
+                offset,
+                ..
+            } => &[("amplitude", amplitude), ("offset", offset), ("t0", t0)],
+            Step {
+                amplitude,
+                t0,
+                offset,
+            }
+            | Pulse {
+                amplitude,
+                t0,
+                offset,
+                ..
+            }
+            | Square {
+                amplitude,
+                t0,
+                offset,
+                ..
+            }
+            | Sawtooth {
+                amplitude,
+                t0,
+                offset,
+                ..
+            }
+            | Sine {
+                amplitude,
+                t0,
+                offset,
+                ..
+            } => &[("amplitude", amplitude), ("t0", t0), ("offset", offset)],
+        };
+        // Then its periods and frequencies, and the end of a ramp or sweep.
+        let (positive, non_negative, end): (Keys, Keys, _) = match *self {
+            Pulse { width_s, .. } => (&[("width_s", width_s)], &[], None),
+            Square { period_s, .. } | Sawtooth { period_s, .. } => {
+                (&[("period_s", period_s)], &[], None)
+            }
+            Sine { freq_hz, .. } => (&[("freq_hz", freq_hz)], &[], None),
+            Ramp { t0, t1, .. } => (&[], &[], Some((t0, t1))),
+            Chirp {
+                f0_hz,
+                f1_hz,
+                t0,
+                t1,
+                ..
+            } => (&[], &[("f0_hz", f0_hz), ("f1_hz", f1_hz)], Some((t0, t1))),
+            Constant { .. } | Step { .. } => (&[], &[], None),
+        };
         for &(k, v) in finite {
             settings::finite(k, v)?;
         }

@@ -3,6 +3,19 @@
 
 use serde::Serialize;
 
+/// `Display` of the named enums: their name in logs and the summary (`as_str`).
+macro_rules! display_as_str {
+    ($($t:ty),*) => {$(
+        impl std::fmt::Display for $t {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+    )*};
+}
+
+display_as_str!(Mode, Fault, Phase);
+
 /// Supervisor mode. The state machine is
 /// `Idle -> SwingUp -> Catch -> Balance -> (Fall -> SwingUp)`, plus `Track` (arm position
 /// control with the pendulum hanging) and the latched `Fault`.
@@ -74,12 +87,6 @@ impl Mode {
     }
 }
 
-impl std::fmt::Display for Mode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
 /// A latched safety fault. Only an explicit reset clears it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -131,12 +138,6 @@ impl Fault {
             Fault::StabiliserFailed => "stabiliser_failed",
             Fault::Stopped => "stopped",
         }
-    }
-}
-
-impl std::fmt::Display for Fault {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
     }
 }
 
@@ -237,12 +238,6 @@ impl Phase {
     /// Position in [`Phase::ALL`].
     pub fn index(self) -> usize {
         self as usize
-    }
-}
-
-impl std::fmt::Display for Phase {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
     }
 }
 

@@ -223,35 +223,15 @@ mod tests {
 
     #[test]
     fn bad_files_are_rejected_with_key() {
-        let tr = Trajectory {
-            t: vec![0.0, 0.0],
-            u: vec![1.0],
-            x: vec![],
-        };
-        assert!(tr
-            .validate("f.json")
-            .unwrap_err()
-            .to_string()
-            .contains("`t`"));
-        let tr = Trajectory {
-            t: vec![0.0, 0.1, 0.2, 0.3, 0.4],
-            u: vec![1.0],
-            x: vec![],
-        };
-        assert!(tr
-            .validate("f.json")
-            .unwrap_err()
-            .to_string()
-            .contains("`t`"));
-        let tr = Trajectory {
-            t: vec![0.0, 0.1],
-            u: vec![f64::NAN],
-            x: vec![],
-        };
-        assert!(tr
-            .validate("f.json")
-            .unwrap_err()
-            .to_string()
-            .contains("`u`"));
+        let cases = [
+            (vec![0.0, 0.0], vec![1.0], "`t`"),
+            (vec![0.0, 0.1, 0.2, 0.3, 0.4], vec![1.0], "`t`"),
+            (vec![0.0, 0.1], vec![f64::NAN], "`u`"),
+        ];
+        for (t, u, key) in cases {
+            let tr = Trajectory { t, u, x: vec![] };
+            let e = tr.validate("f.json").unwrap_err().to_string();
+            assert!(e.contains(key), "{e}");
+        }
     }
 }

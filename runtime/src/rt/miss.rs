@@ -155,35 +155,21 @@ mod tests {
 
     #[test]
     fn the_largest_phase_is_charged() {
-        let cases = [
-            (
-                timing(1_500_000, [5_000, 20_000, 30_000, 5_000, 600_000]),
-                Phase::Wake,
-            ),
-            (
-                timing(30_000, [5_000, 20_000, 30_000, 5_000, 1_800_000]),
-                Phase::Prepare,
-            ),
-            (
-                timing(30_000, [2_500_000, 20_000, 30_000, 5_000, 20_000]),
-                Phase::Read,
-            ),
-            (
-                timing(30_000, [5_000, 2_100_000, 30_000, 5_000, 20_000]),
-                Phase::Estimate,
-            ),
-            (
-                timing(30_000, [5_000, 20_000, 2_200_000, 5_000, 20_000]),
-                Phase::Decide,
-            ),
-            (
-                timing(30_000, [5_000, 20_000, 30_000, 2_300_000, 20_000]),
-                Phase::Write,
-            ),
-        ];
-        for (tm, p) in cases {
-            assert_eq!(attribute(&tm), p, "{tm:?}");
+        // Each phase in turn the longest: the wake-up 1.5 ms late, or another phase 2 ms.
+        for (i, &p) in Phase::ALL.iter().enumerate() {
+            let mut ph = [5_000, 20_000, 30_000, 5_000, 20_000];
+            let wake = if i == 0 { 1_500_000 } else { 30_000 };
+            if i > 0 {
+                ph[i - 1] = 2_000_000;
+            }
+            assert_eq!(attribute(&timing(wake, ph)), p, "{p}");
         }
+        // The module's examples: a late wake-up is the machine's even if the preparation then
+        // crosses the line; a 1.8 ms preparation after a 30 us wake-up is the controller's.
+        let late_wake = timing(1_500_000, [5_000, 20_000, 30_000, 5_000, 600_000]);
+        assert_eq!(attribute(&late_wake), Phase::Wake);
+        let long_prep = timing(30_000, [5_000, 20_000, 30_000, 5_000, 1_800_000]);
+        assert_eq!(attribute(&long_prep), Phase::Prepare);
         // A negative wake latency (clock granularity) never wins.
         assert_eq!(attribute(&timing(-5, [0, 0, 0, 0, 0])), Phase::Wake);
         assert_eq!(attribute(&timing(-5, [0, 1, 0, 0, 0])), Phase::Estimate);
