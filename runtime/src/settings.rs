@@ -1,13 +1,14 @@
-//! The refusal of a settings value, typed: one key's value ([`KeyError`], the shape
+//! The refusal of a settings table's values, typed: one key's value ([`KeyError`], the shape
 //! `key `vsat`: must be in (0, 15] V, got 16`), a rule over several keys, or a choice between
-//! two ways of giving a value. The reader that knows the table adds it (`[reference] ...`).
+//! two ways of giving a value ([`TableError`]). The reader that knows the table adds it
+//! (`[reference] ...`); the file-level error is `qube_plant::files::SettingsError`.
 
 pub use qube_plant::files::KeyError;
 use qube_plant::limits::short;
 
-/// A settings value (or a combination of values) refused.
+/// A settings table's value (or a combination of its values) refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum SettingsError {
+pub enum TableError {
     /// One key's value.
     #[error(transparent)]
     Key(#[from] KeyError),
@@ -84,7 +85,7 @@ mod tests {
             non_negative("f0_hz", f64::NAN).unwrap_err().to_string(),
             "key `f0_hz`: must be >= 0, got NaN"
         );
-        let e = SettingsError::Keys {
+        let e = TableError::Keys {
             keys: &["k_e", "acc_max"],
             problem: "must be > 0",
         };

@@ -3,7 +3,7 @@
 //! Each has a value and a time derivative (feed-forward for the arm-rate reference), both
 //! evaluated without allocation.
 
-use crate::settings::{self, KeyError, SettingsError};
+use crate::settings::{self, KeyError, TableError};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
@@ -38,9 +38,9 @@ pub struct Sines {
 
 impl Sines {
     /// Check the values (finite, positive frequencies and segment, one amplitude per frequency).
-    pub fn validate(&self) -> Result<(), SettingsError> {
+    pub fn validate(&self) -> Result<(), TableError> {
         if !(self.amplitude.is_finite() && self.offset.is_finite() && self.t0.is_finite()) {
-            return Err(SettingsError::Keys {
+            return Err(TableError::Keys {
                 keys: &["amplitude", "offset", "t0"],
                 problem: "must be finite",
             });
@@ -60,7 +60,7 @@ impl Sines {
             .into());
         }
         if self.amplitudes.is_some() == (self.amplitude != 0.0) {
-            return Err(SettingsError::OneOf(
+            return Err(TableError::OneOf(
                 "`amplitude` (nonzero)",
                 "`amplitudes`",
             ));

@@ -87,7 +87,7 @@
 //! and `B_r` between the design model and the simulated plant.
 
 use super::{sat, ControlInput, Controller, Outcome};
-use crate::settings::{KeyError, SettingsError};
+use crate::settings::{KeyError, TableError};
 use crate::types::alpha_up;
 use qube_plant::{Model, Params, State};
 use serde::{Deserialize, Serialize};
@@ -192,7 +192,7 @@ impl EnergySwingUpConfig {
     }
 
     /// All gains finite and non-negative, saturations positive.
-    pub fn validate(&self) -> Result<(), SettingsError> {
+    pub fn validate(&self) -> Result<(), TableError> {
         for (k, v) in [
             ("k_e", self.k_e),
             ("acc_max", self.acc_max),
@@ -214,7 +214,7 @@ impl EnergySwingUpConfig {
             }
         }
         if self.acc_max <= 0.0 || self.v_limit <= 0.0 || self.k_e <= 0.0 {
-            return Err(SettingsError::Keys {
+            return Err(TableError::Keys {
                 keys: &["k_e", "acc_max", "v_limit"],
                 problem: "must be > 0",
             });

@@ -9,7 +9,7 @@
 //! when there are none.
 
 use super::{ControlInput, Controller, Outcome};
-use crate::settings::{self, KeyError, SettingsError};
+use crate::settings::{self, KeyError, TableError};
 use crate::signal::Signal;
 pub use crate::signal::Sines;
 use qube_plant::State;
@@ -99,7 +99,7 @@ pub enum OpenLoopError {
     },
     /// The sine sweep's values.
     #[error("sines: {0}")]
-    Sines(SettingsError),
+    Sines(TableError),
 }
 
 /// The open-loop controller: `V(t)` from an [`OpenLoopSpec`], time measured from the start of
