@@ -1,9 +1,10 @@
 //! `qube-runtime`: the real-time loop that runs the QUBE-Servo 2 (or its simulator).
 //!
 //! * [`rt`]: the 500 Hz loop, one code path for real time (absolute deadlines on a dedicated
-//!   thread) and simulated time (as fast as possible, bit-identical), per-phase timing; a
-//!   post-write phase in each tick for the controllers' preparation of the next sample (the
-//!   MPC's real-time iteration).
+//!   thread) and simulated time (as fast as possible, bit-identical), per-phase timing; the
+//!   tick as named phases (read, validate, estimate, decide, guard, write, prepare, record),
+//!   the engine put together by [`rt::Engine::builder`]. The estimators are `qube-mpc`'s,
+//!   behind its one `estimators::Estimator` trait.
 //! * [`supervisor`]: the mode state machine (swing-up, catch, balance, fall, fault) with
 //!   fallback to the stabiliser.
 //! * [`control`]: the controllers (PID with IFB anti-windup, PP/LQR plain and integral,
@@ -15,6 +16,7 @@
 //! * [`telemetry`]: lock-free queue to an MCAP logger thread; the channels, the 3D scene.
 //! * [`live`]: the Foxglove WebSocket server of `qube run --live`: watch and steer the loop.
 //! * [`signal`]: references and disturbances.
+//! * [`settings`]: the typed refusal of a settings table's values, and the shared checks.
 //! * [`replan`]: the FHOCP re-planned online beside the loop (`[replan]`), handed to the MPC.
 
 #![warn(missing_docs)]
