@@ -679,9 +679,9 @@ impl Engine {
     /// benches.
     ///
     /// The tick is a sequence of named phases, each a method below: the live commands at the
-    /// tick boundary, then [`Engine::read`], [`Engine::validate`], [`Engine::estimate`],
-    /// [`Engine::decide`], [`Engine::guard`], [`Engine::write`] (the command the loop
-    /// writes) and [`Engine::record`]; the loop writes, [`Engine::after_write`] is the
+    /// tick boundary, then `Engine::read`, `Engine::validate`, `Engine::estimate`,
+    /// `Engine::decide`, `Engine::guard`, `Engine::write` (the command the loop
+    /// writes) and `Engine::record`; the loop writes, [`Engine::after_write`] is the
     /// `prepare` phase and [`Engine::finish_tick`] completes the record. The timed phases
     /// are those of [`Phase`]: `estimate` covers validate and estimate, `decide` the
     /// supervisor and its controller; guard and record are bookkeeping, counted in none.
