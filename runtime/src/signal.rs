@@ -60,10 +60,7 @@ impl Sines {
             .into());
         }
         if self.amplitudes.is_some() == (self.amplitude != 0.0) {
-            return Err(TableError::OneOf(
-                "`amplitude` (nonzero)",
-                "`amplitudes`",
-            ));
+            return Err(TableError::OneOf("`amplitude` (nonzero)", "`amplitudes`"));
         }
         if let Some(a) = &self.amplitudes {
             if a.len() != self.freqs_hz.len() {
