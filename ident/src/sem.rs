@@ -13,9 +13,13 @@
 //! `step_param_sens`). Parameters are worked in log units, `p = p_warm exp(z)`, so the steps
 //! are relative and the very different magnitudes (1e-5 to 1e-3) do not matter; the bounds
 //! become a box on `z`. The solver is a projected Levenberg-Marquardt (a bounded Gauss-Newton
-//! with a trust region expressed by the damping, Marquardt-scaled): the normal equations
-//! `J'J` and `J'r` are accumulated during the simulation itself, so no `N x n` Jacobian is
-//! stored.
+//! with a trust region expressed by the damping, Marquardt-scaled). The simulation fills the
+//! weighted residual Jacobian `J` (`2N x n`, a few MB), and each step is the least-squares
+//! solution of `[J; sqrt(lambda) D] dz = [-r; 0]` by Householder QR (faer), not of the normal
+//! equations `(J'J + lambda D^2) dz = -J'r`: forming `J'J` squares the condition number, and
+//! the log-unit columns of `Jp`, `Jtot` and `Ks` are close to collinear on a weakly exciting
+//! log. One QR of `[J r]` per Jacobian, then per damping a small QR of `[R; sqrt(lambda) D]`
+//! (MINPACK's arrangement).
 //!
 //! Defaults (chosen on units drawn +-25 % from the report, `tests/scenario/unseen_plants.rs`):
 //! the fit starts from the report's values and fits `Jp, Jtot, Br, Bp` *and* `Ks` (a unit's
@@ -33,8 +37,9 @@
 //! stiction (the arm sticks whenever the sawtooth is below the breakaway voltage) the fit is
 //! wrong. On such data use larger voltages, or cut the record to where the arm moves.
 //!
-//! Uncertainty: the Newey-West sandwich `H^-1 S H^-1` (`H = J'J`, `S` the residual gradients'
-//! covariance with `hac_lag` samples of autocorrelation), in physical units. Quantisation and
+//! Uncertainty: the Newey-West sandwich `H^-1 S H^-1` (`H = J'J = R'R`, `H^-1 = R^-1 R^-T` from
+//! the QR of `J`; `S` the residual gradients' covariance with `hac_lag` samples of
+//! autocorrelation), in physical units. Quantisation and
 //! model error make the residuals coloured, and the white-residual `sigma^2 (J'J)^-1` (still
 //! available as `hac_lag = 0`) held the truth in 95 of 240 cases on those units, the sandwich in
 //! 240 of 240. Each
@@ -42,6 +47,8 @@
 //! `SemResult::warnings`: the log does not excite it enough to identify it.
 
 use super::{nrmse, IdentError, Record};
+use faer::linalg::solvers::SolveLstsq;
+use faer::{Col, Mat, Par};
 use nalgebra::{DMatrix, DVector, Matrix4, Vector4};
 use qube_plant::integrate::{step_param_sens, step_sens};
 use qube_plant::{IdParam, Method, Model, Params, State};
@@ -261,15 +268,21 @@ fn initial_state(rec: &Record, init: InitialState) -> State {
     }
 }
 
-/// Evaluation of cost, gradient `J'r` and Gauss-Newton matrix `J'J` in log units.
+/// Evaluation of the cost and, with derivatives, the weighted residuals, their Jacobian and
+/// the gradient `J'r` in log units.
 struct Eval {
     cost: f64,
-    jtj: DMatrix<f64>,
-    jtr: DVector<f64>,
+    /// `2N x n`: row `2k` the alpha residual of sample `k`, row `2k + 1` its theta residual
+    /// (no rows without derivatives).
+    jac: Mat<f64>,
+    /// The weighted residuals in the rows' order.
+    res: Col<f64>,
+    /// `J'r`.
+    grad: DVector<f64>,
 }
 
-/// Simulates with sensitivities and accumulates the normal equations. `sens` is scratch
-/// (one `Vector4` per parameter), preallocated by the caller.
+/// Simulates, with sensitivities when `want_derivs`, filling the residual Jacobian. `sens` is
+/// scratch (one `Vector4` per parameter), preallocated by the caller.
 fn evaluate(
     rec: &Record,
     p: &Params,
@@ -277,7 +290,6 @@ fn evaluate(
     s: &SemSettings,
     want_derivs: bool,
     sens: &mut [Vector4<f64>],
-    mut rows: Option<&mut Vec<DVector<f64>>>,
 ) -> Eval {
     let m = Model::new(p);
     let ts = rec.ts();
@@ -290,8 +302,9 @@ fn evaluate(
     // dx_k/dx0 = A_{k-1} ... A_0, starting at the identity.
     let mut sx0 = Matrix4::<f64>::identity();
     let scale: Vec<f64> = s.params.iter().map(|q| q.get(p)).collect();
-    let mut jtj = DMatrix::zeros(np, np);
-    let mut jtr = DVector::zeros(np);
+    let nrows = if want_derivs { 2 * rec.len() } else { 0 };
+    let mut jac = Mat::<f64>::zeros(nrows, np);
+    let mut res = Col::<f64>::zeros(nrows);
     let mut cost = 0.0;
     let (wa, wt) = (s.w_alpha, s.w_theta);
     let mut ja = [0.0f64; 10];
@@ -313,14 +326,11 @@ fn evaluate(
                 }
             }
             for a in 0..np {
-                jtr[a] += ja[a] * ra + jt[a] * rt;
-                for b in a..np {
-                    jtj[(a, b)] += ja[a] * ja[b] + jt[a] * jt[b];
-                }
+                jac[(2 * k, a)] = ja[a];
+                jac[(2 * k + 1, a)] = jt[a];
             }
-            if let Some(rows) = rows.as_deref_mut() {
-                rows.push(DVector::from_fn(np, |a, _| ja[a] * ra + jt[a] * rt));
-            }
+            res[2 * k] = ra;
+            res[2 * k + 1] = rt;
         }
         if k + 1 == rec.len() {
             break;
@@ -344,12 +354,77 @@ fn evaluate(
             break;
         }
     }
-    for a in 0..np {
-        for b in 0..a {
-            jtj[(a, b)] = jtj[(b, a)];
+    let g = jac.transpose() * &res;
+    Eval {
+        cost,
+        grad: DVector::from_fn(np, |a, _| g[a]),
+        jac,
+        res,
+    }
+}
+
+/// The Levenberg-Marquardt step of one Jacobian for any damping, by QR (MINPACK's
+/// arrangement): `[J_F r] = Q [R c; 0 rho]` once, then per damping `lambda` the least-squares
+/// solution of `[R; sqrt(lambda) D_F] dz_F = [-c; 0]`, which is that of
+/// `[J_F; sqrt(lambda) D_F] dz_F = [-r; 0]` with a `2 n_F`-row QR instead of a `2N`-row one.
+/// `F` are the free parameters; the held ones get a zero step. `D` is Marquardt's scaling, the
+/// column norms of `J` (floored at `1e-6` of the largest, so that an unexcited parameter still
+/// gets a bounded step).
+struct LmStep {
+    free: Vec<usize>,
+    np: usize,
+    r: Mat<f64>,
+    c: Col<f64>,
+    d: Vec<f64>,
+}
+
+impl LmStep {
+    fn new(jac: &Mat<f64>, res: &Col<f64>, free: Vec<usize>) -> Self {
+        let (np, nf) = (jac.ncols(), free.len());
+        let mut a = Mat::<f64>::zeros(jac.nrows(), nf + 1);
+        for (c, &j) in free.iter().enumerate() {
+            a.col_mut(c).copy_from(jac.col(j));
+        }
+        a.col_mut(nf).copy_from(res);
+        let rr = a.qr().thin_R().to_owned();
+        let norms2: Vec<f64> = (0..np).map(|j| jac.col(j).squared_norm_l2()).collect();
+        let floor = 1e-12 * norms2.iter().copied().fold(0.0, f64::max).max(1e-300);
+        let d = free.iter().map(|&j| norms2[j].max(floor).sqrt()).collect();
+        Self {
+            np,
+            r: rr.get(..nf, ..nf).to_owned(),
+            c: rr.get(..nf, nf).to_owned(),
+            d,
+            free,
         }
     }
-    Eval { cost, jtj, jtr }
+
+    /// The step at damping `lambda`; `None` if it is not finite.
+    fn step(&self, lambda: f64) -> Option<DVector<f64>> {
+        let nf = self.free.len();
+        let mut dz = DVector::zeros(self.np);
+        if nf == 0 {
+            return Some(dz);
+        }
+        let mut b = Mat::<f64>::zeros(2 * nf, nf);
+        b.get_mut(..nf, ..).copy_from(&self.r);
+        let mut rhs = Mat::<f64>::zeros(2 * nf, 1);
+        for i in 0..nf {
+            b[(nf + i, i)] = lambda.sqrt() * self.d[i];
+            rhs[(i, 0)] = -self.c[i];
+        }
+        let x = b.qr().solve_lstsq(&rhs);
+        for (i, &j) in self.free.iter().enumerate() {
+            dz[j] = x[(i, 0)];
+        }
+        dz.iter().all(|v| v.is_finite()).then_some(dz)
+    }
+}
+
+/// `|J v|^2`.
+fn jac_norm2(jac: &Mat<f64>, v: &DVector<f64>) -> f64 {
+    let v = Col::<f64>::from_fn(v.len(), |i| v[i]);
+    (jac * &v).squared_norm_l2()
 }
 
 fn with_values(warm: &Params, s: &SemSettings, p0: &[f64], z: &DVector<f64>) -> Params {
@@ -424,7 +499,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
         z[c] = base_x0[c - npar];
     }
     let mut p = *warm;
-    let mut ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens, None);
+    let mut ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
     if !ev.cost.is_finite() {
         return Err(IdentError::NotFound(
             "the warm-start simulation diverges".into(),
@@ -438,29 +513,15 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
     'outer: for it in 0..s.max_iter {
         iterations = it + 1;
         // Active set: at a bound with the gradient pushing outwards, hold the parameter.
-        let free: Vec<bool> = (0..np)
-            .map(|j| {
-                !((z[j] <= zlo[j] + 1e-12 && ev.jtr[j] > 0.0)
-                    || (z[j] >= zhi[j] - 1e-12 && ev.jtr[j] < 0.0))
+        let free: Vec<usize> = (0..np)
+            .filter(|&j| {
+                !((z[j] <= zlo[j] + 1e-12 && ev.grad[j] > 0.0)
+                    || (z[j] >= zhi[j] - 1e-12 && ev.grad[j] < 0.0))
             })
             .collect();
+        let lm = LmStep::new(&ev.jac, &ev.res, free);
         loop {
-            let mut h = ev.jtj.clone();
-            let mut g = ev.jtr.clone();
-            for j in 0..np {
-                if free[j] {
-                    h[(j, j)] +=
-                        lambda * ev.jtj[(j, j)].max(1e-12 * ev.jtj.diagonal().max().max(1e-300));
-                } else {
-                    for i in 0..np {
-                        h[(i, j)] = 0.0;
-                        h[(j, i)] = 0.0;
-                    }
-                    h[(j, j)] = 1.0;
-                    g[j] = 0.0;
-                }
-            }
-            let Some(chol) = h.clone().cholesky() else {
+            let Some(dz) = lm.step(lambda) else {
                 lambda *= 10.0;
                 if lambda > 1e12 {
                     status = SemStatus::Stalled;
@@ -468,7 +529,6 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
                 }
                 continue;
             };
-            let dz = -chol.solve(&g);
             let mut zn = &z + &dz;
             for j in 0..np {
                 zn[j] = zn[j].clamp(zlo[j], zhi[j]);
@@ -482,11 +542,10 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
                 s,
                 false,
                 &mut sens,
-                None,
             )
             .cost;
             // Predicted decrease of the Gauss-Newton model along the projected step.
-            let pred = -(step.dot(&ev.jtr) + 0.5 * step.dot(&(&ev.jtj * &step)));
+            let pred = -(step.dot(&ev.grad) + 0.5 * jac_norm2(&ev.jac, &step));
             if cost_n.is_finite() && cost_n < ev.cost {
                 let rho = if pred > 0.0 {
                     (ev.cost - cost_n) / pred
@@ -504,7 +563,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
                 let rel = (ev.cost - cost_n) / ev.cost;
                 z = zn;
                 p = pn;
-                ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens, None);
+                ev = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
                 if rel < s.tol_cost || step.rows(0, npar).amax() < s.tol_step {
                     status = SemStatus::Converged;
                     break 'outer;
@@ -524,18 +583,9 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
     }
     // Covariance in log units (sandwich with the residuals' autocorrelation), then physical:
     // cov_p = diag(p) cov_z diag(p).
-    let mut rows = Vec::with_capacity(rec.len());
-    let evf = evaluate(
-        rec,
-        &p,
-        &x0_of(s, &base_x0, &z),
-        s,
-        true,
-        &mut sens,
-        Some(&mut rows),
-    );
+    let evf = evaluate(rec, &p, &x0_of(s, &base_x0, &z), s, true, &mut sens);
     let vals: Vec<f64> = (0..npar).map(|j| p0[j] * z[j].exp()).collect();
-    let cov_z = covariance(&evf.jtj, &rows, evf.cost, s);
+    let cov_z = covariance(&evf.jac, &evf.res, evf.cost, s);
     let mut cov = DMatrix::zeros(npar, npar);
     for a in 0..npar {
         for b in 0..npar {
@@ -583,46 +633,55 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
 /// `g_k` the gradient of sample `k`'s squared residuals: consistent when the residuals are
 /// correlated over up to `L` samples (quantisation of a slowly moving angle, unmodelled
 /// dynamics), where `sigma^2 H^-1` is too small. `L = 0`: `sigma^2 H^-1`, `sigma^2 = 2 cost /
-/// (N - n)`.
-fn covariance(
-    jtj: &DMatrix<f64>,
-    rows: &[DVector<f64>],
-    cost: f64,
-    s: &SemSettings,
-) -> DMatrix<f64> {
-    let np = jtj.nrows();
-    let Some(hinv) = inverse(jtj) else {
+/// (N - n)`. `H^-1 = R^-1 R^-T` from the QR of `J` (`J'J` is never formed).
+fn covariance(jac: &Mat<f64>, res: &Col<f64>, cost: f64, s: &SemSettings) -> DMatrix<f64> {
+    let np = jac.ncols();
+    let Some(hinv) = gauss_newton_inverse(jac) else {
         return DMatrix::from_element(np, np, f64::INFINITY);
     };
+    let n = jac.nrows() / 2;
+    let to_na = |m: &Mat<f64>| DMatrix::from_fn(np, np, |i, j| m[(i, j)]);
     if s.hac_lag == 0 {
-        let nres = rows.len() * (usize::from(s.w_alpha > 0.0) + usize::from(s.w_theta > 0.0));
+        let nres = n * (usize::from(s.w_alpha > 0.0) + usize::from(s.w_theta > 0.0));
         let sigma2 = 2.0 * cost / (nres.saturating_sub(np).max(1)) as f64;
-        return hinv * sigma2;
+        return to_na(&hinv) * sigma2;
     }
-    let n = rows.len();
-    let mut meat = DMatrix::<f64>::zeros(np, np);
+    // g_k' as the rows of G (N x n).
+    let g = Mat::<f64>::from_fn(n, np, |k, a| {
+        jac[(2 * k, a)] * res[2 * k] + jac[(2 * k + 1, a)] * res[2 * k + 1]
+    });
+    let mut meat = Mat::<f64>::zeros(np, np);
     for l in 0..=s.hac_lag.min(n.saturating_sub(1)) {
-        let w = 1.0 - l as f64 / (s.hac_lag + 1) as f64;
-        let mut c = DMatrix::<f64>::zeros(np, np);
-        for k in 0..n - l {
-            c.ger(1.0, &rows[k], &rows[k + l], 1.0);
-        }
+        let c = g.get(..n - l, ..).transpose() * g.get(l.., ..);
         if l == 0 {
             meat += c;
         } else {
-            meat += (&c + c.transpose()) * w;
+            let w = 1.0 - l as f64 / (s.hac_lag + 1) as f64;
+            meat += (&c + c.transpose()) * faer::Scale(w);
         }
     }
     // Small-sample correction as in `sigma^2 = 2 cost / (N - n)`.
     let dof = n as f64 / (n.saturating_sub(np).max(1)) as f64;
-    &hinv * meat * &hinv * dof
+    to_na(&(&hinv * &meat * &hinv)) * dof
 }
 
-/// Inverse of the small dense Gauss-Newton matrix; `None` when singular or not finite.
-fn inverse(m: &DMatrix<f64>) -> Option<DMatrix<f64>> {
-    m.clone()
-        .try_inverse()
-        .filter(|inv| inv.iter().all(|v| v.is_finite()))
+/// `(J'J)^-1 = R^-1 R^-T` from the QR of `J`; `None` when `J` is rank-deficient (or the
+/// inverse not finite).
+fn gauss_newton_inverse(jac: &Mat<f64>) -> Option<Mat<f64>> {
+    let np = jac.ncols();
+    if jac.nrows() < np {
+        return None;
+    }
+    let qr = jac.qr();
+    let r = qr.thin_R();
+    if (0..np).any(|i| r[(i, i)] == 0.0) {
+        return None;
+    }
+    let mut rinv = Mat::<f64>::identity(np, np);
+    faer::linalg::triangular_solve::solve_upper_triangular_in_place(r, rinv.as_mut(), Par::Seq);
+    let hinv = &rinv * rinv.transpose();
+    let finite = hinv.col_iter().all(|c| c.iter().all(|v| v.is_finite()));
+    finite.then_some(hinv)
 }
 
 /// The fit's caveats: weakly excited, at a bound, or nearly collinear parameters.
@@ -658,4 +717,84 @@ fn warnings(fitted: &[FittedParam], cov: &DMatrix<f64>, warn_rel_ci: f64) -> Vec
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A `2N x n` Jacobian with columns nearly collinear: column `j` is a smooth signal
+    /// plus `eps^j` times another, so `cond(J)` is about `eps^-(n-1)`.
+    fn ill_conditioned(rows: usize, n: usize, eps: f64) -> Mat<f64> {
+        Mat::from_fn(rows, n, |i, j| {
+            let t = i as f64 / rows as f64;
+            (3.0 * t).sin() + eps.powi(j as i32) * ((j + 2) as f64 * 7.0 * t).cos()
+        })
+    }
+
+    #[test]
+    fn qr_step_matches_the_normal_equations_on_a_well_conditioned_jacobian() {
+        let jac = ill_conditioned(400, 5, 0.5);
+        let res = Col::<f64>::from_fn(400, |i| ((i * 7919) % 13) as f64 / 13.0 - 0.5);
+        let lm = LmStep::new(&jac, &res, vec![0, 2, 3, 4]);
+        // The former path: (J_F'J_F + lambda D^2) dz_F = -J_F'r by Cholesky.
+        let lambda = 0.3;
+        let free = [0usize, 2, 3, 4];
+        let jn = DMatrix::from_fn(400, 4, |i, c| jac[(i, free[c])]);
+        let rn = DVector::from_fn(400, |i, _| res[i]);
+        let mut h = jn.transpose() * &jn;
+        let g = jn.transpose() * &rn;
+        let dmax = (0..5).map(|j| jac.col(j).squared_norm_l2()).fold(0.0, f64::max);
+        for c in 0..4 {
+            h[(c, c)] += lambda * h[(c, c)].max(1e-12 * dmax);
+        }
+        let want = -h.cholesky().unwrap().solve(&g);
+        let dz = lm.step(lambda).unwrap();
+        assert_eq!(dz[1], 0.0, "a held parameter does not move");
+        for (c, &j) in free.iter().enumerate() {
+            assert!(
+                (dz[j] - want[c]).abs() < 1e-12 * want.amax(),
+                "{j}: {} vs {}",
+                dz[j],
+                want[c]
+            );
+        }
+        // The covariance's inverse as nalgebra inverts J'J.
+        let jall = DMatrix::from_fn(400, 5, |i, j| jac[(i, j)]);
+        let hinv_na = (jall.transpose() * &jall).try_inverse().unwrap();
+        let hinv = gauss_newton_inverse(&jac).unwrap();
+        for i in 0..5 {
+            for j in 0..5 {
+                let (a, b) = (hinv[(i, j)], hinv_na[(i, j)]);
+                assert!((a - b).abs() < 1e-9 * hinv_na.amax(), "({i}, {j}): {a} vs {b}");
+            }
+        }
+    }
+
+    /// On a consistent system `J x = -r` with `cond(J)` near 1e7 the Gauss-Newton step is
+    /// `x` (closed form): QR finds it to about `cond * eps`, the normal equations (`cond^2`
+    /// near 1e14) lose most digits.
+    #[test]
+    fn qr_step_is_accurate_where_the_normal_equations_are_not() {
+        let (rows, n) = (2000, 4);
+        let jac = ill_conditioned(rows, n, 5e-3);
+        let x = [1.0, -2.0, 0.5, 3.0];
+        let res = Col::<f64>::from_fn(rows, |i| -(0..n).map(|j| jac[(i, j)] * x[j]).sum::<f64>());
+        let dz = LmStep::new(&jac, &res, (0..n).collect())
+            .step(1e-300)
+            .unwrap();
+        let qr_err = (0..n).map(|j| (dz[j] - x[j]).abs()).fold(0.0, f64::max);
+        assert!(qr_err < 1e-6, "QR step off by {qr_err:e}");
+        let jn = DMatrix::from_fn(rows, n, |i, j| jac[(i, j)]);
+        let rn = DVector::from_fn(rows, |i, _| res[i]);
+        let ne = (jn.transpose() * &jn)
+            .lu()
+            .solve(&(-(jn.transpose() * rn)))
+            .unwrap();
+        let ne_err = (0..n).map(|j| (ne[j] - x[j]).abs()).fold(0.0, f64::max);
+        assert!(
+            ne_err > 100.0 * qr_err,
+            "normal equations {ne_err:e} vs QR {qr_err:e}"
+        );
+    }
 }
