@@ -19,7 +19,7 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use qube_ocp::qp::{
-    examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
+    dense, examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
 };
 use std::hint::black_box;
 
@@ -83,6 +83,20 @@ fn clarabel(c: &mut Criterion) {
     bench_backend(c, "clarabel", |_| ClarabelSolver::default(), false);
 }
 
+/// The tests' dense KKT reference (equality constraints only, one LU of the whole KKT
+/// matrix: 2258 x 2258 at N = 250).
+fn dense_reference(c: &mut Criterion) {
+    let mut group = c.benchmark_group("qp/dense-kkt-reference");
+    group.sample_size(10);
+    for n in [50, 250] {
+        let qp = examples::pendulum_qp(n, 10);
+        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
+            b.iter(|| black_box(dense::solve_equality_only(black_box(&qp))))
+        });
+    }
+    group.finish();
+}
+
 #[cfg(feature = "osqp")]
 fn osqp(c: &mut Criterion) {
     use qube_ocp::qp::OsqpSolver;
@@ -93,5 +107,5 @@ fn osqp(c: &mut Criterion) {
 #[cfg(not(feature = "osqp"))]
 fn osqp(_: &mut Criterion) {}
 
-criterion_group!(benches, native, active_set, clarabel, osqp);
+criterion_group!(benches, native, active_set, clarabel, dense_reference, osqp);
 criterion_main!(benches);
