@@ -8,9 +8,9 @@
 //! `cargo run --release -p qube-campaign --example own_controller [RUNS]` (run from the
 //! repository root) prints the run's summary line and the campaign's success count.
 
-use qube_campaign::{self as campaign, Campaign};
-use qube_mpc::lqr::lqr;
-use qube_plant::lti::LinearPlant;
+use qube_campaign::{self as campaign, Campaign, HookError};
+use qube_mpc::lqr::{lqr, DesignError};
+use qube_plant::lti::{LinearPlant, NumericError};
 use qube_plant::State;
 use qube_runtime::control::{ControlInput, Controller, Outcome};
 use qube_runtime::runner::{run_engine_on, RunOptions};
@@ -26,11 +26,22 @@ struct MyBalance {
     k: [f64; 4],
 }
 
+/// Why the balance law cannot be designed for a plant.
+#[derive(Debug, thiserror::Error)]
+enum MyDesignError {
+    /// The upright linearisation failed.
+    #[error(transparent)]
+    Linearise(#[from] NumericError),
+    /// The Riccati equation has no stabilising solution.
+    #[error(transparent)]
+    Lqr(#[from] DesignError),
+}
+
 impl MyBalance {
-    fn design(p: &qube_plant::Params) -> Result<Self, String> {
+    fn design(p: &qube_plant::Params) -> Result<Self, MyDesignError> {
         // More weight on the arm angle than the report's 8.1.2 weights, a dearer voltage.
-        let plant = LinearPlant::upright(p).map_err(|e| e.to_string())?;
-        let g = lqr(&plant, &[8.0, 2.0, 0.5, 0.2], 2.0).map_err(|e| e.to_string())?;
+        let plant = LinearPlant::upright(p)?;
+        let g = lqr(&plant, &[8.0, 2.0, 0.5, 0.2], 2.0)?;
         Ok(MyBalance {
             k: [g.k[0], g.k[1], g.k[2], g.k[3]],
         })
@@ -50,12 +61,12 @@ impl Controller for MyBalance {
     }
 }
 
-fn put_mine(sf: &ScenarioFile, ctl: &mut Controllers) -> Result<(), String> {
+fn put_mine(sf: &ScenarioFile, ctl: &mut Controllers) -> Result<(), HookError> {
     ctl.balance = Some(Box::new(MyBalance::design(&sf.design)?));
     Ok(())
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+fn main() -> Result<(), HookError> {
     let runs: u64 = std::env::args().nth(1).map_or(Ok(8), |s| s.parse())?;
     let stop = AtomicBool::new(false);
 

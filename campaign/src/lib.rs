@@ -40,10 +40,10 @@ pub mod spec;
 
 pub use exec::{
     execute, execute_with, run_range, run_range_with, shard_range, Executed, InjectedFault,
-    RunOutcome, StackHook,
+    HookError, RunOutcome, StackHook,
 };
 pub use report::{
     aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, ClassStats, FaultClass,
-    Quantiles, ShardResult, TRANSIENT_TICKS,
+    Quantiles, ShardError, ShardResult, TRANSIENT_TICKS,
 };
 pub use spec::{run_rng, Campaign, CampaignError, CampaignSpec, Dist, FaultKind, RunPlan};

@@ -534,24 +534,78 @@ pub struct ShardResult {
     pub failures: Vec<Artefact>,
 }
 
+/// A shard result that cannot be read, written or merged.
+#[derive(Debug, thiserror::Error)]
+pub enum ShardError {
+    /// The file could not be read (or is not a regular file, or is too large).
+    #[error(transparent)]
+    Read(#[from] qube_plant::files::ReadError),
+    /// The file is not a shard result's JSON.
+    #[error("{}: not a shard result: {message}", file.display())]
+    Parse {
+        /// The shard result file.
+        file: PathBuf,
+        /// The JSON error.
+        message: String,
+    },
+    /// The directory of the file could not be created.
+    #[error("{}: cannot create the directory: {source}", dir.display())]
+    CreateDir {
+        /// The directory.
+        dir: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The shard result could not be encoded.
+    #[error(transparent)]
+    Encode(#[from] serde_json::Error),
+    /// The file could not be written.
+    #[error(transparent)]
+    Write(#[from] qube_plant::files::WriteError),
+    /// [`merge`] was given nothing.
+    #[error("merge: no shard results given")]
+    NoShards,
+    /// A shard of another campaign (or of another run count) than the first.
+    #[error("merge: shard {shard:?} of {file} (fingerprint {fingerprint}) is not from the same campaign as {first_file} ({first_fingerprint})")]
+    Foreign {
+        /// The shard's `[index, count]`.
+        shard: Option<[u64; 2]>,
+        /// Its campaign file.
+        file: String,
+        /// Its fingerprint.
+        fingerprint: String,
+        /// The first shard's campaign file.
+        first_file: String,
+        /// The first shard's fingerprint.
+        first_fingerprint: String,
+    },
+    /// A run in two shards.
+    #[error("merge: run {0} appears in two shards")]
+    Overlap(u64),
+}
+
 impl ShardResult {
     /// Read a shard result (JSON).
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let t = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)
-            .map_err(|e| e.to_string())?;
-        serde_json::from_str(&t).map_err(|e| format!("{}: not a shard result: {e}", path.display()))
+    pub fn load(path: &Path) -> Result<Self, ShardError> {
+        let t = qube_plant::files::read_text(path, qube_plant::files::JSON_LIMIT)?;
+        serde_json::from_str(&t).map_err(|e| ShardError::Parse {
+            file: path.to_path_buf(),
+            message: e.to_string(),
+        })
     }
 
     /// Write the shard result as JSON (the parent directory is created).
-    pub fn save(&self, path: &Path) -> Result<(), String> {
+    pub fn save(&self, path: &Path) -> Result<(), ShardError> {
         if let Some(d) = path.parent() {
             if !d.as_os_str().is_empty() {
-                std::fs::create_dir_all(d)
-                    .map_err(|e| format!("{}: cannot create the directory: {e}", d.display()))?;
+                std::fs::create_dir_all(d).map_err(|source| ShardError::CreateDir {
+                    dir: d.to_path_buf(),
+                    source,
+                })?;
             }
         }
-        let t = serde_json::to_string(self).map_err(|e| e.to_string())?;
-        qube_plant::files::write_file(path, t).map_err(|e| e.to_string())
+        let t = serde_json::to_string(self)?;
+        Ok(qube_plant::files::write_file(path, t)?)
     }
 }
 
@@ -576,22 +630,25 @@ pub fn missing_runs(shards: &[ShardResult], limit: usize) -> (u64, Vec<u64>) {
 
 /// The aggregate of the shards of one campaign: checks they share the fingerprint, cover
 /// every run once, then aggregates as one unsharded run would (identical result).
-pub fn merge(shards: &[ShardResult]) -> Result<Aggregate, String> {
-    let first = shards.first().ok_or("merge: no shard results given")?;
+pub fn merge(shards: &[ShardResult]) -> Result<Aggregate, ShardError> {
+    let first = shards.first().ok_or(ShardError::NoShards)?;
     let mut outs = Vec::new();
     let mut seen = std::collections::BTreeSet::new();
     let mut wall = 0.0;
     let mut failures = Vec::new();
     for s in shards {
         if s.fingerprint != first.fingerprint || s.runs_total != first.runs_total {
-            return Err(format!(
-                "merge: shard {:?} of {} (fingerprint {}) is not from the same campaign as {} ({})",
-                s.shard, s.campaign_file, s.fingerprint, first.campaign_file, first.fingerprint
-            ));
+            return Err(ShardError::Foreign {
+                shard: s.shard,
+                file: s.campaign_file.clone(),
+                fingerprint: s.fingerprint.clone(),
+                first_file: first.campaign_file.clone(),
+                first_fingerprint: first.fingerprint.clone(),
+            });
         }
         for o in &s.outcomes {
             if !seen.insert(o.index) {
-                return Err(format!("merge: run {} appears in two shards", o.index));
+                return Err(ShardError::Overlap(o.index));
             }
         }
         outs.extend(s.outcomes.iter().cloned());

@@ -31,6 +31,48 @@ impl Experiment {
     }
 }
 
+/// Why a log's bytes or a CSV text hold no experiment.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    /// The MCAP bytes cannot be read.
+    #[error(transparent)]
+    Scan(#[from] qube_plant::log::ScanError),
+    /// The log is damaged before its first sample (the damage).
+    #[error("damaged MCAP log before any sample ({0})")]
+    DamagedBeforeSample(String),
+    /// The log has no messages on a topic the experiment needs.
+    #[error("no {0} messages")]
+    NoMessages(&'static str),
+    /// The CSV text has no header.
+    #[error("empty CSV")]
+    EmptyCsv,
+    /// The CSV header lacks a column (with its article: "a `t`").
+    #[error("CSV needs {0} column")]
+    MissingColumn(&'static str),
+    /// A data row (from 1) has a field that is no number.
+    #[error("data row {0}: not a number")]
+    NotANumber(usize),
+    /// A data row (from 1) is shorter than the header.
+    #[error("data row {0}: missing column")]
+    MissingValue(usize),
+    /// The CSV text has a header only.
+    #[error("no data rows")]
+    NoRows,
+    /// A data row (from 1) has a NaN or infinity.
+    #[error("data row {0}: not a finite number")]
+    NotFinite(usize),
+    /// A data row's time does not follow the previous row's.
+    #[error("data row {row}: t = {t} s does not follow t = {prev} s (time must increase)")]
+    TimeNotIncreasing {
+        /// The row (from 1).
+        row: usize,
+        /// Its time \[s\].
+        t: f64,
+        /// The previous row's time \[s\].
+        prev: f64,
+    },
+}
+
 /// Read an `.mcap` or `.csv` file by its extension.
 pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
     let ext = path
@@ -65,22 +107,22 @@ pub fn read_experiment(path: &Path) -> Result<Experiment, IdentError> {
 }
 
 /// An MCAP log's bytes through the one log reader ([`qube_plant::log::decode`]).
-pub fn read_mcap(bytes: &[u8]) -> Result<Experiment, String> {
-    from_log(qube_plant::log::decode(bytes).map_err(|e| e.to_string())?)
+pub fn read_mcap(bytes: &[u8]) -> Result<Experiment, ExperimentError> {
+    from_log(qube_plant::log::decode(bytes)?)
 }
 
 /// The experiment in a decoded log.
-fn from_log(d: qube_plant::log::LogData) -> Result<Experiment, String> {
+fn from_log(d: qube_plant::log::LogData) -> Result<Experiment, ExperimentError> {
     if let Some(damage) = &d.end.damage {
         if d.measurements == 0 {
-            return Err(format!("damaged MCAP log before any sample ({damage})"));
+            return Err(ExperimentError::DamagedBeforeSample(damage.to_string()));
         }
     }
     if d.measurements == 0 {
-        return Err(format!("no {} messages", topic::MEASUREMENT));
+        return Err(ExperimentError::NoMessages(topic::MEASUREMENT));
     }
     if d.commands == 0 {
-        return Err(format!("no {} messages", topic::COMMAND));
+        return Err(ExperimentError::NoMessages(topic::COMMAND));
     }
     let theta_ref = d.theta_ref_complete.then_some(d.theta_ref);
     Ok(Experiment {
@@ -96,31 +138,28 @@ fn from_log(d: qube_plant::log::LogData) -> Result<Experiment, String> {
 }
 
 /// Parse CSV text with a header row.
-pub fn read_csv(text: &str) -> Result<Experiment, String> {
+pub fn read_csv(text: &str) -> Result<Experiment, ExperimentError> {
+    use ExperimentError as E;
     let mut lines = text
         .lines()
         .filter(|l| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let header = lines.next().ok_or("empty CSV")?;
+    let header = lines.next().ok_or(E::EmptyCsv)?;
     let cols: Vec<String> = header
         .split(',')
         .map(|c| c.trim().to_ascii_lowercase())
         .collect();
     let find = |names: &[&str]| cols.iter().position(|c| names.contains(&c.as_str()));
-    let it = find(&["t", "time"]).ok_or("CSV needs a `t` column")?;
-    let iv = find(&["v", "v_applied", "voltage"]).ok_or("CSV needs a `V` column")?;
-    let ith = find(&["theta"]).ok_or("CSV needs a `theta` column")?;
-    let ial = find(&["alpha"]).ok_or("CSV needs an `alpha` column")?;
+    let it = find(&["t", "time"]).ok_or(E::MissingColumn("a `t`"))?;
+    let iv = find(&["v", "v_applied", "voltage"]).ok_or(E::MissingColumn("a `V`"))?;
+    let ith = find(&["theta"]).ok_or(E::MissingColumn("a `theta`"))?;
+    let ial = find(&["alpha"]).ok_or(E::MissingColumn("an `alpha`"))?;
     let ir = find(&["theta_ref"]);
     let mut e = Experiment::default();
     let mut r = vec![];
     for (ln, line) in lines.enumerate() {
         let vals: Result<Vec<f64>, _> = line.split(',').map(|c| c.trim().parse::<f64>()).collect();
-        let vals = vals.map_err(|_| format!("data row {}: not a number", ln + 1))?;
-        let get = |i: usize| {
-            vals.get(i)
-                .copied()
-                .ok_or_else(|| format!("data row {}: missing column", ln + 1))
-        };
+        let vals = vals.map_err(|_| E::NotANumber(ln + 1))?;
+        let get = |i: usize| vals.get(i).copied().ok_or(E::MissingValue(ln + 1));
         e.record.t.push(get(it)?);
         e.record.v.push(get(iv)?);
         e.record.theta.push(get(ith)?);
@@ -133,19 +172,18 @@ pub fn read_csv(text: &str) -> Result<Experiment, String> {
         e.theta_ref = Some(r);
     }
     if e.record.t.is_empty() {
-        return Err("no data rows".into());
+        return Err(E::NoRows);
     }
     let rows = [&e.record.t, &e.record.v, &e.record.theta, &e.record.alpha];
     if let Some(k) = (0..e.record.t.len()).find(|&k| rows.iter().any(|c| !c[k].is_finite())) {
-        return Err(format!("data row {}: not a finite number", k + 1));
+        return Err(E::NotFinite(k + 1));
     }
     if let Some(k) = e.record.t.windows(2).position(|w| !(w[1] > w[0])) {
-        return Err(format!(
-            "data row {}: t = {} s does not follow t = {} s (time must increase)",
-            k + 2,
-            e.record.t[k + 1],
-            e.record.t[k]
-        ));
+        return Err(E::TimeNotIncreasing {
+            row: k + 2,
+            t: e.record.t[k + 1],
+            prev: e.record.t[k],
+        });
     }
     Ok(e)
 }
@@ -185,12 +223,15 @@ mod tests {
         let e = read_csv(&to_csv(&rec, Some(&[0.5, 0.5]))).unwrap();
         assert_eq!(e.record, rec);
         assert_eq!(e.theta_ref, Some(vec![0.5, 0.5]));
-        assert!(read_csv("t,V,theta\n0,1,2\n")
-            .unwrap_err()
-            .contains("alpha"));
-        assert!(read_csv("t,V,theta,alpha\n0,x,2,3\n")
-            .unwrap_err()
-            .contains("row 1"));
+        let e = read_csv("t,V,theta\n0,1,2\n").unwrap_err();
+        assert_eq!(e.to_string(), "CSV needs an `alpha` column");
+        let e = read_csv("t,V,theta,alpha\n0,x,2,3\n").unwrap_err();
+        assert_eq!(e.to_string(), "data row 1: not a number");
+        let e = read_csv("t,V,theta,alpha\n0,1,2,3\n0,1,2,3\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "data row 2: t = 0 s does not follow t = 0 s (time must increase)"
+        );
     }
 
     #[test]

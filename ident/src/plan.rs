@@ -89,7 +89,7 @@ impl PlanLimits {
     }
 
     /// Check the limits (finite, positive; the message names the key).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), PlanError> {
         for (k, v) in [
             ("v_sine", self.v_sine),
             ("v_chirp", self.v_chirp),
@@ -97,11 +97,27 @@ impl PlanLimits {
             ("theta_max", self.theta_max),
         ] {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(format!("{k} must be > 0, got {v}"));
+                return Err(PlanError::Limit { key: k, value: v });
             }
         }
         Ok(())
     }
+}
+
+/// Why no experiment can be planned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    /// A limit is not a finite positive number.
+    #[error("{key} must be > 0, got {value}")]
+    Limit {
+        /// The limit's key.
+        key: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// The parameters have no lightly damped pendulum mode to place the sine on.
+    #[error("the parameters have no lightly damped pendulum mode")]
+    NoPendulumMode,
 }
 
 /// The next experiment, placed on the unit.
@@ -132,9 +148,9 @@ pub struct ExperimentPlan {
 const CHIRP_BAND: (f64, f64) = (0.7 / 2.487705, 4.0 / 2.487705);
 
 /// Place the next experiment on the unit `p` (typically the SEM result of a first log).
-pub fn plan(p: &Params, lim: &PlanLimits) -> Result<ExperimentPlan, String> {
+pub fn plan(p: &Params, lim: &PlanLimits) -> Result<ExperimentPlan, PlanError> {
     lim.validate()?;
-    let r = resonances(p).ok_or("the parameters have no lightly damped pendulum mode")?;
+    let r = resonances(p).ok_or(PlanError::NoPendulumMode)?;
     let w = r.pendulum.omega_d;
     let lin = LinearModel::down(&Model::new(p));
     let (ga, gt) = (

@@ -20,5 +20,5 @@ pub mod params;
 pub mod sim;
 
 pub use integrate::{Method, StepSens};
-pub use model::{IdParam, Model, State};
+pub use model::{IdParam, Model, State, UnknownParam};
 pub use params::{Params, ParamsError};

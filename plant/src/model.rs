@@ -90,15 +90,18 @@ impl IdParam {
     }
 }
 
+/// A name that is no [`IdParam`] key.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown parameter `{0}` (expected one of Jp, Jtot, Br, Bp, Ks, Km)")]
+pub struct UnknownParam(pub String);
+
 impl std::str::FromStr for IdParam {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownParam;
+    fn from_str(s: &str) -> Result<Self, UnknownParam> {
         IdParam::ALL
             .into_iter()
             .find(|p| p.key().eq_ignore_ascii_case(s))
-            .ok_or_else(|| {
-                format!("unknown parameter `{s}` (expected one of Jp, Jtot, Br, Bp, Ks, Km)")
-            })
+            .ok_or_else(|| UnknownParam(s.to_string()))
     }
 }
 

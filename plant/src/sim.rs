@@ -223,24 +223,33 @@ impl Push {
         }
     }
 
-    fn check(&self) -> Result<(), String> {
+    /// Check the push (start, duration and torque in range).
+    pub fn check(&self) -> Result<(), PushError> {
         if !(self.t_s >= 0.0 && self.t_s.is_finite()) {
-            return Err(format!("t_s must be finite and >= 0, got {}", self.t_s));
+            return Err(PushError::Start(self.t_s));
         }
         if !(self.duration_s > 0.0 && self.duration_s <= 1.0) {
-            return Err(format!(
-                "duration_s must be in (0, 1], got {}",
-                self.duration_s
-            ));
+            return Err(PushError::Duration(self.duration_s));
         }
         if self.torque_nm.is_nan() || self.torque_nm.abs() > 1.0 {
-            return Err(format!(
-                "torque_nm must be in [-1, 1] N m, got {}",
-                self.torque_nm
-            ));
+            return Err(PushError::Torque(self.torque_nm));
         }
         Ok(())
     }
+}
+
+/// What is wrong with a [`Push`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PushError {
+    /// The start time \[s\] is negative or not finite.
+    #[error("t_s must be finite and >= 0, got {0}")]
+    Start(f64),
+    /// The duration \[s\] is outside (0, 1].
+    #[error("duration_s must be in (0, 1], got {0}")]
+    Duration(f64),
+    /// The torque \[N m\] is outside [-1, 1] (or NaN).
+    #[error("torque_nm must be in [-1, 1] N m, got {0}")]
+    Torque(f64),
 }
 
 /// Which link of the rig is immobilised (the held link keeps its initial angle from `x0`,

@@ -792,19 +792,19 @@ fn campaign(
         check_controller(py, o, slot)?;
     }
     let errors = ErrorSlot::default();
-    let hook = |_: &ScenarioFile, ctl: &mut Controllers| -> Result<(), String> {
+    let hook = |_: &ScenarioFile, ctl: &mut Controllers| -> Result<(), qcampaign::HookError> {
         match &controller {
             None => Ok(()),
             Some(o) => {
                 let obj = Python::with_gil(|py| o.clone_ref(py));
-                install(
+                Ok(install(
                     ctl,
                     slot,
                     PyController {
                         obj,
                         errors: errors.clone(),
                     },
-                )
+                )?)
             }
         }
     };

@@ -87,8 +87,9 @@ pub fn run(a: CampaignArgs) -> Result<(), Failure> {
             .iter()
             .map(|f| ShardResult::load(f))
             .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| Failure::new(Code::BadInput, e))?;
-        let agg = campaign::merge(&shards).map_err(|e| Failure::new(Code::BadInput, e))?;
+            .map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
+        let agg = campaign::merge(&shards)
+            .map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
         let (missing, first) = campaign::report::missing_runs(&shards, 5);
         if missing > 0 {
             return Err(Failure::new(
@@ -190,7 +191,7 @@ fn run_campaign(a: CampaignArgs) -> Result<(), Failure> {
         Some((i, n)) => format!("shard_{i}_of_{n}.json"),
         None => "result.json".to_string(),
     };
-    sr.save(&out.join(name))?;
+    sr.save(&out.join(name)).map_err(|e| e.to_string())?;
     if shard.is_none() {
         let t = serde_json::to_string_pretty(&agg).map_err(|e| e.to_string())?;
         let p = out.join("aggregate.json");

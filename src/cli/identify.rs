@@ -460,7 +460,8 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
             let params = fit
                 .iter()
                 .map(|s| s.trim().parse::<IdParam>())
-                .collect::<Result<Vec<_>, _>>()?;
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| e.to_string())?;
             let s = SemSettings {
                 params,
                 bound_factors: (lower, upper),
@@ -516,7 +517,8 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
             for w in &r.warnings {
                 eprintln!("warning: {w}");
             }
-            let plan = qube_ident::plan::plan(&r.params, &qube_ident::plan::PlanLimits::shipped())?;
+            let plan = qube_ident::plan::plan(&r.params, &qube_ident::plan::PlanLimits::shipped())
+                .map_err(|e| e.to_string())?;
             let kind = match kind {
                 PlanKindArg::SineSawtooth => qube_ident::plan::PlanKind::SineSawtooth,
                 PlanKindArg::Chirp => qube_ident::plan::PlanKind::Chirp,

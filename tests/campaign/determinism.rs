@@ -147,9 +147,9 @@ fn merge_of_two_shards_equals_unsharded() {
     assert_eq!(merged.wall_s, 2.0);
     // A shard twice is refused.
     let dup = vec![loaded[0].clone(), loaded[0].clone()];
-    assert!(campaign::merge(&dup)
-        .unwrap_err()
-        .contains("appears in two shards"));
+    let e = campaign::merge(&dup).unwrap_err();
+    assert!(matches!(e, campaign::ShardError::Overlap(_)), "{e:?}");
+    assert!(e.to_string().contains("appears in two shards"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 

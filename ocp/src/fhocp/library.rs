@@ -186,7 +186,8 @@ impl PlanLibrary {
 
     /// Add a solved trajectory (its nodes and inputs; its grid must be the library's).
     pub fn push(&mut self, tr: &Trajectory) -> Result<(), LibraryError> {
-        tr.check().map_err(LibraryError::Invalid)?;
+        tr.check()
+            .map_err(|e| LibraryError::Invalid(e.to_string()))?;
         if (tr.dt - self.dt).abs() > 1e-9 * self.dt {
             return Err(LibraryError::Invalid(format!(
                 "plan interval {} s differs from the library's {} s",

@@ -73,7 +73,7 @@ pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights, REPO
 pub use replan::{
     ReplanError, ReplanOutcome, ReplanSettings, ReplanStatus, Replanner, Request, Start, StartUsed,
 };
-pub use trajectory::{Resim, Trajectory, TrajectoryError};
+pub use trajectory::{Resim, Trajectory, TrajectoryError, TrajectoryProblem};
 
 use crate::nlp::{IterLog, MsOcp, Sqp, SqpError, SqpSettings, SqpStatus};
 use crate::qp::QpSolver;
@@ -149,7 +149,7 @@ pub fn initial_guess(problem: &Problem, init: &Init) -> Result<(Vec<State>, Vec<
             (x, vec![0.0; n])
         }
         Init::Trajectory(tr) => {
-            tr.check().map_err(FhocpError::Guess)?;
+            tr.check().map_err(|e| FhocpError::Guess(e.to_string()))?;
             if tr.u.len() == n && (tr.dt - problem.dt()).abs() <= 1e-12 * problem.dt() {
                 (
                     tr.x.iter().map(|v| Vector4::from(*v)).collect(),

@@ -63,6 +63,50 @@ pub enum TrajectoryError {
     },
 }
 
+/// What is inconsistent in a trajectory's arrays ([`Trajectory::check`]; the `problem` of
+/// [`TrajectoryError::Invalid`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TrajectoryProblem {
+    /// No intervals (`u` is empty).
+    #[error("no intervals")]
+    NoIntervals,
+    /// The node arrays' lengths do not fit (`N` inputs need `N + 1` times and states).
+    #[error("{inputs} inputs but {times} times and {states} states")]
+    Lengths {
+        /// Inputs `u`.
+        inputs: usize,
+        /// Times `t`.
+        times: usize,
+        /// States `x`.
+        states: usize,
+    },
+    /// The node time step is not positive \[s\].
+    #[error("time step dt = {0:e} s is not positive")]
+    TimeStep(f64),
+    /// A node time is off the `k dt` grid.
+    #[error("t[{k}] = {t:e} s, expected k dt = {want:e} s (times must run forward on the dt grid)")]
+    OffGrid {
+        /// The node.
+        k: usize,
+        /// Its time \[s\].
+        t: f64,
+        /// `k dt` \[s\].
+        want: f64,
+    },
+    /// A NaN or infinity in `u` or `x`.
+    #[error("non-finite values in u or x")]
+    NonFiniteNodes,
+    /// The re-simulation's time step is not positive.
+    #[error("non-positive resim time step")]
+    ResimTimeStep,
+    /// The re-simulation's arrays' lengths do not fit.
+    #[error("resim arrays have inconsistent lengths")]
+    ResimLengths,
+    /// A NaN or infinity in the re-simulation.
+    #[error("non-finite values in resim")]
+    NonFiniteResim,
+}
+
 /// The re-simulation on the substep grid.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -243,38 +287,35 @@ impl Trajectory {
             ))
         })?;
         if tr.resim.x.is_empty() && tr.resim.u.is_empty() && tr.resim.t.is_empty() {
-            tr.check_nodes().map_err(invalid)?;
+            tr.check_nodes().map_err(|e| invalid(e.to_string()))?;
             tr.resim = super::resimulate(&tr.problem.ocp(&tr.params), &tr.u);
         }
-        tr.check().map_err(invalid)?;
+        tr.check().map_err(|e| invalid(e.to_string()))?;
         Ok(self)
     }
 
     /// The node arrays alone (sizes, time running forward on the `dt` grid, finite values).
-    fn check_nodes(&self) -> Result<(), String> {
+    fn check_nodes(&self) -> Result<(), TrajectoryProblem> {
         let n = self.u.len();
         if n == 0 {
-            return Err("no intervals".into());
+            return Err(TrajectoryProblem::NoIntervals);
         }
         if self.t.len() != n + 1 || self.x.len() != n + 1 {
-            return Err(format!(
-                "{} inputs but {} times and {} states",
-                n,
-                self.t.len(),
-                self.x.len()
-            ));
+            return Err(TrajectoryProblem::Lengths {
+                inputs: n,
+                times: self.t.len(),
+                states: self.x.len(),
+            });
         }
         if !(self.dt.is_finite() && self.dt > 0.0) {
-            return Err(format!("time step dt = {:e} s is not positive", self.dt));
+            return Err(TrajectoryProblem::TimeStep(self.dt));
         }
         // t[k] = k dt to rounding: reversed, shuffled or unevenly spaced times are refused
         // (voltage_at indexes u by t / dt).
         for (k, &t) in self.t.iter().enumerate() {
             let want = k as f64 * self.dt;
             if !t.is_finite() || (t - want).abs() > 1e-6 * self.dt.max(want.abs()) {
-                return Err(format!(
-                    "t[{k}] = {t:e} s, expected k dt = {want:e} s (times must run forward on the dt grid)"
-                ));
+                return Err(TrajectoryProblem::OffGrid { k, t, want });
             }
         }
         let finite = self
@@ -283,23 +324,23 @@ impl Trajectory {
             .chain(self.x.iter().flatten())
             .all(|v| v.is_finite());
         if !finite {
-            return Err("non-finite values in u or x".into());
+            return Err(TrajectoryProblem::NonFiniteNodes);
         }
         Ok(())
     }
 
     /// Consistency of the array sizes and values.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), TrajectoryProblem> {
         self.check_nodes()?;
         if !(self.resim.dt.is_finite() && self.resim.dt > 0.0) {
-            return Err("non-positive resim time step".into());
+            return Err(TrajectoryProblem::ResimTimeStep);
         }
         if self.resim.x.len() != self.resim.u.len() + 1 || self.resim.t.len() != self.resim.x.len()
         {
-            return Err("resim arrays have inconsistent lengths".into());
+            return Err(TrajectoryProblem::ResimLengths);
         }
         if !self.resim.x.iter().flatten().all(|v| v.is_finite()) {
-            return Err("non-finite values in resim".into());
+            return Err(TrajectoryProblem::NonFiniteResim);
         }
         Ok(())
     }

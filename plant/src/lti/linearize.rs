@@ -39,15 +39,18 @@ impl Equilibrium {
     }
 }
 
+/// A name that is no [`Equilibrium`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown equilibrium `{0}` (expected `down` or `up`)")]
+pub struct UnknownEquilibrium(pub String);
+
 impl std::str::FromStr for Equilibrium {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownEquilibrium;
+    fn from_str(s: &str) -> Result<Self, UnknownEquilibrium> {
         match s.to_ascii_lowercase().as_str() {
             "down" => Ok(Equilibrium::Down),
             "up" => Ok(Equilibrium::Up),
-            _ => Err(format!(
-                "unknown equilibrium `{s}` (expected `down` or `up`)"
-            )),
+            _ => Err(UnknownEquilibrium(s.to_string())),
         }
     }
 }
