@@ -47,15 +47,18 @@ fn bench_fhocp(c: &mut Criterion) {
 
     // A mid-solve iterate: 20 SQP iterations on the full horizon from the ramp.
     let (x0, u0) = initial_guess(&p, &Init::Ramp).unwrap();
-    let mut sqp = Sqp::new(
-        ocp.clone(),
-        SqpSettings {
-            max_iter: 20,
-            ..SqpSettings::default()
-        },
-        NativeWithFallback::new(p.intervals),
-    )
-    .unwrap();
+    let sqp_with = |max_iter| {
+        Sqp::new(
+            ocp.clone(),
+            SqpSettings {
+                max_iter,
+                ..SqpSettings::default()
+            },
+            NativeWithFallback::new(p.intervals),
+        )
+        .unwrap()
+    };
+    let mut sqp = sqp_with(20);
     sqp.set_guess(&x0, &u0, None).unwrap();
     sqp.solve(|_| {});
     let (xm, um, lm) = (sqp.x().to_vec(), sqp.u().to_vec(), sqp.lam().to_vec());
@@ -71,15 +74,7 @@ fn bench_fhocp(c: &mut Criterion) {
     c.bench_function("fhocp_iter_qp_riccati_ipm_n250", |b| {
         b.iter(|| ipm.solve(black_box(&qp), None, &mut sol))
     });
-    let mut one = Sqp::new(
-        ocp.clone(),
-        SqpSettings {
-            max_iter: 1,
-            ..SqpSettings::default()
-        },
-        NativeWithFallback::new(p.intervals),
-    )
-    .unwrap();
+    let mut one = sqp_with(1);
     c.bench_function("fhocp_one_sqp_iteration_n250", |b| {
         b.iter(|| {
             one.set_guess(&xm, &um, Some(&lm)).unwrap();

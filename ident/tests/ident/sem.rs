@@ -104,16 +104,9 @@ fn sem_is_exact_on_its_own_model_and_confidence_covers_truth() {
         rec.alpha.push(x[1]);
         x = qube_plant::integrate::step(&m, Method::Rk2, &x, v, 2e-3);
     }
-    let s = SemSettings {
-        params: vec![
-            IdParam::Jp,
-            IdParam::Jtot,
-            IdParam::Br,
-            IdParam::Bp,
-            IdParam::Ks,
-        ],
-        ..Default::default()
-    };
+    // The default fit: Jp, Jtot, Br, Bp and Ks.
+    let s = SemSettings::default();
+    assert_eq!(s.params.len(), 5);
     let res = sem(&rec, &Params::default(), &s).unwrap();
     for f in &res.fitted {
         let t = f.param.get(&p_true);

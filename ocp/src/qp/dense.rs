@@ -1,7 +1,6 @@
 //! A dense reference solver for tests: the KKT system of the OCP-QP with its equality
-//! constraints only (bounds and soft bounds ignored), solved by faer's partially pivoted LU
-//! (blocked, a few times faster than nalgebra's unblocked LU at N = 250, where the KKT matrix
-//! is 2258 x 2258; figures in `docs/benchmarks.md`).
+//! constraints only (bounds and soft bounds ignored), solved by faer's partially pivoted
+//! (blocked) LU: the KKT matrix is 2258 x 2258 at N = 250.
 //!
 //! Independent of every backend's code path (no Riccati recursion, no sparse form), it gives
 //! the closed-form solution of an unconstrained LQ problem, and of any QP whose bounds are
@@ -116,14 +115,21 @@ mod tests {
         let z = k.partial_piv_lu().solve(&rhs);
         let res = &k * &z - &rhs;
         let scale = rhs.norm_max().max(1.0);
-        assert!(res.norm_max() < 1e-10 * scale, "residual {:e}", res.norm_max());
+        assert!(
+            res.norm_max() < 1e-10 * scale,
+            "residual {:e}",
+            res.norm_max()
+        );
         let n = k.nrows();
         let kn = nalgebra::DMatrix::from_fn(n, n, |i, j| k[(i, j)]);
         let rn = nalgebra::DVector::from_fn(n, |i, _| rhs[i]);
         let zn = kn.lu().solve(&rn).expect("regular KKT");
         let err = (0..n).map(|i| (z[i] - zn[i]).abs()).fold(0.0, f64::max);
         let zmax = zn.amax().max(1.0);
-        assert!(err < 1e-9 * zmax, "faer vs nalgebra LU: {err:e} (|z| {zmax:e})");
+        assert!(
+            err < 1e-9 * zmax,
+            "faer vs nalgebra LU: {err:e} (|z| {zmax:e})"
+        );
         let sol = solve_equality_only(&qp).expect("regular KKT");
         assert_eq!(sol.x[0][0], z[0]);
     }
