@@ -125,7 +125,8 @@ fn counter() -> FireCount {
 /// Alters the controller stack a run's scenario builds (e.g. puts one's own controller into
 /// the swing-up slot) before the faults are wired around it and the supervisor takes it:
 /// campaigns of a controller that is not in a scenario file ([`execute_with`]).
-pub type StackHook<'a> = dyn Fn(&ScenarioFile, &mut Controllers) -> Result<(), HookError> + Sync + 'a;
+pub type StackHook<'a> =
+    dyn Fn(&ScenarioFile, &mut Controllers) -> Result<(), HookError> + Sync + 'a;
 
 /// The error a [`StackHook`] returns: the caller's own error type, boxed (its text ends the
 /// run's error line).

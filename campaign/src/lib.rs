@@ -39,8 +39,8 @@ pub mod report;
 pub mod spec;
 
 pub use exec::{
-    execute, execute_with, run_range, run_range_with, shard_range, Executed, InjectedFault,
-    HookError, RunOutcome, StackHook,
+    execute, execute_with, run_range, run_range_with, shard_range, Executed, HookError,
+    InjectedFault, RunOutcome, StackHook,
 };
 pub use report::{
     aggregate, keep_failures, merge, wilson95, Aggregate, Artefact, ClassStats, FaultClass,

@@ -535,15 +535,7 @@ pub fn sem(rec: &Record, warm: &Params, s: &SemSettings) -> Result<SemResult, Id
             }
             let step = &zn - &z;
             let pn = with_values(warm, s, &p0, &zn);
-            let cost_n = evaluate(
-                rec,
-                &pn,
-                &x0_of(s, &base_x0, &zn),
-                s,
-                false,
-                &mut sens,
-            )
-            .cost;
+            let cost_n = evaluate(rec, &pn, &x0_of(s, &base_x0, &zn), s, false, &mut sens).cost;
             // Predicted decrease of the Gauss-Newton model along the projected step.
             let pred = -(step.dot(&ev.grad) + 0.5 * jac_norm2(&ev.jac, &step));
             if cost_n.is_finite() && cost_n < ev.cost {
@@ -744,7 +736,9 @@ mod tests {
         let rn = DVector::from_fn(400, |i, _| res[i]);
         let mut h = jn.transpose() * &jn;
         let g = jn.transpose() * &rn;
-        let dmax = (0..5).map(|j| jac.col(j).squared_norm_l2()).fold(0.0, f64::max);
+        let dmax = (0..5)
+            .map(|j| jac.col(j).squared_norm_l2())
+            .fold(0.0, f64::max);
         for c in 0..4 {
             h[(c, c)] += lambda * h[(c, c)].max(1e-12 * dmax);
         }
@@ -766,7 +760,10 @@ mod tests {
         for i in 0..5 {
             for j in 0..5 {
                 let (a, b) = (hinv[(i, j)], hinv_na[(i, j)]);
-                assert!((a - b).abs() < 1e-9 * hinv_na.amax(), "({i}, {j}): {a} vs {b}");
+                assert!(
+                    (a - b).abs() < 1e-9 * hinv_na.amax(),
+                    "({i}, {j}): {a} vs {b}"
+                );
             }
         }
     }

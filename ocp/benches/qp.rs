@@ -19,7 +19,8 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use qube_ocp::qp::{
-    dense, examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet, RiccatiIpm,
+    dense, examples, ClarabelSolver, OcpQp, OcpSolution, QpSolver, QpStatus, RiccatiActiveSet,
+    RiccatiIpm,
 };
 use std::hint::black_box;
 

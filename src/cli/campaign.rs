@@ -88,8 +88,8 @@ pub fn run(a: CampaignArgs) -> Result<(), Failure> {
             .map(|f| ShardResult::load(f))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
-        let agg = campaign::merge(&shards)
-            .map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
+        let agg =
+            campaign::merge(&shards).map_err(|e| Failure::new(Code::BadInput, e.to_string()))?;
         let (missing, first) = campaign::report::missing_runs(&shards, 5);
         if missing > 0 {
             return Err(Failure::new(

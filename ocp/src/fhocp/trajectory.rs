@@ -84,7 +84,9 @@ pub enum TrajectoryProblem {
     #[error("time step dt = {0:e} s is not positive")]
     TimeStep(f64),
     /// A node time is off the `k dt` grid.
-    #[error("t[{k}] = {t:e} s, expected k dt = {want:e} s (times must run forward on the dt grid)")]
+    #[error(
+        "t[{k}] = {t:e} s, expected k dt = {want:e} s (times must run forward on the dt grid)"
+    )]
     OffGrid {
         /// The node.
         k: usize,

@@ -45,7 +45,9 @@ pub mod tf;
 
 pub use eig::NumericError;
 pub use freq::{linear_response, linear_response_at, zoh_factor, FreqPoint};
-pub use linearize::{Equilibrium, LinearModel, LinearPlant, OperatingPoint, Output, UnknownEquilibrium};
+pub use linearize::{
+    Equilibrium, LinearModel, LinearPlant, OperatingPoint, Output, UnknownEquilibrium,
+};
 pub use lyap::{lyap_continuous, lyap_discrete, uncontrollable_modes};
 pub use margins::{margins, Crossing, MarginOptions, Margins};
 pub use poly::{
