@@ -1,6 +1,7 @@
 //! A dense reference solver for tests: the KKT system of the OCP-QP with its equality
 //! constraints only (bounds and soft bounds ignored), solved by faer's partially pivoted
-//! (blocked) LU: the KKT matrix is 2258 x 2258 at N = 250.
+//! (blocked) LU: the KKT matrix is 2258 x 2258 at N = 250, where it solves about 7 times
+//! faster than nalgebra's unblocked LU (`docs/benchmarks.md`).
 //!
 //! Independent of every backend's code path (no Riccati recursion, no sparse form), it gives
 //! the closed-form solution of an unconstrained LQ problem, and of any QP whose bounds are
