@@ -517,17 +517,25 @@ mod tests {
     fn uncontrollable_unstable_mode_is_an_error() {
         let a = m(2, 2, &[1.0, 0.0, 0.0, -1.0]);
         let b = m(2, 1, &[0.0, 1.0]);
-        let q = DMatrix::identity(2, 2);
-        let r = m(1, 1, &[1.0]);
-        assert!(matches!(
-            care(&a, &b, &q, &r),
-            Err(RiccatiError::Unstabilisable { .. })
-        ));
         let ad = m(2, 2, &[1.5, 0.0, 0.0, 0.5]);
-        assert!(matches!(
-            dare(&ad, &b, &q, &r),
-            Err(RiccatiError::Unstabilisable { .. })
-        ));
+        let (c, d) = care_and_dare_errors(&a, &ad, &b, &DMatrix::identity(2, 2));
+        assert!(matches!(c, RiccatiError::Unstabilisable { .. }), "{c:?}");
+        assert!(matches!(d, RiccatiError::Unstabilisable { .. }), "{d:?}");
+    }
+
+    /// The errors of the CARE on `a` and the DARE on `ad`, with input `b`, weight `q` and
+    /// `R = 1` (both must fail).
+    fn care_and_dare_errors(
+        a: &DMatrix<f64>,
+        ad: &DMatrix<f64>,
+        b: &DMatrix<f64>,
+        q: &DMatrix<f64>,
+    ) -> (RiccatiError, RiccatiError) {
+        let r = m(1, 1, &[1.0]);
+        (
+            care(a, b, q, &r).unwrap_err(),
+            dare(ad, b, q, &r).unwrap_err(),
+        )
     }
 
     #[test]
@@ -536,16 +544,10 @@ mod tests {
         let a = m(2, 2, &[0.0, 1.0, 0.0, 0.0]);
         let b = m(2, 1, &[0.0, 1.0]);
         let q = m(2, 2, &[0.0, 0.0, 0.0, 1.0]);
-        let r = m(1, 1, &[1.0]);
-        assert!(matches!(
-            care(&a, &b, &q, &r),
-            Err(RiccatiError::Undetectable { .. })
-        ));
         let ad = m(2, 2, &[1.0, 0.1, 0.0, 1.0]);
-        assert!(matches!(
-            dare(&ad, &b, &q, &r),
-            Err(RiccatiError::Undetectable { .. })
-        ));
+        let (c, d) = care_and_dare_errors(&a, &ad, &b, &q);
+        assert!(matches!(c, RiccatiError::Undetectable { .. }), "{c:?}");
+        assert!(matches!(d, RiccatiError::Undetectable { .. }), "{d:?}");
     }
 
     #[test]
