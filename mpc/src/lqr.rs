@@ -54,6 +54,8 @@ pub const REPORT_LQR_Q: [f64; 4] = [1.0 / 45.0, 0.5, 0.01, 1.0 / 3.0];
 pub const REPORT_LQR_R: f64 = 1.0;
 /// The fifth (integral) weight of the extended LQR (9.2).
 pub const REPORT_LQR_INTEGRAL_Q: f64 = 20.0;
+/// The pole of the integral state of the extended pole placement [1/s] (9.1).
+pub const REPORT_INTEGRAL_POLE: f64 = -20.0;
 
 fn diag(v: &[f64]) -> Result<DMatrix<f64>, DesignError> {
     if v.iter().any(|x| !x.is_finite() || *x < 0.0) {

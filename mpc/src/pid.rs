@@ -243,6 +243,16 @@ impl PidSpec {
         n: 20.0,
     };
 
+    /// The outer arm loop around the stabilised upright plant (report 9.6): crossover 2 rad/s
+    /// (well below the stabiliser's dominant poles), 60 deg phase margin (75 deg has no or
+    /// unstable solutions on this loop), `Ti = 4 Td`, `N = 20`.
+    pub const UPRIGHT: PidSpec = PidSpec {
+        crossover_rad_s: 2.0,
+        phase_margin_deg: 60.0,
+        ti_over_td: 4.0,
+        n: 20.0,
+    };
+
     /// Check the spec's values are finite and positive.
     pub fn validate(&self) -> Result<(), PidError> {
         let ok = |v: f64| v.is_finite() && v > 0.0;

@@ -41,13 +41,17 @@
 //! cutoff_hz = 100.0
 //! ```
 
+use crate::estimators::{EkfSettings, FilteredDerivative};
 use crate::kalman::{
     report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_EKF, REPORT_Q_KF, REPORT_R,
 };
-use crate::lqr::{report_place_poles, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_Q, REPORT_LQR_R};
+use crate::lqr::{
+    report_place_poles, REPORT_INTEGRAL_POLE, REPORT_LQR_INTEGRAL_Q, REPORT_LQR_Q, REPORT_LQR_R,
+};
 use crate::pid::{PidGains, PidSpec};
 use qube_plant::limits::{short, Limit, OutOfRange};
 use qube_plant::lti::C64;
+use qube_plant::Params;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -97,7 +101,7 @@ impl Default for PlaceSpec {
     fn default() -> Self {
         Self {
             poles: to_pairs(&report_place_poles()),
-            integral_pole: -20.0,
+            integral_pole: REPORT_INTEGRAL_POLE,
         }
     }
 }
@@ -156,6 +160,19 @@ impl Default for EkfSpec {
     }
 }
 
+impl EkfSpec {
+    /// The filter's settings at the sample time of `p` (the initial covariance `P0` the
+    /// default's).
+    pub fn settings(&self, p: &Params) -> EkfSettings {
+        EkfSettings {
+            q: crate::kalman::mat4(&self.q),
+            r: nalgebra::Matrix2::new(self.r[0], 0.0, 0.0, self.r[1]),
+            substeps: self.substeps,
+            ..EkfSettings::for_params(p)
+        }
+    }
+}
+
 /// Filtered-derivative settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -166,7 +183,9 @@ pub struct FilterSpec {
 
 impl Default for FilterSpec {
     fn default() -> Self {
-        Self { cutoff_hz: 100.0 }
+        Self {
+            cutoff_hz: FilteredDerivative::REPORT_CUTOFF_HZ,
+        }
     }
 }
 

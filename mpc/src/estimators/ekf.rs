@@ -69,20 +69,34 @@ impl EkfSettings {
     }
 
     /// Check the settings (covariances symmetric PSD, `R` and `P0` positive definite).
-    pub fn validate(&self) -> Result<(), String> {
-        crate::kalman::check_covariance(&self.q, "EKF Q").map_err(|e| e.to_string())?;
-        crate::kalman::check_covariance(&self.p0, "EKF P0").map_err(|e| e.to_string())?;
+    pub fn validate(&self) -> Result<(), EkfSettingsError> {
+        crate::kalman::check_covariance(&self.q, "EKF Q")?;
+        crate::kalman::check_covariance(&self.p0, "EKF P0")?;
         if self.r.iter().any(|v| !v.is_finite())
             || (self.r - self.r.transpose()).amax() > 0.0
             || self.r.cholesky().is_none()
         {
-            return Err("EKF R must be symmetric positive definite".into());
+            return Err(EkfSettingsError::MeasurementNoise);
         }
         if self.substeps == 0 || !(self.ts > 0.0 && self.ts.is_finite()) {
-            return Err("EKF substeps must be >= 1 and ts > 0".into());
+            return Err(EkfSettingsError::Steps);
         }
         Ok(())
     }
+}
+
+/// Settings an EKF cannot run with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EkfSettingsError {
+    /// `Q` or `P0` is not a covariance (the message names which).
+    #[error(transparent)]
+    Covariance(#[from] crate::lqr::DesignError),
+    /// `R` is not symmetric positive definite.
+    #[error("EKF R must be symmetric positive definite")]
+    MeasurementNoise,
+    /// No substep, or a sample time that is not a positive number.
+    #[error("EKF substeps must be >= 1 and ts > 0")]
+    Steps,
 }
 
 /// The continuous-discrete EKF on the nonlinear model (report section 11).
@@ -127,7 +141,7 @@ pub struct Ekf {
 impl Ekf {
     /// Build from parameters and validated settings. The filter starts at rest hanging down
     /// until each angle's first sample (or a reset) primes it (module docs, Start).
-    pub fn new(params: &Params, settings: EkfSettings) -> Result<Self, String> {
+    pub fn new(params: &Params, settings: EkfSettings) -> Result<Self, EkfSettingsError> {
         settings.validate()?;
         Ok(Self {
             model: Model::new(params),

@@ -16,7 +16,7 @@ mod fd;
 mod observer;
 
 pub use disturbance::DisturbanceObserver;
-pub use ekf::{Ekf, EkfSettings};
+pub use ekf::{Ekf, EkfSettings, EkfSettingsError};
 pub use fd::FilteredDerivative;
 pub use observer::LinearObserver;
 

@@ -1,19 +1,31 @@
-//! Every design of the report from one `Params` and one [`DesignSpec`], as `qube design`
-//! prints it and as a runtime builds its controllers and estimators.
+//! Every design of the report from one `Params` and one [`DesignSpec`]: all of them at once
+//! in [`Designs`] (what `qube design` prints), and one at a time as a runtime builds its
+//! controllers and estimators ([`StabiliserDesign`], [`PidDesign`], [`EstimatorDesign`]) and
+//! as `qube freq closed` models the loop that ran ([`arm_loop`]). The defaults are
+//! [`DesignSpec::default`]'s (the report's), for all of them.
 //!
 //! Gains are used as `u = -K (x - x_ref)`, `x_ref = [theta_ref, pi, 0, 0]`; the integral
 //! designs as `u = -K5 [x - x_ref; z]`, `z = int(theta_ref - theta) dt`.
 
+mod estimator;
+mod stabiliser;
+
+pub use estimator::{DesignedEstimator, EstimatorDesign};
+pub use stabiliser::{
+    FeedbackDesign, IntegralDesign, PidDesign, StabiliserDesign, StabiliserGains, StabiliserKind,
+};
+
+use crate::closed_loop::ArmLoop;
 use crate::estimators::{
-    DisturbanceObserver, Ekf, EkfSettings, FilteredDerivative, LinearObserver,
+    DisturbanceObserver, Ekf, EkfSettings, EkfSettingsError, FilteredDerivative, LinearObserver,
 };
 use crate::kalman::{self, mat4, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
 use crate::lqr::{self, Gain};
-use crate::pid::{self, PidAnalysis, PidGains};
+use crate::pid::{self, PidAnalysis, PidError, PidGains};
 use crate::spec::DesignSpec;
-use nalgebra::{Matrix2, Vector4};
+use nalgebra::Vector4;
 use qube_plant::lti::LinearPlant;
-use qube_plant::lti::C64;
+use qube_plant::lti::{NumericError, C64};
 use qube_plant::Params;
 use serde::Serialize;
 
@@ -53,21 +65,93 @@ pub struct Designs {
     params: Params,
 }
 
+/// Why a design failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DesignFailure {
+    /// The linearisation or its transfer function could not be computed (bounded numerics).
+    #[error(transparent)]
+    Model(#[from] NumericError),
+    /// A state-feedback or observer design failed (Riccati, placement, covariances).
+    #[error(transparent)]
+    Feedback(#[from] lqr::DesignError),
+    /// A PID design failed, or its gains are not valid.
+    #[error(transparent)]
+    Pid(#[from] PidError),
+    /// The EKF's settings are not usable.
+    #[error(transparent)]
+    Ekf(#[from] EkfSettingsError),
+    /// A given gain has a NaN or infinite entry.
+    #[error("explicit gain must be finite")]
+    GainNotFinite,
+    /// The outer PID of a stabiliser with a PID failed.
+    #[error("pid: {0}")]
+    OuterPid(#[source] Box<DesignFailure>),
+    /// The estimator has no linear model in the arm loop ([`arm_loop`]); names it.
+    #[error("the {0} has no linear closed-loop model")]
+    NoLoopModel(&'static str),
+}
+
 /// What can go wrong computing the designs (the message names the design).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{design}: {message}")]
+#[error("{design}: {source}")]
 pub struct DesignsError {
     /// Which design failed (`lqr`, `place`, `kalman`, `pid`, ...).
     pub design: &'static str,
     /// Why.
-    pub message: String,
+    #[source]
+    pub source: DesignFailure,
 }
 
-fn ctx<E: std::fmt::Display>(design: &'static str) -> impl FnOnce(E) -> DesignsError {
+fn ctx<E: Into<DesignFailure>>(design: &'static str) -> impl FnOnce(E) -> DesignsError {
     move |e| DesignsError {
         design,
-        message: e.to_string(),
+        source: e.into(),
     }
+}
+
+/// The controller of an arm loop and how it gets the state.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LoopDesign {
+    /// The section-6 PID on the measured arm angle, the pendulum hanging down.
+    ArmPid(PidDesign),
+    /// A stabiliser upright, with its estimator (`None`: the true state; also the model of
+    /// any linear observer on the exact model, as the reference does not excite its error).
+    Upright {
+        /// The stabiliser.
+        stabiliser: StabiliserDesign,
+        /// Its estimator.
+        estimator: Option<EstimatorDesign>,
+    },
+}
+
+/// The arm loop `theta_ref -> theta` of `design` on the model of `p` (hanging down for the
+/// PID, upright for a stabiliser), with the gains a runtime builds from the same design.
+pub fn arm_loop(p: &Params, design: &LoopDesign) -> Result<ArmLoop, DesignFailure> {
+    Ok(match design {
+        LoopDesign::ArmPid(pid) => ArmLoop::new(
+            LinearPlant::down(p)?,
+            crate::closed_loop::LoopEstimator::Exact,
+            crate::closed_loop::LoopController::Pid { gains: pid.arm(p)? },
+        ),
+        LoopDesign::Upright {
+            stabiliser,
+            estimator,
+        } => {
+            let controller = stabiliser.gains(p)?.loop_controller();
+            let plant = LinearPlant::upright(p)?;
+            let estimator = match estimator {
+                None => crate::closed_loop::LoopEstimator::Exact,
+                Some(e) => {
+                    e.loop_estimator(&plant)?
+                        .ok_or(DesignFailure::NoLoopModel(match e {
+                            EstimatorDesign::Ekf(_) => "EKF",
+                            _ => "offset-free Kalman filter",
+                        }))?
+                }
+            };
+            ArmLoop::new(plant, estimator, controller)
+        }
+    })
 }
 
 impl Designs {
@@ -79,7 +163,9 @@ impl Designs {
         let obs_poles = DesignSpec::poles(&spec.luenberger.poles);
         let q_kf = mat4(&spec.kalman.q);
         let g = pid::theta_over_v_down(p).map_err(ctx("pid_design"))?;
-        let pid_design = pid::design_ifb(&g, &spec.pid_spec).map_err(ctx("pid_design"))?;
+        let pid_design = PidDesign::Bode(spec.pid_spec)
+            .arm(p)
+            .map_err(ctx("pid_design"))?;
         Ok(Self {
             lqr: lqr::lqr(&plant, &l.q, l.r).map_err(ctx("lqr"))?,
             dlqr: lqr::dlqr(&plant, &l.q, l.r).map_err(ctx("dlqr"))?,
@@ -133,21 +219,12 @@ impl Designs {
 
     /// The EKF settings of the spec.
     pub fn ekf_settings(&self) -> EkfSettings {
-        let e = &self.spec.ekf;
-        EkfSettings {
-            q: mat4(&e.q),
-            r: Matrix2::new(e.r[0], 0.0, 0.0, e.r[1]),
-            substeps: e.substeps,
-            ..EkfSettings::for_params(&self.params)
-        }
+        self.spec.ekf.settings(&self.params)
     }
 
     /// The EKF of the spec.
     pub fn ekf(&self) -> Result<Ekf, DesignsError> {
-        Ekf::new(&self.params, self.ekf_settings()).map_err(|message| DesignsError {
-            design: "ekf",
-            message,
-        })
+        Ekf::new(&self.params, self.ekf_settings()).map_err(ctx("ekf"))
     }
 
     /// The JSON report of `qube design --json`.

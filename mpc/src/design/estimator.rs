@@ -1,0 +1,191 @@
+//! The estimators a runtime runs, designed from `Params` and a typed design (report sections
+//! 8.2 and 11). A scenario's `[controller.estimator]` resolves to an [`EstimatorDesign`]; the
+//! runtime builds the estimator from it ([`EstimatorDesign::build`]) and `qube freq closed`
+//! the estimator of its loop model ([`EstimatorDesign::loop_estimator`]), so the two cannot
+//! disagree on a default.
+
+use super::DesignFailure;
+use crate::closed_loop::LoopEstimator;
+use crate::estimators::{DisturbanceObserver, Ekf, FilteredDerivative, LinearObserver};
+use crate::kalman;
+use crate::spec::{DesignSpec, EkfSpec};
+use nalgebra::Matrix4;
+use qube_plant::lti::{LinearPlant, C64};
+use qube_plant::Params;
+
+/// An estimator's design, every value resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EstimatorDesign {
+    /// Filtered derivative (report section 8.2.1).
+    Fd {
+        /// Cutoff \[Hz\].
+        cutoff_hz: f64,
+    },
+    /// Luenberger observer around upright with these continuous-time poles (8.2.2).
+    Luenberger {
+        /// Four poles [1/s].
+        poles: [C64; 4],
+    },
+    /// Steady-state Kalman filter around upright (8.2.3).
+    Kalman {
+        /// Process noise covariance.
+        q: Matrix4<f64>,
+        /// Measurement noise variances of theta and alpha [rad^2].
+        r: [f64; 2],
+    },
+    /// The same with an input-disturbance state of process-noise density `q_d` [V^2/s].
+    KalmanOffsetFree {
+        /// Process noise covariance of the pendulum states.
+        q: Matrix4<f64>,
+        /// Measurement noise variances of theta and alpha [rad^2].
+        r: [f64; 2],
+        /// Process-noise density of the disturbance state [V^2/s].
+        q_d: f64,
+    },
+    /// The continuous-discrete EKF on the nonlinear model (report section 11).
+    Ekf(EkfSpec),
+}
+
+/// A built estimator, of the concrete type its design asks for (no dynamic dispatch: the
+/// runtime wraps each as it needs).
+#[derive(Debug, Clone)]
+pub enum DesignedEstimator {
+    /// Filtered derivative.
+    Fd(FilteredDerivative),
+    /// Discrete Luenberger observer (current form).
+    Luenberger(LinearObserver),
+    /// Discrete steady-state Kalman filter (current form).
+    Kalman(LinearObserver),
+    /// The offset-free Kalman filter with its input-disturbance estimate.
+    KalmanOffsetFree(DisturbanceObserver),
+    /// The EKF.
+    Ekf(Ekf),
+}
+
+impl EstimatorDesign {
+    /// The filtered derivative of `spec` (`[filter]`).
+    pub fn fd(spec: &DesignSpec) -> Self {
+        EstimatorDesign::Fd {
+            cutoff_hz: spec.filter.cutoff_hz,
+        }
+    }
+
+    /// The Luenberger observer of `spec` (`[luenberger]`).
+    pub fn luenberger(spec: &DesignSpec) -> Self {
+        EstimatorDesign::Luenberger {
+            poles: DesignSpec::poles(&spec.luenberger.poles),
+        }
+    }
+
+    /// The plain Kalman filter of `spec` (`[kalman]`).
+    pub fn kalman(spec: &DesignSpec) -> Self {
+        EstimatorDesign::Kalman {
+            q: kalman::mat4(&spec.kalman.q),
+            r: spec.kalman.r,
+        }
+    }
+
+    /// The offset-free Kalman filter of `spec` (`[kalman]` with its `q_disturbance`).
+    pub fn kalman_offset_free(spec: &DesignSpec) -> Self {
+        EstimatorDesign::KalmanOffsetFree {
+            q: kalman::mat4(&spec.kalman.q),
+            r: spec.kalman.r,
+            q_d: spec.kalman.q_disturbance,
+        }
+    }
+
+    /// The estimator's name for logs and the summary.
+    pub fn name(&self) -> &'static str {
+        match self {
+            EstimatorDesign::Fd { .. } => "fd",
+            EstimatorDesign::Luenberger { .. } => "luenberger",
+            EstimatorDesign::Kalman { .. } | EstimatorDesign::KalmanOffsetFree { .. } => "kalman",
+            EstimatorDesign::Ekf(_) => "ekf",
+        }
+    }
+
+    /// Build the estimator on the model of `p` (the linear observers about upright).
+    pub fn build(&self, p: &Params) -> Result<DesignedEstimator, DesignFailure> {
+        let upright = || LinearPlant::upright(p);
+        Ok(match self {
+            EstimatorDesign::Fd { cutoff_hz } => {
+                DesignedEstimator::Fd(FilteredDerivative::new(*cutoff_hz, p.Ts))
+            }
+            EstimatorDesign::Luenberger { poles } => {
+                DesignedEstimator::Luenberger(LinearObserver::luenberger(&upright()?, poles)?)
+            }
+            EstimatorDesign::Kalman { q, r } => {
+                DesignedEstimator::Kalman(LinearObserver::kalman(&upright()?, q, r)?)
+            }
+            EstimatorDesign::KalmanOffsetFree { q, r, q_d } => DesignedEstimator::KalmanOffsetFree(
+                DisturbanceObserver::kalman(&upright()?, q, r, *q_d)?,
+            ),
+            EstimatorDesign::Ekf(e) => DesignedEstimator::Ekf(Ekf::new(p, e.settings(p))?),
+        })
+    }
+
+    /// The estimator of the linear arm-loop model about `plant`
+    /// ([`crate::closed_loop::ArmLoop`]); `None` for the designs that have no linear loop
+    /// model (the offset-free filter, the EKF).
+    pub fn loop_estimator(
+        &self,
+        plant: &LinearPlant,
+    ) -> Result<Option<LoopEstimator>, DesignFailure> {
+        Ok(Some(match self {
+            EstimatorDesign::Fd { cutoff_hz } => LoopEstimator::FilteredDerivative {
+                cutoff_hz: *cutoff_hz,
+            },
+            EstimatorDesign::Luenberger { poles } => LoopEstimator::Observer {
+                l_current: kalman::luenberger_discrete(plant, poles)?.l_current,
+                l_continuous: kalman::luenberger(plant, poles)?.l,
+            },
+            EstimatorDesign::Kalman { q, r } => LoopEstimator::Observer {
+                l_current: kalman::kalman_discrete(plant, q, r)?.l_current,
+                l_continuous: kalman::kalman_continuous(plant, q, r)?.l,
+            },
+            EstimatorDesign::KalmanOffsetFree { .. } | EstimatorDesign::Ekf(_) => return Ok(None),
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The designs of the default spec build the estimators `Designs` builds, bit for bit.
+    #[test]
+    fn default_designs_build_what_designs_builds() {
+        let p = Params::default();
+        let spec = DesignSpec::default();
+        let d = super::super::Designs::compute(&p, &spec).unwrap();
+        let DesignedEstimator::Kalman(k) = EstimatorDesign::kalman(&spec).build(&p).unwrap() else {
+            panic!()
+        };
+        assert_eq!(k.gain(), d.kalman_observer().gain());
+        let DesignedEstimator::Luenberger(l) =
+            EstimatorDesign::luenberger(&spec).build(&p).unwrap()
+        else {
+            panic!()
+        };
+        assert_eq!(l.gain(), d.luenberger_observer().gain());
+        let DesignedEstimator::KalmanOffsetFree(o) = EstimatorDesign::kalman_offset_free(&spec)
+            .build(&p)
+            .unwrap()
+        else {
+            panic!()
+        };
+        assert_eq!(o.gain(), d.offset_free_kalman_observer().gain());
+        let DesignedEstimator::Ekf(e) = EstimatorDesign::Ekf(spec.ekf).build(&p).unwrap() else {
+            panic!()
+        };
+        assert_eq!(e.settings(), d.ekf().unwrap().settings());
+        let DesignedEstimator::Fd(f) = EstimatorDesign::fd(&spec).build(&p).unwrap() else {
+            panic!()
+        };
+        assert_eq!(f.pole(), d.filtered_derivative().pole());
+        assert!(EstimatorDesign::Ekf(spec.ekf)
+            .loop_estimator(&d.plant)
+            .unwrap()
+            .is_none());
+    }
+}
