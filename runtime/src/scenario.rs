@@ -2,9 +2,12 @@
 //! reference, disturbances, duration, clock), validated with errors that name the file and
 //! the key. The schema is documented in `scenarios/README.md`.
 //!
-//! Gains are designed here from the scenario's *design* parameters with `qube-mpc`'s design
-//! functions (LQR, pole placement, integral-extended variants, Bode PID, observers); a
-//! scenario may instead give explicit gains, which are then data, not code.
+//! The scenario only holds the TOML shapes of its controllers and estimators (`*Spec`, every
+//! key optional) and turns them into `qube_mpc::design`'s typed designs, the keys left out
+//! taking the design file's defaults ([`qube_mpc::spec::DesignSpec::default`], the report's);
+//! `qube_mpc` computes the gains and observers from the *design* parameters, and the runtime
+//! builds its controllers from what it returns. A scenario may instead give explicit gains,
+//! which are then data, not code.
 
 use crate::control::{
     Controller, EnergySwingUp, EnergySwingUpConfig, OpenLoop, OpenLoopSpec, Pid, PidGains,
@@ -16,15 +19,13 @@ use crate::signal::{Disturbance, Signal, Sines};
 use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
 use crate::validate::MeasurementValidator;
-use qube_mpc::estimators::{
-    DisturbanceObserver, Ekf, EkfSettings, Estimator, FilteredDerivative, LinearObserver,
+use qube_mpc::design::{
+    DesignedEstimator, EstimatorDesign, FeedbackDesign, IntegralDesign, PidDesign,
+    StabiliserDesign, StabiliserGains,
 };
-use qube_mpc::kalman::{
-    mat4, report_luenberger_poles, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
-};
-use qube_mpc::lqr;
+use qube_mpc::estimators::Estimator;
 use qube_mpc::pid::PidSpec;
-use qube_plant::lti::LinearPlant;
+use qube_mpc::spec::{DesignSpec, LqrSpec};
 use qube_plant::lti::C64;
 use qube_plant::sim::{SimConfig, SimDevice, Simulator};
 use qube_plant::Params;
@@ -222,7 +223,7 @@ pub enum KalmanVariant {
 }
 
 fn default_fd_cutoff() -> f64 {
-    FilteredDerivative::REPORT_CUTOFF_HZ
+    defaults().filter.cutoff_hz
 }
 
 impl Default for EstimatorSpec {
@@ -738,7 +739,9 @@ impl ScenarioFile {
             )),
             None => None,
             Some(TrackerSpec::Pid { pid }) => Some(Box::new(Pid::new(
-                pid_gains(pid, p).map_err(|e| format!("[controller.tracker.pid] {e}"))?,
+                pid.arm_design()
+                    .and_then(|d| d.arm(p).map_err(|e| e.to_string()))
+                    .map_err(|e| format!("[controller.tracker.pid] {e}"))?,
                 ts,
             ))),
         };
@@ -983,9 +986,9 @@ fn validate_estimator(e: &EstimatorSpec) -> Result<(), String> {
     }
 }
 
-fn poles4(p: &Option<Vec<[f64; 2]>>, default: [C64; 4]) -> Result<[C64; 4], String> {
+fn poles4(p: &Option<Vec<[f64; 2]>>, default: &[[f64; 2]; 4]) -> Result<[C64; 4], String> {
     match p {
-        None => Ok(default),
+        None => Ok(DesignSpec::poles(default)),
         Some(v) if v.len() == 4 => {
             if v.iter().flatten().any(|x| !x.is_finite()) {
                 return Err("key `poles`: must be finite".into());
@@ -1004,50 +1007,22 @@ fn poles4(p: &Option<Vec<[f64; 2]>>, default: [C64; 4]) -> Result<[C64; 4], Stri
     }
 }
 
-/// An estimator's design, resolved from its [`EstimatorSpec`] with the report's defaults:
-/// what the runtime builds, and what `qube freq closed` models the loop with (so the two
-/// cannot disagree on a default).
-#[derive(Debug, Clone, PartialEq)]
-pub enum EstimatorDesign {
-    /// Filtered derivative (report section 8.2.1).
-    Fd {
-        /// Cutoff \[Hz\].
-        cutoff_hz: f64,
-    },
-    /// Continuous-time observer poles around upright.
-    Luenberger {
-        /// Four poles [1/s].
-        poles: [C64; 4],
-    },
-    /// Process and measurement noise covariances of the steady-state filter around upright.
-    Kalman {
-        /// Process noise covariance.
-        q: nalgebra::Matrix4<f64>,
-        /// Measurement noise variances of theta and alpha [rad^2].
-        r: [f64; 2],
-    },
-    /// The same with an input-disturbance state of process-noise density `q_d` [V^2/s].
-    KalmanOffsetFree {
-        /// Process noise covariance of the pendulum states.
-        q: nalgebra::Matrix4<f64>,
-        /// Measurement noise variances of theta and alpha [rad^2].
-        r: [f64; 2],
-        /// Process-noise density of the disturbance state [V^2/s].
-        q_d: f64,
-    },
-    /// The EKF (report section 11), settings from the design file.
-    Ekf,
+/// The defaults of every design a scenario leaves open: the design file's (the report's),
+/// the same `qube design` prints.
+fn defaults() -> DesignSpec {
+    DesignSpec::default()
 }
 
 impl EstimatorSpec {
-    /// Resolve the design (explicit keys or the report's defaults), validated.
+    /// Resolve the design (explicit keys or the design file's defaults), validated.
     pub fn design(&self) -> Result<EstimatorDesign, String> {
+        let mut d = defaults();
         Ok(match self {
             EstimatorSpec::Fd { cutoff_hz } => EstimatorDesign::Fd {
                 cutoff_hz: *cutoff_hz,
             },
             EstimatorSpec::Luenberger { poles } => EstimatorDesign::Luenberger {
-                poles: poles4(poles, report_luenberger_poles())?,
+                poles: poles4(poles, &d.luenberger.poles)?,
             },
             EstimatorSpec::Kalman {
                 variant: KalmanVariant::Report,
@@ -1061,28 +1036,22 @@ impl EstimatorSpec {
             EstimatorSpec::Kalman {
                 variant: KalmanVariant::Report,
                 q_disturbance: None,
-            } => EstimatorDesign::Kalman {
-                q: mat4(&REPORT_Q_KF),
-                r: REPORT_R,
-            },
+            } => EstimatorDesign::kalman(&d),
             EstimatorSpec::Kalman {
                 variant: KalmanVariant::OffsetFree,
                 q_disturbance,
             } => {
-                let q_d = q_disturbance.unwrap_or(DEFAULT_Q_DISTURBANCE);
+                let q_d = q_disturbance.unwrap_or(d.kalman.q_disturbance);
                 if !(q_d.is_finite() && q_d > 0.0) {
                     return Err(format!(
                         "key `q_disturbance`: must be > 0, got {}",
                         qube_plant::limits::short(q_d)
                     ));
                 }
-                EstimatorDesign::KalmanOffsetFree {
-                    q: mat4(&REPORT_Q_KF),
-                    r: REPORT_R,
-                    q_d,
-                }
+                d.kalman.q_disturbance = q_d;
+                EstimatorDesign::kalman_offset_free(&d)
             }
-            EstimatorSpec::Ekf {} => EstimatorDesign::Ekf,
+            EstimatorSpec::Ekf {} => EstimatorDesign::Ekf(d.ekf),
         })
     }
 }
@@ -1091,263 +1060,115 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
     fn boxed<E: Estimator + 'static>(e: E) -> Box<dyn Estimator> {
         Box::new(e)
     }
-    let err = |e: lqr::DesignError| e.to_string();
-    match e.design()? {
-        EstimatorDesign::Fd { cutoff_hz } => Ok(boxed(FilteredDerivative::new(cutoff_hz, p.Ts))),
-        EstimatorDesign::Luenberger { poles } => LinearObserver::luenberger(&upright(p)?, &poles)
-            .map(boxed)
-            .map_err(err),
-        EstimatorDesign::Kalman { q, r } => LinearObserver::kalman(&upright(p)?, &q, &r)
-            .map(boxed)
-            .map_err(err),
-        EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
-            DisturbanceObserver::kalman(&upright(p)?, &q, &r, q_d)
-                .map(boxed)
-                .map_err(err)
-        }
-        EstimatorDesign::Ekf => Ok(boxed(Ekf::new(p, EkfSettings::for_params(p))?)),
-    }
+    Ok(match e.design()?.build(p).map_err(|e| e.to_string())? {
+        DesignedEstimator::Fd(o) => boxed(o),
+        DesignedEstimator::Luenberger(o) | DesignedEstimator::Kalman(o) => boxed(o),
+        DesignedEstimator::KalmanOffsetFree(o) => boxed(o),
+        DesignedEstimator::Ekf(o) => boxed(o),
+    })
 }
 
-/// The upright linearisation of `p` (bounded numerics: an overflowing model is an error).
-fn upright(p: &Params) -> Result<LinearPlant, String> {
-    LinearPlant::upright(p).map_err(|e| e.to_string())
-}
-
-fn k4(g: &lqr::Gain<4>) -> [f64; 4] {
-    [g.k[0], g.k[1], g.k[2], g.k[3]]
-}
-
-fn check_k<const N: usize>(k: &[f64; N]) -> Result<(), String> {
-    if k.iter().any(|v| !v.is_finite()) {
-        return Err("explicit gain must be finite".into());
-    }
-    Ok(())
-}
-
-fn lqr_gain(q: &Option<[f64; 4]>, r: &Option<f64>, p: &Params) -> Result<[f64; 4], String> {
-    let plant = upright(p)?;
-    let g = lqr::lqr(
-        &plant,
-        &q.unwrap_or(lqr::REPORT_LQR_Q),
-        r.unwrap_or(lqr::REPORT_LQR_R),
-    )
-    .map_err(|e| e.to_string())?;
-    Ok(k4(&g))
-}
-
-fn pp_gain(poles: &Option<Vec<[f64; 2]>>, p: &Params) -> Result<[f64; 4], String> {
-    let plant = upright(p)?;
-    let g = lqr::place_state(&plant, &poles4(poles, lqr::report_place_poles())?)
-        .map_err(|e| e.to_string())?;
-    Ok(k4(&g))
-}
-
-/// PID gains from the Bode design on the hanging model, or explicit.
-pub fn pid_gains(s: &PidSource, p: &Params) -> Result<PidGains, String> {
-    let g = match (s.kp, s.ki, s.kd) {
-        (Some(kp), Some(ki), Some(kd)) => PidGains {
-            kp,
-            ki,
-            kd,
-            n: s.n.unwrap_or(PidSpec::REPORT.n),
-        },
-        (None, None, None) => {
-            let spec = PidSpec {
-                crossover_rad_s: s.crossover_rad_s.unwrap_or(PidSpec::REPORT.crossover_rad_s),
-                phase_margin_deg: s
-                    .phase_margin_deg
-                    .unwrap_or(PidSpec::REPORT.phase_margin_deg),
-                ti_over_td: s.ti_over_td.unwrap_or(PidSpec::REPORT.ti_over_td),
-                n: s.n.unwrap_or(PidSpec::REPORT.n),
-            };
-            qube_mpc::pid::design_ifb(
-                &qube_mpc::pid::theta_over_v_down(p).map_err(|e| e.to_string())?,
-                &spec,
-            )
-            .map_err(|e| e.to_string())?
-        }
-        _ => {
-            return Err(
+impl PidSource {
+    /// Resolve the design: all three explicit gains (with `n`), or the Bode design for the
+    /// keys given and `defaults` for the rest.
+    pub fn design(&self, defaults: &PidSpec) -> Result<PidDesign, String> {
+        match (self.kp, self.ki, self.kd) {
+            (Some(kp), Some(ki), Some(kd)) => Ok(PidDesign::Given(PidGains {
+                kp,
+                ki,
+                kd,
+                n: self.n.unwrap_or(defaults.n),
+            })),
+            (None, None, None) => Ok(PidDesign::Bode(PidSpec {
+                crossover_rad_s: self.crossover_rad_s.unwrap_or(defaults.crossover_rad_s),
+                phase_margin_deg: self.phase_margin_deg.unwrap_or(defaults.phase_margin_deg),
+                ti_over_td: self.ti_over_td.unwrap_or(defaults.ti_over_td),
+                n: self.n.unwrap_or(defaults.n),
+            })),
+            _ => Err(
                 "keys `kp`, `ki`, `kd`: give all three explicit gains or none (to design them)"
                     .into(),
-            )
+            ),
         }
-    };
-    g.validate().map_err(|e| e.to_string())?;
-    Ok(g)
-}
-
-/// Default outer-loop spec around the stabilised upright plant (9.6): crossover 2 rad/s (well
-/// below the stabiliser's dominant poles), 60 deg phase margin (75 deg has no or unstable
-/// solutions on this loop), `Ti = 4 Td`, `N = 20`.
-pub const UPRIGHT_PID_SPEC: PidSpec = PidSpec {
-    crossover_rad_s: 2.0,
-    phase_margin_deg: 60.0,
-    ti_over_td: 4.0,
-    n: 20.0,
-};
-
-/// PID gains for the outer arm loop around `u = -K x` upright: Bode design on
-/// `-theta / v = -C (sI - A + BK)^-1 B` (the sign is applied by [`PidPlusStateFeedback`]), or
-/// explicit gains.
-pub fn pid_gains_upright(s: &PidSource, p: &Params, k: &[f64; 4]) -> Result<PidGains, String> {
-    if s.kp.is_some() || s.ki.is_some() || s.kd.is_some() {
-        return pid_gains(s, p);
     }
-    let plant = upright(p)?;
-    let kr = nalgebra::RowVector4::new(k[0], k[1], k[2], k[3]);
-    let acl = plant.a - plant.b * kr;
-    let tf = qube_plant::lti::Ss::from_fixed(
-        &acl,
-        &plant.b,
-        &nalgebra::Vector4::new(-1.0, 0.0, 0.0, 0.0),
-        0.0,
-    )
-    .tf()
-    .map_err(|e| e.to_string())?;
-    let spec = PidSpec {
-        crossover_rad_s: s
-            .crossover_rad_s
-            .unwrap_or(UPRIGHT_PID_SPEC.crossover_rad_s),
-        phase_margin_deg: s
-            .phase_margin_deg
-            .unwrap_or(UPRIGHT_PID_SPEC.phase_margin_deg),
-        ti_over_td: s.ti_over_td.unwrap_or(UPRIGHT_PID_SPEC.ti_over_td),
-        n: s.n.unwrap_or(UPRIGHT_PID_SPEC.n),
-    };
-    let g = qube_mpc::pid::design_ifb(&tf, &spec).map_err(|e| e.to_string())?;
-    g.validate().map_err(|e| e.to_string())?;
-    Ok(g)
-}
 
-/// The gains a [`StabiliserSpec`] resolves to: the design functions with the report's defaults,
-/// or the explicit keys. The runtime builds its controller from these and `qube freq closed`
-/// its closed-loop model curve, so the curve is always that of the controller that ran.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum StabiliserGains {
-    /// `u = -K (x - x_ref)`.
-    StateFeedback {
-        /// The design's name for the summary (`lqr`, `pp`, ...).
-        name: &'static str,
-        /// The gain `K` [V/rad, V s/rad].
-        k: [f64; 4],
-    },
-    /// State feedback plus the integral state `z_dot = theta_ref - theta` with gain `kz`.
-    Integral {
-        /// The design's name for the summary.
-        name: &'static str,
-        /// The gain `K`.
-        k: [f64; 4],
-        /// The integral gain `k_z` [V/(rad s)].
-        kz: f64,
-    },
-    /// Inner state feedback plus the outer PID on the arm, whose output enters with `sign`.
-    WithPid {
-        /// The design's name for the summary.
-        name: &'static str,
-        /// The inner gain `K`.
-        k: [f64; 4],
-        /// The outer PID's gains.
-        pid: PidGains,
-        /// Sign of the PID's output (-1 around the upright loop).
-        sign: f64,
-    },
+    /// The arm PID with the pendulum hanging (`[controller.tracker]`): the design file's
+    /// `[pid_spec]` defaults (the report's section 6 spec).
+    pub fn arm_design(&self) -> Result<PidDesign, String> {
+        self.design(&defaults().pid_spec)
+    }
+
+    /// The outer arm PID around the stabilised upright loop: [`PidSpec::UPRIGHT`]'s defaults.
+    pub fn upright_design(&self) -> Result<PidDesign, String> {
+        self.design(&PidSpec::UPRIGHT)
+    }
 }
 
 impl StabiliserSpec {
-    /// Resolve the gains (design or explicit), validated.
-    pub fn gains(&self, p: &Params) -> Result<StabiliserGains, String> {
+    /// Resolve the design (explicit keys, explicit gains or the design file's defaults).
+    pub fn design(&self) -> Result<StabiliserDesign, String> {
+        let d = defaults();
+        let lqr = |q: &Option<[f64; 4]>, r: &Option<f64>| FeedbackDesign::Lqr {
+            q: q.unwrap_or(d.lqr.q),
+            r: r.unwrap_or(d.lqr.r),
+        };
+        let pp = |poles| -> Result<FeedbackDesign, String> {
+            Ok(FeedbackDesign::Place {
+                poles: poles4(poles, &d.place.poles)?,
+            })
+        };
+        let outer = |pid: &PidSource| pid.upright_design().map_err(|e| format!("pid: {e}"));
         Ok(match self {
-            StabiliserSpec::Lqr { q, r, k } => StabiliserGains::StateFeedback {
-                name: "lqr",
-                k: match k {
-                    Some(k) => {
-                        check_k(k)?;
-                        *k
-                    }
-                    None => lqr_gain(q, r, p)?,
-                },
-            },
-            StabiliserSpec::Pp { poles, k } => StabiliserGains::StateFeedback {
-                name: "pp",
-                k: match k {
-                    Some(k) => {
-                        check_k(k)?;
-                        *k
-                    }
-                    None => pp_gain(poles, p)?,
-                },
-            },
+            StabiliserSpec::Lqr { q, r, k } => StabiliserDesign::StateFeedback(match *k {
+                Some(k) => FeedbackDesign::Given { name: "lqr", k },
+                None => lqr(q, r),
+            }),
+            StabiliserSpec::Pp { poles, k } => StabiliserDesign::StateFeedback(match *k {
+                Some(k) => FeedbackDesign::Given { name: "pp", k },
+                None => pp(poles)?,
+            }),
             StabiliserSpec::LqrIntegral {
                 q,
                 q_integral,
                 r,
                 k5,
-            } => {
-                let k5 = match k5 {
-                    Some(k) => {
-                        check_k(k)?;
-                        *k
-                    }
-                    None => {
-                        let g = lqr::lqr_integral(
-                            &upright(p)?,
-                            &q.unwrap_or(lqr::REPORT_LQR_Q),
-                            q_integral.unwrap_or(lqr::REPORT_LQR_INTEGRAL_Q),
-                            r.unwrap_or(lqr::REPORT_LQR_R),
-                        )
-                        .map_err(|e| e.to_string())?;
-                        [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
-                    }
-                };
-                StabiliserGains::Integral {
+            } => StabiliserDesign::Integral(match *k5 {
+                Some(k5) => IntegralDesign::Given {
                     name: "lqr_integral",
-                    k: [k5[0], k5[1], k5[2], k5[3]],
-                    kz: k5[4],
-                }
-            }
+                    k5,
+                },
+                None => IntegralDesign::Lqr(LqrSpec {
+                    q: q.unwrap_or(d.lqr.q),
+                    r: r.unwrap_or(d.lqr.r),
+                    q_integral: q_integral.unwrap_or(d.lqr.q_integral),
+                }),
+            }),
             StabiliserSpec::PpIntegral { poles, extra, k5 } => {
-                let k5 = match k5 {
-                    Some(k) => {
-                        check_k(k)?;
-                        *k
-                    }
-                    None => {
-                        let g = lqr::place_integral(
-                            &upright(p)?,
-                            &poles4(poles, lqr::report_place_poles())?,
-                            extra.unwrap_or(-20.0),
-                        )
-                        .map_err(|e| e.to_string())?;
-                        [g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]]
-                    }
-                };
-                StabiliserGains::Integral {
-                    name: "pp_integral",
-                    k: [k5[0], k5[1], k5[2], k5[3]],
-                    kz: k5[4],
-                }
+                StabiliserDesign::Integral(match *k5 {
+                    Some(k5) => IntegralDesign::Given {
+                        name: "pp_integral",
+                        k5,
+                    },
+                    None => IntegralDesign::Place {
+                        poles: poles4(poles, &d.place.poles)?,
+                        integral_pole: extra.unwrap_or(d.place.integral_pole),
+                    },
+                })
             }
-            StabiliserSpec::PpPid { poles, pid } => {
-                let k = pp_gain(poles, p)?;
-                StabiliserGains::WithPid {
-                    name: "pp",
-                    k,
-                    pid: pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
-                    sign: -1.0,
-                }
-            }
-            StabiliserSpec::LqrPid { q, r, pid } => {
-                let k = lqr_gain(q, r, p)?;
-                StabiliserGains::WithPid {
-                    name: "lqr",
-                    k,
-                    pid: pid_gains_upright(pid, p, &k).map_err(|e| format!("pid: {e}"))?,
-                    sign: -1.0,
-                }
-            }
+            StabiliserSpec::PpPid { poles, pid } => StabiliserDesign::WithPid {
+                inner: pp(poles)?,
+                pid: outer(pid)?,
+            },
+            StabiliserSpec::LqrPid { q, r, pid } => StabiliserDesign::WithPid {
+                inner: lqr(q, r),
+                pid: outer(pid)?,
+            },
         })
+    }
+
+    /// Resolve the gains on the design parameters `p` (design or explicit), validated.
+    pub fn gains(&self, p: &Params) -> Result<StabiliserGains, String> {
+        self.design()?.gains(p).map_err(|e| e.to_string())
     }
 }
 

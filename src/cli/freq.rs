@@ -10,9 +10,13 @@ use qube_ident::freqval::{closed_loop_point, open_loop_point, split_segments, Cl
 use qube_ident::log::read_experiment;
 use qube_ident::sem::{simulate, InitialState};
 use qube_ident::Record;
-use qube_mpc::closed_loop::{ArmLoop, LoopController, LoopEstimator};
+use qube_mpc::closed_loop::ArmLoop;
+use qube_mpc::design::{
+    arm_loop, DesignFailure, EstimatorDesign, LoopDesign, PidDesign, StabiliserDesign,
+    StabiliserKind,
+};
+use qube_mpc::spec::DesignSpec;
 use qube_plant::freqest::{FreqEstSettings, FreqMethod};
-use qube_plant::lti::LinearPlant;
 use qube_plant::lti::{linear_response, zoh_factor, StateSpace};
 use qube_plant::Method;
 use std::path::PathBuf;
@@ -359,92 +363,70 @@ impl LoopModel {
 }
 
 /// The controller as the runtime built it: the logged stabiliser when it is of kind `kind`
-/// (else that kind with the report's defaults), resolved by the runtime's own
-/// [`StabiliserSpec::gains`](qube_runtime::scenario::StabiliserSpec::gains); `pid_gains`
-/// overrides the (outer) PID.
-fn controller_of(
+/// (else that kind with the design file's defaults), resolved by the scenario into
+/// `qube-mpc`'s design ([`StabiliserSpec::design`](qube_runtime::scenario::StabiliserSpec::design));
+/// `pid_gains` overrides the (outer) PID.
+fn controller_design(
     kind: LoopKind,
     spec: Option<&qube_runtime::scenario::StabiliserSpec>,
     pid_src: &qube_runtime::scenario::PidSource,
     pid_gains: Option<qube_mpc::pid::PidGains>,
-    p: &qube_plant::Params,
-) -> Result<LoopController, String> {
-    use qube_runtime::scenario::{StabiliserGains as G, StabiliserSpec as S};
-    let spec = match (kind, spec) {
-        (LoopKind::Pid, _) => {
-            return Ok(LoopController::Pid {
-                gains: match pid_gains {
-                    Some(g) => g,
-                    None => qube_runtime::scenario::pid_gains(pid_src, p)?,
-                },
-            })
-        }
-        (_, Some(s)) if kind_of_stabiliser(s) == kind => s.clone(),
-        (LoopKind::Lqr, _) => S::Lqr {
-            q: None,
-            r: None,
-            k: None,
-        },
-        (LoopKind::Pp, _) => S::Pp {
-            poles: None,
-            k: None,
-        },
-        (LoopKind::LqrIntegral, _) => S::LqrIntegral {
-            q: None,
-            q_integral: None,
-            r: None,
-            k5: None,
-        },
-        (LoopKind::PpIntegral, _) => S::PpIntegral {
-            poles: None,
-            extra: None,
-            k5: None,
-        },
-        (LoopKind::PpPid, _) => S::PpPid {
-            poles: None,
-            pid: Default::default(),
-        },
-        (LoopKind::LqrPid, _) => S::LqrPid {
-            q: None,
-            r: None,
-            pid: Default::default(),
-        },
+    estimator: Option<EstimatorDesign>,
+) -> Result<LoopDesign, String> {
+    let Some(sk) = stabiliser_kind(kind) else {
+        return Ok(LoopDesign::ArmPid(match pid_gains {
+            Some(g) => PidDesign::Given(g),
+            None => pid_src.arm_design()?,
+        }));
     };
-    Ok(match spec.gains(p)? {
-        G::StateFeedback { k, .. } => LoopController::StateFeedback { k, kz: None },
-        G::Integral { k, kz, .. } => LoopController::StateFeedback { k, kz: Some(kz) },
-        G::WithPid { k, pid, sign, .. } => LoopController::PidPlusStateFeedback {
-            k,
-            gains: pid_gains.unwrap_or(pid),
-            sign,
-        },
+    let mut stabiliser = match spec {
+        Some(s) if kind_of_stabiliser(s)? == kind => s.design()?,
+        _ => StabiliserDesign::of_kind(sk, &DesignSpec::default()),
+    };
+    if let (Some(g), StabiliserDesign::WithPid { pid, .. }) = (pid_gains, &mut stabiliser) {
+        *pid = PidDesign::Given(g);
+    }
+    Ok(LoopDesign::Upright {
+        stabiliser,
+        estimator,
     })
 }
 
-fn kind_of_stabiliser(s: &qube_runtime::scenario::StabiliserSpec) -> LoopKind {
-    use qube_runtime::scenario::StabiliserSpec as S;
-    match s {
-        S::Lqr { .. } => LoopKind::Lqr,
-        S::Pp { .. } => LoopKind::Pp,
-        S::LqrIntegral { .. } => LoopKind::LqrIntegral,
-        S::PpIntegral { .. } => LoopKind::PpIntegral,
-        S::PpPid { .. } => LoopKind::PpPid,
-        S::LqrPid { .. } => LoopKind::LqrPid,
-    }
+/// The stabiliser kind of a `--controller` (`None`: the arm PID hanging down).
+fn stabiliser_kind(kind: LoopKind) -> Option<StabiliserKind> {
+    Some(match kind {
+        LoopKind::Pid => return None,
+        LoopKind::Pp => StabiliserKind::Pp,
+        LoopKind::Lqr => StabiliserKind::Lqr,
+        LoopKind::PpIntegral => StabiliserKind::PpIntegral,
+        LoopKind::LqrIntegral => StabiliserKind::LqrIntegral,
+        LoopKind::PpPid => StabiliserKind::PpPid,
+        LoopKind::LqrPid => StabiliserKind::LqrPid,
+    })
+}
+
+fn kind_of_stabiliser(s: &qube_runtime::scenario::StabiliserSpec) -> Result<LoopKind, String> {
+    Ok(match s.design()?.kind() {
+        StabiliserKind::Lqr => LoopKind::Lqr,
+        StabiliserKind::Pp => LoopKind::Pp,
+        StabiliserKind::LqrIntegral => LoopKind::LqrIntegral,
+        StabiliserKind::PpIntegral => LoopKind::PpIntegral,
+        StabiliserKind::PpPid => LoopKind::PpPid,
+        StabiliserKind::LqrPid => LoopKind::LqrPid,
+    })
 }
 
 /// The estimator as the runtime built it: the logged spec when it is of kind `kind` (else
-/// that kind with the report's defaults), resolved by the runtime's own
-/// [`EstimatorSpec::design`](qube_runtime::scenario::EstimatorSpec::design).
-fn estimator_of(
+/// that kind with the design file's defaults), resolved by the scenario into `qube-mpc`'s
+/// design ([`EstimatorSpec::design`](qube_runtime::scenario::EstimatorSpec::design));
+/// `None` for the true state.
+fn estimator_design(
     kind: ObserverKind,
     spec: Option<&qube_runtime::scenario::EstimatorSpec>,
-    plant: &LinearPlant,
-) -> Result<LoopEstimator, String> {
-    use qube_mpc::kalman;
-    use qube_runtime::scenario::{EstimatorDesign as D, EstimatorSpec as E};
+) -> Result<Option<EstimatorDesign>, String> {
+    use qube_runtime::scenario::EstimatorSpec as E;
     let wanted = match kind {
-        ObserverKind::Exact => return Ok(LoopEstimator::Exact),
+        ObserverKind::Exact => return Ok(None),
         ObserverKind::Fd => E::default(),
         ObserverKind::Luenberger => E::Luenberger { poles: None },
         // The report's filter (8.2.3), whose loop the report's figures show.
@@ -454,29 +436,7 @@ fn estimator_of(
         },
     };
     let same_kind = |s: &&E| std::mem::discriminant(*s) == std::mem::discriminant(&wanted);
-    let spec = spec.filter(same_kind).unwrap_or(&wanted);
-    let e = |e: qube_mpc::lqr::DesignError| e.to_string();
-    Ok(match spec.design()? {
-        D::Fd { cutoff_hz } => LoopEstimator::FilteredDerivative { cutoff_hz },
-        D::Luenberger { poles } => LoopEstimator::Observer {
-            l_current: kalman::luenberger_discrete(plant, &poles)
-                .map_err(e)?
-                .l_current,
-            l_continuous: kalman::luenberger(plant, &poles).map_err(e)?.l,
-        },
-        D::Kalman { q, r } => LoopEstimator::Observer {
-            l_current: kalman::kalman_discrete(plant, &q, &r).map_err(e)?.l_current,
-            l_continuous: kalman::kalman_continuous(plant, &q, &r).map_err(e)?.l,
-        },
-        D::KalmanOffsetFree { .. } => {
-            return Err(
-                "the offset-free Kalman filter has no linear closed-loop model yet; \
-                 run the scenario with `variant = \"report\"` in its kalman estimator"
-                    .into(),
-            )
-        }
-        D::Ekf => return Err("the EKF has no linear closed-loop model".into()),
-    })
+    Ok(Some(spec.filter(same_kind).unwrap_or(&wanted).design()?))
 }
 
 /// What the log's scenario ran, as (controller kind, its stabiliser spec, PID source,
@@ -514,7 +474,7 @@ fn ran(sf: &qube_runtime::scenario::ScenarioFile) -> Result<Ran, String> {
         .ok_or("the logged scenario has no [controller.stabiliser]")?;
     let est = c.balance_estimator.as_ref().unwrap_or(&c.estimator);
     Ok(Ran {
-        kind: kind_of_stabiliser(s),
+        kind: kind_of_stabiliser(s)?,
         stabiliser: Some(s.clone()),
         pid: Default::default(),
         observer: match est {
@@ -560,13 +520,6 @@ fn loop_model(
     let same = r.as_ref().filter(|r| r.kind == kind);
     let stab = same.and_then(|r| r.stabiliser.as_ref());
     let pid_src = same.map(|r| r.pid).unwrap_or_default();
-    let controller = controller_of(kind, stab, &pid_src, pid, params)?;
-    let plant = if kind == LoopKind::Pid {
-        LinearPlant::down(params)
-    } else {
-        LinearPlant::upright(params)
-    }
-    .map_err(|e| e.to_string())?;
     let obs = match (kind, observer, &r) {
         (LoopKind::Pid, _, _) => ObserverKind::Exact,
         (_, Some(o), _) => o,
@@ -577,8 +530,15 @@ fn loop_model(
         .as_ref()
         .filter(|r| r.observer == obs)
         .and_then(|r| r.estimator.as_ref());
-    let estimator = estimator_of(obs, est_spec, &plant)?;
-    let l = ArmLoop::new(plant, estimator, controller);
+    let estimator = estimator_design(obs, est_spec)?;
+    let offset_free = matches!(estimator, Some(EstimatorDesign::KalmanOffsetFree { .. }));
+    let design = controller_design(kind, stab, &pid_src, pid, estimator)?;
+    let l = arm_loop(params, &design).map_err(|e| match e {
+        DesignFailure::NoLoopModel(_) if offset_free => {
+            format!("{e} yet; run the scenario with `variant = \"report\"` in its kalman estimator")
+        }
+        e => e.to_string(),
+    })?;
     let discrete = l.discrete().map_err(|e| e.to_string())?;
     let continuous = l.continuous().map_err(|e| e.to_string())?;
     let ekf = matches!(

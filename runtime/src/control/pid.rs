@@ -101,7 +101,7 @@ impl Controller for Pid {
 /// `theta / v = C (sI - A + BK)^-1 B` is negative; the integral-extended designs show the same:
 /// `k_z > 0` on `z = int(theta_ref - theta)` enters as `-k_z z`). So the PID enters with
 /// `sign = -1` and its gains must be designed on that loop (see
-/// `scenario::pid_gains_upright`): the section-6 gains (Kp = 6.2) added with either sign
+/// `qube_mpc::design::PidDesign::upright`): the section-6 gains (Kp = 6.2) added with either sign
 /// make the linearised closed loop unstable (rightmost poles at +4.8 and +7.4 rad/s).
 #[derive(Debug, Clone)]
 pub struct PidPlusStateFeedback {
