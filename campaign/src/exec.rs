@@ -239,8 +239,8 @@ fn simulate(
     let mut telemetry = telemetry;
     telemetry.set_block_when_full(true);
     // The engine, as `ScenarioFile::build_engine` builds it, with the timeout wrapper.
-    let (est, bal) = sf.build_estimators().map_err(&bad)?;
-    let mut ctl = sf.build_controllers().map_err(&bad)?;
+    let (est, bal) = sf.build_estimators().map_err(|e| bad(e.to_string()))?;
+    let mut ctl = sf.build_controllers().map_err(|e| bad(e.to_string()))?;
     if let Some(hook) = stack {
         hook(&sf, &mut ctl).map_err(|e| bad(format!("run {}: {e}", plan.index)))?;
     }
@@ -270,7 +270,7 @@ fn simulate(
         .balance_estimator(bal)
         .supervisor(sup)
         .safety(Safety::new(sf.safety(), ts))
-        .validator(sf.build_validator().map_err(&bad)?)
+        .validator(sf.build_validator().map_err(|e| bad(e.to_string()))?)
         .reference(sf.scenario.reference)
         .reference_sines(sf.scenario.reference_sines.clone())
         .disturbances(sf.scenario.disturbance.clone())

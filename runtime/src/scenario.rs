@@ -20,7 +20,7 @@ use crate::supervisor::{Controllers, StartMode, Supervisor, SupervisorConfig};
 use crate::telemetry::Telemetry;
 use crate::validate::MeasurementValidator;
 use qube_mpc::design::{
-    DesignedEstimator, EstimatorDesign, FeedbackDesign, IntegralDesign, PidDesign,
+    DesignFailure, DesignedEstimator, EstimatorDesign, FeedbackDesign, IntegralDesign, PidDesign,
     StabiliserDesign, StabiliserGains,
 };
 use qube_mpc::estimators::Estimator;
@@ -47,6 +47,15 @@ pub enum ScenarioError {
     /// The file could not be read (or is not a regular file, or is too large).
     #[error(transparent)]
     Read(#[from] qube_plant::files::ReadError),
+    /// The controller stack cannot be built.
+    #[error("{file}: {source}")]
+    Build {
+        /// The scenario file.
+        file: String,
+        /// What cannot be built.
+        #[source]
+        source: BuildError,
+    },
     /// TOML error, unknown key, or a value out of range or inconsistent.
     #[error("{file}: {message}")]
     Invalid {
@@ -55,6 +64,84 @@ pub enum ScenarioError {
         /// What is wrong; names the key.
         message: String,
     },
+}
+
+/// One section of the controller stack cannot be built (the section is added by
+/// [`BuildError`]); the message names the key.
+#[derive(Debug, thiserror::Error)]
+pub enum SpecError {
+    /// A key's value is wrong.
+    #[error("key `{key}`: {problem}")]
+    Key {
+        /// The key.
+        key: &'static str,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// Some but not all of a PID's explicit gains.
+    #[error("keys `kp`, `ki`, `kd`: give all three explicit gains or none (to design them)")]
+    PartialPidGains,
+    /// The design failed (`qube_mpc::design`).
+    #[error(transparent)]
+    Design(#[from] DesignFailure),
+    /// The outer PID of a stabiliser is wrong.
+    #[error("pid: {0}")]
+    OuterPid(#[source] Box<SpecError>),
+    /// An MPC section is wrong.
+    #[error(transparent)]
+    Mpc(#[from] crate::scenario_mpc::MpcSpecError),
+    /// The measurement validation's settings are wrong.
+    #[error(transparent)]
+    Validator(#[from] crate::validate::ValidatorError),
+    /// The energy law's settings are wrong.
+    #[error(transparent)]
+    Energy(#[from] crate::settings::TableError),
+    /// The open-loop input is wrong.
+    #[error(transparent)]
+    OpenLoop(#[from] crate::control::openloop::OpenLoopError),
+}
+
+impl SpecError {
+    fn key(key: &'static str, problem: impl Into<String>) -> Self {
+        SpecError::Key {
+            key,
+            problem: problem.into(),
+        }
+    }
+}
+
+/// The controller stack (or the estimators, the validation) of a scenario cannot be built:
+/// the section and why.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    /// A section is wrong: `[section] problem`.
+    #[error("[{section}] {source}")]
+    Section {
+        /// The TOML section (`controller.stabiliser`, ...).
+        section: &'static str,
+        /// What is wrong in it.
+        #[source]
+        source: SpecError,
+    },
+    /// A replayed trajectory cannot be loaded: `key `section.file`: problem`.
+    #[error("key `{section}.file`: {source}")]
+    Trajectory {
+        /// The section of the replay.
+        section: &'static str,
+        /// Why the file cannot be used.
+        #[source]
+        source: crate::control::TrajectoryError,
+    },
+    /// The re-planning recovery cannot be built.
+    #[error(transparent)]
+    Replan(#[from] crate::replan::ReplanSetupError),
+}
+
+fn in_section<E: Into<SpecError>>(section: &'static str) -> impl FnOnce(E) -> BuildError {
+    move |e| BuildError::Section {
+        section,
+        source: e.into(),
+    }
 }
 
 /// The whole scenario file.
@@ -566,9 +653,13 @@ impl ScenarioFile {
                 .map_err(|e| e.to_string())?;
         }
         let c = &s.controller;
-        validate_estimator(&c.estimator).map_err(|e| format!("[controller.estimator] {e}"))?;
+        validate_estimator(&c.estimator)
+            .map_err(in_section("controller.estimator"))
+            .map_err(|e| e.to_string())?;
         if let Some(b) = &c.balance_estimator {
-            validate_estimator(b).map_err(|e| format!("[controller.balance_estimator] {e}"))?;
+            validate_estimator(b)
+                .map_err(in_section("controller.balance_estimator"))
+                .map_err(|e| e.to_string())?;
         }
         match s.supervisor.start {
             StartMode::SwingUp if c.swingup.is_none() => {
@@ -623,18 +714,20 @@ impl ScenarioFile {
             l.validate(self).map_err(|e| format!("[live] {e}"))?;
         }
         // Designing the gains is the final check (an infeasible design names its section).
-        self.build_controllers().map(|_| ())
+        self.build_controllers()
+            .map(|_| ())
+            .map_err(|e| e.to_string())
     }
 
     /// The estimators (main, balance).
-    pub fn build_estimators(&self) -> Result<EstimatorPair, String> {
+    pub fn build_estimators(&self) -> Result<EstimatorPair, BuildError> {
         let c = &self.scenario.controller;
         let main = build_estimator(&c.estimator, &self.design)
-            .map_err(|e| format!("[controller.estimator] {e}"))?;
+            .map_err(in_section("controller.estimator"))?;
         let bal = match &c.balance_estimator {
             Some(b) => Some(
                 build_estimator(b, &self.design)
-                    .map_err(|e| format!("[controller.balance_estimator] {e}"))?,
+                    .map_err(in_section("controller.balance_estimator"))?,
             ),
             None => None,
         };
@@ -642,7 +735,7 @@ impl ScenarioFile {
     }
 
     /// The controllers, with gains designed from the design parameters.
-    pub fn build_controllers(&self) -> Result<Controllers, String> {
+    pub fn build_controllers(&self) -> Result<Controllers, BuildError> {
         self.build_controllers_with_artefacts().map(|(c, _)| c)
     }
 
@@ -650,7 +743,7 @@ impl ScenarioFile {
     /// an MPC); the logger drains them into MCAP attachments.
     pub fn build_controllers_with_artefacts(
         &self,
-    ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), String> {
+    ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), BuildError> {
         self.build_controllers_for(self.scenario.clock == ClockKind::Realtime)
     }
 
@@ -660,15 +753,15 @@ impl ScenarioFile {
     pub fn build_controllers_for(
         &self,
         realtime: bool,
-    ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), String> {
+    ) -> Result<(Controllers, Vec<crate::control::mpc::ArtefactReceiver>), BuildError> {
         let mut artefacts = Vec::new();
         let p = &self.design;
         let ts = p.Ts;
         let c = &self.scenario.controller;
         let mut swingup_of = |spec: &SwingUpSpec,
-                              section: &str,
+                              section: &'static str,
                               mpc_name: &'static str|
-         -> Result<Box<dyn Controller>, String> {
+         -> Result<Box<dyn Controller>, BuildError> {
             Ok(match spec {
                 SwingUpSpec::Energy {
                     k_e,
@@ -689,12 +782,12 @@ impl ScenarioFile {
                     cfg.law = law.unwrap_or(cfg.law);
                     cfg.adapt_gain = adapt_gain.unwrap_or(cfg.adapt_gain);
                     cfg.arm_gate_deg = arm_gate_deg.unwrap_or(cfg.arm_gate_deg);
-                    cfg.validate().map_err(|e| format!("[{section}] {e}"))?;
+                    cfg.validate().map_err(|e| in_section(section)(e))?;
                     Box::new(EnergySwingUp::new(cfg, p))
                 }
                 SwingUpSpec::Replay { file } => {
                     let tr = Trajectory::load(&self.resolve(file))
-                        .map_err(|e| format!("key `{section}.file`: {e}"))?;
+                        .map_err(|source| BuildError::Trajectory { section, source })?;
                     Box::new(Replay::new(tr))
                 }
                 SwingUpSpec::Mpc(spec) => {
@@ -705,7 +798,7 @@ impl ScenarioFile {
                         |f| self.resolve(f),
                         mpc_name,
                     )
-                    .map_err(|e| format!("[{section}] {e}"))?;
+                    .map_err(in_section(section))?;
                     artefacts.push(rx);
                     c
                 }
@@ -728,20 +821,18 @@ impl ScenarioFile {
         };
         let stabiliser = match &c.stabiliser {
             None => None,
-            Some(s) => {
-                Some(build_stabiliser(s, p).map_err(|e| format!("[controller.stabiliser] {e}"))?)
-            }
+            Some(s) => Some(build_stabiliser(s, p).map_err(in_section("controller.stabiliser"))?),
         };
         let tracker: Option<Box<dyn Controller>> = match &c.tracker {
             None if c.openloop.is_some() => Some(Box::new(
                 OpenLoop::new(c.openloop.clone().unwrap_or_default())
-                    .map_err(|e| format!("[controller.openloop] {e}"))?,
+                    .map_err(|e| in_section("controller.openloop")(e))?,
             )),
             None => None,
             Some(TrackerSpec::Pid { pid }) => Some(Box::new(Pid::new(
                 pid.arm_design()
-                    .and_then(|d| d.arm(p).map_err(|e| e.to_string()))
-                    .map_err(|e| format!("[controller.tracker.pid] {e}"))?,
+                    .and_then(|d| Ok(d.arm(p)?))
+                    .map_err(in_section("controller.tracker.pid"))?,
                 ts,
             ))),
         };
@@ -749,7 +840,7 @@ impl ScenarioFile {
             None => None,
             Some(b) => {
                 let (c, rx) = crate::scenario_mpc::build_balance(b, p, realtime)
-                    .map_err(|e| format!("[controller.balance] {e}"))?;
+                    .map_err(in_section("controller.balance"))?;
                 artefacts.push(rx);
                 Some(c)
             }
@@ -757,8 +848,7 @@ impl ScenarioFile {
         let (recovery, replan) = match &self.scenario.replan {
             Some(r) if r.enabled => {
                 let (c, rx, tr) =
-                    crate::replan::build_recovery(r, p, c.swingup.as_ref(), recovery, realtime)
-                        .map_err(|e| e.to_string())?;
+                    crate::replan::build_recovery(r, p, c.swingup.as_ref(), recovery, realtime)?;
                 artefacts.push(rx);
                 (Some(c), Some(tr))
             }
@@ -806,12 +896,12 @@ impl ScenarioFile {
         telemetry: Telemetry,
         check_budget: bool,
     ) -> Result<(Engine, Vec<crate::control::mpc::ArtefactReceiver>), ScenarioError> {
-        let (ctl, artefacts) = self
-            .build_controllers_for(check_budget)
-            .map_err(|message| ScenarioError::Invalid {
-                file: self.path.display().to_string(),
-                message,
-            })?;
+        let (ctl, artefacts) =
+            self.build_controllers_for(check_budget)
+                .map_err(|source| ScenarioError::Build {
+                    file: self.path.display().to_string(),
+                    source,
+                })?;
         Ok((
             self.build_engine_from(ctl, telemetry, check_budget)?,
             artefacts,
@@ -831,7 +921,11 @@ impl ScenarioFile {
             file: self.path.display().to_string(),
             message,
         };
-        let (est, bal) = self.build_estimators().map_err(bad)?;
+        let built = |source| ScenarioError::Build {
+            file: self.path.display().to_string(),
+            source,
+        };
+        let (est, bal) = self.build_estimators().map_err(built)?;
         let sup = Supervisor::new(self.scenario.supervisor, ctl, check_budget)
             .map_err(|e| bad(format!("[supervisor] {e}")))?;
         let signmap = match &self.scenario.plant.device {
@@ -844,7 +938,7 @@ impl ScenarioFile {
             .balance_estimator(bal)
             .supervisor(sup)
             .safety(Safety::new(self.safety(), self.design.Ts))
-            .validator(self.build_validator().map_err(bad)?)
+            .validator(self.build_validator().map_err(built)?)
             .reference(self.scenario.reference)
             .reference_sines(self.scenario.reference_sines.clone())
             .disturbances(self.scenario.disturbance.clone())
@@ -856,7 +950,7 @@ impl ScenarioFile {
 
     /// The measurement validation (`[safety]` `ride_through_ticks` and `[safety.validation]`)
     /// on the design parameters and the device's encoder resolution.
-    pub fn build_validator(&self) -> Result<MeasurementValidator, String> {
+    pub fn build_validator(&self) -> Result<MeasurementValidator, BuildError> {
         let (signmap, hold) = match &self.scenario.plant.device {
             DeviceSpec::Sim(c) => (c.sign_map, c.hold),
         };
@@ -869,7 +963,7 @@ impl ScenarioFile {
             signmap.rad_per_count(),
         )
         .map(|v| v.with_link_held(hold))
-        .map_err(|e| format!("[safety] {e}"))
+        .map_err(in_section("safety"))
     }
 
     /// The clock, with `realtime` forcing real time.
@@ -971,27 +1065,28 @@ fn true_params(design: &Params, keys: &toml::Table) -> Result<Params, String> {
     Ok(p)
 }
 
-fn validate_estimator(e: &EstimatorSpec) -> Result<(), String> {
+fn validate_estimator(e: &EstimatorSpec) -> Result<(), SpecError> {
     match e {
         EstimatorSpec::Fd { cutoff_hz } if !(*cutoff_hz > 0.0 && cutoff_hz.is_finite()) => {
-            Err(format!(
-                "key `cutoff_hz`: must be > 0, got {}",
-                qube_plant::limits::short(*cutoff_hz)
+            Err(SpecError::key(
+                "cutoff_hz",
+                format!("must be > 0, got {}", qube_plant::limits::short(*cutoff_hz)),
             ))
         }
-        EstimatorSpec::Luenberger { poles: Some(p) } if p.len() != 4 => {
-            Err(format!("key `poles`: need 4 poles, got {}", p.len()))
-        }
+        EstimatorSpec::Luenberger { poles: Some(p) } if p.len() != 4 => Err(SpecError::key(
+            "poles",
+            format!("need 4 poles, got {}", p.len()),
+        )),
         _ => Ok(()),
     }
 }
 
-fn poles4(p: &Option<Vec<[f64; 2]>>, default: &[[f64; 2]; 4]) -> Result<[C64; 4], String> {
+fn poles4(p: &Option<Vec<[f64; 2]>>, default: &[[f64; 2]; 4]) -> Result<[C64; 4], SpecError> {
     match p {
         None => Ok(DesignSpec::poles(default)),
         Some(v) if v.len() == 4 => {
             if v.iter().flatten().any(|x| !x.is_finite()) {
-                return Err("key `poles`: must be finite".into());
+                return Err(SpecError::key("poles", "must be finite"));
             }
             Ok([
                 C64::new(v[0][0], v[0][1]),
@@ -1000,9 +1095,9 @@ fn poles4(p: &Option<Vec<[f64; 2]>>, default: &[[f64; 2]; 4]) -> Result<[C64; 4]
                 C64::new(v[3][0], v[3][1]),
             ])
         }
-        Some(v) => Err(format!(
-            "key `poles`: need 4 poles [re, im], got {}",
-            v.len()
+        Some(v) => Err(SpecError::key(
+            "poles",
+            format!("need 4 poles [re, im], got {}", v.len()),
         )),
     }
 }
@@ -1015,7 +1110,7 @@ fn defaults() -> DesignSpec {
 
 impl EstimatorSpec {
     /// Resolve the design (explicit keys or the design file's defaults), validated.
-    pub fn design(&self) -> Result<EstimatorDesign, String> {
+    pub fn design(&self) -> Result<EstimatorDesign, SpecError> {
         let mut d = defaults();
         Ok(match self {
             EstimatorSpec::Fd { cutoff_hz } => EstimatorDesign::Fd {
@@ -1028,10 +1123,10 @@ impl EstimatorSpec {
                 variant: KalmanVariant::Report,
                 q_disturbance: Some(_),
             } => {
-                return Err(
-                    "key `q_disturbance`: only the offset-free variant has a disturbance state"
-                        .into(),
-                )
+                return Err(SpecError::key(
+                    "q_disturbance",
+                    "only the offset-free variant has a disturbance state",
+                ))
             }
             EstimatorSpec::Kalman {
                 variant: KalmanVariant::Report,
@@ -1043,9 +1138,9 @@ impl EstimatorSpec {
             } => {
                 let q_d = q_disturbance.unwrap_or(d.kalman.q_disturbance);
                 if !(q_d.is_finite() && q_d > 0.0) {
-                    return Err(format!(
-                        "key `q_disturbance`: must be > 0, got {}",
-                        qube_plant::limits::short(q_d)
+                    return Err(SpecError::key(
+                        "q_disturbance",
+                        format!("must be > 0, got {}", qube_plant::limits::short(q_d)),
                     ));
                 }
                 d.kalman.q_disturbance = q_d;
@@ -1056,11 +1151,11 @@ impl EstimatorSpec {
     }
 }
 
-fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, String> {
+fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, SpecError> {
     fn boxed<E: Estimator + 'static>(e: E) -> Box<dyn Estimator> {
         Box::new(e)
     }
-    Ok(match e.design()?.build(p).map_err(|e| e.to_string())? {
+    Ok(match e.design()?.build(p)? {
         DesignedEstimator::Fd(o) => boxed(o),
         DesignedEstimator::Luenberger(o) | DesignedEstimator::Kalman(o) => boxed(o),
         DesignedEstimator::KalmanOffsetFree(o) => boxed(o),
@@ -1071,7 +1166,7 @@ fn build_estimator(e: &EstimatorSpec, p: &Params) -> Result<Box<dyn Estimator>, 
 impl PidSource {
     /// Resolve the design: all three explicit gains (with `n`), or the Bode design for the
     /// keys given and `defaults` for the rest.
-    pub fn design(&self, defaults: &PidSpec) -> Result<PidDesign, String> {
+    pub fn design(&self, defaults: &PidSpec) -> Result<PidDesign, SpecError> {
         match (self.kp, self.ki, self.kd) {
             (Some(kp), Some(ki), Some(kd)) => Ok(PidDesign::Given(PidGains {
                 kp,
@@ -1085,39 +1180,39 @@ impl PidSource {
                 ti_over_td: self.ti_over_td.unwrap_or(defaults.ti_over_td),
                 n: self.n.unwrap_or(defaults.n),
             })),
-            _ => Err(
-                "keys `kp`, `ki`, `kd`: give all three explicit gains or none (to design them)"
-                    .into(),
-            ),
+            _ => Err(SpecError::PartialPidGains),
         }
     }
 
     /// The arm PID with the pendulum hanging (`[controller.tracker]`): the design file's
     /// `[pid_spec]` defaults (the report's section 6 spec).
-    pub fn arm_design(&self) -> Result<PidDesign, String> {
+    pub fn arm_design(&self) -> Result<PidDesign, SpecError> {
         self.design(&defaults().pid_spec)
     }
 
     /// The outer arm PID around the stabilised upright loop: [`PidSpec::UPRIGHT`]'s defaults.
-    pub fn upright_design(&self) -> Result<PidDesign, String> {
+    pub fn upright_design(&self) -> Result<PidDesign, SpecError> {
         self.design(&PidSpec::UPRIGHT)
     }
 }
 
 impl StabiliserSpec {
     /// Resolve the design (explicit keys, explicit gains or the design file's defaults).
-    pub fn design(&self) -> Result<StabiliserDesign, String> {
+    pub fn design(&self) -> Result<StabiliserDesign, SpecError> {
         let d = defaults();
         let lqr = |q: &Option<[f64; 4]>, r: &Option<f64>| FeedbackDesign::Lqr {
             q: q.unwrap_or(d.lqr.q),
             r: r.unwrap_or(d.lqr.r),
         };
-        let pp = |poles| -> Result<FeedbackDesign, String> {
+        let pp = |poles| -> Result<FeedbackDesign, SpecError> {
             Ok(FeedbackDesign::Place {
                 poles: poles4(poles, &d.place.poles)?,
             })
         };
-        let outer = |pid: &PidSource| pid.upright_design().map_err(|e| format!("pid: {e}"));
+        let outer = |pid: &PidSource| {
+            pid.upright_design()
+                .map_err(|e| SpecError::OuterPid(Box::new(e)))
+        };
         Ok(match self {
             StabiliserSpec::Lqr { q, r, k } => StabiliserDesign::StateFeedback(match *k {
                 Some(k) => FeedbackDesign::Given { name: "lqr", k },
@@ -1167,13 +1262,13 @@ impl StabiliserSpec {
     }
 
     /// Resolve the gains on the design parameters `p` (design or explicit), validated.
-    pub fn gains(&self, p: &Params) -> Result<StabiliserGains, String> {
-        self.design()?.gains(p).map_err(|e| e.to_string())
+    pub fn gains(&self, p: &Params) -> Result<StabiliserGains, SpecError> {
+        Ok(self.design()?.gains(p)?)
     }
 }
 
 /// The stabiliser controller of `s`, designed on `p` (also the live run's alternatives).
-pub fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, String> {
+pub fn build_stabiliser(s: &StabiliserSpec, p: &Params) -> Result<Box<dyn Controller>, SpecError> {
     let ts = p.Ts;
     // The model the stabiliser predicts its catch on (`Controller::predicted_excursion`).
     let model = qube_plant::Model::new(p);

@@ -12,11 +12,13 @@
 //! file sets `realtime = true` explicitly (which is how a timeout is injected in tests).
 
 use crate::control::mpc::{ArtefactReceiver, MpcController};
-use crate::control::{Controller, Trajectory};
+use crate::control::{Controller, Trajectory, TrajectoryError};
 use qube_mpc::ltv::{
-    BudgetedSolver, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference,
+    BudgetedSolver, LtvError, LtvMpc, LtvSettings, NativeWithRescue, RefTrajectory, Reference,
+    ReferenceError,
 };
 use qube_plant::integrate::step;
+use qube_plant::limits::{short, OutOfRange};
 use qube_plant::{Method, Model, Params, State};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -36,13 +38,62 @@ pub struct MpcSpec {
     pub settings: toml::Table,
 }
 
+/// A trajectory whose input intervals are not whole ticks ([`resimulate`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("interval {k} lasts {len} s, not a whole number of {ts} s ticks")]
+pub struct ResimulateError {
+    /// The interval.
+    pub k: usize,
+    /// Its length \[s\].
+    pub len: f64,
+    /// The tick \[s\].
+    pub ts: f64,
+}
+
+/// An MPC section that cannot be built; the message names the key.
+#[derive(Debug, thiserror::Error)]
+pub enum MpcSpecError {
+    /// The `settings` table does not parse as [`LtvSettings`] (unknown key, wrong type).
+    #[error("key `settings`: {0}")]
+    SettingsTable(String),
+    /// A setting is out of its range (the key is `settings.KEY`).
+    #[error(transparent)]
+    Settings(OutOfRange),
+    /// `settings.ts` is not the loop's sample time.
+    #[error("settings.ts = {}: must equal the loop's sample time (allowed {})", short(*ts), short(*loop_ts))]
+    SampleTime {
+        /// The settings' sample time \[s\].
+        ts: f64,
+        /// The loop's \[s\].
+        loop_ts: f64,
+    },
+    /// The trajectory file cannot be loaded.
+    #[error("key `file`: {0}")]
+    File(#[source] TrajectoryError),
+    /// The trajectory is not on whole ticks.
+    #[error("key `file`: {0}")]
+    Resimulate(#[source] ResimulateError),
+    /// The trajectory is not a usable reference.
+    #[error("key `file`: {0}")]
+    Reference(#[source] ReferenceError),
+    /// The set point is not a usable reference.
+    #[error("key `theta_ref`: {0}")]
+    SetPoint(#[source] ReferenceError),
+    /// Neither or both of `file` and `theta_ref`.
+    #[error("give exactly one reference: `file` (trajectory) or `theta_ref` (set-point)")]
+    OneReference,
+    /// The MPC cannot be built on this reference.
+    #[error(transparent)]
+    Mpc(#[from] LtvError),
+}
+
 /// A trajectory on the tick grid: times, states (one more than inputs), inputs.
 pub type Resimulated = (Vec<f64>, Vec<State>, Vec<f64>);
 
 /// Resimulate `tr` on the `ts` grid: `u[k]` held over `[t[k], t[k+1])` (each interval must be
 /// a whole number of ticks), RK4 steps of `ts` on `model` from `x[0]` (or rest when `x` is
 /// empty). Returns (t, x, u) with one input per tick.
-pub fn resimulate(model: &Model, tr: &Trajectory, ts: f64) -> Result<Resimulated, String> {
+pub fn resimulate(model: &Model, tr: &Trajectory, ts: f64) -> Result<Resimulated, ResimulateError> {
     let n = tr.u.len();
     let mut x = match tr.x.first() {
         Some(x0) => State::from(*x0),
@@ -57,9 +108,7 @@ pub fn resimulate(model: &Model, tr: &Trajectory, ts: f64) -> Result<Resimulated
         let len = t1 - tr.t[k];
         let ticks = (len / ts).round();
         if ticks < 1.0 || (ticks * ts - len).abs() > 1e-6 * ts {
-            return Err(format!(
-                "interval {k} lasts {len} s, not a whole number of {ts} s ticks"
-            ));
+            return Err(ResimulateError { k, len, ts });
         }
         for _ in 0..ticks as usize {
             x = step(model, Method::Rk4, &x, tr.u[k], ts);
@@ -72,17 +121,21 @@ pub fn resimulate(model: &Model, tr: &Trajectory, ts: f64) -> Result<Resimulated
 }
 
 /// The settings of `spec` with the clock's default for `realtime`.
-pub fn settings(spec: &MpcSpec, realtime_clock: bool) -> Result<LtvSettings, String> {
+pub fn settings(spec: &MpcSpec, realtime_clock: bool) -> Result<LtvSettings, MpcSpecError> {
     let mut s: LtvSettings = spec
         .settings
         .clone()
         .try_into()
-        .map_err(|e: toml::de::Error| format!("key `settings`: {}", e.message().trim()))?;
+        .map_err(|e: toml::de::Error| {
+            MpcSpecError::SettingsTable(e.message().trim().to_string())
+        })?;
     if !spec.settings.contains_key("realtime") {
         s.realtime = realtime_clock;
     }
     s.validate().map_err(|e| match e {
-        qube_mpc::ltv::LtvSettingsError::Invalid(e) => e.under_key("settings").to_string(),
+        qube_mpc::ltv::LtvSettingsError::Invalid(e) => {
+            MpcSpecError::Settings(e.under_key("settings"))
+        }
     })?;
     Ok(s)
 }
@@ -95,7 +148,7 @@ pub fn build(
     realtime_clock: bool,
     resolve: impl Fn(&Path) -> PathBuf,
     name: &'static str,
-) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), MpcSpecError> {
     build_with_solver(
         spec,
         p,
@@ -115,35 +168,27 @@ pub fn build_with_solver<S: BudgetedSolver + Send + 'static>(
     resolve: impl Fn(&Path) -> PathBuf,
     name: &'static str,
     solver: impl FnOnce(usize) -> S,
-) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), MpcSpecError> {
     let s = settings(spec, realtime_clock)?;
     let model = Model::new(p);
     if (s.ts - p.Ts).abs() > 1e-12 {
-        return Err(format!(
-            "settings.ts = {}: must equal the loop's sample time (allowed {})",
-            qube_plant::limits::short(s.ts),
-            qube_plant::limits::short(p.Ts)
-        ));
+        return Err(MpcSpecError::SampleTime {
+            ts: s.ts,
+            loop_ts: p.Ts,
+        });
     }
     let reference = match (&spec.file, spec.theta_ref) {
         (Some(f), None) => {
-            let tr = Trajectory::load(&resolve(f)).map_err(|e| format!("key `file`: {e}"))?;
-            let (t, x, u) =
-                resimulate(&model, &tr, s.ts).map_err(|e| format!("key `file`: {e}"))?;
+            let tr = Trajectory::load(&resolve(f)).map_err(MpcSpecError::File)?;
+            let (t, x, u) = resimulate(&model, &tr, s.ts).map_err(MpcSpecError::Resimulate)?;
             Reference::Trajectory(
-                RefTrajectory::new(&model, &t, &x, &u).map_err(|e| format!("key `file`: {e}"))?,
+                RefTrajectory::new(&model, &t, &x, &u).map_err(MpcSpecError::Reference)?,
             )
         }
-        (None, Some(th)) => {
-            Reference::set_point(&model, th).map_err(|e| format!("key `theta_ref`: {e}"))?
-        }
-        _ => {
-            return Err(
-                "give exactly one reference: `file` (trajectory) or `theta_ref` (set-point)".into(),
-            )
-        }
+        (None, Some(th)) => Reference::set_point(&model, th).map_err(MpcSpecError::SetPoint)?,
+        _ => return Err(MpcSpecError::OneReference),
     };
-    let mpc = LtvMpc::new(model, s, reference, solver(s.horizon)).map_err(|e| e.to_string())?;
+    let mpc = LtvMpc::new(model, s, reference, solver(s.horizon))?;
     let (c, rx) = MpcController::new(name, mpc);
     Ok((Box::new(c), rx))
 }
@@ -170,7 +215,7 @@ pub fn build_balance(
     spec: &BalanceSpec,
     p: &Params,
     realtime_clock: bool,
-) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), MpcSpecError> {
     build_balance_with_solver(spec, p, realtime_clock, NativeWithRescue::new)
 }
 
@@ -180,7 +225,7 @@ pub fn build_balance_with_solver<S: BudgetedSolver + Send + 'static>(
     p: &Params,
     realtime_clock: bool,
     solver: impl FnOnce(usize) -> S,
-) -> Result<(Box<dyn Controller>, ArtefactReceiver), String> {
+) -> Result<(Box<dyn Controller>, ArtefactReceiver), MpcSpecError> {
     let BalanceSpec::Mpc {
         theta_ref,
         settings,

@@ -376,11 +376,11 @@ fn controller_design(
     let Some(sk) = stabiliser_kind(kind) else {
         return Ok(LoopDesign::ArmPid(match pid_gains {
             Some(g) => PidDesign::Given(g),
-            None => pid_src.arm_design()?,
+            None => pid_src.arm_design().map_err(|e| e.to_string())?,
         }));
     };
     let mut stabiliser = match spec {
-        Some(s) if kind_of_stabiliser(s)? == kind => s.design()?,
+        Some(s) if kind_of_stabiliser(s)? == kind => s.design().map_err(|e| e.to_string())?,
         _ => StabiliserDesign::of_kind(sk, &DesignSpec::default()),
     };
     if let (Some(g), StabiliserDesign::WithPid { pid, .. }) = (pid_gains, &mut stabiliser) {
@@ -406,7 +406,7 @@ fn stabiliser_kind(kind: LoopKind) -> Option<StabiliserKind> {
 }
 
 fn kind_of_stabiliser(s: &qube_runtime::scenario::StabiliserSpec) -> Result<LoopKind, String> {
-    Ok(match s.design()?.kind() {
+    Ok(match s.design().map_err(|e| e.to_string())?.kind() {
         StabiliserKind::Lqr => LoopKind::Lqr,
         StabiliserKind::Pp => LoopKind::Pp,
         StabiliserKind::LqrIntegral => LoopKind::LqrIntegral,
@@ -436,7 +436,8 @@ fn estimator_design(
         },
     };
     let same_kind = |s: &&E| std::mem::discriminant(*s) == std::mem::discriminant(&wanted);
-    Ok(Some(spec.filter(same_kind).unwrap_or(&wanted).design()?))
+    let design = spec.filter(same_kind).unwrap_or(&wanted).design();
+    Ok(Some(design.map_err(|e| e.to_string())?))
 }
 
 /// What the log's scenario ran, as (controller kind, its stabiliser spec, PID source,

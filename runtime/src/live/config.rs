@@ -175,7 +175,7 @@ impl LiveSpec {
                 LiveConfigError::Stabiliser {
                     index: i + 1,
                     kind: k,
-                    message,
+                    message: message.to_string(),
                 }
             })?;
         }

@@ -68,7 +68,8 @@ fn mpc_weights(sf: &ScenarioFile, realtime: bool) -> Result<Vec<MpcWeights>, Liv
     let c = &sf.scenario.controller;
     let mut out = Vec::new();
     if let Some(SwingUpSpec::Mpc(spec)) = &c.swingup {
-        let s = crate::scenario_mpc::settings(spec, realtime).map_err(LiveError::Mpc)?;
+        let s = crate::scenario_mpc::settings(spec, realtime)
+            .map_err(|e| LiveError::Mpc(e.to_string()))?;
         out.push(("mpc-swingup", s.q, s.r));
     }
     if let Some(BalanceSpec::Mpc {
@@ -81,7 +82,8 @@ fn mpc_weights(sf: &ScenarioFile, realtime: bool) -> Result<Vec<MpcWeights>, Liv
             theta_ref: Some(theta_ref.unwrap_or(0.0)),
             settings: settings.clone(),
         };
-        let s = crate::scenario_mpc::settings(&spec, realtime).map_err(LiveError::Mpc)?;
+        let s = crate::scenario_mpc::settings(&spec, realtime)
+            .map_err(|e| LiveError::Mpc(e.to_string()))?;
         out.push(("mpc-balance", s.q, s.r));
     }
     Ok(out)
@@ -147,7 +149,7 @@ impl Live {
                     names.push(config::stabiliser_kind(s));
                     choices.push(Some(
                         crate::scenario::build_stabiliser(s, &sf.design)
-                            .map_err(LiveError::Stabiliser)?,
+                            .map_err(|e| LiveError::Stabiliser(e.to_string()))?,
                     ));
                 }
             }
