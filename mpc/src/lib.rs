@@ -1,7 +1,8 @@
 //! `qube-mpc`: model-based feedback design, estimation and (in `ltv`) the LTV-MPC.
 //!
-//! Design ([`riccati`], [`lqr`], [`place`], [`pid`], [`kalman`], settings in [`spec`], all of
-//! it at once in [`design::Designs`]) runs once at setup on `DMatrix` and is computed from a
+//! Design ([`riccati`], [`lqr`], [`place`], [`pid`], [`kalman`], settings and their defaults in
+//! [`spec`], all of it at once in [`design::Designs`], and one design at a time as the runtime
+//! builds its controllers and estimators in [`design`]) runs once at setup on `DMatrix` and is computed from a
 //! [`qube_plant::Params`], never hard-coded. Estimation ([`estimators`]: filtered derivative,
 //! Luenberger, Kalman, EKF behind one [`estimators::Estimator`] trait) is the per-tick,
 //! allocation-free, fixed-size part.
