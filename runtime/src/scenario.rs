@@ -52,9 +52,9 @@ pub enum ScenarioError {
     Build {
         /// The scenario file.
         file: String,
-        /// What cannot be built.
+        /// What cannot be built (boxed: a large error on a rarely taken path).
         #[source]
-        source: BuildError,
+        source: Box<BuildError>,
     },
     /// TOML error, unknown key, or a value out of range or inconsistent.
     #[error("{file}: {message}")]
@@ -119,9 +119,9 @@ pub enum BuildError {
     Section {
         /// The TOML section (`controller.stabiliser`, ...).
         section: &'static str,
-        /// What is wrong in it.
+        /// What is wrong in it (boxed: a large error on a rarely taken path).
         #[source]
-        source: SpecError,
+        source: Box<SpecError>,
     },
     /// A replayed trajectory cannot be loaded: `key `section.file`: problem`.
     #[error("key `{section}.file`: {source}")]
@@ -130,7 +130,7 @@ pub enum BuildError {
         section: &'static str,
         /// Why the file cannot be used.
         #[source]
-        source: crate::control::TrajectoryError,
+        source: Box<crate::control::TrajectoryError>,
     },
     /// The re-planning recovery cannot be built.
     #[error(transparent)]
@@ -140,7 +140,7 @@ pub enum BuildError {
 fn in_section<E: Into<SpecError>>(section: &'static str) -> impl FnOnce(E) -> BuildError {
     move |e| BuildError::Section {
         section,
-        source: e.into(),
+        source: Box::new(e.into()),
     }
 }
 
@@ -786,8 +786,12 @@ impl ScenarioFile {
                     Box::new(EnergySwingUp::new(cfg, p))
                 }
                 SwingUpSpec::Replay { file } => {
-                    let tr = Trajectory::load(&self.resolve(file))
-                        .map_err(|source| BuildError::Trajectory { section, source })?;
+                    let tr = Trajectory::load(&self.resolve(file)).map_err(|e| {
+                        BuildError::Trajectory {
+                            section,
+                            source: Box::new(e),
+                        }
+                    })?;
                     Box::new(Replay::new(tr))
                 }
                 SwingUpSpec::Mpc(spec) => {
@@ -900,7 +904,7 @@ impl ScenarioFile {
             self.build_controllers_for(check_budget)
                 .map_err(|source| ScenarioError::Build {
                     file: self.path.display().to_string(),
-                    source,
+                    source: Box::new(source),
                 })?;
         Ok((
             self.build_engine_from(ctl, telemetry, check_budget)?,
@@ -923,7 +927,7 @@ impl ScenarioFile {
         };
         let built = |source| ScenarioError::Build {
             file: self.path.display().to_string(),
-            source,
+            source: Box::new(source),
         };
         let (est, bal) = self.build_estimators().map_err(built)?;
         let sup = Supervisor::new(self.scenario.supervisor, ctl, check_budget)

@@ -69,7 +69,7 @@ pub enum MpcSpecError {
     },
     /// The trajectory file cannot be loaded.
     #[error("key `file`: {0}")]
-    File(#[source] TrajectoryError),
+    File(#[source] Box<TrajectoryError>),
     /// The trajectory is not on whole ticks.
     #[error("key `file`: {0}")]
     Resimulate(#[source] ResimulateError),
@@ -82,9 +82,16 @@ pub enum MpcSpecError {
     /// Neither or both of `file` and `theta_ref`.
     #[error("give exactly one reference: `file` (trajectory) or `theta_ref` (set-point)")]
     OneReference,
-    /// The MPC cannot be built on this reference.
+    /// The MPC cannot be built on this reference (boxed: a large error on a rarely taken
+    /// path).
     #[error(transparent)]
-    Mpc(#[from] LtvError),
+    Mpc(Box<LtvError>),
+}
+
+impl From<LtvError> for MpcSpecError {
+    fn from(e: LtvError) -> Self {
+        MpcSpecError::Mpc(Box::new(e))
+    }
 }
 
 /// A trajectory on the tick grid: times, states (one more than inputs), inputs.
@@ -179,7 +186,7 @@ pub fn build_with_solver<S: BudgetedSolver + Send + 'static>(
     }
     let reference = match (&spec.file, spec.theta_ref) {
         (Some(f), None) => {
-            let tr = Trajectory::load(&resolve(f)).map_err(MpcSpecError::File)?;
+            let tr = Trajectory::load(&resolve(f)).map_err(|e| MpcSpecError::File(Box::new(e)))?;
             let (t, x, u) = resimulate(&model, &tr, s.ts).map_err(MpcSpecError::Resimulate)?;
             Reference::Trajectory(
                 RefTrajectory::new(&model, &t, &x, &u).map_err(MpcSpecError::Reference)?,

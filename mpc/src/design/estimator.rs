@@ -47,8 +47,10 @@ pub enum EstimatorDesign {
 }
 
 /// A built estimator, of the concrete type its design asks for (no dynamic dispatch: the
-/// runtime wraps each as it needs).
+/// runtime wraps each as it needs). Built once at setup and moved out at once, so the size of
+/// the EKF variant costs nothing.
 #[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)]
 pub enum DesignedEstimator {
     /// Filtered derivative.
     Fd(FilteredDerivative),

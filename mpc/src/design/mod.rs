@@ -109,8 +109,10 @@ fn ctx<E: Into<DesignFailure>>(design: &'static str) -> impl FnOnce(E) -> Design
     }
 }
 
-/// The controller of an arm loop and how it gets the state.
+/// The controller of an arm loop and how it gets the state (a setup-time value: its size
+/// does not matter).
 #[derive(Debug, Clone, PartialEq)]
+#[allow(clippy::large_enum_variant)]
 pub enum LoopDesign {
     /// The section-6 PID on the measured arm angle, the pendulum hanging down.
     ArmPid(PidDesign),
