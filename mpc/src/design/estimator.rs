@@ -47,7 +47,7 @@ pub enum EstimatorDesign {
 }
 
 /// A built estimator, of the concrete type its design asks for (no dynamic dispatch: the
-/// runtime wraps each as it needs). Built once at setup and moved out at once, so the size of
+/// runtime boxes each as it needs; each names itself, `Estimator::name`). Built once at setup and moved out at once, so the size of
 /// the EKF variant costs nothing.
 #[derive(Debug, Clone)]
 #[allow(clippy::large_enum_variant)]
@@ -93,16 +93,6 @@ impl EstimatorDesign {
             q: kalman::mat4(&spec.kalman.q),
             r: spec.kalman.r,
             q_d: spec.kalman.q_disturbance,
-        }
-    }
-
-    /// The estimator's name for logs and the summary.
-    pub fn name(&self) -> &'static str {
-        match self {
-            EstimatorDesign::Fd { .. } => "fd",
-            EstimatorDesign::Luenberger { .. } => "luenberger",
-            EstimatorDesign::Kalman { .. } | EstimatorDesign::KalmanOffsetFree { .. } => "kalman",
-            EstimatorDesign::Ekf(_) => "ekf",
         }
     }
 
