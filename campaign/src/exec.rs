@@ -360,20 +360,17 @@ fn outcome(
             Reason::OverBudget | Reason::ControllerFailed(_) | Reason::Finished => {
                 *fallbacks.entry(t.reason.to_string()).or_insert(0u32) += 1
             }
-            Reason::Fell => falls += 1,
+            r if r.is_fall() => falls += 1,
             _ => {}
         }
     }
-    let recatch_s = trs
-        .iter()
-        .position(|t| t.reason == Reason::Fell)
-        .and_then(|i| {
-            let t_fell = trs[i].t;
-            trs[i..]
-                .iter()
-                .find(|t| t.to == Mode::Catch)
-                .map(|t| t.t - t_fell)
-        });
+    let recatch_s = trs.iter().position(|t| t.reason.is_fall()).and_then(|i| {
+        let t_fell = trs[i].t;
+        trs[i..]
+            .iter()
+            .find(|t| t.to == Mode::Catch)
+            .map(|t| t.t - t_fell)
+    });
     let latched = engine.safety.fault();
     let last_mode = tr.last().map_or(Mode::Idle, |r| r.mode);
     let final_state = if latched.is_some() {
@@ -399,15 +396,13 @@ fn outcome(
                 .iter()
                 .find(|t| {
                     t.t >= t0
-                        && matches!(
-                            t.reason,
-                            Reason::OverBudget | Reason::ControllerFailed(_) | Reason::Fell
-                        )
+                        && (t.reason.is_fall()
+                            || matches!(t.reason, Reason::OverBudget | Reason::ControllerFailed(_)))
                 })
                 .map(|t| {
                     (
                         t.t,
-                        if t.reason == Reason::Fell {
+                        if t.reason.is_fall() {
                             "fell".to_string()
                         } else {
                             format!("fallback:{}", t.reason)

@@ -118,6 +118,13 @@ pub struct ReplanConfig {
     /// Times at which a re-plan is requested \[s\] (the scenario's request events; default
     /// none). A request during a swing-up re-plans from the current state.
     pub request_at_s: Vec<f64>,
+    /// While the fallback swings up (a plan was discarded), ask again this often \[s\]
+    /// (default 0.2; 0: never): the energy law brakes a spinning pendulum, and a state the
+    /// planner could not handle within its budget becomes one it does.
+    pub retry_interval_s: f64,
+    /// ... when both rates are below this \[rad/s\] (default 15: the re-planner's cold
+    /// solves are measured from rates up to 10 rad/s, much faster ones overrun the budget).
+    pub retry_max_rate: f64,
 }
 
 impl Default for ReplanConfig {
@@ -137,6 +144,8 @@ impl Default for ReplanConfig {
             theta_max_deg: 90.0,
             anchors: 0,
             request_at_s: Vec::new(),
+            retry_interval_s: 0.2,
+            retry_max_rate: 15.0,
         }
     }
 }
@@ -183,6 +192,8 @@ impl ReplanConfig {
         for (key, v) in [
             ("min_interval_s", self.min_interval_s),
             ("rest_rate", self.rest_rate),
+            ("retry_interval_s", self.retry_interval_s),
+            ("retry_max_rate", self.retry_max_rate),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(key, format!("must be finite and >= 0, got {}", s(v)));
@@ -227,6 +238,9 @@ impl ReplanConfig {
             last_tracking_t: f64::NEG_INFINITY,
             requests: req,
             next_request: 0,
+            retry_interval_s: self.retry_interval_s,
+            retry_max_rate: self.retry_max_rate,
+            last_retry_t: f64::NEG_INFINITY,
         }
     }
 }
@@ -248,8 +262,11 @@ pub enum ReplanReason {
     Tracking,
     /// The run started away from hanging rest.
     Start,
-    /// Requested (a scenario event).
+    /// Requested (a scenario event or the live command).
     Request,
+    /// The fallback is swinging up after a discarded plan; asked again
+    /// (`retry_interval_s`), or again at once after a plan whose projection no longer held.
+    Retry,
 }
 
 impl ReplanReason {
@@ -260,6 +277,7 @@ impl ReplanReason {
             ReplanReason::Tracking => "tracking",
             ReplanReason::Start => "start",
             ReplanReason::Request => "request",
+            ReplanReason::Retry => "retry",
         }
     }
 }
@@ -274,6 +292,9 @@ pub struct ReplanTriggers {
     last_tracking_t: f64,
     requests: [f64; MAX_REQUESTS],
     next_request: usize,
+    retry_interval_s: f64,
+    retry_max_rate: f64,
+    last_retry_t: f64,
 }
 
 impl ReplanTriggers {
@@ -295,6 +316,20 @@ impl ReplanTriggers {
             return true;
         }
         false
+    }
+
+    /// True when the fallback has run for `retry_interval_s` since `since` (its engagement or
+    /// the last retry) and the state `x` is slow enough for the planner
+    /// (`retry_max_rate`); records `t` then.
+    pub fn retry_due(&mut self, t: f64, since: f64, x: &State) -> bool {
+        let due = self.retry_interval_s > 0.0
+            && t - since.max(self.last_retry_t) >= self.retry_interval_s
+            && x[2].abs() < self.retry_max_rate
+            && x[3].abs() < self.retry_max_rate;
+        if due {
+            self.last_retry_t = t;
+        }
+        due
     }
 
     /// True once for each requested time at or before `t`.
@@ -322,6 +357,9 @@ pub trait Replanning {
     fn plan_ended(&self) -> bool;
     /// Plans handled so far.
     fn counts(&self) -> ReplanCounts;
+    /// The fallback is running (no plan tracked, none in flight) since the returned time
+    /// \[s\].
+    fn fallback_since(&self) -> Option<f64>;
 }
 
 /// Plans handled: applied and discarded (late, failed, over budget), and requests refused
@@ -351,7 +389,8 @@ pub struct ReplanEvent {
     pub k_start: u64,
     /// Why it was asked for.
     pub reason: ReplanReason,
-    /// `applied`, `late`, `failed` or `over_budget`.
+    /// `applied`, `late`, `failed`, `over_budget` or `stale` (projected along a plan that is
+    /// no longer tracked).
     pub verdict: &'static str,
     /// The re-planner's status.
     pub status: &'static str,
@@ -697,6 +736,8 @@ pub struct ReplanningMpc {
     /// The fallback ran on the last tick (for `after_write`).
     fallback_ran: bool,
     mpc_ran: bool,
+    /// When the fallback was engaged \[s\].
+    fallback_t: f64,
 }
 
 impl ReplanningMpc {
@@ -741,9 +782,25 @@ impl ReplanningMpc {
                 tracking_error: None,
                 fallback_ran: false,
                 mpc_ran: false,
+                fallback_t: 0.0,
             },
             rx,
         ))
+    }
+
+    fn engage_fallback(&mut self, x: &State, t: f64) {
+        self.phase = Phase::Fallback;
+        self.fallback_t = t;
+        self.fallback.engage(x, t);
+    }
+
+    /// Re-plan from `input` at once with the motor held off meanwhile (the tracked plan is
+    /// given up); the fallback when the request cannot be made.
+    fn replan_now(&mut self, reason: ReplanReason, input: &ControlInput) {
+        self.phase = Phase::Waiting;
+        if self.request(reason, input).is_err() {
+            self.engage_fallback(&input.x, input.t);
+        }
     }
 
     fn push_event(&mut self, e: ReplanEvent) {
@@ -759,8 +816,15 @@ impl ReplanningMpc {
         };
         let o = res.outcome;
         let req = res.request;
+        // A plan projected along the plan being tracked is stale when that plan is no longer
+        // tracked (its MPC failed, or the recovery was switched out and in again).
+        let stale = req.follow.is_some_and(
+            |(id, _)| !matches!(self.phase, Phase::Tracking { id: now, .. } if now == id),
+        );
         let verdict = if o.status != ReplanStatus::Solved || res.reference.is_none() {
             "failed"
+        } else if stale {
+            "stale"
         } else if o.iterations > self.max_iterations || res.cpu > self.budget {
             "over_budget"
         } else if input.k > req.k_start + self.late as u64 {
@@ -785,10 +849,6 @@ impl ReplanningMpc {
             self.counts.applied += 1;
         } else {
             self.counts.discarded += 1;
-            if self.phase == Phase::Waiting {
-                self.phase = Phase::Fallback;
-                self.fallback.engage(&input.x, input.t);
-            }
         }
         self.push_event(ReplanEvent {
             t: input.t,
@@ -808,6 +868,14 @@ impl ReplanningMpc {
             cpu_us: res.cpu.as_secs_f64() * 1e6,
             cost: o.cost,
         });
+        if !applied && self.phase == Phase::Waiting {
+            if verdict == "stale" {
+                // Solved for a state that will not come: again from here, at once.
+                self.replan_now(ReplanReason::Retry, input);
+            } else {
+                self.engage_fallback(&input.x, input.t);
+            }
+        }
         // `res` (and an unused reference) is freed here: a free, no allocation.
     }
 }
@@ -828,8 +896,7 @@ impl Controller for ReplanningMpc {
         if self.driver.in_flight() {
             self.phase = Phase::Waiting;
         } else {
-            self.phase = Phase::Fallback;
-            self.fallback.engage(x, t);
+            self.engage_fallback(x, t);
         }
     }
 
@@ -851,7 +918,21 @@ impl Controller for ReplanningMpc {
                     qube_plant::angle::wrap_pi(input.x[1] - xr[1] - off),
                 ]);
                 self.mpc_ran = true;
-                self.mpc.update(input)
+                match self.mpc.update(input) {
+                    // The plan's MPC gave up (the pendulum outside its catch set, a failed
+                    // solve): a plan from where the pendulum is, the motor off until it comes
+                    // (a plan in flight was projected along the given-up plan: it is stale).
+                    Outcome::Failed(_) => {
+                        self.tracking_error = None;
+                        if self.driver.in_flight() {
+                            self.phase = Phase::Waiting;
+                        } else {
+                            self.replan_now(ReplanReason::Tracking, input);
+                        }
+                        Outcome::Command(0.0)
+                    }
+                    o => o,
+                }
             }
             Phase::Fallback => {
                 self.tracking_error = None;
@@ -962,6 +1043,10 @@ impl Replanning for ReplanningMpc {
     fn plan_ended(&self) -> bool {
         let m = self.mpc.mpc();
         matches!(self.phase, Phase::Tracking { .. }) && m.reference().at_end(m.time())
+    }
+
+    fn fallback_since(&self) -> Option<f64> {
+        (self.phase == Phase::Fallback && !self.driver.in_flight()).then_some(self.fallback_t)
     }
 }
 

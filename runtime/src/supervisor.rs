@@ -543,6 +543,13 @@ impl Supervisor {
                 {
                     let _ = p.request(ReplanReason::Tracking, inp);
                 }
+                // The fallback swings up after a discarded plan: ask again once the state
+                // is one the planner handles.
+                if p.fallback_since()
+                    .is_some_and(|since| tr.retry_due(inp.t, since, &inp.x))
+                {
+                    let _ = p.request(ReplanReason::Retry, inp);
+                }
             }
         }
         self.triggers = Some(tr);
@@ -704,6 +711,35 @@ impl Supervisor {
         ok
     }
 
+    /// A stack that re-plans gives a pendulum up before it leaves the fall window when the
+    /// running stabiliser predicts ([`Controller::predicted_excursion`]) that holding it takes
+    /// the arm past `catch_theta_max_deg`: a push the linear law answers by running the arm
+    /// out at full voltage while the pendulum hangs 20 deg off upright ends in the travel trip
+    /// without ever being a fall, whereas a plan from here keeps the arm in its bounds. Asked
+    /// only off the balance point (the pendulum beyond half the catch angle, or the arm fast),
+    /// so a quiet balance costs nothing.
+    fn stabiliser_gives_up(&self, inp: &ControlInput, au: f64) -> bool {
+        if self.triggers.is_none() || self.role(self.mode) != Some(Role::Stabiliser) {
+            return false;
+        }
+        let quiet = au.abs() < 0.5 * self.catch_angle && inp.x[2].abs() < self.cfg.catch_arm_rate;
+        if quiet {
+            return false;
+        }
+        let replans = self
+            .ctl
+            .recovery
+            .as_ref()
+            .is_some_and(|c| c.replanning_ref().is_some());
+        replans
+            && self
+                .ctl
+                .stabiliser
+                .as_ref()
+                .and_then(|s| s.predicted_excursion(inp))
+                .is_some_and(|peak| peak > self.catch_theta_max)
+    }
+
     /// One tick: mode logic, then the active controller, with fallback.
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
@@ -727,6 +763,9 @@ impl Supervisor {
             Mode::SwingUp if catch_now => self.go(inp, Mode::Catch, Reason::CatchWindow),
             Mode::Catch | Mode::Balance if au.abs() > self.fall_angle => {
                 self.go(inp, Mode::Fall, Reason::Fell)
+            }
+            Mode::Catch | Mode::Balance if self.stabiliser_gives_up(inp, au) => {
+                self.go(inp, Mode::Fall, Reason::ArmTravel)
             }
             Mode::Catch if t_in >= self.cfg.settle_s => {
                 self.go(inp, Mode::Balance, Reason::Settled)

@@ -170,6 +170,18 @@ pub enum Reason {
     /// The active (optimisation-based) controller's phase made the tick miss its deadline:
     /// the supervisor falls back as for [`Reason::OverBudget`] (see `crate::rt::miss`).
     DeadlineMiss(Phase),
+    /// The stabiliser, still in the fall window, predicts on its model that holding the
+    /// pendulum takes the arm past `catch_theta_max_deg`: a fall for a stack that re-plans
+    /// (its plans keep the arm in bounds), declared before the arm runs out of travel.
+    ArmTravel,
+}
+
+impl Reason {
+    /// A fall: the pendulum left the fall window, or the stabiliser gave it up
+    /// ([`Reason::ArmTravel`]).
+    pub fn is_fall(self) -> bool {
+        matches!(self, Reason::Fell | Reason::ArmTravel)
+    }
 }
 
 impl std::fmt::Display for Reason {
@@ -187,6 +199,7 @@ impl std::fmt::Display for Reason {
             Reason::Reset => f.write_str("reset"),
             Reason::Operator(s) => write!(f, "operator: {s}"),
             Reason::DeadlineMiss(p) => write!(f, "deadline miss in {p}"),
+            Reason::ArmTravel => f.write_str("stabiliser would run out of arm travel"),
         }
     }
 }
