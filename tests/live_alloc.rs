@@ -22,6 +22,7 @@ struct Outcome {
     allocating: Vec<(u64, usize)>,
     events: Vec<(u64, &'static str, Result<(), &'static str>)>,
     plans: usize,
+    replans: Vec<qube_runtime::replan::ReplanEvent>,
     trace: Vec<qube_runtime::rt::TraceRow>,
     stopped_at: Option<u64>,
     transitions: Vec<qube_runtime::Transition>,
@@ -31,7 +32,17 @@ struct Outcome {
 /// the supervisor waits for a start (`[live] wait_for_start`).
 fn run(name: &str, cmds: &[(u64, Command)], hold: bool) -> Outcome {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
-    let sf = ScenarioFile::load(&p).unwrap();
+    run_file(&ScenarioFile::load(&p).unwrap(), cmds, hold, 0..0)
+}
+
+/// [`run`] of a loaded scenario; the ticks in `paced` sleep 1 ms each (a worker thread beside
+/// the loop gets the time to answer).
+fn run_file(
+    sf: &ScenarioFile,
+    cmds: &[(u64, Command)],
+    hold: bool,
+    paced: std::ops::Range<u64>,
+) -> Outcome {
     let mut dev = sf.build_sim().unwrap();
     let mut eng = sf.build_engine(Telemetry::disabled(), false).unwrap();
     if hold {
@@ -59,6 +70,7 @@ fn run(name: &str, cmds: &[(u64, Command)], hold: bool) -> Outcome {
         allocating: vec![],
         events: vec![],
         plans: 0,
+        replans: vec![],
         trace: vec![],
         stopped_at: None,
         transitions: vec![],
@@ -77,6 +89,9 @@ fn run(name: &str, cmds: &[(u64, Command)], hold: bool) -> Outcome {
                 .unwrap();
             }
         }
+        if paced.contains(&k) {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
         let d = common::counted_tick(&mut dev, &mut eng, k);
         if d > 0 {
             out.allocating.push((k, d));
@@ -85,6 +100,7 @@ fn run(name: &str, cmds: &[(u64, Command)], hold: bool) -> Outcome {
             match r {
                 Record::Live(e) => out.events.push((e.k, e.command.name(), e.outcome)),
                 Record::Plan { plan, .. } if plan.n > 0 => out.plans += 1,
+                Record::Replan(e) => out.replans.push(e),
                 _ => {}
             }
         }
@@ -226,4 +242,43 @@ fn reswing_and_limits_in_the_energy_run_allocate_nothing() {
         .iter()
         .any(|t| t.to == Mode::Fault && (6000..6010).contains(&t.k)));
     assert_eq!(r[6], (6100, Err("a fault is latched")));
+}
+
+/// Issue 17: the live `replan` command. On `swingup_replan_mpc.toml` with the planner on its
+/// worker thread (`driver = "thread"`), a request mid-swing is applied at its tick boundary;
+/// the re-planning recovery takes over and asks the planner, whose answer is handled, counted
+/// and logged (`/replan`, reason `request`): applied, or late when the unpaced loop outruns
+/// the solve (the motor is held off only until the last tick the plan could be applied on,
+/// then the energy law swings up). The loop's thread allocates nothing (the plan
+/// is solved on the worker); a second request, outside a swing-up, is refused with a reason.
+#[test]
+fn a_live_replan_request_is_handled_off_the_loop_and_allocates_nothing() {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/swingup_replan_mpc.toml");
+    let text = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("torque_nm = 0.03", "torque_nm = 0.0")
+        .replace("[replan]\n", "[replan]\ndriver = \"thread\"\n");
+    let sf = ScenarioFile::from_str(&text, &p).unwrap();
+    let cmds = [(300, Command::Replan), (4000, Command::Replan)];
+    let o = run_file(&sf, &cmds, false, 300..1000);
+    assert!(
+        o.allocating.is_empty(),
+        "allocating ticks {:?}",
+        o.allocating
+    );
+    assert_eq!(
+        o.events,
+        vec![
+            (300, "replan", Ok(())),
+            (4000, "replan", Err("re-plans only during a swing-up"))
+        ]
+    );
+    let e = o.replans.first().expect("the plan was handled");
+    assert_eq!(o.replans.len(), 1, "{:?}", o.replans);
+    assert_eq!(e.reason, qube_runtime::replan::ReplanReason::Request);
+    assert_eq!((e.k_request, e.k_start), (300, 315));
+    assert!(["applied", "late"].contains(&e.verdict), "{}", e.verdict);
+    // caught and balancing after the re-plan (the plan, or the energy law after a late one)
+    assert!(o.trace[4500].mode.is_upright(), "{:?}", o.trace[4500].mode);
+    assert!(o.transitions.iter().all(|t| t.to != Mode::Fault));
 }

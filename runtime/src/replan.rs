@@ -358,7 +358,8 @@ pub trait Replanning {
     /// Plans handled so far.
     fn counts(&self) -> ReplanCounts;
     /// The fallback is running (no plan tracked, none in flight) since the returned time
-    /// \[s\].
+    /// \[s\], after a plan discarded for its state (failed, over budget), not for being late
+    /// (None otherwise): the supervisor's retries (`retry_interval_s`).
     fn fallback_since(&self) -> Option<f64>;
 }
 
@@ -738,6 +739,11 @@ pub struct ReplanningMpc {
     mpc_ran: bool,
     /// When the fallback was engaged \[s\].
     fallback_t: f64,
+    /// The last plan was discarded for being late: the machine, not the state, is the
+    /// problem, and a retry would only stop the fallback's motor again for nothing.
+    last_late: bool,
+    /// The last tick a plan in flight is waited for (its start tick plus `late_ticks`).
+    wait_until: u64,
 }
 
 impl ReplanningMpc {
@@ -783,6 +789,8 @@ impl ReplanningMpc {
                 fallback_ran: false,
                 mpc_ran: false,
                 fallback_t: 0.0,
+                last_late: false,
+                wait_until: 0,
             },
             rx,
         ))
@@ -845,6 +853,7 @@ impl ReplanningMpc {
                 applied = true;
             }
         }
+        self.last_late = verdict == "late";
         if applied {
             self.counts.applied += 1;
         } else {
@@ -905,20 +914,23 @@ impl Controller for ReplanningMpc {
         self.fallback_ran = false;
         self.mpc_ran = false;
         match self.phase {
+            // A plan that has not come by the last tick it could still be applied on will be
+            // discarded as late: the fallback from here instead of the motor off.
+            Phase::Waiting if input.k > self.wait_until => {
+                self.engage_fallback(&input.x, input.t);
+                self.tracking_error = None;
+                self.fallback_ran = true;
+                self.fallback.update(input)
+            }
             Phase::Waiting => {
                 self.tracking_error = None;
                 Outcome::Command(0.0)
             }
             Phase::Tracking { .. } => {
-                let m = self.mpc.mpc();
-                let (xr, _) = m.reference().sample(m.time());
-                let off = m.alpha_offset();
-                self.tracking_error = Some([
-                    input.x[0] - xr[0],
-                    qube_plant::angle::wrap_pi(input.x[1] - xr[1] - off),
-                ]);
                 self.mpc_ran = true;
-                match self.mpc.update(input) {
+                let o = self.mpc.update(input);
+                self.tracking_error = self.mpc.tracking_error();
+                match o {
                     // The plan's MPC gave up (the pendulum outside its catch set, a failed
                     // solve): a plan from where the pendulum is, the motor off until it comes
                     // (a plan in flight was projected along the given-up plan: it is stale).
@@ -1020,6 +1032,7 @@ impl Replanning for ReplanningMpc {
             self.counts.refused += 1;
             return Err("the planner is busy");
         }
+        self.wait_until = k_start + self.late as u64;
         self.counts.requested += 1;
         Ok(())
     }
@@ -1046,7 +1059,8 @@ impl Replanning for ReplanningMpc {
     }
 
     fn fallback_since(&self) -> Option<f64> {
-        (self.phase == Phase::Fallback && !self.driver.in_flight()).then_some(self.fallback_t)
+        let idle = self.phase == Phase::Fallback && !self.driver.in_flight() && !self.last_late;
+        idle.then_some(self.fallback_t)
     }
 }
 

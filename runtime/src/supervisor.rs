@@ -298,6 +298,8 @@ pub struct Supervisor {
     stabiliser_holds: u64,
     /// When to re-plan (None: the stack does not).
     triggers: Option<crate::replan::ReplanTriggers>,
+    /// An operator's re-plan request ([`Self::request_replan`]), acted on at the next step.
+    replan_requested: bool,
 }
 
 /// A supervisor that cannot be built.
@@ -357,6 +359,7 @@ impl Supervisor {
             stab_failed_run: 0,
             stabiliser_holds: 0,
             triggers,
+            replan_requested: false,
         })
     }
 
@@ -519,7 +522,9 @@ impl Supervisor {
             return;
         };
         use crate::replan::ReplanReason;
-        if tr.request_due(inp.t) && self.mode == Mode::SwingUp && self.replanner().is_some() {
+        let operator = std::mem::take(&mut self.replan_requested);
+        let requested = tr.request_due(inp.t) || operator;
+        if requested && self.mode == Mode::SwingUp && self.replanner().is_some() {
             if !self.recovering {
                 self.recovering = true;
                 if let Some(c) = self.ctl.recovery.as_mut() {
@@ -528,6 +533,20 @@ impl Supervisor {
             }
             if let Some(p) = self.replanner() {
                 let _ = p.request(ReplanReason::Request, inp);
+            }
+        }
+        // The primary swing-up tracks its offline plan; past the tracking bounds the recovery
+        // takes over and re-plans from here.
+        if self.role(self.mode) == Some(Role::SwingUp) && self.replanner().is_some() {
+            let off = self.ctl.swingup.as_ref().and_then(|c| c.tracking_error());
+            if off.is_some_and(|e| tr.tracking_exceeded(inp.t, e)) {
+                self.recovering = true;
+                if let Some(c) = self.ctl.recovery.as_mut() {
+                    c.engage(&inp.x, inp.t);
+                }
+                if let Some(p) = self.replanner() {
+                    let _ = p.request(ReplanReason::Tracking, inp);
+                }
             }
         }
         if self.role(self.mode) == Some(Role::Recovery) {
@@ -629,6 +648,24 @@ impl Supervisor {
                 self.record(t, k, Mode::Fall, Reason::Operator("re-swing"));
                 Ok(())
             }
+        }
+    }
+
+    /// The operator's re-plan (the live `replan` command): at the next step the re-planning
+    /// recovery takes the swing-up over and re-plans from the estimate, as at a scenario's
+    /// `request_at_s`. Refused without `[replan]` and outside a swing-up. Between ticks;
+    /// allocation-free.
+    pub fn request_replan(&mut self) -> Result<(), &'static str> {
+        if self.triggers.is_none() || self.replanner().is_none() {
+            return Err("this stack does not re-plan ([replan])");
+        }
+        match self.mode {
+            Mode::Fault => Err("a fault is latched"),
+            Mode::SwingUp => {
+                self.replan_requested = true;
+                Ok(())
+            }
+            _ => Err("re-plans only during a swing-up"),
         }
     }
 

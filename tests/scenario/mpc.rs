@@ -541,6 +541,98 @@ fn recover_mpc_recatches_after_the_push() {
     let _ = std::fs::remove_file(&log);
 }
 
+/// Issue 17: a flick that turns the pendulum over (`recover_mpc.toml` with 0.06 N m for 50 ms,
+/// 3e-3 N m s: the pendulum spins past 20 rad/s). The stabiliser, predicting the arm would run
+/// out of travel, gives it up at once (`stabiliser would run out of arm travel`, a fall); the
+/// re-plans (the first from the push still acting, then again as the tracking error grows)
+/// bring it back into the catch window within 3 s, the arm inside the trip; bit-identical
+/// re-runs.
+#[test]
+fn a_spinning_pendulum_is_recaught_within_3_s() {
+    let path = root().join("scenarios/recover_mpc.toml");
+    let text = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("duration_s = 0.04", "duration_s = 0.05")
+        .replace("torque_nm = 0.03", "torque_nm = 0.06");
+    let sf = ScenarioFile::from_str(&text, &path).unwrap();
+    let r = run(&sf, None);
+    let s = &r.summary;
+    let spin = r
+        .engine
+        .trace()
+        .iter()
+        .filter(|row| row.t > 5.0 && row.t < 5.5)
+        .map(|row| row.x[3].abs())
+        .fold(0.0, f64::max);
+    assert!(spin > 20.0, "max |alpha_dot| {spin}");
+    let trs = &s.transitions;
+    let fall = trs
+        .iter()
+        .find(|t| t.to == Mode::Fall.to_string())
+        .expect("given up");
+    assert_eq!(
+        fall.reason, "stabiliser would run out of arm travel",
+        "{trs:?}"
+    );
+    let again = trs
+        .iter()
+        .find(|t| t.t_s > fall.t_s && t.to == Mode::Catch.to_string())
+        .expect("caught again");
+    assert!(again.t_s - fall.t_s < 3.0, "{trs:?}");
+    assert!(s.faults.is_empty(), "{:?}", s.faults);
+    assert!(s.max_abs_theta_deg < 110.0, "{}", s.max_abs_theta_deg);
+    assert!(s.final_alpha_err_deg.is_some_and(|e| e < 5.0), "{s:?}");
+    assert!(s.replans >= 2, "{} applied", s.replans);
+    assert_eq!(run(&sf, None).summary.trace_hash, s.trace_hash);
+}
+
+/// Issue 17: tracking-error re-plans of the primary swing-up
+/// (`scenarios/swingup_replan_mpc.toml`: the swing-up MPC of `swingup_mpc.toml` with
+/// `[replan]`, a push mid-swing). The offline plan's tracking error passes the bound; the
+/// re-planning recovery takes over with a plan from the estimate, and the pendulum is caught
+/// without the MPC ever failing; the same stack without the push never re-plans; bit-identical
+/// re-runs.
+#[test]
+fn the_primary_swing_up_replans_on_a_tracking_error_and_catches() {
+    let path = root().join("scenarios/swingup_replan_mpc.toml");
+    let sf = ScenarioFile::load(&path).unwrap();
+    let log = std::env::temp_dir().join(format!("qube_swing_replan_{}.mcap", std::process::id()));
+    let r = run(&sf, Some(log.clone()));
+    let s = &r.summary;
+    let trs = &s.transitions;
+    assert!(
+        trs.iter()
+            .all(|t| !t.reason.starts_with("controller failed")),
+        "{trs:?}"
+    );
+    let catch = trs
+        .iter()
+        .find(|t| t.to == Mode::Catch.to_string())
+        .expect("caught");
+    assert!(catch.t_s > 1.0 && catch.t_s < 3.0, "{trs:?}");
+    assert!(s.faults.is_empty() && s.max_abs_theta_deg < 110.0, "{s:?}");
+    assert!(s.final_alpha_err_deg.is_some_and(|e| e < 5.0), "{s:?}");
+    assert_eq!((s.replans, s.replans_discarded), (1, 0));
+    let events = qube_plant::log::read_topic(&log, qube_plant::log::topic::REPLAN).unwrap();
+    assert_eq!(events.len(), 1);
+    assert_eq!(
+        (events[0]["reason"].as_str(), events[0]["verdict"].as_str()),
+        (Some("tracking"), Some("applied"))
+    );
+    // requested during the push (1.0 to 1.04 s) or just after, before the catch
+    let t_req = events[0]["k_request"].as_u64().unwrap() as f64 * 2e-3;
+    assert!(t_req > 1.0 && t_req < catch.t_s, "{t_req}");
+    assert_eq!(run(&sf, None).summary.trace_hash, s.trace_hash);
+    // Without the push the offline plan is tracked within the bounds: no re-plan.
+    let quiet = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("torque_nm = 0.03", "torque_nm = 0.0");
+    let q = run(&ScenarioFile::from_str(&quiet, &path).unwrap(), None);
+    assert_eq!((q.summary.replans, q.summary.replans_discarded), (0, 0));
+    assert!(q.summary.final_alpha_err_deg.is_some_and(|e| e < 5.0));
+    let _ = std::fs::remove_file(&log);
+}
+
 /// Bad `[replan]` keys are one-line errors naming the table and the key.
 #[test]
 fn replan_errors_name_the_key() {

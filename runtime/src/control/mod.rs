@@ -110,6 +110,12 @@ pub trait Controller: Send {
     fn predicted_excursion(&self, _input: &ControlInput) -> Option<f64> {
         None
     }
+    /// `[theta, alpha]` error \[rad\] of the last tick's estimate from the trajectory this
+    /// controller tracks (None when it tracks none): a stack that re-plans
+    /// ([`crate::replan`]) re-plans a swing-up whose error passes `[replan]`'s bounds.
+    fn tracking_error(&self) -> Option<[f64; 2]> {
+        None
+    }
     /// The controller's re-planning hand-over ([`crate::replan`]), if it re-plans.
     fn replanning(&mut self) -> Option<&mut dyn crate::replan::Replanning> {
         None
@@ -147,6 +153,9 @@ impl Controller for Box<dyn Controller> {
     }
     fn predicted_excursion(&self, input: &ControlInput) -> Option<f64> {
         (**self).predicted_excursion(input)
+    }
+    fn tracking_error(&self) -> Option<[f64; 2]> {
+        (**self).tracking_error()
     }
     fn replanning(&mut self) -> Option<&mut dyn crate::replan::Replanning> {
         (**self).replanning()

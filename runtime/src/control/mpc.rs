@@ -99,6 +99,9 @@ pub struct MpcController<S: BudgetedSolver + Send> {
     last_k: u64,
     last_t: f64,
     last_info: Option<TickInfo>,
+    /// `[theta, alpha]` error from a trajectory reference on the last tick (None: a set
+    /// point, or not run yet).
+    tracking_error: Option<[f64; 2]>,
 }
 
 /// The supervisor's reason string for each fallback.
@@ -131,6 +134,7 @@ impl<S: BudgetedSolver + Send> MpcController<S> {
                 last_k: 0,
                 last_t: 0.0,
                 last_info: None,
+                tracking_error: None,
             },
             rx,
         )
@@ -203,6 +207,12 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         }
         // the reference of this sample (the MPC's clock before the feedback moves it)
         let (xr, _) = self.mpc.reference().sample(self.mpc.time());
+        self.tracking_error = matches!(self.mpc.reference(), Reference::Trajectory(_)).then(|| {
+            [
+                input.x[0] - xr[0],
+                qube_plant::angle::wrap_pi(input.x[1] - xr[1] - self.mpc.alpha_offset()),
+            ]
+        });
         let o = self.mpc.feedback(&input.x);
         if input.x.iter().all(|v| v.is_finite()) {
             let e_th = (input.x[0] - xr[0]).abs().to_degrees();
@@ -277,6 +287,10 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
         };
         self.stats.feedback_us.add(t0.elapsed().as_secs_f64() * 1e6);
         out
+    }
+
+    fn tracking_error(&self) -> Option<[f64; 2]> {
+        self.tracking_error
     }
 
     fn after_write(&mut self) {

@@ -22,6 +22,9 @@ pub enum Command {
     Stop,
     /// Motor off and a new swing-up after the fall hold.
     Reswing,
+    /// Re-plan the swing-up from the current estimate (a stack with `[replan]`, during a
+    /// swing-up): the re-planning recovery takes over, as at a scenario's `request_at_s`.
+    Replan,
     /// Switch the stabiliser to choice `index` (0 is the scenario's own).
     Stabiliser {
         /// Index of the choice (0: the scenario's own).
@@ -53,6 +56,7 @@ impl Command {
             Command::Start => "start",
             Command::Stop => "stop",
             Command::Reswing => "reswing",
+            Command::Replan => "replan",
             Command::Stabiliser { .. } => "stabiliser",
             Command::MpcWeights { .. } => "mpc_weights",
             Command::Vsat(_) => "vsat",
@@ -65,7 +69,9 @@ impl Command {
         use serde_json::json;
         match *self {
             Command::ThetaRef(v) => json!(v.map(f64::to_degrees)),
-            Command::Start | Command::Stop | Command::Reswing => serde_json::Value::Null,
+            Command::Start | Command::Stop | Command::Reswing | Command::Replan => {
+                serde_json::Value::Null
+            }
             Command::Stabiliser { name, .. } => json!(name),
             Command::MpcWeights { controller, q, r } => {
                 json!({"controller": controller, "q": q, "r": r})
@@ -163,8 +169,8 @@ pub fn request_schema() -> serde_json::Value {
         "type": "object",
         "properties": {
             "cmd": {"type": "string", "enum": [
-                "theta_ref_deg", "start", "stop", "reswing", "stabiliser", "mpc_weights",
-                "vsat", "theta_trip_deg"]},
+                "theta_ref_deg", "start", "stop", "reswing", "replan", "stabiliser",
+                "mpc_weights", "vsat", "theta_trip_deg"]},
             "value": {},
             "controller": {"type": "string"},
             "q": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
@@ -212,7 +218,7 @@ impl Steerable {
                 Some("file") => req("theta_ref_deg", serde_json::Value::Null),
                 _ => req("theta_ref_source", value),
             }),
-            // shows the run's state; set to start, stop or reswing
+            // shows the run's state; set to start, stop, reswing or replan
             "run" => Some(req(
                 value.as_str().unwrap_or("(not a string)"),
                 serde_json::Value::Null,
@@ -264,6 +270,7 @@ impl Steerable {
             "start" => none_else(Command::Start),
             "stop" => none_else(Command::Stop),
             "reswing" => none_else(Command::Reswing),
+            "replan" => none_else(Command::Replan),
             "stabiliser" => {
                 let name = r.value.as_str().unwrap_or("");
                 let index = self
@@ -348,8 +355,8 @@ impl Steerable {
                     .into(),
             ),
             other => Err(format!(
-                "unknown command `{other}` (theta_ref_deg, start, stop, reswing, stabiliser, \
-                 mpc_weights, vsat, theta_trip_deg)"
+                "unknown command `{other}` (theta_ref_deg, start, stop, reswing, replan, \
+                 stabiliser, mpc_weights, vsat, theta_trip_deg)"
             )),
         }
     }
@@ -386,6 +393,8 @@ mod tests {
         let e = v(&s, r#"{"cmd": "theta_ref_deg", "value": 50}"#).unwrap_err();
         assert!(e.contains("theta_ref_max_deg"), "{e}");
         assert_eq!(v(&s, r#"{"cmd": "stop"}"#), Ok(Command::Stop));
+        assert_eq!(v(&s, r#"{"cmd": "replan"}"#), Ok(Command::Replan));
+        assert!(v(&s, r#"{"cmd": "replan", "r": 1}"#).is_err());
         assert!(v(&s, r#"{"cmd": "stop", "q": [1,1,1,1]}"#).is_err());
         assert_eq!(
             v(&s, r#"{"cmd": "stabiliser", "value": "pp"}"#),
@@ -445,6 +454,7 @@ mod tests {
             Some(Command::ThetaRef(Some(-(10f64.to_radians()))))
         );
         assert_eq!(p("run", json!("reswing")), Some(Command::Reswing));
+        assert_eq!(p("run", json!("replan")), Some(Command::Replan));
         assert_eq!(
             p("theta_ref_source", json!("file")),
             Some(Command::ThetaRef(None))

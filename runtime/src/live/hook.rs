@@ -56,6 +56,7 @@ impl SteeringHook {
                 Ok(())
             }
             Command::Reswing => e.supervisor.reswing(t, k),
+            Command::Replan => e.supervisor.request_replan(),
             Command::Stabiliser { index, .. } => {
                 let i = index as usize;
                 if i == self.active {

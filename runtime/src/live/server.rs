@@ -69,7 +69,7 @@ impl Values {
             Command::ThetaRef(v) => self.theta_ref_deg = v.map(f64::to_degrees),
             Command::Start => self.run = "running",
             Command::Stop => self.run = "stopping",
-            Command::Reswing => {}
+            Command::Reswing | Command::Replan => {}
             Command::Stabiliser { name, .. } => self.stabiliser = name,
             Command::MpcWeights { controller, q, r } => {
                 for m in self.mpcs.iter_mut() {
