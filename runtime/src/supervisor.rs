@@ -298,6 +298,8 @@ pub struct Supervisor {
     stabiliser_holds: u64,
     /// When to re-plan (None: the stack does not).
     triggers: Option<crate::replan::ReplanTriggers>,
+    /// An operator's re-plan request ([`Self::request_replan`]), acted on at the next step.
+    replan_requested: bool,
 }
 
 /// A supervisor that cannot be built.
@@ -357,6 +359,7 @@ impl Supervisor {
             stab_failed_run: 0,
             stabiliser_holds: 0,
             triggers,
+            replan_requested: false,
         })
     }
 
@@ -519,7 +522,9 @@ impl Supervisor {
             return;
         };
         use crate::replan::ReplanReason;
-        if tr.request_due(inp.t) && self.mode == Mode::SwingUp && self.replanner().is_some() {
+        let operator = std::mem::take(&mut self.replan_requested);
+        let requested = tr.request_due(inp.t) || operator;
+        if requested && self.mode == Mode::SwingUp && self.replanner().is_some() {
             if !self.recovering {
                 self.recovering = true;
                 if let Some(c) = self.ctl.recovery.as_mut() {
@@ -528,6 +533,20 @@ impl Supervisor {
             }
             if let Some(p) = self.replanner() {
                 let _ = p.request(ReplanReason::Request, inp);
+            }
+        }
+        // The primary swing-up tracks its offline plan; past the tracking bounds the recovery
+        // takes over and re-plans from here.
+        if self.role(self.mode) == Some(Role::SwingUp) && self.replanner().is_some() {
+            let off = self.ctl.swingup.as_ref().and_then(|c| c.tracking_error());
+            if off.is_some_and(|e| tr.tracking_exceeded(inp.t, e)) {
+                self.recovering = true;
+                if let Some(c) = self.ctl.recovery.as_mut() {
+                    c.engage(&inp.x, inp.t);
+                }
+                if let Some(p) = self.replanner() {
+                    let _ = p.request(ReplanReason::Tracking, inp);
+                }
             }
         }
         if self.role(self.mode) == Some(Role::Recovery) {
@@ -542,6 +561,13 @@ impl Supervisor {
                     .is_some_and(|e| tr.tracking_exceeded(inp.t, e))
                 {
                     let _ = p.request(ReplanReason::Tracking, inp);
+                }
+                // The fallback swings up after a discarded plan: ask again once the state
+                // is one the planner handles.
+                if p.fallback_since()
+                    .is_some_and(|since| tr.retry_due(inp.t, since, &inp.x))
+                {
+                    let _ = p.request(ReplanReason::Retry, inp);
                 }
             }
         }
@@ -625,6 +651,24 @@ impl Supervisor {
         }
     }
 
+    /// The operator's re-plan (the live `replan` command): at the next step the re-planning
+    /// recovery takes the swing-up over and re-plans from the estimate, as at a scenario's
+    /// `request_at_s`. Refused without `[replan]` and outside a swing-up. Between ticks;
+    /// allocation-free.
+    pub fn request_replan(&mut self) -> Result<(), &'static str> {
+        if self.triggers.is_none() || self.replanner().is_none() {
+            return Err("this stack does not re-plan ([replan])");
+        }
+        match self.mode {
+            Mode::Fault => Err("a fault is latched"),
+            Mode::SwingUp => {
+                self.replan_requested = true;
+                Ok(())
+            }
+            _ => Err("re-plans only during a swing-up"),
+        }
+    }
+
     /// The plan of the controller of the current mode (the 3D scene's ghosts); `false` when it
     /// has none. At the scene's rate, on the tick: allocation-free.
     pub fn plan(&self, out: &mut Plan) -> bool {
@@ -704,6 +748,35 @@ impl Supervisor {
         ok
     }
 
+    /// A stack that re-plans gives a pendulum up before it leaves the fall window when the
+    /// running stabiliser predicts ([`Controller::predicted_excursion`]) that holding it takes
+    /// the arm past `catch_theta_max_deg`: a push the linear law answers by running the arm
+    /// out at full voltage while the pendulum hangs 20 deg off upright ends in the travel trip
+    /// without ever being a fall, whereas a plan from here keeps the arm in its bounds. Asked
+    /// only off the balance point (the pendulum beyond half the catch angle, or the arm fast),
+    /// so a quiet balance costs nothing.
+    fn stabiliser_gives_up(&self, inp: &ControlInput, au: f64) -> bool {
+        if self.triggers.is_none() || self.role(self.mode) != Some(Role::Stabiliser) {
+            return false;
+        }
+        let quiet = au.abs() < 0.5 * self.catch_angle && inp.x[2].abs() < self.cfg.catch_arm_rate;
+        if quiet {
+            return false;
+        }
+        let replans = self
+            .ctl
+            .recovery
+            .as_ref()
+            .is_some_and(|c| c.replanning_ref().is_some());
+        replans
+            && self
+                .ctl
+                .stabiliser
+                .as_ref()
+                .and_then(|s| s.predicted_excursion(inp))
+                .is_some_and(|peak| peak > self.catch_theta_max)
+    }
+
     /// One tick: mode logic, then the active controller, with fallback.
     pub fn step(&mut self, inp: &ControlInput) -> Decision {
         let n0 = self.transitions.len() as u64 + self.dropped_transitions;
@@ -727,6 +800,9 @@ impl Supervisor {
             Mode::SwingUp if catch_now => self.go(inp, Mode::Catch, Reason::CatchWindow),
             Mode::Catch | Mode::Balance if au.abs() > self.fall_angle => {
                 self.go(inp, Mode::Fall, Reason::Fell)
+            }
+            Mode::Catch | Mode::Balance if self.stabiliser_gives_up(inp, au) => {
+                self.go(inp, Mode::Fall, Reason::ArmTravel)
             }
             Mode::Catch if t_in >= self.cfg.settle_s => {
                 self.go(inp, Mode::Balance, Reason::Settled)
