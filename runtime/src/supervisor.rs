@@ -515,6 +515,20 @@ impl Supervisor {
         self.ctl.recovery.as_mut().and_then(|c| c.replanning())
     }
 
+    /// During a swing-up the recovery takes over (engaged here unless it already runs) and
+    /// re-plans from `inp` for `why`. The mode stays `SwingUp`: only the role changes.
+    fn take_over_and_replan(&mut self, why: crate::replan::ReplanReason, inp: &ControlInput) {
+        if !self.recovering {
+            self.recovering = true;
+            if let Some(c) = self.ctl.recovery.as_mut() {
+                c.engage(&inp.x, inp.t);
+            }
+        }
+        if let Some(p) = self.replanner() {
+            let _ = p.request(why, inp);
+        }
+    }
+
     /// The re-plan triggers that are not a transition: a requested time (during a swing-up
     /// the recovery takes over and re-plans from here) and the recovery's tracking error.
     fn replan_checks(&mut self, inp: &ControlInput) {
@@ -525,28 +539,14 @@ impl Supervisor {
         let operator = std::mem::take(&mut self.replan_requested);
         let requested = tr.request_due(inp.t) || operator;
         if requested && self.mode == Mode::SwingUp && self.replanner().is_some() {
-            if !self.recovering {
-                self.recovering = true;
-                if let Some(c) = self.ctl.recovery.as_mut() {
-                    c.engage(&inp.x, inp.t);
-                }
-            }
-            if let Some(p) = self.replanner() {
-                let _ = p.request(ReplanReason::Request, inp);
-            }
+            self.take_over_and_replan(ReplanReason::Request, inp);
         }
         // The primary swing-up tracks its offline plan; past the tracking bounds the recovery
         // takes over and re-plans from here.
         if self.role(self.mode) == Some(Role::SwingUp) && self.replanner().is_some() {
             let off = self.ctl.swingup.as_ref().and_then(|c| c.tracking_error());
             if off.is_some_and(|e| tr.tracking_exceeded(inp.t, e)) {
-                self.recovering = true;
-                if let Some(c) = self.ctl.recovery.as_mut() {
-                    c.engage(&inp.x, inp.t);
-                }
-                if let Some(p) = self.replanner() {
-                    let _ = p.request(ReplanReason::Tracking, inp);
-                }
+                self.take_over_and_replan(ReplanReason::Tracking, inp);
             }
         }
         if self.role(self.mode) == Some(Role::Recovery) {
