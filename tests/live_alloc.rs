@@ -277,7 +277,12 @@ fn a_live_replan_request_is_handled_off_the_loop_and_allocates_nothing() {
     assert_eq!(o.replans.len(), 1, "{:?}", o.replans);
     assert_eq!(e.reason, qube_runtime::replan::ReplanReason::Request);
     assert_eq!((e.k_request, e.k_start), (300, 315));
-    assert!(["applied", "late"].contains(&e.verdict), "{}", e.verdict);
+    use qube_runtime::replan::ReplanVerdict;
+    assert!(
+        [ReplanVerdict::Applied, ReplanVerdict::Late].contains(&e.verdict),
+        "{:?}",
+        e.verdict
+    );
     // caught and balancing after the re-plan (the plan, or the energy law after a late one)
     assert!(o.trace[4500].mode.is_upright(), "{:?}", o.trace[4500].mode);
     assert!(o.transitions.iter().all(|t| t.to != Mode::Fault));

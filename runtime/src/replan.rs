@@ -282,6 +282,34 @@ impl ReplanReason {
     }
 }
 
+/// What became of a handled plan (the `/replan` channel's `verdict`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReplanVerdict {
+    /// Solved, in time and within budget: the MPC tracks it.
+    Applied,
+    /// Solved, but it arrived past its start tick by more than `late_ticks`.
+    Late,
+    /// Not solved (or solved without a reference), or solved but refused by the MPC.
+    Failed,
+    /// Solved, but over the iteration or CPU budget.
+    OverBudget,
+    /// Projected along a plan that is no longer tracked.
+    Stale,
+}
+
+impl ReplanVerdict {
+    /// The verdict's name in the log and on the live channel.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReplanVerdict::Applied => "applied",
+            ReplanVerdict::Late => "late",
+            ReplanVerdict::Failed => "failed",
+            ReplanVerdict::OverBudget => "over_budget",
+            ReplanVerdict::Stale => "stale",
+        }
+    }
+}
+
 /// What the supervisor consults to decide when to re-plan (allocation-free, `Copy`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReplanTriggers {
@@ -390,9 +418,8 @@ pub struct ReplanEvent {
     pub k_start: u64,
     /// Why it was asked for.
     pub reason: ReplanReason,
-    /// `applied`, `late`, `failed`, `over_budget` or `stale` (projected along a plan that is
-    /// no longer tracked).
-    pub verdict: &'static str,
+    /// What became of the plan.
+    pub verdict: ReplanVerdict,
     /// The re-planner's status.
     pub status: &'static str,
     /// Warm start used: `shifted`, `library`, `brake` or `none`.
@@ -829,19 +856,19 @@ impl ReplanningMpc {
         let stale = req.follow.is_some_and(
             |(id, _)| !matches!(self.phase, Phase::Tracking { id: now, .. } if now == id),
         );
-        let verdict = if o.status != ReplanStatus::Solved || res.reference.is_none() {
-            "failed"
+        let mut verdict = if o.status != ReplanStatus::Solved || res.reference.is_none() {
+            ReplanVerdict::Failed
         } else if stale {
-            "stale"
+            ReplanVerdict::Stale
         } else if o.iterations > self.max_iterations || res.cpu > self.budget {
-            "over_budget"
+            ReplanVerdict::OverBudget
         } else if input.k > req.k_start + self.late as u64 {
-            "late"
+            ReplanVerdict::Late
         } else {
-            "applied"
+            ReplanVerdict::Applied
         };
         let mut applied = false;
-        if verdict == "applied" {
+        if verdict == ReplanVerdict::Applied {
             let r = res.reference.take().expect("checked");
             let m = self.mpc.mpc_mut();
             let tau = (input.k - req.k_start) as f64 * self.ts;
@@ -851,9 +878,12 @@ impl ReplanningMpc {
                     k_start: req.k_start,
                 };
                 applied = true;
+            } else {
+                // The MPC refused the reference or the reset.
+                verdict = ReplanVerdict::Failed;
             }
         }
-        self.last_late = verdict == "late";
+        self.last_late = verdict == ReplanVerdict::Late;
         if applied {
             self.counts.applied += 1;
         } else {
@@ -865,11 +895,7 @@ impl ReplanningMpc {
             k_request: req.k,
             k_start: req.k_start,
             reason: req.reason,
-            verdict: if applied || verdict != "applied" {
-                verdict
-            } else {
-                "failed"
-            },
+            verdict,
             status: status_str(o.status),
             start: start_str(o.start),
             iterations: o.iterations.min(u32::MAX as usize) as u32,
@@ -878,7 +904,7 @@ impl ReplanningMpc {
             cost: o.cost,
         });
         if !applied && self.phase == Phase::Waiting {
-            if verdict == "stale" {
+            if verdict == ReplanVerdict::Stale {
                 // Solved for a state that will not come: again from here, at once.
                 self.replan_now(ReplanReason::Retry, input);
             } else {
@@ -1198,7 +1224,10 @@ mod tests {
         assert_eq!(names[0], "replan-wait");
         assert_eq!(names[299], "energy");
         let e = c.take_event().expect("the late plan was handled");
-        assert_eq!((e.verdict, e.reason), ("late", ReplanReason::Request));
+        assert_eq!(
+            (e.verdict, e.reason),
+            (ReplanVerdict::Late, ReplanReason::Request)
+        );
         assert!(e.k > e.k_start + 2, "{e:?}");
         assert!(c.take_event().is_none());
         let n = c.counts();
@@ -1238,7 +1267,7 @@ mod tests {
         let e = c.take_event().unwrap();
         assert_eq!(
             (e.verdict, e.status, e.k, e.k_start),
-            ("applied", "solved", 25, 25)
+            (ReplanVerdict::Applied, "solved", 25, 25)
         );
         assert!(c.plan_ended());
         // On the design model the plan is tracked up: upright at the end.

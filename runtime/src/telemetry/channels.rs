@@ -534,7 +534,7 @@ impl Encoder {
                     "k_request": e.k_request,
                     "k_start": e.k_start,
                     "reason": e.reason.as_str(),
-                    "verdict": e.verdict,
+                    "verdict": e.verdict.as_str(),
                     "status": e.status,
                     "start": e.start,
                     "iterations": e.iterations,
