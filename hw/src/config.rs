@@ -38,13 +38,18 @@ pub enum DeviceKind {
     Spi,
 }
 
+/// A device name that is neither `hil` nor `spi` (`--device`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown device `{0}` (expected hil or spi)")]
+pub struct UnknownDevice(pub String);
+
 impl std::str::FromStr for DeviceKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownDevice;
+    fn from_str(s: &str) -> Result<Self, UnknownDevice> {
         match s {
             "hil" => Ok(Self::Hil),
             "spi" => Ok(Self::Spi),
-            _ => Err(format!("unknown device `{s}` (expected hil or spi)")),
+            _ => Err(UnknownDevice(s.to_string())),
         }
     }
 }
@@ -270,6 +275,17 @@ pub fn open_safe(cfg: &DeviceConfig) -> Result<SafeDevice<AnyDevice>, DeviceErro
 mod tests {
     use super::*;
     use crate::spi::SpiLatency;
+
+    /// `--device` takes the two names and refuses others with the names it takes.
+    #[test]
+    fn device_names_parse_and_others_are_refused() {
+        assert_eq!("hil".parse::<DeviceKind>(), Ok(DeviceKind::Hil));
+        assert_eq!("spi".parse::<DeviceKind>(), Ok(DeviceKind::Spi));
+        assert_eq!(
+            "usb".parse::<DeviceKind>().unwrap_err().to_string(),
+            "unknown device `usb` (expected hil or spi)"
+        );
+    }
 
     /// Issue 15: `[device]: invalid type ...` did not say which key; the file's key is named
     /// (as written: the deprecated `v_limit` too).

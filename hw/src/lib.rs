@@ -18,7 +18,7 @@ pub mod hil;
 pub mod safety;
 pub mod spi;
 
-pub use config::{open, open_safe, AnyDevice, DeviceConfig, DeviceKind};
+pub use config::{open, open_safe, AnyDevice, DeviceConfig, DeviceKind, UnknownDevice};
 pub use hil::{HilBackend, HilConfig};
 pub use safety::{FaultCause, SafeDevice, SafeState, SafetyConfig};
 pub use spi::{SpiBackend, SpiConfig, SpiLatency};

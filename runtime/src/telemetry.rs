@@ -584,9 +584,9 @@ impl McapLog {
                     0
                 };
                 crate::control::mpc::write_artefact_attachment(&mut self.w, &a.artefact, a.k, t_ns)
-                    .map_err(|message| LogError::Mcap {
+                    .map_err(|e| LogError::Mcap {
                         file: self.path.clone(),
-                        message,
+                        message: e.to_string(),
                     })?;
                 n += 1;
             }

@@ -21,7 +21,9 @@
 
 use super::stats::{ControllerStats, Histogram, OutcomeCounts, TickInfo};
 use super::{ControlInput, Controller, Outcome, Plan, Tuning, PLAN_POINTS};
-use qube_mpc::ltv::{BudgetedSolver, FallbackReason, LtvMpc, QpArtefact, Reference, TickOutcome};
+use qube_mpc::ltv::{
+    ArtefactError, BudgetedSolver, FallbackReason, LtvMpc, QpArtefact, Reference, TickOutcome,
+};
 use qube_plant::State;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::time::Instant;
@@ -364,6 +366,32 @@ pub const ARTEFACT_ATTACHMENT_PREFIX: &str = "mpc-qp-artefact";
 /// Media type of those attachments.
 pub const ARTEFACT_MEDIA_TYPE: &str = "application/json";
 
+/// A QP artefact attachment that cannot be written or read back.
+#[derive(Debug, thiserror::Error)]
+pub enum ArtefactIoError {
+    /// The MCAP writer refused the attachment.
+    #[error("cannot write the QP artefact attachment: {0}")]
+    Write(#[source] mcap::McapError),
+    /// The bytes are not a readable MCAP log.
+    #[error(transparent)]
+    Scan(#[from] qube_plant::log::ScanError),
+    /// An attachment's bytes are not text.
+    #[error("attachment `{name}` is not UTF-8")]
+    NotUtf8 {
+        /// The attachment's name.
+        name: String,
+    },
+    /// An attachment's text is not an artefact.
+    #[error("attachment `{name}`: {source}")]
+    Artefact {
+        /// The attachment's name.
+        name: String,
+        /// Why it is not one.
+        #[source]
+        source: ArtefactError,
+    },
+}
+
 /// Write one artefact as an MCAP attachment (the logger thread calls this for everything that
 /// arrives on the [`ArtefactReceiver`]). `tick` names it; `log_time_ns` is the tick's time.
 pub fn write_artefact_attachment<W: std::io::Write + std::io::Seek>(
@@ -371,7 +399,7 @@ pub fn write_artefact_attachment<W: std::io::Write + std::io::Seek>(
     artefact: &QpArtefact,
     tick: u64,
     log_time_ns: u64,
-) -> Result<(), String> {
+) -> Result<(), ArtefactIoError> {
     let data = artefact.to_json().into_bytes();
     writer
         .attach(&mcap::Attachment {
@@ -381,29 +409,33 @@ pub fn write_artefact_attachment<W: std::io::Write + std::io::Seek>(
             media_type: ARTEFACT_MEDIA_TYPE.to_string(),
             data: std::borrow::Cow::Owned(data),
         })
-        .map_err(|e| format!("cannot write the QP artefact attachment: {e}"))
+        .map_err(ArtefactIoError::Write)
 }
 
 /// Every QP artefact attached to an MCAP log, in file order, with its attachment name. Read by
 /// the bounded log scan ([`qube_plant::log::read_attachments`]), so a log cut short by a crash
 /// (no summary, no end magic) still yields the artefacts written before the cut, and a bogus
 /// record length is damage rather than an allocation.
-pub fn read_artefacts_from_mcap(bytes: &[u8]) -> Result<Vec<(String, QpArtefact)>, String> {
-    let (atts, _end) = qube_plant::log::read_attachments(bytes, ARTEFACT_ATTACHMENT_PREFIX)
-        .map_err(|e| e.to_string())?;
+pub fn read_artefacts_from_mcap(
+    bytes: &[u8],
+) -> Result<Vec<(String, QpArtefact)>, ArtefactIoError> {
+    let (atts, _end) = qube_plant::log::read_attachments(bytes, ARTEFACT_ATTACHMENT_PREFIX)?;
     parse_artefact_attachments(atts)
 }
 
 /// The artefacts in `(name, bytes)` attachments (from [`qube_plant::log::read_attachments`]).
 pub fn parse_artefact_attachments(
     atts: Vec<(String, Vec<u8>)>,
-) -> Result<Vec<(String, QpArtefact)>, String> {
+) -> Result<Vec<(String, QpArtefact)>, ArtefactIoError> {
     atts.into_iter()
         .map(|(name, data)| {
-            let text = std::str::from_utf8(&data)
-                .map_err(|_| format!("attachment `{name}` is not UTF-8"))?;
-            let a = QpArtefact::from_json(text).map_err(|e| format!("attachment `{name}`: {e}"))?;
-            Ok((name, a))
+            let Ok(text) = std::str::from_utf8(&data) else {
+                return Err(ArtefactIoError::NotUtf8 { name });
+            };
+            match QpArtefact::from_json(text) {
+                Ok(a) => Ok((name, a)),
+                Err(source) => Err(ArtefactIoError::Artefact { name, source }),
+            }
         })
         .collect()
 }
