@@ -26,6 +26,7 @@ use qube_mpc::design::{
 use qube_mpc::estimators::Estimator;
 use qube_mpc::pid::PidSpec;
 use qube_mpc::spec::{DesignSpec, LqrSpec};
+use qube_plant::files::KeyError;
 use qube_plant::lti::C64;
 use qube_plant::sim::{SimConfig, SimDevice, Simulator};
 use qube_plant::Params;
@@ -56,13 +57,127 @@ pub enum ScenarioError {
         #[source]
         source: Box<BuildError>,
     },
-    /// TOML error, unknown key, or a value out of range or inconsistent.
+    /// A value out of range or inconsistent, or a section that cannot be used.
+    #[error("{file}: {source}")]
+    Check {
+        /// The scenario file.
+        file: String,
+        /// What is wrong (boxed: a large error on a rarely taken path).
+        #[source]
+        source: Box<CheckError>,
+    },
+    /// TOML error, unknown key, or a value given on the command line out of range.
     #[error("{file}: {message}")]
     Invalid {
         /// The scenario file.
         file: String,
         /// What is wrong; names the key.
         message: String,
+    },
+}
+
+/// What a scenario's checks refuse (the file is added by [`ScenarioError::Check`]); the
+/// message names the key or the section.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckError {
+    /// `duration_s` out of range.
+    #[error("key `duration_s`: must be in (0, 86400] s, got {}", qube_plant::limits::short(*.0))]
+    Duration(f64),
+    /// `[realtime]` is wrong.
+    #[error("[realtime] {0}")]
+    Realtime(#[source] KeyError),
+    /// `[supervisor]` is wrong.
+    #[error("[supervisor] {0}")]
+    Supervisor(#[source] KeyError),
+    /// `[safety]` is wrong.
+    #[error("[safety] {0}")]
+    Safety(#[source] KeyError),
+    /// `[reference]` is wrong.
+    #[error("[reference] {0}")]
+    Reference(#[source] KeyError),
+    /// `[reference_sines]` is wrong.
+    #[error("[reference_sines] {0}")]
+    ReferenceSines(#[source] crate::settings::TableError),
+    /// A `[[disturbance]]` (counted from 1) is wrong.
+    #[error("[[disturbance]] #{number}: {source}")]
+    Disturbance {
+        /// Its place in the file, from 1.
+        number: usize,
+        /// What is wrong.
+        #[source]
+        source: KeyError,
+    },
+    /// `[plant.device]` is wrong.
+    #[error("[plant.device] {0}")]
+    Device(#[source] qube_plant::sim::SimError),
+    /// `[replan]` does not fit the stack.
+    #[error(transparent)]
+    Replan(#[from] crate::replan::ReplanSetupError),
+    /// A section of the stack (an estimator, a controller's design) cannot be built.
+    #[error(transparent)]
+    Build(#[from] BuildError),
+    /// `supervisor.start = "swing_up"` without a swing-up controller.
+    #[error("key `supervisor.start`: \"swing_up\" needs [controller.swingup]")]
+    StartNeedsSwingUp,
+    /// A start that catches without a stabiliser.
+    #[error("[controller.stabiliser] is required to catch and balance")]
+    StartNeedsStabiliser,
+    /// `supervisor.start = "track"` without a tracker.
+    #[error(
+        "key `supervisor.start`: \"track\" needs [controller.tracker] or [controller.openloop]"
+    )]
+    StartNeedsTracker,
+    /// An open-loop input and a tracker both given.
+    #[error("[controller.openloop] and [controller.tracker] share the tracker slot: give one")]
+    OpenLoopAndTracker,
+    /// An open-loop input without the track start.
+    #[error("[controller.openloop] runs in the tracker slot: set `supervisor.start = \"track\"`")]
+    OpenLoopNeedsTrack,
+    /// `[controller.openloop]` is wrong.
+    #[error("[controller.openloop] {0}")]
+    OpenLoop(#[source] crate::control::openloop::OpenLoopError),
+    /// A linear observer asked to estimate a swing-up.
+    #[error(
+        "key `controller.estimator`: a linear observer around upright cannot estimate a swing-up; use fd or ekf \
+         (and put the observer in `balance_estimator`)"
+    )]
+    ObserverSwingUp,
+    /// The replayed swing-up's file cannot be used.
+    #[error("key `controller.swingup.file`: {0}")]
+    Replay(#[source] crate::control::TrajectoryError),
+    /// `[live]` is wrong.
+    #[error("[live] {0}")]
+    Live(#[source] crate::live::config::LiveConfigError),
+    /// `plant.params` cannot be loaded.
+    #[error("key `plant.params`: {0}")]
+    ParamsFile(#[source] qube_plant::ParamsError),
+    /// The merged parameters (`[plant.overrides]`, `[plant.true]`) are refused.
+    #[error(transparent)]
+    Params(#[from] qube_plant::ParamsError),
+    /// The parameters do not serialise to TOML.
+    #[error("cannot serialise the parameters")]
+    Serialise,
+    /// The merged parameters do not serialise to TOML.
+    #[error(transparent)]
+    Toml(#[from] toml::ser::Error),
+    /// A `[plant.true]` key that is no parameter.
+    #[error("[plant.true]: key `{0}`: not a parameter (see `qube params`)")]
+    NotAParameter(String),
+    /// A `[plant.true]` value that is no number.
+    #[error("[plant.true]: key `{key}`: must be a number, got {value}")]
+    NotANumber {
+        /// The key.
+        key: String,
+        /// Its value as TOML text.
+        value: String,
+    },
+    /// A `[plant.true]` sample time other than the design's.
+    #[error("[plant.true]: key `Ts`: the loop samples the simulated plant at the design's Ts = {design} s, got {got}")]
+    TrueTs {
+        /// The design's sample time \[s\].
+        design: f64,
+        /// The one given \[s\].
+        got: f64,
     },
 }
 
@@ -533,15 +648,19 @@ impl ScenarioFile {
             // out/<name>.mcap and out/<name>.png must stay inside out/.
             qube_plant::files::output_stem(name).map_err(|e| bad(format!("key `name`: {e}")))?;
         }
-        let design = design_params(&scenario.plant, path).map_err(&bad)?;
-        true_params(&design, &scenario.plant.true_plant).map_err(&bad)?;
+        let check = |e: CheckError| ScenarioError::Check {
+            file: file.clone(),
+            source: Box::new(e),
+        };
+        let design = design_params(&scenario.plant, path).map_err(check)?;
+        true_params(&design, &scenario.plant.true_plant).map_err(check)?;
         let sf = ScenarioFile {
             path: path.to_path_buf(),
             text: text.to_string(),
             scenario,
             design,
         };
-        sf.validate().map_err(bad)?;
+        sf.validate().map_err(check)?;
         Ok(sf)
     }
 
@@ -600,7 +719,10 @@ impl ScenarioFile {
             Ok(toml::Value::Table(t)) => t,
             _ => return Err(bad("cannot serialise the true parameters".into())),
         };
-        true_params(&self.design, &table).map_err(bad)?;
+        true_params(&self.design, &table).map_err(|e| ScenarioError::Check {
+            file: self.path.display().to_string(),
+            source: Box::new(e),
+        })?;
         self.scenario.plant.true_plant = table;
         Ok(self)
     }
@@ -617,82 +739,57 @@ impl ScenarioFile {
         (self.scenario.duration_s / self.design.Ts).round() as u64
     }
 
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), CheckError> {
         let s = &self.scenario;
         if !(s.duration_s > 0.0 && s.duration_s.is_finite() && s.duration_s <= 24.0 * 3600.0) {
-            return Err(format!(
-                "key `duration_s`: must be in (0, 86400] s, got {}",
-                qube_plant::limits::short(s.duration_s)
-            ));
+            return Err(CheckError::Duration(s.duration_s));
         }
         s.realtime
             .validate(self.design.Ts)
-            .map_err(|e| format!("[realtime] {e}"))?;
-        s.supervisor
-            .validate()
-            .map_err(|e| format!("[supervisor] {e}"))?;
-        self.safety()
-            .validate()
-            .map_err(|e| format!("[safety] {e}"))?;
-        s.reference
-            .validate()
-            .map_err(|e| format!("[reference] {e}"))?;
+            .map_err(CheckError::Realtime)?;
+        s.supervisor.validate().map_err(CheckError::Supervisor)?;
+        self.safety().validate().map_err(CheckError::Safety)?;
+        s.reference.validate().map_err(CheckError::Reference)?;
         if let Some(r) = &s.reference_sines {
-            r.validate().map_err(|e| format!("[reference_sines] {e}"))?;
+            r.validate().map_err(CheckError::ReferenceSines)?;
         }
         for (i, d) in s.disturbance.iter().enumerate() {
             d.signal
                 .validate()
-                .map_err(|e| format!("[[disturbance]] #{}: {e}", i + 1))?;
+                .map_err(|source| CheckError::Disturbance {
+                    number: i + 1,
+                    source,
+                })?;
         }
         match &s.plant.device {
-            DeviceSpec::Sim(c) => c.validate().map_err(|e| format!("[plant.device] {e}"))?,
+            DeviceSpec::Sim(c) => c.validate().map_err(CheckError::Device)?,
         }
         if let Some(r) = &s.replan {
-            crate::replan::check_stack(r, s.controller.swingup.as_ref())
-                .map_err(|e| e.to_string())?;
+            crate::replan::check_stack(r, s.controller.swingup.as_ref())?;
         }
         let c = &s.controller;
-        validate_estimator(&c.estimator)
-            .map_err(in_section("controller.estimator"))
-            .map_err(|e| e.to_string())?;
+        validate_estimator(&c.estimator).map_err(in_section("controller.estimator"))?;
         if let Some(b) = &c.balance_estimator {
-            validate_estimator(b)
-                .map_err(in_section("controller.balance_estimator"))
-                .map_err(|e| e.to_string())?;
+            validate_estimator(b).map_err(in_section("controller.balance_estimator"))?;
         }
         match s.supervisor.start {
-            StartMode::SwingUp if c.swingup.is_none() => {
-                return Err(
-                    "key `supervisor.start`: \"swing_up\" needs [controller.swingup]".into(),
-                )
-            }
+            StartMode::SwingUp if c.swingup.is_none() => return Err(CheckError::StartNeedsSwingUp),
             StartMode::SwingUp | StartMode::Balance if c.stabiliser.is_none() => {
-                return Err("[controller.stabiliser] is required to catch and balance".into())
+                return Err(CheckError::StartNeedsStabiliser)
             }
             StartMode::Track if c.tracker.is_none() && c.openloop.is_none() => {
-                return Err(
-                    "key `supervisor.start`: \"track\" needs [controller.tracker] or [controller.openloop]"
-                        .into(),
-                )
+                return Err(CheckError::StartNeedsTracker)
             }
             _ => {}
         }
         if let Some(o) = &c.openloop {
             if c.tracker.is_some() {
-                return Err(
-                    "[controller.openloop] and [controller.tracker] share the tracker slot: give one"
-                        .into(),
-                );
+                return Err(CheckError::OpenLoopAndTracker);
             }
             if s.supervisor.start != StartMode::Track {
-                return Err(
-                    "[controller.openloop] runs in the tracker slot: set `supervisor.start = \"track\"`"
-                        .into(),
-                );
+                return Err(CheckError::OpenLoopNeedsTrack);
             }
-            o.validate()
-                .map_err(|e| format!("[controller.openloop] {e}"))?;
+            o.validate().map_err(CheckError::OpenLoop)?;
         }
         if c.swingup.is_some()
             && matches!(
@@ -700,23 +797,18 @@ impl ScenarioFile {
                 EstimatorSpec::Luenberger { .. } | EstimatorSpec::Kalman { .. }
             )
         {
-            return Err(
-                "key `controller.estimator`: a linear observer around upright cannot estimate a swing-up; use fd or ekf \
-                 (and put the observer in `balance_estimator`)"
-                    .into(),
-            );
+            return Err(CheckError::ObserverSwingUp);
         }
         if let Some(SwingUpSpec::Replay { file }) = &c.swingup {
             let p = self.resolve(file);
-            Trajectory::load(&p).map_err(|e| format!("key `controller.swingup.file`: {e}"))?;
+            Trajectory::load(&p).map_err(CheckError::Replay)?;
         }
         if let Some(l) = &s.live {
-            l.validate(self).map_err(|e| format!("[live] {e}"))?;
+            l.validate(self).map_err(CheckError::Live)?;
         }
         // Designing the gains is the final check (an infeasible design names its section).
-        self.build_controllers()
-            .map(|_| ())
-            .map_err(|e| e.to_string())
+        self.build_controllers()?;
+        Ok(())
     }
 
     /// The estimators (main, balance).
@@ -1006,7 +1098,7 @@ impl ScenarioFile {
     }
 }
 
-fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, String> {
+fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, CheckError> {
     let base = match &spec.params {
         Some(f) => {
             let f = if f.is_absolute() {
@@ -1014,7 +1106,7 @@ fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, Strin
             } else {
                 scenario_path.parent().unwrap_or(Path::new(".")).join(f)
             };
-            Params::load(&f).map_err(|e| format!("key `plant.params`: {e}"))?
+            Params::load(&f).map_err(CheckError::ParamsFile)?
         }
         None => Params::default(),
     };
@@ -1023,48 +1115,50 @@ fn design_params(spec: &PlantSpec, scenario_path: &Path) -> Result<Params, Strin
     }
     let mut t = match toml::Value::try_from(base) {
         Ok(toml::Value::Table(t)) => t,
-        _ => return Err("cannot serialise the parameters".into()),
+        _ => return Err(CheckError::Serialise),
     };
     for (k, v) in &spec.overrides {
         t.insert(k.clone(), v.clone());
     }
-    let text = toml::to_string(&t).map_err(|e| e.to_string())?;
-    Params::from_toml_str(&text, Path::new("[plant.overrides]")).map_err(|e| e.to_string())
+    let text = toml::to_string(&t)?;
+    Ok(Params::from_toml_str(
+        &text,
+        Path::new("[plant.overrides]"),
+    )?)
 }
 
 /// The design set with the absolute `[plant.true]` keys written in; errors name the key.
-fn true_params(design: &Params, keys: &toml::Table) -> Result<Params, String> {
+fn true_params(design: &Params, keys: &toml::Table) -> Result<Params, CheckError> {
     if keys.is_empty() {
         return Ok(*design);
     }
     let mut t = match toml::Value::try_from(*design) {
         Ok(toml::Value::Table(t)) => t,
-        _ => return Err("cannot serialise the parameters".into()),
+        _ => return Err(CheckError::Serialise),
     };
     for (k, v) in keys {
         if !(t.contains_key(k) || k == "Jtot") {
-            return Err(format!(
-                "[plant.true]: key `{k}`: not a parameter (see `qube params`)"
-            ));
+            return Err(CheckError::NotAParameter(k.clone()));
         }
         let v = match v {
             toml::Value::Integer(i) => toml::Value::Float(*i as f64),
             toml::Value::Float(_) => v.clone(),
             _ => {
-                return Err(format!(
-                    "[plant.true]: key `{k}`: must be a number, got {v}"
-                ))
+                return Err(CheckError::NotANumber {
+                    key: k.clone(),
+                    value: v.to_string(),
+                })
             }
         };
         t.insert(k.clone(), v);
     }
-    let text = toml::to_string(&t).map_err(|e| e.to_string())?;
-    let p = Params::from_toml_str(&text, Path::new("[plant.true]")).map_err(|e| e.to_string())?;
+    let text = toml::to_string(&t)?;
+    let p = Params::from_toml_str(&text, Path::new("[plant.true]"))?;
     if p.Ts != design.Ts {
-        return Err(format!(
-            "[plant.true]: key `Ts`: the loop samples the simulated plant at the design's Ts = {} s, got {}",
-            design.Ts, p.Ts
-        ));
+        return Err(CheckError::TrueTs {
+            design: design.Ts,
+            got: p.Ts,
+        });
     }
     Ok(p)
 }
