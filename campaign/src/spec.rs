@@ -6,6 +6,7 @@
 //! in a fixed order whether or not a fault fires, so run `i` is the same inside the campaign,
 //! inside any shard and alone (`qube run --from-campaign FILE --index I`).
 
+use qube_plant::files::KeyError;
 use qube_plant::sim::{FrictionModel, Mismatch, SimConfig};
 use qube_runtime::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
 use rand::{Rng, SeedableRng};
@@ -46,16 +47,45 @@ pub enum Dist {
     },
 }
 
+/// Why a [`Dist`] is refused (the caller names its key).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DistError {
+    /// A parameter is NaN or infinite.
+    #[error("`{key}` must be finite, got {}", qube_plant::limits::short(*.value))]
+    NotFinite {
+        /// The parameter.
+        key: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// A uniform distribution's bounds are reversed.
+    #[error("`lo` ({lo}) must be <= `hi` ({hi})")]
+    Reversed {
+        /// Lower bound.
+        lo: f64,
+        /// Upper bound.
+        hi: f64,
+    },
+    /// A negative standard deviation.
+    #[error("`std` must be >= 0, got {}", qube_plant::limits::short(*.0))]
+    NegativeStd(f64),
+    /// A normal distribution's truncation bounds are NaN or reversed.
+    #[error("bounds `lo`/`hi` must satisfy lo <= hi, got [{lo}, {hi}]")]
+    Bounds {
+        /// Lower bound (-inf: none).
+        lo: f64,
+        /// Upper bound (inf: none).
+        hi: f64,
+    },
+}
+
 impl Dist {
-    fn validate(&self) -> Result<(), String> {
-        let fin = |k: &str, v: f64| {
-            if v.is_finite() {
+    fn validate(&self) -> Result<(), DistError> {
+        let fin = |key: &'static str, value: f64| {
+            if value.is_finite() {
                 Ok(())
             } else {
-                Err(format!(
-                    "`{k}` must be finite, got {}",
-                    qube_plant::limits::short(v)
-                ))
+                Err(DistError::NotFinite { key, value })
             }
         };
         match *self {
@@ -64,7 +94,7 @@ impl Dist {
                 fin("lo", lo)?;
                 fin("hi", hi)?;
                 if lo > hi {
-                    return Err(format!("`lo` ({lo}) must be <= `hi` ({hi})"));
+                    return Err(DistError::Reversed { lo, hi });
                 }
                 Ok(())
             }
@@ -72,17 +102,12 @@ impl Dist {
                 fin("mean", mean)?;
                 fin("std", std)?;
                 if std < 0.0 {
-                    return Err(format!(
-                        "`std` must be >= 0, got {}",
-                        qube_plant::limits::short(std)
-                    ));
+                    return Err(DistError::NegativeStd(std));
                 }
                 let l = lo.unwrap_or(f64::NEG_INFINITY);
                 let h = hi.unwrap_or(f64::INFINITY);
                 if lo.is_some_and(|v| v.is_nan()) || hi.is_some_and(|v| v.is_nan()) || l > h {
-                    return Err(format!(
-                        "bounds `lo`/`hi` must satisfy lo <= hi, got [{l}, {h}]"
-                    ));
+                    return Err(DistError::Bounds { lo: l, hi: h });
                 }
                 Ok(())
             }
@@ -476,7 +501,16 @@ pub enum CampaignError {
         /// The operating system's error.
         message: String,
     },
-    /// TOML error, unknown key, or a value out of range.
+    /// A value out of range or inconsistent with the base scenario.
+    #[error("{file}: {source}")]
+    Check {
+        /// The campaign file.
+        file: String,
+        /// The key and what is wrong with it.
+        #[source]
+        source: KeyError,
+    },
+    /// TOML error, unknown key, or a base scenario that does not load.
     #[error("{file}: {message}")]
     Invalid {
         /// The campaign file.
@@ -540,7 +574,10 @@ impl Campaign {
             path.parent().unwrap_or(Path::new(".")).join(&spec.base)
         };
         let base = ScenarioFile::load(&base_path).map_err(|e| bad(format!("key `base`: {e}")))?;
-        validate(&spec, &base).map_err(&bad)?;
+        validate(&spec, &base).map_err(|source| CampaignError::Check {
+            file: file.clone(),
+            source,
+        })?;
         let fingerprint = fnv1a(base.text.as_bytes(), fnv1a(text.as_bytes(), FNV_OFFSET));
         Ok(Campaign {
             path: path.to_path_buf(),
@@ -817,61 +854,75 @@ fn design_value(p: &qube_plant::Params, name: &str) -> f64 {
     }
 }
 
-fn check_prob(key: &str, p: f64) -> Result<(), String> {
+fn check_prob(key: &str, p: f64) -> Result<(), KeyError> {
     if !(0.0..=1.0).contains(&p) {
-        return Err(format!(
-            "key `{key}`: must be in [0, 1], got {}",
-            qube_plant::limits::short(p)
+        return Err(KeyError::new(
+            key,
+            format!("must be in [0, 1], got {}", qube_plant::limits::short(p)),
         ));
     }
     Ok(())
 }
 
-fn check_window(key: &str, w: Window, dur: f64) -> Result<(), String> {
+fn check_window(key: &str, w: Window, dur: f64) -> Result<(), KeyError> {
     if !(w[0].is_finite() && w[1].is_finite() && w[0] >= 0.0 && w[0] <= w[1] && w[1] <= dur) {
-        return Err(format!(
-            "key `{key}`: need 0 <= lo <= hi <= duration ({dur} s), got [{}, {}]",
-            w[0], w[1]
+        return Err(KeyError::new(
+            key,
+            format!(
+                "need 0 <= lo <= hi <= duration ({dur} s), got [{}, {}]",
+                w[0], w[1]
+            ),
         ));
     }
     Ok(())
 }
 
-fn check_range(key: &str, r: IntRange, min: u64) -> Result<(), String> {
+fn check_range(key: &str, r: IntRange, min: u64) -> Result<(), KeyError> {
     if r[0] > r[1] || r[0] < min {
-        return Err(format!(
-            "key `{key}`: need {min} <= lo <= hi, got [{}, {}]",
-            r[0], r[1]
+        return Err(KeyError::new(
+            key,
+            format!("need {min} <= lo <= hi, got [{}, {}]", r[0], r[1]),
         ));
     }
     Ok(())
 }
 
-fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
+fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), KeyError> {
     if s.runs == 0 || s.runs > 100_000_000 {
-        return Err(format!("key `runs`: must be in 1..=1e8, got {}", s.runs));
+        return Err(KeyError::new(
+            "runs",
+            format!("must be in 1..=1e8, got {}", s.runs),
+        ));
     }
     let dur = s.duration_s.unwrap_or(base.scenario.duration_s);
     if let Some(d) = s.duration_s {
         if !(d > 0.0 && d.is_finite() && d <= 3600.0) {
-            return Err(format!(
-                "key `duration_s`: must be in (0, 3600] s, got {}",
-                qube_plant::limits::short(d)
+            return Err(KeyError::new(
+                "duration_s",
+                format!(
+                    "must be in (0, 3600] s, got {}",
+                    qube_plant::limits::short(d)
+                ),
             ));
         }
     }
     if base.scenario.clock == qube_runtime::rt::ClockKind::Realtime {
-        return Err("key `base`: the base scenario must run on the simulated clock".into());
+        return Err(KeyError::new(
+            "base",
+            "the base scenario must run on the simulated clock",
+        ));
     }
     for (table, dists) in [("scale", &s.scale), ("absolute", &s.absolute)] {
         for (name, d) in dists.entries() {
             if let Some(d) = d {
+                let key = || format!("{table}.{name}");
                 d.validate()
-                    .map_err(|e| format!("key `{table}.{name}`: {e}"))?;
+                    .map_err(|e| KeyError::new(key(), e.to_string()))?;
                 let (lo, _) = d.support();
                 if !(lo > 0.0) {
-                    return Err(format!(
-                        "key `{table}.{name}`: must stay > 0 (bound it: lo > 0), lower end {lo}"
+                    return Err(KeyError::new(
+                        key(),
+                        format!("must stay > 0 (bound it: lo > 0), lower end {lo}"),
                     ));
                 }
             }
@@ -887,8 +938,9 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
                     .iter()
                     .any(|(n, d)| *n == name && d.is_some());
             if both {
-                return Err(format!(
-                    "key `absolute.{name}`: also in [scale]; give one of the two"
+                return Err(KeyError::new(
+                    format!("absolute.{name}"),
+                    "also in [scale]; give one of the two",
                 ));
             }
         }
@@ -905,21 +957,21 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
     ];
     for (k, d) in ini {
         if let Some(d) = d {
-            d.validate().map_err(|e| format!("key `{k}`: {e}"))?;
+            d.validate().map_err(|e| KeyError::new(k, e.to_string()))?;
         }
     }
     if let Some(r) = s.plant.delay_samples {
         check_range("plant.delay_samples", r, 0)?;
         if r[1] > 1000 {
-            return Err(format!(
-                "key `plant.delay_samples`: at most 1000, got {}",
-                r[1]
+            return Err(KeyError::new(
+                "plant.delay_samples",
+                format!("at most 1000, got {}", r[1]),
             ));
         }
     }
     if let Some(f) = &s.plant.friction {
         if f.is_empty() {
-            return Err("key `plant.friction`: give at least one model".into());
+            return Err(KeyError::new("plant.friction", "give at least one model"));
         }
     }
     let f = &s.faults;
@@ -950,9 +1002,9 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
             TimeoutTarget::Stabiliser => c.stabiliser.is_some(),
         };
         if !ok {
-            return Err(format!(
-                "key `faults.solver_timeout.controller`: the base scenario has no {:?} controller",
-                t.controller
+            return Err(KeyError::new(
+                "faults.solver_timeout.controller",
+                format!("the base scenario has no {:?} controller", t.controller),
             ));
         }
     }
@@ -960,15 +1012,21 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
         check_window("push.t_s", p.t_s, dur)?;
         let ok = |w: Window, hi: f64| w[0].is_finite() && w[0] > 0.0 && w[0] <= w[1] && w[1] <= hi;
         if !ok(p.duration_s, 1.0) {
-            return Err(format!(
-                "key `push.duration_s`: need 0 < lo <= hi <= 1 s, got [{}, {}]",
-                p.duration_s[0], p.duration_s[1]
+            return Err(KeyError::new(
+                "push.duration_s",
+                format!(
+                    "need 0 < lo <= hi <= 1 s, got [{}, {}]",
+                    p.duration_s[0], p.duration_s[1]
+                ),
             ));
         }
         if !ok(p.torque_nm, 1.0) {
-            return Err(format!(
-                "key `push.torque_nm`: need 0 < lo <= hi <= 1 N m, got [{}, {}]",
-                p.torque_nm[0], p.torque_nm[1]
+            return Err(KeyError::new(
+                "push.torque_nm",
+                format!(
+                    "need 0 < lo <= hi <= 1 N m, got [{}, {}]",
+                    p.torque_nm[0], p.torque_nm[1]
+                ),
             ));
         }
     }
@@ -977,10 +1035,16 @@ fn validate(s: &CampaignSpec, base: &ScenarioFile) -> Result<(), String> {
         check_window("faults.voltage.window_s", v.window_s, dur)?;
         let ok = |w: Window| w[0].is_finite() && w[1].is_finite() && w[0] >= 0.0 && w[0] <= w[1];
         if !ok(v.duration_s) || v.duration_s[1] <= 0.0 {
-            return Err("key `faults.voltage.duration_s`: need 0 <= lo <= hi, hi > 0".into());
+            return Err(KeyError::new(
+                "faults.voltage.duration_s",
+                "need 0 <= lo <= hi, hi > 0",
+            ));
         }
         if !ok(v.amplitude_v) || v.amplitude_v[1] > 24.0 {
-            return Err("key `faults.voltage.amplitude_v`: need 0 <= lo <= hi <= 24 V".into());
+            return Err(KeyError::new(
+                "faults.voltage.amplitude_v",
+                "need 0 <= lo <= hi <= 24 V",
+            ));
         }
     }
     Ok(())
