@@ -66,19 +66,20 @@ impl Mode {
         }
     }
 
+    /// Every mode, in the state machine's order (that of [`Mode::index`]).
+    pub const ALL: [Mode; 7] = [
+        Mode::Idle,
+        Mode::SwingUp,
+        Mode::Catch,
+        Mode::Balance,
+        Mode::Track,
+        Mode::Fall,
+        Mode::Fault,
+    ];
+
     /// The inverse of [`Mode::as_str`].
     pub fn from_name(s: &str) -> Option<Mode> {
-        [
-            Mode::Idle,
-            Mode::SwingUp,
-            Mode::Catch,
-            Mode::Balance,
-            Mode::Track,
-            Mode::Fall,
-            Mode::Fault,
-        ]
-        .into_iter()
-        .find(|m| m.as_str() == s)
+        Mode::ALL.into_iter().find(|m| m.as_str() == s)
     }
 
     /// True in the modes where the pendulum is held upright.
@@ -302,16 +303,9 @@ mod tests {
 
     #[test]
     fn mode_names_round_trip() {
-        for m in [
-            Mode::Idle,
-            Mode::SwingUp,
-            Mode::Catch,
-            Mode::Balance,
-            Mode::Track,
-            Mode::Fall,
-            Mode::Fault,
-        ] {
+        for (i, m) in Mode::ALL.into_iter().enumerate() {
             assert_eq!(Mode::from_name(m.as_str()), Some(m));
+            assert_eq!(m.index() as usize, i);
         }
     }
 }

@@ -97,15 +97,6 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
 
     // mode (a step plot over the state machine's order)
     let mut c = time_chart(&panels[3], tr.clone(), -0.5f64..6.5f64, 40).map_err(err(out))?;
-    let names = [
-        Mode::Idle,
-        Mode::SwingUp,
-        Mode::Catch,
-        Mode::Balance,
-        Mode::Track,
-        Mode::Fall,
-        Mode::Fault,
-    ];
     c.configure_mesh()
         .x_desc("t [s]")
         .y_desc("mode")
@@ -113,7 +104,7 @@ pub fn plot_log(d: &LogData, out: &Path, title: &str) -> Result<(), String> {
         .y_label_formatter(&|y| {
             let i = y.round() as i64;
             if (0..7).contains(&i) && (y - i as f64).abs() < 0.01 {
-                names[i as usize].as_str().to_string()
+                Mode::ALL[i as usize].as_str().to_string()
             } else {
                 String::new()
             }
