@@ -241,29 +241,7 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
                 Outcome::Command(u)
             }
             TickOutcome::Fallback { reason } => {
-                let c = &mut self.stats.counts;
-                let outcome = match reason {
-                    FallbackReason::Timeout => {
-                        c.timeout += 1;
-                        "timeout"
-                    }
-                    FallbackReason::Infeasible => {
-                        c.infeasible += 1;
-                        "infeasible"
-                    }
-                    FallbackReason::NumericalError => {
-                        c.numerical += 1;
-                        "numerical_error"
-                    }
-                    FallbackReason::NaN => {
-                        c.nan += 1;
-                        "nan"
-                    }
-                    FallbackReason::OutsideCatchSet => {
-                        c.outside_catch_set += 1;
-                        "outside_catch_set"
-                    }
-                };
+                let outcome = count_fallback(&mut self.stats.counts, reason);
                 // the solver's report when a QP was solved (timeouts, solver failures)
                 let qp = matches!(
                     reason,
@@ -358,6 +336,19 @@ impl<S: BudgetedSolver + Send> Controller for MpcController<S> {
             tracking_alpha_deg: Some(s.track_alpha.distribution().scaled(1.0 / TRACK_SCALE)),
         })
     }
+}
+
+/// Count one fallback for `reason` in `c`; the reason's name on the `/solver` channel.
+fn count_fallback(c: &mut OutcomeCounts, reason: FallbackReason) -> &'static str {
+    let (slot, name) = match reason {
+        FallbackReason::Timeout => (&mut c.timeout, "timeout"),
+        FallbackReason::Infeasible => (&mut c.infeasible, "infeasible"),
+        FallbackReason::NumericalError => (&mut c.numerical, "numerical_error"),
+        FallbackReason::NaN => (&mut c.nan, "nan"),
+        FallbackReason::OutsideCatchSet => (&mut c.outside_catch_set, "outside_catch_set"),
+    };
+    *slot += 1;
+    name
 }
 
 /// Name prefix of the MCAP attachments that hold failed-tick QP artefacts (the name is
