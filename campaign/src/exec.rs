@@ -13,7 +13,7 @@ use qube_runtime::runner::{summarise, RunResult};
 use qube_runtime::safety::Safety;
 use qube_runtime::scenario::{DeviceSpec, ScenarioError, ScenarioFile};
 use qube_runtime::supervisor::{Controllers, Supervisor};
-use qube_runtime::telemetry::{Logger, Telemetry};
+use qube_runtime::telemetry::Logger;
 use qube_runtime::types::{Mode, Reason};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -231,18 +231,15 @@ fn simulate(
     }
     let mut dev = FaultyDevice::new(sim_dev, faults);
     // Telemetry: none on the campaign's hot path; a log for artefacts and replays.
-    let (telemetry, logger) = match log {
-        Some(p) => {
-            let (t, l) = Logger::start(p, 8192, sf.metadata()).map_err(|e| CampaignError::Io {
-                file: p.display().to_string(),
-                message: e.to_string(),
-            })?;
-            (t, Some(l))
-        }
-        None => (Telemetry::disabled(), None),
-    };
-    let mut telemetry = telemetry;
-    telemetry.set_block_when_full(true);
+    let (telemetry, logger) = Logger::optional(
+        log,
+        true,
+        |p| Logger::start(p, 8192, sf.metadata()),
+        |p, e| CampaignError::Io {
+            file: p.display().to_string(),
+            message: e.to_string(),
+        },
+    )?;
     // The engine, as `ScenarioFile::build_engine` builds it, with the timeout wrapper.
     let (est, bal) = sf.build_estimators().map_err(|e| bad(e.to_string()))?;
     let mut ctl = sf.build_controllers().map_err(|e| bad(e.to_string()))?;

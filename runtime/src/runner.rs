@@ -487,25 +487,23 @@ pub fn run_engine_on<D: QubeIo>(
         )?)),
         Clock::Simulated => None,
     };
-    let (telemetry, logger) = match &opts.log {
-        Some(p) => {
-            let (t, l) = Logger::start_with_scene(
+    let (telemetry, logger) = Logger::optional(
+        opts.log.as_deref(),
+        matches!(clock, Clock::Simulated),
+        |p| {
+            Logger::start_with_scene(
                 p,
                 opts.queue_capacity.unwrap_or(8192),
                 sf.metadata(),
                 artefacts,
                 crate::telemetry::scene::SceneGeometry::from_params(&sf.design),
             )
-            .map_err(|e| ScenarioError::Io {
-                file: p.display().to_string(),
-                message: e.to_string(),
-            })?;
-            (t, Some(l))
-        }
-        None => (Telemetry::disabled(), None),
-    };
-    let mut telemetry = telemetry;
-    telemetry.set_block_when_full(matches!(clock, Clock::Simulated));
+        },
+        |p, e| ScenarioError::Io {
+            file: p.display().to_string(),
+            message: e.to_string(),
+        },
+    )?;
     engine.telemetry = telemetry;
     let live = match &opts.live {
         Some(spec) => {

@@ -307,6 +307,26 @@ pub struct Logger {
 pub type MetadataRecord = (String, BTreeMap<String, String>);
 
 impl Logger {
+    /// A run's telemetry: the log `start` opens at `path`, or none without a path. Its queue
+    /// blocks when full if `block_when_full` (a run in simulated time waits for its log rather
+    /// than drop records). `err` turns a failed start into the caller's error.
+    pub fn optional<E>(
+        path: Option<&Path>,
+        block_when_full: bool,
+        start: impl FnOnce(&Path) -> Result<(Telemetry, Logger), LogError>,
+        err: impl FnOnce(&Path, LogError) -> E,
+    ) -> Result<(Telemetry, Option<Logger>), E> {
+        let (mut telemetry, logger) = match path {
+            Some(p) => {
+                let (t, l) = start(p).map_err(|e| err(p, e))?;
+                (t, Some(l))
+            }
+            None => (Telemetry::disabled(), None),
+        };
+        telemetry.set_block_when_full(block_when_full);
+        Ok((telemetry, logger))
+    }
+
     /// Create the file, write the metadata, and start the logger thread with a queue of
     /// `capacity` records. `metadata` is a list of (name, key/value map) records.
     pub fn start(
