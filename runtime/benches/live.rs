@@ -9,35 +9,29 @@
 //!   and one 3D scene with its transforms, as the drain thread encodes them.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
-use qube_plant::device::QubeIo;
 use qube_runtime::scenario::ScenarioFile;
 use qube_runtime::telemetry::channels::Encoder;
 use qube_runtime::telemetry::scene::SceneGeometry;
-use qube_runtime::telemetry::{Record, Telemetry};
+use qube_runtime::telemetry::Record;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+mod common;
 
 fn bench(c: &mut Criterion) {
     let sf = ScenarioFile::load(
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/live_mpc.toml"),
     )
     .unwrap();
-    let mut dev = sf.build_sim().unwrap();
-    dev.set_enable(true).unwrap();
-    let mut eng = sf.build_engine(Telemetry::disabled(), false).unwrap();
+    let (mut dev, mut eng) = common::sim_and_engine(&sf);
     let mut k = 0u64;
     // one tick; the time of its finish_tick
     let mut tick = |dev: &mut qube_plant::sim::SimDevice, eng: &mut qube_runtime::rt::Engine| {
-        let raw = dev.read();
-        let out = eng.tick(k, raw, dev.true_state(), Instant::now(), 0, 0);
-        let _ = dev.write(out.v_raw, None);
-        eng.after_write();
-        let t = Instant::now();
-        eng.finish_tick(true, 0, 0, false);
+        let t = common::tick(dev, eng, k, true);
         k += 1;
-        t.elapsed()
+        t.finish_tick
     };
     // swing-up, catch, and into the MPC's balance
     for _ in 0..1500 {

@@ -15,6 +15,8 @@ use qube_runtime::telemetry::Telemetry;
 use std::path::Path;
 use std::time::Instant;
 
+mod common;
+
 fn scenario(estimator: &str) -> ScenarioFile {
     let text = format!(
         r#"
@@ -104,23 +106,12 @@ t0 = -3.0
 
 fn bench_mpc(c: &mut Criterion) {
     let sf = mpc_scenario();
-    let mut dev = sf.build_sim().unwrap();
-    // as `rt::run` does before the first tick (a disabled amplifier drives nothing)
-    dev.set_enable(true).unwrap();
-    let mut eng = sf.build_engine(Telemetry::disabled(), false).unwrap();
+    let (mut dev, mut eng) = common::sim_and_engine(&sf);
     let mut k = 0u64;
     let mut tick = |dev: &mut qube_plant::sim::SimDevice, eng: &mut qube_runtime::rt::Engine| {
-        let raw = dev.read();
-        let t_in = Instant::now();
-        let out = eng.tick(k, raw, None, t_in, 0, 0);
-        let t_fb = t_in.elapsed();
-        let _ = dev.write(out.v_raw, None);
-        let t_aw = Instant::now();
-        eng.after_write();
-        let t_prep = t_aw.elapsed();
-        eng.finish_tick(true, 0, 0, false);
+        let t = common::tick(dev, eng, k, false);
         k += 1;
-        (t_fb, t_prep)
+        t
     };
     // Into balance (the MPC engages 0.5 s after the catch).
     for _ in 0..1000 {
@@ -137,7 +128,7 @@ fn bench_mpc(c: &mut Criterion) {
         b.iter_custom(|iters| {
             let mut d = std::time::Duration::ZERO;
             for _ in 0..iters {
-                d += tick(&mut dev, &mut eng).0;
+                d += tick(&mut dev, &mut eng).read_to_write;
             }
             d
         })
@@ -146,7 +137,7 @@ fn bench_mpc(c: &mut Criterion) {
         b.iter_custom(|iters| {
             let mut d = std::time::Duration::ZERO;
             for _ in 0..iters {
-                d += tick(&mut dev, &mut eng).1;
+                d += tick(&mut dev, &mut eng).after_write;
             }
             d
         })
