@@ -4,7 +4,7 @@
 
 use qube_plant::device::{DeviceError, QubeIo, RawSample};
 use qube_plant::sim::SimDevice;
-use qube_runtime::rt::{run, Clock};
+use qube_runtime::rt::{run, Clock, Engine};
 use qube_runtime::scenario::ScenarioFile;
 use qube_runtime::telemetry::Telemetry;
 use qube_runtime::{Fault, Mode};
@@ -54,6 +54,20 @@ fn sf(extra: &str) -> ScenarioFile {
     ScenarioFile::from_str(&text, Path::new("safety.toml")).unwrap()
 }
 
+/// The scenario's engine run to its end on `dev` in simulated time.
+fn run_simulated(s: &ScenarioFile, dev: &mut impl QubeIo) -> Engine {
+    let mut eng = s.build_engine(Telemetry::disabled(), false).unwrap();
+    run(
+        dev,
+        &mut eng,
+        s.n_ticks(),
+        Clock::Simulated,
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    eng
+}
+
 #[test]
 fn failing_writes_trip_the_watchdog() {
     let s = sf("");
@@ -63,15 +77,7 @@ fn failing_writes_trip_the_watchdog() {
         writes: 0,
         stops: 0,
     };
-    let mut eng = s.build_engine(Telemetry::disabled(), false).unwrap();
-    run(
-        &mut dev,
-        &mut eng,
-        s.n_ticks(),
-        Clock::Simulated,
-        &AtomicBool::new(false),
-    )
-    .unwrap();
+    let eng = run_simulated(&s, &mut dev);
     let (t, f) = eng.faults()[0];
     assert_eq!(f, Fault::Watchdog);
     // Write 1 is the initial 0 V; the loop's write k+1 fails from tick 99 on, 5 failures later
@@ -91,15 +97,7 @@ fn theta_trip_latches_and_keeps_the_motor_off() {
     // A tiny trip angle: the swing-up's first kick moves the arm past it.
     let s = sf("[safety]\ntheta_trip_deg = 5.0\n");
     let mut dev = s.build_sim().unwrap();
-    let mut eng = s.build_engine(Telemetry::disabled(), false).unwrap();
-    run(
-        &mut dev,
-        &mut eng,
-        s.n_ticks(),
-        Clock::Simulated,
-        &AtomicBool::new(false),
-    )
-    .unwrap();
+    let eng = run_simulated(&s, &mut dev);
     assert_eq!(eng.faults().len(), 1, "{:?}", eng.faults());
     let (t, f) = eng.faults()[0];
     assert_eq!(f, Fault::ThetaLimit);
