@@ -195,13 +195,105 @@ pub struct Steerable {
     pub theta_trip_max_deg: f64,
 }
 
-/// Why a request was not accepted (sent back to the client as an error status).
-pub type Rejection = String;
+/// Why a request was not accepted (sent back to the client as an error status, and logged on
+/// `/live/events`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Rejection {
+    /// The message is not a `qube.LiveCommand`.
+    #[error("not a qube.LiveCommand: {0}")]
+    NotACommand(String),
+    /// A command's value is not a finite number.
+    #[error("{command}: expected a finite number, got {got}")]
+    NotANumber {
+        /// The command.
+        command: &'static str,
+        /// The value as JSON text.
+        got: String,
+    },
+    /// A command that takes `value` only was given more.
+    #[error("{0}: only `value` goes with this command")]
+    ValueOnly(&'static str),
+    /// An arm reference beyond the live limit \[deg\].
+    #[error(
+        "theta_ref_deg = {value}: beyond the live limit +-{max} deg ([live] theta_ref_max_deg)"
+    )]
+    ThetaRefLimit {
+        /// The reference asked for.
+        value: f64,
+        /// The limit.
+        max: f64,
+    },
+    /// A stabiliser not among the live ones.
+    #[error("stabiliser `{name}`: not one of {known:?} ([live] stabilisers)")]
+    UnknownStabiliser {
+        /// The name asked for.
+        name: String,
+        /// The stabilisers to choose from.
+        known: Vec<&'static str>,
+    },
+    /// MPC weights for a stack without an MPC.
+    #[error("mpc_weights: this stack has no MPC")]
+    NoMpc,
+    /// MPC weights for an MPC the stack does not have.
+    #[error("mpc_weights: no MPC named `{name}` (this stack has {known:?})")]
+    UnknownMpc {
+        /// The name asked for.
+        name: String,
+        /// The stack's MPCs.
+        known: Vec<&'static str>,
+    },
+    /// MPC weights without `q` or `r`.
+    #[error("mpc_weights: give `q` (4 numbers) and/or `r`")]
+    NoWeights,
+    /// A state weight that is negative or not finite.
+    #[error("mpc_weights: q = {0:?}: must be finite and >= 0")]
+    StateWeight([f64; 4]),
+    /// An input weight that is not positive and finite.
+    #[error("mpc_weights: r = {0}: must be finite and > 0")]
+    InputWeight(f64),
+    /// MPC weights given as `value`.
+    #[error("mpc_weights: give `q` and `r`, not `value`")]
+    WeightsAsValue,
+    /// A voltage clamp out of range (never above the file's) \[V\].
+    #[error("vsat = {value}: must be in (0, {max}] V (never above the file's)")]
+    Vsat {
+        /// The clamp asked for.
+        value: f64,
+        /// The file's.
+        max: f64,
+    },
+    /// An arm trip angle out of range (never above the file's) \[deg\].
+    #[error("theta_trip_deg = {value}: must be in (0, {max}] deg (never above the file's)")]
+    ThetaTrip {
+        /// The angle asked for.
+        value: f64,
+        /// The file's.
+        max: f64,
+    },
+    /// `theta_ref_source` set to anything but `file`.
+    #[error(
+        "theta_ref_source: set it to `file` to follow the scenario's reference \
+         (theta_ref_deg holds an angle)"
+    )]
+    ThetaRefSource,
+    /// A command the loop does not know.
+    #[error(
+        "unknown command `{0}` (theta_ref_deg, start, stop, reswing, replan, \
+         stabiliser, mpc_weights, vsat, theta_trip_deg)"
+    )]
+    UnknownCommand(String),
+    /// A parameter that steers nothing.
+    #[error("{0}: not a qube parameter")]
+    NotAParameter(String),
+    /// The loop's command queue has no room.
+    #[error("the loop's command queue is full; try again")]
+    QueueFull,
+}
 
 impl Steerable {
     /// Parse a `/live/command` message.
     pub fn parse(payload: &[u8]) -> Result<RawRequest, Rejection> {
-        serde_json::from_slice(payload).map_err(|e| format!("not a qube.LiveCommand: {e}"))
+        serde_json::from_slice(payload).map_err(|e| Rejection::NotACommand(e.to_string()))
     }
 
     /// The request a parameter change stands for (`None`: not a steering parameter).
@@ -240,15 +332,18 @@ impl Steerable {
 
     /// Check a request against the limits; the command the loop will apply.
     pub fn validate(&self, r: &RawRequest) -> Result<Command, Rejection> {
-        let number = |what: &str| {
+        let number = |command: &'static str| {
             r.value
                 .as_f64()
                 .filter(|v| v.is_finite())
-                .ok_or_else(|| format!("{what}: expected a finite number, got {}", r.value))
+                .ok_or_else(|| Rejection::NotANumber {
+                    command,
+                    got: r.value.to_string(),
+                })
         };
         let none_else = |c: Command| {
             if r.controller.is_some() || r.q.is_some() || r.r.is_some() {
-                Err(format!("{}: only `value` goes with this command", c.name()))
+                Err(Rejection::ValueOnly(c.name()))
             } else {
                 Ok(c)
             }
@@ -260,10 +355,10 @@ impl Steerable {
                 }
                 let v = number("theta_ref_deg")?;
                 if v.abs() > self.theta_ref_max_deg {
-                    return Err(format!(
-                        "theta_ref_deg = {v}: beyond the live limit +-{} deg ([live] theta_ref_max_deg)",
-                        self.theta_ref_max_deg
-                    ));
+                    return Err(Rejection::ThetaRefLimit {
+                        value: v,
+                        max: self.theta_ref_max_deg,
+                    });
                 }
                 none_else(Command::ThetaRef(Some(v.to_radians())))
             }
@@ -277,11 +372,9 @@ impl Steerable {
                     .stabilisers
                     .iter()
                     .position(|s| *s == name)
-                    .ok_or_else(|| {
-                        format!(
-                            "stabiliser `{name}`: not one of {:?} ([live] stabilisers)",
-                            self.stabilisers
-                        )
+                    .ok_or_else(|| Rejection::UnknownStabiliser {
+                        name: name.to_string(),
+                        known: self.stabilisers.clone(),
                     })?;
                 none_else(Command::Stabiliser {
                     index: index as u8,
@@ -290,7 +383,7 @@ impl Steerable {
             }
             "mpc_weights" => {
                 if self.mpcs.is_empty() {
-                    return Err("mpc_weights: this stack has no MPC".into());
+                    return Err(Rejection::NoMpc);
                 }
                 let controller = match r.controller.as_deref() {
                     None => None,
@@ -298,30 +391,28 @@ impl Steerable {
                         self.mpcs
                             .iter()
                             .find(|m| m.0 == c)
-                            .ok_or_else(|| {
-                                let names: Vec<_> = self.mpcs.iter().map(|m| m.0).collect();
-                                format!(
-                                    "mpc_weights: no MPC named `{c}` (this stack has {names:?})"
-                                )
+                            .ok_or_else(|| Rejection::UnknownMpc {
+                                name: c.to_string(),
+                                known: self.mpcs.iter().map(|m| m.0).collect(),
                             })?
                             .0,
                     ),
                 };
                 if r.q.is_none() && r.r.is_none() {
-                    return Err("mpc_weights: give `q` (4 numbers) and/or `r`".into());
+                    return Err(Rejection::NoWeights);
                 }
                 if let Some(q) = r.q {
                     if q.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
-                        return Err(format!("mpc_weights: q = {q:?}: must be finite and >= 0"));
+                        return Err(Rejection::StateWeight(q));
                     }
                 }
                 if let Some(x) = r.r {
                     if !(x.is_finite() && x > 0.0) {
-                        return Err(format!("mpc_weights: r = {x}: must be finite and > 0"));
+                        return Err(Rejection::InputWeight(x));
                     }
                 }
                 if !r.value.is_null() {
-                    return Err("mpc_weights: give `q` and `r`, not `value`".into());
+                    return Err(Rejection::WeightsAsValue);
                 }
                 Ok(Command::MpcWeights {
                     controller,
@@ -332,32 +423,25 @@ impl Steerable {
             "vsat" => {
                 let v = number("vsat")?;
                 if !(v > 0.0 && v <= self.vsat_max) {
-                    return Err(format!(
-                        "vsat = {v}: must be in (0, {}] V (never above the file's)",
-                        self.vsat_max
-                    ));
+                    return Err(Rejection::Vsat {
+                        value: v,
+                        max: self.vsat_max,
+                    });
                 }
                 none_else(Command::Vsat(v))
             }
             "theta_trip_deg" => {
                 let v = number("theta_trip_deg")?;
                 if !(v > 0.0 && v <= self.theta_trip_max_deg) {
-                    return Err(format!(
-                        "theta_trip_deg = {v}: must be in (0, {}] deg (never above the file's)",
-                        self.theta_trip_max_deg
-                    ));
+                    return Err(Rejection::ThetaTrip {
+                        value: v,
+                        max: self.theta_trip_max_deg,
+                    });
                 }
                 none_else(Command::ThetaTrip(v))
             }
-            "theta_ref_source" => Err(
-                "theta_ref_source: set it to `file` to follow the scenario's reference \
-                 (theta_ref_deg holds an angle)"
-                    .into(),
-            ),
-            other => Err(format!(
-                "unknown command `{other}` (theta_ref_deg, start, stop, reswing, replan, \
-                 stabiliser, mpc_weights, vsat, theta_trip_deg)"
-            )),
+            "theta_ref_source" => Err(Rejection::ThetaRefSource),
+            other => Err(Rejection::UnknownCommand(other.to_string())),
         }
     }
 }
@@ -391,7 +475,7 @@ mod tests {
             Ok(Command::ThetaRef(None))
         );
         let e = v(&s, r#"{"cmd": "theta_ref_deg", "value": 50}"#).unwrap_err();
-        assert!(e.contains("theta_ref_max_deg"), "{e}");
+        assert!(e.to_string().contains("theta_ref_max_deg"), "{e}");
         assert_eq!(v(&s, r#"{"cmd": "stop"}"#), Ok(Command::Stop));
         assert_eq!(v(&s, r#"{"cmd": "replan"}"#), Ok(Command::Replan));
         assert!(v(&s, r#"{"cmd": "replan", "r": 1}"#).is_err());
@@ -405,6 +489,7 @@ mod tests {
         );
         assert!(v(&s, r#"{"cmd": "stabiliser", "value": "pid"}"#)
             .unwrap_err()
+            .to_string()
             .contains("[live] stabilisers"));
         // limits: lower only
         assert_eq!(
@@ -413,6 +498,7 @@ mod tests {
         );
         assert!(v(&s, r#"{"cmd": "vsat", "value": 10.5}"#)
             .unwrap_err()
+            .to_string()
             .contains("never above"));
         assert!(v(&s, r#"{"cmd": "vsat", "value": 0}"#).is_err());
         assert!(v(&s, r#"{"cmd": "theta_trip_deg", "value": 121}"#).is_err());
@@ -434,12 +520,14 @@ mod tests {
             r#"{"cmd": "mpc_weights", "controller": "mpc-balance", "r": 0.2}"#
         )
         .unwrap_err()
+        .to_string()
         .contains("no MPC named"));
         assert!(v(&s, r#"{"cmd": "mpc_weights", "q": [1, -1, 0, 0]}"#).is_err());
         assert!(v(&s, r#"{"cmd": "mpc_weights", "r": 0}"#).is_err());
         assert!(v(&s, r#"{"cmd": "mpc_weights"}"#).is_err());
         assert!(v(&s, r#"{"cmd": "jump"}"#)
             .unwrap_err()
+            .to_string()
             .contains("unknown command"));
         assert!(v(&s, r#"{"cmd": "stop", "extra": 1}"#).is_err());
         assert!(v(&s, "not json").is_err());

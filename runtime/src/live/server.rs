@@ -10,7 +10,7 @@
 //!   each answers its request: a status to the client that sent it, the new parameter values
 //!   to the one that set them and to every parameter subscriber.
 
-use super::command::{event_json, Command, LiveEvent, RawRequest, Request, Steerable};
+use super::command::{event_json, Command, LiveEvent, RawRequest, Rejection, Request, Steerable};
 use crate::telemetry::channels::{channel_defs, Encoder, Topic};
 use crate::telemetry::scene::SceneGeometry;
 use crate::telemetry::Record;
@@ -175,7 +175,7 @@ fn ns(t: f64) -> u64 {
 
 impl Shared {
     /// Publish a server-side rejection on `/live/events` and count it.
-    fn reject(&self, command: &str, value: serde_json::Value, reason: &str) {
+    fn reject(&self, command: &str, value: serde_json::Value, reason: &Rejection) {
         self.stats.rejected.fetch_add(1, Ordering::Relaxed);
         let ns = self.last_ns.load(Ordering::Relaxed);
         let ev = event_json(
@@ -185,7 +185,7 @@ impl Shared {
             command,
             value,
             "rejected",
-            reason,
+            &reason.to_string(),
         );
         self.channels[Topic::LiveEvents.index()].log_with_meta(
             ev.to_string().as_bytes(),
@@ -194,7 +194,7 @@ impl Shared {
     }
 
     /// Validate a request; the command, or the rejection (already published and counted).
-    fn check(&self, steer: &Steer, r: &RawRequest) -> Result<Command, String> {
+    fn check(&self, steer: &Steer, r: &RawRequest) -> Result<Command, Rejection> {
         steer.steerable.validate(r).inspect_err(|e| {
             self.reject(&r.cmd, r.value.clone(), e);
         })
@@ -207,17 +207,17 @@ impl Shared {
         steer: &Steer,
         cmds: &[Command],
         wait: impl FnOnce(&mut Waiting, &[u32]),
-    ) -> Result<Vec<u32>, String> {
+    ) -> Result<Vec<u32>, Rejection> {
         let mut w = lock(&steer.waiting);
         let mut tx = lock(&steer.tx);
         if tx.slots() < cmds.len() {
-            return Err("the loop's command queue is full; try again".into());
+            return Err(Rejection::QueueFull);
         }
         let mut seqs = Vec::with_capacity(cmds.len());
         for &cmd in cmds {
             let seq = steer.seq.fetch_add(1, Ordering::Relaxed) + 1;
             tx.push(Request { seq, cmd })
-                .map_err(|_| "the loop's command queue is full; try again".to_string())?;
+                .map_err(|_| Rejection::QueueFull)?;
             seqs.push(seq);
         }
         wait(&mut w, &seqs);
@@ -332,14 +332,14 @@ impl ServerListener for Listener {
             Ok(r) => r,
             Err(e) => {
                 sh.reject("?", serde_json::Value::Null, &e);
-                client.send_status(Status::error(e));
+                client.send_status(Status::error(e.to_string()));
                 return;
             }
         };
         let cmd = match sh.check(steer, &raw) {
             Ok(c) => c,
             Err(e) => {
-                client.send_status(Status::error(e));
+                client.send_status(Status::error(e.to_string()));
                 return;
             }
         };
@@ -348,7 +348,7 @@ impl ServerListener for Listener {
             w.status.insert(seqs[0], c2);
         }) {
             sh.reject(&raw.cmd, raw.value.clone(), &e);
-            client.send_status(Status::error(e));
+            client.send_status(Status::error(e.to_string()));
         }
     }
 }
@@ -387,14 +387,14 @@ impl ParameterHandler for Params {
         for p in &parameters {
             let value = p.value.as_ref().map_or(serde_json::Value::Null, to_json);
             let Some(raw) = steer.steerable.from_parameter(&p.name, value.clone()) else {
-                let e = format!("{}: not a qube parameter", p.name);
+                let e = Rejection::NotAParameter(p.name.clone());
                 sh.reject(&p.name, value, &e);
-                client.send_error(e);
+                client.send_error(e.to_string());
                 continue;
             };
             match sh.check(steer, &raw) {
                 Ok(c) => cmds.push(c),
-                Err(e) => client.send_error(e),
+                Err(e) => client.send_error(e.to_string()),
             }
         }
         if cmds.is_empty() {
@@ -417,7 +417,7 @@ impl ParameterHandler for Params {
         });
         if let Err(e) = r {
             sh.reject("parameters", serde_json::json!(names), &e);
-            client.send_error(e);
+            client.send_error(e.to_string());
             if let Some(responder) = lock(&slot).take() {
                 responder.respond(lock(&steer.values).parameters(&names));
             }
