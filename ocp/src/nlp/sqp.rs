@@ -67,6 +67,7 @@ use super::second_order::Matrix5;
 use super::shooting::{
     eval_interval, simulate_interval, IntervalEval, IntervalSpec, IntervalWorkspace, QuadCost,
 };
+use crate::qp::kernel;
 use crate::qp::{OcpQp, OcpSolution, QpSolver, QpStatus};
 use nalgebra::{Matrix4, SymmetricEigen, Vector1, Vector4};
 use qube_plant::{Model, State};
@@ -1039,11 +1040,20 @@ impl<S: QpSolver<4, 1>> Sqp<S> {
         let mut dx = ocp.x0 - self.x[0];
         for k in 0..n {
             let e = &self.evals[k];
-            let du = (self.gains[k] * dx)[0] + self.kff[k];
+            let (du, lam, dx_next) = kernel::forward(
+                &self.gains[k],
+                &Vector1::new(self.kff[k]),
+                &self.pmat[k],
+                &self.pvec[k],
+                &e.a,
+                &e.b,
+                &(e.x_end - self.x[k + 1]),
+                &dx,
+            );
             sol.x[k] = dx;
-            sol.u[k] = Vector1::new(du);
-            sol.lam[k] = self.pmat[k] * dx + self.pvec[k];
-            dx = e.a * dx + e.b * du + (e.x_end - self.x[k + 1]);
+            sol.u[k] = du;
+            sol.lam[k] = lam;
+            dx = dx_next;
         }
         sol.x[n] = dx;
         sol.lam[n] = self.pmat[n] * dx + self.pvec[n];

@@ -78,8 +78,9 @@
 //! All workspace (stages, hinges, kink Schur matrix) is sized in [`RiccatiActiveSet::new`];
 //! `solve` and `prepare` do not allocate for that horizon.
 
+use super::kernel::{self, StageFactor, StageLq};
 use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, SoftBounds};
-use nalgebra::{Cholesky, SMatrix, SVector};
+use nalgebra::{SMatrix, SVector};
 use std::time::{Duration, Instant};
 
 /// Errors in [`ActiveSetSettings`].
@@ -226,13 +227,9 @@ struct Work<const NX: usize, const NU: usize> {
     h0: usize,
     h1: usize,
     /// Riccati: `P`, `p`, gain, feedforward, `Ke`, factor of the (masked) `Re`.
-    p_mat: SMatrix<f64, NX, NX>,
+    f: StageFactor<NX, NU>,
     p_vec: SVector<f64, NX>,
-    k_mat: SMatrix<f64, NU, NX>,
     kff: SVector<f64, NU>,
-    ke: SMatrix<f64, NU, NX>,
-    chol: Option<Cholesky<f64, nalgebra::Const<NU>>>,
-    re_inv1: f64,
     /// Homogeneous response (one kink): costate-to-go and state.
     pr: SVector<f64, NX>,
     kr: SVector<f64, NU>,
@@ -258,13 +255,9 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             gnu: SVector::zeros(),
             h0: 0,
             h1: 0,
-            p_mat: SMatrix::zeros(),
+            f: StageFactor::new(),
             p_vec: SVector::zeros(),
-            k_mat: SMatrix::zeros(),
             kff: SVector::zeros(),
-            ke: SMatrix::zeros(),
-            chol: None,
-            re_inv1: 0.0,
             pr: SVector::zeros(),
             kr: SVector::zeros(),
             xr: SVector::zeros(),
@@ -280,14 +273,7 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
                 v[j] = 0.0;
             }
         }
-        if NU == 1 {
-            v * self.re_inv1
-        } else {
-            match &self.chol {
-                Some(c) => c.solve(&v),
-                None => SVector::zeros(),
-            }
-        }
+        self.f.re.solve(&v)
     }
 
     fn any_free(&self) -> bool {
@@ -550,22 +536,29 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
     fn factorise(&mut self, qp: &OcpQp<NX, NU>, from: usize) -> bool {
         let n = qp.horizon();
         if from >= n {
-            self.w[n].p_mat = self.w[n].qh;
+            self.w[n].f.p = self.w[n].qh;
         }
         for k in (0..from.saturating_add(1).min(n)).rev() {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
-            let pn = &tail[0].p_mat;
             let st = &qp.stages[k];
-            let pa = pn * st.a;
-            let mut p = w.qh + st.a.transpose() * pa;
-            if w.any_free() {
-                let pb = pn * st.b;
-                let rs = (st.r + st.r.transpose()) * 0.5;
-                let mut re = rs + st.b.transpose() * pb;
-                let mut ke = st.s + st.b.transpose() * pa;
+            let rs = (st.r + st.r.transpose()) * 0.5;
+            let lq = StageLq {
+                a: &st.a,
+                b: &st.b,
+                s: &st.s,
+                q: &w.qh,
+                r: &rs,
+            };
+            let free = w.any_free();
+            let us = &w.us;
+            // A fixed input leaves the elimination: its row and column of `Re` become the
+            // identity's, its row of `Ke` zero (so its gain and feedforward are zero).
+            let eliminate = |re: &mut SMatrix<f64, NU, NU>,
+                             ke: &mut SMatrix<f64, NU, NX>,
+                             f: &mut kernel::ReFactor<NU>| {
                 for j in 0..NU {
-                    if w.us[j] != UState::Free {
+                    if us[j] != UState::Free {
                         for c in 0..NU {
                             re[(j, c)] = 0.0;
                             re[(c, j)] = 0.0;
@@ -576,32 +569,11 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
                         }
                     }
                 }
-                let k_mat = if NU == 1 {
-                    let r = re[(0, 0)];
-                    if r.is_nan() || r <= 0.0 {
-                        return false;
-                    }
-                    w.re_inv1 = 1.0 / r;
-                    -ke * w.re_inv1
-                } else {
-                    match Cholesky::new(re) {
-                        Some(c) => {
-                            let km = -c.solve(&ke);
-                            w.chol = Some(c);
-                            km
-                        }
-                        None => return false,
-                    }
-                };
-                p += ke.transpose() * k_mat;
-                w.k_mat = k_mat;
-                w.ke = ke;
-            } else {
-                w.k_mat = SMatrix::zeros();
-                w.ke = SMatrix::zeros();
-                w.re_inv1 = 0.0;
+                f.factor(re)
+            };
+            if !w.f.backward(&tail[0].f.p, lq, free, eliminate, None) {
+                return false;
             }
-            w.p_mat = (p + p.transpose()) * 0.5;
         }
         true
     }
@@ -625,9 +597,17 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             let w = &mut head[k];
             let nx = &tail[0];
             let st = &qp.stages[k];
-            let h = nx.p_mat * w.c + nx.p_vec;
-            let kff = -w.re_solve(&(w.rv + st.b.transpose() * h));
-            w.p_vec = w.qv + w.gnu + st.a.transpose() * h + w.ke.transpose() * kff;
+            let (kff, p_vec) = w.f.backward_vec(
+                &nx.f.p,
+                &nx.p_vec,
+                &st.a,
+                &st.b,
+                &w.c,
+                w.qv + w.gnu,
+                w.rv,
+                |v| w.re_solve(v),
+            );
+            w.p_vec = p_vec;
             w.kff = kff;
         }
     }
@@ -640,14 +620,15 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
             let st = &qp.stages[k];
-            let v = w.k_mat * w.xt + w.kff;
+            let (v, lamt, xt_next) =
+                kernel::forward(&w.f.k, &w.kff, &w.f.p, &w.p_vec, &st.a, &st.b, &w.c, &w.xt);
             w.ut = w.ubar + v;
-            w.lamt = w.p_mat * w.xt + w.p_vec;
-            tail[0].xt = st.a * w.xt + st.b * v + w.c;
+            w.lamt = lamt;
+            tail[0].xt = xt_next;
         }
         let w = &mut self.w[n];
         w.ut = SVector::zeros();
-        w.lamt = w.p_mat * w.xt + w.p_vec;
+        w.lamt = w.f.p * w.xt + w.p_vec;
     }
 
     /// Column `j` of the Schur matrix: the homogeneous response to a unit kink force
@@ -667,7 +648,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             let h = tail[0].pr;
             let st = &qp.stages[k];
             let kr = -w.re_solve(&(st.b.transpose() * h));
-            w.pr = st.a.transpose() * h + w.ke.transpose() * kr;
+            w.pr = st.a.transpose() * h + w.f.ke.transpose() * kr;
             w.kr = kr;
         }
         let kmax = self
@@ -681,7 +662,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
             let st = &qp.stages[k];
-            let v = w.k_mat * w.xr + if k < kj { w.kr } else { SVector::zeros() };
+            let v = w.f.k * w.xr + if k < kj { w.kr } else { SVector::zeros() };
             tail[0].xr = st.a * w.xr + st.b * v;
         }
         for (l, &hl) in self.kinks.iter().enumerate() {

@@ -32,6 +32,7 @@ pub mod active_set;
 pub mod clarabel;
 pub mod dense;
 pub mod examples;
+pub(crate) mod kernel;
 #[cfg(feature = "osqp")]
 pub mod osqp;
 pub mod riccati;

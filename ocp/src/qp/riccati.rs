@@ -66,8 +66,9 @@
 //! when the QP has that horizon (checked by a counting-allocator test). A QP of another
 //! horizon resizes the workspace once.
 
+use super::kernel::{self, StageFactor, StageLq};
 use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, SoftBounds, Stage};
-use nalgebra::{Cholesky, Const, SMatrix, SVector};
+use nalgebra::{SMatrix, SVector};
 use std::time::{Duration, Instant};
 
 /// Errors in [`RiccatiSettings`].
@@ -298,16 +299,11 @@ struct Work<const NX: usize, const NU: usize> {
     /// Barrier diagonal added to the x and u Hessians (after soft condensation).
     dx_diag: SVector<f64, NX>,
     du_diag: SVector<f64, NU>,
-    /// Riccati: cost-to-go `P`, `p`, gain `K`, feedforward `kff`, `Ke = S + B'PA`, Cholesky of `Re`.
-    p_mat: SMatrix<f64, NX, NX>,
+    /// Riccati: the stage's factor (`P`, gain `K`, `Ke = S + B'PA`, factor of
+    /// `Re = R + B'PB + D_u`), the vector `p` and the feedforward `kff`.
+    f: StageFactor<NX, NU>,
     p_vec: SVector<f64, NX>,
-    k_mat: SMatrix<f64, NU, NX>,
     kff: SVector<f64, NU>,
-    ke: SMatrix<f64, NU, NX>,
-    /// Factor of `Re = R + B'PB + D_u`: a Cholesky for `NU > 1`; for `NU = 1` (the pendulum)
-    /// just `1 / Re` in `re_inv1`, a division instead of nalgebra's generic 1x1 Cholesky.
-    chol: Option<Cholesky<f64, Const<NU>>>,
-    re_inv1: f64,
 }
 
 impl<const NX: usize, const NU: usize> Work<NX, NU> {
@@ -337,23 +333,9 @@ impl<const NX: usize, const NU: usize> Work<NX, NU> {
             gs: SVector::zeros(),
             dx_diag: SVector::zeros(),
             du_diag: SVector::zeros(),
-            p_mat: SMatrix::zeros(),
+            f: StageFactor::new(),
             p_vec: SVector::zeros(),
-            k_mat: SMatrix::zeros(),
             kff: SVector::zeros(),
-            ke: SMatrix::zeros(),
-            chol: None,
-            re_inv1: 0.0,
-        }
-    }
-
-    /// `Re^{-1} rhs` with the factor of [`RiccatiIpm::factorise`].
-    #[inline(always)]
-    fn re_solve<const C: usize>(&self, rhs: &SMatrix<f64, NU, C>) -> SMatrix<f64, NU, C> {
-        if NU == 1 {
-            rhs * self.re_inv1
-        } else {
-            self.chol.as_ref().expect("factorised").solve(rhs)
         }
     }
 
@@ -852,52 +834,47 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             w.hessian_terms(&mut self.rows, base);
         }
         let wn = &mut self.w[n];
-        wn.p_mat = wn.qs;
+        wn.f.p = wn.qs;
         for i in 0..NX {
-            wn.p_mat[(i, i)] += wn.dx_diag[i] + base;
+            wn.f.p[(i, i)] += wn.dx_diag[i] + base;
         }
         for k in (0..n).rev() {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
-            let pn = &tail[0].p_mat;
             let st = &qp.stages[k];
-            let pa = pn * st.a;
-            let pb = pn * st.b;
-            let mut re0 = w.rs + st.b.transpose() * pb;
-            for i in 0..NU {
-                re0[(i, i)] += w.du_diag[i];
-            }
-            let ke = st.s + st.b.transpose() * pa;
-            let mut reg = base;
-            loop {
-                if NU == 1 {
-                    // Same acceptance as the Cholesky: a strictly positive pivot (false for NaN).
-                    let re = re0[(0, 0)] + reg;
-                    if re > 0.0 {
-                        w.re_inv1 = 1.0 / re;
-                        break;
+            let lq = StageLq {
+                a: &st.a,
+                b: &st.b,
+                s: &st.s,
+                q: &w.qs,
+                r: &w.rs,
+            };
+            let du_diag = &w.du_diag;
+            // `Re` with the barrier diagonal; if its factor fails, the regularisation is raised
+            // (from `reg`, by 100) and the factorisation repeated, up to 1e-2.
+            let eliminate =
+                |re: &mut SMatrix<f64, NU, NU>, _: &mut _, f: &mut kernel::ReFactor<NU>| {
+                    for i in 0..NU {
+                        re[(i, i)] += du_diag[i];
                     }
-                } else {
-                    let re = re0 + SMatrix::<f64, NU, NU>::identity() * reg;
-                    if let Some(c) = Cholesky::new(re) {
-                        w.chol = Some(c);
-                        break;
+                    let mut reg = base;
+                    loop {
+                        if f.factor(&(*re + SMatrix::<f64, NU, NU>::identity() * reg)) {
+                            return true;
+                        }
+                        reg = if reg == 0.0 { 1e-12 } else { reg * 100.0 };
+                        if reg > 1e-2 {
+                            return false;
+                        }
                     }
-                }
-                reg = if reg == 0.0 { 1e-12 } else { reg * 100.0 };
-                if reg > 1e-2 {
-                    return false;
-                }
+                };
+            let p_diag = w.dx_diag.add_scalar(base);
+            if !w
+                .f
+                .backward(&tail[0].f.p, lq, true, eliminate, Some(&p_diag))
+            {
+                return false;
             }
-            let k_mat = -w.re_solve(&ke);
-            let mut p = w.qs + st.a.transpose() * pa + ke.transpose() * k_mat;
-            for i in 0..NX {
-                p[(i, i)] += w.dx_diag[i] + base;
-            }
-            p = (p + p.transpose()) * 0.5;
-            w.p_mat = p;
-            w.k_mat = k_mat;
-            w.ke = ke;
         }
         true
     }
@@ -913,13 +890,20 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
         for k in (0..n).rev() {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
-            let (gx, gu) = (w.gx, w.gu);
             let nx = &tail[0];
             let st = &qp.stages[k];
             let (gxb, gub) = w.grad_terms(&self.rows, corr, sigmu);
-            let h = nx.p_mat * w.defect + nx.p_vec;
-            let kff = -w.re_solve(&(gu + gub + st.b.transpose() * h));
-            w.p_vec = gx + gxb + st.a.transpose() * h + w.ke.transpose() * kff;
+            let (kff, p_vec) = w.f.backward_vec(
+                &nx.f.p,
+                &nx.p_vec,
+                &st.a,
+                &st.b,
+                &w.defect,
+                w.gx + gxb,
+                w.gu + gub,
+                |v| w.f.re.solve(v),
+            );
+            w.p_vec = p_vec;
             w.kff = kff;
         }
         self.w[0].dx = qp.x0 - self.w[0].x;
@@ -927,13 +911,16 @@ impl<const NX: usize, const NU: usize> RiccatiIpm<NX, NU> {
             let (head, tail) = self.w.split_at_mut(k + 1);
             let w = &mut head[k];
             let st = &qp.stages[k];
-            w.du = w.k_mat * w.dx + w.kff;
-            w.lam_n = w.p_mat * w.dx + w.p_vec;
-            tail[0].dx = st.a * w.dx + st.b * w.du + w.defect;
+            let (du, lam_n, dx_next) = kernel::forward(
+                &w.f.k, &w.kff, &w.f.p, &w.p_vec, &st.a, &st.b, &w.defect, &w.dx,
+            );
+            w.du = du;
+            w.lam_n = lam_n;
+            tail[0].dx = dx_next;
         }
         let wn = &mut self.w[n];
         wn.du = SVector::zeros();
-        wn.lam_n = wn.p_mat * wn.dx + wn.p_vec;
+        wn.lam_n = wn.f.p * wn.dx + wn.p_vec;
         for w in self.w.iter_mut() {
             w.ineq_steps(&mut self.rows, corr, sigmu);
         }
