@@ -1,14 +1,14 @@
 //! The pendulum's right-hand side and its Jacobians with one `sin_cos` per RK4 substep.
 //!
 //! Why: the SQP evaluates 40 000 model points per iteration on the report's problem
-//! (250 intervals x 10 RK4 substeps x 4 stages, plus the line search), where `sin_cos` was
-//! measured at 20 % of the solve. The model itself is the plant's ([`Model::f_sc`],
+//! (250 intervals x 10 RK4 substeps x 4 stages, plus the line search), and `sin_cos` is a
+//! large share of each evaluation. The model itself is the plant's ([`Model::f_sc`],
 //! [`Model::jacobians_sc`], which take `(sin alpha, cos alpha)`); this module hands the
 //! `sin_cos` along (also to the second-order term,
 //! [`super::second_order::contracted_hessian_sc`]) and, within one RK4 substep, gets the
 //! stage points' from the substep start's by [`sin_cos_shift`] (one `sin_cos` per substep
-//! instead of four; measured with the structured stage products at about 12 % off both cold
-//! solves).
+//! instead of four; the profile and the gain are in `docs/benchmarks.md`, "SQP design
+//! figures").
 
 use nalgebra::{Matrix4, Vector4};
 use qube_plant::{Model, State};

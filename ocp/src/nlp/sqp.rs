@@ -17,12 +17,11 @@
 //! time). When that step keeps every bound (the usual case: at the report's optimum no bound
 //! is active) it *is* the QP solution and no QP solver runs (the fast path, O(N), no
 //! allocation); otherwise the same regularised QP goes to the backend in the Riccati-rewritten
-//! convex form below. Measured on the report's problem (both cold starts, with the horizon
-//! continuation of `crate::fhocp::solve`, its short problem then on the exact integrator):
-//! 89 / 38 iterations (ramp / zero) against
-//! 322 / 315 with the older [`Convexification::Riccati`], which projects the cost-to-go onto
-//! the PSD cone while the KKT residual is above [`SqpSettings::exact_below_kkt`] and so
-//! takes modified (non-Newton) steps in the long middle phase.
+//! convex form below. It is the default because it takes Newton steps throughout: the older
+//! [`Convexification::Riccati`] projects the cost-to-go onto the PSD cone while the KKT
+//! residual is above [`SqpSettings::exact_below_kkt`] and so takes modified (non-Newton)
+//! steps in the long middle phase, which cost it several times the iterations on the
+//! report's problem (figures in `docs/benchmarks.md`, "SQP design figures").
 //!
 //! [`Convexification::Riccati`] follows Verschueren et al. (2017): a backward Riccati
 //! recursion on the exact Hessian, clipping only the reduced input Hessian `R + B'PB` where
@@ -41,16 +40,18 @@
 //! *feedback rollout* ([`SqpSettings::feedback_rollout`]): the nonlinear model is simulated
 //! from `x0` with `u_k + t du_k + K_k (x~_k - x_k - t dx_k)`, `K_k` the Riccati gains of the
 //! step, which gives a defect-free trial that follows the QP step to second order (the
-//! multiple-shooting trial `w + t dw` is tried next). Measured (report's problem, same
-//! continuation, iterations ramp / zero): filter + rollout 89 / 38; merit + rollout 108 / 88; filter
-//! without rollout 202 / 117; merit without rollout does not converge in 2 x 1000; rollout
-//! only once the l1 infeasibility is below 1 (0.01): 79 / 71 (117 / 117), slower in time.
+//! multiple-shooting trial `w + t dw` is tried next). The rollout is tried from the first
+//! iteration on because it is what lets either globalisation take long steps through the
+//! swing-up: without it both need far more iterations (the merit function does not converge),
+//! and starting it only once the iterate is nearly feasible is slower in time (figures in
+//! `docs/benchmarks.md`, "SQP design figures").
 //! The gains are what make the rollout work through the unstable upright phase: the
 //! open-loop single-shooting adjoint grows like `1.34^k` backwards there (the up pole
-//! +14.76 1/s over 20 ms), so an adjoint (single-shooting) multiplier estimate was measured
-//! to blow up to 1e13 and is not used; the multipliers are the QP's,
+//! +14.76 1/s over 20 ms), so an adjoint (single-shooting) multiplier estimate blows up and
+//! is not used; the multipliers are the QP's,
 //! `lam <- lam + t (lam_QP - lam)`. An optional proximal term `rho I`
-//! ([`SqpSettings::prox_min`], off by default: it cost 10-20 % more iterations) grows after
+//! ([`SqpSettings::prox_min`], off by default: with the exact Hessian and the inertia
+//! correction the steps need no extra damping, and it costs iterations) grows after
 //! backtracking and decays after full steps. State bounds are softened in the QP with an
 //! exact l1 penalty ([`SqpSettings::soft_state_l1`]) so that subproblems linearised at
 //! infeasible guesses stay feasible.
@@ -294,8 +295,8 @@ pub struct SqpSettings {
     /// Why: with the filter, a trial that trades a large defect for a bound violation is
     /// acceptable, and once the arm bound is violated the soft-bound multipliers (the l1
     /// penalty, [`SqpSettings::soft_state_l1`]) make the exact Hessian so indefinite that the
-    /// inertia correction damps every later step (measured on re-plans from states with the
-    /// arm moving towards its bound: `delta` ~ 1e4 for hundreds of iterations). Off by
+    /// inertia correction damps every later step (seen on re-plans from states with the arm
+    /// moving towards its bound; `docs/benchmarks.md`, "SQP design figures"). Off by
     /// default: the report's cold solves pass through bound-violating iterates on their way.
     pub monotone_bounds: bool,
     /// With soft state bounds ([`SqpSettings::soft_state_l1`] > 0), retry a subproblem the
