@@ -18,7 +18,9 @@
 //!
 //! The operation order is the one both solvers had before they shared it, so every result is
 //! bit for bit what it was; everything is fixed-size and inlined into the callers' loops (no
-//! allocation, no call per stage).
+//! allocation, no call per stage). The operands are copied into the products as the solvers'
+//! own expressions did (`*pn * *c`, not `pn * c` on references): with the references the
+//! active set's sweeps compiled to about 5 % more instructions.
 //!
 //! Why the SQP's backward sweeps (its equality step, its Riccati convexification and its
 //! feedback gains) are not on this kernel: they evaluate the same formulas in another order
@@ -139,12 +141,12 @@ impl<const NX: usize, const NU: usize> StageFactor<NX, NU> {
         ) -> bool,
         p_diag: Option<&SVector<f64, NX>>,
     ) -> bool {
-        let pa = pn * st.a;
-        let mut p = st.q + st.a.transpose() * pa;
+        let pa = pn * *st.a;
+        let mut p = *st.q + st.a.transpose() * pa;
         if inputs {
-            let pb = pn * st.b;
-            let mut re = st.r + st.b.transpose() * pb;
-            let mut ke = st.s + st.b.transpose() * pa;
+            let pb = pn * *st.b;
+            let mut re = *st.r + st.b.transpose() * pb;
+            let mut ke = *st.s + st.b.transpose() * pa;
             if !eliminate(&mut re, &mut ke, &mut self.re) {
                 return false;
             }
@@ -182,7 +184,7 @@ impl<const NX: usize, const NU: usize> StageFactor<NX, NU> {
         gu: SVector<f64, NU>,
         solve: impl FnOnce(&SVector<f64, NU>) -> SVector<f64, NU>,
     ) -> (SVector<f64, NU>, SVector<f64, NX>) {
-        let h = pn * c + pvn;
+        let h = *pn * *c + *pvn;
         let kff = -solve(&(gu + b.transpose() * h));
         let p = gx + a.transpose() * h + self.ke.transpose() * kff;
         (kff, p)
@@ -203,8 +205,8 @@ pub(crate) fn forward<const NX: usize, const NU: usize>(
     c: &SVector<f64, NX>,
     x: &SVector<f64, NX>,
 ) -> (SVector<f64, NU>, SVector<f64, NX>, SVector<f64, NX>) {
-    let v = k * x + kff;
-    let lam = p * x + pv;
-    let x_next = a * x + b * v + c;
+    let v = *k * *x + *kff;
+    let lam = *p * *x + *pv;
+    let x_next = *a * *x + *b * v + *c;
     (v, lam, x_next)
 }
