@@ -1345,15 +1345,10 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
     }
 
     fn write_solution(&self, qp: &OcpQp<NX, NU>, sol: &mut OcpSolution<NX, NU>) {
-        let n = qp.horizon();
-        sol.fit_horizon(n);
-        for k in 0..=n {
-            sol.x[k] = self.w[k].x;
-            sol.lam[k] = self.w[k].lamt;
-            if k < n {
-                sol.u[k] = self.w[k].u;
-            }
-        }
+        kernel::write_solution(sol, qp.horizon(), |k| {
+            let w = &self.w[k];
+            (w.x, w.u, w.lamt)
+        });
     }
 }
 
@@ -1376,8 +1371,7 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for RiccatiActiveSet<NX,
         if self.w.len() != n + 1 {
             *self = Self::alloc(n, self.settings);
         }
-        let warm =
-            warm.filter(|ws| ws.x.len() == n + 1 && ws.u.len() == n && ws.lam.len() == n + 1);
+        let warm = kernel::warm_of_horizon(warm, n);
         self.prepared = false;
         if !self.load(qp, warm) {
             return;
@@ -1455,8 +1449,7 @@ impl<const NX: usize, const NU: usize> RiccatiActiveSet<NX, NU> {
         iterations: &mut usize,
     ) -> QpStatus {
         let n = qp.horizon();
-        let warm =
-            warm.filter(|ws| ws.x.len() == n + 1 && ws.u.len() == n && ws.lam.len() == n + 1);
+        let warm = kernel::warm_of_horizon(warm, n);
         self.prepared = false;
         if !self.load(qp, warm) {
             return QpStatus::Infeasible;

@@ -16,6 +16,9 @@
 //! has any input to eliminate, the diagonal the IPM adds to `P`, and how `Re^-1` is applied to
 //! a right-hand side (the active set zeroes the fixed components first).
 //!
+//! Also here: the bookkeeping both native solvers share around the recursion (which warm start
+//! they accept, how their stage iterates become the solution).
+//!
 //! The operation order is the one both solvers had before they shared it, so every result is
 //! bit for bit what it was; everything is fixed-size and inlined into the callers' loops (no
 //! allocation, no call per stage). The operands are copied into the products as the solvers'
@@ -29,6 +32,7 @@
 //! solves keep their iterations and their cost to 2e-12, but one variant of the regression
 //! tests (`cost_on_substeps` from the ramp) then converges to another local optimum that does
 //! not end upright. The figures are in `docs/benchmarks.md` ("The shared Riccati kernel").
+use super::OcpSolution;
 use nalgebra::{Cholesky, Const, SMatrix, SVector};
 
 /// Factor of the reduced input Hessian `Re = R + B'PB`. For `NU = 1` (the pendulum) just
@@ -209,4 +213,33 @@ pub(crate) fn forward<const NX: usize, const NU: usize>(
     let lam = *p * *x + *pv;
     let x_next = *a * *x + *b * v + *c;
     (v, lam, x_next)
+}
+
+/// The warm start if it has horizon `n`; the native solvers start cold from one of another
+/// horizon.
+#[inline]
+pub(crate) fn warm_of_horizon<const NX: usize, const NU: usize>(
+    warm: Option<&OcpSolution<NX, NU>>,
+    n: usize,
+) -> Option<&OcpSolution<NX, NU>> {
+    warm.filter(|ws| ws.x.len() == n + 1 && ws.u.len() == n && ws.lam.len() == n + 1)
+}
+
+/// Write the iterates `(x_k, u_k, lam_k) = stage(k)` of a horizon-`n` solve into `sol` (the
+/// terminal stage's `u_N` is not read).
+#[inline]
+pub(crate) fn write_solution<const NX: usize, const NU: usize>(
+    sol: &mut OcpSolution<NX, NU>,
+    n: usize,
+    stage: impl Fn(usize) -> (SVector<f64, NX>, SVector<f64, NU>, SVector<f64, NX>),
+) {
+    sol.fit_horizon(n);
+    for k in 0..=n {
+        let (x, u, lam) = stage(k);
+        sol.x[k] = x;
+        sol.lam[k] = lam;
+        if k < n {
+            sol.u[k] = u;
+        }
+    }
 }
