@@ -588,11 +588,17 @@ mod tests {
                 LoopEstimator::FilteredDerivative { cutoff_hz: 100.0 },
             ),
             (
-                Box::new(LinearObserver::luenberger(&p, &lp).unwrap()),
+                Box::new(LinearObserver::new(
+                    &p,
+                    &luenberger_discrete(&p, &lp).unwrap(),
+                )),
                 observers(&p)[0],
             ),
             (
-                Box::new(LinearObserver::kalman(&p, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap()),
+                Box::new(LinearObserver::new(
+                    &p,
+                    &kalman_discrete(&p, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap(),
+                )),
                 observers(&p)[1],
             ),
         ];

@@ -7,7 +7,7 @@
 use super::DesignFailure;
 use crate::closed_loop::LoopEstimator;
 use crate::estimators::{DisturbanceObserver, Ekf, FilteredDerivative, LinearObserver};
-use crate::kalman;
+use crate::kalman::{self, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
 use crate::spec::{DesignSpec, EkfSpec};
 use nalgebra::Matrix4;
 use qube_plant::lti::{LinearPlant, C64};
@@ -103,17 +103,70 @@ impl EstimatorDesign {
             EstimatorDesign::Fd { cutoff_hz } => {
                 DesignedEstimator::Fd(FilteredDerivative::new(*cutoff_hz, p.Ts))
             }
-            EstimatorDesign::Luenberger { poles } => {
-                DesignedEstimator::Luenberger(LinearObserver::luenberger(&upright()?, poles)?)
+            EstimatorDesign::Luenberger { .. } => {
+                let plant = upright()?;
+                let gain = self.discrete_gain(&plant)?;
+                DesignedEstimator::Luenberger(
+                    LinearObserver::new(&plant, &gain).named("luenberger"),
+                )
             }
-            EstimatorDesign::Kalman { q, r } => {
-                DesignedEstimator::Kalman(LinearObserver::kalman(&upright()?, q, r)?)
+            EstimatorDesign::Kalman { .. } => {
+                let plant = upright()?;
+                let gain = self.discrete_gain(&plant)?;
+                DesignedEstimator::Kalman(LinearObserver::new(&plant, &gain).named("kalman"))
             }
-            EstimatorDesign::KalmanOffsetFree { q, r, q_d } => DesignedEstimator::KalmanOffsetFree(
-                DisturbanceObserver::kalman(&upright()?, q, r, *q_d)?,
-            ),
+            EstimatorDesign::KalmanOffsetFree { .. } => {
+                let plant = upright()?;
+                let gain = self.disturbance_gain(&plant)?;
+                DesignedEstimator::KalmanOffsetFree(DisturbanceObserver::new(&plant, &gain))
+            }
             EstimatorDesign::Ekf(e) => DesignedEstimator::Ekf(Ekf::new(p, e.settings(p))?),
         })
+    }
+
+    /// The continuous-time gain `L` and error poles (eigenvalues of `A - L C`) of a linear
+    /// observer (Luenberger, Kalman) on `plant`: the one design call behind the loop model
+    /// and `qube design`'s report.
+    pub fn continuous_gain(&self, plant: &LinearPlant) -> Result<ObserverGain, DesignFailure> {
+        Ok(match self {
+            EstimatorDesign::Luenberger { poles } => kalman::luenberger(plant, poles)?,
+            EstimatorDesign::Kalman { q, r } => kalman::kalman_continuous(plant, q, r)?,
+            _ => return Err(self.not_linear()),
+        })
+    }
+
+    /// The discrete current-form gain and z-plane poles of a linear observer (Luenberger,
+    /// Kalman) on `plant`, sampled at `plant.ts`: what the built observer runs, the loop
+    /// model and the report use.
+    pub fn discrete_gain(
+        &self,
+        plant: &LinearPlant,
+    ) -> Result<DiscreteObserverGain, DesignFailure> {
+        Ok(match self {
+            EstimatorDesign::Luenberger { poles } => kalman::luenberger_discrete(plant, poles)?,
+            EstimatorDesign::Kalman { q, r } => kalman::kalman_discrete(plant, q, r)?,
+            _ => return Err(self.not_linear()),
+        })
+    }
+
+    /// The offset-free filter's gain (states `[dx; d]`) on `plant`: what the built filter
+    /// runs and the report shows.
+    pub fn disturbance_gain(
+        &self,
+        plant: &LinearPlant,
+    ) -> Result<DisturbanceObserverGain, DesignFailure> {
+        match self {
+            EstimatorDesign::KalmanOffsetFree { q, r, q_d } => {
+                Ok(kalman::kalman_input_disturbance(plant, q, r, *q_d)?)
+            }
+            _ => Err(DesignFailure::NotAnObserver(
+                "the offset-free Kalman filter",
+            )),
+        }
+    }
+
+    fn not_linear(&self) -> DesignFailure {
+        DesignFailure::NotAnObserver("a linear observer (luenberger, kalman)")
     }
 
     /// The estimator of the linear arm-loop model about `plant`
@@ -127,14 +180,12 @@ impl EstimatorDesign {
             EstimatorDesign::Fd { cutoff_hz } => LoopEstimator::FilteredDerivative {
                 cutoff_hz: *cutoff_hz,
             },
-            EstimatorDesign::Luenberger { poles } => LoopEstimator::Observer {
-                l_current: kalman::luenberger_discrete(plant, poles)?.l_current,
-                l_continuous: kalman::luenberger(plant, poles)?.l,
-            },
-            EstimatorDesign::Kalman { q, r } => LoopEstimator::Observer {
-                l_current: kalman::kalman_discrete(plant, q, r)?.l_current,
-                l_continuous: kalman::kalman_continuous(plant, q, r)?.l,
-            },
+            EstimatorDesign::Luenberger { .. } | EstimatorDesign::Kalman { .. } => {
+                LoopEstimator::Observer {
+                    l_current: self.discrete_gain(plant)?.l_current,
+                    l_continuous: self.continuous_gain(plant)?.l,
+                }
+            }
             EstimatorDesign::KalmanOffsetFree { .. } | EstimatorDesign::Ekf(_) => return Ok(None),
         }))
     }

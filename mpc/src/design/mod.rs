@@ -19,9 +19,9 @@ use crate::closed_loop::ArmLoop;
 use crate::estimators::{
     DisturbanceObserver, Ekf, EkfSettings, EkfSettingsError, FilteredDerivative, LinearObserver,
 };
-use crate::kalman::{self, mat4, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
+use crate::kalman::{DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
 use crate::lqr::{self, Gain};
-use crate::pid::{self, PidAnalysis, PidError, PidGains};
+use crate::pid::{PidAnalysis, PidError, PidGains};
 use crate::spec::DesignSpec;
 use nalgebra::Vector4;
 use qube_plant::lti::LinearPlant;
@@ -89,6 +89,10 @@ pub enum DesignFailure {
     /// The estimator has no linear model in the arm loop ([`arm_loop`]); names it.
     #[error("the {0} has no linear closed-loop model")]
     NoLoopModel(&'static str),
+    /// An observer gain was asked of an estimator design of another kind; names the kind
+    /// that has it.
+    #[error("only {0} has this observer gain")]
+    NotAnObserver(&'static str),
 }
 
 /// What can go wrong computing the designs (the message names the design).
@@ -161,38 +165,43 @@ impl Designs {
     pub fn compute(p: &Params, spec: &DesignSpec) -> Result<Self, DesignsError> {
         let plant = LinearPlant::upright(p).map_err(ctx("plant"))?;
         let l = &spec.lqr;
-        let place_poles = DesignSpec::poles(&spec.place.poles);
-        let obs_poles = DesignSpec::poles(&spec.luenberger.poles);
-        let q_kf = mat4(&spec.kalman.q);
-        let g = pid::theta_over_v_down(p).map_err(ctx("pid_design"))?;
-        let pid_design = PidDesign::Bode(spec.pid_spec)
-            .arm(p)
+        let luenberger = EstimatorDesign::luenberger(spec);
+        let kalman = EstimatorDesign::kalman(spec);
+        let pid_design_analysis = PidDesign::Bode(spec.pid_spec)
+            .arm_analysis(p)
             .map_err(ctx("pid_design"))?;
         Ok(Self {
-            lqr: lqr::lqr(&plant, &l.q, l.r).map_err(ctx("lqr"))?,
+            lqr: FeedbackDesign::lqr(spec)
+                .design(&plant)
+                .map_err(ctx("lqr"))?,
             dlqr: lqr::dlqr(&plant, &l.q, l.r).map_err(ctx("dlqr"))?,
-            lqr_integral: lqr::lqr_integral(&plant, &l.q, l.q_integral, l.r)
+            lqr_integral: IntegralDesign::lqr(spec)
+                .design(&plant)
                 .map_err(ctx("lqr_integral"))?,
-            place: lqr::place_state(&plant, &place_poles).map_err(ctx("place"))?,
-            place_integral: lqr::place_integral(&plant, &place_poles, spec.place.integral_pole)
+            place: FeedbackDesign::place(spec)
+                .design(&plant)
+                .map_err(ctx("place"))?,
+            place_integral: IntegralDesign::place(spec)
+                .design(&plant)
                 .map_err(ctx("place_integral"))?,
-            luenberger: kalman::luenberger(&plant, &obs_poles).map_err(ctx("luenberger"))?,
-            luenberger_discrete: kalman::luenberger_discrete(&plant, &obs_poles)
+            luenberger: luenberger
+                .continuous_gain(&plant)
+                .map_err(ctx("luenberger"))?,
+            luenberger_discrete: luenberger
+                .discrete_gain(&plant)
                 .map_err(ctx("luenberger_discrete"))?,
-            kalman: kalman::kalman_continuous(&plant, &q_kf, &spec.kalman.r)
-                .map_err(ctx("kalman"))?,
-            kalman_discrete: kalman::kalman_discrete(&plant, &q_kf, &spec.kalman.r)
+            kalman: kalman.continuous_gain(&plant).map_err(ctx("kalman"))?,
+            kalman_discrete: kalman
+                .discrete_gain(&plant)
                 .map_err(ctx("kalman_discrete"))?,
-            kalman_offset_free: kalman::kalman_input_disturbance(
-                &plant,
-                &q_kf,
-                &spec.kalman.r,
-                spec.kalman.q_disturbance,
-            )
-            .map_err(ctx("kalman_offset_free"))?,
-            pid: pid::analyse(&g, &spec.pid).map_err(ctx("pid"))?,
-            pid_design_analysis: pid::analyse(&g, &pid_design).map_err(ctx("pid_design"))?,
-            pid_design,
+            kalman_offset_free: EstimatorDesign::kalman_offset_free(spec)
+                .disturbance_gain(&plant)
+                .map_err(ctx("kalman_offset_free"))?,
+            pid: PidDesign::Given(spec.pid)
+                .arm_analysis(p)
+                .map_err(ctx("pid"))?,
+            pid_design: pid_design_analysis.gains,
+            pid_design_analysis,
             plant,
             spec: *spec,
             params: *p,
@@ -206,12 +215,12 @@ impl Designs {
 
     /// The discrete Luenberger observer (current form).
     pub fn luenberger_observer(&self) -> LinearObserver {
-        LinearObserver::new(&self.plant, &self.luenberger_discrete)
+        LinearObserver::new(&self.plant, &self.luenberger_discrete).named("luenberger")
     }
 
     /// The discrete steady-state Kalman filter (current form).
     pub fn kalman_observer(&self) -> LinearObserver {
-        LinearObserver::new(&self.plant, &self.kalman_discrete)
+        LinearObserver::new(&self.plant, &self.kalman_discrete).named("kalman")
     }
 
     /// The offset-free Kalman filter (current form, with its input-disturbance estimate).

@@ -7,10 +7,10 @@
 use super::DesignFailure;
 use crate::closed_loop::LoopController;
 use crate::lqr::{self, Gain};
-use crate::pid::{self, PidGains, PidSpec};
+use crate::pid::{self, PidAnalysis, PidGains, PidSpec};
 use crate::spec::{DesignSpec, LqrSpec};
-use nalgebra::{RowVector4, Vector4};
-use qube_plant::lti::{LinearPlant, Ss, C64};
+use nalgebra::{DMatrix, RowVector4, SMatrix, Vector4};
+use qube_plant::lti::{eig_by_real_part, LinearPlant, Ss, Tf, C64};
 use qube_plant::Params;
 
 /// Where a plain state-feedback gain `u = -K (x - x_ref)` comes from.
@@ -135,18 +135,22 @@ pub enum StabiliserKind {
     LqrPid,
 }
 
-fn finite<const N: usize>(k: &[f64; N]) -> Result<(), DesignFailure> {
-    if k.iter().any(|v| !v.is_finite()) {
-        return Err(DesignFailure::GainNotFinite);
-    }
-    Ok(())
-}
-
-fn k4(g: &Gain<4>) -> [f64; 4] {
-    [g.k[0], g.k[1], g.k[2], g.k[3]]
-}
-
 impl FeedbackDesign {
+    /// The LQR of `spec` (`[lqr]`: `Q`, `R`).
+    pub fn lqr(spec: &DesignSpec) -> Self {
+        FeedbackDesign::Lqr {
+            q: spec.lqr.q,
+            r: spec.lqr.r,
+        }
+    }
+
+    /// The pole placement of `spec` (`[place]` poles).
+    pub fn place(spec: &DesignSpec) -> Self {
+        FeedbackDesign::Place {
+            poles: DesignSpec::poles(&spec.place.poles),
+        }
+    }
+
     /// The design's name for the summary.
     pub fn name(&self) -> &'static str {
         match self {
@@ -156,22 +160,37 @@ impl FeedbackDesign {
         }
     }
 
+    /// The gain `K` and the continuous closed-loop poles (eigenvalues of `A - B K`) on
+    /// `plant`: the one design call behind [`FeedbackDesign::gain`] and `qube design`'s report.
+    pub fn design(&self, plant: &LinearPlant) -> Result<Gain<4>, DesignFailure> {
+        Ok(match self {
+            FeedbackDesign::Lqr { q, r } => lqr::lqr(plant, q, *r)?,
+            FeedbackDesign::Place { poles } => lqr::place_state(plant, poles)?,
+            FeedbackDesign::Given { k, .. } => given(k, &lqr::dm(&plant.a), &lqr::dm(&plant.b))?,
+        })
+    }
+
     /// The gain `K` on the model of `p` linearised upright.
     pub fn gain(&self, p: &Params) -> Result<[f64; 4], DesignFailure> {
-        Ok(match self {
-            FeedbackDesign::Lqr { q, r } => k4(&lqr::lqr(&LinearPlant::upright(p)?, q, *r)?),
-            FeedbackDesign::Place { poles } => {
-                k4(&lqr::place_state(&LinearPlant::upright(p)?, poles)?)
-            }
-            FeedbackDesign::Given { k, .. } => {
-                finite(k)?;
-                *k
-            }
-        })
+        let g = self.design(&LinearPlant::upright(p)?)?;
+        Ok([g.k[0], g.k[1], g.k[2], g.k[3]])
     }
 }
 
 impl IntegralDesign {
+    /// The extended LQR of `spec` (`[lqr]` with its `q_integral`).
+    pub fn lqr(spec: &DesignSpec) -> Self {
+        IntegralDesign::Lqr(spec.lqr)
+    }
+
+    /// The extended pole placement of `spec` (`[place]` with its `integral_pole`).
+    pub fn place(spec: &DesignSpec) -> Self {
+        IntegralDesign::Place {
+            poles: DesignSpec::poles(&spec.place.poles),
+            integral_pole: spec.place.integral_pole,
+        }
+    }
+
     /// The design's name for the summary.
     pub fn name(&self) -> &'static str {
         match self {
@@ -181,35 +200,68 @@ impl IntegralDesign {
         }
     }
 
-    /// The gain `[K, k_z]` on the model of `p` linearised upright.
-    pub fn gain(&self, p: &Params) -> Result<[f64; 5], DesignFailure> {
-        let g = match self {
-            IntegralDesign::Lqr(l) => {
-                lqr::lqr_integral(&LinearPlant::upright(p)?, &l.q, l.q_integral, l.r)?
-            }
+    /// The gain `[K, k_z]` and the continuous closed-loop poles of the extended system on
+    /// `plant` (the one design call behind [`IntegralDesign::gain`] and the report).
+    pub fn design(&self, plant: &LinearPlant) -> Result<Gain<5>, DesignFailure> {
+        Ok(match self {
+            IntegralDesign::Lqr(l) => lqr::lqr_integral(plant, &l.q, l.q_integral, l.r)?,
             IntegralDesign::Place {
                 poles,
                 integral_pole,
-            } => lqr::place_integral(&LinearPlant::upright(p)?, poles, *integral_pole)?,
+            } => lqr::place_integral(plant, poles, *integral_pole)?,
             IntegralDesign::Given { k5, .. } => {
-                finite(k5)?;
-                return Ok(*k5);
+                let (a5, b5) = plant.integral_extended();
+                given(k5, &a5, &b5)?
             }
-        };
+        })
+    }
+
+    /// The gain `[K, k_z]` on the model of `p` linearised upright.
+    pub fn gain(&self, p: &Params) -> Result<[f64; 5], DesignFailure> {
+        let g = self.design(&LinearPlant::upright(p)?)?;
         Ok([g.k[0], g.k[1], g.k[2], g.k[3], g.k[4]])
     }
+}
+
+/// A given gain (finite) with the poles it gives `a - b k`.
+fn given<const N: usize>(
+    k: &[f64; N],
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+) -> Result<Gain<N>, DesignFailure> {
+    if k.iter().any(|v| !v.is_finite()) {
+        return Err(DesignFailure::GainNotFinite);
+    }
+    let k = SMatrix::<f64, 1, N>::from_row_slice(k);
+    let acl = a - b * lqr::dm(&k);
+    Ok(Gain {
+        k,
+        poles: eig_by_real_part(&acl)?,
+    })
 }
 
 impl PidDesign {
     /// The arm PID with the pendulum hanging (report section 6): the Bode design on
     /// `theta / V` linearised hanging down, or the given gains; validated.
     pub fn arm(&self, p: &Params) -> Result<PidGains, DesignFailure> {
-        let g = match self {
-            PidDesign::Given(g) => *g,
-            PidDesign::Bode(spec) => pid::design_ifb(&pid::theta_over_v_down(p)?, spec)?,
+        self.on(&pid::theta_over_v_down(p)?)
+    }
+
+    /// The arm PID of [`PidDesign::arm`] with its analysis on the same loop (crossover,
+    /// phase margin, closed-loop poles: what `qube design` reports).
+    pub fn arm_analysis(&self, p: &Params) -> Result<PidAnalysis, DesignFailure> {
+        let g = pid::theta_over_v_down(p)?;
+        Ok(pid::analyse(&g, &self.on(&g)?)?)
+    }
+
+    /// The gains on the loop `g` (designed or given), validated.
+    fn on(&self, g: &Tf) -> Result<PidGains, DesignFailure> {
+        let gains = match self {
+            PidDesign::Given(gains) => *gains,
+            PidDesign::Bode(spec) => pid::design_ifb(g, spec)?,
         };
-        g.validate()?;
-        Ok(g)
+        gains.validate()?;
+        Ok(gains)
     }
 
     /// The outer arm PID around `u = -K x` upright (9.6): the Bode design on
@@ -236,24 +288,14 @@ impl StabiliserDesign {
     /// The design of `kind` with the defaults of `spec` (the design file's: the report's
     /// weights and poles; the outer PID by [`PidSpec::UPRIGHT`]).
     pub fn of_kind(kind: StabiliserKind, spec: &DesignSpec) -> Self {
-        let lqr = FeedbackDesign::Lqr {
-            q: spec.lqr.q,
-            r: spec.lqr.r,
-        };
-        let pp = FeedbackDesign::Place {
-            poles: DesignSpec::poles(&spec.place.poles),
-        };
+        let lqr = FeedbackDesign::lqr(spec);
+        let pp = FeedbackDesign::place(spec);
         let pid = PidDesign::Bode(PidSpec::UPRIGHT);
         match kind {
             StabiliserKind::Lqr => StabiliserDesign::StateFeedback(lqr),
             StabiliserKind::Pp => StabiliserDesign::StateFeedback(pp),
-            StabiliserKind::LqrIntegral => {
-                StabiliserDesign::Integral(IntegralDesign::Lqr(spec.lqr))
-            }
-            StabiliserKind::PpIntegral => StabiliserDesign::Integral(IntegralDesign::Place {
-                poles: DesignSpec::poles(&spec.place.poles),
-                integral_pole: spec.place.integral_pole,
-            }),
+            StabiliserKind::LqrIntegral => StabiliserDesign::Integral(IntegralDesign::lqr(spec)),
+            StabiliserKind::PpIntegral => StabiliserDesign::Integral(IntegralDesign::place(spec)),
             StabiliserKind::PpPid => StabiliserDesign::WithPid { inner: pp, pid },
             StabiliserKind::LqrPid => StabiliserDesign::WithPid { inner: lqr, pid },
         }

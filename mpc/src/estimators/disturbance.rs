@@ -13,9 +13,8 @@
 //! LQR walks the arm to its limit under Coulomb friction.
 
 use super::Estimator;
-use crate::kalman::{kalman_input_disturbance, DisturbanceObserverGain};
-use crate::lqr::DesignError;
-use nalgebra::{Matrix2x5, Matrix4, Matrix5, Matrix5x2, Vector2, Vector4, Vector5};
+use crate::kalman::DisturbanceObserverGain;
+use nalgebra::{Matrix2x5, Matrix5, Matrix5x2, Vector2, Vector4, Vector5};
 use qube_plant::lti::LinearPlant;
 use qube_plant::State;
 
@@ -45,20 +44,6 @@ impl DisturbanceObserver {
             z: Vector5::zeros(),
             x: plant.x_eq,
         }
-    }
-
-    /// The offset-free Kalman filter with the plant-state noise `q`, disturbance noise `q_d`
-    /// and measurement noise `r` (see [`kalman_input_disturbance`]).
-    pub fn kalman(
-        plant: &LinearPlant,
-        q: &Matrix4<f64>,
-        r: &[f64; 2],
-        q_d: f64,
-    ) -> Result<Self, DesignError> {
-        Ok(Self::new(
-            plant,
-            &kalman_input_disturbance(plant, q, r, q_d)?,
-        ))
     }
 
     /// The current-form gain (5x2).
@@ -117,14 +102,28 @@ impl Estimator for DisturbanceObserver {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::estimators::LinearObserver;
     use crate::kalman::{
         input_disturbance_observable, mat4, DEFAULT_Q_DISTURBANCE, REPORT_Q_KF, REPORT_R,
     };
     use crate::lqr::{lqr, REPORT_LQR_Q, REPORT_LQR_R};
-    use nalgebra::{DMatrix, DVector, RowVector4};
+    use nalgebra::{DMatrix, DVector, Matrix4, RowVector4};
     use qube_plant::Params;
     use std::f64::consts::PI;
+
+    /// The offset-free filter of the report's Kalman design with the default disturbance
+    /// noise, reset to `x0`.
+    fn offset_free(plant: &LinearPlant, x0: &State) -> DisturbanceObserver {
+        let g = crate::kalman::kalman_input_disturbance(
+            plant,
+            &mat4(&REPORT_Q_KF),
+            &REPORT_R,
+            DEFAULT_Q_DISTURBANCE,
+        )
+        .unwrap();
+        let mut of = DisturbanceObserver::new(plant, &g);
+        of.reset(x0);
+        of
+    }
 
     fn setup() -> (LinearPlant, RowVector4<f64>) {
         let plant = LinearPlant::upright(&Params::default()).unwrap();
@@ -183,7 +182,7 @@ mod tests {
             (x, u)
         };
         // The report's filter.
-        let mut plain = LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
+        let mut plain = crate::estimators::observer::tests::report_kalman(&plant);
         plain.reset(&plant.x_eq);
         let (x, _) = simulate(&mut plain, false);
         // Fixed point of [x; xh]: x = Ad x + Bd (u + d0), xh = (I - Lc C)(Ad xh + Bd u) + Lc C x,
@@ -211,14 +210,7 @@ mod tests {
         }
         assert!(x[0].abs() > 0.1, "the plain filter's arm offset {}", x[0]);
         // The offset-free filter.
-        let mut of = DisturbanceObserver::kalman(
-            &plant,
-            &mat4(&REPORT_Q_KF),
-            &REPORT_R,
-            DEFAULT_Q_DISTURBANCE,
-        )
-        .unwrap();
-        of.reset(&plant.x_eq);
+        let mut of = offset_free(&plant, &plant.x_eq);
         let (x, u) = simulate(&mut of, true);
         assert!(x.amax() < 1e-9, "offset {x}");
         assert!((of.input_disturbance() - d0).abs() < 1e-9);
@@ -228,14 +220,7 @@ mod tests {
     #[test]
     fn reset_starts_without_disturbance_on_the_nearest_branch() {
         let (plant, _) = setup();
-        let mut of = DisturbanceObserver::kalman(
-            &plant,
-            &mat4(&REPORT_Q_KF),
-            &REPORT_R,
-            DEFAULT_Q_DISTURBANCE,
-        )
-        .unwrap();
-        of.reset(&State::new(0.1, -PI + 0.02, 0.5, 0.0));
+        let of = offset_free(&plant, &State::new(0.1, -PI + 0.02, 0.5, 0.0));
         assert!((of.equilibrium()[1] + PI).abs() < 1e-12);
         assert_eq!(of.input_disturbance(), 0.0);
         assert_eq!(of.state()[2], 0.5);

@@ -13,11 +13,9 @@
 //! stands for it.
 
 use super::Estimator;
-use crate::kalman::{kalman_discrete, luenberger_discrete, DiscreteObserverGain};
-use crate::lqr::DesignError;
+use crate::kalman::DiscreteObserverGain;
 use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use qube_plant::lti::LinearPlant;
-use qube_plant::lti::C64;
 use qube_plant::State;
 
 /// A discrete linear observer in current form (Luenberger or steady-state Kalman gain,
@@ -53,22 +51,6 @@ impl LinearObserver {
     /// The same observer under `name` (its [`Estimator::name`]).
     pub fn named(self, name: &'static str) -> Self {
         Self { name, ..self }
-    }
-
-    /// Discrete Luenberger observer with continuous-time error poles `poles` (mapped by
-    /// `z = exp(s Ts)`).
-    pub fn luenberger(plant: &LinearPlant, poles: &[C64; 4]) -> Result<Self, DesignError> {
-        Ok(Self::new(plant, &luenberger_discrete(plant, poles)?).named("luenberger"))
-    }
-
-    /// Discrete steady-state Kalman filter, the sampled version of the continuous design with
-    /// `Q`, `R` (see [`crate::kalman::kalman_discrete`]).
-    pub fn kalman(
-        plant: &LinearPlant,
-        q: &Matrix4<f64>,
-        r: &[f64; 2],
-    ) -> Result<Self, DesignError> {
-        Ok(Self::new(plant, &kalman_discrete(plant, q, r)?).named("kalman"))
     }
 
     /// The current-form gain.
@@ -121,9 +103,11 @@ impl Estimator for LinearObserver {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
-    use crate::kalman::{mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R};
+    use crate::kalman::{
+        kalman_discrete, luenberger_discrete, mat4, report_luenberger_poles, REPORT_Q_KF, REPORT_R,
+    };
     use qube_plant::Params;
     use std::f64::consts::PI;
 
@@ -140,30 +124,36 @@ mod tests {
         assert!(e < tol, "error {e}");
     }
 
+    /// The report's Luenberger observer (8.2.2) on `plant`.
+    pub(crate) fn report_luenberger(plant: &LinearPlant) -> LinearObserver {
+        LinearObserver::new(
+            plant,
+            &luenberger_discrete(plant, &report_luenberger_poles()).unwrap(),
+        )
+    }
+
+    /// The report's steady-state Kalman filter (8.2.3) on `plant`.
+    pub(crate) fn report_kalman(plant: &LinearPlant) -> LinearObserver {
+        LinearObserver::new(
+            plant,
+            &kalman_discrete(plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap(),
+        )
+    }
+
     #[test]
     fn observers_converge_on_the_linear_model() {
         let p = Params::default();
         let plant = LinearPlant::upright(&p).unwrap();
         // Luenberger poles at -100: e^{-100 t}, 0.2 s is 20 time constants.
-        converges(
-            LinearObserver::luenberger(&plant, &report_luenberger_poles()).unwrap(),
-            &plant,
-            100,
-            1e-6,
-        );
+        converges(report_luenberger(&plant), &plant, 100, 1e-6);
         // Kalman poles at ~-6.3: 3 s is ~19 time constants.
-        converges(
-            LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap(),
-            &plant,
-            1500,
-            1e-6,
-        );
+        converges(report_kalman(&plant), &plant, 1500, 1e-6);
     }
 
     #[test]
     fn reset_picks_the_nearest_upright_branch() {
         let plant = LinearPlant::upright(&Params::default()).unwrap();
-        let mut obs = LinearObserver::luenberger(&plant, &report_luenberger_poles()).unwrap();
+        let mut obs = report_luenberger(&plant);
         obs.reset(&State::new(0.0, -PI + 0.01, 0.0, 0.0));
         assert!((obs.equilibrium()[1] + PI).abs() < 1e-12);
         let x = *obs.update(&Vector2::new(0.0, -PI + 0.01), 0.0);
@@ -175,7 +165,7 @@ mod tests {
     #[test]
     fn correction_uses_only_the_valid_channels() {
         let plant = LinearPlant::upright(&Params::default()).unwrap();
-        let mut obs = LinearObserver::kalman(&plant, &mat4(&REPORT_Q_KF), &REPORT_R).unwrap();
+        let mut obs = report_kalman(&plant);
         let x0 = plant.x_eq + Vector4::new(0.01, -0.02, 0.3, -0.4);
         obs.reset(&x0);
         let mut dx = x0 - plant.x_eq;
