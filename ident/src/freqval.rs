@@ -58,6 +58,47 @@ pub struct OpenLoopPoint {
     pub alpha_valid: bool,
 }
 
+/// A row of the open-loop validation table (`qube freq open`): the frequency [rad/s], then
+/// for theta and alpha the measured gain \[dB\] (model), phase \[deg\] (model) and the errors
+/// dB/deg, marked `*` where the output is below the quantisation floor.
+impl std::fmt::Display for OpenLoopPoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:9.3} | ", self.w)?;
+        channel(
+            f,
+            &self.theta,
+            [self.model_theta_db, self.model_theta_deg],
+            [self.theta_err_db, self.theta_err_deg],
+            self.theta_valid,
+        )?;
+        f.write_str(" | ")?;
+        channel(
+            f,
+            &self.alpha,
+            [self.model_alpha_db, self.model_alpha_deg],
+            [self.alpha_err_db, self.alpha_err_deg],
+            self.alpha_valid,
+        )
+    }
+}
+
+/// One channel's cells of an [`OpenLoopPoint`] row.
+fn channel(
+    f: &mut std::fmt::Formatter<'_>,
+    measured: &ToneResponse,
+    [model_db, model_deg]: [f64; 2],
+    [err_db, err_deg]: [f64; 2],
+    valid: bool,
+) -> std::fmt::Result {
+    write!(
+        f,
+        "{:+7.2} ({model_db:+7.2}) {:+7.1} ({model_deg:+7.1}) {err_db:+5.2}/{err_deg:+5.1}{}",
+        measured.gain_db(),
+        measured.phase_deg(),
+        if valid { " " } else { "*" }
+    )
+}
+
 /// Compare one sine experiment with the model.
 pub fn open_loop_point(
     rec: &Record,

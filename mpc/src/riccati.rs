@@ -418,28 +418,49 @@ mod tests {
         }
     }
 
-    #[test]
-    fn scalar_care_closed_form() {
-        // 2 a x - b^2 x^2 / r + q = 0  =>  x = r (a + sqrt(a^2 + b^2 q / r)) / b^2
-        for (a, b, q, r) in [
-            (1.0, 1.0, 1.0, 1.0),
-            (-2.0, 0.5, 3.0, 0.2),
-            (14.7, 3.0, 1e-3, 10.0),
-        ] {
-            let s = care(
+    /// `solve` on scalar `(a, b, q, r)` against the closed-form positive root `x`, to `tol`
+    /// relative.
+    fn scalar_closed_form(
+        solve: fn(
+            &DMatrix<f64>,
+            &DMatrix<f64>,
+            &DMatrix<f64>,
+            &DMatrix<f64>,
+        ) -> Result<RiccatiSolution, RiccatiError>,
+        cases: [(f64, f64, f64, f64); 3],
+        x: fn(f64, f64, f64, f64) -> f64,
+        tol: f64,
+    ) {
+        for (a, b, q, r) in cases {
+            let s = solve(
                 &m(1, 1, &[a]),
                 &m(1, 1, &[b]),
                 &m(1, 1, &[q]),
                 &m(1, 1, &[r]),
             )
             .unwrap();
-            let x = r * (a + (a * a + b * b * q / r).sqrt()) / (b * b);
+            let x = x(a, b, q, r);
             assert!(
-                (s.x[0] - x).abs() < 1e-10 * x.abs().max(1.0),
+                (s.x[0] - x).abs() < tol * x.abs().max(1.0),
                 "{} vs {x}",
                 s.x[0]
             );
         }
+    }
+
+    #[test]
+    fn scalar_care_closed_form() {
+        // 2 a x - b^2 x^2 / r + q = 0  =>  x = r (a + sqrt(a^2 + b^2 q / r)) / b^2
+        scalar_closed_form(
+            care,
+            [
+                (1.0, 1.0, 1.0, 1.0),
+                (-2.0, 0.5, 3.0, 0.2),
+                (14.7, 3.0, 1e-3, 10.0),
+            ],
+            |a, b, q, r| r * (a + (a * a + b * b * q / r).sqrt()) / (b * b),
+            1e-10,
+        );
     }
 
     #[test]
@@ -461,26 +482,19 @@ mod tests {
     #[test]
     fn scalar_dare_closed_form() {
         // b^2 x^2 + (r(1 - a^2) - q b^2) x - q r = 0 (positive root).
-        for (a, b, q, r) in [
-            (1.2, 1.0, 1.0, 1.0),
-            (0.5, 0.3, 2.0, 0.1),
-            (1.03, 0.006, 1e-2, 1.0),
-        ] {
-            let s = dare(
-                &m(1, 1, &[a]),
-                &m(1, 1, &[b]),
-                &m(1, 1, &[q]),
-                &m(1, 1, &[r]),
-            )
-            .unwrap();
-            let (qa, qb, qc) = (b * b, r * (1.0 - a * a) - q * b * b, -q * r);
-            let x = (-qb + (qb * qb - 4.0 * qa * qc).sqrt()) / (2.0 * qa);
-            assert!(
-                (s.x[0] - x).abs() < 1e-9 * x.abs().max(1.0),
-                "{} vs {x}",
-                s.x[0]
-            );
-        }
+        scalar_closed_form(
+            dare,
+            [
+                (1.2, 1.0, 1.0, 1.0),
+                (0.5, 0.3, 2.0, 0.1),
+                (1.03, 0.006, 1e-2, 1.0),
+            ],
+            |a, b, q, r| {
+                let (qa, qb, qc) = (b * b, r * (1.0 - a * a) - q * b * b, -q * r);
+                (-qb + (qb * qb - 4.0 * qa * qc).sqrt()) / (2.0 * qa)
+            },
+            1e-9,
+        );
     }
 
     #[test]

@@ -234,24 +234,7 @@ pub fn run(args: FreqArgs) -> Result<(), Failure> {
                 );
                 println!("  w [rad/s] | theta dB (model)  deg (model)  err dB/deg     | alpha dB (model)  deg (model)  err dB/deg");
                 for q in &pts {
-                    println!(
-                        "  {:9.3} | {:+7.2} ({:+7.2}) {:+7.1} ({:+7.1}) {:+5.2}/{:+5.1}{} | {:+7.2} ({:+7.2}) {:+7.1} ({:+7.1}) {:+5.2}/{:+5.1}{}",
-                        q.w,
-                        q.theta.gain_db(),
-                        q.model_theta_db,
-                        q.theta.phase_deg(),
-                        q.model_theta_deg,
-                        q.theta_err_db,
-                        q.theta_err_deg,
-                        if q.theta_valid { " " } else { "*" },
-                        q.alpha.gain_db(),
-                        q.model_alpha_db,
-                        q.alpha.phase_deg(),
-                        q.model_alpha_deg,
-                        q.alpha_err_db,
-                        q.alpha_err_deg,
-                        if q.alpha_valid { " " } else { "*" },
-                    );
+                    println!("  {q}");
                 }
                 println!("  (* = output below the quantisation floor of {floor_counts} counts)");
             }

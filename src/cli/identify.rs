@@ -13,13 +13,11 @@ use qube_ident::Record;
 use qube_plant::{IdParam, Method, Model, Params, State};
 use std::path::PathBuf;
 
-/// Options every identification takes.
+/// The parameter files and output form of every identification (one log or `all`).
 #[derive(Debug, Args)]
-pub struct Common {
-    /// The experiment's log: `.mcap` from `qube run`, or `.csv` with columns t,V,theta,alpha.
-    #[arg(value_name = "LOG")]
-    pub log: PathBuf,
-    /// Known constants and warm start (default: the built-in set).
+pub struct Files {
+    /// The current parameters: the known constants and the warm start (and what `all`
+    /// compares with); default: the built-in set.
     #[arg(long, value_name = "FILE")]
     pub params: Option<PathBuf>,
     /// Write the parameters with the identified values to this TOML file.
@@ -28,6 +26,16 @@ pub struct Common {
     /// Print the result as JSON instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Options every identification takes.
+#[derive(Debug, Args)]
+pub struct Common {
+    /// The experiment's log: `.mcap` from `qube run`, or `.csv` with columns t,V,theta,alpha.
+    #[arg(value_name = "LOG")]
+    pub log: PathBuf,
+    #[command(flatten)]
+    pub files: Files,
     /// Only use samples from this time on (s).
     #[arg(long, value_name = "S")]
     pub from: Option<f64>,
@@ -54,17 +62,11 @@ pub struct AllArgs {
     /// The experiments' logs (`qube run scenarios/ident_*.toml`), any subset, any order.
     #[arg(value_name = "LOG", required = true)]
     pub logs: Vec<PathBuf>,
-    /// The current parameters: compared with, and the warm start and known constants.
-    #[arg(long, value_name = "FILE")]
-    pub params: Option<PathBuf>,
-    /// Write the combined parameter file.
-    #[arg(long, value_name = "FILE")]
-    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub files: Files,
     /// Draw the model against the SEM log's measurement (PNG).
     #[arg(long, value_name = "FIG.png")]
     pub plot: Option<PathBuf>,
-    #[arg(long)]
-    pub json: bool,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -211,7 +213,7 @@ pub enum Kind {
 }
 
 fn load(c: &Common) -> Result<(Record, Params), Failure> {
-    let p = crate::cli::plant::load_params(c.params.as_ref())?;
+    let p = crate::cli::plant::load_params(c.files.params.as_ref())?;
     let exp = read_experiment(&c.log).map_err(|e| load_failure(&e))?;
     let mut rec = exp.record;
     if c.from.is_some() || c.to.is_some() {
@@ -255,11 +257,11 @@ fn plausible(log: &std::path::Path, est: &[(&str, f64, f64)]) -> Result<(), Stri
 }
 
 fn save(c: &Common, p: &Params) -> Result<(), Failure> {
-    if let Some(out) = &c.out {
+    if let Some(out) = &c.files.out {
         let file = std::path::Path::new("identified parameters");
         p.validate(file).map_err(|e| e.to_string())?;
         p.save(out).map_err(|e| load_failure(&e))?;
-        if !c.json {
+        if !c.files.json {
             println!("wrote {}", out.display());
         }
     }
@@ -336,7 +338,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                     _ => "not available (creep not linear)".into(),
                 }
             );
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &p)
         }
         Kind::Stiffness {
@@ -365,7 +367,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 r.ks_band.0,
                 r.ks_band.1
             );
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &p)
         }
         Kind::StiffnessBoth { common, window } => {
@@ -381,7 +383,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
             )?;
             p.Ks = r.ks;
             p.tau_s = r.tau_s;
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &p)
         }
         Kind::Motor {
@@ -398,7 +400,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 "motor step (2.3.3)\n  step {:+.3} V at t = {:.3} s, steady speed {:.3} rad/s\n  K = {:.4} rad/s/V, tau (63.2 %) = {:.4} s, tau (lag) = {:.4} s\n  Br = {:.4e} N m s/rad, Jm + Jh = {:.4e} kg m^2 (from the lag; {:.4e} from the 63.2 % crossing)\n",
                 r.dv, r.t_step, r.omega_ss, r.k, r.tau, r.tau_lag, r.br, r.jmh, r.jmh_63
             );
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &p)
         }
         Kind::Pendulum { common, min_counts } => {
@@ -411,7 +413,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 "pendulum free response (2.3.4)\n  {} crossings, {} extrema\n  wd = {:.4} rad/s, xi = {:.5}, wn = {:.4} rad/s\n  mp lp^2 + Jp = {:.4e} kg m^2 (Jp = {:.4e}), Bp = {:.4e} N m s/rad\n",
                 r.crossings, r.extrema, r.omega_d, r.xi, r.omega_n, r.jp_pivot, r.jp, r.bp
             );
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &p)
         }
         Kind::Arm { common, ks, window } => {
@@ -442,7 +444,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 r.jtot,
                 r.br
             );
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &p)
         }
         Kind::Sem {
@@ -504,7 +506,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
             for w in &r.warnings {
                 eprintln!("warning: {w}");
             }
-            emit(common.json, &r, text)?;
+            emit(common.files.json, &r, text)?;
             save(&common, &r.params)
         }
         Kind::Plan {
@@ -547,11 +549,11 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                     std::fs::write(f, &toml).map_err(|e| format!("{}: {e}", f.display()))?;
                     text += &format!("wrote {}\n", f.display());
                 }
-                None if !common.json => text += &toml,
+                None if !common.files.json => text += &toml,
                 None => {}
             }
             emit(
-                common.json,
+                common.files.json,
                 &serde_json::json!({ "plan": plan, "sem": r, "scenario": toml }),
                 text,
             )?;
@@ -608,12 +610,12 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                     r[0], r[1], r[2], r[3]
                 );
             }
-            if let Some(out) = &common.out {
+            if let Some(out) = &common.files.out {
                 let doc = toml::to_string(&serde_json::json!({ "q": rows }))
                     .map_err(|e| e.to_string())?;
                 qube_plant::files::write_file(out, doc).map_err(|e| e.to_string())?;
             }
-            emit(common.json, &serde_json::json!({ "q": rows }), text)
+            emit(common.files.json, &serde_json::json!({ "q": rows }), text)
         }
     }
 }

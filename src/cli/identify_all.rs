@@ -134,7 +134,7 @@ fn pick(est: &[Estimate], param: &str, methods: &[&str]) -> Option<f64> {
 }
 
 pub fn run(a: AllArgs) -> Result<(), Failure> {
-    let p = crate::cli::plant::load_params(a.params.as_ref())?;
+    let p = crate::cli::plant::load_params(a.files.params.as_ref())?;
     let mut logs: Vec<(Experiment, Record, std::path::PathBuf)> = vec![];
     for path in &a.logs {
         let exp = read_experiment(path).map_err(|e| load_failure(&e))?;
@@ -275,7 +275,7 @@ pub fn run(a: AllArgs) -> Result<(), Failure> {
     for n in &notes {
         text += &format!("note: {n}\n");
     }
-    if let Some(out) = &a.out {
+    if let Some(out) = &a.files.out {
         new.validate(Path::new("combined parameters"))
             .map_err(|e| e.to_string())?;
         new.save(out).map_err(|e| e.to_string())?;
@@ -307,7 +307,7 @@ pub fn run(a: AllArgs) -> Result<(), Failure> {
         )?;
         text += &format!("wrote {}\n", fig.display());
     }
-    if a.json {
+    if a.files.json {
         let v = serde_json::json!({
             "estimates": est,
             "notes": notes,

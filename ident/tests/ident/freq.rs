@@ -33,21 +33,7 @@ fn open_loop_matches_linear_model_above_quantisation_floor() {
         let pts = simulated_open_loop(&p, &p, &sweep(), &est, 4.0).unwrap();
         let mut checked = 0;
         for q in &pts {
-            eprintln!(
-                "{method:?} w {:5.1}: theta {:+7.2} dB (model {:+7.2}) {:+7.1} deg err {:+.2} dB {:+.2} deg {} | alpha {:+7.2} dB (model {:+7.2}) err {:+.2} dB {:+.2} deg {}",
-                q.w,
-                q.theta.gain_db(),
-                q.model_theta_db,
-                q.theta.phase_deg(),
-                q.theta_err_db,
-                q.theta_err_deg,
-                q.theta_valid,
-                q.alpha.gain_db(),
-                q.model_alpha_db,
-                q.alpha_err_db,
-                q.alpha_err_deg,
-                q.alpha_valid
-            );
+            eprintln!("{method:?} {q}");
             // Small enough to be linear: the pendulum stays within ~2 deg.
             assert!(q.alpha.out_amplitude < 0.035);
             if q.theta_valid {

@@ -40,6 +40,14 @@ pub struct DareSolution {
     pub k: RowVector4<f64>,
 }
 
+/// The input weight both entry points need: finite and positive.
+fn positive_r(r: f64) -> Result<(), DareError> {
+    if !(r.is_finite() && r > 0.0) {
+        return Err(DareError::NotPositiveR(r));
+    }
+    Ok(())
+}
+
 /// Solve the DARE for a single-input, four-state system.
 pub fn dare(
     a: &Matrix4<f64>,
@@ -47,9 +55,7 @@ pub fn dare(
     q: &Matrix4<f64>,
     r: f64,
 ) -> Result<DareSolution, DareError> {
-    if !(r.is_finite() && r > 0.0) {
-        return Err(DareError::NotPositiveR(r));
-    }
+    positive_r(r)?;
     let sol = riccati::dare(
         &DMatrix::from_column_slice(4, 4, a.as_slice()),
         &DMatrix::from_column_slice(4, 1, b.as_slice()),
@@ -92,9 +98,7 @@ pub fn dare_fixed(
     q: &Matrix4<f64>,
     r: f64,
 ) -> Result<DareSolution, DareError> {
-    if !(r.is_finite() && r > 0.0) {
-        return Err(DareError::NotPositiveR(r));
-    }
+    positive_r(r)?;
     if !(a
         .iter()
         .chain(b.iter())

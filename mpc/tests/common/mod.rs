@@ -235,6 +235,19 @@ impl RunStats {
             }
         }
     }
+
+    /// Apply `u` to `plant` for tick `i` and record it: the peaks, and alpha's error from
+    /// `tail_from` seconds on.
+    pub fn apply(&mut self, plant: &mut Plant, i: usize, u: f64, tail_from: f64) {
+        self.max_v = self.max_v.max(u.abs());
+        plant.step(u);
+        self.max_theta = self.max_theta.max(plant.x[0].abs());
+        if (i as f64) * TS >= tail_from {
+            self.tail_alpha_err = self.tail_alpha_err.max(upright_err(plant.x[1]).abs());
+        }
+        self.inputs.push(u);
+        self.alphas.push(plant.x[1]);
+    }
 }
 
 /// Run the MPC in closed loop on `plant` for `duration` seconds. On a fallback tick the LQR is
@@ -265,14 +278,7 @@ pub fn run_mpc<S: BudgetedSolver>(
                 0.0
             }
         });
-        st.max_v = st.max_v.max(u.abs());
-        plant.step(u);
-        st.max_theta = st.max_theta.max(plant.x[0].abs());
-        if (i as f64) * TS >= duration - tail {
-            st.tail_alpha_err = st.tail_alpha_err.max(upright_err(plant.x[1]).abs());
-        }
-        st.inputs.push(u);
-        st.alphas.push(plant.x[1]);
+        st.apply(plant, i, u, duration - tail);
         mpc.prepare();
     }
     st.final_x = plant.x;
@@ -298,14 +304,7 @@ pub fn run_replay(r: &SwingRef, plant: &mut Plant, duration: f64, tail: f64) -> 
         } else {
             r.u.get(i).copied().unwrap_or(0.0)
         };
-        st.max_v = st.max_v.max(u.abs());
-        plant.step(u);
-        st.max_theta = st.max_theta.max(plant.x[0].abs());
-        if (i as f64) * TS >= duration - tail {
-            st.tail_alpha_err = st.tail_alpha_err.max(upright_err(plant.x[1]).abs());
-        }
-        st.inputs.push(u);
-        st.alphas.push(plant.x[1]);
+        st.apply(plant, i, u, duration - tail);
     }
     st.final_x = plant.x;
     st

@@ -20,6 +20,17 @@ use std::collections::BTreeMap;
 use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
+/// The header of test message `k` on channel `ch` (its sequence number and times are `k`).
+#[cfg(test)]
+fn test_header(ch: u16, k: u32) -> mcap::records::MessageHeader {
+    mcap::records::MessageHeader {
+        channel_id: ch,
+        sequence: k,
+        log_time: k as u64,
+        publish_time: k as u64,
+    }
+}
+
 mod recover;
 mod scan;
 mod sealed;

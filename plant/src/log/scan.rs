@@ -112,7 +112,6 @@ pub fn scan<R: Read>(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use mcap::records::MessageHeader;
     use std::collections::BTreeMap;
 
     /// A log with one channel in lz4 chunks of about 4 kB.
@@ -129,14 +128,11 @@ pub(crate) mod tests {
                 .add_channel(sid, "/measurement", "json", &BTreeMap::new())
                 .unwrap();
             for k in 0..n {
-                let h = MessageHeader {
-                    channel_id: ch,
-                    sequence: k,
-                    log_time: k as u64,
-                    publish_time: k as u64,
-                };
-                w.write_to_known_channel(&h, format!("{{\"t\": {k}}}").as_bytes())
-                    .unwrap();
+                w.write_to_known_channel(
+                    &super::super::test_header(ch, k),
+                    format!("{{\"t\": {k}}}").as_bytes(),
+                )
+                .unwrap();
             }
             w.finish().unwrap();
         }

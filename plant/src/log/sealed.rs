@@ -115,7 +115,6 @@ impl Drop for SealedFile {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mcap::records::MessageHeader;
     use mcap::write::NoSeek;
     use std::collections::BTreeMap;
 
@@ -148,13 +147,8 @@ mod tests {
         let sid = w.add_schema("m", "jsonschema", b"{}").unwrap();
         let ch = w.add_channel(sid, "/m", "json", &BTreeMap::new()).unwrap();
         for k in 0..30u32 {
-            let h = MessageHeader {
-                channel_id: ch,
-                sequence: k,
-                log_time: k as u64,
-                publish_time: k as u64,
-            };
-            w.write_to_known_channel(&h, b"{}").unwrap();
+            w.write_to_known_channel(&super::super::test_header(ch, k), b"{}")
+                .unwrap();
             if k % 10 == 9 {
                 w.flush().unwrap();
                 let b = std::fs::read(&p).unwrap();
