@@ -11,13 +11,30 @@ are bit-identical to the CLI's):
 - ``campaign(file, runs=, threads=)`` -> aggregate and per-run outcomes;
 - ``read_log(path)`` -> every channel of an MCAP log as arrays.
 
-Errors raise ``QubeError`` with the CLI's one-line message. Long calls release the GIL.
+Errors raise a subclass of ``QubeError`` with the CLI's one-line message, by kind:
+
+- ``ConfigError``: a file, key or setting is wrong (bad TOML, unknown key, value out of range,
+  a controller stack that cannot be built from the scenario);
+- ``FileError``: a file cannot be read or written (missing, not a regular file, too large,
+  not an MCAP log);
+- ``SolverError``: a design or solve failed on valid settings (no stabilising Riccati
+  solution, a minimum-time search that cannot start, bounded numerics); an FHOCP that does
+  not converge is its ``Trajectory.status``, not an error;
+- ``RunError``: a run failed once started (the device, a campaign's runs or threads).
+
+``except qube.QubeError`` catches them all. Bad arguments of a call (an unknown ``slot``, a
+``params`` that is neither ``Params`` nor a path) raise ``ValueError``. Long calls release
+the GIL.
 """
 
 from ._qube import (
+    ConfigError,
     ControlInput,
+    FileError,
     Params,
     QubeError,
+    RunError,
+    SolverError,
     Trajectory,
     campaign,
     designs,
@@ -30,9 +47,13 @@ from ._qube import (
 )
 
 __all__ = [
+    "ConfigError",
     "ControlInput",
+    "FileError",
     "Params",
     "QubeError",
+    "RunError",
+    "SolverError",
     "Trajectory",
     "campaign",
     "designs",

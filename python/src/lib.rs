@@ -2,7 +2,8 @@
 //!
 //! A thin binding: every result comes from the library functions the CLI calls (the same
 //! FHOCP solve, scenario run, campaign and log reader), converted to numpy arrays and dicts.
-//! Errors are raised as `qube.QubeError` with the one-line message the CLI prints after
+//! Errors are raised as subclasses of `qube.QubeError` by kind (`ConfigError`, `FileError`,
+//! `SolverError`, `RunError`: [`Error`]) with the one-line message the CLI prints after
 //! `error: `. Long calls (solves, runs, campaigns) release the GIL; a Python controller takes
 //! it back for its callback only (`PyController`).
 
@@ -12,17 +13,19 @@ use pyo3::create_exception;
 use pyo3::exceptions::{PyAttributeError, PyException, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use qube_campaign::{self as qcampaign, Campaign, RunOutcome};
+use qube_campaign::{self as qcampaign, Campaign, CampaignError, RunOutcome};
 use qube_mpc::design::Designs;
+use qube_mpc::design::DesignsError;
 use qube_mpc::spec::DesignSpec;
-use qube_ocp::fhocp::{self as ocp, Init, Problem, Trajectory};
-use qube_ocp::nlp::{SqpSettings, SqpStatus};
-use qube_plant::log::{self as qlog, Column};
-use qube_plant::lti::{Equilibrium, LinearModel, Output, C64};
+use qube_ocp::fhocp::{self as ocp, FhocpError, Init, Problem, Trajectory, TrajectoryError};
+use qube_ocp::nlp::{SqpError, SqpSettings, SqpStatus};
+use qube_plant::files::SettingsError;
+use qube_plant::log::{self as qlog, Column, LogError};
+use qube_plant::lti::{Equilibrium, LinearModel, NumericError, Output, C64};
 use qube_plant::{Model, Params, State};
 use qube_runtime::control::{ControlInput as RtInput, Controller, Outcome};
-use qube_runtime::runner::{run_engine_on, run_scenario, RunOptions, RunResult};
-use qube_runtime::scenario::ScenarioFile;
+use qube_runtime::runner::{run_engine_on, RunOptions, RunResult};
+use qube_runtime::scenario::{ScenarioError, ScenarioFile};
 use qube_runtime::supervisor::Controllers;
 use qube_runtime::telemetry::Telemetry;
 use std::path::{Path, PathBuf};
@@ -33,10 +36,170 @@ create_exception!(
     qube,
     QubeError,
     PyException,
-    "A qube error: bad input (the message names the file, the key and the problem) or a failed run."
+    "A qube error: bad input (the message names the file, the key and the problem) or a failed run. \
+     Every error qube raises is one of its subclasses: ConfigError, FileError, SolverError, RunError."
+);
+create_exception!(
+    qube,
+    ConfigError,
+    QubeError,
+    "A file, key or setting is wrong: bad TOML, an unknown key, a value out of range or inconsistent, \
+     a controller stack that cannot be built from it. The message names the file and the key."
+);
+create_exception!(
+    qube,
+    FileError,
+    QubeError,
+    "A file cannot be read or written: missing, not a regular file, too large, not an MCAP log."
+);
+create_exception!(
+    qube,
+    SolverError,
+    QubeError,
+    "A design or solve failed on valid settings: no stabilising Riccati solution, a pole \
+     placement or minimum-time search that cannot be done, bounded numerics that gave up. \
+     (An FHOCP that does not converge is a status of its Trajectory, not an error.)"
+);
+create_exception!(
+    qube,
+    RunError,
+    QubeError,
+    "A run failed once started: the device, the real-time placement, the live server, or a \
+     campaign's run or threads."
 );
 
-/// The CLI's one-line message of an error.
+/// A Rust error as it comes.
+type Source = Box<dyn std::error::Error + Send + Sync>;
+
+/// Why a call failed, by kind: each kind is raised as its subclass of `qube.QubeError`, with
+/// the one-line message the CLI prints after `error: `.
+#[derive(Debug, thiserror::Error)]
+enum Error {
+    /// `qube.ConfigError`.
+    #[error(transparent)]
+    Config(Source),
+    /// `qube.FileError`.
+    #[error(transparent)]
+    File(Source),
+    /// `qube.SolverError`.
+    #[error(transparent)]
+    Solver(Source),
+    /// `qube.RunError`.
+    #[error(transparent)]
+    Run(Source),
+}
+
+impl From<Error> for PyErr {
+    fn from(e: Error) -> PyErr {
+        let s = e.to_string();
+        let m = s.lines().next().unwrap_or("unknown error").to_string();
+        match e {
+            Error::Config(_) => ConfigError::new_err(m),
+            Error::File(_) => FileError::new_err(m),
+            Error::Solver(_) => SolverError::new_err(m),
+            Error::Run(_) => RunError::new_err(m),
+        }
+    }
+}
+
+impl From<SettingsError> for Error {
+    fn from(e: SettingsError) -> Self {
+        match e {
+            SettingsError::Read(_) | SettingsError::Write(_) => Error::File(e.into()),
+            _ => Error::Config(e.into()),
+        }
+    }
+}
+
+impl From<TrajectoryError> for Error {
+    fn from(e: TrajectoryError) -> Self {
+        match e {
+            TrajectoryError::Read(_) | TrajectoryError::Write(_) => Error::File(e.into()),
+            _ => Error::Config(e.into()),
+        }
+    }
+}
+
+impl From<ScenarioError> for Error {
+    fn from(e: ScenarioError) -> Self {
+        match e {
+            ScenarioError::Io { .. } | ScenarioError::Read(_) => Error::File(e.into()),
+            ScenarioError::Build { .. } | ScenarioError::Invalid { .. } => Error::Config(e.into()),
+        }
+    }
+}
+
+impl From<CampaignError> for Error {
+    fn from(e: CampaignError) -> Self {
+        match e {
+            CampaignError::Scenario(s) => s.into(),
+            CampaignError::Io { .. } | CampaignError::Read(_) => Error::File(e.into()),
+            CampaignError::Invalid { .. } => Error::Config(e.into()),
+        }
+    }
+}
+
+impl From<FhocpError> for Error {
+    fn from(e: FhocpError) -> Self {
+        match e {
+            FhocpError::MinTime(_) => Error::Solver(e.into()),
+            FhocpError::Sqp(_) | FhocpError::Guess(_) => Error::Config(e.into()),
+        }
+    }
+}
+
+impl From<SqpError> for Error {
+    fn from(e: SqpError) -> Self {
+        Error::Config(e.into())
+    }
+}
+
+impl From<DesignsError> for Error {
+    fn from(e: DesignsError) -> Self {
+        Error::Solver(e.into())
+    }
+}
+
+impl From<NumericError> for Error {
+    fn from(e: NumericError) -> Self {
+        Error::Solver(e.into())
+    }
+}
+
+impl From<LogError> for Error {
+    fn from(e: LogError) -> Self {
+        Error::File(e.into())
+    }
+}
+
+impl Error {
+    /// A failure of a run that started (the scenario and its stack were built): a file it
+    /// writes is a [`Error::File`], anything else a [`Error::Run`].
+    fn of_run(e: ScenarioError) -> Self {
+        match e {
+            ScenarioError::Io { .. } | ScenarioError::Read(_) => Error::File(e.into()),
+            _ => Error::Run(e.into()),
+        }
+    }
+
+    /// A failure of a campaign's runs (its file was loaded): as [`Error::of_run`].
+    fn of_campaign_run(e: CampaignError) -> Self {
+        match e {
+            CampaignError::Scenario(s) => Error::of_run(s),
+            CampaignError::Io { .. } | CampaignError::Read(_) => Error::File(e.into()),
+            CampaignError::Invalid { .. } => Error::Run(e.into()),
+        }
+    }
+}
+
+/// A message as a bad-input error of its own (a key of a `Params` edit or a problem dict,
+/// the `runs`/`threads` of a campaign call).
+fn config(message: String) -> PyErr {
+    Error::Config(message.into()).into()
+}
+
+/// The CLI's one-line message of an error that is none of the kinds above (JSON conversion
+/// of a result): the base `qube.QubeError`.
 fn err(e: impl std::fmt::Display) -> PyErr {
     let s = e.to_string();
     QubeError::new_err(s.lines().next().unwrap_or("unknown error").to_string())
@@ -107,8 +270,8 @@ impl PyParams {
             None => o.remove(name),
         };
         let p: Params = serde_json::from_value(v)
-            .map_err(|e| err(format!("{PARAMS_EDIT}: key `{name}`: {e}")))?;
-        p.validate(Path::new(PARAMS_EDIT)).map_err(err)?;
+            .map_err(|e| config(format!("{PARAMS_EDIT}: key `{name}`: {e}")))?;
+        p.validate(Path::new(PARAMS_EDIT)).map_err(Error::from)?;
         self.inner = p;
         Ok(())
     }
@@ -134,13 +297,13 @@ impl PyParams {
     #[staticmethod]
     fn load(path: PathBuf) -> PyResult<Self> {
         Ok(PyParams {
-            inner: Params::load(&path).map_err(err)?,
+            inner: Params::load(&path).map_err(Error::from)?,
         })
     }
 
     /// Write the parameter file (documented TOML).
     fn save(&self, path: PathBuf) -> PyResult<()> {
-        self.inner.save(&path).map_err(err)
+        Ok(self.inner.save(&path).map_err(Error::from)?)
     }
 
     /// The parameter file's text.
@@ -204,7 +367,7 @@ fn params_arg(p: Option<&Bound<'_, PyAny>>) -> PyResult<Params> {
                 let path: PathBuf = o.extract().map_err(|_| {
                     PyValueError::new_err("params: give a qube.Params or a parameter file path")
                 })?;
-                Params::load(&path).map_err(err)
+                Ok(Params::load(&path).map_err(Error::from)?)
             }
         }
     }
@@ -233,14 +396,14 @@ fn linearize(py: Python<'_>, at: &str, params: Option<&Bound<'_, PyAny>>) -> PyR
         .collect();
     d.set_item("A", arr_n4(py, a.into_iter())?)?;
     d.set_item("B", arr1(py, &[lm.b[0], lm.b[1], lm.b[2], lm.b[3]]))?;
-    d.set_item("poles", carr(py, &lm.poles().map_err(err)?))?;
+    d.set_item("poles", carr(py, &lm.poles().map_err(Error::from)?))?;
     d.set_item(
         "zeros_theta",
-        carr(py, &lm.zeros(Output::Theta).map_err(err)?),
+        carr(py, &lm.zeros(Output::Theta).map_err(Error::from)?),
     )?;
     d.set_item(
         "zeros_alpha",
-        carr(py, &lm.zeros(Output::Alpha).map_err(err)?),
+        carr(py, &lm.zeros(Output::Alpha).map_err(Error::from)?),
     )?;
     Ok(d.into_any().unbind())
 }
@@ -256,10 +419,10 @@ fn designs(
 ) -> PyResult<PyObject> {
     let p = params_arg(params)?;
     let spec = match &design {
-        Some(f) => DesignSpec::load(f).map_err(err)?,
+        Some(f) => DesignSpec::load(f).map_err(Error::from)?,
         None => DesignSpec::default(),
     };
-    let d = Designs::compute(&p, &spec).map_err(err)?;
+    let d = Designs::compute(&p, &spec).map_err(Error::from)?;
     json_py(py, &d.report())
 }
 
@@ -279,12 +442,12 @@ impl PyTrajectory {
     #[staticmethod]
     fn load(path: PathBuf) -> PyResult<Self> {
         Ok(PyTrajectory {
-            inner: Trajectory::load(&path).map_err(err)?,
+            inner: Trajectory::load(&path).map_err(Error::from)?,
         })
     }
     /// Write the trajectory file (JSON, what `qube fhocp --out` writes).
     fn save(&self, path: PathBuf) -> PyResult<()> {
-        self.inner.save(&path).map_err(err)
+        Ok(self.inner.save(&path).map_err(Error::from)?)
     }
     /// The summary object (`qube fhocp --json`).
     fn summary(&self, py: Python<'_>) -> PyResult<PyObject> {
@@ -389,14 +552,15 @@ fn problem_arg(py: Python<'_>, p: Option<&Bound<'_, PyAny>>) -> PyResult<Problem
     if o.is_instance_of::<PyDict>() {
         let text: String = py.import("json")?.call_method1("dumps", (o,))?.extract()?;
         let file = Path::new("problem");
-        let pr: Problem = serde_json::from_str(&text).map_err(|e| err(format!("problem: {e}")))?;
-        pr.validate(file).map_err(err)?;
+        let pr: Problem =
+            serde_json::from_str(&text).map_err(|e| config(format!("problem: {e}")))?;
+        pr.validate(file).map_err(Error::from)?;
         return Ok(pr);
     }
     let path: PathBuf = o.extract().map_err(|_| {
         PyValueError::new_err("problem: give a problem file path or a dict of its keys")
     })?;
-    Problem::load(&path).map_err(err)
+    Ok(Problem::load(&path).map_err(Error::from)?)
 }
 
 fn settings(max_iter: usize, tol: f64) -> PyResult<SqpSettings> {
@@ -405,7 +569,7 @@ fn settings(max_iter: usize, tol: f64) -> PyResult<SqpSettings> {
         kkt_tol: tol,
         ..SqpSettings::default()
     };
-    s.validate().map_err(err)?;
+    s.validate().map_err(Error::from)?;
     Ok(s)
 }
 
@@ -443,7 +607,7 @@ fn fhocp(
                     "zero" => (Init::Zero, s),
                     "ramp" => (Init::Ramp, s),
                     path => (
-                        Init::Trajectory(Box::new(Trajectory::load(path).map_err(err)?)),
+                        Init::Trajectory(Box::new(Trajectory::load(path).map_err(Error::from)?)),
                         format!("file:{path}"),
                     ),
                 }
@@ -462,7 +626,7 @@ fn fhocp(
                 |_| {},
             )
         })
-        .map_err(err)?;
+        .map_err(Error::from)?;
     tr.init = label;
     Ok(PyTrajectory { inner: tr })
 }
@@ -483,7 +647,7 @@ fn min_time(
     let settings = settings(max_iter, tol)?;
     let tr = py
         .allow_threads(|| ocp::min_time(&problem, &params, settings, |_, _| {}))
-        .map_err(err)?;
+        .map_err(Error::from)?;
     Ok(PyTrajectory { inner: tr })
 }
 
@@ -611,7 +775,7 @@ impl Controller for PyController {
 const SLOTS: [&str; 5] = ["swingup", "balance", "stabiliser", "recovery", "tracker"];
 
 /// Put a Python controller into a slot of the stack.
-fn install(ctl: &mut Controllers, slot: &str, c: PyController) -> Result<(), String> {
+fn install(ctl: &mut Controllers, slot: &str, c: PyController) -> Result<(), UnknownSlot> {
     let b: Box<dyn Controller> = Box::new(c);
     match slot {
         "swingup" => ctl.swingup = Some(b),
@@ -619,15 +783,15 @@ fn install(ctl: &mut Controllers, slot: &str, c: PyController) -> Result<(), Str
         "stabiliser" => ctl.stabiliser = Some(b),
         "recovery" => ctl.recovery = Some(b),
         "tracker" => ctl.tracker = Some(b),
-        other => {
-            return Err(format!(
-                "slot: expected one of {}, got `{other}`",
-                SLOTS.join(", ")
-            ))
-        }
+        other => return Err(UnknownSlot(other.to_string())),
     }
     Ok(())
 }
+
+/// A slot name that is none of [`SLOTS`] (raised as `ValueError`, an argument's error).
+#[derive(Debug, thiserror::Error)]
+#[error("slot: expected one of {slots}, got `{0}`", slots = SLOTS.join(", "))]
+struct UnknownSlot(String);
 
 fn check_controller(py: Python<'_>, c: &Py<PyAny>, slot: &str) -> PyResult<()> {
     let o = c.bind(py);
@@ -637,10 +801,7 @@ fn check_controller(py: Python<'_>, c: &Py<PyAny>, slot: &str) -> PyResult<()> {
         ));
     }
     if !SLOTS.contains(&slot) {
-        return Err(PyValueError::new_err(format!(
-            "slot: expected one of {}, got `{slot}`",
-            SLOTS.join(", ")
-        )));
+        return Err(PyValueError::new_err(UnknownSlot(slot.into()).to_string()));
     }
     Ok(())
 }
@@ -650,11 +811,11 @@ fn check_controller(py: Python<'_>, c: &Py<PyAny>, slot: &str) -> PyResult<()> {
 // ---------------------------------------------------------------------------------------
 
 fn load_scenario(scenario: &Path, duration: Option<f64>) -> PyResult<ScenarioFile> {
-    let sf = ScenarioFile::load(scenario).map_err(err)?;
-    match duration {
-        Some(d) => sf.with_duration(d).map_err(err),
-        None => Ok(sf),
-    }
+    let sf = ScenarioFile::load(scenario).map_err(Error::from)?;
+    Ok(match duration {
+        Some(d) => sf.with_duration(d).map_err(Error::from)?,
+        None => sf,
+    })
 }
 
 /// The trace as arrays: `t`, `x` (true state, n x 4), `est` (n x 4), `theta_ref`,
@@ -711,35 +872,36 @@ fn simulate(
         ..RunOptions::default()
     };
     let stop = AtomicBool::new(false);
-    let Some(obj) = controller.filter(|c| !c.is_none(py)) else {
-        let r = py
-            .allow_threads(|| run_scenario(&sf, &opts, &stop))
-            .map_err(err)?;
-        return run_dict(py, &r, None);
-    };
-    check_controller(py, &obj, slot)?;
+    let controller = controller.filter(|c| !c.is_none(py));
+    if let Some(obj) = &controller {
+        check_controller(py, obj, slot)?;
+    }
     let errors = ErrorSlot::default();
+    // The stages of `run_scenario` (simulated clock: no QP budget on the wall clock), with
+    // the Python controller put into its slot between building the stack and the engine.
     let (mut ctl, artefacts) = sf
         .build_controllers_for(false)
-        .map_err(|m| err(format!("{}: {m}", sf.path.display())))?;
-    install(
-        &mut ctl,
-        slot,
-        PyController {
-            obj,
-            errors: errors.clone(),
-        },
-    )
-    .map_err(PyValueError::new_err)?;
-    let r = py
-        .allow_threads(|| -> Result<RunResult, String> {
-            let engine = sf
-                .build_engine_from(ctl, Telemetry::disabled(), false)
-                .map_err(|e| e.to_string())?;
-            let mut dev = sf.build_sim().map_err(|e| e.to_string())?;
-            run_engine_on(&sf, &mut dev, engine, artefacts, &opts, &stop).map_err(|e| e.to_string())
+        .map_err(|source| ScenarioError::Build {
+            file: sf.path.display().to_string(),
+            source: Box::new(source),
         })
-        .map_err(err)?;
+        .map_err(Error::from)?;
+    if let Some(obj) = controller {
+        install(
+            &mut ctl,
+            slot,
+            PyController {
+                obj,
+                errors: errors.clone(),
+            },
+        )
+        .map_err(|e| PyValueError::new_err(e.to_string()))?;
+    }
+    let r = py.allow_threads(|| -> Result<RunResult, Error> {
+        let engine = sf.build_engine_from(ctl, Telemetry::disabled(), false)?;
+        let mut dev = sf.build_sim()?;
+        run_engine_on(&sf, &mut dev, engine, artefacts, &opts, &stop).map_err(Error::of_run)
+    })?;
     let e = errors.lock().ok().and_then(|g| g.clone());
     run_dict(py, &r, e)
 }
@@ -775,15 +937,15 @@ fn campaign(
     controller: Option<Py<PyAny>>,
     slot: &str,
 ) -> PyResult<PyObject> {
-    let mut c = Campaign::load(&file).map_err(err)?;
+    let mut c = Campaign::load(&file).map_err(Error::from)?;
     if let Some(n) = runs {
         if n == 0 {
-            return Err(err("runs: must be >= 1"));
+            return Err(config("runs: must be >= 1".into()));
         }
         c.spec.runs = n;
     }
     let threads = match threads {
-        Some(0) => return Err(err("threads: must be >= 1")),
+        Some(0) => return Err(config("threads: must be >= 1".into())),
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
@@ -810,21 +972,17 @@ fn campaign(
     };
     let hook: &qcampaign::StackHook = &hook;
     let stop = AtomicBool::new(false);
-    let (outs, wall) = py
-        .allow_threads(|| -> Result<(Vec<RunOutcome>, f64), String> {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .map_err(|e| format!("cannot start {threads} threads: {e}"))?;
-            let t0 = std::time::Instant::now();
-            let outs = pool
-                .install(|| {
-                    qcampaign::run_range_with(&c, 0..c.spec.runs, &stop, &|_| {}, Some(hook))
-                })
-                .map_err(|e| e.to_string())?;
-            Ok((outs, t0.elapsed().as_secs_f64()))
-        })
-        .map_err(err)?;
+    let (outs, wall) = py.allow_threads(|| -> Result<(Vec<RunOutcome>, f64), Error> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| Error::Run(format!("cannot start {threads} threads: {e}").into()))?;
+        let t0 = std::time::Instant::now();
+        let outs = pool
+            .install(|| qcampaign::run_range_with(&c, 0..c.spec.runs, &stop, &|_| {}, Some(hook)))
+            .map_err(Error::of_campaign_run)?;
+        Ok((outs, t0.elapsed().as_secs_f64()))
+    })?;
     let agg = qcampaign::aggregate(&c.name(), c.fingerprint, &outs, wall);
     let d = PyDict::new(py);
     d.set_item("aggregate", json_py(py, &agg)?)?;
@@ -846,7 +1004,7 @@ fn campaign(
 fn read_log(py: Python<'_>, path: PathBuf) -> PyResult<PyObject> {
     let ch = py
         .allow_threads(|| qlog::read_channels(&path))
-        .map_err(err)?;
+        .map_err(Error::from)?;
     let chans = PyDict::new(py);
     for (topic, cols) in &ch.channels {
         let d = PyDict::new(py);
@@ -868,6 +1026,10 @@ fn read_log(py: Python<'_>, path: PathBuf) -> PyResult<PyObject> {
 #[pymodule]
 fn _qube(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("QubeError", m.py().get_type::<QubeError>())?;
+    m.add("ConfigError", m.py().get_type::<ConfigError>())?;
+    m.add("FileError", m.py().get_type::<FileError>())?;
+    m.add("SolverError", m.py().get_type::<SolverError>())?;
+    m.add("RunError", m.py().get_type::<RunError>())?;
     m.add_class::<PyParams>()?;
     m.add_class::<PyTrajectory>()?;
     m.add_class::<PyControlInput>()?;

@@ -48,6 +48,46 @@ def test_params_roundtrip_edit_and_errors(tmp_path, root, cli):
     assert err == f"error: {e.value}"
 
 
+def test_errors_are_qube_errors_by_kind(tmp_path):
+    """Each kind of failure raises its subclass of QubeError: `except qube.ConfigError` and
+    `except qube.QubeError` both catch a bad setting, and so on for each kind."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(qube.Params().to_toml().replace("Rm = 8.4", "Rm = -8.4"))
+    no_fit = tmp_path / "design.toml"
+    # Valid settings (in range) whose design fails: no 0 dB crossing of this PID's loop.
+    no_fit.write_text("[pid]\nkp = 1e-6\nki = 1e-6\nkd = 1e-6\n")
+    cases = [
+        (lambda: qube.Params.load(bad), qube.ConfigError),
+        (lambda: qube.Params().__setattr__("Rm", -1.0), qube.ConfigError),
+        (lambda: qube.fhocp(problem={"horizon": -1.0}), qube.ConfigError),
+        (lambda: qube.run(bad), qube.ConfigError),
+        (lambda: qube.Params.load(tmp_path / "missing.toml"), qube.FileError),
+        (lambda: qube.read_log(bad), qube.FileError),
+        (lambda: qube.designs(design=no_fit), qube.SolverError),
+    ]
+    kinds = (qube.ConfigError, qube.FileError, qube.SolverError, qube.RunError)
+    for call, kind in cases:
+        try:
+            call()
+        except kind as e:
+            assert isinstance(e, qube.QubeError) and str(e)
+        else:
+            pytest.fail(f"{kind.__name__} expected")
+        try:
+            call()
+        except qube.QubeError as e:
+            assert type(e) is kind, f"{type(e).__name__}: {e}"
+            assert [k for k in kinds if isinstance(e, k)] == [kind]
+        else:
+            pytest.fail(f"{kind.__name__} expected")
+    for k in kinds:
+        assert issubclass(k, qube.QubeError) and k.__name__ in qube.__all__
+    try:
+        qube.Params.load(bad)
+    except qube.ConfigError as e:
+        assert "Rm" in str(e)
+
+
 def test_linearize_and_designs_match_cli(cli):
     for at in ("down", "up"):
         ref = cli.json("linearize", "--at", at)

@@ -80,17 +80,36 @@ pub enum EstimatorKind {
     Ekf,
 }
 
+/// An estimator name that is none of [`EstimatorKind`]'s.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown estimator `{0}` (expected fd, luenberger, kalman, ekf)")]
+pub struct UnknownEstimator(pub String);
+
 impl std::str::FromStr for EstimatorKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownEstimator;
+    fn from_str(s: &str) -> Result<Self, UnknownEstimator> {
         match s.to_ascii_lowercase().as_str() {
             "fd" => Ok(Self::Fd),
             "luenberger" => Ok(Self::Luenberger),
             "kalman" | "kf" => Ok(Self::Kalman),
             "ekf" => Ok(Self::Ekf),
-            _ => Err(format!(
-                "unknown estimator `{s}` (expected fd, luenberger, kalman, ekf)"
-            )),
+            _ => Err(UnknownEstimator(s.to_string())),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn estimator_names_parse_and_an_unknown_one_is_named() {
+        assert_eq!("KF".parse::<EstimatorKind>(), Ok(EstimatorKind::Kalman));
+        assert_eq!("ekf".parse::<EstimatorKind>(), Ok(EstimatorKind::Ekf));
+        let e = "ukf".parse::<EstimatorKind>().unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "unknown estimator `ukf` (expected fd, luenberger, kalman, ekf)"
+        );
     }
 }
