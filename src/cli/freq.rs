@@ -15,6 +15,7 @@ use qube_mpc::design::{
     arm_loop, DesignFailure, EstimatorDesign, LoopDesign, PidDesign, StabiliserDesign,
     StabiliserKind,
 };
+use qube_mpc::estimators::EstimatorKind;
 use qube_mpc::spec::DesignSpec;
 use qube_plant::freqest::{FreqEstSettings, FreqMethod};
 use qube_plant::lti::{linear_response, zoh_factor, StateSpace};
@@ -407,20 +408,21 @@ fn estimator_design(
     kind: ObserverKind,
     spec: Option<&qube_runtime::scenario::EstimatorSpec>,
 ) -> Result<Option<EstimatorDesign>, String> {
-    use qube_runtime::scenario::EstimatorSpec as E;
     let wanted = match kind {
         ObserverKind::Exact => return Ok(None),
-        ObserverKind::Fd => E::default(),
-        ObserverKind::Luenberger => E::Luenberger { poles: None },
+        ObserverKind::Fd => EstimatorKind::Fd,
+        ObserverKind::Luenberger => EstimatorKind::Luenberger,
         // The report's filter (8.2.3), whose loop the report's figures show.
-        ObserverKind::Kalman => E::Kalman {
-            variant: qube_runtime::scenario::KalmanVariant::Report,
-            q_disturbance: None,
-        },
+        ObserverKind::Kalman => EstimatorKind::Kalman,
     };
-    let same_kind = |s: &&E| std::mem::discriminant(*s) == std::mem::discriminant(&wanted);
-    let design = spec.filter(same_kind).unwrap_or(&wanted).design();
-    Ok(Some(design.map_err(|e| e.to_string())?))
+    let logged = spec
+        .map(|s| s.design())
+        .transpose()
+        .map_err(|e| e.to_string())?;
+    Ok(Some(match logged {
+        Some(d) if d.kind() == wanted => d,
+        _ => EstimatorDesign::of_kind(wanted, &DesignSpec::default()),
+    }))
 }
 
 /// What the log's scenario ran, as (controller kind, its stabiliser spec, PID source,

@@ -6,7 +6,9 @@
 
 use super::DesignFailure;
 use crate::closed_loop::LoopEstimator;
-use crate::estimators::{DisturbanceObserver, Ekf, FilteredDerivative, LinearObserver};
+use crate::estimators::{
+    DisturbanceObserver, Ekf, EstimatorKind, FilteredDerivative, LinearObserver,
+};
 use crate::kalman::{self, DiscreteObserverGain, DisturbanceObserverGain, ObserverGain};
 use crate::spec::{DesignSpec, EkfSpec};
 use nalgebra::Matrix4;
@@ -65,6 +67,30 @@ pub enum DesignedEstimator {
 }
 
 impl EstimatorDesign {
+    /// The estimator of `kind` with the defaults of `spec` (the design file's: the report's
+    /// cutoff, poles and covariances; the Kalman filter is the report's, without the
+    /// disturbance state).
+    pub fn of_kind(kind: EstimatorKind, spec: &DesignSpec) -> Self {
+        match kind {
+            EstimatorKind::Fd => Self::fd(spec),
+            EstimatorKind::Luenberger => Self::luenberger(spec),
+            EstimatorKind::Kalman => Self::kalman(spec),
+            EstimatorKind::Ekf => EstimatorDesign::Ekf(spec.ekf),
+        }
+    }
+
+    /// Which kind of estimator this is (the offset-free filter is a Kalman filter).
+    pub fn kind(&self) -> EstimatorKind {
+        match self {
+            EstimatorDesign::Fd { .. } => EstimatorKind::Fd,
+            EstimatorDesign::Luenberger { .. } => EstimatorKind::Luenberger,
+            EstimatorDesign::Kalman { .. } | EstimatorDesign::KalmanOffsetFree { .. } => {
+                EstimatorKind::Kalman
+            }
+            EstimatorDesign::Ekf(_) => EstimatorKind::Ekf,
+        }
+    }
+
     /// The filtered derivative of `spec` (`[filter]`).
     pub fn fd(spec: &DesignSpec) -> Self {
         EstimatorDesign::Fd {
@@ -230,5 +256,22 @@ mod tests {
             .loop_estimator(&d.plant)
             .unwrap()
             .is_none());
+        for kind in [
+            EstimatorKind::Fd,
+            EstimatorKind::Luenberger,
+            EstimatorKind::Kalman,
+            EstimatorKind::Ekf,
+        ] {
+            assert_eq!(EstimatorDesign::of_kind(kind, &spec).kind(), kind);
+        }
+        assert_eq!(
+            EstimatorDesign::kalman_offset_free(&spec).kind(),
+            EstimatorKind::Kalman
+        );
+        // Only a linear observer has observer gains; the error names the kinds that do.
+        let e = EstimatorDesign::fd(&spec)
+            .discrete_gain(&d.plant)
+            .unwrap_err();
+        assert!(e.to_string().contains("luenberger, kalman"), "{e}");
     }
 }
