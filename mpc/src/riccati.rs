@@ -418,15 +418,18 @@ mod tests {
         }
     }
 
+    /// `care` or `dare`.
+    type Solver = fn(
+        &DMatrix<f64>,
+        &DMatrix<f64>,
+        &DMatrix<f64>,
+        &DMatrix<f64>,
+    ) -> Result<RiccatiSolution, RiccatiError>;
+
     /// `solve` on scalar `(a, b, q, r)` against the closed-form positive root `x`, to `tol`
     /// relative.
     fn scalar_closed_form(
-        solve: fn(
-            &DMatrix<f64>,
-            &DMatrix<f64>,
-            &DMatrix<f64>,
-            &DMatrix<f64>,
-        ) -> Result<RiccatiSolution, RiccatiError>,
+        solve: Solver,
         cases: [(f64, f64, f64, f64); 3],
         x: fn(f64, f64, f64, f64) -> f64,
         tol: f64,
