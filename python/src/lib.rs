@@ -3,7 +3,7 @@
 //! A thin binding: every result comes from the library functions the CLI calls (the same
 //! FHOCP solve, scenario run, campaign and log reader), converted to numpy arrays and dicts.
 //! Errors are raised as subclasses of `qube.QubeError` by kind (`ConfigError`, `FileError`,
-//! `SolverError`, `RunError`: [`Error`]) with the one-line message the CLI prints after
+//! `SolverError`, `RunError`, by the binding's `Error`) with the one-line message the CLI prints after
 //! `error: `. Long calls (solves, runs, campaigns) release the GIL; a Python controller takes
 //! it back for its callback only (`PyController`).
 
