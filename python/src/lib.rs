@@ -124,7 +124,9 @@ impl From<ScenarioError> for Error {
     fn from(e: ScenarioError) -> Self {
         match e {
             ScenarioError::Io { .. } | ScenarioError::Read(_) => Error::File(e.into()),
-            ScenarioError::Build { .. } | ScenarioError::Invalid { .. } => Error::Config(e.into()),
+            ScenarioError::Build { .. }
+            | ScenarioError::Check { .. }
+            | ScenarioError::Invalid { .. } => Error::Config(e.into()),
         }
     }
 }
@@ -134,7 +136,7 @@ impl From<CampaignError> for Error {
         match e {
             CampaignError::Scenario(s) => s.into(),
             CampaignError::Io { .. } | CampaignError::Read(_) => Error::File(e.into()),
-            CampaignError::Invalid { .. } => Error::Config(e.into()),
+            CampaignError::Check { .. } | CampaignError::Invalid { .. } => Error::Config(e.into()),
         }
     }
 }
@@ -187,7 +189,7 @@ impl Error {
         match e {
             CampaignError::Scenario(s) => Error::of_run(s),
             CampaignError::Io { .. } | CampaignError::Read(_) => Error::File(e.into()),
-            CampaignError::Invalid { .. } => Error::Run(e.into()),
+            CampaignError::Check { .. } | CampaignError::Invalid { .. } => Error::Run(e.into()),
         }
     }
 }
