@@ -280,6 +280,18 @@ fn emit<T: serde::Serialize>(json: bool, value: &T, text: String) -> Result<(), 
     Ok(())
 }
 
+/// A by-hand or SEM result printed (text or JSON), then the parameters with it saved
+/// (`--out`).
+fn finish<T: serde::Serialize>(
+    c: &Common,
+    result: &T,
+    text: String,
+    p: &Params,
+) -> Result<(), Failure> {
+    emit(c.files.json, result, text)?;
+    save(c, p)
+}
+
 impl Kind {
     /// The one log of a single-log command.
     fn log(&self) -> Option<&std::path::Path> {
@@ -338,8 +350,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                     _ => "not available (creep not linear)".into(),
                 }
             );
-            emit(common.files.json, &r, text)?;
-            save(&common, &p)
+            finish(&common, &r, text, &p)
         }
         Kind::Stiffness {
             common,
@@ -367,8 +378,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 r.ks_band.0,
                 r.ks_band.1
             );
-            emit(common.files.json, &r, text)?;
-            save(&common, &p)
+            finish(&common, &r, text, &p)
         }
         Kind::StiffnessBoth { common, window } => {
             let (rec, mut p) = load(&common)?;
@@ -383,8 +393,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
             )?;
             p.Ks = r.ks;
             p.tau_s = r.tau_s;
-            emit(common.files.json, &r, text)?;
-            save(&common, &p)
+            finish(&common, &r, text, &p)
         }
         Kind::Motor {
             common,
@@ -400,8 +409,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 "motor step (2.3.3)\n  step {:+.3} V at t = {:.3} s, steady speed {:.3} rad/s\n  K = {:.4} rad/s/V, tau (63.2 %) = {:.4} s, tau (lag) = {:.4} s\n  Br = {:.4e} N m s/rad, Jm + Jh = {:.4e} kg m^2 (from the lag; {:.4e} from the 63.2 % crossing)\n",
                 r.dv, r.t_step, r.omega_ss, r.k, r.tau, r.tau_lag, r.br, r.jmh, r.jmh_63
             );
-            emit(common.files.json, &r, text)?;
-            save(&common, &p)
+            finish(&common, &r, text, &p)
         }
         Kind::Pendulum { common, min_counts } => {
             let (rec, mut p) = load(&common)?;
@@ -413,8 +421,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 "pendulum free response (2.3.4)\n  {} crossings, {} extrema\n  wd = {:.4} rad/s, xi = {:.5}, wn = {:.4} rad/s\n  mp lp^2 + Jp = {:.4e} kg m^2 (Jp = {:.4e}), Bp = {:.4e} N m s/rad\n",
                 r.crossings, r.extrema, r.omega_d, r.xi, r.omega_n, r.jp_pivot, r.jp, r.bp
             );
-            emit(common.files.json, &r, text)?;
-            save(&common, &p)
+            finish(&common, &r, text, &p)
         }
         Kind::Arm { common, ks, window } => {
             let (rec, mut p) = load(&common)?;
@@ -444,8 +451,7 @@ fn run_kind(args: IdentifyArgs) -> Result<(), Failure> {
                 r.jtot,
                 r.br
             );
-            emit(common.files.json, &r, text)?;
-            save(&common, &p)
+            finish(&common, &r, text, &p)
         }
         Kind::Sem {
             common,
