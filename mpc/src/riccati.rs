@@ -69,6 +69,19 @@ pub struct RiccatiSolution {
 const PBH_TOL: f64 = 1e-9;
 const RESIDUAL_TOL: f64 = 1e-9;
 
+/// The checks both solvers start with (sizes, finite entries, the weights): `R^-1` and the
+/// symmetric part of `Q`.
+fn checked_inputs(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+) -> Result<(DMatrix<f64>, DMatrix<f64>), RiccatiError> {
+    check_dims(a, b, q, r)?;
+    let rinv = check_weights(q, r)?;
+    Ok((rinv, sym(q)))
+}
+
 fn check_dims(
     a: &DMatrix<f64>,
     b: &DMatrix<f64>,
@@ -189,9 +202,7 @@ pub fn care(
     q: &DMatrix<f64>,
     r: &DMatrix<f64>,
 ) -> Result<RiccatiSolution, RiccatiError> {
-    check_dims(a, b, q, r)?;
-    let rinv = check_weights(q, r)?;
-    let q = sym(q);
+    let (rinv, q) = checked_inputs(a, b, q, r)?;
     pbh_checks(a, b, &q, |l| l.re >= -1e-10, |l| l.re.abs() <= 1e-10)?;
     let n = a.nrows();
     let g = sym(&(b * &rinv * b.transpose()));
@@ -331,9 +342,7 @@ pub fn dare(
     q: &DMatrix<f64>,
     r: &DMatrix<f64>,
 ) -> Result<RiccatiSolution, RiccatiError> {
-    check_dims(a, b, q, r)?;
-    let rinv = check_weights(q, r)?;
-    let q = sym(q);
+    let (rinv, q) = checked_inputs(a, b, q, r)?;
     let r = sym(r);
     pbh_checks(
         a,
