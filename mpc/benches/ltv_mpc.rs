@@ -203,8 +203,8 @@ fn bench_tick(c: &mut Criterion) {
     );
     println!(
         "  (chain: IPM took over {} times, Clarabel rescued {} times)",
-        chain.solver().ipm_rescues,
-        chain.solver().rescues
+        chain.solver().ipm_rescues(),
+        chain.solver().rescues()
     );
     let every = LtvSettings {
         jacobian_refresh: JacobianRefresh::EveryTick,
@@ -230,7 +230,7 @@ fn bench_tick(c: &mut Criterion) {
     );
     println!(
         "  (chain: Clarabel rescued {} times)",
-        chain.solver().rescues
+        chain.solver().rescues()
     );
     tick_distribution(
         "ltv_tick N=50 x 2 ms, IPM alone",
@@ -257,8 +257,8 @@ fn bench_tick(c: &mut Criterion) {
     );
     println!(
         "  (chain: IPM took over {} times, Clarabel rescued {} times)",
-        chain.solver().ipm_rescues,
-        chain.solver().rescues
+        chain.solver().ipm_rescues(),
+        chain.solver().rescues()
     );
     tick_distribution(
         "ltv_tick N=50 x 2 ms, |V| <= 5 V stress, IPM alone",

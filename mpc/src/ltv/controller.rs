@@ -15,7 +15,7 @@
 //!    du_0`; the nominal takes the QP's step (one Gauss-Newton step per tick: the RTI scheme).
 //! 2. [`LtvMpc::prepare`] (before the next sample): shift the nominal by one tick, relinearise
 //!    along it, rebuild every QP stage in place, and let the solver prepare
-//!    ([`QpSolver::prepare`]: the active set factorises for the working set the nominal
+//!    ([`qube_ocp::qp::QpSolver::prepare`]: the active set factorises for the working set the nominal
 //!    predicts). Nothing of this depends on the next estimate, which only enters `x0`.
 //!
 //! Angles: alpha is unwrapped and the model is 2 pi periodic in it. The reference is moved as a
@@ -30,80 +30,11 @@ use super::dare::{dare, dare_fixed, DareError};
 use super::reference::Reference;
 use super::settings::{JacobianRefresh, LtvSettings, LtvSettingsError};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
-use qube_ocp::qp::{
-    ClarabelSettings, ClarabelSolver, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus,
-    RiccatiActiveSet, RiccatiIpm, SoftBounds,
-};
+use qube_ocp::qp::{BudgetedSolver, OcpQp, OcpSolution, QpInfo, QpStatus, SoftBounds};
 use qube_plant::integrate::{steps, steps_from, steps_sens, steps_sens_from, StartEval};
 use qube_plant::{Model, State};
 use std::f64::consts::{PI, TAU};
 use std::time::{Duration, Instant};
-
-/// A QP solver whose time limit the MPC sets to its budget.
-pub trait BudgetedSolver: QpSolver<4, 1> {
-    /// Stop (with `QpStatus::TimeLimit`) after `limit`; `None` = no limit.
-    fn set_time_limit(&mut self, limit: Option<Duration>);
-}
-
-impl BudgetedSolver for ClarabelSolver {
-    fn set_time_limit(&mut self, limit: Option<Duration>) {
-        let s = ClarabelSettings {
-            time_limit: limit,
-            ..*self.settings()
-        };
-        // the settings were valid and only the time limit changed
-        *self = ClarabelSolver::new(s).expect("valid Clarabel settings");
-    }
-}
-
-impl BudgetedSolver for RiccatiIpm<4, 1> {
-    fn set_time_limit(&mut self, limit: Option<Duration>) {
-        RiccatiIpm::set_time_limit(self, limit);
-    }
-}
-
-impl BudgetedSolver for RiccatiActiveSet<4, 1> {
-    fn set_time_limit(&mut self, limit: Option<Duration>) {
-        RiccatiActiveSet::set_time_limit(self, limit);
-    }
-}
-
-#[cfg(feature = "osqp")]
-impl BudgetedSolver for qube_ocp::qp::OsqpSolver {
-    fn set_time_limit(&mut self, limit: Option<Duration>) {
-        let s = qube_ocp::qp::OsqpSettings {
-            time_limit: limit,
-            ..*self.settings()
-        };
-        *self = qube_ocp::qp::OsqpSolver::new(s).expect("valid OSQP settings");
-    }
-}
-
-/// A boxed backend chosen at run time (CLI `--backend`, scenario files): `LtvMpc<DynSolver>`.
-pub struct DynSolver(pub Box<dyn BudgetedSolver + Send>);
-
-impl QpSolver<4, 1> for DynSolver {
-    fn solve(
-        &mut self,
-        qp: &OcpQp<4, 1>,
-        warm: Option<&OcpSolution<4, 1>>,
-        sol: &mut OcpSolution<4, 1>,
-    ) -> QpInfo {
-        self.0.solve(qp, warm, sol)
-    }
-    fn prepare(&mut self, qp: &OcpQp<4, 1>, warm: Option<&OcpSolution<4, 1>>) {
-        self.0.prepare(qp, warm)
-    }
-    fn name(&self) -> &'static str {
-        self.0.name()
-    }
-}
-
-impl BudgetedSolver for DynSolver {
-    fn set_time_limit(&mut self, limit: Option<Duration>) {
-        self.0.set_time_limit(limit)
-    }
-}
 
 /// Why a tick did not produce an MPC input. The supervisor decides what to apply instead.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]

@@ -9,23 +9,21 @@
 //! - [`Reference`]: a time-indexed trajectory (FHOCP output) or an upright set-point. The
 //!   terminal cost is the DARE at its end point.
 //! - [`QpArtefact`]: the exact QP of a failed tick as JSON, re-solvable with any backend.
-//! - [`NativeWithRescue`]: the default solver chain, the warm-started Riccati active set
-//!   (`qube_ocp::qp::RiccatiActiveSet`, factorised in `prepare` for the working set the
-//!   nominal predicts, so the feedback is about a forward sweep), then the Riccati IPM, then
-//!   Clarabel, each within what is left of the budget.
+//! - [`NativeWithRescue`] (from `qube_ocp::qp::chain`): the default solver chain, the
+//!   warm-started Riccati active set (factorised in `prepare` for the working set the nominal
+//!   predicts, so the feedback is about a forward sweep), then the Riccati IPM, then Clarabel,
+//!   each within what is left of the budget.
 
 mod artefact;
 mod controller;
 mod dare;
 mod reference;
-mod rescue;
 mod settings;
 
 pub use artefact::{ArtefactError, QpArtefact, ARTEFACT_VERSION};
-pub use controller::{
-    BudgetedSolver, DynSolver, FallbackReason, JacobianCounts, LtvError, LtvMpc, TickOutcome,
-};
+pub use controller::{FallbackReason, JacobianCounts, LtvError, LtvMpc, TickOutcome};
 pub use dare::{dare, dare_fixed, DareError, DareSolution};
+/// The time-limited solver and the MPC's chain live with the other solvers, in `qube_ocp::qp`.
+pub use qube_ocp::qp::{BudgetedSolver, DynSolver, NativeWithRescue};
 pub use reference::{hold_input, RefTrajectory, Reference, ReferenceError};
-pub use rescue::NativeWithRescue;
 pub use settings::{JacobianRefresh, LtvSettings, LtvSettingsError};

@@ -91,7 +91,7 @@ fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
         // Clarabel's: the QP is strictly convex, so a lower objective is the closer point.
         // A tick the active set handed to the IPM is held to the IPM's tolerance (objective
         // within 1e-7 relative, as in `ocp/tests/qp/differential.rs`).
-        let now = mpc.solver().ipm_rescues + mpc.solver().rescues;
+        let now = mpc.solver().ipm_rescues() + mpc.solver().rescues();
         let ipm_tick = now > handed;
         handed = now;
         let slack = if ipm_tick { 1e-7 } else { 1e-12 };
@@ -120,7 +120,7 @@ fn closed_loop(settings: LtvSettings, vmax_ref: f64) -> Stats {
         plant.step(u);
         mpc.prepare();
     }
-    st.ipm_took_over = mpc.solver().ipm_rescues + mpc.solver().rescues;
+    st.ipm_took_over = mpc.solver().ipm_rescues() + mpc.solver().rescues();
     st
 }
 
@@ -161,26 +161,23 @@ fn saturating_swing_up_solutions_are_optimal() {
 #[test]
 fn chain_hands_over_to_the_ipm_when_the_active_set_stops() {
     use qube_mpc::ltv::BudgetedSolver;
-    use qube_ocp::qp::{examples, ActiveSetSettings, RiccatiActiveSet};
+    use qube_ocp::qp::{examples, ActiveSetSettings};
     // An FHOCP-type QP far from the zero start: the active set needs many working-set changes.
     let qp = examples::pendulum_qp(50, 25);
-    let mut chain = NativeWithRescue::new(50);
-    chain.active = Some(
-        RiccatiActiveSet::with_settings(
-            50,
-            ActiveSetSettings {
-                max_iter: 1,
-                ..Default::default()
-            },
-        )
-        .unwrap(),
-    );
+    let mut chain = NativeWithRescue::with_active_set(
+        50,
+        ActiveSetSettings {
+            max_iter: 1,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     chain.set_time_limit(None);
     let mut sol = OcpSolution::new(50);
     let info = chain.solve(&qp, None, &mut sol);
     assert_eq!(info.status, QpStatus::Solved, "{info:?}");
-    assert_eq!(chain.ipm_rescues, 1);
-    assert_eq!(chain.rescues, 0);
+    assert_eq!(chain.ipm_rescues(), 1);
+    assert_eq!(chain.rescues(), 0);
     let mut r = OcpSolution::new(50);
     ClarabelSolver::new(ClarabelSettings {
         tol: 1e-11,
@@ -192,11 +189,11 @@ fn chain_hands_over_to_the_ipm_when_the_active_set_stops() {
     // With a budget, the active set gets its share of it.
     chain.set_time_limit(Some(std::time::Duration::from_micros(1000)));
     assert_eq!(
-        chain.active.as_ref().unwrap().settings().time_limit,
+        chain.active_set().unwrap().settings().time_limit,
         Some(std::time::Duration::from_micros(300))
     );
     assert_eq!(
-        chain.native.settings().time_limit,
+        chain.ipm().settings().time_limit,
         Some(std::time::Duration::from_micros(1000))
     );
 }

@@ -155,7 +155,7 @@ fn a_real_time_budget_too_small_for_any_solve_times_out() {
         NativeWithRescue::new(s.horizon),
     )
     .unwrap();
-    assert_eq!(mpc.solver().native.settings().time_limit, Some(s.budget()));
+    assert_eq!(mpc.solver().ipm().settings().time_limit, Some(s.budget()));
     let x = Vector4::new(0.0, PI + 0.05, 0.0, 0.0);
     mpc.reset(0.0, &x).unwrap();
     mpc.prepare();

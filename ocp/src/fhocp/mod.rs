@@ -56,7 +56,6 @@
 //! move by +-10 % with any of the above), so only changes that cut the cost per iteration
 //! on every path were adopted.
 
-pub mod backend;
 pub mod export;
 pub mod library;
 pub mod min_time;
@@ -65,7 +64,7 @@ pub mod replan;
 pub mod sweep;
 pub mod trajectory;
 
-pub use backend::NativeWithFallback;
+pub use crate::qp::NativeWithFallback;
 pub use export::Format;
 pub use library::{Frame, LibraryError, Metric, Neighbour, PlanLibrary};
 pub use min_time::{min_time, min_time_search, SearchStep};

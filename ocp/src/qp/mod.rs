@@ -23,12 +23,14 @@
 //!
 //! Backends: [`riccati::RiccatiIpm`] (native interior point, the default),
 //! [`active_set::RiccatiActiveSet`] (native primal active set, the warm-started real-time
-//! one), [`clarabel::ClarabelSolver`], and `osqp::OsqpSolver` behind the `osqp` feature.
+//! one), [`clarabel::ClarabelSolver`], and `osqp::OsqpSolver` behind the `osqp` feature; the
+//! time-limited solver and the one solver chain over them: [`chain`].
 
 use nalgebra::{SMatrix, SVector};
 use std::time::Duration;
 
 pub mod active_set;
+pub mod chain;
 pub mod clarabel;
 pub mod dense;
 pub mod examples;
@@ -39,6 +41,7 @@ pub mod riccati;
 mod sparse;
 
 pub use active_set::{ActiveSetSettings, ActiveSetSettingsError, RiccatiActiveSet};
+pub use chain::{BudgetedSolver, DynSolver, NativeWithFallback, NativeWithRescue, SolverChain};
 pub use clarabel::{ClarabelSettings, ClarabelSolver};
 #[cfg(feature = "osqp")]
 pub use osqp::{OsqpSettings, OsqpSolver};
