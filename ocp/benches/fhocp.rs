@@ -18,32 +18,21 @@ fn bench_fhocp(c: &mut Criterion) {
     let mut ws = IntervalWorkspace::new(ocp.spec.substeps);
     let x = Vector4::new(0.3, 2.2, -1.5, 6.0);
     let lam = Vector4::new(3.0, -20.0, 0.7, -1.1);
-    c.bench_function("fhocp_interval_sens_first_order", |b| {
-        b.iter(|| {
-            eval_interval(
-                &ocp.model,
-                &ocp.spec,
-                &ocp.stage_cost,
-                black_box(&x),
-                4.0,
-                None,
-                &mut ws,
-            )
-        })
-    });
-    c.bench_function("fhocp_interval_sens_exact_hessian", |b| {
-        b.iter(|| {
-            eval_interval(
-                &ocp.model,
-                &ocp.spec,
-                &ocp.stage_cost,
-                black_box(&x),
-                4.0,
-                Some(&lam),
-                &mut ws,
-            )
-        })
-    });
+    for (name, lam) in [("first_order", None), ("exact_hessian", Some(&lam))] {
+        c.bench_function(&format!("fhocp_interval_sens_{name}"), |b| {
+            b.iter(|| {
+                eval_interval(
+                    &ocp.model,
+                    &ocp.spec,
+                    &ocp.stage_cost,
+                    black_box(&x),
+                    4.0,
+                    lam,
+                    &mut ws,
+                )
+            })
+        });
+    }
 
     // A mid-solve iterate: 20 SQP iterations on the full horizon from the ramp.
     let (x0, u0) = initial_guess(&p, &Init::Ramp).unwrap();

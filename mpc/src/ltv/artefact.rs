@@ -239,88 +239,64 @@ pub struct QpArtefact {
     pub warm: Option<SolutionData>,
 }
 
-fn soft_enc(s: &SoftBounds<4>) -> SoftData {
-    SoftData {
-        lo: enc(&s.lo),
-        hi: enc(&s.hi),
-        l1: enc(&s.l1),
-        l2: enc(&s.l2),
-    }
+/// The two directions between a QP part and its data record, written from one list of the
+/// fields they share (field `f` decodes with the label `{prefix}f` in its error; the soft
+/// bounds are a nested record).
+macro_rules! codec {
+    ($enc:ident, $dec:ident, $ty:ident<$($g:literal),*>, $data:ident { $($f:ident),* } $(, $soft:ident)?) => {
+        fn $enc(v: &$ty<$($g),*>) -> $data {
+            $data {
+                $($f: enc(&v.$f),)*
+                $($soft: soft_enc(&v.$soft),)?
+            }
+        }
+        fn $dec(d: &$data, prefix: &str) -> Result<$ty<$($g),*>, ArtefactError> {
+            Ok($ty::<$($g),*> {
+                $($f: dec(&d.$f, &format!("{prefix}{}", stringify!($f)))?,)*
+                $($soft: soft_dec(&d.$soft, &format!("{prefix}soft."))?,)?
+            })
+        }
+    };
 }
 
-fn soft_dec(s: &SoftData, what: &str) -> Result<SoftBounds<4>, ArtefactError> {
-    Ok(SoftBounds {
-        lo: dec(&s.lo, &format!("{what}.soft.lo"))?,
-        hi: dec(&s.hi, &format!("{what}.soft.hi"))?,
-        l1: dec(&s.l1, &format!("{what}.soft.l1"))?,
-        l2: dec(&s.l2, &format!("{what}.soft.l2"))?,
-    })
-}
+codec!(
+    soft_enc,
+    soft_dec,
+    SoftBounds<4>,
+    SoftData { lo, hi, l1, l2 }
+);
+codec!(
+    stage_enc,
+    stage_dec,
+    Stage<4, 1>,
+    StageData { a, b, c, q, s, r, qv, rv, u_lo, u_hi, x_lo, x_hi },
+    soft
+);
+codec!(
+    terminal_enc,
+    terminal_dec,
+    Terminal<4>,
+    TerminalData { q, qv, x_lo, x_hi },
+    soft
+);
 
 impl QpData {
     pub fn from_qp(qp: &OcpQp<4, 1>) -> Self {
         Self {
             x0: enc(&qp.x0),
-            stages: qp
-                .stages
-                .iter()
-                .map(|st| StageData {
-                    a: enc(&st.a),
-                    b: enc(&st.b),
-                    c: enc(&st.c),
-                    q: enc(&st.q),
-                    s: enc(&st.s),
-                    r: enc(&st.r),
-                    qv: enc(&st.qv),
-                    rv: enc(&st.rv),
-                    u_lo: enc(&st.u_lo),
-                    u_hi: enc(&st.u_hi),
-                    x_lo: enc(&st.x_lo),
-                    x_hi: enc(&st.x_hi),
-                    soft: soft_enc(&st.soft),
-                })
-                .collect(),
-            terminal: TerminalData {
-                q: enc(&qp.terminal.q),
-                qv: enc(&qp.terminal.qv),
-                x_lo: enc(&qp.terminal.x_lo),
-                x_hi: enc(&qp.terminal.x_hi),
-                soft: soft_enc(&qp.terminal.soft),
-            },
+            stages: qp.stages.iter().map(stage_enc).collect(),
+            terminal: terminal_enc(&qp.terminal),
         }
     }
 
     pub fn to_qp(&self) -> Result<OcpQp<4, 1>, ArtefactError> {
-        let mut stages = Vec::with_capacity(self.stages.len());
-        for (k, d) in self.stages.iter().enumerate() {
-            let w = |f: &str| format!("stage {k}.{f}");
-            stages.push(Stage {
-                a: dec(&d.a, &w("a"))?,
-                b: dec(&d.b, &w("b"))?,
-                c: dec(&d.c, &w("c"))?,
-                q: dec(&d.q, &w("q"))?,
-                s: dec(&d.s, &w("s"))?,
-                r: dec(&d.r, &w("r"))?,
-                qv: dec(&d.qv, &w("qv"))?,
-                rv: dec(&d.rv, &w("rv"))?,
-                u_lo: dec(&d.u_lo, &w("u_lo"))?,
-                u_hi: dec(&d.u_hi, &w("u_hi"))?,
-                x_lo: dec(&d.x_lo, &w("x_lo"))?,
-                x_hi: dec(&d.x_hi, &w("x_hi"))?,
-                soft: soft_dec(&d.soft, &w(""))?,
-            });
-        }
-        let t = &self.terminal;
+        let stages = (self.stages.iter().enumerate())
+            .map(|(k, d)| stage_dec(d, &format!("stage {k}.")))
+            .collect::<Result<_, _>>()?;
         Ok(OcpQp {
             x0: dec(&self.x0, "x0")?,
             stages,
-            terminal: Terminal {
-                q: dec(&t.q, "terminal.q")?,
-                qv: dec(&t.qv, "terminal.qv")?,
-                x_lo: dec(&t.x_lo, "terminal.x_lo")?,
-                x_hi: dec(&t.x_hi, "terminal.x_hi")?,
-                soft: soft_dec(&t.soft, "terminal")?,
-            },
+            terminal: terminal_dec(&self.terminal, "terminal.")?,
         })
     }
 }

@@ -293,14 +293,7 @@ impl<const NX: usize, const NU: usize, L: Stages<NX, NU>> QpSolver<NX, NU> for S
         }
         // The budget ran out before the next stage (or no stage is enabled).
         let Some((mut i, verdict)) = last else {
-            return QpInfo {
-                status: QpStatus::NumericalError,
-                iterations: 0,
-                solve_time: t0.elapsed(),
-                primal_residual: f64::INFINITY,
-                dual_residual: f64::INFINITY,
-                objective: f64::NAN,
-            };
+            return QpInfo::numerical_error(t0.elapsed());
         };
         i.solve_time = t0.elapsed();
         if verdict == Verdict::SolvedOnly {
@@ -472,6 +465,7 @@ impl NativeWithRescue {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use Verdict::{Certificate, SolvedOnly};
 
     /// A stage that ends with a scripted status after `iters` iterations, optionally taking
     /// `busy` of wall time, and records the time limit it was given.
@@ -539,7 +533,7 @@ mod tests {
             (
                 ChainStage::new(scripted(s[0], 1), first),
                 ChainStage::new(scripted(s[1], 10), second),
-                ChainStage::new(scripted(s[2], 100), Verdict::SolvedOnly),
+                ChainStage::new(scripted(s[2], 100), SolvedOnly),
             ),
             "three",
         )
@@ -554,7 +548,6 @@ mod tests {
     #[test]
     fn the_first_stage_that_ends_the_chain_answers_with_the_iterations_of_all() {
         use QpStatus::*;
-        use Verdict::*;
         // Solved at once: later stages never run.
         let mut c = three([Solved, Solved, Solved], SolvedOnly, Certificate);
         let i = run(&mut c);
@@ -584,11 +577,7 @@ mod tests {
     #[test]
     fn a_disabled_stage_is_skipped_and_the_first_enabled_one_is_prepared() {
         use QpStatus::*;
-        let mut c = three(
-            [Solved, NumericalError, Solved],
-            Verdict::SolvedOnly,
-            Verdict::SolvedOnly,
-        );
+        let mut c = three([Solved, NumericalError, Solved], SolvedOnly, SolvedOnly);
         c.stages.0.enabled = false;
         let qp = OcpQp::<4, 1>::new(3);
         c.prepare(&qp, None);
@@ -608,8 +597,8 @@ mod tests {
         use QpStatus::*;
         let mut c = three(
             [MaxIterations, NumericalError, Solved],
-            Verdict::SolvedOnly,
-            Verdict::Certificate,
+            SolvedOnly,
+            Certificate,
         );
         c.stages.0.set_share(0.25, 1.0);
         let budget = Duration::from_millis(40);

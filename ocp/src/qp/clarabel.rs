@@ -7,7 +7,7 @@
 //! the warm start (its homogeneous embedding does not use one).
 
 use super::sparse::SparseQp;
-use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
+use super::{BackendSettingsError, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
@@ -15,15 +15,7 @@ use clarabel::solver::{
 use std::time::{Duration, Instant};
 
 /// Errors in Clarabel settings.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ClarabelSettingsError {
-    /// The tolerance is not finite or not in (0, 1).
-    #[error("tolerance must be finite and in (0, 1), got {0}")]
-    Tolerance(f64),
-    /// `max_iter` is 0.
-    #[error("max_iter must be at least 1")]
-    MaxIter,
-}
+pub type ClarabelSettingsError = BackendSettingsError;
 
 /// Settings of [`ClarabelSolver`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,13 +41,7 @@ impl Default for ClarabelSettings {
 impl ClarabelSettings {
     /// Check every setting's range.
     pub fn validate(&self) -> Result<(), ClarabelSettingsError> {
-        if !(self.tol.is_finite() && self.tol > 0.0 && self.tol < 1.0) {
-            return Err(ClarabelSettingsError::Tolerance(self.tol));
-        }
-        if self.max_iter == 0 {
-            return Err(ClarabelSettingsError::MaxIter);
-        }
-        Ok(())
+        BackendSettingsError::check("tolerance", self.tol, self.max_iter)
     }
 }
 
@@ -128,24 +114,16 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for ClarabelSolver {
             .presolve_enable(false)
             .build()
             .expect("settings validated at construction");
-        let fail = |t0: Instant| QpInfo {
-            status: QpStatus::NumericalError,
-            iterations: 0,
-            solve_time: t0.elapsed(),
-            primal_residual: f64::INFINITY,
-            dual_residual: f64::INFINITY,
-            objective: f64::NAN,
-        };
         let cones_ref: &[SupportedConeT<f64>] = if sp.m_in() == 0 { &cones[..1] } else { &cones };
         let mut solver = match DefaultSolver::new(&p, &sp.pv, &a, &sp.b, cones_ref, settings) {
             Ok(s) => s,
-            Err(_) => return fail(t0),
+            Err(_) => return QpInfo::numerical_error(t0.elapsed()),
         };
         solver.solve();
         let s = &solver.solution;
         let status = map_status(s.status);
         if s.x.iter().chain(s.z.iter()).any(|v| !v.is_finite()) {
-            return fail(t0);
+            return QpInfo::numerical_error(t0.elapsed());
         }
         sp.extract(&s.x, &s.z, sol);
         let (primal_residual, dual_residual, objective) = if status == QpStatus::Infeasible {
@@ -170,5 +148,25 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for ClarabelSolver {
 
     fn name(&self) -> &'static str {
         "clarabel"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_errors_name_the_setting() {
+        let bad = |s| ClarabelSolver::new(s).unwrap_err().to_string();
+        let tol = ClarabelSettings {
+            tol: 2.0,
+            ..Default::default()
+        };
+        assert_eq!(bad(tol), "tolerance must be finite and in (0, 1), got 2");
+        let it = ClarabelSettings {
+            max_iter: 0,
+            ..Default::default()
+        };
+        assert_eq!(bad(it), "max_iter must be at least 1");
     }
 }

@@ -42,9 +42,9 @@ mod sparse;
 
 pub use active_set::{ActiveSetSettings, ActiveSetSettingsError, RiccatiActiveSet};
 pub use chain::{BudgetedSolver, DynSolver, NativeWithFallback, NativeWithRescue, SolverChain};
-pub use clarabel::{ClarabelSettings, ClarabelSolver};
+pub use clarabel::{ClarabelSettings, ClarabelSettingsError, ClarabelSolver};
 #[cfg(feature = "osqp")]
-pub use osqp::{OsqpSettings, OsqpSolver};
+pub use osqp::{OsqpSettings, OsqpSettingsError, OsqpSolver};
 pub use riccati::{RiccatiIpm, RiccatiSettings};
 
 /// One stage `k < N` of an OCP-QP.
@@ -333,6 +333,49 @@ pub struct QpInfo {
     pub dual_residual: f64,
     /// Objective value at the returned point.
     pub objective: f64,
+}
+
+impl QpInfo {
+    /// A solve that failed numerically after `solve_time`, with no usable point.
+    pub fn numerical_error(solve_time: Duration) -> Self {
+        Self {
+            status: QpStatus::NumericalError,
+            iterations: 0,
+            solve_time,
+            primal_residual: f64::INFINITY,
+            dual_residual: f64::INFINITY,
+            objective: f64::NAN,
+        }
+    }
+}
+
+/// Errors in the settings of an external backend (Clarabel, OSQP): the same two checks.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BackendSettingsError {
+    /// The tolerance (named as the backend's settings name it) is not finite or not in (0, 1).
+    #[error("{name} must be finite and in (0, 1), got {value}")]
+    Tolerance {
+        /// The setting's name.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// `max_iter` is 0.
+    #[error("max_iter must be at least 1")]
+    MaxIter,
+}
+
+impl BackendSettingsError {
+    /// Check a tolerance called `name` and an iteration cap.
+    fn check(name: &'static str, tol: f64, max_iter: u32) -> Result<(), Self> {
+        if !(tol.is_finite() && tol > 0.0 && tol < 1.0) {
+            return Err(Self::Tolerance { name, value: tol });
+        }
+        if max_iter == 0 {
+            return Err(Self::MaxIter);
+        }
+        Ok(())
+    }
 }
 
 /// Anything that solves an OCP-QP. `warm` is a starting point (may be ignored by a backend).

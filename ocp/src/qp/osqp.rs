@@ -11,7 +11,7 @@
 //! `cmake`, no network access (`osqp-sys` 1.0 fetches QDLDL from GitHub at CMake configure time).
 
 use super::sparse::SparseQp;
-use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
+use super::{BackendSettingsError, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
 use osqp::{CscMatrix, Problem, Settings, Status};
 use std::borrow::Cow;
 use std::time::{Duration, Instant};
@@ -20,15 +20,7 @@ use std::time::{Duration, Instant};
 const OSQP_INF: f64 = 1e30;
 
 /// Errors in [`OsqpSettings`].
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum OsqpSettingsError {
-    /// `eps` is not finite or not in (0, 1).
-    #[error("eps must be finite and in (0, 1), got {0}")]
-    Eps(f64),
-    /// `max_iter` is 0.
-    #[error("max_iter must be at least 1")]
-    MaxIter,
-}
+pub type OsqpSettingsError = BackendSettingsError;
 
 /// Settings of [`OsqpSolver`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,13 +50,7 @@ impl Default for OsqpSettings {
 impl OsqpSettings {
     /// Check every setting's range.
     pub fn validate(&self) -> Result<(), OsqpSettingsError> {
-        if !(self.eps.is_finite() && self.eps > 0.0 && self.eps < 1.0) {
-            return Err(OsqpSettingsError::Eps(self.eps));
-        }
-        if self.max_iter == 0 {
-            return Err(OsqpSettingsError::MaxIter);
-        }
-        Ok(())
+        BackendSettingsError::check("eps", self.eps, self.max_iter)
     }
 }
 
@@ -127,16 +113,8 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for OsqpSolver {
         if let Some(tl) = st.time_limit {
             settings = settings.time_limit(Some(tl));
         }
-        let fail = |t0: Instant| QpInfo {
-            status: QpStatus::NumericalError,
-            iterations: 0,
-            solve_time: t0.elapsed(),
-            primal_residual: f64::INFINITY,
-            dual_residual: f64::INFINITY,
-            objective: f64::NAN,
-        };
         let Ok(mut prob) = Problem::new(p, &sp.pv, a, &l, &u, &settings) else {
-            return fail(t0);
+            return QpInfo::numerical_error(t0.elapsed());
         };
         if let Some(ws) =
             warm.filter(|ws| ws.x.len() == qp.horizon() + 1 && ws.u.len() == qp.horizon())
@@ -161,12 +139,12 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for OsqpSolver {
             return QpInfo {
                 status,
                 iterations,
-                ..fail(t0)
+                ..QpInfo::numerical_error(t0.elapsed())
             };
         };
         let (z, y) = (s.x(), s.y());
         if z.iter().chain(y.iter()).any(|v| !v.is_finite()) {
-            return fail(t0);
+            return QpInfo::numerical_error(t0.elapsed());
         }
         sp.extract(z, y, sol);
         QpInfo {
