@@ -45,6 +45,17 @@ pub enum LibraryError {
     /// Inconsistent settings or plans (the message says which).
     #[error("plan library: {0}")]
     Invalid(String),
+    /// The metric is invalid.
+    #[error("plan library: {0}")]
+    Metric(#[from] MetricError),
+}
+
+/// Errors in a [`Metric`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MetricError {
+    /// A scale is not finite or not positive.
+    #[error("metric scales must be finite and > 0")]
+    Scale,
 }
 
 /// How a stored trajectory maps onto a query: mirrored (`(x, V) -> (-x, -V)`) first, then
@@ -113,9 +124,9 @@ impl Default for Metric {
 
 impl Metric {
     /// Every scale finite and positive.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), MetricError> {
         if self.scale.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err("metric scales must be finite and > 0".into());
+            return Err(MetricError::Scale);
         }
         Ok(())
     }
@@ -306,7 +317,7 @@ impl PlanLibrary {
         if !(self.dt.is_finite() && self.dt > 0.0) {
             return bad(format!("dt must be > 0, got {}", self.dt));
         }
-        self.metric.check().map_err(LibraryError::Invalid)?;
+        self.metric.check()?;
         for (i, p) in self.plans.iter().enumerate() {
             if p.u.is_empty() || p.x.len() != p.u.len() + 1 {
                 return bad(format!(
@@ -447,6 +458,22 @@ mod tests {
             target: [0.0, PI, 0.0, 0.0],
             cost: 1.0,
         }
+    }
+
+    #[test]
+    fn a_bad_metric_is_a_typed_error_with_the_same_text() {
+        let m = Metric {
+            scale: [1.0, 0.0, 1.0, 1.0],
+        };
+        assert_eq!(m.check(), Err(MetricError::Scale));
+        let lib = PlanLibrary::new(0.02, m, false);
+        let e = lib.check().unwrap_err();
+        assert!(matches!(e, LibraryError::Metric(MetricError::Scale)));
+        assert_eq!(
+            e.to_string(),
+            "plan library: metric scales must be finite and > 0"
+        );
+        assert!(Metric::default().check().is_ok());
     }
 
     #[test]

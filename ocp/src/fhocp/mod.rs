@@ -66,7 +66,7 @@ pub mod trajectory;
 
 pub use crate::qp::NativeWithFallback;
 pub use export::Format;
-pub use library::{Frame, LibraryError, Metric, Neighbour, PlanLibrary};
+pub use library::{Frame, LibraryError, Metric, MetricError, Neighbour, PlanLibrary};
 pub use min_time::{min_time, min_time_search, SearchStep};
 pub use problem::{MinTime, Problem, ProblemError, TerminalWeights, Weights, REPORT_THETA_MAX_DEG};
 pub use replan::{

@@ -51,7 +51,7 @@
 //! with a counting allocator.
 
 use super::library::{
-    fill_guess, nearest_upright, Frame, LibraryError, Metric, PlanLibrary, PlanView,
+    fill_guess, nearest_upright, Frame, LibraryError, Metric, MetricError, PlanLibrary, PlanView,
 };
 use super::problem::Problem;
 use super::trajectory::{Resim, Trajectory};
@@ -84,6 +84,9 @@ pub enum ReplanError {
     /// A re-plan setting is out of range (the message names it).
     #[error("re-plan settings: {0}")]
     Settings(String),
+    /// The re-plan's library metric is invalid.
+    #[error("re-plan settings: {0}")]
+    Metric(#[from] MetricError),
     /// A request is malformed (the message says how).
     #[error("re-plan request: {0}")]
     Request(String),
@@ -186,7 +189,7 @@ impl ReplanSettings {
                 self.resim_dt
             ));
         }
-        self.metric.check().map_err(ReplanError::Settings)?;
+        self.metric.check()?;
         Ok(())
     }
 }
