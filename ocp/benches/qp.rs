@@ -5,17 +5,9 @@
 //! active set's warm start keeps the perturbed solution's saturated inputs (those still at a
 //! bound after the 0.05 V shift are clipped back onto it).
 //!
-//! Measured 2026-12-13 on the 2-core machine (`cargo bench -p qube-ocp --features osqp
-//! --bench qp`, criterion medians; iterations in brackets):
-//!
-//! | N | native IPM cold | warm | Clarabel cold | OSQP cold | warm | active set cold | warm |
-//! |---|---|---|---|---|---|---|---|
-//! | 50 | 198 us (14) | 77.5 us (5) | 1.94 ms (12) | 6.38 ms (625) | 4.68 ms (450) | 692 us (129) | 9.9 us (1) |
-//! | 250 | 1.08 ms (16) | 423 us (6) | 14.8 ms (16) | 32.6 ms (650) | 28.0 ms (550) | 19.6 ms (867) | 31.4 ms (1523) |
-//!
-//! Cold ratios to the native IPM: Clarabel 9.8x (N = 50) and 13.7x (N = 250), OSQP 32x and
-//! 30x. The active set is fast only when the working set barely changes (the MPC's shifted
-//! warm start); here the shift moves hundreds of inputs on and off the bounds.
+//! The active set is fast only when the working set barely changes (the MPC's shifted warm
+//! start); here the shift moves hundreds of inputs on and off the bounds. The figures:
+//! `docs/benchmarks.md`, "Figures from the code comments".
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use qube_ocp::qp::{

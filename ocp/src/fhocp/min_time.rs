@@ -7,8 +7,8 @@
 //! 1. **Square-root law, from the feasible side.** Let `J(T)` be the optimum of the
 //!    fixed-`T` minimum-energy problem (voltage weight `voltage_weight`). As `T` falls to
 //!    `T*` the feasible set shrinks to the bang-bang solution and `J(T) = J* - c sqrt(T -
-//!    T*)` (measured on the report's problem: `c` = 8.9 +- 2 % over 2 ms ... 20 ms above
-//!    `T*`), so `g(T) = J'(T)^-2 = 4 (T - T*) / c^2` is linear in `T` and vanishes at
+//!    T*)` (`c` nearly constant close to `T*` on the report's problem: `docs/benchmarks.md`,
+//!    "Figures from the code comments"), so `g(T) = J'(T)^-2 = 4 (T - T*) / c^2` is linear in `T` and vanishes at
 //!    `T*`: a secant step on `g` through the last two horizons estimates `T*` without
 //!    solving an infeasible horizon. `J'(T)` is the envelope derivative
 //!    `sum_k lam_{k+1}' dPhi_k/dT` ([`horizon_slope`]), so a horizon costs one SQP solve.

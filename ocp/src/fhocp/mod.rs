@@ -26,35 +26,16 @@
 //! back-off; the reported KKT residuals are then those of the tightened problem). On the
 //! report's problem no bound is active and the back-off never runs.
 //!
-//! **Speed (measured 2026-12-13 on the 2-core machine, `cargo bench --bench fhocp`,
-//! criterion medians, single-threaded).** `fhocp_solve/cold_ramp` 38.1 ms (90 SQP
-//! iterations: 83 on the coarse 95-interval continuation problem + 7 on the exact one),
-//! `cold_zero` 18.2 ms (41 = 34 + 7), both to cost 2680.106421 at KKT 1e-6; target 50 ms.
-//! What got there, each measured on the same solve:
-//! - one `sin_cos` per RK4 substep ([`crate::nlp::kernel::sin_cos_shift`]) and the
-//!   structured stage products in `eval_interval`: ramp 71-81 -> 62-65 ms, zero 30-35 ->
-//!   25-26 ms;
-//! - the continuation's short problem on a coarse integrator ([`continuation_problem`]: 4
-//!   RK4 substeps of 5 ms instead of 10 of 2 ms): ramp 62.2 -> 37.0 ms, zero 25.2 -> 17.2 ms
-//!   (minimum of 5 in one session), same final iterate.
-//!
-//! Profile before the coarse continuation (ramp, `perf`): `eval_interval` 52 %, the
-//! line-search simulations 22 % (155 feedback rollouts and 72 multiple-shooting trials in 88
-//! iterations), `sin_cos` 6 %, the Riccati IPM about 10 % (29 calls of ~0.4 ms). Tried, not
-//! adopted (ramp iterations / ms against 88 / 62-71 in the same session): the
-//! `RiccatiActiveSet` first (IPM on failure) warm-started from the Newton step (QP time 98 ms
-//! instead of 11 ms); early rejection of line-search trials (same iterates, no gain);
-//! reciprocals instead of divisions (noise); IPM tolerance 1e-3 / 1e-4 / 1e-6 instead of 1e-8:
-//! 86 / 87 / 90 iterations (noise); `delta_init` 1e-6 to 1: unchanged, 10: 90; inertia
-//! decrease `/ 1.5, / 10, / 30` instead of `/ 3`: 102, 94, 101; continuation fraction 0.34,
-//! 0.36, 0.40: 123 (cost 2692.4), 113, 130; the ramp time-compressed onto the short horizon:
-//! 1245 iterations, cost 7508.6; the multiple-shooting trial skipped whenever the rollout is
-//! tried: 104 / 68.7 (zero 93); backtracking 0.3 / 0.7: 95 / 96; the merit function: 108 /
-//! 80.5 (zero 88); `target-cpu=native`, fat LTO with one codegen unit: within noise; the
-//! short problem solved to KKT 1e-3 or 1e-1 only: 1-2 iterations fewer, within noise.
-//! The SQP's path from these cold starts is sensitive to small changes (iteration counts
-//! move by +-10 % with any of the above), so only changes that cut the cost per iteration
-//! on every path were adopted.
+//! **Speed.** The cold solves are dominated by the interval sensitivities
+//! (`eval_interval`) and the line search's simulations, not by the QP. Two changes cut the
+//! cost of every iteration and were adopted: one `sin_cos` per RK4 substep
+//! ([`crate::nlp::kernel::sin_cos_shift`]) with structured stage products, and the
+//! continuation's short problem on a coarse integrator ([`continuation_problem`]). The SQP's
+//! path from these cold starts is sensitive to small changes (iteration counts move by about
+//! 10 % with any of them), so changes that only moved the path (tolerances, inertia and
+//! line-search constants, the active set first) were not adopted. The figures, the profile
+//! and what was tried, from an earlier state: `docs/benchmarks.md`, "Figures from the code
+//! comments".
 
 pub mod export;
 pub mod library;
@@ -281,17 +262,15 @@ pub const CONTINUATION_FRACTION: f64 = 0.38;
 /// solution followed by the target held is a defect-free full-horizon guess, which also
 /// meets a terminal equality `x_N = target`: the short problem keeps the terminal cost and
 /// drops the equality, [`continuation_problem`]). With the terminal equality on the
-/// report's problem the continuation gives 2680.109 in 91 / 42 iterations (ramp / zero)
-/// where the full horizon from the ramp gives 2754.77 in 183.
+/// report's problem the continuation gives about the same optimum (ramp and zero alike)
+/// where the full horizon from the ramp ends in a many-swing local optimum.
 ///
 /// Why: on the report's problem the optimal swing-up arrives after ~1.8 s and then holds the
 /// equilibrium; solved on the whole 5 s horizon from a zero or ramp guess, a local method has
-/// room to pump slowly and lands in many-swing local optima (measured with this SQP:
-/// 2754.77 from the ramp, > 3500 from zero after 1000 iterations; the reference IPOPT finds
-/// 2753.55 and 2754.77). Solving the first `0.38 T` (1.9 s) first forces an early arrival.
-/// Measured sensitivity of the final cost to the short horizon, from zero and from the ramp
-/// alike: 1.6 s 2692.4, 1.7 s 2692.4, 1.8 s 2680.1, 1.9 s 2680.1, 2.0 s 2680.4, 2.1 s 2707.3,
-/// 2.2 s 2705.9, 2.5 s 2754.8 (every value of the plateau 1.6-2.2 s beats 2753.55).
+/// room to pump slowly and lands in many-swing local optima (the reference IPOPT too).
+/// Solving the first `0.38 T` (1.9 s) first forces an early arrival; the final cost is flat
+/// in the short horizon on a plateau around that fraction and worse on either side (the
+/// figures: `docs/benchmarks.md`, "Figures from the code comments").
 pub fn continuation_intervals(problem: &Problem, params: &Params, init: &Init) -> Option<usize> {
     if !matches!(init, Init::Zero | Init::Ramp) {
         return None;
@@ -319,22 +298,18 @@ pub const CONTINUATION_SUBSTEP_S: f64 = 5e-3;
 /// Why coarse: the short solution is only the initial guess of the full problem, which is
 /// then solved on its own exact integrator; it needs the right swing-up, not the last digit.
 /// On the report's problem (20 ms intervals: 4 substeps of 5 ms instead of 10 of 2 ms) the
-/// short problem's optimum is 2686.0779 instead of 2686.0693 and the full solve from it
-/// converges in the same 7 iterations to the same 2680.106421, while each short iteration
-/// costs about 40 % of an exact one. Measured (2026-12-13, same session, minimum of 5,
-/// ramp / zero): 10 substeps (exact) 62.2 / 25.2 ms, 5 substeps 43.7 / 18.0 ms, 4 substeps
-/// 37.6 / 17.3 ms, 3 substeps 33.6 / 14.2 ms, all to 2680.106421; 2 substeps (10 ms) 30.2 /
-/// 44.7 ms (from zero 116 iterations), 1 substep a worse optimum (2680.367).
+/// short problem's optimum moves in its fifth digit and the full solve from it converges in
+/// the same iterations to the same optimum, while each short iteration costs about 40 % of
+/// an exact one; 3 substeps are little faster, 2 take many more iterations from zero, 1
+/// finds a worse optimum.
 ///
 /// Why the arm bound is relaxed to 120 deg: a tighter bound active along the short
 /// problem's early iterates (from the ramp, the first feedback rollouts swing the arm far
 /// out) is left to the full problem, which then starts from a swing-up that already exists.
-/// Measured from the ramp (zero): `theta_max_deg` 30 gave 3677.19 in 157 iterations (2682.39
-/// in 79) with the bound kept, 2682.39 in 91 (42) relaxed; 50 gave `LineSearchFailed` after
-/// 1017 (2680.106 in 97), 2680.106 in 90 (41); 90: 2680.106 either way. Dropping the bound
-/// altogether was worse where the voltage bound is tight: `voltage_max` 5 from zero took 1071
-/// iterations to 2707.18 instead of 100 to 2680.106 (the short optimum then swings the arm
-/// past 120 deg, which the full problem must undo).
+/// Kept, a tight bound (30 or 50 deg) gave worse optima or a failed line search; dropped
+/// altogether, a tight voltage bound let the short optimum swing the arm past 120 deg, which
+/// the full problem must undo. The figures of both: `docs/benchmarks.md`, "Figures from the
+/// code comments".
 pub fn continuation_problem(problem: &Problem, n1: usize) -> Problem {
     let dt = problem.dt();
     Problem {
