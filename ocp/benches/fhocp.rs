@@ -8,7 +8,9 @@ use nalgebra::Vector4;
 use qube_ocp::fhocp::{initial_guess, solve_default, Init, NativeWithFallback, Problem};
 use qube_ocp::nlp::shooting::{eval_interval, IntervalWorkspace};
 use qube_ocp::nlp::{Sqp, SqpSettings};
-use qube_ocp::qp::{OcpSolution, QpSolver, RiccatiIpm};
+use qube_ocp::qp::{
+    ClarabelLdl, ClarabelSettings, ClarabelSolver, OcpSolution, QpSolver, QpStatus, RiccatiIpm,
+};
 use qube_plant::Params;
 
 fn bench_fhocp(c: &mut Criterion) {
@@ -63,6 +65,24 @@ fn bench_fhocp(c: &mut Criterion) {
     c.bench_function("fhocp_iter_qp_riccati_ipm_n250", |b| {
         b.iter(|| ipm.solve(black_box(&qp), None, &mut sol))
     });
+    // Clarabel on the same subproblem with each of its sparse LDL backends (faer only with
+    // the `clarabel-faer` feature).
+    let ldls = [
+        ("qdldl", ClarabelLdl::Qdldl),
+        #[cfg(feature = "clarabel-faer")]
+        ("faer", ClarabelLdl::Faer),
+    ];
+    for (name, ldl) in ldls {
+        let mut cl = ClarabelSolver::new(ClarabelSettings {
+            ldl,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(cl.solve(&qp, None, &mut sol).status, QpStatus::Solved);
+        c.bench_function(&format!("fhocp_iter_qp_clarabel_{name}_n250"), |b| {
+            b.iter(|| cl.solve(black_box(&qp), None, &mut sol))
+        });
+    }
     let mut one = sqp_with(1);
     c.bench_function("fhocp_one_sqp_iteration_n250", |b| {
         b.iter(|| {

@@ -26,6 +26,18 @@ pub struct ClarabelSettings {
     pub max_iter: u32,
     /// Stop with `TimeLimit` when a solve exceeds this (default none).
     pub time_limit: Option<Duration>,
+    /// The sparse LDL factorisation of Clarabel's KKT systems (default QDLDL).
+    pub ldl: ClarabelLdl,
+}
+
+/// Which sparse LDL Clarabel factorises with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClarabelLdl {
+    /// QDLDL, Clarabel's built-in (the default).
+    #[default]
+    Qdldl,
+    /// faer's sparse LDL (cargo feature `clarabel-faer`; it builds its own faer version).
+    Faer,
 }
 
 impl Default for ClarabelSettings {
@@ -34,6 +46,7 @@ impl Default for ClarabelSettings {
             tol: 1e-8,
             max_iter: 200,
             time_limit: None,
+            ldl: ClarabelLdl::Qdldl,
         }
     }
 }
@@ -41,7 +54,13 @@ impl Default for ClarabelSettings {
 impl ClarabelSettings {
     /// Check every setting's range.
     pub fn validate(&self) -> Result<(), ClarabelSettingsError> {
-        BackendSettingsError::check("tolerance", self.tol, self.max_iter)
+        BackendSettingsError::check("tolerance", self.tol, self.max_iter)?;
+        if self.ldl == ClarabelLdl::Faer && !cfg!(feature = "clarabel-faer") {
+            return Err(BackendSettingsError::Unavailable(
+                "Clarabel's faer LDL needs the cargo feature `clarabel-faer`",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -112,6 +131,13 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for ClarabelSolver {
             .tol_gap_abs(st.tol)
             .tol_gap_rel(st.tol)
             .presolve_enable(false)
+            .direct_solve_method(
+                match st.ldl {
+                    ClarabelLdl::Qdldl => "qdldl",
+                    ClarabelLdl::Faer => "faer",
+                }
+                .to_string(),
+            )
             .build()
             .expect("settings validated at construction");
         let cones_ref: &[SupportedConeT<f64>] = if sp.m_in() == 0 { &cones[..1] } else { &cones };
@@ -168,5 +194,42 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(bad(it), "max_iter must be at least 1");
+        let faer = ClarabelSettings {
+            ldl: ClarabelLdl::Faer,
+            ..Default::default()
+        };
+        assert_eq!(
+            ClarabelSolver::new(faer).is_ok(),
+            cfg!(feature = "clarabel-faer")
+        );
+    }
+
+    /// faer's LDL and QDLDL factorise the same KKT systems: the same iterates up to rounding.
+    #[cfg(feature = "clarabel-faer")]
+    #[test]
+    fn faer_and_qdldl_give_the_same_solution() {
+        let qp = super::super::examples::pendulum_qp(250, 100);
+        let solve = |ldl| {
+            let mut sol = OcpSolution::new(250);
+            let s = ClarabelSettings {
+                ldl,
+                ..Default::default()
+            };
+            let i = ClarabelSolver::new(s).unwrap().solve(&qp, None, &mut sol);
+            (i, sol)
+        };
+        let (iq, sq) = solve(ClarabelLdl::Qdldl);
+        let (if_, sf) = solve(ClarabelLdl::Faer);
+        assert_eq!(
+            (iq.status, if_.status),
+            (QpStatus::Solved, QpStatus::Solved)
+        );
+        assert_eq!(iq.iterations, if_.iterations);
+        assert!(
+            sf.primal_rel_diff(&sq) < 1e-6,
+            "{}",
+            sf.primal_rel_diff(&sq)
+        );
+        assert!((iq.objective - if_.objective).abs() <= 1e-8 * iq.objective.abs().max(1.0));
     }
 }

@@ -42,7 +42,7 @@ mod sparse;
 
 pub use active_set::{ActiveSetSettings, ActiveSetSettingsError, RiccatiActiveSet};
 pub use chain::{BudgetedSolver, DynSolver, NativeWithFallback, NativeWithRescue, SolverChain};
-pub use clarabel::{ClarabelSettings, ClarabelSettingsError, ClarabelSolver};
+pub use clarabel::{ClarabelLdl, ClarabelSettings, ClarabelSettingsError, ClarabelSolver};
 #[cfg(feature = "osqp")]
 pub use osqp::{OsqpSettings, OsqpSettingsError, OsqpSolver};
 pub use riccati::{RiccatiIpm, RiccatiSettings};
@@ -363,6 +363,9 @@ pub enum BackendSettingsError {
     /// `max_iter` is 0.
     #[error("max_iter must be at least 1")]
     MaxIter,
+    /// The setting needs what this build does not have (the message says what).
+    #[error("{0}")]
+    Unavailable(&'static str),
 }
 
 impl BackendSettingsError {
