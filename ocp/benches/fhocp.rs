@@ -8,7 +8,9 @@ use nalgebra::Vector4;
 use qube_ocp::fhocp::{initial_guess, solve_default, Init, NativeWithFallback, Problem};
 use qube_ocp::nlp::shooting::{eval_interval, IntervalWorkspace};
 use qube_ocp::nlp::{Sqp, SqpSettings};
-use qube_ocp::qp::{OcpSolution, QpSolver, RiccatiIpm};
+use qube_ocp::qp::{
+    ClarabelLdl, ClarabelSettings, ClarabelSolver, OcpSolution, QpSolver, QpStatus, RiccatiIpm,
+};
 use qube_plant::Params;
 
 fn bench_fhocp(c: &mut Criterion) {
@@ -18,32 +20,21 @@ fn bench_fhocp(c: &mut Criterion) {
     let mut ws = IntervalWorkspace::new(ocp.spec.substeps);
     let x = Vector4::new(0.3, 2.2, -1.5, 6.0);
     let lam = Vector4::new(3.0, -20.0, 0.7, -1.1);
-    c.bench_function("fhocp_interval_sens_first_order", |b| {
-        b.iter(|| {
-            eval_interval(
-                &ocp.model,
-                &ocp.spec,
-                &ocp.stage_cost,
-                black_box(&x),
-                4.0,
-                None,
-                &mut ws,
-            )
-        })
-    });
-    c.bench_function("fhocp_interval_sens_exact_hessian", |b| {
-        b.iter(|| {
-            eval_interval(
-                &ocp.model,
-                &ocp.spec,
-                &ocp.stage_cost,
-                black_box(&x),
-                4.0,
-                Some(&lam),
-                &mut ws,
-            )
-        })
-    });
+    for (name, lam) in [("first_order", None), ("exact_hessian", Some(&lam))] {
+        c.bench_function(&format!("fhocp_interval_sens_{name}"), |b| {
+            b.iter(|| {
+                eval_interval(
+                    &ocp.model,
+                    &ocp.spec,
+                    &ocp.stage_cost,
+                    black_box(&x),
+                    4.0,
+                    lam,
+                    &mut ws,
+                )
+            })
+        });
+    }
 
     // A mid-solve iterate: 20 SQP iterations on the full horizon from the ramp.
     let (x0, u0) = initial_guess(&p, &Init::Ramp).unwrap();
@@ -74,6 +65,24 @@ fn bench_fhocp(c: &mut Criterion) {
     c.bench_function("fhocp_iter_qp_riccati_ipm_n250", |b| {
         b.iter(|| ipm.solve(black_box(&qp), None, &mut sol))
     });
+    // Clarabel on the same subproblem with each of its sparse LDL backends (faer only with
+    // the `clarabel-faer` feature).
+    let ldls = [
+        ("qdldl", ClarabelLdl::Qdldl),
+        #[cfg(feature = "clarabel-faer")]
+        ("faer", ClarabelLdl::Faer),
+    ];
+    for (name, ldl) in ldls {
+        let mut cl = ClarabelSolver::new(ClarabelSettings {
+            ldl,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(cl.solve(&qp, None, &mut sol).status, QpStatus::Solved);
+        c.bench_function(&format!("fhocp_iter_qp_clarabel_{name}_n250"), |b| {
+            b.iter(|| cl.solve(black_box(&qp), None, &mut sol))
+        });
+    }
     let mut one = sqp_with(1);
     c.bench_function("fhocp_one_sqp_iteration_n250", |b| {
         b.iter(|| {

@@ -7,7 +7,7 @@
 //! the warm start (its homogeneous embedding does not use one).
 
 use super::sparse::SparseQp;
-use super::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
+use super::{BackendSettingsError, OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
@@ -15,15 +15,7 @@ use clarabel::solver::{
 use std::time::{Duration, Instant};
 
 /// Errors in Clarabel settings.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ClarabelSettingsError {
-    /// The tolerance is not finite or not in (0, 1).
-    #[error("tolerance must be finite and in (0, 1), got {0}")]
-    Tolerance(f64),
-    /// `max_iter` is 0.
-    #[error("max_iter must be at least 1")]
-    MaxIter,
-}
+pub type ClarabelSettingsError = BackendSettingsError;
 
 /// Settings of [`ClarabelSolver`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,6 +26,18 @@ pub struct ClarabelSettings {
     pub max_iter: u32,
     /// Stop with `TimeLimit` when a solve exceeds this (default none).
     pub time_limit: Option<Duration>,
+    /// The sparse LDL factorisation of Clarabel's KKT systems (default QDLDL).
+    pub ldl: ClarabelLdl,
+}
+
+/// Which sparse LDL Clarabel factorises with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClarabelLdl {
+    /// QDLDL, Clarabel's built-in (the default).
+    #[default]
+    Qdldl,
+    /// faer's sparse LDL (cargo feature `clarabel-faer`; it builds its own faer version).
+    Faer,
 }
 
 impl Default for ClarabelSettings {
@@ -42,6 +46,7 @@ impl Default for ClarabelSettings {
             tol: 1e-8,
             max_iter: 200,
             time_limit: None,
+            ldl: ClarabelLdl::Qdldl,
         }
     }
 }
@@ -49,11 +54,11 @@ impl Default for ClarabelSettings {
 impl ClarabelSettings {
     /// Check every setting's range.
     pub fn validate(&self) -> Result<(), ClarabelSettingsError> {
-        if !(self.tol.is_finite() && self.tol > 0.0 && self.tol < 1.0) {
-            return Err(ClarabelSettingsError::Tolerance(self.tol));
-        }
-        if self.max_iter == 0 {
-            return Err(ClarabelSettingsError::MaxIter);
+        BackendSettingsError::check("tolerance", self.tol, self.max_iter)?;
+        if self.ldl == ClarabelLdl::Faer && !cfg!(feature = "clarabel-faer") {
+            return Err(BackendSettingsError::Unavailable(
+                "Clarabel's faer LDL needs the cargo feature `clarabel-faer`",
+            ));
         }
         Ok(())
     }
@@ -126,26 +131,25 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for ClarabelSolver {
             .tol_gap_abs(st.tol)
             .tol_gap_rel(st.tol)
             .presolve_enable(false)
+            .direct_solve_method(
+                match st.ldl {
+                    ClarabelLdl::Qdldl => "qdldl",
+                    ClarabelLdl::Faer => "faer",
+                }
+                .to_string(),
+            )
             .build()
             .expect("settings validated at construction");
-        let fail = |t0: Instant| QpInfo {
-            status: QpStatus::NumericalError,
-            iterations: 0,
-            solve_time: t0.elapsed(),
-            primal_residual: f64::INFINITY,
-            dual_residual: f64::INFINITY,
-            objective: f64::NAN,
-        };
         let cones_ref: &[SupportedConeT<f64>] = if sp.m_in() == 0 { &cones[..1] } else { &cones };
         let mut solver = match DefaultSolver::new(&p, &sp.pv, &a, &sp.b, cones_ref, settings) {
             Ok(s) => s,
-            Err(_) => return fail(t0),
+            Err(_) => return QpInfo::numerical_error(t0.elapsed()),
         };
         solver.solve();
         let s = &solver.solution;
         let status = map_status(s.status);
         if s.x.iter().chain(s.z.iter()).any(|v| !v.is_finite()) {
-            return fail(t0);
+            return QpInfo::numerical_error(t0.elapsed());
         }
         sp.extract(&s.x, &s.z, sol);
         let (primal_residual, dual_residual, objective) = if status == QpStatus::Infeasible {
@@ -170,5 +174,62 @@ impl<const NX: usize, const NU: usize> QpSolver<NX, NU> for ClarabelSolver {
 
     fn name(&self) -> &'static str {
         "clarabel"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_errors_name_the_setting() {
+        let bad = |s| ClarabelSolver::new(s).unwrap_err().to_string();
+        let tol = ClarabelSettings {
+            tol: 2.0,
+            ..Default::default()
+        };
+        assert_eq!(bad(tol), "tolerance must be finite and in (0, 1), got 2");
+        let it = ClarabelSettings {
+            max_iter: 0,
+            ..Default::default()
+        };
+        assert_eq!(bad(it), "max_iter must be at least 1");
+        let faer = ClarabelSettings {
+            ldl: ClarabelLdl::Faer,
+            ..Default::default()
+        };
+        assert_eq!(
+            ClarabelSolver::new(faer).is_ok(),
+            cfg!(feature = "clarabel-faer")
+        );
+    }
+
+    /// faer's LDL and QDLDL factorise the same KKT systems: the same iterates up to rounding.
+    #[cfg(feature = "clarabel-faer")]
+    #[test]
+    fn faer_and_qdldl_give_the_same_solution() {
+        let qp = super::super::examples::pendulum_qp(250, 100);
+        let solve = |ldl| {
+            let mut sol = OcpSolution::new(250);
+            let s = ClarabelSettings {
+                ldl,
+                ..Default::default()
+            };
+            let i = ClarabelSolver::new(s).unwrap().solve(&qp, None, &mut sol);
+            (i, sol)
+        };
+        let (iq, sq) = solve(ClarabelLdl::Qdldl);
+        let (if_, sf) = solve(ClarabelLdl::Faer);
+        assert_eq!(
+            (iq.status, if_.status),
+            (QpStatus::Solved, QpStatus::Solved)
+        );
+        assert_eq!(iq.iterations, if_.iterations);
+        assert!(
+            sf.primal_rel_diff(&sq) < 1e-6,
+            "{}",
+            sf.primal_rel_diff(&sq)
+        );
+        assert!((iq.objective - if_.objective).abs() <= 1e-8 * iq.objective.abs().max(1.0));
     }
 }

@@ -23,12 +23,14 @@
 //!
 //! Backends: [`riccati::RiccatiIpm`] (native interior point, the default),
 //! [`active_set::RiccatiActiveSet`] (native primal active set, the warm-started real-time
-//! one), [`clarabel::ClarabelSolver`], and `osqp::OsqpSolver` behind the `osqp` feature.
+//! one), [`clarabel::ClarabelSolver`], and `osqp::OsqpSolver` behind the `osqp` feature; the
+//! time-limited solver and the one solver chain over them: [`chain`].
 
 use nalgebra::{SMatrix, SVector};
 use std::time::Duration;
 
 pub mod active_set;
+pub mod chain;
 pub mod clarabel;
 pub mod dense;
 pub mod examples;
@@ -39,9 +41,10 @@ pub mod riccati;
 mod sparse;
 
 pub use active_set::{ActiveSetSettings, ActiveSetSettingsError, RiccatiActiveSet};
-pub use clarabel::{ClarabelSettings, ClarabelSolver};
+pub use chain::{BudgetedSolver, DynSolver, NativeWithFallback, NativeWithRescue, SolverChain};
+pub use clarabel::{ClarabelLdl, ClarabelSettings, ClarabelSettingsError, ClarabelSolver};
 #[cfg(feature = "osqp")]
-pub use osqp::{OsqpSettings, OsqpSolver};
+pub use osqp::{OsqpSettings, OsqpSettingsError, OsqpSolver};
 pub use riccati::{RiccatiIpm, RiccatiSettings};
 
 /// One stage `k < N` of an OCP-QP.
@@ -330,6 +333,52 @@ pub struct QpInfo {
     pub dual_residual: f64,
     /// Objective value at the returned point.
     pub objective: f64,
+}
+
+impl QpInfo {
+    /// A solve that failed numerically after `solve_time`, with no usable point.
+    pub fn numerical_error(solve_time: Duration) -> Self {
+        Self {
+            status: QpStatus::NumericalError,
+            iterations: 0,
+            solve_time,
+            primal_residual: f64::INFINITY,
+            dual_residual: f64::INFINITY,
+            objective: f64::NAN,
+        }
+    }
+}
+
+/// Errors in the settings of an external backend (Clarabel, OSQP): the same two checks.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BackendSettingsError {
+    /// The tolerance (named as the backend's settings name it) is not finite or not in (0, 1).
+    #[error("{name} must be finite and in (0, 1), got {value}")]
+    Tolerance {
+        /// The setting's name.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// `max_iter` is 0.
+    #[error("max_iter must be at least 1")]
+    MaxIter,
+    /// The setting needs what this build does not have (the message says what).
+    #[error("{0}")]
+    Unavailable(&'static str),
+}
+
+impl BackendSettingsError {
+    /// Check a tolerance called `name` and an iteration cap.
+    fn check(name: &'static str, tol: f64, max_iter: u32) -> Result<(), Self> {
+        if !(tol.is_finite() && tol > 0.0 && tol < 1.0) {
+            return Err(Self::Tolerance { name, value: tol });
+        }
+        if max_iter == 0 {
+            return Err(Self::MaxIter);
+        }
+        Ok(())
+    }
 }
 
 /// Anything that solves an OCP-QP. `warm` is a starting point (may be ignored by a backend).
