@@ -6,7 +6,7 @@
 //! written as the strings `"inf"`, `"-inf"`, `"nan"`, since JSON has no such numbers and a
 //! silent `null` would not read back.
 
-use super::controller::{FallbackReason, TickOutcome};
+use super::outcome::{FallbackReason, TickOutcome};
 use super::settings::LtvSettings;
 use nalgebra::SMatrix;
 use qube_ocp::qp::{OcpQp, OcpSolution, QpInfo, QpSolver, QpStatus, SoftBounds, Stage, Terminal};

@@ -27,6 +27,7 @@
 
 use super::artefact::QpArtefact;
 use super::dare::{dare, dare_fixed, DareError};
+use super::outcome::{FallbackReason, TickOutcome};
 use super::reference::Reference;
 use super::settings::{JacobianRefresh, LtvSettings, LtvSettingsError};
 use nalgebra::{Matrix1, Matrix4, RowVector4, Vector1, Vector4};
@@ -34,52 +35,7 @@ use qube_ocp::qp::{BudgetedSolver, OcpQp, OcpSolution, QpInfo, QpStatus, SoftBou
 use qube_plant::integrate::{steps, steps_from, steps_sens, steps_sens_from, StartEval};
 use qube_plant::{Model, State};
 use std::f64::consts::{PI, TAU};
-use std::time::{Duration, Instant};
-
-/// Why a tick did not produce an MPC input. The supervisor decides what to apply instead.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-pub enum FallbackReason {
-    /// The solver hit its time limit or iteration limit, or the solve took longer than the budget.
-    Timeout,
-    /// The solver reports the QP infeasible (cannot happen with the soft theta bound unless the
-    /// data are broken; kept because a backend may say so).
-    Infeasible,
-    /// The solver failed numerically.
-    NumericalError,
-    /// The estimate (or the solution) is not finite.
-    NaN,
-    /// The estimate is too far from the reference for the linearisation to be trusted.
-    OutsideCatchSet,
-}
-
-/// The typed result of one tick.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum TickOutcome {
-    /// Apply `u` \[V\]; `iterations` and wall `time` of the QP solve.
-    Solved {
-        /// Voltage to apply \[V\].
-        u: f64,
-        /// QP solver iterations.
-        iterations: usize,
-        /// Wall time of the QP solve.
-        time: Duration,
-    },
-    /// Do not apply an MPC input.
-    Fallback {
-        /// Why not.
-        reason: FallbackReason,
-    },
-}
-
-impl TickOutcome {
-    /// The input when solved.
-    pub fn input(&self) -> Option<f64> {
-        match self {
-            TickOutcome::Solved { u, .. } => Some(*u),
-            TickOutcome::Fallback { .. } => None,
-        }
-    }
-}
+use std::time::Instant;
 
 /// Errors in building the controller (never returned per tick: ticks return a [`TickOutcome`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -17,12 +17,14 @@
 mod artefact;
 mod controller;
 mod dare;
+mod outcome;
 mod reference;
 mod settings;
 
 pub use artefact::{ArtefactError, QpArtefact, ARTEFACT_VERSION};
-pub use controller::{FallbackReason, JacobianCounts, LtvError, LtvMpc, TickOutcome};
+pub use controller::{JacobianCounts, LtvError, LtvMpc};
 pub use dare::{dare, dare_fixed, DareError, DareSolution};
+pub use outcome::{FallbackReason, TickOutcome};
 /// The time-limited solver and the MPC's chain live with the other solvers, in `qube_ocp::qp`.
 pub use qube_ocp::qp::{BudgetedSolver, DynSolver, NativeWithRescue};
 pub use reference::{hold_input, RefTrajectory, Reference, ReferenceError};
